@@ -1,0 +1,1 @@
+"""Hardware abstraction: one Device contract, backends for the simulated rig, serial, CAN, DAQ."""

@@ -1,0 +1,1 @@
+"""Offline tools: paper reproduction, benchmarks, recording plots."""
