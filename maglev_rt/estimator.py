@@ -1,0 +1,361 @@
+"""State estimation: the sphere's speed (and an input disturbance) from the position sensor.
+
+One small interface, :class:`Estimator`, two implementations:
+
+* :class:`DerivativeEstimator`: the paper's numerical derivative (section 5.4),
+  ``dy/dt ~ (y_k - y_{k-1}) / T``, the position passed through.
+* :class:`KalmanEstimator`: a steady-state (constant-gain) Kalman filter on the
+  controller's discrete linear model, optionally with a constant input-disturbance
+  state for offset-free control.
+
+Both publish their result in a preallocated array :attr:`Estimator.x_hat` of shape
+``(3,)``, overwritten in place by every :meth:`Estimator.update`:
+
+* ``x_hat[0]``: estimated sensor voltage ``y`` in V (absolute, not a deviation);
+* ``x_hat[1]``: estimated ``dy/dt`` in V/s;
+* ``x_hat[2]``: estimated constant input disturbance ``d`` in V (``0.0`` when not
+  estimated). Convention: the plant behaves as ``x+ = Ad x + Bd (u + d)`` in deviations
+  from ``(y_bar, u_bar)``: the model's effective input is ``u_dev + d``, so a controller
+  adds ``d`` to its ``u`` deviation when it predicts, and applies ``u_dev = v - d`` to
+  obtain an effective input ``v``.
+
+Real-time discipline: the constructors do all the matrix work (the Riccati iteration
+included); :meth:`Estimator.update` is plain float arithmetic on precomputed scalar
+coefficients plus element writes into ``x_hat``: no arrays are created per sample (tested
+with ``tracemalloc``). This module imports numpy only; scipy is used by the tests alone.
+
+Inputs are not screened: the caller (the supervisor) passes only finite measurements. A
+NaN passed to :meth:`Estimator.update` poisons the estimate until :meth:`Estimator.reset`.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from maglev_rt.plant import LinearModel
+
+FloatArray = NDArray[np.float64]
+
+#: Estimator kinds accepted by :func:`make_estimator`.
+ESTIMATOR_KINDS = ("derivative", "kalman")
+
+
+class RiccatiConvergenceError(RuntimeError):
+    """The discrete Riccati iteration did not converge (undetectable model or bad noise)."""
+
+
+class Estimator(ABC):
+    """Speed (and disturbance) estimator fed once per sample.
+
+    Attributes
+    ----------
+    x_hat : (3,) float64, preallocated, overwritten in place by :meth:`update`:
+        ``[y in V, dy/dt in V/s, input disturbance d in V]``.
+    period_s : sample period in s.
+    """
+
+    x_hat: FloatArray
+    period_s: float
+
+    @abstractmethod
+    def reset(self, y_v: float, u_v: float) -> None:
+        """Start at rest at sensor voltage ``y_v`` (V) with input ``u_v`` (V) in effect.
+
+        Sets ``x_hat = [y_v, 0, 0]``.
+        """
+
+    @abstractmethod
+    def update(self, y_v: float, u_applied_prev_v: float) -> None:
+        """Take the new measurement ``y_v`` (V, absolute) and the input ``u_applied_prev_v``
+        (V, absolute) that was applied over the interval that just ended; update
+        :attr:`x_hat` in place. Allocates nothing."""
+
+
+class DerivativeEstimator(Estimator):
+    """The paper's numerical derivative: ``x_hat = [y_k, (y_k - y_{k-1}) / T, 0]``.
+
+    Parameters
+    ----------
+    period_s : sample period ``T`` in s, > 0.
+    """
+
+    def __init__(self, period_s: float) -> None:
+        if not period_s > 0.0:
+            raise ValueError(f"period_s={period_s} must be > 0")
+        self.period_s = float(period_s)
+        self._inv_period = 1.0 / self.period_s
+        self._y_prev_v = 0.0
+        self.x_hat = np.zeros(3)
+
+    def reset(self, y_v: float, u_v: float) -> None:
+        """Start at rest at ``y_v``: the first derivative is taken against ``y_v``."""
+        y = float(y_v)
+        self._y_prev_v = y
+        self.x_hat[0] = y
+        self.x_hat[1] = 0.0
+        self.x_hat[2] = 0.0
+
+    def update(self, y_v: float, u_applied_prev_v: float) -> None:
+        """``x_hat[0] = y_k``, ``x_hat[1] = (y_k - y_{k-1}) / T``; the input is unused."""
+        y = float(y_v)
+        self.x_hat[0] = y
+        self.x_hat[1] = (y - self._y_prev_v) * self._inv_period
+        self._y_prev_v = y
+
+
+def solve_riccati_iteration(
+    f: FloatArray,
+    h: FloatArray,
+    q: FloatArray,
+    r: float,
+    *,
+    tol: float = 1e-12,
+    max_iter: int = 200_000,
+) -> tuple[FloatArray, int]:
+    """Steady-state prediction covariance of a Kalman filter by iterating the Riccati equation.
+
+    Iterates ``P <- F P F' + Q - F P H' (H P H' + r)^-1 H P F'`` from ``P = Q`` until the
+    largest change is below ``tol`` times the largest entry of ``P``.
+
+    Parameters
+    ----------
+    f : (n, n) state transition matrix.
+    h : (1, n) measurement matrix (one output).
+    q : (n, n) process-noise covariance, symmetric positive semidefinite.
+    r : measurement-noise variance, > 0.
+    tol : relative convergence tolerance.
+    max_iter : iteration budget.
+
+    Returns
+    -------
+    p : (n, n) steady-state a-priori covariance ``P(k|k-1)``.
+    iterations : number of iterations used.
+
+    Raises
+    ------
+    RiccatiConvergenceError
+        If ``max_iter`` iterations do not converge or the iterate stops being finite.
+    """
+    p = q.copy()
+    ht = h.T
+    for it in range(1, max_iter + 1):
+        fp = f @ p
+        s = float((h @ p @ ht)[0, 0]) + r
+        fph = fp @ ht  # (n, 1)
+        p_new = fp @ f.T + q - (fph @ fph.T) / s
+        p_new = 0.5 * (p_new + p_new.T)
+        scale = float(np.max(np.abs(p_new)))
+        if not scale < 1e100:  # also catches NaN
+            raise RiccatiConvergenceError(
+                f"Riccati iteration diverged (covariance entries ~{scale:.1e}) after {it}"
+                " iterations: is the model detectable from the measurement?"
+            )
+        delta = float(np.max(np.abs(p_new - p)))
+        p = p_new
+        if delta <= tol * scale:
+            return p, it
+    raise RiccatiConvergenceError(
+        f"Riccati iteration did not converge in {max_iter} iterations (last relative change"
+        f" {delta / max(scale, 1e-300):.3e} > tol {tol:.1e}); check the noise settings"
+        " (a zero or tiny disturbance_std_v makes convergence very slow)"
+    )
+
+
+class KalmanEstimator(Estimator):
+    """Steady-state Kalman filter on the discrete linear model, in deviations.
+
+    Internal state ``z = [y - y_bar, dy/dt]`` (``n = 2``), or with ``disturbance=True``
+    ``z = [y - y_bar, dy/dt, d]`` (``n = 3``), with
+
+    ``z+ = F z + G (u - u_bar) + w``,  ``y - y_bar = H z + v``,
+
+    ``F = [[Ad, Bd], [0, 1]]``, ``G = [Bd; 0]``, ``H = [Cd, 0]`` (the disturbance enters
+    like the input). Noise model: a piecewise-constant acceleration ``a ~ N(0, q_a^2)``
+    (``q_a = process_std_v_per_s2``) per sample, entering through ``[T^2/2, T]``; the
+    disturbance follows a random walk with step std ``disturbance_std_v`` per sample;
+    ``v ~ N(0, measurement_std_v^2)``.
+
+    Order of operations in :meth:`update` (``y_k`` the new measurement, ``u_{k-1}`` the
+    input held over the interval that just ended)::
+
+        predict:  z(k|k-1) = F z(k-1|k-1) + G (u_{k-1} - u_bar)
+        correct:  z(k|k)   = z(k|k-1) + L ((y_k - y_bar) - H z(k|k-1))
+
+    so the published estimate ``x_hat`` is the filtered one, using ``y_k``. ``L`` is the
+    steady-state gain ``P H' / (H P H' + r)`` with ``P`` the a-priori covariance from the
+    discrete Riccati equation, iterated once at construction
+    (:func:`solve_riccati_iteration`). The two steps are fused into
+    ``z(k|k) = Phi z(k-1|k-1) + Gamma (u_{k-1} - u_bar) + L (y_k - y_bar)`` with
+    ``Phi = (I - L H) F``, ``Gamma = (I - L H) G``, evaluated in plain floats.
+
+    Parameters
+    ----------
+    model : the controller's prediction model (``ad`` (2, 2), ``bd`` (2, 1), ``cd`` (1, 2),
+        operating point ``y_bar_v``, ``u_bar_v``, ``period_s``).
+    measurement_std_v : sensor noise std in V, > 0.
+    process_std_v_per_s2 : acceleration noise std in V/s^2, >= 0.
+    disturbance : estimate a constant input disturbance (offset-free control).
+    disturbance_std_v : random-walk step std of ``d`` per sample in V, > 0 if
+        ``disturbance`` (it sets how fast ``d`` is learnt); ignored otherwise.
+    tol, max_iter : Riccati iteration settings.
+
+    Attributes
+    ----------
+    gain : (n,) steady-state Kalman gain ``L``.
+    p_prior : (n, n) steady-state a-priori covariance ``P(k|k-1)``.
+    f, g, h, q : (n, n), (n,), (1, n), (n, n) the filter's model matrices.
+    riccati_iterations : iterations the Riccati solve took.
+    n_states : 2 or 3.
+    """
+
+    def __init__(
+        self,
+        model: LinearModel,
+        measurement_std_v: float = 0.01,
+        process_std_v_per_s2: float = 20.0,
+        disturbance: bool = False,
+        disturbance_std_v: float = 0.002,
+        *,
+        tol: float = 1e-12,
+        max_iter: int = 200_000,
+    ) -> None:
+        ad = np.asarray(model.ad, dtype=np.float64)
+        bd = np.asarray(model.bd, dtype=np.float64).reshape(-1)
+        cd = np.asarray(model.cd, dtype=np.float64).reshape(-1)
+        if ad.shape != (2, 2) or bd.shape != (2,) or cd.shape != (2,):
+            raise ValueError(
+                f"model: expected ad (2, 2), bd (2, 1), cd (1, 2); got ad {ad.shape},"
+                f" bd {np.shape(model.bd)}, cd {np.shape(model.cd)}"
+            )
+        if not measurement_std_v > 0.0:
+            raise ValueError(f"measurement_std_v={measurement_std_v} must be > 0")
+        if not process_std_v_per_s2 >= 0.0:
+            raise ValueError(f"process_std_v_per_s2={process_std_v_per_s2} must be >= 0")
+        if disturbance and not disturbance_std_v > 0.0:
+            raise ValueError(
+                f"disturbance_std_v={disturbance_std_v} must be > 0 when disturbance=True"
+            )
+        self.period_s = float(model.period_s)
+        self.y_bar_v = float(model.y_bar_v)
+        self.u_bar_v = float(model.u_bar_v)
+        self.disturbance = bool(disturbance)
+        n = 3 if disturbance else 2
+        self.n_states = n
+        t = self.period_s
+
+        f = np.zeros((n, n))
+        f[:2, :2] = ad
+        g = np.zeros(n)
+        g[:2] = bd
+        h = np.zeros((1, n))
+        h[0, :2] = cd
+        gw = np.array([0.5 * t * t, t])
+        q = np.zeros((n, n))
+        q[:2, :2] = np.outer(gw, gw) * process_std_v_per_s2**2
+        if disturbance:
+            f[:2, 2] = bd
+            f[2, 2] = 1.0
+            q[2, 2] = disturbance_std_v**2
+        r = float(measurement_std_v) ** 2
+
+        p, iters = solve_riccati_iteration(f, h, q, r, tol=tol, max_iter=max_iter)
+        gain = (p @ h.T).reshape(-1) / (float((h @ p @ h.T)[0, 0]) + r)
+        ilh = np.eye(n) - np.outer(gain, h[0])
+        phi = ilh @ f
+        gamma = ilh @ g
+
+        self.f, self.g, self.h, self.q = f, g, h, q
+        self.measurement_var_v2 = r
+        self.p_prior = p
+        self.gain = gain
+        self.riccati_iterations = iters
+
+        # Fused update coefficients as plain floats, padded to 3 states (zeros for d when
+        # the disturbance is not estimated, so d stays exactly 0).
+        phi3 = np.zeros((3, 3))
+        phi3[:n, :n] = phi
+        gam3 = np.zeros(3)
+        gam3[:n] = gamma
+        l3 = np.zeros(3)
+        l3[:n] = gain
+        (
+            (self._p00, self._p01, self._p02),
+            (self._p10, self._p11, self._p12),
+            (self._p20, self._p21, self._p22),
+        ) = phi3.tolist()
+        self._g0, self._g1, self._g2 = gam3.tolist()
+        self._l0, self._l1, self._l2 = l3.tolist()
+        self._z0 = 0.0
+        self._z1 = 0.0
+        self._z2 = 0.0
+        self.x_hat = np.zeros(3)
+        self.x_hat[0] = self.y_bar_v
+
+    def reset(self, y_v: float, u_v: float) -> None:
+        """Start at rest at ``y_v``: ``z = [y_v - y_bar, 0, 0]``.
+
+        The disturbance starts at 0 (the model is trusted until the data say otherwise);
+        ``u_v`` is not needed by the filter, the input comes with every :meth:`update`.
+        """
+        self._z0 = float(y_v) - self.y_bar_v
+        self._z1 = 0.0
+        self._z2 = 0.0
+        self.x_hat[0] = float(y_v)
+        self.x_hat[1] = 0.0
+        self.x_hat[2] = 0.0
+
+    def update(self, y_v: float, u_applied_prev_v: float) -> None:
+        """Predict with ``u_applied_prev_v``, correct with ``y_v`` (see the class docstring)."""
+        du = float(u_applied_prev_v) - self.u_bar_v
+        dy = float(y_v) - self.y_bar_v
+        z0, z1, z2 = self._z0, self._z1, self._z2
+        n0 = self._p00 * z0 + self._p01 * z1 + self._p02 * z2 + self._g0 * du + self._l0 * dy
+        n1 = self._p10 * z0 + self._p11 * z1 + self._p12 * z2 + self._g1 * du + self._l1 * dy
+        n2 = self._p20 * z0 + self._p21 * z1 + self._p22 * z2 + self._g2 * du + self._l2 * dy
+        self._z0, self._z1, self._z2 = n0, n1, n2
+        x = self.x_hat
+        x[0] = n0 + self.y_bar_v
+        x[1] = n1
+        x[2] = n2
+
+
+def make_estimator(kind: str, model: LinearModel, **options: Any) -> Estimator:
+    """Build an estimator by name.
+
+    Parameters
+    ----------
+    kind : ``"derivative"`` or ``"kalman"``.
+    model : the prediction model; ``"derivative"`` uses only ``model.period_s``.
+    **options : keyword arguments of :class:`KalmanEstimator` (``measurement_std_v``,
+        ``process_std_v_per_s2``, ``disturbance``, ``disturbance_std_v``, ``tol``,
+        ``max_iter``); none are accepted for ``"derivative"``.
+
+    Raises
+    ------
+    ValueError
+        On an unknown ``kind`` or options given to ``"derivative"``.
+    """
+    if kind == "derivative":
+        if options:
+            raise ValueError(
+                f"estimator 'derivative' takes no options; got {sorted(options)}"
+            )
+        return DerivativeEstimator(model.period_s)
+    if kind == "kalman":
+        return KalmanEstimator(model, **options)
+    raise ValueError(f"estimator kind {kind!r}: expected one of {ESTIMATOR_KINDS}")
+
+
+__all__ = [
+    "ESTIMATOR_KINDS",
+    "DerivativeEstimator",
+    "Estimator",
+    "KalmanEstimator",
+    "RiccatiConvergenceError",
+    "make_estimator",
+    "solve_riccati_iteration",
+]
