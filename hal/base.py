@@ -15,7 +15,7 @@ on a device failure (:class:`HalReadError`); ``write()`` raises :class:`HalWrite
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import Callable
+from collections.abc import Callable
 
 # Sample.status values (ints, so that a read allocates nothing).
 #: A new sample from the sensor.
@@ -42,7 +42,7 @@ class Sample:
     status : one of ``STATUS_OK``, ``STATUS_STALE``, ``STATUS_INVALID``.
     """
 
-    __slots__ = ("y_v", "t_ns", "seq", "status")
+    __slots__ = ("seq", "status", "t_ns", "y_v")
 
     def __init__(self) -> None:
         self.y_v = float("nan")

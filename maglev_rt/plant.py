@@ -128,7 +128,7 @@ def _expm(a: FloatArray) -> FloatArray:
     Adequate (to machine precision) for the small, well-scaled matrices here.
     """
     norm = float(np.max(np.sum(np.abs(a), axis=1)))
-    squarings = max(0, int(math.ceil(math.log2(norm))) + 1) if norm > 0.5 else 0
+    squarings = max(0, math.ceil(math.log2(norm)) + 1) if norm > 0.5 else 0
     s = a / (2.0**squarings)
     term = np.eye(a.shape[0])
     out = np.eye(a.shape[0])
@@ -140,7 +140,9 @@ def _expm(a: FloatArray) -> FloatArray:
     return out
 
 
-def discretise_zoh(a_c: FloatArray, b_c: FloatArray, period_s: float) -> tuple[FloatArray, FloatArray]:
+def discretise_zoh(
+    a_c: FloatArray, b_c: FloatArray, period_s: float
+) -> tuple[FloatArray, FloatArray]:
     """Zero-order-hold discretisation ``(Ad, Bd)`` of ``(A_c, B_c)`` for ``period_s``.
 
     Uses ``expm([[A, B], [0, 0]] T) = [[Ad, Bd], [0, I]]``.

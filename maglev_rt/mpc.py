@@ -1,0 +1,372 @@
+"""Condensed linear MPC of the paper's section 3, with integral action (eqs. 6-17).
+
+Everything is built once in :class:`MpcController.__init__`; :meth:`MpcController.step`
+then only writes preallocated vectors in place and calls the QP.
+
+Formulation (exactly the paper's, in deviations from ``(y_bar, u_bar)``)
+-----------------------------------------------------------------------
+- Augmented state ``xi = [x; u[k-1]]``, ``A = [[Ad, Bd], [0, 1]]``, ``B = [Bd; 1]``,
+  ``C = [Cd, 0]`` (eqs. 8-10); prediction ``Yhat = P dU + Q xi`` (eq. 11) with
+  ``P[i, j] = C A^(i-j) B`` for ``i >= j`` and no moves after the control horizon.
+- Cost ``(R - Yhat)'(R - Yhat) + rho dU'dU`` (eq. 12); as a QP
+  ``1/2 dU' H dU + f' dU`` with ``H = P'P + rho I`` and ``f = P'(Q xi - R)``
+  (eq. 12 times 1/2: the same minimiser).
+- Integral action (eqs. 14-17, when ``eta > 0``): ``xi_a = [xi; z]``,
+  ``A_a = [[A, 0], [-C, 1]]``, ``B_a = [B; 0]``, ``H = [0; 1]``, ``C_a = [[C, 0], [0, eta]]``,
+  ``Yhat_a = P_a dU + Q_a xi_a + V R`` and ``R_a = [r, 0, r, 0, ...]``. ``z`` is kept here:
+  ``z[k+1] = z[k] + r[k] - y[k]`` after every step.
+- Constraints (eq. 13): ``du_min <= du <= du_max`` (box), ``u_min <= u[k-1] + T_M dU <= u_max``
+  (M rows) and ``y_min <= P dU + Q xi <= y_max`` (N rows), the last hard (as the paper) or
+  soft: one slack ``s >= 0`` shared by all output rows, ``y_min - s <= yhat <= y_max + s``,
+  with the exact (L1) penalty ``slack_weight * s`` plus ``1e-6 s^2`` for strict convexity,
+  so the QP is always feasible and ``s = 0`` whenever the hard problem is feasible (for a
+  large enough weight).
+
+Choices where the paper is silent (documented in the README)
+------------------------------------------------------------
+- The reference is held constant over the horizon: ``R = r[k] * 1`` (no preview). The
+  paper writes ``V R`` with ``R = [r[k+1] ... r[k+N]]`` whereas eq. (15) feeds ``r[k+i-1]``
+  into ``z[k+i]``; with a constant reference the two readings coincide.
+- An estimated input disturbance ``d`` (Kalman filter option) enters as
+  ``xi[2] = u[k-1] - u_bar + d``; the input constraints stay on the real ``u``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from maglev_rt.plant import LinearModel
+from maglev_rt.qp import SOLVED, QpData, QpSolver
+
+FloatArray = NDArray[np.float64]
+
+OUTPUT_CONSTRAINT_CHOICES = ("soft", "hard", "off")
+_SLACK_QUADRATIC = 1e-6
+
+
+@dataclass(frozen=True)
+class MpcSettings:
+    """Tuning and limits (all from config; nothing here is hard-wired in the controller).
+
+    Attributes
+    ----------
+    prediction_horizon : N, samples.
+    control_horizon : M, samples, ``1 <= M <= N``.
+    rho : weight of the control moves (eq. 6), > 0.
+    eta : weight of the integral state (eq. 16); ``0`` disables integral action.
+    du_max_v : largest move per sample in V (``None``: no rate constraint); the
+        constraint is symmetric, ``-du_max_v <= du <= du_max_v``.
+    u_min_v, u_max_v : input limits in V (``None``: no input constraint).
+    y_min_v, y_max_v : predicted-output limits in V (used unless ``output_constraint='off'``).
+    output_constraint : ``"soft"`` (default), ``"hard"`` or ``"off"``.
+    slack_weight : exact-penalty weight of the output slack, per V.
+    """
+
+    prediction_horizon: int = 20
+    control_horizon: int = 4
+    rho: float = 1.0
+    eta: float = 0.0
+    du_max_v: float | None = 0.25
+    u_min_v: float | None = -3.0
+    u_max_v: float | None = 5.0
+    y_min_v: float = -2.0
+    y_max_v: float = 2.0
+    output_constraint: str = "soft"
+    slack_weight: float = 1e4
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` listing every inconsistent setting."""
+        p = []
+        if self.prediction_horizon < 1:
+            p.append(f"prediction_horizon={self.prediction_horizon} must be >= 1")
+        if not 1 <= self.control_horizon <= self.prediction_horizon:
+            p.append(f"control_horizon={self.control_horizon} must be in [1, N]")
+        if not self.rho > 0.0:
+            p.append(f"rho={self.rho} must be > 0")
+        if not self.eta >= 0.0:
+            p.append(f"eta={self.eta} must be >= 0")
+        if self.du_max_v is not None and not self.du_max_v > 0.0:
+            p.append(f"du_max_v={self.du_max_v} must be > 0")
+        if (self.u_min_v is None) != (self.u_max_v is None):
+            p.append("u_min_v and u_max_v must both be set or both None")
+        elif self.u_min_v is not None and self.u_max_v is not None and self.u_min_v >= self.u_max_v:
+            p.append(f"u_min_v={self.u_min_v} must be < u_max_v={self.u_max_v}")
+        if self.y_min_v >= self.y_max_v:
+            p.append(f"y_min_v={self.y_min_v} must be < y_max_v={self.y_max_v}")
+        if self.output_constraint not in OUTPUT_CONSTRAINT_CHOICES:
+            p.append(f"output_constraint={self.output_constraint!r}: expected one of "
+                     f"{OUTPUT_CONSTRAINT_CHOICES}")
+        if not self.slack_weight > 0.0:
+            p.append(f"slack_weight={self.slack_weight} must be > 0")
+        if p:
+            raise ValueError("MPC settings: " + "; ".join(p))
+
+
+def augmented_model(model: LinearModel, eta: float) -> tuple[FloatArray, FloatArray,
+                                                             FloatArray, FloatArray]:
+    """The prediction model's matrices ``(A, B, C, H)`` (eqs. 9-10, or 15-16 if ``eta > 0``).
+
+    Returns
+    -------
+    a : (3, 3) or (4, 4); b : (3, 1) or (4, 1); c : (1, 3) or (2, 4);
+    h : (3, 1) zeros or (4, 1) ``[0, 0, 0, 1]`` (the reference input of eq. 15).
+    """
+    ad, bd, cd = model.ad, model.bd, model.cd
+    a = np.block([[ad, bd], [np.zeros((1, 2)), np.ones((1, 1))]])
+    b = np.vstack([bd, [[1.0]]])
+    c = np.hstack([cd, [[0.0]]])
+    if eta <= 0.0:
+        return a, b, c, np.zeros((3, 1))
+    a_a = np.block([[a, np.zeros((3, 1))], [-c, np.ones((1, 1))]])
+    b_a = np.vstack([b, [[0.0]]])
+    c_a = np.block([[c, np.zeros((1, 1))], [np.zeros((1, 3)), np.array([[eta]])]])
+    h = np.array([[0.0], [0.0], [0.0], [1.0]])
+    return a_a, b_a, c_a, h
+
+
+def condensed(a: FloatArray, b: FloatArray, c: FloatArray, n_pred: int,
+              n_ctrl: int) -> tuple[FloatArray, FloatArray]:
+    """Prediction matrices ``P`` and ``Q`` of eq. (11).
+
+    Parameters
+    ----------
+    a : (nx, nx); b : (nx, nu); c : (ny, nx); n_pred : N; n_ctrl : number of input columns.
+
+    Returns
+    -------
+    p : (N*ny, n_ctrl*nu), block ``(i, j) = C A^(i-j) B`` for ``i >= j``, zero above.
+    q : (N*ny, nx), block ``i = C A^(i+1)`` (``i`` from 0).
+    """
+    nx, nu = b.shape
+    ny = c.shape[0]
+    markov = [c @ b]  # C A^k B for k = 0 .. N-1
+    apow = np.eye(nx)
+    q = np.zeros((n_pred * ny, nx))
+    for i in range(n_pred):
+        apow = apow @ a
+        q[i * ny:(i + 1) * ny] = c @ apow
+        if i + 1 < n_pred:
+            markov.append(c @ apow @ b)
+    p = np.zeros((n_pred * ny, n_ctrl * nu))
+    for i in range(n_pred):
+        for j in range(min(i + 1, n_ctrl)):
+            p[i * ny:(i + 1) * ny, j * nu:(j + 1) * nu] = markov[i - j]
+    return p, q
+
+
+class MpcController:
+    """The paper's constrained MPC, one ``step`` per sample, allocation-free.
+
+    Parameters
+    ----------
+    model : prediction model (deviations from ``model.y_bar_v``, ``model.u_bar_v``).
+    settings : horizons, weights, limits.
+    solver : a :class:`~maglev_rt.qp.QpSolver` (set up here), or ``None`` for the
+        unconstrained closed form ``dU* = (P'P + rho I)^-1 P'(R - Q xi)`` (all
+        constraints ignored; the actuator limits downstream still act).
+
+    Attributes after each :meth:`step`
+    ----------------------------------
+    du_v : first move, V. ``u_cmd_v`` : ``u[k-1] + du``, V.
+    plan_v : (M,) optimal moves. ``slack_v`` : output slack, V (0 if hard/off).
+    status : QP status (``qp.SOLVED`` on success).
+    """
+
+    def __init__(self, model: LinearModel, settings: MpcSettings, solver: QpSolver | None) -> None:
+        settings.validate()
+        self.model = model
+        self.settings = settings
+        n_pred, n_ctrl = settings.prediction_horizon, settings.control_horizon
+        self.integral = settings.eta > 0.0
+        a, b, c, h = augmented_model(model, settings.eta)
+        self.a, self.b, self.c, self.h_r = a, b, c, h
+        p_a, q_a = condensed(a, b, c, n_pred, n_ctrl)
+        ny = c.shape[0]
+        if self.integral:
+            v, _ = condensed(a, h, c, n_pred, n_pred)
+            r_target = np.tile([1.0, 0.0], n_pred)  # R_a = [r, 0, r, 0, ...]
+            r_gain = r_target - v @ np.ones(n_pred)
+        else:
+            v = np.zeros((n_pred, n_pred))
+            r_gain = np.ones(n_pred)
+        self.p_a, self.q_a, self.v = p_a, q_a, v
+        self.p_y, self.q_y = p_a[::ny], q_a[::ny]  # rows of y predictions
+        hess = p_a.T @ p_a + settings.rho * np.eye(n_ctrl)
+        self.f_xi = p_a.T @ q_a  # f = f_xi xi + f_r r_dev
+        self.f_r = -p_a.T @ r_gain
+        self._xi = np.zeros(a.shape[0])
+        self._fdu = np.zeros(n_ctrl)
+        self._fr = np.zeros(n_ctrl)
+        self._qy = np.zeros(n_pred)
+        self.plan_v = np.zeros(n_ctrl)
+        self._plan_pos = n_ctrl  # no valid plan yet
+        self.z = 0.0
+        self.du_v = 0.0
+        self.u_cmd_v = 0.0
+        self.slack_v = 0.0
+        self.status = SOLVED
+        self.solver = solver
+        self.k_unc = np.linalg.solve(hess, np.eye(n_ctrl))  # H^-1, for the closed form
+        self.soft = settings.output_constraint == "soft"
+        self._use_u = settings.u_min_v is not None
+        self._use_y = settings.output_constraint != "off"
+        if solver is not None:
+            self._build_qp(hess, solver)
+
+    # ------------------------------------------------------------------ setup
+    def _build_qp(self, hess: FloatArray, solver: QpSolver) -> None:
+        s = self.settings
+        n_pred, n_ctrl = s.prediction_horizon, s.control_horizon
+        n = n_ctrl + (1 if self.soft else 0)
+        h = np.zeros((n, n))
+        h[:n_ctrl, :n_ctrl] = hess
+        blocks = []
+        if self._use_u:
+            blocks.append(np.hstack([np.tril(np.ones((n_ctrl, n_ctrl))),
+                                     np.zeros((n_ctrl, n - n_ctrl))]))
+        if self._use_y:
+            if self.soft:
+                h[n_ctrl, n_ctrl] = _SLACK_QUADRATIC
+                ones = np.ones((n_pred, 1))
+                blocks += [np.hstack([self.p_y, ones]), np.hstack([self.p_y, -ones])]
+            else:
+                blocks.append(self.p_y)
+        g = np.vstack(blocks) if blocks else np.zeros((0, n))
+        du = np.inf if s.du_max_v is None else s.du_max_v
+        xl = np.full(n, -du)
+        xu = np.full(n, du)
+        if self.soft:
+            xl[n_ctrl], xu[n_ctrl] = 0.0, np.inf
+        self.qp = QpData(h, g, xl, xu)
+        if self.soft:
+            self.qp.f[n_ctrl] = s.slack_weight
+        # views into the per-step vectors, made once
+        d = self.qp
+        self._f_du = d.f[:n_ctrl]
+        row = 0
+        if self._use_u:
+            self._lo_u, self._hi_u = d.lo[:n_ctrl], d.hi[:n_ctrl]
+            row = n_ctrl
+        if self._use_y:
+            self._lo_y = d.lo[row:row + n_pred]
+            if self.soft:  # [P 1] dU >= y_min - Q xi ; [P -1] dU <= y_max - Q xi
+                self._hi_y = d.hi[row + n_pred:row + 2 * n_pred]
+                d.hi[row:row + n_pred] = np.inf
+                d.lo[row + n_pred:row + 2 * n_pred] = -np.inf
+            else:
+                self._hi_y = d.hi[row:row + n_pred]
+        self._y_min_dev = s.y_min_v - self.model.y_bar_v
+        self._y_max_dev = s.y_max_v - self.model.y_bar_v
+        # piqp zeroes for good a row whose bounds are both infinite at setup: give every
+        # row its real bounds (those of the operating point) before setting up.
+        self._fill_state(self.model.y_bar_v, 0.0, self.model.u_bar_v, 0.0)
+        self._fill_bounds(self.model.u_bar_v)
+        solver.setup(d)
+
+    def reset(self) -> None:
+        """Forget the integral state, the plan and the solver's warm start."""
+        self.z = 0.0
+        self._plan_pos = self.settings.control_horizon
+        self.plan_v.fill(0.0)
+        reset = getattr(self.solver, "reset", None)
+        if reset is not None:
+            reset()
+
+    # ---------------------------------------------------------------- per step
+    def _fill_state(self, y_v: float, ydot_v_per_s: float, u_prev_v: float, d_v: float) -> None:
+        xi = self._xi
+        xi[0] = y_v - self.model.y_bar_v
+        xi[1] = ydot_v_per_s
+        xi[2] = u_prev_v - self.model.u_bar_v + d_v
+        if self.integral:
+            xi[3] = self.z
+
+    def _fill_bounds(self, u_prev_v: float) -> None:
+        if self._use_u:
+            assert self.settings.u_min_v is not None and self.settings.u_max_v is not None
+            self._lo_u.fill(self.settings.u_min_v - u_prev_v)
+            self._hi_u.fill(self.settings.u_max_v - u_prev_v)
+        if self._use_y:
+            np.dot(self.q_y, self._xi, out=self._qy)
+            np.subtract(self._y_min_dev, self._qy, out=self._lo_y)
+            np.subtract(self._y_max_dev, self._qy, out=self._hi_y)
+
+    def _gradient(self, r_v: float, out: FloatArray) -> None:
+        np.dot(self.f_xi, self._xi, out=out)
+        np.multiply(self.f_r, r_v - self.model.y_bar_v, out=self._fr)
+        np.add(out, self._fr, out=out)
+
+    def step(self, y_v: float, ydot_v_per_s: float, u_prev_v: float, r_v: float,
+             d_v: float = 0.0) -> int:
+        """Compute this sample's move.
+
+        Parameters
+        ----------
+        y_v : measured (or estimated) sensor voltage, V.
+        ydot_v_per_s : estimated rate, V/s.
+        u_prev_v : ``u[k-1]``, the input of the previous sample, V.
+        r_v : reference, V (held over the horizon).
+        d_v : estimated input disturbance, V (0 without one).
+
+        Returns
+        -------
+        int : the QP status (``qp.SOLVED`` on success). On failure ``du_v`` is 0 and the
+        caller (the deadline monitor) decides the fallback with :meth:`fallback_du`.
+        """
+        self._fill_state(y_v, ydot_v_per_s, u_prev_v, d_v)
+        solver = self.solver
+        if solver is None:
+            self._gradient(r_v, self._fdu)
+            np.dot(self.k_unc, self._fdu, out=self.plan_v)
+            np.negative(self.plan_v, out=self.plan_v)
+            self.status = SOLVED
+        else:
+            self._gradient(r_v, self._f_du)
+            self._fill_bounds(u_prev_v)
+            self.status = solver.solve()
+            if self.status == SOLVED:
+                np.copyto(self.plan_v, solver.x[:self.settings.control_horizon])
+                self.slack_v = float(solver.x[-1]) if self.soft else 0.0
+        if self.status == SOLVED:
+            self._plan_pos = 0
+            self.du_v = float(self.plan_v[0])
+        else:
+            self.du_v = 0.0
+        self.u_cmd_v = u_prev_v + self.du_v
+        if self.integral:
+            self.z += r_v - y_v
+        return self.status
+
+    def fallback_du(self, u_prev_v: float) -> float:
+        """The fallback move after a failed or late solve.
+
+        The previous optimal plan shifted by one step, clipped to the current move and
+        input limits; once the plan is used up (or there never was one), hold (0).
+        Also sets ``du_v`` and ``u_cmd_v``.
+        """
+        s = self.settings
+        self._plan_pos += 1
+        du = float(self.plan_v[self._plan_pos]) if self._plan_pos < s.control_horizon else 0.0
+        if s.du_max_v is not None:
+            du = min(max(du, -s.du_max_v), s.du_max_v)
+        if s.u_min_v is not None and s.u_max_v is not None:
+            du = min(max(du, s.u_min_v - u_prev_v), s.u_max_v - u_prev_v)
+        self.du_v = du
+        self.u_cmd_v = u_prev_v + du
+        return du
+
+    def predict(self, y_v: float, ydot_v_per_s: float, u_prev_v: float, r_v: float,
+                du_v: FloatArray) -> FloatArray:
+        """Predicted outputs ``P_a dU + Q_a xi_a + V R`` (absolute y rows; allocates: tests only).
+
+        Returns (N,) without integral action, (2N,) ``[y, eta z, ...]`` with it.
+        """
+        self._fill_state(y_v, ydot_v_per_s, u_prev_v, 0.0)
+        r_dev = r_v - self.model.y_bar_v
+        out = self.p_a @ du_v + self.q_a @ self._xi + self.v @ np.full(self.v.shape[1], r_dev)
+        ny = self.c.shape[0]
+        out[::ny] += self.model.y_bar_v
+        return out
