@@ -1,0 +1,573 @@
+"""The simulated rig: a real :class:`~hal.base.Device` backend (registry name ``"sim"``).
+
+What is simulated
+-----------------
+* **Plant**: the nonlinear eq. (3) of the paper, ``y'' = gamma g - K i^2 gamma^3 /
+  (m (y - y0)^2)`` with ``i = max(rho_i u + i0, 0)`` (the same formula as
+  :func:`maglev_rt.plant.accel_v_per_s2`, with ``K`` multiplied by ``k_scale`` for model
+  mismatch; inlined with precomputed constants for speed, a test checks they agree).
+  Integrated with classical RK4 in sub-steps of at most ``max_step_s`` from the last
+  integration time to ``now_ns()`` on every :meth:`SimRig.read` and :meth:`SimRig.write`,
+  so it works with any clock: real time with irregular reads, or a virtual clock.
+* **Mechanical stops** (both inelastic): a support at ``y = floor_y_v`` (larger ``y`` is a
+  larger gap) catches the falling sphere, which rests there while the magnet pulls less
+  than gravity and lifts off as soon as it pulls more; at zero gap (``y = y0``) the sphere
+  sticks to the magnet for good (the model's force is infinite there for any current the
+  driver can make; on the real rig someone has to take it off): ``touched_magnet``.
+* **Actuator** (the coil driver), always acting whatever is written: the command is
+  saturated to ``[u_min_v, u_max_v]``, then
+
+  - ``"continuous-slew"``: the driver output moves from its value at the time of the write
+    toward the saturated command at ``slew_v_per_s``, linearly in time, then holds. The
+    integrator splits its sub-steps at the instant the ramp ends, so the input is smooth
+    within every RK4 step and is evaluated exactly at every stage time. A step of ``du``
+    is reached exactly ``|du| / slew_v_per_s`` after the write.
+  - ``"per-sample-limiter"``: at the write the applied input jumps to
+    ``clip(cmd_sat, u_applied - slew*period, u_applied + slew*period)`` and is held (ZOH),
+    whatever the actual time between writes.
+
+  ``slew_v_per_s = inf`` disables the rate limit (saturation still acts).
+* **Sensor**: ``y_true + noise`` clipped to ``[sensor_min_v, sensor_max_v]``, noise
+  seeded Gaussian with std ``noise_std_v``, drawn in blocks into a preallocated buffer
+  (one draw per :meth:`SimRig.read` call, faulty or not, so the noise sequence does not
+  depend on injected faults).
+
+Time origin and initial state
+-----------------------------
+The simulation starts at the first :meth:`SimRig.open` (``t_s = 0``), at rest
+(``ydot = initial_ydot_v_per_s``, default 0) at ``initial_y_v`` with the driver output at
+``initial_u_v``. ``initial_u_v=None`` means the *nominal* equilibrium input
+:func:`maglev_rt.plant.equilibrium_u_v` of ``params`` at ``initial_y_v``, without
+``k_scale``: the paper starts every run "at rest at y = 0 with u = u_bar", and with a
+mismatched plant (section 5.3) that input does not hold the sphere. Time while the device
+is closed keeps running: a re-``open`` integrates the gap with the held input.
+
+Fault injection (deterministic)
+-------------------------------
+:meth:`SimRig.inject_fault` ``(kind, after_reads, count=None, value_v=None)``: the fault
+becomes active after ``after_reads`` further :meth:`SimRig.read` calls (any outcome) and
+then lasts for ``count`` reads (for ``"write_error"``: ``count`` writes); ``None`` means
+forever. Kinds:
+
+* ``"nan"``: ``y_v = NaN`` with ``STATUS_OK`` (a device that lies; the supervisor must check);
+* ``"out_of_range"``: ``y_v = value_v`` (default ``sensor_max_v + 1``) with ``STATUS_OK``;
+* ``"stale"``: ``STATUS_STALE``, the previous sample's ``y_v``, ``t_ns``, ``seq`` repeated;
+* ``"invalid"``: ``STATUS_INVALID`` with a fresh ``seq`` and the measured ``y_v``;
+* ``"read_error"``: :meth:`SimRig.read` raises :class:`~hal.base.HalReadError`;
+* ``"write_error"``: :meth:`SimRig.write` raises :class:`~hal.base.HalWriteError` and the
+  command is not applied (the previous one keeps acting).
+
+Injecting a kind again replaces its previous schedule; :meth:`SimRig.clear_faults` removes
+all. If several read faults are active at once one read shows the first of
+``read_error, stale, invalid, nan, out_of_range``; every active one counts the read.
+The physics advances on every read and write whatever the fault.
+
+Real-time discipline: :meth:`SimRig.read` and :meth:`SimRig.write` do plain float
+arithmetic and fill the caller's :class:`~hal.base.Sample`; no arrays or other objects
+survive a call (tested with ``tracemalloc``). ``hal`` imports only ``maglev_rt.plant``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from hal.base import (
+    STATUS_INVALID,
+    STATUS_OK,
+    STATUS_STALE,
+    Device,
+    HalReadError,
+    HalWriteError,
+    NowNs,
+    Sample,
+)
+from maglev_rt.plant import PlantParams, equilibrium_u_v
+
+#: Actuator models of :class:`SimRig`.
+ACTUATOR_MODES = ("continuous-slew", "per-sample-limiter")
+#: Fault kinds of :meth:`SimRig.inject_fault`.
+FAULT_KINDS = ("nan", "out_of_range", "stale", "read_error", "write_error", "invalid")
+
+# Read faults in priority order (index into SimRig._faults).
+_READ_ERROR, _STALE, _INVALID, _NAN, _OUT_OF_RANGE, _WRITE_ERROR = range(6)
+_FAULT_INDEX = {
+    "read_error": _READ_ERROR, "stale": _STALE, "invalid": _INVALID,
+    "nan": _NAN, "out_of_range": _OUT_OF_RANGE, "write_error": _WRITE_ERROR,
+}
+#: Gap (in sensor volts) below which the sphere counts as touching the magnet.
+_MAGNET_CONTACT_V = 1e-9
+
+
+class SimRig(Device):
+    """Simulated Feedback maglev rig: nonlinear plant, coil driver, sensor, faults.
+
+    Parameters (keyword-only)
+    -------------------------
+    params : physical parameters (nominal; the plant uses ``K * k_scale``).
+    now_ns : clock in monotonic ns (``time.monotonic_ns`` or a virtual clock's ``now``).
+    period_s : sample period in s (used by ``"per-sample-limiter"`` only).
+    actuator : ``"continuous-slew"`` or ``"per-sample-limiter"`` (module docstring).
+    u_min_v, u_max_v : driver input saturation in V.
+    slew_v_per_s : driver rate limit in V/s, > 0 (``math.inf``: none).
+    noise_std_v, seed : sensor noise std in V and its seed.
+    k_scale : plant ``K`` multiplier (model mismatch, paper 5.3).
+    sensor_min_v, sensor_max_v : sensor output range in V; readings are clipped to it.
+    floor_y_v : sensor voltage of the support the sphere falls onto (``None``: no floor).
+    initial_y_v, initial_ydot_v_per_s : initial state (V, V/s).
+    initial_u_v : initial driver output in V; ``None``: nominal ``u_bar(initial_y_v)``.
+    max_step_s : largest RK4 sub-step in s.
+    noise_block : number of normal deviates drawn per refill of the noise buffer.
+    """
+
+    name = "sim"
+
+    def __init__(
+        self,
+        *,
+        params: PlantParams | None = None,
+        now_ns: NowNs = time.monotonic_ns,
+        period_s: float = 0.005,
+        actuator: str = "continuous-slew",
+        u_min_v: float = -3.0,
+        u_max_v: float = 5.0,
+        slew_v_per_s: float = 50.0,
+        noise_std_v: float = 0.0,
+        seed: int = 0,
+        k_scale: float = 1.0,
+        sensor_min_v: float = -10.0,
+        sensor_max_v: float = 10.0,
+        floor_y_v: float | None = 2.5,
+        initial_y_v: float = 0.0,
+        initial_u_v: float | None = None,
+        initial_ydot_v_per_s: float = 0.0,
+        max_step_s: float = 0.0005,
+        noise_block: int = 4096,
+    ) -> None:
+        p = params if params is not None else PlantParams()
+        errors = []
+        if actuator not in ACTUATOR_MODES:
+            errors.append(f"actuator={actuator!r}: expected one of {ACTUATOR_MODES}")
+        if not period_s > 0.0:
+            errors.append(f"period_s={period_s} must be > 0")
+        if not u_min_v < u_max_v:
+            errors.append(f"u_min_v={u_min_v} must be < u_max_v={u_max_v}")
+        if not slew_v_per_s > 0.0:
+            errors.append(f"slew_v_per_s={slew_v_per_s} must be > 0")
+        if not noise_std_v >= 0.0:
+            errors.append(f"noise_std_v={noise_std_v} must be >= 0")
+        if not k_scale > 0.0:
+            errors.append(f"k_scale={k_scale} must be > 0")
+        if not sensor_min_v < sensor_max_v:
+            errors.append(f"sensor_min_v={sensor_min_v} must be < sensor_max_v={sensor_max_v}")
+        if not max_step_s > 0.0:
+            errors.append(f"max_step_s={max_step_s} must be > 0")
+        if noise_block < 1:
+            errors.append(f"noise_block={noise_block} must be >= 1")
+        if not initial_y_v > p.y0_v:
+            errors.append(f"initial_y_v={initial_y_v} must be above the magnet y0={p.y0_v}")
+        if floor_y_v is not None and not floor_y_v > p.y0_v:
+            errors.append(f"floor_y_v={floor_y_v} must be above the magnet y0={p.y0_v}")
+        if floor_y_v is not None and initial_y_v > floor_y_v:
+            errors.append(f"initial_y_v={initial_y_v} is below the floor floor_y_v={floor_y_v}")
+        u0 = equilibrium_u_v(p, initial_y_v) if initial_u_v is None else float(initial_u_v)
+        if not u_min_v <= u0 <= u_max_v:
+            errors.append(f"initial u={u0} V outside [u_min_v, u_max_v]=[{u_min_v}, {u_max_v}]")
+        if errors:
+            raise ValueError("SimRig: " + "; ".join(errors))
+
+        self.params = p
+        self.plant_params = p.scaled_k(k_scale)
+        self._now_ns = now_ns
+        self.period_s = float(period_s)
+        self.actuator = actuator
+        self._continuous = actuator == "continuous-slew"
+        self.u_min_v = float(u_min_v)
+        self.u_max_v = float(u_max_v)
+        self.slew_v_per_s = float(slew_v_per_s)
+        self._du_max_v = self.slew_v_per_s * self.period_s
+        self.noise_std_v = float(noise_std_v)
+        self.seed = int(seed)
+        self.k_scale = float(k_scale)
+        self.sensor_min_v = float(sensor_min_v)
+        self.sensor_max_v = float(sensor_max_v)
+        self.floor_y_v = None if floor_y_v is None else float(floor_y_v)
+        self._floor_v = math.inf if floor_y_v is None else float(floor_y_v)
+        self.max_step_s = float(max_step_s)
+
+        # Precomputed physics: a = _cg - _ck * i^2 / (y - y0)^2, i = max(rho u + i0, 0).
+        pp = self.plant_params
+        self._cg = pp.gamma_v_per_m * pp.g_m_per_s2
+        self._ck = pp.k_n_m2_per_a2 * pp.gamma_v_per_m**3 / pp.m_kg
+        self._rho = pp.rho_i_a_per_v
+        self._i0 = pp.i0_a
+        self._y0 = pp.y0_v
+
+        # Plant state.
+        self._y = float(initial_y_v)
+        self._v = float(initial_ydot_v_per_s)
+        self._on_floor = False
+        self._stuck = False
+
+        # Time (ns on the device clock). _origin_ns is set by the first open().
+        self._origin_ns: int | None = None
+        self._t_ns = 0
+
+        # Actuator: output u(t) = target if e >= dur else from + rate * e,
+        # e = (t_ns - t_cmd_ns) / 1e9 seconds since the last applied write.
+        self._u_written = u0
+        self._u_target = u0
+        self._u_from = u0
+        self._rate = 0.0
+        self._dur_s = 0.0
+        self._t_cmd_ns = 0
+
+        # Sensor noise.
+        self._rng = np.random.default_rng(self.seed)
+        self._noise = np.empty(int(noise_block))
+        self._noise_idx = int(noise_block)
+
+        # Last delivered sample (for "stale").
+        self._seq = -1
+        self._last_y = math.nan
+        self._last_t_ns = 0
+        self._last_seq = -1
+
+        # Faults: per kind [armed_at_reads, remaining] (remaining -1: forever, 0: off).
+        self._faults = [[0, 0] for _ in range(6)]
+        self._out_of_range_v = self.sensor_max_v + 1.0
+
+        self._open = False
+        self._reads = 0
+        self._writes = 0
+        self._faults_injected = 0
+        self._faulted_reads = 0
+        self._faulted_writes = 0
+        self._substeps = 0
+        self._floor_contacts = 0
+
+    # ------------------------------------------------------------------ life cycle
+    def open(self) -> None:
+        """Start the simulation clock (first open) or catch up with it (re-open)."""
+        now = self._now_ns()
+        if self._origin_ns is None:
+            self._origin_ns = now
+            self._t_ns = now
+            self._t_cmd_ns = now
+        else:
+            self._advance_to(now)
+        self._open = True
+
+    def close(self) -> None:
+        """Stop accepting reads and writes. Safe to call twice."""
+        self._open = False
+
+    # ------------------------------------------------------------------ physics
+    def _integrate(self, dt_s: float, u0: float, rate: float) -> None:
+        """RK4 over ``dt_s`` seconds with the input ``u0 + rate * s`` (``s`` from 0)."""
+        n = math.ceil(dt_s / self.max_step_s - 1e-9)
+        if n < 1:
+            n = 1
+        h = dt_s / n
+        hh = 0.5 * h
+        h6 = h / 6.0
+        cg, ck, rho, i0, y0 = self._cg, self._ck, self._rho, self._i0, self._y0
+        floor = self._floor_v
+        y, v = self._y, self._v
+        on_floor, stuck = self._on_floor, self._stuck
+        self._substeps += n
+        for j in range(n):
+            if stuck:
+                break
+            ua = u0 + rate * (j * h)
+            ia = rho * ua + i0
+            ia2 = ia * ia if ia > 0.0 else 0.0
+            if on_floor:
+                d = floor - y0
+                if cg - ck * ia2 / (d * d) >= 0.0:
+                    continue  # gravity wins: stays on the support
+                on_floor = False
+            im = rho * (ua + rate * hh) + i0
+            im2 = im * im if im > 0.0 else 0.0
+            ib = rho * (ua + rate * h) + i0
+            ib2 = ib * ib if ib > 0.0 else 0.0
+            d = y - y0
+            if d <= _MAGNET_CONTACT_V:
+                stuck = True
+                break
+            k1v = cg - ck * ia2 / (d * d)
+            y2 = y + hh * v
+            v2 = v + hh * k1v
+            d = y2 - y0
+            if d <= _MAGNET_CONTACT_V:
+                stuck = True
+                break
+            k2v = cg - ck * im2 / (d * d)
+            y3 = y + hh * v2
+            v3 = v + hh * k2v
+            d = y3 - y0
+            if d <= _MAGNET_CONTACT_V:
+                stuck = True
+                break
+            k3v = cg - ck * im2 / (d * d)
+            y4 = y + h * v3
+            v4 = v + h * k3v
+            d = y4 - y0
+            if d <= _MAGNET_CONTACT_V:
+                stuck = True
+                break
+            k4v = cg - ck * ib2 / (d * d)
+            y = y + h6 * (v + 2.0 * v2 + 2.0 * v3 + v4)
+            v = v + h6 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
+            if y - y0 <= _MAGNET_CONTACT_V:
+                stuck = True
+                break
+            if y >= floor:
+                y = floor
+                v = 0.0
+                on_floor = True
+                self._floor_contacts += 1
+        if stuck:
+            y = y0
+            v = 0.0
+            on_floor = False
+        self._y, self._v = y, v
+        self._on_floor, self._stuck = on_floor, stuck
+
+    def _advance_to(self, t_ns: int) -> None:
+        """Integrate the plant from the last integration time to ``t_ns``."""
+        if t_ns <= self._t_ns:
+            return
+        e0 = (self._t_ns - self._t_cmd_ns) / 1e9
+        e1 = (t_ns - self._t_cmd_ns) / 1e9
+        dur = self._dur_s
+        if e0 < dur:
+            seg = e1 if e1 < dur else dur
+            self._integrate(seg - e0, self._u_from + self._rate * e0, self._rate)
+            e0 = seg
+        if e1 > e0:
+            self._integrate(e1 - e0, self._u_target, 0.0)
+        self._t_ns = t_ns
+
+    def _u_at(self, t_ns: int) -> float:
+        e = (t_ns - self._t_cmd_ns) / 1e9
+        if e >= self._dur_s:
+            return self._u_target
+        return self._u_from + self._rate * e
+
+    def advance_to_now(self) -> None:
+        """Integrate to ``now_ns()`` without reading (for tests and metrics)."""
+        if self._origin_ns is not None:
+            self._advance_to(self._now_ns())
+
+    # ------------------------------------------------------------------ faults
+    def inject_fault(
+        self, kind: str, after_reads: int = 0, count: int | None = None,
+        value_v: float | None = None,
+    ) -> None:
+        """Schedule a fault (see the module docstring).
+
+        Parameters
+        ----------
+        kind : one of :data:`FAULT_KINDS`.
+        after_reads : number of further reads that are still normal, >= 0.
+        count : number of faulty reads (writes for ``"write_error"``), >= 1; ``None``:
+            forever.
+        value_v : the reading for ``"out_of_range"`` (default ``sensor_max_v + 1``).
+        """
+        if kind not in _FAULT_INDEX:
+            raise ValueError(f"fault kind {kind!r}: expected one of {FAULT_KINDS}")
+        if after_reads < 0:
+            raise ValueError(f"after_reads={after_reads} must be >= 0")
+        if count is not None and count < 1:
+            raise ValueError(f"count={count} must be >= 1 or None")
+        if kind == "out_of_range":
+            self._out_of_range_v = self.sensor_max_v + 1.0 if value_v is None else float(value_v)
+        f = self._faults[_FAULT_INDEX[kind]]
+        f[0] = self._reads + int(after_reads)
+        f[1] = -1 if count is None else int(count)
+        self._faults_injected += 1
+
+    def clear_faults(self) -> None:
+        """Remove every scheduled or active fault."""
+        for f in self._faults:
+            f[1] = 0
+
+    def _take_read_fault(self) -> int:
+        """Consume the active read faults for this read; return the shown one or -1."""
+        shown = -1
+        reads = self._reads
+        for k in range(5):
+            f = self._faults[k]
+            if f[1] != 0 and reads > f[0]:
+                if f[1] > 0:
+                    f[1] -= 1
+                if shown < 0:
+                    shown = k
+        return shown
+
+    # ------------------------------------------------------------------ I/O
+    def read(self, out: Sample) -> None:
+        """Integrate to now and fill ``out`` (``y_v`` in V, ``t_ns``, ``seq``, ``status``).
+
+        Raises
+        ------
+        HalReadError
+            Before :meth:`open`, after :meth:`close`, or on an injected ``"read_error"``.
+        """
+        if not self._open:
+            raise HalReadError("sim: read() on a device that is not open")
+        now = self._now_ns()
+        self._advance_to(now)
+        self._reads += 1
+        y = self._y
+        if self.noise_std_v > 0.0:
+            if self._noise_idx >= self._noise.shape[0]:
+                self._rng.standard_normal(out=self._noise)
+                self._noise_idx = 0
+            y += self.noise_std_v * float(self._noise[self._noise_idx])
+            self._noise_idx += 1
+        if y < self.sensor_min_v:
+            y = self.sensor_min_v
+        elif y > self.sensor_max_v:
+            y = self.sensor_max_v
+        status = STATUS_OK
+        fault = self._take_read_fault()
+        if fault >= 0:
+            self._faulted_reads += 1
+            if fault == _READ_ERROR:
+                raise HalReadError("sim: injected read error")
+            if fault == _STALE:
+                out.y_v = self._last_y
+                out.t_ns = self._last_t_ns
+                out.seq = self._last_seq
+                out.status = STATUS_STALE
+                return
+            if fault == _INVALID:
+                status = STATUS_INVALID
+            elif fault == _NAN:
+                y = math.nan
+            else:
+                y = self._out_of_range_v
+        self._seq += 1
+        out.y_v = y
+        out.t_ns = now
+        out.seq = self._seq
+        out.status = status
+        self._last_y = y
+        self._last_t_ns = now
+        self._last_seq = self._seq
+
+    def write(self, u_v: float) -> None:
+        """Integrate to now (the old input acts until now), then command ``u_v`` (V).
+
+        The driver saturates and rate-limits the command (module docstring).
+
+        Raises
+        ------
+        HalWriteError
+            Before :meth:`open`, after :meth:`close`, on a non-finite ``u_v`` or an
+            injected ``"write_error"``; the command is then not applied.
+        """
+        if not self._open:
+            raise HalWriteError("sim: write() on a device that is not open")
+        now = self._now_ns()
+        self._advance_to(now)
+        self._writes += 1
+        f = self._faults[_WRITE_ERROR]
+        if f[1] != 0 and self._reads >= f[0]:
+            if f[1] > 0:
+                f[1] -= 1
+            self._faulted_writes += 1
+            raise HalWriteError("sim: injected write error")
+        u = float(u_v)
+        if not math.isfinite(u):
+            raise HalWriteError(f"sim: non-finite command u_v={u}")
+        self._u_written = u
+        c = self.u_min_v if u < self.u_min_v else (self.u_max_v if u > self.u_max_v else u)
+        ua = self._u_at(now)
+        if self._continuous:
+            du = c - ua
+            self._u_from = ua
+            self._u_target = c
+            self._t_cmd_ns = now
+            if du == 0.0 or math.isinf(self.slew_v_per_s):
+                self._rate = 0.0
+                self._dur_s = 0.0
+            else:
+                self._rate = self.slew_v_per_s if du > 0.0 else -self.slew_v_per_s
+                self._dur_s = abs(du) / self.slew_v_per_s
+        else:
+            lo = ua - self._du_max_v
+            hi = ua + self._du_max_v
+            c = lo if c < lo else (hi if c > hi else c)
+            self._u_from = c
+            self._u_target = c
+            self._t_cmd_ns = now
+            self._rate = 0.0
+            self._dur_s = 0.0
+
+    def counters(self) -> dict[str, int]:
+        """``reads``, ``writes``, ``faults_injected``, ``faulted_reads``, ``faulted_writes``,
+        ``rk4_substeps``, ``floor_contacts``, ``magnet_contact`` (0/1)."""
+        return {
+            "reads": self._reads,
+            "writes": self._writes,
+            "faults_injected": self._faults_injected,
+            "faulted_reads": self._faulted_reads,
+            "faulted_writes": self._faulted_writes,
+            "rk4_substeps": self._substeps,
+            "floor_contacts": self._floor_contacts,
+            "magnet_contact": int(self._stuck),
+        }
+
+    # ------------------------------------------------------------------ introspection
+    # State at the last integration time (the last read, write or advance_to_now).
+    @property
+    def is_open(self) -> bool:
+        """Whether the device is open."""
+        return self._open
+
+    @property
+    def y_true_v(self) -> float:
+        """True sensor voltage in V (no noise, no clipping)."""
+        return self._y
+
+    @property
+    def ydot_true_v_per_s(self) -> float:
+        """True ``dy/dt`` in V/s."""
+        return self._v
+
+    @property
+    def u_applied_v(self) -> float:
+        """The driver's output in V (after saturation and slew)."""
+        return self._u_at(self._t_ns)
+
+    @property
+    def u_command_v(self) -> float:
+        """The last command written, as written (V; the initial input before any write)."""
+        return self._u_written
+
+    @property
+    def u_target_v(self) -> float:
+        """Where the driver output is heading in V (``"continuous-slew"``), or its held value."""
+        return self._u_target
+
+    @property
+    def t_s(self) -> float:
+        """Simulated time in s since the first :meth:`open` (0 before)."""
+        if self._origin_ns is None:
+            return 0.0
+        return (self._t_ns - self._origin_ns) / 1e9
+
+    @property
+    def touched_magnet(self) -> bool:
+        """The sphere hit the magnet (zero gap) and is stuck there."""
+        return self._stuck
+
+    @property
+    def on_floor(self) -> bool:
+        """The sphere is resting on the support at ``floor_y_v``."""
+        return self._on_floor

@@ -1,0 +1,468 @@
+"""Behavioural tests of hal.sim.SimRig (virtual clock throughout, no wall-clock asserts)."""
+
+from __future__ import annotations
+
+import itertools
+import math
+import tracemalloc
+
+import numpy as np
+import pytest
+import scipy.integrate
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hal.base import (
+    STATUS_INVALID,
+    STATUS_OK,
+    STATUS_STALE,
+    Device,
+    HalReadError,
+    HalWriteError,
+    Sample,
+)
+from hal.sim import FAULT_KINDS, SimRig
+from maglev_rt.plant import PlantParams, accel_v_per_s2, equilibrium_u_v, linearise
+
+PERIOD_NS = 5_000_000
+P = PlantParams()
+U_BAR = equilibrium_u_v(P, 0.0)
+
+
+class VirtualClock:
+    """A clock you advance by hand (ns)."""
+
+    def __init__(self) -> None:
+        self.t_ns = 0
+
+    def __call__(self) -> int:
+        return self.t_ns
+
+    def advance(self, dt_ns: int = PERIOD_NS) -> None:
+        self.t_ns += dt_ns
+
+
+def make_rig(**kw: object) -> tuple[SimRig, VirtualClock]:
+    clock = VirtualClock()
+    rig = SimRig(now_ns=clock, **kw)  # type: ignore[arg-type]
+    rig.open()
+    return rig, clock
+
+
+def run_reads(rig: SimRig, clock: VirtualClock, n: int) -> list[float]:
+    s = Sample()
+    out = []
+    for _ in range(n):
+        clock.advance()
+        rig.read(s)
+        out.append(rig.y_true_v)
+    return out
+
+
+def test_is_a_device_named_sim() -> None:
+    rig, _ = make_rig()
+    assert isinstance(rig, Device) and rig.name == "sim"
+
+
+def test_equilibrium_stays_put_then_unstable_growth_rate() -> None:
+    rig, clock = make_rig()
+    assert rig.u_applied_v == pytest.approx(U_BAR, abs=1e-15)
+    ys = run_reads(rig, clock, 100)  # 0.5 s at u_bar
+    assert max(abs(y) for y in ys) < 1e-6
+    # small perturbation: grows like exp(sqrt(alpha) t)
+    rig, clock = make_rig(initial_y_v=1e-5, initial_u_v=U_BAR)
+    ys = run_reads(rig, clock, 60)
+    growth = math.log(ys[59] / ys[39]) / (20 * PERIOD_NS * 1e-9)
+    a_c, _ = linearise(P, 0.0)
+    assert growth == pytest.approx(math.sqrt(a_c[1, 0]), rel=0.02)
+    assert ys[59] > 1e-3  # it does drift away (downwards: larger y)
+
+
+def _trajectory(max_step_s: float, commands: list[float]) -> np.ndarray:
+    rig, clock = make_rig(initial_y_v=2e-3, max_step_s=max_step_s, floor_y_v=None)
+    s = Sample()
+    out = []
+    for u in commands:
+        clock.advance()
+        rig.read(s)
+        rig.write(u)
+        out.append((rig.y_true_v, rig.ydot_true_v_per_s))
+    return np.array(out)
+
+
+def test_rk4_converges() -> None:
+    rng = np.random.default_rng(5)
+    cmds = (U_BAR + rng.uniform(-0.5, 0.5, 40)).tolist()
+    a = _trajectory(0.0005, cmds)
+    b = _trajectory(0.00025, cmds)
+    scale = np.max(np.abs(a), axis=0)
+    assert np.max(np.abs(a[:, 0] - b[:, 0])) < 1e-7 * scale[0]
+    assert np.max(np.abs(a[:, 1] - b[:, 1])) < 1e-7 * scale[1]
+
+
+def test_matches_independent_integration_of_plant_accel() -> None:
+    """RK4 + continuous slew vs scipy on maglev_rt.plant.accel_v_per_s2 (with k_scale)."""
+    k_scale = 0.95
+    pp = P.scaled_k(k_scale)
+    rig, clock = make_rig(k_scale=k_scale, initial_y_v=0.0, floor_y_v=None)
+    cmds = [U_BAR + 0.3, U_BAR + 0.3, U_BAR - 0.4, 9.0, U_BAR, U_BAR + 0.1] * 3
+    s = Sample()
+    t_w, u_from, target = 0.0, U_BAR, U_BAR
+    x = np.array([0.0, 0.0])
+
+    def u_of(t: float) -> float:
+        dur = abs(target - u_from) / 50.0
+        e = t - t_w
+        return target if e >= dur else u_from + math.copysign(50.0, target - u_from) * e
+
+    for k, u in enumerate(cmds):
+        t0, t1 = k * 0.005, (k + 1) * 0.005
+        # split at the ramp end, as the physics has a kink there
+        t_end_ramp = t_w + abs(target - u_from) / 50.0
+        knots = [t0, *([t_end_ramp] if t0 < t_end_ramp < t1 else []), t1]
+        for ta, tb in itertools.pairwise(knots):
+            sol = scipy.integrate.solve_ivp(
+                lambda t, z: [z[1], accel_v_per_s2(pp, z[0], u_of(t))],
+                (ta, tb), x, rtol=1e-11, atol=1e-13, method="DOP853",
+            )
+            x = sol.y[:, -1]
+        clock.advance()
+        rig.read(s)
+        assert rig.y_true_v == pytest.approx(x[0], abs=1e-8)  # RK4 error ~1.5e-9
+        assert rig.ydot_true_v_per_s == pytest.approx(x[1], abs=5e-7)  # ~5e-8
+        assert rig.u_applied_v == pytest.approx(u_of(t1), abs=1e-12)
+        rig.write(u)
+        u_from, target, t_w = u_of(t1), min(max(u, -3.0), 5.0), t1
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    mode=st.sampled_from(["continuous-slew", "per-sample-limiter"]),
+    cmds=st.lists(st.floats(-20.0, 20.0), min_size=1, max_size=40),
+    gaps=st.lists(st.integers(1, 4 * PERIOD_NS), min_size=40, max_size=40),
+)
+def test_saturation_and_slew_always_respected(
+    mode: str, cmds: list[float], gaps: list[int]
+) -> None:
+    rig, clock = make_rig(actuator=mode, floor_y_v=None)
+    s = Sample()
+    u_prev = rig.u_applied_v
+    for u, gap in zip(cmds, gaps, strict=False):
+        # a few reads at irregular times between writes
+        for part in (gap // 3, gap - gap // 3):
+            clock.advance(part)
+            rig.read(s)
+            ua = rig.u_applied_v
+            assert -3.0 <= ua <= 5.0
+            if mode == "continuous-slew":
+                assert abs(ua - u_prev) <= 50.0 * part * 1e-9 + 1e-12
+            else:
+                assert ua == u_prev  # held between writes
+            u_prev = ua
+        before = rig.u_applied_v
+        rig.write(u)
+        after = rig.u_applied_v
+        assert -3.0 <= after <= 5.0
+        assert rig.u_command_v == u
+        if mode == "continuous-slew":
+            assert rig.u_target_v == min(max(u, -3.0), 5.0)
+            assert after == before  # the write itself does not jump
+        else:
+            assert abs(after - before) <= 50.0 * 0.005 + 1e-12
+            sat = min(max(u, -3.0), 5.0)
+            assert after == pytest.approx(min(max(sat, before - 0.25), before + 0.25))
+        u_prev = after
+
+
+def test_continuous_slew_reaches_step_after_exactly_du_over_slew() -> None:
+    rig, clock = make_rig(initial_u_v=2.0)
+    clock.advance(3 * PERIOD_NS)
+    rig.write(3.0)  # du = 1 V at 50 V/s: 20 ms
+    t_w = clock.t_ns
+    clock.t_ns = t_w + 10_000_000
+    rig.advance_to_now()
+    assert rig.u_applied_v == pytest.approx(2.5, abs=1e-12)
+    clock.t_ns = t_w + 20_000_000 - 1
+    rig.advance_to_now()
+    assert rig.u_applied_v < 3.0
+    clock.t_ns = t_w + 20_000_000
+    rig.advance_to_now()
+    assert rig.u_applied_v == 3.0
+    clock.advance(PERIOD_NS)
+    rig.advance_to_now()
+    assert rig.u_applied_v == 3.0
+    # saturation first: 9 V -> 5 V, 2 V more: 40 ms
+    rig.write(9.0)
+    t_w = clock.t_ns
+    clock.t_ns = t_w + 40_000_000 - 1
+    rig.advance_to_now()
+    assert rig.u_applied_v < 5.0
+    clock.t_ns = t_w + 40_000_000
+    rig.advance_to_now()
+    assert rig.u_applied_v == 5.0
+
+
+def test_per_sample_limiter_zoh_steps() -> None:
+    rig, clock = make_rig(actuator="per-sample-limiter", initial_u_v=2.0)
+    applied = []
+    for _ in range(6):
+        clock.advance()
+        rig.write(3.2)
+        applied.append(rig.u_applied_v)
+        clock.advance(PERIOD_NS // 2)
+        rig.advance_to_now()
+        assert rig.u_applied_v == applied[-1]  # held
+    assert applied == pytest.approx([2.25, 2.5, 2.75, 3.0, 3.2, 3.2])
+
+
+def test_noise_seeded_reproducible_and_block_independent() -> None:
+    def readings(seed: int, block: int) -> np.ndarray:
+        rig, clock = make_rig(noise_std_v=0.01, seed=seed, noise_block=block)
+        s = Sample()
+        out = []
+        for _ in range(3000):
+            clock.advance()
+            rig.read(s)
+            out.append(s.y_v - rig.y_true_v)
+        return np.array(out)
+
+    a = readings(7, 4096)
+    assert np.array_equal(a, readings(7, 4096))
+    np.testing.assert_allclose(a, readings(7, 13), atol=1e-15)
+    assert not np.allclose(a, readings(8, 4096))
+    assert np.std(a[:200]) == pytest.approx(0.01, rel=0.2)
+    assert np.std(a) == pytest.approx(0.01, rel=0.05)
+    assert abs(np.mean(a)) < 0.001
+    rig, clock = make_rig()
+    s = Sample()
+    clock.advance()
+    rig.read(s)
+    assert s.y_v == rig.y_true_v  # no noise by default
+
+
+def test_sensor_clipping() -> None:
+    rig, clock = make_rig(sensor_min_v=-2.0, sensor_max_v=2.0, initial_y_v=0.01, initial_u_v=U_BAR)
+    s = Sample()
+    for _ in range(200):
+        clock.advance()
+        rig.read(s)
+    assert rig.on_floor and rig.y_true_v == 2.5
+    assert s.y_v == 2.0 and s.status == STATUS_OK
+
+
+def test_k_scale_changes_equilibrium() -> None:
+    # nominal u_bar does not hold a 10 % weaker magnet: the sphere falls
+    rig, clock = make_rig(k_scale=0.9)
+    assert rig.u_applied_v == pytest.approx(U_BAR)  # initial input is the nominal one
+    ys = run_reads(rig, clock, 60)
+    assert ys[-1] > 0.1
+    u_eq = equilibrium_u_v(P.scaled_k(0.9), 0.0)
+    assert u_eq > U_BAR + 0.2
+    rig, clock = make_rig(k_scale=0.9, initial_u_v=u_eq)
+    ys = run_reads(rig, clock, 60)
+    assert max(abs(y) for y in ys) < 1e-6
+
+
+def test_floor_then_magnet_stops() -> None:
+    rig, clock = make_rig(initial_y_v=0.01, initial_u_v=U_BAR)
+    run_reads(rig, clock, 100)
+    assert rig.on_floor and not rig.touched_magnet
+    assert rig.y_true_v == 2.5 and rig.ydot_true_v_per_s == 0.0
+    assert rig.counters()["floor_contacts"] == 1
+    run_reads(rig, clock, 20)  # rests on the support
+    assert rig.on_floor and rig.y_true_v == 2.5
+    rig.write(5.0)  # full current: lifts off and flies to the magnet
+    ys = run_reads(rig, clock, 200)
+    assert not rig.on_floor
+    assert min(ys[:20]) < 2.5
+    assert rig.touched_magnet
+    assert rig.y_true_v == P.y0_v and rig.ydot_true_v_per_s == 0.0
+    rig.write(-3.0)  # stuck for good
+    run_reads(rig, clock, 50)
+    assert rig.touched_magnet and rig.y_true_v == P.y0_v
+    assert rig.counters()["magnet_contact"] == 1
+
+
+def test_no_floor_option() -> None:
+    rig, clock = make_rig(initial_y_v=0.01, initial_u_v=U_BAR, floor_y_v=None, sensor_max_v=100.0)
+    run_reads(rig, clock, 100)
+    assert rig.y_true_v > 2.5 and not rig.on_floor
+
+
+def test_virtual_clock_and_irregular_reads() -> None:
+    rig, clock = make_rig(initial_y_v=1e-3)
+    s = Sample()
+    for k in range(1, 5):
+        clock.advance()
+        rig.read(s)
+        assert s.t_ns == clock.t_ns and s.seq == k - 1 and s.status == STATUS_OK
+        assert rig.t_s == pytest.approx(k * 0.005, abs=1e-15)
+    irregular, clock2 = make_rig(initial_y_v=1e-3)
+    for dt in (1_300_000, 7_000_000, 1, 11_699_999):
+        clock2.advance(dt)
+        irregular.read(s)
+    assert clock2.t_ns == clock.t_ns
+    assert irregular.y_true_v == pytest.approx(rig.y_true_v, rel=1e-9)
+    assert irregular.ydot_true_v_per_s == pytest.approx(rig.ydot_true_v_per_s, rel=1e-8)
+    # a clock that does not move: nothing happens, samples keep coming
+    y = irregular.y_true_v
+    irregular.read(s)
+    assert irregular.y_true_v == y and s.seq == 4
+
+
+def test_real_clock_smoke() -> None:
+    with SimRig() as rig:
+        s = Sample()
+        rig.read(s)
+        rig.read(s)
+        assert s.seq == 1 and s.status == STATUS_OK and math.isfinite(s.y_v)
+
+
+def test_open_close_honest() -> None:
+    clock = VirtualClock()
+    rig = SimRig(now_ns=clock)
+    s = Sample()
+    with pytest.raises(HalReadError):
+        rig.read(s)
+    with pytest.raises(HalWriteError):
+        rig.write(U_BAR)
+    assert rig.t_s == 0.0
+    rig.open()
+    clock.advance()
+    rig.read(s)
+    rig.close()
+    rig.close()
+    with pytest.raises(HalReadError):
+        rig.read(s)
+    clock.advance()
+    rig.open()  # time went on while closed
+    assert rig.t_s == pytest.approx(0.010)
+    with pytest.raises(HalWriteError, match="non-finite"):
+        rig.write(math.nan)
+
+
+def test_constructor_validation() -> None:
+    with pytest.raises(ValueError, match=r"actuator.*slew_v_per_s"):
+        SimRig(actuator="instant", slew_v_per_s=0.0)
+    with pytest.raises(ValueError, match="initial u"):
+        SimRig(initial_u_v=6.0)
+    with pytest.raises(ValueError, match="below the floor"):
+        SimRig(initial_y_v=3.0)
+
+
+def _reads(rig: SimRig, clock: VirtualClock, n: int) -> list[tuple[float, int, int, int]]:
+    out = []
+    s = Sample()
+    for _ in range(n):
+        clock.advance()
+        rig.read(s)
+        out.append((s.y_v, s.t_ns, s.seq, s.status))
+    return out
+
+
+def test_fault_nan_after_reads_and_count() -> None:
+    rig, clock = make_rig()
+    rig.inject_fault("nan", after_reads=2, count=3)
+    r = _reads(rig, clock, 7)
+    flags = [math.isnan(y) for y, *_ in r]
+    assert flags == [False, False, True, True, True, False, False]
+    assert all(st_ == STATUS_OK for *_, st_ in r)
+    assert [q for _, _, q, _ in r] == list(range(7))
+    assert rig.counters()["faulted_reads"] == 3 and rig.counters()["faults_injected"] == 1
+
+
+def test_fault_out_of_range() -> None:
+    rig, clock = make_rig(sensor_max_v=2.0)
+    rig.inject_fault("out_of_range", count=1)
+    rig.inject_fault("out_of_range", after_reads=0, count=1)  # replaces, same schedule
+    assert [y for y, *_ in _reads(rig, clock, 2)] == [3.0, pytest.approx(0.0, abs=1e-6)]
+    rig.inject_fault("out_of_range", value_v=-12.5)  # forever
+    assert {y for y, *_ in _reads(rig, clock, 5)} == {-12.5}
+
+
+def test_fault_stale_repeats_previous_sample() -> None:
+    rig, clock = make_rig(noise_std_v=0.01)
+    rig.inject_fault("stale", after_reads=1, count=2)
+    r = _reads(rig, clock, 4)
+    assert r[1] == (r[0][0], r[0][1], r[0][2], STATUS_STALE)
+    assert r[2] == r[1]
+    assert r[3][3] == STATUS_OK and r[3][2] == r[0][2] + 1 and r[3][1] == clock.t_ns
+
+
+def test_fault_invalid() -> None:
+    rig, clock = make_rig()
+    rig.inject_fault("invalid", after_reads=1)  # forever
+    r = _reads(rig, clock, 4)
+    assert [x[3] for x in r] == [STATUS_OK, STATUS_INVALID, STATUS_INVALID, STATUS_INVALID]
+    assert [x[2] for x in r] == [0, 1, 2, 3]
+    rig.clear_faults()
+    assert _reads(rig, clock, 1)[0][3] == STATUS_OK
+
+
+def test_fault_read_error_physics_goes_on() -> None:
+    rig, clock = make_rig(initial_y_v=1e-3)
+    rig.inject_fault("read_error", after_reads=1, count=2)
+    s = Sample()
+    clock.advance()
+    rig.read(s)
+    for _ in range(2):
+        clock.advance()
+        with pytest.raises(HalReadError, match="injected"):
+            rig.read(s)
+    assert rig.t_s == pytest.approx(0.015)
+    clock.advance()
+    rig.read(s)
+    assert s.seq == 1 and s.status == STATUS_OK
+
+
+def test_fault_write_error_command_not_applied() -> None:
+    rig, clock = make_rig(initial_u_v=2.0, actuator="per-sample-limiter")
+    rig.inject_fault("write_error", after_reads=1, count=1)
+    rig.write(2.1)  # before the first read: fine
+    _reads(rig, clock, 1)
+    with pytest.raises(HalWriteError, match="injected"):
+        rig.write(2.2)
+    assert rig.u_applied_v == 2.1 and rig.u_command_v == 2.1
+    rig.write(2.2)
+    assert rig.u_applied_v == pytest.approx(2.2)
+    assert rig.counters()["faulted_writes"] == 1 and rig.counters()["writes"] == 3
+
+
+def test_fault_priority_and_bad_kind() -> None:
+    rig, clock = make_rig()
+    rig.inject_fault("nan", count=2)
+    rig.inject_fault("invalid", count=1)
+    r = _reads(rig, clock, 3)
+    assert r[0][3] == STATUS_INVALID and not math.isnan(r[0][0])  # invalid shown first
+    assert math.isnan(r[1][0]) and r[1][3] == STATUS_OK  # both counted the first read
+    assert not math.isnan(r[2][0])
+    with pytest.raises(ValueError, match="expected one of"):
+        rig.inject_fault("gremlin", 0)
+    with pytest.raises(ValueError, match="count"):
+        rig.inject_fault("nan", 0, count=0)
+    assert set(FAULT_KINDS) == {"nan", "out_of_range", "stale", "read_error",
+                                "write_error", "invalid"}
+
+
+@pytest.mark.parametrize("mode", ["continuous-slew", "per-sample-limiter"])
+def test_read_and_write_allocate_nothing(mode: str) -> None:
+    rig, clock = make_rig(actuator=mode, noise_std_v=0.01, noise_block=256,
+                          initial_y_v=1e-4, floor_y_v=None, sensor_max_v=1e6)
+    s = Sample()
+    cmds = (U_BAR + 0.3 * np.sin(np.arange(2500) * 0.05)).tolist()
+    def step(u: float) -> None:
+        clock.advance()
+        rig.read(s)
+        rig.write(u)
+
+    for u in cmds[:500]:
+        step(u)
+    tracemalloc.start()
+    try:
+        before = tracemalloc.get_traced_memory()[0]
+        for u in cmds[500:]:
+            step(u)
+        after = tracemalloc.get_traced_memory()[0]
+    finally:
+        tracemalloc.stop()
+    assert after - before < 400
