@@ -1,0 +1,607 @@
+"""DAQ-card backend: the Feedback rig on a comedi card (Advantech PCI-1711, ``adv_pci1710``).
+
+libcomedi is bound through :mod:`ctypes` (Debian package ``libcomedi0``), so the backend
+needs no compiled module and no Python binding matching the interpreter.
+
+Conversions are done here in Python rather than with ``comedi_to_phys``/``comedi_from_phys``:
+the same linear map (``phys = min + raw / maxdata * (max - min)``, comedilib's convention),
+precomputed at ``open()`` from the channel's ``comedi_range`` and ``maxdata``, but
+
+* the output clamp is explicit (``[ao_min_v, ao_max_v]``) and counted, where
+  ``comedi_from_phys`` clips to the range silently;
+* an input code at either rail (``raw == 0`` or ``raw >= maxdata``) means the ADC is
+  saturated, so the true voltage is unknown: the sample is delivered with
+  ``status = STATUS_INVALID`` (``y_v`` holds the rail voltage, for telemetry) and counted.
+  comedilib's default "out of range" behaviour returns NaN for the same codes; we never
+  call ``comedi_to_phys`` so we leave its process-global setting
+  (``comedi_set_global_oor_behavior``) alone. Pick an input range whose span contains the
+  sensor's span with margin, so that the rails are reached only on a real fault.
+
+Comedi's software calibration polynomials (``comedi_soft_calibrate``) are not applied: the
+PCI-1711 exposes no calibration subdevice to comedi, so the nominal range is the map.
+
+Real-time path: ``read()`` and ``write()`` make one ctypes call each into a preallocated
+``c_uint`` (its ``byref`` is built once at ``open()``), and touch no Python containers.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import errno
+import math
+import os
+import time
+from collections.abc import Callable
+from typing import Any
+
+from hal.base import (
+    STATUS_INVALID,
+    STATUS_OK,
+    Device,
+    HalDependencyError,
+    HalOpenError,
+    HalReadError,
+    HalWriteError,
+    NowNs,
+    Sample,
+)
+
+__all__ = [
+    "AREF_BY_NAME",
+    "ComediRange",
+    "DaqRig",
+    "LinearConversion",
+    "OutputMap",
+]
+
+#: Debian package providing the C library.
+DEBIAN_PACKAGE = "libcomedi0"
+#: Kernel driver of the Advantech PCI-1711 in comedi.
+KERNEL_DRIVER = "adv_pci1710"
+#: Soname tried when :func:`ctypes.util.find_library` finds nothing.
+FALLBACK_SONAME = "libcomedi.so.0"
+
+#: Analog reference names (config ``aref``) -> comedi ``AREF_*`` values (comedi.h).
+AREF_BY_NAME = {"ground": 0, "common": 1, "diff": 2, "other": 3}
+#: Subdevice flag telling that a reference is supported, per ``AREF_*`` (``SDF_GROUND``...).
+_SDF_FOR_AREF = {0: 0x0010_0000, 1: 0x0020_0000, 2: 0x0040_0000, 3: 0x0080_0000}
+_AREF_GROUND = 0
+_UNIT_VOLT = 0
+_UNIT_NAMES = {0: "V", 1: "mA", 2: "(no unit)"}
+_SUBD_AI = 1
+_SUBD_AO = 2
+_SUBD_NAMES = {
+    0: "unused", 1: "analog input", 2: "analog output", 3: "digital input",
+    4: "digital output", 5: "digital I/O", 6: "counter", 7: "timer", 8: "memory",
+    9: "calibration", 10: "processor",
+}
+#: Tolerance when checking that the output limits lie inside the output range (V).
+_RANGE_TOL_V = 1e-9
+
+
+class ComediRange(ctypes.Structure):
+    """``comedi_range`` of comedilib.h: ``{double min; double max; unsigned int unit;}``."""
+
+    _fields_ = [("min", ctypes.c_double), ("max", ctypes.c_double), ("unit", ctypes.c_uint)]
+
+
+# --------------------------------------------------------------------------- conversions
+
+
+class LinearConversion:
+    """Raw code <-> volts for one channel range, comedilib's linear map, no silent clipping.
+
+    Parameters
+    ----------
+    min_v, max_v : float
+        Physical span of the range in V (``comedi_range.min``/``.max``).
+    maxdata : int
+        Largest code of the converter (``comedi_get_maxdata``; 4095 for 12 bits).
+
+    Notes
+    -----
+    ``to_volts(raw) = min_v + raw * (max_v - min_v) / maxdata``, so code 0 is ``min_v`` and
+    code ``maxdata`` is ``max_v`` (as ``comedi_to_phys``). ``to_raw`` rounds half up to the
+    nearest code (as ``comedi_from_phys``) and limits to ``[0, maxdata]``; callers that must
+    know about clipping clamp the voltage themselves first (see :class:`OutputMap`).
+    """
+
+    __slots__ = ("max_v", "maxdata", "min_v", "span_v", "v_per_count")
+
+    def __init__(self, min_v: float, max_v: float, maxdata: int) -> None:
+        if not (math.isfinite(min_v) and math.isfinite(max_v) and max_v > min_v):
+            raise ValueError(f"range must satisfy min < max, got [{min_v}, {max_v}] V")
+        if int(maxdata) < 1:
+            raise ValueError(f"maxdata must be >= 1, got {maxdata}")
+        self.min_v = float(min_v)
+        self.max_v = float(max_v)
+        self.maxdata = int(maxdata)
+        self.span_v = self.max_v - self.min_v
+        self.v_per_count = self.span_v / self.maxdata
+
+    @classmethod
+    def from_range(cls, rng: ComediRange, maxdata: int) -> LinearConversion:
+        """Build from a ``comedi_range`` struct and the channel's ``maxdata``."""
+        return cls(rng.min, rng.max, maxdata)
+
+    def to_volts(self, raw: int) -> float:
+        """Volts for code ``raw`` (not limited: a code above ``maxdata`` extrapolates)."""
+        return raw / self.maxdata * self.span_v + self.min_v  # comedi_to_phys's arithmetic
+
+    def to_raw(self, volts: float) -> int:
+        """Nearest code for ``volts``, limited to ``[0, maxdata]``."""
+        # Same arithmetic as comedi_from_phys, so both give the same code for every input.
+        s = (volts - self.min_v) / self.span_v * self.maxdata + 0.5
+        if s <= 0.0:
+            return 0
+        if s >= self.maxdata:
+            return self.maxdata
+        return int(s)
+
+    def is_rail(self, raw: int) -> bool:
+        """True when ``raw`` is a saturated (or impossible) code: ``<= 0`` or ``>= maxdata``."""
+        return raw <= 0 or raw >= self.maxdata
+
+    def __repr__(self) -> str:
+        return f"LinearConversion([{self.min_v}, {self.max_v}] V, maxdata={self.maxdata})"
+
+
+class OutputMap:
+    """Control voltage -> output code: add the offset, clamp explicitly, convert.
+
+    Parameters
+    ----------
+    conversion : LinearConversion
+        The output channel's range.
+    offset_v : float
+        Added to the control voltage (one published model of the rig: +5 V).
+    min_v, max_v : float
+        Clamp for the card's output voltage (after the offset), inside the range.
+
+    Attributes
+    ----------
+    clamp_count : int
+        Number of commands whose output voltage fell outside ``[min_v, max_v]``.
+    """
+
+    __slots__ = ("clamp_count", "conversion", "max_v", "min_v", "offset_v")
+
+    def __init__(
+        self, conversion: LinearConversion, *, offset_v: float, min_v: float, max_v: float
+    ) -> None:
+        if not (math.isfinite(offset_v) and math.isfinite(min_v) and math.isfinite(max_v)):
+            raise ValueError("offset and limits must be finite")
+        if not min_v < max_v:
+            raise ValueError(f"output limits must satisfy min < max, got [{min_v}, {max_v}] V")
+        if min_v < conversion.min_v - _RANGE_TOL_V or max_v > conversion.max_v + _RANGE_TOL_V:
+            raise ValueError(
+                f"output limits [{min_v:g}, {max_v:g}] V are outside the output range "
+                f"[{conversion.min_v:g}, {conversion.max_v:g}] V"
+            )
+        self.conversion = conversion
+        self.offset_v = float(offset_v)
+        self.min_v = float(min_v)
+        self.max_v = float(max_v)
+        self.clamp_count = 0
+
+    def output_v(self, u_v: float) -> float:
+        """Card output voltage for control voltage ``u_v``: offset, then clamp (counted).
+
+        Raises
+        ------
+        ValueError
+            If ``u_v`` is NaN (there is no meaningful voltage to clamp it to).
+        """
+        v = u_v + self.offset_v
+        if v < self.min_v:
+            self.clamp_count += 1
+            return self.min_v
+        if v > self.max_v:
+            self.clamp_count += 1
+            return self.max_v
+        if v != v:  # NaN fails both comparisons above
+            raise ValueError("control voltage is NaN")
+        return v
+
+    def to_raw(self, u_v: float) -> int:
+        """Output code for control voltage ``u_v`` (see :meth:`output_v`)."""
+        return self.conversion.to_raw(self.output_v(u_v))
+
+
+# --------------------------------------------------------------------------- libcomedi
+
+
+class _Comedi:
+    """libcomedi functions with their C signatures (comedilib.h), bound once."""
+
+    def __init__(self, lib: ctypes.CDLL) -> None:
+        c_uint, c_int, c_void_p = ctypes.c_uint, ctypes.c_int, ctypes.c_void_p
+        sig: dict[str, tuple[Any, list[Any]]] = {
+            "comedi_open": (c_void_p, [ctypes.c_char_p]),
+            "comedi_close": (c_int, [c_void_p]),
+            "comedi_errno": (c_int, []),
+            "comedi_strerror": (ctypes.c_char_p, [c_int]),
+            "comedi_get_n_subdevices": (c_int, [c_void_p]),
+            "comedi_get_subdevice_type": (c_int, [c_void_p, c_uint]),
+            "comedi_get_subdevice_flags": (c_int, [c_void_p, c_uint]),
+            "comedi_get_n_channels": (c_int, [c_void_p, c_uint]),
+            "comedi_get_n_ranges": (c_int, [c_void_p, c_uint, c_uint]),
+            "comedi_get_range": (ctypes.POINTER(ComediRange), [c_void_p, c_uint, c_uint, c_uint]),
+            "comedi_get_maxdata": (c_uint, [c_void_p, c_uint, c_uint]),
+            "comedi_get_driver_name": (ctypes.c_char_p, [c_void_p]),
+            "comedi_get_board_name": (ctypes.c_char_p, [c_void_p]),
+            "comedi_data_read": (
+                c_int, [c_void_p, c_uint, c_uint, c_uint, c_uint, ctypes.POINTER(c_uint)]
+            ),
+            "comedi_data_write": (c_int, [c_void_p, c_uint, c_uint, c_uint, c_uint, c_uint]),
+        }
+        for name, (restype, argtypes) in sig.items():
+            fn = getattr(lib, name)  # AttributeError if the symbol is missing
+            fn.restype = restype
+            fn.argtypes = argtypes
+            setattr(self, name.removeprefix("comedi_"), fn)
+
+    # Declared for the type checker; set in __init__.
+    open: Callable[..., Any]
+    close: Callable[..., Any]
+    errno: Callable[..., Any]
+    strerror: Callable[..., Any]
+    get_n_subdevices: Callable[..., Any]
+    get_subdevice_type: Callable[..., Any]
+    get_subdevice_flags: Callable[..., Any]
+    get_n_channels: Callable[..., Any]
+    get_n_ranges: Callable[..., Any]
+    get_range: Callable[..., Any]
+    get_maxdata: Callable[..., Any]
+    get_driver_name: Callable[..., Any]
+    get_board_name: Callable[..., Any]
+    data_read: Callable[..., Any]
+    data_write: Callable[..., Any]
+
+
+def _bind_comedi(library: str | None) -> _Comedi:
+    """Load and bind libcomedi. ``library`` is a name or path; None searches the system.
+
+    Raises
+    ------
+    HalDependencyError
+        If the library cannot be loaded or lacks the comedilib functions.
+    """
+    names = [library] if library else [ctypes.util.find_library("comedi"), FALLBACK_SONAME]
+    tried: list[str] = []
+    for name in names:
+        if not name or name in tried:
+            continue
+        tried.append(name)
+        try:
+            lib = ctypes.CDLL(name)
+        except OSError:
+            continue
+        try:
+            return _Comedi(lib)
+        except AttributeError as exc:
+            raise HalDependencyError(
+                f"DAQ backend: {name} does not look like comedilib ({exc}); "
+                f"install the Debian package {DEBIAN_PACKAGE} (apt-get install {DEBIAN_PACKAGE})"
+            ) from exc
+    raise HalDependencyError(
+        f"DAQ backend needs the comedi C library (tried {', '.join(tried)}): "
+        f"install the Debian package {DEBIAN_PACKAGE} (apt-get install {DEBIAN_PACKAGE})"
+    )
+
+
+def _with_errno(exc: OSError, err: int) -> OSError:
+    """Set ``exc.errno`` when comedi's error code is a system errno (not a comedilib code)."""
+    if err in errno.errorcode:
+        exc.errno = err
+    return exc
+
+
+def _driver_hint(device: str, err: int) -> str:
+    """What to do when ``comedi_open(device)`` failed with ``err`` (errno or comedi code)."""
+    if err == errno.EACCES:
+        first = (
+            f"no permission on {device}: add the user to the 'iocard' group (udev rule of "
+            f"{DEBIAN_PACKAGE}) and log in again, or run as root"
+        )
+    elif err == errno.ENOTTY:
+        first = f"{device} is not a comedi device node (expected /dev/comediN)"
+    elif os.path.isdir(f"/sys/module/{KERNEL_DRIVER}"):
+        first = f"the kernel driver {KERNEL_DRIVER} is loaded but no card is attached to it"
+    else:
+        first = f"the kernel driver {KERNEL_DRIVER} is not loaded"
+    return (
+        f"{first}. The Advantech PCI-1711 card needs the comedi kernel driver "
+        f"{KERNEL_DRIVER}: `sudo modprobe {KERNEL_DRIVER}` attaches the card as "
+        f"/dev/comedi0 (old kernels without PCI auto-attach need "
+        f"`sudo comedi_config /dev/comedi0 {KERNEL_DRIVER}`); check it with "
+        f"`comedi_board_info /dev/comedi0` (docs/daq-wiring.md)"
+    )
+
+
+# --------------------------------------------------------------------------- the device
+
+
+class DaqRig(Device):
+    """The rig through a comedi DAQ card: sensor on an analog input, coil on an output.
+
+    Keyword parameters are the ``[hal.daq]`` config keys (plus ``now_ns`` and ``library``).
+
+    Parameters
+    ----------
+    device : str
+        Comedi device node.
+    ai_subdevice, ai_channel, ai_range : int
+        Sensor input: subdevice, channel and range index (PCI-1711: subdevice 0,
+        ranges 0..4 = +-10, +-5, +-2.5, +-1.25, +-0.625 V).
+    aref : str
+        Input reference: ``"ground"``, ``"common"``, ``"diff"`` or ``"other"`` (checked
+        against the subdevice's flags at open; the PCI-1711 has no differential inputs).
+    ao_subdevice, ao_channel, ao_range : int
+        Coil output: subdevice, channel and range index (PCI-1711: subdevice 1, range
+        0 = 0-5 V, 1 = 0-10 V; the default 1 matches the [0, 10] V clamp).
+    ao_offset_v : float
+        Added to the control voltage before the clamp (published model: +5 V).
+    ao_min_v, ao_max_v : float
+        Clamp of the card's output voltage; must lie inside the output range.
+    now_ns : callable
+        Clock for ``Sample.t_ns`` (monotonic ns).
+    library : str or None
+        Name or path of libcomedi; None searches the system (``libcomedi.so.0``).
+    """
+
+    name = "daq"
+
+    def __init__(
+        self,
+        *,
+        device: str = "/dev/comedi0",
+        ai_subdevice: int = 0,
+        ai_channel: int = 0,
+        ai_range: int = 0,
+        aref: str = "ground",
+        ao_subdevice: int = 1,
+        ao_channel: int = 0,
+        ao_range: int = 1,
+        ao_offset_v: float = 5.0,
+        ao_min_v: float = 0.0,
+        ao_max_v: float = 10.0,
+        now_ns: NowNs = time.monotonic_ns,
+        library: str | None = None,
+    ) -> None:
+        if aref not in AREF_BY_NAME:
+            raise ValueError(f"aref must be one of {sorted(AREF_BY_NAME)}, got {aref!r}")
+        for key, val in (
+            ("ai_subdevice", ai_subdevice), ("ai_channel", ai_channel), ("ai_range", ai_range),
+            ("ao_subdevice", ao_subdevice), ("ao_channel", ao_channel), ("ao_range", ao_range),
+        ):
+            if int(val) != val or val < 0:
+                raise ValueError(f"{key} must be a non-negative integer, got {val!r}")
+        if not (math.isfinite(ao_offset_v) and ao_min_v < ao_max_v):
+            raise ValueError(
+                f"need a finite ao_offset_v and ao_min_v < ao_max_v, got "
+                f"{ao_offset_v}, [{ao_min_v}, {ao_max_v}] V"
+            )
+        self.device = device
+        self.ai_subdevice, self.ai_channel, self.ai_range = ai_subdevice, ai_channel, ai_range
+        self.aref = aref
+        self.ao_subdevice, self.ao_channel, self.ao_range = ao_subdevice, ao_channel, ao_range
+        self.ao_offset_v, self.ao_min_v, self.ao_max_v = ao_offset_v, ao_min_v, ao_max_v
+        self._now_ns = now_ns
+        self._library = library
+        self._aref_code = AREF_BY_NAME[aref]
+
+        self._c: _Comedi | None = None
+        self._dev: ctypes.c_void_p | None = None
+        self._raw = ctypes.c_uint(0)
+        self._raw_ref = ctypes.byref(self._raw)
+        self.ai_conversion: LinearConversion | None = None
+        self.ao_map: OutputMap | None = None
+        self.board_name = ""
+        self.driver_name = ""
+        self._seq = -1
+        self._ai_reads = 0
+        self._ai_rail = 0
+        self._ao_writes = 0
+        self._read_errors = 0
+        self._write_errors = 0
+        self.last_raw_in = 0
+        self.last_raw_out = -1
+
+    # -- life cycle (outside real time) -------------------------------------------------
+
+    def open(self) -> None:
+        """Load libcomedi, open the device, check the channels, precompute the maps.
+
+        Raises
+        ------
+        HalDependencyError
+            libcomedi is not installed (names the Debian package ``libcomedi0``).
+        HalOpenError
+            The device node is missing or not usable, or the configured subdevices,
+            channels, ranges, reference or output limits do not fit the card.
+        """
+        if self._dev is not None:
+            return
+        c = _bind_comedi(self._library)
+        handle = c.open(self.device.encode())
+        if not handle:
+            err = int(c.errno())
+            raise _with_errno(
+                HalOpenError(
+                    f"cannot open DAQ device {self.device}: {self._strerror(c, err)}; "
+                    + _driver_hint(self.device, err)
+                ),
+                err,
+            )
+        dev = ctypes.c_void_p(handle)
+        try:
+            ai_conv = self._check_channel(
+                c, dev, "ai", self.ai_subdevice, self.ai_channel, self.ai_range, _SUBD_AI
+            )
+            flags = int(c.get_subdevice_flags(dev, self.ai_subdevice))
+            if flags >= 0 and not flags & _SDF_FOR_AREF[self._aref_code]:
+                ok = [n for n, code in AREF_BY_NAME.items() if flags & _SDF_FOR_AREF[code]]
+                raise HalOpenError(
+                    f"{self.device}: aref={self.aref!r} is not supported by analog input "
+                    f"subdevice {self.ai_subdevice}; supported: {', '.join(ok) or 'none'}"
+                )
+            ao_conv = self._check_channel(
+                c, dev, "ao", self.ao_subdevice, self.ao_channel, self.ao_range, _SUBD_AO
+            )
+            try:
+                ao_map = OutputMap(
+                    ao_conv, offset_v=self.ao_offset_v, min_v=self.ao_min_v, max_v=self.ao_max_v
+                )
+            except ValueError as exc:
+                raise HalOpenError(
+                    f"{self.device}: ao_min_v/ao_max_v do not fit ao_range={self.ao_range}: "
+                    f"{exc}; choose an ao_range that covers them (PCI-1711: 0 = 0-5 V, "
+                    f"1 = 0-10 V) or narrow the limits"
+                ) from exc
+            self.driver_name = (c.get_driver_name(dev) or b"").decode(errors="replace")
+            self.board_name = (c.get_board_name(dev) or b"").decode(errors="replace")
+        except BaseException:
+            c.close(dev)
+            raise
+        self._c, self._dev = c, dev
+        self.ai_conversion, self.ao_map = ai_conv, ao_map
+
+    def close(self) -> None:
+        """Close the device (``comedi_close``). Safe to call twice and after a failed open.
+
+        The output keeps its last value: driving the coil to its safe value before closing
+        is the supervisor's job.
+        """
+        dev, c = self._dev, self._c
+        self._dev = None
+        if dev is not None and c is not None:
+            c.close(dev)
+
+    # -- real-time path -----------------------------------------------------------------
+
+    def read(self, out: Sample) -> None:
+        """Read the sensor channel into ``out`` (``STATUS_INVALID`` at an ADC rail).
+
+        Raises
+        ------
+        HalReadError
+            The device is not open or ``comedi_data_read`` failed (comedi's error string).
+        """
+        dev, conv = self._dev, self.ai_conversion
+        if dev is None or conv is None or self._c is None:
+            raise HalReadError(f"DAQ device {self.device} is not open")
+        t_ns = self._now_ns()
+        ret = self._c.data_read(
+            dev, self.ai_subdevice, self.ai_channel, self.ai_range, self._aref_code,
+            self._raw_ref,
+        )
+        if ret < 0:
+            self._read_errors += 1
+            err = int(self._c.errno())
+            raise _with_errno(
+                HalReadError(
+                    f"comedi_data_read on {self.device} subdevice {self.ai_subdevice} "
+                    f"channel {self.ai_channel} failed: {self._strerror(self._c, err)}"
+                ),
+                err,
+            )
+        raw = self._raw.value
+        self.last_raw_in = raw
+        self._seq += 1
+        self._ai_reads += 1
+        out.y_v = raw / conv.maxdata * conv.span_v + conv.min_v  # = conv.to_volts(raw)
+        out.t_ns = t_ns
+        out.seq = self._seq
+        if raw <= 0 or raw >= conv.maxdata:
+            self._ai_rail += 1
+            out.status = STATUS_INVALID
+        else:
+            out.status = STATUS_OK
+
+    def write(self, u_v: float) -> None:
+        """Write control voltage ``u_v``: ``u_v + ao_offset_v``, clamped, to the output.
+
+        Raises
+        ------
+        HalWriteError
+            The device is not open, ``u_v`` is NaN (nothing is written), or
+            ``comedi_data_write`` failed (comedi's error string).
+        """
+        dev, amap = self._dev, self.ao_map
+        if dev is None or amap is None or self._c is None:
+            raise HalWriteError(f"DAQ device {self.device} is not open")
+        try:
+            raw = amap.to_raw(u_v)
+        except ValueError as exc:
+            self._write_errors += 1
+            raise HalWriteError(f"refusing to write u_v={u_v!r} to {self.device}") from exc
+        ret = self._c.data_write(
+            dev, self.ao_subdevice, self.ao_channel, self.ao_range, _AREF_GROUND, raw
+        )
+        if ret < 0:
+            self._write_errors += 1
+            err = int(self._c.errno())
+            raise _with_errno(
+                HalWriteError(
+                    f"comedi_data_write on {self.device} subdevice {self.ao_subdevice} "
+                    f"channel {self.ao_channel} failed: {self._strerror(self._c, err)}"
+                ),
+                err,
+            )
+        self.last_raw_out = raw
+        self._ao_writes += 1
+
+    # -- off the loop -------------------------------------------------------------------
+
+    def counters(self) -> dict[str, int]:
+        """Reads, saturated inputs, writes, clamped outputs, and failed calls."""
+        return {
+            "ai_reads": self._ai_reads,
+            "ai_rail": self._ai_rail,
+            "ao_writes": self._ao_writes,
+            "ao_clamped": self.ao_map.clamp_count if self.ao_map is not None else 0,
+            "read_errors": self._read_errors,
+            "write_errors": self._write_errors,
+        }
+
+    # -- helpers --------------------------------------------------------------------------
+
+    @staticmethod
+    def _strerror(c: _Comedi, err: int) -> str:
+        msg = c.strerror(err)
+        return msg.decode(errors="replace") if msg else f"comedi error {err}"
+
+    def _check_channel(
+        self, c: _Comedi, dev: ctypes.c_void_p, key: str, subdevice: int, channel: int,
+        range_index: int, want_type: int,
+    ) -> LinearConversion:
+        """Check one configured channel against the card; return its conversion."""
+        where = f"{self.device} ({key}_subdevice={subdevice})"
+        n_sub = int(c.get_n_subdevices(dev))
+        if not 0 <= subdevice < n_sub:
+            raise HalOpenError(f"{where}: the card has {n_sub} subdevices (0..{n_sub - 1})")
+        stype = int(c.get_subdevice_type(dev, subdevice))
+        if stype != want_type:
+            raise HalOpenError(
+                f"{where}: subdevice is {_SUBD_NAMES.get(stype, stype)}, not "
+                f"{_SUBD_NAMES[want_type]}; see `comedi_board_info {self.device}`"
+            )
+        n_chan = int(c.get_n_channels(dev, subdevice))
+        if not 0 <= channel < n_chan:
+            raise HalOpenError(f"{where}: {key}_channel={channel}, the subdevice has {n_chan}")
+        n_rng = int(c.get_n_ranges(dev, subdevice, channel))
+        rng_p = c.get_range(dev, subdevice, channel, range_index) if range_index < n_rng else None
+        if not rng_p:
+            raise HalOpenError(f"{where}: {key}_range={range_index}, the channel has {n_rng}")
+        rng = rng_p.contents
+        if rng.unit != _UNIT_VOLT:
+            raise HalOpenError(
+                f"{where}: {key}_range={range_index} is in {_UNIT_NAMES.get(rng.unit, rng.unit)}"
+                ", not volts"
+            )
+        maxdata = int(c.get_maxdata(dev, subdevice, channel))
+        if maxdata < 1:
+            raise HalOpenError(f"{where}: comedi_get_maxdata failed")
+        return LinearConversion.from_range(rng, maxdata)

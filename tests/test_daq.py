@@ -1,0 +1,570 @@
+"""DAQ backend: conversions, the device logic on a fake libcomedi, and the real libcomedi.
+
+Three layers:
+
+* pure conversions (:class:`LinearConversion`, :class:`OutputMap`), also cross-checked
+  code by code against the installed libcomedi's own ``comedi_to_phys``/``comedi_from_phys``;
+* :class:`DaqRig` open/read/write/close against a fake libcomedi that plays a PCI-1711
+  (the driver's subdevices, ranges and flags), injected with ``monkeypatch``;
+* the real libcomedi without a card: ``open()`` fails with the device, the error string
+  and the driver in the message; a missing library names the Debian package. The full
+  read/write test needs the card and skips without it.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import errno
+import math
+import os
+import re
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+
+from hal import daq
+from hal.base import (
+    STATUS_INVALID,
+    STATUS_OK,
+    Device,
+    HalDependencyError,
+    HalError,
+    HalOpenError,
+    HalReadError,
+    HalWriteError,
+    Sample,
+)
+from hal.daq import ComediRange, DaqRig, LinearConversion, OutputMap
+
+MAXDATA_12BIT = 4095
+NO_CARD_REASON = "no /dev/comedi0 (needs the PCI-1711 card and the adv_pci1710 driver)"
+
+
+def _find_libcomedi() -> ctypes.CDLL | None:
+    for name in (ctypes.util.find_library("comedi"), daq.FALLBACK_SONAME):
+        if name:
+            try:
+                return ctypes.CDLL(name)
+            except OSError:
+                pass
+    return None
+
+
+LIBCOMEDI = _find_libcomedi()
+needs_libcomedi = pytest.mark.skipif(
+    LIBCOMEDI is None, reason="libcomedi not installed (apt-get install libcomedi0; .ci/run does)"
+)
+
+
+# =========================================================================== conversions
+
+
+@pytest.fixture
+def bip10() -> LinearConversion:
+    return LinearConversion(-10.0, 10.0, MAXDATA_12BIT)
+
+
+@pytest.fixture
+def uni10() -> LinearConversion:
+    return LinearConversion(0.0, 10.0, MAXDATA_12BIT)
+
+
+def test_bipolar_12bit_edges(bip10: LinearConversion) -> None:
+    assert bip10.to_volts(0) == -10.0
+    assert bip10.to_volts(MAXDATA_12BIT) == pytest.approx(10.0, abs=1e-12)
+    assert bip10.v_per_count == pytest.approx(20.0 / 4095)
+    assert bip10.to_volts(2048) == pytest.approx(20.0 / 4095 * 0.5)  # 2047.5 is 0 V
+    assert bip10.to_raw(-10.0) == 0
+    assert bip10.to_raw(10.0) == MAXDATA_12BIT
+    assert bip10.to_raw(0.0) == 2048  # 2047.5 rounds half up, as comedi_from_phys
+    assert bip10.to_raw(-1e9) == 0
+    assert bip10.to_raw(1e9) == MAXDATA_12BIT
+    assert bip10.to_raw(-math.inf) == 0
+    assert bip10.to_raw(math.inf) == MAXDATA_12BIT
+
+
+def test_unipolar_12bit_edges(uni10: LinearConversion) -> None:
+    assert uni10.to_volts(0) == 0.0
+    assert uni10.to_volts(MAXDATA_12BIT) == pytest.approx(10.0, abs=1e-12)
+    assert uni10.to_raw(0.0) == 0
+    assert uni10.to_raw(10.0) == MAXDATA_12BIT
+    assert uni10.to_raw(5.0) == 2048
+    assert uni10.to_raw(2.0) == 819  # 818.999... -> 819
+    assert uni10.to_raw(-0.001) == 0
+    assert uni10.to_raw(10.001) == MAXDATA_12BIT
+
+
+@pytest.mark.parametrize("lo_v,hi_v", [(-10.0, 10.0), (0.0, 10.0), (0.0, 5.0), (-0.625, 0.625)])
+def test_round_trip_every_code(lo_v: float, hi_v: float) -> None:
+    conv = LinearConversion(lo_v, hi_v, MAXDATA_12BIT)
+    for raw in range(MAXDATA_12BIT + 1):
+        assert conv.to_raw(conv.to_volts(raw)) == raw
+
+
+@pytest.mark.parametrize("lo_v,hi_v", [(-10.0, 10.0), (0.0, 10.0)])
+def test_round_trip_volts_within_half_a_count(lo_v: float, hi_v: float) -> None:
+    conv = LinearConversion(lo_v, hi_v, MAXDATA_12BIT)
+    n = 10_001
+    for i in range(n):
+        v = lo_v + (hi_v - lo_v) * i / (n - 1)
+        assert abs(conv.to_volts(conv.to_raw(v)) - v) <= conv.v_per_count / 2 + 1e-12
+
+
+def test_rails_are_flagged(bip10: LinearConversion) -> None:
+    assert bip10.is_rail(0)
+    assert bip10.is_rail(MAXDATA_12BIT)
+    assert bip10.is_rail(MAXDATA_12BIT + 1)  # impossible code: also not trusted
+    assert not bip10.is_rail(1)
+    assert not bip10.is_rail(MAXDATA_12BIT - 1)
+
+
+@pytest.mark.parametrize(
+    "lo_v,hi_v,maxdata", [(1.0, 1.0, 4095), (2.0, -2.0, 4095), (0.0, math.nan, 4095), (0, 10, 0)]
+)
+def test_bad_range_rejected(lo_v: float, hi_v: float, maxdata: int) -> None:
+    with pytest.raises(ValueError):
+        LinearConversion(lo_v, hi_v, maxdata)
+
+
+def test_from_range_struct() -> None:
+    conv = LinearConversion.from_range(ComediRange(-5.0, 5.0, 0), MAXDATA_12BIT)
+    assert (conv.min_v, conv.max_v, conv.maxdata) == (-5.0, 5.0, MAXDATA_12BIT)
+
+
+def test_output_map_offset_and_counted_clamp(uni10: LinearConversion) -> None:
+    amap = OutputMap(uni10, offset_v=5.0, min_v=0.0, max_v=10.0)
+    assert amap.output_v(-3.0) == 2.0
+    assert amap.output_v(5.0) == 10.0
+    assert amap.to_raw(0.0) == 2048
+    assert amap.to_raw(-3.0) == 819
+    assert amap.clamp_count == 0
+    assert amap.output_v(5.5) == 10.0
+    assert amap.output_v(-5.5) == 0.0
+    assert amap.to_raw(math.inf) == MAXDATA_12BIT
+    assert amap.to_raw(-math.inf) == 0
+    assert amap.clamp_count == 4
+    with pytest.raises(ValueError):
+        amap.to_raw(math.nan)
+    assert amap.clamp_count == 4
+
+
+def test_output_map_narrow_limits(uni10: LinearConversion) -> None:
+    amap = OutputMap(uni10, offset_v=5.0, min_v=2.0, max_v=8.0)
+    assert amap.output_v(-4.0) == 2.0
+    assert amap.output_v(4.0) == 8.0
+    assert amap.clamp_count == 2
+
+
+def test_output_map_limits_must_fit_range() -> None:
+    uni5 = LinearConversion(0.0, 5.0, MAXDATA_12BIT)
+    with pytest.raises(ValueError, match="outside the output range"):
+        OutputMap(uni5, offset_v=5.0, min_v=0.0, max_v=10.0)
+    with pytest.raises(ValueError):
+        OutputMap(uni5, offset_v=0.0, min_v=3.0, max_v=3.0)
+
+
+# ------------------------------------------------- against libcomedi's own conversions
+
+
+@pytest.fixture
+def comedi_phys() -> Iterator[tuple[Any, Any, Any]]:
+    assert LIBCOMEDI is not None
+    to_phys = LIBCOMEDI.comedi_to_phys
+    to_phys.restype = ctypes.c_double
+    to_phys.argtypes = [ctypes.c_uint, ctypes.POINTER(ComediRange), ctypes.c_uint]
+    from_phys = LIBCOMEDI.comedi_from_phys
+    from_phys.restype = ctypes.c_uint
+    from_phys.argtypes = [ctypes.c_double, ctypes.POINTER(ComediRange), ctypes.c_uint]
+    oor = LIBCOMEDI.comedi_set_global_oor_behavior
+    oor.restype = ctypes.c_int
+    oor.argtypes = [ctypes.c_int]
+    old = oor(0)  # COMEDI_OOR_NUMBER
+    try:
+        yield to_phys, from_phys, oor
+    finally:
+        oor(old)
+
+
+@needs_libcomedi
+@pytest.mark.parametrize("lo_v,hi_v", [(-10.0, 10.0), (0.0, 10.0), (0.0, 5.0), (-1.25, 1.25)])
+def test_matches_libcomedi_every_code(
+    comedi_phys: tuple[Any, Any, Any], lo_v: float, hi_v: float
+) -> None:
+    to_phys, from_phys, oor = comedi_phys
+    rng = ComediRange(lo_v, hi_v, 0)
+    conv = LinearConversion.from_range(rng, MAXDATA_12BIT)
+    for raw in range(MAXDATA_12BIT + 1):
+        assert conv.to_volts(raw) == to_phys(raw, ctypes.byref(rng), MAXDATA_12BIT)
+    n = 20_001
+    for i in range(n):
+        v = lo_v - 1.0 + (hi_v - lo_v + 2.0) * i / (n - 1)  # spans past both rails
+        assert conv.to_raw(v) == from_phys(v, ctypes.byref(rng), MAXDATA_12BIT), v
+    # comedilib's own out-of-range rule (COMEDI_OOR_NAN) marks exactly our rail codes.
+    oor(1)
+    for raw in (0, 1, 2047, MAXDATA_12BIT - 1, MAXDATA_12BIT):
+        assert math.isnan(to_phys(raw, ctypes.byref(rng), MAXDATA_12BIT)) == conv.is_rail(raw)
+
+
+# =========================================================================== fake card
+
+SDF_GROUND, SDF_COMMON = 0x0010_0000, 0x0020_0000
+
+
+class FakeComedi:
+    """Plays libcomedi on a PCI-1711 under adv_pci1710 (subdevices, ranges, flags)."""
+
+    AI_RANGES = ((-10.0, 10.0), (-5.0, 5.0), (-2.5, 2.5), (-1.25, 1.25), (-0.625, 0.625))
+    AO_RANGES = ((0.0, 5.0), (0.0, 10.0))
+    TYPES = (1, 2, 3, 4, 6)  # AI, AO, DI, DO, counter
+    HANDLE = 0x5EED
+
+    def __init__(self) -> None:
+        self._keep: list[ComediRange] = []
+        self.err = 0
+        self.raws: list[int] = []
+        self.writes: list[tuple[int, int, int, int, int]] = []
+        self.refs: list[Any] = []
+        self.fail_read = False
+        self.fail_write = False
+        self.closed = 0
+
+    def open(self, path: bytes) -> int | None:
+        if path != b"/dev/comedi0":
+            self.err = errno.ENOENT
+            return None
+        return self.HANDLE
+
+    def close(self, dev: ctypes.c_void_p) -> int:
+        assert dev.value == self.HANDLE
+        self.closed += 1
+        return 0
+
+    def errno(self) -> int:
+        return self.err
+
+    def strerror(self, err: int) -> bytes:
+        return os.strerror(err).encode()
+
+    def get_n_subdevices(self, dev: Any) -> int:
+        return len(self.TYPES)
+
+    def get_subdevice_type(self, dev: Any, sub: int) -> int:
+        return self.TYPES[sub]
+
+    def get_subdevice_flags(self, dev: Any, sub: int) -> int:
+        return SDF_GROUND | SDF_COMMON
+
+    def get_n_channels(self, dev: Any, sub: int) -> int:
+        return 16 if sub == 0 else 2
+
+    def _ranges(self, sub: int) -> tuple[tuple[float, float], ...]:
+        return self.AI_RANGES if sub == 0 else self.AO_RANGES
+
+    def get_n_ranges(self, dev: Any, sub: int, chan: int) -> int:
+        return len(self._ranges(sub))
+
+    def get_range(self, dev: Any, sub: int, chan: int, rng: int) -> Any:
+        ranges = self._ranges(sub)
+        if rng >= len(ranges):
+            return ctypes.POINTER(ComediRange)()
+        r = ComediRange(ranges[rng][0], ranges[rng][1], 0)
+        self._keep.append(r)
+        return ctypes.pointer(r)
+
+    def get_maxdata(self, dev: Any, sub: int, chan: int) -> int:
+        return MAXDATA_12BIT
+
+    def get_driver_name(self, dev: Any) -> bytes:
+        return b"adv_pci1710"
+
+    def get_board_name(self, dev: Any) -> bytes:
+        return b"pci1711"
+
+    def data_read(self, dev: Any, sub: int, chan: int, rng: int, aref: int, ref: Any) -> int:
+        self.refs.append(ref)
+        if self.fail_read:
+            self.err = errno.ETIME
+            return -1
+        ref._obj.value = self.raws.pop(0)
+        return 1
+
+    def data_write(self, dev: Any, sub: int, chan: int, rng: int, aref: int, raw: int) -> int:
+        if self.fail_write:
+            self.err = errno.EIO
+            return -1
+        self.writes.append((sub, chan, rng, aref, raw))
+        return 1
+
+
+@pytest.fixture
+def fake(monkeypatch: pytest.MonkeyPatch) -> FakeComedi:
+    f = FakeComedi()
+    monkeypatch.setattr(daq, "_bind_comedi", lambda library: f)
+    return f
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t_ns = 1_000
+
+    def __call__(self) -> int:
+        self.t_ns += 5_000_000
+        return self.t_ns
+
+
+def test_is_a_device() -> None:
+    assert DaqRig.name == "daq"
+    assert isinstance(DaqRig(), Device)
+
+
+def test_read_converts_and_flags_rails(fake: FakeComedi) -> None:
+    clock = Clock()
+    rig = DaqRig(now_ns=clock)
+    rig.open()
+    assert (rig.driver_name, rig.board_name) == ("adv_pci1710", "pci1711")
+    fake.raws = [2048, 0, 4095, 3071]
+    s = Sample()
+    got = []
+    for _ in range(4):
+        rig.read(s)
+        got.append((s.y_v, s.t_ns, s.seq, s.status))
+    v = 20.0 / 4095
+    assert got[0] == (pytest.approx(0.5 * v), 5_001_000, 0, STATUS_OK)
+    assert got[1] == (-10.0, 10_001_000, 1, STATUS_INVALID)
+    assert got[2] == (pytest.approx(10.0), 15_001_000, 2, STATUS_INVALID)
+    assert got[3] == (pytest.approx(-10.0 + 3071 * v), 20_001_000, 3, STATUS_OK)
+    assert rig.counters()["ai_reads"] == 4
+    assert rig.counters()["ai_rail"] == 2
+    # One preallocated c_uint, its byref built once: the same object on every call.
+    assert len({id(r) for r in fake.refs}) == 1
+    rig.close()
+
+
+def test_read_uses_configured_range_and_aref(fake: FakeComedi) -> None:
+    calls: list[tuple[int, int, int, int]] = []
+    orig = fake.data_read
+
+    def spy(dev: Any, sub: int, chan: int, rng: int, aref: int, ref: Any) -> int:
+        calls.append((sub, chan, rng, aref))
+        return orig(dev, sub, chan, rng, aref, ref)
+
+    fake.data_read = spy  # type: ignore[method-assign]
+    rig = DaqRig(ai_channel=3, ai_range=1, aref="common")
+    rig.open()
+    fake.raws = [4094]
+    s = Sample()
+    rig.read(s)
+    assert calls == [(0, 3, 1, 1)]
+    assert s.y_v == pytest.approx(-5.0 + 4094 * 10.0 / 4095)
+    assert s.status == STATUS_OK
+
+
+def test_read_failure_raises_with_comedi_error(fake: FakeComedi) -> None:
+    rig = DaqRig()
+    rig.open()
+    fake.fail_read = True
+    s = Sample()
+    with pytest.raises(HalReadError, match=os.strerror(errno.ETIME)) as exc_info:
+        rig.read(s)
+    assert exc_info.value.errno == errno.ETIME
+    assert "/dev/comedi0" in str(exc_info.value)
+    assert s.seq == -1  # nothing filled
+    assert rig.counters()["read_errors"] == 1
+
+
+def test_write_offset_clamp_and_counts(fake: FakeComedi) -> None:
+    rig = DaqRig()
+    rig.open()
+    for u_v in (0.0, -3.0, 5.0, 7.0, -8.0):
+        rig.write(u_v)
+    assert fake.writes == [
+        (1, 0, 1, 0, 2048),
+        (1, 0, 1, 0, 819),
+        (1, 0, 1, 0, 4095),
+        (1, 0, 1, 0, 4095),  # 12 V clamped to 10 V
+        (1, 0, 1, 0, 0),  # -3 V clamped to 0 V
+    ]
+    assert rig.last_raw_out == 0
+    c = rig.counters()
+    assert (c["ao_writes"], c["ao_clamped"]) == (5, 2)
+
+
+def test_write_nan_refused_and_nothing_written(fake: FakeComedi) -> None:
+    rig = DaqRig()
+    rig.open()
+    with pytest.raises(HalWriteError, match="nan"):
+        rig.write(math.nan)
+    assert fake.writes == []
+    assert rig.counters()["write_errors"] == 1
+
+
+def test_write_failure_raises_with_comedi_error(fake: FakeComedi) -> None:
+    rig = DaqRig()
+    rig.open()
+    fake.fail_write = True
+    with pytest.raises(HalWriteError, match=os.strerror(errno.EIO)) as exc_info:
+        rig.write(0.0)
+    assert exc_info.value.errno == errno.EIO
+
+
+def test_not_open(fake: FakeComedi) -> None:
+    rig = DaqRig()
+    with pytest.raises(HalReadError, match="not open"):
+        rig.read(Sample())
+    with pytest.raises(HalWriteError, match="not open"):
+        rig.write(0.0)
+
+
+def test_close_is_idempotent(fake: FakeComedi) -> None:
+    rig = DaqRig()
+    rig.close()
+    rig.open()
+    rig.open()  # already open: no second handle
+    rig.close()
+    rig.close()
+    assert fake.closed == 1
+    with pytest.raises(HalReadError):
+        rig.read(Sample())
+
+
+def test_context_manager(fake: FakeComedi) -> None:
+    fake.raws = [100]
+    with DaqRig() as rig:
+        s = Sample()
+        rig.read(s)
+        assert s.status == STATUS_OK
+    assert fake.closed == 1
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        ({"ao_range": 0}, r"ao_range=0.*0-10 V"),  # 0-5 V range cannot hold the 10 V clamp
+        ({"aref": "diff"}, "supported: ground, common"),
+        ({"ai_subdevice": 1}, "analog output, not analog input"),
+        ({"ao_subdevice": 0}, "analog input, not analog output"),
+        ({"ai_subdevice": 9}, "5 subdevices"),
+        ({"ai_channel": 16}, "ai_channel=16"),
+        ({"ao_channel": 2}, "ao_channel=2"),
+        ({"ai_range": 5}, "ai_range=5"),
+        ({"ao_range": 2}, "ao_range=2"),
+    ],
+)
+def test_open_rejects_config_that_does_not_fit_the_card(
+    fake: FakeComedi, kwargs: dict[str, Any], match: str
+) -> None:
+    rig = DaqRig(**kwargs)
+    with pytest.raises(HalOpenError, match=match):
+        rig.open()
+    assert fake.closed == 1  # the handle opened for the checks is released
+    rig.close()
+    assert fake.closed == 1
+
+
+def test_0_to_5_v_output_range_with_fitting_limits(fake: FakeComedi) -> None:
+    rig = DaqRig(ao_range=0, ao_offset_v=2.0, ao_min_v=0.0, ao_max_v=5.0)
+    rig.open()
+    rig.write(0.5)
+    assert fake.writes[-1][2:] == (0, 0, 2048)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [{"aref": "floating"}, {"ai_channel": -1}, {"ao_range": 1.5}, {"ao_min_v": 10.0},
+     {"ao_offset_v": math.nan}],
+)
+def test_constructor_rejects_bad_values(kwargs: dict[str, Any]) -> None:
+    with pytest.raises(ValueError):
+        DaqRig(**kwargs)
+
+
+# =========================================================================== real libcomedi
+
+
+def test_missing_library_names_the_debian_package() -> None:
+    rig = DaqRig(library="libcomedi-does-not-exist.so.0")
+    with pytest.raises(HalDependencyError, match="libcomedi0") as exc_info:
+        rig.open()
+    assert isinstance(exc_info.value, ImportError)
+    assert isinstance(exc_info.value, HalError)
+    rig.close()
+
+
+def test_missing_library_default_search(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(daq.ctypes.util, "find_library", lambda name: None)
+    monkeypatch.setattr(daq, "FALLBACK_SONAME", "libcomedi-bogus.so.0")
+    pattern = r"libcomedi-bogus\.so\.0.*apt-get install libcomedi0"
+    with pytest.raises(HalDependencyError, match=pattern):
+        DaqRig().open()
+
+
+def test_library_without_comedi_symbols() -> None:
+    libc = ctypes.util.find_library("c")
+    if libc is None:
+        pytest.skip("no libc found by ctypes.util.find_library")
+    with pytest.raises(HalDependencyError, match=r"does not look like comedilib.*libcomedi0"):
+        DaqRig(library=libc).open()
+
+
+@needs_libcomedi
+@pytest.mark.skipif(os.path.exists("/dev/comedi0"), reason="a /dev/comedi0 is present here")
+def test_open_without_card_names_device_and_driver() -> None:
+    rig = DaqRig()
+    with pytest.raises(HalOpenError) as exc_info:
+        rig.open()
+    msg = str(exc_info.value)
+    assert "/dev/comedi0" in msg
+    assert os.strerror(errno.ENOENT) in msg  # comedi's error string
+    assert "adv_pci1710" in msg
+    assert "modprobe adv_pci1710" in msg
+    assert "PCI-1711" in msg
+    assert exc_info.value.errno == errno.ENOENT
+    assert isinstance(exc_info.value, OSError)
+    rig.close()
+    rig.close()
+
+
+@needs_libcomedi
+def test_open_missing_node_names_that_node(tmp_path: Any) -> None:
+    node = str(tmp_path / "comedi7")
+    with pytest.raises(HalOpenError, match=re.escape(f"{node}: {os.strerror(errno.ENOENT)}")):
+        DaqRig(device=node).open()
+
+
+@needs_libcomedi
+def test_open_non_comedi_node() -> None:
+    rig = DaqRig(device="/dev/null")
+    with pytest.raises(HalOpenError) as exc_info:
+        rig.open()
+    msg = str(exc_info.value)
+    assert "/dev/null" in msg
+    assert os.strerror(errno.ENOTTY) in msg
+    assert "not a comedi device" in msg
+    assert "adv_pci1710" in msg
+    rig.close()
+
+
+# =========================================================================== real card
+
+
+@needs_libcomedi
+@pytest.mark.skipif(not os.path.exists("/dev/comedi0"), reason=NO_CARD_REASON)
+def test_real_card_read_write() -> None:  # pragma: no cover - needs the rig
+    with DaqRig() as rig:
+        assert isinstance(rig, DaqRig)
+        assert rig.ai_conversion is not None
+        s = Sample()
+        last_t_ns = -1
+        for k in range(50):
+            rig.read(s)
+            assert s.seq == k
+            assert s.t_ns > last_t_ns
+            last_t_ns = s.t_ns
+            assert s.status in (STATUS_OK, STATUS_INVALID)
+            lo, hi = rig.ai_conversion.min_v, rig.ai_conversion.max_v
+            assert lo - 1e-9 <= s.y_v <= hi + 1e-9
+        rig.write(-3.0)  # the controller's lowest command: 2 V out with the +5 V offset
+        c = rig.counters()
+        assert (c["ao_writes"], c["ao_clamped"], c["read_errors"]) == (1, 0, 0)
