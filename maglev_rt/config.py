@@ -293,7 +293,7 @@ class DaqConfig:
                     choices=("ground", "common", "diff", "other"))
     ao_subdevice: int = key(1, "Analog-output subdevice (drives the coil driver).", ge=0)
     ao_channel: int = key(0, "Analog-output channel.", ge=0)
-    ao_range: int = key(0, "Analog-output range index (in the card's range table).", ge=0)
+    ao_range: int = key(1, "Analog-output range index (in the card's range table).", ge=0)
     ao_offset_v: float = key(5.0, "Added to the control voltage u before the card, V"
                              " (card output = u + ao_offset_v).")
     ao_min_v: float = key(0.0, "Lowest card output, V (the output is clamped to it).")
@@ -355,8 +355,10 @@ class ControllerConfig:
 class EstimatorConfig:
     """The state estimate x_hat = [y, dy/dt] the controller starts from."""
 
-    kind: str = key("derivative", "The paper's numerical derivative of y, or a Kalman filter"
-                    " on the linear model.", choices=("derivative", "kalman"))
+    kind: str = key("derivative", "The paper's numerical derivative of y, a Kalman filter"
+                    " on the linear model, or (simulated rig only) \"oracle\": the simulated"
+                    " plant's true, noise-free [y, dy/dt], as the paper's sections 5.1-5.3"
+                    " assume.", choices=("derivative", "kalman", "oracle"))
     measurement_std_v: float = key(0.01, "Kalman: standard deviation of the sensor noise, V.",
                                    gt=0)
     process_std_v_per_s2: float = key(50.0, "Kalman: standard deviation of the process noise"
@@ -425,8 +427,13 @@ class SafetyConfig:
                                      gt=0)
     landing_timeout_s: float = key(2.0, "Longest landing, s; then the ramp starts anyway.",
                                    gt=0)
-    start_settle_s: float = key(0.0, "Settling time in the starting state before running, s"
-                                " (0: at once).", ge=0)
+    landing_rate_v_per_s: float = key(1.0, "How fast the reference moves to landing_y_v while"
+                                      " landing, V/s.", gt=0)
+    sensor_min_v: float = key(-10.0, "Lowest valid sensor reading, V; below it (or NaN) a"
+                              " sample is bad.")
+    sensor_max_v: float = key(10.0, "Highest valid sensor reading, V.")
+    start_timeout_s: float = key(1.0, "Longest wait in the starting state for a valid sample"
+                                 " inside the envelope before a fault, s.", gt=0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -757,6 +764,20 @@ def _u_limits(c: Config) -> Iterator[ConfigProblem]:
 def _y_limits(c: Config) -> Iterator[ConfigProblem]:
     k = c.controller
     yield from _ordered("controller.y_min_v", k.y_min_v, "controller.y_max_v", k.y_max_v)
+
+
+@_rule("safety.sensor_min_v", "safety.sensor_max_v")
+def _safety_sensor_range(c: Config) -> Iterator[ConfigProblem]:
+    k = c.safety
+    yield from _ordered("safety.sensor_min_v", k.sensor_min_v, "safety.sensor_max_v",
+                        k.sensor_max_v)
+
+
+@_rule("estimator.kind", "hal.backend")
+def _oracle_needs_sim(c: Config) -> Iterator[ConfigProblem]:
+    if c.estimator.kind == "oracle" and c.hal.backend != "sim":
+        yield _problem("estimator.kind", "oracle", "\"derivative\" or \"kalman\" with a real"
+                       " rig (the oracle reads the simulated plant's true state)")
 
 
 @_rule("safety.y_min_v", "safety.y_max_v")

@@ -31,7 +31,7 @@ NaN passed to :meth:`Estimator.update` poisons the estimate until :meth:`Estimat
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -105,6 +105,42 @@ class DerivativeEstimator(Estimator):
         self.x_hat[0] = y
         self.x_hat[1] = (y - self._y_prev_v) * self._inv_period
         self._y_prev_v = y
+
+
+class TrueStateSource(Protocol):
+    """Anything exposing the true state of a simulated plant (``hal.sim.SimRig`` does)."""
+
+    @property
+    def y_true_v(self) -> float: ...
+
+    @property
+    def ydot_true_v_per_s(self) -> float: ...
+
+
+class OracleEstimator(Estimator):
+    """The simulated plant's true, noise-free ``[y, dy/dt]`` (simulated rig only).
+
+    The paper's sections 5.1-5.3 feed the controller the measured state ``x = [y, dy/dt]``;
+    only section 5.4 estimates the speed. This reproduces that assumption. The measurement
+    handed to :meth:`update` is ignored.
+
+    Parameters
+    ----------
+    source : the simulated rig, read after its sample was taken.
+    period_s : sample period, s.
+    """
+
+    def __init__(self, source: TrueStateSource, period_s: float) -> None:
+        self.source = source
+        self.period_s = float(period_s)
+        self.x_hat = np.zeros(3)
+
+    def reset(self, y_v: float, u_v: float) -> None:
+        self.update(y_v, u_v)
+
+    def update(self, y_v: float, u_applied_prev_v: float) -> None:
+        self.x_hat[0] = self.source.y_true_v
+        self.x_hat[1] = self.source.ydot_true_v_per_s
 
 
 def solve_riccati_iteration(
@@ -355,6 +391,7 @@ __all__ = [
     "DerivativeEstimator",
     "Estimator",
     "KalmanEstimator",
+    "OracleEstimator",
     "RiccatiConvergenceError",
     "make_estimator",
     "solve_riccati_iteration",

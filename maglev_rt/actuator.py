@@ -1,0 +1,52 @@
+"""Actuator limits applied to every voltage the daemon writes, whatever produced it.
+
+The coil driver takes ``u`` in [-3, 5] V and cannot follow more than 50 V/s (paper,
+section 2). :class:`ActuatorLimiter` enforces both on the host side, per sample, so the
+written sequence is always one the driver can follow: ``|u[k] - u[k-1]| <= slew * T`` and
+``u_min <= u[k] <= u_max``. A NaN or infinite request holds the last value.
+"""
+
+from __future__ import annotations
+
+import math
+
+
+class ActuatorLimiter:
+    """Saturation and per-sample slew limiting, applied in that order of priority.
+
+    Parameters
+    ----------
+    u_min_v, u_max_v : saturation limits, V.
+    slew_v_per_s : largest rate of change, V/s (> 0).
+    period_s : sample period, s; the largest step per write is ``slew_v_per_s * period_s``.
+    u_initial_v : the value the driver holds before the first write, V (clipped).
+
+    Attributes
+    ----------
+    u_v : the last value let through (what was written), V.
+    """
+
+    def __init__(self, u_min_v: float, u_max_v: float, slew_v_per_s: float, period_s: float,
+                 u_initial_v: float) -> None:
+        if not u_min_v < u_max_v:
+            raise ValueError(f"u_min_v={u_min_v} must be < u_max_v={u_max_v}")
+        if not (slew_v_per_s > 0.0 and period_s > 0.0):
+            raise ValueError("slew_v_per_s and period_s must be > 0")
+        self.u_min_v = u_min_v
+        self.u_max_v = u_max_v
+        self.step_v = slew_v_per_s * period_s
+        self.u_v = min(max(u_initial_v, u_min_v), u_max_v)
+
+    def limit(self, u_request_v: float) -> float:
+        """Return (and remember) the value to write for the request ``u_request_v``."""
+        if not math.isfinite(u_request_v):
+            return self.u_v
+        lo = self.u_v - self.step_v
+        hi = self.u_v + self.step_v
+        u = lo if u_request_v < lo else (hi if u_request_v > hi else u_request_v)
+        if u < self.u_min_v:
+            u = self.u_min_v
+        elif u > self.u_max_v:
+            u = self.u_max_v
+        self.u_v = u
+        return u

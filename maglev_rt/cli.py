@@ -1,0 +1,297 @@
+"""The ``maglev-rt`` command line: run, check-config, ctl, emulate, view.
+
+Exit codes of ``run``: 0 normal stop, 2 configuration or usage error, 3 the device could
+not start, 4 stopped on a fault.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+import threading
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+from maglev_rt.config import ConfigError, load_config
+
+DEFAULT_CONFIG = "config.toml"
+
+_EPILOG = """\
+exit codes (run): 0 normal stop, 2 config/usage error, 3 device could not start,
+4 stopped on a fault.
+
+examples:
+  maglev-rt run --duration 10                 simulated rig, real time, default config.toml
+  maglev-rt run --clock virtual --duration 60 --stats-json stats.json
+  maglev-rt check-config my-rig.toml
+  maglev-rt ctl setpoint 0.3                  change the reference of the running daemon
+  maglev-rt emulate --pty                     play the rig's firmware on a pseudo-terminal
+"""
+
+
+def _config_path(arg: str | None) -> str | None:
+    """The config file: the argument, else ./config.toml if present, else the defaults."""
+    if arg:
+        return arg
+    return DEFAULT_CONFIG if Path(DEFAULT_CONFIG).exists() else None
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="maglev-rt", description="Real-time MPC daemon for the Feedback Magnetic "
+        "Levitation System.", epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    r = sub.add_parser("run", help="run the controller (default: simulated rig, real time)",
+                       description="Run the control loop until the duration ends, a stop "
+                       "command or SIGINT/SIGTERM arrives (land, then ramp to the safe "
+                       "voltage), or a fault (ramp to the safe voltage, exit 4).")
+    r.add_argument("--config", metavar="PATH", help="configuration file (default: "
+                   "./config.toml if present, else the built-in defaults)")
+    r.add_argument("--duration", type=float, metavar="S", help="stop normally after S seconds")
+    r.add_argument("--clock", choices=("real", "virtual"), default="real",
+                   help="real time, or virtual time as fast as the CPU allows (simulated "
+                   "rig only; default: real)")
+    r.add_argument("--stats-json", metavar="PATH", help="write the run summary as JSON")
+    r.add_argument("--quiet", action="store_true", help="no status line every second")
+    rec = r.add_mutually_exclusive_group()
+    rec.add_argument("--record", metavar="PATH.rrd", help="write the Rerun recording here")
+    rec.add_argument("--no-record", action="store_true", help="do not write a recording")
+
+    c = sub.add_parser("check-config", help="validate a configuration and print it",
+                       description="Print the effective configuration (exit 0) or every "
+                       "problem with its key path (exit 2).")
+    c.add_argument("path", nargs="?", help="configuration file (default: ./config.toml)")
+
+    k = sub.add_parser("ctl", help="command a running daemon: status | setpoint V | stop",
+                       add_help=False)
+    k.add_argument("args", nargs=argparse.REMAINDER)
+
+    e = sub.add_parser("emulate", help="emulate the rig's firmware (serial pty or CAN)",
+                       add_help=False)
+    e.add_argument("args", nargs=argparse.REMAINDER)
+
+    v = sub.add_parser("view", help="serve Rerun's web viewer on loopback",
+                       add_help=False)
+    v.add_argument("args", nargs=argparse.REMAINDER)
+    return p
+
+
+def _load(path: str | None) -> Any:
+    try:
+        return load_config(path)
+    except ConfigError as e:
+        print(str(e), file=sys.stderr)
+        return None
+
+
+def cmd_check_config(path: str | None) -> int:
+    """``check-config``: the effective configuration, or every problem (exit 2)."""
+    from maglev_rt.config import format_effective
+
+    src = _config_path(path)
+    cfg = _load(src)
+    if cfg is None:
+        return 2
+    print(format_effective(cfg, source=src))
+    return 0
+
+
+class _StatusPrinter(threading.Thread):
+    """Prints one status line per interval from the statistics ring (off the loop)."""
+
+    def __init__(self, session: Any, interval_s: float) -> None:
+        super().__init__(name="maglev-status", daemon=True)
+        self.session = session
+        self.interval_s = interval_s
+        self.stop_event = threading.Event()
+
+    def run(self) -> None:
+        import numpy as np
+
+        from maglev_rt.supervisor import STATE_NAMES
+
+        s = self.session
+        st = s.stats
+        last = 0
+        while not self.stop_event.wait(self.interval_s):
+            n = st.count
+            if n == 0:
+                continue
+            lo = max(last, n - st.capacity + 1)
+            late = st.rows("lateness_us", lo, n)
+            i = (n - 1) % st.capacity
+            c = st.col
+            p99 = float(np.percentile(late, 99)) if late.size else math.nan
+            misses = int(s.loop.skipped_periods + s.monitor.counts[1:].sum())
+            print(f"[{c['t_s'][i]:7.2f} s] {STATE_NAMES[int(c['state'][i])]:<9} "
+                  f"y={c['y_v'][i]:+.3f} V r={c['r_v'][i]:+.3f} V u={c['u_v'][i]:+.3f} V "
+                  f"late p99={p99:6.1f} us misses={misses}", flush=True)
+            last = n
+
+
+def _status_snapshot(session: Any) -> dict[str, Any]:
+    """What ``ctl status`` shows (read from the ring, on the socket thread)."""
+    from maglev_rt.supervisor import STATE_NAMES
+
+    st = session.stats
+    n = st.count
+    out: dict[str, Any] = {"state": STATE_NAMES[session.supervisor.state], "cycles": n}
+    if n:
+        i = (n - 1) % st.capacity
+        for k in ("t_s", "y_v", "r_v", "u_v", "ydot_v_per_s", "lateness_us", "compute_us"):
+            out[k] = float(st.col[k][i])
+    out["fault"] = session.supervisor.fault_reason
+    out["skipped_periods"] = session.loop.skipped_periods
+    return out
+
+
+def _setpoint_fn(session: Any) -> Any:
+    cfg = session.cfg
+    lo = max(cfg.controller.y_min_v, cfg.safety.y_min_v)
+    hi = min(cfg.controller.y_max_v, cfg.safety.y_max_v)
+
+    def setpoint(r_v: float) -> str | None:
+        if not math.isfinite(r_v) or not lo <= r_v <= hi:
+            return (f"setpoint {r_v} V refused: must be within [{lo}, {hi}] V (the output "
+                    "limits and the safety envelope)")
+        from maglev_rt.supervisor import RUNNING
+
+        if session.supervisor.state != RUNNING:
+            return "setpoint refused: the controller is not running"
+        session.reference.command(r_v)
+        return None
+
+    return setpoint
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """``run``: the daemon."""
+    from maglev_rt.daemon import (
+        EXIT_DEVICE,
+        EXIT_USAGE,
+        DeviceStartError,
+        build_session,
+        summarise,
+    )
+    from maglev_rt.rt import apply_realtime, release_realtime
+
+    src = _config_path(args.config)
+    cfg = _load(src)
+    if cfg is None:
+        return EXIT_USAGE
+    if args.duration is not None and not args.duration > 0:
+        print(f"--duration {args.duration}: must be > 0", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        session = build_session(cfg, args.clock, args.duration)
+    except DeviceStartError as e:
+        print(f"maglev-rt: {e}", file=sys.stderr)
+        return EXIT_DEVICE
+    except ValueError as e:
+        print(f"maglev-rt: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    real = args.clock == "real"
+    server = None
+    printer = None
+    lp = cfg.loop
+    if real:
+        from maglev_rt.control_socket import ControlSocketServer
+
+        def stop() -> None:
+            session.loop.stop_request = "ctl stop command"
+
+        server = ControlSocketServer(cfg.control.socket_path, lambda: _status_snapshot(session),
+                                     _setpoint_fn(session), stop)
+        try:
+            server.start()
+        except OSError as e:
+            print(f"maglev-rt: control socket: {e}", file=sys.stderr)
+            session.device.close()
+            return EXIT_USAGE
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        session.loop.stop_request = f"signal {signal.Signals(signum).name}"
+
+    old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    if real and not args.quiet:
+        printer = _StatusPrinter(session, lp.status_interval_s)
+        printer.start()
+    rep = None
+    if real:
+        rep = apply_realtime(lp.timer_slack_ns, lp.sched_fifo, lp.fifo_priority,
+                             lp.cpu_affinity, lp.mlockall, lp.gc_freeze)
+        for w in rep.warnings:
+            print(f"maglev-rt: warning: {w}", file=sys.stderr)
+    print(f"maglev-rt: running {cfg.hal.backend} rig, {args.clock} clock, period "
+          f"{lp.period_s * 1e3:g} ms" + (f", {args.duration:g} s" if args.duration else "")
+          + (f"; control socket {cfg.control.socket_path}" if server else ""), flush=True)
+    try:
+        session.run()
+    finally:
+        if real:
+            release_realtime(lp.gc_freeze)
+        for sig, h in old.items():
+            signal.signal(sig, h)
+        if printer is not None:
+            printer.stop_event.set()
+        if server is not None:
+            server.close()
+    summary = summarise(session)
+    if rep is not None:
+        summary["realtime"] = {"applied": rep.applied, "warnings": rep.warnings}
+    for line in summary["events"]:
+        print(f"maglev-rt: {line}")
+    lat, cyc, qp = summary["lateness_us"], summary["cycle_us"], summary["qp_us"]
+    rms = summary["rms_tracking_error_v"]
+    print(f"maglev-rt: {summary['cycles']} cycles in {summary['duration_s']:.2f} s, final state "
+          f"{summary['final_state']}, faults: {summary['faults'] or 'none'}\n"
+          f"  lateness us p50/p99/max {lat['p50']:.1f}/{lat['p99']:.1f}/{lat['max']:.1f}; "
+          f"cycle us {cyc['p50']:.1f}/{cyc['p99']:.1f}/{cyc['max']:.1f}; "
+          f"qp us {qp['p50']:.1f}/{qp['p99']:.1f}/{qp['max']:.1f}\n"
+          f"  qp paths {summary['qp_paths']}; deadline misses {summary['deadline_misses']}; "
+          f"fallbacks {sum(summary['fallbacks'].values())}; rms tracking error "
+          + (f"{rms * 1e3:.2f} mV" if rms is not None else "n/a"), flush=True)
+    if args.stats_json:
+        Path(args.stats_json).write_text(json.dumps(summary, indent=2) + "\n")
+    return session.exit_code
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``maglev-rt`` console script."""
+    argv = sys.argv[1:] if argv is None else argv
+    args = _parser().parse_args(argv)
+    if args.command == "check-config":
+        return cmd_check_config(args.path)
+    if args.command == "run":
+        return cmd_run(args)
+    if args.command == "ctl":
+        from maglev_rt.control_socket import ctl_main
+
+        rest = list(args.args)
+        cfg_path = None
+        if "--config" in rest:
+            i = rest.index("--config")
+            cfg_path = rest[i + 1] if i + 1 < len(rest) else None
+            del rest[i:i + 2]
+        cfg = _load(_config_path(cfg_path))
+        if cfg is None:
+            return 2
+        return ctl_main(rest, cfg.control.socket_path)
+    if args.command == "emulate":
+        from hal.emulator import main as emulate_main
+
+        return emulate_main(list(args.args))
+    if args.command == "view":
+        from maglev_rt.viewer import main as view_main
+
+        return view_main(list(args.args))
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

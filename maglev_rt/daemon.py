@@ -1,0 +1,261 @@
+"""Wiring: config -> device, estimator, controller, supervisor, loop; the run summary.
+
+:func:`build_session` does everything that happens once (parse nothing: it takes a typed
+:class:`~maglev_rt.config.Config`), :func:`Session.run` runs the loop to the safe state,
+and :func:`summarise` turns the statistics into the ``--stats-json`` summary. The CLI, the
+paper reproduction and the tests all go through here, so what is tested is what runs.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from hal.base import Device, HalError
+from maglev_rt.actuator import ActuatorLimiter
+from maglev_rt.clock import Clock, RealClock, VirtualClock
+from maglev_rt.config import Config
+from maglev_rt.deadline import REASON_NAMES, DeadlineMonitor
+from maglev_rt.estimator import Estimator, OracleEstimator, make_estimator
+from maglev_rt.loop import ControlLoop
+from maglev_rt.mpc import MpcController, MpcSettings
+from maglev_rt.plant import LinearModel, equilibrium_u_v, prediction_model
+from maglev_rt.qp import PATH_FALLBACK, PATH_NAMES, QpSolver, make_solver
+from maglev_rt.reference import Reference
+from maglev_rt.stats import CycleStats, percentiles
+from maglev_rt.supervisor import RUNNING, STATE_NAMES, SafetyLimits, Supervisor
+
+#: Exit codes of ``maglev-rt run`` (documented in the README).
+EXIT_OK = 0
+EXIT_USAGE = 2
+EXIT_DEVICE = 3
+EXIT_FAULT = 4
+
+#: Rows kept for the summary when the run has no fixed duration (~87 min at 200 Hz).
+DEFAULT_STATS_CAPACITY = 1 << 20
+
+
+class DeviceStartError(RuntimeError):
+    """The device could not be created or opened (exit code 3)."""
+
+
+def mpc_settings(cfg: Config, period_s: float) -> MpcSettings:
+    """The controller's settings from ``[controller]`` and the rig's limits."""
+    c, rig = cfg.controller, cfg.rig
+    return MpcSettings(
+        prediction_horizon=c.prediction_horizon,
+        control_horizon=c.control_horizon,
+        rho=c.rho,
+        eta=c.eta,
+        du_max_v=rig.slew_v_per_s * period_s if c.rate_constraint else None,
+        u_min_v=rig.u_min_v if c.input_constraint else None,
+        u_max_v=rig.u_max_v if c.input_constraint else None,
+        y_min_v=c.y_min_v,
+        y_max_v=c.y_max_v,
+        output_constraint=c.output_constraint,
+        slack_weight=c.slack_weight,
+    )
+
+
+def safety_limits(cfg: Config) -> SafetyLimits:
+    """The supervisor's limits from ``[safety]``."""
+    s = cfg.safety
+    return SafetyLimits(
+        y_min_v=s.y_min_v, y_max_v=s.y_max_v, envelope_samples=s.envelope_samples,
+        sensor_min_v=s.sensor_min_v, sensor_max_v=s.sensor_max_v,
+        bad_sensor_samples=s.bad_sensor_samples, stale_timeout_s=s.stale_timeout_s,
+        safe_u_v=s.safe_u_v, landing_y_v=s.landing_y_v,
+        landing_tolerance_v=s.landing_tolerance_v, landing_timeout_s=s.landing_timeout_s,
+        landing_rate_v_per_s=s.landing_rate_v_per_s, start_timeout_s=s.start_timeout_s)
+
+
+def make_device(cfg: Config, clock: Clock) -> Device:
+    """Create (not open) the configured backend; imports it only now."""
+    from hal.registry import load_backend
+
+    name = cfg.hal.backend
+    cls: Any = load_backend(name)
+    rig = cfg.rig
+    if name == "sim":
+        s = cfg.hal.sim
+        return cls(params=rig.plant_params(), now_ns=clock.now_ns, period_s=cfg.loop.period_s,
+                   actuator=s.actuator, u_min_v=rig.u_min_v, u_max_v=rig.u_max_v,
+                   slew_v_per_s=rig.slew_v_per_s, noise_std_v=s.noise_std_v, seed=s.seed,
+                   k_scale=s.k_scale, sensor_min_v=s.sensor_min_v,
+                   sensor_max_v=s.sensor_max_v, floor_y_v=s.floor_y_v,
+                   initial_y_v=s.initial_y_v, max_step_s=s.max_step_s)
+    if name == "serial":
+        se = cfg.hal.serial
+        return cls(se.port, se.baudrate, read_timeout_s=se.read_timeout_s,
+                   write_timeout_s=se.write_timeout_s, now_ns=clock.now_ns)
+    if name == "can":
+        ca = cfg.hal.can
+        return cls(ca.interface, ca.channel, ca.bitrate, node_id=ca.node_id,
+                   read_timeout_s=ca.read_timeout_s, now_ns=clock.now_ns)
+    if name == "daq":
+        d = cfg.hal.daq
+        return cls(device=d.device, ai_subdevice=d.ai_subdevice, ai_channel=d.ai_channel,
+                   ai_range=d.ai_range, aref=d.aref, ao_subdevice=d.ao_subdevice,
+                   ao_channel=d.ao_channel, ao_range=d.ao_range, ao_offset_v=d.ao_offset_v,
+                   ao_min_v=d.ao_min_v, ao_max_v=d.ao_max_v, now_ns=clock.now_ns)
+    raise DeviceStartError(f"unknown backend {name!r}")
+
+
+def make_estimator_for(cfg: Config, model: LinearModel, device: Device) -> Estimator:
+    """The configured estimator (``oracle`` reads the simulated rig's true state)."""
+    e = cfg.estimator
+    if e.kind == "oracle":
+        if not hasattr(device, "ydot_true_v_per_s"):
+            raise ValueError("estimator.kind = \"oracle\" needs the simulated rig")
+        return OracleEstimator(device, model.period_s)  # type: ignore[arg-type]
+    if e.kind == "kalman":
+        return make_estimator("kalman", model, measurement_std_v=e.measurement_std_v,
+                              process_std_v_per_s2=e.process_std_v_per_s2,
+                              disturbance=e.disturbance, disturbance_std_v=e.disturbance_std_v)
+    return make_estimator(e.kind, model)
+
+
+@dataclass
+class Session:
+    """One wired daemon: everything built, the device open, ready to :meth:`run`."""
+
+    cfg: Config
+    clock: Clock
+    device: Device
+    model: LinearModel
+    controller: MpcController
+    backup: MpcController
+    estimator: Estimator
+    supervisor: Supervisor
+    monitor: DeadlineMonitor
+    reference: Reference
+    stats: CycleStats
+    loop: ControlLoop
+    wall_s: float = 0.0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def run(self) -> None:
+        """Run to the safe state; the device is closed afterwards, whatever happens."""
+        t0 = time.perf_counter()
+        try:
+            self.loop.run()
+        finally:
+            self.wall_s = time.perf_counter() - t0
+            self.device.close()
+
+    @property
+    def exit_code(self) -> int:
+        """0 after a normal stop, 4 after a fault."""
+        return EXIT_FAULT if self.supervisor.fault_reason else EXIT_OK
+
+
+def build_session(cfg: Config, clock: str = "virtual", duration_s: float | None = None,
+                  solver: QpSolver | None = None, device: Device | None = None,
+                  stats_capacity: int | None = None) -> Session:
+    """Build and open everything the configuration describes.
+
+    Parameters
+    ----------
+    cfg : the validated configuration.
+    clock : ``"real"`` or ``"virtual"`` (virtual needs the simulated rig).
+    duration_s : stop normally after this long (``None``: until stopped).
+    solver : a QP solver to use instead of the configured one (tests: test doubles).
+    device : a device to use instead of the configured backend (tests).
+    stats_capacity : rows of the statistics ring (default: the whole run, if bounded).
+
+    Raises
+    ------
+    ValueError : a usage error (virtual clock with real hardware, ...).
+    DeviceStartError : the device could not be created or opened.
+    """
+    period_s = cfg.loop.period_s
+    if clock == "virtual":
+        if cfg.hal.backend != "sim" and device is None:
+            raise ValueError("--clock virtual needs the simulated rig (hal.backend = \"sim\"); "
+                             f"the configured backend is {cfg.hal.backend!r}")
+        clk: Clock = VirtualClock()
+    elif clock == "real":
+        clk = RealClock(cfg.loop.wake, cfg.loop.spin_s)
+    else:
+        raise ValueError(f"clock {clock!r}: expected \"real\" or \"virtual\"")
+    params = cfg.rig.plant_params()
+    model = prediction_model(params, cfg.controller.y_bar_v, period_s, cfg.controller.model)
+    settings = mpc_settings(cfg, period_s)
+    if solver is None:
+        solver = make_solver(cfg.controller.solver, cfg.controller.warm_start,
+                             cfg.controller.qp_max_iter)
+    controller = MpcController(model, settings, solver)
+    backup = MpcController(model, settings, None)
+    if device is None:
+        try:
+            device = make_device(cfg, clk)
+        except HalError as e:
+            raise DeviceStartError(f"backend {cfg.hal.backend!r}: {e}") from e
+    try:
+        device.open()
+    except (HalError, OSError) as e:
+        raise DeviceStartError(f"could not open the {cfg.hal.backend!r} device: {e}") from e
+    estimator = make_estimator_for(cfg, model, device)
+    if cfg.hal.backend == "sim":
+        u_initial = getattr(device, "u_applied_v", equilibrium_u_v(params, cfg.hal.sim.initial_y_v))
+    else:
+        u_initial = cfg.safety.safe_u_v
+    limiter = ActuatorLimiter(cfg.rig.u_min_v, cfg.rig.u_max_v, cfg.rig.slew_v_per_s,
+                              period_s, u_initial)
+    supervisor = Supervisor(safety_limits(cfg), period_s)
+    monitor = DeadlineMonitor(period_s, cfg.deadline.compute_budget_fraction,
+                              cfg.deadline.qp_budget_fraction, cfg.deadline.fault_after_misses,
+                              enforce_time=not clk.virtual)
+    reference = Reference([(s.t_s, s.r_v) for s in cfg.reference.profile],
+                          cfg.reference.repeat)
+    if stats_capacity is None:
+        stats_capacity = (DEFAULT_STATS_CAPACITY if duration_s is None
+                          else int(duration_s / period_s) + 2000)
+    stats = CycleStats(stats_capacity)
+    loop = ControlLoop(device, clk, estimator, controller, backup, limiter, supervisor, monitor,
+                       reference, stats, period_s, u_initial,
+                       u_prev_source=cfg.controller.u_prev_source, duration_s=duration_s)
+    return Session(cfg, clk, device, model, controller, backup, estimator, supervisor, monitor,
+                   reference, stats, loop)
+
+
+def summarise(s: Session) -> dict[str, Any]:
+    """The run summary (``--stats-json``; key names are part of the interface)."""
+    st = s.stats
+    path = st.retained("qp_path")
+    miss = st.retained("miss")
+    state = st.retained("state")
+    y, r = st.retained("y_v"), st.retained("r_v")
+    fall = path == PATH_FALLBACK
+    fallbacks = {REASON_NAMES[i]: int(np.sum(fall & (miss == i)))
+                 for i in range(1, len(REASON_NAMES))}
+    fallbacks["bad_sample"] = int(np.sum(fall & (miss == 0)))
+    run = state == RUNNING
+    err = (r - y)[run]
+    err = err[np.isfinite(err)]
+    qp = st.retained("qp_us")[path >= 0]
+    return {
+        "cycles": int(st.count),
+        "period_s": s.cfg.loop.period_s,
+        "duration_s": st.count * s.cfg.loop.period_s if s.clock.virtual else s.wall_s,
+        "deadline_misses": int(s.loop.skipped_periods + s.monitor.counts[4]),
+        "skipped_periods": int(s.loop.skipped_periods),
+        "fallbacks": fallbacks,
+        "lateness_us": percentiles(st.retained("lateness_us")),
+        "cycle_us": percentiles(st.retained("compute_us")),
+        "qp_us": percentiles(qp),
+        "qp_paths": {PATH_NAMES[int(k)]: int(np.sum(path == k)) for k in PATH_NAMES},
+        "faults": [s.supervisor.fault_reason] if s.supervisor.fault_reason else [],
+        "final_state": STATE_NAMES[s.supervisor.state],
+        "stop_reason": s.supervisor.stop_reason,
+        "rms_tracking_error_v": float(math.sqrt(np.mean(err**2))) if err.size else None,
+        "events": [f"{e.t_s:.3f}s {e.state_from}->{e.state_to}: {e.reason}"
+                   for e in s.supervisor.events],
+        "clock": "virtual" if s.clock.virtual else "real",
+        "wall_s": s.wall_s,
+        "device": s.device.counters(),
+    }

@@ -1,0 +1,75 @@
+"""Deadline monitor: budgets for the cycle and the QP, fallback reasons, fault streaks.
+
+piqp has no time limit, only ``max_iter``: the QP's iterations are capped (config) and
+its time measured. A QP that is late, fails, or stops short of optimal is replaced by the
+fallback move (``MpcController.fallback_du``); each is counted by reason. ``fault_after``
+consecutive cycles with a miss or a failure is a fault.
+
+With a virtual clock the wall-clock budgets mean nothing (and would make runs
+non-deterministic), so ``enforce_time=False`` checks statuses only.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from maglev_rt.qp import MAX_ITER, SOLVED
+
+OK = 0
+QP_LATE = 1
+QP_FAILED = 2
+QP_MAX_ITER = 3
+COMPUTE_OVERRUN = 4
+REASON_NAMES = ("ok", "qp_late", "qp_failed", "qp_max_iter", "compute_overrun")
+
+
+class DeadlineMonitor:
+    """Per-cycle judgement of the controller's timing and status.
+
+    Parameters
+    ----------
+    period_s : loop period, s.
+    compute_budget_fraction : budget from wake-up to the write, as a fraction of the period.
+    qp_budget_fraction : budget of the QP solve, as a fraction of the period.
+    fault_after : consecutive misses/failures that make a fault (>= 1).
+    enforce_time : compare times to the budgets (False with a virtual clock).
+
+    Attributes
+    ----------
+    counts : (5,) int64, cycles per reason (index = reason code; ``counts[0]`` = clean).
+    streak : current run of consecutive bad cycles.
+    """
+
+    def __init__(self, period_s: float, compute_budget_fraction: float,
+                 qp_budget_fraction: float, fault_after: int, enforce_time: bool = True) -> None:
+        self.compute_budget_ns = int(compute_budget_fraction * period_s * 1e9)
+        self.qp_budget_ns = int(qp_budget_fraction * period_s * 1e9)
+        self.fault_after = fault_after
+        self.enforce_time = enforce_time
+        self.counts = np.zeros(len(REASON_NAMES), dtype=np.int64)
+        self.streak = 0
+
+    def judge_qp(self, status: int, solve_ns: int) -> int:
+        """Reason code for this QP (``OK`` when its answer may be used)."""
+        if status == MAX_ITER:
+            return QP_MAX_ITER
+        if status != SOLVED:
+            return QP_FAILED
+        if self.enforce_time and solve_ns > self.qp_budget_ns:
+            return QP_LATE
+        return OK
+
+    def end_cycle(self, reason: int, compute_ns: int) -> bool:
+        """Close the cycle's books; True when the streak has reached a fault."""
+        if reason == OK and self.enforce_time and compute_ns > self.compute_budget_ns:
+            reason = COMPUTE_OVERRUN
+        self.counts[reason] += 1
+        if reason == OK:
+            self.streak = 0
+            return False
+        self.streak += 1
+        return self.streak >= self.fault_after
+
+    def summary(self) -> dict[str, int]:
+        """Counts by reason name, without the clean cycles."""
+        return {REASON_NAMES[i]: int(self.counts[i]) for i in range(1, len(REASON_NAMES))}

@@ -1,0 +1,242 @@
+"""The fixed-rate control loop: read -> estimate -> control -> limits -> write.
+
+Deadlines are absolute (``deadline += period`` on a monotonic clock, so no drift). When a
+cycle overruns past the next deadline, the missed periods are counted and skipped (no
+burst of catch-up cycles). The same loop runs against a :class:`~maglev_rt.clock.RealClock`
+or a :class:`~maglev_rt.clock.VirtualClock` (the simulated rig then advances exactly one
+period per cycle and the run goes as fast as the CPU allows).
+
+The cycle body touches only preallocated objects: no logging, no I/O but the device, no
+new arrays (the supervisor appends an event object only when something happens).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+from hal.base import Device, HalError, Sample
+from maglev_rt.actuator import ActuatorLimiter
+from maglev_rt.clock import Clock
+from maglev_rt.deadline import OK, DeadlineMonitor
+from maglev_rt.estimator import Estimator
+from maglev_rt.mpc import MpcController
+from maglev_rt.qp import PATH_FALLBACK, PATH_UNCONSTRAINED
+from maglev_rt.reference import Reference
+from maglev_rt.stats import CycleStats
+from maglev_rt.supervisor import LANDING, RAMP_DOWN, RUNNING, SAFE, STARTING, Supervisor
+
+U_PREV_CHOICES = ("applied", "command")
+
+_perf_ns = time.perf_counter_ns
+
+
+class ControlLoop:
+    """Everything one cycle needs, wired once.
+
+    Parameters
+    ----------
+    device : the rig (already open).
+    clock : real or virtual.
+    estimator : speed (and disturbance) estimator.
+    controller : the MPC (with its QP solver).
+    backup : the closed-form controller used to land when the QP keeps failing.
+    limiter : saturation and slew, applied to every write.
+    supervisor : states and faults.
+    monitor : deadline monitor.
+    reference : the reference profile (and runtime setpoints).
+    stats : the per-cycle ring.
+    period_s : loop period, s.
+    u_initial_v : the coil voltage held while ``starting``, V.
+    u_prev_source : ``"applied"`` (the controller's ``u[k-1]`` is what was written) or
+        ``"command"`` (its own last command, before the limits).
+    duration_s : run this long, then stop normally (land and ramp); ``None`` = until
+        stopped.
+    """
+
+    def __init__(self, device: Device, clock: Clock, estimator: Estimator,
+                 controller: MpcController, backup: MpcController, limiter: ActuatorLimiter,
+                 supervisor: Supervisor, monitor: DeadlineMonitor, reference: Reference,
+                 stats: CycleStats, period_s: float, u_initial_v: float,
+                 u_prev_source: str = "applied", duration_s: float | None = None) -> None:
+        if u_prev_source not in U_PREV_CHOICES:
+            raise ValueError(f"u_prev_source={u_prev_source!r}: expected one of {U_PREV_CHOICES}")
+        self.device = device
+        self.clock = clock
+        self.estimator = estimator
+        self.controller = controller
+        self.backup = backup
+        self.limiter = limiter
+        self.supervisor = supervisor
+        self.monitor = monitor
+        self.reference = reference
+        self.stats = stats
+        self.period_ns = round(period_s * 1e9)
+        self.u_initial_v = u_initial_v
+        self.use_applied = u_prev_source == "applied"
+        self.duration_ns = None if duration_s is None else round(duration_s * 1e9)
+        self.sample = Sample()
+        self.skipped_periods = 0
+        self.stop_request = ""  # set from another thread or a signal handler
+        self.cycles = 0
+        self.r_v = 0.0  # last reference used
+        self.safe_hold_cycles = 2
+        c = stats.col
+        self._c = (c["cycle"], c["t_s"], c["y_v"], c["r_v"], c["ydot_v_per_s"], c["d_v"],
+                   c["u_cmd_v"], c["u_v"], c["du_v"], c["slack_v"], c["qp_path"],
+                   c["qp_status"], c["qp_iters"], c["qp_us"], c["lateness_us"],
+                   c["compute_us"], c["read_us"], c["estimate_us"], c["control_us"],
+                   c["write_us"], c["state"], c["miss"], c["skipped"])
+
+    def run(self) -> None:
+        """Run cycles until the supervisor reaches ``safe``."""
+        clock = self.clock
+        deadline = clock.now_ns()
+        self._t0_ns = deadline
+        self._u_prev = self.limiter.u_v
+        self._held = 0
+        while True:
+            clock.sleep_until(deadline)
+            if self._cycle(deadline):
+                break
+            deadline += self.period_ns
+            now = clock.now_ns()
+            if now > deadline:
+                skipped = (now - deadline) // self.period_ns + 1
+                deadline += skipped * self.period_ns
+                self.skipped_periods += skipped
+                self.stats.col["skipped"][(self.stats.count - 1) % self.stats.capacity] = skipped
+
+    def _cycle(self, deadline_ns: int) -> bool:
+        """One cycle; True when the loop should end."""
+        wake_ns = self.clock.now_ns()
+        p0 = _perf_ns()
+        sup = self.supervisor
+        k = self.cycles
+        sup.tick(k, wake_ns)
+        if self.stop_request:
+            sup.request_stop(self.stop_request)
+            self.stop_request = ""
+        if (self.duration_ns is not None and wake_ns - self._t0_ns >= self.duration_ns
+                and sup.state in (STARTING, RUNNING)):
+            sup.request_stop("end of run (duration reached)")
+
+        # read
+        sample = self.sample
+        was_starting = sup.state == STARTING
+        try:
+            self.device.read(sample)
+            ok = sup.check_sample(sample, wake_ns)
+        except HalError as e:
+            sup.hal_error("read", e)
+            ok = False
+        p1 = _perf_ns()
+
+        # estimate
+        est = self.estimator
+        y = sample.y_v if ok else math.nan
+        if ok:
+            if was_starting and sup.state == RUNNING:
+                est.reset(y, self._u_prev)
+                self.controller.reset()
+                self.backup.reset()
+                self.r_v = y
+            else:
+                est.update(y, self.limiter.u_v)
+        p2 = _perf_ns()
+
+        # control
+        state = sup.state
+        ctrl = self.controller
+        path = -1
+        qp_status = -1
+        qp_iters = 0
+        qp_ns = 0
+        reason = OK
+        u_prev = self._u_prev
+        xh = est.x_hat
+        if state in (RUNNING, LANDING):
+            if state == RUNNING:
+                r = self.reference.value((wake_ns - self._t0_ns) * 1e-9)
+            else:
+                r = sup.landing_reference(self.r_v, wake_ns)
+            self.r_v = r
+            if sup.landing_backup and state == LANDING:
+                ctrl = self.backup
+            if ok:
+                qp_status = ctrl.step(float(xh[0]), float(xh[1]), u_prev, r, float(xh[2]))
+                solver = ctrl.solver
+                if solver is None:
+                    path = PATH_UNCONSTRAINED
+                else:
+                    path = solver.path
+                    qp_iters = solver.iterations
+                    qp_ns = solver.solve_ns
+                    reason = self.monitor.judge_qp(qp_status, qp_ns)
+                    if reason != OK:
+                        ctrl.fallback_du(u_prev)
+                        path = PATH_FALLBACK
+            else:
+                ctrl.fallback_du(u_prev)
+                path = PATH_FALLBACK
+            u_req = ctrl.u_cmd_v
+        elif state == STARTING:
+            u_req = self.u_initial_v
+            r = self.r_v
+        else:  # ramp_down, safe
+            u_req = sup.limits.safe_u_v
+            r = self.r_v
+        p3 = _perf_ns()
+
+        # limits and write
+        u_last = self.limiter.u_v
+        u_out = self.limiter.limit(u_req)
+        try:
+            self.device.write(u_out)
+        except HalError as e:
+            sup.hal_error("write", e)
+        p4 = _perf_ns()
+        self._u_prev = u_out if self.use_applied else u_req
+
+        # books
+        if state == RUNNING and self.monitor.end_cycle(reason, p4 - p0):
+            sup.fault(f"deadline: {self.monitor.streak} consecutive QP misses/failures "
+                      f"(last reason {reason})", sensor_trusted=True)
+        if state == LANDING and ok:
+            sup.check_landing(y, r, wake_ns)
+        elif state == RAMP_DOWN:
+            sup.check_ramp(u_out)
+        st = self.stats
+        i = st.count % st.capacity
+        (c_cycle, c_t, c_y, c_r, c_yd, c_d, c_ucmd, c_u, c_du, c_slack, c_path, c_status,
+         c_iters, c_qp, c_late, c_comp, c_read, c_est, c_ctrl, c_write, c_state, c_miss,
+         c_skip) = self._c
+        c_cycle[i] = k
+        c_t[i] = (wake_ns - self._t0_ns) * 1e-9
+        c_y[i] = y
+        c_r[i] = r
+        c_yd[i] = xh[1]
+        c_d[i] = xh[2]
+        c_ucmd[i] = u_req
+        c_u[i] = u_out
+        c_du[i] = u_out - u_last
+        c_slack[i] = ctrl.slack_v if path >= 0 else 0.0
+        c_path[i] = path
+        c_status[i] = qp_status
+        c_iters[i] = qp_iters
+        c_qp[i] = qp_ns * 1e-3
+        c_late[i] = (wake_ns - deadline_ns) * 1e-3
+        c_comp[i] = (p4 - p0) * 1e-3
+        c_read[i] = (p1 - p0) * 1e-3
+        c_est[i] = (p2 - p1) * 1e-3
+        c_ctrl[i] = (p3 - p2) * 1e-3
+        c_write[i] = (p4 - p3) * 1e-3
+        c_state[i] = state
+        c_miss[i] = reason
+        c_skip[i] = 0
+        st.count += 1
+        self.cycles = k + 1
+        if sup.state == SAFE:
+            self._held += 1
+            return self._held > self.safe_hold_cycles
+        return False

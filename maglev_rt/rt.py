@@ -1,0 +1,93 @@
+"""Real-time knobs for the control thread, applied when configured and permitted.
+
+Each knob that cannot be applied (no privilege, no support) produces exactly one clear
+warning and the daemon carries on (LIBRARY-NOTES: as root all of these work; without
+privileges they fail with EPERM/ENOMEM).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import gc
+import os
+from dataclasses import dataclass, field
+
+_PR_SET_TIMERSLACK = 29
+_MCL_CURRENT = 1
+_MCL_FUTURE = 2
+
+
+@dataclass
+class RtReport:
+    """What was applied and what was not (one warning per knob that failed)."""
+
+    applied: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+
+def _libc() -> ctypes.CDLL | None:
+    name = ctypes.util.find_library("c")
+    try:
+        return ctypes.CDLL(name or "libc.so.6", use_errno=True)
+    except OSError:
+        return None
+
+
+def apply_realtime(timer_slack_ns: int = 0, sched_fifo: bool = False, fifo_priority: int = 50,
+                   cpu_affinity: tuple[int, ...] = (), mlockall: bool = False,
+                   gc_freeze: bool = False) -> RtReport:
+    """Apply the knobs to the calling thread/process; never raises for a refused knob.
+
+    Parameters
+    ----------
+    timer_slack_ns : ``prctl(PR_SET_TIMERSLACK)``, ns (0 leaves the default of 50 us).
+    sched_fifo, fifo_priority : ``SCHED_FIFO`` at this priority (1-99) for this thread.
+    cpu_affinity : CPUs to pin the process to (empty leaves it).
+    mlockall : lock current and future pages in RAM.
+    gc_freeze : collect, move everything to the permanent generation and disable the
+        cyclic collector (the loop allocates nothing, so nothing accumulates).
+    """
+    rep = RtReport()
+    libc = _libc() if (timer_slack_ns or mlockall) else None
+    if timer_slack_ns:
+        if libc is not None and libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(timer_slack_ns),
+                                           0, 0, 0) == 0:
+            rep.applied.append(f"timer slack {timer_slack_ns} ns")
+        else:
+            rep.warnings.append(f"could not set timer slack to {timer_slack_ns} ns "
+                                f"({os.strerror(ctypes.get_errno())})")
+    if sched_fifo:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))
+            rep.applied.append(f"SCHED_FIFO priority {fifo_priority}")
+        except (OSError, AttributeError) as e:
+            rep.warnings.append(f"could not switch to SCHED_FIFO priority {fifo_priority} ({e}); "
+                                "running under the normal scheduler (needs root or "
+                                "CAP_SYS_NICE / an rtprio limit)")
+    if cpu_affinity:
+        try:
+            os.sched_setaffinity(0, set(cpu_affinity))
+            rep.applied.append(f"CPU affinity {sorted(cpu_affinity)}")
+        except OSError as e:
+            rep.warnings.append(f"could not pin to CPUs {sorted(cpu_affinity)} ({e})")
+    if mlockall:
+        if libc is not None and libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
+            rep.applied.append("mlockall")
+        else:
+            rep.warnings.append(f"could not lock memory with mlockall "
+                                f"({os.strerror(ctypes.get_errno())}); needs root or a "
+                                "memlock limit")
+    if gc_freeze:
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        rep.applied.append("gc frozen and disabled")
+    return rep
+
+
+def release_realtime(gc_freeze: bool) -> None:
+    """Undo what is worth undoing after the loop (re-enable the collector)."""
+    if gc_freeze:
+        gc.unfreeze()
+        gc.enable()

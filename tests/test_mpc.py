@@ -1,0 +1,135 @@
+"""The condensed MPC: predictions, closed form, constraints, fallback, no allocation."""
+
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from maglev_rt import plant as pl
+from maglev_rt.mpc import MpcController, MpcSettings, augmented_model
+from maglev_rt.qp import SOLVED, make_solver
+
+P = pl.PlantParams()
+MODEL = pl.prediction_model(P, 0.0, 0.005, "paper")
+
+
+def simulate_augmented(eta: float, xi0: np.ndarray, du: np.ndarray, r_dev: float,
+                       n_pred: int) -> np.ndarray:
+    """Step-by-step simulation of eq. (9)/(15): the outputs y_a[k+1..k+N]."""
+    a, b, c, h = augmented_model(MODEL, eta)
+    xi = xi0.copy()
+    out = []
+    for i in range(n_pred):
+        move = du[i] if i < du.size else 0.0
+        xi = a @ xi + b[:, 0] * move + h[:, 0] * r_dev
+        out.append(c @ xi)
+    return np.concatenate(out)
+
+
+@pytest.mark.parametrize("eta", [0.0, 0.1])
+@pytest.mark.parametrize(("n_pred", "n_ctrl"), [(20, 4), (6, 5), (10, 1)])
+def test_condensed_predictions_equal_step_by_step(eta: float, n_pred: int, n_ctrl: int) -> None:
+    s = MpcSettings(prediction_horizon=n_pred, control_horizon=n_ctrl, eta=eta)
+    c = MpcController(MODEL, s, None)
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        y, yd, u_prev, r = rng.normal(0, 0.3), rng.normal(0, 2), MODEL.u_bar_v + rng.normal(0, 0.2), 0.3
+        c.z = rng.normal(0, 0.5)
+        du = rng.normal(0, 0.1, n_ctrl)
+        pred = c.predict(y, yd, u_prev, r, du)
+        xi0 = [y - MODEL.y_bar_v, yd, u_prev - MODEL.u_bar_v] + ([c.z] if eta > 0 else [])
+        ref = simulate_augmented(eta, np.array(xi0), du, r - MODEL.y_bar_v, n_pred)
+        ny = 2 if eta > 0 else 1
+        ref[::ny] += MODEL.y_bar_v
+        np.testing.assert_allclose(pred, ref, rtol=1e-10, atol=1e-10)
+
+
+def test_p_matrix_structure_matches_eq11() -> None:
+    c = MpcController(MODEL, MpcSettings(prediction_horizon=20, control_horizon=4), None)
+    a, b, cc, _ = augmented_model(MODEL, 0.0)
+    p = c.p_a
+    assert p.shape == (20, 4)
+    assert np.all(p[np.triu_indices(4, 1)] == 0.0)
+    assert p[19, 3] == pytest.approx((cc @ np.linalg.matrix_power(a, 16) @ b).item())
+    np.testing.assert_allclose(c.q_a[2], (cc @ np.linalg.matrix_power(a, 3))[0])
+
+
+def test_closed_form_equals_qp_when_nothing_is_active() -> None:
+    s = MpcSettings()
+    qp = MpcController(MODEL, s, make_solver("piqp"))
+    cf = MpcController(MODEL, s, None)
+    for r in (0.0, 0.01, -0.02):
+        assert qp.step(0.0, 0.0, MODEL.u_bar_v, r) == SOLVED
+        cf.step(0.0, 0.0, MODEL.u_bar_v, r)
+        np.testing.assert_allclose(qp.plan_v, cf.plan_v, atol=1e-9)
+        # the paper's formula, written out
+        p, q = cf.p_a, cf.q_a
+        xi = np.array([0.0, 0.0, 0.0])
+        du = np.linalg.solve(p.T @ p + s.rho * np.eye(4), p.T @ (np.full(20, r) - q @ xi))
+        np.testing.assert_allclose(cf.plan_v, du, atol=1e-12)
+
+
+def test_constraints_bind_and_soft_slack_is_reported() -> None:
+    s = MpcSettings(y_min_v=-0.5, y_max_v=0.5, output_constraint="soft")
+    c = MpcController(MODEL, s, make_solver("piqp"))
+    # far from the reference: the rate limit binds
+    assert c.step(0.0, 0.0, MODEL.u_bar_v, 0.45) == SOLVED
+    assert abs(c.du_v) == pytest.approx(0.25, abs=1e-9)
+    # already falling fast past the output limit: hard would be infeasible, soft reports slack
+    assert c.step(0.6, 30.0, MODEL.u_bar_v, 0.45) == SOLVED
+    assert c.slack_v > 1e-3
+    hard = MpcController(MODEL, MpcSettings(y_min_v=-0.5, y_max_v=0.5, output_constraint="hard"),
+                         make_solver("piqp"))
+    assert hard.step(0.6, 30.0, MODEL.u_bar_v, 0.45) != SOLVED  # a status, not an exception
+    assert hard.du_v == 0.0
+
+
+def test_fallback_shifts_the_last_plan_then_holds() -> None:
+    c = MpcController(MODEL, MpcSettings(), make_solver("piqp"))
+    c.step(0.0, 0.0, MODEL.u_bar_v, 0.3)
+    plan = c.plan_v.copy()
+    u = MODEL.u_bar_v + c.du_v
+    assert c.fallback_du(u) == pytest.approx(np.clip(plan[1], -0.25, 0.25))
+    assert c.fallback_du(u) == pytest.approx(np.clip(plan[2], -0.25, 0.25))
+    assert c.fallback_du(u) == pytest.approx(np.clip(plan[3], -0.25, 0.25))
+    assert c.fallback_du(u) == 0.0
+    # near the input limit the shifted move is clipped to stay feasible
+    c.step(0.0, 0.0, MODEL.u_bar_v, 0.3)
+    assert c.fallback_du(4.99) <= 0.01 + 1e-12
+
+
+def test_integral_state_follows_eq14() -> None:
+    c = MpcController(MODEL, MpcSettings(eta=0.1), make_solver("piqp"))
+    c.step(0.1, 0.0, MODEL.u_bar_v, 0.2)
+    assert c.z == pytest.approx(0.1)
+    c.step(0.15, 0.0, MODEL.u_bar_v, 0.2)
+    assert c.z == pytest.approx(0.15)
+    c.reset()
+    assert c.z == 0.0
+
+
+@pytest.mark.parametrize("solver", ["piqp", "daqp", None])
+@pytest.mark.parametrize(("eta", "y_v", "r_v"), [(0.05, 0.1, 0.1), (0.0, 0.01, 1.0)])
+def test_steady_state_step_allocates_nothing(solver: str | None, eta: float, y_v: float,
+                                             r_v: float) -> None:
+    """Holding a setpoint (integral on), and pinned at the rate limit (an active set)."""
+    c = MpcController(MODEL, MpcSettings(eta=eta), make_solver(solver) if solver else None)
+    for _ in range(50):  # warm up: caches, first active set
+        c.step(y_v, 0.0, MODEL.u_bar_v, r_v)
+    tracemalloc.start()
+    try:
+        base, _ = tracemalloc.get_traced_memory()
+        for _ in range(2000):
+            c.step(y_v, 0.0, MODEL.u_bar_v, r_v)
+        now, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert now - base < 512, f"{now - base} bytes kept over 2000 steps"
+    assert peak - base < 4096, f"peak {peak - base} bytes within a step"
+
+
+def test_settings_are_validated_all_at_once() -> None:
+    with pytest.raises(ValueError) as e:
+        MpcSettings(prediction_horizon=4, control_horizon=5, rho=0.0, output_constraint="x").validate()
+    msg = str(e.value)
+    assert "control_horizon" in msg and "rho" in msg and "output_constraint" in msg
