@@ -409,9 +409,10 @@ class StreamDecoder:
         return sum(self.rejected.values())
 
     def resync(self) -> None:
-        """Drop the partial frame and discard, uncounted, bytes up to the next 0x00.
+        """Drop the partial frame; the next frame is decoded but not counted if bad.
 
-        For (re)connecting to a stream mid-frame, e.g. right after opening a port.
+        For (re)connecting to a stream that may be mid-frame, e.g. right after opening a
+        port: the first fragment is not an error of the link.
         """
         self._n = 0
         self._overflow = False
@@ -437,51 +438,51 @@ class StreamDecoder:
             if idx < 0:
                 return
             start = idx + 1
-            if self._skip_first:
-                self._skip_first = False
-                self._n = 0
-                self._overflow = False
-                continue
+            quiet = self._skip_first
+            self._skip_first = False
             if self._overflow:
                 self._overflow = False
                 self._n = 0
-                self.rejected["bad_length"] += 1
+                if not quiet:
+                    self.rejected["bad_length"] += 1
                 continue
             n = self._n
             if n == 0:
                 continue
             self._n = 0
-            msg = self._decode_frame(n)
+            msg = self._decode_frame(n, quiet)
             if msg is not None:
                 yield msg
 
-    def _reject(self, reason: str) -> None:
-        self.rejected[reason] += 1
+    def _decode_frame(self, n: int, quiet: bool = False) -> Message | None:
+        """Decode the frame in the buffer; count a rejection unless ``quiet``."""
+        result = self._check_frame(n)
+        if isinstance(result, str):
+            if not quiet:
+                self.rejected[result] += 1
+            return None
+        self.frames_ok += 1
+        return result
 
-    def _decode_frame(self, n: int) -> Message | None:
+    def _check_frame(self, n: int) -> Message | str:
+        """The message in the buffer, or the name of the first check it fails."""
         p = self._payload
         length = cobs_decode_into(self._frame, n, p)
         if length < 0:
-            self._reject("bad_cobs")
-            return None
+            return "bad_cobs"
         if length < 4 or length > MAX_PAYLOAD_LEN:
-            self._reject("bad_length")
-            return None
+            return "bad_length"
         (crc_rx,) = _CRC.unpack_from(p, length - 2)
         if binascii.crc_hqx(memoryview(p)[: length - 2], 0xFFFF) != crc_rx:
-            self._reject("bad_crc")
-            return None
+            return "bad_crc"
         version, msg_type = _HEADER.unpack_from(p, 0)
         if version != PROTOCOL_VERSION:
-            self._reject("bad_version")
-            return None
+            return "bad_version"
         expected = PAYLOAD_LEN.get(msg_type)
         if expected is None:
-            self._reject("unknown_type")
-            return None
+            return "unknown_type"
         if length != expected:
-            self._reject("bad_length")
-            return None
+            return "bad_length"
         if msg_type == TYPE_SAMPLE:
             seq, t_us, y_raw, u_raw, flags = SAMPLE_BODY.unpack_from(p, 2)
             if (
@@ -489,20 +490,16 @@ class StreamDecoder:
                 and -VOLT_MAX_RAW <= u_raw <= VOLT_MAX_RAW
                 and not flags & ~RIG_FLAGS_MASK
             ):
-                self.frames_ok += 1
                 return SampleMsg(seq, t_us, y_raw * VOLT_LSB_V, u_raw * VOLT_LSB_V, flags)
         elif msg_type == TYPE_COMMAND:
             seq, u_raw, flags = COMMAND_BODY.unpack_from(p, 2)
             if -VOLT_MAX_RAW <= u_raw <= VOLT_MAX_RAW and not flags & ~CMD_FLAGS_MASK:
-                self.frames_ok += 1
                 return CommandMsg(seq, u_raw * VOLT_LSB_V, flags)
         else:
             fields = STATUS_BODY.unpack_from(p, 2)
             if not fields[4] & ~RIG_FLAGS_MASK:
-                self.frames_ok += 1
                 return StatusMsg._make(fields)
-        self._reject("bad_field")
-        return None
+        return "bad_field"
 
     def counters(self) -> dict[str, int]:
         """``frames_ok`` and one ``rejected_<reason>`` entry per reason."""

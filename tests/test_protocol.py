@@ -176,12 +176,21 @@ def test_empty_frames_are_ignored_not_counted() -> None:
     assert dec.frames_bad == 0 and dec.frames_ok == 0
 
 
-def test_resync_discards_partial_frame_uncounted() -> None:
+def test_resync_first_fragment_is_not_counted() -> None:
     f = P.encode_command(1, 0.5, 1)
     dec = StreamDecoder()
+    dec.feed(b"\x05\x05")  # a partial frame pending
     dec.resync()
     assert list(dec.feed(f[5:] + f)) == [CommandMsg(1, 0.5, 1)]
     assert dec.frames_bad == 0
+    assert list(dec.feed(f[5:])) == [] and dec.frames_bad == 1, "only the first is forgiven"
+
+
+def test_resync_at_a_frame_boundary_keeps_the_first_frame() -> None:
+    f = P.encode_command(1, 0.5, 1)
+    dec = StreamDecoder()
+    dec.resync()
+    assert list(dec.feed(f)) == [CommandMsg(1, 0.5, 1)]
 
 
 def test_byte_by_byte_feed() -> None:

@@ -1,0 +1,310 @@
+"""Serial backend: the rig's microcontroller over a UART, USB CDC or pty (pyserial).
+
+The wire format is :mod:`hal.protocol` (``docs/serial-protocol.md``): COBS frames with a
+0x00 delimiter, CRC-16/CCITT-FALSE, SAMPLE rig->host, COMMAND host->rig, STATUS
+rig->host.
+
+``port`` is anything :func:`serial.serial_for_url` accepts: a device path
+(``/dev/ttyACM0``, a pty slave such as ``/dev/pts/5``) or a URL (``loop://`` echoes the
+host's own writes back: framing tests only, no rig answers).
+
+Behaviour in the loop
+---------------------
+* :meth:`SerialRig.read` drains every byte that has arrived (never blocks when
+  ``read_timeout_s`` is 0; else waits at most ``read_timeout_s`` for a sample when none
+  is queued) and reports the newest valid SAMPLE. Corrupted frames are counted in
+  :meth:`SerialRig.counters` and dropped; they never reach ``out``. No new sample:
+  ``STATUS_STALE`` with the previous values. A sample flagged ``FLAG_SENSOR_FAULT`` by
+  the rig: ``STATUS_INVALID``. ``Sample.t_ns`` is the host's receive time (``now_ns``)
+  and ``Sample.seq`` the rig's sequence number, unwrapped.
+* :meth:`SerialRig.write` sends one COMMAND with ``FLAG_CMD_ARM``; the first one after
+  :meth:`SerialRig.open` (or :meth:`SerialRig.rearm`) also carries
+  ``FLAG_CMD_CLEAR_WATCHDOG``, so a rig whose watchdog tripped before this session
+  starts; a trip during the session stays latched (the rig holds the coil at its safe
+  value, :attr:`SerialRig.watchdog_tripped` is True) until :meth:`SerialRig.rearm`.
+* :meth:`SerialRig.close` sends a disarm COMMAND (best effort) so the rig goes safe at
+  once instead of after its watchdog time.
+
+pyserial failures become :class:`~hal.base.HalOpenError`, :class:`~hal.base.HalReadError`
+(also when the peer hangs up) or :class:`~hal.base.HalWriteError`, with the port in the
+message.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import select
+import time
+from typing import Any
+
+import serial
+
+from hal.base import (
+    STATUS_INVALID,
+    STATUS_OK,
+    STATUS_STALE,
+    Device,
+    HalOpenError,
+    HalReadError,
+    HalWriteError,
+    NowNs,
+    Sample,
+)
+from hal.protocol import (
+    FLAG_CMD_ARM,
+    FLAG_CMD_CLEAR_WATCHDOG,
+    FLAG_SENSOR_FAULT,
+    FLAG_WATCHDOG,
+    SAFE_U_V,
+    SampleMsg,
+    SeqUnwrapper,
+    StatusMsg,
+    StreamDecoder,
+    encode_command,
+)
+
+#: Default baud rate (ignored by USB CDC and ptys). A SAMPLE is 19 bytes every 5 ms.
+DEFAULT_BAUDRATE = 1_000_000
+
+
+class SerialRig(Device):
+    """The rig over a serial link speaking :mod:`hal.protocol`.
+
+    Parameters
+    ----------
+    port : device path or pyserial URL (``/dev/ttyACM0``, ``/dev/pts/5``, ``loop://``).
+    baudrate : line rate in bit/s (a pty or USB CDC ignores it).
+    read_timeout_s : longest :meth:`read` waits for a sample when none is queued
+        (0: poll, never block).
+    write_timeout_s : longest :meth:`write` may block on a full output buffer.
+    now_ns : clock for :attr:`Sample.t_ns` (the host's receive time).
+    **serial_kwargs : passed on to :func:`serial.serial_for_url` (e.g. ``exclusive=True``,
+        ``rtscts=True``).
+    """
+
+    name = "serial"
+
+    def __init__(
+        self,
+        port: str,
+        baudrate: int = DEFAULT_BAUDRATE,
+        *,
+        read_timeout_s: float = 0.0,
+        write_timeout_s: float = 0.01,
+        now_ns: NowNs = time.monotonic_ns,
+        **serial_kwargs: Any,
+    ) -> None:
+        if read_timeout_s < 0 or write_timeout_s < 0:
+            raise ValueError(
+                f"read_timeout_s={read_timeout_s}, write_timeout_s={write_timeout_s} must be >= 0"
+            )
+        self.port = port
+        self.baudrate = int(baudrate)
+        self.read_timeout_s = float(read_timeout_s)
+        self.write_timeout_s = float(write_timeout_s)
+        self.serial_kwargs = serial_kwargs
+        self._now_ns = now_ns
+        self._ser: Any = None
+        self._fd: int | None = None
+        self._dec = StreamDecoder()
+        self._seq_rx = SeqUnwrapper(32)
+        self._cmd_seq = 0
+        self._clear_pending = True
+        self._fresh = False
+        self._y_v = float("nan")
+        self._u_applied_v = float("nan")
+        self._flags = 0
+        self._t_ns = 0
+        self._rig_t_us = 0
+        self._n_samples = 0
+        self._n_stale = 0
+        self._n_dup = 0
+        self._n_unexpected = 0
+        self._n_status = 0
+        self._n_commands = 0
+        self._bytes_rx = 0
+        self.last_status: StatusMsg | None = None
+
+    def __repr__(self) -> str:
+        return f"SerialRig({self.port!r}, baudrate={self.baudrate})"
+
+    # ------------------------------------------------------------------ life cycle
+    def open(self) -> None:
+        """Open and configure the port (raw mode, timeouts), flush stale input."""
+        if self._ser is not None:
+            return
+        try:
+            ser = serial.serial_for_url(
+                self.port, baudrate=self.baudrate, timeout=self.read_timeout_s,
+                write_timeout=self.write_timeout_s, **self.serial_kwargs,
+            )
+        except (serial.SerialException, OSError, ValueError) as e:
+            raise HalOpenError(f"serial: cannot open {self.port!r}: {e}") from e
+        # pyserial's posix open() already puts the tty in raw mode (no echo, no line
+        # editing, no CR/LF mapping); tests check it on a pty.
+        try:
+            fd = ser.fileno()
+        except Exception:
+            fd = None
+        self._fd = fd if isinstance(fd, int) else None
+        try:
+            ser.reset_input_buffer()
+        except (serial.SerialException, OSError) as e:
+            ser.close()
+            raise HalOpenError(f"serial: cannot flush {self.port!r}: {e}") from e
+        self._ser = ser
+        self._dec.resync()
+        self._seq_rx.reset()
+        self._clear_pending = True
+        self._fresh = False
+
+    def close(self) -> None:
+        """Send a disarm COMMAND (best effort) and close the port. Idempotent."""
+        ser = self._ser
+        if ser is None:
+            return
+        self._ser = None
+        self._fd = None
+        with contextlib.suppress(Exception):
+            self._cmd_seq += 1
+            ser.write(encode_command(self._cmd_seq, SAFE_U_V, 0))
+        with contextlib.suppress(Exception):
+            ser.close()
+
+    @property
+    def serial_port(self) -> Any:
+        """The underlying pyserial object (``None`` when closed); tests and diagnostics."""
+        return self._ser
+
+    # ------------------------------------------------------------------ real time
+    def _consume(self, data: bytes) -> None:
+        self._bytes_rx += len(data)
+        for m in self._dec.feed(data):
+            if type(m) is SampleMsg:
+                if not self._seq_rx.update(m.seq):
+                    self._n_dup += 1
+                    continue
+                self._y_v = m.y_v
+                self._u_applied_v = m.u_applied_v
+                self._flags = m.flags
+                self._rig_t_us = m.t_us
+                self._fresh = True
+            elif type(m) is StatusMsg:
+                self.last_status = m
+                self._n_status += 1
+            else:
+                self._n_unexpected += 1
+
+    def _drain(self, ser: Any) -> None:
+        """Read everything queued now; with a file descriptor, also notice a hang-up."""
+        n = ser.in_waiting
+        if n:
+            self._consume(ser.read(n))
+        elif self._fd is not None:
+            ready, _, _ = select.select([self._fd], [], [], 0.0)
+            if ready:  # readable with nothing queued: data raced in, or the peer hung up
+                self._consume(ser.read(ser.in_waiting or 1))
+
+    def _wait(self, ser: Any) -> None:
+        """Wait up to ``read_timeout_s`` for a new sample."""
+        deadline = time.monotonic() + self.read_timeout_s
+        while not self._fresh:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0.0:
+                return
+            if self._fd is not None:
+                ready, _, _ = select.select([self._fd], [], [], remaining)
+                if not ready:
+                    return
+                self._consume(ser.read(ser.in_waiting or 1))
+            else:
+                data = ser.read(1)  # blocks up to the port timeout (= read_timeout_s)
+                if not data:
+                    return
+                self._consume(data)
+            self._drain(ser)
+
+    def read(self, out: Sample) -> None:
+        """Fill ``out`` with the newest sample received since the last read."""
+        ser = self._ser
+        if ser is None:
+            raise HalReadError(f"serial: read on {self.port!r} before open()")
+        self._fresh = False
+        try:
+            self._drain(ser)
+            if not self._fresh and self.read_timeout_s > 0.0:
+                self._wait(ser)
+        except (serial.SerialException, OSError, ValueError) as e:
+            raise HalReadError(f"serial: read from {self.port!r} failed: {e}") from e
+        if self._fresh:
+            self._t_ns = self._now_ns()
+            self._n_samples += 1
+            out.status = STATUS_INVALID if self._flags & FLAG_SENSOR_FAULT else STATUS_OK
+        else:
+            self._n_stale += 1
+            out.status = STATUS_STALE
+        out.y_v = self._y_v
+        out.t_ns = self._t_ns
+        out.seq = self._seq_rx.value
+
+    def write(self, u_v: float) -> None:
+        """Send a COMMAND arming the rig with ``u_v`` (V, within +-10 V)."""
+        ser = self._ser
+        if ser is None:
+            raise HalWriteError(f"serial: write on {self.port!r} before open()")
+        flags = FLAG_CMD_ARM
+        if self._clear_pending:
+            flags |= FLAG_CMD_CLEAR_WATCHDOG
+        self._cmd_seq += 1
+        try:
+            frame = encode_command(self._cmd_seq, u_v, flags)
+        except ValueError as e:
+            raise HalWriteError(f"serial: cannot encode u_v={u_v!r} for {self.port!r}: {e}") from e
+        try:
+            ser.write(frame)
+        except serial.SerialTimeoutException as e:
+            raise HalWriteError(
+                f"serial: write to {self.port!r} timed out after {self.write_timeout_s} s"
+            ) from e
+        except (serial.SerialException, OSError) as e:
+            raise HalWriteError(f"serial: write to {self.port!r} failed: {e}") from e
+        self._clear_pending = False
+        self._n_commands += 1
+
+    # ------------------------------------------------------------------ extras
+    def rearm(self) -> None:
+        """Clear a latched rig watchdog trip with the next :meth:`write`."""
+        self._clear_pending = True
+
+    @property
+    def u_applied_v(self) -> float:
+        """Coil voltage the rig reported applying in its newest sample (V; NaN before any)."""
+        return self._u_applied_v
+
+    @property
+    def rig_flags(self) -> int:
+        """Flags of the newest sample (``hal.protocol.FLAG_*``)."""
+        return self._flags
+
+    @property
+    def watchdog_tripped(self) -> bool:
+        """True if the newest sample reports a latched rig watchdog trip."""
+        return bool(self._flags & FLAG_WATCHDOG)
+
+    @property
+    def rig_t_us(self) -> int:
+        """The rig's clock (us, u32) in the newest sample."""
+        return self._rig_t_us
+
+    def counters(self) -> dict[str, int]:
+        """Decoder counters (``frames_ok``, ``rejected_<reason>``) plus samples, stale
+        reads, lost/duplicate samples, status frames, unexpected messages, commands
+        sent and bytes received."""
+        out = self._dec.counters()
+        out.update(
+            samples=self._n_samples, stale_reads=self._n_stale, seq_lost=self._seq_rx.lost,
+            seq_resyncs=self._seq_rx.resyncs, seq_duplicates=self._n_dup,
+            status_frames=self._n_status, unexpected_messages=self._n_unexpected,
+            commands_sent=self._n_commands, bytes_rx=self._bytes_rx,
+        )
+        return out

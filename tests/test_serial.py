@@ -1,0 +1,285 @@
+"""hal.serial.SerialRig over loop:// (framing) and over a real pty with a fake firmware."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import select
+import termios
+import threading
+import time
+import tty
+from collections.abc import Iterator
+
+import pytest
+
+from hal import protocol as proto
+from hal.base import (
+    STATUS_INVALID,
+    STATUS_OK,
+    STATUS_STALE,
+    HalError,
+    HalOpenError,
+    HalReadError,
+    HalWriteError,
+    Sample,
+)
+from hal.serial import SerialRig
+
+# ----------------------------------------------------------------------------- loop://
+
+
+@pytest.fixture
+def loop_rig() -> Iterator[SerialRig]:
+    rig = SerialRig("loop://")
+    rig.open()
+    yield rig
+    rig.close()
+
+
+def test_loop_echo_of_own_command_is_not_a_sample(loop_rig: SerialRig) -> None:
+    loop_rig.write(1.25)
+    s = Sample()
+    loop_rig.read(s)
+    assert s.status == STATUS_STALE
+    c = loop_rig.counters()
+    assert c["unexpected_messages"] == 1 and c["frames_ok"] == 1 and c["commands_sent"] == 1
+
+
+def test_loop_newest_sample_wins_and_corruption_never_reaches_out(loop_rig: SerialRig) -> None:
+    port = loop_rig.serial_port
+    bad = bytearray(proto.encode_sample(3, 0, 9.0, 0.0, 0))
+    bad[-3] ^= 0x40  # the CRC's low byte (not a COBS code byte)
+    port.write(proto.encode_sample(1, 0, 0.1, 1.0, 0) + proto.encode_sample(2, 0, 0.2, 1.0, 0)
+               + bytes(bad))
+    s = Sample()
+    loop_rig.read(s)
+    assert (s.status, s.seq, s.y_v) == (STATUS_OK, 2, pytest.approx(0.2))
+    assert loop_rig.counters()["rejected_bad_crc"] == 1
+    loop_rig.read(s)
+    assert s.status == STATUS_STALE and s.seq == 2 and s.y_v == pytest.approx(0.2)
+
+
+def test_loop_frame_split_across_reads(loop_rig: SerialRig) -> None:
+    f = proto.encode_sample(10, 0, -0.5, 2.0, proto.FLAG_ARMED)
+    s = Sample()
+    loop_rig.serial_port.write(f[:7])
+    loop_rig.read(s)
+    assert s.status == STATUS_STALE
+    loop_rig.serial_port.write(f[7:])
+    loop_rig.read(s)
+    assert (s.status, s.seq, s.y_v) == (STATUS_OK, 10, pytest.approx(-0.5))
+    assert loop_rig.u_applied_v == pytest.approx(2.0)
+    assert loop_rig.rig_flags == proto.FLAG_ARMED and not loop_rig.watchdog_tripped
+
+
+def test_loop_sensor_fault_is_invalid_and_gaps_counted(loop_rig: SerialRig) -> None:
+    port = loop_rig.serial_port
+    s = Sample()
+    port.write(proto.encode_sample(1, 0, 0.0, 0.0, 0))
+    loop_rig.read(s)
+    port.write(proto.encode_sample(5, 0, 0.0, 0.0, proto.FLAG_SENSOR_FAULT))
+    loop_rig.read(s)
+    assert s.status == STATUS_INVALID and s.seq == 5
+    assert loop_rig.counters()["seq_lost"] == 3
+    port.write(proto.encode_sample(5, 0, 0.0, 0.0, 0))  # a repeat is not a new sample
+    loop_rig.read(s)
+    assert s.status == STATUS_STALE and loop_rig.counters()["seq_duplicates"] == 1
+
+
+def test_loop_status_frame_kept(loop_rig: SerialRig) -> None:
+    st = proto.StatusMsg(1, 2, 1, 0, proto.FLAG_WATCHDOG, 100, 1, 5, 0, 5)
+    loop_rig.serial_port.write(proto.encode_status(st))
+    loop_rig.read(Sample())
+    assert loop_rig.last_status == st
+
+
+def test_loop_read_timeout_waits_then_reports_stale() -> None:
+    rig = SerialRig("loop://", read_timeout_s=0.02)
+    rig.open()
+    try:
+        s = Sample()
+        t0 = time.monotonic()
+        rig.read(s)
+        assert s.status == STATUS_STALE
+        assert time.monotonic() - t0 < 1.0
+    finally:
+        rig.close()
+
+
+def test_write_refuses_values_outside_wire_range(loop_rig: SerialRig) -> None:
+    for bad in (float("nan"), 11.0, -float("inf")):
+        with pytest.raises(HalWriteError, match="loop://"):
+            loop_rig.write(bad)
+
+
+def test_use_before_open_and_double_close() -> None:
+    rig = SerialRig("loop://")
+    with pytest.raises(HalReadError):
+        rig.read(Sample())
+    with pytest.raises(HalWriteError):
+        rig.write(0.0)
+    rig.close()
+    rig.open()
+    rig.close()
+    rig.close()
+    with pytest.raises(HalError):
+        rig.read(Sample())
+
+
+def test_open_error_names_the_port() -> None:
+    with pytest.raises(HalOpenError, match="/dev/no-such-tty-xyz"):
+        SerialRig("/dev/no-such-tty-xyz").open()
+    with pytest.raises(HalOpenError, match="bogus"):
+        SerialRig("bogus://x").open()
+
+
+# ----------------------------------------------------------------------------- pty
+
+
+class FakeFirmware:
+    """Minimal rig on the master side of a pty: answers each COMMAND with a SAMPLE."""
+
+    def __init__(self) -> None:
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)
+        self.path = os.ttyname(self.slave)
+        self.commands: list[proto.CommandMsg] = []
+        self.raw_rx = bytearray()
+        self._stop = threading.Event()
+        self._seq = 0
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def send(self, data: bytes) -> None:
+        os.write(self.master, data)
+
+    def _run(self) -> None:
+        dec = proto.StreamDecoder()
+        while not self._stop.is_set():
+            ready, _, _ = select.select([self.master], [], [], 0.01)
+            if not ready:
+                continue
+            try:
+                data = os.read(self.master, 4096)
+            except OSError:
+                return
+            self.raw_rx += data
+            for m in dec.feed(data):
+                if isinstance(m, proto.CommandMsg):
+                    self.commands.append(m)
+                    self._seq += 1
+                    self.send(proto.encode_sample(self._seq, 0, 0.01 * self._seq, m.u_v, 1))
+
+    def hang_up(self) -> None:
+        self._stop.set()
+        self._thread.join(1.0)
+        os.close(self.master)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(1.0)
+        for fd in (self.master, self.slave):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+
+
+@pytest.fixture
+def fw() -> Iterator[FakeFirmware]:
+    f = FakeFirmware()
+    yield f
+    f.close()
+
+
+def read_ok(rig: SerialRig, s: Sample, timeout_s: float = 2.0) -> None:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        rig.read(s)
+        if s.status == STATUS_OK:
+            return
+    raise AssertionError("no sample")
+
+
+def test_pty_is_raw_after_open(fw: FakeFirmware) -> None:
+    rig = SerialRig(fw.path)
+    rig.open()
+    try:
+        attrs = termios.tcgetattr(rig.serial_port.fileno())
+        lflag, oflag, iflag = attrs[3], attrs[1], attrs[0]
+        assert not lflag & (termios.ICANON | termios.ECHO | termios.ISIG)
+        assert not oflag & termios.OPOST
+        assert not iflag & (termios.ICRNL | termios.INLCR | termios.IXON)
+        # Bytes that a cooked tty would mangle (CR, ^C, ^S, ^D) pass through unchanged.
+        payload = proto.encode_command(0x0D030413, 0.0, 0)
+        rig.serial_port.write(payload)
+        end = time.monotonic() + 2.0
+        while bytes(fw.raw_rx) != payload and time.monotonic() < end:
+            time.sleep(0.005)
+        assert bytes(fw.raw_rx) == payload
+    finally:
+        rig.close()
+
+
+def test_pty_round_trip_flags_and_disarm_on_close(fw: FakeFirmware) -> None:
+    rig = SerialRig(fw.path, read_timeout_s=0.05)
+    rig.open()
+    s = Sample()
+    rig.write(1.5)
+    read_ok(rig, s)
+    assert rig.u_applied_v == pytest.approx(1.5) and s.seq == 1
+    rig.write(2.0)
+    read_ok(rig, s)
+    assert rig.u_applied_v == pytest.approx(2.0) and s.seq == 2
+    rig.rearm()
+    rig.write(0.5)
+    read_ok(rig, s)
+    rig.close()
+    end = time.monotonic() + 2.0
+    while len(fw.commands) < 4 and time.monotonic() < end:
+        time.sleep(0.005)
+    flags = [c.flags for c in fw.commands]
+    arm, clear = proto.FLAG_CMD_ARM, proto.FLAG_CMD_CLEAR_WATCHDOG
+    assert flags == [arm | clear, arm, arm | clear, 0]
+    assert fw.commands[-1].u_v == proto.SAFE_U_V
+    assert [c.seq for c in fw.commands] == [1, 2, 3, 4]
+
+
+def test_pty_open_discards_stale_input(fw: FakeFirmware) -> None:
+    fw.send(proto.encode_sample(99, 0, 1.0, 1.0, 0))
+    time.sleep(0.02)
+    rig = SerialRig(fw.path)
+    rig.open()
+    try:
+        s = Sample()
+        rig.read(s)
+        assert s.status == STATUS_STALE
+    finally:
+        rig.close()
+
+
+def test_pty_peer_hang_up_raises_read_error(fw: FakeFirmware) -> None:
+    rig = SerialRig(fw.path)
+    rig.open()
+    try:
+        fw.hang_up()
+        with pytest.raises(HalReadError, match=fw.path):
+            for _ in range(100):
+                rig.read(Sample())
+                time.sleep(0.001)
+    finally:
+        rig.close()
+
+
+def test_pty_garbage_is_counted_not_delivered(fw: FakeFirmware) -> None:
+    rig = SerialRig(fw.path)
+    rig.open()
+    try:
+        s = Sample()
+        fw.send(b"\x00" + bytes(range(1, 200)) + b"\x00\x07\x07\x00")
+        fw.send(proto.encode_sample(7, 0, 0.25, 0.0, 0))
+        read_ok(rig, s)
+        assert (s.seq, s.y_v) == (7, pytest.approx(0.25))
+        c = rig.counters()
+        assert c["rejected_bad_length"] + c["rejected_bad_cobs"] == 2
+    finally:
+        rig.close()
