@@ -1,0 +1,559 @@
+"""CAN backend: the serial protocol's messages as classic CAN frames, over python-can.
+
+Frames (11-bit IDs, 8 data bytes, little-endian, described in ``docs/maglev.dbc`` for
+node 1; ``docs/serial-protocol.md`` has the full table)::
+
+    RigSample   0x180+node  rig->host  y i16 | u_applied i16 | flags u8 | seq u16 | crc8
+    HostCommand 0x200+node  host->rig  u i16 | flags u8 | reserved u16 (0) | seq u16 | crc8
+    RigStatus   0x700+node  rig->host  fw_major u8 | fw_minor u8 | flags u8 | proto u8 |
+                                       watchdog_trips u8 | frames_bad u8 | counter u8 | crc8
+
+The sequence numbers are the rolling counters (the host unwraps them); byte 7 is a
+CRC-8/SAE-J1850 (as in AUTOSAR E2E profile 1) over the two bytes of the identifier,
+little-endian, then data bytes 0..6, so a frame that reaches the wrong node or the
+wrong message also fails its CRC. Voltages use the serial scaling (0.5 mV, +-10 V).
+
+The backend never parses the DBC: the layouts are hard-coded here as precompiled
+:class:`struct.Struct` objects and :data:`DBC_LAYOUT` (the tests check both against the
+DBC with cantools). Measure the codec with ``python -m hal.can --bench``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import struct
+import sys
+import time
+from typing import Any
+
+import can
+
+from hal.base import (
+    STATUS_INVALID,
+    STATUS_OK,
+    STATUS_STALE,
+    Device,
+    HalDependencyError,
+    HalOpenError,
+    HalReadError,
+    HalWriteError,
+    NowNs,
+    Sample,
+)
+from hal.protocol import (
+    CMD_FLAGS_MASK,
+    CRC8_TABLE,
+    FLAG_CMD_ARM,
+    FLAG_CMD_CLEAR_WATCHDOG,
+    FLAG_SENSOR_FAULT,
+    FLAG_WATCHDOG,
+    PROTOCOL_VERSION,
+    RIG_FLAGS_MASK,
+    SAFE_U_V,
+    VOLT_LSB_V,
+    VOLT_MAX_RAW,
+    CommandMsg,
+    Message,
+    SampleMsg,
+    SeqUnwrapper,
+    StatusMsg,
+    volts_to_raw,
+)
+
+SAMPLE_ID_BASE = 0x180
+COMMAND_ID_BASE = 0x200
+STATUS_ID_BASE = 0x700
+#: Valid node IDs (11-bit IDs stay below 0x780).
+NODE_ID_RANGE = range(1, 128)
+DLC = 8
+
+#: y_v, u_applied_v, flags, seq, crc
+SAMPLE_FRAME = struct.Struct("<hhBHB")
+#: u_v, flags, reserved, seq, crc
+COMMAND_FRAME = struct.Struct("<hBHHB")
+#: fw_major, fw_minor, flags, protocol_version, watchdog_trips, frames_bad, counter, crc
+STATUS_FRAME = struct.Struct("<BBBBBBBB")
+
+#: Each frame as the DBC describes it: name -> (ID base, DLC, signals); a signal is
+#: (name, start bit (little-endian/Intel numbering), length in bits, signed, scale).
+DBC_LAYOUT: dict[str, tuple[int, int, tuple[tuple[str, int, int, bool, float], ...]]] = {
+    "RigSample": (SAMPLE_ID_BASE, DLC, (
+        ("SensorVoltage", 0, 16, True, VOLT_LSB_V),
+        ("CoilVoltageApplied", 16, 16, True, VOLT_LSB_V),
+        ("Armed", 32, 1, False, 1.0),
+        ("WatchdogTripped", 33, 1, False, 1.0),
+        ("SensorFault", 34, 1, False, 1.0),
+        ("Seq", 40, 16, False, 1.0),
+        ("Crc", 56, 8, False, 1.0),
+    )),
+    "HostCommand": (COMMAND_ID_BASE, DLC, (
+        ("CoilVoltage", 0, 16, True, VOLT_LSB_V),
+        ("Arm", 16, 1, False, 1.0),
+        ("ClearWatchdog", 17, 1, False, 1.0),
+        ("Reserved", 24, 16, False, 1.0),
+        ("Seq", 40, 16, False, 1.0),
+        ("Crc", 56, 8, False, 1.0),
+    )),
+    "RigStatus": (STATUS_ID_BASE, DLC, (
+        ("FwMajor", 0, 8, False, 1.0),
+        ("FwMinor", 8, 8, False, 1.0),
+        ("Armed", 16, 1, False, 1.0),
+        ("WatchdogTripped", 17, 1, False, 1.0),
+        ("SensorFault", 18, 1, False, 1.0),
+        ("ProtocolVersion", 24, 8, False, 1.0),
+        ("WatchdogTrips", 32, 8, False, 1.0),
+        ("FramesBad", 40, 8, False, 1.0),
+        ("Counter", 48, 8, False, 1.0),
+        ("Crc", 56, 8, False, 1.0),
+    )),
+}
+
+#: Rejection reasons counted by :class:`CanCodec` (frames with one of its IDs).
+CAN_REJECT_REASONS = ("bad_frame", "bad_length", "bad_crc", "bad_version", "bad_field")
+
+
+def _crc8_state(data: bytes, crc: int) -> int:
+    for b in data:
+        crc = CRC8_TABLE[crc ^ b]
+    return crc
+
+
+class CanCodec:
+    """Encode and decode the three frames of one node; counts every rejection.
+
+    :meth:`decode` never raises. Frames whose ID is not one of this node's are
+    counted in :attr:`ignored` (a shared bus carries other traffic); frames with one
+    of its IDs that fail a check are counted in :attr:`rejected` by reason: remote or
+    error frames or an extended ID (``bad_frame``), DLC not 8, ``bad_crc``, a STATUS
+    of another protocol version (``bad_version``), ``bad_field`` (voltage outside
+    +-10 V, a reserved bit or field not 0).
+
+    Parameters
+    ----------
+    node_id : 1..127; the frame IDs are the bases plus ``node_id``.
+    """
+
+    def __init__(self, node_id: int = 1) -> None:
+        if node_id not in NODE_ID_RANGE:
+            raise ValueError(f"CAN node_id {node_id} outside 1..127")
+        self.node_id = node_id
+        self.sample_id = SAMPLE_ID_BASE + node_id
+        self.command_id = COMMAND_ID_BASE + node_id
+        self.status_id = STATUS_ID_BASE + node_id
+        # CRC state after the two identifier bytes, precomputed per frame ID.
+        self._crc0 = {
+            i: _crc8_state(i.to_bytes(2, "little"), 0xFF)
+            for i in (self.sample_id, self.command_id, self.status_id)
+        }
+        self.frames_ok = 0
+        self.ignored = 0
+        self.rejected: dict[str, int] = dict.fromkeys(CAN_REJECT_REASONS, 0)
+
+    @property
+    def frames_bad(self) -> int:
+        """Total rejected frames."""
+        return sum(self.rejected.values())
+
+    def crc(self, arbitration_id: int, data7: bytes | bytearray) -> int:
+        """CRC-8 of a frame: ID (2 bytes LE) then data bytes 0..6."""
+        crc = self._crc0.get(arbitration_id)
+        if crc is None:
+            crc = _crc8_state(arbitration_id.to_bytes(2, "little"), 0xFF)
+        table = CRC8_TABLE
+        for i in range(7):
+            crc = table[crc ^ data7[i]]
+        return crc ^ 0xFF
+
+    def _seal(self, arbitration_id: int, body: bytearray) -> bytes:
+        body[7] = self.crc(arbitration_id, body)
+        return bytes(body)
+
+    # ----------------------------------------------------------------- encoding
+    def encode_sample(self, seq: int, y_v: float, u_applied_v: float, flags: int) -> bytes:
+        """RigSample data bytes (``seq`` modulo 2**16; voltages within +-10 V)."""
+        body = bytearray(8)
+        SAMPLE_FRAME.pack_into(
+            body, 0, volts_to_raw(y_v), volts_to_raw(u_applied_v), flags & 0xFF,
+            seq & 0xFFFF, 0,
+        )
+        return self._seal(self.sample_id, body)
+
+    def encode_command(self, seq: int, u_v: float, flags: int) -> bytes:
+        """HostCommand data bytes (``seq`` modulo 2**16; ``u_v`` within +-10 V)."""
+        body = bytearray(8)
+        COMMAND_FRAME.pack_into(body, 0, volts_to_raw(u_v), flags & 0xFF, 0, seq & 0xFFFF, 0)
+        return self._seal(self.command_id, body)
+
+    def encode_status(self, msg: StatusMsg) -> bytes:
+        """RigStatus data bytes (counters modulo 2**8)."""
+        body = bytearray(8)
+        STATUS_FRAME.pack_into(
+            body, 0, msg.fw_major & 0xFF, msg.fw_minor & 0xFF, msg.flags & 0xFF,
+            PROTOCOL_VERSION, msg.watchdog_trips & 0xFF, msg.frames_bad & 0xFF,
+            msg.seq & 0xFF, 0,
+        )
+        return self._seal(self.status_id, body)
+
+    # ----------------------------------------------------------------- decoding
+    def decode(
+        self,
+        arbitration_id: int,
+        data: bytes | bytearray,
+        is_extended_id: bool = False,
+        is_remote_frame: bool = False,
+        is_error_frame: bool = False,
+    ) -> Message | None:
+        """The message in one frame, or ``None`` (ignored or rejected, and counted)."""
+        if arbitration_id not in self._crc0:
+            self.ignored += 1
+            return None
+        if is_extended_id or is_remote_frame or is_error_frame:
+            self.rejected["bad_frame"] += 1
+            return None
+        if len(data) != DLC:
+            self.rejected["bad_length"] += 1
+            return None
+        if self.crc(arbitration_id, data) != data[7]:
+            self.rejected["bad_crc"] += 1
+            return None
+        if arbitration_id == self.sample_id:
+            y_raw, u_raw, flags, seq, _ = SAMPLE_FRAME.unpack_from(data)
+            if (
+                -VOLT_MAX_RAW <= y_raw <= VOLT_MAX_RAW
+                and -VOLT_MAX_RAW <= u_raw <= VOLT_MAX_RAW
+                and not flags & ~RIG_FLAGS_MASK
+            ):
+                self.frames_ok += 1
+                return SampleMsg(seq, 0, y_raw * VOLT_LSB_V, u_raw * VOLT_LSB_V, flags)
+        elif arbitration_id == self.command_id:
+            u_raw, flags, reserved, seq, _ = COMMAND_FRAME.unpack_from(data)
+            if (
+                -VOLT_MAX_RAW <= u_raw <= VOLT_MAX_RAW
+                and not flags & ~CMD_FLAGS_MASK
+                and not reserved
+            ):
+                self.frames_ok += 1
+                return CommandMsg(seq, u_raw * VOLT_LSB_V, flags)
+        else:
+            fw_major, fw_minor, flags, version, trips, bad, counter, _ = (
+                STATUS_FRAME.unpack_from(data)
+            )
+            if version != PROTOCOL_VERSION:
+                self.rejected["bad_version"] += 1
+                return None
+            if not flags & ~RIG_FLAGS_MASK:
+                self.frames_ok += 1
+                return StatusMsg(counter, 0, fw_major, fw_minor, flags, 0, trips, 0, bad, 0)
+        self.rejected["bad_field"] += 1
+        return None
+
+    def decode_message(self, msg: can.Message) -> Message | None:
+        """:meth:`decode` applied to a python-can message."""
+        return self.decode(
+            msg.arbitration_id, msg.data, msg.is_extended_id, msg.is_remote_frame,
+            msg.is_error_frame,
+        )
+
+    def counters(self) -> dict[str, int]:
+        """``frames_ok``, ``ignored`` and one ``rejected_<reason>`` per reason."""
+        out = {"frames_ok": self.frames_ok, "ignored": self.ignored}
+        for k, v in self.rejected.items():
+            out[f"rejected_{k}"] = v
+        return out
+
+
+class CanRig(Device):
+    """The rig over a CAN bus (python-can), speaking :class:`CanCodec` frames.
+
+    Parameters
+    ----------
+    interface : python-can interface name (``"socketcan"`` on the rig, ``"virtual"``
+        in tests, ``"serial"``, ``"pcan"``, ...).
+    channel : python-can channel (``"can0"``, a virtual channel name, a serial URL).
+    bitrate : bus bit rate in bit/s, or ``None`` to leave it to the interface
+        (SocketCAN takes it from ``ip link``).
+    node_id : rig node ID, 1..127.
+    read_timeout_s : longest :meth:`read` waits for a new sample when none is queued
+        (0: poll, never block).
+    now_ns : clock for :attr:`Sample.t_ns` (the host's receive time).
+    **bus_kwargs : passed on to :func:`can.Bus` (e.g. ``fd=False``, ``receive_own_messages``).
+
+    Notes
+    -----
+    ``read`` drains every queued frame (``bus.recv(0)``) and reports the newest valid
+    sample; ``Sample.seq`` is the rig's 16-bit counter unwrapped. The first
+    :meth:`write` after :meth:`open` (and the first after :meth:`rearm`) also clears a
+    latched rig watchdog trip; :meth:`close` sends a disarm command, best effort.
+    """
+
+    name = "can"
+
+    def __init__(
+        self,
+        interface: str = "socketcan",
+        channel: str = "can0",
+        bitrate: int | None = None,
+        *,
+        node_id: int = 1,
+        read_timeout_s: float = 0.0,
+        now_ns: NowNs = time.monotonic_ns,
+        **bus_kwargs: Any,
+    ) -> None:
+        if read_timeout_s < 0:
+            raise ValueError(f"read_timeout_s={read_timeout_s} must be >= 0")
+        self.interface = interface
+        self.channel = channel
+        self.bitrate = bitrate
+        self.read_timeout_s = read_timeout_s
+        self.bus_kwargs = bus_kwargs
+        self._now_ns = now_ns
+        self.codec = CanCodec(node_id)
+        self._bus: can.BusABC | None = None
+        self._tx = can.Message(
+            arbitration_id=self.codec.command_id, is_extended_id=False, data=bytearray(8)
+        )
+        self._seq_rx = SeqUnwrapper(16)
+        self._cmd_seq = 0
+        self._clear_pending = True
+        self._y_v = float("nan")
+        self._u_applied_v = float("nan")
+        self._flags = 0
+        self._t_ns = 0
+        self._fresh = False
+        self._n_samples = 0
+        self._n_stale = 0
+        self._n_dup = 0
+        self._n_commands = 0
+        self.last_status: StatusMsg | None = None
+
+    def __repr__(self) -> str:
+        return f"CanRig({self.interface}/{self.channel}, node {self.codec.node_id})"
+
+    # ------------------------------------------------------------------ life cycle
+    def open(self) -> None:
+        """Open the bus and filter it to this node's rig frames."""
+        if self._bus is not None:
+            return
+        kwargs: dict[str, Any] = dict(self.bus_kwargs)
+        if self.bitrate is not None:
+            kwargs["bitrate"] = self.bitrate
+        where = f"{self.interface}/{self.channel}"
+        try:
+            bus = can.Bus(
+                channel=self.channel, interface=self.interface, ignore_config=True, **kwargs
+            )
+        except (NotImplementedError, ImportError) as e:
+            # Unknown interface name, or its vendor module/driver is missing.
+            known = ", ".join(sorted(can.VALID_INTERFACES))
+            raise HalDependencyError(
+                f"can: interface {self.interface!r} is not available here ({e}); install the "
+                f"interface's driver or Python package (python-can interfaces: {known})"
+            ) from e
+        except Exception as e:
+            raise HalOpenError(f"can: cannot open bus {where}: {e}") from e
+        try:
+            bus.set_filters([
+                {"can_id": self.codec.sample_id, "can_mask": 0x7FF, "extended": False},
+                {"can_id": self.codec.status_id, "can_mask": 0x7FF, "extended": False},
+            ])
+        except Exception as e:
+            bus.shutdown()
+            raise HalOpenError(f"can: cannot set filters on {where}: {e}") from e
+        self._bus = bus
+        self._seq_rx.reset()
+        self._clear_pending = True
+        self._fresh = False
+
+    def close(self) -> None:
+        """Send a disarm command (best effort) and shut the bus down. Idempotent."""
+        bus = self._bus
+        if bus is None:
+            return
+        self._bus = None
+        try:
+            self._cmd_seq += 1
+            self._tx.data[:] = self.codec.encode_command(self._cmd_seq, SAFE_U_V, 0)
+            bus.send(self._tx, timeout=0.01)
+        except Exception:
+            pass
+        with contextlib.suppress(Exception):
+            bus.shutdown()
+
+    # ------------------------------------------------------------------ real time
+    def _take(self, msg: can.Message) -> None:
+        m = self.codec.decode(
+            msg.arbitration_id, msg.data, msg.is_extended_id, msg.is_remote_frame,
+            msg.is_error_frame,
+        )
+        if m is None:
+            return
+        if type(m) is SampleMsg:
+            if not self._seq_rx.update(m.seq):
+                self._n_dup += 1
+                return
+            self._y_v = m.y_v
+            self._u_applied_v = m.u_applied_v
+            self._flags = m.flags
+            self._fresh = True
+        elif type(m) is StatusMsg:
+            self.last_status = m
+
+    def read(self, out: Sample) -> None:
+        """Fill ``out`` with the newest sample received since the last read."""
+        bus = self._bus
+        if bus is None:
+            raise HalReadError(f"can: read on {self.interface}/{self.channel} before open()")
+        self._fresh = False
+        try:
+            msg = bus.recv(0.0)
+            while msg is not None:
+                self._take(msg)
+                msg = bus.recv(0.0)
+            if not self._fresh and self.read_timeout_s > 0.0:
+                deadline = time.monotonic() + self.read_timeout_s
+                while not self._fresh:
+                    remaining = deadline - time.monotonic()
+                    if remaining <= 0.0:
+                        break
+                    msg = bus.recv(remaining)
+                    if msg is None:
+                        break
+                    self._take(msg)
+                msg = bus.recv(0.0)
+                while msg is not None:
+                    self._take(msg)
+                    msg = bus.recv(0.0)
+        except can.CanError as e:
+            raise HalReadError(f"can: read from {self.interface}/{self.channel} failed: {e}") from e
+        if self._fresh:
+            self._t_ns = self._now_ns()
+            self._n_samples += 1
+            out.status = STATUS_INVALID if self._flags & FLAG_SENSOR_FAULT else STATUS_OK
+        else:
+            self._n_stale += 1
+            out.status = STATUS_STALE
+        out.y_v = self._y_v
+        out.t_ns = self._t_ns
+        out.seq = self._seq_rx.value
+
+    def write(self, u_v: float) -> None:
+        """Send a HostCommand arming the rig with ``u_v`` (V, within +-10 V)."""
+        bus = self._bus
+        if bus is None:
+            raise HalWriteError(f"can: write on {self.interface}/{self.channel} before open()")
+        flags = FLAG_CMD_ARM
+        if self._clear_pending:
+            flags |= FLAG_CMD_CLEAR_WATCHDOG
+        self._cmd_seq += 1
+        try:
+            self._tx.data[:] = self.codec.encode_command(self._cmd_seq, u_v, flags)
+        except ValueError as e:
+            raise HalWriteError(f"can: cannot encode u_v={u_v!r}: {e}") from e
+        try:
+            bus.send(self._tx)
+        except can.CanError as e:
+            raise HalWriteError(f"can: write to {self.interface}/{self.channel} failed: {e}") from e
+        self._clear_pending = False
+        self._n_commands += 1
+
+    # ------------------------------------------------------------------ extras
+    def rearm(self) -> None:
+        """Clear a latched rig watchdog trip with the next :meth:`write`."""
+        self._clear_pending = True
+
+    @property
+    def u_applied_v(self) -> float:
+        """Coil voltage the rig reported applying in its newest sample (V; NaN before any)."""
+        return self._u_applied_v
+
+    @property
+    def rig_flags(self) -> int:
+        """Flags of the newest sample (``hal.protocol.FLAG_*``)."""
+        return self._flags
+
+    @property
+    def watchdog_tripped(self) -> bool:
+        """True if the newest sample reports a latched rig watchdog trip."""
+        return bool(self._flags & FLAG_WATCHDOG)
+
+    def counters(self) -> dict[str, int]:
+        """Codec counters plus samples, stale reads, lost/duplicate frames, commands sent."""
+        out = self.codec.counters()
+        out.update(
+            samples=self._n_samples, stale_reads=self._n_stale, seq_lost=self._seq_rx.lost,
+            seq_resyncs=self._seq_rx.resyncs, seq_duplicates=self._n_dup,
+            commands_sent=self._n_commands,
+        )
+        return out
+
+
+# ---------------------------------------------------------------------- benchmark
+
+
+def _time_us(fn: Any, n: int) -> tuple[float, float]:
+    """Median and p99 of ``n`` calls of ``fn()`` in us (includes ~0.1 us timer cost)."""
+    clock = time.perf_counter_ns
+    samples = []
+    for _ in range(n):
+        t0 = clock()
+        fn()
+        samples.append(clock() - t0)
+    samples.sort()
+    return samples[n // 2] / 1e3, samples[min(n - 1, (n * 99) // 100)] / 1e3
+
+
+def bench(n: int = 20000) -> dict[str, tuple[float, float]]:
+    """Time the codecs per call: name -> (median us, p99 us).
+
+    CAN: encode a HostCommand, decode a RigSample. Serial (for comparison): encode a
+    COMMAND frame, feed one SAMPLE frame to a :class:`hal.protocol.StreamDecoder`.
+    """
+    from hal import protocol
+
+    codec = CanCodec(1)
+    rig_codec = CanCodec(1)
+    sample = rig_codec.encode_sample(1234, -0.5, 1.25, 1)
+    msg = can.Message(arbitration_id=codec.sample_id, is_extended_id=False, data=sample)
+    frame = protocol.encode_sample(1234, 5000, -0.5, 1.25, 1)
+    dec = protocol.StreamDecoder()
+    tx = can.Message(arbitration_id=codec.command_id, is_extended_id=False, data=bytearray(8))
+
+    def can_encode() -> None:
+        tx.data[:] = codec.encode_command(7, 1.234, FLAG_CMD_ARM)
+
+    def can_decode() -> None:
+        codec.decode(msg.arbitration_id, msg.data, msg.is_extended_id, msg.is_remote_frame,
+                     msg.is_error_frame)
+
+    def serial_encode() -> None:
+        protocol.encode_command(7, 1.234, FLAG_CMD_ARM)
+
+    def serial_decode() -> None:
+        for _ in dec.feed(frame):
+            pass
+
+    return {
+        "can encode HostCommand": _time_us(can_encode, n),
+        "can decode RigSample": _time_us(can_decode, n),
+        "serial encode COMMAND": _time_us(serial_encode, n),
+        "serial decode SAMPLE": _time_us(serial_decode, n),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m hal.can --bench [--n N]``: print codec cost (median / p99, us)."""
+    p = argparse.ArgumentParser(prog="python -m hal.can", description=__doc__.splitlines()[0])
+    p.add_argument("--bench", action="store_true", help="time encode/decode per call")
+    p.add_argument("--n", type=int, default=20000, help="calls per measurement")
+    args = p.parse_args(argv)
+    if not args.bench:
+        p.print_help()
+        return 0
+    for name, (med, p99) in bench(args.n).items():
+        print(f"{name:26s} median {med:6.2f} us   p99 {p99:6.2f} us")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

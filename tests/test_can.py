@@ -1,0 +1,376 @@
+"""hal.can: the DBC against the hard-coded layouts, the codec under bad input, CanRig on
+python-can's virtual bus with the emulator in a thread."""
+
+from __future__ import annotations
+
+import itertools
+import random
+import socket
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import can
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hal import can as hcan
+from hal import protocol as proto
+from hal.base import (
+    STATUS_OK,
+    STATUS_STALE,
+    HalDependencyError,
+    HalError,
+    HalOpenError,
+    HalReadError,
+    HalWriteError,
+    Sample,
+)
+from hal.can import CanCodec, CanRig
+from hal.emulator import EmulatorOptions, EmulatorThread
+
+cantools = pytest.importorskip("cantools", reason="cantools checks the DBC (pip install cantools)")
+
+DBC = Path(__file__).resolve().parents[1] / "docs" / "maglev.dbc"
+_channels = itertools.count()
+
+
+def fresh_channel() -> str:
+    return f"maglev-test-{next(_channels)}-{random.getrandbits(32):x}"
+
+
+# ----------------------------------------------------------------------------- DBC
+
+
+@pytest.fixture(scope="module")
+def db() -> object:
+    return cantools.database.load_file(str(DBC))
+
+
+def test_dbc_matches_hard_coded_layout(db: object) -> None:
+    messages = {m.name: m for m in db.messages}  # type: ignore[attr-defined]
+    assert set(messages) == set(hcan.DBC_LAYOUT)
+    for name, (id_base, dlc, signals) in hcan.DBC_LAYOUT.items():
+        m = messages[name]
+        assert m.frame_id == id_base + 1, f"{name}: the DBC describes node 1"
+        assert not m.is_extended_frame
+        assert m.length == dlc
+        got = [(s.name, s.start, s.length, s.is_signed, float(s.scale)) for s in m.signals]
+        assert sorted(got) == sorted(signals), name
+        assert all(s.byte_order == "little_endian" and s.offset == 0 for s in m.signals)
+
+
+def test_struct_layouts_are_8_bytes() -> None:
+    assert hcan.SAMPLE_FRAME.size == hcan.COMMAND_FRAME.size == hcan.STATUS_FRAME.size == 8
+
+
+@settings(max_examples=60)
+@given(seq=st.integers(0, 65535), y=st.integers(-20000, 20000), u=st.integers(-20000, 20000),
+       flags=st.integers(0, 7))
+def test_sample_encoding_agrees_with_cantools(seq: int, y: int, u: int, flags: int) -> None:
+    dbm = cantools.database.load_file(str(DBC)).get_message_by_name("RigSample")
+    codec = CanCodec(1)
+    data = codec.encode_sample(seq, y * proto.VOLT_LSB_V, u * proto.VOLT_LSB_V, flags)
+    d = dbm.decode(data, decode_choices=False)
+    assert d["SensorVoltage"] == pytest.approx(y * proto.VOLT_LSB_V)
+    assert d["CoilVoltageApplied"] == pytest.approx(u * proto.VOLT_LSB_V)
+    assert (d["Armed"], d["WatchdogTripped"], d["SensorFault"]) == (
+        flags & 1, (flags >> 1) & 1, (flags >> 2) & 1)
+    assert d["Seq"] == seq and d["Crc"] == data[7]
+    # And the other way: a frame built by cantools (with our CRC) decodes to the same.
+    d2 = dict(d)
+    built = bytearray(dbm.encode(d2, scaling=True, strict=False))
+    built[7] = codec.crc(codec.sample_id, built)
+    assert codec.decode(codec.sample_id, bytes(built)) == proto.SampleMsg(
+        seq, 0, y * proto.VOLT_LSB_V, u * proto.VOLT_LSB_V, flags)
+
+
+def test_command_and_status_agree_with_cantools(db: object) -> None:
+    codec = CanCodec(1)
+    cmd = db.get_message_by_name("HostCommand").decode(  # type: ignore[attr-defined]
+        codec.encode_command(70000, -2.5, 3), decode_choices=False)
+    assert cmd["CoilVoltage"] == pytest.approx(-2.5)
+    assert (cmd["Arm"], cmd["ClearWatchdog"], cmd["Reserved"], cmd["Seq"]) == (1, 1, 0, 70000 - 65536)
+    st_msg = proto.StatusMsg(300, 0, 2, 7, proto.FLAG_WATCHDOG, 0, 258, 0, 513, 0)
+    s = db.get_message_by_name("RigStatus").decode(  # type: ignore[attr-defined]
+        codec.encode_status(st_msg), decode_choices=False)
+    assert (s["FwMajor"], s["FwMinor"], s["WatchdogTripped"], s["ProtocolVersion"]) == (2, 7, 1, 1)
+    assert (s["WatchdogTrips"], s["FramesBad"], s["Counter"]) == (2, 1, 300 % 256)
+
+
+# ----------------------------------------------------------------------------- codec
+
+
+def test_codec_ids_and_round_trips() -> None:
+    c = CanCodec(5)
+    assert (c.sample_id, c.command_id, c.status_id) == (0x185, 0x205, 0x705)
+    assert c.decode(c.sample_id, c.encode_sample(9, 1.0, -3.0, 1)) == proto.SampleMsg(
+        9, 0, 1.0, -3.0, 1)
+    assert c.decode(c.command_id, c.encode_command(9, 4.5, 1)) == proto.CommandMsg(9, 4.5, 1)
+    st_msg = c.decode(c.status_id, c.encode_status(
+        proto.StatusMsg(4, 0, 1, 0, 2, 0, 1, 0, 3, 0)))
+    assert st_msg == proto.StatusMsg(4, 0, 1, 0, 2, 0, 1, 0, 3, 0)
+    assert c.frames_ok == 3 and c.frames_bad == 0
+    with pytest.raises(ValueError):
+        CanCodec(0)
+    with pytest.raises(ValueError):
+        CanCodec(128)
+
+
+def test_crc_covers_the_identifier() -> None:
+    a, b = CanCodec(1), CanCodec(2)
+    data = a.encode_sample(1, 0.0, 0.0, 0)
+    assert b.decode(b.sample_id, data) is None  # node 1's frame replayed as node 2's
+    assert b.rejected["bad_crc"] == 1
+
+
+def test_each_can_rejection_reason() -> None:
+    c = CanCodec(1)
+    good = bytearray(c.encode_sample(1, 0.0, 0.0, 0))
+    assert c.decode(0x123, good) is None and c.ignored == 1
+    assert c.decode(c.sample_id, good, is_remote_frame=True) is None
+    assert c.decode(c.sample_id, good, is_extended_id=True) is None
+    assert c.decode(c.sample_id, good[:7]) is None
+    bad = bytearray(good)
+    bad[0] ^= 1
+    assert c.decode(c.sample_id, bad) is None
+
+    def sealed(fmt_id: int, body: bytes) -> bytes:
+        buf = bytearray(body)
+        buf[7] = c.crc(fmt_id, buf)
+        return bytes(buf)
+
+    big = sealed(c.sample_id, hcan.SAMPLE_FRAME.pack(20001, 0, 0, 1, 0))
+    assert c.decode(c.sample_id, big) is None
+    reserved = sealed(c.command_id, hcan.COMMAND_FRAME.pack(0, 1, 5, 1, 0))
+    assert c.decode(c.command_id, reserved) is None
+    version = sealed(c.status_id, hcan.STATUS_FRAME.pack(1, 0, 0, 9, 0, 0, 0, 0))
+    assert c.decode(c.status_id, version) is None
+    assert c.rejected == {"bad_frame": 2, "bad_length": 1, "bad_crc": 1, "bad_version": 1,
+                          "bad_field": 2}
+
+
+def assert_valid(m: proto.Message) -> None:
+    if isinstance(m, proto.SampleMsg):
+        assert abs(m.y_v) <= proto.VOLT_MAX_V and abs(m.u_applied_v) <= proto.VOLT_MAX_V
+        assert not m.flags & ~proto.RIG_FLAGS_MASK
+    elif isinstance(m, proto.CommandMsg):
+        assert abs(m.u_v) <= proto.VOLT_MAX_V and not m.flags & ~proto.CMD_FLAGS_MASK
+    else:
+        assert not m.flags & ~proto.RIG_FLAGS_MASK
+
+
+frames = st.lists(
+    st.tuples(
+        st.one_of(st.sampled_from([0x181, 0x201, 0x701]), st.integers(0, 0x7FF)),
+        st.binary(max_size=8), st.booleans(), st.booleans(),
+    ),
+    max_size=40,
+)
+
+
+@settings(max_examples=300)
+@given(frames)
+def test_random_frames_never_raise_and_are_all_accounted(
+    fr: list[tuple[int, bytes, bool, bool]]
+) -> None:
+    c = CanCodec(1)
+    out = []
+    for arb, data, ext, rtr in fr:
+        m = c.decode(arb, data, is_extended_id=ext, is_remote_frame=rtr)
+        if m is not None:
+            assert_valid(m)
+            out.append(m)
+    assert c.frames_ok == len(out)
+    assert c.frames_ok + c.frames_bad + c.ignored == len(fr)
+
+
+@settings(max_examples=300)
+@given(seed=st.integers(0, 2**31), pos=st.integers(0, 7), xor=st.integers(1, 255),
+       kind=st.sampled_from(["sample", "command", "status"]))
+def test_any_single_byte_error_is_rejected(seed: int, pos: int, xor: int, kind: str) -> None:
+    rng = random.Random(seed)
+    c = CanCodec(1)
+    if kind == "sample":
+        arb, data = c.sample_id, c.encode_sample(
+            rng.getrandbits(16), rng.randint(-20000, 20000) * proto.VOLT_LSB_V, 0.0,
+            rng.randint(0, 7))
+    elif kind == "command":
+        arb, data = c.command_id, c.encode_command(rng.getrandbits(16), 1.0, rng.randint(0, 3))
+    else:
+        arb, data = c.status_id, c.encode_status(
+            proto.StatusMsg(rng.getrandbits(8), 0, 1, 0, 0, 0, 0, 0, 0, 0))
+    bad = bytearray(data)
+    bad[pos] ^= xor
+    assert c.decode(arb, bytes(bad)) is None  # CRC-8 detects every burst of <= 8 bits
+    assert c.rejected["bad_crc"] == 1
+
+
+def test_bench_runs() -> None:
+    res = hcan.bench(200)
+    assert set(res) >= {"can encode HostCommand", "can decode RigSample"}
+    assert all(med > 0 and p99 >= med for med, p99 in res.values())
+    assert hcan.main(["--bench", "--n", "50"]) == 0
+
+
+# ----------------------------------------------------------------------------- CanRig
+
+
+@pytest.fixture
+def emu() -> Iterator[tuple[EmulatorThread, str]]:
+    ch = fresh_channel()
+    e = EmulatorThread(EmulatorOptions(watchdog_s=0.1), transport="can", can_interface="virtual",
+                       can_channel=ch).start()
+    yield e, ch
+    e.stop()
+
+
+def read_ok(rig: CanRig, s: Sample, timeout_s: float = 2.0) -> None:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        rig.read(s)
+        if s.status == STATUS_OK:
+            return
+    raise AssertionError("no sample within timeout")
+
+
+def test_canrig_with_emulator_streams_applies_and_watchdog(
+    emu: tuple[EmulatorThread, str]
+) -> None:
+    e, ch = emu
+    rig = CanRig("virtual", ch, read_timeout_s=0.02)
+    rig.open()
+    try:
+        s = Sample()
+        read_ok(rig, s)
+        first = s.seq
+        end = time.monotonic() + 0.3
+        while time.monotonic() < end:
+            rig.read(s)
+            rig.write(1.0)
+        assert s.seq > first
+        assert rig.u_applied_v == pytest.approx(1.0, abs=1e-3)
+        assert rig.rig_flags & proto.FLAG_ARMED and not rig.watchdog_tripped
+        # Stop commanding: the rig drives the coil to -3 V by itself and latches the trip.
+        end = time.monotonic() + 0.6
+        while time.monotonic() < end:
+            rig.read(s)
+            time.sleep(0.005)
+        assert rig.watchdog_tripped
+        assert rig.u_applied_v == pytest.approx(proto.SAFE_U_V)
+        assert rig.last_status is not None and rig.last_status.watchdog_trips == 1
+        # Commands without re-arming are ignored; after rearm() they apply again.
+        for _ in range(5):
+            rig.write(0.5)
+            rig.read(s)
+        assert rig.watchdog_tripped
+        rig.rearm()
+        end = time.monotonic() + 0.3
+        while time.monotonic() < end:
+            rig.write(0.5)
+            rig.read(s)
+        assert not rig.watchdog_tripped and rig.u_applied_v == pytest.approx(0.5, abs=1e-3)
+        c = rig.counters()
+        assert c["frames_ok"] > 0 and c["commands_sent"] > 0 and c["samples"] > 0
+    finally:
+        rig.close()
+    assert e.firmware is not None
+    time.sleep(0.05)
+    assert not e.firmware.armed, "close() disarms the rig at once"
+
+
+def test_canrig_corrupt_frames_counted_never_delivered() -> None:
+    ch = fresh_channel()
+    rig = CanRig("virtual", ch)
+    tx = can.Bus(interface="virtual", channel=ch)
+    rig.open()
+    try:
+        c = CanCodec(1)
+        good = c.encode_sample(1, 0.5, 0.0, 0)
+        bad = bytearray(c.encode_sample(2, 9.0, 0.0, 0))
+        bad[1] ^= 0x10
+        for data in (good, bytes(bad)):
+            tx.send(can.Message(arbitration_id=c.sample_id, is_extended_id=False, data=data))
+        tx.send(can.Message(arbitration_id=0x555, is_extended_id=False, data=b"\x00" * 8))
+        time.sleep(0.01)
+        s = Sample()
+        rig.read(s)
+        assert (s.status, s.seq, s.y_v) == (STATUS_OK, 1, pytest.approx(0.5))
+        assert rig.counters()["rejected_bad_crc"] == 1
+        rig.read(s)
+        assert s.status == STATUS_STALE and s.y_v == pytest.approx(0.5)
+    finally:
+        rig.close()
+        tx.shutdown()
+
+
+def test_canrig_sequence_unwraps() -> None:
+    ch = fresh_channel()
+    rig = CanRig("virtual", ch)
+    tx = can.Bus(interface="virtual", channel=ch)
+    rig.open()
+    try:
+        c = CanCodec(1)
+        s = Sample()
+        seqs = []
+        for raw in (65534, 65535, 0, 2):
+            tx.send(can.Message(arbitration_id=c.sample_id, is_extended_id=False,
+                                data=c.encode_sample(raw, 0.0, 0.0, 0)))
+            time.sleep(0.002)
+            rig.read(s)
+            seqs.append(s.seq)
+        assert seqs == [65534, 65535, 65536, 65538]
+        assert rig.counters()["seq_lost"] == 1
+    finally:
+        rig.close()
+        tx.shutdown()
+
+
+def test_canrig_errors() -> None:
+    rig = CanRig("virtual", fresh_channel())
+    with pytest.raises(HalReadError):
+        rig.read(Sample())
+    with pytest.raises(HalWriteError):
+        rig.write(0.0)
+    rig.close()
+    rig.open()
+    with pytest.raises(HalWriteError, match="u_v"):
+        rig.write(float("nan"))
+    rig.close()
+    rig.close()
+    with pytest.raises(HalError):
+        rig.read(Sample())
+    with pytest.raises(HalDependencyError, match="no_such_interface"):
+        CanRig("no_such_interface", "x").open()
+    with pytest.raises(ValueError):
+        CanRig("virtual", "x", node_id=200)
+
+
+def _socketcan_available() -> bool:
+    try:
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+    except (AttributeError, OSError):
+        return False
+    return True
+
+
+def test_socketcan_missing_is_an_open_error() -> None:
+    if _socketcan_available():
+        pytest.skip("SocketCAN present: this checks the error path without it")
+    with pytest.raises(HalOpenError, match="socketcan/can0"):
+        CanRig("socketcan", "can0").open()
+
+
+@pytest.mark.skipif(not _socketcan_available(), reason="SocketCAN (AF_CAN) not available here")
+def test_socketcan_vcan0_round_trip() -> None:  # pragma: no cover - rig machines only
+    e = EmulatorThread(transport="can", can_interface="socketcan", can_channel="vcan0").start()
+    rig = CanRig("socketcan", "vcan0", read_timeout_s=0.02)
+    try:
+        rig.open()
+        s = Sample()
+        read_ok(rig, s)
+        rig.write(1.0)
+    finally:
+        rig.close()
+        e.stop()
