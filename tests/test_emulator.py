@@ -1,0 +1,339 @@
+"""hal.emulator: firmware rules on a virtual clock, fault knobs in a thread, and the
+emulator as a real subprocess over a pty."""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import random
+import signal
+import statistics
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from hal import protocol as proto
+from hal.base import STATUS_OK, STATUS_STALE, HalReadError, Sample
+from hal.emulator import (
+    EXIT_DIED,
+    EmulatorOptions,
+    EmulatorThread,
+    FaultyTx,
+    RigFirmware,
+    main,
+)
+from hal.serial import SerialRig
+from maglev_rt.plant import PlantParams, equilibrium_u_v
+
+REPO = Path(__file__).resolve().parents[1]
+MS = 1_000_000
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t_ns = 1_000 * MS
+
+    def __call__(self) -> int:
+        return self.t_ns
+
+    def advance(self, s: float) -> None:
+        self.t_ns += round(s * 1e9)
+
+
+def cmd(u_v: float, flags: int = proto.FLAG_CMD_ARM, seq: int = 1) -> proto.CommandMsg:
+    return proto.CommandMsg(seq, u_v, flags)
+
+
+# ----------------------------------------------------------------------------- firmware
+
+
+def test_firmware_holds_until_first_command() -> None:
+    clk = Clock()
+    fw = RigFirmware(EmulatorOptions(watchdog_s=0.1), clk)
+    clk.advance(5.0)
+    s = fw.tick(clk())
+    assert s.y_v == 0.0 and s.flags == 0 and not fw.started
+    assert s.u_applied_v == pytest.approx(equilibrium_u_v(PlantParams(), 0.0), abs=1e-3)
+    assert not fw.check_watchdog(clk()), "no watchdog before the first command"
+    assert s.t_us == 5_000_000
+
+
+def test_firmware_applies_commands_and_watchdog_latches() -> None:
+    clk = Clock()
+    fw = RigFirmware(EmulatorOptions(watchdog_s=0.1), clk)
+    fw.on_command(cmd(1.0, proto.FLAG_CMD_ARM | proto.FLAG_CMD_CLEAR_WATCHDOG), clk())
+    clk.advance(0.05)
+    s = fw.tick(clk())
+    assert fw.armed and s.flags == proto.FLAG_ARMED
+    assert s.u_applied_v == pytest.approx(1.0)
+    # Exactly the watchdog time: not yet; just past it: trips, once.
+    clk.advance(0.05)
+    assert not fw.check_watchdog(clk())
+    clk.advance(0.001)
+    assert fw.check_watchdog(clk())
+    assert not fw.check_watchdog(clk())
+    clk.advance(0.2)  # the driver slews 1 V -> -3 V at 50 V/s
+    s = fw.tick(clk())
+    assert s.flags == proto.FLAG_WATCHDOG and s.u_applied_v == pytest.approx(proto.SAFE_U_V)
+    assert fw.watchdog_trips == 1
+    # Latched: arming without clearing is ignored.
+    fw.on_command(cmd(2.0), clk())
+    clk.advance(0.1)
+    s = fw.tick(clk())
+    assert fw.tripped and s.u_applied_v == pytest.approx(proto.SAFE_U_V)
+    fw.on_command(cmd(2.0, proto.FLAG_CMD_ARM | proto.FLAG_CMD_CLEAR_WATCHDOG), clk())
+    clk.advance(0.1)
+    s = fw.tick(clk())
+    assert not fw.tripped and fw.armed and s.u_applied_v == pytest.approx(2.0)
+    st = fw.status(clk(), frames_bad=4)
+    assert (st.fw_major, st.watchdog_ms, st.watchdog_trips, st.frames_bad) == (1, 100, 1, 4)
+    assert st.commands_ok == 3 and st.flags == proto.FLAG_ARMED
+
+
+def test_firmware_disarm_command_drives_safe_value() -> None:
+    clk = Clock()
+    fw = RigFirmware(EmulatorOptions(), clk)
+    fw.on_command(cmd(3.0), clk())
+    clk.advance(0.05)
+    fw.on_command(cmd(3.0, flags=0), clk())
+    clk.advance(0.09)  # 6 V at 50 V/s takes 0.12 s from the last command
+    fw.on_command(cmd(3.0, flags=0), clk())
+    clk.advance(0.09)
+    s = fw.tick(clk())
+    assert not fw.armed and not fw.tripped and s.u_applied_v == pytest.approx(proto.SAFE_U_V)
+    clk.advance(0.2)  # a disarmed rig still runs its watchdog
+    assert fw.check_watchdog(clk())
+
+
+def test_faulty_tx_drop_corrupt_delay() -> None:
+    class FakeLink:
+        description = "fake"
+        frames_bad = 0
+
+        def __init__(self) -> None:
+            self.sent: list[Any] = []
+
+        def corrupt(self, frame: bytes, rng: random.Random) -> bytes:
+            return b"X" + frame
+
+        def transmit(self, frame: bytes) -> None:
+            self.sent.append(frame)
+
+    link = FakeLink()
+    tx = FaultyTx(link, EmulatorOptions(delay_s=0.01), random.Random(1))  # type: ignore[arg-type]
+    tx.submit(b"a", 0)
+    assert link.sent == [] and tx.flush(5 * MS) == 10 * MS
+    assert tx.flush(10 * MS) is None and link.sent == [b"a"]
+    link2 = FakeLink()
+    tx2 = FaultyTx(link2, EmulatorOptions(drop_rate=0.5, corrupt_rate=0.5),  # type: ignore[arg-type]
+                   random.Random(2))
+    for _ in range(1000):
+        tx2.submit(b"f", 0)
+    assert 400 < tx2.dropped < 600 and 200 < tx2.corrupted < 300
+    assert len(link2.sent) == 1000 - tx2.dropped
+    assert sum(f == b"Xf" for f in link2.sent) == tx2.corrupted
+
+
+def test_options_validation() -> None:
+    assert EmulatorOptions().problems() == []
+    bad = EmulatorOptions(period_s=0, corrupt_rate=1.5, delay_s=-1, die_after_s=-2)
+    assert len(bad.problems()) == 4
+
+
+# ----------------------------------------------------------------------------- in a thread
+
+
+def collect(rig: SerialRig, duration_s: float, u_v: float | None = None) -> list[tuple[int, float]]:
+    s = Sample()
+    out = []
+    end = time.monotonic() + duration_s
+    while time.monotonic() < end:
+        rig.read(s)
+        if s.status == STATUS_OK:
+            out.append((s.seq, s.y_v))
+        if u_v is not None:
+            rig.write(u_v)
+    return out
+
+
+def test_thread_corrupt_and_drop_are_counted_and_never_delivered() -> None:
+    opts = EmulatorOptions(corrupt_rate=0.2, drop_rate=0.2, seed=3)
+    with EmulatorThread(opts) as e:
+        rig = SerialRig(e.path, read_timeout_s=0.01)
+        rig.open()
+        try:
+            got = collect(rig, 0.6, u_v=-3.0)
+        finally:
+            rig.close()
+        tx = e.stats.tx
+        assert tx is not None and tx.corrupted > 0 and tx.dropped > 0
+    c = rig.counters()
+    rejected = sum(v for k, v in c.items() if k.startswith("rejected_"))
+    assert rejected > 0 and c["seq_lost"] > 0
+    seqs = [q for q, _ in got]
+    assert seqs == sorted(set(seqs)), "only fresh samples, in order"
+    assert all(-10.0 <= y <= 10.0 for _, y in got)
+
+
+def test_thread_stall_goes_stale_and_watchdog_trips() -> None:
+    opts = EmulatorOptions(stall_after_s=0.3, watchdog_s=0.05)
+    with EmulatorThread(opts) as e:
+        rig = SerialRig(e.path, read_timeout_s=0.01)
+        rig.open()
+        try:
+            assert collect(rig, 0.2, u_v=1.0)
+            time.sleep(0.3)
+            rig.read(Sample())  # drain what was sent before the stall
+            assert collect(rig, 0.2, u_v=1.0) == []
+            assert e.firmware is not None and e.firmware.tripped
+            assert e.alive
+        finally:
+            rig.close()
+
+
+def test_thread_die_closes_the_pty() -> None:
+    e = EmulatorThread(EmulatorOptions(die_after_s=0.2)).start()
+    rig = SerialRig(e.path)
+    rig.open()
+    try:
+        with pytest.raises(HalReadError):
+            end = time.monotonic() + 3.0
+            while time.monotonic() < end:
+                rig.read(Sample())
+                time.sleep(0.005)
+        assert e.stats.exit_code == EXIT_DIED
+    finally:
+        rig.close()
+        e.stop()
+
+
+def test_main_usage_errors_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
+    for argv in (["--corrupt-rate", "2"], ["--can-interface", "virtual"], ["--period-s", "0"]):
+        with pytest.raises(SystemExit) as ei:
+            main(argv)
+        assert ei.value.code == 2
+    assert "corrupt_rate" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- subprocess
+
+
+@contextlib.contextmanager
+def emulator_process(*args: str) -> Iterator[tuple[subprocess.Popen[str], str]]:
+    p = subprocess.Popen(
+        [sys.executable, "-m", "hal.emulator", *args], cwd=REPO, text=True,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    )
+    try:
+        assert p.stdout is not None
+        line = p.stdout.readline().strip()
+        assert line, p.stderr.read() if p.stderr else ""
+        yield p, line
+    finally:
+        if p.poll() is None:
+            p.kill()
+        p.wait(5)
+
+
+def test_process_streams_watchdog_and_sigterm() -> None:
+    with emulator_process("--watchdog-s", "0.1", "--seed", "1") as (p, line):
+        assert line.startswith("PTY /dev/")
+        rig = SerialRig(line.split()[1], read_timeout_s=0.01)
+        rig.open()
+        try:
+            s = Sample()
+            stamps = []
+            end = time.monotonic() + 0.5
+            while time.monotonic() < end:
+                rig.read(s)
+                if s.status == STATUS_OK:
+                    stamps.append((s.seq, rig.rig_t_us))
+                rig.write(1.0)
+            assert 40 <= len(stamps) <= 150
+            steps = [(t1 - t0) / (q1 - q0) for (q0, t0), (q1, t1) in itertools.pairwise(stamps)]
+            assert 4000 <= statistics.median(steps) <= 6000, "~5 ms between samples"
+            assert rig.u_applied_v == pytest.approx(1.0, abs=1e-3)
+            assert not rig.watchdog_tripped
+            # No more commands: the rig goes safe by itself within the watchdog time + slew.
+            end = time.monotonic() + 0.6
+            while time.monotonic() < end:
+                rig.read(s)
+                time.sleep(0.005)
+            assert rig.watchdog_tripped and rig.u_applied_v == pytest.approx(proto.SAFE_U_V)
+            assert rig.last_status is not None and rig.last_status.watchdog_trips == 1
+        finally:
+            rig.close()
+        p.send_signal(signal.SIGTERM)
+        assert p.wait(5) == 0
+        assert p.stderr is not None and "watchdog trips" in p.stderr.read()
+
+
+def test_process_corruption_counted_by_host_decoder() -> None:
+    with emulator_process("--corrupt-rate", "0.3", "--drop-rate", "0.1", "--print", "url") as (
+        p, line
+    ):
+        assert line.startswith("serial:///dev/")
+        rig = SerialRig(line.removeprefix("serial://"), read_timeout_s=0.01)
+        rig.open()
+        try:
+            got = collect(rig, 0.5)
+        finally:
+            rig.close()
+        c = rig.counters()
+        assert sum(v for k, v in c.items() if k.startswith("rejected_")) > 5
+        assert c["seq_lost"] > 5
+        assert got and all(-10.0 <= y <= 10.0 for _, y in got)
+        p.terminate()
+        assert p.wait(5) == 0
+
+
+def test_process_die_after_host_sees_error_or_stale() -> None:
+    with emulator_process("--die-after-s", "0.4") as (p, line):
+        rig = SerialRig(line.split()[1], read_timeout_s=0.01)
+        rig.open()
+        try:
+            assert collect(rig, 0.2)
+            assert p.wait(5) == EXIT_DIED
+            s = Sample()
+            outcome = "stale"
+            try:
+                for _ in range(50):
+                    rig.read(s)
+                    assert s.status == STATUS_STALE
+            except HalReadError as exc:
+                outcome = "error"
+                assert line.split()[1] in str(exc)
+            # The contract allows stale or an error; on Linux a dead pty master is a hang-up.
+            assert outcome == "error"
+        finally:
+            rig.close()
+
+
+def test_process_stall_then_sigterm() -> None:
+    with emulator_process("--stall-after-s", "0.2") as (p, line):
+        rig = SerialRig(line.split()[1], read_timeout_s=0.01)
+        rig.open()
+        try:
+            time.sleep(0.35)
+            rig.read(Sample())
+            assert collect(rig, 0.2) == []
+            assert p.poll() is None
+        finally:
+            rig.close()
+        p.send_signal(signal.SIGTERM)
+        assert p.wait(5) == 0
+
+
+def test_process_help() -> None:
+    out = subprocess.run([sys.executable, "-m", "hal.emulator", "--help"], cwd=REPO,
+                         capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0
+    for flag in ("--corrupt-rate", "--drop-rate", "--delay-s", "--stall-after-s",
+                 "--die-after-s", "--seed", "--watchdog-s", "--noise-std-v", "--k-scale",
+                 "--can-interface", "--can-channel"):
+        assert flag in out.stdout
