@@ -1169,3 +1169,22 @@ def _emit(obj: Any, path: str, lines: list[str], comments: bool, default: Any) -
         lines.append(f"[{sub}]")
         _emit(getattr(obj, f.name), sub, lines, comments,
               None if default is None else getattr(default, f.name))
+
+
+def with_overrides(cfg: Config, changes: dict[str, Any], source: str = "<overrides>") -> Config:
+    """A copy of ``cfg`` with dotted keys changed, validated like a file.
+
+    ``with_overrides(cfg, {"controller.prediction_horizon": 10})``; array values (the
+    reference profile) are given as lists of dicts. Raises :class:`ConfigError`.
+    """
+    data = config_to_dict(cfg)
+    for dotted, value in changes.items():
+        *parents, leaf = dotted.split(".")
+        node = data
+        for p in parents:
+            node = node[p]
+        if leaf not in node:
+            raise ConfigError([_problem(dotted, value, "an existing key",
+                                        f"unknown key `{dotted}`")], source)
+        node[leaf] = value
+    return parse_config(data, source)

@@ -83,7 +83,7 @@ class ControlLoop:
         self.safe_hold_cycles = 2
         c = stats.col
         self._c = (c["cycle"], c["t_s"], c["y_v"], c["r_v"], c["ydot_v_per_s"], c["d_v"],
-                   c["u_cmd_v"], c["u_v"], c["du_v"], c["slack_v"], c["qp_path"],
+                   c["u_cmd_v"], c["u_v"], c["du_v"], c["du_cmd_v"], c["slack_v"], c["qp_path"],
                    c["qp_status"], c["qp_iters"], c["qp_us"], c["lateness_us"],
                    c["compute_us"], c["read_us"], c["estimate_us"], c["control_us"],
                    c["write_us"], c["state"], c["miss"], c["skipped"])
@@ -208,7 +208,7 @@ class ControlLoop:
             sup.check_ramp(u_out)
         st = self.stats
         i = st.count % st.capacity
-        (c_cycle, c_t, c_y, c_r, c_yd, c_d, c_ucmd, c_u, c_du, c_slack, c_path, c_status,
+        (c_cycle, c_t, c_y, c_r, c_yd, c_d, c_ucmd, c_u, c_du, c_ducmd, c_slack, c_path, c_status,
          c_iters, c_qp, c_late, c_comp, c_read, c_est, c_ctrl, c_write, c_state, c_miss,
          c_skip) = self._c
         c_cycle[i] = k
@@ -220,6 +220,7 @@ class ControlLoop:
         c_ucmd[i] = u_req
         c_u[i] = u_out
         c_du[i] = u_out - u_last
+        c_ducmd[i] = ctrl.du_v if path >= 0 else 0.0
         c_slack[i] = ctrl.slack_v if path >= 0 else 0.0
         c_path[i] = path
         c_status[i] = qp_status

@@ -18,7 +18,7 @@ Formulation (exactly the paper's, in deviations from ``(y_bar, u_bar)``)
 - Constraints (eq. 13): ``du_min <= du <= du_max`` (box), ``u_min <= u[k-1] + T_M dU <= u_max``
   (M rows) and ``y_min <= P dU + Q xi <= y_max`` (N rows), the last hard (as the paper) or
   soft: one slack ``s >= 0`` shared by all output rows, ``y_min - s <= yhat <= y_max + s``,
-  with the exact (L1) penalty ``slack_weight * s`` plus ``1e-6 s^2`` for strict convexity,
+  with the exact (L1) penalty ``slack_weight * s`` plus ``1e-2 s^2 / 2`` for strict convexity,
   so the QP is always feasible and ``s = 0`` whenever the hard problem is feasible (for a
   large enough weight).
 
@@ -44,7 +44,7 @@ from maglev_rt.qp import SOLVED, QpData, QpSolver
 FloatArray = NDArray[np.float64]
 
 OUTPUT_CONSTRAINT_CHOICES = ("soft", "hard", "off")
-_SLACK_QUADRATIC = 1e-6
+_SLACK_QUADRATIC = 1e-2  # V^-2; strict convexity, negligible beside the L1 weight
 
 
 @dataclass(frozen=True)

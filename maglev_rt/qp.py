@@ -177,6 +177,10 @@ class PiqpSolver(QpSolver):
         s.settings.max_iter = self.max_iter
         s.settings.eps_abs = self.eps_abs
         s.settings.eps_rel = self.eps_rel
+        # the default duality-gap tolerance (1e-8) stops ~1e-4 short of the optimum on this
+        # ill-conditioned problem; the residual tolerances alone do not catch it
+        s.settings.eps_duality_gap_abs = self.eps_abs * 1e-3
+        s.settings.eps_duality_gap_rel = self.eps_rel * 1e-2
         g = data.g if data.m else None
         lo = data.lo if data.m else None
         hi = data.hi if data.m else None
@@ -281,18 +285,20 @@ class WarmStartSolver(QpSolver):
     primal_tol : allowed constraint violation for acceptance (absolute, plus relative to
         the bound's magnitude).
     dual_tol : allowed wrong-sign multiplier magnitude.
-    active_tol : distance to a bound under which a backend solution's row is active.
+    active_tols : distances to a bound under which a backend solution's row is taken as
+        active, tried in turn until the KKT check accepts one.
     cache_size : active sets whose KKT inverse is kept.
     """
 
     def __init__(self, backend: QpSolver, primal_tol: float = 1e-9, dual_tol: float = 1e-9,
-                 active_tol: float = 1e-6, cache_size: int = 256) -> None:
+                 active_tols: tuple[float, ...] = (1e-6, 1e-4, 1e-3),
+                 cache_size: int = 256) -> None:
         super().__init__()
         self.backend = backend
         self.name = f"warm+{backend.name}"
         self.primal_tol = primal_tol
         self.dual_tol = dual_tol
-        self.active_tol = active_tol
+        self.active_tols = active_tols
         self.cache_size = cache_size
         self._cache: dict[bytes, _ActiveSet | None] = {}
         self._current: _ActiveSet | None = None
@@ -382,16 +388,16 @@ class WarmStartSolver(QpSolver):
         np.copyto(self.x, x)
         return True
 
-    def _active_from(self, x: FloatArray) -> tuple[NDArray[np.intp], NDArray[np.int8]]:
-        """Active rows of a backend solution, kept linearly independent (greedy)."""
+    def _active_from(self, x: FloatArray, tol: float) -> tuple[NDArray[np.intp], NDArray[np.int8]]:
+        """Rows of a backend solution within ``tol`` of a bound, kept linearly independent."""
         self._load_bounds()
         ax = self._a_all @ x
         na = self._n_all
         lo, hi = self._bounds[:na], self._bounds[na:]
         scale = 1.0 + np.minimum(np.abs(np.where(np.isfinite(hi), hi, 0.0)), 1e12)
-        up = np.isfinite(hi) & (hi - ax <= self.active_tol * scale)
+        up = np.isfinite(hi) & (hi - ax <= tol * scale)
         scale = 1.0 + np.minimum(np.abs(np.where(np.isfinite(lo), lo, 0.0)), 1e12)
-        dn = np.isfinite(lo) & (ax - lo <= self.active_tol * scale) & ~up
+        dn = np.isfinite(lo) & (ax - lo <= tol * scale) & ~up
         rows: list[int] = []
         sides: list[int] = []
         n = x.shape[0]
@@ -415,15 +421,18 @@ class WarmStartSolver(QpSolver):
         self.iterations = self.backend.iterations
         if status != SOLVED:
             return status
+        # Polish to the exact optimum: read the active set off the backend's answer, with
+        # a tolerance ladder (an interior-point answer may sit ~1e-5 off a bound on an
+        # ill-conditioned problem); the exact KKT check decides, so a wrong guess only
+        # costs time.
+        for tol in self.active_tols:
+            rows, sides = self._active_from(self.backend.x, tol)
+            cand = self._entry(rows, sides)
+            if cand is not None and self._try(cand):
+                self._current = cand
+                return SOLVED
         np.copyto(self.x, self.backend.x)
-        rows, sides = self._active_from(self.backend.x)
-        cand = self._entry(rows, sides)
-        self._load_bounds()
-        if cand is not None and self._try(cand):  # polish to the exact optimum
-            self._current = cand
-        else:
-            np.copyto(self.x, self.backend.x)
-            self._current = None
+        self._current = None
         return SOLVED
 
 

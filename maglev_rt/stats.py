@@ -22,6 +22,7 @@ COLUMNS: dict[str, type] = {
     "u_cmd_v": np.float64,      # what the controller (or fallback/safe ramp) asked for
     "u_v": np.float64,          # what was written (after saturation and slew)
     "du_v": np.float64,         # written move u[k] - u[k-1]
+    "du_cmd_v": np.float64,     # the controller's move (before the limits; 0 when none)
     "slack_v": np.float64,      # output-constraint slack of the QP
     "qp_path": np.int8,         # qp.PATH_* (warm/full/fallback/unconstrained), -1 none
     "qp_status": np.int8,       # qp status, -1 when no QP ran
