@@ -315,3 +315,16 @@ def test_seq_unwrapper() -> None:
     assert u.update(1) and u.resyncs == 1 and u.value == 65540
     u.reset()
     assert u.update(10) and u.value == 10
+
+
+def test_spec_examples_in_docs() -> None:
+    """The example frames printed in docs/serial-protocol.md."""
+    from hal.can import CanCodec
+
+    assert P.encode_sample(42, 123456, -0.25, 2.5, P.FLAG_ARMED).hex(" ") == (
+        "04 01 01 2a 01 01 04 40 e2 01 08 0c fe 88 13 01 4b 4d 00")
+    assert P.encode_command(1, 1.0, 3).hex(" ") == "04 01 02 01 01 01 06 d0 07 03 f6 08 00"
+    c = CanCodec(1)
+    assert c.encode_command(1, 1.0, 3).hex(" ") == "d0 07 03 00 00 01 00 5c"
+    assert c.encode_sample(42, -0.25, 2.5, 1).hex(" ") == "0c fe 88 13 01 2a 00 b1"
+    assert P.PAYLOAD_LEN == {P.TYPE_SAMPLE: 17, P.TYPE_COMMAND: 11, P.TYPE_STATUS: 31}
