@@ -264,7 +264,10 @@ def cmd_run(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``maglev-rt`` console script."""
     argv = sys.argv[1:] if argv is None else argv
-    args = _parser().parse_args(argv)
+    if argv and argv[0] in ("ctl", "emulate", "view"):  # their own parsers take the rest
+        args = argparse.Namespace(command=argv[0], args=argv[1:])
+    else:
+        args = _parser().parse_args(argv)
     if args.command == "check-config":
         return cmd_check_config(args.path)
     if args.command == "run":

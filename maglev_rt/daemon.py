@@ -155,7 +155,8 @@ class Session:
 
 def build_session(cfg: Config, clock: str = "virtual", duration_s: float | None = None,
                   solver: QpSolver | None = None, device: Device | None = None,
-                  stats_capacity: int | None = None) -> Session:
+                  stats_capacity: int | None = None,
+                  enforce_deadlines: bool | None = None) -> Session:
     """Build and open everything the configuration describes.
 
     Parameters
@@ -166,6 +167,8 @@ def build_session(cfg: Config, clock: str = "virtual", duration_s: float | None 
     solver : a QP solver to use instead of the configured one (tests: test doubles).
     device : a device to use instead of the configured backend (tests).
     stats_capacity : rows of the statistics ring (default: the whole run, if bounded).
+    enforce_deadlines : compare QP and cycle times with their budgets (default: with the
+        real clock only; in virtual time budgets would make runs non-deterministic).
 
     Raises
     ------
@@ -209,7 +212,8 @@ def build_session(cfg: Config, clock: str = "virtual", duration_s: float | None 
     supervisor = Supervisor(safety_limits(cfg), period_s)
     monitor = DeadlineMonitor(period_s, cfg.deadline.compute_budget_fraction,
                               cfg.deadline.qp_budget_fraction, cfg.deadline.fault_after_misses,
-                              enforce_time=not clk.virtual)
+                              enforce_time=(not clk.virtual) if enforce_deadlines is None
+                              else enforce_deadlines)
     reference = Reference([(s.t_s, s.r_v) for s in cfg.reference.profile],
                           cfg.reference.repeat)
     if stats_capacity is None:

@@ -88,16 +88,20 @@ class ControlLoop:
                    c["compute_us"], c["read_us"], c["estimate_us"], c["control_us"],
                    c["write_us"], c["state"], c["miss"], c["skipped"])
 
+    def start(self, t0_ns: int) -> None:
+        """Set the time origin (the first deadline) and the initial input."""
+        self._t0_ns = t0_ns
+        self._u_prev = self.limiter.u_v
+        self._held = 0
+
     def run(self) -> None:
         """Run cycles until the supervisor reaches ``safe``."""
         clock = self.clock
         deadline = clock.now_ns()
-        self._t0_ns = deadline
-        self._u_prev = self.limiter.u_v
-        self._held = 0
+        self.start(deadline)
         while True:
             clock.sleep_until(deadline)
-            if self._cycle(deadline):
+            if self.cycle(deadline):
                 break
             deadline += self.period_ns
             now = clock.now_ns()
@@ -107,8 +111,9 @@ class ControlLoop:
                 self.skipped_periods += skipped
                 self.stats.col["skipped"][(self.stats.count - 1) % self.stats.capacity] = skipped
 
-    def _cycle(self, deadline_ns: int) -> bool:
-        """One cycle; True when the loop should end."""
+    def cycle(self, deadline_ns: int) -> bool:
+        """One cycle for the period starting at ``deadline_ns``; True when the loop should
+        end (:meth:`run` calls it; tests may drive it directly after :meth:`start`)."""
         wake_ns = self.clock.now_ns()
         p0 = _perf_ns()
         sup = self.supervisor

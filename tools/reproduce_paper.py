@@ -126,9 +126,13 @@ def evaluate_claims(m: dict[str, dict[str, Any]], tr: dict[str, Trace]) -> list[
         "criterion: |mean error over the last 0.2 s| < 2 % of the step")
     st_i = [m[f"5.3-eta{e}"]["settling_s"] for e in ("0.05", "0.1", "0.2")]
     mono = all(v is not None for v in st_i) and all(a > b for a, b in pairwise(st_i))
+    late = [float(np.mean(np.abs(t.r_v - t.y_v)[t.t_s >= 0.3]))
+            for t in (tr[f"5.3-eta{e}"] for e in ("0.05", "0.1", "0.2"))]
     add("5.3", "the correction is faster for larger eta",
-        "settling s (eta = 0.05, 0.1, 0.2) " + ", ".join(_fmt(v, 3) for v in st_i), mono,
-        "" if mono else "holds from 0.05 to 0.1; see the note below the table")
+        "settling s (eta = 0.05, 0.1, 0.2) " + ", ".join(_fmt(v, 3) for v in st_i)
+        + "; mean |e| after 0.3 s " + ", ".join(f"{v * 1e3:.3g} mV" for v in late), mono,
+        "" if mono else "by settling time it holds from 0.05 to 0.1 only; by the mean error "
+        "after 0.3 s (a measure chosen after seeing that) it holds for all three")
     clean = m["5.1-N20-M4"]["rms_error_v"]
     r1, r10, r100 = (m[f"5.4-rho{r}"]["rms_error_v"] for r in (1, 10, 100))
     add("5.4", "sensor noise (0.01 V) with the numerical derivative degrades tracking",

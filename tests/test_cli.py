@@ -1,0 +1,129 @@
+"""The ``maglev-rt`` command as a real subprocess: real time, signals, ctl, exit codes."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import stat
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+EXE = [sys.executable, "-m", "maglev_rt.cli"]
+
+
+def write_config(tmp: Path, extra: str = "") -> Path:
+    p = tmp / "cfg.toml"
+    p.write_text(f'[control]\nsocket_path = "{tmp / "ctl.sock"}"\n'
+                 "[telemetry]\nenabled = false\n" + extra)
+    return p
+
+
+def start(cfg: Path, *args: str) -> subprocess.Popen[str]:
+    return subprocess.Popen([*EXE, "run", "--config", str(cfg), *args], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def wait_for(path: Path, timeout_s: float = 15.0) -> None:
+    t_end = time.monotonic() + timeout_s
+    while not path.exists():
+        assert time.monotonic() < t_end, f"{path} never appeared"
+        time.sleep(0.05)
+
+
+def ctl(cfg: Path, *args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([*EXE, "ctl", "--config", str(cfg), *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=20)
+
+
+def test_sigterm_lands_ramps_and_writes_stats(tmp_path: Path) -> None:
+    cfg = write_config(tmp_path)
+    stats = tmp_path / "stats.json"
+    p = start(cfg, "--duration", "3", "--stats-json", str(stats))
+    wait_for(tmp_path / "ctl.sock")
+    time.sleep(1.5)
+    p.send_signal(signal.SIGTERM)
+    out, _ = p.communicate(timeout=30)
+    assert p.returncode == 0, out
+    assert "stop: signal SIGTERM" in out and "ramp_down->safe" in out
+    d = json.loads(stats.read_text())
+    assert d["final_state"] == "safe" and d["faults"] == []
+    assert d["stop_reason"] == "signal SIGTERM"
+    assert d["cycles"] > 200 and d["period_s"] == 0.005
+    assert not (tmp_path / "ctl.sock").exists()  # removed on exit
+
+
+def test_ctl_setpoint_status_and_stop(tmp_path: Path) -> None:
+    cfg = write_config(tmp_path, "[reference]\nprofile = [{t_s = 0.0, r_v = 0.0}]\n")
+    p = start(cfg, "--duration", "30", "--quiet")
+    sock = tmp_path / "ctl.sock"
+    wait_for(sock)
+    try:
+        assert stat.S_IMODE(os.stat(sock).st_mode) == 0o600
+        time.sleep(0.3)
+        ok = ctl(cfg, "setpoint", "0.3")
+        assert ok.returncode == 0, ok.stdout + ok.stderr
+        bad = ctl(cfg, "setpoint", "5")
+        assert bad.returncode == 1 and "refused" in (bad.stdout + bad.stderr)
+        time.sleep(1.0)
+        st = ctl(cfg, "status", "--json")
+        assert st.returncode == 0, st.stderr
+        status = json.loads(st.stdout)
+        status = status.get("status", status)
+        assert status["r_v"] == pytest.approx(0.3) and abs(status["y_v"] - 0.3) < 0.02
+        assert ctl(cfg, "stop").returncode == 0
+        out, _ = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0, out
+    assert "stop: ctl stop command" in out
+
+
+def test_ctl_without_daemon_says_so(tmp_path: Path) -> None:
+    r = ctl(write_config(tmp_path), "status")
+    assert r.returncode == 3 and "no maglev-rt daemon" in (r.stdout + r.stderr)
+
+
+def test_bad_config_exits_2_before_touching_hardware(tmp_path: Path) -> None:
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text("[controller]\nprediction_horizon = 3\ncontrol_horizon = 4\nhorizn = 1\n"
+                   "[hal]\nbackend = \"daq\"\n")
+    r = subprocess.run([*EXE, "run", "--config", str(cfg)], cwd=ROOT, capture_output=True,
+                       text=True, timeout=30)
+    assert r.returncode == 2
+    assert "controller.control_horizon" in r.stderr and "controller.horizn" in r.stderr
+    assert "comedi" not in r.stderr  # nothing was opened
+    c = subprocess.run([*EXE, "check-config", str(cfg)], cwd=ROOT, capture_output=True,
+                       text=True, timeout=30)
+    assert c.returncode == 2 and "did you mean" in c.stderr
+    good = subprocess.run([*EXE, "check-config", str(ROOT / "config.toml")], cwd=ROOT,
+                          capture_output=True, text=True, timeout=30)
+    assert good.returncode == 0 and "prediction_horizon = 20" in good.stdout
+
+
+def test_usage_and_device_errors(tmp_path: Path) -> None:
+    serial = write_config(tmp_path, '[hal]\nbackend = "serial"\n')
+    r = subprocess.run([*EXE, "run", "--config", str(serial), "--clock", "virtual"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2 and "virtual needs the simulated rig" in r.stderr
+    daq = write_config(tmp_path, '[hal]\nbackend = "daq"\n[hal.daq]\ndevice = "/dev/nonexistent-comedi"\n')
+    r = subprocess.run([*EXE, "run", "--config", str(daq), "--duration", "1"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 3, r.stderr
+    assert "/dev/nonexistent-comedi" in r.stderr
+
+
+def test_virtual_clock_run_is_fast_and_reports(tmp_path: Path) -> None:
+    stats = tmp_path / "s.json"
+    r = subprocess.run([*EXE, "run", "--config", str(write_config(tmp_path)), "--clock",
+                        "virtual", "--duration", "20", "--stats-json", str(stats)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+    d = json.loads(stats.read_text())
+    assert d["clock"] == "virtual" and d["cycles"] >= 4000 and d["final_state"] == "safe"
