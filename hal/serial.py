@@ -33,6 +33,7 @@ message.
 from __future__ import annotations
 
 import contextlib
+import os
 import select
 import time
 from typing import Any
@@ -65,6 +66,7 @@ from hal.protocol import (
 
 #: Default baud rate (ignored by USB CDC and ptys). A SAMPLE is 19 bytes every 5 ms.
 DEFAULT_BAUDRATE = 1_000_000
+_READ_CHUNK = 4096
 
 
 class SerialRig(Device):
@@ -142,11 +144,17 @@ class SerialRig(Device):
             raise HalOpenError(f"serial: cannot open {self.port!r}: {e}") from e
         # pyserial's posix open() already puts the tty in raw mode (no echo, no line
         # editing, no CR/LF mapping); tests check it on a pty.
-        try:
-            fd = ser.fileno()
-        except Exception:
-            fd = None
-        self._fd = fd if isinstance(fd, int) else None
+        # A local tty (serialposix): read its non-blocking descriptor directly, one
+        # syscall per drain. URL handlers (loop://, socket://, rfc2217://) go through
+        # pyserial, which may decode a protocol on top of the descriptor.
+        self._fd = None
+        if isinstance(ser, serial.Serial) and hasattr(ser, "fd"):
+            try:
+                fd = ser.fileno()
+                os.set_blocking(fd, False)
+                self._fd = fd
+            except (serial.SerialException, OSError, ValueError):
+                self._fd = None
         try:
             ser.reset_input_buffer()
         except (serial.SerialException, OSError) as e:
@@ -196,14 +204,30 @@ class SerialRig(Device):
                 self._n_unexpected += 1
 
     def _drain(self, ser: Any) -> None:
-        """Read everything queued now; with a file descriptor, also notice a hang-up."""
-        n = ser.in_waiting
-        if n:
-            self._consume(ser.read(n))
-        elif self._fd is not None:
-            ready, _, _ = select.select([self._fd], [], [], 0.0)
-            if ready:  # readable with nothing queued: data raced in, or the peer hung up
-                self._consume(ser.read(ser.in_waiting or 1))
+        """Read everything queued now (a hang-up of the peer raises)."""
+        fd = self._fd
+        if fd is None:
+            n = ser.in_waiting
+            if n:
+                self._consume(ser.read(n))
+            return
+        while True:
+            try:
+                data = os.read(fd, _READ_CHUNK)
+            except BlockingIOError:
+                return
+            if not data:
+                # pyserial sets VMIN = 0: an empty read means no data, unless the device
+                # also reports readiness (a disconnected device; a pty hang-up raises EIO).
+                ready, _, _ = select.select([fd], [], [], 0.0)
+                if ready:
+                    raise serial.SerialException(
+                        "device reports readiness to read but returned no data (disconnected?)"
+                    )
+                return
+            self._consume(data)
+            if len(data) < _READ_CHUNK:
+                return
 
     def _wait(self, ser: Any) -> None:
         """Wait up to ``read_timeout_s`` for a new sample."""
@@ -216,7 +240,6 @@ class SerialRig(Device):
                 ready, _, _ = select.select([self._fd], [], [], remaining)
                 if not ready:
                     return
-                self._consume(ser.read(ser.in_waiting or 1))
             else:
                 data = ser.read(1)  # blocks up to the port timeout (= read_timeout_s)
                 if not data:

@@ -40,7 +40,7 @@ def run(cfg: Config, duration_s: float, **kw: object) -> Session:
 def test_default_profile_is_tracked_and_summary_has_every_key() -> None:
     s = run(Config(), 9.0)
     d = summarise(s)
-    assert SUMMARY_KEYS <= d.keys()
+    assert d.keys() >= SUMMARY_KEYS
     assert d["final_state"] == "safe" and d["faults"] == [] and s.exit_code == EXIT_OK
     assert d["stop_reason"].startswith("end of run")
     assert d["rms_tracking_error_v"] < 0.03

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from maglev_rt.config import Config
-from tools.paper_scenarios import Scenario, paper_scenarios, run_scenario
+from tools.paper_scenarios import paper_scenarios, run_scenario
 
 BASE = Config()
 SC = {s.id: s for s in paper_scenarios(seeds_54=8)}
