@@ -424,7 +424,7 @@ class CanRig(Device):
                 while msg is not None:
                     self._take(msg)
                     msg = bus.recv(0.0)
-        except can.CanError as e:
+        except Exception as e:  # CanError, or e.g. struct.error from a serial interface
             raise HalReadError(f"can: read from {self.interface}/{self.channel} failed: {e}") from e
         if self._fresh:
             self._t_ns = self._now_ns()
@@ -452,7 +452,7 @@ class CanRig(Device):
             raise HalWriteError(f"can: cannot encode u_v={u_v!r}: {e}") from e
         try:
             bus.send(self._tx)
-        except can.CanError as e:
+        except Exception as e:
             raise HalWriteError(f"can: write to {self.interface}/{self.channel} failed: {e}") from e
         self._clear_pending = False
         self._n_commands += 1

@@ -374,3 +374,17 @@ def test_socketcan_vcan0_round_trip() -> None:  # pragma: no cover - rig machine
     finally:
         rig.close()
         e.stop()
+
+
+def test_canrig_bus_failure_becomes_hal_errors() -> None:
+    rig = CanRig("virtual", fresh_channel())
+    rig.open()
+    try:
+        assert rig._bus is not None
+        rig._bus.shutdown()  # the bus fails under the backend
+        with pytest.raises(HalReadError, match="virtual/"):
+            rig.read(Sample())
+        with pytest.raises(HalWriteError, match="virtual/"):
+            rig.write(0.0)
+    finally:
+        rig.close()
