@@ -12,6 +12,8 @@ import tty
 from collections.abc import Iterator
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hal import protocol as proto
 from hal.base import (
@@ -281,5 +283,32 @@ def test_pty_garbage_is_counted_not_delivered(fw: FakeFirmware) -> None:
         assert (s.seq, s.y_v) == (7, pytest.approx(0.25))
         c = rig.counters()
         assert c["rejected_bad_length"] + c["rejected_bad_cobs"] == 2
+    finally:
+        rig.close()
+
+
+@settings(max_examples=100, deadline=None)
+@given(data=st.binary(max_size=300), seed=st.integers(0, 2**31))
+def test_loop_random_and_mutated_bytes_never_raise_out_of_the_backend(
+    data: bytes, seed: int
+) -> None:
+    import random
+
+    rng = random.Random(seed)
+    sent = [proto.encode_sample(i + 1, 0, rng.randint(-20000, 20000) * proto.VOLT_LSB_V, 0.0, 0)
+            for i in range(3)]
+    stream = bytearray(data + b"".join(sent))
+    if stream and rng.random() < 0.5:
+        stream[rng.randrange(len(stream))] ^= rng.randrange(1, 256)
+    rig = SerialRig("loop://")
+    rig.open()
+    try:
+        rig.serial_port.write(bytes(stream))
+        s = Sample()
+        rig.read(s)  # never raises on any input
+        assert s.status in (STATUS_OK, STATUS_STALE, STATUS_INVALID)
+        if s.status != STATUS_STALE:
+            assert -10.0 <= s.y_v <= 10.0
+            assert s.seq in (1, 2, 3), "only frames that were sent, never a corrupted one"
     finally:
         rig.close()
