@@ -1,0 +1,1091 @@
+"""The control socket: local commands to a running daemon (`maglev-rt ctl status|setpoint|stop`).
+
+A UNIX-domain stream socket (mode 0600, removed on close) speaking newline-delimited JSON:
+one object per line in, one object per line out::
+
+    {"cmd": "status"}                 -> {"ok": true, "status": {...}}
+    {"cmd": "setpoint", "r_v": 0.5}   -> {"ok": true}  or  {"ok": false, "error": "..."}
+    {"cmd": "stop"}                   -> {"ok": true}
+
+Anything malformed gets ``{"ok": false, "error": "<what was wrong>"}``, never reaches a
+callback, and leaves the connection usable (except an over-long line, which closes it).
+
+Threading and the real-time loop
+--------------------------------
+The server is one daemon thread running a :mod:`selectors` loop over non-blocking sockets;
+it never runs on the control thread and the control thread never waits for it. The three
+callbacks run on the server thread and must only read or set values (a snapshot for
+``status_fn``, a validated assignment for ``setpoint_fn``, a flag for ``stop_fn``); they
+must not take a lock the loop holds across a cycle. Under CPython the remaining way a
+client could disturb the loop is CPU (the GIL), so the server's work is bounded per
+client and per wake-up: reads are 4 KiB at a time, a connection with a request pending
+or replies unsent is not read further (back-pressure instead of buffering), at most
+``_BATCH_LINES`` requests are served per connection per round, and all requests share a
+token bucket (``max_requests_per_s``). Other limits: ``max_line_bytes`` per request line
+(longer: error reply, then close), ``max_connections`` at once (the next one gets an error
+reply and is closed), and ``idle_timeout_s``: a connection must complete a request (or
+receive reply bytes) at least that often, so a silent client or one trickling a byte per
+second is closed with an error line.
+
+Start-up and shutdown
+---------------------
+:meth:`ControlSocketServer.start` refuses a path where another daemon is listening
+(:class:`SocketInUseError`) or where a non-socket file exists (:class:`PathNotSocketError`),
+removes a stale socket file left by a dead process, binds under ``umask(0o177)`` (the umask
+is process-wide, so it is held only around ``bind``; anything another thread creates in
+that instant is made more private, never less), then ``chmod 0600`` and verifies. Probe,
+unlink and bind are serialised against other starts and closes by an ``flock`` on the
+socket's directory (held for milliseconds), so two daemons starting at once cannot both
+believe they own the path. :meth:`~ControlSocketServer.close` removes the file only if it
+is still the one this server bound.
+
+Client side
+-----------
+:func:`request` sends one message and returns the reply; failures to reach the daemon are
+:class:`NoDaemonError` (also :class:`FileNotFoundError` or :class:`ConnectionRefusedError`),
+:class:`DaemonTimeoutError` (also :class:`TimeoutError`) or :class:`ControlProtocolError`,
+all :class:`ControlSocketError` (an :class:`OSError`). :func:`ctl_main` is the CLI.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import difflib
+import enum
+import errno
+import fcntl
+import json
+import logging
+import math
+import os
+import selectors
+import socket
+import stat
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+__all__ = [
+    "EXIT_NO_DAEMON",
+    "EXIT_OK",
+    "EXIT_REFUSED",
+    "EXIT_USAGE",
+    "ControlProtocolError",
+    "ControlSocketError",
+    "ControlSocketServer",
+    "DaemonNotListeningError",
+    "DaemonSocketMissingError",
+    "DaemonTimeoutError",
+    "NoDaemonError",
+    "PathNotSocketError",
+    "SocketInUseError",
+    "ctl_main",
+    "format_status",
+    "request",
+]
+
+_log = logging.getLogger(__name__)
+
+#: Keys each command takes besides ``cmd``.
+COMMANDS: dict[str, tuple[str, ...]] = {"status": (), "setpoint": ("r_v",), "stop": ()}
+
+EXIT_OK, EXIT_REFUSED, EXIT_USAGE, EXIT_NO_DAEMON = 0, 1, 2, 3
+
+_RECV_BYTES = 4096  # one read per readiness event
+_BATCH_LINES = 8  # requests served per connection per selector round
+_ACCEPT_BATCH = 16  # connections accepted per selector round
+_BACKLOG = 16
+_MAX_REPLY_BYTES = 1 << 20  # client side: a reply longer than this is a protocol error
+_MSG_NOSIGNAL = getattr(socket, "MSG_NOSIGNAL", 0)
+_LISTENER, _WAKE = object(), object()
+
+
+# --------------------------------------------------------------------------- errors
+
+
+class ControlSocketError(OSError):
+    """Base of the control socket's errors (an :class:`OSError`)."""
+
+
+class SocketInUseError(ControlSocketError):
+    """Another daemon is already listening on the socket path."""
+
+
+class PathNotSocketError(ControlSocketError, FileExistsError):
+    """The socket path exists and is not a socket (it is never removed)."""
+
+
+class NoDaemonError(ControlSocketError, ConnectionError):
+    """No daemon is listening on the socket path."""
+
+
+class DaemonSocketMissingError(NoDaemonError, FileNotFoundError):
+    """The socket file does not exist."""
+
+
+class DaemonNotListeningError(NoDaemonError, ConnectionRefusedError):
+    """The socket file exists but nothing listens on it (a stale file)."""
+
+
+class DaemonTimeoutError(ControlSocketError, TimeoutError):
+    """The daemon did not answer in time."""
+
+
+class ControlProtocolError(ControlSocketError):
+    """The daemon's reply was missing, too long or not a JSON object."""
+
+
+# --------------------------------------------------------------------------- server
+
+
+class _Bucket:
+    """Token bucket: ``rate`` tokens per second, at most ``burst`` saved."""
+
+    __slots__ = ("at_s", "burst", "rate", "tokens")
+
+    def __init__(self, rate: float, burst: float, now_s: float) -> None:
+        self.rate, self.burst, self.tokens, self.at_s = rate, burst, burst, now_s
+
+    def take(self, now_s: float) -> bool:
+        self.tokens = min(self.burst, self.tokens + (now_s - self.at_s) * self.rate)
+        self.at_s = now_s
+        if self.tokens < 1.0:
+            return False
+        self.tokens -= 1.0
+        return True
+
+    def wait_s(self, now_s: float) -> float:
+        """Seconds until a token is available (0 if one is)."""
+        have = min(self.burst, self.tokens + (now_s - self.at_s) * self.rate)
+        return max(0.0, (1.0 - have) / self.rate)
+
+
+class _Conn:
+    """One client connection: its buffers and when it last made progress."""
+
+    __slots__ = ("closing", "events", "inbuf", "last_s", "outbuf", "sock")
+
+    def __init__(self, sock: socket.socket, now_s: float) -> None:
+        self.sock = sock
+        self.inbuf = bytearray()
+        self.outbuf = bytearray()
+        self.last_s = now_s
+        self.closing = False  # flush outbuf, then close
+        self.events = 0  # what it is registered for in the selector
+
+    def has_line(self) -> bool:
+        return b"\n" in self.inbuf
+
+
+class ControlSocketServer:
+    """UNIX-domain JSON-lines command server on its own thread.
+
+    Parameters
+    ----------
+    path : str or Path
+        Socket path (a relative path is relative to the working directory at start).
+    status_fn : callable
+        ``status_fn() -> dict``: a JSON-able snapshot (numpy scalars and arrays, enums and
+        non-finite floats are converted; NaN and inf become ``null``).
+    setpoint_fn : callable
+        ``setpoint_fn(r_v) -> None | str``: called with a finite float; returns None when
+        the setpoint is accepted, else the message saying why it is refused.
+    stop_fn : callable
+        ``stop_fn() -> None``: asks the daemon to stop.
+    max_connections : int
+        Simultaneous connections; one more is sent an error line and closed.
+    max_line_bytes : int
+        Longest request line (without its newline); longer: error reply, then close.
+    idle_timeout_s : float
+        A connection that neither completes a request nor receives reply bytes for this
+        long is sent an error line and closed.
+    max_requests_per_s, request_burst : float, int
+        Token bucket shared by all connections' requests (served round robin).
+    max_accepts_per_s, accept_burst : float, int
+        Token bucket of new connections; beyond it the listener is not polled and
+        connections wait in the kernel's backlog. Both bound the server thread's CPU
+        (and so its share of the GIL) whatever the clients do.
+
+    Notes
+    -----
+    ``start()`` binds and starts the thread, ``close()`` stops it and removes the socket
+    file; ``with ControlSocketServer(...) as srv:`` does both. Callback exceptions are
+    caught, logged and answered as errors.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        status_fn: Callable[[], dict[str, Any]],
+        setpoint_fn: Callable[[float], str | None],
+        stop_fn: Callable[[], None],
+        *,
+        max_connections: int = 16,
+        max_line_bytes: int = 4096,
+        idle_timeout_s: float = 5.0,
+        max_requests_per_s: float = 200.0,
+        request_burst: int = 50,
+        max_accepts_per_s: float = 100.0,
+        accept_burst: int = 50,
+    ) -> None:
+        for name, value in (("max_connections", max_connections),
+                            ("max_line_bytes", max_line_bytes),
+                            ("idle_timeout_s", idle_timeout_s),
+                            ("max_requests_per_s", max_requests_per_s),
+                            ("request_burst", request_burst),
+                            ("max_accepts_per_s", max_accepts_per_s),
+                            ("accept_burst", accept_burst)):
+            if not value > 0:
+                raise ValueError(f"{name} must be > 0, got {value!r}")
+        self._path = os.fspath(path)
+        if not self._path:
+            raise ValueError("the control socket path is empty")
+        self._abspath = os.path.abspath(self._path)
+        self._status_fn = status_fn
+        self._setpoint_fn = setpoint_fn
+        self._stop_fn = stop_fn
+        self._max_conns = max_connections
+        self._max_line = max_line_bytes
+        self._idle_s = float(idle_timeout_s)
+        now = time.monotonic()
+        self._requests = _Bucket(float(max_requests_per_s), float(request_burst), now)
+        self._accepts = _Bucket(float(max_accepts_per_s), float(accept_burst), now)
+        self._accept_paused_until: float | None = None  # listener unregistered until then
+        self._rr = 0
+        self._lock = threading.Lock()
+        self._stopping = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._sel: selectors.BaseSelector | None = None
+        self._listener: socket.socket | None = None
+        self._wake_r: socket.socket | None = None
+        self._wake_w: socket.socket | None = None
+        self._conns: dict[int, _Conn] = {}
+        self._inode: tuple[int, int] | None = None
+        self._closed = False
+        self._counters = dict.fromkeys(
+            ("accepted", "rejected", "idle_closed", "too_long", "requests", "error_replies",
+             "callback_failures"), 0)
+
+    # ------------------------------------------------------------------ public
+
+    @property
+    def path(self) -> str:
+        """The socket path, as given."""
+        return self._path
+
+    @property
+    def serving(self) -> bool:
+        """True while the server thread runs."""
+        return self._thread is not None and self._thread.is_alive()
+
+    @property
+    def connections(self) -> int:
+        """Connections open right now."""
+        return len(self._conns)
+
+    def counters(self) -> dict[str, int]:
+        """Connections accepted/rejected/idle-closed, requests, error replies, failures."""
+        return dict(self._counters)
+
+    def start(self) -> ControlSocketServer:
+        """Bind the socket (mode 0600) and start serving on a daemon thread.
+
+        Returns
+        -------
+        ControlSocketServer
+            ``self``.
+
+        Raises
+        ------
+        SocketInUseError
+            Another daemon listens on the path (or the path cannot be probed).
+        PathNotSocketError
+            The path exists and is not a socket.
+        ControlSocketError
+            The socket cannot be bound or given mode 0600.
+        RuntimeError
+            Already started, or closed.
+        """
+        with self._lock:
+            if self._closed:
+                raise RuntimeError(f"control socket server on {self._path} is closed")
+            if self._thread is not None:
+                raise RuntimeError(f"control socket server on {self._path} already started")
+            self._abspath = os.path.abspath(self._path)  # for removal, whatever cwd does later
+            with _dir_lock(self._abspath):
+                self._clear_stale()
+                listener = self._bind()
+            try:
+                self._wake_r, self._wake_w = socket.socketpair()
+                for s in (self._wake_r, self._wake_w):
+                    s.setblocking(False)
+                self._sel = selectors.DefaultSelector()
+                self._sel.register(listener, selectors.EVENT_READ, _LISTENER)
+                self._sel.register(self._wake_r, selectors.EVENT_READ, _WAKE)
+                self._listener = listener
+                self._thread = threading.Thread(
+                    target=self._serve, name="maglev-rt-ctl", daemon=True)
+                self._thread.start()
+            except BaseException:
+                self._teardown_sockets()
+                listener.close()
+                self._remove_socket_file()
+                self._thread = None
+                raise
+        return self
+
+    def close(self) -> None:
+        """Stop the thread, close every connection, remove the socket file (idempotent).
+
+        Safe to call from a callback (it then does not wait for the thread, which ends
+        as soon as the callback returns).
+        """
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            thread = self._thread
+        self._stopping.set()
+        self._wake()
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(timeout=5.0)
+        self._remove_socket_file()
+
+    def __enter__(self) -> ControlSocketServer:
+        if self._thread is None:
+            self.start()
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ binding
+
+    def _clear_stale(self) -> None:
+        """Refuse a live or foreign path; unlink a socket file nobody listens on."""
+        try:
+            st = os.lstat(self._path)
+        except FileNotFoundError:
+            return
+        if not stat.S_ISSOCK(st.st_mode):
+            raise PathNotSocketError(
+                f"control socket path {self._path} exists and is not a socket;"
+                " refusing to replace it (choose another control.socket_path)")
+        probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        probe.settimeout(1.0)
+        try:
+            probe.connect(self._path)
+        except ConnectionRefusedError:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(self._path)
+            _log.info("removed stale control socket %s (its daemon is gone)", self._path)
+            return
+        except FileNotFoundError:
+            return
+        except OSError as exc:
+            raise SocketInUseError(
+                f"control socket {self._path} exists and cannot be probed ({exc});"
+                " is another maglev-rt daemon running there?") from exc
+        finally:
+            probe.close()
+        raise SocketInUseError(
+            f"another maglev-rt daemon is already listening on {self._path};"
+            " stop it first (maglev-rt ctl stop) or choose another control.socket_path")
+
+    def _bind(self) -> socket.socket:
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        old_umask = os.umask(0o177)
+        try:
+            sock.bind(self._path)
+        except OSError as exc:
+            sock.close()
+            if exc.errno == errno.EADDRINUSE:
+                raise SocketInUseError(
+                    f"control socket {self._path} was taken by another process while"
+                    " starting") from exc
+            raise ControlSocketError(
+                f"cannot bind the control socket {self._path}: {exc.strerror or exc}") from exc
+        finally:
+            os.umask(old_umask)
+        try:
+            os.chmod(self._path, 0o600)
+            st = os.lstat(self._path)
+            mode = stat.S_IMODE(st.st_mode)
+            if not stat.S_ISSOCK(st.st_mode) or mode != 0o600:
+                raise ControlSocketError(
+                    f"control socket {self._path} has mode {mode:04o} after chmod, not 0600")
+            self._inode = (st.st_dev, st.st_ino)
+            sock.listen(_BACKLOG)
+            sock.setblocking(False)
+        except BaseException:
+            sock.close()
+            self._remove_socket_file(force=True)
+            raise
+        return sock
+
+    def _remove_socket_file(self, force: bool = False) -> None:
+        """Unlink the socket file if it is still ours (or, with force, whatever it is)."""
+        if self._inode is None and not force:
+            return
+        with _dir_lock(self._abspath):
+            try:
+                st = os.lstat(self._abspath)
+            except FileNotFoundError:
+                return
+            if force or (st.st_dev, st.st_ino) == self._inode:
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(self._abspath)
+            else:
+                _log.warning("control socket %s was replaced by another process;"
+                             " leaving it", self._path)
+        self._inode = None
+
+    # ------------------------------------------------------------------ the loop
+
+    def _wake(self) -> None:
+        w = self._wake_w
+        if w is not None:
+            with contextlib.suppress(OSError):
+                w.send(b"x")
+
+    def _serve(self) -> None:
+        assert self._sel is not None
+        try:
+            while not self._stopping.is_set():
+                events = self._sel.select(self._select_timeout(time.monotonic()))
+                now = time.monotonic()
+                for key, mask in events:
+                    if key.data is _WAKE:
+                        with contextlib.suppress(OSError):
+                            while self._wake_r is not None and self._wake_r.recv(4096):
+                                pass
+                    elif key.data is _LISTENER:
+                        self._accept(now)
+                    else:
+                        self._guarded(key.data, self._on_event, key.data, mask, now)
+                if self._stopping.is_set():
+                    break
+                self._serve_backlog(now)
+                self._sweep_idle(now)
+                self._resume_accepting(now)
+        except Exception:
+            _log.exception("control socket server on %s stopped on an error", self._path)
+        finally:
+            for conn in list(self._conns.values()):
+                self._drop(conn)
+            self._teardown_sockets()
+
+    def _teardown_sockets(self) -> None:
+        for s in (self._listener, self._wake_r, self._wake_w):
+            if s is not None:
+                s.close()
+        self._listener = self._wake_r = self._wake_w = None
+        if self._sel is not None:
+            self._sel.close()
+            self._sel = None
+
+    def _guarded(self, conn: _Conn, fn: Callable[..., None], *args: Any) -> None:
+        """Run fn on one connection; a bug there drops that connection, not the server."""
+        try:
+            fn(*args)
+        except Exception:
+            _log.exception("control socket: dropping a connection after an error")
+            self._drop(conn)
+
+    def _select_timeout(self, now_s: float) -> float:
+        timeout = 1.0
+        if any(c.has_line() and not c.outbuf for c in self._conns.values()):
+            timeout = self._requests.wait_s(now_s)
+        if self._conns:
+            first = min(c.last_s for c in self._conns.values())
+            timeout = min(timeout, first + self._idle_s - now_s)
+        if self._accept_paused_until is not None:
+            timeout = min(timeout, self._accept_paused_until - now_s)
+        return max(0.0, timeout)
+
+    def _pause_accepting(self, now_s: float, for_s: float) -> None:
+        assert self._sel is not None and self._listener is not None
+        if self._accept_paused_until is None:
+            self._sel.unregister(self._listener)
+        self._accept_paused_until = now_s + for_s
+
+    def _resume_accepting(self, now_s: float) -> None:
+        if self._accept_paused_until is not None and now_s >= self._accept_paused_until:
+            assert self._sel is not None and self._listener is not None
+            self._sel.register(self._listener, selectors.EVENT_READ, _LISTENER)
+            self._accept_paused_until = None
+
+    def _accept(self, now_s: float) -> None:
+        assert self._listener is not None and self._sel is not None
+        for _ in range(_ACCEPT_BATCH):
+            if not self._accepts.take(now_s):
+                self._pause_accepting(now_s, max(self._accepts.wait_s(now_s), 0.001))
+                return
+            try:
+                sock, _ = self._listener.accept()
+            except (BlockingIOError, InterruptedError):
+                self._accepts.tokens += 1.0  # nothing was accepted
+                return
+            except OSError as exc:  # EMFILE and the like: try again a little later
+                _log.warning("control socket: accept failed: %s", exc)
+                self._pause_accepting(now_s, 0.1)
+                return
+            sock.setblocking(False)
+            if len(self._conns) >= self._max_conns:
+                self._counters["rejected"] += 1
+                with contextlib.suppress(OSError):
+                    sock.send(_encode(_error(
+                        f"too many connections (at most {self._max_conns}); try again")),
+                        _MSG_NOSIGNAL)
+                sock.close()
+                continue
+            conn = _Conn(sock, now_s)
+            self._conns[sock.fileno()] = conn
+            self._counters["accepted"] += 1
+            self._update_interest(conn)
+
+    def _on_event(self, conn: _Conn, mask: int, now_s: float) -> None:
+        if mask & selectors.EVENT_WRITE:
+            self._flush(conn, now_s)
+        if mask & selectors.EVENT_READ and conn.sock.fileno() in self._conns:
+            self._read(conn)
+        if conn.sock.fileno() in self._conns:
+            self._update_interest(conn)
+
+    def _read(self, conn: _Conn) -> None:
+        try:
+            data = conn.sock.recv(_RECV_BYTES)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            self._drop(conn)
+            return
+        if not data:  # end of stream: a last request without its newline still counts
+            if conn.inbuf.strip():
+                conn.inbuf += b"\n"
+            else:
+                conn.inbuf.clear()
+            conn.closing = True
+            if not conn.has_line() and not conn.outbuf:
+                self._drop(conn)
+            return
+        conn.inbuf += data
+        if not conn.has_line() and len(conn.inbuf) > self._max_line:
+            self._too_long(conn)
+
+    def _too_long(self, conn: _Conn) -> None:
+        self._counters["too_long"] += 1
+        self._counters["error_replies"] += 1
+        conn.inbuf.clear()
+        conn.outbuf += _encode(_error(
+            f"request line longer than {self._max_line} bytes; closing the connection"))
+        conn.closing = True
+
+    def _serve_backlog(self, now_s: float) -> None:
+        conns = list(self._conns.values())
+        if conns:  # round robin: when tokens are scarce, no connection is always first
+            self._rr = (self._rr + 1) % len(conns)
+            conns = conns[self._rr:] + conns[:self._rr]
+        for conn in conns:
+            if conn.outbuf or not conn.has_line():
+                if conn.closing and not conn.outbuf and not conn.has_line():
+                    self._drop(conn)
+                continue
+            self._guarded(conn, self._serve_lines, conn, now_s)
+
+    def _serve_lines(self, conn: _Conn, now_s: float) -> None:
+        for _ in range(_BATCH_LINES):
+            end = conn.inbuf.find(b"\n")
+            if end < 0:
+                break
+            if end > self._max_line:
+                self._too_long(conn)
+                break
+            if not self._requests.take(now_s):
+                break
+            line = bytes(conn.inbuf[:end])
+            del conn.inbuf[:end + 1]
+            reply = self._dispatch(line)
+            self._counters["requests"] += 1
+            if not reply.get("ok"):
+                self._counters["error_replies"] += 1
+            conn.outbuf += _encode(reply)
+            conn.last_s = now_s
+        if conn.outbuf:
+            self._flush(conn, now_s)
+        if conn.sock.fileno() in self._conns:
+            self._update_interest(conn)
+
+    def _flush(self, conn: _Conn, now_s: float) -> None:
+        if conn.outbuf:
+            try:
+                sent = conn.sock.send(conn.outbuf, _MSG_NOSIGNAL)
+            except (BlockingIOError, InterruptedError):
+                sent = 0
+            except OSError:
+                self._drop(conn)
+                return
+            if sent:
+                del conn.outbuf[:sent]
+                conn.last_s = now_s
+        if conn.closing and not conn.outbuf and not conn.has_line():
+            self._drop(conn)
+
+    def _sweep_idle(self, now_s: float) -> None:
+        for conn in list(self._conns.values()):
+            if conn.has_line() and not conn.outbuf:
+                conn.last_s = now_s  # waiting for us (rate limit), not idle
+            elif now_s - conn.last_s > self._idle_s:
+                self._counters["idle_closed"] += 1
+                if not conn.outbuf:  # never splice into a half-sent reply
+                    with contextlib.suppress(OSError):
+                        conn.sock.send(_encode(_error(
+                            f"connection idle for more than {self._idle_s:g} s; closing")),
+                            _MSG_NOSIGNAL)
+                self._drop(conn)
+
+    def _update_interest(self, conn: _Conn) -> None:
+        """Read only when nothing is pending (back-pressure); write while replies wait."""
+        assert self._sel is not None
+        want = 0
+        if not conn.closing and not conn.outbuf and not conn.has_line():
+            want |= selectors.EVENT_READ
+        if conn.outbuf:
+            want |= selectors.EVENT_WRITE
+        if want == conn.events:
+            return
+        if conn.events == 0:
+            self._sel.register(conn.sock, want, conn)
+        elif want == 0:
+            self._sel.unregister(conn.sock)
+        else:
+            self._sel.modify(conn.sock, want, conn)
+        conn.events = want
+
+    def _drop(self, conn: _Conn) -> None:
+        fd = conn.sock.fileno()
+        if fd < 0 or self._conns.pop(fd, None) is None:
+            return
+        if conn.events and self._sel is not None:
+            with contextlib.suppress(KeyError, ValueError):
+                self._sel.unregister(conn.sock)
+            conn.events = 0
+        conn.sock.close()
+
+    # ------------------------------------------------------------------ requests
+
+    def _dispatch(self, line: bytes) -> dict[str, Any]:
+        """Parse and validate one request line; call a callback only when it is valid."""
+        try:
+            text = line.decode("utf-8").strip()
+        except UnicodeDecodeError:
+            return _error("request is not valid UTF-8")
+        if not text:
+            return _error('empty request; send a JSON object such as {"cmd": "status"}')
+        try:
+            msg = json.loads(text)
+        except RecursionError:
+            return _error("request is not valid JSON: nested too deeply")
+        except ValueError as exc:
+            return _error(f"request is not valid JSON: {exc}")
+        if not isinstance(msg, dict):
+            return _error(f"request must be a JSON object, got {_json_type(msg)}")
+        if "cmd" not in msg:
+            return _error(f'missing key "cmd"; expected one of {_choices(COMMANDS)}')
+        cmd = msg["cmd"]
+        if not isinstance(cmd, str):
+            return _error(f'"cmd" must be a string, got {_json_type(cmd)}')
+        if cmd not in COMMANDS:
+            return _error(f'unknown cmd "{cmd}"; expected one of {_choices(COMMANDS)}'
+                          + _did_you_mean(cmd, COMMANDS))
+        allowed = ("cmd", *COMMANDS[cmd])
+        for k in msg:
+            if k not in allowed:
+                return _error(f'unknown key "{k}" for cmd "{cmd}"; it takes'
+                              f" {_choices(allowed)}" + _did_you_mean(k, allowed))
+        if cmd == "status":
+            return self._call_status()
+        if cmd == "stop":
+            return self._call("stop_fn", self._stop_fn)
+        if "r_v" not in msg:
+            return _error('setpoint needs "r_v", the new reference in V')
+        r_v = msg["r_v"]
+        if isinstance(r_v, bool) or not isinstance(r_v, int | float):
+            return _error(f'"r_v" must be a number (V), got {_json_type(r_v)}'
+                          f" {json.dumps(r_v)[:40]}")
+        try:
+            r = float(r_v)
+        except OverflowError:
+            return _error('"r_v" is out of the range of a float')
+        if not math.isfinite(r):
+            return _error(f'"r_v" must be a finite number (V), got {r}')
+        return self._call("setpoint_fn", self._setpoint_fn, r)
+
+    def _call(self, name: str, fn: Callable[..., str | None], *args: Any) -> dict[str, Any]:
+        try:
+            refused = fn(*args)
+        except Exception as exc:
+            return self._callback_failed(name, exc)
+        if refused is None:
+            return {"ok": True}
+        return _error(str(refused) or "refused")
+
+    def _call_status(self) -> dict[str, Any]:
+        try:
+            status = self._status_fn()
+            if not isinstance(status, dict):
+                raise TypeError(f"returned {type(status).__name__}, expected a dict")
+            return {"ok": True, "status": _jsonable(status)}
+        except Exception as exc:
+            return self._callback_failed("status_fn", exc)
+
+    def _callback_failed(self, name: str, exc: Exception) -> dict[str, Any]:
+        self._counters["callback_failures"] += 1
+        _log.warning("control socket: %s failed: %r", name, exc, exc_info=True)
+        return _error(f"{name} failed: {type(exc).__name__}: {exc}")
+
+
+@contextlib.contextmanager
+def _dir_lock(path: str, wait_s: float = 2.0) -> Iterator[None]:
+    """Hold an ``flock`` on the directory of ``path`` (best effort, bounded wait).
+
+    Serialises probe/unlink/bind and unlink-on-close between servers on one directory.
+    If the directory cannot be opened or stays locked for ``wait_s``, proceed unlocked:
+    the lock only narrows a start-up race, it is not needed for correctness otherwise.
+    """
+    try:
+        fd = os.open(os.path.dirname(path) or ".", os.O_RDONLY | os.O_DIRECTORY)
+    except OSError:
+        fd = -1
+    locked = False
+    try:
+        deadline = time.monotonic() + wait_s
+        while fd >= 0:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                locked = True
+                break
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    _log.warning("could not lock %s; starting without it", path)
+                    break
+                time.sleep(0.002)
+            except OSError:
+                break
+        yield
+    finally:
+        if locked:
+            fcntl.flock(fd, fcntl.LOCK_UN)
+        if fd >= 0:
+            os.close(fd)
+
+
+# --------------------------------------------------------------------------- JSON helpers
+
+
+def _error(msg: str) -> dict[str, Any]:
+    return {"ok": False, "error": msg}
+
+
+def _encode(reply: dict[str, Any]) -> bytes:
+    return (json.dumps(reply, allow_nan=False) + "\n").encode("utf-8")
+
+
+def _json_type(v: Any) -> str:
+    if v is None:
+        return "null"
+    if isinstance(v, bool):
+        return "a boolean"
+    if isinstance(v, int | float):
+        return "a number"
+    if isinstance(v, str):
+        return "a string"
+    return "an array" if isinstance(v, list) else "an object"
+
+
+def _choices(names: Any) -> str:
+    return ", ".join(f'"{n}"' for n in names)
+
+
+def _did_you_mean(word: str, names: Any) -> str:
+    close = difflib.get_close_matches(word, list(names), n=1, cutoff=0.6)
+    return f' (did you mean "{close[0]}"?)' if close else ""
+
+
+def _jsonable(obj: Any, depth: int = 0) -> Any:
+    """A strict-JSON copy: numpy values via tolist(), enums by value/name, NaN/inf -> None."""
+    if depth > 32:
+        raise TypeError("status is nested more than 32 levels deep")
+    if isinstance(obj, enum.Enum):
+        return obj.value if isinstance(obj.value, str) else obj.name
+    if obj is None or isinstance(obj, bool | int | str):
+        return obj
+    if isinstance(obj, float):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {(k.name if isinstance(k, enum.Enum) else str(k)): _jsonable(v, depth + 1)
+                for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v, depth + 1) for v in obj]
+    tolist = getattr(obj, "tolist", None)
+    if callable(tolist):
+        return _jsonable(tolist(), depth + 1)
+    raise TypeError(f"{type(obj).__name__} value in status is not JSON-serializable")
+
+
+# --------------------------------------------------------------------------- client
+
+
+def request(path: str | Path, message: dict[str, Any], timeout_s: float = 2.0) -> dict[str, Any]:
+    """Send one request to the daemon and return its reply.
+
+    Parameters
+    ----------
+    path : str or Path
+        The daemon's control socket.
+    message : dict
+        The request, e.g. ``{"cmd": "setpoint", "r_v": 0.5}``.
+    timeout_s : float
+        Deadline for the whole exchange (connect, send, reply).
+
+    Returns
+    -------
+    dict
+        The reply object (``{"ok": true, ...}`` or ``{"ok": false, "error": ...}``).
+
+    Raises
+    ------
+    DaemonSocketMissingError, DaemonNotListeningError
+        No daemon (:class:`NoDaemonError`; also FileNotFoundError / ConnectionRefusedError).
+    DaemonTimeoutError
+        No complete reply within ``timeout_s``.
+    ControlProtocolError
+        The connection closed without a reply, or the reply is not a JSON object.
+    ControlSocketError
+        Any other failure to connect (permission denied, path too long, ...).
+    """
+    p = os.fspath(path)
+    data = (json.dumps(message) + "\n").encode("utf-8")
+    deadline = time.monotonic() + timeout_s
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
+        try:
+            _connect(sock, p, deadline)
+        except FileNotFoundError as exc:
+            raise DaemonSocketMissingError(
+                f"no maglev-rt daemon listening on {p} (no socket file)") from exc
+        except ConnectionRefusedError as exc:
+            raise DaemonNotListeningError(
+                f"no maglev-rt daemon listening on {p} (stale socket file)") from exc
+        except TimeoutError as exc:
+            raise DaemonTimeoutError(
+                f"maglev-rt daemon on {p} did not accept within {timeout_s:g} s") from exc
+        except PermissionError as exc:
+            raise ControlSocketError(
+                f"permission denied connecting to {p} (mode 0600: run as the daemon's user)"
+            ) from exc
+        except OSError as exc:
+            raise ControlSocketError(f"cannot connect to {p}: {exc}") from exc
+        with contextlib.suppress(BrokenPipeError, ConnectionResetError):
+            # The daemon may answer and close before taking the whole request (a
+            # rejection, an over-long line): its reply is still there to read.
+            _sendall(sock, data, deadline, p, timeout_s)
+        buf = bytearray()
+        while b"\n" not in buf:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise DaemonTimeoutError(f"no reply from the maglev-rt daemon on {p}"
+                                         f" within {timeout_s:g} s")
+            sock.settimeout(remaining)
+            try:
+                chunk = sock.recv(65536)
+            except TimeoutError as exc:
+                raise DaemonTimeoutError(f"no reply from the maglev-rt daemon on {p}"
+                                         f" within {timeout_s:g} s") from exc
+            except OSError as exc:
+                raise ControlProtocolError(f"connection to {p} failed: {exc}") from exc
+            if not chunk:
+                raise ControlProtocolError(
+                    f"the maglev-rt daemon on {p} closed the connection without a reply")
+            buf += chunk
+            if len(buf) > _MAX_REPLY_BYTES:
+                raise ControlProtocolError(f"reply from {p} longer than {_MAX_REPLY_BYTES}"
+                                           " bytes")
+    line = bytes(buf[:buf.index(b"\n")])
+    try:
+        reply = json.loads(line)
+    except ValueError as exc:
+        raise ControlProtocolError(f"reply from {p} is not valid JSON: {exc}") from exc
+    if not isinstance(reply, dict):
+        raise ControlProtocolError(f"reply from {p} is not a JSON object: {line[:80]!r}")
+    return reply
+
+
+def _connect(sock: socket.socket, p: str, deadline: float) -> None:
+    """Connect, retrying while the daemon's backlog is full (EAGAIN) until the deadline."""
+    while True:
+        sock.settimeout(max(deadline - time.monotonic(), 0.001))
+        try:
+            sock.connect(p)
+            return
+        except BlockingIOError:  # a busy daemon (it paces accepts): wait for room
+            if time.monotonic() >= deadline:
+                raise TimeoutError("the daemon's connection backlog stayed full") from None
+            time.sleep(0.005)
+
+
+def _sendall(sock: socket.socket, data: bytes, deadline: float, p: str, timeout_s: float) -> None:
+    view = memoryview(data)
+    while view:
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            raise DaemonTimeoutError(f"maglev-rt daemon on {p} did not take the request"
+                                     f" within {timeout_s:g} s")
+        sock.settimeout(remaining)
+        try:
+            sent = sock.send(view)
+        except TimeoutError as exc:
+            raise DaemonTimeoutError(f"maglev-rt daemon on {p} did not take the request"
+                                     f" within {timeout_s:g} s") from exc
+        view = view[sent:]
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def _finite_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"not a finite number: {text!r}")
+    return v
+
+
+def _positive_float(text: str) -> float:
+    v = _finite_float(text)
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0: {text!r}")
+    return v
+
+
+def _ctl_parser() -> argparse.ArgumentParser:
+    def options(p: argparse.ArgumentParser, default: Any) -> None:
+        def d(v: Any) -> Any:
+            return argparse.SUPPRESS if default is argparse.SUPPRESS else v
+        p.add_argument("--json", action="store_true", default=d(False),
+                       help="print the daemon's reply as JSON")
+        p.add_argument("--timeout", type=_positive_float, default=d(2.0), metavar="S",
+                       help="seconds to wait for the daemon (default 2)")
+        p.add_argument("--socket", default=d(None), metavar="PATH",
+                       help="control socket path (default: control.socket_path)")
+
+    common = argparse.ArgumentParser(add_help=False)
+    options(common, argparse.SUPPRESS)  # the options also after the command
+    parser = argparse.ArgumentParser(
+        prog="maglev-rt ctl", description="Command a running maglev-rt daemon.",
+        epilog="exit status: 0 ok, 1 refused by the daemon, 2 usage error, 3 no daemon"
+               " (or no reply)")
+    options(parser, None)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    sub.add_parser("status", parents=[common], help="print the daemon's status")
+    sp = sub.add_parser("setpoint", parents=[common], help="set the reference r (V)")
+    sp.add_argument("value", type=_finite_float, metavar="V", help="new reference, V")
+    sub.add_parser("stop", parents=[common], help="stop the daemon (safe ramp, then exit)")
+    return parser
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    if isinstance(v, list):
+        return "[" + ", ".join(_fmt(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return json.dumps(v)
+    return str(v)
+
+
+def _flatten(d: dict[str, Any], prefix: str = "") -> Iterator[tuple[str, Any]]:
+    for k, v in d.items():
+        if isinstance(v, dict) and v:
+            yield from _flatten(v, f"{prefix}{k}.")
+        else:
+            yield f"{prefix}{k}", v
+
+
+def format_status(status: dict[str, Any]) -> str:
+    """Aligned ``key: value`` lines (nested keys dotted), as ``maglev-rt ctl status`` prints.
+
+    Parameters
+    ----------
+    status : dict
+        The ``status`` object of a status reply.
+
+    Returns
+    -------
+    str
+        The lines, without a final newline (empty for an empty status).
+    """
+    rows = list(_flatten(status))
+    width = max((len(k) for k, _ in rows), default=0) + 1
+    return "\n".join(f"{k + ':':<{width}} {_fmt(v)}" for k, v in rows)
+
+
+def ctl_main(argv: list[str], socket_path: str) -> int:
+    """``maglev-rt ctl status | setpoint V | stop [--json] [--timeout S] [--socket PATH]``.
+
+    Parameters
+    ----------
+    argv : list of str
+        The arguments after ``ctl``.
+    socket_path : str
+        The configured control socket (``--socket`` overrides it).
+
+    Returns
+    -------
+    int
+        0 ok, 1 refused by the daemon (message on stderr), 2 usage error, 3 no daemon
+        or no usable reply.
+    """
+    try:
+        args = _ctl_parser().parse_args(argv)
+    except SystemExit as exc:  # argparse: --help (0) or a usage error (2)
+        return EXIT_OK if exc.code in (0, None) else EXIT_USAGE
+    path = args.socket or socket_path
+    message: dict[str, Any] = {"cmd": args.command}
+    if args.command == "setpoint":
+        message["r_v"] = args.value
+    try:
+        reply = request(path, message, timeout_s=args.timeout)
+    except OSError as exc:  # ControlSocketError and anything below it
+        print(f"maglev-rt ctl: {exc}", file=sys.stderr)
+        return EXIT_NO_DAEMON
+    ok = reply.get("ok") is True
+    if args.json:
+        print(json.dumps(reply, indent=2))
+    elif not ok:
+        pass
+    elif args.command == "status":
+        status = reply.get("status")
+        text = format_status(status) if isinstance(status, dict) else _fmt(status)
+        if text:
+            print(text)
+    elif args.command == "setpoint":
+        print(f"setpoint accepted: r = {args.value:g} V")
+    else:
+        print("stop requested")
+    if not ok:
+        print(f"maglev-rt ctl: {args.command} refused: {reply.get('error', 'no reason given')}",
+              file=sys.stderr)
+        return EXIT_REFUSED
+    return EXIT_OK

@@ -1,0 +1,559 @@
+"""Tests of maglev_rt.control_socket: protocol, file handling, robustness, client and CLI.
+
+Timing: nothing here asserts a tight wall-clock bound. Robustness tests check that another
+client's request *is answered* (within a generous client timeout) while a hostile client
+is connected, and the idle timeout is set short so that closing is observed quickly.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import enum
+import json
+import math
+import os
+import shutil
+import socket
+import stat
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from maglev_rt.control_socket import (
+    EXIT_NO_DAEMON,
+    EXIT_OK,
+    EXIT_REFUSED,
+    EXIT_USAGE,
+    ControlSocketError,
+    ControlSocketServer,
+    DaemonNotListeningError,
+    DaemonSocketMissingError,
+    NoDaemonError,
+    PathNotSocketError,
+    SocketInUseError,
+    ctl_main,
+    format_status,
+    request,
+)
+
+TIMEOUT_S = 10.0  # generous: a client's deadline, never a performance claim
+
+
+class State(enum.Enum):
+    RUNNING = "running"
+
+
+class Fake:
+    """Callbacks recording what reached them; setpoints outside [0, 1] V are refused."""
+
+    def __init__(self) -> None:
+        self.setpoints: list[float] = []
+        self.stops = 0
+        self.status: dict[str, Any] = {
+            "state": State.RUNNING, "y_v": 0.25, "r_v": 0.5, "u_v": 1.75,
+            "lateness_us": {"p50": 12.0, "p99": 80.5}, "misses": 0, "nan": math.nan,
+        }
+
+    def status_fn(self) -> dict[str, Any]:
+        return self.status
+
+    def setpoint_fn(self, r_v: float) -> str | None:
+        if not 0.0 <= r_v <= 1.0:
+            return f"r_v = {r_v} V outside the output limits [0, 1] V"
+        self.setpoints.append(r_v)
+        return None
+
+    def stop_fn(self) -> None:
+        self.stops += 1
+
+
+@pytest.fixture
+def sock_dir() -> Iterator[Path]:
+    # Short path: a UNIX socket address is limited to ~107 bytes; pytest's tmp_path is long.
+    d = Path(tempfile.mkdtemp(prefix="mrt-", dir="/tmp"))
+    yield d
+    shutil.rmtree(d, ignore_errors=True)
+
+
+@pytest.fixture
+def fake() -> Fake:
+    return Fake()
+
+
+def _server(path: Path, fake: Fake, **kw: Any) -> ControlSocketServer:
+    return ControlSocketServer(path, fake.status_fn, fake.setpoint_fn, fake.stop_fn, **kw)
+
+
+@pytest.fixture
+def server(sock_dir: Path, fake: Fake) -> Iterator[ControlSocketServer]:
+    with _server(sock_dir / "ctl.sock", fake, idle_timeout_s=1.0) as srv:
+        yield srv
+
+
+def _connect(path: str | Path) -> socket.socket:
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.settimeout(TIMEOUT_S)
+    s.connect(os.fspath(path))
+    return s
+
+
+def _readline(s: socket.socket) -> bytes:
+    buf = b""
+    while not buf.endswith(b"\n"):
+        chunk = s.recv(65536)
+        if not chunk:
+            break
+        buf += chunk
+    return buf
+
+
+def _ask(s: socket.socket, raw: bytes) -> dict[str, Any]:
+    s.sendall(raw)
+    line = _readline(s)
+    assert line.endswith(b"\n"), line
+    reply = json.loads(line)
+    assert isinstance(reply, dict)
+    return reply
+
+
+def _status_ok(path: str | Path) -> bool:
+    return request(path, {"cmd": "status"}, timeout_s=TIMEOUT_S)["ok"] is True
+
+
+# --------------------------------------------------------------------------- protocol
+
+
+def test_status_round_trip(server: ControlSocketServer) -> None:
+    reply = request(server.path, {"cmd": "status"})
+    assert reply == {"ok": True, "status": {
+        "state": "running", "y_v": 0.25, "r_v": 0.5, "u_v": 1.75,
+        "lateness_us": {"p50": 12.0, "p99": 80.5}, "misses": 0, "nan": None}}
+
+
+def test_setpoint_accepted_and_refused(server: ControlSocketServer, fake: Fake) -> None:
+    assert request(server.path, {"cmd": "setpoint", "r_v": 0.5}) == {"ok": True}
+    assert request(server.path, {"cmd": "setpoint", "r_v": 1}) == {"ok": True}
+    assert fake.setpoints == [0.5, 1.0]
+    assert all(type(v) is float for v in fake.setpoints)
+    reply = request(server.path, {"cmd": "setpoint", "r_v": 7.5})
+    assert reply == {"ok": False, "error": "r_v = 7.5 V outside the output limits [0, 1] V"}
+    assert fake.setpoints == [0.5, 1.0]
+
+
+def test_stop_calls_stop_fn(server: ControlSocketServer, fake: Fake) -> None:
+    assert request(server.path, {"cmd": "stop"}) == {"ok": True}
+    assert fake.stops == 1
+
+
+MALFORMED = [
+    (b"not json\n", "request is not valid JSON"),
+    (b"[1, 2]\n", "request must be a JSON object, got an array"),
+    (b'"status"\n', "request must be a JSON object, got a string"),
+    (b"\n", "empty request"),
+    (b"\xff\xfe\n", "not valid UTF-8"),
+    (b"[" * 3000 + b"\n", "request is not valid JSON"),
+    (b"{}\n", 'missing key "cmd"'),
+    (b'{"cmd": 3}\n', '"cmd" must be a string, got a number'),
+    (b'{"cmd": "stauts"}\n', 'unknown cmd "stauts"; expected one of "status", "setpoint",'
+                             ' "stop" (did you mean "status"?)'),
+    (b'{"cmd": "setpoint"}\n', 'setpoint needs "r_v"'),
+    (b'{"cmd": "setpoint", "rv": 0.5}\n', 'unknown key "rv" for cmd "setpoint"'),
+    (b'{"cmd": "setpoint", "r_v": 0.5, "x": 1}\n', 'unknown key "x"'),
+    (b'{"cmd": "setpoint", "r_v": "0.5"}\n', '"r_v" must be a number (V), got a string'),
+    (b'{"cmd": "setpoint", "r_v": true}\n', '"r_v" must be a number (V), got a boolean'),
+    (b'{"cmd": "setpoint", "r_v": null}\n', '"r_v" must be a number (V), got null'),
+    (b'{"cmd": "setpoint", "r_v": [0.5]}\n', '"r_v" must be a number (V), got an array'),
+    (b'{"cmd": "setpoint", "r_v": NaN}\n', '"r_v" must be a finite number (V), got nan'),
+    (b'{"cmd": "setpoint", "r_v": Infinity}\n', '"r_v" must be a finite number (V), got inf'),
+    (b'{"cmd": "setpoint", "r_v": -1e999}\n', '"r_v" must be a finite number (V), got -inf'),
+    (b'{"cmd": "setpoint", "r_v": 1' + b"0" * 400 + b"}\n", '"r_v" is out of the range'),
+    (b'{"cmd": "stop", "now": true}\n', 'unknown key "now" for cmd "stop"'),
+]
+
+
+@pytest.mark.parametrize(("raw", "message"), MALFORMED)
+def test_malformed_requests_get_their_message_and_reach_nothing(
+        server: ControlSocketServer, fake: Fake, raw: bytes, message: str) -> None:
+    with _connect(server.path) as s:
+        reply = _ask(s, raw)
+        assert reply["ok"] is False
+        assert message in reply["error"]
+        # The connection stays usable.
+        assert _ask(s, b'{"cmd": "status"}\n')["ok"] is True
+    assert fake.setpoints == []
+    assert fake.stops == 0
+
+
+def test_pipelined_requests_answered_in_order(server: ControlSocketServer, fake: Fake) -> None:
+    lines = b"".join(json.dumps({"cmd": "setpoint", "r_v": i / 100}).encode() + b"\n"
+                     for i in range(30))
+    with _connect(server.path) as s:
+        s.sendall(lines + b'{"cmd": "stop"}\r\n')
+        got = b""
+        while got.count(b"\n") < 31:
+            got += s.recv(65536)
+    replies = [json.loads(x) for x in got.splitlines()]
+    assert replies == [{"ok": True}] * 31
+    assert fake.setpoints == [i / 100 for i in range(30)]
+    assert fake.stops == 1
+
+
+def test_last_request_without_newline_is_served_at_end_of_stream(
+        server: ControlSocketServer) -> None:
+    with _connect(server.path) as s:
+        s.sendall(b'{"cmd": "status"}')
+        s.shutdown(socket.SHUT_WR)
+        assert json.loads(_readline(s))["ok"] is True
+        assert s.recv(10) == b""
+
+
+def test_callback_exceptions_are_reported(sock_dir: Path) -> None:
+    def boom() -> dict[str, Any]:
+        raise RuntimeError("snapshot unavailable")
+
+    def bad_setpoint(r_v: float) -> str | None:
+        raise ValueError("nope")
+
+    def stop() -> None:
+        raise OSError("eh")
+
+    with ControlSocketServer(sock_dir / "c.sock", boom, bad_setpoint, stop) as srv, \
+            _connect(srv.path) as s:
+        assert _ask(s, b'{"cmd": "status"}\n') == {
+            "ok": False, "error": "status_fn failed: RuntimeError: snapshot unavailable"}
+        assert _ask(s, b'{"cmd": "setpoint", "r_v": 1}\n') == {
+            "ok": False, "error": "setpoint_fn failed: ValueError: nope"}
+        assert _ask(s, b'{"cmd": "stop"}\n')["error"] == "stop_fn failed: OSError: eh"
+        assert srv.counters()["callback_failures"] == 3
+
+
+def test_unserialisable_status_is_an_error_not_a_crash(sock_dir: Path, fake: Fake) -> None:
+    fake.status = {"thing": object()}
+    with _server(sock_dir / "c.sock", fake) as srv:
+        reply = request(srv.path, {"cmd": "status"})
+        assert reply["ok"] is False
+        assert "not JSON-serializable" in reply["error"]
+        fake.status = {"ok": 1}
+        assert request(srv.path, {"cmd": "status"}) == {"ok": True, "status": {"ok": 1}}
+
+
+# --------------------------------------------------------------------------- the file
+
+
+def test_socket_mode_is_0600_whatever_the_umask(sock_dir: Path, fake: Fake) -> None:
+    old = os.umask(0)
+    try:
+        srv = _server(sock_dir / "c.sock", fake).start()
+    finally:
+        os.umask(old)
+    try:
+        st = os.lstat(srv.path)
+        assert stat.S_ISSOCK(st.st_mode)
+        assert stat.S_IMODE(st.st_mode) == 0o600
+        assert os.umask(old) == old  # the umask was restored
+    finally:
+        srv.close()
+
+
+def test_file_removed_on_close_and_close_is_idempotent(sock_dir: Path, fake: Fake) -> None:
+    path = sock_dir / "c.sock"
+    srv = _server(path, fake).start()
+    assert srv.serving and path.exists()
+    srv.close()
+    assert not srv.serving
+    assert not path.exists()
+    srv.close()
+    with pytest.raises(RuntimeError, match="closed"):
+        srv.start()
+    with pytest.raises(DaemonSocketMissingError):
+        request(path, {"cmd": "status"})
+
+
+def test_context_manager_removes_file(sock_dir: Path, fake: Fake) -> None:
+    path = sock_dir / "c.sock"
+    with _server(path, fake) as srv:
+        assert _status_ok(srv.path)
+    assert not path.exists()
+
+
+def test_stale_socket_file_is_replaced(sock_dir: Path, fake: Fake) -> None:
+    path = sock_dir / "c.sock"
+    dead = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    dead.bind(os.fspath(path))  # as a crashed daemon leaves it: bound, never unlinked
+    dead.close()
+    assert stat.S_ISSOCK(os.lstat(path).st_mode)
+    with pytest.raises(DaemonNotListeningError, match="no maglev-rt daemon listening on"):
+        request(path, {"cmd": "status"})
+    with _server(path, fake) as srv:
+        assert _status_ok(srv.path)
+
+
+def test_second_server_on_a_live_path_refuses(sock_dir: Path, fake: Fake) -> None:
+    path = sock_dir / "c.sock"
+    with _server(path, fake) as first:
+        second = _server(path, Fake())
+        with pytest.raises(SocketInUseError, match=f"already listening on {path}"):
+            second.start()
+        assert isinstance(SocketInUseError("x"), OSError)
+        assert _status_ok(first.path)  # the first one is untouched
+        second.close()  # closing the refused one must not remove the first one's file
+        assert _status_ok(first.path)
+
+
+def test_a_non_socket_file_is_never_replaced(sock_dir: Path, fake: Fake) -> None:
+    path = sock_dir / "c.sock"
+    path.write_text("precious")
+    with pytest.raises(PathNotSocketError, match="exists and is not a socket"):
+        _server(path, fake).start()
+    assert path.read_text() == "precious"
+
+
+def test_bind_failure_names_the_path(sock_dir: Path, fake: Fake) -> None:
+    path = sock_dir / "no-such-dir" / "c.sock"
+    with pytest.raises(ControlSocketError, match=f"cannot bind the control socket {path}"):
+        _server(path, fake).start()
+
+
+def test_close_from_a_callback_does_not_deadlock(sock_dir: Path) -> None:
+    holder: list[ControlSocketServer] = []
+
+    def stop() -> None:
+        holder[0].close()
+
+    srv = ControlSocketServer(sock_dir / "c.sock", dict, lambda r: None, stop)
+    holder.append(srv)
+    srv.start()
+    assert request(srv.path, {"cmd": "stop"}) == {"ok": True}
+    _wait_for(lambda: not srv.serving)
+    assert not Path(srv.path).exists()
+
+
+# --------------------------------------------------------------------------- robustness
+
+
+def test_silent_client_does_not_delay_others_and_is_closed(
+        server: ControlSocketServer) -> None:
+    with _connect(server.path) as idle:
+        assert _status_ok(server.path)
+        # idle_timeout_s = 1: the server says why and closes.
+        reply = json.loads(_readline(idle))
+        assert reply["ok"] is False and "idle" in reply["error"]
+        assert idle.recv(10) == b""
+    assert server.counters()["idle_closed"] >= 1
+
+
+def test_byte_per_second_client_does_not_delay_others_and_is_closed(
+        server: ControlSocketServer) -> None:
+    trickle = _connect(server.path)
+    closed = threading.Event()
+
+    def drip() -> None:
+        try:
+            for b in b'{"cmd": "status"' * 10:
+                trickle.send(bytes([b]))
+                time.sleep(0.2)
+        except OSError:
+            pass
+        closed.set()
+
+    t = threading.Thread(target=drip, daemon=True)
+    t.start()
+    try:
+        for _ in range(3):
+            assert _status_ok(server.path)
+            time.sleep(0.2)
+        # Bytes keep arriving but no request completes: closed after the idle timeout.
+        assert closed.wait(TIMEOUT_S)
+    finally:
+        t.join(TIMEOUT_S)
+        trickle.close()
+
+
+def test_megabyte_line_is_refused_and_does_not_delay_others(
+        server: ControlSocketServer) -> None:
+    s = _connect(server.path)
+    t = threading.Thread(target=lambda: _send_quietly(s, b"x" * 1_000_000), daemon=True)
+    t.start()
+    try:
+        assert _status_ok(server.path)
+        reply = json.loads(_readline(s))
+        assert reply == {"ok": False, "error": "request line longer than 4096 bytes;"
+                                               " closing the connection"}
+        assert _status_ok(server.path)
+    finally:
+        t.join(TIMEOUT_S)
+        s.close()
+    # Through the client function too: the reply is read even though the send fails.
+    reply = request(server.path, {"cmd": "setpoint", "r_v": 0.5, "pad": "y" * 100_000})
+    assert reply["ok"] is False and "longer than 4096 bytes" in reply["error"]
+
+
+def _wait_for(cond: Callable[[], bool]) -> None:
+    deadline = time.monotonic() + TIMEOUT_S
+    while not cond():
+        assert time.monotonic() < deadline, "condition not reached"
+        time.sleep(0.01)
+
+
+def _send_quietly(s: socket.socket, data: bytes) -> None:
+    with contextlib.suppress(OSError):
+        s.sendall(data)
+
+
+def test_client_that_never_reads_does_not_block_others(server: ControlSocketServer) -> None:
+    s = _connect(server.path)
+    t = threading.Thread(target=lambda: _send_quietly(s, b'{"cmd": "status"}\n' * 200_000),
+                         daemon=True)
+    t.start()
+    try:
+        for _ in range(3):
+            assert _status_ok(server.path)
+    finally:
+        s.shutdown(socket.SHUT_RDWR)  # wakes the blocked sendall
+        t.join(TIMEOUT_S)
+        s.close()
+
+
+def test_many_connections_at_once(sock_dir: Path, fake: Fake) -> None:
+    with _server(sock_dir / "c.sock", fake, max_connections=8, idle_timeout_s=2.0) as srv:
+        results: list[bool] = []
+        lock = threading.Lock()
+
+        def client() -> None:
+            ok = _status_ok(srv.path)
+            with lock:
+                results.append(ok)
+
+        for _ in range(5):  # 5 waves of 8 concurrent clients
+            _wait_for(lambda: srv.connections == 0)  # the last wave's ends are seen
+            threads = [threading.Thread(target=client) for _ in range(8)]
+            for th in threads:
+                th.start()
+            for th in threads:
+                th.join(TIMEOUT_S)
+        assert results == [True] * 40
+
+        # At the cap, one more is told so and closed; the server stays healthy.
+        _wait_for(lambda: srv.connections == 0)  # the waves' ends are seen
+        held = [_connect(srv.path) for _ in range(8)]
+        try:
+            _wait_for(lambda: srv.connections == 8)
+            reply = request(srv.path, {"cmd": "status"}, timeout_s=TIMEOUT_S)
+            assert reply["ok"] is False and "too many connections" in reply["error"]
+        finally:
+            for h in held:
+                h.close()
+        _wait_for(lambda: srv.connections == 0)
+        assert _status_ok(srv.path)
+        assert srv.counters()["rejected"] == 1
+
+
+def test_paced_accepts_still_serve_every_client(sock_dir: Path, fake: Fake) -> None:
+    # Accepts beyond the pace wait in the kernel backlog (or the client retries EAGAIN).
+    with _server(sock_dir / "c.sock", fake, max_accepts_per_s=50.0, accept_burst=2) as srv:
+        results: list[bool] = []
+        threads = [threading.Thread(target=lambda: results.append(_status_ok(srv.path)))
+                   for _ in range(24)]
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join(TIMEOUT_S)
+        assert results == [True] * 24
+
+
+def test_flood_is_rate_limited_but_served(sock_dir: Path, fake: Fake) -> None:
+    with _server(sock_dir / "c.sock", fake, max_requests_per_s=500.0, request_burst=10) as srv, \
+            _connect(srv.path) as s:
+        s.sendall(b'{"cmd": "status"}\n' * 100)
+        got = b""
+        while got.count(b"\n") < 100:
+            got += s.recv(65536)
+        assert all(json.loads(x)["ok"] for x in got.splitlines())
+        assert srv.counters()["requests"] == 100
+
+
+# --------------------------------------------------------------------------- client, CLI
+
+
+def test_request_without_daemon(sock_dir: Path) -> None:
+    path = sock_dir / "none.sock"
+    with pytest.raises(DaemonSocketMissingError) as info:
+        request(path, {"cmd": "status"})
+    assert isinstance(info.value, FileNotFoundError)
+    assert isinstance(info.value, NoDaemonError)
+    assert str(info.value).startswith(f"no maglev-rt daemon listening on {path}")
+
+
+def test_exception_tree() -> None:
+    assert issubclass(DaemonNotListeningError, ConnectionRefusedError)
+    assert issubclass(DaemonNotListeningError, NoDaemonError)
+    assert issubclass(NoDaemonError, ControlSocketError)
+    assert issubclass(ControlSocketError, OSError)
+    assert issubclass(PathNotSocketError, FileExistsError)
+
+
+def test_format_status_is_aligned() -> None:
+    text = format_status({"state": "running", "y_v": 0.123456789, "lateness_us": {"p99": 80.5},
+                          "faults": [], "ok": True, "x": None})
+    assert text.splitlines() == [
+        "state:           running",
+        "y_v:             0.123457",
+        "lateness_us.p99: 80.5",
+        "faults:          []",
+        "ok:              true",
+        "x:               -",
+    ]
+    assert format_status({}) == ""
+
+
+def test_ctl_status(server: ControlSocketServer, capsys: pytest.CaptureFixture[str]) -> None:
+    assert ctl_main(["status"], server.path) == EXIT_OK
+    out = capsys.readouterr().out.splitlines()
+    assert "state:           running" in out
+    assert "lateness_us.p99: 80.5" in out
+    assert ctl_main(["status", "--json"], server.path) == EXIT_OK
+    assert json.loads(capsys.readouterr().out)["status"]["r_v"] == 0.5
+    assert ctl_main(["--json", "status"], server.path) == EXIT_OK
+    assert json.loads(capsys.readouterr().out)["ok"] is True
+
+
+def test_ctl_setpoint_and_stop(server: ControlSocketServer, fake: Fake,
+                               capsys: pytest.CaptureFixture[str]) -> None:
+    assert ctl_main(["setpoint", "0.75"], server.path) == EXIT_OK
+    assert "accepted" in capsys.readouterr().out
+    assert ctl_main(["setpoint", "9"], server.path) == EXIT_REFUSED
+    err = capsys.readouterr().err
+    assert "setpoint refused: r_v = 9.0 V outside the output limits" in err
+    assert ctl_main(["stop"], server.path) == EXIT_OK
+    assert fake.setpoints == [0.75]
+    assert fake.stops == 1
+
+
+@pytest.mark.parametrize("argv", [[], ["bogus"], ["setpoint"], ["setpoint", "abc"],
+                                  ["setpoint", "nan"], ["setpoint", "inf"],
+                                  ["setpoint", "1", "2"], ["status", "--timeout", "0"]])
+def test_ctl_usage_errors(server: ControlSocketServer, fake: Fake, argv: list[str],
+                          capsys: pytest.CaptureFixture[str]) -> None:
+    assert ctl_main(argv, server.path) == EXIT_USAGE
+    assert "usage: maglev-rt ctl" in capsys.readouterr().err
+    assert fake.setpoints == [] and fake.stops == 0
+
+
+def test_ctl_help_is_exit_0(capsys: pytest.CaptureFixture[str]) -> None:
+    assert ctl_main(["--help"], "/nonexistent.sock") == EXIT_OK
+    assert "setpoint" in capsys.readouterr().out
+
+
+def test_ctl_no_daemon(sock_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = os.fspath(sock_dir / "none.sock")
+    assert ctl_main(["status"], path) == EXIT_NO_DAEMON
+    assert f"no maglev-rt daemon listening on {path}" in capsys.readouterr().err
+
+
+def test_ctl_socket_override(server: ControlSocketServer) -> None:
+    assert ctl_main(["status", "--socket", server.path], "/nonexistent.sock") == EXIT_OK
