@@ -9,6 +9,7 @@ import socket
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import can
 import pytest
@@ -30,7 +31,12 @@ from hal.base import (
 from hal.can import CanCodec, CanRig
 from hal.emulator import EmulatorOptions, EmulatorThread
 
-cantools = pytest.importorskip("cantools", reason="cantools checks the DBC (pip install cantools)")
+
+def _cantools() -> Any:
+    return pytest.importorskip(
+        "cantools", reason="cantools reads the DBC (pip install cantools; a dev dependency)"
+    )
+
 
 DBC = Path(__file__).resolve().parents[1] / "docs" / "maglev.dbc"
 _channels = itertools.count()
@@ -44,12 +50,12 @@ def fresh_channel() -> str:
 
 
 @pytest.fixture(scope="module")
-def db() -> object:
-    return cantools.database.load_file(str(DBC))
+def db() -> Any:
+    return _cantools().database.load_file(str(DBC))
 
 
-def test_dbc_matches_hard_coded_layout(db: object) -> None:
-    messages = {m.name: m for m in db.messages}  # type: ignore[attr-defined]
+def test_dbc_matches_hard_coded_layout(db: Any) -> None:
+    messages = {m.name: m for m in db.messages}
     assert set(messages) == set(hcan.DBC_LAYOUT)
     for name, (id_base, dlc, signals) in hcan.DBC_LAYOUT.items():
         m = messages[name]
@@ -69,7 +75,7 @@ def test_struct_layouts_are_8_bytes() -> None:
 @given(seq=st.integers(0, 65535), y=st.integers(-20000, 20000), u=st.integers(-20000, 20000),
        flags=st.integers(0, 7))
 def test_sample_encoding_agrees_with_cantools(seq: int, y: int, u: int, flags: int) -> None:
-    dbm = cantools.database.load_file(str(DBC)).get_message_by_name("RigSample")
+    dbm = _cantools().database.load_file(str(DBC)).get_message_by_name("RigSample")
     codec = CanCodec(1)
     data = codec.encode_sample(seq, y * proto.VOLT_LSB_V, u * proto.VOLT_LSB_V, flags)
     d = dbm.decode(data, decode_choices=False)
@@ -86,14 +92,14 @@ def test_sample_encoding_agrees_with_cantools(seq: int, y: int, u: int, flags: i
         seq, 0, y * proto.VOLT_LSB_V, u * proto.VOLT_LSB_V, flags)
 
 
-def test_command_and_status_agree_with_cantools(db: object) -> None:
+def test_command_and_status_agree_with_cantools(db: Any) -> None:
     codec = CanCodec(1)
-    cmd = db.get_message_by_name("HostCommand").decode(  # type: ignore[attr-defined]
+    cmd = db.get_message_by_name("HostCommand").decode(
         codec.encode_command(70000, -2.5, 3), decode_choices=False)
     assert cmd["CoilVoltage"] == pytest.approx(-2.5)
     assert (cmd["Arm"], cmd["ClearWatchdog"], cmd["Reserved"], cmd["Seq"]) == (1, 1, 0, 70000 - 65536)
     st_msg = proto.StatusMsg(300, 0, 2, 7, proto.FLAG_WATCHDOG, 0, 258, 0, 513, 0)
-    s = db.get_message_by_name("RigStatus").decode(  # type: ignore[attr-defined]
+    s = db.get_message_by_name("RigStatus").decode(
         codec.encode_status(st_msg), decode_choices=False)
     assert (s["FwMajor"], s["FwMinor"], s["WatchdogTripped"], s["ProtocolVersion"]) == (2, 7, 1, 1)
     assert (s["WatchdogTrips"], s["FramesBad"], s["Counter"]) == (2, 1, 300 % 256)
