@@ -224,7 +224,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     rep = None
     if real:
         rep = apply_realtime(lp.timer_slack_ns, lp.sched_fifo, lp.fifo_priority,
-                             lp.cpu_affinity, lp.mlockall, lp.gc_freeze)
+                             lp.cpu_affinity, lp.mlockall, lp.gc_freeze, lp.switch_interval_s)
         for w in rep.warnings:
             print(f"maglev-rt: warning: {w}", file=sys.stderr)
     print(f"maglev-rt: running {cfg.hal.backend} rig, {args.clock} clock, period "

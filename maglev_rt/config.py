@@ -391,6 +391,10 @@ class LoopConfig:
     gc_freeze: bool = key(True, "Collect and freeze the garbage collector's objects before"
                           " the loop starts (gc.freeze).")
     status_interval_s: float = key(1.0, "Interval of the one-line status print, s.", gt=0)
+    switch_interval_s: float = key(0.0002, "Python's thread switch interval"
+                                   " (sys.setswitchinterval), s: how long another thread may"
+                                   " keep the GIL when the control thread wakes (Python's"
+                                   " default is 0.005 s, a whole period).", gt=0, le=0.01)
 
 
 @dataclass(frozen=True, slots=True)

@@ -11,6 +11,7 @@ import ctypes
 import ctypes.util
 import gc
 import os
+import sys
 from dataclasses import dataclass, field
 
 _PR_SET_TIMERSLACK = 29
@@ -36,7 +37,7 @@ def _libc() -> ctypes.CDLL | None:
 
 def apply_realtime(timer_slack_ns: int = 0, sched_fifo: bool = False, fifo_priority: int = 50,
                    cpu_affinity: tuple[int, ...] = (), mlockall: bool = False,
-                   gc_freeze: bool = False) -> RtReport:
+                   gc_freeze: bool = False, switch_interval_s: float = 0.0) -> RtReport:
     """Apply the knobs to the calling thread/process; never raises for a refused knob.
 
     Parameters
@@ -47,8 +48,13 @@ def apply_realtime(timer_slack_ns: int = 0, sched_fifo: bool = False, fifo_prior
     mlockall : lock current and future pages in RAM.
     gc_freeze : collect, move everything to the permanent generation and disable the
         cyclic collector (the loop allocates nothing, so nothing accumulates).
+    switch_interval_s : ``sys.setswitchinterval`` (0 leaves Python's 5 ms): bounds how long
+        the socket, status and telemetry threads can hold the GIL once the loop wakes.
     """
     rep = RtReport()
+    if switch_interval_s > 0.0:
+        sys.setswitchinterval(switch_interval_s)
+        rep.applied.append(f"thread switch interval {switch_interval_s * 1e6:g} us")
     libc = _libc() if (timer_slack_ns or mlockall) else None
     if timer_slack_ns:
         if libc is not None and libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(timer_slack_ns),
@@ -87,7 +93,9 @@ def apply_realtime(timer_slack_ns: int = 0, sched_fifo: bool = False, fifo_prior
 
 
 def release_realtime(gc_freeze: bool) -> None:
-    """Undo what is worth undoing after the loop (re-enable the collector)."""
+    """Undo what is worth undoing after the loop (re-enable the collector, Python's
+    switch interval)."""
+    sys.setswitchinterval(0.005)
     if gc_freeze:
         gc.unfreeze()
         gc.enable()
