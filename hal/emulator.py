@@ -27,8 +27,9 @@ Firmware rules (``docs/serial-protocol.md``, "Watchdog")
   (the paper's runs start at rest at y = 0 with u = u_bar).
 * COMMAND with ``FLAG_CMD_ARM``: apply ``u`` (the simulated driver saturates it to
   [-3, 5] V and slews it at 50 V/s); without it: drive the safe value -3 V (disarmed).
-* Watchdog: once a first valid COMMAND arrived, if none arrives for ``watchdog_s`` the
-  rig drives the coil to the safe value by itself, latches ``FLAG_WATCHDOG`` (in every
+* Watchdog: once a first valid COMMAND arrived, if none arrives for ``watchdog_s``
+  (checked every sample period, so it trips within ``watchdog_s + period_s``) the rig
+  drives the coil to the safe value by itself, latches ``FLAG_WATCHDOG`` (in every
   SAMPLE and STATUS, and sends a STATUS at once) and ignores commands until one carries
   ``FLAG_CMD_CLEAR_WATCHDOG``.
 
@@ -679,6 +680,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as e:
         print(f"emulate: cannot open the transport: {e}", file=sys.stderr)
         return 1
+    if args.can_interface == "virtual":
+        print("emulate: warning: python-can's virtual bus joins threads of this process only;"
+              " no other process can reach this rig", file=sys.stderr)
     if isinstance(link, SerialPtyLink) and args.print_format == "url":
         print(f"serial://{link.path}", flush=True)
     else:
