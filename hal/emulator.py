@@ -454,12 +454,14 @@ def run_emulator(
     on_die: Callable[[], None] | None = None,
     firmware: RigFirmware | None = None,
     stats: EmulatorStats | None = None,
+    log: Callable[[str], None] | None = None,
 ) -> int:
     """Run the rig on ``link`` until ``stop`` is set, ``duration_s`` passes or it dies.
 
     Usable in a thread (python-can's virtual bus) or as the body of the process.
     Closes ``link`` on return. Returns 0, or :data:`EXIT_DIED` after ``die_after_s``
-    (``on_die`` is called first: the CLI passes ``os._exit``).
+    (``on_die`` is called first: the CLI passes ``os._exit``). ``log`` receives one line per
+    rig event (a watchdog trip, with how long after the last valid command it came).
     """
     problems = opts.problems()
     if problems:
@@ -496,6 +498,9 @@ def run_emulator(
             stalled = stall_ns is not None and elapsed >= stall_ns
             if now >= next_tick:
                 tripped = fw.check_watchdog(now)
+                if tripped and log is not None and fw.last_cmd_ns is not None:
+                    log(f"watchdog tripped {(now - fw.last_cmd_ns) * 1e-6:.1f} ms after the "
+                        f"last valid command; coil driven to {SAFE_U_V} V")
                 sample = fw.tick(now)
                 st.samples += 1
                 if not stalled:
@@ -698,6 +703,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     code = run_emulator(
         link, opts, stop=stop, firmware=firmware, stats=stats,
         on_die=lambda: os._exit(EXIT_DIED),
+        log=lambda line: print(f"emulate: {line}", file=sys.stderr, flush=True),
     )
     tx = stats.tx
     print(

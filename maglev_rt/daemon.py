@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from hal.base import Device, HalError
+from hal.base import Device, HalError, Sample
 from maglev_rt.actuator import ActuatorLimiter
 from maglev_rt.clock import Clock, RealClock, VirtualClock
 from maglev_rt.config import Config
@@ -23,7 +23,7 @@ from maglev_rt.deadline import REASON_NAMES, DeadlineMonitor
 from maglev_rt.estimator import Estimator, OracleEstimator, make_estimator
 from maglev_rt.loop import ControlLoop
 from maglev_rt.mpc import MpcController, MpcSettings
-from maglev_rt.plant import LinearModel, equilibrium_u_v, prediction_model
+from maglev_rt.plant import LinearModel, prediction_model
 from maglev_rt.qp import PATH_FALLBACK, PATH_NAMES, QpSolver, make_solver
 from maglev_rt.reference import Reference
 from maglev_rt.stats import CycleStats, percentiles
@@ -119,6 +119,29 @@ def make_estimator_for(cfg: Config, model: LinearModel, device: Device) -> Estim
     return make_estimator(e.kind, model)
 
 
+def _rig_input_now(device: Device, default_v: float, wait_s: float = 0.5) -> float:
+    """The coil input the rig applies now, so the loop starts from it without a jump.
+
+    Backends that report it (``u_applied_v``: the simulated rig, and serial/CAN rigs once
+    their first sample arrived) are polled for up to ``wait_s`` (setup, not real time);
+    otherwise ``default_v`` (the safe value) is assumed.
+    """
+    if not hasattr(device, "u_applied_v"):
+        return default_v
+    probe = Sample()
+    t_end = time.monotonic() + wait_s
+    while True:
+        u = float(getattr(device, "u_applied_v"))  # noqa: B009 - not part of Device
+        if math.isfinite(u) or time.monotonic() > t_end:
+            break
+        try:
+            device.read(probe)
+        except HalError:
+            break
+        time.sleep(0.001)
+    return u if math.isfinite(u) else default_v
+
+
 @dataclass
 class Session:
     """One wired daemon: everything built, the device open, ready to :meth:`run`."""
@@ -203,10 +226,7 @@ def build_session(cfg: Config, clock: str = "virtual", duration_s: float | None 
     except (HalError, OSError) as e:
         raise DeviceStartError(f"could not open the {cfg.hal.backend!r} device: {e}") from e
     estimator = make_estimator_for(cfg, model, device)
-    if cfg.hal.backend == "sim":
-        u_initial = getattr(device, "u_applied_v", equilibrium_u_v(params, cfg.hal.sim.initial_y_v))
-    else:
-        u_initial = cfg.safety.safe_u_v
+    u_initial = _rig_input_now(device, cfg.safety.safe_u_v)
     limiter = ActuatorLimiter(cfg.rig.u_min_v, cfg.rig.u_max_v, cfg.rig.slew_v_per_s,
                               period_s, u_initial)
     supervisor = Supervisor(safety_limits(cfg), period_s)

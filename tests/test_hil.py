@@ -1,0 +1,195 @@
+"""Hardware in the loop without hardware: the daemon and the rig emulator as two real
+processes over a pty (serial protocol), and over python-can's virtual bus (CAN protocol,
+emulator in a thread). SocketCAN is absent on these machines; its test skips."""
+
+from __future__ import annotations
+
+import json
+import re
+import select
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from maglev_rt.config import Config, with_overrides
+from maglev_rt.daemon import build_session, summarise
+
+ROOT = Path(__file__).resolve().parents[1]
+EXE = [sys.executable, "-m", "maglev_rt.cli"]
+PROFILE = '[reference]\nprofile = [{t_s = 0.0, r_v = 0.0}, {t_s = 1.0, r_v = 0.2}]\n'
+
+
+def start_emulator(*flags: str) -> tuple[subprocess.Popen[str], str]:
+    p = subprocess.Popen([*EXE, "emulate", *flags], cwd=ROOT, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    assert p.stdout is not None
+    ready, _, _ = select.select([p.stdout], [], [], 20.0)
+    assert ready, "the emulator printed no device path"
+    line = p.stdout.readline().strip()
+    m = re.match(r"PTY (\S+)", line)
+    assert m, line
+    return p, m[1]
+
+
+def stop(p: subprocess.Popen[str]) -> str:
+    if p.poll() is None:
+        p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=20)
+    return err
+
+
+def serial_config(tmp: Path, port: str, extra: str = "") -> Path:
+    cfg = tmp / "hil.toml"
+    cfg.write_text(f'[hal]\nbackend = "serial"\n[hal.serial]\nport = "{port}"\n'
+                   f'[control]\nsocket_path = "{tmp / "ctl.sock"}"\n'
+                   "[telemetry]\nenabled = false\n" + PROFILE + extra)
+    return cfg
+
+
+def run_daemon(cfg: Path, tmp: Path, duration_s: float) -> tuple[int, dict, str]:
+    stats = tmp / "stats.json"
+    r = subprocess.run([*EXE, "run", "--config", str(cfg), "--duration", str(duration_s),
+                        "--quiet", "--stats-json", str(stats)], cwd=ROOT, capture_output=True,
+                       text=True, timeout=60)
+    d = json.loads(stats.read_text()) if stats.exists() else {}
+    return r.returncode, d, r.stdout + r.stderr
+
+
+@pytest.fixture(scope="module")
+def sim_reference() -> dict:
+    """The same profile on the simulated backend in virtual time: the yardstick."""
+    cfg = with_overrides(Config(), {"reference.profile": [{"t_s": 0.0, "r_v": 0.0},
+                                                          {"t_s": 1.0, "r_v": 0.2}]})
+    s = build_session(cfg, "virtual", 2.5)
+    s.run()
+    return summarise(s)
+
+
+def test_serial_hil_tracks_the_step_like_the_simulated_rig(tmp_path: Path,
+                                                           sim_reference: dict) -> None:
+    emu, port = start_emulator()
+    try:
+        code, d, out = run_daemon(serial_config(tmp_path, port), tmp_path, 2.5)
+    finally:
+        err = stop(emu)
+    assert code == 0, out + err
+    assert d["faults"] == [] and d["final_state"] == "safe"
+    rms_hil, rms_sim = d["rms_tracking_error_v"], sim_reference["rms_tracking_error_v"]
+    # the same tracking, within what real-time jitter and the transport delay cost
+    assert rms_hil < 1.5 * rms_sim + 0.002, (rms_hil, rms_sim)
+    assert d["device"]["frames_ok"] > 400
+    assert "watchdog" not in err or "0 watchdog trips" in err
+
+
+def test_corrupted_frames_are_counted_and_dropped(tmp_path: Path, sim_reference: dict) -> None:
+    emu, port = start_emulator("--corrupt-rate", "0.05", "--seed", "3")
+    try:
+        code, d, out = run_daemon(serial_config(tmp_path, port), tmp_path, 2.5)
+    finally:
+        err = stop(emu)
+    assert code == 0, out + err
+    rejected = sum(v for k, v in d["device"].items() if k.startswith("rejected_"))
+    assert rejected > 5 and d["device"]["rejected_bad_crc"] > 0, d["device"]
+    assert d["faults"] == []
+    assert d["rms_tracking_error_v"] < 1.5 * sim_reference["rms_tracking_error_v"] + 0.003
+
+
+@pytest.mark.parametrize(("flags", "reason"), [
+    (("--stall-after-s", "1.5"), "stale data"),
+    (("--die-after-s", "1.5"), ""),
+    (("--drop-rate", "0.85", "--seed", "1"), "stale data"),
+])
+def test_loss_stall_or_death_drives_the_daemon_safe(tmp_path: Path, flags: tuple[str, ...],
+                                                   reason: str) -> None:
+    emu, port = start_emulator(*flags)
+    try:
+        code, d, out = run_daemon(serial_config(tmp_path, port), tmp_path, 4.0)
+    finally:
+        stop(emu)
+    assert code == 4, out
+    assert d["final_state"] == "safe" and d["faults"], d
+    fault = d["faults"][0]
+    # a dead peer shows as stale data or as an I/O error on the next read or write
+    assert fault.startswith(reason) and fault.startswith(("stale", "HAL read", "HAL write")), fault
+    m = re.search(r"no fresh sample for ([\d.]+) ms \(timeout ([\d.]+) ms\)", fault)
+    if m:  # detected within the configured timeout plus one period
+        assert float(m[1]) <= float(m[2]) + 5.0 + 1e-6
+    assert any("ramp_down->safe" in e for e in d["events"])
+
+
+def test_sigkilled_daemon_leaves_the_coil_safe_within_the_watchdog(tmp_path: Path) -> None:
+    emu, port = start_emulator("--watchdog-s", "0.05")
+    daemon = subprocess.Popen([*EXE, "run", "--config", str(serial_config(tmp_path, port)),
+                               "--duration", "30", "--quiet"], cwd=ROOT,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        time.sleep(2.0)
+        assert daemon.poll() is None
+        t_kill = time.monotonic()
+        daemon.send_signal(signal.SIGKILL)
+        daemon.wait(timeout=10)
+        assert emu.stderr is not None
+        ready, _, _ = select.select([emu.stderr], [], [], 5.0)
+        assert ready, "the emulator never reported a watchdog trip"
+        line = emu.stderr.readline()
+        t_trip = time.monotonic()
+    finally:
+        if daemon.poll() is None:
+            daemon.kill()
+        stop(emu)
+    m = re.search(r"watchdog tripped ([\d.]+) ms after the last valid command; coil driven "
+                  r"to (-?[\d.]+) V", line)
+    assert m, line
+    assert float(m[1]) <= 50.0 + 5.0 + 1.0  # watchdog + one sample period (+ scheduling)
+    assert float(m[2]) == -3.0
+    assert t_trip - t_kill < 1.0
+
+
+def test_can_hil_on_the_virtual_bus(sim_reference: dict) -> None:
+    from hal.emulator import EmulatorOptions, EmulatorThread
+
+    with EmulatorThread(EmulatorOptions(), transport="can", can_interface="virtual",
+                        can_channel="hil-test"):
+        cfg = with_overrides(Config(), {
+            "hal.backend": "can", "hal.can.interface": "virtual", "hal.can.channel": "hil-test",
+            "telemetry.enabled": False,
+            "reference.profile": [{"t_s": 0.0, "r_v": 0.0}, {"t_s": 1.0, "r_v": 0.2}]})
+        s = build_session(cfg, "real", 2.5)
+        s.run()
+    d = summarise(s)
+    assert d["faults"] == [] and d["final_state"] == "safe"
+    assert d["rms_tracking_error_v"] < 1.5 * sim_reference["rms_tracking_error_v"] + 0.002
+
+
+def _socketcan_available() -> bool:
+    try:
+        socket.socket(socket.PF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+    except (OSError, AttributeError):
+        return False
+    return Path("/sys/class/net/vcan0").exists()
+
+
+@pytest.mark.skipif(not _socketcan_available(),
+                    reason="SocketCAN is not available here (no AF_CAN / no vcan0); "
+                           "run on a rig machine with `ip link add vcan0 type vcan`")
+def test_can_hil_over_socketcan_across_processes(tmp_path: Path) -> None:
+    emu = subprocess.Popen([*EXE, "emulate", "--can-interface", "socketcan", "--can-channel",
+                            "vcan0"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                           text=True)
+    try:
+        time.sleep(0.5)
+        cfg = tmp_path / "can.toml"
+        cfg.write_text('[hal]\nbackend = "can"\n[hal.can]\ninterface = "socketcan"\n'
+                       'channel = "vcan0"\n[telemetry]\nenabled = false\n'
+                       f'[control]\nsocket_path = "{tmp_path / "c.sock"}"\n' + PROFILE)
+        code, d, out = run_daemon(cfg, tmp_path, 2.5)
+    finally:
+        stop(emu)
+    assert code == 0 and d["faults"] == [], out
+    assert np.isfinite(d["rms_tracking_error_v"])
