@@ -292,6 +292,12 @@ class SerialRig(Device):
             frame = encode_command(self._cmd_seq, u_v, flags)
         except ValueError as e:
             raise HalWriteError(f"serial: cannot encode u_v={u_v!r} for {self.port!r}: {e}") from e
+        fd = self._fd
+        if fd is not None:  # a local tty: one non-blocking os.write, select only if it is short
+            self._write_fd(fd, frame)
+            self._clear_pending = False
+            self._n_commands += 1
+            return
         try:
             ser.write(frame)
         except serial.SerialTimeoutException as e:
@@ -302,6 +308,38 @@ class SerialRig(Device):
             raise HalWriteError(f"serial: write to {self.port!r} failed: {e}") from e
         self._clear_pending = False
         self._n_commands += 1
+
+    def _write_fd(self, fd: int, frame: bytes) -> None:
+        """Write ``frame`` to the tty, waiting at most ``write_timeout_s`` for room.
+
+        pyserial's own ``write`` is avoided here: after a complete write it still checks
+        its timer and selects, so a write that was merely preempted past the timeout
+        raises ``SerialTimeoutException`` although every byte went out.
+        """
+        try:
+            if os.write(fd, frame) == len(frame):  # the usual case: no select, no copy
+                return
+        except BlockingIOError:
+            pass
+        except OSError as e:
+            raise HalWriteError(f"serial: write to {self.port!r} failed: {e}") from e
+        view = memoryview(frame)
+        deadline = time.monotonic() + self.write_timeout_s
+        while True:
+            try:
+                n = os.write(fd, view)
+            except BlockingIOError:
+                n = 0
+            except OSError as e:
+                raise HalWriteError(f"serial: write to {self.port!r} failed: {e}") from e
+            if n == len(view):
+                return
+            view = view[n:]
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise HalWriteError(f"serial: write to {self.port!r} timed out after "
+                                    f"{self.write_timeout_s} s ({len(view)} bytes left)")
+            select.select([], [fd], [], remaining)
 
     # ------------------------------------------------------------------ extras
     def rearm(self) -> None:
