@@ -46,8 +46,10 @@ def apply_realtime(timer_slack_ns: int = 0, sched_fifo: bool = False, fifo_prior
     sched_fifo, fifo_priority : ``SCHED_FIFO`` at this priority (1-99) for this thread.
     cpu_affinity : CPUs to pin the process to (empty leaves it).
     mlockall : lock current and future pages in RAM.
-    gc_freeze : collect, move everything to the permanent generation and disable the
-        cyclic collector (the loop allocates nothing, so nothing accumulates).
+    gc_freeze : collect, then move everything to the permanent generation
+        (``gc.freeze``), so a collection never scans the setup's objects and stays short.
+        The collector stays enabled: the loop allocates nothing, but the telemetry, socket
+        and status threads do, and their cyclic garbage must still be reclaimed.
     switch_interval_s : ``sys.setswitchinterval`` (0 leaves Python's 5 ms): bounds how long
         the socket, status and telemetry threads can hold the GIL once the loop wakes.
     """
@@ -87,8 +89,7 @@ def apply_realtime(timer_slack_ns: int = 0, sched_fifo: bool = False, fifo_prior
     if gc_freeze:
         gc.collect()
         gc.freeze()
-        gc.disable()
-        rep.applied.append("gc frozen and disabled")
+        rep.applied.append(f"gc frozen ({gc.get_freeze_count()} objects)")
     return rep
 
 
@@ -98,4 +99,3 @@ def release_realtime(gc_freeze: bool) -> None:
     sys.setswitchinterval(0.005)
     if gc_freeze:
         gc.unfreeze()
-        gc.enable()
