@@ -195,6 +195,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"maglev-rt: {e}", file=sys.stderr)
         return EXIT_USAGE
+    from maglev_rt.telemetry import TelemetryError, start_telemetry
+
+    try:
+        telemetry = start_telemetry(session, args.record, args.no_record)
+    except TelemetryError as e:
+        print(f"maglev-rt: {e}", file=sys.stderr)
+        session.device.close()
+        return EXIT_USAGE
     real = args.clock == "real"
     server = None
     printer = None
@@ -212,6 +220,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         except OSError as e:
             print(f"maglev-rt: control socket: {e}", file=sys.stderr)
             session.device.close()
+            if telemetry is not None:
+                telemetry.close()
             return EXIT_USAGE
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
@@ -230,9 +240,16 @@ def cmd_run(args: argparse.Namespace) -> int:
     print(f"maglev-rt: running {cfg.hal.backend} rig, {args.clock} clock, period "
           f"{lp.period_s * 1e3:g} ms" + (f", {args.duration:g} s" if args.duration else "")
           + (f"; control socket {cfg.control.socket_path}" if server else ""), flush=True)
+    if telemetry is not None:
+        print(f"maglev-rt: telemetry: recording {telemetry.record_path or 'off'}; live view "
+              + (f"{telemetry.live_url} (rerun {telemetry.live_url}, or maglev-rt view)"
+                 if telemetry.live_url else "off"), flush=True)
+    tel_summary = None
     try:
         session.run()
     finally:
+        if telemetry is not None:
+            tel_summary = telemetry.close()
         if real:
             release_realtime(lp.gc_freeze)
         for sig, h in old.items():
@@ -244,6 +261,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     summary = summarise(session)
     if rep is not None:
         summary["realtime"] = {"applied": rep.applied, "warnings": rep.warnings}
+    if tel_summary is not None:
+        summary["telemetry"] = tel_summary
+        print(f"maglev-rt: telemetry: {tel_summary['sent_rows']} rows sent, "
+              f"{tel_summary['dropped_rows']} dropped"
+              + (f", {tel_summary['errors']} errors (last: {tel_summary['last_error']})"
+                 if tel_summary["errors"] else "")
+              + (f"; recording {tel_summary['record_path']}" if tel_summary["record_path"]
+                 else ""), flush=True)
     for line in summary["events"]:
         print(f"maglev-rt: {line}")
     lat, cyc, qp = summary["lateness_us"], summary["cycle_us"], summary["qp_us"]

@@ -1,0 +1,542 @@
+"""Telemetry: the per-cycle statistics ring drained to Rerun, off the control thread.
+
+The control thread does nothing for telemetry: it already writes every cycle's values into
+the preallocated :class:`~maglev_rt.stats.CycleStats` ring and publishes the row by
+incrementing ``count``. A drain thread (:class:`Telemetry`) wakes every
+``telemetry.drain_interval_s`` and copies rows ``[sent, count - 1)`` (the newest row waits
+one cycle: the loop may still write its ``skipped`` field after publishing it; the final
+drain after the loop takes every row). Only the last ``telemetry.ring_capacity`` rows count as
+"in the ring": rows that left it unsent (writer stalled, viewer or pipe too slow) are
+dropped and counted (:attr:`Telemetry.dropped_rows`, ``/events``,
+``/telemetry/dropped_rows``); the loop is never slowed or blocked. A row overwritten in the
+statistics ring while it was being copied is detected afterwards (a seqlock-style re-read of
+``count``) and counted as dropped, never sent torn.
+
+Where the Rerun calls run (``mode``)
+-----------------------------------
+``"process"`` (default): the drain thread pickles the copied rows (~100 us of GIL per drain)
+and writes them to a pipe; a child process (:func:`maglev_rt.telemetry_rerun.child_main`)
+owns the Rerun recording stream and sinks and makes the ``rr.send_columns`` calls. When the
+child or a sink is slow, the pipe fills, the drain thread blocks in ``os.write`` (the GIL is
+released) and rows age out of the ring (dropped, counted).
+
+``"thread"``: the drain thread calls ``rr.send_columns`` itself (~20 calls of ~100 us per
+drain). Measured on this project's 2-core VM at 200 Hz (``python -m maglev_rt.telemetry
+--clock real``), the Rerun SDK's Python and Rust code then holds the daemon's GIL long
+enough to delay the control thread's wake-ups: p99 lateness ~30-50 us without telemetry,
+~500 us with it (~1.5 ms without the ``sleep(0)`` yields between calls, ~1.3 ms with a
+single ``send_record_batch`` per drain). Hence the child process.
+
+Sinks, entity paths, the blueprint: :mod:`maglev_rt.telemetry_rerun`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import datetime as _dt
+import json
+import os
+import select
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from maglev_rt.telemetry_rerun import (
+    BLOCK_COLUMNS,
+    RerunWriter,
+    WriterSpec,
+    live_url,
+    read_frame,
+    write_frame,
+)
+
+MODES = ("process", "thread")
+
+
+class TelemetryError(RuntimeError):
+    """Telemetry could not start (the live-view port is taken, the writer did not start)."""
+
+
+def default_record_path(record_dir: str | Path, start: _dt.datetime) -> Path:
+    """``record_dir/<YYYYmmdd-HHMMSS>.rrd`` (``-2``, ``-3``, ... when taken)."""
+    d = Path(record_dir)
+    stem = start.strftime("%Y%m%d-%H%M%S")
+    p = d / f"{stem}.rrd"
+    k = 2
+    while p.exists():
+        p = d / f"{stem}-{k}.rrd"
+        k += 1
+    return p
+
+
+def check_port_free(bind_ip: str, port: int) -> None:
+    """Raise :class:`TelemetryError` if ``bind_ip:port`` cannot be bound (the Rerun server
+    would only log an error from its own thread and serve nothing)."""
+    fam = socket.AF_INET6 if ":" in bind_ip else socket.AF_INET
+    with socket.socket(fam, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((bind_ip, port))
+        except OSError as e:
+            raise TelemetryError(
+                f"live view: cannot listen on {bind_ip}:{port} ({e.strerror}); another daemon "
+                "or viewer may hold it: set telemetry.grpc_port, or telemetry.grpc = false"
+            ) from e
+
+
+def free_port(bind_ip: str = "127.0.0.1") -> int:
+    """A TCP port that is free on ``bind_ip`` right now (tests, benchmarks)."""
+    with socket.socket() as s:
+        s.bind((bind_ip, 0))
+        return int(s.getsockname()[1])
+
+
+def _matrix_md(name: str, a: NDArray) -> str:
+    rows = "\n".join("    " + "  ".join(f"{v: .6g}" for v in r) for r in np.atleast_2d(a))
+    return f"**{name}** {a.shape}:\n\n{rows}\n"
+
+
+def writer_spec(session: Any, recording_id: str, start: _dt.datetime, record_path: Path | None,
+                grpc: bool, bind_ip: str, grpc_port: int, connect_url: str) -> WriterSpec:
+    """The writer's sinks and the static data of a session (config, model, limits)."""
+    from maglev_rt.config import format_effective
+
+    m, c, cfg = session.model, session.controller, session.cfg
+    mats = {"ad": m.ad, "bd": m.bd, "cd": m.cd, "p_a": c.p_a, "q_a": c.q_a}
+    doc = (f"# Prediction model ({m.choice})\n\nOperating point y_bar = {m.y_bar_v:g} V, "
+           f"u_bar = {m.u_bar_v:.6g} V; period {m.period_s * 1e3:g} ms. In deviations from "
+           "it: x[k+1] = ad x[k] + bd u[k], y[k] = cd x[k].\n\n"
+           + "\n".join(_matrix_md(k, np.asarray(mats[k])) for k in ("ad", "bd", "cd"))
+           + "\nThe condensed prediction matrices p_a, q_a are under /model/p_a, /model/q_a.\n")
+    return WriterSpec(
+        recording_id=recording_id, recording_name=f"maglev_rt {start:%Y-%m-%d %H:%M:%S}",
+        record_path=str(record_path) if record_path is not None else None, grpc=grpc,
+        bind_ip=bind_ip, grpc_port=grpc_port, connect_url=connect_url,
+        config_toml=format_effective(cfg), model_doc=doc,
+        matrices={k: np.array(v, dtype=np.float64) for k, v in mats.items()},
+        u_limits_v=(float(cfg.rig.u_min_v), float(cfg.rig.u_max_v)))
+
+
+def _copy_block(col: dict[str, NDArray], capacity: int, lo: int, stop: int) -> NDArray:
+    """Rows ``lo <= i < stop`` (fewer than ``capacity``) of :data:`BLOCK_COLUMNS` as one
+    ``(columns, rows)`` float64 array: one copy per column, no temporaries."""
+    n = stop - lo
+    out = np.empty((len(BLOCK_COLUMNS), n))
+    i, j = lo % capacity, stop % capacity
+    for k, name in enumerate(BLOCK_COLUMNS):
+        a = col[name]
+        if i < j or j == 0:
+            out[k] = a[i:i + n]
+        else:
+            m = capacity - i
+            out[k, :m] = a[i:]
+            out[k, m:] = a[:j]
+    return out
+
+
+class _ThreadTransport:
+    """The writer on the drain thread (``mode="thread"``)."""
+
+    def __init__(self, spec: WriterSpec) -> None:
+        self.writer = RerunWriter(spec)
+        self.pid = os.getpid()
+
+    def send(self, msg: tuple[Any, ...]) -> None:
+        w, kind = self.writer, msg[0]
+        if kind == "rows":
+            w.write_rows(msg[1])
+        elif kind == "events":
+            w.write_events(msg[1])
+        elif kind == "dropped":
+            w.write_dropped(*msg[1:])
+
+    def close(self, timeout_s: float) -> tuple[int, int, str]:
+        self.writer.close(timeout_s)
+        return self.writer.rows_sent, self.writer.errors, self.writer.last_error
+
+    def kill(self) -> None:
+        pass
+
+
+class _ProcessTransport:
+    """The writer in a child process (``mode="process"``), fed through a pipe."""
+
+    def __init__(self, spec: WriterSpec, start_timeout_s: float) -> None:
+        r, w = os.pipe()
+        env = dict(os.environ)
+        root = str(Path(__file__).resolve().parents[1])
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
+        try:
+            # stdout -> our stderr: whatever a library prints cannot corrupt the frames
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "maglev_rt.telemetry_rerun", "--reply-fd", str(w)],
+                stdin=subprocess.PIPE, stdout=2, pass_fds=(w,), close_fds=True, env=env)
+        finally:
+            os.close(w)
+        self.pid = self.proc.pid
+        self._reply = os.fdopen(r, "rb", buffering=0)
+        assert self.proc.stdin is not None
+        self._fd = self.proc.stdin.fileno()
+        try:
+            self.send(("spec", spec))
+            msg = self._wait_reply(start_timeout_s)
+        except (OSError, TimeoutError) as e:
+            self.kill()
+            raise TelemetryError(f"telemetry writer process did not start: {e}") from e
+        if msg is None or msg[0] != "ready":
+            self.kill()
+            why = msg[1] if msg is not None and msg[0] == "error" else "it exited"
+            raise TelemetryError(f"telemetry writer process failed: {why}")
+
+    def _wait_reply(self, timeout_s: float) -> tuple[Any, ...] | None:
+        ready, _, _ = select.select([self._reply], [], [], timeout_s)
+        if not ready:
+            raise TimeoutError(f"no answer from the writer process in {timeout_s:g} s")
+        return read_frame(self._reply)
+
+    def send(self, msg: tuple[Any, ...]) -> None:
+        write_frame(self._fd, msg)
+
+    def close(self, timeout_s: float) -> tuple[int, int, str]:
+        try:
+            self.send(("close", timeout_s))
+            msg = self._wait_reply(timeout_s + 5.0)
+        except (OSError, TimeoutError) as e:
+            self.kill()
+            raise TelemetryError(f"telemetry writer process did not close: {e}") from e
+        finally:
+            assert self.proc.stdin is not None
+            with contextlib.suppress(OSError):
+                self.proc.stdin.close()
+        try:
+            self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self.kill()
+        self._reply.close()
+        if msg is None or msg[0] != "closed":
+            raise TelemetryError("telemetry writer process ended without its report")
+        return int(msg[1]), int(msg[2]), str(msg[3])
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(5.0)
+
+
+class Telemetry:
+    """Drains the statistics ring to Rerun (a drain thread, plus a writer process).
+
+    Parameters
+    ----------
+    session : a :class:`~maglev_rt.daemon.Session` (``stats``, ``supervisor.events``,
+        ``cfg``, ``model``, ``controller`` are read).
+    record_path : the ``.rrd`` file (``None``: ``record_dir/<start time>.rrd`` when
+        ``telemetry.record``; ``False``: no file, as ``--no-record``).
+    grpc : serve the live view (default ``telemetry.grpc``).
+    grpc_port : its port (default ``telemetry.grpc_port``).
+    connect_url : also stream to this viewer (default ``telemetry.connect_url``).
+    ring_capacity : rows that count as "in the ring" (default ``telemetry.ring_capacity``).
+    drain_interval_s : drain period, s (default ``telemetry.drain_interval_s``).
+    recording_id : Rerun recording id (default: a fresh UUID).
+    mode : ``"process"`` or ``"thread"`` (where the Rerun calls run; see the module doc).
+    start_timeout_s : how long :meth:`start` waits for the writer process, s.
+
+    Attributes
+    ----------
+    sent_rows : rows handed to the writer (after :meth:`close`: rows the writer sent).
+    dropped_rows : rows that left the ring unsent, or were lost with a dead writer.
+    drains : drains that sent rows.
+    errors, last_error : failures of the writer (it carries on, the loop never notices).
+    record_path, live_url : where the data goes (``None`` when off).
+    writer_pid : pid of the process making the Rerun calls.
+    """
+
+    def __init__(self, session: Any, *, record_path: str | Path | Literal[False] | None = None,
+                 grpc: bool | None = None, grpc_port: int | None = None,
+                 connect_url: str | None = None, ring_capacity: int | None = None,
+                 drain_interval_s: float | None = None, recording_id: str | None = None,
+                 mode: str = "process", start_timeout_s: float = 60.0) -> None:
+        if mode not in MODES:
+            raise ValueError(f"mode={mode!r}: expected one of {MODES}")
+        tc = session.cfg.telemetry
+        self.session = session
+        self.stats = session.stats
+        self.events: list[Any] = session.supervisor.events
+        self.start_time = _dt.datetime.now()
+        if record_path is False:
+            self.record_path: Path | None = None
+        elif record_path is None:
+            self.record_path = (default_record_path(tc.record_dir, self.start_time)
+                                if tc.record else None)
+        else:
+            self.record_path = Path(record_path)
+        self.grpc = tc.grpc if grpc is None else grpc
+        self.bind_ip = tc.bind_ip
+        self.grpc_port = tc.grpc_port if grpc_port is None else grpc_port
+        self.live_url = live_url(self.bind_ip, self.grpc_port) if self.grpc else None
+        self.connect_url = tc.connect_url if connect_url is None else connect_url
+        self.ring_capacity = tc.ring_capacity if ring_capacity is None else ring_capacity
+        self.drain_interval_s = (tc.drain_interval_s if drain_interval_s is None
+                                 else drain_interval_s)
+        self.recording_id = recording_id or uuid.uuid4().hex
+        self.mode = mode
+        self.start_timeout_s = start_timeout_s
+        self.sent_rows = 0
+        self.dropped_rows = 0
+        self.drains = 0
+        self.errors = 0
+        self.last_error = ""
+        self.writer_pid: int | None = None
+        self._sent = 0  # next row index (== cycle number) to send
+        self._events_sent = 0
+        self._dropped_reported = 0
+        self._dead = False
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._transport: _ThreadTransport | _ProcessTransport | None = None
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> Telemetry:
+        """Check the port, start the writer (sinks, blueprint, static data), start draining.
+
+        Raises
+        ------
+        TelemetryError : the live-view port is taken or the writer did not start.
+        """
+        if self.grpc:
+            check_port_free(self.bind_ip, self.grpc_port)
+        if self.record_path is not None:
+            self.record_path.parent.mkdir(parents=True, exist_ok=True)
+        spec = writer_spec(self.session, self.recording_id, self.start_time, self.record_path,
+                           self.grpc, self.bind_ip, self.grpc_port, self.connect_url)
+        if self.mode == "thread":
+            self._transport = _ThreadTransport(spec)
+        else:
+            self._transport = _ProcessTransport(spec, self.start_timeout_s)
+        self.writer_pid = self._transport.pid
+        self._thread = threading.Thread(target=self._run, name="maglev-telemetry", daemon=True)
+        self._thread.start()
+        return self
+
+    def close(self, timeout_s: float = 30.0) -> dict[str, Any]:
+        """After the loop: send every remaining row, flush and close the sinks (the ``.rrd``
+        gets its footer, the live server stops). Returns :meth:`summary`."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            if self._thread.is_alive():  # blocked on a stalled writer: give up on it
+                self._fail("drain thread still blocked at close; writer killed")
+                if self._transport is not None:
+                    self._transport.kill()
+                self._thread.join(5.0)
+        t = self._transport
+        self._transport = None
+        if t is not None:
+            try:
+                rows, errors, last = t.close(timeout_s)
+                lost = self.sent_rows - rows
+                self.sent_rows = rows
+                self.dropped_rows += max(lost, 0)
+                self.errors += errors
+                self.last_error = last or self.last_error
+            except TelemetryError as e:
+                self._fail(str(e))
+        return self.summary()
+
+    def summary(self) -> dict[str, Any]:
+        """Counters for the run summary (``"telemetry"`` of ``--stats-json``)."""
+        return {"sent_rows": self.sent_rows, "dropped_rows": self.dropped_rows,
+                "drains": self.drains, "errors": self.errors, "last_error": self.last_error,
+                "record_path": str(self.record_path) if self.record_path else None,
+                "live_url": self.live_url, "recording_id": self.recording_id,
+                "mode": self.mode}
+
+    # ------------------------------------------------------------------ drain thread
+    def _run(self) -> None:
+        while not self._stop.wait(self.drain_interval_s):
+            self._drain(final=False)
+        self._drain(final=True)
+
+    def _fail(self, why: str) -> None:
+        self._dead = True
+        self.errors += 1
+        self.last_error = why
+
+    def _send(self, msg: tuple[Any, ...]) -> bool:
+        if self._dead or self._transport is None:
+            return False
+        try:
+            self._transport.send(msg)
+            return True
+        except OSError as e:  # the writer process is gone
+            self._fail(f"telemetry writer lost: {e}")
+            return False
+
+    def _drain(self, final: bool) -> int:
+        """Send rows ``[sent, count - 1)`` (``count`` when ``final``); returns rows sent."""
+        st = self.stats
+        n = st.count
+        stop = n if final else n - 1
+        lo = max(self._sent, n - self.ring_capacity, n - st.capacity + 1)
+        if lo > self._sent:
+            self.dropped_rows += lo - self._sent
+            self._sent = lo
+        self._send_events()
+        if stop <= lo:
+            self._report_dropped()
+            return 0
+        if self._dead:
+            self.dropped_rows += stop - lo
+            self._sent = stop
+            return 0
+        block = _copy_block(st.col, st.capacity, lo, stop)
+        first_ok = st.count - st.capacity + 1  # rows below were overwritten meanwhile
+        if first_ok > lo:
+            cut = min(first_ok - lo, stop - lo)
+            self.dropped_rows += cut
+            lo += cut
+            block = block[:, cut:]
+        self._sent = stop
+        self._report_dropped()
+        rows = stop - lo
+        if rows <= 0:
+            return 0
+        if not self._send(("rows", block)):
+            self.dropped_rows += rows
+            return 0
+        self.sent_rows += rows
+        self.drains += 1
+        time.sleep(0)  # let a waiting control thread have the GIL
+        return rows
+
+    def _report_dropped(self) -> None:
+        new = self.dropped_rows - self._dropped_reported
+        if new <= 0 or self._dead:
+            return
+        self._dropped_reported = self.dropped_rows
+        st = self.stats
+        i = max(min(self._sent, st.count - 1), 0)
+        t_s = float(st.col["t_s"][i % st.capacity])
+        self._send(("dropped", i, t_s, new, self.dropped_rows))
+
+    def _send_events(self) -> None:
+        n = len(self.events)
+        if n <= self._events_sent:
+            return
+        new = [(e.cycle, e.t_s, e.kind, e.state_from, e.state_to, e.reason)
+               for e in self.events[self._events_sent:n]]
+        self._events_sent = n
+        self._send(("events", new))
+
+
+def start_telemetry(session: Any, record: str | None = None, no_record: bool = False,
+                    **kw: Any) -> Telemetry | None:
+    """Telemetry for ``maglev-rt run``.
+
+    ``None`` when ``telemetry.enabled`` is false, unless ``--record`` asks for a file
+    anyway (then only the file: no live view).
+
+    Parameters
+    ----------
+    session : the built session.
+    record : ``--record PATH.rrd`` (overrides ``record_dir`` and ``record = false``).
+    no_record : ``--no-record``.
+    kw : other :class:`Telemetry` keywords.
+
+    Raises
+    ------
+    TelemetryError : the live-view port is taken or the writer did not start.
+    """
+    if not session.cfg.telemetry.enabled:
+        if not record or no_record:
+            return None
+        kw = {"grpc": False, "connect_url": ""} | kw
+    path: str | Literal[False] | None = False if no_record else (record or None)
+    return Telemetry(session, record_path=path, **kw).start()
+
+
+# ---------------------------------------------------------------------- benchmark
+def benchmark_control_cost(duration_s: float = 10.0, repeats: int = 3, clock: str = "virtual",
+                           modes: Sequence[str] = ("off", "process", "thread"),
+                           cfg: Any = None) -> dict[str, Any]:
+    """Control-thread cost of telemetry: the same run without it and with each mode.
+
+    Runs alternate between the modes, ``repeats`` times each; with telemetry the writer
+    records to a temporary ``.rrd`` and serves the live view on a free loopback port.
+
+    Parameters
+    ----------
+    duration_s : simulated (virtual clock) or wall (real clock) seconds per run.
+    repeats : runs per mode.
+    clock : ``"real"`` (the 200 Hz loop: the cost shows in wake lateness and cycle time) or
+        ``"virtual"`` (the loop as fast as it goes: ~100x more rows per second than at
+        200 Hz, a stress test of the writer rather than a picture of the rig).
+    modes : ``"off"`` and/or :data:`MODES`.
+    cfg : configuration (default: the built-in defaults).
+
+    Returns
+    -------
+    mode -> medians over the runs of: per-run median and p99 of ``compute_us`` and
+    ``lateness_us``, max lateness, wall us per cycle, dropped rows.
+    """
+    from maglev_rt.config import Config
+    from maglev_rt.daemon import build_session
+
+    cfg = cfg or Config()
+    out: dict[str, list[dict[str, float]]] = {m: [] for m in modes}
+    for _ in range(repeats):
+        for mode in modes:
+            s = build_session(cfg, clock, duration_s)
+            with tempfile.TemporaryDirectory() as d:
+                tel = None
+                if mode != "off":
+                    tel = Telemetry(s, record_path=Path(d) / "bench.rrd", grpc=True,
+                                    grpc_port=free_port(), connect_url="", mode=mode,
+                                    ring_capacity=max(4096, s.stats.capacity - 1)).start()
+                s.run()
+                summ = tel.close() if tel is not None else {}
+            comp, late = s.stats.retained("compute_us"), s.stats.retained("lateness_us")
+            out[mode].append({
+                "cycles": float(s.stats.count),
+                "compute_us_p50": float(np.median(comp)),
+                "compute_us_p99": float(np.percentile(comp, 99)),
+                "lateness_us_p50": float(np.median(late)),
+                "lateness_us_p99": float(np.percentile(late, 99)),
+                "lateness_us_max": float(late.max()),
+                "wall_us_per_cycle": s.wall_s / max(s.stats.count, 1) * 1e6,
+                "dropped_rows": float(summ.get("dropped_rows", 0)),
+            })
+    res: dict[str, Any] = {m: {k: round(float(np.median([r[k] for r in runs])), 2)
+                               for k in runs[0]} for m, runs in out.items()}
+    res.update(clock=clock, duration_s=duration_s, repeats=repeats)
+    return res
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m maglev_rt.telemetry [--clock real|virtual] [--duration S] [--repeats N]
+    [--modes off,process,thread]``: print :func:`benchmark_control_cost` as JSON."""
+    p = argparse.ArgumentParser(prog="python -m maglev_rt.telemetry",
+                                description="Control-thread cost of telemetry (off vs on).")
+    p.add_argument("--clock", choices=("virtual", "real"), default="real")
+    p.add_argument("--duration", type=float, default=10.0, metavar="S")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--modes", default="off,process,thread")
+    a = p.parse_args(list(argv) if argv is not None else None)
+    modes = [m for m in a.modes.split(",") if m]
+    print(json.dumps(benchmark_control_cost(a.duration, a.repeats, a.clock, modes), indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

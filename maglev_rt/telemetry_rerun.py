@@ -1,0 +1,427 @@
+"""The Rerun side of telemetry: entity paths, default blueprint, the writer of rows.
+
+:class:`RerunWriter` owns one :class:`rerun.RecordingStream` (application id ``maglev_rt``,
+one recording id per run) and its sinks; it turns batches of ring rows into
+``rr.send_columns`` calls (one per entity). It runs either in a child process
+(:func:`child_main`, the default: the Rerun SDK's Python work then never holds the control
+process's GIL) or on the writer thread of the daemon process (``mode="thread"``); see
+:mod:`maglev_rt.telemetry` for why.
+
+Sinks: a ``.rrd`` file (``rr.FileSink``), a gRPC server bound to ``bind_ip`` only
+(``rr.GrpcServerSink(bind_ip=...)``; never ``rr.serve_grpc`` / ``rr.serve_web_viewer``, which
+bind 0.0.0.0), optionally a client connection to a viewer (``rr.GrpcSink(url)``).
+
+Entity paths
+------------
+Timelines: ``t`` (duration since the loop started, from ``t_s``) and ``cycle`` (sequence).
+One row per cycle on both timelines unless marked otherwise.
+
+========================  ===================  ============================================
+Entity path               Archetype            Content (stats column, unit)
+========================  ===================  ============================================
+/plot/y                   Scalars              sensor gap reading ``y_v``, V (NaN: unusable)
+/plot/r                   Scalars              reference ``r_v``, V
+/plot/ydot                Scalars              estimated speed ``ydot_v_per_s``, V/s
+/plot/d                   Scalars              estimated input disturbance ``d_v``, V
+/plot/u_cmd               Scalars              commanded coil voltage ``u_cmd_v``, V
+/plot/u                   Scalars              applied (written) coil voltage ``u_v``, V
+/plot/du                  Scalars              applied move ``du_v``, V
+/plot/du_cmd              Scalars              controller's move ``du_cmd_v``, V
+/plot/u_limits            Scalars (2/row)      saturation limits [u_min, u_max], V
+/timing/lateness_us       Scalars              wake-up lateness, us
+/timing/compute_us        Scalars              wake to end of write, us
+/timing/qp_us             Scalars              QP solve time, us
+/timing/phases_us         Scalars (4/row)      read, estimate, control, write, us
+/timing/skipped           Scalars (points)     periods skipped after the cycle (overrun)
+/qp/path                  Scalars (points)     0 warm, 1 full, 2 fallback, 3 unconstrained,
+                                               -1 no controller ran
+/qp/status                Scalars (points)     QP status (1 solved), -1 none ran
+/qp/iters                 Scalars (points)     backend iterations
+/qp/slack_v               Scalars              soft output-constraint slack, V
+/qp/miss                  Scalars (points)     deadline-monitor reason (0 ok, 1 qp_late,
+                                               2 qp_failed, 3 qp_max_iter, 4 compute_overrun)
+/qp/misses                Scalars              cumulative cycles with a miss (sent rows)
+/state                    Scalars (points)     supervisor state (0 starting, 1 running,
+                                               2 landing, 3 ramp_down, 4 safe)
+/events                   TextLog              supervisor events (state changes with their
+                                               reasons, faults, stops, setpoints, fallbacks)
+                                               and telemetry drops; one row per event
+/telemetry/dropped_rows   Scalars (points)     cumulative rows dropped (one row per drop)
+/config                   TextDocument static  effective configuration (TOML in markdown)
+/model                    TextDocument static  prediction model and operating point
+/model/ad, /model/bd,     Tensor static        discrete model matrices and the MPC's
+/model/cd, /model/p_a,                         condensed prediction matrices
+/model/q_a
+========================  ===================  ============================================
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import pickle
+import signal
+import struct
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, BinaryIO
+
+import numpy as np
+from numpy.typing import NDArray
+
+APPLICATION_ID = "maglev_rt"
+
+#: Memory the live gRPC server keeps for viewers that join late (oldest dropped first).
+GRPC_MEMORY_LIMIT = "512MiB"
+
+#: One scalar series: entity path, stats column(s) (one per scalar of a row), display
+#: name(s), drawn as points (discrete values) instead of lines.
+SERIES: tuple[tuple[str, tuple[str, ...], tuple[str, ...], bool], ...] = (
+    ("/plot/y", ("y_v",), ("y (gap sensor), V",), False),
+    ("/plot/r", ("r_v",), ("r (reference), V",), False),
+    ("/plot/ydot", ("ydot_v_per_s",), ("estimated speed, V/s",), False),
+    ("/plot/d", ("d_v",), ("estimated input disturbance, V",), False),
+    ("/plot/u_cmd", ("u_cmd_v",), ("u commanded, V",), False),
+    ("/plot/u", ("u_v",), ("u applied, V",), False),
+    ("/plot/du", ("du_v",), ("du applied, V",), False),
+    ("/plot/du_cmd", ("du_cmd_v",), ("du controller, V",), False),
+    ("/timing/lateness_us", ("lateness_us",), ("wake lateness, us",), False),
+    ("/timing/compute_us", ("compute_us",), ("cycle compute, us",), False),
+    ("/timing/qp_us", ("qp_us",), ("QP solve, us",), False),
+    ("/timing/phases_us", ("read_us", "estimate_us", "control_us", "write_us"),
+     ("read, us", "estimate, us", "control, us", "write, us"), False),
+    ("/timing/skipped", ("skipped",), ("skipped periods",), True),
+    ("/qp/path", ("qp_path",), ("QP path (0 warm 1 full 2 fallback 3 unconstrained)",), True),
+    ("/qp/status", ("qp_status",), ("QP status",), True),
+    ("/qp/iters", ("qp_iters",), ("QP iterations",), True),
+    ("/qp/slack_v", ("slack_v",), ("output slack, V",), False),
+    ("/qp/miss", ("miss",), ("deadline reason (0 ok)",), True),
+    ("/state", ("state",), ("supervisor state",), True),
+)
+
+#: Entity path -> stats column(s) of its scalars, for readers of recordings.
+SERIES_COLUMNS: dict[str, tuple[str, ...]] = {e: c for e, c, _, _ in SERIES}
+
+#: The stats columns a drain copies, in the order of the rows of a block.
+BLOCK_COLUMNS: tuple[str, ...] = ("cycle", "t_s", *dict.fromkeys(
+    c for _, cs, _, _ in SERIES for c in cs))
+
+_ROW = {c: i for i, c in enumerate(BLOCK_COLUMNS)}
+
+_COLORS: dict[str, list[tuple[int, int, int]]] = {
+    "/plot/y": [(31, 119, 180)], "/plot/r": [(214, 39, 40)], "/plot/u_cmd": [(255, 127, 14)],
+    "/plot/u": [(44, 160, 44)], "/plot/u_limits": [(127, 127, 127), (127, 127, 127)],
+    "/timing/lateness_us": [(148, 103, 189)], "/timing/compute_us": [(140, 86, 75)],
+    "/timing/qp_us": [(227, 119, 194)],
+}
+
+#: Supervisor event kind -> TextLog level.
+LEVELS = {"fault": "ERROR", "stop": "WARN", "fallback": "WARN", "state": "INFO",
+          "setpoint": "INFO", "info": "INFO"}
+
+#: View names of the default blueprint (the browser test waits for the first five).
+BLUEPRINT_VIEWS = ("Gap vs reference", "Coil voltage", "Timing", "Solver path", "Slack",
+                   "Events")
+
+
+def default_blueprint() -> Any:
+    """The layout shipped with every recording: gap vs reference, coil voltage with its
+    limits, timing, solver path and slack, events; speed, phases, state, config and model
+    in tabs."""
+    import rerun.blueprint as rrb
+
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.TimeSeriesView(name="Gap vs reference", origin="/plot",
+                                   contents=["/plot/y", "/plot/r"]),
+                rrb.TimeSeriesView(name="Coil voltage", origin="/plot",
+                                   contents=["/plot/u_cmd", "/plot/u", "/plot/u_limits"]),
+                rrb.TimeSeriesView(name="Timing", origin="/timing",
+                                   contents=["/timing/lateness_us", "/timing/compute_us",
+                                             "/timing/qp_us"]),
+                rrb.Horizontal(
+                    rrb.TimeSeriesView(name="Solver path", origin="/qp",
+                                       contents=["/qp/path", "/qp/iters", "/qp/miss"]),
+                    rrb.TimeSeriesView(name="Slack", origin="/qp", contents=["/qp/slack_v"]),
+                ),
+                row_shares=[3, 3, 2, 2],
+            ),
+            rrb.Vertical(
+                rrb.TextLogView(name="Events", origin="/events"),
+                rrb.Tabs(
+                    rrb.TimeSeriesView(name="State", origin="/",
+                                       contents=["/state", "/qp/misses",
+                                                 "/telemetry/dropped_rows"]),
+                    rrb.TimeSeriesView(name="Speed and moves", origin="/plot",
+                                       contents=["/plot/ydot", "/plot/du", "/plot/du_cmd",
+                                                 "/plot/d"]),
+                    rrb.TimeSeriesView(name="Cycle phases", origin="/timing",
+                                       contents=["/timing/phases_us", "/timing/skipped"]),
+                    rrb.TextDocumentView(name="Config", origin="/config"),
+                    rrb.TextDocumentView(name="Model", origin="/model"),
+                ),
+                row_shares=[1, 1],
+            ),
+            column_shares=[3, 2],
+        ),
+        rrb.TimePanel(timeline="t"),
+        collapse_panels=False,
+    )
+
+
+def live_url(bind_ip: str, port: int) -> str:
+    """The URL a viewer connects to: ``rerun+http://127.0.0.1:PORT/proxy``."""
+    host = f"[{bind_ip}]" if ":" in bind_ip else bind_ip
+    return f"rerun+http://{host}:{port}/proxy"
+
+
+def event_text(kind: str, state_from: str, state_to: str, reason: str) -> str:
+    """The ``/events`` text of a supervisor event: ``[kind] from -> to: reason``."""
+    if state_from == state_to:
+        return f"[{kind}] ({state_to}) {reason}"
+    return f"[{kind}] {state_from} -> {state_to}: {reason}"
+
+
+@dataclass
+class WriterSpec:
+    """Everything the writer needs (picklable: it is sent to the child process).
+
+    Attributes
+    ----------
+    recording_id : Rerun recording id.
+    recording_name : shown in the viewer's recording list.
+    record_path : ``.rrd`` path or ``None``.
+    grpc : serve the live view; ``bind_ip``, ``grpc_port`` where.
+    connect_url : also stream to this viewer (``""``: none).
+    config_toml : the effective configuration.
+    model_doc : markdown describing the model.
+    matrices : name -> matrix, logged as static tensors under ``/model``.
+    u_limits_v : (u_min, u_max) of the coil voltage, V.
+    """
+
+    recording_id: str
+    recording_name: str
+    record_path: str | None
+    grpc: bool
+    bind_ip: str
+    grpc_port: int
+    connect_url: str
+    config_toml: str
+    model_doc: str
+    matrices: dict[str, NDArray] = field(default_factory=dict)
+    u_limits_v: tuple[float, float] = (-3.0, 5.0)
+
+
+class RerunWriter:
+    """One recording stream and its sinks; turns ring rows into Rerun chunks.
+
+    Parameters
+    ----------
+    spec : what to open and the static data.
+
+    Attributes
+    ----------
+    rows_sent : rows handed to Rerun.
+    errors : Rerun calls that raised (the writer carries on); ``last_error`` the last one.
+    send_columns : the send function (``RecordingStream.send_columns``); tests may wrap it.
+    """
+
+    def __init__(self, spec: WriterSpec) -> None:
+        import rerun as rr
+
+        self.spec = spec
+        self.rows_sent = 0
+        self.errors = 0
+        self.last_error = ""
+        self._misses = 0
+        sinks: list[Any] = []
+        if spec.record_path is not None:
+            sinks.append(rr.FileSink(spec.record_path))
+        if spec.grpc:
+            sinks.append(rr.GrpcServerSink(bind_ip=spec.bind_ip, port=spec.grpc_port,
+                                           server_memory_limit=GRPC_MEMORY_LIMIT))
+        if spec.connect_url:
+            sinks.append(rr.GrpcSink(spec.connect_url))
+        self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=spec.recording_id)
+        if sinks:
+            self.rec.set_sinks(*sinks, default_blueprint=default_blueprint())
+        self.rec.send_recording_name(spec.recording_name)
+        self.send_columns: Callable[..., None] = self.rec.send_columns
+        self._log_static()
+
+    def _send(self, entity: str, indexes: list[Any], columns: Any) -> None:
+        try:
+            self.send_columns(entity, indexes=indexes, columns=columns)
+        except Exception as e:  # a failing sink must not kill the writer
+            self.errors += 1
+            self.last_error = f"{entity}: {e}"
+
+    @staticmethod
+    def _index(t_s: NDArray, cycle: NDArray) -> list[Any]:
+        import rerun as rr
+
+        t_ns = np.round(np.asarray(t_s, dtype=np.float64) * 1e9).astype("timedelta64[ns]")
+        seq = np.asarray(cycle).astype(np.int64)
+        return [rr.TimeColumn("t", duration=t_ns), rr.TimeColumn("cycle", sequence=seq)]
+
+    def write_rows(self, block: NDArray) -> None:
+        """Send consecutive ring rows: one ``send_columns`` per entity.
+
+        ``block`` is a ``(len(BLOCK_COLUMNS), rows)`` float64 array, one row per column of
+        :data:`BLOCK_COLUMNS` (``cycle`` and ``t_s`` first).
+        """
+        import rerun as rr
+
+        n = block.shape[1]
+        if n == 0:
+            return
+        cols = dict(zip(BLOCK_COLUMNS, block, strict=True))
+        idx = self._index(cols["t_s"], cols["cycle"])
+        for entity, names, _, _ in SERIES:
+            v = cols[names[0]] if len(names) == 1 else block[[_ROW[c] for c in names]].T
+            self._send(entity, idx, rr.Scalars.columns(scalars=np.ascontiguousarray(v)))
+        lim = np.empty((n, 2))
+        lim[:, 0], lim[:, 1] = self.spec.u_limits_v
+        self._send("/plot/u_limits", idx, rr.Scalars.columns(scalars=lim))
+        misses = self._misses + np.cumsum(cols["miss"] != 0)
+        self._misses = int(misses[-1])
+        self._send("/qp/misses", idx, rr.Scalars.columns(scalars=misses.astype(np.float64)))
+        self.rows_sent += n
+
+    def write_events(self, events: list[tuple[int, float, str, str, str, str]]) -> None:
+        """Send supervisor events ``(cycle, t_s, kind, from, to, reason)`` to ``/events``."""
+        import rerun as rr
+
+        if not events:
+            return
+        idx = self._index(np.array([e[1] for e in events]), np.array([e[0] for e in events]))
+        self._send("/events", idx, rr.TextLog.columns(
+            text=[event_text(*e[2:]) for e in events],
+            level=[LEVELS.get(e[2], "INFO") for e in events]))
+
+    def write_dropped(self, cycle: int, t_s: float, new: int, total: int) -> None:
+        """A warning in ``/events`` and a point of ``/telemetry/dropped_rows``."""
+        import rerun as rr
+
+        idx = self._index(np.array([t_s]), np.array([cycle]))
+        self._send("/telemetry/dropped_rows", idx, rr.Scalars.columns(scalars=[float(total)]))
+        self._send("/events", idx, rr.TextLog.columns(
+            text=[f"[telemetry] {new} rows dropped (ring full: writer or viewer too slow); "
+                  f"{total} in total"], level=["WARN"]))
+
+    def close(self, timeout_s: float = 30.0) -> None:
+        """Flush and close every sink (the ``.rrd`` gets its footer; the server stops)."""
+        try:
+            self.rec.flush(timeout_sec=timeout_s)
+        except Exception as e:
+            self.errors += 1
+            self.last_error = f"flush: {e}"
+        self.rec.disconnect()
+
+    def _log_static(self) -> None:
+        import rerun as rr
+
+        rec, spec = self.rec, self.spec
+        md = rr.MediaType.MARKDOWN
+        rec.log("/config", rr.TextDocument(f"```toml\n{spec.config_toml}```\n", media_type=md),
+                static=True)
+        rec.log("/model", rr.TextDocument(spec.model_doc, media_type=md), static=True)
+        for k, v in spec.matrices.items():
+            rec.log(f"/model/{k}", rr.Tensor(np.atleast_2d(np.asarray(v, dtype=np.float64))),
+                    static=True)
+        for entity, _, names, points in SERIES:
+            if points:
+                style: Any = rr.SeriesPoints(names=list(names), marker_sizes=[2.0] * len(names))
+            elif entity in _COLORS:
+                style = rr.SeriesLines(names=list(names), colors=_COLORS[entity])
+            else:
+                style = rr.SeriesLines(names=list(names))
+            rec.log(entity, style, static=True)
+        rec.log("/plot/u_limits", rr.SeriesLines(names=["u_min, V", "u_max, V"],
+                                                 colors=_COLORS["/plot/u_limits"]), static=True)
+        rec.log("/qp/misses", rr.SeriesLines(names=["cycles with a miss"]), static=True)
+        rec.log("/telemetry/dropped_rows", rr.SeriesPoints(names=["telemetry rows dropped"]),
+                static=True)
+
+
+# ------------------------------------------------------------------ child process
+# Frames on the pipes: 4-byte little-endian length, then a pickle of a tuple whose first
+# element names the message. Parent -> child: ("spec", WriterSpec), ("rows", cycle, t_s,
+# cols), ("events", [...]), ("dropped", cycle, t_s, new, total), ("close", timeout_s).
+# Child -> parent: ("ready",), ("error", text), ("closed", rows_sent, errors, last_error).
+
+_LEN = struct.Struct("<I")
+
+
+def write_frame(fd: int, msg: tuple[Any, ...]) -> None:
+    """Write one frame (blocks while the pipe is full; the GIL is released meanwhile)."""
+    data = pickle.dumps(msg, protocol=pickle.HIGHEST_PROTOCOL)
+    buf = memoryview(_LEN.pack(len(data)) + data)
+    while buf:
+        n = os.write(fd, buf)
+        buf = buf[n:]
+
+
+def read_frame(f: BinaryIO) -> tuple[Any, ...] | None:
+    """Read one frame; ``None`` at end of file."""
+    head = f.read(_LEN.size)
+    if len(head) < _LEN.size:
+        return None
+    (n,) = _LEN.unpack(head)
+    data = f.read(n)
+    if len(data) < n:
+        return None
+    msg = pickle.loads(data)
+    assert isinstance(msg, tuple)
+    return msg
+
+
+def child_main(argv: list[str] | None = None) -> int:
+    """``python -m maglev_rt.telemetry_rerun --reply-fd N``: the writer process.
+
+    Reads frames on stdin, answers on file descriptor N (stdout stays free for whatever a
+    library prints). SIGINT and SIGTERM are ignored (a Ctrl-C to
+    the terminal's process group must not lose the end of the recording): the child ends
+    on ``close`` or when the daemon's end of the pipe closes, always flushing first.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    args = sys.argv[1:] if argv is None else argv
+    if len(args) != 2 or args[0] != "--reply-fd":
+        print("usage: python -m maglev_rt.telemetry_rerun --reply-fd N", file=sys.stderr)
+        return 2
+    inp, out = sys.stdin.buffer, int(args[1])
+    first = read_frame(inp)
+    if first is None or first[0] != "spec":
+        return 2
+    try:
+        w = RerunWriter(first[1])
+    except Exception as e:
+        write_frame(out, ("error", f"{type(e).__name__}: {e}"))
+        return 1
+    write_frame(out, ("ready",))
+    timeout_s = 30.0
+    while True:
+        msg = read_frame(inp)
+        if msg is None:
+            break
+        kind = msg[0]
+        if kind == "rows":
+            w.write_rows(msg[1])
+        elif kind == "events":
+            w.write_events(msg[1])
+        elif kind == "dropped":
+            w.write_dropped(*msg[1:])
+        elif kind == "close":
+            timeout_s = float(msg[1])
+            break
+    w.close(timeout_s)
+    with contextlib.suppress(OSError):
+        write_frame(out, ("closed", w.rows_sent, w.errors, w.last_error))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(child_main())
