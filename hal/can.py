@@ -29,25 +29,11 @@ from typing import Any
 
 import can
 
-from hal.base import (
-    STATUS_INVALID,
-    STATUS_OK,
-    STATUS_STALE,
-    Device,
-    HalDependencyError,
-    HalOpenError,
-    HalReadError,
-    HalWriteError,
-    NowNs,
-    Sample,
-)
+from hal.base import HalDependencyError, HalOpenError, HalReadError, HalWriteError, NowNs
 from hal.protocol import (
     CMD_FLAGS_MASK,
     CRC8_TABLE,
     FLAG_CMD_ARM,
-    FLAG_CMD_CLEAR_WATCHDOG,
-    FLAG_SENSOR_FAULT,
-    FLAG_WATCHDOG,
     PROTOCOL_VERSION,
     RIG_FLAGS_MASK,
     SAFE_U_V,
@@ -56,10 +42,10 @@ from hal.protocol import (
     CommandMsg,
     Message,
     SampleMsg,
-    SeqUnwrapper,
     StatusMsg,
     volts_to_raw,
 )
+from hal.rig_link import RigLink
 
 SAMPLE_ID_BASE = 0x180
 COMMAND_ID_BASE = 0x200
@@ -263,8 +249,9 @@ class CanCodec:
         return out
 
 
-class CanRig(Device):
-    """The rig over a CAN bus (python-can), speaking :class:`CanCodec` frames.
+class CanRig(RigLink):
+    """The rig over a CAN bus (python-can), speaking :class:`CanCodec` frames (shared
+    logic: :class:`~hal.rig_link.RigLink`).
 
     Parameters
     ----------
@@ -302,30 +289,17 @@ class CanRig(Device):
     ) -> None:
         if read_timeout_s < 0:
             raise ValueError(f"read_timeout_s={read_timeout_s} must be >= 0")
+        super().__init__(16, now_ns)
         self.interface = interface
         self.channel = channel
         self.bitrate = bitrate
         self.read_timeout_s = read_timeout_s
         self.bus_kwargs = bus_kwargs
-        self._now_ns = now_ns
         self.codec = CanCodec(node_id)
         self._bus: can.BusABC | None = None
         self._tx = can.Message(
             arbitration_id=self.codec.command_id, is_extended_id=False, data=bytearray(8)
         )
-        self._seq_rx = SeqUnwrapper(16)
-        self._cmd_seq = 0
-        self._clear_pending = True
-        self._y_v = float("nan")
-        self._u_applied_v = float("nan")
-        self._flags = 0
-        self._t_ns = 0
-        self._fresh = False
-        self._n_samples = 0
-        self._n_stale = 0
-        self._n_dup = 0
-        self._n_commands = 0
-        self.last_status: StatusMsg | None = None
 
     def __repr__(self) -> str:
         return f"CanRig({self.interface}/{self.channel}, node {self.codec.node_id})"
@@ -361,9 +335,7 @@ class CanRig(Device):
             bus.shutdown()
             raise HalOpenError(f"can: cannot set filters on {where}: {e}") from e
         self._bus = bus
-        self._seq_rx.reset()
-        self._clear_pending = True
-        self._fresh = False
+        self._link_opened()
 
     def close(self) -> None:
         """Send a disarm command (best effort) and shut the bus down. Idempotent."""
@@ -381,34 +353,23 @@ class CanRig(Device):
             bus.shutdown()
 
     # ------------------------------------------------------------------ real time
-    def _take(self, msg: can.Message) -> None:
+    def _take_frame(self, msg: can.Message) -> None:
         m = self.codec.decode(
             msg.arbitration_id, msg.data, msg.is_extended_id, msg.is_remote_frame,
             msg.is_error_frame,
         )
-        if m is None:
-            return
-        if type(m) is SampleMsg:
-            if not self._seq_rx.update(m.seq):
-                self._n_dup += 1
-                return
-            self._y_v = m.y_v
-            self._u_applied_v = m.u_applied_v
-            self._flags = m.flags
-            self._fresh = True
-        elif type(m) is StatusMsg:
-            self.last_status = m
+        if m is not None:
+            self._take(m)
 
-    def read(self, out: Sample) -> None:
-        """Fill ``out`` with the newest sample received since the last read."""
+    def _receive(self) -> None:
+        """:meth:`RigLink.read`'s transport: drain the bus, wait for a sample if asked."""
         bus = self._bus
         if bus is None:
             raise HalReadError(f"can: read on {self.interface}/{self.channel} before open()")
-        self._fresh = False
         try:
             msg = bus.recv(0.0)
             while msg is not None:
-                self._take(msg)
+                self._take_frame(msg)
                 msg = bus.recv(0.0)
             if not self._fresh and self.read_timeout_s > 0.0:
                 deadline = time.monotonic() + self.read_timeout_s
@@ -419,32 +380,19 @@ class CanRig(Device):
                     msg = bus.recv(remaining)
                     if msg is None:
                         break
-                    self._take(msg)
+                    self._take_frame(msg)
                 msg = bus.recv(0.0)
                 while msg is not None:
-                    self._take(msg)
+                    self._take_frame(msg)
                     msg = bus.recv(0.0)
         except Exception as e:  # CanError, or e.g. struct.error from a serial interface
             raise HalReadError(f"can: read from {self.interface}/{self.channel} failed: {e}") from e
-        if self._fresh:
-            self._t_ns = self._now_ns()
-            self._n_samples += 1
-            out.status = STATUS_INVALID if self._flags & FLAG_SENSOR_FAULT else STATUS_OK
-        else:
-            self._n_stale += 1
-            out.status = STATUS_STALE
-        out.y_v = self._y_v
-        out.t_ns = self._t_ns
-        out.seq = self._seq_rx.value
 
-    def write(self, u_v: float) -> None:
-        """Send a HostCommand arming the rig with ``u_v`` (V, within +-10 V)."""
+    def _send(self, u_v: float, flags: int) -> None:
+        """:meth:`RigLink.write`'s transport: one HostCommand frame."""
         bus = self._bus
         if bus is None:
             raise HalWriteError(f"can: write on {self.interface}/{self.channel} before open()")
-        flags = FLAG_CMD_ARM
-        if self._clear_pending:
-            flags |= FLAG_CMD_CLEAR_WATCHDOG
         self._cmd_seq += 1
         try:
             self._tx.data[:] = self.codec.encode_command(self._cmd_seq, u_v, flags)
@@ -454,37 +402,12 @@ class CanRig(Device):
             bus.send(self._tx)
         except Exception as e:
             raise HalWriteError(f"can: write to {self.interface}/{self.channel} failed: {e}") from e
-        self._clear_pending = False
-        self._n_commands += 1
 
     # ------------------------------------------------------------------ extras
-    def rearm(self) -> None:
-        """Clear a latched rig watchdog trip with the next :meth:`write`."""
-        self._clear_pending = True
-
-    @property
-    def u_applied_v(self) -> float:
-        """Coil voltage the rig reported applying in its newest sample (V; NaN before any)."""
-        return self._u_applied_v
-
-    @property
-    def rig_flags(self) -> int:
-        """Flags of the newest sample (``hal.protocol.FLAG_*``)."""
-        return self._flags
-
-    @property
-    def watchdog_tripped(self) -> bool:
-        """True if the newest sample reports a latched rig watchdog trip."""
-        return bool(self._flags & FLAG_WATCHDOG)
-
     def counters(self) -> dict[str, int]:
         """Codec counters plus samples, stale reads, lost/duplicate frames, commands sent."""
-        out = self.codec.counters()
-        out.update(
-            samples=self._n_samples, stale_reads=self._n_stale, seq_lost=self._seq_rx.lost,
-            seq_resyncs=self._seq_rx.resyncs, seq_duplicates=self._n_dup,
-            commands_sent=self._n_commands,
-        )
+        out = self._add_rx_counters(self.codec.counters())
+        out["commands_sent"] = self._n_commands
         return out
 
 

@@ -44,37 +44,17 @@ from typing import Any
 
 import serial
 
-from hal.base import (
-    STATUS_INVALID,
-    STATUS_OK,
-    STATUS_STALE,
-    Device,
-    HalOpenError,
-    HalReadError,
-    HalWriteError,
-    NowNs,
-    Sample,
-)
-from hal.protocol import (
-    FLAG_CMD_ARM,
-    FLAG_CMD_CLEAR_WATCHDOG,
-    FLAG_SENSOR_FAULT,
-    FLAG_WATCHDOG,
-    SAFE_U_V,
-    SampleMsg,
-    SeqUnwrapper,
-    StatusMsg,
-    StreamDecoder,
-    encode_command,
-)
+from hal.base import HalOpenError, HalReadError, HalWriteError, NowNs
+from hal.protocol import SAFE_U_V, StreamDecoder, encode_command
+from hal.rig_link import RigLink
 
 #: Default baud rate (ignored by USB CDC and ptys). A SAMPLE is 19 bytes every 5 ms.
 DEFAULT_BAUDRATE = 1_000_000
 _READ_CHUNK = 4096
 
 
-class SerialRig(Device):
-    """The rig over a serial link speaking :mod:`hal.protocol`.
+class SerialRig(RigLink):
+    """The rig over a serial link speaking :mod:`hal.protocol` (shared logic: :class:`RigLink`).
 
     Parameters
     ----------
@@ -104,32 +84,16 @@ class SerialRig(Device):
             raise ValueError(
                 f"read_timeout_s={read_timeout_s}, write_timeout_s={write_timeout_s} must be >= 0"
             )
+        super().__init__(32, now_ns)
         self.port = port
         self.baudrate = int(baudrate)
         self.read_timeout_s = float(read_timeout_s)
         self.write_timeout_s = float(write_timeout_s)
         self.serial_kwargs = serial_kwargs
-        self._now_ns = now_ns
         self._ser: Any = None
         self._fd: int | None = None
         self._dec = StreamDecoder()
-        self._seq_rx = SeqUnwrapper(32)
-        self._cmd_seq = 0
-        self._clear_pending = True
-        self._fresh = False
-        self._y_v = float("nan")
-        self._u_applied_v = float("nan")
-        self._flags = 0
-        self._t_ns = 0
-        self._rig_t_us = 0
-        self._n_samples = 0
-        self._n_stale = 0
-        self._n_dup = 0
-        self._n_unexpected = 0
-        self._n_status = 0
-        self._n_commands = 0
         self._bytes_rx = 0
-        self.last_status: StatusMsg | None = None
 
     def __repr__(self) -> str:
         return f"SerialRig({self.port!r}, baudrate={self.baudrate})"
@@ -166,9 +130,7 @@ class SerialRig(Device):
             raise HalOpenError(f"serial: cannot flush {self.port!r}: {e}") from e
         self._ser = ser
         self._dec.resync()
-        self._seq_rx.reset()
-        self._clear_pending = True
-        self._fresh = False
+        self._link_opened()
 
     def close(self) -> None:
         """Send a disarm COMMAND (best effort) and close the port. Idempotent."""
@@ -192,20 +154,7 @@ class SerialRig(Device):
     def _consume(self, data: bytes) -> None:
         self._bytes_rx += len(data)
         for m in self._dec.feed(data):
-            if type(m) is SampleMsg:
-                if not self._seq_rx.update(m.seq):
-                    self._n_dup += 1
-                    continue
-                self._y_v = m.y_v
-                self._u_applied_v = m.u_applied_v
-                self._flags = m.flags
-                self._rig_t_us = m.t_us
-                self._fresh = True
-            elif type(m) is StatusMsg:
-                self.last_status = m
-                self._n_status += 1
-            else:
-                self._n_unexpected += 1
+            self._take(m)
 
     def _drain(self, ser: Any) -> None:
         """Read everything queued now (a hang-up of the peer raises)."""
@@ -256,37 +205,23 @@ class SerialRig(Device):
                 self._consume(data)
             self._drain(ser)
 
-    def read(self, out: Sample) -> None:
-        """Fill ``out`` with the newest sample received since the last read."""
+    def _receive(self) -> None:
+        """:meth:`RigLink.read`'s transport: drain the port, wait for a sample if asked."""
         ser = self._ser
         if ser is None:
             raise HalReadError(f"serial: read on {self.port!r} before open()")
-        self._fresh = False
         try:
             self._drain(ser)
             if not self._fresh and self.read_timeout_s > 0.0:
                 self._wait(ser)
         except (serial.SerialException, OSError, ValueError) as e:
             raise HalReadError(f"serial: read from {self.port!r} failed: {e}") from e
-        if self._fresh:
-            self._t_ns = self._now_ns()
-            self._n_samples += 1
-            out.status = STATUS_INVALID if self._flags & FLAG_SENSOR_FAULT else STATUS_OK
-        else:
-            self._n_stale += 1
-            out.status = STATUS_STALE
-        out.y_v = self._y_v
-        out.t_ns = self._t_ns
-        out.seq = self._seq_rx.value
 
-    def write(self, u_v: float) -> None:
-        """Send a COMMAND arming the rig with ``u_v`` (V, within +-10 V)."""
+    def _send(self, u_v: float, flags: int) -> None:
+        """:meth:`RigLink.write`'s transport: one COMMAND frame."""
         ser = self._ser
         if ser is None:
             raise HalWriteError(f"serial: write on {self.port!r} before open()")
-        flags = FLAG_CMD_ARM
-        if self._clear_pending:
-            flags |= FLAG_CMD_CLEAR_WATCHDOG
         self._cmd_seq += 1
         try:
             frame = encode_command(self._cmd_seq, u_v, flags)
@@ -295,8 +230,6 @@ class SerialRig(Device):
         fd = self._fd
         if fd is not None:  # a local tty: one non-blocking os.write, select only if it is short
             self._write_fd(fd, frame)
-            self._clear_pending = False
-            self._n_commands += 1
             return
         try:
             ser.write(frame)
@@ -306,8 +239,6 @@ class SerialRig(Device):
             ) from e
         except (serial.SerialException, OSError) as e:
             raise HalWriteError(f"serial: write to {self.port!r} failed: {e}") from e
-        self._clear_pending = False
-        self._n_commands += 1
 
     def _write_fd(self, fd: int, frame: bytes) -> None:
         """Write ``frame`` to the tty, waiting at most ``write_timeout_s`` for room.
@@ -342,25 +273,6 @@ class SerialRig(Device):
             select.select([], [fd], [], remaining)
 
     # ------------------------------------------------------------------ extras
-    def rearm(self) -> None:
-        """Clear a latched rig watchdog trip with the next :meth:`write`."""
-        self._clear_pending = True
-
-    @property
-    def u_applied_v(self) -> float:
-        """Coil voltage the rig reported applying in its newest sample (V; NaN before any)."""
-        return self._u_applied_v
-
-    @property
-    def rig_flags(self) -> int:
-        """Flags of the newest sample (``hal.protocol.FLAG_*``)."""
-        return self._flags
-
-    @property
-    def watchdog_tripped(self) -> bool:
-        """True if the newest sample reports a latched rig watchdog trip."""
-        return bool(self._flags & FLAG_WATCHDOG)
-
     @property
     def rig_t_us(self) -> int:
         """The rig's clock (us, u32) in the newest sample."""
@@ -370,10 +282,8 @@ class SerialRig(Device):
         """Decoder counters (``frames_ok``, ``rejected_<reason>``) plus samples, stale
         reads, lost/duplicate samples, status frames, unexpected messages, commands
         sent and bytes received."""
-        out = self._dec.counters()
+        out = self._add_rx_counters(self._dec.counters())
         out.update(
-            samples=self._n_samples, stale_reads=self._n_stale, seq_lost=self._seq_rx.lost,
-            seq_resyncs=self._seq_rx.resyncs, seq_duplicates=self._n_dup,
             status_frames=self._n_status, unexpected_messages=self._n_unexpected,
             commands_sent=self._n_commands, bytes_rx=self._bytes_rx,
         )

@@ -1,0 +1,160 @@
+"""What the serial and CAN backends share: the rig's messages above the transport.
+
+Both backends talk to the rig's firmware in :mod:`hal.protocol`'s messages (a SAMPLE
+rig->host, a COMMAND host->rig, a STATUS rig->host); they differ only in the transport
+(a tty or pyserial URL, a python-can bus) and in the codec that turns bytes into
+messages. :class:`RigLink` holds the rest:
+
+* :meth:`RigLink.read` publishes the newest sample received since the last read:
+  ``STATUS_OK`` (``STATUS_INVALID`` when the rig flags ``FLAG_SENSOR_FAULT``), or
+  ``STATUS_STALE`` with the previous values when none arrived; ``Sample.t_ns`` is the
+  host's receive time and ``Sample.seq`` the rig's sequence number, unwrapped
+  (:class:`~hal.protocol.SeqUnwrapper`; a repeated or older number is counted and
+  dropped).
+* :meth:`RigLink.write` sends one command with ``FLAG_CMD_ARM``; the first after
+  ``open()`` or :meth:`RigLink.rearm` also carries ``FLAG_CMD_CLEAR_WATCHDOG``.
+* The newest sample's extras (:attr:`~RigLink.u_applied_v`, :attr:`~RigLink.rig_flags`,
+  :attr:`~RigLink.watchdog_tripped`), the newest STATUS (:attr:`RigLink.last_status`)
+  and the counters common to both.
+
+A subclass implements ``open``/``close`` and two hooks, both on the real-time path:
+``_receive()`` drains its transport (waiting at most its read timeout when nothing is
+queued), hands every decoded message to :meth:`RigLink._take` and raises
+:class:`~hal.base.HalReadError` when closed or failing; ``_send(u_v, flags)`` takes the
+next command sequence number (``self._cmd_seq += 1``), encodes and transmits, and raises
+:class:`~hal.base.HalWriteError`. After opening it calls :meth:`RigLink._link_opened`.
+"""
+
+from __future__ import annotations
+
+from abc import abstractmethod
+
+from hal.base import STATUS_INVALID, STATUS_OK, STATUS_STALE, Device, NowNs, Sample
+from hal.protocol import (
+    FLAG_CMD_ARM,
+    FLAG_CMD_CLEAR_WATCHDOG,
+    FLAG_SENSOR_FAULT,
+    FLAG_WATCHDOG,
+    Message,
+    SampleMsg,
+    SeqUnwrapper,
+    StatusMsg,
+)
+
+_ARM = FLAG_CMD_ARM
+_ARM_CLEAR = FLAG_CMD_ARM | FLAG_CMD_CLEAR_WATCHDOG
+
+
+class RigLink(Device):
+    """Base of the backends that speak :mod:`hal.protocol` messages to the rig.
+
+    Parameters
+    ----------
+    seq_bits : width of the rig's sample sequence number on this link (32 serial,
+        16 CAN).
+    now_ns : clock for :attr:`Sample.t_ns` (the host's receive time).
+    """
+
+    def __init__(self, seq_bits: int, now_ns: NowNs) -> None:
+        self._now_ns = now_ns
+        self._seq_rx = SeqUnwrapper(seq_bits)
+        self._cmd_seq = 0
+        self._clear_pending = True
+        self._fresh = False
+        self._y_v = float("nan")
+        self._u_applied_v = float("nan")
+        self._flags = 0
+        self._t_ns = 0
+        self._rig_t_us = 0  # the newest sample's rig clock (0 on CAN, which carries none)
+        self._n_samples = 0
+        self._n_stale = 0
+        self._n_dup = 0
+        self._n_status = 0
+        self._n_unexpected = 0
+        self._n_commands = 0
+        #: The newest STATUS message (``None`` before any).
+        self.last_status: StatusMsg | None = None
+
+    # ------------------------------------------------------------------ subclass hooks
+    @abstractmethod
+    def _receive(self) -> None:
+        """Drain the transport, passing each decoded message to :meth:`_take`."""
+
+    @abstractmethod
+    def _send(self, u_v: float, flags: int) -> None:
+        """Encode and transmit one command with the next sequence number."""
+
+    def _link_opened(self) -> None:
+        """Reset the per-session state: a fresh sequence, a watchdog clear pending."""
+        self._seq_rx.reset()
+        self._clear_pending = True
+        self._fresh = False
+
+    def _take(self, m: Message) -> None:
+        """Account for one decoded message (newest sample wins)."""
+        if type(m) is SampleMsg:
+            # One unpack instead of five NamedTuple attribute lookups (the hot path).
+            seq, t_us, y_v, u_applied_v, flags = m
+            if not self._seq_rx.update(seq):
+                self._n_dup += 1
+                return
+            self._y_v = y_v
+            self._u_applied_v = u_applied_v
+            self._flags = flags
+            self._rig_t_us = t_us
+            self._fresh = True
+        elif type(m) is StatusMsg:
+            self.last_status = m
+            self._n_status += 1
+        else:
+            self._n_unexpected += 1
+
+    def _add_rx_counters(self, out: dict[str, int]) -> dict[str, int]:
+        """``out`` with samples, stale reads and lost/resynced/duplicate samples added."""
+        out.update(
+            samples=self._n_samples, stale_reads=self._n_stale, seq_lost=self._seq_rx.lost,
+            seq_resyncs=self._seq_rx.resyncs, seq_duplicates=self._n_dup,
+        )
+        return out
+
+    # ------------------------------------------------------------------ real time
+    def read(self, out: Sample) -> None:
+        """Fill ``out`` with the newest sample received since the last read."""
+        self._fresh = False
+        self._receive()
+        if self._fresh:
+            self._t_ns = self._now_ns()
+            self._n_samples += 1
+            out.status = STATUS_INVALID if self._flags & FLAG_SENSOR_FAULT else STATUS_OK
+        else:
+            self._n_stale += 1
+            out.status = STATUS_STALE
+        out.y_v = self._y_v
+        out.t_ns = self._t_ns
+        out.seq = self._seq_rx.value
+
+    def write(self, u_v: float) -> None:
+        """Send a command arming the rig with ``u_v`` (V, within +-10 V)."""
+        self._send(u_v, _ARM_CLEAR if self._clear_pending else _ARM)
+        self._clear_pending = False
+        self._n_commands += 1
+
+    # ------------------------------------------------------------------ extras
+    def rearm(self) -> None:
+        """Clear a latched rig watchdog trip with the next :meth:`write`."""
+        self._clear_pending = True
+
+    @property
+    def u_applied_v(self) -> float:
+        """Coil voltage the rig reported applying in its newest sample (V; NaN before any)."""
+        return self._u_applied_v
+
+    @property
+    def rig_flags(self) -> int:
+        """Flags of the newest sample (``hal.protocol.FLAG_*``)."""
+        return self._flags
+
+    @property
+    def watchdog_tripped(self) -> bool:
+        """True if the newest sample reports a latched rig watchdog trip."""
+        return bool(self._flags & FLAG_WATCHDOG)
