@@ -497,6 +497,20 @@ def test_exception_tree() -> None:
     assert issubclass(PathNotSocketError, FileExistsError)
 
 
+def test_client_module_is_re_exported_and_does_not_need_the_server() -> None:
+    import subprocess
+    import sys
+
+    from maglev_rt import control_client, control_socket
+
+    for name in control_client.__all__:
+        assert getattr(control_socket, name) is getattr(control_client, name), name
+        assert name in control_socket.__all__, name
+    code = ("import sys, maglev_rt.control_client; "
+            "sys.exit('maglev_rt.control_socket' in sys.modules)")
+    assert subprocess.run([sys.executable, "-c", code], timeout=60).returncode == 0
+
+
 def test_format_status_is_aligned() -> None:
     text = format_status({"state": "running", "y_v": 0.123456789, "lateness_us": {"p99": 80.5},
                           "faults": [], "ok": True, "x": None})

@@ -1,0 +1,325 @@
+"""The control socket's client side: :func:`request` and the ``maglev-rt ctl`` command.
+
+The protocol (newline-delimited JSON over a UNIX-domain stream socket) and the server are
+in :mod:`maglev_rt.control_socket`, which re-exports every public name defined here.
+
+:func:`request` sends one message and returns the reply; failures to reach the daemon are
+:class:`NoDaemonError` (also :class:`FileNotFoundError` or :class:`ConnectionRefusedError`),
+:class:`DaemonTimeoutError` (also :class:`TimeoutError`) or :class:`ControlProtocolError`,
+all :class:`ControlSocketError` (an :class:`OSError`, shared with the server, so it lives
+here: the client does not import the server). :func:`ctl_main` is the CLI and
+:func:`format_status` its status table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import socket
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "EXIT_NO_DAEMON",
+    "EXIT_OK",
+    "EXIT_REFUSED",
+    "EXIT_USAGE",
+    "ControlProtocolError",
+    "ControlSocketError",
+    "DaemonNotListeningError",
+    "DaemonSocketMissingError",
+    "DaemonTimeoutError",
+    "NoDaemonError",
+    "ctl_main",
+    "format_status",
+    "request",
+]
+
+EXIT_OK, EXIT_REFUSED, EXIT_USAGE, EXIT_NO_DAEMON = 0, 1, 2, 3
+
+_MAX_REPLY_BYTES = 1 << 20  # a reply longer than this is a protocol error
+
+
+# --------------------------------------------------------------------------- errors
+
+
+class ControlSocketError(OSError):
+    """Base of the control socket's errors, client and server (an :class:`OSError`)."""
+
+
+class NoDaemonError(ControlSocketError, ConnectionError):
+    """No daemon is listening on the socket path."""
+
+
+class DaemonSocketMissingError(NoDaemonError, FileNotFoundError):
+    """The socket file does not exist."""
+
+
+class DaemonNotListeningError(NoDaemonError, ConnectionRefusedError):
+    """The socket file exists but nothing listens on it (a stale file)."""
+
+
+class DaemonTimeoutError(ControlSocketError, TimeoutError):
+    """The daemon did not answer in time."""
+
+
+class ControlProtocolError(ControlSocketError):
+    """The daemon's reply was missing, too long or not a JSON object."""
+
+
+# --------------------------------------------------------------------------- client
+
+
+def request(path: str | Path, message: dict[str, Any], timeout_s: float = 2.0) -> dict[str, Any]:
+    """Send one request to the daemon and return its reply.
+
+    Parameters
+    ----------
+    path : str or Path
+        The daemon's control socket.
+    message : dict
+        The request, e.g. ``{"cmd": "setpoint", "r_v": 0.5}``.
+    timeout_s : float
+        Deadline for the whole exchange (connect, send, reply).
+
+    Returns
+    -------
+    dict
+        The reply object (``{"ok": true, ...}`` or ``{"ok": false, "error": ...}``).
+
+    Raises
+    ------
+    DaemonSocketMissingError, DaemonNotListeningError
+        No daemon (:class:`NoDaemonError`; also FileNotFoundError / ConnectionRefusedError).
+    DaemonTimeoutError
+        No complete reply within ``timeout_s``.
+    ControlProtocolError
+        The connection closed without a reply, or the reply is not a JSON object.
+    ControlSocketError
+        Any other failure to connect (permission denied, path too long, ...).
+    """
+    p = os.fspath(path)
+    data = (json.dumps(message) + "\n").encode("utf-8")
+    deadline = time.monotonic() + timeout_s
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
+        try:
+            _connect(sock, p, deadline)
+        except FileNotFoundError as exc:
+            raise DaemonSocketMissingError(
+                f"no maglev-rt daemon listening on {p} (no socket file)") from exc
+        except ConnectionRefusedError as exc:
+            raise DaemonNotListeningError(
+                f"no maglev-rt daemon listening on {p} (stale socket file)") from exc
+        except TimeoutError as exc:
+            raise DaemonTimeoutError(
+                f"maglev-rt daemon on {p} did not accept within {timeout_s:g} s") from exc
+        except PermissionError as exc:
+            raise ControlSocketError(
+                f"permission denied connecting to {p} (mode 0600: run as the daemon's user)"
+            ) from exc
+        except OSError as exc:
+            raise ControlSocketError(f"cannot connect to {p}: {exc}") from exc
+        with contextlib.suppress(BrokenPipeError, ConnectionResetError):
+            # The daemon may answer and close before taking the whole request (a
+            # rejection, an over-long line): its reply is still there to read.
+            _sendall(sock, data, deadline, p, timeout_s)
+        buf = bytearray()
+        while b"\n" not in buf:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise DaemonTimeoutError(f"no reply from the maglev-rt daemon on {p}"
+                                         f" within {timeout_s:g} s")
+            sock.settimeout(remaining)
+            try:
+                chunk = sock.recv(65536)
+            except TimeoutError as exc:
+                raise DaemonTimeoutError(f"no reply from the maglev-rt daemon on {p}"
+                                         f" within {timeout_s:g} s") from exc
+            except OSError as exc:
+                raise ControlProtocolError(f"connection to {p} failed: {exc}") from exc
+            if not chunk:
+                raise ControlProtocolError(
+                    f"the maglev-rt daemon on {p} closed the connection without a reply")
+            buf += chunk
+            if len(buf) > _MAX_REPLY_BYTES:
+                raise ControlProtocolError(f"reply from {p} longer than {_MAX_REPLY_BYTES}"
+                                           " bytes")
+    line = bytes(buf[:buf.index(b"\n")])
+    try:
+        reply = json.loads(line)
+    except ValueError as exc:
+        raise ControlProtocolError(f"reply from {p} is not valid JSON: {exc}") from exc
+    if not isinstance(reply, dict):
+        raise ControlProtocolError(f"reply from {p} is not a JSON object: {line[:80]!r}")
+    return reply
+
+
+def _connect(sock: socket.socket, p: str, deadline: float) -> None:
+    """Connect, retrying while the daemon's backlog is full (EAGAIN) until the deadline."""
+    while True:
+        sock.settimeout(max(deadline - time.monotonic(), 0.001))
+        try:
+            sock.connect(p)
+            return
+        except BlockingIOError:  # a busy daemon (it paces accepts): wait for room
+            if time.monotonic() >= deadline:
+                raise TimeoutError("the daemon's connection backlog stayed full") from None
+            time.sleep(0.005)
+
+
+def _sendall(sock: socket.socket, data: bytes, deadline: float, p: str, timeout_s: float) -> None:
+    view = memoryview(data)
+    while view:
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            raise DaemonTimeoutError(f"maglev-rt daemon on {p} did not take the request"
+                                     f" within {timeout_s:g} s")
+        sock.settimeout(remaining)
+        try:
+            sent = sock.send(view)
+        except TimeoutError as exc:
+            raise DaemonTimeoutError(f"maglev-rt daemon on {p} did not take the request"
+                                     f" within {timeout_s:g} s") from exc
+        view = view[sent:]
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def _finite_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"not a finite number: {text!r}")
+    return v
+
+
+def _positive_float(text: str) -> float:
+    v = _finite_float(text)
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0: {text!r}")
+    return v
+
+
+def _ctl_parser() -> argparse.ArgumentParser:
+    def options(p: argparse.ArgumentParser, default: Any) -> None:
+        def d(v: Any) -> Any:
+            return argparse.SUPPRESS if default is argparse.SUPPRESS else v
+        p.add_argument("--json", action="store_true", default=d(False),
+                       help="print the daemon's reply as JSON")
+        p.add_argument("--timeout", type=_positive_float, default=d(2.0), metavar="S",
+                       help="seconds to wait for the daemon (default 2)")
+        p.add_argument("--socket", default=d(None), metavar="PATH",
+                       help="control socket path (default: control.socket_path)")
+
+    common = argparse.ArgumentParser(add_help=False)
+    options(common, argparse.SUPPRESS)  # the options also after the command
+    parser = argparse.ArgumentParser(
+        prog="maglev-rt ctl", description="Command a running maglev-rt daemon.",
+        epilog="exit status: 0 ok, 1 refused by the daemon, 2 usage error, 3 no daemon"
+               " (or no reply)")
+    options(parser, None)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    sub.add_parser("status", parents=[common], help="print the daemon's status")
+    sp = sub.add_parser("setpoint", parents=[common], help="set the reference r (V)")
+    sp.add_argument("value", type=_finite_float, metavar="V", help="new reference, V")
+    sub.add_parser("stop", parents=[common], help="stop the daemon (safe ramp, then exit)")
+    return parser
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    if isinstance(v, list):
+        return "[" + ", ".join(_fmt(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return json.dumps(v)
+    return str(v)
+
+
+def _flatten(d: dict[str, Any], prefix: str = "") -> Iterator[tuple[str, Any]]:
+    for k, v in d.items():
+        if isinstance(v, dict) and v:
+            yield from _flatten(v, f"{prefix}{k}.")
+        else:
+            yield f"{prefix}{k}", v
+
+
+def format_status(status: dict[str, Any]) -> str:
+    """Aligned ``key: value`` lines (nested keys dotted), as ``maglev-rt ctl status`` prints.
+
+    Parameters
+    ----------
+    status : dict
+        The ``status`` object of a status reply.
+
+    Returns
+    -------
+    str
+        The lines, without a final newline (empty for an empty status).
+    """
+    rows = list(_flatten(status))
+    width = max((len(k) for k, _ in rows), default=0) + 1
+    return "\n".join(f"{k + ':':<{width}} {_fmt(v)}" for k, v in rows)
+
+
+def ctl_main(argv: list[str], socket_path: str) -> int:
+    """``maglev-rt ctl status | setpoint V | stop [--json] [--timeout S] [--socket PATH]``.
+
+    Parameters
+    ----------
+    argv : list of str
+        The arguments after ``ctl``.
+    socket_path : str
+        The configured control socket (``--socket`` overrides it).
+
+    Returns
+    -------
+    int
+        0 ok, 1 refused by the daemon (message on stderr), 2 usage error, 3 no daemon
+        or no usable reply.
+    """
+    try:
+        args = _ctl_parser().parse_args(argv)
+    except SystemExit as exc:  # argparse: --help (0) or a usage error (2)
+        return EXIT_OK if exc.code in (0, None) else EXIT_USAGE
+    path = args.socket or socket_path
+    message: dict[str, Any] = {"cmd": args.command}
+    if args.command == "setpoint":
+        message["r_v"] = args.value
+    try:
+        reply = request(path, message, timeout_s=args.timeout)
+    except OSError as exc:  # ControlSocketError and anything below it
+        print(f"maglev-rt ctl: {exc}", file=sys.stderr)
+        return EXIT_NO_DAEMON
+    ok = reply.get("ok") is True
+    if args.json:
+        print(json.dumps(reply, indent=2))
+    elif not ok:
+        pass
+    elif args.command == "status":
+        status = reply.get("status")
+        text = format_status(status) if isinstance(status, dict) else _fmt(status)
+        if text:
+            print(text)
+    elif args.command == "setpoint":
+        print(f"setpoint accepted: r = {args.value:g} V")
+    else:
+        print("stop requested")
+    if not ok:
+        print(f"maglev-rt ctl: {args.command} refused: {reply.get('error', 'no reason given')}",
+              file=sys.stderr)
+        return EXIT_REFUSED
+    return EXIT_OK
