@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import datetime as _dt
 import json
 import os
@@ -149,7 +150,7 @@ class _ThreadTransport:
     """The writer on the drain thread (``mode="thread"``)."""
 
     def __init__(self, spec: WriterSpec) -> None:
-        self.writer = RerunWriter(spec)
+        self.writer = RerunWriter(spec, yield_gil=True)
         self.pid = os.getpid()
 
     def send(self, msg: tuple[Any, ...]) -> None:
@@ -385,6 +386,7 @@ class Telemetry:
 
     def _drain(self, final: bool) -> int:
         """Send rows ``[sent, count - 1)`` (``count`` when ``final``); returns rows sent."""
+        self._send_events()
         st = self.stats
         n = st.count
         stop = n if final else n - 1
@@ -392,7 +394,6 @@ class Telemetry:
         if lo > self._sent:
             self.dropped_rows += lo - self._sent
             self._sent = lo
-        self._send_events()
         if stop <= lo:
             self._report_dropped()
             return 0
@@ -492,19 +493,30 @@ def benchmark_control_cost(duration_s: float = 10.0, repeats: int = 3, clock: st
     """
     from maglev_rt.config import Config
     from maglev_rt.daemon import build_session
+    from maglev_rt.rt import apply_realtime, release_realtime
 
     cfg = cfg or Config()
+    lp = cfg.loop
     out: dict[str, list[dict[str, float]]] = {m: [] for m in modes}
     for _ in range(repeats):
         for mode in modes:
             s = build_session(cfg, clock, duration_s)
+            rt = None
             with tempfile.TemporaryDirectory() as d:
                 tel = None
                 if mode != "off":
                     tel = Telemetry(s, record_path=Path(d) / "bench.rrd", grpc=True,
                                     grpc_port=free_port(), connect_url="", mode=mode,
                                     ring_capacity=max(4096, s.stats.capacity - 1)).start()
-                s.run()
+                if clock == "real":
+                    rt = apply_realtime(lp.timer_slack_ns, lp.sched_fifo, lp.fifo_priority,
+                                        lp.cpu_affinity, lp.mlockall, lp.gc_freeze,
+                                        lp.switch_interval_s)
+                try:
+                    s.run()
+                finally:
+                    if rt is not None:
+                        release_realtime(lp.gc_freeze)
                 summ = tel.close() if tel is not None else {}
             comp, late = s.stats.retained("compute_us"), s.stats.retained("lateness_us")
             out[mode].append({
@@ -525,16 +537,25 @@ def benchmark_control_cost(duration_s: float = 10.0, repeats: int = 3, clock: st
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m maglev_rt.telemetry [--clock real|virtual] [--duration S] [--repeats N]
-    [--modes off,process,thread]``: print :func:`benchmark_control_cost` as JSON."""
+    [--modes off,process,thread] [--sched-fifo]``: print :func:`benchmark_control_cost` as JSON."""
     p = argparse.ArgumentParser(prog="python -m maglev_rt.telemetry",
                                 description="Control-thread cost of telemetry (off vs on).")
     p.add_argument("--clock", choices=("virtual", "real"), default="real")
     p.add_argument("--duration", type=float, default=10.0, metavar="S")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--modes", default="off,process,thread")
+    p.add_argument("--sched-fifo", action="store_true",
+                   help="run the control thread under SCHED_FIFO (loop.sched_fifo = true)")
     a = p.parse_args(list(argv) if argv is not None else None)
     modes = [m for m in a.modes.split(",") if m]
-    print(json.dumps(benchmark_control_cost(a.duration, a.repeats, a.clock, modes), indent=2))
+    from maglev_rt.config import Config
+
+    cfg = Config()
+    if a.sched_fifo:
+        cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, sched_fifo=True))
+    res = benchmark_control_cost(a.duration, a.repeats, a.clock, modes, cfg)
+    res["sched_fifo"] = a.sched_fifo
+    print(json.dumps(res, indent=2))
     return 0
 
 

@@ -63,6 +63,7 @@ import pickle
 import signal
 import struct
 import sys
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, BinaryIO
@@ -109,11 +110,15 @@ BLOCK_COLUMNS: tuple[str, ...] = ("cycle", "t_s", *dict.fromkeys(
 
 _ROW = {c: i for i, c in enumerate(BLOCK_COLUMNS)}
 
-_COLORS: dict[str, list[tuple[int, int, int]]] = {
-    "/plot/y": [(31, 119, 180)], "/plot/r": [(214, 39, 40)], "/plot/u_cmd": [(255, 127, 14)],
-    "/plot/u": [(44, 160, 44)], "/plot/u_limits": [(127, 127, 127), (127, 127, 127)],
-    "/timing/lateness_us": [(148, 103, 189)], "/timing/compute_us": [(140, 86, 75)],
-    "/timing/qp_us": [(227, 119, 194)],
+#: Line colours (RGB) and widths (UI points) of the main series; the browser test looks for
+#: these colours on screen. The applied voltage is drawn wider under the commanded one.
+STYLE: dict[str, tuple[list[tuple[int, int, int]], list[float]]] = {
+    "/plot/y": ([(31, 119, 180)], [2.5]), "/plot/r": ([(214, 39, 40)], [1.5]),
+    "/plot/u_cmd": ([(255, 127, 14)], [1.5]), "/plot/u": ([(44, 160, 44)], [3.5]),
+    "/plot/u_limits": ([(127, 127, 127), (127, 127, 127)], [1.0, 1.0]),
+    "/timing/lateness_us": ([(148, 103, 189)], [1.5]),
+    "/timing/compute_us": ([(140, 86, 75)], [1.5]),
+    "/timing/qp_us": ([(227, 119, 194)], [1.5]),
 }
 
 #: Supervisor event kind -> TextLog level.
@@ -166,8 +171,9 @@ def default_blueprint() -> Any:
             ),
             column_shares=[3, 2],
         ),
-        rrb.TimePanel(timeline="t"),
-        collapse_panels=False,
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(timeline="t", state="collapsed"),
     )
 
 
@@ -220,6 +226,8 @@ class RerunWriter:
     Parameters
     ----------
     spec : what to open and the static data.
+    yield_gil : ``time.sleep(0)`` after every Rerun call (when running in the daemon's own
+        process: a waiting control thread then gets the GIL between calls).
 
     Attributes
     ----------
@@ -228,10 +236,11 @@ class RerunWriter:
     send_columns : the send function (``RecordingStream.send_columns``); tests may wrap it.
     """
 
-    def __init__(self, spec: WriterSpec) -> None:
+    def __init__(self, spec: WriterSpec, yield_gil: bool = False) -> None:
         import rerun as rr
 
         self.spec = spec
+        self.yield_gil = yield_gil
         self.rows_sent = 0
         self.errors = 0
         self.last_error = ""
@@ -257,6 +266,8 @@ class RerunWriter:
         except Exception as e:  # a failing sink must not kill the writer
             self.errors += 1
             self.last_error = f"{entity}: {e}"
+        if self.yield_gil:  # in the daemon's process: let a waiting control thread run
+            time.sleep(0)
 
     @staticmethod
     def _index(t_s: NDArray, cycle: NDArray) -> list[Any]:
@@ -334,13 +345,15 @@ class RerunWriter:
         for entity, _, names, points in SERIES:
             if points:
                 style: Any = rr.SeriesPoints(names=list(names), marker_sizes=[2.0] * len(names))
-            elif entity in _COLORS:
-                style = rr.SeriesLines(names=list(names), colors=_COLORS[entity])
+            elif entity in STYLE:
+                colors, widths = STYLE[entity]
+                style = rr.SeriesLines(names=list(names), colors=colors, widths=widths)
             else:
                 style = rr.SeriesLines(names=list(names))
             rec.log(entity, style, static=True)
-        rec.log("/plot/u_limits", rr.SeriesLines(names=["u_min, V", "u_max, V"],
-                                                 colors=_COLORS["/plot/u_limits"]), static=True)
+        colors, widths = STYLE["/plot/u_limits"]
+        rec.log("/plot/u_limits", rr.SeriesLines(names=["u_min, V", "u_max, V"], colors=colors,
+                                                 widths=widths), static=True)
         rec.log("/qp/misses", rr.SeriesLines(names=["cycles with a miss"]), static=True)
         rec.log("/telemetry/dropped_rows", rr.SeriesPoints(names=["telemetry rows dropped"]),
                 static=True)
@@ -378,16 +391,33 @@ def read_frame(f: BinaryIO) -> tuple[Any, ...] | None:
     return msg
 
 
+def lower_priority() -> str:
+    """Put this process (and the threads it starts later: Rerun's) under ``SCHED_IDLE``,
+    else ``nice 19``: on a busy machine the control thread always gets the CPU first and
+    telemetry falls behind instead (rows dropped and counted). Returns what was applied."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        return "SCHED_IDLE"
+    except (OSError, AttributeError):
+        try:
+            os.nice(19)
+            return "nice 19"
+        except OSError:
+            return "unchanged"
+
+
 def child_main(argv: list[str] | None = None) -> int:
     """``python -m maglev_rt.telemetry_rerun --reply-fd N``: the writer process.
 
     Reads frames on stdin, answers on file descriptor N (stdout stays free for whatever a
-    library prints). SIGINT and SIGTERM are ignored (a Ctrl-C to
-    the terminal's process group must not lose the end of the recording): the child ends
-    on ``close`` or when the daemon's end of the pipe closes, always flushing first.
+    library prints). Runs under ``SCHED_IDLE`` (:func:`lower_priority`). SIGINT and
+    SIGTERM are ignored (a Ctrl-C to the terminal's process group must not lose the end of
+    the recording): the child ends on ``close`` or when the daemon's end of the pipe
+    closes, always flushing first.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    lower_priority()
     args = sys.argv[1:] if argv is None else argv
     if len(args) != 2 or args[0] != "--reply-fd":
         print("usage: python -m maglev_rt.telemetry_rerun --reply-fd N", file=sys.stderr)

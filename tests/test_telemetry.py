@@ -1,0 +1,502 @@
+"""Telemetry: ring -> Rerun, read back sample for sample, live stream, back-pressure, sockets.
+
+Helpers shared with ``test_viewer_browser.py``: :func:`listening_sockets`,
+:func:`descendants`, :func:`rerun_env`, :func:`LineReader`, :func:`write_config`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import warnings
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import pytest
+
+from maglev_rt.config import Config
+from maglev_rt.daemon import build_session
+from maglev_rt.stats import CycleStats
+from maglev_rt.telemetry import Telemetry, TelemetryError, free_port
+from maglev_rt.telemetry_rerun import BLOCK_COLUMNS, BLUEPRINT_VIEWS, SERIES_COLUMNS
+from maglev_rt.viewer import disable_analytics, rerun_binary, viewer_env
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# ----------------------------------------------------------------------------- helpers
+def descendants(pid: int) -> list[int]:
+    """``pid`` and every process below it (from ``/proc/*/stat``)."""
+    parent: dict[int, int] = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                stat = Path(f"/proc/{d}/stat").read_text()
+            except OSError:
+                continue
+            parent[int(d)] = int(stat.rsplit(")", 1)[1].split()[1])
+    out, todo = [pid], [pid]
+    while todo:
+        p = todo.pop()
+        kids = [c for c, pp in parent.items() if pp == p]
+        out += kids
+        todo += kids
+    return out
+
+
+def _proc_ip(hexip: str) -> str:
+    raw = bytes.fromhex(hexip)
+    if len(raw) == 4:
+        return socket.inet_ntop(socket.AF_INET, raw[::-1])
+    return socket.inet_ntop(socket.AF_INET6, b"".join(raw[i:i + 4][::-1] for i in range(0, 16, 4)))
+
+
+def listening_sockets(pids: list[int]) -> list[tuple[str, str, int]]:
+    """``(proto, ip, port)`` of the TCP sockets in LISTEN and the bound UDP sockets that
+    these processes hold (``/proc/PID/fd`` inodes matched against ``/proc/net/*``)."""
+    inodes: set[str] = set()
+    for pid in pids:
+        try:
+            fds = os.listdir(f"/proc/{pid}/fd")
+        except OSError:
+            continue
+        for fd in fds:
+            try:
+                link = os.readlink(f"/proc/{pid}/fd/{fd}")
+            except OSError:
+                continue
+            if link.startswith("socket:["):
+                inodes.add(link[8:-1])
+    out = []
+    for proto, listen_state in (("tcp", "0A"), ("tcp6", "0A"), ("udp", "07"), ("udp6", "07")):
+        try:
+            lines = Path(f"/proc/net/{proto}").read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            f = line.split()
+            if f[3] != listen_state or f[9] not in inodes:
+                continue
+            hexip, hexport = f[1].split(":")
+            out.append((proto, _proc_ip(hexip), int(hexport, 16)))
+    return out
+
+
+def assert_loopback_only(socks: list[tuple[str, str, int]]) -> None:
+    import ipaddress
+
+    bad = [s for s in socks if not ipaddress.ip_address(s[1]).is_loopback]
+    assert not bad, f"listening on non-loopback addresses: {bad} (all: {socks})"
+
+
+def rerun_env(tmp: Path) -> dict[str, str]:
+    """Environment for the rerun binary: HOME in ``tmp``, analytics disabled there."""
+    env = viewer_env(tmp / "rerun-home")
+    disable_analytics(rerun_binary(), env)
+    return env
+
+
+class LineReader:
+    """Collects a subprocess's output lines on a thread; :meth:`wait_for` a substring."""
+
+    def __init__(self, stream: Any) -> None:
+        self.lines: list[str] = []
+        self._q: queue.Queue[str] = queue.Queue()
+        self._t = threading.Thread(target=self._pump, args=(stream,), daemon=True)
+        self._t.start()
+
+    def _pump(self, stream: Any) -> None:
+        for line in stream:
+            self.lines.append(line)
+            self._q.put(line)
+
+    def wait_for(self, needle: str, timeout_s: float) -> str:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            try:
+                line = self._q.get(timeout=max(0.01, end - time.monotonic()))
+            except queue.Empty:
+                break
+            if needle in line:
+                return line
+        raise AssertionError(f"no line containing {needle!r} in {timeout_s} s; got "
+                             f"{''.join(self.lines)[-3000:]}")
+
+
+def write_config(tmp: Path, grpc_port: int, extra: str = "") -> Path:
+    """A config with the live view on ``grpc_port``, runs and the control socket in
+    ``tmp``."""
+    p = tmp / "cfg.toml"
+    p.write_text(f"[telemetry]\ngrpc_port = {grpc_port}\nrecord_dir = \"{tmp / 'runs'}\"\n"
+                 f"[control]\nsocket_path = \"{tmp / 'ctl.sock'}\"\n" + extra)
+    return p
+
+
+def read_rrd(path: Path) -> Any:
+    from tools.plot_recording import read_recording
+
+    return read_recording(path)
+
+
+def _scalars(path: Path, entity: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t_ns, cycle, values (rows, k)) of one entity, read directly with RrdReader."""
+    from rerun.chunk import RrdReader
+
+    t, c, v = [], [], []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for ch in RrdReader(str(path)).stream().filter(content=entity, has_timeline="t"):
+            rb = ch.to_record_batch()
+            if "Scalars:scalars" not in rb.schema.names:
+                continue
+            t.append(rb.column("t").cast("int64").to_numpy())
+            c.append(rb.column("cycle").to_numpy())
+            col = rb.column("Scalars:scalars")
+            flat = col.flatten().to_numpy(zero_copy_only=False)
+            v.append(flat.reshape(rb.num_rows, -1))
+    if not t:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 1))
+    tt, cc, vv = np.concatenate(t), np.concatenate(c), np.concatenate(v)
+    o = np.argsort(cc, kind="stable")
+    return tt[o], cc[o], vv[o]
+
+
+# ----------------------------------------------------------------------------- read-back
+@pytest.fixture(scope="module")
+def virtual_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """A virtual-time run recorded through the writer process (and the live server)."""
+    tmp = tmp_path_factory.mktemp("virtual_run")
+    s = build_session(Config(), "virtual", 2.0)
+    tel = Telemetry(s, record_path=tmp / "run.rrd", grpc=True, grpc_port=free_port(),
+                    ring_capacity=s.stats.capacity - 1, mode="process").start()
+    s.run()
+    summ = tel.close()
+    return {"session": s, "summary": summ, "path": tmp / "run.rrd"}
+
+
+def _check_readback(s: Any, summ: dict[str, Any], path: Path) -> None:
+    st = s.stats
+    n = st.count
+    assert summ["dropped_rows"] == 0 and summ["errors"] == 0, summ
+    assert summ["sent_rows"] == n
+    t_ns = np.round(st.retained("t_s") * 1e9).astype(np.int64)
+    for entity, cols in SERIES_COLUMNS.items():
+        t, c, v = _scalars(path, entity)
+        assert len(c) == n, f"{entity}: {len(c)} rows for {n} cycles"
+        np.testing.assert_array_equal(c, np.arange(n), err_msg=entity)
+        np.testing.assert_array_equal(t, t_ns, err_msg=entity)
+        want = np.column_stack([st.retained(k).astype(np.float64) for k in cols])
+        np.testing.assert_array_equal(v, want, err_msg=entity)  # NaN == NaN here
+    _, c, lim = _scalars(path, "/plot/u_limits")
+    assert len(c) == n and np.all(lim == [s.cfg.rig.u_min_v, s.cfg.rig.u_max_v])
+    _, c, misses = _scalars(path, "/qp/misses")
+    np.testing.assert_array_equal(misses[:, 0], np.cumsum(st.retained("miss") != 0))
+
+    rec = read_rrd(path)
+    assert rec.application_id == "maglev_rt" and rec.recording_id == summ["recording_id"]
+    texts = [e[3] for e in rec.events]
+    assert len(s.supervisor.events) >= 3
+    for e in s.supervisor.events:
+        hits = [x for x in texts if e.reason in x and f"[{e.kind}]" in x]
+        assert hits, f"event {e} missing from /events: {texts}"
+    assert "```toml" in rec.static["/config"]["TextDocument:text"][0][0]
+    assert "ad" in rec.static["/model"]["TextDocument:text"][0][0]
+    assert {"/model/ad", "/model/bd", "/model/cd", "/model/p_a", "/model/q_a"} <= set(rec.static)
+    assert rec.blueprints == 1
+    names = _blueprint_view_names(path)
+    assert set(BLUEPRINT_VIEWS) <= names, names
+
+
+def _blueprint_view_names(path: Path) -> set[str]:
+    from rerun.chunk import RrdReader
+
+    r = RrdReader(str(path))
+    names: set[str] = set()
+    for ch in r.stream(store=r.blueprints()[0]):
+        rb = ch.to_record_batch()
+        if "ViewBlueprint:display_name" in rb.schema.names:
+            names.update(x[0] for x in rb.column("ViewBlueprint:display_name").to_pylist() if x)
+    return names
+
+
+def test_readback_equals_stats_sample_for_sample(virtual_run: dict[str, Any]) -> None:
+    _check_readback(virtual_run["session"], virtual_run["summary"], virtual_run["path"])
+
+
+def test_readback_thread_mode(tmp_path: Path) -> None:
+    s = build_session(Config(), "virtual", 1.0)
+    tel = Telemetry(s, record_path=tmp_path / "t.rrd", grpc=False,
+                    ring_capacity=s.stats.capacity - 1, mode="thread").start()
+    s.run()
+    _check_readback(s, tel.close(), tmp_path / "t.rrd")
+
+
+def test_plot_recording_writes_pngs(virtual_run: dict[str, Any], tmp_path: Path) -> None:
+    from tools.plot_recording import main
+
+    assert main([str(virtual_run["path"]), "--out", str(tmp_path / "plots")]) == 0
+    for name in ("gap.png", "coil.png", "timing.png", "solver.png"):
+        p = tmp_path / "plots" / name
+        assert p.stat().st_size > 10_000, name
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "running -> landing" in (tmp_path / "plots" / "events.txt").read_text()
+
+
+# ----------------------------------------------------------------------------- ring logic
+class _FakeTransport:
+    def __init__(self) -> None:
+        self.msgs: list[tuple[Any, ...]] = []
+        self.pid = os.getpid()
+
+    def send(self, msg: tuple[Any, ...]) -> None:
+        self.msgs.append(msg)
+
+    def close(self, timeout_s: float) -> tuple[int, int, str]:
+        rows = sum(m[1].shape[1] for m in self.msgs if m[0] == "rows")
+        return rows, 0, ""
+
+    def kill(self) -> None:
+        pass
+
+
+def _fake_telemetry(capacity: int, ring: int) -> tuple[Telemetry, CycleStats, _FakeTransport]:
+    st = CycleStats(capacity)
+    session = SimpleNamespace(cfg=Config(), stats=st, supervisor=SimpleNamespace(events=[]))
+    tel = Telemetry(session, record_path=False, grpc=False, ring_capacity=ring)
+    fake = _FakeTransport()
+    tel._transport = fake  # type: ignore[assignment]
+    return tel, st, fake
+
+
+def _publish(st: CycleStats, rows: int) -> None:
+    for _ in range(rows):
+        k = st.count
+        i = k % st.capacity
+        st.col["cycle"][i] = k
+        st.col["t_s"][i] = k * 0.005
+        st.col["y_v"][i] = k * 0.1
+        st.count += 1
+
+
+def _sent_cycles(fake: _FakeTransport) -> list[int]:
+    return [int(c) for m in fake.msgs if m[0] == "rows" for c in m[1][0]]
+
+
+def test_ring_drops_are_counted_and_never_torn() -> None:
+    tel, st, fake = _fake_telemetry(capacity=16, ring=8)
+    _publish(st, 5)
+    assert tel._drain(final=False) == 4  # the newest row waits one cycle
+    _publish(st, 20)  # count 25: rows 4..16 left the ring (last 8 rows: 17..24)
+    assert tel._drain(final=False) == 7  # 17..23
+    assert tel.dropped_rows == 13
+    assert tel._drain(final=True) == 1
+    assert _sent_cycles(fake) == [0, 1, 2, 3, *range(17, 25)]
+    y = BLOCK_COLUMNS.index("y_v")
+    for m in fake.msgs:
+        if m[0] == "rows":  # the values belong to their cycle (wrap-around copied right)
+            np.testing.assert_allclose(m[1][y], m[1][0] * 0.1)
+    drops = [m for m in fake.msgs if m[0] == "dropped"]
+    assert drops and drops[-1][4] == 13
+    assert tel.sent_rows + tel.dropped_rows == st.count
+
+    # the loop laps the copy: rows overwritten meanwhile are cut, not sent torn
+    import maglev_rt.telemetry as tm
+
+    orig = tm._copy_block
+
+    def lapped(col: Any, capacity: int, lo: int, stop: int) -> Any:
+        out = orig(col, capacity, lo, stop)
+        _publish(st, 6)  # the control thread ran on during the copy
+        return out
+
+    _publish(st, 8)  # count 33, sent 25
+    tm._copy_block = lapped
+    try:
+        n = tel._drain(final=False)  # copies 25..31, then count 39: rows < 24 overwritten
+    finally:
+        tm._copy_block = orig
+    assert n == 7 and tel.dropped_rows == 13
+    tel._drain(final=True)
+    assert tel.sent_rows + tel.dropped_rows == st.count
+    # now a lap that does overwrite copied rows
+    _publish(st, 2)  # count 41, sent 39
+
+    def big_lap(col: Any, capacity: int, lo: int, stop: int) -> Any:
+        out = orig(col, capacity, lo, stop)
+        _publish(st, 15)  # count 56: rows <= 40 may be overwritten
+        return out
+
+    tm._copy_block = big_lap
+    try:
+        assert tel._drain(final=False) == 0  # row 39 copied, then overwritten: dropped
+    finally:
+        tm._copy_block = orig
+    assert tel.dropped_rows == 14
+    tel._drain(final=True)
+    assert tel.sent_rows + tel.dropped_rows == st.count
+    assert sorted(set(_sent_cycles(fake))) == _sent_cycles(fake)  # in order, no repeats
+
+
+def test_stalled_writer_thread_mode_drops_and_counts(tmp_path: Path) -> None:
+    """A sink that blocks inside ``send_columns``: the virtual-time loop runs on at full
+    speed, rows beyond the ring are dropped and counted, what was sent is intact."""
+    s = build_session(Config(), "virtual", 4.0)
+    tel = Telemetry(s, record_path=tmp_path / "stall.rrd", grpc=False, ring_capacity=100,
+                    drain_interval_s=0.001, mode="thread").start()
+    assert tel._transport is not None
+    writer = tel._transport.writer  # type: ignore[union-attr]
+    release = threading.Event()
+    real_send = writer.send_columns
+    calls = [0]
+
+    def blocking(*a: Any, **k: Any) -> None:
+        calls[0] += 1
+        if calls[0] == 1:  # the first row batch: block until the loop is done
+            release.wait(30)
+        real_send(*a, **k)
+
+    writer.send_columns = blocking
+    t0 = time.perf_counter()
+    s.run()
+    wall_s = time.perf_counter() - t0
+    release.set()
+    summ = tel.close()
+    n = s.stats.count
+    assert wall_s < 5.0  # the loop never waited for the sink
+    assert summ["dropped_rows"] > 0 and summ["errors"] == 0
+    assert summ["sent_rows"] + summ["dropped_rows"] == n
+    _, c, v = _scalars(tmp_path / "stall.rrd", "/plot/y")
+    assert len(c) == summ["sent_rows"] and len(set(c.tolist())) == len(c)
+    np.testing.assert_array_equal(v[:, 0], s.stats.retained("y_v")[c])
+    rec = read_rrd(tmp_path / "stall.rrd")
+    assert any("rows dropped" in e[3] for e in rec.events)
+    assert rec.series["/telemetry/dropped_rows"].values[-1, 0] == summ["dropped_rows"]
+
+
+def _period_kept(s: Any) -> None:
+    t = s.stats.retained("t_s")
+    period = s.cfg.loop.period_s
+    assert abs(float(np.median(np.diff(t))) - period) < 0.02 * period
+    assert s.loop.skipped_periods <= max(3, 0.02 * s.stats.count), s.loop.skipped_periods
+
+
+def test_backpressure_stopped_writer_process_loop_keeps_period(tmp_path: Path) -> None:
+    """The writer process is frozen (SIGSTOP): the pipe fills, the drain thread blocks in
+    ``os.write``, rows age out of the ring and are counted; the 200 Hz loop keeps its
+    period. After SIGCONT the rest arrives intact."""
+    s = build_session(Config(), "real", 2.0)
+    tel = Telemetry(s, record_path=tmp_path / "bp.rrd", grpc=False, ring_capacity=50).start()
+    assert tel.writer_pid is not None and tel.writer_pid != os.getpid()
+    os.kill(tel.writer_pid, signal.SIGSTOP)
+    try:
+        s.run()
+    finally:
+        os.kill(tel.writer_pid, signal.SIGCONT)
+    summ = tel.close()
+    n = s.stats.count
+    _period_kept(s)
+    assert summ["dropped_rows"] > 0, summ
+    assert summ["sent_rows"] + summ["dropped_rows"] == n
+    _, c, v = _scalars(tmp_path / "bp.rrd", "/plot/u")
+    assert len(c) == summ["sent_rows"]
+    np.testing.assert_array_equal(v[:, 0], s.stats.retained("u_v")[c])
+
+
+def test_busy_port_is_a_clear_error() -> None:
+    with socket.socket() as blocker:
+        blocker.bind(("127.0.0.1", 0))
+        blocker.listen()
+        port = blocker.getsockname()[1]
+        s = build_session(Config(), "virtual", 0.1)
+        with pytest.raises(TelemetryError, match=f"127.0.0.1:{port}"):
+            Telemetry(s, record_path=False, grpc=True, grpc_port=port).start()
+        s.device.close()
+
+
+# ----------------------------------------------------------------------------- live
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "maglev_rt.cli", *args]
+
+
+def test_live_stream_to_rerun_binary_and_loopback_only(tmp_path: Path) -> None:
+    """`maglev-rt run` on the real clock; the rerun binary (a second process) saves the
+    live stream to a file; a second viewer vanishes mid-run; the daemon (and its writer
+    process) listen on loopback only; the saved stream equals the daemon's recording."""
+    port = free_port()
+    cfg = write_config(tmp_path, port)
+    env = rerun_env(tmp_path)
+    daemon = subprocess.Popen(
+        _cli("run", "--config", str(cfg), "--clock", "real", "--duration", "3", "--quiet",
+             "--record", str(tmp_path / "daemon.rrd"), "--stats-json", str(tmp_path / "s.json")),
+        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    viewers: list[subprocess.Popen[bytes]] = []
+    try:
+        assert daemon.stdout is not None
+        out = LineReader(daemon.stdout)
+        line = out.wait_for("live view rerun+http", 60)
+        url = f"rerun+http://127.0.0.1:{port}/proxy"
+        assert url in line
+        exe = str(rerun_binary())
+        for name in ("live.rrd", "vanish.rrd"):
+            viewers.append(subprocess.Popen(
+                [exe, "--save", str(tmp_path / name), "--bind", "127.0.0.1", "--port",
+                 str(free_port()), url], env=env, stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL))
+        time.sleep(1.0)
+        socks = listening_sockets(descendants(daemon.pid))
+        assert ("tcp", "127.0.0.1", port) in socks, socks
+        assert_loopback_only(socks)
+        assert_loopback_only(listening_sockets([v.pid for v in viewers]))
+        viewers[1].kill()  # a viewer that vanishes
+        viewers[1].wait(10)
+        assert daemon.wait(60) == 0, "".join(out.lines)
+    finally:
+        if daemon.poll() is None:
+            daemon.kill()
+        for v in viewers:
+            if v.poll() is None:
+                v.send_signal(signal.SIGTERM)
+            v.wait(10)
+    summ = json.loads((tmp_path / "s.json").read_text())
+    tel = summ["telemetry"]
+    assert tel["sent_rows"] == summ["cycles"] and tel["dropped_rows"] == 0, tel
+    assert summ["skipped_periods"] <= max(3, 0.02 * summ["cycles"])
+    _, c_own, v_own = _scalars(tmp_path / "daemon.rrd", "/plot/y")
+    _, c_live, v_live = _scalars(tmp_path / "live.rrd", "/plot/y")
+    assert len(c_own) == summ["cycles"]
+    np.testing.assert_array_equal(c_live, c_own)
+    np.testing.assert_array_equal(v_live, v_own)
+    assert read_rrd(tmp_path / "live.rrd").blueprints >= 1
+
+
+def test_run_record_flags(tmp_path: Path) -> None:
+    """Default: one ``record_dir/<start time>.rrd`` per run; ``--no-record``: none."""
+    cfg = write_config(tmp_path, free_port(), "")
+    cfg.write_text(cfg.read_text().replace("[telemetry]\n", "[telemetry]\ngrpc = false\n"))
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    r = subprocess.run(_cli("run", "--config", str(cfg), "--clock", "virtual", "--duration",
+                            "0.5", "--stats-json", str(tmp_path / "a.json")),
+                       cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    files = sorted((tmp_path / "runs").glob("*.rrd"))
+    assert len(files) == 1 and files[0].stem[:8].isdigit()
+    summ = json.loads((tmp_path / "a.json").read_text())
+    assert summ["telemetry"]["record_path"] == str(files[0])
+    assert summ["telemetry"]["live_url"] is None
+    assert f"recording {files[0]}" in r.stdout
+    r = subprocess.run(_cli("run", "--config", str(cfg), "--clock", "virtual", "--duration",
+                            "0.5", "--no-record", "--stats-json", str(tmp_path / "b.json")),
+                       cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert len(list((tmp_path / "runs").glob("*.rrd"))) == 1
+    assert json.loads((tmp_path / "b.json").read_text())["telemetry"]["record_path"] is None

@@ -1,0 +1,184 @@
+"""``maglev-rt view``: the web viewer on loopback, and in a real browser.
+
+The browser test drives Debian's ``chromium`` with Playwright (LIBRARY-NOTES: software
+rendering, plots after ~10-40 s) against ``maglev-rt view`` connected to a running daemon,
+waits until the default blueprint's plot panels show the series (their colours on screen)
+and saves ``artifacts/viewer.png``. It skips, with the reason, only when chromium or
+Playwright is missing or chromium cannot be launched.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from maglev_rt.config import Config
+from maglev_rt.daemon import build_session
+from maglev_rt.telemetry import Telemetry, free_port
+from maglev_rt.telemetry_rerun import STYLE
+from maglev_rt.viewer import open_url
+from tests.test_telemetry import (
+    ROOT,
+    LineReader,
+    assert_loopback_only,
+    descendants,
+    listening_sockets,
+    write_config,
+)
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+                 "--disable-background-networking"]
+ARTIFACTS = ROOT / "artifacts"
+#: Series whose line colour must be on screen: y and r (gap vs reference), u commanded
+#: (coil voltage), wake lateness (timing).
+MUST_SEE = ("/plot/y", "/plot/r", "/plot/u_cmd", "/timing/lateness_us")
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "maglev_rt.cli", *args]
+
+
+def _env() -> dict[str, str]:
+    return dict(os.environ, PYTHONPATH=str(ROOT))
+
+
+def _stop(p: subprocess.Popen[str], sig: int = signal.SIGTERM, timeout_s: float = 20) -> int:
+    if p.poll() is None:
+        p.send_signal(sig)
+        try:
+            return p.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(5)
+            raise
+    return int(p.returncode)
+
+
+def test_view_serves_a_recording_on_loopback(tmp_path: Path) -> None:
+    """``maglev-rt view --rrd``: the page is served, everything listens on loopback, SIGTERM
+    stops the rerun binary too (no orphan)."""
+    s = build_session(Config(), "virtual", 0.5)
+    Telemetry(s, record_path=tmp_path / "r.rrd", grpc=False, mode="thread").start()
+    s.run()
+    web, grpc = free_port(), free_port()
+    v = subprocess.Popen(_cli("view", "--rrd", str(tmp_path / "r.rrd"), "--port", str(web),
+                              "--serve-grpc-port", str(grpc), "--state-dir",
+                              str(tmp_path / "home")),
+                         cwd=tmp_path, env=_env(), stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True)
+    try:
+        assert v.stdout is not None
+        out = LineReader(v.stdout)
+        line = out.wait_for("maglev-rt view: open ", 30)
+        assert open_url(web, f"rerun+http://127.0.0.1:{grpc}/proxy") in line
+        end = time.monotonic() + 30
+        while True:
+            try:
+                page = urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=5).read()
+                break
+            except OSError:
+                if time.monotonic() > end:
+                    raise
+                time.sleep(0.2)
+        assert b"<html" in page.lower()
+        procs = descendants(v.pid)
+        assert len(procs) >= 2  # maglev-rt view and the rerun binary
+        socks = listening_sockets(procs)
+        assert {("tcp", "127.0.0.1", web), ("tcp", "127.0.0.1", grpc)} <= set(socks), socks
+        assert_loopback_only(socks)
+        analytics = (tmp_path / "home" / ".config" / "rerun" / "analytics.json").read_text()
+        assert '"analytics_enabled":false' in analytics.replace(" ", "")
+    finally:
+        rc = _stop(v)
+    assert rc == 0, "".join(out.lines)
+    for p in procs:
+        assert not Path(f"/proc/{p}").exists() or "Z" in Path(f"/proc/{p}/stat").read_text() \
+            .rsplit(")", 1)[1].split()[0], f"process {p} survived maglev-rt view"
+
+
+def _colour_pixels(png: Path, rgb: tuple[int, int, int], tol: int = 16) -> int:
+    from PIL import Image
+
+    a = np.asarray(Image.open(png).convert("RGB")).astype(np.int16)
+    return int((np.abs(a - np.array(rgb, dtype=np.int16)).max(axis=2) <= tol).sum())
+
+
+def test_browser_shows_the_blueprint_live(tmp_path: Path) -> None:
+    """Chromium + Playwright: the served web viewer, connected to a running daemon, shows
+    the blueprint's plot panels with the live series; screenshot in artifacts/viewer.png."""
+    if not Path(CHROMIUM).exists():
+        pytest.skip(f"{CHROMIUM} not installed (apt-get install chromium)")
+    try:
+        from playwright.sync_api import Error as PlaywrightError
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        pytest.skip("playwright not installed (pip install playwright)")
+    grpc, web = free_port(), free_port()
+    # SCHED_FIFO (granted to root; else a warning) keeps the loop on time while software
+    # rendering in chromium takes both cores
+    cfg = write_config(tmp_path, grpc, "[loop]\nsched_fifo = true\n")
+    cfg.write_text(cfg.read_text().replace("[telemetry]\n", "[telemetry]\nrecord = false\n"))
+    home = tmp_path / "home"
+    home.mkdir()
+    daemon = subprocess.Popen(_cli("run", "--config", str(cfg), "--clock", "real",
+                                   "--duration", "600", "--quiet"),
+                              cwd=tmp_path, env=_env(), stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True)
+    view = subprocess.Popen(_cli("view", "--grpc-port", str(grpc), "--port", str(web),
+                                 "--state-dir", str(tmp_path / "viewer-home")),
+                            cwd=tmp_path, env=_env(), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    shot = tmp_path / "shot.png"
+    try:
+        assert daemon.stdout is not None and view.stdout is not None
+        dout, vout = LineReader(daemon.stdout), LineReader(view.stdout)
+        dout.wait_for("live view rerun+http", 60)
+        url = vout.wait_for("maglev-rt view: open ", 30).split("open ", 1)[1].strip()
+        assert url == open_url(web, f"rerun+http://127.0.0.1:{grpc}/proxy")
+        assert_loopback_only(listening_sockets(descendants(daemon.pid) + descendants(view.pid)))
+        with sync_playwright() as pw:
+            try:
+                browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS,
+                                             env={**os.environ, "HOME": str(home)},
+                                             timeout=60_000)
+            except PlaywrightError as e:
+                pytest.skip(f"chromium cannot be launched here: {e}")
+            try:
+                page = browser.new_page(viewport={"width": 1600, "height": 1000})
+                page.goto(url, timeout=60_000)
+                counts: dict[str, int] = {}
+                end = time.monotonic() + 150
+                while time.monotonic() < end:
+                    time.sleep(3)
+                    page.screenshot(path=str(shot))
+                    counts = {e: _colour_pixels(shot, STYLE[e][0][0]) for e in MUST_SEE}
+                    # each series' legend dot (~40 px) plus its line
+                    if all(c >= 40 for c in counts.values()) and \
+                            counts["/plot/y"] + counts["/timing/lateness_us"] >= 200:
+                        break
+                else:
+                    raise AssertionError(f"plot panels not visible after 150 s: colour "
+                                         f"pixels {counts}; see {shot}")
+                time.sleep(2)  # one more frame of data for the artifact
+                page.screenshot(path=str(shot))
+            finally:
+                browser.close()
+        ARTIFACTS.mkdir(exist_ok=True)
+        shutil.copy(shot, ARTIFACTS / "viewer.png")
+        assert daemon.poll() is None, "".join(dout.lines)
+    finally:
+        rc_view = _stop(view)
+        rc_daemon = _stop(daemon, signal.SIGINT, 60)
+    assert rc_view == 0, "".join(vout.lines)
+    assert rc_daemon == 0, "".join(dout.lines)
+    assert "rows sent" in "".join(dout.lines)
