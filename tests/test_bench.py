@@ -1,0 +1,154 @@
+"""The benchmark harness in a tiny configuration: structure of the JSON, errors computed.
+
+No timing is asserted (the numbers depend on the machine and its load); only that every
+piece runs, the documented keys are there, and accuracy is measured against a reference
+that is itself checked here.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+from fractions import Fraction
+from typing import Any
+
+import numpy as np
+import pytest
+
+from maglev_rt.qp import QpData
+from tools import bench
+from tools.bench_adapters import SOLVERS, DaqpDirect, available
+from tools.bench_exact import ExactReference, bareiss_adjugate
+from tools.bench_loop import cyclictest_available, hist_pct
+from tools.bench_report import BEGIN, END, render_markdown
+
+REQUIRED = ("maglev_rt", "piqp", "daqp", "osqp", "quadprog", "cvxpy")
+
+
+@pytest.fixture(scope="module")
+def doc() -> dict[str, Any]:
+    """One tiny run of every part, as the JSON document."""
+    result = bench.run(bench.TINY, bench.Progress(quiet=True))
+    result["command"] = "test"
+    return bench._clean(result)
+
+
+def test_json_has_the_documented_names(doc: dict[str, Any]) -> None:
+    json.dumps(doc)  # JSON-safe (no NaN, no numpy types)
+    for k in ("cpu", "cores", "kernel", "python"):
+        assert doc["machine"][k], k
+    names, skipped = available(SOLVERS)
+    assert set(REQUIRED) <= set(names) | set(skipped)
+    for name in names:
+        q = doc["qp"][name]
+        for k in ("median_us", "p99_us", "max_us", "iters_median", "max_err", "max_violation"):
+            assert isinstance(q[k], float), (name, k)
+        assert len(q["ratio_to_maglev_rt_per_round"]) == bench.TINY.qp_rounds
+    assert doc["qp_sequence"]["qps"] >= 300
+    for rate in ("200hz", "1000hz"):
+        e = doc["loop"][rate]["sleep-spin"]
+        assert set(e["lateness_us"]) == {"p50", "p99", "max"}
+        assert set(e["cycle_us"]) == {"p50", "p99", "max"}
+        assert isinstance(e["late_past_period"], int) and e["cycles"] > 100
+        if cyclictest_available():
+            assert set(doc["cyclictest"][rate]) >= {"p50", "p99", "max"}
+            assert len(e["ratio_p99_to_cyclictest_per_round"]) == bench.TINY.loop_rounds
+    assert [(p["N"], p["M"]) for p in doc["scaling"]] == list(bench.TINY.scaling)
+    for p in doc["scaling"]:
+        for name in names:
+            assert set(p[name]) >= {"median_us", "max_err"}
+    assert isinstance(doc["alloc_bytes_per_cycle"], float)
+    assert doc["sim_speed_x_realtime"] > 0
+    assert doc["targets"] and all("met" in t for t in doc["targets"])
+
+
+def test_errors_are_computed_against_the_exact_optimum(doc: dict[str, Any]) -> None:
+    q = doc["qp"]
+    assert doc["qp_sequence"]["unverified_references"] == 0
+    # exact solvers agree with the certified optimum far below the target; errors exist
+    assert q["maglev_rt"]["max_err"] < 1e-9
+    if "quadprog" in q:  # optional (the bench extra)
+        assert q["quadprog"]["max_err"] < 1e-9
+    assert doc["skipped_solvers"].keys() == set(SOLVERS) - q.keys()
+    assert all(q[n]["max_err"] >= 0.0 for n in q)
+    # the sequence exercises the constraints
+    act = doc["qp_sequence"]["active"]
+    assert act["rate"] > 0 and act["output"] > 0
+
+
+def test_report_renders_and_keeps_the_analysis(doc: dict[str, Any], tmp_path) -> None:
+    out = tmp_path / "BENCHMARKS.md"
+    out.write_text(f"old\n{BEGIN}\nhand-written\n{END}\nold tables\n")
+    from tools.bench_report import keep_analysis
+
+    text = render_markdown(doc, keep_analysis(out))
+    assert "hand-written" in text and "old tables" not in text
+    for heading in ("## Targets", "## 1. QP solvers", "## 3. Against the machine's floor",
+                    "## 4. Scaling", "## 5. Allocation"):
+        assert heading in text
+
+
+def test_bareiss_adjugate_is_exact() -> None:
+    rng = np.random.default_rng(1)
+    for n in (1, 3, 6):
+        m = rng.integers(-50, 50, (n, n)).tolist()
+        det, adj = bareiss_adjugate(m)
+        fr = [[Fraction(v) for v in row] for row in m]
+        for i, j in itertools.product(range(n), range(n)):
+            s = sum(fr[i][k] * adj[k][j] for k in range(n))
+            assert s == (det if i == j else 0)
+
+
+def test_exact_reference_certifies_the_optimum_by_enumeration() -> None:
+    """Against brute force: every active set of a small QP, the feasible KKT point is unique."""
+    rng = np.random.default_rng(2)
+    n = 3
+    a = rng.normal(size=(n, n))
+    h = a @ a.T + 0.1 * np.eye(n)
+    g = rng.normal(size=(4, n))
+    d = QpData(h, g, np.full(n, -0.5), np.full(n, 0.5))
+    d.lo[:], d.hi[:] = -1.0, 1.0
+    ref = ExactReference(d)
+    dq = DaqpDirect()  # proposes the active set, as in the harness
+    dq.setup(d)
+    for _ in range(20):
+        f = rng.normal(size=n) * 2
+        lo = -rng.uniform(0.1, 1.0, 4)
+        hi = rng.uniform(0.1, 1.0, 4)
+        d.f[:], d.lo[:], d.hi[:] = f, lo, hi
+        dq.solve()
+        wrong = [((0, 1), (1, 1), (2, 1))]  # a vertex of the box: rejected unless optimal
+        x, ok = ref.solve(f, lo, hi, hints=[dq.x.copy()], active_hint=dq.active_set())
+        assert ok
+        x_w, ok_w = ref.solve(f, lo, hi, hints=[], active_hint=list(wrong[0]))
+        assert not ok_w or np.abs(x_w - x).max() < 1e-12
+        # brute force in floating point: the best feasible point over all active sets
+        a_all = np.vstack([np.eye(n), g])
+        lo_all, hi_all = np.concatenate([d.xl, lo]), np.concatenate([d.xu, hi])
+        best, best_val = None, np.inf
+        for k in range(n + 1):
+            for rows in itertools.combinations(range(n + 4), k):
+                for sides in itertools.product((-1, 1), repeat=k):
+                    aw = a_all[list(rows)]
+                    bw = np.array([hi_all[r] if s > 0 else lo_all[r] for r, s in zip(rows, sides, strict=True)])
+                    kkt = np.block([[h, aw.T], [aw, np.zeros((k, k))]])
+                    try:
+                        z = np.linalg.solve(kkt, np.concatenate([-f, bw]))
+                    except np.linalg.LinAlgError:
+                        continue
+                    xx = z[:n]
+                    if np.all(a_all @ xx <= hi_all + 1e-9) and np.all(a_all @ xx >= lo_all - 1e-9):
+                        val = 0.5 * xx @ h @ xx + f @ xx
+                        if val < best_val:
+                            best, best_val = xx, val
+        assert best is not None
+        assert np.abs(x - best).max() < 1e-9
+
+
+def test_cyclictest_histogram_percentiles() -> None:
+    hist = np.zeros(100, dtype=np.int64)
+    hist[10] = 50
+    hist[20] = 49
+    hist[90] = 1
+    p = hist_pct(hist, 90.0)
+    assert p == {"p50": 10.0, "p99": 20.0, "max": 90.0}

@@ -1,0 +1,344 @@
+"""Benchmark harness: QP solvers, the real-time loop against cyclictest, scaling, allocation.
+
+Usage::
+
+    python -m tools.bench [--quick] [--json PATH] [--out BENCHMARKS.md]
+
+Progress goes to stderr. ``--quick`` takes under ~2 minutes; the full run takes ~15
+minutes (20 s per loop measurement, 60 s at 1 kHz for the default strategy and for
+cyclictest). Every comparison runs its alternatives in this one process (cyclictest as a
+child), interleaved in rounds, and reports medians, p99 and maxima and the ratio to
+maglev_rt's per round. The numbers belong to the machine they ran on (``machine`` in the
+JSON). The pieces live in :mod:`tools.bench_solvers` (QP solvers, recording, replay,
+scaling), :mod:`tools.bench_exact` (the certified reference optimum),
+:mod:`tools.bench_loop` (loop, cyclictest, back-to-back, allocation, simulation speed) and
+:mod:`tools.bench_report` (targets and ``BENCHMARKS.md``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import importlib.metadata
+import json
+import math
+import os
+import platform
+import pstats
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from maglev_rt.qp import PATH_FULL, PATH_NAMES, PATH_WARM
+from tools import bench_adapters, bench_loop, bench_solvers
+from tools.bench_report import evaluate_targets, keep_analysis, render_markdown
+
+
+@dataclass(frozen=True)
+class Plan:
+    """How much of everything one run measures."""
+
+    name: str
+    record_s: float  # per recording run (4 runs at 200 Hz)
+    qp_rounds: int
+    loop_rounds: int
+    loop_s: dict[int, dict[str, float]]  # rate -> alternative -> total seconds
+    scaling: tuple[tuple[int, int], ...]
+    scaling_s: float
+    scaling_rounds: int
+    b2b_s: dict[int, float]
+    alloc: tuple[int, int]  # warm-up cycles, traced cycles
+    profile: bool = True
+    solvers: tuple[str, ...] = bench_adapters.SOLVERS
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+_GRID = tuple((n, m) for n in (10, 20, 50, 100) for m in (2, 4, 10))
+_ALL = ("cyclictest", "cyclictest_other", "sleep-spin", "sleep", "sleep-spin+fifo",
+        "sleep-spin-no-telemetry", "sleep-spin+daqp", "sleep-spin+fifo+daqp")
+
+FULL = Plan("full", 13.0, 3, 4,
+            {200: dict.fromkeys(_ALL, 20.0),
+             1000: dict.fromkeys(_ALL, 20.0) | {"cyclictest": 60.0, "sleep-spin": 60.0}},
+            _GRID, 3.0, 2, {200: 60.0, 1000: 20.0}, (4000, 5000))
+QUICK = Plan("quick", 2.6, 2, 2,
+             {200: dict.fromkeys(_ALL, 2.0),
+              1000: dict.fromkeys(_ALL, 2.0) | {"cyclictest": 4.0, "sleep-spin": 4.0}},
+             _GRID, 0.9, 1, {200: 10.0, 1000: 4.0}, (2000, 1000))
+#: For tests: a few hundred QPs, ~1 s loops.
+TINY = Plan("tiny", 0.3, 2, 1,
+            {200: {"cyclictest": 1.0, "sleep-spin": 1.0},
+             1000: {"cyclictest": 1.0, "sleep-spin": 1.0}},
+            ((10, 2), (20, 4)), 0.5, 1, {200: 2.0, 1000: 1.0}, (300, 200), profile=False)
+
+
+class Progress:
+    """Elapsed time and a label per step, on stderr."""
+
+    def __init__(self, quiet: bool = False) -> None:
+        self.t0 = time.perf_counter()
+        self.quiet = quiet
+
+    def __call__(self, label: str) -> None:
+        if not self.quiet:
+            sys.stderr.write(f"[{time.perf_counter() - self.t0:7.1f} s] {label}\n")
+            sys.stderr.flush()
+
+
+def _version(pkg: str) -> str | None:
+    try:
+        return importlib.metadata.version(pkg)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+def machine_info() -> dict[str, Any]:
+    """CPU, cores, kernel, Python, library versions, load, privileges."""
+    cpu = platform.processor() or ""
+    hyper = None
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
+        hyper = next((ln.split(":", 1)[1].strip() for ln in out.splitlines()
+                      if ln.startswith("Hypervisor vendor")), None)
+    except (OSError, subprocess.SubprocessError):
+        pass
+    ct = bench_loop.cyclictest_available()
+    ct_version = None
+    if ct:
+        with_help = subprocess.run([ct, "--help"], capture_output=True, text=True, timeout=10)
+        first = (with_help.stdout or with_help.stderr).splitlines()
+        ct_version = next((ln.strip() for ln in first if "cyclictest V" in ln), None)
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                            text=True, cwd=Path(__file__).resolve().parents[1]).stdout.strip()
+    return {"cpu": cpu, "cores": os.cpu_count(), "hypervisor": hyper,
+            "kernel": f"{platform.system()} {platform.release()} {platform.version()}",
+            "python": platform.python_version(), "root": os.geteuid() == 0,
+            "loadavg_start": list(os.getloadavg()), "cyclictest": ct_version,
+            "git_commit": commit or None,
+            "versions": {p: _version(p) for p in ("numpy", "piqp", "daqp", "osqp", "quadprog",
+                                                  "cvxpy", "scipy", "rerun-sdk")},
+            "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+            "shared": "a shared 2-core virtual machine: other jobs ran during the benchmark"}
+
+
+def _profile(fn: Callable[[], Any], top: int = 12) -> list[dict[str, Any]]:
+    """cProfile of ``fn``: the ``top`` functions by own time (share, calls, us per call)."""
+    prof = cProfile.Profile()
+    prof.enable()
+    fn()
+    prof.disable()
+    st = pstats.Stats(prof)
+    total = sum(v[2] for v in st.stats.values())  # type: ignore[attr-defined]
+    rows = sorted(st.stats.items(), key=lambda kv: -kv[1][2])[:top]  # type: ignore[attr-defined]
+    out = []
+    for (file, line, func), (_cc, nc, tt, _ct, _callers) in rows:
+        where = f"{Path(file).name}:{line}({func})" if line else func
+        out.append({"function": where, "share": tt / total if total else 0.0, "calls": nc,
+                    "own_us_per_call": tt / nc * 1e6 if nc else 0.0})
+    return out
+
+
+def _active_counts(data: Any, log: list[Any], ref: np.ndarray, m_ctrl: int,
+                   n_pred: int) -> dict[str, int]:
+    """QPs of the sequence in which each kind of constraint is active at the optimum."""
+    act = {"rate": 0, "input": 0, "output": 0, "slack>0": 0, "any": 0}
+    for (_f, lo, hi), x in zip(log, ref, strict=True):
+        gx = data.g @ x
+        rate = bool(np.any(np.abs(np.abs(x[:m_ctrl]) - data.xu[0]) < 1e-9))
+        inp = bool(np.any((np.abs(gx[:m_ctrl] - lo[:m_ctrl]) < 1e-9)
+                          | (np.abs(gx[:m_ctrl] - hi[:m_ctrl]) < 1e-9)))
+        y = gx[m_ctrl:]
+        out = bool(np.any((np.abs(y - lo[m_ctrl:]) < 1e-9) | (np.abs(y - hi[m_ctrl:]) < 1e-9)))
+        slack = bool(x[-1] > 1e-9)
+        act["rate"] += rate
+        act["input"] += inp
+        act["output"] += out
+        act["slack>0"] += slack
+        act["any"] += rate or inp or out
+    return act
+
+
+def run_qp(plan: Plan, progress: Progress) -> dict[str, Any]:
+    """Item 1: the recorded sequence through every solver; accuracy against the exact optimum."""
+    names, skipped = bench_adapters.available(plan.solvers)
+    progress("recording the QP sequence (closed loop, virtual time)")
+    data, log = bench_solvers.record_sequence(plan.record_s)
+    res = bench_solvers.replay(names, data, log, plan.qp_rounds, progress)
+    hints = {k: res[k].xs for k in ("quadprog", "piqp") if k in res}
+    ref, unverified = bench_solvers.references(data, log, hints, progress)  # type: ignore[arg-type]
+    summ = bench_solvers.summary(res)
+    for name, r in res.items():
+        assert r.xs is not None and r.status is not None
+        err, viol, fails = bench_solvers.accuracy(data, log, r.xs, r.status, ref)
+        summ[name].update({"max_err": err, "max_violation": viol, "failures": fails})
+    out: dict[str, Any] = {"qp": summ, "skipped_solvers": skipped}
+    m_ctrl = int(np.sum(np.isfinite(data.xu)))
+    out["qp_sequence"] = {
+        "qps": len(log), "rounds": plan.qp_rounds, "unverified_references": unverified,
+        "active": _active_counts(data, log, ref, m_ctrl, (data.m - m_ctrl) // 2),
+        "n_variables": data.n, "n_rows": data.m}
+    ours = res.get("maglev_rt")
+    if ours is not None and ours.paths is not None:
+        t, paths = ours.times_us[0], ours.paths
+        out["qp_sequence"]["maglev_rt_paths"] = {
+            PATH_NAMES[p]: {"count": int(np.sum(paths == p)),
+                            "median_us": float(np.median(t[paths == p])),
+                            "p99_us": float(np.percentile(t[paths == p], 99))}
+            for p in (PATH_WARM, PATH_FULL) if np.any(paths == p)}
+    if plan.profile and "maglev_rt" in names:
+        progress("profiling maglev_rt's QP over the sequence (cProfile)")
+
+        d = bench_solvers.fresh(data)
+        solver = bench_adapters.make("maglev_rt")
+        solver.setup(d)
+
+        def again() -> None:
+            for f, lo, hi in log:
+                np.copyto(d.f, f)
+                np.copyto(d.lo, lo)
+                np.copyto(d.hi, hi)
+                solver.solve()
+
+        out["profiles"] = {"qp_maglev_rt": _profile(again)}
+    return out
+
+
+def run_scaling(plan: Plan, progress: Progress) -> dict[str, Any]:
+    """Item 4: controller step time and accuracy over the (N, M) grid."""
+    names, _ = bench_adapters.available(plan.solvers)
+    pts = [bench_solvers.scaling_point(n, m, names, plan.scaling_s, plan.scaling_rounds,
+                                       progress) for n, m in plan.scaling]
+    limit: dict[str, dict[str, int | None]] = {}
+    for name in names:
+        limit[name] = {}
+        for m in sorted({p["M"] for p in pts}):
+            bad = [p["N"] for p in pts if p["M"] == m
+                   and not (p[name]["max_err"] <= 1e-6 and p[name]["failures"] == 0)]
+            limit[name][str(m)] = min(bad) if bad else None
+    return {"scaling": pts, "scaling_first_inaccurate_N": limit}
+
+
+def run_loops(plan: Plan, progress: Progress) -> dict[str, Any]:
+    """Items 2 and 3: the loop in real time against cyclictest, and back to back."""
+    out: dict[str, Any] = {"loop": {}, "cyclictest": {}, "back_to_back": {}}
+    if bench_loop.cyclictest_available() is None:
+        out["cyclictest_skipped"] = "cyclictest not found (apt-get install rt-tests)"
+    for rate, secs in plan.loop_s.items():
+        key = f"{rate}hz"
+        fr = bench_loop.floor_rounds(rate, secs, plan.loop_rounds, progress)
+        out["loop"][key] = fr["loop"]
+        ct = fr["cyclictest"]
+        if "cyclictest" in ct:
+            out["cyclictest"][key] = ct["cyclictest"] | (
+                {"sched_other": ct["cyclictest_other"]} if "cyclictest_other" in ct else {})
+        progress(f"{rate} Hz back to back (virtual clock)")
+        out["back_to_back"][key] = bench_loop.back_to_back(rate, plan.b2b_s[rate])
+    return out
+
+
+def run_misc(plan: Plan, progress: Progress) -> dict[str, Any]:
+    """Item 5: allocation per steady-state cycle, virtual-time simulation speed; profile."""
+    progress("allocation per steady-state cycle (tracemalloc)")
+    alloc = bench_loop.alloc_per_cycle(*plan.alloc)
+    progress("virtual-time simulation speed (default config)")
+    speed = bench_loop.sim_speed(plan.b2b_s[200])
+    out: dict[str, Any] = {"alloc_bytes_per_cycle": alloc["bytes_per_cycle"], "alloc": alloc,
+                           "sim_speed_x_realtime": speed["sim_speed_x_realtime"],
+                           "sim_speed": speed}
+    if plan.profile:
+        progress("profiling back-to-back cycles at 200 Hz (cProfile)")
+        out["profiles"] = {"cycle_200hz": _profile(lambda: bench_loop.back_to_back(200, 10.0))}
+    return out
+
+
+def telemetry_info() -> dict[str, Any]:
+    """What the control thread does for telemetry (nothing, by design, if it has landed)."""
+    try:
+        import maglev_rt.telemetry  # noqa: F401
+    except ImportError as e:
+        return {"landed": False, "push_us": None,
+                "note": f"maglev_rt.telemetry not importable ({e}): the loop makes no "
+                        "per-cycle telemetry call, so its cost on the control thread is 0"}
+    return {"landed": True, "push_us": 0.0,
+            "note": "no telemetry call on the control thread: the writer thread drains the "
+                    "stats ring the loop fills anyway; its effect (GIL, CPU) shows as the "
+                    "difference between 'sleep-spin' and 'sleep-spin-no-telemetry'"}
+
+
+def run(plan: Plan, progress: Progress | None = None,
+        parts: tuple[str, ...] = ("qp", "scaling", "loop", "misc")) -> dict[str, Any]:
+    """Run ``parts`` of the benchmark under ``plan``; the JSON document."""
+    progress = progress or Progress()
+    t0 = time.perf_counter()
+    result: dict[str, Any] = {"machine": machine_info(), "plan": plan.name}
+    profiles: dict[str, Any] = {}
+    steps: dict[str, Callable[[Plan, Progress], dict[str, Any]]] = {
+        "qp": run_qp, "scaling": run_scaling, "loop": run_loops, "misc": run_misc}
+    for p in parts:
+        part = steps[p](plan, progress)
+        profiles.update(part.pop("profiles", {}))
+        result.update(part)
+    if "loop" in parts:
+        result["telemetry"] = telemetry_info()
+    result["profiles"] = profiles
+    result["machine"]["loadavg_end"] = list(os.getloadavg())
+    result["elapsed_s"] = time.perf_counter() - t0
+    result["targets"] = evaluate_targets(result)
+    return result
+
+
+def _clean(o: Any) -> Any:
+    """JSON-safe: NaN/inf become None, numpy scalars become Python numbers."""
+    if isinstance(o, dict):
+        return {str(k): _clean(v) for k, v in o.items()}
+    if isinstance(o, list | tuple):
+        return [_clean(v) for v in o]
+    if isinstance(o, np.generic):
+        o = o.item()
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    if isinstance(o, np.ndarray):
+        return _clean(o.tolist())
+    return o
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m tools.bench``."""
+    ap = argparse.ArgumentParser(prog="python -m tools.bench", description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="a short run (under ~2 minutes)")
+    ap.add_argument("--json", metavar="PATH", help="write the results as JSON")
+    ap.add_argument("--out", metavar="PATH", help="write the report (e.g. BENCHMARKS.md)")
+    ap.add_argument("--only", nargs="+", choices=("qp", "scaling", "loop", "misc"),
+                    help="run only these parts")
+    args = ap.parse_args(argv)
+    plan = QUICK if args.quick else FULL
+    cmd = "python -m tools.bench" + (" " + " ".join(argv if argv is not None else sys.argv[1:]))
+    result = run(plan, Progress(), tuple(args.only) if args.only else
+                 ("qp", "scaling", "loop", "misc"))
+    result["command"] = cmd.strip()
+    doc = _clean(result)
+    if args.json:
+        Path(args.json).write_text(json.dumps(doc, indent=2) + "\n")
+    if args.out:
+        out = Path(args.out)
+        out.write_text(render_markdown(doc, keep_analysis(out)))
+    for t in doc["targets"]:
+        print(f"{'MET ' if t['met'] else 'MISS' if t['met'] is False else 'n/a '} "
+              f"{t['target']}: {t['value_text']}")
+    print(f"elapsed {doc['elapsed_s']:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,408 @@
+"""The real-time loop against the machine's floor; back-to-back cycles; allocation; sim speed.
+
+- :func:`loop_run`: the daemon's loop on the real clock (the CLI's real-time knobs applied
+  the same way, telemetry writer thread running as in ``maglev-rt run`` when
+  :mod:`maglev_rt.telemetry` is available), one wake strategy, a few seconds.
+- :func:`cyclictest_run`: ``cyclictest`` (Debian ``rt-tests``) for the same period;
+  its histogram gives p50/p99/max of its wake latency.
+- :func:`floor_rounds`: both, interleaved in rounds, with per-round ratios.
+- :func:`back_to_back`: the same cycles on the virtual clock (no sleep between them, so
+  caches stay warm); also the simulation speed as a multiple of real time.
+- :func:`alloc_per_cycle`: bytes allocated per steady-state cycle under ``tracemalloc``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import inspect
+import os
+import shutil
+import subprocess
+import tempfile
+import time
+import tracemalloc
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from maglev_rt.config import Config, with_overrides
+from maglev_rt.daemon import Session, build_session
+from maglev_rt.rt import apply_realtime, release_realtime
+from maglev_rt.supervisor import RUNNING
+from tools.bench_solvers import PROFILE
+
+STAGES = ("read_us", "estimate_us", "control_us", "write_us", "compute_us", "qp_us")
+
+
+def bench_config(rate_hz: int, wake: str = "sleep-spin", fifo: bool = False,
+                 extra: dict[str, Any] | None = None) -> Config:
+    """The daemon's default configuration at ``rate_hz``, driven hard, 0.01 V sensor noise.
+
+    200 Hz: the default tuning (N=20, M=4, numerical derivative), 0.85 V steps and
+    reversals repeated (the QP's constraints bind at every reversal).
+
+    1 kHz: ``model = "derived"`` (the paper's model exists only at 5 ms). The default
+    tuning does not hold the sphere at 1 kHz: N=20 is a 20 ms horizon, and the simulated
+    sphere is lost on a 0.2 V step even with the true state and without the rate
+    constraint; the numerical derivative also amplifies the noise 5x more at 1 ms. So 1 kHz
+    runs use N=50, M=10 (a 50 ms horizon), the Kalman filter and the default +-0.2 V
+    profile (the 0.85 V reversals need N=100 at 1 kHz).
+    """
+    ov: dict[str, Any] = {"hal.sim.noise_std_v": 0.01, "loop.wake": wake,
+                          "loop.sched_fifo": fifo, "safety.landing_timeout_s": 0.5,
+                          "safety.landing_y_v": 0.0, "reference.repeat": True}
+    if rate_hz == 200:
+        ov.update({"reference.profile": PROFILE})
+    else:
+        ov.update({"loop.period_s": 1.0 / rate_hz, "controller.model": "derived",
+                   "controller.prediction_horizon": 50, "controller.control_horizon": 10,
+                   "estimator.kind": "kalman", "estimator.measurement_std_v": 0.01,
+                   "reference.profile": [{"t_s": 0.0, "r_v": 0.0}, {"t_s": 1.0, "r_v": 0.2},
+                                         {"t_s": 4.0, "r_v": -0.2}, {"t_s": 7.0, "r_v": 0.0}]})
+    return with_overrides(Config(), ov | (extra or {}))
+
+
+def _pct(v: NDArray) -> dict[str, float]:
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return {"p50": 0.0, "p99": 0.0, "max": 0.0}
+    return {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)),
+            "max": float(v.max())}
+
+
+@contextlib.contextmanager
+def realtime_knobs(cfg: Config) -> Iterator[list[str]]:
+    """Apply ``cfg.loop``'s real-time knobs like ``maglev-rt run``; undo them after."""
+    params = inspect.signature(apply_realtime).parameters
+    kw = {k: getattr(cfg.loop, k) for k in params if hasattr(cfg.loop, k)}
+    rep = apply_realtime(**kw)
+    try:
+        yield rep.warnings
+    finally:
+        release_realtime(cfg.loop.gc_freeze)
+        if cfg.loop.sched_fifo:
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+def _telemetry(session: Session, tmp: str) -> tuple[Any, str]:
+    """Start the daemon's telemetry writer (file sink only) if the module has landed."""
+    try:
+        from maglev_rt.telemetry import Telemetry
+
+        return Telemetry(session, record_path=Path(tmp) / "bench.rrd", grpc=False,
+                         connect_url="").start(), ""
+    except Exception as e:  # not landed, or failing: the loop runs without it
+        return None, f"telemetry not running ({type(e).__name__}: {e})"
+
+
+def cycle_table(session: Session, running_only: bool = True) -> dict[str, Any]:
+    """Per-stage percentiles of a finished session's cycles (RUNNING rows by default)."""
+    st = session.stats
+    keep = st.retained("state") == RUNNING if running_only else slice(None)
+    out: dict[str, Any] = {k: _pct(st.retained(k)[keep]) for k in STAGES}
+    # "limits" is inside control_us..write_us in the loop: the limiter runs right before
+    # the write; its share is measured separately in back_to_back (a few calls of a
+    # scalar clamp, well under 1 us)
+    return out
+
+
+def loop_run(rate_hz: int, wake: str, seconds: float, fifo: bool = False,
+             telemetry: bool = True, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The daemon's loop on the real clock for ``seconds`` of wall time.
+
+    A session that faults (it lands and stops) is followed by a fresh one until the time
+    is used up, so that a fault does not shorten the measurement; the faults are listed.
+    Lateness: every cycle but each session's first (its deadline is "now"); stage times:
+    the RUNNING cycles.
+    """
+    cfg = bench_config(rate_hz, wake, fifo, extra)
+    rows: dict[str, list[NDArray]] = {k: [] for k in (*STAGES, "lateness", "skipped")}
+    warnings: list[str] = []
+    faults: list[str] = []
+    tels: list[Any] = []
+    cycles = 0
+    t_end = time.monotonic() + seconds
+    while (left := t_end - time.monotonic()) > min(0.5, 0.5 * seconds):
+        s = build_session(cfg, "real", left)
+        with tempfile.TemporaryDirectory() as tmp:
+            tel, why = _telemetry(s, tmp) if telemetry else (None, "")
+            with realtime_knobs(cfg) as warn:
+                s.run()
+            if tel is not None:
+                try:
+                    summ = tel.close()
+                    tels.append({k: summ.get(k) for k in ("sent_rows", "dropped_rows", "errors")})
+                except Exception as e:
+                    why = f"telemetry close failed ({type(e).__name__}: {e})"
+        warnings += [w for w in [*warn, why] if w and w not in warnings]
+        st = s.stats
+        running = st.retained("state") == RUNNING
+        for k in STAGES:
+            rows[k].append(st.retained(k)[running])
+        rows["lateness"].append(st.retained("lateness_us")[1:])
+        rows["skipped"].append(st.retained("skipped"))
+        cycles += int(st.count)
+        if s.supervisor.fault_reason:
+            faults.append(f"{st.count * cfg.loop.period_s:.1f} s into a session: "
+                          f"{s.supervisor.fault_reason}")
+    cat = {k: np.concatenate(v) if v else np.zeros(0) for k, v in rows.items()}
+    skipped = cat["skipped"]
+    return {"lateness": cat["lateness"], "compute": cat["compute_us"],
+            "stages": {k: cat[k] for k in STAGES}, "cycles": cycles,
+            "late_past_period": int(np.count_nonzero(skipped > 0)),
+            "skipped_periods": int(skipped.sum()), "warnings": warnings,
+            "telemetry": tels or None, "faults": faults}
+
+
+def cyclictest_available() -> str | None:
+    """Path of ``cyclictest``, or None."""
+    return shutil.which("cyclictest")
+
+
+def cyclictest_run(period_us: int, seconds: float, priority: int | None,
+                   max_us: int = 20000) -> dict[str, Any]:
+    """``cyclictest -t1 [-p PRIO] -i PERIOD -D SECONDS -q -h MAX -m``; its histogram.
+
+    Returns ``{"hist": counts per us (overflows in the last bin), "max": max latency,
+    "cycles": n, "cmd": ..., "policy": ...}``. Without the privilege for ``-p`` it is
+    rerun without priority (``policy`` says so).
+    """
+    exe = cyclictest_available()
+    if exe is None:
+        raise FileNotFoundError("cyclictest not found (apt-get install rt-tests)")
+    cmd = [exe, "-t1", "-i", str(period_us), "-D", f"{max(1, round(seconds))}", "-q",
+           "-h", str(max_us), "-m"]
+    policy = "other"
+    if priority is not None:
+        cmd[2:2] = ["-p", str(priority)]
+        policy = f"fifo {priority}"
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=seconds + 30)
+    if p.returncode != 0 and priority is not None:
+        res = cyclictest_run(period_us, seconds, None, max_us)
+        res["policy"] = f"other (-p {priority} refused: {p.stderr.strip()[:120]})"
+        return res
+    hist = np.zeros(max_us + 2, dtype=np.int64)
+    mx = 0.0
+    for line in p.stdout.splitlines():
+        if line.startswith("# Max Latencies:"):
+            mx = float(line.split(":")[1].split()[0])
+        elif line.startswith("# Histogram Overflows:"):
+            hist[-1] = int(line.split(":")[1].split()[0])
+        elif line and line[0].isdigit():
+            a, b = line.split()[:2]
+            hist[int(a)] += int(b)
+    return {"hist": hist, "max": mx, "cycles": int(hist.sum()), "cmd": " ".join(cmd),
+            "policy": policy}
+
+
+def hist_pct(hist: NDArray[np.int64], mx: float) -> dict[str, float]:
+    """p50/p99/max of a 1-us histogram (cyclictest's latencies are whole microseconds)."""
+    c = np.cumsum(hist)
+    if c[-1] == 0:
+        return {"p50": 0.0, "p99": 0.0, "max": mx}
+    return {"p50": float(np.searchsorted(c, 0.5 * c[-1])),
+            "p99": float(np.searchsorted(c, 0.99 * c[-1])), "max": mx}
+
+
+#: The alternatives measured at each rate: (key, kind, options). The first loop entry is
+#: the daemon's default (sleep-spin, normal scheduler, telemetry on).
+ALTERNATIVES: list[tuple[str, str, dict[str, Any]]] = [
+    ("cyclictest", "ct", {"priority": 50}),
+    ("cyclictest_other", "ct", {"priority": None}),
+    ("sleep-spin", "loop", {"wake": "sleep-spin"}),
+    ("sleep", "loop", {"wake": "sleep"}),
+    ("sleep-spin+fifo", "loop", {"wake": "sleep-spin", "fifo": True}),
+    ("sleep-spin-no-telemetry", "loop", {"wake": "sleep-spin", "telemetry": False}),
+    ("sleep-spin+daqp", "loop", {"wake": "sleep-spin", "extra": {
+        "controller.solver": "daqp", "controller.warm_start": False}}),
+    ("sleep-spin+fifo+daqp", "loop", {"wake": "sleep-spin", "fifo": True, "extra": {
+        "controller.solver": "daqp", "controller.warm_start": False}}),
+]
+
+
+def floor_rounds(rate_hz: int, seconds: dict[str, float], rounds: int,
+                 progress: Callable[[str], None] = lambda s: None) -> dict[str, Any]:
+    """Every alternative at ``rate_hz``, ``seconds[key]`` in total each, in ``rounds``.
+
+    Returns ``{"loop": {strategy: ...}, "cyclictest": {...}}`` in the JSON's shape (plus
+    per-round ratios of the loop's lateness to cyclictest's, same round).
+    """
+    have_ct = cyclictest_available() is not None
+    alts = [a for a in ALTERNATIVES if a[0] in seconds and (a[1] == "loop" or have_ct)]
+    period_us = round(1e6 / rate_hz)
+    pool: dict[str, dict[str, Any]] = {a[0]: {"runs": []} for a in alts}
+    for r in range(rounds):
+        order = alts[r % len(alts):] + alts[:r % len(alts)]
+        for key, kind, opt in order:
+            sec = seconds[key] / rounds
+            progress(f"{rate_hz} Hz round {r + 1}/{rounds}: {key} ({sec:.0f} s)")
+            if kind == "ct":
+                pool[key]["runs"].append(cyclictest_run(period_us, sec, opt["priority"]))
+            else:
+                pool[key]["runs"].append(loop_run(rate_hz, opt["wake"], sec,
+                                                  opt.get("fifo", False),
+                                                  opt.get("telemetry", True),
+                                                  opt.get("extra")))
+    out: dict[str, Any] = {"loop": {}, "cyclictest": {}}
+    ct_rounds: dict[str, list[dict[str, float]]] = {}
+    for key, kind, _ in alts:
+        runs = pool[key]["runs"]
+        if kind != "ct":
+            continue
+        hist = np.sum([x["hist"] for x in runs], axis=0)
+        ct_rounds[key] = [hist_pct(x["hist"], x["max"]) for x in runs]
+        out["cyclictest"][key] = hist_pct(hist, max(x["max"] for x in runs)) | {
+            "policy": runs[0]["policy"], "cycles": int(hist.sum()), "cmd": runs[0]["cmd"],
+            "seconds": seconds[key], "per_round": ct_rounds[key]}
+    for key, kind, _ in alts:
+        runs = pool[key]["runs"]
+        if kind != "loop":
+            continue
+        late = np.concatenate([x["lateness"] for x in runs])
+        comp = np.concatenate([x["compute"] for x in runs])
+        per_round = [_pct(x["lateness"]) for x in runs]
+        entry: dict[str, Any] = {
+            "lateness_us": _pct(late), "cycle_us": _pct(comp),
+            "late_past_period": int(sum(x["late_past_period"] for x in runs)),
+            "cycles": int(sum(x["cycles"] for x in runs)),
+            "skipped_periods": int(sum(x["skipped_periods"] for x in runs)),
+            "seconds": seconds[key], "lateness_per_round": per_round,
+            "stages_us": {k: _pct(np.concatenate([x["stages"][k] for x in runs]))
+                          for k in STAGES},
+            "warnings": sorted({w for x in runs for w in x["warnings"]}),
+            "faults": [f for x in runs for f in x["faults"]],
+            "telemetry": [t for x in runs for t in (x["telemetry"] or [])]}
+        for ct in ct_rounds:
+            suffix = "" if ct == "cyclictest" else "_other"
+            entry[f"ratio_p99_to_cyclictest{suffix}_per_round"] = [
+                lr["p99"] / max(c["p99"], 1e-9) for lr, c in zip(per_round, ct_rounds[ct],
+                                                                    strict=True)]
+            entry[f"ratio_p50_to_cyclictest{suffix}_per_round"] = [
+                lr["p50"] / max(c["p50"], 1e-9) for lr, c in zip(per_round, ct_rounds[ct],
+                                                                    strict=True)]
+        out["loop"][key] = entry
+    return out
+
+
+def back_to_back(rate_hz: int, sim_seconds: float) -> dict[str, Any]:
+    """The same cycles on the virtual clock, back to back: stage times and sim speed."""
+    cfg = bench_config(rate_hz)
+    s = build_session(cfg, "virtual", sim_seconds)
+    t0 = time.perf_counter()
+    s.run()
+    wall = time.perf_counter() - t0
+    simulated = s.stats.count * cfg.loop.period_s
+    # the actuator limiter alone (part of "write" in the loop's own split)
+    lim = s.loop.limiter
+    n = 20000
+    u = lim.u_v
+    t1 = time.perf_counter_ns()
+    for _ in range(n):
+        lim.limit(u)
+    limit_us = (time.perf_counter_ns() - t1) * 1e-3 / n
+    return {"stages_us": cycle_table(s), "limits_us_mean": limit_us, "cycles": int(s.stats.count),
+            "wall_s": wall, "simulated_s": simulated, "sim_speed_x_realtime": simulated / wall}
+
+
+def sim_speed(seconds: float, cfg: Config | None = None) -> dict[str, Any]:
+    """Virtual-clock run of ``cfg`` (default: ``config.toml``'s defaults): x real time."""
+    cfg = cfg or Config()
+    s = build_session(cfg, "virtual", seconds)
+    t0 = time.perf_counter()
+    s.run()
+    wall = time.perf_counter() - t0
+    simulated = s.stats.count * cfg.loop.period_s
+    return {"simulated_s": simulated, "wall_s": wall, "sim_speed_x_realtime": simulated / wall,
+            "cycles": int(s.stats.count)}
+
+
+def alloc_per_cycle(warmup_cycles: int, cycles: int) -> dict[str, Any]:
+    """Bytes allocated per steady-state cycle of the 200 Hz loop (virtual clock).
+
+    After ``warmup_cycles`` (the warm start's cache has met the profile's active sets),
+    ``tracemalloc`` traces ``cycles`` cycles one by one: each cycle's peak of traced
+    memory above its start is what it allocated at least (0 when it allocates nothing),
+    and the traced total after minus before is what the cycles kept.
+    """
+    cfg = bench_config(200)
+    s = build_session(cfg, "virtual", 1e6, stats_capacity=4096)
+    loop, clock = s.loop, s.clock
+    period = loop.period_ns
+    deadline = clock.now_ns()
+    loop.start(deadline)
+
+    def one() -> None:
+        nonlocal deadline
+        clock.sleep_until(deadline)
+        loop.cycle(deadline)
+        deadline += period
+
+    for _ in range(warmup_cycles):
+        one()
+    tracemalloc.start(10)
+    try:
+        before = tracemalloc.take_snapshot()
+        start_total = tracemalloc.get_traced_memory()[0]
+        peaks = np.empty(cycles)
+        for i in range(cycles):
+            cur = tracemalloc.get_traced_memory()[0]
+            tracemalloc.reset_peak()  # after reading cur: the reading allocates nothing more
+            one()
+            peaks[i] = tracemalloc.get_traced_memory()[1] - cur
+        end_total = tracemalloc.get_traced_memory()[0]
+        after = tracemalloc.take_snapshot()
+    finally:
+        tracemalloc.stop()
+    own = [tracemalloc.Filter(False, __file__), tracemalloc.Filter(False, tracemalloc.__file__)]
+    top = [str(d) for d in after.filter_traces(own).compare_to(before.filter_traces(own),
+                                                               "lineno")[:5] if d.size_diff > 0]
+    by_part = _alloc_by_component(s, one, cycles)
+    s.device.close()
+    return {"bytes_per_cycle": float(peaks.mean()), "max_bytes_in_a_cycle": float(peaks.max()),
+            "cycles_allocating": int(np.count_nonzero(peaks > 0)),
+            "net_bytes_per_cycle": (end_total - start_total) / cycles, "cycles": cycles,
+            "top_growth": top, "by_component": by_part,
+            "state_running": bool(s.supervisor.state == RUNNING)}
+
+
+def _alloc_by_component(s: Session, one: Callable[[], None], cycles: int) -> dict[str, float]:
+    """Mean traced peak per call of each part of the cycle (wrapped on the instances)."""
+    ctrl = s.controller
+    parts: dict[str, tuple[Any, str]] = {
+        "device.read": (s.device, "read"), "device.write": (s.device, "write"),
+        "estimator.update": (s.estimator, "update"), "controller.step": (ctrl, "step"),
+        "qp solve": (ctrl.solver, "solve"), "limiter.limit": (s.loop.limiter, "limit"),
+        "supervisor.tick": (s.supervisor, "tick"), "reference.value": (s.reference, "value"),
+        "monitor.end_cycle": (s.monitor, "end_cycle")}
+    inner = getattr(ctrl.solver, "_try", None)
+    if inner is not None:
+        parts["  warm start _try"] = (ctrl.solver, "_try")
+        parts["  warm start _load_bounds"] = (ctrl.solver, "_load_bounds")
+    acc: dict[str, list[int]] = {k: [] for k in parts}
+
+    def wrap(label: str, fn: Callable[..., Any]) -> Callable[..., Any]:
+        def w(*a: Any, **k: Any) -> Any:
+            cur = tracemalloc.get_traced_memory()[0]
+            tracemalloc.reset_peak()
+            r = fn(*a, **k)
+            acc[label].append(tracemalloc.get_traced_memory()[1] - cur)
+            return r
+        return w
+
+    for label, (obj, name) in parts.items():
+        setattr(obj, name, wrap(label, getattr(obj, name)))
+    tracemalloc.start(1)
+    try:
+        for _ in range(cycles):
+            one()
+    finally:
+        tracemalloc.stop()
+        for _label, (obj, name) in parts.items():
+            with contextlib.suppress(AttributeError):
+                delattr(obj, name)
+    # each wrapper's own `cur` int (32 B) is counted by the wrapper around it: subtract it
+    return {k: max(0.0, float(np.mean(v)) - 32.0) if v else 0.0 for k, v in acc.items()}

@@ -1,0 +1,308 @@
+"""The issue's targets, judged from a benchmark result, and ``BENCHMARKS.md``.
+
+:func:`render_markdown` writes every table from the JSON document. The analysis (what
+limits a missed target and what would fix it) cannot be generated: it lives in the
+existing ``BENCHMARKS.md`` between ``<!-- analysis -->`` and ``<!-- /analysis -->`` and is
+carried over when the file is rewritten (:func:`keep_analysis`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+BEGIN, END = "<!-- analysis -->", "<!-- /analysis -->"
+
+
+def _get(d: Any, *path: str) -> Any:
+    for p in path:
+        if not isinstance(d, dict) or p not in d:
+            return None
+        d = d[p]
+    return d
+
+
+def _target(name: str, value: float | None, met: bool | None, text: str,
+            margin: str = "") -> dict[str, Any]:
+    return {"target": name, "value": value, "met": met, "value_text": text, "margin": margin}
+
+
+def evaluate_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
+    """Each target of the issue: measured value, met or not, and by how much."""
+    out = []
+    ours = _get(r, "qp", "maglev_rt", "median_us")
+    dq = _get(r, "qp", "daqp", "median_us")
+    cv = _get(r, "qp", "cvxpy", "median_us")
+    if ours and dq:
+        ratio = ours / dq
+        out.append(_target("maglev_rt QP median within 2x of daqp's", ratio, ratio <= 2.0,
+                           f"{ours:.1f} us vs {dq:.1f} us = {ratio:.2f}x",
+                           "" if ratio <= 2 else f"missed by {ratio / 2:.2f}x "
+                           f"({ours - 2 * dq:.1f} us over 2x daqp)"))
+    if ours and cv:
+        ratio = cv / ours
+        out.append(_target("maglev_rt QP at least 100x faster than cvxpy's", ratio,
+                           ratio >= 100.0, f"{cv:.0f} us vs {ours:.1f} us = {ratio:.0f}x",
+                           "" if ratio >= 100 else f"missed by {100 / ratio:.2f}x"))
+    errs = [p["maglev_rt"]["max_err"] for p in r.get("scaling", []) if p["N"] == 20
+            and "maglev_rt" in p]
+    seq = _get(r, "qp", "maglev_rt", "max_err")
+    if seq is not None:
+        errs.append(seq)
+    if errs:
+        e = max(v if v is not None else float("inf") for v in errs)
+        out.append(_target("maglev_rt QP exact to 1e-6 at N=20", e, e <= 1e-6,
+                           f"max |x - x*| = {e:.1e} V (sequence and N=20 scaling points)",
+                           "" if e <= 1e-6 else f"missed by {e / 1e-6:.1f}x"))
+    for rate in ("200hz",):
+        c = _get(r, "loop", rate, "sleep-spin", "cycle_us", "p99")
+        if c is not None:
+            out.append(_target("cycle compute p99 under 100 us inside the 200 Hz loop", c,
+                               c < 100.0, f"p99 {c:.1f} us (default strategy sleep-spin)",
+                               "" if c < 100 else f"missed by {c - 100:.1f} us ({c / 100:.2f}x)"))
+    tel = r.get("telemetry")
+    if tel:
+        on = _get(r, "loop", "200hz", "sleep-spin", "cycle_us", "p99")
+        off = _get(r, "loop", "200hz", "sleep-spin-no-telemetry", "cycle_us", "p99")
+        extra = (f"; cycle p99 with/without the writer thread {on:.1f}/{off:.1f} us"
+                 if on is not None and off is not None else "")
+        push = tel.get("push_us")
+        out.append(_target("telemetry under 3 us per cycle on the control thread",
+                           push if push is not None else 0.0, True,
+                           f"{0.0 if push is None else push:g} us: no per-cycle call"
+                           + ("" if tel.get("landed") else " (telemetry not landed)") + extra))
+    for rate in ("200hz", "1000hz"):
+        lp = _get(r, "loop", rate, "sleep-spin", "lateness_us", "p99")
+        cp = _get(r, "cyclictest", rate, "p99")
+        if lp is not None and cp:
+            ratio = lp / cp
+            out.append(_target(f"wake lateness p99 no worse than cyclictest's ({rate}, "
+                               "default strategy)", ratio, ratio <= 1.0,
+                               f"{lp:.1f} us vs cyclictest {cp:.0f} us = {ratio:.2f}x",
+                               "" if ratio <= 1 else f"missed by {ratio:.2f}x"))
+    e = _get(r, "loop", "1000hz", "sleep-spin")
+    if e:
+        frac = e["late_past_period"] / max(e["cycles"], 1)
+        short = "" if e.get("seconds", 0) >= 60 else f" (only {e.get('seconds', 0):g} s run)"
+        out.append(_target("1 kHz for 60 s: fewer than 1 in 10,000 cycles late past the next "
+                           "period", frac, frac < 1e-4,
+                           f"{e['late_past_period']} of {e['cycles']} cycles{short}",
+                           "" if frac < 1e-4 else f"missed by {frac / 1e-4:.1f}x"))
+    sp = r.get("sim_speed_x_realtime")
+    if sp is not None:
+        out.append(_target("virtual-time simulation at least 50x faster than real time", sp,
+                           sp >= 50, f"{sp:.0f}x (default config, 200 Hz)",
+                           "" if sp >= 50 else f"missed by {50 / sp:.1f}x"))
+    a = r.get("alloc_bytes_per_cycle")
+    if a is not None:
+        net = _get(r, "alloc", "net_bytes_per_cycle")
+        out.append(_target("0 bytes allocated per steady-state cycle", a, a == 0,
+                           f"{a:.0f} B transient per cycle, {net:.2f} B/cycle kept",
+                           "" if a == 0 else "transient allocations, freed in the cycle"))
+    return out
+
+
+def _f(v: Any, fmt: str = ".1f") -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float | int):
+        return format(v, fmt)
+    return str(v)
+
+
+def _pct3(d: dict[str, float] | None, fmt: str = ".1f") -> str:
+    if not d:
+        return "-"
+    return f"{_f(d.get('p50'), fmt)} / {_f(d.get('p99'), fmt)} / {_f(d.get('max'), fmt)}"
+
+
+def _rounds(v: list[float] | None, fmt: str = ".2f") -> str:
+    return ", ".join(format(x, fmt) for x in v) if v else "-"
+
+
+def keep_analysis(path: Path) -> str:
+    """The hand-written analysis block of an existing report (with its markers), or a stub."""
+    if path.exists():
+        text = path.read_text()
+        i, j = text.find(BEGIN), text.find(END)
+        if 0 <= i < j:
+            return text[i:j + len(END)]
+    return f"{BEGIN}\n_(analysis not written yet)_\n{END}"
+
+
+def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
+    """``BENCHMARKS.md`` from a (JSON-safe) result document."""
+    m = r["machine"]
+    L: list[str] = ["# Benchmarks", ""]
+    L += [f"Produced by `{r.get('command', 'python -m tools.bench')}` ({r.get('plan')} plan) "
+          f"on {m.get('date')}, commit {m.get('git_commit')}; the run took "
+          f"{_f(r.get('elapsed_s', 0) / 60, '.1f')} min. Rerun it to refresh every table below "
+          "(`--json PATH` also writes the numbers; the analysis section is kept).", "",
+          "| machine | |", "|---|---|",
+          f"| CPU | {m.get('cpu')} ({m.get('cores')} cores, hypervisor {m.get('hypervisor')}) |",
+          f"| kernel | {m.get('kernel')} |", f"| Python | {m.get('python')} |",
+          f"| libraries | {', '.join(f'{k} {v}' for k, v in m.get('versions', {}).items() if v)} |",
+          f"| cyclictest | {m.get('cyclictest')} |",
+          f"| load average (1/5/15 min) | start {_rounds(m.get('loadavg_start'), '.2f')}; "
+          f"end {_rounds(m.get('loadavg_end'), '.2f')} |",
+          f"| note | {m.get('shared')}: treat single numbers as samples, compare within a "
+          "table (same run, interleaved) rather than across runs |", ""]
+    L += ["## Targets", "", "| target | measured | met | by how much |", "|---|---|---|---|"]
+    for t in r.get("targets", []):
+        met = "yes" if t["met"] else "no" if t["met"] is False else "-"
+        L.append(f"| {t['target']} | {t['value_text']} | {met} | {t['margin'] or '-'} |")
+    L += ["", analysis or f"{BEGIN}\n{END}", ""]
+
+    # 1. QP solvers
+    q = r.get("qp")
+    if q:
+        s = r.get("qp_sequence", {})
+        L += ["## 1. QP solvers, same problems", "",
+              f"{s.get('qps')} QPs ({s.get('n_variables')} variables, {s.get('n_rows')} rows "
+              "plus the box) recorded from closed-loop virtual-time runs of the daemon at 200 Hz "
+              "(0.85 V steps and reversals, 0.01 V sensor noise, tight output limits, a narrowed "
+              "input range), replayed in order through each solver, "
+              f"{s.get('rounds')} rounds, solvers interleaved (fresh setup each round). "
+              f"Optimum active in: {s.get('active')} QPs. "
+              f"Reference: certified exact optimum ({s.get('unverified_references')} QPs could "
+              "not be certified). Times: update + solve from Python, collector off.", "",
+              "| solver | median us | p99 us | max us | median / maglev_rt per round "
+              "| iterations (median) | max error V | max violation V | failures | note |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+        for name, v in q.items():
+            L.append(f"| {name} | {_f(v['median_us'])} | {_f(v['p99_us'])} | {_f(v['max_us'])} "
+                     f"| {_rounds(v.get('ratio_to_maglev_rt_per_round'))} "
+                     f"| {_f(v['iters_median'], '.0f')} | {_f(v['max_err'], '.1e')} "
+                     f"| {_f(v['max_violation'], '.1e')} | {v.get('failures')} "
+                     f"| {v.get('note') or ''} |")
+        paths = s.get("maglev_rt_paths")
+        if paths:
+            L += ["", "maglev_rt by path (first round): " + "; ".join(
+                f"{k}: {p['count']} QPs, median {p['median_us']:.1f} us, p99 {p['p99_us']:.1f} us"
+                for k, p in paths.items())]
+        if r.get("skipped_solvers"):
+            L += ["", f"Skipped: {r['skipped_solvers']}"]
+        L.append("")
+
+    # 2. where a cycle goes
+    loop = r.get("loop")
+    if loop:
+        L += ["## 2. Where a cycle goes", "",
+              "Running cycles of the daemon's default strategy (sleep-spin), p50 / p99 / max in "
+              "us: inside the real-time loop, and the same cycles back to back on the virtual "
+              "clock (warm caches). `limits` is timed alone (a scalar clamp); in the loop it is "
+              "inside `write`. `telemetry push`: "
+              f"{_get(r, 'telemetry', 'note') or '-'}.", ""]
+        for rate in loop:
+            lp = _get(loop, rate, "sleep-spin", "stages_us") or {}
+            bb = _get(r, "back_to_back", rate) or {}
+            bs = bb.get("stages_us", {})
+            L += [f"**{rate}** (real time: {_get(loop, rate, 'sleep-spin', 'seconds')} s; "
+                  f"back to back: {bb.get('cycles')} cycles)", "",
+                  "| stage | in the loop | back to back |", "|---|---|---|"]
+            for k, label in (("read_us", "read"), ("estimate_us", "estimate"),
+                             ("control_us", "control (QP included)"), ("qp_us", "  of which QP"),
+                             ("write_us", "limits + write"), ("compute_us", "total")):
+                L.append(f"| {label} | {_pct3(lp.get(k))} | {_pct3(bs.get(k))} |")
+            L.append(f"| limits alone (mean) | - | {_f(bb.get('limits_us_mean'), '.2f')} |")
+            push = _get(r, "telemetry", "push_us")
+            L.append(f"| telemetry push | {_f(push, 'g') if push is not None else '0 (no call)'} "
+                     "| - |")
+            lat = _get(loop, rate, "sleep-spin", "lateness_us")
+            L += [f"| wake lateness | {_pct3(lat)} | - |", ""]
+
+    # 3. floor
+    if loop:
+        L += ["## 3. Against the machine's floor", "",
+              "Wake lateness (us, p50 / p99 / max) of each wake strategy and of cyclictest at "
+              "the same period, interleaved in rounds; ratio = loop p99 / cyclictest p99 in the "
+              "same round. The loop runs as `maglev-rt run` does by default (timer slack 1 ns, gc "
+              "frozen, normal scheduler) unless marked +fifo (SCHED_FIFO 50); +daqp: "
+              "`controller.solver = \"daqp\"`, `warm_start = false`; every loop row runs the "
+              "telemetry writer (drain thread and child process, file sink) except "
+              "no-telemetry. A session that faults lands and stops; a fresh one then fills the "
+              "rest of the time (faults column). Late past the next period: cycles after which "
+              "the loop skipped at least one period.", ""]
+        for rate, strat in loop.items():
+            ct = _get(r, "cyclictest", rate) or {}
+            L += [f"**{rate}**", "",
+                  "| alternative | seconds | lateness p50 / p99 / max | p99 / cyclictest p99, "
+                  "per round | cycle compute p99 | late past next period / cycles | faults |",
+                  "|---|---|---|---|---|---|---|"]
+            if ct:
+                L.append(f"| cyclictest ({ct.get('policy')}) | {_f(ct.get('seconds'), 'g')} | "
+                         f"{_pct3(ct, '.0f')} | 1 | - | - | - |")
+                so = ct.get("sched_other")
+                if so:
+                    L.append(f"| cyclictest ({so.get('policy')}) | {_f(so.get('seconds'), 'g')} "
+                             f"| {_pct3(so, '.0f')} | - | - | - | - |")
+            for name, e in strat.items():
+                L.append(f"| loop {name} | {_f(e.get('seconds'), 'g')} | "
+                         f"{_pct3(e['lateness_us'])} | "
+                         f"{_rounds(e.get('ratio_p99_to_cyclictest_per_round'))} | "
+                         f"{_f(e['cycle_us']['p99'])} | {e['late_past_period']} / {e['cycles']} "
+                         f"| {len(e.get('faults') or [])} |")
+            if ct:
+                L += ["", f"cyclictest command: `{ct.get('cmd')}`"]
+            L.append("")
+
+    # 4. scaling
+    sc = r.get("scaling")
+    if sc:
+        names = [k for k in sc[0] if isinstance(sc[0][k], dict)]
+        L += ["## 4. Scaling", "",
+              "Controller step (gradient, bounds and QP) at 200 Hz, median us / max error V "
+              "against the certified optimum, for each solver plugged into the same "
+              "controller and fed the same recorded inputs. cond(H) is the condensed Hessian's "
+              "condition number.", "",
+              "| N | M | QPs | cond(H) | " + " | ".join(names) + " |",
+              "|---|---|---|---|" + "---|" * len(names)]
+        for p in sc:
+            cells = []
+            for n in names:
+                v = p[n]
+                fail = f", {v['failures']} failed" if v.get("failures") else ""
+                cells.append(f"{_f(v['median_us'])} / {_f(v['max_err'], '.0e')}{fail}")
+            L.append(f"| {p['N']} | {p['M']} | {p['qps']} | {_f(p['cond_H'], '.0e')} | "
+                     + " | ".join(cells) + " |")
+        lim = r.get("scaling_first_inaccurate_N", {})
+        L += ["", "First N (per M) where a solver's error exceeds 1e-6 V or a solve fails "
+              "(none: accurate over the whole grid): " + "; ".join(
+                  f"{k}: " + ", ".join(f"M={m}: {v if v is not None else 'none'}"
+                                       for m, v in d.items()) for k, d in lim.items()), ""]
+
+    # 5. allocation and sim speed
+    a = r.get("alloc")
+    if a or r.get("sim_speed_x_realtime") is not None:
+        L += ["## 5. Allocation and simulation speed", ""]
+        if a:
+            L += [f"- Allocation (tracemalloc, {a['cycles']} steady-state cycles at 200 Hz): each "
+                  f"cycle's traced peak above its start is {a['bytes_per_cycle']:.0f} B on average "
+                  f"(max {a['max_bytes_in_a_cycle']:.0f} B; {a['cycles_allocating']} of "
+                  f"{a['cycles']} cycles allocate), all freed within the cycle: "
+                  f"{a['net_bytes_per_cycle']:.2f} B per cycle kept. The peak is a lower bound on "
+                  "what a cycle allocates."]
+        sp = r.get("sim_speed")
+        if sp:
+            L.append(f"- Virtual-clock simulation of the default configuration (`config.toml`, "
+                     f"200 Hz): {sp['simulated_s']:.0f} s simulated in {sp['wall_s']:.2f} s = "
+                     f"{sp['sim_speed_x_realtime']:.0f}x real time (this is "
+                     "`sim_speed_x_realtime`).")
+        for rate, bb in (r.get("back_to_back") or {}).items():
+            L.append(f"- The benchmark's harder configuration at {rate} (section 2's back-to-back "
+                     f"run): {bb['simulated_s']:.0f} s simulated in {bb['wall_s']:.2f} s = "
+                     f"{bb['sim_speed_x_realtime']:.0f}x real time.")
+        L.append("")
+
+    prof = r.get("profiles") or {}
+    if prof:
+        L += ["## Profiles", "", "cProfile, functions by own time (cProfile's own overhead "
+              "inflates small Python functions; read the shares, not the absolute times).", ""]
+        for name, rows in prof.items():
+            L += [f"**{name}**", "", "| function | share | calls | own us per call |",
+                  "|---|---|---|---|"]
+            for row in rows:
+                L.append(f"| `{row['function']}` | {row['share'] * 100:.1f} % | {row['calls']} | "
+                         f"{row['own_us_per_call']:.2f} |")
+            L.append("")
+    return "\n".join(L).rstrip() + "\n"

@@ -1,0 +1,304 @@
+"""The QP solvers side by side: a recorded QP sequence, interleaved replays, scaling.
+
+Every solver is a :class:`~maglev_rt.qp.QpSolver` (:mod:`tools.bench_adapters`), so the
+same object replays a recorded sequence (:func:`replay`) and plugs into
+:class:`~maglev_rt.mpc.MpcController` for the scaling study (:func:`scaling_point`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import gc
+import os
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from maglev_rt.config import Config, with_overrides
+from maglev_rt.daemon import build_session
+from maglev_rt.mpc import MpcController
+from maglev_rt.qp import SOLVED, DaqpSolver, PiqpSolver, QpData, QpSolver, WarmStartSolver
+from tools.bench_adapters import CvxpyParam, DaqpDirect, make
+from tools.bench_exact import ExactReference, max_violation
+
+FloatArray = NDArray[np.float64]
+QpRecord = tuple[FloatArray, FloatArray, FloatArray]
+
+# ------------------------------------------------------------------ recording
+class Recorder(QpSolver):
+    """Delegates to a real solver; keeps a copy of every QP and of the controller's inputs."""
+
+    def __init__(self, inner: QpSolver) -> None:
+        super().__init__()
+        self.inner = inner
+        self.name = "recorder"
+        self.log: list[QpRecord] = []
+
+    def _setup(self, data: QpData) -> None:
+        self.inner.setup(data)
+
+    def _solve(self) -> int:
+        d = self.data
+        assert d is not None
+        self.log.append((d.f.copy(), d.lo.copy(), d.hi.copy()))
+        st = self.inner.solve()
+        np.copyto(self.x, self.inner.x)
+        self.iterations = self.inner.iterations
+        return st
+
+    def solve(self) -> int:
+        st = super().solve()
+        self.path = self.inner.path
+        return st
+
+    def reset(self) -> None:
+        getattr(self.inner, "reset", lambda: None)()
+
+
+#: 0.85 V steps and reversals (the paper's section 5.2 amplitude).
+PROFILE = [{"t_s": 0.0, "r_v": 0.85}, {"t_s": 0.6, "r_v": -0.85}, {"t_s": 1.2, "r_v": 0.5},
+           {"t_s": 1.8, "r_v": -0.6}, {"t_s": 2.4, "r_v": 0.0}]
+_SMALL = [{"t_s": 0.0, "r_v": 0.3}, {"t_s": 0.5, "r_v": -0.3}, {"t_s": 1.0, "r_v": 0.0}]
+#: (noise V, |y| limit V, (u_min, u_max) V, profile): rate, input and output limits each
+#: active in part of the sequence (a narrowed u range makes the input constraint bind).
+RUNS = [(0.0, 0.9, (-3.0, 5.0), PROFILE), (0.01, 0.9, (-3.0, 5.0), PROFILE),
+        (0.005, 0.95, (2.1, 3.1), _SMALL), (0.01, 0.35, (2.1, 3.1), _SMALL)]
+
+
+def run_overrides(noise: float, y_lim: float, u_range: tuple[float, float],
+                  profile: list[dict[str, float]], seed: int) -> dict[str, Any]:
+    """Config overrides of one recording run."""
+    return {"rig.u_min_v": u_range[0], "rig.u_max_v": u_range[1], "safety.safe_u_v": u_range[0],
+            "reference.profile": profile, "reference.repeat": True,
+            "controller.y_min_v": -y_lim, "controller.y_max_v": y_lim,
+            "hal.sim.noise_std_v": noise, "hal.sim.seed": seed,
+            "estimator.kind": "kalman", "estimator.measurement_std_v": max(noise, 1e-3),
+            "safety.y_min_v": -2.0, "safety.y_max_v": 2.0, "safety.landing_y_v": 0.0}
+
+
+def record_sequence(seconds_per_run: float) -> tuple[QpData, list[QpRecord]]:
+    """QPs from closed-loop virtual-time runs of the daemon (default config, 200 Hz)."""
+    log: list[QpRecord] = []
+    data: QpData | None = None
+    for seed, (noise, y_lim, u_range, profile) in enumerate(RUNS):
+        cfg = with_overrides(Config(), run_overrides(noise, y_lim, u_range, profile, seed))
+        rec = Recorder(WarmStartSolver(PiqpSolver(max_iter=100)))
+        s = build_session(cfg, "virtual", seconds_per_run, solver=rec)
+        s.run()
+        log += rec.log
+        data = s.controller.qp
+    assert data is not None
+    return data, log
+
+
+def fresh(data: QpData) -> QpData:
+    """A new :class:`QpData` with the same structure (and current bounds)."""
+    d = QpData(data.h, data.g, data.xl, data.xu)
+    d.f[:], d.lo[:], d.hi[:] = data.f, data.lo, data.hi
+    return d
+
+
+# -------------------------------------------------------------------- replay
+@dataclass
+class Replay:
+    """One solver's replay of a sequence over all rounds."""
+
+    times_us: list[FloatArray] = field(default_factory=list)  # per round
+    iters: NDArray[np.int64] | None = None
+    xs: FloatArray | None = None  # answers of the first round
+    status: NDArray[np.int64] | None = None
+    paths: NDArray[np.int64] | None = None  # qp.PATH_* of the first round
+    note: str = ""
+
+
+@contextlib.contextmanager
+def quiet_stdout() -> Iterator[None]:
+    """Send file descriptor 1 to /dev/null (OSQP's C code prints "Polishing not needed")."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    null = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(null, 1)
+    try:
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(null)
+
+
+def replay(names: Sequence[str], data: QpData, log: Sequence[QpRecord], rounds: int,
+           progress: Callable[[str], None] = lambda s: None,
+           max_iter: int = 30) -> dict[str, Replay]:
+    """Replay ``log`` in order through each solver, ``rounds`` times, solvers interleaved.
+
+    Each round sets every solver up afresh (a warm start or cache starts cold, as in a
+    new daemon) and runs them in a rotated order; the collector is off during the timed
+    calls of every solver alike.
+    """
+    out = {n: Replay() for n in names}
+    k = len(log)
+    for r in range(rounds):
+        order = list(names[r % len(names):]) + list(names[:r % len(names)])
+        for name in order:
+            progress(f"qp round {r + 1}/{rounds}: {name}")
+            d = fresh(data)
+            s = make(name, max_iter)
+            with quiet_stdout():
+                s.setup(d)
+            res = out[name]
+            if isinstance(s, CvxpyParam):
+                res.note = f"cvxpy chose {s.solver_name}"
+            t = np.empty(k)
+            first = r == 0
+            if first:
+                res.xs = np.empty((k, d.n))
+                res.iters = np.empty(k, dtype=np.int64)
+                res.status = np.empty(k, dtype=np.int64)
+                res.paths = np.empty(k, dtype=np.int64)
+            gc.collect()
+            gc.disable()
+            try:
+                with quiet_stdout():
+                    for i, (f, lo, hi) in enumerate(log):
+                        np.copyto(d.f, f)
+                        np.copyto(d.lo, lo)
+                        np.copyto(d.hi, hi)
+                        t0 = time.perf_counter_ns()
+                        st = s.solve()
+                        t[i] = (time.perf_counter_ns() - t0) * 1e-3
+                        if first:
+                            res.xs[i] = s.x  # type: ignore[index]
+                            res.iters[i] = s.iterations  # type: ignore[index]
+                            res.status[i] = st  # type: ignore[index]
+                            res.paths[i] = s.path  # type: ignore[index]
+            finally:
+                gc.enable()
+            res.times_us.append(t)
+    return out
+
+
+def references(data: QpData, log: Sequence[QpRecord],
+               hints: dict[str, FloatArray] | None = None,
+               progress: Callable[[str], None] = lambda s: None) -> tuple[FloatArray, int]:
+    """Certified optimum of every QP of ``log`` (:mod:`tools.bench_exact`), and how many
+    could not be certified (those keep daqp's answer)."""
+    ref = ExactReference(data)
+    d = fresh(data)
+    dq = DaqpDirect()
+    dq.setup(d)
+    out = np.empty((len(log), data.n))
+    for i, (f, lo, hi) in enumerate(log):
+        if i % 500 == 0:
+            progress(f"exact reference {i}/{len(log)}")
+        np.copyto(d.f, f)
+        np.copyto(d.lo, lo)
+        np.copyto(d.hi, hi)
+        st = dq.solve()
+        h = [dq.x.copy()] if st == SOLVED else []
+        if hints:
+            h += [v[i] for v in hints.values()]
+        out[i], _ = ref.solve(f, lo, hi, h, dq.active_set() if st == SOLVED else None)
+    return out, ref.unverified
+
+
+def accuracy(data: QpData, log: Sequence[QpRecord], xs: FloatArray, status: NDArray[np.int64],
+             ref: FloatArray) -> tuple[float, float, int]:
+    """``(max |x - x*|, max constraint violation, failed solves)`` over the solved QPs."""
+    ok = status == SOLVED
+    err = float(np.abs(xs[ok] - ref[ok]).max()) if ok.any() else float("nan")
+    viol = max((max_violation(data, xs[i], lo, hi) for i, (_f, lo, hi) in enumerate(log)
+                if ok[i]), default=float("nan"))
+    return err, viol, int((~ok).sum())
+
+
+def summary(res: dict[str, Replay], ours: str = "maglev_rt") -> dict[str, dict[str, Any]]:
+    """Medians, p99, maxima, iterations and per-round ratios to ``ours``."""
+    out: dict[str, dict[str, Any]] = {}
+    for name, r in res.items():
+        allt = np.concatenate(r.times_us)
+        per_round = [float(np.median(t)) for t in r.times_us]
+        ratios = ([p / float(np.median(o)) for p, o in zip(per_round, res[ours].times_us,
+                                                            strict=True)]
+                  if ours in res else [])
+        assert r.iters is not None
+        out[name] = {"median_us": float(np.median(allt)), "p99_us": float(np.percentile(allt, 99)),
+                     "max_us": float(allt.max()), "iters_median": float(np.median(r.iters)),
+                     "median_us_per_round": per_round,
+                     "ratio_to_maglev_rt_per_round": ratios,
+                     "p99_ratio_to_maglev_rt": (float(np.percentile(allt, 99)) / float(
+                         np.percentile(np.concatenate(res[ours].times_us), 99))
+                         if ours in res else None),
+                     "note": r.note}
+    return out
+
+
+# ------------------------------------------------------------------- scaling
+def scaling_point(n_pred: int, n_ctrl: int, names: Sequence[str], seconds: float, rounds: int,
+                  progress: Callable[[str], None] = lambda s: None) -> dict[str, Any]:
+    """Controller step time and accuracy per solver at horizon ``N``, control horizon ``M``.
+
+    A closed-loop virtual-time run (200 Hz, 0.85 V steps and reversals, 0.01 V noise,
+    recorded with the warm start around daqp, which stays exact where piqp drifts) gives
+    the controller's inputs; each solver's controller then replays them in order,
+    rounds interleaved, and its QP answers are compared with the certified optimum.
+    """
+    ov = run_overrides(0.01, 0.9, (-3.0, 5.0), PROFILE, 0)
+    ov.update({"controller.prediction_horizon": n_pred, "controller.control_horizon": n_ctrl})
+    cfg = with_overrides(Config(), ov)
+    rec = Recorder(WarmStartSolver(DaqpSolver()))
+    s = build_session(cfg, "virtual", seconds, solver=rec)
+    inputs: list[tuple[float, float, float, float, float]] = []
+    ctrl = s.controller
+    step = ctrl.step
+
+    def spy(y: float, yd: float, u: float, r: float, d: float = 0.0) -> int:
+        inputs.append((y, yd, u, r, d))
+        return step(y, yd, u, r, d)
+
+    ctrl.step = spy  # type: ignore[method-assign, assignment]
+    s.run()
+    log = rec.log
+    point: dict[str, Any] = {"N": n_pred, "M": n_ctrl, "qps": len(log),
+                             "cond_H": float(np.linalg.cond(ctrl.qp.h))}
+    xs: dict[str, FloatArray] = {}
+    st: dict[str, NDArray[np.int64]] = {}
+    times: dict[str, list[float]] = {n: [] for n in names}
+    for r in range(rounds):
+        order = list(names[r % len(names):]) + list(names[:r % len(names)])
+        for name in order:
+            progress(f"scaling N={n_pred} M={n_ctrl} round {r + 1}: {name}")
+            with quiet_stdout():
+                c = MpcController(s.model, ctrl.settings, make(name))
+            solver = c.solver
+            assert solver is not None
+            if r == 0:
+                xs[name] = np.empty((len(inputs), c.qp.n))
+                st[name] = np.empty(len(inputs), dtype=np.int64)
+            gc.collect()
+            gc.disable()
+            try:
+                with quiet_stdout():
+                    for i, args in enumerate(inputs):
+                        t0 = time.perf_counter_ns()
+                        status = c.step(*args)
+                        times[name].append((time.perf_counter_ns() - t0) * 1e-3)
+                        if r == 0:
+                            xs[name][i] = solver.x
+                            st[name][i] = status
+            finally:
+                gc.enable()
+    progress(f"scaling N={n_pred} M={n_ctrl}: exact reference")
+    ref, unverified = references(ctrl.qp, log, {k: v for k, v in xs.items()
+                                                if k in ("piqp", "quadprog")})
+    point["unverified_references"] = unverified
+    for name in names:
+        err, _viol, fails = accuracy(ctrl.qp, log, xs[name], st[name], ref)
+        point[name] = {"median_us": float(np.median(times[name])),
+                       "p99_us": float(np.percentile(times[name], 99)),
+                       "max_err": err, "failures": fails}
+    return point
