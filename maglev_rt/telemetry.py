@@ -14,18 +14,32 @@ statistics ring while it was being copied is detected afterwards (a seqlock-styl
 
 Where the Rerun calls run (``mode``)
 -----------------------------------
-``"process"`` (default): the drain thread pickles the copied rows (~100 us of GIL per drain)
-and writes them to a pipe; a child process (:func:`maglev_rt.telemetry_rerun.child_main`)
-owns the Rerun recording stream and sinks and makes the ``rr.send_columns`` calls. When the
-child or a sink is slow, the pipe fills, the drain thread blocks in ``os.write`` (the GIL is
-released) and rows age out of the ring (dropped, counted).
+``"process"`` (default): the drain thread copies the rows into one array, pickles it and
+writes it to a pipe (~20 us of GIL per drain at 200 Hz); a child process
+(:func:`maglev_rt.telemetry_rerun.child_main`, under ``SCHED_IDLE``) owns the Rerun
+recording stream and sinks and makes the ``rr.send_columns`` calls. When the child or a
+sink is slow, the pipe fills, the drain thread blocks in ``os.write`` (the GIL is released)
+and rows age out of the ring (dropped, counted).
 
-``"thread"``: the drain thread calls ``rr.send_columns`` itself (~20 calls of ~100 us per
-drain). Measured on this project's 2-core VM at 200 Hz (``python -m maglev_rt.telemetry
---clock real``), the Rerun SDK's Python and Rust code then holds the daemon's GIL long
-enough to delay the control thread's wake-ups: p99 lateness ~30-50 us without telemetry,
-~500 us with it (~1.5 ms without the ``sleep(0)`` yields between calls, ~1.3 ms with a
-single ``send_record_batch`` per drain). Hence the child process.
+``"thread"``: the drain thread calls ``rr.send_columns`` itself (~20 calls per drain, with
+``sleep(0)`` between them). The Rerun SDK's Python and Rust code then holds the daemon's GIL
+long enough to delay the control thread's wake-ups. Hence the child process.
+
+Measured with :func:`benchmark_control_cost` (``python -m maglev_rt.telemetry --clock real
+--duration 4 --repeats 6``; 2-core VM, default config, medians over the runs):
+
+=========  ==================  =========================
+mode       cycle compute, us   wake lateness, us
+           p50 / p99           p50 / p99 / max
+=========  ==================  =========================
+off        138 / 295           2.1 / 220 / 3242
+process    143 / 275           2.1 / 205 / 3428
+thread     138 / 288           2.5 / 2445 / 5176
+=========  ==================  =========================
+
+In virtual time (``--clock virtual --duration 100 --repeats 5``, the loop flat out, ~100x
+more rows per second than at 200 Hz): compute p50/p99 39.2/91.3 us off, 39.1/92.7 process,
+38.2/116.9 thread; wall time per cycle 45.2, 45.8, 53.0 us.
 
 Sinks, entity paths, the blueprint: :mod:`maglev_rt.telemetry_rerun`.
 """
@@ -365,9 +379,16 @@ class Telemetry:
 
     # ------------------------------------------------------------------ drain thread
     def _run(self) -> None:
-        while not self._stop.wait(self.drain_interval_s):
-            self._drain(final=False)
-        self._drain(final=True)
+        final = False
+        while True:
+            final = self._stop.wait(self.drain_interval_s)
+            try:
+                self._drain(final=final)
+            except Exception as e:  # a bug here must not end telemetry silently
+                self.errors += 1
+                self.last_error = f"drain: {type(e).__name__}: {e}"
+            if final:
+                return
 
     def _fail(self, why: str) -> None:
         self._dead = True
