@@ -93,6 +93,7 @@ class ControlLoop:
         self._t0_ns = t0_ns
         self._u_prev = self.limiter.u_v
         self._held = 0
+        self._skipped_before = 0
 
     def run(self) -> None:
         """Run cycles until the supervisor reaches ``safe``."""
@@ -109,7 +110,7 @@ class ControlLoop:
                 skipped = (now - deadline) // self.period_ns + 1
                 deadline += skipped * self.period_ns
                 self.skipped_periods += skipped
-                self.stats.col["skipped"][(self.stats.count - 1) % self.stats.capacity] = skipped
+                self._skipped_before = skipped  # recorded in the next row, before publishing
 
     def cycle(self, deadline_ns: int) -> bool:
         """One cycle for the period starting at ``deadline_ns``; True when the loop should
@@ -239,7 +240,8 @@ class ControlLoop:
         c_write[i] = (p4 - p3) * 1e-3
         c_state[i] = state
         c_miss[i] = reason
-        c_skip[i] = 0
+        c_skip[i] = self._skipped_before
+        self._skipped_before = 0
         st.count += 1
         self.cycles = k + 1
         if sup.state == SAFE:

@@ -36,7 +36,7 @@ COLUMNS: dict[str, type] = {
     "write_us": np.float64,
     "state": np.int8,           # supervisor state
     "miss": np.int8,            # deadline-monitor reason of this cycle (0 = none)
-    "skipped": np.int16,        # periods skipped after this cycle (overrun)
+    "skipped": np.int16,        # periods skipped just before this cycle (overrun)
 }
 
 

@@ -3,9 +3,8 @@
 The control thread does nothing for telemetry: it already writes every cycle's values into
 the preallocated :class:`~maglev_rt.stats.CycleStats` ring and publishes the row by
 incrementing ``count``. A drain thread (:class:`Telemetry`) wakes every
-``telemetry.drain_interval_s`` and copies rows ``[sent, count - 1)`` (the newest row waits
-one cycle: the loop may still write its ``skipped`` field after publishing it; the final
-drain after the loop takes every row). Only the last ``telemetry.ring_capacity`` rows count as
+``telemetry.drain_interval_s`` and copies rows ``[sent, count)`` (a row is complete once
+published). Only the last ``telemetry.ring_capacity`` rows count as
 "in the ring": rows that left it unsent (writer stalled, viewer or pipe too slow) are
 dropped and counted (:attr:`Telemetry.dropped_rows`, ``/events``,
 ``/telemetry/dropped_rows``); the loop is never slowed or blocked. A row overwritten in the
@@ -406,11 +405,11 @@ class Telemetry:
             return False
 
     def _drain(self, final: bool) -> int:
-        """Send rows ``[sent, count - 1)`` (``count`` when ``final``); returns rows sent."""
+        """Send rows ``[sent, count)``; returns rows sent."""
         self._send_events()
         st = self.stats
         n = st.count
-        stop = n if final else n - 1
+        stop = n
         lo = max(self._sent, n - self.ring_capacity, n - st.capacity + 1)
         if lo > self._sent:
             self.dropped_rows += lo - self._sent

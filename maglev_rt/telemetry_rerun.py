@@ -32,7 +32,7 @@ Entity path               Archetype            Content (stats column, unit)
 /timing/compute_us        Scalars              wake to end of write, us
 /timing/qp_us             Scalars              QP solve time, us
 /timing/phases_us         Scalars (4/row)      read, estimate, control, write, us
-/timing/skipped           Scalars (points)     periods skipped after the cycle (overrun)
+/timing/skipped           Scalars (points)     periods skipped before the cycle (overrun)
 /qp/path                  Scalars (points)     0 warm, 1 full, 2 fallback, 3 unconstrained,
                                                -1 no controller ran
 /qp/status                Scalars (points)     QP status (1 solved), -1 none ran
