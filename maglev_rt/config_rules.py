@@ -1,0 +1,282 @@
+"""Rules that relate several configuration keys, run after every key was parsed.
+
+A rule is a small function of the whole :class:`~maglev_rt.config_schema.Config` that yields
+:class:`~maglev_rt.config_schema.ConfigProblem` values; :func:`_rule` registers it with the
+keys it reads. :func:`_cross_checks` (called by :func:`maglev_rt.config.parse_config`) runs
+the rules in registration order, each only when every key it reads was itself valid, so one
+mistake gives one message. A key that constrains another key adds one rule here.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterator
+
+from maglev_rt.config_schema import Config, ConfigProblem, _problem, _show
+from maglev_rt.plant import PAPER_PERIOD_S, PAPER_Y_BAR_V, equilibrium_u_v
+
+Rule = Callable[[Config], Iterator[ConfigProblem]]
+_RULES: list[tuple[tuple[str, ...], Rule]] = []
+
+
+def _rule(*reads: str) -> Callable[[Rule], Rule]:
+    """Register a rule relating several keys; it runs only when every key it reads was valid."""
+    def register(fn: Rule) -> Rule:
+        _RULES.append((reads, fn))
+        return fn
+    return register
+
+
+def _touches(path: str, reads: tuple[str, ...], items: bool = True) -> bool:
+    """Whether a problem at ``path`` concerns a key the rule reads (or a key inside it).
+
+    ``items=False`` ignores problems inside array elements: a rule's problem on one step's
+    ``t_s`` does not stop the rule checking every step's ``r_v``, whereas a parse problem in
+    a step leaves the whole array unusable.
+    """
+    prefixes = tuple(r + sep for r in reads for sep in (".", "[") if items or sep == ".")
+    if path in reads or path.startswith(prefixes):
+        return True
+    # a whole table that was not a table (``controller = 3``) covers every key in it
+    return any(r.startswith((path + ".", path + "[")) for r in reads)
+
+
+@_rule("controller.control_horizon", "controller.prediction_horizon")
+def _horizons(c: Config) -> Iterator[ConfigProblem]:
+    k = c.controller
+    if k.control_horizon > k.prediction_horizon:
+        yield _problem("controller.control_horizon", k.control_horizon,
+                       f"<= controller.prediction_horizon ({k.prediction_horizon})")
+
+
+def _ordered(lo_path: str, lo: float, hi_path: str, hi: float) -> Iterator[ConfigProblem]:
+    if not lo < hi:
+        yield _problem(lo_path, lo, f"< {hi_path} ({_show(hi)})")
+
+
+@_rule("rig.u_min_v", "rig.u_max_v")
+def _u_limits(c: Config) -> Iterator[ConfigProblem]:
+    yield from _ordered("rig.u_min_v", c.rig.u_min_v, "rig.u_max_v", c.rig.u_max_v)
+
+
+@_rule("controller.y_min_v", "controller.y_max_v")
+def _y_limits(c: Config) -> Iterator[ConfigProblem]:
+    k = c.controller
+    yield from _ordered("controller.y_min_v", k.y_min_v, "controller.y_max_v", k.y_max_v)
+
+
+@_rule("safety.sensor_min_v", "safety.sensor_max_v")
+def _safety_sensor_range(c: Config) -> Iterator[ConfigProblem]:
+    k = c.safety
+    yield from _ordered("safety.sensor_min_v", k.sensor_min_v, "safety.sensor_max_v",
+                        k.sensor_max_v)
+
+
+@_rule("estimator.kind", "hal.backend")
+def _oracle_needs_sim(c: Config) -> Iterator[ConfigProblem]:
+    if c.estimator.kind == "oracle" and c.hal.backend != "sim":
+        yield _problem("estimator.kind", "oracle", "\"derivative\" or \"kalman\" with a real"
+                       " rig (the oracle reads the simulated plant's true state)")
+
+
+@_rule("safety.y_min_v", "safety.y_max_v")
+def _envelope(c: Config) -> Iterator[ConfigProblem]:
+    s = c.safety
+    yield from _ordered("safety.y_min_v", s.y_min_v, "safety.y_max_v", s.y_max_v)
+
+
+@_rule("hal.sim.sensor_min_v", "hal.sim.sensor_max_v")
+def _sensor_range(c: Config) -> Iterator[ConfigProblem]:
+    s = c.hal.sim
+    yield from _ordered("hal.sim.sensor_min_v", s.sensor_min_v,
+                        "hal.sim.sensor_max_v", s.sensor_max_v)
+
+
+@_rule("hal.daq.ao_min_v", "hal.daq.ao_max_v")
+def _ao_range(c: Config) -> Iterator[ConfigProblem]:
+    d = c.hal.daq
+    yield from _ordered("hal.daq.ao_min_v", d.ao_min_v, "hal.daq.ao_max_v", d.ao_max_v)
+
+
+def _inside(path: str, v: float, lo: float, hi: float, what: str) -> Iterator[ConfigProblem]:
+    if not lo <= v <= hi:
+        yield _problem(path, v, f"within {what} [{_show(lo)}, {_show(hi)}]")
+
+
+def _ylim(c: Config) -> tuple[float, float, str]:
+    k = c.controller
+    return k.y_min_v, k.y_max_v, "the controller's output limits controller.y_min_v..y_max_v"
+
+
+def _env(c: Config) -> tuple[float, float, str]:
+    s = c.safety
+    return s.y_min_v, s.y_max_v, "the safety envelope safety.y_min_v..y_max_v"
+
+
+@_rule("reference.profile")
+def _profile_times(c: Config) -> Iterator[ConfigProblem]:
+    steps = c.reference.profile
+    if steps[0].t_s != 0.0:
+        yield _problem("reference.profile[0].t_s", steps[0].t_s, "0",
+                       "must be 0 (the reference must be defined from the start)")
+    for i in range(1, len(steps)):
+        if steps[i].t_s <= steps[i - 1].t_s:
+            yield _problem(f"reference.profile[{i}].t_s", steps[i].t_s,
+                           f"> reference.profile[{i - 1}].t_s ({_show(steps[i - 1].t_s)})",
+                           f"must be > reference.profile[{i - 1}].t_s ({_show(steps[i - 1].t_s)})"
+                           " (steps strictly increasing in time)")
+
+
+@_rule("reference.profile", "reference.repeat")
+def _profile_repeat(c: Config) -> Iterator[ConfigProblem]:
+    if c.reference.repeat and len(c.reference.profile) < 2:
+        yield _problem("reference.repeat", True, "false with a single step",
+                       "a repeated profile needs at least two steps (the last one ends the"
+                       " cycle)")
+
+
+@_rule("reference.profile", "controller.y_min_v", "controller.y_max_v")
+def _profile_in_limits(c: Config) -> Iterator[ConfigProblem]:
+    for i, s in enumerate(c.reference.profile):
+        yield from _inside(f"reference.profile[{i}].r_v", s.r_v, *_ylim(c))
+
+
+@_rule("reference.profile", "safety.y_min_v", "safety.y_max_v")
+def _profile_in_envelope(c: Config) -> Iterator[ConfigProblem]:
+    for i, s in enumerate(c.reference.profile):
+        yield from _inside(f"reference.profile[{i}].r_v", s.r_v, *_env(c))
+
+
+@_rule("controller.model", "controller.y_bar_v", "loop.period_s")
+def _paper_model(c: Config) -> Iterator[ConfigProblem]:
+    if c.controller.model != "paper":
+        return
+    why = ("with model = \"paper\" (eq. 18 exists only at y_bar = 0 V and T = 5 ms);"
+           " for anything else use model = \"derived\"")
+    if abs(c.controller.y_bar_v - PAPER_Y_BAR_V) > 1e-12:
+        yield _problem("controller.y_bar_v", c.controller.y_bar_v, _show(PAPER_Y_BAR_V),
+                       f"must be {_show(PAPER_Y_BAR_V)} {why}")
+    if abs(c.loop.period_s - PAPER_PERIOD_S) > 1e-12:
+        yield _problem("loop.period_s", c.loop.period_s, _show(PAPER_PERIOD_S),
+                       f"must be {_show(PAPER_PERIOD_S)} {why}")
+
+
+@_rule("controller.y_bar_v", "controller.y_min_v", "controller.y_max_v", "rig")
+def _operating_point(c: Config) -> Iterator[ConfigProblem]:
+    y_bar, rig = c.controller.y_bar_v, c.rig
+    if y_bar <= rig.y0_v:
+        yield _problem("controller.y_bar_v", y_bar, f"> rig.y0_v ({_show(rig.y0_v)})",
+                       f"must be > rig.y0_v ({_show(rig.y0_v)}), the reading at zero gap")
+        return
+    yield from _inside("controller.y_bar_v", y_bar, *_ylim(c))
+    u_bar = equilibrium_u_v(rig.plant_params(), y_bar)
+    if not rig.u_min_v <= u_bar <= rig.u_max_v:
+        yield _problem("controller.y_bar_v", y_bar, "a position the driver can hold",
+                       f"needs u = {u_bar:.3g} V to hold the sphere (eq. 4), outside"
+                       f" [rig.u_min_v, rig.u_max_v] = [{_show(rig.u_min_v)},"
+                       f" {_show(rig.u_max_v)}]")
+
+
+@_rule("safety.safe_u_v", "rig.u_min_v", "rig.u_max_v")
+def _safe_u(c: Config) -> Iterator[ConfigProblem]:
+    yield from _inside("safety.safe_u_v", c.safety.safe_u_v, c.rig.u_min_v, c.rig.u_max_v,
+                       "the driver's range rig.u_min_v..u_max_v")
+
+
+@_rule("safety.landing_y_v", "safety.y_min_v", "safety.y_max_v")
+def _landing_in_envelope(c: Config) -> Iterator[ConfigProblem]:
+    yield from _inside("safety.landing_y_v", c.safety.landing_y_v, *_env(c))
+
+
+@_rule("safety.landing_y_v", "controller.y_min_v", "controller.y_max_v")
+def _landing_in_limits(c: Config) -> Iterator[ConfigProblem]:
+    yield from _inside("safety.landing_y_v", c.safety.landing_y_v, *_ylim(c))
+
+
+@_rule("hal.sim.floor_y_v", "hal.sim.initial_y_v", "rig.y0_v")
+def _sim_positions(c: Config) -> Iterator[ConfigProblem]:
+    s, y0 = c.hal.sim, c.rig.y0_v
+    if s.floor_y_v <= y0:
+        yield _problem("hal.sim.floor_y_v", s.floor_y_v, f"> rig.y0_v ({_show(y0)})")
+    elif not y0 < s.initial_y_v <= s.floor_y_v:
+        yield _problem("hal.sim.initial_y_v", s.initial_y_v,
+                       f"> rig.y0_v ({_show(y0)}) and <= hal.sim.floor_y_v"
+                       f" ({_show(s.floor_y_v)})")
+
+
+@_rule("loop.spin_s", "loop.period_s")
+def _spin(c: Config) -> Iterator[ConfigProblem]:
+    if c.loop.spin_s >= c.loop.period_s:
+        yield _problem("loop.spin_s", c.loop.spin_s, f"< loop.period_s ({_show(c.loop.period_s)})")
+
+
+@_rule("deadline.qp_budget_fraction", "deadline.compute_budget_fraction")
+def _budgets(c: Config) -> Iterator[ConfigProblem]:
+    d = c.deadline
+    if d.qp_budget_fraction > d.compute_budget_fraction:
+        yield _problem("deadline.qp_budget_fraction", d.qp_budget_fraction,
+                       f"<= deadline.compute_budget_fraction ({_show(d.compute_budget_fraction)})")
+
+
+@_rule("safety.stale_timeout_s", "loop.period_s")
+def _stale(c: Config) -> Iterator[ConfigProblem]:
+    if c.safety.stale_timeout_s <= c.loop.period_s:
+        yield _problem("safety.stale_timeout_s", c.safety.stale_timeout_s,
+                       f"> loop.period_s ({_show(c.loop.period_s)})")
+
+
+@_rule("hal.backend", "hal.serial", "hal.can", "loop.period_s")
+def _link_timing(c: Config) -> Iterator[ConfigProblem]:
+    """Only the chosen backend's timeouts are held against the period."""
+    if c.hal.backend not in ("serial", "can"):
+        return
+    opts = c.hal.serial if c.hal.backend == "serial" else c.hal.can
+    prefix, period = f"hal.{c.hal.backend}", c.loop.period_s
+    for name in ("read_timeout_s", "write_timeout_s"):
+        v = getattr(opts, name, None)
+        if v is not None and v >= period:
+            yield _problem(f"{prefix}.{name}", v, f"< loop.period_s ({_show(period)})")
+    if opts.rig_watchdog_s <= period:
+        yield _problem(f"{prefix}.rig_watchdog_s", opts.rig_watchdog_s,
+                       f"> loop.period_s ({_show(period)})")
+
+
+@_rule("hal.backend", "hal.daq", "rig.u_min_v", "rig.u_max_v")
+def _daq_span(c: Config) -> Iterator[ConfigProblem]:
+    d, rig = c.hal.daq, c.rig
+    if c.hal.backend != "daq":
+        return
+    lo, hi = rig.u_min_v + d.ao_offset_v, rig.u_max_v + d.ao_offset_v
+    if lo < d.ao_min_v or hi > d.ao_max_v:
+        yield _problem("hal.daq.ao_offset_v", d.ao_offset_v,
+                       "an offset that maps [rig.u_min_v, rig.u_max_v] into"
+                       " [hal.daq.ao_min_v, hal.daq.ao_max_v]",
+                       f"maps [rig.u_min_v, rig.u_max_v] to [{_show(lo)}, {_show(hi)}] V,"
+                       f" outside the card's [{_show(d.ao_min_v)}, {_show(d.ao_max_v)}] V")
+
+
+@_rule("estimator.disturbance", "estimator.kind")
+def _disturbance(c: Config) -> Iterator[ConfigProblem]:
+    if c.estimator.disturbance and c.estimator.kind != "kalman":
+        yield _problem("estimator.disturbance", True, "false with kind = \"derivative\"",
+                       "needs estimator.kind = \"kalman\" (the derivative estimator has no"
+                       " disturbance state)")
+
+
+@_rule("telemetry.ring_capacity", "telemetry.drain_interval_s", "loop.period_s")
+def _ring(c: Config) -> Iterator[ConfigProblem]:
+    t = c.telemetry
+    need = 2 * math.ceil(t.drain_interval_s / c.loop.period_s)
+    if t.ring_capacity < need:
+        yield _problem("telemetry.ring_capacity", t.ring_capacity, f">= {need}",
+                       f"must be >= {need} (two drain intervals of rows, so none is lost)")
+
+
+def _cross_checks(cfg: Config, found: list[ConfigProblem]) -> None:
+    """Run the rules in order, appending to ``found``; a rule is skipped when a key it reads
+    already has a problem (also one found by an earlier rule: inverted limits are reported
+    once, not again by every rule that uses them)."""
+    parsed = len(found)
+    for reads, fn in _RULES:
+        if not any(_touches(p.path, reads, i < parsed) for i, p in enumerate(found)):
+            found.extend(fn(cfg))
