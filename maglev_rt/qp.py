@@ -58,8 +58,6 @@ PATH_NAMES = {PATH_WARM: "warm", PATH_FULL: "full", PATH_FALLBACK: "fallback",
 #: Backend names accepted by :func:`make_solver`.
 SOLVER_CHOICES = ("piqp", "daqp")
 
-_DAQP_INF = 1e30
-
 
 class QpData:
     """The QP's matrices (fixed) and per-step vectors (written in place by the caller).
@@ -218,9 +216,11 @@ class DaqpSolver(QpSolver):
 
     def _setup(self, data: QpData) -> None:
         n = data.n
-        self._upper = np.empty(n + data.m)
-        self._lower = np.empty(n + data.m)
-        self._fill_bounds()
+        # stacked [box; rows] bounds: the box is fixed at setup, the rows are copied per
+        # solve into views made once (daqp takes +-inf as no bound)
+        self._upper = np.concatenate([data.xu, data.hi])
+        self._lower = np.concatenate([data.xl, data.lo])
+        self._upper_rows, self._lower_rows = self._upper[n:], self._lower[n:]
         self._model = self._daqp.Model()
         self._model.settings = {"iter_limit": self.max_iter}
         a = data.g if data.m else np.zeros((0, n))
@@ -229,19 +229,11 @@ class DaqpSolver(QpSolver):
         if code < 0:
             raise ValueError(f"daqp setup failed with exit flag {code}")
 
-    def _fill_bounds(self) -> None:
-        d = self.data
-        assert d is not None
-        n = d.n
-        np.clip(d.xu, -_DAQP_INF, _DAQP_INF, out=self._upper[:n])
-        np.clip(d.xl, -_DAQP_INF, _DAQP_INF, out=self._lower[:n])
-        np.clip(d.hi, -_DAQP_INF, _DAQP_INF, out=self._upper[n:])
-        np.clip(d.lo, -_DAQP_INF, _DAQP_INF, out=self._lower[n:])
-
     def _solve(self) -> int:
         d = self.data
         assert d is not None
-        self._fill_bounds()
+        np.copyto(self._upper_rows, d.hi)
+        np.copyto(self._lower_rows, d.lo)
         self._model.update(f=d.f, bupper=self._upper, blower=self._lower)
         x, _fval, flag, info = self._model.solve()
         self.iterations = int(info["iterations"])
@@ -256,41 +248,49 @@ class DaqpSolver(QpSolver):
 
 
 class _ActiveSet:
-    """Precomputed KKT inverse for one active set (rows of ``[I; G]``, each with a side)."""
+    """Precomputed KKT inverse for one active set: rows of the one-sided stack ``S x <= b``.
 
-    __slots__ = ("idx", "kinv", "rhs", "sign", "sol")
+    Attributes are preallocated, views included, so a solve with it allocates nothing.
+    """
 
-    def __init__(self, h: FloatArray, a_all: FloatArray, rows: NDArray[np.intp],
-                 sides: NDArray[np.int8], n_all: int) -> None:
+    __slots__ = ("idx", "kinv", "lam", "rhs", "rhs_b", "rhs_f", "sol", "x")
+
+    def __init__(self, h: FloatArray, s_all: FloatArray, rows: NDArray[np.intp]) -> None:
         n = h.shape[0]
         k = rows.size
         kkt = np.zeros((n + k, n + k))
         kkt[:n, :n] = h
-        kkt[:n, n:] = a_all[rows].T
-        kkt[n:, :n] = a_all[rows]
+        kkt[:n, n:] = s_all[rows].T
+        kkt[n:, :n] = s_all[rows]
         self.kinv = np.linalg.inv(kkt)
-        # index into the stacked bounds [lo_all; hi_all] of the active side of each row
-        self.idx = rows + np.where(sides > 0, n_all, 0)
-        self.sign = sides.astype(float)
+        self.idx = rows
         self.rhs = np.zeros(n + k)
         self.sol = np.zeros(n + k)
+        self.rhs_f, self.rhs_b = self.rhs[:n], self.rhs[n:]
+        self.x, self.lam = self.sol[:n], self.sol[n:]
 
 
 class WarmStartSolver(QpSolver):
     """Exact warm start around any backend: previous active set first, backend if not optimal.
 
+    Every constraint, box and rows alike, is written one-sided: ``S x <= b`` with
+    ``S = [I; G; -I; -G]`` and ``b = [xu; hi; -xl; -lo]`` (infinite entries never bind). An
+    active set is a set of rows of ``S``; its KKT solution is the optimum iff ``S x <= b``
+    holds and every multiplier is ``>= 0``. A steady-state step is then about ten numpy
+    calls on preallocated arrays.
+
     Parameters
     ----------
     backend : the solver run when the previous active set is not optimal.
-    primal_tol : allowed constraint violation for acceptance (absolute, plus relative to
-        the bound's magnitude).
-    dual_tol : allowed wrong-sign multiplier magnitude.
+    primal_tol : allowed violation of ``S x <= b`` for acceptance (absolute; the problem's
+        variables and bounds are volts).
+    dual_tol : allowed negative multiplier.
     active_tols : distances to a bound under which a backend solution's row is taken as
-        active, tried in turn until the KKT check accepts one.
+        active (relative to ``1 + |bound|``), tried in turn until the KKT check accepts one.
     cache_size : active sets whose KKT inverse is kept.
     """
 
-    def __init__(self, backend: QpSolver, primal_tol: float = 1e-9, dual_tol: float = 1e-9,
+    def __init__(self, backend: QpSolver, primal_tol: float = 1e-8, dual_tol: float = 1e-9,
                  active_tols: tuple[float, ...] = (1e-6, 1e-4, 1e-3),
                  cache_size: int = 256) -> None:
         super().__init__()
@@ -306,27 +306,32 @@ class WarmStartSolver(QpSolver):
     def _setup(self, data: QpData) -> None:
         self.backend.setup(data)
         n, m = data.n, data.m
-        self._n_all = n + m
-        self._a_all = np.vstack([np.eye(n), data.g])
-        self._bounds = np.empty(2 * self._n_all)  # [lo_all; hi_all]
-        self._ax = np.empty(self._n_all)
-        self._tmp = np.empty(self._n_all)
-        self._tol = np.empty(self._n_all)
-        self._current = self._entry(np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.int8))
+        na = n + m
+        self._na = na
+        a_all = np.vstack([np.eye(n), data.g])
+        self._s = np.vstack([a_all, -a_all])
+        self._b = np.empty(2 * na)
+        self._b[:n] = data.xu
+        self._b[na:na + n] = -data.xl
+        self._b_hi = self._b[n:na]  # views refreshed in place every solve
+        self._b_lo = self._b[na + n:]
+        self._sx = np.empty(2 * na)
+        self._empty = self._entry(np.zeros(0, dtype=np.intp))
+        self._current = self._empty
 
     def reset(self) -> None:
         """Forget the previous active set (the next solve starts from the empty set)."""
         if self.data is not None:
-            self._current = self._entry(np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.int8))
+            self._current = self._empty
 
-    def _entry(self, rows: NDArray[np.intp], sides: NDArray[np.int8]) -> _ActiveSet | None:
-        key = rows.tobytes() + sides.tobytes()
+    def _entry(self, rows: NDArray[np.intp]) -> _ActiveSet | None:
+        key = rows.tobytes()
         if key in self._cache:
             return self._cache[key]
         assert self.data is not None
         entry: _ActiveSet | None
         try:
-            entry = _ActiveSet(self.data.h, self._a_all, rows, sides, self._n_all)
+            entry = _ActiveSet(self.data.h, self._s, rows)
             if not np.all(np.isfinite(entry.kinv)):
                 entry = None
         except np.linalg.LinAlgError:
@@ -336,82 +341,50 @@ class WarmStartSolver(QpSolver):
         self._cache[key] = entry
         return entry
 
-    def _load_bounds(self) -> None:
-        d = self.data
-        assert d is not None
-        n, na = d.n, self._n_all
-        b = self._bounds
-        b[:n] = d.xl
-        b[n:na] = d.lo
-        b[na:na + n] = d.xu
-        b[na + n:] = d.hi
-
     def _try(self, entry: _ActiveSet) -> bool:
         """KKT-solve ``entry``'s active set; True (and ``x`` set) iff it is the optimum."""
         d = self.data
         assert d is not None
-        n = d.n
-        rhs = entry.rhs
-        np.negative(d.f, out=rhs[:n])
-        np.take(self._bounds, entry.idx, out=rhs[n:])
-        np.dot(entry.kinv, rhs, out=entry.sol)
-        x = entry.sol[:n]
-        if not np.isfinite(x).all():
+        np.negative(d.f, out=entry.rhs_f)
+        np.take(self._b, entry.idx, out=entry.rhs_b)
+        np.dot(entry.kinv, entry.rhs, out=entry.sol)
+        sx = self._sx
+        np.dot(self._s, entry.x, out=sx)
+        np.subtract(sx, self._b, out=sx)
+        if not sx.max() <= self.primal_tol:  # also rejects NaN
             return False
-        # primal feasibility of every row, with a tolerance relative to each bound
-        np.dot(self._a_all, x, out=self._ax)
-        na = self._n_all
-        tol = self._tol
-        np.subtract(self._ax, self._bounds[na:], out=self._tmp)
-        np.abs(self._bounds[na:], out=tol)
-        np.minimum(tol, 1e12, out=tol)
-        np.multiply(tol, self.primal_tol, out=tol)
-        np.add(tol, self.primal_tol, out=tol)
-        np.subtract(self._tmp, tol, out=self._tmp)
-        if self._tmp.max() > 0.0:
+        if entry.idx.size and not entry.lam.min() >= -self.dual_tol:
             return False
-        np.subtract(self._bounds[:na], self._ax, out=self._tmp)
-        np.abs(self._bounds[:na], out=tol)
-        np.minimum(tol, 1e12, out=tol)
-        np.multiply(tol, self.primal_tol, out=tol)
-        np.add(tol, self.primal_tol, out=tol)
-        np.subtract(self._tmp, tol, out=self._tmp)
-        if self._tmp.max() > 0.0:
-            return False
-        k = entry.idx.size
-        if k:
-            lam = entry.sol[n:]
-            lam_signed = entry.rhs[n:]  # reuse: rhs is rebuilt next time
-            np.multiply(lam, entry.sign, out=lam_signed)
-            if lam_signed.min() < -self.dual_tol:
-                return False
-        np.copyto(self.x, x)
+        np.copyto(self.x, entry.x)
         return True
 
-    def _active_from(self, x: FloatArray, tol: float) -> tuple[NDArray[np.intp], NDArray[np.int8]]:
-        """Rows of a backend solution within ``tol`` of a bound, kept linearly independent."""
-        self._load_bounds()
-        ax = self._a_all @ x
-        na = self._n_all
-        lo, hi = self._bounds[:na], self._bounds[na:]
-        scale = 1.0 + np.minimum(np.abs(np.where(np.isfinite(hi), hi, 0.0)), 1e12)
-        up = np.isfinite(hi) & (hi - ax <= tol * scale)
-        scale = 1.0 + np.minimum(np.abs(np.where(np.isfinite(lo), lo, 0.0)), 1e12)
-        dn = np.isfinite(lo) & (ax - lo <= tol * scale) & ~up
-        rows: list[int] = []
-        sides: list[int] = []
+    def _active_from(self, x: FloatArray, tol: float) -> NDArray[np.intp]:
+        """Rows of ``S`` within ``tol`` of their bound at ``x``, kept linearly independent
+        (greedy Gram-Schmidt; at most ``n`` rows)."""
+        finite = np.isfinite(self._b)
+        b = np.where(finite, self._b, 0.0)
+        slack = b - self._s @ x
+        cand = np.flatnonzero(finite & (slack <= tol * (1.0 + np.abs(b))))
         n = x.shape[0]
-        for i in np.flatnonzero(up | dn):
-            if len(rows) >= n:
-                break
-            cand = self._a_all[[*rows, int(i)]]
-            if np.linalg.matrix_rank(cand, tol=1e-9) == len(rows) + 1:
-                rows.append(int(i))
-                sides.append(1 if up[i] else -1)
-        return np.array(rows, dtype=np.intp), np.array(sides, dtype=np.int8)
+        basis: list[FloatArray] = []
+        rows: list[int] = []
+        for j in cand:
+            v = self._s[j].copy()
+            for q in basis:
+                v -= (v @ q) * q
+            norm = float(np.linalg.norm(v))
+            if norm > 1e-9 * float(np.linalg.norm(self._s[j])):
+                basis.append(v / norm)
+                rows.append(int(j))
+                if len(rows) == n:
+                    break
+        return np.array(rows, dtype=np.intp)
 
     def _solve(self) -> int:
-        self._load_bounds()
+        d = self.data
+        assert d is not None
+        np.copyto(self._b_hi, d.hi)
+        np.negative(d.lo, out=self._b_lo)
         entry = self._current
         if entry is not None and self._try(entry):
             self.path = PATH_WARM
@@ -426,8 +399,7 @@ class WarmStartSolver(QpSolver):
         # ill-conditioned problem); the exact KKT check decides, so a wrong guess only
         # costs time.
         for tol in self.active_tols:
-            rows, sides = self._active_from(self.backend.x, tol)
-            cand = self._entry(rows, sides)
+            cand = self._entry(self._active_from(self.backend.x, tol))
             if cand is not None and self._try(cand):
                 self._current = cand
                 return SOLVED
