@@ -271,9 +271,11 @@ def telemetry_info() -> dict[str, Any]:
                 "note": f"maglev_rt.telemetry not importable ({e}): the loop makes no "
                         "per-cycle telemetry call, so its cost on the control thread is 0"}
     return {"landed": True, "push_us": 0.0,
-            "note": "no telemetry call on the control thread: the writer thread drains the "
-                    "stats ring the loop fills anyway; its effect (GIL, CPU) shows as the "
-                    "difference between 'sleep-spin' and 'sleep-spin-no-telemetry'"}
+            "note": "0: the control thread makes no telemetry call (a drain thread copies the "
+                    "rows the loop writes into the stats ring anyway, a child process makes "
+                    "the Rerun calls); the cost that remains is indirect (GIL, the 2 cores) "
+                    "and shows as the difference between the 'sleep-spin' and "
+                    "'sleep-spin-no-telemetry' rows of section 3"}
 
 
 def run(plan: Plan, progress: Progress | None = None,

@@ -257,7 +257,9 @@ def floor_rounds(rate_hz: int, seconds: dict[str, float], rounds: int,
         ct_rounds[key] = [hist_pct(x["hist"], x["max"]) for x in runs]
         out["cyclictest"][key] = hist_pct(hist, max(x["max"] for x in runs)) | {
             "policy": runs[0]["policy"], "cycles": int(hist.sum()), "cmd": runs[0]["cmd"],
-            "seconds": seconds[key], "per_round": ct_rounds[key]}
+            "seconds": seconds[key], "per_round": ct_rounds[key],
+            # wakes later than one period: the machine's own share of "late past the period"
+            "late_past_period": int(hist[period_us:].sum())}
     for key, kind, _ in alts:
         runs = pool[key]["runs"]
         if kind != "loop":
@@ -378,10 +380,9 @@ def _alloc_by_component(s: Session, one: Callable[[], None], cycles: int) -> dic
         "qp solve": (ctrl.solver, "solve"), "limiter.limit": (s.loop.limiter, "limit"),
         "supervisor.tick": (s.supervisor, "tick"), "reference.value": (s.reference, "value"),
         "monitor.end_cycle": (s.monitor, "end_cycle")}
-    inner = getattr(ctrl.solver, "_try", None)
-    if inner is not None:
-        parts["  warm start _try"] = (ctrl.solver, "_try")
-        parts["  warm start _load_bounds"] = (ctrl.solver, "_load_bounds")
+    for name in ("_try", "_load_bounds"):  # the warm start's steps, where they exist
+        if hasattr(ctrl.solver, name):
+            parts[f"  warm start {name}"] = (ctrl.solver, name)
     acc: dict[str, list[int]] = {k: [] for k in parts}
 
     def wrap(label: str, fn: Callable[..., Any]) -> Callable[..., Any]:

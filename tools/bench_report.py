@@ -84,6 +84,10 @@ def evaluate_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
     if e:
         frac = e["late_past_period"] / max(e["cycles"], 1)
         short = "" if e.get("seconds", 0) >= 60 else f" (only {e.get('seconds', 0):g} s run)"
+        ct = _get(r, "cyclictest", "1000hz")
+        if ct and ct.get("late_past_period") is not None:
+            short += (f"; cyclictest itself woke > 1 ms late {ct['late_past_period']} of "
+                      f"{ct['cycles']} times")
         out.append(_target("1 kHz for 60 s: fewer than 1 in 10,000 cycles late past the next "
                            "period", frac, frac < 1e-4,
                            f"{e['late_past_period']} of {e['cycles']} cycles{short}",
@@ -230,12 +234,12 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
                   "per round | cycle compute p99 | late past next period / cycles | faults |",
                   "|---|---|---|---|---|---|---|"]
             if ct:
-                L.append(f"| cyclictest ({ct.get('policy')}) | {_f(ct.get('seconds'), 'g')} | "
-                         f"{_pct3(ct, '.0f')} | 1 | - | - | - |")
-                so = ct.get("sched_other")
-                if so:
-                    L.append(f"| cyclictest ({so.get('policy')}) | {_f(so.get('seconds'), 'g')} "
-                             f"| {_pct3(so, '.0f')} | - | - | - | - |")
+                for c, first in ((ct, True), (ct.get("sched_other"), False)):
+                    if c:
+                        L.append(f"| cyclictest ({c.get('policy')}) | {_f(c.get('seconds'), 'g')} "
+                                 f"| {_pct3(c, '.0f')} | {'1' if first else '-'} | - | "
+                                 f"{c.get('late_past_period', '-')} / {c.get('cycles')} "
+                                 "(wakes > 1 period late) | - |")
             for name, e in strat.items():
                 L.append(f"| loop {name} | {_f(e.get('seconds'), 'g')} | "
                          f"{_pct3(e['lateness_us'])} | "
