@@ -4,7 +4,7 @@ Usage::
 
     python -m tools.bench [--quick] [--json PATH] [--out BENCHMARKS.md]
 
-Progress goes to stderr. ``--quick`` takes under ~2 minutes; the full run takes ~15
+Progress goes to stderr. ``--quick`` takes under ~2 minutes; the full run takes ~11
 minutes (20 s per loop measurement, 60 s at 1 kHz for the default strategy and for
 cyclictest). Every comparison runs its alternatives in this one process (cyclictest as a
 child), interleaved in rounds, and reports medians, p99 and maxima and the ratio to

@@ -52,7 +52,7 @@ def evaluate_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
     if errs:
         e = max(v if v is not None else float("inf") for v in errs)
         out.append(_target("maglev_rt QP exact to 1e-6 at N=20", e, e <= 1e-6,
-                           f"max |x - x*| = {e:.1e} V (sequence and N=20 scaling points)",
+                           f"max error {e:.1e} V (sequence and N=20 scaling points)",
                            "" if e <= 1e-6 else f"missed by {e / 1e-6:.1f}x"))
     for rate in ("200hz",):
         c = _get(r, "loop", rate, "sleep-spin", "cycle_us", "p99")
@@ -64,7 +64,7 @@ def evaluate_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
     if tel:
         on = _get(r, "loop", "200hz", "sleep-spin", "cycle_us", "p99")
         off = _get(r, "loop", "200hz", "sleep-spin-no-telemetry", "cycle_us", "p99")
-        extra = (f"; cycle p99 with/without the writer thread {on:.1f}/{off:.1f} us"
+        extra = (f"; cycle p99 with/without telemetry running {on:.1f}/{off:.1f} us"
                  if on is not None and off is not None else "")
         push = tel.get("push_us")
         out.append(_target("telemetry under 3 us per cycle on the control thread",
@@ -167,7 +167,8 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
               "(0.85 V steps and reversals, 0.01 V sensor noise, tight output limits, a narrowed "
               "input range), replayed in order through each solver, "
               f"{s.get('rounds')} rounds, solvers interleaved (fresh setup each round). "
-              f"Optimum active in: {s.get('active')} QPs. "
+              "QPs whose optimum has an active constraint: "
+              + ", ".join(f"{k} {v}" for k, v in (s.get("active") or {}).items()) + ". "
               f"Reference: certified exact optimum ({s.get('unverified_references')} QPs could "
               "not be certified). Times: update + solve from Python, collector off.", "",
               "| solver | median us | p99 us | max us | median / maglev_rt per round "
