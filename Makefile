@@ -10,7 +10,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
-.PHONY: install run test lint paper
+.PHONY: install run test lint paper bench
 install: $(STAMP)
 
 run: $(STAMP)
@@ -24,3 +24,6 @@ lint: $(STAMP)
 
 paper: $(STAMP)
 	$(BIN)/python -m tools.reproduce_paper --out paper_out
+
+bench: $(STAMP)
+	$(BIN)/python -m tools.bench --json bench.json --out BENCHMARKS.md

@@ -346,14 +346,16 @@ class WarmStartSolver(QpSolver):
         d = self.data
         assert d is not None
         np.negative(d.f, out=entry.rhs_f)
-        np.take(self._b, entry.idx, out=entry.rhs_b)
+        np.take(self._b, entry.idx, out=entry.rhs_b, mode="clip")  # clip: no index buffer
         np.dot(entry.kinv, entry.rhs, out=entry.sol)
         sx = self._sx
         np.dot(self._s, entry.x, out=sx)
         np.subtract(sx, self._b, out=sx)
-        if not sx.max() <= self.primal_tol:  # also rejects NaN
+        # sx[argmax] rather than sx.max(): the reduction allocates ~1 kB of temporaries
+        if not sx[sx.argmax()] <= self.primal_tol:  # also rejects NaN
             return False
-        if entry.idx.size and not entry.lam.min() >= -self.dual_tol:
+        lam = entry.lam
+        if entry.idx.size and not lam[lam.argmin()] >= -self.dual_tol:
             return False
         np.copyto(self.x, entry.x)
         return True
