@@ -6,6 +6,7 @@ import dataclasses
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -431,3 +432,20 @@ def test_printed_config_round_trips(path: str, m_kg: float, seed: int, cpus: lis
     )
     assert parse_config(tomllib.loads(format_effective(cfg)), "printed") == cfg
     assert parse_config(tomllib.loads(config_to_toml(cfg, comments=True)), "printed") == cfg
+
+
+def test_shipped_1khz_example_loads_and_tracks_in_virtual_time() -> None:
+    from maglev_rt.config import load_config, with_overrides
+    from maglev_rt.daemon import build_session, summarise
+
+    cfg = load_config(ROOT / "docs" / "examples" / "1khz.toml")
+    assert cfg.loop.period_s == 0.001 and cfg.controller.model == "derived"
+    cfg = with_overrides(cfg, {"telemetry.enabled": False})
+    s = build_session(cfg, "virtual", 5.0)
+    s.run()
+    d = summarise(s)
+    assert d["faults"] == [] and d["final_state"] == "safe", d["faults"]
+    t, y, r = (s.stats.retained(k) for k in ("t_s", "y_v", "r_v"))
+    for t_check, r_want in ((0.9, 0.0), (3.9, 0.2)):  # settled on each step of the profile
+        i = int(np.searchsorted(t, t_check))
+        assert r[i] == r_want and abs(y[i] - r_want) < 0.005

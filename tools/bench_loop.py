@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 from maglev_rt.config import Config, with_overrides
 from maglev_rt.daemon import Session, build_session
 from maglev_rt.rt import apply_realtime, release_realtime
+from maglev_rt.stats import percentiles
 from maglev_rt.supervisor import RUNNING
 from tools.bench_solvers import PROFILE
 
@@ -65,14 +66,6 @@ def bench_config(rate_hz: int, wake: str = "sleep-spin", fifo: bool = False,
     return with_overrides(Config(), ov | (extra or {}))
 
 
-def _pct(v: NDArray) -> dict[str, float]:
-    v = v[np.isfinite(v)]
-    if v.size == 0:
-        return {"p50": 0.0, "p99": 0.0, "max": 0.0}
-    return {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)),
-            "max": float(v.max())}
-
-
 @contextlib.contextmanager
 def realtime_knobs(cfg: Config) -> Iterator[list[str]]:
     """Apply ``cfg.loop``'s real-time knobs like ``maglev-rt run``; undo them after."""
@@ -103,7 +96,7 @@ def cycle_table(session: Session, running_only: bool = True) -> dict[str, Any]:
     """Per-stage percentiles of a finished session's cycles (RUNNING rows by default)."""
     st = session.stats
     keep = st.retained("state") == RUNNING if running_only else slice(None)
-    out: dict[str, Any] = {k: _pct(st.retained(k)[keep]) for k in STAGES}
+    out: dict[str, Any] = {k: percentiles(st.retained(k)[keep]) for k in STAGES}
     # "limits" is inside control_us..write_us in the loop: the limiter runs right before
     # the write; its share is measured separately in back_to_back (a few calls of a
     # scalar clamp, well under 1 us)
@@ -266,14 +259,14 @@ def floor_rounds(rate_hz: int, seconds: dict[str, float], rounds: int,
             continue
         late = np.concatenate([x["lateness"] for x in runs])
         comp = np.concatenate([x["compute"] for x in runs])
-        per_round = [_pct(x["lateness"]) for x in runs]
+        per_round = [percentiles(x["lateness"]) for x in runs]
         entry: dict[str, Any] = {
-            "lateness_us": _pct(late), "cycle_us": _pct(comp),
+            "lateness_us": percentiles(late), "cycle_us": percentiles(comp),
             "late_past_period": int(sum(x["late_past_period"] for x in runs)),
             "cycles": int(sum(x["cycles"] for x in runs)),
             "skipped_periods": int(sum(x["skipped_periods"] for x in runs)),
             "seconds": seconds[key], "lateness_per_round": per_round,
-            "stages_us": {k: _pct(np.concatenate([x["stages"][k] for x in runs]))
+            "stages_us": {k: percentiles(np.concatenate([x["stages"][k] for x in runs]))
                           for k in STAGES},
             "warnings": sorted({w for x in runs for w in x["warnings"]}),
             "faults": [f for x in runs for f in x["faults"]],
