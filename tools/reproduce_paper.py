@@ -225,9 +225,12 @@ def _report(out: Path, cfg: Config, claims: list[dict[str, Any]],
              "- Reference held constant over the horizon (no preview); soft output "
              "constraints [-2, 2] V; a run stops when y leaves [-2, 2] V.", "",
              "## Claims", "", "| § | claim | ours | holds |", "|---|---|---|---|"]
+    def cell(text: str) -> str:
+        return text.replace("|", "\\|")  # a literal | (|e|) inside a table cell
+
     for c in claims:
         note = f" ({c['note']})" if c["note"] else ""
-        lines.append(f"| {c['section']} | {c['claim']} | {c['numbers']}{note} | "
+        lines.append(f"| {c['section']} | {cell(c['claim'])} | {cell(c['numbers'] + note)} | "
                      f"{'yes' if c['holds'] else '**no**'} |")
     lines += ["", "## Scenarios", "",
               "| id | diverged | overshoot % | settling s | rise s | ss error V | "
