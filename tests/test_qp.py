@@ -10,8 +10,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from maglev_rt.config import Config, with_overrides
-from maglev_rt.daemon import build_session
 from maglev_rt.qp import (
     PATH_FULL,
     PATH_WARM,
@@ -19,76 +17,17 @@ from maglev_rt.qp import (
     DaqpSolver,
     PiqpSolver,
     QpData,
-    QpSolver,
     WarmStartSolver,
 )
-
-
-class Recorder(QpSolver):
-    """Delegates to a real solver and keeps a copy of every QP it was asked."""
-
-    def __init__(self, inner: QpSolver) -> None:
-        super().__init__()
-        self.inner = inner
-        self.name = "recorder"
-        self.log: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-
-    def _setup(self, data: QpData) -> None:
-        self.inner.setup(data)
-
-    def _solve(self) -> int:
-        d = self.data
-        assert d is not None
-        self.log.append((d.f.copy(), d.lo.copy(), d.hi.copy()))
-        st = self.inner.solve()
-        np.copyto(self.x, self.inner.x)
-        self.path, self.iterations = self.inner.path, self.inner.iterations
-        return st
-
-    def solve(self) -> int:
-        st = super().solve()
-        self.path = self.inner.path
-        return st
-
-    def reset(self) -> None:
-        getattr(self.inner, "reset", lambda: None)()
-
-
-PROFILE = [{"t_s": 0.0, "r_v": 0.85}, {"t_s": 0.6, "r_v": -0.85}, {"t_s": 1.2, "r_v": 0.5},
-           {"t_s": 1.8, "r_v": -0.6}, {"t_s": 2.4, "r_v": 0.0}]
+from tools.qp_sequence import fresh, record_sequence
 
 
 @pytest.fixture(scope="module")
 def recorded() -> tuple[QpData, list[tuple[np.ndarray, np.ndarray, np.ndarray]]]:
-    """>= 10,000 QPs: 0.85 V steps and reversals, noise, tight output limits."""
-    log: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-    data = None
-    small = [{"t_s": 0.0, "r_v": 0.3}, {"t_s": 0.5, "r_v": -0.3}, {"t_s": 1.0, "r_v": 0.0}]
-    runs = [(0.0, 0.9, (-3.0, 5.0), PROFILE), (0.01, 0.9, (-3.0, 5.0), PROFILE),
-            (0.005, 0.95, (2.1, 3.1), small),  # a weak driver (u in [2.1, 3.1] V) saturates
-            (0.01, 0.35, (2.1, 3.1), small)]
-    for seed, (noise, y_lim, (u_min, u_max), profile) in enumerate(runs):
-        cfg = with_overrides(Config(), {
-            "rig.u_min_v": u_min, "rig.u_max_v": u_max, "safety.safe_u_v": u_min,
-            "reference.profile": profile, "reference.repeat": True,
-            "controller.y_min_v": -y_lim, "controller.y_max_v": y_lim,
-            "hal.sim.noise_std_v": noise, "hal.sim.seed": seed,
-            "estimator.kind": "kalman", "estimator.measurement_std_v": max(noise, 1e-3),
-            "safety.y_min_v": -2.0, "safety.y_max_v": 2.0, "safety.landing_y_v": 0.0})
-        rec = Recorder(WarmStartSolver(PiqpSolver(max_iter=100)))
-        s = build_session(cfg, "virtual", 13.0, solver=rec)
-        s.run()
-        assert not s.supervisor.fault_reason, s.supervisor.fault_reason
-        log += rec.log
-        data = s.controller.qp
-    assert data is not None and len(log) >= 10_000
+    """>= 10,000 QPs: 0.85 V steps and reversals, noise, tight output limits, a weak driver."""
+    data, log = record_sequence(13.0)
+    assert len(log) >= 10_000
     return data, log
-
-
-def _fresh(data: QpData) -> QpData:
-    d = QpData(data.h, data.g, data.xl, data.xu)
-    d.lo[:], d.hi[:] = data.lo, data.hi
-    return d
 
 
 def _kkt_ok(d: QpData, x: np.ndarray, tol: float = 1e-7) -> bool:
@@ -114,7 +53,7 @@ def _kkt_ok(d: QpData, x: np.ndarray, tol: float = 1e-7) -> bool:
 def test_recorded_qps_exercise_every_constraint(recorded) -> None:
     data, log = recorded
     ref = DaqpSolver()
-    d = _fresh(data)
+    d = fresh(data)
     ref.setup(d)
     m = 4
     active = {"du": 0, "u": 0, "y": 0, "slack": 0}
@@ -137,7 +76,7 @@ def test_warm_path_and_piqp_agree_with_daqp(recorded) -> None:
     data, log = recorded
     solvers = {"warm": WarmStartSolver(PiqpSolver(max_iter=100)), "piqp": PiqpSolver(max_iter=100),
                "daqp": DaqpSolver()}
-    datas = {k: _fresh(data) for k in solvers}
+    datas = {k: fresh(data) for k in solvers}
     for k, s in solvers.items():
         s.setup(datas[k])
     worst = {"warm": 0.0, "piqp": 0.0}

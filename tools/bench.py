@@ -9,8 +9,9 @@ minutes (20 s per loop measurement, 60 s at 1 kHz for the default strategy and f
 cyclictest). Every comparison runs its alternatives in this one process (cyclictest as a
 child), interleaved in rounds, and reports medians, p99 and maxima and the ratio to
 maglev_rt's per round. The numbers belong to the machine they ran on (``machine`` in the
-JSON). The pieces live in :mod:`tools.bench_solvers` (QP solvers, recording, replay,
-scaling), :mod:`tools.bench_exact` (the certified reference optimum),
+JSON). The pieces live in :mod:`tools.qp_sequence` (the recorded QPs),
+:mod:`tools.bench_solvers` (QP solvers, replay, scaling),
+:mod:`tools.bench_exact` (the certified reference optimum),
 :mod:`tools.bench_loop` (loop, cyclictest, back-to-back, allocation, simulation speed) and
 :mod:`tools.bench_report` (targets and ``BENCHMARKS.md``).
 """
@@ -36,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from maglev_rt.qp import PATH_FULL, PATH_NAMES, PATH_WARM
-from tools import bench_adapters, bench_loop, bench_solvers
+from tools import bench_adapters, bench_loop, bench_solvers, qp_sequence
 from tools.bench_report import evaluate_targets, keep_analysis, render_markdown
 
 
@@ -173,7 +174,7 @@ def run_qp(plan: Plan, progress: Progress) -> dict[str, Any]:
     """Item 1: the recorded sequence through every solver; accuracy against the exact optimum."""
     names, skipped = bench_adapters.available(plan.solvers)
     progress("recording the QP sequence (closed loop, virtual time)")
-    data, log = bench_solvers.record_sequence(plan.record_s)
+    data, log = qp_sequence.record_sequence(plan.record_s)
     res = bench_solvers.replay(names, data, log, plan.qp_rounds, progress)
     hints = {k: res[k].xs for k in ("quadprog", "piqp") if k in res}
     ref, unverified = bench_solvers.references(data, log, hints, progress)  # type: ignore[arg-type]
@@ -199,7 +200,7 @@ def run_qp(plan: Plan, progress: Progress) -> dict[str, Any]:
     if plan.profile and "maglev_rt" in names:
         progress("profiling maglev_rt's QP over the sequence (cProfile)")
 
-        d = bench_solvers.fresh(data)
+        d = qp_sequence.fresh(data)
         solver = bench_adapters.make("maglev_rt")
         solver.setup(d)
 

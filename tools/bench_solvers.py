@@ -22,86 +22,12 @@ from numpy.typing import NDArray
 from maglev_rt.config import Config, with_overrides
 from maglev_rt.daemon import build_session
 from maglev_rt.mpc import MpcController
-from maglev_rt.qp import SOLVED, DaqpSolver, PiqpSolver, QpData, QpSolver, WarmStartSolver
+from maglev_rt.qp import SOLVED, DaqpSolver, QpData, WarmStartSolver
 from tools.bench_adapters import CvxpyParam, DaqpDirect, make
 from tools.bench_exact import ExactReference, max_violation
+from tools.qp_sequence import PROFILE, QpRecord, Recorder, fresh, run_overrides
 
 FloatArray = NDArray[np.float64]
-QpRecord = tuple[FloatArray, FloatArray, FloatArray]
-
-# ------------------------------------------------------------------ recording
-class Recorder(QpSolver):
-    """Delegates to a real solver; keeps a copy of every QP and of the controller's inputs."""
-
-    def __init__(self, inner: QpSolver) -> None:
-        super().__init__()
-        self.inner = inner
-        self.name = "recorder"
-        self.log: list[QpRecord] = []
-
-    def _setup(self, data: QpData) -> None:
-        self.inner.setup(data)
-
-    def _solve(self) -> int:
-        d = self.data
-        assert d is not None
-        self.log.append((d.f.copy(), d.lo.copy(), d.hi.copy()))
-        st = self.inner.solve()
-        np.copyto(self.x, self.inner.x)
-        self.iterations = self.inner.iterations
-        return st
-
-    def solve(self) -> int:
-        st = super().solve()
-        self.path = self.inner.path
-        return st
-
-    def reset(self) -> None:
-        getattr(self.inner, "reset", lambda: None)()
-
-
-#: 0.85 V steps and reversals (the paper's section 5.2 amplitude).
-PROFILE = [{"t_s": 0.0, "r_v": 0.85}, {"t_s": 0.6, "r_v": -0.85}, {"t_s": 1.2, "r_v": 0.5},
-           {"t_s": 1.8, "r_v": -0.6}, {"t_s": 2.4, "r_v": 0.0}]
-_SMALL = [{"t_s": 0.0, "r_v": 0.3}, {"t_s": 0.5, "r_v": -0.3}, {"t_s": 1.0, "r_v": 0.0}]
-#: (noise V, |y| limit V, (u_min, u_max) V, profile): rate, input and output limits each
-#: active in part of the sequence (a narrowed u range makes the input constraint bind).
-RUNS = [(0.0, 0.9, (-3.0, 5.0), PROFILE), (0.01, 0.9, (-3.0, 5.0), PROFILE),
-        (0.005, 0.95, (2.1, 3.1), _SMALL), (0.01, 0.35, (2.1, 3.1), _SMALL)]
-
-
-def run_overrides(noise: float, y_lim: float, u_range: tuple[float, float],
-                  profile: list[dict[str, float]], seed: int) -> dict[str, Any]:
-    """Config overrides of one recording run."""
-    return {"rig.u_min_v": u_range[0], "rig.u_max_v": u_range[1], "safety.safe_u_v": u_range[0],
-            "reference.profile": profile, "reference.repeat": True,
-            "controller.y_min_v": -y_lim, "controller.y_max_v": y_lim,
-            "hal.sim.noise_std_v": noise, "hal.sim.seed": seed,
-            "estimator.kind": "kalman", "estimator.measurement_std_v": max(noise, 1e-3),
-            "safety.y_min_v": -2.0, "safety.y_max_v": 2.0, "safety.landing_y_v": 0.0}
-
-
-def record_sequence(seconds_per_run: float) -> tuple[QpData, list[QpRecord]]:
-    """QPs from closed-loop virtual-time runs of the daemon (default config, 200 Hz)."""
-    log: list[QpRecord] = []
-    data: QpData | None = None
-    for seed, (noise, y_lim, u_range, profile) in enumerate(RUNS):
-        cfg = with_overrides(Config(), run_overrides(noise, y_lim, u_range, profile, seed))
-        rec = Recorder(WarmStartSolver(PiqpSolver(max_iter=100)))
-        s = build_session(cfg, "virtual", seconds_per_run, solver=rec)
-        s.run()
-        log += rec.log
-        data = s.controller.qp
-    assert data is not None
-    return data, log
-
-
-def fresh(data: QpData) -> QpData:
-    """A new :class:`QpData` with the same structure (and current bounds)."""
-    d = QpData(data.h, data.g, data.xl, data.xu)
-    d.f[:], d.lo[:], d.hi[:] = data.f, data.lo, data.hi
-    return d
-
 
 # -------------------------------------------------------------------- replay
 @dataclass
