@@ -7,7 +7,9 @@ per-cycle statistics. Definitions (issue 2): ``e = r - y``; overshoot ``100 (max
 step`` floored at 0; settling = first time after which ``|e|`` stays within 2 % of the
 step; rise = 10 % to 90 %; ``ss_error_v`` = mean ``e`` over the last 0.2 s; ``rms_error_v``
 = rms ``e`` from 0.5 s to the end; diverged = ``y`` leaves [-2, 2] V (or the gap reaches
-0) and the run stops there.
+0) and the run stops there. ``y`` is the plant's true output; with sensor noise (section
+5.4) the rms error of the noisy reading, which includes the noise itself, is reported
+beside it as ``rms_error_measured_v`` (the other reading of "y").
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from hal.base import Device, Sample
 from maglev_rt.config import Config, with_overrides
 from maglev_rt.daemon import build_session
 
@@ -87,6 +90,7 @@ class Trace:
     u_v: NDArray[np.float64]
     du_cmd_v: NDArray[np.float64]
     diverged_at_s: float | None
+    y_meas_v: NDArray[np.float64]
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -112,13 +116,44 @@ def scenario_config(sc: Scenario, base: Config, seed: int = 0,
     return with_overrides(base, ov, f"scenario {sc.id}")
 
 
+class _TrueOutputTap(Device):
+    """Passes the simulated rig through and keeps its true (noise-free) output per read."""
+
+    def __init__(self, rig: Device, capacity: int) -> None:
+        self.rig = rig
+        self.y_true_v = np.full(capacity, np.nan)
+        self.n = 0
+
+    def open(self) -> None:
+        self.rig.open()
+
+    def read(self, out: Sample) -> None:
+        self.rig.read(out)
+        if self.n < self.y_true_v.size:
+            self.y_true_v[self.n] = self.rig.y_true_v  # type: ignore[attr-defined]
+        self.n += 1
+
+    def write(self, u_v: float) -> None:
+        self.rig.write(u_v)
+
+    def close(self) -> None:
+        self.rig.close()
+
+
 def run_once(cfg: Config, duration_s: float) -> Trace:
-    """Run one configuration in virtual time; the trace up to ``duration_s`` or divergence."""
+    """Run one configuration in virtual time; the trace up to ``duration_s`` or divergence.
+
+    ``Trace.y_v`` is the plant's true output (what the metrics judge), ``y_meas_v`` the
+    sensor reading the controller saw (they differ only with sensor noise).
+    """
     session = build_session(cfg, "virtual", duration_s)
+    tap = _TrueOutputTap(session.device, session.stats.capacity)
+    session.loop.device = tap  # one read per cycle: row k of the stats is read k
     session.run()
     st = session.stats
     t = st.retained("t_s")
-    y = st.retained("y_v")
+    y_meas = st.retained("y_v")
+    y = tap.y_true_v[:t.size]
     keep = t < duration_s - 1e-9
     out = np.flatnonzero(keep & ~((y >= -2.0) & (y <= 2.0)))
     diverged_at = float(t[out[0]]) if out.size else None
@@ -126,7 +161,7 @@ def run_once(cfg: Config, duration_s: float) -> Trace:
         keep &= np.arange(t.size) <= out[0]
     sel = {k: st.retained(k)[keep] for k in ("u_cmd_v", "u_v", "du_cmd_v", "r_v")}
     return Trace(t[keep], y[keep], sel["r_v"], sel["u_cmd_v"], sel["u_v"], sel["du_cmd_v"],
-                 diverged_at, {"summary_fault": session.supervisor.fault_reason})
+                 diverged_at, y_meas[keep], {"summary_fault": session.supervisor.fault_reason})
 
 
 def trace_metrics(tr: Trace, step_v: float, rms_from_s: float = 0.5) -> dict[str, Any]:
@@ -138,7 +173,7 @@ def trace_metrics(tr: Trace, step_v: float, rms_from_s: float = 0.5) -> dict[str
                          "max_abs_du_v": float(np.max(np.abs(tr.du_cmd_v)))}
     if diverged:
         m.update(overshoot_pct=None, settling_s=None, rise_s=None, ss_error_v=None,
-                 rms_error_v=None)
+                 rms_error_v=None, rms_error_measured_v=None)
         return m
     r = step_v
     m["overshoot_pct"] = max(0.0, 100.0 * (float(tr.y_v.max()) - r) / step_v)
@@ -158,6 +193,9 @@ def trace_metrics(tr: Trace, step_v: float, rms_from_s: float = 0.5) -> dict[str
     m["ss_error_v"] = float(np.mean(e[last]))
     tail = tr.t_s >= rms_from_s
     m["rms_error_v"] = float(np.sqrt(np.mean(e[tail] ** 2)))
+    # the other reading of "y": the noisy sensor reading (includes the noise itself)
+    e_meas = (tr.r_v - tr.y_meas_v)[tail]
+    m["rms_error_measured_v"] = float(np.sqrt(np.mean(e_meas ** 2)))
     return m
 
 
@@ -167,7 +205,7 @@ def mean_metrics(runs: list[dict[str, Any]]) -> dict[str, Any]:
     times = [r["diverged_at_s"] for r in runs if r["diverged_at_s"] is not None]
     out["diverged_at_s"] = min(times) if times else None
     for k in ("overshoot_pct", "settling_s", "rise_s", "ss_error_v", "first_du_v",
-              "max_abs_du_v", "rms_error_v"):
+              "max_abs_du_v", "rms_error_v", "rms_error_measured_v"):
         vals = [r[k] for r in runs if r[k] is not None]
         out[k] = float(np.mean(vals)) if vals and len(vals) == len(runs) else None
     out["diverged_runs"] = sum(r["diverged"] for r in runs)

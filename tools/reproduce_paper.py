@@ -138,8 +138,10 @@ def evaluate_claims(m: dict[str, dict[str, Any]], tr: dict[str, Trace]) -> list[
     add("5.4", "sensor noise (0.01 V) with the numerical derivative degrades tracking",
         f"rms error 0.5 s..end: {_fmt(r1)} V vs {_fmt(clean)} V noise-free",
         r1 is not None and clean is not None and r1 > 3 * clean)
+    meas = [m[f"5.4-rho{r}"]["rms_error_measured_v"] for r in (1, 10, 100)]
     add("5.4", "a larger rho partly compensates",
-        f"rms error rho = 1, 10, 100: {_fmt(r1)}, {_fmt(r10)}, {_fmt(r100)} V",
+        f"rms error of the true output, rho = 1, 10, 100: {_fmt(r1)}, {_fmt(r10)}, "
+        f"{_fmt(r100)} V (of the noisy reading: " + ", ".join(_fmt(v) for v in meas) + " V)",
         r10 is not None and r100 is not None and r1 is not None and r10 < r1 and r100 < r1,
         "criterion: rho = 10 and rho = 100 both below rho = 1")
     return claims
@@ -197,7 +199,7 @@ def _plots(out: Path, tr: dict[str, Trace], m: dict[str, dict[str, Any]]) -> Non
     fig("fig5.png", "Fig. 5: +0.2 V step, K 10 % below nominal",
         [("5.3-etanone", "no integral action", "-"), ("5.3-eta0.05", "eta = 0.05", "-"),
          ("5.3-eta0.1", "eta = 0.1", "-"), ("5.3-eta0.2", "eta = 0.2", "-")])
-    fig("fig6.png", "Fig. 6: noise 0.01 V, speed by numerical derivative (seed 0)",
+    fig("fig6.png", "Fig. 6: noise 0.01 V, speed by numerical derivative (true output, seed 0)",
         [("5.1-N20-M4", "no noise, rho = 1", "k-"), ("5.4-rho1", "rho = 1", "-"),
          ("5.4-rho10", "rho = 10", "-"), ("5.4-rho100", "rho = 100", "-"),
          ("5.4-kalman-rho1", "Kalman filter, rho = 1", "--")])
@@ -266,6 +268,9 @@ def _report(out: Path, cfg: Config, claims: list[dict[str, Any]],
               "include that drop. A larger eta removes the offset faster at first; eta = 0.2 "
               "overshoots more and its last entry into the 2 % band is not earlier than "
               "eta = 0.1's.",
+              "- Section 5.4 judges the plant's true output y (the noisy reading's rms error, "
+              "which contains the 0.01 V noise itself, is given beside it; both readings "
+              "order the three rho the same way).",
               "- Section 5.4 is a mean over "
               f"{scen[-1][0].seeds} noise seeds; the Kalman filter (not in the paper) is "
               "shown for comparison.", ""]
