@@ -192,7 +192,10 @@ class Supervisor:
         """A HAL read error counts as a bad sample; a write error is a fault at once."""
         if where == "read":
             self._bad += 1
-            if self._bad >= self.limits.bad_sensor_samples:
+            if self.state in (RAMP_DOWN, SAFE):  # already going safe: not a new fault
+                if self._bad == self.limits.bad_sensor_samples:
+                    self.note("info", f"HAL read error during {STATE_NAMES[self.state]}: {err}")
+            elif self._bad >= self.limits.bad_sensor_samples:
                 self.fault(f"HAL read error x{self._bad}: {err}", sensor_trusted=False)
         else:
             self.fault(f"HAL write error: {err}", sensor_trusted=False)

@@ -194,3 +194,15 @@ def test_steady_state_loop_body_allocates_nothing() -> None:
     assert now - base < 1024, f"{now - base} bytes kept over 3000 cycles"
     assert peak - base < 8192, f"peak {peak - base} bytes"
     assert len(s.supervisor.events) == 1  # only the start transition
+
+
+def test_read_errors_while_ramping_down_after_a_normal_stop_are_not_a_fault() -> None:
+    cfg = with_overrides(Config(), {"safety.landing_timeout_s": 0.01})
+    s = build_session(cfg, "virtual", 1.0)
+    s.device.inject_fault("read_error", after_reads=205)  # type: ignore[attr-defined]
+    s.run()
+    assert_written_within_limits(s)
+    assert s.exit_code == EXIT_OK and s.supervisor.state == SAFE
+    assert s.stats.retained("u_v")[-1] == cfg.safety.safe_u_v
+    assert any(e.kind == "info" and "HAL read error during ramp_down" in e.reason
+               for e in s.supervisor.events)
