@@ -68,6 +68,14 @@ class Estimator(ABC):
         Sets ``x_hat = [y_v, 0, 0]``.
         """
 
+    def predict(self, u_applied_prev_v: float) -> None:
+        """No new measurement this sample (a stale read): advance the estimate without one.
+
+        The default extrapolates ``y`` with the current rate and keeps the rate; the
+        Kalman filter uses its model. Allocates nothing.
+        """
+        self.x_hat[0] += self.x_hat[1] * self.period_s
+
     @abstractmethod
     def update(self, y_v: float, u_applied_prev_v: float) -> None:
         """Take the new measurement ``y_v`` (V, absolute) and the input ``u_applied_prev_v``
@@ -106,6 +114,12 @@ class DerivativeEstimator(Estimator):
         self.x_hat[1] = (y - self._y_prev_v) * self._inv_period
         self._y_prev_v = y
 
+    def predict(self, u_applied_prev_v: float) -> None:
+        """No new sample: extrapolate ``y`` with the last rate; the next derivative is taken
+        against this extrapolation, so a missing sample does not show as a zero speed."""
+        self.x_hat[0] += self.x_hat[1] * self.period_s
+        self._y_prev_v = float(self.x_hat[0])
+
 
 class TrueStateSource(Protocol):
     """Anything exposing the true state of a simulated plant (``hal.sim.SimRig`` does)."""
@@ -141,6 +155,9 @@ class OracleEstimator(Estimator):
     def update(self, y_v: float, u_applied_prev_v: float) -> None:
         self.x_hat[0] = self.source.y_true_v
         self.x_hat[1] = self.source.ydot_true_v_per_s
+
+    def predict(self, u_applied_prev_v: float) -> None:
+        self.update(0.0, u_applied_prev_v)
 
 
 def solve_riccati_iteration(
@@ -325,6 +342,17 @@ class KalmanEstimator(Estimator):
         ) = phi3.tolist()
         self._g0, self._g1, self._g2 = gam3.tolist()
         self._l0, self._l1, self._l2 = l3.tolist()
+        # prediction only (a stale sample): z+ = F z + G du, padded the same way
+        f3 = np.zeros((3, 3))
+        f3[:n, :n] = f
+        g3 = np.zeros(3)
+        g3[:n] = np.asarray(g).reshape(-1)
+        (
+            (self._f00, self._f01, self._f02),
+            (self._f10, self._f11, self._f12),
+            (self._f20, self._f21, self._f22),
+        ) = f3.tolist()
+        self._b0, self._b1, self._b2 = g3.tolist()
         self._z0 = 0.0
         self._z1 = 0.0
         self._z2 = 0.0
@@ -352,6 +380,19 @@ class KalmanEstimator(Estimator):
         n0 = self._p00 * z0 + self._p01 * z1 + self._p02 * z2 + self._g0 * du + self._l0 * dy
         n1 = self._p10 * z0 + self._p11 * z1 + self._p12 * z2 + self._g1 * du + self._l1 * dy
         n2 = self._p20 * z0 + self._p21 * z1 + self._p22 * z2 + self._g2 * du + self._l2 * dy
+        self._z0, self._z1, self._z2 = n0, n1, n2
+        x = self.x_hat
+        x[0] = n0 + self.y_bar_v
+        x[1] = n1
+        x[2] = n2
+
+    def predict(self, u_applied_prev_v: float) -> None:
+        """No new measurement: the model's one-step prediction with the applied input."""
+        du = float(u_applied_prev_v) - self.u_bar_v
+        z0, z1, z2 = self._z0, self._z1, self._z2
+        n0 = self._f00 * z0 + self._f01 * z1 + self._f02 * z2 + self._b0 * du
+        n1 = self._f10 * z0 + self._f11 * z1 + self._f12 * z2 + self._b1 * du
+        n2 = self._f20 * z0 + self._f21 * z1 + self._f22 * z2 + self._b2 * du
         self._z0, self._z1, self._z2 = n0, n1, n2
         x = self.x_hat
         x[0] = n0 + self.y_bar_v

@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 import time
 
-from hal.base import Device, HalError, Sample
+from hal.base import STATUS_OK, Device, HalError, Sample
 from maglev_rt.actuator import ActuatorLimiter
 from maglev_rt.clock import Clock
 from maglev_rt.deadline import OK, DeadlineMonitor
@@ -147,8 +147,10 @@ class ControlLoop:
                 self.controller.reset()
                 self.backup.reset()
                 self.r_v = y
-            else:
+            elif sample.status == STATUS_OK:
                 est.update(y, self.limiter.u_v)
+            else:  # stale but within the timeout: no new measurement to correct with
+                est.predict(self.limiter.u_v)
         p2 = _perf_ns()
 
         # control

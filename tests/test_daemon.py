@@ -206,3 +206,15 @@ def test_read_errors_while_ramping_down_after_a_normal_stop_are_not_a_fault() ->
     assert s.stats.retained("u_v")[-1] == cfg.safety.safe_u_v
     assert any(e.kind == "info" and "HAL read error during ramp_down" in e.reason
                for e in s.supervisor.events)
+
+
+@pytest.mark.parametrize("kind", ["derivative", "kalman"])
+def test_a_few_stale_samples_are_bridged_by_prediction(kind: str) -> None:
+    cfg = with_overrides(Config(), {"estimator.kind": kind})
+    s = build_session(cfg, "virtual", 2.0)
+    s.device.inject_fault("stale", after_reads=205, count=2)  # type: ignore[attr-defined]
+    s.run()
+    assert s.exit_code == EXIT_OK and not s.supervisor.fault_reason
+    ydot = s.stats.retained("ydot_v_per_s")
+    # the step at t = 1 s has the sphere moving at 205, 206: no zero-speed glitch
+    assert abs(ydot[205]) > 0.1 and abs(ydot[206]) > 0.1

@@ -232,3 +232,27 @@ def test_reset_and_derived_model() -> None:
     for _ in range(100):
         est.update(0.5, m.u_bar_v)  # at rest at the operating point: stays there
     np.testing.assert_allclose(est.x_hat, [0.5, 0.0, 0.0], atol=1e-12)
+
+
+@pytest.mark.parametrize("disturbance", [False, True])
+def test_kalman_predict_is_the_model_step_without_a_measurement(
+    model: LinearModel, disturbance: bool
+) -> None:
+    k = KalmanEstimator(model, disturbance=disturbance)
+    k.reset(0.05, model.u_bar_v)
+    k.update(0.06, model.u_bar_v + 0.1)
+    n = k.f.shape[0]
+    z = np.array([k.x_hat[0] - model.y_bar_v, k.x_hat[1], k.x_hat[2]])[:n]
+    k.predict(model.u_bar_v + 0.2)
+    want = k.f @ z + np.asarray(k.g).reshape(-1) * 0.2
+    np.testing.assert_allclose(k.x_hat[:n] - [model.y_bar_v, 0.0, 0.0][:n], want, atol=1e-12)
+
+
+def test_derivative_predict_extrapolates_and_keeps_the_rate() -> None:
+    d = DerivativeEstimator(PERIOD_S)
+    d.reset(0.0, 0.0)
+    d.update(0.01, 0.0)  # 2 V/s
+    d.predict(0.0)  # a stale sample: no zero-speed glitch
+    assert d.x_hat[1] == pytest.approx(2.0) and d.x_hat[0] == pytest.approx(0.02)
+    d.update(0.03, 0.0)
+    assert d.x_hat[1] == pytest.approx(2.0)
