@@ -187,14 +187,41 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.duration is not None and not args.duration > 0:
         print(f"--duration {args.duration}: must be > 0", file=sys.stderr)
         return EXIT_USAGE
+    real = args.clock == "real"
+    server = None
+    printer = None
+    lp = cfg.loop
+    # The control socket comes first: a second daemon on the same socket is refused before
+    # it touches the device. Its callbacks see the session once it exists.
+    live: dict[str, Any] = {}
+    if real:
+        from maglev_rt.control_socket import ControlSocketServer
+
+        def status() -> dict[str, Any]:
+            return _status_snapshot(live["s"]) if "s" in live else {"state": "opening device"}
+
+        def setpoint(r_v: float) -> str | None:
+            return live["setpoint"](r_v) if "s" in live else "setpoint refused: not running yet"
+
+        def stop() -> None:
+            if "s" in live:
+                live["s"].loop.stop_request = "ctl stop command"
+
+        server = ControlSocketServer(cfg.control.socket_path, status, setpoint, stop)
+        try:
+            server.start()
+        except OSError as e:
+            print(f"maglev-rt: control socket: {e}", file=sys.stderr)
+            return EXIT_USAGE
     try:
         session = build_session(cfg, args.clock, args.duration)
-    except DeviceStartError as e:
+    except (DeviceStartError, ValueError) as e:
         print(f"maglev-rt: {e}", file=sys.stderr)
-        return EXIT_DEVICE
-    except ValueError as e:
-        print(f"maglev-rt: {e}", file=sys.stderr)
-        return EXIT_USAGE
+        if server is not None:
+            server.close()
+        return EXIT_DEVICE if isinstance(e, DeviceStartError) else EXIT_USAGE
+    live["setpoint"] = _setpoint_fn(session)
+    live["s"] = session
     from maglev_rt.telemetry import TelemetryError, start_telemetry
 
     try:
@@ -202,27 +229,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     except TelemetryError as e:
         print(f"maglev-rt: {e}", file=sys.stderr)
         session.device.close()
+        if server is not None:
+            server.close()
         return EXIT_USAGE
-    real = args.clock == "real"
-    server = None
-    printer = None
-    lp = cfg.loop
-    if real:
-        from maglev_rt.control_socket import ControlSocketServer
-
-        def stop() -> None:
-            session.loop.stop_request = "ctl stop command"
-
-        server = ControlSocketServer(cfg.control.socket_path, lambda: _status_snapshot(session),
-                                     _setpoint_fn(session), stop)
-        try:
-            server.start()
-        except OSError as e:
-            print(f"maglev-rt: control socket: {e}", file=sys.stderr)
-            session.device.close()
-            if telemetry is not None:
-                telemetry.close()
-            return EXIT_USAGE
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
         session.loop.stop_request = f"signal {signal.Signals(signum).name}"

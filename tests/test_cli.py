@@ -17,8 +17,8 @@ ROOT = Path(__file__).resolve().parents[1]
 EXE = [sys.executable, "-m", "maglev_rt.cli"]
 
 
-def write_config(tmp: Path, extra: str = "") -> Path:
-    p = tmp / "cfg.toml"
+def write_config(tmp: Path, extra: str = "", name: str = "cfg.toml") -> Path:
+    p = tmp / name
     p.write_text(f'[control]\nsocket_path = "{tmp / "ctl.sock"}"\n'
                  "[telemetry]\nenabled = false\n" + extra)
     return p
@@ -127,3 +127,25 @@ def test_virtual_clock_run_is_fast_and_reports(tmp_path: Path) -> None:
     assert r.returncode == 0, r.stdout + r.stderr
     d = json.loads(stats.read_text())
     assert d["clock"] == "virtual" and d["cycles"] >= 4000 and d["final_state"] == "safe"
+
+
+def test_second_daemon_on_the_same_socket_is_refused_before_touching_its_device(
+        tmp_path: Path) -> None:
+    cfg = write_config(tmp_path)
+    first = start(cfg, "--duration", "20", "--quiet")
+    try:
+        wait_for(tmp_path / "ctl.sock")
+        # same socket, and a device that would fail loudly if it were opened
+        second_cfg = write_config(tmp_path, '[hal]\nbackend = "daq"\n'
+                                  '[hal.daq]\ndevice = "/dev/nonexistent-comedi"\n',
+                                  name="second.toml")
+        r = subprocess.run([*EXE, "run", "--config", str(second_cfg), "--duration", "1"],
+                           cwd=ROOT, capture_output=True, text=True, timeout=30)
+        assert r.returncode == 2, r.stderr
+        assert "control socket" in r.stderr and "nonexistent-comedi" not in r.stderr
+        assert ctl(cfg, "stop").returncode == 0  # the first daemon is untouched
+        out, _ = first.communicate(timeout=30)
+        assert first.returncode == 0, out
+    finally:
+        if first.poll() is None:
+            first.kill()
