@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -159,7 +159,6 @@ class Session:
     stats: CycleStats
     loop: ControlLoop
     wall_s: float = 0.0
-    extra: dict[str, Any] = field(default_factory=dict)
 
     def run(self) -> None:
         """Run to the safe state; the device is closed afterwards, whatever happens."""

@@ -18,7 +18,7 @@ import time
 from hal.base import STATUS_OK, Device, HalError, Sample
 from maglev_rt.actuator import ActuatorLimiter
 from maglev_rt.clock import Clock
-from maglev_rt.deadline import OK, DeadlineMonitor
+from maglev_rt.deadline import OK, REASON_NAMES, DeadlineMonitor
 from maglev_rt.estimator import Estimator
 from maglev_rt.mpc import MpcController
 from maglev_rt.qp import PATH_FALLBACK, PATH_UNCONSTRAINED
@@ -167,7 +167,7 @@ class ControlLoop:
             if state == RUNNING:
                 r = self.reference.value((wake_ns - self._t0_ns) * 1e-9)
             else:
-                r = sup.landing_reference(self.r_v, wake_ns)
+                r = sup.landing_reference(self.r_v)
             self.r_v = r
             if sup.landing_backup and state == LANDING:
                 ctrl = self.backup
@@ -209,7 +209,7 @@ class ControlLoop:
         # books
         if state == RUNNING and self.monitor.end_cycle(reason, p4 - p0):
             sup.fault(f"deadline: {self.monitor.streak} consecutive QP misses/failures "
-                      f"(last reason {reason})", sensor_trusted=True)
+                      f"(last: {REASON_NAMES[reason]})", sensor_trusted=True)
         if state == LANDING and ok:
             sup.check_landing(y, r, wake_ns)
         elif state == RAMP_DOWN:

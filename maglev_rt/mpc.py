@@ -182,7 +182,7 @@ class MpcController:
         n_pred, n_ctrl = settings.prediction_horizon, settings.control_horizon
         self.integral = settings.eta > 0.0
         a, b, c, h = augmented_model(model, settings.eta)
-        self.a, self.b, self.c, self.h_r = a, b, c, h
+        self.c = c
         p_a, q_a = condensed(a, b, c, n_pred, n_ctrl)
         ny = c.shape[0]
         if self.integral:

@@ -200,7 +200,7 @@ class Supervisor:
         else:
             self.fault(f"HAL write error: {err}", sensor_trusted=False)
 
-    def landing_reference(self, r_v: float, now_ns: int) -> float:
+    def landing_reference(self, r_v: float) -> float:
         """The reference during ``landing``: ``r_v`` moved toward ``landing_y_v`` at
         ``landing_rate_v_per_s``."""
         lim = self.limits

@@ -14,7 +14,7 @@ beside it as ``rms_error_measured_v`` (the other reading of "y").
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -91,7 +91,6 @@ class Trace:
     du_cmd_v: NDArray[np.float64]
     diverged_at_s: float | None
     y_meas_v: NDArray[np.float64]
-    extra: dict[str, Any] = field(default_factory=dict)
 
 
 def scenario_config(sc: Scenario, base: Config, seed: int = 0,
@@ -161,7 +160,7 @@ def run_once(cfg: Config, duration_s: float) -> Trace:
         keep &= np.arange(t.size) <= out[0]
     sel = {k: st.retained(k)[keep] for k in ("u_cmd_v", "u_v", "du_cmd_v", "r_v")}
     return Trace(t[keep], y[keep], sel["r_v"], sel["u_cmd_v"], sel["u_v"], sel["du_cmd_v"],
-                 diverged_at, y_meas[keep], {"summary_fault": session.supervisor.fault_reason})
+                 diverged_at, y_meas[keep])
 
 
 def trace_metrics(tr: Trace, step_v: float, rms_from_s: float = 0.5) -> dict[str, Any]:
