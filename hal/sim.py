@@ -4,7 +4,7 @@ What is simulated
 -----------------
 * **Plant**: the nonlinear eq. (3) of the paper, ``y'' = gamma g - K i^2 gamma^3 /
   (m (y - y0)^2)`` with ``i = max(rho_i u + i0, 0)`` (the same formula as
-  :func:`maglev_rt.plant.accel_v_per_s2`, with ``K`` multiplied by ``k_scale`` for model
+  :func:`maglev_rt.control.plant.accel_v_per_s2`, with ``K`` multiplied by ``k_scale`` for model
   mismatch; inlined with precomputed constants for speed, a test checks they agree).
   Integrated with classical RK4 in sub-steps of at most ``max_step_s`` from the last
   integration time to ``now_ns()`` on every :meth:`SimRig.read` and :meth:`SimRig.write`,
@@ -37,7 +37,7 @@ Time origin and initial state
 The simulation starts at the first :meth:`SimRig.open` (``t_s = 0``), at rest
 (``ydot = initial_ydot_v_per_s``, default 0) at ``initial_y_v`` with the driver output at
 ``initial_u_v``. ``initial_u_v=None`` means the *nominal* equilibrium input
-:func:`maglev_rt.plant.equilibrium_u_v` of ``params`` at ``initial_y_v``, without
+:func:`maglev_rt.control.plant.equilibrium_u_v` of ``params`` at ``initial_y_v``, without
 ``k_scale``: the paper starts every run "at rest at y = 0 with u = u_bar", and with a
 mismatched plant (section 5.3) that input does not hold the sphere. Time while the device
 is closed keeps running: a re-``open`` integrates the gap with the held input.
@@ -64,7 +64,7 @@ The physics advances on every read and write whatever the fault.
 
 Real-time discipline: :meth:`SimRig.read` and :meth:`SimRig.write` do plain float
 arithmetic and fill the caller's :class:`~hal.base.Sample`; no arrays or other objects
-survive a call (tested with ``tracemalloc``). ``hal`` imports only ``maglev_rt.plant``.
+survive a call (tested with ``tracemalloc``). ``hal`` imports only ``maglev_rt.control.plant``.
 """
 
 from __future__ import annotations
@@ -84,7 +84,7 @@ from hal.base import (
     NowNs,
     Sample,
 )
-from maglev_rt.plant import PlantParams, equilibrium_u_v
+from maglev_rt.control.plant import PlantParams, equilibrium_u_v
 
 #: Actuator models of :class:`SimRig`.
 ACTUATOR_MODES = ("continuous-slew", "per-sample-limiter")

@@ -113,7 +113,7 @@ class _StatusPrinter(threading.Thread):
     def run(self) -> None:
         import numpy as np
 
-        from maglev_rt.supervisor import STATE_NAMES
+        from maglev_rt.runtime.supervisor import STATE_NAMES
 
         s = self.session
         st = s.stats
@@ -136,7 +136,7 @@ class _StatusPrinter(threading.Thread):
 
 def _status_snapshot(session: Any) -> dict[str, Any]:
     """What ``ctl status`` shows (read from the ring, on the socket thread)."""
-    from maglev_rt.supervisor import STATE_NAMES
+    from maglev_rt.runtime.supervisor import STATE_NAMES
 
     st = session.stats
     n = st.count
@@ -159,7 +159,7 @@ def _setpoint_fn(session: Any) -> Any:
         if not math.isfinite(r_v) or not lo <= r_v <= hi:
             return (f"setpoint {r_v} V refused: must be within [{lo}, {hi}] V (the output "
                     "limits and the safety envelope)")
-        from maglev_rt.supervisor import RUNNING
+        from maglev_rt.runtime.supervisor import RUNNING
 
         if session.supervisor.state != RUNNING:
             return "setpoint refused: the controller is not running"
@@ -171,14 +171,14 @@ def _setpoint_fn(session: Any) -> Any:
 
 def cmd_run(args: argparse.Namespace) -> int:
     """``run``: the daemon."""
-    from maglev_rt.daemon import (
+    from maglev_rt.runtime.rt import apply_realtime, release_realtime
+    from maglev_rt.runtime.session import (
         EXIT_DEVICE,
         EXIT_USAGE,
         DeviceStartError,
         build_session,
         summarise,
     )
-    from maglev_rt.rt import apply_realtime, release_realtime
 
     src = _config_path(args.config)
     cfg = _load(src)
@@ -195,7 +195,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     # it touches the device. Its callbacks see the session once it exists.
     live: dict[str, Any] = {}
     if real:
-        from maglev_rt.control_socket import ControlSocketServer
+        from maglev_rt.services.control_server import ControlSocketServer
 
         def status() -> dict[str, Any]:
             return _status_snapshot(live["s"]) if "s" in live else {"state": "opening device"}
@@ -222,7 +222,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         return EXIT_DEVICE if isinstance(e, DeviceStartError) else EXIT_USAGE
     live["setpoint"] = _setpoint_fn(session)
     live["s"] = session
-    from maglev_rt.telemetry import TelemetryError, start_telemetry
+    from maglev_rt.services.telemetry import TelemetryError, start_telemetry
 
     try:
         telemetry = start_telemetry(session, args.record, args.no_record)
@@ -307,7 +307,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "run":
         return cmd_run(args)
     if args.command == "ctl":
-        from maglev_rt.control_socket import ctl_main
+        from maglev_rt.services.control_server import ctl_main
 
         rest = list(args.args)
         cfg_path = None
@@ -324,7 +324,7 @@ def main(argv: list[str] | None = None) -> int:
 
         return emulate_main(list(args.args))
     if args.command == "view":
-        from maglev_rt.viewer import main as view_main
+        from maglev_rt.services.viewer import main as view_main
 
         return view_main(list(args.args))
     return 2

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from maglev_rt.qp import QpData
+from maglev_rt.control.qp import QpData
 from tools import bench
 from tools.bench_adapters import SOLVERS, DaqpDirect, available
 from tools.bench_exact import ExactReference, bareiss_adjugate

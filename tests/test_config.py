@@ -21,7 +21,7 @@ from maglev_rt.config import (
     load_config,
     parse_config,
 )
-from maglev_rt.plant import PlantParams
+from maglev_rt.control.plant import PlantParams
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "config.toml"
@@ -436,7 +436,7 @@ def test_printed_config_round_trips(path: str, m_kg: float, seed: int, cpus: lis
 
 def test_shipped_1khz_example_loads_and_tracks_in_virtual_time() -> None:
     from maglev_rt.config import load_config, with_overrides
-    from maglev_rt.daemon import build_session, summarise
+    from maglev_rt.runtime.session import build_session, summarise
 
     cfg = load_config(ROOT / "docs" / "examples" / "1khz.toml")
     assert cfg.loop.period_s == 0.001 and cfg.controller.model == "derived"

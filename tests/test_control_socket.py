@@ -1,4 +1,4 @@
-"""Tests of maglev_rt.control_socket: protocol, file handling, robustness, client and CLI.
+"""Tests of maglev_rt.services.control_server: protocol, file handling, robustness, client and CLI.
 
 Timing: nothing here asserts a tight wall-clock bound. Robustness tests check that another
 client's request *is answered* (within a generous client timeout) while a hostile client
@@ -24,7 +24,7 @@ from typing import Any
 
 import pytest
 
-from maglev_rt.control_socket import (
+from maglev_rt.services.control_server import (
     EXIT_NO_DAEMON,
     EXIT_OK,
     EXIT_REFUSED,
@@ -501,13 +501,14 @@ def test_client_module_is_re_exported_and_does_not_need_the_server() -> None:
     import subprocess
     import sys
 
-    from maglev_rt import control_client, control_socket
+    from maglev_rt.services import control_client
+    from maglev_rt.services import control_server as control_socket
 
     for name in control_client.__all__:
         assert getattr(control_socket, name) is getattr(control_client, name), name
         assert name in control_socket.__all__, name
-    code = ("import sys, maglev_rt.control_client; "
-            "sys.exit('maglev_rt.control_socket' in sys.modules)")
+    code = ("import sys, maglev_rt.services.control_client; "
+            "sys.exit('maglev_rt.services.control_server' in sys.modules)")
     assert subprocess.run([sys.executable, "-c", code], timeout=60).returncode == 0
 
 

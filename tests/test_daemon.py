@@ -10,11 +10,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from maglev_rt.actuator import ActuatorLimiter
 from maglev_rt.config import Config, with_overrides
-from maglev_rt.daemon import EXIT_FAULT, EXIT_OK, Session, build_session, summarise
-from maglev_rt.qp import INFEASIBLE, PATH_FALLBACK, SOLVED, PiqpSolver, QpData, QpSolver
-from maglev_rt.supervisor import LANDING, RAMP_DOWN, SAFE
+from maglev_rt.control.qp import INFEASIBLE, PATH_FALLBACK, SOLVED, PiqpSolver, QpData, QpSolver
+from maglev_rt.runtime.actuator import ActuatorLimiter
+from maglev_rt.runtime.session import EXIT_FAULT, EXIT_OK, Session, build_session, summarise
+from maglev_rt.runtime.supervisor import LANDING, RAMP_DOWN, SAFE
 
 STEP_V = 0.25  # 50 V/s * 5 ms
 SUMMARY_KEYS = {"cycles", "period_s", "duration_s", "deadline_misses", "fallbacks",

@@ -28,7 +28,7 @@ from hal.emulator import (
     main,
 )
 from hal.serial import SerialRig
-from maglev_rt.plant import PlantParams, equilibrium_u_v
+from maglev_rt.control.plant import PlantParams, equilibrium_u_v
 
 REPO = Path(__file__).resolve().parents[1]
 MS = 1_000_000

@@ -1,4 +1,4 @@
-"""Tests of maglev_rt.estimator: derivative, steady-state Kalman filter, factory."""
+"""Tests of maglev_rt.control.estimator: derivative, steady-state Kalman filter, factory."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from maglev_rt.estimator import (
+from maglev_rt.control.estimator import (
     DerivativeEstimator,
     Estimator,
     KalmanEstimator,
@@ -16,7 +16,7 @@ from maglev_rt.estimator import (
     make_estimator,
     solve_riccati_iteration,
 )
-from maglev_rt.plant import LinearModel, PlantParams, prediction_model
+from maglev_rt.control.plant import LinearModel, PlantParams, prediction_model
 
 PERIOD_S = 0.005
 

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from maglev_rt.config import Config, with_overrides
-from maglev_rt.daemon import build_session, summarise
+from maglev_rt.runtime.session import build_session, summarise
 
 ROOT = Path(__file__).resolve().parents[1]
 EXE = [sys.executable, "-m", "maglev_rt.cli"]

@@ -5,9 +5,9 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from maglev_rt import plant as pl
-from maglev_rt.mpc import MpcController, MpcSettings, augmented_model
-from maglev_rt.qp import SOLVED, make_solver
+from maglev_rt.control import plant as pl
+from maglev_rt.control.mpc import MpcController, MpcSettings, augmented_model
+from maglev_rt.control.qp import SOLVED, make_solver
 
 P = pl.PlantParams()
 MODEL = pl.prediction_model(P, 0.0, 0.005, "paper")

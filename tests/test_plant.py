@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from maglev_rt import plant as pl
+from maglev_rt.control import plant as pl
 
 P = pl.PlantParams()
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from maglev_rt.qp import (
+from maglev_rt.control.qp import (
     PATH_FULL,
     PATH_WARM,
     SOLVED,

@@ -10,8 +10,8 @@ import time
 
 import pytest
 
-from maglev_rt.clock import RealClock, VirtualClock
-from maglev_rt.rt import apply_realtime, release_realtime
+from maglev_rt.runtime.clock import RealClock, VirtualClock
+from maglev_rt.runtime.rt import apply_realtime, release_realtime
 
 
 def test_permitted_knobs_are_applied_and_refused_ones_warn_once() -> None:
@@ -34,7 +34,7 @@ def test_permitted_knobs_are_applied_and_refused_ones_warn_once() -> None:
 
 def test_sched_fifo_in_a_child_process() -> None:
     """SCHED_FIFO applies to the calling thread; try it in a child, not in pytest."""
-    code = ("from maglev_rt.rt import apply_realtime; import os;"
+    code = ("from maglev_rt.runtime.rt import apply_realtime; import os;"
             "r = apply_realtime(sched_fifo=True, fifo_priority=10);"
             "print('FIFO' if os.sched_getscheduler(0) == os.SCHED_FIFO else 'OTHER', r.warnings)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

@@ -22,7 +22,7 @@ from hal.base import (
     Sample,
 )
 from hal.sim import FAULT_KINDS, SimRig
-from maglev_rt.plant import PlantParams, accel_v_per_s2, equilibrium_u_v, linearise
+from maglev_rt.control.plant import PlantParams, accel_v_per_s2, equilibrium_u_v, linearise
 
 PERIOD_NS = 5_000_000
 P = PlantParams()
@@ -101,7 +101,7 @@ def test_rk4_converges() -> None:
 
 
 def test_matches_independent_integration_of_plant_accel() -> None:
-    """RK4 + continuous slew vs scipy on maglev_rt.plant.accel_v_per_s2 (with k_scale)."""
+    """RK4 + continuous slew vs scipy on maglev_rt.control.plant.accel_v_per_s2 (with k_scale)."""
     k_scale = 0.95
     pp = P.scaled_k(k_scale)
     rig, clock = make_rig(k_scale=k_scale, initial_y_v=0.0, floor_y_v=None)

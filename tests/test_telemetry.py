@@ -24,11 +24,11 @@ import numpy as np
 import pytest
 
 from maglev_rt.config import Config
-from maglev_rt.daemon import build_session
-from maglev_rt.stats import CycleStats
-from maglev_rt.telemetry import Telemetry, TelemetryError, free_port
-from maglev_rt.telemetry_rerun import BLOCK_COLUMNS, BLUEPRINT_VIEWS, SERIES_COLUMNS
-from maglev_rt.viewer import disable_analytics, rerun_binary, viewer_env
+from maglev_rt.runtime.session import build_session
+from maglev_rt.runtime.stats import CycleStats
+from maglev_rt.services.telemetry import Telemetry, TelemetryError, free_port
+from maglev_rt.services.telemetry_writer import BLOCK_COLUMNS, BLUEPRINT_VIEWS, SERIES_COLUMNS
+from maglev_rt.services.viewer import disable_analytics, rerun_binary, viewer_env
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -309,7 +309,7 @@ def test_ring_drops_are_counted_and_never_torn() -> None:
     assert tel.sent_rows + tel.dropped_rows == st.count
 
     # the loop laps the copy: rows overwritten meanwhile are cut, not sent torn
-    import maglev_rt.telemetry as tm
+    import maglev_rt.services.telemetry as tm
 
     orig = tm._copy_block
 

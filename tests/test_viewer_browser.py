@@ -22,10 +22,10 @@ import numpy as np
 import pytest
 
 from maglev_rt.config import Config
-from maglev_rt.daemon import build_session
-from maglev_rt.telemetry import Telemetry, free_port
-from maglev_rt.telemetry_rerun import STYLE
-from maglev_rt.viewer import open_url
+from maglev_rt.runtime.session import build_session
+from maglev_rt.services.telemetry import Telemetry, free_port
+from maglev_rt.services.telemetry_writer import STYLE
+from maglev_rt.services.viewer import open_url
 from tests.test_telemetry import (
     ROOT,
     LineReader,

@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from maglev_rt.qp import PATH_FULL, PATH_NAMES, PATH_WARM
+from maglev_rt.control.qp import PATH_FULL, PATH_NAMES, PATH_WARM
 from tools import bench_adapters, bench_loop, bench_solvers, qp_sequence
 from tools.bench_report import evaluate_targets, keep_analysis, render_markdown
 
@@ -266,10 +266,10 @@ def run_misc(plan: Plan, progress: Progress) -> dict[str, Any]:
 def telemetry_info() -> dict[str, Any]:
     """What the control thread does for telemetry (nothing, by design, if it has landed)."""
     try:
-        import maglev_rt.telemetry  # noqa: F401
+        import maglev_rt.services.telemetry  # noqa: F401
     except ImportError as e:
         return {"landed": False, "push_us": None,
-                "note": f"maglev_rt.telemetry not importable ({e}): the loop makes no "
+                "note": f"maglev_rt.services.telemetry not importable ({e}): the loop makes no "
                         "per-cycle telemetry call, so its cost on the control thread is 0"}
     return {"landed": True, "push_us": 0.0,
             "note": "0: the control thread makes no telemetry call (a drain thread copies the "

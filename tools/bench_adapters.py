@@ -1,4 +1,4 @@
-"""QP solver adapters: every solver of the comparison as a :class:`~maglev_rt.qp.QpSolver`.
+"""QP solver adapters: every solver of the comparison as a :class:`~maglev_rt.control.qp.QpSolver`.
 
 Each adapter does what its library needs per step (copy bounds into its own arrays,
 assign parameters, ...) inside :meth:`solve`, so the time measured around ``solve()`` is
@@ -30,7 +30,7 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from maglev_rt.qp import (
+from maglev_rt.control.qp import (
     FAILED,
     INFEASIBLE,
     MAX_ITER,

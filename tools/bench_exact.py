@@ -33,7 +33,7 @@ from fractions import Fraction
 import numpy as np
 from numpy.typing import NDArray
 
-from maglev_rt.qp import QpData
+from maglev_rt.control.qp import QpData
 
 FloatArray = NDArray[np.float64]
 ObjArray = NDArray[np.object_]

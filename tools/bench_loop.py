@@ -2,7 +2,7 @@
 
 - :func:`loop_run`: the daemon's loop on the real clock (the CLI's real-time knobs applied
   the same way, telemetry writer thread running as in ``maglev-rt run`` when
-  :mod:`maglev_rt.telemetry` is available), one wake strategy, a few seconds.
+  :mod:`maglev_rt.services.telemetry` is available), one wake strategy, a few seconds.
 - :func:`cyclictest_run`: ``cyclictest`` (Debian ``rt-tests``) for the same period;
   its histogram gives p50/p99/max of its wake latency.
 - :func:`floor_rounds`: both, interleaved in rounds, with per-round ratios.
@@ -29,10 +29,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from maglev_rt.config import Config, with_overrides
-from maglev_rt.daemon import Session, build_session
-from maglev_rt.rt import apply_realtime, release_realtime
-from maglev_rt.stats import percentiles
-from maglev_rt.supervisor import RUNNING
+from maglev_rt.runtime.rt import apply_realtime, release_realtime
+from maglev_rt.runtime.session import Session, build_session
+from maglev_rt.runtime.stats import percentiles
+from maglev_rt.runtime.supervisor import RUNNING
 from tools.bench_solvers import PROFILE
 
 STAGES = ("read_us", "estimate_us", "control_us", "write_us", "compute_us", "qp_us")
@@ -84,7 +84,7 @@ def realtime_knobs(cfg: Config) -> Iterator[list[str]]:
 def _telemetry(session: Session, tmp: str) -> tuple[Any, str]:
     """Start the daemon's telemetry writer (file sink only) if the module has landed."""
     try:
-        from maglev_rt.telemetry import Telemetry
+        from maglev_rt.services.telemetry import Telemetry
 
         return Telemetry(session, record_path=Path(tmp) / "bench.rrd", grpc=False,
                          connect_url="").start(), ""

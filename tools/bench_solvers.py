@@ -1,8 +1,8 @@
 """The QP solvers side by side: a recorded QP sequence, interleaved replays, scaling.
 
-Every solver is a :class:`~maglev_rt.qp.QpSolver` (:mod:`tools.bench_adapters`), so the
+Every solver is a :class:`~maglev_rt.control.qp.QpSolver` (:mod:`tools.bench_adapters`), so the
 same object replays a recorded sequence (:func:`replay`) and plugs into
-:class:`~maglev_rt.mpc.MpcController` for the scaling study (:func:`scaling_point`).
+:class:`~maglev_rt.control.mpc.MpcController` for the scaling study (:func:`scaling_point`).
 """
 
 from __future__ import annotations
@@ -20,9 +20,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from maglev_rt.config import Config, with_overrides
-from maglev_rt.daemon import build_session
-from maglev_rt.mpc import MpcController
-from maglev_rt.qp import SOLVED, DaqpSolver, QpData, WarmStartSolver
+from maglev_rt.control.mpc import MpcController
+from maglev_rt.control.qp import SOLVED, DaqpSolver, QpData, WarmStartSolver
+from maglev_rt.runtime.session import build_session
 from tools.bench_adapters import CvxpyParam, DaqpDirect, make
 from tools.bench_exact import ExactReference, max_violation
 from tools.qp_sequence import PROFILE, QpRecord, Recorder, fresh, run_overrides

@@ -1,7 +1,7 @@
 """The paper's section-5 scenarios, run in closed loop through the daemon in virtual time.
 
 Each scenario is a set of config overrides on the default configuration; it runs through
-:func:`maglev_rt.daemon.build_session` (the same loop, supervisor and limits as the
+:func:`maglev_rt.runtime.session.build_session` (the same loop, supervisor and limits as the
 daemon) against the simulated rig, and its metrics are computed from the loop's own
 per-cycle statistics. Definitions (issue 2): ``e = r - y``; overshoot ``100 (max y - r) /
 step`` floored at 0; settling = first time after which ``|e|`` stays within 2 % of the
@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 
 from hal.base import Device, Sample
 from maglev_rt.config import Config, with_overrides
-from maglev_rt.daemon import build_session
+from maglev_rt.runtime.session import build_session
 
 #: Settings shared by every scenario: a single step at t = 0, the paper's limits, the run
 #: stops the moment the sphere leaves [-2, 2] V.

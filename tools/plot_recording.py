@@ -1,8 +1,8 @@
 """Plot a maglev_rt recording: ``python -m tools.plot_recording RUN.rrd --out DIR``.
 
 Reads the ``.rrd`` back with :class:`rerun.chunk.RrdReader` (entity paths in
-:mod:`maglev_rt.telemetry_rerun`) and writes PNGs with matplotlib (Agg): ``gap.png`` (gap vs
-reference), ``coil.png`` (coil voltage commanded vs applied, with the limits),
+:mod:`maglev_rt.services.telemetry_writer`) and writes PNGs with matplotlib (Agg):
+``gap.png`` (gap vs reference), ``coil.png`` (coil voltage commanded vs applied, with the limits),
 ``timing.png`` (wake lateness, cycle compute, QP time), ``solver.png`` (QP path,
 iterations, deadline reasons, slack), plus ``events.txt`` (the text log).
 """

@@ -9,8 +9,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from maglev_rt.config import Config, with_overrides
-from maglev_rt.daemon import build_session
-from maglev_rt.qp import PiqpSolver, QpData, QpSolver, WarmStartSolver
+from maglev_rt.control.qp import PiqpSolver, QpData, QpSolver, WarmStartSolver
+from maglev_rt.runtime.session import build_session
 
 FloatArray = NDArray[np.float64]
 QpRecord = tuple[FloatArray, FloatArray, FloatArray]

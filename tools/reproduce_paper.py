@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from maglev_rt.config import Config, load_config
-from maglev_rt.plant import prediction_model
+from maglev_rt.control.plant import prediction_model
 from tools.paper_scenarios import Scenario, Trace, paper_scenarios, run_scenario
 
 #: The modelling choices whose effect REPORT.md shows (issue 2, item 6).
@@ -215,7 +215,7 @@ def _report(out: Path, cfg: Config, claims: list[dict[str, Any]],
              "## Choices", "",
              f"- Prediction model: `{model_info['model_choice']}` (eq. 18 as printed). Its `Bd` "
              "is that of m = 0.0210 kg; the simulated plant has the printed m = 0.0212 kg "
-             "(0.48 % input-gain mismatch; see `maglev_rt/plant.py`).",
+             "(0.48 % input-gain mismatch; see `maglev_rt/control/plant.py`).",
              f"- Actuator: `{cfg.hal.sim.actuator}` (the driver's output ramps at 50 V/s within "
              "the sample, after saturation to [-3, 5] V); the daemon's own limiter also "
              "limits every written value to 0.25 V per sample.",

@@ -1,7 +1,7 @@
 """Telemetry: the per-cycle statistics ring drained to Rerun, off the control thread.
 
 The control thread does nothing for telemetry: it already writes every cycle's values into
-the preallocated :class:`~maglev_rt.stats.CycleStats` ring and publishes the row by
+the preallocated :class:`~maglev_rt.runtime.stats.CycleStats` ring and publishes the row by
 incrementing ``count``. A drain thread (:class:`Telemetry`) wakes every
 ``telemetry.drain_interval_s`` and copies rows ``[sent, count)`` (a row is complete once
 published). Only the last ``telemetry.ring_capacity`` rows count as
@@ -15,7 +15,7 @@ Where the Rerun calls run (``mode``)
 -----------------------------------
 ``"process"`` (default): the drain thread copies the rows into one array, pickles it and
 writes it to a pipe (~20 us of GIL per drain at 200 Hz); a child process
-(:func:`maglev_rt.telemetry_rerun.child_main`, under ``SCHED_IDLE``) owns the Rerun
+(:func:`maglev_rt.services.telemetry_writer.child_main`, under ``SCHED_IDLE``) owns the Rerun
 recording stream and sinks and makes the ``rr.send_columns`` calls. When the child or a
 sink is slow, the pipe fills, the drain thread blocks in ``os.write`` (the GIL is released)
 and rows age out of the ring (dropped, counted).
@@ -24,7 +24,7 @@ and rows age out of the ring (dropped, counted).
 ``sleep(0)`` between them). The Rerun SDK's Python and Rust code then holds the daemon's GIL
 long enough to delay the control thread's wake-ups. Hence the child process.
 
-Measured with :func:`benchmark_control_cost` (``python -m maglev_rt.telemetry --clock real
+Measured with :func:`benchmark_control_cost` (``python -m maglev_rt.services.telemetry --clock real
 --duration 4 --repeats 6``; 2-core VM, default config, medians over the runs):
 
 =========  ==================  =========================
@@ -40,7 +40,7 @@ In virtual time (``--clock virtual --duration 100 --repeats 5``, the loop flat o
 more rows per second than at 200 Hz): compute p50/p99 39.2/91.3 us off, 39.1/92.7 process,
 38.2/116.9 thread; wall time per cycle 45.2, 45.8, 53.0 us.
 
-Sinks, entity paths, the blueprint: :mod:`maglev_rt.telemetry_rerun`.
+Sinks, entity paths, the blueprint: :mod:`maglev_rt.services.telemetry_writer`.
 """
 
 from __future__ import annotations
@@ -66,7 +66,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from maglev_rt.telemetry_rerun import (
+from maglev_rt.services.telemetry_writer import (
     BLOCK_COLUMNS,
     RerunWriter,
     WriterSpec,
@@ -194,7 +194,7 @@ class _ProcessTransport:
         try:
             # stdout -> our stderr: whatever a library prints cannot corrupt the frames
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "maglev_rt.telemetry_rerun", "--reply-fd", str(w)],
+                [sys.executable, "-m", "maglev_rt.services.telemetry_writer", "--reply-fd", str(w)],
                 stdin=subprocess.PIPE, stdout=2, pass_fds=(w,), close_fds=True, env=env)
         finally:
             os.close(w)
@@ -253,7 +253,7 @@ class Telemetry:
 
     Parameters
     ----------
-    session : a :class:`~maglev_rt.daemon.Session` (``stats``, ``supervisor.events``,
+    session : a :class:`~maglev_rt.runtime.session.Session` (``stats``, ``supervisor.events``,
         ``cfg``, ``model``, ``controller`` are read).
     record_path : the ``.rrd`` file (``None``: ``record_dir/<start time>.rrd`` when
         ``telemetry.record``; ``False``: no file, as ``--no-record``).
@@ -512,8 +512,8 @@ def benchmark_control_cost(duration_s: float = 10.0, repeats: int = 3, clock: st
     ``lateness_us``, max lateness, wall us per cycle, dropped rows.
     """
     from maglev_rt.config import Config
-    from maglev_rt.daemon import build_session
-    from maglev_rt.rt import apply_realtime, release_realtime
+    from maglev_rt.runtime.rt import apply_realtime, release_realtime
+    from maglev_rt.runtime.session import build_session
 
     cfg = cfg or Config()
     lp = cfg.loop
@@ -556,9 +556,9 @@ def benchmark_control_cost(duration_s: float = 10.0, repeats: int = 3, clock: st
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m maglev_rt.telemetry [--clock real|virtual] [--duration S] [--repeats N]
+    """``python -m maglev_rt.services.telemetry [--clock real|virtual] [--duration S] [--repeats N]
     [--modes off,process,thread] [--sched-fifo]``: print :func:`benchmark_control_cost` as JSON."""
-    p = argparse.ArgumentParser(prog="python -m maglev_rt.telemetry",
+    p = argparse.ArgumentParser(prog="python -m maglev_rt.services.telemetry",
                                 description="Control-thread cost of telemetry (off vs on).")
     p.add_argument("--clock", choices=("virtual", "real"), default="real")
     p.add_argument("--duration", type=float, default=10.0, metavar="S")

@@ -9,11 +9,11 @@ table, ``tuple[X, ...]`` an array (an array of tables when ``X`` is a dataclass)
 This module is the bottom of the configuration package: it also holds what the other two
 share: :class:`ConfigProblem` (one problem, with its key path) and :func:`_show` (a value as
 TOML writes it, used in the keys' bound texts and in every message; it needs
-:func:`config_to_dict` for a table), so that :mod:`maglev_rt.config_rules` and
+:func:`config_to_dict` for a table), so that :mod:`maglev_rt.config.rules` and
 :mod:`maglev_rt.config` import it and it imports neither. :mod:`maglev_rt.config`
 re-exports every public name here.
 Parsing, loading and writing are in :mod:`maglev_rt.config`, the rules relating several keys
-in :mod:`maglev_rt.config_rules`.
+in :mod:`maglev_rt.config.rules`.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from maglev_rt.plant import MODEL_CHOICES, PlantParams
+from maglev_rt.control.plant import MODEL_CHOICES, PlantParams
 
 #: HAL backend names (``hal.backend``); each has its options table ``[hal.<name>]``.
 BACKENDS = ("sim", "serial", "can", "daq")
@@ -226,7 +226,7 @@ class RigConfig:
                               " written voltage is rate-limited to it.", gt=0)
 
     def plant_params(self) -> PlantParams:
-        """The physical parameters as :class:`maglev_rt.plant.PlantParams`."""
+        """The physical parameters as :class:`maglev_rt.control.plant.PlantParams`."""
         return PlantParams(
             m_kg=self.m_kg, g_m_per_s2=self.g_m_per_s2, y0_v=self.y0_v,
             gamma_v_per_m=self.gamma_v_per_m, i0_a=self.i0_a,

@@ -36,7 +36,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from maglev_rt.plant import LinearModel
+from maglev_rt.control.plant import LinearModel
 
 FloatArray = NDArray[np.float64]
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from maglev_rt.qp import MAX_ITER, SOLVED
+from maglev_rt.control.qp import MAX_ITER, SOLVED
 
 OK = 0
 QP_LATE = 1

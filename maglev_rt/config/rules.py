@@ -1,7 +1,7 @@
 """Rules that relate several configuration keys, run after every key was parsed.
 
-A rule is a small function of the whole :class:`~maglev_rt.config_schema.Config` that yields
-:class:`~maglev_rt.config_schema.ConfigProblem` values; :func:`_rule` registers it with the
+A rule is a small function of the whole :class:`~maglev_rt.config.schema.Config` that yields
+:class:`~maglev_rt.config.schema.ConfigProblem` values; :func:`_rule` registers it with the
 keys it reads. :func:`_cross_checks` (called by :func:`maglev_rt.config.parse_config`) runs
 the rules in registration order, each only when every key it reads was itself valid, so one
 mistake gives one message. A key that constrains another key adds one rule here.
@@ -12,8 +12,8 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterator
 
-from maglev_rt.config_schema import Config, ConfigProblem, _problem, _show
-from maglev_rt.plant import PAPER_PERIOD_S, PAPER_Y_BAR_V, equilibrium_u_v
+from maglev_rt.config.schema import Config, ConfigProblem, _problem, _show
+from maglev_rt.control.plant import PAPER_PERIOD_S, PAPER_Y_BAR_V, equilibrium_u_v
 
 Rule = Callable[[Config], Iterator[ConfigProblem]]
 _RULES: list[tuple[tuple[str, ...], Rule]] = []

@@ -38,8 +38,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from maglev_rt.plant import LinearModel
-from maglev_rt.qp import SOLVED, QpData, QpSolver
+from maglev_rt.control.plant import LinearModel
+from maglev_rt.control.qp import SOLVED, QpData, QpSolver
 
 FloatArray = NDArray[np.float64]
 
@@ -164,7 +164,7 @@ class MpcController:
     ----------
     model : prediction model (deviations from ``model.y_bar_v``, ``model.u_bar_v``).
     settings : horizons, weights, limits.
-    solver : a :class:`~maglev_rt.qp.QpSolver` (set up here), or ``None`` for the
+    solver : a :class:`~maglev_rt.control.qp.QpSolver` (set up here), or ``None`` for the
         unconstrained closed form ``dU* = (P'P + rho I)^-1 P'(R - Q xi)`` (all
         constraints ignored; the actuator limits downstream still act).
 

@@ -5,7 +5,7 @@ one recording id per run) and its sinks; it turns batches of ring rows into
 ``rr.send_columns`` calls (one per entity). It runs either in a child process
 (:func:`child_main`, the default: the Rerun SDK's Python work then never holds the control
 process's GIL) or on the writer thread of the daemon process (``mode="thread"``); see
-:mod:`maglev_rt.telemetry` for why.
+:mod:`maglev_rt.services.telemetry` for why.
 
 Sinks: a ``.rrd`` file (``rr.FileSink``), a gRPC server bound to ``bind_ip`` only
 (``rr.GrpcServerSink(bind_ip=...)``; never ``rr.serve_grpc`` / ``rr.serve_web_viewer``, which
@@ -407,7 +407,7 @@ def lower_priority() -> str:
 
 
 def child_main(argv: list[str] | None = None) -> int:
-    """``python -m maglev_rt.telemetry_rerun --reply-fd N``: the writer process.
+    """``python -m maglev_rt.services.telemetry_writer --reply-fd N``: the writer process.
 
     Reads frames on stdin, answers on file descriptor N (stdout stays free for whatever a
     library prints). Runs under ``SCHED_IDLE`` (:func:`lower_priority`). SIGINT and
@@ -420,7 +420,7 @@ def child_main(argv: list[str] | None = None) -> int:
     lower_priority()
     args = sys.argv[1:] if argv is None else argv
     if len(args) != 2 or args[0] != "--reply-fd":
-        print("usage: python -m maglev_rt.telemetry_rerun --reply-fd N", file=sys.stderr)
+        print("usage: python -m maglev_rt.services.telemetry_writer --reply-fd N", file=sys.stderr)
         return 2
     inp, out = sys.stdin.buffer, int(args[1])
     first = read_frame(inp)

@@ -1,7 +1,7 @@
 """The control socket's client side: :func:`request` and the ``maglev-rt ctl`` command.
 
 The protocol (newline-delimited JSON over a UNIX-domain stream socket) and the server are
-in :mod:`maglev_rt.control_socket`, which re-exports every public name defined here.
+in :mod:`maglev_rt.services.control_server`, which re-exports every public name defined here.
 
 :func:`request` sends one message and returns the reply; failures to reach the daemon are
 :class:`NoDaemonError` (also :class:`FileNotFoundError` or :class:`ConnectionRefusedError`),

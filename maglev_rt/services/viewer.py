@@ -104,7 +104,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def _daemon_url(args: argparse.Namespace) -> str:
     from maglev_rt.config import ConfigError, load_config
-    from maglev_rt.telemetry_rerun import live_url
+    from maglev_rt.services.telemetry_writer import live_url
 
     if args.url:
         return str(args.url)

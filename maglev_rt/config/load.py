@@ -1,13 +1,13 @@
 """The daemon's configuration: TOML -> frozen typed dataclasses, every problem at once.
 
-The schema *is* the dataclasses of :mod:`maglev_rt.config_schema`. Each key is one line,
+The schema *is* the dataclasses of :mod:`maglev_rt.config.schema`. Each key is one line,
 ``name: type = key(default, doc, checks...)``; its type comes from the annotation, its unit
 and meaning from ``doc`` (which also becomes the key's comment in ``config.toml`` and in
 :func:`config_to_toml`), and its single-value checks (``choices``, ``ge``/``gt``/``le``/
 ``lt``, ``check``) from the metadata. A nested dataclass is a TOML table, ``tuple[X, ...]``
 an array (an array of tables when ``X`` is a dataclass). Parsing (here) walks this schema
 generically; rules that relate several keys are small functions registered with ``_rule``
-in :mod:`maglev_rt.config_rules`. Adding a key is one line, plus a rule if it constrains
+in :mod:`maglev_rt.config.rules`. Adding a key is one line, plus a rule if it constrains
 another key.
 
 Validation follows mopidy's config schema: the whole file is checked, every problem is
@@ -21,10 +21,9 @@ valid, so one mistake gives one message.
 Every key has a default: an empty file is valid and gives :class:`Config` ``()``, and the
 shipped ``config.toml`` restates the defaults.
 
-This module is the entry point: loading, parsing, the problems' exception, writing TOML
-and :func:`with_overrides`; it re-exports the schema's names, so ``from maglev_rt.config
-import Config`` keeps working. The split (schema <- rules <- this driver, no cycles) keeps
-each file to one job.
+This module is the driver: loading, parsing, the problems' exception, writing TOML and
+:func:`with_overrides`; the package :mod:`maglev_rt.config` re-exports its public names.
+The split (schema <- rules <- this driver, no cycles) keeps each file to one job.
 """
 
 from __future__ import annotations
@@ -40,11 +39,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from maglev_rt.config_rules import _cross_checks
-
-# The schema's names are re-exported (also those this module does not use), so that
-# `from maglev_rt.config import RigConfig` works as before the split.
-from maglev_rt.config_schema import (  # noqa: F401
+from maglev_rt.config.rules import _cross_checks
+from maglev_rt.config.schema import (  # noqa: F401
     BACKENDS,
     CanConfig,
     Config,
@@ -82,6 +78,7 @@ __all__ = [
     "format_effective",
     "load_config",
     "parse_config",
+    "with_overrides",
 ]
 
 _BAD: Any = object()  # a value that failed its checks (a problem was recorded)

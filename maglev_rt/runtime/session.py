@@ -16,18 +16,18 @@ from typing import Any
 import numpy as np
 
 from hal.base import Device, HalError, Sample
-from maglev_rt.actuator import ActuatorLimiter
-from maglev_rt.clock import Clock, RealClock, VirtualClock
 from maglev_rt.config import Config
-from maglev_rt.deadline import REASON_NAMES, DeadlineMonitor
-from maglev_rt.estimator import Estimator, OracleEstimator, make_estimator
-from maglev_rt.loop import ControlLoop
-from maglev_rt.mpc import MpcController, MpcSettings
-from maglev_rt.plant import LinearModel, prediction_model
-from maglev_rt.qp import PATH_FALLBACK, PATH_NAMES, QpSolver, make_solver
-from maglev_rt.reference import Reference
-from maglev_rt.stats import CycleStats, percentiles
-from maglev_rt.supervisor import RUNNING, STATE_NAMES, SafetyLimits, Supervisor
+from maglev_rt.control.estimator import Estimator, OracleEstimator, make_estimator
+from maglev_rt.control.mpc import MpcController, MpcSettings
+from maglev_rt.control.plant import LinearModel, prediction_model
+from maglev_rt.control.qp import PATH_FALLBACK, PATH_NAMES, QpSolver, make_solver
+from maglev_rt.runtime.actuator import ActuatorLimiter
+from maglev_rt.runtime.clock import Clock, RealClock, VirtualClock
+from maglev_rt.runtime.deadline import REASON_NAMES, DeadlineMonitor
+from maglev_rt.runtime.loop import ControlLoop
+from maglev_rt.runtime.reference import Reference
+from maglev_rt.runtime.stats import CycleStats, percentiles
+from maglev_rt.runtime.supervisor import RUNNING, STATE_NAMES, SafetyLimits, Supervisor
 
 #: Exit codes of ``maglev-rt run`` (documented in the README).
 EXIT_OK = 0

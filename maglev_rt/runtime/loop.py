@@ -2,8 +2,8 @@
 
 Deadlines are absolute (``deadline += period`` on a monotonic clock, so no drift). When a
 cycle overruns past the next deadline, the missed periods are counted and skipped (no
-burst of catch-up cycles). The same loop runs against a :class:`~maglev_rt.clock.RealClock`
-or a :class:`~maglev_rt.clock.VirtualClock` (the simulated rig then advances exactly one
+burst of catch-up cycles). The same loop runs against a :class:`~maglev_rt.runtime.clock.RealClock`
+or a :class:`~maglev_rt.runtime.clock.VirtualClock` (the simulated rig then advances exactly one
 period per cycle and the run goes as fast as the CPU allows).
 
 The cycle body touches only preallocated objects: no logging, no I/O but the device, no
@@ -16,15 +16,15 @@ import math
 import time
 
 from hal.base import STATUS_OK, Device, HalError, Sample
-from maglev_rt.actuator import ActuatorLimiter
-from maglev_rt.clock import Clock
-from maglev_rt.deadline import OK, REASON_NAMES, DeadlineMonitor
-from maglev_rt.estimator import Estimator
-from maglev_rt.mpc import MpcController
-from maglev_rt.qp import PATH_FALLBACK, PATH_UNCONSTRAINED
-from maglev_rt.reference import Reference
-from maglev_rt.stats import CycleStats
-from maglev_rt.supervisor import LANDING, RAMP_DOWN, RUNNING, SAFE, STARTING, Supervisor
+from maglev_rt.control.estimator import Estimator
+from maglev_rt.control.mpc import MpcController
+from maglev_rt.control.qp import PATH_FALLBACK, PATH_UNCONSTRAINED
+from maglev_rt.runtime.actuator import ActuatorLimiter
+from maglev_rt.runtime.clock import Clock
+from maglev_rt.runtime.deadline import OK, REASON_NAMES, DeadlineMonitor
+from maglev_rt.runtime.reference import Reference
+from maglev_rt.runtime.stats import CycleStats
+from maglev_rt.runtime.supervisor import LANDING, RAMP_DOWN, RUNNING, SAFE, STARTING, Supervisor
 
 U_PREV_CHOICES = ("applied", "command")
 

@@ -42,7 +42,7 @@ is still the one this server bound.
 Client side
 -----------
 :func:`request`, :func:`ctl_main` (the CLI), :func:`format_status` and the client's errors
-are in :mod:`maglev_rt.control_client`; this module re-exports them (and
+are in :mod:`maglev_rt.services.control_client`; this module re-exports them (and
 :class:`ControlSocketError`, the base of both sides' errors, which lives there so that the
 client never imports the server).
 """
@@ -68,7 +68,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-from maglev_rt.control_client import (
+from maglev_rt.services.control_client import (
     EXIT_NO_DAEMON,
     EXIT_OK,
     EXIT_REFUSED,

@@ -1,0 +1,7 @@
+"""``python -m hal.emulator``."""
+
+import sys
+
+from hal.emulator.cli import main
+
+sys.exit(main())

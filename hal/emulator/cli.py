@@ -1,0 +1,126 @@
+"""``maglev-rt emulate`` (``python -m hal.emulator``): the command line of the emulator."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+
+from hal.emulator.firmware import EXIT_DIED, EmulatorOptions, RigFirmware
+from hal.emulator.links import CanBusLink, SerialPtyLink
+from hal.emulator.runner import EmulatorStats, run_emulator
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The CLI of ``python -m hal.emulator`` / ``maglev-rt emulate``."""
+    d = EmulatorOptions()
+    p = argparse.ArgumentParser(
+        prog="maglev-rt emulate",
+        description="Emulate the rig's firmware (simulated plant) on a pty or a CAN bus.",
+    )
+    g = p.add_argument_group("rig")
+    g.add_argument("--period-s", type=float, default=d.period_s, help="sample period (s)")
+    g.add_argument("--watchdog-s", type=float, default=d.watchdog_s,
+                   help="no valid command for this long -> coil to -3 V, latched (s)")
+    g.add_argument("--status-period-s", type=float, default=d.status_period_s,
+                   help="STATUS period (s)")
+    g.add_argument("--noise-std-v", type=float, default=d.noise_std_v, help="sensor noise (V)")
+    g.add_argument("--k-scale", type=float, default=d.k_scale, help="plant K multiplier")
+    g.add_argument("--seed", type=int, default=d.seed, help="seed of noise and fault knobs")
+    g.add_argument("--initial-y-v", type=float, default=d.initial_y_v, help="initial y (V)")
+    g.add_argument("--initial-u-v", type=float, default=None,
+                   help="coil input before the first command (V; default u_bar)")
+    g.add_argument("--no-hold", action="store_true",
+                   help="start the physics at boot instead of at the first command")
+    g.add_argument("--duration-s", type=float, default=None, help="exit 0 after this long")
+    f = p.add_argument_group("faults")
+    f.add_argument("--corrupt-rate", type=float, default=0.0,
+                   help="fraction of outgoing frames with one corrupted byte")
+    f.add_argument("--drop-rate", type=float, default=0.0,
+                   help="fraction of outgoing frames dropped")
+    f.add_argument("--delay-s", type=float, default=0.0, help="latency added to every frame")
+    f.add_argument("--stall-after-s", type=float, default=None,
+                   help="stop sending and answering after this long")
+    f.add_argument("--die-after-s", type=float, default=None,
+                   help=f"exit abruptly (status {EXIT_DIED}) after this long")
+    c = p.add_argument_group("transport (default: serial protocol on a new pty)")
+    c.add_argument("--can-interface", default=None,
+                   help="serve CAN frames on this python-can interface (e.g. socketcan)")
+    c.add_argument("--can-channel", default=None, help="python-can channel (e.g. vcan0)")
+    c.add_argument("--can-bitrate", type=int, default=None, help="CAN bit rate (bit/s)")
+    c.add_argument("--node-id", type=int, default=1, help="CAN node ID (1..127)")
+    c.add_argument("--print", dest="print_format", choices=("pty", "url"), default="pty",
+                   help="first stdout line: 'PTY /dev/pts/N' or 'serial:///dev/pts/N'")
+    return p
+
+
+def options_from_args(args: argparse.Namespace) -> EmulatorOptions:
+    """The :class:`EmulatorOptions` of parsed CLI arguments."""
+    return EmulatorOptions(
+        period_s=args.period_s, watchdog_s=args.watchdog_s,
+        status_period_s=args.status_period_s, noise_std_v=args.noise_std_v,
+        k_scale=args.k_scale, seed=args.seed, corrupt_rate=args.corrupt_rate,
+        drop_rate=args.drop_rate, delay_s=args.delay_s, stall_after_s=args.stall_after_s,
+        die_after_s=args.die_after_s, duration_s=args.duration_s,
+        initial_y_v=args.initial_y_v, initial_u_v=args.initial_u_v,
+        hold_until_command=not args.no_hold,
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the emulator process; returns the exit status (0, 1 on open errors, 2 usage)."""
+    parser = build_parser()
+    args = parser.parse_args(None if argv is None else list(argv))
+    opts = options_from_args(args)
+    problems = opts.problems()
+    if (args.can_interface is None) != (args.can_channel is None):
+        problems.append("--can-interface and --can-channel go together")
+    if problems:
+        parser.error("; ".join(problems))
+    try:
+        firmware = RigFirmware(opts)
+    except ValueError as e:
+        parser.error(str(e))
+    link: SerialPtyLink | CanBusLink
+    try:
+        if args.can_interface is not None:
+            link = CanBusLink(
+                args.can_interface, args.can_channel, args.can_bitrate, args.node_id
+            )
+        else:
+            link = SerialPtyLink()
+    except Exception as e:
+        print(f"emulate: cannot open the transport: {e}", file=sys.stderr)
+        return 1
+    if args.can_interface == "virtual":
+        print("emulate: warning: python-can's virtual bus joins threads of this process only;"
+              " no other process can reach this rig", file=sys.stderr)
+    if isinstance(link, SerialPtyLink) and args.print_format == "url":
+        print(f"serial://{link.path}", flush=True)
+    else:
+        print(link.description, flush=True)
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    stats = EmulatorStats()
+    code = run_emulator(
+        link, opts, stop=stop, firmware=firmware, stats=stats,
+        on_die=lambda: os._exit(EXIT_DIED),
+        log=lambda line: print(f"emulate: {line}", file=sys.stderr, flush=True),
+    )
+    tx = stats.tx
+    print(
+        f"emulate: exit {code}: {stats.samples} samples, {stats.commands} commands, "
+        f"{firmware.watchdog_trips} watchdog trips, {stats.overruns} overruns"
+        + (f", tx dropped {tx.dropped} corrupted {tx.corrupted}" if tx else ""),
+        file=sys.stderr,
+    )
+    return code
+

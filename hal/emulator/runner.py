@@ -1,0 +1,187 @@
+"""The emulator's loop (sample, send, receive, watchdog), in a thread or its own process."""
+
+from __future__ import annotations
+
+import dataclasses
+import random
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+from hal.emulator.firmware import EXIT_DIED, EmulatorOptions, RigFirmware
+from hal.emulator.links import CanBusLink, FaultyTx, Link, SerialPtyLink
+from hal.protocol import (
+    SAFE_U_V,
+)
+
+
+@dataclasses.dataclass
+class EmulatorStats:
+    """What an emulator run did (filled while it runs)."""
+
+    samples: int = 0
+    statuses: int = 0
+    commands: int = 0
+    overruns: int = 0
+    exit_code: int | None = None
+    tx: FaultyTx | None = None
+
+
+def run_emulator(
+    link: Link,
+    opts: EmulatorOptions,
+    *,
+    stop: threading.Event | None = None,
+    now_ns: Callable[[], int] = time.monotonic_ns,
+    on_die: Callable[[], None] | None = None,
+    firmware: RigFirmware | None = None,
+    stats: EmulatorStats | None = None,
+    log: Callable[[str], None] | None = None,
+) -> int:
+    """Run the rig on ``link`` until ``stop`` is set, ``duration_s`` passes or it dies.
+
+    Usable in a thread (python-can's virtual bus) or as the body of the process.
+    Closes ``link`` on return. Returns 0, or :data:`EXIT_DIED` after ``die_after_s``
+    (``on_die`` is called first: the CLI passes ``os._exit``). ``log`` receives one line per
+    rig event (a watchdog trip, with how long after the last valid command it came).
+    """
+    problems = opts.problems()
+    if problems:
+        raise ValueError("emulator options: " + "; ".join(problems))
+    stop = stop or threading.Event()
+    fw = firmware or RigFirmware(opts, now_ns)
+    st = stats if stats is not None else EmulatorStats()
+    tx = FaultyTx(link, opts, random.Random(opts.seed * 7919 + 1))
+    st.tx = tx
+    period_ns = round(opts.period_s * 1e9)
+    status_ns = round(opts.status_period_s * 1e9)
+
+    def after(s: float | None) -> int | None:
+        return None if s is None else round(s * 1e9)
+
+    stall_ns, die_ns, end_ns = after(opts.stall_after_s), after(opts.die_after_s), after(
+        opts.duration_s
+    )
+    t0 = now_ns()
+    next_tick = t0
+    next_status = t0
+    code = 0
+    try:
+        while not stop.is_set():
+            now = now_ns()
+            elapsed = now - t0
+            if die_ns is not None and elapsed >= die_ns:
+                if on_die is not None:
+                    on_die()
+                code = EXIT_DIED
+                break
+            if end_ns is not None and elapsed >= end_ns:
+                break
+            stalled = stall_ns is not None and elapsed >= stall_ns
+            if now >= next_tick:
+                tripped = fw.check_watchdog(now)
+                if tripped and log is not None and fw.last_cmd_ns is not None:
+                    log(f"watchdog tripped {(now - fw.last_cmd_ns) * 1e-6:.1f} ms after the "
+                        f"last valid command; coil driven to {SAFE_U_V} V")
+                sample = fw.tick(now)
+                st.samples += 1
+                if not stalled:
+                    tx.submit(link.encode_sample(sample), now)
+                if tripped or now >= next_status:
+                    if not stalled:
+                        tx.submit(link.encode_status(fw.status(now, link.frames_bad)), now)
+                        st.statuses += 1
+                    next_status = now + status_ns
+                next_tick += period_ns
+                if next_tick <= now:  # late: skip the missed ticks, stay on the grid
+                    missed = (now - next_tick) // period_ns + 1
+                    st.overruns += missed
+                    next_tick += missed * period_ns
+            due = None if stalled else tx.flush(now)
+            wake = next_tick if due is None else min(next_tick, due)
+            timeout_s = max(0.0, (wake - now_ns()) / 1e9)
+            if stalled:
+                stop.wait(timeout_s)
+                continue
+            for cmd in link.receive(timeout_s):
+                fw.on_command(cmd, now_ns())
+                st.commands += 1
+    finally:
+        link.close()
+        st.exit_code = code
+    return code
+
+
+class EmulatorThread:
+    """The emulator in a daemon thread of this process (tests, python-can virtual bus).
+
+    Parameters
+    ----------
+    opts : emulator options (default :class:`EmulatorOptions`).
+    transport : ``"serial"`` (a pty; connect to :attr:`path`) or ``"can"``.
+    can_interface, can_channel, can_bitrate, node_id, **can_kwargs : the CAN bus.
+    """
+
+    def __init__(
+        self,
+        opts: EmulatorOptions | None = None,
+        *,
+        transport: str = "serial",
+        can_interface: str = "virtual",
+        can_channel: str = "maglev",
+        can_bitrate: int | None = None,
+        node_id: int = 1,
+        **can_kwargs: Any,
+    ) -> None:
+        if transport not in ("serial", "can"):
+            raise ValueError(f"transport={transport!r}: expected 'serial' or 'can'")
+        self.opts = opts or EmulatorOptions()
+        self.transport = transport
+        self._can_args = (can_interface, can_channel, can_bitrate, node_id, can_kwargs)
+        self.stop_event = threading.Event()
+        self.stats = EmulatorStats()
+        self.link: SerialPtyLink | CanBusLink | None = None
+        self.firmware: RigFirmware | None = None
+        self._thread: threading.Thread | None = None
+
+    @property
+    def path(self) -> str:
+        """The pty slave to open (serial transport)."""
+        if not isinstance(self.link, SerialPtyLink):
+            raise AttributeError("path exists for the serial transport once started")
+        return self.link.path
+
+    def start(self) -> EmulatorThread:
+        """Create the link and the firmware, start the thread; returns self."""
+        if self.transport == "serial":
+            self.link = SerialPtyLink()
+        else:
+            interface, channel, bitrate, node_id, kw = self._can_args
+            self.link = CanBusLink(interface, channel, bitrate, node_id, **kw)
+        self.firmware = RigFirmware(self.opts)
+        link, fw = self.link, self.firmware
+        self._thread = threading.Thread(
+            target=run_emulator, args=(link, self.opts),
+            kwargs={"stop": self.stop_event, "firmware": fw, "stats": self.stats},
+            name="rig-emulator", daemon=True,
+        )
+        self._thread.start()
+        return self
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        """Stop the thread and close the link."""
+        self.stop_event.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+
+    @property
+    def alive(self) -> bool:
+        """Whether the emulator thread still runs."""
+        return self._thread is not None and self._thread.is_alive()
+
+    def __enter__(self) -> EmulatorThread:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
