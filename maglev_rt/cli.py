@@ -307,7 +307,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "run":
         return cmd_run(args)
     if args.command == "ctl":
-        from maglev_rt.services.control_server import ctl_main
+        from maglev_rt.services.control_client import ctl_main
 
         rest = list(args.args)
         cfg_path = None

@@ -24,21 +24,23 @@ from typing import Any
 
 import pytest
 
-from maglev_rt.services.control_server import (
+from maglev_rt.services.control_client import (
     EXIT_NO_DAEMON,
     EXIT_OK,
     EXIT_REFUSED,
     EXIT_USAGE,
     ControlSocketError,
-    ControlSocketServer,
     DaemonNotListeningError,
     DaemonSocketMissingError,
     NoDaemonError,
-    PathNotSocketError,
-    SocketInUseError,
     ctl_main,
     format_status,
     request,
+)
+from maglev_rt.services.control_server import (
+    ControlSocketServer,
+    PathNotSocketError,
+    SocketInUseError,
 )
 
 TIMEOUT_S = 10.0  # generous: a client's deadline, never a performance claim
@@ -497,16 +499,10 @@ def test_exception_tree() -> None:
     assert issubclass(PathNotSocketError, FileExistsError)
 
 
-def test_client_module_is_re_exported_and_does_not_need_the_server() -> None:
+def test_client_does_not_need_the_server() -> None:
     import subprocess
     import sys
 
-    from maglev_rt.services import control_client
-    from maglev_rt.services import control_server as control_socket
-
-    for name in control_client.__all__:
-        assert getattr(control_socket, name) is getattr(control_client, name), name
-        assert name in control_socket.__all__, name
     code = ("import sys, maglev_rt.services.control_client; "
             "sys.exit('maglev_rt.services.control_server' in sys.modules)")
     assert subprocess.run([sys.executable, "-c", code], timeout=60).returncode == 0

@@ -1,14 +1,9 @@
-"""The control socket: local commands to a running daemon (`maglev-rt ctl status|setpoint|stop`).
+"""The control socket's transport: a UNIX-domain server for `maglev-rt ctl status|setpoint|stop`.
 
-A UNIX-domain stream socket (mode 0600, removed on close) speaking newline-delimited JSON:
-one object per line in, one object per line out::
-
-    {"cmd": "status"}                 -> {"ok": true, "status": {...}}
-    {"cmd": "setpoint", "r_v": 0.5}   -> {"ok": true}  or  {"ok": false, "error": "..."}
-    {"cmd": "stop"}                   -> {"ok": true}
-
-Anything malformed gets ``{"ok": false, "error": "<what was wrong>"}``, never reaches a
-callback, and leaves the connection usable (except an over-long line, which closes it).
+A stream socket (mode 0600, removed on close) carrying newline-delimited JSON; what a line
+means is :mod:`maglev_rt.services.control_protocol` (the request protocol), who sends one is
+:mod:`maglev_rt.services.control_client`. Anything malformed gets an error reply and
+leaves the connection usable (except an over-long line, which closes it).
 
 Threading and the real-time loop
 --------------------------------
@@ -39,24 +34,17 @@ socket's directory (held for milliseconds), so two daemons starting at once cann
 believe they own the path. :meth:`~ControlSocketServer.close` removes the file only if it
 is still the one this server bound.
 
-Client side
------------
-:func:`request`, :func:`ctl_main` (the CLI), :func:`format_status` and the client's errors
-are in :mod:`maglev_rt.services.control_client`; this module re-exports them (and
-:class:`ControlSocketError`, the base of both sides' errors, which lives there so that the
-client never imports the server).
+The module is one piece (over 450 lines) because it is one state machine: the selector
+loop, the per-connection buffers and the limits that bound its CPU share act on the same
+connection table, and splitting them would spread one invariant over several files.
 """
 
 from __future__ import annotations
 
 import contextlib
-import difflib
-import enum
 import errno
 import fcntl
-import json
 import logging
-import math
 import os
 import selectors
 import socket
@@ -68,45 +56,10 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-from maglev_rt.services.control_client import (
-    EXIT_NO_DAEMON,
-    EXIT_OK,
-    EXIT_REFUSED,
-    EXIT_USAGE,
-    ControlProtocolError,
-    ControlSocketError,
-    DaemonNotListeningError,
-    DaemonSocketMissingError,
-    DaemonTimeoutError,
-    NoDaemonError,
-    ctl_main,
-    format_status,
-    request,
-)
-
-__all__ = [
-    "EXIT_NO_DAEMON",
-    "EXIT_OK",
-    "EXIT_REFUSED",
-    "EXIT_USAGE",
-    "ControlProtocolError",
-    "ControlSocketError",
-    "ControlSocketServer",
-    "DaemonNotListeningError",
-    "DaemonSocketMissingError",
-    "DaemonTimeoutError",
-    "NoDaemonError",
-    "PathNotSocketError",
-    "SocketInUseError",
-    "ctl_main",
-    "format_status",
-    "request",
-]
+from maglev_rt.services.control_client import ControlSocketError
+from maglev_rt.services.control_protocol import RequestHandler, encode, error_reply
 
 _log = logging.getLogger(__name__)
-
-#: Keys each command takes besides ``cmd``.
-COMMANDS: dict[str, tuple[str, ...]] = {"status": (), "setpoint": ("r_v",), "stop": ()}
 
 _RECV_BYTES = 4096  # one read per readiness event
 _BATCH_LINES = 8  # requests served per connection per selector round
@@ -233,9 +186,7 @@ class ControlSocketServer:
         if not self._path:
             raise ValueError("the control socket path is empty")
         self._abspath = os.path.abspath(self._path)
-        self._status_fn = status_fn
-        self._setpoint_fn = setpoint_fn
-        self._stop_fn = stop_fn
+        self._handler = RequestHandler(status_fn, setpoint_fn, stop_fn)
         self._max_conns = max_connections
         self._max_line = max_line_bytes
         self._idle_s = float(idle_timeout_s)
@@ -255,8 +206,7 @@ class ControlSocketServer:
         self._inode: tuple[int, int] | None = None
         self._closed = False
         self._counters = dict.fromkeys(
-            ("accepted", "rejected", "idle_closed", "too_long", "requests", "error_replies",
-             "callback_failures"), 0)
+            ("accepted", "rejected", "idle_closed", "too_long", "requests", "error_replies"), 0)
 
     # ------------------------------------------------------------------ public
 
@@ -277,7 +227,7 @@ class ControlSocketServer:
 
     def counters(self) -> dict[str, int]:
         """Connections accepted/rejected/idle-closed, requests, error replies, failures."""
-        return dict(self._counters)
+        return {**self._counters, "callback_failures": self._handler.callback_failures}
 
     def start(self) -> ControlSocketServer:
         """Bind the socket (mode 0600) and start serving on a daemon thread.
@@ -527,7 +477,7 @@ class ControlSocketServer:
             if len(self._conns) >= self._max_conns:
                 self._counters["rejected"] += 1
                 with contextlib.suppress(OSError):
-                    sock.send(_encode(_error(
+                    sock.send(encode(error_reply(
                         f"too many connections (at most {self._max_conns}); try again")),
                         _MSG_NOSIGNAL)
                 sock.close()
@@ -570,7 +520,7 @@ class ControlSocketServer:
         self._counters["too_long"] += 1
         self._counters["error_replies"] += 1
         conn.inbuf.clear()
-        conn.outbuf += _encode(_error(
+        conn.outbuf += encode(error_reply(
             f"request line longer than {self._max_line} bytes; closing the connection"))
         conn.closing = True
 
@@ -598,11 +548,11 @@ class ControlSocketServer:
                 break
             line = bytes(conn.inbuf[:end])
             del conn.inbuf[:end + 1]
-            reply = self._dispatch(line)
+            reply = self._handler.handle(line)
             self._counters["requests"] += 1
             if not reply.get("ok"):
                 self._counters["error_replies"] += 1
-            conn.outbuf += _encode(reply)
+            conn.outbuf += encode(reply)
             conn.last_s = now_s
         if conn.outbuf:
             self._flush(conn, now_s)
@@ -632,7 +582,7 @@ class ControlSocketServer:
                 self._counters["idle_closed"] += 1
                 if not conn.outbuf:  # never splice into a half-sent reply
                     with contextlib.suppress(OSError):
-                        conn.sock.send(_encode(_error(
+                        conn.sock.send(encode(error_reply(
                             f"connection idle for more than {self._idle_s:g} s; closing")),
                             _MSG_NOSIGNAL)
                 self._drop(conn)
@@ -664,79 +614,6 @@ class ControlSocketServer:
                 self._sel.unregister(conn.sock)
             conn.events = 0
         conn.sock.close()
-
-    # ------------------------------------------------------------------ requests
-
-    def _dispatch(self, line: bytes) -> dict[str, Any]:
-        """Parse and validate one request line; call a callback only when it is valid."""
-        try:
-            text = line.decode("utf-8").strip()
-        except UnicodeDecodeError:
-            return _error("request is not valid UTF-8")
-        if not text:
-            return _error('empty request; send a JSON object such as {"cmd": "status"}')
-        try:
-            msg = json.loads(text)
-        except RecursionError:
-            return _error("request is not valid JSON: nested too deeply")
-        except ValueError as exc:
-            return _error(f"request is not valid JSON: {exc}")
-        if not isinstance(msg, dict):
-            return _error(f"request must be a JSON object, got {_json_type(msg)}")
-        if "cmd" not in msg:
-            return _error(f'missing key "cmd"; expected one of {_choices(COMMANDS)}')
-        cmd = msg["cmd"]
-        if not isinstance(cmd, str):
-            return _error(f'"cmd" must be a string, got {_json_type(cmd)}')
-        if cmd not in COMMANDS:
-            return _error(f'unknown cmd "{cmd}"; expected one of {_choices(COMMANDS)}'
-                          + _did_you_mean(cmd, COMMANDS))
-        allowed = ("cmd", *COMMANDS[cmd])
-        for k in msg:
-            if k not in allowed:
-                return _error(f'unknown key "{k}" for cmd "{cmd}"; it takes'
-                              f" {_choices(allowed)}" + _did_you_mean(k, allowed))
-        if cmd == "status":
-            return self._call_status()
-        if cmd == "stop":
-            return self._call("stop_fn", self._stop_fn)
-        if "r_v" not in msg:
-            return _error('setpoint needs "r_v", the new reference in V')
-        r_v = msg["r_v"]
-        if isinstance(r_v, bool) or not isinstance(r_v, int | float):
-            return _error(f'"r_v" must be a number (V), got {_json_type(r_v)}'
-                          f" {json.dumps(r_v)[:40]}")
-        try:
-            r = float(r_v)
-        except OverflowError:
-            return _error('"r_v" is out of the range of a float')
-        if not math.isfinite(r):
-            return _error(f'"r_v" must be a finite number (V), got {r}')
-        return self._call("setpoint_fn", self._setpoint_fn, r)
-
-    def _call(self, name: str, fn: Callable[..., str | None], *args: Any) -> dict[str, Any]:
-        try:
-            refused = fn(*args)
-        except Exception as exc:
-            return self._callback_failed(name, exc)
-        if refused is None:
-            return {"ok": True}
-        return _error(str(refused) or "refused")
-
-    def _call_status(self) -> dict[str, Any]:
-        try:
-            status = self._status_fn()
-            if not isinstance(status, dict):
-                raise TypeError(f"returned {type(status).__name__}, expected a dict")
-            return {"ok": True, "status": _jsonable(status)}
-        except Exception as exc:
-            return self._callback_failed("status_fn", exc)
-
-    def _callback_failed(self, name: str, exc: Exception) -> dict[str, Any]:
-        self._counters["callback_failures"] += 1
-        _log.warning("control socket: %s failed: %r", name, exc, exc_info=True)
-        return _error(f"{name} failed: {type(exc).__name__}: {exc}")
-
 
 @contextlib.contextmanager
 def _dir_lock(path: str, wait_s: float = 2.0) -> Iterator[None]:
@@ -771,56 +648,3 @@ def _dir_lock(path: str, wait_s: float = 2.0) -> Iterator[None]:
             fcntl.flock(fd, fcntl.LOCK_UN)
         if fd >= 0:
             os.close(fd)
-
-
-# --------------------------------------------------------------------------- JSON helpers
-
-
-def _error(msg: str) -> dict[str, Any]:
-    return {"ok": False, "error": msg}
-
-
-def _encode(reply: dict[str, Any]) -> bytes:
-    return (json.dumps(reply, allow_nan=False) + "\n").encode("utf-8")
-
-
-def _json_type(v: Any) -> str:
-    if v is None:
-        return "null"
-    if isinstance(v, bool):
-        return "a boolean"
-    if isinstance(v, int | float):
-        return "a number"
-    if isinstance(v, str):
-        return "a string"
-    return "an array" if isinstance(v, list) else "an object"
-
-
-def _choices(names: Any) -> str:
-    return ", ".join(f'"{n}"' for n in names)
-
-
-def _did_you_mean(word: str, names: Any) -> str:
-    close = difflib.get_close_matches(word, list(names), n=1, cutoff=0.6)
-    return f' (did you mean "{close[0]}"?)' if close else ""
-
-
-def _jsonable(obj: Any, depth: int = 0) -> Any:
-    """A strict-JSON copy: numpy values via tolist(), enums by value/name, NaN/inf -> None."""
-    if depth > 32:
-        raise TypeError("status is nested more than 32 levels deep")
-    if isinstance(obj, enum.Enum):
-        return obj.value if isinstance(obj.value, str) else obj.name
-    if obj is None or isinstance(obj, bool | int | str):
-        return obj
-    if isinstance(obj, float):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {(k.name if isinstance(k, enum.Enum) else str(k)): _jsonable(v, depth + 1)
-                for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v, depth + 1) for v in obj]
-    tolist = getattr(obj, "tolist", None)
-    if callable(tolist):
-        return _jsonable(tolist(), depth + 1)
-    raise TypeError(f"{type(obj).__name__} value in status is not JSON-serializable")

@@ -1,0 +1,175 @@
+"""The control socket's request protocol: one JSON object per line in, one per line out.
+
+::
+
+    {"cmd": "status"}                 -> {"ok": true, "status": {...}}
+    {"cmd": "setpoint", "r_v": 0.5}   -> {"ok": true}  or  {"ok": false, "error": "..."}
+    {"cmd": "stop"}                   -> {"ok": true}
+
+:class:`RequestHandler` parses and validates one request line and calls a callback only
+when the request is valid; anything malformed gets ``{"ok": false, "error": "<what was
+wrong>"}``. No I/O here: the transport (:mod:`maglev_rt.services.control_server`) hands it
+lines and sends back what it returns (:func:`encode`).
+"""
+
+from __future__ import annotations
+
+import difflib
+import enum
+import json
+import logging
+import math
+from collections.abc import Callable
+from typing import Any
+
+_log = logging.getLogger(__name__)
+
+#: Keys each command takes besides ``cmd``.
+COMMANDS: dict[str, tuple[str, ...]] = {"status": (), "setpoint": ("r_v",), "stop": ()}
+
+
+class RequestHandler:
+    """Validates request lines and calls the daemon's callbacks.
+
+    Parameters
+    ----------
+    status_fn : callable
+        ``status_fn() -> dict``: a JSON-able snapshot (numpy scalars and arrays, enums and
+        non-finite floats are converted; NaN and inf become ``null``).
+    setpoint_fn : callable
+        ``setpoint_fn(r_v) -> None | str``: called with a finite float; returns None when
+        the setpoint is accepted, else the message saying why it is refused.
+    stop_fn : callable
+        ``stop_fn() -> None``: asks the daemon to stop.
+
+    Callback exceptions are caught, logged and answered as errors (counted in
+    ``callback_failures``).
+    """
+
+    def __init__(self, status_fn: Callable[[], dict[str, Any]],
+                 setpoint_fn: Callable[[float], str | None],
+                 stop_fn: Callable[[], None]) -> None:
+        self._status_fn = status_fn
+        self._setpoint_fn = setpoint_fn
+        self._stop_fn = stop_fn
+        self.callback_failures = 0
+
+    def handle(self, line: bytes) -> dict[str, Any]:
+        """Parse and validate one request line; call a callback only when it is valid."""
+        try:
+            text = line.decode("utf-8").strip()
+        except UnicodeDecodeError:
+            return error_reply("request is not valid UTF-8")
+        if not text:
+            return error_reply('empty request; send a JSON object such as {"cmd": "status"}')
+        try:
+            msg = json.loads(text)
+        except RecursionError:
+            return error_reply("request is not valid JSON: nested too deeply")
+        except ValueError as exc:
+            return error_reply(f"request is not valid JSON: {exc}")
+        if not isinstance(msg, dict):
+            return error_reply(f"request must be a JSON object, got {_json_type(msg)}")
+        if "cmd" not in msg:
+            return error_reply(f'missing key "cmd"; expected one of {_choices(COMMANDS)}')
+        cmd = msg["cmd"]
+        if not isinstance(cmd, str):
+            return error_reply(f'"cmd" must be a string, got {_json_type(cmd)}')
+        if cmd not in COMMANDS:
+            return error_reply(f'unknown cmd "{cmd}"; expected one of {_choices(COMMANDS)}'
+                          + _did_you_mean(cmd, COMMANDS))
+        allowed = ("cmd", *COMMANDS[cmd])
+        for k in msg:
+            if k not in allowed:
+                return error_reply(f'unknown key "{k}" for cmd "{cmd}"; it takes'
+                              f" {_choices(allowed)}" + _did_you_mean(k, allowed))
+        if cmd == "status":
+            return self._call_status()
+        if cmd == "stop":
+            return self._call("stop_fn", self._stop_fn)
+        if "r_v" not in msg:
+            return error_reply('setpoint needs "r_v", the new reference in V')
+        r_v = msg["r_v"]
+        if isinstance(r_v, bool) or not isinstance(r_v, int | float):
+            return error_reply(f'"r_v" must be a number (V), got {_json_type(r_v)}'
+                          f" {json.dumps(r_v)[:40]}")
+        try:
+            r = float(r_v)
+        except OverflowError:
+            return error_reply('"r_v" is out of the range of a float')
+        if not math.isfinite(r):
+            return error_reply(f'"r_v" must be a finite number (V), got {r}')
+        return self._call("setpoint_fn", self._setpoint_fn, r)
+
+    def _call(self, name: str, fn: Callable[..., str | None], *args: Any) -> dict[str, Any]:
+        try:
+            refused = fn(*args)
+        except Exception as exc:
+            return self._callback_failed(name, exc)
+        if refused is None:
+            return {"ok": True}
+        return error_reply(str(refused) or "refused")
+
+    def _call_status(self) -> dict[str, Any]:
+        try:
+            status = self._status_fn()
+            if not isinstance(status, dict):
+                raise TypeError(f"returned {type(status).__name__}, expected a dict")
+            return {"ok": True, "status": _jsonable(status)}
+        except Exception as exc:
+            return self._callback_failed("status_fn", exc)
+
+    def _callback_failed(self, name: str, exc: Exception) -> dict[str, Any]:
+        self.callback_failures += 1
+        _log.warning("control socket: %s failed: %r", name, exc, exc_info=True)
+        return error_reply(f"{name} failed: {type(exc).__name__}: {exc}")
+
+
+def error_reply(msg: str) -> dict[str, Any]:
+    return {"ok": False, "error": msg}
+
+
+def encode(reply: dict[str, Any]) -> bytes:
+    return (json.dumps(reply, allow_nan=False) + "\n").encode("utf-8")
+
+
+def _json_type(v: Any) -> str:
+    if v is None:
+        return "null"
+    if isinstance(v, bool):
+        return "a boolean"
+    if isinstance(v, int | float):
+        return "a number"
+    if isinstance(v, str):
+        return "a string"
+    return "an array" if isinstance(v, list) else "an object"
+
+
+def _choices(names: Any) -> str:
+    return ", ".join(f'"{n}"' for n in names)
+
+
+def _did_you_mean(word: str, names: Any) -> str:
+    close = difflib.get_close_matches(word, list(names), n=1, cutoff=0.6)
+    return f' (did you mean "{close[0]}"?)' if close else ""
+
+
+def _jsonable(obj: Any, depth: int = 0) -> Any:
+    """A strict-JSON copy: numpy values via tolist(), enums by value/name, NaN/inf -> None."""
+    if depth > 32:
+        raise TypeError("status is nested more than 32 levels deep")
+    if isinstance(obj, enum.Enum):
+        return obj.value if isinstance(obj.value, str) else obj.name
+    if obj is None or isinstance(obj, bool | int | str):
+        return obj
+    if isinstance(obj, float):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {(k.name if isinstance(k, enum.Enum) else str(k)): _jsonable(v, depth + 1)
+                for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v, depth + 1) for v in obj]
+    tolist = getattr(obj, "tolist", None)
+    if callable(tolist):
+        return _jsonable(tolist(), depth + 1)
+    raise TypeError(f"{type(obj).__name__} value in status is not JSON-serializable")
