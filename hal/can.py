@@ -15,15 +15,13 @@ wrong message also fails its CRC. Voltages use the serial scaling (0.5 mV, +-10 
 
 The backend never parses the DBC: the layouts are hard-coded here as precompiled
 :class:`struct.Struct` objects and :data:`DBC_LAYOUT` (the tests check both against the
-DBC with cantools). Measure the codec with ``python -m hal.can --bench``.
+DBC with cantools). Measure the codec with ``python -m tools.bench_can``.
 """
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import struct
-import sys
 import time
 from typing import Any
 
@@ -33,7 +31,6 @@ from hal.base import HalDependencyError, HalOpenError, HalReadError, HalWriteErr
 from hal.protocol import (
     CMD_FLAGS_MASK,
     CRC8_TABLE,
-    FLAG_CMD_ARM,
     PROTOCOL_VERSION,
     RIG_FLAGS_MASK,
     SAFE_U_V,
@@ -412,71 +409,3 @@ class CanRig(RigLink):
 
 
 # ---------------------------------------------------------------------- benchmark
-
-
-def _time_us(fn: Any, n: int) -> tuple[float, float]:
-    """Median and p99 of ``n`` calls of ``fn()`` in us (includes ~0.1 us timer cost)."""
-    clock = time.perf_counter_ns
-    samples = []
-    for _ in range(n):
-        t0 = clock()
-        fn()
-        samples.append(clock() - t0)
-    samples.sort()
-    return samples[n // 2] / 1e3, samples[min(n - 1, (n * 99) // 100)] / 1e3
-
-
-def bench(n: int = 20000) -> dict[str, tuple[float, float]]:
-    """Time the codecs per call: name -> (median us, p99 us).
-
-    CAN: encode a HostCommand, decode a RigSample. Serial (for comparison): encode a
-    COMMAND frame, feed one SAMPLE frame to a :class:`hal.protocol.StreamDecoder`.
-    """
-    from hal import protocol
-
-    codec = CanCodec(1)
-    rig_codec = CanCodec(1)
-    sample = rig_codec.encode_sample(1234, -0.5, 1.25, 1)
-    msg = can.Message(arbitration_id=codec.sample_id, is_extended_id=False, data=sample)
-    frame = protocol.encode_sample(1234, 5000, -0.5, 1.25, 1)
-    dec = protocol.StreamDecoder()
-    tx = can.Message(arbitration_id=codec.command_id, is_extended_id=False, data=bytearray(8))
-
-    def can_encode() -> None:
-        tx.data[:] = codec.encode_command(7, 1.234, FLAG_CMD_ARM)
-
-    def can_decode() -> None:
-        codec.decode(msg.arbitration_id, msg.data, msg.is_extended_id, msg.is_remote_frame,
-                     msg.is_error_frame)
-
-    def serial_encode() -> None:
-        protocol.encode_command(7, 1.234, FLAG_CMD_ARM)
-
-    def serial_decode() -> None:
-        for _ in dec.feed(frame):
-            pass
-
-    return {
-        "can encode HostCommand": _time_us(can_encode, n),
-        "can decode RigSample": _time_us(can_decode, n),
-        "serial encode COMMAND": _time_us(serial_encode, n),
-        "serial decode SAMPLE": _time_us(serial_decode, n),
-    }
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m hal.can --bench [--n N]``: print codec cost (median / p99, us)."""
-    p = argparse.ArgumentParser(prog="python -m hal.can", description=__doc__.splitlines()[0])
-    p.add_argument("--bench", action="store_true", help="time encode/decode per call")
-    p.add_argument("--n", type=int, default=20000, help="calls per measurement")
-    args = p.parse_args(argv)
-    if not args.bench:
-        p.print_help()
-        return 0
-    for name, (med, p99) in bench(args.n).items():
-        print(f"{name:26s} median {med:6.2f} us   p99 {p99:6.2f} us")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -214,10 +214,12 @@ def test_any_single_byte_error_is_rejected(seed: int, pos: int, xor: int, kind: 
 
 
 def test_bench_runs() -> None:
-    res = hcan.bench(200)
+    from tools import bench_can
+
+    res = bench_can.bench(200)
     assert set(res) >= {"can encode HostCommand", "can decode RigSample"}
     assert all(med > 0 and p99 >= med for med, p99 in res.values())
-    assert hcan.main(["--bench", "--n", "50"]) == 0
+    assert bench_can.main(["--n", "50"]) == 0
 
 
 # ----------------------------------------------------------------------------- CanRig

@@ -24,8 +24,9 @@ and rows age out of the ring (dropped, counted).
 ``sleep(0)`` between them). The Rerun SDK's Python and Rust code then holds the daemon's GIL
 long enough to delay the control thread's wake-ups. Hence the child process.
 
-Measured with :func:`benchmark_control_cost` (``python -m maglev_rt.services.telemetry --clock real
---duration 4 --repeats 6``; 2-core VM, default config, medians over the runs):
+Measured with :func:`tools.bench_telemetry.benchmark_control_cost` (``python -m
+tools.bench_telemetry --clock real --duration 4 --repeats 6``; 2-core VM, default config,
+medians over the runs):
 
 =========  ==================  =========================
 mode       cycle compute, us   wake lateness, us
@@ -45,21 +46,16 @@ Sinks, entity paths, the blueprint: :mod:`maglev_rt.services.telemetry_writer`.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
-import dataclasses
 import datetime as _dt
-import json
 import os
 import select
 import socket
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 import uuid
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -485,99 +481,3 @@ def start_telemetry(session: Any, record: str | None = None, no_record: bool = F
         kw = {"grpc": False, "connect_url": ""} | kw
     path: str | Literal[False] | None = False if no_record else (record or None)
     return Telemetry(session, record_path=path, **kw).start()
-
-
-# ---------------------------------------------------------------------- benchmark
-def benchmark_control_cost(duration_s: float = 10.0, repeats: int = 3, clock: str = "virtual",
-                           modes: Sequence[str] = ("off", "process", "thread"),
-                           cfg: Any = None) -> dict[str, Any]:
-    """Control-thread cost of telemetry: the same run without it and with each mode.
-
-    Runs alternate between the modes, ``repeats`` times each; with telemetry the writer
-    records to a temporary ``.rrd`` and serves the live view on a free loopback port.
-
-    Parameters
-    ----------
-    duration_s : simulated (virtual clock) or wall (real clock) seconds per run.
-    repeats : runs per mode.
-    clock : ``"real"`` (the 200 Hz loop: the cost shows in wake lateness and cycle time) or
-        ``"virtual"`` (the loop as fast as it goes: ~100x more rows per second than at
-        200 Hz, a stress test of the writer rather than a picture of the rig).
-    modes : ``"off"`` and/or :data:`MODES`.
-    cfg : configuration (default: the built-in defaults).
-
-    Returns
-    -------
-    mode -> medians over the runs of: per-run median and p99 of ``compute_us`` and
-    ``lateness_us``, max lateness, wall us per cycle, dropped rows.
-    """
-    from maglev_rt.config import Config
-    from maglev_rt.runtime.rt import apply_realtime, release_realtime
-    from maglev_rt.runtime.session import build_session
-
-    cfg = cfg or Config()
-    lp = cfg.loop
-    out: dict[str, list[dict[str, float]]] = {m: [] for m in modes}
-    for _ in range(repeats):
-        for mode in modes:
-            s = build_session(cfg, clock, duration_s)
-            rt = None
-            with tempfile.TemporaryDirectory() as d:
-                tel = None
-                if mode != "off":
-                    tel = Telemetry(s, record_path=Path(d) / "bench.rrd", grpc=True,
-                                    grpc_port=free_port(), connect_url="", mode=mode,
-                                    ring_capacity=max(4096, s.stats.capacity - 1)).start()
-                if clock == "real":
-                    rt = apply_realtime(lp.timer_slack_ns, lp.sched_fifo, lp.fifo_priority,
-                                        lp.cpu_affinity, lp.mlockall, lp.gc_freeze,
-                                        lp.switch_interval_s)
-                try:
-                    s.run()
-                finally:
-                    if rt is not None:
-                        release_realtime(lp.gc_freeze)
-                summ = tel.close() if tel is not None else {}
-            comp, late = s.stats.retained("compute_us"), s.stats.retained("lateness_us")
-            out[mode].append({
-                "cycles": float(s.stats.count),
-                "compute_us_p50": float(np.median(comp)),
-                "compute_us_p99": float(np.percentile(comp, 99)),
-                "lateness_us_p50": float(np.median(late)),
-                "lateness_us_p99": float(np.percentile(late, 99)),
-                "lateness_us_max": float(late.max()),
-                "wall_us_per_cycle": s.wall_s / max(s.stats.count, 1) * 1e6,
-                "dropped_rows": float(summ.get("dropped_rows", 0)),
-            })
-    res: dict[str, Any] = {m: {k: round(float(np.median([r[k] for r in runs])), 2)
-                               for k in runs[0]} for m, runs in out.items()}
-    res.update(clock=clock, duration_s=duration_s, repeats=repeats)
-    return res
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m maglev_rt.services.telemetry [--clock real|virtual] [--duration S] [--repeats N]
-    [--modes off,process,thread] [--sched-fifo]``: print :func:`benchmark_control_cost` as JSON."""
-    p = argparse.ArgumentParser(prog="python -m maglev_rt.services.telemetry",
-                                description="Control-thread cost of telemetry (off vs on).")
-    p.add_argument("--clock", choices=("virtual", "real"), default="real")
-    p.add_argument("--duration", type=float, default=10.0, metavar="S")
-    p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--modes", default="off,process,thread")
-    p.add_argument("--sched-fifo", action="store_true",
-                   help="run the control thread under SCHED_FIFO (loop.sched_fifo = true)")
-    a = p.parse_args(list(argv) if argv is not None else None)
-    modes = [m for m in a.modes.split(",") if m]
-    from maglev_rt.config import Config
-
-    cfg = Config()
-    if a.sched_fifo:
-        cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, sched_fifo=True))
-    res = benchmark_control_cost(a.duration, a.repeats, a.clock, modes, cfg)
-    res["sched_fifo"] = a.sched_fifo
-    print(json.dumps(res, indent=2))
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,0 +1,81 @@
+"""Codec cost on the control thread: CAN (:mod:`hal.can`) beside the serial protocol.
+
+``python -m tools.bench_can [--n N]`` prints median and p99 per call (the figures quoted in
+``docs/serial-protocol.md``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from typing import Any
+
+import can
+
+from hal import protocol
+from hal.can import CanCodec
+from hal.protocol import FLAG_CMD_ARM
+
+
+def _time_us(fn: Any, n: int) -> tuple[float, float]:
+    """Median and p99 of ``n`` calls of ``fn()`` in us (includes ~0.1 us timer cost)."""
+    clock = time.perf_counter_ns
+    samples = []
+    for _ in range(n):
+        t0 = clock()
+        fn()
+        samples.append(clock() - t0)
+    samples.sort()
+    return samples[n // 2] / 1e3, samples[min(n - 1, (n * 99) // 100)] / 1e3
+
+
+def bench(n: int = 20000) -> dict[str, tuple[float, float]]:
+    """Time the codecs per call: name -> (median us, p99 us).
+
+    CAN: encode a HostCommand, decode a RigSample. Serial (for comparison): encode a
+    COMMAND frame, feed one SAMPLE frame to a :class:`hal.protocol.StreamDecoder`.
+    """
+    codec = CanCodec(1)
+    rig_codec = CanCodec(1)
+    sample = rig_codec.encode_sample(1234, -0.5, 1.25, 1)
+    msg = can.Message(arbitration_id=codec.sample_id, is_extended_id=False, data=sample)
+    frame = protocol.encode_sample(1234, 5000, -0.5, 1.25, 1)
+    dec = protocol.StreamDecoder()
+    tx = can.Message(arbitration_id=codec.command_id, is_extended_id=False, data=bytearray(8))
+
+    def can_encode() -> None:
+        tx.data[:] = codec.encode_command(7, 1.234, FLAG_CMD_ARM)
+
+    def can_decode() -> None:
+        codec.decode(msg.arbitration_id, msg.data, msg.is_extended_id, msg.is_remote_frame,
+                     msg.is_error_frame)
+
+    def serial_encode() -> None:
+        protocol.encode_command(7, 1.234, FLAG_CMD_ARM)
+
+    def serial_decode() -> None:
+        for _ in dec.feed(frame):
+            pass
+
+    return {
+        "can encode HostCommand": _time_us(can_encode, n),
+        "can decode RigSample": _time_us(can_decode, n),
+        "serial encode COMMAND": _time_us(serial_encode, n),
+        "serial decode SAMPLE": _time_us(serial_decode, n),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m tools.bench_can [--n N]``: print codec cost (median / p99, us)."""
+    p = argparse.ArgumentParser(prog="python -m tools.bench_can",
+                                description="Time the CAN and serial codecs per call.")
+    p.add_argument("--n", type=int, default=20000, help="calls per measurement")
+    args = p.parse_args(argv)
+    for name, (med, p99) in bench(args.n).items():
+        print(f"{name:26s} median {med:6.2f} us   p99 {p99:6.2f} us")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
