@@ -277,10 +277,10 @@ class CanRig(RigLink):
         self,
         interface: str = "socketcan",
         channel: str = "can0",
-        bitrate: int | None = None,
+        bitrate: int | None = 500_000,
         *,
         node_id: int = 1,
-        read_timeout_s: float = 0.0,
+        read_timeout_s: float = 0.002,
         now_ns: NowNs = time.monotonic_ns,
         **bus_kwargs: Any,
     ) -> None:

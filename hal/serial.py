@@ -75,8 +75,8 @@ class SerialRig(RigLink):
         port: str,
         baudrate: int = DEFAULT_BAUDRATE,
         *,
-        read_timeout_s: float = 0.0,
-        write_timeout_s: float = 0.01,
+        read_timeout_s: float = 0.002,
+        write_timeout_s: float = 0.002,
         now_ns: NowNs = time.monotonic_ns,
         **serial_kwargs: Any,
     ) -> None:

@@ -97,7 +97,7 @@ def test_firmware_applies_commands_and_watchdog_latches() -> None:
 
 def test_firmware_disarm_command_drives_safe_value() -> None:
     clk = Clock()
-    fw = RigFirmware(EmulatorOptions(), clk)
+    fw = RigFirmware(EmulatorOptions(watchdog_s=0.1), clk)
     fw.on_command(cmd(3.0), clk())
     clk.advance(0.05)
     fw.on_command(cmd(3.0, flags=0), clk())

@@ -47,7 +47,7 @@ class EmulatorOptions:
     """
 
     period_s: float = 0.005
-    watchdog_s: float = 0.1
+    watchdog_s: float = 0.05
     status_period_s: float = 0.1
     noise_std_v: float = 0.0
     k_scale: float = 1.0
