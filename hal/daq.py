@@ -22,6 +22,9 @@ PCI-1711 exposes no calibration subdevice to comedi, so the nominal range is the
 
 Real-time path: ``read()`` and ``write()`` make one ctypes call each into a preallocated
 ``c_uint`` (its ``byref`` is built once at ``open()``), and touch no Python containers.
+
+One piece (over 450 lines): the ctypes binding of comedilib, the range conversions and
+the device are one backend and are only used together.
 """
 
 from __future__ import annotations

@@ -48,6 +48,9 @@ tuple itself.
 The CAN mapping of the same messages (IDs, 8-byte layouts, rolling counter, CRC-8) is
 in :mod:`hal.can` and ``docs/maglev.dbc``; the CRC-8 lives here because the emulator
 shares it.
+
+One piece (over 450 lines): it is the reference implementation of one document
+(``docs/serial-protocol.md``), message by message, kept beside its decoder.
 """
 
 from __future__ import annotations

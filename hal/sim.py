@@ -65,6 +65,9 @@ The physics advances on every read and write whatever the fault.
 Real-time discipline: :meth:`SimRig.read` and :meth:`SimRig.write` do plain float
 arithmetic and fill the caller's :class:`~hal.base.Sample`; no arrays or other objects
 survive a call (tested with ``tracemalloc``). ``hal`` imports only ``maglev_rt.control.plant``.
+
+One piece (over 450 lines): the plant integration, the actuator model and the fault
+injection act on the same state at every read and write.
 """
 
 from __future__ import annotations

@@ -16,6 +16,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from maglev_rt import __version__
 from maglev_rt.config import ConfigError, load_config
 
 DEFAULT_CONFIG = "config.toml"
@@ -44,6 +45,7 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="maglev-rt", description="Real-time MPC daemon for the Feedback Magnetic "
         "Levitation System.", epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     r = sub.add_parser("run", help="run the controller (default: simulated rig, real time)",

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from maglev_rt.control.qp import QpData
+from tests.conftest import STRICT, missing
 from tools import bench
 from tools.bench_adapters import SOLVERS, DaqpDirect, available
 from tools.bench_exact import ExactReference, bareiss_adjugate
@@ -50,7 +51,7 @@ def test_json_has_the_documented_names(doc: dict[str, Any]) -> None:
         assert set(e["lateness_us"]) == {"p50", "p99", "max"}
         assert set(e["cycle_us"]) == {"p50", "p99", "max"}
         assert isinstance(e["late_past_period"], int) and e["cycles"] > 100
-        if cyclictest_available():
+        if cyclictest_available():  # CI (MAGLEV_RT_REQUIRE_ALL=1) insists on it below
             assert set(doc["cyclictest"][rate]) >= {"p50", "p99", "max"}
             assert len(e["ratio_p99_to_cyclictest_per_round"]) == bench.TINY.loop_rounds
     assert [(p["N"], p["M"]) for p in doc["scaling"]] == list(bench.TINY.scaling)
@@ -74,6 +75,16 @@ def test_errors_are_computed_against_the_exact_optimum(doc: dict[str, Any]) -> N
     # the sequence exercises the constraints
     act = doc["qp_sequence"]["active"]
     assert act["rate"] > 0 and act["output"] > 0
+
+
+def test_the_bench_ran_cyclictest_beside_the_loop(doc: dict[str, Any]) -> None:
+    why = missing("cyclictest")
+    if why is not None:
+        if STRICT:
+            pytest.fail(f"MAGLEV_RT_REQUIRE_ALL=1 and {why}", pytrace=False)
+        pytest.skip(why)
+    for rate in ("200hz", "1000hz"):
+        assert set(doc["cyclictest"][rate]) >= {"p50", "p99", "max"}
 
 
 def test_report_renders_and_keeps_the_analysis(doc: dict[str, Any], tmp_path) -> None:

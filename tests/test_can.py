@@ -365,12 +365,12 @@ def _socketcan_available() -> bool:
 
 def test_socketcan_missing_is_an_open_error() -> None:
     if _socketcan_available():
-        pytest.skip("SocketCAN present: this checks the error path without it")
+        pytest.skip("hardware: SocketCAN present; this checks the error path without it")
     with pytest.raises(HalOpenError, match="socketcan/can0"):
         CanRig("socketcan", "can0").open()
 
 
-@pytest.mark.skipif(not _socketcan_available(), reason="SocketCAN (AF_CAN) not available here")
+@pytest.mark.skipif(not _socketcan_available(), reason="hardware: SocketCAN (AF_CAN) not available here")
 def test_socketcan_vcan0_round_trip() -> None:  # pragma: no cover - rig machines only
     e = EmulatorThread(transport="can", can_interface="socketcan", can_channel="vcan0").start()
     rig = CanRig("socketcan", "vcan0", read_timeout_s=0.02)

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.conftest import missing
+
 ROOT = Path(__file__).resolve().parents[1]
 EXE = [sys.executable, "-m", "maglev_rt.cli"]
 
@@ -116,7 +118,10 @@ def test_usage_and_device_errors(tmp_path: Path) -> None:
     r = subprocess.run([*EXE, "run", "--config", str(daq), "--duration", "1"], cwd=ROOT,
                        capture_output=True, text=True, timeout=30)
     assert r.returncode == 3, r.stderr
-    assert "/dev/nonexistent-comedi" in r.stderr
+    if missing("libcomedi") is None:  # the library is there: the device is what is missing
+        assert "/dev/nonexistent-comedi" in r.stderr
+    else:  # the library is what is missing, and the error names its package
+        assert "libcomedi0" in r.stderr
 
 
 def test_virtual_clock_run_is_fast_and_reports(tmp_path: Path) -> None:

@@ -39,7 +39,7 @@ from hal.base import (
 from hal.daq import ComediRange, DaqRig, LinearConversion, OutputMap
 
 MAXDATA_12BIT = 4095
-NO_CARD_REASON = "no /dev/comedi0 (needs the PCI-1711 card and the adv_pci1710 driver)"
+NO_CARD_REASON = "hardware: no /dev/comedi0 (needs the PCI-1711 card and the adv_pci1710 driver)"
 
 
 def _find_libcomedi() -> ctypes.CDLL | None:
@@ -53,9 +53,7 @@ def _find_libcomedi() -> ctypes.CDLL | None:
 
 
 LIBCOMEDI = _find_libcomedi()
-needs_libcomedi = pytest.mark.skipif(
-    LIBCOMEDI is None, reason="libcomedi not installed (apt-get install libcomedi0; .ci/run does)"
-)
+needs_libcomedi = pytest.mark.requires("libcomedi")
 
 
 # =========================================================================== conversions
@@ -509,7 +507,7 @@ def test_library_without_comedi_symbols() -> None:
 
 
 @needs_libcomedi
-@pytest.mark.skipif(os.path.exists("/dev/comedi0"), reason="a /dev/comedi0 is present here")
+@pytest.mark.skipif(os.path.exists("/dev/comedi0"), reason="hardware: a /dev/comedi0 is present here (this checks the path without a card)")
 def test_open_without_card_names_device_and_driver() -> None:
     rig = DaqRig()
     with pytest.raises(HalOpenError) as exc_info:

@@ -56,7 +56,7 @@ def _can() -> tuple[Device, Callable[[], None]]:
 
 def _daq() -> tuple[Device, Callable[[], None]]:
     if not os.path.exists("/dev/comedi0"):
-        pytest.skip("no DAQ card here (/dev/comedi0 absent)")
+        pytest.skip("hardware: no DAQ card here (/dev/comedi0 absent)")
     cls = load_backend("daq")
     return cls(), lambda: None  # type: ignore[call-arg]
 

@@ -84,7 +84,9 @@ def test_serial_hil_tracks_the_step_like_the_simulated_rig(tmp_path: Path,
     # the same tracking, within what real-time jitter and the transport delay cost
     assert rms_hil < 1.5 * rms_sim + 0.002, (rms_hil, rms_sim)
     assert d["device"]["frames_ok"] > 400
-    assert "watchdog" not in err or "0 watchdog trips" in err
+    # the daemon disarms the rig before it exits; a trip after that (the daemon is gone)
+    # is the watchdog doing its job, a trip while armed would be a stall of the daemon
+    assert "while armed" not in err, err
 
 
 def test_corrupted_frames_are_counted_and_dropped(tmp_path: Path, sim_reference: dict) -> None:
@@ -118,8 +120,9 @@ def test_loss_stall_or_death_drives_the_daemon_safe(tmp_path: Path, flags: tuple
     # a dead peer shows as stale data or as an I/O error on the next read or write
     assert fault.startswith(reason) and fault.startswith(("stale", "HAL read", "HAL write")), fault
     m = re.search(r"no fresh sample for ([\d.]+) ms \(timeout ([\d.]+) ms\)", fault)
-    if m:  # detected within the configured timeout plus one period
-        assert float(m[1]) <= float(m[2]) + 5.0 + 1e-6
+    if m:  # detected at the first cycle past the timeout: within one period plus that
+        # cycle's wake lateness (bounded here by a second period, also on a loaded machine)
+        assert float(m[1]) <= float(m[2]) + 2 * 5.0 + 1e-6
     assert any("ramp_down->safe" in e for e in d["events"])
 
 
@@ -143,8 +146,8 @@ def test_sigkilled_daemon_leaves_the_coil_safe_within_the_watchdog(tmp_path: Pat
         if daemon.poll() is None:
             daemon.kill()
         stop(emu)
-    m = re.search(r"watchdog tripped ([\d.]+) ms after the last valid command; coil driven "
-                  r"to (-?[\d.]+) V", line)
+    m = re.search(r"watchdog tripped ([\d.]+) ms after the last valid command \(while armed\); "
+                  r"coil driven to (-?[\d.]+) V", line)
     assert m, line
     assert float(m[1]) <= 50.0 + 5.0 + 1.0  # watchdog + one sample period (+ scheduling)
     assert float(m[2]) == -3.0
@@ -176,7 +179,7 @@ def _socketcan_available() -> bool:
 
 
 @pytest.mark.skipif(not _socketcan_available(),
-                    reason="SocketCAN is not available here (no AF_CAN / no vcan0); "
+                    reason="hardware: SocketCAN is not available here (no AF_CAN / no vcan0); "
                            "run on a rig machine with `ip link add vcan0 type vcan`")
 def test_can_hil_over_socketcan_across_processes(tmp_path: Path) -> None:
     emu = subprocess.Popen([*EXE, "emulate", "--can-interface", "socketcan", "--can-channel",

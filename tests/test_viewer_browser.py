@@ -113,16 +113,13 @@ def _colour_pixels(png: Path, rgb: tuple[int, int, int], tol: int = 16) -> int:
     return int((np.abs(a - np.array(rgb, dtype=np.int16)).max(axis=2) <= tol).sum())
 
 
+@pytest.mark.requires("chromium", "playwright")
 def test_browser_shows_the_blueprint_live(tmp_path: Path) -> None:
     """Chromium + Playwright: the served web viewer, connected to a running daemon, shows
     the blueprint's plot panels with the live series; screenshot in artifacts/viewer.png."""
-    if not Path(CHROMIUM).exists():
-        pytest.skip(f"{CHROMIUM} not installed (apt-get install chromium)")
-    try:
-        from playwright.sync_api import Error as PlaywrightError
-        from playwright.sync_api import sync_playwright
-    except ImportError:
-        pytest.skip("playwright not installed (pip install playwright)")
+    from playwright.sync_api import Error as PlaywrightError
+    from playwright.sync_api import sync_playwright
+
     grpc, web = free_port(), free_port()
     # SCHED_FIFO (granted to root; else a warning) keeps the loop on time while software
     # rendering in chromium takes both cores

@@ -80,10 +80,12 @@ def run_emulator(
                 break
             stalled = stall_ns is not None and elapsed >= stall_ns
             if now >= next_tick:
+                was_armed = fw.armed
                 tripped = fw.check_watchdog(now)
                 if tripped and log is not None and fw.last_cmd_ns is not None:
                     log(f"watchdog tripped {(now - fw.last_cmd_ns) * 1e-6:.1f} ms after the "
-                        f"last valid command; coil driven to {SAFE_U_V} V")
+                        f"last valid command ({'while armed' if was_armed else 'disarmed'});"
+                        f" coil driven to {SAFE_U_V} V")
                 sample = fw.tick(now)
                 st.samples += 1
                 if not stalled:

@@ -24,6 +24,9 @@ shipped ``config.toml`` restates the defaults.
 This module is the driver: loading, parsing, the problems' exception, writing TOML and
 :func:`with_overrides`; the package :mod:`maglev_rt.config` re-exports its public names.
 The split (schema <- rules <- this driver, no cycles) keeps each file to one job.
+
+One piece (over 450 lines): parsing walks the schema generically and writing TOML walks
+it back; the two are mirror images and share their helpers.
 """
 
 from __future__ import annotations

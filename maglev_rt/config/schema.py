@@ -14,6 +14,9 @@ TOML writes it, used in the keys' bound texts and in every message; it needs
 re-exports every public name here.
 Parsing, loading and writing are in :mod:`maglev_rt.config`, the rules relating several keys
 in :mod:`maglev_rt.config.rules`.
+
+One piece (over 450 lines): it is the list of every key, one line each, grouped by
+section; splitting it would scatter the single source of the defaults.
 """
 
 from __future__ import annotations

@@ -42,6 +42,9 @@ more rows per second than at 200 Hz): compute p50/p99 39.2/91.3 us off, 39.1/92.
 38.2/116.9 thread; wall time per cycle 45.2, 45.8, 53.0 us.
 
 Sinks, entity paths, the blueprint: :mod:`maglev_rt.services.telemetry_writer`.
+
+One piece (over 450 lines): the drain thread, its two transports and the loss accounting
+share one ring cursor and one set of counters.
 """
 
 from __future__ import annotations

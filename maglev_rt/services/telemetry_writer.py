@@ -53,6 +53,9 @@ Entity path               Archetype            Content (stats column, unit)
 /model/cd, /model/p_a,                         condensed prediction matrices
 /model/q_a
 ========================  ===================  ============================================
+
+One piece (over 450 lines): the child's protocol, the entity paths and the blueprint
+describe the same recording and change together.
 """
 
 from __future__ import annotations

@@ -1,0 +1,100 @@
+"""Suite-wide rules for skips: a missing package skips on a bare machine and fails in CI.
+
+Tests that need an optional Debian package or tool are marked
+``@pytest.mark.requires("chromium")`` (names in :data:`REQUIREMENTS`, each with the
+package to install). On a machine without it the test skips, naming the package. With
+``MAGLEV_RT_REQUIRE_ALL=1`` (set by ``.ci/run``) a missing requirement is a failure, and so
+is any other skip whose reason does not start with ``hardware:``: in CI only skips for
+absent hardware (a DAQ card, SocketCAN) remain, and they are listed by name at the end.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import importlib.util
+import os
+import shutil
+from collections.abc import Callable
+
+import pytest
+
+STRICT = os.environ.get("MAGLEV_RT_REQUIRE_ALL") == "1"
+HARDWARE = "hardware:"
+
+
+def _libcomedi() -> bool:
+    from hal.daq import FALLBACK_SONAME
+
+    for name in (ctypes.util.find_library("comedi"), FALLBACK_SONAME):
+        if name:
+            try:
+                ctypes.CDLL(name)
+                return True
+            except OSError:
+                pass
+    return False
+
+
+def _which(cmd: str) -> Callable[[], bool]:
+    return lambda: shutil.which(cmd) is not None
+
+
+def _module(name: str) -> Callable[[], bool]:
+    return lambda: importlib.util.find_spec(name) is not None
+
+
+#: name -> (is it here?, how to install it)
+REQUIREMENTS: dict[str, tuple[Callable[[], bool], str]] = {
+    "libcomedi": (_libcomedi, "apt-get install libcomedi0"),
+    "chromium": (lambda: os.path.exists("/usr/bin/chromium"), "apt-get install chromium"),
+    "playwright": (_module("playwright"), "pip install playwright, in the dev extra"),
+    "cyclictest": (_which("cyclictest"), "apt-get install rt-tests"),
+    "cc": (_which("cc"), "apt-get install gcc"),
+    "arm-none-eabi-gcc": (_which("arm-none-eabi-gcc"),
+                          "apt-get install gcc-arm-none-eabi libnewlib-arm-none-eabi"),
+    "systemd-analyze": (_which("systemd-analyze"), "apt-get install systemd"),
+}
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line(
+        "markers", "requires(*names): needs optional packages or tools (see tests/conftest.py)")
+
+
+def missing(name: str) -> str | None:
+    """The skip reason if requirement ``name`` is absent here, else None."""
+    present, install = REQUIREMENTS[name]
+    return None if present() else f"{name} is not installed ({install})"
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    for mark in item.iter_markers("requires"):
+        for name in mark.args:
+            why = missing(name)
+            if why is not None:
+                if STRICT:
+                    pytest.fail(f"MAGLEV_RT_REQUIRE_ALL=1 and {why}", pytrace=False)
+                pytest.skip(why)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]):  # type: ignore[no-untyped-def]
+    outcome = yield
+    report = outcome.get_result()
+    if STRICT and report.skipped and not hasattr(report, "wasxfail"):
+        reason = str(report.longrepr[2]) if isinstance(report.longrepr, tuple) else ""
+        reason = reason.removeprefix("Skipped: ")
+        if not reason.startswith(HARDWARE):
+            report.outcome = "failed"
+            report.longrepr = (f"MAGLEV_RT_REQUIRE_ALL=1: a skip that is not for absent "
+                               f"hardware is a failure in CI: {reason}")
+
+
+def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:
+    skipped = terminalreporter.stats.get("skipped", [])
+    if skipped:
+        terminalreporter.section(f"{len(skipped)} skipped tests")
+        for rep in skipped:
+            reason = rep.longrepr[2] if isinstance(rep.longrepr, tuple) else rep.longrepr
+            terminalreporter.write_line(f"{rep.nodeid}: {str(reason).removeprefix('Skipped: ')}")

@@ -1,0 +1,35 @@
+"""The wheel installs ``maglev_rt`` and ``hal`` only (``tools/`` stays in the repository)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import maglev_rt
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_the_wheel_holds_maglev_rt_and_hal_only(tmp_path: Path) -> None:
+    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--quiet",
+                        "--wheel-dir", str(tmp_path), str(ROOT)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    (wheel,) = tmp_path.glob("maglev_rt-*.whl")
+    names = zipfile.ZipFile(wheel).namelist()
+    top = {n.split("/", 1)[0] for n in names}
+    dist_info = {t for t in top if t.endswith(".dist-info")}
+    assert top - dist_info == {"maglev_rt", "hal"}, top
+    assert not any(n.startswith("tools/") for n in names)
+    (info,) = dist_info
+    assert f"{info}/licenses/LICENSE" in names
+    entry = zipfile.ZipFile(wheel).read(f"{info}/entry_points.txt").decode()
+    assert "maglev-rt = maglev_rt.cli:main" in entry
+
+
+def test_version_is_printed() -> None:
+    r = subprocess.run([sys.executable, "-m", "maglev_rt.cli", "--version"],
+                       capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert r.returncode == 0 and r.stdout.strip() == f"maglev-rt {maglev_rt.__version__}"
