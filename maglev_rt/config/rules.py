@@ -127,24 +127,74 @@ def _profile_times(c: Config) -> Iterator[ConfigProblem]:
                            " (steps strictly increasing in time)")
 
 
-@_rule("reference.profile", "reference.repeat")
+@_rule("reference.profile", "reference.repeat", "reference.kind")
 def _profile_repeat(c: Config) -> Iterator[ConfigProblem]:
-    if c.reference.repeat and len(c.reference.profile) < 2:
+    if c.reference.kind == "steps" and c.reference.repeat and len(c.reference.profile) < 2:
         yield _problem("reference.repeat", True, "false with a single step",
                        "a repeated profile needs at least two steps (the last one ends the"
                        " cycle)")
 
 
-@_rule("reference.profile", "controller.y_min_v", "controller.y_max_v")
+@_rule("reference.profile", "reference.kind", "controller.y_min_v", "controller.y_max_v")
 def _profile_in_limits(c: Config) -> Iterator[ConfigProblem]:
+    if c.reference.kind != "steps":
+        return  # the profile is not used
     for i, s in enumerate(c.reference.profile):
         yield from _inside(f"reference.profile[{i}].r_v", s.r_v, *_ylim(c))
 
 
-@_rule("reference.profile", "safety.y_min_v", "safety.y_max_v")
+@_rule("reference.profile", "reference.kind", "safety")
 def _profile_in_envelope(c: Config) -> Iterator[ConfigProblem]:
+    if c.reference.kind != "steps":
+        return
     for i, s in enumerate(c.reference.profile):
-        yield from _inside(f"reference.profile[{i}].r_v", s.r_v, *_env(c))
+        yield from _inside(f"reference.profile[{i}].r_v", s.r_v, *_setpoint_range(c))
+
+
+def _setpoint_range(c: Config) -> tuple[float, float, str]:
+    """Where a reference may go: the safety envelope, less ``safety.setpoint_margin_v`` when
+    the configuration has that key."""
+    s = c.safety
+    margin = float(getattr(s, "setpoint_margin_v", 0.0))
+    if margin:
+        return (s.y_min_v + margin, s.y_max_v - margin,
+                f"the safety envelope less safety.setpoint_margin_v ({_show(margin)})")
+    return _env(c)
+
+
+def _excitation_edges(c: Config) -> Iterator[tuple[str, float]]:
+    r = c.reference
+    yield "operating_point_v - amplitude_v", r.operating_point_v - r.amplitude_v
+    yield "operating_point_v + amplitude_v", r.operating_point_v + r.amplitude_v
+
+
+@_rule("reference.kind", "reference.operating_point_v", "reference.amplitude_v", "safety",
+       "controller.y_min_v", "controller.y_max_v")
+def _excitation_in_limits(c: Config) -> Iterator[ConfigProblem]:
+    if c.reference.kind == "steps":
+        return
+    for rng in (_setpoint_range(c), _ylim(c)):
+        lo, hi, what = rng
+        for name, v in _excitation_edges(c):
+            if not lo <= v <= hi:
+                path = "reference.amplitude_v"
+                yield _problem(path, c.reference.amplitude_v, f"within {what}",
+                               f"puts {name} = {_show(v)} V outside {what}"
+                               f" [{_show(lo)}, {_show(hi)}]")
+                return
+
+
+@_rule("reference.kind", "reference.band_hz", "reference.frequency_hz", "loop.period_s")
+def _excitation_band(c: Config) -> Iterator[ConfigProblem]:
+    r = c.reference
+    nyquist = 0.5 / c.loop.period_s
+    if r.kind in ("prbs", "chirp") and r.band_hz[1] >= nyquist:
+        yield _problem("reference.band_hz", r.band_hz, f"below the Nyquist frequency"
+                       f" ({_show(nyquist)} Hz)", f"must end below the Nyquist frequency"
+                       f" 1/(2 loop.period_s) = {_show(nyquist)} Hz")
+    if r.kind == "sine" and r.frequency_hz >= nyquist:
+        yield _problem("reference.frequency_hz", r.frequency_hz, f"< {_show(nyquist)}"
+                       " (the Nyquist frequency 1/(2 loop.period_s))")
 
 
 @_rule("controller.model", "controller.y_bar_v", "loop.period_s")
@@ -175,6 +225,35 @@ def _operating_point(c: Config) -> Iterator[ConfigProblem]:
                        f"needs u = {u_bar:.3g} V to hold the sphere (eq. 4), outside"
                        f" [rig.u_min_v, rig.u_max_v] = [{_show(rig.u_min_v)},"
                        f" {_show(rig.u_max_v)}]")
+
+
+@_rule("controller.model", "controller.schedule_spacing_v", "controller.y_min_v",
+       "controller.y_max_v", "safety.y_min_v", "safety.y_max_v", "rig")
+def _schedule(c: Config) -> Iterator[ConfigProblem]:
+    if c.controller.model != "scheduled":
+        return
+    from maglev_rt.control.scheduled import schedule_points
+
+    lo = max(c.controller.y_min_v, c.safety.y_min_v)
+    hi = min(c.controller.y_max_v, c.safety.y_max_v)
+    spacing, rig = c.controller.schedule_spacing_v, c.rig
+    if lo <= rig.y0_v:
+        yield _problem("safety.y_min_v", c.safety.y_min_v, f"> rig.y0_v ({_show(rig.y0_v)})"
+                       " with model = \"scheduled\" (a bank point at zero gap)")
+        return
+    if spacing > hi - lo:
+        yield _problem("controller.schedule_spacing_v", spacing,
+                       f"<= the width of the envelope within the output limits ({_show(hi - lo)})")
+        return
+    p = rig.plant_params()
+    for y in schedule_points(lo, hi, spacing):
+        u_bar = equilibrium_u_v(p, float(y))
+        if not rig.u_min_v <= u_bar <= rig.u_max_v:
+            yield _problem("controller.schedule_spacing_v", spacing, "a bank the driver can hold",
+                           f"gives an operating point y = {float(y):.3g} V that needs u ="
+                           f" {u_bar:.3g} V (eq. 4), outside [rig.u_min_v, rig.u_max_v]; narrow"
+                           " the safety envelope")
+            return
 
 
 @_rule("safety.safe_u_v", "rig.u_min_v", "rig.u_max_v")

@@ -330,9 +330,15 @@ class ControllerConfig:
     """The MPC controller (paper, section 3)."""
 
     model: str = key("paper", "Prediction model: eq. (18) as printed (exists only for"
-                     " y_bar_v = 0 and a 5 ms period), or derived from [rig] for any y_bar_v"
-                     " and period.", choices=MODEL_CHOICES)
-    y_bar_v: float = key(0.0, "Operating point of the linearisation (sensor voltage), V.")
+                     " y_bar_v = 0 and a 5 ms period), derived from [rig] for any y_bar_v"
+                     " and period, or scheduled: a bank of derived models over the envelope"
+                     " (every schedule_spacing_v), the one nearest the reference predicting.",
+                     choices=(*MODEL_CHOICES, "scheduled"))
+    y_bar_v: float = key(0.0, "Operating point of the linearisation (sensor voltage), V"
+                         " (model = \"scheduled\": only for the estimator's model).")
+    schedule_spacing_v: float = key(0.25, "model = \"scheduled\": spacing of the operating"
+                                    " points of the bank over the safety envelope"
+                                    " (within the output limits), V.", gt=0)
     prediction_horizon: int = key(20, "Prediction horizon N, samples.", ge=1)
     control_horizon: int = key(4, "Control horizon M, samples (<= N; no moves after M).", ge=1)
     rho: float = key(1.0, "Weight rho of the squared moves du^2 against the squared tracking"
@@ -462,15 +468,44 @@ _DEFAULT_PROFILE = (ReferenceStep(0.0, 0.0), ReferenceStep(1.0, 0.2),
                     ReferenceStep(4.0, -0.2), ReferenceStep(7.0, 0.0))
 
 
+def _band(v: tuple[float, ...]) -> str | None:
+    if len(v) == 2 and 0.0 < v[0] < v[1]:
+        return None
+    return "two frequencies [f_low_hz, f_high_hz] with 0 < f_low_hz < f_high_hz"
+
+
 @dataclass(frozen=True, slots=True)
 class ReferenceConfig:
-    """The reference r: a profile of steps in time (`maglev-rt ctl setpoint` overrides it)."""
+    """The reference r: steps, or an excitation signal about an operating point (`maglev-rt
+    ctl setpoint` overrides either)."""
 
+    kind: str = key("steps", "The reference: the steps of [[reference.profile]], or an"
+                    " excitation for identification (closed loop, the MPC stays in charge):"
+                    " a pseudo-random binary signal, a sine, or a chirp (frequency sweep),"
+                    " each operating_point_v +- amplitude_v from start_s for duration_s, the"
+                    " operating point before and after.",
+                    choices=("steps", "prbs", "sine", "chirp"))
     profile: tuple[ReferenceStep, ...] = key(
-        _DEFAULT_PROFILE, "Steps of the reference: from t_s on the reference is r_v. The first"
-        " step starts at t_s = 0, t_s strictly increasing.", check=_steps)
+        _DEFAULT_PROFILE, "Steps of the reference (kind = \"steps\"): from t_s on the"
+        " reference is r_v. The first step starts at t_s = 0, t_s strictly increasing.",
+        check=_steps)
     repeat: bool = key(False, "Repeat the profile; a cycle ends at the last step's t_s (the"
-                       " last step marks the end and takes the place of the first).")
+                       " last step marks the end and takes the place of the first); with an"
+                       " excitation, a cycle is start_s + duration_s.")
+    operating_point_v: float = key(0.0, "Excitation: the level the signal moves about, V.")
+    amplitude_v: float = key(0.2, "Excitation: amplitude about operating_point_v, V (the"
+                             " signal stays within operating_point_v +- amplitude_v).", gt=0)
+    band_hz: tuple[float, ...] = key((0.5, 5.0), "Excitation band [f_low_hz, f_high_hz], Hz:"
+                                     " prbs switches at most every 1/(2 f_high) s and holds"
+                                     " at most 1/(2 f_low) s; chirp sweeps from f_low to"
+                                     " f_high (log); f_high below the Nyquist frequency.",
+                                     gt=0, check=_band)
+    frequency_hz: float = key(1.0, "Excitation: frequency of the sine, Hz (below the Nyquist"
+                              " frequency).", gt=0)
+    start_s: float = key(1.0, "Excitation: time at the operating point before the signal"
+                         " starts, s.", ge=0)
+    duration_s: float = key(20.0, "Excitation: length of the signal, s.", gt=0)
+    seed: int = key(0, "Excitation: seed of the prbs (same seed, same signal).", ge=0)
 
 
 @dataclass(frozen=True, slots=True)

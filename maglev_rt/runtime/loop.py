@@ -19,6 +19,7 @@ from hal.base import STATUS_OK, Device, HalError, Sample
 from maglev_rt.control.estimator import Estimator
 from maglev_rt.control.mpc import MpcController
 from maglev_rt.control.qp import PATH_FALLBACK, PATH_UNCONSTRAINED
+from maglev_rt.control.scheduled import ScheduledMpc
 from maglev_rt.runtime.actuator import ActuatorLimiter
 from maglev_rt.runtime.clock import Clock
 from maglev_rt.runtime.deadline import OK, REASON_NAMES, DeadlineMonitor
@@ -55,7 +56,8 @@ class ControlLoop:
     """
 
     def __init__(self, device: Device, clock: Clock, estimator: Estimator,
-                 controller: MpcController, backup: MpcController, limiter: ActuatorLimiter,
+                 controller: MpcController | ScheduledMpc,
+                 backup: MpcController | ScheduledMpc, limiter: ActuatorLimiter,
                  supervisor: Supervisor, monitor: DeadlineMonitor, reference: Reference,
                  stats: CycleStats, period_s: float, u_initial_v: float,
                  u_prev_source: str = "applied", duration_s: float | None = None) -> None:

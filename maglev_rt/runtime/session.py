@@ -21,11 +21,12 @@ from maglev_rt.control.estimator import Estimator, OracleEstimator, make_estimat
 from maglev_rt.control.mpc import MpcController, MpcSettings
 from maglev_rt.control.plant import LinearModel, prediction_model
 from maglev_rt.control.qp import PATH_FALLBACK, PATH_NAMES, QpSolver, make_solver
+from maglev_rt.control.scheduled import ScheduledMpc, schedule_points
 from maglev_rt.runtime.actuator import ActuatorLimiter
 from maglev_rt.runtime.clock import Clock, RealClock, VirtualClock
 from maglev_rt.runtime.deadline import REASON_NAMES, DeadlineMonitor
 from maglev_rt.runtime.loop import ControlLoop
-from maglev_rt.runtime.reference import Reference
+from maglev_rt.runtime.reference import Reference, make_reference
 from maglev_rt.runtime.stats import CycleStats, percentiles
 from maglev_rt.runtime.supervisor import RUNNING, STATE_NAMES, SafetyLimits, Supervisor
 
@@ -34,6 +35,9 @@ EXIT_OK = 0
 EXIT_USAGE = 2
 EXIT_DEVICE = 3
 EXIT_FAULT = 4
+
+#: What the loop steps: one MPC, or a scheduled bank of them.
+Controller = MpcController | ScheduledMpc
 
 #: Rows kept for the summary when the run has no fixed duration (~87 min at 200 Hz).
 DEFAULT_STATS_CAPACITY = 1 << 20
@@ -71,6 +75,37 @@ def safety_limits(cfg: Config) -> SafetyLimits:
         safe_u_v=s.safe_u_v, landing_y_v=s.landing_y_v,
         landing_tolerance_v=s.landing_tolerance_v, landing_timeout_s=s.landing_timeout_s,
         landing_rate_v_per_s=s.landing_rate_v_per_s, start_timeout_s=s.start_timeout_s)
+
+
+def schedule_bank_points(cfg: Config) -> np.ndarray:
+    """Operating points of ``controller.model = "scheduled"``: the safety envelope within
+    the output limits, every ``controller.schedule_spacing_v``."""
+    c, s = cfg.controller, cfg.safety
+    return schedule_points(max(c.y_min_v, s.y_min_v), min(c.y_max_v, s.y_max_v),
+                           c.schedule_spacing_v)
+
+
+def make_controllers(cfg: Config, solver: QpSolver | None = None
+                     ) -> tuple[Controller, Controller]:
+    """The controller (with its QP solver) and the closed-form backup used for landing.
+
+    ``solver`` replaces the configured solver (tests; a fixed model only).
+    """
+    period_s = cfg.loop.period_s
+    c = cfg.controller
+    params = cfg.rig.plant_params()
+    settings = mpc_settings(cfg, period_s)
+
+    def new_solver() -> QpSolver:
+        return make_solver(c.solver, c.warm_start, c.qp_max_iter)
+
+    if c.model == "scheduled":
+        pts = schedule_bank_points(cfg)
+        return (ScheduledMpc(params, pts, period_s, settings, new_solver, c.y_bar_v),
+                ScheduledMpc(params, pts, period_s, settings, None, c.y_bar_v))
+    model = prediction_model(params, c.y_bar_v, period_s, c.model)
+    return (MpcController(model, settings, solver if solver is not None else new_solver()),
+            MpcController(model, settings, None))
 
 
 def make_device(cfg: Config, clock: Clock) -> Device:
@@ -150,8 +185,8 @@ class Session:
     clock: Clock
     device: Device
     model: LinearModel
-    controller: MpcController
-    backup: MpcController
+    controller: Controller
+    backup: Controller
     estimator: Estimator
     supervisor: Supervisor
     monitor: DeadlineMonitor
@@ -207,14 +242,8 @@ def build_session(cfg: Config, clock: str = "virtual", duration_s: float | None 
         clk = RealClock(cfg.loop.wake, cfg.loop.spin_s)
     else:
         raise ValueError(f"clock {clock!r}: expected \"real\" or \"virtual\"")
-    params = cfg.rig.plant_params()
-    model = prediction_model(params, cfg.controller.y_bar_v, period_s, cfg.controller.model)
-    settings = mpc_settings(cfg, period_s)
-    if solver is None:
-        solver = make_solver(cfg.controller.solver, cfg.controller.warm_start,
-                             cfg.controller.qp_max_iter)
-    controller = MpcController(model, settings, solver)
-    backup = MpcController(model, settings, None)
+    controller, backup = make_controllers(cfg, solver)
+    model = controller.model
     if device is None:
         try:
             device = make_device(cfg, clk)
@@ -233,8 +262,7 @@ def build_session(cfg: Config, clock: str = "virtual", duration_s: float | None 
                               cfg.deadline.qp_budget_fraction, cfg.deadline.fault_after_misses,
                               enforce_time=(not clk.virtual) if enforce_deadlines is None
                               else enforce_deadlines)
-    reference = Reference([(s.t_s, s.r_v) for s in cfg.reference.profile],
-                          cfg.reference.repeat)
+    reference = make_reference(cfg.reference, period_s)
     if stats_capacity is None:
         stats_capacity = (DEFAULT_STATS_CAPACITY if duration_s is None
                           else int(duration_s / period_s) + 2000)

@@ -1,0 +1,180 @@
+"""Gain-scheduled MPC: a bank of derived models over the travel, switched bumplessly.
+
+The paper linearises once, at ``y_bar = 0 V``; far from it the plant's instability
+``alpha = 2 gamma g / (y - y0)`` and input gain ``beta`` differ by 20 % and more
+(``y = +-1.5 V``), and large steps lose the sphere. :class:`ScheduledMpc` holds one
+:class:`~maglev_rt.control.mpc.MpcController` per operating point ``y_i`` (every
+``spacing_v`` over the envelope, :func:`schedule_points`), each with the model derived at
+``y_i`` (eq. 5, ZOH), its own equilibrium input ``u_bar(y_i)`` (eq. 4) and its own QP
+solver, all built before the loop.
+
+Which model predicts: the one nearest the **reference** (not the measured gap). The
+reference is noise-free and changes only when the operator or the profile changes it, so
+the model switches once per setpoint change, never chatters on sensor noise near a
+boundary, and describes the equilibrium the horizon is steering to (the steady-state
+``u_bar`` is then exact, which matters for offset-free tracking without integral action).
+The measured gap would switch during every transient, through every model on the way,
+and on noise (it needs hysteresis); the reference's model is the right one for most of
+the horizon anyway, since the sphere spends the horizon approaching it.
+
+Bumpless switching: the integral state ``z``, the current plan (the fallback's shifted
+moves) and the warm start (the active set: the same rows exist in every bank member's QP)
+go to the new controller; the deviations ``xi`` are formed from absolute ``y``, ``u[k-1]``
+on each step, so nothing else carries state. A switch costs attribute stores only, unless
+the new controller meets that active set for the first time (then its KKT inverse is
+computed once, as the solver does for any new active set).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from maglev_rt.control.mpc import MpcController, MpcSettings
+from maglev_rt.control.plant import LinearModel, PlantParams, prediction_model
+from maglev_rt.control.qp import QpData, QpSolver
+
+FloatArray = NDArray[np.float64]
+
+
+def schedule_points(lo_v: float, hi_v: float, spacing_v: float) -> FloatArray:
+    """Operating points ``lo, lo + s, ...`` up to ``hi`` (``hi`` itself always included).
+
+    Returns
+    -------
+    (n,) sensor voltages, V, increasing; ``n >= 2`` when ``hi > lo``.
+    """
+    if not spacing_v > 0.0 or not hi_v >= lo_v:
+        raise ValueError(f"schedule: need spacing > 0 and hi >= lo, got {spacing_v}, "
+                         f"[{lo_v}, {hi_v}]")
+    n = max(1, math.ceil((hi_v - lo_v) / spacing_v - 1e-9))
+    return np.linspace(lo_v, hi_v, n + 1) if hi_v > lo_v else np.array([lo_v])
+
+
+class ScheduledMpc:
+    """A bank of MPC controllers, one per operating point, used like one
+    :class:`~maglev_rt.control.mpc.MpcController` by the loop.
+
+    Parameters
+    ----------
+    params : the rig's physical parameters (the models are derived from them).
+    points_v : (n,) increasing operating points, V.
+    period_s : sample period, s.
+    settings : MPC settings shared by every member.
+    make_solver : builds one QP solver per member (``None``: the closed form everywhere).
+    y_bar_v : the member whose model is "the" model (telemetry, estimator), V: the
+        nearest point is used.
+
+    Attributes
+    ----------
+    members : the controllers, in the order of ``points_v``.
+    active : index of the member that ran the last step.
+    switches : number of switches so far.
+    """
+
+    def __init__(self, params: PlantParams, points_v: FloatArray, period_s: float,
+                 settings: MpcSettings, make_solver: Callable[[], QpSolver] | None,
+                 y_bar_v: float = 0.0) -> None:
+        pts = np.asarray(points_v, dtype=np.float64)
+        if pts.ndim != 1 or pts.size < 1 or np.any(np.diff(pts) <= 0.0):
+            raise ValueError("ScheduledMpc: points_v must be increasing")
+        self.points_v = pts
+        self.models: list[LinearModel] = [prediction_model(params, float(y), period_s, "derived")
+                                          for y in pts]
+        self.members = [MpcController(m, settings, None if make_solver is None
+                                      else make_solver()) for m in self.models]
+        self.settings = settings
+        self._lo = float(pts[0])
+        self._n = pts.size
+        self._step_v = float(pts[-1] - pts[0]) / (pts.size - 1) if pts.size > 1 else 1.0
+        self._uniform = pts.size < 3 or bool(np.allclose(np.diff(pts), self._step_v))
+        self.active = self.index_for(y_bar_v)
+        self.switches = 0
+        self._bind(self.members[self.active])
+
+    # ------------------------------------------------------------------ selection
+    def index_for(self, r_v: float) -> int:
+        """Index of the operating point nearest ``r_v`` (no allocation)."""
+        if self._uniform:
+            k = round((r_v - self._lo) / self._step_v) if r_v == r_v else self.active
+            return 0 if k < 0 else (self._n - 1 if k >= self._n else k)
+        return int(np.abs(self.points_v - r_v).argmin())  # non-uniform bank: setup only
+
+    def _bind(self, c: MpcController) -> None:
+        """Expose the active member's attributes that the loop and telemetry read."""
+        self.current = c
+        self.model = c.model
+        self.solver = c.solver
+        self.p_a, self.q_a = c.p_a, c.q_a
+
+    def _switch(self, k: int) -> None:
+        old, new = self.members[self.active], self.members[k]
+        new.z = old.z
+        np.copyto(new.plan_v, old.plan_v)
+        new._plan_pos = old._plan_pos
+        new.u_cmd_v, new.du_v, new.slack_v = old.u_cmd_v, old.du_v, old.slack_v
+        so, sn = old.solver, new.solver
+        cur = getattr(so, "_current", None)
+        if cur is not None and hasattr(sn, "_entry"):
+            entry = sn._entry(cur.idx)  # type: ignore[union-attr]
+            sn._current = entry if entry is not None else sn._empty  # type: ignore[union-attr]
+        self.active = k
+        self.switches += 1
+        self._bind(new)
+
+    # ------------------------------------------------------------------ MpcController API
+    @property
+    def du_v(self) -> float:
+        """First move of the last step, V."""
+        return self.current.du_v
+
+    @property
+    def u_cmd_v(self) -> float:
+        """``u[k-1] + du`` of the last step, V."""
+        return self.current.u_cmd_v
+
+    @property
+    def slack_v(self) -> float:
+        """Output slack of the last step, V."""
+        return self.current.slack_v
+
+    @property
+    def status(self) -> int:
+        """QP status of the last step."""
+        return self.current.status
+
+    @property
+    def plan_v(self) -> FloatArray:
+        """(M,) the active member's plan."""
+        return self.current.plan_v
+
+    @property
+    def qp(self) -> QpData:
+        """The active member's QP data."""
+        return self.current.qp
+
+    @property
+    def z(self) -> float:
+        """The integral state (carried across switches)."""
+        return self.current.z
+
+    def reset(self) -> None:
+        """Forget the integral state, the plan and the warm start of every member."""
+        for c in self.members:
+            c.reset()
+
+    def step(self, y_v: float, ydot_v_per_s: float, u_prev_v: float, r_v: float,
+             d_v: float = 0.0) -> int:
+        """Switch to the model nearest ``r_v`` (bumplessly) and step it (see
+        :meth:`MpcController.step`)."""
+        k = self.index_for(r_v)
+        if k != self.active:
+            self._switch(k)
+        return self.current.step(y_v, ydot_v_per_s, u_prev_v, r_v, d_v)
+
+    def fallback_du(self, u_prev_v: float) -> float:
+        """The active member's fallback move (see :meth:`MpcController.fallback_du`)."""
+        return self.current.fallback_du(u_prev_v)
