@@ -1,4 +1,5 @@
-"""The ``maglev-rt`` command line: run, check-config, ctl, emulate, view.
+"""The ``maglev-rt`` command line: run, check-config, ctl, emulate, view, identify, tune,
+export.
 
 Exit codes of ``run``: 0 normal stop, 2 configuration or usage error, 3 the device could
 not start, 4 stopped on a fault.
@@ -31,6 +32,9 @@ examples:
   maglev-rt check-config my-rig.toml
   maglev-rt ctl setpoint 0.3                  change the reference of the running daemon
   maglev-rt emulate --pty                     play the rig's firmware on a pseudo-terminal
+  maglev-rt identify runs/prbs.rrd --config-snippet rig.toml   fit K, i0 from a recording
+  maglev-rt tune --grid N=10,20 M=2,4 rho=1,10   compare tunings in virtual time
+  maglev-rt export runs/run.rrd --csv run.csv one row per cycle
 """
 
 
@@ -80,6 +84,14 @@ def _parser() -> argparse.ArgumentParser:
     v = sub.add_parser("view", help="serve Rerun's web viewer on loopback",
                        add_help=False)
     v.add_argument("args", nargs=argparse.REMAINDER)
+
+    from maglev_rt.services.identify import add_identify_parser
+    from maglev_rt.services.recording import add_export_parser
+    from maglev_rt.services.tune import add_tune_parser
+
+    add_identify_parser(sub)
+    add_tune_parser(sub)
+    add_export_parser(sub)
     return p
 
 
@@ -308,6 +320,8 @@ def main(argv: list[str] | None = None) -> int:
         return cmd_check_config(args.path)
     if args.command == "run":
         return cmd_run(args)
+    if args.command in ("identify", "tune", "export"):
+        return int(args.main(args))
     if args.command == "ctl":
         from maglev_rt.services.control_client import ctl_main
 

@@ -1,7 +1,7 @@
 """Plot a maglev_rt recording: ``python -m tools.plot_recording RUN.rrd --out DIR``.
 
-Reads the ``.rrd`` back with :class:`rerun.chunk.RrdReader` (entity paths in
-:mod:`maglev_rt.services.telemetry_writer`) and writes PNGs with matplotlib (Agg):
+Reads the ``.rrd`` back with :func:`maglev_rt.services.recording.read_recording` (entity
+paths in :mod:`maglev_rt.services.telemetry_writer`) and writes PNGs with matplotlib (Agg):
 ``gap.png`` (gap vs reference), ``coil.png`` (coil voltage commanded vs applied, with the limits),
 ``timing.png`` (wake lateness, cycle compute, QP time), ``solver.png`` (QP path,
 iterations, deadline reasons, slack), plus ``events.txt`` (the text log).
@@ -11,111 +11,22 @@ from __future__ import annotations
 
 import argparse
 import sys
-import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from numpy.typing import NDArray
+
+from maglev_rt.services.recording import (  # noqa: F401 - re-exported for the tests
+    Recording,
+    RecordingError,
+    Series,
+    read_recording,
+)
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
-
-
-@dataclass
-class Series:
-    """One entity's rows, sorted by cycle.
-
-    Attributes
-    ----------
-    t_s : time since the loop started, s.
-    cycle : cycle numbers.
-    values : (rows, scalars per row) values.
-    """
-
-    t_s: NDArray
-    cycle: NDArray
-    values: NDArray
-
-
-@dataclass
-class Recording:
-    """What :func:`read_recording` found.
-
-    Attributes
-    ----------
-    series : entity path -> :class:`Series` (every temporal Scalars entity).
-    events : ``(t_s, cycle, level, text)`` of ``/events``, in time order.
-    static : entity path -> component name -> values of the static chunks.
-    blueprints : number of blueprint stores in the file.
-    application_id, recording_id : of the (first) recording store.
-    """
-
-    series: dict[str, Series] = field(default_factory=dict)
-    events: list[tuple[float, int, str, str]] = field(default_factory=list)
-    static: dict[str, dict[str, list[object]]] = field(default_factory=dict)
-    blueprints: int = 0
-    application_id: str = ""
-    recording_id: str = ""
-
-
-def _list_values(col: Any, rows: int) -> NDArray:
-    """A ``list<double>`` column as a (rows, k) array (k scalars per row)."""
-    import pyarrow as pa
-
-    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
-    flat = arr.flatten().to_numpy(zero_copy_only=False).astype(np.float64)
-    k = flat.size // rows if rows else 1
-    return flat.reshape(rows, k)
-
-
-def read_recording(path: str | Path) -> Recording:
-    """Read every chunk of the recording store of ``path`` (and count blueprints)."""
-    from rerun.chunk import RrdReader
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # "no footer" for files copied off a live stream
-        reader = RrdReader(str(path))
-        recs = reader.recordings()
-        out = Recording(blueprints=len(reader.blueprints()))
-        if not recs:
-            return out
-        out.application_id, out.recording_id = recs[0].application_id, recs[0].recording_id
-        parts: dict[str, list[tuple[NDArray, NDArray, NDArray]]] = {}
-        for chunk in reader.stream(store=recs[0]):
-            rb = chunk.to_record_batch()
-            ent = chunk.entity_path
-            names = rb.schema.names
-            if chunk.is_static:
-                d = out.static.setdefault(ent, {})
-                for n in names:
-                    if not n.startswith("rerun."):
-                        d[n] = rb.column(n).to_pylist()
-                continue
-            if "t" not in names or "cycle" not in names:
-                continue
-            t_s = rb.column("t").cast("int64").to_numpy() * 1e-9
-            cyc = rb.column("cycle").to_numpy()
-            if "Scalars:scalars" in names:
-                v = _list_values(rb.column("Scalars:scalars"), rb.num_rows)
-                parts.setdefault(ent, []).append((t_s, cyc, v))
-            if "TextLog:text" in names:
-                texts = rb.column("TextLog:text").to_pylist()
-                levels = (rb.column("TextLog:level").to_pylist() if "TextLog:level" in names
-                          else [[""]] * rb.num_rows)
-                for t, c, txt, lv in zip(t_s, cyc, texts, levels, strict=True):
-                    out.events.append((float(t), int(c), (lv or [""])[0], (txt or [""])[0]))
-    for ent, ps in parts.items():
-        t = np.concatenate([p[0] for p in ps])
-        c = np.concatenate([p[1] for p in ps])
-        v = np.concatenate([p[2] for p in ps])
-        o = np.argsort(c, kind="stable")
-        out.series[ent] = Series(t[o], c[o], v[o])
-    out.events.sort(key=lambda e: (e[1], e[0]))
-    return out
 
 
 def _ax_series(ax: Axes, rec: Recording, ent: str, label: str | list[str],
@@ -204,10 +115,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--out", metavar="DIR", default="plots", help="output folder (default "
                    "./plots)")
     a = p.parse_args(list(argv) if argv is not None else None)
-    if not Path(a.rrd).is_file():
-        print(f"plot_recording: {a.rrd}: no such file", file=sys.stderr)
+    try:
+        rec = read_recording(a.rrd)
+    except RecordingError as e:
+        print(f"plot_recording: {e}", file=sys.stderr)
         return 2
-    rec = read_recording(a.rrd)
     if not rec.series:
         print(f"plot_recording: {a.rrd}: no maglev_rt series in it", file=sys.stderr)
         return 1

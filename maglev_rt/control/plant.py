@@ -95,6 +95,15 @@ def accel_v_per_s2(p: PlantParams, y_v: float, u_v: float) -> float:
     )
 
 
+def accel_array_v_per_s2(p: PlantParams, y_v: FloatArray, u_v: FloatArray) -> FloatArray:
+    """:func:`accel_v_per_s2` for arrays (same shapes, or broadcastable), V/s^2."""
+    i_a = np.maximum(p.rho_i_a_per_v * u_v + p.i0_a, 0.0)
+    d = y_v - p.y0_v
+    out: FloatArray = p.gamma_v_per_m * p.g_m_per_s2 - (
+        p.k_n_m2_per_a2 * p.gamma_v_per_m**3 / p.m_kg) * (i_a * i_a) / (d * d)
+    return out
+
+
 def equilibrium_u_v(p: PlantParams, y_bar_v: float) -> float:
     """Equilibrium input ``u_bar`` in V holding the sphere at ``y_bar_v`` (eq. 4)."""
     return (
