@@ -192,27 +192,36 @@ def identify(rec: Record, nominal: PlantParams, slew_v_per_s: float,
     if window < 3 or not 0.0 < validation_fraction < 1.0:
         raise ValueError("window must be >= 3 and validation_fraction in (0, 1)")
     n = rec.t_s.size
-    n_win = (n - 2) // window
-    n_val = max(1, round(n_win * validation_fraction))
-    n_fit = n_win - n_val
-    if n_fit < 3:
+    split = round(n * (1.0 - validation_fraction))
+    n_fit = (split - 2) // window
+    n_val = (n - split - 1) // window
+    if n_fit < 3 or n_val < 1:
+        need = round(4 * window / validation_fraction)
         raise ValueError(f"the record has {n} usable samples: too short for windows of "
-                         f"{window} samples (need at least {window * 5 + 2})")
-    starts = 1 + window * np.arange(n_win)
-    fit_w = _Windows(rec, starts[:n_fit], window, slew_v_per_s, substeps)
-    val_w = _Windows(rec, starts[n_fit:], window, slew_v_per_s, substeps)
+                         f"{window} samples (need at least {need})")
     scale = np.array([getattr(nominal, PARAM_FIELDS[k]) for k in names], dtype=np.float64)
     scale = np.where(scale == 0.0, 1.0, np.abs(scale))
-    g0 = np.array([getattr(nominal, PARAM_FIELDS[k]) for k in names]) / scale
+    g = np.array([getattr(nominal, PARAM_FIELDS[k]) for k in names]) / scale
+    # continuation on the window length: short windows first (nearly convex: a poor start
+    # cannot run away within them), each stage starting from the previous globals
+    nfev = 0
+    for w_len in dict.fromkeys((max(3, window // 4), max(3, window // 2), window)):
+        starts = 1 + w_len * np.arange((split - 2) // w_len)
+        fit_w = _Windows(rec, starts, w_len, slew_v_per_s, substeps)
+        m = starts.size
 
-    def residual(x: FloatArray) -> FloatArray:
-        p = _with(nominal, names, x[2 * n_fit:], scale)
-        return (fit_w.simulate(p, x[:2 * n_fit]) - fit_w.y_meas).ravel()
+        def residual(x: FloatArray, fit_w: _Windows = fit_w, m: int = m) -> FloatArray:
+            p = _with(nominal, names, x[2 * m:], scale)
+            return (fit_w.simulate(p, x[:2 * m]) - fit_w.y_meas).ravel()
 
-    x0 = np.concatenate([fit_w.initial_guess(rec, starts[:n_fit]), g0])
-    sol = least_squares(residual, x0, jac_sparsity=_sparsity(n_fit, window, len(names)),
-                        method="trf", x_scale="jac", xtol=1e-10, ftol=1e-10, max_nfev=200)
-    theta = sol.x[2 * n_fit:]
+        x0 = np.concatenate([fit_w.initial_guess(rec, starts), g])
+        sol = least_squares(residual, x0, jac_sparsity=_sparsity(m, w_len, len(names)),
+                            method="trf", x_scale="jac", xtol=1e-10, ftol=1e-10, max_nfev=200)
+        g = sol.x[2 * m:]
+        nfev += int(sol.nfev)
+    val_starts = split + window * np.arange(n_val)
+    val_w = _Windows(rec, val_starts, window, slew_v_per_s, substeps)
+    theta = g
     fitted = _with(nominal, names, theta, scale)
     jac = sol.jac.toarray() if hasattr(sol.jac, "toarray") else np.asarray(sol.jac)
     dof = max(1, jac.shape[0] - jac.shape[1])
@@ -229,14 +238,14 @@ def identify(rec: Record, nominal: PlantParams, slew_v_per_s: float,
     def val_residual(x: FloatArray) -> FloatArray:
         return (val_w.simulate(fitted, x) - val_w.y_meas).ravel()
 
-    vsol = least_squares(val_residual, val_w.initial_guess(rec, starts[n_fit:]),
+    vsol = least_squares(val_residual, val_w.initial_guess(rec, val_starts),
                          jac_sparsity=_sparsity(val_w.n, window, 0), method="trf",
                          x_scale="jac", max_nfev=100)
     pred = val_w.simulate(fitted, vsol.x)
-    idx = starts[n_fit:, None] + np.arange(window)[None, :]
+    idx = val_starts[:, None] + np.arange(window)[None, :]
     pad = np.full((val_w.n, 1), np.nan)
     t_v = np.hstack([rec.t_s[idx], pad]).ravel()
     meas = np.hstack([val_w.y_meas, pad]).ravel()
     predicted = np.hstack([pred, pad]).ravel()
     return Fit(params, ci, fit_rms, float(np.sqrt(np.mean(vsol.fun ** 2))), fitted,
-               n_fit, val_w.n, (t_v, meas, predicted), int(sol.nfev))
+               n_fit, val_w.n, (t_v, meas, predicted), nfev)

@@ -30,9 +30,12 @@ from maglev_rt.services.recording import RecordingError, cycle_table, read_recor
 RIG_KEYS = {"K": "k_n_m2_per_a2", "i0": "i0_a", "y0": "y0_v", "gamma": "gamma_v_per_m"}
 
 
-#: Travel from which the sensor's y0 and gamma are fitted by default, V. Measured: a
-#: closed-loop PRBS of +-0.3 V (travel 1.9 V with the initial drop of a 10 %-weak plant)
-#: leaves them, and K with them, undetermined (95 % CI of K +-36 %).
+#: Travel from which the sensor's y0 and gamma are tried by default, V (they are kept only
+#: when the fit determines them, see :data:`POOR_CI`). Measured on the simulated rig with
+#: 0.01 V noise: a closed-loop PRBS of +-0.3 V (travel 1.9 V with the initial drop of a 10 %
+#: weak plant) and even a +-1.2 V chirp (travel 2.7 V) leave them undetermined (K's 95 %
+#: interval +-36 % and +-44 %): eq. (3) sees y0 only through the slow change of alpha and
+#: beta with 1 / (y - y0), about 7.5 V away.
 DEFAULT_TRAVEL_V = 2.5
 #: A fitted parameter whose 95 % half-interval exceeds this share of its value is flagged.
 POOR_CI = 0.1
@@ -123,6 +126,12 @@ def fit_names_for(rec: Record, arg: str | None, travel_v: float) -> tuple[str, .
     return ("K", "i0", "y0", "gamma") if span >= travel_v else ("K", "i0")
 
 
+def poorly_determined(fit: Fit) -> list[str]:
+    """The fitted parameters whose 95 % half-interval exceeds :data:`POOR_CI` of the value."""
+    return [k for k, v in fit.params.items()
+            if v and (fit.ci95[k][1] - fit.ci95[k][0]) / 2 > POOR_CI * abs(v)]
+
+
 def rig_snippet(fit: Fit, source: str, y_bar_v: float, period_s: float) -> str:
     """The ``[rig]`` TOML of the fitted parameters, with the derived model as comments."""
     m = prediction_model(fit.plant, y_bar_v, period_s, "derived")
@@ -204,6 +213,13 @@ def _identify(args: argparse.Namespace) -> int:
     try:
         fit = identify(data, nominal, cfg.rig.slew_v_per_s, names, window,
                        args.validation_fraction)
+        if args.fit is None and len(names) > 2 and poorly_determined(fit):
+            print(f"(sensor y0, gamma not determined by this record (95 % half-interval > "
+                  f"{POOR_CI:.0%}: {', '.join(poorly_determined(fit))}); fitting K, i0 alone "
+                  "with y0, gamma as recorded)")
+            names = ("K", "i0")
+            fit = identify(data, nominal, cfg.rig.slew_v_per_s, names, window,
+                           args.validation_fraction)
     except ValueError as e:
         raise IdentifyError(f"{args.rrd}: {e}") from e
     ref = cfg.reference
@@ -219,8 +235,7 @@ def _identify(args: argparse.Namespace) -> int:
         ch = f"{100 * (v / v0 - 1):+.2f} %" if v0 else "-"
         print(f"{k + ' ' + PARAM_UNITS[k]:<10} {v0:>12.6g} {v:>12.6g} "
               f"{'[' + f'{lo:.6g}, {hi:.6g}' + ']':>27} {ch:>8}")
-    poor = [k for k, v in fit.params.items()
-            if v and (fit.ci95[k][1] - fit.ci95[k][0]) / 2 > POOR_CI * abs(v)]
+    poor = poorly_determined(fit)
     if poor:
         print(f"maglev-rt identify: warning: {', '.join(poor)} poorly determined (95 % "
               f"half-interval > {POOR_CI:.0%} of the value): excite more, longer, or fit fewer "

@@ -157,35 +157,42 @@ def profile_duration(cfg: Config) -> float:
     return r.start_s + r.duration_s + 0.5
 
 
-def step_metrics(t_s: NDArray, y_v: NDArray, r_v: NDArray) -> dict[str, float | None]:
-    """Worst overshoot (%), settling (s) and rise (s) over every reference step in the
-    record (module docstring); ``None`` where a step never settles or rises, all ``None``
-    when the reference has no step."""
+def step_table(t_s: NDArray, y_v: NDArray, r_v: NDArray) -> list[dict[str, Any]]:
+    """Every reference step in the record: ``t_s`` (when), ``from_v``, ``to_v``,
+    ``overshoot_pct``, ``settling_s`` (``None``: never within 2 % before the next step or
+    the end), ``rise_s`` (``None``: never reached 90 %). Empty for an excitation signal
+    (more than 200 changes) or no step."""
     change = np.flatnonzero(np.abs(np.diff(r_v)) > 1e-9) + 1
-    if change.size == 0 or change.size > 200:  # no steps, or an excitation signal
-        return {"overshoot_pct": None, "settling_s": None, "rise_s": None}
+    if change.size == 0 or change.size > 200:
+        return []
     ends = np.append(change[1:], r_v.size)
-    over, settle, rise = 0.0, 0.0, 0.0
-    never_settled = never_rose = False
+    out = []
     for a, b in zip(change, ends, strict=True):
-        r0, r1 = r_v[a - 1], r_v[a]
+        r0, r1 = float(r_v[a - 1]), float(r_v[a])
         step = r1 - r0
         sgn = 1.0 if step > 0 else -1.0
         y, t = y_v[a:b], t_s[a:b] - t_s[a]
-        over = max(over, 100.0 * max(0.0, float(np.max(sgn * (y - r1)))) / abs(step))
         outside = np.flatnonzero(np.abs(y - r1) > 0.02 * abs(step))
-        if outside.size and outside[-1] + 1 >= y.size:
-            never_settled = True
-        elif outside.size:
-            settle = max(settle, float(t[outside[-1] + 1]))
+        settle = (0.0 if outside.size == 0 else None if outside[-1] + 1 >= y.size
+                  else float(t[outside[-1] + 1]))
         frac = sgn * (y - r0) / abs(step)
         i10, i90 = np.flatnonzero(frac >= 0.1), np.flatnonzero(frac >= 0.9)
-        if i10.size and i90.size:
-            rise = max(rise, float(t[i90[0]] - t[i10[0]]))
-        else:
-            never_rose = True
-    return {"overshoot_pct": over, "settling_s": None if never_settled else settle,
-            "rise_s": None if never_rose else rise}
+        out.append({"t_s": float(t_s[a]), "from_v": r0, "to_v": r1,
+                    "overshoot_pct": 100.0 * max(0.0, float(np.max(sgn * (y - r1)))) / abs(step),
+                    "settling_s": settle,
+                    "rise_s": float(t[i90[0]] - t[i10[0]]) if i10.size and i90.size else None})
+    return out
+
+
+def step_metrics(t_s: NDArray, y_v: NDArray, r_v: NDArray) -> dict[str, float | None]:
+    """Worst overshoot (%), settling (s) and rise (s) over the steps of :func:`step_table`
+    (``None`` for a step that never settles or rises, and for a record without steps)."""
+    steps = step_table(t_s, y_v, r_v)
+    out: dict[str, float | None] = {}
+    for k in ("overshoot_pct", "settling_s", "rise_s"):
+        vals = [s[k] for s in steps]
+        out[k] = None if not vals or any(v is None for v in vals) else max(vals)
+    return out
 
 
 def run_one(cfg: Config, duration_s: float) -> dict[str, Any]:
@@ -206,6 +213,7 @@ def run_one(cfg: Config, duration_s: float) -> dict[str, Any]:
         max_abs_du_v=float(np.max(np.abs(st.retained("du_cmd_v")))) if t.size else 0.0,
         qp_p99_us=float(np.percentile(qp, 99)) if qp.size else None,
         fault=s.supervisor.fault_reason,
+        end_s=float(t[run][-1]) if run.any() else 0.0,
         trace=(t[run], y[run], r[run]))
     return out
 

@@ -1,0 +1,168 @@
+"""The scheduled controller against the paper's fixed model, on the simulated rig.
+
+Usage::
+
+    python -m tools.schedule_report [--report docs/paper/REPORT.md] [--readme README.md]
+
+Runs, through the daemon's own session in virtual time (:func:`maglev_rt.services.tune.run_one`),
+with ``controller.model`` = ``"paper"`` (eq. 18, fixed at y = 0), ``"derived"`` (derived at
+y = 0, fixed) and ``"scheduled"`` (every 0.25 V over the envelope), each with and without the
+rate constraint in the QP:
+
+- the staircase -1.5 V -> +1.5 V in 0.5 V steps and back (1 s per level, starting at rest at
+  -1.5 V; ``docs/examples/staircase.toml``);
+- single steps 0 -> 0.9, 1.2, 1.5 V from rest at 0 (the paper's section 5.2 set-up).
+
+Overshoot (% of the step) and settling (2 % band) per step, of the plant's true output;
+"fell" when the sphere left the [-2, 2] V envelope (the run then stops). Prints the table;
+with ``--report`` / ``--readme`` it replaces the "Beyond the paper" section of REPORT.md and
+the table between ``<!-- schedule-table -->`` markers of the README.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+from pathlib import Path
+from typing import Any
+
+from maglev_rt.config import Config, load_config, with_overrides
+from maglev_rt.services.tune import run_one, step_table
+
+ROOT = Path(__file__).resolve().parents[1]
+STAIRCASE = ROOT / "docs" / "examples" / "staircase.toml"
+MODELS = ("paper", "derived", "scheduled")
+STEPS_V = (0.9, 1.2, 1.5)
+#: As the paper's scenarios: stop the moment the sphere leaves [-2, 2] V; true state fed back.
+BASE = {"safety.y_min_v": -2.0, "safety.y_max_v": 2.0, "safety.envelope_samples": 1,
+        "safety.landing_timeout_s": 0.01, "estimator.kind": "oracle",
+        "telemetry.enabled": False}
+MARK = "<!-- schedule-table -->"
+
+
+def _run(cfg: Config, model: str, rate: bool, extra: dict[str, Any], duration_s: float
+         ) -> dict[str, Any]:
+    ov = dict(BASE, **extra, **{"controller.model": model, "controller.rate_constraint": rate})
+    m = run_one(with_overrides(cfg, ov, f"{model} rate={rate}"), duration_s)
+    t, y, r = m["trace"]
+    steps = step_table(t, y, r)
+    return {"steps": steps, "fault": m["fault"], "end_s": m["end_s"],
+            "max_overshoot_pct": max((s["overshoot_pct"] for s in steps), default=None),
+            "over_10": sum(s["overshoot_pct"] >= 10.0 for s in steps),
+            "settling": [s["settling_s"] for s in steps]}
+
+
+def results() -> list[dict[str, Any]]:
+    """Every (scenario, model, rate constraint) row."""
+    stair = load_config(STAIRCASE)
+    rows = []
+    stair_s = stair.reference.profile[-1].t_s + 1.0
+    for rate in (True, False):
+        for model in MODELS:
+            m = _run(stair, model, rate, {}, stair_s)
+            rows.append({"scenario": "staircase", "model": model, "rate": rate, **m})
+        for step in STEPS_V:
+            for model in MODELS:
+                m = _run(Config(), model, rate, {
+                    "hal.sim.initial_y_v": 0.0,
+                    "reference.profile": [{"t_s": 0.0, "r_v": 0.0}, {"t_s": 0.2, "r_v": step}]},
+                    2.0)
+                rows.append({"scenario": f"step {step:g} V", "model": model, "rate": rate, **m})
+    return rows
+
+
+def _settle(v: list[float | None], fault: str) -> str:
+    if not v:
+        return "-"
+    if any(s is None for s in v):
+        n = sum(s is None for s in v)
+        return f"{n} step(s) never" if not fault else "-"
+    return f"{max(v):.3f}"  # type: ignore[type-var]
+
+
+def table(rows: list[dict[str, Any]]) -> list[str]:
+    """Markdown table of :func:`results`."""
+    out = ["| scenario | rate constraint | model | held | max overshoot % | steps with "
+           "overshoot >= 10 % | worst settling s |", "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        n = len(r["steps"])
+        held = (f"**fell** at {r['end_s']:.2f} s" if r["fault"] else "yes")
+        mo = "-" if r["max_overshoot_pct"] is None else f"{r['max_overshoot_pct']:.1f}"
+        out.append(f"| {r['scenario']} | {'with' if r['rate'] else 'without'} | {r['model']} | "
+                   f"{held} | {mo} | {r['over_10']} of {n} | {_settle(r['settling'], r['fault'])} |")
+    return out
+
+
+def verdict(rows: list[dict[str, Any]]) -> str:
+    """The issue's target, judged: the scheduled model holds every staircase step with
+    overshoot < 10 % where the fixed paper model exceeds it or falls."""
+    parts = []
+    for rate in (True, False):
+        sc = next(r for r in rows if r["scenario"] == "staircase" and r["model"] == "scheduled"
+                  and r["rate"] == rate)
+        fx = next(r for r in rows if r["scenario"] == "staircase" and r["model"] == "paper"
+                  and r["rate"] == rate)
+        ok = not sc["fault"] and sc["over_10"] == 0
+        fixed_bad = bool(fx["fault"]) or fx["over_10"] > 0
+        parts.append(f"{'with' if rate else 'without'} the rate constraint: scheduled "
+                     + ("holds every step under 10 %" if ok else
+                        ("falls" if sc["fault"] else f"exceeds 10 % on {sc['over_10']} step(s)"))
+                     + "; the paper's fixed model "
+                     + ("falls" if fx["fault"] else f"exceeds 10 % on {fx['over_10']} step(s)"
+                        if fx["over_10"] else "also stays under 10 %")
+                     + (" - target met" if ok and fixed_bad else
+                        " - target not met" if not ok else
+                        " - no difference to show here"))
+    return "; ".join(parts) + "."
+
+
+def section(rows: list[dict[str, Any]]) -> list[str]:
+    """The "Beyond the paper" section of REPORT.md."""
+    return ["## Beyond the paper: a scheduled model over the whole travel", "",
+            "Generated by `python -m tools.schedule_report --report docs/paper/REPORT.md "
+            "--readme README.md`. `controller.model = \"scheduled\"`: a bank of models "
+            "derived every 0.25 V over [-2, 2] V, the one nearest the reference predicting, "
+            "switched bumplessly (integral state, plan and warm start carried over); against "
+            "the paper's eq. (18) (`paper`, fixed at y = 0) and the model derived at y = 0 "
+            "(`derived`). Simulated rig, true state fed back (as sections 5.1-5.3), the run "
+            "stops when the sphere leaves [-2, 2] V. Staircase: from rest at -1.5 V, 0.5 V "
+            "steps every 1 s up to +1.5 V and back (12 steps, `docs/examples/staircase.toml`); "
+            "single steps from rest at 0 V at t = 0.2 s. Overshoot in % of the step, settling "
+            "into 2 % of the step.", "", *table(rows), "", f"Target: {verdict(rows)}", ""]
+
+
+def _replace_readme(path: Path, rows: list[dict[str, Any]]) -> None:
+    text = path.read_text()
+    block = f"{MARK}\n" + "\n".join(table(rows)) + f"\n\n{verdict(rows)}\n{MARK}"
+    if text.count(MARK) != 2:
+        raise SystemExit(f"{path}: needs two {MARK} lines around the table")
+    path.write_text(re.sub(f"{MARK}.*?{MARK}", lambda _: block, text, flags=re.S))
+
+
+def _replace_report(path: Path, rows: list[dict[str, Any]]) -> None:
+    text = path.read_text()
+    head = text.split("## Beyond the paper")[0].rstrip("\n")
+    path.write_text(head + "\n\n" + "\n".join(section(rows)))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point."""
+    ap = argparse.ArgumentParser(prog="python -m tools.schedule_report",
+                                 description=__doc__.splitlines()[0])
+    ap.add_argument("--report", type=Path, help="REPORT.md whose 'Beyond the paper' section "
+                    "to replace")
+    ap.add_argument("--readme", type=Path, help="README.md whose table to replace")
+    args = ap.parse_args(argv)
+    rows = results()
+    print("\n".join(table(rows)))
+    print(verdict(rows))
+    if args.report:
+        _replace_report(args.report, rows)
+    if args.readme:
+        _replace_readme(args.readme, rows)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
