@@ -89,8 +89,9 @@ def table(rows: list[dict[str, Any]]) -> list[str]:
         n = len(r["steps"])
         held = (f"**fell** at {r['end_s']:.2f} s" if r["fault"] else "yes")
         mo = "-" if r["max_overshoot_pct"] is None else f"{r['max_overshoot_pct']:.1f}"
+        settle = _settle(r["settling"], r["fault"])
         out.append(f"| {r['scenario']} | {'with' if r['rate'] else 'without'} | {r['model']} | "
-                   f"{held} | {mo} | {r['over_10']} of {n} | {_settle(r['settling'], r['fault'])} |")
+                   f"{held} | {mo} | {r['over_10']} of {n} | {settle} |")
     return out
 
 
