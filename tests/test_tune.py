@@ -76,7 +76,7 @@ def test_tune_reports_a_falling_sphere_as_a_fault_ranked_last(
     assert main(["tune", "--config", str(cfg), "--grid", "controller.rate_constraint=true,false",
                  "--no-plot", "--jobs", "2"]) == 0
     out = capsys.readouterr().out.splitlines()
-    last = [ln for ln in out if ln.strip().startswith("2 ")][0]
+    last = next(ln for ln in out if ln.strip().startswith("2 "))
     assert "rate_constraint=False" in last and "envelope" in last
 
 
