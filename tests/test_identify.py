@@ -20,25 +20,10 @@ from maglev_rt.control.plant import PlantParams, prediction_model
 
 K_TRUE = 1.2e-4 * 0.9
 
-PRBS = """
-[hal.sim]
-k_scale = 0.9
-noise_std_v = 0.01
-seed = 3
-[controller]
-eta = 0.1
-[reference]
-kind = "prbs"
-amplitude_v = 0.3
-band_hz = [0.5, 5.0]
-start_s = 0.5
-duration_s = 14.0
-seed = 1
-[telemetry]
-grpc = false
-[control]
-socket_path = "{sock}"
-"""
+ROOT = Path(__file__).resolve().parents[1]
+#: The documented experiment (docs/examples/prbs.toml), with the test's control socket.
+PRBS = ((ROOT / "docs" / "examples" / "prbs.toml").read_text()
+        + '\n[control]\nsocket_path = "{sock}"\n')
 
 
 @pytest.fixture(scope="module")

@@ -20,9 +20,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from hal.base import Device, Sample
 from maglev_rt.config import Config, with_overrides
 from maglev_rt.runtime.session import build_session
+from maglev_rt.services.tune import TrueOutputTap
 
 #: Settings shared by every scenario: a single step at t = 0, the paper's limits, the run
 #: stops the moment the sphere leaves [-2, 2] V.
@@ -115,30 +115,6 @@ def scenario_config(sc: Scenario, base: Config, seed: int = 0,
     return with_overrides(base, ov, f"scenario {sc.id}")
 
 
-class _TrueOutputTap(Device):
-    """Passes the simulated rig through and keeps its true (noise-free) output per read."""
-
-    def __init__(self, rig: Device, capacity: int) -> None:
-        self.rig = rig
-        self.y_true_v = np.full(capacity, np.nan)
-        self.n = 0
-
-    def open(self) -> None:
-        self.rig.open()
-
-    def read(self, out: Sample) -> None:
-        self.rig.read(out)
-        if self.n < self.y_true_v.size:
-            self.y_true_v[self.n] = self.rig.y_true_v  # type: ignore[attr-defined]
-        self.n += 1
-
-    def write(self, u_v: float) -> None:
-        self.rig.write(u_v)
-
-    def close(self) -> None:
-        self.rig.close()
-
-
 def run_once(cfg: Config, duration_s: float) -> Trace:
     """Run one configuration in virtual time; the trace up to ``duration_s`` or divergence.
 
@@ -146,7 +122,7 @@ def run_once(cfg: Config, duration_s: float) -> Trace:
     sensor reading the controller saw (they differ only with sensor noise).
     """
     session = build_session(cfg, "virtual", duration_s)
-    tap = _TrueOutputTap(session.device, session.stats.capacity)
+    tap = TrueOutputTap(session.device, session.stats.capacity)
     session.loop.device = tap  # one read per cycle: row k of the stats is read k
     session.run()
     st = session.stats

@@ -26,6 +26,8 @@ import numpy as np
 from maglev_rt.config import Config, load_config
 from maglev_rt.control.plant import prediction_model
 from tools.paper_scenarios import Scenario, Trace, paper_scenarios, run_scenario
+from tools.schedule_report import results as schedule_results
+from tools.schedule_report import section as schedule_section
 
 #: The modelling choices whose effect REPORT.md shows (issue 2, item 6).
 CHOICE_GRID = [
@@ -274,6 +276,7 @@ def _report(out: Path, cfg: Config, claims: list[dict[str, Any]],
               "- Section 5.4 is a mean over "
               f"{scen[-1][0].seeds} noise seeds; the Kalman filter (not in the paper) is "
               "shown for comparison.", ""]
+    lines += schedule_section(schedule_results())
     (out / "REPORT.md").write_text("\n".join(lines))
 
 
