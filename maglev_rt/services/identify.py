@@ -52,10 +52,9 @@ def add_identify_parser(sub: Any) -> None:
         description="Fit the physical parameters of eq. (3) that vary between rigs (K and "
         "the current offset i0; the sensor's offset y0 and gain gamma too when the record "
         "spans --travel-v of travel) to a closed-loop recording, e.g. of a PRBS or chirp "
-        "run ([reference] kind = \"prbs\"). Prints the values with 95 %% intervals, the fit "
+        "run ([reference] kind = \"prbs\"). Prints the values with 95 % intervals, the fit "
         "and held-out validation rms (V) and the derived model's Ad, Bd. Exit 2 on an "
-        "unreadable recording or a record too short to fit.",
-        formatter_class=argparse.RawDescriptionHelpFormatter)
+        "unreadable recording or a record too short to fit.")
     p.add_argument("rrd", metavar="RUN.rrd", help="the recording")
     p.add_argument("--json", metavar="OUT", help="write {params, ci95, fit_rms_v, "
                    "validation_rms_v} as JSON")
