@@ -184,3 +184,21 @@ def test_export_truncated_recording_is_exit_2(prbs_run: dict[str, Any], tmp_path
     bad.write_bytes(prbs_run["rrd"].read_bytes()[:300_000])
     assert main(["export", str(bad), "--csv", str(tmp_path / "o.csv")]) == 2
     assert "not a readable Rerun recording" in capsys.readouterr().err
+
+
+def test_tune_reads_the_recorded_config_through_the_same_reader(
+        prbs_run: dict[str, Any], capsys: pytest.CaptureFixture[str]) -> None:
+    """``tune --config RUN.rrd`` re-runs the recorded configuration (the PRBS, K 10 % low)."""
+    assert main(["tune", "--config", str(prbs_run["rrd"]), "--duration", "2", "--no-plot",
+                 "--jobs", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "current config" in out and "2 s simulated" in out
+
+
+def test_tune_on_a_corrupt_recording_is_exit_2(tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "x.rrd"
+    bad.write_bytes(b"junk")
+    assert main(["tune", "--config", str(bad), "--no-plot"]) == 2
+    err = capsys.readouterr().err
+    assert str(bad) in err and "Traceback" not in err

@@ -61,3 +61,18 @@ def test_paper_model_refuses_other_operating_points() -> None:
         pl.prediction_model(P, 0.0, 0.001, "paper")
     with pytest.raises(ValueError, match="expected one of"):
         pl.prediction_model(P, 0.0, 0.005, "exact")
+
+
+def test_vectorised_acceleration_is_the_scalar_one() -> None:
+    """identify simulates with accel_array_v_per_s2: the same eq. (3) as accel_v_per_s2
+    (including the driver's zero-current floor)."""
+    import numpy as np
+
+    from maglev_rt.control.plant import PlantParams, accel_array_v_per_s2, accel_v_per_s2
+
+    p = PlantParams().scaled_k(0.9)
+    y = np.linspace(-2.0, 2.0, 7)
+    u = np.linspace(-4.0, 5.0, 7)  # -4 V: below "no current"
+    got = accel_array_v_per_s2(p, y, u)
+    want = [accel_v_per_s2(p, float(a), float(b)) for a, b in zip(y, u, strict=True)]
+    np.testing.assert_allclose(got, want, rtol=1e-14)

@@ -20,10 +20,10 @@ the horizon anyway, since the sphere spends the horizon approaching it.
 Bumpless switching: the integral state ``z``, the current plan (the fallback's shifted
 moves) and the warm start (the active set: the same rows exist in every bank member's QP)
 go to the new controller; the deviations ``xi`` are formed from absolute ``y``, ``u[k-1]``
-on each step, so nothing else carries state. (A Kalman estimator keeps the model at
-``controller.y_bar_v``; its gain changes little over the travel.) A switch costs attribute stores only, unless
+on each step, so nothing else carries state. A switch costs attribute stores only, unless
 the new controller meets that active set for the first time (then its KKT inverse is
-computed once, as the solver does for any new active set).
+computed once, as the solver does for any new active set). A Kalman estimator keeps the
+model at ``controller.y_bar_v``.
 """
 
 from __future__ import annotations

@@ -14,17 +14,21 @@ import argparse
 import json
 import os
 import sys
-import tomllib
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from maglev_rt.config import Config, ConfigError, load_config, parse_config
+from maglev_rt.config import ConfigError, load_config
 from maglev_rt.control.identify import PARAM_FIELDS, PARAM_UNITS, Fit, Record, identify
 from maglev_rt.control.plant import PlantParams, prediction_model
 from maglev_rt.runtime.supervisor import RUNNING
-from maglev_rt.services.recording import RecordingError, cycle_table, read_recording
+from maglev_rt.services.recording import (
+    RecordingError,
+    cycle_table,
+    read_recording,
+    recorded_config,
+)
 
 #: ``[rig]`` key of each fitted parameter.
 RIG_KEYS = {"K": "k_n_m2_per_a2", "i0": "i0_a", "y0": "y0_v", "gamma": "gamma_v_per_m"}
@@ -77,23 +81,6 @@ def add_identify_parser(sub: Any) -> None:
     p.add_argument("--validation-fraction", type=float, default=0.3, metavar="F",
                    help="share of the record held out for validation (default 0.3)")
     p.set_defaults(main=cmd_identify)
-
-
-def recorded_config(rec: Any, override: str | None) -> Config:
-    """The configuration of the run: ``--config`` if given, else the recorded one."""
-    if override:
-        try:
-            return load_config(override)
-        except ConfigError as e:
-            raise IdentifyError(str(e).splitlines()[0]) from e
-    text = rec.config_toml()
-    if not text:
-        raise IdentifyError(f"{rec.path}: no /config in the recording; pass --config PATH")
-    try:
-        return parse_config(tomllib.loads(text), f"{rec.path} /config")
-    except (ConfigError, tomllib.TOMLDecodeError) as e:
-        raise IdentifyError(f"{rec.path}: its /config does not load ({str(e).splitlines()[0]});"
-                            " pass --config PATH") from e
 
 
 def running_record(table: dict[str, np.ndarray]) -> Record:
@@ -194,7 +181,10 @@ def cmd_identify(args: argparse.Namespace) -> int:
 
 def _identify(args: argparse.Namespace) -> int:
     rec = read_recording(args.rrd)
-    cfg = recorded_config(rec, args.config)
+    try:
+        cfg = load_config(args.config) if args.config else recorded_config(rec)
+    except ConfigError as e:
+        raise IdentifyError(str(e).splitlines()[0]) from e
     table = cycle_table(rec)
     if "u_v" not in table or "y_v" not in table:
         raise IdentifyError(f"{args.rrd}: no /plot/y and /plot/u series in it")

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from maglev_rt.config import Config
 from maglev_rt.services.telemetry_writer import SERIES_COLUMNS
 
 
@@ -74,6 +75,27 @@ class Recording:
                 m = re.search(r"```toml\n(.*)```", str(text), re.S)
                 return m.group(1) if m else str(text)
         return ""
+
+
+def recorded_config(rec: Recording) -> Config:
+    """The configuration the run was recorded with (``/config``).
+
+    Raises
+    ------
+    RecordingError : the recording has no ``/config``, or it does not load.
+    """
+    import tomllib
+
+    from maglev_rt.config import ConfigError, parse_config
+
+    text = rec.config_toml()
+    if not text:
+        raise RecordingError(f"{rec.path}: no /config in the recording; pass --config PATH")
+    try:
+        return parse_config(tomllib.loads(text), f"{rec.path} /config")
+    except (ConfigError, tomllib.TOMLDecodeError) as e:
+        raise RecordingError(f"{rec.path}: its /config does not load "
+                             f"({str(e).splitlines()[0]}); pass --config PATH") from e
 
 
 def _list_values(col: Any, rows: int) -> NDArray:

@@ -33,6 +33,7 @@ from hal.base import Device, Sample
 from maglev_rt.config import Config, ConfigError, load_config, with_overrides
 from maglev_rt.runtime.session import build_session
 from maglev_rt.runtime.supervisor import RUNNING
+from maglev_rt.services.recording import RecordingError, read_recording, recorded_config
 
 #: Short grid names -> config keys.
 ALIASES = {"N": "controller.prediction_horizon", "M": "controller.control_horizon",
@@ -59,8 +60,9 @@ def add_tune_parser(sub: Any) -> None:
         "a step-response preview of the configuration.",
         epilog="example: maglev-rt tune --grid N=10,20,30 M=2,4 rho=1,10 eta=0,0.1 "
         "--seeds 3 --noise 0.01 --k-scale 0.9,1.0")
-    p.add_argument("--config", metavar="PATH", help="configuration (default: ./config.toml "
-                   "if present, else the built-in defaults)")
+    p.add_argument("--config", metavar="PATH", help="configuration, or a recording (.rrd) "
+                   "whose run to re-tune (default: ./config.toml if present, else the "
+                   "built-in defaults)")
     p.add_argument("--grid", nargs="+", metavar="KEY=V1,V2", default=[],
                    help="values to combine; KEY is N, M, rho, eta or any config key such as "
                    "controller.model")
@@ -293,9 +295,14 @@ def _configs(args: argparse.Namespace) -> tuple[Config, list[dict[str, Any]],
                                                  list[tuple[int, dict[str, Any], Config]]]:
     src = args.config or ("config.toml" if os.path.exists("config.toml") else None)
     try:
-        base = load_config(src)
+        if src is not None and src.endswith(".rrd"):  # tune what a recorded run used
+            base = recorded_config(read_recording(src))
+        else:
+            base = load_config(src)
     except ConfigError as e:
         raise TuneError("\n".join(str(e).splitlines())) from e
+    except RecordingError as e:
+        raise TuneError(str(e)) from e
     grid = parse_grid(args.grid)
     if args.seeds < 1 or args.jobs < 1 or args.top < 0:
         raise TuneError("--seeds and --jobs must be >= 1, --top >= 0")
