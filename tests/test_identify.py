@@ -150,7 +150,8 @@ def test_export_csv_has_one_row_per_cycle_with_units(prbs_run: dict[str, Any],
 
 
 def test_export_parquet_reads_back(prbs_run: dict[str, Any], tmp_path: Path) -> None:
-    pq = pytest.importorskip("pyarrow.parquet")
+    import pyarrow.parquet as pq  # rerun-sdk depends on pyarrow: always here
+
     out = tmp_path / "run.parquet"
     assert main(["export", str(prbs_run["rrd"]), "--parquet", str(out)]) == 0
     t = pq.read_table(out)
