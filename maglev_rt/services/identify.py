@@ -189,6 +189,9 @@ def _identify(args: argparse.Namespace) -> int:
     if "u_v" not in table or "y_v" not in table:
         raise IdentifyError(f"{args.rrd}: no /plot/y and /plot/u series in it")
     data = running_record(table)
+    if data.t_s.size == 0:
+        raise IdentifyError(f"{args.rrd}: no running cycles with a valid reading (the run "
+                            "never levitated the sphere?)")
     period_s = cfg.loop.period_s
     window = max(3, round(args.window_s / period_s))
     names = fit_names_for(data, args.fit, args.travel_v)
