@@ -14,6 +14,7 @@ from collections.abc import Callable, Iterator
 
 from maglev_rt.config.schema import Config, ConfigProblem, _problem, _show
 from maglev_rt.control.plant import PAPER_PERIOD_S, PAPER_Y_BAR_V, equilibrium_u_v
+from maglev_rt.control.scheduled import schedule_points
 
 Rule = Callable[[Config], Iterator[ConfigProblem]]
 _RULES: list[tuple[tuple[str, ...], Rule]] = []
@@ -232,8 +233,6 @@ def _operating_point(c: Config) -> Iterator[ConfigProblem]:
 def _schedule(c: Config) -> Iterator[ConfigProblem]:
     if c.controller.model != "scheduled":
         return
-    from maglev_rt.control.scheduled import schedule_points
-
     lo = max(c.controller.y_min_v, c.safety.y_min_v)
     hi = min(c.controller.y_max_v, c.safety.y_max_v)
     spacing, rig = c.controller.schedule_spacing_v, c.rig
