@@ -153,14 +153,21 @@ def test_export_csv_has_one_row_per_cycle_with_units(prbs_run: dict[str, Any],
         names = list(rows[0])
         assert len(rows) == cycles
         assert [int(r["cycle"]) for r in rows] == list(range(cycles))
+        assert all(-3 <= float(r["u_v"]) <= 5 for r in rows)
+        ev = [r["event_text"] for r in rows if r["event_text"]]
+        assert any("starting -> running" in e for e in ev)
+        assert any("end of run" in e for e in ev)
     else:
         df = pd.read_csv(out)
         names = list(df.columns)
         assert len(df) == cycles and (df["cycle"].to_numpy() == np.arange(cycles)).all()
         assert df["u_v"].between(-3, 5).all()
+        ev = df["event_text"].dropna()
+        assert ev.str.contains("starting -> running").any()
+        assert ev.str.contains("end of run").any()
     for col in ("t_s", "y_v", "r_v", "ydot_v_per_s", "u_v", "u_cmd_v", "qp_us", "lateness_us",
                 "read_us", "write_us", "state_code", "qp_path_code", "u_min_v", "u_max_v",
-                "qp_misses_count"):
+                "qp_misses_count", "event_text"):
         assert col in names, col
 
 

@@ -203,7 +203,9 @@ def cycle_table(rec: Recording) -> dict[str, NDArray]:
     Returns
     -------
     column name -> (rows,) array: ``cycle``, ``t_s`` first, then every scalar of every
-    entity (NaN where an entity has no row at that cycle, e.g. ``dropped_rows_count``).
+    entity (NaN where an entity has no row at that cycle, e.g. ``dropped_rows_count``), and
+    ``event_text`` last (the ``/events`` text log at its cycle: level and text, several
+    joined by ``" | "``; empty where none).
     """
     if not rec.series:
         return {"cycle": np.zeros(0, np.int64), "t_s": np.zeros(0)}
@@ -218,6 +220,13 @@ def cycle_table(rec: Recording) -> dict[str, NDArray]:
             col = np.full(cycles.size, np.nan)
             col[idx] = s.values[:, j]
             out[name] = col
+    events = np.full(cycles.size, "", dtype=object)
+    for _, c, level, text in rec.events:  # /events: at its cycle, several joined by " | "
+        i = int(np.searchsorted(cycles, c))
+        if i < cycles.size and cycles[i] == c:
+            line = f"{level} {text}".strip()
+            events[i] = f"{events[i]} | {line}" if events[i] else line
+    out["event_text"] = events
     return out
 
 
@@ -230,14 +239,15 @@ def write_csv(table: dict[str, NDArray], path: str | Path) -> int:
     """Write the table as CSV (header row, empty cells for NaN); returns the rows written."""
     names = list(table)
     cols = [table[n] for n in names]
-    ints = [np.issubdtype(c.dtype, np.integer) for c in cols]
+    kinds = ["i" if np.issubdtype(c.dtype, np.integer) else "s" if c.dtype == object else "f"
+             for c in cols]
     n = len(cols[0]) if cols else 0
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(names)
         for i in range(n):
-            w.writerow([int(c[i]) if is_int else _cell(float(c[i]))
-                        for c, is_int in zip(cols, ints, strict=True)])
+            w.writerow([int(c[i]) if k == "i" else c[i] if k == "s" else _cell(float(c[i]))
+                        for c, k in zip(cols, kinds, strict=True)])
     return n
 
 
@@ -254,7 +264,8 @@ def write_parquet(table: dict[str, NDArray], path: str | Path) -> int:
         import pyarrow.parquet as pq
     except ImportError as e:
         raise RecordingError("--parquet needs pyarrow: pip install 'maglev-rt[parquet]'") from e
-    pq.write_table(pa.table({k: pa.array(v) for k, v in table.items()}), str(path))
+    pq.write_table(pa.table({k: pa.array(v.tolist() if v.dtype == object else v)
+                             for k, v in table.items()}), str(path))
     return len(next(iter(table.values()))) if table else 0
 
 
