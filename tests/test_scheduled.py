@@ -64,6 +64,22 @@ def test_switching_carries_integral_state_plan_and_warm_start() -> None:
     assert b2.active == 12 and b2.switches == 1
 
 
+def test_scheduling_by_the_measured_gap_follows_the_sphere_not_the_reference() -> None:
+    cfg = with_overrides(Config(), {"controller.eta": 0.1})
+    b = ScheduledMpc(PlantParams(), schedule_points(-2.0, 2.0, 0.25), 0.005,
+                     mpc_settings(cfg, 0.005), lambda: make_solver("piqp"), 0.0,
+                     by_measured=True)
+    u = b.members[8].model.u_bar_v
+    b.step(0.0, 0.0, u, 1.0)
+    assert b.active == 8  # the sphere is still at 0 V
+    b.step(0.6, 0.0, u, 1.0)
+    assert b.active == 10 and b.switches == 1
+    s = build_session(with_overrides(Config(), {"controller.model": "scheduled",
+                                                "controller.schedule_by": "measured",
+                                                "telemetry.enabled": False}), "virtual", 1.0)
+    assert s.controller.by_measured  # type: ignore[union-attr]
+
+
 def test_schedule_spacing_wider_than_the_envelope_is_a_config_error() -> None:
     with pytest.raises(ConfigError) as e:
         parse_config(tomllib.loads('[controller]\nmodel = "scheduled"\n'

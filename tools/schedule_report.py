@@ -6,8 +6,9 @@ Usage::
 
 Runs, through the daemon's own session in virtual time (:func:`maglev_rt.services.tune.run_one`),
 with ``controller.model`` = ``"paper"`` (eq. 18, fixed at y = 0), ``"derived"`` (derived at
-y = 0, fixed) and ``"scheduled"`` (every 0.25 V over the envelope), each with and without the
-rate constraint in the QP:
+y = 0, fixed) and ``"scheduled"`` (every 0.25 V over the envelope; the model picked by the
+reference, and, the other reading, by the measured gap: "scheduled (gap)"), each with and
+without the rate constraint in the QP:
 
 - the staircase -1.5 V -> +1.5 V in 0.5 V steps and back (1 s per level, starting at rest at
   -1.5 V; ``docs/examples/staircase.toml``);
@@ -32,18 +33,37 @@ from maglev_rt.services.tune import run_one, step_table
 
 ROOT = Path(__file__).resolve().parents[1]
 STAIRCASE = ROOT / "docs" / "examples" / "staircase.toml"
-MODELS = ("paper", "derived", "scheduled")
+#: Row label -> controller overrides.
+MODELS: dict[str, dict[str, Any]] = {
+    "paper": {"controller.model": "paper"},
+    "derived": {"controller.model": "derived"},
+    "scheduled": {"controller.model": "scheduled"},
+    "scheduled (gap)": {"controller.model": "scheduled", "controller.schedule_by": "measured"},
+}
 STEPS_V = (0.9, 1.2, 1.5)
 #: As the paper's scenarios: stop the moment the sphere leaves [-2, 2] V; true state fed back.
 BASE = {"safety.y_min_v": -2.0, "safety.y_max_v": 2.0, "safety.envelope_samples": 1,
         "safety.landing_timeout_s": 0.01, "estimator.kind": "oracle",
         "telemetry.enabled": False}
 MARK = "<!-- schedule-table -->"
+#: What the table shows, read (kept beside the generated numbers; check it after a rerun).
+READING = (
+    "Read honestly: with the rate constraint in the QP the paper's fixed model also holds every "
+    "staircase step under 10 % (worst 9.1 %, scheduled 6.2 %), so there the target's premise "
+    "does not arise; the scheduled bank overshoots less and settles faster on every step. "
+    "Without the rate constraint the fixed model exceeds 10 % on one staircase step, and on "
+    "single steps the scheduled model holds 0.9 V (with a 71 % overshoot) where both fixed "
+    "models fall; at 1.2 and 1.5 V without the rate constraint every model falls (moves beyond "
+    "what the driver follows, whatever the model). Scheduling by the measured gap instead of "
+    "the reference is a little better on the staircase (5.9 %) and worse on every single "
+    "step; without the rate constraint it loses the 0.9 V step the reference-scheduled "
+    "controller holds: the model then changes during the transient, where the horizon's "
+    "prediction needs the model of where the sphere is going.")
 
 
 def _run(cfg: Config, model: str, rate: bool, extra: dict[str, Any], duration_s: float
          ) -> dict[str, Any]:
-    ov = dict(BASE, **extra, **{"controller.model": model, "controller.rate_constraint": rate})
+    ov = dict(BASE, **extra, **MODELS[model], **{"controller.rate_constraint": rate})
     m = run_one(with_overrides(cfg, ov, f"{model} rate={rate}"), duration_s)
     t, y, r = m["trace"]
     steps = step_table(t, y, r)
@@ -126,11 +146,14 @@ def section(rows: list[dict[str, Any]]) -> list[str]:
             "derived every 0.25 V over [-2, 2] V, the one nearest the reference predicting, "
             "switched bumplessly (integral state, plan and warm start carried over); against "
             "the paper's eq. (18) (`paper`, fixed at y = 0) and the model derived at y = 0 "
-            "(`derived`). Simulated rig, true state fed back (as sections 5.1-5.3), the run "
-            "stops when the sphere leaves [-2, 2] V. Staircase: from rest at -1.5 V, 0.5 V "
+            "(`derived`); \"scheduled (gap)\" picks the model by the measured gap instead "
+            "(`controller.schedule_by = \"measured\"`, the other reading). Simulated rig, "
+            "true state fed back (as sections 5.1-5.3), the run stops when the sphere leaves "
+            "[-2, 2] V. Staircase: from rest at -1.5 V, 0.5 V "
             "steps every 1 s up to +1.5 V and back (12 steps, `docs/examples/staircase.toml`); "
             "single steps from rest at 0 V at t = 0.2 s. Overshoot in % of the step, settling "
-            "into 2 % of the step.", "", *table(rows), "", f"Target: {verdict(rows)}", ""]
+            "into 2 % of the step.", "", *table(rows), "", f"Target: {verdict(rows)}", "",
+            READING, ""]
 
 
 def _replace_readme(path: Path, rows: list[dict[str, Any]]) -> None:

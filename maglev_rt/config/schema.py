@@ -339,6 +339,10 @@ class ControllerConfig:
     schedule_spacing_v: float = key(0.25, "model = \"scheduled\": spacing of the operating"
                                     " points of the bank over the safety envelope"
                                     " (within the output limits), V.", gt=0)
+    schedule_by: str = key("reference", "model = \"scheduled\": what picks the predicting"
+                           " model: the reference (switches once per setpoint change, no"
+                           " chattering on noise), or the measured gap (switches through the"
+                           " transient).", choices=("reference", "measured"))
     prediction_horizon: int = key(20, "Prediction horizon N, samples.", ge=1)
     control_horizon: int = key(4, "Control horizon M, samples (<= N; no moves after M).", ge=1)
     rho: float = key(1.0, "Weight rho of the squared moves du^2 against the squared tracking"

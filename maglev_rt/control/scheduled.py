@@ -15,7 +15,10 @@ boundary, and describes the equilibrium the horizon is steering to (the steady-s
 ``u_bar`` is then exact, which matters for offset-free tracking without integral action).
 The measured gap would switch during every transient, through every model on the way,
 and on noise (it needs hysteresis); the reference's model is the right one for most of
-the horizon anyway, since the sphere spends the horizon approaching it.
+the horizon anyway, since the sphere spends the horizon approaching it. The other reading
+is ``by_measured`` (``controller.schedule_by = "measured"``); measured on the simulated rig
+(``tools/schedule_report.py``) it is a little better on the staircase and worse on single
+steps, and without the rate constraint it loses a 0.9 V step the reference reading holds.
 
 Bumpless switching: the integral state ``z``, the current plan (the fallback's shifted
 moves) and the warm start (the active set: the same rows exist in every bank member's QP)
@@ -68,6 +71,8 @@ class ScheduledMpc:
     make_solver : builds one QP solver per member (``None``: the closed form everywhere).
     y_bar_v : the member whose model is "the" model (telemetry, estimator), V: the
         nearest point is used.
+    by_measured : pick the model nearest the measured gap instead of the reference (the
+        other reading; ``controller.schedule_by = "measured"``).
 
     Attributes
     ----------
@@ -78,7 +83,7 @@ class ScheduledMpc:
 
     def __init__(self, params: PlantParams, points_v: FloatArray, period_s: float,
                  settings: MpcSettings, make_solver: Callable[[], QpSolver] | None,
-                 y_bar_v: float = 0.0) -> None:
+                 y_bar_v: float = 0.0, by_measured: bool = False) -> None:
         pts = np.asarray(points_v, dtype=np.float64)
         if pts.ndim != 1 or pts.size < 1 or np.any(np.diff(pts) <= 0.0):
             raise ValueError("ScheduledMpc: points_v must be increasing")
@@ -92,6 +97,7 @@ class ScheduledMpc:
         self._n = pts.size
         self._step_v = float(pts[-1] - pts[0]) / (pts.size - 1) if pts.size > 1 else 1.0
         self._uniform = pts.size < 3 or bool(np.allclose(np.diff(pts), self._step_v))
+        self.by_measured = by_measured
         self.active = self.index_for(y_bar_v)
         self.switches = 0
         self._bind(self.members[self.active])
@@ -169,9 +175,9 @@ class ScheduledMpc:
 
     def step(self, y_v: float, ydot_v_per_s: float, u_prev_v: float, r_v: float,
              d_v: float = 0.0) -> int:
-        """Switch to the model nearest ``r_v`` (bumplessly) and step it (see
-        :meth:`MpcController.step`)."""
-        k = self.index_for(r_v)
+        """Switch to the model nearest ``r_v`` (or ``y_v``, ``by_measured``) bumplessly and
+        step it (see :meth:`MpcController.step`)."""
+        k = self.index_for(y_v if self.by_measured else r_v)
         if k != self.active:
             self._switch(k)
         return self.current.step(y_v, ydot_v_per_s, u_prev_v, r_v, d_v)

@@ -101,8 +101,9 @@ def make_controllers(cfg: Config, solver: QpSolver | None = None
 
     if c.model == "scheduled":
         pts = schedule_bank_points(cfg)
-        return (ScheduledMpc(params, pts, period_s, settings, new_solver, c.y_bar_v),
-                ScheduledMpc(params, pts, period_s, settings, None, c.y_bar_v))
+        by_y = c.schedule_by == "measured"
+        return (ScheduledMpc(params, pts, period_s, settings, new_solver, c.y_bar_v, by_y),
+                ScheduledMpc(params, pts, period_s, settings, None, c.y_bar_v, by_y))
     model = prediction_model(params, c.y_bar_v, period_s, c.model)
     return (MpcController(model, settings, solver if solver is not None else new_solver()),
             MpcController(model, settings, None))
