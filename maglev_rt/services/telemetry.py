@@ -135,8 +135,9 @@ def writer_spec(session: Any, recording_id: str, start: _dt.datetime, record_pat
     pts = getattr(c, "points_v", None)
     if pts is not None:  # controller.model = "scheduled"
         doc += (f"\nScheduled: a bank of {len(pts)} derived models at y = "
-                + ", ".join(f"{float(y):g}" for y in pts) + " V; the one nearest the reference"
-                " predicts. The matrices above are the one at y_bar.\n")
+                + ", ".join(f"{float(y):g}" for y in pts) + " V; the one nearest the "
+                + ("measured gap" if getattr(c, "by_measured", False) else "reference")
+                + " predicts. The matrices above are the one at y_bar.\n")
     return WriterSpec(
         recording_id=recording_id, recording_name=f"maglev_rt {start:%Y-%m-%d %H:%M:%S}",
         record_path=str(record_path) if record_path is not None else None, grpc=grpc,
