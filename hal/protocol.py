@@ -30,7 +30,12 @@ COMMAND     0x02  host->rig   seq u32, u i16, flags u8
 STATUS      0x03  rig->host   seq u32, uptime_ms u32, fw_major u8, fw_minor u8,
                               flags u8, watchdog_ms u16, watchdog_trips u16,
                               commands_ok u32, frames_bad u32, last_cmd_seq u32
+CONFIG      0x04  host->rig   seq u32, watchdog_ms u16, flags u8 (reserved, 0)
 ==========  ====  ==========  =====================================================
+
+CONFIG (added in version 1 as a new type, so an older rig counts it as ``unknown_type``)
+sets the rig's watchdog time; the rig acknowledges by reporting it in STATUS
+``watchdog_ms``.
 
 Voltages are signed 16-bit fixed point, 1 LSB = :data:`VOLT_LSB_V` = 0.5 mV, valid
 range +-10 V (raw +-20000; anything outside is rejected as an out-of-range field). The
@@ -67,6 +72,7 @@ PROTOCOL_VERSION = 1
 TYPE_SAMPLE = 0x01
 TYPE_COMMAND = 0x02
 TYPE_STATUS = 0x03
+TYPE_CONFIG = 0x04
 
 #: Volts per LSB of every voltage field (0.5 mV).
 VOLT_LSB_V = 0.0005
@@ -93,6 +99,10 @@ CMD_FLAGS_MASK = FLAG_CMD_ARM | FLAG_CMD_CLEAR_WATCHDOG
 #: Coil voltage the rig drives on a watchdog trip or when disarmed (V): no current.
 SAFE_U_V = -3.0
 
+#: Valid ``watchdog_ms`` of a CONFIG message (a value outside is a ``bad_field``).
+WATCHDOG_MS_MIN = 1
+WATCHDOG_MS_MAX = 60000
+
 #: Rejection reasons counted by the decoders.
 REJECT_REASONS = (
     "bad_cobs",
@@ -108,12 +118,14 @@ _CRC = struct.Struct("<H")
 SAMPLE_BODY = struct.Struct("<IIhhB")
 COMMAND_BODY = struct.Struct("<IhB")
 STATUS_BODY = struct.Struct("<IIBBBHHIII")
+CONFIG_BODY = struct.Struct("<IHB")
 
 #: Exact payload length (header + body + CRC) of each message type.
 PAYLOAD_LEN = {
     TYPE_SAMPLE: 2 + SAMPLE_BODY.size + 2,
     TYPE_COMMAND: 2 + COMMAND_BODY.size + 2,
     TYPE_STATUS: 2 + STATUS_BODY.size + 2,
+    TYPE_CONFIG: 2 + CONFIG_BODY.size + 2,
 }
 MAX_PAYLOAD_LEN = max(PAYLOAD_LEN.values())
 #: Longest encoded frame (COBS adds one byte per 254 plus one) without the delimiter.
@@ -182,7 +194,23 @@ class StatusMsg(NamedTuple):
     last_cmd_seq: int
 
 
-Message = SampleMsg | CommandMsg | StatusMsg
+class ConfigMsg(NamedTuple):
+    """CONFIG, host -> rig: the rig's settings (sent at open, acknowledged in STATUS).
+
+    Attributes
+    ----------
+    seq : host config counter (u32).
+    watchdog_ms : the watchdog time the rig enforces from now on, ms
+        (:data:`WATCHDOG_MS_MIN` .. :data:`WATCHDOG_MS_MAX`).
+    flags : reserved, 0.
+    """
+
+    seq: int
+    watchdog_ms: int
+    flags: int
+
+
+Message = SampleMsg | CommandMsg | StatusMsg | ConfigMsg
 
 
 # --------------------------------------------------------------------------- scaling
@@ -363,12 +391,28 @@ def encode_status(msg: StatusMsg) -> bytes:
     return _frame(TYPE_STATUS, body)
 
 
+def encode_config(seq: int, watchdog_ms: int) -> bytes:
+    """One CONFIG frame with its delimiter (``seq`` modulo 2**32).
+
+    Raises
+    ------
+    ValueError
+        If ``watchdog_ms`` is outside :data:`WATCHDOG_MS_MIN` .. :data:`WATCHDOG_MS_MAX`.
+    """
+    if not WATCHDOG_MS_MIN <= watchdog_ms <= WATCHDOG_MS_MAX:
+        raise ValueError(f"watchdog_ms={watchdog_ms} outside {WATCHDOG_MS_MIN}.."
+                         f"{WATCHDOG_MS_MAX}")
+    return _frame(TYPE_CONFIG, CONFIG_BODY.pack(seq & 0xFFFFFFFF, watchdog_ms, 0))
+
+
 def encode(msg: Message) -> bytes:
     """Encode any message tuple into one serial frame."""
     if isinstance(msg, SampleMsg):
         return encode_sample(msg.seq, msg.t_us, msg.y_v, msg.u_applied_v, msg.flags)
     if isinstance(msg, CommandMsg):
         return encode_command(msg.seq, msg.u_v, msg.flags)
+    if isinstance(msg, ConfigMsg):
+        return encode_config(msg.seq, msg.watchdog_ms)
     return encode_status(msg)
 
 
@@ -498,10 +542,14 @@ class StreamDecoder:
             seq, u_raw, flags = COMMAND_BODY.unpack_from(p, 2)
             if -VOLT_MAX_RAW <= u_raw <= VOLT_MAX_RAW and not flags & ~CMD_FLAGS_MASK:
                 return CommandMsg(seq, u_raw * VOLT_LSB_V, flags)
-        else:
+        elif msg_type == TYPE_STATUS:
             fields = STATUS_BODY.unpack_from(p, 2)
             if not fields[4] & ~RIG_FLAGS_MASK:
                 return StatusMsg._make(fields)
+        else:
+            seq, watchdog_ms, flags = CONFIG_BODY.unpack_from(p, 2)
+            if WATCHDOG_MS_MIN <= watchdog_ms <= WATCHDOG_MS_MAX and not flags:
+                return ConfigMsg(seq, watchdog_ms, flags)
         return "bad_field"
 
     def counters(self) -> dict[str, int]:

@@ -13,6 +13,11 @@ messages. :class:`RigLink` holds the rest:
   dropped).
 * :meth:`RigLink.write` sends one command with ``FLAG_CMD_ARM``; the first after
   ``open()`` or :meth:`RigLink.rearm` also carries ``FLAG_CMD_CLEAR_WATCHDOG``.
+* ``rig_watchdog_s`` (when given) is sent to the rig in a CONFIG message at
+  :meth:`RigLink._link_opened`; the rig acknowledges it in STATUS ``watchdog_ms``
+  (:attr:`RigLink.rig_watchdog_ms`). While a STATUS reports another value the CONFIG is
+  sent again with the next command, up to :data:`CONFIG_RETRIES` times (an older rig
+  that does not know CONFIG keeps its own watchdog; the counters show it).
 * The newest sample's extras (:attr:`~RigLink.u_applied_v`, :attr:`~RigLink.rig_flags`,
   :attr:`~RigLink.watchdog_tripped`), the newest STATUS (:attr:`RigLink.last_status`)
   and the counters common to both.
@@ -22,7 +27,9 @@ A subclass implements ``open``/``close`` and two hooks, both on the real-time pa
 queued), hands every decoded message to :meth:`RigLink._take` and raises
 :class:`~hal.base.HalReadError` when closed or failing; ``_send(u_v, flags)`` takes the
 next command sequence number (``self._cmd_seq += 1``), encodes and transmits, and raises
-:class:`~hal.base.HalWriteError`. After opening it calls :meth:`RigLink._link_opened`.
+:class:`~hal.base.HalWriteError`; ``_send_config(watchdog_ms)`` transmits a CONFIG
+(a link without one keeps the default, which does nothing). After opening it calls
+:meth:`RigLink._link_opened`.
 """
 
 from __future__ import annotations
@@ -35,11 +42,16 @@ from hal.protocol import (
     FLAG_CMD_CLEAR_WATCHDOG,
     FLAG_SENSOR_FAULT,
     FLAG_WATCHDOG,
+    WATCHDOG_MS_MAX,
+    WATCHDOG_MS_MIN,
     Message,
     SampleMsg,
     SeqUnwrapper,
     StatusMsg,
 )
+
+#: CONFIG messages sent again while the rig's STATUS reports another watchdog time.
+CONFIG_RETRIES = 5
 
 _ARM = FLAG_CMD_ARM
 _ARM_CLEAR = FLAG_CMD_ARM | FLAG_CMD_CLEAR_WATCHDOG
@@ -53,9 +65,22 @@ class RigLink(Device):
     seq_bits : width of the rig's sample sequence number on this link (32 serial,
         16 CAN).
     now_ns : clock for :attr:`Sample.t_ns` (the host's receive time).
+    rig_watchdog_s : the watchdog time to configure on the rig at open (s; ``None``: leave
+        the rig's own).
     """
 
-    def __init__(self, seq_bits: int, now_ns: NowNs) -> None:
+    def __init__(self, seq_bits: int, now_ns: NowNs,
+                 rig_watchdog_s: float | None = None) -> None:
+        if rig_watchdog_s is not None and not (
+                WATCHDOG_MS_MIN <= round(rig_watchdog_s * 1000) <= WATCHDOG_MS_MAX):
+            raise ValueError(f"rig_watchdog_s={rig_watchdog_s} outside "
+                             f"{WATCHDOG_MS_MIN / 1000}..{WATCHDOG_MS_MAX / 1000} s")
+        self.rig_watchdog_s = rig_watchdog_s
+        self._watchdog_ms_req = 0 if rig_watchdog_s is None else round(rig_watchdog_s * 1000)
+        self._config_pending = False
+        self._n_config = 0
+        #: The watchdog time the rig reported in its newest STATUS, ms (-1 before any).
+        self.rig_watchdog_ms = -1
         self._now_ns = now_ns
         self._seq_rx = SeqUnwrapper(seq_bits)
         self._cmd_seq = 0
@@ -84,11 +109,25 @@ class RigLink(Device):
     def _send(self, u_v: float, flags: int) -> None:
         """Encode and transmit one command with the next sequence number."""
 
+    def _send_config(self, watchdog_ms: int) -> None:
+        """Transmit a CONFIG setting the rig's watchdog (links without one: nothing)."""
+
     def _link_opened(self) -> None:
-        """Reset the per-session state: a fresh sequence, a watchdog clear pending."""
+        """Reset the per-session state: a fresh sequence, a watchdog clear pending, and
+        the configured watchdog time sent to the rig."""
         self._seq_rx.reset()
         self._clear_pending = True
         self._fresh = False
+        self.rig_watchdog_ms = -1
+        self._n_config = 0
+        self._config_pending = False
+        if self._watchdog_ms_req:
+            self._config()
+
+    def _config(self) -> None:
+        self._n_config += 1
+        self._config_pending = False
+        self._send_config(self._watchdog_ms_req)
 
     def _take(self, m: Message) -> None:
         """Account for one decoded message (newest sample wins)."""
@@ -106,6 +145,10 @@ class RigLink(Device):
         elif type(m) is StatusMsg:
             self.last_status = m
             self._n_status += 1
+            self.rig_watchdog_ms = m.watchdog_ms
+            if (self._watchdog_ms_req and m.watchdog_ms != self._watchdog_ms_req
+                    and self._n_config <= CONFIG_RETRIES):
+                self._config_pending = True
         else:
             self._n_unexpected += 1
 
@@ -114,6 +157,7 @@ class RigLink(Device):
         out.update(
             samples=self._n_samples, stale_reads=self._n_stale, seq_lost=self._seq_rx.lost,
             seq_resyncs=self._seq_rx.resyncs, seq_duplicates=self._n_dup,
+            config_sent=self._n_config, rig_watchdog_ms=self.rig_watchdog_ms,
         )
         return out
 
@@ -135,6 +179,8 @@ class RigLink(Device):
 
     def write(self, u_v: float) -> None:
         """Send a command arming the rig with ``u_v`` (V, within +-10 V)."""
+        if self._config_pending:
+            self._config()
         self._send(u_v, _ARM_CLEAR if self._clear_pending else _ARM)
         self._clear_pending = False
         self._n_commands += 1

@@ -45,7 +45,7 @@ from typing import Any
 import serial
 
 from hal.base import HalOpenError, HalReadError, HalWriteError, NowNs
-from hal.protocol import SAFE_U_V, StreamDecoder, encode_command
+from hal.protocol import SAFE_U_V, StreamDecoder, encode_command, encode_config
 from hal.rig_link import RigLink
 
 #: Default baud rate (ignored by USB CDC and ptys). A SAMPLE is 19 bytes every 5 ms.
@@ -64,6 +64,8 @@ class SerialRig(RigLink):
         (0: poll, never block).
     write_timeout_s : longest :meth:`write` may block on a full output buffer.
     now_ns : clock for :attr:`Sample.t_ns` (the host's receive time).
+    rig_watchdog_s : watchdog time sent to the rig in a CONFIG at open (s; ``None``: the
+        rig keeps its own).
     **serial_kwargs : passed on to :func:`serial.serial_for_url` (e.g. ``exclusive=True``,
         ``rtscts=True``).
     """
@@ -78,13 +80,14 @@ class SerialRig(RigLink):
         read_timeout_s: float = 0.002,
         write_timeout_s: float = 0.002,
         now_ns: NowNs = time.monotonic_ns,
+        rig_watchdog_s: float | None = None,
         **serial_kwargs: Any,
     ) -> None:
         if read_timeout_s < 0 or write_timeout_s < 0:
             raise ValueError(
                 f"read_timeout_s={read_timeout_s}, write_timeout_s={write_timeout_s} must be >= 0"
             )
-        super().__init__(32, now_ns)
+        super().__init__(32, now_ns, rig_watchdog_s)
         self.port = port
         self.baudrate = int(baudrate)
         self.read_timeout_s = float(read_timeout_s)
@@ -94,6 +97,7 @@ class SerialRig(RigLink):
         self._fd: int | None = None
         self._dec = StreamDecoder()
         self._bytes_rx = 0
+        self._cfg_seq = 0
 
     def __repr__(self) -> str:
         return f"SerialRig({self.port!r}, baudrate={self.baudrate})"
@@ -237,6 +241,22 @@ class SerialRig(RigLink):
             raise HalWriteError(
                 f"serial: write to {self.port!r} timed out after {self.write_timeout_s} s"
             ) from e
+        except (serial.SerialException, OSError) as e:
+            raise HalWriteError(f"serial: write to {self.port!r} failed: {e}") from e
+
+    def _send_config(self, watchdog_ms: int) -> None:
+        """One CONFIG frame (the rig's watchdog time); preceded by a 0x00 that ends any
+        partial frame left on the line."""
+        ser = self._ser
+        if ser is None:
+            raise HalWriteError(f"serial: write on {self.port!r} before open()")
+        self._cfg_seq += 1
+        frame = b"\x00" + encode_config(self._cfg_seq, watchdog_ms)
+        if self._fd is not None:
+            self._write_fd(self._fd, frame)
+            return
+        try:
+            ser.write(frame)
         except (serial.SerialException, OSError) as e:
             raise HalWriteError(f"serial: write to {self.port!r} failed: {e}") from e
 

@@ -31,11 +31,21 @@ examples:
   maglev-rt run --clock virtual --duration 60 --stats-json stats.json
   maglev-rt check-config my-rig.toml
   maglev-rt ctl setpoint 0.3                  change the reference of the running daemon
-  maglev-rt emulate --pty                     play the rig's firmware on a pseudo-terminal
+  maglev-rt emulate                           play the rig's firmware on a pseudo-terminal;
+                                              its first line is a URL for --device
+  maglev-rt run --device serial:///dev/pts/3 --duration 6
+  maglev-rt run --device "sim://?noise_std_v=0.01&k_scale=0.9"
+  maglev-rt check-config --device can://socketcan/can0?node_id=1
   maglev-rt identify runs/prbs.rrd --config-snippet rig.toml   fit K, i0 from a recording
   maglev-rt tune --grid N=10,20 M=2,4 rho=1,10   compare tunings in virtual time
   maglev-rt export runs/run.rrd --csv run.csv one row per cycle
 """
+
+
+_DEVICE_HELP = ("the device as a URL, overriding [hal] and its section: sim://?KEY=VALUE, "
+                "serial:///dev/ttyACM0?baudrate=1000000, can://socketcan/can0?node_id=1, "
+                "can://virtual/maglev, comedi:///dev/comedi0?ai_channel=0 (query keys are "
+                "that section's config keys)")
 
 
 def _config_path(arg: str | None) -> str | None:
@@ -58,6 +68,7 @@ def _parser() -> argparse.ArgumentParser:
                        "voltage), or a fault (ramp to the safe voltage, exit 4).")
     r.add_argument("--config", metavar="PATH", help="configuration file (default: "
                    "./config.toml if present, else the built-in defaults)")
+    r.add_argument("--device", metavar="URL", help=_DEVICE_HELP)
     r.add_argument("--duration", type=float, metavar="S", help="stop normally after S seconds")
     r.add_argument("--clock", choices=("real", "virtual"), default="real",
                    help="real time, or virtual time as fast as the CPU allows (simulated "
@@ -72,6 +83,7 @@ def _parser() -> argparse.ArgumentParser:
                        description="Print the effective configuration (exit 0) or every "
                        "problem with its key path (exit 2).")
     c.add_argument("path", nargs="?", help="configuration file (default: ./config.toml)")
+    c.add_argument("--device", metavar="URL", help=_DEVICE_HELP)
 
     k = sub.add_parser("ctl", help="command a running daemon: status | setpoint V | stop",
                        add_help=False)
@@ -95,23 +107,29 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _load(path: str | None) -> Any:
+def _load(path: str | None, device: str | None = None) -> Any:
+    """The validated configuration (with ``--device`` applied), or ``None`` after printing
+    every problem."""
+    from maglev_rt.config.device_url import DeviceUrlError, apply_device_url
+
     try:
-        return load_config(path)
-    except ConfigError as e:
+        cfg = load_config(path)
+        return cfg if device is None else apply_device_url(cfg, device)
+    except (ConfigError, DeviceUrlError) as e:
         print(str(e), file=sys.stderr)
         return None
 
 
-def cmd_check_config(path: str | None) -> int:
+def cmd_check_config(path: str | None, device: str | None = None) -> int:
     """``check-config``: the effective configuration, or every problem (exit 2)."""
     from maglev_rt.config import format_effective
 
     src = _config_path(path)
-    cfg = _load(src)
+    cfg = _load(src, device)
     if cfg is None:
         return 2
-    print(format_effective(cfg, source=src))
+    source = (src or "the defaults") + (f" and --device {device}" if device else "")
+    print(format_effective(cfg, source=source))
     return 0
 
 
@@ -195,7 +213,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     )
 
     src = _config_path(args.config)
-    cfg = _load(src)
+    cfg = _load(src, args.device)
     if cfg is None:
         return EXIT_USAGE
     if args.duration is not None and not args.duration > 0:
@@ -317,7 +335,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         args = _parser().parse_args(argv)
     if args.command == "check-config":
-        return cmd_check_config(args.path)
+        return cmd_check_config(args.path, args.device)
     if args.command == "run":
         return cmd_run(args)
     if args.command in ("identify", "tune", "export"):

@@ -241,7 +241,7 @@ def emulator_process(*args: str) -> Iterator[tuple[subprocess.Popen[str], str]]:
 
 
 def test_process_streams_watchdog_and_sigterm() -> None:
-    with emulator_process("--watchdog-s", "0.1", "--seed", "1") as (p, line):
+    with emulator_process("--watchdog-s", "0.1", "--seed", "1", "--print", "pty") as (p, line):
         assert line.startswith("PTY /dev/")
         rig = SerialRig(line.split()[1], read_timeout_s=0.01)
         rig.open()
@@ -274,10 +274,8 @@ def test_process_streams_watchdog_and_sigterm() -> None:
 
 
 def test_process_corruption_counted_by_host_decoder() -> None:
-    with emulator_process("--corrupt-rate", "0.3", "--drop-rate", "0.1", "--print", "url") as (
-        p, line
-    ):
-        assert line.startswith("serial:///dev/")
+    with emulator_process("--corrupt-rate", "0.3", "--drop-rate", "0.1") as (p, line):
+        assert line.startswith("serial:///dev/"), "the default first line is a --device URL"
         rig = SerialRig(line.removeprefix("serial://"), read_timeout_s=0.01)
         rig.open()
         try:
@@ -294,7 +292,7 @@ def test_process_corruption_counted_by_host_decoder() -> None:
 
 def test_process_die_after_host_sees_error_or_stale() -> None:
     with emulator_process("--die-after-s", "0.4") as (p, line):
-        rig = SerialRig(line.split()[1], read_timeout_s=0.01)
+        rig = SerialRig(line.removeprefix("serial://"), read_timeout_s=0.01)
         rig.open()
         try:
             assert collect(rig, 0.2)
@@ -307,7 +305,7 @@ def test_process_die_after_host_sees_error_or_stale() -> None:
                     assert s.status == STATUS_STALE
             except HalReadError as exc:
                 outcome = "error"
-                assert line.split()[1] in str(exc)
+                assert line.removeprefix("serial://") in str(exc)
             # The contract allows stale or an error; on Linux a dead pty master is a hang-up.
             assert outcome == "error"
         finally:
@@ -316,7 +314,7 @@ def test_process_die_after_host_sees_error_or_stale() -> None:
 
 def test_process_stall_then_sigterm() -> None:
     with emulator_process("--stall-after-s", "0.2") as (p, line):
-        rig = SerialRig(line.split()[1], read_timeout_s=0.01)
+        rig = SerialRig(line.removeprefix("serial://"), read_timeout_s=0.01)
         rig.open()
         try:
             time.sleep(0.35)

@@ -32,7 +32,7 @@ def start_emulator(*flags: str) -> tuple[subprocess.Popen[str], str]:
     ready, _, _ = select.select([p.stdout], [], [], 20.0)
     assert ready, "the emulator printed no device path"
     line = p.stdout.readline().strip()
-    m = re.match(r"PTY (\S+)", line)
+    m = re.match(r"serial://(/\S+)$", line)
     assert m, line
     return p, m[1]
 

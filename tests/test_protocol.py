@@ -327,4 +327,21 @@ def test_spec_examples_in_docs() -> None:
     c = CanCodec(1)
     assert c.encode_command(1, 1.0, 3).hex(" ") == "d0 07 03 00 00 01 00 5c"
     assert c.encode_sample(42, -0.25, 2.5, 1).hex(" ") == "0c fe 88 13 01 2a 00 b1"
-    assert P.PAYLOAD_LEN == {P.TYPE_SAMPLE: 17, P.TYPE_COMMAND: 11, P.TYPE_STATUS: 31}
+    assert P.encode_config(1, 50).hex(" ") == "04 01 04 01 01 01 02 32 01 03 98 ef 00"
+    status = P.StatusMsg(7, 123456, 1, 0, P.FLAG_ARMED, 50, 0, 1200, 3, 1199)
+    assert P.encode_status(status).hex(" ") == (
+        "04 01 03 07 01 01 04 40 e2 01 02 01 03 01 32 01 01 03 b0 04 01 02 03 01 01 03 af "
+        "04 01 03 43 b5 00")
+    assert P.PAYLOAD_LEN == {P.TYPE_SAMPLE: 17, P.TYPE_COMMAND: 11, P.TYPE_STATUS: 31,
+                             P.TYPE_CONFIG: 11}
+
+
+def test_config_message_round_trip_and_field_checks() -> None:
+    dec = P.StreamDecoder()
+    assert list(dec.feed(P.encode_config(9, 50))) == [P.ConfigMsg(9, 50, 0)]
+    with pytest.raises(ValueError):
+        P.encode_config(1, 0)
+    body = P.CONFIG_BODY.pack(1, 0, 0)  # watchdog 0 ms: out of range
+    payload = bytes([1, P.TYPE_CONFIG]) + body
+    frame = P.cobs_encode(payload + P.crc16(payload).to_bytes(2, "little")) + b"\0"
+    assert list(dec.feed(frame)) == [] and dec.rejected["bad_field"] == 1

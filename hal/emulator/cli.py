@@ -52,8 +52,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--can-channel", default=None, help="python-can channel (e.g. vcan0)")
     c.add_argument("--can-bitrate", type=int, default=None, help="CAN bit rate (bit/s)")
     c.add_argument("--node-id", type=int, default=1, help="CAN node ID (1..127)")
-    c.add_argument("--print", dest="print_format", choices=("pty", "url"), default="pty",
-                   help="first stdout line: 'PTY /dev/pts/N' or 'serial:///dev/pts/N'")
+    c.add_argument("--print", dest="print_format", choices=("url", "pty"), default="url",
+                   help="first stdout line: a URL for `maglev-rt run --device` "
+                   "(serial:///dev/pts/N, can://INTERFACE/CHANNEL?node_id=N; the default), "
+                   "or the older 'PTY /dev/pts/N'")
     return p
 
 
@@ -98,10 +100,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.can_interface == "virtual":
         print("emulate: warning: python-can's virtual bus joins threads of this process only;"
               " no other process can reach this rig", file=sys.stderr)
-    if isinstance(link, SerialPtyLink) and args.print_format == "url":
-        print(f"serial://{link.path}", flush=True)
-    else:
-        print(link.description, flush=True)
+    print(link.url if args.print_format == "url" else link.description, flush=True)
     stop = threading.Event()
 
     def on_signal(signum: int, frame: object) -> None:
@@ -116,10 +115,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         log=lambda line: print(f"emulate: {line}", file=sys.stderr, flush=True),
     )
     tx = stats.tx
+    lat = stats.sample_to_command_us()
     print(
         f"emulate: exit {code}: {stats.samples} samples, {stats.commands} commands, "
         f"{firmware.watchdog_trips} watchdog trips, {stats.overruns} overruns"
-        + (f", tx dropped {tx.dropped} corrupted {tx.corrupted}" if tx else ""),
+        + (f", tx dropped {tx.dropped} corrupted {tx.corrupted}" if tx else "")
+        + f"\nemulate: sample_to_command_us p50 {lat['p50']:.1f} p99 {lat['p99']:.1f} "
+        f"max {lat['max']:.1f} ({lat['count']} commands)",
         file=sys.stderr,
     )
     return code

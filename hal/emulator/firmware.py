@@ -1,4 +1,5 @@
-"""The rig's firmware logic: options, watchdog, command application, SAMPLE/STATUS."""
+"""The rig's firmware logic: options, watchdog, command and config application,
+SAMPLE/STATUS."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from hal.protocol import (
     FLAG_WATCHDOG,
     SAFE_U_V,
     CommandMsg,
+    ConfigMsg,
     SampleMsg,
     StatusMsg,
     clip_volts,
@@ -118,6 +120,7 @@ class RigFirmware:
         self.tripped = False
         self.watchdog_trips = 0
         self.commands_ok = 0
+        self.configs_ok = 0
         self.last_cmd_ns: int | None = None
         self.last_cmd_seq = 0
         self.seq = 0
@@ -158,6 +161,17 @@ class RigFirmware:
             self.armed = False
             self.sim.write(SAFE_U_V)
 
+    def on_config(self, cfg: ConfigMsg) -> None:
+        """Apply one valid CONFIG: enforce its watchdog time from now on (reported in
+        STATUS ``watchdog_ms``)."""
+        self.configs_ok += 1
+        self._watchdog_ns = cfg.watchdog_ms * 1_000_000
+
+    @property
+    def watchdog_ms(self) -> int:
+        """The watchdog time enforced now, ms (``--watchdog-s`` until a CONFIG sets it)."""
+        return min(round(self._watchdog_ns / 1e6), 0xFFFF)
+
     def check_watchdog(self, t_ns: int) -> bool:
         """Trip the watchdog if it is due; True if it tripped now."""
         if (
@@ -191,6 +205,6 @@ class RigFirmware:
         self.status_seq += 1
         return StatusMsg(
             self.status_seq, (t_ns - self.boot_ns) // 1_000_000, FW_VERSION[0], FW_VERSION[1],
-            self.flags, min(round(self.opts.watchdog_s * 1000), 0xFFFF), self.watchdog_trips,
+            self.flags, self.watchdog_ms, self.watchdog_trips,
             self.commands_ok, frames_bad, self.last_cmd_seq,
         )

@@ -14,6 +14,7 @@ from typing import Any, Protocol
 from hal.emulator.firmware import EmulatorOptions
 from hal.protocol import (
     CommandMsg,
+    ConfigMsg,
     SampleMsg,
     StatusMsg,
     StreamDecoder,
@@ -26,12 +27,13 @@ class Link(Protocol):
     """A transport of the emulator: encodes, corrupts, sends frames, receives commands."""
 
     description: str
+    url: str
 
     def encode_sample(self, m: SampleMsg) -> Any: ...
     def encode_status(self, m: StatusMsg) -> Any: ...
     def corrupt(self, frame: Any, rng: random.Random) -> Any: ...
     def transmit(self, frame: Any) -> None: ...
-    def receive(self, timeout_s: float) -> list[CommandMsg]: ...
+    def receive(self, timeout_s: float) -> list[CommandMsg | ConfigMsg]: ...
     @property
     def frames_bad(self) -> int: ...
     def close(self) -> None: ...
@@ -49,6 +51,8 @@ class SerialPtyLink:
         os.set_blocking(self.master, False)
         self.path = os.ttyname(self._slave)
         self.description = f"PTY {self.path}"
+        #: What ``maglev-rt run --device`` takes to connect to this rig.
+        self.url = f"serial://{self.path}"
         self.decoder = StreamDecoder()
         self.tx_overflow = 0
         self.tx_partial = 0
@@ -74,7 +78,7 @@ class SerialPtyLink:
         if n < len(frame):
             self.tx_partial += 1
 
-    def receive(self, timeout_s: float) -> list[CommandMsg]:
+    def receive(self, timeout_s: float) -> list[CommandMsg | ConfigMsg]:
         ready, _, _ = select.select([self.master], [], [], max(0.0, timeout_s))
         if not ready:
             return []
@@ -85,7 +89,7 @@ class SerialPtyLink:
         except OSError:
             time.sleep(min(timeout_s, 0.001))
             return []
-        return [m for m in self.decoder.feed(data) if type(m) is CommandMsg]
+        return [m for m in self.decoder.feed(data) if isinstance(m, (CommandMsg, ConfigMsg))]
 
     @property
     def frames_bad(self) -> int:
@@ -121,6 +125,7 @@ class CanBusLink:
             [{"can_id": self.codec.command_id, "can_mask": 0x7FF, "extended": False}]
         )
         self.description = f"CAN {interface}/{channel} node {node_id}"
+        self.url = f"can://{interface}/{channel}?node_id={node_id}"
         self.tx_errors = 0
         self._closed = False
 
@@ -142,8 +147,8 @@ class CanBusLink:
         except self._can.CanError:
             self.tx_errors += 1
 
-    def receive(self, timeout_s: float) -> list[CommandMsg]:
-        out: list[CommandMsg] = []
+    def receive(self, timeout_s: float) -> list[CommandMsg | ConfigMsg]:
+        out: list[CommandMsg | ConfigMsg] = []
         msg = self.bus.recv(max(0.0, timeout_s))
         while msg is not None:
             m = self.codec.decode_message(msg)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import random
 import threading
 import time
@@ -11,21 +12,40 @@ from typing import Any
 
 from hal.emulator.firmware import EXIT_DIED, EmulatorOptions, RigFirmware
 from hal.emulator.links import CanBusLink, FaultyTx, Link, SerialPtyLink
-from hal.protocol import (
-    SAFE_U_V,
-)
+from hal.protocol import SAFE_U_V, CommandMsg
+
+#: Sample-to-command latencies kept (a ring; ~14 min at 200 Hz).
+LATENCY_RING = 1 << 17
 
 
 @dataclasses.dataclass
 class EmulatorStats:
-    """What an emulator run did (filled while it runs)."""
+    """What an emulator run did (filled while it runs).
+
+    The rig-side sample-to-command latency: the time from sending a SAMPLE to receiving
+    the first valid COMMAND after it (the command computed from that sample when the host
+    runs synchronously to the rig), in a preallocated ring of :data:`LATENCY_RING`.
+    """
 
     samples: int = 0
     statuses: int = 0
     commands: int = 0
+    configs: int = 0
     overruns: int = 0
     exit_code: int | None = None
     tx: FaultyTx | None = None
+    latency_ns: list[int] = dataclasses.field(default_factory=lambda: [0] * LATENCY_RING)
+    latency_count: int = 0
+
+    def sample_to_command_us(self) -> dict[str, float]:
+        """p50/p99/max of the sample-to-command latency, us (NaN before any pair)."""
+        n = min(self.latency_count, LATENCY_RING)
+        if not n:
+            return {"p50": math.nan, "p99": math.nan, "max": math.nan, "count": 0}
+        xs = sorted(self.latency_ns[:n])
+        def q(p: float) -> float:
+            return xs[min(n - 1, int(p * (n - 1) + 0.5))] / 1e3
+        return {"p50": q(0.5), "p99": q(0.99), "max": xs[-1] / 1e3, "count": n}
 
 
 def run_emulator(
@@ -67,6 +87,8 @@ def run_emulator(
     next_tick = t0
     next_status = t0
     code = 0
+    last_sample_ns = 0  # when the newest SAMPLE was sent; 0 once a command answered it
+    ring = st.latency_ns
     try:
         while not stop.is_set():
             now = now_ns()
@@ -90,6 +112,7 @@ def run_emulator(
                 st.samples += 1
                 if not stalled:
                     tx.submit(link.encode_sample(sample), now)
+                    last_sample_ns = now_ns()
                 if tripped or now >= next_status:
                     if not stalled:
                         tx.submit(link.encode_status(fw.status(now, link.frames_bad)), now)
@@ -106,9 +129,20 @@ def run_emulator(
             if stalled:
                 stop.wait(timeout_s)
                 continue
-            for cmd in link.receive(timeout_s):
-                fw.on_command(cmd, now_ns())
-                st.commands += 1
+            for msg in link.receive(timeout_s):
+                t_rx = now_ns()
+                if isinstance(msg, CommandMsg):
+                    fw.on_command(msg, t_rx)
+                    st.commands += 1
+                    if last_sample_ns:
+                        ring[st.latency_count % LATENCY_RING] = t_rx - last_sample_ns
+                        st.latency_count += 1
+                        last_sample_ns = 0
+                else:
+                    fw.on_config(msg)
+                    st.configs += 1
+                    if log is not None:
+                        log(f"config: watchdog {msg.watchdog_ms} ms")
     finally:
         link.close()
         st.exit_code = code

@@ -263,7 +263,8 @@ class SerialConfig:
 
     port: str = key("/dev/ttyACM0", "Serial device path, or a pyserial URL (loop://,"
                     " socket://HOST:PORT) for tests and the rig emulator.", check=_nonempty)
-    baudrate: int = key(1_000_000, "Line speed, bit/s.", gt=0)
+    baudrate: int = key(1_000_000, "Line speed, bit/s (8N1, no flow control; a pty or"
+                        " USB CDC ignores it).", gt=0)
     read_timeout_s: float = key(0.002, "Longest wait for a sample frame in one read, s"
                                 " (< loop.period_s).", gt=0)
     write_timeout_s: float = key(0.002, "Longest wait to send a command frame, s"

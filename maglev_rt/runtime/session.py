@@ -127,7 +127,8 @@ def make_device(cfg: Config, clock: Clock) -> Device:
     if name == "serial":
         se = cfg.hal.serial
         return cls(se.port, se.baudrate, read_timeout_s=se.read_timeout_s,
-                   write_timeout_s=se.write_timeout_s, now_ns=clock.now_ns)
+                   write_timeout_s=se.write_timeout_s, now_ns=clock.now_ns,
+                   rig_watchdog_s=se.rig_watchdog_s)
     if name == "can":
         ca = cfg.hal.can
         return cls(ca.interface, ca.channel, ca.bitrate, node_id=ca.node_id,
