@@ -1,0 +1,308 @@
+/*
+ * Host build of the reference firmware: the firmware core (src/) on Linux, on a new
+ * pty, with the C plant model (plant.c) behind the board interface, in real time.
+ *
+ * First stdout line: the URL `maglev-rt run --device` takes (serial:///dev/pts/N).
+ * stderr: one line per rig event ("watchdog tripped ...", "config: watchdog N ms") and,
+ * at exit (SIGTERM, SIGINT or --duration-s), the counters and the rig-side
+ * sample-to-command latency: "sample_to_command_us p50 X p99 Y max Z (N commands)".
+ *
+ * Board glue here: the tick is a 1 ms absolute-deadline timer (CLOCK_MONOTONIC); between
+ * ticks the pty is polled so that a COMMAND is applied on receipt. Fault knobs on the
+ * outgoing frames: --corrupt-rate (one byte XOR-ed), --drop-rate, --seed.
+ */
+#define _GNU_SOURCE
+
+#include <errno.h>
+#include <fcntl.h>
+#include <math.h>
+#include <poll.h>
+#include <signal.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <termios.h>
+#include <time.h>
+#include <unistd.h>
+
+#include "mlv_rig.h"
+#include "plant.h"
+
+typedef struct {
+    int master;
+    plant_t plant;
+    int started; /* the plant runs from the first command (the sphere is held until then) */
+    double t_plant_s;
+    double noise_std_v;
+    double corrupt_rate, drop_rate;
+    uint64_t rng;
+    uint32_t tx_dropped, tx_corrupted, tx_overflow;
+    mlv_rig_t *rig;
+} host_t;
+
+static volatile sig_atomic_t g_stop = 0;
+
+static void on_signal(int sig)
+{
+    (void)sig;
+    g_stop = 1;
+}
+
+static double mono_s(void)
+{
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec + (double)ts.tv_nsec * 1e-9;
+}
+
+static uint32_t now_us(void *ctx)
+{
+    struct timespec ts;
+    (void)ctx;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (uint32_t)((uint64_t)ts.tv_sec * 1000000u + (uint64_t)ts.tv_nsec / 1000u);
+}
+
+static double rnd(host_t *h) /* xorshift64*, uniform in [0, 1) */
+{
+    h->rng ^= h->rng >> 12;
+    h->rng ^= h->rng << 25;
+    h->rng ^= h->rng >> 27;
+    return (double)((h->rng * 2685821657736338717ull) >> 11) * (1.0 / 9007199254740992.0);
+}
+
+static double gauss(host_t *h)
+{
+    double u1 = rnd(h), u2 = rnd(h);
+    if (u1 < 1e-300) {
+        u1 = 1e-300;
+    }
+    return sqrt(-2.0 * log(u1)) * cos(6.283185307179586 * u2);
+}
+
+static void advance(host_t *h)
+{
+    double t = mono_s();
+    if (h->started) {
+        plant_advance(&h->plant, t - h->t_plant_s);
+    }
+    h->t_plant_s = t;
+}
+
+static int32_t adc_read(void *ctx)
+{
+    host_t *h = ctx;
+    double y;
+    advance(h);
+    y = h->plant.y_v + (h->noise_std_v > 0.0 ? h->noise_std_v * gauss(h) : 0.0);
+    return (int32_t)lround(y / 0.0005);
+}
+
+static void dac_write(void *ctx, int32_t u_lsb)
+{
+    host_t *h = ctx;
+    advance(h);
+    h->plant.u_v = u_lsb * 0.0005;
+}
+
+static void tx(void *ctx, const uint8_t *buf, size_t n)
+{
+    host_t *h = ctx;
+    uint8_t frame[MLV_FRAME_BUF];
+    if (h->drop_rate > 0.0 && rnd(h) < h->drop_rate) {
+        h->tx_dropped++;
+        return;
+    }
+    memcpy(frame, buf, n);
+    if (h->corrupt_rate > 0.0 && rnd(h) < h->corrupt_rate && n > 1) {
+        frame[(size_t)(rnd(h) * (double)(n - 1))] ^= (uint8_t)(1 + (int)(rnd(h) * 255.0));
+        h->tx_corrupted++;
+    }
+    if (write(h->master, frame, n) != (ssize_t)n) {
+        h->tx_overflow++; /* nobody reads the other side: the pty buffer is full */
+    }
+}
+
+static void on_trip(void *ctx, uint32_t us)
+{
+    (void)ctx;
+    fprintf(stderr, "fw-host: watchdog tripped %.1f ms after the last valid command; coil "
+            "driven to -3.0 V\n", us / 1000.0);
+}
+
+static void usage(FILE *f)
+{
+    fprintf(f, "usage: maglev-fw-host [--watchdog-ms N] [--duration-s S] [--noise-std-v V]\n"
+               "                      [--k-scale K] [--corrupt-rate R] [--drop-rate R] [--seed N]\n"
+               "The reference firmware on a new pty with a simulated plant; prints\n"
+               "serial:///dev/pts/N (for maglev-rt run --device) as its first line.\n");
+}
+
+static int parse_num(const char *name, const char *text, double lo, double hi, double *out)
+{
+    char *end;
+    double v;
+    errno = 0;
+    v = strtod(text, &end);
+    if (errno || *end || end == text || !(v >= lo && v <= hi)) {
+        fprintf(stderr, "maglev-fw-host: %s %s: expected a number in [%g, %g]\n", name, text, lo, hi);
+        return -1;
+    }
+    *out = v;
+    return 0;
+}
+
+int main(int argc, char **argv)
+{
+    host_t h;
+    mlv_rig_t rig;
+    mlv_board_t board;
+    mlv_settings_t set;
+    double watchdog_ms = 100.0, duration_s = -1.0, k_scale = 1.0, seed = 0.0, t_end;
+    int i, slave, bad = 0;
+    struct timespec next;
+    struct sigaction sa;
+    struct termios tio;
+    char *slave_name;
+
+    memset(&h, 0, sizeof h);
+    for (i = 1; i < argc; i++) {
+        const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
+        if (!strcmp(a, "--help") || !strcmp(a, "-h")) {
+            usage(stdout);
+            return 0;
+        }
+        if (v == NULL) {
+            fprintf(stderr, "maglev-fw-host: %s needs a value\n", a);
+            usage(stderr);
+            return 2;
+        }
+        if (!strcmp(a, "--watchdog-ms")) {
+            bad |= parse_num(a, v, MLV_WATCHDOG_MS_MIN, MLV_WATCHDOG_MS_MAX, &watchdog_ms);
+        } else if (!strcmp(a, "--duration-s")) {
+            bad |= parse_num(a, v, 0.0, 1e9, &duration_s);
+        } else if (!strcmp(a, "--noise-std-v")) {
+            bad |= parse_num(a, v, 0.0, 10.0, &h.noise_std_v);
+        } else if (!strcmp(a, "--k-scale")) {
+            bad |= parse_num(a, v, 1e-3, 1e3, &k_scale);
+        } else if (!strcmp(a, "--corrupt-rate")) {
+            bad |= parse_num(a, v, 0.0, 1.0, &h.corrupt_rate);
+        } else if (!strcmp(a, "--drop-rate")) {
+            bad |= parse_num(a, v, 0.0, 1.0, &h.drop_rate);
+        } else if (!strcmp(a, "--seed")) {
+            bad |= parse_num(a, v, 0.0, 4294967295.0, &seed);
+        } else {
+            fprintf(stderr, "maglev-fw-host: unknown option %s\n", a);
+            usage(stderr);
+            return 2;
+        }
+        i++;
+    }
+    if (bad) {
+        return 2;
+    }
+    h.rng = 0x9E3779B97F4A7C15ull ^ (uint64_t)seed;
+
+    h.master = posix_openpt(O_RDWR | O_NOCTTY);
+    if (h.master < 0 || grantpt(h.master) || unlockpt(h.master)
+        || (slave_name = ptsname(h.master)) == NULL) {
+        perror("maglev-fw-host: pty");
+        return 1;
+    }
+    /* keep the slave open (the master never reads EIO while no host is connected) and
+     * raw before anyone writes: no echo, no line editing, no CR/LF mapping */
+    slave = open(slave_name, O_RDWR | O_NOCTTY);
+    if (slave < 0 || tcgetattr(slave, &tio)) {
+        perror("maglev-fw-host: pty slave");
+        return 1;
+    }
+    cfmakeraw(&tio);
+    tcsetattr(slave, TCSANOW, &tio);
+    fcntl(h.master, F_SETFL, fcntl(h.master, F_GETFL) | O_NONBLOCK);
+    printf("serial://%s\n", slave_name);
+    fflush(stdout);
+
+    plant_init(&h.plant, k_scale, 0.0, 0.0);
+    h.plant.u_v = plant_equilibrium_u(&h.plant, 0.0, k_scale);
+    h.t_plant_s = mono_s();
+    h.rig = &rig;
+
+    mlv_settings_default(&set);
+    set.watchdog_ms = (uint32_t)watchdog_ms;
+    /* the sphere is held at rest at y = 0 until the first command (like the emulator),
+     * with the nominal equilibrium input on the coil */
+    set.boot_u_lsb = (int32_t)lround(h.plant.u_v / 0.0005);
+    board.adc_read = adc_read;
+    board.dac_write = dac_write;
+    board.tx = tx;
+    board.now_us = now_us;
+    board.on_trip = on_trip;
+    board.ctx = &h;
+    if (mlv_rig_init(&rig, &board, &set)) {
+        fprintf(stderr, "maglev-fw-host: invalid settings\n");
+        return 2;
+    }
+
+    memset(&sa, 0, sizeof sa);
+    sa.sa_handler = on_signal;
+    sigaction(SIGTERM, &sa, NULL);
+    sigaction(SIGINT, &sa, NULL);
+    signal(SIGPIPE, SIG_IGN);
+
+    t_end = duration_s >= 0.0 ? mono_s() + duration_s : INFINITY;
+    clock_gettime(CLOCK_MONOTONIC, &next);
+    while (!g_stop && mono_s() < t_end) {
+        struct timespec now;
+        long wait_ns;
+        uint32_t configs = rig.configs_ok;
+        clock_gettime(CLOCK_MONOTONIC, &now);
+        wait_ns = (next.tv_sec - now.tv_sec) * 1000000000L + (next.tv_nsec - now.tv_nsec);
+        if (wait_ns <= 0) {
+            mlv_rig_tick(&rig);
+            next.tv_nsec += (long)set.tick_us * 1000L;
+            if (next.tv_nsec >= 1000000000L) {
+                next.tv_nsec -= 1000000000L;
+                next.tv_sec++;
+            }
+            if (wait_ns < -10L * (long)set.tick_us * 1000L) {
+                next = now; /* far behind (suspended): resynchronise, do not burst */
+            }
+            continue;
+        }
+        {
+            struct pollfd pfd = {h.master, POLLIN, 0};
+            struct timespec to = {0, wait_ns};
+            int n = ppoll(&pfd, 1, &to, NULL);
+            if (n > 0 && (pfd.revents & POLLIN)) {
+                uint8_t buf[512];
+                ssize_t got = read(h.master, buf, sizeof buf);
+                if (got > 0) {
+                    mlv_rig_rx(&rig, buf, (size_t)got);
+                    if (!h.started && rig.commanded) {
+                        h.t_plant_s = mono_s();
+                        h.started = 1;
+                    }
+                }
+            } else if (n > 0) {
+                struct timespec nap = {0, 1000000L}; /* POLLHUP: no host; keep ticking */
+                nanosleep(&nap, NULL);
+            }
+        }
+        if (rig.configs_ok != configs) {
+            fprintf(stderr, "fw-host: config: watchdog %u ms\n", (unsigned)rig.watchdog_ms);
+        }
+    }
+    fprintf(stderr, "fw-host: exit 0: %u samples, %u commands, %u configs, %u watchdog trips, "
+            "%u frames bad, tx dropped %u corrupted %u\n",
+            (unsigned)rig.samples_sent, (unsigned)rig.commands_ok, (unsigned)rig.configs_ok,
+            (unsigned)rig.watchdog_trips, (unsigned)mlv_decoder_frames_bad(&rig.dec),
+            (unsigned)h.tx_dropped, (unsigned)h.tx_corrupted);
+    fprintf(stderr, "fw-host: sample_to_command_us p50 %u p99 %u max %u (%u commands)\n",
+            (unsigned)mlv_latency_quantile_us(&rig.latency, 500),
+            (unsigned)mlv_latency_quantile_us(&rig.latency, 990),
+            (unsigned)rig.latency.max_us, (unsigned)rig.latency.count);
+    close(slave);
+    close(h.master);
+    return 0;
+}
