@@ -385,6 +385,19 @@ class CanRig(RigLink):
         except Exception as e:  # CanError, or e.g. struct.error from a serial interface
             raise HalReadError(f"can: read from {self.interface}/{self.channel} failed: {e}") from e
 
+    def _wait_rx(self, timeout_s: float) -> None:
+        """:meth:`RigLink.wait_sample`'s transport: wait for a frame, then drain."""
+        bus = self._bus
+        if bus is None:
+            raise HalReadError(f"can: read on {self.interface}/{self.channel} before open()")
+        try:
+            msg = bus.recv(max(0.0, timeout_s))
+            while msg is not None:
+                self._take_frame(msg)
+                msg = bus.recv(0.0)
+        except Exception as e:  # CanError, or e.g. struct.error from a serial interface
+            raise HalReadError(f"can: read from {self.interface}/{self.channel} failed: {e}") from e
+
     def _send(self, u_v: float, flags: int) -> None:
         """:meth:`RigLink.write`'s transport: one HostCommand frame."""
         bus = self._bus

@@ -90,6 +90,7 @@ class RigLink(Device):
         self._u_applied_v = float("nan")
         self._flags = 0
         self._t_ns = 0
+        self._t_rx_ns = 0  # host clock when the newest sample was decoded
         self._rig_t_us = 0  # the newest sample's rig clock (0 on CAN, which carries none)
         self._n_samples = 0
         self._n_stale = 0
@@ -104,6 +105,10 @@ class RigLink(Device):
     @abstractmethod
     def _receive(self) -> None:
         """Drain the transport, passing each decoded message to :meth:`_take`."""
+
+    @abstractmethod
+    def _wait_rx(self, timeout_s: float) -> None:
+        """Wait up to ``timeout_s`` for bytes or frames, pass what arrived to :meth:`_take`."""
 
     @abstractmethod
     def _send(self, u_v: float, flags: int) -> None:
@@ -141,6 +146,7 @@ class RigLink(Device):
             self._u_applied_v = u_applied_v
             self._flags = flags
             self._rig_t_us = t_us
+            self._t_rx_ns = self._now_ns()
             self._fresh = True
         elif type(m) is StatusMsg:
             self.last_status = m
@@ -163,11 +169,12 @@ class RigLink(Device):
 
     # ------------------------------------------------------------------ real time
     def read(self, out: Sample) -> None:
-        """Fill ``out`` with the newest sample received since the last read."""
-        self._fresh = False
+        """Fill ``out`` with the newest sample received since the last read (one that
+        :meth:`wait_sample` already took counts)."""
         self._receive()
         if self._fresh:
-            self._t_ns = self._now_ns()
+            self._fresh = False
+            self._t_ns = self._t_rx_ns
             self._n_samples += 1
             out.status = STATUS_INVALID if self._flags & FLAG_SENSOR_FAULT else STATUS_OK
         else:
@@ -176,6 +183,31 @@ class RigLink(Device):
         out.y_v = self._y_v
         out.t_ns = self._t_ns
         out.seq = self._seq_rx.value
+
+    def wait_sample(self, deadline_ns: int) -> bool:
+        """Block until a new sample arrives or the host clock passes ``deadline_ns``.
+
+        For a rig-synchronous loop (:class:`maglev_rt.runtime.clock.RigClock`): the cycle
+        starts when the period's sample is here. True if a sample not yet read is
+        waiting; :attr:`sample_arrival_ns` is when it was decoded. Raises
+        :class:`~hal.base.HalReadError` like :meth:`read`.
+        """
+        while not self._fresh:
+            remaining_ns = deadline_ns - self._now_ns()
+            if remaining_ns <= 0:
+                self._receive_now()
+                break
+            self._wait_rx(remaining_ns * 1e-9)
+        return self._fresh
+
+    def _receive_now(self) -> None:
+        """Drain what is queued, without waiting."""
+        self._wait_rx(0.0)
+
+    @property
+    def sample_arrival_ns(self) -> int:
+        """Host clock (ns) when the newest sample was decoded."""
+        return self._t_rx_ns
 
     def write(self, u_v: float) -> None:
         """Send a command arming the rig with ``u_v`` (V, within +-10 V)."""

@@ -221,6 +221,23 @@ class SerialRig(RigLink):
         except (serial.SerialException, OSError, ValueError) as e:
             raise HalReadError(f"serial: read from {self.port!r} failed: {e}") from e
 
+    def _wait_rx(self, timeout_s: float) -> None:
+        """:meth:`RigLink.wait_sample`'s transport: wait for bytes, then drain."""
+        ser = self._ser
+        if ser is None:
+            raise HalReadError(f"serial: read on {self.port!r} before open()")
+        try:
+            if self._fd is not None:
+                if timeout_s > 0.0:
+                    select.select([self._fd], [], [], timeout_s)
+            elif timeout_s > 0.0 and not ser.in_waiting:
+                data = ser.read(1)  # up to the port timeout
+                if data:
+                    self._consume(data)
+            self._drain(ser)
+        except (serial.SerialException, OSError, ValueError) as e:
+            raise HalReadError(f"serial: read from {self.port!r} failed: {e}") from e
+
     def _send(self, u_v: float, flags: int) -> None:
         """:meth:`RigLink.write`'s transport: one COMMAND frame."""
         ser = self._ser

@@ -313,12 +313,15 @@ def cmd_run(args: argparse.Namespace) -> int:
     for line in summary["events"]:
         print(f"maglev-rt: {line}")
     lat, cyc, qp = summary["lateness_us"], summary["cycle_us"], summary["qp_us"]
+    s2c = summary["sample_to_command_us"]
     rms = summary["rms_tracking_error_v"]
     print(f"maglev-rt: {summary['cycles']} cycles in {summary['duration_s']:.2f} s, final state "
           f"{summary['final_state']}, faults: {summary['faults'] or 'none'}\n"
           f"  lateness us p50/p99/max {lat['p50']:.1f}/{lat['p99']:.1f}/{lat['max']:.1f}; "
           f"cycle us {cyc['p50']:.1f}/{cyc['p99']:.1f}/{cyc['max']:.1f}; "
           f"qp us {qp['p50']:.1f}/{qp['p99']:.1f}/{qp['max']:.1f}\n"
+          f"  sample to command us p50/p99/max {s2c['p50']:.1f}/{s2c['p99']:.1f}/"
+          f"{s2c['max']:.1f} ({summary['clock_source']} clock)\n"
           f"  qp paths {summary['qp_paths']}; deadline misses {summary['deadline_misses']}; "
           f"fallbacks {sum(summary['fallbacks'].values())}; rms tracking error "
           + (f"{rms * 1e3:.2f} mV" if rms is not None else "n/a"), flush=True)

@@ -358,3 +358,30 @@ def _cross_checks(cfg: Config, found: list[ConfigProblem]) -> None:
     for reads, fn in _RULES:
         if not any(_touches(p.path, reads, i < parsed) for i, p in enumerate(found)):
             found.extend(fn(cfg))
+
+
+@_rule("loop.clock_source", "hal.backend")
+def _clock_source(c: Config) -> Iterator[ConfigProblem]:
+    if c.loop.clock_source == "rig" and c.hal.backend not in RIG_CLOCK_BACKENDS:
+        yield _problem("loop.clock_source", c.loop.clock_source,
+                       "\"host\" or \"auto\" with hal.backend = " + _show(c.hal.backend),
+                       f"the rig clock needs a rig that sends samples on its own clock "
+                       f"(hal.backend = \"serial\" or \"can\"), not {_show(c.hal.backend)}")
+
+
+@_rule("loop.rig_lead_s", "loop.period_s")
+def _rig_lead(c: Config) -> Iterator[ConfigProblem]:
+    if not c.loop.rig_lead_s < c.loop.period_s:
+        yield _problem("loop.rig_lead_s", c.loop.rig_lead_s,
+                       f"< loop.period_s ({_show(c.loop.period_s)})")
+
+
+#: Backends whose rig paces the loop with ``loop.clock_source = "auto"`` (or "rig").
+RIG_CLOCK_BACKENDS = ("serial", "can")
+
+
+def resolved_clock_source(c: Config) -> str:
+    """``"rig"`` or ``"host"``: what paces the loop with this configuration."""
+    if c.loop.clock_source == "auto":
+        return "rig" if c.hal.backend in RIG_CLOCK_BACKENDS else "host"
+    return c.loop.clock_source

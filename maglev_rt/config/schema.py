@@ -394,6 +394,15 @@ class LoopConfig:
     """The fixed-rate loop and the real-time knobs (each warns once when not permitted)."""
 
     period_s: float = key(0.005, "Control period T, s (5 ms in the paper).", gt=0, lt=1)
+    clock_source: str = key("auto", "What paces the loop: \"rig\" (each cycle starts when the"
+                            " rig's sample arrives and its deadline phase-locks to the"
+                            " arrivals; serial and CAN), \"host\" (fixed deadlines on the"
+                            " host clock; the read waits up to read_timeout_s), or \"auto\""
+                            " (rig for serial and CAN, host otherwise).",
+                            choices=("auto", "host", "rig"))
+    rig_lead_s: float = key(0.001, "With the rig clock: how long before a sample is due the"
+                            " loop starts waiting for it, s (< period_s; absorbs arrival"
+                            " jitter).", ge=0)
     wake: str = key("sleep-spin", "How the loop waits for its next period: sleep to the"
                     " deadline, or sleep to spin_s before it and then busy-wait (less"
                     " lateness, one busy core).", choices=("sleep", "sleep-spin"))

@@ -1,4 +1,4 @@
-"""One clock abstraction for the loop: "now" and "sleep until", real or virtual.
+"""One clock abstraction for the loop: "now" and "sleep until", real, rig-paced or virtual.
 
 :class:`RealClock` uses ``time.monotonic_ns`` and one of two wake strategies
 (LIBRARY-NOTES, measured on this kind of machine, 5 ms loop):
@@ -6,6 +6,14 @@
 - ``"sleep"``: ``time.sleep`` to the absolute deadline; lateness p50 ~70-115 us.
 - ``"sleep-spin"``: sleep until ``spin_s`` before the deadline, then spin on the clock;
   lateness p50 ~0.1 us, p99 ~5 us for ~4 % of a core at 200 Hz (the default).
+
+:class:`RigClock` (``loop.clock_source = "rig"``) makes the rig's sample clock the
+master: it sleeps on the host clock until ``lead_s`` before the period's sample is due,
+then blocks on the device until that sample arrives (at most ``grace_s`` past the due
+time), and :meth:`Clock.aligned` moves the cycle's deadline to the arrival, so the next
+period is due one period after it: the loop phase-locks to the arrivals, the read never
+waits and the sample-to-command latency is the cycle's own work whatever the two clocks'
+rates (a rig clock off by 100 ppm drifts 0.5 us per period; the deadline follows it).
 
 :class:`VirtualClock` jumps to the deadline at once, so the same loop runs as fast as the
 CPU allows; the simulated rig reads the same clock and advances exactly one period per
@@ -16,6 +24,7 @@ from __future__ import annotations
 
 import time
 from abc import ABC, abstractmethod
+from typing import Protocol
 
 WAKE_CHOICES = ("sleep", "sleep-spin")
 
@@ -33,6 +42,11 @@ class Clock(ABC):
     @abstractmethod
     def sleep_until(self, deadline_ns: int) -> None:
         """Return at (or as soon as possible after) ``deadline_ns``."""
+
+    def aligned(self, deadline_ns: int) -> int:
+        """The deadline of the cycle that :meth:`sleep_until` just started (host clocks:
+        ``deadline_ns`` itself; :class:`RigClock`: the sample's arrival)."""
+        return deadline_ns
 
 
 class RealClock(Clock):
@@ -74,3 +88,57 @@ class VirtualClock(Clock):
     def advance(self, dt_ns: int) -> None:
         """Move time forward by ``dt_ns`` (tests: simulate a slow cycle)."""
         self._now_ns += dt_ns
+
+
+class SampleSource(Protocol):
+    """A device that can wait for its next sample (:class:`hal.rig_link.RigLink`)."""
+
+    def wait_sample(self, deadline_ns: int) -> bool: ...
+    @property
+    def sample_arrival_ns(self) -> int: ...
+
+
+class RigClock(Clock):
+    """The rig's sample clock as the master: each cycle starts when its sample arrives.
+
+    Parameters
+    ----------
+    device : the open device (``wait_sample``, ``sample_arrival_ns`` on the same
+        monotonic clock as ``base``).
+    base : the host clock it sleeps on until ``lead_s`` before a sample is due.
+    lead_s : how early it starts waiting on the device (absorbs arrival jitter), s.
+    grace_s : how long past the due time a missing sample is waited for, s; then the
+        cycle runs on the nominal deadline (the read reports a stale sample).
+    """
+
+    def __init__(self, device: SampleSource, base: RealClock, lead_s: float,
+                 grace_s: float) -> None:
+        if not (lead_s >= 0.0 and grace_s >= 0.0):
+            raise ValueError(f"lead_s={lead_s}, grace_s={grace_s} must be >= 0")
+        self.device = device
+        self.base = base
+        self.lead_ns = round(lead_s * 1e9)
+        self.grace_ns = round(grace_s * 1e9)
+        self._arrived = False
+        #: Cycles started by a sample's arrival, and by the grace running out.
+        self.synced = 0
+        self.missed = 0
+
+    def now_ns(self) -> int:
+        return self.base.now_ns()
+
+    def sleep_until(self, deadline_ns: int) -> None:
+        self.base.sleep_until(deadline_ns - self.lead_ns)
+        try:
+            self._arrived = self.device.wait_sample(deadline_ns + self.grace_ns)
+        except Exception:  # the read that follows reports the device's error
+            self._arrived = False
+        if self._arrived:
+            self.synced += 1
+        else:
+            self.missed += 1
+
+    def aligned(self, deadline_ns: int) -> int:
+        if self._arrived:
+            return self.device.sample_arrival_ns
+        return deadline_ns

@@ -4,7 +4,9 @@ Deadlines are absolute (``deadline += period`` on a monotonic clock, so no drift
 cycle overruns past the next deadline, the missed periods are counted and skipped (no
 burst of catch-up cycles). The same loop runs against a :class:`~maglev_rt.runtime.clock.RealClock`
 or a :class:`~maglev_rt.runtime.clock.VirtualClock` (the simulated rig then advances exactly one
-period per cycle and the run goes as fast as the CPU allows).
+period per cycle and the run goes as fast as the CPU allows), or a
+:class:`~maglev_rt.runtime.clock.RigClock` (each cycle starts when its sample arrives and
+its deadline is that arrival: :meth:`Clock.aligned`).
 
 The cycle body touches only preallocated objects: no logging, no I/O but the device, no
 new arrays (the supervisor appends an event object only when something happens).
@@ -15,7 +17,7 @@ from __future__ import annotations
 import math
 import time
 
-from hal.base import STATUS_OK, Device, HalError, Sample
+from hal.base import STATUS_OK, STATUS_STALE, Device, HalError, Sample
 from maglev_rt.control.estimator import Estimator
 from maglev_rt.control.mpc import MpcController
 from maglev_rt.control.qp import PATH_FALLBACK, PATH_UNCONSTRAINED
@@ -88,7 +90,8 @@ class ControlLoop:
                    c["u_cmd_v"], c["u_v"], c["du_v"], c["du_cmd_v"], c["slack_v"], c["qp_path"],
                    c["qp_status"], c["qp_iters"], c["qp_us"], c["lateness_us"],
                    c["compute_us"], c["read_us"], c["estimate_us"], c["control_us"],
-                   c["write_us"], c["state"], c["miss"], c["skipped"])
+                   c["write_us"], c["state"], c["miss"], c["skipped"],
+                   c["sample_to_command_us"])
 
     def start(self, t0_ns: int) -> None:
         """Set the time origin (the first deadline) and the initial input."""
@@ -104,6 +107,7 @@ class ControlLoop:
         self.start(deadline)
         while True:
             clock.sleep_until(deadline)
+            deadline = clock.aligned(deadline)  # a rig clock: the sample's arrival
             if self.cycle(deadline):
                 break
             deadline += self.period_ns
@@ -206,6 +210,7 @@ class ControlLoop:
         except HalError as e:
             sup.hal_error("write", e)
         p4 = _perf_ns()
+        t_cmd_ns = self.clock.now_ns()
         self._u_prev = u_out if self.use_applied else u_req
 
         # books
@@ -220,7 +225,7 @@ class ControlLoop:
         i = st.count % st.capacity
         (c_cycle, c_t, c_y, c_r, c_yd, c_d, c_ucmd, c_u, c_du, c_ducmd, c_slack, c_path, c_status,
          c_iters, c_qp, c_late, c_comp, c_read, c_est, c_ctrl, c_write, c_state, c_miss,
-         c_skip) = self._c
+         c_skip, c_s2c) = self._c
         c_cycle[i] = k
         c_t[i] = (wake_ns - self._t0_ns) * 1e-9
         c_y[i] = y
@@ -245,6 +250,9 @@ class ControlLoop:
         c_state[i] = state
         c_miss[i] = reason
         c_skip[i] = self._skipped_before
+        # from the sample's arrival (its t_ns) to the command written; none if stale
+        c_s2c[i] = ((t_cmd_ns - sample.t_ns) * 1e-3 if sample.status != STATUS_STALE
+                    else math.nan)
         self._skipped_before = 0
         st.count += 1
         self.cycles = k + 1

@@ -17,13 +17,14 @@ import numpy as np
 
 from hal.base import Device, HalError, Sample
 from maglev_rt.config import Config
+from maglev_rt.config.rules import resolved_clock_source
 from maglev_rt.control.estimator import Estimator, OracleEstimator, make_estimator
 from maglev_rt.control.mpc import MpcController, MpcSettings
 from maglev_rt.control.plant import LinearModel, prediction_model
 from maglev_rt.control.qp import PATH_FALLBACK, PATH_NAMES, QpSolver, make_solver
 from maglev_rt.control.scheduled import ScheduledMpc, schedule_points
 from maglev_rt.runtime.actuator import ActuatorLimiter
-from maglev_rt.runtime.clock import Clock, RealClock, VirtualClock
+from maglev_rt.runtime.clock import Clock, RealClock, RigClock, VirtualClock
 from maglev_rt.runtime.deadline import REASON_NAMES, DeadlineMonitor
 from maglev_rt.runtime.loop import ControlLoop
 from maglev_rt.runtime.reference import Reference, make_reference
@@ -142,6 +143,24 @@ def make_device(cfg: Config, clock: Clock) -> Device:
     raise DeviceStartError(f"unknown backend {name!r}")
 
 
+def _rig_clock(cfg: Config, device: Device, base: Clock) -> Clock:
+    """The rig-synchronous clock over an open serial or CAN ``device``.
+
+    The wait for the sample moves from the read (``read_timeout_s``) to the clock: the
+    read then only drains (``read_timeout_s = 0``), and the clock waits for a missing
+    sample up to the section's ``read_timeout_s`` past the due time.
+    """
+    if not isinstance(base, RealClock) or not hasattr(device, "wait_sample"):
+        device.close()
+        raise ValueError(f"loop.clock_source = \"rig\" needs a rig that sends samples "
+                         f"(serial or CAN); {type(device).__name__} cannot pace the loop")
+    section = cfg.hal.serial if cfg.hal.backend == "serial" else cfg.hal.can
+    grace_s = section.read_timeout_s
+    dev: Any = device
+    dev.read_timeout_s = 0.0
+    return RigClock(dev, base, cfg.loop.rig_lead_s, grace_s)
+
+
 def make_estimator_for(cfg: Config, model: LinearModel, device: Device) -> Estimator:
     """The configured estimator (``oracle`` reads the simulated rig's true state)."""
     e = cfg.estimator
@@ -255,6 +274,8 @@ def build_session(cfg: Config, clock: str = "virtual", duration_s: float | None 
         device.open()
     except (HalError, OSError) as e:
         raise DeviceStartError(f"could not open the {cfg.hal.backend!r} device: {e}") from e
+    if not clk.virtual and resolved_clock_source(cfg) == "rig":
+        clk = _rig_clock(cfg, device, clk)
     estimator = make_estimator_for(cfg, model, device)
     u_initial = _rig_input_now(device, cfg.safety.safe_u_v)
     limiter = ActuatorLimiter(cfg.rig.u_min_v, cfg.rig.u_max_v, cfg.rig.slew_v_per_s,
@@ -309,6 +330,10 @@ def summarise(s: Session) -> dict[str, Any]:
         "events": [f"{e.t_s:.3f}s {e.state_from}->{e.state_to}: {e.reason}"
                    for e in s.supervisor.events],
         "clock": "virtual" if s.clock.virtual else "real",
+        "clock_source": "rig" if isinstance(s.clock, RigClock) else "host",
+        "sample_to_command_us": percentiles(st.retained("sample_to_command_us")),
         "wall_s": s.wall_s,
         "device": s.device.counters(),
+        **({"rig_clock": {"synced_cycles": s.clock.synced, "missed_samples": s.clock.missed}}
+           if isinstance(s.clock, RigClock) else {}),
     }

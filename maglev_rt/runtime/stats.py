@@ -37,6 +37,7 @@ COLUMNS: dict[str, type] = {
     "state": np.int8,           # supervisor state
     "miss": np.int8,            # deadline-monitor reason of this cycle (0 = none)
     "skipped": np.int16,        # periods skipped just before this cycle (overrun)
+    "sample_to_command_us": np.float64,  # sample arrival to command written (NaN: stale)
 }
 
 
