@@ -138,9 +138,11 @@ def test_sigkilled_daemon_leaves_the_coil_safe_within_the_watchdog(tmp_path: Pat
         daemon.send_signal(signal.SIGKILL)
         daemon.wait(timeout=10)
         assert emu.stderr is not None
-        ready, _, _ = select.select([emu.stderr], [], [], 5.0)
-        assert ready, "the emulator never reported a watchdog trip"
-        line = emu.stderr.readline()
+        line = ""
+        while "watchdog tripped" not in line:  # after "config: watchdog 50 ms"
+            ready, _, _ = select.select([emu.stderr], [], [], 5.0)
+            assert ready, "the emulator never reported a watchdog trip"
+            line = emu.stderr.readline()
         t_trip = time.monotonic()
     finally:
         if daemon.poll() is None:

@@ -204,6 +204,13 @@ int main(int argc, char **argv)
     }
     h.rng = 0x9E3779B97F4A7C15ull ^ (uint64_t)seed;
 
+    /* before the URL is printed: a caller may signal as soon as it has read it */
+    memset(&sa, 0, sizeof sa);
+    sa.sa_handler = on_signal;
+    sigaction(SIGTERM, &sa, NULL);
+    sigaction(SIGINT, &sa, NULL);
+    signal(SIGPIPE, SIG_IGN);
+
     h.master = posix_openpt(O_RDWR | O_NOCTTY);
     if (h.master < 0 || grantpt(h.master) || unlockpt(h.master)
         || (slave_name = ptsname(h.master)) == NULL) {
@@ -243,12 +250,6 @@ int main(int argc, char **argv)
         fprintf(stderr, "maglev-fw-host: invalid settings\n");
         return 2;
     }
-
-    memset(&sa, 0, sizeof sa);
-    sa.sa_handler = on_signal;
-    sigaction(SIGTERM, &sa, NULL);
-    sigaction(SIGINT, &sa, NULL);
-    signal(SIGPIPE, SIG_IGN);
 
     t_end = duration_s >= 0.0 ? mono_s() + duration_s : INFINITY;
     clock_gettime(CLOCK_MONOTONIC, &next);

@@ -400,7 +400,7 @@ class LoopConfig:
                             " host clock; the read waits up to read_timeout_s), or \"auto\""
                             " (rig for serial and CAN, host otherwise).",
                             choices=("auto", "host", "rig"))
-    rig_lead_s: float = key(0.001, "With the rig clock: how long before a sample is due the"
+    rig_lead_s: float = key(0.0005, "With the rig clock: how long before a sample is due the"
                             " loop starts waiting for it, s (< period_s; absorbs arrival"
                             " jitter).", ge=0)
     wake: str = key("sleep-spin", "How the loop waits for its next period: sleep to the"

@@ -1,0 +1,219 @@
+"""The reference firmware in ``firmware/``: its C unit tests, both builds, and the daemon
+against the C host build over a pty (cross-implementation HIL: the firmware's protocol was
+written from ``docs/serial-protocol.md``, not from ``hal/protocol.py``).
+
+Compiled with the system C compiler into a temporary directory (never into the source
+tree); skipped with the Debian package to install when a compiler is missing.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import select
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from hal.base import Sample
+from hal.serial import SerialRig
+from tests.test_hil import run_daemon, serial_config, start_emulator, stop
+
+ROOT = Path(__file__).resolve().parents[1]
+FIRMWARE = ROOT / "firmware"
+EXE = [sys.executable, "-m", "maglev_rt.cli"]
+
+needs_cc = pytest.mark.skipif(
+    shutil.which("cc") is None or shutil.which("make") is None,
+    reason="no C compiler or make: install the Debian packages gcc and make")
+
+
+def make(target: str, build_dir: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(["make", "-C", str(FIRMWARE), target, f"B={build_dir}"],
+                          capture_output=True, text=True, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def fw_host(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    if shutil.which("cc") is None or shutil.which("make") is None:
+        pytest.skip("no C compiler or make: install the Debian packages gcc and make")
+    b = tmp_path_factory.mktemp("fw-build")
+    r = make("host", b)
+    assert r.returncode == 0, r.stdout + r.stderr
+    return b / "host" / "maglev-fw-host"
+
+
+def start_firmware(exe: Path, *flags: str) -> tuple[subprocess.Popen[str], str]:
+    p = subprocess.Popen([str(exe), *flags], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)
+    assert p.stdout is not None
+    ready, _, _ = select.select([p.stdout], [], [], 20.0)
+    assert ready, "the firmware printed no URL"
+    line = p.stdout.readline().strip()
+    m = re.match(r"serial://(/\S+)$", line)
+    assert m, line
+    return p, m[1]
+
+
+# Both rigs run with the same config. A stale-sample timeout of 60 ms instead of 20 ms keeps a
+# busy 2-core machine (both rigs are real-time processes competing with the daemon) from
+# ending a tracking comparison early; the stale-data fault itself is tested with the default
+# in tests/test_hil.py and by test_dead_c_firmware_drives_the_daemon_safe below.
+TRACKING = "[safety]\nstale_timeout_s = 0.06\n"
+
+
+def rig_latency(err: str) -> dict[str, float]:
+    m = re.search(r"sample_to_command_us p50 ([\d.]+) p99 ([\d.]+) max ([\d.]+) \((\d+)", err)
+    assert m, err
+    return {"p50": float(m[1]), "p99": float(m[2]), "max": float(m[3]), "count": int(m[4])}
+
+
+@needs_cc
+def test_c_core_unit_tests_pass(tmp_path: Path) -> None:
+    r = make("test", tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert re.search(r"\d+ checks, 0 failed", r.stdout), r.stdout
+
+
+@pytest.mark.skipif(shutil.which("arm-none-eabi-gcc") is None,
+                    reason="no ARM cross compiler: install the Debian packages "
+                           "gcc-arm-none-eabi libnewlib-arm-none-eabi")
+def test_arm_cortex_m4_build_of_the_core(tmp_path: Path) -> None:
+    r = make("arm", tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    lib = tmp_path / "arm" / "libmaglevfw.a"
+    assert lib.exists()
+    assert "-mcpu=cortex-m4 -mthumb" in r.stdout and "-Werror" in r.stdout
+    objdump = subprocess.run(["arm-none-eabi-objdump", "-f", str(lib)], capture_output=True,
+                             text=True, check=True).stdout
+    assert "elf32-littlearm" in objdump
+
+
+def test_firmware_host_build_prints_its_url_and_usage_errors_exit_2(fw_host: Path) -> None:
+    p, path = start_firmware(fw_host)
+    try:
+        assert Path(path).exists()
+    finally:
+        p.send_signal(signal.SIGTERM)
+        _, err = p.communicate(timeout=10)
+    assert p.returncode == 0 and "sample_to_command_us" in err
+    r = subprocess.run([str(fw_host), "--watchdog-ms", "0"], capture_output=True, text=True)
+    assert r.returncode == 2 and "--watchdog-ms" in r.stderr
+
+
+@pytest.fixture(scope="module")
+def emulator_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, dict]:
+    """The default step against the Python emulator: the numbers to compare with."""
+    tmp = tmp_path_factory.mktemp("emu")
+    emu, port = start_emulator()
+    try:
+        code, d, out = run_daemon(serial_config(tmp, port, TRACKING), tmp, 2.5)
+    finally:
+        err = stop(emu)
+    assert code == 0, out + err
+    return d, rig_latency(err)
+
+
+def test_daemon_levitates_the_c_firmware_like_the_python_emulator(
+        fw_host: Path, tmp_path: Path, emulator_run: tuple[dict, dict]) -> None:
+    fw, port = start_firmware(fw_host)
+    try:
+        code, d, out = run_daemon(serial_config(tmp_path, port, TRACKING), tmp_path, 2.5)
+    finally:
+        err = stop(fw)
+    assert code == 0, out + err
+    assert d["faults"] == [] and d["final_state"] == "safe"
+    emu_d, emu_lat = emulator_run
+    rms_fw, rms_emu = d["rms_tracking_error_v"], emu_d["rms_tracking_error_v"]
+    # the same plant and rules in two implementations: the same tracking, within jitter
+    assert abs(rms_fw - rms_emu) < 0.25 * rms_emu + 0.002, (rms_fw, rms_emu)
+    assert d["clock_source"] == "rig" and d["device"]["rig_watchdog_ms"] == 50
+    assert "config: watchdog 50 ms" in err
+    assert d["device"]["frames_ok"] > 400 and d["device"]["rejected_bad_crc"] == 0
+    lat = rig_latency(err)
+    assert lat["count"] > 400 and 0 < lat["p50"] <= lat["p99"] <= lat["max"]
+    assert set(d["sample_to_command_us"]) == {"p50", "p99", "max"}
+    print(json.dumps({"firmware": {"rms_v": rms_fw, "rig_us": lat,
+                                   "daemon_us": d["sample_to_command_us"]},
+                      "emulator": {"rms_v": rms_emu, "rig_us": emu_lat,
+                                   "daemon_us": emu_d["sample_to_command_us"]}}))
+
+
+def test_corrupted_frames_from_the_c_firmware_are_counted_and_dropped(
+        fw_host: Path, tmp_path: Path, emulator_run: tuple[dict, dict]) -> None:
+    fw, port = start_firmware(fw_host, "--corrupt-rate", "0.05", "--seed", "3")
+    try:
+        code, d, out = run_daemon(serial_config(tmp_path, port, TRACKING), tmp_path, 2.5)
+    finally:
+        err = stop(fw)
+    assert code == 0, out + err
+    rejected = sum(v for k, v in d["device"].items() if k.startswith("rejected_"))
+    assert rejected > 5 and d["device"]["rejected_bad_crc"] > 0, d["device"]
+    assert d["device"]["seq_lost"] > 0  # a corrupted SAMPLE is a lost one
+    assert d["faults"] == []
+    assert d["rms_tracking_error_v"] < 1.5 * emulator_run[0]["rms_tracking_error_v"] + 0.003
+
+
+def test_dead_c_firmware_drives_the_daemon_safe(fw_host: Path, tmp_path: Path) -> None:
+    fw, port = start_firmware(fw_host)
+    daemon = subprocess.Popen([*EXE, "run", "--config", str(serial_config(tmp_path, port)),
+                               "--duration", "30", "--quiet"], cwd=ROOT,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        time.sleep(1.5)
+        fw.kill()
+        out, _ = daemon.communicate(timeout=20)
+    finally:
+        if daemon.poll() is None:
+            daemon.kill()
+        fw.wait(5)
+    assert daemon.returncode == 4, out
+    assert re.search(r"faults: \[[\"'](stale data|HAL read|HAL write)", out), out
+
+
+def test_sigkilled_daemon_leaves_the_c_firmware_coil_safe_within_the_watchdog(
+        fw_host: Path, tmp_path: Path) -> None:
+    fw, port = start_firmware(fw_host)  # boots with 100 ms; the daemon configures 50 ms
+    daemon = subprocess.Popen([*EXE, "run", "--config", str(serial_config(tmp_path, port)),
+                               "--duration", "30", "--quiet"], cwd=ROOT,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    line = ""
+    try:
+        time.sleep(2.0)
+        assert daemon.poll() is None
+        t_kill = time.monotonic()
+        daemon.send_signal(signal.SIGKILL)
+        daemon.wait(timeout=10)
+        assert fw.stderr is not None
+        while "watchdog tripped" not in line:
+            ready, _, _ = select.select([fw.stderr], [], [], 5.0)
+            assert ready, "the firmware never reported a watchdog trip"
+            line = fw.stderr.readline()
+        t_trip = time.monotonic()
+        # what the rig itself says, read over the pty by another host: latched, coil safe
+        time.sleep(0.2)  # the slew from the last command to -3 V takes at most 0.16 s
+        rig = SerialRig(port, read_timeout_s=0.01)
+        rig.open()
+        try:
+            s = Sample()
+            end = time.monotonic() + 0.3
+            while time.monotonic() < end:
+                rig.read(s)
+        finally:
+            rig.close()
+    finally:
+        if daemon.poll() is None:
+            daemon.kill()
+        stop(fw)
+    m = re.search(r"watchdog tripped ([\d.]+) ms after the last valid command; coil driven "
+                  r"to (-?[\d.]+) V", line)
+    assert m, line
+    assert float(m[1]) <= 50.0 + 1.0 + 1.0  # the configured 50 ms + one 1 ms tick (+ jitter)
+    assert float(m[2]) == -3.0
+    assert t_trip - t_kill < 1.0
+    assert rig.watchdog_tripped and rig.u_applied_v == pytest.approx(-3.0)
