@@ -51,6 +51,7 @@ REQUIREMENTS: dict[str, tuple[Callable[[], bool], str]] = {
     "playwright": (_module("playwright"), "pip install playwright, in the dev extra"),
     "cyclictest": (_which("cyclictest"), "apt-get install rt-tests"),
     "cc": (_which("cc"), "apt-get install gcc"),
+    "make": (_which("make"), "apt-get install make"),
     "arm-none-eabi-gcc": (_which("arm-none-eabi-gcc"),
                           "apt-get install gcc-arm-none-eabi libnewlib-arm-none-eabi"),
     "systemd-analyze": (_which("systemd-analyze"), "apt-get install systemd"),

@@ -3,7 +3,8 @@ against the C host build over a pty (cross-implementation HIL: the firmware's pr
 written from ``docs/serial-protocol.md``, not from ``hal/protocol.py``).
 
 Compiled with the system C compiler into a temporary directory (never into the source
-tree); skipped with the Debian package to install when a compiler is missing.
+tree); skipped with the Debian package to install when a compiler is missing (a failure
+in CI, see tests/conftest.py).
 """
 
 from __future__ import annotations
@@ -11,7 +12,6 @@ from __future__ import annotations
 import json
 import re
 import select
-import shutil
 import signal
 import subprocess
 import sys
@@ -28,9 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 FIRMWARE = ROOT / "firmware"
 EXE = [sys.executable, "-m", "maglev_rt.cli"]
 
-needs_cc = pytest.mark.skipif(
-    shutil.which("cc") is None or shutil.which("make") is None,
-    reason="no C compiler or make: install the Debian packages gcc and make")
+pytestmark = pytest.mark.requires("cc", "make")
 
 
 def make(target: str, build_dir: Path) -> subprocess.CompletedProcess[str]:
@@ -40,8 +38,6 @@ def make(target: str, build_dir: Path) -> subprocess.CompletedProcess[str]:
 
 @pytest.fixture(scope="module")
 def fw_host(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    if shutil.which("cc") is None or shutil.which("make") is None:
-        pytest.skip("no C compiler or make: install the Debian packages gcc and make")
     b = tmp_path_factory.mktemp("fw-build")
     r = make("host", b)
     assert r.returncode == 0, r.stdout + r.stderr
@@ -73,16 +69,13 @@ def rig_latency(err: str) -> dict[str, float]:
     return {"p50": float(m[1]), "p99": float(m[2]), "max": float(m[3]), "count": int(m[4])}
 
 
-@needs_cc
 def test_c_core_unit_tests_pass(tmp_path: Path) -> None:
     r = make("test", tmp_path)
     assert r.returncode == 0, r.stdout + r.stderr
     assert re.search(r"\d+ checks, 0 failed", r.stdout), r.stdout
 
 
-@pytest.mark.skipif(shutil.which("arm-none-eabi-gcc") is None,
-                    reason="no ARM cross compiler: install the Debian packages "
-                           "gcc-arm-none-eabi libnewlib-arm-none-eabi")
+@pytest.mark.requires("arm-none-eabi-gcc")
 def test_arm_cortex_m4_build_of_the_core(tmp_path: Path) -> None:
     r = make("arm", tmp_path)
     assert r.returncode == 0, r.stdout + r.stderr

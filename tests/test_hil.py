@@ -127,7 +127,8 @@ def test_loss_stall_or_death_drives_the_daemon_safe(tmp_path: Path, flags: tuple
 
 
 def test_sigkilled_daemon_leaves_the_coil_safe_within_the_watchdog(tmp_path: Path) -> None:
-    emu, port = start_emulator("--watchdog-s", "0.05")
+    # boots with 200 ms: the trip within 50 ms shows the daemon's CONFIG (rig_watchdog_s)
+    emu, port = start_emulator("--watchdog-s", "0.2")
     daemon = subprocess.Popen([*EXE, "run", "--config", str(serial_config(tmp_path, port)),
                                "--duration", "30", "--quiet"], cwd=ROOT,
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
