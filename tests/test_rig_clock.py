@@ -1,0 +1,136 @@
+"""The rig-synchronous loop (``loop.clock_source``, :class:`RigClock`), the CONFIG message
+that sends ``rig_watchdog_s`` to the rig, and the sample-to-command latency at both ends."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from hal.base import STATUS_OK, Sample
+from hal.emulator import EmulatorOptions, EmulatorThread
+from hal.rig_link import CONFIG_RETRIES
+from hal.serial import SerialRig
+from maglev_rt.config import Config, ConfigError, with_overrides
+from maglev_rt.config.rules import resolved_clock_source
+from maglev_rt.runtime.clock import RealClock, RigClock
+from maglev_rt.runtime.session import build_session, summarise
+
+
+class FakeRig:
+    """A sample source whose samples arrive when the test says."""
+
+    def __init__(self) -> None:
+        self.arrivals: list[int | None] = []
+        self.sample_arrival_ns = 0
+        self.waited_until: list[int] = []
+
+    def wait_sample(self, deadline_ns: int) -> bool:
+        self.waited_until.append(deadline_ns)
+        t = self.arrivals.pop(0)
+        if t is None:
+            return False
+        self.sample_arrival_ns = t
+        return True
+
+
+def test_rig_clock_aligns_each_cycle_to_its_sample_and_keeps_the_nominal_one_when_missing(
+) -> None:
+    rig = FakeRig()
+    clk = RigClock(rig, RealClock("sleep"), lead_s=0.0005, grace_s=0.002)
+    now = clk.now_ns()
+    rig.arrivals = [now + 123, None]
+    clk.sleep_until(now)
+    assert clk.aligned(now) == now + 123  # phase-locked to the arrival
+    assert rig.waited_until[-1] == now + 2_000_000  # due time + grace
+    clk.sleep_until(now + 5_000_000)
+    assert clk.aligned(now + 5_000_000) == now + 5_000_000  # missing: the nominal deadline
+    assert (clk.synced, clk.missed) == (1, 1)
+    with pytest.raises(ValueError):
+        RigClock(rig, RealClock("sleep"), lead_s=-1.0, grace_s=0.0)
+
+
+def test_clock_source_resolution_and_rule() -> None:
+    assert resolved_clock_source(Config()) == "host"
+    assert resolved_clock_source(with_overrides(Config(), {"hal.backend": "serial"})) == "rig"
+    assert resolved_clock_source(with_overrides(Config(), {"hal.backend": "can"})) == "rig"
+    cfg = with_overrides(Config(), {"hal.backend": "serial", "loop.clock_source": "host"})
+    assert resolved_clock_source(cfg) == "host"
+    with pytest.raises(ConfigError, match="loop.clock_source.*serial"):
+        with_overrides(Config(), {"loop.clock_source": "rig"})  # the simulated rig has no clock
+    with pytest.raises(ConfigError, match="loop.rig_lead_s"):
+        with_overrides(Config(), {"loop.rig_lead_s": 0.005})
+
+
+def test_wait_sample_returns_on_arrival_and_read_publishes_it() -> None:
+    with EmulatorThread(EmulatorOptions()) as emu:
+        rig = SerialRig(emu.path, read_timeout_s=0.0)
+        rig.open()
+        try:
+            s = Sample()
+            deadline = time.monotonic_ns() + 50_000_000
+            assert rig.wait_sample(deadline)
+            t_arrival = rig.sample_arrival_ns
+            assert time.monotonic_ns() < deadline
+            rig.read(s)
+            assert s.status == STATUS_OK and s.t_ns == t_arrival  # t_ns is the arrival
+        finally:
+            rig.close()
+
+
+def test_config_sets_the_emulator_watchdog_and_status_acknowledges_it() -> None:
+    with EmulatorThread(EmulatorOptions(watchdog_s=0.5)) as emu:
+        rig = SerialRig(emu.path, read_timeout_s=0.01, rig_watchdog_s=0.08)
+        rig.open()
+        try:
+            s = Sample()
+            end = time.monotonic() + 0.4
+            while time.monotonic() < end and rig.rig_watchdog_ms != 80:
+                rig.read(s)
+                rig.write(0.0)
+            assert emu.firmware is not None and emu.firmware.watchdog_ms == 80
+            # a STATUS already on its way when the CONFIG went out may cause one resend
+            assert rig.rig_watchdog_ms == 80 and 1 <= rig.counters()["config_sent"] <= 2
+            # the rig enforces what it was told: no commands for 80 ms trips it
+            t0 = time.monotonic()
+            while not rig.watchdog_tripped and time.monotonic() - t0 < 1.0:
+                rig.read(s)
+            assert rig.watchdog_tripped and time.monotonic() - t0 < 0.3
+        finally:
+            rig.close()
+
+
+def test_config_is_resent_while_the_rig_reports_another_watchdog_then_given_up() -> None:
+    with EmulatorThread(EmulatorOptions(watchdog_s=0.5, status_period_s=0.02)) as emu:
+        assert emu.firmware is not None
+        emu.firmware.on_config = lambda cfg: None  # type: ignore[method-assign]  # old rig
+        rig = SerialRig(emu.path, read_timeout_s=0.01, rig_watchdog_s=0.05)
+        rig.open()
+        try:
+            s = Sample()
+            end = time.monotonic() + 0.6
+            while time.monotonic() < end:
+                rig.read(s)
+                rig.write(0.0)
+            c = rig.counters()
+            assert c["rig_watchdog_ms"] == 500  # what the rig really enforces
+            assert c["config_sent"] == 1 + CONFIG_RETRIES
+        finally:
+            rig.close()
+
+
+def test_serial_session_runs_on_the_rig_clock_and_reports_both_latencies() -> None:
+    with EmulatorThread(EmulatorOptions()) as emu:
+        cfg = with_overrides(Config(), {
+            "hal.backend": "serial", "hal.serial.port": emu.path, "telemetry.enabled": False,
+            "reference.profile": [{"t_s": 0.0, "r_v": 0.0}, {"t_s": 0.5, "r_v": 0.1}]})
+        s = build_session(cfg, "real", 1.0)
+        assert isinstance(s.clock, RigClock) and getattr(s.device, "read_timeout_s") == 0.0
+        s.run()
+    d = summarise(s)
+    assert d["faults"] == [] and d["clock_source"] == "rig"
+    assert d["rig_clock"]["synced_cycles"] > 100
+    s2c = d["sample_to_command_us"]
+    assert 0 < s2c["p50"] <= s2c["p99"] <= s2c["max"]
+    rig_side = emu.stats.sample_to_command_us()
+    assert rig_side["count"] > 100 and rig_side["p50"] <= rig_side["p99"] <= rig_side["max"]
