@@ -125,7 +125,7 @@ def test_serial_session_runs_on_the_rig_clock_and_reports_both_latencies() -> No
             "hal.backend": "serial", "hal.serial.port": emu.path, "telemetry.enabled": False,
             "reference.profile": [{"t_s": 0.0, "r_v": 0.0}, {"t_s": 0.5, "r_v": 0.1}]})
         s = build_session(cfg, "real", 1.0)
-        assert isinstance(s.clock, RigClock) and getattr(s.device, "read_timeout_s") == 0.0
+        assert isinstance(s.clock, RigClock) and s.device.read_timeout_s == 0.0
         s.run()
     d = summarise(s)
     assert d["faults"] == [] and d["clock_source"] == "rig"
