@@ -56,9 +56,9 @@ def test_clock_source_resolution_and_rule() -> None:
     assert resolved_clock_source(with_overrides(Config(), {"hal.backend": "can"})) == "rig"
     cfg = with_overrides(Config(), {"hal.backend": "serial", "loop.clock_source": "host"})
     assert resolved_clock_source(cfg) == "host"
-    with pytest.raises(ConfigError, match="loop.clock_source.*serial"):
+    with pytest.raises(ConfigError, match=r"loop\.clock_source.*serial"):
         with_overrides(Config(), {"loop.clock_source": "rig"})  # the simulated rig has no clock
-    with pytest.raises(ConfigError, match="loop.rig_lead_s"):
+    with pytest.raises(ConfigError, match=r"loop\.rig_lead_s"):
         with_overrides(Config(), {"loop.rig_lead_s": 0.005})
 
 
