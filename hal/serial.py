@@ -24,6 +24,11 @@ Behaviour in the loop
   value, :attr:`SerialRig.watchdog_tripped` is True) until :meth:`SerialRig.rearm`.
 * :meth:`SerialRig.close` sends a disarm COMMAND (best effort) so the rig goes safe at
   once instead of after its watchdog time.
+* With ``rig_watchdog_s`` :meth:`SerialRig.open` sends a CONFIG setting the rig's
+  watchdog time; the rig's STATUS acknowledges it (:attr:`RigLink.rig_watchdog_ms`).
+* :meth:`RigLink.wait_sample` blocks on the port until a SAMPLE arrives: the
+  rig-synchronous loop (``loop.clock_source = "rig"``) waits there instead of in
+  :meth:`SerialRig.read`.
 
 Cost: on a local tty (a device path or a pty) a read is one non-blocking ``os.read`` of
 the port's descriptor plus the decode (~40 us median with a frame, ~20 us without, in a

@@ -203,8 +203,8 @@ def test_sigkilled_daemon_leaves_the_c_firmware_coil_safe_within_the_watchdog(
         if daemon.poll() is None:
             daemon.kill()
         stop(fw)
-    m = re.search(r"watchdog tripped ([\d.]+) ms after the last valid command; coil driven "
-                  r"to (-?[\d.]+) V", line)
+    m = re.search(r"watchdog tripped ([\d.]+) ms after the last valid command \(while armed\); "
+                  r"coil driven to (-?[\d.]+) V", line)
     assert m, line
     assert float(m[1]) <= 50.0 + 1.0 + 1.0  # the configured 50 ms + one 1 ms tick (+ jitter)
     assert float(m[2]) == -3.0

@@ -124,11 +124,11 @@ static void tx(void *ctx, const uint8_t *buf, size_t n)
     }
 }
 
-static void on_trip(void *ctx, uint32_t us)
+static void on_trip(void *ctx, uint32_t us, int was_armed)
 {
     (void)ctx;
-    fprintf(stderr, "fw-host: watchdog tripped %.1f ms after the last valid command; coil "
-            "driven to -3.0 V\n", us / 1000.0);
+    fprintf(stderr, "fw-host: watchdog tripped %.1f ms after the last valid command (%s); "
+            "coil driven to -3.0 V\n", us / 1000.0, was_armed ? "while armed" : "disarmed");
 }
 
 static void usage(FILE *f)

@@ -180,12 +180,13 @@ void mlv_rig_tick(mlv_rig_t *r)
     uint32_t now = r->board.now_us(r->board.ctx);
     if (r->commanded && !r->tripped
         && now - r->last_cmd_us > r->watchdog_ms * 1000u) {
+        int was_armed = r->armed;
         r->tripped = 1;
         r->armed = 0;
         r->watchdog_trips++;
         r->target_lsb = r->set.safe_u_lsb;
         if (r->board.on_trip != NULL) {
-            r->board.on_trip(r->board.ctx, now - r->last_cmd_us);
+            r->board.on_trip(r->board.ctx, now - r->last_cmd_us, was_armed);
         }
         send_status(r, now);
     }

@@ -49,8 +49,9 @@ typedef struct {
     void (*tx)(void *ctx, const uint8_t *buf, size_t n);
     /* Free-running microsecond clock (wraps at 2^32). */
     uint32_t (*now_us)(void *ctx);
-    /* Optional (may be NULL): the watchdog tripped, us after the last valid command. */
-    void (*on_trip)(void *ctx, uint32_t us_since_command);
+    /* Optional (may be NULL): the watchdog tripped, us after the last valid command,
+     * while armed (1) or disarmed (0, the coil was already at the safe value). */
+    void (*on_trip)(void *ctx, uint32_t us_since_command, int was_armed);
     void *ctx;
 } mlv_board_t;
 

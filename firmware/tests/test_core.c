@@ -25,12 +25,18 @@ typedef struct {
     uint8_t tx[4096];
     size_t tx_n;
     int trips;
+    int tripped_armed;
 } mock_t;
 
 static int32_t m_adc(void *c) { return ((mock_t *)c)->adc; }
 static void m_dac(void *c, int32_t u) { ((mock_t *)c)->dac = u; ((mock_t *)c)->dac_writes++; }
 static uint32_t m_now(void *c) { return ((mock_t *)c)->t_us; }
-static void m_trip(void *c, uint32_t us) { (void)us; ((mock_t *)c)->trips++; }
+static void m_trip(void *c, uint32_t us, int was_armed)
+{
+    (void)us;
+    ((mock_t *)c)->trips++;
+    ((mock_t *)c)->tripped_armed = was_armed;
+}
 static void m_tx(void *c, const uint8_t *b, size_t n)
 {
     mock_t *m = c;
@@ -265,7 +271,7 @@ static void test_watchdog_trips_latches_and_clears(void)
     tick_ms(&r, &m, 100);
     CHECK(!r.tripped); /* exactly 100 ms: not more than watchdog_ms yet */
     tick_ms(&r, &m, 1);
-    CHECK(r.tripped && !r.armed && m.trips == 1 && r.target_lsb == -6000);
+    CHECK(r.tripped && !r.armed && m.trips == 1 && r.target_lsb == -6000 && m.tripped_armed);
     CHECK(sent(&m, MLV_TYPE_STATUS, &msg) >= 1 && (msg.m.status.flags & MLV_FLAG_WATCHDOG));
     CHECK(msg.m.status.watchdog_trips == 1);
     send_cmd(&r, 2, 2000, MLV_CMD_ARM); /* latched: counted, ignored */

@@ -4,17 +4,20 @@ A separate process (``maglev-rt emulate``, or ``python -m hal.emulator``) or
 a thread (:func:`run_emulator`, :class:`EmulatorThread`) that plays the rig's
 microcontroller: every ``period_s`` it samples :class:`hal.sim.SimRig` (the nonlinear
 plant in real time, ``time.monotonic_ns``) and sends a SAMPLE; every
-``status_period_s`` a STATUS; it applies every valid COMMAND on receipt and enforces
-the rig-side watchdog.
+``status_period_s`` a STATUS; it applies every valid COMMAND on receipt, takes its
+watchdog time from a CONFIG (reported back in STATUS ``watchdog_ms``), enforces the
+rig-side watchdog, and measures the sample-to-command latency (each SAMPLE sent to the
+first valid COMMAND after it: :meth:`EmulatorStats.sample_to_command_us`, printed at
+exit as ``sample_to_command_us p50 .. p99 .. max ..``).
 
 Transports
 ----------
-* serial (default): it creates a pty pair, puts it in raw mode, and prints the slave
-  path as its first line of stdout, flushed: ``PTY /dev/pts/5`` (``--print url``
-  prints ``serial:///dev/pts/5`` instead). Connect with
-  ``SerialRig("/dev/pts/5")``.
+* serial (default): it creates a pty pair, puts it in raw mode, and prints as its first
+  line of stdout, flushed, the URL ``maglev-rt run --device`` takes:
+  ``serial:///dev/pts/5`` (``--print pty`` prints the older ``PTY /dev/pts/5``).
 * CAN: ``--can-interface socketcan --can-channel vcan0`` (any python-can interface);
-  prints ``CAN socketcan/vcan0 node 1``. python-can's ``virtual`` bus joins threads of
+  prints ``can://socketcan/vcan0?node_id=1`` (``--print pty``: ``CAN socketcan/vcan0
+  node 1``). python-can's ``virtual`` bus joins threads of
   one process only, so for it run the emulator in a thread of the host process
   (:class:`EmulatorThread` with ``transport="can"``).
 
@@ -27,7 +30,8 @@ Firmware rules (``docs/serial-protocol.md``, "Watchdog")
   (the paper's runs start at rest at y = 0 with u = u_bar).
 * COMMAND with ``FLAG_CMD_ARM``: apply ``u`` (the simulated driver saturates it to
   [-3, 5] V and slews it at 50 V/s); without it: drive the safe value -3 V (disarmed).
-* Watchdog: once a first valid COMMAND arrived, if none arrives for ``watchdog_s``
+* Watchdog: once a first valid COMMAND arrived, if none arrives for ``watchdog_s`` (or
+  the ``watchdog_ms`` of the last valid CONFIG)
   (checked every sample period, so it trips within ``watchdog_s + period_s``) the rig
   drives the coil to the safe value by itself, latches ``FLAG_WATCHDOG`` (in every
   SAMPLE and STATUS, and sends a STATUS at once) and ignores commands until one carries

@@ -19,7 +19,8 @@ def build_parser() -> argparse.ArgumentParser:
     d = EmulatorOptions()
     p = argparse.ArgumentParser(
         prog="maglev-rt emulate",
-        description="Emulate the rig's firmware (simulated plant) on a pty or a CAN bus.",
+        description="Emulate the rig's firmware (simulated plant) on a pty or a CAN bus. "
+        "The first stdout line is a URL that `maglev-rt run --device` accepts as it is.",
     )
     g = p.add_argument_group("rig")
     g.add_argument("--period-s", type=float, default=d.period_s, help="sample period (s)")
