@@ -7,6 +7,10 @@ node 1; ``docs/serial-protocol.md`` has the full table)::
     HostCommand 0x200+node  host->rig  u i16 | flags u8 | reserved u16 (0) | seq u16 | crc8
     RigStatus   0x700+node  rig->host  fw_major u8 | fw_minor u8 | flags u8 | proto u8 |
                                        watchdog_trips u8 | frames_bad u8 | counter u8 | crc8
+    HostConfig  0x600+node  host->rig  watchdog_ms u16 | flags u8 (0) | reserved u16 (0) |
+                                       seq u16 | crc8
+    RigConfig   0x580+node  rig->host  the same layout: the watchdog time the rig enforces
+                                       now, seq of the HostConfig it answers
 
 The sequence numbers are the rolling counters (the host unwraps them); byte 7 is a
 CRC-8/SAE-J1850 (as in AUTOSAR E2E profile 1) over the two bytes of the identifier,
@@ -36,7 +40,10 @@ from hal.protocol import (
     SAFE_U_V,
     VOLT_LSB_V,
     VOLT_MAX_RAW,
+    WATCHDOG_MS_MAX,
+    WATCHDOG_MS_MIN,
     CommandMsg,
+    ConfigMsg,
     Message,
     SampleMsg,
     StatusMsg,
@@ -47,6 +54,9 @@ from hal.rig_link import RigLink
 SAMPLE_ID_BASE = 0x180
 COMMAND_ID_BASE = 0x200
 STATUS_ID_BASE = 0x700
+#: HostConfig (host -> rig) and its answer RigConfig (rig -> host): the CONFIG message.
+CONFIG_ID_BASE = 0x600
+CONFIG_ACK_ID_BASE = 0x580
 #: Valid node IDs (11-bit IDs stay below 0x780).
 NODE_ID_RANGE = range(1, 128)
 DLC = 8
@@ -57,6 +67,16 @@ SAMPLE_FRAME = struct.Struct("<hhBHB")
 COMMAND_FRAME = struct.Struct("<hBHHB")
 #: fw_major, fw_minor, flags, protocol_version, watchdog_trips, frames_bad, counter, crc
 STATUS_FRAME = struct.Struct("<BBBBBBBB")
+#: watchdog_ms, flags, reserved, seq, crc (HostConfig and RigConfig)
+CONFIG_FRAME = struct.Struct("<HBHHB")
+
+_CONFIG_SIGNALS = (
+    ("WatchdogMs", 0, 16, False, 1.0),
+    ("Flags", 16, 8, False, 1.0),
+    ("Reserved", 24, 16, False, 1.0),
+    ("Seq", 40, 16, False, 1.0),
+    ("Crc", 56, 8, False, 1.0),
+)
 
 #: Each frame as the DBC describes it: name -> (ID base, DLC, signals); a signal is
 #: (name, start bit (little-endian/Intel numbering), length in bits, signed, scale).
@@ -90,6 +110,8 @@ DBC_LAYOUT: dict[str, tuple[int, int, tuple[tuple[str, int, int, bool, float], .
         ("Counter", 48, 8, False, 1.0),
         ("Crc", 56, 8, False, 1.0),
     )),
+    "HostConfig": (CONFIG_ID_BASE, DLC, _CONFIG_SIGNALS),
+    "RigConfig": (CONFIG_ACK_ID_BASE, DLC, _CONFIG_SIGNALS),
 }
 
 #: Rejection reasons counted by :class:`CanCodec` (frames with one of its IDs).
@@ -124,10 +146,13 @@ class CanCodec:
         self.sample_id = SAMPLE_ID_BASE + node_id
         self.command_id = COMMAND_ID_BASE + node_id
         self.status_id = STATUS_ID_BASE + node_id
+        self.config_id = CONFIG_ID_BASE + node_id
+        self.config_ack_id = CONFIG_ACK_ID_BASE + node_id
         # CRC state after the two identifier bytes, precomputed per frame ID.
         self._crc0 = {
             i: _crc8_state(i.to_bytes(2, "little"), 0xFF)
-            for i in (self.sample_id, self.command_id, self.status_id)
+            for i in (self.sample_id, self.command_id, self.status_id, self.config_id,
+                      self.config_ack_id)
         }
         self.frames_ok = 0
         self.ignored = 0
@@ -178,6 +203,21 @@ class CanCodec:
         )
         return self._seal(self.status_id, body)
 
+    def encode_config(self, seq: int, watchdog_ms: int, ack: bool = False) -> bytes:
+        """HostConfig (or, with ``ack``, RigConfig) data bytes (``seq`` modulo 2**16).
+
+        Raises
+        ------
+        ValueError
+            If ``watchdog_ms`` is outside the CONFIG range (1..60000 ms).
+        """
+        if not WATCHDOG_MS_MIN <= watchdog_ms <= WATCHDOG_MS_MAX:
+            raise ValueError(f"watchdog_ms={watchdog_ms} outside {WATCHDOG_MS_MIN}.."
+                             f"{WATCHDOG_MS_MAX}")
+        body = bytearray(8)
+        CONFIG_FRAME.pack_into(body, 0, watchdog_ms, 0, 0, seq & 0xFFFF, 0)
+        return self._seal(self.config_ack_id if ack else self.config_id, body)
+
     # ----------------------------------------------------------------- decoding
     def decode(
         self,
@@ -218,6 +258,11 @@ class CanCodec:
             ):
                 self.frames_ok += 1
                 return CommandMsg(seq, u_raw * VOLT_LSB_V, flags)
+        elif arbitration_id in (self.config_id, self.config_ack_id):
+            watchdog_ms, flags, reserved, seq, _ = CONFIG_FRAME.unpack_from(data)
+            if WATCHDOG_MS_MIN <= watchdog_ms <= WATCHDOG_MS_MAX and not flags and not reserved:
+                self.frames_ok += 1
+                return ConfigMsg(seq, watchdog_ms, 0)
         else:
             fw_major, fw_minor, flags, version, trips, bad, counter, _ = (
                 STATUS_FRAME.unpack_from(data)
@@ -272,6 +317,7 @@ class CanRig(RigLink):
     """
 
     name = "can"
+    status_carries_watchdog = False
 
     def __init__(
         self,
@@ -282,11 +328,12 @@ class CanRig(RigLink):
         node_id: int = 1,
         read_timeout_s: float = 0.002,
         now_ns: NowNs = time.monotonic_ns,
+        rig_watchdog_s: float | None = None,
         **bus_kwargs: Any,
     ) -> None:
         if read_timeout_s < 0:
             raise ValueError(f"read_timeout_s={read_timeout_s} must be >= 0")
-        super().__init__(16, now_ns)
+        super().__init__(16, now_ns, rig_watchdog_s)
         self.interface = interface
         self.channel = channel
         self.bitrate = bitrate
@@ -294,6 +341,7 @@ class CanRig(RigLink):
         self.bus_kwargs = bus_kwargs
         self.codec = CanCodec(node_id)
         self._bus: can.BusABC | None = None
+        self._cfg_seq = 0
         self._tx = can.Message(
             arbitration_id=self.codec.command_id, is_extended_id=False, data=bytearray(8)
         )
@@ -327,6 +375,7 @@ class CanRig(RigLink):
             bus.set_filters([
                 {"can_id": self.codec.sample_id, "can_mask": 0x7FF, "extended": False},
                 {"can_id": self.codec.status_id, "can_mask": 0x7FF, "extended": False},
+                {"can_id": self.codec.config_ack_id, "can_mask": 0x7FF, "extended": False},
             ])
         except Exception as e:
             bus.shutdown()
@@ -397,6 +446,19 @@ class CanRig(RigLink):
                 msg = bus.recv(0.0)
         except Exception as e:  # CanError, or e.g. struct.error from a serial interface
             raise HalReadError(f"can: read from {self.interface}/{self.channel} failed: {e}") from e
+
+    def _send_config(self, watchdog_ms: int) -> None:
+        """One HostConfig frame (the rig's watchdog time); the rig answers with RigConfig."""
+        bus = self._bus
+        if bus is None:
+            raise HalWriteError(f"can: write on {self.interface}/{self.channel} before open()")
+        self._cfg_seq += 1
+        msg = can.Message(arbitration_id=self.codec.config_id, is_extended_id=False,
+                          data=self.codec.encode_config(self._cfg_seq, watchdog_ms))
+        try:
+            bus.send(msg)
+        except Exception as e:
+            raise HalWriteError(f"can: send on {self.interface}/{self.channel} failed: {e}") from e
 
     def _send(self, u_v: float, flags: int) -> None:
         """:meth:`RigLink.write`'s transport: one HostCommand frame."""

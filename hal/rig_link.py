@@ -44,6 +44,7 @@ from hal.protocol import (
     FLAG_WATCHDOG,
     WATCHDOG_MS_MAX,
     WATCHDOG_MS_MIN,
+    ConfigMsg,
     Message,
     SampleMsg,
     SeqUnwrapper,
@@ -68,6 +69,10 @@ class RigLink(Device):
     rig_watchdog_s : the watchdog time to configure on the rig at open (s; ``None``: leave
         the rig's own).
     """
+
+    #: Whether this link's STATUS carries ``watchdog_ms`` (serial: yes, the acknowledgement
+    #: of a CONFIG; CAN: no room, the rig answers a CONFIG with a CONFIG of its own).
+    status_carries_watchdog = True
 
     def __init__(self, seq_bits: int, now_ns: NowNs,
                  rig_watchdog_s: float | None = None) -> None:
@@ -151,10 +156,13 @@ class RigLink(Device):
         elif type(m) is StatusMsg:
             self.last_status = m
             self._n_status += 1
-            self.rig_watchdog_ms = m.watchdog_ms
-            if (self._watchdog_ms_req and m.watchdog_ms != self._watchdog_ms_req
+            if self.status_carries_watchdog:
+                self.rig_watchdog_ms = m.watchdog_ms
+            if (self._watchdog_ms_req and self.rig_watchdog_ms != self._watchdog_ms_req
                     and self._n_config <= CONFIG_RETRIES):
                 self._config_pending = True
+        elif type(m) is ConfigMsg:  # the rig's answer to a CONFIG (CAN)
+            self.rig_watchdog_ms = m.watchdog_ms
         else:
             self._n_unexpected += 1
 

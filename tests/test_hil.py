@@ -171,6 +171,7 @@ def test_can_hil_on_the_virtual_bus(sim_reference: dict) -> None:
     d = summarise(s)
     assert d["faults"] == [] and d["final_state"] == "safe"
     assert d["rms_tracking_error_v"] < 1.5 * sim_reference["rms_tracking_error_v"] + 0.002
+    assert d["clock_source"] == "rig" and d["device"]["rig_watchdog_ms"] == 50  # CONFIG
 
 
 def _socketcan_available() -> bool:

@@ -9,7 +9,8 @@ import pytest
 
 from hal.base import STATUS_OK, Sample
 from hal.emulator import EmulatorOptions, EmulatorThread
-from hal.rig_link import CONFIG_RETRIES
+from hal.protocol import ConfigMsg
+from hal.rig_link import CONFIG_RETRIES, RigLink
 from hal.serial import SerialRig
 from maglev_rt.config import Config, ConfigError, with_overrides
 from maglev_rt.config.rules import resolved_clock_source
@@ -78,26 +79,31 @@ def test_wait_sample_returns_on_arrival_and_read_publishes_it() -> None:
             rig.close()
 
 
+def check_configured_and_enforced(rig: RigLink, emu: EmulatorThread) -> None:
+    """Open ``rig`` (asking for 80 ms), wait for the acknowledgement, then stop commanding:
+    the rig must trip within 80 ms (plus a sample period and scheduling)."""
+    rig.open()
+    try:
+        s = Sample()
+        end = time.monotonic() + 0.5
+        while time.monotonic() < end and rig.rig_watchdog_ms != 80:
+            rig.read(s)
+            rig.write(0.0)
+        assert emu.firmware is not None and emu.firmware.watchdog_ms == 80
+        # a STATUS already on its way when the CONFIG went out may cause one resend
+        assert rig.rig_watchdog_ms == 80 and 1 <= rig.counters()["config_sent"] <= 2
+        t0 = time.monotonic()
+        while not rig.watchdog_tripped and time.monotonic() - t0 < 1.0:
+            rig.read(s)
+        assert rig.watchdog_tripped and time.monotonic() - t0 < 0.3
+    finally:
+        rig.close()
+
+
 def test_config_sets_the_emulator_watchdog_and_status_acknowledges_it() -> None:
     with EmulatorThread(EmulatorOptions(watchdog_s=0.5)) as emu:
-        rig = SerialRig(emu.path, read_timeout_s=0.01, rig_watchdog_s=0.08)
-        rig.open()
-        try:
-            s = Sample()
-            end = time.monotonic() + 0.4
-            while time.monotonic() < end and rig.rig_watchdog_ms != 80:
-                rig.read(s)
-                rig.write(0.0)
-            assert emu.firmware is not None and emu.firmware.watchdog_ms == 80
-            # a STATUS already on its way when the CONFIG went out may cause one resend
-            assert rig.rig_watchdog_ms == 80 and 1 <= rig.counters()["config_sent"] <= 2
-            # the rig enforces what it was told: no commands for 80 ms trips it
-            t0 = time.monotonic()
-            while not rig.watchdog_tripped and time.monotonic() - t0 < 1.0:
-                rig.read(s)
-            assert rig.watchdog_tripped and time.monotonic() - t0 < 0.3
-        finally:
-            rig.close()
+        check_configured_and_enforced(
+            SerialRig(emu.path, read_timeout_s=0.01, rig_watchdog_s=0.08), emu)
 
 
 def test_config_is_resent_while_the_rig_reports_another_watchdog_then_given_up() -> None:
@@ -134,3 +140,29 @@ def test_serial_session_runs_on_the_rig_clock_and_reports_both_latencies() -> No
     assert 0 < s2c["p50"] <= s2c["p99"] <= s2c["max"]
     rig_side = emu.stats.sample_to_command_us()
     assert rig_side["count"] > 100 and rig_side["p50"] <= rig_side["p99"] <= rig_side["max"]
+
+
+def test_can_config_round_trip_and_field_checks() -> None:
+    from hal.can import CanCodec
+
+    codec = CanCodec(3)
+    assert (codec.config_id, codec.config_ack_id) == (0x603, 0x583)
+    m = codec.decode(codec.config_id, codec.encode_config(7, 50))
+    assert m == ConfigMsg(7, 50, 0)
+    assert codec.decode(codec.config_ack_id, codec.encode_config(7, 50, ack=True)) == m
+    bad = bytearray(codec.encode_config(7, 50))
+    bad[3] = 1  # a reserved byte
+    bad[7] = codec.crc(codec.config_id, bad)
+    assert codec.decode(codec.config_id, bytes(bad)) is None
+    assert codec.rejected["bad_field"] == 1
+    with pytest.raises(ValueError):
+        codec.encode_config(1, 0)
+
+
+def test_can_config_sets_the_emulator_watchdog_and_the_rig_answers() -> None:
+    from hal.can import CanRig
+
+    with EmulatorThread(EmulatorOptions(watchdog_s=0.5), transport="can",
+                        can_interface="virtual", can_channel="cfg-test") as emu:
+        check_configured_and_enforced(
+            CanRig("virtual", "cfg-test", None, read_timeout_s=0.01, rig_watchdog_s=0.08), emu)

@@ -34,6 +34,7 @@ class Link(Protocol):
     def corrupt(self, frame: Any, rng: random.Random) -> Any: ...
     def transmit(self, frame: Any) -> None: ...
     def receive(self, timeout_s: float) -> list[CommandMsg | ConfigMsg]: ...
+    def config_ack(self, seq: int, watchdog_ms: int) -> Any | None: ...
     @property
     def frames_bad(self) -> int: ...
     def close(self) -> None: ...
@@ -78,6 +79,10 @@ class SerialPtyLink:
         if n < len(frame):
             self.tx_partial += 1
 
+    def config_ack(self, seq: int, watchdog_ms: int) -> None:
+        """No answer frame on serial: STATUS ``watchdog_ms`` is the acknowledgement."""
+        return None
+
     def receive(self, timeout_s: float) -> list[CommandMsg | ConfigMsg]:
         ready, _, _ = select.select([self.master], [], [], max(0.0, timeout_s))
         if not ready:
@@ -121,9 +126,10 @@ class CanBusLink:
         if bitrate is not None:
             kwargs["bitrate"] = bitrate
         self.bus = can.Bus(channel=channel, interface=interface, ignore_config=True, **kwargs)
-        self.bus.set_filters(
-            [{"can_id": self.codec.command_id, "can_mask": 0x7FF, "extended": False}]
-        )
+        self.bus.set_filters([
+            {"can_id": self.codec.command_id, "can_mask": 0x7FF, "extended": False},
+            {"can_id": self.codec.config_id, "can_mask": 0x7FF, "extended": False},
+        ])
         self.description = f"CAN {interface}/{channel} node {node_id}"
         self.url = f"can://{interface}/{channel}?node_id={node_id}"
         self.tx_errors = 0
@@ -147,12 +153,16 @@ class CanBusLink:
         except self._can.CanError:
             self.tx_errors += 1
 
+    def config_ack(self, seq: int, watchdog_ms: int) -> tuple[int, bytes]:
+        """The RigConfig frame answering a HostConfig (CAN's STATUS has no room for it)."""
+        return self.codec.config_ack_id, self.codec.encode_config(seq, watchdog_ms, ack=True)
+
     def receive(self, timeout_s: float) -> list[CommandMsg | ConfigMsg]:
         out: list[CommandMsg | ConfigMsg] = []
         msg = self.bus.recv(max(0.0, timeout_s))
         while msg is not None:
             m = self.codec.decode_message(msg)
-            if type(m) is CommandMsg:
+            if isinstance(m, (CommandMsg, ConfigMsg)):
                 out.append(m)
             msg = self.bus.recv(0.0)
         return out

@@ -141,6 +141,9 @@ def run_emulator(
                 else:
                     fw.on_config(msg)
                     st.configs += 1
+                    ack = link.config_ack(msg.seq, fw.watchdog_ms)
+                    if ack is not None:
+                        tx.submit(ack, t_rx)
                     if log is not None:
                         log(f"config: watchdog {msg.watchdog_ms} ms")
     finally:
