@@ -20,6 +20,9 @@ wrong message also fails its CRC. Voltages use the serial scaling (0.5 mV, +-10 
 The backend never parses the DBC: the layouts are hard-coded here as precompiled
 :class:`struct.Struct` objects and :data:`DBC_LAYOUT` (the tests check both against the
 DBC with cantools). Measure the codec with ``python -m tools.bench_can``.
+
+One piece (over 450 lines): the codec of the five frames and the backend that is its only
+user, kept with :data:`DBC_LAYOUT` so a layout change is one edit checked against the DBC.
 """
 
 from __future__ import annotations
