@@ -110,11 +110,10 @@ def _parser() -> argparse.ArgumentParser:
 def _load(path: str | None, device: str | None = None) -> Any:
     """The validated configuration (with ``--device`` applied), or ``None`` after printing
     every problem."""
-    from maglev_rt.config.device_url import DeviceUrlError, apply_device_url
+    from maglev_rt.config.device_url import DeviceUrlError, load_with_device
 
     try:
-        cfg = load_config(path)
-        return cfg if device is None else apply_device_url(cfg, device)
+        return load_config(path) if device is None else load_with_device(path, device)
     except (ConfigError, DeviceUrlError) as e:
         print(str(e), file=sys.stderr)
         return None

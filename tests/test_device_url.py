@@ -96,3 +96,15 @@ def test_run_with_a_sim_url_overrides_the_section(tmp_path: Path) -> None:
     d = json.loads(stats.read_text())
     assert d["faults"] == [] and d["clock_source"] == "host"
     assert set(d["sample_to_command_us"]) == {"p50", "p99", "max"}
+
+
+def test_a_file_rule_sees_the_url_s_backend(tmp_path: Path) -> None:
+    from maglev_rt.config.device_url import load_with_device
+
+    cfg_path = tmp_path / "rig.toml"
+    cfg_path.write_text('[loop]\nclock_source = "rig"\n')  # needs serial or CAN
+    cfg = load_with_device(cfg_path, "serial:///dev/ttyACM0")
+    assert cfg.hal.backend == "serial" and cfg.loop.clock_source == "rig"
+    with pytest.raises(ConfigError, match=r"loop\.clock_source"):
+        load_with_device(cfg_path, "sim://")
+    assert load_with_device(None, "sim://?k_scale=0.9").hal.sim.k_scale == 0.9

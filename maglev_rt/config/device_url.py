@@ -26,9 +26,10 @@ from __future__ import annotations
 import dataclasses
 import typing
 import urllib.parse
+from pathlib import Path
 from typing import Any
 
-from maglev_rt.config.load import ConfigError, with_overrides
+from maglev_rt.config.load import ConfigError, load_config, with_overrides
 from maglev_rt.config.schema import CanConfig, Config, DaqConfig, SerialConfig, SimConfig
 
 #: The accepted forms, one line each, as shown in the error message and ``--help``.
@@ -137,6 +138,20 @@ def parse_device_url(url: str) -> dict[str, Any]:
     return changes
 
 
+def load_with_device(path: str | Path | None, url: str) -> Config:
+    """The configuration file ``path`` (``None``: the defaults) with ``url`` applied before
+    the one validation (so the file's cross-key rules see the URL's backend).
+
+    Raises
+    ------
+    DeviceUrlError
+        If ``url`` is not one of :data:`ACCEPTED_FORMS`.
+    ConfigError
+        If the file or a value of the URL fails its checks (every problem, key paths).
+    """
+    return load_config(path, parse_device_url(url))
+
+
 def apply_device_url(cfg: Config, url: str) -> Config:
     """``cfg`` with ``hal.backend`` and its section set from ``url``, validated.
 
@@ -152,4 +167,4 @@ def apply_device_url(cfg: Config, url: str) -> Config:
 
 
 __all__ = ["ACCEPTED_FORMS", "ConfigError", "DeviceUrlError", "apply_device_url",
-           "parse_device_url"]
+           "load_with_device", "parse_device_url"]

@@ -327,8 +327,13 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> Config:
     return typing.cast(Config, cfg)
 
 
-def load_config(path: str | Path | None = None) -> Config:
+def load_config(path: str | Path | None = None,
+                overrides: dict[str, Any] | None = None) -> Config:
     """Read and validate a TOML file; ``None`` gives the defaults.
+
+    ``overrides`` (dotted keys, e.g. from ``--device``) replace the file's values before the
+    one validation, so a rule relating an overridden key to the file's keys sees the
+    result (``loop.clock_source = "rig"`` in the file with ``--device serial://...``).
 
     Raises
     ------
@@ -337,7 +342,7 @@ def load_config(path: str | Path | None = None) -> Config:
         fails validation.
     """
     if path is None:
-        return Config()
+        return Config() if not overrides else parse_config(_apply(overrides, {}), "<defaults>")
     source = str(path)
     try:
         text = Path(path).read_bytes().decode("utf-8")
@@ -357,7 +362,23 @@ def load_config(path: str | Path | None = None) -> Config:
         else:
             msg = f"invalid TOML: {msg}"
         raise ConfigError([_problem("", None, "valid TOML", msg)], source) from e
-    return parse_config(data, source)
+    return parse_config(_apply(overrides or {}, data), source)
+
+
+def _apply(changes: dict[str, Any], data: dict[str, Any]) -> dict[str, Any]:
+    """``data`` (a parsed TOML document) with dotted keys set, tables created as needed; a
+    key under something that is not a table is left for the validator to report."""
+    for dotted, value in changes.items():
+        *parents, leaf = dotted.split(".")
+        node = data
+        for p in parents:
+            nxt = node.setdefault(p, {})
+            if not isinstance(nxt, dict):
+                break
+            node = nxt
+        else:
+            node[leaf] = value
+    return data
 
 
 def config_to_toml(cfg: Config, comments: bool = False) -> str:
