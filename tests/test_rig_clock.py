@@ -129,6 +129,9 @@ def test_serial_session_runs_on_the_rig_clock_and_reports_both_latencies() -> No
     with EmulatorThread(EmulatorOptions()) as emu:
         cfg = with_overrides(Config(), {
             "hal.backend": "serial", "hal.serial.port": emu.path, "telemetry.enabled": False,
+            # the emulator thread shares the GIL with the loop: on a busy machine a 20 ms
+            # gap in its samples is not what this test is about (tests/test_hil.py is)
+            "safety.stale_timeout_s": 0.06,
             "reference.profile": [{"t_s": 0.0, "r_v": 0.0}, {"t_s": 0.5, "r_v": 0.1}]})
         s = build_session(cfg, "real", 1.0)
         assert isinstance(s.clock, RigClock) and s.device.read_timeout_s == 0.0
