@@ -217,6 +217,11 @@ class RigLink(Device):
         """Host clock (ns) when the newest sample was decoded."""
         return self._t_rx_ns
 
+    @property
+    def sample_seq(self) -> int:
+        """The newest sample's sequence number, unwrapped (-1 before any)."""
+        return self._seq_rx.value
+
     def write(self, u_v: float) -> None:
         """Send a command arming the rig with ``u_v`` (V, within +-10 V)."""
         if self._config_pending:

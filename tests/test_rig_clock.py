@@ -19,34 +19,49 @@ from maglev_rt.runtime.session import build_session, summarise
 
 
 class FakeRig:
-    """A sample source whose samples arrive when the test says."""
+    """A sample source whose samples (seq, arrival) arrive when the test says."""
 
     def __init__(self) -> None:
-        self.arrivals: list[int | None] = []
+        self.arrivals: list[tuple[int, int] | None] = []
         self.sample_arrival_ns = 0
+        self.sample_seq = -1
         self.waited_until: list[int] = []
 
     def wait_sample(self, deadline_ns: int) -> bool:
         self.waited_until.append(deadline_ns)
-        t = self.arrivals.pop(0)
-        if t is None:
+        a = self.arrivals.pop(0)
+        if a is None:
             return False
-        self.sample_arrival_ns = t
+        self.sample_seq, self.sample_arrival_ns = a
         return True
 
 
-def test_rig_clock_aligns_each_cycle_to_its_sample_and_keeps_the_nominal_one_when_missing(
+def test_rig_clock_locks_to_the_earliest_arrivals_and_keeps_the_nominal_one_when_missing(
 ) -> None:
     rig = FakeRig()
-    clk = RigClock(rig, RealClock("sleep"), lead_s=0.0005, grace_s=0.002)
-    now = clk.now_ns()
-    rig.arrivals = [now + 123, None]
-    clk.sleep_until(now)
-    assert clk.aligned(now) == now + 123  # phase-locked to the arrival
-    assert rig.waited_until[-1] == now + 2_000_000  # due time + grace
-    clk.sleep_until(now + 5_000_000)
-    assert clk.aligned(now + 5_000_000) == now + 5_000_000  # missing: the nominal deadline
-    assert (clk.synced, clk.missed) == (1, 1)
+    clk = RigClock(rig, RealClock("sleep"), lead_s=0.0005, grace_s=0.002, period_s=0.005)
+    t0 = clk.now_ns()
+    ms = 1_000_000
+    p = 5 * ms
+    rig.arrivals = [(10, t0 + 123), None, (12, t0 + 2 * p + 123 + 2 * ms),
+                    (13, t0 + 3 * p + 100), (14, t0 + 4 * p + 150)]
+    clk.sleep_until(t0)
+    assert clk.aligned(t0) == t0 + 123  # the first sample sets the phase
+    assert rig.waited_until[-1] == t0 + 2 * ms  # due time + grace
+    clk.sleep_until(t0 + 123 + p)
+    assert clk.aligned(t0 + 123 + p) == t0 + 123 + p  # missing: the nominal deadline
+    clk.sleep_until(t0 + 123 + 2 * p)  # 2 ms late: the due time stays (plus the leak)
+    assert clk.aligned(t0 + 123 + 2 * p) == t0 + 123 + 2 * p + 1000
+    clk.sleep_until(t0 + 3 * p)  # earlier than due: a new minimum
+    assert clk.aligned(t0 + 3 * p) == t0 + 3 * p + 100
+    clk.sleep_until(t0 + 4 * p)
+    assert clk.aligned(t0 + 4 * p) == t0 + 4 * p + 100 + 1000
+    rig.arrivals = [(15 + i, t0 + (5 + i) * p + 30 * ms) for i in range(3)]  # a restart
+    for i in range(3):
+        clk.sleep_until(t0 + (5 + i) * p)
+        due = clk.aligned(t0 + (5 + i) * p)
+    assert due == t0 + 7 * p + 30 * ms  # re-locked after three in a row
+    assert (clk.synced, clk.missed, clk.relocks) == (7, 1, 2)
     with pytest.raises(ValueError):
         RigClock(rig, RealClock("sleep"), lead_s=-1.0, grace_s=0.0)
 

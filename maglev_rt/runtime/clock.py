@@ -10,10 +10,13 @@
 :class:`RigClock` (``loop.clock_source = "rig"``) makes the rig's sample clock the
 master: it sleeps on the host clock until ``lead_s`` before the period's sample is due,
 then blocks on the device until that sample arrives (at most ``grace_s`` past the due
-time), and :meth:`Clock.aligned` moves the cycle's deadline to the arrival, so the next
-period is due one period after it: the loop phase-locks to the arrivals, the read never
-waits and the sample-to-command latency is the cycle's own work whatever the two clocks'
-rates (a rig clock off by 100 ppm drifts 0.5 us per period; the deadline follows it).
+time), so the cycle starts on the arrival and the read never waits. The due time of
+sample ``seq`` is ``base + seq * period``, ``base`` the earliest ``arrival - seq * period``
+seen (a late delivery, which a busy machine inflicts on a pty's bytes, or a sample that
+was already waiting, never moves it later), leaking 1 us per period toward later arrivals
+so that a rig clock slower than the host's (100 ppm: 0.5 us per period) is followed too; a
+faster one gives new minima at once. Three samples in a row more than half a period later
+than due (a rig restart, a long stall) re-lock ``base`` on the arrival.
 
 :class:`VirtualClock` jumps to the deadline at once, so the same loop runs as fast as the
 CPU allows; the simulated rig reads the same clock and advances exactly one period per
@@ -96,6 +99,8 @@ class SampleSource(Protocol):
     def wait_sample(self, deadline_ns: int) -> bool: ...
     @property
     def sample_arrival_ns(self) -> int: ...
+    @property
+    def sample_seq(self) -> int: ...
 
 
 class RigClock(Clock):
@@ -103,26 +108,35 @@ class RigClock(Clock):
 
     Parameters
     ----------
-    device : the open device (``wait_sample``, ``sample_arrival_ns`` on the same
-        monotonic clock as ``base``).
+    device : the open device (``wait_sample``, ``sample_arrival_ns``, ``sample_seq``; the
+        arrival on the same monotonic clock as ``base``).
     base : the host clock it sleeps on until ``lead_s`` before a sample is due.
     lead_s : how early it starts waiting on the device (absorbs arrival jitter), s.
     grace_s : how long past the due time a missing sample is waited for, s; then the
         cycle runs on the nominal deadline (the read reports a stale sample).
+    period_s : the rig's sample period, s.
+    leak_s : how much later per period the due time may drift (rig clock slower than the
+        host's), s.
     """
 
     def __init__(self, device: SampleSource, base: RealClock, lead_s: float,
-                 grace_s: float) -> None:
-        if not (lead_s >= 0.0 and grace_s >= 0.0):
-            raise ValueError(f"lead_s={lead_s}, grace_s={grace_s} must be >= 0")
+                 grace_s: float, period_s: float = 0.005, leak_s: float = 1e-6) -> None:
+        if not (lead_s >= 0.0 and grace_s >= 0.0 and period_s > 0.0 and leak_s >= 0.0):
+            raise ValueError(f"lead_s={lead_s}, grace_s={grace_s}, leak_s={leak_s} must be "
+                             f">= 0 and period_s={period_s} > 0")
         self.device = device
         self.base = base
         self.lead_ns = round(lead_s * 1e9)
         self.grace_ns = round(grace_s * 1e9)
+        self.period_ns = round(period_s * 1e9)
+        self.leak_ns = round(leak_s * 1e9)
         self._arrived = False
-        #: Cycles started by a sample's arrival, and by the grace running out.
+        self._offset_ns: int | None = None  # earliest arrival - seq * period seen
+        self._late_run = 0
+        #: Cycles started by a sample's arrival, by the grace running out, and re-locks.
         self.synced = 0
         self.missed = 0
+        self.relocks = 0
 
     def now_ns(self) -> int:
         return self.base.now_ns()
@@ -139,6 +153,26 @@ class RigClock(Clock):
             self.missed += 1
 
     def aligned(self, deadline_ns: int) -> int:
-        if self._arrived:
-            return self.device.sample_arrival_ns
-        return deadline_ns
+        """The due time of the sample that started this cycle (its lateness is the
+        cycle's ``lateness_us``); the nominal deadline when none came."""
+        if not self._arrived:
+            return deadline_ns
+        seq_ns = self.device.sample_seq * self.period_ns
+        x = self.device.sample_arrival_ns - seq_ns
+        off = self._offset_ns
+        if off is None or x <= off:
+            self._late_run = 0
+            if off is None:
+                self.relocks += 1
+            off = x
+        elif x - off > self.period_ns // 2:
+            self._late_run += 1
+            if self._late_run >= 3:
+                self._late_run = 0
+                self.relocks += 1
+                off = x
+        else:
+            self._late_run = 0
+            off += self.leak_ns
+        self._offset_ns = off
+        return off + seq_ns

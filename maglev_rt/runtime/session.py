@@ -159,7 +159,7 @@ def _rig_clock(cfg: Config, device: Device, base: Clock) -> Clock:
     grace_s = section.read_timeout_s
     dev: Any = device
     dev.read_timeout_s = 0.0
-    return RigClock(dev, base, cfg.loop.rig_lead_s, grace_s)
+    return RigClock(dev, base, cfg.loop.rig_lead_s, grace_s, cfg.loop.period_s)
 
 
 def make_estimator_for(cfg: Config, model: LinearModel, device: Device) -> Estimator:
@@ -335,6 +335,7 @@ def summarise(s: Session) -> dict[str, Any]:
         "sample_to_command_us": percentiles(st.retained("sample_to_command_us")),
         "wall_s": s.wall_s,
         "device": s.device.counters(),
-        **({"rig_clock": {"synced_cycles": s.clock.synced, "missed_samples": s.clock.missed}}
+        **({"rig_clock": {"synced_cycles": s.clock.synced, "missed_samples": s.clock.missed,
+                          "relocks": s.clock.relocks}}
            if isinstance(s.clock, RigClock) else {}),
     }
