@@ -11,12 +11,16 @@ import numpy as np
 import pytest
 
 from maglev_rt.control.qp import (
+    PATH_CONTINUED,
     PATH_FULL,
+    PATH_INEXACT,
+    PATH_NAMES,
     PATH_WARM,
     SOLVED,
     DaqpSolver,
     PiqpSolver,
     QpData,
+    QpSolver,
     WarmStartSolver,
 )
 from tools.qp_sequence import fresh, record_sequence
@@ -80,7 +84,7 @@ def test_warm_path_and_piqp_agree_with_daqp(recorded) -> None:
     for k, s in solvers.items():
         s.setup(datas[k])
     worst = {"warm": 0.0, "piqp": 0.0}
-    paths = {PATH_WARM: 0, PATH_FULL: 0}
+    paths = dict.fromkeys(PATH_NAMES, 0)
     kkt_fail = 0
     for f, lo, hi in log:
         for k, s in solvers.items():
@@ -93,13 +97,15 @@ def test_warm_path_and_piqp_agree_with_daqp(recorded) -> None:
             worst[k] = max(worst[k], float(np.abs(solvers[k].x - ref).max() / scale))
         w = solvers["warm"]
         paths[w.path] += 1
-        if w.path == PATH_WARM and not _kkt_ok(datas["warm"], w.x):
+        if w.path in (PATH_WARM, PATH_CONTINUED) and not _kkt_ok(datas["warm"], w.x):
             kkt_fail += 1
     assert worst["warm"] < 1e-6, worst
     assert worst["piqp"] < 1e-6, worst
     assert kkt_fail == 0
-    # the warm start is doing the work on most steps, and piqp still runs when the set changes
-    assert paths[PATH_WARM] > 0.8 * len(log) and paths[PATH_FULL] > 50, paths
+    # the warm start is doing the work on most steps, the continuation when the set changes;
+    # nothing is left uncertified
+    assert paths[PATH_WARM] > 0.8 * len(log) and paths[PATH_CONTINUED] > 50, paths
+    assert paths[PATH_INEXACT] == 0, paths
 
 
 def test_failed_solve_is_a_status_not_an_exception() -> None:
@@ -123,3 +129,126 @@ def test_shapes_are_validated_once_at_setup() -> None:
     d = QpData(np.eye(2), np.ones((1, 2)), np.full(2, -1.0), np.full(2, 1.0))
     with pytest.raises(ValueError, match="no finite bound"):
         PiqpSolver().setup(d)  # both bounds infinite: piqp would silently zero the row
+
+
+# ------------------------------------------------------------- continuation
+def _random_qp(rng: np.random.Generator, n: int, m: int) -> QpData:
+    a = rng.standard_normal((n, n))
+    d = QpData(a @ a.T + 0.1 * np.eye(n), rng.standard_normal((m, n)), np.full(n, -1.0),
+               np.full(n, 1.0))
+    d.lo[:] = -1.0
+    d.hi[:] = 1.0
+    return d
+
+
+class _Fixed(QpSolver):
+    """A backend that reports ``SOLVED`` with a fixed, wrong answer (for the polish)."""
+
+    name = "fixed"
+
+    def _setup(self, data: QpData) -> None:
+        pass
+
+    def _solve(self) -> int:
+        self.x[:] = 0.0
+        self.iterations = 7
+        return SOLVED
+
+
+def test_continuation_follows_active_set_changes() -> None:
+    """Gradients that walk the optimum across many active sets: every change is
+    certified by the continuation (no backend call), and the answers are daqp's."""
+    rng = np.random.default_rng(1)
+    d = _random_qp(rng, 5, 8)
+    dq = fresh_copy(d)
+    w, ref = WarmStartSolver(PiqpSolver(max_iter=100)), DaqpSolver()
+    w.setup(d)
+    ref.setup(dq)
+    counts = dict.fromkeys(PATH_NAMES, 0)
+    for t in np.linspace(0.0, 6.0, 300):
+        f = 4.0 * np.array([np.sin(t), np.cos(1.3 * t), np.sin(0.7 * t + 1), np.cos(t), 0.5])
+        d.f[:] = dq.f[:] = f
+        assert w.solve() == SOLVED and ref.solve() == SOLVED
+        counts[w.path] += 1
+        assert np.abs(w.x - ref.x).max() < 1e-7
+        assert _kkt_ok(d, w.x)
+    assert counts[PATH_CONTINUED] > 20 and counts[PATH_INEXACT] == 0, counts
+    assert counts[PATH_FULL] <= 2, counts  # the continuation, not piqp, follows the changes
+
+
+def fresh_copy(d: QpData) -> QpData:
+    c = QpData(d.h, d.g, d.xl, d.xu)
+    c.f[:], c.lo[:], c.hi[:] = d.f, d.lo, d.hi
+    return c
+
+
+def test_continuation_at_a_degenerate_vertex() -> None:
+    """More rows active at the optimum than variables (three lines through one point, and
+    a row repeated): the swap rule or the backend still ends in the certified optimum."""
+    h = np.eye(2)
+    g = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0], [1.0, 1.0]])
+    d = QpData(h, g, np.full(2, -5.0), np.full(2, 5.0))
+    d.lo[:] = -np.inf
+    d.hi[:] = [1.0, 1.0, 2.0, 2.0]
+    w = WarmStartSolver(PiqpSolver(max_iter=100))
+    w.setup(d)
+    for f in ([0.0, 0.0], [-3.0, -3.0], [-3.0, 0.5], [-3.0, -3.0], [0.0, 0.0], [-3.0, -3.0]):
+        d.f[:] = f
+        assert w.solve() == SOLVED
+        expect = np.minimum(-np.array(f), 1.0)
+        assert np.abs(w.x - expect).max() < 1e-9, (f, w.x, PATH_NAMES[w.path])
+        assert w.path != PATH_INEXACT
+
+
+def test_continuation_cap_reached_falls_back_to_piqp() -> None:
+    """``max_changes = 0``: an active-set change goes to piqp, polished and certified."""
+    rng = np.random.default_rng(2)
+    d = _random_qp(rng, 4, 6)
+    dq = fresh_copy(d)
+    w, ref = WarmStartSolver(PiqpSolver(max_iter=100), max_changes=0), DaqpSolver()
+    w.setup(d)
+    ref.setup(dq)
+    d.f[:] = dq.f[:] = [0.0, 0.0, 0.0, 0.0]
+    assert w.solve() == SOLVED and w.path == PATH_WARM  # the unconstrained optimum, x = 0
+    d.f[:] = dq.f[:] = [30.0, -20.0, 10.0, 5.0]  # far outside: several rows become active
+    assert w.solve() == SOLVED and ref.solve() == SOLVED
+    assert w.path == PATH_FULL and w.iterations > 0  # piqp's iterations
+    assert np.abs(w.x - ref.x).max() < 1e-7
+    assert w.solve() == SOLVED and w.path == PATH_WARM  # the polished set is kept
+
+
+def test_polish_failure_is_inexact_not_solved_exactly() -> None:
+    """The backend says solved but no active set read off its answer certifies (and the
+    continuation may not change any): the outcome is the ``inexact`` path, the backend's
+    answer is returned as it is (the warm start keeps its previous set)."""
+    d = QpData(np.eye(2), np.array([[1.0, 1.0]]), np.full(2, -5.0), np.full(2, 5.0))
+    d.lo[:] = -np.inf
+    d.hi[:] = 1.0
+    w = WarmStartSolver(_Fixed(), max_changes=0)
+    w.setup(d)
+    d.f[:] = [-3.0, -3.0]  # optimum (0.5, 0.5) on the row; the backend says (0, 0)
+    assert w.solve() == SOLVED
+    assert w.path == PATH_INEXACT and np.all(w.x == 0.0) and w.iterations == 7
+    w2 = WarmStartSolver(_Fixed())  # with the continuation, the backend is not needed
+    d2 = fresh_copy(d)
+    w2.setup(d2)
+    assert w2.solve() == SOLVED and w2.path == PATH_CONTINUED
+    assert np.abs(w2.x - 0.5).max() < 1e-12
+
+
+def test_certificate_checks_the_kkt_residual() -> None:
+    """A factor whose solution is feasible with the right signs but not stationary is
+    rejected (a corrupted KKT inverse), and so is one made for an ill-posed set."""
+    rng = np.random.default_rng(3)
+    d = _random_qp(rng, 4, 6)
+    w = WarmStartSolver(PiqpSolver(max_iter=100))
+    w.setup(d)
+    d.f[:] = 0.1
+    assert w.solve() == SOLVED and w.path == PATH_WARM
+    e = w._current
+    assert e is not None and w._try(e) and w._stationary(e)
+    e.kinv[:4, :4] *= 1.0 + 1e-6  # still feasible, multipliers still fine
+    assert w._try(e) and not w._stationary(e)
+    # the residual of a factor is measured when it is made: nearly dependent rows fail it
+    bad = w._make(np.array([4, 5]), np.array([[1e17, 0.0], [0.0, 1.0]]))
+    assert bad is None

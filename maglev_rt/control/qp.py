@@ -19,12 +19,13 @@ active set ``W``::
     [H    A_W'] [x  ]   [-f ]
     [A_W  0   ] [lam] = [b_W]
 
-and accepts ``x`` only if every inequality holds and every multiplier has the sign of
-its bound (``lam >= 0`` on an upper bound, ``<= 0`` on a lower one): then it *is* the
-optimum. Otherwise the backend runs; its active set is read off the solution, and the
-answer is *polished* by the same KKT solve (so warm and full paths both return the
-exact optimum to rounding). The KKT inverse of each active set met is computed once
-and cached, so a steady-state step is two small matrix-vector products in place.
+and accepts ``x`` only if every inequality holds, every multiplier has the sign of its
+bound (``lam >= 0`` on an upper bound, ``<= 0`` on a lower one) and the KKT residual is at
+rounding level: then it *is* the optimum (path ``warm``). Otherwise active-set iterations
+continue from ``W`` (path ``continued``); if they do not certify within their cap, the
+backend runs and its answer is polished by the same certificate (``full``), or returned
+uncertified (``inexact``). The factors of each active set met are made once and cached, so
+a steady-state step is two small matrix-vector products in place.
 """
 
 from __future__ import annotations
@@ -52,8 +53,11 @@ PATH_WARM = 0
 PATH_FULL = 1
 PATH_FALLBACK = 2  # set by the deadline monitor, never by a solver
 PATH_UNCONSTRAINED = 3
+PATH_CONTINUED = 4  # the warm start's active-set continuation certified the optimum
+PATH_INEXACT = 5  # the backend solved but nothing certified its answer (see WarmStartSolver)
 PATH_NAMES = {PATH_WARM: "warm", PATH_FULL: "full", PATH_FALLBACK: "fallback",
-              PATH_UNCONSTRAINED: "unconstrained"}
+              PATH_UNCONSTRAINED: "unconstrained", PATH_CONTINUED: "continued",
+              PATH_INEXACT: "inexact"}
 
 #: Backend names accepted by :func:`make_solver`.
 SOLVER_CHOICES = ("piqp", "daqp")
@@ -247,58 +251,90 @@ class DaqpSolver(QpSolver):
         return FAILED
 
 
-class _ActiveSet:
-    """Precomputed KKT inverse for one active set: rows of the one-sided stack ``S x <= b``.
+_MISSING: Any = object()
 
-    Attributes are preallocated, views included, so a solve with it allocates nothing.
+
+class _ActiveSet:
+    """One active set ``W`` (rows of the one-sided stack ``S x <= b``) and its factors.
+
+    ``minv`` is ``(S_W H^-1 S_W')^-1`` (the range-space factor, updated per added or
+    dropped row from the neighbouring set's, never inverted from scratch on the
+    continuation), ``kinv`` the inverse of the KKT matrix assembled from it, and
+    ``resid`` the measured relative KKT residual ``||K kinv - I||_inf`` of that inverse.
+    Everything is preallocated, views included, so a solve with it allocates nothing.
     """
 
-    __slots__ = ("idx", "kinv", "lam", "rhs", "rhs_b", "rhs_f", "sol", "x")
+    __slots__ = ("abs_hs", "hs", "idx", "kinv", "lam", "minv", "nbr", "resid", "rhs", "rhs_b",
+                 "rhs_f", "sol", "x")
 
-    def __init__(self, h: FloatArray, s_all: FloatArray, rows: NDArray[np.intp]) -> None:
-        n = h.shape[0]
-        k = rows.size
-        kkt = np.zeros((n + k, n + k))
-        kkt[:n, :n] = h
-        kkt[:n, n:] = s_all[rows].T
-        kkt[n:, :n] = s_all[rows]
-        self.kinv = np.linalg.inv(kkt)
+    def __init__(self, rows: NDArray[np.intp], minv: FloatArray, kinv: FloatArray,
+                 resid: float, hs: FloatArray) -> None:
+        n = kinv.shape[0] - rows.size
         self.idx = rows
-        self.rhs = np.zeros(n + k)
-        self.sol = np.zeros(n + k)
+        self.minv = minv
+        self.kinv = kinv
+        self.resid = resid
+        self.hs = hs  # [H, S_W'], (n, n + k): the stationarity residual is hs @ sol + f
+        self.abs_hs = np.abs(hs)
+        #: neighbours met by the continuation: +(j+1) row j added, -(j+1) row j dropped
+        self.nbr: dict[int, _ActiveSet | None] = {}
+        self.rhs = np.zeros(kinv.shape[0])
+        self.sol = np.zeros(kinv.shape[0])
         self.rhs_f, self.rhs_b = self.rhs[:n], self.rhs[n:]
         self.x, self.lam = self.sol[:n], self.sol[n:]
 
 
 class WarmStartSolver(QpSolver):
-    """Exact warm start around any backend: previous active set first, backend if not optimal.
+    """Exact warm start around any backend: previous active set, continuation, backend.
 
     Every constraint, box and rows alike, is written one-sided: ``S x <= b`` with
     ``S = [I; G; -I; -G]`` and ``b = [xu; hi; -xl; -lo]`` (infinite entries never bind). An
-    active set is a set of rows of ``S``; its KKT solution is the optimum iff ``S x <= b``
-    holds and every multiplier is ``>= 0``. A steady-state step is then about ten numpy
-    calls on preallocated arrays.
+    active set ``W`` is a set of rows of ``S``; its KKT solution is *the* optimum iff
+    (certificate) ``S x <= b + primal_tol``, every multiplier is ``>= -dual_tol`` and the KKT
+    residual is at rounding level (``||K_W kinv_W - I||_inf <= kkt_rtol``, measured once per
+    active set; on the continuation and the backend's polish also the stationarity residual
+    ``||H x + f + S_W' lam||_inf`` of the step itself, relative to the largest of its terms, so
+    the multipliers of the slack, which reach the slack weight 1e4, are judged at their own
+    scale).
+
+    Paths, in order, each ending in the same certificate:
+
+    1. ``warm``: the previous optimal active set is certified (about ten numpy calls).
+    2. ``continued``: it is not; primal-dual active-set iterations from it: drop the most
+       negative multiplier, else add the most violated row, on the range-space factor
+       ``(S_W H^-1 S_W')^-1`` updated per change from ``H^-1`` and ``S H^-1 S'`` computed at
+       setup (a change costs a bordering or a rank-one downdate, no inverse), at most
+       ``max_changes`` changes.
+    3. ``full``: the continuation failed (cap reached, a dependent row: degenerate, or no
+       previous set); the backend solves from scratch and its answer is polished: the
+       active set read off it (tolerance ladder) is certified, or continued from.
+    4. ``inexact``: nothing certified; the backend's answer (within the backend's own
+       tolerances, not certified) is returned with ``SOLVED``.
 
     Parameters
     ----------
-    backend : the solver run when the previous active set is not optimal.
+    backend : the solver run when the continuation does not certify.
     primal_tol : allowed violation of ``S x <= b`` for acceptance (absolute; the problem's
         variables and bounds are volts).
     dual_tol : allowed negative multiplier.
+    kkt_rtol : allowed relative KKT residual.
     active_tols : distances to a bound under which a backend solution's row is taken as
-        active (relative to ``1 + |bound|``), tried in turn until the KKT check accepts one.
-    cache_size : active sets whose KKT inverse is kept.
+        active (relative to ``1 + |bound|``), tried in turn until the certificate accepts one.
+    max_changes : cap on the continuation's active-set changes (``None``: ``2 n + 2``).
+    cache_size : active sets whose factors are kept.
     """
 
     def __init__(self, backend: QpSolver, primal_tol: float = 1e-8, dual_tol: float = 1e-9,
-                 active_tols: tuple[float, ...] = (1e-6, 1e-4, 1e-3),
-                 cache_size: int = 256) -> None:
+                 kkt_rtol: float = 1e-9, active_tols: tuple[float, ...] = (1e-6, 1e-4, 1e-3),
+                 max_changes: int | None = None, cache_size: int = 256) -> None:
         super().__init__()
         self.backend = backend
         self.name = f"warm+{backend.name}"
         self.primal_tol = primal_tol
         self.dual_tol = dual_tol
+        self.kkt_rtol = kkt_rtol
         self.active_tols = active_tols
+        self.max_changes = max_changes
         self.cache_size = cache_size
         self._cache: dict[bytes, _ActiveSet | None] = {}
         self._current: _ActiveSet | None = None
@@ -308,6 +344,7 @@ class WarmStartSolver(QpSolver):
         n, m = data.n, data.m
         na = n + m
         self._na = na
+        self._cap = 2 * n + 2 if self.max_changes is None else self.max_changes
         a_all = np.vstack([np.eye(n), data.g])
         self._s = np.vstack([a_all, -a_all])
         self._b = np.empty(2 * na)
@@ -316,6 +353,18 @@ class WarmStartSolver(QpSolver):
         self._b_hi = self._b[n:na]  # views refreshed in place every solve
         self._b_lo = self._b[na + n:]
         self._sx = np.empty(2 * na)
+        # factors for the continuation, once: H^-1, S H^-1 and the Gram S H^-1 S' of the
+        # two-sided rows (the one-sided stack's is the same up to the rows' signs)
+        self._hinv = np.linalg.solve(data.h, np.eye(n))
+        self._hinv = 0.5 * (self._hinv + self._hinv.T)
+        self._sh = self._s @ self._hinv
+        self._gram = a_all @ self._hinv @ a_all.T
+        self._sign = np.concatenate([np.ones(na), -np.ones(na)])
+        self._base = np.concatenate([np.arange(na), np.arange(na)])
+        self._resid = np.empty(n)
+        self._tmp = np.empty(n)
+        self._tmp2 = np.empty(n)
+        self._cache.clear()
         self._empty = self._entry(np.zeros(0, dtype=np.intp))
         self._current = self._empty
 
@@ -324,29 +373,116 @@ class WarmStartSolver(QpSolver):
         if self.data is not None:
             self._current = self._empty
 
-    def _entry(self, rows: NDArray[np.intp]) -> _ActiveSet | None:
+    # ------------------------------------------------------------- factors
+    def _gram_rows(self, rows: NDArray[np.intp], cols: NDArray[np.intp]) -> FloatArray:
+        """``(S H^-1 S')[rows][:, cols]`` from the two-sided Gram and the rows' signs."""
+        g = self._gram[np.ix_(self._base[rows], self._base[cols])]
+        return g * np.outer(self._sign[rows], self._sign[cols])
+
+    def _make(self, rows: NDArray[np.intp], minv: FloatArray) -> _ActiveSet | None:
+        """Assemble ``kinv`` from ``minv`` (no inverse) and measure its KKT residual."""
+        assert self.data is not None
+        h = self.data.h
+        n, k = h.shape[0], rows.size
+        shw = self._sh[rows]  # S_W H^-1, (k, n)
+        t = shw.T @ minv
+        kinv = np.empty((n + k, n + k))
+        kinv[:n, :n] = self._hinv - t @ shw
+        kinv[:n, n:] = t
+        kinv[n:, :n] = t.T
+        kinv[n:, n:] = -minv
+        kkt = np.zeros((n + k, n + k))
+        kkt[:n, :n] = h
+        kkt[:n, n:] = self._s[rows].T
+        kkt[n:, :n] = self._s[rows]
+        eye = np.eye(n + k)
+        # one Newton-Schulz refinement: the range-space form loses accuracy to the
+        # cancellation of H^-1 f against S_W' lam (the slack's weight is 1e4); this
+        # squares the error (two small products)
+        kinv = kinv - kinv @ (kkt @ kinv - eye)
+        resid = float(np.abs(kkt @ kinv - eye).sum(axis=1).max())
+        if not resid <= self.kkt_rtol:  # also NaN
+            return None
+        return _ActiveSet(rows, -kinv[n:, n:], kinv, resid, kkt[:n].copy())
+
+    def _entry(self, rows: NDArray[np.intp], minv: FloatArray | None = None) -> _ActiveSet | None:
+        """The cached entry of ``rows`` (sorted), made from ``minv`` or from scratch."""
         key = rows.tobytes()
         if key in self._cache:
             return self._cache[key]
-        assert self.data is not None
-        entry: _ActiveSet | None
+        entry: _ActiveSet | None = None
         try:
-            entry = _ActiveSet(self.data.h, self._s, rows)
-            if not np.all(np.isfinite(entry.kinv)):
-                entry = None
+            if minv is None:  # from scratch: the backstop's polish only
+                gw = self._gram_rows(rows, rows)
+                mi: FloatArray = (np.asarray(np.linalg.solve(gw, np.eye(rows.size)), dtype=float)
+                                  if rows.size else gw)
+            else:
+                mi = minv
+            if np.all(np.isfinite(mi)):
+                entry = self._make(rows, mi)
         except np.linalg.LinAlgError:
             entry = None
         if len(self._cache) >= self.cache_size:
+            for e in self._cache.values():
+                if e is not None:
+                    e.nbr.clear()
             self._cache.clear()
         self._cache[key] = entry
         return entry
 
+    def _added(self, e: _ActiveSet, j: int) -> _ActiveSet | None:
+        """``W + {j}`` by bordering ``minv``.
+
+        If row ``j`` depends on ``W`` (``s_j = S_W' r``; always so when ``W`` has ``n``
+        rows), the dual step's rule swaps: drop the row ``i`` of ``W`` with the smallest
+        ``lam_i / r_i`` over ``r_i > 0`` (the first multiplier the step would bring to 0),
+        then add ``j``; ``None`` if no ``r_i > 0`` (the rows then admit no feasible point).
+        """
+        k = e.idx.size
+        rows = np.append(e.idx, j)
+        order = np.argsort(rows, kind="stable")
+        key = rows[order].tobytes()
+        if key in self._cache:
+            return self._cache[key]
+        jj = np.array([j])
+        g = self._gram_rows(e.idx, jj)[:, 0]
+        gamma = float(self._gram[self._base[j], self._base[j]])
+        u = e.minv @ g  # r: the coefficients of s_j on S_W when dependent
+        piv = gamma - float(g @ u)
+        if k >= e.x.size or not piv > 1e-10 * gamma:
+            pos = np.flatnonzero(u > 1e-12 * max(1.0, float(np.abs(u).max())))
+            if pos.size == 0:
+                return None
+            i = int(pos[np.argmin(np.maximum(e.lam[pos], 0.0) / u[pos])])
+            smaller = self._dropped(e, i)
+            if smaller is None or smaller.idx.size >= k:
+                return None
+            return self._added(smaller, j)
+        minv = np.empty((k + 1, k + 1))
+        minv[:k, :k] = e.minv + np.outer(u, u) / piv
+        minv[:k, k] = minv[k, :k] = -u / piv
+        minv[k, k] = 1.0 / piv
+        return self._entry(rows[order], minv[np.ix_(order, order)])
+
+    def _dropped(self, e: _ActiveSet, p: int) -> _ActiveSet | None:
+        """``W - {W[p]}`` by a rank-one downdate of ``minv``."""
+        keep = np.delete(np.arange(e.idx.size), p)
+        rows = e.idx[keep]
+        key = rows.tobytes()
+        if key in self._cache:
+            return self._cache[key]
+        mi = e.minv
+        minv = mi[np.ix_(keep, keep)] - np.outer(mi[keep, p], mi[p, keep]) / mi[p, p]
+        return self._entry(rows, minv)
+
+    # --------------------------------------------------------- certificate
     def _try(self, entry: _ActiveSet) -> bool:
-        """KKT-solve ``entry``'s active set; True (and ``x`` set) iff it is the optimum."""
+        """KKT-solve ``entry``'s active set; True (and ``x`` set) iff it is the optimum
+        (the entry's KKT residual was measured when it was made)."""
         d = self.data
         assert d is not None
         np.negative(d.f, out=entry.rhs_f)
-        np.take(self._b, entry.idx, out=entry.rhs_b, mode="clip")  # clip: no index buffer
+        self._b.take(entry.idx, out=entry.rhs_b, mode="clip")  # clip: no index buffer
         np.dot(entry.kinv, entry.rhs, out=entry.sol)
         sx = self._sx
         np.dot(self._s, entry.x, out=sx)
@@ -360,9 +496,96 @@ class WarmStartSolver(QpSolver):
         np.copyto(self.x, entry.x)
         return True
 
+    def _stationary(self, entry: _ActiveSet) -> bool:
+        """Stationarity of the step's KKT solution, componentwise:
+        ``|H x + f + S_W' lam| <= kkt_rtol * (1 + |H| |x| + |f| + |S_W'| |lam|)`` (the scale of
+        each component's own terms: the slack's multipliers reach the slack weight 1e4)."""
+        d = self.data
+        assert d is not None
+        r, t = self._resid, self._tmp
+        sol = entry.sol
+        np.dot(entry.hs, sol, out=r)
+        np.add(r, d.f, out=r)
+        np.abs(r, out=r)
+        np.abs(sol, out=entry.rhs)  # rhs is rebuilt by the next solve with this entry
+        np.dot(entry.abs_hs, entry.rhs, out=t)
+        np.abs(d.f, out=self._tmp2)
+        np.add(t, self._tmp2, out=t)
+        t += 1.0
+        t *= self.kkt_rtol
+        np.subtract(r, t, out=r)
+        return bool(r[r.argmax()] <= 0.0)
+
+    def _continue(self, entry: _ActiveSet | None, tried: bool = False) -> _ActiveSet | None:
+        """Active-set iterations from ``entry`` until the certificate holds (then ``x`` is
+        set and the certified entry returned), at most ``max_changes`` changes.
+
+        ``tried``: :meth:`_try` has just failed on ``entry`` (its solution and row
+        residuals are still in place).
+        """
+        self.iterations = 0
+        while entry is not None:
+            if not tried and self._try(entry):
+                return entry if self._stationary(entry) else None
+            tried = False
+            if self.iterations >= self._cap:
+                return None
+            self.iterations += 1
+            lam = entry.lam
+            p = int(lam.argmin()) if entry.idx.size else -1
+            if p >= 0 and lam[p] < -self.dual_tol:
+                key = -1 - int(entry.idx[p])
+                nxt = entry.nbr.get(key, _MISSING)
+                if nxt is _MISSING:
+                    nxt = entry.nbr[key] = self._dropped(entry, p)
+            else:
+                j = int(self._sx.argmax())
+                nxt = entry.nbr.get(j + 1, _MISSING)
+                if nxt is _MISSING:
+                    nxt = entry.nbr[j + 1] = self._added(entry, j)
+            entry = nxt
+        return None
+
+    def _solve(self) -> int:
+        d = self.data
+        assert d is not None
+        np.copyto(self._b_hi, d.hi)
+        np.negative(d.lo, out=self._b_lo)
+        entry = self._current
+        if entry is not None and self._try(entry):
+            self.path = PATH_WARM
+            self.iterations = 0
+            return SOLVED
+        found = (self._continue(entry, tried=True) if entry is not None
+                 else self._continue(self._empty))
+        if found is not None:
+            self._current = found
+            self.path = PATH_CONTINUED
+            return SOLVED
+        status = self.backend.solve()
+        self.iterations = self.backend.iterations
+        if status != SOLVED:
+            return status
+        # Polish to the exact optimum: read the active set off the backend's answer, with
+        # a tolerance ladder (an interior-point answer may sit ~1e-5 off a bound on an
+        # ill-conditioned problem), and continue from it if it is not quite right; the
+        # certificate decides, so a wrong guess only costs time.
+        iters = self.iterations
+        for tol in self.active_tols:
+            cand = self._entry(self._active_from(self.backend.x, tol))
+            found = self._continue(cand)
+            if found is not None:
+                self._current = found
+                self.iterations = iters
+                return SOLVED
+        self.iterations = iters
+        np.copyto(self.x, self.backend.x)
+        self.path = PATH_INEXACT
+        return SOLVED
+
     def _active_from(self, x: FloatArray, tol: float) -> NDArray[np.intp]:
         """Rows of ``S`` within ``tol`` of their bound at ``x``, kept linearly independent
-        (greedy Gram-Schmidt; at most ``n`` rows)."""
+        (greedy Gram-Schmidt; at most ``n`` rows), sorted."""
         finite = np.isfinite(self._b)
         b = np.where(finite, self._b, 0.0)
         slack = b - self._s @ x
@@ -380,34 +603,7 @@ class WarmStartSolver(QpSolver):
                 rows.append(int(j))
                 if len(rows) == n:
                     break
-        return np.array(rows, dtype=np.intp)
-
-    def _solve(self) -> int:
-        d = self.data
-        assert d is not None
-        np.copyto(self._b_hi, d.hi)
-        np.negative(d.lo, out=self._b_lo)
-        entry = self._current
-        if entry is not None and self._try(entry):
-            self.path = PATH_WARM
-            self.iterations = 0
-            return SOLVED
-        status = self.backend.solve()
-        self.iterations = self.backend.iterations
-        if status != SOLVED:
-            return status
-        # Polish to the exact optimum: read the active set off the backend's answer, with
-        # a tolerance ladder (an interior-point answer may sit ~1e-5 off a bound on an
-        # ill-conditioned problem); the exact KKT check decides, so a wrong guess only
-        # costs time.
-        for tol in self.active_tols:
-            cand = self._entry(self._active_from(self.backend.x, tol))
-            if cand is not None and self._try(cand):
-                self._current = cand
-                return SOLVED
-        np.copyto(self.x, self.backend.x)
-        self._current = None
-        return SOLVED
+        return np.array(sorted(rows), dtype=np.intp)
 
 
 def make_solver(name: str, warm_start: bool = True, max_iter: int = 30) -> QpSolver:

@@ -24,7 +24,7 @@ COLUMNS: dict[str, type] = {
     "du_v": np.float64,         # written move u[k] - u[k-1]
     "du_cmd_v": np.float64,     # the controller's move (before the limits; 0 when none)
     "slack_v": np.float64,      # output-constraint slack of the QP
-    "qp_path": np.int8,         # qp.PATH_* (warm/full/fallback/unconstrained), -1 none
+    "qp_path": np.int8,         # qp.PATH_*: qp.PATH_NAMES, -1 none
     "qp_status": np.int8,       # qp status, -1 when no QP ran
     "qp_iters": np.int16,       # backend iterations
     "qp_us": np.float64,        # QP solve time

@@ -34,6 +34,7 @@ Entity path               Archetype            Content (stats column, unit)
 /timing/phases_us         Scalars (4/row)      read, estimate, control, write, us
 /timing/skipped           Scalars (points)     periods skipped before the cycle (overrun)
 /qp/path                  Scalars (points)     0 warm, 1 full, 2 fallback, 3 unconstrained,
+                                               4 continued, 5 inexact (not certified),
                                                -1 no controller ran
 /qp/status                Scalars (points)     QP status (1 solved), -1 none ran
 /qp/iters                 Scalars (points)     backend iterations
@@ -96,7 +97,7 @@ SERIES: tuple[tuple[str, tuple[str, ...], tuple[str, ...], bool], ...] = (
     ("/timing/phases_us", ("read_us", "estimate_us", "control_us", "write_us"),
      ("read, us", "estimate, us", "control, us", "write, us"), False),
     ("/timing/skipped", ("skipped",), ("skipped periods",), True),
-    ("/qp/path", ("qp_path",), ("QP path (0 warm 1 full 2 fallback 3 unconstrained)",), True),
+    ("/qp/path", ("qp_path",), ("QP path (0 warm 1 full 2 fallback 3 unconstrained 4 continued 5 inexact)",), True),
     ("/qp/status", ("qp_status",), ("QP status",), True),
     ("/qp/iters", ("qp_iters",), ("QP iterations",), True),
     ("/qp/slack_v", ("slack_v",), ("output slack, V",), False),
