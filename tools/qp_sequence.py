@@ -68,11 +68,19 @@ def run_overrides(noise: float, y_lim: float, u_range: tuple[float, float],
 
 
 def record_sequence(seconds_per_run: float) -> tuple[QpData, list[QpRecord]]:
-    """QPs from closed-loop virtual-time runs of the daemon (default config, 200 Hz)."""
+    """QPs from closed-loop virtual-time runs of the daemon (default config, 200 Hz).
+
+    The QPs are those of ``controller.prediction = "plain"`` (the moves as variables, as
+    recorded for every benchmark since a85120e, so that runs compare the same problems and
+    the variables read as moves and slack); the default conditioned formulation is a
+    change of variables of the same problems (``tests/test_mpc.py``).
+    """
     log: list[QpRecord] = []
     data: QpData | None = None
     for seed, (noise, y_lim, u_range, profile) in enumerate(RUNS):
-        cfg = with_overrides(Config(), run_overrides(noise, y_lim, u_range, profile, seed))
+        ov = run_overrides(noise, y_lim, u_range, profile, seed)
+        ov["controller.prediction"] = "plain"
+        cfg = with_overrides(Config(), ov)
         rec = Recorder(WarmStartSolver(PiqpSolver(max_iter=100)))
         s = build_session(cfg, "virtual", seconds_per_run, solver=rec)
         s.run()

@@ -356,6 +356,12 @@ class ControllerConfig:
     output_constraint: str = key("soft", "Predicted-output limits [y_min_v, y_max_v] in the QP:"
                                  " soft (exact penalty on a slack, never infeasible), hard, or"
                                  " off.", choices=("soft", "hard", "off"))
+    prediction: str = key("conditioned", "Variables of the condensed QP: conditioned (the"
+                          " unstable mode's amplitude at the end of the control horizon"
+                          " replaces the last move, so the Hessian stays well-conditioned at"
+                          " long horizons; the same optimum) or plain (the moves themselves,"
+                          " eq. 11 as printed; loses the optimum to rounding beyond N ~ 50).",
+                          choices=("conditioned", "plain"))
     y_min_v: float = key(-2.0, "Lowest predicted output allowed, V.")
     y_max_v: float = key(2.0, "Highest predicted output allowed, V.")
     slack_weight: float = key(1e4, "Exact-penalty weight of the output-limit slack (soft"

@@ -44,6 +44,7 @@ from maglev_rt.control.qp import SOLVED, QpData, QpSolver
 FloatArray = NDArray[np.float64]
 
 OUTPUT_CONSTRAINT_CHOICES = ("soft", "hard", "off")
+PREDICTION_CHOICES = ("conditioned", "plain")
 _SLACK_QUADRATIC = 1e-2  # V^-2; strict convexity, negligible beside the L1 weight
 
 
@@ -63,6 +64,9 @@ class MpcSettings:
     y_min_v, y_max_v : predicted-output limits in V (used unless ``output_constraint='off'``).
     output_constraint : ``"soft"`` (default), ``"hard"`` or ``"off"``.
     slack_weight : exact-penalty weight of the output slack, per V.
+    prediction : ``"conditioned"`` (default: the QP in the variables of
+        :func:`conditioned_prediction`, same optimum, well-conditioned at any horizon) or
+        ``"plain"`` (the moves ``dU`` themselves, eq. 11 as printed).
     """
 
     prediction_horizon: int = 20
@@ -76,6 +80,7 @@ class MpcSettings:
     y_max_v: float = 2.0
     output_constraint: str = "soft"
     slack_weight: float = 1e4
+    prediction: str = "conditioned"
 
     def validate(self) -> None:
         """Raise ``ValueError`` listing every inconsistent setting."""
@@ -99,6 +104,8 @@ class MpcSettings:
         if self.output_constraint not in OUTPUT_CONSTRAINT_CHOICES:
             p.append(f"output_constraint={self.output_constraint!r}: expected one of "
                      f"{OUTPUT_CONSTRAINT_CHOICES}")
+        if self.prediction not in PREDICTION_CHOICES:
+            p.append(f"prediction={self.prediction!r}: expected one of {PREDICTION_CHOICES}")
         if not self.slack_weight > 0.0:
             p.append(f"slack_weight={self.slack_weight} must be > 0")
         if p:
@@ -157,6 +164,98 @@ def condensed(a: FloatArray, b: FloatArray, c: FloatArray, n_pred: int,
     return p, q
 
 
+@dataclass(frozen=True)
+class Conditioned:
+    """The prediction in the conditioned variables ``v`` (see :func:`conditioned_prediction`).
+
+    Attributes
+    ----------
+    p : (N*ny, M) and q : (N*ny, nx): ``Yhat = p v + q xi`` (the rows of eq. 11's ``P``, ``Q``).
+    lv : (M, M) and lx : (M, nx): the moves, ``dU = lv v + lx xi``.
+    lam : the unstable eigenvalue; scale : ``omega = scale * w_M``.
+    """
+
+    p: FloatArray
+    q: FloatArray
+    lv: FloatArray
+    lx: FloatArray
+    lam: float
+    scale: float
+
+
+def conditioned_prediction(a: FloatArray, b: FloatArray, c: FloatArray, n_pred: int,
+                           n_ctrl: int) -> Conditioned | None:
+    """The condensed prediction in variables that keep its Hessian well-conditioned.
+
+    Why: after the control horizon the input is held, so the tail of the prediction is the
+    *open-loop* unstable plant: ``P``'s late rows grow like ``lam^(N-M)`` (``lam = e^(a T)``,
+    1.158 at 200 Hz), ``H = P'P`` reaches cond ~1e15 at N = 100 and the stored QP loses the
+    optimum to rounding. A pre-stabilising ``u = -K x + v`` only acts on the first ``M``
+    samples, where the moves are free; it leaves the held tail (hence ``H``) as it is. What
+    is ill-conditioned is one direction: the unstable mode's amplitude ``w_M = f' xi_M`` at
+    the end of the control horizon (``f`` its left eigenvector), which the tail weighs with
+    ``~lam^(2(N-M))``. So the variables are ``v = [du_0, ..., du_(M-2), omega]`` with
+    ``omega = scale * w_M``, ``scale = lam^(N-M) |C e| sqrt(sum_j lam^-2j)`` (the tail's own
+    gain, so that ``omega``'s column has norm ~1), and ``du_(M-1)`` follows from ``w_M``
+    (``f'B != 0``: the mode is controllable). The tail is propagated on the stable part
+    ``A_s = A - lam e f'`` plus ``lam^(k-M) e w_M`` exactly, so no entry grows: the same
+    optimum (a bijective affine change of variables, same cost and constraints), computed
+    from bounded numbers. cond(H) at M = 10: 2e3 at N = 50, 7e3 at N = 200 (plain: 1e7 and
+    8e18 without the slack).
+
+    Parameters
+    ----------
+    a : (nx, nx); b : (nx, 1); c : (ny, nx); n_pred : N; n_ctrl : M.
+
+    Returns
+    -------
+    The matrices, or ``None`` when there is nothing to condition or the construction does
+    not apply (no unstable eigenvalue, more than one, a complex one, or ``f'B = 0``): the
+    caller then uses the plain prediction.
+    """
+    nx = a.shape[0]
+    ev, right = np.linalg.eig(a)
+    unstable = np.flatnonzero(np.abs(ev) > 1.0 + 1e-9)
+    if unstable.size != 1 or abs(ev[unstable[0]].imag) > 0.0 or b.shape[1] != 1:
+        return None
+    lam = float(ev[unstable[0]].real)
+    e = np.real(right[:, unstable[0]])
+    evl, left = np.linalg.eig(a.T)
+    f = np.real(left[:, int(np.argmin(np.abs(evl - lam)))])
+    f = f / float(f @ e)
+    beta = float(f @ b[:, 0])
+    if not abs(beta) > 1e-12 * float(np.linalg.norm(f) * np.linalg.norm(b)):
+        return None
+    m, tail = n_ctrl, n_pred - n_ctrl
+    gain = float(np.linalg.norm(c @ e)) * float(np.sqrt(np.sum(lam ** (-2.0 * np.arange(tail)))))
+    scale = lam ** tail * (gain if gain > 0.0 else 1.0)
+    # du_(M-1) = (omega / scale - lam^M f' xi - sum_(i<M-1) lam^(M-1-i) beta du_i) / beta
+    lv = np.eye(m)
+    lx = np.zeros((m, nx))
+    lv[m - 1, :m - 1] = -lam ** np.arange(m - 1, 0, -1, dtype=float)
+    lv[m - 1, m - 1] = 1.0 / (scale * beta)
+    lx[m - 1] = -(lam ** m) * f / beta
+    ny = c.shape[0]
+    p = np.zeros((n_pred * ny, m))
+    q = np.zeros((n_pred * ny, nx))
+    sx, sv = np.eye(nx), np.zeros((nx, m))  # xi_k = sx xi + sv v
+    a_s = a - lam * np.outer(e, f)
+    ce = c @ e
+    apow = np.eye(nx)
+    for k in range(1, n_pred + 1):
+        rows = slice((k - 1) * ny, k * ny)
+        if k <= m:
+            sx = a @ sx + b @ lx[k - 1:k]
+            sv = a @ sv + b @ lv[k - 1:k]
+            q[rows], p[rows] = c @ sx, c @ sv
+        else:  # xi_k = A_s^(k-M) xi_M + lam^(k-M) e w_M, w_M = omega / scale
+            apow = a_s @ apow
+            q[rows] = c @ apow @ sx
+            p[rows] = c @ apow @ sv
+            p[rows, m - 1] += lam ** (k - m) / scale * ce
+    return Conditioned(p, q, lv, lx, lam, scale)
+
+
 class MpcController:
     """The paper's constrained MPC, one ``step`` per sample, allocation-free.
 
@@ -193,10 +292,22 @@ class MpcController:
             v = np.zeros((n_pred, n_pred))
             r_gain = np.ones(n_pred)
         self.p_a, self.q_a, self.v = p_a, q_a, v
-        self.p_y, self.q_y = p_a[::ny], q_a[::ny]  # rows of y predictions
-        hess = p_a.T @ p_a + settings.rho * np.eye(n_ctrl)
-        self.f_xi = p_a.T @ q_a  # f = f_xi xi + f_r r_dev
-        self.f_r = -p_a.T @ r_gain
+        # the QP's variables: dU itself (plain) or v with dU = l v + lx xi (conditioned)
+        self.conditioned = (conditioned_prediction(a, b, c, n_pred, n_ctrl)
+                            if settings.prediction == "conditioned" else None)
+        cp = self.conditioned
+        if cp is None:
+            p_v, q_v = p_a, q_a
+            self._l, self._lx = np.eye(n_ctrl), np.zeros((n_ctrl, a.shape[0]))
+        else:
+            p_v, q_v = cp.p, cp.q
+            self._l, self._lx = cp.lv, cp.lx
+        self.p_y, self.q_y = p_v[::ny], q_v[::ny]  # rows of y predictions
+        hess = p_v.T @ p_v + settings.rho * self._l.T @ self._l
+        self.f_xi = p_v.T @ q_v + settings.rho * self._l.T @ self._lx  # f = f_xi xi + f_r r_dev
+        self.f_r = -p_v.T @ r_gain
+        self._vbuf = np.zeros(n_ctrl)
+        self._dlx = np.zeros(n_ctrl)
         self._xi = np.zeros(a.shape[0])
         self._fdu = np.zeros(n_ctrl)
         self._fr = np.zeros(n_ctrl)
@@ -210,6 +321,7 @@ class MpcController:
         self.status = SOLVED
         self.solver = solver
         self.k_unc = np.linalg.solve(hess, np.eye(n_ctrl))  # H^-1, for the closed form
+        self.cond_h = float(np.linalg.cond(hess))
         self.soft = settings.output_constraint == "soft"
         self._use_u = settings.u_min_v is not None
         self._use_y = settings.output_constraint != "off"
@@ -224,9 +336,24 @@ class MpcController:
         h = np.zeros((n, n))
         h[:n_ctrl, :n_ctrl] = hess
         blocks = []
+        cp = self.conditioned
+        # conditioned: the last move is no variable; its rate limit is a row, and the input
+        # rows act on l v (+ lx xi, moved into their bounds each step)
+        self._du_row = cp is not None and s.du_max_v is not None
+        offsets = []
+        lo_base, hi_base = [], []
+        if self._du_row:
+            assert s.du_max_v is not None
+            blocks.append(np.hstack([self._l[-1:], np.zeros((1, n - n_ctrl))]))
+            offsets.append(self._lx[-1:])
+            lo_base.append(-s.du_max_v)
+            hi_base.append(s.du_max_v)
         if self._use_u:
-            blocks.append(np.hstack([np.tril(np.ones((n_ctrl, n_ctrl))),
-                                     np.zeros((n_ctrl, n - n_ctrl))]))
+            tri = np.tril(np.ones((n_ctrl, n_ctrl)))
+            blocks.append(np.hstack([tri @ self._l, np.zeros((n_ctrl, n - n_ctrl))]))
+            offsets.append(tri @ self._lx)
+            lo_base += [0.0] * n_ctrl
+            hi_base += [0.0] * n_ctrl
         if self._use_y:
             if self.soft:
                 h[n_ctrl, n_ctrl] = _SLACK_QUADRATIC
@@ -238,6 +365,8 @@ class MpcController:
         du = np.inf if s.du_max_v is None else s.du_max_v
         xl = np.full(n, -du)
         xu = np.full(n, du)
+        if cp is not None:
+            xl[n_ctrl - 1], xu[n_ctrl - 1] = -np.inf, np.inf  # omega
         if self.soft:
             xl[n_ctrl], xu[n_ctrl] = 0.0, np.inf
         self.qp = QpData(h, g, xl, xu)
@@ -246,10 +375,17 @@ class MpcController:
         # views into the per-step vectors, made once
         d = self.qp
         self._f_du = d.f[:n_ctrl]
-        row = 0
+        row = 1 if self._du_row else 0
+        n_off = row + (n_ctrl if self._use_u else 0)
+        self._shift = cp is not None and n_off > 0
+        if self._shift:
+            self._off = np.vstack(offsets)
+            self._offv = np.zeros(n_off)
+            self._lo_base, self._hi_base = np.array(lo_base), np.array(hi_base)
+            self._lo_c, self._hi_c = d.lo[:n_off], d.hi[:n_off]
         if self._use_u:
-            self._lo_u, self._hi_u = d.lo[:n_ctrl], d.hi[:n_ctrl]
-            row = n_ctrl
+            self._lo_u, self._hi_u = d.lo[row:row + n_ctrl], d.hi[row:row + n_ctrl]
+            row += n_ctrl
         if self._use_y:
             self._lo_y = d.lo[row:row + n_pred]
             if self.soft:  # [P 1] dU >= y_min - Q xi ; [P -1] dU <= y_max - Q xi
@@ -285,14 +421,31 @@ class MpcController:
             xi[3] = self.z
 
     def _fill_bounds(self, u_prev_v: float) -> None:
+        if self._shift:  # conditioned: [du_(M-1) row; input rows] move by their lx xi
+            np.dot(self._off, self._xi, out=self._offv)
+            np.subtract(self._lo_base, self._offv, out=self._lo_c)
+            np.subtract(self._hi_base, self._offv, out=self._hi_c)
         if self._use_u:
             assert self.settings.u_min_v is not None and self.settings.u_max_v is not None
-            self._lo_u.fill(self.settings.u_min_v - u_prev_v)
-            self._hi_u.fill(self.settings.u_max_v - u_prev_v)
+            if self._shift:
+                self._lo_u += self.settings.u_min_v - u_prev_v
+                self._hi_u += self.settings.u_max_v - u_prev_v
+            else:
+                self._lo_u.fill(self.settings.u_min_v - u_prev_v)
+                self._hi_u.fill(self.settings.u_max_v - u_prev_v)
         if self._use_y:
             np.dot(self.q_y, self._xi, out=self._qy)
             np.subtract(self._y_min_dev, self._qy, out=self._lo_y)
             np.subtract(self._y_max_dev, self._qy, out=self._hi_y)
+
+    def _moves(self, v: FloatArray) -> None:
+        """``plan_v`` from the QP's first ``M`` variables (``dU = l v + lx xi``)."""
+        if self.conditioned is None:
+            np.copyto(self.plan_v, v)
+        else:
+            np.dot(self._l, v, out=self.plan_v)
+            np.dot(self._lx, self._xi, out=self._dlx)
+            np.add(self.plan_v, self._dlx, out=self.plan_v)
 
     def _gradient(self, r_v: float, out: FloatArray) -> None:
         np.dot(self.f_xi, self._xi, out=out)
@@ -320,15 +473,16 @@ class MpcController:
         solver = self.solver
         if solver is None:
             self._gradient(r_v, self._fdu)
-            np.dot(self.k_unc, self._fdu, out=self.plan_v)
-            np.negative(self.plan_v, out=self.plan_v)
+            np.dot(self.k_unc, self._fdu, out=self._vbuf)
+            np.negative(self._vbuf, out=self._vbuf)
+            self._moves(self._vbuf)
             self.status = SOLVED
         else:
             self._gradient(r_v, self._f_du)
             self._fill_bounds(u_prev_v)
             self.status = solver.solve()
             if self.status == SOLVED:
-                np.copyto(self.plan_v, solver.x[:self.settings.control_horizon])
+                self._moves(solver.x[:self.settings.control_horizon])
                 self.slack_v = float(solver.x[-1]) if self.soft else 0.0
         if self.status == SOLVED:
             self._plan_pos = 0

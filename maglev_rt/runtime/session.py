@@ -62,6 +62,7 @@ def mpc_settings(cfg: Config, period_s: float) -> MpcSettings:
         y_max_v=c.y_max_v,
         output_constraint=c.output_constraint,
         slack_weight=c.slack_weight,
+        prediction=c.prediction,
     )
 
 
