@@ -449,3 +449,18 @@ def test_shipped_1khz_example_loads_and_tracks_in_virtual_time() -> None:
     for t_check, r_want in ((0.9, 0.0), (3.9, 0.2)):  # settled on each step of the profile
         i = int(np.searchsorted(t, t_check))
         assert r[i] == r_want and abs(y[i] - r_want) < 0.005
+
+
+@pytest.mark.parametrize(("text", "value"), [("true", True), ("false", False),
+                                              ('"auto"', "auto")])
+def test_sched_fifo_takes_true_false_or_auto(text: str, value: object) -> None:
+    assert parse_config(tomllib.loads(f"[loop]\nsched_fifo = {text}\n"), "x").loop.sched_fifo == value
+    assert Config().loop.sched_fifo == "auto"
+
+
+@pytest.mark.parametrize(("text", "msg"), [
+    ('"yes"', 'loop.sched_fifo = "yes": must be true, false or "auto"'),
+    ('"true"', '(write true or false without quotes)'),
+    ("1", 'expected true, false or "auto", got an integer')])
+def test_sched_fifo_bad_values_are_refused(text: str, msg: str) -> None:
+    assert any(msg in line for line in lines_of(f"[loop]\nsched_fifo = {text}\n"))

@@ -67,3 +67,39 @@ def test_virtual_clock_jumps_and_never_goes_back() -> None:
 def test_unknown_wake_strategy_is_refused() -> None:
     with pytest.raises(ValueError, match="sleep-spin"):
         RealClock("busy")
+
+
+def _fifo_child(value: str, drop_to_nobody: bool) -> str:
+    drop = "os.setgid(65534); os.setuid(65534)\n" if drop_to_nobody else ""
+    code = ("import os\n"
+            "from maglev_rt.runtime.rt import apply_realtime\n"  # imported before dropping
+            + drop
+            + f"r = apply_realtime(sched_fifo={value}, fifo_priority=10)\n"
+            "print('FIFO' if os.sched_getscheduler(0) == os.SCHED_FIFO else 'OTHER')\n"
+            "print(len(r.warnings)); print(*r.warnings, sep='\\n')\n")
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=30, cwd=os.getcwd()).stdout
+
+
+def test_sched_fifo_auto_when_permitted() -> None:
+    """``"auto"`` (the default) switches to SCHED_FIFO where permitted, silently."""
+    out = _fifo_child('"auto"', False).splitlines()
+    if out[0] == "OTHER":  # this machine does not permit it (no root / CAP_SYS_NICE)
+        assert out[1] == "1" and 'loop.sched_fifo = "auto"' in out[2]
+    else:
+        assert out[:2] == ["FIFO", "0"]
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="needs root to drop to an unprivileged user")
+def test_sched_fifo_auto_not_permitted_warns_once_and_uses_the_normal_scheduler() -> None:
+    out = _fifo_child('"auto"', True).splitlines()
+    assert out[0] == "OTHER" and out[1] == "1", out
+    assert 'loop.sched_fifo = "auto": SCHED_FIFO not permitted' in out[2]
+    assert "running under the normal scheduler" in out[2]
+    off = _fifo_child("False", True).splitlines()
+    assert off[:2] == ["OTHER", "0"]  # false: not even tried
+
+
+def test_sched_fifo_rejects_other_values() -> None:
+    with pytest.raises(ValueError, match="sched_fifo"):
+        apply_realtime(sched_fifo="yes")

@@ -38,7 +38,7 @@ from tools.bench_solvers import PROFILE
 STAGES = ("read_us", "estimate_us", "control_us", "write_us", "compute_us", "qp_us")
 
 
-def bench_config(rate_hz: int, wake: str = "sleep-spin", fifo: bool = False,
+def bench_config(rate_hz: int, wake: str = "sleep-spin", fifo: bool | str = "auto",
                  extra: dict[str, Any] | None = None) -> Config:
     """The daemon's default configuration at ``rate_hz``, driven hard, 0.01 V sensor noise.
 
@@ -50,7 +50,10 @@ def bench_config(rate_hz: int, wake: str = "sleep-spin", fifo: bool = False,
     sphere is lost on a 0.2 V step even with the true state and without the rate
     constraint; the numerical derivative also amplifies the noise 5x more at 1 ms. So 1 kHz
     runs use N=50, M=10 (a 50 ms horizon), the Kalman filter and the default +-0.2 V
-    profile (the 0.85 V reversals need N=100 at 1 kHz).
+    profile (the 0.85 V reversals need N=100 at 1 kHz). This is ``docs/examples/1khz.toml``
+    (with the default solver) plus the bench's noise and profile.
+
+    ``fifo``: ``loop.sched_fifo`` (the default ``"auto"``: SCHED_FIFO where permitted).
     """
     ov: dict[str, Any] = {"hal.sim.noise_std_v": 0.01, "loop.wake": wake,
                           "loop.sched_fifo": fifo, "safety.landing_timeout_s": 0.5,
@@ -103,7 +106,7 @@ def cycle_table(session: Session, running_only: bool = True) -> dict[str, Any]:
     return out
 
 
-def loop_run(rate_hz: int, wake: str, seconds: float, fifo: bool = False,
+def loop_run(rate_hz: int, wake: str, seconds: float, fifo: bool | str = "auto",
              telemetry: bool = True, extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """The daemon's loop on the real clock for ``seconds`` of wall time.
 
@@ -202,13 +205,16 @@ def hist_pct(hist: NDArray[np.int64], mx: float) -> dict[str, float]:
 
 
 #: The alternatives measured at each rate: (key, kind, options). The first loop entry is
-#: the daemon's default (sleep-spin, normal scheduler, telemetry on).
+#: the daemon's default (sleep-spin, ``sched_fifo = "auto"``: SCHED_FIFO where permitted,
+#: telemetry on); ``+fifo`` asks for SCHED_FIFO explicitly (true), ``+other`` forces the
+#: normal scheduler (false: the default before ``"auto"``).
 ALTERNATIVES: list[tuple[str, str, dict[str, Any]]] = [
     ("cyclictest", "ct", {"priority": 50}),
     ("cyclictest_other", "ct", {"priority": None}),
     ("sleep-spin", "loop", {"wake": "sleep-spin"}),
     ("sleep", "loop", {"wake": "sleep"}),
     ("sleep-spin+fifo", "loop", {"wake": "sleep-spin", "fifo": True}),
+    ("sleep-spin+other", "loop", {"wake": "sleep-spin", "fifo": False}),
     ("sleep-spin-no-telemetry", "loop", {"wake": "sleep-spin", "telemetry": False}),
     ("sleep-spin+daqp", "loop", {"wake": "sleep-spin", "extra": {
         "controller.solver": "daqp", "controller.warm_start": False}}),
@@ -237,7 +243,7 @@ def floor_rounds(rate_hz: int, seconds: dict[str, float], rounds: int,
                 pool[key]["runs"].append(cyclictest_run(period_us, sec, opt["priority"]))
             else:
                 pool[key]["runs"].append(loop_run(rate_hz, opt["wake"], sec,
-                                                  opt.get("fifo", False),
+                                                  opt.get("fifo", "auto"),
                                                   opt.get("telemetry", True),
                                                   opt.get("extra")))
     out: dict[str, Any] = {"loop": {}, "cyclictest": {}}

@@ -129,7 +129,14 @@ _TYPE_NOUN = {bool: "a boolean (true or false)", int: "an integer", float: "a nu
 _TYPE_PLURAL = {bool: "booleans", int: "integers", float: "numbers", str: "strings"}
 
 
+def _bool_or_choice(tp: Any) -> bool:
+    """``bool | str``: a boolean, or one of the key's string ``choices`` (e.g. "auto")."""
+    return set(typing.get_args(tp)) == {bool, str}
+
+
 def _noun(tp: Any) -> str:
+    if _bool_or_choice(tp):
+        return "true, false or a string"
     item = _item_type(tp)
     if item is not None:
         return "an array of tables" if _is_schema(item) else f"an array of {_TYPE_PLURAL[item]}"
@@ -281,6 +288,19 @@ def _in_bounds(v: float, s: KeySpec) -> bool:
 
 
 def _parse_scalar(tp: Any, raw: Any, path: str, spec: KeySpec, out: list[ConfigProblem]) -> Any:
+    if _bool_or_choice(tp):
+        if isinstance(raw, bool):
+            return raw
+        listed = "true, false or " + ", ".join(f'"{c}"' for c in spec.choices)
+        if not isinstance(raw, str):
+            out.append(_problem(path, raw, listed, f"expected {listed}, got {_got(raw)}"))
+            return _BAD
+        if raw not in spec.choices:
+            hint = " (write true or false without quotes)" if raw.lower() in ("true", "false") \
+                else ""
+            out.append(_problem(path, raw, listed, f"must be {listed}{hint}"))
+            return _BAD
+        return raw
     number = isinstance(raw, (int, float)) and not isinstance(raw, bool)
     ok = {bool: isinstance(raw, bool), int: isinstance(raw, int) and not isinstance(raw, bool),
           float: number, str: isinstance(raw, str)}[tp]
@@ -402,7 +422,8 @@ def _literal(v: Any) -> str:
 def _doc_lines(spec: KeySpec, tp: Any) -> list[str]:
     text = spec.doc
     if spec.choices:
-        text += " One of: " + " | ".join(f'"{c}"' for c in spec.choices) + "."
+        text += " One of: " + " | ".join((["true", "false"] if _bool_or_choice(tp) else [])
+                                         + [f'"{c}"' for c in spec.choices]) + "."
     bounds = spec.bounds_text().replace(" ", "\0")  # keep "<= 1" on one line
     if bounds:
         text += f" {'Each entry must' if _item_type(tp) else 'Must'} be {bounds}."

@@ -406,8 +406,11 @@ class LoopConfig:
                         " s (< period_s).", ge=0)
     timer_slack_ns: int = key(1, "Timer slack of the control thread (PR_SET_TIMERSLACK), ns;"
                               " 0 leaves the system default.", ge=0)
-    sched_fifo: bool = key(False, "Run the control thread under SCHED_FIFO (needs"
-                           " CAP_SYS_NICE).")
+    sched_fifo: bool | str = key("auto", "Run the control thread under SCHED_FIFO: \"auto\""
+                                 " when permitted (root, CAP_SYS_NICE or an rtprio limit),"
+                                 " else one warning and the normal scheduler; true: the"
+                                 " same, asked for explicitly; false: the normal scheduler.",
+                                 choices=("auto",))
     fifo_priority: int = key(50, "SCHED_FIFO priority.", ge=1, le=99)
     cpu_affinity: tuple[int, ...] = key((), "CPUs to pin the daemon to, e.g. [1]; [] leaves"
                                         " the affinity as it is.", ge=0, check=_unique)

@@ -35,7 +35,8 @@ def _libc() -> ctypes.CDLL | None:
         return None
 
 
-def apply_realtime(timer_slack_ns: int = 0, sched_fifo: bool = False, fifo_priority: int = 50,
+def apply_realtime(timer_slack_ns: int = 0, sched_fifo: bool | str = False,
+                   fifo_priority: int = 50,
                    cpu_affinity: tuple[int, ...] = (), mlockall: bool = False,
                    gc_freeze: bool = False, switch_interval_s: float = 0.0) -> RtReport:
     """Apply the knobs to the calling thread/process; never raises for a refused knob.
@@ -43,7 +44,9 @@ def apply_realtime(timer_slack_ns: int = 0, sched_fifo: bool = False, fifo_prior
     Parameters
     ----------
     timer_slack_ns : ``prctl(PR_SET_TIMERSLACK)``, ns (0 leaves the default of 50 us).
-    sched_fifo, fifo_priority : ``SCHED_FIFO`` at this priority (1-99) for this thread.
+    sched_fifo, fifo_priority : ``SCHED_FIFO`` at this priority (1-99) for this thread
+        (``True`` or ``"auto"``: tried, one warning and the normal scheduler if refused;
+        ``False``: not tried).
     cpu_affinity : CPUs to pin the process to (empty leaves it).
     mlockall : lock current and future pages in RAM.
     gc_freeze : collect, then move everything to the permanent generation
@@ -65,14 +68,19 @@ def apply_realtime(timer_slack_ns: int = 0, sched_fifo: bool = False, fifo_prior
         else:
             rep.warnings.append(f"could not set timer slack to {timer_slack_ns} ns "
                                 f"({os.strerror(ctypes.get_errno())})")
+    if sched_fifo not in (True, False, "auto"):
+        raise ValueError(f"sched_fifo={sched_fifo!r}: expected true, false or \"auto\"")
     if sched_fifo:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))
             rep.applied.append(f"SCHED_FIFO priority {fifo_priority}")
         except (OSError, AttributeError) as e:
+            how = "not permitted" if isinstance(e, PermissionError) else "refused"
+            asked = '"auto"' if sched_fifo == "auto" else "true"
             rep.warnings.append(f"could not switch to SCHED_FIFO priority {fifo_priority} ({e}); "
-                                "running under the normal scheduler (needs root or "
-                                "CAP_SYS_NICE / an rtprio limit)")
+                                f"running under the normal scheduler (loop.sched_fifo = {asked}:"
+                                f" SCHED_FIFO {how}; it needs root or CAP_SYS_NICE / an rtprio"
+                                " limit)")
     if cpu_affinity:
         try:
             os.sched_setaffinity(0, set(cpu_affinity))
