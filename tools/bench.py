@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from maglev_rt.control.qp import PATH_FULL, PATH_NAMES, PATH_WARM
+from maglev_rt.control.qp import PATH_NAMES
 from tools import bench_adapters, bench_loop, bench_solvers, qp_sequence
 from tools.bench_report import evaluate_targets, keep_analysis, render_markdown
 
@@ -60,7 +60,7 @@ class Plan:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-_GRID = tuple((n, m) for n in (10, 20, 50, 100) for m in (2, 4, 10))
+_GRID = tuple((n, m) for n in (10, 20, 50, 100, 200) for m in (2, 4, 10))
 _ALL = ("cyclictest", "cyclictest_other", "sleep-spin", "sleep", "sleep-spin+fifo",
         "sleep-spin+other", "sleep-spin-no-telemetry", "sleep-spin+daqp", "sleep-spin+fifo+daqp")
 
@@ -196,7 +196,7 @@ def run_qp(plan: Plan, progress: Progress) -> dict[str, Any]:
             PATH_NAMES[p]: {"count": int(np.sum(paths == p)),
                             "median_us": float(np.median(t[paths == p])),
                             "p99_us": float(np.percentile(t[paths == p], 99))}
-            for p in (PATH_WARM, PATH_FULL) if np.any(paths == p)}
+            for p in PATH_NAMES if np.any(paths == p)}
     if plan.profile and "maglev_rt" in names:
         progress("profiling maglev_rt's QP over the sequence (cProfile)")
 
@@ -221,7 +221,7 @@ def run_scaling(plan: Plan, progress: Progress) -> dict[str, Any]:
     pts = [bench_solvers.scaling_point(n, m, names, plan.scaling_s, plan.scaling_rounds,
                                        progress) for n, m in plan.scaling]
     limit: dict[str, dict[str, int | None]] = {}
-    for name in names:
+    for name in [k for k in pts[0] if isinstance(pts[0][k], dict)]:
         limit[name] = {}
         for m in sorted({p["M"] for p in pts}):
             bad = [p["N"] for p in pts if p["M"] == m

@@ -27,8 +27,151 @@ def _target(name: str, value: float | None, met: bool | None, text: str,
     return {"target": name, "value": value, "met": met, "value_text": text, "margin": margin}
 
 
+#: Each target's figure at commit a85120e (the full run of 2026-12-12 in BENCHMARKS.md
+#: before issue 13), for the report's "before" column.
+BEFORE_COMMIT = "a85120e"
+BEFORE: dict[str, str] = {
+    "maglev_rt QP median within 2x of daqp's": "6.6 us vs 4.3 us = 1.52x",
+    "maglev_rt QP at least 100x faster than cvxpy's": "1270 us vs 6.6 us = 192x",
+    "maglev_rt QP exact to 1e-6 at N=20": "max error 8.3e-12 V",
+    "cycle compute p99 under 100 us inside the 200 Hz loop": "p99 720.8 us",
+    "telemetry under 3 us per cycle on the control thread": "0 us: no per-cycle call",
+    "wake lateness p99 no worse than cyclictest's (200hz, default strategy)":
+        "130.5 us vs cyclictest 84 us = 1.55x (normal scheduler)",
+    "wake lateness p99 no worse than cyclictest's (1000hz, default strategy)":
+        "122.8 us vs cyclictest 62 us = 1.98x (normal scheduler)",
+    "1 kHz for 60 s: fewer than 1 in 10,000 cycles late past the next period":
+        "242 of 59048 cycles; cyclictest 54 of 59875",
+    "virtual-time simulation at least 50x faster than real time": "164x",
+    "0 bytes allocated per steady-state cycle": "1791 B transient per cycle, 8.90 B/cycle kept",
+    # issue 13
+    "maglev_rt QP p99 within 2x of daqp's p99 (recorded sequence)":
+        "157.8 us vs 7.5 us = 21.0x",
+    "maglev_rt QP median within 1.2x of daqp's (recorded sequence)": "6.6 us vs 4.3 us = 1.52x",
+    "maglev_rt QP exact to 1e-9 V against the certified optimum (recorded sequence)":
+        "max error 3.8e-13 V",
+    "scaling: exact to 1e-6 V, no failed step, up to N=200 for M=2, 4, 10":
+        "first inaccurate N: M=2: 100, M=4: 50, M=10: 50 (grid to N=100)",
+    "scaling: median controller step at N=100 under 50 us (M=2, 4, 10)":
+        "453 / 930 / 1629 us (M=2 / 4 / 10)",
+    "cycle compute p99 under 150 us inside the 200 Hz loop (default configuration)":
+        "p99 720.8 us",
+    "1 kHz, docs/examples/1khz.toml with the default solver, 60 s: no deadline fault, fewer "
+    "cycles late past the next period than cyclictest's late wakes":
+        "2 deadline faults (piqp); 242 late vs cyclictest 54",
+    "wake lateness p99 at 200 Hz, default configuration, no worse than cyclictest's (where "
+    "SCHED_FIFO is permitted)": "130.5 us vs 84 us = 1.55x (default was the normal scheduler; "
+                                "41.3 us = 0.49x with sched_fifo = true)",
+    "allocation: 0 B retained per steady-state cycle, transient under 256 B per cycle":
+        "8.90 B/cycle kept, 1791 B transient per cycle",
+    "virtual time at least 200x real time (default configuration)": "164x",
+}
+
+
+def _issue13_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
+    """The targets of issue 13 (the QP's full path, long horizons, the loop's tail)."""
+    out = []
+    ours, dq = _get(r, "qp", "maglev_rt"), _get(r, "qp", "daqp")
+    if ours and dq:
+        ratio = ours["p99_us"] / dq["p99_us"]
+        out.append(_target("maglev_rt QP p99 within 2x of daqp's p99 (recorded sequence)", ratio,
+                           ratio <= 2.0, f"{ours['p99_us']:.1f} us vs {dq['p99_us']:.1f} us = "
+                           f"{ratio:.2f}x", "" if ratio <= 2 else f"missed by {ratio / 2:.2f}x"))
+        ratio = ours["median_us"] / dq["median_us"]
+        out.append(_target("maglev_rt QP median within 1.2x of daqp's (recorded sequence)", ratio,
+                           ratio <= 1.2, f"{ours['median_us']:.1f} us vs {dq['median_us']:.1f} us"
+                           f" = {ratio:.2f}x", "" if ratio <= 1.2 else
+                           f"missed by {ratio / 1.2:.2f}x"))
+    if ours and ours.get("max_err") is not None:
+        e = ours["max_err"]
+        out.append(_target("maglev_rt QP exact to 1e-9 V against the certified optimum "
+                           "(recorded sequence)", e, e <= 1e-9, f"max error {e:.1e} V",
+                           "" if e <= 1e-9 else f"missed by {e / 1e-9:.1f}x"))
+    sc = r.get("scaling") or []
+    lim = _get(r, "scaling_first_inaccurate_N", "maglev_rt")
+    if sc and lim is not None:
+        top = max(p["N"] for p in sc)
+        bad = {m: n for m, n in lim.items() if n is not None}
+        text = ("accurate at every point, N up to " + str(top) if not bad else
+                "first inaccurate N: " + ", ".join(f"M={m}: {n}" for m, n in bad.items()))
+        worst = max((p["maglev_rt"]["max_err"] for p in sc if "maglev_rt" in p
+                     and p["maglev_rt"]["max_err"] is not None), default=float("nan"))
+        out.append(_target("scaling: exact to 1e-6 V, no failed step, up to N=200 for M=2, 4, 10",
+                           worst, not bad and top >= 200, f"{text} (max error {worst:.0e} V)",
+                           "" if not bad and top >= 200 else
+                           ("grid stops at N=" + str(top) if not bad else "")))
+    at100 = {p["M"]: p["maglev_rt"]["median_us"] for p in sc if p["N"] == 100 and "maglev_rt" in p}
+    if at100:
+        worst = max(at100.values())
+        out.append(_target("scaling: median controller step at N=100 under 50 us (M=2, 4, 10)",
+                           worst, worst < 50.0, " / ".join(f"{v:.1f}" for v in at100.values())
+                           + " us (M=" + " / ".join(str(m) for m in at100) + ")",
+                           "" if worst < 50 else f"missed by {worst - 50:.1f} us"))
+    c = _get(r, "loop", "200hz", "sleep-spin", "cycle_us", "p99")
+    if c is not None:
+        out.append(_target("cycle compute p99 under 150 us inside the 200 Hz loop (default "
+                           "configuration)", c, c < 150.0, f"p99 {c:.1f} us",
+                           "" if c < 150 else f"missed by {c - 150:.1f} us ({c / 150:.2f}x)"))
+    e = _get(r, "loop", "1000hz", "sleep-spin")
+    ct = _get(r, "cyclictest", "1000hz")
+    if e:
+        deadline = [f for f in e.get("faults") or [] if "deadline" in f]
+        ct_late = ct.get("late_past_period") if ct else None
+        late = e["late_past_period"]
+        fewer = ct_late is not None and late < ct_late
+        long_enough = e.get("seconds", 0) >= 60
+        met = not deadline and not e.get("faults") and fewer and long_enough
+        out.append(_target("1 kHz, docs/examples/1khz.toml with the default solver, 60 s: no "
+                           "deadline fault, fewer cycles late past the next period than "
+                           "cyclictest's late wakes", late, met,
+                           f"{len(deadline)} deadline faults ({len(e.get('faults') or [])} in "
+                           f"all) in {e.get('seconds', 0):g} s; {late} of {e['cycles']} cycles "
+                           f"late vs cyclictest {ct_late}",
+                           "" if met else "; ".join(x for x in (
+                               "" if long_enough else "shorter than 60 s",
+                               f"{len(e.get('faults') or [])} faults" if e.get("faults") else "",
+                               "" if fewer else "not fewer late cycles") if x)))
+    lp = _get(r, "loop", "200hz", "sleep-spin")
+    cp = _get(r, "cyclictest", "200hz", "p99")
+    if lp and cp:
+        refused = any("SCHED_FIFO" in w for w in lp.get("warnings") or [])
+        ratio = lp["lateness_us"]["p99"] / cp
+        out.append(_target("wake lateness p99 at 200 Hz, default configuration, no worse than "
+                           "cyclictest's (where SCHED_FIFO is permitted)", ratio,
+                           None if refused else ratio <= 1.0,
+                           f"{lp['lateness_us']['p99']:.1f} us vs cyclictest {cp:.0f} us = "
+                           f"{ratio:.2f}x" + (" (SCHED_FIFO not permitted: normal scheduler)"
+                                              if refused else " (SCHED_FIFO)"),
+                           "" if refused or ratio <= 1 else f"missed by {ratio:.2f}x"))
+    a = r.get("alloc_bytes_per_cycle")
+    net = _get(r, "alloc", "net_bytes_per_cycle")
+    if a is not None and net is not None:
+        met = net <= 0.0 and a < 256.0
+        out.append(_target("allocation: 0 B retained per steady-state cycle, transient under "
+                           "256 B per cycle", a, met,
+                           f"{net:.2f} B/cycle kept, {a:.0f} B transient per cycle",
+                           "" if met else "; ".join(x for x in (
+                               f"{net:.2f} B/cycle kept" if net > 0 else "",
+                               f"transient {a / 256:.2f}x the limit" if a >= 256 else "") if x)))
+    sp = r.get("sim_speed_x_realtime")
+    if sp is not None:
+        out.append(_target("virtual time at least 200x real time (default configuration)", sp,
+                           sp >= 200, f"{sp:.0f}x", "" if sp >= 200 else
+                           f"missed by {200 / sp:.2f}x"))
+    return out
+
+
 def evaluate_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
-    """Each target of the issue: measured value, met or not, and by how much."""
+    """Each target of the issues: measured value, met or not, by how much, and its figure
+    before (``before``, at :data:`BEFORE_COMMIT`)."""
+    out = _earlier_targets(r) + _issue13_targets(r)
+    for t in out:
+        t["before"] = BEFORE.get(t["target"])
+    return out
+
+
+def _earlier_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
+    """The targets of the first benchmark issue."""
     out = []
     ours = _get(r, "qp", "maglev_rt", "median_us")
     dq = _get(r, "qp", "daqp", "median_us")
@@ -151,10 +294,15 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
           f"end {_rounds(m.get('loadavg_end'), '.2f')} |",
           f"| note | {m.get('shared')}: treat single numbers as samples, compare within a "
           "table (same run, interleaved) rather than across runs |", ""]
-    L += ["## Targets", "", "| target | measured | met | by how much |", "|---|---|---|---|"]
+    L += ["## Targets", "", f"Before: the full run at commit {BEFORE_COMMIT} (the figures of the "
+          "BENCHMARKS.md it produced); after: this run. The first block is the first "
+          "benchmark issue's targets, the second issue 13's.", "",
+          f"| target | before ({BEFORE_COMMIT}) | after (this run) | met | by how much |",
+          "|---|---|---|---|---|"]
     for t in r.get("targets", []):
         met = "yes" if t["met"] else "no" if t["met"] is False else "-"
-        L.append(f"| {t['target']} | {t['value_text']} | {met} | {t['margin'] or '-'} |")
+        L.append(f"| {t['target']} | {t.get('before') or '-'} | {t['value_text']} | {met} "
+                 f"| {t['margin'] or '-'} |")
     L += ["", analysis or f"{BEGIN}\n{END}", ""]
 
     # 1. QP solvers
@@ -222,7 +370,9 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
               "Wake lateness (us, p50 / p99 / max) of each wake strategy and of cyclictest at "
               "the same period, interleaved in rounds; ratio = loop p99 / cyclictest p99 in the "
               "same round. The loop runs as `maglev-rt run` does by default (timer slack 1 ns, gc "
-              "frozen, normal scheduler) unless marked +fifo (SCHED_FIFO 50); +daqp: "
+              "frozen, `loop.sched_fifo = \"auto\"`: SCHED_FIFO 50 where permitted) unless "
+              "marked +fifo (`sched_fifo = true`) or +other (`false`: the normal scheduler, "
+              "the default before issue 13); +daqp: "
               "`controller.solver = \"daqp\"`, `warm_start = false`; every loop row runs the "
               "telemetry writer (drain thread and child process, file sink) except "
               "no-telemetry. A session that faults lands and stops; a fresh one then fills the "
@@ -257,9 +407,14 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
         names = [k for k in sc[0] if isinstance(sc[0][k], dict)]
         L += ["## 4. Scaling", "",
               "Controller step (gradient, bounds and QP) at 200 Hz, median us / max error V "
-              "against the certified optimum, for each solver plugged into the same "
-              "controller and fed the same recorded inputs. cond(H) is the condensed Hessian's "
-              "condition number.", "",
+              "of the applied moves and slack against the certified optimum, for each solver "
+              "plugged into the same controller and fed the same recorded inputs. Every "
+              "column but the last uses the daemon's default conditioned formulation "
+              "(`controller.prediction = \"conditioned\"`: the unstable mode's scaled "
+              "amplitude at the end of the control horizon replaces the last move, "
+              "`maglev_rt/control/mpc.py:conditioned_prediction`); `maglev_rt_plain` is the "
+              "daemon's solver on the plain one (the moves as variables, as at a85120e). "
+              "cond(H): the QP Hessian's condition number, plain -> conditioned.", "",
               "| N | M | QPs | cond(H) | " + " | ".join(names) + " |",
               "|---|---|---|---|" + "---|" * len(names)]
         for p in sc:
@@ -268,7 +423,9 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
                 v = p[n]
                 fail = f", {v['failures']} failed" if v.get("failures") else ""
                 cells.append(f"{_f(v['median_us'])} / {_f(v['max_err'], '.0e')}{fail}")
-            L.append(f"| {p['N']} | {p['M']} | {p['qps']} | {_f(p['cond_H'], '.0e')} | "
+            cond = (f"{_f(p['cond_H_plain'], '.0e')} -> {_f(p['cond_H'], '.0e')}"
+                    if "cond_H_plain" in p else _f(p["cond_H"], ".0e"))
+            L.append(f"| {p['N']} | {p['M']} | {p['qps']} | {cond} | "
                      + " | ".join(cells) + " |")
         lim = r.get("scaling_first_inaccurate_N", {})
         L += ["", "First N (per M) where a solver's error exceeds 1e-6 V or a solve fails "

@@ -8,6 +8,7 @@ same object replays a recorded sequence (:func:`replay`) and plugs into
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import gc
 import os
 import sys
@@ -164,14 +165,22 @@ def summary(res: dict[str, Replay], ours: str = "maglev_rt") -> dict[str, dict[s
 
 
 # ------------------------------------------------------------------- scaling
+#: The scaling study's extra row: the daemon's solver on the plain formulation
+#: (``controller.prediction = "plain"``, the moves as the QP's variables).
+PLAIN = "maglev_rt_plain"
+
+
 def scaling_point(n_pred: int, n_ctrl: int, names: Sequence[str], seconds: float, rounds: int,
                   progress: Callable[[str], None] = lambda s: None) -> dict[str, Any]:
     """Controller step time and accuracy per solver at horizon ``N``, control horizon ``M``.
 
     A closed-loop virtual-time run (200 Hz, 0.85 V steps and reversals, 0.01 V noise,
-    recorded with the warm start around daqp, which stays exact where piqp drifts) gives
-    the controller's inputs; each solver's controller then replays them in order,
-    rounds interleaved, and its QP answers are compared with the certified optimum.
+    recorded with the warm start around daqp) gives the controller's inputs; each solver's
+    controller (the daemon's default, conditioned formulation; plus :data:`PLAIN`, the
+    daemon's solver on the plain one) then replays them in order, rounds interleaved. The
+    moves and slack each applies are compared, in volts, with those of the certified
+    optimum of the conditioned QP (a change of variables of the same problem, whose
+    doubles keep the optimum at every N; the plain QP's do not beyond N ~ 50).
     """
     ov = run_overrides(0.01, 0.9, (-3.0, 5.0), PROFILE, 0)
     ov.update({"controller.prediction_horizon": n_pred, "controller.control_horizon": n_ctrl})
@@ -179,30 +188,42 @@ def scaling_point(n_pred: int, n_ctrl: int, names: Sequence[str], seconds: float
     rec = Recorder(WarmStartSolver(DaqpSolver()))
     s = build_session(cfg, "virtual", seconds, solver=rec)
     inputs: list[tuple[float, float, float, float, float]] = []
+    xis: list[FloatArray] = []
     ctrl = s.controller
     step = ctrl.step
 
     def spy(y: float, yd: float, u: float, r: float, d: float = 0.0) -> int:
         inputs.append((y, yd, u, r, d))
-        return step(y, yd, u, r, d)
+        st = step(y, yd, u, r, d)
+        xis.append(ctrl._xi.copy())
+        return st
 
     ctrl.step = spy  # type: ignore[method-assign, assignment]
     s.run()
     log = rec.log
+    all_names = [*names, PLAIN] if "maglev_rt" in names else list(names)
+    plain_settings = dataclasses.replace(ctrl.settings, prediction="plain")
+    with quiet_stdout():
+        plain_qp = MpcController(s.model, plain_settings, make("maglev_rt")).qp
     point: dict[str, Any] = {"N": n_pred, "M": n_ctrl, "qps": len(log),
-                             "cond_H": float(np.linalg.cond(ctrl.qp.h))}
+                             "cond_H": float(np.linalg.cond(ctrl.qp.h)),
+                             "cond_H_plain": float(np.linalg.cond(plain_qp.h)),
+                             "prediction": ctrl.settings.prediction}
+    moves: dict[str, FloatArray] = {}
     xs: dict[str, FloatArray] = {}
     st: dict[str, NDArray[np.int64]] = {}
-    times: dict[str, list[float]] = {n: [] for n in names}
+    times: dict[str, list[float]] = {n: [] for n in all_names}
     for r in range(rounds):
-        order = list(names[r % len(names):]) + list(names[:r % len(names)])
+        order = list(all_names[r % len(all_names):]) + list(all_names[:r % len(all_names)])
         for name in order:
             progress(f"scaling N={n_pred} M={n_ctrl} round {r + 1}: {name}")
             with quiet_stdout():
-                c = MpcController(s.model, ctrl.settings, make(name))
+                c = (MpcController(s.model, plain_settings, make("maglev_rt")) if name == PLAIN
+                     else MpcController(s.model, ctrl.settings, make(name)))
             solver = c.solver
             assert solver is not None
             if r == 0:
+                moves[name] = np.empty((len(inputs), n_ctrl + 1))
                 xs[name] = np.empty((len(inputs), c.qp.n))
                 st[name] = np.empty(len(inputs), dtype=np.int64)
             gc.collect()
@@ -214,6 +235,8 @@ def scaling_point(n_pred: int, n_ctrl: int, names: Sequence[str], seconds: float
                         status = c.step(*args)
                         times[name].append((time.perf_counter_ns() - t0) * 1e-3)
                         if r == 0:
+                            moves[name][i, :n_ctrl] = c.plan_v
+                            moves[name][i, n_ctrl] = c.slack_v
                             xs[name][i] = solver.x
                             st[name][i] = status
             finally:
@@ -222,9 +245,14 @@ def scaling_point(n_pred: int, n_ctrl: int, names: Sequence[str], seconds: float
     ref, unverified = references(ctrl.qp, log, {k: v for k, v in xs.items()
                                                 if k in ("piqp", "quadprog")})
     point["unverified_references"] = unverified
-    for name in names:
-        err, _viol, fails = accuracy(ctrl.qp, log, xs[name], st[name], ref)
+    ref_moves = np.empty((len(log), n_ctrl + 1))
+    for i, x in enumerate(ref):
+        ref_moves[i, :n_ctrl] = ctrl._l @ x[:n_ctrl] + ctrl._lx @ xis[i]
+        ref_moves[i, n_ctrl] = x[-1] if ctrl.soft else 0.0
+    for name in all_names:
+        ok = st[name] == SOLVED
+        err = float(np.abs(moves[name][ok] - ref_moves[ok]).max()) if ok.any() else float("nan")
         point[name] = {"median_us": float(np.median(times[name])),
                        "p99_us": float(np.percentile(times[name], 99)),
-                       "max_err": err, "failures": fails}
+                       "max_err": err, "failures": int((~ok).sum())}
     return point

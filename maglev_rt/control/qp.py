@@ -326,7 +326,7 @@ class WarmStartSolver(QpSolver):
 
     def __init__(self, backend: QpSolver, primal_tol: float = 1e-8, dual_tol: float = 1e-9,
                  kkt_rtol: float = 1e-9, active_tols: tuple[float, ...] = (1e-6, 1e-4, 1e-3),
-                 max_changes: int | None = None, cache_size: int = 256) -> None:
+                 max_changes: int | None = None, cache_size: int = 1024) -> None:
         super().__init__()
         self.backend = backend
         self.name = f"warm+{backend.name}"
@@ -395,12 +395,17 @@ class WarmStartSolver(QpSolver):
         kkt[:n, :n] = h
         kkt[:n, n:] = self._s[rows].T
         kkt[n:, :n] = self._s[rows]
-        eye = np.eye(n + k)
         # one Newton-Schulz refinement: the range-space form loses accuracy to the
-        # cancellation of H^-1 f against S_W' lam (the slack's weight is 1e4); this
-        # squares the error (two small products)
-        kinv = kinv - kinv @ (kkt @ kinv - eye)
-        resid = float(np.abs(kkt @ kinv - eye).sum(axis=1).max())
+        # cancellation of H^-1 f against S_W' lam (the slack's weight is 1e4); with
+        # E = K kinv - I the refined inverse kinv - kinv E has the residual -E^2 (squared
+        # error), measured again after it
+        diag = np.diag_indices(n + k)
+        err = kkt @ kinv
+        err[diag] -= 1.0
+        kinv -= kinv @ err
+        np.dot(kkt, kinv, out=err)
+        err[diag] -= 1.0
+        resid = float(np.abs(err).sum(axis=1).max())
         if not resid <= self.kkt_rtol:  # also NaN
             return None
         return _ActiveSet(rows, -kinv[n:, n:], kinv, resid, kkt[:n].copy())
@@ -422,11 +427,10 @@ class WarmStartSolver(QpSolver):
                 entry = self._make(rows, mi)
         except np.linalg.LinAlgError:
             entry = None
-        if len(self._cache) >= self.cache_size:
-            for e in self._cache.values():
-                if e is not None:
-                    e.nbr.clear()
-            self._cache.clear()
+        if len(self._cache) >= self.cache_size:  # evict the oldest; its links go with it
+            old = self._cache.pop(next(iter(self._cache)))
+            if old is not None:
+                old.nbr.clear()
         self._cache[key] = entry
         return entry
 
