@@ -252,3 +252,20 @@ def test_certificate_checks_the_kkt_residual() -> None:
     # the residual of a factor is measured when it is made: nearly dependent rows fail it
     bad = w._make(np.array([4, 5]), np.array([[1e17, 0.0], [0.0, 1.0]]))
     assert bad is None
+
+
+def test_warm_changes_neither_the_answers_nor_the_paths(recorded) -> None:
+    """The loop's prewarm (the certificate on the previous data) leaves every answer, path
+    and iteration count as it would have been."""
+    data, log = recorded
+    plain, warmed = WarmStartSolver(PiqpSolver(max_iter=100)), WarmStartSolver(PiqpSolver(max_iter=100))
+    d1, d2 = fresh(data), fresh(data)
+    plain.setup(d1)
+    warmed.setup(d2)
+    for f, lo, hi in log[:3000]:
+        warmed.warm()
+        for d in (d1, d2):
+            d.f[:], d.lo[:], d.hi[:] = f, lo, hi
+        assert plain.solve() == warmed.solve() == SOLVED
+        assert plain.path == warmed.path and plain.iterations == warmed.iterations
+        assert np.array_equal(plain.x, warmed.x)

@@ -103,3 +103,21 @@ def test_sched_fifo_auto_not_permitted_warns_once_and_uses_the_normal_scheduler(
 def test_sched_fifo_rejects_other_values() -> None:
     with pytest.raises(ValueError, match="sched_fifo"):
         apply_realtime(sched_fifo="yes")
+
+
+def test_real_clock_warms_once_in_the_spin_and_never_when_late() -> None:
+    calls: list[int] = []
+
+    def warm() -> None:
+        calls.append(time.monotonic_ns())
+
+    clock = RealClock("sleep-spin", 0.0002)
+    deadline = clock.now_ns() + 2_000_000
+    clock.sleep_until(deadline, warm)
+    assert clock.now_ns() >= deadline and len(calls) == 1
+    assert calls[0] >= deadline - 1_000_000  # after the sleep, in the spin window
+    clock.sleep_until(clock.now_ns() - 1000, warm)  # already late: straight on
+    assert len(calls) == 1
+    RealClock("sleep").sleep_until(clock.now_ns() + 1_000_000, warm)  # no spin, no warm
+    VirtualClock().sleep_until(10, warm)
+    assert len(calls) == 1

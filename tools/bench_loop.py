@@ -216,6 +216,7 @@ ALTERNATIVES: list[tuple[str, str, dict[str, Any]]] = [
     ("sleep-spin+fifo", "loop", {"wake": "sleep-spin", "fifo": True}),
     ("sleep-spin+other", "loop", {"wake": "sleep-spin", "fifo": False}),
     ("sleep-spin-no-telemetry", "loop", {"wake": "sleep-spin", "telemetry": False}),
+    ("sleep-spin-no-prewarm", "loop", {"wake": "sleep-spin", "extra": {"loop.prewarm": False}}),
     ("sleep-spin+daqp", "loop", {"wake": "sleep-spin", "extra": {
         "controller.solver": "daqp", "controller.warm_start": False}}),
     ("sleep-spin+fifo+daqp", "loop", {"wake": "sleep-spin", "fifo": True, "extra": {

@@ -404,6 +404,9 @@ class LoopConfig:
                     " lateness, one busy core).", choices=("sleep", "sleep-spin"))
     spin_s: float = key(0.0002, "Busy-wait before each deadline with wake = \"sleep-spin\","
                         " s (< period_s).", ge=0)
+    prewarm: bool = key(True, "With wake = \"sleep-spin\": when the sleep ends, run the QP's"
+                        " certificate once on the previous data before spinning, so the cycle"
+                        " starts with warm caches (the sleep leaves them cold).")
     timer_slack_ns: int = key(1, "Timer slack of the control thread (PR_SET_TIMERSLACK), ns;"
                               " 0 leaves the system default.", ge=0)
     sched_fifo: bool | str = key("auto", "Run the control thread under SCHED_FIFO: \"auto\""

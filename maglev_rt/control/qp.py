@@ -142,6 +142,11 @@ class QpSolver(ABC):
     def _solve(self) -> int:
         """Solve with the current ``data`` vectors into ``self.x``; return a status."""
 
+    def warm(self) -> None:  # noqa: B027 (a no-op by design for the plain backends)
+        """Touch what the next :meth:`solve` will touch, on the current data, without
+        changing the answer (the loop calls it while it busy-waits for the deadline, so
+        the solve starts with warm caches); nothing by default."""
+
     def solve(self) -> int:
         """Solve the QP for the current ``f``, ``lo``, ``hi``; return the status."""
         t0 = time.perf_counter_ns()
@@ -372,6 +377,12 @@ class WarmStartSolver(QpSolver):
         """Forget the previous active set (the next solve starts from the empty set)."""
         if self.data is not None:
             self._current = self._empty
+
+    def warm(self) -> None:
+        """The warm path's certificate on the previous step's data (its answer, if it
+        certifies, is the previous answer again; ``path`` and the timings are untouched)."""
+        if self._current is not None:
+            self._try(self._current)
 
     # ------------------------------------------------------------- factors
     def _gram_rows(self, rows: NDArray[np.intp], cols: NDArray[np.intp]) -> FloatArray:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 
 WAKE_CHOICES = ("sleep", "sleep-spin")
 
@@ -31,8 +32,13 @@ class Clock(ABC):
         """Current time, ns."""
 
     @abstractmethod
-    def sleep_until(self, deadline_ns: int) -> None:
-        """Return at (or as soon as possible after) ``deadline_ns``."""
+    def sleep_until(self, deadline_ns: int, warm: Callable[[], None] | None = None) -> None:
+        """Return at (or as soon as possible after) ``deadline_ns``.
+
+        ``warm``: called once just before the deadline, where the strategy busy-waits
+        anyway (``sleep-spin``: when the sleep ends), to bring the next cycle's code and
+        data back into the caches; other strategies and virtual clocks ignore it.
+        """
 
 
 class RealClock(Clock):
@@ -47,11 +53,13 @@ class RealClock(Clock):
     def now_ns(self) -> int:
         return time.monotonic_ns()
 
-    def sleep_until(self, deadline_ns: int) -> None:
+    def sleep_until(self, deadline_ns: int, warm: Callable[[], None] | None = None) -> None:
         remaining = deadline_ns - time.monotonic_ns() - self.spin_ns
         if remaining > 0:
             time.sleep(remaining * 1e-9)
         if self.spin_ns:
+            if warm is not None and remaining > 0:  # not when already late
+                warm()
             while time.monotonic_ns() < deadline_ns:
                 pass
 
@@ -67,7 +75,7 @@ class VirtualClock(Clock):
     def now_ns(self) -> int:
         return self._now_ns
 
-    def sleep_until(self, deadline_ns: int) -> None:
+    def sleep_until(self, deadline_ns: int, warm: Callable[[], None] | None = None) -> None:
         if deadline_ns > self._now_ns:
             self._now_ns = deadline_ns
 

@@ -53,6 +53,9 @@ class ControlLoop:
         ``"command"`` (its own last command, before the limits).
     duration_s : run this long, then stop normally (land and ramp); ``None`` = until
         stopped.
+    prewarm : while the clock busy-waits for the deadline, run the QP's certificate once
+        on the previous data (:meth:`~maglev_rt.control.qp.QpSolver.warm`) so the cycle
+        does not start with caches the sleep left cold.
     """
 
     def __init__(self, device: Device, clock: Clock, estimator: Estimator,
@@ -60,7 +63,8 @@ class ControlLoop:
                  backup: MpcController | ScheduledMpc, limiter: ActuatorLimiter,
                  supervisor: Supervisor, monitor: DeadlineMonitor, reference: Reference,
                  stats: CycleStats, period_s: float, u_initial_v: float,
-                 u_prev_source: str = "applied", duration_s: float | None = None) -> None:
+                 u_prev_source: str = "applied", duration_s: float | None = None,
+                 prewarm: bool = True) -> None:
         if u_prev_source not in U_PREV_CHOICES:
             raise ValueError(f"u_prev_source={u_prev_source!r}: expected one of {U_PREV_CHOICES}")
         self.device = device
@@ -77,6 +81,7 @@ class ControlLoop:
         self.u_initial_v = u_initial_v
         self.use_applied = u_prev_source == "applied"
         self.duration_ns = None if duration_s is None else round(duration_s * 1e9)
+        self.prewarm = prewarm
         self.sample = Sample()
         self.skipped_periods = 0
         self.stop_request = ""  # set from another thread or a signal handler
@@ -102,8 +107,9 @@ class ControlLoop:
         clock = self.clock
         deadline = clock.now_ns()
         self.start(deadline)
+        warm = self._warm if self.prewarm else None
         while True:
-            clock.sleep_until(deadline)
+            clock.sleep_until(deadline, warm)
             if self.cycle(deadline):
                 break
             deadline += self.period_ns
@@ -113,6 +119,11 @@ class ControlLoop:
                 deadline += skipped * self.period_ns
                 self.skipped_periods += skipped
                 self._skipped_before = skipped  # recorded in the next row, before publishing
+
+    def _warm(self) -> None:
+        solver = self.controller.solver
+        if solver is not None and self.supervisor.state == RUNNING:
+            solver.warm()
 
     def cycle(self, deadline_ns: int) -> bool:
         """One cycle for the period starting at ``deadline_ns``; True when the loop should

@@ -271,7 +271,8 @@ def build_session(cfg: Config, clock: str = "virtual", duration_s: float | None 
     stats = CycleStats(stats_capacity)
     loop = ControlLoop(device, clk, estimator, controller, backup, limiter, supervisor, monitor,
                        reference, stats, period_s, u_initial,
-                       u_prev_source=cfg.controller.u_prev_source, duration_s=duration_s)
+                       u_prev_source=cfg.controller.u_prev_source, duration_s=duration_s,
+                       prewarm=cfg.loop.prewarm)
     return Session(cfg, clk, device, model, controller, backup, estimator, supervisor, monitor,
                    reference, stats, loop)
 
