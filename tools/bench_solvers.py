@@ -165,6 +165,16 @@ def summary(res: dict[str, Replay], ours: str = "maglev_rt") -> dict[str, dict[s
 
 
 # ------------------------------------------------------------------- scaling
+def _plain_cond(ctrl: MpcController) -> float:
+    """cond of the QP Hessian the plain formulation would have (moves, and the slack's
+    1e-2 when the output limits are soft), from the controller's plain ``P``."""
+    m = ctrl.settings.control_horizon
+    h = ctrl.p_a.T @ ctrl.p_a + ctrl.settings.rho * np.eye(m)
+    if ctrl.soft:
+        h = np.block([[h, np.zeros((m, 1))], [np.zeros((1, m)), np.full((1, 1), 1e-2)]])
+    return float(np.linalg.cond(h))
+
+
 #: The scaling study's extra row: the daemon's solver on the plain formulation
 #: (``controller.prediction = "plain"``, the moves as the QP's variables).
 PLAIN = "maglev_rt_plain"
@@ -203,12 +213,11 @@ def scaling_point(n_pred: int, n_ctrl: int, names: Sequence[str], seconds: float
     log = rec.log
     all_names = [*names, PLAIN] if "maglev_rt" in names else list(names)
     plain_settings = dataclasses.replace(ctrl.settings, prediction="plain")
-    with quiet_stdout():
-        plain_qp = MpcController(s.model, plain_settings, make("maglev_rt")).qp
     point: dict[str, Any] = {"N": n_pred, "M": n_ctrl, "qps": len(log),
                              "cond_H": float(np.linalg.cond(ctrl.qp.h)),
-                             "cond_H_plain": float(np.linalg.cond(plain_qp.h)),
+                             "cond_H_plain": _plain_cond(ctrl),
                              "prediction": ctrl.settings.prediction}
+    setup_failed: dict[str, str] = {}
     moves: dict[str, FloatArray] = {}
     xs: dict[str, FloatArray] = {}
     st: dict[str, NDArray[np.int64]] = {}
@@ -217,9 +226,13 @@ def scaling_point(n_pred: int, n_ctrl: int, names: Sequence[str], seconds: float
         order = list(all_names[r % len(all_names):]) + list(all_names[:r % len(all_names)])
         for name in order:
             progress(f"scaling N={n_pred} M={n_ctrl} round {r + 1}: {name}")
-            with quiet_stdout():
-                c = (MpcController(s.model, plain_settings, make("maglev_rt")) if name == PLAIN
-                     else MpcController(s.model, ctrl.settings, make(name)))
+            try:
+                with quiet_stdout():
+                    c = (MpcController(s.model, plain_settings, make("maglev_rt"))
+                         if name == PLAIN else MpcController(s.model, ctrl.settings, make(name)))
+            except (ValueError, ArithmeticError) as e:  # e.g. the plain H singular in doubles
+                setup_failed[name] = f"setup failed: {type(e).__name__}: {e}"
+                continue
             solver = c.solver
             assert solver is not None
             if r == 0:
@@ -250,6 +263,11 @@ def scaling_point(n_pred: int, n_ctrl: int, names: Sequence[str], seconds: float
         ref_moves[i, :n_ctrl] = ctrl._l @ x[:n_ctrl] + ctrl._lx @ xis[i]
         ref_moves[i, n_ctrl] = x[-1] if ctrl.soft else 0.0
     for name in all_names:
+        if name in setup_failed:
+            point[name] = {"median_us": float("nan"), "p99_us": float("nan"),
+                           "max_err": float("nan"), "failures": len(inputs),
+                           "note": setup_failed[name]}
+            continue
         ok = st[name] == SOLVED
         err = float(np.abs(moves[name][ok] - ref_moves[ok]).max()) if ok.any() else float("nan")
         point[name] = {"median_us": float(np.median(times[name])),

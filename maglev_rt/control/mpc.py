@@ -22,6 +22,13 @@ Formulation (exactly the paper's, in deviations from ``(y_bar, u_bar)``)
   so the QP is always feasible and ``s = 0`` whenever the hard problem is feasible (for a
   large enough weight).
 
+Conditioning (``MpcSettings.prediction``)
+----------------------------------------
+By default the QP's variables are not ``dU`` but ``v = [du_0 .. du_(M-2), omega]``, ``omega``
+the unstable mode's scaled amplitude at the end of the control horizon
+(:func:`conditioned_prediction`): the same optimum, a Hessian that stays well-conditioned at
+any horizon. ``plan_v`` is always the moves (``dU = l v + lx xi``).
+
 Choices where the paper is silent (documented in the README)
 ------------------------------------------------------------
 - The reference is held constant over the horizon: ``R = r[k] * 1`` (no preview). The
@@ -320,7 +327,10 @@ class MpcController:
         self.slack_v = 0.0
         self.status = SOLVED
         self.solver = solver
-        self.k_unc = np.linalg.solve(hess, np.eye(n_ctrl))  # H^-1, for the closed form
+        try:  # H^-1, for the closed form
+            self.k_unc = np.linalg.solve(hess, np.eye(n_ctrl))
+        except np.linalg.LinAlgError:  # the plain formulation's doubles at N >~ 150
+            self.k_unc = np.linalg.pinv(hess)
         self.cond_h = float(np.linalg.cond(hess))
         self.soft = settings.output_constraint == "soft"
         self._use_u = settings.u_min_v is not None
