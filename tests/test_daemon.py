@@ -167,7 +167,7 @@ def test_envelope_fault_when_the_sphere_leaves_it() -> None:
     assert s.exit_code == EXIT_FAULT and s.supervisor.fault_reason.startswith("envelope")
 
 
-def test_steady_state_loop_body_allocates_nothing() -> None:
+def test_steady_state_loop_body_retains_nothing() -> None:
     cfg = with_overrides(Config(), {"reference.profile": [{"t_s": 0.0, "r_v": 0.1}],
                                     "estimator.kind": "kalman"})
     s = build_session(cfg, "virtual", None, stats_capacity=8192)

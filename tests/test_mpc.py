@@ -110,7 +110,7 @@ def test_integral_state_follows_eq14() -> None:
 
 @pytest.mark.parametrize("solver", ["piqp", "daqp", None])
 @pytest.mark.parametrize(("eta", "y_v", "r_v"), [(0.05, 0.1, 0.1), (0.0, 0.01, 1.0)])
-def test_steady_state_step_allocates_nothing(solver: str | None, eta: float, y_v: float,
+def test_steady_state_step_retains_nothing(solver: str | None, eta: float, y_v: float,
                                              r_v: float) -> None:
     """Holding a setpoint (integral on), and pinned at the rate limit (an active set)."""
     c = MpcController(MODEL, MpcSettings(eta=eta), make_solver(solver) if solver else None)

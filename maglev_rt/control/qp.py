@@ -39,7 +39,7 @@ from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
 
-# Solve statuses (ints so that a step allocates nothing).
+# Solve statuses (ints: no object per step).
 SOLVED = 0
 MAX_ITER = 1
 INFEASIBLE = 2

@@ -51,8 +51,10 @@ def apply_realtime(timer_slack_ns: int = 0, sched_fifo: bool | str = False,
     mlockall : lock current and future pages in RAM.
     gc_freeze : collect, then move everything to the permanent generation
         (``gc.freeze``), so a collection never scans the setup's objects and stays short.
-        The collector stays enabled: the loop allocates nothing, but the telemetry, socket
-        and status threads do, and their cyclic garbage must still be reclaimed.
+        The collector stays enabled: the loop retains nothing (numpy's call machinery
+        allocates a few hundred bytes per cycle and frees them within it), but the
+        telemetry, socket and status threads do, and their cyclic garbage must still be
+        reclaimed.
     switch_interval_s : ``sys.setswitchinterval`` (0 leaves Python's 5 ms): bounds how long
         the socket, status and telemetry threads can hold the GIL once the loop wakes.
     """
