@@ -114,8 +114,8 @@ class QpSolver(ABC):
     -----------------------------------
     x : (n,) the answer (preallocated; overwritten in place).
     status : one of ``SOLVED``, ``MAX_ITER``, ``INFEASIBLE``, ``NUMERICS``, ``FAILED``.
-    path : ``PATH_WARM`` or ``PATH_FULL``.
-    iterations : backend iterations (0 on the warm path).
+    path : ``PATH_WARM``, ``PATH_CONTINUED``, ``PATH_FULL`` or ``PATH_INEXACT``.
+    iterations : backend iterations (0 on the warm path; active-set changes on ``continued``).
     solve_ns : wall time of the whole solve call, ns.
     """
 
