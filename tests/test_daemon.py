@@ -109,6 +109,8 @@ class SlowSolver(PiqpSolver):
         if self.calls > self.after:
             self.solve_ns = self.late_ns
             self.status = st = self.forced
+        else:  # on time by construction: a loaded machine must not add misses of its own
+            self.solve_ns = 0
         return st
 
 
