@@ -29,6 +29,9 @@ the unstable mode's scaled amplitude at the end of the control horizon
 (:func:`conditioned_prediction`): the same optimum, a Hessian that stays well-conditioned at
 any horizon. ``plan_v`` is always the moves (``dU = l v + lx xi``).
 
+The module is one piece (over 450 lines) because the conditioned and the plain prediction
+feed the same QP rows, bounds and moves: they are one formulation in two sets of variables.
+
 Choices where the paper is silent (documented in the README)
 ------------------------------------------------------------
 - The reference is held constant over the horizon: ``R = r[k] * 1`` (no preview). The

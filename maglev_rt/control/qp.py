@@ -26,6 +26,10 @@ continue from ``W`` (path ``continued``); if they do not certify within their ca
 backend runs and its answer is polished by the same certificate (``full``), or returned
 uncertified (``inexact``). The factors of each active set met are made once and cached, so
 a steady-state step is two small matrix-vector products in place.
+
+The module is one piece (over 450 lines) because the warm start, its continuation and its
+certificate work on the backends' own data layout and statuses: split apart, every piece
+would need the others' internals.
 """
 
 from __future__ import annotations
