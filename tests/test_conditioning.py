@@ -251,3 +251,25 @@ def test_exact_at_n200(n_ctrl: int) -> None:
     _closed_loop(ctrl, 240, 2, check)
     assert worst[0] < 1e-9, worst
     assert active[0] >= 3
+
+
+@pytest.mark.parametrize("output", ["soft", "hard", "off"])
+@pytest.mark.parametrize(("du_max", "u_lim"), [(0.25, True), (None, True), (0.25, False),
+                                               (None, False)])
+@pytest.mark.parametrize("n_ctrl", [1, 4])
+def test_same_optimum_for_every_constraint_setting(output: str, du_max: float | None,
+                                                   u_lim: bool, n_ctrl: int) -> None:
+    """Rate row or none, input rows or none, soft/hard/no output rows, M = 1 (the only
+    variable is the unstable amplitude) and M = 4."""
+    def settings(prediction: str) -> MpcSettings:
+        return MpcSettings(prediction_horizon=20, control_horizon=n_ctrl, du_max_v=du_max,
+                           u_min_v=-3.0 if u_lim else None, u_max_v=5.0 if u_lim else None,
+                           y_min_v=-0.9, y_max_v=0.9, output_constraint=output,
+                           prediction=prediction)
+    plain = MpcController(MODEL, settings("plain"), make_solver("daqp"))
+    cond = MpcController(MODEL, settings("conditioned"), make_solver("piqp"))
+    for y, yd, u, r in _closed_loop_states(120, 3)[::4]:
+        sp, sc = plain.step(y, yd, u, r), cond.step(y, yd, u, r)
+        assert (sp == SOLVED) == (sc == SOLVED)  # hard limits may be infeasible for both
+        if sp == SOLVED:
+            np.testing.assert_allclose(cond.plan_v, plain.plan_v, rtol=0, atol=1e-8)
