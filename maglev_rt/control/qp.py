@@ -463,8 +463,7 @@ class WarmStartSolver(QpSolver):
         key = rows[order].tobytes()
         if key in self._cache:
             return self._cache[key]
-        jj = np.array([j])
-        g = self._gram_rows(e.idx, jj)[:, 0]
+        g = self._gram[self._base[e.idx], self._base[j]] * (self._sign[e.idx] * self._sign[j])
         gamma = float(self._gram[self._base[j], self._base[j]])
         u = e.minv @ g  # r: the coefficients of s_j on S_W when dependent
         piv = gamma - float(g @ u)
