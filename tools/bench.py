@@ -4,7 +4,10 @@ Usage::
 
     python -m tools.bench [--quick] [--json PATH] [--out BENCHMARKS.md]
 
-Progress goes to stderr. ``--quick`` takes under ~2 minutes; the full run takes ~11
+Progress goes to stderr. ``--quick`` took 8 minutes on the shared 2-core VM at load
+average 6-8 (the scaling grid to N = 200 through every solver, with its exact references,
+is most of it); the full run took 10.6 minutes at a85120e and now has five more scaling
+points (N = 200), a ninth scaling column and two more loop rows per rate: expect 20-30
 minutes (20 s per loop measurement, 60 s at 1 kHz for the default strategy and for
 cyclictest). Every comparison runs its alternatives in this one process (cyclictest as a
 child), interleaved in rounds, and reports medians, p99 and maxima and the ratio to
@@ -320,7 +323,7 @@ def _clean(o: Any) -> Any:
 def main(argv: list[str] | None = None) -> int:
     """``python -m tools.bench``."""
     ap = argparse.ArgumentParser(prog="python -m tools.bench", description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="a short run (under ~2 minutes)")
+    ap.add_argument("--quick", action="store_true", help="a short run (minutes)")
     ap.add_argument("--json", metavar="PATH", help="write the results as JSON")
     ap.add_argument("--out", metavar="PATH", help="write the report (e.g. BENCHMARKS.md)")
     ap.add_argument("--only", nargs="+", choices=("qp", "scaling", "loop", "misc"),
