@@ -64,6 +64,8 @@ class Plan:
 
 
 _GRID = tuple((n, m) for n in (10, 20, 50, 100, 200) for m in (2, 4, 10))
+#: Not run at N = 200 (a step takes 20-200 ms there, and both fail from N = 10 on).
+_SLOW = ("osqp", "cvxpy")
 _ALL = ("cyclictest", "cyclictest_other", "sleep-spin", "sleep", "sleep-spin+fifo",
         "sleep-spin+other", "sleep-spin-no-telemetry", "sleep-spin-no-prewarm", "sleep-spin+daqp",
         "sleep-spin+fifo+daqp")
@@ -222,13 +224,14 @@ def run_qp(plan: Plan, progress: Progress) -> dict[str, Any]:
 def run_scaling(plan: Plan, progress: Progress) -> dict[str, Any]:
     """Item 4: controller step time and accuracy over the (N, M) grid."""
     names, _ = bench_adapters.available(plan.solvers)
-    pts = [bench_solvers.scaling_point(n, m, names, plan.scaling_s, plan.scaling_rounds,
-                                       progress) for n, m in plan.scaling]
+    pts = [bench_solvers.scaling_point(n, m, [s for s in names if n < 200 or s not in _SLOW],
+                                       plan.scaling_s, plan.scaling_rounds, progress)
+           for n, m in plan.scaling]
     limit: dict[str, dict[str, int | None]] = {}
     for name in [k for k in pts[0] if isinstance(pts[0][k], dict)]:
         limit[name] = {}
         for m in sorted({p["M"] for p in pts}):
-            bad = [p["N"] for p in pts if p["M"] == m
+            bad = [p["N"] for p in pts if p["M"] == m and name in p
                    and not (p[name]["max_err"] <= 1e-6 and p[name]["failures"] == 0)]
             limit[name][str(m)] = min(bad) if bad else None
     return {"scaling": pts, "scaling_first_inaccurate_N": limit}

@@ -414,13 +414,17 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
               "amplitude at the end of the control horizon replaces the last move, "
               "`maglev_rt/control/mpc.py:conditioned_prediction`); `maglev_rt_plain` is the "
               "daemon's solver on the plain one (the moves as variables, as at a85120e). "
-              "cond(H): the QP Hessian's condition number, plain -> conditioned.", "",
+              "cond(H): the QP Hessian's condition number, plain -> conditioned. osqp and "
+              "cvxpy are not run at N = 200 (20-200 ms a step there; both fail from N = 10).", "",
               "| N | M | QPs | cond(H) | " + " | ".join(names) + " |",
               "|---|---|---|---|" + "---|" * len(names)]
         for p in sc:
             cells = []
             for n in names:
-                v = p[n]
+                v = p.get(n)
+                if v is None:
+                    cells.append("not run")
+                    continue
                 fail = f", {v['failures']} failed" if v.get("failures") else ""
                 cells.append(f"{_f(v['median_us'])} / {_f(v['max_err'], '.0e')}{fail}")
             cond = (f"{_f(p['cond_H_plain'], '.0e')} -> {_f(p['cond_H'], '.0e')}"
