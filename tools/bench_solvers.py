@@ -200,6 +200,7 @@ def scaling_point(n_pred: int, n_ctrl: int, names: Sequence[str], seconds: float
     inputs: list[tuple[float, float, float, float, float]] = []
     xis: list[FloatArray] = []
     ctrl = s.controller
+    assert isinstance(ctrl, MpcController), "the scaling study runs one (unscheduled) model"
     step = ctrl.step
 
     def spy(y: float, yd: float, u: float, r: float, d: float = 0.0) -> int:
