@@ -4,7 +4,10 @@ Usage::
 
     python -m tools.bench [--quick] [--json PATH] [--out BENCHMARKS.md]
 
-Progress goes to stderr. ``--quick`` takes under ~2 minutes; the full run takes ~11
+Progress goes to stderr. ``--quick`` took 8 minutes on the shared 2-core VM at load
+average 6-8 (the scaling grid to N = 200 through every solver, with its exact references,
+is most of it); the full run took 10.6 minutes at a85120e and now has five more scaling
+points (N = 200), a ninth scaling column and two more loop rows per rate: expect 20-30
 minutes (20 s per loop measurement, 60 s at 1 kHz for the default strategy and for
 cyclictest). Every comparison runs its alternatives in this one process (cyclictest as a
 child), interleaved in rounds, and reports medians, p99 and maxima and the ratio to
@@ -36,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from maglev_rt.control.qp import PATH_FULL, PATH_NAMES, PATH_WARM
+from maglev_rt.control.qp import PATH_NAMES
 from tools import bench_adapters, bench_loop, bench_solvers, qp_sequence
 from tools.bench_report import evaluate_targets, keep_analysis, render_markdown
 
@@ -60,9 +63,12 @@ class Plan:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-_GRID = tuple((n, m) for n in (10, 20, 50, 100) for m in (2, 4, 10))
+_GRID = tuple((n, m) for n in (10, 20, 50, 100, 200) for m in (2, 4, 10))
+#: Not run at N = 200 (a step takes 20-200 ms there, and both fail from N = 10 on).
+_SLOW = ("osqp", "cvxpy")
 _ALL = ("cyclictest", "cyclictest_other", "sleep-spin", "sleep", "sleep-spin+fifo",
-        "sleep-spin-no-telemetry", "sleep-spin+daqp", "sleep-spin+fifo+daqp")
+        "sleep-spin+other", "sleep-spin-no-telemetry", "sleep-spin-no-prewarm", "sleep-spin+daqp",
+        "sleep-spin+fifo+daqp")
 
 FULL = Plan("full", 13.0, 3, 4,
             {200: dict.fromkeys(_ALL, 20.0),
@@ -196,7 +202,7 @@ def run_qp(plan: Plan, progress: Progress) -> dict[str, Any]:
             PATH_NAMES[p]: {"count": int(np.sum(paths == p)),
                             "median_us": float(np.median(t[paths == p])),
                             "p99_us": float(np.percentile(t[paths == p], 99))}
-            for p in (PATH_WARM, PATH_FULL) if np.any(paths == p)}
+            for p in PATH_NAMES if np.any(paths == p)}
     if plan.profile and "maglev_rt" in names:
         progress("profiling maglev_rt's QP over the sequence (cProfile)")
 
@@ -218,13 +224,14 @@ def run_qp(plan: Plan, progress: Progress) -> dict[str, Any]:
 def run_scaling(plan: Plan, progress: Progress) -> dict[str, Any]:
     """Item 4: controller step time and accuracy over the (N, M) grid."""
     names, _ = bench_adapters.available(plan.solvers)
-    pts = [bench_solvers.scaling_point(n, m, names, plan.scaling_s, plan.scaling_rounds,
-                                       progress) for n, m in plan.scaling]
+    pts = [bench_solvers.scaling_point(n, m, [s for s in names if n < 200 or s not in _SLOW],
+                                       plan.scaling_s, plan.scaling_rounds, progress)
+           for n, m in plan.scaling]
     limit: dict[str, dict[str, int | None]] = {}
-    for name in names:
+    for name in [k for k in pts[0] if isinstance(pts[0][k], dict)]:
         limit[name] = {}
         for m in sorted({p["M"] for p in pts}):
-            bad = [p["N"] for p in pts if p["M"] == m
+            bad = [p["N"] for p in pts if p["M"] == m and name in p
                    and not (p[name]["max_err"] <= 1e-6 and p[name]["failures"] == 0)]
             limit[name][str(m)] = min(bad) if bad else None
     return {"scaling": pts, "scaling_first_inaccurate_N": limit}
@@ -319,7 +326,7 @@ def _clean(o: Any) -> Any:
 def main(argv: list[str] | None = None) -> int:
     """``python -m tools.bench``."""
     ap = argparse.ArgumentParser(prog="python -m tools.bench", description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="a short run (under ~2 minutes)")
+    ap.add_argument("--quick", action="store_true", help="a short run (minutes)")
     ap.add_argument("--json", metavar="PATH", help="write the results as JSON")
     ap.add_argument("--out", metavar="PATH", help="write the report (e.g. BENCHMARKS.md)")
     ap.add_argument("--only", nargs="+", choices=("qp", "scaling", "loop", "misc"),

@@ -357,6 +357,12 @@ class ControllerConfig:
     output_constraint: str = key("soft", "Predicted-output limits [y_min_v, y_max_v] in the QP:"
                                  " soft (exact penalty on a slack, never infeasible), hard, or"
                                  " off.", choices=("soft", "hard", "off"))
+    prediction: str = key("conditioned", "Variables of the condensed QP: conditioned (the"
+                          " unstable mode's amplitude at the end of the control horizon"
+                          " replaces the last move, so the Hessian stays well-conditioned at"
+                          " long horizons; the same optimum) or plain (the moves themselves,"
+                          " eq. 11 as printed; loses the optimum to rounding beyond N ~ 50).",
+                          choices=("conditioned", "plain"))
     y_min_v: float = key(-2.0, "Lowest predicted output allowed, V.")
     y_max_v: float = key(2.0, "Highest predicted output allowed, V.")
     slack_weight: float = key(1e4, "Exact-penalty weight of the output-limit slack (soft"
@@ -408,10 +414,16 @@ class LoopConfig:
                     " lateness, one busy core).", choices=("sleep", "sleep-spin"))
     spin_s: float = key(0.0002, "Busy-wait before each deadline with wake = \"sleep-spin\","
                         " s (< period_s).", ge=0)
+    prewarm: bool = key(True, "With wake = \"sleep-spin\": when the sleep ends, run the QP's"
+                        " certificate once on the previous data before spinning, so the cycle"
+                        " starts with warm caches (the sleep leaves them cold).")
     timer_slack_ns: int = key(1, "Timer slack of the control thread (PR_SET_TIMERSLACK), ns;"
                               " 0 leaves the system default.", ge=0)
-    sched_fifo: bool = key(False, "Run the control thread under SCHED_FIFO (needs"
-                           " CAP_SYS_NICE).")
+    sched_fifo: bool | str = key("auto", "Run the control thread under SCHED_FIFO: \"auto\""
+                                 " when permitted (root, CAP_SYS_NICE or an rtprio limit),"
+                                 " else one warning and the normal scheduler; true: the"
+                                 " same, asked for explicitly; false: the normal scheduler.",
+                                 choices=("auto",))
     fifo_priority: int = key(50, "SCHED_FIFO priority.", ge=1, le=99)
     cpu_affinity: tuple[int, ...] = key((), "CPUs to pin the daemon to, e.g. [1]; [] leaves"
                                         " the affinity as it is.", ge=0, check=_unique)

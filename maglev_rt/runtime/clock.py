@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from typing import Protocol
 
 WAKE_CHOICES = ("sleep", "sleep-spin")
@@ -43,8 +44,13 @@ class Clock(ABC):
         """Current time, ns."""
 
     @abstractmethod
-    def sleep_until(self, deadline_ns: int) -> None:
-        """Return at (or as soon as possible after) ``deadline_ns``."""
+    def sleep_until(self, deadline_ns: int, warm: Callable[[], None] | None = None) -> None:
+        """Return at (or as soon as possible after) ``deadline_ns``.
+
+        ``warm``: called once just before the deadline, where the strategy busy-waits
+        anyway (``sleep-spin``: when the sleep ends), to bring the next cycle's code and
+        data back into the caches; other strategies and virtual clocks ignore it.
+        """
 
     def aligned(self, deadline_ns: int) -> int:
         """The deadline of the cycle that :meth:`sleep_until` just started (host clocks:
@@ -64,11 +70,13 @@ class RealClock(Clock):
     def now_ns(self) -> int:
         return time.monotonic_ns()
 
-    def sleep_until(self, deadline_ns: int) -> None:
+    def sleep_until(self, deadline_ns: int, warm: Callable[[], None] | None = None) -> None:
         remaining = deadline_ns - time.monotonic_ns() - self.spin_ns
         if remaining > 0:
             time.sleep(remaining * 1e-9)
         if self.spin_ns:
+            if warm is not None and remaining > 0:  # not when already late
+                warm()
             while time.monotonic_ns() < deadline_ns:
                 pass
 
@@ -84,7 +92,7 @@ class VirtualClock(Clock):
     def now_ns(self) -> int:
         return self._now_ns
 
-    def sleep_until(self, deadline_ns: int) -> None:
+    def sleep_until(self, deadline_ns: int, warm: Callable[[], None] | None = None) -> None:
         if deadline_ns > self._now_ns:
             self._now_ns = deadline_ns
 
@@ -141,8 +149,8 @@ class RigClock(Clock):
     def now_ns(self) -> int:
         return self.base.now_ns()
 
-    def sleep_until(self, deadline_ns: int) -> None:
-        self.base.sleep_until(deadline_ns - self.lead_ns)
+    def sleep_until(self, deadline_ns: int, warm: Callable[[], None] | None = None) -> None:
+        self.base.sleep_until(deadline_ns - self.lead_ns, warm)
         try:
             self._arrived = self.device.wait_sample(deadline_ns + self.grace_ns)
         except Exception:  # the read that follows reports the device's error

@@ -63,6 +63,7 @@ def mpc_settings(cfg: Config, period_s: float) -> MpcSettings:
         y_max_v=c.y_max_v,
         output_constraint=c.output_constraint,
         slack_weight=c.slack_weight,
+        prediction=c.prediction,
     )
 
 
@@ -293,7 +294,8 @@ def build_session(cfg: Config, clock: str = "virtual", duration_s: float | None 
     stats = CycleStats(stats_capacity)
     loop = ControlLoop(device, clk, estimator, controller, backup, limiter, supervisor, monitor,
                        reference, stats, period_s, u_initial,
-                       u_prev_source=cfg.controller.u_prev_source, duration_s=duration_s)
+                       u_prev_source=cfg.controller.u_prev_source, duration_s=duration_s,
+                       prewarm=cfg.loop.prewarm)
     return Session(cfg, clk, device, model, controller, backup, estimator, supervisor, monitor,
                    reference, stats, loop)
 
