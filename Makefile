@@ -1,29 +1,41 @@
 # Two commands for a fresh clone: `make run` and `make test`. Both create .venv as needed.
+# Two stamps: `make run` installs only what the daemon needs (the package and its
+# dependencies); `make test` (and `make install`, lint, paper, bench) add the development
+# extras (test tools, matplotlib, the benchmark solvers, playwright) on top.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
-STAMP := $(VENV)/.installed
+RUN_STAMP := $(VENV)/.installed-run
+DEV_STAMP := $(VENV)/.installed-dev
 
-$(STAMP): pyproject.toml
+$(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
+
+$(RUN_STAMP): pyproject.toml | $(BIN)/python
+	$(BIN)/pip install --quiet -e .
+	touch $(RUN_STAMP)
+
+$(DEV_STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/pip install --quiet -e '.[dev]'
-	touch $(STAMP)
+	touch $(RUN_STAMP) $(DEV_STAMP)
 
-.PHONY: install run test lint paper bench
-install: $(STAMP)
+.PHONY: install install-run run test lint paper bench
+install: $(DEV_STAMP)
 
-run: $(STAMP)
+install-run: $(RUN_STAMP)
+
+run: $(RUN_STAMP)
 	$(BIN)/maglev-rt run --duration 10
 
-test: $(STAMP)
+test: $(DEV_STAMP)
 	$(BIN)/python -m pytest -q
 
-lint: $(STAMP)
+lint: $(DEV_STAMP)
 	$(BIN)/ruff check . && $(BIN)/mypy && $(BIN)/lint-imports --no-cache
 
-paper: $(STAMP)
+paper: $(DEV_STAMP)
 	$(BIN)/python -m tools.reproduce_paper --out paper_out
 
-bench: $(STAMP)
+bench: $(DEV_STAMP)
 	$(BIN)/python -m tools.bench --json bench.json --out BENCHMARKS.md

@@ -170,7 +170,7 @@ BAD = [
     ("zero rho", "[controller]\nrho = 0\n", "controller.rho", "must be > 0"),
     ("zero slew", "[rig]\nslew_v_per_s = 0\n", "rig.slew_v_per_s", "must be > 0"),
     ("port out of range", "[telemetry]\ngrpc_port = 70000\n", "telemetry.grpc_port",
-     "must be >= 1 and <= 65535"),
+     "must be >= 0 and <= 65535"),
     ("M > N", "[controller]\ncontrol_horizon = 30\n", "controller.control_horizon",
      "must be <= controller.prediction_horizon (20)"),
     ("N < 1", "[controller]\nprediction_horizon = 0\n", "controller.prediction_horizon",

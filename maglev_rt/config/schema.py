@@ -540,13 +540,20 @@ class TelemetryConfig:
     record_dir: str = key("runs", "Directory of the recordings (relative to the working"
                           " directory).", check=_nonempty)
     grpc: bool = key(True, "Serve the live view over Rerun's gRPC at bind_ip:grpc_port.")
-    grpc_port: int = key(9876, "TCP port of the live view.", ge=1, le=65535)
+    grpc_port: int = key(9876, "TCP port of the live view (0: any free port, printed at"
+                         " start).", ge=0, le=65535)
     bind_ip: str = key("127.0.0.1", "Address the live view binds to (loopback only).",
                        check=_loopback)
     connect_url: str = key("", "Also stream to a viewer already running at this URL, e.g."
                            " rerun+http://127.0.0.1:9876/proxy (\"\": none).", check=_rerun_url)
     ring_capacity: int = key(4096, "Rows of the telemetry ring (one row per cycle).", ge=1)
     drain_interval_s: float = key(0.05, "How often the writer thread drains the ring, s.", gt=0)
+    max_file_mb: float = key(1024.0, "Start the next numbered file of the recording once the"
+                             " current one reaches this size, MB (0: no size limit).", ge=0)
+    rotate_s: float = key(0.0, "Start the next numbered file of the recording after this"
+                          " long, s (0: no time limit).", ge=0)
+    keep_files: int = key(0, "Keep at most this many .rrd files in the recording's directory,"
+                          " deleting the oldest first (0: keep all).", ge=0)
 
 
 @dataclass(frozen=True, slots=True)

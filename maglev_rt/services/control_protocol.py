@@ -42,20 +42,39 @@ class RequestHandler:
     stop_fn : callable
         ``stop_fn() -> None``: asks the daemon to stop.
 
+    audit_fn : callable, optional
+        ``audit_fn(cmd, request, reply)`` after every request, valid or not (the audit
+        trail): ``cmd`` is ``""`` when the request did not name a known command,
+        ``request`` the parsed object (``None`` if it did not parse), ``reply`` the answer.
+
     Callback exceptions are caught, logged and answered as errors (counted in
     ``callback_failures``).
     """
 
     def __init__(self, status_fn: Callable[[], dict[str, Any]],
                  setpoint_fn: Callable[[float], str | None],
-                 stop_fn: Callable[[], None]) -> None:
+                 stop_fn: Callable[[], None],
+                 audit_fn: Callable[[str, dict[str, Any] | None, dict[str, Any]], None]
+                 | None = None) -> None:
         self._status_fn = status_fn
         self._setpoint_fn = setpoint_fn
         self._stop_fn = stop_fn
+        self._audit_fn = audit_fn
         self.callback_failures = 0
 
     def handle(self, line: bytes) -> dict[str, Any]:
-        """Parse and validate one request line; call a callback only when it is valid."""
+        """Parse and validate one request line; call a callback only when it is valid;
+        then tell ``audit_fn``."""
+        ctx: dict[str, Any] = {}
+        reply = self._handle(line, ctx)
+        if self._audit_fn is not None:
+            try:
+                self._audit_fn(ctx.get("cmd", ""), ctx.get("msg"), reply)
+            except Exception as exc:
+                self._callback_failed("audit_fn", exc)
+        return reply
+
+    def _handle(self, line: bytes, ctx: dict[str, Any]) -> dict[str, Any]:
         try:
             text = line.decode("utf-8").strip()
         except UnicodeDecodeError:
@@ -69,6 +88,7 @@ class RequestHandler:
         except ValueError as exc:
             return error_reply(f"request is not valid JSON: {exc}")
         if not isinstance(msg, dict):
+            ctx["msg"] = None
             return error_reply(f"request must be a JSON object, got {_json_type(msg)}")
         if "cmd" not in msg:
             return error_reply(f'missing key "cmd"; expected one of {_choices(COMMANDS)}')
@@ -78,6 +98,7 @@ class RequestHandler:
         if cmd not in COMMANDS:
             return error_reply(f'unknown cmd "{cmd}"; expected one of {_choices(COMMANDS)}'
                           + _did_you_mean(cmd, COMMANDS))
+        ctx["cmd"], ctx["msg"] = cmd, msg
         allowed = ("cmd", *COMMANDS[cmd])
         for k in msg:
             if k not in allowed:

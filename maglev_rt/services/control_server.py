@@ -137,6 +137,9 @@ class ControlSocketServer:
         the setpoint is accepted, else the message saying why it is refused.
     stop_fn : callable
         ``stop_fn() -> None``: asks the daemon to stop.
+    audit_fn : callable, optional
+        ``audit_fn(cmd, request, reply)`` after every request line (the audit trail; see
+        :class:`~maglev_rt.services.control_protocol.RequestHandler`).
     max_connections : int
         Simultaneous connections; one more is sent an error line and closed.
     max_line_bytes : int
@@ -165,6 +168,7 @@ class ControlSocketServer:
         setpoint_fn: Callable[[float], str | None],
         stop_fn: Callable[[], None],
         *,
+        audit_fn: Callable[[str, dict[str, Any] | None, dict[str, Any]], None] | None = None,
         max_connections: int = 16,
         max_line_bytes: int = 4096,
         idle_timeout_s: float = 5.0,
@@ -186,7 +190,7 @@ class ControlSocketServer:
         if not self._path:
             raise ValueError("the control socket path is empty")
         self._abspath = os.path.abspath(self._path)
-        self._handler = RequestHandler(status_fn, setpoint_fn, stop_fn)
+        self._handler = RequestHandler(status_fn, setpoint_fn, stop_fn, audit_fn)
         self._max_conns = max_connections
         self._max_line = max_line_bytes
         self._idle_s = float(idle_timeout_s)

@@ -65,6 +65,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from maglev_rt.services.audit import append_event
 from maglev_rt.services.telemetry_writer import (
     BLOCK_COLUMNS,
     RerunWriter,
@@ -104,7 +105,8 @@ def check_port_free(bind_ip: str, port: int) -> None:
         except OSError as e:
             raise TelemetryError(
                 f"live view: cannot listen on {bind_ip}:{port} ({e.strerror}); another daemon "
-                "or viewer may hold it: set telemetry.grpc_port, or telemetry.grpc = false"
+                "or viewer may hold it: set telemetry.grpc_port to another port (0 picks a "
+                "free one), or telemetry.grpc = false"
             ) from e
 
 
@@ -196,6 +198,9 @@ class _ProcessTransport:
         env = dict(os.environ)
         root = str(Path(__file__).resolve().parents[1])
         env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
+        # Rerun's own log (its Rust side) would announce the server a second time, under
+        # a "localhost" URL: the daemon prints the one URL to use; only warnings pass.
+        env["RUST_LOG"] = "warn"
         try:
             # stdout -> our stderr: whatever a library prints cannot corrupt the frames
             self.proc = subprocess.Popen(
@@ -303,6 +308,8 @@ class Telemetry:
         self.grpc = tc.grpc if grpc is None else grpc
         self.bind_ip = tc.bind_ip
         self.grpc_port = tc.grpc_port if grpc_port is None else grpc_port
+        if self.grpc and self.grpc_port == 0:  # telemetry.grpc_port = 0: any free port
+            self.grpc_port = free_port(self.bind_ip)
         self.live_url = live_url(self.bind_ip, self.grpc_port) if self.grpc else None
         self.connect_url = tc.connect_url if connect_url is None else connect_url
         self.ring_capacity = tc.ring_capacity if ring_capacity is None else ring_capacity
@@ -410,8 +417,13 @@ class Telemetry:
             return False
 
     def _drain(self, final: bool) -> int:
-        """Send rows ``[sent, count)``; returns rows sent."""
+        """Send the new events and rows ``[sent, count)``; returns rows sent."""
         self._send_events()
+        rows = self._drain_rows()
+        self._send_events()  # a drop found just now is an event too
+        return rows
+
+    def _drain_rows(self) -> int:
         st = self.stats
         n = st.count
         stop = n
@@ -454,6 +466,8 @@ class Telemetry:
         st = self.stats
         i = max(min(self._sent, st.count - 1), 0)
         t_s = float(st.col["t_s"][i % st.capacity])
+        append_event(self.session, "telemetry", f"{new} rows dropped (ring full: writer or "
+                     f"viewer too slow); {self.dropped_rows} in total", cycle=i, t_s=t_s)
         self._send(("dropped", i, t_s, new, self.dropped_rows))
 
     def _send_events(self) -> None:

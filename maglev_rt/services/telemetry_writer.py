@@ -125,8 +125,10 @@ STYLE: dict[str, tuple[list[tuple[int, int, int]], list[float]]] = {
 }
 
 #: Supervisor event kind -> TextLog level.
-LEVELS = {"fault": "ERROR", "stop": "WARN", "fallback": "WARN", "state": "INFO",
-          "setpoint": "INFO", "info": "INFO"}
+#: Normal events are INFO; refused requests, fallback bursts and telemetry drops WARN;
+#: faults ERROR (:mod:`maglev_rt.services.audit` adds the kinds ctl/refused/telemetry).
+LEVELS = {"fault": "ERROR", "stop": "INFO", "state": "INFO", "info": "INFO", "ctl": "INFO",
+          "setpoint": "INFO", "refused": "WARN", "fallback": "WARN", "telemetry": "WARN"}
 
 #: View names of the default blueprint (the browser test waits for the first five).
 BLUEPRINT_VIEWS = ("Gap vs reference", "Coil voltage", "Timing", "Solver path", "Slack",
@@ -316,14 +318,13 @@ class RerunWriter:
             level=[LEVELS.get(e[2], "INFO") for e in events]))
 
     def write_dropped(self, cycle: int, t_s: float, new: int, total: int) -> None:
-        """A warning in ``/events`` and a point of ``/telemetry/dropped_rows``."""
+        """A point of ``/telemetry/dropped_rows`` (the warning in ``/events`` comes with the
+        events: :mod:`maglev_rt.services.audit`)."""
         import rerun as rr
 
+        del new
         idx = self._index(np.array([t_s]), np.array([cycle]))
         self._send("/telemetry/dropped_rows", idx, rr.Scalars.columns(scalars=[float(total)]))
-        self._send("/events", idx, rr.TextLog.columns(
-            text=[f"[telemetry] {new} rows dropped (ring full: writer or viewer too slow); "
-                  f"{total} in total"], level=["WARN"]))
 
     def close(self, timeout_s: float = 30.0) -> None:
         """Flush and close every sink (the ``.rrd`` gets its footer; the server stops)."""

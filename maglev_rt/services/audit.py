@@ -1,0 +1,146 @@
+"""The audit trail: control requests, fallback bursts and telemetry drops as events.
+
+Every event the operator should see ends up in one list, the supervisor's ``events``
+(:class:`~maglev_rt.runtime.supervisor.Event`), which the telemetry drain sends to
+``/events``, the daemon prints as it happens and the summary counts. The supervisor appends
+its own transitions on the control thread; everything here runs on other threads and never
+touches the control thread's hot path:
+
+- :meth:`Audit.ctl` is called by the control socket's thread for every request (status,
+  setpoint, stop, and malformed ones), accepted or refused with its reason;
+- :meth:`Audit.scan` (the status thread, and once after the loop) reads the newly
+  published rows of the statistics ring and turns each run of consecutive fallback cycles
+  (``qp_path == 2``) into one ``fallback`` event with its length and reasons;
+- the telemetry drain appends a ``telemetry`` event for each burst of dropped rows.
+
+Appending to a Python list is atomic under the GIL, so the threads need no lock.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from typing import Any
+
+import numpy as np
+
+from maglev_rt.control.qp import PATH_FALLBACK
+from maglev_rt.runtime.deadline import REASON_NAMES
+from maglev_rt.runtime.supervisor import STATE_NAMES, Event
+from maglev_rt.services.telemetry_writer import LEVELS
+
+#: Summary counter name of each event kind (``event_counts`` of ``--stats-json``).
+COUNT_NAMES = {"state": "state_changes", "fault": "faults", "stop": "stops",
+               "ctl": "ctl_accepted", "setpoint": "ctl_accepted", "refused": "ctl_refused",
+               "fallback": "fallback_bursts", "telemetry": "drop_bursts", "info": "info"}
+
+
+def event_counts(events: list[Event]) -> dict[str, int]:
+    """Events counted by what they are (every name of :data:`COUNT_NAMES`, zeros too)."""
+    c = Counter(COUNT_NAMES.get(e.kind, e.kind) for e in events)
+    return {name: int(c.get(name, 0)) for name in dict.fromkeys(COUNT_NAMES.values())}
+
+
+def append_event(session: Any, kind: str, reason: str, cycle: int | None = None,
+                 t_s: float | None = None) -> None:
+    """Append an event from a thread other than the control thread (no state change).
+
+    ``cycle``/``t_s`` default to the last published row (the loop's "now")."""
+    sup = session.supervisor
+    st = session.stats
+    if cycle is None or t_s is None:
+        n = st.count
+        if n:
+            i = (n - 1) % st.capacity
+            cycle, t_s = int(st.col["cycle"][i]), float(st.col["t_s"][i])
+        else:
+            cycle, t_s = 0, 0.0
+    name = STATE_NAMES[sup.state]
+    sup.events.append(Event(int(cycle), float(t_s), kind, name, name, reason))
+
+
+def _describe(cmd: str, request: dict[str, Any] | None) -> str:
+    args = "".join(f" {k}={v!r}" for k, v in (request or {}).items() if k != "cmd")
+    return f"ctl {cmd}{args}"
+
+
+class Audit:
+    """Turns what happens off the control thread into events (see the module doc).
+
+    Parameters
+    ----------
+    session : the running :class:`~maglev_rt.runtime.session.Session`, or ``None`` until
+        it exists (requests before that are kept and added once it is set).
+    """
+
+    def __init__(self, session: Any = None) -> None:
+        self.session = session
+        self._pending: list[tuple[str, str]] = []
+        self._scanned = 0
+        self._burst_start = -1
+        self.fallback_cycles = 0
+
+    def attach(self, session: Any) -> None:
+        """The session now exists: add the requests that came before."""
+        self.session = session
+        for kind, text in self._pending:
+            append_event(session, kind, text)
+        self._pending.clear()
+
+    def ctl(self, cmd: str, request: dict[str, Any] | None, reply: dict[str, Any]) -> None:
+        """One control request and its answer (called on the socket thread)."""
+        what = _describe(cmd, request) if cmd else "ctl request"
+        if reply.get("ok"):
+            kind, text = "ctl", f"{what}: accepted"
+        else:
+            kind, text = "refused", f"{what}: refused: {reply.get('error', 'refused')}"
+        if self.session is None:
+            self._pending.append((kind, text))
+        else:
+            append_event(self.session, kind, text)
+
+    def scan(self, final: bool = False) -> None:
+        """Read the rows published since the last scan; one event per fallback burst (a
+        burst still going on is reported when it ends, or at the ``final`` scan)."""
+        s = self.session
+        if s is None:
+            return
+        st = s.stats
+        n = st.count
+        lo = max(self._scanned, n - st.capacity + 1, 0)
+        if lo > self._scanned and self._burst_start >= 0:  # rows lost: close the burst
+            self._end_burst(self._scanned - 1)
+        if n > lo:
+            idx = np.arange(lo, n) % st.capacity
+            fall = st.col["qp_path"][idx] == PATH_FALLBACK
+            self.fallback_cycles += int(fall.sum())
+            # burst edges: starts where fall goes 0->1, ends where 1->0
+            prev = np.array([self._burst_start >= 0])
+            edges = np.flatnonzero(np.diff(np.concatenate((prev, fall)).astype(np.int8)))
+            for e in edges:
+                k = lo + int(e)
+                if fall[e]:
+                    self._burst_start = k
+                else:
+                    self._end_burst(k - 1)
+        self._scanned = n
+        if final and self._burst_start >= 0:
+            self._end_burst(n - 1)
+
+    def _end_burst(self, last: int) -> None:
+        s = self.session
+        st = s.stats
+        first = self._burst_start
+        self._burst_start = -1
+        lo = max(first, st.count - st.capacity + 1)
+        idx = np.arange(lo, last + 1) % st.capacity
+        reasons = Counter(_reason_name(int(c)) for c in st.col["miss"][idx])
+        i0 = first % st.capacity
+        n = last - first + 1
+        why = ", ".join(f"{k} {v}" for k, v in sorted(reasons.items()))
+        append_event(s, "fallback", f"fallback burst: {n} cycle{'s' if n != 1 else ''} "
+                     f"(cycles {first}-{last}; {why})", cycle=first,
+                     t_s=float(st.col["t_s"][i0]))
+
+
+def _reason_name(code: int) -> str:
+    return REASON_NAMES[code] if 0 < code < len(REASON_NAMES) else "bad_sample"

@@ -1,0 +1,110 @@
+"""What the daemon prints: one line per message, for a person or for a machine.
+
+``text`` (default): ``maglev-rt: <message>`` on stdout for INFO, ``maglev-rt: warning:``
+and ``maglev-rt: error:`` on stderr; the level word is coloured only when that stream is a
+terminal (and ``NO_COLOR`` is unset), so journald and pipes get plain lines (journald adds
+its own timestamps). ``json``: one JSON object per line, all on stdout, with the keys
+``ts`` (UTC, ISO 8601), ``level`` (``info``, ``warning``, ``error``), ``kind`` (``start``,
+``event``, ``status``, ``summary``, ...), ``msg`` and the message's own fields.
+
+A closed stdout or stderr (``maglev-rt run | head -3``, a viewer that went away) never
+raises: the stream is pointed at ``/dev/null`` and the daemon carries on.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import json
+import os
+import sys
+import threading
+from typing import Any, TextIO
+
+FORMATS = ("text", "json")
+
+INFO, WARNING, ERROR = "info", "warning", "error"
+
+_COLOURS = {WARNING: "\x1b[33m", ERROR: "\x1b[1;31m"}
+_RESET = "\x1b[0m"
+
+
+def use_colour(stream: TextIO) -> bool:
+    """Colour only on a terminal, and never with ``NO_COLOR`` set."""
+    if os.environ.get("NO_COLOR"):
+        return False
+    try:
+        return stream.isatty()
+    except (AttributeError, ValueError):
+        return False
+
+
+def silence_closed_stream(stream: TextIO) -> None:
+    """Point ``stream``'s file descriptor at ``/dev/null`` (after a ``BrokenPipeError``), so
+    neither later writes nor the interpreter's final flush raise."""
+    with contextlib.suppress(OSError, ValueError, AttributeError):
+        fd = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(fd, stream.fileno())
+        os.close(fd)
+
+
+class Output:
+    """The daemon's printer (thread-safe: the status thread and the main thread share it).
+
+    Parameters
+    ----------
+    fmt : ``"text"`` or ``"json"``.
+    prog : the prefix of text lines.
+    out, err : the streams (default ``sys.stdout``, ``sys.stderr``).
+    """
+
+    def __init__(self, fmt: str = "text", prog: str = "maglev-rt",
+                 out: TextIO | None = None, err: TextIO | None = None) -> None:
+        if fmt not in FORMATS:
+            raise ValueError(f"log format {fmt!r}: expected one of {FORMATS}")
+        self.fmt = fmt
+        self.prog = prog
+        self.out = out if out is not None else sys.stdout
+        self.err = err if err is not None else sys.stderr
+        self._colour = {id(s): use_colour(s) for s in (self.out, self.err)}
+        self._lock = threading.Lock()
+
+    def _write(self, stream: TextIO, line: str) -> None:
+        with self._lock:
+            try:
+                stream.write(line + "\n")
+                stream.flush()
+            except BrokenPipeError:
+                silence_closed_stream(stream)
+            except ValueError:  # closed file object
+                pass
+
+    def log(self, level: str, msg: str, kind: str = "log", **fields: Any) -> None:
+        """One message; ``fields`` go into the JSON object (text shows ``msg`` only)."""
+        if self.fmt == "json":
+            obj = {"ts": _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds"),
+                   "level": level, "kind": kind, "msg": msg, **fields}
+            self._write(self.out, json.dumps(obj, default=str))
+            return
+        stream = self.out if level == INFO else self.err
+        if level == INFO:
+            self._write(stream, f"{self.prog}: {msg}")
+            return
+        word = level
+        if self._colour[id(stream)]:
+            word = f"{_COLOURS[level]}{level}{_RESET}"
+        self._write(stream, f"{self.prog}: {word}: {msg}")
+
+    def info(self, msg: str, kind: str = "log", **fields: Any) -> None:
+        self.log(INFO, msg, kind, **fields)
+
+    def warning(self, msg: str, kind: str = "log", **fields: Any) -> None:
+        self.log(WARNING, msg, kind, **fields)
+
+    def error(self, msg: str, kind: str = "log", **fields: Any) -> None:
+        self.log(ERROR, msg, kind, **fields)
+
+    def text(self, lines: str) -> None:
+        """Free text for a person (the summary table); nothing in JSON mode."""
+        if self.fmt == "text":
+            self._write(self.out, lines)

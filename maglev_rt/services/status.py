@@ -1,0 +1,137 @@
+"""The daemon's running commentary: events as they happen, a status line, the summary.
+
+Runs on its own thread (:class:`StatusThread`), never on the control thread: it reads the
+statistics ring and the supervisor's event list, which the loop fills anyway.
+
+The status line (one per ``loop.status_interval_s``, unless ``--quiet``) and the summary
+count the same things under the same names (README, "Status")::
+
+    [  12.00 s] running  y=+0.301 V r=+0.300 V u=+2.634 V lateness_p99=84 us
+        deadline_misses=0 fallbacks=0 skipped_periods=0
+
+- ``lateness_p99``: 99th percentile of the wake-up lateness over the last interval, us;
+- ``deadline_misses``: cycles whose compute overran its budget, plus periods skipped
+  (the summary's ``deadline_misses``);
+- ``fallbacks``: cycles that applied the fallback move instead of a fresh QP answer (late,
+  failed or capped QP, or a bad sample; the summary's ``fallbacks``, by reason);
+- ``skipped_periods``: periods skipped after an overrun (the summary's
+  ``skipped_periods``, part of ``deadline_misses``).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from typing import Any
+
+import numpy as np
+
+from maglev_rt.runtime.deadline import COMPUTE_OVERRUN
+from maglev_rt.runtime.supervisor import STATE_NAMES
+from maglev_rt.services.audit import Audit
+from maglev_rt.services.output import ERROR, INFO, WARNING, Output
+from maglev_rt.services.telemetry_writer import LEVELS, event_text
+
+_LEVEL = {"INFO": INFO, "WARN": WARNING, "ERROR": ERROR}
+
+
+def deadline_misses(session: Any) -> int:
+    """Cycles over their compute budget plus skipped periods (as in the summary)."""
+    return int(session.loop.skipped_periods + session.monitor.counts[COMPUTE_OVERRUN])
+
+
+class EventPrinter:
+    """Prints the supervisor's events it has not printed yet."""
+
+    def __init__(self, session: Any, out: Output) -> None:
+        self.session = session
+        self.out = out
+        self.printed = 0
+
+    def flush(self) -> None:
+        ev = self.session.supervisor.events
+        n = len(ev)
+        for e in ev[self.printed:n]:
+            self.out.log(_LEVEL[LEVELS.get(e.kind, "INFO")],
+                         f"[{e.t_s:8.3f} s] " + event_text(e.kind, e.state_from, e.state_to,
+                                                            e.reason),
+                         kind="event", event=e.kind, t_s=e.t_s, cycle=e.cycle,
+                         state_from=e.state_from, state_to=e.state_to, reason=e.reason)
+        self.printed = n
+
+
+class StatusThread(threading.Thread):
+    """Every ``poll_s``: fallback bursts found (:meth:`Audit.scan`) and new events printed;
+    every ``interval_s``: a status line (unless ``status_lines`` is false)."""
+
+    def __init__(self, session: Any, audit: Audit, out: Output, interval_s: float,
+                 status_lines: bool = True, poll_s: float = 0.1) -> None:
+        super().__init__(name="maglev-status", daemon=True)
+        self.session = session
+        self.audit = audit
+        self.out = out
+        self.events = EventPrinter(session, out)
+        self.interval_s = interval_s
+        self.status_lines = status_lines
+        self.poll_s = min(poll_s, interval_s)
+        self.stop_event = threading.Event()
+        self._last_row = 0
+
+    def run(self) -> None:
+        ticks = max(1, round(self.interval_s / self.poll_s))
+        k = 0
+        while not self.stop_event.wait(self.poll_s):
+            self.audit.scan()
+            self.events.flush()
+            k += 1
+            if self.status_lines and k % ticks == 0:
+                self.status_line()
+
+    def stop(self) -> None:
+        """End the thread (its last events are printed by the caller's final flush)."""
+        self.stop_event.set()
+        self.join(5.0)
+
+    def status_line(self) -> None:
+        s = self.session
+        st = s.stats
+        n = st.count
+        if n == 0:
+            return
+        lo = max(self._last_row, n - st.capacity + 1)
+        late = st.rows("lateness_us", lo, n)
+        self._last_row = n
+        i = (n - 1) % st.capacity
+        c = st.col
+        p99 = float(np.percentile(late, 99)) if late.size else math.nan
+        f = {"t_s": float(c["t_s"][i]), "state": STATE_NAMES[int(c["state"][i])],
+             "y_v": float(c["y_v"][i]), "r_v": float(c["r_v"][i]), "u_v": float(c["u_v"][i]),
+             "lateness_p99_us": p99, "deadline_misses": deadline_misses(s),
+             "fallbacks": self.audit.fallback_cycles,
+             "skipped_periods": int(s.loop.skipped_periods)}
+        self.out.info(f"[{f['t_s']:8.3f} s] {f['state']:<9} y={f['y_v']:+.3f} V "
+                      f"r={f['r_v']:+.3f} V u={f['u_v']:+.3f} V lateness_p99={p99:.0f} us "
+                      f"deadline_misses={f['deadline_misses']} fallbacks={f['fallbacks']} "
+                      f"skipped_periods={f['skipped_periods']}", kind="status", **f)
+
+
+def summary_text(summary: dict[str, Any]) -> str:
+    """The end-of-run summary for a person (the same names as the status line)."""
+    lat, cyc, qp = summary["lateness_us"], summary["cycle_us"], summary["qp_us"]
+    rms = summary["rms_tracking_error_v"]
+    ev = summary.get("event_counts", {})
+    paths = ", ".join(f"{k} {v}" for k, v in summary["qp_paths"].items())
+    falls = ", ".join(f"{k} {v}" for k, v in summary["fallbacks"].items() if v) or "none"
+    counted = ", ".join(f"{k} {v}" for k, v in ev.items() if k != "info")
+    return (
+        f"  {summary['cycles']} cycles in {summary['duration_s']:.2f} s, final state "
+        f"{summary['final_state']}, faults: {'; '.join(summary['faults']) or 'none'}\n"
+        f"  lateness us p50/p99/max {lat['p50']:.1f}/{lat['p99']:.1f}/{lat['max']:.1f}; "
+        f"cycle us {cyc['p50']:.1f}/{cyc['p99']:.1f}/{cyc['max']:.1f}; "
+        f"qp us {qp['p50']:.1f}/{qp['p99']:.1f}/{qp['max']:.1f}\n"
+        f"  qp paths: {paths}\n"
+        f"  deadline_misses={summary['deadline_misses']} "
+        f"fallbacks={sum(summary['fallbacks'].values())} ({falls}) "
+        f"skipped_periods={summary['skipped_periods']}; rms tracking error "
+        + (f"{rms * 1e3:.2f} mV" if rms is not None else "n/a")
+        + (f"\n  events: {counted}" if counted else ""))
