@@ -12,7 +12,6 @@ import json
 import math
 import signal
 import sys
-import threading
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -74,7 +73,11 @@ def _parser() -> argparse.ArgumentParser:
                    help="real time, or virtual time as fast as the CPU allows (simulated "
                    "rig only; default: real)")
     r.add_argument("--stats-json", metavar="PATH", help="write the run summary as JSON")
-    r.add_argument("--quiet", action="store_true", help="no status line every second")
+    r.add_argument("--quiet", action="store_true", help="no status line every "
+                   "loop.status_interval_s (events, warnings and the summary still print)")
+    r.add_argument("--log-format", choices=("text", "json"), default="text",
+                   help="text lines for a person or journald (default), or one JSON object "
+                   "per line for machines")
     rec = r.add_mutually_exclusive_group()
     rec.add_argument("--record", metavar="PATH.rrd", help="write the Rerun recording here")
     rec.add_argument("--no-record", action="store_true", help="do not write a recording")
@@ -132,39 +135,6 @@ def cmd_check_config(path: str | None, device: str | None = None) -> int:
     return 0
 
 
-class _StatusPrinter(threading.Thread):
-    """Prints one status line per interval from the statistics ring (off the loop)."""
-
-    def __init__(self, session: Any, interval_s: float) -> None:
-        super().__init__(name="maglev-status", daemon=True)
-        self.session = session
-        self.interval_s = interval_s
-        self.stop_event = threading.Event()
-
-    def run(self) -> None:
-        import numpy as np
-
-        from maglev_rt.runtime.supervisor import STATE_NAMES
-
-        s = self.session
-        st = s.stats
-        last = 0
-        while not self.stop_event.wait(self.interval_s):
-            n = st.count
-            if n == 0:
-                continue
-            lo = max(last, n - st.capacity + 1)
-            late = st.rows("lateness_us", lo, n)
-            i = (n - 1) % st.capacity
-            c = st.col
-            p99 = float(np.percentile(late, 99)) if late.size else math.nan
-            misses = int(s.loop.skipped_periods + s.monitor.counts[1:].sum())
-            print(f"[{c['t_s'][i]:7.2f} s] {STATE_NAMES[int(c['state'][i])]:<9} "
-                  f"y={c['y_v'][i]:+.3f} V r={c['r_v'][i]:+.3f} V u={c['u_v'][i]:+.3f} V "
-                  f"late p99={p99:6.1f} us misses={misses}", flush=True)
-            last = n
-
-
 def _status_snapshot(session: Any) -> dict[str, Any]:
     """What ``ctl status`` shows (read from the ring, on the socket thread)."""
     from maglev_rt.runtime.supervisor import STATE_NAMES
@@ -200,6 +170,18 @@ def _setpoint_fn(session: Any) -> Any:
     return setpoint
 
 
+def _device_text(cfg: Any) -> str:
+    """The device in a few words, for the start-up line."""
+    h = cfg.hal
+    if h.backend == "sim":
+        return "simulated rig"
+    if h.backend == "serial":
+        return f"serial rig on {h.serial.port} at {h.serial.baudrate} baud"
+    if h.backend == "can":
+        return f"CAN rig on {h.can.interface}:{h.can.channel} (node {h.can.node_id})"
+    return f"DAQ card {h.daq.device}"
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     """``run``: the daemon."""
     from maglev_rt.runtime.rt import apply_realtime, release_realtime
@@ -210,18 +192,23 @@ def cmd_run(args: argparse.Namespace) -> int:
         build_session,
         summarise,
     )
+    from maglev_rt.services.audit import Audit, event_counts
+    from maglev_rt.services.output import Output
+    from maglev_rt.services.status import EventPrinter, StatusThread, summary_text
 
+    out = Output(args.log_format)
     src = _config_path(args.config)
     cfg = _load(src, args.device)
     if cfg is None:
         return EXIT_USAGE
     if args.duration is not None and not args.duration > 0:
-        print(f"--duration {args.duration}: must be > 0", file=sys.stderr)
+        out.error(f"--duration {args.duration}: must be > 0")
         return EXIT_USAGE
     real = args.clock == "real"
     server = None
-    printer = None
+    status_thread = None
     lp = cfg.loop
+    audit = Audit()
     # The control socket comes first: a second daemon on the same socket is refused before
     # it touches the device. Its callbacks see the session once it exists.
     live: dict[str, Any] = {}
@@ -238,27 +225,31 @@ def cmd_run(args: argparse.Namespace) -> int:
             if "s" in live:
                 live["s"].loop.stop_request = "ctl stop command"
 
-        server = ControlSocketServer(cfg.control.socket_path, status, setpoint, stop)
+        server = ControlSocketServer(cfg.control.socket_path, status, setpoint, stop,
+                                     audit_fn=audit.ctl)
         try:
             server.start()
         except OSError as e:
-            print(f"maglev-rt: control socket: {e}", file=sys.stderr)
+            out.error(f"control socket: {e}")
             return EXIT_USAGE
     try:
         session = build_session(cfg, args.clock, args.duration)
     except (DeviceStartError, ValueError) as e:
-        print(f"maglev-rt: {e}", file=sys.stderr)
+        out.error(str(e))
         if server is not None:
             server.close()
         return EXIT_DEVICE if isinstance(e, DeviceStartError) else EXIT_USAGE
     live["setpoint"] = _setpoint_fn(session)
     live["s"] = session
+    audit.attach(session)
     from maglev_rt.services.telemetry import TelemetryError, start_telemetry
 
     try:
-        telemetry = start_telemetry(session, args.record, args.no_record)
+        # a virtual run is over before anyone could connect: no live view for it
+        telemetry = start_telemetry(session, args.record, args.no_record,
+                                    **({} if real else {"grpc": False}))
     except TelemetryError as e:
-        print(f"maglev-rt: {e}", file=sys.stderr)
+        out.error(str(e))
         session.device.close()
         if server is not None:
             server.close()
@@ -268,69 +259,88 @@ def cmd_run(args: argparse.Namespace) -> int:
         session.loop.stop_request = f"signal {signal.Signals(signum).name}"
 
     old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    if real and not args.quiet:
-        printer = _StatusPrinter(session, lp.status_interval_s)
-        printer.start()
     rep = None
     if real:
         rep = apply_realtime(lp.timer_slack_ns, lp.sched_fifo, lp.fifo_priority,
                              lp.cpu_affinity, lp.mlockall, lp.gc_freeze, lp.switch_interval_s)
         for w in rep.warnings:
-            print(f"maglev-rt: warning: {w}", file=sys.stderr)
-    print(f"maglev-rt: running {cfg.hal.backend} rig, {args.clock} clock, period "
-          f"{lp.period_s * 1e3:g} ms" + (f", {args.duration:g} s" if args.duration else "")
-          + (f"; control socket {cfg.control.socket_path}" if server else ""), flush=True)
+            out.warning(w, kind="realtime")
+    out.info(f"config {Path(src).resolve() if src else 'built-in defaults'}; device "
+             f"{_device_text(cfg)}; {args.clock} clock, period {lp.period_s * 1e3:g} ms"
+             + (f", {args.duration:g} s" if args.duration else ", until stopped")
+             + (f"; control socket {cfg.control.socket_path}" if server else ""),
+             kind="start", config=str(Path(src).resolve()) if src else None,
+             backend=cfg.hal.backend, device=_device_text(cfg), clock=args.clock,
+             period_s=lp.period_s, duration_s=args.duration,
+             control_socket=cfg.control.socket_path if server else None)
     if telemetry is not None:
-        print(f"maglev-rt: telemetry: recording {telemetry.record_path or 'off'}; live view "
-              + (f"{telemetry.live_url} (rerun {telemetry.live_url}, or maglev-rt view)"
-                 if telemetry.live_url else "off"), flush=True)
+        out.info(f"telemetry: recording {telemetry.record_path or 'off'}", kind="telemetry",
+                 record_path=str(telemetry.record_path) if telemetry.record_path else None)
+        if telemetry.live_url:
+            out.info(f"live view {telemetry.live_url} (open it with `rerun "
+                     f"{telemetry.live_url}`, or `maglev-rt view` for a browser)",
+                     kind="live_view", live_url=telemetry.live_url)
+    if real:
+        status_thread = StatusThread(session, audit, out, lp.status_interval_s,
+                                     status_lines=not args.quiet)
+        status_thread.start()
     tel_summary = None
     try:
         session.run()
     finally:
+        if status_thread is not None:
+            status_thread.stop()
+        if server is not None:
+            server.close()
+        audit.scan(final=True)
         if telemetry is not None:
             tel_summary = telemetry.close()
         if real:
             release_realtime(lp.gc_freeze)
         for sig, h in old.items():
             signal.signal(sig, h)
-        if printer is not None:
-            printer.stop_event.set()
-        if server is not None:
-            server.close()
+    printer = status_thread.events if status_thread is not None else EventPrinter(session, out)
+    printer.flush()
     summary = summarise(session)
+    summary["event_counts"] = event_counts(session.supervisor.events)
     if rep is not None:
         summary["realtime"] = {"applied": rep.applied, "warnings": rep.warnings}
     if tel_summary is not None:
         summary["telemetry"] = tel_summary
-        print(f"maglev-rt: telemetry: {tel_summary['sent_rows']} rows sent, "
-              f"{tel_summary['dropped_rows']} dropped"
-              + (f", {tel_summary['errors']} errors (last: {tel_summary['last_error']})"
-                 if tel_summary["errors"] else "")
-              + (f"; recording {tel_summary['record_path']}" if tel_summary["record_path"]
-                 else ""), flush=True)
-    for line in summary["events"]:
-        print(f"maglev-rt: {line}")
-    lat, cyc, qp = summary["lateness_us"], summary["cycle_us"], summary["qp_us"]
-    s2c = summary["sample_to_command_us"]
-    rms = summary["rms_tracking_error_v"]
-    print(f"maglev-rt: {summary['cycles']} cycles in {summary['duration_s']:.2f} s, final state "
-          f"{summary['final_state']}, faults: {summary['faults'] or 'none'}\n"
-          f"  lateness us p50/p99/max {lat['p50']:.1f}/{lat['p99']:.1f}/{lat['max']:.1f}; "
-          f"cycle us {cyc['p50']:.1f}/{cyc['p99']:.1f}/{cyc['max']:.1f}; "
-          f"qp us {qp['p50']:.1f}/{qp['p99']:.1f}/{qp['max']:.1f}\n"
-          f"  sample to command us p50/p99/max {s2c['p50']:.1f}/{s2c['p99']:.1f}/"
-          f"{s2c['max']:.1f} ({summary['clock_source']} clock)\n"
-          f"  qp paths {summary['qp_paths']}; deadline misses {summary['deadline_misses']}; "
-          f"fallbacks {sum(summary['fallbacks'].values())}; rms tracking error "
-          + (f"{rms * 1e3:.2f} mV" if rms is not None else "n/a"), flush=True)
+        out.info(f"telemetry: {tel_summary['sent_rows']} rows sent, "
+                 f"{tel_summary['dropped_rows']} dropped"
+                 + (f", {tel_summary['errors']} errors (last: {tel_summary['last_error']})"
+                    if tel_summary["errors"] else "")
+                 + (f"; recording {tel_summary['record_path']}" if tel_summary["record_path"]
+                    else ""), kind="telemetry", **tel_summary)
+    (out.error if summary["faults"] else out.info)(
+        f"stopped: {summary['faults'][0] if summary['faults'] else summary['stop_reason']}",
+        kind="summary", **summary)
+    out.text(summary_text(summary))
     if args.stats_json:
         Path(args.stats_json).write_text(json.dumps(summary, indent=2) + "\n")
     return session.exit_code
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``maglev-rt`` console script."""
+    """Entry point of the ``maglev-rt`` console script.
+
+    A reader that goes away (``maglev-rt check-config FILE | head -1``) ends the command
+    quietly with status 141 (128 + SIGPIPE, what a shell reports for a killed writer),
+    whatever the subcommand; the daemon itself never stops for it (its printer drops the
+    output instead).
+    """
+    from maglev_rt.services.output import silence_closed_stream
+
+    try:
+        return _main(argv)
+    except BrokenPipeError:
+        silence_closed_stream(sys.stdout)
+        silence_closed_stream(sys.stderr)
+        return 128 + signal.SIGPIPE
+
+
+def _main(argv: list[str] | None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv and argv[0] in ("ctl", "emulate", "view"):  # their own parsers take the rest
         args = argparse.Namespace(command=argv[0], args=argv[1:])

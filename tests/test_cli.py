@@ -52,7 +52,7 @@ def test_sigterm_lands_ramps_and_writes_stats(tmp_path: Path) -> None:
     p.send_signal(signal.SIGTERM)
     out, _ = p.communicate(timeout=30)
     assert p.returncode == 0, out
-    assert "stop: signal SIGTERM" in out and "ramp_down->safe" in out
+    assert "stop: signal SIGTERM" in out and "ramp_down -> safe" in out
     d = json.loads(stats.read_text())
     assert d["final_state"] == "safe" and d["faults"] == []
     assert d["stop_reason"] == "signal SIGTERM"
@@ -154,3 +154,109 @@ def test_second_daemon_on_the_same_socket_is_refused_before_touching_its_device(
     finally:
         if first.poll() is None:
             first.kill()
+
+
+def test_check_config_into_a_closed_pipe_exits_without_a_traceback(tmp_path: Path) -> None:
+    """``maglev-rt check-config FILE | head -1``: the reader is gone before the write."""
+    for cmd in (["check-config", str(ROOT / "config.toml")], ["--help"], ["ctl", "--help"]):
+        r_fd, w_fd = os.pipe()
+        os.close(r_fd)  # the reader has gone away: every write gets EPIPE
+        try:
+            p = subprocess.run([*EXE, *cmd], cwd=ROOT, stdout=w_fd, stderr=subprocess.PIPE,
+                               text=True, timeout=30)
+        finally:
+            os.close(w_fd)
+        assert "Traceback" not in p.stderr and "BrokenPipe" not in p.stderr, p.stderr
+        # 141 = 128 + SIGPIPE; argparse's --help swallows the error itself and exits 0
+        assert p.returncode == (141 if cmd[0] == "check-config" else 0) or \
+            p.returncode in (0, 141), (cmd, p.returncode, p.stderr)
+    sh = subprocess.run(f"{sys.executable} -m maglev_rt.cli check-config config.toml | head -1",
+                        shell=True, cwd=ROOT, capture_output=True, text=True, timeout=30)
+    assert sh.stdout.startswith("# Effective configuration") and "Traceback" not in sh.stderr
+
+
+def test_ctl_requests_accepted_and_refused_are_in_the_recording_and_the_output(
+        tmp_path: Path) -> None:
+    """``ctl setpoint 0.3``, a refused ``ctl setpoint 9``, a malformed request, ``status``
+    and ``stop``: each is an event in ``/events`` of the recording, a line of the daemon's
+    output and a count in the summary."""
+    from tools.plot_recording import read_recording
+
+    port = _free_tcp_port()
+    cfg = write_config(tmp_path, "[reference]\nprofile = [{t_s = 0.0, r_v = 0.0}]\n")
+    cfg.write_text(cfg.read_text().replace("enabled = false", f"grpc_port = {port}"))
+    rrd, stats = tmp_path / "run.rrd", tmp_path / "s.json"
+    p = start(cfg, "--duration", "30", "--quiet", "--record", str(rrd), "--stats-json",
+              str(stats))
+    try:
+        wait_for(tmp_path / "ctl.sock", 60)
+        wait_running(cfg)
+        assert ctl(cfg, "setpoint", "0.3").returncode == 0
+        assert ctl(cfg, "setpoint", "9").returncode == 1
+        assert ctl(cfg, "status").returncode == 0
+        import socket as _s
+        with _s.socket(_s.AF_UNIX) as c:  # a malformed request, straight on the socket
+            c.connect(str(tmp_path / "ctl.sock"))
+            c.sendall(b'{"cmd": "setpiont"}\n')
+            assert b"did you mean" in c.recv(4096)
+        assert ctl(cfg, "stop").returncode == 0
+        out, _ = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0, out
+    lines = out.splitlines()
+    ok = [ln for ln in lines if "[ctl]" in ln and "setpoint r_v=0.3: accepted" in ln]
+    bad = [ln for ln in lines if "[refused]" in ln and "setpoint r_v=9.0: refused" in ln]
+    assert ok and bad and "warning" in bad[0] and "must be within" in bad[0], out
+    assert any("ctl status: accepted" in ln for ln in lines)
+    assert any("ctl request: refused" in ln and "setpiont" in ln for ln in lines)
+    assert any("ctl stop: accepted" in ln for ln in lines)
+    events = [(lv, txt) for _, _, lv, txt in read_recording(rrd).events]
+    assert ("INFO", next(t for _, t in events if "r_v=0.3: accepted" in t)) in events
+    assert ("WARN", next(t for _, t in events if "r_v=9.0: refused" in t)) in events
+    counts = json.loads(stats.read_text())["event_counts"]
+    # wait_running's status polls are requests too
+    assert counts["ctl_accepted"] >= 3 and counts["ctl_refused"] == 2, counts
+
+
+def wait_running(cfg: Path, timeout_s: float = 60.0) -> None:
+    t_end = time.monotonic() + timeout_s
+    while True:
+        st = ctl(cfg, "status", "--json")
+        if st.returncode == 0 and '"running"' in st.stdout:
+            return
+        assert time.monotonic() < t_end, st.stdout + st.stderr
+        time.sleep(0.2)
+
+
+def _free_tcp_port() -> int:
+    import socket as _s
+
+    with _s.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_log_format_json_is_one_object_per_line(tmp_path: Path) -> None:
+    r = subprocess.run([*EXE, "run", "--config", str(write_config(tmp_path)), "--clock",
+                        "virtual", "--duration", "1", "--log-format", "json"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+    objs = [json.loads(line) for line in r.stdout.splitlines()]
+    kinds = [o["kind"] for o in objs]
+    assert kinds[0] == "start" and kinds[-1] == "summary" and "event" in kinds
+    assert objs[0]["config"] == str(tmp_path / "cfg.toml") and objs[0]["backend"] == "sim"
+    assert all(o["level"] in ("info", "warning", "error") and o["ts"] for o in objs)
+    assert objs[-1]["deadline_misses"] == 0 and objs[-1]["event_counts"]["faults"] == 0
+
+
+def test_startup_line_names_the_config_or_the_defaults(tmp_path: Path) -> None:
+    r = subprocess.run([*EXE, "run", "--clock", "virtual", "--duration", "0.5", "--no-record"],
+                       cwd=tmp_path, capture_output=True, text=True, timeout=60,
+                       env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert r.returncode == 0, r.stdout + r.stderr
+    first = r.stdout.splitlines()[0]
+    assert "config built-in defaults; device simulated rig; virtual clock" in first
+    assert "live view" not in r.stdout  # a virtual run is over before anyone connects
+    assert "warning" not in r.stderr and "stopped: end of run" in r.stdout

@@ -270,7 +270,7 @@ class _FakeTransport:
 
 def _fake_telemetry(capacity: int, ring: int) -> tuple[Telemetry, CycleStats, _FakeTransport]:
     st = CycleStats(capacity)
-    session = SimpleNamespace(cfg=Config(), stats=st, supervisor=SimpleNamespace(events=[]))
+    session = SimpleNamespace(cfg=Config(), stats=st, supervisor=SimpleNamespace(events=[], state=1))
     tel = Telemetry(session, record_path=False, grpc=False, ring_capacity=ring)
     fake = _FakeTransport()
     tel._transport = fake  # type: ignore[assignment]

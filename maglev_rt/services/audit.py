@@ -26,7 +26,6 @@ import numpy as np
 from maglev_rt.control.qp import PATH_FALLBACK
 from maglev_rt.runtime.deadline import REASON_NAMES
 from maglev_rt.runtime.supervisor import STATE_NAMES, Event
-from maglev_rt.services.telemetry_writer import LEVELS
 
 #: Summary counter name of each event kind (``event_counts`` of ``--stats-json``).
 COUNT_NAMES = {"state": "state_changes", "fault": "faults", "stop": "stops",
