@@ -233,7 +233,9 @@ def cmd_run(args: argparse.Namespace) -> int:
             out.error(f"control socket: {e}")
             return EXIT_USAGE
     try:
-        session = build_session(cfg, args.clock, args.duration)
+        # the device opens after the telemetry writer has started (that takes a second or
+        # two on a busy machine, with a simulated sphere falling meanwhile)
+        session = build_session(cfg, args.clock, args.duration, open_device=False)
     except (DeviceStartError, ValueError) as e:
         out.error(str(e))
         if server is not None:
@@ -250,10 +252,20 @@ def cmd_run(args: argparse.Namespace) -> int:
                                     **({} if real else {"grpc": False}))
     except TelemetryError as e:
         out.error(str(e))
-        session.device.close()
         if server is not None:
             server.close()
         return EXIT_USAGE
+    try:
+        session.open()
+    except DeviceStartError as e:
+        out.error(str(e))
+        if telemetry is not None:
+            telemetry.close()
+            if telemetry.record_path is not None:  # nothing left behind
+                telemetry.record_path.unlink(missing_ok=True)
+        if server is not None:
+            server.close()
+        return EXIT_DEVICE
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
         session.loop.stop_request = f"signal {signal.Signals(signum).name}"

@@ -226,7 +226,8 @@ def wait_running(cfg: Path, timeout_s: float = 60.0) -> None:
         st = ctl(cfg, "status", "--json")
         if st.returncode == 0 and '"running"' in st.stdout:
             return
-        assert time.monotonic() < t_end, st.stdout + st.stderr
+        assert time.monotonic() < t_end and '"fault"' not in st.stdout.replace(
+            '"fault": ""', ""), st.stdout + st.stderr
         time.sleep(0.2)
 
 

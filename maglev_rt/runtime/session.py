@@ -216,9 +216,31 @@ class Session:
     stats: CycleStats
     loop: ControlLoop
     wall_s: float = 0.0
+    opened: bool = False
+
+    def open(self) -> None:
+        """Open the device and start from the coil input the rig applies now (done by
+        :func:`build_session` unless ``open_device=False``; :meth:`run` does it if needed).
+
+        Raises
+        ------
+        DeviceStartError : the device could not be opened.
+        """
+        if self.opened:
+            return
+        try:
+            self.device.open()
+        except (HalError, OSError) as e:
+            raise DeviceStartError(
+                f"could not open the {self.cfg.hal.backend!r} device: {e}") from e
+        self.opened = True
+        u_initial = _rig_input_now(self.device, self.cfg.safety.safe_u_v)
+        self.loop.limiter.u_v = min(max(u_initial, self.cfg.rig.u_min_v), self.cfg.rig.u_max_v)
+        self.loop.u_initial_v = u_initial
 
     def run(self) -> None:
         """Run to the safe state; the device is closed afterwards, whatever happens."""
+        self.open()
         t0 = time.perf_counter()
         try:
             self.loop.run()
@@ -235,7 +257,8 @@ class Session:
 def build_session(cfg: Config, clock: str = "virtual", duration_s: float | None = None,
                   solver: QpSolver | None = None, device: Device | None = None,
                   stats_capacity: int | None = None,
-                  enforce_deadlines: bool | None = None) -> Session:
+                  enforce_deadlines: bool | None = None,
+                  open_device: bool = True) -> Session:
     """Build and open everything the configuration describes.
 
     Parameters
@@ -248,6 +271,10 @@ def build_session(cfg: Config, clock: str = "virtual", duration_s: float | None 
     stats_capacity : rows of the statistics ring (default: the whole run, if bounded).
     enforce_deadlines : compare QP and cycle times with their budgets (default: with the
         real clock only; in virtual time budgets would make runs non-deterministic).
+    open_device : open the device now (default); ``False`` leaves it to
+        :meth:`Session.open` or :meth:`Session.run` (the daemon starts its telemetry
+        first, so that a simulated rig, whose physics start at ``open``, is not left
+        uncontrolled meanwhile).
 
     Raises
     ------
@@ -271,14 +298,8 @@ def build_session(cfg: Config, clock: str = "virtual", duration_s: float | None 
             device = make_device(cfg, clk)
         except HalError as e:
             raise DeviceStartError(f"backend {cfg.hal.backend!r}: {e}") from e
-    try:
-        device.open()
-    except (HalError, OSError) as e:
-        raise DeviceStartError(f"could not open the {cfg.hal.backend!r} device: {e}") from e
-    if not clk.virtual and resolved_clock_source(cfg) == "rig":
-        clk = _rig_clock(cfg, device, clk)
     estimator = make_estimator_for(cfg, model, device)
-    u_initial = _rig_input_now(device, cfg.safety.safe_u_v)
+    u_initial = cfg.safety.safe_u_v  # until Session.open() asks the rig
     limiter = ActuatorLimiter(cfg.rig.u_min_v, cfg.rig.u_max_v, cfg.rig.slew_v_per_s,
                               period_s, u_initial)
     supervisor = Supervisor(safety_limits(cfg), period_s)
@@ -294,8 +315,11 @@ def build_session(cfg: Config, clock: str = "virtual", duration_s: float | None 
     loop = ControlLoop(device, clk, estimator, controller, backup, limiter, supervisor, monitor,
                        reference, stats, period_s, u_initial,
                        u_prev_source=cfg.controller.u_prev_source, duration_s=duration_s)
-    return Session(cfg, clk, device, model, controller, backup, estimator, supervisor, monitor,
-                   reference, stats, loop)
+    session = Session(cfg, clk, device, model, controller, backup, estimator, supervisor,
+                      monitor, reference, stats, loop)
+    if open_device:
+        session.open()
+    return session
 
 
 def summarise(s: Session) -> dict[str, Any]:
