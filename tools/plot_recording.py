@@ -1,10 +1,17 @@
-"""Plot a maglev_rt recording: ``python -m tools.plot_recording RUN.rrd --out DIR``.
+"""Plot a maglev_rt recording: ``python -m tools.plot_recording RUN.rrd [...] --out DIR``.
 
-Reads the ``.rrd`` back with :func:`maglev_rt.services.recording.read_recording` (entity
-paths in :mod:`maglev_rt.services.telemetry_writer`) and writes PNGs with matplotlib (Agg):
-``gap.png`` (gap vs reference), ``coil.png`` (coil voltage commanded vs applied, with the limits),
-``timing.png`` (wake lateness, cycle compute, QP time), ``solver.png`` (QP path,
-iterations, deadline reasons, slack), plus ``events.txt`` (the text log).
+Reads the ``.rrd`` back with :class:`rerun.chunk.RrdReader` (entity paths in
+:mod:`maglev_rt.services.telemetry_writer`) and writes figures with matplotlib (Agg):
+``gap`` (gap vs reference), ``coil`` (coil voltage commanded vs applied, with the limits),
+``timing`` (wake lateness, cycle compute, QP time, with the period and the budgets),
+``solver`` (QP path, iterations and deadline reasons, every code named; slack), as PNG,
+SVG or PDF (``--format``), plus ``events.txt`` (the text log).
+
+A run split into numbered files (``telemetry.max_file_mb``, ``rotate_s``;
+:mod:`maglev_rt.services.rrd_files`) is read as one: name any of its files, or several.
+Rows missing from the recording (dropped by telemetry, or a part pruned) are gaps in the
+lines, not straight segments across them. A missing, truncated or corrupt file is one
+line naming the file and what is wrong, exit 2.
 """
 
 from __future__ import annotations
@@ -29,18 +36,212 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
 
+@dataclass
+class Series:
+    """One entity's rows, sorted by cycle.
+
+    Attributes
+    ----------
+    t_s : time since the loop started, s.
+    cycle : cycle numbers.
+    values : (rows, scalars per row) values.
+    """
+
+    t_s: NDArray
+    cycle: NDArray
+    values: NDArray
+
+
+@dataclass
+class Recording:
+    """What :func:`read_recording` found.
+
+    Attributes
+    ----------
+    series : entity path -> :class:`Series` (every temporal Scalars entity).
+    events : ``(t_s, cycle, level, text)`` of ``/events``, in time order.
+    static : entity path -> component name -> values of the static chunks.
+    blueprints : number of blueprint stores in the file.
+    application_id, recording_id : of the (first) recording store.
+    """
+
+    series: dict[str, Series] = field(default_factory=dict)
+    events: list[tuple[float, int, str, str]] = field(default_factory=list)
+    static: dict[str, dict[str, list[object]]] = field(default_factory=dict)
+    blueprints: int = 0
+    application_id: str = ""
+    recording_id: str = ""
+
+
+def _list_values(col: Any, rows: int) -> NDArray:
+    """A ``list<double>`` column as a (rows, k) array (k scalars per row)."""
+    import pyarrow as pa
+
+    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+    flat = arr.flatten().to_numpy(zero_copy_only=False).astype(np.float64)
+    k = flat.size // rows if rows else 1
+    return flat.reshape(rows, k)
+
+
+def read_recording(path: str | Path | Sequence[str | Path]) -> Recording:
+    """Read one recording: a file, or a run's files in part order (concatenated).
+
+    Raises
+    ------
+    maglev_rt.services.rrd_files.RecordingError : a file is missing or unreadable.
+    """
+    from maglev_rt.services.rrd_files import RecordingError
+
+    paths = [path] if isinstance(path, str | Path) else list(path)
+    out = Recording()
+    for p in paths:
+        try:
+            part = _read_one(p)
+        except RuntimeError as e:
+            from maglev_rt.services.rrd_files import check_rrd
+
+            check_rrd(p)  # raises the clear message
+            raise RecordingError(f"{p}: {e}") from e
+        _merge(out, part)
+    for ent, s in out.series.items():
+        o = np.argsort(s.cycle, kind="stable")
+        out.series[ent] = Series(s.t_s[o], s.cycle[o], s.values[o])
+    out.events.sort(key=lambda e: (e[1], e[0]))
+    return out
+
+
+def _merge(out: Recording, part: Recording) -> None:
+    if not out.recording_id:
+        out.application_id, out.recording_id = part.application_id, part.recording_id
+    out.blueprints += part.blueprints
+    for ent, d in part.static.items():
+        out.static.setdefault(ent, {}).update(d)
+    out.events += part.events
+    for ent, s in part.series.items():
+        o = out.series.get(ent)
+        out.series[ent] = s if o is None else Series(
+            np.concatenate([o.t_s, s.t_s]), np.concatenate([o.cycle, s.cycle]),
+            np.concatenate([o.values, s.values]))
+
+
+def _read_one(path: str | Path) -> Recording:
+    """Every chunk of the recording store of one file (and its blueprint count)."""
+    from rerun.chunk import RrdReader
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "no footer" for files copied off a live stream
+        reader = RrdReader(str(path))
+        recs = reader.recordings()
+        out = Recording(blueprints=len(reader.blueprints()))
+        if not recs:
+            return out
+        out.application_id, out.recording_id = recs[0].application_id, recs[0].recording_id
+        parts: dict[str, list[tuple[NDArray, NDArray, NDArray]]] = {}
+        for chunk in reader.stream(store=recs[0]):
+            rb = chunk.to_record_batch()
+            ent = chunk.entity_path
+            names = rb.schema.names
+            if chunk.is_static:
+                d = out.static.setdefault(ent, {})
+                for n in names:
+                    if not n.startswith("rerun."):
+                        d[n] = rb.column(n).to_pylist()
+                continue
+            if "t" not in names or "cycle" not in names:
+                continue
+            t_s = rb.column("t").cast("int64").to_numpy() * 1e-9
+            cyc = rb.column("cycle").to_numpy()
+            if "Scalars:scalars" in names:
+                v = _list_values(rb.column("Scalars:scalars"), rb.num_rows)
+                parts.setdefault(ent, []).append((t_s, cyc, v))
+            if "TextLog:text" in names:
+                texts = rb.column("TextLog:text").to_pylist()
+                levels = (rb.column("TextLog:level").to_pylist() if "TextLog:level" in names
+                          else [[""]] * rb.num_rows)
+                for t, c, txt, lv in zip(t_s, cyc, texts, levels, strict=True):
+                    out.events.append((float(t), int(c), (lv or [""])[0], (txt or [""])[0]))
+    for ent, ps in parts.items():
+        t = np.concatenate([p[0] for p in ps])
+        c = np.concatenate([p[1] for p in ps])
+        v = np.concatenate([p[2] for p in ps])
+        o = np.argsort(c, kind="stable")
+        out.series[ent] = Series(t[o], c[o], v[o])
+    out.events.sort(key=lambda e: (e[1], e[0]))
+    return out
+
+
+def with_gaps(s: Series) -> tuple[NDArray, NDArray]:
+    """``(t_s, values)`` with a NaN row wherever cycles are missing, so that a line
+    breaks at a gap instead of joining its two ends."""
+    if s.cycle.size < 2:
+        return s.t_s, s.values
+    jump = np.flatnonzero(np.diff(s.cycle) > 1) + 1
+    if jump.size == 0:
+        return s.t_s, s.values
+    t = np.insert(s.t_s.astype(np.float64), jump, np.nan)
+    v = np.insert(s.values.astype(np.float64), jump, np.nan, axis=0)
+    return t, v
+
+
+def missing_cycles(rec: Recording) -> int:
+    """Cycles absent from ``/plot/y`` between its first and last row."""
+    s = rec.series.get("/plot/y")
+    if s is None or s.cycle.size == 0:
+        return 0
+    return int(s.cycle[-1] - s.cycle[0] + 1 - np.unique(s.cycle).size)
+
+
 def _ax_series(ax: Axes, rec: Recording, ent: str, label: str | list[str],
                **kw: Any) -> None:
     s = rec.series.get(ent)
     if s is None:
         return
     labels = [label] if isinstance(label, str) else label
-    for k in range(s.values.shape[1]):
-        ax.plot(s.t_s, s.values[:, k], label=labels[min(k, len(labels) - 1)], **kw)
+    t, v = with_gaps(s)
+    for k in range(v.shape[1]):
+        ax.plot(t, v[:, k], label=labels[min(k, len(labels) - 1)], **kw)
 
 
-def plot_recording(rec: Recording, out_dir: str | Path) -> list[Path]:
-    """Write the PNGs and ``events.txt`` into ``out_dir``; returns the files written."""
+#: What the codes of ``/qp/path`` and ``/qp/miss`` mean (legend labels).
+PATH_LABELS = {-1: "-1 no controller ran (starting, ramp_down, safe)", 0: "0 warm start",
+               1: "1 full solve", 2: "2 fallback move", 3: "3 unconstrained (landing backup)"}
+MISS_LABELS = {1: "1 qp_late", 2: "2 qp_failed", 3: "3 qp_max_iter", 4: "4 compute_overrun"}
+
+
+def _ax_codes(ax: Axes, rec: Recording, ent: str, labels: dict[int, str], marker: str,
+              prefix: str) -> None:
+    """One marker series per code present, each named in the legend."""
+    s = rec.series.get(ent)
+    if s is None:
+        return
+    v = s.values[:, 0]
+    for code, name in labels.items():
+        m = v == code
+        if np.any(m):
+            ax.plot(s.t_s[m], v[m], ls="", marker=marker, ms=3, label=f"{prefix}{name}")
+
+
+def config_of(rec: Recording) -> dict[str, Any]:
+    """The effective configuration stored in ``/config`` (``{}`` if absent)."""
+    import tomllib
+
+    texts = rec.static.get("/config", {}).get("TextDocument:text") or []
+    text = str(texts[0] if not isinstance(texts[0], list) else texts[0][0]) if texts else ""
+    text = text.replace("```toml", "").replace("```", "")
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError:
+        return {}
+
+
+FORMATS = ("png", "svg", "pdf")
+
+
+def plot_recording(rec: Recording, out_dir: str | Path, fmt: str = "png") -> list[Path]:
+    """Write the figures (``fmt``: png, svg or pdf) and ``events.txt`` into ``out_dir``;
+    returns the files written."""
+    if fmt not in FORMATS:
+        raise ValueError(f"format {fmt!r}: expected one of {FORMATS}")
     import matplotlib
 
     matplotlib.use("Agg")
@@ -51,16 +252,18 @@ def plot_recording(rec: Recording, out_dir: str | Path) -> list[Path]:
     files: list[Path] = []
 
     def save(fig: Figure, name: str) -> None:
-        p = out / name
+        p = out / name.replace(".png", f".{fmt}")
         fig.tight_layout()
         fig.savefig(p, dpi=110)
         plt.close(fig)
         files.append(p)
 
+    gaps = missing_cycles(rec)
     fig, ax = plt.subplots(figsize=(10, 4))
     _ax_series(ax, rec, "/plot/y", "y (gap sensor)", lw=1.0)
     _ax_series(ax, rec, "/plot/r", "r (reference)", lw=1.0, ls="--")
-    ax.set(xlabel="t, s", ylabel="V", title="Gap vs reference")
+    ax.set(xlabel="t, s", ylabel="V", title="Gap vs reference" + (
+        f" ({gaps} cycles missing from the recording: gaps in the lines)" if gaps else ""))
     ax.legend(loc="best")
     ax.grid(alpha=0.3)
     save(fig, "gap.png")
@@ -78,25 +281,37 @@ def plot_recording(rec: Recording, out_dir: str | Path) -> list[Path]:
     _ax_series(ax, rec, "/timing/lateness_us", "wake lateness", lw=0.8)
     _ax_series(ax, rec, "/timing/compute_us", "cycle compute", lw=0.8)
     _ax_series(ax, rec, "/timing/qp_us", "QP solve", lw=0.8)
+    cfg = config_of(rec)
+    period_us = float(cfg.get("loop", {}).get("period_s", 0.0)) * 1e6
+    if period_us > 0:
+        dl = cfg.get("deadline", {})
+        ax.axhline(period_us, color="k", lw=1.0, ls="-", label=f"period {period_us:g} us")
+        for key, name, ls in (("compute_budget_fraction", "compute budget", "--"),
+                              ("qp_budget_fraction", "QP budget", ":")):
+            if key in dl:
+                b = float(dl[key]) * period_us
+                ax.axhline(b, color="0.3", lw=1.0, ls=ls,
+                           label=f"{name} {b:g} us ({dl[key]:g} x period)")
     ax.set(xlabel="t, s", ylabel="us", title="Timing")
     if any(e in rec.series and np.nanmax(rec.series[e].values, initial=0.0) > 0
            for e in ("/timing/lateness_us", "/timing/compute_us")):
         ax.set_yscale("symlog", linthresh=10.0)
+    if period_us > 0:  # the period line is always in view
+        ax.set_ylim(top=max(ax.get_ylim()[1], 2.0 * period_us))
     ax.legend(loc="best")
     ax.grid(alpha=0.3)
     save(fig, "timing.png")
 
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
-    _ax_series(a1, rec, "/qp/path", "path (0 warm, 1 full, 2 fallback, 3 unconstr.)",
-               ls="", marker=".", ms=2)
-    _ax_series(a1, rec, "/qp/iters", "iterations", ls="", marker=".", ms=2)
-    _ax_series(a1, rec, "/qp/miss", "deadline reason", ls="", marker="x", ms=3)
-    a1.set(ylabel="code / count", title="Solver")
-    a1.legend(loc="best")
+    _ax_codes(a1, rec, "/qp/path", PATH_LABELS, ".", "path ")
+    _ax_codes(a1, rec, "/qp/miss", MISS_LABELS, "x", "deadline ")
+    _ax_series(a1, rec, "/qp/iters", "QP iterations", ls="", marker=".", ms=2, color="0.5")
+    a1.set(ylabel="code / count", title="Solver (deadline 0 = ok, not drawn)")
+    a1.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small")
     a1.grid(alpha=0.3)
     _ax_series(a2, rec, "/qp/slack_v", "output slack", lw=0.8)
     a2.set(xlabel="t, s", ylabel="V")
-    a2.legend(loc="best")
+    a2.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small")
     a2.grid(alpha=0.3)
     save(fig, "solver.png")
 
@@ -108,22 +323,32 @@ def plot_recording(rec: Recording, out_dir: str | Path) -> list[Path]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point: read ``RUN.rrd``, write the plots, print their paths."""
+    """Entry point: read the recording (a run's files), write the plots, print their paths."""
+    from maglev_rt.services.rrd_files import RecordingError, expand
+
     p = argparse.ArgumentParser(prog="python -m tools.plot_recording",
-                                description="PNG plots of a maglev_rt Rerun recording.")
-    p.add_argument("rrd", metavar="RUN.rrd")
+                                description="Plots of a maglev_rt Rerun recording. A run "
+                                "split into numbered files is read as one (name any of them).")
+    p.add_argument("rrd", metavar="RUN.rrd", nargs="+", help="recording file(s)")
     p.add_argument("--out", metavar="DIR", default="plots", help="output folder (default "
                    "./plots)")
+    p.add_argument("--format", choices=FORMATS, default="png",
+                   help="figure format (default png; svg or pdf for papers)")
     a = p.parse_args(list(argv) if argv is not None else None)
+    files = expand(a.rrd)
     try:
-        rec = read_recording(a.rrd)
+        for f in files:
+            if not f.is_file():
+                raise RecordingError(f"{f}: no such file")
+        rec = read_recording(files)
     except RecordingError as e:
         print(f"plot_recording: {e}", file=sys.stderr)
         return 2
     if not rec.series:
-        print(f"plot_recording: {a.rrd}: no maglev_rt series in it", file=sys.stderr)
-        return 1
-    for f in plot_recording(rec, a.out):
+        print(f"plot_recording: {', '.join(map(str, files))}: no maglev_rt series in it",
+              file=sys.stderr)
+        return 2
+    for f in plot_recording(rec, a.out, a.format):
         print(f)
     return 0
 

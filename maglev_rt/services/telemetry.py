@@ -146,7 +146,9 @@ def writer_spec(session: Any, recording_id: str, start: _dt.datetime, record_pat
         bind_ip=bind_ip, grpc_port=grpc_port, connect_url=connect_url,
         config_toml=format_effective(cfg), model_doc=doc,
         matrices={k: np.array(v, dtype=np.float64) for k, v in mats.items()},
-        u_limits_v=(float(cfg.rig.u_min_v), float(cfg.rig.u_max_v)))
+        u_limits_v=(float(cfg.rig.u_min_v), float(cfg.rig.u_max_v)),
+        max_file_bytes=int(cfg.telemetry.max_file_mb * 1e6), rotate_s=cfg.telemetry.rotate_s,
+        keep_files=cfg.telemetry.keep_files)
 
 
 def _copy_block(col: dict[str, NDArray], capacity: int, lo: int, stop: int) -> NDArray:
@@ -182,9 +184,10 @@ class _ThreadTransport:
         elif kind == "dropped":
             w.write_dropped(*msg[1:])
 
-    def close(self, timeout_s: float) -> tuple[int, int, str]:
+    def close(self, timeout_s: float) -> tuple[int, int, str, list[str]]:
         self.writer.close(timeout_s)
-        return self.writer.rows_sent, self.writer.errors, self.writer.last_error
+        w = self.writer
+        return w.rows_sent, w.errors, w.last_error, w.files
 
     def kill(self) -> None:
         pass
@@ -232,7 +235,7 @@ class _ProcessTransport:
     def send(self, msg: tuple[Any, ...]) -> None:
         write_frame(self._fd, msg)
 
-    def close(self, timeout_s: float) -> tuple[int, int, str]:
+    def close(self, timeout_s: float) -> tuple[int, int, str, list[str]]:
         try:
             self.send(("close", timeout_s))
             msg = self._wait_reply(timeout_s + 5.0)
@@ -250,7 +253,7 @@ class _ProcessTransport:
         self._reply.close()
         if msg is None or msg[0] != "closed":
             raise TelemetryError("telemetry writer process ended without its report")
-        return int(msg[1]), int(msg[2]), str(msg[3])
+        return int(msg[1]), int(msg[2]), str(msg[3]), list(msg[4])
 
     def kill(self) -> None:
         if self.proc.poll() is None:
@@ -305,6 +308,7 @@ class Telemetry:
                                 if tc.record else None)
         else:
             self.record_path = Path(record_path)
+        self.record_files: list[Path] = [self.record_path] if self.record_path else []
         self.grpc = tc.grpc if grpc is None else grpc
         self.bind_ip = tc.bind_ip
         self.grpc_port = tc.grpc_port if grpc_port is None else grpc_port
@@ -370,7 +374,9 @@ class Telemetry:
         self._transport = None
         if t is not None:
             try:
-                rows, errors, last = t.close(timeout_s)
+                rows, errors, last, *files = t.close(timeout_s)
+                if files:
+                    self.record_files = [Path(f) for f in files[0]]
                 lost = self.sent_rows - rows
                 self.sent_rows = rows
                 self.dropped_rows += max(lost, 0)
@@ -385,6 +391,7 @@ class Telemetry:
         return {"sent_rows": self.sent_rows, "dropped_rows": self.dropped_rows,
                 "drains": self.drains, "errors": self.errors, "last_error": self.last_error,
                 "record_path": str(self.record_path) if self.record_path else None,
+                "record_files": [str(f) for f in self.record_files],
                 "live_url": self.live_url, "recording_id": self.recording_id,
                 "mode": self.mode}
 

@@ -210,6 +210,9 @@ class WriterSpec:
     model_doc : markdown describing the model.
     matrices : name -> matrix, logged as static tensors under ``/model``.
     u_limits_v : (u_min, u_max) of the coil voltage, V.
+    max_file_bytes, rotate_s : start the next numbered file of the recording at this size
+        or after this long (0: no limit); see :mod:`maglev_rt.services.rrd_files`.
+    keep_files : at most this many ``.rrd`` files in the recording's directory (0: all).
     """
 
     recording_id: str
@@ -223,6 +226,9 @@ class WriterSpec:
     model_doc: str
     matrices: dict[str, NDArray] = field(default_factory=dict)
     u_limits_v: tuple[float, float] = (-3.0, 5.0)
+    max_file_bytes: int = 0
+    rotate_s: float = 0.0
+    keep_files: int = 0
 
 
 class RerunWriter:
@@ -234,11 +240,17 @@ class RerunWriter:
     yield_gil : ``time.sleep(0)`` after every Rerun call (when running in the daemon's own
         process: a waiting control thread then gets the GIL between calls).
 
+    With a size or time limit on the file (``spec.max_file_bytes``, ``spec.rotate_s``)
+    the file has its own recording stream (same application and recording id), replaced
+    by a fresh one on the next numbered file at each split; the live sinks keep theirs, so
+    viewers never notice a split.
+
     Attributes
     ----------
     rows_sent : rows handed to Rerun.
     errors : Rerun calls that raised (the writer carries on); ``last_error`` the last one.
-    send_columns : the send function (``RecordingStream.send_columns``); tests may wrap it.
+    send_columns : the send function (to every stream); tests may wrap it.
+    files : the recording's files so far, in part order.
     """
 
     def __init__(self, spec: WriterSpec, yield_gil: bool = False) -> None:
@@ -250,20 +262,82 @@ class RerunWriter:
         self.errors = 0
         self.last_error = ""
         self._misses = 0
+        self.files: list[str] = []
+        self.rotating = spec.record_path is not None and (spec.max_file_bytes > 0
+                                                          or spec.rotate_s > 0)
         sinks: list[Any] = []
-        if spec.record_path is not None:
+        if spec.record_path is not None and not self.rotating:
+            from maglev_rt.services.rrd_files import prune
+
             sinks.append(rr.FileSink(spec.record_path))
+            self.files.append(spec.record_path)
+            prune(os.path.dirname(spec.record_path) or ".", spec.keep_files,
+                  protect=[spec.record_path])
         if spec.grpc:
             sinks.append(rr.GrpcServerSink(bind_ip=spec.bind_ip, port=spec.grpc_port,
                                            server_memory_limit=GRPC_MEMORY_LIMIT))
         if spec.connect_url:
             sinks.append(rr.GrpcSink(spec.connect_url))
-        self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=spec.recording_id)
+        self.rec: Any = None
+        self.file_rec: Any = None
+        self._part_t0 = time.monotonic()
+        if sinks or not self.rotating:
+            self.rec = self._stream(sinks)
+        if self.rotating:
+            assert spec.record_path is not None
+            self._open_part(spec.record_path)
+        self.send_columns: Callable[..., None] = self._send_all
+
+    def _stream(self, sinks: list[Any]) -> Any:
+        """A recording stream on ``sinks`` with the blueprint and the static data."""
+        import rerun as rr
+
+        rec = rr.RecordingStream(APPLICATION_ID, recording_id=self.spec.recording_id)
         if sinks:
-            self.rec.set_sinks(*sinks, default_blueprint=default_blueprint())
-        self.rec.send_recording_name(spec.recording_name)
-        self.send_columns: Callable[..., None] = self.rec.send_columns
-        self._log_static()
+            rec.set_sinks(*sinks, default_blueprint=default_blueprint())
+        rec.send_recording_name(self.spec.recording_name)
+        self._log_static(rec)
+        return rec
+
+    def _open_part(self, path: str) -> None:
+        import rerun as rr
+
+        from maglev_rt.services.rrd_files import prune
+
+        self.file_rec = self._stream([rr.FileSink(path)])
+        self.files.append(path)
+        self._part_t0 = time.monotonic()
+        prune(os.path.dirname(path) or ".", self.spec.keep_files, protect=[path])
+
+    def _send_all(self, entity: str, indexes: list[Any], columns: Any) -> None:
+        for rec in (self.rec, self.file_rec):
+            if rec is not None:
+                rec.send_columns(entity, indexes=indexes, columns=columns)
+
+    def _maybe_split(self) -> None:
+        """Start the next numbered file when the current one is full or old enough."""
+        spec = self.spec
+        if not self.rotating or self.file_rec is None:
+            return
+        cur = self.files[-1]
+        try:
+            size = os.path.getsize(cur)
+        except OSError:
+            size = 0
+        full = spec.max_file_bytes > 0 and size >= spec.max_file_bytes
+        old = spec.rotate_s > 0 and time.monotonic() - self._part_t0 >= spec.rotate_s
+        if not (full or old):
+            return
+        from maglev_rt.services.rrd_files import part_path
+
+        try:
+            self.file_rec.flush(timeout_sec=30.0)
+        except Exception as e:
+            self.errors += 1
+            self.last_error = f"flush {cur}: {e}"
+        self.file_rec.disconnect()
+        assert spec.record_path is not None
+        self._open_part(str(part_path(spec.record_path, len(self.files) + 1)))
 
     def _send(self, entity: str, indexes: list[Any], columns: Any) -> None:
         try:
@@ -305,6 +379,7 @@ class RerunWriter:
         self._misses = int(misses[-1])
         self._send("/qp/misses", idx, rr.Scalars.columns(scalars=misses.astype(np.float64)))
         self.rows_sent += n
+        self._maybe_split()
 
     def write_events(self, events: list[tuple[int, float, str, str, str, str]]) -> None:
         """Send supervisor events ``(cycle, t_s, kind, from, to, reason)`` to ``/events``."""
@@ -328,17 +403,20 @@ class RerunWriter:
 
     def close(self, timeout_s: float = 30.0) -> None:
         """Flush and close every sink (the ``.rrd`` gets its footer; the server stops)."""
-        try:
-            self.rec.flush(timeout_sec=timeout_s)
-        except Exception as e:
-            self.errors += 1
-            self.last_error = f"flush: {e}"
-        self.rec.disconnect()
+        for rec in (self.file_rec, self.rec):
+            if rec is None:
+                continue
+            try:
+                rec.flush(timeout_sec=timeout_s)
+            except Exception as e:
+                self.errors += 1
+                self.last_error = f"flush: {e}"
+            rec.disconnect()
 
-    def _log_static(self) -> None:
+    def _log_static(self, rec: Any) -> None:
         import rerun as rr
 
-        rec, spec = self.rec, self.spec
+        spec = self.spec
         md = rr.MediaType.MARKDOWN
         rec.log("/config", rr.TextDocument(f"```toml\n{spec.config_toml}```\n", media_type=md),
                 static=True)
@@ -367,7 +445,8 @@ class RerunWriter:
 # Frames on the pipes: 4-byte little-endian length, then a pickle of a tuple whose first
 # element names the message. Parent -> child: ("spec", WriterSpec), ("rows", cycle, t_s,
 # cols), ("events", [...]), ("dropped", cycle, t_s, new, total), ("close", timeout_s).
-# Child -> parent: ("ready",), ("error", text), ("closed", rows_sent, errors, last_error).
+# Child -> parent: ("ready",), ("error", text), ("closed", rows_sent, errors, last_error,
+# files).
 
 _LEN = struct.Struct("<I")
 
@@ -453,7 +532,7 @@ def child_main(argv: list[str] | None = None) -> int:
             break
     w.close(timeout_s)
     with contextlib.suppress(OSError):
-        write_frame(out, ("closed", w.rows_sent, w.errors, w.last_error))
+        write_frame(out, ("closed", w.rows_sent, w.errors, w.last_error, w.files))
     return 0
 
 

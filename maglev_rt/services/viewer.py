@@ -8,8 +8,10 @@ the ``bin/rerun`` Python wrapper would leave it orphaned on SIGTERM) with
   daemon's gRPC stream ``rerun+http://127.0.0.1:GRPC_PORT/proxy`` (the browser connects to
   the daemon directly, so it must run on this machine or through an SSH tunnel of both
   ports);
-- ``--rrd FILE``: the binary loads the recording and serves it on its own loopback gRPC
-  port (``--serve-grpc-port``, default: a free one).
+- ``--rrd FILE``: the binary loads the recording (every numbered file of its run, see
+  :mod:`maglev_rt.services.rrd_files`) and serves it on its own loopback gRPC port
+  (``--serve-grpc-port``, default: a free one). Each file is read through first: a
+  missing, truncated or corrupt one is refused with one line saying so (exit 2).
 
 SIGINT/SIGTERM are forwarded to the child, whose exit status becomes ours. The child runs
 with ``HOME`` and the XDG directories pointed at a private state directory in which
@@ -68,12 +70,13 @@ def open_url(web_port: int, grpc_url: str, host: str = "127.0.0.1") -> str:
 
 
 def viewer_command(exe: Path, web_port: int, grpc_url: str | None = None,
-                   rrd: str | Path | None = None, serve_grpc_port: int = 0,
+                   rrd: str | Path | list[Path] | None = None, serve_grpc_port: int = 0,
                    bind_ip: str = "127.0.0.1") -> list[str]:
-    """The command line of the web-viewer server (live URL, or a recording to serve)."""
+    """The command line of the web-viewer server (live URL, or a recording's files)."""
     cmd = [str(exe), "--serve-web", "--bind", bind_ip, "--web-viewer-port", str(web_port)]
     if rrd is not None:
-        return [*cmd, "--port", str(serve_grpc_port), str(rrd)]
+        files = rrd if isinstance(rrd, list) else [rrd]
+        return [*cmd, "--port", str(serve_grpc_port), *map(str, files)]
     if grpc_url is None:
         raise ViewerError("need the daemon's gRPC URL or a recording")
     return [*cmd, grpc_url]
@@ -132,12 +135,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         exe = rerun_binary()
         if args.rrd is not None:
+            from maglev_rt.services.rrd_files import RecordingError, check_rrd, run_files
+
             rrd = Path(args.rrd)
             if not rrd.is_file():
                 raise ViewerError(f"--rrd {rrd}: no such file")
+            files = run_files(rrd)
+            try:
+                for f in files:
+                    check_rrd(f)
+            except RecordingError as e:
+                raise ViewerError(f"--rrd {e}; not serving it") from e
             grpc_port = args.serve_grpc_port or _free_port()
             grpc_url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
-            cmd = viewer_command(exe, args.port, rrd=rrd, serve_grpc_port=grpc_port)
+            cmd = viewer_command(exe, args.port, rrd=files, serve_grpc_port=grpc_port)
         else:
             grpc_url = _daemon_url(args)
             cmd = viewer_command(exe, args.port, grpc_url=grpc_url)

@@ -1,0 +1,133 @@
+"""Recording files: how a run's numbered files are named, found, checked and pruned.
+
+A run writes one Rerun recording (one recording id). With ``telemetry.max_file_mb`` or
+``telemetry.rotate_s`` it is split into numbered files, each a complete ``.rrd`` (its own
+header, footer, blueprint and static data: ``/config``, ``/model``, series styles), so
+any one of them opens on its own in a viewer::
+
+    runs/20261215-101500.rrd            part 1 (the path printed at start, --record PATH)
+    runs/20261215-101500.part-002.rrd   part 2
+    runs/20261215-101500.part-003.rrd   part 3, ...
+
+Rows are never repeated or skipped at a split: part k+1 starts with the row after the
+last row of part k, on the same timelines (``t``, ``cycle``). Readers take a run's files
+in part order (:func:`run_files`) and concatenate them; ``tools.plot_recording`` does.
+
+``telemetry.keep_files`` bounds the number of ``.rrd`` files in the recording's directory:
+the oldest (by modification time) are deleted first, the file being written never.
+"""
+
+from __future__ import annotations
+
+import re
+import warnings
+from collections.abc import Iterable
+from pathlib import Path
+
+_PART = re.compile(r"^(?P<base>.+)\.part-(?P<k>\d{3,})\.rrd$")
+
+
+class RecordingError(RuntimeError):
+    """A recording cannot be read (missing, truncated, corrupt, not a recording)."""
+
+
+def part_path(first: str | Path, k: int) -> Path:
+    """The path of part ``k`` (1-based) of the run whose first file is ``first``."""
+    p = Path(first)
+    if k <= 1:
+        return p
+    return p.with_name(f"{p.name.removesuffix('.rrd')}.part-{k:03d}.rrd")
+
+
+def first_part(path: str | Path) -> Path:
+    """The first file of the run ``path`` belongs to (itself unless it is a ``part-NNN``)."""
+    p = Path(path)
+    m = _PART.match(p.name)
+    return p.with_name(m["base"] + ".rrd") if m else p
+
+
+def run_files(path: str | Path) -> list[Path]:
+    """Every file of the run ``path`` belongs to, in part order (the first one may have been
+    pruned by ``keep_files``: then the run starts at its oldest remaining part)."""
+    first = first_part(path)
+    base = first.name.removesuffix(".rrd")
+    parts = []
+    for q in first.parent.glob(f"{glob_escape(base)}.part-*.rrd"):
+        m = _PART.match(q.name)
+        if m and m["base"] == base:
+            parts.append((int(m["k"]), q))
+    files = [first] if first.exists() else []
+    return files + [q for _, q in sorted(parts)]
+
+
+def expand(paths: Iterable[str | Path]) -> list[Path]:
+    """The files to read for the paths given on a command line: each path's whole run (a
+    path that is not a file is kept, for the caller to report)."""
+    out: list[Path] = []
+    for p in paths:
+        files = run_files(p) if Path(p).is_file() else [Path(p)]
+        out += [f for f in files if f not in out]
+    return out
+
+
+def glob_escape(s: str) -> str:
+    return re.sub(r"([*?\[])", r"[\1]", s)
+
+
+def check_rrd(path: str | Path) -> None:
+    """Read every chunk of ``path``; raise :class:`RecordingError` naming the file and what
+    is wrong (no such file, not an RRD file, truncated, CRC error, no recording in it)."""
+    p = Path(path)
+    if not p.is_file():
+        raise RecordingError(f"{p}: no such file")
+    from rerun.chunk import RrdReader
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "no footer" for files copied off a live stream
+            reader = RrdReader(str(p))
+            recs = reader.recordings()
+            if not recs:
+                raise RecordingError(f"{p}: no recording in it (not written by maglev-rt?)")
+            for store in recs:
+                for _ in reader.stream(store=store):
+                    pass
+    except RecordingError:
+        raise
+    except Exception as e:  # the reader's RuntimeError says what: truncated, CRC, header
+        raise RecordingError(f"{p}: {_what(e)}") from e
+
+
+def _what(e: Exception) -> str:
+    msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+    msg = re.sub(r"^Failed to read RRD file at .*?: ", "", msg)
+    if "exceeds file size" in msg or "too small" in msg or "unexpected end" in msg.lower():
+        return f"truncated or incomplete recording ({msg})"
+    if "FourCC" in msg or "Not an RRD" in msg:
+        return f"not a Rerun recording ({msg})"
+    if "CRC" in msg:
+        return f"corrupt recording ({msg})"
+    return f"unreadable recording ({msg})"
+
+
+def prune(directory: str | Path, keep: int, protect: Iterable[str | Path] = ()) -> list[Path]:
+    """Delete the oldest ``.rrd`` files of ``directory`` beyond ``keep`` (0: none), never
+    those in ``protect``; returns the deleted paths."""
+    if keep <= 0:
+        return []
+    keep_set = {Path(p).resolve() for p in protect}
+    files = sorted(Path(directory).glob("*.rrd"), key=lambda q: (q.stat().st_mtime, q.name))
+    extra = len(files) - keep
+    gone = []
+    for q in files:
+        if extra <= 0:
+            break
+        if q.resolve() in keep_set:
+            continue
+        try:
+            q.unlink()
+            gone.append(q)
+            extra -= 1
+        except OSError:
+            continue
+    return gone
