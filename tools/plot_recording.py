@@ -245,6 +245,7 @@ def plot_recording(rec: Recording, out_dir: str | Path, fmt: str = "png") -> lis
     import matplotlib
 
     matplotlib.use("Agg")
+    matplotlib.rcParams["svg.fonttype"] = "none"  # SVG text stays text (editable, searchable)
     import matplotlib.pyplot as plt
 
     out = Path(out_dir)
