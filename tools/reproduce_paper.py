@@ -149,10 +149,16 @@ def evaluate_claims(m: dict[str, dict[str, Any]], tr: dict[str, Trace]) -> list[
     return claims
 
 
-def _plots(out: Path, tr: dict[str, Trace], m: dict[str, dict[str, Any]]) -> None:
+#: Figure formats (``--format``): PNG for the report, SVG or PDF for a paper.
+FORMATS = ("png", "svg", "pdf")
+
+
+def _plots(out: Path, tr: dict[str, Trace], m: dict[str, dict[str, Any]],
+           fmt: str = "png") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
+    matplotlib.rcParams["svg.fonttype"] = "none"  # SVG text stays text
     import matplotlib.pyplot as plt
 
     def fig(name: str, title: str, series: list[tuple[str, str, str]], ylabel: str = "y (V)",
@@ -172,7 +178,7 @@ def _plots(out: Path, tr: dict[str, Trace], m: dict[str, dict[str, Any]]) -> Non
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
         f.tight_layout()
-        f.savefig(out / name)
+        f.savefig(out / name.replace(".png", f".{fmt}"))
         plt.close(f)
 
     fig("fig3a.png", "Fig. 3a: +0.2 V step, rho = 1, M = 5, varying N",
@@ -192,7 +198,7 @@ def _plots(out: Path, tr: dict[str, Trace], m: dict[str, dict[str, Any]]) -> Non
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     f.tight_layout()
-    f.savefig(out / "fig4a.png")
+    f.savefig(out / f"fig4a.{fmt}")
     plt.close(f)
     fig("fig4b.png", "Fig. 4b: +0.85 V step, with and without the rate constraint",
         [("5.2-0.85-without", "no rate constraint in the QP", "--"),
@@ -289,6 +295,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=20, help="noise seeds for 5.4 (default 20)")
     ap.add_argument("--no-choices", action="store_true",
                     help="skip the modelling-choice comparison")
+    ap.add_argument("--format", choices=FORMATS, default="png",
+                    help="figure format (default png; svg or pdf for a paper)")
     args = ap.parse_args(argv)
     base = load_config(args.config) if args.config else Config()
     args.out.mkdir(parents=True, exist_ok=True)
@@ -323,12 +331,12 @@ def main(argv: list[str] | None = None) -> int:
                           **metrics[s.id]} for s in scenarios],
            "claims": claims, "choices": choices}
     (args.out / "metrics.json").write_text(json.dumps(doc, indent=2) + "\n")
-    _plots(args.out, traces, metrics)
+    _plots(args.out, traces, metrics, args.format)
     _report(args.out, base, claims, [(s, metrics[s.id]) for s in scenarios], choices,
             model_info, time.perf_counter() - t0)
     held = sum(c["holds"] for c in claims)
     print(f"{held}/{len(claims)} claims hold; wrote {args.out}/REPORT.md, metrics.json and "
-          "6 figures")
+          f"6 figures ({args.format})")
     return 0
 
 
