@@ -1,0 +1,177 @@
+"""How far the live view lags the rig: ``python -m tools.live_lag [--duration 20]``.
+
+Starts ``maglev-rt run`` (real clock, simulated rig, live gRPC server on a free loopback
+port) and a headless Rerun viewer (the native viewer, ``rerun_cli/rerun``, under
+:class:`rerun.experimental.ViewerClient`; it renders with a software rasterizer) that
+opens the daemon's live URL the way ``rerun URL`` and the web viewer of ``maglev-rt view``
+do (it pulls from the daemon's gRPC server). Every ``--interval`` it asks both sides for
+the newest cycle they have: the daemon through a ``status`` request on its control socket
+(``t_s`` of its newest cycle), the viewer through ``ViewerClient.get_state()`` (the end of the ``t`` timeline of
+the recording it has ingested). The lag is the daemon's time minus the viewer's, corrected
+for the time the two queries took; it is printed as median, p95 and maximum over the run
+(the first ``--settle`` seconds, while the viewer catches up with the history it is
+sent on connecting, are left out and reported apart).
+
+This is a measurement tool (not run by the tests); its figures are quoted in the README.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _daemon_t(sock: Path) -> float | None:
+    """``t_s`` of the daemon's newest cycle (a status request on its control socket)."""
+    from maglev_rt.services.control_client import ControlSocketError, request
+
+    try:
+        st = request(sock, {"cmd": "status"}).get("status", {})
+    except ControlSocketError:
+        return None
+    return float(st["t_s"]) if st.get("t_s") is not None else None
+
+
+def _viewer_t(client: Any) -> float | None:
+    state = client.get_state()
+    for rec in state.recordings:
+        if "maglev_rt" not in rec.store_id:
+            continue
+        for tl in rec.timelines:
+            if tl.name == "t" and tl.end is not None:
+                return float(tl.end) * 1e-9
+    return None
+
+
+def measure(duration_s: float, interval_s: float, settle_s: float,
+            extra_config: str = "", join_after_s: float = 0.0,
+            telemetry: dict[str, str] | None = None) -> dict[str, Any]:
+    """Run the daemon and the viewer; returns the lag samples and their statistics.
+
+    ``telemetry``: keys of ``[telemetry]`` (TOML values as text); ``extra_config``: other
+    tables, as TOML text."""
+    telemetry = telemetry or {}
+    from rerun.experimental import ViewerClient
+
+    from maglev_rt.services.telemetry_writer import live_url
+    from maglev_rt.services.viewer import rerun_binary, viewer_env
+
+    with tempfile.TemporaryDirectory(prefix="maglev-lag-") as tmp:
+        d = Path(tmp)
+        port, viewer_port = _free_port(), _free_port()
+        cfg = d / "cfg.toml"
+        tel = {"grpc_port": str(port), "record": "false"} | telemetry
+        cfg.write_text(f'[control]\nsocket_path = "{d / "ctl.sock"}"\n[telemetry]\n'
+                       + "".join(f"{k} = {v}\n" for k, v in tel.items()) + extra_config)
+        (d / "home").mkdir()
+        env = viewer_env(d / "home")
+        old = {k: os.environ.get(k) for k in ("HOME", "XDG_CONFIG_HOME", "XDG_DATA_HOME",
+                                              "XDG_CACHE_HOME")}
+        os.environ.update({k: env[k] for k in old})
+        try:
+            client = ViewerClient.spawn(headless=True, port=viewer_port,
+                                        hide_welcome_screen=True,
+                                        executable_path=str(rerun_binary()))
+        finally:
+            for k, v in old.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+        daemon = subprocess.Popen(
+            [sys.executable, "-m", "maglev_rt.cli", "run", "--config", str(cfg), "--duration",
+             str(duration_s + settle_s + join_after_s + 5), "--quiet"], cwd=d,
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        samples: list[tuple[float, float]] = []
+        try:
+            t_end = time.monotonic() + 60
+            while _daemon_t(d / "ctl.sock") is None:
+                if time.monotonic() > t_end or daemon.poll() is not None:
+                    raise RuntimeError("the daemon did not start")
+                time.sleep(0.2)
+            time.sleep(join_after_s)  # a viewer that joins a running daemon late
+            for _ in range(100):  # the viewer may still be starting
+                try:
+                    client.open(live_url("127.0.0.1", port))
+                    break
+                except ConnectionError:
+                    time.sleep(0.2)
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < duration_s + settle_s:
+                q0 = time.monotonic()
+                td = _daemon_t(d / "ctl.sock")
+                q1 = time.monotonic()
+                tv = _viewer_t(client)
+                q2 = time.monotonic()
+                if td is not None and tv is not None:
+                    # the daemon's time at the moment of the viewer query
+                    lag = td + (q2 + q1) / 2 - (q1 + q0) / 2 - tv
+                    samples.append((q2 - t0, lag))
+                time.sleep(interval_s)
+        finally:
+            subprocess.run([sys.executable, "-m", "maglev_rt.cli", "ctl", "--config", str(cfg),
+                            "stop"], capture_output=True, timeout=20)
+            try:
+                daemon.wait(30)
+            except subprocess.TimeoutExpired:
+                daemon.kill()
+            client.quit()
+    late = np.array([lag for t, lag in samples if t >= settle_s])
+    early = np.array([lag for t, lag in samples if t < settle_s])
+
+    def stats(a: np.ndarray) -> dict[str, float]:
+        if a.size == 0:
+            return {}
+        return {"median_s": float(np.median(a)), "p95_s": float(np.percentile(a, 95)),
+                "max_s": float(a.max()), "n": int(a.size)}
+
+    return {"steady": stats(late), "settling": stats(early), "samples": samples}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m tools.live_lag", description=__doc__.split(
+        "\n\n")[0])
+    ap.add_argument("--duration", type=float, default=20.0, help="measured seconds")
+    ap.add_argument("--interval", type=float, default=0.25, help="seconds between samples")
+    ap.add_argument("--settle", type=float, default=3.0, help="seconds left out at first")
+    ap.add_argument("--join-after", type=float, default=0.0, metavar="S",
+                    help="open the live view S seconds after the daemon started")
+    ap.add_argument("--samples", action="store_true", help="print every sample")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="extra config, e.g. telemetry.drain_interval_s=0.2 (TOML value)")
+    a = ap.parse_args(list(argv) if argv is not None else None)
+    pairs = [x.split("=", 1) for x in a.set]
+    tel = {k.removeprefix("telemetry."): v for k, v in pairs if k.startswith("telemetry.")}
+    extra = "".join(f"[{k.rsplit('.', 1)[0]}]\n{k.rsplit('.', 1)[1]} = {v}\n" for k, v in
+                    pairs if not k.startswith("telemetry."))
+    res = measure(a.duration, a.interval, a.settle, extra, a.join_after, tel)
+    if a.samples:
+        for t, lag in res["samples"]:
+            print(f"{t:7.2f} s after opening: lag {lag * 1e3:8.0f} ms")
+    for name in ("settling", "steady"):
+        s = res[name]
+        if s:
+            print(f"{name}: lag median {s['median_s'] * 1e3:.0f} ms, p95 "
+                  f"{s['p95_s'] * 1e3:.0f} ms, max {s['max_s'] * 1e3:.0f} ms ({s['n']} samples)")
+    return 0 if res["steady"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
