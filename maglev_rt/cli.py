@@ -183,7 +183,27 @@ def _device_text(cfg: Any) -> str:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    """``run``: the daemon."""
+    """``run``: the daemon. SIGINT/SIGTERM are a normal stop from the start on: one that
+    arrives before the loop runs stops it at its first cycle (the device is still brought
+    to its safe value)."""
+    live: dict[str, Any] = {}
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        reason = f"signal {signal.Signals(signum).name}"
+        if "s" in live:
+            live["s"].loop.stop_request = reason
+        else:
+            live.setdefault("pending_stop", reason)
+
+    old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        return _cmd_run(args, live)
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+
+
+def _cmd_run(args: argparse.Namespace, live: dict[str, Any]) -> int:
     from maglev_rt.runtime.rt import apply_realtime, release_realtime
     from maglev_rt.runtime.session import (
         EXIT_DEVICE,
@@ -211,7 +231,6 @@ def cmd_run(args: argparse.Namespace) -> int:
     audit = Audit()
     # The control socket comes first: a second daemon on the same socket is refused before
     # it touches the device. Its callbacks see the session once it exists.
-    live: dict[str, Any] = {}
     if real:
         from maglev_rt.services.control_server import ControlSocketServer
 
@@ -267,10 +286,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             server.close()
         return EXIT_DEVICE
 
-    def on_signal(signum: int, frame: FrameType | None) -> None:
-        session.loop.stop_request = f"signal {signal.Signals(signum).name}"
-
-    old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    if "pending_stop" in live:  # a signal came while starting
+        session.loop.stop_request = live["pending_stop"]
     rep = None
     if real:
         rep = apply_realtime(lp.timer_slack_ns, lp.sched_fifo, lp.fifo_priority,
@@ -309,8 +326,6 @@ def cmd_run(args: argparse.Namespace) -> int:
             tel_summary = telemetry.close()
         if real:
             release_realtime(lp.gc_freeze)
-        for sig, h in old.items():
-            signal.signal(sig, h)
     printer = status_thread.events if status_thread is not None else EventPrinter(session, out)
     printer.flush()
     summary = summarise(session)

@@ -52,7 +52,7 @@ def benchmark_control_cost(duration_s: float = 10.0, repeats: int = 3, clock: st
     out: dict[str, list[dict[str, float]]] = {m: [] for m in modes}
     for _ in range(repeats):
         for mode in modes:
-            s = build_session(cfg, clock, duration_s)
+            s = build_session(cfg, clock, duration_s, open_device=False)  # run() opens it
             rt = None
             with tempfile.TemporaryDirectory() as d:
                 tel = None

@@ -107,7 +107,7 @@ def _what(e: Exception) -> str:
         return f"not a Rerun recording ({msg})"
     if "CRC" in msg:
         return f"corrupt recording ({msg})"
-    return f"unreadable recording ({msg})"
+    return f"corrupt recording ({msg})"
 
 
 def prune(directory: str | Path, keep: int, protect: Iterable[str | Path] = ()) -> list[Path]:
