@@ -9,9 +9,9 @@ process's GIL) or on the writer thread of the daemon process (``mode="thread"``)
 
 Sinks: a ``.rrd`` file (``rr.FileSink``), a gRPC server bound to ``bind_ip`` only
 (``rr.GrpcServerSink(bind_ip=...)``; never ``rr.serve_grpc`` / ``rr.serve_web_viewer``, which
-bind 0.0.0.0), optionally a client connection to a viewer (``rr.GrpcSink(url)``). With a size or time
-limit on the file (``telemetry.max_file_mb``, ``rotate_s``) the file has a recording stream
-of its own, replaced at each split by one on the next numbered file
+bind 0.0.0.0), optionally a client connection to a viewer (``rr.GrpcSink(url)``). With a
+size or time limit on the file (``telemetry.max_file_mb``, ``rotate_s``) the file has a
+recording stream of its own, replaced at each split by one on the next numbered file
 (:mod:`maglev_rt.services.rrd_files`); the live sinks never see a split.
 
 Entity paths
