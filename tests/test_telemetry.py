@@ -417,9 +417,36 @@ def test_busy_port_is_a_clear_error() -> None:
         blocker.listen()
         port = blocker.getsockname()[1]
         s = build_session(Config(), "virtual", 0.1)
-        with pytest.raises(TelemetryError, match=f"127.0.0.1:{port}"):
+        with pytest.raises(TelemetryError, match=f"127.0.0.1:{port}") as e:
             Telemetry(s, record_path=False, grpc=True, grpc_port=port).start()
+        assert "telemetry.grpc_port" in str(e.value) and "0 picks a free one" in str(e.value)
         s.device.close()
+
+
+def test_grpc_port_0_picks_a_free_port_and_says_which() -> None:
+    """``telemetry.grpc_port = 0``: two daemons on one machine need not edit their config."""
+    with socket.socket() as blocker:
+        blocker.bind(("127.0.0.1", 9876 if _port_free(9876) else 0))
+        blocker.listen()
+        s = build_session(Config(), "virtual", 0.1)
+        tel = Telemetry(s, record_path=False, grpc=True, grpc_port=0).start()
+        try:
+            assert tel.grpc_port not in (0, blocker.getsockname()[1])
+            assert tel.live_url == f"rerun+http://127.0.0.1:{tel.grpc_port}/proxy"
+            assert ("tcp", "127.0.0.1", tel.grpc_port) in listening_sockets(
+                descendants(os.getpid()))
+        finally:
+            s.run()
+            tel.close()
+
+
+def _port_free(port: int) -> bool:
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", port))
+            return True
+        except OSError:
+            return False
 
 
 # ----------------------------------------------------------------------------- live
