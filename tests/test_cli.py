@@ -183,7 +183,10 @@ def test_ctl_requests_accepted_and_refused_are_in_the_recording_and_the_output(
     from tools.plot_recording import read_recording
 
     port = _free_tcp_port()
-    cfg = write_config(tmp_path, "[reference]\nprofile = [{t_s = 0.0, r_v = 0.0}]\n")
+    # SCHED_FIFO where permitted: this test is about the audit trail, and on a machine
+    # loaded by other test runs a stalled loop could drop the sphere (a fault) mid-test
+    cfg = write_config(tmp_path, "[reference]\nprofile = [{t_s = 0.0, r_v = 0.0}]\n"
+                       "[loop]\nsched_fifo = true\n")
     cfg.write_text(cfg.read_text().replace("enabled = false", f"grpc_port = {port}"))
     rrd, stats = tmp_path / "run.rrd", tmp_path / "s.json"
     p = start(cfg, "--duration", "30", "--quiet", "--record", str(rrd), "--stats-json",
@@ -191,9 +194,13 @@ def test_ctl_requests_accepted_and_refused_are_in_the_recording_and_the_output(
     try:
         wait_for(tmp_path / "ctl.sock", 60)
         wait_running(cfg)
-        assert ctl(cfg, "setpoint", "0.3").returncode == 0
-        assert ctl(cfg, "setpoint", "9").returncode == 1
-        assert ctl(cfg, "status").returncode == 0
+        def died() -> str:
+            p.kill()
+            return p.communicate(timeout=30)[0]
+
+        assert ctl(cfg, "setpoint", "0.3").returncode == 0, died()
+        assert ctl(cfg, "setpoint", "9").returncode == 1, died()
+        assert ctl(cfg, "status").returncode == 0, died()
         import socket as _s
         with _s.socket(_s.AF_UNIX) as c:  # a malformed request, straight on the socket
             c.connect(str(tmp_path / "ctl.sock"))
