@@ -206,7 +206,8 @@ def test_export_truncated_recording_is_exit_2(prbs_run: dict[str, Any], tmp_path
     bad = tmp_path / "cut.rrd"
     bad.write_bytes(prbs_run["rrd"].read_bytes()[:300_000])
     assert main(["export", str(bad), "--csv", str(tmp_path / "o.csv")]) == 2
-    assert "not a readable Rerun recording" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert str(bad) in err and "truncated" in err, err
 
 
 def test_tune_reads_the_recorded_config_through_the_same_reader(

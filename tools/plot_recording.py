@@ -1,7 +1,7 @@
 """Plot a maglev_rt recording: ``python -m tools.plot_recording RUN.rrd [...] --out DIR``.
 
-Reads the ``.rrd`` back with :class:`rerun.chunk.RrdReader` (entity paths in
-:mod:`maglev_rt.services.telemetry_writer`) and writes figures with matplotlib (Agg):
+Reads the ``.rrd`` back with :func:`maglev_rt.services.recording.read_recording` (entity
+paths in :mod:`maglev_rt.services.telemetry_writer`) and writes figures with matplotlib (Agg):
 ``gap`` (gap vs reference), ``coil`` (coil voltage commanded vs applied, with the limits),
 ``timing`` (wake lateness, cycle compute, QP time, with the period and the budgets),
 ``solver`` (QP path, iterations and deadline reasons, every code named; slack), as PNG,
@@ -23,8 +23,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from numpy.typing import NDArray
 
-from maglev_rt.services.recording import (  # noqa: F401 - re-exported for the tests
+from maglev_rt.services.recording import (
     Recording,
     RecordingError,
     Series,
@@ -34,140 +35,6 @@ from maglev_rt.services.recording import (  # noqa: F401 - re-exported for the t
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
-
-
-@dataclass
-class Series:
-    """One entity's rows, sorted by cycle.
-
-    Attributes
-    ----------
-    t_s : time since the loop started, s.
-    cycle : cycle numbers.
-    values : (rows, scalars per row) values.
-    """
-
-    t_s: NDArray
-    cycle: NDArray
-    values: NDArray
-
-
-@dataclass
-class Recording:
-    """What :func:`read_recording` found.
-
-    Attributes
-    ----------
-    series : entity path -> :class:`Series` (every temporal Scalars entity).
-    events : ``(t_s, cycle, level, text)`` of ``/events``, in time order.
-    static : entity path -> component name -> values of the static chunks.
-    blueprints : number of blueprint stores in the file.
-    application_id, recording_id : of the (first) recording store.
-    """
-
-    series: dict[str, Series] = field(default_factory=dict)
-    events: list[tuple[float, int, str, str]] = field(default_factory=list)
-    static: dict[str, dict[str, list[object]]] = field(default_factory=dict)
-    blueprints: int = 0
-    application_id: str = ""
-    recording_id: str = ""
-
-
-def _list_values(col: Any, rows: int) -> NDArray:
-    """A ``list<double>`` column as a (rows, k) array (k scalars per row)."""
-    import pyarrow as pa
-
-    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
-    flat = arr.flatten().to_numpy(zero_copy_only=False).astype(np.float64)
-    k = flat.size // rows if rows else 1
-    return flat.reshape(rows, k)
-
-
-def read_recording(path: str | Path | Sequence[str | Path]) -> Recording:
-    """Read one recording: a file, or a run's files in part order (concatenated).
-
-    Raises
-    ------
-    maglev_rt.services.rrd_files.RecordingError : a file is missing or unreadable.
-    """
-    from maglev_rt.services.rrd_files import RecordingError
-
-    paths = [path] if isinstance(path, str | Path) else list(path)
-    out = Recording()
-    for p in paths:
-        try:
-            part = _read_one(p)
-        except RuntimeError as e:
-            from maglev_rt.services.rrd_files import check_rrd
-
-            check_rrd(p)  # raises the clear message
-            raise RecordingError(f"{p}: {e}") from e
-        _merge(out, part)
-    for ent, s in out.series.items():
-        o = np.argsort(s.cycle, kind="stable")
-        out.series[ent] = Series(s.t_s[o], s.cycle[o], s.values[o])
-    out.events.sort(key=lambda e: (e[1], e[0]))
-    return out
-
-
-def _merge(out: Recording, part: Recording) -> None:
-    if not out.recording_id:
-        out.application_id, out.recording_id = part.application_id, part.recording_id
-    out.blueprints += part.blueprints
-    for ent, d in part.static.items():
-        out.static.setdefault(ent, {}).update(d)
-    out.events += part.events
-    for ent, s in part.series.items():
-        o = out.series.get(ent)
-        out.series[ent] = s if o is None else Series(
-            np.concatenate([o.t_s, s.t_s]), np.concatenate([o.cycle, s.cycle]),
-            np.concatenate([o.values, s.values]))
-
-
-def _read_one(path: str | Path) -> Recording:
-    """Every chunk of the recording store of one file (and its blueprint count)."""
-    from rerun.chunk import RrdReader
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # "no footer" for files copied off a live stream
-        reader = RrdReader(str(path))
-        recs = reader.recordings()
-        out = Recording(blueprints=len(reader.blueprints()))
-        if not recs:
-            return out
-        out.application_id, out.recording_id = recs[0].application_id, recs[0].recording_id
-        parts: dict[str, list[tuple[NDArray, NDArray, NDArray]]] = {}
-        for chunk in reader.stream(store=recs[0]):
-            rb = chunk.to_record_batch()
-            ent = chunk.entity_path
-            names = rb.schema.names
-            if chunk.is_static:
-                d = out.static.setdefault(ent, {})
-                for n in names:
-                    if not n.startswith("rerun."):
-                        d[n] = rb.column(n).to_pylist()
-                continue
-            if "t" not in names or "cycle" not in names:
-                continue
-            t_s = rb.column("t").cast("int64").to_numpy() * 1e-9
-            cyc = rb.column("cycle").to_numpy()
-            if "Scalars:scalars" in names:
-                v = _list_values(rb.column("Scalars:scalars"), rb.num_rows)
-                parts.setdefault(ent, []).append((t_s, cyc, v))
-            if "TextLog:text" in names:
-                texts = rb.column("TextLog:text").to_pylist()
-                levels = (rb.column("TextLog:level").to_pylist() if "TextLog:level" in names
-                          else [[""]] * rb.num_rows)
-                for t, c, txt, lv in zip(t_s, cyc, texts, levels, strict=True):
-                    out.events.append((float(t), int(c), (lv or [""])[0], (txt or [""])[0]))
-    for ent, ps in parts.items():
-        t = np.concatenate([p[0] for p in ps])
-        c = np.concatenate([p[1] for p in ps])
-        v = np.concatenate([p[2] for p in ps])
-        o = np.argsort(c, kind="stable")
-        out.series[ent] = Series(t[o], c[o], v[o])
-    out.events.sort(key=lambda e: (e[1], e[0]))
-    return out
 
 
 def with_gaps(s: Series) -> tuple[NDArray, NDArray]:
@@ -222,14 +89,11 @@ def _ax_codes(ax: Axes, rec: Recording, ent: str, labels: dict[int, str], marker
 
 
 def config_of(rec: Recording) -> dict[str, Any]:
-    """The effective configuration stored in ``/config`` (``{}`` if absent)."""
+    """The effective configuration stored in ``/config`` (``{}`` if absent or unreadable)."""
     import tomllib
 
-    texts = rec.static.get("/config", {}).get("TextDocument:text") or []
-    text = str(texts[0] if not isinstance(texts[0], list) else texts[0][0]) if texts else ""
-    text = text.replace("```toml", "").replace("```", "")
     try:
-        return tomllib.loads(text)
+        return tomllib.loads(rec.config_toml())
     except tomllib.TOMLDecodeError:
         return {}
 
@@ -325,7 +189,7 @@ def plot_recording(rec: Recording, out_dir: str | Path, fmt: str = "png") -> lis
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point: read the recording (a run's files), write the plots, print their paths."""
-    from maglev_rt.services.rrd_files import RecordingError, expand
+    from maglev_rt.services.rrd_files import expand
 
     p = argparse.ArgumentParser(prog="python -m tools.plot_recording",
                                 description="Plots of a maglev_rt Rerun recording. A run "

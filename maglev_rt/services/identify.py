@@ -29,6 +29,7 @@ from maglev_rt.services.recording import (
     read_recording,
     recorded_config,
 )
+from maglev_rt.services.rrd_files import expand
 
 #: ``[rig]`` key of each fitted parameter.
 RIG_KEYS = {"K": "k_n_m2_per_a2", "i0": "i0_a", "y0": "y0_v", "gamma": "gamma_v_per_m"}
@@ -180,7 +181,7 @@ def cmd_identify(args: argparse.Namespace) -> int:
 
 
 def _identify(args: argparse.Namespace) -> int:
-    rec = read_recording(args.rrd)
+    rec = read_recording(expand([args.rrd]))  # a numbered run: all its files
     try:
         cfg = load_config(args.config) if args.config else recorded_config(rec)
     except ConfigError as e:

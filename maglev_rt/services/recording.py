@@ -13,6 +13,7 @@ import csv
 import math
 import re
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,11 +22,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from maglev_rt.config import Config
+from maglev_rt.services.rrd_files import RecordingError, describe_read_error, expand
 from maglev_rt.services.telemetry_writer import SERIES_COLUMNS
-
-
-class RecordingError(Exception):
-    """The file is not a readable maglev_rt recording (the message names it)."""
 
 
 @dataclass
@@ -108,23 +106,49 @@ def _list_values(col: Any, rows: int) -> NDArray:
     return flat.reshape(rows, k)
 
 
-def read_recording(path: str | Path) -> Recording:
-    """Read every chunk of the recording store of ``path`` (and count blueprints).
+def read_recording(path: str | Path | Sequence[str | Path]) -> Recording:
+    """Read a recording: one file, or a run's numbered files (a list, in part order; see
+    :mod:`maglev_rt.services.rrd_files`, whose :func:`~maglev_rt.services.rrd_files.expand`
+    turns a command line's paths into that list), concatenated into one.
 
     Raises
     ------
-    RecordingError : no such file, or not a readable Rerun recording.
+    RecordingError : no such file, or not a readable Rerun recording (the message names the
+        file and says whether it is truncated, corrupt or not a recording at all).
     """
-    if not Path(path).is_file():
-        raise RecordingError(f"{path}: no such file")
-    try:
-        return _read(path)
-    except RecordingError:
-        raise
-    except Exception as e:  # the reader raises RuntimeError (and others) on bad bytes
-        first = str(e).splitlines()[0] if str(e) else type(e).__name__
-        raise RecordingError(f"{path}: not a readable Rerun recording (truncated or corrupt?):"
-                             f" {first}") from e
+    paths = [path] if isinstance(path, str | Path) else list(path)
+    out = Recording()
+    for p in paths:
+        if not Path(p).is_file():
+            raise RecordingError(f"{p}: no such file")
+        try:
+            part = _read(p)
+        except RecordingError:
+            raise
+        except Exception as e:  # the reader raises RuntimeError (and others) on bad bytes
+            raise RecordingError(f"{p}: {describe_read_error(e)}") from e
+        _merge(out, part)
+    for ent, s in out.series.items():
+        o = np.argsort(s.cycle, kind="stable")
+        out.series[ent] = Series(s.t_s[o], s.cycle[o], s.values[o])
+    out.events.sort(key=lambda e: (e[1], e[0]))
+    return out
+
+
+def _merge(out: Recording, part: Recording) -> None:
+    """Add one file's content (a part of the run) to ``out``."""
+    if not out.path:
+        out.path = part.path
+        out.application_id, out.recording_id = part.application_id, part.recording_id
+    out.blueprints += part.blueprints
+    for ent, d in part.static.items():
+        out.static.setdefault(ent, {}).update(d)
+    out.events += part.events
+    for ent, s in part.series.items():
+        o = out.series.get(ent)
+        out.series[ent] = s if o is None else Series(
+            np.concatenate([o.t_s, s.t_s]), np.concatenate([o.cycle, s.cycle]),
+            np.concatenate([o.values, s.values]))
 
 
 def _read(path: str | Path) -> Recording:
@@ -293,7 +317,7 @@ def cmd_export(args: Any) -> int:
     target = Path(args.csv or args.parquet)
     tmp = target.with_name(f".{target.name}.partial")
     try:
-        rec = read_recording(args.rrd)
+        rec = read_recording(expand([args.rrd]))  # a numbered run: all its files
         if not rec.series:
             raise RecordingError(f"{args.rrd}: no maglev_rt series in it")
         table = cycle_table(rec)

@@ -27,8 +27,10 @@ from pathlib import Path
 _PART = re.compile(r"^(?P<base>.+)\.part-(?P<k>\d{3,})\.rrd$")
 
 
-class RecordingError(RuntimeError):
-    """A recording cannot be read (missing, truncated, corrupt, not a recording)."""
+class RecordingError(Exception):
+    """The file is not a readable maglev_rt recording (the message names it: missing,
+    truncated, corrupt, not a recording). :mod:`maglev_rt.services.recording` re-exports
+    it."""
 
 
 def part_path(first: str | Path, k: int) -> Path:
@@ -95,10 +97,11 @@ def check_rrd(path: str | Path) -> None:
     except RecordingError:
         raise
     except Exception as e:  # the reader's RuntimeError says what: truncated, CRC, header
-        raise RecordingError(f"{p}: {_what(e)}") from e
+        raise RecordingError(f"{p}: {describe_read_error(e)}") from e
 
 
-def _what(e: Exception) -> str:
+def describe_read_error(e: Exception) -> str:
+    """What the reader's exception says is wrong with a file, in a few words."""
     msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
     msg = re.sub(r"^Failed to read RRD file at .*?: ", "", msg)
     if "exceeds file size" in msg or "too small" in msg or "unexpected end" in msg.lower():

@@ -65,7 +65,7 @@ class StatusThread(threading.Thread):
     every ``interval_s``: a status line (unless ``status_lines`` is false)."""
 
     def __init__(self, session: Any, audit: Audit, out: Output, interval_s: float,
-                 status_lines: bool = True, poll_s: float = 0.1) -> None:
+                 status_lines: bool = True, poll_s: float = 0.25) -> None:
         super().__init__(name="maglev-status", daemon=True)
         self.session = session
         self.audit = audit
