@@ -294,7 +294,8 @@ def _cmd_run(args: argparse.Namespace, live: dict[str, Any]) -> int:
                              lp.cpu_affinity, lp.mlockall, lp.gc_freeze, lp.switch_interval_s)
         for w in rep.warnings:
             out.warning(w, kind="realtime")
-    out.info(f"config {Path(src).resolve() if src else 'built-in defaults'}; device "
+    out.info(f"config {Path(src).resolve() if src else 'built-in defaults'}"
+             + (f" with --device {args.device}" if args.device else "") + "; device "
              f"{_device_text(cfg)}; {args.clock} clock, period {lp.period_s * 1e3:g} ms"
              + (f", {args.duration:g} s" if args.duration else ", until stopped")
              + (f"; control socket {cfg.control.socket_path}" if server else ""),

@@ -298,6 +298,8 @@ def build_session(cfg: Config, clock: str = "virtual", duration_s: float | None 
             device = make_device(cfg, clk)
         except HalError as e:
             raise DeviceStartError(f"backend {cfg.hal.backend!r}: {e}") from e
+    if not clk.virtual and resolved_clock_source(cfg) == "rig":
+        clk = _rig_clock(cfg, device, clk)  # not yet open: it only keeps the device
     estimator = make_estimator_for(cfg, model, device)
     u_initial = cfg.safety.safe_u_v  # until Session.open() asks the rig
     limiter = ActuatorLimiter(cfg.rig.u_min_v, cfg.rig.u_max_v, cfg.rig.slew_v_per_s,

@@ -129,7 +129,10 @@ def summary_text(summary: dict[str, Any]) -> str:
         f"  lateness us p50/p99/max {lat['p50']:.1f}/{lat['p99']:.1f}/{lat['max']:.1f}; "
         f"cycle us {cyc['p50']:.1f}/{cyc['p99']:.1f}/{cyc['max']:.1f}; "
         f"qp us {qp['p50']:.1f}/{qp['p99']:.1f}/{qp['max']:.1f}\n"
-        f"  qp paths: {paths}\n"
+        + (f"  sample to command us p50/p99/max {s2c['p50']:.1f}/{s2c['p99']:.1f}/"
+           f"{s2c['max']:.1f} ({summary.get('clock_source', '?')} clock)\n"
+           if (s2c := summary.get("sample_to_command_us")) else "")
+        + f"  qp paths: {paths}\n"
         f"  deadline_misses={summary['deadline_misses']} "
         f"fallbacks={sum(summary['fallbacks'].values())} ({falls}) "
         f"skipped_periods={summary['skipped_periods']}; rms tracking error "
