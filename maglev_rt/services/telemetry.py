@@ -65,6 +65,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from maglev_rt.services.audit import append_event
 from maglev_rt.services.telemetry_writer import (
     BLOCK_COLUMNS,
     RerunWriter,
@@ -104,7 +105,8 @@ def check_port_free(bind_ip: str, port: int) -> None:
         except OSError as e:
             raise TelemetryError(
                 f"live view: cannot listen on {bind_ip}:{port} ({e.strerror}); another daemon "
-                "or viewer may hold it: set telemetry.grpc_port, or telemetry.grpc = false"
+                "or viewer may hold it: set telemetry.grpc_port to another port (0 picks a "
+                "free one), or telemetry.grpc = false"
             ) from e
 
 
@@ -144,7 +146,9 @@ def writer_spec(session: Any, recording_id: str, start: _dt.datetime, record_pat
         bind_ip=bind_ip, grpc_port=grpc_port, connect_url=connect_url,
         config_toml=format_effective(cfg), model_doc=doc,
         matrices={k: np.array(v, dtype=np.float64) for k, v in mats.items()},
-        u_limits_v=(float(cfg.rig.u_min_v), float(cfg.rig.u_max_v)))
+        u_limits_v=(float(cfg.rig.u_min_v), float(cfg.rig.u_max_v)),
+        max_file_bytes=int(cfg.telemetry.max_file_mb * 1e6), rotate_s=cfg.telemetry.rotate_s,
+        keep_files=cfg.telemetry.keep_files)
 
 
 def _copy_block(col: dict[str, NDArray], capacity: int, lo: int, stop: int) -> NDArray:
@@ -180,9 +184,10 @@ class _ThreadTransport:
         elif kind == "dropped":
             w.write_dropped(*msg[1:])
 
-    def close(self, timeout_s: float) -> tuple[int, int, str]:
+    def close(self, timeout_s: float) -> tuple[int, int, str, list[str]]:
         self.writer.close(timeout_s)
-        return self.writer.rows_sent, self.writer.errors, self.writer.last_error
+        w = self.writer
+        return w.rows_sent, w.errors, w.last_error, w.files
 
     def kill(self) -> None:
         pass
@@ -196,6 +201,9 @@ class _ProcessTransport:
         env = dict(os.environ)
         root = str(Path(__file__).resolve().parents[1])
         env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
+        # Rerun's own log (its Rust side) would announce the server a second time, under
+        # a "localhost" URL: the daemon prints the one URL to use; only warnings pass.
+        env["RUST_LOG"] = "warn"
         try:
             # stdout -> our stderr: whatever a library prints cannot corrupt the frames
             self.proc = subprocess.Popen(
@@ -227,7 +235,7 @@ class _ProcessTransport:
     def send(self, msg: tuple[Any, ...]) -> None:
         write_frame(self._fd, msg)
 
-    def close(self, timeout_s: float) -> tuple[int, int, str]:
+    def close(self, timeout_s: float) -> tuple[int, int, str, list[str]]:
         try:
             self.send(("close", timeout_s))
             msg = self._wait_reply(timeout_s + 5.0)
@@ -245,7 +253,7 @@ class _ProcessTransport:
         self._reply.close()
         if msg is None or msg[0] != "closed":
             raise TelemetryError("telemetry writer process ended without its report")
-        return int(msg[1]), int(msg[2]), str(msg[3])
+        return int(msg[1]), int(msg[2]), str(msg[3]), list(msg[4])
 
     def kill(self) -> None:
         if self.proc.poll() is None:
@@ -300,9 +308,12 @@ class Telemetry:
                                 if tc.record else None)
         else:
             self.record_path = Path(record_path)
+        self.record_files: list[Path] = [self.record_path] if self.record_path else []
         self.grpc = tc.grpc if grpc is None else grpc
         self.bind_ip = tc.bind_ip
         self.grpc_port = tc.grpc_port if grpc_port is None else grpc_port
+        if self.grpc and self.grpc_port == 0:  # telemetry.grpc_port = 0: any free port
+            self.grpc_port = free_port(self.bind_ip)
         self.live_url = live_url(self.bind_ip, self.grpc_port) if self.grpc else None
         self.connect_url = tc.connect_url if connect_url is None else connect_url
         self.ring_capacity = tc.ring_capacity if ring_capacity is None else ring_capacity
@@ -363,7 +374,9 @@ class Telemetry:
         self._transport = None
         if t is not None:
             try:
-                rows, errors, last = t.close(timeout_s)
+                rows, errors, last, *files = t.close(timeout_s)
+                if files:
+                    self.record_files = [Path(f) for f in files[0]]
                 lost = self.sent_rows - rows
                 self.sent_rows = rows
                 self.dropped_rows += max(lost, 0)
@@ -378,6 +391,7 @@ class Telemetry:
         return {"sent_rows": self.sent_rows, "dropped_rows": self.dropped_rows,
                 "drains": self.drains, "errors": self.errors, "last_error": self.last_error,
                 "record_path": str(self.record_path) if self.record_path else None,
+                "record_files": [str(f) for f in self.record_files],
                 "live_url": self.live_url, "recording_id": self.recording_id,
                 "mode": self.mode}
 
@@ -410,8 +424,13 @@ class Telemetry:
             return False
 
     def _drain(self, final: bool) -> int:
-        """Send rows ``[sent, count)``; returns rows sent."""
+        """Send the new events and rows ``[sent, count)``; returns rows sent."""
         self._send_events()
+        rows = self._drain_rows()
+        self._send_events()  # a drop found just now is an event too
+        return rows
+
+    def _drain_rows(self) -> int:
         st = self.stats
         n = st.count
         stop = n
@@ -454,6 +473,8 @@ class Telemetry:
         st = self.stats
         i = max(min(self._sent, st.count - 1), 0)
         t_s = float(st.col["t_s"][i % st.capacity])
+        append_event(self.session, "telemetry", f"{new} rows dropped (ring full: writer or "
+                     f"viewer too slow); {self.dropped_rows} in total", cycle=i, t_s=t_s)
         self._send(("dropped", i, t_s, new, self.dropped_rows))
 
     def _send_events(self) -> None:
