@@ -27,6 +27,14 @@ STATUS_INVALID = 2
 
 STATUS_NAMES = {STATUS_OK: "ok", STATUS_STALE: "stale", STATUS_INVALID: "invalid"}
 
+# Sample.rig_flags bits (the rig's own report; the same bits as hal.protocol's FLAG_*).
+#: The rig applies the host's commands.
+RIG_ARMED = 0x01
+#: The rig's watchdog tripped and is latched: the coil is held at its safe value.
+RIG_WATCHDOG = 0x02
+#: The rig flags its sensor reading unusable.
+RIG_SENSOR_FAULT = 0x04
+
 #: A clock giving monotonic nanoseconds (``time.monotonic_ns`` or a virtual clock).
 NowNs = Callable[[], int]
 
@@ -37,18 +45,26 @@ class Sample:
     Attributes
     ----------
     y_v : sensor voltage in V (NaN until the first sample).
-    t_ns : time of the sample in ns on the device's clock.
+    t_ns : when the sensor was sampled, in ns on the reader's clock (``now_ns``): the
+        read time for a local device, the rig's sampling time mapped to the host's clock
+        for a rig link (:class:`hal.rig_link.RigLink`), so ``now - t_ns`` is the age.
     seq : sequence number of the sample (the rig's own where it has one).
     status : one of ``STATUS_OK``, ``STATUS_STALE``, ``STATUS_INVALID``.
+    u_applied_v : the coil voltage the rig reports applying (V); NaN when the device
+        does not report it.
+    rig_flags : the rig's own state (``RIG_ARMED | RIG_WATCHDOG | RIG_SENSOR_FAULT``);
+        -1 when the device does not report it.
     """
 
-    __slots__ = ("seq", "status", "t_ns", "y_v")
+    __slots__ = ("rig_flags", "seq", "status", "t_ns", "u_applied_v", "y_v")
 
     def __init__(self) -> None:
         self.y_v = float("nan")
         self.t_ns = 0
         self.seq = -1
         self.status = STATUS_STALE
+        self.u_applied_v = float("nan")
+        self.rig_flags = -1
 
     def __repr__(self) -> str:
         return (

@@ -7,10 +7,23 @@ messages. :class:`RigLink` holds the rest:
 
 * :meth:`RigLink.read` publishes the newest sample received since the last read:
   ``STATUS_OK`` (``STATUS_INVALID`` when the rig flags ``FLAG_SENSOR_FAULT``), or
-  ``STATUS_STALE`` with the previous values when none arrived; ``Sample.t_ns`` is the
-  host's receive time and ``Sample.seq`` the rig's sequence number, unwrapped
-  (:class:`~hal.protocol.SeqUnwrapper`; a repeated or older number is counted and
-  dropped).
+  ``STATUS_STALE`` with the previous values when none arrived; ``Sample.seq`` is the
+  rig's sequence number, unwrapped (:class:`~hal.protocol.SeqUnwrapper`; a repeated or
+  older number is counted and dropped), ``Sample.u_applied_v`` and ``Sample.rig_flags``
+  the rig's own report, and ``Sample.t_ns`` the time the rig sampled, on the host's
+  clock (below), so that ``now - t_ns`` is the sample's age.
+* **Rig time on the host's clock.** A SAMPLE carries the rig's clock (``t_us``); a
+  STATUS its uptime and the sequence number of the last COMMAND it received
+  (``last_cmd_seq``). The host remembers when it sent each recent command, so every
+  STATUS bounds the offset ``host - rig`` from below: the rig received that command
+  after the host sent it and before it wrote the STATUS. The tracked offset is the
+  largest such bound (allowed to fall by :data:`DRIFT_PPM` of the elapsed time, for the
+  two crystals' drift); a sample's host time is its ``t_us`` plus that offset, never
+  later than its receive time. The age is therefore an upper bound: too large by at most
+  the time between the rig receiving a command and its next STATUS (about one sample
+  period) plus the host->rig latency, never too small, so a delay on the rig->host path
+  shows in full. Before the first STATUS (and on CAN, whose frames carry no rig clock)
+  ``t_ns`` is the receive time.
 * :meth:`RigLink.write` sends one command with ``FLAG_CMD_ARM``; the first after
   ``open()`` or :meth:`RigLink.rearm` also carries ``FLAG_CMD_CLEAR_WATCHDOG``.
 * ``rig_watchdog_s`` (when given) is sent to the rig in a CONFIG message at
@@ -56,6 +69,11 @@ CONFIG_RETRIES = 5
 
 _ARM = FLAG_CMD_ARM
 _ARM_CLEAR = FLAG_CMD_ARM | FLAG_CMD_CLEAR_WATCHDOG
+
+#: Drift allowed between the rig's clock and the host's, parts per million.
+DRIFT_PPM = 100.0
+_SENT_RING = 256  # send times remembered (commands), a power of two
+_RIG_WRAP_NS = (1 << 32) * 1000  # t_us is a u32 of microseconds
 
 
 class RigLink(Device):
@@ -105,6 +123,11 @@ class RigLink(Device):
         self._n_commands = 0
         #: The newest STATUS message (``None`` before any).
         self.last_status: StatusMsg | None = None
+        # host send time (ns) and sequence number of recent commands, by seq % _SENT_RING
+        self._sent_ns = [0] * _SENT_RING
+        self._sent_seq = [-1] * _SENT_RING
+        self._offset_ns: int | None = None  # host - rig clock, lower bound (None: unknown)
+        self._offset_at_ns = 0  # host time of the last bound
 
     # ------------------------------------------------------------------ subclass hooks
     @abstractmethod
@@ -128,6 +151,9 @@ class RigLink(Device):
         self._seq_rx.reset()
         self._clear_pending = True
         self._fresh = False
+        self._offset_ns = None
+        for i in range(_SENT_RING):
+            self._sent_seq[i] = -1
         self.rig_watchdog_ms = -1
         self._n_config = 0
         self._config_pending = False
@@ -156,6 +182,7 @@ class RigLink(Device):
         elif type(m) is StatusMsg:
             self.last_status = m
             self._n_status += 1
+            self._bound_offset(m.last_cmd_seq, m.uptime_ms)
             if self.status_carries_watchdog:
                 self.rig_watchdog_ms = m.watchdog_ms
             if (self._watchdog_ms_req and self.rig_watchdog_ms != self._watchdog_ms_req
@@ -165,6 +192,37 @@ class RigLink(Device):
             self.rig_watchdog_ms = m.watchdog_ms
         else:
             self._n_unexpected += 1
+
+    def _bound_offset(self, last_cmd_seq: int, uptime_ms: int) -> None:
+        """A STATUS: the rig had received command ``last_cmd_seq`` by ``uptime_ms``."""
+        i = last_cmd_seq % _SENT_RING
+        if last_cmd_seq <= 0 or self._sent_seq[i] != last_cmd_seq:
+            return  # CAN (no seq echo), or a command this session did not send
+        now = self._now_ns()
+        # uptime_ms is floored: the STATUS was written before uptime_ms + 1 ms
+        bound = self._sent_ns[i] - ((uptime_ms + 1) * 1_000_000) % _RIG_WRAP_NS
+        old = self._offset_ns
+        if old is None:
+            self._offset_ns = bound
+        else:
+            bound += round((old - bound) / _RIG_WRAP_NS) * _RIG_WRAP_NS
+            decayed = old - int((now - self._offset_at_ns) * DRIFT_PPM * 1e-6)
+            self._offset_ns = bound if bound > decayed else decayed
+        self._offset_at_ns = now
+
+    def _sample_host_ns(self, rx_ns: int) -> int:
+        """The newest sample's sampling time on the host's clock (module docstring)."""
+        off = self._offset_ns
+        if off is None:
+            return rx_ns
+        t = self._rig_t_us * 1000 + off
+        t += round((rx_ns - t) / _RIG_WRAP_NS) * _RIG_WRAP_NS
+        return t if t < rx_ns else rx_ns
+
+    @property
+    def rig_clock_offset_ns(self) -> int | None:
+        """The tracked lower bound of ``host - rig`` clock (ns; ``None`` before a STATUS)."""
+        return self._offset_ns
 
     def _add_rx_counters(self, out: dict[str, int]) -> dict[str, int]:
         """``out`` with samples, stale reads and lost/resynced/duplicate samples added."""
@@ -182,7 +240,7 @@ class RigLink(Device):
         self._receive()
         if self._fresh:
             self._fresh = False
-            self._t_ns = self._t_rx_ns
+            self._t_ns = self._sample_host_ns(self._t_rx_ns)
             self._n_samples += 1
             out.status = STATUS_INVALID if self._flags & FLAG_SENSOR_FAULT else STATUS_OK
         else:
@@ -191,6 +249,8 @@ class RigLink(Device):
         out.y_v = self._y_v
         out.t_ns = self._t_ns
         out.seq = self._seq_rx.value
+        out.u_applied_v = self._u_applied_v
+        out.rig_flags = self._flags
 
     def wait_sample(self, deadline_ns: int) -> bool:
         """Block until a new sample arrives or the host clock passes ``deadline_ns``.
@@ -227,6 +287,9 @@ class RigLink(Device):
         if self._config_pending:
             self._config()
         self._send(u_v, _ARM_CLEAR if self._clear_pending else _ARM)
+        i = self._cmd_seq % _SENT_RING
+        self._sent_ns[i] = self._now_ns()
+        self._sent_seq[i] = self._cmd_seq
         self._clear_pending = False
         self._n_commands += 1
 

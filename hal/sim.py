@@ -53,13 +53,19 @@ forever. Kinds:
 * ``"out_of_range"``: ``y_v = value_v`` (default ``sensor_max_v + 1``) with ``STATUS_OK``;
 * ``"stale"``: ``STATUS_STALE``, the previous sample's ``y_v``, ``t_ns``, ``seq`` repeated;
 * ``"invalid"``: ``STATUS_INVALID`` with a fresh ``seq`` and the measured ``y_v``;
+* ``"stuck"``: a frozen sensor: fresh samples (``STATUS_OK``, new ``seq`` and ``t_ns``)
+  whose ``y_v`` is ``value_v``, or (default) the last reading before the fault, to the
+  last bit;
+* ``"delay"``: fresh samples that are ``delay_s`` old (default one period): ``y_v`` and
+  ``t_ns`` of the newest earlier reading taken at least ``delay_s`` ago (a late link);
 * ``"read_error"``: :meth:`SimRig.read` raises :class:`~hal.base.HalReadError`;
 * ``"write_error"``: :meth:`SimRig.write` raises :class:`~hal.base.HalWriteError` and the
   command is not applied (the previous one keeps acting).
 
 Injecting a kind again replaces its previous schedule; :meth:`SimRig.clear_faults` removes
 all. If several read faults are active at once one read shows the first of
-``read_error, stale, invalid, nan, out_of_range``; every active one counts the read.
+``read_error, stale, invalid, nan, out_of_range, stuck, delay``; every active one counts
+the read.
 The physics advances on every read and write whatever the fault.
 
 Real-time discipline: :meth:`SimRig.read` and :meth:`SimRig.write` do plain float
@@ -92,14 +98,18 @@ from maglev_rt.control.plant import PlantParams, equilibrium_u_v
 #: Actuator models of :class:`SimRig`.
 ACTUATOR_MODES = ("continuous-slew", "per-sample-limiter")
 #: Fault kinds of :meth:`SimRig.inject_fault`.
-FAULT_KINDS = ("nan", "out_of_range", "stale", "read_error", "write_error", "invalid")
+FAULT_KINDS = ("stuck", "nan", "out_of_range", "stale", "invalid", "read_error",
+               "write_error", "delay")
 
-# Read faults in priority order (index into SimRig._faults).
-_READ_ERROR, _STALE, _INVALID, _NAN, _OUT_OF_RANGE, _WRITE_ERROR = range(6)
+# Read faults in priority order (index into SimRig._faults), then the write fault.
+_READ_ERROR, _STALE, _INVALID, _NAN, _OUT_OF_RANGE, _STUCK, _DELAY, _WRITE_ERROR = range(8)
+_N_READ_FAULTS = 7
 _FAULT_INDEX = {
     "read_error": _READ_ERROR, "stale": _STALE, "invalid": _INVALID,
-    "nan": _NAN, "out_of_range": _OUT_OF_RANGE, "write_error": _WRITE_ERROR,
+    "nan": _NAN, "out_of_range": _OUT_OF_RANGE, "stuck": _STUCK, "delay": _DELAY,
+    "write_error": _WRITE_ERROR,
 }
+_HISTORY = 256  # past readings kept for "delay" (a power of two)
 #: Gap (in sensor volts) below which the sphere counts as touching the magnet.
 _MAGNET_CONTACT_V = 1e-9
 
@@ -239,8 +249,16 @@ class SimRig(Device):
         self._last_seq = -1
 
         # Faults: per kind [armed_at_reads, remaining] (remaining -1: forever, 0: off).
-        self._faults = [[0, 0] for _ in range(6)]
+        self._faults = [[0, 0] for _ in range(8)]
         self._out_of_range_v = self.sensor_max_v + 1.0
+        self._stuck_value_v: float | None = None  # None: freeze the last reading
+        self._stuck_y_v = math.nan  # the frozen reading while "stuck" is active
+        self._stuck_active = False
+        self._delay_ns = round(self.period_s * 1e9)
+        # readings as measured (t_ns, y_v), newest at _hist_n - 1, for "delay"
+        self._hist_t = np.zeros(_HISTORY, dtype=np.int64)
+        self._hist_y = np.full(_HISTORY, math.nan)
+        self._hist_n = 0
 
         self._open = False
         self._reads = 0
@@ -368,7 +386,7 @@ class SimRig(Device):
     # ------------------------------------------------------------------ faults
     def inject_fault(
         self, kind: str, after_reads: int = 0, count: int | None = None,
-        value_v: float | None = None,
+        value_v: float | None = None, delay_s: float | None = None,
     ) -> None:
         """Schedule a fault (see the module docstring).
 
@@ -378,7 +396,10 @@ class SimRig(Device):
         after_reads : number of further reads that are still normal, >= 0.
         count : number of faulty reads (writes for ``"write_error"``), >= 1; ``None``:
             forever.
-        value_v : the reading for ``"out_of_range"`` (default ``sensor_max_v + 1``).
+        value_v : the reading for ``"out_of_range"`` (default ``sensor_max_v + 1``) and
+            ``"stuck"`` (default: the last reading before the fault).
+        delay_s : the age of the samples for ``"delay"``, s (default one period; at most
+            255 periods).
         """
         if kind not in _FAULT_INDEX:
             raise ValueError(f"fault kind {kind!r}: expected one of {FAULT_KINDS}")
@@ -388,6 +409,15 @@ class SimRig(Device):
             raise ValueError(f"count={count} must be >= 1 or None")
         if kind == "out_of_range":
             self._out_of_range_v = self.sensor_max_v + 1.0 if value_v is None else float(value_v)
+        elif kind == "stuck":
+            self._stuck_value_v = None if value_v is None else float(value_v)
+            self._stuck_active = False
+        elif kind == "delay":
+            d = self.period_s if delay_s is None else float(delay_s)
+            if not 0.0 < d <= (_HISTORY - 1) * self.period_s:
+                raise ValueError(f"delay_s={delay_s} must be within (0, "
+                                 f"{(_HISTORY - 1) * self.period_s:g}] s")
+            self._delay_ns = round(d * 1e9)
         f = self._faults[_FAULT_INDEX[kind]]
         f[0] = self._reads + int(after_reads)
         f[1] = -1 if count is None else int(count)
@@ -402,7 +432,7 @@ class SimRig(Device):
         """Consume the active read faults for this read; return the shown one or -1."""
         shown = -1
         reads = self._reads
-        for k in range(5):
+        for k in range(_N_READ_FAULTS):
             f = self._faults[k]
             if f[1] != 0 and reads > f[0]:
                 if f[1] > 0:
@@ -436,8 +466,14 @@ class SimRig(Device):
             y = self.sensor_min_v
         elif y > self.sensor_max_v:
             y = self.sensor_max_v
+        h = self._hist_n % _HISTORY
+        self._hist_t[h] = now
+        self._hist_y[h] = y
+        self._hist_n += 1
         status = STATUS_OK
         fault = self._take_read_fault()
+        if fault != _STUCK:
+            self._stuck_active = False
         if fault >= 0:
             self._faulted_reads += 1
             if fault == _READ_ERROR:
@@ -452,8 +488,24 @@ class SimRig(Device):
                 status = STATUS_INVALID
             elif fault == _NAN:
                 y = math.nan
-            else:
+            elif fault == _OUT_OF_RANGE:
                 y = self._out_of_range_v
+            elif fault == _STUCK:
+                if not self._stuck_active:
+                    self._stuck_active = True
+                    v = self._stuck_value_v
+                    self._stuck_y_v = self._last_y if v is None else v
+                y = self._stuck_y_v
+            else:  # _DELAY: the newest reading at least _delay_ns old
+                newest = self._hist_n - 1
+                limit = min(self._hist_n, _HISTORY)
+                back = 1 if limit > 1 else 0
+                while (back < limit - 1
+                       and now - self._hist_t[(newest - back) % _HISTORY] < self._delay_ns):
+                    back += 1
+                j = (newest - back) % _HISTORY
+                now = int(self._hist_t[j])
+                y = float(self._hist_y[j])
         self._seq += 1
         out.y_v = y
         out.t_ns = now

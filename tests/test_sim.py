@@ -441,7 +441,7 @@ def test_fault_priority_and_bad_kind() -> None:
     with pytest.raises(ValueError, match="count"):
         rig.inject_fault("nan", 0, count=0)
     assert set(FAULT_KINDS) == {"nan", "out_of_range", "stale", "read_error",
-                                "write_error", "invalid"}
+                                "write_error", "invalid", "stuck", "delay"}
 
 
 @pytest.mark.parametrize("mode", ["continuous-slew", "per-sample-limiter"])

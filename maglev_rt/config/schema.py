@@ -34,6 +34,9 @@ from maglev_rt.control.plant import MODEL_CHOICES, PlantParams
 
 #: HAL backend names (``hal.backend``); each has its options table ``[hal.<name>]``.
 BACKENDS = ("sim", "serial", "can", "daq")
+#: Fault kinds of ``hal.sim.fault`` (hal.sim.FAULT_KINDS, plus "none").
+SIM_FAULTS = ("none", "stuck", "nan", "out_of_range", "stale", "invalid", "read_error",
+              "write_error", "delay")
 
 _SPEC = "maglev_rt.config"  # field-metadata key of a KeySpec (value unchanged by the split)
 _SUN_PATH_MAX = 107  # AF_UNIX sun_path holds 108 bytes including the terminating NUL
@@ -255,6 +258,17 @@ class SimConfig:
                            " (the largest gap), V.")
     initial_y_v: float = key(0.0, "Position of the sphere, at rest, at the start, V.")
     max_step_s: float = key(0.0005, "Largest integration step of the simulated plant, s.", gt=0)
+    fault: str = key("none", "Rehearse a fault (docs/faults.md): a frozen sensor, NaN readings,"
+                     " readings out of range, stale or invalid samples, read or write errors,"
+                     " or late samples; \"none\" for a healthy rig.", choices=SIM_FAULTS)
+    fault_after_s: float = key(1.0, "When the fault starts, s after the start of the run"
+                               " (counted in loop periods).", ge=0)
+    fault_duration_s: float = key(0.0, "How long the fault lasts, s; 0: until the end.", ge=0)
+    fault_value_v: float = key(0.0, "The reading of a \"stuck\" sensor (0: the last reading"
+                               " before the fault, to the last bit) or of an \"out_of_range\""
+                               " fault (0: hal.sim.sensor_max_v + 1), V.")
+    fault_delay_s: float = key(0.02, "How old the samples of a \"delay\" fault are, s.",
+                               gt=0, le=1)
 
 
 @dataclass(frozen=True, slots=True)
@@ -477,8 +491,30 @@ class SafetyConfig:
     sensor_min_v: float = key(-10.0, "Lowest valid sensor reading, V; below it (or NaN) a"
                               " sample is bad.")
     sensor_max_v: float = key(10.0, "Highest valid sensor reading, V.")
-    start_timeout_s: float = key(1.0, "Longest wait in the starting state for a valid sample"
-                                 " inside the envelope before a fault, s.", gt=0)
+    start_timeout_s: float = key(1.0, "Longest wait in the starting state: for the rig's first"
+                                 " valid sample (none: exit 3, rig not answering), then for"
+                                 " one inside the envelope (a fault), s.", gt=0)
+    stuck_samples: int = key(20, "Consecutive fresh readings equal to the last bit that make a"
+                             " stuck sensor, when the sensor showed noise before or the model"
+                             " says the coil should have moved the sphere.", ge=2)
+    stuck_motion_v: float = key(0.02, "Motion the model predicts from the input applied since"
+                                " the reading froze that a stuck reading must have shown, V.",
+                                gt=0)
+    implausible_window_samples: int = key(20, "Window of the innovation test: samples over"
+                                          " which the measurement minus the model's"
+                                          " prediction from the applied input is averaged.",
+                                          ge=1)
+    implausible_innovation_v: float = key(0.06, "Mean magnitude of the innovation over the"
+                                          " window that makes an implausible reading, V (the"
+                                          " paper's 0.01 V noise gives about 0.02).", gt=0)
+    max_sample_age_s: float = key(0.012, "Oldest a sample may be when the loop uses it (rig"
+                                  " links: from the rig's clock), s; older for"
+                                  " bad_sensor_samples samples in a row is a fault.", gt=0)
+    rig_u_tolerance_v: float = key(0.3, "Largest difference between the input the rig reports"
+                                   " applying and the one written (one or two periods"
+                                   " before), V.", gt=0)
+    rig_mismatch_samples: int = key(10, "Samples in a row the rig may report another input"
+                                    " than written, or not armed, before a fault.", ge=1)
 
 
 @dataclass(frozen=True, slots=True)

@@ -25,7 +25,9 @@ from maglev_rt.control.scheduled import ScheduledMpc
 from maglev_rt.runtime.actuator import ActuatorLimiter
 from maglev_rt.runtime.clock import Clock
 from maglev_rt.runtime.deadline import OK, REASON_NAMES, DeadlineMonitor
+from maglev_rt.runtime.plausibility import PlausibilityMonitor
 from maglev_rt.runtime.reference import Reference
+from maglev_rt.runtime.rig_truth import RigMonitor
 from maglev_rt.runtime.stats import CycleStats
 from maglev_rt.runtime.supervisor import LANDING, RAMP_DOWN, RUNNING, SAFE, STARTING, Supervisor
 
@@ -58,6 +60,8 @@ class ControlLoop:
     prewarm : while the clock busy-waits for the deadline, run the QP's certificate once
         on the previous data (:meth:`~maglev_rt.control.qp.QpSolver.warm`) so the cycle
         does not start with caches the sleep left cold.
+    plausibility : the stuck/implausible-reading tests (``None``: off).
+    rig_monitor : the sample-age and rig-report checks (``None``: off).
     """
 
     def __init__(self, device: Device, clock: Clock, estimator: Estimator,
@@ -66,7 +70,9 @@ class ControlLoop:
                  supervisor: Supervisor, monitor: DeadlineMonitor, reference: Reference,
                  stats: CycleStats, period_s: float, u_initial_v: float,
                  u_prev_source: str = "applied", duration_s: float | None = None,
-                 prewarm: bool = True) -> None:
+                 prewarm: bool = True,
+                 plausibility: PlausibilityMonitor | None = None,
+                 rig_monitor: RigMonitor | None = None) -> None:
         if u_prev_source not in U_PREV_CHOICES:
             raise ValueError(f"u_prev_source={u_prev_source!r}: expected one of {U_PREV_CHOICES}")
         self.device = device
@@ -84,6 +90,8 @@ class ControlLoop:
         self.use_applied = u_prev_source == "applied"
         self.duration_ns = None if duration_s is None else round(duration_s * 1e9)
         self.prewarm = prewarm
+        self.plausibility = plausibility
+        self.rig_monitor = rig_monitor
         self.sample = Sample()
         self.skipped_periods = 0
         self.stop_request = ""  # set from another thread or a signal handler
@@ -153,6 +161,14 @@ class ControlLoop:
         except HalError as e:
             sup.hal_error("read", e)
             ok = False
+        if ok and sample.status == STATUS_OK and sup.state <= LANDING:  # starting..landing
+            why = "" if self.rig_monitor is None else self.rig_monitor.check(sample, wake_ns)
+            pl = self.plausibility
+            if not why and pl is not None and not was_starting:
+                why = pl.check(sample.y_v, self.limiter.u_v)
+            if why:
+                sup.fault(why, sensor_trusted=False)
+                ok = False
         p1 = _perf_ns()
 
         # estimate
@@ -161,6 +177,8 @@ class ControlLoop:
         if ok:
             if was_starting and sup.state == RUNNING:
                 est.reset(y, self._u_prev)
+                if self.plausibility is not None:
+                    self.plausibility.reset(y, self._u_prev)
                 self.controller.reset()
                 self.backup.reset()
                 self.r_v = y
@@ -218,6 +236,8 @@ class ControlLoop:
         u_out = self.limiter.limit(u_req)
         try:
             self.device.write(u_out)
+            if self.rig_monitor is not None:
+                self.rig_monitor.wrote(u_out)
         except HalError as e:
             sup.hal_error("write", e)
         p4 = _perf_ns()

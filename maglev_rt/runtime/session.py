@@ -27,7 +27,9 @@ from maglev_rt.runtime.actuator import ActuatorLimiter
 from maglev_rt.runtime.clock import Clock, RealClock, RigClock, VirtualClock
 from maglev_rt.runtime.deadline import REASON_NAMES, DeadlineMonitor
 from maglev_rt.runtime.loop import ControlLoop
+from maglev_rt.runtime.plausibility import PlausibilityLimits, PlausibilityMonitor
 from maglev_rt.runtime.reference import Reference, make_reference
+from maglev_rt.runtime.rig_truth import RigMonitor
 from maglev_rt.runtime.stats import CycleStats, percentiles
 from maglev_rt.runtime.supervisor import RUNNING, STATE_NAMES, SafetyLimits, Supervisor
 
@@ -111,6 +113,36 @@ def make_controllers(cfg: Config, solver: QpSolver | None = None
             MpcController(model, settings, None))
 
 
+def plausibility_limits(cfg: Config) -> PlausibilityLimits:
+    """The stuck/implausible-reading thresholds from ``[safety]`` (and the estimator's noise)."""
+    s = cfg.safety
+    return PlausibilityLimits(
+        stuck_samples=s.stuck_samples, stuck_motion_v=s.stuck_motion_v,
+        window=s.implausible_window_samples, innovation_v=s.implausible_innovation_v,
+        measurement_std_v=cfg.estimator.measurement_std_v,
+        process_std_v_per_s2=cfg.estimator.process_std_v_per_s2)
+
+
+def rig_monitor(cfg: Config) -> RigMonitor:
+    """The sample-age and rig-report checks from ``[safety]``."""
+    s = cfg.safety
+    return RigMonitor(s.max_sample_age_s, s.bad_sensor_samples, s.rig_u_tolerance_v,
+                      s.rig_mismatch_samples)
+
+
+def inject_configured_fault(cfg: Config, device: Device) -> None:
+    """``[hal.sim] fault``: schedule it on the simulated rig, in loop periods."""
+    s = cfg.hal.sim
+    if s.fault == "none":
+        return
+    period = cfg.loop.period_s
+    device.inject_fault(  # type: ignore[attr-defined]
+        s.fault, after_reads=round(s.fault_after_s / period),
+        count=None if s.fault_duration_s == 0 else max(1, round(s.fault_duration_s / period)),
+        value_v=None if s.fault_value_v == 0.0 else s.fault_value_v,
+        delay_s=s.fault_delay_s if s.fault == "delay" else None)
+
+
 def make_device(cfg: Config, clock: Clock) -> Device:
     """Create (not open) the configured backend; imports it only now."""
     from hal.registry import load_backend
@@ -120,12 +152,14 @@ def make_device(cfg: Config, clock: Clock) -> Device:
     rig = cfg.rig
     if name == "sim":
         s = cfg.hal.sim
-        return cls(params=rig.plant_params(), now_ns=clock.now_ns, period_s=cfg.loop.period_s,
-                   actuator=s.actuator, u_min_v=rig.u_min_v, u_max_v=rig.u_max_v,
-                   slew_v_per_s=rig.slew_v_per_s, noise_std_v=s.noise_std_v, seed=s.seed,
-                   k_scale=s.k_scale, sensor_min_v=s.sensor_min_v,
-                   sensor_max_v=s.sensor_max_v, floor_y_v=s.floor_y_v,
-                   initial_y_v=s.initial_y_v, max_step_s=s.max_step_s)
+        dev: Device = cls(
+            params=rig.plant_params(), now_ns=clock.now_ns, period_s=cfg.loop.period_s,
+            actuator=s.actuator, u_min_v=rig.u_min_v, u_max_v=rig.u_max_v,
+            slew_v_per_s=rig.slew_v_per_s, noise_std_v=s.noise_std_v, seed=s.seed,
+            k_scale=s.k_scale, sensor_min_v=s.sensor_min_v, sensor_max_v=s.sensor_max_v,
+            floor_y_v=s.floor_y_v, initial_y_v=s.initial_y_v, max_step_s=s.max_step_s)
+        inject_configured_fault(cfg, dev)
+        return dev
     if name == "serial":
         se = cfg.hal.serial
         return cls(se.port, se.baudrate, read_timeout_s=se.read_timeout_s,
@@ -229,7 +263,9 @@ class Session:
 
     @property
     def exit_code(self) -> int:
-        """0 after a normal stop, 4 after a fault."""
+        """0 after a normal stop, 4 after a fault, 3 when the rig never answered."""
+        if self.supervisor.no_answer:
+            return EXIT_DEVICE
         return EXIT_FAULT if self.supervisor.fault_reason else EXIT_OK
 
 
@@ -295,7 +331,9 @@ def build_session(cfg: Config, clock: str = "virtual", duration_s: float | None 
     loop = ControlLoop(device, clk, estimator, controller, backup, limiter, supervisor, monitor,
                        reference, stats, period_s, u_initial,
                        u_prev_source=cfg.controller.u_prev_source, duration_s=duration_s,
-                       prewarm=cfg.loop.prewarm)
+                       prewarm=cfg.loop.prewarm,
+                       plausibility=PlausibilityMonitor(model, plausibility_limits(cfg)),
+                       rig_monitor=rig_monitor(cfg))
     return Session(cfg, clk, device, model, controller, backup, estimator, supervisor, monitor,
                    reference, stats, loop)
 

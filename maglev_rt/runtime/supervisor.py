@@ -2,7 +2,9 @@
 
 States
 ------
-``starting``  device open, waiting for a fresh, valid sample inside the envelope.
+``starting``  device open, waiting for the rig's first valid sample (none within
+              ``start_timeout_s``: "rig not answering", :attr:`Supervisor.no_answer`,
+              exit 3), then for one inside the envelope.
 ``running``   the MPC is in control.
 ``landing``   a stop was asked (command, signal, end of run) or the controller is failing
               while the sensor is still trustworthy (deadline/solver streak): the sphere is
@@ -11,7 +13,10 @@ States
               sensor, HAL or envelope fault, where the sensor cannot be trusted).
 ``safe``      ``safe_u_v`` reached and held; the loop ends.
 
-A fault sets ``fault_reason``; the daemon then exits with code 4 (0 for a normal stop).
+A fault sets ``fault_reason``; the daemon then exits with code 4 (0 for a normal stop; 3
+when the rig never answered). Checks beyond the sample itself (plausibility, the rig's own
+report, the sample's age) live in :mod:`~maglev_rt.runtime.plausibility` and
+:mod:`~maglev_rt.runtime.rig_truth`; the loop hands their reasons to :meth:`Supervisor.fault`.
 Transitions are appended to ``events`` (allocation only when something happens) for the
 telemetry thread and the summary.
 """
@@ -42,7 +47,8 @@ class SafetyLimits:
     safe_u_v : coil voltage of the safe state, V.
     landing_y_v, landing_tolerance_v, landing_timeout_s : the controlled descent.
     landing_rate_v_per_s : how fast the landing reference moves, V/s.
-    start_timeout_s : longest wait in ``starting``, s.
+    start_timeout_s : longest wait in ``starting`` (for the first valid sample, then for
+        one inside the envelope), s.
     """
 
     y_min_v: float = -2.0
@@ -82,6 +88,8 @@ class Supervisor:
     stop_reason : reason of a normal stop request.
     landing_backup : True when the landing must use the backup (closed-form) controller.
     events : list of :class:`Event`.
+    answered : True once the device delivered a valid sample.
+    no_answer : True when the start timed out before any valid sample (exit 3).
     """
 
     def __init__(self, limits: SafetyLimits, period_s: float) -> None:
@@ -91,6 +99,8 @@ class Supervisor:
         self.fault_reason = ""
         self.stop_reason = ""
         self.landing_backup = False
+        self.answered = False
+        self.no_answer = False
         self.events: list[Event] = []
         self._bad = 0
         self._outside = 0
@@ -153,6 +163,8 @@ class Supervisor:
         lim = self.limits
         y = sample.y_v
         fresh = sample.status == STATUS_OK
+        if not self.answered:
+            return self._await_answer(sample, now_ns)
         if fresh:
             self._last_fresh_ns = now_ns
         elif now_ns - self._last_fresh_ns > self._stale_ns and self.state not in (RAMP_DOWN, SAFE):
@@ -187,6 +199,22 @@ class Supervisor:
                            f"[{lim.y_min_v}, {lim.y_max_v}] V within "
                            f"{lim.start_timeout_s} s", sensor_trusted=False)
         return True
+
+    def _await_answer(self, sample: Sample, now_ns: int) -> bool:
+        """``starting`` before the first valid sample: wait up to ``start_timeout_s``."""
+        lim = self.limits
+        y = sample.y_v
+        if (sample.status == STATUS_OK and math.isfinite(y)
+                and lim.sensor_min_v <= y <= lim.sensor_max_v):
+            self.answered = True
+            self._last_fresh_ns = now_ns
+            self._bad = 0
+            return self.check_sample(sample, now_ns)
+        if self.state == STARTING and (now_ns - self._t0_ns) * 1e-9 > lim.start_timeout_s:
+            self.no_answer = True
+            self.fault(f"rig not answering: no valid sample within {lim.start_timeout_s} s "
+                       f"(last: y={y!r} V, status {sample.status})", sensor_trusted=False)
+        return False
 
     def hal_error(self, where: str, err: BaseException) -> None:
         """A HAL read error counts as a bad sample; a write error is a fault at once."""

@@ -1,0 +1,188 @@
+"""Plausibility of the sensor reading against what the coil is doing.
+
+Two tests, run once per fresh sample while the controller flies the sphere (the
+supervisor's ``running`` and ``landing``); each returns a fault reason or ``""``.
+
+**Stuck sensor.** A live sensor is never constant to the last bit for long: the paper's
+0.01 V of noise is 20 LSB of the rig's 0.5 mV fixed point. A run of ``stuck_samples``
+fresh readings equal to the last bit is a stuck sensor when either
+
+* the sensor was live before the freeze (in the ``stuck_samples`` readings before it,
+  at most a quarter were equal to their predecessor), or
+* the linear model, fed the inputs applied in the last ``stuck_samples`` periods of the
+  freeze (as deviations from the input at the freeze, from rest), predicts a motion of
+  more than ``stuck_motion_v``: the coil pushed and the reading did not move. (The
+  horizon is fixed: the model is open-loop unstable, so a prediction over the whole
+  freeze would amplify any rounding of the input without bound.)
+
+A noise-free simulation that holds the sphere perfectly (constant reading, constant
+input) passes both: a reading frozen exactly where the loop already holds it, with no
+noise and no input change, cannot be told from a perfect hold; the fault then comes with
+the next move of the coil (docs/faults.md).
+
+**Implausible reading.** A steady-state Kalman filter on the linear model, with an input
+disturbance state (which absorbs a constant model mismatch such as the paper's
+``K x 0.9``), predicts each reading from the previous estimate and the applied input.
+The innovation (measurement minus prediction) is small noise when the reading follows
+the physics; its mean magnitude over ``window`` samples beyond ``innovation_v`` is a
+reading the coil cannot explain (a sensor that jumped, or follows another signal such as
+pick-up). Measured with the defaults (window 20, limit 0.06 V): at most 0.007 V on the
+noise-free default profile, 0.019 V with the paper's 0.01 V noise, 0.025 V with
+``K x 0.9`` and that noise; 0.18 V for a reading that follows a 0.2 V, 20 Hz signal.
+
+Per sample: float arithmetic and element writes into preallocated arrays, no allocation
+that survives the call (the loop's ``tracemalloc`` test covers it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from maglev_rt.control.estimator import KalmanEstimator
+from maglev_rt.control.plant import LinearModel
+
+#: A change between two readings of at least this much counts as sensor noise, V (a fifth
+#: of the wire's 0.5 mV LSB; a noise-free simulation settling in its last bits is not live).
+NOISE_STEP_V = 1e-4
+#: Random-walk step of the innovation filter's disturbance state per sample, V: fast enough
+#: to absorb a model mismatch (K x 0.9) within a few periods.
+DISTURBANCE_STD_V = 0.01
+
+
+@dataclass(frozen=True)
+class PlausibilityLimits:
+    """Thresholds (``[safety]`` keys of the same names).
+
+    Attributes
+    ----------
+    stuck_samples : readings equal to the last bit that make a stuck sensor (>= 2).
+    stuck_motion_v : predicted motion a frozen reading must have shown, V.
+    window : samples of the innovation mean (``implausible_window_samples``).
+    innovation_v : mean innovation that makes an implausible reading, V
+        (``implausible_innovation_v``).
+    measurement_std_v, process_std_v_per_s2 : noise model of the innovation filter.
+    """
+
+    stuck_samples: int = 20
+    stuck_motion_v: float = 0.02
+    window: int = 20
+    innovation_v: float = 0.06
+    measurement_std_v: float = 0.01
+    process_std_v_per_s2: float = 50.0
+
+
+class PlausibilityMonitor:
+    """The two tests of the module docstring.
+
+    Parameters
+    ----------
+    model : the controller's linear model (``ad`` (2, 2), ``bd`` (2, 1), ``y_bar_v``,
+        ``u_bar_v``).
+    limits : thresholds.
+    """
+
+    def __init__(self, model: LinearModel, limits: PlausibilityLimits) -> None:
+        if limits.stuck_samples < 2 or limits.window < 1:
+            raise ValueError(f"stuck_samples={limits.stuck_samples} must be >= 2 and "
+                             f"window={limits.window} >= 1")
+        self.limits = limits
+        self.period_s = float(model.period_s)
+        ad = np.asarray(model.ad, float)
+        bd = np.asarray(model.bd, float).reshape(-1)
+        cd = np.asarray(model.cd, float).reshape(-1)
+        n_st = limits.stuck_samples
+        g = np.empty(n_st)  # impulse response C A^m B, m = 0 .. n_st - 1 (V per V)
+        z = bd.copy()
+        for m in range(n_st):
+            g[m] = cd @ z
+            z = ad @ z
+        self._g_chrono = np.ascontiguousarray(g[::-1])  # oldest input first
+        #: |y| after a 1 V input step held for stuck_samples periods, from rest (V/V)
+        self.step_gain = abs(float(g.sum()))
+        self._du = np.zeros(n_st)  # input deviations since the freeze, oldest first
+        kf = KalmanEstimator(model, limits.measurement_std_v, limits.process_std_v_per_s2,
+                             disturbance=True, disturbance_std_v=DISTURBANCE_STD_V)
+        self._kf = kf
+        f, g, h = kf.f, kf.g, kf.h[0]
+        # prior y deviation = h . (F z + G du), as plain coefficients of z0, z1, z2 and du
+        hf = (h @ f).tolist()
+        self._h0, self._h1, self._h2 = hf
+        self._hg = float(h @ g)
+        self._y_bar = kf.y_bar_v
+        self._u_bar = kf.u_bar_v
+        self._ring = np.zeros(limits.window)
+        self._changes = np.zeros(limits.stuck_samples, dtype=np.int8)
+        self.reset(float("nan"), self._u_bar)
+
+    def reset(self, y_v: float, u_v: float) -> None:
+        """Start over at ``y_v`` with ``u_v`` applied (the loop calls it when it takes off)."""
+        self._kf.reset(y_v if y_v == y_v else self._y_bar, u_v)
+        self._ring[:] = 0.0
+        self._sum = 0.0
+        self._n = 0
+        self._changes[:] = 0  # not known to be live until it shows noise
+        self._n_changes = 0
+        self._y_last = y_v
+        self._frozen = 0
+        self._live_at_freeze = False
+        self._u_freeze = u_v
+        self._motion_v = 0.0
+        #: the last innovation (V), for tests and diagnostics
+        self.innovation_v = 0.0
+
+    def check(self, y_v: float, u_applied_prev_v: float) -> str:
+        """Judge one fresh, finite reading ``y_v`` (V) taken after ``u_applied_prev_v``
+        (V) acted for a period. Returns ``""`` or the fault reason."""
+        lim = self.limits
+        # --- stuck: frozen to the last bit
+        n_st = lim.stuck_samples
+        if y_v == self._y_last:
+            if self._frozen == 0:
+                self._live_at_freeze = 4 * (n_st - self._n_changes) <= n_st
+                self._u_freeze = u_applied_prev_v
+                self._motion_v = 0.0
+                self._du[:] = 0.0
+            self._frozen += 1
+            du = self._du
+            du[:-1] = du[1:]
+            du[-1] = u_applied_prev_v - self._u_freeze
+            m = abs(float(du @ self._g_chrono))
+            if m > self._motion_v:
+                self._motion_v = m
+            changed = 0
+        else:
+            changed = 1 if abs(y_v - self._y_last) >= NOISE_STEP_V else 0
+            self._frozen = 0
+        k = self._n % n_st
+        self._n_changes += changed - int(self._changes[k])
+        self._changes[k] = changed
+        self._y_last = y_v
+        reason = ""
+        if self._frozen + 1 >= n_st and (self._live_at_freeze
+                                         or self._motion_v > lim.stuck_motion_v):
+            why = ("the sensor was live before" if self._live_at_freeze else
+                   f"the applied input should have moved it {self._motion_v:.3f} V")
+            reason = (f"stuck sensor: y={y_v:.4f} V unchanged to the last bit for "
+                      f"{self._frozen + 1} samples ({(self._frozen + 1) * self.period_s:.3f} s)"
+                      f"; {why}")
+        # --- implausible: mean innovation of the model-based filter
+        x = self._kf.x_hat
+        du_bar = u_applied_prev_v - self._u_bar
+        y_pred = (self._y_bar + self._h0 * (x[0] - self._y_bar) + self._h1 * x[1]
+                  + self._h2 * x[2] + self._hg * du_bar)
+        e = y_v - y_pred
+        self.innovation_v = e
+        self._kf.update(y_v, u_applied_prev_v)
+        w = lim.window
+        j = self._n % w
+        a = e if e >= 0.0 else -e
+        self._sum += a - float(self._ring[j])
+        self._ring[j] = a
+        self._n += 1
+        if not reason and self._n >= w and self._sum > lim.innovation_v * w:
+            reason = (f"implausible reading: y={y_v:.4f} V, the model's prediction from the"
+                      f" applied input is off by {self._sum / w:.3f} V on average over {w}"
+                      f" samples (limit {lim.innovation_v} V)")
+        return reason
