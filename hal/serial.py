@@ -30,6 +30,13 @@ Behaviour in the loop
   rig-synchronous loop (``loop.clock_source = "rig"``) waits there instead of in
   :meth:`SerialRig.read`.
 
+Exclusive access: a local tty is opened with pyserial's ``exclusive=True`` (an advisory
+``flock(LOCK_EX | LOCK_NB)`` on the port, which every maglev_rt daemon takes, so a second
+one fails to open with "in use" before it sends anything) and marked ``TIOCEXCL`` (the
+kernel then refuses other opens of the tty to processes without ``CAP_SYS_ADMIN``, e.g. a
+terminal program); ``close`` clears ``TIOCEXCL`` again. ``exclusive=False`` in
+``serial_kwargs`` turns both off.
+
 Cost: on a local tty (a device path or a pty) a read is one non-blocking ``os.read`` of
 the port's descriptor plus the decode (~40 us median with a frame, ~20 us without, in a
 200 Hz loop on the project's VM); URL ports go through pyserial's ``read``.
@@ -42,8 +49,11 @@ message.
 from __future__ import annotations
 
 import contextlib
+import errno
+import fcntl
 import os
 import select
+import termios
 import time
 from typing import Any
 
@@ -100,6 +110,7 @@ class SerialRig(RigLink):
         self.serial_kwargs = serial_kwargs
         self._ser: Any = None
         self._fd: int | None = None
+        self._excl = False
         self._dec = StreamDecoder()
         self._bytes_rx = 0
         self._cfg_seq = 0
@@ -112,12 +123,17 @@ class SerialRig(RigLink):
         """Open and configure the port (raw mode, timeouts), flush stale input."""
         if self._ser is not None:
             return
+        kwargs = {"exclusive": True, **self.serial_kwargs}
         try:
             ser = serial.serial_for_url(
                 self.port, baudrate=self.baudrate, timeout=self.read_timeout_s,
-                write_timeout=self.write_timeout_s, **self.serial_kwargs,
+                write_timeout=self.write_timeout_s, **kwargs,
             )
         except (serial.SerialException, OSError, ValueError) as e:
+            if getattr(e, "errno", None) in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EBUSY):
+                raise HalOpenError(
+                    f"serial: {self.port!r} is in use by another process (exclusive lock"
+                    f" held; is another maglev-rt daemon running on this rig?): {e}") from e
             raise HalOpenError(f"serial: cannot open {self.port!r}: {e}") from e
         # pyserial's posix open() already puts the tty in raw mode (no echo, no line
         # editing, no CR/LF mapping); tests check it on a pty.
@@ -125,6 +141,7 @@ class SerialRig(RigLink):
         # syscall per drain. URL handlers (loop://, socket://, rfc2217://) go through
         # pyserial, which may decode a protocol on top of the descriptor.
         self._fd = None
+        self._excl = False
         if isinstance(ser, serial.Serial) and hasattr(ser, "fd"):
             try:
                 fd = ser.fileno()
@@ -132,6 +149,10 @@ class SerialRig(RigLink):
                 self._fd = fd
             except (serial.SerialException, OSError, ValueError):
                 self._fd = None
+            if self._fd is not None and kwargs["exclusive"]:
+                with contextlib.suppress(OSError):
+                    fcntl.ioctl(self._fd, termios.TIOCEXCL)
+                    self._excl = True
         try:
             ser.reset_input_buffer()
         except (serial.SerialException, OSError) as e:
@@ -146,11 +167,15 @@ class SerialRig(RigLink):
         ser = self._ser
         if ser is None:
             return
+        fd, self._fd = self._fd, None
         self._ser = None
-        self._fd = None
         with contextlib.suppress(Exception):
             self._cmd_seq += 1
             ser.write(encode_command(self._cmd_seq, SAFE_U_V, 0))
+        if fd is not None and self._excl:
+            with contextlib.suppress(OSError):
+                fcntl.ioctl(fd, termios.TIOCNXCL)
+            self._excl = False
         with contextlib.suppress(Exception):
             ser.close()
 

@@ -12,6 +12,7 @@ from collections.abc import Sequence
 from hal.emulator.firmware import EXIT_DIED, EmulatorOptions, RigFirmware
 from hal.emulator.links import CanBusLink, SerialPtyLink
 from hal.emulator.runner import EmulatorStats, run_emulator
+from hal.sim import FAULT_KINDS
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -47,6 +48,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stop sending and answering after this long")
     f.add_argument("--die-after-s", type=float, default=None,
                    help=f"exit abruptly (status {EXIT_DIED}) after this long")
+    f.add_argument("--sensor-fault", choices=FAULT_KINDS, default=None, metavar="KIND",
+                   help="inject a sensor/driver fault: " + ", ".join(FAULT_KINDS)
+                   + " (docs/faults.md)")
+    f.add_argument("--fault-after-s", type=float, default=0.0,
+                   help="start of --sensor-fault, s after the first command (default 0)")
+    f.add_argument("--fault-duration-s", type=float, default=None,
+                   help="length of --sensor-fault, s (default: for good)")
+    f.add_argument("--fault-value-v", type=float, default=None,
+                   help="reading of a stuck or out_of_range sensor (V; default: the last"
+                   " reading / 11 V)")
+    f.add_argument("--fault-delay-s", type=float, default=d.fault_delay_s,
+                   help="age of the samples of --sensor-fault delay (s)")
     c = p.add_argument_group("transport (default: serial protocol on a new pty)")
     c.add_argument("--can-interface", default=None,
                    help="serve CAN frames on this python-can interface (e.g. socketcan)")
@@ -69,7 +82,9 @@ def options_from_args(args: argparse.Namespace) -> EmulatorOptions:
         drop_rate=args.drop_rate, delay_s=args.delay_s, stall_after_s=args.stall_after_s,
         die_after_s=args.die_after_s, duration_s=args.duration_s,
         initial_y_v=args.initial_y_v, initial_u_v=args.initial_u_v,
-        hold_until_command=not args.no_hold,
+        hold_until_command=not args.no_hold, sensor_fault=args.sensor_fault,
+        fault_after_s=args.fault_after_s, fault_duration_s=args.fault_duration_s,
+        fault_value_v=args.fault_value_v, fault_delay_s=args.fault_delay_s,
     )
 
 
@@ -118,7 +133,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     tx = stats.tx
     lat = stats.sample_to_command_us()
     print(
-        f"emulate: exit {code}: {stats.samples} samples, {stats.commands} commands, "
+        f"emulate: exit {code}: {stats.samples} samples, {stats.commands} commands "
+        f"({stats.command_streams} command streams), "
         f"{firmware.watchdog_trips} watchdog trips, {stats.overruns} overruns"
         + (f", tx dropped {tx.dropped} corrupted {tx.corrupted}" if tx else "")
         + f"\nemulate: sample_to_command_us p50 {lat['p50']:.1f} p99 {lat['p99']:.1f} "

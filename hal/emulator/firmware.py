@@ -8,11 +8,12 @@ import math
 import time
 from collections.abc import Callable
 
-from hal.base import Sample
+from hal.base import STATUS_INVALID, STATUS_STALE, HalReadError, HalWriteError, Sample
 from hal.protocol import (
     FLAG_ARMED,
     FLAG_CMD_ARM,
     FLAG_CMD_CLEAR_WATCHDOG,
+    FLAG_SENSOR_FAULT,
     FLAG_WATCHDOG,
     SAFE_U_V,
     CommandMsg,
@@ -21,7 +22,7 @@ from hal.protocol import (
     StatusMsg,
     clip_volts,
 )
-from hal.sim import SimRig
+from hal.sim import FAULT_KINDS, SimRig
 from maglev_rt.control.plant import PlantParams
 
 #: Firmware version the emulator reports in STATUS.
@@ -46,6 +47,14 @@ class EmulatorOptions:
     stall_after_s, die_after_s, duration_s : fault times and run length (s; None: never).
     initial_y_v, initial_u_v : initial sensor voltage and coil input (None: u_bar).
     hold_until_command : start the physics at the first valid command.
+    sensor_fault : a fault of the rig's sensor or driver (:data:`hal.sim.FAULT_KINDS`;
+        None: healthy), from ``fault_after_s`` after the physics starts (the first command)
+        for ``fault_duration_s`` (None: for good). On the wire: ``stuck`` a frozen reading
+        (``fault_value_v``, default the last one); ``nan``, ``invalid`` and
+        ``read_error`` a SAMPLE flagged ``SENSOR_FAULT``; ``out_of_range`` the reading
+        ``fault_value_v`` (default 11 V) clipped to the wire's +-10 V; ``stale`` no SAMPLE
+        at all; ``delay`` SAMPLEs whose reading and ``t_us`` are ``fault_delay_s`` old;
+        ``write_error`` commands no longer reach the driver (it keeps its input).
     """
 
     period_s: float = 0.005
@@ -63,6 +72,11 @@ class EmulatorOptions:
     initial_y_v: float = 0.0
     initial_u_v: float | None = None
     hold_until_command: bool = True
+    sensor_fault: str | None = None
+    fault_after_s: float = 0.0
+    fault_duration_s: float | None = None
+    fault_value_v: float | None = None
+    fault_delay_s: float = 0.02
 
     def problems(self) -> list[str]:
         """Every invalid option, as a message naming it (empty when all are valid)."""
@@ -85,6 +99,15 @@ class EmulatorOptions:
                 out.append(f"{name}={v} must be >= 0")
         if not self.k_scale > 0:
             out.append(f"k_scale={self.k_scale} must be > 0")
+        if self.sensor_fault is not None and self.sensor_fault not in FAULT_KINDS:
+            out.append(f"sensor_fault={self.sensor_fault!r}: expected one of "
+                       f"{', '.join(FAULT_KINDS)}")
+        if not self.fault_after_s >= 0.0:
+            out.append(f"fault_after_s={self.fault_after_s} must be >= 0")
+        if self.fault_duration_s is not None and not self.fault_duration_s > 0.0:
+            out.append(f"fault_duration_s={self.fault_duration_s} must be > 0")
+        if not 0.0 < self.fault_delay_s <= 1.0:
+            out.append(f"fault_delay_s={self.fault_delay_s} must be within (0, 1]")
         return out
 
 
@@ -125,10 +148,20 @@ class RigFirmware:
         self.last_cmd_seq = 0
         self.seq = 0
         self.status_seq = 0
+        self.driver_errors = 0
 
     def _start(self) -> None:
         self.sim.open()
         self.started = True
+        o = self.opts
+        if o.sensor_fault is not None:
+            per = o.period_s
+            self.sim.inject_fault(
+                o.sensor_fault, after_reads=round(o.fault_after_s / per),
+                count=None if o.fault_duration_s is None else max(1, round(o.fault_duration_s
+                                                                            / per)),
+                value_v=o.fault_value_v,
+                delay_s=o.fault_delay_s if o.sensor_fault == "delay" else None)
 
     @property
     def flags(self) -> int:
@@ -156,10 +189,17 @@ class RigFirmware:
             self.tripped = False
         if cmd.flags & FLAG_CMD_ARM:
             self.armed = True
-            self.sim.write(cmd.u_v)
+            self._drive(cmd.u_v)
         else:
             self.armed = False
-            self.sim.write(SAFE_U_V)
+            self._drive(SAFE_U_V)
+
+    def _drive(self, u_v: float) -> None:
+        """Command the driver; an injected ``write_error`` leaves its input as it was."""
+        try:
+            self.sim.write(u_v)
+        except HalWriteError:
+            self.driver_errors += 1
 
     def on_config(self, cfg: ConfigMsg) -> None:
         """Apply one valid CONFIG: enforce its watchdog time from now on (reported in
@@ -183,22 +223,34 @@ class RigFirmware:
         self.tripped = True
         self.armed = False
         self.watchdog_trips += 1
-        self.sim.write(SAFE_U_V)
+        self._drive(SAFE_U_V)
         return True
 
-    def tick(self, t_ns: int) -> SampleMsg:
-        """Take one sample at ``t_ns`` (the simulated rig reads its own clock)."""
+    def tick(self, t_ns: int) -> SampleMsg | None:
+        """Take one sample at ``t_ns`` (the simulated rig reads its own clock); ``None``
+        when an injected ``stale`` fault swallows it."""
         self.check_watchdog(t_ns)
+        flags = self.flags
+        t_sample_ns = t_ns
         if self.started:
-            self.sim.read(self._sample)
-            y_v = self._sample.y_v
+            s = self._sample
+            try:
+                self.sim.read(s)
+            except HalReadError:
+                s.status = STATUS_INVALID
+            if s.status == STATUS_STALE:
+                return None
+            if s.status == STATUS_INVALID or not math.isfinite(s.y_v):
+                flags |= FLAG_SENSOR_FAULT
+            y_v = s.y_v
             u_v = self.sim.u_applied_v
+            t_sample_ns = min(s.t_ns, t_ns)
         else:
             y_v = self.opts.initial_y_v
             u_v = self.initial_u_v
         self.seq += 1
-        t_us = (t_ns - self.boot_ns) // 1000
-        return SampleMsg(self.seq, t_us, clip_volts(y_v), clip_volts(u_v), self.flags)
+        t_us = (t_sample_ns - self.boot_ns) // 1000
+        return SampleMsg(self.seq, t_us, clip_volts(y_v), clip_volts(u_v), flags)
 
     def status(self, t_ns: int, frames_bad: int) -> StatusMsg:
         """A STATUS message for ``t_ns``."""

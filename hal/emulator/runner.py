@@ -31,6 +31,9 @@ class EmulatorStats:
     statuses: int = 0
     commands: int = 0
     configs: int = 0
+    #: runs of consecutive command sequence numbers (one per host session; two hosts
+    #: commanding at once make many)
+    command_streams: int = 0
     overruns: int = 0
     exit_code: int | None = None
     tx: FaultyTx | None = None
@@ -89,6 +92,7 @@ def run_emulator(
     code = 0
     last_sample_ns = 0  # when the newest SAMPLE was sent; 0 once a command answered it
     ring = st.latency_ns
+    last_cmd_seq = -2
     try:
         while not stop.is_set():
             now = now_ns()
@@ -109,10 +113,11 @@ def run_emulator(
                         f"last valid command ({'while armed' if was_armed else 'disarmed'});"
                         f" coil driven to {SAFE_U_V} V")
                 sample = fw.tick(now)
-                st.samples += 1
-                if not stalled:
-                    tx.submit(link.encode_sample(sample), now)
-                    last_sample_ns = now_ns()
+                if sample is not None:
+                    st.samples += 1
+                    if not stalled:
+                        tx.submit(link.encode_sample(sample), now)
+                        last_sample_ns = now_ns()
                 if tripped or now >= next_status:
                     if not stalled:
                         tx.submit(link.encode_status(fw.status(now, link.frames_bad)), now)
@@ -146,6 +151,12 @@ def run_emulator(
                         tx.submit(ack, t_rx)
                     if log is not None:
                         log(f"config: watchdog {msg.watchdog_ms} ms")
+            for cmd in link.receive(timeout_s):
+                fw.on_command(cmd, now_ns())
+                st.commands += 1
+                if cmd.seq != last_cmd_seq + 1:
+                    st.command_streams += 1
+                last_cmd_seq = cmd.seq
     finally:
         link.close()
         st.exit_code = code

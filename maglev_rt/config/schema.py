@@ -497,9 +497,11 @@ class SafetyConfig:
     stuck_samples: int = key(20, "Consecutive fresh readings equal to the last bit that make a"
                              " stuck sensor, when the sensor showed noise before or the model"
                              " says the coil should have moved the sphere.", ge=2)
-    stuck_motion_v: float = key(0.02, "Motion the model predicts from the input applied since"
-                                " the reading froze that a stuck reading must have shown, V.",
-                                gt=0)
+    stuck_motion_v: float = key(0.1, "Motion the model predicts from the input applied since"
+                                " the reading froze (over stuck_samples periods) that a stuck"
+                                " reading must have shown, V (a noise-free rig's reading"
+                                " freezes legitimately between two LSBs while the controller"
+                                " nudges the coil: up to about 0.03 V measured).", gt=0)
     implausible_window_samples: int = key(20, "Window of the innovation test: samples over"
                                           " which the measurement minus the model's"
                                           " prediction from the applied input is averaged.",

@@ -66,7 +66,7 @@ class PlausibilityLimits:
     """
 
     stuck_samples: int = 20
-    stuck_motion_v: float = 0.02
+    stuck_motion_v: float = 0.1
     window: int = 20
     innovation_v: float = 0.06
     measurement_std_v: float = 0.01

@@ -42,7 +42,7 @@ class RigMonitor:
 
     def __init__(self, max_sample_age_s: float, age_samples: int, u_tolerance_v: float,
                  mismatch_samples: int) -> None:
-        self.max_age_ns = round(max_sample_age_s * 1e9)
+        self.limit_age_ns = round(max_sample_age_s * 1e9)
         self.age_samples = int(age_samples)
         self.u_tolerance_v = float(u_tolerance_v)
         self.mismatch_samples = int(mismatch_samples)
@@ -51,8 +51,9 @@ class RigMonitor:
         self._off = 0
         self._armed_seen = False
         self._u1 = self._u2 = self._u3 = math.nan
-        #: the newest sample's age, ns (diagnostics)
+        #: the newest sample's age, and the largest seen, ns (diagnostics, the summary)
         self.age_ns = 0
+        self.max_age_ns = 0
 
     def wrote(self, u_v: float) -> None:
         """The loop wrote ``u_v`` (V) to the device this cycle."""
@@ -65,10 +66,12 @@ class RigMonitor:
         age = now_ns - s.t_ns
         self.age_ns = age
         if age > self.max_age_ns:
+            self.max_age_ns = age
+        if age > self.limit_age_ns:
             self._old += 1
             if self._old >= self.age_samples:
                 return (f"sample age: {age * 1e-6:.1f} ms old when used (limit "
-                        f"{self.max_age_ns * 1e-6:.1f} ms) for {self._old} samples in a row")
+                        f"{self.limit_age_ns * 1e-6:.1f} ms) for {self._old} samples in a row")
         else:
             self._old = 0
         flags = s.rig_flags

@@ -378,4 +378,6 @@ def summarise(s: Session) -> dict[str, Any]:
         **({"rig_clock": {"synced_cycles": s.clock.synced, "missed_samples": s.clock.missed,
                           "relocks": s.clock.relocks}}
            if isinstance(s.clock, RigClock) else {}),
+        "sample_age_max_ms": (None if s.loop.rig_monitor is None
+                              else s.loop.rig_monitor.max_age_ns * 1e-6),
     }
