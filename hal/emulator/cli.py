@@ -48,6 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stop sending and answering after this long")
     f.add_argument("--die-after-s", type=float, default=None,
                    help=f"exit abruptly (status {EXIT_DIED}) after this long")
+    f.add_argument("--disarm-after-s", type=float, default=None,
+                   help="disable the rig locally after this long (enable switch off: coil"
+                   " safe, not armed, commands ignored)")
     f.add_argument("--sensor-fault", choices=FAULT_KINDS, default=None, metavar="KIND",
                    help="inject a sensor/driver fault: " + ", ".join(FAULT_KINDS)
                    + " (docs/faults.md)")
@@ -82,7 +85,8 @@ def options_from_args(args: argparse.Namespace) -> EmulatorOptions:
         drop_rate=args.drop_rate, delay_s=args.delay_s, stall_after_s=args.stall_after_s,
         die_after_s=args.die_after_s, duration_s=args.duration_s,
         initial_y_v=args.initial_y_v, initial_u_v=args.initial_u_v,
-        hold_until_command=not args.no_hold, sensor_fault=args.sensor_fault,
+        hold_until_command=not args.no_hold, disarm_after_s=args.disarm_after_s,
+        sensor_fault=args.sensor_fault,
         fault_after_s=args.fault_after_s, fault_duration_s=args.fault_duration_s,
         fault_value_v=args.fault_value_v, fault_delay_s=args.fault_delay_s,
     )

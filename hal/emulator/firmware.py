@@ -47,6 +47,9 @@ class EmulatorOptions:
     stall_after_s, die_after_s, duration_s : fault times and run length (s; None: never).
     initial_y_v, initial_u_v : initial sensor voltage and coil input (None: u_bar).
     hold_until_command : start the physics at the first valid command.
+    disarm_after_s : from this time on (s after boot; None: never) the rig is disabled
+        locally, like an operator's enable switch: it drives the safe value, reports not
+        armed and ignores ARM.
     sensor_fault : a fault of the rig's sensor or driver (:data:`hal.sim.FAULT_KINDS`;
         None: healthy), from ``fault_after_s`` after the physics starts (the first command)
         for ``fault_duration_s`` (None: for good). On the wire: ``stuck`` a frozen reading
@@ -72,6 +75,7 @@ class EmulatorOptions:
     initial_y_v: float = 0.0
     initial_u_v: float | None = None
     hold_until_command: bool = True
+    disarm_after_s: float | None = None
     sensor_fault: str | None = None
     fault_after_s: float = 0.0
     fault_duration_s: float | None = None
@@ -93,7 +97,7 @@ class EmulatorOptions:
             v = getattr(self, name)
             if not v >= 0.0:
                 out.append(f"{name}={v} must be >= 0")
-        for name in ("stall_after_s", "die_after_s", "duration_s"):
+        for name in ("stall_after_s", "die_after_s", "duration_s", "disarm_after_s"):
             v = getattr(self, name)
             if v is not None and not v >= 0.0:
                 out.append(f"{name}={v} must be >= 0")
@@ -149,6 +153,9 @@ class RigFirmware:
         self.seq = 0
         self.status_seq = 0
         self.driver_errors = 0
+        self.disabled = False
+        self._disarm_ns = (None if opts.disarm_after_s is None
+                           else self.boot_ns + round(opts.disarm_after_s * 1e9))
 
     def _start(self) -> None:
         self.sim.open()
@@ -183,6 +190,8 @@ class RigFirmware:
         self.last_cmd_seq = cmd.seq
         if not self.started:
             self._start()
+        if self.disabled:
+            return
         if self.tripped:
             if not cmd.flags & FLAG_CMD_CLEAR_WATCHDOG:
                 return
@@ -230,6 +239,11 @@ class RigFirmware:
         """Take one sample at ``t_ns`` (the simulated rig reads its own clock); ``None``
         when an injected ``stale`` fault swallows it."""
         self.check_watchdog(t_ns)
+        if self._disarm_ns is not None and t_ns >= self._disarm_ns and not self.disabled:
+            self.disabled = True
+            self.armed = False
+            if self.started:
+                self._drive(SAFE_U_V)
         flags = self.flags
         t_sample_ns = t_ns
         if self.started:

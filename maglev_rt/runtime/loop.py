@@ -165,7 +165,9 @@ class ControlLoop:
             why = "" if self.rig_monitor is None else self.rig_monitor.check(sample, wake_ns)
             pl = self.plausibility
             if not why and pl is not None and not was_starting:
-                why = pl.check(sample.y_v, self.limiter.u_v)
+                u_rig = sample.u_applied_v  # what the rig says the coil did, if it says
+                why = pl.check(sample.y_v, self.limiter.u_v if u_rig != u_rig else u_rig,
+                               sample.t_ns)
             if why:
                 sup.fault(why, sensor_trusted=False)
                 ok = False

@@ -26,7 +26,9 @@ disturbance state (which absorbs a constant model mismatch such as the paper's
 The innovation (measurement minus prediction) is small noise when the reading follows
 the physics; its mean magnitude over ``window`` samples beyond ``innovation_v`` is a
 reading the coil cannot explain (a sensor that jumped, or follows another signal such as
-pick-up). Measured with the defaults (window 20, limit 0.06 V): at most 0.007 V on the
+pick-up). The filter advances by the time between two samples (their ``t_ns``, in
+periods), so a loop that skipped periods under load, or a lost sample, is predicted over
+the right interval; a gap longer than :data:`MAX_GAP_PERIODS` restarts the test. Measured with the defaults (window 20, limit 0.06 V): at most 0.007 V on the
 noise-free default profile, 0.019 V with the paper's 0.01 V noise, 0.025 V with
 ``K x 0.9`` and that noise; 0.18 V for a reading that follows a 0.2 V, 20 Hz signal.
 
@@ -46,6 +48,8 @@ from maglev_rt.control.plant import LinearModel
 #: A change between two readings of at least this much counts as sensor noise, V (a fifth
 #: of the wire's 0.5 mV LSB; a noise-free simulation settling in its last bits is not live).
 NOISE_STEP_V = 1e-4
+#: Longest gap between two samples the innovation filter predicts across, periods.
+MAX_GAP_PERIODS = 8
 #: Random-walk step of the innovation filter's disturbance state per sample, V: fast enough
 #: to absorb a model mismatch (K x 0.9) within a few periods.
 DISTURBANCE_STD_V = 0.01
@@ -89,6 +93,7 @@ class PlausibilityMonitor:
                              f"window={limits.window} >= 1")
         self.limits = limits
         self.period_s = float(model.period_s)
+        self._period_ns = round(model.period_s * 1e9)
         ad = np.asarray(model.ad, float)
         bd = np.asarray(model.bd, float).reshape(-1)
         cd = np.asarray(model.cd, float).reshape(-1)
@@ -119,6 +124,7 @@ class PlausibilityMonitor:
     def reset(self, y_v: float, u_v: float) -> None:
         """Start over at ``y_v`` with ``u_v`` applied (the loop calls it when it takes off)."""
         self._kf.reset(y_v if y_v == y_v else self._y_bar, u_v)
+        self._t_last_ns: int | None = None
         self._ring[:] = 0.0
         self._sum = 0.0
         self._n = 0
@@ -132,10 +138,22 @@ class PlausibilityMonitor:
         #: the last innovation (V), for tests and diagnostics
         self.innovation_v = 0.0
 
-    def check(self, y_v: float, u_applied_prev_v: float) -> str:
-        """Judge one fresh, finite reading ``y_v`` (V) taken after ``u_applied_prev_v``
-        (V) acted for a period. Returns ``""`` or the fault reason."""
+    def check(self, y_v: float, u_applied_prev_v: float, t_ns: int | None = None) -> str:
+        """Judge one fresh, finite reading ``y_v`` (V) sampled at ``t_ns`` (``Sample.t_ns``;
+        ``None``: one period after the previous one) after ``u_applied_prev_v`` (V) acted.
+        Returns ``""`` or the fault reason."""
         lim = self.limits
+        gap = 1
+        if t_ns is not None:
+            if self._t_last_ns is not None:
+                gap = (t_ns - self._t_last_ns + self._period_ns // 2) // self._period_ns
+            self._t_last_ns = t_ns
+        if gap > MAX_GAP_PERIODS:
+            self.reset(y_v, u_applied_prev_v)
+            self._t_last_ns = t_ns
+            return ""
+        for _ in range(gap - 1):
+            self._kf.predict(u_applied_prev_v)
         # --- stuck: frozen to the last bit
         n_st = lim.stuck_samples
         if y_v == self._y_last:

@@ -1,0 +1,141 @@
+"""The rig's own report and exclusive access, for real: the daemon and the rig emulator as
+two processes over a pty. Each fault is injected through the emulator's command line (or
+a signal to the daemon) and must end safe with its own reason."""
+
+from __future__ import annotations
+
+import re
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.test_hil import EXE, ROOT, run_daemon, serial_config, start_emulator, stop
+
+
+def emulator_counts(err: str) -> tuple[int, int]:
+    """(commands, command streams) from the emulator's exit line."""
+    m = re.search(r"(\d+) commands \((\d+) command streams\)", err)
+    assert m, err
+    return int(m[1]), int(m[2])
+
+
+def hil(tmp: Path, duration_s: float, *flags: str, extra: str = "") -> tuple[int, dict, str]:
+    emu, port = start_emulator(*flags)
+    try:
+        code, d, out = run_daemon(serial_config(tmp, port, extra), tmp, duration_s)
+    finally:
+        err = stop(emu)
+    return code, d, out + err
+
+
+def first_fault_s(d: dict) -> float:
+    line = next(e for e in d["events"] if "fault:" in e)
+    return float(line.split("s ", 1)[0])
+
+
+def test_stuck_sensor_over_the_pty_faults_with_its_reason(tmp_path: Path) -> None:
+    """The done-when case over the emulator, with the paper's 0.01 V sensor noise (a live
+    sensor; a noise-free one freezing where the loop holds is detected only when the coil
+    next moves, see docs/faults.md)."""
+    code, d, out = hil(tmp_path, 4.0, "--sensor-fault", "stuck", "--fault-after-s", "2",
+                       "--noise-std-v", "0.01")
+    assert code == 4, out
+    assert d["faults"][0].startswith("stuck sensor: "), d["faults"]
+    assert d["final_state"] == "safe"
+
+
+def test_ten_ms_of_delay_is_a_sample_age_fault(tmp_path: Path) -> None:
+    code, d, out = hil(tmp_path, 3.0, "--delay-s", "0.01")
+    assert code == 4, out
+    assert d["faults"][0].startswith("sample age: "), d["faults"]
+    assert first_fault_s(d) < 1.0  # at take-off, long before the sphere could fall
+
+
+def test_delay_from_the_rig_sensor_is_a_sample_age_fault(tmp_path: Path) -> None:
+    code, d, out = hil(tmp_path, 4.0, "--sensor-fault", "delay", "--fault-after-s", "2",
+                       "--fault-delay-s", "0.01")
+    assert code == 4, out
+    assert d["faults"][0].startswith("sample age: "), d["faults"]
+
+
+def test_an_undelayed_link_reports_a_sample_age_below_the_budget(tmp_path: Path) -> None:
+    code, d, out = hil(tmp_path, 2.0)
+    assert code == 0, out
+    assert d["sample_age_max_ms"] > 0.0  # the rig's clock was mapped (STATUS seen)
+
+
+def test_rig_disarmed_locally_faults_with_its_reason(tmp_path: Path) -> None:
+    code, d, out = hil(tmp_path, 4.0, "--disarm-after-s", "2")
+    assert code == 4, out
+    assert d["faults"][0].startswith("rig not armed: "), d["faults"]
+
+
+def test_rig_applying_another_input_faults_with_its_reason(tmp_path: Path) -> None:
+    code, d, out = hil(tmp_path, 4.0, "--sensor-fault", "write_error", "--fault-after-s", "2")
+    assert code == 4, out
+    assert d["faults"][0].startswith("rig applies another input: "), d["faults"]
+
+
+def test_rig_not_answering_exits_3_after_start_timeout(tmp_path: Path) -> None:
+    code, d, out = hil(tmp_path, 4.0, "--stall-after-s", "0",
+                       extra="[safety]\nstart_timeout_s = 0.5\n")
+    assert code == 3, out
+    assert d["faults"][0].startswith("rig not answering: no valid sample within 0.5 s"), d
+    assert 0.5 <= first_fault_s(d) < 0.6
+
+
+def test_watchdog_tripped_by_a_daemon_stall_faults_with_its_reason(tmp_path: Path) -> None:
+    emu, port = start_emulator("--watchdog-s", "0.05")
+    stats = tmp_path / "stats.json"
+    try:
+        daemon = subprocess.Popen([*EXE, "run", "--config", str(serial_config(tmp_path, port)),
+                                   "--duration", "4", "--quiet", "--stats-json", str(stats)],
+                                  cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                  text=True)
+        time.sleep(2.0)
+        daemon.send_signal(signal.SIGSTOP)  # a stall of the whole daemon: no commands
+        time.sleep(0.2)
+        daemon.send_signal(signal.SIGCONT)
+        out, _ = daemon.communicate(timeout=30)
+    finally:
+        err = stop(emu)
+    assert daemon.returncode == 4, out + err
+    assert "watchdog tripped" in err
+    faults = re.findall(r"faults: \['([^']*)", out)
+    assert faults and faults[0].startswith("rig watchdog tripped: "), out
+
+
+@pytest.mark.parametrize("config_port", ["path"])
+def test_second_daemon_on_the_same_port_exits_3(tmp_path: Path, config_port: str) -> None:
+    """A second `maglev-rt run` on the emulator's pty exits 3 before it sends anything;
+    the emulator sees the commands of one daemon only (one sequence stream)."""
+    emu, port = start_emulator()
+    first_dir, second_dir = tmp_path / "a", tmp_path / "b"
+    first_dir.mkdir()
+    second_dir.mkdir()
+    try:
+        first = subprocess.Popen([*EXE, "run", "--config", str(serial_config(first_dir, port)),
+                                  "--duration", "3", "--quiet", "--stats-json",
+                                  str(first_dir / "stats.json")], cwd=ROOT,
+                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        assert first.stdout is not None
+        line = first.stdout.readline()
+        assert "running" in line, line
+        second = subprocess.run([*EXE, "run", "--config", str(serial_config(second_dir, port)),
+                                 "--duration", "1", "--quiet"], cwd=ROOT, capture_output=True,
+                                text=True, timeout=60)
+        rest, _ = first.communicate(timeout=30)
+    finally:
+        err = stop(emu)
+    assert second.returncode == 3, second.stdout + second.stderr
+    assert "in use by another process" in second.stderr, second.stderr
+    assert first.returncode == 0, rest
+    import json
+
+    sent = json.loads((first_dir / "stats.json").read_text())["device"]["commands_sent"]
+    commands, streams = emulator_counts(err)
+    assert streams == 1, err
+    assert commands == sent + 1  # every command of the first daemon and its closing disarm
