@@ -35,6 +35,7 @@ from typing import Any
 import can
 
 from hal.base import HalDependencyError, HalOpenError, HalReadError, HalWriteError, NowNs
+from hal.lock import LockFile
 from hal.protocol import (
     CMD_FLAGS_MASK,
     CRC8_TABLE,
@@ -317,6 +318,12 @@ class CanRig(RigLink):
     sample; ``Sample.seq`` is the rig's 16-bit counter unwrapped. The first
     :meth:`write` after :meth:`open` (and the first after :meth:`rearm`) also clears a
     latched rig watchdog trip; :meth:`close` sends a disarm command, best effort.
+
+    Exclusive access: :meth:`open` first takes a lock file per interface, channel and
+    node id (:class:`hal.lock.LockFile`: a second daemon on this host fails at once), then
+    listens ``listen_s`` for HostCommand frames on the node's command id: another host
+    commanding the node makes ``open`` fail too, before this one sends anything. Both
+    failures are :class:`~hal.base.HalOpenError` (exit 3).
     """
 
     name = "can"
@@ -330,19 +337,23 @@ class CanRig(RigLink):
         *,
         node_id: int = 1,
         read_timeout_s: float = 0.002,
+        listen_s: float = 0.02,
         now_ns: NowNs = time.monotonic_ns,
         rig_watchdog_s: float | None = None,
         **bus_kwargs: Any,
     ) -> None:
-        if read_timeout_s < 0:
-            raise ValueError(f"read_timeout_s={read_timeout_s} must be >= 0")
+        if read_timeout_s < 0 or listen_s < 0:
+            raise ValueError(f"read_timeout_s={read_timeout_s}, listen_s={listen_s} must be"
+                             " >= 0")
         super().__init__(16, now_ns, rig_watchdog_s)
         self.interface = interface
         self.channel = channel
         self.bitrate = bitrate
         self.read_timeout_s = read_timeout_s
+        self.listen_s = listen_s
         self.bus_kwargs = bus_kwargs
         self.codec = CanCodec(node_id)
+        self._lock = LockFile(f"can-{interface}-{channel}-node{node_id}")
         self._bus: can.BusABC | None = None
         self._cfg_seq = 0
         self._tx = can.Message(
@@ -357,10 +368,18 @@ class CanRig(RigLink):
         """Open the bus and filter it to this node's rig frames."""
         if self._bus is not None:
             return
+        where = f"{self.interface}/{self.channel}"
+        self._lock.acquire(f"CAN node {self.codec.node_id} on {where}")
+        try:
+            self._open_bus(where)
+        except BaseException:
+            self._lock.release()
+            raise
+
+    def _open_bus(self, where: str) -> None:
         kwargs: dict[str, Any] = dict(self.bus_kwargs)
         if self.bitrate is not None:
             kwargs["bitrate"] = self.bitrate
-        where = f"{self.interface}/{self.channel}"
         try:
             bus = can.Bus(
                 channel=self.channel, interface=self.interface, ignore_config=True, **kwargs
@@ -375,6 +394,7 @@ class CanRig(RigLink):
         except Exception as e:
             raise HalOpenError(f"can: cannot open bus {where}: {e}") from e
         try:
+            foreign = self._listen(bus)
             bus.set_filters([
                 {"can_id": self.codec.sample_id, "can_mask": 0x7FF, "extended": False},
                 {"can_id": self.codec.status_id, "can_mask": 0x7FF, "extended": False},
@@ -383,11 +403,30 @@ class CanRig(RigLink):
         except Exception as e:
             bus.shutdown()
             raise HalOpenError(f"can: cannot set filters on {where}: {e}") from e
+        if foreign:
+            bus.shutdown()
+            raise HalOpenError(
+                f"can: another host is commanding node {self.codec.node_id} on {where}"
+                f" ({foreign} command frames on id 0x{self.codec.command_id:03x} within"
+                f" {self.listen_s} s); refusing to start")
         self._bus = bus
         self._link_opened()
 
+    def _listen(self, bus: can.BusABC) -> int:
+        """Command frames for this node seen within ``listen_s`` (another host's)."""
+        bus.set_filters([
+            {"can_id": self.codec.command_id, "can_mask": 0x7FF, "extended": False}])
+        seen = 0
+        deadline = time.monotonic() + self.listen_s
+        while (remaining := deadline - time.monotonic()) > 0.0:
+            msg = bus.recv(remaining)
+            if msg is not None and msg.arbitration_id == self.codec.command_id:
+                seen += 1
+        return seen
+
     def close(self) -> None:
-        """Send a disarm command (best effort) and shut the bus down. Idempotent."""
+        """Send a disarm command (best effort), shut the bus down, drop the lock.
+        Idempotent."""
         bus = self._bus
         if bus is None:
             return
@@ -400,6 +439,7 @@ class CanRig(RigLink):
             pass
         with contextlib.suppress(Exception):
             bus.shutdown()
+        self._lock.release()
 
     # ------------------------------------------------------------------ real time
     def _take_frame(self, msg: can.Message) -> None:

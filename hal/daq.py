@@ -49,6 +49,7 @@ from hal.base import (
     NowNs,
     Sample,
 )
+from hal.lock import lock_fd
 
 __all__ = [
     "AREF_BY_NAME",
@@ -223,6 +224,7 @@ class _Comedi:
         sig: dict[str, tuple[Any, list[Any]]] = {
             "comedi_open": (c_void_p, [ctypes.c_char_p]),
             "comedi_close": (c_int, [c_void_p]),
+            "comedi_fileno": (c_int, [c_void_p]),
             "comedi_errno": (c_int, []),
             "comedi_strerror": (ctypes.c_char_p, [c_int]),
             "comedi_get_n_subdevices": (c_int, [c_void_p]),
@@ -248,6 +250,7 @@ class _Comedi:
     # Declared for the type checker; set in __init__.
     open: Callable[..., Any]
     close: Callable[..., Any]
+    fileno: Callable[..., Any]
     errno: Callable[..., Any]
     strerror: Callable[..., Any]
     get_n_subdevices: Callable[..., Any]
@@ -440,6 +443,8 @@ class DaqRig(Device):
             )
         dev = ctypes.c_void_p(handle)
         try:
+            # a second daemon on the same card fails here, before it writes anything
+            lock_fd(int(c.fileno(dev)), f"DAQ device {self.device}")
             ai_conv = self._check_channel(
                 c, dev, "ai", self.ai_subdevice, self.ai_channel, self.ai_range, _SUBD_AI
             )

@@ -396,3 +396,62 @@ def test_canrig_bus_failure_becomes_hal_errors() -> None:
             rig.write(0.0)
     finally:
         rig.close()
+
+
+def test_second_daemon_on_the_same_can_node_is_refused(tmp_path: Path,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    """The lock file per interface/channel/node: a second CanRig on this host fails at
+    open, before it sends anything; another node on the same bus is not affected."""
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
+    ch = fresh_channel()
+    spy = can.Bus(interface="virtual", channel=ch)
+    a = CanRig("virtual", ch, listen_s=0.0)
+    a.open()
+    try:
+        b = CanRig("virtual", ch, listen_s=0.0)
+        with pytest.raises(HalOpenError, match="in use by another process"):
+            b.open()
+        other = CanRig("virtual", ch, node_id=2, listen_s=0.0)
+        other.open()
+        other.close()
+        assert spy.recv(0.05) is not None  # the other node's closing disarm
+        assert spy.recv(0.0) is None  # and nothing from the refused one
+        assert (tmp_path / f"maglev-rt-can-virtual-{ch}-node1.lock").exists()
+    finally:
+        a.close()
+        spy.shutdown()
+    b.open()  # free again once the first closed
+    b.close()
+
+
+def test_another_hosts_commands_on_the_node_refuse_the_start() -> None:
+    """Another host (a second bus object in a thread, as a daemon elsewhere on the bus)
+    commands node 1 at 200 Hz: CanRig hears it within listen_s and refuses to open."""
+    import threading
+
+    ch = fresh_channel()
+    other = can.Bus(interface="virtual", channel=ch)
+    codec = CanCodec(1)
+    stop = threading.Event()
+
+    def command() -> None:
+        seq = 0
+        while not stop.wait(0.005):
+            seq += 1
+            other.send(can.Message(arbitration_id=codec.command_id, is_extended_id=False,
+                                   data=codec.encode_command(seq, 0.0, 1)))
+
+    t = threading.Thread(target=command, daemon=True)
+    t.start()
+    try:
+        rig = CanRig("virtual", ch, listen_s=0.05)
+        with pytest.raises(HalOpenError, match="another host is commanding node 1"):
+            rig.open()
+        assert not rig._lock.held
+    finally:
+        stop.set()
+        t.join(1.0)
+        other.shutdown()
+    quiet = CanRig("virtual", ch, listen_s=0.05)  # once it stopped, the node is free
+    quiet.open()
+    quiet.close()

@@ -19,7 +19,9 @@ import errno
 import math
 import os
 import re
+import tempfile
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -227,17 +229,28 @@ class FakeComedi:
         self.fail_read = False
         self.fail_write = False
         self.closed = 0
+        # the card's device node: a file the fake opens like comedi_open opens the node
+        node_fd, node = tempfile.mkstemp(prefix="fake-comedi-")
+        os.close(node_fd)
+        self.node_path = Path(node)
+        self.fd = -1
 
     def open(self, path: bytes) -> int | None:
         if path != b"/dev/comedi0":
             self.err = errno.ENOENT
             return None
+        self.fd = os.open(self.node_path, os.O_RDWR)
         return self.HANDLE
 
     def close(self, dev: ctypes.c_void_p) -> int:
         assert dev.value == self.HANDLE
         self.closed += 1
+        os.close(self.fd)
+        self.fd = -1
         return 0
+
+    def fileno(self, dev: ctypes.c_void_p) -> int:
+        return self.fd
 
     def errno(self) -> int:
         return self.err
@@ -566,3 +579,22 @@ def test_real_card_read_write() -> None:  # pragma: no cover - needs the rig
         rig.write(-3.0)  # the controller's lowest command: 2 V out with the +5 V offset
         c = rig.counters()
         assert (c["ao_writes"], c["ao_clamped"], c["read_errors"]) == (1, 0, 0)
+
+
+def test_second_daemon_on_the_same_daq_card_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two DaqRig objects on one card (two fakes opening the same device node, as two
+    processes would): the second open fails with "in use" and never writes; after the
+    first closes, the card is free again."""
+    first, second = FakeComedi(), FakeComedi()
+    second.node_path = first.node_path
+    fakes = iter([first, second, second])
+    monkeypatch.setattr(daq, "_bind_comedi", lambda library: next(fakes))
+    a = DaqRig()
+    a.open()
+    b = DaqRig()
+    with pytest.raises(HalOpenError, match="in use by another process"):
+        b.open()
+    assert second.writes == [] and second.closed == 1  # opened, refused, closed
+    a.close()
+    b.open()  # free again
+    b.close()

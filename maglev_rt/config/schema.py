@@ -302,6 +302,9 @@ class CanConfig:
     rig_watchdog_s: float = key(0.05, "Rig-side watchdog, s: the rig drives the coil to its"
                                 " safe value when no valid command arrives within this time"
                                 " (> loop.period_s).", gt=0)
+    listen_s: float = key(0.02, "Before starting, listen this long for another host's"
+                          " commands to the node (any: refuse to start, exit 3), s.", ge=0,
+                          le=1)
 
 
 @dataclass(frozen=True, slots=True)

@@ -29,8 +29,8 @@ reading the coil cannot explain (a sensor that jumped, or follows another signal
 pick-up). The filter advances by the time between two samples (their ``t_ns``, in
 periods), so a loop that skipped periods under load, or a lost sample, is predicted over
 the right interval; a gap longer than :data:`MAX_GAP_PERIODS` restarts the test. The
-input is the one the rig reports applying (``Sample.u_applied_v``, averaged over the
-interval) where it reports one, else the one written. Measured with the defaults (window
+input is the one the rig reports applying at the sample (``Sample.u_applied_v``) where it
+reports one, else the one written. Measured with the defaults (window
 20, limit 0.06 V), in virtual time: at most 0.007 V on the noise-free default profile,
 0.019 V with the paper's 0.01 V noise, 0.025 V with ``K x 0.9`` and that noise; over the
 emulator's pty on the loaded 2-core machine (lateness p99 12 ms) 0.028 V; 0.18 V for a

@@ -168,8 +168,8 @@ def make_device(cfg: Config, clock: Clock) -> Device:
     if name == "can":
         ca = cfg.hal.can
         return cls(ca.interface, ca.channel, ca.bitrate, node_id=ca.node_id,
-                   read_timeout_s=ca.read_timeout_s, now_ns=clock.now_ns,
-                   rig_watchdog_s=ca.rig_watchdog_s)
+                   read_timeout_s=ca.read_timeout_s, listen_s=ca.listen_s,
+                   now_ns=clock.now_ns, rig_watchdog_s=ca.rig_watchdog_s)
     if name == "daq":
         d = cfg.hal.daq
         return cls(device=d.device, ai_subdevice=d.ai_subdevice, ai_channel=d.ai_channel,
