@@ -22,8 +22,9 @@ messages. :class:`RigLink` holds the rest:
   later than its receive time. The age is therefore an upper bound: too large by at most
   the time between the rig receiving a command and its next STATUS (about one sample
   period) plus the host->rig latency, never too small, so a delay on the rig->host path
-  shows in full. Before the first STATUS (and on CAN, whose frames carry no rig clock)
-  ``t_ns`` is the receive time.
+  shows in full. Until :data:`MIN_BOUNDS` STATUS messages have bounded the offset (a rig
+  or host that is briefly late at start makes the first bounds loose), and on CAN, whose
+  frames carry no rig clock, ``t_ns`` is the receive time.
 * :meth:`RigLink.write` sends one command with ``FLAG_CMD_ARM``; the first after
   ``open()`` or :meth:`RigLink.rearm` also carries ``FLAG_CMD_CLEAR_WATCHDOG``.
 * ``rig_watchdog_s`` (when given) is sent to the rig in a CONFIG message at
@@ -72,6 +73,8 @@ _ARM_CLEAR = FLAG_CMD_ARM | FLAG_CMD_CLEAR_WATCHDOG
 
 #: Drift allowed between the rig's clock and the host's, parts per million.
 DRIFT_PPM = 100.0
+#: STATUS messages that must bound the clock offset before sample times are mapped.
+MIN_BOUNDS = 3
 _SENT_RING = 256  # send times remembered (commands), a power of two
 _RIG_WRAP_NS = (1 << 32) * 1000  # t_us is a u32 of microseconds
 
@@ -128,6 +131,7 @@ class RigLink(Device):
         self._sent_seq = [-1] * _SENT_RING
         self._offset_ns: int | None = None  # host - rig clock, lower bound (None: unknown)
         self._offset_at_ns = 0  # host time of the last bound
+        self._n_bounds = 0  # STATUS messages that bounded it
 
     # ------------------------------------------------------------------ subclass hooks
     @abstractmethod
@@ -152,6 +156,7 @@ class RigLink(Device):
         self._clear_pending = True
         self._fresh = False
         self._offset_ns = None
+        self._n_bounds = 0
         for i in range(_SENT_RING):
             self._sent_seq[i] = -1
         self.rig_watchdog_ms = -1
@@ -209,11 +214,12 @@ class RigLink(Device):
             decayed = old - int((now - self._offset_at_ns) * DRIFT_PPM * 1e-6)
             self._offset_ns = bound if bound > decayed else decayed
         self._offset_at_ns = now
+        self._n_bounds += 1
 
     def _sample_host_ns(self, rx_ns: int) -> int:
         """The newest sample's sampling time on the host's clock (module docstring)."""
         off = self._offset_ns
-        if off is None:
+        if off is None or self._n_bounds < MIN_BOUNDS:
             return rx_ns
         t = self._rig_t_us * 1000 + off
         t += round((rx_ns - t) / _RIG_WRAP_NS) * _RIG_WRAP_NS
@@ -221,8 +227,9 @@ class RigLink(Device):
 
     @property
     def rig_clock_offset_ns(self) -> int | None:
-        """The tracked lower bound of ``host - rig`` clock (ns; ``None`` before a STATUS)."""
-        return self._offset_ns
+        """The tracked lower bound of ``host - rig`` clock (ns; ``None`` until
+        :data:`MIN_BOUNDS` STATUS messages bounded it)."""
+        return self._offset_ns if self._n_bounds >= MIN_BOUNDS else None
 
     def _add_rx_counters(self, out: dict[str, int]) -> dict[str, int]:
         """``out`` with samples, stale reads and lost/resynced/duplicate samples added."""

@@ -335,3 +335,56 @@ def test_process_help() -> None:
                  "--die-after-s", "--seed", "--watchdog-s", "--noise-std-v", "--k-scale",
                  "--can-interface", "--can-channel"):
         assert flag in out.stdout
+
+
+# ----------------------------------------------------------------------------- sensor faults
+
+
+def _fw_after_fault(kind: str, **kw: Any) -> tuple[RigFirmware, Clock, list[Any]]:
+    """A firmware with ``kind`` injected 0.05 s after the first command, ticked 0.1 s."""
+    clk = Clock()
+    fw = RigFirmware(EmulatorOptions(watchdog_s=1.0, noise_std_v=0.01, sensor_fault=kind,
+                                     fault_after_s=0.05, **kw), clk)
+    fw.on_command(cmd(fw.initial_u_v), clk())
+    out = []
+    for _ in range(20):
+        clk.advance(0.005)
+        out.append(fw.tick(clk()))
+    return fw, clk, out
+
+
+def test_emulator_sensor_faults_on_the_wire() -> None:
+    _, _, s = _fw_after_fault("stuck")
+    assert len({m.y_v for m in s[11:]}) == 1 and len({m.y_v for m in s[:10]}) > 5
+    _, _, s = _fw_after_fault("nan")
+    assert all(m.flags & proto.FLAG_SENSOR_FAULT for m in s[11:])
+    assert not any(m.flags & proto.FLAG_SENSOR_FAULT for m in s[:10])
+    _, _, s = _fw_after_fault("stale")
+    assert all(m is not None for m in s[:10]) and all(m is None for m in s[11:])
+    _, clk, s = _fw_after_fault("delay", fault_delay_s=0.02)
+    ages_us = [(clk() - 1_000 * MS) // 1000 - (19 - i) * 5000 - m.t_us
+               for i, m in enumerate(s)]
+    assert ages_us[:10] == [0] * 10 and all(19_000 <= a <= 21_000 for a in ages_us[12:])
+    fw, clk, _ = _fw_after_fault("write_error")
+    u_before = fw.u_applied_v
+    fw.on_command(cmd(u_before + 1.0, seq=2), clk())
+    clk.advance(0.1)
+    assert fw.u_applied_v == pytest.approx(u_before) and fw.driver_errors == 1
+
+
+def test_emulator_disarm_after_s_holds_the_coil_safe() -> None:
+    clk = Clock()
+    fw = RigFirmware(EmulatorOptions(watchdog_s=1.0, disarm_after_s=0.05), clk)
+    fw.on_command(cmd(1.0), clk())
+    clk.advance(0.06)
+    m = fw.tick(clk())
+    assert not m.flags & proto.FLAG_ARMED and fw.disabled
+    fw.on_command(cmd(2.0, seq=2), clk())  # ignored while disabled
+    clk.advance(0.2)
+    assert fw.u_applied_v == pytest.approx(proto.SAFE_U_V)
+
+
+def test_emulator_cli_rejects_an_unknown_sensor_fault() -> None:
+    with pytest.raises(SystemExit) as e:
+        main(["--sensor-fault", "gremlin"])
+    assert e.value.code == 2

@@ -67,8 +67,8 @@ def test_rig_time_maps_to_host_time_and_shows_a_delay(up_delay_ms: int) -> None:
         sampled_rig_ns = rig_rx_ns + 3 * MS  # the rig samples 3 ms after the command
         clock.t_ns += 4 * MS + up_delay_ms * MS  # ... and it arrives this much later
         link.inbox.append(SampleMsg(k, sampled_rig_ns // 1000, 0.1, 0.0, FLAG_ARMED))
-        if k % 20 == 0:  # a STATUS written at the sample
-            link.inbox.append(StatusMsg(k // 20, sampled_rig_ns // MS, 1, 0, FLAG_ARMED, 50, 0,
+        if k % 10 == 0:  # a STATUS written at the sample
+            link.inbox.append(StatusMsg(k // 10, sampled_rig_ns // MS, 1, 0, FLAG_ARMED, 50, 0,
                                         k, 0, k))
         link.read(s)
         assert s.status == STATUS_OK and s.rig_flags == FLAG_ARMED
