@@ -4,13 +4,12 @@ a signal to the daemon) and must end safe with its own reason."""
 
 from __future__ import annotations
 
+import json
 import re
 import signal
 import subprocess
 import time
 from pathlib import Path
-
-import pytest
 
 from tests.test_hil import EXE, ROOT, run_daemon, serial_config, start_emulator, stop
 
@@ -22,7 +21,20 @@ def emulator_counts(err: str) -> tuple[int, int]:
     return int(m[1]), int(m[2])
 
 
-def hil(tmp: Path, duration_s: float, *flags: str, extra: str = "") -> tuple[int, dict, str]:
+#: Limits that other checks than the one under test get on this shared, loaded machine: a
+#: daemon stalled for 50 ms by other jobs really trips the rig's watchdog, and that is not
+#: the case a test is about (test_watchdog_tripped_by_a_daemon_stall... keeps the default).
+LENIENT = {"stale_timeout_s": 0.1, "max_sample_age_s": 0.05}
+
+
+def hil(tmp: Path, duration_s: float, *flags: str, keep: tuple[str, ...] = (),
+        **safety: float) -> tuple[int, dict, str]:
+    """The emulator with ``flags`` (watchdog 0.2 s unless given) and a daemon whose
+    ``[safety]`` is LENIENT (but for the keys in ``keep``) updated with ``safety``."""
+    if "--watchdog-s" not in flags:
+        flags = (*flags, "--watchdog-s", "0.2")
+    limits = {k: v for k, v in LENIENT.items() if k not in keep} | safety
+    extra = "[safety]\n" + "".join(f"{k} = {v}\n" for k, v in limits.items())
     emu, port = start_emulator(*flags)
     try:
         code, d, out = run_daemon(serial_config(tmp, port, extra), tmp, duration_s)
@@ -48,7 +60,7 @@ def test_stuck_sensor_over_the_pty_faults_with_its_reason(tmp_path: Path) -> Non
 
 
 def test_ten_ms_of_delay_is_a_sample_age_fault(tmp_path: Path) -> None:
-    code, d, out = hil(tmp_path, 3.0, "--delay-s", "0.01")
+    code, d, out = hil(tmp_path, 3.0, "--delay-s", "0.01", keep=("max_sample_age_s",))
     assert code == 4, out
     assert d["faults"][0].startswith("sample age: "), d["faults"]
     assert first_fault_s(d) < 1.0  # at take-off, long before the sphere could fall
@@ -56,13 +68,13 @@ def test_ten_ms_of_delay_is_a_sample_age_fault(tmp_path: Path) -> None:
 
 def test_delay_from_the_rig_sensor_is_a_sample_age_fault(tmp_path: Path) -> None:
     code, d, out = hil(tmp_path, 4.0, "--sensor-fault", "delay", "--fault-after-s", "2",
-                       "--fault-delay-s", "0.01")
+                       "--fault-delay-s", "0.01", keep=("max_sample_age_s",))
     assert code == 4, out
     assert d["faults"][0].startswith("sample age: "), d["faults"]
 
 
 def test_an_undelayed_link_reports_a_sample_age_below_the_budget(tmp_path: Path) -> None:
-    code, d, out = hil(tmp_path, 2.0)
+    code, d, out = hil(tmp_path, 2.0, keep=("max_sample_age_s",))
     assert code == 0, out
     assert d["sample_age_max_ms"] > 0.0  # the rig's clock was mapped (STATUS seen)
 
@@ -80,8 +92,7 @@ def test_rig_applying_another_input_faults_with_its_reason(tmp_path: Path) -> No
 
 
 def test_rig_not_answering_exits_3_after_start_timeout(tmp_path: Path) -> None:
-    code, d, out = hil(tmp_path, 4.0, "--stall-after-s", "0",
-                       extra="[safety]\nstart_timeout_s = 0.5\n")
+    code, d, out = hil(tmp_path, 4.0, "--stall-after-s", "0", start_timeout_s=0.5)
     assert code == 3, out
     assert d["faults"][0].startswith("rig not answering: no valid sample within 0.5 s"), d
     assert 0.5 <= first_fault_s(d) < 0.6
@@ -108,16 +119,17 @@ def test_watchdog_tripped_by_a_daemon_stall_faults_with_its_reason(tmp_path: Pat
     assert faults and faults[0].startswith("rig watchdog tripped: "), out
 
 
-@pytest.mark.parametrize("config_port", ["path"])
-def test_second_daemon_on_the_same_port_exits_3(tmp_path: Path, config_port: str) -> None:
+def test_second_daemon_on_the_same_port_exits_3(tmp_path: Path) -> None:
     """A second `maglev-rt run` on the emulator's pty exits 3 before it sends anything;
     the emulator sees the commands of one daemon only (one sequence stream)."""
-    emu, port = start_emulator()
+    emu, port = start_emulator("--watchdog-s", "0.2")
     first_dir, second_dir = tmp_path / "a", tmp_path / "b"
     first_dir.mkdir()
     second_dir.mkdir()
+    lenient = "[safety]\n" + "".join(f"{k} = {v}\n" for k, v in LENIENT.items())
     try:
-        first = subprocess.Popen([*EXE, "run", "--config", str(serial_config(first_dir, port)),
+        first = subprocess.Popen([*EXE, "run", "--config",
+                                  str(serial_config(first_dir, port, lenient)),
                                   "--duration", "3", "--quiet", "--stats-json",
                                   str(first_dir / "stats.json")], cwd=ROOT,
                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -133,8 +145,6 @@ def test_second_daemon_on_the_same_port_exits_3(tmp_path: Path, config_port: str
     assert second.returncode == 3, second.stdout + second.stderr
     assert "in use by another process" in second.stderr, second.stderr
     assert first.returncode == 0, rest
-    import json
-
     sent = json.loads((first_dir / "stats.json").read_text())["device"]["commands_sent"]
     commands, streams = emulator_counts(err)
     assert streams == 1, err
