@@ -160,8 +160,11 @@ def test_sigkilled_daemon_leaves_the_coil_safe_within_the_watchdog(tmp_path: Pat
 def test_can_hil_on_the_virtual_bus(sim_reference: dict) -> None:
     from hal.emulator import EmulatorOptions, EmulatorThread
 
-    with EmulatorThread(EmulatorOptions(), transport="can", can_interface="virtual",
-                        can_channel="hil-test"):
+    # The emulator thread shares the GIL with the daemon: on the loaded shared machine a
+    # 50 ms rig watchdog really trips (now a fault, `rig watchdog tripped`); this test is
+    # about tracking over CAN, so the rig gets 0.2 s.
+    with EmulatorThread(EmulatorOptions(watchdog_s=0.2), transport="can",
+                        can_interface="virtual", can_channel="hil-test"):
         cfg = with_overrides(Config(), {
             "hal.backend": "can", "hal.can.interface": "virtual", "hal.can.channel": "hil-test",
             "telemetry.enabled": False,

@@ -54,8 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--sensor-fault", choices=FAULT_KINDS, default=None, metavar="KIND",
                    help="inject a sensor/driver fault: " + ", ".join(FAULT_KINDS)
                    + " (docs/faults.md)")
-    f.add_argument("--fault-after-s", type=float, default=0.0,
-                   help="start of --sensor-fault, s after the first command (default 0)")
+    f.add_argument("--fault-after-s", type=float, default=d.fault_after_s,
+                   help="start of --sensor-fault, s after the first command")
     f.add_argument("--fault-duration-s", type=float, default=None,
                    help="length of --sensor-fault, s (default: for good)")
     f.add_argument("--fault-value-v", type=float, default=None,

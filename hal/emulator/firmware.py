@@ -77,7 +77,7 @@ class EmulatorOptions:
     hold_until_command: bool = True
     disarm_after_s: float | None = None
     sensor_fault: str | None = None
-    fault_after_s: float = 0.0
+    fault_after_s: float = 1.0
     fault_duration_s: float | None = None
     fault_value_v: float | None = None
     fault_delay_s: float = 0.02
