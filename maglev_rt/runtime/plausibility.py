@@ -7,8 +7,11 @@ supervisor's ``running`` and ``landing``); each returns a fault reason or ``""``
 0.01 V of noise is 20 LSB of the rig's 0.5 mV fixed point. A run of ``stuck_samples``
 fresh readings equal to the last bit is a stuck sensor when either
 
-* the sensor was live before the freeze (in the ``stuck_samples`` readings before it,
-  at most a quarter were equal to their predecessor), or
+* the sensor was live before the freeze: it showed noise, not just motion (in the
+  ``stuck_samples`` readings before it, at least a third of the steps of at least
+  :data:`NOISE_STEP_V` reversed the direction of the previous one: white noise reverses
+  about two steps in three, a sphere moving smoothly or through the LSBs of a noise-free
+  sensor almost never), or
 * the linear model, fed the inputs applied in the last ``stuck_samples`` periods of the
   freeze (as deviations from the input at the freeze, from rest), predicts a motion of
   more than ``stuck_motion_v``: the coil pushed and the reading did not move. (The
@@ -71,6 +74,8 @@ class PlausibilityLimits:
     innovation_v : mean innovation that makes an implausible reading, V
         (``implausible_innovation_v``).
     measurement_std_v, process_std_v_per_s2 : noise model of the innovation filter.
+    y_min_v, y_max_v : the safety envelope; outside it the linear model is no yardstick
+        (the envelope test of the supervisor judges), so the innovation is not counted.
     """
 
     stuck_samples: int = 20
@@ -79,6 +84,8 @@ class PlausibilityLimits:
     innovation_v: float = 0.06
     measurement_std_v: float = 0.01
     process_std_v_per_s2: float = 50.0
+    y_min_v: float = -2.0
+    y_max_v: float = 2.0
 
 
 class PlausibilityMonitor:
@@ -135,6 +142,7 @@ class PlausibilityMonitor:
         self._changes[:] = 0  # not known to be live until it shows noise
         self._n_changes = 0
         self._y_last = y_v
+        self._d_last = 0.0
         self._frozen = 0
         self._live_at_freeze = False
         self._u_freeze = u_v
@@ -162,7 +170,7 @@ class PlausibilityMonitor:
         n_st = lim.stuck_samples
         if y_v == self._y_last:
             if self._frozen == 0:
-                self._live_at_freeze = 4 * (n_st - self._n_changes) <= n_st
+                self._live_at_freeze = 3 * self._n_changes >= n_st
                 self._u_freeze = u_applied_prev_v
                 self._motion_v = 0.0
                 self._du[:] = 0.0
@@ -175,7 +183,11 @@ class PlausibilityMonitor:
                 self._motion_v = m
             changed = 0
         else:
-            changed = 1 if abs(y_v - self._y_last) >= NOISE_STEP_V else 0
+            d = y_v - self._y_last
+            changed = 0
+            if d >= NOISE_STEP_V or d <= -NOISE_STEP_V:
+                changed = 1 if d * self._d_last < 0.0 else 0  # a reversal: noise
+                self._d_last = d
             self._frozen = 0
         k = self._n % n_st
         self._n_changes += changed - int(self._changes[k])
@@ -200,6 +212,8 @@ class PlausibilityMonitor:
         w = lim.window
         j = self._n % w
         a = e if e >= 0.0 else -e
+        if not lim.y_min_v <= y_v <= lim.y_max_v:
+            a = 0.0
         self._sum += a - float(self._ring[j])
         self._ring[j] = a
         self._n += 1

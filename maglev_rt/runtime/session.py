@@ -120,7 +120,8 @@ def plausibility_limits(cfg: Config) -> PlausibilityLimits:
         stuck_samples=s.stuck_samples, stuck_motion_v=s.stuck_motion_v,
         window=s.implausible_window_samples, innovation_v=s.implausible_innovation_v,
         measurement_std_v=cfg.estimator.measurement_std_v,
-        process_std_v_per_s2=cfg.estimator.process_std_v_per_s2)
+        process_std_v_per_s2=cfg.estimator.process_std_v_per_s2, y_min_v=s.y_min_v,
+        y_max_v=s.y_max_v)
 
 
 def rig_monitor(cfg: Config) -> RigMonitor:
