@@ -61,6 +61,12 @@ MAX_GAP_PERIODS = 8
 #: to absorb a model mismatch (K x 0.9) within a few periods.
 DISTURBANCE_STD_V = 0.01
 
+# indices of PlausibilityMonitor's float and int state arrays
+_X_Y_LAST, _X_D_LAST, _X_U_FREEZE, _X_MOTION, _X_INNOV, _X_SUM = range(6)
+_NF = 6
+_I_T_LAST, _I_FROZEN, _I_LIVE, _I_N_CHANGES, _I_K, _I_J, _I_N = range(7)
+_NI = 7
+
 
 @dataclass(frozen=True)
 class PlausibilityLimits:
@@ -120,105 +126,124 @@ class PlausibilityMonitor:
         self._du = np.zeros(n_st)  # input deviations since the freeze, oldest first
         kf = KalmanEstimator(model, limits.measurement_std_v, limits.process_std_v_per_s2,
                              disturbance=True, disturbance_std_v=DISTURBANCE_STD_V)
-        self._kf = kf
-        f, g, h = kf.f, kf.g, kf.h[0]
-        # prior y deviation = h . (F z + G du), as plain coefficients of z0, z1, z2 and du
-        hf = (h @ f).tolist()
-        self._h0, self._h1, self._h2 = hf
-        self._hg = float(h @ g)
+        # The filter's matrices only: its state lives in self._z (a preallocated array), so
+        # that no float object survives a call (the loop's allocation tests).
+        self._f = [[float(v) for v in row] for row in kf.f]
+        self._gv = [float(v) for v in kf.g]
+        self._l = [float(v) for v in kf.gain]
+        self._hv = [float(v) for v in kf.h[0]]
         self._y_bar = kf.y_bar_v
         self._u_bar = kf.u_bar_v
+        self._z = np.zeros(3)  # filter state (deviations), a priori during a call
+        self._x = np.zeros(_NF)  # float state, see the _X* indices
+        self._i = np.zeros(_NI, dtype=np.int64)  # int state, see the _I* indices
         self._ring = np.zeros(limits.window)
         self._changes = np.zeros(limits.stuck_samples, dtype=np.int8)
         self.reset(float("nan"), self._u_bar)
 
+    @property
+    def innovation_v(self) -> float:
+        """The last innovation (V), for tests and diagnostics."""
+        return float(self._x[_X_INNOV])
+
     def reset(self, y_v: float, u_v: float) -> None:
         """Start over at ``y_v`` with ``u_v`` applied (the loop calls it when it takes off)."""
-        self._kf.reset(y_v if y_v == y_v else self._y_bar, u_v)
-        self._t_last_ns: int | None = None
+        self._z[:] = 0.0
+        self._z[0] = (y_v - self._y_bar) if y_v == y_v else 0.0
+        self._x[:] = 0.0
+        self._x[_X_Y_LAST] = y_v
+        self._x[_X_U_FREEZE] = u_v
+        self._i[:] = 0
+        self._i[_I_T_LAST] = -1
         self._ring[:] = 0.0
-        self._sum = 0.0
-        self._n = 0
         self._changes[:] = 0  # not known to be live until it shows noise
-        self._n_changes = 0
-        self._y_last = y_v
-        self._d_last = 0.0
-        self._frozen = 0
-        self._live_at_freeze = False
-        self._u_freeze = u_v
-        self._motion_v = 0.0
-        #: the last innovation (V), for tests and diagnostics
-        self.innovation_v = 0.0
+
+    def _advance(self, du: float) -> None:
+        """The filter's prediction one period ahead with input deviation ``du``."""
+        z, f, g = self._z, self._f, self._gv
+        z0, z1, z2 = float(z[0]), float(z[1]), float(z[2])
+        for r in range(3):
+            fr = f[r]
+            z[r] = fr[0] * z0 + fr[1] * z1 + fr[2] * z2 + g[r] * du
 
     def check(self, y_v: float, u_applied_prev_v: float, t_ns: int | None = None) -> str:
         """Judge one fresh, finite reading ``y_v`` (V) sampled at ``t_ns`` (``Sample.t_ns``;
         ``None``: one period after the previous one) after ``u_applied_prev_v`` (V) acted.
         Returns ``""`` or the fault reason."""
         lim = self.limits
+        x, iv = self._x, self._i
         gap = 1
         if t_ns is not None:
-            if self._t_last_ns is not None:
-                gap = (t_ns - self._t_last_ns + self._period_ns // 2) // self._period_ns
-            self._t_last_ns = t_ns
+            t_last = int(iv[_I_T_LAST])
+            if t_last >= 0:
+                gap = (t_ns - t_last + self._period_ns // 2) // self._period_ns
+            iv[_I_T_LAST] = t_ns
         if gap > MAX_GAP_PERIODS:
             self.reset(y_v, u_applied_prev_v)
-            self._t_last_ns = t_ns
+            iv[_I_T_LAST] = -1 if t_ns is None else t_ns
             return ""
+        du_bar = u_applied_prev_v - self._u_bar
         for _ in range(gap - 1):
-            self._kf.predict(u_applied_prev_v)
+            self._advance(du_bar)
         # --- stuck: frozen to the last bit
         n_st = lim.stuck_samples
-        if y_v == self._y_last:
-            if self._frozen == 0:
-                self._live_at_freeze = 3 * self._n_changes >= n_st
-                self._u_freeze = u_applied_prev_v
-                self._motion_v = 0.0
+        y_last = float(x[_X_Y_LAST])
+        frozen = int(iv[_I_FROZEN])
+        if y_v == y_last:
+            if frozen == 0:
+                iv[_I_LIVE] = 1 if 3 * int(iv[_I_N_CHANGES]) >= n_st else 0
+                x[_X_U_FREEZE] = u_applied_prev_v
+                x[_X_MOTION] = 0.0
                 self._du[:] = 0.0
-            self._frozen += 1
+            frozen += 1
             du = self._du
             du[:-1] = du[1:]
-            du[-1] = u_applied_prev_v - self._u_freeze
+            du[-1] = u_applied_prev_v - float(x[_X_U_FREEZE])
             m = abs(float(du @ self._g_chrono))
-            if m > self._motion_v:
-                self._motion_v = m
+            if m > x[_X_MOTION]:
+                x[_X_MOTION] = m
             changed = 0
         else:
-            d = y_v - self._y_last
+            d = y_v - y_last
             changed = 0
             if d >= NOISE_STEP_V or d <= -NOISE_STEP_V:
-                changed = 1 if d * self._d_last < 0.0 else 0  # a reversal: noise
-                self._d_last = d
-            self._frozen = 0
-        k = self._n % n_st
-        self._n_changes += changed - int(self._changes[k])
+                changed = 1 if d * float(x[_X_D_LAST]) < 0.0 else 0  # a reversal: noise
+                x[_X_D_LAST] = d
+            frozen = 0
+        iv[_I_FROZEN] = frozen
+        k = int(iv[_I_K])
+        iv[_I_N_CHANGES] += changed - int(self._changes[k])
         self._changes[k] = changed
-        self._y_last = y_v
+        iv[_I_K] = (k + 1) % n_st
+        x[_X_Y_LAST] = y_v
         reason = ""
-        if self._frozen + 1 >= n_st and (self._live_at_freeze
-                                         or self._motion_v > lim.stuck_motion_v):
-            why = ("the sensor was live before" if self._live_at_freeze else
-                   f"the applied input should have moved it {self._motion_v:.3f} V")
+        live = bool(iv[_I_LIVE])
+        motion = float(x[_X_MOTION])
+        if frozen + 1 >= n_st and (live or motion > lim.stuck_motion_v):
+            why = ("the sensor was live before" if live else
+                   f"the applied input should have moved it {motion:.3f} V")
             reason = (f"stuck sensor: y={y_v:.4f} V unchanged to the last bit for "
-                      f"{self._frozen + 1} samples ({(self._frozen + 1) * self.period_s:.3f} s)"
-                      f"; {why}")
+                      f"{frozen + 1} samples ({(frozen + 1) * self.period_s:.3f} s); {why}")
         # --- implausible: mean innovation of the model-based filter
-        x = self._kf.x_hat
-        du_bar = u_applied_prev_v - self._u_bar
-        y_pred = (self._y_bar + self._h0 * (x[0] - self._y_bar) + self._h1 * x[1]
-                  + self._h2 * x[2] + self._hg * du_bar)
-        e = y_v - y_pred
-        self.innovation_v = e
-        self._kf.update(y_v, u_applied_prev_v)
+        self._advance(du_bar)  # the a-priori state
+        z, h, gain = self._z, self._hv, self._l
+        e = y_v - self._y_bar - (h[0] * float(z[0]) + h[1] * float(z[1]) + h[2] * float(z[2]))
+        for r in range(3):
+            z[r] += gain[r] * e
+        x[_X_INNOV] = e
         w = lim.window
-        j = self._n % w
+        j = int(iv[_I_J])
         a = e if e >= 0.0 else -e
         if not lim.y_min_v <= y_v <= lim.y_max_v:
             a = 0.0
-        self._sum += a - float(self._ring[j])
+        x[_X_SUM] += a - float(self._ring[j])
         self._ring[j] = a
-        self._n += 1
-        if not reason and self._n >= w and self._sum > lim.innovation_v * w:
+        iv[_I_J] = (j + 1) % w
+        if iv[_I_N] < w:
+            iv[_I_N] += 1
+        total = float(x[_X_SUM])
+        if not reason and iv[_I_N] >= w and total > lim.innovation_v * w:
             reason = (f"implausible reading: y={y_v:.4f} V, the model's prediction from the"
-                      f" applied input is off by {self._sum / w:.3f} V on average over {w}"
+                      f" applied input is off by {total / w:.3f} V on average over {w}"
                       f" samples (limit {lim.innovation_v} V)")
         return reason

@@ -23,7 +23,7 @@ a DAQ card) are judged on the age only. Per sample: comparisons and integer coun
 
 from __future__ import annotations
 
-import math
+import numpy as np
 
 from hal.base import RIG_ARMED, RIG_WATCHDOG, Sample
 
@@ -50,23 +50,34 @@ class RigMonitor:
         self._not_armed = 0
         self._off = 0
         self._armed_seen = False
-        self._u1 = self._u2 = self._u3 = math.nan
-        #: the newest sample's age, and the largest seen, ns (diagnostics, the summary)
-        self.age_ns = 0
-        self.max_age_ns = 0
+        # the last three inputs written, newest first (an array: no float object survives)
+        self._u = np.full(3, np.nan)
+        self._ages = np.zeros(2, dtype=np.int64)  # the newest and the largest age, ns
+
+    @property
+    def age_ns(self) -> int:
+        """The newest sample's age, ns (diagnostics)."""
+        return int(self._ages[0])
+
+    @property
+    def max_age_ns(self) -> int:
+        """The largest sample age seen, ns (the summary)."""
+        return int(self._ages[1])
 
     def wrote(self, u_v: float) -> None:
         """The loop wrote ``u_v`` (V) to the device this cycle."""
-        self._u3 = self._u2
-        self._u2 = self._u1
-        self._u1 = u_v
+        u = self._u
+        u[2] = u[1]
+        u[1] = u[0]
+        u[0] = u_v
 
     def check(self, s: Sample, now_ns: int) -> str:
         """Judge one fresh sample read at ``now_ns``; ``""`` or the fault reason."""
         age = now_ns - s.t_ns
-        self.age_ns = age
-        if age > self.max_age_ns:
-            self.max_age_ns = age
+        ages = self._ages
+        ages[0] = age
+        if age > ages[1]:
+            ages[1] = age
         if age > self.limit_age_ns:
             self._old += 1
             if self._old >= self.age_samples:
@@ -90,7 +101,7 @@ class RigMonitor:
         self._not_armed = 0
         self._armed_seen = True
         u = s.u_applied_v
-        u1, u2, u3 = self._u1, self._u2, self._u3
+        u1, u2, u3 = float(self._u[0]), float(self._u[1]), float(self._u[2])
         if u1 != u1:  # nothing written yet
             return ""
         lo, hi = u1, u1
