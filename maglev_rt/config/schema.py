@@ -509,9 +509,11 @@ class SafetyConfig:
                                           " which the measurement minus the model's"
                                           " prediction from the applied input is averaged.",
                                           ge=1)
-    implausible_innovation_v: float = key(0.06, "Mean magnitude of the innovation over the"
+    implausible_innovation_v: float = key(0.1, "Mean magnitude of the innovation over the"
                                           " window that makes an implausible reading, V (the"
-                                          " paper's 0.01 V noise gives about 0.02).", gt=0)
+                                          " paper's 0.01 V noise gives about 0.02; a sphere"
+                                          " thrown 1.6 V off the operating point by a starved"
+                                          " loop about 0.06).", gt=0)
     max_sample_age_s: float = key(0.012, "Oldest a sample may be when the loop uses it (rig"
                                   " links: from the rig's clock), s; older for"
                                   " bad_sensor_samples samples in a row is a fault.", gt=0)

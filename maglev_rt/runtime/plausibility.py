@@ -34,10 +34,11 @@ periods), so a loop that skipped periods under load, or a lost sample, is predic
 the right interval; a gap longer than :data:`MAX_GAP_PERIODS` restarts the test. The
 input is the one the rig reports applying at the sample (``Sample.u_applied_v``) where it
 reports one, else the one written. Measured with the defaults (window
-20, limit 0.06 V), in virtual time: at most 0.007 V on the noise-free default profile,
+20, limit 0.1 V), in virtual time: at most 0.007 V on the noise-free default profile,
 0.019 V with the paper's 0.01 V noise, 0.025 V with ``K x 0.9`` and that noise; over the
-emulator's pty on the loaded 2-core machine (lateness p99 12 ms) 0.028 V; 0.18 V for a
-reading that follows a 0.2 V, 20 Hz signal.
+emulator's pty on the loaded 2-core machine (lateness p99 12 ms) 0.028 V, and 0.061 V
+when a starved loop (116 of 209 periods missed) threw the sphere to 1.64 V, where the
+linear model is 30 % off; 0.18 V for a reading that follows a 0.2 V, 20 Hz signal.
 
 Per sample: float arithmetic and element writes into preallocated arrays, no allocation
 that survives the call (the loop's ``tracemalloc`` test covers it).
@@ -87,7 +88,7 @@ class PlausibilityLimits:
     stuck_samples: int = 20
     stuck_motion_v: float = 0.1
     window: int = 20
-    innovation_v: float = 0.06
+    innovation_v: float = 0.1
     measurement_std_v: float = 0.01
     process_std_v_per_s2: float = 50.0
     y_min_v: float = -2.0
