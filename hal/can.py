@@ -22,8 +22,8 @@ The backend never parses the DBC: the layouts are hard-coded here as precompiled
 DBC with cantools). Measure the codec with ``python -m tools.bench_can``.
 
 One piece (over 450 lines): the codec of the five frames and the backend that is its only
-user, kept with :data:`DBC_LAYOUT` so a layout change is one edit checked against the DBC. The backend's claim on its node
-(lock file, listen window) belongs with its open.
+user, kept with :data:`DBC_LAYOUT` so a layout change is one edit checked against the DBC.
+The backend's claim on its node (lock file, listen window) belongs with its open.
 """
 
 from __future__ import annotations

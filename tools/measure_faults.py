@@ -56,7 +56,7 @@ def emu_row(flags: str, duration_s: float) -> str:
     emu = subprocess.Popen([*EXE, "emulate", *flags.split()], cwd=ROOT,
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     assert emu.stdout is not None
-    port = re.match(r"PTY (\S+)", emu.stdout.readline().strip())[1]  # type: ignore[index]
+    port = re.match(r"serial://(/\S+)$", emu.stdout.readline().strip())[1]  # type: ignore[index]
     cfg = tmp / "c.toml"
     cfg.write_text(f'[hal]\nbackend = "serial"\n[hal.serial]\nport = "{port}"\n'
                    f'[control]\nsocket_path = "{tmp / "s.sock"}"\n[telemetry]\n'

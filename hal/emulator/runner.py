@@ -139,6 +139,9 @@ def run_emulator(
                 if isinstance(msg, CommandMsg):
                     fw.on_command(msg, t_rx)
                     st.commands += 1
+                    if msg.seq != last_cmd_seq + 1:
+                        st.command_streams += 1
+                    last_cmd_seq = msg.seq
                     if last_sample_ns:
                         ring[st.latency_count % LATENCY_RING] = t_rx - last_sample_ns
                         st.latency_count += 1
@@ -151,12 +154,6 @@ def run_emulator(
                         tx.submit(ack, t_rx)
                     if log is not None:
                         log(f"config: watchdog {msg.watchdog_ms} ms")
-            for cmd in link.receive(timeout_s):
-                fw.on_command(cmd, now_ns())
-                st.commands += 1
-                if cmd.seq != last_cmd_seq + 1:
-                    st.command_streams += 1
-                last_cmd_seq = cmd.seq
     finally:
         link.close()
         st.exit_code = code
