@@ -40,6 +40,9 @@ class FakeLink(RigLink):
             self._take(m)  # type: ignore[arg-type]
         self.inbox.clear()
 
+    def _wait_rx(self, timeout_s: float) -> None:
+        self._receive()
+
     def _send(self, u_v: float, flags: int) -> None:
         self._cmd_seq += 1
 
