@@ -31,6 +31,9 @@ class EmulatorStats:
     statuses: int = 0
     commands: int = 0
     configs: int = 0
+    #: runs of consecutive command sequence numbers (one per host session; two hosts
+    #: commanding at once make many)
+    command_streams: int = 0
     overruns: int = 0
     exit_code: int | None = None
     tx: FaultyTx | None = None
@@ -89,6 +92,7 @@ def run_emulator(
     code = 0
     last_sample_ns = 0  # when the newest SAMPLE was sent; 0 once a command answered it
     ring = st.latency_ns
+    last_cmd_seq = -2
     try:
         while not stop.is_set():
             now = now_ns()
@@ -109,10 +113,11 @@ def run_emulator(
                         f"last valid command ({'while armed' if was_armed else 'disarmed'});"
                         f" coil driven to {SAFE_U_V} V")
                 sample = fw.tick(now)
-                st.samples += 1
-                if not stalled:
-                    tx.submit(link.encode_sample(sample), now)
-                    last_sample_ns = now_ns()
+                if sample is not None:
+                    st.samples += 1
+                    if not stalled:
+                        tx.submit(link.encode_sample(sample), now)
+                        last_sample_ns = now_ns()
                 if tripped or now >= next_status:
                     if not stalled:
                         tx.submit(link.encode_status(fw.status(now, link.frames_bad)), now)
@@ -134,6 +139,9 @@ def run_emulator(
                 if isinstance(msg, CommandMsg):
                     fw.on_command(msg, t_rx)
                     st.commands += 1
+                    if msg.seq != last_cmd_seq + 1:
+                        st.command_streams += 1
+                    last_cmd_seq = msg.seq
                     if last_sample_ns:
                         ring[st.latency_count % LATENCY_RING] = t_rx - last_sample_ns
                         st.latency_count += 1

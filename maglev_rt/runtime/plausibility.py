@@ -1,0 +1,250 @@
+"""Plausibility of the sensor reading against what the coil is doing.
+
+Two tests, run once per fresh sample while the controller flies the sphere (the
+supervisor's ``running`` and ``landing``); each returns a fault reason or ``""``.
+
+**Stuck sensor.** A live sensor is never constant to the last bit for long: the paper's
+0.01 V of noise is 20 LSB of the rig's 0.5 mV fixed point. A run of ``stuck_samples``
+fresh readings equal to the last bit is a stuck sensor when either
+
+* the sensor was live before the freeze: it showed noise, not just motion (in the
+  ``stuck_samples`` readings before it, at least a third of the steps of at least
+  :data:`NOISE_STEP_V` reversed the direction of the previous one: white noise reverses
+  about two steps in three, a sphere moving smoothly or through the LSBs of a noise-free
+  sensor almost never), or
+* the linear model, fed the inputs applied in the last ``stuck_samples`` periods of the
+  freeze (as deviations from the input at the freeze, from rest), predicts a motion of
+  more than ``stuck_motion_v``: the coil pushed and the reading did not move. (The
+  horizon is fixed: the model is open-loop unstable, so a prediction over the whole
+  freeze would amplify any rounding of the input without bound.)
+
+A noise-free simulation that holds the sphere perfectly (constant reading, constant
+input) passes both: a reading frozen exactly where the loop already holds it, with no
+noise and no input change, cannot be told from a perfect hold; the fault then comes with
+the next move of the coil (docs/faults.md).
+
+**Implausible reading.** A steady-state Kalman filter on the linear model, with an input
+disturbance state (which absorbs a constant model mismatch such as the paper's
+``K x 0.9``), predicts each reading from the previous estimate and the applied input.
+The innovation (measurement minus prediction) is small noise when the reading follows
+the physics; its mean magnitude over ``window`` samples beyond ``innovation_v`` is a
+reading the coil cannot explain (a sensor that jumped, or follows another signal such as
+pick-up). The filter advances by the time between two samples (their ``t_ns``, in
+periods), so a loop that skipped periods under load, or a lost sample, is predicted over
+the right interval; a gap longer than :data:`MAX_GAP_PERIODS` restarts the test. The
+input is the one the rig reports applying at the sample (``Sample.u_applied_v``) where it
+reports one, else the one written. Measured with the defaults (window
+20, limit 0.1 V), in virtual time: at most 0.007 V on the noise-free default profile,
+0.019 V with the paper's 0.01 V noise, 0.025 V with ``K x 0.9`` and that noise; over the
+emulator's pty on the loaded 2-core machine (lateness p99 12 ms) 0.028 V, and 0.061 V
+when a starved loop (116 of 209 periods missed) threw the sphere to 1.64 V, where the
+linear model is 30 % off; 0.18 V for a reading that follows a 0.2 V, 20 Hz signal.
+
+Per sample: float arithmetic and element writes into preallocated arrays, no allocation
+that survives the call (the loop's ``tracemalloc`` test covers it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from maglev_rt.control.estimator import KalmanEstimator
+from maglev_rt.control.plant import LinearModel
+
+#: A change between two readings of at least this much counts as sensor noise, V (a fifth
+#: of the wire's 0.5 mV LSB; a noise-free simulation settling in its last bits is not live).
+NOISE_STEP_V = 1e-4
+#: Longest gap between two samples the innovation filter predicts across, periods.
+MAX_GAP_PERIODS = 8
+#: Random-walk step of the innovation filter's disturbance state per sample, V: fast enough
+#: to absorb a model mismatch (K x 0.9) within a few periods.
+DISTURBANCE_STD_V = 0.01
+
+# indices of PlausibilityMonitor's float and int state arrays
+_X_Y_LAST, _X_D_LAST, _X_U_FREEZE, _X_MOTION, _X_INNOV, _X_SUM = range(6)
+_NF = 6
+_I_T_LAST, _I_FROZEN, _I_LIVE, _I_N_CHANGES, _I_K, _I_J, _I_N = range(7)
+_NI = 7
+
+
+@dataclass(frozen=True)
+class PlausibilityLimits:
+    """Thresholds (``[safety]`` keys of the same names).
+
+    Attributes
+    ----------
+    stuck_samples : readings equal to the last bit that make a stuck sensor (>= 2).
+    stuck_motion_v : predicted motion a frozen reading must have shown, V.
+    window : samples of the innovation mean (``implausible_window_samples``).
+    innovation_v : mean innovation that makes an implausible reading, V
+        (``implausible_innovation_v``).
+    measurement_std_v, process_std_v_per_s2 : noise model of the innovation filter.
+    y_min_v, y_max_v : the safety envelope; outside it the linear model is no yardstick
+        (the envelope test of the supervisor judges), so the innovation is not counted.
+    """
+
+    stuck_samples: int = 20
+    stuck_motion_v: float = 0.1
+    window: int = 20
+    innovation_v: float = 0.1
+    measurement_std_v: float = 0.01
+    process_std_v_per_s2: float = 50.0
+    y_min_v: float = -2.0
+    y_max_v: float = 2.0
+
+
+class PlausibilityMonitor:
+    """The two tests of the module docstring.
+
+    Parameters
+    ----------
+    model : the controller's linear model (``ad`` (2, 2), ``bd`` (2, 1), ``y_bar_v``,
+        ``u_bar_v``).
+    limits : thresholds.
+    """
+
+    def __init__(self, model: LinearModel, limits: PlausibilityLimits) -> None:
+        if limits.stuck_samples < 2 or limits.window < 1:
+            raise ValueError(f"stuck_samples={limits.stuck_samples} must be >= 2 and "
+                             f"window={limits.window} >= 1")
+        self.limits = limits
+        self.period_s = float(model.period_s)
+        self._period_ns = round(model.period_s * 1e9)
+        ad = np.asarray(model.ad, float)
+        bd = np.asarray(model.bd, float).reshape(-1)
+        cd = np.asarray(model.cd, float).reshape(-1)
+        n_st = limits.stuck_samples
+        g = np.empty(n_st)  # impulse response C A^m B, m = 0 .. n_st - 1 (V per V)
+        z = bd.copy()
+        for m in range(n_st):
+            g[m] = cd @ z
+            z = ad @ z
+        self._g_chrono = np.ascontiguousarray(g[::-1])  # oldest input first
+        #: |y| after a 1 V input step held for stuck_samples periods, from rest (V/V)
+        self.step_gain = abs(float(g.sum()))
+        self._du = np.zeros(n_st)  # input deviations since the freeze, oldest first
+        kf = KalmanEstimator(model, limits.measurement_std_v, limits.process_std_v_per_s2,
+                             disturbance=True, disturbance_std_v=DISTURBANCE_STD_V)
+        # The filter's matrices only: its state lives in self._z (a preallocated array), so
+        # that no float object survives a call (the loop's allocation tests).
+        self._f = [[float(v) for v in row] for row in kf.f]
+        self._gv = [float(v) for v in kf.g]
+        self._l = [float(v) for v in kf.gain]
+        self._hv = [float(v) for v in kf.h[0]]
+        self._y_bar = kf.y_bar_v
+        self._u_bar = kf.u_bar_v
+        self._z = np.zeros(3)  # filter state (deviations), a priori during a call
+        self._x = np.zeros(_NF)  # float state, see the _X* indices
+        self._i = np.zeros(_NI, dtype=np.int64)  # int state, see the _I* indices
+        self._ring = np.zeros(limits.window)
+        self._changes = np.zeros(limits.stuck_samples, dtype=np.int8)
+        self.reset(float("nan"), self._u_bar)
+
+    @property
+    def innovation_v(self) -> float:
+        """The last innovation (V), for tests and diagnostics."""
+        return float(self._x[_X_INNOV])
+
+    def reset(self, y_v: float, u_v: float) -> None:
+        """Start over at ``y_v`` with ``u_v`` applied (the loop calls it when it takes off)."""
+        self._z[:] = 0.0
+        self._z[0] = (y_v - self._y_bar) if y_v == y_v else 0.0
+        self._x[:] = 0.0
+        self._x[_X_Y_LAST] = y_v
+        self._x[_X_U_FREEZE] = u_v
+        self._i[:] = 0
+        self._i[_I_T_LAST] = -1
+        self._ring[:] = 0.0
+        self._changes[:] = 0  # not known to be live until it shows noise
+
+    def _advance(self, du: float) -> None:
+        """The filter's prediction one period ahead with input deviation ``du``."""
+        z, f, g = self._z, self._f, self._gv
+        z0, z1, z2 = float(z[0]), float(z[1]), float(z[2])
+        for r in range(3):
+            fr = f[r]
+            z[r] = fr[0] * z0 + fr[1] * z1 + fr[2] * z2 + g[r] * du
+
+    def check(self, y_v: float, u_applied_prev_v: float, t_ns: int | None = None) -> str:
+        """Judge one fresh, finite reading ``y_v`` (V) sampled at ``t_ns`` (``Sample.t_ns``;
+        ``None``: one period after the previous one) after ``u_applied_prev_v`` (V) acted.
+        Returns ``""`` or the fault reason."""
+        lim = self.limits
+        x, iv = self._x, self._i
+        gap = 1
+        if t_ns is not None:
+            t_last = int(iv[_I_T_LAST])
+            if t_last >= 0:
+                gap = (t_ns - t_last + self._period_ns // 2) // self._period_ns
+            iv[_I_T_LAST] = t_ns
+        if gap > MAX_GAP_PERIODS:
+            self.reset(y_v, u_applied_prev_v)
+            iv[_I_T_LAST] = -1 if t_ns is None else t_ns
+            return ""
+        du_bar = u_applied_prev_v - self._u_bar
+        for _ in range(gap - 1):
+            self._advance(du_bar)
+        # --- stuck: frozen to the last bit
+        n_st = lim.stuck_samples
+        y_last = float(x[_X_Y_LAST])
+        frozen = int(iv[_I_FROZEN])
+        if y_v == y_last:
+            if frozen == 0:
+                iv[_I_LIVE] = 1 if 3 * int(iv[_I_N_CHANGES]) >= n_st else 0
+                x[_X_U_FREEZE] = u_applied_prev_v
+                x[_X_MOTION] = 0.0
+                self._du[:] = 0.0
+            frozen += 1
+            du = self._du
+            du[:-1] = du[1:]
+            du[-1] = u_applied_prev_v - float(x[_X_U_FREEZE])
+            m = abs(float(du @ self._g_chrono))
+            if m > x[_X_MOTION]:
+                x[_X_MOTION] = m
+            changed = 0
+        else:
+            d = y_v - y_last
+            changed = 0
+            if d >= NOISE_STEP_V or d <= -NOISE_STEP_V:
+                changed = 1 if d * float(x[_X_D_LAST]) < 0.0 else 0  # a reversal: noise
+                x[_X_D_LAST] = d
+            frozen = 0
+        iv[_I_FROZEN] = frozen
+        k = int(iv[_I_K])
+        iv[_I_N_CHANGES] += changed - int(self._changes[k])
+        self._changes[k] = changed
+        iv[_I_K] = (k + 1) % n_st
+        x[_X_Y_LAST] = y_v
+        reason = ""
+        live = bool(iv[_I_LIVE])
+        motion = float(x[_X_MOTION])
+        if frozen + 1 >= n_st and (live or motion > lim.stuck_motion_v):
+            why = ("the sensor was live before" if live else
+                   f"the applied input should have moved it {motion:.3f} V")
+            reason = (f"stuck sensor: y={y_v:.4f} V unchanged to the last bit for "
+                      f"{frozen + 1} samples ({(frozen + 1) * self.period_s:.3f} s); {why}")
+        # --- implausible: mean innovation of the model-based filter
+        self._advance(du_bar)  # the a-priori state
+        z, h, gain = self._z, self._hv, self._l
+        e = y_v - self._y_bar - (h[0] * float(z[0]) + h[1] * float(z[1]) + h[2] * float(z[2]))
+        for r in range(3):
+            z[r] += gain[r] * e
+        x[_X_INNOV] = e
+        w = lim.window
+        j = int(iv[_I_J])
+        a = e if e >= 0.0 else -e
+        if not lim.y_min_v <= y_v <= lim.y_max_v:
+            a = 0.0
+        x[_X_SUM] += a - float(self._ring[j])
+        self._ring[j] = a
+        iv[_I_J] = (j + 1) % w
+        if iv[_I_N] < w:
+            iv[_I_N] += 1
+        total = float(x[_X_SUM])
+        if not reason and iv[_I_N] >= w and total > lim.innovation_v * w:
+            reason = (f"implausible reading: y={y_v:.4f} V, the model's prediction from the"
+                      f" applied input is off by {total / w:.3f} V on average over {w}"
+                      f" samples (limit {lim.innovation_v} V)")
+        return reason
