@@ -115,7 +115,7 @@ def test_watchdog_tripped_by_a_daemon_stall_faults_with_its_reason(tmp_path: Pat
         err = stop(emu)
     assert daemon.returncode == 4, out + err
     assert "watchdog tripped" in err
-    faults = re.findall(r"faults: \['([^']*)", out)
+    faults = re.findall(r"faults: (.*)", out)
     assert faults and faults[0].startswith("rig watchdog tripped: "), out
 
 
@@ -135,6 +135,8 @@ def test_second_daemon_on_the_same_port_exits_3(tmp_path: Path) -> None:
                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         assert first.stdout is not None
         line = first.stdout.readline()
+        while line and "running" not in line:  # the start-up lines, then the first state change
+            line = first.stdout.readline()
         assert "running" in line, line
         second = subprocess.run([*EXE, "run", "--config", str(serial_config(second_dir, port)),
                                  "--duration", "1", "--quiet"], cwd=ROOT, capture_output=True,
