@@ -120,7 +120,8 @@ class SimRig(Device):
     sensor_min_v, sensor_max_v : sensor output range in V; readings are clipped to it.
     floor_y_v : sensor voltage of the support the sphere falls onto (``None``: no floor).
     initial_y_v, initial_ydot_v_per_s : initial state (V, V/s).
-    initial_u_v : initial driver output in V; ``None``: nominal ``u_bar(initial_y_v)``.
+    initial_u_v : initial driver output in V; ``None``: nominal ``u_bar(initial_y_v)``, or
+        ``u_min_v`` (coil off) when the sphere starts on its support.
     max_step_s : largest RK4 sub-step in s.
     noise_block : number of normal deviates drawn per refill of the noise buffer.
     """
@@ -175,7 +176,11 @@ class SimRig(Device):
             errors.append(f"floor_y_v={floor_y_v} must be above the magnet y0={p.y0_v}")
         if floor_y_v is not None and initial_y_v > floor_y_v:
             errors.append(f"initial_y_v={initial_y_v} is below the floor floor_y_v={floor_y_v}")
-        u0 = equilibrium_u_v(p, initial_y_v) if initial_u_v is None else float(initial_u_v)
+        on_support = floor_y_v is not None and initial_y_v == floor_y_v
+        if initial_u_v is not None:
+            u0 = float(initial_u_v)
+        else:
+            u0 = float(u_min_v) if on_support else equilibrium_u_v(p, initial_y_v)
         if not u_min_v <= u0 <= u_max_v:
             errors.append(f"initial u={u0} V outside [u_min_v, u_max_v]=[{u_min_v}, {u_max_v}]")
         if errors:
@@ -211,10 +216,10 @@ class SimRig(Device):
         # Plant state.
         self._y = float(initial_y_v)
         self._v = float(initial_ydot_v_per_s)
-        self._on_floor = False
+        self._on_floor = on_support and initial_ydot_v_per_s == 0.0
         self._stuck = False
 
-        # Time (ns on the device clock). _origin_ns is set by the first open().
+        # Time (ns on the device clock). _origin_ns is set by the first read or write.
         self._origin_ns: int | None = None
         self._t_ns = 0
 
@@ -253,15 +258,20 @@ class SimRig(Device):
 
     # ------------------------------------------------------------------ life cycle
     def open(self) -> None:
-        """Start the simulation clock (first open) or catch up with it (re-open)."""
-        now = self._now_ns()
+        """Accept reads and writes; a re-open catches up with the time spent closed. The
+        simulation clock starts at the first read or write, not here."""
+        if self._origin_ns is not None:
+            self._advance_to(self._now_ns())
+        self._open = True
+
+    def _catch_up(self, now: int) -> None:
+        """Integrate to ``now``; the first call (the first read or write) starts the clock."""
         if self._origin_ns is None:
             self._origin_ns = now
             self._t_ns = now
             self._t_cmd_ns = now
         else:
             self._advance_to(now)
-        self._open = True
 
     def close(self) -> None:
         """Stop accepting reads and writes. Safe to call twice."""
@@ -361,9 +371,10 @@ class SimRig(Device):
         return self._u_from + self._rate * e
 
     def advance_to_now(self) -> None:
-        """Integrate to ``now_ns()`` without reading (for tests and metrics)."""
-        if self._origin_ns is not None:
-            self._advance_to(self._now_ns())
+        """Integrate to ``now_ns()`` without reading (for tests and metrics); on an open
+        device that has not started yet, this starts the simulation clock now."""
+        if self._origin_ns is not None or self._open:
+            self._catch_up(self._now_ns())
 
     # ------------------------------------------------------------------ faults
     def inject_fault(
@@ -423,7 +434,7 @@ class SimRig(Device):
         if not self._open:
             raise HalReadError("sim: read() on a device that is not open")
         now = self._now_ns()
-        self._advance_to(now)
+        self._catch_up(now)
         self._reads += 1
         y = self._y
         if self.noise_std_v > 0.0:
@@ -477,7 +488,7 @@ class SimRig(Device):
         if not self._open:
             raise HalWriteError("sim: write() on a device that is not open")
         now = self._now_ns()
-        self._advance_to(now)
+        self._catch_up(now)
         self._writes += 1
         f = self._faults[_WRITE_ERROR]
         if f[1] != 0 and self._reads >= f[0]:
@@ -560,7 +571,7 @@ class SimRig(Device):
 
     @property
     def t_s(self) -> float:
-        """Simulated time in s since the first :meth:`open` (0 before)."""
+        """Simulated time in s since the first read or write (0 before)."""
         if self._origin_ns is None:
             return 0.0
         return (self._t_ns - self._origin_ns) / 1e9

@@ -63,6 +63,23 @@ def test_firmware_holds_until_first_command() -> None:
     assert s.t_us == 5_000_000
 
 
+def test_firmware_starts_with_the_sphere_on_its_support() -> None:
+    clk = Clock()
+    fw = RigFirmware(EmulatorOptions(initial_y_v=2.5, floor_y_v=2.5), clk)
+    s = fw.tick(clk())
+    assert s.y_v == 2.5 and s.u_applied_v == -3.0  # coil off, sphere resting
+    fw.on_command(cmd(-3.0), clk())
+    for _ in range(50):
+        clk.advance(0.005)
+        s = fw.tick(clk())
+    assert s.y_v == 2.5 and fw.sim.on_floor  # stays on the support until lifted
+    fw.on_command(cmd(5.0, seq=2), clk())
+    for _ in range(40):
+        clk.advance(0.005)
+        s = fw.tick(clk())
+    assert s.y_v < 2.4 and not fw.sim.on_floor
+
+
 def test_firmware_applies_commands_and_watchdog_latches() -> None:
     clk = Clock()
     fw = RigFirmware(EmulatorOptions(watchdog_s=0.1), clk)

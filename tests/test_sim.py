@@ -46,6 +46,7 @@ def make_rig(**kw: object) -> tuple[SimRig, VirtualClock]:
     clock = VirtualClock()
     rig = SimRig(now_ns=clock, **kw)  # type: ignore[arg-type]
     rig.open()
+    rig.advance_to_now()  # the simulation starts now (else: at the first read or write)
     return rig, clock
 
 
@@ -329,6 +330,9 @@ def test_open_close_honest() -> None:
     assert rig.t_s == 0.0
     rig.open()
     clock.advance()
+    rig.read(s)  # the simulation starts here, not at open()
+    assert rig.t_s == 0.0
+    clock.advance()
     rig.read(s)
     rig.close()
     rig.close()
@@ -466,3 +470,25 @@ def test_read_and_write_allocate_nothing(mode: str) -> None:
     finally:
         tracemalloc.stop()
     assert after - before < 400
+
+
+def test_plant_does_not_evolve_between_open_and_the_first_cycle() -> None:
+    """A slow start-up (here 10 s between open and the first read) loses nothing: with the
+    plant 10 % weaker than the model, u_bar would drop the sphere in well under a second."""
+    clock = VirtualClock()
+    rig = SimRig(now_ns=clock, k_scale=0.9)
+    rig.open()
+    clock.advance(10_000_000_000)
+    s = Sample()
+    rig.read(s)
+    assert s.y_v == 0.0 and rig.ydot_true_v_per_s == 0.0 and rig.t_s == 0.0
+
+
+def test_sphere_on_its_support_rests_with_the_coil_off_until_lifted() -> None:
+    rig, clock = make_rig(initial_y_v=2.5, floor_y_v=2.5)
+    assert rig.on_floor and rig.u_applied_v == -3.0  # u_min: coil off
+    ys = run_reads(rig, clock, 100)
+    assert all(y == 2.5 for y in ys) and rig.on_floor
+    rig.write(5.0)  # full current lifts it off the support
+    ys = run_reads(rig, clock, 40)
+    assert not rig.on_floor and ys[-1] < 2.4

@@ -24,7 +24,8 @@ Transports
 Firmware rules (``docs/serial-protocol.md``, "Watchdog")
 --------------------------------------------------------
 * Until the first valid COMMAND the coil holds its initial input (``initial_u_v``,
-  default the equilibrium input at ``initial_y_v``) and, by default
+  default the equilibrium input at ``initial_y_v``, or the coil off, -3 V, with the
+  sphere on its support: ``--initial-y-v`` equal to ``--floor-y-v``) and, by default
   (``hold_until_command``), the sphere is held at ``initial_y_v``: the physics starts
   with the first command, as an operator holds the sphere until the controller runs
   (the paper's runs start at rest at y = 0 with u = u_bar).

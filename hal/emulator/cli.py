@@ -32,8 +32,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--k-scale", type=float, default=d.k_scale, help="plant K multiplier")
     g.add_argument("--seed", type=int, default=d.seed, help="seed of noise and fault knobs")
     g.add_argument("--initial-y-v", type=float, default=d.initial_y_v, help="initial y (V)")
+    g.add_argument("--floor-y-v", type=float, default=d.floor_y_v,
+                   help="sensor reading with the sphere on its support (V)")
     g.add_argument("--initial-u-v", type=float, default=None,
-                   help="coil input before the first command (V; default u_bar)")
+                   help="coil input before the first command (V; default u_bar, or -3 V "
+                   "(coil off) with --initial-y-v at the floor)")
     g.add_argument("--no-hold", action="store_true",
                    help="start the physics at boot instead of at the first command")
     g.add_argument("--duration-s", type=float, default=None, help="exit 0 after this long")
@@ -69,7 +72,7 @@ def options_from_args(args: argparse.Namespace) -> EmulatorOptions:
         drop_rate=args.drop_rate, delay_s=args.delay_s, stall_after_s=args.stall_after_s,
         die_after_s=args.die_after_s, duration_s=args.duration_s,
         initial_y_v=args.initial_y_v, initial_u_v=args.initial_u_v,
-        hold_until_command=not args.no_hold,
+        floor_y_v=args.floor_y_v, hold_until_command=not args.no_hold,
     )
 
 

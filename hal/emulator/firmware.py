@@ -44,7 +44,9 @@ class EmulatorOptions:
     corrupt_rate, drop_rate : fractions of outgoing frames corrupted / dropped, in [0, 1].
     delay_s : extra latency of every outgoing frame (s).
     stall_after_s, die_after_s, duration_s : fault times and run length (s; None: never).
-    initial_y_v, initial_u_v : initial sensor voltage and coil input (None: u_bar).
+    initial_y_v, initial_u_v : initial sensor voltage and coil input (None: u_bar, or the
+        coil off (-3 V) when ``initial_y_v == floor_y_v``: the sphere on its support).
+    floor_y_v : sensor voltage with the sphere resting on its support (the largest gap).
     hold_until_command : start the physics at the first valid command.
     """
 
@@ -62,6 +64,7 @@ class EmulatorOptions:
     duration_s: float | None = None
     initial_y_v: float = 0.0
     initial_u_v: float | None = None
+    floor_y_v: float = 2.5
     hold_until_command: bool = True
 
     def problems(self) -> list[str]:
@@ -108,6 +111,7 @@ class RigFirmware:
             params=params or PlantParams(), now_ns=now_ns, period_s=opts.period_s,
             noise_std_v=opts.noise_std_v, seed=opts.seed, k_scale=opts.k_scale,
             initial_y_v=opts.initial_y_v, initial_u_v=opts.initial_u_v,
+            floor_y_v=opts.floor_y_v,
         )
         self.initial_u_v = self.sim.u_applied_v
         self._sample = Sample()
