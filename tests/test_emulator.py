@@ -65,7 +65,7 @@ def test_firmware_holds_until_first_command() -> None:
 
 def test_firmware_starts_with_the_sphere_on_its_support() -> None:
     clk = Clock()
-    fw = RigFirmware(EmulatorOptions(initial_y_v=2.5, floor_y_v=2.5), clk)
+    fw = RigFirmware(EmulatorOptions(initial_y_v=2.5, floor_y_v=2.5, watchdog_s=10.0), clk)
     s = fw.tick(clk())
     assert s.y_v == 2.5 and s.u_applied_v == -3.0  # coil off, sphere resting
     fw.on_command(cmd(-3.0), clk())
