@@ -182,14 +182,16 @@ def _status_snapshot(session: Any) -> dict[str, Any]:
 
 
 def _setpoint_fn(session: Any) -> Any:
+    from maglev_rt.config.rules import setpoint_range
+
     cfg = session.cfg
-    lo = max(cfg.controller.y_min_v, cfg.safety.y_min_v)
-    hi = min(cfg.controller.y_max_v, cfg.safety.y_max_v)
+    lo, hi = setpoint_range(cfg)
 
     def setpoint(r_v: float) -> str | None:
         if not math.isfinite(r_v) or not lo <= r_v <= hi:
-            return (f"setpoint {r_v} V refused: must be within [{lo}, {hi}] V (the output "
-                    "limits and the safety envelope)")
+            return (f"setpoint {r_v} V refused: must be within [{lo:g}, {hi:g}] V (the output "
+                    "limits and the safety envelope, less safety.setpoint_margin_v = "
+                    f"{cfg.safety.setpoint_margin_v:g} V)")
         from maglev_rt.runtime.supervisor import RUNNING
 
         if session.supervisor.state != RUNNING:

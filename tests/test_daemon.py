@@ -199,7 +199,7 @@ def test_steady_state_loop_body_retains_nothing() -> None:
 
 
 def test_read_errors_while_ramping_down_after_a_normal_stop_are_not_a_fault() -> None:
-    cfg = with_overrides(Config(), {"safety.landing_timeout_s": 0.01})
+    cfg = with_overrides(Config(), {"safety.landing_y_v": 0.0})  # landed at once
     s = build_session(cfg, "virtual", 1.0)
     s.device.inject_fault("read_error", after_reads=205)  # type: ignore[attr-defined]
     s.run()

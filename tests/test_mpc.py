@@ -61,12 +61,12 @@ def test_closed_form_equals_qp_when_nothing_is_active() -> None:
     for r in (0.0, 0.01, -0.02):
         assert qp.step(0.0, 0.0, MODEL.u_bar_v, r) == SOLVED
         cf.step(0.0, 0.0, MODEL.u_bar_v, r)
-        np.testing.assert_allclose(qp.plan_v, cf.plan_v, atol=1e-9)
+        np.testing.assert_allclose(qp.candidate_v, cf.candidate_v, atol=1e-9)
         # the paper's formula, written out
         p, q = cf.p_a, cf.q_a
         xi = np.array([0.0, 0.0, 0.0])
         du = np.linalg.solve(p.T @ p + s.rho * np.eye(4), p.T @ (np.full(20, r) - q @ xi))
-        np.testing.assert_allclose(cf.plan_v, du, atol=1e-12)
+        np.testing.assert_allclose(cf.candidate_v, du, atol=1e-12)
 
 
 def test_constraints_bind_and_soft_slack_is_reported() -> None:
@@ -87,6 +87,7 @@ def test_constraints_bind_and_soft_slack_is_reported() -> None:
 def test_fallback_shifts_the_last_plan_then_holds() -> None:
     c = MpcController(MODEL, MpcSettings(), make_solver("piqp"))
     c.step(0.0, 0.0, MODEL.u_bar_v, 0.3)
+    c.commit()
     plan = c.plan_v.copy()
     u = MODEL.u_bar_v + c.du_v
     assert c.fallback_du(u) == pytest.approx(np.clip(plan[1], -0.25, 0.25))
@@ -95,14 +96,44 @@ def test_fallback_shifts_the_last_plan_then_holds() -> None:
     assert c.fallback_du(u) == 0.0
     # near the input limit the shifted move is clipped to stay feasible
     c.step(0.0, 0.0, MODEL.u_bar_v, 0.3)
+    c.commit()
     assert c.fallback_du(4.99) <= 0.01 + 1e-12
+
+
+def test_a_step_that_is_not_committed_leaves_the_previous_plan() -> None:
+    """A late solve: its answer is not applied, so the fallback shifts the *previous* plan."""
+    c = MpcController(MODEL, MpcSettings(), make_solver("piqp"))
+    c.step(0.0, 0.0, MODEL.u_bar_v, 0.3)
+    c.commit()
+    old = c.plan_v.copy()
+    u = MODEL.u_bar_v + c.du_v
+    c.step(0.01, -1.0, u, 0.3)  # solved, but (say) late: not committed
+    assert not np.allclose(c.candidate_v, old)
+    np.testing.assert_array_equal(c.plan_v, old)
+    assert c.fallback_du(u) == pytest.approx(np.clip(old[1], -0.25, 0.25))
+
+
+def test_take_over_continues_the_integral_state_and_the_plan() -> None:
+    main = MpcController(MODEL, MpcSettings(eta=0.1), make_solver("piqp"))
+    backup = MpcController(MODEL, MpcSettings(eta=0.1), None)
+    main.z = 0.7
+    main.step(0.0, 0.0, MODEL.u_bar_v, 0.1)
+    main.commit()
+    main.fallback_du(MODEL.u_bar_v)
+    backup.take_over(main)
+    assert backup.z == 0.7
+    np.testing.assert_array_equal(backup.plan_v, main.plan_v)
+    assert backup.fallback_du(MODEL.u_bar_v) == main.fallback_du(MODEL.u_bar_v)
 
 
 def test_integral_state_follows_eq14() -> None:
     c = MpcController(MODEL, MpcSettings(eta=0.1), make_solver("piqp"))
     c.step(0.1, 0.0, MODEL.u_bar_v, 0.2)
+    assert c.z == 0.0  # only integrate() moves it (the caller's anti-windup rule)
+    c.integrate()
     assert c.z == pytest.approx(0.1)
     c.step(0.15, 0.0, MODEL.u_bar_v, 0.2)
+    c.integrate()
     assert c.z == pytest.approx(0.15)
     c.reset()
     assert c.z == 0.0

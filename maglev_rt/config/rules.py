@@ -153,14 +153,23 @@ def _profile_in_envelope(c: Config) -> Iterator[ConfigProblem]:
 
 
 def _setpoint_range(c: Config) -> tuple[float, float, str]:
-    """Where a reference may go: the safety envelope, less ``safety.setpoint_margin_v`` when
-    the configuration has that key."""
+    """Where a reference may go: the safety envelope, less ``safety.setpoint_margin_v``."""
     s = c.safety
-    margin = float(getattr(s, "setpoint_margin_v", 0.0))
+    margin = s.setpoint_margin_v
     if margin:
         return (s.y_min_v + margin, s.y_max_v - margin,
                 f"the safety envelope less safety.setpoint_margin_v ({_show(margin)})")
     return _env(c)
+
+
+def setpoint_range(c: Config) -> tuple[float, float]:
+    """Where a setpoint may be, V (``ctl setpoint``, and every reference of the profile):
+    inside the controller's output limits (the QP's own; a setpoint may sit on them, as in
+    the paper's section 5.2), and ``safety.setpoint_margin_v`` inside the safety envelope
+    (leaving it is a fault)."""
+    lo, hi, _ = _setpoint_range(c)
+    k = c.controller
+    return max(k.y_min_v, lo), min(k.y_max_v, hi)
 
 
 def _excitation_edges(c: Config) -> Iterator[tuple[str, float]]:

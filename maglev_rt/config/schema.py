@@ -375,6 +375,11 @@ class ControllerConfig:
     u_prev_source: str = key("applied", "What the controller takes as u[k-1]: the voltage"
                              " actually written (after the actuator limits), or its own last"
                              " command.", choices=("applied", "command"))
+    anti_windup: bool = key(True, "Conditional integration of z (eta > 0): z integrates only in"
+                            " running cycles whose solved move is applied and not held by"
+                            " the actuator limits (saturation or a full slew step); frozen"
+                            " during fallback, landing and ramp-down. false: z integrates on"
+                            " every solve.")
 
 
 @dataclass(frozen=True, slots=True)
@@ -470,15 +475,32 @@ class SafetyConfig:
                              " under control to here, then the coil ramps to safe_u_v, V.")
     landing_tolerance_v: float = key(0.05, "Landed when |y - landing_y_v| is below this, V.",
                                      gt=0)
-    landing_timeout_s: float = key(2.0, "Longest landing, s; then the ramp starts anyway.",
-                                   gt=0)
+    landing_timeout_s: float = key(2.0, "Time a landing may take beyond what its reference"
+                                   " needs (distance to landing_y_v / landing_rate_v_per_s),"
+                                   " s; then the ramp starts anyway.", gt=0)
     landing_rate_v_per_s: float = key(1.0, "How fast the reference moves to landing_y_v while"
                                       " landing, V/s.", gt=0)
     sensor_min_v: float = key(-10.0, "Lowest valid sensor reading, V; below it (or NaN) a"
                               " sample is bad.")
     sensor_max_v: float = key(10.0, "Highest valid sensor reading, V.")
     start_timeout_s: float = key(1.0, "Longest wait in the starting state for a valid sample"
-                                 " inside the envelope before a fault, s.", gt=0)
+                                 " inside the envelope (or, with start = \"capture\", below"
+                                 " it) before a fault, s; also the time a capture may take"
+                                 " beyond what its reference needs.", gt=0)
+    start: str = key("capture", "How the run starts: \"capture\" lifts a sphere resting on"
+                     " its support (a reading below the envelope, y > y_max_v) into the first"
+                     " reference value under the capture law, then hands over to the MPC;"
+                     " \"wait\" waits for a reading inside the envelope (the sphere held"
+                     " there by hand).", choices=("capture", "wait"))
+    capture_rate_v_per_s: float = key(0.5, "How fast the capture reference moves from the"
+                                      " resting position to the first reference value, V/s.",
+                                      gt=0)
+    capture_bandwidth_rad_per_s: float = key(20.0, "Closed-loop poles of the capture law (all"
+                                             " three at -p), rad/s.", gt=0)
+    setpoint_margin_v: float = key(0.1, "Setpoints (ctl setpoint and the reference profile)"
+                                   " must keep this distance from the envelope and the"
+                                   " controller's output limits, V: the default controller's"
+                                   " overshoot plus sensor noise stays inside it.", ge=0)
 
 
 @dataclass(frozen=True, slots=True)

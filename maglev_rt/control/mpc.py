@@ -14,7 +14,9 @@ Formulation (exactly the paper's, in deviations from ``(y_bar, u_bar)``)
 - Integral action (eqs. 14-17, when ``eta > 0``): ``xi_a = [xi; z]``,
   ``A_a = [[A, 0], [-C, 1]]``, ``B_a = [B; 0]``, ``H = [0; 1]``, ``C_a = [[C, 0], [0, eta]]``,
   ``Yhat_a = P_a dU + Q_a xi_a + V R`` and ``R_a = [r, 0, r, 0, ...]``. ``z`` is kept here:
-  ``z[k+1] = z[k] + r[k] - y[k]`` after every step.
+  ``z[k+1] = z[k] + r[k] - y[k]``, applied by :meth:`MpcController.integrate`, which the
+  caller calls only when the integration is allowed (the loop's anti-windup rule:
+  conditional integration, README "Anti-windup").
 - Constraints (eq. 13): ``du_min <= du <= du_max`` (box), ``u_min <= u[k-1] + T_M dU <= u_max``
   (M rows) and ``y_min <= P dU + Q xi <= y_max`` (N rows), the last hard (as the paper) or
   soft: one slack ``s >= 0`` shared by all output rows, ``y_min - s <= yhat <= y_max + s``,
@@ -284,8 +286,15 @@ class MpcController:
     Attributes after each :meth:`step`
     ----------------------------------
     du_v : first move, V. ``u_cmd_v`` : ``u[k-1] + du``, V.
-    plan_v : (M,) optimal moves. ``slack_v`` : output slack, V (0 if hard/off).
+    candidate_v : (M,) this step's optimal moves (valid when ``status`` is SOLVED).
+    plan_v : (M,) the *committed* plan: the last optimal moves that were applied
+        (:meth:`commit`); :meth:`fallback_du` shifts it. ``slack_v`` : output slack, V
+        (0 if hard/off).
     status : QP status (``qp.SOLVED`` on success).
+
+    A step's answer becomes the plan only when the caller applies it (:meth:`commit`): a
+    solve that is late, or otherwise not applied, leaves the previous plan in place for
+    :meth:`fallback_du`. The integral state moves only on :meth:`integrate`.
     """
 
     def __init__(self, model: LinearModel, settings: MpcSettings, solver: QpSolver | None) -> None:
@@ -327,8 +336,10 @@ class MpcController:
         self._fr = np.zeros(n_ctrl)
         self._qy = np.zeros(n_pred)
         self.plan_v = np.zeros(n_ctrl)
+        self.candidate_v = np.zeros(n_ctrl)
         self._plan_pos = n_ctrl  # no valid plan yet
         self.z = 0.0
+        self._err_v = 0.0  # r - y of the last step, for integrate()
         self.du_v = 0.0
         self.u_cmd_v = 0.0
         self.slack_v = 0.0
@@ -422,8 +433,10 @@ class MpcController:
     def reset(self) -> None:
         """Forget the integral state, the plan and the solver's warm start."""
         self.z = 0.0
+        self._err_v = 0.0
         self._plan_pos = self.settings.control_horizon
         self.plan_v.fill(0.0)
+        self.candidate_v.fill(0.0)
         reset = getattr(self.solver, "reset", None)
         if reset is not None:
             reset()
@@ -456,13 +469,14 @@ class MpcController:
             np.subtract(self._y_max_dev, self._qy, out=self._hi_y)
 
     def _moves(self, v: FloatArray) -> None:
-        """``plan_v`` from the QP's first ``M`` variables (``dU = l v + lx xi``)."""
+        """``candidate_v`` from the QP's first ``M`` variables (``dU = l v + lx xi``)."""
+        cand = self.candidate_v
         if self.conditioned is None:
-            np.copyto(self.plan_v, v)
+            np.copyto(cand, v)
         else:
-            np.dot(self._l, v, out=self.plan_v)
+            np.dot(self._l, v, out=cand)
             np.dot(self._lx, self._xi, out=self._dlx)
-            np.add(self.plan_v, self._dlx, out=self.plan_v)
+            np.add(cand, self._dlx, out=cand)
 
     def _gradient(self, r_v: float, out: FloatArray) -> None:
         np.dot(self.f_xi, self._xi, out=out)
@@ -484,10 +498,12 @@ class MpcController:
         Returns
         -------
         int : the QP status (``qp.SOLVED`` on success). On failure ``du_v`` is 0 and the
-        caller (the deadline monitor) decides the fallback with :meth:`fallback_du`.
+        caller (the deadline monitor) decides the fallback with :meth:`fallback_du`. The
+        answer is in ``candidate_v``; it becomes the plan on :meth:`commit`.
         """
         self._fill_state(y_v, ydot_v_per_s, u_prev_v, d_v)
         solver = self.solver
+        cand = self.candidate_v
         if solver is None:
             self._gradient(r_v, self._fdu)
             np.dot(self.k_unc, self._fdu, out=self._vbuf)
@@ -501,15 +517,27 @@ class MpcController:
             if self.status == SOLVED:
                 self._moves(solver.x[:self.settings.control_horizon])
                 self.slack_v = float(solver.x[-1]) if self.soft else 0.0
-        if self.status == SOLVED:
-            self._plan_pos = 0
-            self.du_v = float(self.plan_v[0])
-        else:
-            self.du_v = 0.0
+        self.du_v = float(cand[0]) if self.status == SOLVED else 0.0
         self.u_cmd_v = u_prev_v + self.du_v
-        if self.integral:
-            self.z += r_v - y_v
+        self._err_v = r_v - y_v
         return self.status
+
+    def commit(self) -> None:
+        """The step's answer was applied: it becomes the plan :meth:`fallback_du` shifts."""
+        np.copyto(self.plan_v, self.candidate_v)
+        self._plan_pos = 0
+
+    def integrate(self) -> None:
+        """``z += r - y`` of the last :meth:`step` (eq. 14; no-op without integral action)."""
+        if self.integral:
+            self.z += self._err_v
+
+    def take_over(self, other: MpcController) -> None:
+        """Continue where ``other`` (same horizons) stopped: its integral state and its
+        committed plan, so the first move after a switch continues the last one's."""
+        self.z = other.z
+        np.copyto(self.plan_v, other.plan_v)
+        self._plan_pos = other._plan_pos
 
     def fallback_du(self, u_prev_v: float) -> float:
         """The fallback move after a failed or late solve.

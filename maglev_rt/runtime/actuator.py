@@ -24,6 +24,8 @@ class ActuatorLimiter:
     Attributes
     ----------
     u_v : the last value let through (what was written), V.
+    held : whether the limits held the last value: it is at a saturation limit, moved by
+        the full slew step, or differs from the request (the anti-windup's "held" test).
     """
 
     def __init__(self, u_min_v: float, u_max_v: float, slew_v_per_s: float, period_s: float,
@@ -36,17 +38,25 @@ class ActuatorLimiter:
         self.u_max_v = u_max_v
         self.step_v = slew_v_per_s * period_s
         self.u_v = min(max(u_initial_v, u_min_v), u_max_v)
+        self.held = False
+        self._step_tol_v = self.step_v * (1.0 - 1e-9)
 
     def limit(self, u_request_v: float) -> float:
         """Return (and remember) the value to write for the request ``u_request_v``."""
         if not math.isfinite(u_request_v):
+            self.held = True
             return self.u_v
-        lo = self.u_v - self.step_v
-        hi = self.u_v + self.step_v
+        last = self.u_v
+        lo = last - self.step_v
+        hi = last + self.step_v
         u = lo if u_request_v < lo else (hi if u_request_v > hi else u_request_v)
-        if u < self.u_min_v:
+        if u <= self.u_min_v:
             u = self.u_min_v
-        elif u > self.u_max_v:
+            self.held = True
+        elif u >= self.u_max_v:
             u = self.u_max_v
+            self.held = True
+        else:
+            self.held = u != u_request_v or abs(u - last) >= self._step_tol_v
         self.u_v = u
         return u

@@ -18,6 +18,7 @@ import math
 import time
 
 from hal.base import STATUS_OK, STATUS_STALE, Device, HalError, Sample
+from maglev_rt.control.capture import CaptureLaw
 from maglev_rt.control.estimator import Estimator
 from maglev_rt.control.mpc import MpcController
 from maglev_rt.control.qp import PATH_FALLBACK, PATH_UNCONSTRAINED
@@ -27,7 +28,15 @@ from maglev_rt.runtime.clock import Clock
 from maglev_rt.runtime.deadline import OK, REASON_NAMES, DeadlineMonitor
 from maglev_rt.runtime.reference import Reference
 from maglev_rt.runtime.stats import CycleStats
-from maglev_rt.runtime.supervisor import LANDING, RAMP_DOWN, RUNNING, SAFE, STARTING, Supervisor
+from maglev_rt.runtime.supervisor import (
+    CAPTURING,
+    LANDING,
+    RAMP_DOWN,
+    RUNNING,
+    SAFE,
+    STARTING,
+    Supervisor,
+)
 
 U_PREV_CHOICES = ("applied", "command")
 
@@ -54,10 +63,22 @@ class ControlLoop:
     u_prev_source : ``"applied"`` (the controller's ``u[k-1]`` is what was written) or
         ``"command"`` (its own last command, before the limits).
     duration_s : run this long, then stop normally (land and ramp); ``None`` = until
-        stopped.
+        stopped. Counted from the first cycle; the reference profile's time starts when the
+        MPC takes over (``running``).
     prewarm : while the clock busy-waits for the deadline, run the QP's certificate once
         on the previous data (:meth:`~maglev_rt.control.qp.QpSolver.warm`) so the cycle
         does not start with caches the sleep left cold.
+    capture : the lift-off and capture law of ``capturing`` (``None``: one on the
+        controller's model parameters is not available; the supervisor then must not
+        capture).
+    anti_windup : conditional integration (README "Anti-windup"): the integral states
+        move only in ``running``/``capturing`` cycles whose solved move was applied and
+        not held by the limiter. ``False``: the MPC's ``z`` integrates on every solve.
+
+    Degraded solves: a QP answer is applied (and committed as the plan) only when the
+    deadline monitor accepts it; a late, failed, max-iteration or infeasible solve, or a
+    cycle without a usable sample, applies ``fallback_du``: the last *applied* plan shifted
+    by one step, clipped, then hold.
     """
 
     def __init__(self, device: Device, clock: Clock, estimator: Estimator,
@@ -66,7 +87,8 @@ class ControlLoop:
                  supervisor: Supervisor, monitor: DeadlineMonitor, reference: Reference,
                  stats: CycleStats, period_s: float, u_initial_v: float,
                  u_prev_source: str = "applied", duration_s: float | None = None,
-                 prewarm: bool = True) -> None:
+                 prewarm: bool = True, capture: CaptureLaw | None = None,
+                 anti_windup: bool = True) -> None:
         if u_prev_source not in U_PREV_CHOICES:
             raise ValueError(f"u_prev_source={u_prev_source!r}: expected one of {U_PREV_CHOICES}")
         self.device = device
@@ -84,6 +106,9 @@ class ControlLoop:
         self.use_applied = u_prev_source == "applied"
         self.duration_ns = None if duration_s is None else round(duration_s * 1e9)
         self.prewarm = prewarm
+        self.capture = capture
+        self.anti_windup = anti_windup
+        self.period_s = period_s
         self.sample = Sample()
         self.skipped_periods = 0
         self.stop_request = ""  # set from another thread or a signal handler
@@ -104,6 +129,9 @@ class ControlLoop:
         self._u_prev = self.limiter.u_v
         self._held = 0
         self._skipped_before = 0
+        self._run_t0_ns = t0_ns  # time origin of the reference profile (start of running)
+        self._backup_on = False
+        self.supervisor.capture_target_v = self.reference.value(0.0)
 
     def run(self) -> None:
         """Run cycles until the supervisor reaches ``safe``."""
@@ -141,7 +169,7 @@ class ControlLoop:
             sup.request_stop(self.stop_request)
             self.stop_request = ""
         if (self.duration_ns is not None and wake_ns - self._t0_ns >= self.duration_ns
-                and sup.state in (STARTING, RUNNING)):
+                and sup.state in (STARTING, CAPTURING, RUNNING)):
             sup.request_stop("end of run (duration reached)")
 
         # read
@@ -159,11 +187,14 @@ class ControlLoop:
         est = self.estimator
         y = sample.y_v if ok else math.nan
         if ok:
-            if was_starting and sup.state == RUNNING:
+            if was_starting and sup.state != STARTING:  # running, or capturing from rest
                 est.reset(y, self._u_prev)
                 self.controller.reset()
                 self.backup.reset()
                 self.r_v = y
+                self._run_t0_ns = wake_ns
+                if sup.state == CAPTURING and self.capture is not None:
+                    self.capture.reset(y)
             elif sample.status == STATUS_OK:
                 est.update(y, self.limiter.u_v)
             else:  # stale but within the timeout: no new measurement to correct with
@@ -180,16 +211,39 @@ class ControlLoop:
         reason = OK
         u_prev = self._u_prev
         xh = est.x_hat
-        if state in (RUNNING, LANDING):
+        solved = False  # an MPC step ran this cycle
+        applied = False  # ... and its answer is what is applied
+        capture = self.capture
+        by_capture = capture is not None and (
+            state == CAPTURING or (state == LANDING and sup.landing_capture))
+        if by_capture:
+            assert capture is not None
+            r_last = self.r_v
+            if state == CAPTURING:
+                r = sup.capture_reference(r_last)
+            else:
+                r = sup.landing_reference(r_last)
+            self.r_v = r
+            if ok:
+                u_req = capture.step(float(xh[0]), float(xh[1]), r,
+                                     (r - r_last) / self.period_s)
+            else:
+                u_req = self.limiter.u_v  # no usable sample: hold
+        elif state in (RUNNING, LANDING):
             if state == RUNNING:
-                r = self.reference.value((wake_ns - self._t0_ns) * 1e-9)
+                r = self.reference.value((wake_ns - self._run_t0_ns) * 1e-9)
             else:
                 r = sup.landing_reference(self.r_v)
             self.r_v = r
             if sup.landing_backup and state == LANDING:
+                if not self._backup_on:  # bumpless: the backup continues the main's plan
+                    self.backup.take_over(ctrl)  # and integral state
+                    self._backup_on = True
                 ctrl = self.backup
             if ok:
                 qp_status = ctrl.step(float(xh[0]), float(xh[1]), u_prev, r, float(xh[2]))
+                solved = True
+                applied = True
                 solver = ctrl.solver
                 if solver is None:
                     path = PATH_UNCONSTRAINED
@@ -199,6 +253,7 @@ class ControlLoop:
                     qp_ns = solver.solve_ns
                     reason = self.monitor.judge_qp(qp_status, qp_ns)
                     if reason != OK:
+                        applied = False
                         ctrl.fallback_du(u_prev)
                         path = PATH_FALLBACK
             else:
@@ -223,6 +278,15 @@ class ControlLoop:
         p4 = _perf_ns()
         t_cmd_ns = self.clock.now_ns()
         self._u_prev = u_out if self.use_applied else u_req
+        # the applied answer becomes the plan; integral states by the anti-windup rule
+        if applied:
+            ctrl.commit()
+        free = not self.limiter.held
+        if solved and (not self.anti_windup or (applied and free and state == RUNNING)):
+            ctrl.integrate()
+        if by_capture and ok and free and state == CAPTURING:
+            assert capture is not None
+            capture.integrate()
 
         # books
         if state == RUNNING and self.monitor.end_cycle(reason, p4 - p0):
@@ -230,6 +294,11 @@ class ControlLoop:
                       f"(last: {REASON_NAMES[reason]})", sensor_trusted=True)
         if state == LANDING and ok:
             sup.check_landing(y, r, wake_ns)
+        elif state == CAPTURING and ok:
+            if sup.check_capture(y, r, wake_ns):  # hand-over: the MPC starts from here
+                self.controller.reset()
+                self.backup.reset()
+                self._run_t0_ns = wake_ns + self.period_ns
         elif state == RAMP_DOWN:
             sup.check_ramp(u_out)
         st = self.stats

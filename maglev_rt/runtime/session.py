@@ -18,6 +18,7 @@ import numpy as np
 from hal.base import Device, HalError, Sample
 from maglev_rt.config import Config
 from maglev_rt.config.rules import resolved_clock_source
+from maglev_rt.control.capture import CaptureLaw
 from maglev_rt.control.estimator import Estimator, OracleEstimator, make_estimator
 from maglev_rt.control.mpc import MpcController, MpcSettings
 from maglev_rt.control.plant import LinearModel, prediction_model
@@ -76,7 +77,8 @@ def safety_limits(cfg: Config) -> SafetyLimits:
         bad_sensor_samples=s.bad_sensor_samples, stale_timeout_s=s.stale_timeout_s,
         safe_u_v=s.safe_u_v, landing_y_v=s.landing_y_v,
         landing_tolerance_v=s.landing_tolerance_v, landing_timeout_s=s.landing_timeout_s,
-        landing_rate_v_per_s=s.landing_rate_v_per_s, start_timeout_s=s.start_timeout_s)
+        landing_rate_v_per_s=s.landing_rate_v_per_s, start_timeout_s=s.start_timeout_s,
+        start=s.start, capture_rate_v_per_s=s.capture_rate_v_per_s)
 
 
 def schedule_bank_points(cfg: Config) -> np.ndarray:
@@ -292,10 +294,13 @@ def build_session(cfg: Config, clock: str = "virtual", duration_s: float | None 
         stats_capacity = (DEFAULT_STATS_CAPACITY if duration_s is None
                           else int(duration_s / period_s) + 2000)
     stats = CycleStats(stats_capacity)
+    capture = CaptureLaw(cfg.rig.plant_params(), period_s,
+                         cfg.safety.capture_bandwidth_rad_per_s)
     loop = ControlLoop(device, clk, estimator, controller, backup, limiter, supervisor, monitor,
                        reference, stats, period_s, u_initial,
                        u_prev_source=cfg.controller.u_prev_source, duration_s=duration_s,
-                       prewarm=cfg.loop.prewarm)
+                       prewarm=cfg.loop.prewarm, capture=capture,
+                       anti_windup=cfg.controller.anti_windup)
     return Session(cfg, clk, device, model, controller, backup, estimator, supervisor, monitor,
                    reference, stats, loop)
 

@@ -2,11 +2,23 @@
 
 States
 ------
-``starting``  device open, waiting for a fresh, valid sample inside the envelope.
+``starting``  device open, waiting for a fresh, valid sample. Inside the envelope: ``running``.
+              Below it (a larger gap: the sphere resting on its support) with
+              ``start = "capture"``: ``capturing``; with ``"wait"`` (or above the envelope)
+              keep waiting, a fault after ``start_timeout_s``.
+``capturing`` the capture law (:mod:`maglev_rt.control.capture`) lifts the sphere off and
+              follows a reference ramp from the resting position to the first reference
+              value at ``capture_rate_v_per_s``; once there and settled (within
+              ``landing_tolerance_v``) the MPC takes over (``running``). Allowed time:
+              distance / rate + ``start_timeout_s``, then a fault.
 ``running``   the MPC is in control.
 ``landing``   a stop was asked (command, signal, end of run) or the controller is failing
               while the sensor is still trustworthy (deadline/solver streak): the sphere is
-              lowered under control to ``landing_y_v``, then ``ramp_down``.
+              lowered under control to ``landing_y_v`` at ``landing_rate_v_per_s``, then
+              ``ramp_down``. Allowed time: distance / rate + ``landing_timeout_s``. A stop
+              during ``capturing`` lands the same way with the capture law (or ramps at once
+              if the sphere is not yet above ``landing_y_v``). A second stop request while
+              landing skips to ``ramp_down``.
 ``ramp_down`` the coil voltage ramps to ``safe_u_v`` at the slew limit (immediately on a
               sensor, HAL or envelope fault, where the sensor cannot be trusted).
 ``safe``      ``safe_u_v`` reached and held; the loop ends.
@@ -23,8 +35,10 @@ from dataclasses import dataclass
 
 from hal.base import STATUS_OK, STATUS_STALE, Sample
 
-STARTING, RUNNING, LANDING, RAMP_DOWN, SAFE = range(5)
-STATE_NAMES = ("starting", "running", "landing", "ramp_down", "safe")
+STARTING, CAPTURING, RUNNING, LANDING, RAMP_DOWN, SAFE = range(6)
+STATE_NAMES = ("starting", "capturing", "running", "landing", "ramp_down", "safe")
+#: ``safety.start`` choices: capture a resting sphere, or wait for one inside the envelope.
+START_CHOICES = ("capture", "wait")
 
 
 @dataclass(frozen=True)
@@ -42,7 +56,9 @@ class SafetyLimits:
     safe_u_v : coil voltage of the safe state, V.
     landing_y_v, landing_tolerance_v, landing_timeout_s : the controlled descent.
     landing_rate_v_per_s : how fast the landing reference moves, V/s.
-    start_timeout_s : longest wait in ``starting``, s.
+    start_timeout_s : longest wait in ``starting``, s (and the margin of ``capturing``).
+    start : ``"capture"`` or ``"wait"`` (module docstring).
+    capture_rate_v_per_s : how fast the capture reference moves, V/s.
     """
 
     y_min_v: float = -2.0
@@ -58,6 +74,8 @@ class SafetyLimits:
     landing_timeout_s: float = 2.0
     landing_rate_v_per_s: float = 1.0
     start_timeout_s: float = 1.0
+    start: str = "capture"
+    capture_rate_v_per_s: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -81,6 +99,10 @@ class Supervisor:
     fault_reason : ``""`` or the reason of the first fault.
     stop_reason : reason of a normal stop request.
     landing_backup : True when the landing must use the backup (closed-form) controller.
+    landing_capture : True when the landing continues with the capture law (a stop while
+        capturing).
+    capture_target_v : where the capture ends (the first reference value), V; set by the
+        loop before the first sample.
     events : list of :class:`Event`.
     """
 
@@ -91,7 +113,11 @@ class Supervisor:
         self.fault_reason = ""
         self.stop_reason = ""
         self.landing_backup = False
+        self.landing_capture = False
+        self.capture_target_v = 0.0
         self.events: list[Event] = []
+        self._ref_v = 0.0  # the capture or landing reference of the last cycle
+        self._allowed_ns = 0  # time allowed in capturing / landing, from its start
         self._bad = 0
         self._outside = 0
         self._last_fresh_ns = -1
@@ -108,6 +134,7 @@ class Supervisor:
                                  STATE_NAMES[state], reason))
         self.state = state
         self._state_since_ns = self._now_ns
+        self._allowed_ns = -1  # capturing/landing: set by the first reference of the state
 
     def note(self, kind: str, reason: str) -> None:
         """Record an event without a state change (setpoint, fallback streak, info)."""
@@ -124,16 +151,24 @@ class Supervisor:
         if sensor_trusted and self.state == RUNNING:
             self.landing_backup = True
             self._to(LANDING, f"fault: {reason}", "fault")
-        elif self.state in (STARTING, RUNNING, LANDING):
+        elif self.state in (STARTING, CAPTURING, RUNNING, LANDING):
             self._to(RAMP_DOWN, f"fault: {reason}", "fault")
 
     def request_stop(self, reason: str) -> None:
-        """A normal stop (command, signal, end of run): land, then ramp."""
-        if self.state in (LANDING, RAMP_DOWN, SAFE):
+        """A normal stop (command, signal, end of run): land, then ramp. A second stop
+        while landing skips to the ramp."""
+        if self.state in (RAMP_DOWN, SAFE):
+            return
+        if self.state == LANDING:
+            self._to(RAMP_DOWN, f"stop: {reason} (second stop while landing: ramp now)",
+                     "stop")
             return
         self.stop_reason = reason
         if self.state == RUNNING:
             self._to(LANDING, f"stop: {reason}", "stop")
+        elif self.state == CAPTURING and self._ref_v < self.limits.landing_y_v:
+            self.landing_capture = True
+            self._to(LANDING, f"stop: {reason} (land with the capture law)", "stop")
         else:
             self._to(RAMP_DOWN, f"stop: {reason}", "stop")
 
@@ -179,9 +214,25 @@ class Supervisor:
                     self.fault(f"envelope: y={y:.3f} V outside [{lim.y_min_v}, {lim.y_max_v}] V "
                                f"for {self._outside} samples", sensor_trusted=False)
                     return False
+        elif self.state == CAPTURING:
+            # on the way up from the support the sphere is below the envelope: only the
+            # magnet side of the envelope counts
+            if y >= lim.y_min_v:
+                self._outside = 0
+            else:
+                self._outside += 1
+                if self._outside >= lim.envelope_samples:
+                    self.fault(f"envelope: y={y:.3f} V above the envelope's edge "
+                               f"{lim.y_min_v} V while capturing for {self._outside} "
+                               "samples", sensor_trusted=False)
+                    return False
         elif self.state == STARTING:
             if lim.y_min_v <= y <= lim.y_max_v:
                 self._to(RUNNING, f"first valid sample y={y:.3f} V")
+            elif lim.start == "capture" and y > lim.y_max_v:
+                self._ref_v = y
+                self._to(CAPTURING, f"resting at y={y:.3f} V: capture to "
+                         f"{self.capture_target_v:.3f} V at {lim.capture_rate_v_per_s} V/s")
             elif (now_ns - self._t0_ns) * 1e-9 > lim.start_timeout_s:
                 self.fault(f"start: y={y:.3f} V not inside the envelope "
                            f"[{lim.y_min_v}, {lim.y_max_v}] V within "
@@ -200,23 +251,59 @@ class Supervisor:
         else:
             self.fault(f"HAL write error: {err}", sensor_trusted=False)
 
+    # ------------------------------------------------- capturing and landing
+    def _ramp(self, r_v: float, target_v: float, rate_v_per_s: float, margin_s: float) -> float:
+        """``r_v`` moved toward ``target_v`` by one period at ``rate_v_per_s``. The first call
+        in a state fixes the time it is allowed: distance / rate + ``margin_s``."""
+        if self._allowed_ns < 0:
+            self._allowed_ns = round((abs(target_v - r_v) / rate_v_per_s + margin_s) * 1e9)
+        step = rate_v_per_s * self.period_s
+        r = min(r_v + step, target_v) if r_v < target_v else max(r_v - step, target_v)
+        self._ref_v = r
+        return r
+
+    def _overtime(self, now_ns: int) -> bool:
+        return self._allowed_ns >= 0 and now_ns - self._state_since_ns > self._allowed_ns
+
+    @property
+    def allowed_s(self) -> float:
+        """Time allowed in the current ``capturing`` or ``landing``, s (-1 before its first
+        reference)."""
+        return self._allowed_ns * 1e-9 if self._allowed_ns >= 0 else -1.0
+
+    def capture_reference(self, r_v: float) -> float:
+        """The reference during ``capturing``: ``r_v`` moved toward ``capture_target_v`` at
+        ``capture_rate_v_per_s``."""
+        lim = self.limits
+        return self._ramp(r_v, self.capture_target_v, lim.capture_rate_v_per_s,
+                          lim.start_timeout_s)
+
+    def check_capture(self, y_v: float, r_v: float, now_ns: int) -> bool:
+        """In ``capturing``: True (now ``running``) once at the target and settled; a fault
+        once over the allowed time."""
+        lim = self.limits
+        target = self.capture_target_v
+        if r_v == target and abs(y_v - target) <= lim.landing_tolerance_v:
+            self._to(RUNNING, f"captured at y={y_v:.3f} V: the MPC takes over")
+            return True
+        if self._overtime(now_ns):
+            self.fault(f"capture: not at {target:.3f} V within {self.allowed_s:.2f} s "
+                       f"(y={y_v:.3f} V)", sensor_trusted=False)
+        return False
+
     def landing_reference(self, r_v: float) -> float:
         """The reference during ``landing``: ``r_v`` moved toward ``landing_y_v`` at
         ``landing_rate_v_per_s``."""
         lim = self.limits
-        step = lim.landing_rate_v_per_s * self.period_s
-        target = lim.landing_y_v
-        if r_v < target:
-            return min(r_v + step, target)
-        return max(r_v - step, target)
+        return self._ramp(r_v, lim.landing_y_v, lim.landing_rate_v_per_s, lim.landing_timeout_s)
 
     def check_landing(self, y_v: float, r_v: float, now_ns: int) -> None:
-        """In ``landing``: go to ``ramp_down`` once landed, or after the landing timeout."""
+        """In ``landing``: go to ``ramp_down`` once landed, or after the allowed time."""
         lim = self.limits
         if r_v == lim.landing_y_v and abs(y_v - lim.landing_y_v) <= lim.landing_tolerance_v:
             self._to(RAMP_DOWN, f"landed at y={y_v:.3f} V")
-        elif (now_ns - self._state_since_ns) * 1e-9 > lim.landing_timeout_s:
-            self._to(RAMP_DOWN, f"landing timeout ({lim.landing_timeout_s} s) at y={y_v:.3f} V")
+        elif self._overtime(now_ns):
+            self._to(RAMP_DOWN, f"landing timeout ({self.allowed_s:.2f} s) at y={y_v:.3f} V")
 
     def check_ramp(self, u_v: float) -> None:
         """In ``ramp_down``: ``safe`` once the written voltage is the safe value."""

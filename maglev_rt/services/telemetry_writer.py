@@ -42,8 +42,8 @@ Entity path               Archetype            Content (stats column, unit)
 /qp/miss                  Scalars (points)     deadline-monitor reason (0 ok, 1 qp_late,
                                                2 qp_failed, 3 qp_max_iter, 4 compute_overrun)
 /qp/misses                Scalars              cumulative cycles with a miss (sent rows)
-/state                    Scalars (points)     supervisor state (0 starting, 1 running,
-                                               2 landing, 3 ramp_down, 4 safe)
+/state                    Scalars (points)     supervisor state (0 starting, 1 capturing,
+                                               2 running, 3 landing, 4 ramp_down, 5 safe)
 /events                   TextLog              supervisor events (state changes with their
                                                reasons, faults, stops, setpoints, fallbacks)
                                                and telemetry drops; one row per event
