@@ -8,8 +8,10 @@ not start, 4 stopped on a fault.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
+import os
 import signal
 import sys
 import threading
@@ -64,8 +66,10 @@ def _parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("run", help="run the controller (default: simulated rig, real time)",
                        description="Run the control loop until the duration ends, a stop "
-                       "command or SIGINT/SIGTERM arrives (land, then ramp to the safe "
-                       "voltage), or a fault (ramp to the safe voltage, exit 4).")
+                       "command or SIGINT/SIGTERM/SIGHUP arrives (land, then ramp to the safe "
+                       "voltage; a second stop while landing ramps at once), or a fault (ramp "
+                       "to the safe voltage, exit 4). A sphere resting on its support is "
+                       "first lifted into the envelope (safety.start = 'capture').")
     r.add_argument("--config", metavar="PATH", help="configuration file (default: "
                    "./config.toml if present, else the built-in defaults)")
     r.add_argument("--device", metavar="URL", help=_DEVICE_HELP)
@@ -159,9 +163,9 @@ class _StatusPrinter(threading.Thread):
             c = st.col
             p99 = float(np.percentile(late, 99)) if late.size else math.nan
             misses = int(s.loop.skipped_periods + s.monitor.counts[1:].sum())
-            print(f"[{c['t_s'][i]:7.2f} s] {STATE_NAMES[int(c['state'][i])]:<9} "
-                  f"y={c['y_v'][i]:+.3f} V r={c['r_v'][i]:+.3f} V u={c['u_v'][i]:+.3f} V "
-                  f"late p99={p99:6.1f} us misses={misses}", flush=True)
+            _say(f"[{c['t_s'][i]:7.2f} s] {STATE_NAMES[int(c['state'][i])]:<9} "
+                 f"y={c['y_v'][i]:+.3f} V r={c['r_v'][i]:+.3f} V u={c['u_v'][i]:+.3f} V "
+                 f"late p99={p99:6.1f} us misses={misses}")
             last = n
 
 
@@ -202,11 +206,79 @@ def _setpoint_fn(session: Any) -> Any:
     return setpoint
 
 
+#: Signals that stop ``run`` normally (land, then ramp): Ctrl-C, kill, a closed terminal.
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+class _StopSignals:
+    """SIGINT, SIGTERM and SIGHUP as stop requests, from the first moment of ``run``.
+
+    Before the loop exists a signal is remembered (:attr:`reason`); :meth:`attach` hands it
+    to the loop, and from then on every signal sets the loop's ``stop_request`` (a second
+    one while landing skips to the ramp: the supervisor's rule). The handler only sets
+    strings: no exception is raised into whatever the main thread is doing (a device being
+    opened finishes opening, then the loop ramps it to the safe value).
+    """
+
+    def __init__(self) -> None:
+        self.reason = ""
+        self.loop: Any = None
+        self._old: dict[int, Any] = {}
+
+    def __enter__(self) -> _StopSignals:
+        for sig in STOP_SIGNALS:
+            self._old[sig] = signal.signal(sig, self._on_signal)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, h in self._old.items():
+            signal.signal(sig, h)
+
+    def _on_signal(self, signum: int, frame: FrameType | None) -> None:
+        why = f"signal {signal.Signals(signum).name}"
+        if not self.reason:
+            self.reason = why
+        if self.loop is not None:
+            self.loop.stop_request = why
+
+    def attach(self, loop: Any) -> None:
+        """From now on signals go to ``loop`` (a signal that came earlier too)."""
+        self.loop = loop
+        if self.reason:
+            loop.stop_request = self.reason
+
+
+def _say(text: str, err: bool = False) -> None:
+    """Print a line; if the terminal is gone (SIGHUP, a closed pipe) stop printing for good
+    instead of failing: the daemon still lands, ramps and writes its stats."""
+    stream = sys.stderr if err else sys.stdout
+    try:
+        print(text, file=stream, flush=True)
+    except (OSError, ValueError):
+        with contextlib.suppress(OSError):
+            null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(null, stream.fileno())
+            os.close(null)
+
+
+def _not_started_summary(reason: str, cfg: Any) -> dict[str, Any]:
+    """The ``--stats-json`` of a run stopped before its device was opened."""
+    return {"cycles": 0, "period_s": cfg.loop.period_s, "duration_s": 0.0,
+            "final_state": "not_started", "stop_reason": reason, "faults": [],
+            "events": [f"stop: {reason} before the device was opened (nothing was written)"]}
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     """``run``: the daemon."""
+    with _StopSignals() as stop:
+        return _run(args, stop)
+
+
+def _run(args: argparse.Namespace, stop: _StopSignals) -> int:
     from maglev_rt.runtime.rt import apply_realtime, release_realtime
     from maglev_rt.runtime.session import (
         EXIT_DEVICE,
+        EXIT_OK,
         EXIT_USAGE,
         DeviceStartError,
         build_session,
@@ -218,7 +290,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if cfg is None:
         return EXIT_USAGE
     if args.duration is not None and not args.duration > 0:
-        print(f"--duration {args.duration}: must be > 0", file=sys.stderr)
+        _say(f"--duration {args.duration}: must be > 0", err=True)
         return EXIT_USAGE
     real = args.clock == "real"
     server = None
@@ -236,23 +308,33 @@ def cmd_run(args: argparse.Namespace) -> int:
         def setpoint(r_v: float) -> str | None:
             return live["setpoint"](r_v) if "s" in live else "setpoint refused: not running yet"
 
-        def stop() -> None:
+        def stop_cmd() -> None:
             if "s" in live:
                 live["s"].loop.stop_request = "ctl stop command"
 
-        server = ControlSocketServer(cfg.control.socket_path, status, setpoint, stop)
+        server = ControlSocketServer(cfg.control.socket_path, status, setpoint, stop_cmd)
         try:
             server.start()
         except OSError as e:
-            print(f"maglev-rt: control socket: {e}", file=sys.stderr)
+            _say(f"maglev-rt: control socket: {e}", err=True)
             return EXIT_USAGE
+    if stop.reason:  # stopped before the device was opened: open nothing
+        _say(f"maglev-rt: stop: {stop.reason} before the device was opened")
+        if args.stats_json:
+            Path(args.stats_json).write_text(
+                json.dumps(_not_started_summary(stop.reason, cfg), indent=2) + "\n")
+        if server is not None:
+            server.close()
+        return EXIT_OK
+    _say(f"maglev-rt: opening the {cfg.hal.backend} device")
     try:
         session = build_session(cfg, args.clock, args.duration)
     except (DeviceStartError, ValueError) as e:
-        print(f"maglev-rt: {e}", file=sys.stderr)
+        _say(f"maglev-rt: {e}", err=True)
         if server is not None:
             server.close()
         return EXIT_DEVICE if isinstance(e, DeviceStartError) else EXIT_USAGE
+    stop.attach(session.loop)
     live["setpoint"] = _setpoint_fn(session)
     live["s"] = session
     from maglev_rt.services.telemetry import TelemetryError, start_telemetry
@@ -260,16 +342,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         telemetry = start_telemetry(session, args.record, args.no_record)
     except TelemetryError as e:
-        print(f"maglev-rt: {e}", file=sys.stderr)
+        _say(f"maglev-rt: {e}", err=True)
         session.device.close()
         if server is not None:
             server.close()
         return EXIT_USAGE
 
-    def on_signal(signum: int, frame: FrameType | None) -> None:
-        session.loop.stop_request = f"signal {signal.Signals(signum).name}"
-
-    old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     if real and not args.quiet:
         printer = _StatusPrinter(session, lp.status_interval_s)
         printer.start()
@@ -278,14 +356,14 @@ def cmd_run(args: argparse.Namespace) -> int:
         rep = apply_realtime(lp.timer_slack_ns, lp.sched_fifo, lp.fifo_priority,
                              lp.cpu_affinity, lp.mlockall, lp.gc_freeze, lp.switch_interval_s)
         for w in rep.warnings:
-            print(f"maglev-rt: warning: {w}", file=sys.stderr)
-    print(f"maglev-rt: running {cfg.hal.backend} rig, {args.clock} clock, period "
-          f"{lp.period_s * 1e3:g} ms" + (f", {args.duration:g} s" if args.duration else "")
-          + (f"; control socket {cfg.control.socket_path}" if server else ""), flush=True)
+            _say(f"maglev-rt: warning: {w}", err=True)
+    _say(f"maglev-rt: running {cfg.hal.backend} rig, {args.clock} clock, period "
+         f"{lp.period_s * 1e3:g} ms" + (f", {args.duration:g} s" if args.duration else "")
+         + (f"; control socket {cfg.control.socket_path}" if server else ""))
     if telemetry is not None:
-        print(f"maglev-rt: telemetry: recording {telemetry.record_path or 'off'}; live view "
-              + (f"{telemetry.live_url} (rerun {telemetry.live_url}, or maglev-rt view)"
-                 if telemetry.live_url else "off"), flush=True)
+        _say(f"maglev-rt: telemetry: recording {telemetry.record_path or 'off'}; live view "
+             + (f"{telemetry.live_url} (rerun {telemetry.live_url}, or maglev-rt view)"
+                if telemetry.live_url else "off"))
     tel_summary = None
     try:
         session.run()
@@ -294,8 +372,6 @@ def cmd_run(args: argparse.Namespace) -> int:
             tel_summary = telemetry.close()
         if real:
             release_realtime(lp.gc_freeze)
-        for sig, h in old.items():
-            signal.signal(sig, h)
         if printer is not None:
             printer.stop_event.set()
         if server is not None:
@@ -305,30 +381,34 @@ def cmd_run(args: argparse.Namespace) -> int:
         summary["realtime"] = {"applied": rep.applied, "warnings": rep.warnings}
     if tel_summary is not None:
         summary["telemetry"] = tel_summary
-        print(f"maglev-rt: telemetry: {tel_summary['sent_rows']} rows sent, "
-              f"{tel_summary['dropped_rows']} dropped"
-              + (f", {tel_summary['errors']} errors (last: {tel_summary['last_error']})"
-                 if tel_summary["errors"] else "")
-              + (f"; recording {tel_summary['record_path']}" if tel_summary["record_path"]
-                 else ""), flush=True)
+    if args.stats_json:
+        Path(args.stats_json).write_text(json.dumps(summary, indent=2) + "\n")
+    _print_summary(summary)
+    return session.exit_code
+
+
+def _print_summary(summary: dict[str, Any]) -> None:
+    """The end-of-run report on stdout."""
+    tel = summary.get("telemetry")
+    if tel is not None:
+        _say(f"maglev-rt: telemetry: {tel['sent_rows']} rows sent, {tel['dropped_rows']} dropped"
+             + (f", {tel['errors']} errors (last: {tel['last_error']})" if tel["errors"] else "")
+             + (f"; recording {tel['record_path']}" if tel["record_path"] else ""))
     for line in summary["events"]:
-        print(f"maglev-rt: {line}")
+        _say(f"maglev-rt: {line}")
     lat, cyc, qp = summary["lateness_us"], summary["cycle_us"], summary["qp_us"]
     s2c = summary["sample_to_command_us"]
     rms = summary["rms_tracking_error_v"]
-    print(f"maglev-rt: {summary['cycles']} cycles in {summary['duration_s']:.2f} s, final state "
-          f"{summary['final_state']}, faults: {summary['faults'] or 'none'}\n"
-          f"  lateness us p50/p99/max {lat['p50']:.1f}/{lat['p99']:.1f}/{lat['max']:.1f}; "
-          f"cycle us {cyc['p50']:.1f}/{cyc['p99']:.1f}/{cyc['max']:.1f}; "
-          f"qp us {qp['p50']:.1f}/{qp['p99']:.1f}/{qp['max']:.1f}\n"
-          f"  sample to command us p50/p99/max {s2c['p50']:.1f}/{s2c['p99']:.1f}/"
-          f"{s2c['max']:.1f} ({summary['clock_source']} clock)\n"
-          f"  qp paths {summary['qp_paths']}; deadline misses {summary['deadline_misses']}; "
-          f"fallbacks {sum(summary['fallbacks'].values())}; rms tracking error "
-          + (f"{rms * 1e3:.2f} mV" if rms is not None else "n/a"), flush=True)
-    if args.stats_json:
-        Path(args.stats_json).write_text(json.dumps(summary, indent=2) + "\n")
-    return session.exit_code
+    _say(f"maglev-rt: {summary['cycles']} cycles in {summary['duration_s']:.2f} s, final state "
+         f"{summary['final_state']}, faults: {summary['faults'] or 'none'}\n"
+         f"  lateness us p50/p99/max {lat['p50']:.1f}/{lat['p99']:.1f}/{lat['max']:.1f}; "
+         f"cycle us {cyc['p50']:.1f}/{cyc['p99']:.1f}/{cyc['max']:.1f}; "
+         f"qp us {qp['p50']:.1f}/{qp['p99']:.1f}/{qp['max']:.1f}\n"
+         f"  sample to command us p50/p99/max {s2c['p50']:.1f}/{s2c['p99']:.1f}/"
+         f"{s2c['max']:.1f} ({summary['clock_source']} clock)\n"
+         f"  qp paths {summary['qp_paths']}; deadline misses {summary['deadline_misses']}; "
+         f"fallbacks {sum(summary['fallbacks'].values())}; rms tracking error "
+         + (f"{rms * 1e3:.2f} mV" if rms is not None else "n/a"))
 
 
 def main(argv: list[str] | None = None) -> int:

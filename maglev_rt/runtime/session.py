@@ -278,10 +278,14 @@ def build_session(cfg: Config, clock: str = "virtual", duration_s: float | None 
         device.open()
     except (HalError, OSError) as e:
         raise DeviceStartError(f"could not open the {cfg.hal.backend!r} device: {e}") from e
-    if not clk.virtual and resolved_clock_source(cfg) == "rig":
-        clk = _rig_clock(cfg, device, clk)
-    estimator = make_estimator_for(cfg, model, device)
-    u_initial = _rig_input_now(device, cfg.safety.safe_u_v)
+    try:
+        if not clk.virtual and resolved_clock_source(cfg) == "rig":
+            clk = _rig_clock(cfg, device, clk)
+        estimator = make_estimator_for(cfg, model, device)
+        u_initial = _rig_input_now(device, cfg.safety.safe_u_v)
+    except BaseException:
+        device.close()  # opened but never written: close it before giving up
+        raise
     limiter = ActuatorLimiter(cfg.rig.u_min_v, cfg.rig.u_max_v, cfg.rig.slew_v_per_s,
                               period_s, u_initial)
     supervisor = Supervisor(safety_limits(cfg), period_s)

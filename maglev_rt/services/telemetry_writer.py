@@ -415,13 +415,13 @@ def child_main(argv: list[str] | None = None) -> int:
     """``python -m maglev_rt.services.telemetry_writer --reply-fd N``: the writer process.
 
     Reads frames on stdin, answers on file descriptor N (stdout stays free for whatever a
-    library prints). Runs under ``SCHED_IDLE`` (:func:`lower_priority`). SIGINT and
-    SIGTERM are ignored (a Ctrl-C to the terminal's process group must not lose the end of
-    the recording): the child ends on ``close`` or when the daemon's end of the pipe
-    closes, always flushing first.
+    library prints). Runs under ``SCHED_IDLE`` (:func:`lower_priority`). SIGINT, SIGTERM
+    and SIGHUP are ignored (a Ctrl-C or a closed terminal reaches the whole process group:
+    it must not lose the end of the recording while the daemon lands): the child ends on
+    ``close`` or when the daemon's end of the pipe closes, always flushing first.
     """
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, signal.SIG_IGN)
     lower_priority()
     args = sys.argv[1:] if argv is None else argv
     if len(args) != 2 or args[0] != "--reply-fd":
