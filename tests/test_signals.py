@@ -96,7 +96,7 @@ def test_sigint_while_capturing_from_the_support_ends_safe_and_exits_0(tmp_path:
         wait_for(tmp_path / "ctl.sock")
         wait_state(tmp_path / "ctl.sock", "capturing")
         p.send_signal(signal.SIGINT)
-        out, d = finish(p, tmp_path)
+        _, d = finish(p, tmp_path)
     finally:
         if p.poll() is None:
             p.kill()
@@ -114,7 +114,7 @@ def test_second_sigterm_while_landing_skips_to_the_ramp(tmp_path: Path) -> None:
         p.send_signal(signal.SIGTERM)
         wait_state(sock, "landing")
         p.send_signal(signal.SIGTERM)
-        out, d = finish(p, tmp_path)
+        _, d = finish(p, tmp_path)
     finally:
         if p.poll() is None:
             p.kill()
