@@ -96,7 +96,8 @@ def test_written_voltage_is_limited_for_random_controller_outputs(seed: int) -> 
 
 
 class SlowSolver(PiqpSolver):
-    """piqp that reports a solve time of ``late_ns`` from call ``after`` on."""
+    """piqp that reports a solve time of ``late_ns`` from call ``after`` on (0 before, so a
+    loaded machine never makes an earlier solve late)."""
 
     def __init__(self, after: int, late_ns: int = 10_000_000, status: int = SOLVED) -> None:
         super().__init__()
@@ -106,6 +107,7 @@ class SlowSolver(PiqpSolver):
     def solve(self) -> int:
         st = super().solve()
         self.calls += 1
+        self.solve_ns = 0
         if self.calls > self.after:
             self.solve_ns = self.late_ns
             self.status = st = self.forced
