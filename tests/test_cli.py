@@ -154,3 +154,18 @@ def test_second_daemon_on_the_same_socket_is_refused_before_touching_its_device(
     finally:
         if first.poll() is None:
             first.kill()
+
+
+def test_virtual_run_from_the_support_captures_tracks_and_stops_normally(tmp_path: Path) -> None:
+    """Issue 10's first criterion, as a user types it."""
+    stats = tmp_path / "s.json"
+    cfg = write_config(tmp_path, "[hal.sim]\ninitial_y_v = 2.5\n")
+    r = subprocess.run([*EXE, "run", "--config", str(cfg), "--clock", "virtual", "--duration",
+                        "15", "--stats-json", str(stats)], cwd=ROOT, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    d = json.loads(stats.read_text())
+    assert d["final_state"] == "safe" and d["faults"] == []
+    assert d["stop_reason"].startswith("end of run") and d["rms_tracking_error_v"] < 0.06
+    assert any("starting->capturing" in e for e in d["events"])
+    assert any("landed" in e for e in d["events"])
