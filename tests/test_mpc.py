@@ -113,6 +113,17 @@ def test_a_step_that_is_not_committed_leaves_the_previous_plan() -> None:
     assert c.fallback_du(u) == pytest.approx(np.clip(old[1], -0.25, 0.25))
 
 
+def test_hold_integral_makes_the_first_move_zero() -> None:
+    c = MpcController(MODEL, MpcSettings(eta=0.1), make_solver("piqp"))
+    u_held = MODEL.u_bar_v + 0.3  # what another law (the capture) found to hold the sphere
+    c.hold_integral(0.05, 0.0, u_held, 0.05)
+    assert c.z != 0.0
+    assert c.step(0.05, 0.0, u_held, 0.05) == SOLVED and abs(c.du_v) < 1e-6
+    plain = MpcController(MODEL, MpcSettings(eta=0.0), None)
+    plain.hold_integral(0.05, 0.0, u_held, 0.05)
+    assert plain.z == 0.0  # nothing to set without integral action
+
+
 def test_take_over_continues_the_integral_state_and_the_plan() -> None:
     main = MpcController(MODEL, MpcSettings(eta=0.1), make_solver("piqp"))
     backup = MpcController(MODEL, MpcSettings(eta=0.1), None)

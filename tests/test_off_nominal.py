@@ -72,6 +72,17 @@ def test_start_on_the_support_with_a_mismatched_magnet_is_captured(k_scale: floa
     assert any("capturing->running" in e for e in reasons(s))
 
 
+def test_capture_hand_over_with_integral_action_and_a_weaker_magnet_is_bumpless() -> None:
+    """The MPC's z starts where its first move holds the capture law's input: without it
+    (z = 0) the first moves hit the 0.25 V rate limit and the error reaches 0.16 V."""
+    s = run({**ON_SUPPORT, "hal.sim.k_scale": 0.9, "controller.eta": 0.1}, 10.0)
+    assert s.exit_code == EXIT_OK
+    i = first_row(s, RUNNING)
+    u, y, r = (s.stats.retained(k) for k in ("u_v", "y_v", "r_v"))
+    assert np.max(np.abs(np.diff(u[i - 1:i + 5]))) < 0.02
+    assert np.max(np.abs(y[i:i + 200] - r[i:i + 200])) < 0.02
+
+
 def test_start_on_the_support_with_start_wait_faults_after_the_start_timeout() -> None:
     s = run({**ON_SUPPORT, "safety.start": "wait"}, 5.0)
     assert s.exit_code == EXIT_FAULT

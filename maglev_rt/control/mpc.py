@@ -532,6 +532,21 @@ class MpcController:
         if self.integral:
             self.z += self._err_v
 
+    def hold_integral(self, y_v: float, ydot_v_per_s: float, u_prev_v: float, r_v: float,
+                      d_v: float = 0.0) -> None:
+        """Bumpless start with integral action: set ``z`` so that the unconstrained first
+        move in this state is zero, i.e. the MPC starts by holding the input another law
+        (the capture law) found (no-op without integral action; setup-time cost)."""
+        if not self.integral:
+            return
+        self.z = 0.0
+        self._fill_state(y_v, ydot_v_per_s, u_prev_v, d_v)
+        self._gradient(r_v, self._fdu)
+        du0 = -float(self.k_unc[0] @ self._fdu)
+        per_z = -float(self.k_unc[0] @ self.f_xi[:, 3])
+        if abs(per_z) > 1e-12:
+            self.z = -du0 / per_z
+
     def take_over(self, other: MpcController) -> None:
         """Continue where ``other`` (same horizons) stopped: its integral state and its
         committed plan, so the first move after a switch continues the last one's."""

@@ -295,9 +295,12 @@ class ControlLoop:
         if state == LANDING and ok:
             sup.check_landing(y, r, wake_ns)
         elif state == CAPTURING and ok:
-            if sup.check_capture(y, r, wake_ns):  # hand-over: the MPC starts from here
-                self.controller.reset()
+            if sup.check_capture(y, r, wake_ns):  # hand-over: the MPC starts from here,
+                self.controller.reset()  # holding the capture law's input (bumpless)
                 self.backup.reset()
+                self.controller.hold_integral(float(xh[0]), float(xh[1]), u_out, r,
+                                              float(xh[2]))
+                self.backup.z = self.controller.z
                 self._run_t0_ns = wake_ns + self.period_ns
         elif state == RAMP_DOWN:
             sup.check_ramp(u_out)
