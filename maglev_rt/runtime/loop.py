@@ -68,9 +68,9 @@ class ControlLoop:
     prewarm : while the clock busy-waits for the deadline, run the QP's certificate once
         on the previous data (:meth:`~maglev_rt.control.qp.QpSolver.warm`) so the cycle
         does not start with caches the sleep left cold.
-    capture : the lift-off and capture law of ``capturing`` (``None``: one on the
-        controller's model parameters is not available; the supervisor then must not
-        capture).
+    capture : the lift-off and capture law used in ``capturing`` (and in a landing that
+        began there). ``None``: no capture law; ``capturing`` then holds the safe value
+        until its time runs out (a fault), so pass one unless ``safety.start = "wait"``.
     anti_windup : conditional integration (README "Anti-windup"): the integral states
         move only in ``running``/``capturing`` cycles whose solved move was applied and
         not held by the limiter. ``False``: the MPC's ``z`` integrates on every solve.
