@@ -200,3 +200,40 @@ def test_can_hil_over_socketcan_across_processes(tmp_path: Path) -> None:
         stop(emu)
     assert code == 0 and d["faults"] == [], out
     assert np.isfinite(d["rms_tracking_error_v"])
+
+
+def test_serial_hil_captures_a_sphere_resting_on_its_support_and_disarms_on_sighup(
+        tmp_path: Path) -> None:
+    """The emulated rig boots with the sphere on its support and the coil off; the daemon
+    lifts it, hands over to the MPC, and on SIGHUP lands it, ramps and disarms the rig."""
+    emu, port = start_emulator("--initial-y-v", "2.5", "--floor-y-v", "2.5")
+    stats = tmp_path / "stats.json"
+    cfg = serial_config(tmp_path, port, "[safety]\ncapture_rate_v_per_s = 1.0\n")
+    daemon = subprocess.Popen([*EXE, "run", "--config", str(cfg), "--duration", "60",
+                               "--quiet", "--stats-json", str(stats)], cwd=ROOT,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        from tests.test_signals import wait_state
+
+        sock = tmp_path / "ctl.sock"
+        t_end = time.monotonic() + 20
+        while not sock.exists():
+            assert time.monotonic() < t_end and daemon.poll() is None
+            time.sleep(0.05)
+        wait_state(sock, "running")
+        daemon.send_signal(signal.SIGHUP)
+        out, _ = daemon.communicate(timeout=60)
+        time.sleep(0.5)  # the rig's watchdog runs out after the daemon is gone
+    finally:
+        if daemon.poll() is None:
+            daemon.kill()
+        err = stop(emu)
+    assert daemon.returncode == 0, out + err
+    assert "disarmed); coil driven" in err, err  # the daemon disarmed the rig before leaving
+    d = json.loads(stats.read_text())
+    ev = d["events"]
+    assert any("starting->capturing: resting at y=2.50" in e for e in ev), ev
+    assert any("capturing->running: captured" in e for e in ev)
+    assert any("landing->ramp_down: landed" in e for e in ev)
+    assert d["final_state"] == "safe" and d["stop_reason"] == "signal SIGHUP"
+    assert "while armed" not in err, err
