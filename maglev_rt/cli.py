@@ -211,7 +211,9 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 class _StopSignals:
-    """SIGINT, SIGTERM and SIGHUP as stop requests, from the first moment of ``run``.
+    """SIGINT, SIGTERM and SIGHUP as stop requests, from the first moment of ``run`` (a
+    signal during the interpreter's own start, before any file or device is touched, still
+    ends the process the default way).
 
     Before the loop exists a signal is remembered (:attr:`reason`); :meth:`attach` hands it
     to the loop, and from then on every signal sets the loop's ``stop_request`` (a second
@@ -235,7 +237,10 @@ class _StopSignals:
             signal.signal(sig, h)
 
     def _on_signal(self, signum: int, frame: FrameType | None) -> None:
-        why = f"signal {signal.Signals(signum).name}"
+        self.request(f"signal {signal.Signals(signum).name}")
+
+    def request(self, why: str) -> None:
+        """A stop request (a signal, or ``ctl stop`` from the socket thread)."""
         if not self.reason:
             self.reason = why
         if self.loop is not None:
@@ -309,8 +314,7 @@ def _run(args: argparse.Namespace, stop: _StopSignals) -> int:
             return live["setpoint"](r_v) if "s" in live else "setpoint refused: not running yet"
 
         def stop_cmd() -> None:
-            if "s" in live:
-                live["s"].loop.stop_request = "ctl stop command"
+            stop.request("ctl stop command")  # remembered if the device is not open yet
 
         server = ControlSocketServer(cfg.control.socket_path, status, setpoint, stop_cmd)
         try:
