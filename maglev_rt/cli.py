@@ -194,7 +194,7 @@ def _setpoint_fn(session: Any) -> Any:
     def setpoint(r_v: float) -> str | None:
         if not math.isfinite(r_v) or not lo <= r_v <= hi:
             return (f"setpoint {r_v} V refused: must be within [{lo:g}, {hi:g}] V (the output "
-                    "limits and the safety envelope, less safety.setpoint_margin_v = "
+                    "limits, and the safety envelope less safety.setpoint_margin_v = "
                     f"{cfg.safety.setpoint_margin_v:g} V)")
         from maglev_rt.runtime.supervisor import RUNNING
 

@@ -498,9 +498,9 @@ class SafetyConfig:
     capture_bandwidth_rad_per_s: float = key(20.0, "Closed-loop poles of the capture law (all"
                                              " three at -p), rad/s.", gt=0)
     setpoint_margin_v: float = key(0.1, "Setpoints (ctl setpoint and the reference profile)"
-                                   " must keep this distance from the envelope and the"
-                                   " controller's output limits, V: the default controller's"
-                                   " overshoot plus sensor noise stays inside it.", ge=0)
+                                   " must keep this distance from the envelope's edges, V: the"
+                                   " default controller's overshoot plus sensor noise stays"
+                                   " inside it.", ge=0)
 
 
 @dataclass(frozen=True, slots=True)
