@@ -223,7 +223,7 @@ def test_degraded_solve_applies_the_previous_plan_shifted_then_holds(
     # the step to 0.2 V at t = 1 s (cycle 200): a plan with real moves; solves 202..206 bad
     cfg = with_overrides(Config(), {"telemetry.enabled": False})
     s = build_session(cfg, "virtual", 2.0, solver=Degrading(range(202, 207), status, late),
-                      enforce_deadlines=True)
+                      enforce_deadlines=late)  # time budgets only where lateness is the case
     ctrl, loop, clock = s.controller, s.loop, s.clock
     deadline = clock.now_ns()
     loop.start(deadline)
@@ -252,16 +252,18 @@ def test_degraded_solve_applies_the_previous_plan_shifted_then_holds(
 
 
 def test_backup_controller_takes_over_the_integral_state_at_the_switch() -> None:
-    """K 10 % low, eta = 0.1: the integral holds the offset. A deadline fault hands the
+    """K 10 % low, eta = 0.1: the integral holds the offset. A solver fault hands the
     landing to the closed-form backup; its first move is what the main MPC would do in
     that state (its z and plan taken over), not the ~0.12 V jump of a backup with z = 0."""
     cfg = with_overrides(Config(), {
         "telemetry.enabled": False, "controller.eta": 0.1, "hal.sim.k_scale": 0.9,
         "deadline.fault_after_misses": 1, "reference.profile": [{"t_s": 0.0, "r_v": 0.1}]})
-    s = build_session(cfg, "virtual", 5.0, solver=Degrading(range(600, 10**6), SOLVED, True),
-                      enforce_deadlines=True)
+    # a failed status, not a late one: no wall-clock budget (a loaded machine could overrun
+    # the compute budget of some earlier cycle, and one miss is a fault here)
+    s = build_session(cfg, "virtual", 5.0, solver=Degrading(range(600, 10**6), FAILED))
     s.run()
     assert s.supervisor.fault_reason.startswith("deadline: 1 consecutive")
+    assert first_row(s, LANDING) == 600
     i = first_row(s, LANDING)
     st = s.stats
     y, ydot, r, u = (st.retained(k) for k in ("y_v", "ydot_v_per_s", "r_v", "u_v"))
@@ -284,8 +286,7 @@ def test_integral_is_frozen_during_fallback_landing_and_ramp_down() -> None:
     cfg = with_overrides(Config(), {"telemetry.enabled": False, "controller.eta": 0.1,
                                     "hal.sim.k_scale": 0.9,
                                     "reference.profile": [{"t_s": 0.0, "r_v": 0.1}]})
-    s = build_session(cfg, "virtual", 3.0, solver=Degrading(range(400, 405), SOLVED, True),
-                      enforce_deadlines=True)
+    s = build_session(cfg, "virtual", 3.0, solver=Degrading(range(400, 405), FAILED))
     loop, clock, sup, ctrl = s.loop, s.clock, s.supervisor, s.controller
     deadline = clock.now_ns()
     loop.start(deadline)
