@@ -107,6 +107,8 @@ class Supervisor:
     """
 
     def __init__(self, limits: SafetyLimits, period_s: float) -> None:
+        if limits.start not in START_CHOICES:
+            raise ValueError(f"start={limits.start!r}: expected one of {START_CHOICES}")
         self.limits = limits
         self.period_s = period_s
         self.state = STARTING
