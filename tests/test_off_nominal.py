@@ -144,6 +144,32 @@ def test_stop_while_tracking_minus_1_8_v_lands() -> None:
     assert s.supervisor.events[-2].reason.startswith("landed") or RAMP_DOWN in st
 
 
+def test_skipped_periods_do_not_slow_the_landing_reference() -> None:
+    """Every cycle 5 ms late (every other period skipped): the landing reference still moves
+    at landing_rate_v_per_s in time, so the allowed time (distance / rate + margin) holds."""
+    cfg = with_overrides(Config(), {"telemetry.enabled": False,
+                                    "reference.profile": [{"t_s": 0.0, "r_v": 0.0}]})
+    s = build_session(cfg, "virtual", None)
+    loop, clock, sup = s.loop, s.clock, s.supervisor
+    deadline = clock.now_ns()
+    loop.start(deadline)
+    period = loop.period_ns
+    k = 0
+    while sup.state != SAFE and k < 2000:
+        if k == 200:
+            loop.stop_request = "ctl stop command"
+        late = period if k >= 200 else 0
+        clock.sleep_until(deadline + late)
+        loop.cycle(deadline)
+        deadline += period + late
+        k += 1
+    t, r = s.stats.retained("t_s"), s.stats.retained("r_v")
+    i = first_row(s, LANDING)
+    j = int(np.flatnonzero(r == 1.5)[0])
+    assert t[j] - t[i] == pytest.approx(1.5, abs=0.011)  # 1.5 V at 1 V/s, in time
+    assert any("landed" in e for e in reasons(s)) and s.exit_code == EXIT_OK
+
+
 def test_second_stop_while_landing_skips_to_the_ramp() -> None:
     cfg = with_overrides(Config(), {"telemetry.enabled": False})
     s = build_session(cfg, "virtual", None)

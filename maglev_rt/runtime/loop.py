@@ -225,8 +225,7 @@ class ControlLoop:
                 r = sup.landing_reference(r_last)
             self.r_v = r
             if ok:
-                u_req = capture.step(float(xh[0]), float(xh[1]), r,
-                                     (r - r_last) / self.period_s)
+                u_req = capture.step(float(xh[0]), float(xh[1]), r, sup.ref_rate_v_per_s)
             else:
                 u_req = self.limiter.u_v  # no usable sample: hold
         elif state in (RUNNING, LANDING):

@@ -119,6 +119,8 @@ class Supervisor:
         self.capture_target_v = 0.0
         self.events: list[Event] = []
         self._ref_v = 0.0  # the capture or landing reference of the last cycle
+        self._ramp_t_ns = 0  # when that reference was computed
+        self.ref_rate_v_per_s = 0.0  # and how fast it moves now (V/s)
         self._allowed_ns = 0  # time allowed in capturing / landing, from its start
         self._bad = 0
         self._outside = 0
@@ -255,12 +257,21 @@ class Supervisor:
 
     # ------------------------------------------------- capturing and landing
     def _ramp(self, r_v: float, target_v: float, rate_v_per_s: float, margin_s: float) -> float:
-        """``r_v`` moved toward ``target_v`` by one period at ``rate_v_per_s``. The first call
-        in a state fixes the time it is allowed: distance / rate + ``margin_s``."""
+        """``r_v`` moved toward ``target_v`` at ``rate_v_per_s`` for the time since the last
+        call (one period on the first: skipped periods do not slow the ramp down). The first
+        call in a state fixes the time it is allowed: distance / rate + ``margin_s``."""
+        now = self._now_ns
         if self._allowed_ns < 0:
             self._allowed_ns = round((abs(target_v - r_v) / rate_v_per_s + margin_s) * 1e9)
-        step = rate_v_per_s * self.period_s
-        r = min(r_v + step, target_v) if r_v < target_v else max(r_v - step, target_v)
+            self._ramp_t_ns = now - round(self.period_s * 1e9)
+        step = rate_v_per_s * (now - self._ramp_t_ns) * 1e-9
+        self._ramp_t_ns = now
+        if r_v < target_v:
+            r = min(r_v + step, target_v)
+            self.ref_rate_v_per_s = rate_v_per_s if r < target_v else 0.0
+        else:
+            r = max(r_v - step, target_v)
+            self.ref_rate_v_per_s = -rate_v_per_s if r > target_v else 0.0
         self._ref_v = r
         return r
 
