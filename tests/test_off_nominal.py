@@ -207,13 +207,17 @@ def test_setpoint_within_the_margin_of_the_envelope_is_refused() -> None:
 
 
 def test_setpoint_at_the_margin_with_the_papers_noise_never_trips_the_envelope() -> None:
-    """How the 0.1 V default was chosen (README): the worst case measured on a staircase to
-    +-1.9 V in 0.2 V steps with 0.01 V noise stays within 0.08 V of the setpoint."""
+    """How the 0.1 V default was chosen (README): on a staircase to +-1.9 V in 0.2 V steps
+    with the paper's 0.01 V noise the reading stays inside the margin (0.071 V measured)."""
     for sign in (1.0, -1.0):
         prof = [{"t_s": float(i), "r_v": sign * min(0.2 * i, 1.9)} for i in range(11)]
         s = run({"reference.profile": prof, "hal.sim.noise_std_v": 0.01, "hal.sim.seed": 1},
                 13.0)
         assert s.exit_code == EXIT_OK, reasons(s)
+        st = s.stats
+        last = (st.retained("state") == RUNNING) & (st.retained("r_v") == sign * 1.9)
+        beyond = (st.retained("y_v")[last] - sign * 1.9) * sign
+        assert 0.0 < beyond.max() < 0.1  # overshoot plus noise, inside the 0.1 V margin
 
 
 # ----------------------------------------------------------------------- degraded solves
