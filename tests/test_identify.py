@@ -116,9 +116,11 @@ def test_identify_too_short_a_record_is_exit_2(tmp_path: Path,
 
 def test_identify_a_run_that_never_ran_is_exit_2(tmp_path: Path,
                                                  capsys: pytest.CaptureFixture[str]) -> None:
-    """The sphere on its support outside the envelope: a start fault, no running cycle."""
+    """The sphere on its support and safety.start = "wait": a start fault, no running
+    cycle."""
     cfg = tmp_path / "c.toml"
     cfg.write_text("[hal.sim]\ninitial_y_v = 2.5\n[safety]\nstart_timeout_s = 0.1\n"
+                   'start = "wait"\n'
                    f'[telemetry]\ngrpc = false\n[control]\nsocket_path = "{tmp_path / "s"}"\n')
     rrd = tmp_path / "never.rrd"
     assert main(["run", "--clock", "virtual", "--duration", "1", "--config", str(cfg),

@@ -83,6 +83,14 @@ def test_capture_hand_over_with_integral_action_and_a_weaker_magnet_is_bumpless(
     assert np.max(np.abs(y[i:i + 200] - r[i:i + 200])) < 0.02
 
 
+def test_start_on_the_support_with_the_scheduled_bank_is_captured() -> None:
+    s = run({**ON_SUPPORT, "controller.model": "scheduled", "controller.eta": 0.1,
+             "hal.sim.k_scale": 0.9}, 12.0)
+    assert s.exit_code == EXIT_OK and summarise(s)["rms_tracking_error_v"] < 0.06
+    i = first_row(s, RUNNING)
+    assert abs(np.diff(s.stats.retained("u_v")[i - 1:i + 1])[0]) < 0.02
+
+
 def test_start_on_the_support_with_start_wait_faults_after_the_start_timeout() -> None:
     s = run({**ON_SUPPORT, "safety.start": "wait"}, 5.0)
     assert s.exit_code == EXIT_FAULT

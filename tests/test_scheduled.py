@@ -48,6 +48,8 @@ def test_switching_carries_integral_state_plan_and_warm_start() -> None:
     y, u = 0.0, b.members[8].model.u_bar_v
     for _ in range(30):  # hold at 0: z, the plan and an active set build up
         b.step(y, 0.0, u, 0.05)
+        b.commit()  # applied (as the loop does): the plan and z move
+        b.integrate()
     old = b.current
     assert b.active == 8 and old.z != 0.0
     z, plan, pos = old.z, old.plan_v.copy(), old._plan_pos

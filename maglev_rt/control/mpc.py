@@ -547,12 +547,16 @@ class MpcController:
         if abs(per_z) > 1e-12:
             self.z = -du0 / per_z
 
-    def take_over(self, other: MpcController) -> None:
-        """Continue where ``other`` (same horizons) stopped: its integral state and its
-        committed plan, so the first move after a switch continues the last one's."""
-        self.z = other.z
-        np.copyto(self.plan_v, other.plan_v)
-        self._plan_pos = other._plan_pos
+    def take_over(self, other: object) -> None:
+        """Continue where ``other`` (same horizons; an :class:`MpcController`, or a bank
+        whose ``current`` member is one) stopped: its integral state and its committed
+        plan, so the first move after a switch continues the last one's."""
+        src = getattr(other, "current", other)
+        if not isinstance(src, MpcController):
+            raise TypeError(f"take_over: {type(other).__name__} is not an MPC controller")
+        self.z = src.z
+        np.copyto(self.plan_v, src.plan_v)
+        self._plan_pos = src._plan_pos
 
     def fallback_du(self, u_prev_v: float) -> float:
         """The fallback move after a failed or late solve.

@@ -168,6 +168,41 @@ class ScheduledMpc:
         """The integral state (carried across switches)."""
         return self.current.z
 
+    @z.setter
+    def z(self, z: float) -> None:
+        self.current.z = z
+
+    @property
+    def candidate_v(self) -> FloatArray:
+        """(M,) the last step's optimal moves (committed on :meth:`commit`)."""
+        return self.current.candidate_v
+
+    def commit(self) -> None:
+        """The last step's answer was applied: it becomes the plan (see
+        :meth:`MpcController.commit`)."""
+        self.current.commit()
+
+    def integrate(self) -> None:
+        """Integrate the last step's error (see :meth:`MpcController.integrate`)."""
+        self.current.integrate()
+
+    def take_over(self, other: MpcController | ScheduledMpc) -> None:
+        """Continue where ``other`` stopped: its member (if a bank), integral state and plan
+        (see :meth:`MpcController.take_over`)."""
+        k = other.active if isinstance(other, ScheduledMpc) else self.active
+        if k != self.active:
+            self._switch(k)
+        self.current.take_over(other.current if isinstance(other, ScheduledMpc) else other)
+
+    def hold_integral(self, y_v: float, ydot_v_per_s: float, u_prev_v: float, r_v: float,
+                      d_v: float = 0.0) -> None:
+        """Select the member for this state and set its ``z`` so that its first move holds
+        ``u_prev_v`` (see :meth:`MpcController.hold_integral`)."""
+        k = self.index_for(y_v if self.by_measured else r_v)
+        if k != self.active:
+            self._switch(k)
+        self.current.hold_integral(y_v, ydot_v_per_s, u_prev_v, r_v, d_v)
+
     def reset(self) -> None:
         """Forget the integral state, the plan and the warm start of every member."""
         for c in self.members:

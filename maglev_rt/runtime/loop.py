@@ -299,7 +299,7 @@ class ControlLoop:
                 self.backup.reset()
                 self.controller.hold_integral(float(xh[0]), float(xh[1]), u_out, r,
                                               float(xh[2]))
-                self.backup.z = self.controller.z
+                self.backup.take_over(self.controller)
                 self._run_t0_ns = wake_ns + self.period_ns
         elif state == RAMP_DOWN:
             sup.check_ramp(u_out)
