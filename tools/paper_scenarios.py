@@ -34,6 +34,8 @@ BASE_OVERRIDES: dict[str, Any] = {
     "hal.sim.initial_y_v": 0.0,
     "estimator.kind": "oracle",
     "telemetry.enabled": False,
+    # the paper's integrator, eq. (14) on every solve: no anti-windup (README "Anti-windup")
+    "controller.anti_windup": False,
 }
 
 
