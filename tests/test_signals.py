@@ -134,8 +134,8 @@ def test_signal_before_the_device_opens_opens_nothing_and_exits_0(
                        '[hal.daq]\ndevice = "/dev/nonexistent-comedi"\n')
     load = cli._load
 
-    def load_then_signal(path: str | None) -> Any:
-        out = load(path)
+    def load_then_signal(path: str | None, device: str | None = None) -> Any:
+        out = load(path, device)
         os.kill(os.getpid(), sig)  # a real signal to this process, handled right here
         return out
 
