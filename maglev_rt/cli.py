@@ -12,15 +12,16 @@ import contextlib
 import json
 import math
 import os
-import signal
 import sys
 import threading
 from pathlib import Path
-from types import FrameType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from maglev_rt import __version__
 from maglev_rt.config import ConfigError, load_config
+
+if TYPE_CHECKING:
+    from maglev_rt.runtime.signals import StopSignals
 
 DEFAULT_CONFIG = "config.toml"
 
@@ -206,53 +207,6 @@ def _setpoint_fn(session: Any) -> Any:
     return setpoint
 
 
-#: Signals that stop ``run`` normally (land, then ramp): Ctrl-C, kill, a closed terminal.
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
-
-
-class _StopSignals:
-    """SIGINT, SIGTERM and SIGHUP as stop requests, from the first moment of ``run`` (a
-    signal during the interpreter's own start, before any file or device is touched, still
-    ends the process the default way).
-
-    Before the loop exists a signal is remembered (:attr:`reason`); :meth:`attach` hands it
-    to the loop, and from then on every signal sets the loop's ``stop_request`` (a second
-    one while landing skips to the ramp: the supervisor's rule). The handler only sets
-    strings: no exception is raised into whatever the main thread is doing (a device being
-    opened finishes opening, then the loop ramps it to the safe value).
-    """
-
-    def __init__(self) -> None:
-        self.reason = ""
-        self.loop: Any = None
-        self._old: dict[int, Any] = {}
-
-    def __enter__(self) -> _StopSignals:
-        for sig in STOP_SIGNALS:
-            self._old[sig] = signal.signal(sig, self._on_signal)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        for sig, h in self._old.items():
-            signal.signal(sig, h)
-
-    def _on_signal(self, signum: int, frame: FrameType | None) -> None:
-        self.request(f"signal {signal.Signals(signum).name}")
-
-    def request(self, why: str) -> None:
-        """A stop request (a signal, or ``ctl stop`` from the socket thread)."""
-        if not self.reason:
-            self.reason = why
-        if self.loop is not None:
-            self.loop.stop_request = why
-
-    def attach(self, loop: Any) -> None:
-        """From now on signals go to ``loop`` (a signal that came earlier too)."""
-        self.loop = loop
-        if self.reason:
-            loop.stop_request = self.reason
-
-
 def _say(text: str, err: bool = False) -> None:
     """Print a line; if the terminal is gone (SIGHUP, a closed pipe) stop printing for good
     instead of failing: the daemon still lands, ramps and writes its stats."""
@@ -275,11 +229,13 @@ def _not_started_summary(reason: str, cfg: Any) -> dict[str, Any]:
 
 def cmd_run(args: argparse.Namespace) -> int:
     """``run``: the daemon."""
-    with _StopSignals() as stop:
+    from maglev_rt.runtime.signals import StopSignals
+
+    with StopSignals() as stop:
         return _run(args, stop)
 
 
-def _run(args: argparse.Namespace, stop: _StopSignals) -> int:
+def _run(args: argparse.Namespace, stop: StopSignals) -> int:
     from maglev_rt.runtime.rt import apply_realtime, release_realtime
     from maglev_rt.runtime.session import (
         EXIT_DEVICE,
