@@ -539,13 +539,17 @@ class MpcController:
         (the capture law) found (no-op without integral action; setup-time cost)."""
         if not self.integral:
             return
-        self.z = 0.0
-        self._fill_state(y_v, ydot_v_per_s, u_prev_v, d_v)
-        self._gradient(r_v, self._fdu)
-        du0 = -float(self.k_unc[0] @ self._fdu)
-        per_z = -float(self.k_unc[0] @ self.f_xi[:, 3])
-        if abs(per_z) > 1e-12:
-            self.z = -du0 / per_z
+
+        def first_move(z: float) -> float:  # the closed form's du_0, affine in z
+            self.z = z
+            self._fill_state(y_v, ydot_v_per_s, u_prev_v, d_v)
+            self._gradient(r_v, self._fdu)
+            v = -(self.k_unc @ self._fdu)
+            return float(self._l[0] @ v + self._lx[0] @ self._xi)
+
+        du0 = first_move(0.0)
+        per_z = first_move(1.0) - du0
+        self.z = -du0 / per_z if abs(per_z) > 1e-12 else 0.0
 
     def take_over(self, other: object) -> None:
         """Continue where ``other`` (same horizons; an :class:`MpcController`, or a bank
