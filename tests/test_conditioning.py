@@ -91,9 +91,9 @@ def test_same_optimum_as_the_plain_formulation_at_n20(eta: float) -> None:
     active = 0
     for y, yd, u, r in _closed_loop_states(360, 1):
         assert plain.step(y, yd, u, r) == SOLVED and cond.step(y, yd, u, r) == SOLVED
-        np.testing.assert_allclose(cond.plan_v, plain.plan_v, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(cond.candidate_v, plain.candidate_v, rtol=0, atol=1e-9)
         assert abs(cond.slack_v - plain.slack_v) < 1e-9
-        active += bool(np.any(np.abs(np.abs(plain.plan_v) - 0.25) < 1e-9))
+        active += bool(np.any(np.abs(np.abs(plain.candidate_v) - 0.25) < 1e-9))
     assert active > 50  # the rate limit binds in a real share of the steps
 
 
@@ -171,7 +171,7 @@ def _exact_check(ctrl: MpcController, y: float, yd: float, u: float, r: float) -
             rows += [(p[k] + [Decimal(-1)], ymax - qx[k]),
                      ([-v for v in p[k]] + [Decimal(-1)], qx[k] - ymin)]
         rows.append(([Decimal(0)] * m + [Decimal(-1)], Decimal(0)))
-        cand = [Decimal(float(v)) for v in ctrl.plan_v] + [Decimal(ctrl.slack_v)]
+        cand = [Decimal(float(v)) for v in ctrl.candidate_v] + [Decimal(ctrl.slack_v)]
         act = _plain_rows(ctrl)
         na = len(act)
         kkt = [[Decimal(0)] * (nv + na) for _ in range(nv + na)]
@@ -246,7 +246,7 @@ def test_exact_at_n200(n_ctrl: int) -> None:
     def check(k: int, y: float, yd: float, u: float, r: float) -> None:
         if k % 8 == 0:
             worst[0] = max(worst[0], _exact_check(ctrl, y, yd, u, r))
-            active[0] += bool(np.any(np.abs(np.abs(ctrl.plan_v) - 0.25) < 1e-9))
+            active[0] += bool(np.any(np.abs(np.abs(ctrl.candidate_v) - 0.25) < 1e-9))
 
     _closed_loop(ctrl, 240, 2, check)
     assert worst[0] < 1e-9, worst
@@ -272,4 +272,4 @@ def test_same_optimum_for_every_constraint_setting(output: str, du_max: float | 
         sp, sc = plain.step(y, yd, u, r), cond.step(y, yd, u, r)
         assert (sp == SOLVED) == (sc == SOLVED)  # hard limits may be infeasible for both
         if sp == SOLVED:
-            np.testing.assert_allclose(cond.plan_v, plain.plan_v, rtol=0, atol=1e-8)
+            np.testing.assert_allclose(cond.candidate_v, plain.candidate_v, rtol=0, atol=1e-8)

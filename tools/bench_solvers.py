@@ -249,7 +249,7 @@ def scaling_point(n_pred: int, n_ctrl: int, names: Sequence[str], seconds: float
                         status = c.step(*args)
                         times[name].append((time.perf_counter_ns() - t0) * 1e-3)
                         if r == 0:
-                            moves[name][i, :n_ctrl] = c.plan_v
+                            moves[name][i, :n_ctrl] = c.candidate_v
                             moves[name][i, n_ctrl] = c.slack_v
                             xs[name][i] = solver.x
                             st[name][i] = status
