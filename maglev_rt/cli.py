@@ -13,11 +13,13 @@ import math
 import signal
 import sys
 from pathlib import Path
-from types import FrameType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from maglev_rt import __version__
 from maglev_rt.config import ConfigError, load_config
+
+if TYPE_CHECKING:
+    from maglev_rt.runtime.signals import StopSignals
 
 DEFAULT_CONFIG = "config.toml"
 
@@ -63,8 +65,10 @@ def _parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("run", help="run the controller (default: simulated rig, real time)",
                        description="Run the control loop until the duration ends, a stop "
-                       "command or SIGINT/SIGTERM arrives (land, then ramp to the safe "
-                       "voltage), or a fault (ramp to the safe voltage, exit 4).")
+                       "command or SIGINT/SIGTERM/SIGHUP arrives (land, then ramp to the safe "
+                       "voltage; a second stop while landing ramps at once), or a fault (ramp "
+                       "to the safe voltage, exit 4). A sphere resting on its support is "
+                       "first lifted into the envelope (safety.start = 'capture').")
     r.add_argument("--config", metavar="PATH", help="configuration file (default: "
                    "./config.toml if present, else the built-in defaults)")
     r.add_argument("--device", metavar="URL", help=_DEVICE_HELP)
@@ -152,14 +156,16 @@ def _status_snapshot(session: Any) -> dict[str, Any]:
 
 
 def _setpoint_fn(session: Any) -> Any:
+    from maglev_rt.config.rules import setpoint_range
+
     cfg = session.cfg
-    lo = max(cfg.controller.y_min_v, cfg.safety.y_min_v)
-    hi = min(cfg.controller.y_max_v, cfg.safety.y_max_v)
+    lo, hi = setpoint_range(cfg)
 
     def setpoint(r_v: float) -> str | None:
         if not math.isfinite(r_v) or not lo <= r_v <= hi:
-            return (f"setpoint {r_v} V refused: must be within [{lo}, {hi}] V (the output "
-                    "limits and the safety envelope)")
+            return (f"setpoint {r_v} V refused: must be within [{lo:g}, {hi:g}] V (the output "
+                    "limits, and the safety envelope less safety.setpoint_margin_v = "
+                    f"{cfg.safety.setpoint_margin_v:g} V)")
         from maglev_rt.runtime.supervisor import RUNNING
 
         if session.supervisor.state != RUNNING:
@@ -182,31 +188,29 @@ def _device_text(cfg: Any) -> str:
     return f"DAQ card {h.daq.device}"
 
 
+def _not_started_summary(reason: str, cfg: Any) -> dict[str, Any]:
+    """The ``--stats-json`` of a run stopped before its device was opened."""
+    return {"cycles": 0, "period_s": cfg.loop.period_s, "duration_s": 0.0,
+            "final_state": "not_started", "stop_reason": reason, "faults": [],
+            "events": [f"stop: {reason} before the device was opened (nothing was written)"]}
+
+
 def cmd_run(args: argparse.Namespace) -> int:
-    """``run``: the daemon. SIGINT/SIGTERM are a normal stop from the start on: one that
-    arrives before the loop runs stops it at its first cycle (the device is still brought
-    to its safe value)."""
+    """``run``: the daemon. SIGINT, SIGTERM and SIGHUP are a normal stop from the start on
+    (:mod:`maglev_rt.runtime.signals`): one that arrives before the device is opened ends
+    the run without opening it (exit 0); after that, the loop lands and ramps."""
+    from maglev_rt.runtime.signals import StopSignals
+
+    with StopSignals() as stop:
+        return _cmd_run(args, stop)
+
+
+def _cmd_run(args: argparse.Namespace, stop: StopSignals) -> int:
     live: dict[str, Any] = {}
-
-    def on_signal(signum: int, frame: FrameType | None) -> None:
-        reason = f"signal {signal.Signals(signum).name}"
-        if "s" in live:
-            live["s"].loop.stop_request = reason
-        else:
-            live.setdefault("pending_stop", reason)
-
-    old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        return _cmd_run(args, live)
-    finally:
-        for sig, h in old.items():
-            signal.signal(sig, h)
-
-
-def _cmd_run(args: argparse.Namespace, live: dict[str, Any]) -> int:
     from maglev_rt.runtime.rt import apply_realtime, release_realtime
     from maglev_rt.runtime.session import (
         EXIT_DEVICE,
+        EXIT_OK,
         EXIT_USAGE,
         DeviceStartError,
         build_session,
@@ -240,11 +244,10 @@ def _cmd_run(args: argparse.Namespace, live: dict[str, Any]) -> int:
         def setpoint(r_v: float) -> str | None:
             return live["setpoint"](r_v) if "s" in live else "setpoint refused: not running yet"
 
-        def stop() -> None:
-            if "s" in live:
-                live["s"].loop.stop_request = "ctl stop command"
+        def stop_cmd() -> None:
+            stop.request("ctl stop command")  # remembered if the device is not open yet
 
-        server = ControlSocketServer(cfg.control.socket_path, status, setpoint, stop,
+        server = ControlSocketServer(cfg.control.socket_path, status, setpoint, stop_cmd,
                                      audit_fn=audit.ctl)
         try:
             server.start()
@@ -274,6 +277,18 @@ def _cmd_run(args: argparse.Namespace, live: dict[str, Any]) -> int:
         if server is not None:
             server.close()
         return EXIT_USAGE
+    if stop.reason:  # stopped before the device was opened: open nothing
+        out.info(f"stop: {stop.reason} before the device was opened", kind="event")
+        if telemetry is not None:
+            telemetry.close()
+            if telemetry.record_path is not None:  # nothing was recorded
+                telemetry.record_path.unlink(missing_ok=True)
+        if args.stats_json:
+            Path(args.stats_json).write_text(
+                json.dumps(_not_started_summary(stop.reason, cfg), indent=2) + "\n")
+        if server is not None:
+            server.close()
+        return EXIT_OK
     try:
         session.open()
     except DeviceStartError as e:
@@ -286,8 +301,7 @@ def _cmd_run(args: argparse.Namespace, live: dict[str, Any]) -> int:
             server.close()
         return EXIT_DEVICE
 
-    if "pending_stop" in live:  # a signal came while starting
-        session.loop.stop_request = live["pending_stop"]
+    stop.attach(session.loop)  # a signal or ctl stop from now on (or since) stops the loop
     rep = None
     if real:
         rep = apply_realtime(lp.timer_slack_ns, lp.sched_fifo, lp.fifo_priority,
@@ -335,6 +349,9 @@ def _cmd_run(args: argparse.Namespace, live: dict[str, Any]) -> int:
         summary["realtime"] = {"applied": rep.applied, "warnings": rep.warnings}
     if tel_summary is not None:
         summary["telemetry"] = tel_summary
+    if args.stats_json:  # first: the report below goes to a terminal that may be gone
+        Path(args.stats_json).write_text(json.dumps(summary, indent=2) + "\n")
+    if tel_summary is not None:
         out.info(f"telemetry: {tel_summary['sent_rows']} rows sent, "
                  f"{tel_summary['dropped_rows']} dropped"
                  + (f", {tel_summary['errors']} errors (last: {tel_summary['last_error']})"
@@ -345,8 +362,6 @@ def _cmd_run(args: argparse.Namespace, live: dict[str, Any]) -> int:
         f"stopped: {summary['faults'][0] if summary['faults'] else summary['stop_reason']}",
         kind="summary", **summary)
     out.text(summary_text(summary))
-    if args.stats_json:
-        Path(args.stats_json).write_text(json.dumps(summary, indent=2) + "\n")
     return session.exit_code
 
 

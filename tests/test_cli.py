@@ -268,3 +268,16 @@ def test_startup_line_names_the_config_or_the_defaults(tmp_path: Path) -> None:
     assert "config built-in defaults; device simulated rig; virtual clock" in first
     assert "live view" not in r.stdout  # a virtual run is over before anyone connects
     assert "warning" not in r.stderr and "stopped: end of run" in r.stdout
+def test_virtual_run_from_the_support_captures_tracks_and_stops_normally(tmp_path: Path) -> None:
+    """Issue 10's first criterion, as a user types it."""
+    stats = tmp_path / "s.json"
+    cfg = write_config(tmp_path, "[hal.sim]\ninitial_y_v = 2.5\n")
+    r = subprocess.run([*EXE, "run", "--config", str(cfg), "--clock", "virtual", "--duration",
+                        "15", "--stats-json", str(stats)], cwd=ROOT, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    d = json.loads(stats.read_text())
+    assert d["final_state"] == "safe" and d["faults"] == []
+    assert d["stop_reason"].startswith("end of run") and d["rms_tracking_error_v"] < 0.06
+    assert any("starting->capturing" in e for e in d["events"])
+    assert any("landed" in e for e in d["events"])

@@ -96,7 +96,8 @@ def test_written_voltage_is_limited_for_random_controller_outputs(seed: int) -> 
 
 
 class SlowSolver(PiqpSolver):
-    """piqp that reports a solve time of ``late_ns`` from call ``after`` on."""
+    """piqp that reports a solve time of ``late_ns`` from call ``after`` on (0 before, so a
+    loaded machine never makes an earlier solve late)."""
 
     def __init__(self, after: int, late_ns: int = 10_000_000, status: int = SOLVED) -> None:
         super().__init__()
@@ -106,6 +107,7 @@ class SlowSolver(PiqpSolver):
     def solve(self) -> int:
         st = super().solve()
         self.calls += 1
+        self.solve_ns = 0
         if self.calls > self.after:
             self.solve_ns = self.late_ns
             self.status = st = self.forced
@@ -199,7 +201,7 @@ def test_steady_state_loop_body_retains_nothing() -> None:
 
 
 def test_read_errors_while_ramping_down_after_a_normal_stop_are_not_a_fault() -> None:
-    cfg = with_overrides(Config(), {"safety.landing_timeout_s": 0.01})
+    cfg = with_overrides(Config(), {"safety.landing_y_v": 0.0})  # landed at once
     s = build_session(cfg, "virtual", 1.0)
     s.device.inject_fault("read_error", after_reads=205)  # type: ignore[attr-defined]
     s.run()
