@@ -37,8 +37,9 @@ from numpy.typing import NDArray
 
 from maglev_rt.config import Config, config_to_dict, load_config, parse_config
 from maglev_rt.runtime.session import Session, build_session, summarise
+from maglev_rt.runtime.supervisor import RUNNING, STATE_NAMES
 
-__all__ = ["Run", "configure", "simulate"]
+__all__ = ["RUNNING", "STATE_NAMES", "Run", "configure", "simulate"]
 
 
 def configure(config: Config | str | Path | None = None,
@@ -141,7 +142,8 @@ def simulate(config: Config | str | Path | None = None, *, duration_s: float,
     config, overrides, sections : as :func:`configure`.
     duration_s : simulated seconds of control before the normal stop (then the sphere is
         landed and the coil ramped to its safe value, as in the daemon; those cycles are
-        in the arrays too: select ``state == 1`` for "running").
+        in the arrays too: select ``state == api.RUNNING`` for "running";
+        ``STATE_NAMES`` names every code).
 
     Returns
     -------

@@ -22,7 +22,7 @@ def test_simulate_returns_arrays_and_the_summary() -> None:
     assert run.summary["final_state"] == "safe" and run.session.cfg.controller.rho == 2.0
     assert set(run.arrays()) == set(run.columns) and "qp_us" in run.columns
     assert run.events[0][1] == "state" and run.events[-1][3] == "safe"
-    flying = run.state == 1
+    flying = run.state == api.RUNNING
     assert abs(run.y_v[flying][-1] - 0.1) < 0.01
     with pytest.raises(AttributeError, match="no column"):
         run.nonsense  # noqa: B018
@@ -61,7 +61,7 @@ def test_docs_example_runs_and_draws_the_paper_figure(tmp_path: Path,
                                                    "control_horizon": 5},
                        estimator={"kind": "oracle"},
                        reference={"profile": [{"t_s": 0.0, "r_v": 0.2}]})
-    y = run.y_v[run.state == 1]
+    y = run.y_v[run.state == api.RUNNING]
     k = min(len(y), len(trace.y_v)) - 5
     assert k > 250
     np.testing.assert_allclose(y[:k], trace.y_v[:k], atol=1e-9)

@@ -77,10 +77,10 @@ def test_sighup_while_running_lands_and_exits_0_with_the_terminal_gone(tmp_path:
 def test_sigterm_before_the_device_opens_ends_safe_and_exits_0(tmp_path: Path) -> None:
     p = start(write_config(tmp_path), *run_args(tmp_path))
     try:
-        assert p.stdout is not None
-        line = p.stdout.readline()
-        assert line.startswith("maglev-rt: opening the sim device"), line
-        p.send_signal(signal.SIGTERM)  # the device is being set up right now
+        # the control socket is bound first, then the session, the telemetry writer and
+        # only then the device: a signal now comes while the daemon is setting up
+        wait_for(tmp_path / "ctl.sock")
+        p.send_signal(signal.SIGTERM)
         out, d = finish(p, tmp_path)
     finally:
         if p.poll() is None:

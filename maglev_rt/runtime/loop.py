@@ -192,7 +192,10 @@ class ControlLoop:
         if ok and sample.status == STATUS_OK and sup.state <= LANDING:  # starting..landing
             why = "" if self.rig_monitor is None else self.rig_monitor.check(sample, wake_ns)
             pl = self.plausibility
-            if not why and pl is not None and not was_starting:
+            # not while capturing: a sphere resting on its support legitimately reads the
+            # same while the coil ramps up, far from the model's operating point
+            if (not why and pl is not None and not was_starting and sup.state != CAPTURING
+                    and not sup.landing_capture):
                 u_rig = sample.u_applied_v  # what the rig says the coil did, if it says
                 why = pl.check(sample.y_v, self.limiter.u_v if u_rig != u_rig else u_rig,
                                sample.t_ns)
@@ -322,6 +325,8 @@ class ControlLoop:
                 self.controller.hold_integral(float(xh[0]), float(xh[1]), u_out, r,
                                               float(xh[2]))
                 self.backup.take_over(self.controller)
+                if self.plausibility is not None:  # its tests start with the MPC
+                    self.plausibility.reset(y, u_out)
                 self._run_t0_ns = wake_ns + self.period_ns
         elif state == RAMP_DOWN:
             sup.check_ramp(u_out)
