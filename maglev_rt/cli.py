@@ -244,25 +244,32 @@ def cmd_run(args: argparse.Namespace) -> int:
         except OSError as e:
             print(f"maglev-rt: control socket: {e}", file=sys.stderr)
             return EXIT_USAGE
+    # Telemetry next, still before the device: the writer sets up at normal priority and
+    # the daemon waits for it (bounded) with nothing open; one that does not start is a
+    # warning and counted loss, not a failed run.
+    from maglev_rt.services.telemetry import TelemetryError, open_telemetry
+
+    try:
+        telemetry = open_telemetry(cfg, not real, args.record, args.no_record)
+    except TelemetryError as e:
+        print(f"maglev-rt: {e}", file=sys.stderr)
+        if server is not None:
+            server.close()
+        return EXIT_USAGE
     try:
         session = build_session(cfg, args.clock, args.duration)
     except (DeviceStartError, ValueError) as e:
         print(f"maglev-rt: {e}", file=sys.stderr)
+        if telemetry is not None:
+            telemetry.abandon()
         if server is not None:
             server.close()
         return EXIT_DEVICE if isinstance(e, DeviceStartError) else EXIT_USAGE
     live["setpoint"] = _setpoint_fn(session)
     live["s"] = session
-    from maglev_rt.services.telemetry import TelemetryError, start_telemetry
 
-    try:
-        telemetry = start_telemetry(session, args.record, args.no_record)
-    except TelemetryError as e:
-        print(f"maglev-rt: {e}", file=sys.stderr)
-        session.device.close()
-        if server is not None:
-            server.close()
-        return EXIT_USAGE
+    if telemetry is not None:
+        telemetry.attach(session)
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
         session.loop.stop_request = f"signal {signal.Signals(signum).name}"
@@ -277,13 +284,13 @@ def cmd_run(args: argparse.Namespace) -> int:
                              lp.cpu_affinity, lp.mlockall, lp.gc_freeze, lp.switch_interval_s)
         for w in rep.warnings:
             print(f"maglev-rt: warning: {w}", file=sys.stderr)
-    print(f"maglev-rt: running {cfg.hal.backend} rig, {args.clock} clock, period "
-          f"{lp.period_s * 1e3:g} ms" + (f", {args.duration:g} s" if args.duration else "")
-          + (f"; control socket {cfg.control.socket_path}" if server else ""), flush=True)
     if telemetry is not None:
         print(f"maglev-rt: telemetry: recording {telemetry.record_path or 'off'}; live view "
               + (f"{telemetry.live_url} (rerun {telemetry.live_url}, or maglev-rt view)"
                  if telemetry.live_url else "off"), flush=True)
+    print(f"maglev-rt: running {cfg.hal.backend} rig, {args.clock} clock, period "
+          f"{lp.period_s * 1e3:g} ms" + (f", {args.duration:g} s" if args.duration else "")
+          + (f"; control socket {cfg.control.socket_path}" if server else ""), flush=True)
     tel_summary = None
     try:
         session.run()
@@ -305,6 +312,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         summary["telemetry"] = tel_summary
         print(f"maglev-rt: telemetry: {tel_summary['sent_rows']} rows sent, "
               f"{tel_summary['dropped_rows']} dropped"
+              + (f", {tel_summary['lost_rows']} lost to a write error"
+                 if tel_summary["lost_rows"] else "")
               + (f", {tel_summary['errors']} errors (last: {tel_summary['last_error']})"
                  if tel_summary["errors"] else "")
               + (f"; recording {tel_summary['record_path']}" if tel_summary["record_path"]

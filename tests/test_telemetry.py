@@ -26,6 +26,7 @@ import pytest
 from maglev_rt.config import Config
 from maglev_rt.runtime.session import build_session
 from maglev_rt.runtime.stats import CycleStats
+from maglev_rt.runtime.supervisor import EventLog
 from maglev_rt.services.telemetry import Telemetry, TelemetryError, free_port
 from maglev_rt.services.telemetry_writer import BLOCK_COLUMNS, BLUEPRINT_VIEWS, SERIES_COLUMNS
 from maglev_rt.services.viewer import disable_analytics, rerun_binary, viewer_env
@@ -260,9 +261,12 @@ class _FakeTransport:
     def send(self, msg: tuple[Any, ...]) -> None:
         self.msgs.append(msg)
 
-    def close(self, timeout_s: float) -> tuple[int, int, str]:
+    def poll(self) -> list[tuple[Any, ...]]:
+        return []
+
+    def close(self, timeout_s: float) -> tuple[Any, ...]:
         rows = sum(m[1].shape[1] for m in self.msgs if m[0] == "rows")
-        return rows, 0, ""
+        return "closed", rows, 0, "", None, 0
 
     def kill(self) -> None:
         pass
@@ -270,10 +274,13 @@ class _FakeTransport:
 
 def _fake_telemetry(capacity: int, ring: int) -> tuple[Telemetry, CycleStats, _FakeTransport]:
     st = CycleStats(capacity)
-    session = SimpleNamespace(cfg=Config(), stats=st, supervisor=SimpleNamespace(events=[]))
+    session = SimpleNamespace(cfg=Config(), stats=st,
+                              supervisor=SimpleNamespace(events=EventLog()))
     tel = Telemetry(session, record_path=False, grpc=False, ring_capacity=ring)
     fake = _FakeTransport()
     tel._transport = fake  # type: ignore[assignment]
+    tel._ready = True
+    tel.stats, tel.events = st, session.supervisor.events
     return tel, st, fake
 
 
@@ -346,40 +353,41 @@ def test_ring_drops_are_counted_and_never_torn() -> None:
     assert sorted(set(_sent_cycles(fake))) == _sent_cycles(fake)  # in order, no repeats
 
 
-def test_stalled_writer_thread_mode_drops_and_counts(tmp_path: Path) -> None:
-    """A sink that blocks inside ``send_columns``: the virtual-time loop runs on at full
-    speed, rows beyond the ring are dropped and counted, what was sent is intact."""
+def test_stalled_writer_in_virtual_time_loop_waits_nothing_dropped(tmp_path: Path) -> None:
+    """A sink that blocks inside ``send_columns`` for a while (thread mode): in virtual time
+    the loop waits for the writer instead of dropping rows (there is no real time to
+    protect), so the recording holds every cycle."""
     s = build_session(Config(), "virtual", 4.0)
     tel = Telemetry(s, record_path=tmp_path / "stall.rrd", grpc=False, ring_capacity=100,
                     drain_interval_s=0.001, mode="thread").start()
-    assert tel._transport is not None
-    writer = tel._transport.writer  # type: ignore[union-attr]
-    release = threading.Event()
-    real_send = writer.send_columns
     calls = [0]
+    release = threading.Event()
+    threading.Timer(1.0, release.set).start()
+    waited_at: list[int] = []
 
-    def blocking(*a: Any, **k: Any) -> None:
-        calls[0] += 1
-        if calls[0] == 1:  # the first row batch: block until the loop is done
-            release.wait(30)
-        real_send(*a, **k)
+    def wrap(writer: Any) -> None:
+        real_send = writer.send_columns
 
-    writer.send_columns = blocking
-    t0 = time.perf_counter()
+        def blocking(*a: Any, **k: Any) -> None:
+            calls[0] += 1
+            if calls[0] == 1:  # the first row batch: block for a second
+                release.wait(30)
+                waited_at.append(s.stats.count)
+            real_send(*a, **k)
+
+        writer.send_columns = blocking
+
+    while tel._transport.writer is None:  # type: ignore[union-attr]
+        time.sleep(0.001)
+    wrap(tel._transport.writer)  # type: ignore[union-attr]
     s.run()
-    wall_s = time.perf_counter() - t0
-    release.set()
     summ = tel.close()
     n = s.stats.count
-    assert wall_s < 5.0  # the loop never waited for the sink
-    assert summ["dropped_rows"] > 0 and summ["errors"] == 0
-    assert summ["sent_rows"] + summ["dropped_rows"] == n
+    assert waited_at and waited_at[0] <= 101 + s.stats.capacity, waited_at  # the loop waited
+    assert summ["dropped_rows"] == 0 and summ["sent_rows"] == n, summ
     _, c, v = _scalars(tmp_path / "stall.rrd", "/plot/y")
-    assert len(c) == summ["sent_rows"] and len(set(c.tolist())) == len(c)
-    np.testing.assert_array_equal(v[:, 0], s.stats.retained("y_v")[c])
-    rec = read_rrd(tmp_path / "stall.rrd")
-    assert any("rows dropped" in e[3] for e in rec.events)
-    assert rec.series["/telemetry/dropped_rows"].values[-1, 0] == summ["dropped_rows"]
+    np.testing.assert_array_equal(c, np.arange(n))
+    np.testing.assert_array_equal(v[:, 0], s.stats.retained("y_v"))
 
 
 def _period_kept(s: Any) -> None:

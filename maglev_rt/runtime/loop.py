@@ -105,7 +105,12 @@ class ControlLoop:
         clock = self.clock
         deadline = clock.now_ns()
         self.start(deadline)
+        # virtual time: wait for the ring's readers (telemetry, summary) instead of
+        # overwriting rows they have not read; on the real clock nobody is waited for
+        gate = self.stats.wait_for_readers if clock.virtual else None
         while True:
+            if gate is not None:
+                gate()
             clock.sleep_until(deadline)
             deadline = clock.aligned(deadline)  # a rig clock: the sample's arrival
             if self.cycle(deadline):

@@ -13,8 +13,6 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-
 from hal.base import Device, HalError, Sample
 from maglev_rt.config import Config
 from maglev_rt.config.rules import resolved_clock_source
@@ -28,7 +26,7 @@ from maglev_rt.runtime.clock import Clock, RealClock, RigClock, VirtualClock
 from maglev_rt.runtime.deadline import REASON_NAMES, DeadlineMonitor
 from maglev_rt.runtime.loop import ControlLoop
 from maglev_rt.runtime.reference import Reference, make_reference
-from maglev_rt.runtime.stats import CycleStats, percentiles
+from maglev_rt.runtime.stats import MAX_WINDOW_ROWS, CycleStats, RunSummary
 from maglev_rt.runtime.supervisor import RUNNING, STATE_NAMES, SafetyLimits, Supervisor
 
 #: Exit codes of ``maglev-rt run`` (documented in the README).
@@ -40,8 +38,9 @@ EXIT_FAULT = 4
 #: What the loop steps: one MPC, or a scheduled bank of them.
 Controller = MpcController | ScheduledMpc
 
-#: Rows kept for the summary when the run has no fixed duration (~87 min at 200 Hz).
-DEFAULT_STATS_CAPACITY = 1 << 20
+#: Rows of the statistics ring: the whole run when it fits, else a rolling window (the
+#: summary is folded as the run goes; see :class:`~maglev_rt.runtime.stats.RunSummary`).
+DEFAULT_STATS_CAPACITY = MAX_WINDOW_ROWS
 
 
 class DeviceStartError(RuntimeError):
@@ -215,16 +214,19 @@ class Session:
     reference: Reference
     stats: CycleStats
     loop: ControlLoop
+    summary: RunSummary
     wall_s: float = 0.0
 
     def run(self) -> None:
         """Run to the safe state; the device is closed afterwards, whatever happens."""
         t0 = time.perf_counter()
+        self.summary.start()
         try:
             self.loop.run()
         finally:
             self.wall_s = time.perf_counter() - t0
             self.device.close()
+            self.summary.stop()
 
     @property
     def exit_code(self) -> int:
@@ -245,7 +247,8 @@ def build_session(cfg: Config, clock: str = "virtual", duration_s: float | None 
     duration_s : stop normally after this long (``None``: until stopped).
     solver : a QP solver to use instead of the configured one (tests: test doubles).
     device : a device to use instead of the configured backend (tests).
-    stats_capacity : rows of the statistics ring (default: the whole run, if bounded).
+    stats_capacity : rows of the statistics ring (default: the whole run if it is bounded
+        and fits :data:`DEFAULT_STATS_CAPACITY`, else that rolling window).
     enforce_deadlines : compare QP and cycle times with their budgets (default: with the
         real clock only; in virtual time budgets would make runs non-deterministic).
 
@@ -289,30 +292,28 @@ def build_session(cfg: Config, clock: str = "virtual", duration_s: float | None 
     reference = make_reference(cfg.reference, period_s)
     if stats_capacity is None:
         stats_capacity = (DEFAULT_STATS_CAPACITY if duration_s is None
-                          else int(duration_s / period_s) + 2000)
+                          else min(int(duration_s / period_s) + 2000, DEFAULT_STATS_CAPACITY))
     stats = CycleStats(stats_capacity)
+    summary = RunSummary(stats, max(PATH_NAMES) + 1, len(REASON_NAMES), RUNNING, PATH_FALLBACK)
     loop = ControlLoop(device, clk, estimator, controller, backup, limiter, supervisor, monitor,
                        reference, stats, period_s, u_initial,
                        u_prev_source=cfg.controller.u_prev_source, duration_s=duration_s)
     return Session(cfg, clk, device, model, controller, backup, estimator, supervisor, monitor,
-                   reference, stats, loop)
+                   reference, stats, loop, summary)
 
 
 def summarise(s: Session) -> dict[str, Any]:
-    """The run summary (``--stats-json``; key names are part of the interface)."""
-    st = s.stats
-    path = st.retained("qp_path")
-    miss = st.retained("miss")
-    state = st.retained("state")
-    y, r = st.retained("y_v"), st.retained("r_v")
-    fall = path == PATH_FALLBACK
-    fallbacks = {REASON_NAMES[i]: int(np.sum(fall & (miss == i)))
-                 for i in range(1, len(REASON_NAMES))}
-    fallbacks["bad_sample"] = int(np.sum(fall & (miss == 0)))
-    run = state == RUNNING
-    err = (r - y)[run]
-    err = err[np.isfinite(err)]
-    qp = st.retained("qp_us")[path >= 0]
+    """The run summary (``--stats-json``; key names are part of the interface).
+
+    Counts and the tracking error cover every cycle of the run (folded as it went, see
+    :class:`~maglev_rt.runtime.stats.RunSummary`); percentiles are exact while the whole
+    run fits the statistics ring, streaming (within 0.25 %) beyond it.
+    """
+    st, acc = s.stats, s.summary
+    acc.fold()
+    fallbacks = {REASON_NAMES[i]: int(acc.fallbacks[i]) for i in range(1, len(REASON_NAMES))}
+    fallbacks["bad_sample"] = int(acc.fallbacks[0])
+    ev = s.supervisor.events
     return {
         "cycles": int(st.count),
         "period_s": s.cfg.loop.period_s,
@@ -320,16 +321,18 @@ def summarise(s: Session) -> dict[str, Any]:
         "deadline_misses": int(s.loop.skipped_periods + s.monitor.counts[4]),
         "skipped_periods": int(s.loop.skipped_periods),
         "fallbacks": fallbacks,
-        "lateness_us": percentiles(st.retained("lateness_us")),
-        "cycle_us": percentiles(st.retained("compute_us")),
-        "qp_us": percentiles(qp),
-        "qp_paths": {PATH_NAMES[int(k)]: int(np.sum(path == k)) for k in PATH_NAMES},
+        "lateness_us": acc.percentiles("lateness_us"),
+        "cycle_us": acc.percentiles("compute_us"),
+        "qp_us": acc.percentiles("qp_us"),
+        "qp_paths": {name: int(acc.paths[k]) for k, name in PATH_NAMES.items()},
         "faults": [s.supervisor.fault_reason] if s.supervisor.fault_reason else [],
         "final_state": STATE_NAMES[s.supervisor.state],
         "stop_reason": s.supervisor.stop_reason,
-        "rms_tracking_error_v": float(math.sqrt(np.mean(err**2))) if err.size else None,
-        "events": [f"{e.t_s:.3f}s {e.state_from}->{e.state_to}: {e.reason}"
-                   for e in s.supervisor.events],
+        "rms_tracking_error_v": (float(math.sqrt(acc.err_sq / acc.err_n)) if acc.err_n
+                                 else None),
+        "events": [f"{e.t_s:.3f}s {e.state_from}->{e.state_to}: {e.reason}" for e in ev],
+        "events_dropped": ev.dropped,
+        "summary_lost_rows": acc.lost_rows,
         "clock": "virtual" if s.clock.virtual else "real",
         "clock_source": "rig" if isinstance(s.clock, RigClock) else "host",
         "sample_to_command_us": percentiles(st.retained("sample_to_command_us")),

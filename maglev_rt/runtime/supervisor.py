@@ -13,12 +13,14 @@ States
 
 A fault sets ``fault_reason``; the daemon then exits with code 4 (0 for a normal stop).
 Transitions are appended to ``events`` (allocation only when something happens) for the
-telemetry thread and the summary.
+telemetry thread and the summary: a bounded ring (:class:`EventLog`, the last
+:data:`MAX_EVENTS`) that counts what it dropped.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 from hal.base import STATUS_OK, STATUS_STALE, Sample
@@ -72,6 +74,56 @@ class Event:
     reason: str
 
 
+#: Events kept by a supervisor's :class:`EventLog` (older ones are dropped, and counted).
+MAX_EVENTS = 4096
+
+
+class EventLog:
+    """The last ``capacity`` events, in order; ``total`` counts every event ever appended.
+
+    Single producer (the control thread); readers on other threads use :meth:`since`
+    with an absolute index and learn how many they missed. Iterating gives the retained
+    events, oldest first; ``len`` is their number; ``dropped`` what fell out of the ring.
+    """
+
+    def __init__(self, capacity: int = MAX_EVENTS) -> None:
+        if capacity < 1:
+            raise ValueError("capacity must be >= 1")
+        self.capacity = capacity
+        self.total = 0
+        self._buf: list[Event | None] = [None] * capacity
+
+    def append(self, event: Event) -> None:
+        self._buf[self.total % self.capacity] = event
+        self.total += 1
+
+    @property
+    def dropped(self) -> int:
+        """Events that left the ring."""
+        return max(0, self.total - self.capacity)
+
+    def since(self, start: int) -> tuple[list[Event], int, int]:
+        """Events ``start <= i < total``: ``(events, missed, next_start)``; ``missed`` of
+        them had already left the ring."""
+        n = self.total
+        lo = max(start, n - self.capacity)
+        out = [self._buf[i % self.capacity] for i in range(lo, n)]
+        # a lap during the copy (more than ``capacity`` events meanwhile) cannot tear an
+        # Event (immutable); the overwritten ones are counted as missed
+        lo2 = max(lo, self.total - self.capacity)
+        events = [e for e in out[lo2 - lo:] if e is not None]
+        return events, lo2 - start, n
+
+    def __len__(self) -> int:
+        return min(self.total, self.capacity)
+
+    def __iter__(self) -> Iterator[Event]:
+        return iter(self.since(0)[0])
+
+    def __getitem__(self, i: int) -> Event:
+        return list(self)[i]
+
+
 class Supervisor:
     """The state machine. Called from the control thread once per cycle.
 
@@ -81,7 +133,7 @@ class Supervisor:
     fault_reason : ``""`` or the reason of the first fault.
     stop_reason : reason of a normal stop request.
     landing_backup : True when the landing must use the backup (closed-form) controller.
-    events : list of :class:`Event`.
+    events : :class:`EventLog` of :class:`Event` (the last :data:`MAX_EVENTS`).
     """
 
     def __init__(self, limits: SafetyLimits, period_s: float) -> None:
@@ -91,7 +143,7 @@ class Supervisor:
         self.fault_reason = ""
         self.stop_reason = ""
         self.landing_backup = False
-        self.events: list[Event] = []
+        self.events = EventLog()
         self._bad = 0
         self._outside = 0
         self._last_fresh_ns = -1

@@ -120,12 +120,24 @@ def _matrix_md(name: str, a: NDArray) -> str:
     return f"**{name}** {a.shape}:\n\n{rows}\n"
 
 
-def writer_spec(session: Any, recording_id: str, start: _dt.datetime, record_path: Path | None,
-                grpc: bool, bind_ip: str, grpc_port: int, connect_url: str) -> WriterSpec:
-    """The writer's sinks and the static data of a session (config, model, limits)."""
+def writer_spec(cfg: Any, recording_id: str, start: _dt.datetime, record_path: Path | None,
+                grpc: bool, bind_ip: str, grpc_port: int, connect_url: str,
+                lower_priority: bool = True) -> WriterSpec:
+    """The writer's sinks and what the configuration alone gives (config, limits)."""
     from maglev_rt.config import format_effective
 
-    m, c, cfg = session.model, session.controller, session.cfg
+    return WriterSpec(
+        recording_id=recording_id, recording_name=f"maglev_rt {start:%Y-%m-%d %H:%M:%S}",
+        record_path=str(record_path) if record_path is not None else None, grpc=grpc,
+        bind_ip=bind_ip, grpc_port=grpc_port, connect_url=connect_url,
+        config_toml=format_effective(cfg),
+        u_limits_v=(float(cfg.rig.u_min_v), float(cfg.rig.u_max_v)),
+        lower_priority=lower_priority)
+
+
+def model_static(session: Any) -> tuple[str, dict[str, NDArray]]:
+    """The session's prediction model as markdown, and its matrices (``/model``)."""
+    m, c = session.model, session.controller
     mats = {"ad": m.ad, "bd": m.bd, "cd": m.cd, "p_a": c.p_a, "q_a": c.q_a}
     doc = (f"# Prediction model ({m.choice})\n\nOperating point y_bar = {m.y_bar_v:g} V, "
            f"u_bar = {m.u_bar_v:.6g} V; period {m.period_s * 1e3:g} ms. In deviations from "
@@ -138,13 +150,7 @@ def writer_spec(session: Any, recording_id: str, start: _dt.datetime, record_pat
                 + ", ".join(f"{float(y):g}" for y in pts) + " V; the one nearest the "
                 + ("measured gap" if getattr(c, "by_measured", False) else "reference")
                 + " predicts. The matrices above are the one at y_bar.\n")
-    return WriterSpec(
-        recording_id=recording_id, recording_name=f"maglev_rt {start:%Y-%m-%d %H:%M:%S}",
-        record_path=str(record_path) if record_path is not None else None, grpc=grpc,
-        bind_ip=bind_ip, grpc_port=grpc_port, connect_url=connect_url,
-        config_toml=format_effective(cfg), model_doc=doc,
-        matrices={k: np.array(v, dtype=np.float64) for k, v in mats.items()},
-        u_limits_v=(float(cfg.rig.u_min_v), float(cfg.rig.u_max_v)))
+    return doc, {k: np.array(v, dtype=np.float64) for k, v in mats.items()}
 
 
 def _copy_block(col: dict[str, NDArray], capacity: int, lo: int, stop: int) -> NDArray:
@@ -168,48 +174,85 @@ class _ThreadTransport:
     """The writer on the drain thread (``mode="thread"``)."""
 
     def __init__(self, spec: WriterSpec) -> None:
-        self.writer = RerunWriter(spec, yield_gil=True)
+        self.spec = spec
+        self.writer: RerunWriter | None = None
         self.pid = os.getpid()
+
+    def handshake(self, timeout_s: float) -> None:
+        self.writer = RerunWriter(self.spec, yield_gil=True)
 
     def send(self, msg: tuple[Any, ...]) -> None:
         w, kind = self.writer, msg[0]
+        assert w is not None
         if kind == "rows":
             w.write_rows(msg[1])
         elif kind == "events":
             w.write_events(msg[1])
         elif kind == "dropped":
             w.write_dropped(*msg[1:])
+        elif kind == "model":
+            w.log_model(msg[1], msg[2])
 
-    def close(self, timeout_s: float) -> tuple[int, int, str]:
-        self.writer.close(timeout_s)
-        return self.writer.rows_sent, self.writer.errors, self.writer.last_error
+    def poll(self) -> list[tuple[Any, ...]]:
+        w = self.writer
+        return [] if w is None else w.take_reports()
+
+    def close(self, timeout_s: float) -> tuple[Any, ...]:
+        w = self.writer
+        if w is None:
+            raise TelemetryError("telemetry writer never started")
+        w.close(timeout_s)
+        return w.report("closed")
 
     def kill(self) -> None:
         pass
 
 
-class _ProcessTransport:
-    """The writer in a child process (``mode="process"``), fed through a pipe."""
+#: How the writer child is started: isolated (``-I``: no working directory or script
+#: directory on ``sys.path``, no user site, no ``PYTHON*`` variables), with the directory
+#: holding this ``maglev_rt`` appended to ``sys.path`` (after the standard library, so
+#: nothing there can shadow it).
+_CHILD_BOOT = ("import sys; sys.path.append(sys.argv.pop(1)); "
+               "from maglev_rt.services.telemetry_writer import child_main; "
+               "sys.exit(child_main())")
 
-    def __init__(self, spec: WriterSpec, start_timeout_s: float) -> None:
+
+def child_command(module_boot: str, *args: str) -> list[str]:
+    """``python -I -c BOOT ROOT ARGS...``: a child interpreter isolated from the working
+    directory, the user site and ``PYTHON*`` variables, importing this ``maglev_rt``."""
+    root = str(Path(__file__).resolve().parents[2])
+    return [sys.executable, "-I", "-c", module_boot, root, *args]
+
+
+class _ProcessTransport:
+    """The writer in a child process (``mode="process"``), fed through a pipe.
+
+    The constructor only spawns the child; :meth:`handshake` (on the drain thread, while
+    the loop already runs) sends the spec and waits for the child's ``ready``.
+    """
+
+    def __init__(self, spec: WriterSpec) -> None:
         r, w = os.pipe()
-        env = dict(os.environ)
-        root = str(Path(__file__).resolve().parents[1])
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
         try:
             # stdout -> our stderr: whatever a library prints cannot corrupt the frames
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "maglev_rt.services.telemetry_writer", "--reply-fd", str(w)],
-                stdin=subprocess.PIPE, stdout=2, pass_fds=(w,), close_fds=True, env=env)
+                child_command(_CHILD_BOOT, "--reply-fd", str(w)),
+                stdin=subprocess.PIPE, stdout=2, pass_fds=(w,), close_fds=True)
         finally:
             os.close(w)
+        self.spec = spec
         self.pid = self.proc.pid
         self._reply = os.fdopen(r, "rb", buffering=0)
         assert self.proc.stdin is not None
         self._fd = self.proc.stdin.fileno()
+        self._pending: list[tuple[Any, ...]] = []
+
+    def handshake(self, timeout_s: float) -> None:
+        """Send the spec and wait for ``ready`` (raises :class:`TelemetryError`)."""
+        deadline = time.monotonic() + timeout_s
         try:
-            self.send(("spec", spec))
-            msg = self._wait_reply(start_timeout_s)
+            write_frame(self._fd, ("spec", self.spec), deadline)
+            msg = self._wait_reply(deadline, ("ready", "error"))
         except (OSError, TimeoutError) as e:
             self.kill()
             raise TelemetryError(f"telemetry writer process did not start: {e}") from e
@@ -218,19 +261,35 @@ class _ProcessTransport:
             why = msg[1] if msg is not None and msg[0] == "error" else "it exited"
             raise TelemetryError(f"telemetry writer process failed: {why}")
 
-    def _wait_reply(self, timeout_s: float) -> tuple[Any, ...] | None:
-        ready, _, _ = select.select([self._reply], [], [], timeout_s)
-        if not ready:
-            raise TimeoutError(f"no answer from the writer process in {timeout_s:g} s")
-        return read_frame(self._reply)
+    def _wait_reply(self, deadline: float, kinds: tuple[str, ...]) -> tuple[Any, ...] | None:
+        """The next reply of one of ``kinds`` (reports met on the way are kept)."""
+        while True:
+            left = deadline - time.monotonic()
+            ready, _, _ = select.select([self._reply], [], [], max(left, 0.0))
+            if not ready:
+                raise TimeoutError("no answer from the writer process in time")
+            msg = read_frame(self._reply)
+            if msg is None or msg[0] in kinds:
+                return msg
+            self._pending.append(msg)
+
+    def poll(self) -> list[tuple[Any, ...]]:
+        """Reports the child sent meanwhile (``("lost", ...)``), without waiting."""
+        out, self._pending = self._pending, []
+        while select.select([self._reply], [], [], 0.0)[0]:
+            msg = read_frame(self._reply)
+            if msg is None:
+                break
+            out.append(msg)
+        return out
 
     def send(self, msg: tuple[Any, ...]) -> None:
         write_frame(self._fd, msg)
 
-    def close(self, timeout_s: float) -> tuple[int, int, str]:
+    def close(self, timeout_s: float) -> tuple[Any, ...]:
         try:
             self.send(("close", timeout_s))
-            msg = self._wait_reply(timeout_s + 5.0)
+            msg = self._wait_reply(time.monotonic() + timeout_s + 5.0, ("closed",))
         except (OSError, TimeoutError) as e:
             self.kill()
             raise TelemetryError(f"telemetry writer process did not close: {e}") from e
@@ -245,7 +304,7 @@ class _ProcessTransport:
         self._reply.close()
         if msg is None or msg[0] != "closed":
             raise TelemetryError("telemetry writer process ended without its report")
-        return int(msg[1]), int(msg[2]), str(msg[3])
+        return msg
 
     def kill(self) -> None:
         if self.proc.poll() is None:
@@ -269,29 +328,40 @@ class Telemetry:
     drain_interval_s : drain period, s (default ``telemetry.drain_interval_s``).
     recording_id : Rerun recording id (default: a fresh UUID).
     mode : ``"process"`` or ``"thread"`` (where the Rerun calls run; see the module doc).
-    start_timeout_s : how long :meth:`start` waits for the writer process, s.
+    start_timeout_s : how long the drain thread waits for the writer to be ready, s (the
+        loop runs meanwhile; a writer that is not ready by then is a warning, and every
+        row is counted as dropped).
 
     Attributes
     ----------
     sent_rows : rows handed to the writer (after :meth:`close`: rows the writer sent).
-    dropped_rows : rows that left the ring unsent, or were lost with a dead writer.
+    dropped_rows : rows that never reached the writer: they left the ring unsent, or the
+        writer did not start or died.
+    lost_rows : rows the writer sent but the recording does not hold (a write error such
+        as a full disk; the file is cut back to the last complete write and stays
+        readable).
     drains : drains that sent rows.
     errors, last_error : failures of the writer (it carries on, the loop never notices).
     record_path, live_url : where the data goes (``None`` when off).
     writer_pid : pid of the process making the Rerun calls.
     """
 
-    def __init__(self, session: Any, *, record_path: str | Path | Literal[False] | None = None,
+    def __init__(self, session: Any = None, *, cfg: Any = None, virtual: bool | None = None,
+                 record_path: str | Path | Literal[False] | None = None,
                  grpc: bool | None = None, grpc_port: int | None = None,
                  connect_url: str | None = None, ring_capacity: int | None = None,
                  drain_interval_s: float | None = None, recording_id: str | None = None,
                  mode: str = "process", start_timeout_s: float = 60.0) -> None:
         if mode not in MODES:
             raise ValueError(f"mode={mode!r}: expected one of {MODES}")
-        tc = session.cfg.telemetry
-        self.session = session
-        self.stats = session.stats
-        self.events: list[Any] = session.supervisor.events
+        self.cfg = session.cfg if cfg is None else cfg
+        tc = self.cfg.telemetry
+        self.session: Any = None
+        self.stats: Any = None
+        self.events: Any = None
+        self.virtual = (bool(getattr(getattr(session, "clock", None), "virtual", False))
+                        if virtual is None else virtual)
+        self._given_session = session
         self.start_time = _dt.datetime.now()
         if record_path is False:
             self.record_path: Path | None = None
@@ -313,6 +383,8 @@ class Telemetry:
         self.start_timeout_s = start_timeout_s
         self.sent_rows = 0
         self.dropped_rows = 0
+        self.lost_rows = 0
+        self.recorded_rows: int | None = None
         self.drains = 0
         self.errors = 0
         self.last_error = ""
@@ -321,37 +393,80 @@ class Telemetry:
         self._events_sent = 0
         self._dropped_reported = 0
         self._dead = False
+        self._ready = False
         self._stop = threading.Event()
+        self._wake = threading.Event()
+        self._reader: Any = None
         self._thread: threading.Thread | None = None
         self._transport: _ThreadTransport | _ProcessTransport | None = None
+        self.warn: Any = lambda text: print(f"maglev-rt: warning: {text}", file=sys.stderr,
+                                            flush=True)
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> Telemetry:
-        """Check the port, start the writer (sinks, blueprint, static data), start draining.
+        """:meth:`open`, then :meth:`attach` the session given to the constructor."""
+        return self.open().attach(self._given_session)
+
+    def open(self) -> Telemetry:
+        """Before the device opens: check the port, start the writer and wait until it is
+        ready (sinks up, at normal priority; it lowers itself to ``SCHED_IDLE`` only
+        then), at most ``start_timeout_s``. A writer that is not ready by then is a
+        warning: the run goes on without telemetry and every row is counted as dropped.
 
         Raises
         ------
-        TelemetryError : the live-view port is taken or the writer did not start.
+        TelemetryError : the live-view port is taken.
         """
         if self.grpc:
             check_port_free(self.bind_ip, self.grpc_port)
         if self.record_path is not None:
             self.record_path.parent.mkdir(parents=True, exist_ok=True)
-        spec = writer_spec(self.session, self.recording_id, self.start_time, self.record_path,
-                           self.grpc, self.bind_ip, self.grpc_port, self.connect_url)
-        if self.mode == "thread":
-            self._transport = _ThreadTransport(spec)
-        else:
-            self._transport = _ProcessTransport(spec, self.start_timeout_s)
-        self.writer_pid = self._transport.pid
+        spec = writer_spec(self.cfg, self.recording_id, self.start_time, self.record_path,
+                           self.grpc, self.bind_ip, self.grpc_port, self.connect_url,
+                           lower_priority=not self.virtual)
+        try:
+            self._transport = (_ThreadTransport(spec) if self.mode == "thread"
+                               else _ProcessTransport(spec))
+            self.writer_pid = self._transport.pid
+            self._transport.handshake(self.start_timeout_s)
+            self._ready = True
+        except Exception as e:
+            why = (f"{e} (waited {self.start_timeout_s:g} s); the run goes on without "
+                   "telemetry, every row counted as dropped")
+            self._fail(why)
+            self.warn(why)
+        return self
+
+    def attach(self, session: Any) -> Telemetry:
+        """The session is built (device open): send its model, start draining its ring."""
+        self.session = session
+        self.stats = session.stats
+        self.events = session.supervisor.events
+        if not self._dead:
+            self._send(("model", *model_static(session)))
+            self._reader = self.stats.add_reader("telemetry", self.ring_capacity)
+            self._wake = self._reader.wake
         self._thread = threading.Thread(target=self._run, name="maglev-telemetry", daemon=True)
         self._thread.start()
         return self
+
+    def abandon(self) -> None:
+        """The run did not start (the device failed): stop the writer, remove the file."""
+        t, self._transport = self._transport, None
+        if t is not None:
+            try:
+                t.close(5.0)
+            except TelemetryError:
+                t.kill()
+        if self.record_path is not None:
+            with contextlib.suppress(OSError):
+                self.record_path.unlink()
 
     def close(self, timeout_s: float = 30.0) -> dict[str, Any]:
         """After the loop: send every remaining row, flush and close the sinks (the ``.rrd``
         gets its footer, the live server stops). Returns :meth:`summary`."""
         self._stop.set()
+        self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout_s)
             if self._thread.is_alive():  # blocked on a stalled writer: give up on it
@@ -361,21 +476,22 @@ class Telemetry:
                 self._thread.join(5.0)
         t = self._transport
         self._transport = None
-        if t is not None:
+        if t is not None and not self._dead:
             try:
-                rows, errors, last = t.close(timeout_s)
-                lost = self.sent_rows - rows
-                self.sent_rows = rows
-                self.dropped_rows += max(lost, 0)
-                self.errors += errors
-                self.last_error = last or self.last_error
+                self._reports(t.poll())
+                self._reports([t.close(timeout_s)])
             except TelemetryError as e:
                 self._fail(str(e))
+        elif t is not None:
+            t.kill()
+        if self._reader is not None:
+            self.stats.release(self._reader)
         return self.summary()
 
     def summary(self) -> dict[str, Any]:
         """Counters for the run summary (``"telemetry"`` of ``--stats-json``)."""
         return {"sent_rows": self.sent_rows, "dropped_rows": self.dropped_rows,
+                "lost_rows": self.lost_rows, "recorded_rows": self.recorded_rows,
                 "drains": self.drains, "errors": self.errors, "last_error": self.last_error,
                 "record_path": str(self.record_path) if self.record_path else None,
                 "live_url": self.live_url, "recording_id": self.recording_id,
@@ -383,21 +499,48 @@ class Telemetry:
 
     # ------------------------------------------------------------------ drain thread
     def _run(self) -> None:
-        final = False
         while True:
-            final = self._stop.wait(self.drain_interval_s)
+            final = self._stop.is_set()
             try:
                 self._drain(final=final)
+                if self._reader is not None and not self._dead:
+                    self.stats.advance(self._reader, self._sent)
+                if self._transport is not None and not self._dead:
+                    self._reports(self._transport.poll())
             except Exception as e:  # a bug here must not end telemetry silently
                 self.errors += 1
                 self.last_error = f"drain: {type(e).__name__}: {e}"
             if final:
                 return
+            self._wake.wait(self.drain_interval_s)
+            self._wake.clear()
+
+    def _reports(self, msgs: list[tuple[Any, ...]]) -> None:
+        """Take the writer's reports: ``("lost", new, reason)`` and ``("closed", ...)``."""
+        for m in msgs:
+            if m[0] == "lost":
+                new, reason = int(m[1]), str(m[2])
+                first = self.lost_rows == 0
+                self.lost_rows += new
+                self.errors += 1 if first else 0
+                self.last_error = reason
+                if first:
+                    self.warn(f"telemetry: {reason}")
+            elif m[0] == "closed":
+                _, rows, errors, last, recorded, lost = m
+                self.dropped_rows += max(self.sent_rows - int(rows), 0)
+                self.sent_rows = int(rows)
+                self.errors += int(errors)
+                self.last_error = str(last) or self.last_error
+                self.recorded_rows = None if recorded is None else int(recorded)
+                self.lost_rows = int(lost)
 
     def _fail(self, why: str) -> None:
         self._dead = True
         self.errors += 1
         self.last_error = why
+        if self._reader is not None:
+            self.stats.release(self._reader)
 
     def _send(self, msg: tuple[Any, ...]) -> bool:
         if self._dead or self._transport is None:
@@ -426,6 +569,7 @@ class Telemetry:
             self.dropped_rows += stop - lo
             self._sent = stop
             return 0
+
         block = _copy_block(st.col, st.capacity, lo, stop)
         first_ok = st.count - st.capacity + 1  # rows below were overwritten meanwhile
         if first_ok > lo:
@@ -457,36 +601,39 @@ class Telemetry:
         self._send(("dropped", i, t_s, new, self.dropped_rows))
 
     def _send_events(self) -> None:
-        n = len(self.events)
-        if n <= self._events_sent:
+        if not self._ready or self.events.total <= self._events_sent:
             return
-        new = [(e.cycle, e.t_s, e.kind, e.state_from, e.state_to, e.reason)
-               for e in self.events[self._events_sent:n]]
-        self._events_sent = n
+        events, missed, self._events_sent = self.events.since(self._events_sent)
+        new = [(e.cycle, e.t_s, e.kind, e.state_from, e.state_to, e.reason) for e in events]
+        if missed:
+            st = new[0] if new else (0, 0.0, "", "", "", "")
+            new.insert(0, (st[0], st[1], "info", st[3], st[3],
+                           f"{missed} events left the supervisor's event ring unsent"))
         self._send(("events", new))
 
 
-def start_telemetry(session: Any, record: str | None = None, no_record: bool = False,
-                    **kw: Any) -> Telemetry | None:
-    """Telemetry for ``maglev-rt run``.
+def open_telemetry(cfg: Any, virtual: bool, record: str | None = None,
+                   no_record: bool = False, **kw: Any) -> Telemetry | None:
+    """Telemetry for ``maglev-rt run``, opened before the device (then :meth:`Telemetry.attach`).
 
     ``None`` when ``telemetry.enabled`` is false, unless ``--record`` asks for a file
     anyway (then only the file: no live view).
 
     Parameters
     ----------
-    session : the built session.
+    cfg : the configuration.
+    virtual : a virtual-time run (the writer keeps its priority; the loop waits for it).
     record : ``--record PATH.rrd`` (overrides ``record_dir`` and ``record = false``).
     no_record : ``--no-record``.
     kw : other :class:`Telemetry` keywords.
 
     Raises
     ------
-    TelemetryError : the live-view port is taken or the writer did not start.
+    TelemetryError : the live-view port is taken.
     """
-    if not session.cfg.telemetry.enabled:
+    if not cfg.telemetry.enabled:
         if not record or no_record:
             return None
         kw = {"grpc": False, "connect_url": ""} | kw
     path: str | Literal[False] | None = False if no_record else (record or None)
-    return Telemetry(session, record_path=path, **kw).start()
+    return Telemetry(cfg=cfg, virtual=virtual, record_path=path, **kw).open()

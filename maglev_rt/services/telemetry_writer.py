@@ -63,6 +63,7 @@ from __future__ import annotations
 import contextlib
 import os
 import pickle
+import select
 import signal
 import struct
 import sys
@@ -205,9 +206,11 @@ class WriterSpec:
     grpc : serve the live view; ``bind_ip``, ``grpc_port`` where.
     connect_url : also stream to this viewer (``""``: none).
     config_toml : the effective configuration.
-    model_doc : markdown describing the model.
+    model_doc : markdown describing the model (``""``: sent later, ``("model", ...)``).
     matrices : name -> matrix, logged as static tensors under ``/model``.
     u_limits_v : (u_min, u_max) of the coil voltage, V.
+    lower_priority : the child lowers itself to ``SCHED_IDLE`` once set up (real time);
+        in virtual time it keeps its priority (the loop waits for it).
     """
 
     recording_id: str
@@ -218,9 +221,10 @@ class WriterSpec:
     grpc_port: int
     connect_url: str
     config_toml: str
-    model_doc: str
+    model_doc: str = ""
     matrices: dict[str, NDArray] = field(default_factory=dict)
     u_limits_v: tuple[float, float] = (-3.0, 5.0)
+    lower_priority: bool = True
 
 
 class RerunWriter:
@@ -235,6 +239,10 @@ class RerunWriter:
     Attributes
     ----------
     rows_sent : rows handed to Rerun.
+    rows_recorded : rows known to be in the ``.rrd`` file (``None`` without a file): after
+        every batch the stream is flushed and the file's size noted. When a write fails
+        (disk full), the file is cut back to the last size that held whole messages (it
+        stays readable), the rows after it are ``rows_lost``, and so is every later row.
     errors : Rerun calls that raised (the writer carries on); ``last_error`` the last one.
     send_columns : the send function (``RecordingStream.send_columns``); tests may wrap it.
     """
@@ -247,6 +255,11 @@ class RerunWriter:
         self.rows_sent = 0
         self.errors = 0
         self.last_error = ""
+        self.rows_recorded: int | None = None if spec.record_path is None else 0
+        self.rows_lost = 0
+        self._file_ok = spec.record_path is not None
+        self._good_size = 0
+        self._reports: list[tuple[Any, ...]] = []
         self._misses = 0
         sinks: list[Any] = []
         if spec.record_path is not None:
@@ -303,6 +316,52 @@ class RerunWriter:
         self._misses = int(misses[-1])
         self._send("/qp/misses", idx, rr.Scalars.columns(scalars=misses.astype(np.float64)))
         self.rows_sent += n
+        self._check_file(n, float(cols["t_s"][-1]), int(cols["cycle"][-1]))
+
+    def _check_file(self, n: int, t_s: float, cycle: int) -> None:
+        """Flush; note the file's size, or account for a failed write (see the class)."""
+        path = self.spec.record_path
+        if path is None:
+            return
+        if not self._file_ok:
+            self.rows_lost += n
+            return
+        try:
+            self.rec.flush(timeout_sec=30.0)
+            self._good_size = os.path.getsize(path)
+            self.rows_recorded = self.rows_sent
+            return
+        except Exception as e:
+            if "shut down" not in str(e) and _free_bytes(path) >= (1 << 20):
+                self.errors += 1  # slow, not failed: try again after the next batch
+                self.last_error = f"flush: {e}"
+                return
+            err = e
+        self._file_ok = False
+        with contextlib.suppress(OSError):
+            os.truncate(path, self._good_size)
+        new = self.rows_sent - (self.rows_recorded or 0)
+        self.rows_lost += new
+        reason = (f"recording {path} stopped: write failed ({_disk_text(path, err)}); file "
+                  f"cut back to its last complete write ({self._good_size} bytes, "
+                  f"{self.rows_recorded} rows); later rows are lost")
+        self.last_error = reason
+        self._reports.append(("lost", new, reason))
+        import rerun as rr
+
+        idx = self._index(np.array([t_s]), np.array([cycle]))
+        self._send("/events", idx, rr.TextLog.columns(text=[f"[telemetry] {reason}"],
+                                                      level=["ERROR"]))
+
+    def take_reports(self) -> list[tuple[Any, ...]]:
+        """Loss reports since the last call (``("lost", rows, reason)``)."""
+        out, self._reports = self._reports, []
+        return out
+
+    def report(self, kind: str) -> tuple[Any, ...]:
+        """``(kind, rows_sent, errors, last_error, rows_recorded, rows_lost)``."""
+        return (kind, self.rows_sent, self.errors, self.last_error, self.rows_recorded,
+                self.rows_lost)
 
     def write_events(self, events: list[tuple[int, float, str, str, str, str]]) -> None:
         """Send supervisor events ``(cycle, t_s, kind, from, to, reason)`` to ``/events``."""
@@ -330,9 +389,24 @@ class RerunWriter:
         try:
             self.rec.flush(timeout_sec=timeout_s)
         except Exception as e:
-            self.errors += 1
-            self.last_error = f"flush: {e}"
+            if self._file_ok:
+                self.errors += 1
+                self.last_error = f"flush: {e}"
         self.rec.disconnect()
+        if not self._file_ok and self.spec.record_path is not None:
+            with contextlib.suppress(OSError):  # a footer attempt may have added bytes
+                os.truncate(self.spec.record_path, self._good_size)
+
+
+    def log_model(self, doc: str, matrices: dict[str, NDArray]) -> None:
+        """The prediction model (markdown) and its matrices, static under ``/model``."""
+        import rerun as rr
+
+        rec = self.rec
+        rec.log("/model", rr.TextDocument(doc, media_type=rr.MediaType.MARKDOWN), static=True)
+        for k, v in matrices.items():
+            rec.log(f"/model/{k}", rr.Tensor(np.atleast_2d(np.asarray(v, dtype=np.float64))),
+                    static=True)
 
     def _log_static(self) -> None:
         import rerun as rr
@@ -341,10 +415,8 @@ class RerunWriter:
         md = rr.MediaType.MARKDOWN
         rec.log("/config", rr.TextDocument(f"```toml\n{spec.config_toml}```\n", media_type=md),
                 static=True)
-        rec.log("/model", rr.TextDocument(spec.model_doc, media_type=md), static=True)
-        for k, v in spec.matrices.items():
-            rec.log(f"/model/{k}", rr.Tensor(np.atleast_2d(np.asarray(v, dtype=np.float64))),
-                    static=True)
+        if spec.model_doc:
+            self.log_model(spec.model_doc, spec.matrices)
         for entity, _, names, points in SERIES:
             if points:
                 style: Any = rr.SeriesPoints(names=list(names), marker_sizes=[2.0] * len(names))
@@ -362,21 +434,48 @@ class RerunWriter:
                 static=True)
 
 
+def _free_bytes(path: str) -> int:
+    try:
+        st = os.statvfs(os.path.dirname(os.path.abspath(path)))
+    except OSError:
+        return 0
+    return st.f_bavail * st.f_frsize
+
+
+def _disk_text(path: str, err: BaseException) -> str:
+    """Why a write failed, as the user needs it (Rerun only says its writer died)."""
+    if _free_bytes(path) < (1 << 20):
+        return f"no space left on the device of {os.path.dirname(os.path.abspath(path))}"
+    return str(err)
+
+
 # ------------------------------------------------------------------ child process
 # Frames on the pipes: 4-byte little-endian length, then a pickle of a tuple whose first
 # element names the message. Parent -> child: ("spec", WriterSpec), ("rows", cycle, t_s,
-# cols), ("events", [...]), ("dropped", cycle, t_s, new, total), ("close", timeout_s).
-# Child -> parent: ("ready",), ("error", text), ("closed", rows_sent, errors, last_error).
+# cols), ("events", [...]), ("dropped", cycle, t_s, new, total), ("model", doc, matrices),
+# ("close", timeout_s).
+# Child -> parent: ("ready",), ("error", text), ("lost", rows, reason) (a recording write
+# failed), ("closed", rows_sent, errors, last_error, rows_recorded, rows_lost).
 
 _LEN = struct.Struct("<I")
 
 
-def write_frame(fd: int, msg: tuple[Any, ...]) -> None:
-    """Write one frame (blocks while the pipe is full; the GIL is released meanwhile)."""
+def write_frame(fd: int, msg: tuple[Any, ...], deadline: float | None = None) -> None:
+    """Write one frame (blocks while the pipe is full; the GIL is released meanwhile).
+
+    With ``deadline`` (``time.monotonic()`` seconds) it waits at most until then
+    (:class:`TimeoutError`).
+    """
     data = pickle.dumps(msg, protocol=pickle.HIGHEST_PROTOCOL)
     buf = memoryview(_LEN.pack(len(data)) + data)
     while buf:
-        n = os.write(fd, buf)
+        if deadline is not None:
+            left = deadline - time.monotonic()
+            if left <= 0 or not select.select([], [fd], [], left)[1]:
+                raise TimeoutError("the writer process does not read its input")
+            n = os.write(fd, buf[:select.PIPE_BUF])
+        else:
+            n = os.write(fd, buf)
         buf = buf[n:]
 
 
@@ -410,17 +509,20 @@ def lower_priority() -> str:
 
 
 def child_main(argv: list[str] | None = None) -> int:
-    """``python -m maglev_rt.services.telemetry_writer --reply-fd N``: the writer process.
+    """The writer process, ``child_main(["--reply-fd", N])``; the daemon starts it as
+    ``python -I -c BOOT ROOT --reply-fd N`` (:func:`maglev_rt.services.telemetry.child_command`).
 
     Reads frames on stdin, answers on file descriptor N (stdout stays free for whatever a
-    library prints). Runs under ``SCHED_IDLE`` (:func:`lower_priority`). SIGINT and
+    library prints). Sets up its sinks at normal priority, answers ``ready``, and only then
+    lowers itself to ``SCHED_IDLE`` (:func:`lower_priority`; not in virtual time), so a
+    busy machine cannot starve its start-up. Reports a failed recording write at once
+    (``("lost", rows, reason)``). SIGINT and
     SIGTERM are ignored (a Ctrl-C to the terminal's process group must not lose the end of
     the recording): the child ends on ``close`` or when the daemon's end of the pipe
     closes, always flushing first.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    lower_priority()
     args = sys.argv[1:] if argv is None else argv
     if len(args) != 2 or args[0] != "--reply-fd":
         print("usage: python -m maglev_rt.services.telemetry_writer --reply-fd N", file=sys.stderr)
@@ -435,6 +537,8 @@ def child_main(argv: list[str] | None = None) -> int:
         write_frame(out, ("error", f"{type(e).__name__}: {e}"))
         return 1
     write_frame(out, ("ready",))
+    if w.spec.lower_priority:
+        lower_priority()
     timeout_s = 30.0
     while True:
         msg = read_frame(inp)
@@ -443,16 +547,21 @@ def child_main(argv: list[str] | None = None) -> int:
         kind = msg[0]
         if kind == "rows":
             w.write_rows(msg[1])
+            for report in w.take_reports():
+                with contextlib.suppress(OSError):
+                    write_frame(out, report)
         elif kind == "events":
             w.write_events(msg[1])
         elif kind == "dropped":
             w.write_dropped(*msg[1:])
+        elif kind == "model":
+            w.log_model(msg[1], msg[2])
         elif kind == "close":
             timeout_s = float(msg[1])
             break
     w.close(timeout_s)
     with contextlib.suppress(OSError):
-        write_frame(out, ("closed", w.rows_sent, w.errors, w.last_error))
+        write_frame(out, w.report("closed"))
     return 0
 
 
