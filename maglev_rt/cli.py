@@ -290,7 +290,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                  if telemetry.live_url else "off"), flush=True)
     print(f"maglev-rt: running {cfg.hal.backend} rig, {args.clock} clock, period "
           f"{lp.period_s * 1e3:g} ms" + (f", {args.duration:g} s" if args.duration else "")
-          + (f"; control socket {cfg.control.socket_path}" if server else ""), flush=True)
+          + (f"; control socket {server.path}" if server else ""), flush=True)
     tel_summary = None
     try:
         session.run()

@@ -33,6 +33,7 @@ from maglev_rt.services.control_client import (
     DaemonNotListeningError,
     DaemonSocketMissingError,
     NoDaemonError,
+    SocketOwnerError,
     ctl_main,
     format_status,
     request,
@@ -440,19 +441,83 @@ def test_many_connections_at_once(sock_dir: Path, fake: Fake) -> None:
                 th.join(TIMEOUT_S)
         assert results == [True] * 40
 
-        # At the cap, one more is told so and closed; the server stays healthy.
-        _wait_for(lambda: srv.connections == 0)  # the waves' ends are seen
-        held = [_connect(srv.path) for _ in range(8)]
+        _wait_for(lambda: srv.connections == 0)
+        assert _status_ok(srv.path)
+
+
+def test_idle_connections_cannot_lock_out_a_new_client(sock_dir: Path, fake: Fake) -> None:
+    """The table full of idle connections (the issue's sixteen): a new client is served at
+    once and the connection idle the longest is closed with a line saying why."""
+    with _server(sock_dir / "c.sock", fake, max_connections=16, idle_timeout_s=60.0) as srv:
+        held: list[socket.socket] = []
+
+        for _ in range(16):
+            held.append(_connect(srv.path))
+        _wait_for(lambda: srv.connections == 16)
         try:
-            _wait_for(lambda: srv.connections == 8)
-            reply = request(srv.path, {"cmd": "status"}, timeout_s=TIMEOUT_S)
-            assert reply["ok"] is False and "too many connections" in reply["error"]
+            for k in range(3):
+                assert request(srv.path, {"cmd": "status"}, timeout_s=TIMEOUT_S)["ok"] is True
+                line = _readline(held[k])  # the oldest was evicted
+                assert b"idle the longest" in line, line
+                _wait_for(lambda: srv.connections == 15)
+                held.append(_connect(srv.path))  # the table full again
+                _wait_for(lambda: srv.connections == 16)
+            held[3].settimeout(0.2)
+            with pytest.raises(TimeoutError):
+                held[3].recv(1)  # the fourth is still open
+            assert srv.counters()["evicted"] == 3 and srv.counters()["rejected"] == 0
         finally:
             for h in held:
                 h.close()
-        _wait_for(lambda: srv.connections == 0)
-        assert _status_ok(srv.path)
-        assert srv.counters()["rejected"] == 1
+
+
+def test_ctl_refuses_a_socket_owned_by_another_user(sock_dir: Path, fake: Fake) -> None:
+    """An impostor: a listening socket another user owns (chown as root) is refused before
+    anything is sent."""
+    if os.geteuid() != 0:
+        pytest.skip("needs root to give the socket another owner")
+    with _server(sock_dir / "c.sock", fake) as srv:
+        os.chown(srv.path, 65534, 65534)
+        with pytest.raises(SocketOwnerError, match="owned by uid 65534"):
+            request(srv.path, {"cmd": "stop"})
+        assert ctl_main(["stop"], srv.path) == EXIT_NO_DAEMON
+        assert fake.stops == 0  # nothing reached it
+        os.chown(srv.path, 0, 0)
+        assert request(srv.path, {"cmd": "status"})["ok"] is True
+
+
+def test_default_socket_lives_in_a_private_directory(tmp_path: Path, fake: Fake,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    run_dir = Path(tempfile.mkdtemp(prefix="xdg-", dir="/tmp"))
+    try:
+        monkeypatch.setenv("XDG_RUNTIME_DIR", str(run_dir))
+        with ControlSocketServer("", fake.status_fn, fake.setpoint_fn, fake.stop_fn) as srv:
+            assert srv.path == str(run_dir / "maglev-rt" / "ctl.sock")
+            assert stat.S_IMODE(os.stat(run_dir / "maglev-rt").st_mode) == 0o700
+            assert ctl_main(["status"], "") == EXIT_OK
+        assert not (run_dir / "maglev-rt" / "ctl.sock").exists()
+    finally:
+        shutil.rmtree(run_dir, ignore_errors=True)
+
+
+def test_squatted_socket_directory_is_refused(fake: Fake, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Another user created the private directory first (world-writable, their uid): the
+    daemon refuses to serve from it."""
+    if os.geteuid() != 0:
+        pytest.skip("needs root to create a directory owned by another user")
+    run_dir = Path(tempfile.mkdtemp(prefix="xdg-", dir="/tmp"))
+    try:
+        monkeypatch.setenv("XDG_RUNTIME_DIR", str(run_dir))
+        squat = run_dir / "maglev-rt"
+        squat.mkdir(mode=0o777)
+        os.chmod(squat, 0o777)
+        os.chown(squat, 65534, 65534)
+        srv = ControlSocketServer("", fake.status_fn, fake.setpoint_fn, fake.stop_fn)
+        with pytest.raises(SocketOwnerError, match="owned by uid 65534 with mode 0777"):
+            srv.start()
+        assert list(squat.iterdir()) == []
+    finally:
+        shutil.rmtree(run_dir, ignore_errors=True)
 
 
 def test_paced_accepts_still_serve_every_client(sock_dir: Path, fake: Fake) -> None:

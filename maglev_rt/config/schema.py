@@ -196,9 +196,21 @@ def _rerun_url(v: str) -> str | None:
     return "\"\" (none) or a Rerun URL such as \"rerun+http://127.0.0.1:9876/proxy\""
 
 
+def _no_nul(v: str) -> str | None:
+    return "a path without NUL bytes" if "\0" in v else None
+
+
+def _path(v: str) -> str | None:
+    return _nonempty(v) or _no_nul(v)
+
+
 def _socket_path(v: str) -> str | None:
+    if v == "":
+        return None  # the default, in a private directory
     if not v.strip():
-        return "a non-empty path"
+        return "\"\" (the default) or a path"
+    if "\0" in v:
+        return "a path without NUL bytes"
     if len(os.fsencode(v)) > _SUN_PATH_MAX:
         return f"a path of at most {_SUN_PATH_MAX} bytes (the limit of a UNIX socket address)"
     return None
@@ -262,7 +274,7 @@ class SerialConfig:
     """Options of the serial-line rig (backend "serial")."""
 
     port: str = key("/dev/ttyACM0", "Serial device path, or a pyserial URL (loop://,"
-                    " socket://HOST:PORT) for tests and the rig emulator.", check=_nonempty)
+                    " socket://HOST:PORT) for tests and the rig emulator.", check=_path)
     baudrate: int = key(1_000_000, "Line speed, bit/s (8N1, no flow control; a pty or"
                         " USB CDC ignores it).", gt=0)
     read_timeout_s: float = key(0.002, "Longest wait for a sample frame in one read, s"
@@ -294,7 +306,7 @@ class CanConfig:
 class DaqConfig:
     """Options of a DAQ card driven through Comedi (backend "daq")."""
 
-    device: str = key("/dev/comedi0", "Comedi device file of the card.", check=_nonempty)
+    device: str = key("/dev/comedi0", "Comedi device file of the card.", check=_path)
     ai_subdevice: int = key(0, "Analog-input subdevice (reads the sensor y).", ge=0)
     ai_channel: int = key(0, "Analog-input channel.", ge=0)
     ai_range: int = key(0, "Analog-input range index (in the card's range table).", ge=0)
@@ -526,9 +538,11 @@ class ReferenceConfig:
 class ControlConfig:
     """The control socket of `maglev-rt ctl` (status, setpoint, stop)."""
 
-    socket_path: str = key("/tmp/maglev-rt.sock", "UNIX-domain socket path (mode 0600, removed"
-                           " on exit); a relative path is relative to the working directory.",
-                           check=_socket_path)
+    socket_path: str = key("", "UNIX-domain socket path (mode 0600, removed on exit); a"
+                           " relative path is relative to the working directory. \"\": ctl.sock"
+                           " in a private directory (created 0700, refused if another user"
+                           " owns it): $XDG_RUNTIME_DIR/maglev-rt/, else /run/maglev-rt/ for"
+                           " root, else /tmp/maglev-rt-<uid>/.", check=_socket_path)
 
 
 @dataclass(frozen=True, slots=True)
@@ -538,7 +552,7 @@ class TelemetryConfig:
     enabled: bool = key(True, "Telemetry at all (false: no recording and no live view).")
     record: bool = key(True, "Write a Rerun recording (.rrd) of the run into record_dir.")
     record_dir: str = key("runs", "Directory of the recordings (relative to the working"
-                          " directory).", check=_nonempty)
+                          " directory; created when missing).", check=_path)
     grpc: bool = key(True, "Serve the live view over Rerun's gRPC at bind_ip:grpc_port.")
     grpc_port: int = key(9876, "TCP port of the live view.", ge=1, le=65535)
     bind_ip: str = key("127.0.0.1", "Address the live view binds to (loopback only).",

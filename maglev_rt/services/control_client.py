@@ -36,9 +36,12 @@ __all__ = [
     "DaemonSocketMissingError",
     "DaemonTimeoutError",
     "NoDaemonError",
+    "SocketOwnerError",
     "ctl_main",
+    "default_socket_dir",
     "format_status",
     "request",
+    "resolve_socket_path",
 ]
 
 EXIT_OK, EXIT_REFUSED, EXIT_USAGE, EXIT_NO_DAEMON = 0, 1, 2, 3
@@ -73,6 +76,60 @@ class ControlProtocolError(ControlSocketError):
     """The daemon's reply was missing, too long or not a JSON object."""
 
 
+class SocketOwnerError(ControlSocketError, PermissionError):
+    """The socket (or its private directory) belongs to another user: not our daemon."""
+
+
+# --------------------------------------------------------------------------- where
+
+
+SOCKET_NAME = "ctl.sock"
+
+
+def default_socket_dir() -> str:
+    """The private directory of the default control socket (``control.socket_path = ""``).
+
+    ``$XDG_RUNTIME_DIR/maglev-rt`` when ``XDG_RUNTIME_DIR`` is set (a desktop or
+    ``systemd --user`` session); else ``/run/maglev-rt`` for root (a system service); else
+    ``/tmp/maglev-rt-<uid>``. The daemon creates it with mode 0700 and refuses one that
+    another user owns or that others can enter.
+    """
+    xdg = os.environ.get("XDG_RUNTIME_DIR", "")
+    if xdg and os.path.isabs(xdg):
+        return os.path.join(xdg, "maglev-rt")
+    if os.geteuid() == 0:
+        return "/run/maglev-rt"
+    return f"/tmp/maglev-rt-{os.geteuid()}"
+
+
+def resolve_socket_path(configured: str) -> str:
+    """``control.socket_path``, or ``default_socket_dir()/ctl.sock`` when it is ``""``."""
+    return configured or os.path.join(default_socket_dir(), SOCKET_NAME)
+
+
+def check_owner(path: str) -> None:
+    """Refuse a socket that neither we nor root own (another user's impostor).
+
+    Raises
+    ------
+    DaemonSocketMissingError : no such file.
+    SocketOwnerError : owned by another user.
+    """
+    try:
+        st = os.stat(path)
+    except FileNotFoundError as exc:
+        raise DaemonSocketMissingError(
+            f"no maglev-rt daemon listening on {path} (no socket file)") from exc
+    except OSError:
+        return  # connect() reports it with its own message
+    me = os.geteuid()
+    if st.st_uid not in (me, 0):
+        raise SocketOwnerError(
+            f"control socket {path} is owned by uid {st.st_uid}, not by you (uid {me}) or "
+            "root: refusing to talk to it (another user's process may be impersonating "
+            "the daemon); use the daemon's own socket (--socket, control.socket_path)")
+
+
 # --------------------------------------------------------------------------- client
 
 
@@ -101,10 +158,13 @@ def request(path: str | Path, message: dict[str, Any], timeout_s: float = 2.0) -
         No complete reply within ``timeout_s``.
     ControlProtocolError
         The connection closed without a reply, or the reply is not a JSON object.
+    SocketOwnerError
+        The socket file belongs to another user (checked before anything is sent).
     ControlSocketError
         Any other failure to connect (permission denied, path too long, ...).
     """
     p = os.fspath(path)
+    check_owner(p)
     data = (json.dumps(message) + "\n").encode("utf-8")
     deadline = time.monotonic() + timeout_s
     with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
@@ -218,7 +278,9 @@ def _ctl_parser() -> argparse.ArgumentParser:
         p.add_argument("--timeout", type=_positive_float, default=d(2.0), metavar="S",
                        help="seconds to wait for the daemon (default 2)")
         p.add_argument("--socket", default=d(None), metavar="PATH",
-                       help="control socket path (default: control.socket_path)")
+                       help="control socket path (default: control.socket_path, else "
+                       "$XDG_RUNTIME_DIR/maglev-rt/ctl.sock, /run/maglev-rt/ctl.sock as root, "
+                       "/tmp/maglev-rt-UID/ctl.sock)")
 
     common = argparse.ArgumentParser(add_help=False)
     options(common, argparse.SUPPRESS)  # the options also after the command
@@ -295,7 +357,7 @@ def ctl_main(argv: list[str], socket_path: str) -> int:
         args = _ctl_parser().parse_args(argv)
     except SystemExit as exc:  # argparse: --help (0) or a usage error (2)
         return EXIT_OK if exc.code in (0, None) else EXIT_USAGE
-    path = args.socket or socket_path
+    path = args.socket or resolve_socket_path(socket_path)
     message: dict[str, Any] = {"cmd": args.command}
     if args.command == "setpoint":
         message["r_v"] = args.value

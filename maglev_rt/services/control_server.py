@@ -17,10 +17,11 @@ client and per wake-up: reads are 4 KiB at a time, a connection with a request p
 or replies unsent is not read further (back-pressure instead of buffering), at most
 ``_BATCH_LINES`` requests are served per connection per round, and all requests share a
 token bucket (``max_requests_per_s``). Other limits: ``max_line_bytes`` per request line
-(longer: error reply, then close), ``max_connections`` at once (the next one gets an error
-reply and is closed), and ``idle_timeout_s``: a connection must complete a request (or
-receive reply bytes) at least that often, so a silent client or one trickling a byte per
-second is closed with an error line.
+(longer: error reply, then close), ``max_connections`` at once (when full, the connection
+idle the longest is closed with an error line to make room; if none is idle the new one
+gets an error reply and is closed), and ``idle_timeout_s``: a connection must complete a
+request (or receive reply bytes) at least that often, so a silent client or one trickling
+a byte per second is closed with an error line.
 
 Start-up and shutdown
 ---------------------
@@ -56,7 +57,12 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-from maglev_rt.services.control_client import ControlSocketError
+from maglev_rt.services.control_client import (
+    ControlSocketError,
+    SocketOwnerError,
+    default_socket_dir,
+    resolve_socket_path,
+)
 from maglev_rt.services.control_protocol import RequestHandler, encode, error_reply
 
 _log = logging.getLogger(__name__)
@@ -128,7 +134,9 @@ class ControlSocketServer:
     Parameters
     ----------
     path : str or Path
-        Socket path (a relative path is relative to the working directory at start).
+        Socket path (a relative path is relative to the working directory at start);
+        ``""``: ``ctl.sock`` in the private directory :func:`ensure_private_dir` makes
+        (:func:`~maglev_rt.services.control_client.default_socket_dir`).
     status_fn : callable
         ``status_fn() -> dict``: a JSON-able snapshot (numpy scalars and arrays, enums and
         non-finite floats are converted; NaN and inf become ``null``).
@@ -138,7 +146,8 @@ class ControlSocketServer:
     stop_fn : callable
         ``stop_fn() -> None``: asks the daemon to stop.
     max_connections : int
-        Simultaneous connections; one more is sent an error line and closed.
+        Simultaneous connections; when full, the longest-idle one is closed to make room
+        (if none is idle, the new one is sent an error line and closed).
     max_line_bytes : int
         Longest request line (without its newline); longer: error reply, then close.
     idle_timeout_s : float
@@ -182,9 +191,8 @@ class ControlSocketServer:
                             ("accept_burst", accept_burst)):
             if not value > 0:
                 raise ValueError(f"{name} must be > 0, got {value!r}")
-        self._path = os.fspath(path)
-        if not self._path:
-            raise ValueError("the control socket path is empty")
+        self._private = not os.fspath(path)  # "" = the default, in a private directory
+        self._path = resolve_socket_path(os.fspath(path))
         self._abspath = os.path.abspath(self._path)
         self._handler = RequestHandler(status_fn, setpoint_fn, stop_fn)
         self._max_conns = max_connections
@@ -206,7 +214,8 @@ class ControlSocketServer:
         self._inode: tuple[int, int] | None = None
         self._closed = False
         self._counters = dict.fromkeys(
-            ("accepted", "rejected", "idle_closed", "too_long", "requests", "error_replies"), 0)
+            ("accepted", "rejected", "evicted", "idle_closed", "too_long", "requests",
+             "error_replies"), 0)
 
     # ------------------------------------------------------------------ public
 
@@ -254,6 +263,8 @@ class ControlSocketServer:
             if self._thread is not None:
                 raise RuntimeError(f"control socket server on {self._path} already started")
             self._abspath = os.path.abspath(self._path)  # for removal, whatever cwd does later
+            if self._private:
+                ensure_private_dir(os.path.dirname(self._abspath))
             with _dir_lock(self._abspath):
                 self._clear_stale()
                 listener = self._bind()
@@ -475,6 +486,8 @@ class ControlSocketServer:
                 return
             sock.setblocking(False)
             if len(self._conns) >= self._max_conns:
+                self._evict_idle()
+            if len(self._conns) >= self._max_conns:
                 self._counters["rejected"] += 1
                 with contextlib.suppress(OSError):
                     sock.send(encode(error_reply(
@@ -486,6 +499,21 @@ class ControlSocketServer:
             self._conns[sock.fileno()] = conn
             self._counters["accepted"] += 1
             self._update_interest(conn)
+
+    def _evict_idle(self) -> None:
+        """The table is full: close the connection idle the longest (nothing pending, no
+        reply unsent), so idle clients cannot lock out a new one."""
+        idle = [c for c in self._conns.values()
+                if not c.has_line() and not c.outbuf and not c.closing]
+        if not idle:
+            return
+        conn = min(idle, key=lambda c: c.last_s)
+        self._counters["evicted"] += 1
+        with contextlib.suppress(OSError):
+            conn.sock.send(encode(error_reply(
+                f"connection limit ({self._max_conns}) reached: closing this connection, "
+                "idle the longest")), _MSG_NOSIGNAL)
+        self._drop(conn)
 
     def _on_event(self, conn: _Conn, mask: int, now_s: float) -> None:
         if mask & selectors.EVENT_WRITE:
@@ -614,6 +642,36 @@ class ControlSocketServer:
                 self._sel.unregister(conn.sock)
             conn.events = 0
         conn.sock.close()
+
+def ensure_private_dir(d: str | None = None) -> str:
+    """Create the default socket's directory with mode 0700 (its parents as needed) and
+    check it: a real directory (not a symlink), owned by us, closed to everyone else.
+
+    Raises
+    ------
+    SocketOwnerError : it belongs to another user or others may enter it (someone may be
+        squatting it: the daemon refuses to start rather than serve from there).
+    ControlSocketError : it cannot be created.
+    """
+    d = d or default_socket_dir()
+    try:
+        os.makedirs(d, mode=0o700, exist_ok=True)
+        st = os.lstat(d)
+    except OSError as exc:
+        raise ControlSocketError(f"cannot create the control socket directory {d}: "
+                                 f"{exc.strerror or exc}") from exc
+    me = os.geteuid()
+    if not stat.S_ISDIR(st.st_mode):
+        raise SocketOwnerError(f"control socket directory {d} is not a directory (a symlink?);"
+                               " refusing it: remove it, or set control.socket_path")
+    if st.st_uid != me or stat.S_IMODE(st.st_mode) & 0o077:
+        raise SocketOwnerError(
+            f"control socket directory {d} is owned by uid {st.st_uid} with mode "
+            f"{stat.S_IMODE(st.st_mode):04o}; it must be yours (uid {me}) and 0700: another "
+            "user may have created it to squat the socket; remove it, or set "
+            "control.socket_path")
+    return d
+
 
 @contextlib.contextmanager
 def _dir_lock(path: str, wait_s: float = 2.0) -> Iterator[None]:
