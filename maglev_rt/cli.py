@@ -69,14 +69,17 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--config", metavar="PATH", help="configuration file (default: "
                    "./config.toml if present, else the built-in defaults)")
     r.add_argument("--device", metavar="URL", help=_DEVICE_HELP)
-    r.add_argument("--duration", type=float, metavar="S", help="stop normally after S seconds")
+    r.add_argument("--duration", metavar="S", help="stop normally after S seconds (a finite "
+                   "number > 0, at most 30 days; default: run until stopped)")
     r.add_argument("--clock", choices=("real", "virtual"), default="real",
                    help="real time, or virtual time as fast as the CPU allows (simulated "
                    "rig only; default: real)")
-    r.add_argument("--stats-json", metavar="PATH", help="write the run summary as JSON")
+    r.add_argument("--stats-json", metavar="PATH", help="write the run summary as JSON "
+                   "(missing directories are created)")
     r.add_argument("--quiet", action="store_true", help="no status line every second")
     rec = r.add_mutually_exclusive_group()
-    rec.add_argument("--record", metavar="PATH.rrd", help="write the Rerun recording here")
+    rec.add_argument("--record", metavar="PATH.rrd", help="write the Rerun recording here "
+                     "(missing directories are created)")
     rec.add_argument("--no-record", action="store_true", help="do not write a recording")
 
     c = sub.add_parser("check-config", help="validate a configuration and print it",
@@ -119,17 +122,47 @@ def _load(path: str | None, device: str | None = None) -> Any:
         return None
 
 
+def _report(problems: list[Any], src: str | None) -> bool:
+    """Print every problem (the config's with its file, the arguments' with ``maglev-rt
+    run``); True when there was any."""
+    for p in problems:
+        where = "maglev-rt run" if p.path.startswith("--") else (src or "<defaults>")
+        print(p.describe(where), file=sys.stderr)
+    return bool(problems)
+
+
 def cmd_check_config(path: str | None, device: str | None = None) -> int:
-    """``check-config``: the effective configuration, or every problem (exit 2)."""
+    """``check-config``: the effective configuration, or every problem (exit 2). The same
+    checks as ``run`` (the configuration, and its paths against the machine)."""
     from maglev_rt.config import format_effective
+    from maglev_rt.config.rules import config_path_problems
 
     src = _config_path(path)
     cfg = _load(src, device)
-    if cfg is None:
+    if cfg is None or _report(config_path_problems(cfg), src):
         return 2
     source = (src or "the defaults") + (f" and --device {device}" if device else "")
     print(format_effective(cfg, source=source))
     return 0
+
+
+def _check_run(args: argparse.Namespace) -> tuple[Any, float | None]:
+    """Everything ``run`` is given, checked before anything opens: ``(cfg, duration_s)``,
+    ``cfg`` None after printing every problem (config file and arguments at once)."""
+    from maglev_rt.config import Config
+    from maglev_rt.config.rules import parse_duration, run_problems
+
+    src = _config_path(args.config)
+    cfg = _load(src, args.device)
+    kw = {"clock": args.clock, "duration": args.duration, "record": args.record,
+          "no_record": args.no_record, "stats_json": args.stats_json}
+    if cfg is None:  # the file's problems are printed; the arguments' follow
+        _report([p for p in run_problems(Config(), **kw)
+                 if p.path.startswith("--") and p.path != "--clock"], src)
+        return None, None
+    if _report(run_problems(cfg, **kw), src):
+        return None, None
+    return cfg, parse_duration(args.duration)[0]
 
 
 class _StatusPrinter(threading.Thread):
@@ -211,12 +244,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         summarise,
     )
 
-    src = _config_path(args.config)
-    cfg = _load(src, args.device)
+    cfg, duration_s = _check_run(args)
     if cfg is None:
-        return EXIT_USAGE
-    if args.duration is not None and not args.duration > 0:
-        print(f"--duration {args.duration}: must be > 0", file=sys.stderr)
         return EXIT_USAGE
     real = args.clock == "real"
     server = None
@@ -257,7 +286,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             server.close()
         return EXIT_USAGE
     try:
-        session = build_session(cfg, args.clock, args.duration)
+        session = build_session(cfg, args.clock, duration_s)
     except (DeviceStartError, ValueError) as e:
         print(f"maglev-rt: {e}", file=sys.stderr)
         if telemetry is not None:
@@ -289,7 +318,7 @@ def cmd_run(args: argparse.Namespace) -> int:
               + (f"{telemetry.live_url} (rerun {telemetry.live_url}, or maglev-rt view)"
                  if telemetry.live_url else "off"), flush=True)
     print(f"maglev-rt: running {cfg.hal.backend} rig, {args.clock} clock, period "
-          f"{lp.period_s * 1e3:g} ms" + (f", {args.duration:g} s" if args.duration else "")
+          f"{lp.period_s * 1e3:g} ms" + (f", {duration_s:g} s" if duration_s else "")
           + (f"; control socket {server.path}" if server else ""), flush=True)
     tel_summary = None
     try:
@@ -334,7 +363,12 @@ def cmd_run(args: argparse.Namespace) -> int:
           f"fallbacks {sum(summary['fallbacks'].values())}; rms tracking error "
           + (f"{rms * 1e3:.2f} mV" if rms is not None else "n/a"), flush=True)
     if args.stats_json:
-        Path(args.stats_json).write_text(json.dumps(summary, indent=2) + "\n")
+        out = Path(args.stats_json)
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(json.dumps(summary, indent=2) + "\n")
+        except OSError as e:  # checked before the run; the disk may still fill up
+            print(f"maglev-rt: --stats-json {out}: {e.strerror or e}", file=sys.stderr)
     return session.exit_code
 
 

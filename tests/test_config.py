@@ -171,8 +171,8 @@ BAD = [
     ("zero slew", "[rig]\nslew_v_per_s = 0\n", "rig.slew_v_per_s", "must be > 0"),
     ("port out of range", "[telemetry]\ngrpc_port = 70000\n", "telemetry.grpc_port",
      "must be >= 1 and <= 65535"),
-    ("M > N", "[controller]\ncontrol_horizon = 30\n", "controller.control_horizon",
-     "must be <= controller.prediction_horizon (20)"),
+    ("M > N", "[controller]\ncontrol_horizon = 10\nprediction_horizon = 8\n", "controller.control_horizon",
+     "must be <= controller.prediction_horizon (8)"),
     ("N < 1", "[controller]\nprediction_horizon = 0\n", "controller.prediction_horizon",
      "must be >= 1"),
     ("inverted u limits", "[rig]\nu_min_v = 6\n", "rig.u_min_v", "must be < rig.u_max_v (5.0)"),
@@ -277,15 +277,15 @@ def test_bad_config_gives_its_precise_message(case: str, text: str, path: str,
 
 
 def test_line_format_is_source_path_value_message() -> None:
-    assert lines_of("[controller]\ncontrol_horizon = 30\n") == [
-        "config.toml: controller.control_horizon = 30: must be <= controller.prediction_horizon"
-        " (20)"]
+    assert lines_of("[controller]\ncontrol_horizon = 12\nprediction_horizon = 10\n") == [
+        "config.toml: controller.control_horizon = 12: must be <= controller.prediction_horizon"
+        " (10)"]
     assert lines_of("[hal]\nbackend = \"usb\"\n") == [
         'config.toml: hal.backend = "usb": must be one of "sim", "serial", "can", "daq"']
-    probs = problems_of("[controller]\ncontrol_horizon = 30\n")
+    probs = problems_of("[controller]\ncontrol_horizon = 12\nprediction_horizon = 10\n")
     assert probs[0] == ConfigProblem(
-        "controller.control_horizon", 30, "<= controller.prediction_horizon (20)",
-        "must be <= controller.prediction_horizon (20)")
+        "controller.control_horizon", 12, "<= controller.prediction_horizon (10)",
+        "must be <= controller.prediction_horizon (10)")
 
 
 def test_toml_syntax_error_has_line_and_column(tmp_path: Path) -> None:
@@ -320,7 +320,8 @@ def test_every_problem_is_reported_at_once(tmp_path: Path) -> None:
     f.write_text("""
         [controller]
         horizn = 20
-        control_horizon = 30
+        control_horizon = 12
+        prediction_horizon = 10
         solver = "osqp"
         rho = -1
         [hal]

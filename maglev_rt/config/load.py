@@ -346,12 +346,16 @@ def load_config(path: str | Path | None = None,
     source = str(path)
     try:
         text = Path(path).read_bytes().decode("utf-8")
+        text = text.removeprefix("\ufeff")  # a UTF-8 byte-order mark (Windows editors)
     except OSError as e:
         raise ConfigError([_problem("", source, "a readable file",
                                     f"cannot read the file: {e.strerror or e}")], source) from e
     except UnicodeDecodeError as e:
         raise ConfigError([_problem("", source, "UTF-8 text",
                                     f"not UTF-8 text (byte {e.start})")], source) from e
+    except ValueError as e:  # a NUL byte in the path
+        raise ConfigError([_problem("", source, "a path without NUL bytes",
+                                    "the file name contains a NUL byte")], source) from e
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:

@@ -10,6 +10,8 @@ mistake gives one message. A key that constrains another key adds one rule here.
 from __future__ import annotations
 
 import math
+import os
+import tempfile
 from collections.abc import Callable, Iterator
 
 from maglev_rt.config.schema import Config, ConfigProblem, _problem, _show
@@ -385,3 +387,94 @@ def resolved_clock_source(c: Config) -> str:
     if c.loop.clock_source == "auto":
         return "rig" if c.hal.backend in RIG_CLOCK_BACKENDS else "host"
     return c.loop.clock_source
+
+
+# --------------------------------------------------------------------------- before a run
+# What the configuration's paths and `maglev-rt run`'s arguments need from the machine,
+# checked by `check-config` and `run` alike before anything is opened or created.
+
+#: Longest ``--duration`` accepted, s (30 days); a run without a duration has no limit.
+MAX_DURATION_S = 30 * 86400.0
+
+
+def _dir_problem(d: str) -> str | None:
+    """Why files cannot be created in directory ``d`` (missing directories are created
+    with their parents, so the first existing ancestor must be a directory that takes a
+    new entry: probed by creating and removing an empty directory there, which also
+    catches read-only and pseudo file systems); ``None`` when they can."""
+    if "\0" in d:
+        return "a path without NUL bytes"
+    p = os.path.abspath(d or ".")
+    while not os.path.lexists(p):
+        p = os.path.dirname(p)
+    if not os.path.isdir(p):
+        return f"a path whose directories can be created ({p} is not a directory)"
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".maglev-rt-probe-", dir=p))
+    except OSError as e:
+        return f"a path whose directories can be created ({p}: {e.strerror or e})"
+    return None
+
+
+def _file_problem(path: str) -> str | None:
+    """Why ``path`` cannot be written as a file (its directory is created when missing)."""
+    if "\0" in path:
+        return "a path without NUL bytes"
+    if not path.strip():
+        return "a file path"
+    if os.path.isdir(path):
+        return "a file path, not a directory"
+    if os.path.lexists(path) and not os.access(path, os.W_OK):
+        return "a writable file"
+    return _dir_problem(os.path.dirname(os.path.abspath(path)))
+
+
+def config_path_problems(cfg: Config, record_dir: bool = True) -> list[ConfigProblem]:
+    """The configuration's paths against the machine: the control socket's directory must
+    exist, the recordings' directory must be creatable (when a recording is written)."""
+    out: list[ConfigProblem] = []
+    sp = cfg.control.socket_path
+    if sp:
+        parent = os.path.dirname(os.path.abspath(sp))
+        if not os.path.isdir(parent):
+            out.append(_problem("control.socket_path", sp, "a path in an existing directory",
+                                f"must be in an existing directory ({parent} is not one)"))
+    t = cfg.telemetry
+    if record_dir and t.enabled and t.record:
+        why = _dir_problem(t.record_dir)
+        if why:
+            out.append(_problem("telemetry.record_dir", t.record_dir, why))
+    return out
+
+
+def parse_duration(text: str | None) -> tuple[float | None, str | None]:
+    """``--duration``: a finite number > 0 and <= :data:`MAX_DURATION_S`; ``(value, why)``."""
+    if text is None:
+        return None, None
+    try:
+        v = float(text)
+    except ValueError:
+        return None, "a number of seconds"
+    if not math.isfinite(v) or not 0 < v <= MAX_DURATION_S:
+        return None, (f"a finite number of seconds > 0 and <= {MAX_DURATION_S:g} (30 days; "
+                      "leave --duration out to run until stopped)")
+    return v, None
+
+
+def run_problems(cfg: Config, *, clock: str = "real", duration: str | None = None,
+                 record: str | None = None, no_record: bool = False,
+                 stats_json: str | None = None) -> list[ConfigProblem]:
+    """Every problem of ``maglev-rt run``'s arguments with this configuration (paths are
+    ``--duration`` etc.), and of the configuration's paths (:func:`config_path_problems`)."""
+    out = config_path_problems(cfg, record_dir=record is None and not no_record)
+    if parse_duration(duration)[1]:
+        out.append(_problem("--duration", duration, str(parse_duration(duration)[1])))
+    if clock == "virtual" and cfg.hal.backend != "sim":
+        out.append(_problem("--clock", clock, "real with a real rig",
+                            "virtual needs the simulated rig (hal.backend = \"sim\"); the"
+                            f" configured backend is {cfg.hal.backend!r}"))
+    for flag, path in (("--record", record), ("--stats-json", stats_json)):
+        why = None if path is None else _file_problem(path)
+        if why:
+            out.append(_problem(flag, path, why))
+    return out

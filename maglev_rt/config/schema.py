@@ -35,6 +35,15 @@ from maglev_rt.control.plant import MODEL_CHOICES, PlantParams
 #: HAL backend names (``hal.backend``); each has its options table ``[hal.<name>]``.
 BACKENDS = ("sim", "serial", "can", "daq")
 
+#: Longest prediction horizon N accepted, samples. The condensed matrices stay small
+#: (N x M), and at N = 200, M = 4 a cold solve capped at 30 iterations takes ~1.5 ms on
+#: the 2-core reference VM: inside the default QP budget (40 % of 5 ms). Beyond, the QP no
+#: longer fits the period (N = 500, M = 50: ~23 ms) and N = 100000 would need 74.5 GiB.
+MAX_PREDICTION_HORIZON = 200
+#: Longest control horizon M accepted, samples (N = 200, M = 20: ~0.34 ms per interior-point
+#: iteration, so a warm solve of a few iterations still fits the period; M = 50: ~5 ms cold).
+MAX_CONTROL_HORIZON = 20
+
 _SPEC = "maglev_rt.config"  # field-metadata key of a KeySpec (value unchanged by the split)
 _SUN_PATH_MAX = 107  # AF_UNIX sun_path holds 108 bytes including the terminating NUL
 
@@ -356,8 +365,11 @@ class ControllerConfig:
                            " model: the reference (switches once per setpoint change, no"
                            " chattering on noise), or the measured gap (switches through the"
                            " transient).", choices=("reference", "measured"))
-    prediction_horizon: int = key(20, "Prediction horizon N, samples.", ge=1)
-    control_horizon: int = key(4, "Control horizon M, samples (<= N; no moves after M).", ge=1)
+    prediction_horizon: int = key(20, "Prediction horizon N, samples (longer than 200 does"
+                                  " not solve within a period).", ge=1,
+                                  le=MAX_PREDICTION_HORIZON)
+    control_horizon: int = key(4, "Control horizon M, samples (<= N; no moves after M).",
+                               ge=1, le=MAX_CONTROL_HORIZON)
     rho: float = key(1.0, "Weight rho of the squared moves du^2 against the squared tracking"
                      " error in the cost, dimensionless.", gt=0)
     eta: float = key(0.0, "Weight eta of the integrated tracking error (integral action,"
