@@ -417,7 +417,7 @@ def test_config_to_toml_and_dict_agree() -> None:
 
 @settings(max_examples=60, deadline=None)
 @given(
-    path=st.text(min_size=1, max_size=40).filter(lambda s: s.strip() != "" and "\\0" not in s),
+    path=st.text(min_size=1, max_size=40).filter(lambda s: s.strip() != "" and "\x00" not in s),
     m_kg=st.floats(min_value=0.01, max_value=0.03),
     seed=st.integers(min_value=0, max_value=2**63 - 1),
     cpus=st.lists(st.integers(min_value=0, max_value=255), unique=True, max_size=4),
