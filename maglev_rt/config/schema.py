@@ -573,6 +573,10 @@ class TelemetryConfig:
                            " rerun+http://127.0.0.1:9876/proxy (\"\": none).", check=_rerun_url)
     ring_capacity: int = key(4096, "Rows of the telemetry ring (one row per cycle).", ge=1)
     drain_interval_s: float = key(0.05, "How often the writer thread drains the ring, s.", gt=0)
+    writer_start_timeout_s: float = key(60.0, "Longest wait for the telemetry writer process"
+                                        " to set up, s (before the device opens); a writer not"
+                                        " ready by then is a warning: the run goes on without"
+                                        " telemetry, every row counted as dropped.", gt=0)
 
 
 @dataclass(frozen=True, slots=True)

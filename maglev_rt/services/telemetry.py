@@ -328,9 +328,9 @@ class Telemetry:
     drain_interval_s : drain period, s (default ``telemetry.drain_interval_s``).
     recording_id : Rerun recording id (default: a fresh UUID).
     mode : ``"process"`` or ``"thread"`` (where the Rerun calls run; see the module doc).
-    start_timeout_s : how long the drain thread waits for the writer to be ready, s (the
-        loop runs meanwhile; a writer that is not ready by then is a warning, and every
-        row is counted as dropped).
+    start_timeout_s : how long :meth:`open` waits for the writer to be ready, s (default
+        ``telemetry.writer_start_timeout_s``; a writer that is not ready by then is a
+        warning, and every row is counted as dropped).
 
     Attributes
     ----------
@@ -351,7 +351,7 @@ class Telemetry:
                  grpc: bool | None = None, grpc_port: int | None = None,
                  connect_url: str | None = None, ring_capacity: int | None = None,
                  drain_interval_s: float | None = None, recording_id: str | None = None,
-                 mode: str = "process", start_timeout_s: float = 60.0) -> None:
+                 mode: str = "process", start_timeout_s: float | None = None) -> None:
         if mode not in MODES:
             raise ValueError(f"mode={mode!r}: expected one of {MODES}")
         self.cfg = session.cfg if cfg is None else cfg
@@ -380,7 +380,8 @@ class Telemetry:
                                  else drain_interval_s)
         self.recording_id = recording_id or uuid.uuid4().hex
         self.mode = mode
-        self.start_timeout_s = start_timeout_s
+        self.start_timeout_s = (tc.writer_start_timeout_s if start_timeout_s is None
+                                else start_timeout_s)
         self.sent_rows = 0
         self.dropped_rows = 0
         self.lost_rows = 0

@@ -77,6 +77,12 @@ from numpy.typing import NDArray
 
 APPLICATION_ID = "maglev_rt"
 
+#: Longest wait for the recording's bytes to reach the file after a batch, s. Rerun's file
+#: writer, meeting a full disk, either says so at once or makes the flush wait out its
+#: timeout (and a later ``disconnect`` hang): so the wait is short, and after a failure the
+#: writer never disconnects the stream (the child process simply exits).
+FLUSH_TIMEOUT_S = 2.0
+
 #: Memory the live gRPC server keeps for viewers that join late (oldest dropped first).
 GRPC_MEMORY_LIMIT = "512MiB"
 
@@ -327,7 +333,7 @@ class RerunWriter:
             self.rows_lost += n
             return
         try:
-            self.rec.flush(timeout_sec=30.0)
+            self.rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
             self._good_size = os.path.getsize(path)
             self.rows_recorded = self.rows_sent
             return
@@ -386,16 +392,19 @@ class RerunWriter:
 
     def close(self, timeout_s: float = 30.0) -> None:
         """Flush and close every sink (the ``.rrd`` gets its footer; the server stops)."""
+        if not self._file_ok:  # see FLUSH_TIMEOUT_S: flushing or disconnecting may hang
+            return
         try:
             self.rec.flush(timeout_sec=timeout_s)
         except Exception as e:
-            if self._file_ok:
-                self.errors += 1
-                self.last_error = f"flush: {e}"
+            self.errors += 1
+            self.last_error = f"flush: {e}"
         self.rec.disconnect()
-        if not self._file_ok and self.spec.record_path is not None:
-            with contextlib.suppress(OSError):  # a footer attempt may have added bytes
-                os.truncate(self.spec.record_path, self._good_size)
+
+    @property
+    def file_failed(self) -> bool:
+        """A recording write failed (the stream must not be disconnected: it may hang)."""
+        return self.spec.record_path is not None and not self._file_ok
 
 
     def log_model(self, doc: str, matrices: dict[str, NDArray]) -> None:
@@ -562,6 +571,9 @@ def child_main(argv: list[str] | None = None) -> int:
     w.close(timeout_s)
     with contextlib.suppress(OSError):
         write_frame(out, w.report("closed"))
+    if w.file_failed:  # Rerun's shutdown would try to flush the dead file sink, and hang
+        sys.stderr.flush()
+        os._exit(0)
     return 0
 
 

@@ -1,0 +1,193 @@
+"""Telemetry that cannot hurt, and a daemon whose processes ignore the working directory.
+
+Each fault is injected for real: a writer process that never answers, a file system that
+fills up mid-run (a 512 KiB tmpfs), stdlib-named modules in the working directory.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import shutil
+import subprocess
+import sys
+import tempfile
+import warnings
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+import maglev_rt.services.telemetry as telemetry
+from maglev_rt.cli import main
+from maglev_rt.config import Config
+from maglev_rt.runtime.session import build_session
+
+EXE = Path(sys.executable).with_name("maglev-rt")
+
+
+@pytest.fixture
+def work() -> Iterator[Path]:
+    d = Path(tempfile.mkdtemp(prefix="mrt-tf-", dir="/tmp"))
+    yield d
+    shutil.rmtree(d, ignore_errors=True)
+
+
+def _cfg(work: Path, extra: str = "") -> Path:
+    p = work / "cfg.toml"
+    p.write_text(f'[control]\nsocket_path = "{work / "ctl.sock"}"\n'
+                 f'[telemetry]\nrecord_dir = "{work / "runs"}"\ngrpc = false\n{extra}')
+    return p
+
+
+def _cycles_in(path: Path) -> np.ndarray:
+    from rerun.chunk import RrdReader
+
+    out = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a file cut back after a write error has no footer
+        r = RrdReader(str(path))
+        for ch in r.stream(store=r.recordings()[0]).filter(content="/plot/y",
+                                                           has_timeline="cycle"):
+            out.append(ch.to_record_batch().column("cycle").to_numpy())
+    return np.sort(np.concatenate(out)) if out else np.zeros(0, np.int64)
+
+
+def test_writer_that_does_not_start_is_a_warning_and_counted_loss(
+        work: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
+    """The writer process starts but never answers (a real child that sleeps): after
+    ``writer_start_timeout_s`` the daemon warns, opens the device, runs normally (exit 0)
+    and counts every row as dropped."""
+    monkeypatch.setattr(telemetry, "_CHILD_BOOT", "import time; time.sleep(600)")
+    opened: list[str] = []
+    import maglev_rt.runtime.session as session_mod
+
+    real_build = session_mod.build_session
+
+    def build(*a: Any, **k: Any) -> Any:
+        opened.append(capsys.readouterr().err)  # what was printed before the device opened
+        return real_build(*a, **k)
+
+    monkeypatch.setattr(session_mod, "build_session", build)
+    cfg = _cfg(work, "writer_start_timeout_s = 1.0\n")
+    stats = work / "s.json"
+    rc = main(["run", "--config", str(cfg), "--duration", "1", "--quiet",
+               "--stats-json", str(stats)])
+    assert rc == 0
+    assert "telemetry writer process did not start" in opened[0]  # warned before the device
+    summ = json.loads(stats.read_text())
+    tel = summ["telemetry"]
+    assert tel["sent_rows"] == 0 and tel["dropped_rows"] == summ["cycles"] > 150, tel
+    assert "did not start" in tel["last_error"]
+    assert summ["final_state"] == "safe" and summ["faults"] == []
+
+
+@pytest.fixture
+def tiny_fs() -> Iterator[Path]:
+    d = Path(tempfile.mkdtemp(prefix="mrt-full-", dir="/tmp"))
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=512k", "tmpfs", str(d)],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        d.rmdir()
+        pytest.skip(f"cannot mount a tmpfs to fill up (needs root): {r.stderr.strip()}")
+    try:
+        yield d
+    finally:
+        subprocess.run(["umount", str(d)], check=False)
+        with contextlib.suppress(OSError):
+            d.rmdir()
+
+
+def test_disk_full_mid_run_counts_lost_rows_and_the_file_stays_readable(
+        work: Path, tiny_fs: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The recording's file system fills up mid-run: the run goes on (exit 0), the rows
+    that missed the file are counted as lost in the summary (and announced), and the file
+    is cut back to its last complete write: it reads back, every row in it intact."""
+    rec, stats = tiny_fs / "run.rrd", work / "s.json"
+    rc = main(["run", "--config", str(_cfg(work)), "--clock", "virtual", "--duration", "30",
+               "--record", str(rec), "--stats-json", str(stats)])
+    out = capsys.readouterr()
+    assert rc == 0, out.err
+    summ = json.loads(stats.read_text())
+    tel = summ["telemetry"]
+    assert tel["lost_rows"] > 0 and tel["dropped_rows"] == 0, tel
+    assert tel["sent_rows"] == summ["cycles"]
+    assert tel["recorded_rows"] + tel["lost_rows"] == tel["sent_rows"], tel
+    assert "no space left" in tel["last_error"]
+    assert "lost to a write error" in out.out and "no space left" in out.err
+    cycles = _cycles_in(rec)
+    assert 0 < len(cycles) == tel["recorded_rows"], (len(cycles), tel)
+    np.testing.assert_array_equal(cycles, np.arange(len(cycles)))
+
+
+def test_disk_full_is_reported_in_events(tiny_fs: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The same write error, seen from the Rerun side: a ``[telemetry]`` error line goes to
+    ``/events`` (the live view still shows it when the file cannot take it)."""
+    import rerun as rr
+
+    texts: list[str] = []
+    real = rr.TextLog.columns
+
+    def spy(**kw: Any) -> Any:
+        texts.extend(kw.get("text", []))
+        return real(**kw)
+
+    monkeypatch.setattr(rr.TextLog, "columns", spy)
+    s = build_session(Config(), "virtual", 30.0)
+    tel = telemetry.Telemetry(s, record_path=tiny_fs / "t.rrd", grpc=False,
+                              mode="thread").start()
+    s.run()
+    summ = tel.close()
+    assert summ["lost_rows"] > 0 and summ["errors"] >= 1
+    assert any("[telemetry] recording" in t and "no space left" in t for t in texts), texts
+
+
+def test_virtual_run_records_every_cycle(work: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Virtual time: the loop waits for the writer (and a small ring makes it wait often),
+    so the recording holds every cycle and nothing is dropped."""
+    rec, stats = work / "v.rrd", work / "s.json"
+    rc = main(["run", "--config", str(_cfg(work, "ring_capacity = 512\n")), "--clock",
+               "virtual", "--duration", "60", "--record", str(rec), "--stats-json", str(stats)])
+    assert rc == 0, capsys.readouterr().err
+    summ = json.loads(stats.read_text())
+    tel = summ["telemetry"]
+    assert tel["dropped_rows"] == 0 and tel["lost_rows"] == 0, tel
+    assert tel["sent_rows"] == tel["recorded_rows"] == summ["cycles"] > 12_000
+    np.testing.assert_array_equal(_cycles_in(rec), np.arange(summ["cycles"]))
+
+
+STDLIB_SHADOWS = ("bisect", "pickle", "struct", "select", "random", "json", "socket",
+                  "threading", "typing", "numbers", "signal", "rerun", "numpy")
+
+
+def test_shadowing_stdlib_module_in_cwd_is_never_imported(work: Path) -> None:
+    """``bisect.py`` and friends in the working directory of ``maglev-rt run``: each would
+    leave a marker and fail loudly if any process of the daemon imported it."""
+    for name in STDLIB_SHADOWS:
+        (work / f"{name}.py").write_text(
+            "import pathlib\n"
+            f"pathlib.Path(__file__).with_suffix('.imported').write_text('{name}')\n"
+            f"raise SystemExit('shadowing module {name} imported')\n")
+    cfg = _cfg(work)
+    r = subprocess.run([str(EXE), "run", "--config", str(cfg), "--clock", "virtual",
+                        "--duration", "5", "--record", str(work / "r.rrd"), "--stats-json",
+                        str(work / "s.json")],
+                       cwd=work, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert not list(work.glob("*.imported")), r.stderr
+    tel = json.loads((work / "s.json").read_text())["telemetry"]
+    assert tel["sent_rows"] > 1000 and tel["dropped_rows"] == 0, tel
+    c = subprocess.run([str(EXE), "ctl", "--config", str(cfg), "status"], cwd=work,
+                       capture_output=True, text=True, timeout=60)
+    assert c.returncode == 3 and "no maglev-rt daemon" in c.stderr, c.stderr
+    assert not list(work.glob("*.imported"))
+
+
+def test_writer_child_command_is_isolated() -> None:
+    cmd = telemetry.child_command(telemetry._CHILD_BOOT, "--reply-fd", "3")
+    assert cmd[:3] == [sys.executable, "-I", "-c"]
+    code = "import sys; print(sys.path[0] == '', sys.flags.isolated, sys.flags.no_user_site)"
+    probe = subprocess.run([*cmd[:2], "-c", code], capture_output=True, text=True, cwd="/tmp")
+    assert probe.stdout.split() == ["False", "1", "1"]
