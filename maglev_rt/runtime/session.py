@@ -13,6 +13,8 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from hal.base import Device, HalError, Sample
 from maglev_rt.config import Config
 from maglev_rt.config.rules import resolved_clock_source
