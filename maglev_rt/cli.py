@@ -313,7 +313,10 @@ def cmd_run(args: argparse.Namespace) -> int:
                              lp.cpu_affinity, lp.mlockall, lp.gc_freeze, lp.switch_interval_s)
         for w in rep.warnings:
             print(f"maglev-rt: warning: {w}", file=sys.stderr)
-    if telemetry is not None:
+    if telemetry is not None and telemetry.writer_failed:
+        print("maglev-rt: telemetry: off (the writer did not start; rows counted as dropped)",
+              flush=True)
+    elif telemetry is not None:
         print(f"maglev-rt: telemetry: recording {telemetry.record_path or 'off'}; live view "
               + (f"{telemetry.live_url} (rerun {telemetry.live_url}, or maglev-rt view)"
                  if telemetry.live_url else "off"), flush=True)

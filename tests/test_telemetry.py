@@ -401,7 +401,7 @@ def test_backpressure_stopped_writer_process_loop_keeps_period(tmp_path: Path) -
     """The writer process is frozen (SIGSTOP): the pipe fills, the drain thread blocks in
     ``os.write``, rows age out of the ring and are counted; the 200 Hz loop keeps its
     period. After SIGCONT the rest arrives intact."""
-    s = build_session(Config(), "real", 2.0)
+    s = build_session(Config(), "real", 4.0)  # ~800 rows: more than the pipe holds
     tel = Telemetry(s, record_path=tmp_path / "bp.rrd", grpc=False, ring_capacity=50).start()
     assert tel.writer_pid is not None and tel.writer_pid != os.getpid()
     os.kill(tel.writer_pid, signal.SIGSTOP)

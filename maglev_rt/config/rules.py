@@ -5,6 +5,10 @@ A rule is a small function of the whole :class:`~maglev_rt.config.schema.Config`
 keys it reads. :func:`_cross_checks` (called by :func:`maglev_rt.config.parse_config`) runs
 the rules in registration order, each only when every key it reads was itself valid, so one
 mistake gives one message. A key that constrains another key adds one rule here.
+
+The module is one piece (over 450 lines) because it is the single validation that
+``check-config`` and ``run`` share: the cross-key rules and, at the end, what a run's paths
+and arguments need from the machine, checked before anything opens.
 """
 
 from __future__ import annotations

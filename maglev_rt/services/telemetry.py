@@ -7,15 +7,30 @@ incrementing ``count``. A drain thread (:class:`Telemetry`) wakes every
 published). Only the last ``telemetry.ring_capacity`` rows count as
 "in the ring": rows that left it unsent (writer stalled, viewer or pipe too slow) are
 dropped and counted (:attr:`Telemetry.dropped_rows`, ``/events``,
-``/telemetry/dropped_rows``); the loop is never slowed or blocked. A row overwritten in the
-statistics ring while it was being copied is detected afterwards (a seqlock-style re-read of
-``count``) and counted as dropped, never sent torn.
+``/telemetry/dropped_rows``); on the real clock the loop is never slowed or blocked. In
+virtual time there is no real time to protect: telemetry is a registered reader of the ring
+(:meth:`~maglev_rt.runtime.stats.CycleStats.add_reader`) and the loop waits for it instead,
+so nothing is dropped. A row overwritten in the statistics ring while it was being copied
+is detected afterwards (a seqlock-style re-read of ``count``) and counted as dropped, never
+sent torn.
+
+Start-up and loss
+-----------------
+:meth:`Telemetry.open` runs before the device is opened: it spawns the writer (isolated,
+``python -I``, see :func:`child_command`), sends it the sinks and waits for its ``ready``
+(the child sets up at normal priority and lowers itself to ``SCHED_IDLE`` only then) for at
+most ``telemetry.writer_start_timeout_s``; a writer that is not ready is a warning and the
+run goes on, every row counted as dropped. :meth:`Telemetry.attach` then sends the session's
+model and starts the drain thread. A recording write that fails (disk full) is reported by
+the writer at once: ``lost_rows``, a warning, an ``/events`` line; see
+:class:`~maglev_rt.services.telemetry_writer.RerunWriter`.
 
 Where the Rerun calls run (``mode``)
 -----------------------------------
 ``"process"`` (default): the drain thread copies the rows into one array, pickles it and
 writes it to a pipe (~20 us of GIL per drain at 200 Hz); a child process
-(:func:`maglev_rt.services.telemetry_writer.child_main`, under ``SCHED_IDLE``) owns the Rerun
+(:func:`maglev_rt.services.telemetry_writer.child_main`, under ``SCHED_IDLE`` once set up on
+the real clock) owns the Rerun
 recording stream and sinks and makes the ``rr.send_columns`` calls. When the child or a
 sink is slow, the pipe fills, the drain thread blocks in ``os.write`` (the GIL is released)
 and rows age out of the ring (dropped, counted).
@@ -39,9 +54,15 @@ thread     138 / 288           2.5 / 2445 / 5176
 
 In virtual time (``--clock virtual --duration 100 --repeats 5``, the loop flat out, ~100x
 more rows per second than at 200 Hz): compute p50/p99 39.2/91.3 us off, 39.1/92.7 process,
-38.2/116.9 thread; wall time per cycle 45.2, 45.8, 53.0 us.
+38.2/116.9 thread; wall time per cycle 45.2, 45.8, 53.0 us. These virtual-time figures
+were measured before the loop waited for the writer (rows were dropped instead); with the
+wait, a virtual run with telemetry goes at the writer's pace when it is the slower one.
 
 Sinks, entity paths, the blueprint: :mod:`maglev_rt.services.telemetry_writer`.
+
+The module is one piece (over 450 lines) because the drain thread, its two transports and
+the loss accounting share one set of counters (``sent + dropped == cycles``, ``recorded +
+lost == sent``) whose invariant would be spread over several files if split.
 
 One piece (over 450 lines): the drain thread, its two transports and the loss accounting
 share one ring cursor and one set of counters.
@@ -450,6 +471,11 @@ class Telemetry:
         self._thread = threading.Thread(target=self._run, name="maglev-telemetry", daemon=True)
         self._thread.start()
         return self
+
+    @property
+    def writer_failed(self) -> bool:
+        """The writer did not start, or died: rows are being counted as dropped."""
+        return self._dead
 
     def abandon(self) -> None:
         """The run did not start (the device failed): stop the writer, remove the file."""

@@ -1,5 +1,8 @@
 """The Rerun side of telemetry: entity paths, default blueprint, the writer of rows.
 
+One piece (over 450 lines): it is everything the writer child process imports, so the
+child starts with one module besides Rerun and numpy.
+
 :class:`RerunWriter` owns one :class:`rerun.RecordingStream` (application id ``maglev_rt``,
 one recording id per run) and its sinks; it turns batches of ring rows into
 ``rr.send_columns`` calls (one per entity). It runs either in a child process
