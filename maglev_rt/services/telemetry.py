@@ -308,6 +308,7 @@ class _ProcessTransport:
         write_frame(self._fd, msg)
 
     def close(self, timeout_s: float) -> tuple[Any, ...]:
+        restore_priority(self.pid)  # the loop is over: let the writer finish at full speed
         try:
             self.send(("close", timeout_s))
             msg = self._wait_reply(time.monotonic() + timeout_s + 5.0, ("closed",))
@@ -329,8 +330,18 @@ class _ProcessTransport:
 
     def kill(self) -> None:
         if self.proc.poll() is None:
+            restore_priority(self.pid)  # a SCHED_IDLE process on a busy machine dies slowly
             self.proc.kill()
-            self.proc.wait(5.0)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self.proc.wait(30.0)
+
+
+def restore_priority(pid: int) -> None:
+    """Put the writer back under the normal scheduler (best effort): after the loop there is
+    no real time to protect, and under ``SCHED_IDLE`` on a busy machine it would get no CPU
+    to flush, close or even die."""
+    with contextlib.suppress(OSError, AttributeError):
+        os.sched_setscheduler(pid, os.SCHED_OTHER, os.sched_param(0))
 
 
 class Telemetry:
