@@ -337,7 +337,7 @@ def summarise(s: Session) -> dict[str, Any]:
         "summary_lost_rows": acc.lost_rows,
         "clock": "virtual" if s.clock.virtual else "real",
         "clock_source": "rig" if isinstance(s.clock, RigClock) else "host",
-        "sample_to_command_us": percentiles(st.retained("sample_to_command_us")),
+        "sample_to_command_us": acc.percentiles("sample_to_command_us"),
         "wall_s": s.wall_s,
         "device": s.device.counters(),
         **({"rig_clock": {"synced_cycles": s.clock.synced, "missed_samples": s.clock.missed,

@@ -223,7 +223,8 @@ class RunSummary:
         self.err_sq = 0.0
         self.err_n = 0
         self.lost_rows = 0
-        self.hist = {k: LogHistogram() for k in ("lateness_us", "compute_us", "qp_us")}
+        self.hist = {k: LogHistogram() for k in ("lateness_us", "compute_us", "qp_us",
+                                                 "sample_to_command_us")}
         self._running = running_state
         self._fallback = fallback_path
         self._interval_s = interval_s
@@ -240,7 +241,8 @@ class RunSummary:
             self.lost_rows += lo - r.next_row
             if n > lo:
                 c = {k: st.rows(k, lo, n) for k in ("qp_path", "miss", "state", "y_v", "r_v",
-                                                     "lateness_us", "compute_us", "qp_us")}
+                                                     "lateness_us", "compute_us", "qp_us",
+                                                     "sample_to_command_us")}
                 path = c["qp_path"]
                 ok = path >= 0
                 self.paths += np.bincount(path[ok], minlength=self.paths.size)[:self.paths.size]
@@ -253,11 +255,13 @@ class RunSummary:
                 self.err_n += int(err.size)
                 self.hist["lateness_us"].add(c["lateness_us"])
                 self.hist["compute_us"].add(c["compute_us"])
+                self.hist["sample_to_command_us"].add(c["sample_to_command_us"])
                 self.hist["qp_us"].add(c["qp_us"][ok])
             st.advance(r, n)
 
     def percentiles(self, name: str) -> dict[str, float]:
-        """p50/p99/max of ``lateness_us``, ``compute_us`` or ``qp_us`` over the whole run."""
+        """p50/p99/max of ``lateness_us``, ``compute_us``, ``qp_us`` or
+        ``sample_to_command_us`` over the whole run."""
         st = self.stats
         if st.count <= st.capacity:  # everything still in the ring: exact
             v = st.retained(name)
