@@ -72,18 +72,21 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--config", metavar="PATH", help="configuration file (default: "
                    "./config.toml if present, else the built-in defaults)")
     r.add_argument("--device", metavar="URL", help=_DEVICE_HELP)
-    r.add_argument("--duration", type=float, metavar="S", help="stop normally after S seconds")
+    r.add_argument("--duration", metavar="S", help="stop normally after S seconds (a finite "
+                   "number > 0, at most 30 days; default: run until stopped)")
     r.add_argument("--clock", choices=("real", "virtual"), default="real",
                    help="real time, or virtual time as fast as the CPU allows (simulated "
                    "rig only; default: real)")
-    r.add_argument("--stats-json", metavar="PATH", help="write the run summary as JSON")
+    r.add_argument("--stats-json", metavar="PATH", help="write the run summary as JSON "
+                   "(missing directories are created)")
     r.add_argument("--quiet", action="store_true", help="no status line every "
                    "loop.status_interval_s (events, warnings and the summary still print)")
     r.add_argument("--log-format", choices=("text", "json"), default="text",
                    help="text lines for a person or journald (default), or one JSON object "
                    "per line for machines")
     rec = r.add_mutually_exclusive_group()
-    rec.add_argument("--record", metavar="PATH.rrd", help="write the Rerun recording here")
+    rec.add_argument("--record", metavar="PATH.rrd", help="write the Rerun recording here "
+                     "(missing directories are created)")
     rec.add_argument("--no-record", action="store_true", help="do not write a recording")
 
     c = sub.add_parser("check-config", help="validate a configuration and print it",
@@ -126,17 +129,47 @@ def _load(path: str | None, device: str | None = None) -> Any:
         return None
 
 
+def _report(problems: list[Any], src: str | None) -> bool:
+    """Print every problem (the config's with its file, the arguments' with ``maglev-rt
+    run``); True when there was any."""
+    for p in problems:
+        where = "maglev-rt run" if p.path.startswith("--") else (src or "<defaults>")
+        print(p.describe(where), file=sys.stderr)
+    return bool(problems)
+
+
 def cmd_check_config(path: str | None, device: str | None = None) -> int:
-    """``check-config``: the effective configuration, or every problem (exit 2)."""
+    """``check-config``: the effective configuration, or every problem (exit 2). The same
+    checks as ``run`` (the configuration, and its paths against the machine)."""
     from maglev_rt.config import format_effective
+    from maglev_rt.config.rules import config_path_problems
 
     src = _config_path(path)
     cfg = _load(src, device)
-    if cfg is None:
+    if cfg is None or _report(config_path_problems(cfg), src):
         return 2
     source = (src or "the defaults") + (f" and --device {device}" if device else "")
     print(format_effective(cfg, source=source))
     return 0
+
+
+def _check_run(args: argparse.Namespace) -> tuple[Any, float | None]:
+    """Everything ``run`` is given, checked before anything opens: ``(cfg, duration_s)``,
+    ``cfg`` None after printing every problem (config file and arguments at once)."""
+    from maglev_rt.config import Config
+    from maglev_rt.config.rules import parse_duration, run_problems
+
+    src = _config_path(args.config)
+    cfg = _load(src, args.device)
+    kw = {"clock": args.clock, "duration": args.duration, "record": args.record,
+          "no_record": args.no_record, "stats_json": args.stats_json}
+    if cfg is None:  # the file's problems are printed; the arguments' follow
+        _report([p for p in run_problems(Config(), **kw)
+                 if p.path.startswith("--") and p.path != "--clock"], src)
+        return None, None
+    if _report(run_problems(cfg, **kw), src):
+        return None, None
+    return cfg, parse_duration(args.duration)[0]
 
 
 def _status_snapshot(session: Any) -> dict[str, Any]:
@@ -222,11 +255,8 @@ def _cmd_run(args: argparse.Namespace, stop: StopSignals) -> int:
 
     out = Output(args.log_format)
     src = _config_path(args.config)
-    cfg = _load(src, args.device)
+    cfg, duration_s = _check_run(args)
     if cfg is None:
-        return EXIT_USAGE
-    if args.duration is not None and not args.duration > 0:
-        out.error(f"--duration {args.duration}: must be > 0")
         return EXIT_USAGE
     real = args.clock == "real"
     server = None
@@ -254,33 +284,40 @@ def _cmd_run(args: argparse.Namespace, stop: StopSignals) -> int:
         except OSError as e:
             out.error(f"control socket: {e}")
             return EXIT_USAGE
+    # Telemetry next, still before the device: the writer sets up at normal priority and
+    # the daemon waits for it (bounded) with nothing open; one that does not start is a
+    # warning and counted loss, not a failed run.
+    from maglev_rt.services.telemetry import TelemetryError, open_telemetry
+
     try:
-        # the device opens after the telemetry writer has started (that takes a second or
-        # two on a busy machine, with a simulated sphere falling meanwhile)
-        session = build_session(cfg, args.clock, args.duration, open_device=False)
+        # the writer is set up before the device opens (that takes a second or two on a
+        # busy machine, with a simulated sphere falling meanwhile); a virtual run is over
+        # before anyone could connect: no live view for it
+        telemetry = open_telemetry(cfg, not real, args.record, args.no_record,
+                                   **({} if real else {"grpc": False}))
+    except TelemetryError as e:
+        out.error(str(e))
+        if server is not None:
+            server.close()
+        return EXIT_USAGE
+    try:
+        session = build_session(cfg, args.clock, duration_s, open_device=False)
     except (DeviceStartError, ValueError) as e:
         out.error(str(e))
+        if telemetry is not None:
+            telemetry.abandon()
         if server is not None:
             server.close()
         return EXIT_DEVICE if isinstance(e, DeviceStartError) else EXIT_USAGE
     live["setpoint"] = _setpoint_fn(session)
     live["s"] = session
     audit.attach(session)
-    from maglev_rt.services.telemetry import TelemetryError, start_telemetry
-
-    try:
-        # a virtual run is over before anyone could connect: no live view for it
-        telemetry = start_telemetry(session, args.record, args.no_record,
-                                    **({} if real else {"grpc": False}))
-    except TelemetryError as e:
-        out.error(str(e))
-        if server is not None:
-            server.close()
-        return EXIT_USAGE
+    if telemetry is not None:
+        telemetry.attach(session)
     if stop.reason:  # stopped before the device was opened: open nothing
         out.info(f"stop: {stop.reason} before the device was opened", kind="event")
         if telemetry is not None:
-            telemetry.close()
+            telemetry.abandon()
             if telemetry.record_path is not None:  # nothing was recorded
                 telemetry.record_path.unlink(missing_ok=True)
         if args.stats_json:
@@ -294,7 +331,7 @@ def _cmd_run(args: argparse.Namespace, stop: StopSignals) -> int:
     except DeviceStartError as e:
         out.error(str(e))
         if telemetry is not None:
-            telemetry.close()
+            telemetry.abandon()
             if telemetry.record_path is not None:  # nothing left behind
                 telemetry.record_path.unlink(missing_ok=True)
         if server is not None:
@@ -311,13 +348,16 @@ def _cmd_run(args: argparse.Namespace, stop: StopSignals) -> int:
     out.info(f"config {Path(src).resolve() if src else 'built-in defaults'}"
              + (f" with --device {args.device}" if args.device else "") + "; device "
              f"{_device_text(cfg)}; {args.clock} clock, period {lp.period_s * 1e3:g} ms"
-             + (f", {args.duration:g} s" if args.duration else ", until stopped")
-             + (f"; control socket {cfg.control.socket_path}" if server else ""),
+             + (f", {duration_s:g} s" if duration_s else ", until stopped")
+             + (f"; control socket {server.path}" if server else ""),
              kind="start", config=str(Path(src).resolve()) if src else None,
              backend=cfg.hal.backend, device=_device_text(cfg), clock=args.clock,
-             period_s=lp.period_s, duration_s=args.duration,
-             control_socket=cfg.control.socket_path if server else None)
-    if telemetry is not None:
+             period_s=lp.period_s, duration_s=duration_s,
+             control_socket=server.path if server else None)
+    if telemetry is not None and telemetry.writer_failed:
+        out.warning("telemetry: off (the writer did not start; rows counted as dropped)",
+                    kind="telemetry")
+    elif telemetry is not None:
         out.info(f"telemetry: recording {telemetry.record_path or 'off'}", kind="telemetry",
                  record_path=str(telemetry.record_path) if telemetry.record_path else None)
         if telemetry.live_url:
@@ -350,10 +390,17 @@ def _cmd_run(args: argparse.Namespace, stop: StopSignals) -> int:
     if tel_summary is not None:
         summary["telemetry"] = tel_summary
     if args.stats_json:  # first: the report below goes to a terminal that may be gone
-        Path(args.stats_json).write_text(json.dumps(summary, indent=2) + "\n")
+        stats_path = Path(args.stats_json)
+        try:
+            stats_path.parent.mkdir(parents=True, exist_ok=True)
+            stats_path.write_text(json.dumps(summary, indent=2) + "\n")
+        except OSError as e:  # checked before the run; the disk may still fill up
+            out.error(f"--stats-json {stats_path}: {e.strerror or e}")
     if tel_summary is not None:
         out.info(f"telemetry: {tel_summary['sent_rows']} rows sent, "
                  f"{tel_summary['dropped_rows']} dropped"
+                 + (f", {tel_summary['lost_rows']} lost to a write error"
+                    if tel_summary["lost_rows"] else "")
                  + (f", {tel_summary['errors']} errors (last: {tel_summary['last_error']})"
                     if tel_summary["errors"] else "")
                  + (f"; recording {tel_summary['record_path']}" if tel_summary["record_path"]

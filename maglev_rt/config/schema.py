@@ -38,6 +38,15 @@ BACKENDS = ("sim", "serial", "can", "daq")
 SIM_FAULTS = ("none", "stuck", "nan", "out_of_range", "stale", "invalid", "read_error",
               "write_error", "delay")
 
+#: Longest prediction horizon N accepted, samples. The condensed matrices stay small
+#: (N x M), and at N = 200, M = 4 a cold solve capped at 30 iterations takes ~1.5 ms on
+#: the 2-core reference VM: inside the default QP budget (40 % of 5 ms). Beyond, the QP no
+#: longer fits the period (N = 500, M = 50: ~23 ms) and N = 100000 would need 74.5 GiB.
+MAX_PREDICTION_HORIZON = 200
+#: Longest control horizon M accepted, samples (N = 200, M = 20: ~0.34 ms per interior-point
+#: iteration, so a warm solve of a few iterations still fits the period; M = 50: ~5 ms cold).
+MAX_CONTROL_HORIZON = 20
+
 _SPEC = "maglev_rt.config"  # field-metadata key of a KeySpec (value unchanged by the split)
 _SUN_PATH_MAX = 107  # AF_UNIX sun_path holds 108 bytes including the terminating NUL
 
@@ -199,9 +208,21 @@ def _rerun_url(v: str) -> str | None:
     return "\"\" (none) or a Rerun URL such as \"rerun+http://127.0.0.1:9876/proxy\""
 
 
+def _no_nul(v: str) -> str | None:
+    return "a path without NUL bytes" if "\0" in v else None
+
+
+def _path(v: str) -> str | None:
+    return _nonempty(v) or _no_nul(v)
+
+
 def _socket_path(v: str) -> str | None:
+    if v == "":
+        return None  # the default, in a private directory
     if not v.strip():
-        return "a non-empty path"
+        return "\"\" (the default) or a path"
+    if "\0" in v:
+        return "a path without NUL bytes"
     if len(os.fsencode(v)) > _SUN_PATH_MAX:
         return f"a path of at most {_SUN_PATH_MAX} bytes (the limit of a UNIX socket address)"
     return None
@@ -276,7 +297,7 @@ class SerialConfig:
     """Options of the serial-line rig (backend "serial")."""
 
     port: str = key("/dev/ttyACM0", "Serial device path, or a pyserial URL (loop://,"
-                    " socket://HOST:PORT) for tests and the rig emulator.", check=_nonempty)
+                    " socket://HOST:PORT) for tests and the rig emulator.", check=_path)
     baudrate: int = key(1_000_000, "Line speed, bit/s (8N1, no flow control; a pty or"
                         " USB CDC ignores it).", gt=0)
     read_timeout_s: float = key(0.002, "Longest wait for a sample frame in one read, s"
@@ -311,7 +332,7 @@ class CanConfig:
 class DaqConfig:
     """Options of a DAQ card driven through Comedi (backend "daq")."""
 
-    device: str = key("/dev/comedi0", "Comedi device file of the card.", check=_nonempty)
+    device: str = key("/dev/comedi0", "Comedi device file of the card.", check=_path)
     ai_subdevice: int = key(0, "Analog-input subdevice (reads the sensor y).", ge=0)
     ai_channel: int = key(0, "Analog-input channel.", ge=0)
     ai_range: int = key(0, "Analog-input range index (in the card's range table).", ge=0)
@@ -361,8 +382,11 @@ class ControllerConfig:
                            " model: the reference (switches once per setpoint change, no"
                            " chattering on noise), or the measured gap (switches through the"
                            " transient).", choices=("reference", "measured"))
-    prediction_horizon: int = key(20, "Prediction horizon N, samples.", ge=1)
-    control_horizon: int = key(4, "Control horizon M, samples (<= N; no moves after M).", ge=1)
+    prediction_horizon: int = key(20, "Prediction horizon N, samples (longer than 200 does"
+                                  " not solve within a period).", ge=1,
+                                  le=MAX_PREDICTION_HORIZON)
+    control_horizon: int = key(4, "Control horizon M, samples (<= N; no moves after M).",
+                               ge=1, le=MAX_CONTROL_HORIZON)
     rho: float = key(1.0, "Weight rho of the squared moves du^2 against the squared tracking"
                      " error in the cost, dimensionless.", gt=0)
     eta: float = key(0.0, "Weight eta of the integrated tracking error (integral action,"
@@ -603,9 +627,11 @@ class ReferenceConfig:
 class ControlConfig:
     """The control socket of `maglev-rt ctl` (status, setpoint, stop)."""
 
-    socket_path: str = key("/tmp/maglev-rt.sock", "UNIX-domain socket path (mode 0600, removed"
-                           " on exit); a relative path is relative to the working directory.",
-                           check=_socket_path)
+    socket_path: str = key("", "UNIX-domain socket path (mode 0600, removed on exit); a"
+                           " relative path is relative to the working directory. \"\": ctl.sock"
+                           " in a private directory (created 0700, refused if another user"
+                           " owns it): $XDG_RUNTIME_DIR/maglev-rt/, else /run/maglev-rt/ for"
+                           " root, else /tmp/maglev-rt-<uid>/.", check=_socket_path)
 
 
 @dataclass(frozen=True, slots=True)
@@ -615,7 +641,7 @@ class TelemetryConfig:
     enabled: bool = key(True, "Telemetry at all (false: no recording and no live view).")
     record: bool = key(True, "Write a Rerun recording (.rrd) of the run into record_dir.")
     record_dir: str = key("runs", "Directory of the recordings (relative to the working"
-                          " directory).", check=_nonempty)
+                          " directory; created when missing).", check=_path)
     grpc: bool = key(True, "Serve the live view over Rerun's gRPC at bind_ip:grpc_port.")
     grpc_port: int = key(9876, "TCP port of the live view (0: any free port, printed at"
                          " start).", ge=0, le=65535)
@@ -631,6 +657,10 @@ class TelemetryConfig:
                           " long, s (0: no time limit).", ge=0)
     keep_files: int = key(0, "Keep at most this many .rrd files in the recording's directory,"
                           " deleting the oldest first (0: keep all).", ge=0)
+    writer_start_timeout_s: float = key(60.0, "Longest wait for the telemetry writer process"
+                                        " to set up, s (before the device opens); a writer not"
+                                        " ready by then is a warning: the run goes on without"
+                                        " telemetry, every row counted as dropped.", gt=0)
 
 
 @dataclass(frozen=True, slots=True)

@@ -30,12 +30,15 @@ when the rig never answered). Checks beyond the sample itself (plausibility, the
 report, the sample's age) live in :mod:`~maglev_rt.runtime.plausibility` and
 :mod:`~maglev_rt.runtime.rig_truth`; the loop hands their reasons to :meth:`Supervisor.fault`.
 Transitions are appended to ``events`` (allocation only when something happens) for the
-telemetry thread and the summary.
+telemetry thread and the summary: a bounded ring (:class:`EventLog`, the last
+:data:`MAX_EVENTS`) that counts what it dropped.
 """
 
 from __future__ import annotations
 
 import math
+import threading
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 from hal.base import STATUS_OK, STATUS_STALE, Sample
@@ -96,6 +99,61 @@ class Event:
     reason: str
 
 
+#: Events kept by a supervisor's :class:`EventLog` (older ones are dropped, and counted).
+MAX_EVENTS = 4096
+
+
+class EventLog:
+    """The last ``capacity`` events, in order; ``total`` counts every event ever appended.
+
+    Producers: the control thread (state changes, faults) and the audit on the service
+    threads (:mod:`maglev_rt.services.audit`); appends are serialised by a lock held for
+    two assignments (the control thread appends only when something happens). Readers on
+    other threads use :meth:`since` with an absolute index and learn how many they missed.
+    Iterating gives the retained events, oldest first; ``len`` is their number;
+    ``dropped`` what fell out of the ring.
+    """
+
+    def __init__(self, capacity: int = MAX_EVENTS) -> None:
+        if capacity < 1:
+            raise ValueError("capacity must be >= 1")
+        self.capacity = capacity
+        self.total = 0
+        self._buf: list[Event | None] = [None] * capacity
+        self._lock = threading.Lock()
+
+    def append(self, event: Event) -> None:
+        with self._lock:
+            self._buf[self.total % self.capacity] = event
+            self.total += 1
+
+    @property
+    def dropped(self) -> int:
+        """Events that left the ring."""
+        return max(0, self.total - self.capacity)
+
+    def since(self, start: int) -> tuple[list[Event], int, int]:
+        """Events ``start <= i < total``: ``(events, missed, next_start)``; ``missed`` of
+        them had already left the ring."""
+        n = self.total
+        lo = max(start, n - self.capacity)
+        out = [self._buf[i % self.capacity] for i in range(lo, n)]
+        # a lap during the copy (more than ``capacity`` events meanwhile) cannot tear an
+        # Event (immutable); the overwritten ones are counted as missed
+        lo2 = max(lo, self.total - self.capacity)
+        events = [e for e in out[lo2 - lo:] if e is not None]
+        return events, lo2 - start, n
+
+    def __len__(self) -> int:
+        return min(self.total, self.capacity)
+
+    def __iter__(self) -> Iterator[Event]:
+        return iter(self.since(0)[0])
+
+    def __getitem__(self, i: int) -> Event:
+        return list(self)[i]
+
+
 class Supervisor:
     """The state machine. Called from the control thread once per cycle.
 
@@ -109,7 +167,7 @@ class Supervisor:
         capturing).
     capture_target_v : where the capture ends (the first reference value), V; set by the
         loop before the first sample.
-    events : list of :class:`Event`.
+    events : :class:`EventLog` of :class:`Event` (the last :data:`MAX_EVENTS`).
     answered : True once the device delivered a valid sample.
     no_answer : True when the start timed out before any valid sample (exit 3).
     """
@@ -127,7 +185,7 @@ class Supervisor:
         self.no_answer = False
         self.landing_capture = False
         self.capture_target_v = 0.0
-        self.events: list[Event] = []
+        self.events = EventLog()
         self._ref_v = 0.0  # the capture or landing reference of the last cycle
         self._ramp_t_ns = 0  # when that reference was computed
         self.ref_rate_v_per_s = 0.0  # and how fast it moves now (V/s)

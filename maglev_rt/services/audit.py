@@ -19,6 +19,7 @@ Appending to a Python list is atomic under the GIL, so the threads need no lock.
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
@@ -33,7 +34,7 @@ COUNT_NAMES = {"state": "state_changes", "fault": "faults", "stop": "stops",
                "fallback": "fallback_bursts", "telemetry": "drop_bursts", "info": "info"}
 
 
-def event_counts(events: list[Event]) -> dict[str, int]:
+def event_counts(events: Iterable[Event]) -> dict[str, int]:
     """Events counted by what they are (every name of :data:`COUNT_NAMES`, zeros too)."""
     c = Counter(COUNT_NAMES.get(e.kind, e.kind) for e in events)
     return {name: int(c.get(name, 0)) for name in dict.fromkeys(COUNT_NAMES.values())}
