@@ -3,6 +3,10 @@ export.
 
 Exit codes of ``run``: 0 normal stop, 2 configuration or usage error, 3 the device could
 not start, 4 stopped on a fault.
+
+One piece (over 450 lines): the subcommands' parsers and the order in which ``run`` brings
+things up and down (socket, telemetry, session, device, loop, summary) are read together;
+the work itself is in the packages below.
 """
 
 from __future__ import annotations

@@ -13,6 +13,7 @@ from maglev_rt.config import Config, with_overrides
 from maglev_rt.control.qp import INFEASIBLE, PiqpSolver
 from maglev_rt.runtime.session import build_session
 from maglev_rt.runtime.stats import CycleStats
+from maglev_rt.runtime.supervisor import EventLog
 from maglev_rt.services.audit import Audit, event_counts
 from maglev_rt.services.output import Output
 from maglev_rt.services.status import EventPrinter, summary_text
@@ -122,11 +123,13 @@ def test_burst_split_across_scans_is_reported_once() -> None:
 
 def test_drop_burst_is_an_event_in_the_trail() -> None:
     st = CycleStats(16)
-    session = SimpleNamespace(cfg=Config(), stats=st, supervisor=SimpleNamespace(events=[],
-                                                                                state=1))
+    session = SimpleNamespace(cfg=Config(), stats=st,
+                              supervisor=SimpleNamespace(events=EventLog(), state=1))
     tel = Telemetry(session, record_path=False, grpc=False, ring_capacity=8)
     sent: list[tuple[object, ...]] = []
     tel._transport = SimpleNamespace(send=sent.append, pid=0)  # type: ignore[assignment]
+    tel._ready = True
+    tel.stats, tel.events = st, session.supervisor.events
     for _ in range(25):
         i = st.count % st.capacity
         st.col["cycle"][i] = st.count

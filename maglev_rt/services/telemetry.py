@@ -654,8 +654,10 @@ class Telemetry:
         st = self.stats
         i = max(min(self._sent, st.count - 1), 0)
         t_s = float(st.col["t_s"][i % st.capacity])
-        append_event(self.session, "telemetry", f"{new} rows dropped (ring full: writer or "
-                     f"viewer too slow); {self.dropped_rows} in total", cycle=i, t_s=t_s)
+        session = self.session if self.session is not None else self._given_session
+        if session is not None:
+            append_event(session, "telemetry", f"{new} rows dropped (ring full: writer or "
+                         f"viewer too slow); {self.dropped_rows} in total", cycle=i, t_s=t_s)
         self._send(("dropped", i, t_s, new, self.dropped_rows))
 
     def _send_events(self) -> None:
