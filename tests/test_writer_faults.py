@@ -95,7 +95,8 @@ def tiny_fs() -> Iterator[Path]:
     try:
         yield d
     finally:
-        subprocess.run(["umount", str(d)], check=False)
+        if subprocess.run(["umount", str(d)], check=False).returncode != 0:
+            subprocess.run(["umount", "-l", str(d)], check=False)  # busy: detach it anyway
         with contextlib.suppress(OSError):
             d.rmdir()
 
