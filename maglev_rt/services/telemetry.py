@@ -207,16 +207,8 @@ class _ThreadTransport:
         self.writer = RerunWriter(self.spec, yield_gil=True)
 
     def send(self, msg: tuple[Any, ...]) -> None:
-        w, kind = self.writer, msg[0]
-        assert w is not None
-        if kind == "rows":
-            w.write_rows(msg[1])
-        elif kind == "events":
-            w.write_events(msg[1])
-        elif kind == "dropped":
-            w.write_dropped(*msg[1:])
-        elif kind == "model":
-            w.log_model(msg[1], msg[2])
+        assert self.writer is not None
+        self.writer.apply(msg)
 
     def poll(self) -> list[tuple[Any, ...]]:
         w = self.writer

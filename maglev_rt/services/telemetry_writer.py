@@ -497,6 +497,19 @@ class RerunWriter:
         """A recording write failed (the stream must not be disconnected: it may hang)."""
         return self.spec.record_path is not None and not self._file_ok
 
+    def apply(self, msg: tuple[Any, ...]) -> None:
+        """Carry out one message of the daemon (``rows``, ``events``, ``dropped``,
+        ``model``; the protocol below), in the child or in a thread of the daemon."""
+        kind = msg[0]
+        if kind == "rows":
+            self.write_rows(msg[1])
+        elif kind == "events":
+            self.write_events(msg[1])
+        elif kind == "dropped":
+            self.write_dropped(*msg[1:])
+        elif kind == "model":
+            self.log_model(msg[1], msg[2])
+
     def log_model(self, doc: str, matrices: dict[str, NDArray]) -> None:
         """The prediction model (markdown) and its matrices, static under ``/model`` (also
         in every later part of a split recording)."""
@@ -651,21 +664,13 @@ def child_main(argv: list[str] | None = None) -> int:
         msg = read_frame(inp)
         if msg is None:
             break
-        kind = msg[0]
-        if kind == "rows":
-            w.write_rows(msg[1])
-            for report in w.take_reports():
-                with contextlib.suppress(OSError):
-                    write_frame(out, report)
-        elif kind == "events":
-            w.write_events(msg[1])
-        elif kind == "dropped":
-            w.write_dropped(*msg[1:])
-        elif kind == "model":
-            w.log_model(msg[1], msg[2])
-        elif kind == "close":
+        if msg[0] == "close":
             timeout_s = float(msg[1])
             break
+        w.apply(msg)
+        for report in w.take_reports():  # a failed recording write, at once
+            with contextlib.suppress(OSError):
+                write_frame(out, report)
     w.close(timeout_s)
     with contextlib.suppress(OSError):
         write_frame(out, w.report("closed"))
