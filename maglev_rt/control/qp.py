@@ -34,6 +34,7 @@ would need the others' internals.
 
 from __future__ import annotations
 
+import math
 import time
 from abc import ABC, abstractmethod
 from typing import Any, ClassVar
@@ -370,6 +371,18 @@ class WarmStartSolver(QpSolver):
         self._gram = a_all @ self._hinv @ a_all.T
         self._sign = np.concatenate([np.ones(na), -np.ones(na)])
         self._base = np.concatenate([np.arange(na), np.arange(na)])
+        kkt_all = np.zeros((n + 2 * na, n + 2 * na))  # [H, S'; S, 0]: each set's KKT is a slice
+        kkt_all[:n, :n] = data.h
+        kkt_all[:n, n:] = self._s.T
+        kkt_all[n:, :n] = self._s
+        self._kkt_all = kkt_all
+        self._first_n = np.arange(n)
+        self._eye = np.eye(2 * n + 1)  # an active set has at most n rows (n + 1 while bordering)
+        # index tables made once (np.delete / np.ix_ per change cost 5-20 us each):
+        # _keep[k][p] is range(k) without p, _border[k][p] puts the bordered row k at p
+        self._keep = [[np.delete(np.arange(k), p) for p in range(k)] for k in range(n + 2)]
+        self._border = [[np.concatenate((np.arange(p), [k], np.arange(p, k))).astype(np.intp)
+                         for p in range(k + 1)] for k in range(n + 1)]
         self._resid = np.empty(n)
         self._tmp = np.empty(n)
         self._tmp2 = np.empty(n)
@@ -397,30 +410,28 @@ class WarmStartSolver(QpSolver):
     def _make(self, rows: NDArray[np.intp], minv: FloatArray) -> _ActiveSet | None:
         """Assemble ``kinv`` from ``minv`` (no inverse) and measure its KKT residual."""
         assert self.data is not None
-        h = self.data.h
-        n, k = h.shape[0], rows.size
-        shw = self._sh[rows]  # S_W H^-1, (k, n)
+        n, k = self.data.n, rows.size
+        shw = self._sh.take(rows, 0)  # S_W H^-1, (k, n)
         t = shw.T @ minv
         kinv = np.empty((n + k, n + k))
-        kinv[:n, :n] = self._hinv - t @ shw
+        np.subtract(self._hinv, t @ shw, out=kinv[:n, :n])
         kinv[:n, n:] = t
         kinv[n:, :n] = t.T
-        kinv[n:, n:] = -minv
-        kkt = np.zeros((n + k, n + k))
-        kkt[:n, :n] = h
-        kkt[:n, n:] = self._s[rows].T
-        kkt[n:, :n] = self._s[rows]
+        np.negative(minv, out=kinv[n:, n:])
+        sel = np.concatenate((self._first_n, rows + n))
+        kkt = self._kkt_all.take(sel, 0).take(sel, 1)  # [H, S_W'; S_W, 0]
         # one Newton-Schulz refinement: the range-space form loses accuracy to the
         # cancellation of H^-1 f against S_W' lam (the slack's weight is 1e4); with
         # E = K kinv - I the refined inverse kinv - kinv E has the residual -E^2 (squared
         # error), measured again after it
-        diag = np.diag_indices(n + k)
+        eye = self._eye[:n + k, :n + k]
         err = kkt @ kinv
-        err[diag] -= 1.0
+        err -= eye
         kinv -= kinv @ err
         np.dot(kkt, kinv, out=err)
-        err[diag] -= 1.0
-        resid = float(np.abs(err).sum(axis=1).max())
+        err -= eye
+        np.abs(err, out=err)
+        resid = float(err.sum(axis=1).max())
         if not resid <= self.kkt_rtol:  # also NaN
             return None
         return _ActiveSet(rows, -kinv[n:, n:], kinv, resid, kkt[:n].copy())
@@ -438,7 +449,7 @@ class WarmStartSolver(QpSolver):
                                   if rows.size else gw)
             else:
                 mi = minv
-            if np.all(np.isfinite(mi)):
+            if math.isfinite(float(mi.sum())):  # NaN or inf anywhere shows in the sum
                 entry = self._make(rows, mi)
         except np.linalg.LinAlgError:
             entry = None
@@ -458,9 +469,9 @@ class WarmStartSolver(QpSolver):
         then add ``j``; ``None`` if no ``r_i > 0`` (the rows then admit no feasible point).
         """
         k = e.idx.size
-        rows = np.append(e.idx, j)
-        order = np.argsort(rows, kind="stable")
-        key = rows[order].tobytes()
+        at = int(e.idx.searchsorted(j))
+        rows = np.concatenate((e.idx[:at], (j,), e.idx[at:])).astype(np.intp, copy=False)
+        key = rows.tobytes()
         if key in self._cache:
             return self._cache[key]
         g = self._gram[self._base[e.idx], self._base[j]] * (self._sign[e.idx] * self._sign[j])
@@ -480,17 +491,19 @@ class WarmStartSolver(QpSolver):
         minv[:k, :k] = e.minv + np.outer(u, u) / piv
         minv[:k, k] = minv[k, :k] = -u / piv
         minv[k, k] = 1.0 / piv
-        return self._entry(rows[order], minv[np.ix_(order, order)])
+        order = self._border[k][at]
+        return self._entry(rows, minv.take(order, 0).take(order, 1))
 
     def _dropped(self, e: _ActiveSet, p: int) -> _ActiveSet | None:
         """``W - {W[p]}`` by a rank-one downdate of ``minv``."""
-        keep = np.delete(np.arange(e.idx.size), p)
-        rows = e.idx[keep]
+        keep = self._keep[e.idx.size][p]
+        rows = e.idx.take(keep)
         key = rows.tobytes()
         if key in self._cache:
             return self._cache[key]
         mi = e.minv
-        minv = mi[np.ix_(keep, keep)] - np.outer(mi[keep, p], mi[p, keep]) / mi[p, p]
+        col = mi[keep, p]
+        minv = mi.take(keep, 0).take(keep, 1) - np.outer(col / mi[p, p], mi[p, keep])
         return self._entry(rows, minv)
 
     # --------------------------------------------------------- certificate
