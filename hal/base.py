@@ -120,6 +120,11 @@ class Device(ABC):
     def close(self) -> None:
         """Release the device. Safe to call twice and after a failed ``open``."""
 
+    def idle(self) -> None:  # noqa: B027 (a no-op by design for most backends)
+        """Do now what the next :meth:`read` would otherwise do on the cycle (the loop
+        calls it while it busy-waits for the next deadline, on the real clock); nothing by
+        default. Must not block, and leave the device's behaviour unchanged."""
+
     def counters(self) -> dict[str, int]:
         """Backend counters (frames received, dropped by reason, ...), read off the loop."""
         return {}

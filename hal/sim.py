@@ -388,6 +388,13 @@ class SimRig(Device):
             return self._u_target
         return self._u_from + self._rate * e
 
+    def idle(self) -> None:
+        """Integrate the plant to now while the loop waits, so the next read integrates only
+        the time since (a real rig's physics cost the host nothing; without this a read
+        on the real clock integrates a whole period, ~10 RK4 sub-steps, on the cycle)."""
+        if self._open and self._origin_ns is not None:
+            self._advance_to(self._now_ns())
+
     def advance_to_now(self) -> None:
         """Integrate to ``now_ns()`` without reading (for tests and metrics); on an open
         device that has not started yet, this starts the simulation clock now."""

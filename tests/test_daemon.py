@@ -200,6 +200,28 @@ def test_steady_state_loop_body_retains_nothing() -> None:
     assert len(s.supervisor.events) == 1  # only the start transition
 
 
+def test_the_simulated_physics_run_while_the_loop_waits_not_in_the_read() -> None:
+    """On the real clock (sleep-spin) the loop calls ``device.idle()`` in the busy-wait of
+    each cycle that was not already late; the simulated rig integrates there, so its read
+    integrates only the time since (``tests/test_sim.py`` checks the physics are the
+    same). A cycle woken late skips it (the read then integrates the whole period)."""
+    cfg = with_overrides(Config(), {"safety.start": "wait"})
+    s = build_session(cfg, "real", 0.5)
+    rig = s.device
+    in_idle = []
+    idle = rig.idle
+
+    def counted() -> None:
+        before = rig.counters()["rk4_substeps"]
+        idle()
+        in_idle.append(rig.counters()["rk4_substeps"] - before)
+
+    rig.idle = counted  # type: ignore[method-assign]
+    s.run()
+    assert 0 < len(in_idle) <= s.stats.count
+    assert sum(in_idle) > 0
+
+
 def test_read_errors_while_ramping_down_after_a_normal_stop_are_not_a_fault() -> None:
     cfg = with_overrides(Config(), {"safety.landing_y_v": 0.0})  # landed at once
     s = build_session(cfg, "virtual", 1.0)

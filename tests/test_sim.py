@@ -311,6 +311,32 @@ def test_virtual_clock_and_irregular_reads() -> None:
     assert irregular.y_true_v == y and s.seq == 4
 
 
+def test_idle_integrates_to_now_so_the_read_only_adds_the_rest() -> None:
+    """``idle`` (called by the loop while it waits) moves the physics to now; the read then
+    integrates only what is left, and the trajectory is that of reads alone."""
+    rig, clock = make_rig(initial_y_v=1e-3)
+    ref, clock_ref = make_rig(initial_y_v=1e-3)
+    s = Sample()
+    rig.idle()  # before the first read the simulation clock has not started: no-op
+    assert rig.counters()["rk4_substeps"] == 0
+    rig.read(s)
+    ref.read(s)
+    for k in range(1, 21):
+        clock.advance(4_800_000)
+        rig.idle()
+        assert rig.t_s == pytest.approx(k * 0.005 - 0.0002, abs=1e-12)
+        steps = rig.counters()["rk4_substeps"]
+        clock.advance(200_000)
+        rig.read(s)
+        assert rig.counters()["rk4_substeps"] - steps == 1  # not a period's ten
+        clock_ref.advance()
+        ref.read(s)
+    assert rig.y_true_v == pytest.approx(ref.y_true_v, rel=1e-9)
+    assert rig.ydot_true_v_per_s == pytest.approx(ref.ydot_true_v_per_s, rel=1e-8)
+    rig.close()
+    rig.idle()  # after close: nothing, no error
+
+
 def test_real_clock_smoke() -> None:
     with SimRig() as rig:
         s = Sample()

@@ -69,7 +69,8 @@ class ControlLoop:
         MPC takes over (``running``).
     prewarm : while the clock busy-waits for the deadline, run the QP's certificate once
         on the previous data (:meth:`~maglev_rt.control.qp.QpSolver.warm`) so the cycle
-        does not start with caches the sleep left cold.
+        does not start with caches the sleep left cold. The device's
+        :meth:`~hal.base.Device.idle` runs there either way.
     plausibility : the stuck/implausible-reading tests (``None``: off).
     rig_monitor : the sample-age and rig-report checks (``None``: off).
     capture : the lift-off and capture law used in ``capturing`` (and in a landing that
@@ -146,7 +147,7 @@ class ControlLoop:
         clock = self.clock
         deadline = clock.now_ns()
         self.start(deadline)
-        warm = self._warm if self.prewarm else None
+        warm = self._warm
         # virtual time: wait for the ring's readers (telemetry, summary) instead of
         # overwriting rows they have not read; on the real clock nobody is waited for
         gate = self.stats.wait_for_readers if clock.virtual else None
@@ -166,8 +167,11 @@ class ControlLoop:
                 self._skipped_before = skipped  # recorded in the next row, before publishing
 
     def _warm(self) -> None:
+        """While the clock busy-waits for the deadline: the device's idle work, then (with
+        ``prewarm``) the QP's certificate on the previous data."""
+        self.device.idle()
         solver = self.controller.solver
-        if solver is not None and self.supervisor.state == RUNNING:
+        if self.prewarm and solver is not None and self.supervisor.state == RUNNING:
             solver.warm()
 
     def cycle(self, deadline_ns: int) -> bool:
