@@ -29,6 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from maglev_rt.config import Config, with_overrides
+from maglev_rt.control import qp as qp_module
 from maglev_rt.runtime.rt import apply_realtime, release_realtime
 from maglev_rt.runtime.session import Session, build_session
 from maglev_rt.runtime.stats import percentiles
@@ -345,11 +346,13 @@ def alloc_per_cycle(warmup_cycles: int, cycles: int) -> dict[str, Any]:
 
     for _ in range(warmup_cycles):
         one()
+    cache = getattr(s.controller.solver, "_cache", None)  # the warm start's factor cache
+    sets_before = len(cache) if cache is not None else 0
+    peaks = np.empty(cycles)  # before the trace starts: it is the measurement's, not the loop's
     tracemalloc.start(10)
     try:
         before = tracemalloc.take_snapshot()
         start_total = tracemalloc.get_traced_memory()[0]
-        peaks = np.empty(cycles)
         for i in range(cycles):
             cur = tracemalloc.get_traced_memory()[0]
             tracemalloc.reset_peak()  # after reading cur: the reading allocates nothing more
@@ -362,11 +365,19 @@ def alloc_per_cycle(warmup_cycles: int, cycles: int) -> dict[str, Any]:
     own = [tracemalloc.Filter(False, __file__), tracemalloc.Filter(False, tracemalloc.__file__)]
     top = [str(d) for d in after.filter_traces(own).compare_to(before.filter_traces(own),
                                                                "lineno")[:5] if d.size_diff > 0]
+    # what the factor cache kept (new active sets met; bounded by its cache_size) and the rest
+    in_qp = [tracemalloc.Filter(True, qp_module.__file__)]
+    cache_net = sum(d.size_diff for d in after.filter_traces(in_qp).compare_to(
+        before.filter_traces(in_qp), "filename"))
+    sets_after = len(cache) if cache is not None else 0
     by_part = _alloc_by_component(s, one, cycles)
     s.device.close()
     return {"bytes_per_cycle": float(peaks.mean()), "max_bytes_in_a_cycle": float(peaks.max()),
             "cycles_allocating": int(np.count_nonzero(peaks > 0)),
             "net_bytes_per_cycle": (end_total - start_total) / cycles, "cycles": cycles,
+            "net_bytes_per_cycle_factor_cache": cache_net / cycles,
+            "net_bytes_per_cycle_other": (end_total - start_total - cache_net) / cycles,
+            "factor_cache_sets": [sets_before, sets_after],
             "top_growth": top, "by_component": by_part,
             "state_running": bool(s.supervisor.state == RUNNING)}
 

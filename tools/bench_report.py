@@ -145,11 +145,15 @@ def _issue13_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
                            "" if refused or ratio <= 1 else f"missed by {ratio:.2f}x"))
     a = r.get("alloc_bytes_per_cycle")
     net = _get(r, "alloc", "net_bytes_per_cycle")
+    cache_net = _get(r, "alloc", "net_bytes_per_cycle_factor_cache")
     if a is not None and net is not None:
         met = net <= 0.0 and a < 256.0
         out.append(_target("allocation: 0 B retained per steady-state cycle, transient under "
                            "256 B per cycle", a, met,
-                           f"{net:.2f} B/cycle kept, {a:.0f} B transient per cycle",
+                           f"{net:.2f} B/cycle kept" + (
+                               f" ({cache_net:.2f} of them by the warm start's factor cache)"
+                               if cache_net is not None else "") +
+                           f", {a:.0f} B transient per cycle",
                            "" if met else "; ".join(x for x in (
                                f"{net:.2f} B/cycle kept" if net > 0 else "",
                                f"transient {a / 256:.2f}x the limit" if a >= 256 else "") if x)))
@@ -448,6 +452,14 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
                   f"{a['cycles']} cycles allocate), all freed within the cycle: "
                   f"{a['net_bytes_per_cycle']:.2f} B per cycle kept. The peak is a lower bound on "
                   "what a cycle allocates."]
+            if "net_bytes_per_cycle_factor_cache" in a:
+                sb, sa = a["factor_cache_sets"]
+                kept = a["net_bytes_per_cycle_factor_cache"]
+                L += [f"- Of what was kept, {kept:.2f} B per cycle is the warm start's factor "
+                      "cache (active sets met for the first time: "
+                      f"{sb} -> {sa} sets over the traced cycles; the cache is bounded by "
+                      "`WarmStartSolver.cache_size`, 1024 sets, oldest evicted) and "
+                      f"{a['net_bytes_per_cycle_other']:.2f} B per cycle everything else."]
         sp = r.get("sim_speed")
         if sp:
             L.append(f"- Virtual-clock simulation of the default configuration (`config.toml`, "

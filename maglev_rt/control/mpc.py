@@ -271,7 +271,8 @@ def conditioned_prediction(a: FloatArray, b: FloatArray, c: FloatArray, n_pred: 
 class MpcController:
     """The paper's constrained MPC, one ``step`` per sample, on preallocated buffers.
 
-    A steady-state ``step`` allocates no buffer and retains nothing; numpy's call machinery
+    A steady-state ``step`` allocates no buffer and retains nothing (but the QP warm start's
+    factor cache, when it meets an active set for the first time); numpy's call machinery
     (views, 0-d results, the QP's scalars) allocates and frees about 300 B within it
     (measured with tracemalloc: ``alloc.by_component`` of ``python -m tools.bench``).
 
