@@ -297,7 +297,12 @@ class SimRig(Device):
 
     # ------------------------------------------------------------------ physics
     def _integrate(self, dt_s: float, u0: float, rate: float) -> None:
-        """RK4 over ``dt_s`` seconds with the input ``u0 + rate * s`` (``s`` from 0)."""
+        """RK4 over ``dt_s`` seconds with the input ``u0 + rate * s`` (``s`` from 0).
+
+        With a constant input (``rate == 0``, the usual case between slew ramps) the
+        squared currents are the same at every stage and are computed once: the same
+        floating-point operations as the general path, so the same trajectory.
+        """
         n = math.ceil(dt_s / self.max_step_s - 1e-9)
         if n < 1:
             n = 1
@@ -306,53 +311,57 @@ class SimRig(Device):
         h6 = h / 6.0
         cg, ck, rho, i0, y0 = self._cg, self._ck, self._rho, self._i0, self._y0
         floor = self._floor_v
+        contact = _MAGNET_CONTACT_V
         y, v = self._y, self._v
         on_floor, stuck = self._on_floor, self._stuck
         self._substeps += n
-        for j in range(n):
-            if stuck:
-                break
-            ua = u0 + rate * (j * h)
-            ia = rho * ua + i0
-            ia2 = ia * ia if ia > 0.0 else 0.0
+        const = rate == 0.0
+        if const:
+            ia = rho * u0 + i0
+            ia2 = im2 = ib2 = ia * ia if ia > 0.0 else 0.0
+        for j in range(0 if stuck else n):
+            if not const:
+                ua = u0 + rate * (j * h)
+                ia = rho * ua + i0
+                ia2 = ia * ia if ia > 0.0 else 0.0
+                im = rho * (ua + rate * hh) + i0
+                im2 = im * im if im > 0.0 else 0.0
+                ib = rho * (ua + rate * h) + i0
+                ib2 = ib * ib if ib > 0.0 else 0.0
             if on_floor:
                 d = floor - y0
                 if cg - ck * ia2 / (d * d) >= 0.0:
                     continue  # gravity wins: stays on the support
                 on_floor = False
-            im = rho * (ua + rate * hh) + i0
-            im2 = im * im if im > 0.0 else 0.0
-            ib = rho * (ua + rate * h) + i0
-            ib2 = ib * ib if ib > 0.0 else 0.0
             d = y - y0
-            if d <= _MAGNET_CONTACT_V:
+            if d <= contact:
                 stuck = True
                 break
             k1v = cg - ck * ia2 / (d * d)
             y2 = y + hh * v
             v2 = v + hh * k1v
             d = y2 - y0
-            if d <= _MAGNET_CONTACT_V:
+            if d <= contact:
                 stuck = True
                 break
             k2v = cg - ck * im2 / (d * d)
             y3 = y + hh * v2
             v3 = v + hh * k2v
             d = y3 - y0
-            if d <= _MAGNET_CONTACT_V:
+            if d <= contact:
                 stuck = True
                 break
             k3v = cg - ck * im2 / (d * d)
             y4 = y + h * v3
             v4 = v + h * k3v
             d = y4 - y0
-            if d <= _MAGNET_CONTACT_V:
+            if d <= contact:
                 stuck = True
                 break
             k4v = cg - ck * ib2 / (d * d)
             y = y + h6 * (v + 2.0 * v2 + 2.0 * v3 + v4)
             v = v + h6 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
-            if y - y0 <= _MAGNET_CONTACT_V:
+            if y - y0 <= contact:
                 stuck = True
                 break
             if y >= floor:
