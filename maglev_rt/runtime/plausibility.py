@@ -40,8 +40,9 @@ emulator's pty on the loaded 2-core machine (lateness p99 12 ms) 0.028 V, and 0.
 when a starved loop (116 of 209 periods missed) threw the sphere to 1.64 V, where the
 linear model is 30 % off; 0.18 V for a reading that follows a 0.2 V, 20 Hz signal.
 
-Per sample: float arithmetic and element writes into preallocated arrays, no allocation
-that survives the call (the loop's ``tracemalloc`` test covers it).
+Per sample: float arithmetic on plain attributes and lists made at setup (each value
+replaces the previous one: nothing accumulates; the loop's ``tracemalloc`` test covers
+it), about 3 us.
 """
 
 from __future__ import annotations
@@ -62,11 +63,6 @@ MAX_GAP_PERIODS = 8
 #: to absorb a model mismatch (K x 0.9) within a few periods.
 DISTURBANCE_STD_V = 0.01
 
-# indices of PlausibilityMonitor's float and int state arrays
-_X_Y_LAST, _X_D_LAST, _X_U_FREEZE, _X_MOTION, _X_INNOV, _X_SUM = range(6)
-_NF = 6
-_I_T_LAST, _I_FROZEN, _I_LIVE, _I_N_CHANGES, _I_K, _I_J, _I_N = range(7)
-_NI = 7
 
 
 @dataclass(frozen=True)
@@ -127,99 +123,103 @@ class PlausibilityMonitor:
         self._du = np.zeros(n_st)  # input deviations since the freeze, oldest first
         kf = KalmanEstimator(model, limits.measurement_std_v, limits.process_std_v_per_s2,
                              disturbance=True, disturbance_std_v=DISTURBANCE_STD_V)
-        # The filter's matrices only: its state lives in self._z (a preallocated array), so
-        # that no float object survives a call (the loop's allocation tests).
+        # the filter's matrices as Python floats (scalar arithmetic beats numpy at 3 x 3)
         self._f = [[float(v) for v in row] for row in kf.f]
         self._gv = [float(v) for v in kf.g]
         self._l = [float(v) for v in kf.gain]
         self._hv = [float(v) for v in kf.h[0]]
-        self._y_bar = kf.y_bar_v
-        self._u_bar = kf.u_bar_v
-        self._z = np.zeros(3)  # filter state (deviations), a priori during a call
-        self._x = np.zeros(_NF)  # float state, see the _X* indices
-        self._i = np.zeros(_NI, dtype=np.int64)  # int state, see the _I* indices
-        self._ring = np.zeros(limits.window)
-        self._changes = np.zeros(limits.stuck_samples, dtype=np.int8)
+        self._y_bar = float(kf.y_bar_v)
+        self._u_bar = float(kf.u_bar_v)
+        # state: plain attributes and fixed-size lists (a value replaces the previous one)
+        self._z0 = self._z1 = self._z2 = 0.0  # filter state (deviations), a priori in a call
+        self._y_last = self._d_last = self._u_freeze = self._motion = 0.0
+        self._innov = self._sum = 0.0
+        self._t_last = -1  # t_ns of the previous sample (-1: none)
+        self._frozen = self._live = self._n_changes = self._k = self._j = self._n = 0
+        self._ring = [0.0] * limits.window
+        self._changes = [0] * limits.stuck_samples
         self.reset(float("nan"), self._u_bar)
 
     @property
     def innovation_v(self) -> float:
         """The last innovation (V), for tests and diagnostics."""
-        return float(self._x[_X_INNOV])
+        return self._innov
 
     def reset(self, y_v: float, u_v: float) -> None:
         """Start over at ``y_v`` with ``u_v`` applied (the loop calls it when it takes off)."""
-        self._z[:] = 0.0
-        self._z[0] = (y_v - self._y_bar) if y_v == y_v else 0.0
-        self._x[:] = 0.0
-        self._x[_X_Y_LAST] = y_v
-        self._x[_X_U_FREEZE] = u_v
-        self._i[:] = 0
-        self._i[_I_T_LAST] = -1
-        self._ring[:] = 0.0
-        self._changes[:] = 0  # not known to be live until it shows noise
+        self._z0 = (y_v - self._y_bar) if y_v == y_v else 0.0
+        self._z1 = self._z2 = 0.0
+        self._y_last = float(y_v)
+        self._u_freeze = float(u_v)
+        self._d_last = self._motion = self._innov = self._sum = 0.0
+        self._t_last = -1
+        self._frozen = self._live = self._n_changes = self._k = self._j = self._n = 0
+        w, n_st = len(self._ring), len(self._changes)
+        self._ring[:] = [0.0] * w
+        self._changes[:] = [0] * n_st  # not known to be live until it shows noise
 
     def _advance(self, du: float) -> None:
         """The filter's prediction one period ahead with input deviation ``du``."""
-        z, f, g = self._z, self._f, self._gv
-        z0, z1, z2 = float(z[0]), float(z[1]), float(z[2])
-        for r in range(3):
-            fr = f[r]
-            z[r] = fr[0] * z0 + fr[1] * z1 + fr[2] * z2 + g[r] * du
+        f, g = self._f, self._gv
+        z0, z1, z2 = self._z0, self._z1, self._z2
+        f0, f1, f2 = f
+        self._z0 = f0[0] * z0 + f0[1] * z1 + f0[2] * z2 + g[0] * du
+        self._z1 = f1[0] * z0 + f1[1] * z1 + f1[2] * z2 + g[1] * du
+        self._z2 = f2[0] * z0 + f2[1] * z1 + f2[2] * z2 + g[2] * du
 
     def check(self, y_v: float, u_applied_prev_v: float, t_ns: int | None = None) -> str:
         """Judge one fresh, finite reading ``y_v`` (V) sampled at ``t_ns`` (``Sample.t_ns``;
         ``None``: one period after the previous one) after ``u_applied_prev_v`` (V) acted.
         Returns ``""`` or the fault reason."""
         lim = self.limits
-        x, iv = self._x, self._i
         gap = 1
         if t_ns is not None:
-            t_last = int(iv[_I_T_LAST])
+            t_last = self._t_last
             if t_last >= 0:
                 gap = (t_ns - t_last + self._period_ns // 2) // self._period_ns
-            iv[_I_T_LAST] = t_ns
+            self._t_last = t_ns
         if gap > MAX_GAP_PERIODS:
             self.reset(y_v, u_applied_prev_v)
-            iv[_I_T_LAST] = -1 if t_ns is None else t_ns
+            self._t_last = -1 if t_ns is None else t_ns
             return ""
         du_bar = u_applied_prev_v - self._u_bar
         for _ in range(gap - 1):
             self._advance(du_bar)
         # --- stuck: frozen to the last bit
         n_st = lim.stuck_samples
-        y_last = float(x[_X_Y_LAST])
-        frozen = int(iv[_I_FROZEN])
+        y_last = self._y_last
+        frozen = self._frozen
         if y_v == y_last:
             if frozen == 0:
-                iv[_I_LIVE] = 1 if 3 * int(iv[_I_N_CHANGES]) >= n_st else 0
-                x[_X_U_FREEZE] = u_applied_prev_v
-                x[_X_MOTION] = 0.0
+                self._live = 1 if 3 * self._n_changes >= n_st else 0
+                self._u_freeze = u_applied_prev_v
+                self._motion = 0.0
                 self._du[:] = 0.0
             frozen += 1
             du = self._du
             du[:-1] = du[1:]
-            du[-1] = u_applied_prev_v - float(x[_X_U_FREEZE])
+            du[-1] = u_applied_prev_v - self._u_freeze
             m = abs(float(du @ self._g_chrono))
-            if m > x[_X_MOTION]:
-                x[_X_MOTION] = m
+            if m > self._motion:
+                self._motion = m
             changed = 0
         else:
             d = y_v - y_last
             changed = 0
             if d >= NOISE_STEP_V or d <= -NOISE_STEP_V:
-                changed = 1 if d * float(x[_X_D_LAST]) < 0.0 else 0  # a reversal: noise
-                x[_X_D_LAST] = d
+                changed = 1 if d * self._d_last < 0.0 else 0  # a reversal: noise
+                self._d_last = d
             frozen = 0
-        iv[_I_FROZEN] = frozen
-        k = int(iv[_I_K])
-        iv[_I_N_CHANGES] += changed - int(self._changes[k])
-        self._changes[k] = changed
-        iv[_I_K] = (k + 1) % n_st
-        x[_X_Y_LAST] = y_v
+        self._frozen = frozen
+        k = self._k
+        changes = self._changes
+        self._n_changes += changed - changes[k]
+        changes[k] = changed
+        self._k = (k + 1) % n_st
+        self._y_last = y_v
         reason = ""
-        live = bool(iv[_I_LIVE])
-        motion = float(x[_X_MOTION])
+        live = bool(self._live)
+        motion = self._motion
         if frozen + 1 >= n_st and (live or motion > lim.stuck_motion_v):
             why = ("the sensor was live before" if live else
                    f"the applied input should have moved it {motion:.3f} V")
@@ -227,23 +227,25 @@ class PlausibilityMonitor:
                       f"{frozen + 1} samples ({(frozen + 1) * self.period_s:.3f} s); {why}")
         # --- implausible: mean innovation of the model-based filter
         self._advance(du_bar)  # the a-priori state
-        z, h, gain = self._z, self._hv, self._l
-        e = y_v - self._y_bar - (h[0] * float(z[0]) + h[1] * float(z[1]) + h[2] * float(z[2]))
-        for r in range(3):
-            z[r] += gain[r] * e
-        x[_X_INNOV] = e
+        h, gain = self._hv, self._l
+        e = y_v - self._y_bar - (h[0] * self._z0 + h[1] * self._z1 + h[2] * self._z2)
+        self._z0 += gain[0] * e
+        self._z1 += gain[1] * e
+        self._z2 += gain[2] * e
+        self._innov = e
         w = lim.window
-        j = int(iv[_I_J])
+        j = self._j
         a = e if e >= 0.0 else -e
         if not lim.y_min_v <= y_v <= lim.y_max_v:
             a = 0.0
-        x[_X_SUM] += a - float(self._ring[j])
-        self._ring[j] = a
-        iv[_I_J] = (j + 1) % w
-        if iv[_I_N] < w:
-            iv[_I_N] += 1
-        total = float(x[_X_SUM])
-        if not reason and iv[_I_N] >= w and total > lim.innovation_v * w:
+        ring = self._ring
+        self._sum += a - ring[j]
+        ring[j] = a
+        self._j = (j + 1) % w
+        if self._n < w:
+            self._n += 1
+        total = self._sum
+        if not reason and self._n >= w and total > lim.innovation_v * w:
             reason = (f"implausible reading: y={y_v:.4f} V, the model's prediction from the"
                       f" applied input is off by {total / w:.3f} V on average over {w}"
                       f" samples (limit {lim.innovation_v} V)")
