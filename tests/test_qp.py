@@ -17,6 +17,7 @@ from maglev_rt.control.qp import (
     PATH_NAMES,
     PATH_WARM,
     SOLVED,
+    TIME_LIMIT,
     DaqpSolver,
     PiqpSolver,
     QpData,
@@ -215,6 +216,76 @@ def test_continuation_cap_reached_falls_back_to_piqp() -> None:
     assert w.path == PATH_FULL and w.iterations > 0  # piqp's iterations
     assert np.abs(w.x - ref.x).max() < 1e-7
     assert w.solve() == SOLVED and w.path == PATH_WARM  # the polished set is kept
+
+
+class _Counting(PiqpSolver):
+    """piqp that counts its solves."""
+
+    calls = 0
+
+    def _solve(self) -> int:
+        self.calls += 1
+        return super()._solve()
+
+
+def test_time_budget_stops_the_continuation_and_never_starts_the_backend(monkeypatch) -> None:
+    """A solve past ``time_budget_ns`` returns ``TIME_LIMIT`` (the deadline monitor's
+    ``qp_late``) without starting piqp; the walk's progress is kept: the next solve
+    continues from the set it had reached and certifies the optimum exactly."""
+    from maglev_rt.control import qp as qp_module
+
+    rng = np.random.default_rng(2)
+    d = _random_qp(rng, 4, 6)
+    dq = fresh_copy(d)
+    far = [30.0, -20.0, 10.0, 5.0]  # several rows become active
+    # the changes an unbounded continuation needs from x = 0 to there
+    free = WarmStartSolver(PiqpSolver(max_iter=100))
+    free.setup(fresh_copy(d))
+    assert free.solve() == SOLVED
+    free.data.f[:] = far  # type: ignore[union-attr]
+    assert free.solve() == SOLVED and free.path == PATH_CONTINUED
+    needed = free.iterations
+    assert needed >= 3
+
+    ticks = iter(range(10**6))  # a clock that advances 1 ns per reading
+    monkeypatch.setattr(qp_module, "_perf_ns", lambda: next(ticks))
+    backend = _Counting(max_iter=100)
+    w, ref = WarmStartSolver(backend), DaqpSolver()
+    w.setup(d)
+    ref.setup(dq)
+    assert w.solve() == SOLVED and w.path == PATH_WARM
+    d.f[:] = dq.f[:] = far
+    w.time_budget_ns = 2  # two changes, then the budget is spent
+    assert w.solve() == TIME_LIMIT
+    assert backend.calls == 0 and w.iterations == 2
+    w.time_budget_ns = None
+    assert w.solve() == SOLVED and ref.solve() == SOLVED
+    assert w.path == PATH_CONTINUED and backend.calls == 0
+    assert w.iterations == needed - 2  # continued from where the walk stopped
+    assert np.abs(w.x - ref.x).max() < 1e-7
+
+
+def test_a_solve_stopped_at_its_budget_is_judged_late() -> None:
+    from maglev_rt.runtime.deadline import QP_LATE, QP_MAX_ITER, DeadlineMonitor
+
+    m = DeadlineMonitor(0.005, 0.6, 0.4, 10)
+    assert m.judge_qp(TIME_LIMIT, 0) == QP_LATE  # whatever the time it reports
+    assert m.judge_qp(SOLVED, 3_000_000) == QP_LATE
+    assert m.judge_qp(SOLVED, 1_000) == 0
+    from maglev_rt.control.qp import MAX_ITER
+    assert m.judge_qp(MAX_ITER, 0) == QP_MAX_ITER
+
+
+def test_the_session_gives_the_solver_the_period_as_budget_on_the_real_clock_only() -> None:
+    from maglev_rt.config import Config
+    from maglev_rt.runtime.session import build_session, qp_solvers
+
+    cfg = Config()
+    real = build_session(cfg, "real", 0.1, open_device=False)
+    virtual = build_session(cfg, "virtual", 0.1, open_device=False)
+    (s_real,), (s_virtual,) = qp_solvers(real.controller), qp_solvers(virtual.controller)
+    assert s_real.time_budget_ns == round(cfg.loop.period_s * 1e9)
+    assert s_virtual.time_budget_ns is None  # deterministic runs
 
 
 def test_polish_failure_is_inexact_not_solved_exactly() -> None:

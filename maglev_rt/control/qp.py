@@ -43,6 +43,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
+_perf_ns = time.perf_counter_ns
 
 # Solve statuses (ints: no object per step).
 SOLVED = 0
@@ -50,8 +51,9 @@ MAX_ITER = 1
 INFEASIBLE = 2
 NUMERICS = 3
 FAILED = 4
+TIME_LIMIT = 5  # the warm start stopped at its time budget (QpSolver.time_budget_ns)
 STATUS_NAMES = {SOLVED: "solved", MAX_ITER: "max_iter", INFEASIBLE: "infeasible",
-                NUMERICS: "numerics", FAILED: "failed"}
+                NUMERICS: "numerics", FAILED: "failed", TIME_LIMIT: "time_limit"}
 
 # Which path produced the answer.
 PATH_WARM = 0
@@ -118,13 +120,20 @@ class QpSolver(ABC):
     Attributes (valid after each solve)
     -----------------------------------
     x : (n,) the answer (preallocated; overwritten in place).
-    status : one of ``SOLVED``, ``MAX_ITER``, ``INFEASIBLE``, ``NUMERICS``, ``FAILED``.
+    status : one of ``SOLVED``, ``MAX_ITER``, ``INFEASIBLE``, ``NUMERICS``, ``FAILED``,
+        ``TIME_LIMIT``.
     path : ``PATH_WARM``, ``PATH_CONTINUED``, ``PATH_FULL`` or ``PATH_INEXACT``.
     iterations : backend iterations (0 on the warm path; active-set changes on ``continued``).
     solve_ns : wall time of the whole solve call, ns.
+    time_budget_ns : wall-clock budget of a solve (``None``: none; on the real clock the
+        session sets the loop period: a longer solve would make the loop skip periods).
+        The warm start stops its continuation and its polish there and returns
+        ``TIME_LIMIT``; a backend already running is not interrupted, and one is not
+        started past the budget.
     """
 
     name = "qp"
+    time_budget_ns: int | None = None
 
     def __init__(self) -> None:
         self.data: QpData | None = None
@@ -133,6 +142,7 @@ class QpSolver(ABC):
         self.path = PATH_FULL
         self.iterations = 0
         self.solve_ns = 0
+        self._t0_ns = 0
 
     def setup(self, data: QpData) -> None:
         """Validate and set up once (allocates; outside the real-time loop)."""
@@ -154,10 +164,11 @@ class QpSolver(ABC):
 
     def solve(self) -> int:
         """Solve the QP for the current ``f``, ``lo``, ``hi``; return the status."""
-        t0 = time.perf_counter_ns()
+        t0 = _perf_ns()
+        self._t0_ns = t0
         self.path = PATH_FULL
         self.status = self._solve()
-        self.solve_ns = time.perf_counter_ns() - t0
+        self.solve_ns = _perf_ns() - t0
         return self.status
 
 
@@ -321,6 +332,13 @@ class WarmStartSolver(QpSolver):
     4. ``inexact``: nothing certified; the backend's answer (within the backend's own
        tolerances, not certified) is returned with ``SOLVED``.
 
+    With a ``time_budget_ns`` (on the real clock the session sets the loop period), the
+    continuation and the polish stop when it is spent and the solve returns
+    ``TIME_LIMIT`` without starting the backend: the loop is not held for periods by an
+    answer the deadline monitor would replace by the fallback move anyway (it is late).
+    Nothing of the work is lost: the sets met stay cached, and the next step continues
+    from the set the walk had reached.
+
     Parameters
     ----------
     backend : the solver run when the continuation does not certify.
@@ -348,6 +366,7 @@ class WarmStartSolver(QpSolver):
         self.cache_size = cache_size
         self._cache: dict[bytes, _ActiveSet | None] = {}
         self._current: _ActiveSet | None = None
+        self._timed_out = False
 
     def _setup(self, data: QpData) -> None:
         self.backend.setup(data)
@@ -561,6 +580,11 @@ class WarmStartSolver(QpSolver):
             tried = False
             if self.iterations >= self._cap:
                 return None
+            budget = self.time_budget_ns
+            if budget is not None and _perf_ns() - self._t0_ns > budget:
+                self._timed_out = True
+                self._current = entry  # the next step continues from here
+                return None
             self.iterations += 1
             lam = entry.lam
             p = int(lam.argmin()) if entry.idx.size else -1
@@ -587,12 +611,16 @@ class WarmStartSolver(QpSolver):
             self.path = PATH_WARM
             self.iterations = 0
             return SOLVED
+        self._timed_out = False
         found = (self._continue(entry, tried=True) if entry is not None
                  else self._continue(self._empty))
         if found is not None:
             self._current = found
             self.path = PATH_CONTINUED
             return SOLVED
+        budget = self.time_budget_ns
+        if self._timed_out or (budget is not None and _perf_ns() - self._t0_ns > budget):
+            return TIME_LIMIT  # the sets met are cached: the next step's walk is faster
         status = self.backend.solve()
         self.iterations = self.backend.iterations
         if status != SOLVED:
@@ -609,6 +637,9 @@ class WarmStartSolver(QpSolver):
                 self._current = found
                 self.iterations = iters
                 return SOLVED
+            if self._timed_out:
+                self.iterations = iters
+                return TIME_LIMIT
         self.iterations = iters
         np.copyto(self.x, self.backend.x)
         self.path = PATH_INEXACT

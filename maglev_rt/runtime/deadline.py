@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from maglev_rt.control.qp import MAX_ITER, SOLVED
+from maglev_rt.control.qp import MAX_ITER, SOLVED, TIME_LIMIT
 
 OK = 0
 QP_LATE = 1
@@ -53,6 +53,8 @@ class DeadlineMonitor:
         """Reason code for this QP (``OK`` when its answer may be used)."""
         if status == MAX_ITER:
             return QP_MAX_ITER
+        if status == TIME_LIMIT:  # the solver stopped at the QP budget: late
+            return QP_LATE
         if status != SOLVED:
             return QP_FAILED
         if self.enforce_time and solve_ns > self.qp_budget_ns:

@@ -116,6 +116,12 @@ def make_controllers(cfg: Config, solver: QpSolver | None = None
             MpcController(model, settings, None))
 
 
+def qp_solvers(controller: Controller) -> list[QpSolver]:
+    """Every QP solver of ``controller`` (one per member of a scheduled bank)."""
+    members = controller.members if isinstance(controller, ScheduledMpc) else [controller]
+    return [m.solver for m in members if m.solver is not None]
+
+
 def plausibility_limits(cfg: Config) -> PlausibilityLimits:
     """The stuck/implausible-reading thresholds from ``[safety]`` (and the estimator's noise)."""
     s = cfg.safety
@@ -359,6 +365,9 @@ def build_session(cfg: Config, clock: str = "virtual", duration_s: float | None 
                               cfg.deadline.qp_budget_fraction, cfg.deadline.fault_after_misses,
                               enforce_time=(not clk.virtual) if enforce_deadlines is None
                               else enforce_deadlines)
+    if monitor.enforce_time:  # a solve stops at the period (virtual time: no budget)
+        for s in qp_solvers(controller):
+            s.time_budget_ns = round(period_s * 1e9)
     reference = make_reference(cfg.reference, period_s)
     if stats_capacity is None:
         stats_capacity = (DEFAULT_STATS_CAPACITY if duration_s is None
