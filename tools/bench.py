@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import cProfile
+import gc
 import importlib.metadata
 import json
 import math
@@ -176,6 +177,43 @@ def _active_counts(data: Any, log: list[Any], ref: np.ndarray, m_ctrl: int,
     return act
 
 
+def _cache_warm(data: Any, log: list[Any], rounds: int,
+                daqp_us: list[np.ndarray]) -> dict[str, Any]:
+    """maglev_rt over the sequence a second time with the same solver (its factor cache has
+    met the sequence's active sets once: what a daemon that has run a while sees), untimed
+    first pass, timed second; per round, next to daqp's times of the same round."""
+    times, paths = [], np.empty(len(log), dtype=np.int64)
+    for r in range(rounds):
+        d = qp_sequence.fresh(data)
+        s = bench_adapters.make("maglev_rt")
+        s.setup(d)
+        t = np.empty(len(log))
+        for timed in (False, True):
+            gc.collect()
+            gc.disable()
+            try:
+                for i, (f, lo, hi) in enumerate(log):
+                    np.copyto(d.f, f)
+                    np.copyto(d.lo, lo)
+                    np.copyto(d.hi, hi)
+                    t0 = time.perf_counter_ns()
+                    s.solve()
+                    t[i] = (time.perf_counter_ns() - t0) * 1e-3
+                    if timed and r == 0:
+                        paths[i] = s.path
+            finally:
+                gc.enable()
+        times.append(t)
+    cat = np.concatenate(times)
+    dq = np.concatenate(daqp_us[:rounds])
+    return {"median_us": float(np.median(cat)), "p99_us": float(np.percentile(cat, 99)),
+            "max_us": float(cat.max()),
+            "p99_ratio_to_daqp": float(np.percentile(cat, 99) / np.percentile(dq, 99)),
+            "median_ratio_to_daqp": float(np.median(cat) / np.median(dq)),
+            "paths": {PATH_NAMES[p]: int(np.sum(paths == p)) for p in PATH_NAMES
+                      if np.any(paths == p)}}
+
+
 def run_qp(plan: Plan, progress: Progress) -> dict[str, Any]:
     """Item 1: the recorded sequence through every solver; accuracy against the exact optimum."""
     names, skipped = bench_adapters.available(plan.solvers)
@@ -203,6 +241,10 @@ def run_qp(plan: Plan, progress: Progress) -> dict[str, Any]:
                             "median_us": float(np.median(t[paths == p])),
                             "p99_us": float(np.percentile(t[paths == p], 99))}
             for p in PATH_NAMES if np.any(paths == p)}
+    if "maglev_rt" in names and "daqp" in res:
+        progress("maglev_rt's QP with its factor cache warm (a second pass)")
+        out["qp_sequence"]["maglev_rt_cache_warm"] = _cache_warm(
+            data, log, plan.qp_rounds, res["daqp"].times_us)
     if plan.profile and "maglev_rt" in names:
         progress("profiling maglev_rt's QP over the sequence (cProfile)")
 

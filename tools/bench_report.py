@@ -337,6 +337,14 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
             L += ["", "maglev_rt by path (first round): " + "; ".join(
                 f"{k}: {p['count']} QPs, median {p['median_us']:.1f} us, p99 {p['p99_us']:.1f} us"
                 for k, p in paths.items())]
+        cw = s.get("maglev_rt_cache_warm")
+        if cw:
+            L += ["", "maglev_rt with its factor cache warm (the same sequence a second time "
+                  "with the same solver, as in a daemon that has run a while; daqp's times "
+                  f"of the same rounds): median {cw['median_us']:.1f} us "
+                  f"({cw['median_ratio_to_daqp']:.2f}x daqp), p99 {cw['p99_us']:.1f} us "
+                  f"({cw['p99_ratio_to_daqp']:.2f}x daqp), max {cw['max_us']:.0f} us; paths "
+                  + ", ".join(f"{k} {v}" for k, v in cw["paths"].items()) + "."]
         if r.get("skipped_solvers"):
             L += ["", f"Skipped: {r['skipped_solvers']}"]
         L.append("")
