@@ -1,7 +1,8 @@
 """Telemetry that cannot hurt, and a daemon whose processes ignore the working directory.
 
 Each fault is injected for real: a writer process that never answers, a file system that
-fills up mid-run (a 512 KiB tmpfs), stdlib-named modules in the working directory.
+fills up mid-run (a 512 KiB tmpfs) or before the writer's first flush (a tmpfs just larger
+than a recording's static prefix), stdlib-named modules in the working directory.
 """
 
 from __future__ import annotations
@@ -24,6 +25,9 @@ import maglev_rt.services.telemetry as telemetry
 from maglev_rt.cli import main
 from maglev_rt.config import Config
 from maglev_rt.runtime.session import build_session
+from maglev_rt.services.recording import read_recording
+from maglev_rt.services.rrd_files import check_rrd
+from maglev_rt.services.telemetry_writer import RerunWriter
 
 EXE = Path(sys.executable).with_name("maglev-rt")
 
@@ -84,10 +88,11 @@ def test_writer_that_does_not_start_is_a_warning_and_counted_loss(
     assert summ["final_state"] == "safe" and summ["faults"] == []
 
 
-@pytest.fixture
-def tiny_fs() -> Iterator[Path]:
+@contextlib.contextmanager
+def _tmpfs(size: str) -> Iterator[Path]:
+    """A tmpfs of ``size`` (``mount -o size=...``) to fill up; skips without root."""
     d = Path(tempfile.mkdtemp(prefix="mrt-full-", dir="/tmp"))
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=512k", "tmpfs", str(d)],
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(d)],
                        capture_output=True, text=True)
     if r.returncode != 0:
         d.rmdir()
@@ -99,6 +104,12 @@ def tiny_fs() -> Iterator[Path]:
             subprocess.run(["umount", "-l", str(d)], check=False)  # busy: detach it anyway
         with contextlib.suppress(OSError):
             d.rmdir()
+
+
+@pytest.fixture
+def tiny_fs() -> Iterator[Path]:
+    with _tmpfs("512k") as d:
+        yield d
 
 
 def test_disk_full_mid_run_counts_lost_rows_and_the_file_stays_readable(
@@ -121,6 +132,52 @@ def test_disk_full_mid_run_counts_lost_rows_and_the_file_stays_readable(
     cycles = _cycles_in(rec)
     assert 0 < len(cycles) == tel["recorded_rows"], (len(cycles), tel)
     np.testing.assert_array_equal(cycles, np.arange(len(cycles)))
+
+
+def _prefix_bytes(cfg_path: Path, work: Path) -> int:
+    """The size of a recording's readable prefix (header, blueprint, static data) for the
+    configuration ``cfg_path``, as the daemon's writer starts a file."""
+    import datetime as dt
+
+    from maglev_rt.config import load_config
+
+    probe = work / "probe.rrd"
+    w = RerunWriter(telemetry.writer_spec(load_config(cfg_path), "0" * 32, dt.datetime.now(),
+                                          probe, False, "127.0.0.1", 0, "",
+                                          lower_priority=False))
+    (w.file_rec or w.rec).flush(timeout_sec=30.0)
+    size = probe.stat().st_size
+    w.close()
+    return size
+
+
+def test_disk_full_before_the_first_flush_leaves_a_readable_file(
+        work: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The file system has room for the recording's header, blueprint and static data but
+    not for the model and the first batch of rows, so the disk is full at the writer's
+    first periodic flush (as when a busy machine lets a large first batch pile up): the
+    file is cut back to that prefix, never to 0 bytes, and reads back (configuration, no
+    rows); every row is counted as lost, and the run goes on (exit 0)."""
+    cfg = _cfg(work)
+    page = 4096
+    pages = -(-_prefix_bytes(cfg, work) // page) + 1  # the prefix and at most 8 KiB more
+    with _tmpfs(f"{pages * page}") as fs:
+        rec, stats = fs / "run.rrd", work / "s.json"
+        rc = main(["run", "--config", str(cfg), "--clock", "virtual", "--duration", "5",
+                   "--record", str(rec), "--stats-json", str(stats)])
+        out = capsys.readouterr()
+        assert rc == 0, out.err
+        summ = json.loads(stats.read_text())
+        tel = summ["telemetry"]
+        assert tel["recorded_rows"] == 0, tel  # no row ever reached the file
+        assert tel["lost_rows"] == tel["sent_rows"] == summ["cycles"] > 0, tel
+        assert tel["dropped_rows"] == 0 and "no space left" in tel["last_error"], tel
+        assert "cut back to its last complete write" in tel["last_error"], tel
+        assert "lost to a write error" in out.out and "no space left" in out.err
+        check_rrd(rec)  # raises RecordingError if not a readable recording
+        assert len(_cycles_in(rec)) == 0
+        recording = read_recording(rec)
+        assert recording.blueprints == 1 and "[telemetry]" in recording.config_toml()
 
 
 def test_disk_full_is_reported_in_events(tiny_fs: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -90,6 +90,18 @@ APPLICATION_ID = "maglev_rt"
 #: writer never disconnects the stream (the child process simply exits).
 FLUSH_TIMEOUT_S = 2.0
 
+#: Longest wait for a new file's header, blueprint and static data to reach it, s (before
+#: any row is sent): from then on the file has a readable prefix that a failed write cuts
+#: back to, however early the disk fills up.
+FIRST_FLUSH_TIMEOUT_S = 10.0
+
+#: After a failed write, Rerun's file writer may still write (the rest of its buffer, its
+#: footer) once the cut back frees space: at its old offset, past the cut, which leaves a
+#: hole and a corrupt file. So at close the cut is repeated until the file has kept its
+#: cut size this long, s (at most CUT_SETTLE_MAX_S).
+CUT_SETTLE_S = 0.2
+CUT_SETTLE_MAX_S = 3.0
+
 #: Memory the live gRPC server keeps for viewers that join late (oldest dropped first).
 GRPC_MEMORY_LIMIT = "512MiB"
 
@@ -267,9 +279,13 @@ class RerunWriter:
     ----------
     rows_sent : rows handed to Rerun.
     rows_recorded : rows known to be in the ``.rrd`` file (``None`` without a file): after
-        every batch the stream is flushed and the file's size noted. When a write fails
-        (disk full), the file is cut back to the last size that held whole messages (it
-        stays readable), the rows after it are ``rows_lost``, and so is every later row.
+        every batch the stream is flushed and the file's size noted. A new file is
+        flushed once its header, blueprint and static data are logged, before any row,
+        so a readable prefix exists from the start. When a write fails (disk full), the
+        file is cut back to the last size that held whole messages (never below that
+        prefix: it stays readable, with the static data and every row recorded), the
+        rows after it are ``rows_lost``, and so is every later row. A file that could not
+        even take its prefix is removed (nothing readable would be left).
     errors : Rerun calls that raised (the writer carries on); ``last_error`` the last one.
     send_columns : the send function (to every stream); tests may wrap it.
     files : the recording's files so far, in part order.
@@ -312,10 +328,12 @@ class RerunWriter:
         self._part_t0 = time.monotonic()
         if sinks or not self.rotating:
             self.rec = self._stream(sinks)
+        self.send_columns: Callable[..., None] = self._send_all
         if self.rotating:
             assert spec.record_path is not None
             self._open_part(spec.record_path)
-        self.send_columns: Callable[..., None] = self._send_all
+        elif spec.record_path is not None:
+            self._first_flush(self.rec)
 
     def _stream(self, sinks: list[Any]) -> Any:
         """A recording stream on ``sinks`` with the blueprint and the static data."""
@@ -333,22 +351,37 @@ class RerunWriter:
 
         from maglev_rt.services.rrd_files import prune
 
-        self.file_rec = self._stream([rr.FileSink(path)])
         self.files.append(path)
         self._good_size = 0
+        self.file_rec = self._stream([rr.FileSink(path)])
         self._part_t0 = time.monotonic()
         prune(os.path.dirname(path) or ".", self.spec.keep_files, protect=[path])
+        self._first_flush(self.file_rec)
+
+    def _first_flush(self, stream: Any) -> None:
+        """Flush a new file's header, blueprint and static data before any row: the
+        readable prefix a failed write cuts back to (see the class)."""
+        path = self.files[-1]
+        try:
+            stream.flush(timeout_sec=FIRST_FLUSH_TIMEOUT_S)
+            self._good_size = os.path.getsize(path)
+        except Exception as e:
+            if not _write_failed(path, e):
+                self.errors += 1  # slow, not failed: the first batch's flush tries again
+                self.last_error = f"flush: {e}"
+                return
+            self._file_failed(path, e, 0.0, 0)
 
     def _send_all(self, entity: str, indexes: list[Any], columns: Any) -> None:
         for rec in (self.rec, self.file_rec):
-            if rec is not None:
+            if rec is not None and (rec is not self.file_rec or self._file_ok):
                 rec.send_columns(entity, indexes=indexes, columns=columns)
 
     def _maybe_split(self) -> None:
         """Start the next numbered file when the current one is full or old enough."""
         spec = self.spec
-        if not self.rotating or self.file_rec is None:
-            return
+        if not self.rotating or self.file_rec is None or not self._file_ok:
+            return  # a dead file is never flushed again (see FLUSH_TIMEOUT_S)
         cur = self.files[-1]
         try:
             size = os.path.getsize(cur)
@@ -427,19 +460,26 @@ class RerunWriter:
             self.rows_recorded = self.rows_sent
             return
         except Exception as e:
-            if "shut down" not in str(e) and _free_bytes(path) >= (1 << 20):
+            if not _write_failed(path, e):
                 self.errors += 1  # slow, not failed: try again after the next batch
                 self.last_error = f"flush: {e}"
                 return
-            err = e
+            self._file_failed(path, e, t_s, cycle)
+
+    def _file_failed(self, path: str, err: BaseException, t_s: float, cycle: int) -> None:
+        """A write to the recording failed: cut the file back to its last complete write
+        (or remove it if it never held a readable prefix), count and report the loss."""
         self._file_ok = False
-        with contextlib.suppress(OSError):
-            os.truncate(path, self._good_size)
+        self._cut_back()
+        if self._good_size > 0:
+            what = (f"file cut back to its last complete write ({self._good_size} bytes, "
+                    f"{self.rows_recorded} rows)")
+        else:
+            what = "file removed (not even its header and static data could be written)"
         new = self.rows_sent - (self.rows_recorded or 0)
         self.rows_lost += new
-        reason = (f"recording {path} stopped: write failed ({_disk_text(path, err)}); file "
-                  f"cut back to its last complete write ({self._good_size} bytes, "
-                  f"{self.rows_recorded} rows); later rows are lost")
+        reason = (f"recording {path} stopped: write failed ({_disk_text(path, err)}); "
+                  f"{what}; later rows are lost")
         self.last_error = reason
         self._reports.append(("lost", new, reason))
         import rerun as rr
@@ -447,6 +487,35 @@ class RerunWriter:
         idx = self._index(np.array([t_s]), np.array([cycle]))
         self._send("/events", idx, rr.TextLog.columns(text=[f"[telemetry] {reason}"],
                                                       level=["ERROR"]))
+
+    def _cut_back(self) -> None:
+        """Cut the failed file back to its last complete write, or remove it if it never
+        held a readable prefix."""
+        path = self.files[-1]
+        with contextlib.suppress(OSError):
+            if self._good_size > 0:
+                os.truncate(path, self._good_size)
+            else:
+                os.unlink(path)
+
+    def _settle_cut(self) -> None:
+        """Repeat the cut until the file keeps its size (see :data:`CUT_SETTLE_S`)."""
+        if self._good_size <= 0:
+            return  # removed: whatever Rerun still writes goes to the unlinked file
+        path = self.files[-1]
+        t_end = time.monotonic() + CUT_SETTLE_MAX_S
+        still_since = time.monotonic()
+        while (now := time.monotonic()) < t_end:
+            try:
+                size = os.path.getsize(path)
+            except OSError:
+                return
+            if size != self._good_size:
+                self._cut_back()
+                still_since = now
+            elif now - still_since >= CUT_SETTLE_S:
+                return
+            time.sleep(0.01)
 
     def take_reports(self) -> list[tuple[Any, ...]]:
         """Loss reports since the last call (``("lost", rows, reason)``)."""
@@ -479,7 +548,10 @@ class RerunWriter:
         self._send("/telemetry/dropped_rows", idx, rr.Scalars.columns(scalars=[float(total)]))
 
     def close(self, timeout_s: float = 30.0) -> None:
-        """Flush and close every sink (the ``.rrd`` gets its footer; the server stops)."""
+        """Flush and close every sink (the ``.rrd`` gets its footer; the server stops). A
+        file whose write failed is only cut back, once more, to its last complete write."""
+        if self.file_failed:
+            self._settle_cut()
         for rec in (self.file_rec, self.rec):
             if rec is None:
                 continue
@@ -560,6 +632,12 @@ def _free_bytes(path: str) -> int:
     except OSError:
         return 0
     return st.f_bavail * st.f_frsize
+
+
+def _write_failed(path: str, err: BaseException) -> bool:
+    """A flush error means the file sink is dead (Rerun shut it down, or the disk is full),
+    not merely slow."""
+    return "shut down" in str(err) or _free_bytes(path) < (1 << 20)
 
 
 def _disk_text(path: str, err: BaseException) -> str:
