@@ -384,7 +384,7 @@ def _cmd_run(args: argparse.Namespace, stop: StopSignals) -> int:
         if telemetry is not None:
             tel_summary = telemetry.close()
         if real:
-            release_realtime(lp.gc_freeze)
+            release_realtime(lp.gc_freeze, rep)
     printer = status_thread.events if status_thread is not None else EventPrinter(session, out)
     printer.flush()
     summary = summarise(session)

@@ -6,6 +6,11 @@ package to install). On a machine without it the test skips, naming the package.
 ``MAGLEV_RT_REQUIRE_ALL=1`` (set by ``.ci/run``) a missing requirement is a failure, and so
 is any other skip whose reason does not start with ``hardware:``: in CI only skips for
 absent hardware (a DAQ card, SocketCAN) remain, and they are listed by name at the end.
+
+A test must leave pytest's thread as it found it (:func:`inherited_state`): a scheduling
+policy, priority, CPU affinity or timer slack left behind is inherited by every process a
+later test starts, so the test that changed it fails (a run of ``maglev_rt.cli.main`` that
+left SCHED_FIFO 50 behind once made the browser test fail only after it).
 """
 
 from __future__ import annotations
@@ -15,7 +20,8 @@ import ctypes.util
 import importlib.util
 import os
 import shutil
-from collections.abc import Callable
+import sys
+from collections.abc import Callable, Iterator
 
 import pytest
 
@@ -56,6 +62,30 @@ REQUIREMENTS: dict[str, tuple[Callable[[], bool], str]] = {
                           "apt-get install gcc-arm-none-eabi libnewlib-arm-none-eabi"),
     "systemd-analyze": (_which("systemd-analyze"), "apt-get install systemd"),
 }
+
+
+def inherited_state() -> tuple[object, ...]:
+    """What a process started from this thread inherits: scheduling policy (with its
+    reset-on-fork flag) and priority, CPU affinity, timer slack in ns; and this
+    interpreter's thread switch interval."""
+    libc = ctypes.CDLL(None)
+    return (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority,
+            sorted(os.sched_getaffinity(0)), libc.prctl(30, 0, 0, 0, 0),  # PR_GET_TIMERSLACK
+            sys.getswitchinterval())
+
+
+@pytest.fixture(autouse=True)
+def _leaves_the_thread_as_it_was() -> Iterator[None]:
+    before = inherited_state()
+    yield
+    after = inherited_state()
+    if after != before:
+        names = ("scheduling policy", "priority", "CPU affinity", "timer slack (ns)",
+                 "switch interval (s)")
+        diff = "; ".join(f"{n} {b} -> {a}" for n, b, a in zip(names, before, after,
+                                                                strict=True) if a != b)
+        pytest.fail(f"the test left pytest's thread changed ({diff}): every process a later "
+                    "test starts would inherit it", pytrace=False)
 
 
 def pytest_configure(config: pytest.Config) -> None:

@@ -3,22 +3,34 @@
 from __future__ import annotations
 
 import gc
+import json
 import os
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
 from maglev_rt.runtime.clock import RealClock, VirtualClock
 from maglev_rt.runtime.rt import apply_realtime, release_realtime
+from tests.conftest import inherited_state
+
+PERMITTED_FIFO = os.geteuid() == 0  # root here; else SCHED_FIFO is refused (one warning)
+
+
+def child_policy() -> str:
+    """``POLICY PRIORITY`` of a process started from this thread."""
+    code = "import os; print(os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)"
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=30).stdout.strip()
 
 
 def test_permitted_knobs_are_applied_and_refused_ones_warn_once() -> None:
-    before = os.sched_getaffinity(0)
+    before = inherited_state()
+    rep = apply_realtime(timer_slack_ns=1, cpu_affinity=(min(os.sched_getaffinity(0)),),
+                         gc_freeze=True, switch_interval_s=0.0002)
     try:
-        rep = apply_realtime(timer_slack_ns=1, cpu_affinity=(min(before),), gc_freeze=True,
-                             switch_interval_s=0.0002)
         assert any("timer slack" in a for a in rep.applied)
         assert any("CPU affinity" in a for a in rep.applied)
         assert any("gc frozen" in a for a in rep.applied)
@@ -27,16 +39,16 @@ def test_permitted_knobs_are_applied_and_refused_ones_warn_once() -> None:
         bad = apply_realtime(cpu_affinity=(4096,))
         assert len(bad.warnings) == 1 and "4096" in bad.warnings[0]
     finally:
-        release_realtime(gc_freeze=True)
-        os.sched_setaffinity(0, before)
-    assert sys.getswitchinterval() == pytest.approx(0.005)
+        release_realtime(True, rep)
+    assert inherited_state() == before  # slack, affinity and switch interval put back
 
 
 def test_sched_fifo_in_a_child_process() -> None:
     """SCHED_FIFO applies to the calling thread; try it in a child, not in pytest."""
     code = ("from maglev_rt.runtime.rt import apply_realtime; import os;"
             "r = apply_realtime(sched_fifo=True, fifo_priority=10);"
-            "print('FIFO' if os.sched_getscheduler(0) == os.SCHED_FIFO else 'OTHER', r.warnings)")
+            "p = os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK;"
+            "print('FIFO' if p == os.SCHED_FIFO else 'OTHER', r.warnings)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=30).stdout
     if os.geteuid() == 0:
@@ -75,7 +87,8 @@ def _fifo_child(value: str, drop_to_nobody: bool) -> str:
             "from maglev_rt.runtime.rt import apply_realtime\n"  # imported before dropping
             + drop
             + f"r = apply_realtime(sched_fifo={value}, fifo_priority=10)\n"
-            "print('FIFO' if os.sched_getscheduler(0) == os.SCHED_FIFO else 'OTHER')\n"
+            "p = os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK\n"
+            "print('FIFO' if p == os.SCHED_FIFO else 'OTHER')\n"
             "print(len(r.warnings)); print(*r.warnings, sep='\\n')\n")
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           timeout=30, cwd=os.getcwd()).stdout
@@ -121,3 +134,45 @@ def test_real_clock_warms_once_in_the_spin_and_never_when_late() -> None:
     RealClock("sleep").sleep_until(clock.now_ns() + 1_000_000, warm)  # no spin, no warm
     VirtualClock().sleep_until(10, warm)
     assert len(calls) == 1
+
+
+def test_in_process_run_leaves_the_calling_thread_as_it_was(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``maglev_rt.cli.main(["run", ...])`` on the real clock, in-process (a library user,
+    or a test): the control thread ran under SCHED_FIFO 50 with 1 ns of timer slack, and
+    afterwards the calling thread is exactly as before, so the processes it starts later
+    run under the normal scheduler. (Left under SCHED_FIFO, every later process inherited
+    it: chromium then starved the daemon's writer and the browser test saw no data.)"""
+    from maglev_rt.cli import main
+
+    cfg = tmp_path / "cfg.toml"
+    cfg.write_text(f'[control]\nsocket_path = "{tmp_path / "ctl.sock"}"\n'
+                   '[telemetry]\nenabled = false\n'
+                   f'[loop]\ncpu_affinity = [{min(os.sched_getaffinity(0))}]\n')
+    before, child_before = inherited_state(), child_policy()
+    stats = tmp_path / "s.json"
+    rc = main(["run", "--config", str(cfg), "--clock", "real", "--duration", "0.5",
+               "--quiet", "--stats-json", str(stats)])
+    assert rc == 0, capsys.readouterr().err
+    applied = json.loads(stats.read_text())["realtime"]["applied"]
+    assert any("CPU affinity" in a for a in applied) and any("slack" in a for a in applied)
+    if PERMITTED_FIFO:
+        assert any("SCHED_FIFO" in a for a in applied), applied
+    assert inherited_state() == before
+    assert child_policy() == child_before == "0 0"
+
+
+@pytest.mark.skipif(not PERMITTED_FIFO, reason="SCHED_FIFO needs root here")
+def test_a_process_started_from_the_control_thread_does_not_inherit_sched_fifo() -> None:
+    """While the knobs are applied, a process started from the control thread (the
+    daemon's or a library user's) runs under the normal scheduler (SCHED_RESET_ON_FORK),
+    and ``release_realtime`` with the report puts the thread back."""
+    before = inherited_state()
+    rep = apply_realtime(sched_fifo=True, fifo_priority=10, timer_slack_ns=1)
+    try:
+        assert rep.warnings == []
+        assert os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK == os.SCHED_FIFO
+        assert child_policy() == "0 0"
+    finally:
+        release_realtime(False, rep)
+    assert inherited_state() == before

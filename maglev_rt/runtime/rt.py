@@ -3,6 +3,12 @@
 Each knob that cannot be applied (no privilege, no support) produces exactly one clear
 warning and the daemon carries on (LIBRARY-NOTES: as root all of these work; without
 privileges they fail with EPERM/ENOMEM).
+
+The knobs are undone after the loop (:func:`release_realtime` with the report): ``run``
+may be called in-process (``maglev_rt.cli.main``, :mod:`maglev_rt.api`), and the calling
+thread must not stay under ``SCHED_FIFO``, with 1 ns of timer slack, pinned or with its
+memory locked. ``SCHED_FIFO`` is set with ``SCHED_RESET_ON_FORK``: a process started from
+the control thread (during the run or after it) never inherits the real-time priority.
 """
 
 from __future__ import annotations
@@ -13,8 +19,10 @@ import gc
 import os
 import sys
 from dataclasses import dataclass, field
+from typing import Any
 
 _PR_SET_TIMERSLACK = 29
+_PR_GET_TIMERSLACK = 30
 _MCL_CURRENT = 1
 _MCL_FUTURE = 2
 
@@ -25,6 +33,8 @@ class RtReport:
 
     applied: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    #: What to put back after the loop (:func:`release_realtime`): knob -> previous value.
+    previous: dict[str, Any] = field(default_factory=dict)
 
 
 def _libc() -> ctypes.CDLL | None:
@@ -60,12 +70,16 @@ def apply_realtime(timer_slack_ns: int = 0, sched_fifo: bool | str = False,
     """
     rep = RtReport()
     if switch_interval_s > 0.0:
+        rep.previous["switch_interval_s"] = sys.getswitchinterval()
         sys.setswitchinterval(switch_interval_s)
         rep.applied.append(f"thread switch interval {switch_interval_s * 1e6:g} us")
     libc = _libc() if (timer_slack_ns or mlockall) else None
     if timer_slack_ns:
+        old_slack = libc.prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0) if libc is not None else -1
         if libc is not None and libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(timer_slack_ns),
                                            0, 0, 0) == 0:
+            if old_slack > 0:
+                rep.previous["timer_slack_ns"] = old_slack
             rep.applied.append(f"timer slack {timer_slack_ns} ns")
         else:
             rep.warnings.append(f"could not set timer slack to {timer_slack_ns} ns "
@@ -74,7 +88,10 @@ def apply_realtime(timer_slack_ns: int = 0, sched_fifo: bool | str = False,
         raise ValueError(f"sched_fifo={sched_fifo!r}: expected true, false or \"auto\"")
     if sched_fifo:
         try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))
+            old = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+            os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK,
+                                  os.sched_param(fifo_priority))
+            rep.previous["scheduler"] = old
             rep.applied.append(f"SCHED_FIFO priority {fifo_priority}")
         except (OSError, AttributeError) as e:
             how = "not permitted" if isinstance(e, PermissionError) else "refused"
@@ -85,13 +102,16 @@ def apply_realtime(timer_slack_ns: int = 0, sched_fifo: bool | str = False,
                                 " limit)")
     if cpu_affinity:
         try:
+            old_cpus = os.sched_getaffinity(0)
             os.sched_setaffinity(0, set(cpu_affinity))
+            rep.previous["cpu_affinity"] = old_cpus
             rep.applied.append(f"CPU affinity {sorted(cpu_affinity)}")
         except OSError as e:
             rep.warnings.append(f"could not pin to CPUs {sorted(cpu_affinity)} ({e})")
     if mlockall:
         if libc is not None and libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
             rep.applied.append("mlockall")
+            rep.previous["mlockall"] = True
         else:
             rep.warnings.append(f"could not lock memory with mlockall "
                                 f"({os.strerror(ctypes.get_errno())}); needs root or a "
@@ -103,9 +123,28 @@ def apply_realtime(timer_slack_ns: int = 0, sched_fifo: bool | str = False,
     return rep
 
 
-def release_realtime(gc_freeze: bool) -> None:
-    """Undo what is worth undoing after the loop (re-enable the collector, Python's
-    switch interval)."""
-    sys.setswitchinterval(0.005)
+def release_realtime(gc_freeze: bool, rep: RtReport | None = None) -> None:
+    """Undo the knobs after the loop, on the thread that applied them.
+
+    Re-enables the collector's full scans (``gc_freeze``). With ``rep`` (what
+    :func:`apply_realtime` returned) every knob it applied is put back as it was: the
+    scheduler and priority, timer slack, CPU affinity, locked memory and the thread switch
+    interval; without it only the switch interval goes back to Python's 5 ms.
+    """
+    prev = rep.previous if rep is not None else {}
+    sys.setswitchinterval(prev.get("switch_interval_s", 0.005))
     if gc_freeze:
         gc.unfreeze()
+    if "scheduler" in prev:
+        policy, priority = prev["scheduler"]
+        try:
+            os.sched_setscheduler(0, policy, os.sched_param(priority))
+        except OSError:  # e.g. the old policy needed a privilege dropped meanwhile
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    if "cpu_affinity" in prev:
+        os.sched_setaffinity(0, prev["cpu_affinity"])
+    libc = _libc() if ("timer_slack_ns" in prev or "mlockall" in prev) else None
+    if libc is not None and "timer_slack_ns" in prev:
+        libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(prev["timer_slack_ns"]), 0, 0, 0)
+    if libc is not None and "mlockall" in prev:
+        libc.munlockall()
