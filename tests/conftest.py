@@ -74,12 +74,24 @@ def inherited_state() -> tuple[object, ...]:
             sys.getswitchinterval())
 
 
+def restore_inherited_state(state: tuple[object, ...]) -> None:
+    """Put back what :func:`inherited_state` returned."""
+    policy, priority, cpus, slack_ns, switch_s = state
+    assert isinstance(policy, int) and isinstance(priority, int)
+    assert isinstance(cpus, list) and isinstance(slack_ns, int) and isinstance(switch_s, float)
+    os.sched_setscheduler(0, policy, os.sched_param(priority))
+    os.sched_setaffinity(0, cpus)
+    ctypes.CDLL(None).prctl(29, ctypes.c_ulong(slack_ns), 0, 0, 0)  # PR_SET_TIMERSLACK
+    sys.setswitchinterval(switch_s)
+
+
 @pytest.fixture(autouse=True)
 def _leaves_the_thread_as_it_was() -> Iterator[None]:
     before = inherited_state()
     yield
     after = inherited_state()
     if after != before:
+        restore_inherited_state(before)  # the later tests start clean
         names = ("scheduling policy", "priority", "CPU affinity", "timer slack (ns)",
                  "switch interval (s)")
         diff = "; ".join(f"{n} {b} -> {a}" for n, b, a in zip(names, before, after,

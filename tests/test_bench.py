@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import itertools
 import json
+import os
+import subprocess
+from collections.abc import Iterator
 from fractions import Fraction
 from typing import Any
 
@@ -16,8 +19,8 @@ import numpy as np
 import pytest
 
 from maglev_rt.control.qp import QpData
-from tests.conftest import STRICT, missing
-from tools import bench
+from tests.conftest import STRICT, inherited_state, missing, restore_inherited_state
+from tools import bench, bench_loop
 from tools.bench_adapters import SOLVERS, DaqpDirect, available
 from tools.bench_exact import ExactReference, bareiss_adjugate
 from tools.bench_loop import cyclictest_available, hist_pct
@@ -26,12 +29,51 @@ from tools.bench_report import BEGIN, END, render_markdown
 REQUIRED = ("maglev_rt", "piqp", "daqp", "osqp", "quadprog", "cvxpy")
 
 
+#: The time ``cyclictest`` may take here: ``CT_TIMEOUT_PER_S`` per second of its ``-D``
+#: duration plus ``CT_TIMEOUT_SLACK_S``. The bench itself allows ``-D`` + 30 s (and 10 s for
+#: ``--help``), enough on a quiet machine; on a loaded 2-core CI machine the start (``-m``
+#: locks its memory) and the 20,000-line histogram it prints for Python to parse can take
+#: far longer, and a timeout would only say that the machine was busy.
+CT_TIMEOUT_PER_S = 10.0
+CT_TIMEOUT_SLACK_S = 240.0
+
+
+def cyclictest_timeout_s(cmd: list[str]) -> float:
+    """The timeout allowed here for the ``cyclictest`` command ``cmd`` (see above)."""
+    seconds = float(cmd[cmd.index("-D") + 1]) if "-D" in cmd else 0.0
+    return CT_TIMEOUT_PER_S * seconds + CT_TIMEOUT_SLACK_S
+
+
+class PatientSubprocess:
+    """``subprocess`` for the bench's modules, with a generous timeout for ``cyclictest``
+    (:func:`cyclictest_timeout_s`, never shorter than the bench's); anything else as is."""
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(subprocess, name)
+
+    @staticmethod
+    def run(cmd: Any, *args: Any, **kw: Any) -> Any:
+        if isinstance(cmd, list) and cmd and os.path.basename(str(cmd[0])) == "cyclictest":
+            kw["timeout"] = max(kw.get("timeout") or 0.0, cyclictest_timeout_s(cmd))
+        return subprocess.run(cmd, *args, **kw)
+
+
 @pytest.fixture(scope="module")
-def doc() -> dict[str, Any]:
-    """One tiny run of every part, as the JSON document."""
-    result = bench.run(bench.TINY, bench.Progress(quiet=True))
+def doc() -> Iterator[dict[str, Any]]:
+    """One tiny run of every part, as the JSON document (cyclictest with the timeout of
+    :class:`PatientSubprocess`)."""
+    state = inherited_state()
+    try:
+        with pytest.MonkeyPatch.context() as mp:
+            for module in (bench, bench_loop):
+                mp.setattr(module, "subprocess", PatientSubprocess())
+            result = bench.run(bench.TINY, bench.Progress(quiet=True))
+    finally:
+        # the bench's loop runs leave their timer slack behind (tools.bench_loop's
+        # realtime_knobs does not hand release_realtime its report): later tests start clean
+        restore_inherited_state(state)
     result["command"] = "test"
-    return bench._clean(result)
+    yield bench._clean(result)
 
 
 def test_json_has_the_documented_names(doc: dict[str, Any]) -> None:
@@ -163,3 +205,26 @@ def test_cyclictest_histogram_percentiles() -> None:
     hist[90] = 1
     p = hist_pct(hist, 90.0)
     assert p == {"p50": 10.0, "p99": 20.0, "max": 90.0}
+
+
+def test_cyclictest_gets_a_timeout_from_its_duration_with_slack(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The bench's cyclictest calls, through :class:`PatientSubprocess`: the timeout grows
+    with ``-D`` and never drops below the bench's own; other commands are untouched."""
+    seen: list[tuple[str, float | None]] = []
+
+    def fake_run(cmd: list[str], *args: Any, **kw: Any) -> Any:
+        seen.append((cmd[0], kw.get("timeout")))
+        return subprocess.CompletedProcess(cmd, 0, "", "")
+
+    monkeypatch.setattr(subprocess, "run", fake_run)
+    patient = PatientSubprocess()
+    patient.run(["/usr/bin/cyclictest", "-t1", "-D", "4", "-q"], timeout=34)
+    patient.run(["/usr/bin/cyclictest", "--help"], timeout=10)
+    patient.run(["/usr/bin/cyclictest", "-D", "10"], timeout=5000)
+    patient.run(["lscpu"], timeout=10)
+    assert seen == [("/usr/bin/cyclictest", 4 * CT_TIMEOUT_PER_S + CT_TIMEOUT_SLACK_S),
+                    ("/usr/bin/cyclictest", CT_TIMEOUT_SLACK_S),
+                    ("/usr/bin/cyclictest", 5000),  # the bench allowed more: kept
+                    ("lscpu", 10)]
+    assert patient.TimeoutExpired is subprocess.TimeoutExpired
