@@ -5,7 +5,7 @@ warning and the daemon carries on (LIBRARY-NOTES: as root all of these work; wit
 privileges they fail with EPERM/ENOMEM).
 
 The knobs are undone after the loop (:func:`release_realtime` with the report): ``run``
-may be called in-process (``maglev_rt.cli.main``, :mod:`maglev_rt.api`), and the calling
+may be called in-process (``maglev_rt.cli.main``, as tests and scripts do), and the calling
 thread must not stay under ``SCHED_FIFO``, with 1 ns of timer slack, pinned or with its
 memory locked. ``SCHED_FIFO`` is set with ``SCHED_RESET_ON_FORK``: a process started from
 the control thread (during the run or after it) never inherits the real-time priority.
