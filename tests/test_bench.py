@@ -69,8 +69,8 @@ def doc() -> Iterator[dict[str, Any]]:
                 mp.setattr(module, "subprocess", PatientSubprocess())
             result = bench.run(bench.TINY, bench.Progress(quiet=True))
     finally:
-        # the bench's loop runs leave their timer slack behind (tools.bench_loop's
-        # realtime_knobs does not hand release_realtime its report): later tests start clean
+        # a safety net: the bench's loop runs put every real-time knob back themselves
+        # (realtime_knobs hands release_realtime its report); later tests start clean anyway
         restore_inherited_state(state)
     result["command"] = "test"
     yield bench._clean(result)

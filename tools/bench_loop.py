@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import contextlib
 import inspect
-import os
 import shutil
 import subprocess
 import tempfile
@@ -79,10 +78,7 @@ def realtime_knobs(cfg: Config) -> Iterator[list[str]]:
     try:
         yield rep.warnings
     finally:
-        release_realtime(cfg.loop.gc_freeze)
-        if cfg.loop.sched_fifo:
-            with contextlib.suppress(OSError):
-                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        release_realtime(cfg.loop.gc_freeze, rep)  # every knob back as it was
 
 
 def _telemetry(session: Session, tmp: str) -> tuple[Any, str]:

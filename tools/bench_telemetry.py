@@ -68,7 +68,7 @@ def benchmark_control_cost(duration_s: float = 10.0, repeats: int = 3, clock: st
                     s.run()
                 finally:
                     if rt is not None:
-                        release_realtime(lp.gc_freeze)
+                        release_realtime(lp.gc_freeze, rt)
                 summ = tel.close() if tel is not None else {}
             comp, late = s.stats.retained("compute_us"), s.stats.retained("lateness_us")
             out[mode].append({
