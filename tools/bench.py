@@ -4,15 +4,15 @@ Usage::
 
     python -m tools.bench [--quick] [--json PATH] [--out BENCHMARKS.md]
 
-Progress goes to stderr. ``--quick`` took 8 minutes on the shared 2-core VM at load
-average 6-8 (the scaling grid to N = 200 through every solver, with its exact references,
-is most of it); the full run took 19.9 minutes at 9aa903a on a quiet machine (20 s per loop
+Progress goes to stderr. ``--quick`` took 8 minutes on the shared 2-core VM at load average
+6-8 (the scaling grid to N = 200 through every solver, with its exact references, is most of
+it); the full run took 19.9 minutes at 9aa903a on a quiet machine (20 s per loop
 measurement, 60 s at 1 kHz for the default strategy and for cyclictest). Every comparison
-runs its alternatives in this one process (cyclictest as a child), interleaved in rounds, and reports medians, p99 and maxima and the ratio to
-maglev_rt's per round. The numbers belong to the machine they ran on (``machine`` in the
-JSON). The pieces live in :mod:`tools.qp_sequence` (the recorded QPs),
-:mod:`tools.bench_solvers` (QP solvers, replay, scaling),
-:mod:`tools.bench_exact` (the certified reference optimum),
+runs its alternatives in this one process (cyclictest as a child), interleaved in rounds,
+and reports medians, p99 and maxima and the ratio to maglev_rt's per round. The numbers
+belong to the machine they ran on (``machine`` in the JSON). The pieces live in
+:mod:`tools.qp_sequence` (the recorded QPs), :mod:`tools.bench_solvers` (QP solvers, replay,
+scaling), :mod:`tools.bench_exact` (the certified reference optimum),
 :mod:`tools.bench_loop` (loop, cyclictest, back-to-back, allocation, simulation speed) and
 :mod:`tools.bench_report` (targets and ``BENCHMARKS.md``).
 """
