@@ -336,11 +336,16 @@ class _ProcessTransport:
 
 
 def restore_priority(pid: int) -> None:
-    """Put the writer back under the normal scheduler (best effort): after the loop there is
-    no real time to protect, and under ``SCHED_IDLE`` on a busy machine it would get no CPU
-    to flush, close or even die."""
-    with contextlib.suppress(OSError, AttributeError):
-        os.sched_setscheduler(pid, os.SCHED_OTHER, os.sched_param(0))
+    """Put the writer back under the normal scheduler, every thread of it (best effort):
+    after the loop there is no real time to protect, and under ``SCHED_IDLE`` on a busy
+    machine it would get no CPU to flush, close or even die."""
+    try:
+        tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+    except OSError:
+        tids = [pid]
+    for tid in tids:
+        with contextlib.suppress(OSError, AttributeError):
+            os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
 
 
 class Telemetry:

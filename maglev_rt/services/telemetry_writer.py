@@ -691,12 +691,27 @@ def read_frame(f: BinaryIO) -> tuple[Any, ...] | None:
     return msg
 
 
-def lower_priority() -> str:
-    """Put this process (and the threads it starts later: Rerun's) under ``SCHED_IDLE``,
-    else ``nice 19``: on a busy machine the control thread always gets the CPU first and
-    telemetry falls behind instead (rows dropped and counted). Returns what was applied."""
+def _threads() -> list[int]:
+    """This process's thread ids (``/proc/self/task``; just this one where there is none)."""
     try:
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        return [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return [0]
+
+
+def lower_priority() -> str:
+    """Put this process under ``SCHED_IDLE``, every thread of it (Rerun's batcher, sink and
+    tokio threads exist once the sinks are set up, and new ones inherit it), else
+    ``nice 19``: on a busy machine the daemon's threads always get the CPU first and
+    telemetry falls behind instead (rows dropped and counted). Returns what was applied.
+
+    Every thread, not just the calling one: a Rerun thread left under the normal scheduler
+    competes with the daemon's drain thread, and when that thread is preempted while it
+    holds the daemon's GIL, the control thread waits for the GIL until it runs again."""
+    try:
+        for tid in _threads():
+            with contextlib.suppress(ProcessLookupError):  # a thread that just ended
+                os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
         return "SCHED_IDLE"
     except (OSError, AttributeError):
         try:
