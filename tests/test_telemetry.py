@@ -538,31 +538,6 @@ def test_run_record_flags(tmp_path: Path) -> None:
     assert json.loads((tmp_path / "b.json").read_text())["telemetry"]["record_path"] is None
 
 
-def test_the_writer_lowers_every_one_of_its_threads_not_just_the_calling_one() -> None:
-    """Threads that exist before ``lower_priority`` (Rerun's, once the sinks are set up)
-    are put under ``SCHED_IDLE`` too; a thread started afterwards inherits it. Run in a
-    child process: this one's scheduling must stay as it is."""
-    code = """
-import os, threading, time
-from maglev_rt.services.telemetry_writer import lower_priority
-stop = threading.Event()
-early = threading.Thread(target=stop.wait)
-early.start()
-applied = lower_priority()
-late = threading.Thread(target=stop.wait)
-late.start()
-time.sleep(0.05)
-pol = {int(t): os.sched_getscheduler(int(t)) for t in os.listdir("/proc/self/task")}
-stop.set()
-print(applied, len(pol), sorted(set(pol.values())) == [os.SCHED_IDLE])
-"""
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         timeout=60, check=True).stdout.split()
-    if out[0] != "SCHED_IDLE":
-        pytest.skip(f"hardware: SCHED_IDLE not available here ({out[0]})")
-    assert int(out[1]) >= 3 and out[2] == "True", out
-
-
 def test_the_writer_is_put_back_under_the_normal_scheduler_every_thread_of_it() -> None:
     """``restore_priority`` (after the loop) undoes ``lower_priority`` for every thread of
     the writer, so it gets the CPU to flush and close on a busy machine."""

@@ -691,27 +691,16 @@ def read_frame(f: BinaryIO) -> tuple[Any, ...] | None:
     return msg
 
 
-def _threads() -> list[int]:
-    """This process's thread ids (``/proc/self/task``; just this one where there is none)."""
-    try:
-        return [int(t) for t in os.listdir("/proc/self/task")]
-    except OSError:
-        return [0]
-
-
 def lower_priority() -> str:
-    """Put this process under ``SCHED_IDLE``, every thread of it (Rerun's batcher, sink and
-    tokio threads exist once the sinks are set up, and new ones inherit it), else
-    ``nice 19``: on a busy machine the daemon's threads always get the CPU first and
-    telemetry falls behind instead (rows dropped and counted). Returns what was applied.
-
-    Every thread, not just the calling one: a Rerun thread left under the normal scheduler
-    competes with the daemon's drain thread, and when that thread is preempted while it
-    holds the daemon's GIL, the control thread waits for the GIL until it runs again."""
+    """Put this process's calling thread (the writer's own Python loop) under
+    ``SCHED_IDLE``, else ``nice 19``; returns what was applied. Threads that exist already
+    keep their scheduler: Rerun's batcher, sink and tokio threads, started while the sinks
+    are set up, stay under the normal scheduler, so that on a busy machine telemetry keeps a
+    share of the CPU (the control thread runs under SCHED_FIFO where permitted and is ahead
+    of them either way). Lowering them too showed no clear change in late cycles at 1 kHz (3
+    interleaved rounds of 15 s) and would leave telemetry no CPU on a busy machine."""
     try:
-        for tid in _threads():
-            with contextlib.suppress(ProcessLookupError):  # a thread that just ended
-                os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
         return "SCHED_IDLE"
     except (OSError, AttributeError):
         try:
