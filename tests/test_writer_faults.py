@@ -116,10 +116,15 @@ def test_disk_full_mid_run_counts_lost_rows_and_the_file_stays_readable(
         work: Path, tiny_fs: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """The recording's file system fills up mid-run: the run goes on (exit 0), the rows
     that missed the file are counted as lost in the summary (and announced), and the file
-    is cut back to its last complete write: it reads back, every row in it intact."""
+    is cut back to its last complete write: it reads back, every row in it intact.
+
+    ``ring_capacity = 256`` bounds a batch at 256 rows (about 100 kB; the virtual loop waits
+    for the writer instead of dropping): with the default 4096, the first batch of a fast
+    run (1.6 MB) could be bigger than the free space left after the file's prefix, and the
+    file would then hold no row at all (that case is the next test's)."""
     rec, stats = tiny_fs / "run.rrd", work / "s.json"
-    rc = main(["run", "--config", str(_cfg(work)), "--clock", "virtual", "--duration", "30",
-               "--record", str(rec), "--stats-json", str(stats)])
+    rc = main(["run", "--config", str(_cfg(work, "ring_capacity = 256\n")), "--clock",
+               "virtual", "--duration", "30", "--record", str(rec), "--stats-json", str(stats)])
     out = capsys.readouterr()
     assert rc == 0, out.err
     summ = json.loads(stats.read_text())
