@@ -453,14 +453,9 @@ class CanRig(RigLink):
 
     def _receive(self) -> None:
         """:meth:`RigLink.read`'s transport: drain the bus, wait for a sample if asked."""
-        bus = self._bus
-        if bus is None:
-            raise HalReadError(f"can: read on {self.interface}/{self.channel} before open()")
+        bus = self._rx_bus()
         try:
-            msg = bus.recv(0.0)
-            while msg is not None:
-                self._take_frame(msg)
-                msg = bus.recv(0.0)
+            self._drain(bus, 0.0)
             if not self._fresh and self.read_timeout_s > 0.0:
                 deadline = time.monotonic() + self.read_timeout_s
                 while not self._fresh:
@@ -471,25 +466,30 @@ class CanRig(RigLink):
                     if msg is None:
                         break
                     self._take_frame(msg)
-                msg = bus.recv(0.0)
-                while msg is not None:
-                    self._take_frame(msg)
-                    msg = bus.recv(0.0)
+                self._drain(bus, 0.0)
         except Exception as e:  # CanError, or e.g. struct.error from a serial interface
             raise HalReadError(f"can: read from {self.interface}/{self.channel} failed: {e}") from e
 
     def _wait_rx(self, timeout_s: float) -> None:
         """:meth:`RigLink.wait_sample`'s transport: wait for a frame, then drain."""
+        bus = self._rx_bus()
+        try:
+            self._drain(bus, max(0.0, timeout_s))
+        except Exception as e:  # CanError, or e.g. struct.error from a serial interface
+            raise HalReadError(f"can: read from {self.interface}/{self.channel} failed: {e}") from e
+
+    def _rx_bus(self) -> Any:
         bus = self._bus
         if bus is None:
             raise HalReadError(f"can: read on {self.interface}/{self.channel} before open()")
-        try:
-            msg = bus.recv(max(0.0, timeout_s))
-            while msg is not None:
-                self._take_frame(msg)
-                msg = bus.recv(0.0)
-        except Exception as e:  # CanError, or e.g. struct.error from a serial interface
-            raise HalReadError(f"can: read from {self.interface}/{self.channel} failed: {e}") from e
+        return bus
+
+    def _drain(self, bus: Any, first_timeout_s: float) -> None:
+        """Wait up to ``first_timeout_s`` for a frame, then take every frame already there."""
+        msg = bus.recv(first_timeout_s)
+        while msg is not None:
+            self._take_frame(msg)
+            msg = bus.recv(0.0)
 
     def _send_config(self, watchdog_ms: int) -> None:
         """One HostConfig frame (the rig's watchdog time); the rig answers with RigConfig."""
