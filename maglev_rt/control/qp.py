@@ -171,6 +171,11 @@ class QpSolver(ABC):
         self.solve_ns = _perf_ns() - t0
         return self.status
 
+    def _spent(self) -> bool:
+        """The running solve is past ``time_budget_ns``."""
+        budget = self.time_budget_ns
+        return budget is not None and _perf_ns() - self._t0_ns > budget
+
 
 class PiqpSolver(QpSolver):
     """piqp's dense interior-point solver, set up once and updated every step."""
@@ -366,7 +371,6 @@ class WarmStartSolver(QpSolver):
         self.cache_size = cache_size
         self._cache: dict[bytes, _ActiveSet | None] = {}
         self._current: _ActiveSet | None = None
-        self._timed_out = False
 
     def _setup(self, data: QpData) -> None:
         self.backend.setup(data)
@@ -580,9 +584,7 @@ class WarmStartSolver(QpSolver):
             tried = False
             if self.iterations >= self._cap:
                 return None
-            budget = self.time_budget_ns
-            if budget is not None and _perf_ns() - self._t0_ns > budget:
-                self._timed_out = True
+            if self._spent():
                 self._current = entry  # the next step continues from here
                 return None
             self.iterations += 1
@@ -611,15 +613,13 @@ class WarmStartSolver(QpSolver):
             self.path = PATH_WARM
             self.iterations = 0
             return SOLVED
-        self._timed_out = False
         found = (self._continue(entry, tried=True) if entry is not None
                  else self._continue(self._empty))
         if found is not None:
             self._current = found
             self.path = PATH_CONTINUED
             return SOLVED
-        budget = self.time_budget_ns
-        if self._timed_out or (budget is not None and _perf_ns() - self._t0_ns > budget):
+        if self._spent():
             return TIME_LIMIT  # the sets met are cached: the next step's walk is faster
         status = self.backend.solve()
         self.iterations = self.backend.iterations
@@ -637,7 +637,7 @@ class WarmStartSolver(QpSolver):
                 self._current = found
                 self.iterations = iters
                 return SOLVED
-            if self._timed_out:
+            if self._spent():
                 self.iterations = iters
                 return TIME_LIMIT
         self.iterations = iters
