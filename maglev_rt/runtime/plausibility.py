@@ -130,12 +130,8 @@ class PlausibilityMonitor:
         self._hv = [float(v) for v in kf.h[0]]
         self._y_bar = float(kf.y_bar_v)
         self._u_bar = float(kf.u_bar_v)
-        # state: plain attributes and fixed-size lists (a value replaces the previous one)
-        self._z0 = self._z1 = self._z2 = 0.0  # filter state (deviations), a priori in a call
-        self._y_last = self._d_last = self._u_freeze = self._motion = 0.0
-        self._innov = self._sum = 0.0
-        self._t_last = -1  # t_ns of the previous sample (-1: none)
-        self._frozen = self._live = self._n_changes = self._k = self._j = self._n = 0
+        # state: plain attributes (set by reset) and fixed-size lists; a value replaces the
+        # previous one
         self._ring = [0.0] * limits.window
         self._changes = [0] * limits.stuck_samples
         self.reset(float("nan"), self._u_bar)
@@ -147,16 +143,16 @@ class PlausibilityMonitor:
 
     def reset(self, y_v: float, u_v: float) -> None:
         """Start over at ``y_v`` with ``u_v`` applied (the loop calls it when it takes off)."""
+        # the filter state (deviations; a priori during a call)
         self._z0 = (y_v - self._y_bar) if y_v == y_v else 0.0
         self._z1 = self._z2 = 0.0
         self._y_last = float(y_v)
         self._u_freeze = float(u_v)
         self._d_last = self._motion = self._innov = self._sum = 0.0
-        self._t_last = -1
+        self._t_last = -1  # t_ns of the previous sample (-1: none)
         self._frozen = self._live = self._n_changes = self._k = self._j = self._n = 0
-        w, n_st = len(self._ring), len(self._changes)
-        self._ring[:] = [0.0] * w
-        self._changes[:] = [0] * n_st  # not known to be live until it shows noise
+        self._ring[:] = [0.0] * len(self._ring)
+        self._changes[:] = [0] * len(self._changes)  # not known to be live until it shows noise
 
     def _advance(self, du: float) -> None:
         """The filter's prediction one period ahead with input deviation ``du``."""
