@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import cProfile
-import gc
 import importlib.metadata
 import json
 import math
@@ -179,37 +178,17 @@ def _cache_warm(data: Any, log: list[Any], rounds: int,
                 daqp_us: list[np.ndarray]) -> dict[str, Any]:
     """maglev_rt over the sequence a second time with the same solver (its factor cache has
     met the sequence's active sets once: what a daemon that has run a while sees), untimed
-    first pass, timed second; per round, next to daqp's times of the same round."""
-    times, paths = [], np.empty(len(log), dtype=np.int64)
-    for r in range(rounds):
-        d = qp_sequence.fresh(data)
-        s = bench_adapters.make("maglev_rt")
-        s.setup(d)
-        t = np.empty(len(log))
-        for timed in (False, True):
-            gc.collect()
-            gc.disable()
-            try:
-                for i, (f, lo, hi) in enumerate(log):
-                    np.copyto(d.f, f)
-                    np.copyto(d.lo, lo)
-                    np.copyto(d.hi, hi)
-                    t0 = time.perf_counter_ns()
-                    s.solve()
-                    t[i] = (time.perf_counter_ns() - t0) * 1e-3
-                    if timed and r == 0:
-                        paths[i] = s.path
-            finally:
-                gc.enable()
-        times.append(t)
-    cat = np.concatenate(times)
+    first pass, timed second; next to daqp's times of the same rounds."""
+    r = bench_solvers.replay(["maglev_rt"], data, log, rounds, warm_passes=1)["maglev_rt"]
+    assert r.paths is not None
+    cat = np.concatenate(r.times_us)
     dq = np.concatenate(daqp_us[:rounds])
     return {"median_us": float(np.median(cat)), "p99_us": float(np.percentile(cat, 99)),
             "max_us": float(cat.max()),
             "p99_ratio_to_daqp": float(np.percentile(cat, 99) / np.percentile(dq, 99)),
             "median_ratio_to_daqp": float(np.median(cat) / np.median(dq)),
-            "paths": {PATH_NAMES[p]: int(np.sum(paths == p)) for p in PATH_NAMES
-                      if np.any(paths == p)}}
+            "paths": {PATH_NAMES[p]: int(np.sum(r.paths == p)) for p in PATH_NAMES
+                      if np.any(r.paths == p)}}
 
 
 def run_qp(plan: Plan, progress: Progress) -> dict[str, Any]:
@@ -251,10 +230,8 @@ def run_qp(plan: Plan, progress: Progress) -> dict[str, Any]:
         solver.setup(d)
 
         def again() -> None:
-            for f, lo, hi in log:
-                np.copyto(d.f, f)
-                np.copyto(d.lo, lo)
-                np.copyto(d.hi, hi)
+            for rec in log:
+                qp_sequence.load(d, rec)
                 solver.solve()
 
         out["profiles"] = {"qp_maglev_rt": _profile(again)}

@@ -26,7 +26,7 @@ from maglev_rt.control.qp import SOLVED, DaqpSolver, QpData, WarmStartSolver
 from maglev_rt.runtime.session import build_session
 from tools.bench_adapters import CvxpyParam, DaqpDirect, make
 from tools.bench_exact import ExactReference, max_violation
-from tools.qp_sequence import PROFILE, QpRecord, Recorder, fresh, run_overrides
+from tools.qp_sequence import PROFILE, QpRecord, Recorder, fresh, load, run_overrides
 
 FloatArray = NDArray[np.float64]
 
@@ -60,12 +60,13 @@ def quiet_stdout() -> Iterator[None]:
 
 def replay(names: Sequence[str], data: QpData, log: Sequence[QpRecord], rounds: int,
            progress: Callable[[str], None] = lambda s: None,
-           max_iter: int = 30) -> dict[str, Replay]:
+           max_iter: int = 30, warm_passes: int = 0) -> dict[str, Replay]:
     """Replay ``log`` in order through each solver, ``rounds`` times, solvers interleaved.
 
     Each round sets every solver up afresh (a warm start or cache starts cold, as in a
     new daemon) and runs them in a rotated order; the collector is off during the timed
-    calls of every solver alike.
+    calls of every solver alike. ``warm_passes``: untimed passes over ``log`` with the same
+    solver before the timed one (the warm start's factor cache has then met every set).
     """
     out = {n: Replay() for n in names}
     k = len(log)
@@ -91,10 +92,12 @@ def replay(names: Sequence[str], data: QpData, log: Sequence[QpRecord], rounds: 
             gc.disable()
             try:
                 with quiet_stdout():
-                    for i, (f, lo, hi) in enumerate(log):
-                        np.copyto(d.f, f)
-                        np.copyto(d.lo, lo)
-                        np.copyto(d.hi, hi)
+                    for _ in range(warm_passes):  # untimed: the factor cache meets the sets
+                        for rec in log:
+                            load(d, rec)
+                            s.solve()
+                    for i, rec in enumerate(log):
+                        load(d, rec)
                         t0 = time.perf_counter_ns()
                         st = s.solve()
                         t[i] = (time.perf_counter_ns() - t0) * 1e-3
@@ -122,9 +125,7 @@ def references(data: QpData, log: Sequence[QpRecord],
     for i, (f, lo, hi) in enumerate(log):
         if i % 500 == 0:
             progress(f"exact reference {i}/{len(log)}")
-        np.copyto(d.f, f)
-        np.copyto(d.lo, lo)
-        np.copyto(d.hi, hi)
+        load(d, (f, lo, hi))
         st = dq.solve()
         h = [dq.x.copy()] if st == SOLVED else []
         if hints:

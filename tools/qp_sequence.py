@@ -97,3 +97,11 @@ def fresh(data: QpData) -> QpData:
     d = QpData(data.h, data.g, data.xl, data.xu)
     d.f[:], d.lo[:], d.hi[:] = data.f, data.lo, data.hi
     return d
+
+
+def load(d: QpData, rec: QpRecord) -> None:
+    """Write one recorded QP's ``f``, ``lo``, ``hi`` into ``d`` in place."""
+    f, lo, hi = rec
+    np.copyto(d.f, f)
+    np.copyto(d.lo, lo)
+    np.copyto(d.hi, hi)
