@@ -22,7 +22,7 @@ import pytest
 
 from hal.base import Sample
 from hal.serial import SerialRig
-from tests.test_hil import run_daemon, serial_config, start_emulator, stop
+from tests.test_hil import run_daemon, serial_config, start_emulator, start_serial_rig, stop
 
 ROOT = Path(__file__).resolve().parents[1]
 FIRMWARE = ROOT / "firmware"
@@ -45,15 +45,7 @@ def fw_host(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def start_firmware(exe: Path, *flags: str) -> tuple[subprocess.Popen[str], str]:
-    p = subprocess.Popen([str(exe), *flags], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True)
-    assert p.stdout is not None
-    ready, _, _ = select.select([p.stdout], [], [], 20.0)
-    assert ready, "the firmware printed no URL"
-    line = p.stdout.readline().strip()
-    m = re.match(r"serial://(/\S+)$", line)
-    assert m, line
-    return p, m[1]
+    return start_serial_rig([str(exe), *flags], "the firmware printed no URL")
 
 
 # Both rigs run with the same config. A stale-sample timeout of 60 ms instead of 20 ms keeps a

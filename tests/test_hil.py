@@ -25,16 +25,22 @@ EXE = [sys.executable, "-m", "maglev_rt.cli"]
 PROFILE = '[reference]\nprofile = [{t_s = 0.0, r_v = 0.0}, {t_s = 1.0, r_v = 0.2}]\n'
 
 
-def start_emulator(*flags: str) -> tuple[subprocess.Popen[str], str]:
-    p = subprocess.Popen([*EXE, "emulate", *flags], cwd=ROOT, stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
+def start_serial_rig(cmd: list[str], silent: str) -> tuple[subprocess.Popen[str], str]:
+    """Start a rig process that prints its pty as ``serial:///dev/pts/N`` first; the
+    process and the device path (``silent``: the assertion message if it prints none)."""
+    p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)
     assert p.stdout is not None
     ready, _, _ = select.select([p.stdout], [], [], 20.0)
-    assert ready, "the emulator printed no device path"
+    assert ready, silent
     line = p.stdout.readline().strip()
     m = re.match(r"serial://(/\S+)$", line)
     assert m, line
     return p, m[1]
+
+
+def start_emulator(*flags: str) -> tuple[subprocess.Popen[str], str]:
+    return start_serial_rig([*EXE, "emulate", *flags], "the emulator printed no device path")
 
 
 def stop(p: subprocess.Popen[str]) -> str:
