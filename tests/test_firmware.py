@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import re
-import select
 import signal
 import subprocess
 import sys
@@ -22,7 +21,15 @@ import pytest
 
 from hal.base import Sample
 from hal.serial import SerialRig
-from tests.test_hil import run_daemon, serial_config, start_emulator, start_serial_rig, stop
+from tests.test_hil import (
+    run_daemon,
+    serial_config,
+    sigkill_daemon_until_the_trip,
+    start_emulator,
+    start_serial_rig,
+    stop,
+    watchdog_trip,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 FIRMWARE = ROOT / "firmware"
@@ -165,22 +172,8 @@ def test_dead_c_firmware_drives_the_daemon_safe(fw_host: Path, tmp_path: Path) -
 def test_sigkilled_daemon_leaves_the_c_firmware_coil_safe_within_the_watchdog(
         fw_host: Path, tmp_path: Path) -> None:
     fw, port = start_firmware(fw_host)  # boots with 100 ms; the daemon configures 50 ms
-    daemon = subprocess.Popen([*EXE, "run", "--config", str(serial_config(tmp_path, port)),
-                               "--duration", "30", "--quiet"], cwd=ROOT,
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    line = ""
     try:
-        time.sleep(2.0)
-        assert daemon.poll() is None
-        t_kill = time.monotonic()
-        daemon.send_signal(signal.SIGKILL)
-        daemon.wait(timeout=10)
-        assert fw.stderr is not None
-        while "watchdog tripped" not in line:
-            ready, _, _ = select.select([fw.stderr], [], [], 5.0)
-            assert ready, "the firmware never reported a watchdog trip"
-            line = fw.stderr.readline()
-        t_trip = time.monotonic()
+        line, t_kill, t_trip = sigkill_daemon_until_the_trip(fw, port, tmp_path, "the firmware")
         # what the rig itself says, read over the pty by another host: latched, coil safe
         time.sleep(0.2)  # the slew from the last command to -3 V takes at most 0.16 s
         rig = SerialRig(port, read_timeout_s=0.01)
@@ -193,15 +186,11 @@ def test_sigkilled_daemon_leaves_the_c_firmware_coil_safe_within_the_watchdog(
         finally:
             rig.close()
     finally:
-        if daemon.poll() is None:
-            daemon.kill()
         stop(fw)
-    m = re.search(r"watchdog tripped ([\d.]+) ms after the last valid command \(while armed\); "
-                  r"coil driven to (-?[\d.]+) V", line)
-    assert m, line
+    after_ms, coil_v = watchdog_trip(line)
     # the configured 50 ms (it boots with 100 ms) + one 1 ms tick + scheduling, the same
     # allowance as the emulator's test
-    assert float(m[1]) <= 50.0 + 5.0 + 1.0
-    assert float(m[2]) == -3.0
+    assert after_ms <= 50.0 + 5.0 + 1.0
+    assert coil_v == -3.0
     assert t_trip - t_kill < 1.0
     assert rig.watchdog_tripped and rig.u_applied_v == pytest.approx(-3.0)

@@ -132,9 +132,11 @@ def test_loss_stall_or_death_drives_the_daemon_safe(tmp_path: Path, flags: tuple
     assert any("ramp_down->safe" in e for e in d["events"])
 
 
-def test_sigkilled_daemon_leaves_the_coil_safe_within_the_watchdog(tmp_path: Path) -> None:
-    # boots with 200 ms: the trip within 50 ms shows the daemon's CONFIG (rig_watchdog_s)
-    emu, port = start_emulator("--watchdog-s", "0.2")
+def sigkill_daemon_until_the_trip(rig: subprocess.Popen[str], port: str, tmp_path: Path,
+                                  who: str) -> tuple[str, float, float]:
+    """Run the daemon on ``rig`` (serving ``port``), SIGKILL it after 2 s and read the rig's
+    stderr until it reports its watchdog trip: (that line, kill time, trip time; monotonic
+    s). The rig is left running (the caller may still talk to it, then stops it)."""
     daemon = subprocess.Popen([*EXE, "run", "--config", str(serial_config(tmp_path, port)),
                                "--duration", "30", "--quiet"], cwd=ROOT,
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -144,22 +146,36 @@ def test_sigkilled_daemon_leaves_the_coil_safe_within_the_watchdog(tmp_path: Pat
         t_kill = time.monotonic()
         daemon.send_signal(signal.SIGKILL)
         daemon.wait(timeout=10)
-        assert emu.stderr is not None
+        assert rig.stderr is not None
         line = ""
         while "watchdog tripped" not in line:  # after "config: watchdog 50 ms"
-            ready, _, _ = select.select([emu.stderr], [], [], 5.0)
-            assert ready, "the emulator never reported a watchdog trip"
-            line = emu.stderr.readline()
-        t_trip = time.monotonic()
+            ready, _, _ = select.select([rig.stderr], [], [], 5.0)
+            assert ready, f"{who} never reported a watchdog trip"
+            line = rig.stderr.readline()
+        return line, t_kill, time.monotonic()
     finally:
         if daemon.poll() is None:
             daemon.kill()
-        stop(emu)
+
+
+def watchdog_trip(line: str) -> tuple[float, float]:
+    """(ms after the last valid command, coil voltage V) of a rig's watchdog-trip line."""
     m = re.search(r"watchdog tripped ([\d.]+) ms after the last valid command \(while armed\); "
                   r"coil driven to (-?[\d.]+) V", line)
     assert m, line
-    assert float(m[1]) <= 50.0 + 5.0 + 1.0  # watchdog + one sample period (+ scheduling)
-    assert float(m[2]) == -3.0
+    return float(m[1]), float(m[2])
+
+
+def test_sigkilled_daemon_leaves_the_coil_safe_within_the_watchdog(tmp_path: Path) -> None:
+    # boots with 200 ms: the trip within 50 ms shows the daemon's CONFIG (rig_watchdog_s)
+    emu, port = start_emulator("--watchdog-s", "0.2")
+    try:
+        line, t_kill, t_trip = sigkill_daemon_until_the_trip(emu, port, tmp_path, "the emulator")
+    finally:
+        stop(emu)
+    after_ms, coil_v = watchdog_trip(line)
+    assert after_ms <= 50.0 + 5.0 + 1.0  # watchdog + one sample period (+ scheduling)
+    assert coil_v == -3.0
     assert t_trip - t_kill < 1.0
 
 
