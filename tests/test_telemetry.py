@@ -539,8 +539,8 @@ def test_run_record_flags(tmp_path: Path) -> None:
 
 
 def test_the_writer_is_put_back_under_the_normal_scheduler_every_thread_of_it() -> None:
-    """``restore_priority`` (after the loop) undoes ``lower_priority`` for every thread of
-    the writer, so it gets the CPU to flush and close on a busy machine."""
+    """``restore_priority`` (after the loop) undoes ``lower_priority`` (nice 10) for every
+    thread of the writer, so it gets the CPU to flush and close on a busy machine."""
     from maglev_rt.services.telemetry import restore_priority
 
     code = """
@@ -551,9 +551,11 @@ threading.Thread(target=stop.wait).start()
 lower_priority()
 print("ready", flush=True)
 sys.stdin.readline()
-pol = {os.sched_getscheduler(int(t)) for t in os.listdir("/proc/self/task")}
+tids = [int(t) for t in os.listdir("/proc/self/task")]
+pol = {os.sched_getscheduler(t) for t in tids}
+nice = {os.getpriority(os.PRIO_PROCESS, t) for t in tids}
 stop.set()
-print(sorted(pol) == [os.SCHED_OTHER])
+print(sorted(pol) == [os.SCHED_OTHER] and sorted(nice) == [0], pol, nice)
 """
     p = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE,
                          stdout=subprocess.PIPE, text=True)
@@ -564,5 +566,5 @@ print(sorted(pol) == [os.SCHED_OTHER])
         out, _ = p.communicate("\n", timeout=60)
     finally:
         p.kill()
-    assert out.strip() == "True"
+    assert out.startswith("True"), out
 

@@ -221,6 +221,42 @@ def test_virtual_run_records_every_cycle(work: Path, capsys: pytest.CaptureFixtu
     np.testing.assert_array_equal(_cycles_in(rec), np.arange(summ["cycles"]))
 
 
+@contextlib.contextmanager
+def _two_busy_processes() -> Iterator[None]:
+    """Two busy loops at the normal priority, one per core of the 2-core machine."""
+    busy = [subprocess.Popen(["sh", "-c", "while :; do :; done"]) for _ in range(2)]
+    try:
+        yield
+    finally:
+        for p in busy:
+            p.kill()
+            p.wait(30)
+
+
+def test_writer_under_two_busy_processes_drops_no_row_and_records_every_event(
+        work: Path) -> None:
+    """Two busy processes hold both cores for a real-clock run whose telemetry ring holds
+    1.3 s of rows (256): the writer, lowered to nice 10 (not ``SCHED_IDLE``, which left it
+    no CPU at all: the ring overflowed, the drain thread blocked until the writer was
+    killed at close, and the recording lost its rows and events), keeps up; the recording
+    holds every cycle and every event of the run, and the writer reported no error."""
+    rec, stats = work / "busy.rrd", work / "s.json"
+    cfg = _cfg(work, "ring_capacity = 256\n")
+    with _two_busy_processes():
+        r = subprocess.run([str(EXE), "run", "--config", str(cfg), "--duration", "6",
+                            "--quiet", "--record", str(rec), "--stats-json", str(stats)],
+                           capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stdout + r.stderr
+    summ = json.loads(stats.read_text())
+    tel = summ["telemetry"]
+    assert tel["errors"] == 0 and tel["dropped_rows"] == 0 and tel["lost_rows"] == 0, tel
+    assert tel["sent_rows"] == tel["recorded_rows"] == summ["cycles"] > 1000, tel
+    np.testing.assert_array_equal(_cycles_in(rec), np.arange(summ["cycles"]))
+    texts = [t for *_, t in read_recording(rec).events]
+    for what in ("starting -> running", "running -> landing", "ramp_down -> safe"):
+        assert any(what in t for t in texts), (what, texts)
+
+
 STDLIB_SHADOWS = ("bisect", "pickle", "struct", "select", "random", "json", "socket",
                   "threading", "typing", "numbers", "signal", "rerun", "numpy")
 

@@ -18,7 +18,7 @@ Start-up and loss
 -----------------
 :meth:`Telemetry.open` runs before the device is opened: it spawns the writer (isolated,
 ``python -I``, see :func:`child_command`), sends it the sinks and waits for its ``ready``
-(the child sets up at normal priority and lowers itself to ``SCHED_IDLE`` only then) for at
+(the child sets up at normal priority and lowers itself to nice 10 only then) for at
 most ``telemetry.writer_start_timeout_s``; a writer that is not ready is a warning and the
 run goes on, every row counted as dropped. :meth:`Telemetry.attach` then sends the session's
 model and starts the drain thread. A recording write that fails (disk full) is reported by
@@ -29,7 +29,7 @@ Where the Rerun calls run (``mode``)
 -----------------------------------
 ``"process"`` (default): the drain thread copies the rows into one array, pickles it and
 writes it to a pipe (~20 us of GIL per drain at 200 Hz); a child process
-(:func:`maglev_rt.services.telemetry_writer.child_main`, under ``SCHED_IDLE`` once set up on
+(:func:`maglev_rt.services.telemetry_writer.child_main`, at nice 10 once set up on
 the real clock) owns the Rerun
 recording stream and sinks and makes the ``rr.send_columns`` calls. When the child or a
 sink is slow, the pipe fills, the drain thread blocks in ``os.write`` (the GIL is released)
@@ -329,16 +329,17 @@ class _ProcessTransport:
 
     def kill(self) -> None:
         if self.proc.poll() is None:
-            restore_priority(self.pid)  # a SCHED_IDLE process on a busy machine dies slowly
+            restore_priority(self.pid)  # a niced process on a busy machine dies slowly
             self.proc.kill()
             with contextlib.suppress(subprocess.TimeoutExpired):
                 self.proc.wait(30.0)
 
 
 def restore_priority(pid: int) -> None:
-    """Put the writer back under the normal scheduler, every thread of it (best effort):
-    after the loop there is no real time to protect, and under ``SCHED_IDLE`` on a busy
-    machine it would get no CPU to flush, close or even die."""
+    """Put the writer back at the normal priority, every thread of it (best effort: the
+    nice value goes back to 0 where permitted, i.e. as root or with ``RLIMIT_NICE``):
+    after the loop there is no real time to protect, and the writer's backlog on a busy
+    machine should go out before the drain thread's join times out."""
     try:
         tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
     except OSError:
@@ -346,6 +347,8 @@ def restore_priority(pid: int) -> None:
     for tid in tids:
         with contextlib.suppress(OSError, AttributeError):
             os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+        with contextlib.suppress(OSError):
+            os.setpriority(os.PRIO_PROCESS, tid, 0)
 
 
 class Telemetry:
@@ -449,7 +452,7 @@ class Telemetry:
 
     def open(self) -> Telemetry:
         """Before the device opens: check the port, start the writer and wait until it is
-        ready (sinks up, at normal priority; it lowers itself to ``SCHED_IDLE`` only
+        ready (sinks up, at normal priority; it lowers itself to nice 10 only
         then), at most ``start_timeout_s``. A writer that is not ready by then is a
         warning: the run goes on without telemetry and every row is counted as dropped.
 
@@ -512,6 +515,9 @@ class Telemetry:
         gets its footer, the live server stops). Returns :meth:`summary`."""
         self._stop.set()
         self._wake.set()
+        if isinstance(self._transport, _ProcessTransport):  # before the join: the backlog
+            restore_priority(self._transport.pid)  # the drain thread waits on goes out
+
         if self._thread is not None:
             self._thread.join(timeout_s)
             if self._thread.is_alive():  # blocked on a stalled writer: give up on it

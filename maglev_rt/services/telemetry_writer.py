@@ -240,7 +240,7 @@ class WriterSpec:
     max_file_bytes, rotate_s : start the next numbered file of the recording at this size
         or after this long (0: no limit); see :mod:`maglev_rt.services.rrd_files`.
     keep_files : at most this many ``.rrd`` files in the recording's directory (0: all).
-    lower_priority : the child lowers itself to ``SCHED_IDLE`` once set up (real time);
+    lower_priority : the child lowers itself to nice :data:`WRITER_NICE` once set up (real time);
         in virtual time it keeps its priority (the loop waits for it).
     """
 
@@ -691,23 +691,26 @@ def read_frame(f: BinaryIO) -> tuple[Any, ...] | None:
     return msg
 
 
+#: The writer's nice value on the real clock. Not ``SCHED_IDLE``: that policy runs only on
+#: an otherwise idle CPU, so two busy processes on the 2 cores left the writer no CPU at
+#: all (30 s run, two busy loops: 1,283 of 6,329 rows dropped, and a ctl event missing
+#: from the recording; with nice 10 none). The control thread runs under SCHED_FIFO where
+#: permitted and preempts any nice value; under the normal scheduler a nice-10 thread has
+#: about a tenth of a nice-0 thread's weight.
+WRITER_NICE = 10
+
+
 def lower_priority() -> str:
-    """Put this process's calling thread (the writer's own Python loop) under
-    ``SCHED_IDLE``, else ``nice 19``; returns what was applied. Threads that exist already
-    keep their scheduler: Rerun's batcher, sink and tokio threads, started while the sinks
-    are set up, stay under the normal scheduler, so that on a busy machine telemetry keeps a
-    share of the CPU (the control thread runs under SCHED_FIFO where permitted and is ahead
-    of them either way). Lowering them too showed no clear change in late cycles at 1 kHz (3
-    interleaved rounds of 15 s) and would leave telemetry no CPU on a busy machine."""
+    """Give this process's calling thread (the writer's own Python loop) the nice value
+    :data:`WRITER_NICE`; returns what was applied. Threads that exist already keep theirs:
+    Rerun's batcher, sink and tokio threads, started while the sinks are set up, stay at
+    the normal priority (lowering them too showed no clear change in late cycles at 1 kHz,
+    3 interleaved rounds of 15 s)."""
     try:
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-        return "SCHED_IDLE"
+        os.setpriority(os.PRIO_PROCESS, 0, WRITER_NICE)  # Linux: the calling thread
+        return f"nice {WRITER_NICE}"
     except (OSError, AttributeError):
-        try:
-            os.nice(19)
-            return "nice 19"
-        except OSError:
-            return "unchanged"
+        return "unchanged"
 
 
 def child_main(argv: list[str] | None = None) -> int:
@@ -716,7 +719,7 @@ def child_main(argv: list[str] | None = None) -> int:
 
     Reads frames on stdin, answers on file descriptor N (stdout stays free for whatever a
     library prints). Sets up its sinks at normal priority, answers ``ready``, and only then
-    lowers itself to ``SCHED_IDLE`` (:func:`lower_priority`; not in virtual time), so a
+    lowers itself to nice :data:`WRITER_NICE` (:func:`lower_priority`; not in virtual time), so a
     busy machine cannot starve its start-up. Reports a failed recording write at once
     (``("lost", rows, reason)``). SIGINT, SIGTERM and SIGHUP are ignored (a Ctrl-C or a
     closed terminal reaches the whole process group: it must not lose the end of the
