@@ -41,16 +41,21 @@ long enough to delay the control thread's wake-ups. Hence the child process.
 
 Measured with :func:`tools.bench_telemetry.benchmark_control_cost` (``python -m
 tools.bench_telemetry --clock real --duration 4 --repeats 6``; 2-core VM, default config,
-medians over the runs):
+the writer at nice 10, medians over the runs):
 
 =========  ==================  =========================
 mode       cycle compute, us   wake lateness, us
            p50 / p99           p50 / p99 / max
 =========  ==================  =========================
-off        138 / 295           2.1 / 220 / 3242
-process    143 / 275           2.1 / 205 / 3428
-thread     138 / 288           2.5 / 2445 / 5176
+off        131 / 249           2.0 / 77 / 437
+process    132 / 251           2.0 / 251 / 1262
+thread     133 / 412           2.0 / 483 / 1796
 =========  ==================  =========================
+
+The wake lateness p99 is the guest's noise more than telemetry's: in 3 interleaved rounds
+(``--repeats 4 --modes off,process``) it was 177 / 129 / 75 us off against 405 / 123 / 74
+us with the writer at nice 10, and 100 / 112 / 45 off against 127 / 62 / 86 with the
+writer under ``SCHED_IDLE`` (what it was before).
 
 In virtual time (``--clock virtual --duration 100 --repeats 5``, the loop flat out, ~100x
 more rows per second than at 200 Hz): compute p50/p99 39.2/91.3 us off, 39.1/92.7 process,
