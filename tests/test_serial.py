@@ -213,7 +213,10 @@ def test_pty_is_raw_after_open(fw: FakeFirmware) -> None:
         assert not iflag & (termios.ICRNL | termios.INLCR | termios.IXON)
         # Bytes that a cooked tty would mangle (CR, ^C, ^S, ^D) pass through unchanged.
         payload = proto.encode_command(0x0D030413, 0.0, 0)
-        rig.serial_port.write(payload)
+        # through the rig's own write path: pyserial's write with the rig's 2 ms timeout
+        # raises after a complete write merely preempted past it (failed under two busy
+        # processes; see SerialRig._write_fd)
+        rig._write_fd(rig.serial_port.fileno(), payload)
         end = time.monotonic() + 2.0
         while bytes(fw.raw_rx) != payload and time.monotonic() < end:
             time.sleep(0.005)
