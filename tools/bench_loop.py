@@ -326,6 +326,14 @@ def alloc_per_cycle(warmup_cycles: int, cycles: int) -> dict[str, Any]:
     ``tracemalloc`` traces ``cycles`` cycles one by one: each cycle's peak of traced
     memory above its start is what it allocated at least (0 when it allocates nothing),
     and the traced total after minus before is what the cycles kept.
+
+    What the second half of the traced cycles kept is reported on its own
+    (``net_bytes_per_cycle_second_half``): a value kept once, such as an attribute's int
+    allocated in the trace in place of one allocated before it, shows in the whole window
+    but not in its second half; what grows with the cycles shows in both. The warm start's
+    factor cache grows by one entry per active set met for the first time (bounded by
+    ``cache_size``): ``factor_cache_bytes_per_set`` is its traced growth per new set, and
+    ``factor_cache_bound_bytes`` that times ``cache_size``.
     """
     cfg = bench_config(200)
     s = build_session(cfg, "virtual", 1e6, stats_capacity=4096)
@@ -344,12 +352,18 @@ def alloc_per_cycle(warmup_cycles: int, cycles: int) -> dict[str, Any]:
         one()
     cache = getattr(s.controller.solver, "_cache", None)  # the warm start's factor cache
     sets_before = len(cache) if cache is not None else 0
-    peaks = np.empty(cycles)  # before the trace starts: it is the measurement's, not the loop's
+    # before the trace starts: they are the measurement's, not the loop's
+    peaks = np.empty(cycles)
+    mid = np.zeros(2, dtype=np.int64)  # traced total and cache sets after the first half
+    half = cycles // 2
     tracemalloc.start(10)
     try:
         before = tracemalloc.take_snapshot()
         start_total = tracemalloc.get_traced_memory()[0]
         for i in range(cycles):
+            if i == half:
+                mid[0] = tracemalloc.get_traced_memory()[0]
+                mid[1] = len(cache) if cache is not None else 0
             cur = tracemalloc.get_traced_memory()[0]
             tracemalloc.reset_peak()  # after reading cur: the reading allocates nothing more
             one()
@@ -366,6 +380,8 @@ def alloc_per_cycle(warmup_cycles: int, cycles: int) -> dict[str, Any]:
     cache_net = sum(d.size_diff for d in after.filter_traces(in_qp).compare_to(
         before.filter_traces(in_qp), "filename"))
     sets_after = len(cache) if cache is not None else 0
+    per_set = cache_net / (sets_after - sets_before) if sets_after > sets_before else 0.0
+    cache_size = getattr(s.controller.solver, "cache_size", 0)
     by_part = _alloc_by_component(s, one, cycles)
     s.device.close()
     return {"bytes_per_cycle": float(peaks.mean()), "max_bytes_in_a_cycle": float(peaks.max()),
@@ -374,6 +390,10 @@ def alloc_per_cycle(warmup_cycles: int, cycles: int) -> dict[str, Any]:
             "net_bytes_per_cycle_factor_cache": cache_net / cycles,
             "net_bytes_per_cycle_other": (end_total - start_total - cache_net) / cycles,
             "factor_cache_sets": [sets_before, sets_after],
+            "net_bytes_per_cycle_second_half": float(end_total - mid[0]) / (cycles - half),
+            "factor_cache_sets_second_half": [int(mid[1]), sets_after],
+            "factor_cache_bytes_per_set": per_set,
+            "factor_cache_bound_bytes": per_set * cache_size,
             "top_growth": top, "by_component": by_part,
             "state_running": bool(s.supervisor.state == RUNNING)}
 

@@ -146,13 +146,15 @@ def _issue13_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
     a = r.get("alloc_bytes_per_cycle")
     net = _get(r, "alloc", "net_bytes_per_cycle")
     cache_net = _get(r, "alloc", "net_bytes_per_cycle_factor_cache")
+    half = _get(r, "alloc", "net_bytes_per_cycle_second_half")
     if a is not None and net is not None:
         met = net <= 0.0 and a < 256.0
         out.append(_target("allocation: 0 B retained per steady-state cycle, transient under "
                            "256 B per cycle", a, met,
                            f"{net:.2f} B/cycle kept" + (
                                f" ({cache_net:.2f} of them by the warm start's factor cache)"
-                               if cache_net is not None else "") +
+                               if cache_net is not None else "") + (
+                               f"; second half {half:.2f} B/cycle" if half is not None else "") +
                            f", {a:.0f} B transient per cycle",
                            "" if met else "; ".join(x for x in (
                                f"{net:.2f} B/cycle kept" if net > 0 else "",
@@ -468,6 +470,16 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
                       f"{sb} -> {sa} sets over the traced cycles; the cache is bounded by "
                       "`WarmStartSolver.cache_size`, 1024 sets, oldest evicted) and "
                       f"{a['net_bytes_per_cycle_other']:.2f} B per cycle everything else."]
+            if "net_bytes_per_cycle_second_half" in a:
+                hb, ha = a["factor_cache_sets_second_half"]
+                L += [f"- The second half of the traced cycles alone kept "
+                      f"{a['net_bytes_per_cycle_second_half']:.2f} B per cycle, with {ha - hb} "
+                      "new active sets in the factor cache: what was kept once (an int in an "
+                      "attribute, allocated in the trace in place of one from before it) does "
+                      "not show there. A cache entry costs "
+                      f"{a['factor_cache_bytes_per_set']:.0f} B (traced growth per new set), so "
+                      f"the cache is bounded at about {a['factor_cache_bound_bytes'] / 1e6:.1f} "
+                      "MB (`cache_size` entries)."]
         sp = r.get("sim_speed")
         if sp:
             L.append(f"- Virtual-clock simulation of the default configuration (`config.toml`, "
