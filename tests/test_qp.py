@@ -201,6 +201,32 @@ def test_continuation_at_a_degenerate_vertex() -> None:
         assert w.path != PATH_INEXACT
 
 
+def test_a_swap_borders_the_smaller_set_without_making_it_an_entry() -> None:
+    """A row that depends on the active set (two rows already active in 2 variables) is
+    added by a swap: drop ``x <= 1``, add ``x + y <= 1.5``. The set in between is a step of
+    the swap, not a set the walk stops at: no factor is made for it (it was, before, at
+    the cost of a whole entry), and the walk still ends in the certified optimum."""
+    d = QpData(np.eye(2), np.array([[1.0, 1.0]]), np.full(2, -5.0), np.full(2, 1.0))
+    d.hi[:] = 10.0
+    d.f[:] = [-3.0, -3.0]
+    w = WarmStartSolver(PiqpSolver(max_iter=100))
+    w.setup(d)
+    assert w.solve() == SOLVED and w.path == PATH_CONTINUED  # rows 0 then 1: x = y = 1
+    np.testing.assert_allclose(w.x, [1.0, 1.0], atol=1e-12)
+    def key(*rows: int) -> bytes:  # the cache's keys: the active rows' bytes
+        return np.array(rows, dtype=np.intp).tobytes()
+
+    assert key(0, 1) in w._cache and key(1) not in w._cache
+    made: list[tuple[int, ...]] = []
+    real_make = w._make
+    w._make = lambda rows, minv: made.append(tuple(rows)) or real_make(rows, minv)  # type: ignore[method-assign]
+    d.hi[:] = 1.5  # row 2 (x + y <= 1.5) is violated and depends on rows 0 and 1
+    assert w.solve() == SOLVED and w.path == PATH_CONTINUED
+    np.testing.assert_allclose(w.x, [0.75, 0.75], atol=1e-12)
+    assert made == [(1, 2), (2,)], made  # the swap's result, then the drop; never (1,)
+    assert key(1) not in w._cache
+
+
 def test_continuation_cap_reached_falls_back_to_piqp() -> None:
     """``max_changes = 0``: an active-set change goes to piqp, polished and certified."""
     rng = np.random.default_rng(2)

@@ -402,9 +402,9 @@ class WarmStartSolver(QpSolver):
         self._first_n = np.arange(n)
         self._eye = np.eye(2 * n + 1)  # an active set has at most n rows (n + 1 while bordering)
         # index tables made once (np.delete / np.ix_ per change cost 5-20 us each):
-        # _keep[k][p] is range(k) without p, _border[k][p] puts the bordered row k at p
+        # _keep[k][p] is range(k) without p, _border_order[k][p] puts the bordered row k at p
         self._keep = [[np.delete(np.arange(k), p) for p in range(k)] for k in range(n + 2)]
-        self._border = [[np.concatenate((np.arange(p), [k], np.arange(p, k))).astype(np.intp)
+        self._border_order = [[np.concatenate((np.arange(p), [k], np.arange(p, k))).astype(np.intp)
                          for p in range(k + 1)] for k in range(n + 1)]
         self._resid = np.empty(n)
         self._tmp = np.empty(n)
@@ -490,32 +490,70 @@ class WarmStartSolver(QpSolver):
         rows), the dual step's rule swaps: drop the row ``i`` of ``W`` with the smallest
         ``lam_i / r_i`` over ``r_i > 0`` (the first multiplier the step would bring to 0),
         then add ``j``; ``None`` if no ``r_i > 0`` (the rows then admit no feasible point).
+        The set without ``i`` is only a step of the swap: its factor is downdated and
+        bordered at once, not made into an entry (unless ``j`` depends on it too).
         """
-        k = e.idx.size
-        at = int(e.idx.searchsorted(j))
-        rows = np.concatenate((e.idx[:at], (j,), e.idx[at:])).astype(np.intp, copy=False)
+        rows, at = self._with(e.idx, j)
         key = rows.tobytes()
         if key in self._cache:
             return self._cache[key]
-        g = self._gram[self._base[e.idx], self._base[j]] * (self._sign[e.idx] * self._sign[j])
+        u, minv = self._border(e.idx, e.minv, j, at)
+        if minv is not None:
+            return self._entry(rows, minv)
+        k = e.idx.size
+        pos = np.flatnonzero(u > 1e-12 * max(1.0, float(np.abs(u).max())))
+        if pos.size == 0:
+            return None
+        p = int(pos[np.argmin(np.maximum(e.lam[pos], 0.0) / u[pos])])
+        keep = self._keep[k][p]
+        rows_s = e.idx.take(keep)
+        smaller = self._cache.get(rows_s.tobytes(), _MISSING)
+        if smaller is _MISSING:
+            minv_s = self._downdate(e.minv, p, keep)
+            rows, at = self._with(rows_s, j)
+            key = rows.tobytes()
+            if key in self._cache:
+                return self._cache[key]
+            _, minv = self._border(rows_s, minv_s, j, at)
+            if minv is not None:
+                return self._entry(rows, minv)
+            smaller = self._entry(rows_s, minv_s)  # j depends on W - {i} too: step by step
+        if smaller is None or smaller.idx.size >= k:
+            return None
+        return self._added(smaller, j)
+
+    @staticmethod
+    def _with(idx: NDArray[np.intp], j: int) -> tuple[NDArray[np.intp], int]:
+        """``idx`` (sorted) with ``j`` inserted, and the position it went to."""
+        at = int(idx.searchsorted(j))
+        return np.concatenate((idx[:at], (j,), idx[at:])).astype(np.intp, copy=False), at
+
+    def _border(self, idx: NDArray[np.intp], minv: FloatArray, j: int,
+                at: int) -> tuple[FloatArray, FloatArray | None]:
+        """Border the range-space factor ``minv`` of the rows ``idx`` with row ``j`` (it goes
+        to position ``at``): ``(r, minv')``, or ``(r, None)`` when ``j`` depends on the rows
+        (``r``: its coefficients on them)."""
+        assert self.data is not None
+        k = idx.size
+        g = self._gram[self._base[idx], self._base[j]] * (self._sign[idx] * self._sign[j])
         gamma = float(self._gram[self._base[j], self._base[j]])
-        u = e.minv @ g  # r: the coefficients of s_j on S_W when dependent
+        u = minv @ g
         piv = gamma - float(g @ u)
-        if k >= e.x.size or not piv > 1e-10 * gamma:
-            pos = np.flatnonzero(u > 1e-12 * max(1.0, float(np.abs(u).max())))
-            if pos.size == 0:
-                return None
-            i = int(pos[np.argmin(np.maximum(e.lam[pos], 0.0) / u[pos])])
-            smaller = self._dropped(e, i)
-            if smaller is None or smaller.idx.size >= k:
-                return None
-            return self._added(smaller, j)
-        minv = np.empty((k + 1, k + 1))
-        minv[:k, :k] = e.minv + np.outer(u, u) / piv
-        minv[:k, k] = minv[k, :k] = -u / piv
-        minv[k, k] = 1.0 / piv
-        order = self._border[k][at]
-        return self._entry(rows, minv.take(order, 0).take(order, 1))
+        if k >= self.data.n or not piv > 1e-10 * gamma:
+            return u, None
+        out = np.empty((k + 1, k + 1))
+        out[:k, :k] = minv + np.outer(u, u) / piv
+        out[:k, k] = out[k, :k] = -u / piv
+        out[k, k] = 1.0 / piv
+        order = self._border_order[k][at]
+        return u, out.take(order, 0).take(order, 1)
+
+    @staticmethod
+    def _downdate(minv: FloatArray, p: int, keep: NDArray[np.intp]) -> FloatArray:
+        """The range-space factor without row position ``p`` (``keep``: the other
+        positions): a rank-one downdate."""
+        col = minv[keep, p]
+        return minv.take(keep, 0).take(keep, 1) - np.outer(col / minv[p, p], minv[p, keep])
 
     def _dropped(self, e: _ActiveSet, p: int) -> _ActiveSet | None:
         """``W - {W[p]}`` by a rank-one downdate of ``minv``."""
@@ -524,10 +562,7 @@ class WarmStartSolver(QpSolver):
         key = rows.tobytes()
         if key in self._cache:
             return self._cache[key]
-        mi = e.minv
-        col = mi[keep, p]
-        minv = mi.take(keep, 0).take(keep, 1) - np.outer(col / mi[p, p], mi[p, keep])
-        return self._entry(rows, minv)
+        return self._entry(rows, self._downdate(e.minv, p, keep))
 
     # --------------------------------------------------------- certificate
     def _try(self, entry: _ActiveSet) -> bool:
