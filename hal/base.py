@@ -48,6 +48,9 @@ class Sample:
     t_ns : when the sensor was sampled, in ns on the reader's clock (``now_ns``): the
         read time for a local device, the rig's sampling time mapped to the host's clock
         for a rig link (:class:`hal.rig_link.RigLink`), so ``now - t_ns`` is the age.
+    rx_ns : when the reader received the sample, in ns on the same clock: the read time
+        for a local device, the decode time for a rig link (there ``t_ns`` is earlier, an
+        upper bound of the age). The loop's ``sample_to_command_us`` starts here.
     seq : sequence number of the sample (the rig's own where it has one).
     status : one of ``STATUS_OK``, ``STATUS_STALE``, ``STATUS_INVALID``.
     u_applied_v : the coil voltage the rig reports applying (V); NaN when the device
@@ -56,11 +59,12 @@ class Sample:
         -1 when the device does not report it.
     """
 
-    __slots__ = ("rig_flags", "seq", "status", "t_ns", "u_applied_v", "y_v")
+    __slots__ = ("rig_flags", "rx_ns", "seq", "status", "t_ns", "u_applied_v", "y_v")
 
     def __init__(self) -> None:
         self.y_v = float("nan")
         self.t_ns = 0
+        self.rx_ns = 0
         self.seq = -1
         self.status = STATUS_STALE
         self.u_applied_v = float("nan")

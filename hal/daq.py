@@ -520,7 +520,7 @@ class DaqRig(Device):
         self._seq += 1
         self._ai_reads += 1
         out.y_v = raw / conv.maxdata * conv.span_v + conv.min_v  # = conv.to_volts(raw)
-        out.t_ns = t_ns
+        out.t_ns = out.rx_ns = t_ns
         out.seq = self._seq
         if raw <= 0 or raw >= conv.maxdata:
             self._ai_rail += 1

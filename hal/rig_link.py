@@ -255,6 +255,7 @@ class RigLink(Device):
             out.status = STATUS_STALE
         out.y_v = self._y_v
         out.t_ns = self._t_ns
+        out.rx_ns = self._t_rx_ns
         out.seq = self._seq_rx.value
         out.u_applied_v = self._u_applied_v
         out.rig_flags = self._flags

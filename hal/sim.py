@@ -251,6 +251,7 @@ class SimRig(Device):
         self._seq = -1
         self._last_y = math.nan
         self._last_t_ns = 0
+        self._last_rx_ns = 0
         self._last_seq = -1
 
         # Faults: per kind [armed_at_reads, remaining] (remaining -1: forever, 0: off).
@@ -470,7 +471,8 @@ class SimRig(Device):
 
     # ------------------------------------------------------------------ I/O
     def read(self, out: Sample) -> None:
-        """Integrate to now and fill ``out`` (``y_v`` in V, ``t_ns``, ``seq``, ``status``).
+        """Integrate to now and fill ``out`` (``y_v`` in V, ``t_ns``, ``rx_ns``, ``seq``,
+        ``status``).
 
         Raises
         ------
@@ -479,7 +481,7 @@ class SimRig(Device):
         """
         if not self._open:
             raise HalReadError("sim: read() on a device that is not open")
-        now = self._now_ns()
+        now = rx_ns = self._now_ns()
         self._catch_up(now)
         self._reads += 1
         y = self._y
@@ -508,6 +510,7 @@ class SimRig(Device):
             if fault == _STALE:
                 out.y_v = self._last_y
                 out.t_ns = self._last_t_ns
+                out.rx_ns = self._last_rx_ns
                 out.seq = self._last_seq
                 out.status = STATUS_STALE
                 return
@@ -535,11 +538,13 @@ class SimRig(Device):
                 y = float(self._hist_y[j])
         self._seq += 1
         out.y_v = y
-        out.t_ns = now
+        out.t_ns = now  # a delayed reading's own time: its age shows the delay
+        out.rx_ns = rx_ns
         out.seq = self._seq
         out.status = status
         self._last_y = y
         self._last_t_ns = now
+        self._last_rx_ns = rx_ns
         self._last_seq = self._seq
 
     def write(self, u_v: float) -> None:

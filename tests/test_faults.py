@@ -137,6 +137,22 @@ def test_delayed_samples_fault_on_their_age() -> None:
     assert 2.0 < fault_time_s(s) <= 2.0 + 4 * 0.005 + 1e-9
 
 
+def test_sample_to_command_starts_at_the_arrival_not_at_the_sampling_time() -> None:
+    """A delayed sample is old (its ``t_ns``, on which the age fault is judged) but arrived
+    now (``rx_ns``): ``sample_to_command_us`` measures from the arrival. In virtual time
+    the command is written at the instant of the read, so it is 0 for every fresh sample,
+    before the delay and during it, while the age reaches the fault's 20 ms."""
+    s = run({"hal.sim.fault": "delay", "hal.sim.fault_after_s": 2.0})
+    assert s.supervisor.fault_reason.startswith("sample age: 20.0 ms")
+    n = s.stats.count
+    assert n <= s.stats.capacity  # the whole run is in the ring
+    s2c = s.stats.col["sample_to_command_us"][:n]
+    t_s = s.stats.col["t_s"][:n]
+    fresh = ~np.isnan(s2c)
+    assert np.count_nonzero(fresh & (t_s > 2.0)) >= 3  # delayed samples were commanded on
+    assert fresh.sum() > 300 and np.all(s2c[fresh] == 0.0), np.unique(s2c[fresh])[:5]
+
+
 # ------------------------------------------------------------ every configured fault
 
 

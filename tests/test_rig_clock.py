@@ -79,7 +79,7 @@ def test_clock_source_resolution_and_rule() -> None:
 
 
 def test_wait_sample_returns_on_arrival_and_read_publishes_it() -> None:
-    with EmulatorThread(EmulatorOptions()) as emu:
+    with EmulatorThread(EmulatorOptions(status_period_s=0.02)) as emu:
         rig = SerialRig(emu.path, read_timeout_s=0.0)
         rig.open()
         try:
@@ -90,6 +90,19 @@ def test_wait_sample_returns_on_arrival_and_read_publishes_it() -> None:
             assert time.monotonic_ns() < deadline
             rig.read(s)
             assert s.status == STATUS_OK and s.t_ns == t_arrival  # t_ns is the arrival
+            assert s.rx_ns == t_arrival
+            # once STATUS messages bound the rig's clock offset, t_ns is the rig's sampling
+            # time (earlier: an upper bound of the age); rx_ns stays the arrival, where the
+            # loop's sample_to_command_us starts (it started at t_ns, a period too early)
+            earlier = 0
+            for _ in range(60):
+                rig.write(2.6)
+                assert rig.wait_sample(time.monotonic_ns() + 50_000_000)
+                t_arrival = rig.sample_arrival_ns
+                rig.read(s)
+                assert s.rx_ns == t_arrival and s.t_ns <= s.rx_ns
+                earlier += s.t_ns < s.rx_ns
+            assert earlier > 20
         finally:
             rig.close()
 

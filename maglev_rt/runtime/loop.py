@@ -368,8 +368,9 @@ class ControlLoop:
         c_state[i] = state
         c_miss[i] = reason
         c_skip[i] = self._skipped_before
-        # from the sample's arrival (its t_ns) to the command written; none if stale
-        c_s2c[i] = ((t_cmd_ns - sample.t_ns) * 1e-3 if sample.status != STATUS_STALE
+        # from the sample's arrival (rx_ns; t_ns, the sampling time, is earlier on a rig
+        # link) to the command written; none if stale
+        c_s2c[i] = ((t_cmd_ns - sample.rx_ns) * 1e-3 if sample.status != STATUS_STALE
                     else math.nan)
         self._skipped_before = 0
         st.count += 1
