@@ -23,7 +23,7 @@ import pytest
 
 import maglev_rt.services.telemetry as telemetry
 from maglev_rt.cli import main
-from maglev_rt.config import Config
+from maglev_rt.config import Config, with_overrides
 from maglev_rt.runtime.session import build_session
 from maglev_rt.services.recording import read_recording
 from maglev_rt.services.rrd_files import check_rrd
@@ -183,6 +183,39 @@ def test_disk_full_before_the_first_flush_leaves_a_readable_file(
         assert len(_cycles_in(rec)) == 0
         recording = read_recording(rec)
         assert recording.blueprints == 1 and "[telemetry]" in recording.config_toml()
+
+
+def test_writer_killed_after_disk_full_leaves_the_file_cut_back(tiny_fs: Path) -> None:
+    """The disk fills mid-run, then the writer stops answering (``SIGSTOP``) and bytes land
+    past the cut (what Rerun's file writer does with its buffer once the cut frees space):
+    the daemon kills the writer at close, so the writer's own final cut never runs; the
+    daemon cuts the file back to the size the writer reported, and it reads back."""
+    import os
+    import signal
+    import time
+
+    cfg = with_overrides(Config(), {"telemetry.ring_capacity": 256})  # ~100 kB batches
+    s = build_session(cfg, "virtual", 30.0)
+    rec = tiny_fs / "killed.rrd"
+    tel = telemetry.Telemetry(s, record_path=rec, grpc=False).start()
+    s.run()
+    end = time.monotonic() + 60
+    while not tel.lost_rows and time.monotonic() < end:  # the writer's report of the cut
+        time.sleep(0.05)
+    assert tel.lost_rows > 0 and str(rec) in tel._cut_to, (tel.lost_rows, tel._cut_to)
+    cut = tel._cut_to[str(rec)]
+    assert tel.writer_pid is not None
+    os.kill(tel.writer_pid, signal.SIGSTOP)
+    with rec.open("ab") as f:  # bytes past the cut
+        f.write(b"\xa5" * 8192)
+    summ = tel.close(timeout_s=1.0)
+    assert summ["errors"] >= 1, summ
+    assert any(w in summ["last_error"] for w in ("did not close", "drain thread")), summ
+    assert rec.stat().st_size == cut
+    check_rrd(rec)  # raises RecordingError if not a readable recording
+    cycles = _cycles_in(rec)
+    np.testing.assert_array_equal(cycles, np.arange(len(cycles)))
+    assert len(cycles) > 0
 
 
 def test_disk_full_is_reported_in_events(tiny_fs: Path, monkeypatch: pytest.MonkeyPatch) -> None:

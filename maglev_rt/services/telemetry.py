@@ -439,6 +439,7 @@ class Telemetry:
         self.writer_pid: int | None = None
         self._sent = 0  # next row index (== cycle number) to send
         self._events_sent = 0
+        self._cut_to: dict[str, int] = {}  # a failed file: the size the writer cut it to
         self._dropped_reported = 0
         self._dead = False
         self._ready = False
@@ -522,7 +523,6 @@ class Telemetry:
         self._wake.set()
         if isinstance(self._transport, _ProcessTransport):  # before the join: the backlog
             restore_priority(self._transport.pid)  # the drain thread waits on goes out
-
         if self._thread is not None:
             self._thread.join(timeout_s)
             if self._thread.is_alive():  # blocked on a stalled writer: give up on it
@@ -540,6 +540,7 @@ class Telemetry:
                 self._fail(str(e))
         elif t is not None:
             t.kill()
+        self._recut()
         if self._reader is not None:
             self.stats.release(self._reader)
         return self.summary()
@@ -577,6 +578,7 @@ class Telemetry:
         for m in msgs:
             if m[0] == "lost":
                 new, reason = int(m[1]), str(m[2])
+                self._cut_to[str(m[3])] = int(m[4])
                 first = self.lost_rows == 0
                 self.lost_rows += new
                 self.errors += 1 if first else 0
@@ -593,6 +595,16 @@ class Telemetry:
                 self.last_error = str(last) or self.last_error
                 self.recorded_rows = None if recorded is None else int(recorded)
                 self.lost_rows = int(lost)
+
+    def _recut(self) -> None:
+        """Once the writer is gone: cut each file whose write failed back to the size the
+        writer reported. A writer that closed normally did so itself (a no-op here); one
+        that was killed (stalled at close) never ran its final cut, and Rerun's file writer
+        may have written past the first one once it freed space (a CRC error at the end)."""
+        for path, size in self._cut_to.items():
+            with contextlib.suppress(OSError):
+                if size > 0 and os.path.getsize(path) > size:  # 0: the writer removed it
+                    os.truncate(path, size)
 
     def _fail(self, why: str) -> None:
         self._dead = True

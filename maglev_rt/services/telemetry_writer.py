@@ -481,7 +481,7 @@ class RerunWriter:
         reason = (f"recording {path} stopped: write failed ({_disk_text(path, err)}); "
                   f"{what}; later rows are lost")
         self.last_error = reason
-        self._reports.append(("lost", new, reason))
+        self._reports.append(("lost", new, reason, path, self._good_size))
         import rerun as rr
 
         idx = self._index(np.array([t_s]), np.array([cycle]))
@@ -518,7 +518,8 @@ class RerunWriter:
             time.sleep(0.01)
 
     def take_reports(self) -> list[tuple[Any, ...]]:
-        """Loss reports since the last call (``("lost", rows, reason)``)."""
+        """Loss reports since the last call (``("lost", rows, reason, path, cut_bytes)``:
+        ``cut_bytes`` is the size the file was cut back to, 0 when it was removed)."""
         out, self._reports = self._reports, []
         return out
 
@@ -652,8 +653,9 @@ def _disk_text(path: str, err: BaseException) -> str:
 # element names the message. Parent -> child: ("spec", WriterSpec), ("rows", cycle, t_s,
 # cols), ("events", [...]), ("dropped", cycle, t_s, new, total), ("model", doc, matrices),
 # ("close", timeout_s).
-# Child -> parent: ("ready",), ("error", text), ("lost", rows, reason) (a recording write
-# failed), ("closed", rows_sent, errors, last_error, rows_recorded, rows_lost, files).
+# Child -> parent: ("ready",), ("error", text), ("lost", rows, reason, path, cut_bytes) (a
+# recording write failed; the file was cut back to cut_bytes), ("closed", rows_sent,
+# errors, last_error, rows_recorded, rows_lost, files).
 
 _LEN = struct.Struct("<I")
 
@@ -719,12 +721,12 @@ def child_main(argv: list[str] | None = None) -> int:
 
     Reads frames on stdin, answers on file descriptor N (stdout stays free for whatever a
     library prints). Sets up its sinks at normal priority, answers ``ready``, and only then
-    lowers itself to nice :data:`WRITER_NICE` (:func:`lower_priority`; not in virtual time), so a
-    busy machine cannot starve its start-up. Reports a failed recording write at once
-    (``("lost", rows, reason)``). SIGINT, SIGTERM and SIGHUP are ignored (a Ctrl-C or a
-    closed terminal reaches the whole process group: it must not lose the end of the
-    recording while the daemon lands): the child ends on ``close`` or when the daemon's
-    end of the pipe closes, always flushing first.
+    lowers itself to nice :data:`WRITER_NICE` (:func:`lower_priority`; not in virtual
+    time), so a busy machine cannot starve its start-up. Reports a failed recording write
+    at once (``("lost", rows, reason, path, cut_bytes)``). SIGINT, SIGTERM and SIGHUP are
+    ignored (a Ctrl-C or a closed terminal reaches the whole process group: it must not
+    lose the end of the recording while the daemon lands): the child ends on ``close`` or
+    when the daemon's end of the pipe closes, always flushing first.
     """
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, signal.SIG_IGN)
