@@ -177,6 +177,32 @@ def test_continuation_follows_active_set_changes() -> None:
     assert counts[PATH_FULL] <= 2, counts  # the continuation, not piqp, follows the changes
 
 
+def test_continuation_borders_kkt_inverses_as_exact_as_an_inverse() -> None:
+    """The continuation's sets are made by bordering or downdating a neighbour's KKT
+    inverse (never from scratch: ``_make`` is the backstop's polish only), and each is
+    the KKT matrix's inverse to rounding, as ``np.linalg.inv`` computes it."""
+    rng = np.random.default_rng(1)
+    d = _random_qp(rng, 5, 8)
+    w = WarmStartSolver(PiqpSolver(max_iter=100))
+    w.setup(d)
+    scratch: list[object] = []
+    real = w._make
+    w._make = lambda rows, minv: scratch.append(rows) or real(rows, minv)  # type: ignore[method-assign]
+    for t in np.linspace(0.0, 6.0, 300):
+        d.f[:] = 4.0 * np.array([np.sin(t), np.cos(1.3 * t), np.sin(0.7 * t + 1), np.cos(t),
+                                 0.5])
+        assert w.solve() == SOLVED
+    entries = [e for e in w._cache.values() if e is not None and e.idx.size]
+    assert len(entries) > 10 and not scratch, (len(entries), len(scratch))
+    n = d.n
+    for e in entries:
+        sel = np.concatenate((np.arange(n), e.idx + n))
+        k = w._kkt_all[np.ix_(sel, sel)]
+        ref = np.linalg.inv(k)
+        assert np.abs(e.kinv - ref).max() <= 1e-10 * np.abs(ref).max(), e.idx
+        assert e.resid <= w.kkt_rtol
+
+
 def fresh_copy(d: QpData) -> QpData:
     c = QpData(d.h, d.g, d.xl, d.xu)
     c.f[:], c.lo[:], c.hi[:] = d.f, d.lo, d.hi
@@ -217,9 +243,10 @@ def test_a_swap_borders_the_smaller_set_without_making_it_an_entry() -> None:
         return np.array(rows, dtype=np.intp).tobytes()
 
     assert key(0, 1) in w._cache and key(1) not in w._cache
-    made: list[tuple[int, ...]] = []
-    real_make = w._make
-    w._make = lambda rows, minv: made.append(tuple(rows)) or real_make(rows, minv)  # type: ignore[method-assign]
+    made: list[tuple[int, ...]] = []  # every new entry is checked (and made) there
+    real = w._checked
+    w._checked = lambda rows, kinv, refine: (  # type: ignore[method-assign]
+        made.append(tuple(rows)) or real(rows, kinv, refine))
     d.hi[:] = 1.5  # row 2 (x + y <= 1.5) is violated and depends on rows 0 and 1
     assert w.solve() == SOLVED and w.path == PATH_CONTINUED
     np.testing.assert_allclose(w.x, [0.75, 0.75], atol=1e-12)

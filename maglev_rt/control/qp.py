@@ -278,15 +278,18 @@ class DaqpSolver(QpSolver):
 
 
 _MISSING: Any = object()
+#: A KKT inverse updated from a neighbour's whose measured residual is at most this is kept
+#: without the Newton-Schulz refinement (a refined one is at the level of rounding).
+_EXACT_RESID = 1e-13
 
 
 class _ActiveSet:
     """One active set ``W`` (rows of the one-sided stack ``S x <= b``) and its factors.
 
-    ``minv`` is ``(S_W H^-1 S_W')^-1`` (the range-space factor, updated per added or
-    dropped row from the neighbouring set's, never inverted from scratch on the
-    continuation), ``kinv`` the inverse of the KKT matrix assembled from it, and
-    ``resid`` the measured relative KKT residual ``||K kinv - I||_inf`` of that inverse.
+    ``kinv`` is the inverse of the KKT matrix ``[H, S_W'; S_W, 0]`` (on the continuation
+    bordered or downdated from the neighbouring set's, never inverted from scratch),
+    ``minv = -kinv[n:, n:]`` the range-space factor ``(S_W H^-1 S_W')^-1``, and ``resid``
+    the measured relative KKT residual ``||K kinv - I||_inf`` of that inverse.
     Everything is preallocated, views included, so a solve with it allocates nothing.
     """
 
@@ -327,9 +330,9 @@ class WarmStartSolver(QpSolver):
 
     1. ``warm``: the previous optimal active set is certified (about ten numpy calls).
     2. ``continued``: it is not; primal-dual active-set iterations from it: drop the most
-       negative multiplier, else add the most violated row, on the range-space factor
-       ``(S_W H^-1 S_W')^-1`` updated per change from ``H^-1`` and ``S H^-1 S'`` computed at
-       setup (a change costs a bordering or a rank-one downdate, no inverse), at most
+       negative multiplier, else add the most violated row. A change borders or downdates
+       the KKT inverse of the set it comes from (rank one, no inverse; refined by one
+       Newton-Schulz step when its measured residual is above ``1e-13``), at most
        ``max_changes`` changes.
     3. ``full``: the continuation failed (cap reached, a dependent row: degenerate, or no
        previous set); the backend solves from scratch and its answer is polished: the
@@ -386,8 +389,9 @@ class WarmStartSolver(QpSolver):
         self._b_hi = self._b[n:na]  # views refreshed in place every solve
         self._b_lo = self._b[na + n:]
         self._sx = np.empty(2 * na)
-        # factors for the continuation, once: H^-1, S H^-1 and the Gram S H^-1 S' of the
-        # two-sided rows (the one-sided stack's is the same up to the rows' signs)
+        # factors, once: H^-1, S H^-1 and the Gram S H^-1 S' of the two-sided rows (the
+        # one-sided stack's is the same up to the rows' signs), for a set made from scratch
+        # (the backstop's polish) and the continuation's dependence test
         self._hinv = np.linalg.solve(data.h, np.eye(n))
         self._hinv = 0.5 * (self._hinv + self._hinv.T)
         self._sh = self._s @ self._hinv
@@ -402,10 +406,14 @@ class WarmStartSolver(QpSolver):
         self._first_n = np.arange(n)
         self._eye = np.eye(2 * n + 1)  # an active set has at most n rows (n + 1 while bordering)
         # index tables made once (np.delete / np.ix_ per change cost 5-20 us each):
-        # _keep[k][p] is range(k) without p, _border_order[k][p] puts the bordered row k at p
+        # _keep[k][p] is range(k) without p, _kkeep[k][p] the KKT indices without n + p,
+        # _kborder[k][p] puts the bordered KKT index n + k at n + p
         self._keep = [[np.delete(np.arange(k), p) for p in range(k)] for k in range(n + 2)]
-        self._border_order = [[np.concatenate((np.arange(p), [k], np.arange(p, k))).astype(np.intp)
-                         for p in range(k + 1)] for k in range(n + 1)]
+        self._kborder = [[np.concatenate((np.arange(n + p), [n + k],
+                                          np.arange(n + p, n + k))).astype(np.intp)
+                          for p in range(k + 1)] for k in range(n + 1)]
+        self._kkeep = [[np.concatenate((np.arange(n), n + self._keep[k][p])).astype(np.intp)
+                        for p in range(k)] for k in range(n + 2)]
         self._resid = np.empty(n)
         self._tmp = np.empty(n)
         self._tmp2 = np.empty(n)
@@ -441,39 +449,59 @@ class WarmStartSolver(QpSolver):
         kinv[:n, n:] = t
         kinv[n:, :n] = t.T
         np.negative(minv, out=kinv[n:, n:])
+        return self._checked(rows, kinv, refine=True)
+
+    def _checked(self, rows: NDArray[np.intp], kinv: FloatArray,
+                 refine: bool) -> _ActiveSet | None:
+        """The entry of ``rows`` with the KKT inverse ``kinv`` (refined in place), or None
+        if its measured residual ``||K kinv - I||_inf`` exceeds ``kkt_rtol``.
+
+        One Newton-Schulz refinement ``kinv - kinv E`` (``E = K kinv - I``; the refined
+        residual is ``-E^2``) runs when ``refine`` (the range-space assembly loses accuracy
+        to the cancellation of ``H^-1 f`` against ``S_W' lam``; the slack's weight is 1e4)
+        or when the residual is above :data:`_EXACT_RESID` (a bordered or downdated
+        inverse of a refined neighbour usually is not)."""
+        assert self.data is not None
+        n, k = self.data.n, rows.size
         sel = np.concatenate((self._first_n, rows + n))
         kkt = self._kkt_all.take(sel, 0).take(sel, 1)  # [H, S_W'; S_W, 0]
-        # one Newton-Schulz refinement: the range-space form loses accuracy to the
-        # cancellation of H^-1 f against S_W' lam (the slack's weight is 1e4); with
-        # E = K kinv - I the refined inverse kinv - kinv E has the residual -E^2 (squared
-        # error), measured again after it
         eye = self._eye[:n + k, :n + k]
         err = kkt @ kinv
         err -= eye
-        kinv -= kinv @ err
-        np.dot(kkt, kinv, out=err)
-        err -= eye
-        np.abs(err, out=err)
-        resid = float(err.sum(axis=1).max())
+        if not refine:
+            resid = float(np.abs(err).sum(axis=1).max())
+            refine = not resid <= _EXACT_RESID
+        if refine:
+            kinv -= kinv @ err
+            np.dot(kkt, kinv, out=err)
+            err -= eye
+            resid = float(np.abs(err).sum(axis=1).max())
         if not resid <= self.kkt_rtol:  # also NaN
             return None
         return _ActiveSet(rows, -kinv[n:, n:], kinv, resid, kkt[:n].copy())
 
-    def _entry(self, rows: NDArray[np.intp], minv: FloatArray | None = None) -> _ActiveSet | None:
-        """The cached entry of ``rows`` (sorted), made from ``minv`` or from scratch."""
+    def _entry(self, rows: NDArray[np.intp], minv: FloatArray | None = None,
+               kinv: FloatArray | None = None) -> _ActiveSet | None:
+        """The cached entry of ``rows`` (sorted), made from a KKT inverse ``kinv`` updated
+        from a neighbour's, from ``minv``, or from scratch."""
         key = rows.tobytes()
         if key in self._cache:
             return self._cache[key]
         entry: _ActiveSet | None = None
         try:
-            if minv is None:  # from scratch: the backstop's polish only
-                gw = self._gram_rows(rows, rows)
-                mi: FloatArray = (np.asarray(np.linalg.solve(gw, np.eye(rows.size)), dtype=float)
-                                  if rows.size else gw)
+            if kinv is not None:
+                if math.isfinite(float(kinv.sum())):  # NaN or inf anywhere shows in the sum
+                    entry = self._checked(rows, kinv, refine=False)
             else:
-                mi = minv
-            if math.isfinite(float(mi.sum())):  # NaN or inf anywhere shows in the sum
-                entry = self._make(rows, mi)
+                mi: FloatArray
+                if minv is None:  # from scratch: the backstop's polish only
+                    gw = self._gram_rows(rows, rows)
+                    mi = (np.asarray(np.linalg.solve(gw, np.eye(rows.size)), dtype=float)
+                          if rows.size else gw)
+                else:
+                    mi = minv
+                if math.isfinite(float(mi.sum())):
+                    entry = self._make(rows, mi)
         except np.linalg.LinAlgError:
             entry = None
         if len(self._cache) >= self.cache_size:  # evict the oldest; its links go with it
@@ -484,40 +512,39 @@ class WarmStartSolver(QpSolver):
         return entry
 
     def _added(self, e: _ActiveSet, j: int) -> _ActiveSet | None:
-        """``W + {j}`` by bordering ``minv``.
+        """``W + {j}`` by bordering the KKT inverse of ``W``.
 
         If row ``j`` depends on ``W`` (``s_j = S_W' r``; always so when ``W`` has ``n``
         rows), the dual step's rule swaps: drop the row ``i`` of ``W`` with the smallest
         ``lam_i / r_i`` over ``r_i > 0`` (the first multiplier the step would bring to 0),
         then add ``j``; ``None`` if no ``r_i > 0`` (the rows then admit no feasible point).
-        The set without ``i`` is only a step of the swap: its factor is downdated and
+        The set without ``i`` is only a step of the swap: its inverse is downdated and
         bordered at once, not made into an entry (unless ``j`` depends on it too).
         """
         rows, at = self._with(e.idx, j)
         key = rows.tobytes()
         if key in self._cache:
             return self._cache[key]
-        u, minv = self._border(e.idx, e.minv, j, at)
-        if minv is not None:
-            return self._entry(rows, minv)
+        u, kinv = self._border(e.kinv, e.idx.size, j, at)
+        if kinv is not None:
+            return self._entry(rows, kinv=kinv)
         k = e.idx.size
         pos = np.flatnonzero(u > 1e-12 * max(1.0, float(np.abs(u).max())))
         if pos.size == 0:
             return None
         p = int(pos[np.argmin(np.maximum(e.lam[pos], 0.0) / u[pos])])
-        keep = self._keep[k][p]
-        rows_s = e.idx.take(keep)
+        rows_s = e.idx.take(self._keep[k][p])
         smaller = self._cache.get(rows_s.tobytes(), _MISSING)
         if smaller is _MISSING:
-            minv_s = self._downdate(e.minv, p, keep)
+            kinv_s = self._downdate(e.kinv, k, p)
             rows, at = self._with(rows_s, j)
             key = rows.tobytes()
             if key in self._cache:
                 return self._cache[key]
-            _, minv = self._border(rows_s, minv_s, j, at)
-            if minv is not None:
-                return self._entry(rows, minv)
-            smaller = self._entry(rows_s, minv_s)  # j depends on W - {i} too: step by step
+            _, kinv = self._border(kinv_s, k - 1, j, at)
+            if kinv is not None:
+                return self._entry(rows, kinv=kinv)
+            smaller = self._entry(rows_s, kinv=kinv_s)  # j depends on W - {i} too
         if smaller is None or smaller.idx.size >= k:
             return None
         return self._added(smaller, j)
@@ -528,41 +555,50 @@ class WarmStartSolver(QpSolver):
         at = int(idx.searchsorted(j))
         return np.concatenate((idx[:at], (j,), idx[at:])).astype(np.intp, copy=False), at
 
-    def _border(self, idx: NDArray[np.intp], minv: FloatArray, j: int,
+    def _border(self, kinv: FloatArray, k: int, j: int,
                 at: int) -> tuple[FloatArray, FloatArray | None]:
-        """Border the range-space factor ``minv`` of the rows ``idx`` with row ``j`` (it goes
-        to position ``at``): ``(r, minv')``, or ``(r, None)`` when ``j`` depends on the rows
-        (``r``: its coefficients on them)."""
-        assert self.data is not None
-        k = idx.size
-        g = self._gram[self._base[idx], self._base[j]] * (self._sign[idx] * self._sign[j])
-        gamma = float(self._gram[self._base[j], self._base[j]])
-        u = minv @ g
-        piv = gamma - float(g @ u)
-        if k >= self.data.n or not piv > 1e-10 * gamma:
-            return u, None
-        out = np.empty((k + 1, k + 1))
-        out[:k, :k] = minv + np.outer(u, u) / piv
-        out[:k, k] = out[k, :k] = -u / piv
-        out[k, k] = 1.0 / piv
-        order = self._border_order[k][at]
-        return u, out.take(order, 0).take(order, 1)
+        """Border the KKT inverse ``kinv`` of ``k`` active rows with row ``j`` (it goes to
+        position ``at``): ``(r, kinv')``, or ``(r, None)`` when ``j`` depends on the rows
+        (``r``: its coefficients on them, ``(S_W H^-1 S_W')^-1 S_W H^-1 s_j``).
 
-    @staticmethod
-    def _downdate(minv: FloatArray, p: int, keep: NDArray[np.intp]) -> FloatArray:
-        """The range-space factor without row position ``p`` (``keep``: the other
-        positions): a rank-one downdate."""
-        col = minv[keep, p]
-        return minv.take(keep, 0).take(keep, 1) - np.outer(col / minv[p, p], minv[p, keep])
+        With ``w = kinv [s_j; 0]`` and ``piv = s_j' w[:n]`` (the part of ``s_j`` outside
+        the rows' span, in the ``H^-1`` metric) the new inverse is
+        ``[kinv - w w'/piv, w/piv; w'/piv, -1/piv]``.
+        """
+        assert self.data is not None
+        n = self.data.n
+        s_j = self._s[j]
+        w = kinv[:, :n] @ s_j
+        piv = float(s_j @ w[:n])
+        gamma = float(self._gram[self._base[j], self._base[j]])
+        if k >= n or not piv > 1e-10 * gamma:
+            return w[n:], None
+        m = n + k
+        out = np.empty((m + 1, m + 1))
+        w /= piv
+        np.subtract(kinv, np.outer(w, w * piv), out=out[:m, :m])
+        out[:m, m] = out[m, :m] = w
+        out[m, m] = -1.0 / piv
+        order = self._kborder[k][at]
+        return w[n:], out.take(order, 0).take(order, 1)
+
+    def _downdate(self, kinv: FloatArray, k: int, p: int) -> FloatArray:
+        """The KKT inverse without active row position ``p`` (of ``k``): the inverse of a
+        principal submatrix, ``A - b c' / d`` from ``kinv``'s blocks."""
+        assert self.data is not None
+        q = self.data.n + p
+        keep = self._kkeep[k][p]
+        col = kinv[keep, q]
+        return kinv.take(keep, 0).take(keep, 1) - np.outer(col / kinv[q, q], kinv[q, keep])
 
     def _dropped(self, e: _ActiveSet, p: int) -> _ActiveSet | None:
-        """``W - {W[p]}`` by a rank-one downdate of ``minv``."""
-        keep = self._keep[e.idx.size][p]
-        rows = e.idx.take(keep)
+        """``W - {W[p]}`` by a downdate of the KKT inverse."""
+        k = e.idx.size
+        rows = e.idx.take(self._keep[k][p])
         key = rows.tobytes()
         if key in self._cache:
             return self._cache[key]
-        return self._entry(rows, self._downdate(e.minv, p, keep))
+        return self._entry(rows, kinv=self._downdate(e.kinv, k, p))
 
     # --------------------------------------------------------- certificate
     def _try(self, entry: _ActiveSet) -> bool:
