@@ -474,7 +474,8 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
                 hb, ha = a["factor_cache_sets_second_half"]
                 L += [f"- The second half of the traced cycles alone kept "
                       f"{a['net_bytes_per_cycle_second_half']:.2f} B per cycle, with {ha - hb} "
-                      "new active sets in the factor cache: what was kept once (an int in an "
+                      f"new active set{'' if ha - hb == 1 else 's'} in the factor cache: what "
+                      "was kept once (an int in an "
                       "attribute, allocated in the trace in place of one from before it) does "
                       "not show there. A cache entry costs "
                       f"{a['factor_cache_bytes_per_set']:.0f} B (traced growth per new set), so "

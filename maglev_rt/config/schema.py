@@ -462,7 +462,10 @@ class LoopConfig:
                         " s (< period_s).", ge=0)
     prewarm: bool = key(True, "With wake = \"sleep-spin\": when the sleep ends, run the QP's"
                         " certificate once on the previous data before spinning, so the cycle"
-                        " starts with warm caches (the sleep leaves them cold).")
+                        " starts with warm caches (the sleep leaves them cold). Measured"
+                        " (BENCHMARKS.md): it moves time from the cycle into the wake-up;"
+                        " cycle compute p99 lower, wake lateness p99 higher, their sum"
+                        " about the same.")
     timer_slack_ns: int = key(1, "Timer slack of the control thread (PR_SET_TIMERSLACK), ns;"
                               " 0 leaves the system default.", ge=0)
     sched_fifo: bool | str = key("auto", "Run the control thread under SCHED_FIFO: \"auto\""
