@@ -129,6 +129,9 @@ def test_sequence_and_time_advance(backend: tuple[str, Device]) -> None:
     for _ in range(5):
         read_until_ok(dev, s)
         seen.append((s.seq, s.t_ns))
+        # received when (or after) it was sampled, on the reader's clock: where the loop's
+        # sample_to_command_us starts (a backend that left rx_ns at 0 would report uptime)
+        assert 0 < s.t_ns <= s.rx_ns, (s.t_ns, s.rx_ns)
         time.sleep(0.006)
     seqs = [q for q, _ in seen]
     times = [t for _, t in seen]

@@ -287,20 +287,19 @@ class _ActiveSet:
     """One active set ``W`` (rows of the one-sided stack ``S x <= b``) and its factors.
 
     ``kinv`` is the inverse of the KKT matrix ``[H, S_W'; S_W, 0]`` (on the continuation
-    bordered or downdated from the neighbouring set's, never inverted from scratch),
-    ``minv = -kinv[n:, n:]`` the range-space factor ``(S_W H^-1 S_W')^-1``, and ``resid``
-    the measured relative KKT residual ``||K kinv - I||_inf`` of that inverse.
+    bordered or downdated from the neighbouring set's, never inverted from scratch; its
+    lower right block is minus the range-space factor ``(S_W H^-1 S_W')^-1``), and
+    ``resid`` the measured relative KKT residual ``||K kinv - I||_inf`` of that inverse.
     Everything is preallocated, views included, so a solve with it allocates nothing.
     """
 
-    __slots__ = ("abs_hs", "hs", "idx", "kinv", "lam", "minv", "nbr", "resid", "rhs", "rhs_b",
-                 "rhs_f", "sol", "x")
+    __slots__ = ("abs_hs", "hs", "idx", "kinv", "lam", "nbr", "resid", "rhs", "rhs_b", "rhs_f",
+                 "sol", "x")
 
-    def __init__(self, rows: NDArray[np.intp], minv: FloatArray, kinv: FloatArray,
-                 resid: float, hs: FloatArray) -> None:
+    def __init__(self, rows: NDArray[np.intp], kinv: FloatArray, resid: float,
+                 hs: FloatArray) -> None:
         n = kinv.shape[0] - rows.size
         self.idx = rows
-        self.minv = minv
         self.kinv = kinv
         self.resid = resid
         self.hs = hs  # [H, S_W'], (n, n + k): the stationarity residual is hs @ sol + f
@@ -459,8 +458,8 @@ class WarmStartSolver(QpSolver):
         One Newton-Schulz refinement ``kinv - kinv E`` (``E = K kinv - I``; the refined
         residual is ``-E^2``) runs when ``refine`` (the range-space assembly loses accuracy
         to the cancellation of ``H^-1 f`` against ``S_W' lam``; the slack's weight is 1e4)
-        or when the residual is above :data:`_EXACT_RESID` (a bordered or downdated
-        inverse of a refined neighbour usually is not)."""
+        or when the residual is above :data:`_EXACT_RESID` (a bordered or downdated inverse
+        of a refined neighbour often is: 99 of 138 sets of the recorded sequence were)."""
         assert self.data is not None
         n, k = self.data.n, rows.size
         sel = np.concatenate((self._first_n, rows + n))
@@ -478,12 +477,12 @@ class WarmStartSolver(QpSolver):
             resid = float(np.abs(err).sum(axis=1).max())
         if not resid <= self.kkt_rtol:  # also NaN
             return None
-        return _ActiveSet(rows, -kinv[n:, n:], kinv, resid, kkt[:n].copy())
+        return _ActiveSet(rows, kinv, resid, kkt[:n].copy())
 
-    def _entry(self, rows: NDArray[np.intp], minv: FloatArray | None = None,
+    def _entry(self, rows: NDArray[np.intp],
                kinv: FloatArray | None = None) -> _ActiveSet | None:
         """The cached entry of ``rows`` (sorted), made from a KKT inverse ``kinv`` updated
-        from a neighbour's, from ``minv``, or from scratch."""
+        from a neighbour's, or from scratch (the backstop's polish only)."""
         key = rows.tobytes()
         if key in self._cache:
             return self._cache[key]
@@ -493,13 +492,9 @@ class WarmStartSolver(QpSolver):
                 if math.isfinite(float(kinv.sum())):  # NaN or inf anywhere shows in the sum
                     entry = self._checked(rows, kinv, refine=False)
             else:
-                mi: FloatArray
-                if minv is None:  # from scratch: the backstop's polish only
-                    gw = self._gram_rows(rows, rows)
-                    mi = (np.asarray(np.linalg.solve(gw, np.eye(rows.size)), dtype=float)
-                          if rows.size else gw)
-                else:
-                    mi = minv
+                gw = self._gram_rows(rows, rows)
+                mi: FloatArray = (np.asarray(np.linalg.solve(gw, np.eye(rows.size)), dtype=float)
+                                  if rows.size else gw)
                 if math.isfinite(float(mi.sum())):
                     entry = self._make(rows, mi)
         except np.linalg.LinAlgError:
@@ -559,7 +554,8 @@ class WarmStartSolver(QpSolver):
                 at: int) -> tuple[FloatArray, FloatArray | None]:
         """Border the KKT inverse ``kinv`` of ``k`` active rows with row ``j`` (it goes to
         position ``at``): ``(r, kinv')``, or ``(r, None)`` when ``j`` depends on the rows
-        (``r``: its coefficients on them, ``(S_W H^-1 S_W')^-1 S_W H^-1 s_j``).
+        (``r``: its coefficients on them, ``(S_W H^-1 S_W')^-1 S_W H^-1 s_j``; only the
+        dependent case's is used, and in the other it is returned divided by ``piv``).
 
         With ``w = kinv [s_j; 0]`` and ``piv = s_j' w[:n]`` (the part of ``s_j`` outside
         the rows' span, in the ``H^-1`` metric) the new inverse is

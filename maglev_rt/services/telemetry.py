@@ -538,8 +538,10 @@ class Telemetry:
                 self._reports([t.close(timeout_s)])
             except TelemetryError as e:
                 self._fail(str(e))
+                self._leftover(t)
         elif t is not None:
             t.kill()
+            self._leftover(t)
         self._recut()
         if self._reader is not None:
             self.stats.release(self._reader)
@@ -574,7 +576,8 @@ class Telemetry:
             self._wake.clear()
 
     def _reports(self, msgs: list[tuple[Any, ...]]) -> None:
-        """Take the writer's reports: ``("lost", new, reason)`` and ``("closed", ...)``."""
+        """Take the writer's reports: ``("lost", new, reason, path, cut_bytes)`` and
+        ``("closed", ...)``."""
         for m in msgs:
             if m[0] == "lost":
                 new, reason = int(m[1]), str(m[2])
@@ -595,6 +598,12 @@ class Telemetry:
                 self.last_error = str(last) or self.last_error
                 self.recorded_rows = None if recorded is None else int(recorded)
                 self.lost_rows = int(lost)
+
+    def _leftover(self, t: _ThreadTransport | _ProcessTransport) -> None:
+        """A writer given up on: take the reports it sent that were not read yet (a
+        ``lost`` report names the size a failed file was cut to, for :meth:`_recut`)."""
+        with contextlib.suppress(OSError, ValueError):
+            self._reports(t.poll())
 
     def _recut(self) -> None:
         """Once the writer is gone: cut each file whose write failed back to the size the

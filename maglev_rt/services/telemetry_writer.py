@@ -720,9 +720,9 @@ def child_main(argv: list[str] | None = None) -> int:
     ``python -I -c BOOT ROOT --reply-fd N`` (:func:`maglev_rt.services.telemetry.child_command`).
 
     Reads frames on stdin, answers on file descriptor N (stdout stays free for whatever a
-    library prints). Sets up its sinks at normal priority, answers ``ready``, and only then
-    lowers itself to nice :data:`WRITER_NICE` (:func:`lower_priority`; not in virtual
-    time), so a busy machine cannot starve its start-up. Reports a failed recording write
+    library prints). Sets up its sinks at normal priority, then lowers itself to nice
+    :data:`WRITER_NICE` (:func:`lower_priority`; not in virtual time) and answers
+    ``ready``, so a busy machine cannot starve its start-up. Reports a failed recording write
     at once (``("lost", rows, reason, path, cut_bytes)``). SIGINT, SIGTERM and SIGHUP are
     ignored (a Ctrl-C or a closed terminal reaches the whole process group: it must not
     lose the end of the recording while the daemon lands): the child ends on ``close`` or
@@ -743,9 +743,9 @@ def child_main(argv: list[str] | None = None) -> int:
     except Exception as e:
         write_frame(out, ("error", f"{type(e).__name__}: {e}"))
         return 1
-    write_frame(out, ("ready",))
-    if w.spec.lower_priority:
+    if w.spec.lower_priority:  # before "ready": the daemon's restore always comes after it
         lower_priority()
+    write_frame(out, ("ready",))
     timeout_s = 30.0
     while True:
         msg = read_frame(inp)
