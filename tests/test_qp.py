@@ -156,6 +156,12 @@ class _Fixed(QpSolver):
         return SOLVED
 
 
+def _walking_gradients() -> list[np.ndarray]:
+    """300 gradients of a 5-variable QP that walk its optimum across many active sets."""
+    return [4.0 * np.array([np.sin(t), np.cos(1.3 * t), np.sin(0.7 * t + 1), np.cos(t), 0.5])
+            for t in np.linspace(0.0, 6.0, 300)]
+
+
 def test_continuation_follows_active_set_changes() -> None:
     """Gradients that walk the optimum across many active sets: every change is
     certified by the continuation (no backend call), and the answers are daqp's."""
@@ -166,8 +172,7 @@ def test_continuation_follows_active_set_changes() -> None:
     w.setup(d)
     ref.setup(dq)
     counts = dict.fromkeys(PATH_NAMES, 0)
-    for t in np.linspace(0.0, 6.0, 300):
-        f = 4.0 * np.array([np.sin(t), np.cos(1.3 * t), np.sin(0.7 * t + 1), np.cos(t), 0.5])
+    for f in _walking_gradients():
         d.f[:] = dq.f[:] = f
         assert w.solve() == SOLVED and ref.solve() == SOLVED
         counts[w.path] += 1
@@ -188,9 +193,8 @@ def test_continuation_borders_kkt_inverses_as_exact_as_an_inverse() -> None:
     scratch: list[object] = []
     real = w._make
     w._make = lambda rows, minv: scratch.append(rows) or real(rows, minv)  # type: ignore[method-assign]
-    for t in np.linspace(0.0, 6.0, 300):
-        d.f[:] = 4.0 * np.array([np.sin(t), np.cos(1.3 * t), np.sin(0.7 * t + 1), np.cos(t),
-                                 0.5])
+    for f in _walking_gradients():
+        d.f[:] = f
         assert w.solve() == SOLVED
     entries = [e for e in w._cache.values() if e is not None and e.idx.size]
     assert len(entries) > 10 and not scratch, (len(entries), len(scratch))

@@ -9,10 +9,13 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
+import time
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
@@ -190,10 +193,6 @@ def test_writer_killed_after_disk_full_leaves_the_file_cut_back(tiny_fs: Path) -
     past the cut (what Rerun's file writer does with its buffer once the cut frees space):
     the daemon kills the writer at close, so the writer's own final cut never runs; the
     daemon cuts the file back to the size the writer reported, and it reads back."""
-    import os
-    import signal
-    import time
-
     cfg = with_overrides(Config(), {"telemetry.ring_capacity": 256})  # ~100 kB batches
     s = build_session(cfg, "virtual", 30.0)
     rec = tiny_fs / "killed.rrd"

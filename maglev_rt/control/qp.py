@@ -554,8 +554,7 @@ class WarmStartSolver(QpSolver):
                 at: int) -> tuple[FloatArray, FloatArray | None]:
         """Border the KKT inverse ``kinv`` of ``k`` active rows with row ``j`` (it goes to
         position ``at``): ``(r, kinv')``, or ``(r, None)`` when ``j`` depends on the rows
-        (``r``: its coefficients on them, ``(S_W H^-1 S_W')^-1 S_W H^-1 s_j``; only the
-        dependent case's is used, and in the other it is returned divided by ``piv``).
+        (``r``: its coefficients on them, ``(S_W H^-1 S_W')^-1 S_W H^-1 s_j``).
 
         With ``w = kinv [s_j; 0]`` and ``piv = s_j' w[:n]`` (the part of ``s_j`` outside
         the rows' span, in the ``H^-1`` metric) the new inverse is
@@ -571,9 +570,9 @@ class WarmStartSolver(QpSolver):
             return w[n:], None
         m = n + k
         out = np.empty((m + 1, m + 1))
-        w /= piv
-        np.subtract(kinv, np.outer(w, w * piv), out=out[:m, :m])
-        out[:m, m] = out[m, :m] = w
+        wp = w / piv
+        np.subtract(kinv, np.outer(wp, w), out=out[:m, :m])
+        out[:m, m] = out[m, :m] = wp
         out[m, m] = -1.0 / piv
         order = self._kborder[k][at]
         return w[n:], out.take(order, 0).take(order, 1)

@@ -96,6 +96,7 @@ from maglev_rt.services.telemetry_writer import (
     BLOCK_COLUMNS,
     RerunWriter,
     WriterSpec,
+    cut_back,
     live_url,
     read_frame,
     write_frame,
@@ -607,13 +608,12 @@ class Telemetry:
 
     def _recut(self) -> None:
         """Once the writer is gone: cut each file whose write failed back to the size the
-        writer reported. A writer that closed normally did so itself (a no-op here); one
-        that was killed (stalled at close) never ran its final cut, and Rerun's file writer
-        may have written past the first one once it freed space (a CRC error at the end)."""
+        writer reported (:func:`~maglev_rt.services.telemetry_writer.cut_back`). A writer
+        that closed normally did so itself (a no-op here); one that was killed (stalled at
+        close) never ran its final cut, and Rerun's file writer may have written past the
+        first one once it freed space (a CRC error at the end)."""
         for path, size in self._cut_to.items():
-            with contextlib.suppress(OSError):
-                if size > 0 and os.path.getsize(path) > size:  # 0: the writer removed it
-                    os.truncate(path, size)
+            cut_back(path, size)
 
     def _fail(self, why: str) -> None:
         self._dead = True

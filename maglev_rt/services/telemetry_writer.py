@@ -489,14 +489,8 @@ class RerunWriter:
                                                       level=["ERROR"]))
 
     def _cut_back(self) -> None:
-        """Cut the failed file back to its last complete write, or remove it if it never
-        held a readable prefix."""
-        path = self.files[-1]
-        with contextlib.suppress(OSError):
-            if self._good_size > 0:
-                os.truncate(path, self._good_size)
-            else:
-                os.unlink(path)
+        """Cut the failed file back to its last complete write (:func:`cut_back`)."""
+        cut_back(self.files[-1], self._good_size)
 
     def _settle_cut(self) -> None:
         """Repeat the cut until the file keeps its size (see :data:`CUT_SETTLE_S`)."""
@@ -510,7 +504,7 @@ class RerunWriter:
                 size = os.path.getsize(path)
             except OSError:
                 return
-            if size != self._good_size:
+            if size > self._good_size:
                 self._cut_back()
                 still_since = now
             elif now - still_since >= CUT_SETTLE_S:
@@ -633,6 +627,17 @@ def _free_bytes(path: str) -> int:
     except OSError:
         return 0
     return st.f_bavail * st.f_frsize
+
+
+def cut_back(path: str, size: int) -> None:
+    """Cut a recording whose write failed back to ``size`` bytes, its last complete write
+    (only if it is longer), or remove it when ``size`` is 0 (it never held a readable
+    prefix). Best effort: a file already gone is left so."""
+    with contextlib.suppress(OSError):
+        if size <= 0:
+            os.unlink(path)
+        elif os.path.getsize(path) > size:
+            os.truncate(path, size)
 
 
 def _write_failed(path: str, err: BaseException) -> bool:
