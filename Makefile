@@ -12,11 +12,14 @@ $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 
-$(RUN_STAMP): pyproject.toml | $(BIN)/python
+# setup.py builds the QP kernel (C); a changed source rebuilds it
+KERNEL := setup.py maglev_rt/control/_qpkernel.c
+
+$(RUN_STAMP): pyproject.toml $(KERNEL) | $(BIN)/python
 	$(BIN)/pip install --quiet -e .
 	touch $(RUN_STAMP)
 
-$(DEV_STAMP): pyproject.toml | $(BIN)/python
+$(DEV_STAMP): pyproject.toml $(KERNEL) | $(BIN)/python
 	$(BIN)/pip install --quiet -e '.[dev]'
 	touch $(RUN_STAMP) $(DEV_STAMP)
 

@@ -61,6 +61,8 @@ REQUIREMENTS: dict[str, tuple[Callable[[], bool], str]] = {
     "arm-none-eabi-gcc": (_which("arm-none-eabi-gcc"),
                           "apt-get install gcc-arm-none-eabi libnewlib-arm-none-eabi"),
     "systemd-analyze": (_which("systemd-analyze"), "apt-get install systemd"),
+    "qp_kernel": (lambda: importlib.util.find_spec("maglev_rt.control._qpkernel") is not None,
+                  "the compiled QP kernel: apt-get install gcc, then pip install -e . again"),
 }
 
 

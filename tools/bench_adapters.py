@@ -5,7 +5,9 @@ assign parameters, ...) inside :meth:`solve`, so the time measured around ``solv
 "update + solve from Python" for all of them.
 
 - ``maglev_rt``: what the daemon builds (``make_solver`` with the default config:
-  exact active-set warm start around piqp, ``qp_max_iter`` = 30).
+  exact active-set warm start around piqp, ``qp_max_iter`` = 30, ``qp_kernel = "auto"``:
+  the compiled kernel where it is built); ``maglev_rt_numpy``: the same with
+  ``qp_kernel = "numpy"`` (the warm start's dense work in numpy calls).
 - ``maglev_rt_daqp``: the same warm start around daqp (``controller.solver = "daqp"``), an
   extra row: the daemon's other configured backend; ``maglev_rt_daqp_nowarm``: daqp alone
   through maglev_rt's wrapper (``solver = "daqp"``, ``warm_start = false``; daqp keeps its
@@ -44,8 +46,8 @@ from maglev_rt.control.qp import (
 
 FloatArray = NDArray[np.float64]
 
-SOLVERS = ("maglev_rt", "piqp", "daqp", "osqp", "quadprog", "cvxpy", "maglev_rt_daqp",
-           "maglev_rt_daqp_nowarm")
+SOLVERS = ("maglev_rt", "maglev_rt_numpy", "piqp", "daqp", "osqp", "quadprog", "cvxpy",
+           "maglev_rt_daqp", "maglev_rt_daqp_nowarm")
 
 
 class DaqpDirect(QpSolver):
@@ -237,6 +239,8 @@ def make(name: str, max_iter: int = 30) -> QpSolver:
     """A fresh, not yet set up, solver by benchmark name (see the module docstring)."""
     if name == "maglev_rt":
         return make_solver("piqp", True, max_iter)
+    if name == "maglev_rt_numpy":
+        return make_solver("piqp", True, max_iter, kernel="numpy")
     if name == "maglev_rt_daqp":
         return make_solver("daqp", True, max_iter)
     if name == "maglev_rt_daqp_nowarm":
@@ -256,8 +260,8 @@ def make(name: str, max_iter: int = 30) -> QpSolver:
 
 def available(names: Sequence[str] = SOLVERS) -> tuple[list[str], dict[str, str]]:
     """``(usable names, {skipped name: reason})`` (an optional solver may be missing)."""
-    mods = {"maglev_rt": "piqp", "maglev_rt_daqp": "daqp", "maglev_rt_daqp_nowarm": "daqp",
-            "piqp": "piqp", "daqp": "daqp",
+    mods = {"maglev_rt": "piqp", "maglev_rt_numpy": "piqp", "maglev_rt_daqp": "daqp",
+            "maglev_rt_daqp_nowarm": "daqp", "piqp": "piqp", "daqp": "daqp",
             "osqp": "osqp", "quadprog": "quadprog", "cvxpy": "cvxpy"}
     ok, skipped = [], {}
     for n in names:

@@ -214,6 +214,8 @@ ALTERNATIVES: list[tuple[str, str, dict[str, Any]]] = [
     ("sleep-spin+other", "loop", {"wake": "sleep-spin", "fifo": False}),
     ("sleep-spin-no-telemetry", "loop", {"wake": "sleep-spin", "telemetry": False}),
     ("sleep-spin-no-prewarm", "loop", {"wake": "sleep-spin", "extra": {"loop.prewarm": False}}),
+    ("sleep-spin+numpy-kernel", "loop", {"wake": "sleep-spin", "extra": {
+        "controller.qp_kernel": "numpy"}}),
     ("sleep-spin+daqp", "loop", {"wake": "sleep-spin", "extra": {
         "controller.solver": "daqp", "controller.warm_start": False}}),
     ("sleep-spin+fifo+daqp", "loop", {"wake": "sleep-spin", "fifo": True, "extra": {

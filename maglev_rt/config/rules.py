@@ -375,6 +375,15 @@ def _cross_checks(cfg: Config, found: list[ConfigProblem]) -> None:
             found.extend(fn(cfg))
 
 
+@_rule("controller.qp_kernel", "controller.warm_start")
+def _qp_kernel(c: Config) -> Iterator[ConfigProblem]:
+    from maglev_rt.control.qp_kernel import C_AVAILABLE, C_MISSING
+
+    if c.controller.qp_kernel == "c" and c.controller.warm_start and not C_AVAILABLE:
+        yield _problem("controller.qp_kernel", "c", "\"numpy\" or \"auto\" here",
+                       f"is \"c\" but {C_MISSING}")
+
+
 @_rule("loop.clock_source", "hal.backend")
 def _clock_source(c: Config) -> Iterator[ConfigProblem]:
     if c.loop.clock_source == "rig" and c.hal.backend not in RIG_CLOCK_BACKENDS:

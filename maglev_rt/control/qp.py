@@ -42,6 +42,8 @@ from typing import Any, ClassVar
 import numpy as np
 from numpy.typing import NDArray
 
+from maglev_rt.control.qp_kernel import KERNEL_CHOICES, Kernel, make_kernel
+
 FloatArray = NDArray[np.float64]
 _perf_ns = time.perf_counter_ns
 
@@ -297,13 +299,13 @@ class _ActiveSet:
                  "sol", "x")
 
     def __init__(self, rows: NDArray[np.intp], kinv: FloatArray, resid: float,
-                 hs: FloatArray) -> None:
+                 hs: FloatArray, abs_hs: FloatArray) -> None:
         n = kinv.shape[0] - rows.size
         self.idx = rows
         self.kinv = kinv
         self.resid = resid
         self.hs = hs  # [H, S_W'], (n, n + k): the stationarity residual is hs @ sol + f
-        self.abs_hs = np.abs(hs)
+        self.abs_hs = abs_hs
         #: neighbours met by the continuation: +(j+1) row j added, -(j+1) row j dropped
         self.nbr: dict[int, _ActiveSet | None] = {}
         self.rhs = np.zeros(kinv.shape[0])
@@ -357,12 +359,21 @@ class WarmStartSolver(QpSolver):
         active (relative to ``1 + |bound|``), tried in turn until the certificate accepts one.
     max_changes : cap on the continuation's active-set changes (``None``: ``2 n + 2``).
     cache_size : active sets whose factors are kept.
+    kernel : who does the dense work (:mod:`maglev_rt.control.qp_kernel`): ``"c"`` the
+        compiled kernel, ``"numpy"`` numpy calls, ``"auto"`` (default) C when it is built.
+        Both give the same answers to rounding; the chosen one is :attr:`kernel_name`
+        after setup.
     """
 
     def __init__(self, backend: QpSolver, primal_tol: float = 1e-8, dual_tol: float = 1e-9,
                  kkt_rtol: float = 1e-9, active_tols: tuple[float, ...] = (1e-6, 1e-4, 1e-3),
-                 max_changes: int | None = None, cache_size: int = 1024) -> None:
+                 max_changes: int | None = None, cache_size: int = 1024,
+                 kernel: str = "auto") -> None:
         super().__init__()
+        if kernel not in KERNEL_CHOICES:
+            raise ValueError(f"QP kernel {kernel!r}: expected one of {KERNEL_CHOICES}")
+        self.kernel = kernel
+        self.kernel_name = ""
         self.backend = backend
         self.name = f"warm+{backend.name}"
         self.primal_tol = primal_tol
@@ -387,7 +398,6 @@ class WarmStartSolver(QpSolver):
         self._b[na:na + n] = -data.xl
         self._b_hi = self._b[n:na]  # views refreshed in place every solve
         self._b_lo = self._b[na + n:]
-        self._sx = np.empty(2 * na)
         # factors, once: H^-1, S H^-1 and the Gram S H^-1 S' of the two-sided rows (the
         # one-sided stack's is the same up to the rows' signs), for a set made from scratch
         # (the backstop's polish) and the continuation's dependence test
@@ -402,20 +412,10 @@ class WarmStartSolver(QpSolver):
         kkt_all[:n, n:] = self._s.T
         kkt_all[n:, :n] = self._s
         self._kkt_all = kkt_all
-        self._first_n = np.arange(n)
-        self._eye = np.eye(2 * n + 1)  # an active set has at most n rows (n + 1 while bordering)
-        # index tables made once (np.delete / np.ix_ per change cost 5-20 us each):
-        # _keep[k][p] is range(k) without p, _kkeep[k][p] the KKT indices without n + p,
-        # _kborder[k][p] puts the bordered KKT index n + k at n + p
+        self._k: Kernel = make_kernel(self.kernel, self._s, self._b, kkt_all)
+        self.kernel_name = self._k.name
+        # _keep[k][p] is range(k) without p, made once (np.delete per change costs ~5 us)
         self._keep = [[np.delete(np.arange(k), p) for p in range(k)] for k in range(n + 2)]
-        self._kborder = [[np.concatenate((np.arange(n + p), [n + k],
-                                          np.arange(n + p, n + k))).astype(np.intp)
-                          for p in range(k + 1)] for k in range(n + 1)]
-        self._kkeep = [[np.concatenate((np.arange(n), n + self._keep[k][p])).astype(np.intp)
-                        for p in range(k)] for k in range(n + 2)]
-        self._resid = np.empty(n)
-        self._tmp = np.empty(n)
-        self._tmp2 = np.empty(n)
         self._cache.clear()
         self._empty = self._entry(np.zeros(0, dtype=np.intp))
         self._current = self._empty
@@ -453,31 +453,17 @@ class WarmStartSolver(QpSolver):
     def _checked(self, rows: NDArray[np.intp], kinv: FloatArray,
                  refine: bool) -> _ActiveSet | None:
         """The entry of ``rows`` with the KKT inverse ``kinv`` (refined in place), or None
-        if its measured residual ``||K kinv - I||_inf`` exceeds ``kkt_rtol``.
+        if its measured residual ``||K kinv - I||_inf`` exceeds ``kkt_rtol`` (or is NaN).
 
         One Newton-Schulz refinement ``kinv - kinv E`` (``E = K kinv - I``; the refined
         residual is ``-E^2``) runs when ``refine`` (the range-space assembly loses accuracy
         to the cancellation of ``H^-1 f`` against ``S_W' lam``; the slack's weight is 1e4)
         or when the residual is above :data:`_EXACT_RESID` (a bordered or downdated inverse
         of a refined neighbour often is: 99 of 138 sets of the recorded sequence were)."""
-        assert self.data is not None
-        n, k = self.data.n, rows.size
-        sel = np.concatenate((self._first_n, rows + n))
-        kkt = self._kkt_all.take(sel, 0).take(sel, 1)  # [H, S_W'; S_W, 0]
-        eye = self._eye[:n + k, :n + k]
-        err = kkt @ kinv
-        err -= eye
-        if not refine:
-            resid = float(np.abs(err).sum(axis=1).max())
-            refine = not resid <= _EXACT_RESID
-        if refine:
-            kinv -= kinv @ err
-            np.dot(kkt, kinv, out=err)
-            err -= eye
-            resid = float(np.abs(err).sum(axis=1).max())
+        resid, hs, abs_hs = self._k.check(rows, kinv, refine, _EXACT_RESID)
         if not resid <= self.kkt_rtol:  # also NaN
             return None
-        return _ActiveSet(rows, kinv, resid, kkt[:n].copy())
+        return _ActiveSet(rows, kinv, resid, hs, abs_hs)
 
     def _entry(self, rows: NDArray[np.intp],
                kinv: FloatArray | None = None) -> _ActiveSet | None:
@@ -489,8 +475,7 @@ class WarmStartSolver(QpSolver):
         entry: _ActiveSet | None = None
         try:
             if kinv is not None:
-                if math.isfinite(float(kinv.sum())):  # NaN or inf anywhere shows in the sum
-                    entry = self._checked(rows, kinv, refine=False)
+                entry = self._checked(rows, kinv, refine=False)
             else:
                 gw = self._gram_rows(rows, rows)
                 mi: FloatArray = (np.asarray(np.linalg.solve(gw, np.eye(rows.size)), dtype=float)
@@ -544,11 +529,9 @@ class WarmStartSolver(QpSolver):
             return None
         return self._added(smaller, j)
 
-    @staticmethod
-    def _with(idx: NDArray[np.intp], j: int) -> tuple[NDArray[np.intp], int]:
+    def _with(self, idx: NDArray[np.intp], j: int) -> tuple[NDArray[np.intp], int]:
         """``idx`` (sorted) with ``j`` inserted, and the position it went to."""
-        at = int(idx.searchsorted(j))
-        return np.concatenate((idx[:at], (j,), idx[at:])).astype(np.intp, copy=False), at
+        return self._k.with_row(idx, j)
 
     def _border(self, kinv: FloatArray, k: int, j: int,
                 at: int) -> tuple[FloatArray, FloatArray | None]:
@@ -560,31 +543,13 @@ class WarmStartSolver(QpSolver):
         the rows' span, in the ``H^-1`` metric) the new inverse is
         ``[kinv - w w'/piv, w/piv; w'/piv, -1/piv]``.
         """
-        assert self.data is not None
-        n = self.data.n
-        s_j = self._s[j]
-        w = kinv[:, :n] @ s_j
-        piv = float(s_j @ w[:n])
         gamma = float(self._gram[self._base[j], self._base[j]])
-        if k >= n or not piv > 1e-10 * gamma:
-            return w[n:], None
-        m = n + k
-        out = np.empty((m + 1, m + 1))
-        wp = w / piv
-        np.subtract(kinv, np.outer(wp, w), out=out[:m, :m])
-        out[:m, m] = out[m, :m] = wp
-        out[m, m] = -1.0 / piv
-        order = self._kborder[k][at]
-        return w[n:], out.take(order, 0).take(order, 1)
+        return self._k.border(kinv, k, j, at, 1e-10 * gamma)
 
     def _downdate(self, kinv: FloatArray, k: int, p: int) -> FloatArray:
         """The KKT inverse without active row position ``p`` (of ``k``): the inverse of a
         principal submatrix, ``A - b c' / d`` from ``kinv``'s blocks."""
-        assert self.data is not None
-        q = self.data.n + p
-        keep = self._kkeep[k][p]
-        col = kinv[keep, q]
-        return kinv.take(keep, 0).take(keep, 1) - np.outer(col / kinv[q, q], kinv[q, keep])
+        return self._k.downdate(kinv, k, p)
 
     def _dropped(self, e: _ActiveSet, p: int) -> _ActiveSet | None:
         """``W - {W[p]}`` by a downdate of the KKT inverse."""
@@ -601,20 +566,7 @@ class WarmStartSolver(QpSolver):
         (the entry's KKT residual was measured when it was made)."""
         d = self.data
         assert d is not None
-        np.negative(d.f, out=entry.rhs_f)
-        self._b.take(entry.idx, out=entry.rhs_b, mode="clip")  # clip: no index buffer
-        np.dot(entry.kinv, entry.rhs, out=entry.sol)
-        sx = self._sx
-        np.dot(self._s, entry.x, out=sx)
-        np.subtract(sx, self._b, out=sx)
-        # sx[argmax] rather than sx.max(): the reduction allocates ~1 kB of temporaries
-        if not sx[sx.argmax()] <= self.primal_tol:  # also rejects NaN
-            return False
-        lam = entry.lam
-        if entry.idx.size and not lam[lam.argmin()] >= -self.dual_tol:
-            return False
-        np.copyto(self.x, entry.x)
-        return True
+        return self._k.certify(entry, d.f, self.x, self.primal_tol, self.dual_tol)
 
     def _stationary(self, entry: _ActiveSet) -> bool:
         """Stationarity of the step's KKT solution, componentwise:
@@ -622,19 +574,7 @@ class WarmStartSolver(QpSolver):
         each component's own terms: the slack's multipliers reach the slack weight 1e4)."""
         d = self.data
         assert d is not None
-        r, t = self._resid, self._tmp
-        sol = entry.sol
-        np.dot(entry.hs, sol, out=r)
-        np.add(r, d.f, out=r)
-        np.abs(r, out=r)
-        np.abs(sol, out=entry.rhs)  # rhs is rebuilt by the next solve with this entry
-        np.dot(entry.abs_hs, entry.rhs, out=t)
-        np.abs(d.f, out=self._tmp2)
-        np.add(t, self._tmp2, out=t)
-        t += 1.0
-        t *= self.kkt_rtol
-        np.subtract(r, t, out=r)
-        return bool(r[r.argmax()] <= 0.0)
+        return self._k.stationary(entry, d.f, self.kkt_rtol)
 
     def _continue(self, entry: _ActiveSet | None, tried: bool = False) -> _ActiveSet | None:
         """Active-set iterations from ``entry`` until the certificate holds (then ``x`` is
@@ -654,15 +594,15 @@ class WarmStartSolver(QpSolver):
                 self._current = entry  # the next step continues from here
                 return None
             self.iterations += 1
-            lam = entry.lam
-            p = int(lam.argmin()) if entry.idx.size else -1
-            if p >= 0 and lam[p] < -self.dual_tol:
+            where = self._k.where  # _try's most violated row and smallest multiplier
+            p = int(where[1])
+            if p >= 0 and entry.lam[p] < -self.dual_tol:
                 key = -1 - int(entry.idx[p])
                 nxt = entry.nbr.get(key, _MISSING)
                 if nxt is _MISSING:
                     nxt = entry.nbr[key] = self._dropped(entry, p)
             else:
-                j = int(self._sx.argmax())
+                j = int(where[0])
                 nxt = entry.nbr.get(j + 1, _MISSING)
                 if nxt is _MISSING:
                     nxt = entry.nbr[j + 1] = self._added(entry, j)
@@ -734,10 +674,12 @@ class WarmStartSolver(QpSolver):
         return np.array(sorted(rows), dtype=np.intp)
 
 
-def make_solver(name: str, warm_start: bool = True, max_iter: int = 30) -> QpSolver:
+def make_solver(name: str, warm_start: bool = True, max_iter: int = 30,
+                kernel: str = "auto") -> QpSolver:
     """Build a backend by name (``"piqp"`` or ``"daqp"``), wrapped in the warm start.
 
-    ``max_iter`` caps the backend's iterations (the deadline monitor measures time).
+    ``max_iter`` caps the backend's iterations (the deadline monitor measures time);
+    ``kernel`` is the warm start's (:class:`WarmStartSolver`).
     """
     backend: QpSolver
     if name == "piqp":
@@ -746,4 +688,4 @@ def make_solver(name: str, warm_start: bool = True, max_iter: int = 30) -> QpSol
         backend = DaqpSolver(max_iter=max(max_iter, 100))
     else:
         raise ValueError(f"QP solver {name!r}: expected one of {SOLVER_CHOICES}")
-    return WarmStartSolver(backend) if warm_start else backend
+    return WarmStartSolver(backend, kernel=kernel) if warm_start else backend

@@ -104,7 +104,7 @@ def make_controllers(cfg: Config, solver: QpSolver | None = None
     settings = mpc_settings(cfg, period_s)
 
     def new_solver() -> QpSolver:
-        return make_solver(c.solver, c.warm_start, c.qp_max_iter)
+        return make_solver(c.solver, c.warm_start, c.qp_max_iter, c.qp_kernel)
 
     if c.model == "scheduled":
         pts = schedule_bank_points(cfg)

@@ -1,0 +1,227 @@
+"""The warm start's compiled kernel (``_qpkernel.c``) against its numpy twin.
+
+Each primitive is run by both kernels on the same active sets (those a replay of recorded
+QPs meets) and must give the same numbers to rounding; the whole recorded sequence must
+give the same answers and paths; bad arguments are a ``ValueError``, never a crash; and a
+missing build is a clear configuration error for ``qp_kernel = "c"``, not a traceback.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from maglev_rt.control import qp_kernel
+from maglev_rt.control.qp import PATH_NAMES, QpData, WarmStartSolver, make_solver
+from maglev_rt.control.qp_kernel import CKernel, NumpyKernel, make_kernel
+from tools.qp_sequence import fresh, load, record_sequence
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.requires("qp_kernel")
+
+
+@pytest.fixture(scope="module")
+def sequence() -> tuple[QpData, list]:
+    return record_sequence(2.0)
+
+
+def _replayed(data: QpData, log: list, kernel: str) -> WarmStartSolver:
+    d = fresh(data)
+    s = make_solver("piqp", kernel=kernel)
+    assert isinstance(s, WarmStartSolver)
+    s.setup(d)
+    for rec in log:
+        load(d, rec)
+        s.solve()
+    return s
+
+
+def test_c_and_numpy_kernels_agree_on_every_primitive(sequence) -> None:
+    data, log = sequence
+    s = _replayed(data, log[:1500], "c")
+    assert s.kernel_name == "c"
+    kc, kn = s._k, NumpyKernel(s._s, s._b, s._kkt_all)
+    assert isinstance(kc, CKernel)
+    entries = [e for e in s._cache.values() if e is not None]
+    assert len(entries) > 10 and max(e.idx.size for e in entries) >= 3
+    f = s.data.f
+    rng = np.random.default_rng(1)
+    n = s.data.n
+    for e in entries:
+        k = e.idx.size
+        xs = []
+        for kern in (kc, kn):
+            x = np.full(n, np.nan)
+            ok = kern.certify(e, f, x, s.primal_tol, s.dual_tol)
+            xs.append((ok, e.sol.copy(), kern.sx.copy(), kern.where.copy(), x,
+                       kern.stationary(e, f, s.kkt_rtol)))
+        (ok_c, sol_c, sx_c, where_c, x_c, st_c), (ok_n, sol_n, sx_n, where_n, _, st_n) = xs
+        assert ok_c == ok_n and st_c == st_n
+        np.testing.assert_allclose(sol_c, sol_n, rtol=1e-9, atol=1e-9)
+        fin = np.isfinite(sx_n)
+        np.testing.assert_allclose(sx_c[fin], sx_n[fin], rtol=1e-9, atol=1e-9)
+        assert np.array_equal(np.isfinite(sx_c), fin) and where_c[0] == where_n[0]
+        assert where_c[1] == where_n[1]
+        if ok_c:
+            np.testing.assert_array_equal(x_c, sol_c[:n])
+        for j in rng.choice(np.flatnonzero(np.isfinite(s._b)), 4, replace=False):
+            if j in e.idx:
+                continue
+            rows_c, at_c = kc.with_row(e.idx, int(j))
+            rows_n, at_n = kn.with_row(e.idx, int(j))
+            assert at_c == at_n and np.array_equal(rows_c, rows_n)
+            piv_min = 1e-10 * float(s._gram[s._base[j], s._base[j]])
+            u_c, b_c = kc.border(e.kinv, k, int(j), at_c, piv_min)
+            u_n, b_n = kn.border(e.kinv, k, int(j), at_n, piv_min)
+            np.testing.assert_allclose(u_c, u_n, rtol=1e-9, atol=1e-12)
+            assert (b_c is None) == (b_n is None)
+            if b_c is not None and b_n is not None:
+                np.testing.assert_allclose(b_c, b_n, rtol=1e-9, atol=1e-9)
+                for refine in (False, True):
+                    r_c, hs_c, a_c = kc.check(rows_c, b_c.copy(), refine, 1e-13)
+                    r_n, hs_n, _ = kn.check(rows_n, b_n.copy(), refine, 1e-13)
+                    # the same residual up to its own rounding (summation orders differ)
+                    assert max(r_c, r_n) <= 10 * min(r_c, r_n) + 1e-11, (r_c, r_n)
+                    np.testing.assert_array_equal(hs_c, hs_n)
+                    np.testing.assert_array_equal(a_c, np.abs(hs_n))
+        for p in range(k):
+            np.testing.assert_allclose(kc.downdate(e.kinv, k, p), kn.downdate(e.kinv, k, p),
+                                       rtol=1e-12, atol=1e-12)
+
+
+def test_both_kernels_give_the_same_answers_and_paths_on_the_recorded_sequence(sequence) -> None:
+    data, log = sequence
+    out = {}
+    for kernel in ("c", "numpy"):
+        d = fresh(data)
+        s = make_solver("piqp", kernel=kernel)
+        s.setup(d)
+        xs, paths = np.empty((len(log), d.n)), []
+        for i, rec in enumerate(log):
+            load(d, rec)
+            s.solve()
+            xs[i] = s.x
+            paths.append(s.path)
+        out[kernel] = xs, paths
+    (xc, pc), (xn, pn) = out["c"], out["numpy"]
+    assert pc == pn, "the kernels took different paths"
+    assert {PATH_NAMES[p] for p in pc} >= {"warm", "continued"}
+    assert np.abs(xc - xn).max() <= 1e-9
+
+
+def test_nan_in_the_data_fails_the_certificate_in_both_kernels(sequence) -> None:
+    data, log = sequence
+    s = _replayed(data, log[:200], "c")
+    e = s._current
+    assert e is not None
+    kn = NumpyKernel(s._s, s._b, s._kkt_all)
+    f = s.data.f.copy()
+    f[0] = np.nan
+    for kern in (s._k, kn):
+        x = np.zeros(s.data.n)
+        assert not kern.certify(e, f, x, 1e-8, 1e-9)
+        assert not np.isnan(x).any()
+    bad = e.kinv.copy()
+    bad[0, 0] = np.inf
+    for kern in (s._k, kn):
+        resid, _, _ = kern.check(e.idx, bad.copy(), False, 1e-13)
+        assert np.isnan(resid)
+
+
+def test_the_c_kernel_rejects_wrong_shapes_and_types_with_a_value_error(sequence) -> None:
+    data, log = sequence
+    s = _replayed(data, log[:200], "c")
+    e, k = s._current, s._k
+    assert e is not None and isinstance(k, CKernel)
+    c = k._c
+    f, x = s.data.f, np.zeros(s.data.n)
+    good = [e.kinv, e.idx, f, k.b, k.s, e.rhs, e.sol, k.sx, x, k.where, 1e-8, 1e-9]
+    assert c.certify(*good) in (True, False)
+    cases = {
+        "kinv": (0, e.kinv[:-1]),                     # wrong size
+        "float32": (2, f.astype(np.float32)),          # wrong type
+        "idx": (1, e.idx.astype(np.int32)),            # wrong index type
+        "row outside": (1, np.full(e.idx.size, 10_000, dtype=np.intp)),
+        "read-only": (5, np.frombuffer(bytes(e.rhs.nbytes))),
+        "strided": (8, np.zeros(2 * s.data.n)[::2]),
+    }
+    for name, (i, bad) in cases.items():
+        args = list(good)
+        args[i] = bad
+        with pytest.raises((ValueError, BufferError, TypeError)):
+            c.certify(*args)
+        assert name  # each case raised
+    with pytest.raises(TypeError, match="takes 12 arguments"):
+        c.certify(*good[:-1])
+    with pytest.raises(ValueError, match="outside"):
+        c.border(e.kinv, k.s[0], e.idx.size + 5, 0.0, np.empty((e.kinv.shape[0] + 1) ** 2),
+                 np.empty(e.idx.size), np.empty(e.kinv.shape[0]))
+
+
+def test_the_warm_path_allocates_nothing_with_either_kernel(sequence) -> None:
+    """What 2,000 warm solves keep is a few ints replaced in place (constant), and 8,000
+    keep no more: nothing grows per solve."""
+    data, log = sequence
+    for kernel in ("c", "numpy"):
+        s = _replayed(data, log[:400], kernel)
+        assert PATH_NAMES[s.path] == "warm"
+        for _ in range(50):
+            s.solve()
+        kept = []
+        for n in (2000, 8000):
+            tracemalloc.start()
+            try:
+                base = tracemalloc.get_traced_memory()[0]
+                for _ in range(n):
+                    s.solve()
+                kept.append(tracemalloc.get_traced_memory()[0] - base)
+            finally:
+                tracemalloc.stop()
+            assert PATH_NAMES[s.path] == "warm"
+        assert kept[0] < 256 and kept[1] <= kept[0] + 64, (kernel, kept)
+
+
+def test_make_kernel_without_the_build_says_why(monkeypatch) -> None:
+    monkeypatch.setattr(qp_kernel, "_C", None)
+    monkeypatch.setattr(qp_kernel, "C_AVAILABLE", False)
+    monkeypatch.setattr(qp_kernel, "C_MISSING", "the compiled QP kernel is not built (test)")
+    s, b = np.eye(2), np.zeros(2)
+    assert isinstance(make_kernel("auto", s, b, np.eye(4)), NumpyKernel)
+    with pytest.raises(RuntimeError, match="not built"):
+        make_kernel("c", s, b, np.eye(4))
+    with pytest.raises(ValueError, match="expected one of"):
+        make_kernel("fortran", s, b, np.eye(4))
+
+
+def test_a_stale_build_is_refused(monkeypatch) -> None:
+    """A module left from an older ``_qpkernel.c`` (another ABI) is not used."""
+    from maglev_rt.control import _qpkernel  # type: ignore[attr-defined]
+
+    monkeypatch.setattr(_qpkernel, "ABI", qp_kernel.ABI - 1)
+    mod, why = qp_kernel._load_c()
+    assert mod is None and "stale" in why
+
+
+def test_qp_kernel_c_without_the_build_is_a_config_error(tmp_path: Path) -> None:
+    """The build hidden from the import system (as on a machine without a compiler):
+    ``check-config`` names the key and the reason, exit 2; ``"auto"`` is fine there."""
+    hide = ("import sys; sys.modules['maglev_rt.control._qpkernel'] = None; "
+            "from maglev_rt.cli import main; sys.exit(main(sys.argv[1:]))")
+    for value, want in (('"c"', 2), ('"auto"', 0), ('"numpy"', 0)):
+        cfg = tmp_path / f"k{want}{value.strip(chr(34))}.toml"
+        cfg.write_text(f"[controller]\nqp_kernel = {value}\n")
+        r = subprocess.run([sys.executable, "-c", hide, "check-config", str(cfg)],
+                           capture_output=True, text=True, timeout=120, cwd=ROOT)
+        assert r.returncode == want, (value, r.stdout, r.stderr)
+        assert "Traceback" not in r.stderr
+        if want == 2:
+            assert "controller.qp_kernel" in r.stderr and "not built" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "maglev_rt.cli", "check-config",
+                        str(tmp_path / "k2c.toml")], capture_output=True, text=True,
+                       timeout=120, cwd=ROOT)
+    assert r.returncode == 0, r.stderr  # here the kernel is built
