@@ -158,6 +158,19 @@ def test_the_c_kernel_rejects_wrong_shapes_and_types_with_a_value_error(sequence
         assert name  # each case raised
     with pytest.raises(TypeError, match="takes 12 arguments"):
         c.certify(*good[:-1])
+    with pytest.raises(ValueError, match="no variables or no rows"):
+        c.certify(e.kinv[:1, :1] if e.idx.size == 0 else np.eye(e.idx.size),
+                  e.idx, np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(e.idx.size),
+                  np.zeros(e.idx.size), np.zeros(0), np.zeros(0), k.where, 1e-8, 1e-9)
+    m = e.kinv.shape[0]
+    with pytest.raises(ValueError):  # n < 0 would index before the matrix
+        c.downdate(e.kinv, -1, 0, np.empty((m - 1) ** 2))
+    with pytest.raises(ValueError, match="outside the stack"):  # n + row would overflow
+        c.check(k.kkt_all, np.array([2**63 - 1] * e.idx.size or [2**63 - 1]),
+                np.eye(s.data.n + max(e.idx.size, 1)), False, 1e-13,
+                np.empty(s.data.n * (s.data.n + max(e.idx.size, 1))),
+                np.empty(s.data.n * (s.data.n + max(e.idx.size, 1))), k._work)
+    assert c.with_row(e.idx, np.int64(3), np.empty(e.idx.size + 1, dtype=np.intp)) >= 0
     with pytest.raises(ValueError, match="outside"):
         c.border(e.kinv, k.s[0], e.idx.size + 5, 0.0, np.empty((e.kinv.shape[0] + 1) ** 2),
                  np.empty(e.idx.size), np.empty(e.kinv.shape[0]))

@@ -12,6 +12,9 @@
  *   check(kkt_all, rows, kinv, refine, exact_resid, hs, abs_hs, work) -> float
  *   with_row(idx, j, out) -> int
  *
+ * Arguments must not overlap (the outputs are written while the inputs are read). Sizes
+ * are bounded (MAX_DIM) so that no product of them overflows.
+ *
  * ABI is bumped whenever a signature or a meaning changes: a stale build is refused.
  */
 #define PY_SSIZE_T_CLEAN
@@ -20,6 +23,7 @@
 #include <string.h>
 
 #define ABI 1
+#define MAX_DIM ((Py_ssize_t)1 << 20) /* rows, variables: products stay far below 2^63 */
 
 typedef struct {
     Py_buffer v[12];
@@ -40,15 +44,20 @@ static void *take(bufs_t *b, PyObject *o, int writable, int intp, Py_ssize_t wan
     b->held++;
     const char *fmt = v->format ? v->format : "B";
     if (*fmt == '@' || *fmt == '=' || *fmt == '<') fmt++;
-    int ok = intp ? (v->itemsize == (Py_ssize_t)sizeof(Py_ssize_t) &&
-                     (*fmt == 'l' || *fmt == 'q' || *fmt == 'n'))
-                  : (v->itemsize == (Py_ssize_t)sizeof(double) && *fmt == 'd');
+    int ok = fmt[0] != '\0' && fmt[1] == '\0' &&
+             (intp ? (v->itemsize == (Py_ssize_t)sizeof(Py_ssize_t) &&
+                      (*fmt == 'l' || *fmt == 'q' || *fmt == 'n'))
+                   : (v->itemsize == (Py_ssize_t)sizeof(double) && *fmt == 'd'));
     if (!ok) {
         PyErr_Format(PyExc_ValueError, "%s: expected %s, got format %s", name,
                      intp ? "intp" : "float64", fmt);
         return NULL;
     }
     Py_ssize_t len = v->len / v->itemsize;
+    if (len > MAX_DIM * MAX_DIM) {
+        PyErr_Format(PyExc_ValueError, "%s: %zd items is too many", name, len);
+        return NULL;
+    }
     if (want >= 0 && len != want) {
         PyErr_Format(PyExc_ValueError, "%s: expected %zd items, got %zd", name, want, len);
         return NULL;
@@ -57,6 +66,27 @@ static void *take(bufs_t *b, PyObject *o, int writable, int intp, Py_ssize_t wan
 }
 
 static Py_ssize_t items(bufs_t *b) { return b->v[b->held - 1].len / b->v[b->held - 1].itemsize; }
+
+/* An index argument (int or numpy integer) into *out; -1 with an exception set if not. */
+static int index_arg(PyObject *o, Py_ssize_t *out) {
+    PyObject *i = PyNumber_Index(o);
+    if (i == NULL) return -1;
+    *out = PyNumber_AsSsize_t(i, PyExc_OverflowError);
+    Py_DECREF(i);
+    return (*out == -1 && PyErr_Occurred()) ? -1 : 0;
+}
+
+static int float_arg(PyObject *o, double *out) {
+    *out = PyFloat_AsDouble(o);
+    return (*out == -1.0 && PyErr_Occurred()) ? -1 : 0;
+}
+
+/* Every size of one call at most MAX_DIM (so no product of two overflows). */
+static int dims_ok(Py_ssize_t a, Py_ssize_t b, const char *fn) {
+    if (a >= 0 && b >= 0 && a <= MAX_DIM && b <= MAX_DIM) return 0;
+    PyErr_Format(PyExc_ValueError, "%s: sizes %zd, %zd out of range", fn, a, b);
+    return -1;
+}
 
 static int nargs(Py_ssize_t got, Py_ssize_t want, const char *fn) {
     if (got == want) return 0;
@@ -118,14 +148,19 @@ static PyObject *certify(PyObject *self, PyObject *const *a, Py_ssize_t na) {
     PyObject *res = NULL;
     double *f, *bb, *s, *kinv, *rhs, *sol, *sx, *x;
     Py_ssize_t *idx, *where;
-    double primal_tol = PyFloat_AsDouble(a[10]), dual_tol = PyFloat_AsDouble(a[11]);
-    if (PyErr_Occurred()) return NULL;
+    double primal_tol, dual_tol;
+    if (float_arg(a[10], &primal_tol) < 0 || float_arg(a[11], &dual_tol) < 0) return NULL;
     if (!(f = take(&b, a[2], 0, 0, -1, "f"))) goto done;
     Py_ssize_t n = items(&b);
     if (!(idx = take(&b, a[1], 0, 1, -1, "idx"))) goto done;
     Py_ssize_t k = items(&b), m = n + k;
     if (!(bb = take(&b, a[3], 0, 0, -1, "b"))) goto done;
     Py_ssize_t nb = items(&b);
+    if (dims_ok(m, nb, "certify") < 0) goto done;
+    if (n == 0 || nb == 0) {
+        PyErr_SetString(PyExc_ValueError, "certify: no variables or no rows");
+        goto done;
+    }
     if (!(kinv = take(&b, a[0], 0, 0, m * m, "kinv")) ||
         !(s = take(&b, a[4], 0, 0, nb * n, "s")) ||
         !(rhs = take(&b, a[5], 1, 0, m, "rhs")) || !(sol = take(&b, a[6], 1, 0, m, "sol")) ||
@@ -165,12 +200,13 @@ static PyObject *stationary(PyObject *self, PyObject *const *a, Py_ssize_t na) {
     bufs_t b = {.held = 0};
     PyObject *res = NULL;
     double *hs, *ahs, *sol, *f;
-    double rtol = PyFloat_AsDouble(a[4]);
-    if (PyErr_Occurred()) return NULL;
+    double rtol;
+    if (float_arg(a[4], &rtol) < 0) return NULL;
     if (!(f = take(&b, a[3], 0, 0, -1, "f"))) goto done;
     Py_ssize_t n = items(&b);
     if (!(sol = take(&b, a[2], 0, 0, -1, "sol"))) goto done;
     Py_ssize_t m = items(&b);
+    if (dims_ok(n, m, "stationary") < 0) goto done;
     if (!(hs = take(&b, a[0], 0, 0, n * m, "hs")) || !(ahs = take(&b, a[1], 0, 0, n * m, "abs_hs")))
         goto done;
     int ok = 1;
@@ -196,13 +232,14 @@ static PyObject *border(PyObject *self, PyObject *const *a, Py_ssize_t na) {
     bufs_t b = {.held = 0};
     PyObject *res = NULL;
     double *kinv, *sj, *out, *u, *w;
-    Py_ssize_t at = PyLong_AsSsize_t(a[2]);
-    double piv_min = PyFloat_AsDouble(a[3]);
-    if (PyErr_Occurred()) return NULL;
+    Py_ssize_t at;
+    double piv_min;
+    if (index_arg(a[2], &at) < 0 || float_arg(a[3], &piv_min) < 0) return NULL;
     if (!(sj = take(&b, a[1], 0, 0, -1, "s_j"))) goto done;
     Py_ssize_t n = items(&b);
     if (!(u = take(&b, a[5], 1, 0, -1, "u"))) goto done;
     Py_ssize_t k = items(&b), m = n + k, m1 = m + 1;
+    if (dims_ok(n, k, "border") < 0) goto done;
     if (!(kinv = take(&b, a[0], 0, 0, m * m, "kinv")) ||
         !(out = take(&b, a[4], 1, 0, m1 * m1, "out")) ||
         !(w = take(&b, a[6], 1, 0, m, "w")))
@@ -244,11 +281,11 @@ static PyObject *downdate(PyObject *self, PyObject *const *a, Py_ssize_t na) {
     bufs_t b = {.held = 0};
     PyObject *res = NULL;
     double *kinv, *out;
-    Py_ssize_t n = PyLong_AsSsize_t(a[1]), p = PyLong_AsSsize_t(a[2]);
-    if (PyErr_Occurred()) return NULL;
+    Py_ssize_t n, p;
+    if (index_arg(a[1], &n) < 0 || index_arg(a[2], &p) < 0) return NULL;
     if (!(kinv = take(&b, a[0], 0, 0, -1, "kinv"))) goto done;
     Py_ssize_t m = (Py_ssize_t)(sqrt((double)items(&b)) + 0.5);
-    if (m * m != items(&b) || m <= n || p < 0 || p >= m - n) {
+    if (m * m != items(&b) || n < 0 || m <= n || p < 0 || p >= m - n) {
         PyErr_Format(PyExc_ValueError, "downdate: kinv of %zd items, n %zd, p %zd",
                      items(&b), n, p);
         goto done;
@@ -280,8 +317,8 @@ static PyObject *check(PyObject *self, PyObject *const *a, Py_ssize_t na) {
     double *kall, *kinv, *hs, *ahs, *work;
     Py_ssize_t *rows;
     int refine = PyObject_IsTrue(a[3]);
-    double exact = PyFloat_AsDouble(a[4]);
-    if (refine < 0 || PyErr_Occurred()) return NULL;
+    double exact;
+    if (refine < 0 || float_arg(a[4], &exact) < 0) return NULL;
     if (!(rows = take(&b, a[1], 0, 1, -1, "rows"))) goto done;
     Py_ssize_t k = items(&b);
     if (!(kinv = take(&b, a[2], 1, 0, -1, "kinv"))) goto done;
@@ -305,7 +342,7 @@ static PyObject *check(PyObject *self, PyObject *const *a, Py_ssize_t na) {
         goto done;
     }
     for (Py_ssize_t i = 0; i < k; i++) {
-        if (rows[i] < 0 || n + rows[i] >= tot) {
+        if (rows[i] < 0 || rows[i] >= tot - n) {
             PyErr_Format(PyExc_ValueError, "rows: row %zd outside the stack", rows[i]);
             goto done;
         }
@@ -352,8 +389,8 @@ static PyObject *with_row(PyObject *self, PyObject *const *a, Py_ssize_t na) {
     bufs_t b = {.held = 0};
     PyObject *res = NULL;
     Py_ssize_t *idx, *out;
-    Py_ssize_t j = PyLong_AsSsize_t(a[1]);
-    if (PyErr_Occurred()) return NULL;
+    Py_ssize_t j;
+    if (index_arg(a[1], &j) < 0) return NULL;
     if (!(idx = take(&b, a[0], 0, 1, -1, "idx"))) goto done;
     Py_ssize_t k = items(&b);
     if (!(out = take(&b, a[2], 1, 1, k + 1, "out"))) goto done;
