@@ -308,8 +308,9 @@ class _ActiveSet:
         self.abs_hs = abs_hs
         #: neighbours met by the continuation: +(j+1) row j added, -(j+1) row j dropped
         self.nbr: dict[int, _ActiveSet | None] = {}
-        self.rhs = np.zeros(kinv.shape[0])
-        self.sol = np.zeros(kinv.shape[0])
+        m = kinv.shape[0]
+        both = np.zeros(2 * m)  # one allocation for the two vectors
+        self.rhs, self.sol = both[:m], both[m:]
         self.rhs_f, self.rhs_b = self.rhs[:n], self.rhs[n:]
         self.x, self.lam = self.sol[:n], self.sol[n:]
 
@@ -407,6 +408,9 @@ class WarmStartSolver(QpSolver):
         self._gram = a_all @ self._hinv @ a_all.T
         self._sign = np.concatenate([np.ones(na), -np.ones(na)])
         self._base = np.concatenate([np.arange(na), np.arange(na)])
+        # the dependence test's pivot floor of each row, 1e-10 of its own H^-1 norm (a list:
+        # one index per change, no numpy scalar)
+        self._piv_min = (1e-10 * np.diag(self._gram)[self._base]).tolist()
         kkt_all = np.zeros((n + 2 * na, n + 2 * na))  # [H, S'; S, 0]: each set's KKT is a slice
         kkt_all[:n, :n] = data.h
         kkt_all[:n, n:] = self._s.T
@@ -465,11 +469,13 @@ class WarmStartSolver(QpSolver):
             return None
         return _ActiveSet(rows, kinv, resid, hs, abs_hs)
 
-    def _entry(self, rows: NDArray[np.intp],
-               kinv: FloatArray | None = None) -> _ActiveSet | None:
-        """The cached entry of ``rows`` (sorted), made from a KKT inverse ``kinv`` updated
-        from a neighbour's, or from scratch (the backstop's polish only)."""
-        key = rows.tobytes()
+    def _entry(self, rows: NDArray[np.intp], kinv: FloatArray | None = None,
+               key: bytes | None = None) -> _ActiveSet | None:
+        """The cached entry of ``rows`` (sorted; ``key`` its bytes when known), made from a
+        KKT inverse ``kinv`` updated from a neighbour's, or from scratch (the backstop's
+        polish only)."""
+        if key is None:
+            key = rows.tobytes()
         if key in self._cache:
             return self._cache[key]
         entry: _ActiveSet | None = None
@@ -507,7 +513,7 @@ class WarmStartSolver(QpSolver):
             return self._cache[key]
         u, kinv = self._border(e.kinv, e.idx.size, j, at)
         if kinv is not None:
-            return self._entry(rows, kinv=kinv)
+            return self._entry(rows, kinv, key)
         k = e.idx.size
         pos = np.flatnonzero(u > 1e-12 * max(1.0, float(np.abs(u).max())))
         if pos.size == 0:
@@ -523,7 +529,7 @@ class WarmStartSolver(QpSolver):
                 return self._cache[key]
             _, kinv = self._border(kinv_s, k - 1, j, at)
             if kinv is not None:
-                return self._entry(rows, kinv=kinv)
+                return self._entry(rows, kinv, key)
             smaller = self._entry(rows_s, kinv=kinv_s)  # j depends on W - {i} too
         if smaller is None or smaller.idx.size >= k:
             return None
@@ -543,8 +549,7 @@ class WarmStartSolver(QpSolver):
         the rows' span, in the ``H^-1`` metric) the new inverse is
         ``[kinv - w w'/piv, w/piv; w'/piv, -1/piv]``.
         """
-        gamma = float(self._gram[self._base[j], self._base[j]])
-        return self._k.border(kinv, k, j, at, 1e-10 * gamma)
+        return self._k.border(kinv, k, j, at, self._piv_min[j])
 
     def _downdate(self, kinv: FloatArray, k: int, p: int) -> FloatArray:
         """The KKT inverse without active row position ``p`` (of ``k``): the inverse of a
@@ -558,7 +563,7 @@ class WarmStartSolver(QpSolver):
         key = rows.tobytes()
         if key in self._cache:
             return self._cache[key]
-        return self._entry(rows, kinv=self._downdate(e.kinv, k, p))
+        return self._entry(rows, self._downdate(e.kinv, k, p), key)
 
     # --------------------------------------------------------- certificate
     def _try(self, entry: _ActiveSet) -> bool:

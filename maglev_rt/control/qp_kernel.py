@@ -246,6 +246,7 @@ class CKernel(NumpyKernel):
         n = self.n
         self._work = np.empty(3 * (2 * n + 1) ** 2)
         self._u = [np.empty(k) for k in range(n + 2)]
+        self._rows = list(s)  # each row of S as a view made once
         self._w = [np.empty(n + k) for k in range(n + 2)]
 
     def certify(self, e: SetFactors, f: FloatArray, x: FloatArray, primal_tol: float,
@@ -261,7 +262,7 @@ class CKernel(NumpyKernel):
         m = self.n + k
         out = np.empty((m + 1, m + 1))
         u = self._u[k]
-        if self._c.border(kinv, self.s[j], at, piv_min, out, u, self._w[k]):
+        if self._c.border(kinv, self._rows[j], at, piv_min, out, u, self._w[k]):
             return u, out
         return u, None
 
