@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import sys
 import zipfile
 from pathlib import Path
+
+import pytest
 
 import maglev_rt
 
@@ -31,6 +34,29 @@ def test_the_wheel_holds_maglev_rt_and_hal_only(tmp_path: Path) -> None:
     assert f"{info}/licenses/LICENSE" in names
     entry = zipfile.ZipFile(wheel).read(f"{info}/entry_points.txt").decode()
     assert "maglev-rt = maglev_rt.cli:main" in entry
+    if shutil.which("cc") or shutil.which("gcc"):
+        assert any(n.startswith("maglev_rt/control/_qpkernel.") and n.endswith(".so")
+                   for n in names), "the QP kernel was not compiled into the wheel"
+
+
+@pytest.mark.requires("cc")
+def test_the_install_goes_on_without_a_c_compiler(tmp_path: Path) -> None:
+    """A failing compiler (``CC=/bin/false``): the wheel still builds, without the QP
+    kernel, and says why in the build log; the package then runs on the numpy kernel."""
+    src = tmp_path / "src"
+    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(
+        ".venv", ".git", "build", "*.egg-info", "runs", "artifacts", "__pycache__", "firmware",
+        "*.so"))
+    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-v",
+                        "--wheel-dir", str(tmp_path), str(src)],
+                       capture_output=True, text=True, timeout=300,
+                       env={**os.environ, "CC": "/bin/false"})
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert 'building extension "maglev_rt.control._qpkernel" failed' in r.stdout + r.stderr
+    (wheel,) = tmp_path.glob("maglev_rt-*.whl")
+    names = zipfile.ZipFile(wheel).namelist()
+    assert "maglev_rt/control/qp_kernel.py" in names
+    assert not any(n.endswith(".so") for n in names), names
 
 
 def test_version_is_printed() -> None:
