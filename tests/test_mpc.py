@@ -175,3 +175,35 @@ def test_settings_are_validated_all_at_once() -> None:
         MpcSettings(prediction_horizon=4, control_horizon=5, rho=0.0, output_constraint="x").validate()
     msg = str(e.value)
     assert "control_horizon" in msg and "rho" in msg and "output_constraint" in msg
+
+
+@pytest.mark.parametrize("prediction", ["conditioned", "plain"])
+@pytest.mark.parametrize("output", ["soft", "hard", "off"])
+@pytest.mark.parametrize(("eta", "du_max", "u_lim"), [(0.1, 0.25, (-3.0, 5.0)),
+                                                      (0.0, None, (-3.0, 5.0)),
+                                                      (0.1, 0.25, (None, None))])
+def test_the_affine_program_fills_the_qp_as_the_step_by_step_fill_does(
+        prediction: str, output: str, eta: float, du_max: float | None,
+        u_lim: tuple[float | None, float | None]) -> None:
+    """One product and one sum (``_fill_qp``) give the QP's ``f``, ``lo`` and ``hi`` of
+    eqs. (12)-(13) as the step-by-step fill (``_gradient``, ``_fill_bounds``) does, to
+    rounding, for states, references and inputs across the operating range; the rows
+    without a bound keep it."""
+    s = MpcSettings(prediction=prediction, output_constraint=output, eta=eta, du_max_v=du_max,
+                    u_min_v=u_lim[0], u_max_v=u_lim[1], y_min_v=-1.5, y_max_v=1.8)
+    c = MpcController(MODEL, s, make_solver("piqp"))
+    d = c.qp
+    rng = np.random.default_rng(7)
+    for _ in range(50):
+        y, dy, u_prev, r, dist = rng.uniform([-2, -40, -3, -1.5, -0.3], [2, 40, 5, 1.8, 0.3])
+        c.z = float(rng.uniform(-1, 1))
+        c._fill_state(y, dy, u_prev, dist)
+        c._fill_qp(r, u_prev)
+        new = d.f.copy(), d.lo.copy(), d.hi.copy()
+        c._gradient(r, c._f_du)
+        c._fill_bounds(u_prev)
+        for got, want in zip(new, (d.f, d.lo, d.hi), strict=True):
+            assert np.array_equal(np.isfinite(got), np.isfinite(want))
+            fin = np.isfinite(want)
+            np.testing.assert_allclose(got[fin], want[fin], rtol=1e-12, atol=1e-12)
+            assert np.array_equal(got[~fin], want[~fin])

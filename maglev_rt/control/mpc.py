@@ -332,7 +332,9 @@ class MpcController:
         self.f_r = -p_v.T @ r_gain
         self._vbuf = np.zeros(n_ctrl)
         self._dlx = np.zeros(n_ctrl)
-        self._xi = np.zeros(a.shape[0])
+        # din = [xi; r - y_bar; u[k-1]]: the QP's vectors are affine in it (_affine_program)
+        self._din = np.zeros(a.shape[0] + 2)
+        self._xi = self._din[:a.shape[0]]
         self._fdu = np.zeros(n_ctrl)
         self._fr = np.zeros(n_ctrl)
         self._qy = np.zeros(n_pred)
@@ -399,10 +401,13 @@ class MpcController:
         if self.soft:
             xl[n_ctrl], xu[n_ctrl] = 0.0, np.inf
         self.qp = QpData(h, g, xl, xu)
-        if self.soft:
-            self.qp.f[n_ctrl] = s.slack_weight
-        # views into the per-step vectors, made once
         d = self.qp
+        # f, lo and hi as views of one vector, so that one product fills all three
+        self._vec = np.concatenate([d.f, d.lo, d.hi])
+        d.f, d.lo, d.hi = (self._vec[:n], self._vec[n:n + d.m], self._vec[n + d.m:])
+        if self.soft:
+            d.f[n_ctrl] = s.slack_weight
+        # views into the per-step vectors, made once
         self._f_du = d.f[:n_ctrl]
         row = 1 if self._du_row else 0
         n_off = row + (n_ctrl if self._use_u else 0)
@@ -425,11 +430,44 @@ class MpcController:
                 self._hi_y = d.hi[row:row + n_pred]
         self._y_min_dev = s.y_min_v - self.model.y_bar_v
         self._y_max_dev = s.y_max_v - self.model.y_bar_v
+        self._affine_program()
         # piqp zeroes for good a row whose bounds are both infinite at setup: give every
         # row its real bounds (those of the operating point) before setting up.
         self._fill_state(self.model.y_bar_v, 0.0, self.model.u_bar_v, 0.0)
-        self._fill_bounds(self.model.u_bar_v)
+        self._fill_qp(self.model.y_bar_v, self.model.u_bar_v)
         solver.setup(d)
+
+    def _affine_program(self) -> None:
+        """``[f; lo; hi] = prog din + prog_base`` for ``din = [xi; r - y_bar; u[k-1]]``.
+
+        :meth:`_gradient` and :meth:`_fill_bounds` (eqs. 12-13, step by step: about a dozen
+        numpy calls) are affine in ``din``; their columns are read off once here by
+        evaluating them at ``0`` and at each unit vector, so a step fills the QP with one
+        product and one sum (:meth:`_fill_qp`). Rows with an infinite bound keep it (their
+        column entries are 0). ``tests/test_mpc.py`` checks the two fills agree.
+        """
+        nx = self._xi.size
+        y_bar = self.model.y_bar_v
+
+        def fill(din: FloatArray) -> FloatArray:
+            self._din[:] = din
+            self._gradient(y_bar + din[nx], self._f_du)
+            self._fill_bounds(float(din[nx + 1]))
+            return self._vec.copy()
+
+        base = fill(np.zeros(nx + 2))
+        with np.errstate(invalid="ignore"):  # inf - inf on the rows without a bound
+            prog = np.column_stack([fill(e) - base for e in np.eye(nx + 2)])
+        prog[~np.isfinite(base)] = 0.0
+        self._prog, self._prog_base = prog, base
+
+    def _fill_qp(self, r_v: float, u_prev_v: float) -> None:
+        """The QP's ``f``, ``lo`` and ``hi`` for this step (``xi`` already filled)."""
+        nx = self._xi.size
+        self._din[nx] = r_v - self.model.y_bar_v
+        self._din[nx + 1] = u_prev_v
+        np.dot(self._prog, self._din, out=self._vec)
+        np.add(self._vec, self._prog_base, out=self._vec)
 
     def reset(self) -> None:
         """Forget the integral state, the plan and the solver's warm start."""
@@ -512,8 +550,7 @@ class MpcController:
             self._moves(self._vbuf)
             self.status = SOLVED
         else:
-            self._gradient(r_v, self._f_du)
-            self._fill_bounds(u_prev_v)
+            self._fill_qp(r_v, u_prev_v)
             self.status = solver.solve()
             if self.status == SOLVED:
                 self._moves(solver.x[:self.settings.control_horizon])
