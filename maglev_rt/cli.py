@@ -349,6 +349,12 @@ def _cmd_run(args: argparse.Namespace, stop: StopSignals) -> int:
                              lp.cpu_affinity, lp.mlockall, lp.gc_freeze, lp.switch_interval_s)
         for w in rep.warnings:
             out.warning(w, kind="realtime")
+    from maglev_rt.control import qp_kernel
+
+    k = cfg.controller
+    if k.warm_start and k.qp_kernel == "auto" and not qp_kernel.C_AVAILABLE:
+        out.warning(f"{qp_kernel.C_MISSING}; the QP warm start runs on numpy calls (slower; "
+                    "controller.qp_kernel = \"numpy\" says it is meant)", kind="qp_kernel")
     out.info(f"config {Path(src).resolve() if src else 'built-in defaults'}"
              + (f" with --device {args.device}" if args.device else "") + "; device "
              f"{_device_text(cfg)}; {args.clock} clock, period {lp.period_s * 1e3:g} ms"

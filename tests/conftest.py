@@ -42,6 +42,12 @@ def _libcomedi() -> bool:
     return False
 
 
+def _qp_kernel() -> bool:
+    from maglev_rt.control.qp_kernel import C_AVAILABLE
+
+    return C_AVAILABLE
+
+
 def _which(cmd: str) -> Callable[[], bool]:
     return lambda: shutil.which(cmd) is not None
 
@@ -61,8 +67,8 @@ REQUIREMENTS: dict[str, tuple[Callable[[], bool], str]] = {
     "arm-none-eabi-gcc": (_which("arm-none-eabi-gcc"),
                           "apt-get install gcc-arm-none-eabi libnewlib-arm-none-eabi"),
     "systemd-analyze": (_which("systemd-analyze"), "apt-get install systemd"),
-    "qp_kernel": (lambda: importlib.util.find_spec("maglev_rt.control._qpkernel") is not None,
-                  "the compiled QP kernel: apt-get install gcc, then pip install -e . again"),
+    "qp_kernel": (_qp_kernel, "the compiled QP kernel, current: apt-get install gcc, then "
+                  "pip install -e . again"),
 }
 
 

@@ -8,6 +8,7 @@ missing build is a clear configuration error for ``qp_kernel = "c"``, not a trac
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import tracemalloc
@@ -22,7 +23,7 @@ from maglev_rt.control.qp_kernel import CKernel, NumpyKernel, make_kernel
 from tools.qp_sequence import fresh, load, record_sequence
 
 ROOT = Path(__file__).resolve().parents[1]
-pytestmark = pytest.mark.requires("qp_kernel")
+needs_c = pytest.mark.requires("qp_kernel")
 
 
 @pytest.fixture(scope="module")
@@ -41,6 +42,7 @@ def _replayed(data: QpData, log: list, kernel: str) -> WarmStartSolver:
     return s
 
 
+@needs_c
 def test_c_and_numpy_kernels_agree_on_every_primitive(sequence) -> None:
     data, log = sequence
     s = _replayed(data, log[:1500], "c")
@@ -65,8 +67,14 @@ def test_c_and_numpy_kernels_agree_on_every_primitive(sequence) -> None:
         np.testing.assert_allclose(sol_c, sol_n, rtol=1e-9, atol=1e-9)
         fin = np.isfinite(sx_n)
         np.testing.assert_allclose(sx_c[fin], sx_n[fin], rtol=1e-9, atol=1e-9)
-        assert np.array_equal(np.isfinite(sx_c), fin) and where_c[0] == where_n[0]
-        assert where_c[1] == where_n[1]
+        assert np.array_equal(np.isfinite(sx_c), fin)
+        # the most violated row and the smallest multiplier: the same up to rounding ties
+        assert sx_n[where_c[0]] >= sx_n[where_n[0]] - 1e-12
+        if k:
+            lam_n = sol_n[n:]
+            assert lam_n[where_c[1]] <= lam_n[where_n[1]] + 1e-12
+        else:
+            assert where_c[1] == where_n[1] == -1
         if ok_c:
             np.testing.assert_array_equal(x_c, sol_c[:n])
         for j in rng.choice(np.flatnonzero(np.isfinite(s._b)), 4, replace=False):
@@ -94,6 +102,7 @@ def test_c_and_numpy_kernels_agree_on_every_primitive(sequence) -> None:
                                        rtol=1e-12, atol=1e-12)
 
 
+@needs_c
 def test_both_kernels_give_the_same_answers_and_paths_on_the_recorded_sequence(sequence) -> None:
     data, log = sequence
     out = {}
@@ -114,6 +123,7 @@ def test_both_kernels_give_the_same_answers_and_paths_on_the_recorded_sequence(s
     assert np.abs(xc - xn).max() <= 1e-9
 
 
+@needs_c
 def test_nan_in_the_data_fails_the_certificate_in_both_kernels(sequence) -> None:
     data, log = sequence
     s = _replayed(data, log[:200], "c")
@@ -133,6 +143,7 @@ def test_nan_in_the_data_fails_the_certificate_in_both_kernels(sequence) -> None
         assert np.isnan(resid)
 
 
+@needs_c
 def test_the_c_kernel_rejects_wrong_shapes_and_types_with_a_value_error(sequence) -> None:
     data, log = sequence
     s = _replayed(data, log[:200], "c")
@@ -176,6 +187,7 @@ def test_the_c_kernel_rejects_wrong_shapes_and_types_with_a_value_error(sequence
                  np.empty(e.idx.size), np.empty(e.kinv.shape[0]))
 
 
+@needs_c
 def test_the_warm_path_allocates_nothing_with_either_kernel(sequence) -> None:
     """What 2,000 warm solves keep is a few ints replaced in place (constant), and 8,000
     keep no more: nothing grows per solve."""
@@ -211,6 +223,7 @@ def test_make_kernel_without_the_build_says_why(monkeypatch) -> None:
         make_kernel("fortran", s, b, np.eye(4))
 
 
+@needs_c
 def test_a_stale_build_is_refused(monkeypatch) -> None:
     """A module left from an older ``_qpkernel.c`` (another ABI) is not used."""
     from maglev_rt.control import _qpkernel  # type: ignore[attr-defined]
@@ -222,7 +235,9 @@ def test_a_stale_build_is_refused(monkeypatch) -> None:
 
 def test_qp_kernel_c_without_the_build_is_a_config_error(tmp_path: Path) -> None:
     """The build hidden from the import system (as on a machine without a compiler):
-    ``check-config`` names the key and the reason, exit 2; ``"auto"`` is fine there."""
+    ``check-config`` names the key and the reason, exit 2; ``"auto"`` is fine there, and a
+    run with it says at start that the warm start runs on numpy calls, and its summary
+    names the kernel."""
     hide = ("import sys; sys.modules['maglev_rt.control._qpkernel'] = None; "
             "from maglev_rt.cli import main; sys.exit(main(sys.argv[1:]))")
     for value, want in (('"c"', 2), ('"auto"', 0), ('"numpy"', 0)):
@@ -234,7 +249,29 @@ def test_qp_kernel_c_without_the_build_is_a_config_error(tmp_path: Path) -> None
         assert "Traceback" not in r.stderr
         if want == 2:
             assert "controller.qp_kernel" in r.stderr and "not built" in r.stderr
-    r = subprocess.run([sys.executable, "-m", "maglev_rt.cli", "check-config",
-                        str(tmp_path / "k2c.toml")], capture_output=True, text=True,
+            assert '"auto" or "numpy"' in r.stderr
+    stats = tmp_path / "s.json"
+    auto = str(tmp_path / "k0auto.toml")
+    r = subprocess.run([sys.executable, "-c", hide, "run", "--config", auto,
+                        "--clock", "virtual", "--duration", "0.5", "--quiet",
+                        "--stats-json", str(stats)], capture_output=True, text=True,
                        timeout=120, cwd=ROOT)
-    assert r.returncode == 0, r.stderr  # here the kernel is built
+    assert r.returncode == 0, r.stderr
+    assert "the QP warm start runs on numpy calls" in r.stdout + r.stderr
+    assert json.loads(stats.read_text())["qp_kernel"] == "numpy"
+
+
+@needs_c
+def test_with_the_build_c_is_accepted_and_named_in_the_summary(tmp_path: Path) -> None:
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[controller]\nqp_kernel = \"c\"\n")
+    r = subprocess.run([sys.executable, "-m", "maglev_rt.cli", "check-config", str(cfg)],
+                       capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    stats = tmp_path / "s.json"
+    r = subprocess.run([sys.executable, "-m", "maglev_rt.cli", "run", "--clock", "virtual",
+                        "--duration", "0.5", "--quiet", "--stats-json", str(stats)],
+                       capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    assert "numpy calls" not in r.stdout + r.stderr
+    assert json.loads(stats.read_text())["qp_kernel"] == "c"

@@ -8,6 +8,7 @@ than a recording's static prefix), stdlib-named modules in the working directory
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import shutil
@@ -205,8 +206,12 @@ def test_writer_killed_after_disk_full_leaves_the_file_cut_back(tiny_fs: Path) -
     cut = tel._cut_to[str(rec)]
     assert tel.writer_pid is not None
     os.kill(tel.writer_pid, signal.SIGSTOP)
-    with rec.open("ab") as f:  # bytes past the cut
-        f.write(b"\xa5" * 8192)
+    try:  # bytes past the cut
+        with rec.open("ab") as f:
+            f.write(b"\xa5" * 8192)
+    except OSError as e:  # the writer got there first (a loaded machine): full again
+        assert e.errno == errno.ENOSPC, e
+    assert rec.stat().st_size > cut  # bytes past the cut, the test's or the writer's
     summ = tel.close(timeout_s=1.0)
     assert summ["errors"] >= 1, summ
     assert any(w in summ["last_error"] for w in ("did not close", "drain thread")), summ

@@ -380,8 +380,9 @@ def _qp_kernel(c: Config) -> Iterator[ConfigProblem]:
     from maglev_rt.control.qp_kernel import C_AVAILABLE, C_MISSING
 
     if c.controller.qp_kernel == "c" and c.controller.warm_start and not C_AVAILABLE:
-        yield _problem("controller.qp_kernel", "c", "\"numpy\" or \"auto\" here",
-                       f"is \"c\" but {C_MISSING}")
+        yield _problem("controller.qp_kernel", "c", "\"auto\" or \"numpy\" here",
+                       f"needs the compiled kernel, but {C_MISSING}; or set \"auto\" or "
+                       "\"numpy\"")
 
 
 @_rule("loop.clock_source", "hal.backend")

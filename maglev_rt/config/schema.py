@@ -413,8 +413,9 @@ class ControllerConfig:
     warm_start: bool = key(True, "Start each solve from the previous sample's active set.")
     qp_kernel: str = key("auto", "Who does the warm start's dense work: c (the compiled"
                          " kernel, built by pip install where a C compiler is), numpy (numpy"
-                         " calls: the same answers to rounding, about 3x slower per new active"
-                         " set), or auto (c when it is built, else numpy).",
+                         " calls: the same answers to rounding, slower), or auto (c when it is"
+                         " built, else numpy, with a warning at start). Unused with"
+                         " warm_start = false.",
                          choices=("auto", "c", "numpy"))
     qp_max_iter: int = key(30, "Iteration cap of one QP solve (piqp has no time limit; the"
                            " deadline monitor times it).", ge=1)

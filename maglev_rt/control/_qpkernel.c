@@ -1,4 +1,4 @@
-/* The warm start's five dense primitives in C (maglev_rt.control.qp_kernel wraps them).
+/* The warm start's six dense primitives in C (maglev_rt.control.qp_kernel wraps them).
  *
  * Each function does what one method of qp_kernel.NumpyKernel does with numpy calls, in
  * one call: no temporaries, no dispatch per operation. The arrays are float64 (intp for

@@ -444,7 +444,10 @@ class MpcController:
         numpy calls) are affine in ``din``; their columns are read off once here by
         evaluating them at ``0`` and at each unit vector, so a step fills the QP with one
         product and one sum (:meth:`_fill_qp`). Rows with an infinite bound keep it (their
-        column entries are 0). ``tests/test_mpc.py`` checks the two fills agree.
+        column entries are 0) for a finite ``din``; a NaN in the state makes every entry NaN
+        (the QP then fails and the deadline monitor falls back; the supervisor rejects a
+        non-finite reading before it gets here). ``tests/test_mpc.py`` checks the fills
+        agree.
         """
         nx = self._xi.size
         y_bar = self.model.y_bar_v

@@ -330,7 +330,8 @@ class WarmStartSolver(QpSolver):
 
     Paths, in order, each ending in the same certificate:
 
-    1. ``warm``: the previous optimal active set is certified (about ten numpy calls).
+    1. ``warm``: the previous optimal active set is certified (one call of the compiled
+       kernel, or about ten numpy calls: ``kernel``).
     2. ``continued``: it is not; primal-dual active-set iterations from it: drop the most
        negative multiplier, else add the most violated row. A change borders or downdates
        the KKT inverse of the set it comes from (rank one, no inverse; refined by one

@@ -1,16 +1,17 @@
 """The warm start's dense primitives, in C when it is built and in numpy otherwise.
 
-:class:`~maglev_rt.control.qp.WarmStartSolver` spends its time in five operations on one
+:class:`~maglev_rt.control.qp.WarmStartSolver` spends its time in six operations on one
 active set ``W`` of the one-sided stack ``S x <= b`` (``n`` variables, ``k = |W|`` rows,
 KKT size ``m = n + k``): the certificate's KKT solve, the stationarity test, bordering and
-downdating a KKT inverse, and measuring (refining) a new one. :class:`NumpyKernel` does
-each with numpy calls (about 10 for the certificate, 20 for a new set: each call costs a
-microsecond of dispatch, more with cold caches inside the loop). :class:`CKernel` does each
-in one call of the extension module ``maglev_rt.control._qpkernel`` (``_qpkernel.c``,
-built by ``pip install`` when a C compiler is there; the package works without it).
+downdating a KKT inverse, measuring (refining) a new one, and the new set's sorted rows.
+:class:`NumpyKernel` does each with numpy calls (about 10 for the certificate, 20 for a new
+set: each call costs a microsecond of dispatch, more with cold caches inside the loop).
+:class:`CKernel` does each in one call of the extension module
+``maglev_rt.control._qpkernel`` (``_qpkernel.c``, built by ``pip install`` when a C compiler
+is there; the package works without it).
 
-Both compute the same quantities in the same order of operations; their answers differ
-by rounding only (numpy's products go through BLAS). ``make_kernel("auto")`` picks C
+Both compute the same quantities; their answers differ by rounding only (numpy's products
+go through BLAS, its sums are pairwise). ``make_kernel("auto")`` picks C
 when it is built, and numpy otherwise.
 """
 
@@ -27,7 +28,7 @@ IntArray = NDArray[np.intp]
 
 #: The extension's ABI this module speaks (``_qpkernel.c``'s ``ABI``).
 ABI = 1
-#: ``qp.kernel`` choices of :func:`make_kernel`.
+#: ``controller.qp_kernel`` choices (:func:`make_kernel`, ``WarmStartSolver(kernel=...)``).
 KERNEL_CHOICES = ("auto", "c", "numpy")
 
 

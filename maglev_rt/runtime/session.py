@@ -413,6 +413,8 @@ def summarise(s: Session) -> dict[str, Any]:
         "cycle_us": acc.percentiles("compute_us"),
         "qp_us": acc.percentiles("qp_us"),
         "qp_paths": {name: int(acc.paths[k]) for k, name in PATH_NAMES.items()},
+        "qp_kernel": next((k for q in qp_solvers(s.controller)
+                           if (k := getattr(q, "kernel_name", ""))), None),
         "faults": [s.supervisor.fault_reason] if s.supervisor.fault_reason else [],
         "final_state": STATE_NAMES[s.supervisor.state],
         "stop_reason": s.supervisor.stop_reason,
