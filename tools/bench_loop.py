@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 
 from maglev_rt.config import Config, with_overrides
 from maglev_rt.control import qp as qp_module
+from maglev_rt.control import qp_kernel as qp_kernel_module
 from maglev_rt.runtime.rt import apply_realtime, release_realtime
 from maglev_rt.runtime.session import Session, build_session
 from maglev_rt.runtime.stats import percentiles
@@ -378,7 +379,8 @@ def alloc_per_cycle(warmup_cycles: int, cycles: int) -> dict[str, Any]:
     top = [str(d) for d in after.filter_traces(own).compare_to(before.filter_traces(own),
                                                                "lineno")[:5] if d.size_diff > 0]
     # what the factor cache kept (new active sets met; bounded by its cache_size) and the rest
-    in_qp = [tracemalloc.Filter(True, qp_module.__file__)]
+    # (its entries' arrays are made in qp.py and, for the kernels' outputs, qp_kernel.py)
+    in_qp = [tracemalloc.Filter(True, m.__file__) for m in (qp_module, qp_kernel_module)]
     cache_net = sum(d.size_diff for d in after.filter_traces(in_qp).compare_to(
         before.filter_traces(in_qp), "filename"))
     sets_after = len(cache) if cache is not None else 0
