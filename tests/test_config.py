@@ -468,3 +468,12 @@ def test_sched_fifo_takes_true_false_or_auto(text: str, value: object) -> None:
     ("1", 'expected true, false or "auto", got an integer')])
 def test_sched_fifo_bad_values_are_refused(text: str, msg: str) -> None:
     assert any(msg in line for line in lines_of(f"[loop]\nsched_fifo = {text}\n"))
+
+
+def test_the_shipped_config_toml_says_what_the_schema_says() -> None:
+    """``config.toml`` after its header is exactly what the schema prints (every key's
+    default and its description): a description changed in the schema shows here."""
+    shipped = (Path(__file__).resolve().parents[1] / "config.toml").read_text()
+    printed = config_to_toml(Config(), comments=True)
+    assert printed.strip() in shipped, "config.toml is out of date: reprint its body with " \
+        "config_to_toml(Config(), comments=True)"

@@ -380,7 +380,7 @@ def alloc_per_cycle(warmup_cycles: int, cycles: int) -> dict[str, Any]:
                                                                "lineno")[:5] if d.size_diff > 0]
     # what the factor cache kept (new active sets met; bounded by its cache_size) and the rest
     # (its entries' arrays are made in qp.py and, for the kernels' outputs, qp_kernel.py)
-    in_qp = [tracemalloc.Filter(True, m.__file__) for m in (qp_module, qp_kernel_module)]
+    in_qp = [tracemalloc.Filter(True, str(m.__file__)) for m in (qp_module, qp_kernel_module)]
     cache_net = sum(d.size_diff for d in after.filter_traces(in_qp).compare_to(
         before.filter_traces(in_qp), "filename"))
     sets_after = len(cache) if cache is not None else 0

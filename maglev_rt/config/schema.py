@@ -469,9 +469,10 @@ class LoopConfig:
     prewarm: bool = key(True, "With wake = \"sleep-spin\": when the sleep ends, run the QP's"
                         " certificate once on the previous data before spinning, so the cycle"
                         " starts with warm caches (the sleep leaves them cold). Measured"
-                        " (BENCHMARKS.md): it moves time from the cycle into the wake-up;"
-                        " cycle compute p99 lower, wake lateness p99 higher, their sum"
-                        " about the same.")
+                        " (BENCHMARKS.md): it costs wake lateness (p99 4-10x higher at"
+                        " 1 kHz); with the numpy QP kernel it lowered the cycle's compute"
+                        " p99 by about as much, with the compiled one it no longer does at"
+                        " 1 kHz (at 200 Hz the runs disagree).")
     timer_slack_ns: int = key(1, "Timer slack of the control thread (PR_SET_TIMERSLACK), ns;"
                               " 0 leaves the system default.", ge=0)
     sched_fifo: bool | str = key("auto", "Run the control thread under SCHED_FIFO: \"auto\""
