@@ -402,9 +402,7 @@ class MpcController:
             xl[n_ctrl], xu[n_ctrl] = 0.0, np.inf
         self.qp = QpData(h, g, xl, xu)
         d = self.qp
-        # f, lo and hi as views of one vector, so that one product fills all three
-        self._vec = np.concatenate([d.f, d.lo, d.hi])
-        d.f, d.lo, d.hi = (self._vec[:n], self._vec[n:n + d.m], self._vec[n + d.m:])
+        self._vec = d.vec  # [f; lo; hi]: one product fills all three (_fill_qp)
         if self.soft:
             d.f[n_ctrl] = s.slack_weight
         # views into the per-step vectors, made once

@@ -85,6 +85,7 @@ class QpData:
     ----------
     f : (n,) gradient, written by the caller each step.
     lo, hi : (m,) row bounds, written by the caller each step.
+    vec : (n + 2 m,) ``[f; lo; hi]``: the three are views of it (one product can fill all).
     """
 
     def __init__(self, h: FloatArray, g: FloatArray, xl: FloatArray, xu: FloatArray) -> None:
@@ -111,9 +112,11 @@ class QpData:
         self.xu = np.array(xu, dtype=float)
         if np.any(self.xl > self.xu):
             raise ValueError("QP setup: box bounds xl > xu")
-        self.f = np.zeros(n)
-        self.lo = np.full(self.m, -np.inf)
-        self.hi = np.full(self.m, np.inf)
+        m = self.m
+        self.vec = np.zeros(n + 2 * m)
+        self.f, self.lo, self.hi = self.vec[:n], self.vec[n:n + m], self.vec[n + m:]
+        self.lo.fill(-np.inf)
+        self.hi.fill(np.inf)
 
 
 class QpSolver(ABC):
@@ -508,7 +511,7 @@ class WarmStartSolver(QpSolver):
         The set without ``i`` is only a step of the swap: its inverse is downdated and
         bordered at once, not made into an entry (unless ``j`` depends on it too).
         """
-        rows, at = self._with(e.idx, j)
+        rows, at = self._k.with_row(e.idx, j)
         key = rows.tobytes()
         if key in self._cache:
             return self._cache[key]
@@ -523,8 +526,8 @@ class WarmStartSolver(QpSolver):
         rows_s = e.idx.take(self._keep[k][p])
         smaller = self._cache.get(rows_s.tobytes(), _MISSING)
         if smaller is _MISSING:
-            kinv_s = self._downdate(e.kinv, k, p)
-            rows, at = self._with(rows_s, j)
+            kinv_s = self._k.downdate(e.kinv, k, p)
+            rows, at = self._k.with_row(rows_s, j)
             key = rows.tobytes()
             if key in self._cache:
                 return self._cache[key]
@@ -535,10 +538,6 @@ class WarmStartSolver(QpSolver):
         if smaller is None or smaller.idx.size >= k:
             return None
         return self._added(smaller, j)
-
-    def _with(self, idx: NDArray[np.intp], j: int) -> tuple[NDArray[np.intp], int]:
-        """``idx`` (sorted) with ``j`` inserted, and the position it went to."""
-        return self._k.with_row(idx, j)
 
     def _border(self, kinv: FloatArray, k: int, j: int,
                 at: int) -> tuple[FloatArray, FloatArray | None]:
@@ -552,11 +551,6 @@ class WarmStartSolver(QpSolver):
         """
         return self._k.border(kinv, k, j, at, self._piv_min[j])
 
-    def _downdate(self, kinv: FloatArray, k: int, p: int) -> FloatArray:
-        """The KKT inverse without active row position ``p`` (of ``k``): the inverse of a
-        principal submatrix, ``A - b c' / d`` from ``kinv``'s blocks."""
-        return self._k.downdate(kinv, k, p)
-
     def _dropped(self, e: _ActiveSet, p: int) -> _ActiveSet | None:
         """``W - {W[p]}`` by a downdate of the KKT inverse."""
         k = e.idx.size
@@ -564,7 +558,7 @@ class WarmStartSolver(QpSolver):
         key = rows.tobytes()
         if key in self._cache:
             return self._cache[key]
-        return self._entry(rows, self._downdate(e.kinv, k, p), key)
+        return self._entry(rows, self._k.downdate(e.kinv, k, p), key)
 
     # --------------------------------------------------------- certificate
     def _try(self, entry: _ActiveSet) -> bool:

@@ -93,8 +93,9 @@ class Kernel(Protocol):
               exact_resid: float) -> tuple[float, FloatArray, FloatArray]: ...
 
 
-class NumpyKernel:
-    """The primitives with numpy calls (the reference; no compiler needed).
+class _Stack:
+    """What both kernels hold: the stack, its bounds, the KKT matrix of every row, and the
+    last certificate's results.
 
     Parameters
     ----------
@@ -109,14 +110,22 @@ class NumpyKernel:
         the position of the smallest multiplier (-1 for the empty set).
     """
 
+    def __init__(self, s: FloatArray, b: FloatArray, kkt_all: FloatArray) -> None:
+        self.s, self.b, self.kkt_all = s, b, kkt_all
+        self.n = s.shape[1]
+        self.sx = np.empty(s.shape[0])
+        self.where = np.zeros(2, dtype=np.intp)
+
+
+class NumpyKernel(_Stack):
+    """The primitives with numpy calls (the reference; no compiler needed; the parameters
+    and attributes are :class:`_Stack`'s)."""
+
     name = "numpy"
 
     def __init__(self, s: FloatArray, b: FloatArray, kkt_all: FloatArray) -> None:
-        self.s, self.b, self.kkt_all = s, b, kkt_all
-        n = s.shape[1]
-        self.n = n
-        self.sx = np.empty(s.shape[0])
-        self.where = np.zeros(2, dtype=np.intp)
+        super().__init__(s, b, kkt_all)
+        n = self.n
         self._first_n = np.arange(n)
         self._eye = np.eye(2 * n + 1)  # an active set has at most n rows (n + 1 bordering)
         self._resid = np.empty(n)
@@ -233,9 +242,9 @@ class NumpyKernel:
         return resid, hs, np.abs(hs)
 
 
-class CKernel(NumpyKernel):
+class CKernel(_Stack):
     """The primitives of :class:`NumpyKernel`, each one call of the compiled ``_qpkernel``
-    (its setup and its attributes are :class:`NumpyKernel`'s)."""
+    (the parameters and attributes are :class:`_Stack`'s)."""
 
     name = "c"
 
