@@ -1,15 +1,20 @@
-"""The one compiled piece: the QP warm start's kernel (``maglev_rt/control/_qpkernel.c``).
+"""The two compiled pieces: the QP warm start's kernel (``maglev_rt/control/_qpkernel.c``)
+and the simulated rig's plant (``hal/_simplant.c``).
 
-Everything else is in ``pyproject.toml``. The extension is optional: without a C compiler
-the install goes on and ``maglev_rt.control.qp_kernel`` uses its numpy twin (same answers,
-slower; ``make test`` then skips the kernel's own tests, naming the missing compiler).
+Everything else is in ``pyproject.toml``. Both extensions are optional: without a C compiler
+the install goes on and ``maglev_rt.control.qp_kernel`` uses its numpy twin,
+``hal.sim_plant`` its Python twin (same answers, slower; ``make test`` then skips their own
+tests, naming the missing compiler).
 """
 
 from setuptools import Extension, setup
 
-setup(ext_modules=[Extension(
-    "maglev_rt.control._qpkernel",
-    sources=["maglev_rt/control/_qpkernel.c"],
-    extra_compile_args=["-O3", "-std=c11", "-Wall", "-Wextra", "-Wno-missing-field-initializers"],
-    optional=True,
-)])
+_FLAGS = ["-O3", "-std=c11", "-Wall", "-Wextra", "-Wno-missing-field-initializers"]
+
+setup(ext_modules=[
+    Extension("maglev_rt.control._qpkernel", sources=["maglev_rt/control/_qpkernel.c"],
+              extra_compile_args=_FLAGS, optional=True),
+    # no fused multiply-add: the C plant must round exactly as its Python reference does
+    Extension("hal._simplant", sources=["hal/_simplant.c"],
+              extra_compile_args=[*_FLAGS, "-ffp-contract=off"], optional=True),
+])

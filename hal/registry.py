@@ -93,3 +93,11 @@ def backend_status() -> dict[str, str]:
 def available_backends() -> tuple[str, ...]:
     """Names of the backends whose modules import here (a device may still fail to open)."""
     return tuple(name for name, status in backend_status().items() if status == "ok")
+
+
+def sim_plant_missing() -> str:
+    """``""`` when the simulated rig's compiled plant (``hal._simplant``) is built and
+    current, else why not (``hal.sim.kernel = "c"`` needs it; ``"auto"`` falls back).
+    Imported when asked, as the backends are."""
+    missing: str = importlib.import_module("hal.sim_plant").C_MISSING
+    return missing

@@ -8,7 +8,9 @@ What is simulated
   mismatch; inlined with precomputed constants for speed, a test checks they agree).
   Integrated with classical RK4 in sub-steps of at most ``max_step_s`` from the last
   integration time to ``now_ns()`` on every :meth:`SimRig.read` and :meth:`SimRig.write`,
-  so it works with any clock: real time with irregular reads, or a virtual clock.
+  so it works with any clock: real time with irregular reads, or a virtual clock. The
+  integration is :mod:`hal.sim_plant`'s, in C when it is built (``kernel``), in Python
+  otherwise: the same trajectory to the last bit.
 * **Mechanical stops** (both inelastic): a support at ``y = floor_y_v`` (larger ``y`` is a
   larger gap) catches the falling sphere, which rests there while the magnet pulls less
   than gravity and lifts off as soon as it pulls more; at zero gap (``y = y0``) the sphere
@@ -72,8 +74,8 @@ Real-time discipline: :meth:`SimRig.read` and :meth:`SimRig.write` do plain floa
 arithmetic and fill the caller's :class:`~hal.base.Sample`; no arrays or other objects
 survive a call (tested with ``tracemalloc``). ``hal`` imports only ``maglev_rt.control.plant``.
 
-One piece (over 450 lines): the plant integration, the actuator model and the fault
-injection act on the same state at every read and write.
+One piece (about 450 lines): the actuator model and the fault injection act on the same
+state at every read and write; the plant's integration is :mod:`hal.sim_plant`'s.
 """
 
 from __future__ import annotations
@@ -93,6 +95,10 @@ from hal.base import (
     NowNs,
     Sample,
 )
+from hal.sim_plant import C_AVAILABLE as PLANT_C_AVAILABLE
+from hal.sim_plant import C_MISSING as PLANT_C_MISSING
+from hal.sim_plant import KERNEL_CHOICES as PLANT_KERNELS
+from hal.sim_plant import PyPlant, make_plant
 from maglev_rt.control.plant import PlantParams, equilibrium_u_v
 
 #: Actuator models of :class:`SimRig`.
@@ -110,8 +116,6 @@ _FAULT_INDEX = {
     "write_error": _WRITE_ERROR,
 }
 _HISTORY = 256  # past readings kept for "delay" (a power of two)
-#: Gap (in sensor volts) below which the sphere counts as touching the magnet.
-_MAGNET_CONTACT_V = 1e-9
 
 
 class SimRig(Device):
@@ -134,6 +138,8 @@ class SimRig(Device):
         ``u_min_v`` (coil off) when the sphere starts on its support.
     max_step_s : largest RK4 sub-step in s.
     noise_block : number of normal deviates drawn per refill of the noise buffer.
+    kernel : who integrates the plant (:mod:`hal.sim_plant`): ``"c"`` the compiled plant,
+        ``"python"`` its reference, ``"auto"`` C when it is built (same trajectory).
     """
 
     name = "sim"
@@ -159,6 +165,7 @@ class SimRig(Device):
         initial_ydot_v_per_s: float = 0.0,
         max_step_s: float = 0.0005,
         noise_block: int = 4096,
+        kernel: str = "auto",
     ) -> None:
         p = params if params is not None else PlantParams()
         errors = []
@@ -180,6 +187,10 @@ class SimRig(Device):
             errors.append(f"max_step_s={max_step_s} must be > 0")
         if noise_block < 1:
             errors.append(f"noise_block={noise_block} must be >= 1")
+        if kernel not in PLANT_KERNELS:
+            errors.append(f"kernel={kernel!r}: expected one of {PLANT_KERNELS}")
+        elif kernel == "c" and not PLANT_C_AVAILABLE:
+            errors.append(f"kernel='c': {PLANT_C_MISSING}")
         if not initial_y_v > p.y0_v:
             errors.append(f"initial_y_v={initial_y_v} must be above the magnet y0={p.y0_v}")
         if floor_y_v is not None and not floor_y_v > p.y0_v:
@@ -223,11 +234,13 @@ class SimRig(Device):
         self._i0 = pp.i0_a
         self._y0 = pp.y0_v
 
-        # Plant state.
-        self._y = float(initial_y_v)
-        self._v = float(initial_ydot_v_per_s)
-        self._on_floor = on_support and initial_ydot_v_per_s == 0.0
-        self._stuck = False
+        # Plant state, integrated by hal.sim_plant (in C when it is built).
+        self._plant = make_plant(
+            kernel, self._cg, self._ck, self._rho, self._i0, self._y0, self._floor_v,
+            self.max_step_s, float(initial_y_v), float(initial_ydot_v_per_s),
+            on_support and initial_ydot_v_per_s == 0.0)
+        #: Who integrates the plant: ``"c"`` or ``"python"`` (``kernel`` resolved).
+        self.kernel_name = "python" if isinstance(self._plant, PyPlant) else "c"
 
         # Time (ns on the device clock). _origin_ns is set by the first read or write.
         self._origin_ns: int | None = None
@@ -272,8 +285,6 @@ class SimRig(Device):
         self._faults_injected = 0
         self._faulted_reads = 0
         self._faulted_writes = 0
-        self._substeps = 0
-        self._floor_contacts = 0
 
     # ------------------------------------------------------------------ life cycle
     def open(self) -> None:
@@ -297,99 +308,13 @@ class SimRig(Device):
         self._open = False
 
     # ------------------------------------------------------------------ physics
-    def _integrate(self, dt_s: float, u0: float, rate: float) -> None:
-        """RK4 over ``dt_s`` seconds with the input ``u0 + rate * s`` (``s`` from 0).
-
-        With a constant input (``rate == 0``, the usual case between slew ramps) the
-        squared currents are the same at every stage and are computed once: the same
-        floating-point operations as the general path, so the same trajectory.
-        """
-        n = math.ceil(dt_s / self.max_step_s - 1e-9)
-        if n < 1:
-            n = 1
-        h = dt_s / n
-        hh = 0.5 * h
-        h6 = h / 6.0
-        cg, ck, rho, i0, y0 = self._cg, self._ck, self._rho, self._i0, self._y0
-        floor = self._floor_v
-        contact = _MAGNET_CONTACT_V
-        y, v = self._y, self._v
-        on_floor, stuck = self._on_floor, self._stuck
-        self._substeps += n
-        const = rate == 0.0
-        if const:
-            ia = rho * u0 + i0
-            ia2 = im2 = ib2 = ia * ia if ia > 0.0 else 0.0
-        for j in range(0 if stuck else n):
-            if not const:
-                ua = u0 + rate * (j * h)
-                ia = rho * ua + i0
-                ia2 = ia * ia if ia > 0.0 else 0.0
-                im = rho * (ua + rate * hh) + i0
-                im2 = im * im if im > 0.0 else 0.0
-                ib = rho * (ua + rate * h) + i0
-                ib2 = ib * ib if ib > 0.0 else 0.0
-            if on_floor:
-                d = floor - y0
-                if cg - ck * ia2 / (d * d) >= 0.0:
-                    continue  # gravity wins: stays on the support
-                on_floor = False
-            d = y - y0
-            if d <= contact:
-                stuck = True
-                break
-            k1v = cg - ck * ia2 / (d * d)
-            y2 = y + hh * v
-            v2 = v + hh * k1v
-            d = y2 - y0
-            if d <= contact:
-                stuck = True
-                break
-            k2v = cg - ck * im2 / (d * d)
-            y3 = y + hh * v2
-            v3 = v + hh * k2v
-            d = y3 - y0
-            if d <= contact:
-                stuck = True
-                break
-            k3v = cg - ck * im2 / (d * d)
-            y4 = y + h * v3
-            v4 = v + h * k3v
-            d = y4 - y0
-            if d <= contact:
-                stuck = True
-                break
-            k4v = cg - ck * ib2 / (d * d)
-            y = y + h6 * (v + 2.0 * v2 + 2.0 * v3 + v4)
-            v = v + h6 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
-            if y - y0 <= contact:
-                stuck = True
-                break
-            if y >= floor:
-                y = floor
-                v = 0.0
-                on_floor = True
-                self._floor_contacts += 1
-        if stuck:
-            y = y0
-            v = 0.0
-            on_floor = False
-        self._y, self._v = y, v
-        self._on_floor, self._stuck = on_floor, stuck
-
     def _advance_to(self, t_ns: int) -> None:
         """Integrate the plant from the last integration time to ``t_ns``."""
         if t_ns <= self._t_ns:
             return
         e0 = (self._t_ns - self._t_cmd_ns) / 1e9
         e1 = (t_ns - self._t_cmd_ns) / 1e9
-        dur = self._dur_s
-        if e0 < dur:
-            seg = e1 if e1 < dur else dur
-            self._integrate(seg - e0, self._u_from + self._rate * e0, self._rate)
-            e0 = seg
-        if e1 > e0:
-            self._integrate(e1 - e0, self._u_target, 0.0)
+        self._plant.advance(e0, e1, self._u_from, self._rate, self._dur_s, self._u_target)
         self._t_ns = t_ns
 
     def _u_at(self, t_ns: int) -> float:
@@ -484,7 +409,7 @@ class SimRig(Device):
         now = rx_ns = self._now_ns()
         self._catch_up(now)
         self._reads += 1
-        y = self._y
+        y = self._plant.y
         if self.noise_std_v > 0.0:
             if self._noise_idx >= self._noise.shape[0]:
                 self._rng.standard_normal(out=self._noise)
@@ -605,9 +530,9 @@ class SimRig(Device):
             "faults_injected": self._faults_injected,
             "faulted_reads": self._faulted_reads,
             "faulted_writes": self._faulted_writes,
-            "rk4_substeps": self._substeps,
-            "floor_contacts": self._floor_contacts,
-            "magnet_contact": int(self._stuck),
+            "rk4_substeps": self._plant.substeps,
+            "floor_contacts": self._plant.floor_contacts,
+            "magnet_contact": int(self._plant.stuck),
         }
 
     # ------------------------------------------------------------------ introspection
@@ -620,12 +545,12 @@ class SimRig(Device):
     @property
     def y_true_v(self) -> float:
         """True sensor voltage in V (no noise, no clipping)."""
-        return self._y
+        return self._plant.y
 
     @property
     def ydot_true_v_per_s(self) -> float:
         """True ``dy/dt`` in V/s."""
-        return self._v
+        return self._plant.v
 
     @property
     def u_applied_v(self) -> float:
@@ -652,9 +577,9 @@ class SimRig(Device):
     @property
     def touched_magnet(self) -> bool:
         """The sphere hit the magnet (zero gap) and is stuck there."""
-        return self._stuck
+        return self._plant.stuck
 
     @property
     def on_floor(self) -> bool:
         """The sphere is resting on the support at ``floor_y_v``."""
-        return self._on_floor
+        return self._plant.on_floor

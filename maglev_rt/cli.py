@@ -355,6 +355,13 @@ def _cmd_run(args: argparse.Namespace, stop: StopSignals) -> int:
     if k.warm_start and k.qp_kernel == "auto" and not qp_kernel.C_AVAILABLE:
         out.warning(f"{qp_kernel.C_MISSING}; the QP warm start runs on numpy calls (slower; "
                     "controller.qp_kernel = \"numpy\" says it is meant)", kind="qp_kernel")
+    from hal.registry import sim_plant_missing
+
+    missing = sim_plant_missing() if cfg.hal.backend == "sim" and cfg.hal.sim.kernel == "auto" \
+        else ""
+    if missing:
+        out.warning(f"{missing}; the simulated plant runs in Python (slower; "
+                    "hal.sim.kernel = \"python\" says it is meant)", kind="sim_kernel")
     out.info(f"config {Path(src).resolve() if src else 'built-in defaults'}"
              + (f" with --device {args.device}" if args.device else "") + "; device "
              f"{_device_text(cfg)}; {args.clock} clock, period {lp.period_s * 1e3:g} ms"

@@ -48,6 +48,12 @@ def _qp_kernel() -> bool:
     return C_AVAILABLE
 
 
+def _sim_plant() -> bool:
+    from hal.sim_plant import C_AVAILABLE
+
+    return C_AVAILABLE
+
+
 def _which(cmd: str) -> Callable[[], bool]:
     return lambda: shutil.which(cmd) is not None
 
@@ -69,6 +75,8 @@ REQUIREMENTS: dict[str, tuple[Callable[[], bool], str]] = {
     "systemd-analyze": (_which("systemd-analyze"), "apt-get install systemd"),
     "qp_kernel": (_qp_kernel, "the compiled QP kernel, current: apt-get install gcc, then "
                   "pip install -e . again"),
+    "sim_plant": (_sim_plant, "the compiled simulated plant, current: apt-get install gcc, "
+                  "then pip install -e . again"),
 }
 
 

@@ -233,18 +233,25 @@ def test_a_stale_build_is_refused(monkeypatch) -> None:
     assert mod is None and "stale" in why
 
 
+def run_cli_without(module: str, *args: str) -> subprocess.CompletedProcess[str]:
+    """``maglev-rt *args`` with ``module`` hidden from the import system (as where the
+    extension was not built)."""
+    hide = (f"import sys; sys.modules[{module!r}] = None; "
+            "from maglev_rt.cli import main; sys.exit(main(sys.argv[1:]))")
+    return subprocess.run([sys.executable, "-c", hide, *args], capture_output=True, text=True,
+                          timeout=120, cwd=ROOT)
+
+
 def test_qp_kernel_c_without_the_build_is_a_config_error(tmp_path: Path) -> None:
     """The build hidden from the import system (as on a machine without a compiler):
     ``check-config`` names the key and the reason, exit 2; ``"auto"`` is fine there, and a
     run with it says at start that the warm start runs on numpy calls, and its summary
     names the kernel."""
-    hide = ("import sys; sys.modules['maglev_rt.control._qpkernel'] = None; "
-            "from maglev_rt.cli import main; sys.exit(main(sys.argv[1:]))")
+    hidden = "maglev_rt.control._qpkernel"
     for value, want in (('"c"', 2), ('"auto"', 0), ('"numpy"', 0)):
         cfg = tmp_path / f"k{want}{value.strip(chr(34))}.toml"
         cfg.write_text(f"[controller]\nqp_kernel = {value}\n")
-        r = subprocess.run([sys.executable, "-c", hide, "check-config", str(cfg)],
-                           capture_output=True, text=True, timeout=120, cwd=ROOT)
+        r = run_cli_without(hidden, "check-config", str(cfg))
         assert r.returncode == want, (value, r.stdout, r.stderr)
         assert "Traceback" not in r.stderr
         if want == 2:
@@ -252,10 +259,8 @@ def test_qp_kernel_c_without_the_build_is_a_config_error(tmp_path: Path) -> None
             assert '"auto" or "numpy"' in r.stderr
     stats = tmp_path / "s.json"
     auto = str(tmp_path / "k0auto.toml")
-    r = subprocess.run([sys.executable, "-c", hide, "run", "--config", auto,
-                        "--clock", "virtual", "--duration", "0.5", "--quiet",
-                        "--stats-json", str(stats)], capture_output=True, text=True,
-                       timeout=120, cwd=ROOT)
+    r = run_cli_without(hidden, "run", "--config", auto, "--clock", "virtual", "--duration",
+                        "0.5", "--quiet", "--stats-json", str(stats))
     assert r.returncode == 0, r.stderr
     assert "the QP warm start runs on numpy calls" in r.stdout + r.stderr
     assert json.loads(stats.read_text())["qp_kernel"] == "numpy"

@@ -57,7 +57,8 @@ def test_make_run_installs_only_what_the_daemon_needs(tmp_path: Path) -> None:
         pytest.skip("make is not installed (apt-get install make)")
     shutil.copy(ROOT / "Makefile", tmp_path / "Makefile")
     shutil.copy(ROOT / "pyproject.toml", tmp_path / "pyproject.toml")
-    for src in ("setup.py", "maglev_rt/control/_qpkernel.c"):  # the stamps' prerequisites
+    # the stamps' prerequisites
+    for src in ("setup.py", "maglev_rt/control/_qpkernel.c", "hal/_simplant.c"):
         (tmp_path / src).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy(ROOT / src, tmp_path / src)
     run = subprocess.run(["make", "-n", "run"], cwd=tmp_path, capture_output=True, text=True,

@@ -385,6 +385,17 @@ def _qp_kernel(c: Config) -> Iterator[ConfigProblem]:
                        "\"numpy\"")
 
 
+@_rule("hal.sim.kernel", "hal.backend")
+def _sim_kernel(c: Config) -> Iterator[ConfigProblem]:
+    from hal.registry import sim_plant_missing
+
+    missing = sim_plant_missing() if c.hal.sim.kernel == "c" and c.hal.backend == "sim" else ""
+    if missing:
+        yield _problem("hal.sim.kernel", "c", "\"auto\" or \"python\" here",
+                       f"needs the compiled plant, but {missing}; or set \"auto\" or "
+                       "\"python\"")
+
+
 @_rule("loop.clock_source", "hal.backend")
 def _clock_source(c: Config) -> Iterator[ConfigProblem]:
     if c.loop.clock_source == "rig" and c.hal.backend not in RIG_CLOCK_BACKENDS:

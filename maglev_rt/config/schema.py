@@ -279,6 +279,10 @@ class SimConfig:
                            " (the largest gap), V.")
     initial_y_v: float = key(0.0, "Position of the sphere, at rest, at the start, V.")
     max_step_s: float = key(0.0005, "Largest integration step of the simulated plant, s.", gt=0)
+    kernel: str = key("auto", "Who integrates the simulated plant: c (compiled, built by pip"
+                      " install where a C compiler is), python (its reference: the same"
+                      " trajectory to the last bit, slower), or auto (c when it is built, else"
+                      " python, with a warning at start).", choices=("auto", "c", "python"))
     fault: str = key("none", "Rehearse a fault (docs/faults.md): a frozen sensor, NaN readings,"
                      " readings out of range, stale or invalid samples, read or write errors,"
                      " or late samples; \"none\" for a healthy rig.", choices=SIM_FAULTS)

@@ -167,7 +167,8 @@ def make_device(cfg: Config, clock: Clock) -> Device:
             actuator=s.actuator, u_min_v=rig.u_min_v, u_max_v=rig.u_max_v,
             slew_v_per_s=rig.slew_v_per_s, noise_std_v=s.noise_std_v, seed=s.seed,
             k_scale=s.k_scale, sensor_min_v=s.sensor_min_v, sensor_max_v=s.sensor_max_v,
-            floor_y_v=s.floor_y_v, initial_y_v=s.initial_y_v, max_step_s=s.max_step_s)
+            floor_y_v=s.floor_y_v, initial_y_v=s.initial_y_v, max_step_s=s.max_step_s,
+            kernel=s.kernel)
         inject_configured_fault(cfg, dev)
         return dev
     if name == "serial":
@@ -415,6 +416,7 @@ def summarise(s: Session) -> dict[str, Any]:
         "qp_paths": {name: int(acc.paths[k]) for k, name in PATH_NAMES.items()},
         "qp_kernel": next((k for q in qp_solvers(s.controller)
                            if (k := getattr(q, "kernel_name", ""))), None),
+        "sim_kernel": getattr(s.device, "kernel_name", None),  # the simulated rig's plant
         "faults": [s.supervisor.fault_reason] if s.supervisor.fault_reason else [],
         "final_state": STATE_NAMES[s.supervisor.state],
         "stop_reason": s.supervisor.stop_reason,
