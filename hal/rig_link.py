@@ -14,7 +14,8 @@ messages. :class:`RigLink` holds the rest:
   clock (below), so that ``now - t_ns`` is the sample's age.
 * **Rig time on the host's clock.** A SAMPLE carries the rig's clock (``t_us``); a
   STATUS its uptime and the sequence number of the last COMMAND it received
-  (``last_cmd_seq``). The host remembers when it sent each recent command, so every
+  (``last_cmd_seq``). The host remembers when it sent each recent command (its clock
+  read before the write, which the rig may answer before the write returns), so every
   STATUS bounds the offset ``host - rig`` from below: the rig received that command
   after the host sent it and before it wrote the STATUS. The tracked offset is the
   largest such bound (allowed to fall by :data:`DRIFT_PPM` of the elapsed time, for the
@@ -294,9 +295,12 @@ class RigLink(Device):
         """Send a command arming the rig with ``u_v`` (V, within +-10 V)."""
         if self._config_pending:
             self._config()
+        # the time before the write: the rig may read the command before the write
+        # returns (a host preempted inside it), and a later time would bound too high
+        t_ns = self._now_ns()
         self._send(u_v, _ARM_CLEAR if self._clear_pending else _ARM)
         i = self._cmd_seq % _SENT_RING
-        self._sent_ns[i] = self._now_ns()
+        self._sent_ns[i] = t_ns
         self._sent_seq[i] = self._cmd_seq
         self._clear_pending = False
         self._n_commands += 1

@@ -60,7 +60,13 @@ def test_stuck_sensor_over_the_pty_faults_with_its_reason(tmp_path: Path) -> Non
 
 
 def test_ten_ms_of_delay_is_a_sample_age_fault(tmp_path: Path) -> None:
-    code, d, out = hil(tmp_path, 3.0, "--delay-s", "0.01", keep=("max_sample_age_s",))
+    """10 ms on every frame against a 9 ms limit: the estimated age is never below the true
+    one (10.0-10.2 ms when used, measured against the emulator's clock), so it faults on
+    the age once the rig's clock is mapped (0.2-0.45 s), long before the delayed loop loses
+    the sphere (0.9 s at the earliest). Under the default 12 ms limit a 10 ms delay faults
+    only through the estimate's upward error (1.2-5.2 ms, set by the STATUS phase): see
+    docs/faults.md."""
+    code, d, out = hil(tmp_path, 3.0, "--delay-s", "0.01", max_sample_age_s=0.009)
     assert code == 4, out
     assert d["faults"][0].startswith("sample age: "), d["faults"]
     assert first_fault_s(d) < 1.0  # at take-off, long before the sphere could fall
@@ -151,3 +157,39 @@ def test_second_daemon_on_the_same_port_exits_3(tmp_path: Path) -> None:
     commands, streams = emulator_counts(err)
     assert streams == 1, err
     assert commands == sent + 1  # every command of the first daemon and its closing disarm
+
+
+def test_a_command_read_by_the_rig_before_its_write_returns_never_makes_the_age_small() -> None:
+    """The host is preempted inside the write, 3 ms after the bytes left: the rig reads
+    the command meanwhile and writes its STATUS 0.5 ms later. The send time is the clock
+    before the write, so the offset stays a lower bound and the age an upper bound (the
+    clock after it made the age 1.5 ms too small)."""
+    from hal.base import Sample
+    from hal.protocol import FLAG_ARMED, SampleMsg, StatusMsg
+    from hal.rig_link import MIN_BOUNDS
+    from tests.test_rig_truth import MS, Clock, FakeLink
+
+    class PreemptedInWrite(FakeLink):
+        def _send(self, u_v: float, flags: int) -> None:
+            self._cmd_seq += 1
+            clock.t_ns += 3 * MS
+
+    clock = Clock()
+    link = PreemptedInWrite(clock)
+    link.open()
+    s = Sample()
+    host_minus_rig_ns = 600 * MS
+    up_delay_ns = 10 * MS
+    for k in range(1, MIN_BOUNDS + 2):
+        clock.t_ns = 1000 * MS * k
+        sent_ns = clock.t_ns
+        link.write(0.0)  # on the rig at sent_ns + 0.1 ms
+        status_rig_ns = sent_ns + MS // 2 - host_minus_rig_ns  # a whole ms: no floor slack
+        sampled_rig_ns = status_rig_ns
+        clock.t_ns = sampled_rig_ns + host_minus_rig_ns + up_delay_ns
+        link.inbox += [SampleMsg(k, sampled_rig_ns // 1000, 0.1, 0.0, FLAG_ARMED),
+                       StatusMsg(k, status_rig_ns // MS, 1, 0, FLAG_ARMED, 50, 0, k, 0, k)]
+        link.read(s)
+    assert link.rig_clock_offset_ns is not None
+    assert link.rig_clock_offset_ns <= host_minus_rig_ns
+    assert clock.t_ns - s.t_ns >= up_delay_ns
