@@ -239,9 +239,14 @@ def test_disk_full_is_reported_in_events(tiny_fs: Path, monkeypatch: pytest.Monk
     tel = telemetry.Telemetry(s, record_path=tiny_fs / "t.rrd", grpc=False,
                               mode="thread").start()
     s.run()
+    transport = tel._transport
     summ = tel.close()
     assert summ["lost_rows"] > 0 and summ["errors"] >= 1
     assert any("[telemetry] recording" in t and "no space left" in t for t in texts), texts
+    # the dead file's stream is kept, never collected (its collection may hang; see
+    # telemetry._DEAD_STREAMS)
+    assert isinstance(transport, telemetry._ThreadTransport) and transport.writer is not None
+    assert any(r is transport.writer.file_rec for r in telemetry._DEAD_STREAMS)
 
 
 def test_virtual_run_records_every_cycle(work: Path, capsys: pytest.CaptureFixture[str]) -> None:

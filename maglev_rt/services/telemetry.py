@@ -103,6 +103,12 @@ from maglev_rt.services.telemetry_writer import (
 )
 
 MODES = ("process", "thread")
+#: The recording streams of ``mode="thread"`` writers whose file write failed, kept for the
+#: life of the process: a collected stream runs Rerun's sweep of orphaned recordings, which
+#: can wait for a dead file sink's thread forever, on whatever thread the garbage collector
+#: happens to run (the control thread included; seen once in the test suite). The
+#: ``"process"`` writer's child exits instead (see ``telemetry_writer.child_main``).
+_DEAD_STREAMS: list[Any] = []
 
 
 class TelemetryError(RuntimeError):
@@ -225,6 +231,8 @@ class _ThreadTransport:
         if w is None:
             raise TelemetryError("telemetry writer never started")
         w.close(timeout_s)
+        if w.file_failed:
+            _DEAD_STREAMS.extend(r for r in (w.file_rec, w.rec) if r is not None)
         return w.report("closed")
 
     def kill(self) -> None:
@@ -598,6 +606,8 @@ class Telemetry:
                 self.errors += int(errors)
                 self.last_error = str(last) or self.last_error
                 self.recorded_rows = None if recorded is None else int(recorded)
+                if int(lost) > 0 and self.lost_rows == 0:  # a loss first heard of at close
+                    self.warn(f"telemetry: {self.last_error}")  # (a run shorter than a flush)
                 self.lost_rows = int(lost)
 
     def _leftover(self, t: _ThreadTransport | _ProcessTransport) -> None:
