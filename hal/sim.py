@@ -269,6 +269,7 @@ class SimRig(Device):
 
         # Faults: per kind [armed_at_reads, remaining] (remaining -1: forever, 0: off).
         self._faults = [[0, 0] for _ in range(8)]
+        self._read_faults_on = False  # any read fault scheduled or active (else reads skip)
         self._out_of_range_v = self.sensor_max_v + 1.0
         self._stuck_value_v: float | None = None  # None: freeze the last reading
         self._stuck_y_v = math.nan  # the frozen reading while "stuck" is active
@@ -375,11 +376,13 @@ class SimRig(Device):
         f[0] = self._reads + int(after_reads)
         f[1] = -1 if count is None else int(count)
         self._faults_injected += 1
+        self._read_faults_on = any(g[1] != 0 for g in self._faults[:_N_READ_FAULTS])
 
     def clear_faults(self) -> None:
         """Remove every scheduled or active fault."""
         for f in self._faults:
             f[1] = 0
+        self._read_faults_on = False
 
     def _take_read_fault(self) -> int:
         """Consume the active read faults for this read; return the shown one or -1."""
@@ -392,6 +395,7 @@ class SimRig(Device):
                     f[1] -= 1
                 if shown < 0:
                     shown = k
+        self._read_faults_on = any(g[1] != 0 for g in self._faults[:_N_READ_FAULTS])
         return shown
 
     # ------------------------------------------------------------------ I/O
@@ -425,7 +429,7 @@ class SimRig(Device):
         self._hist_y[h] = y
         self._hist_n += 1
         status = STATUS_OK
-        fault = self._take_read_fault()
+        fault = self._take_read_fault() if self._read_faults_on else -1
         if fault != _STUCK:
             self._stuck_active = False
         if fault >= 0:

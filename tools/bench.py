@@ -71,7 +71,7 @@ _ALL = ("cyclictest", "cyclictest_other", "sleep-spin", "sleep", "sleep-spin+fif
 FULL = Plan("full", 13.0, 3, 4,
             {200: dict.fromkeys(_ALL, 20.0),
              1000: dict.fromkeys(_ALL, 20.0) | {"cyclictest": 60.0, "sleep-spin": 60.0}},
-            _GRID, 3.0, 2, {200: 60.0, 1000: 20.0}, (4000, 5000))
+            _GRID, 3.0, 2, {200: 60.0, 1000: 20.0}, (40000, 5000))
 QUICK = Plan("quick", 2.6, 2, 2,
              {200: dict.fromkeys(_ALL, 2.0),
               1000: dict.fromkeys(_ALL, 2.0) | {"cyclictest": 4.0, "sleep-spin": 4.0}},

@@ -325,7 +325,10 @@ def sim_speed(seconds: float, cfg: Config | None = None) -> dict[str, Any]:
 def alloc_per_cycle(warmup_cycles: int, cycles: int) -> dict[str, Any]:
     """Bytes allocated per steady-state cycle of the 200 Hz loop (virtual clock).
 
-    After ``warmup_cycles`` (the warm start's cache has met the profile's active sets),
+    After ``warmup_cycles`` (the warm start's cache has met the profile's active sets: with
+    the bench's noise that takes about 200 s of the 200 Hz profile, 40,000 cycles; after 20 s
+    it still meets a new set every few hundred cycles; ``factor_cache_sets_during_warmup``
+    shows how the count converged),
     ``tracemalloc`` traces ``cycles`` cycles one by one: each cycle's peak of traced
     memory above its start is what it allocated at least (0 when it allocates nothing),
     and the traced total after minus before is what the cycles kept.
@@ -351,9 +354,14 @@ def alloc_per_cycle(warmup_cycles: int, cycles: int) -> dict[str, Any]:
         loop.cycle(deadline)
         deadline += period
 
-    for _ in range(warmup_cycles):
-        one()
     cache = getattr(s.controller.solver, "_cache", None)  # the warm start's factor cache
+    # how many sets the cache had met after 1/8, 1/4, 1/2 and all of the warm-up
+    marks = {warmup_cycles * q // 8 for q in (1, 2, 4, 8)}
+    met: list[list[int]] = []
+    for i in range(1, warmup_cycles + 1):
+        one()
+        if i in marks:
+            met.append([i, len(cache) if cache is not None else 0])
     sets_before = len(cache) if cache is not None else 0
     # before the trace starts: they are the measurement's, not the loop's
     peaks = np.empty(cycles)
@@ -394,6 +402,7 @@ def alloc_per_cycle(warmup_cycles: int, cycles: int) -> dict[str, Any]:
             "net_bytes_per_cycle_factor_cache": cache_net / cycles,
             "net_bytes_per_cycle_other": (end_total - start_total - cache_net) / cycles,
             "factor_cache_sets": [sets_before, sets_after],
+            "factor_cache_sets_during_warmup": met, "warmup_cycles": warmup_cycles,
             "net_bytes_per_cycle_second_half": float(end_total - mid[0]) / (cycles - half),
             "factor_cache_sets_second_half": [int(mid[1]), sets_after],
             "factor_cache_bytes_per_set": per_set,

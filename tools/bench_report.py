@@ -148,7 +148,10 @@ def _issue13_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
     cache_net = _get(r, "alloc", "net_bytes_per_cycle_factor_cache")
     half = _get(r, "alloc", "net_bytes_per_cycle_second_half")
     if a is not None and net is not None:
-        met = net <= 0.0 and a < 256.0
+        # what grows with the cycles shows in the second half too; a value kept once (an
+        # attribute's int replaced in the trace) only in the whole window
+        grows = half if half is not None else net
+        met = grows <= 0.0 and a < 256.0
         out.append(_target("allocation: 0 B retained per steady-state cycle, transient under "
                            "256 B per cycle", a, met,
                            f"{net:.2f} B/cycle kept" + (
@@ -157,7 +160,7 @@ def _issue13_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
                                f"; second half {half:.2f} B/cycle" if half is not None else "") +
                            f", {a:.0f} B transient per cycle",
                            "" if met else "; ".join(x for x in (
-                               f"{net:.2f} B/cycle kept" if net > 0 else "",
+                               f"{grows:.2f} B/cycle kept" if grows > 0 else "",
                                f"transient {a / 256:.2f}x the limit" if a >= 256 else "") if x)))
     sp = r.get("sim_speed_x_realtime")
     if sp is not None:
@@ -481,6 +484,13 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
                       f"{a['factor_cache_bytes_per_set']:.0f} B (traced growth per new set), so "
                       f"the cache is bounded at about {a['factor_cache_bound_bytes'] / 1e6:.1f} "
                       "MB (`cache_size` entries)."]
+            marks = a.get("factor_cache_sets_during_warmup")
+            if marks:
+                seen = ", ".join(f"{n} after {c:,}" for c, n in marks)
+                L += [f"- Steady state is the factor cache having met the profile's active sets: "
+                      f"it held {seen} warm-up cycles (of {a['warmup_cycles']:,}, "
+                      f"{a['warmup_cycles'] / 200:.0f} s at 200 Hz); the target is judged on "
+                      "the second half of the traced cycles (what grows shows there)."]
         sp = r.get("sim_speed")
         if sp:
             L.append(f"- Virtual-clock simulation of the default configuration (`config.toml`, "

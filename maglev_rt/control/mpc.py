@@ -331,10 +331,15 @@ class MpcController:
         self.f_xi = p_v.T @ q_v + settings.rho * self._l.T @ self._lx  # f = f_xi xi + f_r r_dev
         self.f_r = -p_v.T @ r_gain
         self._vbuf = np.zeros(n_ctrl)
-        self._dlx = np.zeros(n_ctrl)
-        # din = [xi; r - y_bar; u[k-1]]: the QP's vectors are affine in it (_affine_program)
-        self._din = np.zeros(a.shape[0] + 2)
-        self._xi = self._din[:a.shape[0]]
+        # z = [v; din], din = [xi; r - y_bar; u[k-1]; 1]: the QP's vectors are linear in din
+        # (_affine_program) and the moves in z (_moves): one product each per step
+        nx = a.shape[0]
+        self._z = np.zeros(n_ctrl + nx + 3)
+        self._z[-1] = 1.0
+        self._zv = self._z[:n_ctrl]
+        self._din = self._z[n_ctrl:]
+        self._xi = self._din[:nx]
+        self._w_moves = np.hstack([self._l, self._lx, np.zeros((n_ctrl, 3))])  # dU = w z
         self._fdu = np.zeros(n_ctrl)
         self._fr = np.zeros(n_ctrl)
         self._qy = np.zeros(n_pred)
@@ -434,33 +439,34 @@ class MpcController:
         self._fill_state(self.model.y_bar_v, 0.0, self.model.u_bar_v, 0.0)
         self._fill_qp(self.model.y_bar_v, self.model.u_bar_v)
         solver.setup(d)
+        self._x_moves = solver.x[:self.settings.control_horizon]  # setup made solver.x
 
     def _affine_program(self) -> None:
-        """``[f; lo; hi] = prog din + prog_base`` for ``din = [xi; r - y_bar; u[k-1]]``.
+        """``[f; lo; hi] = prog din`` for ``din = [xi; r - y_bar; u[k-1]; 1]``.
 
         :meth:`_gradient` and :meth:`_fill_bounds` (eqs. 12-13, step by step: about a dozen
-        numpy calls) are affine in ``din``; their columns are read off once here by
-        evaluating them at ``0`` and at each unit vector, so a step fills the QP with one
-        product and one sum (:meth:`_fill_qp`). Rows with an infinite bound keep it (their
-        column entries are 0) for a finite ``din``; a NaN in the state makes every entry NaN
-        (the QP then fails and the deadline monitor falls back; the supervisor rejects a
-        non-finite reading before it gets here). ``tests/test_mpc.py`` checks the fills
-        agree.
+        numpy calls) are affine in ``[xi; r - y_bar; u[k-1]]``; their columns are read off
+        once here by evaluating them at ``0`` (the last column, the constant) and at each
+        unit vector, so a step fills the QP with one product (:meth:`_fill_qp`). Rows with
+        an infinite bound keep it (their other entries are 0) for a finite ``din``; a NaN in
+        the state makes every entry NaN (the QP then fails and the deadline monitor falls
+        back; the supervisor rejects a non-finite reading before it gets here).
+        ``tests/test_mpc.py`` checks the fills agree.
         """
         nx = self._xi.size
         y_bar = self.model.y_bar_v
 
         def fill(din: FloatArray) -> FloatArray:
-            self._din[:] = din
+            self._din[:nx + 2] = din
             self._gradient(y_bar + din[nx], self._f_du)
             self._fill_bounds(float(din[nx + 1]))
             return self._vec.copy()
 
         base = fill(np.zeros(nx + 2))
         with np.errstate(invalid="ignore"):  # inf - inf on the rows without a bound
-            prog = np.column_stack([fill(e) - base for e in np.eye(nx + 2)])
-        prog[~np.isfinite(base)] = 0.0
-        self._prog, self._prog_base = prog, base
+            prog = np.column_stack([*(fill(e) - base for e in np.eye(nx + 2)), base])
+        prog[~np.isfinite(base), :-1] = 0.0
+        self._prog = prog
 
     def _fill_qp(self, r_v: float, u_prev_v: float) -> None:
         """The QP's ``f``, ``lo`` and ``hi`` for this step (``xi`` already filled)."""
@@ -468,7 +474,6 @@ class MpcController:
         self._din[nx] = r_v - self.model.y_bar_v
         self._din[nx + 1] = u_prev_v
         np.dot(self._prog, self._din, out=self._vec)
-        np.add(self._vec, self._prog_base, out=self._vec)
 
     def reset(self) -> None:
         """Forget the integral state, the plan and the solver's warm start."""
@@ -509,14 +514,14 @@ class MpcController:
             np.subtract(self._y_max_dev, self._qy, out=self._hi_y)
 
     def _moves(self, v: FloatArray) -> None:
-        """``candidate_v`` from the QP's first ``M`` variables (``dU = l v + lx xi``)."""
+        """``candidate_v`` from the QP's first ``M`` variables (``dU = l v + lx xi``, one
+        product with ``z = [v; din]``)."""
         cand = self.candidate_v
         if self.conditioned is None:
             np.copyto(cand, v)
         else:
-            np.dot(self._l, v, out=cand)
-            np.dot(self._lx, self._xi, out=self._dlx)
-            np.add(cand, self._dlx, out=cand)
+            np.copyto(self._zv, v)
+            np.dot(self._w_moves, self._z, out=cand)
 
     def _gradient(self, r_v: float, out: FloatArray) -> None:
         np.dot(self.f_xi, self._xi, out=out)
@@ -554,7 +559,7 @@ class MpcController:
             self._fill_qp(r_v, u_prev_v)
             self.status = solver.solve()
             if self.status == SOLVED:
-                self._moves(solver.x[:self.settings.control_horizon])
+                self._moves(self._x_moves)
                 self.slack_v = float(solver.x[-1]) if self.soft else 0.0
         self.du_v = float(cand[0]) if self.status == SOLVED else 0.0
         self.u_cmd_v = u_prev_v + self.du_v
