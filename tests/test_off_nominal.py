@@ -152,6 +152,29 @@ def test_stop_while_tracking_minus_1_8_v_lands() -> None:
     assert s.supervisor.events[-2].reason.startswith("landed") or RAMP_DOWN in st
 
 
+def test_a_stall_of_more_periods_than_the_row_holds_ends_safe_with_its_count() -> None:
+    """The loop stalled for 40,000 periods (200 s; a stopped process, a frozen VM) inside
+    one cycle's read: the next row's ``skipped`` saturates at its int16 maximum (it raised
+    OverflowError in the control loop before), ``skipped_periods`` keeps the exact count, and
+    the run ends safe on what the stall did to the sphere."""
+    cfg = with_overrides(Config(), {"telemetry.enabled": False})
+    s = build_session(cfg, "virtual", 3.0)
+    read = s.device.read
+    reads = [0]
+
+    def stalled_read(sample: Any) -> None:
+        reads[0] += 1
+        if reads[0] == 100:
+            s.clock.advance(40_000 * s.loop.period_ns)
+        read(sample)
+
+    s.device.read = stalled_read  # type: ignore[method-assign]
+    s.run()
+    assert s.loop.skipped_periods == 40_000
+    assert int(s.stats.retained("skipped").max()) == np.iinfo(np.int16).max
+    assert s.supervisor.state == SAFE and s.exit_code == EXIT_FAULT, s.supervisor.fault_reason
+
+
 def test_skipped_periods_do_not_slow_the_landing_reference() -> None:
     """Every cycle 5 ms late (every other period skipped): the landing reference still moves
     at landing_rate_v_per_s in time, so the allowed time (distance / rate + margin) holds."""

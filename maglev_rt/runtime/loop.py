@@ -17,6 +17,8 @@ from __future__ import annotations
 import math
 import time
 
+import numpy as np
+
 from hal.base import STATUS_OK, STATUS_STALE, Device, HalError, Sample
 from maglev_rt.control.capture import CaptureLaw
 from maglev_rt.control.estimator import Estimator
@@ -131,6 +133,7 @@ class ControlLoop:
                    c["compute_us"], c["read_us"], c["estimate_us"], c["control_us"],
                    c["write_us"], c["state"], c["miss"], c["skipped"],
                    c["sample_to_command_us"])
+        self._skip_max = int(np.iinfo(stats.col["skipped"].dtype).max)
 
     def start(self, t0_ns: int) -> None:
         """Set the time origin (the first deadline) and the initial input."""
@@ -367,7 +370,10 @@ class ControlLoop:
         c_write[i] = (p4 - p3) * 1e-3
         c_state[i] = state
         c_miss[i] = reason
-        c_skip[i] = self._skipped_before
+        # the row's field saturates (int16: a stall of 164 s at 200 Hz); skipped_periods
+        # keeps the exact count
+        sk = self._skipped_before
+        c_skip[i] = sk if sk <= self._skip_max else self._skip_max
         # from the sample's arrival (rx_ns; t_ns, the sampling time, is earlier on a rig
         # link) to the command written; none if stale
         c_s2c[i] = ((t_cmd_ns - sample.rx_ns) * 1e-3 if sample.status != STATUS_STALE
