@@ -332,3 +332,23 @@ def test_writer_child_command_is_isolated() -> None:
     code = "import sys; print(sys.path[0] == '', sys.flags.isolated, sys.flags.no_user_site)"
     probe = subprocess.run([*cmd[:2], "-c", code], capture_output=True, text=True, cwd="/tmp")
     assert probe.stdout.split() == ["False", "1", "1"]
+
+
+def test_a_loss_is_announced_once_whether_heard_of_at_once_or_at_close() -> None:
+    """The writer's reports as the drain thread takes them: a file that failed at its first
+    flush reports a loss of 0 rows (none sent yet), and the close reports the rows lost
+    since; that is one warning, not two. A loss first heard of at close (a run shorter than
+    the writer's first flush) is announced then, once."""
+    s = build_session(Config(), "virtual", 1.0)
+    try:
+        for first in (("lost", 0, "no space left on device", "r.rrd", 0), None):
+            tel = telemetry.Telemetry(s, record_path=None, grpc=False, mode="thread")
+            warned: list[str] = []
+            tel.warn = warned.append
+            reports = [] if first is None else [first]
+            reports.append(("closed", 40, 0, "no space left on device", 0, 40, []))
+            tel._reports(reports)
+            assert warned == ["telemetry: no space left on device"], (first, warned)
+            assert tel.lost_rows == 40 and tel.errors == 1
+    finally:
+        s.device.close()

@@ -231,12 +231,21 @@ class _ThreadTransport:
         if w is None:
             raise TelemetryError("telemetry writer never started")
         w.close(timeout_s)
-        if w.file_failed:
-            _DEAD_STREAMS.extend(r for r in (w.file_rec, w.rec) if r is not None)
+        self._park()
         return w.report("closed")
 
+    def leftover(self) -> list[tuple[Any, ...]]:
+        """Reports made during :meth:`close` (before its ``"closed"`` one)."""
+        return [] if self.writer is None else self.writer.take_reports()
+
     def kill(self) -> None:
-        pass
+        self._park()  # a writer given up on: its streams must not be collected either
+
+    def _park(self) -> None:
+        w = self.writer
+        if w is not None and w.file_failed:
+            _DEAD_STREAMS.extend(r for r in (w.file_rec, w.rec)
+                                 if r is not None and not any(r is d for d in _DEAD_STREAMS))
 
 
 #: How the writer child is started: isolated (``-I``: no working directory or script
@@ -319,6 +328,11 @@ class _ProcessTransport:
 
     def send(self, msg: tuple[Any, ...]) -> None:
         write_frame(self._fd, msg)
+
+    def leftover(self) -> list[tuple[Any, ...]]:
+        """Reports met while :meth:`close` waited for its ``"closed"`` one."""
+        out, self._pending = self._pending, []
+        return out
 
     def close(self, timeout_s: float) -> tuple[Any, ...]:
         restore_priority(self.pid)  # the loop is over: let the writer finish at full speed
@@ -441,6 +455,7 @@ class Telemetry:
         self.sent_rows = 0
         self.dropped_rows = 0
         self.lost_rows = 0
+        self._loss_warned = False  # a loss was announced (once per run)
         self.recorded_rows: int | None = None
         self.drains = 0
         self.errors = 0
@@ -544,7 +559,8 @@ class Telemetry:
         if t is not None and not self._dead:
             try:
                 self._reports(t.poll())
-                self._reports([t.close(timeout_s)])
+                closed = t.close(timeout_s)
+                self._reports([*t.leftover(), closed])
             except TelemetryError as e:
                 self._fail(str(e))
                 self._leftover(t)
@@ -591,11 +607,12 @@ class Telemetry:
             if m[0] == "lost":
                 new, reason = int(m[1]), str(m[2])
                 self._cut_to[str(m[3])] = int(m[4])
-                first = self.lost_rows == 0
+                first = not self._loss_warned
                 self.lost_rows += new
                 self.errors += 1 if first else 0
                 self.last_error = reason
                 if first:
+                    self._loss_warned = True
                     self.warn(f"telemetry: {reason}")
             elif m[0] == "closed":
                 _, rows, errors, last, recorded, lost, files = m
@@ -606,8 +623,10 @@ class Telemetry:
                 self.errors += int(errors)
                 self.last_error = str(last) or self.last_error
                 self.recorded_rows = None if recorded is None else int(recorded)
-                if int(lost) > 0 and self.lost_rows == 0:  # a loss first heard of at close
-                    self.warn(f"telemetry: {self.last_error}")  # (a run shorter than a flush)
+                if int(lost) > 0 and not self._loss_warned:  # first heard of at close
+                    self._loss_warned = True  # (a run shorter than the writer's first flush)
+                    self.errors += 1
+                    self.warn(f"telemetry: {self.last_error}")
                 self.lost_rows = int(lost)
 
     def _leftover(self, t: _ThreadTransport | _ProcessTransport) -> None:
