@@ -9,6 +9,11 @@
  * with -ffp-contract=off (no fused multiply-add) and without fast-math, both give the same
  * trajectory to the last bit (tests/test_sim_plant.py). A call allocates nothing.
  *
+ * Where the two differ (never on a trajectory): the C methods take positional arguments
+ * only; a step count that is not finite or above 1e15 is a ValueError (Python: ValueError
+ * for NaN, OverflowError for inf, a very long loop for a huge finite one); the attributes
+ * on_floor and stuck take bools only.
+ *
  * ABI is bumped whenever a signature or a meaning changes: a stale build is refused.
  */
 #define PY_SSIZE_T_CLEAN
@@ -49,8 +54,8 @@ static int plant_init(plant_t *self, PyObject *args, PyObject *kwds) {
 
 static double sq_pos(double i) { return i > 0.0 ? i * i : 0.0; }
 
-/* 0, or -1 with ValueError for a step count that is not finite (Python's math.ceil
- * raises there too). */
+/* 0, or -1 with ValueError for a step count that is not finite or above 1e15 (see the
+ * header for how the reference differs there). */
 static int integrate(plant_t *p, double dt_s, double u0, double rate) {
     double n_f = ceil(dt_s / p->max_step_s - 1e-9);
     if (!isfinite(n_f) || n_f > 1e15) {

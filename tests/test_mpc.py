@@ -185,7 +185,7 @@ def test_settings_are_validated_all_at_once() -> None:
 def test_the_affine_program_fills_the_qp_as_the_step_by_step_fill_does(
         prediction: str, output: str, eta: float, du_max: float | None,
         u_lim: tuple[float | None, float | None]) -> None:
-    """One product and one sum (``_fill_qp``) give the QP's ``f``, ``lo`` and ``hi`` of
+    """One product (``_fill_qp``) gives the QP's ``f``, ``lo`` and ``hi`` of
     eqs. (12)-(13) as the step-by-step fill (``_gradient``, ``_fill_bounds``) does, to
     rounding, for states, references and inputs across the operating range; the rows
     without a bound keep it."""

@@ -260,7 +260,7 @@ def test_qp_kernel_c_without_the_build_is_a_config_error(tmp_path: Path) -> None
     stats = tmp_path / "s.json"
     auto = str(tmp_path / "k0auto.toml")
     r = run_cli_without(hidden, "run", "--config", auto, "--clock", "virtual", "--duration",
-                        "0.5", "--quiet", "--stats-json", str(stats))
+                        "0.5", "--quiet", "--no-record", "--stats-json", str(stats))
     assert r.returncode == 0, r.stderr
     assert "the QP warm start runs on numpy calls" in r.stdout + r.stderr
     assert json.loads(stats.read_text())["qp_kernel"] == "numpy"
@@ -275,7 +275,8 @@ def test_with_the_build_c_is_accepted_and_named_in_the_summary(tmp_path: Path) -
     assert r.returncode == 0, r.stderr
     stats = tmp_path / "s.json"
     r = subprocess.run([sys.executable, "-m", "maglev_rt.cli", "run", "--clock", "virtual",
-                        "--duration", "0.5", "--quiet", "--stats-json", str(stats)],
+                        "--duration", "0.5", "--quiet", "--no-record", "--stats-json",
+                        str(stats)],
                        capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert r.returncode == 0, r.stderr
     assert "numpy calls" not in r.stdout + r.stderr

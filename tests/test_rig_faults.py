@@ -184,7 +184,7 @@ def test_a_command_read_by_the_rig_before_its_write_returns_never_makes_the_age_
         clock.t_ns = 1000 * MS * k
         sent_ns = clock.t_ns
         link.write(0.0)  # on the rig at sent_ns + 0.1 ms
-        status_rig_ns = sent_ns + MS // 2 - host_minus_rig_ns  # a whole ms: no floor slack
+        status_rig_ns = sent_ns + MS // 2 - host_minus_rig_ns  # 0.5 ms after the command
         sampled_rig_ns = status_rig_ns
         clock.t_ns = sampled_rig_ns + host_minus_rig_ns + up_delay_ns
         link.inbox += [SampleMsg(k, sampled_rig_ns // 1000, 0.1, 0.0, FLAG_ARMED),

@@ -37,7 +37,8 @@ def _pair(y: float = 0.0, v: float = 0.0, on_floor: bool = False) -> tuple:
 
 
 def _state(p: sim_plant.Plant) -> tuple:
-    return p.y, p.v, p.on_floor, p.stuck, p.substeps, p.floor_contacts
+    """The state, floats as their bits (``==`` would take -0.0 for 0.0)."""
+    return p.y.hex(), p.v.hex(), p.on_floor, p.stuck, p.substeps, p.floor_contacts
 
 
 @needs_c
@@ -93,7 +94,7 @@ def test_a_closed_loop_run_is_the_same_run_with_either_plant() -> None:
         s.device.close()
     (yc, uc), (yp, up) = runs["c"], runs["python"]
     assert yc.size > 500
-    assert np.array_equal(yc, yp) and np.array_equal(uc, up)
+    assert yc.tobytes() == yp.tobytes() and uc.tobytes() == up.tobytes()  # bit for bit
 
 
 @needs_c
@@ -187,7 +188,8 @@ def test_sim_kernel_c_without_the_build_is_a_config_error(tmp_path: Path) -> Non
             assert '"auto" or "python"' in r.stderr
     stats = tmp_path / "s.json"
     r = run_cli_without(hidden, "run", "--config", str(tmp_path / "k0auto.toml"), "--clock",
-                        "virtual", "--duration", "0.5", "--quiet", "--stats-json", str(stats))
+                        "virtual", "--duration", "0.5", "--quiet", "--no-record",
+                        "--stats-json", str(stats))
     assert r.returncode == 0, r.stderr
     assert "the simulated plant runs in Python" in r.stdout + r.stderr
     assert json.loads(stats.read_text())["sim_kernel"] == "python"
@@ -200,8 +202,9 @@ def test_with_the_build_the_sim_kernel_c_is_accepted_and_named_in_the_summary(
     cfg.write_text("[hal.sim]\nkernel = \"c\"\n")
     stats = tmp_path / "s.json"
     r = subprocess.run([sys.executable, "-m", "maglev_rt.cli", "run", "--config", str(cfg),
-                        "--clock", "virtual", "--duration", "0.5", "--quiet", "--stats-json",
-                        str(stats)], capture_output=True, text=True, timeout=120, cwd=ROOT)
+                        "--clock", "virtual", "--duration", "0.5", "--quiet", "--no-record",
+                        "--stats-json", str(stats)], capture_output=True, text=True,
+                       timeout=120, cwd=ROOT)
     assert r.returncode == 0, r.stderr
     assert "runs in Python" not in r.stdout + r.stderr
     assert json.loads(stats.read_text())["sim_kernel"] == "c"

@@ -310,16 +310,24 @@ def back_to_back(rate_hz: int, sim_seconds: float) -> dict[str, Any]:
             "wall_s": wall, "simulated_s": simulated, "sim_speed_x_realtime": simulated / wall}
 
 
-def sim_speed(seconds: float, cfg: Config | None = None) -> dict[str, Any]:
-    """Virtual-clock run of ``cfg`` (default: ``config.toml``'s defaults): x real time."""
+def sim_speed(seconds: float, cfg: Config | None = None, runs: int = 5) -> dict[str, Any]:
+    """Virtual-clock runs of ``cfg`` (default: ``config.toml``'s defaults): x real time.
+
+    One run of a minute simulated takes about 0.3 s of wall time, short enough for one
+    stall of the guest to move it by 10 %: ``runs`` runs, and the median's speed is
+    ``sim_speed_x_realtime`` (each run's in ``runs_x_realtime``)."""
     cfg = cfg or Config()
-    s = build_session(cfg, "virtual", seconds)
-    t0 = time.perf_counter()
-    s.run()
-    wall = time.perf_counter() - t0
-    simulated = s.stats.count * cfg.loop.period_s
+    out = []
+    for _ in range(runs):
+        s = build_session(cfg, "virtual", seconds)
+        t0 = time.perf_counter()
+        s.run()
+        wall = time.perf_counter() - t0
+        s.device.close()
+        out.append((wall, s.stats.count * cfg.loop.period_s, int(s.stats.count)))
+    wall, simulated, cycles = sorted(out)[len(out) // 2]
     return {"simulated_s": simulated, "wall_s": wall, "sim_speed_x_realtime": simulated / wall,
-            "cycles": int(s.stats.count)}
+            "cycles": cycles, "runs_x_realtime": [sim / w for w, sim, _ in out]}
 
 
 def alloc_per_cycle(warmup_cycles: int, cycles: int) -> dict[str, Any]:
@@ -362,6 +370,7 @@ def alloc_per_cycle(warmup_cycles: int, cycles: int) -> dict[str, Any]:
         one()
         if i in marks:
             met.append([i, len(cache) if cache is not None else 0])
+    cache = getattr(s.controller.solver, "_cache", None)  # a bank's member may have changed
     sets_before = len(cache) if cache is not None else 0
     # before the trace starts: they are the measurement's, not the loop's
     peaks = np.empty(cycles)

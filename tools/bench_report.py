@@ -27,6 +27,11 @@ def _target(name: str, value: float | None, met: bool | None, text: str,
     return {"target": name, "value": value, "met": met, "value_text": text, "margin": margin}
 
 
+#: What the allocation trace's whole window may keep and still count as "0 B retained per
+#: cycle": values kept once (an attribute's int replaced during the trace, ~32 B each), not
+#: growth (judged on the second half of the window).
+ONCE_KEPT_BYTES = 1024
+
 #: Each target's figure at commit a85120e (the full run of 2026-12-12 in BENCHMARKS.md
 #: before issue 13), for the report's "before" column.
 BEFORE_COMMIT = "a85120e"
@@ -149,9 +154,11 @@ def _issue13_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
     half = _get(r, "alloc", "net_bytes_per_cycle_second_half")
     if a is not None and net is not None:
         # what grows with the cycles shows in the second half too; a value kept once (an
-        # attribute's int replaced in the trace) only in the whole window
+        # attribute's int replaced in the trace) only in the whole window, which may keep a
+        # few of them (ONCE_KEPT_BYTES) but no more
         grows = half if half is not None else net
-        met = grows <= 0.0 and a < 256.0
+        cycles = _get(r, "alloc", "cycles") or 1
+        met = (grows <= 0.0 and net * cycles <= ONCE_KEPT_BYTES) and a < 256.0
         out.append(_target("allocation: 0 B retained per steady-state cycle, transient under "
                            "256 B per cycle", a, met,
                            f"{net:.2f} B/cycle kept" + (
@@ -161,6 +168,8 @@ def _issue13_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
                            f", {a:.0f} B transient per cycle",
                            "" if met else "; ".join(x for x in (
                                f"{grows:.2f} B/cycle kept" if grows > 0 else "",
+                               f"{net * cycles:.0f} B kept in the window"
+                               if net * cycles > ONCE_KEPT_BYTES else "",
                                f"transient {a / 256:.2f}x the limit" if a >= 256 else "") if x)))
     sp = r.get("sim_speed_x_realtime")
     if sp is not None:
@@ -490,13 +499,18 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
                 L += [f"- Steady state is the factor cache having met the profile's active sets: "
                       f"it held {seen} warm-up cycles (of {a['warmup_cycles']:,}, "
                       f"{a['warmup_cycles'] / 200:.0f} s at 200 Hz); the target is judged on "
-                      "the second half of the traced cycles (what grows shows there)."]
+                      "the second half of the traced cycles (what grows shows there) and on "
+                      f"the whole window keeping at most {ONCE_KEPT_BYTES} B (values kept once, "
+                      "such as an attribute's int replaced during the trace)."]
         sp = r.get("sim_speed")
         if sp:
             L.append(f"- Virtual-clock simulation of the default configuration (`config.toml`, "
                      f"200 Hz): {sp['simulated_s']:.0f} s simulated in {sp['wall_s']:.2f} s = "
                      f"{sp['sim_speed_x_realtime']:.0f}x real time (this is "
-                     "`sim_speed_x_realtime`).")
+                     "`sim_speed_x_realtime`" + (
+                         f", the median of {len(sp['runs_x_realtime'])} runs: "
+                         + ", ".join(f"{x:.0f}x" for x in sp["runs_x_realtime"])
+                         if sp.get("runs_x_realtime") else "") + ").")
         for rate, bb in (r.get("back_to_back") or {}).items():
             L.append(f"- The benchmark's harder configuration at {rate} (section 2's back-to-back "
                      f"run): {bb['simulated_s']:.0f} s simulated in {bb['wall_s']:.2f} s = "

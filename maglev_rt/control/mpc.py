@@ -332,14 +332,15 @@ class MpcController:
         self.f_r = -p_v.T @ r_gain
         self._vbuf = np.zeros(n_ctrl)
         # z = [v; din], din = [xi; r - y_bar; u[k-1]; 1]: the QP's vectors are linear in din
-        # (_affine_program) and the moves in z (_moves): one product each per step
+        # (_affine_program) and the moves in [v; xi] (_moves): one product each per step
         nx = a.shape[0]
         self._z = np.zeros(n_ctrl + nx + 3)
         self._z[-1] = 1.0
         self._zv = self._z[:n_ctrl]
         self._din = self._z[n_ctrl:]
         self._xi = self._din[:nx]
-        self._w_moves = np.hstack([self._l, self._lx, np.zeros((n_ctrl, 3))])  # dU = w z
+        self._z_moves = self._z[:n_ctrl + nx]  # [v; xi]: dU = [l, lx] [v; xi]
+        self._w_moves = np.hstack([self._l, self._lx])
         self._fdu = np.zeros(n_ctrl)
         self._fr = np.zeros(n_ctrl)
         self._qy = np.zeros(n_pred)
@@ -515,13 +516,13 @@ class MpcController:
 
     def _moves(self, v: FloatArray) -> None:
         """``candidate_v`` from the QP's first ``M`` variables (``dU = l v + lx xi``, one
-        product with ``z = [v; din]``)."""
+        product with ``[v; xi]``, the head of ``z``)."""
         cand = self.candidate_v
         if self.conditioned is None:
             np.copyto(cand, v)
         else:
             np.copyto(self._zv, v)
-            np.dot(self._w_moves, self._z, out=cand)
+            np.dot(self._w_moves, self._z_moves, out=cand)
 
     def _gradient(self, r_v: float, out: FloatArray) -> None:
         np.dot(self.f_xi, self._xi, out=out)
