@@ -333,10 +333,10 @@ def sim_speed(seconds: float, cfg: Config | None = None, runs: int = 5) -> dict[
 def alloc_per_cycle(warmup_cycles: int, cycles: int) -> dict[str, Any]:
     """Bytes allocated per steady-state cycle of the 200 Hz loop (virtual clock).
 
-    After ``warmup_cycles`` (the warm start's cache has met the profile's active sets: with
-    the bench's noise that takes about 200 s of the 200 Hz profile, 40,000 cycles; after 20 s
-    it still meets a new set every few hundred cycles; ``factor_cache_sets_during_warmup``
-    shows how the count converged),
+    After ``warmup_cycles`` (the warm start's cache has met nearly all of the profile's
+    active sets: with the bench's noise it met 43 after 5,000 cycles, 52 after 20,000 and 62
+    after 40,000, then none in the 5,000 traced; a new set now and then costs about 4 kB,
+    bounded by ``cache_size``; ``factor_cache_sets_during_warmup`` records the counts),
     ``tracemalloc`` traces ``cycles`` cycles one by one: each cycle's peak of traced
     memory above its start is what it allocated at least (0 when it allocates nothing),
     and the traced total after minus before is what the cycles kept.
