@@ -496,8 +496,9 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
             marks = a.get("factor_cache_sets_during_warmup")
             if marks:
                 seen = ", ".join(f"{n} after {c:,}" for c, n in marks)
-                L += [f"- Steady state is the factor cache having met the profile's active sets: "
-                      f"it held {seen} warm-up cycles (of {a['warmup_cycles']:,}, "
+                L += ["- Steady state is the factor cache having met the profile's active sets, "
+                      f"as far as the warm-up shows: it held {seen} warm-up cycles (of "
+                      f"{a['warmup_cycles']:,}, "
                       f"{a['warmup_cycles'] / 200:.0f} s at 200 Hz); the target is judged on "
                       "the second half of the traced cycles (what grows shows there) and on "
                       f"the whole window keeping at most {ONCE_KEPT_BYTES} B (values kept once, "
