@@ -223,21 +223,16 @@ class SimRig(Device):
         self.sensor_min_v = float(sensor_min_v)
         self.sensor_max_v = float(sensor_max_v)
         self.floor_y_v = None if floor_y_v is None else float(floor_y_v)
-        self._floor_v = math.inf if floor_y_v is None else float(floor_y_v)
         self.max_step_s = float(max_step_s)
 
-        # Precomputed physics: a = _cg - _ck * i^2 / (y - y0)^2, i = max(rho u + i0, 0).
+        # The plant, integrated by hal.sim_plant (in C when it is built), with precomputed
+        # physics: a = cg - ck * i^2 / (y - y0)^2, i = max(rho u + i0, 0).
         pp = self.plant_params
-        self._cg = pp.gamma_v_per_m * pp.g_m_per_s2
-        self._ck = pp.k_n_m2_per_a2 * pp.gamma_v_per_m**3 / pp.m_kg
-        self._rho = pp.rho_i_a_per_v
-        self._i0 = pp.i0_a
-        self._y0 = pp.y0_v
-
-        # Plant state, integrated by hal.sim_plant (in C when it is built).
         self._plant = make_plant(
-            kernel, self._cg, self._ck, self._rho, self._i0, self._y0, self._floor_v,
-            self.max_step_s, float(initial_y_v), float(initial_ydot_v_per_s),
+            kernel, pp.gamma_v_per_m * pp.g_m_per_s2,
+            pp.k_n_m2_per_a2 * pp.gamma_v_per_m**3 / pp.m_kg, pp.rho_i_a_per_v, pp.i0_a,
+            pp.y0_v, math.inf if floor_y_v is None else float(floor_y_v), self.max_step_s,
+            float(initial_y_v), float(initial_ydot_v_per_s),
             on_support and initial_ydot_v_per_s == 0.0)
         #: Who integrates the plant: ``"c"`` or ``"python"`` (``kernel`` resolved).
         self.kernel_name = "python" if isinstance(self._plant, PyPlant) else "c"

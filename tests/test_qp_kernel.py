@@ -242,42 +242,56 @@ def run_cli_without(module: str, *args: str) -> subprocess.CompletedProcess[str]
                           timeout=120, cwd=ROOT)
 
 
-def test_qp_kernel_c_without_the_build_is_a_config_error(tmp_path: Path) -> None:
-    """The build hidden from the import system (as on a machine without a compiler):
-    ``check-config`` names the key and the reason, exit 2; ``"auto"`` is fine there, and a
-    run with it says at start that the warm start runs on numpy calls, and its summary
-    names the kernel."""
-    hidden = "maglev_rt.control._qpkernel"
-    for value, want in (('"c"', 2), ('"auto"', 0), ('"numpy"', 0)):
+def check_c_without_the_build(tmp_path: Path, hidden: str, key: str, fallback: str,
+                              warning: str, summary_key: str) -> None:
+    """``key`` (``section.name``) with the extension ``hidden`` from the import system (as
+    on a machine without a compiler): ``check-config`` with ``"c"`` names the key and the
+    reason, exit 2; ``"auto"`` and ``fallback`` are fine there, and a run with ``"auto"``
+    says ``warning`` at start and names ``fallback`` as ``summary_key`` in its summary."""
+    section, name = key.rsplit(".", 1)
+    for value, want in (('"c"', 2), ('"auto"', 0), (f'"{fallback}"', 0)):
         cfg = tmp_path / f"k{want}{value.strip(chr(34))}.toml"
-        cfg.write_text(f"[controller]\nqp_kernel = {value}\n")
+        cfg.write_text(f"[{section}]\n{name} = {value}\n")
         r = run_cli_without(hidden, "check-config", str(cfg))
         assert r.returncode == want, (value, r.stdout, r.stderr)
         assert "Traceback" not in r.stderr
         if want == 2:
-            assert "controller.qp_kernel" in r.stderr and "not built" in r.stderr
-            assert '"auto" or "numpy"' in r.stderr
+            assert key in r.stderr and "not built" in r.stderr
+            assert f'"auto" or "{fallback}"' in r.stderr
     stats = tmp_path / "s.json"
-    auto = str(tmp_path / "k0auto.toml")
-    r = run_cli_without(hidden, "run", "--config", auto, "--clock", "virtual", "--duration",
-                        "0.5", "--quiet", "--no-record", "--stats-json", str(stats))
+    r = run_cli_without(hidden, "run", "--config", str(tmp_path / "k0auto.toml"), "--clock",
+                        "virtual", "--duration", "0.5", "--quiet", "--no-record",
+                        "--stats-json", str(stats))
     assert r.returncode == 0, r.stderr
-    assert "the QP warm start runs on numpy calls" in r.stdout + r.stderr
-    assert json.loads(stats.read_text())["qp_kernel"] == "numpy"
+    assert warning in r.stdout + r.stderr
+    assert json.loads(stats.read_text())[summary_key] == fallback
 
 
-@needs_c
-def test_with_the_build_c_is_accepted_and_named_in_the_summary(tmp_path: Path) -> None:
+def check_c_is_accepted(tmp_path: Path, key: str, fallback_text: str,
+                        summary_key: str) -> None:
+    """With the build, ``key = "c"`` passes ``check-config``, a run with it does not fall
+    back (no ``fallback_text``) and names ``"c"`` as ``summary_key``."""
+    section, name = key.rsplit(".", 1)
     cfg = tmp_path / "c.toml"
-    cfg.write_text("[controller]\nqp_kernel = \"c\"\n")
+    cfg.write_text(f"[{section}]\n{name} = \"c\"\n")
     r = subprocess.run([sys.executable, "-m", "maglev_rt.cli", "check-config", str(cfg)],
                        capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert r.returncode == 0, r.stderr
     stats = tmp_path / "s.json"
-    r = subprocess.run([sys.executable, "-m", "maglev_rt.cli", "run", "--clock", "virtual",
-                        "--duration", "0.5", "--quiet", "--no-record", "--stats-json",
-                        str(stats)],
-                       capture_output=True, text=True, timeout=120, cwd=ROOT)
+    r = subprocess.run([sys.executable, "-m", "maglev_rt.cli", "run", "--config", str(cfg),
+                        "--clock", "virtual", "--duration", "0.5", "--quiet", "--no-record",
+                        "--stats-json", str(stats)], capture_output=True, text=True,
+                       timeout=120, cwd=ROOT)
     assert r.returncode == 0, r.stderr
-    assert "numpy calls" not in r.stdout + r.stderr
-    assert json.loads(stats.read_text())["qp_kernel"] == "c"
+    assert fallback_text not in r.stdout + r.stderr
+    assert json.loads(stats.read_text())[summary_key] == "c"
+
+
+def test_qp_kernel_c_without_the_build_is_a_config_error(tmp_path: Path) -> None:
+    check_c_without_the_build(tmp_path, "maglev_rt.control._qpkernel", "controller.qp_kernel",
+                              "numpy", "the QP warm start runs on numpy calls", "qp_kernel")
+
+
+@needs_c
+def test_with_the_build_c_is_accepted_and_named_in_the_summary(tmp_path: Path) -> None:
+    check_c_is_accepted(tmp_path, "controller.qp_kernel", "numpy calls", "qp_kernel")

@@ -9,10 +9,7 @@ a clear configuration error for ``hal.sim.kernel = "c"``, not a traceback.
 
 from __future__ import annotations
 
-import json
 import math
-import subprocess
-import sys
 import tracemalloc
 from pathlib import Path
 
@@ -23,16 +20,15 @@ from hal import sim_plant
 from hal.sim import SimRig
 from hal.sim_plant import PyPlant, make_plant
 from maglev_rt.config import Config, with_overrides
-from tests.test_qp_kernel import run_cli_without
+from tests.test_qp_kernel import check_c_is_accepted, check_c_without_the_build
 
 ROOT = Path(__file__).resolve().parents[1]
 needs_c = pytest.mark.requires("sim_plant")
 
 
 def _pair(y: float = 0.0, v: float = 0.0, on_floor: bool = False) -> tuple:
-    rig = SimRig()  # its precomputed constants, the nominal plant
-    args = (rig._cg, rig._ck, rig._rho, rig._i0, rig._y0, rig._floor_v, rig.max_step_s,
-            y, v, on_floor)
+    p = SimRig()._plant  # the rig's precomputed constants, the nominal plant
+    args = (p.cg, p.ck, p.rho, p.i0, p.y0, p.floor_v, p.max_step_s, y, v, on_floor)
     return make_plant("c", *args), PyPlant(*args)
 
 
@@ -173,38 +169,11 @@ def test_the_python_plant_is_the_reference_of_the_rig() -> None:
 
 
 def test_sim_kernel_c_without_the_build_is_a_config_error(tmp_path: Path) -> None:
-    """The build hidden from the import system (as on a machine without a compiler):
-    ``check-config`` names the key and the reason, exit 2; ``"auto"`` is fine there, and a
-    run with it says at start that the plant runs in Python, and its summary names it."""
-    hidden = "hal._simplant"
-    for value, want in (('"c"', 2), ('"auto"', 0), ('"python"', 0)):
-        cfg = tmp_path / f"k{want}{value.strip(chr(34))}.toml"
-        cfg.write_text(f"[hal.sim]\nkernel = {value}\n")
-        r = run_cli_without(hidden, "check-config", str(cfg))
-        assert r.returncode == want, (value, r.stdout, r.stderr)
-        assert "Traceback" not in r.stderr
-        if want == 2:
-            assert "hal.sim.kernel" in r.stderr and "not built" in r.stderr
-            assert '"auto" or "python"' in r.stderr
-    stats = tmp_path / "s.json"
-    r = run_cli_without(hidden, "run", "--config", str(tmp_path / "k0auto.toml"), "--clock",
-                        "virtual", "--duration", "0.5", "--quiet", "--no-record",
-                        "--stats-json", str(stats))
-    assert r.returncode == 0, r.stderr
-    assert "the simulated plant runs in Python" in r.stdout + r.stderr
-    assert json.loads(stats.read_text())["sim_kernel"] == "python"
+    check_c_without_the_build(tmp_path, "hal._simplant", "hal.sim.kernel", "python",
+                              "the simulated plant runs in Python", "sim_kernel")
 
 
 @needs_c
 def test_with_the_build_the_sim_kernel_c_is_accepted_and_named_in_the_summary(
         tmp_path: Path) -> None:
-    cfg = tmp_path / "c.toml"
-    cfg.write_text("[hal.sim]\nkernel = \"c\"\n")
-    stats = tmp_path / "s.json"
-    r = subprocess.run([sys.executable, "-m", "maglev_rt.cli", "run", "--config", str(cfg),
-                        "--clock", "virtual", "--duration", "0.5", "--quiet", "--no-record",
-                        "--stats-json", str(stats)], capture_output=True, text=True,
-                       timeout=120, cwd=ROOT)
-    assert r.returncode == 0, r.stderr
-    assert "runs in Python" not in r.stdout + r.stderr
-    assert json.loads(stats.read_text())["sim_kernel"] == "c"
+    check_c_is_accepted(tmp_path, "hal.sim.kernel", "runs in Python", "sim_kernel")
