@@ -23,7 +23,7 @@ from maglev_rt.control.mpc import (
     condensed,
     conditioned_prediction,
 )
-from maglev_rt.control.qp import SOLVED, make_solver
+from maglev_rt.control.qp import SOLVED, WarmStartSolver, make_solver
 
 MODEL = pl.prediction_model(pl.PlantParams(), 0.0, 0.005, "paper")
 
@@ -198,12 +198,11 @@ def _plain_rows(ctrl: MpcController) -> list[int]:
     s = ctrl.settings
     m, n_pred = s.control_horizon, s.prediction_horizon
     solver = ctrl.solver
-    entry = getattr(solver, "_current", None)
-    assert entry is not None, "no certified active set"
+    assert isinstance(solver, WarmStartSolver), "no certified active set"
     n = ctrl.qp.n
     na = n + ctrl.qp.m
     out = []
-    for r in entry.idx.tolist():
+    for r in solver.active_rows().tolist():
         upper, base = r < na, r % na
         if base < n:
             if base < m - 1:

@@ -185,17 +185,23 @@ def test_continuation_follows_active_set_changes() -> None:
 def test_continuation_borders_kkt_inverses_as_exact_as_an_inverse() -> None:
     """The continuation's sets are made by bordering or downdating a neighbour's KKT
     inverse (never from scratch: ``_make`` is the backstop's polish only), and each is
-    the KKT matrix's inverse to rounding, as ``np.linalg.inv`` computes it."""
+    the KKT matrix's inverse to rounding, as ``np.linalg.inv`` computes it: in the numpy
+    walk, and (when it is built) in the compiled walk, which meets the same sets."""
     rng = np.random.default_rng(1)
     d = _random_qp(rng, 5, 8)
-    w = WarmStartSolver(PiqpSolver(max_iter=100))
+    dc = fresh_copy(d)
+    w = WarmStartSolver(PiqpSolver(max_iter=100), kernel="numpy")
     w.setup(d)
+    wc = WarmStartSolver(PiqpSolver(max_iter=100))
+    wc.setup(dc)
     scratch: list[object] = []
-    real = w._make
+    real, real_c = w._make, wc._cached
     w._make = lambda rows, minv: scratch.append(rows) or real(rows, minv)  # type: ignore[method-assign]
+    wc._cached = lambda rows: scratch.append(rows) or real_c(rows)  # type: ignore[method-assign]
     for f in _walking_gradients():
-        d.f[:] = f
-        assert w.solve() == SOLVED
+        d.f[:] = dc.f[:] = f
+        assert w.solve() == SOLVED and wc.solve() == SOLVED
+        assert wc.path == w.path and wc.iterations == w.iterations
     entries = [e for e in w._cache.values() if e is not None and e.idx.size]
     assert len(entries) > 10 and not scratch, (len(entries), len(scratch))
     n = d.n
@@ -205,6 +211,12 @@ def test_continuation_borders_kkt_inverses_as_exact_as_an_inverse() -> None:
         ref = np.linalg.inv(k)
         assert np.abs(e.kinv - ref).max() <= 1e-10 * np.abs(ref).max(), e.idx
         assert e.resid <= w.kkt_rtol
+        if wc._walker is not None:
+            got = np.full_like(ref, np.nan)
+            assert wc._walker.factors(e.idx, got), e.idx
+            assert np.abs(got - ref).max() <= 1e-10 * np.abs(ref).max(), e.idx
+    if wc._walker is not None:
+        assert wc.cached_sets() == w.cached_sets()
 
 
 def fresh_copy(d: QpData) -> QpData:
@@ -239,8 +251,13 @@ def test_a_swap_borders_the_smaller_set_without_making_it_an_entry() -> None:
     d = QpData(np.eye(2), np.array([[1.0, 1.0]]), np.full(2, -5.0), np.full(2, 1.0))
     d.hi[:] = 10.0
     d.f[:] = [-3.0, -3.0]
-    w = WarmStartSolver(PiqpSolver(max_iter=100))
+    dc = fresh_copy(d)
+    w = WarmStartSolver(PiqpSolver(max_iter=100), kernel="numpy")
     w.setup(d)
+    wc = WarmStartSolver(PiqpSolver(max_iter=100))  # the compiled walk, when built
+    wc.setup(dc)
+    assert wc.solve() == SOLVED and wc.path == PATH_CONTINUED
+    made_c = wc._walker.made if wc._walker is not None else 0
     assert w.solve() == SOLVED and w.path == PATH_CONTINUED  # rows 0 then 1: x = y = 1
     np.testing.assert_allclose(w.x, [1.0, 1.0], atol=1e-12)
     def key(*rows: int) -> bytes:  # the cache's keys: the active rows' bytes
@@ -256,6 +273,13 @@ def test_a_swap_borders_the_smaller_set_without_making_it_an_entry() -> None:
     np.testing.assert_allclose(w.x, [0.75, 0.75], atol=1e-12)
     assert made == [(1, 2), (2,)], made  # the swap's result, then the drop; never (1,)
     assert key(1) not in w._cache
+    dc.hi[:] = 1.5
+    assert wc.solve() == SOLVED and wc.path == PATH_CONTINUED
+    np.testing.assert_allclose(wc.x, [0.75, 0.75], atol=1e-12)
+    if wc._walker is not None:
+        assert wc._walker.made == made_c + 2  # the same two sets
+        assert wc._walker.has(np.array([1, 2])) and wc._walker.has(np.array([2]))
+        assert not wc._walker.has(np.array([1]))
 
 
 def test_continuation_cap_reached_falls_back_to_piqp() -> None:
@@ -307,7 +331,7 @@ def test_time_budget_stops_the_continuation_and_never_starts_the_backend(monkeyp
     ticks = iter(range(10**6))  # a clock that advances 1 ns per reading
     monkeypatch.setattr(qp_module, "_perf_ns", lambda: next(ticks))
     backend = _Counting(max_iter=100)
-    w, ref = WarmStartSolver(backend), DaqpSolver()
+    w, ref = WarmStartSolver(backend, kernel="numpy"), DaqpSolver()  # the clock is Python's
     w.setup(d)
     ref.setup(dq)
     assert w.solve() == SOLVED and w.path == PATH_WARM
@@ -319,6 +343,29 @@ def test_time_budget_stops_the_continuation_and_never_starts_the_backend(monkeyp
     assert w.solve() == SOLVED and ref.solve() == SOLVED
     assert w.path == PATH_CONTINUED and backend.calls == 0
     assert w.iterations == needed - 2  # continued from where the walk stopped
+    assert np.abs(w.x - ref.x).max() < 1e-7
+
+
+@pytest.mark.requires("qp_kernel")
+def test_time_budget_stops_the_compiled_walk_and_never_starts_the_backend() -> None:
+    """The compiled walk reads the clock itself (``CLOCK_MONOTONIC``, ``perf_counter_ns``'s):
+    with a budget of 1 ns it stops at its first change with ``TIME_LIMIT``, piqp is not
+    started, and the next solve without a budget certifies the optimum from there."""
+    rng = np.random.default_rng(2)
+    d = _random_qp(rng, 4, 6)
+    dq = fresh_copy(d)
+    backend = _Counting(max_iter=100)
+    w, ref = WarmStartSolver(backend, kernel="c"), DaqpSolver()
+    w.setup(d)
+    ref.setup(dq)
+    assert w.solve() == SOLVED and w.path == PATH_WARM
+    d.f[:] = dq.f[:] = [30.0, -20.0, 10.0, 5.0]
+    w.time_budget_ns = 1
+    assert w.solve() == TIME_LIMIT
+    assert backend.calls == 0 and w.iterations == 0
+    w.time_budget_ns = None
+    assert w.solve() == SOLVED and ref.solve() == SOLVED
+    assert w.path == PATH_CONTINUED and backend.calls == 0 and w.iterations >= 3
     assert np.abs(w.x - ref.x).max() < 1e-7
 
 
@@ -369,7 +416,7 @@ def test_certificate_checks_the_kkt_residual() -> None:
     rejected (a corrupted KKT inverse), and so is one made for an ill-posed set."""
     rng = np.random.default_rng(3)
     d = _random_qp(rng, 4, 6)
-    w = WarmStartSolver(PiqpSolver(max_iter=100))
+    w = WarmStartSolver(PiqpSolver(max_iter=100), kernel="numpy")
     w.setup(d)
     d.f[:] = 0.1
     assert w.solve() == SOLVED and w.path == PATH_WARM

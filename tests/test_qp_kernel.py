@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from maglev_rt.control import qp_kernel
-from maglev_rt.control.qp import PATH_NAMES, QpData, WarmStartSolver, make_solver
+from maglev_rt.control.qp import PATH_NAMES, SOLVED, QpData, WarmStartSolver, make_solver
 from maglev_rt.control.qp_kernel import CKernel, NumpyKernel, make_kernel
 from tools.qp_sequence import fresh, load, record_sequence
 
@@ -45,10 +45,8 @@ def _replayed(data: QpData, log: list, kernel: str) -> WarmStartSolver:
 @needs_c
 def test_c_and_numpy_kernels_agree_on_every_primitive(sequence) -> None:
     data, log = sequence
-    s = _replayed(data, log[:1500], "c")
-    assert s.kernel_name == "c"
-    kc, kn = s._k, NumpyKernel(s._s, s._b, s._kkt_all)
-    assert isinstance(kc, CKernel)
+    s = _replayed(data, log[:1500], "numpy")  # the numpy walk keeps its sets as objects
+    kc, kn = CKernel(s._s, s._b, s._kkt_all), NumpyKernel(s._s, s._b, s._kkt_all)
     entries = [e for e in s._cache.values() if e is not None]
     assert len(entries) > 10 and max(e.idx.size for e in entries) >= 3
     f = s.data.f
@@ -89,7 +87,13 @@ def test_c_and_numpy_kernels_agree_on_every_primitive(sequence) -> None:
             np.testing.assert_allclose(u_c, u_n, rtol=1e-9, atol=1e-12)
             assert (b_c is None) == (b_n is None)
             if b_c is not None and b_n is not None:
-                np.testing.assert_allclose(b_c, b_n, rtol=1e-9, atol=1e-9)
+                # the pivot s_j' w cancels |s_j|'|w| down to piv: both kernels' rounding is
+                # amplified by that ratio (a near-dependent row: the check judges the set)
+                w_n = e.kinv[:, :n] @ s._s[j]
+                piv = float(s._s[j] @ w_n[:n])
+                cancel = float(np.abs(s._s[j]) @ np.abs(w_n[:n])) / piv
+                tol = 1e-12 * max(1.0, cancel) * float(np.abs(b_n).max())
+                assert np.abs(b_c - b_n).max() <= max(tol, 1e-9), (e.idx, j, cancel)
                 for refine in (False, True):
                     r_c, hs_c, a_c = kc.check(rows_c, b_c.copy(), refine, 1e-13)
                     r_n, hs_n, _ = kn.check(rows_n, b_n.copy(), refine, 1e-13)
@@ -115,30 +119,120 @@ def test_both_kernels_give_the_same_answers_and_paths_on_the_recorded_sequence(s
             load(d, rec)
             s.solve()
             xs[i] = s.x
-            paths.append(s.path)
-        out[kernel] = xs, paths
-    (xc, pc), (xn, pn) = out["c"], out["numpy"]
-    assert pc == pn, "the kernels took different paths"
-    assert {PATH_NAMES[p] for p in pc} >= {"warm", "continued"}
+            paths.append((s.path, s.iterations))
+        out[kernel] = xs, paths, s.cached_sets()
+    (xc, pc, nc), (xn, pn, nn) = out["c"], out["numpy"]
+    assert pc == pn, "the walks took different paths or changes"  # the compiled walk: C
+    assert {PATH_NAMES[p] for p, _ in pc} >= {"warm", "continued"}
     assert np.abs(xc - xn).max() <= 1e-9
+    assert nc == nn > 20  # the same sets met
+
+
+def _walker_test_solver(data: QpData, cache_size: int = 1024) -> WarmStartSolver:
+    s = WarmStartSolver(make_solver("piqp", warm_start=False), kernel="c",
+                        cache_size=cache_size)
+    s.setup(fresh(data))
+    return s
+
+
+@needs_c
+def test_the_compiled_walk_allocates_nothing_over_sets_it_has_met(sequence) -> None:
+    """Replayed a second time, the whole sequence (warm and continued solves, every
+    active-set change) allocates nothing: the walk's sets are cached in slots taken once."""
+    data, log = sequence
+    s = _walker_test_solver(data)
+    d = s.data
+    assert d is not None
+    for rec in log:
+        load(d, rec)
+        s.solve()
+    made = s._walker.made
+    for rec in log[:50]:  # the replay's first steps walk back from where the first ended
+        load(d, rec)
+        s.solve()
+    paths = set()
+    tracemalloc.start()
+    try:
+        base = tracemalloc.get_traced_memory()[0]
+        for rec in log[50:]:
+            load(d, rec)
+            s.solve()
+            paths.add(s.path)
+        kept = tracemalloc.get_traced_memory()[0] - base
+    finally:
+        tracemalloc.stop()
+    assert s._walker.made == made, "the replay met new sets"
+    assert {PATH_NAMES[p] for p in paths} == {"warm", "continued"}, paths
+    assert kept <= 64, kept
+
+
+@needs_c
+def test_the_compiled_walks_cache_is_bounded_and_keeps_the_answers_exact(sequence) -> None:
+    """With room for 8 sets the walk evicts the oldest again and again (never the one it
+    stands on): at most 8 are kept, and every answer is the numpy walk's to 1e-9."""
+    data, log = sequence
+    small = _walker_test_solver(data, cache_size=8)
+    ref = make_solver("piqp", kernel="numpy")
+    ref.setup(fresh(data))
+    for d in (small.data, ref.data):
+        assert d is not None
+    worst = 0.0
+    for rec in log:
+        load(small.data, rec)  # type: ignore[arg-type]
+        load(ref.data, rec)  # type: ignore[arg-type]
+        assert small.solve() == ref.solve() == SOLVED
+        worst = max(worst, float(np.abs(small.x - ref.x).max()))
+        assert small.cached_sets() <= 8
+    assert small._walker.made > 3 * 8 and worst <= 1e-9, (small._walker.made, worst)
+
+
+@needs_c
+def test_the_walker_rejects_bad_rows_and_arguments_with_an_error(sequence) -> None:
+    data, _ = sequence
+    s = _walker_test_solver(data)
+    w = s._walker
+    n = s.data.n  # type: ignore[union-attr]
+    for rows, what in ((np.array([3, 1]), "sorted"), (np.array([1, 1]), "distinct"),
+                       (np.array([10**6]), "of the stack"), (np.arange(n + 1), "rows for"),
+                       (np.array([1], dtype=np.int32), "intp")):
+        with pytest.raises(ValueError, match=what):
+            w.has(rows)
+    with pytest.raises(KeyError, match="not cached"):
+        w.walk_from(np.array([0, 1]), -1)
+    with pytest.raises(ValueError, match="kinv"):
+        w.insert(np.array([0]), np.eye(n))  # (n + 1, n + 1) expected
+    with pytest.raises(TypeError):
+        w.solve()
+    cls = type(w)
+    args = [s._s, s._b, s._kkt_all, s.data.f, s.x, np.array(s._piv_min),  # type: ignore[union-attr]
+            1024, 10, 1e-8, 1e-9, 1e-9, 1e-13]
+    fresh_w = cls(*args)
+    with pytest.raises(ValueError, match="set_empty"):
+        fresh_w.solve(-1)  # no empty set yet
+    with pytest.raises(ValueError, match="cache_size"):
+        cls(*args[:6], 4, *args[7:])
+    with pytest.raises(ValueError, match="float64"):
+        cls(s._s.astype(np.float32), *args[1:])
+    with pytest.raises(ValueError, match="shapes"):
+        cls(s._s[:-1], *args[1:])
 
 
 @needs_c
 def test_nan_in_the_data_fails_the_certificate_in_both_kernels(sequence) -> None:
     data, log = sequence
-    s = _replayed(data, log[:200], "c")
+    s = _replayed(data, log[:200], "numpy")
     e = s._current
     assert e is not None
-    kn = NumpyKernel(s._s, s._b, s._kkt_all)
+    kc, kn = CKernel(s._s, s._b, s._kkt_all), NumpyKernel(s._s, s._b, s._kkt_all)
     f = s.data.f.copy()
     f[0] = np.nan
-    for kern in (s._k, kn):
+    for kern in (kc, kn):
         x = np.zeros(s.data.n)
         assert not kern.certify(e, f, x, 1e-8, 1e-9)
         assert not np.isnan(x).any()
     bad = e.kinv.copy()
     bad[0, 0] = np.inf
-    for kern in (s._k, kn):
+    for kern in (kc, kn):
         resid, _, _ = kern.check(e.idx, bad.copy(), False, 1e-13)
         assert np.isnan(resid)
 
@@ -146,9 +240,9 @@ def test_nan_in_the_data_fails_the_certificate_in_both_kernels(sequence) -> None
 @needs_c
 def test_the_c_kernel_rejects_wrong_shapes_and_types_with_a_value_error(sequence) -> None:
     data, log = sequence
-    s = _replayed(data, log[:200], "c")
-    e, k = s._current, s._k
-    assert e is not None and isinstance(k, CKernel)
+    s = _replayed(data, log[:200], "numpy")
+    e, k = s._current, CKernel(s._s, s._b, s._kkt_all)
+    assert e is not None
     c = k._c
     f, x = s.data.f, np.zeros(s.data.n)
     good = [e.kinv, e.idx, f, k.b, k.s, e.rhs, e.sol, k.sx, x, k.where, 1e-8, 1e-9]

@@ -13,7 +13,7 @@ import pytest
 from maglev_rt.cli import main
 from maglev_rt.config import Config, ConfigError, load_config, parse_config, with_overrides
 from maglev_rt.control.plant import PlantParams, prediction_model
-from maglev_rt.control.qp import make_solver
+from maglev_rt.control.qp import WarmStartSolver, make_solver
 from maglev_rt.control.scheduled import ScheduledMpc, schedule_points
 from maglev_rt.runtime.session import build_session, mpc_settings
 
@@ -53,12 +53,15 @@ def test_switching_carries_integral_state_plan_and_warm_start() -> None:
     old = b.current
     assert b.active == 8 and old.z != 0.0
     z, plan, pos = old.z, old.plan_v.copy(), old._plan_pos
-    active_set = old.solver._current.idx.copy()  # type: ignore[union-attr]
+    assert isinstance(old.solver, WarmStartSolver)
+    active_set = old.solver.active_rows()
+    assert active_set.size
     b._switch(12)
     new = b.current
     assert new is b.members[12] and b.solver is new.solver and b.model is new.model
     assert new.z == z and np.array_equal(new.plan_v, plan) and new._plan_pos == pos
-    assert np.array_equal(new.solver._current.idx, active_set)  # type: ignore[union-attr]
+    assert isinstance(new.solver, WarmStartSolver)
+    assert np.array_equal(new.solver.active_rows(), active_set)
     # the reference decides: a step to 1.0 V switches on the next step, once
     b2 = bank()
     for r in (0.0, 0.0, 1.0, 1.0, 1.0):

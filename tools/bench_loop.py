@@ -30,6 +30,7 @@ from numpy.typing import NDArray
 from maglev_rt.config import Config, with_overrides
 from maglev_rt.control import qp as qp_module
 from maglev_rt.control import qp_kernel as qp_kernel_module
+from maglev_rt.control.qp import WarmStartSolver
 from maglev_rt.runtime.rt import apply_realtime, release_realtime
 from maglev_rt.runtime.session import Session, build_session
 from maglev_rt.runtime.stats import percentiles
@@ -362,16 +363,18 @@ def alloc_per_cycle(warmup_cycles: int, cycles: int) -> dict[str, Any]:
         loop.cycle(deadline)
         deadline += period
 
-    cache = getattr(s.controller.solver, "_cache", None)  # the warm start's factor cache
+    def sets() -> int:  # the warm start's cached sets (of the bound solver: a bank's changes)
+        solver = s.controller.solver
+        return solver.cached_sets() if isinstance(solver, WarmStartSolver) else 0
+
     # how many sets the cache had met after 1/8, 1/4, 1/2 and all of the warm-up
     marks = {warmup_cycles * q // 8 for q in (1, 2, 4, 8)}
     met: list[list[int]] = []
     for i in range(1, warmup_cycles + 1):
         one()
         if i in marks:
-            met.append([i, len(cache) if cache is not None else 0])
-    cache = getattr(s.controller.solver, "_cache", None)  # a bank's member may have changed
-    sets_before = len(cache) if cache is not None else 0
+            met.append([i, sets()])
+    sets_before = sets()
     # before the trace starts: they are the measurement's, not the loop's
     peaks = np.empty(cycles)
     mid = np.zeros(2, dtype=np.int64)  # traced total and cache sets after the first half
@@ -383,7 +386,7 @@ def alloc_per_cycle(warmup_cycles: int, cycles: int) -> dict[str, Any]:
         for i in range(cycles):
             if i == half:
                 mid[0] = tracemalloc.get_traced_memory()[0]
-                mid[1] = len(cache) if cache is not None else 0
+                mid[1] = sets()
             cur = tracemalloc.get_traced_memory()[0]
             tracemalloc.reset_peak()  # after reading cur: the reading allocates nothing more
             one()
@@ -400,7 +403,7 @@ def alloc_per_cycle(warmup_cycles: int, cycles: int) -> dict[str, Any]:
     in_qp = [tracemalloc.Filter(True, str(m.__file__)) for m in (qp_module, qp_kernel_module)]
     cache_net = sum(d.size_diff for d in after.filter_traces(in_qp).compare_to(
         before.filter_traces(in_qp), "filename"))
-    sets_after = len(cache) if cache is not None else 0
+    sets_after = sets()
     per_set = cache_net / (sets_after - sets_before) if sets_after > sets_before else 0.0
     cache_size = getattr(s.controller.solver, "cache_size", 0)
     by_part = _alloc_by_component(s, one, cycles)

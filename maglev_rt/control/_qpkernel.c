@@ -12,6 +12,8 @@
  *   check(kkt_all, rows, kinv, refine, exact_resid, hs, abs_hs, work) -> float
  *   with_row(idx, j, out) -> int
  *
+ * and the type Walker: the whole walk of one solve and its factor cache (below).
+ *
  * Arguments must not overlap (the outputs are written while the inputs are read). Sizes
  * are bounded (MAX_DIM) so that no product of them overflows.
  *
@@ -20,9 +22,11 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
+#include <stdint.h>
 #include <string.h>
+#include <time.h>
 
-#define ABI 1
+#define ABI 2
 #define MAX_DIM ((Py_ssize_t)1 << 20) /* rows, variables: products stay far below 2^63 */
 
 typedef struct {
@@ -141,6 +145,125 @@ static Py_ssize_t argext(const double *v, Py_ssize_t len, int want_max) {
     return best;
 }
 
+/* The certificate of one active set (k rows ``idx``, KKT inverse ``kinv`` (m, m)):
+   sol = kinv [-f; b_W], sx = S x - b, where = (argmax sx, argmin lam or -1); true iff
+   S x <= b + primal_tol and lam >= -dual_tol (NaN fails). */
+static int core_certify(Py_ssize_t n, Py_ssize_t k, const double *kinv, const Py_ssize_t *idx,
+                        const double *f, const double *bb, const double *s, Py_ssize_t nb,
+                        double *rhs, double *sol, double *sx, Py_ssize_t *where,
+                        double primal_tol, double dual_tol) {
+    Py_ssize_t m = n + k;
+    for (Py_ssize_t i = 0; i < n; i++) rhs[i] = -f[i];
+    for (Py_ssize_t i = 0; i < k; i++) rhs[n + i] = bb[idx[i]];
+    matvec(kinv, m, m, m, rhs, sol);
+    for (Py_ssize_t r = 0; r < nb; r++) {
+        const double *sr = s + r * n;
+        double acc = 0.0;
+        for (Py_ssize_t c = 0; c < n; c++) acc += sr[c] * sol[c];
+        sx[r] = acc - bb[r];
+    }
+    Py_ssize_t jmax = argext(sx, nb, 1);
+    Py_ssize_t p = k ? argext(sol + n, k, 0) : -1;
+    where[0] = jmax;
+    where[1] = p;
+    return sx[jmax] <= primal_tol && (k == 0 || sol[n + p] >= -dual_tol);
+}
+
+/* Border kinv (m = n + k) with the row s_j going to position at: w = kinv [s_j; 0],
+   u = w[n:]; true (and out (m+1, m+1) written) unless s_j depends on the rows. */
+static int core_border(const double *kinv, Py_ssize_t n, Py_ssize_t k, const double *sj,
+                       Py_ssize_t at, double piv_min, double *out, double *u, double *w) {
+    Py_ssize_t m = n + k, m1 = m + 1;
+    matvec(kinv, m, m, n, sj, w);
+    double piv = 0.0;
+    for (Py_ssize_t c = 0; c < n; c++) piv += sj[c] * w[c];
+    for (Py_ssize_t i = 0; i < k; i++) u[i] = w[n + i];
+    if (k >= n || !(piv > piv_min)) return 0;
+    /* [kinv - w w'/piv, w/piv; w'/piv, -1/piv] with the new index moved to q = n + at:
+       old index i goes to i + (i >= q) */
+    Py_ssize_t q = n + at;
+    for (Py_ssize_t i = 0; i < m; i++) {
+        double wp = w[i] / piv;
+        double *oi = out + (i + (i >= q)) * m1;
+        const double *ki = kinv + i * m;
+        for (Py_ssize_t j = 0; j < m; j++) oi[j + (j >= q)] = ki[j] - wp * w[j];
+        oi[q] = wp;
+    }
+    double *oq = out + q * m1;
+    for (Py_ssize_t j = 0; j < m; j++) oq[j + (j >= q)] = w[j] / piv;
+    oq[q] = -1.0 / piv;
+    return 1;
+}
+
+/* kinv (m, m) without the row position p (KKT index n + p), into out (m-1, m-1). */
+static void core_downdate(const double *kinv, Py_ssize_t m, Py_ssize_t n, Py_ssize_t p,
+                          double *out) {
+    Py_ssize_t q = n + p;
+    double d = kinv[q * m + q];
+    for (Py_ssize_t i = 0, oi = 0; i < m; i++) {
+        if (i == q) continue;
+        double c = kinv[i * m + q] / d;
+        double *orow = out + oi * (m - 1);
+        for (Py_ssize_t j = 0, oj = 0; j < m; j++) {
+            if (j == q) continue;
+            orow[oj++] = kinv[i * m + j] - c * kinv[q * m + j];
+        }
+        oi++;
+    }
+}
+
+/* The KKT matrix of the rows (k of them) from kkt_all (tot, tot) into kkt (m, m). */
+static void kkt_of(const double *kall, Py_ssize_t tot, const Py_ssize_t *rows, Py_ssize_t n,
+                   Py_ssize_t k, double *kkt) {
+    Py_ssize_t m = n + k;
+    for (Py_ssize_t i = 0; i < m; i++) {
+        Py_ssize_t si = i < n ? i : n + rows[i - n];
+        for (Py_ssize_t j = 0; j < m; j++) {
+            Py_ssize_t sj = j < n ? j : n + rows[j - n];
+            kkt[i * m + j] = kall[si * tot + sj];
+        }
+    }
+}
+
+/* ||K kinv - I||_inf of the rows' KKT matrix K, kinv refined in place by one Newton-Schulz
+   step first when refine (or when the residual is above exact); NaN if kinv is not
+   finite. work: 3 m^2 doubles, its first m^2 left holding K. */
+static double core_check(const double *kall, Py_ssize_t tot, const Py_ssize_t *rows,
+                         Py_ssize_t n, Py_ssize_t k, double *kinv, int refine, double exact,
+                         double *work) {
+    Py_ssize_t m = n + k;
+    double *kkt = work, *err = work + m * m, *tmp = work + 2 * m * m;
+    kkt_of(kall, tot, rows, n, k, kkt);
+    for (Py_ssize_t i = 0; i < m * m; i++)
+        if (!isfinite(kinv[i])) return NAN;
+    double resid = 0.0;
+    matmul(kkt, kinv, err, m);
+    for (Py_ssize_t i = 0; i < m; i++) err[i * m + i] -= 1.0;
+    if (!refine) {
+        resid = rownorm(err, m);
+        refine = !(resid <= exact);
+    }
+    if (refine) { /* one Newton-Schulz step: kinv -= kinv E */
+        matmul(kinv, err, tmp, m);
+        for (Py_ssize_t i = 0; i < m * m; i++) kinv[i] -= tmp[i];
+        matmul(kkt, kinv, err, m);
+        for (Py_ssize_t i = 0; i < m; i++) err[i * m + i] -= 1.0;
+        resid = rownorm(err, m);
+    }
+    return resid;
+}
+
+/* Insert j into the sorted rows idx (k) into out (k + 1); the position it went to. */
+static Py_ssize_t core_with_row(const Py_ssize_t *idx, Py_ssize_t k, Py_ssize_t j,
+                                Py_ssize_t *out) {
+    Py_ssize_t at = 0;
+    while (at < k && idx[at] < j) at++; /* numpy's searchsorted, side "left" */
+    memcpy(out, idx, (size_t)at * sizeof(Py_ssize_t));
+    out[at] = j;
+    memcpy(out + at + 1, idx + at, (size_t)(k - at) * sizeof(Py_ssize_t));
+    return at;
+}
+
 static PyObject *certify(PyObject *self, PyObject *const *a, Py_ssize_t na) {
     (void)self;
     if (nargs(na, 12, "certify") < 0) return NULL;
@@ -173,20 +296,8 @@ static PyObject *certify(PyObject *self, PyObject *const *a, Py_ssize_t na) {
             goto done;
         }
     }
-    for (Py_ssize_t i = 0; i < n; i++) rhs[i] = -f[i];
-    for (Py_ssize_t i = 0; i < k; i++) rhs[n + i] = bb[idx[i]];
-    matvec(kinv, m, m, m, rhs, sol);
-    for (Py_ssize_t r = 0; r < nb; r++) {
-        const double *sr = s + r * n;
-        double acc = 0.0;
-        for (Py_ssize_t c = 0; c < n; c++) acc += sr[c] * sol[c];
-        sx[r] = acc - bb[r];
-    }
-    Py_ssize_t jmax = argext(sx, nb, 1);
-    Py_ssize_t p = k ? argext(sol + n, k, 0) : -1;
-    where[0] = jmax;
-    where[1] = p;
-    int ok = sx[jmax] <= primal_tol && (k == 0 || sol[n + p] >= -dual_tol);
+    int ok = core_certify(n, k, kinv, idx, f, bb, s, nb, rhs, sol, sx, where, primal_tol,
+                          dual_tol);
     if (ok) memcpy(x, sol, (size_t)n * sizeof(double));
     res = PyBool_FromLong(ok);
 done:
@@ -248,28 +359,7 @@ static PyObject *border(PyObject *self, PyObject *const *a, Py_ssize_t na) {
         PyErr_Format(PyExc_ValueError, "at: %zd outside 0..%zd", at, k);
         goto done;
     }
-    matvec(kinv, m, m, n, sj, w);
-    double piv = 0.0;
-    for (Py_ssize_t c = 0; c < n; c++) piv += sj[c] * w[c];
-    for (Py_ssize_t i = 0; i < k; i++) u[i] = w[n + i];
-    if (k >= n || !(piv > piv_min)) {
-        res = Py_NewRef(Py_False);
-        goto done;
-    }
-    /* [kinv - w w'/piv, w/piv; w'/piv, -1/piv] with the new index moved to q = n + at:
-       old index i goes to i + (i >= q) */
-    Py_ssize_t q = n + at;
-    for (Py_ssize_t i = 0; i < m; i++) {
-        double wp = w[i] / piv;
-        double *oi = out + (i + (i >= q)) * m1;
-        const double *ki = kinv + i * m;
-        for (Py_ssize_t j = 0; j < m; j++) oi[j + (j >= q)] = ki[j] - wp * w[j];
-        oi[q] = wp;
-    }
-    double *oq = out + q * m1;
-    for (Py_ssize_t j = 0; j < m; j++) oq[j + (j >= q)] = w[j] / piv;
-    oq[q] = -1.0 / piv;
-    res = Py_NewRef(Py_True);
+    res = Py_NewRef(core_border(kinv, n, k, sj, at, piv_min, out, u, w) ? Py_True : Py_False);
 done:
     release(&b);
     return res;
@@ -291,18 +381,7 @@ static PyObject *downdate(PyObject *self, PyObject *const *a, Py_ssize_t na) {
         goto done;
     }
     if (!(out = take(&b, a[3], 1, 0, (m - 1) * (m - 1), "out"))) goto done;
-    Py_ssize_t q = n + p;
-    double d = kinv[q * m + q];
-    for (Py_ssize_t i = 0, oi = 0; i < m; i++) {
-        if (i == q) continue;
-        double c = kinv[i * m + q] / d;
-        double *orow = out + oi * (m - 1);
-        for (Py_ssize_t j = 0, oj = 0; j < m; j++) {
-            if (j == q) continue;
-            orow[oj++] = kinv[i * m + j] - c * kinv[q * m + j];
-        }
-        oi++;
-    }
+    core_downdate(kinv, m, n, p, out);
     res = Py_NewRef(Py_None);
 done:
     release(&b);
@@ -347,36 +426,9 @@ static PyObject *check(PyObject *self, PyObject *const *a, Py_ssize_t na) {
             goto done;
         }
     }
-    double *kkt = work, *err = work + m * m, *tmp = work + 2 * m * m;
-    for (Py_ssize_t i = 0; i < m; i++) {
-        Py_ssize_t si = i < n ? i : n + rows[i - n];
-        for (Py_ssize_t j = 0; j < m; j++) {
-            Py_ssize_t sj = j < n ? j : n + rows[j - n];
-            kkt[i * m + j] = kall[si * tot + sj];
-        }
-    }
-    memcpy(hs, kkt, (size_t)(n * m) * sizeof(double));
+    double resid = core_check(kall, tot, rows, n, k, kinv, refine, exact, work);
+    memcpy(hs, work, (size_t)(n * m) * sizeof(double)); /* K's first n rows */
     for (Py_ssize_t i = 0; i < n * m; i++) ahs[i] = fabs(hs[i]);
-    double resid = 0.0;
-    for (Py_ssize_t i = 0; i < m * m; i++) {
-        if (!isfinite(kinv[i])) {
-            res = PyFloat_FromDouble(NAN);
-            goto done;
-        }
-    }
-    matmul(kkt, kinv, err, m);
-    for (Py_ssize_t i = 0; i < m; i++) err[i * m + i] -= 1.0;
-    if (!refine) {
-        resid = rownorm(err, m);
-        refine = !(resid <= exact);
-    }
-    if (refine) { /* one Newton-Schulz step: kinv -= kinv E */
-        matmul(kinv, err, tmp, m);
-        for (Py_ssize_t i = 0; i < m * m; i++) kinv[i] -= tmp[i];
-        matmul(kkt, kinv, err, m);
-        for (Py_ssize_t i = 0; i < m; i++) err[i * m + i] -= 1.0;
-        resid = rownorm(err, m);
-    }
     res = PyFloat_FromDouble(resid);
 done:
     release(&b);
@@ -394,16 +446,558 @@ static PyObject *with_row(PyObject *self, PyObject *const *a, Py_ssize_t na) {
     if (!(idx = take(&b, a[0], 0, 1, -1, "idx"))) goto done;
     Py_ssize_t k = items(&b);
     if (!(out = take(&b, a[2], 1, 1, k + 1, "out"))) goto done;
-    Py_ssize_t at = 0;
-    while (at < k && idx[at] < j) at++; /* numpy's searchsorted, side "left" */
-    memcpy(out, idx, (size_t)at * sizeof(Py_ssize_t));
-    out[at] = j;
-    memcpy(out + at + 1, idx + at, (size_t)(k - at) * sizeof(Py_ssize_t));
+    Py_ssize_t at = core_with_row(idx, k, j, out);
     res = PyLong_FromSsize_t(at);
 done:
     release(&b);
     return res;
 }
+
+/* ------------------------------------------------------------------------------------
+ * Walker: the warm start's whole walk in C (WarmStartSolver with kernel "c").
+ *
+ * It holds the stack S, its bounds b (refreshed in place by the solver), kkt_all, the
+ * solver's f and x (all held for the walker's life), and a cache of active sets: each
+ * set's sorted rows, its KKT inverse, the solution of its last certificate, and whether
+ * its measured KKT residual passed (a set that failed is cached as bad, as the numpy walk
+ * caches None). Sets are found by their rows (a hash of them); at most ``cache_size`` are
+ * kept, the oldest evicted first, never the current set, the empty set, or a set the walk
+ * is standing on. Each slot's memory is taken once, the first time it is filled (sized for
+ * the largest set, 2n), and reused after an eviction: a walk over sets already met
+ * allocates nothing.
+ *
+ * The walk is WarmStartSolver._continue / _added / _dropped of the numpy walk, step for
+ * step (the same choices, the same arithmetic as the primitives above); where it differs:
+ * the numpy walk also remembers each set's neighbours, so after an eviction it may reach
+ * a set through a kept link where this one makes it again.
+ * ------------------------------------------------------------------------------------ */
+
+enum { W_WARM = 0, W_CONTINUED = 1, W_FAILED = 2, W_TIME = 3 };
+#define NO_SLOT ((Py_ssize_t)-1)
+
+typedef struct {
+    Py_ssize_t k;    /* rows; -1: the slot is free */
+    int bad;         /* its KKT residual failed: no factors */
+    Py_ssize_t next; /* the next slot in its hash bucket */
+    Py_ssize_t *idx; /* (n): the sorted rows */
+    double *kinv;    /* (m, m), m = n + k, row-major */
+    double *sol;     /* (m): the last certificate's [x; lam] */
+    void *mem;
+} slot_t;
+
+typedef struct {
+    PyObject_HEAD
+    Py_ssize_t n, nb, tot, mmax, size, cap, used, head, nbuckets, cur, empty;
+    Py_ssize_t iterations, made;
+    double primal_tol, dual_tol, kkt_rtol, exact;
+    Py_buffer held[5];
+    int nheld;
+    double *s, *b, *kall, *f, *x;
+    double *piv_min, *rhs, *sx, *w, *u, *scratch, *scratch2, *work;
+    Py_ssize_t *rows, *rows2, *buckets;
+    Py_ssize_t where[2];
+    slot_t *slots;
+} Walker;
+
+static uint64_t rows_hash(const Py_ssize_t *rows, Py_ssize_t k) {
+    uint64_t h = 1469598103934665603ULL ^ (uint64_t)k;
+    for (Py_ssize_t i = 0; i < k; i++) {
+        h ^= (uint64_t)rows[i];
+        h *= 1099511628211ULL;
+    }
+    return h ^ (h >> 29);
+}
+
+static Py_ssize_t w_lookup(Walker *w, const Py_ssize_t *rows, Py_ssize_t k) {
+    Py_ssize_t i = w->buckets[rows_hash(rows, k) & (uint64_t)(w->nbuckets - 1)];
+    for (; i != NO_SLOT; i = w->slots[i].next) {
+        slot_t *e = &w->slots[i];
+        if (e->k == k && memcmp(e->idx, rows, (size_t)k * sizeof(Py_ssize_t)) == 0) return i;
+    }
+    return NO_SLOT;
+}
+
+static void w_unlink(Walker *w, Py_ssize_t i) {
+    slot_t *e = &w->slots[i];
+    Py_ssize_t *at = &w->buckets[rows_hash(e->idx, e->k) & (uint64_t)(w->nbuckets - 1)];
+    while (*at != i) at = &w->slots[*at].next;
+    *at = e->next;
+    e->k = -1;
+}
+
+/* A slot to fill: a fresh one while there are, else the oldest not pinned (evicted).
+   NO_SLOT when none can be had (memory, or every slot pinned). */
+static Py_ssize_t w_slot(Walker *w, Py_ssize_t pin1, Py_ssize_t pin2) {
+    Py_ssize_t i;
+    if (w->used < w->size) {
+        i = w->used;
+        slot_t *e = &w->slots[i];
+        size_t n = (size_t)w->n, mm = (size_t)w->mmax;
+        e->mem = PyMem_RawMalloc(n * sizeof(Py_ssize_t) + (mm * mm + mm) * sizeof(double));
+        if (e->mem == NULL) return NO_SLOT;
+        e->kinv = (double *)e->mem;
+        e->sol = e->kinv + mm * mm;
+        e->idx = (Py_ssize_t *)(e->sol + mm);
+        w->used++;
+        return i;
+    }
+    for (Py_ssize_t tries = 0; tries < w->size; tries++) {
+        i = w->head;
+        w->head = (w->head + 1) % w->size;
+        if (i != w->cur && i != w->empty && i != pin1 && i != pin2) {
+            w_unlink(w, i);
+            return i;
+        }
+    }
+    return NO_SLOT;
+}
+
+/* Cache the rows with the KKT inverse kinv (or as bad when kinv is NULL or its measured
+   residual fails), checked (refined when refine) on the way in; the slot, or NO_SLOT. */
+static Py_ssize_t w_store(Walker *w, const Py_ssize_t *rows, Py_ssize_t k, double *kinv,
+                          int refine, Py_ssize_t pin1, Py_ssize_t pin2) {
+    Py_ssize_t m = w->n + k;
+    int bad = kinv == NULL;
+    if (!bad) {
+        double r = core_check(w->kall, w->tot, rows, w->n, k, kinv, refine, w->exact, w->work);
+        bad = !(r <= w->kkt_rtol); /* also NaN */
+    }
+    Py_ssize_t i = w_slot(w, pin1, pin2);
+    if (i == NO_SLOT) return NO_SLOT;
+    slot_t *e = &w->slots[i];
+    e->k = k;
+    e->bad = bad;
+    memcpy(e->idx, rows, (size_t)k * sizeof(Py_ssize_t));
+    if (!bad) memcpy(e->kinv, kinv, (size_t)(m * m) * sizeof(double));
+    memset(e->sol, 0, (size_t)m * sizeof(double));
+    Py_ssize_t *head = &w->buckets[rows_hash(rows, k) & (uint64_t)(w->nbuckets - 1)];
+    e->next = *head;
+    *head = i;
+    w->made++;
+    return i;
+}
+
+/* The set's certificate on the current f, b (sol kept in the slot, x written iff true). */
+static int w_certify(Walker *w, Py_ssize_t i) {
+    slot_t *e = &w->slots[i];
+    int ok = core_certify(w->n, e->k, e->kinv, e->idx, w->f, w->b, w->s, w->nb, w->rhs,
+                          e->sol, w->sx, w->where, w->primal_tol, w->dual_tol);
+    if (ok) memcpy(w->x, e->sol, (size_t)w->n * sizeof(double));
+    return ok;
+}
+
+/* Componentwise stationarity of the set's last certificate (NumpyKernel.stationary). */
+static int w_stationary(Walker *w, Py_ssize_t i) {
+    slot_t *e = &w->slots[i];
+    Py_ssize_t n = w->n, m = n + e->k;
+    for (Py_ssize_t r = 0; r < n; r++) {
+        const double *kr = w->kall + r * w->tot;
+        double acc = 0.0, t = 0.0;
+        for (Py_ssize_t j = 0; j < m; j++) {
+            double hs = kr[j < n ? j : n + e->idx[j - n]];
+            acc += hs * e->sol[j];
+            t += fabs(hs) * fabs(e->sol[j]);
+        }
+        acc = fabs(acc + w->f[r]);
+        t = (t + fabs(w->f[r]) + 1.0) * w->kkt_rtol;
+        if (!(acc - t <= 0.0)) return 0;
+    }
+    return 1;
+}
+
+/* W - {W[p]} (WarmStartSolver._dropped). */
+static Py_ssize_t w_dropped(Walker *w, Py_ssize_t i, Py_ssize_t p) {
+    slot_t *e = &w->slots[i];
+    Py_ssize_t k = e->k;
+    for (Py_ssize_t q = 0, o = 0; q < k; q++)
+        if (q != p) w->rows[o++] = e->idx[q];
+    Py_ssize_t found = w_lookup(w, w->rows, k - 1);
+    if (found != NO_SLOT) return found;
+    core_downdate(e->kinv, w->n + k, w->n, p, w->scratch);
+    return w_store(w, w->rows, k - 1, w->scratch, 0, i, NO_SLOT);
+}
+
+/* W + {j} (WarmStartSolver._added): border; if j depends on W, the dual step's swap. */
+static Py_ssize_t w_added(Walker *w, Py_ssize_t i, Py_ssize_t j) {
+    Py_ssize_t n = w->n;
+    for (;;) {
+        slot_t *e = &w->slots[i];
+        Py_ssize_t k = e->k;
+        Py_ssize_t at = core_with_row(e->idx, k, j, w->rows);
+        Py_ssize_t found = w_lookup(w, w->rows, k + 1);
+        if (found != NO_SLOT) return found;
+        if (core_border(e->kinv, n, k, w->s + j * n, at, w->piv_min[j], w->scratch, w->u, w->w))
+            return w_store(w, w->rows, k + 1, w->scratch, 0, i, NO_SLOT);
+        double big = 0.0;
+        for (Py_ssize_t q = 0; q < k; q++)
+            if (fabs(w->u[q]) > big || isnan(fabs(w->u[q]))) big = fabs(w->u[q]);
+        double tol = 1e-12 * (big > 1.0 ? big : 1.0); /* max(1, nan) is 1, as in Python */
+        Py_ssize_t p = -1;
+        double best = 0.0;
+        for (Py_ssize_t q = 0; q < k; q++) {
+            if (!(w->u[q] > tol)) continue;
+            double lam = e->sol[n + q];
+            double ratio = (lam > 0.0 ? lam : 0.0) / w->u[q];
+            if (isnan(lam)) ratio = lam; /* np.maximum propagates NaN; argmin takes it */
+            if (p < 0 || ratio < best || (isnan(ratio) && !isnan(best))) {
+                p = q;
+                best = ratio;
+            }
+            if (isnan(best)) break;
+        }
+        if (p < 0) return NO_SLOT;
+        for (Py_ssize_t q = 0, o = 0; q < k; q++)
+            if (q != p) w->rows2[o++] = e->idx[q];
+        Py_ssize_t smaller = w_lookup(w, w->rows2, k - 1);
+        if (smaller == NO_SLOT) {
+            core_downdate(e->kinv, n + k, n, p, w->scratch2);
+            at = core_with_row(w->rows2, k - 1, j, w->rows);
+            found = w_lookup(w, w->rows, k);
+            if (found != NO_SLOT) return found;
+            if (core_border(w->scratch2, n, k - 1, w->s + j * n, at, w->piv_min[j], w->scratch,
+                            w->u, w->w))
+                return w_store(w, w->rows, k, w->scratch, 0, i, NO_SLOT);
+            smaller = w_store(w, w->rows2, k - 1, w->scratch2, 0, i, NO_SLOT);
+        }
+        if (smaller == NO_SLOT || w->slots[smaller].bad || w->slots[smaller].k >= k)
+            return NO_SLOT;
+        i = smaller;
+    }
+}
+
+static int64_t now_ns(void) {
+    struct timespec t;
+    clock_gettime(CLOCK_MONOTONIC, &t); /* time.perf_counter_ns's clock on Linux */
+    return (int64_t)t.tv_sec * 1000000000LL + t.tv_nsec;
+}
+
+/* WarmStartSolver._continue: active-set changes from slot i until the certificate holds. */
+static int w_walk(Walker *w, Py_ssize_t i, int tried, int64_t deadline) {
+    w->iterations = 0;
+    while (i != NO_SLOT && !w->slots[i].bad) {
+        if (!tried && w_certify(w, i)) {
+            if (!w_stationary(w, i)) return W_FAILED;
+            w->cur = i;
+            return W_CONTINUED;
+        }
+        tried = 0;
+        if (w->iterations >= w->cap) return W_FAILED;
+        if (deadline >= 0 && now_ns() > deadline) {
+            w->cur = i; /* the next step continues from here */
+            return W_TIME;
+        }
+        w->iterations++;
+        Py_ssize_t p = w->where[1];
+        slot_t *e = &w->slots[i];
+        if (p >= 0 && e->sol[w->n + p] < -w->dual_tol)
+            i = w_dropped(w, i, p);
+        else
+            i = w_added(w, i, w->where[0]);
+    }
+    return W_FAILED;
+}
+
+static int64_t deadline_arg(PyObject *o, int *err) {
+    long long v = PyLong_AsLongLong(o);
+    *err = v == -1 && PyErr_Occurred();
+    return (int64_t)v;
+}
+
+/* rows: a sorted intp array of distinct rows of the stack, at most n; its data in out. */
+static Py_ssize_t rows_arg(Walker *w, PyObject *o, Py_ssize_t *out) {
+    bufs_t b = {.held = 0};
+    Py_ssize_t *r = take(&b, o, 0, 1, -1, "rows");
+    Py_ssize_t k = r ? items(&b) : -1;
+    if (r && k > w->n) {
+        PyErr_Format(PyExc_ValueError, "rows: %zd rows for %zd variables", k, w->n);
+        k = -1;
+    }
+    for (Py_ssize_t q = 0; k >= 0 && q < k; q++) {
+        if (r[q] < 0 || r[q] >= w->nb || (q && r[q] <= r[q - 1])) {
+            PyErr_SetString(PyExc_ValueError, "rows: must be sorted, distinct rows of the stack");
+            k = -1;
+        }
+    }
+    if (k > 0) memcpy(out, r, (size_t)k * sizeof(Py_ssize_t));
+    release(&b);
+    return k;
+}
+
+static int ready(Walker *w) {
+    if (w->cur != NO_SLOT) return 1;
+    PyErr_SetString(PyExc_ValueError, "Walker: insert the empty set and call set_empty first");
+    return 0;
+}
+
+static PyObject *walker_solve(Walker *w, PyObject *const *a, Py_ssize_t na) {
+    if (!ready(w) || nargs(na, 1, "solve") < 0) return NULL;
+    int err;
+    int64_t deadline = deadline_arg(a[0], &err);
+    if (err) return NULL;
+    if (w_certify(w, w->cur)) {
+        w->iterations = 0;
+        return PyLong_FromLong(W_WARM);
+    }
+    return PyLong_FromLong(w_walk(w, w->cur, 1, deadline));
+}
+
+static PyObject *walker_walk_from(Walker *w, PyObject *const *a, Py_ssize_t na) {
+    if (!ready(w) || nargs(na, 2, "walk_from") < 0) return NULL;
+    int err;
+    int64_t deadline = deadline_arg(a[1], &err);
+    if (err) return NULL;
+    Py_ssize_t k = rows_arg(w, a[0], w->rows2);
+    if (k < 0) return NULL;
+    Py_ssize_t i = w_lookup(w, w->rows2, k);
+    if (i == NO_SLOT) {
+        PyErr_SetString(PyExc_KeyError, "walk_from: the rows are not cached (insert them)");
+        return NULL;
+    }
+    return PyLong_FromLong(w_walk(w, i, 0, deadline));
+}
+
+static PyObject *walker_warm(Walker *w, PyObject *unused) {
+    (void)unused;
+    if (!ready(w)) return NULL;
+    w_certify(w, w->cur);
+    Py_RETURN_NONE;
+}
+
+static PyObject *walker_has(Walker *w, PyObject *o) {
+    Py_ssize_t k = rows_arg(w, o, w->rows2);
+    if (k < 0) return NULL;
+    return PyBool_FromLong(w_lookup(w, w->rows2, k) != NO_SLOT);
+}
+
+static PyObject *walker_insert(Walker *w, PyObject *const *a, Py_ssize_t na) {
+    if (nargs(na, 2, "insert") < 0) return NULL;
+    Py_ssize_t k = rows_arg(w, a[0], w->rows2);
+    if (k < 0) return NULL;
+    Py_ssize_t i = w_lookup(w, w->rows2, k);
+    if (i != NO_SLOT) return PyBool_FromLong(!w->slots[i].bad);
+    double *kinv = NULL;
+    if (a[1] != Py_None) {
+        bufs_t b = {.held = 0};
+        Py_ssize_t m = w->n + k;
+        double *src = take(&b, a[1], 0, 0, m * m, "kinv");
+        if (src) memcpy(w->scratch, src, (size_t)(m * m) * sizeof(double));
+        release(&b);
+        if (!src) return NULL;
+        kinv = w->scratch;
+    }
+    i = w_store(w, w->rows2, k, kinv, 1, NO_SLOT, NO_SLOT);
+    if (i == NO_SLOT) return PyErr_NoMemory();
+    return PyBool_FromLong(!w->slots[i].bad);
+}
+
+static PyObject *walker_set_current(Walker *w, PyObject *o) {
+    Py_ssize_t k = rows_arg(w, o, w->rows2);
+    if (k < 0) return NULL;
+    Py_ssize_t i = w_lookup(w, w->rows2, k);
+    if (i == NO_SLOT || w->slots[i].bad) Py_RETURN_FALSE;
+    w->cur = i;
+    Py_RETURN_TRUE;
+}
+
+static PyObject *walker_factors(Walker *w, PyObject *const *a, Py_ssize_t na) {
+    if (nargs(na, 2, "factors") < 0) return NULL;
+    Py_ssize_t k = rows_arg(w, a[0], w->rows2);
+    if (k < 0) return NULL;
+    Py_ssize_t i = w_lookup(w, w->rows2, k), m = w->n + k;
+    if (i == NO_SLOT || w->slots[i].bad) Py_RETURN_FALSE;
+    bufs_t b = {.held = 0};
+    double *out = take(&b, a[1], 1, 0, m * m, "out");
+    if (out) memcpy(out, w->slots[i].kinv, (size_t)(m * m) * sizeof(double));
+    release(&b);
+    if (!out) return NULL;
+    Py_RETURN_TRUE;
+}
+
+static PyObject *walker_reset(Walker *w, PyObject *unused) {
+    (void)unused;
+    if (!ready(w)) return NULL;
+    w->cur = w->empty;
+    Py_RETURN_NONE;
+}
+
+static PyObject *walker_current_rows(Walker *w, PyObject *o) {
+    if (!ready(w)) return NULL;
+    bufs_t b = {.held = 0};
+    Py_ssize_t *out = take(&b, o, 1, 1, w->n, "out");
+    Py_ssize_t k = w->slots[w->cur].k;
+    if (out) memcpy(out, w->slots[w->cur].idx, (size_t)k * sizeof(Py_ssize_t));
+    release(&b);
+    return out ? PyLong_FromSsize_t(k) : NULL;
+}
+
+static void walker_dealloc(Walker *w) {
+    if (w->slots)
+        for (Py_ssize_t i = 0; i < w->used; i++) PyMem_RawFree(w->slots[i].mem);
+    PyMem_RawFree(w->slots);
+    PyMem_RawFree(w->buckets);
+    PyMem_RawFree(w->piv_min);
+    for (int i = 0; i < w->nheld; i++) PyBuffer_Release(&w->held[i]);
+    Py_TYPE(w)->tp_free((PyObject *)w);
+}
+
+/* Walker(s, b, kkt_all, f, x, piv_min, cache_size, max_changes,
+          primal_tol, dual_tol, kkt_rtol, exact_resid) */
+static PyObject *walker_new(PyTypeObject *type, PyObject *args, PyObject *kw) {
+    PyObject *o[6];
+    Py_ssize_t size, cap;
+    double pt, dt, kr, ex;
+    if (kw && PyDict_GET_SIZE(kw)) {
+        PyErr_SetString(PyExc_TypeError, "Walker takes positional arguments only");
+        return NULL;
+    }
+    if (!PyArg_ParseTuple(args, "OOOOOOnndddd", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5],
+                          &size, &cap, &pt, &dt, &kr, &ex))
+        return NULL;
+    Walker *w = (Walker *)type->tp_alloc(type, 0);
+    if (w == NULL) return NULL;
+    w->slots = NULL;
+    const char *names[5] = {"s", "b", "kkt_all", "f", "x"};
+    double **ptr[5] = {&w->s, &w->b, &w->kall, &w->f, &w->x};
+    for (int i = 0; i < 5; i++) {
+        Py_buffer *v = &w->held[i];
+        int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (i == 4 ? PyBUF_WRITABLE : 0);
+        if (PyObject_GetBuffer(o[i], v, flags) < 0) goto fail;
+        w->nheld++;
+        if (v->itemsize != (Py_ssize_t)sizeof(double) || !v->format ||
+            strchr(v->format, 'd') == NULL) {
+            PyErr_Format(PyExc_ValueError, "Walker: %s must be float64", names[i]);
+            goto fail;
+        }
+        *ptr[i] = (double *)v->buf;
+    }
+    Py_ssize_t n = w->held[3].len / (Py_ssize_t)sizeof(double);
+    Py_ssize_t nb = w->held[1].len / (Py_ssize_t)sizeof(double);
+    Py_ssize_t tot = n + nb;
+    if (n <= 0 || nb <= 0 || dims_ok(n, nb, "Walker") < 0) goto fail;
+    if (w->held[0].len != nb * n * (Py_ssize_t)sizeof(double) ||
+        w->held[2].len != tot * tot * (Py_ssize_t)sizeof(double) ||
+        w->held[4].len != n * (Py_ssize_t)sizeof(double)) {
+        PyErr_Format(PyExc_ValueError, "Walker: shapes of s, kkt_all, x do not match n %zd, "
+                     "%zd rows", n, nb);
+        goto fail;
+    }
+    if (size < 8 || cap < 0) {
+        PyErr_Format(PyExc_ValueError, "Walker: cache_size %zd (at least 8), max_changes %zd",
+                     size, cap);
+        goto fail;
+    }
+    w->n = n;
+    w->nb = nb;
+    w->tot = tot;
+    w->mmax = 2 * n + 1;
+    w->size = size;
+    w->cap = cap;
+    w->primal_tol = pt;
+    w->dual_tol = dt;
+    w->kkt_rtol = kr;
+    w->exact = ex;
+    w->nbuckets = 16;
+    while (w->nbuckets < 2 * size) w->nbuckets *= 2;
+    Py_ssize_t mm = w->mmax;
+    size_t dbl = (size_t)(nb + mm + nb + mm + n + 2 * mm * mm + 3 * mm * mm);
+    w->piv_min = PyMem_RawMalloc(dbl * sizeof(double) + (size_t)(2 * (n + 1)) * sizeof(Py_ssize_t));
+    w->buckets = PyMem_RawMalloc((size_t)w->nbuckets * sizeof(Py_ssize_t));
+    w->slots = PyMem_RawCalloc((size_t)size, sizeof(slot_t));
+    if (!w->piv_min || !w->buckets || !w->slots) {
+        PyErr_NoMemory();
+        goto fail;
+    }
+    w->rhs = w->piv_min + nb;
+    w->sx = w->rhs + mm;
+    w->w = w->sx + nb;
+    w->u = w->w + mm;
+    w->scratch = w->u + n;
+    w->scratch2 = w->scratch + mm * mm;
+    w->work = w->scratch2 + mm * mm;
+    w->rows = (Py_ssize_t *)(w->work + 3 * mm * mm);
+    w->rows2 = w->rows + n + 1;
+    for (Py_ssize_t i = 0; i < w->nbuckets; i++) w->buckets[i] = NO_SLOT;
+    {
+        bufs_t b = {.held = 0};
+        double *pm = take(&b, o[5], 0, 0, nb, "piv_min");
+        if (pm) memcpy(w->piv_min, pm, (size_t)nb * sizeof(double));
+        release(&b);
+        if (!pm) goto fail;
+    }
+    /* the empty set: its KKT inverse is H^-1, i.e. what the caller inserts first */
+    w->cur = w->empty = NO_SLOT;
+    return (PyObject *)w;
+fail:
+    Py_DECREF(w);
+    return NULL;
+}
+
+/* set_empty(): after insert(empty rows, H^-1): the empty set becomes the current one and
+   is never evicted. */
+static PyObject *walker_set_empty(Walker *w, PyObject *unused) {
+    (void)unused;
+    Py_ssize_t i = w_lookup(w, w->rows2, 0);
+    if (i == NO_SLOT || w->slots[i].bad) {
+        PyErr_SetString(PyExc_ValueError, "set_empty: the empty set is not cached or failed");
+        return NULL;
+    }
+    w->cur = w->empty = i;
+    Py_RETURN_NONE;
+}
+
+static PyObject *walker_get_iterations(Walker *w, void *c) {
+    (void)c;
+    return PyLong_FromSsize_t(w->iterations);
+}
+
+static PyObject *walker_get_sets(Walker *w, void *c) {
+    (void)c;
+    Py_ssize_t live = 0;
+    for (Py_ssize_t i = 0; i < w->used; i++) live += w->slots[i].k >= 0;
+    return PyLong_FromSsize_t(live);
+}
+
+static PyObject *walker_get_made(Walker *w, void *c) {
+    (void)c;
+    return PyLong_FromSsize_t(w->made);
+}
+
+static PyMethodDef walker_methods[] = {
+    {"solve", (PyCFunction)(void (*)(void))walker_solve, METH_FASTCALL,
+     "solve(deadline_ns) -> 0 warm, 1 continued, 2 failed, 3 time limit (-1: no deadline)."},
+    {"walk_from", (PyCFunction)(void (*)(void))walker_walk_from, METH_FASTCALL,
+     "walk_from(rows, deadline_ns): the walk from a cached set (the backstop's polish)."},
+    {"warm", (PyCFunction)walker_warm, METH_NOARGS, "The current set's certificate."},
+    {"has", (PyCFunction)walker_has, METH_O, "has(rows): the set is cached."},
+    {"insert", (PyCFunction)(void (*)(void))walker_insert, METH_FASTCALL,
+     "insert(rows, kinv or None): cache a set made from scratch (refined, checked)."},
+    {"set_current", (PyCFunction)walker_set_current, METH_O,
+     "set_current(rows) -> bool: start the next solve from a cached, good set."},
+    {"set_empty", (PyCFunction)walker_set_empty, METH_NOARGS,
+     "Make the cached empty set the current one (and never evicted)."},
+    {"factors", (PyCFunction)(void (*)(void))walker_factors, METH_FASTCALL,
+     "factors(rows, out (m, m)) -> bool: the cached set's KKT inverse (False: none)."},
+    {"reset", (PyCFunction)walker_reset, METH_NOARGS, "Start the next solve from the empty set."},
+    {"current_rows", (PyCFunction)walker_current_rows, METH_O,
+     "current_rows(out (n,) intp) -> k: the current set's rows in out[:k]."},
+    {NULL, NULL, 0, NULL}};
+
+static PyGetSetDef walker_getset[] = {
+    {"iterations", (getter)walker_get_iterations, NULL, "changes of the last walk", NULL},
+    {"sets", (getter)walker_get_sets, NULL, "sets cached now (good and bad)", NULL},
+    {"made", (getter)walker_get_made, NULL, "sets made since construction", NULL},
+    {NULL, NULL, NULL, NULL, NULL}};
+
+static PyTypeObject WalkerType = {
+    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "maglev_rt.control._qpkernel.Walker",
+    .tp_basicsize = sizeof(Walker),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "The warm start's walk and factor cache (see _qpkernel.c).",
+    .tp_new = walker_new,
+    .tp_dealloc = (destructor)walker_dealloc,
+    .tp_methods = walker_methods,
+    .tp_getset = walker_getset,
+};
 
 static PyMethodDef methods[] = {
     {"certify", (PyCFunction)(void (*)(void))certify, METH_FASTCALL,
@@ -424,8 +1018,11 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_qpkernel",
                                     "The warm start's dense primitives in C.", -1, methods};
 
 PyMODINIT_FUNC PyInit__qpkernel(void) {
+    if (PyType_Ready(&WalkerType) < 0) return NULL;
     PyObject *mod = PyModule_Create(&module);
-    if (mod && PyModule_AddIntConstant(mod, "ABI", ABI) < 0) {
+    if (mod == NULL) return NULL;
+    if (PyModule_AddIntConstant(mod, "ABI", ABI) < 0 ||
+        PyModule_AddObjectRef(mod, "Walker", (PyObject *)&WalkerType) < 0) {
         Py_DECREF(mod);
         return NULL;
     }

@@ -42,7 +42,14 @@ from typing import Any, ClassVar
 import numpy as np
 from numpy.typing import NDArray
 
-from maglev_rt.control.qp_kernel import KERNEL_CHOICES, Kernel, make_kernel
+from maglev_rt.control.qp_kernel import (
+    KERNEL_CHOICES,
+    WALK_CONTINUED,
+    WALK_WARM,
+    Kernel,
+    make_kernel,
+    make_walker,
+)
 
 FloatArray = NDArray[np.float64]
 _perf_ns = time.perf_counter_ns
@@ -367,7 +374,10 @@ class WarmStartSolver(QpSolver):
     kernel : who does the dense work (:mod:`maglev_rt.control.qp_kernel`): ``"c"`` the
         compiled kernel, ``"numpy"`` numpy calls, ``"auto"`` (default) C when it is built.
         Both give the same answers to rounding; the chosen one is :attr:`kernel_name`
-        after setup.
+        after setup. With C the whole walk (paths 1 and 2, the factor cache, the polish's
+        walk) is one call of the compiled ``Walker``; with numpy it is this class's own
+        ``_continue`` (the reference: the same steps, also remembering each set's
+        neighbours).
     """
 
     def __init__(self, backend: QpSolver, primal_tol: float = 1e-8, dual_tol: float = 1e-9,
@@ -389,6 +399,7 @@ class WarmStartSolver(QpSolver):
         self.cache_size = cache_size
         self._cache: dict[bytes, _ActiveSet | None] = {}
         self._current: _ActiveSet | None = None
+        self._walker: Any = None  # the compiled walk (kernel "c"), or None
 
     def _setup(self, data: QpData) -> None:
         self.backend.setup(data)
@@ -425,19 +436,62 @@ class WarmStartSolver(QpSolver):
         # _keep[k][p] is range(k) without p, made once (np.delete per change costs ~5 us)
         self._keep = [[np.delete(np.arange(k), p) for p in range(k)] for k in range(n + 2)]
         self._cache.clear()
-        self._empty = self._entry(np.zeros(0, dtype=np.intp))
-        self._current = self._empty
+        self._rows_out = np.zeros(n, dtype=np.intp)
+        self._walker = None
+        none = np.zeros(0, dtype=np.intp)
+        if self.kernel_name == "c":
+            self._walker = make_walker(
+                self._s, self._b, kkt_all, data.f, self.x, np.array(self._piv_min),
+                max(self.cache_size, 8), self._cap,
+                (self.primal_tol, self.dual_tol, self.kkt_rtol, _EXACT_RESID))
+            self._cached(none)
+            self._walker.set_empty()
+            self._empty = self._current = None
+        else:
+            self._empty = self._entry(none)
+            self._current = self._empty
 
     def reset(self) -> None:
         """Forget the previous active set (the next solve starts from the empty set)."""
-        if self.data is not None:
+        if self._walker is not None:
+            self._walker.reset()
+        elif self.data is not None:
             self._current = self._empty
 
     def warm(self) -> None:
         """The warm path's certificate on the previous step's data (its answer, if it
         certifies, is the previous answer again; ``path`` and the timings are untouched)."""
-        if self._current is not None:
+        if self._walker is not None:
+            self._walker.warm()
+        elif self._current is not None:
             self._try(self._current)
+
+    def active_rows(self) -> NDArray[np.intp]:
+        """The rows of ``S`` in the active set the next solve starts from, sorted (a copy)."""
+        if self._walker is not None:
+            k = self._walker.current_rows(self._rows_out)
+            return self._rows_out[:k].copy()
+        cur = self._current
+        return (cur.idx if cur is not None else np.zeros(0, dtype=np.intp)).copy()
+
+    def start_from(self, rows: NDArray[np.intp]) -> bool:
+        """Start the next solve from the active set ``rows`` (sorted rows of ``S``; its
+        factors made from scratch when they are not cached): True, or False and the empty
+        set when they fail the KKT check (a bank's take-over carries the active set)."""
+        rows = np.ascontiguousarray(rows, dtype=np.intp)
+        if self._walker is not None:
+            self._cached(rows)
+            if self._walker.set_current(rows):
+                return True
+            self._walker.reset()
+            return False
+        entry = self._entry(rows)
+        self._current = entry if entry is not None else self._empty
+        return entry is not None
+
+    def cached_sets(self) -> int:
+        """Active sets in the factor cache now (those whose factors failed included)."""
+        return int(self._walker.sets) if self._walker is not None else len(self._cache)
 
     # ------------------------------------------------------------- factors
     def _gram_rows(self, rows: NDArray[np.intp], cols: NDArray[np.intp]) -> FloatArray:
@@ -445,8 +499,19 @@ class WarmStartSolver(QpSolver):
         g = self._gram[np.ix_(self._base[rows], self._base[cols])]
         return g * np.outer(self._sign[rows], self._sign[cols])
 
-    def _make(self, rows: NDArray[np.intp], minv: FloatArray) -> _ActiveSet | None:
-        """Assemble ``kinv`` from ``minv`` (no inverse) and measure its KKT residual."""
+    def _minv(self, rows: NDArray[np.intp]) -> FloatArray | None:
+        """The range-space factor ``(S_W H^-1 S_W')^-1`` of ``rows`` from the Gram, or None
+        when it is singular or not finite."""
+        gw = self._gram_rows(rows, rows)
+        try:
+            mi: FloatArray = (np.asarray(np.linalg.solve(gw, np.eye(rows.size)), dtype=float)
+                              if rows.size else gw)
+        except np.linalg.LinAlgError:
+            return None
+        return mi if math.isfinite(float(mi.sum())) else None
+
+    def _assemble(self, rows: NDArray[np.intp], minv: FloatArray) -> FloatArray:
+        """The KKT inverse of ``rows`` from ``minv`` (no inverse; not yet refined)."""
         assert self.data is not None
         n, k = self.data.n, rows.size
         shw = self._sh.take(rows, 0)  # S_W H^-1, (k, n)
@@ -456,7 +521,18 @@ class WarmStartSolver(QpSolver):
         kinv[:n, n:] = t
         kinv[n:, :n] = t.T
         np.negative(minv, out=kinv[n:, n:])
-        return self._checked(rows, kinv, refine=True)
+        return kinv
+
+    def _make(self, rows: NDArray[np.intp], minv: FloatArray) -> _ActiveSet | None:
+        """Assemble ``kinv`` from ``minv`` (no inverse) and measure its KKT residual."""
+        return self._checked(rows, self._assemble(rows, minv), refine=True)
+
+    def _cached(self, rows: NDArray[np.intp]) -> None:
+        """Make sure the compiled walk's cache holds ``rows`` (from scratch, refined and
+        checked there, when it does not)."""
+        if not self._walker.has(rows):
+            minv = self._minv(rows)
+            self._walker.insert(rows, None if minv is None else self._assemble(rows, minv))
 
     def _checked(self, rows: NDArray[np.intp], kinv: FloatArray,
                  refine: bool) -> _ActiveSet | None:
@@ -483,17 +559,12 @@ class WarmStartSolver(QpSolver):
         if key in self._cache:
             return self._cache[key]
         entry: _ActiveSet | None = None
-        try:
-            if kinv is not None:
-                entry = self._checked(rows, kinv, refine=False)
-            else:
-                gw = self._gram_rows(rows, rows)
-                mi: FloatArray = (np.asarray(np.linalg.solve(gw, np.eye(rows.size)), dtype=float)
-                                  if rows.size else gw)
-                if math.isfinite(float(mi.sum())):
-                    entry = self._make(rows, mi)
-        except np.linalg.LinAlgError:
-            entry = None
+        if kinv is not None:
+            entry = self._checked(rows, kinv, refine=False)
+        else:
+            mi = self._minv(rows)
+            if mi is not None:
+                entry = self._make(rows, mi)
         if len(self._cache) >= self.cache_size:  # evict the oldest; its links go with it
             old = self._cache.pop(next(iter(self._cache)))
             if old is not None:
@@ -609,22 +680,35 @@ class WarmStartSolver(QpSolver):
             entry = nxt
         return None
 
+    def _deadline_ns(self) -> int:
+        """The compiled walk's deadline (``perf_counter_ns``; -1: none)."""
+        budget = self.time_budget_ns
+        return -1 if budget is None else self._t0_ns + budget
+
     def _solve(self) -> int:
         d = self.data
         assert d is not None
         np.copyto(self._b_hi, d.hi)
         np.negative(d.lo, out=self._b_lo)
-        entry = self._current
-        if entry is not None and self._try(entry):
-            self.path = PATH_WARM
-            self.iterations = 0
-            return SOLVED
-        found = (self._continue(entry, tried=True) if entry is not None
-                 else self._continue(self._empty))
-        if found is not None:
-            self._current = found
-            self.path = PATH_CONTINUED
-            return SOLVED
+        walker = self._walker
+        if walker is not None:  # paths 1 and 2 in one call
+            code = walker.solve(self._deadline_ns())
+            self.iterations = walker.iterations
+            if code in (WALK_WARM, WALK_CONTINUED):
+                self.path = PATH_WARM if code == WALK_WARM else PATH_CONTINUED
+                return SOLVED
+        else:
+            entry = self._current
+            if entry is not None and self._try(entry):
+                self.path = PATH_WARM
+                self.iterations = 0
+                return SOLVED
+            found = (self._continue(entry, tried=True) if entry is not None
+                     else self._continue(self._empty))
+            if found is not None:
+                self._current = found
+                self.path = PATH_CONTINUED
+                return SOLVED
         if self._spent():
             return TIME_LIMIT  # the sets met are cached: the next step's walk is faster
         status = self.backend.solve()
@@ -637,10 +721,7 @@ class WarmStartSolver(QpSolver):
         # certificate decides, so a wrong guess only costs time.
         iters = self.iterations
         for tol in self.active_tols:
-            cand = self._entry(self._active_from(self.backend.x, tol))
-            found = self._continue(cand)
-            if found is not None:
-                self._current = found
+            if self._walk_from(self._active_from(self.backend.x, tol)):
                 self.iterations = iters
                 return SOLVED
             if self._spent():
@@ -650,6 +731,17 @@ class WarmStartSolver(QpSolver):
         np.copyto(self.x, self.backend.x)
         self.path = PATH_INEXACT
         return SOLVED
+
+    def _walk_from(self, rows: NDArray[np.intp]) -> bool:
+        """The continuation from the set ``rows`` (made from scratch when not cached): True
+        (``x`` and the current set are its certified answer) or False."""
+        if self._walker is not None:
+            self._cached(rows)
+            return bool(self._walker.walk_from(rows, self._deadline_ns()) == WALK_CONTINUED)
+        found = self._continue(self._entry(rows))
+        if found is not None:
+            self._current = found
+        return found is not None
 
     def _active_from(self, x: FloatArray, tol: float) -> NDArray[np.intp]:
         """Rows of ``S`` within ``tol`` of their bound at ``x``, kept linearly independent

@@ -13,12 +13,17 @@ is there; the package works without it).
 Both compute the same quantities; their answers differ by rounding only (numpy's products
 go through BLAS, its sums are pairwise). ``make_kernel("auto")`` picks C
 when it is built, and numpy otherwise.
+
+With C the warm start also runs its whole walk there: :func:`make_walker` builds the
+extension's ``Walker``, which holds the factor cache and does the certificate, the
+active-set changes and the new sets' factors of one solve in one call (the primitives
+above, in the same order); :class:`CKernel` stays the primitives' own interface.
 """
 
 from __future__ import annotations
 
 from types import ModuleType
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -27,7 +32,7 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
 
 #: The extension's ABI this module speaks (``_qpkernel.c``'s ``ABI``).
-ABI = 1
+ABI = 2
 #: ``controller.qp_kernel`` choices (:func:`make_kernel`, ``WarmStartSolver(kernel=...)``).
 KERNEL_CHOICES = ("auto", "c", "numpy")
 
@@ -294,6 +299,37 @@ class CKernel(_Stack):
         resid = self._c.check(self.kkt_all, rows, kinv, refine, exact_resid, hs, abs_hs,
                               self._work)
         return float(resid), hs, abs_hs
+
+
+#: ``Walker.solve`` / ``walk_from`` results: the current set certified, the walk certified
+#: a set, the walk failed (cap, a bad or dependent set, no certificate), the deadline passed.
+WALK_WARM, WALK_CONTINUED, WALK_FAILED, WALK_TIME = 0, 1, 2, 3
+
+
+def make_walker(s: FloatArray, b: FloatArray, kkt_all: FloatArray, f: FloatArray,
+                x: FloatArray, piv_min: FloatArray, cache_size: int, max_changes: int,
+                tols: tuple[float, float, float, float]) -> Any:
+    """The compiled walk over the stack (``_qpkernel.Walker``), or a ``RuntimeError`` saying
+    why it is not built.
+
+    Parameters
+    ----------
+    s, b, kkt_all : the stack (``(2 na, n)``), its bounds (``(2 na,)``, refreshed in place
+        by the caller) and ``[H, S'; S, 0]`` (``(n + 2 na, n + 2 na)``).
+    f, x : ``(n,)`` the QP's gradient (written by the caller) and the answer (written by
+        the walk on a certificate). All five are held, not copied, for the walker's life.
+    piv_min : ``(2 na,)`` each row's pivot floor for the dependence test.
+    cache_size : sets kept (at least 8; the oldest evicted first).
+    max_changes : active-set changes per walk.
+    tols : ``(primal_tol, dual_tol, kkt_rtol, exact_resid)``.
+
+    The caller inserts the empty set (``insert(rows, H^-1)``) and calls ``set_empty()``
+    before the first ``solve``.
+    """
+    if _C is None:
+        raise RuntimeError(C_MISSING or "the compiled QP kernel is not built")
+    return _C.Walker(s, b, kkt_all, f, x, np.ascontiguousarray(piv_min, dtype=float),
+                     cache_size, max_changes, *tols)
 
 
 def make_kernel(choice: str, s: FloatArray, b: FloatArray, kkt_all: FloatArray) -> Kernel:

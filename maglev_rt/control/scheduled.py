@@ -39,7 +39,7 @@ from numpy.typing import NDArray
 
 from maglev_rt.control.mpc import MpcController, MpcSettings
 from maglev_rt.control.plant import LinearModel, PlantParams, prediction_model
-from maglev_rt.control.qp import QpData, QpSolver
+from maglev_rt.control.qp import QpData, QpSolver, WarmStartSolver
 
 FloatArray = NDArray[np.float64]
 
@@ -124,10 +124,8 @@ class ScheduledMpc:
         new._plan_pos = old._plan_pos
         new.u_cmd_v, new.du_v, new.slack_v = old.u_cmd_v, old.du_v, old.slack_v
         so, sn = old.solver, new.solver
-        cur = getattr(so, "_current", None)
-        if cur is not None and hasattr(sn, "_entry"):
-            entry = sn._entry(cur.idx)  # type: ignore[union-attr]
-            sn._current = entry if entry is not None else sn._empty  # type: ignore[union-attr]
+        if isinstance(so, WarmStartSolver) and isinstance(sn, WarmStartSolver):
+            sn.start_from(so.active_rows())  # the same stack: the rows carry over
         self.active = k
         self.switches += 1
         self._bind(new)
