@@ -133,7 +133,7 @@ def test_shapes_are_validated_once_at_setup() -> None:
 
 
 # ------------------------------------------------------------- continuation
-def _random_qp(rng: np.random.Generator, n: int, m: int) -> QpData:
+def random_qp(rng: np.random.Generator, n: int, m: int) -> QpData:
     a = rng.standard_normal((n, n))
     d = QpData(a @ a.T + 0.1 * np.eye(n), rng.standard_normal((m, n)), np.full(n, -1.0),
                np.full(n, 1.0))
@@ -166,7 +166,7 @@ def test_continuation_follows_active_set_changes() -> None:
     """Gradients that walk the optimum across many active sets: every change is
     certified by the continuation (no backend call), and the answers are daqp's."""
     rng = np.random.default_rng(1)
-    d = _random_qp(rng, 5, 8)
+    d = random_qp(rng, 5, 8)
     dq = fresh_copy(d)
     w, ref = WarmStartSolver(PiqpSolver(max_iter=100)), DaqpSolver()
     w.setup(d)
@@ -188,7 +188,7 @@ def test_continuation_borders_kkt_inverses_as_exact_as_an_inverse() -> None:
     the KKT matrix's inverse to rounding, as ``np.linalg.inv`` computes it: in the numpy
     walk, and (when it is built) in the compiled walk, which meets the same sets."""
     rng = np.random.default_rng(1)
-    d = _random_qp(rng, 5, 8)
+    d = random_qp(rng, 5, 8)
     dc = fresh_copy(d)
     w = WarmStartSolver(PiqpSolver(max_iter=100), kernel="numpy")
     w.setup(d)
@@ -285,7 +285,7 @@ def test_a_swap_borders_the_smaller_set_without_making_it_an_entry() -> None:
 def test_continuation_cap_reached_falls_back_to_piqp() -> None:
     """``max_changes = 0``: an active-set change goes to piqp, polished and certified."""
     rng = np.random.default_rng(2)
-    d = _random_qp(rng, 4, 6)
+    d = random_qp(rng, 4, 6)
     dq = fresh_copy(d)
     w, ref = WarmStartSolver(PiqpSolver(max_iter=100), max_changes=0), DaqpSolver()
     w.setup(d)
@@ -316,7 +316,7 @@ def test_time_budget_stops_the_continuation_and_never_starts_the_backend(monkeyp
     from maglev_rt.control import qp as qp_module
 
     rng = np.random.default_rng(2)
-    d = _random_qp(rng, 4, 6)
+    d = random_qp(rng, 4, 6)
     dq = fresh_copy(d)
     far = [30.0, -20.0, 10.0, 5.0]  # several rows become active
     # the changes an unbounded continuation needs from x = 0 to there
@@ -352,7 +352,7 @@ def test_time_budget_stops_the_compiled_walk_and_never_starts_the_backend() -> N
     with a budget of 1 ns it stops at its first change with ``TIME_LIMIT``, piqp is not
     started, and the next solve without a budget certifies the optimum from there."""
     rng = np.random.default_rng(2)
-    d = _random_qp(rng, 4, 6)
+    d = random_qp(rng, 4, 6)
     dq = fresh_copy(d)
     backend = _Counting(max_iter=100)
     w, ref = WarmStartSolver(backend, kernel="c"), DaqpSolver()
@@ -415,7 +415,7 @@ def test_certificate_checks_the_kkt_residual() -> None:
     """A factor whose solution is feasible with the right signs but not stationary is
     rejected (a corrupted KKT inverse), and so is one made for an ill-posed set."""
     rng = np.random.default_rng(3)
-    d = _random_qp(rng, 4, 6)
+    d = random_qp(rng, 4, 6)
     w = WarmStartSolver(PiqpSolver(max_iter=100), kernel="numpy")
     w.setup(d)
     d.f[:] = 0.1

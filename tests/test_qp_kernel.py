@@ -18,8 +18,18 @@ import numpy as np
 import pytest
 
 from maglev_rt.control import qp_kernel
-from maglev_rt.control.qp import PATH_NAMES, SOLVED, QpData, WarmStartSolver, make_solver
+from maglev_rt.control.qp import (
+    PATH_CONTINUED,
+    PATH_INEXACT,
+    PATH_NAMES,
+    SOLVED,
+    DaqpSolver,
+    QpData,
+    WarmStartSolver,
+    make_solver,
+)
 from maglev_rt.control.qp_kernel import CKernel, NumpyKernel, make_kernel
+from tests.test_qp import fresh_copy, random_qp
 from tools.qp_sequence import fresh, load, record_sequence
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -136,9 +146,10 @@ def _walker_test_solver(data: QpData, cache_size: int = 1024) -> WarmStartSolver
 
 
 @needs_c
-def test_the_compiled_walk_allocates_nothing_over_sets_it_has_met(sequence) -> None:
+def test_the_compiled_walk_keeps_nothing_over_sets_it_has_met(sequence) -> None:
     """Replayed a second time, the whole sequence (warm and continued solves, every
-    active-set change) allocates nothing: the walk's sets are cached in slots taken once."""
+    active-set change) meets no new set and keeps nothing; what a solve allocates and frees
+    is at most a few ints (the solve's clock readings), never an array."""
     data, log = sequence
     s = _walker_test_solver(data)
     d = s.data
@@ -147,29 +158,41 @@ def test_the_compiled_walk_allocates_nothing_over_sets_it_has_met(sequence) -> N
         load(d, rec)
         s.solve()
     made = s._walker.made
-    for rec in log[:50]:  # the replay's first steps walk back from where the first ended
-        load(d, rec)
-        s.solve()
     paths = set()
-    tracemalloc.start()
-    try:
-        base = tracemalloc.get_traced_memory()[0]
-        for rec in log[50:]:
+
+    def replay(per_solve: bool) -> tuple[int, int]:  # (kept over the replay, largest peak)
+        for rec in log[:50]:  # a replay's first steps walk back from where the last ended
             load(d, rec)
             s.solve()
-            paths.add(s.path)
-        kept = tracemalloc.get_traced_memory()[0] - base
-    finally:
-        tracemalloc.stop()
+        peak = 0
+        tracemalloc.start()
+        try:
+            base = tracemalloc.get_traced_memory()[0]
+            for rec in log[50:]:
+                load(d, rec)
+                if per_solve:
+                    tracemalloc.reset_peak()
+                    before = tracemalloc.get_traced_memory()[0]
+                    s.solve()
+                    peak = max(peak, tracemalloc.get_traced_memory()[1] - before)
+                else:
+                    s.solve()
+                paths.add(s.path)
+            return tracemalloc.get_traced_memory()[0] - base, peak
+        finally:
+            tracemalloc.stop()
+
+    kept, _ = replay(False)
+    _, peak = replay(True)
     assert s._walker.made == made, "the replay met new sets"
     assert {PATH_NAMES[p] for p in paths} == {"warm", "continued"}, paths
-    assert kept <= 64, kept
+    assert kept <= 64 and peak <= 128, (kept, peak)
 
 
 @needs_c
 def test_the_compiled_walks_cache_is_bounded_and_keeps_the_answers_exact(sequence) -> None:
-    """With room for 8 sets the walk evicts the oldest again and again (never the one it
-    stands on): at most 8 are kept, and every answer is the numpy walk's to 1e-9."""
+    """With room for 8 sets the walk evicts the oldest again and again: every answer is
+    the numpy walk's to 1e-9."""
     data, log = sequence
     small = _walker_test_solver(data, cache_size=8)
     ref = make_solver("piqp", kernel="numpy")
@@ -182,8 +205,74 @@ def test_the_compiled_walks_cache_is_bounded_and_keeps_the_answers_exact(sequenc
         load(ref.data, rec)  # type: ignore[arg-type]
         assert small.solve() == ref.solve() == SOLVED
         worst = max(worst, float(np.abs(small.x - ref.x).max()))
-        assert small.cached_sets() <= 8
     assert small._walker.made > 3 * 8 and worst <= 1e-9, (small._walker.made, worst)
+
+
+@needs_c
+def test_an_eviction_never_takes_the_set_a_solve_starts_from(sequence) -> None:
+    """Walks of one change in a cache of 8, with no polish (an uncertified answer keeps
+    the start set): after every such solve the start set is still the one it was, however
+    many sets its walk and the ones before made and evicted, and the empty set is still
+    the empty set."""
+    data, log = sequence
+    s = WarmStartSolver(make_solver("piqp", warm_start=False), kernel="c", cache_size=8,
+                        max_changes=1, active_tols=())
+    s.setup(fresh(data))
+    d = s.data
+    assert d is not None
+    kept = moved = 0
+    for rec in log:
+        before = s.active_rows()
+        load(d, rec)
+        assert s.solve() == SOLVED
+        if s.path == PATH_INEXACT:
+            assert np.array_equal(s.active_rows(), before), (before, s.active_rows())
+            kept += before.size > 0
+        else:
+            moved += 1
+            assert s.solve() == SOLVED and PATH_NAMES[s.path] == "warm"  # the set it reached
+    assert kept > 20 and moved > 20 and s._walker.made > 3 * 8, (kept, moved, s._walker.made)
+    s.reset()
+    assert s.active_rows().size == 0
+
+
+@needs_c
+def test_both_walks_take_the_same_steps_where_rows_depend_on_the_set() -> None:
+    """More rows than variables (2-3 variables, 3-7 rows and the box), 150 far-apart
+    gradients each: the dependent-row swap runs often, and the two walks give the same
+    status, path and change count at every step, and the same answer to 1e-9."""
+    steps = 0
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        n, m = int(rng.integers(2, 4)), int(rng.integers(3, 8))
+        d = random_qp(rng, n, m)
+        dc = fresh_copy(d)
+        wn = WarmStartSolver(DaqpSolver(), kernel="numpy")
+        wc = WarmStartSolver(DaqpSolver(), kernel="c")
+        wn.setup(d)
+        wc.setup(dc)
+        for step in range(150):
+            d.f[:] = dc.f[:] = 6.0 * rng.standard_normal(n)
+            a = (wn.solve(), wn.path, wn.iterations)
+            b = (wc.solve(), wc.path, wc.iterations)
+            assert a == b, (seed, step, a, b)
+            assert np.abs(wn.x - wc.x).max() <= 1e-9
+            steps += a[1] == PATH_CONTINUED
+    assert steps > 1000, steps
+
+
+@needs_c
+def test_a_set_that_fails_its_check_is_kept_out_of_the_compiled_walk(sequence) -> None:
+    """A KKT inverse made for nearly dependent rows fails its measured residual: the set is
+    cached as failed, cannot be started from, and a walk from it fails at once."""
+    data, _ = sequence
+    s = _walker_test_solver(data)
+    w = s._walker
+    rows = np.array([4, 5])
+    assert not w.insert(rows, s._assemble(rows, np.array([[1e17, 0.0], [0.0, 1.0]])))
+    assert w.has(rows) and not w.factors(rows, np.zeros((s.data.n + 2,) * 2))  # type: ignore[union-attr]
+    assert not s.start_from(rows) and s.active_rows().size == 0
+    assert w.walk_from(rows, -1) == qp_kernel.WALK_FAILED and w.iterations == 0
 
 
 @needs_c
@@ -192,8 +281,8 @@ def test_the_walker_rejects_bad_rows_and_arguments_with_an_error(sequence) -> No
     s = _walker_test_solver(data)
     w = s._walker
     n = s.data.n  # type: ignore[union-attr]
-    for rows, what in ((np.array([3, 1]), "sorted"), (np.array([1, 1]), "distinct"),
-                       (np.array([10**6]), "of the stack"), (np.arange(n + 1), "rows for"),
+    for rows, what in ((np.array([3, 1]), "not sorted"), (np.array([1, 1]), "repeated"),
+                       (np.array([10**6]), "outside the stack"), (np.arange(n + 1), "rows for"),
                        (np.array([1], dtype=np.int32), "intp")):
         with pytest.raises(ValueError, match=what):
             w.has(rows)
@@ -209,12 +298,16 @@ def test_the_walker_rejects_bad_rows_and_arguments_with_an_error(sequence) -> No
     fresh_w = cls(*args)
     with pytest.raises(ValueError, match="set_empty"):
         fresh_w.solve(-1)  # no empty set yet
-    with pytest.raises(ValueError, match="cache_size"):
-        cls(*args[:6], 4, *args[7:])
-    with pytest.raises(ValueError, match="float64"):
-        cls(s._s.astype(np.float32), *args[1:])
+    for size in (4, 2**40):
+        with pytest.raises(ValueError, match="cache_size"):
+            cls(*args[:6], size, *args[7:])
+    for bad in (s._s.astype(np.float32), s._s.astype(">f8")):  # not native float64
+        with pytest.raises(ValueError, match="float64"):
+            cls(bad, *args[1:])
     with pytest.raises(ValueError, match="shapes"):
         cls(s._s[:-1], *args[1:])
+    with pytest.raises(ValueError, match="need both"):
+        cls(s._s, *args[1:3], np.zeros(0), *args[4:])
 
 
 @needs_c

@@ -467,9 +467,11 @@ done:
  * allocates nothing.
  *
  * The walk is WarmStartSolver._continue / _added / _dropped of the numpy walk, step for
- * step (the same choices, the same arithmetic as the primitives above); where it differs:
- * the numpy walk also remembers each set's neighbours, so after an eviction it may reach
- * a set through a kept link where this one makes it again.
+ * step (the same choices, the same arithmetic as the primitives above). Where it can
+ * differ: the numpy walk also remembers each set's plain neighbours (a row added by
+ * bordering, a row dropped), so after an eviction it may reach a set through a kept link
+ * where this one makes it again. A swap's result is never remembered by either: which row
+ * it drops depends on that solve's multipliers.
  * ------------------------------------------------------------------------------------ */
 
 enum { W_WARM = 0, W_CONTINUED = 1, W_FAILED = 2, W_TIME = 3 };
@@ -580,6 +582,7 @@ static Py_ssize_t w_store(Walker *w, const Py_ssize_t *rows, Py_ssize_t k, doubl
 /* The set's certificate on the current f, b (sol kept in the slot, x written iff true). */
 static int w_certify(Walker *w, Py_ssize_t i) {
     slot_t *e = &w->slots[i];
+    if (e->bad) return 0; /* only the empty set can be current and bad (an ill-posed H) */
     int ok = core_certify(w->n, e->k, e->kinv, e->idx, w->f, w->b, w->s, w->nb, w->rhs,
                           e->sol, w->sx, w->where, w->primal_tol, w->dual_tol);
     if (ok) memcpy(w->x, e->sol, (size_t)w->n * sizeof(double));
@@ -713,8 +716,12 @@ static Py_ssize_t rows_arg(Walker *w, PyObject *o, Py_ssize_t *out) {
         k = -1;
     }
     for (Py_ssize_t q = 0; k >= 0 && q < k; q++) {
-        if (r[q] < 0 || r[q] >= w->nb || (q && r[q] <= r[q - 1])) {
-            PyErr_SetString(PyExc_ValueError, "rows: must be sorted, distinct rows of the stack");
+        const char *why = r[q] < 0 || r[q] >= w->nb ? "a row outside the stack"
+                          : q && r[q] == r[q - 1]     ? "a row repeated"
+                          : q && r[q] < r[q - 1]      ? "not sorted"
+                                                      : NULL;
+        if (why) {
+            PyErr_Format(PyExc_ValueError, "rows: %s (at %zd)", why, q);
             k = -1;
         }
     }
@@ -863,8 +870,9 @@ static PyObject *walker_new(PyTypeObject *type, PyObject *args, PyObject *kw) {
         int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (i == 4 ? PyBUF_WRITABLE : 0);
         if (PyObject_GetBuffer(o[i], v, flags) < 0) goto fail;
         w->nheld++;
-        if (v->itemsize != (Py_ssize_t)sizeof(double) || !v->format ||
-            strchr(v->format, 'd') == NULL) {
+        const char *fmt = v->format ? v->format : "B";
+        if (*fmt == '@' || *fmt == '=' || *fmt == '<') fmt++; /* native (little-endian) */
+        if (v->itemsize != (Py_ssize_t)sizeof(double) || strcmp(fmt, "d") != 0) {
             PyErr_Format(PyExc_ValueError, "Walker: %s must be float64", names[i]);
             goto fail;
         }
@@ -873,7 +881,11 @@ static PyObject *walker_new(PyTypeObject *type, PyObject *args, PyObject *kw) {
     Py_ssize_t n = w->held[3].len / (Py_ssize_t)sizeof(double);
     Py_ssize_t nb = w->held[1].len / (Py_ssize_t)sizeof(double);
     Py_ssize_t tot = n + nb;
-    if (n <= 0 || nb <= 0 || dims_ok(n, nb, "Walker") < 0) goto fail;
+    if (n <= 0 || nb <= 0) {
+        PyErr_Format(PyExc_ValueError, "Walker: %zd variables, %zd rows (need both)", n, nb);
+        goto fail;
+    }
+    if (dims_ok(n, nb, "Walker") < 0) goto fail;
     if (w->held[0].len != nb * n * (Py_ssize_t)sizeof(double) ||
         w->held[2].len != tot * tot * (Py_ssize_t)sizeof(double) ||
         w->held[4].len != n * (Py_ssize_t)sizeof(double)) {
@@ -881,9 +893,9 @@ static PyObject *walker_new(PyTypeObject *type, PyObject *args, PyObject *kw) {
                      "%zd rows", n, nb);
         goto fail;
     }
-    if (size < 8 || cap < 0) {
-        PyErr_Format(PyExc_ValueError, "Walker: cache_size %zd (at least 8), max_changes %zd",
-                     size, cap);
+    if (size < 8 || size > MAX_DIM || cap < 0) {
+        PyErr_Format(PyExc_ValueError, "Walker: cache_size %zd (8 to %zd), max_changes %zd",
+                     size, MAX_DIM, cap);
         goto fail;
     }
     w->n = n;
@@ -933,12 +945,13 @@ fail:
 }
 
 /* set_empty(): after insert(empty rows, H^-1): the empty set becomes the current one and
-   is never evicted. */
+   is never evicted. If it failed its check (H too ill-conditioned), every walk from it
+   fails at once and the backend solves, as the numpy walk's None entry does. */
 static PyObject *walker_set_empty(Walker *w, PyObject *unused) {
     (void)unused;
     Py_ssize_t i = w_lookup(w, w->rows2, 0);
-    if (i == NO_SLOT || w->slots[i].bad) {
-        PyErr_SetString(PyExc_ValueError, "set_empty: the empty set is not cached or failed");
+    if (i == NO_SLOT) {
+        PyErr_SetString(PyExc_ValueError, "set_empty: the empty set is not cached");
         return NULL;
     }
     w->cur = w->empty = i;

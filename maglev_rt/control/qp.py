@@ -25,7 +25,9 @@ rounding level: then it *is* the optimum (path ``warm``). Otherwise active-set i
 continue from ``W`` (path ``continued``); if they do not certify within their cap, the
 backend runs and its answer is polished by the same certificate (``full``), or returned
 uncertified (``inexact``). The factors of each active set met are made once and cached, so
-a steady-state step is two small matrix-vector products in place.
+a steady-state step is two small matrix-vector products in place. With the compiled kernel
+(:mod:`maglev_rt.control.qp_kernel`) the certificate, the continuation and its cache are one
+C call per solve; the numpy walk here is their reference, step for step.
 
 The module is one piece (over 450 lines) because the warm start, its continuation and its
 certificate work on the backends' own data layout and statuses: split apart, every piece
@@ -45,6 +47,8 @@ from numpy.typing import NDArray
 from maglev_rt.control.qp_kernel import (
     KERNEL_CHOICES,
     WALK_CONTINUED,
+    WALK_FAILED,
+    WALK_TIME,
     WALK_WARM,
     Kernel,
     make_kernel,
@@ -370,14 +374,14 @@ class WarmStartSolver(QpSolver):
     active_tols : distances to a bound under which a backend solution's row is taken as
         active (relative to ``1 + |bound|``), tried in turn until the certificate accepts one.
     max_changes : cap on the continuation's active-set changes (``None``: ``2 n + 2``).
-    cache_size : active sets whose factors are kept.
+    cache_size : active sets whose factors are kept (at least 8).
     kernel : who does the dense work (:mod:`maglev_rt.control.qp_kernel`): ``"c"`` the
         compiled kernel, ``"numpy"`` numpy calls, ``"auto"`` (default) C when it is built.
         Both give the same answers to rounding; the chosen one is :attr:`kernel_name`
         after setup. With C the whole walk (paths 1 and 2, the factor cache, the polish's
         walk) is one call of the compiled ``Walker``; with numpy it is this class's own
-        ``_continue`` (the reference: the same steps, also remembering each set's
-        neighbours).
+        ``_continue`` (the reference: the same steps; it also remembers each set's plain
+        neighbours, so only after an eviction can the two differ).
     """
 
     def __init__(self, backend: QpSolver, primal_tol: float = 1e-8, dual_tol: float = 1e-9,
@@ -387,6 +391,8 @@ class WarmStartSolver(QpSolver):
         super().__init__()
         if kernel not in KERNEL_CHOICES:
             raise ValueError(f"QP kernel {kernel!r}: expected one of {KERNEL_CHOICES}")
+        if cache_size < 8:
+            raise ValueError(f"cache_size {cache_size}: at least 8 (the sets a walk stands on)")
         self.kernel = kernel
         self.kernel_name = ""
         self.backend = backend
@@ -442,7 +448,7 @@ class WarmStartSolver(QpSolver):
         if self.kernel_name == "c":
             self._walker = make_walker(
                 self._s, self._b, kkt_all, data.f, self.x, np.array(self._piv_min),
-                max(self.cache_size, 8), self._cap,
+                self.cache_size, self._cap,
                 (self.primal_tol, self.dual_tol, self.kkt_rtol, _EXACT_RESID))
             self._cached(none)
             self._walker.set_empty()
@@ -590,6 +596,8 @@ class WarmStartSolver(QpSolver):
         if kinv is not None:
             return self._entry(rows, kinv, key)
         k = e.idx.size
+        if k == 0:  # a zero row depends on the empty set: nothing to swap with
+            return None
         pos = np.flatnonzero(u > 1e-12 * max(1.0, float(np.abs(u).max())))
         if pos.size == 0:
             return None
@@ -676,14 +684,18 @@ class WarmStartSolver(QpSolver):
                 j = int(where[0])
                 nxt = entry.nbr.get(j + 1, _MISSING)
                 if nxt is _MISSING:
-                    nxt = entry.nbr[j + 1] = self._added(entry, j)
+                    nxt = self._added(entry, j)
+                    # a link only to W + {j}: which row a swap drops depends on this solve's
+                    # multipliers, so its result is found again next time, not followed
+                    if nxt is not None and nxt.idx.size == entry.idx.size + 1:
+                        entry.nbr[j + 1] = nxt
             entry = nxt
         return None
 
     def _deadline_ns(self) -> int:
         """The compiled walk's deadline (``perf_counter_ns``; -1: none)."""
         budget = self.time_budget_ns
-        return -1 if budget is None else self._t0_ns + budget
+        return -1 if budget is None else int(self._t0_ns + budget)
 
     def _solve(self) -> int:
         d = self.data
@@ -697,6 +709,8 @@ class WarmStartSolver(QpSolver):
             if code in (WALK_WARM, WALK_CONTINUED):
                 self.path = PATH_WARM if code == WALK_WARM else PATH_CONTINUED
                 return SOLVED
+            if code == WALK_TIME:
+                return TIME_LIMIT
         else:
             entry = self._current
             if entry is not None and self._try(entry):
@@ -721,10 +735,11 @@ class WarmStartSolver(QpSolver):
         # certificate decides, so a wrong guess only costs time.
         iters = self.iterations
         for tol in self.active_tols:
-            if self._walk_from(self._active_from(self.backend.x, tol)):
+            code = self._walk_from(self._active_from(self.backend.x, tol))
+            if code == WALK_CONTINUED:
                 self.iterations = iters
                 return SOLVED
-            if self._spent():
+            if code == WALK_TIME or self._spent():
                 self.iterations = iters
                 return TIME_LIMIT
         self.iterations = iters
@@ -732,16 +747,18 @@ class WarmStartSolver(QpSolver):
         self.path = PATH_INEXACT
         return SOLVED
 
-    def _walk_from(self, rows: NDArray[np.intp]) -> bool:
-        """The continuation from the set ``rows`` (made from scratch when not cached): True
-        (``x`` and the current set are its certified answer) or False."""
+    def _walk_from(self, rows: NDArray[np.intp]) -> int:
+        """The continuation from the set ``rows`` (made from scratch when not cached):
+        ``WALK_CONTINUED`` (``x`` and the current set are its certified answer),
+        ``WALK_TIME`` (the compiled walk stopped at the deadline) or ``WALK_FAILED``."""
         if self._walker is not None:
             self._cached(rows)
-            return bool(self._walker.walk_from(rows, self._deadline_ns()) == WALK_CONTINUED)
+            return int(self._walker.walk_from(rows, self._deadline_ns()))
         found = self._continue(self._entry(rows))
-        if found is not None:
-            self._current = found
-        return found is not None
+        if found is None:
+            return WALK_FAILED
+        self._current = found
+        return WALK_CONTINUED
 
     def _active_from(self, x: FloatArray, tol: float) -> NDArray[np.intp]:
         """Rows of ``S`` within ``tol`` of their bound at ``x``, kept linearly independent
