@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from maglev_rt.control.qp import (
+    INFEASIBLE,
     PATH_CONTINUED,
     PATH_FULL,
     PATH_INEXACT,
@@ -444,3 +445,60 @@ def test_warm_changes_neither_the_answers_nor_the_paths(recorded) -> None:
         assert plain.solve() == warmed.solve() == SOLVED
         assert plain.path == warmed.path and plain.iterations == warmed.iterations
         assert np.array_equal(plain.x, warmed.x)
+
+
+_WALKS = ["numpy", pytest.param("c", marks=pytest.mark.requires("qp_kernel"))]
+
+
+class _Infeasible(QpSolver):
+    """A backend that reports every problem infeasible."""
+
+    name = "infeasible"
+
+    def _setup(self, data: QpData) -> None:
+        pass
+
+    def _solve(self) -> int:
+        return INFEASIBLE
+
+
+@pytest.mark.parametrize("kernel", _WALKS)
+def test_an_empty_set_that_fails_its_check_sends_every_solve_to_the_backend(kernel: str) -> None:
+    """An H so ill-conditioned (eigenvalues 1, 1e-3, 1e-10, rotated) that the empty set's
+    KKT inverse fails its measured residual: setup does not raise, and the solve is the
+    backend's, uncertified, in either walk."""
+    qm, _ = np.linalg.qr(np.random.default_rng(0).standard_normal((3, 3)))
+    h = qm @ np.diag([1.0, 1e-3, 1e-10]) @ qm.T
+    d = QpData(0.5 * (h + h.T), np.array([[1.0, 1.0, 0.0]]), np.full(3, -5.0), np.full(3, 5.0))
+    d.hi[:] = 1.0
+    d.f[:] = [0.1, 0.2, 0.3]
+    w, ref = WarmStartSolver(DaqpSolver(), kernel=kernel), DaqpSolver()
+    w.setup(d)
+    ref.setup(fresh_copy(d))
+    assert w.solve() == SOLVED and ref.solve() == SOLVED
+    assert w.path == PATH_INEXACT and np.abs(w.x - ref.x).max() < 1e-6
+    assert w.active_rows().size == 0
+
+
+@pytest.mark.parametrize("kernel", _WALKS)
+def test_a_violated_zero_row_ends_the_walk_without_an_exception(kernel: str) -> None:
+    """``0 x <= -1`` depends on the empty set (no swap possible): the walk fails, the
+    backend decides (here: infeasible), nothing raises."""
+    d = QpData(np.eye(2), np.array([[0.0, 0.0]]), np.full(2, -5.0), np.full(2, 5.0))
+    d.hi[:] = -1.0
+    w = WarmStartSolver(_Infeasible(), kernel=kernel)
+    w.setup(d)
+    assert w.solve() == INFEASIBLE
+
+
+@pytest.mark.parametrize("kernel", _WALKS)
+def test_a_float_time_budget_is_accepted(kernel: str) -> None:
+    """``time_budget_ns`` set from ``period_s * 1e9`` without rounding still solves."""
+    d = QpData(np.eye(2), np.array([[1.0, 1.0]]), np.full(2, -5.0), np.full(2, 5.0))
+    d.hi[:] = 1.0
+    d.f[:] = [-3.0, -3.0]
+    w = WarmStartSolver(DaqpSolver(), kernel=kernel)
+    w.setup(d)
+    w.time_budget_ns = 5e6  # type: ignore[assignment]
+    assert w.solve() == SOLVED and w.path == PATH_CONTINUED
+    np.testing.assert_allclose(w.x, [0.5, 0.5], atol=1e-12)
