@@ -335,8 +335,9 @@ def alloc_per_cycle(warmup_cycles: int, cycles: int) -> dict[str, Any]:
     """Bytes allocated per steady-state cycle of the 200 Hz loop (virtual clock).
 
     After ``warmup_cycles`` (the warm start's cache has met nearly all of the profile's
-    active sets: with the bench's noise it met 43 after 5,000 cycles, 52 after 20,000 and 62
-    after 40,000, then none in the 5,000 traced; a new set now and then costs about 4 kB,
+    active sets: with the bench's noise it met 44 after 5,000 cycles, 54 after 20,000 and 65
+    after 40,000, then none in the 5,000 traced; a new set now and then costs one slot of
+    the compiled walk, 1,096 B at the default horizon (about 4 kB in the numpy walk),
     bounded by ``cache_size``; ``factor_cache_sets_during_warmup`` records the counts),
     ``tracemalloc`` traces ``cycles`` cycles one by one: each cycle's peak of traced
     memory above its start is what it allocated at least (0 when it allocates nothing),

@@ -489,10 +489,13 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
                       f"new active set{'' if ha - hb == 1 else 's'} in the factor cache: what "
                       "was kept once (an int in an "
                       "attribute, allocated in the trace in place of one from before it) does "
-                      "not show there. A cache entry costs "
-                      f"{a['factor_cache_bytes_per_set']:.0f} B (traced growth per new set), so "
-                      f"the cache is bounded at about {a['factor_cache_bound_bytes'] / 1e6:.1f} "
-                      "MB (`cache_size` entries)."]
+                      "not show there." + (
+                          f" A cache entry costs {a['factor_cache_bytes_per_set']:.0f} B (traced "
+                          "growth per new set), so the cache is bounded at about "
+                          f"{a['factor_cache_bound_bytes'] / 1e6:.1f} MB (`cache_size` entries)."
+                          if a["factor_cache_sets"][1] > a["factor_cache_sets"][0] else
+                          " No set was met in the traced cycles, so a set's cost is not "
+                          "measured here.")]
             marks = a.get("factor_cache_sets_during_warmup")
             if marks:
                 seen = ", ".join(f"{n} after {c:,}" for c, n in marks)

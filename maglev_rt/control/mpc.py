@@ -273,7 +273,7 @@ class MpcController:
 
     A steady-state ``step`` allocates no buffer and retains nothing (but the QP warm start's
     factor cache, when it meets an active set for the first time); numpy's call machinery
-    (views, 0-d results, the QP's call) allocates and frees about 220 B within it
+    (views, 0-d results, the QP's call) allocates and frees about 150 B within it
     (measured with tracemalloc: ``alloc.by_component`` of ``python -m tools.bench``).
 
     Parameters
