@@ -127,16 +127,19 @@ def test_watchdog_tripped_by_a_daemon_stall_faults_with_its_reason(tmp_path: Pat
 
 def test_second_daemon_on_the_same_port_exits_3(tmp_path: Path) -> None:
     """A second `maglev-rt run` on the emulator's pty exits 3 before it sends anything;
-    the emulator sees the commands of one daemon only (one sequence stream)."""
+    the emulator sees the commands of one daemon only (one sequence stream). The first runs
+    until the second has exited, then is stopped by SIGTERM (a normal stop): with a fixed
+    duration, a second daemon slow to start on a loaded machine found the port free."""
     emu, port = start_emulator("--watchdog-s", "0.2")
     first_dir, second_dir = tmp_path / "a", tmp_path / "b"
     first_dir.mkdir()
     second_dir.mkdir()
     lenient = "[safety]\n" + "".join(f"{k} = {v}\n" for k, v in LENIENT.items())
+    first: subprocess.Popen[str] | None = None
     try:
         first = subprocess.Popen([*EXE, "run", "--config",
                                   str(serial_config(first_dir, port, lenient)),
-                                  "--duration", "3", "--quiet", "--stats-json",
+                                  "--duration", "120", "--quiet", "--stats-json",
                                   str(first_dir / "stats.json")], cwd=ROOT,
                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         assert first.stdout is not None
@@ -147,8 +150,12 @@ def test_second_daemon_on_the_same_port_exits_3(tmp_path: Path) -> None:
         second = subprocess.run([*EXE, "run", "--config", str(serial_config(second_dir, port)),
                                  "--duration", "1", "--quiet"], cwd=ROOT, capture_output=True,
                                 text=True, timeout=60)
+        assert first.poll() is None, "the first daemon ended before the second was refused"
+        first.send_signal(signal.SIGTERM)
         rest, _ = first.communicate(timeout=30)
     finally:
+        if first is not None and first.poll() is None:
+            first.kill()
         err = stop(emu)
     assert second.returncode == 3, second.stdout + second.stderr
     assert "in use by another process" in second.stderr, second.stderr
