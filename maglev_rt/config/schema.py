@@ -415,7 +415,7 @@ class ControllerConfig:
     solver: str = key("piqp", "QP solver: piqp (interior point) or daqp (dual active set).",
                       choices=("piqp", "daqp"))
     warm_start: bool = key(True, "Start each solve from the previous sample's active set.")
-    qp_kernel: str = key("auto", "Who does the warm start's dense work: c (the compiled"
+    qp_kernel: str = key("auto", "Who runs the warm start's walk: c (the compiled"
                          " kernel, built by pip install where a C compiler is), numpy (numpy"
                          " calls: the same answers to rounding, slower), or auto (c when it is"
                          " built, else numpy, with a warning at start). Unused with"

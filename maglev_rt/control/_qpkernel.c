@@ -463,8 +463,8 @@ done:
  * caches None). Sets are found by their rows (a hash of them); at most ``cache_size`` are
  * kept, the oldest evicted first, never the current set, the empty set, or a set the walk
  * is standing on. Each slot's memory is taken once, the first time it is filled (sized for
- * the largest set, 2n), and reused after an eviction: a walk over sets already met
- * allocates nothing.
+ * KKT matrices up to 2n + 1, one more than the largest set's: n rows, 2n), and reused after
+ * an eviction: a walk over sets already met allocates nothing.
  *
  * The walk is WarmStartSolver._continue / _added / _dropped of the numpy walk, step for
  * step (the same choices, the same arithmetic as the primitives above). Where it can

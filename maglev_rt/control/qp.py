@@ -375,7 +375,7 @@ class WarmStartSolver(QpSolver):
         active (relative to ``1 + |bound|``), tried in turn until the certificate accepts one.
     max_changes : cap on the continuation's active-set changes (``None``: ``2 n + 2``).
     cache_size : active sets whose factors are kept (at least 8).
-    kernel : who does the dense work (:mod:`maglev_rt.control.qp_kernel`): ``"c"`` the
+    kernel : who runs the walk (:mod:`maglev_rt.control.qp_kernel`): ``"c"`` the
         compiled kernel, ``"numpy"`` numpy calls, ``"auto"`` (default) C when it is built.
         Both give the same answers to rounding; the chosen one is :attr:`kernel_name`
         after setup. With C the whole walk (paths 1 and 2, the factor cache, the polish's

@@ -23,9 +23,10 @@ steps, and without the rate constraint it loses a 0.9 V step the reference readi
 Bumpless switching: the integral state ``z``, the current plan (the fallback's shifted
 moves) and the warm start (the active set: the same rows exist in every bank member's QP)
 go to the new controller; the deviations ``xi`` are formed from absolute ``y``, ``u[k-1]``
-on each step, so nothing else carries state. A switch costs attribute stores only, unless
-the new controller meets that active set for the first time (then its KKT inverse is
-computed once, as the solver does for any new active set). A Kalman estimator keeps the
+on each step, so nothing else carries state. A switch costs attribute stores, a copy of the
+active set's rows and a lookup in the new controller's factor cache, unless that controller
+meets the active set for the first time (then its KKT inverse is computed once, as the
+solver does for any new active set). A Kalman estimator keeps the
 model at ``controller.y_bar_v``.
 """
 
