@@ -21,6 +21,7 @@ import importlib.util
 import os
 import shutil
 import sys
+import tracemalloc
 from collections.abc import Callable, Iterator
 
 import pytest
@@ -119,6 +120,20 @@ def _leaves_the_thread_as_it_was() -> Iterator[None]:
 def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line(
         "markers", "requires(*names): needs optional packages or tools (see tests/conftest.py)")
+
+
+def kept_bytes(call: Callable[[], object], times: int) -> int:
+    """What ``times`` calls of ``call`` keep, in bytes: tracemalloc's traced total after
+    the calls minus before them (a value replaced in place shows once, growth per call
+    shows ``times`` over)."""
+    tracemalloc.start()
+    try:
+        base = tracemalloc.get_traced_memory()[0]
+        for _ in range(times):
+            call()
+        return tracemalloc.get_traced_memory()[0] - base
+    finally:
+        tracemalloc.stop()
 
 
 def missing(name: str) -> str | None:

@@ -28,7 +28,8 @@ from maglev_rt.control.qp import (
     WarmStartSolver,
     make_solver,
 )
-from maglev_rt.control.qp_kernel import CKernel, NumpyKernel, make_kernel
+from maglev_rt.control.qp_kernel import CKernel, NumpyKernel, kernel_choice
+from tests.conftest import kept_bytes
 from tests.test_qp import fresh_copy, random_qp
 from tools.qp_sequence import fresh, load, record_sequence
 
@@ -386,28 +387,22 @@ def test_the_warm_path_allocates_nothing_with_either_kernel(sequence) -> None:
             s.solve()
         kept = []
         for n in (2000, 8000):
-            tracemalloc.start()
-            try:
-                base = tracemalloc.get_traced_memory()[0]
-                for _ in range(n):
-                    s.solve()
-                kept.append(tracemalloc.get_traced_memory()[0] - base)
-            finally:
-                tracemalloc.stop()
+            kept.append(kept_bytes(s.solve, n))
             assert PATH_NAMES[s.path] == "warm"
         assert kept[0] < 256 and kept[1] <= kept[0] + 64, (kernel, kept)
 
 
-def test_make_kernel_without_the_build_says_why(monkeypatch) -> None:
+def test_kernel_choice_without_the_build_says_why(monkeypatch) -> None:
     monkeypatch.setattr(qp_kernel, "_C", None)
     monkeypatch.setattr(qp_kernel, "C_AVAILABLE", False)
     monkeypatch.setattr(qp_kernel, "C_MISSING", "the compiled QP kernel is not built (test)")
-    s, b = np.eye(2), np.zeros(2)
-    assert isinstance(make_kernel("auto", s, b, np.eye(4)), NumpyKernel)
+    assert kernel_choice("auto") == kernel_choice("numpy") == "numpy"
     with pytest.raises(RuntimeError, match="not built"):
-        make_kernel("c", s, b, np.eye(4))
+        kernel_choice("c")
     with pytest.raises(ValueError, match="expected one of"):
-        make_kernel("fortran", s, b, np.eye(4))
+        kernel_choice("fortran")
+    with pytest.raises(RuntimeError, match="not built"):
+        CKernel(np.eye(2), np.zeros(2), np.eye(4))
 
 
 @needs_c

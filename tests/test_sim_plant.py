@@ -10,7 +10,6 @@ a clear configuration error for ``hal.sim.kernel = "c"``, not a traceback.
 from __future__ import annotations
 
 import math
-import tracemalloc
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +19,7 @@ from hal import sim_plant
 from hal.sim import SimRig
 from hal.sim_plant import PyPlant, make_plant
 from maglev_rt.config import Config, with_overrides
+from tests.conftest import kept_bytes
 from tests.test_qp_kernel import check_c_is_accepted, check_c_without_the_build
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -116,16 +116,8 @@ def test_the_c_plant_allocates_nothing() -> None:
     c, _ = _pair()
     for _ in range(10):
         c.advance(0.0, 0.005, 0.5, 50.0, 0.002, 0.6)
-    kept = []
-    for n in (2000, 8000):
-        tracemalloc.start()
-        try:
-            base = tracemalloc.get_traced_memory()[0]
-            for _ in range(n):
-                c.advance(0.0, 0.005, 0.5, 50.0, 0.002, 0.6)
-            kept.append(tracemalloc.get_traced_memory()[0] - base)
-        finally:
-            tracemalloc.stop()
+    kept = [kept_bytes(lambda: c.advance(0.0, 0.005, 0.5, 50.0, 0.002, 0.6), n)
+            for n in (2000, 8000)]
     assert kept[0] <= 64 and kept[1] <= kept[0], kept
 
 

@@ -51,7 +51,8 @@ from maglev_rt.control.qp_kernel import (
     WALK_TIME,
     WALK_WARM,
     Kernel,
-    make_kernel,
+    NumpyKernel,
+    kernel_choice,
     make_walker,
 )
 
@@ -320,7 +321,8 @@ class _ActiveSet:
         self.resid = resid
         self.hs = hs  # [H, S_W'], (n, n + k): the stationarity residual is hs @ sol + f
         self.abs_hs = abs_hs
-        #: neighbours met by the continuation: +(j+1) row j added, -(j+1) row j dropped
+        #: neighbours met by the continuation: +(j+1) row j added (by bordering: a swap's
+        #: result depends on the solve, it is not linked), -(j+1) row j dropped
         self.nbr: dict[int, _ActiveSet | None] = {}
         m = kinv.shape[0]
         both = np.zeros(2 * m)  # one allocation for the two vectors
@@ -437,10 +439,7 @@ class WarmStartSolver(QpSolver):
         kkt_all[:n, n:] = self._s.T
         kkt_all[n:, :n] = self._s
         self._kkt_all = kkt_all
-        self._k: Kernel = make_kernel(self.kernel, self._s, self._b, kkt_all)
-        self.kernel_name = self._k.name
-        # _keep[k][p] is range(k) without p, made once (np.delete per change costs ~5 us)
-        self._keep = [[np.delete(np.arange(k), p) for p in range(k)] for k in range(n + 2)]
+        self.kernel_name = kernel_choice(self.kernel)
         self._cache.clear()
         self._rows_out = np.zeros(n, dtype=np.intp)
         self._walker = None
@@ -453,7 +452,10 @@ class WarmStartSolver(QpSolver):
             self._cached(none)
             self._walker.set_empty()
             self._empty = self._current = None
-        else:
+        else:  # the numpy walk: its kernel, and _keep[k][p], range(k) without p, made once
+            # (np.delete per change costs ~5 us)
+            self._k: Kernel = NumpyKernel(self._s, self._b, kkt_all)
+            self._keep = [[np.delete(np.arange(k), p) for p in range(k)] for k in range(n + 2)]
             self._empty = self._entry(none)
             self._current = self._empty
 

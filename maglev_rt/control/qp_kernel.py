@@ -11,7 +11,7 @@ set: each call costs a microsecond of dispatch, more with cold caches inside the
 is there; the package works without it).
 
 Both compute the same quantities; their answers differ by rounding only (numpy's products
-go through BLAS, its sums are pairwise). ``make_kernel("auto")`` picks C
+go through BLAS, its sums are pairwise). ``kernel_choice("auto")`` picks C
 when it is built, and numpy otherwise.
 
 With C the warm start also runs its whole walk there: :func:`make_walker` builds the
@@ -33,7 +33,7 @@ IntArray = NDArray[np.intp]
 
 #: The extension's ABI this module speaks (``_qpkernel.c``'s ``ABI``).
 ABI = 2
-#: ``controller.qp_kernel`` choices (:func:`make_kernel`, ``WarmStartSolver(kernel=...)``).
+#: ``controller.qp_kernel`` choices (:func:`kernel_choice`, ``WarmStartSolver(kernel=...)``).
 KERNEL_CHOICES = ("auto", "c", "numpy")
 
 
@@ -332,11 +332,12 @@ def make_walker(s: FloatArray, b: FloatArray, kkt_all: FloatArray, f: FloatArray
                      cache_size, max_changes, *tols)
 
 
-def make_kernel(choice: str, s: FloatArray, b: FloatArray, kkt_all: FloatArray) -> Kernel:
-    """The kernel ``choice`` (``"auto"``: C when it is built, numpy otherwise; ``"c"``: C or
-    a ``RuntimeError`` saying why not; ``"numpy"``) over the stack ``s``, ``b``, ``kkt_all``."""
+def kernel_choice(choice: str) -> str:
+    """The kernel ``choice`` picks: ``"c"`` (``"auto"`` when it is built, or ``"c"``; a
+    ``RuntimeError`` saying why when ``"c"`` is not built) or ``"numpy"``; a ``ValueError``
+    for an unknown choice."""
     if choice not in KERNEL_CHOICES:
         raise ValueError(f"QP kernel {choice!r}: expected one of {KERNEL_CHOICES}")
-    if choice == "c" or (choice == "auto" and C_AVAILABLE):
-        return CKernel(s, b, kkt_all)
-    return NumpyKernel(s, b, kkt_all)
+    if choice == "c" and _C is None:
+        raise RuntimeError(C_MISSING or "the compiled QP kernel is not built")
+    return "c" if choice == "c" or (choice == "auto" and C_AVAILABLE) else "numpy"
