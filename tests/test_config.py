@@ -232,6 +232,8 @@ BAD = [
      "must be within the safety envelope"),
     ("spin not shorter than the period", "[loop]\nspin_s = 0.005\n", "loop.spin_s",
      "must be < loop.period_s (0.005)"),
+    ("negative sleep slice", "[loop]\nsleep_slice_s = -0.0001\n", "loop.sleep_slice_s",
+     "must be >= 0"),
     ("qp budget above compute budget", "[deadline]\nqp_budget_fraction = 0.7\n",
      "deadline.qp_budget_fraction", "must be <= deadline.compute_budget_fraction (0.6)"),
     ("zero miss streak", "[deadline]\nfault_after_misses = 0\n", "deadline.fault_after_misses",

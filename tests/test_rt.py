@@ -65,6 +65,64 @@ def test_real_clock_sleep_spin_never_returns_early() -> None:
         assert clock.now_ns() >= deadline
 
 
+class _FakeTime:
+    """``time.monotonic_ns`` and ``time.sleep`` on a fake clock: a sleep advances it by
+    exactly its argument, a read by 0.1 us (so a spin ends); every sleep is recorded."""
+
+    def __init__(self, monkeypatch: pytest.MonkeyPatch) -> None:
+        self.now_ns = 10**12
+        self.sleeps: list[float] = []
+        monkeypatch.setattr(time, "monotonic_ns", self.monotonic_ns)
+        monkeypatch.setattr(time, "sleep", self.sleep)
+
+    def monotonic_ns(self) -> int:
+        self.now_ns += 100
+        return self.now_ns
+
+    def sleep(self, s: float) -> None:
+        self.sleeps.append(s)
+        self.now_ns += round(s * 1e9)
+
+
+@pytest.mark.parametrize("wake", ["sleep", "sleep-spin"])
+def test_real_clock_sleeps_in_slices(monkeypatch: pytest.MonkeyPatch, wake: str) -> None:
+    """``sleep_slice_s``: a 3 ms wait is slept in slices of 0.1 ms (no idle period longer
+    than one slice) and a shorter remainder, up to ``spin_s`` before the deadline."""
+    fake = _FakeTime(monkeypatch)
+    clock = RealClock(wake, 0.0002, sleep_slice_s=0.0001)
+    deadline = fake.now_ns + 3_000_000
+    clock.sleep_until(deadline)
+    spin = 200_000 if wake == "sleep-spin" else 0
+    assert fake.now_ns >= deadline
+    *slices, rest = fake.sleeps
+    assert slices == [0.0001] * len(slices) and 0 < rest <= 0.0001
+    assert sum(fake.sleeps) == pytest.approx((3_000_000 - spin) * 1e-9, abs=1e-5)
+
+
+def test_real_clock_in_slices_never_returns_early() -> None:
+    clock = RealClock("sleep-spin", 0.0002, sleep_slice_s=0.0001)
+    for _ in range(20):
+        deadline = clock.now_ns() + 1_000_000
+        clock.sleep_until(deadline)
+        assert clock.now_ns() >= deadline
+
+
+def test_real_clock_without_slices_sleeps_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    fake = _FakeTime(monkeypatch)
+    clock = RealClock("sleep-spin", 0.0002, sleep_slice_s=0.0)
+    deadline = fake.now_ns + 3_000_000
+    clock.sleep_until(deadline)
+    assert fake.now_ns >= deadline and len(fake.sleeps) == 1
+    assert fake.sleeps[0] == pytest.approx(0.0028, abs=1e-5)
+    clock.sleep_until(fake.now_ns - 1000)  # already late: no sleep at all
+    assert len(fake.sleeps) == 1
+
+
+def test_real_clock_refuses_a_negative_slice() -> None:
+    with pytest.raises(ValueError, match="sleep_slice_s"):
+        RealClock("sleep-spin", 0.0002, sleep_slice_s=-0.0001)
+
+
 def test_virtual_clock_jumps_and_never_goes_back() -> None:
     c = VirtualClock()
     c.sleep_until(5_000_000)

@@ -66,7 +66,8 @@ _GRID = tuple((n, m) for n in (10, 20, 50, 100, 200) for m in (2, 4, 10))
 _SLOW = ("osqp", "cvxpy")
 _ALL = ("cyclictest", "cyclictest_other", "sleep-spin", "sleep", "sleep-spin+fifo",
         "sleep-spin+other", "sleep-spin-no-telemetry", "sleep-spin-no-prewarm",
-        "sleep-spin+numpy-kernel", "sleep-spin+daqp", "sleep-spin+fifo+daqp")
+        "sleep-spin-one-sleep", "sleep-spin+numpy-kernel", "sleep-spin+daqp",
+        "sleep-spin+fifo+daqp")
 
 FULL = Plan("full", 13.0, 3, 4,
             {200: dict.fromkeys(_ALL, 20.0),

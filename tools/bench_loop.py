@@ -216,6 +216,8 @@ ALTERNATIVES: list[tuple[str, str, dict[str, Any]]] = [
     ("sleep-spin+other", "loop", {"wake": "sleep-spin", "fifo": False}),
     ("sleep-spin-no-telemetry", "loop", {"wake": "sleep-spin", "telemetry": False}),
     ("sleep-spin-no-prewarm", "loop", {"wake": "sleep-spin", "extra": {"loop.prewarm": False}}),
+    ("sleep-spin-one-sleep", "loop", {"wake": "sleep-spin", "extra": {
+        "loop.sleep_slice_s": 0.0}}),
     ("sleep-spin+numpy-kernel", "loop", {"wake": "sleep-spin", "extra": {
         "controller.qp_kernel": "numpy"}}),
     ("sleep-spin+daqp", "loop", {"wake": "sleep-spin", "extra": {

@@ -7,6 +7,18 @@
 - ``"sleep-spin"``: sleep until ``spin_s`` before the deadline, then spin on the clock;
   lateness p50 ~0.1 us, p99 ~5 us for ~4 % of a core at 200 Hz (the default).
 
+Either sleeps in slices of at most ``sleep_slice_s`` (``loop.sleep_slice_s``, default
+0.1 ms; 0: one sleep). On this 2-core KVM guest a thread that idles longer than about 0.2 ms
+comes back to a slow CPU for milliseconds, spin or not: the same cycle then takes 2-3x as
+long and the wake is late by up to 0.2 ms (likely the host: KVM polls a halted vCPU for up
+to its halt-polling window, 0.2 ms by default, then deschedules it and lets the core idle
+deeply). Idle periods of 0.1 ms or less keep it fast (0.3 ms ones do not). Measured with
+``tools.bench_loop.loop_run``, 8-10 s per arm, alternating: at 200 Hz the compute p50 went
+from 76-95 to 24-39 us and the lateness p99 from 60-260 to 2-3 us, for 9-10 % of a core
+instead of 6 %; at 1 kHz the compute p50 from 65-78 to 27-28 us and the p99 from 123-128
+to 70-75 us (the same 27 % of a core). ``BENCHMARKS.md`` has both side by side
+(``sleep-spin-one-sleep``). On bare metal the slices keep the CPU out of its deep idle states in the same way (not measured here).
+
 :class:`RigClock` (``loop.clock_source = "rig"``) makes the rig's sample clock the
 master: it sleeps on the host clock until ``lead_s`` before the period's sample is due,
 then blocks on the device until that sample arrives (at most ``grace_s`` past the due
@@ -59,23 +71,46 @@ class Clock(ABC):
 
 
 class RealClock(Clock):
-    """``time.monotonic_ns`` with the ``"sleep"`` or ``"sleep-spin"`` wake strategy."""
+    """``time.monotonic_ns`` with the ``"sleep"`` or ``"sleep-spin"`` wake strategy.
 
-    def __init__(self, wake: str = "sleep-spin", spin_s: float = 0.0002) -> None:
+    Parameters
+    ----------
+    wake : ``"sleep"`` or ``"sleep-spin"`` (module docstring).
+    spin_s : with ``"sleep-spin"``, how long before the deadline the sleep ends and the
+        spin starts, s.
+    sleep_slice_s : longest single ``time.sleep``, s; a longer wait is slept in slices of
+        this length and one shorter remainder (0: one sleep), >= 0.
+    """
+
+    def __init__(self, wake: str = "sleep-spin", spin_s: float = 0.0002,
+                 sleep_slice_s: float = 0.0) -> None:
         if wake not in WAKE_CHOICES:
             raise ValueError(f"wake={wake!r}: expected one of {WAKE_CHOICES}")
+        if not sleep_slice_s >= 0.0:
+            raise ValueError(f"sleep_slice_s={sleep_slice_s!r}: must be >= 0")
         self.wake = wake
         self.spin_ns = int(spin_s * 1e9) if wake == "sleep-spin" else 0
+        self.sleep_slice_s = float(sleep_slice_s)
+        self._slice_ns = int(sleep_slice_s * 1e9)
 
     def now_ns(self) -> int:
         return time.monotonic_ns()
 
     def sleep_until(self, deadline_ns: int, warm: Callable[[], None] | None = None) -> None:
-        remaining = deadline_ns - time.monotonic_ns() - self.spin_ns
-        if remaining > 0:
-            time.sleep(remaining * 1e-9)
+        wake_ns = deadline_ns - self.spin_ns
+        remaining = wake_ns - time.monotonic_ns()
+        on_time = remaining > 0
+        if on_time:
+            slice_ns = self._slice_ns
+            if slice_ns:  # in slices: no idle period longer than one slice
+                slice_s = self.sleep_slice_s
+                while remaining > slice_ns:
+                    time.sleep(slice_s)
+                    remaining = wake_ns - time.monotonic_ns()
+            if remaining > 0:
+                time.sleep(remaining * 1e-9)
         if self.spin_ns:
-            if warm is not None and remaining > 0:  # not when already late
+            if warm is not None and on_time:  # not when already late
                 warm()
             while time.monotonic_ns() < deadline_ns:
                 pass

@@ -345,7 +345,7 @@ def build_session(cfg: Config, clock: str = "virtual", duration_s: float | None 
                              f"the configured backend is {cfg.hal.backend!r}")
         clk: Clock = VirtualClock()
     elif clock == "real":
-        clk = RealClock(cfg.loop.wake, cfg.loop.spin_s)
+        clk = RealClock(cfg.loop.wake, cfg.loop.spin_s, cfg.loop.sleep_slice_s)
     else:
         raise ValueError(f"clock {clock!r}: expected \"real\" or \"virtual\"")
     controller, backup = make_controllers(cfg, solver)
