@@ -17,7 +17,8 @@ deeply). Idle periods of 0.1 ms or less keep it fast (0.3 ms ones do not). Measu
 from 76-95 to 24-39 us and the lateness p99 from 60-260 to 2-3 us, for 9-10 % of a core
 instead of 6 %; at 1 kHz the compute p50 from 65-78 to 27-28 us and the p99 from 123-128
 to 70-75 us (the same 27 % of a core). ``BENCHMARKS.md`` has both side by side
-(``sleep-spin-one-sleep``). On bare metal the slices keep the CPU out of its deep idle states in the same way (not measured here).
+(``sleep-spin-one-sleep``). On bare metal the slices keep the CPU out of its deep idle
+states in the same way (not measured here).
 
 :class:`RigClock` (``loop.clock_source = "rig"``) makes the rig's sample clock the
 master: it sleeps on the host clock until ``lead_s`` before the period's sample is due,
