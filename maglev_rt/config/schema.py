@@ -471,7 +471,8 @@ class LoopConfig:
     spin_s: float = key(0.0002, "Busy-wait before each deadline with wake = \"sleep-spin\","
                         " s (< period_s).", ge=0)
     sleep_slice_s: float = key(0.0001, "Longest single sleep while the loop waits, s; a longer"
-                               " wait is slept in slices of this length (0: one sleep)."
+                               " wait is slept in slices of this length (0: one sleep), and"
+                               " so is the rig clock's wait for the sample."
                                " Measured (BENCHMARKS.md): on this KVM guest a cycle after"
                                " an idle period longer than about 0.2 ms runs 2-3x slower"
                                " and wakes later; slices of 0.1 ms keep it fast for a few"

@@ -23,7 +23,8 @@ states in the same way (not measured here).
 :class:`RigClock` (``loop.clock_source = "rig"``) makes the rig's sample clock the
 master: it sleeps on the host clock until ``lead_s`` before the period's sample is due,
 then blocks on the device until that sample arrives (at most ``grace_s`` past the due
-time), so the cycle starts on the arrival and the read never waits. The due time of
+time; in slices of ``sleep_slice_s`` like the sleep), so the cycle starts on the arrival and
+the read never waits. The due time of
 sample ``seq`` is ``base + seq * period``, ``base`` the earliest ``arrival - seq * period``
 seen (a late delivery, which a busy machine inflicts on a pty's bytes, or a sample that
 was already waiting, never moves it later), leaking 1 us per period toward later arrivals
@@ -154,7 +155,9 @@ class RigClock(Clock):
     ----------
     device : the open device (``wait_sample``, ``sample_arrival_ns``, ``sample_seq``; the
         arrival on the same monotonic clock as ``base``).
-    base : the host clock it sleeps on until ``lead_s`` before a sample is due.
+    base : the host clock it sleeps on until ``lead_s`` before a sample is due; the wait
+        on the device that follows is cut in ``base.sleep_slice_s`` slices as well (each a
+        :meth:`~hal.rig_link.RigLink.wait_sample` call that returns at the arrival).
     lead_s : how early it starts waiting on the device (absorbs arrival jitter), s.
     grace_s : how long past the due time a missing sample is waited for, s; then the
         cycle runs on the nominal deadline (the read reports a stale sample).
@@ -174,6 +177,7 @@ class RigClock(Clock):
         self.grace_ns = round(grace_s * 1e9)
         self.period_ns = round(period_s * 1e9)
         self.leak_ns = round(leak_s * 1e9)
+        self._slice_ns = round(base.sleep_slice_s * 1e9)
         self._arrived = False
         self._offset_ns: int | None = None  # earliest arrival - seq * period seen
         self._late_run = 0
@@ -188,13 +192,25 @@ class RigClock(Clock):
     def sleep_until(self, deadline_ns: int, warm: Callable[[], None] | None = None) -> None:
         self.base.sleep_until(deadline_ns - self.lead_ns, warm)
         try:
-            self._arrived = self.device.wait_sample(deadline_ns + self.grace_ns)
+            self._arrived = self._wait_sample(deadline_ns + self.grace_ns)
         except Exception:  # the read that follows reports the device's error
             self._arrived = False
         if self._arrived:
             self.synced += 1
         else:
             self.missed += 1
+
+    def _wait_sample(self, until_ns: int) -> bool:
+        """The device's wait for the next sample until ``until_ns``, in slices of at most
+        the base clock's ``sleep_slice_s`` (none when it is 0)."""
+        device = self.device
+        step_ns = self._slice_ns
+        if step_ns:
+            now = self.base.now_ns
+            while (t_ns := now() + step_ns) < until_ns:
+                if device.wait_sample(t_ns):
+                    return True
+        return device.wait_sample(until_ns)
 
     def aligned(self, deadline_ns: int) -> int:
         """The due time of the sample that started this cycle (its lateness is the
