@@ -12,8 +12,9 @@ $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 
-# setup.py builds the QP kernel and the simulated plant (C); a changed source rebuilds them
-KERNEL := setup.py maglev_rt/control/_qpkernel.c hal/_simplant.c
+# setup.py builds the QP kernel, the simulated plant and the loop's wait (C); a changed source
+# rebuilds them
+KERNEL := setup.py maglev_rt/control/_qpkernel.c hal/_simplant.c maglev_rt/runtime/_wait.c
 
 $(RUN_STAMP): pyproject.toml $(KERNEL) | $(BIN)/python
 	$(BIN)/pip install --quiet -e .

@@ -1,10 +1,12 @@
-"""The two compiled pieces: the QP warm start's kernel (``maglev_rt/control/_qpkernel.c``)
-and the simulated rig's plant (``hal/_simplant.c``).
+"""The three compiled pieces: the QP warm start's kernel (``maglev_rt/control/_qpkernel.c``),
+the simulated rig's plant (``hal/_simplant.c``) and the loop's wait
+(``maglev_rt/runtime/_wait.c``).
 
-Everything else is in ``pyproject.toml``. Both extensions are optional: without a C compiler
+Everything else is in ``pyproject.toml``. The extensions are optional: without a C compiler
 the install goes on and ``maglev_rt.control.qp_kernel`` uses its numpy twin,
-``hal.sim_plant`` its Python twin (same answers, slower; ``make test`` then skips their own
-tests, naming the missing compiler).
+``hal.sim_plant`` its Python twin and ``maglev_rt.runtime.clock`` one ``time.sleep`` per
+slice (same answers, slower; ``make test`` then skips their own tests, naming the missing
+compiler).
 """
 
 from setuptools import Extension, setup
@@ -17,4 +19,7 @@ setup(ext_modules=[
     # no fused multiply-add: the C plant must round exactly as its Python reference does
     Extension("hal._simplant", sources=["hal/_simplant.c"],
               extra_compile_args=[*_FLAGS, "-ffp-contract=off"], optional=True),
+    # the loop's wait in slices with the GIL released once (maglev_rt.runtime.clock)
+    Extension("maglev_rt.runtime._wait", sources=["maglev_rt/runtime/_wait.c"],
+              extra_compile_args=_FLAGS, optional=True),
 ])

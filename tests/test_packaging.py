@@ -39,13 +39,15 @@ def test_the_wheel_holds_maglev_rt_and_hal_only(tmp_path: Path) -> None:
                    for n in names), "the QP kernel was not compiled into the wheel"
         assert any(n.startswith("hal/_simplant.") and n.endswith(".so")
                    for n in names), "the simulated plant was not compiled into the wheel"
+        assert any(n.startswith("maglev_rt/runtime/_wait.") and n.endswith(".so")
+                   for n in names), "the loop's wait was not compiled into the wheel"
 
 
 @pytest.mark.requires("cc")
 def test_the_install_goes_on_without_a_c_compiler(tmp_path: Path) -> None:
     """A failing compiler (``CC=/bin/false``): the wheel still builds, without the QP
-    kernel and the simulated plant, and says why in the build log; the package then runs
-    on their numpy and Python twins."""
+    kernel, the simulated plant and the loop's wait, and says why in the build log; the
+    package then runs on their numpy and Python twins."""
     src = tmp_path / "src"
     shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(
         ".venv", ".git", "build", "*.egg-info", "runs", "artifacts", "__pycache__", "firmware",
@@ -57,6 +59,7 @@ def test_the_install_goes_on_without_a_c_compiler(tmp_path: Path) -> None:
     assert r.returncode == 0, r.stderr[-2000:]
     assert 'building extension "maglev_rt.control._qpkernel" failed' in r.stdout + r.stderr
     assert 'building extension "hal._simplant" failed' in r.stdout + r.stderr
+    assert 'building extension "maglev_rt.runtime._wait" failed' in r.stdout + r.stderr
     (wheel,) = tmp_path.glob("maglev_rt-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
     assert "maglev_rt/control/qp_kernel.py" in names and "hal/sim_plant.py" in names

@@ -5,13 +5,16 @@ from __future__ import annotations
 import gc
 import json
 import os
+import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import pytest
 
+from maglev_rt.runtime import clock as clock_module
 from maglev_rt.runtime.clock import RealClock, VirtualClock
 from maglev_rt.runtime.rt import apply_realtime, release_realtime
 from tests.conftest import inherited_state
@@ -89,7 +92,7 @@ def test_real_clock_sleeps_in_slices(monkeypatch: pytest.MonkeyPatch, wake: str)
     """``sleep_slice_s``: a 3 ms wait is slept in slices of 0.1 ms (no idle period longer
     than one slice) and a shorter remainder, up to ``spin_s`` before the deadline."""
     fake = _FakeTime(monkeypatch)
-    clock = RealClock(wake, 0.0002, sleep_slice_s=0.0001)
+    clock = RealClock(wake, 0.0002, sleep_slice_s=0.0001, wait_kernel="python")
     deadline = fake.now_ns + 3_000_000
     clock.sleep_until(deadline)
     spin = 200_000 if wake == "sleep-spin" else 0
@@ -109,7 +112,7 @@ def test_real_clock_in_slices_never_returns_early() -> None:
 
 def test_real_clock_without_slices_sleeps_once(monkeypatch: pytest.MonkeyPatch) -> None:
     fake = _FakeTime(monkeypatch)
-    clock = RealClock("sleep-spin", 0.0002, sleep_slice_s=0.0)
+    clock = RealClock("sleep-spin", 0.0002, sleep_slice_s=0.0, wait_kernel="python")
     deadline = fake.now_ns + 3_000_000
     clock.sleep_until(deadline)
     assert fake.now_ns >= deadline and len(fake.sleeps) == 1
@@ -118,9 +121,100 @@ def test_real_clock_without_slices_sleeps_once(monkeypatch: pytest.MonkeyPatch) 
     assert len(fake.sleeps) == 1
 
 
-def test_real_clock_refuses_a_negative_slice() -> None:
+def test_real_clock_refuses_a_negative_slice_and_an_unknown_wait_kernel() -> None:
     with pytest.raises(ValueError, match="sleep_slice_s"):
         RealClock("sleep-spin", 0.0002, sleep_slice_s=-0.0001)
+    with pytest.raises(ValueError, match="wait_kernel"):
+        RealClock("sleep-spin", 0.0002, wait_kernel="rust")
+    with pytest.raises(ValueError, match="slice_ns"):
+        if clock_module.c_sleep_until is None:
+            pytest.skip(clock_module.C_WAIT_MISSING)
+        clock_module.c_sleep_until(0, -1)
+
+
+def _voluntary_switches() -> int:
+    """This thread's voluntary context switches so far (one per sleep that slept)."""
+    for line in Path("/proc/thread-self/status").read_text().splitlines():
+        if line.startswith("voluntary_ctxt_switches"):
+            return int(line.split()[1])
+    raise AssertionError("no voluntary_ctxt_switches in /proc/thread-self/status")
+
+
+WAITS = [pytest.param("c", marks=pytest.mark.requires("wait_kernel")), "python"]
+
+
+@pytest.mark.parametrize("kernel", WAITS)
+def test_wait_kernels_sleep_in_slices_and_release_the_gil(kernel: str) -> None:
+    """Both waits, real time: a 30 ms wait in 0.1 ms slices sleeps many times (here about
+    200: one voluntary context switch each), in one piece once; neither returns before
+    the wake time; another Python thread runs meanwhile (the GIL is released)."""
+    sleep_until = (clock_module.c_sleep_until if kernel == "c"
+                   else clock_module.py_sleep_until)
+    assert sleep_until is not None
+    for slice_ns, few, many in ((100_000, 3, 10**6), (0, 0, 2)):
+        before = _voluntary_switches()
+        wake = time.monotonic_ns() + 30_000_000
+        sleep_until(wake, slice_ns)
+        assert time.monotonic_ns() >= wake
+        assert few <= _voluntary_switches() - before <= many, slice_ns
+    stamps: list[int] = []
+    stop = threading.Event()
+
+    def count() -> None:
+        while not stop.is_set():
+            stamps.append(time.monotonic_ns())
+
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(0.0005)  # the GIL comes back to this thread within 0.5 ms
+    t = threading.Thread(target=count)
+    t.start()
+    try:
+        while not stamps:  # the thread is up
+            time.sleep(0.001)
+        start = time.monotonic_ns()
+        wake = start + 30_000_000
+        sleep_until(wake, 100_000)
+    finally:
+        stop.set()
+        t.join()
+        sys.setswitchinterval(interval)
+    # it ran while this thread waited: a wait holding the GIL would leave no stamp between
+    # 10 ms after the start (it began well before) and 5 ms before its end
+    assert any(start + 10_000_000 < x < wake - 5_000_000 for x in stamps)
+    clock = RealClock("sleep", sleep_slice_s=0.0001, wait_kernel=kernel)
+    assert clock.wait_kernel_name == kernel
+
+
+@pytest.mark.requires("wait_kernel")
+def test_compiled_wait_runs_signal_handlers_and_ends_on_their_exception() -> None:
+    """A signal during the compiled wait: its handler runs and the wait goes on to its
+    end; a handler that raises ends the wait with that exception (as ``time.sleep``)."""
+    sleep_until = clock_module.c_sleep_until
+    assert sleep_until is not None
+    seen: list[int] = []
+
+    class RaisedError(Exception):
+        pass
+
+    def note(signum: int, frame: object) -> None:
+        seen.append(signum)
+
+    def boom(signum: int, frame: object) -> None:
+        raise RaisedError
+
+    old = signal.signal(signal.SIGALRM, note)
+    try:
+        signal.setitimer(signal.ITIMER_REAL, 0.005)
+        wake = time.monotonic_ns() + 30_000_000
+        sleep_until(wake, 100_000)
+        assert seen == [signal.SIGALRM] and time.monotonic_ns() >= wake
+        signal.signal(signal.SIGALRM, boom)
+        signal.setitimer(signal.ITIMER_REAL, 0.005)
+        with pytest.raises(RaisedError):
+            sleep_until(time.monotonic_ns() + 10_000_000_000, 0)  # 10 s, ended at 5 ms
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
 
 
 def test_virtual_clock_jumps_and_never_goes_back() -> None:
@@ -234,3 +328,28 @@ def test_a_process_started_from_the_control_thread_does_not_inherit_sched_fifo()
     finally:
         release_realtime(False, rep)
     assert inherited_state() == before
+
+
+def test_run_names_its_wait_kernel_and_warns_once_without_the_build(tmp_path: Path) -> None:
+    """A real-clock run's summary names who slept the wait (``wait_kernel``): the compiled
+    wait when built; with it hidden (no compiler), ``"python"`` and one warning at start.
+    A virtual run names none."""
+    from tests.test_qp_kernel import ROOT, run_cli_without
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[telemetry]\nenabled = false\n")
+    runs = [("maglev_rt.runtime._wait", "python", 1)]
+    if clock_module.C_WAIT_AVAILABLE:
+        runs.append(("not.a.module", "c", 0))
+    for hidden, want, warnings in runs:
+        stats = tmp_path / f"{want}.json"
+        r = run_cli_without(hidden, "run", "--config", str(cfg), "--duration", "0.3",
+                            "--no-record", "--quiet", "--stats-json", str(stats))
+        assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+        assert json.loads(stats.read_text())["wait_kernel"] == want
+        assert (r.stdout + r.stderr).count("the compiled wait is not built") == warnings
+    stats = tmp_path / "v.json"
+    r = subprocess.run([sys.executable, "-m", "maglev_rt.cli", "run", "--clock", "virtual",
+                        "--duration", "0.3", "--no-record", "--quiet", "--stats-json",
+                        str(stats)], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 0 and json.loads(stats.read_text())["wait_kernel"] is None

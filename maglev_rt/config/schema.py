@@ -472,11 +472,12 @@ class LoopConfig:
                         " s (< period_s).", ge=0)
     sleep_slice_s: float = key(0.0001, "Longest single sleep while the loop waits, s; a longer"
                                " wait is slept in slices of this length (0: one sleep), and"
-                               " so is the rig clock's wait for the sample."
-                               " Measured (BENCHMARKS.md): on this KVM guest a cycle after"
-                               " an idle period longer than about 0.2 ms runs 2-3x slower"
-                               " and wakes later; slices of 0.1 ms keep it fast for a few"
-                               " % of a core.", ge=0)
+                               " so is the rig clock's wait for the sample. Measured"
+                               " (BENCHMARKS.md): on this KVM guest a cycle after an idle"
+                               " period longer than about 0.2 ms runs 2-3x slower and wakes"
+                               " up to 0.2 ms later; slices of 0.1 ms keep it fast for a few"
+                               " % of a core (on a fully loaded machine they gain nothing"
+                               " and cost a few late cycles at 1 kHz).", ge=0)
     prewarm: bool = key(True, "With wake = \"sleep-spin\": when the sleep ends, run the QP's"
                         " certificate once on the previous data before spinning, so the cycle"
                         " starts with warm caches (the sleep leaves them cold). Measured"

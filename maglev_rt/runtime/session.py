@@ -417,6 +417,8 @@ def summarise(s: Session) -> dict[str, Any]:
         "qp_kernel": next((k for q in qp_solvers(s.controller)
                            if (k := getattr(q, "kernel_name", ""))), None),
         "sim_kernel": getattr(s.device, "kernel_name", None),  # the simulated rig's plant
+        # who sleeps the loop's wait slices ("c" or "python"; None in virtual time)
+        "wait_kernel": getattr(getattr(s.clock, "base", s.clock), "wait_kernel_name", None),
         "faults": [s.supervisor.fault_reason] if s.supervisor.fault_reason else [],
         "final_state": STATE_NAMES[s.supervisor.state],
         "stop_reason": s.supervisor.stop_reason,
