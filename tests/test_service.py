@@ -58,7 +58,9 @@ def test_make_run_installs_only_what_the_daemon_needs(tmp_path: Path) -> None:
     shutil.copy(ROOT / "Makefile", tmp_path / "Makefile")
     shutil.copy(ROOT / "pyproject.toml", tmp_path / "pyproject.toml")
     # the stamps' prerequisites
-    for src in ("setup.py", "maglev_rt/control/_qpkernel.c", "hal/_simplant.c"):
+    kernel = re.search(r"^KERNEL := (.+)$", (ROOT / "Makefile").read_text(), re.M)
+    assert kernel, "the Makefile names no KERNEL prerequisites"
+    for src in kernel[1].split():
         (tmp_path / src).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy(ROOT / src, tmp_path / src)
     run = subprocess.run(["make", "-n", "run"], cwd=tmp_path, capture_output=True, text=True,
