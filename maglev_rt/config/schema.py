@@ -480,11 +480,11 @@ class LoopConfig:
                                " and cost a few late cycles at 1 kHz).", ge=0)
     prewarm: bool = key(True, "With wake = \"sleep-spin\": when the sleep ends, run the QP's"
                         " certificate once on the previous data before spinning, so the cycle"
-                        " starts with warm caches (the sleep leaves them cold). Measured"
-                        " (BENCHMARKS.md): it costs wake lateness (p99 4-10x higher at"
-                        " 1 kHz); with the numpy QP kernel it lowered the cycle's compute"
-                        " p99 by about as much, with the compiled one it no longer does at"
-                        " 1 kHz (at 200 Hz the runs disagree).")
+                        " starts with warm caches. Measured (BENCHMARKS.md, the wait in"
+                        " slices): it no longer costs wake lateness, and its effect on the"
+                        " cycle's compute p99 is within the spread of runs (200 Hz: 108.5"
+                        " against 171.3 us without it in one run, 142.4 against 147.9 in"
+                        " another; 1 kHz: 96.7 against 87.4 and 134.9 against 131.3).")
     timer_slack_ns: int = key(1, "Timer slack of the control thread (PR_SET_TIMERSLACK), ns;"
                               " 0 leaves the system default.", ge=0)
     sched_fifo: bool | str = key("auto", "Run the control thread under SCHED_FIFO: \"auto\""
