@@ -1,11 +1,14 @@
 """One clock abstraction for the loop: "now" and "sleep until", real, rig-paced or virtual.
 
-:class:`RealClock` uses ``time.monotonic_ns`` and one of two wake strategies
-(LIBRARY-NOTES, measured on this kind of machine, 5 ms loop):
+:class:`RealClock` uses ``time.monotonic_ns`` and one of two wake strategies (measured on
+this kind of machine, 5 ms loop):
 
-- ``"sleep"``: ``time.sleep`` to the absolute deadline; lateness p50 ~70-115 us.
+- ``"sleep"``: sleep to the absolute deadline; lateness p50 6.4 us, p99 30.7 us at 200 Hz
+  in the latest ``BENCHMARKS.md`` run (with the slices below; about 70-115 us at p50 in
+  one sleep, LIBRARY-NOTES).
 - ``"sleep-spin"``: sleep until ``spin_s`` before the deadline, then spin on the clock;
-  lateness p50 ~0.1 us, p99 ~5 us for ~4 % of a core at 200 Hz (the default).
+  lateness p50 0.5 us, p99 2.3 us at 200 Hz in that run, for 9-10 % of a core (the
+  default).
 
 Either sleeps in slices of at most ``sleep_slice_s`` (``loop.sleep_slice_s``, default
 0.1 ms; 0: one sleep). On this 2-core KVM guest a thread that idles longer than about 0.2 ms
