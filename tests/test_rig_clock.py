@@ -67,12 +67,13 @@ def test_rig_clock_locks_to_the_earliest_arrivals_and_keeps_the_nominal_one_when
 
 
 class TimedRig:
-    """A sample source whose next sample arrives at a host time (``time.monotonic_ns``);
-    each :meth:`wait_sample` is recorded as (called at, until)."""
+    """A sample source whose next sample arrives ``after_ns`` after the first
+    :meth:`wait_sample` call (``None``: never); each call is recorded as (called at,
+    until)."""
 
-    def __init__(self, arrival_ns: int, seq: int) -> None:
-        self.arrival_ns = arrival_ns
-        self.seq = seq
+    def __init__(self, after_ns: int | None) -> None:
+        self.after_ns = after_ns
+        self.arrival_ns: int | None = None
         self.sample_arrival_ns = 0
         self.sample_seq = -1
         self.calls: list[tuple[int, int]] = []
@@ -80,11 +81,13 @@ class TimedRig:
     def wait_sample(self, deadline_ns: int) -> bool:
         now = time.monotonic_ns()
         self.calls.append((now, deadline_ns))
-        if self.arrival_ns > deadline_ns:
+        if self.arrival_ns is None and self.after_ns is not None:
+            self.arrival_ns = now + self.after_ns
+        if self.arrival_ns is None or self.arrival_ns > deadline_ns:
             time.sleep(max(0, deadline_ns - now) * 1e-9)
             return False
         time.sleep(max(0, self.arrival_ns - now) * 1e-9)
-        self.sample_seq, self.sample_arrival_ns = self.seq, self.arrival_ns
+        self.sample_seq, self.sample_arrival_ns = 0, self.arrival_ns
         return True
 
 
@@ -93,21 +96,21 @@ def test_rig_clock_waits_for_the_sample_in_the_base_clocks_slices() -> None:
     wait longer than one slice), and still ends at the sample's arrival; without, it is
     one wait until the grace runs out."""
     ms = 1_000_000
-    t0 = time.monotonic_ns() + 2 * ms
-    rig = TimedRig(t0 + ms // 2, seq=0)  # due at t0, arrives 0.5 ms late
+    rig = TimedRig(ms // 2)  # 0.5 ms after the device wait starts: at least two slices
     clk = RigClock(rig, RealClock("sleep", sleep_slice_s=0.0001), lead_s=0.001,
-                   grace_s=0.002, period_s=0.005)
+                   grace_s=0.01, period_s=0.005)
+    t0 = time.monotonic_ns() + 2 * ms
     clk.sleep_until(t0)
-    assert clk.synced == 1 and clk.aligned(t0) == t0 + ms // 2
+    assert clk.synced == 1 and clk.aligned(t0) == rig.arrival_ns
     assert len(rig.calls) >= 2 and all(until - at <= 100_000 for at, until in rig.calls)
-    assert rig.calls[-1][1] <= t0 + 2 * ms  # never past the grace
+    assert rig.calls[-1][1] <= t0 + 10 * ms  # never past the grace
 
-    late = TimedRig(time.monotonic_ns() + 10 * ms, seq=0)  # never within the grace
-    one = RigClock(late, RealClock("sleep", sleep_slice_s=0.0), lead_s=0.001, grace_s=0.002,
+    never = TimedRig(None)
+    one = RigClock(never, RealClock("sleep", sleep_slice_s=0.0), lead_s=0.001, grace_s=0.002,
                    period_s=0.005)
     t1 = time.monotonic_ns() + 2 * ms
     one.sleep_until(t1)
-    assert one.missed == 1 and [u for _, u in late.calls] == [t1 + 2 * ms]
+    assert one.missed == 1 and [u for _, u in never.calls] == [t1 + 2 * ms]
 
 
 def test_clock_source_resolution_and_rule() -> None:

@@ -68,6 +68,10 @@ def test_real_clock_sleep_spin_never_returns_early() -> None:
         assert clock.now_ns() >= deadline
 
 
+#: Both waits: the compiled one (where it is built) and its Python reference.
+WAITS = [pytest.param("c", marks=pytest.mark.requires("wait_kernel")), "python"]
+
+
 class _FakeTime:
     """``time.monotonic_ns`` and ``time.sleep`` on a fake clock: a sleep advances it by
     exactly its argument, a read by 0.1 us (so a spin ends); every sleep is recorded."""
@@ -102,8 +106,10 @@ def test_real_clock_sleeps_in_slices(monkeypatch: pytest.MonkeyPatch, wake: str)
     assert sum(fake.sleeps) == pytest.approx((3_000_000 - spin) * 1e-9, abs=1e-5)
 
 
-def test_real_clock_in_slices_never_returns_early() -> None:
-    clock = RealClock("sleep-spin", 0.0002, sleep_slice_s=0.0001)
+@pytest.mark.parametrize("kernel", WAITS)
+def test_real_clock_in_slices_never_returns_early(kernel: str) -> None:
+    """Without a spin to hide it: the sliced sleep itself reaches the deadline."""
+    clock = RealClock("sleep", sleep_slice_s=0.0001, wait_kernel=kernel)
     for _ in range(20):
         deadline = clock.now_ns() + 1_000_000
         clock.sleep_until(deadline)
@@ -140,13 +146,11 @@ def _voluntary_switches() -> int:
     raise AssertionError("no voluntary_ctxt_switches in /proc/thread-self/status")
 
 
-WAITS = [pytest.param("c", marks=pytest.mark.requires("wait_kernel")), "python"]
-
-
 @pytest.mark.parametrize("kernel", WAITS)
 def test_wait_kernels_sleep_in_slices_and_release_the_gil(kernel: str) -> None:
-    """Both waits, real time: a 30 ms wait in 0.1 ms slices sleeps many times (here about
-    200: one voluntary context switch each), in one piece once; neither returns before
+    """Both waits, real time: a 30 ms wait in 0.1 ms slices sleeps many times (one
+    voluntary context switch each; about 200 here, each slice lasting its 0.1 ms plus the
+    timer slack), in one piece once; neither returns before
     the wake time; another Python thread runs meanwhile (the GIL is released)."""
     sleep_until = (clock_module.c_sleep_until if kernel == "c"
                    else clock_module.py_sleep_until)
@@ -192,12 +196,14 @@ def test_compiled_wait_runs_signal_handlers_and_ends_on_their_exception() -> Non
     sleep_until = clock_module.c_sleep_until
     assert sleep_until is not None
     seen: list[int] = []
+    handled_at: list[int] = []
 
     class RaisedError(Exception):
         pass
 
     def note(signum: int, frame: object) -> None:
         seen.append(signum)
+        handled_at.append(time.monotonic_ns())
 
     def boom(signum: int, frame: object) -> None:
         raise RaisedError
@@ -208,10 +214,13 @@ def test_compiled_wait_runs_signal_handlers_and_ends_on_their_exception() -> Non
         wake = time.monotonic_ns() + 30_000_000
         sleep_until(wake, 100_000)
         assert seen == [signal.SIGALRM] and time.monotonic_ns() >= wake
+        assert handled_at[0] < wake  # during the wait, not after it
         signal.signal(signal.SIGALRM, boom)
         signal.setitimer(signal.ITIMER_REAL, 0.005)
+        long_wake = time.monotonic_ns() + 10_000_000_000
         with pytest.raises(RaisedError):
-            sleep_until(time.monotonic_ns() + 10_000_000_000, 0)  # 10 s, ended at 5 ms
+            sleep_until(long_wake, 0)  # 10 s, ended by the handler's exception
+        assert time.monotonic_ns() < long_wake
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0)
         signal.signal(signal.SIGALRM, old)
