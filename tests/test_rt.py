@@ -208,21 +208,32 @@ def test_compiled_wait_runs_signal_handlers_and_ends_on_their_exception() -> Non
     def boom(signum: int, frame: object) -> None:
         raise RaisedError
 
+    def alarm_this_thread_in_5_ms() -> threading.Timer:
+        # to this thread: a process-directed signal may be taken by another thread (one
+        # an earlier test left running), which does not interrupt this thread's sleep
+        me = threading.get_ident()
+        t = threading.Timer(0.005, signal.pthread_kill, (me, signal.SIGALRM))
+        t.start()
+        return t
+
     old = signal.signal(signal.SIGALRM, note)
+    timers: list[threading.Timer] = []
     try:
-        signal.setitimer(signal.ITIMER_REAL, 0.005)
+        timers.append(alarm_this_thread_in_5_ms())
         wake = time.monotonic_ns() + 30_000_000
         sleep_until(wake, 100_000)
         assert seen == [signal.SIGALRM] and time.monotonic_ns() >= wake
         assert handled_at[0] < wake  # during the wait, not after it
         signal.signal(signal.SIGALRM, boom)
-        signal.setitimer(signal.ITIMER_REAL, 0.005)
+        timers.append(alarm_this_thread_in_5_ms())
         long_wake = time.monotonic_ns() + 10_000_000_000
         with pytest.raises(RaisedError):
             sleep_until(long_wake, 0)  # 10 s, ended by the handler's exception
         assert time.monotonic_ns() < long_wake
     finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
+        for t in timers:
+            t.cancel()
+            t.join()
         signal.signal(signal.SIGALRM, old)
 
 
