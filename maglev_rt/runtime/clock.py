@@ -59,6 +59,8 @@ WAKE_CHOICES = ("sleep", "sleep-spin")
 #: Who sleeps the slices: ``"c"`` (:mod:`maglev_rt.runtime._wait`, the GIL released once
 #: per wait), ``"python"`` (``time.sleep`` per slice), ``"auto"`` (C when it is built).
 WAIT_KERNELS = ("auto", "c", "python")
+#: The extension's ABI this module speaks (``_wait.c``'s ``ABI``).
+WAIT_ABI = 1
 
 
 def py_sleep_until(wake_ns: int, slice_ns: int) -> None:
@@ -80,7 +82,7 @@ def _load_c_wait() -> tuple[Callable[[int, int], None] | None, str]:
     except ImportError as e:
         return None, (f"the compiled wait is not built ({e}); install with a C compiler "
                       "(apt-get install gcc), then pip install -e . again")
-    if getattr(_wait, "ABI", None) != 1:
+    if getattr(_wait, "ABI", None) != WAIT_ABI:
         return None, "the compiled wait is stale; rebuild it with pip install -e ."
     fn: Callable[[int, int], None] = _wait.sleep_until
     return fn, ""
@@ -142,8 +144,8 @@ class RealClock(Clock):
             raise ValueError(f"wait_kernel='c': {C_WAIT_MISSING}")
         self.wake = wake
         self.spin_ns = int(spin_s * 1e9) if wake == "sleep-spin" else 0
-        self.sleep_slice_s = float(sleep_slice_s)
-        self._slice_ns = int(sleep_slice_s * 1e9)
+        #: The longest single sleep, ns (0: one sleep per wait).
+        self.slice_ns = round(sleep_slice_s * 1e9)
         sleep: Callable[[int, int], None] = py_sleep_until
         if wait_kernel != "python" and c_sleep_until is not None:
             sleep = c_sleep_until
@@ -157,7 +159,7 @@ class RealClock(Clock):
         wake_ns = deadline_ns - self.spin_ns
         on_time = wake_ns > time.monotonic_ns()
         if on_time:  # in slices: no idle period longer than one
-            self._sleep_until(wake_ns, self._slice_ns)
+            self._sleep_until(wake_ns, self.slice_ns)
         if self.spin_ns:
             if warm is not None and on_time:  # not when already late
                 warm()
@@ -203,7 +205,7 @@ class RigClock(Clock):
     device : the open device (``wait_sample``, ``sample_arrival_ns``, ``sample_seq``; the
         arrival on the same monotonic clock as ``base``).
     base : the host clock it sleeps on until ``lead_s`` before a sample is due; the wait
-        on the device that follows is cut in ``base.sleep_slice_s`` slices as well (each a
+        on the device that follows is cut in ``base.slice_ns`` slices as well (each a
         :meth:`~hal.rig_link.RigLink.wait_sample` call that returns at the arrival).
     lead_s : how early it starts waiting on the device (absorbs arrival jitter), s.
     grace_s : how long past the due time a missing sample is waited for, s; then the
@@ -224,7 +226,6 @@ class RigClock(Clock):
         self.grace_ns = round(grace_s * 1e9)
         self.period_ns = round(period_s * 1e9)
         self.leak_ns = round(leak_s * 1e9)
-        self._slice_ns = round(base.sleep_slice_s * 1e9)
         self._arrived = False
         self._offset_ns: int | None = None  # earliest arrival - seq * period seen
         self._late_run = 0
@@ -249,9 +250,9 @@ class RigClock(Clock):
 
     def _wait_sample(self, until_ns: int) -> bool:
         """The device's wait for the next sample until ``until_ns``, in slices of at most
-        the base clock's ``sleep_slice_s`` (none when it is 0)."""
+        the base clock's ``slice_ns`` (none when it is 0)."""
         device = self.device
-        step_ns = self._slice_ns
+        step_ns = self.base.slice_ns
         if step_ns:
             now = self.base.now_ns
             while (t_ns := now() + step_ns) < until_ns:
