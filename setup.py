@@ -1,25 +1,44 @@
-"""The three compiled pieces: the QP warm start's kernel (``maglev_rt/control/_qpkernel.c``),
+"""The three compiled pieces: the QP warm start's walk (``maglev_rt/control/_qpkernel.c``),
 the simulated rig's plant (``hal/_simplant.c``) and the loop's wait
 (``maglev_rt/runtime/_wait.c``).
 
-Everything else is in ``pyproject.toml``. The extensions are optional: without a C compiler
-the install goes on and ``maglev_rt.control.qp_kernel`` uses its numpy twin,
-``hal.sim_plant`` its Python twin and ``maglev_rt.runtime.clock`` one ``time.sleep`` per
-slice (same answers, slower; ``make test`` then skips their own tests, naming the missing
-compiler).
+Everything else is in ``pyproject.toml``. The extensions are required (``docs/architecture.md``,
+"Native code"): an install without a working C compiler stops with one message saying what to
+install, instead of a daemon that would miss its deadlines on slower Python twins.
 """
 
 from setuptools import Extension, setup
+from setuptools.command.build_ext import build_ext
 
 _FLAGS = ["-O3", "-std=c11", "-Wall", "-Wextra", "-Wno-missing-field-initializers"]
+_NEEDS = ("maglev-rt compiles three small C extensions and needs a C compiler and the Python "
+          "headers: on Debian or Ubuntu `apt-get install gcc python3-dev` (Fedora: `dnf "
+          "install gcc python3-devel`), then install again")
 
-setup(ext_modules=[
+
+class _BuildExt(build_ext):
+    """``build_ext`` whose failure names what to install (not only the compiler's error)."""
+
+    def run(self) -> None:
+        try:
+            super().run()
+        except Exception as e:
+            raise SystemExit(f"error: {e}\n{_NEEDS}") from e
+
+    def build_extension(self, ext: Extension) -> None:
+        try:
+            super().build_extension(ext)
+        except Exception as e:
+            raise SystemExit(f"error: building {ext.name} failed: {e}\n{_NEEDS}") from e
+
+
+setup(cmdclass={"build_ext": _BuildExt}, ext_modules=[
     Extension("maglev_rt.control._qpkernel", sources=["maglev_rt/control/_qpkernel.c"],
-              extra_compile_args=_FLAGS, optional=True),
+              extra_compile_args=_FLAGS),
     # no fused multiply-add: the C plant must round exactly as its Python reference does
     Extension("hal._simplant", sources=["hal/_simplant.c"],
-              extra_compile_args=[*_FLAGS, "-ffp-contract=off"], optional=True),
+              extra_compile_args=[*_FLAGS, "-ffp-contract=off"]),
     # the loop's wait in slices with the GIL released once (maglev_rt.runtime.clock)
     Extension("maglev_rt.runtime._wait", sources=["maglev_rt/runtime/_wait.c"],
-              extra_compile_args=_FLAGS, optional=True),
+              extra_compile_args=_FLAGS),
 ])

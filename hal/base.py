@@ -97,10 +97,6 @@ class HalWriteError(HalError, OSError):
     """Writing the coil voltage failed."""
 
 
-class HalTimeoutError(HalError, TimeoutError):
-    """The device did not answer within its timeout."""
-
-
 class Device(ABC):
     """A rig: a sensor voltage in, a coil-driver voltage out."""
 

@@ -128,8 +128,6 @@ PAYLOAD_LEN = {
     TYPE_CONFIG: 2 + CONFIG_BODY.size + 2,
 }
 MAX_PAYLOAD_LEN = max(PAYLOAD_LEN.values())
-#: Longest encoded frame (COBS adds one byte per 254 plus one) without the delimiter.
-MAX_FRAME_LEN = MAX_PAYLOAD_LEN + 2
 
 
 class SampleMsg(NamedTuple):
@@ -227,11 +225,6 @@ def volts_to_raw(v: float) -> int:
     if not -VOLT_MAX_V <= v <= VOLT_MAX_V:  # also catches NaN
         raise ValueError(f"voltage {v!r} V outside the wire range +-{VOLT_MAX_V} V")
     return round(v / VOLT_LSB_V)
-
-
-def raw_to_volts(raw: int) -> float:
-    """Voltage in V of a fixed-point field."""
-    return raw * VOLT_LSB_V
 
 
 def clip_volts(v: float) -> float:
@@ -344,13 +337,6 @@ def cobs_decode_into(src: bytearray | bytes, n: int, dst: bytearray) -> int:
             dst[o] = 0
             o += 1
     return o
-
-
-def cobs_decode(data: bytes | bytearray) -> bytes | None:
-    """COBS-decode one frame (without delimiter); ``None`` if it is not valid COBS."""
-    dst = bytearray(len(data) + 1)
-    n = cobs_decode_into(data, len(data), dst)
-    return None if n < 0 else bytes(dst[:n])
 
 
 # --------------------------------------------------------------------------- encoding

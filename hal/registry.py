@@ -33,11 +33,6 @@ class UnknownBackendError(HalError, LookupError):
     """The configured backend name is not in :data:`BACKENDS`."""
 
 
-def registered_backends() -> tuple[str, ...]:
-    """Every registered backend name, importable here or not."""
-    return tuple(BACKENDS)
-
-
 def load_backend(name: str) -> type[Device]:
     """Import and return the :class:`~hal.base.Device` subclass registered as ``name``.
 
@@ -88,11 +83,6 @@ def backend_status() -> dict[str, str]:
         else:
             out[name] = "ok"
     return out
-
-
-def available_backends() -> tuple[str, ...]:
-    """Names of the backends whose modules import here (a device may still fail to open)."""
-    return tuple(name for name, status in backend_status().items() if status == "ok")
 
 
 def sim_plant_missing() -> str:

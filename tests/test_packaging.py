@@ -34,36 +34,28 @@ def test_the_wheel_holds_maglev_rt_and_hal_only(tmp_path: Path) -> None:
     assert f"{info}/licenses/LICENSE" in names
     entry = zipfile.ZipFile(wheel).read(f"{info}/entry_points.txt").decode()
     assert "maglev-rt = maglev_rt.cli:main" in entry
-    if shutil.which("cc") or shutil.which("gcc"):
-        assert any(n.startswith("maglev_rt/control/_qpkernel.") and n.endswith(".so")
-                   for n in names), "the QP kernel was not compiled into the wheel"
-        assert any(n.startswith("hal/_simplant.") and n.endswith(".so")
-                   for n in names), "the simulated plant was not compiled into the wheel"
-        assert any(n.startswith("maglev_rt/runtime/_wait.") and n.endswith(".so")
-                   for n in names), "the loop's wait was not compiled into the wheel"
+    for stem in ("maglev_rt/control/_qpkernel.", "hal/_simplant.", "maglev_rt/runtime/_wait."):
+        assert any(n.startswith(stem) and n.endswith(".so") for n in names), (
+            f"{stem}so was not compiled into the wheel")
 
 
 @pytest.mark.requires("cc")
-def test_the_install_goes_on_without_a_c_compiler(tmp_path: Path) -> None:
-    """A failing compiler (``CC=/bin/false``): the wheel still builds, without the QP
-    kernel, the simulated plant and the loop's wait, and says why in the build log; the
-    package then runs on their numpy and Python twins."""
+def test_the_install_without_a_c_compiler_names_what_to_install(tmp_path: Path) -> None:
+    """A failing compiler (``CC=/bin/false``): the build stops (the extensions are required)
+    and its last words say what to install, not only the compiler's own error."""
     src = tmp_path / "src"
     shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(
         ".venv", ".git", "build", "*.egg-info", "runs", "artifacts", "__pycache__", "firmware",
         "*.so"))
-    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-v",
+    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps",
                         "--wheel-dir", str(tmp_path), str(src)],
                        capture_output=True, text=True, timeout=300,
                        env={**os.environ, "CC": "/bin/false"})
-    assert r.returncode == 0, r.stderr[-2000:]
-    assert 'building extension "maglev_rt.control._qpkernel" failed' in r.stdout + r.stderr
-    assert 'building extension "hal._simplant" failed' in r.stdout + r.stderr
-    assert 'building extension "maglev_rt.runtime._wait" failed' in r.stdout + r.stderr
-    (wheel,) = tmp_path.glob("maglev_rt-*.whl")
-    names = zipfile.ZipFile(wheel).namelist()
-    assert "maglev_rt/control/qp_kernel.py" in names and "hal/sim_plant.py" in names
-    assert not any(n.endswith(".so") for n in names), names
+    out = r.stdout + r.stderr
+    assert r.returncode != 0, out[-2000:]
+    assert "needs a C compiler and the Python headers" in out, out[-2000:]
+    assert "apt-get install gcc python3-dev" in out, out[-2000:]
+    assert not list(tmp_path.glob("maglev_rt-*.whl"))
 
 
 def test_version_is_printed() -> None:

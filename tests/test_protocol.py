@@ -31,6 +31,13 @@ def test_crc8_check_value() -> None:
 
 # ----------------------------------------------------------------------------- COBS
 
+def _decode(data: bytes) -> bytes | None:
+    """COBS-decode with the decoder's own in-place routine (``None``: not valid COBS)."""
+    dst = bytearray(len(data) + 1)
+    n = P.cobs_decode_into(data, len(data), dst)
+    return None if n < 0 else bytes(dst[:n])
+
+
 COBS_VECTORS = [
     (b"", b"\x01"),
     (b"\x00", b"\x01\x01"),
@@ -44,7 +51,7 @@ COBS_VECTORS = [
 @pytest.mark.parametrize(("raw", "enc"), COBS_VECTORS)
 def test_cobs_vectors(raw: bytes, enc: bytes) -> None:
     assert P.cobs_encode(raw) == enc
-    assert P.cobs_decode(enc) == raw
+    assert _decode(enc) == raw
 
 
 @pytest.mark.parametrize("n", [253, 254, 255, 508, 509, 600])
@@ -53,7 +60,7 @@ def test_cobs_long_runs_without_zero(n: int) -> None:
     enc = P.cobs_encode(raw)
     assert 0 not in enc
     assert enc[0] == (0xFF if n >= 254 else n + 1)
-    assert P.cobs_decode(enc) == raw
+    assert _decode(enc) == raw
 
 
 @given(st.binary(max_size=700))
@@ -61,12 +68,12 @@ def test_cobs_round_trip(raw: bytes) -> None:
     enc = P.cobs_encode(raw)
     assert 0 not in enc
     assert len(enc) <= len(raw) + 1 + len(raw) // 254 + 1
-    assert P.cobs_decode(enc) == raw
+    assert _decode(enc) == raw
 
 
 @pytest.mark.parametrize("bad", [b"\x05\x11\x22", b"\x02\x00", b"\x00", b"\x03\x11"])
 def test_cobs_invalid(bad: bytes) -> None:
-    assert P.cobs_decode(bad) is None
+    assert _decode(bad) is None
 
 
 def test_cobs_decode_into_respects_capacity() -> None:

@@ -10,7 +10,7 @@ import pytest
 
 from hal import registry
 from hal.base import Device, HalDependencyError, HalError
-from hal.registry import UnknownBackendError, available_backends, load_backend
+from hal.registry import UnknownBackendError, load_backend
 
 
 @pytest.mark.parametrize("name", ["sim", "serial", "can"])
@@ -55,7 +55,7 @@ def test_missing_backend_module(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(registry.BACKENDS, "ghost", "hal.no_such_backend:GhostRig")
     with pytest.raises(HalDependencyError, match=r"hal\.no_such_backend is not installed"):
         load_backend("ghost")
-    assert "ghost" not in available_backends()
+    assert registry.backend_status()["ghost"] != "ok"
 
 
 def test_entry_that_is_not_a_device(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -65,9 +65,9 @@ def test_entry_that_is_not_a_device(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def test_available_backends_here() -> None:
-    names = available_backends()
-    assert {"sim", "serial", "can"} <= set(names)
-    assert set(registry.registered_backends()) == set(registry.BACKENDS)
+    status = registry.backend_status()
+    assert {"sim", "serial", "can"} <= {n for n, st in status.items() if st == "ok"}
+    assert set(status) == set(registry.BACKENDS)
 
 
 def test_importing_the_registry_imports_no_backend() -> None:

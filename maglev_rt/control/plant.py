@@ -75,11 +75,6 @@ class PlantParams:
         )
 
 
-def gap_m(p: PlantParams, y_v: float) -> float:
-    """Air gap ``h`` in m for a sensor voltage ``y_v`` (inverse of ``y = gamma h + y0``)."""
-    return (y_v - p.y0_v) / p.gamma_v_per_m
-
-
 def accel_v_per_s2(p: PlantParams, y_v: float, u_v: float) -> float:
     """Right-hand side of eq. (3) for ``x2'``: sensor acceleration in V/s^2.
 

@@ -68,9 +68,6 @@ Sinks, entity paths, the blueprint: :mod:`maglev_rt.services.telemetry_writer`.
 The module is one piece (over 450 lines) because the drain thread, its two transports and
 the loss accounting share one set of counters (``sent + dropped == cycles``, ``recorded +
 lost == sent``) whose invariant would be spread over several files if split.
-
-One piece (over 450 lines): the drain thread, its two transports and the loss accounting
-share one ring cursor and one set of counters.
 """
 
 from __future__ import annotations
