@@ -28,7 +28,7 @@ the writer at once: ``lost_rows``, a warning, an ``/events`` line; see
 Where the Rerun calls run (``mode``)
 -----------------------------------
 ``"process"`` (default): the drain thread copies the rows into one array, pickles it and
-writes it to a pipe (~20 us of GIL per drain at 200 Hz); a child process
+writes it to a pipe; a child process
 (:func:`maglev_rt.services.telemetry_writer.child_main`, at nice 10 once set up on
 the real clock) owns the Rerun
 recording stream and sinks and makes the ``rr.send_columns`` calls. When the child or a
@@ -39,29 +39,7 @@ and rows age out of the ring (dropped, counted).
 ``sleep(0)`` between them). The Rerun SDK's Python and Rust code then holds the daemon's GIL
 long enough to delay the control thread's wake-ups. Hence the child process.
 
-Measured with :func:`tools.bench_telemetry.benchmark_control_cost` (``python -m
-tools.bench_telemetry --clock real --duration 4 --repeats 6``; 2-core VM, default config,
-the writer at nice 10, medians over the runs):
-
-=========  ==================  =========================
-mode       cycle compute, us   wake lateness, us
-           p50 / p99           p50 / p99 / max
-=========  ==================  =========================
-off        131 / 249           2.0 / 77 / 437
-process    132 / 251           2.0 / 251 / 1262
-thread     133 / 412           2.0 / 483 / 1796
-=========  ==================  =========================
-
-The wake lateness p99 is the guest's noise more than telemetry's: in 3 interleaved rounds
-(``--repeats 4 --modes off,process``) it was 177 / 129 / 75 us off against 405 / 123 / 74
-us with the writer at nice 10, and 100 / 112 / 45 off against 127 / 62 / 86 with the
-writer under ``SCHED_IDLE`` (what it was before).
-
-In virtual time (``--clock virtual --duration 100 --repeats 5``, the loop flat out, ~100x
-more rows per second than at 200 Hz): compute p50/p99 39.2/91.3 us off, 39.1/92.7 process,
-38.2/116.9 thread; wall time per cycle 45.2, 45.8, 53.0 us. These virtual-time figures
-were measured before the loop waited for the writer (rows were dropped instead); with the
-wait, a virtual run with telemetry goes at the writer's pace when it is the slower one.
+What each mode costs the loop, measured: ``docs/measurements.md`` (telemetry).
 
 Sinks, entity paths, the blueprint: :mod:`maglev_rt.services.telemetry_writer`.
 
