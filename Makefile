@@ -14,7 +14,8 @@ $(BIN)/python:
 
 # setup.py builds the QP kernel, the simulated plant and the loop's wait (C); a changed source
 # rebuilds them
-KERNEL := setup.py maglev_rt/control/_qpkernel.c hal/_simplant.c maglev_rt/runtime/_wait.c
+KERNEL := setup.py maglev_rt/control/_qpkernel.c hal/_simplant.c firmware/host/plant.c \
+	firmware/host/plant.h maglev_rt/runtime/_wait.c
 
 $(RUN_STAMP): pyproject.toml $(KERNEL) | $(BIN)/python
 	$(BIN)/pip install --quiet -e .

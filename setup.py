@@ -16,8 +16,10 @@ _FLAGS = ["-O3", "-std=c11", "-Wall", "-Wextra", "-Wno-missing-field-initializer
 setup(ext_modules=[
     Extension("maglev_rt.control._qpkernel", sources=["maglev_rt/control/_qpkernel.c"],
               extra_compile_args=_FLAGS, optional=True),
-    # no fused multiply-add: the C plant must round exactly as its Python reference does
-    Extension("hal._simplant", sources=["hal/_simplant.c"],
+    # the plant of the firmware's host build; no fused multiply-add: it must round exactly
+    # as its Python reference (tests/plant_reference.py) does
+    Extension("hal._simplant", sources=["hal/_simplant.c", "firmware/host/plant.c"],
+              include_dirs=["firmware/host"], depends=["firmware/host/plant.h"],
               extra_compile_args=[*_FLAGS, "-ffp-contract=off"], optional=True),
     # the loop's wait in slices with the GIL released once (maglev_rt.runtime.clock)
     Extension("maglev_rt.runtime._wait", sources=["maglev_rt/runtime/_wait.c"],

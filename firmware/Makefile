@@ -1,5 +1,6 @@
 # Reference firmware of the maglev rig (docs/serial-protocol.md).
-#   make host   Linux build on a pty with a C plant model: build/host/maglev-fw-host
+#   make host   Linux build on a pty with the simulated plant (host/plant.c, also compiled
+#               into the Python package's hal._simplant): build/host/maglev-fw-host
 #   make arm    Cortex-M4 cross build of the core (everything but the board glue):
 #               build/arm/libmaglevfw.a (Debian: gcc-arm-none-eabi libnewlib-arm-none-eabi)
 #   make test   the core's unit tests on the host (build/host/test_core)
@@ -21,7 +22,8 @@ all: host arm test
 host: $(B)/host/maglev-fw-host
 $(B)/host/maglev-fw-host: $(CORE_SRC) $(CORE_HDR) host/main.c host/plant.c host/plant.h
 	@mkdir -p $(@D)
-	$(CC) $(CFLAGS_HOST) -Wno-conversion -o $@ $(CORE_SRC) host/main.c host/plant.c -lm
+	$(CC) $(CFLAGS_HOST) -Wno-conversion -ffp-contract=off -o $@ $(CORE_SRC) host/main.c \
+		host/plant.c -lm
 
 arm: $(B)/arm/libmaglevfw.a
 $(B)/arm/%.o: src/%.c $(CORE_HDR)

@@ -194,3 +194,18 @@ def test_sigkilled_daemon_leaves_the_c_firmware_coil_safe_within_the_watchdog(
     assert coil_v == -3.0
     assert t_trip - t_kill < 1.0
     assert rig.watchdog_tripped and rig.u_applied_v == pytest.approx(-3.0)
+
+
+def test_the_host_build_simulates_the_nominal_rig_with_the_packages_plant() -> None:
+    """``host/main.c`` sets up the plant ``hal._simplant`` compiles in (``host/plant.c``)
+    with the constants of :class:`~maglev_rt.control.plant.PlantParams`."""
+    from maglev_rt.control.plant import PlantParams
+
+    main = (FIRMWARE / "host" / "main.c").read_text()
+    defined = {k: float(v) for k, v in re.findall(r"#define (\w+) \(?(-?[\d.e-]+)\)?\n", main)}
+    p = PlantParams()
+    assert {k: defined[k] for k in ("M_KG", "G_M_PER_S2", "Y0_V", "GAMMA_V_PER_M", "I0_A",
+                                    "RHO_A_PER_V", "K_N_M2_PER_A2")} == {
+        "M_KG": p.m_kg, "G_M_PER_S2": p.g_m_per_s2, "Y0_V": p.y0_v,
+        "GAMMA_V_PER_M": p.gamma_v_per_m, "I0_A": p.i0_a, "RHO_A_PER_V": p.rho_i_a_per_v,
+        "K_N_M2_PER_A2": p.k_n_m2_per_a2}

@@ -6,6 +6,7 @@ import os
 import shutil
 import subprocess
 import sys
+import tarfile
 import zipfile
 from pathlib import Path
 
@@ -17,11 +18,20 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_the_wheel_holds_maglev_rt_and_hal_only(tmp_path: Path) -> None:
+    """Built from the sdist, which holds the simulated plant's C source in ``firmware/host``
+    (the firmware's host build compiles the same file)."""
     src = tmp_path / "src"  # a copy: building in place would leave build/ in the checkout
     shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(
-        ".venv", ".git", "build", "*.egg-info", "runs", "artifacts", "__pycache__", "firmware"))
+        ".venv", ".git", "build", "*.egg-info", "runs", "artifacts", "__pycache__", "*.so"))
+    r = subprocess.run([sys.executable, "setup.py", "-q", "sdist", "-d", str(tmp_path)],
+                       capture_output=True, text=True, timeout=300, cwd=src)
+    assert r.returncode == 0, r.stderr
+    (sdist,) = tmp_path.glob("maglev_rt-*.tar.gz")
+    with tarfile.open(sdist) as t:
+        in_sdist = {n.split("/", 1)[1] for n in t.getnames() if "/" in n}
+    assert {"hal/_simplant.c", "firmware/host/plant.c", "firmware/host/plant.h"} <= in_sdist
     r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--quiet",
-                        "--wheel-dir", str(tmp_path), str(src)],
+                        "--wheel-dir", str(tmp_path), str(sdist)],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     (wheel,) = tmp_path.glob("maglev_rt-*.whl")
@@ -50,8 +60,7 @@ def test_the_install_goes_on_without_a_c_compiler(tmp_path: Path) -> None:
     package then runs on their numpy and Python twins."""
     src = tmp_path / "src"
     shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(
-        ".venv", ".git", "build", "*.egg-info", "runs", "artifacts", "__pycache__", "firmware",
-        "*.so"))
+        ".venv", ".git", "build", "*.egg-info", "runs", "artifacts", "__pycache__", "*.so"))
     r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-v",
                         "--wheel-dir", str(tmp_path), str(src)],
                        capture_output=True, text=True, timeout=300,

@@ -1,6 +1,8 @@
 /*
  * Host build of the reference firmware: the firmware core (src/) on Linux, on a new
- * pty, with the C plant model (plant.c) behind the board interface, in real time.
+ * pty, with the simulated plant (plant.c, the one hal/_simplant.c compiles in) behind the
+ * board interface, in real time: the nominal rig's constants below (PlantParams'), K times
+ * --k-scale, the input held between DAC writes (the firmware slews it in 1 ms steps).
  *
  * First stdout line: the URL `maglev-rt run --device` takes (serial:///dev/pts/N).
  * stderr: one line per rig event ("watchdog tripped ...", "config: watchdog N ms") and,
@@ -32,6 +34,7 @@
 typedef struct {
     int master;
     plant_t plant;
+    double u_v; /* the coil driver's input, held between DAC writes */
     int started; /* the plant runs from the first command (the sphere is held until then) */
     double t_plant_s;
     double noise_std_v;
@@ -42,6 +45,34 @@ typedef struct {
 } host_t;
 
 static volatile sig_atomic_t g_stop = 0;
+
+/* The nominal rig (maglev_rt.control.plant.PlantParams): kg, m/s^2, V, V/m, A, A/V, N m^2/A^2 */
+#define M_KG 2.12e-2
+#define G_M_PER_S2 9.8
+#define Y0_V (-7.47)
+#define GAMMA_V_PER_M 328.0
+#define I0_A 0.514
+#define RHO_A_PER_V 0.166
+#define K_N_M2_PER_A2 1.2e-4
+
+static void plant_setup(plant_t *p, double k_scale)
+{
+    memset(p, 0, sizeof *p); /* at rest at y = 0, off its support */
+    p->cg = GAMMA_V_PER_M * G_M_PER_S2;
+    p->ck = K_N_M2_PER_A2 * k_scale * (GAMMA_V_PER_M * GAMMA_V_PER_M * GAMMA_V_PER_M) / M_KG;
+    p->rho = RHO_A_PER_V;
+    p->i0 = I0_A;
+    p->y0 = Y0_V;
+    p->floor_v = 2.5;
+    p->max_step_s = 0.0005;
+}
+
+/* The nominal equilibrium input at y_v (eq. 4), without k_scale. */
+static double equilibrium_u(double y_v)
+{
+    return ((y_v - Y0_V) / GAMMA_V_PER_M * sqrt(M_KG * G_M_PER_S2 / K_N_M2_PER_A2) - I0_A)
+        / RHO_A_PER_V;
+}
 
 static void on_signal(int sig)
 {
@@ -84,8 +115,8 @@ static double gauss(host_t *h)
 static void advance(host_t *h)
 {
     double t = mono_s();
-    if (h->started) {
-        plant_advance(&h->plant, t - h->t_plant_s);
+    if (h->started && t > h->t_plant_s) {
+        plant_integrate(&h->plant, t - h->t_plant_s, h->u_v, 0.0);
     }
     h->t_plant_s = t;
 }
@@ -95,7 +126,7 @@ static int32_t adc_read(void *ctx)
     host_t *h = ctx;
     double y;
     advance(h);
-    y = h->plant.y_v + (h->noise_std_v > 0.0 ? h->noise_std_v * gauss(h) : 0.0);
+    y = h->plant.y + (h->noise_std_v > 0.0 ? h->noise_std_v * gauss(h) : 0.0);
     return (int32_t)lround(y / 0.0005);
 }
 
@@ -103,7 +134,7 @@ static void dac_write(void *ctx, int32_t u_lsb)
 {
     host_t *h = ctx;
     advance(h);
-    h->plant.u_v = u_lsb * 0.0005;
+    h->u_v = u_lsb * 0.0005;
 }
 
 static void tx(void *ctx, const uint8_t *buf, size_t n)
@@ -230,8 +261,8 @@ int main(int argc, char **argv)
     printf("serial://%s\n", slave_name);
     fflush(stdout);
 
-    plant_init(&h.plant, k_scale, 0.0, 0.0);
-    h.plant.u_v = plant_equilibrium_u(&h.plant, 0.0, k_scale);
+    plant_setup(&h.plant, k_scale);
+    h.u_v = equilibrium_u(0.0);
     h.t_plant_s = mono_s();
     h.rig = &rig;
 
@@ -239,7 +270,7 @@ int main(int argc, char **argv)
     set.watchdog_ms = (uint32_t)watchdog_ms;
     /* the sphere is held at rest at y = 0 until the first command (like the emulator),
      * with the nominal equilibrium input on the coil */
-    set.boot_u_lsb = (int32_t)lround(h.plant.u_v / 0.0005);
+    set.boot_u_lsb = (int32_t)lround(h.u_v / 0.0005);
     board.adc_read = adc_read;
     board.dac_write = dac_write;
     board.tx = tx;

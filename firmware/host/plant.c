@@ -1,86 +1,94 @@
-/* The plant model of the host build (see plant.h). */
+/* The simulated plant (see plant.h). */
 #include "plant.h"
 
 #include <math.h>
 
-#define MAGNET_CONTACT_V 1e-6
-#define MAX_STEP_S 0.0005
+static double sq_pos(double i) { return i > 0.0 ? i * i : 0.0; }
 
-void plant_init(plant_t *p, double k_scale, double initial_y_v, double initial_u_v)
+int plant_integrate(plant_t *p, double dt_s, double u0, double rate)
 {
-    p->m_kg = 2.12e-2;
-    p->g = 9.8;
-    p->y0_v = -7.47;
-    p->gamma_v_per_m = 328.0;
-    p->i0_a = 0.514;
-    p->rho_i_a_per_v = 0.166;
-    p->k = 1.2e-4 * k_scale;
-    p->floor_y_v = 2.5;
-    p->y_v = initial_y_v;
-    p->v_v_per_s = 0.0;
-    p->u_v = initial_u_v;
-    p->on_floor = 0;
-    p->stuck = 0;
-}
-
-double plant_equilibrium_u(const plant_t *p, double y_v, double k_scale)
-{
-    double k = p->k / k_scale;
-    return ((y_v - p->y0_v) / p->gamma_v_per_m * sqrt(p->m_kg * p->g / k) - p->i0_a)
-        / p->rho_i_a_per_v;
-}
-
-static double accel(const plant_t *p, double y, double i2)
-{
-    double d = y - p->y0_v, gm = p->gamma_v_per_m;
-    return gm * p->g - p->k * i2 * gm * gm * gm / (p->m_kg * d * d);
-}
-
-void plant_advance(plant_t *p, double dt_s)
-{
-    int n, j;
-    double h, i, i2, y, v, k1y, k1v, k2y, k2v, k3y, k3v, k4y, k4v;
-    if (dt_s <= 0.0 || p->stuck) {
-        return;
+    const double n_f = ceil(dt_s / p->max_step_s - 1e-9);
+    const double cg = p->cg, ck = p->ck, rho = p->rho, i0 = p->i0, y0 = p->y0;
+    const double floor_v = p->floor_v, contact = PLANT_MAGNET_CONTACT_V;
+    const int is_const = rate == 0.0;
+    long long n, j;
+    double h, hh, h6, y = p->y, v = p->v, ia2 = 0.0, im2 = 0.0, ib2 = 0.0;
+    int on_floor = p->on_floor, stuck = p->stuck;
+    if (!isfinite(n_f) || n_f > 1e15) {
+        return -1;
     }
-    n = (int)ceil(dt_s / MAX_STEP_S - 1e-9);
-    if (n < 1) {
-        n = 1;
+    n = n_f < 1.0 ? 1 : (long long)n_f;
+    h = dt_s / (double)n;
+    hh = 0.5 * h;
+    h6 = h / 6.0;
+    p->substeps += n;
+    if (is_const) {
+        ia2 = im2 = ib2 = sq_pos(rho * u0 + i0); /* the same at every stage */
     }
-    h = dt_s / n;
-    i = p->rho_i_a_per_v * p->u_v + p->i0_a;
-    i2 = i > 0.0 ? i * i : 0.0;
-    y = p->y_v;
-    v = p->v_v_per_s;
-    for (j = 0; j < n; j++) {
-        if (p->on_floor) {
-            if (accel(p, p->floor_y_v, i2) >= 0.0) {
+    for (j = 0; j < (stuck ? 0 : n); j++) {
+        double d, k1v, k2v, k3v, k4v, y2, v2, y3, v3, y4, v4;
+        if (!is_const) {
+            double ua = u0 + rate * ((double)j * h);
+            ia2 = sq_pos(rho * ua + i0);
+            im2 = sq_pos(rho * (ua + rate * hh) + i0);
+            ib2 = sq_pos(rho * (ua + rate * h) + i0);
+        }
+        if (on_floor) {
+            d = floor_v - y0;
+            if (cg - ck * ia2 / (d * d) >= 0.0) {
                 continue; /* gravity wins: the sphere stays on its support */
             }
-            p->on_floor = 0;
+            on_floor = 0;
         }
-        k1y = v;
-        k1v = accel(p, y, i2);
-        k2y = v + 0.5 * h * k1v;
-        k2v = accel(p, y + 0.5 * h * k1y, i2);
-        k3y = v + 0.5 * h * k2v;
-        k3v = accel(p, y + 0.5 * h * k2y, i2);
-        k4y = v + h * k3v;
-        k4v = accel(p, y + h * k3y, i2);
-        y += h / 6.0 * (k1y + 2.0 * k2y + 2.0 * k3y + k4y);
-        v += h / 6.0 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v);
-        if (!(y - p->y0_v > MAGNET_CONTACT_V)) { /* also NaN */
-            y = p->y0_v;
+        d = y - y0;
+        if (d <= contact) { stuck = 1; break; }
+        k1v = cg - ck * ia2 / (d * d);
+        y2 = y + hh * v;
+        v2 = v + hh * k1v;
+        d = y2 - y0;
+        if (d <= contact) { stuck = 1; break; }
+        k2v = cg - ck * im2 / (d * d);
+        y3 = y + hh * v2;
+        v3 = v + hh * k2v;
+        d = y3 - y0;
+        if (d <= contact) { stuck = 1; break; }
+        k3v = cg - ck * im2 / (d * d);
+        y4 = y + h * v3;
+        v4 = v + h * k3v;
+        d = y4 - y0;
+        if (d <= contact) { stuck = 1; break; }
+        k4v = cg - ck * ib2 / (d * d);
+        y = y + h6 * (v + 2.0 * v2 + 2.0 * v3 + v4);
+        v = v + h6 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v);
+        if (y - y0 <= contact) { stuck = 1; break; }
+        if (y >= floor_v) {
+            y = floor_v;
             v = 0.0;
-            p->stuck = 1;
-            break;
-        }
-        if (y >= p->floor_y_v) {
-            y = p->floor_y_v;
-            v = 0.0;
-            p->on_floor = 1;
+            on_floor = 1;
+            p->floor_contacts += 1;
         }
     }
-    p->y_v = y;
-    p->v_v_per_s = v;
+    if (stuck) {
+        y = y0;
+        v = 0.0;
+        on_floor = 0;
+    }
+    p->y = y;
+    p->v = v;
+    p->on_floor = (char)on_floor;
+    p->stuck = (char)stuck;
+    return 0;
+}
+
+int plant_advance(plant_t *p, double e0_s, double e1_s, double u_from, double rate,
+                  double dur_s, double u_target)
+{
+    if (e0_s < dur_s) {
+        double seg = e1_s < dur_s ? e1_s : dur_s;
+        if (plant_integrate(p, seg - e0_s, u_from + rate * e0_s, rate) < 0) {
+            return -1;
+        }
+        e0_s = seg;
+    }
+    return e1_s > e0_s ? plant_integrate(p, e1_s - e0_s, u_target, 0.0) : 0;
 }
