@@ -9,8 +9,7 @@ What is simulated
   Integrated with classical RK4 in sub-steps of at most ``max_step_s`` from the last
   integration time to ``now_ns()`` on every :meth:`SimRig.read` and :meth:`SimRig.write`,
   so it works with any clock: real time with irregular reads, or a virtual clock. The
-  integration is :mod:`hal.sim_plant`'s, in C when it is built (``kernel``), in Python
-  otherwise: the same trajectory to the last bit.
+  integration is :mod:`hal.sim_plant`'s, compiled (``firmware/host/plant.c``).
 * **Mechanical stops** (both inelastic): a support at ``y = floor_y_v`` (larger ``y`` is a
   larger gap) catches the falling sphere, which rests there while the magnet pulls less
   than gravity and lifts off as soon as it pulls more; at zero gap (``y = y0``) the sphere
@@ -95,10 +94,7 @@ from hal.base import (
     NowNs,
     Sample,
 )
-from hal.sim_plant import C_AVAILABLE as PLANT_C_AVAILABLE
-from hal.sim_plant import C_MISSING as PLANT_C_MISSING
-from hal.sim_plant import KERNEL_CHOICES as PLANT_KERNELS
-from hal.sim_plant import PyPlant, make_plant
+from hal.sim_plant import make_plant
 from maglev_rt.control.plant import PlantParams, equilibrium_u_v
 
 #: Actuator models of :class:`SimRig`.
@@ -138,8 +134,8 @@ class SimRig(Device):
         ``u_min_v`` (coil off) when the sphere starts on its support.
     max_step_s : largest RK4 sub-step in s.
     noise_block : number of normal deviates drawn per refill of the noise buffer.
-    kernel : who integrates the plant (:mod:`hal.sim_plant`): ``"c"`` the compiled plant,
-        ``"python"`` its reference, ``"auto"`` C when it is built (same trajectory).
+    kernel : ``"auto"`` or ``"c"``, both the compiled plant (accepted until the config key
+        goes; ``"python"``, the plant's former twin, is an error).
     """
 
     name = "sim"
@@ -187,10 +183,8 @@ class SimRig(Device):
             errors.append(f"max_step_s={max_step_s} must be > 0")
         if noise_block < 1:
             errors.append(f"noise_block={noise_block} must be >= 1")
-        if kernel not in PLANT_KERNELS:
-            errors.append(f"kernel={kernel!r}: expected one of {PLANT_KERNELS}")
-        elif kernel == "c" and not PLANT_C_AVAILABLE:
-            errors.append(f"kernel='c': {PLANT_C_MISSING}")
+        if kernel not in ("auto", "c"):
+            errors.append(f"kernel={kernel!r}: the plant is compiled, expected 'auto' or 'c'")
         if not initial_y_v > p.y0_v:
             errors.append(f"initial_y_v={initial_y_v} must be above the magnet y0={p.y0_v}")
         if floor_y_v is not None and not floor_y_v > p.y0_v:
@@ -225,17 +219,17 @@ class SimRig(Device):
         self.floor_y_v = None if floor_y_v is None else float(floor_y_v)
         self.max_step_s = float(max_step_s)
 
-        # The plant, integrated by hal.sim_plant (in C when it is built), with precomputed
-        # physics: a = cg - ck * i^2 / (y - y0)^2, i = max(rho u + i0, 0).
+        # The compiled plant (hal.sim_plant) with precomputed physics:
+        # a = cg - ck * i^2 / (y - y0)^2, i = max(rho u + i0, 0).
         pp = self.plant_params
         self._plant = make_plant(
-            kernel, pp.gamma_v_per_m * pp.g_m_per_s2,
+            pp.gamma_v_per_m * pp.g_m_per_s2,
             pp.k_n_m2_per_a2 * pp.gamma_v_per_m**3 / pp.m_kg, pp.rho_i_a_per_v, pp.i0_a,
             pp.y0_v, math.inf if floor_y_v is None else float(floor_y_v), self.max_step_s,
             float(initial_y_v), float(initial_ydot_v_per_s),
             on_support and initial_ydot_v_per_s == 0.0)
-        #: Who integrates the plant: ``"c"`` or ``"python"`` (``kernel`` resolved).
-        self.kernel_name = "python" if isinstance(self._plant, PyPlant) else "c"
+        #: Who integrates the plant (the run summary's ``sim_kernel``): always ``"c"``.
+        self.kernel_name = "c"
 
         # Time (ns on the device clock). _origin_ns is set by the first read or write.
         self._origin_ns: int | None = None

@@ -1,35 +1,32 @@
-"""The simulated rig's compiled plant (``hal/_simplant.c``) against its Python reference.
+"""The simulated rig's compiled plant (``firmware/host/plant.c`` in ``hal._simplant``)
+against its Python reference (``tests/plant_reference.py``).
 
 Both must give the same trajectory to the last bit (the same IEEE operations in the same
 order) through every branch: constant inputs and ramps, the support (a landing, a rest, a
 lift-off), the magnet (sticking for good); a closed-loop run must be the same run with
-either; bad arguments raise, never crash; a call allocates nothing; and a missing build is
-a clear configuration error for ``hal.sim.kernel = "c"``, not a traceback.
+either; bad arguments raise, never crash; a call allocates nothing; and a stale build is an
+ImportError that says how to rebuild.
 """
 
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from hal import sim_plant
 from hal.sim import SimRig
-from hal.sim_plant import PyPlant, make_plant
+from hal.sim_plant import make_plant
 from maglev_rt.config import Config, with_overrides
 from tests.conftest import kept_bytes
-from tests.test_qp_kernel import check_c_is_accepted, check_c_without_the_build
-
-ROOT = Path(__file__).resolve().parents[1]
-needs_c = pytest.mark.requires("sim_plant")
+from tests.plant_reference import PyPlant
 
 
 def _pair(y: float = 0.0, v: float = 0.0, on_floor: bool = False) -> tuple:
     p = SimRig()._plant  # the rig's precomputed constants, the nominal plant
     args = (p.cg, p.ck, p.rho, p.i0, p.y0, p.floor_v, p.max_step_s, y, v, on_floor)
-    return make_plant("c", *args), PyPlant(*args)
+    return make_plant(*args), PyPlant(*args)
 
 
 def _state(p: sim_plant.Plant) -> tuple:
@@ -37,7 +34,6 @@ def _state(p: sim_plant.Plant) -> tuple:
     return p.y.hex(), p.v.hex(), p.on_floor, p.stuck, p.substeps, p.floor_contacts
 
 
-@needs_c
 def test_c_and_python_plants_agree_to_the_last_bit_on_random_inputs() -> None:
     """5,000 stretches of random length (0 to 12 ms), start and ramp, from the support:
     the sphere lifts off, lands, rests; every state is equal, not close."""
@@ -60,7 +56,6 @@ def test_c_and_python_plants_agree_to_the_last_bit_on_random_inputs() -> None:
     assert (True, False) in seen and (False, False) in seen  # rested and flew
 
 
-@needs_c
 def test_c_and_python_plants_stick_to_the_magnet_alike() -> None:
     c, py = _pair(y=0.0)
     for p in (c, py):
@@ -73,27 +68,30 @@ def test_c_and_python_plants_stick_to_the_magnet_alike() -> None:
     assert c.stuck and c.y == c.y0 and c.substeps > before
 
 
-@needs_c
 def test_a_closed_loop_run_is_the_same_run_with_either_plant() -> None:
-    """The daemon's loop on the virtual clock from the support, with noise: the recorded
-    positions and commands of both runs are equal."""
+    """The daemon's loop on the virtual clock from the support, with noise, once with the
+    rig's compiled plant and once with the reference in its place: the recorded positions
+    and commands of both runs are equal."""
     from maglev_rt.runtime.session import build_session
 
     runs = {}
-    for kernel in ("c", "python"):
-        cfg = with_overrides(Config(), {"hal.sim.kernel": kernel, "hal.sim.noise_std_v": 0.01,
-                                        "hal.sim.initial_y_v": 2.5})
+    for plant in ("c", "python"):
+        cfg = with_overrides(Config(), {"hal.sim.noise_std_v": 0.01, "hal.sim.initial_y_v": 2.5})
         s = build_session(cfg, "virtual", 3.0)
-        assert s.device.kernel_name == kernel
+        assert s.device.kernel_name == "c"
+        if plant == "python":
+            c = s.device._plant
+            s.device._plant = PyPlant(c.cg, c.ck, c.rho, c.i0, c.y0, c.floor_v, c.max_step_s,
+                                      c.y, c.v, c.on_floor)
         s.run()
-        runs[kernel] = (s.stats.retained("y_v"), s.stats.retained("u_v"))
+        assert isinstance(s.device._plant, PyPlant) == (plant == "python")
+        runs[plant] = (s.stats.retained("y_v"), s.stats.retained("u_v"))
         s.device.close()
     (yc, uc), (yp, up) = runs["c"], runs["python"]
     assert yc.size > 500
     assert yc.tobytes() == yp.tobytes() and uc.tobytes() == up.tobytes()  # bit for bit
 
 
-@needs_c
 def test_the_c_plant_rejects_bad_arguments_with_an_error() -> None:
     c, _ = _pair()
     with pytest.raises(TypeError, match="takes 6 arguments"):
@@ -105,12 +103,11 @@ def test_the_c_plant_rejects_bad_arguments_with_an_error() -> None:
     with pytest.raises(ValueError, match="no finite step count"):
         c.integrate(math.inf, 0.0, 0.0)
     with pytest.raises(ValueError, match="max_step_s must be > 0"):
-        make_plant("c", 1.0, 1.0, 1.0, 0.0, -1.0, math.inf, 0.0, 0.0, 0.0, False)
+        make_plant(1.0, 1.0, 1.0, 0.0, -1.0, math.inf, 0.0, 0.0, 0.0, False)
     c.advance(0, 1e-3, 1, 0, 0, 1)  # ints are numbers too
     assert math.isfinite(c.y)
 
 
-@needs_c
 def test_the_c_plant_allocates_nothing() -> None:
     """What 2,000 calls keep is the loop's own int (constant), and 8,000 keep no more."""
     c, _ = _pair()
@@ -121,51 +118,44 @@ def test_the_c_plant_allocates_nothing() -> None:
     assert kept[0] <= 64 and kept[1] <= kept[0], kept
 
 
-def test_make_plant_without_the_build_says_why(monkeypatch) -> None:
-    monkeypatch.setattr(sim_plant, "_C_PLANT", None)
-    monkeypatch.setattr(sim_plant, "C_MISSING", "the compiled simulated plant is not built (t)")
-    args = (1.0, 1.0, 1.0, 0.0, -1.0, math.inf, 5e-4, 0.0, 0.0, False)
-    assert isinstance(make_plant("auto", *args), PyPlant)
-    with pytest.raises(ValueError, match="not built"):
-        make_plant("c", *args)
-    with pytest.raises(ValueError, match="expected one of"):
-        make_plant("fortran", *args)
-    with pytest.raises(ValueError, match="expected one of"):
-        SimRig(kernel="fortran")
+def test_the_rig_integrates_with_the_compiled_plant_only() -> None:
+    assert SimRig(kernel="c").kernel_name == SimRig().kernel_name == "c"
+    assert not isinstance(SimRig()._plant, PyPlant)
+    for kernel in ("python", "fortran"):
+        with pytest.raises(ValueError, match="expected 'auto' or 'c'"):
+            SimRig(kernel=kernel)
 
 
-@needs_c
 def test_a_stale_plant_build_is_refused(monkeypatch) -> None:
     from hal import _simplant  # type: ignore[attr-defined]
 
     monkeypatch.setattr(_simplant, "ABI", sim_plant.ABI - 1)
-    plant, why = sim_plant._load_c()
-    assert plant is None and "stale" in why
+    with pytest.raises(ImportError, match=r"stale \(ABI 0, expected 1\).*pip install -e \."):
+        sim_plant._load()
 
 
-def test_the_python_plant_is_the_reference_of_the_rig() -> None:
-    """``kernel = "python"`` is what ``SimRig`` integrates with when asked (no build
-    needed); the reference's RK4 is exact where it must be: without the magnet's pull a
-    sphere released at rest falls ``gamma g t^2 / 2``, and lands on the support."""
-    assert SimRig(kernel="python").kernel_name == "python"
+def test_a_missing_plant_build_says_how_to_build_it(monkeypatch) -> None:
+    import sys
+
+    import hal
+
+    monkeypatch.delattr(hal, "_simplant")
+    monkeypatch.setitem(sys.modules, "hal._simplant", None)  # the import fails
+    with pytest.raises(ImportError, match=r"not built .*C compiler.*pip install -e \."):
+        sim_plant._load()
+
+
+def test_both_plants_are_exact_where_they_must_be() -> None:
+    """Without the magnet's pull a sphere released at rest falls ``gamma g t^2 / 2`` (RK4 is
+    exact for it), and lands on the support."""
     g = 9.81 * 100.0  # gamma g, V/s^2
-    p = PyPlant(g, 0.0, 1.0, 0.0, -1.0, math.inf, 5e-4, 0.0, 0.0, False)
-    p.advance(0.0, 0.01, 0.0, 0.0, 0.0, 0.0)
-    assert p.substeps == 20
-    assert p.y == pytest.approx(0.5 * g * 0.01**2, rel=1e-12)
-    assert p.v == pytest.approx(g * 0.01, rel=1e-12)
-    landing = PyPlant(g, 0.0, 1.0, 0.0, -1.0, 0.02, 5e-4, 0.0, 0.0, False)
-    landing.advance(0.0, 0.05, 0.0, 0.0, 0.0, 0.0)
-    assert landing.on_floor and landing.y == 0.02 and landing.v == 0.0
-    assert landing.floor_contacts == 1
-
-
-def test_sim_kernel_c_without_the_build_is_a_config_error(tmp_path: Path) -> None:
-    check_c_without_the_build(tmp_path, "hal._simplant", "hal.sim.kernel", "python",
-                              "the simulated plant runs in Python", "sim_kernel")
-
-
-@needs_c
-def test_with_the_build_the_sim_kernel_c_is_accepted_and_named_in_the_summary(
-        tmp_path: Path) -> None:
-    check_c_is_accepted(tmp_path, "hal.sim.kernel", "runs in Python", "sim_kernel")
+    for plant in (make_plant, PyPlant):
+        p = plant(g, 0.0, 1.0, 0.0, -1.0, math.inf, 5e-4, 0.0, 0.0, False)
+        p.advance(0.0, 0.01, 0.0, 0.0, 0.0, 0.0)
+        assert p.substeps == 20
+        assert p.y == pytest.approx(0.5 * g * 0.01**2, rel=1e-12)
+        assert p.v == pytest.approx(g * 0.01, rel=1e-12)
+        landing = plant(g, 0.0, 1.0, 0.0, -1.0, 0.02, 5e-4, 0.0, 0.0, False)
+        landing.advance(0.0, 0.05, 0.0, 0.0, 0.0, 0.0)
+        assert landing.on_floor and landing.y == 0.02 and landing.v == 0.0
+        assert landing.floor_contacts == 1
