@@ -21,10 +21,10 @@ import pytest
 from maglev_rt.control.qp import QpData
 from tests.conftest import STRICT, inherited_state, missing, restore_inherited_state
 from tools import bench, bench_loop
-from tools.bench_adapters import SOLVERS, DaqpDirect, available
 from tools.bench_exact import ExactReference, bareiss_adjugate
 from tools.bench_loop import cyclictest_available, hist_pct
 from tools.bench_report import BEGIN, END, render_markdown
+from tools.bench_solvers import SOLVERS, DaqpDirect, available
 
 REQUIRED = ("maglev_rt", "piqp", "daqp", "osqp", "quadprog", "cvxpy")
 

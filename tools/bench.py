@@ -2,25 +2,24 @@
 
 Usage::
 
-    python -m tools.bench [--quick] [--json PATH] [--out BENCHMARKS.md]
+    python -m tools.bench [--quick] [--json PATH] [--out BENCHMARKS.md] [--only PART ...]
 
-Progress goes to stderr. ``--quick`` took 8 minutes on the shared 2-core VM at load average
-6-8 (the scaling grid to N = 200 through every solver, with its exact references, is most of
-it); the full run took 19.9 minutes at 9aa903a on a quiet machine (20 s per loop
-measurement, 60 s at 1 kHz for the default strategy and for cyclictest). Every comparison
-runs its alternatives in this one process (cyclictest as a child), interleaved in rounds,
-and reports medians, p99 and maxima and the ratio to maglev_rt's per round. The numbers
-belong to the machine they ran on (``machine`` in the JSON). The pieces live in
-:mod:`tools.qp_sequence` (the recorded QPs), :mod:`tools.bench_solvers` (QP solvers, replay,
-scaling), :mod:`tools.bench_exact` (the certified reference optimum),
-:mod:`tools.bench_loop` (loop, cyclictest, back-to-back, allocation, simulation speed) and
-:mod:`tools.bench_report` (targets and ``BENCHMARKS.md``).
+Progress goes to stderr. Every comparison runs its alternatives in this one process
+(cyclictest as a child), interleaved in rounds, and reports medians, p99 and maxima and
+the ratio to maglev_rt's per round. The numbers belong to the machine they ran on
+(``machine`` in the JSON). The parts: ``qp`` (:mod:`tools.qp_sequence`'s recorded QPs
+through every solver of :mod:`tools.bench_solvers`, against :mod:`tools.bench_exact`'s
+certified optimum), ``scaling`` (the controller over an (N, M) grid, here), ``loop``
+and ``misc`` (:mod:`tools.bench_loop`: loop, cyclictest, back-to-back, allocation,
+simulation speed); :mod:`tools.bench_report` judges the targets and writes
+``BENCHMARKS.md``.
 """
 
 from __future__ import annotations
 
 import argparse
 import cProfile
+import dataclasses
 import importlib.metadata
 import json
 import math
@@ -30,16 +29,21 @@ import pstats
 import subprocess
 import sys
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
-from maglev_rt.control.qp import PATH_NAMES
-from tools import bench_adapters, bench_loop, bench_solvers, qp_sequence
+from maglev_rt.config import Config, with_overrides
+from maglev_rt.control.mpc import MpcController
+from maglev_rt.control.qp import PATH_NAMES, SOLVED, DaqpSolver, WarmStartSolver
+from maglev_rt.runtime.session import build_session
+from tools import bench_loop, bench_solvers, qp_sequence
 from tools.bench_report import evaluate_targets, keep_analysis, render_markdown
+from tools.bench_solvers import FloatArray, make, quiet_stdout, references, rotated, timed
 
 
 @dataclass(frozen=True)
@@ -57,8 +61,7 @@ class Plan:
     b2b_s: dict[int, float]
     alloc: tuple[int, int]  # warm-up cycles, traced cycles
     profile: bool = True
-    solvers: tuple[str, ...] = bench_adapters.SOLVERS
-    extra: dict[str, Any] = field(default_factory=dict)
+    solvers: tuple[str, ...] = tuple(bench_solvers.SOLVERS)
 
 
 _GRID = tuple((n, m) for n in (10, 20, 50, 100, 200) for m in (2, 4, 10))
@@ -66,8 +69,7 @@ _GRID = tuple((n, m) for n in (10, 20, 50, 100, 200) for m in (2, 4, 10))
 _SLOW = ("osqp", "cvxpy")
 _ALL = ("cyclictest", "cyclictest_other", "sleep-spin", "sleep", "sleep-spin+fifo",
         "sleep-spin+other", "sleep-spin-no-telemetry", "sleep-spin-no-prewarm",
-        "sleep-spin-one-sleep", "sleep-spin+numpy-kernel", "sleep-spin+daqp",
-        "sleep-spin+fifo+daqp")
+        "sleep-spin-one-sleep", "sleep-spin+daqp", "sleep-spin+fifo+daqp")
 
 FULL = Plan("full", 13.0, 3, 4,
             {200: dict.fromkeys(_ALL, 20.0),
@@ -155,23 +157,18 @@ def _profile(fn: Callable[[], Any], top: int = 12) -> list[dict[str, Any]]:
     return out
 
 
-def _active_counts(data: Any, log: list[Any], ref: np.ndarray, m_ctrl: int,
-                   n_pred: int) -> dict[str, int]:
+def _active_counts(data: Any, log: list[Any], ref: np.ndarray, m_ctrl: int) -> dict[str, int]:
     """QPs of the sequence in which each kind of constraint is active at the optimum."""
-    act = {"rate": 0, "input": 0, "output": 0, "slack>0": 0, "any": 0}
+    act = dict.fromkeys(("rate", "input", "output", "slack>0", "any"), 0)
     for (_f, lo, hi), x in zip(log, ref, strict=True):
         gx = data.g @ x
-        rate = bool(np.any(np.abs(np.abs(x[:m_ctrl]) - data.xu[0]) < 1e-9))
-        inp = bool(np.any((np.abs(gx[:m_ctrl] - lo[:m_ctrl]) < 1e-9)
-                          | (np.abs(gx[:m_ctrl] - hi[:m_ctrl]) < 1e-9)))
-        y = gx[m_ctrl:]
-        out = bool(np.any((np.abs(y - lo[m_ctrl:]) < 1e-9) | (np.abs(y - hi[m_ctrl:]) < 1e-9)))
-        slack = bool(x[-1] > 1e-9)
-        act["rate"] += rate
-        act["input"] += inp
-        act["output"] += out
-        act["slack>0"] += slack
-        act["any"] += rate or inp or out
+        near = (np.abs(gx - lo) < 1e-9) | (np.abs(gx - hi) < 1e-9)
+        hit = {"rate": bool(np.any(np.abs(np.abs(x[:m_ctrl]) - data.xu[0]) < 1e-9)),
+               "input": bool(np.any(near[:m_ctrl])), "output": bool(np.any(near[m_ctrl:])),
+               "slack>0": bool(x[-1] > 1e-9)}
+        hit["any"] = hit["rate"] or hit["input"] or hit["output"]
+        for k, v in hit.items():
+            act[k] += v
     return act
 
 
@@ -194,12 +191,12 @@ def _cache_warm(data: Any, log: list[Any], rounds: int,
 
 def run_qp(plan: Plan, progress: Progress) -> dict[str, Any]:
     """Item 1: the recorded sequence through every solver; accuracy against the exact optimum."""
-    names, skipped = bench_adapters.available(plan.solvers)
+    names, skipped = bench_solvers.available(plan.solvers)
     progress("recording the QP sequence (closed loop, virtual time)")
     data, log = qp_sequence.record_sequence(plan.record_s)
     res = bench_solvers.replay(names, data, log, plan.qp_rounds, progress)
     hints = {k: res[k].xs for k in ("quadprog", "piqp") if k in res}
-    ref, unverified = bench_solvers.references(data, log, hints, progress)  # type: ignore[arg-type]
+    ref, unverified = references(data, log, hints, progress)  # type: ignore[arg-type]
     summ = bench_solvers.summary(res)
     for name, r in res.items():
         assert r.xs is not None and r.status is not None
@@ -209,7 +206,7 @@ def run_qp(plan: Plan, progress: Progress) -> dict[str, Any]:
     m_ctrl = int(np.sum(np.isfinite(data.xu)))
     out["qp_sequence"] = {
         "qps": len(log), "rounds": plan.qp_rounds, "unverified_references": unverified,
-        "active": _active_counts(data, log, ref, m_ctrl, (data.m - m_ctrl) // 2),
+        "active": _active_counts(data, log, ref, m_ctrl),
         "n_variables": data.n, "n_rows": data.m}
     ours = res.get("maglev_rt")
     if ours is not None and ours.paths is not None:
@@ -227,7 +224,7 @@ def run_qp(plan: Plan, progress: Progress) -> dict[str, Any]:
         progress("profiling maglev_rt's QP over the sequence (cProfile)")
 
         d = qp_sequence.fresh(data)
-        solver = bench_adapters.make("maglev_rt")
+        solver = make("maglev_rt")
         solver.setup(d)
 
         def again() -> None:
@@ -239,11 +236,117 @@ def run_qp(plan: Plan, progress: Progress) -> dict[str, Any]:
     return out
 
 
+def _plain_cond(ctrl: MpcController) -> float:
+    """cond of the QP Hessian the plain formulation would have (moves, and the slack's
+    1e-2 when the output limits are soft), from the controller's plain ``P``."""
+    m = ctrl.settings.control_horizon
+    h = ctrl.p_a.T @ ctrl.p_a + ctrl.settings.rho * np.eye(m)
+    if ctrl.soft:
+        h = np.block([[h, np.zeros((m, 1))], [np.zeros((1, m)), np.full((1, 1), 1e-2)]])
+    return float(np.linalg.cond(h))
+
+
+#: The scaling study's extra row: the daemon's solver on the plain formulation
+#: (``controller.prediction = "plain"``, the moves as the QP's variables).
+PLAIN = "maglev_rt_plain"
+
+
+def scaling_point(n_pred: int, n_ctrl: int, names: Sequence[str], seconds: float, rounds: int,
+                  progress: Callable[[str], None] = lambda s: None) -> dict[str, Any]:
+    """Controller step time and accuracy per solver at horizon ``N``, control horizon ``M``.
+
+    A closed-loop virtual-time run (200 Hz, 0.85 V steps and reversals, 0.01 V noise,
+    recorded with the warm start around daqp) gives the controller's inputs; each solver's
+    controller (the daemon's default, conditioned formulation; plus :data:`PLAIN`, the
+    daemon's solver on the plain one) then replays them in order, rounds interleaved. The
+    moves and slack each applies are compared, in volts, with those of the certified
+    optimum of the conditioned QP (a change of variables of the same problem, whose
+    doubles keep the optimum at every N; the plain QP's do not beyond N ~ 50).
+    """
+    ov = qp_sequence.run_overrides(0.01, 0.9, (-3.0, 5.0), qp_sequence.PROFILE, 0)
+    ov.update({"controller.prediction_horizon": n_pred, "controller.control_horizon": n_ctrl})
+    cfg = with_overrides(Config(), ov)
+    rec = qp_sequence.Recorder(WarmStartSolver(DaqpSolver()))
+    s = build_session(cfg, "virtual", seconds, solver=rec)
+    inputs: list[tuple[float, float, float, float, float]] = []
+    xis: list[FloatArray] = []
+    ctrl = s.controller
+    assert isinstance(ctrl, MpcController), "the scaling study runs one (unscheduled) model"
+    step = ctrl.step
+
+    def spy(y: float, yd: float, u: float, r: float, d: float = 0.0) -> int:
+        inputs.append((y, yd, u, r, d))
+        st = step(y, yd, u, r, d)
+        xis.append(ctrl._xi.copy())
+        return st
+
+    ctrl.step = spy  # type: ignore[method-assign, assignment]
+    s.run()
+    log = rec.log
+    all_names = [*names, PLAIN] if "maglev_rt" in names else list(names)
+    plain_settings = dataclasses.replace(ctrl.settings, prediction="plain")
+    point: dict[str, Any] = {"N": n_pred, "M": n_ctrl, "qps": len(log),
+                             "cond_H": float(np.linalg.cond(ctrl.qp.h)),
+                             "cond_H_plain": _plain_cond(ctrl),
+                             "prediction": ctrl.settings.prediction}
+    setup_failed: dict[str, str] = {}
+    moves: dict[str, FloatArray] = {}
+    xs: dict[str, FloatArray] = {}
+    st: dict[str, NDArray[np.int64]] = {}
+    times: dict[str, list[float]] = {n: [] for n in all_names}
+    for r in range(rounds):
+        for name in rotated(all_names, r):
+            progress(f"scaling N={n_pred} M={n_ctrl} round {r + 1}: {name}")
+            try:
+                with quiet_stdout():
+                    c = (MpcController(s.model, plain_settings, make("maglev_rt"))
+                         if name == PLAIN else MpcController(s.model, ctrl.settings, make(name)))
+            except (ValueError, ArithmeticError) as e:  # e.g. the plain H singular in doubles
+                setup_failed[name] = f"setup failed: {type(e).__name__}: {e}"
+                continue
+            solver = c.solver
+            assert solver is not None
+            if r == 0:
+                moves[name] = np.empty((len(inputs), n_ctrl + 1))
+                xs[name] = np.empty((len(inputs), c.qp.n))
+                st[name] = np.empty(len(inputs), dtype=np.int64)
+            with timed():
+                for i, args in enumerate(inputs):
+                    t0 = time.perf_counter_ns()
+                    status = c.step(*args)
+                    times[name].append((time.perf_counter_ns() - t0) * 1e-3)
+                    if r == 0:
+                        moves[name][i, :n_ctrl] = c.candidate_v
+                        moves[name][i, n_ctrl] = c.slack_v
+                        xs[name][i] = solver.x
+                        st[name][i] = status
+    progress(f"scaling N={n_pred} M={n_ctrl}: exact reference")
+    ref, unverified = references(ctrl.qp, log, {k: v for k, v in xs.items()
+                                                if k in ("piqp", "quadprog")})
+    point["unverified_references"] = unverified
+    ref_moves = np.empty((len(log), n_ctrl + 1))
+    for i, x in enumerate(ref):
+        ref_moves[i, :n_ctrl] = ctrl._l @ x[:n_ctrl] + ctrl._lx @ xis[i]
+        ref_moves[i, n_ctrl] = x[-1] if ctrl.soft else 0.0
+    for name in all_names:
+        if name in setup_failed:
+            point[name] = {"median_us": float("nan"), "p99_us": float("nan"),
+                           "max_err": float("nan"), "failures": len(inputs),
+                           "note": setup_failed[name]}
+            continue
+        ok = st[name] == SOLVED
+        err = float(np.abs(moves[name][ok] - ref_moves[ok]).max()) if ok.any() else float("nan")
+        point[name] = {"median_us": float(np.median(times[name])),
+                       "p99_us": float(np.percentile(times[name], 99)),
+                       "max_err": err, "failures": int((~ok).sum())}
+    return point
+
+
 def run_scaling(plan: Plan, progress: Progress) -> dict[str, Any]:
     """Item 4: controller step time and accuracy over the (N, M) grid."""
-    names, _ = bench_adapters.available(plan.solvers)
-    pts = [bench_solvers.scaling_point(n, m, [s for s in names if n < 200 or s not in _SLOW],
-                                       plan.scaling_s, plan.scaling_rounds, progress)
+    names, _ = bench_solvers.available(plan.solvers)
+    pts = [scaling_point(n, m, [s for s in names if n < 200 or s not in _SLOW],
+                         plan.scaling_s, plan.scaling_rounds, progress)
            for n, m in plan.scaling]
     limit: dict[str, dict[str, int | None]] = {}
     for name in [k for k in pts[0] if isinstance(pts[0][k], dict)]:
@@ -288,20 +391,13 @@ def run_misc(plan: Plan, progress: Progress) -> dict[str, Any]:
     return out
 
 
-def telemetry_info() -> dict[str, Any]:
-    """What the control thread does for telemetry (nothing, by design, if it has landed)."""
-    try:
-        import maglev_rt.services.telemetry  # noqa: F401
-    except ImportError as e:
-        return {"landed": False, "push_us": None,
-                "note": f"maglev_rt.services.telemetry not importable ({e}): the loop makes no "
-                        "per-cycle telemetry call, so its cost on the control thread is 0"}
-    return {"landed": True, "push_us": 0.0,
-            "note": "0: the control thread makes no telemetry call (a drain thread copies the "
-                    "rows the loop writes into the stats ring anyway, a child process makes "
-                    "the Rerun calls); the cost that remains is indirect (GIL, the 2 cores) "
-                    "and shows as the difference between the 'sleep-spin' and "
-                    "'sleep-spin-no-telemetry' rows of section 3"}
+#: What the control thread does for telemetry: nothing, by design.
+TELEMETRY_INFO = {
+    "landed": True, "push_us": 0.0,
+    "note": "0: the control thread makes no telemetry call (a drain thread copies the rows the "
+            "loop writes into the stats ring anyway, a child process makes the Rerun calls); "
+            "the cost that remains is indirect (GIL, the 2 cores) and shows as the difference "
+            "between the 'sleep-spin' and 'sleep-spin-no-telemetry' rows of section 3"}
 
 
 def run(plan: Plan, progress: Progress | None = None,
@@ -318,7 +414,7 @@ def run(plan: Plan, progress: Progress | None = None,
         profiles.update(part.pop("profiles", {}))
         result.update(part)
     if "loop" in parts:
-        result["telemetry"] = telemetry_info()
+        result["telemetry"] = dict(TELEMETRY_INFO)
     result["profiles"] = profiles
     result["machine"]["loadavg_end"] = list(os.getloadavg())
     result["elapsed_s"] = time.perf_counter() - t0

@@ -29,13 +29,13 @@ from numpy.typing import NDArray
 
 from maglev_rt.config import Config, with_overrides
 from maglev_rt.control import qp as qp_module
-from maglev_rt.control import qp_kernel as qp_kernel_module
 from maglev_rt.control.qp import WarmStartSolver
 from maglev_rt.runtime.rt import apply_realtime, release_realtime
 from maglev_rt.runtime.session import Session, build_session
 from maglev_rt.runtime.stats import percentiles
 from maglev_rt.runtime.supervisor import RUNNING
-from tools.bench_solvers import PROFILE
+from tools.bench_solvers import rotated
+from tools.qp_sequence import PROFILE
 
 STAGES = ("read_us", "estimate_us", "control_us", "write_us", "compute_us", "qp_us")
 
@@ -218,8 +218,6 @@ ALTERNATIVES: list[tuple[str, str, dict[str, Any]]] = [
     ("sleep-spin-no-prewarm", "loop", {"wake": "sleep-spin", "extra": {"loop.prewarm": False}}),
     ("sleep-spin-one-sleep", "loop", {"wake": "sleep-spin", "extra": {
         "loop.sleep_slice_s": 0.0}}),
-    ("sleep-spin+numpy-kernel", "loop", {"wake": "sleep-spin", "extra": {
-        "controller.qp_kernel": "numpy"}}),
     ("sleep-spin+daqp", "loop", {"wake": "sleep-spin", "extra": {
         "controller.solver": "daqp", "controller.warm_start": False}}),
     ("sleep-spin+fifo+daqp", "loop", {"wake": "sleep-spin", "fifo": True, "extra": {
@@ -237,25 +235,18 @@ def floor_rounds(rate_hz: int, seconds: dict[str, float], rounds: int,
     have_ct = cyclictest_available() is not None
     alts = [a for a in ALTERNATIVES if a[0] in seconds and (a[1] == "loop" or have_ct)]
     period_us = round(1e6 / rate_hz)
-    pool: dict[str, dict[str, Any]] = {a[0]: {"runs": []} for a in alts}
+    pool: dict[str, list[dict[str, Any]]] = {a[0]: [] for a in alts}
     for r in range(rounds):
-        order = alts[r % len(alts):] + alts[:r % len(alts)]
-        for key, kind, opt in order:
+        for key, kind, opt in rotated(alts, r):
             sec = seconds[key] / rounds
             progress(f"{rate_hz} Hz round {r + 1}/{rounds}: {key} ({sec:.0f} s)")
-            if kind == "ct":
-                pool[key]["runs"].append(cyclictest_run(period_us, sec, opt["priority"]))
-            else:
-                pool[key]["runs"].append(loop_run(rate_hz, opt["wake"], sec,
-                                                  opt.get("fifo", "auto"),
-                                                  opt.get("telemetry", True),
-                                                  opt.get("extra")))
+            pool[key].append(cyclictest_run(period_us, sec, opt["priority"]) if kind == "ct"
+                             else loop_run(rate_hz, opt["wake"], sec, opt.get("fifo", "auto"),
+                                           opt.get("telemetry", True), opt.get("extra")))
     out: dict[str, Any] = {"loop": {}, "cyclictest": {}}
     ct_rounds: dict[str, list[dict[str, float]]] = {}
-    for key, kind, _ in alts:
-        runs = pool[key]["runs"]
-        if kind != "ct":
-            continue
+    for key in (a[0] for a in alts if a[1] == "ct"):
+        runs = pool[key]
         hist = np.sum([x["hist"] for x in runs], axis=0)
         ct_rounds[key] = [hist_pct(x["hist"], x["max"]) for x in runs]
         out["cyclictest"][key] = hist_pct(hist, max(x["max"] for x in runs)) | {
@@ -263,32 +254,25 @@ def floor_rounds(rate_hz: int, seconds: dict[str, float], rounds: int,
             "seconds": seconds[key], "per_round": ct_rounds[key],
             # wakes later than one period: the machine's own share of "late past the period"
             "late_past_period": int(hist[period_us:].sum())}
-    for key, kind, _ in alts:
-        runs = pool[key]["runs"]
-        if kind != "loop":
-            continue
-        late = np.concatenate([x["lateness"] for x in runs])
-        comp = np.concatenate([x["compute"] for x in runs])
+    for key in (a[0] for a in alts if a[1] == "loop"):
+        runs = pool[key]
         per_round = [percentiles(x["lateness"]) for x in runs]
         entry: dict[str, Any] = {
-            "lateness_us": percentiles(late), "cycle_us": percentiles(comp),
-            "late_past_period": int(sum(x["late_past_period"] for x in runs)),
-            "cycles": int(sum(x["cycles"] for x in runs)),
-            "skipped_periods": int(sum(x["skipped_periods"] for x in runs)),
+            "lateness_us": percentiles(np.concatenate([x["lateness"] for x in runs])),
+            "cycle_us": percentiles(np.concatenate([x["compute"] for x in runs])),
+            **{k: int(sum(x[k] for x in runs))
+               for k in ("late_past_period", "cycles", "skipped_periods")},
             "seconds": seconds[key], "lateness_per_round": per_round,
             "stages_us": {k: percentiles(np.concatenate([x["stages"][k] for x in runs]))
                           for k in STAGES},
             "warnings": sorted({w for x in runs for w in x["warnings"]}),
             "faults": [f for x in runs for f in x["faults"]],
             "telemetry": [t for x in runs for t in (x["telemetry"] or [])]}
-        for ct in ct_rounds:
+        for ct, c_rounds in ct_rounds.items():
             suffix = "" if ct == "cyclictest" else "_other"
-            entry[f"ratio_p99_to_cyclictest{suffix}_per_round"] = [
-                lr["p99"] / max(c["p99"], 1e-9) for lr, c in zip(per_round, ct_rounds[ct],
-                                                                    strict=True)]
-            entry[f"ratio_p50_to_cyclictest{suffix}_per_round"] = [
-                lr["p50"] / max(c["p50"], 1e-9) for lr, c in zip(per_round, ct_rounds[ct],
-                                                                    strict=True)]
+            for p in ("p99", "p50"):
+                entry[f"ratio_{p}_to_cyclictest{suffix}_per_round"] = [
+                    lr[p] / max(c[p], 1e-9) for lr, c in zip(per_round, c_rounds, strict=True)]
         out["loop"][key] = entry
     return out
 
@@ -316,9 +300,8 @@ def back_to_back(rate_hz: int, sim_seconds: float) -> dict[str, Any]:
 def sim_speed(seconds: float, cfg: Config | None = None, runs: int = 5) -> dict[str, Any]:
     """Virtual-clock runs of ``cfg`` (default: ``config.toml``'s defaults): x real time.
 
-    One run of a minute simulated takes about 0.3 s of wall time, short enough for one
-    stall of the guest to move it by 10 %: ``runs`` runs, and the median's speed is
-    ``sim_speed_x_realtime`` (each run's in ``runs_x_realtime``)."""
+    A run is short enough for one stall of the guest to move it: ``runs`` runs, and the
+    median's speed is ``sim_speed_x_realtime`` (each run's in ``runs_x_realtime``)."""
     cfg = cfg or Config()
     out = []
     for _ in range(runs):
@@ -336,14 +319,11 @@ def sim_speed(seconds: float, cfg: Config | None = None, runs: int = 5) -> dict[
 def alloc_per_cycle(warmup_cycles: int, cycles: int) -> dict[str, Any]:
     """Bytes allocated per steady-state cycle of the 200 Hz loop (virtual clock).
 
-    After ``warmup_cycles`` (the warm start's cache has met nearly all of the profile's
-    active sets: with the bench's noise it met 44 after 5,000 cycles, 54 after 20,000 and 65
-    after 40,000, then none in the 5,000 traced; a new set now and then costs one slot of
-    the compiled walk, 1,096 B at the default horizon (about 4 kB in the numpy walk),
-    bounded by ``cache_size``; ``factor_cache_sets_during_warmup`` records the counts),
-    ``tracemalloc`` traces ``cycles`` cycles one by one: each cycle's peak of traced
-    memory above its start is what it allocated at least (0 when it allocates nothing),
-    and the traced total after minus before is what the cycles kept.
+    After ``warmup_cycles`` (the warm start's cache has then met nearly all of the
+    profile's active sets; ``factor_cache_sets_during_warmup`` records how many it held along
+    the way), ``tracemalloc`` traces ``cycles`` cycles one by one: each cycle's peak of
+    traced memory above its start is what it allocated at least (0 when it allocates
+    nothing), and the traced total after minus before is what the cycles kept.
 
     What the second half of the traced cycles kept is reported on its own
     (``net_bytes_per_cycle_second_half``): a value kept once, such as an attribute's int
@@ -402,8 +382,8 @@ def alloc_per_cycle(warmup_cycles: int, cycles: int) -> dict[str, Any]:
     top = [str(d) for d in after.filter_traces(own).compare_to(before.filter_traces(own),
                                                                "lineno")[:5] if d.size_diff > 0]
     # what the factor cache kept (new active sets met; bounded by its cache_size) and the rest
-    # (its entries' arrays are made in qp.py and, for the kernels' outputs, qp_kernel.py)
-    in_qp = [tracemalloc.Filter(True, str(m.__file__)) for m in (qp_module, qp_kernel_module)]
+    # (its entries' arrays are made in the QP's modules, maglev_rt/control/qp*.py)
+    in_qp = [tracemalloc.Filter(True, str(Path(qp_module.__file__).with_name("qp*.py")))]
     cache_net = sum(d.size_diff for d in after.filter_traces(in_qp).compare_to(
         before.filter_traces(in_qp), "filename"))
     sets_after = sets()

@@ -1,46 +1,287 @@
-"""The QP solvers side by side: a recorded QP sequence, interleaved replays, scaling.
+"""The QP solvers side by side: adapters, a recorded sequence replayed in rounds.
 
-Every solver is a :class:`~maglev_rt.control.qp.QpSolver` (:mod:`tools.bench_adapters`), so the
+Every solver is a :class:`~maglev_rt.control.qp.QpSolver` that does what its library needs
+per step (copy bounds into its own arrays, assign parameters, ...) inside :meth:`solve`, so
+the time measured around ``solve()`` is "update + solve from Python" for all of them; the
 same object replays a recorded sequence (:func:`replay`) and plugs into
-:class:`~maglev_rt.control.mpc.MpcController` for the scaling study (:func:`scaling_point`).
+:class:`~maglev_rt.control.mpc.MpcController` for the scaling study
+(:func:`tools.bench.scaling_point`).
+
+- ``maglev_rt``: what the daemon builds (``make_solver`` with the default config: exact
+  active-set warm start around piqp, ``qp_max_iter`` = 30); ``maglev_rt_daqp``: the same
+  warm start around daqp (``controller.solver = "daqp"``); ``maglev_rt_daqp_nowarm``: daqp
+  alone through maglev_rt's wrapper (``warm_start = false``; daqp keeps its own active set).
+- ``piqp``: maglev_rt's piqp backend alone (set up once, ``update`` each step; its tight
+  duality-gap tolerances), ``max_iter`` = 100.
+- ``daqp``: ``daqp.Model`` set up once, ``update(f, bupper, blower)`` (keeps its active set).
+- ``osqp``: ``osqp.OSQP`` set up once, ``update(q, l, u)``, warm starting and polishing on,
+  default tolerances (1e-3).
+- ``quadprog``: ``quadprog.solve_qp`` on the rows with a finite bound (no setup exists).
+- ``cvxpy``: a DPP problem with parameters ``f``, ``lo``, ``hi`` compiled once, then
+  ``problem.solve()`` with cvxpy's default choices (it picks its solver; see the report).
+
+An optional solver that cannot be imported is skipped with the reason (:func:`available`).
+Every comparison runs its alternatives interleaved in rounds (:func:`rotated`), timed with
+the collector off (:func:`timed`).
 """
 
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import gc
 import os
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
 
-from maglev_rt.config import Config, with_overrides
-from maglev_rt.control.mpc import MpcController
-from maglev_rt.control.qp import SOLVED, DaqpSolver, QpData, WarmStartSolver
-from maglev_rt.runtime.session import build_session
-from tools.bench_adapters import CvxpyParam, DaqpDirect, make
+from maglev_rt.control.qp import (
+    FAILED,
+    INFEASIBLE,
+    MAX_ITER,
+    NUMERICS,
+    SOLVED,
+    PiqpSolver,
+    QpData,
+    QpSolver,
+    make_solver,
+)
 from tools.bench_exact import ExactReference, max_violation
-from tools.qp_sequence import PROFILE, QpRecord, Recorder, fresh, load, run_overrides
+from tools.qp_sequence import QpRecord, fresh, load
 
 FloatArray = NDArray[np.float64]
+T = TypeVar("T")
 
-# -------------------------------------------------------------------- replay
-@dataclass
-class Replay:
-    """One solver's replay of a sequence over all rounds."""
 
-    times_us: list[FloatArray] = field(default_factory=list)  # per round
-    iters: NDArray[np.int64] | None = None
-    xs: FloatArray | None = None  # answers of the first round
-    status: NDArray[np.int64] | None = None
-    paths: NDArray[np.int64] | None = None  # qp.PATH_* of the first round
-    note: str = ""
+# ------------------------------------------------------------------ adapters
+class DaqpDirect(QpSolver):
+    """``daqp.Model`` with bounds on ``[x; G x]`` stacked once; keeps the last multipliers."""
+
+    name = "daqp"
+
+    def _setup(self, data: QpData) -> None:
+        import daqp
+
+        n = data.n
+        self._up = np.concatenate([data.xu, data.hi])
+        self._lo = np.concatenate([data.xl, data.lo])
+        self._up_rows, self._lo_rows = self._up[n:], self._lo[n:]
+        self._model = daqp.Model()
+        code = self._model.setup(data.h, data.f, data.g, self._up, self._lo)
+        code = code[0] if isinstance(code, tuple) else code
+        if code < 0:
+            raise ValueError(f"daqp setup failed with exit flag {code}")
+        self.lam = np.zeros(n + data.m)
+
+    def _solve(self) -> int:
+        d = self.data
+        assert d is not None
+        np.copyto(self._up_rows, d.hi)
+        np.copyto(self._lo_rows, d.lo)
+        self._model.update(f=d.f, bupper=self._up, blower=self._lo)
+        x, _fval, flag, info = self._model.solve()
+        self.iterations = int(info["iterations"])
+        if flag > 0:
+            np.copyto(self.x, x)
+            self.lam = info["lam"]
+            return SOLVED
+        return INFEASIBLE if flag == -2 else MAX_ITER if flag == -4 else FAILED
+
+    def active_set(self) -> list[tuple[int, int]]:
+        """Rows of ``[I; G]`` with a nonzero multiplier and their side (+1 upper)."""
+        return [(int(i), 1 if self.lam[i] > 0 else -1) for i in np.flatnonzero(self.lam)]
+
+
+class OsqpDirect(QpSolver):
+    """``osqp.OSQP`` on ``l <= [I; G] x <= u``: set up once, warm started and polished."""
+
+    name = "osqp"
+
+    def _setup(self, data: QpData) -> None:
+        import osqp
+        import scipy.sparse as sp
+
+        n = data.n
+        self._l = np.concatenate([data.xl, data.lo])
+        self._u = np.concatenate([data.xu, data.hi])
+        self._l_rows, self._u_rows = self._l[n:], self._u[n:]
+        a = sp.csc_matrix(np.vstack([np.eye(n), data.g]))
+        self._p = osqp.OSQP()
+        self._p.setup(sp.csc_matrix(np.triu(data.h)), data.f, a, self._l, self._u,
+                      verbose=False, polishing=True, warm_starting=True)
+        st = osqp.SolverStatus
+        self._ok = (int(st.OSQP_SOLVED), int(st.OSQP_SOLVED_INACCURATE))
+        self._infeas = (int(st.OSQP_PRIMAL_INFEASIBLE), int(st.OSQP_DUAL_INFEASIBLE))
+
+    def _solve(self) -> int:
+        d = self.data
+        assert d is not None
+        np.copyto(self._l_rows, d.lo)
+        np.copyto(self._u_rows, d.hi)
+        self._p.update(q=d.f, l=self._l, u=self._u)
+        r = self._p.solve(raise_error=False)
+        self.iterations = int(r.info.iter)
+        st = r.info.status_val
+        if st in self._ok:
+            np.copyto(self.x, r.x)
+            return SOLVED
+        if st in self._infeas:
+            return INFEASIBLE
+        return MAX_ITER
+
+
+def _finite_rows(data: QpData) -> tuple[FloatArray, NDArray[np.intp], NDArray[np.intp]]:
+    """``(A_all, rows with a finite lower bound, rows with a finite upper bound)``."""
+    a_all = np.vstack([np.eye(data.n), data.g])
+    lo_all = np.concatenate([data.xl, data.lo])
+    hi_all = np.concatenate([data.xu, data.hi])
+    return a_all, np.flatnonzero(np.isfinite(lo_all)), np.flatnonzero(np.isfinite(hi_all))
+
+
+class QuadprogDirect(QpSolver):
+    """``quadprog.solve_qp(H, -f, C, b)`` with ``C' x >= b`` from the finite bounds."""
+
+    name = "quadprog"
+
+    def _setup(self, data: QpData) -> None:
+        import quadprog
+
+        self._qp = quadprog.solve_qp
+        n = data.n
+        a_all, lo_rows, hi_rows = _finite_rows(data)
+        self._c = np.ascontiguousarray(np.vstack([a_all[lo_rows], -a_all[hi_rows]]).T)
+        self._box_lo = lo_rows[lo_rows < n]
+        self._box_hi = hi_rows[hi_rows < n]
+        self._g_lo = lo_rows[lo_rows >= n] - n
+        self._g_hi = hi_rows[hi_rows >= n] - n
+        self._b = np.empty(lo_rows.size + hi_rows.size)
+        self._nlo = lo_rows.size
+        self._neg_f = np.empty(n)
+        self._h = data.h.copy()
+
+    def _solve(self) -> int:
+        d = self.data
+        assert d is not None
+        b, k = self._b, self._nlo
+        nb = self._box_lo.size
+        b[:nb] = d.xl[self._box_lo]
+        b[nb:k] = d.lo[self._g_lo]
+        nbh = self._box_hi.size
+        np.negative(d.xu[self._box_hi], out=b[k:k + nbh])
+        np.negative(d.hi[self._g_hi], out=b[k + nbh:])
+        np.negative(d.f, out=self._neg_f)
+        try:
+            x, _obj, _xu, it, _lag, _act = self._qp(self._h, self._neg_f, self._c, b, 0)
+        except ValueError as e:
+            return INFEASIBLE if "inconsistent" in str(e) else NUMERICS
+        self.iterations = int(it[0])
+        np.copyto(self.x, x)
+        return SOLVED
+
+
+class CvxpyParam(QpSolver):
+    """A cvxpy problem with parameters, compiled once; ``problem.solve()`` per step."""
+
+    name = "cvxpy"
+
+    def _setup(self, data: QpData) -> None:
+        import warnings
+
+        import cvxpy as cp
+
+        # cvxpy warns on every "optimal_inaccurate" answer; the status is counted instead
+        warnings.filterwarnings("ignore", message="Solution may be inaccurate")
+        a_all, lo_rows, hi_rows = _finite_rows(data)
+        n = data.n
+        self._x = cp.Variable(n)
+        self._f = cp.Parameter(n)
+        self._lo_p = cp.Parameter(lo_rows.size)
+        self._hi_p = cp.Parameter(hi_rows.size)
+        self._lo_rows = lo_rows[lo_rows >= n] - n
+        self._hi_rows = hi_rows[hi_rows >= n] - n
+        self._box_lo = data.xl[lo_rows[lo_rows < n]]
+        self._box_hi = data.xu[hi_rows[hi_rows < n]]
+        self._lo_v = np.empty(lo_rows.size)
+        self._hi_v = np.empty(hi_rows.size)
+        obj = 0.5 * cp.quad_form(self._x, cp.psd_wrap(data.h)) + self._f @ self._x
+        cons = [a_all[lo_rows] @ self._x >= self._lo_p, a_all[hi_rows] @ self._x <= self._hi_p]
+        self._prob = cp.Problem(cp.Minimize(obj), cons)
+        if not self._prob.is_dpp():
+            raise ValueError("cvxpy problem is not DPP")
+        self._load()
+        self._prob.solve()  # compile once (outside the timed calls)
+        self.solver_name = str(self._prob.solver_stats.solver_name)
+
+    def _load(self) -> None:
+        d = self.data
+        assert d is not None
+        nb = self._box_lo.size
+        self._lo_v[:nb] = self._box_lo
+        self._lo_v[nb:] = d.lo[self._lo_rows]
+        nbh = self._box_hi.size
+        self._hi_v[:nbh] = self._box_hi
+        self._hi_v[nbh:] = d.hi[self._hi_rows]
+        self._f.value = d.f
+        self._lo_p.value = self._lo_v
+        self._hi_p.value = self._hi_v
+
+    def _solve(self) -> int:
+        self._load()
+        try:
+            self._prob.solve()
+        except Exception:  # cvxpy raises SolverError on numerical trouble
+            return NUMERICS
+        st = self._prob.status
+        self.iterations = int(self._prob.solver_stats.num_iters or 0)
+        if st in ("optimal", "optimal_inaccurate") and self._x.value is not None:
+            np.copyto(self.x, self._x.value)
+            return SOLVED
+        return INFEASIBLE if "infeasible" in str(st) else FAILED
+
+
+#: Benchmark name -> (module it needs, factory taking ``max_iter``); see the module docstring.
+SOLVERS: dict[str, tuple[str, Callable[[int], QpSolver]]] = {
+    "maglev_rt": ("piqp", lambda it: make_solver("piqp", True, it)),
+    "piqp": ("piqp", lambda it: PiqpSolver(max_iter=100)),
+    "daqp": ("daqp", lambda it: DaqpDirect()),
+    "osqp": ("osqp", lambda it: OsqpDirect()),
+    "quadprog": ("quadprog", lambda it: QuadprogDirect()),
+    "cvxpy": ("cvxpy", lambda it: CvxpyParam()),
+    "maglev_rt_daqp": ("daqp", lambda it: make_solver("daqp", True, it)),
+    "maglev_rt_daqp_nowarm": ("daqp", lambda it: make_solver("daqp", False, it)),
+}
+
+
+def make(name: str, max_iter: int = 30) -> QpSolver:
+    """A fresh, not yet set up, solver by benchmark name (see the module docstring)."""
+    if name not in SOLVERS:
+        raise ValueError(f"unknown solver {name!r}")
+    return SOLVERS[name][1](max_iter)
+
+
+def available(names: Sequence[str] = tuple(SOLVERS)) -> tuple[list[str], dict[str, str]]:
+    """``(usable names, {skipped name: reason})`` (an optional solver may be missing)."""
+    ok, skipped = [], {}
+    for n in names:
+        try:
+            __import__(SOLVERS[n][0])
+            if n == "osqp":
+                __import__("scipy.sparse")
+            ok.append(n)
+        except ImportError as e:
+            skipped[n] = f"not installed ({e}); pip install 'maglev-rt[bench]'"
+    return ok, skipped
+
+
+# -------------------------------------------------------------------- rounds
+def rotated(names: Sequence[T], r: int) -> list[T]:
+    """``names`` rotated by round ``r``: each alternative leads a round in turn."""
+    k = r % len(names)
+    return [*names[k:], *names[:k]]
 
 
 @contextlib.contextmanager
@@ -58,6 +299,31 @@ def quiet_stdout() -> Iterator[None]:
         os.close(null)
 
 
+@contextlib.contextmanager
+def timed() -> Iterator[None]:
+    """Around timed calls: a collection first, then the collector off, fd 1 quiet."""
+    gc.collect()
+    gc.disable()
+    try:
+        with quiet_stdout():
+            yield
+    finally:
+        gc.enable()
+
+
+# -------------------------------------------------------------------- replay
+@dataclass
+class Replay:
+    """One solver's replay of a sequence over all rounds."""
+
+    times_us: list[FloatArray] = field(default_factory=list)  # per round
+    iters: NDArray[np.int64] | None = None
+    xs: FloatArray | None = None  # answers of the first round
+    status: NDArray[np.int64] | None = None
+    paths: NDArray[np.int64] | None = None  # qp.PATH_* of the first round
+    note: str = ""
+
+
 def replay(names: Sequence[str], data: QpData, log: Sequence[QpRecord], rounds: int,
            progress: Callable[[str], None] = lambda s: None,
            max_iter: int = 30, warm_passes: int = 0) -> dict[str, Replay]:
@@ -71,8 +337,7 @@ def replay(names: Sequence[str], data: QpData, log: Sequence[QpRecord], rounds: 
     out = {n: Replay() for n in names}
     k = len(log)
     for r in range(rounds):
-        order = list(names[r % len(names):]) + list(names[:r % len(names)])
-        for name in order:
+        for name in rotated(names, r):
             progress(f"qp round {r + 1}/{rounds}: {name}")
             d = fresh(data)
             s = make(name, max_iter)
@@ -85,29 +350,23 @@ def replay(names: Sequence[str], data: QpData, log: Sequence[QpRecord], rounds: 
             first = r == 0
             if first:
                 res.xs = np.empty((k, d.n))
-                res.iters = np.empty(k, dtype=np.int64)
-                res.status = np.empty(k, dtype=np.int64)
-                res.paths = np.empty(k, dtype=np.int64)
-            gc.collect()
-            gc.disable()
-            try:
-                with quiet_stdout():
-                    for _ in range(warm_passes):  # untimed: the factor cache meets the sets
-                        for rec in log:
-                            load(d, rec)
-                            s.solve()
-                    for i, rec in enumerate(log):
+                res.iters, res.status, res.paths = (np.empty(k, dtype=np.int64)
+                                                    for _ in range(3))
+            with timed():
+                for _ in range(warm_passes):  # untimed: the factor cache meets the sets
+                    for rec in log:
                         load(d, rec)
-                        t0 = time.perf_counter_ns()
-                        st = s.solve()
-                        t[i] = (time.perf_counter_ns() - t0) * 1e-3
-                        if first:
-                            res.xs[i] = s.x  # type: ignore[index]
-                            res.iters[i] = s.iterations  # type: ignore[index]
-                            res.status[i] = st  # type: ignore[index]
-                            res.paths[i] = s.path  # type: ignore[index]
-            finally:
-                gc.enable()
+                        s.solve()
+                for i, rec in enumerate(log):
+                    load(d, rec)
+                    t0 = time.perf_counter_ns()
+                    st = s.solve()
+                    t[i] = (time.perf_counter_ns() - t0) * 1e-3
+                    if first:
+                        res.xs[i] = s.x  # type: ignore[index]
+                        res.iters[i] = s.iterations  # type: ignore[index]
+                        res.status[i] = st  # type: ignore[index]
+                        res.paths[i] = s.path  # type: ignore[index]
             res.times_us.append(t)
     return out
 
@@ -126,11 +385,10 @@ def references(data: QpData, log: Sequence[QpRecord],
         if i % 500 == 0:
             progress(f"exact reference {i}/{len(log)}")
         load(d, (f, lo, hi))
-        st = dq.solve()
-        h = [dq.x.copy()] if st == SOLVED else []
-        if hints:
-            h += [v[i] for v in hints.values()]
-        out[i], _ = ref.solve(f, lo, hi, h, dq.active_set() if st == SOLVED else None)
+        ok = dq.solve() == SOLVED
+        h = [dq.x.copy()] if ok else []
+        h += [v[i] for v in (hints or {}).values()]
+        out[i], _ = ref.solve(f, lo, hi, h, dq.active_set() if ok else None)
     return out, ref.unverified
 
 
@@ -147,132 +405,18 @@ def accuracy(data: QpData, log: Sequence[QpRecord], xs: FloatArray, status: NDAr
 def summary(res: dict[str, Replay], ours: str = "maglev_rt") -> dict[str, dict[str, Any]]:
     """Medians, p99, maxima, iterations and per-round ratios to ``ours``."""
     out: dict[str, dict[str, Any]] = {}
+    o = res.get(ours)
     for name, r in res.items():
         allt = np.concatenate(r.times_us)
         per_round = [float(np.median(t)) for t in r.times_us]
-        ratios = ([p / float(np.median(o)) for p, o in zip(per_round, res[ours].times_us,
-                                                            strict=True)]
-                  if ours in res else [])
         assert r.iters is not None
         out[name] = {"median_us": float(np.median(allt)), "p99_us": float(np.percentile(allt, 99)),
                      "max_us": float(allt.max()), "iters_median": float(np.median(r.iters)),
                      "median_us_per_round": per_round,
-                     "ratio_to_maglev_rt_per_round": ratios,
-                     "p99_ratio_to_maglev_rt": (float(np.percentile(allt, 99)) / float(
-                         np.percentile(np.concatenate(res[ours].times_us), 99))
-                         if ours in res else None),
+                     "ratio_to_maglev_rt_per_round": [] if o is None else [
+                         p / float(np.median(t)) for p, t in zip(per_round, o.times_us,
+                                                                 strict=True)],
+                     "p99_ratio_to_maglev_rt": None if o is None else float(
+                         np.percentile(allt, 99) / np.percentile(np.concatenate(o.times_us), 99)),
                      "note": r.note}
     return out
-
-
-# ------------------------------------------------------------------- scaling
-def _plain_cond(ctrl: MpcController) -> float:
-    """cond of the QP Hessian the plain formulation would have (moves, and the slack's
-    1e-2 when the output limits are soft), from the controller's plain ``P``."""
-    m = ctrl.settings.control_horizon
-    h = ctrl.p_a.T @ ctrl.p_a + ctrl.settings.rho * np.eye(m)
-    if ctrl.soft:
-        h = np.block([[h, np.zeros((m, 1))], [np.zeros((1, m)), np.full((1, 1), 1e-2)]])
-    return float(np.linalg.cond(h))
-
-
-#: The scaling study's extra row: the daemon's solver on the plain formulation
-#: (``controller.prediction = "plain"``, the moves as the QP's variables).
-PLAIN = "maglev_rt_plain"
-
-
-def scaling_point(n_pred: int, n_ctrl: int, names: Sequence[str], seconds: float, rounds: int,
-                  progress: Callable[[str], None] = lambda s: None) -> dict[str, Any]:
-    """Controller step time and accuracy per solver at horizon ``N``, control horizon ``M``.
-
-    A closed-loop virtual-time run (200 Hz, 0.85 V steps and reversals, 0.01 V noise,
-    recorded with the warm start around daqp) gives the controller's inputs; each solver's
-    controller (the daemon's default, conditioned formulation; plus :data:`PLAIN`, the
-    daemon's solver on the plain one) then replays them in order, rounds interleaved. The
-    moves and slack each applies are compared, in volts, with those of the certified
-    optimum of the conditioned QP (a change of variables of the same problem, whose
-    doubles keep the optimum at every N; the plain QP's do not beyond N ~ 50).
-    """
-    ov = run_overrides(0.01, 0.9, (-3.0, 5.0), PROFILE, 0)
-    ov.update({"controller.prediction_horizon": n_pred, "controller.control_horizon": n_ctrl})
-    cfg = with_overrides(Config(), ov)
-    rec = Recorder(WarmStartSolver(DaqpSolver()))
-    s = build_session(cfg, "virtual", seconds, solver=rec)
-    inputs: list[tuple[float, float, float, float, float]] = []
-    xis: list[FloatArray] = []
-    ctrl = s.controller
-    assert isinstance(ctrl, MpcController), "the scaling study runs one (unscheduled) model"
-    step = ctrl.step
-
-    def spy(y: float, yd: float, u: float, r: float, d: float = 0.0) -> int:
-        inputs.append((y, yd, u, r, d))
-        st = step(y, yd, u, r, d)
-        xis.append(ctrl._xi.copy())
-        return st
-
-    ctrl.step = spy  # type: ignore[method-assign, assignment]
-    s.run()
-    log = rec.log
-    all_names = [*names, PLAIN] if "maglev_rt" in names else list(names)
-    plain_settings = dataclasses.replace(ctrl.settings, prediction="plain")
-    point: dict[str, Any] = {"N": n_pred, "M": n_ctrl, "qps": len(log),
-                             "cond_H": float(np.linalg.cond(ctrl.qp.h)),
-                             "cond_H_plain": _plain_cond(ctrl),
-                             "prediction": ctrl.settings.prediction}
-    setup_failed: dict[str, str] = {}
-    moves: dict[str, FloatArray] = {}
-    xs: dict[str, FloatArray] = {}
-    st: dict[str, NDArray[np.int64]] = {}
-    times: dict[str, list[float]] = {n: [] for n in all_names}
-    for r in range(rounds):
-        order = list(all_names[r % len(all_names):]) + list(all_names[:r % len(all_names)])
-        for name in order:
-            progress(f"scaling N={n_pred} M={n_ctrl} round {r + 1}: {name}")
-            try:
-                with quiet_stdout():
-                    c = (MpcController(s.model, plain_settings, make("maglev_rt"))
-                         if name == PLAIN else MpcController(s.model, ctrl.settings, make(name)))
-            except (ValueError, ArithmeticError) as e:  # e.g. the plain H singular in doubles
-                setup_failed[name] = f"setup failed: {type(e).__name__}: {e}"
-                continue
-            solver = c.solver
-            assert solver is not None
-            if r == 0:
-                moves[name] = np.empty((len(inputs), n_ctrl + 1))
-                xs[name] = np.empty((len(inputs), c.qp.n))
-                st[name] = np.empty(len(inputs), dtype=np.int64)
-            gc.collect()
-            gc.disable()
-            try:
-                with quiet_stdout():
-                    for i, args in enumerate(inputs):
-                        t0 = time.perf_counter_ns()
-                        status = c.step(*args)
-                        times[name].append((time.perf_counter_ns() - t0) * 1e-3)
-                        if r == 0:
-                            moves[name][i, :n_ctrl] = c.candidate_v
-                            moves[name][i, n_ctrl] = c.slack_v
-                            xs[name][i] = solver.x
-                            st[name][i] = status
-            finally:
-                gc.enable()
-    progress(f"scaling N={n_pred} M={n_ctrl}: exact reference")
-    ref, unverified = references(ctrl.qp, log, {k: v for k, v in xs.items()
-                                                if k in ("piqp", "quadprog")})
-    point["unverified_references"] = unverified
-    ref_moves = np.empty((len(log), n_ctrl + 1))
-    for i, x in enumerate(ref):
-        ref_moves[i, :n_ctrl] = ctrl._l @ x[:n_ctrl] + ctrl._lx @ xis[i]
-        ref_moves[i, n_ctrl] = x[-1] if ctrl.soft else 0.0
-    for name in all_names:
-        if name in setup_failed:
-            point[name] = {"median_us": float("nan"), "p99_us": float("nan"),
-                           "max_err": float("nan"), "failures": len(inputs),
-                           "note": setup_failed[name]}
-            continue
-        ok = st[name] == SOLVED
-        err = float(np.abs(moves[name][ok] - ref_moves[ok]).max()) if ok.any() else float("nan")
-        point[name] = {"median_us": float(np.median(times[name])),
-                       "p99_us": float(np.percentile(times[name], 99)),
-                       "max_err": err, "failures": int((~ok).sum())}
-    return point

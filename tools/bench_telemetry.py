@@ -7,6 +7,7 @@ quoted in :mod:`maglev_rt.services.telemetry` as JSON.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import sys
@@ -17,7 +18,10 @@ from typing import Any
 
 import numpy as np
 
+from maglev_rt.config import Config
+from maglev_rt.runtime.session import build_session
 from maglev_rt.services.telemetry import Telemetry, free_port
+from tools.bench_loop import realtime_knobs
 
 
 def benchmark_control_cost(duration_s: float = 10.0, repeats: int = 3, clock: str = "virtual",
@@ -43,32 +47,18 @@ def benchmark_control_cost(duration_s: float = 10.0, repeats: int = 3, clock: st
     mode -> medians over the runs of: per-run median and p99 of ``compute_us`` and
     ``lateness_us``, max lateness, wall us per cycle, dropped rows.
     """
-    from maglev_rt.config import Config
-    from maglev_rt.runtime.rt import apply_realtime, release_realtime
-    from maglev_rt.runtime.session import build_session
-
     cfg = cfg or Config()
-    lp = cfg.loop
     out: dict[str, list[dict[str, float]]] = {m: [] for m in modes}
     for _ in range(repeats):
         for mode in modes:
             s = build_session(cfg, clock, duration_s, open_device=False)  # run() opens it
-            rt = None
             with tempfile.TemporaryDirectory() as d:
-                tel = None
-                if mode != "off":
-                    tel = Telemetry(s, record_path=Path(d) / "bench.rrd", grpc=True,
-                                    grpc_port=free_port(), connect_url="", mode=mode,
-                                    ring_capacity=max(4096, s.stats.capacity - 1)).start()
-                if clock == "real":
-                    rt = apply_realtime(lp.timer_slack_ns, lp.sched_fifo, lp.fifo_priority,
-                                        lp.cpu_affinity, lp.mlockall, lp.gc_freeze,
-                                        lp.switch_interval_s)
-                try:
+                tel = None if mode == "off" else Telemetry(
+                    s, record_path=Path(d) / "bench.rrd", grpc=True, grpc_port=free_port(),
+                    connect_url="", mode=mode,
+                    ring_capacity=max(4096, s.stats.capacity - 1)).start()
+                with realtime_knobs(cfg) if clock == "real" else contextlib.nullcontext():
                     s.run()
-                finally:
-                    if rt is not None:
-                        release_realtime(lp.gc_freeze, rt)
                 summ = tel.close() if tel is not None else {}
             comp, late = s.stats.retained("compute_us"), s.stats.retained("lateness_us")
             out[mode].append({
@@ -102,8 +92,6 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="run the control thread under SCHED_FIFO (loop.sched_fifo = true)")
     a = p.parse_args(list(argv) if argv is not None else None)
     modes = [m for m in a.modes.split(",") if m]
-    from maglev_rt.config import Config
-
     cfg = Config()
     if a.sched_fifo:
         cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, sched_fifo=True))
