@@ -12,7 +12,8 @@ through every solver of :mod:`tools.bench_solvers`, against :mod:`tools.bench_ex
 certified optimum), ``scaling`` (the controller over an (N, M) grid, here), ``loop``
 and ``misc`` (:mod:`tools.bench_loop`: loop, cyclictest, back-to-back, allocation,
 simulation speed); :mod:`tools.bench_report` judges the targets and writes
-``BENCHMARKS.md``.
+``BENCHMARKS.md``. One piece: the plans, each part's runner and the command line that
+picks the parts are read together.
 """
 
 from __future__ import annotations

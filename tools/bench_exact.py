@@ -28,7 +28,6 @@ feasibility check of every row.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from fractions import Fraction
 
 import numpy as np
 from numpy.typing import NDArray
@@ -114,7 +113,6 @@ class ExactReference:
         _, self._k_shift = _scaled_ints(kmat)
         self._cache: dict[tuple[tuple[int, int], ...], tuple[int, ObjArray] | None] = {}
         self.unverified = 0
-        self.solved = 0
 
     # ----------------------------------------------------------------- pieces
     def _kkt(self, rows: tuple[tuple[int, int], ...]) -> tuple[int, ObjArray] | None:
@@ -252,7 +250,6 @@ class ExactReference:
             tried.add(c)
             ok, xc, _, _ = self._check(c, f, lo_all, hi_all)
             if ok and xc is not None:
-                self.solved += 1
                 return xc, True
             if first is None and xc is not None:
                 first = c
@@ -262,7 +259,6 @@ class ExactReference:
             rows = tuple(sorted(w))
             ok, xc, viol, wrong = self._check(rows, f, lo_all, hi_all)
             if ok and xc is not None:
-                self.solved += 1
                 return xc, True
             if xc is None:
                 break
@@ -284,8 +280,3 @@ def max_violation(data: QpData, x: FloatArray, lo: FloatArray, hi: FloatArray) -
         if data.m:
             v = max(v, float(np.max(gx - hi)), float(np.max(lo - gx)))
     return v
-
-
-def exact_fraction(x: FloatArray) -> list[Fraction]:
-    """The doubles of ``x`` as exact fractions (tests)."""
-    return [Fraction(float(v)) for v in x]

@@ -28,16 +28,9 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+from unittest import mock
 
 import numpy as np
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _daemon_t(sock: Path) -> float | None:
@@ -72,31 +65,24 @@ def measure(duration_s: float, interval_s: float, settle_s: float,
     telemetry = telemetry or {}
     from rerun.experimental import ViewerClient
 
+    from maglev_rt.services.telemetry import free_port
     from maglev_rt.services.telemetry_writer import live_url
     from maglev_rt.services.viewer import rerun_binary, viewer_env
 
     with tempfile.TemporaryDirectory(prefix="maglev-lag-") as tmp:
         d = Path(tmp)
-        port, viewer_port = _free_port(), _free_port()
+        port, viewer_port = free_port(), free_port()
         cfg = d / "cfg.toml"
         tel = {"grpc_port": str(port), "record": "false"} | telemetry
         cfg.write_text(f'[control]\nsocket_path = "{d / "ctl.sock"}"\n[telemetry]\n'
                        + "".join(f"{k} = {v}\n" for k, v in tel.items()) + extra_config)
         (d / "home").mkdir()
         env = viewer_env(d / "home")
-        old = {k: os.environ.get(k) for k in ("HOME", "XDG_CONFIG_HOME", "XDG_DATA_HOME",
-                                              "XDG_CACHE_HOME")}
-        os.environ.update({k: env[k] for k in old})
-        try:
+        with mock.patch.dict(os.environ, {k: env[k] for k in (
+                "HOME", "XDG_CONFIG_HOME", "XDG_DATA_HOME", "XDG_CACHE_HOME")}):
             client = ViewerClient.spawn(headless=True, port=viewer_port,
                                         hide_welcome_screen=True,
                                         executable_path=str(rerun_binary()))
-        finally:
-            for k, v in old.items():
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
         daemon = subprocess.Popen(
             [sys.executable, "-m", "maglev_rt.cli", "run", "--config", str(cfg), "--duration",
              str(duration_s + settle_s + join_after_s + 5), "--quiet"], cwd=d,
@@ -135,16 +121,12 @@ def measure(duration_s: float, interval_s: float, settle_s: float,
             except subprocess.TimeoutExpired:
                 daemon.kill()
             client.quit()
-    late = np.array([lag for t, lag in samples if t >= settle_s])
-    early = np.array([lag for t, lag in samples if t < settle_s])
-
-    def stats(a: np.ndarray) -> dict[str, float]:
-        if a.size == 0:
-            return {}
+    def stats(a: list[float]) -> dict[str, float]:
         return {"median_s": float(np.median(a)), "p95_s": float(np.percentile(a, 95)),
-                "max_s": float(a.max()), "n": int(a.size)}
+                "max_s": float(np.max(a)), "n": len(a)} if a else {}
 
-    return {"steady": stats(late), "settling": stats(early), "samples": samples}
+    return {"steady": stats([lag for t, lag in samples if t >= settle_s]),
+            "settling": stats([lag for t, lag in samples if t < settle_s]), "samples": samples}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -98,7 +98,19 @@ def config_of(rec: Recording) -> dict[str, Any]:
         return {}
 
 
+#: Figure formats (``--format``): PNG for a report, SVG or PDF for a paper.
 FORMATS = ("png", "svg", "pdf")
+
+
+def pyplot() -> Any:
+    """matplotlib's pyplot on the Agg backend, with SVG text kept as text."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    matplotlib.rcParams["svg.fonttype"] = "none"  # SVG text stays text (editable, searchable)
+    import matplotlib.pyplot as plt
+
+    return plt
 
 
 def plot_recording(rec: Recording, out_dir: str | Path, fmt: str = "png") -> list[Path]:
@@ -106,12 +118,7 @@ def plot_recording(rec: Recording, out_dir: str | Path, fmt: str = "png") -> lis
     returns the files written."""
     if fmt not in FORMATS:
         raise ValueError(f"format {fmt!r}: expected one of {FORMATS}")
-    import matplotlib
-
-    matplotlib.use("Agg")
-    matplotlib.rcParams["svg.fonttype"] = "none"  # SVG text stays text (editable, searchable)
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     files: list[Path] = []

@@ -26,6 +26,7 @@ import numpy as np
 from maglev_rt.config import Config, load_config
 from maglev_rt.control.plant import prediction_model
 from tools.paper_scenarios import Scenario, Trace, paper_scenarios, run_scenario
+from tools.plot_recording import FORMATS, pyplot
 from tools.schedule_report import results as schedule_results
 from tools.schedule_report import section as schedule_section
 
@@ -149,18 +150,9 @@ def evaluate_claims(m: dict[str, dict[str, Any]], tr: dict[str, Trace]) -> list[
     return claims
 
 
-#: Figure formats (``--format``): PNG for the report, SVG or PDF for a paper.
-FORMATS = ("png", "svg", "pdf")
-
-
 def _plots(out: Path, tr: dict[str, Trace], m: dict[str, dict[str, Any]],
            fmt: str = "png") -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    matplotlib.rcParams["svg.fonttype"] = "none"  # SVG text stays text
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     def fig(name: str, title: str, series: list[tuple[str, str, str]], ylabel: str = "y (V)",
             ref: bool = True) -> None:
         f, ax = plt.subplots(figsize=(7, 4), dpi=110)
