@@ -1,4 +1,5 @@
-"""The fixed-rate control loop: read -> estimate -> control -> limits -> write.
+"""The fixed-rate control loop: read -> check -> estimate -> control -> limit and write ->
+books, one short method per phase (:meth:`ControlLoop.cycle`).
 
 Deadlines are absolute (``deadline += period`` on a monotonic clock, so no drift). When a
 cycle overruns past the next deadline, the missed periods are counted and skipped (no
@@ -9,7 +10,9 @@ period per cycle and the run goes as fast as the CPU allows), or a
 its deadline is that arrival: :meth:`Clock.aligned`).
 
 The cycle body touches only preallocated objects: no logging, no I/O but the device, no
-new arrays (the supervisor appends an event object only when something happens).
+new arrays (the row goes into the preallocated ring from one tuple, freed at once; the
+supervisor appends an event object only when something happens). What one phase leaves
+for the next is an argument, a return value, or an attribute set on every cycle.
 """
 
 from __future__ import annotations
@@ -126,14 +129,13 @@ class ControlLoop:
         self.cycles = 0
         self.r_v = 0.0  # last reference used
         self.safe_hold_cycles = 2
-        c = stats.col
-        self._c = (c["cycle"], c["t_s"], c["y_v"], c["r_v"], c["ydot_v_per_s"], c["d_v"],
-                   c["u_cmd_v"], c["u_v"], c["du_v"], c["du_cmd_v"], c["slack_v"], c["qp_path"],
-                   c["qp_status"], c["qp_iters"], c["qp_us"], c["lateness_us"],
-                   c["compute_us"], c["read_us"], c["estimate_us"], c["control_us"],
-                   c["write_us"], c["state"], c["miss"], c["skipped"],
-                   c["sample_to_command_us"])
         self._skip_max = int(np.iinfo(stats.col["skipped"].dtype).max)
+        # what the control phase leaves for the rest of its cycle (commit, books, row)
+        self._ctrl: MpcController | ScheduledMpc = controller
+        self._path = self._qp_status = -1
+        self._qp_iters = self._qp_ns = 0
+        self._reason = OK
+        self._solved = self._applied = self._by_capture = False
 
     def start(self, t0_ns: int) -> None:
         """Set the time origin (the first deadline) and the initial input."""
@@ -178,12 +180,56 @@ class ControlLoop:
             solver.warm()
 
     def cycle(self, deadline_ns: int) -> bool:
-        """One cycle for the period starting at ``deadline_ns``; True when the loop should
-        end (:meth:`run` calls it; tests may drive it directly after :meth:`start`)."""
+        """One cycle for the period starting at ``deadline_ns``, in phases: requests, read,
+        check, estimate, control, limit and write, commit, books, then the row; True when
+        the loop should end (:meth:`run` calls it; tests may drive it directly after
+        :meth:`start`)."""
         wake_ns = self.clock.now_ns()
         p0 = _perf_ns()
         sup = self.supervisor
         k = self.cycles
+        self._requests(k, wake_ns)
+        was_starting = sup.state == STARTING
+        ok = self._read(wake_ns) and self._check(was_starting, wake_ns)
+        p1 = _perf_ns()
+        y = self._estimate(ok, was_starting, wake_ns)
+        p2 = _perf_ns()
+        state = sup.state
+        u_req = self._control(state, ok, wake_ns)
+        p3 = _perf_ns()
+        u_last = self.limiter.u_v
+        u_out = self._limit_and_write(u_req)
+        p4 = _perf_ns()
+        t_cmd_ns = self.clock.now_ns()
+        self._commit(state, ok, u_req, u_out)
+        self._books(state, ok, y, u_out, wake_ns, p4 - p0)
+        # the row, in the order of stats.COLUMNS; the controller's move and slack only
+        # when it ran; skipped saturates at the column's range (skipped_periods keeps the
+        # exact count); sample_to_command_us from the sample's arrival (rx_ns; t_ns, the
+        # sampling time, is earlier on a rig link) to the command written, none if stale
+        xh = self.estimator.x_hat
+        ctrl = self._ctrl
+        path = self._path
+        sk = self._skipped_before
+        sample = self.sample
+        self.stats.record((
+            k, (wake_ns - self._t0_ns) * 1e-9, y, self.r_v, xh[1], xh[2], u_req, u_out,
+            u_out - u_last, ctrl.du_v if path >= 0 else 0.0, ctrl.slack_v if path >= 0 else 0.0,
+            path, self._qp_status, self._qp_iters, self._qp_ns * 1e-3,
+            (wake_ns - deadline_ns) * 1e-3, (p4 - p0) * 1e-3, (p1 - p0) * 1e-3,
+            (p2 - p1) * 1e-3, (p3 - p2) * 1e-3, (p4 - p3) * 1e-3, state, self._reason,
+            sk if sk <= self._skip_max else self._skip_max,
+            (t_cmd_ns - sample.rx_ns) * 1e-3 if sample.status != STATUS_STALE else math.nan))
+        self._skipped_before = 0
+        self.cycles = k + 1
+        if sup.state == SAFE:
+            self._held += 1
+            return self._held > self.safe_hold_cycles
+        return False
+
+    def _requests(self, k: int, wake_ns: int) -> None:
+        """The supervisor's tick, then a pending stop request and the end of the run."""
+        sup = self.supervisor
         sup.tick(k, wake_ns)
         if self.stop_request:
             sup.request_stop(self.stop_request)
@@ -192,196 +238,189 @@ class ControlLoop:
                 and sup.state in (STARTING, CAPTURING, RUNNING)):
             sup.request_stop("end of run (duration reached)")
 
-        # read
-        sample = self.sample
-        was_starting = sup.state == STARTING
+    def _read(self, wake_ns: int) -> bool:
+        """Read the device into ``sample``; False when the read failed or the supervisor
+        refused the sample."""
         try:
-            self.device.read(sample)
-            ok = sup.check_sample(sample, wake_ns)
+            self.device.read(self.sample)
+            return self.supervisor.check_sample(self.sample, wake_ns)
         except HalError as e:
-            sup.hal_error("read", e)
-            ok = False
-        if ok and sample.status == STATUS_OK and sup.state <= LANDING:  # starting..landing
-            why = "" if self.rig_monitor is None else self.rig_monitor.check(sample, wake_ns)
-            pl = self.plausibility
-            # not while capturing: a sphere resting on its support legitimately reads the
-            # same while the coil ramps up, far from the model's operating point
-            if (not why and pl is not None and not was_starting and sup.state != CAPTURING
-                    and not sup.landing_capture):
-                u_rig = sample.u_applied_v  # what the rig says the coil did, if it says
-                why = pl.check(sample.y_v, self.limiter.u_v if u_rig != u_rig else u_rig,
-                               sample.t_ns)
-            if why:
-                sup.fault(why, sensor_trusted=False)
-                ok = False
-        p1 = _perf_ns()
+            self.supervisor.hal_error("read", e)
+            return False
 
-        # estimate
-        est = self.estimator
-        y = sample.y_v if ok else math.nan
-        if ok:
-            if was_starting and sup.state != STARTING:  # running, or capturing from rest
-                est.reset(y, self._u_prev)
-                if self.plausibility is not None:
-                    self.plausibility.reset(y, self._u_prev)
-                self.controller.reset()
-                self.backup.reset()
-                self.r_v = y
-                self._run_t0_ns = wake_ns
-                if sup.state == CAPTURING and self.capture is not None:
-                    self.capture.reset(y)
-            elif sample.status == STATUS_OK:
-                est.update(y, self.limiter.u_v)
-            else:  # stale but within the timeout: no new measurement to correct with
-                est.predict(self.limiter.u_v)
-        p2 = _perf_ns()
+    def _check(self, was_starting: bool, wake_ns: int) -> bool:
+        """The rig-report and plausibility checks of a fresh sample (``starting`` ..
+        ``landing``); False after the fault they raise."""
+        sample = self.sample
+        sup = self.supervisor
+        if sample.status != STATUS_OK or sup.state > LANDING:
+            return True
+        why = "" if self.rig_monitor is None else self.rig_monitor.check(sample, wake_ns)
+        pl = self.plausibility
+        # not while capturing: a sphere resting on its support legitimately reads the
+        # same while the coil ramps up, far from the model's operating point
+        if (not why and pl is not None and not was_starting and sup.state != CAPTURING
+                and not sup.landing_capture):
+            u_rig = sample.u_applied_v  # what the rig says the coil did, if it says
+            why = pl.check(sample.y_v, self.limiter.u_v if u_rig != u_rig else u_rig,
+                           sample.t_ns)
+        if why:
+            sup.fault(why, sensor_trusted=False)
+            return False
+        return True
 
-        # control
-        state = sup.state
-        ctrl = self.controller
-        path = -1
-        qp_status = -1
-        qp_iters = 0
-        qp_ns = 0
-        reason = OK
-        u_prev = self._u_prev
-        xh = est.x_hat
-        solved = False  # an MPC step ran this cycle
-        applied = False  # ... and its answer is what is applied
-        capture = self.capture
-        by_capture = capture is not None and (
+    def _estimate(self, ok: bool, was_starting: bool, wake_ns: int) -> float:
+        """Correct the estimate with the sample (reset it, and the controllers, when the
+        run leaves ``starting``), or predict on a stale one; the reading used (NaN
+        without a usable sample), V."""
+        if not ok:
+            return math.nan
+        y = self.sample.y_v
+        sup = self.supervisor
+        if was_starting and sup.state != STARTING:  # running, or capturing from rest
+            self.estimator.reset(y, self._u_prev)
+            if self.plausibility is not None:
+                self.plausibility.reset(y, self._u_prev)
+            self.controller.reset()
+            self.backup.reset()
+            self.r_v = y
+            self._run_t0_ns = wake_ns
+            if sup.state == CAPTURING and self.capture is not None:
+                self.capture.reset(y)
+        elif self.sample.status == STATUS_OK:
+            self.estimator.update(y, self.limiter.u_v)
+        else:  # stale but within the timeout: no new measurement to correct with
+            self.estimator.predict(self.limiter.u_v)
+        return y
+
+    def _control(self, state: int, ok: bool, wake_ns: int) -> float:
+        """The input asked for in ``state``, V: the capture law's, the MPC's (or its
+        fallback), the initial value while ``starting``, the safe value after. The
+        solve's books (path, status, iterations, time, deadline reason) go to the row."""
+        self._path = -1
+        self._qp_status = -1
+        self._qp_iters = 0
+        self._qp_ns = 0
+        self._reason = OK
+        self._solved = False  # an MPC step ran this cycle
+        self._applied = False  # ... and its answer is what is applied
+        sup = self.supervisor
+        self._by_capture = self.capture is not None and (
             state == CAPTURING or (state == LANDING and sup.landing_capture))
-        if by_capture:
-            assert capture is not None
-            r_last = self.r_v
-            if state == CAPTURING:
-                r = sup.capture_reference(r_last)
-            else:
-                r = sup.landing_reference(r_last)
-            self.r_v = r
-            if ok:
-                u_req = capture.step(float(xh[0]), float(xh[1]), r, sup.ref_rate_v_per_s)
-            else:
-                u_req = self.limiter.u_v  # no usable sample: hold
-        elif state in (RUNNING, LANDING):
-            if state == RUNNING:
-                r = self.reference.value((wake_ns - self._run_t0_ns) * 1e-9)
-            else:
-                r = sup.landing_reference(self.r_v)
-            self.r_v = r
-            if sup.landing_backup and state == LANDING:
-                if not self._backup_on:  # bumpless: the backup continues the main's plan
-                    self.backup.take_over(ctrl)  # and integral state
-                    self._backup_on = True
-                ctrl = self.backup
-            if ok:
-                qp_status = ctrl.step(float(xh[0]), float(xh[1]), u_prev, r, float(xh[2]))
-                solved = True
-                applied = True
-                solver = ctrl.solver
-                if solver is None:
-                    path = PATH_UNCONSTRAINED
-                else:
-                    path = solver.path
-                    qp_iters = solver.iterations
-                    qp_ns = solver.solve_ns
-                    reason = self.monitor.judge_qp(qp_status, qp_ns)
-                    if reason != OK:
-                        applied = False
-                        ctrl.fallback_du(u_prev)
-                        path = PATH_FALLBACK
-            else:
-                ctrl.fallback_du(u_prev)
-                path = PATH_FALLBACK
-            u_req = ctrl.u_cmd_v
-        elif state == STARTING:
-            u_req = self.u_initial_v
-            r = self.r_v
-        else:  # ramp_down, safe
-            u_req = sup.limits.safe_u_v
-            r = self.r_v
-        p3 = _perf_ns()
+        if self._by_capture:
+            return self._capture_step(state, ok)
+        if state in (RUNNING, LANDING):
+            return self._mpc_step(state, ok, wake_ns)
+        if state == STARTING:
+            return self.u_initial_v
+        return sup.limits.safe_u_v  # ramp_down, safe
 
-        # limits and write
-        u_last = self.limiter.u_v
+    def _capture_step(self, state: int, ok: bool) -> float:
+        """The capture law's input (held without a usable sample), V."""
+        capture = self.capture
+        assert capture is not None
+        sup = self.supervisor
+        if state == CAPTURING:
+            r = sup.capture_reference(self.r_v)
+        else:
+            r = sup.landing_reference(self.r_v)
+        self.r_v = r
+        if not ok:
+            return self.limiter.u_v  # no usable sample: hold
+        xh = self.estimator.x_hat
+        return capture.step(float(xh[0]), float(xh[1]), r, sup.ref_rate_v_per_s)
+
+    def _mpc_step(self, state: int, ok: bool, wake_ns: int) -> float:
+        """The MPC's input (the backup's in a landing that needs it), V: its solve when the
+        deadline monitor accepts it, else its fallback (the last applied plan, shifted)."""
+        sup = self.supervisor
+        if state == RUNNING:
+            r = self.reference.value((wake_ns - self._run_t0_ns) * 1e-9)
+        else:
+            r = sup.landing_reference(self.r_v)
+        self.r_v = r
+        ctrl = self.controller
+        if sup.landing_backup and state == LANDING:
+            if not self._backup_on:  # bumpless: the backup continues the main's plan
+                self.backup.take_over(ctrl)  # and integral state
+                self._backup_on = True
+            ctrl = self.backup
+        self._ctrl = ctrl
+        u_prev = self._u_prev
+        if not ok:
+            ctrl.fallback_du(u_prev)
+            self._path = PATH_FALLBACK
+            return ctrl.u_cmd_v
+        xh = self.estimator.x_hat
+        status = ctrl.step(float(xh[0]), float(xh[1]), u_prev, r, float(xh[2]))
+        self._qp_status = status
+        self._solved = True
+        self._applied = True
+        solver = ctrl.solver
+        if solver is None:
+            self._path = PATH_UNCONSTRAINED
+            return ctrl.u_cmd_v
+        self._qp_iters = solver.iterations
+        self._qp_ns = qp_ns = solver.solve_ns
+        self._reason = reason = self.monitor.judge_qp(status, qp_ns)
+        if reason == OK:
+            self._path = solver.path
+        else:
+            self._applied = False
+            ctrl.fallback_du(u_prev)
+            self._path = PATH_FALLBACK
+        return ctrl.u_cmd_v
+
+    def _limit_and_write(self, u_req: float) -> float:
+        """Saturate and slew-limit ``u_req``, write it; the value written, V."""
         u_out = self.limiter.limit(u_req)
         try:
             self.device.write(u_out)
             if self.rig_monitor is not None:
                 self.rig_monitor.wrote(u_out)
         except HalError as e:
-            sup.hal_error("write", e)
-        p4 = _perf_ns()
-        t_cmd_ns = self.clock.now_ns()
+            self.supervisor.hal_error("write", e)
+        return u_out
+
+    def _commit(self, state: int, ok: bool, u_req: float, u_out: float) -> None:
+        """The next solve's ``u[k-1]``; the applied answer becomes the plan; the integral
+        states move by the anti-windup rule."""
         self._u_prev = u_out if self.use_applied else u_req
-        # the applied answer becomes the plan; integral states by the anti-windup rule
-        if applied:
+        ctrl = self._ctrl
+        if self._applied:
             ctrl.commit()
         free = not self.limiter.held
-        if solved and (not self.anti_windup or (applied and free and state == RUNNING)):
+        if self._solved and (not self.anti_windup or (self._applied and free
+                                                      and state == RUNNING)):
             ctrl.integrate()
-        if by_capture and ok and free and state == CAPTURING:
-            assert capture is not None
-            capture.integrate()
+        if self._by_capture and ok and free and state == CAPTURING:
+            assert self.capture is not None
+            self.capture.integrate()
 
-        # books
-        if state == RUNNING and self.monitor.end_cycle(reason, p4 - p0):
+    def _books(self, state: int, ok: bool, y: float, u_out: float, wake_ns: int,
+               compute_ns: int) -> None:
+        """The supervisor's end-of-cycle checks: the deadline streak while ``running``,
+        the landing, the capture's hand-over, the ramp."""
+        sup = self.supervisor
+        if state == RUNNING and self.monitor.end_cycle(self._reason, compute_ns):
             sup.fault(f"deadline: {self.monitor.streak} consecutive QP misses/failures "
-                      f"(last: {REASON_NAMES[reason]})", sensor_trusted=True)
+                      f"(last: {REASON_NAMES[self._reason]})", sensor_trusted=True)
         if state == LANDING and ok:
-            sup.check_landing(y, r, wake_ns)
+            sup.check_landing(y, self.r_v, wake_ns)
         elif state == CAPTURING and ok:
-            if sup.check_capture(y, r, wake_ns):  # hand-over: the MPC starts from here,
-                self.controller.reset()  # holding the capture law's input (bumpless)
-                self.backup.reset()
-                self.controller.hold_integral(float(xh[0]), float(xh[1]), u_out, r,
-                                              float(xh[2]))
-                self.backup.take_over(self.controller)
-                if self.plausibility is not None:  # its tests start with the MPC
-                    self.plausibility.reset(y, u_out)
-                self._run_t0_ns = wake_ns + self.period_ns
+            if sup.check_capture(y, self.r_v, wake_ns):
+                self._hand_over(y, u_out, wake_ns)
         elif state == RAMP_DOWN:
             sup.check_ramp(u_out)
-        st = self.stats
-        i = st.count % st.capacity
-        (c_cycle, c_t, c_y, c_r, c_yd, c_d, c_ucmd, c_u, c_du, c_ducmd, c_slack, c_path, c_status,
-         c_iters, c_qp, c_late, c_comp, c_read, c_est, c_ctrl, c_write, c_state, c_miss,
-         c_skip, c_s2c) = self._c
-        c_cycle[i] = k
-        c_t[i] = (wake_ns - self._t0_ns) * 1e-9
-        c_y[i] = y
-        c_r[i] = r
-        c_yd[i] = xh[1]
-        c_d[i] = xh[2]
-        c_ucmd[i] = u_req
-        c_u[i] = u_out
-        c_du[i] = u_out - u_last
-        c_ducmd[i] = ctrl.du_v if path >= 0 else 0.0
-        c_slack[i] = ctrl.slack_v if path >= 0 else 0.0
-        c_path[i] = path
-        c_status[i] = qp_status
-        c_iters[i] = qp_iters
-        c_qp[i] = qp_ns * 1e-3
-        c_late[i] = (wake_ns - deadline_ns) * 1e-3
-        c_comp[i] = (p4 - p0) * 1e-3
-        c_read[i] = (p1 - p0) * 1e-3
-        c_est[i] = (p2 - p1) * 1e-3
-        c_ctrl[i] = (p3 - p2) * 1e-3
-        c_write[i] = (p4 - p3) * 1e-3
-        c_state[i] = state
-        c_miss[i] = reason
-        # the row's field saturates (int16: a stall of 164 s at 200 Hz); skipped_periods
-        # keeps the exact count
-        sk = self._skipped_before
-        c_skip[i] = sk if sk <= self._skip_max else self._skip_max
-        # from the sample's arrival (rx_ns; t_ns, the sampling time, is earlier on a rig
-        # link) to the command written; none if stale
-        c_s2c[i] = ((t_cmd_ns - sample.rx_ns) * 1e-3 if sample.status != STATUS_STALE
-                    else math.nan)
-        self._skipped_before = 0
-        st.count += 1
-        self.cycles = k + 1
-        if sup.state == SAFE:
-            self._held += 1
-            return self._held > self.safe_hold_cycles
-        return False
+
+    def _hand_over(self, y: float, u_out: float, wake_ns: int) -> None:
+        """Captured: the MPC starts from here, holding the capture law's input (bumpless)."""
+        xh = self.estimator.x_hat
+        self.controller.reset()
+        self.backup.reset()
+        self.controller.hold_integral(float(xh[0]), float(xh[1]), u_out, self.r_v,
+                                      float(xh[2]))
+        self.backup.take_over(self.controller)
+        if self.plausibility is not None:  # its tests start with the MPC
+            self.plausibility.reset(y, u_out)
+        self._run_t0_ns = wake_ns + self.period_ns

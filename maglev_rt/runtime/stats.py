@@ -1,7 +1,8 @@
 """Per-cycle statistics in preallocated arrays: a single-producer ring, and its summary.
 
-The control thread writes row ``count % capacity`` of every column, then increments
-``count`` (the publish step: a plain int store, atomic under the GIL). Readers on other
+The control thread writes row ``count % capacity`` (:meth:`CycleStats.record`: one
+structured row, every column at once), then increments ``count`` (the publish step: a
+plain int store, atomic under the GIL). Readers on other
 threads (telemetry, status, the summary) read rows below ``count`` and detect rows
 overwritten before they were read (``count - capacity``), so on the real clock the control
 thread never waits for anyone.
@@ -31,7 +32,8 @@ MAX_WINDOW_ROWS = 1 << 16
 #: then the reader is declared stalled and loses rows (counted) instead.
 READER_STALL_S = 60.0
 
-#: Column name -> dtype. Units are in the names.
+#: Column name -> dtype, in the order of a row (:meth:`CycleStats.record`). Units are in
+#: the names.
 COLUMNS: dict[str, type] = {
     "cycle": np.int64,          # cycle number (sequence timeline)
     "t_s": np.float64,          # time since start of the loop, s
@@ -71,7 +73,8 @@ class CycleStats:
     Attributes
     ----------
     count : rows written so far (the next row goes to ``count % capacity``).
-    col : column name -> (capacity,) array.
+    table : the (capacity,) structured array of the rows (fields: :data:`COLUMNS`).
+    col : column name -> (capacity,) array (a view of ``table``'s field).
     """
 
     def __init__(self, capacity: int) -> None:
@@ -79,9 +82,16 @@ class CycleStats:
             raise ValueError("capacity must be >= 1")
         self.capacity = capacity
         self.count = 0
-        self.col: dict[str, NDArray] = {k: np.zeros(capacity, dtype=t) for k, t in COLUMNS.items()}
+        self.table = np.zeros(capacity, dtype=list(COLUMNS.items()))
+        self.col: dict[str, NDArray] = {k: self.table[k] for k in COLUMNS}
         self.readers: list[StatsReader] = []
         self._cond = threading.Condition()
+
+    def record(self, row: tuple[float | int, ...]) -> None:
+        """Write ``row`` (one value per column, in the order of :data:`COLUMNS`; the control
+        thread, once per cycle) and publish it."""
+        self.table[self.count % self.capacity] = row
+        self.count += 1
 
     def add_reader(self, name: str, window: int) -> StatsReader:
         """Register a reader that may lag at most ``window`` rows (< ``capacity``)."""
