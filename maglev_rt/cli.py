@@ -355,11 +355,6 @@ def _cmd_run(args: argparse.Namespace, stop: StopSignals) -> int:
     if k.warm_start and k.qp_kernel == "auto" and not qp_kernel.C_AVAILABLE:
         out.warning(f"{qp_kernel.C_MISSING}; the QP warm start runs on numpy calls (slower; "
                     "controller.qp_kernel = \"numpy\" says it is meant)", kind="qp_kernel")
-    from maglev_rt.runtime import clock as clock_module
-
-    if real and lp.sleep_slice_s > 0 and not clock_module.C_WAIT_AVAILABLE:
-        out.warning(f"{clock_module.C_WAIT_MISSING}; the loop's wait is sliced by time.sleep "
-                    "(each slice takes the GIL back)", kind="wait_kernel")
     from hal.registry import sim_plant_missing
 
     missing = sim_plant_missing() if cfg.hal.backend == "sim" and cfg.hal.sim.kernel == "auto" \

@@ -55,12 +55,6 @@ def _sim_plant() -> bool:
     return C_AVAILABLE
 
 
-def _wait_kernel() -> bool:
-    from maglev_rt.runtime.clock import C_WAIT_AVAILABLE
-
-    return C_WAIT_AVAILABLE
-
-
 def _which(cmd: str) -> Callable[[], bool]:
     return lambda: shutil.which(cmd) is not None
 
@@ -84,8 +78,6 @@ REQUIREMENTS: dict[str, tuple[Callable[[], bool], str]] = {
                   "pip install -e . again"),
     "sim_plant": (_sim_plant, "the compiled simulated plant, current: apt-get install gcc, "
                   "then pip install -e . again"),
-    "wait_kernel": (_wait_kernel, "the compiled wait, current: apt-get install gcc, then "
-                    "pip install -e . again"),
 }
 
 

@@ -19,6 +19,7 @@ from maglev_rt.runtime.clock import RealClock, VirtualClock
 from maglev_rt.runtime.rt import apply_realtime, release_realtime
 from tests.conftest import inherited_state
 
+ROOT = Path(__file__).resolve().parents[1]
 PERMITTED_FIFO = os.geteuid() == 0  # root here; else SCHED_FIFO is refused (one warning)
 
 
@@ -68,74 +69,73 @@ def test_real_clock_sleep_spin_never_returns_early() -> None:
         assert clock.now_ns() >= deadline
 
 
-#: Both waits: the compiled one (where it is built) and its Python reference.
-WAITS = [pytest.param("c", marks=pytest.mark.requires("wait_kernel")), "python"]
+class _FakeWait:
+    """The clock's compiled wait replaced by a recorder on a fake clock: a wait jumps to
+    its wake time, a read advances 0.1 us (so a spin ends)."""
 
-
-class _FakeTime:
-    """``time.monotonic_ns`` and ``time.sleep`` on a fake clock: a sleep advances it by
-    exactly its argument, a read by 0.1 us (so a spin ends); every sleep is recorded."""
-
-    def __init__(self, monkeypatch: pytest.MonkeyPatch) -> None:
+    def __init__(self, clock: RealClock, monkeypatch: pytest.MonkeyPatch) -> None:
         self.now_ns = 10**12
-        self.sleeps: list[float] = []
+        self.waits: list[tuple[int, int]] = []
         monkeypatch.setattr(time, "monotonic_ns", self.monotonic_ns)
-        monkeypatch.setattr(time, "sleep", self.sleep)
+        monkeypatch.setattr(clock, "_sleep_until", self.wait)
 
     def monotonic_ns(self) -> int:
         self.now_ns += 100
         return self.now_ns
 
-    def sleep(self, s: float) -> None:
-        self.sleeps.append(s)
-        self.now_ns += round(s * 1e9)
+    def wait(self, wake_ns: int, slice_ns: int) -> None:
+        self.waits.append((wake_ns, slice_ns))
+        self.now_ns = max(self.now_ns, wake_ns)
 
 
-@pytest.mark.parametrize("wake", ["sleep", "sleep-spin"])
-def test_real_clock_sleeps_in_slices(monkeypatch: pytest.MonkeyPatch, wake: str) -> None:
-    """``sleep_slice_s``: a 3 ms wait is slept in slices of 0.1 ms (no idle period longer
-    than one slice) and a shorter remainder, up to ``spin_s`` before the deadline."""
-    fake = _FakeTime(monkeypatch)
-    clock = RealClock(wake, 0.0002, sleep_slice_s=0.0001, wait_kernel="python")
+@pytest.mark.parametrize(("wake", "slice_s"), [("sleep", 0.0001), ("sleep-spin", 0.0001),
+                                               ("sleep-spin", 0.0)])
+def test_real_clock_waits_until_the_spin_in_its_slices(monkeypatch: pytest.MonkeyPatch,
+                                                       wake: str, slice_s: float) -> None:
+    """The wait goes to ``spin_s`` before the deadline (the deadline itself without a
+    spin) with the clock's slice; the spin reaches the deadline; none when already late."""
+    clock = RealClock(wake, 0.0002, sleep_slice_s=slice_s)
+    fake = _FakeWait(clock, monkeypatch)
     deadline = fake.now_ns + 3_000_000
     clock.sleep_until(deadline)
     spin = 200_000 if wake == "sleep-spin" else 0
+    assert fake.waits == [(deadline - spin, round(slice_s * 1e9))]
     assert fake.now_ns >= deadline
-    *slices, rest = fake.sleeps
-    assert slices == [0.0001] * len(slices) and 0 < rest <= 0.0001
-    assert sum(fake.sleeps) == pytest.approx((3_000_000 - spin) * 1e-9, abs=1e-5)
+    clock.sleep_until(fake.now_ns - 1000)  # already late: no wait at all
+    assert len(fake.waits) == 1
 
 
-@pytest.mark.parametrize("kernel", WAITS)
-def test_real_clock_in_slices_never_returns_early(kernel: str) -> None:
+def test_real_clock_in_slices_never_returns_early() -> None:
     """Without a spin to hide it: the sliced sleep itself reaches the deadline."""
-    clock = RealClock("sleep", sleep_slice_s=0.0001, wait_kernel=kernel)
+    clock = RealClock("sleep", sleep_slice_s=0.0001)
     for _ in range(20):
         deadline = clock.now_ns() + 1_000_000
         clock.sleep_until(deadline)
         assert clock.now_ns() >= deadline
 
 
-def test_real_clock_without_slices_sleeps_once(monkeypatch: pytest.MonkeyPatch) -> None:
-    fake = _FakeTime(monkeypatch)
-    clock = RealClock("sleep-spin", 0.0002, sleep_slice_s=0.0, wait_kernel="python")
-    deadline = fake.now_ns + 3_000_000
-    clock.sleep_until(deadline)
-    assert fake.now_ns >= deadline and len(fake.sleeps) == 1
-    assert fake.sleeps[0] == pytest.approx(0.0028, abs=1e-5)
-    clock.sleep_until(fake.now_ns - 1000)  # already late: no sleep at all
-    assert len(fake.sleeps) == 1
-
-
 def test_real_clock_refuses_a_negative_slice_and_an_unknown_wait_kernel() -> None:
     with pytest.raises(ValueError, match="sleep_slice_s"):
         RealClock("sleep-spin", 0.0002, sleep_slice_s=-0.0001)
-    with pytest.raises(ValueError, match="wait_kernel"):
-        RealClock("sleep-spin", 0.0002, wait_kernel="rust")
+    for kernel in ("rust", "python"):
+        with pytest.raises(ValueError, match="wait_kernel"):
+            RealClock("sleep-spin", 0.0002, wait_kernel=kernel)
     with pytest.raises(ValueError, match="slice_ns"):
-        if clock_module.c_sleep_until is None:
-            pytest.skip(clock_module.C_WAIT_MISSING)
-        clock_module.c_sleep_until(0, -1)
+        clock_module.wait_until(0, -1)
+
+
+@pytest.mark.parametrize(("stub", "message"), [
+    ("None", "is not built"), ("types.SimpleNamespace(ABI=0)", "is stale (ABI 0")])
+def test_the_clock_without_its_compiled_wait_says_how_to_rebuild(stub: str,
+                                                                 message: str) -> None:
+    """The compiled wait is required: missing or stale, importing the clock raises an
+    ImportError that says to rebuild with ``pip install -e .``."""
+    code = ("import sys, types; sys.modules['maglev_rt.runtime._wait'] = " + stub + "\n"
+            "try:\n    import maglev_rt.runtime.clock\n"
+            "except ImportError as e:\n    print(e)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60).stdout
+    assert message in out and "pip install -e ." in out, out
 
 
 def _voluntary_switches() -> int:
@@ -146,15 +146,12 @@ def _voluntary_switches() -> int:
     raise AssertionError("no voluntary_ctxt_switches in /proc/thread-self/status")
 
 
-@pytest.mark.parametrize("kernel", WAITS)
-def test_wait_kernels_sleep_in_slices_and_release_the_gil(kernel: str) -> None:
-    """Both waits, real time: a 30 ms wait in 0.1 ms slices sleeps many times (one
+def test_the_wait_sleeps_in_slices_and_releases_the_gil() -> None:
+    """Real time: a 30 ms wait in 0.1 ms slices sleeps many times (one
     voluntary context switch each; about 200 here, each slice lasting its 0.1 ms plus the
     timer slack), in one piece once; neither returns before
     the wake time; another Python thread runs meanwhile (the GIL is released)."""
-    sleep_until = (clock_module.c_sleep_until if kernel == "c"
-                   else clock_module.py_sleep_until)
-    assert sleep_until is not None
+    sleep_until = clock_module.wait_until
     for slice_ns, few, many in ((100_000, 3, 10**6), (0, 0, 2)):
         before = _voluntary_switches()
         wake = time.monotonic_ns() + 30_000_000
@@ -185,16 +182,12 @@ def test_wait_kernels_sleep_in_slices_and_release_the_gil(kernel: str) -> None:
     # it ran while this thread waited: a wait holding the GIL would leave no stamp between
     # 10 ms after the start (it began well before) and 5 ms before its end
     assert any(start + 10_000_000 < x < wake - 5_000_000 for x in stamps)
-    clock = RealClock("sleep", sleep_slice_s=0.0001, wait_kernel=kernel)
-    assert clock.wait_kernel_name == kernel
 
 
-@pytest.mark.requires("wait_kernel")
 def test_compiled_wait_runs_signal_handlers_and_ends_on_their_exception() -> None:
     """A signal during the compiled wait: its handler runs and the wait goes on to its
     end; a handler that raises ends the wait with that exception (as ``time.sleep``)."""
-    sleep_until = clock_module.c_sleep_until
-    assert sleep_until is not None
+    sleep_until = clock_module.wait_until
     seen: list[int] = []
     handled_at: list[int] = []
 
@@ -350,24 +343,16 @@ def test_a_process_started_from_the_control_thread_does_not_inherit_sched_fifo()
     assert inherited_state() == before
 
 
-def test_run_names_its_wait_kernel_and_warns_once_without_the_build(tmp_path: Path) -> None:
-    """A real-clock run's summary names who slept the wait (``wait_kernel``): the compiled
-    wait when built; with it hidden (no compiler), ``"python"`` and one warning at start.
-    A virtual run names none."""
-    from tests.test_qp_kernel import ROOT, run_cli_without
-
+def test_run_names_its_wait_kernel(tmp_path: Path) -> None:
+    """A real-clock run's summary names who slept the wait (``wait_kernel``: the compiled
+    wait); a virtual run names none."""
     cfg = tmp_path / "c.toml"
     cfg.write_text("[telemetry]\nenabled = false\n")
-    runs = [("maglev_rt.runtime._wait", "python", 1)]
-    if clock_module.C_WAIT_AVAILABLE:
-        runs.append(("not.a.module", "c", 0))
-    for hidden, want, warnings in runs:
-        stats = tmp_path / f"{want}.json"
-        r = run_cli_without(hidden, "run", "--config", str(cfg), "--duration", "0.3",
-                            "--no-record", "--quiet", "--stats-json", str(stats))
-        assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
-        assert json.loads(stats.read_text())["wait_kernel"] == want
-        assert (r.stdout + r.stderr).count("the compiled wait is not built") == warnings
+    stats = tmp_path / "c.json"
+    r = subprocess.run([sys.executable, "-m", "maglev_rt.cli", "run", "--config", str(cfg),
+                        "--duration", "0.3", "--no-record", "--quiet", "--stats-json",
+                        str(stats)], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 0 and json.loads(stats.read_text())["wait_kernel"] == "c", r.stderr
     stats = tmp_path / "v.json"
     r = subprocess.run([sys.executable, "-m", "maglev_rt.cli", "run", "--clock", "virtual",
                         "--duration", "0.3", "--no-record", "--quiet", "--stats-json",

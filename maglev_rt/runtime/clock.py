@@ -1,35 +1,22 @@
 """One clock abstraction for the loop: "now" and "sleep until", real, rig-paced or virtual.
 
-:class:`RealClock` uses ``time.monotonic_ns`` and one of two wake strategies (measured on
-this kind of machine, 5 ms loop):
+:class:`RealClock` uses ``time.monotonic_ns`` and one of two wake strategies:
 
-- ``"sleep"``: sleep to the absolute deadline; lateness p50 6.4 us, p99 30.7 us at 200 Hz
-  in the latest ``BENCHMARKS.md`` run (with the slices below; about 70-115 us at p50 in
-  one sleep, LIBRARY-NOTES).
-- ``"sleep-spin"``: sleep until ``spin_s`` before the deadline, then spin on the clock;
-  lateness p50 0.5 us, p99 2.3 us at 200 Hz in that run, for 9-10 % of a core (the
-  default).
+- ``"sleep"``: sleep to the absolute deadline.
+- ``"sleep-spin"``: sleep until ``spin_s`` before the deadline, then spin on the clock (the
+  default): a wake that is late by the spin's resolution instead of the sleep's, for the
+  CPU time of the spin.
 
-Either sleeps in slices of at most ``sleep_slice_s`` (``loop.sleep_slice_s``, default
-0.1 ms; 0: one sleep). On this 2-core KVM guest a thread that idles longer than about 0.2 ms
-comes back to a slow CPU for milliseconds, spin or not: the same cycle then takes 2-3x as
-long and the wake is late by up to 0.2 ms (likely the host: KVM polls a halted vCPU for up
-to its halt-polling window, 0.2 ms by default, then deschedules it and lets the core idle
-deeply). Idle periods of 0.1 ms or less keep it fast (0.3 ms ones do not). The slices are
-slept by the compiled :mod:`maglev_rt.runtime._wait` (absolute ``clock_nanosleep`` slices,
-the GIL released once per wait), or where it is not built by :func:`py_sleep_until`
-(``time.sleep`` per slice, the GIL taken back after each). Measured with
-``tools.bench_loop.loop_run``, 8 s per arm, alternating, idle machine: at 1 kHz the compute
-p50 went from 82-83 us (one sleep) to 26-27 us (compiled slices; 27-28 with Python ones),
-the p99 from 119-124 to 66-69 us (83-104), the wake lateness p99 from 82-157 to 1.6-1.9 us,
-for the same 25-26 % of a core; at 200 Hz the compute p50 from 76-95 to 24-39 us and the
-lateness p99 from 60-260 to 2-3 us, for 9-10 % of a core instead of 6 %. Under two busy
-loops on the 2 cores the vCPUs never idle and the slices gain nothing: at 200 Hz no cycle
-was late past the next period either way; at 1 kHz 0-6 of 8,100 cycles per 8 s were (four
-runs, compiled slices; 6-9 with Python ones), against 0-2 with one sleep (eight runs), none
-faulted. ``BENCHMARKS.md`` has the old wait side by side (``sleep-spin-one-sleep``). On bare
-metal the slices keep the CPU out of its deep idle states in the same way (not measured
-here).
+Either sleeps in slices of at most ``sleep_slice_s`` (0: one sleep). A CPU that idles
+longer than a fraction of a millisecond may come back slow (a virtual machine's host
+deschedules an idle vCPU, bare metal enters a deep idle state), which makes the next
+cycle late and long; short slices keep it awake. The slices are slept by the compiled
+:mod:`maglev_rt.runtime._wait` (absolute ``clock_nanosleep`` slices with the GIL released
+once for the whole wait: a loop of ``time.sleep`` calls would take the GIL back after
+every slice, and on a loaded machine each of those may wait for a preempted thread that
+holds it). The extension is required: importing this module without it (or with a stale
+build) raises :class:`ImportError` saying how to rebuild. ``BENCHMARKS.md`` has the
+measurements.
 
 :class:`RigClock` (``loop.clock_source = "rig"``) makes the rig's sample clock the
 master: it sleeps on the host clock until ``lead_s`` before the period's sample is due,
@@ -56,41 +43,25 @@ from collections.abc import Callable
 from typing import Protocol
 
 WAKE_CHOICES = ("sleep", "sleep-spin")
-#: Who sleeps the slices: ``"c"`` (:mod:`maglev_rt.runtime._wait`, the GIL released once
-#: per wait), ``"python"`` (``time.sleep`` per slice), ``"auto"`` (C when it is built).
-WAIT_KERNELS = ("auto", "c", "python")
+#: Who sleeps the slices: ``"c"`` (:mod:`maglev_rt.runtime._wait`), which ``"auto"`` means
+#: too (the extension is required; the choice stays for callers that name it).
+WAIT_KERNELS = ("auto", "c")
 #: The extension's ABI this module speaks (``_wait.c``'s ``ABI``).
 WAIT_ABI = 1
 
+try:
+    from maglev_rt.runtime import _wait  # type: ignore[attr-defined]
+except ImportError as e:
+    raise ImportError(f"maglev_rt.runtime._wait, the loop's compiled wait, is not built ({e}):"
+                      " install a C compiler (apt-get install gcc), then rebuild with"
+                      " pip install -e .") from e
+if getattr(_wait, "ABI", None) != WAIT_ABI:
+    raise ImportError(f"maglev_rt.runtime._wait is stale (ABI {getattr(_wait, 'ABI', None)},"
+                      f" this code speaks {WAIT_ABI}): rebuild it with pip install -e .")
 
-def py_sleep_until(wake_ns: int, slice_ns: int) -> None:
-    """Sleep until ``wake_ns`` (``time.monotonic_ns``) in slices of at most ``slice_ns``
-    (0: one sleep): the reference of the compiled ``_wait.sleep_until``, which does the
-    same with the GIL released once for the whole wait (this takes it back per slice)."""
-    remaining = wake_ns - time.monotonic_ns()
-    if slice_ns:
-        while remaining > slice_ns:
-            time.sleep(slice_ns * 1e-9)
-            remaining = wake_ns - time.monotonic_ns()
-    if remaining > 0:
-        time.sleep(remaining * 1e-9)
-
-
-def _load_c_wait() -> tuple[Callable[[int, int], None] | None, str]:
-    try:
-        from maglev_rt.runtime import _wait  # type: ignore[attr-defined]
-    except ImportError as e:
-        return None, (f"the compiled wait is not built ({e}); install with a C compiler "
-                      "(apt-get install gcc), then pip install -e . again")
-    if getattr(_wait, "ABI", None) != WAIT_ABI:
-        return None, "the compiled wait is stale; rebuild it with pip install -e ."
-    fn: Callable[[int, int], None] = _wait.sleep_until
-    return fn, ""
-
-
-c_sleep_until, C_WAIT_MISSING = _load_c_wait()
-#: True when the compiled wait is importable and current.
-C_WAIT_AVAILABLE = c_sleep_until is not None
+#: ``wait_until(wake_ns, slice_ns)``: sleep on ``CLOCK_MONOTONIC`` until ``wake_ns`` in
+#: slices of at most ``slice_ns`` (0: one sleep), the GIL released for the whole wait.
+wait_until: Callable[[int, int], None] = _wait.sleep_until
 
 
 class Clock(ABC):
@@ -128,8 +99,8 @@ class RealClock(Clock):
         spin starts, s.
     sleep_slice_s : longest single sleep, s; a longer wait is slept in slices of this
         length and one shorter remainder (0: one sleep), >= 0.
-    wait_kernel : who sleeps them (:data:`WAIT_KERNELS`; ``"auto"``: the compiled wait
-        when it is built, else :func:`py_sleep_until`). ``wait_kernel_name`` says which.
+    wait_kernel : who sleeps them (:data:`WAIT_KERNELS`: the compiled wait);
+        ``wait_kernel_name`` says which (the run summary's ``wait_kernel``).
     """
 
     def __init__(self, wake: str = "sleep-spin", spin_s: float = 0.0002,
@@ -140,17 +111,12 @@ class RealClock(Clock):
             raise ValueError(f"sleep_slice_s={sleep_slice_s!r}: must be >= 0")
         if wait_kernel not in WAIT_KERNELS:
             raise ValueError(f"wait_kernel={wait_kernel!r}: expected one of {WAIT_KERNELS}")
-        if wait_kernel == "c" and c_sleep_until is None:
-            raise ValueError(f"wait_kernel='c': {C_WAIT_MISSING}")
         self.wake = wake
         self.spin_ns = int(spin_s * 1e9) if wake == "sleep-spin" else 0
         #: The longest single sleep, ns (0: one sleep per wait).
         self.slice_ns = round(sleep_slice_s * 1e9)
-        sleep: Callable[[int, int], None] = py_sleep_until
-        if wait_kernel != "python" and c_sleep_until is not None:
-            sleep = c_sleep_until
-        self._sleep_until = sleep
-        self.wait_kernel_name = "python" if sleep is py_sleep_until else "c"
+        self._sleep_until = wait_until
+        self.wait_kernel_name = "c"
 
     def now_ns(self) -> int:
         return time.monotonic_ns()
