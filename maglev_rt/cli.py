@@ -243,34 +243,105 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_run(args: argparse.Namespace, stop: StopSignals) -> int:
-    live: dict[str, Any] = {}
-    from maglev_rt.runtime.rt import apply_realtime, release_realtime
-    from maglev_rt.runtime.session import (
-        EXIT_DEVICE,
-        EXIT_OK,
-        EXIT_USAGE,
-        DeviceStartError,
-        build_session,
-        summarise,
-    )
-    from maglev_rt.services.audit import Audit, event_counts
+    """``run`` in its phases: check, build (socket, telemetry, session, device), start,
+    run, report."""
+    from maglev_rt.runtime.session import EXIT_USAGE
     from maglev_rt.services.output import Output
-    from maglev_rt.services.status import EventPrinter, StatusThread, summary_text
 
     out = Output(args.log_format)
-    src = _config_path(args.config)
     cfg, duration_s = _check_run(args)
     if cfg is None:
         return EXIT_USAGE
-    real = args.clock == "real"
-    server = None
-    status_thread = None
-    lp = cfg.loop
-    audit = Audit()
-    # The control socket comes first: a second daemon on the same socket is refused before
-    # it touches the device. Its callbacks see the session once it exists.
-    if real:
+    daemon = _Daemon(args, cfg, out)
+    code = daemon.build(stop, duration_s)
+    if code is not None:
+        return code
+    daemon.start(duration_s)
+    return daemon.report(daemon.run())
+
+
+class _Daemon:
+    """What ``run`` brings up, in this order, and takes down (:func:`_cmd_run`)."""
+
+    def __init__(self, args: argparse.Namespace, cfg: Any, out: Any) -> None:
+        from maglev_rt.services.audit import Audit
+
+        self.args = args
+        self.cfg = cfg
+        self.out = out
+        self.real = args.clock == "real"
+        self.audit = Audit()
+        self.live: dict[str, Any] = {}  # what the socket's callbacks see once it exists
+        self.server: Any = None
+        self.telemetry: Any = None
+        self.session: Any = None
+        self.rep: Any = None
+        self.status_thread: Any = None
+
+    def build(self, stop: StopSignals, duration_s: float | None) -> int | None:
+        """The control socket, telemetry, the session, the device, in this order; the exit
+        code when one fails or a stop came before the device was opened (what was open is
+        closed), else None (stop requests then go to the loop)."""
+        from maglev_rt.runtime.session import (
+            EXIT_DEVICE,
+            EXIT_OK,
+            EXIT_USAGE,
+            DeviceStartError,
+            build_session,
+        )
+        from maglev_rt.services.telemetry import TelemetryError, open_telemetry
+
+        args, real = self.args, self.real
+        if real and not self._open_socket(stop):
+            return EXIT_USAGE
+        # Telemetry next, still before the device (opening it takes a second or two on a
+        # busy machine, with a simulated sphere falling meanwhile): the writer sets up at
+        # normal priority and the daemon waits for it (bounded) with nothing open; one that
+        # does not start is a warning and counted loss, not a failed run. A virtual run is
+        # over before anyone could connect: no live view for it.
+        try:
+            self.telemetry = open_telemetry(self.cfg, not real, args.record, args.no_record,
+                                            **({} if real else {"grpc": False}))
+        except TelemetryError as e:
+            self.out.error(str(e))
+            self._close(unlink=False)
+            return EXIT_USAGE
+        try:
+            self.session = session = build_session(self.cfg, args.clock, duration_s,
+                                                   open_device=False)
+        except (DeviceStartError, ValueError) as e:
+            self.out.error(str(e))
+            self._close(unlink=False)
+            return EXIT_DEVICE if isinstance(e, DeviceStartError) else EXIT_USAGE
+        self.live["setpoint"] = _setpoint_fn(session)
+        self.live["s"] = session
+        self.audit.attach(session)
+        if self.telemetry is not None:
+            self.telemetry.attach(session)
+        if stop.reason:  # stopped before the device was opened: open nothing
+            self.out.info(f"stop: {stop.reason} before the device was opened", kind="event")
+            if args.stats_json:
+                Path(args.stats_json).write_text(
+                    json.dumps(_not_started_summary(stop.reason, self.cfg), indent=2) + "\n")
+            self._close(unlink=True)  # nothing was recorded
+            return EXIT_OK
+        try:
+            session.open()
+        except DeviceStartError as e:
+            self.out.error(str(e))
+            self._close(unlink=True)  # nothing left behind
+            return EXIT_DEVICE
+        stop.attach(self.session.loop)  # a signal or ctl stop from now on (or since)
+        return None
+
+    def _open_socket(self, stop: StopSignals) -> bool:
+        """The control socket comes first: a second daemon on the same socket is refused
+        before it touches the device. Its callbacks see the session once it exists."""
         from maglev_rt.services.control_server import ControlSocketServer
+
+        live = self.live
+        audit = self.audit
+        cfg = self.cfg
 
         def status() -> dict[str, Any]:
             return _status_snapshot(live["s"]) if "s" in live else {"state": "opening device"}
@@ -286,147 +357,147 @@ def _cmd_run(args: argparse.Namespace, stop: StopSignals) -> int:
         try:
             server.start()
         except OSError as e:
-            out.error(f"control socket: {e}")
-            return EXIT_USAGE
-    # Telemetry next, still before the device: the writer sets up at normal priority and
-    # the daemon waits for it (bounded) with nothing open; one that does not start is a
-    # warning and counted loss, not a failed run.
-    from maglev_rt.services.telemetry import TelemetryError, open_telemetry
+            self.out.error(f"control socket: {e}")
+            return False
+        self.server = server
+        return True
 
-    try:
-        # the writer is set up before the device opens (that takes a second or two on a
-        # busy machine, with a simulated sphere falling meanwhile); a virtual run is over
-        # before anyone could connect: no live view for it
-        telemetry = open_telemetry(cfg, not real, args.record, args.no_record,
-                                   **({} if real else {"grpc": False}))
-    except TelemetryError as e:
-        out.error(str(e))
-        if server is not None:
-            server.close()
-        return EXIT_USAGE
-    try:
-        session = build_session(cfg, args.clock, duration_s, open_device=False)
-    except (DeviceStartError, ValueError) as e:
-        out.error(str(e))
-        if telemetry is not None:
-            telemetry.abandon()
-        if server is not None:
-            server.close()
-        return EXIT_DEVICE if isinstance(e, DeviceStartError) else EXIT_USAGE
-    live["setpoint"] = _setpoint_fn(session)
-    live["s"] = session
-    audit.attach(session)
-    if telemetry is not None:
-        telemetry.attach(session)
-    if stop.reason:  # stopped before the device was opened: open nothing
-        out.info(f"stop: {stop.reason} before the device was opened", kind="event")
-        if telemetry is not None:
-            telemetry.abandon()
-            if telemetry.record_path is not None:  # nothing was recorded
-                telemetry.record_path.unlink(missing_ok=True)
-        if args.stats_json:
-            Path(args.stats_json).write_text(
-                json.dumps(_not_started_summary(stop.reason, cfg), indent=2) + "\n")
-        if server is not None:
-            server.close()
-        return EXIT_OK
-    try:
-        session.open()
-    except DeviceStartError as e:
-        out.error(str(e))
-        if telemetry is not None:
-            telemetry.abandon()
-            if telemetry.record_path is not None:  # nothing left behind
-                telemetry.record_path.unlink(missing_ok=True)
-        if server is not None:
-            server.close()
-        return EXIT_DEVICE
+    def _close(self, unlink: bool) -> None:
+        """A run that does not start: abandon telemetry (with ``unlink``, its recording
+        too), close the socket."""
+        tel = self.telemetry
+        if tel is not None:
+            tel.abandon()
+            if unlink and tel.record_path is not None:
+                tel.record_path.unlink(missing_ok=True)
+        if self.server is not None:
+            self.server.close()
 
-    stop.attach(session.loop)  # a signal or ctl stop from now on (or since) stops the loop
-    rep = None
-    if real:
-        rep = apply_realtime(lp.timer_slack_ns, lp.sched_fifo, lp.fifo_priority,
-                             lp.cpu_affinity, lp.mlockall, lp.gc_freeze, lp.switch_interval_s)
-        for w in rep.warnings:
-            out.warning(w, kind="realtime")
-    from maglev_rt.control import qp_kernel
+    def start(self, duration_s: float | None) -> None:
+        """The real-time knobs, the start-up lines, the status thread."""
+        from maglev_rt.runtime.rt import apply_realtime
+        from maglev_rt.services.status import StatusThread
 
-    k = cfg.controller
-    if k.warm_start and k.qp_kernel == "auto" and not qp_kernel.C_AVAILABLE:
-        out.warning(f"{qp_kernel.C_MISSING}; the QP warm start runs on numpy calls (slower; "
-                    "controller.qp_kernel = \"numpy\" says it is meant)", kind="qp_kernel")
-    from hal.registry import sim_plant_missing
+        lp = self.cfg.loop
+        if self.real:
+            self.rep = apply_realtime(lp.timer_slack_ns, lp.sched_fifo, lp.fifo_priority,
+                                      lp.cpu_affinity, lp.mlockall, lp.gc_freeze,
+                                      lp.switch_interval_s)
+            for w in self.rep.warnings:
+                self.out.warning(w, kind="realtime")
+        self._native_warnings()
+        self._start_line(duration_s)
+        self._telemetry_lines()
+        if self.real:
+            self.status_thread = StatusThread(self.session, self.audit, self.out,
+                                              lp.status_interval_s,
+                                              status_lines=not self.args.quiet)
+            self.status_thread.start()
 
-    missing = sim_plant_missing() if cfg.hal.backend == "sim" and cfg.hal.sim.kernel == "auto" \
-        else ""
-    if missing:
-        out.warning(f"{missing}; the simulated plant runs in Python (slower; "
-                    "hal.sim.kernel = \"python\" says it is meant)", kind="sim_kernel")
-    out.info(f"config {Path(src).resolve() if src else 'built-in defaults'}"
-             + (f" with --device {args.device}" if args.device else "") + "; device "
-             f"{_device_text(cfg)}; {args.clock} clock, period {lp.period_s * 1e3:g} ms"
-             + (f", {duration_s:g} s" if duration_s else ", until stopped")
-             + (f"; control socket {server.path}" if server else ""),
-             kind="start", config=str(Path(src).resolve()) if src else None,
-             backend=cfg.hal.backend, device=_device_text(cfg), clock=args.clock,
-             period_s=lp.period_s, duration_s=duration_s,
-             control_socket=server.path if server else None)
-    if telemetry is not None and telemetry.writer_failed:
-        out.warning("telemetry: off (the writer did not start; rows counted as dropped)",
-                    kind="telemetry")
-    elif telemetry is not None:
-        out.info(f"telemetry: recording {telemetry.record_path or 'off'}", kind="telemetry",
-                 record_path=str(telemetry.record_path) if telemetry.record_path else None)
-        if telemetry.live_url:
-            out.info(f"live view {telemetry.live_url} (open it with `rerun "
-                     f"{telemetry.live_url}`, or `maglev-rt view` for a browser)",
-                     kind="live_view", live_url=telemetry.live_url)
-    if real:
-        status_thread = StatusThread(session, audit, out, lp.status_interval_s,
-                                     status_lines=not args.quiet)
-        status_thread.start()
-    tel_summary = None
-    try:
-        session.run()
-    finally:
-        if status_thread is not None:
-            status_thread.stop()
-        if server is not None:
-            server.close()
-        audit.scan(final=True)
-        if telemetry is not None:
-            tel_summary = telemetry.close()
-        if real:
-            release_realtime(lp.gc_freeze, rep)
-    printer = status_thread.events if status_thread is not None else EventPrinter(session, out)
-    printer.flush()
-    summary = summarise(session)
-    summary["event_counts"] = event_counts(session.supervisor.events)
-    if rep is not None:
-        summary["realtime"] = {"applied": rep.applied, "warnings": rep.warnings}
-    if tel_summary is not None:
-        summary["telemetry"] = tel_summary
-    if args.stats_json:  # first: the report below goes to a terminal that may be gone
-        stats_path = Path(args.stats_json)
+    def _native_warnings(self) -> None:
+        from hal.registry import sim_plant_missing
+        from maglev_rt.control import qp_kernel
+
+        cfg, out = self.cfg, self.out
+        k = cfg.controller
+        if k.warm_start and k.qp_kernel == "auto" and not qp_kernel.C_AVAILABLE:
+            out.warning(f"{qp_kernel.C_MISSING}; the QP warm start runs on numpy calls "
+                        "(slower; controller.qp_kernel = \"numpy\" says it is meant)",
+                        kind="qp_kernel")
+        missing = (sim_plant_missing() if cfg.hal.backend == "sim"
+                   and cfg.hal.sim.kernel == "auto" else "")
+        if missing:
+            out.warning(f"{missing}; the simulated plant runs in Python (slower; "
+                        "hal.sim.kernel = \"python\" says it is meant)", kind="sim_kernel")
+
+    def _start_line(self, duration_s: float | None) -> None:
+        args, cfg, lp = self.args, self.cfg, self.cfg.loop
+        src = _config_path(args.config)
+        path = str(Path(src).resolve()) if src else None
+        sock = self.server.path if self.server else None
+        self.out.info(f"config {path or 'built-in defaults'}"
+                      + (f" with --device {args.device}" if args.device else "") + "; device "
+                      f"{_device_text(cfg)}; {args.clock} clock, period {lp.period_s * 1e3:g} ms"
+                      + (f", {duration_s:g} s" if duration_s else ", until stopped")
+                      + (f"; control socket {sock}" if sock else ""),
+                      kind="start", config=path, backend=cfg.hal.backend,
+                      device=_device_text(cfg), clock=args.clock, period_s=lp.period_s,
+                      duration_s=duration_s, control_socket=sock)
+
+    def _telemetry_lines(self) -> None:
+        tel, out = self.telemetry, self.out
+        if tel is not None and tel.writer_failed:
+            out.warning("telemetry: off (the writer did not start; rows counted as dropped)",
+                        kind="telemetry")
+        elif tel is not None:
+            out.info(f"telemetry: recording {tel.record_path or 'off'}", kind="telemetry",
+                     record_path=str(tel.record_path) if tel.record_path else None)
+            if tel.live_url:
+                out.info(f"live view {tel.live_url} (open it with `rerun {tel.live_url}`, or "
+                         "`maglev-rt view` for a browser)", kind="live_view",
+                         live_url=tel.live_url)
+
+    def run(self) -> dict[str, Any] | None:
+        """The loop, then everything it ran with taken down; the telemetry's summary."""
+        from maglev_rt.runtime.rt import release_realtime
+
+        tel_summary = None
+        try:
+            self.session.run()
+        finally:
+            if self.status_thread is not None:
+                self.status_thread.stop()
+            if self.server is not None:
+                self.server.close()
+            self.audit.scan(final=True)
+            if self.telemetry is not None:
+                tel_summary = self.telemetry.close()
+            if self.real:
+                release_realtime(self.cfg.loop.gc_freeze, self.rep)
+        return tel_summary
+
+    def report(self, tel_summary: dict[str, Any] | None) -> int:
+        """The pending events, ``--stats-json``, the summary lines; the exit code."""
+        from maglev_rt.runtime.session import summarise
+        from maglev_rt.services.audit import event_counts
+        from maglev_rt.services.status import EventPrinter, summary_text
+
+        session, out = self.session, self.out
+        printer = (self.status_thread.events if self.status_thread is not None
+                   else EventPrinter(session, out))
+        printer.flush()
+        summary = summarise(session)
+        summary["event_counts"] = event_counts(session.supervisor.events)
+        if self.rep is not None:
+            summary["realtime"] = {"applied": self.rep.applied, "warnings": self.rep.warnings}
+        if tel_summary is not None:
+            summary["telemetry"] = tel_summary
+        if self.args.stats_json:  # first: the report below goes to a terminal that may be gone
+            self._write_stats(summary)
+        if tel_summary is not None:
+            _telemetry_report(out, tel_summary)
+        (out.error if summary["faults"] else out.info)(
+            f"stopped: {summary['faults'][0] if summary['faults'] else summary['stop_reason']}",
+            kind="summary", **summary)
+        out.text(summary_text(summary))
+        return int(session.exit_code)
+
+    def _write_stats(self, summary: dict[str, Any]) -> None:
+        stats_path = Path(self.args.stats_json)
         try:
             stats_path.parent.mkdir(parents=True, exist_ok=True)
             stats_path.write_text(json.dumps(summary, indent=2) + "\n")
         except OSError as e:  # checked before the run; the disk may still fill up
-            out.error(f"--stats-json {stats_path}: {e.strerror or e}")
-    if tel_summary is not None:
-        out.info(f"telemetry: {tel_summary['sent_rows']} rows sent, "
-                 f"{tel_summary['dropped_rows']} dropped"
-                 + (f", {tel_summary['lost_rows']} lost to a write error"
-                    if tel_summary["lost_rows"] else "")
-                 + (f", {tel_summary['errors']} errors (last: {tel_summary['last_error']})"
-                    if tel_summary["errors"] else "")
-                 + (f"; recording {tel_summary['record_path']}" if tel_summary["record_path"]
-                    else ""), kind="telemetry", **tel_summary)
-    (out.error if summary["faults"] else out.info)(
-        f"stopped: {summary['faults'][0] if summary['faults'] else summary['stop_reason']}",
-        kind="summary", **summary)
-    out.text(summary_text(summary))
-    return session.exit_code
+            self.out.error(f"--stats-json {stats_path}: {e.strerror or e}")
+
+
+def _telemetry_report(out: Any, t: dict[str, Any]) -> None:
+    """The end-of-run telemetry line."""
+    out.info(f"telemetry: {t['sent_rows']} rows sent, {t['dropped_rows']} dropped"
+             + (f", {t['lost_rows']} lost to a write error" if t["lost_rows"] else "")
+             + (f", {t['errors']} errors (last: {t['last_error']})" if t["errors"] else "")
+             + (f"; recording {t['record_path']}" if t["record_path"] else ""),
+             kind="telemetry", **t)
 
 
 def main(argv: list[str] | None = None) -> int:
