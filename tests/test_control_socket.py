@@ -1,7 +1,7 @@
-"""Tests of maglev_rt.services.control_server: protocol, file handling, robustness, client and CLI.
+"""Tests of the control socket: protocol, file handling, bounds, client and CLI.
 
 Timing: nothing here asserts a tight wall-clock bound. Robustness tests check that another
-client's request *is answered* (within a generous client timeout) while a hostile client
+client's request *is answered* (within a generous client timeout) while a stuck client
 is connected, and the idle timeout is set short so that closing is observed quickly.
 """
 
@@ -232,7 +232,7 @@ def test_callback_exceptions_are_reported(sock_dir: Path) -> None:
         assert _ask(s, b'{"cmd": "setpoint", "r_v": 1}\n') == {
             "ok": False, "error": "setpoint_fn failed: ValueError: nope"}
         assert _ask(s, b'{"cmd": "stop"}\n')["error"] == "stop_fn failed: OSError: eh"
-        assert srv.counters()["callback_failures"] == 3
+        assert srv.handler.callback_failures == 3
 
 
 def test_unserialisable_status_is_an_error_not_a_crash(sock_dir: Path, fake: Fake) -> None:
@@ -347,34 +347,6 @@ def test_silent_client_does_not_delay_others_and_is_closed(
         reply = json.loads(_readline(idle))
         assert reply["ok"] is False and "idle" in reply["error"]
         assert idle.recv(10) == b""
-    assert server.counters()["idle_closed"] >= 1
-
-
-def test_byte_per_second_client_does_not_delay_others_and_is_closed(
-        server: ControlSocketServer) -> None:
-    trickle = _connect(server.path)
-    closed = threading.Event()
-
-    def drip() -> None:
-        try:
-            for b in b'{"cmd": "status"' * 10:
-                trickle.send(bytes([b]))
-                time.sleep(0.2)
-        except OSError:
-            pass
-        closed.set()
-
-    t = threading.Thread(target=drip, daemon=True)
-    t.start()
-    try:
-        for _ in range(3):
-            assert _status_ok(server.path)
-            time.sleep(0.2)
-        # Bytes keep arriving but no request completes: closed after the idle timeout.
-        assert closed.wait(TIMEOUT_S)
-    finally:
-        t.join(TIMEOUT_S)
-        trickle.close()
 
 
 def test_megabyte_line_is_refused_and_does_not_delay_others(
@@ -445,32 +417,6 @@ def test_many_connections_at_once(sock_dir: Path, fake: Fake) -> None:
         assert _status_ok(srv.path)
 
 
-def test_idle_connections_cannot_lock_out_a_new_client(sock_dir: Path, fake: Fake) -> None:
-    """The table full of idle connections (the issue's sixteen): a new client is served at
-    once and the connection idle the longest is closed with a line saying why."""
-    with _server(sock_dir / "c.sock", fake, max_connections=16, idle_timeout_s=60.0) as srv:
-        held: list[socket.socket] = []
-
-        for _ in range(16):
-            held.append(_connect(srv.path))
-        _wait_for(lambda: srv.connections == 16)
-        try:
-            for k in range(3):
-                assert request(srv.path, {"cmd": "status"}, timeout_s=TIMEOUT_S)["ok"] is True
-                line = _readline(held[k])  # the oldest was evicted
-                assert b"idle the longest" in line, line
-                _wait_for(lambda: srv.connections == 15)
-                held.append(_connect(srv.path))  # the table full again
-                _wait_for(lambda: srv.connections == 16)
-            held[3].settimeout(0.2)
-            with pytest.raises(TimeoutError):
-                held[3].recv(1)  # the fourth is still open
-            assert srv.counters()["evicted"] == 3 and srv.counters()["rejected"] == 0
-        finally:
-            for h in held:
-                h.close()
-
-
 def test_ctl_refuses_a_socket_owned_by_another_user(sock_dir: Path, fake: Fake) -> None:
     """An impostor: a listening socket another user owns (chown as root) is refused before
     anything is sent."""
@@ -520,28 +466,69 @@ def test_squatted_socket_directory_is_refused(fake: Fake, monkeypatch: pytest.Mo
         shutil.rmtree(run_dir, ignore_errors=True)
 
 
-def test_paced_accepts_still_serve_every_client(sock_dir: Path, fake: Fake) -> None:
-    # Accepts beyond the pace wait in the kernel backlog (or the client retries EAGAIN).
-    with _server(sock_dir / "c.sock", fake, max_accepts_per_s=50.0, accept_burst=2) as srv:
-        results: list[bool] = []
-        threads = [threading.Thread(target=lambda: results.append(_status_ok(srv.path)))
-                   for _ in range(24)]
-        for th in threads:
-            th.start()
-        for th in threads:
-            th.join(TIMEOUT_S)
-        assert results == [True] * 24
+def test_connections_beyond_max_connections_get_a_line_and_are_closed(
+        sock_dir: Path, fake: Fake) -> None:
+    """The bound on threads: one connection more than max_connections is told why and
+    closed; once one closes, a new client is served."""
+    with _server(sock_dir / "c.sock", fake, max_connections=2, idle_timeout_s=60.0) as srv:
+        held = [_connect(srv.path), _connect(srv.path)]
+        try:
+            _wait_for(lambda: srv.connections == 2)
+            reply = request(srv.path, {"cmd": "status"}, timeout_s=TIMEOUT_S)
+            assert reply == {"ok": False, "error": "too many connections (at most 2);"
+                                                   " try again"}
+            assert ctl_main(["stop"], srv.path) == EXIT_REFUSED and fake.stops == 0
+            held.pop().close()
+            _wait_for(lambda: srv.connections == 1)
+            assert _status_ok(srv.path)
+        finally:
+            for h in held:
+                h.close()
 
 
-def test_flood_is_rate_limited_but_served(sock_dir: Path, fake: Fake) -> None:
-    with _server(sock_dir / "c.sock", fake, max_requests_per_s=500.0, request_burst=10) as srv, \
-            _connect(srv.path) as s:
-        s.sendall(b'{"cmd": "status"}\n' * 100)
-        got = b""
-        while got.count(b"\n") < 100:
-            got += s.recv(65536)
-        assert all(json.loads(x)["ok"] for x in got.splitlines())
-        assert srv.counters()["requests"] == 100
+def test_idle_connections_holding_every_slot_are_closed_after_the_timeout(
+        sock_dir: Path, fake: Fake) -> None:
+    """Stuck clients that fill the table delay a new one by at most idle_timeout_s."""
+    with _server(sock_dir / "c.sock", fake, max_connections=2, idle_timeout_s=0.5) as srv:
+        held = [_connect(srv.path), _connect(srv.path)]
+        try:
+            for h in held:
+                assert b"idle for more than 0.5 s" in _readline(h)
+            _wait_for(lambda: srv.connections == 0)
+            assert _status_ok(srv.path)
+        finally:
+            for h in held:
+                h.close()
+
+
+def test_close_ends_open_connections(sock_dir: Path, fake: Fake) -> None:
+    srv = _server(sock_dir / "c.sock", fake, idle_timeout_s=60.0).start()
+    with _connect(srv.path) as held:
+        assert _ask(held, b'{"cmd": "status"}\n')["ok"] is True
+        srv.close()
+        assert held.recv(10) == b""  # at once, not after the 60 s idle timeout
+    _wait_for(lambda: srv.connections == 0)
+
+
+def test_every_request_is_audited_with_its_sender(sock_dir: Path, fake: Fake) -> None:
+    """audit_fn gets (cmd, request, reply, peer) for valid and malformed requests; peer is
+    the client's SO_PEERCRED (here this very process); Audit writes it into the event."""
+    from maglev_rt.services.audit import Audit
+
+    seen: list[tuple[Any, ...]] = []
+    with _server(sock_dir / "c.sock", fake,
+                 audit_fn=lambda *a: seen.append(a)) as srv, _connect(srv.path) as s:
+        _ask(s, b'{"cmd": "setpoint", "r_v": 0.5}\n')
+        _ask(s, b'{"cmd": "stpo"}\n')
+    me = (os.getpid(), os.geteuid(), os.getegid())
+    assert seen[0] == ("setpoint", {"cmd": "setpoint", "r_v": 0.5}, {"ok": True}, me)
+    assert seen[1][0] == "" and seen[1][1] is None and seen[1][3] == me
+    audit = Audit()
+    audit.ctl(*seen[0])
+    audit.ctl(*seen[1])
+    assert [text for _, text in audit._pending] == [
+        f"ctl setpoint r_v=0.5: accepted [pid {me[0]}, uid {me[1]}]",
+        f"ctl request: refused: {seen[1][2]['error']} [pid {me[0]}, uid {me[1]}]"]
 
 
 # --------------------------------------------------------------------------- client, CLI

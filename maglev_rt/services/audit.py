@@ -6,8 +6,8 @@ Every event the operator should see ends up in one list, the supervisor's ``even
 its own transitions on the control thread; everything here runs on other threads and never
 touches the control thread's hot path:
 
-- :meth:`Audit.ctl` is called by the control socket's thread for every request (status,
-  setpoint, stop, and malformed ones), accepted or refused with its reason;
+- :meth:`Audit.ctl` is called on the control socket's threads for every request (status,
+  setpoint, stop, and malformed ones), accepted or refused with its reason and its sender;
 - :meth:`Audit.scan` (the status thread, and once after the loop) reads the newly
   published rows of the statistics ring and turns each run of consecutive fallback cycles
   (``qp_path == 2``) into one ``fallback`` event with its length and reasons;
@@ -86,13 +86,17 @@ class Audit:
             append_event(session, kind, text)
         self._pending.clear()
 
-    def ctl(self, cmd: str, request: dict[str, Any] | None, reply: dict[str, Any]) -> None:
-        """One control request and its answer (called on the socket thread)."""
+    def ctl(self, cmd: str, request: dict[str, Any] | None, reply: dict[str, Any],
+            peer: tuple[int, int, int] | None = None) -> None:
+        """One control request and its answer (called on the socket thread); ``peer`` is
+        the sender's ``(pid, uid, gid)``, appended as ``[pid P, uid U]``."""
         what = _describe(cmd, request) if cmd else "ctl request"
         if reply.get("ok"):
             kind, text = "ctl", f"{what}: accepted"
         else:
             kind, text = "refused", f"{what}: refused: {reply.get('error', 'refused')}"
+        if peer is not None:
+            text += f" [pid {peer[0]}, uid {peer[1]}]"
         if self.session is None:
             self._pending.append((kind, text))
         else:

@@ -1,14 +1,12 @@
 """The control socket's client side: :func:`request` and the ``maglev-rt ctl`` command.
 
-The protocol (newline-delimited JSON over a UNIX-domain stream socket) and the server are
-in :mod:`maglev_rt.services.control_server`, which re-exports every public name defined here.
-
-:func:`request` sends one message and returns the reply; failures to reach the daemon are
+The protocol (one JSON object per line over a UNIX-domain stream socket) and the server are
+:mod:`maglev_rt.services.control_server`; the client does not import it. :func:`request`
+sends one message and returns the reply; failures to reach the daemon are
 :class:`NoDaemonError` (also :class:`FileNotFoundError` or :class:`ConnectionRefusedError`),
 :class:`DaemonTimeoutError` (also :class:`TimeoutError`) or :class:`ControlProtocolError`,
 all :class:`ControlSocketError` (an :class:`OSError`, shared with the server, so it lives
-here: the client does not import the server). :func:`ctl_main` is the CLI and
-:func:`format_status` its status table.
+here). :func:`ctl_main` is the CLI and :func:`format_status` its status table.
 """
 
 from __future__ import annotations
@@ -25,31 +23,9 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-__all__ = [
-    "EXIT_NO_DAEMON",
-    "EXIT_OK",
-    "EXIT_REFUSED",
-    "EXIT_USAGE",
-    "ControlProtocolError",
-    "ControlSocketError",
-    "DaemonNotListeningError",
-    "DaemonSocketMissingError",
-    "DaemonTimeoutError",
-    "NoDaemonError",
-    "SocketOwnerError",
-    "ctl_main",
-    "default_socket_dir",
-    "format_status",
-    "request",
-    "resolve_socket_path",
-]
-
 EXIT_OK, EXIT_REFUSED, EXIT_USAGE, EXIT_NO_DAEMON = 0, 1, 2, 3
-
+SOCKET_NAME = "ctl.sock"
 _MAX_REPLY_BYTES = 1 << 20  # a reply longer than this is a protocol error
-
-
-# --------------------------------------------------------------------------- errors
 
 
 class ControlSocketError(OSError):
@@ -80,12 +56,6 @@ class SocketOwnerError(ControlSocketError, PermissionError):
     """The socket (or its private directory) belongs to another user: not our daemon."""
 
 
-# --------------------------------------------------------------------------- where
-
-
-SOCKET_NAME = "ctl.sock"
-
-
 def default_socket_dir() -> str:
     """The private directory of the default control socket (``control.socket_path = ""``).
 
@@ -97,9 +67,7 @@ def default_socket_dir() -> str:
     xdg = os.environ.get("XDG_RUNTIME_DIR", "")
     if xdg and os.path.isabs(xdg):
         return os.path.join(xdg, "maglev-rt")
-    if os.geteuid() == 0:
-        return "/run/maglev-rt"
-    return f"/tmp/maglev-rt-{os.geteuid()}"
+    return "/run/maglev-rt" if os.geteuid() == 0 else f"/tmp/maglev-rt-{os.geteuid()}"
 
 
 def resolve_socket_path(configured: str) -> str:
@@ -128,9 +96,6 @@ def check_owner(path: str) -> None:
             f"control socket {path} is owned by uid {st.st_uid}, not by you (uid {me}) or "
             "root: refusing to talk to it (another user's process may be impersonating "
             "the daemon); use the daemon's own socket (--socket, control.socket_path)")
-
-
-# --------------------------------------------------------------------------- client
 
 
 def request(path: str | Path, message: dict[str, Any], timeout_s: float = 2.0) -> dict[str, Any]:
@@ -165,42 +130,27 @@ def request(path: str | Path, message: dict[str, Any], timeout_s: float = 2.0) -
     """
     p = os.fspath(path)
     check_owner(p)
-    data = (json.dumps(message) + "\n").encode("utf-8")
     deadline = time.monotonic() + timeout_s
+    no_reply = f"no reply from the maglev-rt daemon on {p}"
     with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
+        _connect(sock, p, deadline, timeout_s)
         try:
-            _connect(sock, p, deadline)
-        except FileNotFoundError as exc:
-            raise DaemonSocketMissingError(
-                f"no maglev-rt daemon listening on {p} (no socket file)") from exc
-        except ConnectionRefusedError as exc:
-            raise DaemonNotListeningError(
-                f"no maglev-rt daemon listening on {p} (stale socket file)") from exc
-        except TimeoutError as exc:
-            raise DaemonTimeoutError(
-                f"maglev-rt daemon on {p} did not accept within {timeout_s:g} s") from exc
-        except PermissionError as exc:
-            raise ControlSocketError(
-                f"permission denied connecting to {p} (mode 0600: run as the daemon's user)"
-            ) from exc
-        except OSError as exc:
-            raise ControlSocketError(f"cannot connect to {p}: {exc}") from exc
-        with contextlib.suppress(BrokenPipeError, ConnectionResetError):
+            sock.settimeout(_left(deadline, timeout_s, f"maglev-rt daemon on {p} did not"
+                                  " take the request"))
             # The daemon may answer and close before taking the whole request (a
             # rejection, an over-long line): its reply is still there to read.
-            _sendall(sock, data, deadline, p, timeout_s)
+            with contextlib.suppress(BrokenPipeError, ConnectionResetError):
+                sock.sendall((json.dumps(message) + "\n").encode("utf-8"))
+        except TimeoutError as exc:
+            raise DaemonTimeoutError(f"maglev-rt daemon on {p} did not take the request"
+                                     f" within {timeout_s:g} s") from exc
         buf = bytearray()
         while b"\n" not in buf:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                raise DaemonTimeoutError(f"no reply from the maglev-rt daemon on {p}"
-                                         f" within {timeout_s:g} s")
-            sock.settimeout(remaining)
+            sock.settimeout(_left(deadline, timeout_s, no_reply))
             try:
                 chunk = sock.recv(65536)
             except TimeoutError as exc:
-                raise DaemonTimeoutError(f"no reply from the maglev-rt daemon on {p}"
-                                         f" within {timeout_s:g} s") from exc
+                raise DaemonTimeoutError(f"{no_reply} within {timeout_s:g} s") from exc
             except OSError as exc:
                 raise ControlProtocolError(f"connection to {p} failed: {exc}") from exc
             if not chunk:
@@ -220,36 +170,38 @@ def request(path: str | Path, message: dict[str, Any], timeout_s: float = 2.0) -
     return reply
 
 
-def _connect(sock: socket.socket, p: str, deadline: float) -> None:
+def _left(deadline: float, timeout_s: float, what: str) -> float:
+    """Seconds left before the deadline; past it, ``what`` did not happen in time."""
+    remaining = deadline - time.monotonic()
+    if remaining <= 0:
+        raise DaemonTimeoutError(f"{what} within {timeout_s:g} s")
+    return remaining
+
+
+def _connect(sock: socket.socket, p: str, deadline: float, timeout_s: float) -> None:
     """Connect, retrying while the daemon's backlog is full (EAGAIN) until the deadline."""
+    late = f"maglev-rt daemon on {p} did not accept"
     while True:
-        sock.settimeout(max(deadline - time.monotonic(), 0.001))
+        sock.settimeout(_left(deadline, timeout_s, late))
         try:
             sock.connect(p)
             return
-        except BlockingIOError:  # a busy daemon (it paces accepts): wait for room
-            if time.monotonic() >= deadline:
-                raise TimeoutError("the daemon's connection backlog stayed full") from None
+        except BlockingIOError:  # the backlog is full: wait for room
             time.sleep(0.005)
-
-
-def _sendall(sock: socket.socket, data: bytes, deadline: float, p: str, timeout_s: float) -> None:
-    view = memoryview(data)
-    while view:
-        remaining = deadline - time.monotonic()
-        if remaining <= 0:
-            raise DaemonTimeoutError(f"maglev-rt daemon on {p} did not take the request"
-                                     f" within {timeout_s:g} s")
-        sock.settimeout(remaining)
-        try:
-            sent = sock.send(view)
+        except FileNotFoundError as exc:
+            raise DaemonSocketMissingError(
+                f"no maglev-rt daemon listening on {p} (no socket file)") from exc
+        except ConnectionRefusedError as exc:
+            raise DaemonNotListeningError(
+                f"no maglev-rt daemon listening on {p} (stale socket file)") from exc
         except TimeoutError as exc:
-            raise DaemonTimeoutError(f"maglev-rt daemon on {p} did not take the request"
-                                     f" within {timeout_s:g} s") from exc
-        view = view[sent:]
-
-
-# --------------------------------------------------------------------------- CLI
+            raise DaemonTimeoutError(f"{late} within {timeout_s:g} s") from exc
+        except PermissionError as exc:
+            raise ControlSocketError(
+                f"permission denied connecting to {p} (mode 0600: run as the daemon's user)"
+            ) from exc
+        except OSError as exc:
+            raise ControlSocketError(f"cannot connect to {p}: {exc}") from exc
 
 
 def _finite_float(text: str) -> float:
@@ -270,9 +222,9 @@ def _positive_float(text: str) -> float:
 
 
 def _ctl_parser() -> argparse.ArgumentParser:
-    def options(p: argparse.ArgumentParser, default: Any) -> None:
-        def d(v: Any) -> Any:
-            return argparse.SUPPRESS if default is argparse.SUPPRESS else v
+    def options(p: argparse.ArgumentParser, after: bool) -> None:
+        def d(v: Any) -> Any:  # after the command: no default, or it would override
+            return argparse.SUPPRESS if after else v
         p.add_argument("--json", action="store_true", default=d(False),
                        help="print the daemon's reply as JSON")
         p.add_argument("--timeout", type=_positive_float, default=d(2.0), metavar="S",
@@ -283,18 +235,26 @@ def _ctl_parser() -> argparse.ArgumentParser:
                        "/tmp/maglev-rt-UID/ctl.sock)")
 
     common = argparse.ArgumentParser(add_help=False)
-    options(common, argparse.SUPPRESS)  # the options also after the command
+    options(common, True)  # the options also after the command
     parser = argparse.ArgumentParser(
         prog="maglev-rt ctl", description="Command a running maglev-rt daemon.",
         epilog="exit status: 0 ok, 1 refused by the daemon, 2 usage error, 3 no daemon"
                " (or no reply)")
-    options(parser, None)
+    options(parser, False)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     sub.add_parser("status", parents=[common], help="print the daemon's status")
     sp = sub.add_parser("setpoint", parents=[common], help="set the reference r (V)")
     sp.add_argument("value", type=_finite_float, metavar="V", help="new reference, V")
     sub.add_parser("stop", parents=[common], help="stop the daemon (safe ramp, then exit)")
     return parser
+
+
+#: What each command sends besides its name (from the parsed arguments), and what it
+#: prints when accepted (``status`` prints the status table instead).
+_REQUESTS: dict[str, Any] = {"status": lambda a: {}, "setpoint": lambda a: {"r_v": a.value},
+                             "stop": lambda a: {}}
+_ACCEPTED: dict[str, Any] = {"setpoint": lambda a: f"setpoint accepted: r = {a.value:g} V",
+                             "stop": lambda a: "stop requested"}
 
 
 def _fmt(v: Any) -> str:
@@ -306,9 +266,7 @@ def _fmt(v: Any) -> str:
         return f"{v:.6g}"
     if isinstance(v, list):
         return "[" + ", ".join(_fmt(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return json.dumps(v)
-    return str(v)
+    return json.dumps(v) if isinstance(v, dict) else str(v)
 
 
 def _flatten(d: dict[str, Any], prefix: str = "") -> Iterator[tuple[str, Any]]:
@@ -358,28 +316,22 @@ def ctl_main(argv: list[str], socket_path: str) -> int:
     except SystemExit as exc:  # argparse: --help (0) or a usage error (2)
         return EXIT_OK if exc.code in (0, None) else EXIT_USAGE
     path = args.socket or resolve_socket_path(socket_path)
-    message: dict[str, Any] = {"cmd": args.command}
-    if args.command == "setpoint":
-        message["r_v"] = args.value
     try:
-        reply = request(path, message, timeout_s=args.timeout)
+        reply = request(path, {"cmd": args.command, **_REQUESTS[args.command](args)},
+                        timeout_s=args.timeout)
     except OSError as exc:  # ControlSocketError and anything below it
         print(f"maglev-rt ctl: {exc}", file=sys.stderr)
         return EXIT_NO_DAEMON
     ok = reply.get("ok") is True
     if args.json:
         print(json.dumps(reply, indent=2))
-    elif not ok:
-        pass
-    elif args.command == "status":
+    elif ok and args.command in _ACCEPTED:
+        print(_ACCEPTED[args.command](args))
+    elif ok:
         status = reply.get("status")
         text = format_status(status) if isinstance(status, dict) else _fmt(status)
         if text:
             print(text)
-    elif args.command == "setpoint":
-        print(f"setpoint accepted: r = {args.value:g} V")
-    else:
-        print("stop requested")
     if not ok:
         print(f"maglev-rt ctl: {args.command} refused: {reply.get('error', 'no reason given')}",
               file=sys.stderr)

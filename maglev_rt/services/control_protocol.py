@@ -6,10 +6,12 @@
     {"cmd": "setpoint", "r_v": 0.5}   -> {"ok": true}  or  {"ok": false, "error": "..."}
     {"cmd": "stop"}                   -> {"ok": true}
 
-:class:`RequestHandler` parses and validates one request line and calls a callback only
-when the request is valid; anything malformed gets ``{"ok": false, "error": "<what was
-wrong>"}``. No I/O here: the transport (:mod:`maglev_rt.services.control_server`) hands it
-lines and sends back what it returns (:func:`encode`).
+:class:`RequestHandler` validates one request line and calls a callback only when it is
+valid; anything malformed gets ``{"ok": false, "error": "<what was wrong>"}``. Each command
+is one entry of its ``commands`` table (the keys it takes, the method answering it): a new
+one (``set``, ``get``) is a method and an entry. No I/O here: the transport
+(:mod:`maglev_rt.services.control_server`) hands it lines and sends what it returns
+(:func:`encode`).
 """
 
 from __future__ import annotations
@@ -20,12 +22,20 @@ import json
 import logging
 import math
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 _log = logging.getLogger(__name__)
 
-#: Keys each command takes besides ``cmd``.
-COMMANDS: dict[str, tuple[str, ...]] = {"status": (), "setpoint": ("r_v",), "stop": ()}
+
+class Peer(NamedTuple):
+    """Who is on the other end of a connection (``SO_PEERCRED``, at connect time)."""
+
+    pid: int
+    uid: int
+    gid: int
+
+
+AuditFn = Callable[[str, dict[str, Any] | None, dict[str, Any], Peer | None], None]
 
 
 class RequestHandler:
@@ -41,37 +51,38 @@ class RequestHandler:
         the setpoint is accepted, else the message saying why it is refused.
     stop_fn : callable
         ``stop_fn() -> None``: asks the daemon to stop.
-
     audit_fn : callable, optional
-        ``audit_fn(cmd, request, reply)`` after every request, valid or not (the audit
-        trail): ``cmd`` is ``""`` when the request did not name a known command,
-        ``request`` the parsed object (``None`` if it did not parse), ``reply`` the answer.
+        ``audit_fn(cmd, request, reply, peer)`` after every request, valid or not: ``cmd``
+        is ``""`` when the request did not name a known command, ``request`` the parsed
+        object (``None`` if it did not parse), ``reply`` the answer, ``peer`` the
+        :class:`Peer` that sent it (``None`` if unknown).
 
     Callback exceptions are caught, logged and answered as errors (counted in
     ``callback_failures``).
     """
 
     def __init__(self, status_fn: Callable[[], dict[str, Any]],
-                 setpoint_fn: Callable[[float], str | None],
-                 stop_fn: Callable[[], None],
-                 audit_fn: Callable[[str, dict[str, Any] | None, dict[str, Any]], None]
-                 | None = None) -> None:
-        self._status_fn = status_fn
-        self._setpoint_fn = setpoint_fn
-        self._stop_fn = stop_fn
+                 setpoint_fn: Callable[[float], str | None], stop_fn: Callable[[], None],
+                 audit_fn: AuditFn | None = None) -> None:
+        self._status_fn, self._setpoint_fn, self._stop_fn = status_fn, setpoint_fn, stop_fn
         self._audit_fn = audit_fn
         self.callback_failures = 0
+        #: cmd -> (the keys it takes besides "cmd", the method answering the request)
+        self.commands: dict[str, tuple[tuple[str, ...],
+                                       Callable[[dict[str, Any]], dict[str, Any]]]] = {
+            "status": ((), self._status), "setpoint": (("r_v",), self._setpoint),
+            "stop": ((), lambda _: self._call("stop_fn", self._stop_fn))}
 
-    def handle(self, line: bytes) -> dict[str, Any]:
+    def handle(self, line: bytes, peer: Peer | None = None) -> dict[str, Any]:
         """Parse and validate one request line; call a callback only when it is valid;
         then tell ``audit_fn``."""
         ctx: dict[str, Any] = {}
         reply = self._handle(line, ctx)
         if self._audit_fn is not None:
             try:
-                self._audit_fn(ctx.get("cmd", ""), ctx.get("msg"), reply)
+                self._audit_fn(ctx.get("cmd", ""), ctx.get("msg"), reply, peer)
             except Exception as exc:
-                self._callback_failed("audit_fn", exc)
+                self._failed("audit_fn", exc)
         return reply
 
     def _handle(self, line: bytes, ctx: dict[str, Any]) -> dict[str, Any]:
@@ -88,32 +99,41 @@ class RequestHandler:
         except ValueError as exc:
             return error_reply(f"request is not valid JSON: {exc}")
         if not isinstance(msg, dict):
-            ctx["msg"] = None
             return error_reply(f"request must be a JSON object, got {_json_type(msg)}")
+        names = _choices(self.commands)
         if "cmd" not in msg:
-            return error_reply(f'missing key "cmd"; expected one of {_choices(COMMANDS)}')
+            return error_reply(f'missing key "cmd"; expected one of {names}')
         cmd = msg["cmd"]
         if not isinstance(cmd, str):
             return error_reply(f'"cmd" must be a string, got {_json_type(cmd)}')
-        if cmd not in COMMANDS:
-            return error_reply(f'unknown cmd "{cmd}"; expected one of {_choices(COMMANDS)}'
-                          + _did_you_mean(cmd, COMMANDS))
+        if cmd not in self.commands:
+            return error_reply(f'unknown cmd "{cmd}"; expected one of {names}'
+                               + _did_you_mean(cmd, self.commands))
         ctx["cmd"], ctx["msg"] = cmd, msg
-        allowed = ("cmd", *COMMANDS[cmd])
+        keys, answer = self.commands[cmd]
+        allowed = ("cmd", *keys)
         for k in msg:
             if k not in allowed:
                 return error_reply(f'unknown key "{k}" for cmd "{cmd}"; it takes'
-                              f" {_choices(allowed)}" + _did_you_mean(k, allowed))
-        if cmd == "status":
-            return self._call_status()
-        if cmd == "stop":
-            return self._call("stop_fn", self._stop_fn)
+                                   f" {_choices(allowed)}" + _did_you_mean(k, allowed))
+        return answer(msg)
+
+    def _status(self, _msg: dict[str, Any]) -> dict[str, Any]:
+        try:
+            status = self._status_fn()
+            if not isinstance(status, dict):
+                raise TypeError(f"returned {type(status).__name__}, expected a dict")
+            return {"ok": True, "status": _jsonable(status)}
+        except Exception as exc:
+            return self._failed("status_fn", exc)
+
+    def _setpoint(self, msg: dict[str, Any]) -> dict[str, Any]:
         if "r_v" not in msg:
             return error_reply('setpoint needs "r_v", the new reference in V')
         r_v = msg["r_v"]
         if isinstance(r_v, bool) or not isinstance(r_v, int | float):
             return error_reply(f'"r_v" must be a number (V), got {_json_type(r_v)}'
-                          f" {json.dumps(r_v)[:40]}")
+                               f" {json.dumps(r_v)[:40]}")
         try:
             r = float(r_v)
         except OverflowError:
@@ -126,21 +146,10 @@ class RequestHandler:
         try:
             refused = fn(*args)
         except Exception as exc:
-            return self._callback_failed(name, exc)
-        if refused is None:
-            return {"ok": True}
-        return error_reply(str(refused) or "refused")
+            return self._failed(name, exc)
+        return {"ok": True} if refused is None else error_reply(str(refused) or "refused")
 
-    def _call_status(self) -> dict[str, Any]:
-        try:
-            status = self._status_fn()
-            if not isinstance(status, dict):
-                raise TypeError(f"returned {type(status).__name__}, expected a dict")
-            return {"ok": True, "status": _jsonable(status)}
-        except Exception as exc:
-            return self._callback_failed("status_fn", exc)
-
-    def _callback_failed(self, name: str, exc: Exception) -> dict[str, Any]:
+    def _failed(self, name: str, exc: Exception) -> dict[str, Any]:
         self.callback_failures += 1
         _log.warning("control socket: %s failed: %r", name, exc, exc_info=True)
         return error_reply(f"{name} failed: {type(exc).__name__}: {exc}")
@@ -154,16 +163,9 @@ def encode(reply: dict[str, Any]) -> bytes:
     return (json.dumps(reply, allow_nan=False) + "\n").encode("utf-8")
 
 
-def _json_type(v: Any) -> str:
-    if v is None:
-        return "null"
-    if isinstance(v, bool):
-        return "a boolean"
-    if isinstance(v, int | float):
-        return "a number"
-    if isinstance(v, str):
-        return "a string"
-    return "an array" if isinstance(v, list) else "an object"
+def _json_type(v: Any) -> str:  # v came from json.loads
+    return {type(None): "null", bool: "a boolean", int: "a number", float: "a number",
+            str: "a string", list: "an array"}.get(type(v), "an object")
 
 
 def _choices(names: Any) -> str:

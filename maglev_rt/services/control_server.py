@@ -1,43 +1,27 @@
 """The control socket's transport: a UNIX-domain server for `maglev-rt ctl status|setpoint|stop`.
 
-A stream socket (mode 0600, removed on close) carrying newline-delimited JSON; what a line
-means is :mod:`maglev_rt.services.control_protocol` (the request protocol), who sends one is
-:mod:`maglev_rt.services.control_client`. Anything malformed gets an error reply and
-leaves the connection usable (except an over-long line, which closes it).
+A stream socket (mode 0600, removed on close) carrying one JSON object per line each way;
+what a line means is :mod:`maglev_rt.services.control_protocol`, who sends one is
+:mod:`maglev_rt.services.control_client`. Anything malformed gets an error reply and leaves
+the connection usable (except an over-long line, which closes it).
 
-Threading and the real-time loop
---------------------------------
-The server is one daemon thread running a :mod:`selectors` loop over non-blocking sockets;
-it never runs on the control thread and the control thread never waits for it. The three
-callbacks run on the server thread and must only read or set values (a snapshot for
-``status_fn``, a validated assignment for ``setpoint_fn``, a flag for ``stop_fn``); they
-must not take a lock the loop holds across a cycle. Under CPython the remaining way a
-client could disturb the loop is CPU (the GIL), so the server's work is bounded per
-client and per wake-up: reads are 4 KiB at a time, a connection with a request pending
-or replies unsent is not read further (back-pressure instead of buffering), at most
-``_BATCH_LINES`` requests are served per connection per round, and all requests share a
-token bucket (``max_requests_per_s``). Other limits: ``max_line_bytes`` per request line
-(longer: error reply, then close), ``max_connections`` at once (when full, the connection
-idle the longest is closed with an error line to make room; if none is idle the new one
-gets an error reply and is closed), and ``idle_timeout_s``: a connection must complete a
-request (or receive reply bytes) at least that often, so a silent client or one trickling
-a byte per second is closed with an error line.
+:class:`ControlSocketServer` is the standard library's ``ThreadingUnixStreamServer``: the
+accept loop on a daemon thread and each connection on a thread of its own, so a slow,
+silent or non-reading client holds only its own thread. The callbacks run on those
+threads, never on the control thread, and must only read or set values (a snapshot, a
+validated assignment, a flag), never take a lock the loop holds across a cycle. Bounds:
+``max_line_bytes`` per line (longer: error reply, then close), ``idle_timeout_s`` on every
+read and write (a silent client is sent an error line and closed, one that takes no reply
+is closed) and ``max_connections`` (one more is sent an error line and closed). Only the
+daemon's uid and root can connect (mode 0600), and they could signal the daemon anyway:
+``docs/faults.md`` says which defences that made unnecessary.
 
-Start-up and shutdown
----------------------
-:meth:`ControlSocketServer.start` refuses a path where another daemon is listening
-(:class:`SocketInUseError`) or where a non-socket file exists (:class:`PathNotSocketError`),
-removes a stale socket file left by a dead process, binds under ``umask(0o177)`` (the umask
-is process-wide, so it is held only around ``bind``; anything another thread creates in
-that instant is made more private, never less), then ``chmod 0600`` and verifies. Probe,
-unlink and bind are serialised against other starts and closes by an ``flock`` on the
-socket's directory (held for milliseconds), so two daemons starting at once cannot both
-believe they own the path. :meth:`~ControlSocketServer.close` removes the file only if it
-is still the one this server bound.
-
-The module is one piece (over 450 lines) because it is one state machine: the selector
-loop, the per-connection buffers and the limits that bound its CPU share act on the same
-connection table, and splitting them would spread one invariant over several files.
+:meth:`~ControlSocketServer.start` refuses a path where another daemon listens
+(:class:`SocketInUseError`) or a non-socket file exists (:class:`PathNotSocketError`),
+removes a stale socket file left by a dead process, binds under ``umask(0o177)`` (held only
+around ``bind``), then ``chmod 0600`` and verifies; probe, unlink and bind hold an ``flock``
+on the socket's directory, so two daemons starting at once cannot both take the path.
+:meth:`~ControlSocketServer.close` removes the file only if it is still the one it bound.
 """
 
 from __future__ import annotations
@@ -47,9 +31,10 @@ import errno
 import fcntl
 import logging
 import os
-import selectors
 import socket
+import socketserver
 import stat
+import struct
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -63,19 +48,9 @@ from maglev_rt.services.control_client import (
     default_socket_dir,
     resolve_socket_path,
 )
-from maglev_rt.services.control_protocol import RequestHandler, encode, error_reply
+from maglev_rt.services.control_protocol import AuditFn, Peer, RequestHandler, encode, error_reply
 
 _log = logging.getLogger(__name__)
-
-_RECV_BYTES = 4096  # one read per readiness event
-_BATCH_LINES = 8  # requests served per connection per selector round
-_ACCEPT_BATCH = 16  # connections accepted per selector round
-_BACKLOG = 16
-_MSG_NOSIGNAL = getattr(socket, "MSG_NOSIGNAL", 0)
-_LISTENER, _WAKE = object(), object()
-
-
-# --------------------------------------------------------------------------- errors
 
 
 class SocketInUseError(ControlSocketError):
@@ -86,50 +61,79 @@ class PathNotSocketError(ControlSocketError, FileExistsError):
     """The socket path exists and is not a socket (it is never removed)."""
 
 
-# --------------------------------------------------------------------------- server
+class _Connection(socketserver.StreamRequestHandler):
+    """One client: its request lines answered in order until it closes, idles or overflows."""
+
+    server: _Server
+
+    def handle(self) -> None:
+        ctl, limit = self.server.ctl, self.server.ctl.max_line_bytes
+        self.connection.settimeout(ctl.idle_timeout_s)  # on every blocking read and write
+        peer = Peer(*struct.unpack("3i", self.connection.getsockopt(
+            socket.SOL_SOCKET, socket.SO_PEERCRED, struct.calcsize("3i"))))
+        with contextlib.suppress(OSError):  # reset, or a reply not taken in time: close
+            while True:
+                try:
+                    line = self.rfile.readline(limit + 1)
+                except TimeoutError:
+                    self._send(error_reply(
+                        f"connection idle for more than {ctl.idle_timeout_s:g} s; closing"))
+                    return
+                if not line.endswith(b"\n") and len(line) > limit:
+                    self._send(error_reply(
+                        f"request line longer than {limit} bytes; closing the connection"))
+                    return
+                if ctl.closed or (not line.strip() and not line.endswith(b"\n")):
+                    return  # end of stream (a last request without its newline is served)
+                self._send(ctl.handler.handle(line, peer))
+
+    def _send(self, reply: dict[str, Any]) -> None:
+        self.wfile.write(encode(reply))
 
 
-class _Bucket:
-    """Token bucket: ``rate`` tokens per second, at most ``burst`` saved."""
+class _Server(socketserver.ThreadingUnixStreamServer):
+    """The accept loop; it admits at most ``max_connections`` at once."""
 
-    __slots__ = ("at_s", "burst", "rate", "tokens")
+    daemon_threads = True
+    block_on_close = False  # close() neither waits for a handler nor joins its own
+    request_queue_size = 16
 
-    def __init__(self, rate: float, burst: float, now_s: float) -> None:
-        self.rate, self.burst, self.tokens, self.at_s = rate, burst, burst, now_s
+    def __init__(self, ctl: ControlSocketServer) -> None:
+        super().__init__(ctl.path, _Connection, bind_and_activate=False)
+        self.ctl = ctl
+        self.conns: set[socket.socket] = set()
+        self.lock = threading.Lock()
 
-    def take(self, now_s: float) -> bool:
-        self.tokens = min(self.burst, self.tokens + (now_s - self.at_s) * self.rate)
-        self.at_s = now_s
-        if self.tokens < 1.0:
-            return False
-        self.tokens -= 1.0
-        return True
+    def get_request(self) -> tuple[Any, Any]:
+        try:
+            return super().get_request()
+        except OSError:  # EMFILE and the like: do not spin on a listener that stays ready
+            time.sleep(0.1)
+            raise
 
-    def wait_s(self, now_s: float) -> float:
-        """Seconds until a token is available (0 if one is)."""
-        have = min(self.burst, self.tokens + (now_s - self.at_s) * self.rate)
-        return max(0.0, (1.0 - have) / self.rate)
+    def verify_request(self, request: Any, client_address: Any) -> bool:
+        with self.lock:
+            room = len(self.conns) < self.ctl.max_connections and not self.ctl.closed
+            if room:
+                self.conns.add(request)
+        if not room:
+            with contextlib.suppress(OSError):
+                request.send(encode(error_reply(f"too many connections (at most "
+                                                f"{self.ctl.max_connections}); try again")),
+                             socket.MSG_DONTWAIT)
+        return room
 
+    def shutdown_request(self, request: Any) -> None:
+        with self.lock:
+            self.conns.discard(request)
+        super().shutdown_request(request)
 
-class _Conn:
-    """One client connection: its buffers and when it last made progress."""
-
-    __slots__ = ("closing", "events", "inbuf", "last_s", "outbuf", "sock")
-
-    def __init__(self, sock: socket.socket, now_s: float) -> None:
-        self.sock = sock
-        self.inbuf = bytearray()
-        self.outbuf = bytearray()
-        self.last_s = now_s
-        self.closing = False  # flush outbuf, then close
-        self.events = 0  # what it is registered for in the selector
-
-    def has_line(self) -> bool:
-        return b"\n" in self.inbuf
+    def handle_error(self, request: Any, client_address: Any) -> None:
+        _log.exception("control socket: dropping a connection after an error")
 
 
 class ControlSocketServer:
-    """UNIX-domain JSON-lines command server on its own thread.
+    """The control socket: binds it, serves it on its own threads, removes it.
 
     Parameters
     ----------
@@ -137,515 +141,178 @@ class ControlSocketServer:
         Socket path (a relative path is relative to the working directory at start);
         ``""``: ``ctl.sock`` in the private directory :func:`ensure_private_dir` makes
         (:func:`~maglev_rt.services.control_client.default_socket_dir`).
-    status_fn : callable
-        ``status_fn() -> dict``: a JSON-able snapshot (numpy scalars and arrays, enums and
-        non-finite floats are converted; NaN and inf become ``null``).
-    setpoint_fn : callable
-        ``setpoint_fn(r_v) -> None | str``: called with a finite float; returns None when
-        the setpoint is accepted, else the message saying why it is refused.
-    stop_fn : callable
-        ``stop_fn() -> None``: asks the daemon to stop.
-    audit_fn : callable, optional
-        ``audit_fn(cmd, request, reply)`` after every request line (the audit trail; see
-        :class:`~maglev_rt.services.control_protocol.RequestHandler`).
+    status_fn, setpoint_fn, stop_fn, audit_fn : callable
+        The callbacks of :class:`RequestHandler` (``audit_fn`` optional).
     max_connections : int
-        Simultaneous connections; when full, the longest-idle one is closed to make room
-        (if none is idle, the new one is sent an error line and closed).
+        Simultaneous connections; one more is sent an error line and closed.
     max_line_bytes : int
         Longest request line (without its newline); longer: error reply, then close.
     idle_timeout_s : float
-        A connection that neither completes a request nor receives reply bytes for this
-        long is sent an error line and closed.
-    max_requests_per_s, request_burst : float, int
-        Token bucket shared by all connections' requests (served round robin).
-    max_accepts_per_s, accept_burst : float, int
-        Token bucket of new connections; beyond it the listener is not polled and
-        connections wait in the kernel's backlog. Both bound the server thread's CPU
-        (and so its share of the GIL) whatever the clients do.
+        Longest wait of a connection's read or write; a connection silent for this long
+        is sent an error line and closed, one not taking its reply is closed.
 
     Notes
     -----
-    ``start()`` binds and starts the thread, ``close()`` stops it and removes the socket
-    file; ``with ControlSocketServer(...) as srv:`` does both. Callback exceptions are
-    caught, logged and answered as errors.
+    ``start()`` binds and serves, ``close()`` stops, closes every connection and removes
+    the socket file; ``with ControlSocketServer(...) as srv:`` does both.
     """
 
-    def __init__(
-        self,
-        path: str | Path,
-        status_fn: Callable[[], dict[str, Any]],
-        setpoint_fn: Callable[[float], str | None],
-        stop_fn: Callable[[], None],
-        *,
-        audit_fn: Callable[[str, dict[str, Any] | None, dict[str, Any]], None] | None = None,
-        max_connections: int = 16,
-        max_line_bytes: int = 4096,
-        idle_timeout_s: float = 5.0,
-        max_requests_per_s: float = 200.0,
-        request_burst: int = 50,
-        max_accepts_per_s: float = 100.0,
-        accept_burst: int = 50,
-    ) -> None:
+    def __init__(self, path: str | Path, status_fn: Callable[[], dict[str, Any]],
+                 setpoint_fn: Callable[[float], str | None], stop_fn: Callable[[], None], *,
+                 audit_fn: AuditFn | None = None, max_connections: int = 16,
+                 max_line_bytes: int = 4096, idle_timeout_s: float = 5.0) -> None:
         for name, value in (("max_connections", max_connections),
                             ("max_line_bytes", max_line_bytes),
-                            ("idle_timeout_s", idle_timeout_s),
-                            ("max_requests_per_s", max_requests_per_s),
-                            ("request_burst", request_burst),
-                            ("max_accepts_per_s", max_accepts_per_s),
-                            ("accept_burst", accept_burst)):
+                            ("idle_timeout_s", idle_timeout_s)):
             if not value > 0:
                 raise ValueError(f"{name} must be > 0, got {value!r}")
         self._private = not os.fspath(path)  # "" = the default, in a private directory
-        self._path = resolve_socket_path(os.fspath(path))
-        self._abspath = os.path.abspath(self._path)
-        self._handler = RequestHandler(status_fn, setpoint_fn, stop_fn, audit_fn)
-        self._max_conns = max_connections
-        self._max_line = max_line_bytes
-        self._idle_s = float(idle_timeout_s)
-        now = time.monotonic()
-        self._requests = _Bucket(float(max_requests_per_s), float(request_burst), now)
-        self._accepts = _Bucket(float(max_accepts_per_s), float(accept_burst), now)
-        self._accept_paused_until: float | None = None  # listener unregistered until then
-        self._rr = 0
+        self.path = resolve_socket_path(os.fspath(path))
+        self._abspath = os.path.abspath(self.path)
+        self.handler = RequestHandler(status_fn, setpoint_fn, stop_fn, audit_fn)
+        self.max_connections, self.max_line_bytes = max_connections, max_line_bytes
+        self.idle_timeout_s = float(idle_timeout_s)
+        self.closed = False
         self._lock = threading.Lock()
-        self._stopping = threading.Event()
+        self._server: _Server | None = None
         self._thread: threading.Thread | None = None
-        self._sel: selectors.BaseSelector | None = None
-        self._listener: socket.socket | None = None
-        self._wake_r: socket.socket | None = None
-        self._wake_w: socket.socket | None = None
-        self._conns: dict[int, _Conn] = {}
         self._inode: tuple[int, int] | None = None
-        self._closed = False
-        self._counters = dict.fromkeys(
-            ("accepted", "rejected", "evicted", "idle_closed", "too_long", "requests",
-             "error_replies"), 0)
-
-    # ------------------------------------------------------------------ public
-
-    @property
-    def path(self) -> str:
-        """The socket path, as given."""
-        return self._path
 
     @property
     def serving(self) -> bool:
-        """True while the server thread runs."""
+        """True while the accept loop runs."""
         return self._thread is not None and self._thread.is_alive()
 
     @property
     def connections(self) -> int:
         """Connections open right now."""
-        return len(self._conns)
-
-    def counters(self) -> dict[str, int]:
-        """Connections accepted/rejected/idle-closed, requests, error replies, failures."""
-        return {**self._counters, "callback_failures": self._handler.callback_failures}
+        return len(self._server.conns) if self._server is not None else 0
 
     def start(self) -> ControlSocketServer:
-        """Bind the socket (mode 0600) and start serving on a daemon thread.
-
-        Returns
-        -------
-        ControlSocketServer
-            ``self``.
+        """Bind the socket (mode 0600) and start serving; returns ``self``.
 
         Raises
         ------
-        SocketInUseError
-            Another daemon listens on the path (or the path cannot be probed).
-        PathNotSocketError
-            The path exists and is not a socket.
-        ControlSocketError
-            The socket cannot be bound or given mode 0600.
-        RuntimeError
-            Already started, or closed.
+        SocketInUseError : another daemon listens on the path (or it cannot be probed).
+        PathNotSocketError : the path exists and is not a socket.
+        SocketOwnerError : the default socket's directory is another user's, or open.
+        ControlSocketError : the socket cannot be bound or given mode 0600.
+        RuntimeError : already started, or closed.
         """
         with self._lock:
-            if self._closed:
-                raise RuntimeError(f"control socket server on {self._path} is closed")
-            if self._thread is not None:
-                raise RuntimeError(f"control socket server on {self._path} already started")
-            self._abspath = os.path.abspath(self._path)  # for removal, whatever cwd does later
+            if self.closed or self._server is not None:
+                raise RuntimeError(f"control socket server on {self.path} is "
+                                   + ("closed" if self.closed else "already started"))
+            self._abspath = os.path.abspath(self.path)  # for removal, whatever cwd does later
             if self._private:
                 ensure_private_dir(os.path.dirname(self._abspath))
-            with _dir_lock(self._abspath):
-                self._clear_stale()
-                listener = self._bind()
+            server = _Server(self)
             try:
-                self._wake_r, self._wake_w = socket.socketpair()
-                for s in (self._wake_r, self._wake_w):
-                    s.setblocking(False)
-                self._sel = selectors.DefaultSelector()
-                self._sel.register(listener, selectors.EVENT_READ, _LISTENER)
-                self._sel.register(self._wake_r, selectors.EVENT_READ, _WAKE)
-                self._listener = listener
-                self._thread = threading.Thread(
-                    target=self._serve, name="maglev-rt-ctl", daemon=True)
+                with _dir_lock(self._abspath):
+                    self._clear_stale()
+                    self._bind(server)
+                server.server_activate()
+                self._thread = threading.Thread(target=server.serve_forever, args=(0.2,),
+                                                name="maglev-rt-ctl", daemon=True)
                 self._thread.start()
+                self._server = server
             except BaseException:
-                self._teardown_sockets()
-                listener.close()
+                server.server_close()
                 self._remove_socket_file()
                 self._thread = None
                 raise
         return self
 
     def close(self) -> None:
-        """Stop the thread, close every connection, remove the socket file (idempotent).
-
-        Safe to call from a callback (it then does not wait for the thread, which ends
-        as soon as the callback returns).
-        """
+        """Stop serving, close every connection, remove the socket file (idempotent; safe
+        from a callback, whose reply still goes out)."""
         with self._lock:
-            if self._closed:
+            if self.closed:
                 return
-            self._closed = True
-            thread = self._thread
-        self._stopping.set()
-        self._wake()
-        if thread is not None and thread is not threading.current_thread():
-            thread.join(timeout=5.0)
+            self.closed = True
+        if self._server is not None:
+            self._server.shutdown()  # waits for the accept loop (its poll: at most 0.2 s)
+            self._server.server_close()
+            with self._server.lock:
+                conns = list(self._server.conns)
+            for conn in conns:  # their threads read the end of stream and finish
+                with contextlib.suppress(OSError):
+                    conn.shutdown(socket.SHUT_RD)
         self._remove_socket_file()
 
     def __enter__(self) -> ControlSocketServer:
-        if self._thread is None:
-            self.start()
-        return self
+        return self if self._server is not None else self.start()
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
         self.close()
 
-    # ------------------------------------------------------------------ binding
-
     def _clear_stale(self) -> None:
         """Refuse a live or foreign path; unlink a socket file nobody listens on."""
         try:
-            st = os.lstat(self._path)
+            st = os.lstat(self.path)
         except FileNotFoundError:
             return
         if not stat.S_ISSOCK(st.st_mode):
             raise PathNotSocketError(
-                f"control socket path {self._path} exists and is not a socket;"
+                f"control socket path {self.path} exists and is not a socket;"
                 " refusing to replace it (choose another control.socket_path)")
-        probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        probe.settimeout(1.0)
-        try:
-            probe.connect(self._path)
-        except ConnectionRefusedError:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(self._path)
-            _log.info("removed stale control socket %s (its daemon is gone)", self._path)
-            return
-        except FileNotFoundError:
-            return
-        except OSError as exc:
-            raise SocketInUseError(
-                f"control socket {self._path} exists and cannot be probed ({exc});"
-                " is another maglev-rt daemon running there?") from exc
-        finally:
-            probe.close()
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as probe:
+            probe.settimeout(1.0)
+            try:
+                probe.connect(self.path)
+            except ConnectionRefusedError:
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(self.path)
+                _log.info("removed stale control socket %s (its daemon is gone)", self.path)
+                return
+            except FileNotFoundError:
+                return
+            except OSError as exc:
+                raise SocketInUseError(
+                    f"control socket {self.path} exists and cannot be probed ({exc});"
+                    " is another maglev-rt daemon running there?") from exc
         raise SocketInUseError(
-            f"another maglev-rt daemon is already listening on {self._path};"
+            f"another maglev-rt daemon is already listening on {self.path};"
             " stop it first (maglev-rt ctl stop) or choose another control.socket_path")
 
-    def _bind(self) -> socket.socket:
-        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    def _bind(self, server: _Server) -> None:
         old_umask = os.umask(0o177)
         try:
-            sock.bind(self._path)
+            server.server_bind()
         except OSError as exc:
-            sock.close()
             if exc.errno == errno.EADDRINUSE:
-                raise SocketInUseError(
-                    f"control socket {self._path} was taken by another process while"
-                    " starting") from exc
+                raise SocketInUseError(f"control socket {self.path} was taken by another"
+                                       " process while starting") from exc
             raise ControlSocketError(
-                f"cannot bind the control socket {self._path}: {exc.strerror or exc}") from exc
+                f"cannot bind the control socket {self.path}: {exc.strerror or exc}") from exc
         finally:
             os.umask(old_umask)
-        try:
-            os.chmod(self._path, 0o600)
-            st = os.lstat(self._path)
-            mode = stat.S_IMODE(st.st_mode)
-            if not stat.S_ISSOCK(st.st_mode) or mode != 0o600:
-                raise ControlSocketError(
-                    f"control socket {self._path} has mode {mode:04o} after chmod, not 0600")
-            self._inode = (st.st_dev, st.st_ino)
-            sock.listen(_BACKLOG)
-            sock.setblocking(False)
-        except BaseException:
-            sock.close()
-            self._remove_socket_file(force=True)
-            raise
-        return sock
+        st = os.lstat(self.path)
+        self._inode = (st.st_dev, st.st_ino)  # ours from here on: removed if what follows fails
+        os.chmod(self.path, 0o600)
+        st = os.lstat(self.path)
+        if not stat.S_ISSOCK(st.st_mode) or stat.S_IMODE(st.st_mode) != 0o600:
+            raise ControlSocketError(f"control socket {self.path} has mode "
+                                     f"{stat.S_IMODE(st.st_mode):04o} after chmod, not 0600")
 
-    def _remove_socket_file(self, force: bool = False) -> None:
-        """Unlink the socket file if it is still ours (or, with force, whatever it is)."""
-        if self._inode is None and not force:
+    def _remove_socket_file(self) -> None:
+        """Unlink the socket file if it is still the one this server bound."""
+        if self._inode is None:
             return
         with _dir_lock(self._abspath):
             try:
                 st = os.lstat(self._abspath)
             except FileNotFoundError:
                 return
-            if force or (st.st_dev, st.st_ino) == self._inode:
+            if (st.st_dev, st.st_ino) == self._inode:
                 with contextlib.suppress(FileNotFoundError):
                     os.unlink(self._abspath)
             else:
                 _log.warning("control socket %s was replaced by another process;"
-                             " leaving it", self._path)
+                             " leaving it", self.path)
         self._inode = None
 
-    # ------------------------------------------------------------------ the loop
-
-    def _wake(self) -> None:
-        w = self._wake_w
-        if w is not None:
-            with contextlib.suppress(OSError):
-                w.send(b"x")
-
-    def _serve(self) -> None:
-        assert self._sel is not None
-        try:
-            while not self._stopping.is_set():
-                events = self._sel.select(self._select_timeout(time.monotonic()))
-                now = time.monotonic()
-                for key, mask in events:
-                    if key.data is _WAKE:
-                        with contextlib.suppress(OSError):
-                            while self._wake_r is not None and self._wake_r.recv(4096):
-                                pass
-                    elif key.data is _LISTENER:
-                        self._accept(now)
-                    else:
-                        self._guarded(key.data, self._on_event, key.data, mask, now)
-                if self._stopping.is_set():
-                    break
-                self._serve_backlog(now)
-                self._sweep_idle(now)
-                self._resume_accepting(now)
-        except Exception:
-            _log.exception("control socket server on %s stopped on an error", self._path)
-        finally:
-            for conn in list(self._conns.values()):
-                self._drop(conn)
-            self._teardown_sockets()
-
-    def _teardown_sockets(self) -> None:
-        for s in (self._listener, self._wake_r, self._wake_w):
-            if s is not None:
-                s.close()
-        self._listener = self._wake_r = self._wake_w = None
-        if self._sel is not None:
-            self._sel.close()
-            self._sel = None
-
-    def _guarded(self, conn: _Conn, fn: Callable[..., None], *args: Any) -> None:
-        """Run fn on one connection; a bug there drops that connection, not the server."""
-        try:
-            fn(*args)
-        except Exception:
-            _log.exception("control socket: dropping a connection after an error")
-            self._drop(conn)
-
-    def _select_timeout(self, now_s: float) -> float:
-        timeout = 1.0
-        if any(c.has_line() and not c.outbuf for c in self._conns.values()):
-            timeout = self._requests.wait_s(now_s)
-        if self._conns:
-            first = min(c.last_s for c in self._conns.values())
-            timeout = min(timeout, first + self._idle_s - now_s)
-        if self._accept_paused_until is not None:
-            timeout = min(timeout, self._accept_paused_until - now_s)
-        return max(0.0, timeout)
-
-    def _pause_accepting(self, now_s: float, for_s: float) -> None:
-        assert self._sel is not None and self._listener is not None
-        if self._accept_paused_until is None:
-            self._sel.unregister(self._listener)
-        self._accept_paused_until = now_s + for_s
-
-    def _resume_accepting(self, now_s: float) -> None:
-        if self._accept_paused_until is not None and now_s >= self._accept_paused_until:
-            assert self._sel is not None and self._listener is not None
-            self._sel.register(self._listener, selectors.EVENT_READ, _LISTENER)
-            self._accept_paused_until = None
-
-    def _accept(self, now_s: float) -> None:
-        assert self._listener is not None and self._sel is not None
-        for _ in range(_ACCEPT_BATCH):
-            if not self._accepts.take(now_s):
-                self._pause_accepting(now_s, max(self._accepts.wait_s(now_s), 0.001))
-                return
-            try:
-                sock, _ = self._listener.accept()
-            except (BlockingIOError, InterruptedError):
-                self._accepts.tokens += 1.0  # nothing was accepted
-                return
-            except OSError as exc:  # EMFILE and the like: try again a little later
-                _log.warning("control socket: accept failed: %s", exc)
-                self._pause_accepting(now_s, 0.1)
-                return
-            sock.setblocking(False)
-            if len(self._conns) >= self._max_conns:
-                self._evict_idle()
-            if len(self._conns) >= self._max_conns:
-                self._counters["rejected"] += 1
-                with contextlib.suppress(OSError):
-                    sock.send(encode(error_reply(
-                        f"too many connections (at most {self._max_conns}); try again")),
-                        _MSG_NOSIGNAL)
-                sock.close()
-                continue
-            conn = _Conn(sock, now_s)
-            self._conns[sock.fileno()] = conn
-            self._counters["accepted"] += 1
-            self._update_interest(conn)
-
-    def _evict_idle(self) -> None:
-        """The table is full: close the connection idle the longest (nothing pending, no
-        reply unsent), so idle clients cannot lock out a new one."""
-        idle = [c for c in self._conns.values()
-                if not c.has_line() and not c.outbuf and not c.closing]
-        if not idle:
-            return
-        conn = min(idle, key=lambda c: c.last_s)
-        self._counters["evicted"] += 1
-        with contextlib.suppress(OSError):
-            conn.sock.send(encode(error_reply(
-                f"connection limit ({self._max_conns}) reached: closing this connection, "
-                "idle the longest")), _MSG_NOSIGNAL)
-        self._drop(conn)
-
-    def _on_event(self, conn: _Conn, mask: int, now_s: float) -> None:
-        if mask & selectors.EVENT_WRITE:
-            self._flush(conn, now_s)
-        if mask & selectors.EVENT_READ and conn.sock.fileno() in self._conns:
-            self._read(conn)
-        if conn.sock.fileno() in self._conns:
-            self._update_interest(conn)
-
-    def _read(self, conn: _Conn) -> None:
-        try:
-            data = conn.sock.recv(_RECV_BYTES)
-        except (BlockingIOError, InterruptedError):
-            return
-        except OSError:
-            self._drop(conn)
-            return
-        if not data:  # end of stream: a last request without its newline still counts
-            if conn.inbuf.strip():
-                conn.inbuf += b"\n"
-            else:
-                conn.inbuf.clear()
-            conn.closing = True
-            if not conn.has_line() and not conn.outbuf:
-                self._drop(conn)
-            return
-        conn.inbuf += data
-        if not conn.has_line() and len(conn.inbuf) > self._max_line:
-            self._too_long(conn)
-
-    def _too_long(self, conn: _Conn) -> None:
-        self._counters["too_long"] += 1
-        self._counters["error_replies"] += 1
-        conn.inbuf.clear()
-        conn.outbuf += encode(error_reply(
-            f"request line longer than {self._max_line} bytes; closing the connection"))
-        conn.closing = True
-
-    def _serve_backlog(self, now_s: float) -> None:
-        conns = list(self._conns.values())
-        if conns:  # round robin: when tokens are scarce, no connection is always first
-            self._rr = (self._rr + 1) % len(conns)
-            conns = conns[self._rr:] + conns[:self._rr]
-        for conn in conns:
-            if conn.outbuf or not conn.has_line():
-                if conn.closing and not conn.outbuf and not conn.has_line():
-                    self._drop(conn)
-                continue
-            self._guarded(conn, self._serve_lines, conn, now_s)
-
-    def _serve_lines(self, conn: _Conn, now_s: float) -> None:
-        for _ in range(_BATCH_LINES):
-            end = conn.inbuf.find(b"\n")
-            if end < 0:
-                break
-            if end > self._max_line:
-                self._too_long(conn)
-                break
-            if not self._requests.take(now_s):
-                break
-            line = bytes(conn.inbuf[:end])
-            del conn.inbuf[:end + 1]
-            reply = self._handler.handle(line)
-            self._counters["requests"] += 1
-            if not reply.get("ok"):
-                self._counters["error_replies"] += 1
-            conn.outbuf += encode(reply)
-            conn.last_s = now_s
-        if conn.outbuf:
-            self._flush(conn, now_s)
-        if conn.sock.fileno() in self._conns:
-            self._update_interest(conn)
-
-    def _flush(self, conn: _Conn, now_s: float) -> None:
-        if conn.outbuf:
-            try:
-                sent = conn.sock.send(conn.outbuf, _MSG_NOSIGNAL)
-            except (BlockingIOError, InterruptedError):
-                sent = 0
-            except OSError:
-                self._drop(conn)
-                return
-            if sent:
-                del conn.outbuf[:sent]
-                conn.last_s = now_s
-        if conn.closing and not conn.outbuf and not conn.has_line():
-            self._drop(conn)
-
-    def _sweep_idle(self, now_s: float) -> None:
-        for conn in list(self._conns.values()):
-            if conn.has_line() and not conn.outbuf:
-                conn.last_s = now_s  # waiting for us (rate limit), not idle
-            elif now_s - conn.last_s > self._idle_s:
-                self._counters["idle_closed"] += 1
-                if not conn.outbuf:  # never splice into a half-sent reply
-                    with contextlib.suppress(OSError):
-                        conn.sock.send(encode(error_reply(
-                            f"connection idle for more than {self._idle_s:g} s; closing")),
-                            _MSG_NOSIGNAL)
-                self._drop(conn)
-
-    def _update_interest(self, conn: _Conn) -> None:
-        """Read only when nothing is pending (back-pressure); write while replies wait."""
-        assert self._sel is not None
-        want = 0
-        if not conn.closing and not conn.outbuf and not conn.has_line():
-            want |= selectors.EVENT_READ
-        if conn.outbuf:
-            want |= selectors.EVENT_WRITE
-        if want == conn.events:
-            return
-        if conn.events == 0:
-            self._sel.register(conn.sock, want, conn)
-        elif want == 0:
-            self._sel.unregister(conn.sock)
-        else:
-            self._sel.modify(conn.sock, want, conn)
-        conn.events = want
-
-    def _drop(self, conn: _Conn) -> None:
-        fd = conn.sock.fileno()
-        if fd < 0 or self._conns.pop(fd, None) is None:
-            return
-        if conn.events and self._sel is not None:
-            with contextlib.suppress(KeyError, ValueError):
-                self._sel.unregister(conn.sock)
-            conn.events = 0
-        conn.sock.close()
 
 def ensure_private_dir(d: str | None = None) -> str:
     """Create the default socket's directory with mode 0700 (its parents as needed) and
@@ -678,35 +345,20 @@ def ensure_private_dir(d: str | None = None) -> str:
 
 
 @contextlib.contextmanager
-def _dir_lock(path: str, wait_s: float = 2.0) -> Iterator[None]:
-    """Hold an ``flock`` on the directory of ``path`` (best effort, bounded wait).
-
-    Serialises probe/unlink/bind and unlink-on-close between servers on one directory.
-    If the directory cannot be opened or stays locked for ``wait_s``, proceed unlocked:
-    the lock only narrows a start-up race, it is not needed for correctness otherwise.
-    """
-    try:
+def _dir_lock(path: str) -> Iterator[None]:
+    """An ``flock`` on the directory of ``path`` for the block, best effort: when the
+    directory cannot be opened or stays locked for 2 s (anyone who may read it can lock it)
+    the block runs unlocked; the lock only closes a start-up race between two daemons."""
+    fd = -1
+    with contextlib.suppress(OSError):
         fd = os.open(os.path.dirname(path) or ".", os.O_RDONLY | os.O_DIRECTORY)
-    except OSError:
-        fd = -1
-    locked = False
     try:
-        deadline = time.monotonic() + wait_s
-        while fd >= 0:
-            try:
+        for _ in range(1000 if fd >= 0 else 0):
+            with contextlib.suppress(BlockingIOError):
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                locked = True
                 break
-            except BlockingIOError:
-                if time.monotonic() > deadline:
-                    _log.warning("could not lock %s; starting without it", path)
-                    break
-                time.sleep(0.002)
-            except OSError:
-                break
+            time.sleep(0.002)
         yield
     finally:
-        if locked:
-            fcntl.flock(fd, fcntl.LOCK_UN)
         if fd >= 0:
-            os.close(fd)
+            os.close(fd)  # releases the lock
