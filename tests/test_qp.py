@@ -25,6 +25,7 @@ from maglev_rt.control.qp import (
     QpSolver,
     WarmStartSolver,
 )
+from tests.qp_reference import ReferenceSolver
 from tools.qp_sequence import fresh, record_sequence
 
 
@@ -185,39 +186,34 @@ def test_continuation_follows_active_set_changes() -> None:
 
 def test_continuation_borders_kkt_inverses_as_exact_as_an_inverse() -> None:
     """The continuation's sets are made by bordering or downdating a neighbour's KKT
-    inverse (never from scratch: ``_make`` is the backstop's polish only), and each is
-    the KKT matrix's inverse to rounding, as ``np.linalg.inv`` computes it: in the numpy
-    walk, and (when it is built) in the compiled walk, which meets the same sets."""
+    inverse (never from scratch: that is the backstop's polish only), and each is the KKT
+    matrix's inverse to rounding, as ``np.linalg.inv`` computes it (read off the
+    reference, which the compiled walk follows bit for bit: ``tests/test_qp_kernel.py``)."""
     rng = np.random.default_rng(1)
     d = random_qp(rng, 5, 8)
     dc = fresh_copy(d)
-    w = WarmStartSolver(PiqpSolver(max_iter=100), kernel="numpy")
+    w = ReferenceSolver(PiqpSolver(max_iter=100))
     w.setup(d)
     wc = WarmStartSolver(PiqpSolver(max_iter=100))
     wc.setup(dc)
     scratch: list[object] = []
-    real, real_c = w._make, wc._cached
-    w._make = lambda rows, minv: scratch.append(rows) or real(rows, minv)  # type: ignore[method-assign]
-    wc._cached = lambda rows: scratch.append(rows) or real_c(rows)  # type: ignore[method-assign]
+    for s in (w, wc):  # a set from scratch starts from its range-space factor
+        real = s._minv
+        s._minv = lambda rows, real=real: scratch.append(rows) or real(rows)  # type: ignore[method-assign, misc]
     for f in _walking_gradients():
         d.f[:] = dc.f[:] = f
         assert w.solve() == SOLVED and wc.solve() == SOLVED
         assert wc.path == w.path and wc.iterations == w.iterations
-    entries = [e for e in w._cache.values() if e is not None and e.idx.size]
-    assert len(entries) > 10 and not scratch, (len(entries), len(scratch))
+    assert not scratch, scratch
+    assert wc.cached_sets() == w.cached_sets()
     n = d.n
+    entries = [e for e in w._slots if not e.bad and e.idx.size]
+    assert len(entries) > 10, len(entries)
     for e in entries:
         sel = np.concatenate((np.arange(n), e.idx + n))
-        k = w._kkt_all[np.ix_(sel, sel)]
-        ref = np.linalg.inv(k)
+        ref = np.linalg.inv(w._kkt_all[np.ix_(sel, sel)])
         assert np.abs(e.kinv - ref).max() <= 1e-10 * np.abs(ref).max(), e.idx
-        assert e.resid <= w.kkt_rtol
-        if wc._walker is not None:
-            got = np.full_like(ref, np.nan)
-            assert wc._walker.factors(e.idx, got), e.idx
-            assert np.abs(got - ref).max() <= 1e-10 * np.abs(ref).max(), e.idx
-    if wc._walker is not None:
-        assert wc.cached_sets() == w.cached_sets()
+        assert w._check(e.idx, e.kinv.copy(), False) <= w.kkt_rtol
 
 
 def fresh_copy(d: QpData) -> QpData:
@@ -247,40 +243,32 @@ def test_continuation_at_a_degenerate_vertex() -> None:
 def test_a_swap_borders_the_smaller_set_without_making_it_an_entry() -> None:
     """A row that depends on the active set (two rows already active in 2 variables) is
     added by a swap: drop ``x <= 1``, add ``x + y <= 1.5``. The set in between is a step of
-    the swap, not a set the walk stops at: no factor is made for it (it was, before, at
-    the cost of a whole entry), and the walk still ends in the certified optimum."""
+    the swap, not a set the walk stops at: no factor is made for it, and the walk still
+    ends in the certified optimum (the compiled walk and the reference alike)."""
     d = QpData(np.eye(2), np.array([[1.0, 1.0]]), np.full(2, -5.0), np.full(2, 1.0))
     d.hi[:] = 10.0
     d.f[:] = [-3.0, -3.0]
     dc = fresh_copy(d)
-    w = WarmStartSolver(PiqpSolver(max_iter=100), kernel="numpy")
+    w = ReferenceSolver(PiqpSolver(max_iter=100))
     w.setup(d)
-    wc = WarmStartSolver(PiqpSolver(max_iter=100))  # the compiled walk, when built
+    wc = WarmStartSolver(PiqpSolver(max_iter=100))
     wc.setup(dc)
-    assert wc.solve() == SOLVED and wc.path == PATH_CONTINUED
-    made_c = wc._walker.made if wc._walker is not None else 0
-    assert w.solve() == SOLVED and w.path == PATH_CONTINUED  # rows 0 then 1: x = y = 1
-    np.testing.assert_allclose(w.x, [1.0, 1.0], atol=1e-12)
-    def key(*rows: int) -> bytes:  # the cache's keys: the active rows' bytes
-        return np.array(rows, dtype=np.intp).tobytes()
-
-    assert key(0, 1) in w._cache and key(1) not in w._cache
-    made: list[tuple[int, ...]] = []  # every new entry is checked (and made) there
-    real = w._checked
-    w._checked = lambda rows, kinv, refine: (  # type: ignore[method-assign]
-        made.append(tuple(rows)) or real(rows, kinv, refine))
-    d.hi[:] = 1.5  # row 2 (x + y <= 1.5) is violated and depends on rows 0 and 1
-    assert w.solve() == SOLVED and w.path == PATH_CONTINUED
-    np.testing.assert_allclose(w.x, [0.75, 0.75], atol=1e-12)
+    for s in (w, wc):
+        assert s.solve() == SOLVED and s.path == PATH_CONTINUED  # rows 0 then 1: x = y = 1
+        np.testing.assert_allclose(s.x, [1.0, 1.0], atol=1e-12)
+    sets_c = wc.cached_sets()
+    assert w.factors(np.array([0, 1])) is not None and w._lookup(np.array([1])) == -1
+    made: list[tuple[int, ...]] = []  # every new set is stored (and checked) there
+    real = w._store
+    w._store = lambda rows, *a: made.append(tuple(rows)) or real(rows, *a)  # type: ignore[method-assign]
+    d.hi[:] = dc.hi[:] = 1.5  # row 2 (x + y <= 1.5) is violated and depends on rows 0 and 1
+    for s in (w, wc):
+        assert s.solve() == SOLVED and s.path == PATH_CONTINUED
+        np.testing.assert_allclose(s.x, [0.75, 0.75], atol=1e-12)
     assert made == [(1, 2), (2,)], made  # the swap's result, then the drop; never (1,)
-    assert key(1) not in w._cache
-    dc.hi[:] = 1.5
-    assert wc.solve() == SOLVED and wc.path == PATH_CONTINUED
-    np.testing.assert_allclose(wc.x, [0.75, 0.75], atol=1e-12)
-    if wc._walker is not None:
-        assert wc._walker.made == made_c + 2  # the same two sets
-        assert wc._walker.has(np.array([1, 2])) and wc._walker.has(np.array([2]))
-        assert not wc._walker.has(np.array([1]))
+    assert wc.cached_sets() == sets_c + 2  # the same two sets
+    assert wc._walker.has(np.array([1, 2])) and wc._walker.has(np.array([2]))
+    assert not wc._walker.has(np.array([1]))
 
 
 def test_continuation_cap_reached_falls_back_to_piqp() -> None:
@@ -332,7 +320,7 @@ def test_time_budget_stops_the_continuation_and_never_starts_the_backend(monkeyp
     ticks = iter(range(10**6))  # a clock that advances 1 ns per reading
     monkeypatch.setattr(qp_module, "_perf_ns", lambda: next(ticks))
     backend = _Counting(max_iter=100)
-    w, ref = WarmStartSolver(backend, kernel="numpy"), DaqpSolver()  # the clock is Python's
+    w, ref = ReferenceSolver(backend), DaqpSolver()  # the reference reads Python's clock
     w.setup(d)
     ref.setup(dq)
     assert w.solve() == SOLVED and w.path == PATH_WARM
@@ -347,7 +335,6 @@ def test_time_budget_stops_the_continuation_and_never_starts_the_backend(monkeyp
     assert np.abs(w.x - ref.x).max() < 1e-7
 
 
-@pytest.mark.requires("qp_kernel")
 def test_time_budget_stops_the_compiled_walk_and_never_starts_the_backend() -> None:
     """The compiled walk reads the clock itself (``CLOCK_MONOTONIC``, ``perf_counter_ns``'s):
     with a budget of 1 ns it stops at its first change with ``TIME_LIMIT``, piqp is not
@@ -356,7 +343,7 @@ def test_time_budget_stops_the_compiled_walk_and_never_starts_the_backend() -> N
     d = random_qp(rng, 4, 6)
     dq = fresh_copy(d)
     backend = _Counting(max_iter=100)
-    w, ref = WarmStartSolver(backend, kernel="c"), DaqpSolver()
+    w, ref = WarmStartSolver(backend), DaqpSolver()
     w.setup(d)
     ref.setup(dq)
     assert w.solve() == SOLVED and w.path == PATH_WARM
@@ -414,20 +401,25 @@ def test_polish_failure_is_inexact_not_solved_exactly() -> None:
 
 def test_certificate_checks_the_kkt_residual() -> None:
     """A factor whose solution is feasible with the right signs but not stationary is
-    rejected (a corrupted KKT inverse), and so is one made for an ill-posed set."""
+    rejected (a corrupted KKT inverse, in the reference: the compiled walk's factors are
+    not reachable), and one made for an ill-posed set fails its measured residual."""
     rng = np.random.default_rng(3)
     d = random_qp(rng, 4, 6)
-    w = WarmStartSolver(PiqpSolver(max_iter=100), kernel="numpy")
+    w = ReferenceSolver(PiqpSolver(max_iter=100))
     w.setup(d)
     d.f[:] = 0.1
     assert w.solve() == SOLVED and w.path == PATH_WARM
-    e = w._current
-    assert e is not None and w._try(e) and w._stationary(e)
-    e.kinv[:4, :4] *= 1.0 + 1e-6  # still feasible, multipliers still fine
-    assert w._try(e) and not w._stationary(e)
+    i = w._cur
+    assert w._certify(i) and w._stationary(i)
+    w._slots[i].kinv[:4, :4] *= 1.0 + 1e-6  # still feasible, multipliers still fine
+    assert w._certify(i) and not w._stationary(i)
     # the residual of a factor is measured when it is made: nearly dependent rows fail it
-    bad = w._make(np.array([4, 5]), np.array([[1e17, 0.0], [0.0, 1.0]]))
-    assert bad is None
+    rows = np.array([4, 5])
+    bad = w._assemble(rows, np.array([[1e17, 0.0], [0.0, 1.0]]))
+    assert not w._check(rows, bad.copy(), True) <= w.kkt_rtol
+    wc = WarmStartSolver(PiqpSolver(max_iter=100))
+    wc.setup(fresh_copy(d))
+    assert not wc._walker.insert(rows, bad)
 
 
 def test_warm_changes_neither_the_answers_nor_the_paths(recorded) -> None:
@@ -447,7 +439,7 @@ def test_warm_changes_neither_the_answers_nor_the_paths(recorded) -> None:
         assert np.array_equal(plain.x, warmed.x)
 
 
-_WALKS = ["numpy", pytest.param("c", marks=pytest.mark.requires("qp_kernel"))]
+_WALKS = [WarmStartSolver, ReferenceSolver]
 
 
 class _Infeasible(QpSolver):
@@ -462,8 +454,8 @@ class _Infeasible(QpSolver):
         return INFEASIBLE
 
 
-@pytest.mark.parametrize("kernel", _WALKS)
-def test_an_empty_set_that_fails_its_check_sends_every_solve_to_the_backend(kernel: str) -> None:
+@pytest.mark.parametrize("walk", _WALKS)
+def test_an_empty_set_that_fails_its_check_sends_every_solve_to_the_backend(walk: type) -> None:
     """An H so ill-conditioned (eigenvalues 1, 1e-3, 1e-10, rotated) that the empty set's
     KKT inverse fails its measured residual: setup does not raise, and the solve is the
     backend's, uncertified, in either walk."""
@@ -472,7 +464,7 @@ def test_an_empty_set_that_fails_its_check_sends_every_solve_to_the_backend(kern
     d = QpData(0.5 * (h + h.T), np.array([[1.0, 1.0, 0.0]]), np.full(3, -5.0), np.full(3, 5.0))
     d.hi[:] = 1.0
     d.f[:] = [0.1, 0.2, 0.3]
-    w, ref = WarmStartSolver(DaqpSolver(), kernel=kernel), DaqpSolver()
+    w, ref = walk(DaqpSolver()), DaqpSolver()
     w.setup(d)
     ref.setup(fresh_copy(d))
     assert w.solve() == SOLVED and ref.solve() == SOLVED
@@ -480,24 +472,23 @@ def test_an_empty_set_that_fails_its_check_sends_every_solve_to_the_backend(kern
     assert w.active_rows().size == 0
 
 
-@pytest.mark.parametrize("kernel", _WALKS)
-def test_a_violated_zero_row_ends_the_walk_without_an_exception(kernel: str) -> None:
+@pytest.mark.parametrize("walk", _WALKS)
+def test_a_violated_zero_row_ends_the_walk_without_an_exception(walk: type) -> None:
     """``0 x <= -1`` depends on the empty set (no swap possible): the walk fails, the
     backend decides (here: infeasible), nothing raises."""
     d = QpData(np.eye(2), np.array([[0.0, 0.0]]), np.full(2, -5.0), np.full(2, 5.0))
     d.hi[:] = -1.0
-    w = WarmStartSolver(_Infeasible(), kernel=kernel)
+    w = walk(_Infeasible())
     w.setup(d)
     assert w.solve() == INFEASIBLE
 
 
-@pytest.mark.parametrize("kernel", _WALKS)
-def test_a_float_time_budget_is_accepted(kernel: str) -> None:
+def test_a_float_time_budget_is_accepted() -> None:
     """``time_budget_ns`` set from ``period_s * 1e9`` without rounding still solves."""
     d = QpData(np.eye(2), np.array([[1.0, 1.0]]), np.full(2, -5.0), np.full(2, 5.0))
     d.hi[:] = 1.0
     d.f[:] = [-3.0, -3.0]
-    w = WarmStartSolver(DaqpSolver(), kernel=kernel)
+    w = WarmStartSolver(DaqpSolver())
     w.setup(d)
     w.time_budget_ns = 5e6  # type: ignore[assignment]
     assert w.solve() == SOLVED and w.path == PATH_CONTINUED

@@ -1,21 +1,25 @@
-/* The warm start's six dense primitives in C (maglev_rt.control.qp_kernel wraps them).
+/* The QP warm start's walk in C: the type Walker (maglev_rt.control.qp_kernel builds it
+ * for qp.WarmStartSolver), the whole walk of one solve and its factor cache, on six dense
+ * primitives (core_*: the certificate's KKT solve, bordering and downdating a KKT inverse,
+ * measuring and refining a new one, a set's sorted rows; stationarity is w_stationary).
  *
- * Each function does what one method of qp_kernel.NumpyKernel does with numpy calls, in
- * one call: no temporaries, no dispatch per operation. The arrays are float64 (intp for
- * indices), C-contiguous and preallocated by the caller; every shape is checked, a wrong
- * one raises ValueError. Matrices are row-major, ``m`` is the KKT size ``n + k``.
+ * tests/qp_reference.py ports this file to numpy, the walk's reference. The two are the
+ * same computation: the same sets in the same cache slots, the same evictions, and the
+ * same floating-point operations in the same order (every sum runs left to right from
+ * 0.0; every product is rounded before it is added: no fused multiply-add, whence the
+ * FP_CONTRACT below; GCC in ISO C mode, setup.py's -std=c11, does not contract either).
+ * So their statuses, paths, change counts and answers agree bit for bit, evictions
+ * included (tests/test_qp_kernel.py), except where a time budget is reached (each reads
+ * its own clock) or a new slot's memory cannot be had (this walk then fails). A reference
+ * with numpy's own products (BLAS kernels, pairwise sums) rounds differently, and a
+ * decision within rounding of its threshold then goes the other way. One such decision is
+ * whether a new set passes its check: its measured KKT residual is itself a sum of
+ * rounding errors and moves by its own size under another rounding, so a set near
+ * kkt_rtol is cached as failed in one walk and kept in the other, and the walks part.
  *
- *   certify(kinv, idx, f, b, s, rhs, sol, sx, x, where, primal_tol, dual_tol) -> bool
- *   stationary(hs, abs_hs, sol, f, kkt_rtol) -> bool
- *   border(kinv, s_j, at, piv_min, out, u, w) -> bool
- *   downdate(kinv, n, p, out) -> None
- *   check(kkt_all, rows, kinv, refine, exact_resid, hs, abs_hs, work) -> float
- *   with_row(idx, j, out) -> int
- *
- * and the type Walker: the whole walk of one solve and its factor cache (below).
- *
- * Arguments must not overlap (the outputs are written while the inputs are read). Sizes
- * are bounded (MAX_DIM) so that no product of them overflows.
+ * Arrays are float64 (intp for indices), C-contiguous; every shape is checked, a wrong one
+ * raises ValueError. Matrices are row-major, ``m`` is the KKT size ``n + k``. Sizes are
+ * bounded (MAX_DIM) so that no product of them overflows.
  *
  * ABI is bumped whenever a signature or a meaning changes: a stale build is refused.
  */
@@ -26,11 +30,15 @@
 #include <string.h>
 #include <time.h>
 
+#if defined(__clang__)
+#pragma STDC FP_CONTRACT OFF /* a*b + c rounded twice, as in the reference */
+#endif
+
 #define ABI 2
 #define MAX_DIM ((Py_ssize_t)1 << 20) /* rows, variables: products stay far below 2^63 */
 
 typedef struct {
-    Py_buffer v[12];
+    Py_buffer v[1]; /* one buffer at a time */
     int held;
 } bufs_t;
 
@@ -70,20 +78,6 @@ static void *take(bufs_t *b, PyObject *o, int writable, int intp, Py_ssize_t wan
 }
 
 static Py_ssize_t items(bufs_t *b) { return b->v[b->held - 1].len / b->v[b->held - 1].itemsize; }
-
-/* An index argument (int or numpy integer) into *out; -1 with an exception set if not. */
-static int index_arg(PyObject *o, Py_ssize_t *out) {
-    PyObject *i = PyNumber_Index(o);
-    if (i == NULL) return -1;
-    *out = PyNumber_AsSsize_t(i, PyExc_OverflowError);
-    Py_DECREF(i);
-    return (*out == -1 && PyErr_Occurred()) ? -1 : 0;
-}
-
-static int float_arg(PyObject *o, double *out) {
-    *out = PyFloat_AsDouble(o);
-    return (*out == -1.0 && PyErr_Occurred()) ? -1 : 0;
-}
 
 /* Every size of one call at most MAX_DIM (so no product of two overflows). */
 static int dims_ok(Py_ssize_t a, Py_ssize_t b, const char *fn) {
@@ -264,214 +258,18 @@ static Py_ssize_t core_with_row(const Py_ssize_t *idx, Py_ssize_t k, Py_ssize_t 
     return at;
 }
 
-static PyObject *certify(PyObject *self, PyObject *const *a, Py_ssize_t na) {
-    (void)self;
-    if (nargs(na, 12, "certify") < 0) return NULL;
-    bufs_t b = {.held = 0};
-    PyObject *res = NULL;
-    double *f, *bb, *s, *kinv, *rhs, *sol, *sx, *x;
-    Py_ssize_t *idx, *where;
-    double primal_tol, dual_tol;
-    if (float_arg(a[10], &primal_tol) < 0 || float_arg(a[11], &dual_tol) < 0) return NULL;
-    if (!(f = take(&b, a[2], 0, 0, -1, "f"))) goto done;
-    Py_ssize_t n = items(&b);
-    if (!(idx = take(&b, a[1], 0, 1, -1, "idx"))) goto done;
-    Py_ssize_t k = items(&b), m = n + k;
-    if (!(bb = take(&b, a[3], 0, 0, -1, "b"))) goto done;
-    Py_ssize_t nb = items(&b);
-    if (dims_ok(m, nb, "certify") < 0) goto done;
-    if (n == 0 || nb == 0) {
-        PyErr_SetString(PyExc_ValueError, "certify: no variables or no rows");
-        goto done;
-    }
-    if (!(kinv = take(&b, a[0], 0, 0, m * m, "kinv")) ||
-        !(s = take(&b, a[4], 0, 0, nb * n, "s")) ||
-        !(rhs = take(&b, a[5], 1, 0, m, "rhs")) || !(sol = take(&b, a[6], 1, 0, m, "sol")) ||
-        !(sx = take(&b, a[7], 1, 0, nb, "sx")) || !(x = take(&b, a[8], 1, 0, n, "x")) ||
-        !(where = take(&b, a[9], 1, 1, 2, "where")))
-        goto done;
-    for (Py_ssize_t i = 0; i < k; i++) {
-        if (idx[i] < 0 || idx[i] >= nb) {
-            PyErr_Format(PyExc_ValueError, "idx: row %zd outside 0..%zd", idx[i], nb - 1);
-            goto done;
-        }
-    }
-    int ok = core_certify(n, k, kinv, idx, f, bb, s, nb, rhs, sol, sx, where, primal_tol,
-                          dual_tol);
-    if (ok) memcpy(x, sol, (size_t)n * sizeof(double));
-    res = PyBool_FromLong(ok);
-done:
-    release(&b);
-    return res;
-}
-
-static PyObject *stationary(PyObject *self, PyObject *const *a, Py_ssize_t na) {
-    (void)self;
-    if (nargs(na, 5, "stationary") < 0) return NULL;
-    bufs_t b = {.held = 0};
-    PyObject *res = NULL;
-    double *hs, *ahs, *sol, *f;
-    double rtol;
-    if (float_arg(a[4], &rtol) < 0) return NULL;
-    if (!(f = take(&b, a[3], 0, 0, -1, "f"))) goto done;
-    Py_ssize_t n = items(&b);
-    if (!(sol = take(&b, a[2], 0, 0, -1, "sol"))) goto done;
-    Py_ssize_t m = items(&b);
-    if (dims_ok(n, m, "stationary") < 0) goto done;
-    if (!(hs = take(&b, a[0], 0, 0, n * m, "hs")) || !(ahs = take(&b, a[1], 0, 0, n * m, "abs_hs")))
-        goto done;
-    int ok = 1;
-    for (Py_ssize_t i = 0; i < n && ok; i++) {
-        double r = 0.0, t = 0.0;
-        for (Py_ssize_t j = 0; j < m; j++) {
-            r += hs[i * m + j] * sol[j];
-            t += ahs[i * m + j] * fabs(sol[j]);
-        }
-        r = fabs(r + f[i]);
-        t = (t + fabs(f[i]) + 1.0) * rtol;
-        ok = r - t <= 0.0; /* NaN: not stationary */
-    }
-    res = PyBool_FromLong(ok);
-done:
-    release(&b);
-    return res;
-}
-
-static PyObject *border(PyObject *self, PyObject *const *a, Py_ssize_t na) {
-    (void)self;
-    if (nargs(na, 7, "border") < 0) return NULL;
-    bufs_t b = {.held = 0};
-    PyObject *res = NULL;
-    double *kinv, *sj, *out, *u, *w;
-    Py_ssize_t at;
-    double piv_min;
-    if (index_arg(a[2], &at) < 0 || float_arg(a[3], &piv_min) < 0) return NULL;
-    if (!(sj = take(&b, a[1], 0, 0, -1, "s_j"))) goto done;
-    Py_ssize_t n = items(&b);
-    if (!(u = take(&b, a[5], 1, 0, -1, "u"))) goto done;
-    Py_ssize_t k = items(&b), m = n + k, m1 = m + 1;
-    if (dims_ok(n, k, "border") < 0) goto done;
-    if (!(kinv = take(&b, a[0], 0, 0, m * m, "kinv")) ||
-        !(out = take(&b, a[4], 1, 0, m1 * m1, "out")) ||
-        !(w = take(&b, a[6], 1, 0, m, "w")))
-        goto done;
-    if (at < 0 || at > k) {
-        PyErr_Format(PyExc_ValueError, "at: %zd outside 0..%zd", at, k);
-        goto done;
-    }
-    res = Py_NewRef(core_border(kinv, n, k, sj, at, piv_min, out, u, w) ? Py_True : Py_False);
-done:
-    release(&b);
-    return res;
-}
-
-static PyObject *downdate(PyObject *self, PyObject *const *a, Py_ssize_t na) {
-    (void)self;
-    if (nargs(na, 4, "downdate") < 0) return NULL;
-    bufs_t b = {.held = 0};
-    PyObject *res = NULL;
-    double *kinv, *out;
-    Py_ssize_t n, p;
-    if (index_arg(a[1], &n) < 0 || index_arg(a[2], &p) < 0) return NULL;
-    if (!(kinv = take(&b, a[0], 0, 0, -1, "kinv"))) goto done;
-    Py_ssize_t m = (Py_ssize_t)(sqrt((double)items(&b)) + 0.5);
-    if (m * m != items(&b) || n < 0 || m <= n || p < 0 || p >= m - n) {
-        PyErr_Format(PyExc_ValueError, "downdate: kinv of %zd items, n %zd, p %zd",
-                     items(&b), n, p);
-        goto done;
-    }
-    if (!(out = take(&b, a[3], 1, 0, (m - 1) * (m - 1), "out"))) goto done;
-    core_downdate(kinv, m, n, p, out);
-    res = Py_NewRef(Py_None);
-done:
-    release(&b);
-    return res;
-}
-
-static PyObject *check(PyObject *self, PyObject *const *a, Py_ssize_t na) {
-    (void)self;
-    if (nargs(na, 8, "check") < 0) return NULL;
-    bufs_t b = {.held = 0};
-    PyObject *res = NULL;
-    double *kall, *kinv, *hs, *ahs, *work;
-    Py_ssize_t *rows;
-    int refine = PyObject_IsTrue(a[3]);
-    double exact;
-    if (refine < 0 || float_arg(a[4], &exact) < 0) return NULL;
-    if (!(rows = take(&b, a[1], 0, 1, -1, "rows"))) goto done;
-    Py_ssize_t k = items(&b);
-    if (!(kinv = take(&b, a[2], 1, 0, -1, "kinv"))) goto done;
-    Py_ssize_t m = (Py_ssize_t)(sqrt((double)items(&b)) + 0.5), n = m - k;
-    if (m * m != items(&b) || n <= 0) {
-        PyErr_Format(PyExc_ValueError, "check: kinv of %zd items for %zd rows", items(&b), k);
-        goto done;
-    }
-    if (!(kall = take(&b, a[0], 0, 0, -1, "kkt_all"))) goto done;
-    Py_ssize_t tot = (Py_ssize_t)(sqrt((double)items(&b)) + 0.5);
-    if (tot * tot != items(&b) || tot < m) {
-        PyErr_Format(PyExc_ValueError, "check: kkt_all of %zd items", items(&b));
-        goto done;
-    }
-    if (!(hs = take(&b, a[5], 1, 0, n * m, "hs")) ||
-        !(ahs = take(&b, a[6], 1, 0, n * m, "abs_hs")) ||
-        !(work = take(&b, a[7], 1, 0, -1, "work")))
-        goto done;
-    if (items(&b) < 3 * m * m) {
-        PyErr_Format(PyExc_ValueError, "check: work needs %zd items", 3 * m * m);
-        goto done;
-    }
-    for (Py_ssize_t i = 0; i < k; i++) {
-        if (rows[i] < 0 || rows[i] >= tot - n) {
-            PyErr_Format(PyExc_ValueError, "rows: row %zd outside the stack", rows[i]);
-            goto done;
-        }
-    }
-    double resid = core_check(kall, tot, rows, n, k, kinv, refine, exact, work);
-    memcpy(hs, work, (size_t)(n * m) * sizeof(double)); /* K's first n rows */
-    for (Py_ssize_t i = 0; i < n * m; i++) ahs[i] = fabs(hs[i]);
-    res = PyFloat_FromDouble(resid);
-done:
-    release(&b);
-    return res;
-}
-
-static PyObject *with_row(PyObject *self, PyObject *const *a, Py_ssize_t na) {
-    (void)self;
-    if (nargs(na, 3, "with_row") < 0) return NULL;
-    bufs_t b = {.held = 0};
-    PyObject *res = NULL;
-    Py_ssize_t *idx, *out;
-    Py_ssize_t j;
-    if (index_arg(a[1], &j) < 0) return NULL;
-    if (!(idx = take(&b, a[0], 0, 1, -1, "idx"))) goto done;
-    Py_ssize_t k = items(&b);
-    if (!(out = take(&b, a[2], 1, 1, k + 1, "out"))) goto done;
-    Py_ssize_t at = core_with_row(idx, k, j, out);
-    res = PyLong_FromSsize_t(at);
-done:
-    release(&b);
-    return res;
-}
-
 /* ------------------------------------------------------------------------------------
- * Walker: the warm start's whole walk in C (WarmStartSolver with kernel "c").
+ * Walker: the warm start's whole walk in C.
  *
  * It holds the stack S, its bounds b (refreshed in place by the solver), kkt_all, the
  * solver's f and x (all held for the walker's life), and a cache of active sets: each
  * set's sorted rows, its KKT inverse, the solution of its last certificate, and whether
- * its measured KKT residual passed (a set that failed is cached as bad, as the numpy walk
- * caches None). Sets are found by their rows (a hash of them); at most ``cache_size`` are
- * kept, the oldest evicted first, never the current set, the empty set, or a set the walk
- * is standing on. Each slot's memory is taken once, the first time it is filled (sized for
- * KKT matrices up to 2n + 1, one more than the largest set's: n rows, 2n), and reused after
- * an eviction: a walk over sets already met allocates nothing.
- *
- * The walk is WarmStartSolver._continue / _added / _dropped of the numpy walk, step for
- * step (the same choices, the same arithmetic as the primitives above). Where it can
- * differ: the numpy walk also remembers each set's plain neighbours (a row added by
- * bordering, a row dropped), so after an eviction it may reach a set through a kept link
- * where this one makes it again. A swap's result is never remembered by either: which row
- * it drops depends on that solve's multipliers.
+ * its measured KKT residual passed (a set that failed is cached as bad). Sets are found
+ * by their rows (a hash of them); at most ``cache_size`` are kept, the oldest evicted
+ * first, never the current set, the empty set, or a set the walk is standing on. Each
+ * slot's memory is taken once, the first time it is filled (sized for KKT matrices up to
+ * 2n + 1, one more than the largest set's: n rows, 2n), and reused after an eviction: a
+ * walk over sets already met allocates nothing.
  * ------------------------------------------------------------------------------------ */
 
 enum { W_WARM = 0, W_CONTINUED = 1, W_FAILED = 2, W_TIME = 3 };
@@ -490,7 +288,7 @@ typedef struct {
 typedef struct {
     PyObject_HEAD
     Py_ssize_t n, nb, tot, mmax, size, cap, used, head, nbuckets, cur, empty;
-    Py_ssize_t iterations, made;
+    Py_ssize_t iterations;
     double primal_tol, dual_tol, kkt_rtol, exact;
     Py_buffer held[5];
     int nheld;
@@ -575,7 +373,6 @@ static Py_ssize_t w_store(Walker *w, const Py_ssize_t *rows, Py_ssize_t k, doubl
     Py_ssize_t *head = &w->buckets[rows_hash(rows, k) & (uint64_t)(w->nbuckets - 1)];
     e->next = *head;
     *head = i;
-    w->made++;
     return i;
 }
 
@@ -589,7 +386,8 @@ static int w_certify(Walker *w, Py_ssize_t i) {
     return ok;
 }
 
-/* Componentwise stationarity of the set's last certificate (NumpyKernel.stationary). */
+/* Componentwise stationarity of the set's last certificate:
+   |H x + f + S_W' lam| <= kkt_rtol (1 + |H| |x| + |f| + |S_W'| |lam|), every component. */
 static int w_stationary(Walker *w, Py_ssize_t i) {
     slot_t *e = &w->slots[i];
     Py_ssize_t n = w->n, m = n + e->k;
@@ -608,7 +406,7 @@ static int w_stationary(Walker *w, Py_ssize_t i) {
     return 1;
 }
 
-/* W - {W[p]} (WarmStartSolver._dropped). */
+/* W - {W[p]}, by a downdate of the KKT inverse of W. */
 static Py_ssize_t w_dropped(Walker *w, Py_ssize_t i, Py_ssize_t p) {
     slot_t *e = &w->slots[i];
     Py_ssize_t k = e->k;
@@ -620,7 +418,7 @@ static Py_ssize_t w_dropped(Walker *w, Py_ssize_t i, Py_ssize_t p) {
     return w_store(w, w->rows, k - 1, w->scratch, 0, i, NO_SLOT);
 }
 
-/* W + {j} (WarmStartSolver._added): border; if j depends on W, the dual step's swap. */
+/* W + {j}: border; if j depends on W, the dual step's swap (qp.WarmStartSolver's path 2). */
 static Py_ssize_t w_added(Walker *w, Py_ssize_t i, Py_ssize_t j) {
     Py_ssize_t n = w->n;
     for (;;) {
@@ -674,7 +472,7 @@ static int64_t now_ns(void) {
     return (int64_t)t.tv_sec * 1000000000LL + t.tv_nsec;
 }
 
-/* WarmStartSolver._continue: active-set changes from slot i until the certificate holds. */
+/* The continuation: active-set changes from slot i until the certificate holds. */
 static int w_walk(Walker *w, Py_ssize_t i, int tried, int64_t deadline) {
     w->iterations = 0;
     while (i != NO_SLOT && !w->slots[i].bad) {
@@ -806,20 +604,6 @@ static PyObject *walker_set_current(Walker *w, PyObject *o) {
     Py_RETURN_TRUE;
 }
 
-static PyObject *walker_factors(Walker *w, PyObject *const *a, Py_ssize_t na) {
-    if (nargs(na, 2, "factors") < 0) return NULL;
-    Py_ssize_t k = rows_arg(w, a[0], w->rows2);
-    if (k < 0) return NULL;
-    Py_ssize_t i = w_lookup(w, w->rows2, k), m = w->n + k;
-    if (i == NO_SLOT || w->slots[i].bad) Py_RETURN_FALSE;
-    bufs_t b = {.held = 0};
-    double *out = take(&b, a[1], 1, 0, m * m, "out");
-    if (out) memcpy(out, w->slots[i].kinv, (size_t)(m * m) * sizeof(double));
-    release(&b);
-    if (!out) return NULL;
-    Py_RETURN_TRUE;
-}
-
 static PyObject *walker_reset(Walker *w, PyObject *unused) {
     (void)unused;
     if (!ready(w)) return NULL;
@@ -946,7 +730,7 @@ fail:
 
 /* set_empty(): after insert(empty rows, H^-1): the empty set becomes the current one and
    is never evicted. If it failed its check (H too ill-conditioned), every walk from it
-   fails at once and the backend solves, as the numpy walk's None entry does. */
+   fails at once and the backend solves. */
 static PyObject *walker_set_empty(Walker *w, PyObject *unused) {
     (void)unused;
     Py_ssize_t i = w_lookup(w, w->rows2, 0);
@@ -970,11 +754,6 @@ static PyObject *walker_get_sets(Walker *w, void *c) {
     return PyLong_FromSsize_t(live);
 }
 
-static PyObject *walker_get_made(Walker *w, void *c) {
-    (void)c;
-    return PyLong_FromSsize_t(w->made);
-}
-
 static PyMethodDef walker_methods[] = {
     {"solve", (PyCFunction)(void (*)(void))walker_solve, METH_FASTCALL,
      "solve(deadline_ns) -> 0 warm, 1 continued, 2 failed, 3 time limit (-1: no deadline)."},
@@ -988,8 +767,6 @@ static PyMethodDef walker_methods[] = {
      "set_current(rows) -> bool: start the next solve from a cached, good set."},
     {"set_empty", (PyCFunction)walker_set_empty, METH_NOARGS,
      "Make the cached empty set the current one (and never evicted)."},
-    {"factors", (PyCFunction)(void (*)(void))walker_factors, METH_FASTCALL,
-     "factors(rows, out (m, m)) -> bool: the cached set's KKT inverse (False: none)."},
     {"reset", (PyCFunction)walker_reset, METH_NOARGS, "Start the next solve from the empty set."},
     {"current_rows", (PyCFunction)walker_current_rows, METH_O,
      "current_rows(out (n,) intp) -> k: the current set's rows in out[:k]."},
@@ -998,7 +775,6 @@ static PyMethodDef walker_methods[] = {
 static PyGetSetDef walker_getset[] = {
     {"iterations", (getter)walker_get_iterations, NULL, "changes of the last walk", NULL},
     {"sets", (getter)walker_get_sets, NULL, "sets cached now (good and bad)", NULL},
-    {"made", (getter)walker_get_made, NULL, "sets made since construction", NULL},
     {NULL, NULL, NULL, NULL, NULL}};
 
 static PyTypeObject WalkerType = {
@@ -1012,23 +788,8 @@ static PyTypeObject WalkerType = {
     .tp_getset = walker_getset,
 };
 
-static PyMethodDef methods[] = {
-    {"certify", (PyCFunction)(void (*)(void))certify, METH_FASTCALL,
-     "The warm path's KKT solve and certificate of one active set."},
-    {"stationary", (PyCFunction)(void (*)(void))stationary, METH_FASTCALL,
-     "Componentwise stationarity of a KKT solution."},
-    {"border", (PyCFunction)(void (*)(void))border, METH_FASTCALL,
-     "Border a KKT inverse with one row (False: the row depends on the set)."},
-    {"downdate", (PyCFunction)(void (*)(void))downdate, METH_FASTCALL,
-     "The KKT inverse without one active row."},
-    {"check", (PyCFunction)(void (*)(void))check, METH_FASTCALL,
-     "Measure (and refine) a KKT inverse; fill the set's [H, S_W'] and its abs."},
-    {"with_row", (PyCFunction)(void (*)(void))with_row, METH_FASTCALL,
-     "Insert row j into the sorted rows idx (into out); return its position."},
-    {NULL, NULL, 0, NULL}};
-
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_qpkernel",
-                                    "The warm start's dense primitives in C.", -1, methods};
+                                    "The QP warm start's walk in C.", -1, NULL};
 
 PyMODINIT_FUNC PyInit__qpkernel(void) {
     if (PyType_Ready(&WalkerType) < 0) return NULL;

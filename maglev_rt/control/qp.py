@@ -25,13 +25,14 @@ rounding level: then it *is* the optimum (path ``warm``). Otherwise active-set i
 continue from ``W`` (path ``continued``); if they do not certify within their cap, the
 backend runs and its answer is polished by the same certificate (``full``), or returned
 uncertified (``inexact``). The factors of each active set met are made once and cached, so
-a steady-state step is two small matrix-vector products in place. With the compiled kernel
-(:mod:`maglev_rt.control.qp_kernel`) the certificate, the continuation and its cache are one
-C call per solve; the numpy walk here is their reference, step for step.
+a steady-state step is two small matrix-vector products in place. The certificate, the
+continuation and the cache are the compiled ``Walker`` of :mod:`maglev_rt.control.qp_kernel`,
+one C call per solve (its reference, a numpy port that rounds the same way, is in
+``tests/qp_reference.py``).
 
-The module is one piece (over 450 lines) because the warm start, its continuation and its
-certificate work on the backends' own data layout and statuses: split apart, every piece
-would need the others' internals.
+The module is one piece (over 450 lines) because the warm start works on the backends' own
+data layout and statuses (it runs one as its backstop and polishes its answer): split
+apart, each piece would need the others' internals.
 """
 
 from __future__ import annotations
@@ -45,14 +46,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from maglev_rt.control.qp_kernel import (
-    KERNEL_CHOICES,
     WALK_CONTINUED,
-    WALK_FAILED,
     WALK_TIME,
     WALK_WARM,
-    Kernel,
-    NumpyKernel,
-    kernel_choice,
     make_walker,
 )
 
@@ -294,41 +290,9 @@ class DaqpSolver(QpSolver):
         return FAILED
 
 
-_MISSING: Any = object()
 #: A KKT inverse updated from a neighbour's whose measured residual is at most this is kept
 #: without the Newton-Schulz refinement (a refined one is at the level of rounding).
 _EXACT_RESID = 1e-13
-
-
-class _ActiveSet:
-    """One active set ``W`` (rows of the one-sided stack ``S x <= b``) and its factors.
-
-    ``kinv`` is the inverse of the KKT matrix ``[H, S_W'; S_W, 0]`` (on the continuation
-    bordered or downdated from the neighbouring set's, never inverted from scratch; its
-    lower right block is minus the range-space factor ``(S_W H^-1 S_W')^-1``), and
-    ``resid`` the measured relative KKT residual ``||K kinv - I||_inf`` of that inverse.
-    Everything is preallocated, views included, so a solve with it allocates nothing.
-    """
-
-    __slots__ = ("abs_hs", "hs", "idx", "kinv", "lam", "nbr", "resid", "rhs", "rhs_b", "rhs_f",
-                 "sol", "x")
-
-    def __init__(self, rows: NDArray[np.intp], kinv: FloatArray, resid: float,
-                 hs: FloatArray, abs_hs: FloatArray) -> None:
-        n = kinv.shape[0] - rows.size
-        self.idx = rows
-        self.kinv = kinv
-        self.resid = resid
-        self.hs = hs  # [H, S_W'], (n, n + k): the stationarity residual is hs @ sol + f
-        self.abs_hs = abs_hs
-        #: neighbours met by the continuation: +(j+1) row j added (by bordering: a swap's
-        #: result depends on the solve, it is not linked), -(j+1) row j dropped
-        self.nbr: dict[int, _ActiveSet | None] = {}
-        m = kinv.shape[0]
-        both = np.zeros(2 * m)  # one allocation for the two vectors
-        self.rhs, self.sol = both[:m], both[m:]
-        self.rhs_f, self.rhs_b = self.rhs[:n], self.rhs[n:]
-        self.x, self.lam = self.sol[:n], self.sol[n:]
 
 
 class WarmStartSolver(QpSolver):
@@ -346,18 +310,29 @@ class WarmStartSolver(QpSolver):
 
     Paths, in order, each ending in the same certificate:
 
-    1. ``warm``: the previous optimal active set is certified (one call of the compiled
-       kernel, or about ten numpy calls: ``kernel``).
+    1. ``warm``: the previous optimal active set is certified.
     2. ``continued``: it is not; primal-dual active-set iterations from it: drop the most
        negative multiplier, else add the most violated row. A change borders or downdates
        the KKT inverse of the set it comes from (rank one, no inverse; refined by one
        Newton-Schulz step when its measured residual is above ``1e-13``), at most
-       ``max_changes`` changes.
+       ``max_changes`` changes. A row that depends on the set (always so when the set has
+       ``n`` rows) is added by the dual step's swap: the row with the smallest
+       ``lam_i / r_i`` over ``r_i > 0`` (``r``: the new row's coefficients on the set's) is
+       dropped first; no ``r_i > 0``: the rows admit no feasible point, the walk fails.
     3. ``full``: the continuation failed (cap reached, a dependent row: degenerate, or no
        previous set); the backend solves from scratch and its answer is polished: the
        active set read off it (tolerance ladder) is certified, or continued from.
     4. ``inexact``: nothing certified; the backend's answer (within the backend's own
        tolerances, not certified) is returned with ``SOLVED``.
+
+    Paths 1 and 2 and the polish's walk are one call each of the compiled ``Walker``
+    (:mod:`maglev_rt.control.qp_kernel`), which also holds the factor cache; only a set
+    made from scratch (the polish's guess, a bank's take-over) is assembled here, from
+    ``H^-1`` and the Gram matrix, and refined and checked there. The tests' numpy port of
+    the walk (``tests/qp_reference.py``) does the same floating-point operations in the same
+    order, so the two agree bit for bit (paths, change counts, answers, evictions) except
+    where a time budget is reached (each reads its own clock) or the compiled walk cannot
+    get memory for a new set (its walk then fails to the backend).
 
     With a ``time_budget_ns`` (on the real clock the session sets the loop period), the
     continuation and the polish stop when it is spent and the solve returns
@@ -376,27 +351,19 @@ class WarmStartSolver(QpSolver):
     active_tols : distances to a bound under which a backend solution's row is taken as
         active (relative to ``1 + |bound|``), tried in turn until the certificate accepts one.
     max_changes : cap on the continuation's active-set changes (``None``: ``2 n + 2``).
-    cache_size : active sets whose factors are kept (at least 8).
-    kernel : who runs the walk (:mod:`maglev_rt.control.qp_kernel`): ``"c"`` the
-        compiled kernel, ``"numpy"`` numpy calls, ``"auto"`` (default) C when it is built.
-        Both give the same answers to rounding; the chosen one is :attr:`kernel_name`
-        after setup. With C the whole walk (paths 1 and 2, the factor cache, the polish's
-        walk) is one call of the compiled ``Walker``; with numpy it is this class's own
-        ``_continue`` (the reference: the same steps; it also remembers each set's plain
-        neighbours, so only after an eviction can the two differ).
+    cache_size : active sets whose factors are kept (at least 8; the oldest is evicted
+        first, never the set a walk starts from or stands on, nor the empty set).
     """
+
+    #: Who runs the walk (the run summary's ``qp_kernel``): always the compiled one.
+    kernel_name = "c"
 
     def __init__(self, backend: QpSolver, primal_tol: float = 1e-8, dual_tol: float = 1e-9,
                  kkt_rtol: float = 1e-9, active_tols: tuple[float, ...] = (1e-6, 1e-4, 1e-3),
-                 max_changes: int | None = None, cache_size: int = 1024,
-                 kernel: str = "auto") -> None:
+                 max_changes: int | None = None, cache_size: int = 1024) -> None:
         super().__init__()
-        if kernel not in KERNEL_CHOICES:
-            raise ValueError(f"QP kernel {kernel!r}: expected one of {KERNEL_CHOICES}")
         if cache_size < 8:
             raise ValueError(f"cache_size {cache_size}: at least 8 (the sets a walk stands on)")
-        self.kernel = kernel
-        self.kernel_name = ""
         self.backend = backend
         self.name = f"warm+{backend.name}"
         self.primal_tol = primal_tol
@@ -405,15 +372,12 @@ class WarmStartSolver(QpSolver):
         self.active_tols = active_tols
         self.max_changes = max_changes
         self.cache_size = cache_size
-        self._cache: dict[bytes, _ActiveSet | None] = {}
-        self._current: _ActiveSet | None = None
-        self._walker: Any = None  # the compiled walk (kernel "c"), or None
+        self._walker: Any = None  # the compiled walk, made at setup
 
     def _setup(self, data: QpData) -> None:
         self.backend.setup(data)
         n, m = data.n, data.m
         na = n + m
-        self._na = na
         self._cap = 2 * n + 2 if self.max_changes is None else self.max_changes
         a_all = np.vstack([np.eye(n), data.g])
         self._s = np.vstack([a_all, -a_all])
@@ -424,82 +388,56 @@ class WarmStartSolver(QpSolver):
         self._b_lo = self._b[na + n:]
         # factors, once: H^-1, S H^-1 and the Gram S H^-1 S' of the two-sided rows (the
         # one-sided stack's is the same up to the rows' signs), for a set made from scratch
-        # (the backstop's polish) and the continuation's dependence test
         self._hinv = np.linalg.solve(data.h, np.eye(n))
         self._hinv = 0.5 * (self._hinv + self._hinv.T)
         self._sh = self._s @ self._hinv
         self._gram = a_all @ self._hinv @ a_all.T
         self._sign = np.concatenate([np.ones(na), -np.ones(na)])
         self._base = np.concatenate([np.arange(na), np.arange(na)])
-        # the dependence test's pivot floor of each row, 1e-10 of its own H^-1 norm (a list:
-        # one index per change, no numpy scalar)
-        self._piv_min = (1e-10 * np.diag(self._gram)[self._base]).tolist()
+        # the dependence test's pivot floor of each row, 1e-10 of its own H^-1 norm
+        self._piv_min = 1e-10 * np.diag(self._gram)[self._base]
         kkt_all = np.zeros((n + 2 * na, n + 2 * na))  # [H, S'; S, 0]: each set's KKT is a slice
         kkt_all[:n, :n] = data.h
         kkt_all[:n, n:] = self._s.T
         kkt_all[n:, :n] = self._s
         self._kkt_all = kkt_all
-        self.kernel_name = kernel_choice(self.kernel)
-        self._cache.clear()
         self._rows_out = np.zeros(n, dtype=np.intp)
-        self._walker = None
-        none = np.zeros(0, dtype=np.intp)
-        if self.kernel_name == "c":
-            self._walker = make_walker(
-                self._s, self._b, kkt_all, data.f, self.x, np.array(self._piv_min),
-                self.cache_size, self._cap,
-                (self.primal_tol, self.dual_tol, self.kkt_rtol, _EXACT_RESID))
-            self._cached(none)
-            self._walker.set_empty()
-            self._empty = self._current = None
-        else:  # the numpy walk: its kernel, and _keep[k][p], range(k) without p, made once
-            # (np.delete per change costs ~5 us)
-            self._k: Kernel = NumpyKernel(self._s, self._b, kkt_all)
-            self._keep = [[np.delete(np.arange(k), p) for p in range(k)] for k in range(n + 2)]
-            self._empty = self._entry(none)
-            self._current = self._empty
+        self._walker = make_walker(
+            self._s, self._b, kkt_all, data.f, self.x, self._piv_min, self.cache_size,
+            self._cap, (self.primal_tol, self.dual_tol, self.kkt_rtol, _EXACT_RESID))
+        self._cached(np.zeros(0, dtype=np.intp))
+        self._walker.set_empty()
 
     def reset(self) -> None:
         """Forget the previous active set (the next solve starts from the empty set)."""
         if self._walker is not None:
             self._walker.reset()
-        elif self.data is not None:
-            self._current = self._empty
 
     def warm(self) -> None:
         """The warm path's certificate on the previous step's data (its answer, if it
         certifies, is the previous answer again; ``path`` and the timings are untouched)."""
         if self._walker is not None:
             self._walker.warm()
-        elif self._current is not None:
-            self._try(self._current)
 
     def active_rows(self) -> NDArray[np.intp]:
         """The rows of ``S`` in the active set the next solve starts from, sorted (a copy)."""
-        if self._walker is not None:
-            k = self._walker.current_rows(self._rows_out)
-            return self._rows_out[:k].copy()
-        cur = self._current
-        return (cur.idx if cur is not None else np.zeros(0, dtype=np.intp)).copy()
+        k = self._walker.current_rows(self._rows_out)
+        return self._rows_out[:k].copy()
 
     def start_from(self, rows: NDArray[np.intp]) -> bool:
         """Start the next solve from the active set ``rows`` (sorted rows of ``S``; its
         factors made from scratch when they are not cached): True, or False and the empty
         set when they fail the KKT check (a bank's take-over carries the active set)."""
         rows = np.ascontiguousarray(rows, dtype=np.intp)
-        if self._walker is not None:
-            self._cached(rows)
-            if self._walker.set_current(rows):
-                return True
-            self._walker.reset()
-            return False
-        entry = self._entry(rows)
-        self._current = entry if entry is not None else self._empty
-        return entry is not None
+        self._cached(rows)
+        if self._walker.set_current(rows):
+            return True
+        self._walker.reset()
+        return False
 
     def cached_sets(self) -> int:
         """Active sets in the factor cache now (those whose factors failed included)."""
-        return int(self._walker.sets) if self._walker is not None else len(self._cache)
+        return int(self._walker.sets)
 
     # ------------------------------------------------------------- factors
     def _gram_rows(self, rows: NDArray[np.intp], cols: NDArray[np.intp]) -> FloatArray:
@@ -519,7 +457,8 @@ class WarmStartSolver(QpSolver):
         return mi if math.isfinite(float(mi.sum())) else None
 
     def _assemble(self, rows: NDArray[np.intp], minv: FloatArray) -> FloatArray:
-        """The KKT inverse of ``rows`` from ``minv`` (no inverse; not yet refined)."""
+        """The KKT inverse ``[H, S_W'; S_W, 0]^-1`` of ``rows`` from ``minv`` (no inverse;
+        its lower right block is ``-minv``; refined and checked when it is cached)."""
         assert self.data is not None
         n, k = self.data.n, rows.size
         shw = self._sh.take(rows, 0)  # S_W H^-1, (k, n)
@@ -531,201 +470,45 @@ class WarmStartSolver(QpSolver):
         np.negative(minv, out=kinv[n:, n:])
         return kinv
 
-    def _make(self, rows: NDArray[np.intp], minv: FloatArray) -> _ActiveSet | None:
-        """Assemble ``kinv`` from ``minv`` (no inverse) and measure its KKT residual."""
-        return self._checked(rows, self._assemble(rows, minv), refine=True)
-
     def _cached(self, rows: NDArray[np.intp]) -> None:
-        """Make sure the compiled walk's cache holds ``rows`` (from scratch, refined and
-        checked there, when it does not)."""
+        """Make sure the walk's cache holds ``rows`` (from scratch when it does not: one
+        Newton-Schulz refinement there, since the range-space assembly loses accuracy to
+        the cancellation of ``H^-1 f`` against ``S_W' lam``; cached as failed when the
+        refined residual exceeds ``kkt_rtol``)."""
         if not self._walker.has(rows):
             minv = self._minv(rows)
             self._walker.insert(rows, None if minv is None else self._assemble(rows, minv))
 
-    def _checked(self, rows: NDArray[np.intp], kinv: FloatArray,
-                 refine: bool) -> _ActiveSet | None:
-        """The entry of ``rows`` with the KKT inverse ``kinv`` (refined in place), or None
-        if its measured residual ``||K kinv - I||_inf`` exceeds ``kkt_rtol`` (or is NaN).
-
-        One Newton-Schulz refinement ``kinv - kinv E`` (``E = K kinv - I``; the refined
-        residual is ``-E^2``) runs when ``refine`` (the range-space assembly loses accuracy
-        to the cancellation of ``H^-1 f`` against ``S_W' lam``; the slack's weight is 1e4)
-        or when the residual is above :data:`_EXACT_RESID` (a bordered or downdated inverse
-        of a refined neighbour often is: 99 of 138 sets of the recorded sequence were)."""
-        resid, hs, abs_hs = self._k.check(rows, kinv, refine, _EXACT_RESID)
-        if not resid <= self.kkt_rtol:  # also NaN
-            return None
-        return _ActiveSet(rows, kinv, resid, hs, abs_hs)
-
-    def _entry(self, rows: NDArray[np.intp], kinv: FloatArray | None = None,
-               key: bytes | None = None) -> _ActiveSet | None:
-        """The cached entry of ``rows`` (sorted; ``key`` its bytes when known), made from a
-        KKT inverse ``kinv`` updated from a neighbour's, or from scratch (the backstop's
-        polish only)."""
-        if key is None:
-            key = rows.tobytes()
-        if key in self._cache:
-            return self._cache[key]
-        entry: _ActiveSet | None = None
-        if kinv is not None:
-            entry = self._checked(rows, kinv, refine=False)
-        else:
-            mi = self._minv(rows)
-            if mi is not None:
-                entry = self._make(rows, mi)
-        if len(self._cache) >= self.cache_size:  # evict the oldest; its links go with it
-            old = self._cache.pop(next(iter(self._cache)))
-            if old is not None:
-                old.nbr.clear()
-        self._cache[key] = entry
-        return entry
-
-    def _added(self, e: _ActiveSet, j: int) -> _ActiveSet | None:
-        """``W + {j}`` by bordering the KKT inverse of ``W``.
-
-        If row ``j`` depends on ``W`` (``s_j = S_W' r``; always so when ``W`` has ``n``
-        rows), the dual step's rule swaps: drop the row ``i`` of ``W`` with the smallest
-        ``lam_i / r_i`` over ``r_i > 0`` (the first multiplier the step would bring to 0),
-        then add ``j``; ``None`` if no ``r_i > 0`` (the rows then admit no feasible point).
-        The set without ``i`` is only a step of the swap: its inverse is downdated and
-        bordered at once, not made into an entry (unless ``j`` depends on it too).
-        """
-        rows, at = self._k.with_row(e.idx, j)
-        key = rows.tobytes()
-        if key in self._cache:
-            return self._cache[key]
-        u, kinv = self._border(e.kinv, e.idx.size, j, at)
-        if kinv is not None:
-            return self._entry(rows, kinv, key)
-        k = e.idx.size
-        if k == 0:  # a zero row depends on the empty set: nothing to swap with
-            return None
-        pos = np.flatnonzero(u > 1e-12 * max(1.0, float(np.abs(u).max())))
-        if pos.size == 0:
-            return None
-        p = int(pos[np.argmin(np.maximum(e.lam[pos], 0.0) / u[pos])])
-        rows_s = e.idx.take(self._keep[k][p])
-        smaller = self._cache.get(rows_s.tobytes(), _MISSING)
-        if smaller is _MISSING:
-            kinv_s = self._k.downdate(e.kinv, k, p)
-            rows, at = self._k.with_row(rows_s, j)
-            key = rows.tobytes()
-            if key in self._cache:
-                return self._cache[key]
-            _, kinv = self._border(kinv_s, k - 1, j, at)
-            if kinv is not None:
-                return self._entry(rows, kinv, key)
-            smaller = self._entry(rows_s, kinv=kinv_s)  # j depends on W - {i} too
-        if smaller is None or smaller.idx.size >= k:
-            return None
-        return self._added(smaller, j)
-
-    def _border(self, kinv: FloatArray, k: int, j: int,
-                at: int) -> tuple[FloatArray, FloatArray | None]:
-        """Border the KKT inverse ``kinv`` of ``k`` active rows with row ``j`` (it goes to
-        position ``at``): ``(r, kinv')``, or ``(r, None)`` when ``j`` depends on the rows
-        (``r``: its coefficients on them, ``(S_W H^-1 S_W')^-1 S_W H^-1 s_j``).
-
-        With ``w = kinv [s_j; 0]`` and ``piv = s_j' w[:n]`` (the part of ``s_j`` outside
-        the rows' span, in the ``H^-1`` metric) the new inverse is
-        ``[kinv - w w'/piv, w/piv; w'/piv, -1/piv]``.
-        """
-        return self._k.border(kinv, k, j, at, self._piv_min[j])
-
-    def _dropped(self, e: _ActiveSet, p: int) -> _ActiveSet | None:
-        """``W - {W[p]}`` by a downdate of the KKT inverse."""
-        k = e.idx.size
-        rows = e.idx.take(self._keep[k][p])
-        key = rows.tobytes()
-        if key in self._cache:
-            return self._cache[key]
-        return self._entry(rows, self._k.downdate(e.kinv, k, p), key)
-
-    # --------------------------------------------------------- certificate
-    def _try(self, entry: _ActiveSet) -> bool:
-        """KKT-solve ``entry``'s active set; True (and ``x`` set) iff it is the optimum
-        (the entry's KKT residual was measured when it was made)."""
-        d = self.data
-        assert d is not None
-        return self._k.certify(entry, d.f, self.x, self.primal_tol, self.dual_tol)
-
-    def _stationary(self, entry: _ActiveSet) -> bool:
-        """Stationarity of the step's KKT solution, componentwise:
-        ``|H x + f + S_W' lam| <= kkt_rtol * (1 + |H| |x| + |f| + |S_W'| |lam|)`` (the scale of
-        each component's own terms: the slack's multipliers reach the slack weight 1e4)."""
-        d = self.data
-        assert d is not None
-        return self._k.stationary(entry, d.f, self.kkt_rtol)
-
-    def _continue(self, entry: _ActiveSet | None, tried: bool = False) -> _ActiveSet | None:
-        """Active-set iterations from ``entry`` until the certificate holds (then ``x`` is
-        set and the certified entry returned), at most ``max_changes`` changes.
-
-        ``tried``: :meth:`_try` has just failed on ``entry`` (its solution and row
-        residuals are still in place).
-        """
-        self.iterations = 0
-        while entry is not None:
-            if not tried and self._try(entry):
-                return entry if self._stationary(entry) else None
-            tried = False
-            if self.iterations >= self._cap:
-                return None
-            if self._spent():
-                self._current = entry  # the next step continues from here
-                return None
-            self.iterations += 1
-            where = self._k.where  # _try's most violated row and smallest multiplier
-            p = int(where[1])
-            if p >= 0 and entry.lam[p] < -self.dual_tol:
-                key = -1 - int(entry.idx[p])
-                nxt = entry.nbr.get(key, _MISSING)
-                if nxt is _MISSING:
-                    nxt = entry.nbr[key] = self._dropped(entry, p)
-            else:
-                j = int(where[0])
-                nxt = entry.nbr.get(j + 1, _MISSING)
-                if nxt is _MISSING:
-                    nxt = self._added(entry, j)
-                    # a link only to W + {j}: which row a swap drops depends on this solve's
-                    # multipliers, so its result is found again next time, not followed
-                    if nxt is not None and nxt.idx.size == entry.idx.size + 1:
-                        entry.nbr[j + 1] = nxt
-            entry = nxt
-        return None
-
+    # ---------------------------------------------------------------- walk
     def _deadline_ns(self) -> int:
         """The compiled walk's deadline (``perf_counter_ns``; -1: none)."""
         budget = self.time_budget_ns
         return -1 if budget is None else int(self._t0_ns + budget)
+
+    def _walk(self) -> int:
+        """Paths 1 and 2: the current set's certificate, else the continuation from it
+        (``WALK_*``; ``x``, ``iterations`` and the current set follow)."""
+        code = int(self._walker.solve(self._deadline_ns()))
+        self.iterations = self._walker.iterations
+        return code
+
+    def _walk_from(self, rows: NDArray[np.intp]) -> int:
+        """The continuation from the set ``rows`` (made from scratch when not cached):
+        ``WALK_CONTINUED`` (``x`` and the current set are its certified answer),
+        ``WALK_TIME`` (the walk stopped at the deadline) or ``WALK_FAILED``."""
+        self._cached(rows)
+        return int(self._walker.walk_from(rows, self._deadline_ns()))
 
     def _solve(self) -> int:
         d = self.data
         assert d is not None
         np.copyto(self._b_hi, d.hi)
         np.negative(d.lo, out=self._b_lo)
-        walker = self._walker
-        if walker is not None:  # paths 1 and 2 in one call
-            code = walker.solve(self._deadline_ns())
-            self.iterations = walker.iterations
-            if code in (WALK_WARM, WALK_CONTINUED):
-                self.path = PATH_WARM if code == WALK_WARM else PATH_CONTINUED
-                return SOLVED
-            if code == WALK_TIME:
-                return TIME_LIMIT
-        else:
-            entry = self._current
-            if entry is not None and self._try(entry):
-                self.path = PATH_WARM
-                self.iterations = 0
-                return SOLVED
-            found = (self._continue(entry, tried=True) if entry is not None
-                     else self._continue(self._empty))
-            if found is not None:
-                self._current = found
-                self.path = PATH_CONTINUED
-                return SOLVED
-        if self._spent():
+        code = self._walk()
+        if code in (WALK_WARM, WALK_CONTINUED):
+            self.path = PATH_WARM if code == WALK_WARM else PATH_CONTINUED
+            return SOLVED
+        if code == WALK_TIME or self._spent():
             return TIME_LIMIT  # the sets met are cached: the next step's walk is faster
         status = self.backend.solve()
         self.iterations = self.backend.iterations
@@ -748,19 +531,6 @@ class WarmStartSolver(QpSolver):
         np.copyto(self.x, self.backend.x)
         self.path = PATH_INEXACT
         return SOLVED
-
-    def _walk_from(self, rows: NDArray[np.intp]) -> int:
-        """The continuation from the set ``rows`` (made from scratch when not cached):
-        ``WALK_CONTINUED`` (``x`` and the current set are its certified answer),
-        ``WALK_TIME`` (the compiled walk stopped at the deadline) or ``WALK_FAILED``."""
-        if self._walker is not None:
-            self._cached(rows)
-            return int(self._walker.walk_from(rows, self._deadline_ns()))
-        found = self._continue(self._entry(rows))
-        if found is None:
-            return WALK_FAILED
-        self._current = found
-        return WALK_CONTINUED
 
     def _active_from(self, x: FloatArray, tol: float) -> NDArray[np.intp]:
         """Rows of ``S`` within ``tol`` of their bound at ``x``, kept linearly independent
@@ -789,9 +559,15 @@ def make_solver(name: str, warm_start: bool = True, max_iter: int = 30,
                 kernel: str = "auto") -> QpSolver:
     """Build a backend by name (``"piqp"`` or ``"daqp"``), wrapped in the warm start.
 
-    ``max_iter`` caps the backend's iterations (the deadline monitor measures time);
-    ``kernel`` is the warm start's (:class:`WarmStartSolver`).
+    ``max_iter`` caps the backend's iterations (the deadline monitor measures time).
+    ``kernel`` is accepted until the ``controller.qp_kernel`` key goes: ``"auto"`` and
+    ``"c"`` are the compiled walk, the only one; ``"numpy"`` is a ``ValueError``.
     """
+    if kernel == "numpy":
+        raise ValueError("QP kernel 'numpy': the numpy walk is the tests' reference now "
+                         "(tests/qp_reference.py); the warm start runs the compiled one")
+    if kernel not in ("auto", "c"):
+        raise ValueError(f"QP kernel {kernel!r}: expected 'auto' or 'c'")
     backend: QpSolver
     if name == "piqp":
         backend = PiqpSolver(max_iter=max_iter)
@@ -799,4 +575,4 @@ def make_solver(name: str, warm_start: bool = True, max_iter: int = 30,
         backend = DaqpSolver(max_iter=max(max_iter, 100))
     else:
         raise ValueError(f"QP solver {name!r}: expected one of {SOLVER_CHOICES}")
-    return WarmStartSolver(backend, kernel=kernel) if warm_start else backend
+    return WarmStartSolver(backend) if warm_start else backend
