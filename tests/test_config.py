@@ -15,6 +15,7 @@ from maglev_rt.config import (
     Config,
     ConfigError,
     ConfigProblem,
+    ConfigWarning,
     config_to_dict,
     config_to_toml,
     format_effective,
@@ -479,3 +480,21 @@ def test_the_shipped_config_toml_says_what_the_schema_says() -> None:
     printed = config_to_toml(Config(), comments=True)
     assert printed.strip() in shipped, "config.toml is out of date: reprint its body with " \
         "config_to_toml(Config(), comments=True)"
+
+
+@pytest.mark.parametrize(("key", "table", "why"), [
+    ("qp_kernel", "controller", "the compiled walk always runs"),
+    ("kernel", "hal.sim", "the compiled plant always runs")])
+def test_a_removed_key_still_loads_with_one_warning(tmp_path: Path, key: str, table: str,
+                                                    why: str) -> None:
+    """A file written for an older release keeps loading: the removed key is ignored and
+    named in a warning (check-config prints it)."""
+    f = tmp_path / "old.toml"
+    f.write_text(f"[{table}]\n{key} = \"c\"\n")
+    with pytest.warns(ConfigWarning) as caught:
+        assert load_config(f) == Config()
+    assert [str(w.message) for w in caught] == [f"{table}.{key} is gone: {why}; remove the key"]
+    section: object = Config()
+    for name in table.split("."):
+        section = getattr(section, name)
+    assert not hasattr(section, key)

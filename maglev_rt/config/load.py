@@ -38,6 +38,7 @@ import re
 import textwrap
 import tomllib
 import typing
+import warnings
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -76,6 +77,7 @@ __all__ = [
     "Config",
     "ConfigError",
     "ConfigProblem",
+    "ConfigWarning",
     "config_to_dict",
     "config_to_toml",
     "format_effective",
@@ -85,6 +87,31 @@ __all__ = [
 ]
 
 _BAD: Any = object()  # a value that failed its checks (a problem was recorded)
+
+#: Keys that were removed, and why: a file that still has one loads, with a
+#: :class:`ConfigWarning` naming it, and the key is ignored.
+REMOVED_KEYS = {
+    "controller.qp_kernel": "the compiled walk always runs",
+    "hal.sim.kernel": "the compiled plant always runs",
+}
+
+
+class ConfigWarning(UserWarning):
+    """A configuration that loads but asks for an edit (a removed key)."""
+
+
+_WARNED: dict[Any, Any] = {}  # the warnings' registry: each one once per process
+
+
+def _warn_removed(data: dict[str, Any], source: str) -> None:
+    """One :class:`ConfigWarning` per removed key in ``data``, named at ``source``."""
+    for dotted, why in REMOVED_KEYS.items():
+        node: Any = data
+        for name in dotted.split("."):
+            node = node.get(name, _BAD) if isinstance(node, dict) else _BAD
+        if node is not _BAD:
+            warnings.warn_explicit(f"{dotted} is gone: {why}; remove the key", ConfigWarning,
+                                   source, 0, registry=_WARNED)
 
 
 # --------------------------------------------------------------------------- problems
@@ -240,6 +267,8 @@ def _parse_table(cls: type, raw: Any, prefix: str, out: list[ConfigProblem]) -> 
     kwargs: dict[str, Any] = {}
     for name, value in raw.items():
         path = f"{prefix}.{name}" if prefix else name
+        if path in REMOVED_KEYS:
+            continue  # named by _warn_removed
         if name not in fields:
             out.append(_unknown(name, value, path, cls, prefix))
             continue
@@ -340,6 +369,7 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> Config:
         With every problem found, when there is at least one.
     """
     problems: list[ConfigProblem] = []
+    _warn_removed(data, source)
     cfg = _parse_table(Config, data, "", problems)
     _cross_checks(cfg, problems)
     if problems:

@@ -375,27 +375,6 @@ def _cross_checks(cfg: Config, found: list[ConfigProblem]) -> None:
             found.extend(fn(cfg))
 
 
-@_rule("controller.qp_kernel", "controller.warm_start")
-def _qp_kernel(c: Config) -> Iterator[ConfigProblem]:
-    from maglev_rt.control.qp_kernel import C_AVAILABLE, C_MISSING
-
-    if c.controller.qp_kernel == "c" and c.controller.warm_start and not C_AVAILABLE:
-        yield _problem("controller.qp_kernel", "c", "\"auto\" or \"numpy\" here",
-                       f"needs the compiled kernel, but {C_MISSING}; or set \"auto\" or "
-                       "\"numpy\"")
-
-
-@_rule("hal.sim.kernel", "hal.backend")
-def _sim_kernel(c: Config) -> Iterator[ConfigProblem]:
-    from hal.registry import sim_plant_missing
-
-    missing = sim_plant_missing() if c.hal.sim.kernel == "c" and c.hal.backend == "sim" else ""
-    if missing:
-        yield _problem("hal.sim.kernel", "c", "\"auto\" or \"python\" here",
-                       f"needs the compiled plant, but {missing}; or set \"auto\" or "
-                       "\"python\"")
-
-
 @_rule("loop.clock_source", "hal.backend")
 def _clock_source(c: Config) -> Iterator[ConfigProblem]:
     if c.loop.clock_source == "rig" and c.hal.backend not in RIG_CLOCK_BACKENDS:

@@ -38,13 +38,11 @@ BACKENDS = ("sim", "serial", "can", "daq")
 SIM_FAULTS = ("none", "stuck", "nan", "out_of_range", "stale", "invalid", "read_error",
               "write_error", "delay")
 
-#: Longest prediction horizon N accepted, samples. The condensed matrices stay small
-#: (N x M), and at N = 200, M = 4 a cold solve capped at 30 iterations takes ~1.5 ms on
-#: the 2-core reference VM: inside the default QP budget (40 % of 5 ms). Beyond, the QP no
-#: longer fits the period (N = 500, M = 50: ~23 ms) and N = 100000 would need 74.5 GiB.
+#: Longest prediction horizon N accepted, samples: beyond it a cold solve no longer fits
+#: the default QP budget (BENCHMARKS.md), and the condensed matrices grow as N x M.
 MAX_PREDICTION_HORIZON = 200
-#: Longest control horizon M accepted, samples (N = 200, M = 20: ~0.34 ms per interior-point
-#: iteration, so a warm solve of a few iterations still fits the period; M = 50: ~5 ms cold).
+#: Longest control horizon M accepted, samples (a warm solve of a few interior-point
+#: iterations still fits the period at N = 200).
 MAX_CONTROL_HORIZON = 20
 
 _SPEC = "maglev_rt.config"  # field-metadata key of a KeySpec (value unchanged by the split)
@@ -279,10 +277,6 @@ class SimConfig:
                            " (the largest gap), V.")
     initial_y_v: float = key(0.0, "Position of the sphere, at rest, at the start, V.")
     max_step_s: float = key(0.0005, "Largest integration step of the simulated plant, s.", gt=0)
-    kernel: str = key("auto", "Who integrates the simulated plant: c (compiled, built by pip"
-                      " install where a C compiler is), python (its reference: the same"
-                      " trajectory to the last bit, slower), or auto (c when it is built, else"
-                      " python, with a warning at start).", choices=("auto", "c", "python"))
     fault: str = key("none", "Rehearse a fault (docs/faults.md): a frozen sensor, NaN readings,"
                      " readings out of range, stale or invalid samples, read or write errors,"
                      " or late samples; \"none\" for a healthy rig.", choices=SIM_FAULTS)
@@ -415,12 +409,6 @@ class ControllerConfig:
     solver: str = key("piqp", "QP solver: piqp (interior point) or daqp (dual active set).",
                       choices=("piqp", "daqp"))
     warm_start: bool = key(True, "Start each solve from the previous sample's active set.")
-    qp_kernel: str = key("auto", "Who runs the warm start's walk: c (the compiled"
-                         " kernel, built by pip install where a C compiler is), numpy (numpy"
-                         " calls: the same answers to rounding, slower), or auto (c when it is"
-                         " built, else numpy, with a warning at start). Unused with"
-                         " warm_start = false.",
-                         choices=("auto", "c", "numpy"))
     qp_max_iter: int = key(30, "Iteration cap of one QP solve (piqp has no time limit; the"
                            " deadline monitor times it).", ge=1)
     u_prev_source: str = key("applied", "What the controller takes as u[k-1]: the voltage"
@@ -472,19 +460,13 @@ class LoopConfig:
                         " s (< period_s).", ge=0)
     sleep_slice_s: float = key(0.0001, "Longest single sleep while the loop waits, s; a longer"
                                " wait is slept in slices of this length (0: one sleep), and"
-                               " so is the rig clock's wait for the sample. Measured"
-                               " (BENCHMARKS.md): on this KVM guest a cycle after an idle"
-                               " period longer than about 0.2 ms runs 2-3x slower and wakes"
-                               " up to 0.2 ms later; slices of 0.1 ms keep it fast for a few"
-                               " % of a core (on a fully loaded machine they gain nothing"
-                               " and cost a few late cycles at 1 kHz).", ge=0)
+                               " so is the rig clock's wait for the sample. On a virtual"
+                               " machine whose idle vCPU wakes slowly, slices keep the cycle"
+                               " after the wait fast for a few % of a core (BENCHMARKS.md).",
+                               ge=0)
     prewarm: bool = key(True, "With wake = \"sleep-spin\": when the sleep ends, run the QP's"
                         " certificate once on the previous data before spinning, so the cycle"
-                        " starts with warm caches. Measured (BENCHMARKS.md, the wait in"
-                        " slices): it no longer costs wake lateness, and its effect on the"
-                        " cycle's compute p99 is within the spread of runs (200 Hz: 108.5"
-                        " against 171.3 us without it in one run, 142.4 against 147.9 in"
-                        " another; 1 kHz: 96.7 against 87.4 and 134.9 against 131.3).")
+                        " starts with warm caches.")
     timer_slack_ns: int = key(1, "Timer slack of the control thread (PR_SET_TIMERSLACK), ns;"
                               " 0 leaves the system default.", ge=0)
     sched_fifo: bool | str = key("auto", "Run the control thread under SCHED_FIFO: \"auto\""
