@@ -300,6 +300,9 @@ class CanRig(RigLink):
     """The rig over a CAN bus (python-can), speaking :class:`CanCodec` frames (shared
     logic: :class:`~hal.rig_link.RigLink`).
 
+    The parameters are the ``[hal.can]`` keys (the session passes the section itself), plus
+    ``now_ns`` and ``bus_kwargs``.
+
     Parameters
     ----------
     interface : python-can interface name (``"socketcan"`` on the rig, ``"virtual"``
@@ -332,13 +335,13 @@ class CanRig(RigLink):
 
     def __init__(
         self,
-        interface: str = "socketcan",
-        channel: str = "can0",
-        bitrate: int | None = 500_000,
+        interface: str,
+        channel: str,
+        bitrate: int | None,
         *,
-        node_id: int = 1,
-        read_timeout_s: float = 0.002,
-        listen_s: float = 0.02,
+        node_id: int,
+        read_timeout_s: float,
+        listen_s: float,
         now_ns: NowNs = time.monotonic_ns,
         rig_watchdog_s: float | None = None,
         **bus_kwargs: Any,

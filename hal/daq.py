@@ -143,10 +143,6 @@ class LinearConversion:
             return self.maxdata
         return int(s)
 
-    def is_rail(self, raw: int) -> bool:
-        """True when ``raw`` is a saturated (or impossible) code: ``<= 0`` or ``>= maxdata``."""
-        return raw <= 0 or raw >= self.maxdata
-
     def __repr__(self) -> str:
         return f"LinearConversion([{self.min_v}, {self.max_v}] V, maxdata={self.maxdata})"
 
@@ -346,7 +342,7 @@ class DaqRig(Device):
         against the subdevice's flags at open; the PCI-1711 has no differential inputs).
     ao_subdevice, ao_channel, ao_range : int
         Coil output: subdevice, channel and range index (PCI-1711: subdevice 1, range
-        0 = 0-5 V, 1 = 0-10 V; the default 1 matches the [0, 10] V clamp).
+        0 = 0-5 V, 1 = 0-10 V).
     ao_offset_v : float
         Added to the control voltage before the clamp (published model: +5 V).
     ao_min_v, ao_max_v : float
@@ -362,17 +358,17 @@ class DaqRig(Device):
     def __init__(
         self,
         *,
-        device: str = "/dev/comedi0",
-        ai_subdevice: int = 0,
-        ai_channel: int = 0,
-        ai_range: int = 0,
-        aref: str = "ground",
-        ao_subdevice: int = 1,
-        ao_channel: int = 0,
-        ao_range: int = 1,
-        ao_offset_v: float = 5.0,
-        ao_min_v: float = 0.0,
-        ao_max_v: float = 10.0,
+        device: str,
+        ai_subdevice: int,
+        ai_channel: int,
+        ai_range: int,
+        aref: str,
+        ao_subdevice: int,
+        ao_channel: int,
+        ao_range: int,
+        ao_offset_v: float,
+        ao_min_v: float,
+        ao_max_v: float,
         now_ns: NowNs = time.monotonic_ns,
         library: str | None = None,
     ) -> None:

@@ -63,13 +63,14 @@ from hal.base import HalOpenError, HalReadError, HalWriteError, NowNs
 from hal.protocol import SAFE_U_V, StreamDecoder, encode_command, encode_config
 from hal.rig_link import RigLink
 
-#: Default baud rate (ignored by USB CDC and ptys). A SAMPLE is 19 bytes every 5 ms.
-DEFAULT_BAUDRATE = 1_000_000
 _READ_CHUNK = 4096
 
 
 class SerialRig(RigLink):
     """The rig over a serial link speaking :mod:`hal.protocol` (shared logic: :class:`RigLink`).
+
+    The parameters are the ``[hal.serial]`` keys (the session passes the section itself), plus
+    ``now_ns`` and ``serial_kwargs``.
 
     Parameters
     ----------
@@ -90,10 +91,10 @@ class SerialRig(RigLink):
     def __init__(
         self,
         port: str,
-        baudrate: int = DEFAULT_BAUDRATE,
+        baudrate: int,
         *,
-        read_timeout_s: float = 0.002,
-        write_timeout_s: float = 0.002,
+        read_timeout_s: float,
+        write_timeout_s: float,
         now_ns: NowNs = time.monotonic_ns,
         rig_watchdog_s: float | None = None,
         **serial_kwargs: Any,

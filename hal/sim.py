@@ -140,6 +140,13 @@ class SimRig(Device):
     noise_block : number of normal deviates drawn per refill of the noise buffer.
     kernel : who integrates the plant (:mod:`hal.sim_plant`): ``"c"`` the compiled plant,
         ``"python"`` its reference, ``"auto"`` C when it is built (same trajectory).
+    fault, fault_after_s, fault_duration_s, fault_value_v, fault_delay_s : a fault
+        scheduled at once (:meth:`inject_fault`; the ``[hal.sim]`` keys of the same names,
+        times in periods): ``"none"`` for none; a duration, value or delay of 0 stands for
+        "until the end", the kind's default value and one period.
+
+    The keywords from ``period_s`` to ``max_step_s`` are required: the session passes the
+    ``[hal.sim]`` section itself (its keys are these names) with the ``[rig]`` limits.
     """
 
     name = "sim"
@@ -149,23 +156,28 @@ class SimRig(Device):
         *,
         params: PlantParams | None = None,
         now_ns: NowNs = time.monotonic_ns,
-        period_s: float = 0.005,
-        actuator: str = "continuous-slew",
-        u_min_v: float = -3.0,
-        u_max_v: float = 5.0,
-        slew_v_per_s: float = 50.0,
-        noise_std_v: float = 0.0,
-        seed: int = 0,
-        k_scale: float = 1.0,
-        sensor_min_v: float = -10.0,
-        sensor_max_v: float = 10.0,
-        floor_y_v: float | None = 2.5,
-        initial_y_v: float = 0.0,
+        period_s: float,
+        actuator: str,
+        u_min_v: float,
+        u_max_v: float,
+        slew_v_per_s: float,
+        noise_std_v: float,
+        seed: int,
+        k_scale: float,
+        sensor_min_v: float,
+        sensor_max_v: float,
+        floor_y_v: float | None,
+        initial_y_v: float,
+        max_step_s: float,
         initial_u_v: float | None = None,
         initial_ydot_v_per_s: float = 0.0,
-        max_step_s: float = 0.0005,
         noise_block: int = 4096,
         kernel: str = "auto",
+        fault: str = "none",
+        fault_after_s: float = 0.0,
+        fault_duration_s: float = 0.0,
+        fault_value_v: float = 0.0,
+        fault_delay_s: float = 0.0,
     ) -> None:
         p = params if params is not None else PlantParams()
         errors = []
@@ -281,6 +293,12 @@ class SimRig(Device):
         self._faults_injected = 0
         self._faulted_reads = 0
         self._faulted_writes = 0
+        if fault != "none":
+            per = self.period_s
+            self.inject_fault(fault, after_reads=round(fault_after_s / per),
+                              count=max(1, round(fault_duration_s / per)) if fault_duration_s
+                              else None, value_v=fault_value_v or None,
+                              delay_s=fault_delay_s or None)
 
     # ------------------------------------------------------------------ life cycle
     def open(self) -> None:

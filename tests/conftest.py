@@ -17,12 +17,15 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import dataclasses
 import importlib.util
+import inspect
 import os
 import shutil
 import sys
 import tracemalloc
 from collections.abc import Callable, Iterator
+from typing import Any
 
 import pytest
 
@@ -180,3 +183,42 @@ def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:
         for rep in skipped:
             reason = rep.longrepr[2] if isinstance(rep.longrepr, tuple) else rep.longrepr
             terminalreporter.write_line(f"{rep.nodeid}: {str(reason).removeprefix('Skipped: ')}")
+
+
+# ------------------------------------------------- components from the schema's defaults
+
+
+def default_device(backend: str, *args: Any, **changes: Any) -> Any:
+    """The ``backend``'s device as the session builds it from the default configuration
+    (:func:`~maglev_rt.runtime.session.device_options`), with ``changes``; ``args`` fill the
+    constructor's first parameters. A rig link keeps the rig's own watchdog
+    (``rig_watchdog_s=None``) unless the test gives one."""
+    from hal.registry import load_backend
+    from maglev_rt.config import Config, with_overrides
+    from maglev_rt.runtime.session import device_options
+
+    cls = load_backend(backend)
+    changes.update(zip(inspect.signature(cls).parameters, args, strict=False))
+    if backend in ("serial", "can"):
+        changes.setdefault("rig_watchdog_s", None)
+    cfg = with_overrides(Config(), {"hal.backend": backend})
+    return cls(**{**device_options(cfg), **changes})
+
+
+def default_mpc_settings(**changes: Any) -> Any:
+    """The controller's settings of the default configuration, with ``changes``."""
+    from maglev_rt.config import Config
+    from maglev_rt.runtime.session import mpc_settings
+
+    cfg = Config()
+    return dataclasses.replace(mpc_settings(cfg, cfg.loop.period_s), **changes)
+
+
+def kalman_options(**changes: Any) -> dict[str, Any]:
+    """:class:`~maglev_rt.control.estimator.KalmanEstimator`'s keywords from the default
+    ``[estimator]``, with ``changes``."""
+    from maglev_rt.config.schema import EstimatorConfig
+
+    options = dataclasses.asdict(EstimatorConfig())
+    del options["kind"]
+    return {**options, **changes}

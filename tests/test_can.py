@@ -30,6 +30,7 @@ from hal.base import (
 )
 from hal.can import CanCodec, CanRig
 from hal.emulator import EmulatorOptions, EmulatorThread
+from tests.conftest import default_device
 
 
 def _cantools() -> Any:
@@ -247,7 +248,7 @@ def test_canrig_with_emulator_streams_applies_and_watchdog(
     emu: tuple[EmulatorThread, str]
 ) -> None:
     e, ch = emu
-    rig = CanRig("virtual", ch, read_timeout_s=0.02)
+    rig = default_device("can", "virtual", ch, read_timeout_s=0.02)
     rig.open()
     try:
         s = Sample()
@@ -290,7 +291,7 @@ def test_canrig_with_emulator_streams_applies_and_watchdog(
 
 def test_canrig_corrupt_frames_counted_never_delivered() -> None:
     ch = fresh_channel()
-    rig = CanRig("virtual", ch)
+    rig = default_device("can", "virtual", ch)
     tx = can.Bus(interface="virtual", channel=ch)
     rig.open()
     try:
@@ -315,7 +316,7 @@ def test_canrig_corrupt_frames_counted_never_delivered() -> None:
 
 def test_canrig_sequence_unwraps() -> None:
     ch = fresh_channel()
-    rig = CanRig("virtual", ch)
+    rig = default_device("can", "virtual", ch)
     tx = can.Bus(interface="virtual", channel=ch)
     rig.open()
     try:
@@ -336,7 +337,7 @@ def test_canrig_sequence_unwraps() -> None:
 
 
 def test_canrig_errors() -> None:
-    rig = CanRig("virtual", fresh_channel())
+    rig = default_device("can", "virtual", fresh_channel())
     with pytest.raises(HalReadError):
         rig.read(Sample())
     with pytest.raises(HalWriteError):
@@ -350,9 +351,9 @@ def test_canrig_errors() -> None:
     with pytest.raises(HalError):
         rig.read(Sample())
     with pytest.raises(HalDependencyError, match="no_such_interface"):
-        CanRig("no_such_interface", "x").open()
+        default_device("can", "no_such_interface", "x").open()
     with pytest.raises(ValueError):
-        CanRig("virtual", "x", node_id=200)
+        default_device("can", "virtual", "x", node_id=200)
 
 
 def _socketcan_available() -> bool:
@@ -367,13 +368,13 @@ def test_socketcan_missing_is_an_open_error() -> None:
     if _socketcan_available():
         pytest.skip("hardware: SocketCAN present; this checks the error path without it")
     with pytest.raises(HalOpenError, match="socketcan/can0"):
-        CanRig("socketcan", "can0").open()
+        default_device("can", "socketcan", "can0").open()
 
 
 @pytest.mark.skipif(not _socketcan_available(), reason="hardware: SocketCAN (AF_CAN) not available here")
 def test_socketcan_vcan0_round_trip() -> None:  # pragma: no cover - rig machines only
     e = EmulatorThread(transport="can", can_interface="socketcan", can_channel="vcan0").start()
-    rig = CanRig("socketcan", "vcan0", read_timeout_s=0.02)
+    rig = default_device("can", "socketcan", "vcan0", read_timeout_s=0.02)
     try:
         rig.open()
         s = Sample()
@@ -385,7 +386,7 @@ def test_socketcan_vcan0_round_trip() -> None:  # pragma: no cover - rig machine
 
 
 def test_canrig_bus_failure_becomes_hal_errors() -> None:
-    rig = CanRig("virtual", fresh_channel())
+    rig = default_device("can", "virtual", fresh_channel())
     rig.open()
     try:
         assert rig._bus is not None
@@ -405,13 +406,13 @@ def test_second_daemon_on_the_same_can_node_is_refused(tmp_path: Path,
     monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
     ch = fresh_channel()
     spy = can.Bus(interface="virtual", channel=ch)
-    a = CanRig("virtual", ch, listen_s=0.0)
+    a = default_device("can", "virtual", ch, listen_s=0.0)
     a.open()
     try:
-        b = CanRig("virtual", ch, listen_s=0.0)
+        b = default_device("can", "virtual", ch, listen_s=0.0)
         with pytest.raises(HalOpenError, match="in use by another process"):
             b.open()
-        other = CanRig("virtual", ch, node_id=2, listen_s=0.0)
+        other = default_device("can", "virtual", ch, node_id=2, listen_s=0.0)
         other.open()
         other.close()
         assert spy.recv(0.05) is not None  # the other node's closing disarm
@@ -444,7 +445,7 @@ def test_another_hosts_commands_on_the_node_refuse_the_start() -> None:
     t = threading.Thread(target=command, daemon=True)
     t.start()
     try:
-        rig = CanRig("virtual", ch, listen_s=0.05)
+        rig = default_device("can", "virtual", ch, listen_s=0.05)
         with pytest.raises(HalOpenError, match="another host is commanding node 1"):
             rig.open()
         assert not rig._lock.held
@@ -452,6 +453,6 @@ def test_another_hosts_commands_on_the_node_refuse_the_start() -> None:
         stop.set()
         t.join(1.0)
         other.shutdown()
-    quiet = CanRig("virtual", ch, listen_s=0.05)  # once it stopped, the node is free
+    quiet = default_device("can", "virtual", ch, listen_s=0.05)  # once it stopped, the node is free
     quiet.open()
     quiet.close()

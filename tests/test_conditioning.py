@@ -24,6 +24,7 @@ from maglev_rt.control.mpc import (
     conditioned_prediction,
 )
 from maglev_rt.control.qp import SOLVED, WarmStartSolver, make_solver
+from tests.conftest import default_mpc_settings
 
 MODEL = pl.prediction_model(pl.PlantParams(), 0.0, 0.005, "paper")
 
@@ -50,7 +51,7 @@ def test_nothing_to_condition_without_an_unstable_mode() -> None:
 
 
 def _settings(n_pred: int, n_ctrl: int, prediction: str, eta: float = 0.0) -> MpcSettings:
-    return MpcSettings(prediction_horizon=n_pred, control_horizon=n_ctrl, eta=eta,
+    return default_mpc_settings(prediction_horizon=n_pred, control_horizon=n_ctrl, eta=eta,
                        du_max_v=0.25, u_min_v=-3.0, u_max_v=5.0, y_min_v=-0.9, y_max_v=0.9,
                        prediction=prediction)
 
@@ -87,7 +88,7 @@ def test_same_optimum_as_the_plain_formulation_at_n20(eta: float) -> None:
     plain = MpcController(MODEL, _settings(20, 4, "plain", eta), make_solver("piqp"))
     cond = MpcController(MODEL, _settings(20, 4, "conditioned", eta), make_solver("piqp"))
     assert cond.conditioned is not None and plain.conditioned is None
-    assert cond.cond_h < plain.cond_h
+    assert np.linalg.cond(cond.k_unc) < np.linalg.cond(plain.k_unc)  # cond(H^-1) = cond(H)
     active = 0
     for y, yd, u, r in _closed_loop_states(360, 1):
         assert plain.step(y, yd, u, r) == SOLVED and cond.step(y, yd, u, r) == SOLVED
@@ -238,7 +239,7 @@ def test_exact_at_n200(n_ctrl: int) -> None:
     the plain problem (whose double-precision Hessian has cond ~1e16-1e19), warm start and
     continuation included."""
     ctrl = MpcController(MODEL, _settings(200, n_ctrl, "conditioned"), make_solver("piqp"))
-    assert ctrl.cond_h < 1e6
+    assert np.linalg.cond(ctrl.k_unc) < 1e6  # cond(H^-1) = cond(H)
     worst = [0.0]
     active = [0]
 
@@ -261,7 +262,7 @@ def test_same_optimum_for_every_constraint_setting(output: str, du_max: float | 
     """Rate row or none, input rows or none, soft/hard/no output rows, M = 1 (the only
     variable is the unstable amplitude) and M = 4."""
     def settings(prediction: str) -> MpcSettings:
-        return MpcSettings(prediction_horizon=20, control_horizon=n_ctrl, du_max_v=du_max,
+        return default_mpc_settings(prediction_horizon=20, control_horizon=n_ctrl, du_max_v=du_max,
                            u_min_v=-3.0 if u_lim else None, u_max_v=5.0 if u_lim else None,
                            y_min_v=-0.9, y_max_v=0.9, output_constraint=output,
                            prediction=prediction)

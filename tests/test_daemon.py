@@ -11,6 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from maglev_rt.config import Config, with_overrides
+from maglev_rt.config.schema import RigConfig
 from maglev_rt.control.qp import INFEASIBLE, PATH_FALLBACK, SOLVED, PiqpSolver, QpData, QpSolver
 from maglev_rt.runtime.actuator import ActuatorLimiter
 from maglev_rt.runtime.session import EXIT_FAULT, EXIT_OK, Session, build_session, summarise
@@ -64,7 +65,7 @@ def test_same_run_twice_gives_identical_trajectories() -> None:
                           st.floats(-10, 10)), min_size=1, max_size=200),
        st.floats(-3, 5))
 def test_limiter_never_violates_saturation_or_slew(requests: list[float], u0: float) -> None:
-    lim = ActuatorLimiter(-3.0, 5.0, 50.0, 0.005, u0)
+    lim = ActuatorLimiter(RigConfig(), 0.005, u0)
     prev = lim.u_v
     for req in requests:
         u = lim.limit(req)

@@ -39,6 +39,7 @@ from hal.base import (
     Sample,
 )
 from hal.daq import ComediRange, DaqRig, LinearConversion, OutputMap
+from tests.conftest import default_device
 
 MAXDATA_12BIT = 4095
 NO_CARD_REASON = "hardware: no /dev/comedi0 (needs the PCI-1711 card and the adv_pci1710 driver)"
@@ -110,14 +111,6 @@ def test_round_trip_volts_within_half_a_count(lo_v: float, hi_v: float) -> None:
     for i in range(n):
         v = lo_v + (hi_v - lo_v) * i / (n - 1)
         assert abs(conv.to_volts(conv.to_raw(v)) - v) <= conv.v_per_count / 2 + 1e-12
-
-
-def test_rails_are_flagged(bip10: LinearConversion) -> None:
-    assert bip10.is_rail(0)
-    assert bip10.is_rail(MAXDATA_12BIT)
-    assert bip10.is_rail(MAXDATA_12BIT + 1)  # impossible code: also not trusted
-    assert not bip10.is_rail(1)
-    assert not bip10.is_rail(MAXDATA_12BIT - 1)
 
 
 @pytest.mark.parametrize(
@@ -201,10 +194,12 @@ def test_matches_libcomedi_every_code(
     for i in range(n):
         v = lo_v - 1.0 + (hi_v - lo_v + 2.0) * i / (n - 1)  # spans past both rails
         assert conv.to_raw(v) == from_phys(v, ctypes.byref(rng), MAXDATA_12BIT), v
-    # comedilib's own out-of-range rule (COMEDI_OOR_NAN) marks exactly our rail codes.
+    # comedilib's own out-of-range rule (COMEDI_OOR_NAN) marks exactly the rail codes
+    # DaqRig.read flags (raw <= 0 or raw >= maxdata).
     oor(1)
     for raw in (0, 1, 2047, MAXDATA_12BIT - 1, MAXDATA_12BIT):
-        assert math.isnan(to_phys(raw, ctypes.byref(rng), MAXDATA_12BIT)) == conv.is_rail(raw)
+        rail = raw <= 0 or raw >= MAXDATA_12BIT
+        assert math.isnan(to_phys(raw, ctypes.byref(rng), MAXDATA_12BIT)) == rail
 
 
 # =========================================================================== fake card
@@ -327,12 +322,12 @@ class Clock:
 
 def test_is_a_device() -> None:
     assert DaqRig.name == "daq"
-    assert isinstance(DaqRig(), Device)
+    assert isinstance(default_device("daq"), Device)
 
 
 def test_read_converts_and_flags_rails(fake: FakeComedi) -> None:
     clock = Clock()
-    rig = DaqRig(now_ns=clock)
+    rig = default_device("daq", now_ns=clock)
     rig.open()
     assert (rig.driver_name, rig.board_name) == ("adv_pci1710", "pci1711")
     fake.raws = [2048, 0, 4095, 3071]
@@ -362,7 +357,7 @@ def test_read_uses_configured_range_and_aref(fake: FakeComedi) -> None:
         return orig(dev, sub, chan, rng, aref, ref)
 
     fake.data_read = spy  # type: ignore[method-assign]
-    rig = DaqRig(ai_channel=3, ai_range=1, aref="common")
+    rig = default_device("daq", ai_channel=3, ai_range=1, aref="common")
     rig.open()
     fake.raws = [4094]
     s = Sample()
@@ -373,7 +368,7 @@ def test_read_uses_configured_range_and_aref(fake: FakeComedi) -> None:
 
 
 def test_read_failure_raises_with_comedi_error(fake: FakeComedi) -> None:
-    rig = DaqRig()
+    rig = default_device("daq")
     rig.open()
     fake.fail_read = True
     s = Sample()
@@ -386,7 +381,7 @@ def test_read_failure_raises_with_comedi_error(fake: FakeComedi) -> None:
 
 
 def test_write_offset_clamp_and_counts(fake: FakeComedi) -> None:
-    rig = DaqRig()
+    rig = default_device("daq")
     rig.open()
     for u_v in (0.0, -3.0, 5.0, 7.0, -8.0):
         rig.write(u_v)
@@ -403,7 +398,7 @@ def test_write_offset_clamp_and_counts(fake: FakeComedi) -> None:
 
 
 def test_write_nan_refused_and_nothing_written(fake: FakeComedi) -> None:
-    rig = DaqRig()
+    rig = default_device("daq")
     rig.open()
     with pytest.raises(HalWriteError, match="nan"):
         rig.write(math.nan)
@@ -412,7 +407,7 @@ def test_write_nan_refused_and_nothing_written(fake: FakeComedi) -> None:
 
 
 def test_write_failure_raises_with_comedi_error(fake: FakeComedi) -> None:
-    rig = DaqRig()
+    rig = default_device("daq")
     rig.open()
     fake.fail_write = True
     with pytest.raises(HalWriteError, match=os.strerror(errno.EIO)) as exc_info:
@@ -421,7 +416,7 @@ def test_write_failure_raises_with_comedi_error(fake: FakeComedi) -> None:
 
 
 def test_not_open(fake: FakeComedi) -> None:
-    rig = DaqRig()
+    rig = default_device("daq")
     with pytest.raises(HalReadError, match="not open"):
         rig.read(Sample())
     with pytest.raises(HalWriteError, match="not open"):
@@ -429,7 +424,7 @@ def test_not_open(fake: FakeComedi) -> None:
 
 
 def test_close_is_idempotent(fake: FakeComedi) -> None:
-    rig = DaqRig()
+    rig = default_device("daq")
     rig.close()
     rig.open()
     rig.open()  # already open: no second handle
@@ -442,7 +437,7 @@ def test_close_is_idempotent(fake: FakeComedi) -> None:
 
 def test_context_manager(fake: FakeComedi) -> None:
     fake.raws = [100]
-    with DaqRig() as rig:
+    with default_device("daq") as rig:
         s = Sample()
         rig.read(s)
         assert s.status == STATUS_OK
@@ -466,7 +461,7 @@ def test_context_manager(fake: FakeComedi) -> None:
 def test_open_rejects_config_that_does_not_fit_the_card(
     fake: FakeComedi, kwargs: dict[str, Any], match: str
 ) -> None:
-    rig = DaqRig(**kwargs)
+    rig = default_device("daq", **kwargs)
     with pytest.raises(HalOpenError, match=match):
         rig.open()
     assert fake.closed == 1  # the handle opened for the checks is released
@@ -475,7 +470,7 @@ def test_open_rejects_config_that_does_not_fit_the_card(
 
 
 def test_0_to_5_v_output_range_with_fitting_limits(fake: FakeComedi) -> None:
-    rig = DaqRig(ao_range=0, ao_offset_v=2.0, ao_min_v=0.0, ao_max_v=5.0)
+    rig = default_device("daq", ao_range=0, ao_offset_v=2.0, ao_min_v=0.0, ao_max_v=5.0)
     rig.open()
     rig.write(0.5)
     assert fake.writes[-1][2:] == (0, 0, 2048)
@@ -488,14 +483,14 @@ def test_0_to_5_v_output_range_with_fitting_limits(fake: FakeComedi) -> None:
 )
 def test_constructor_rejects_bad_values(kwargs: dict[str, Any]) -> None:
     with pytest.raises(ValueError):
-        DaqRig(**kwargs)
+        default_device("daq", **kwargs)
 
 
 # =========================================================================== real libcomedi
 
 
 def test_missing_library_names_the_debian_package() -> None:
-    rig = DaqRig(library="libcomedi-does-not-exist.so.0")
+    rig = default_device("daq", library="libcomedi-does-not-exist.so.0")
     with pytest.raises(HalDependencyError, match="libcomedi0") as exc_info:
         rig.open()
     assert isinstance(exc_info.value, ImportError)
@@ -508,7 +503,7 @@ def test_missing_library_default_search(monkeypatch: pytest.MonkeyPatch) -> None
     monkeypatch.setattr(daq, "FALLBACK_SONAME", "libcomedi-bogus.so.0")
     pattern = r"libcomedi-bogus\.so\.0.*apt-get install libcomedi0"
     with pytest.raises(HalDependencyError, match=pattern):
-        DaqRig().open()
+        default_device("daq").open()
 
 
 def test_library_without_comedi_symbols() -> None:
@@ -516,13 +511,13 @@ def test_library_without_comedi_symbols() -> None:
     if libc is None:
         pytest.skip("no libc found by ctypes.util.find_library")
     with pytest.raises(HalDependencyError, match=r"does not look like comedilib.*libcomedi0"):
-        DaqRig(library=libc).open()
+        default_device("daq", library=libc).open()
 
 
 @needs_libcomedi
 @pytest.mark.skipif(os.path.exists("/dev/comedi0"), reason="hardware: a /dev/comedi0 is present here (this checks the path without a card)")
 def test_open_without_card_names_device_and_driver() -> None:
-    rig = DaqRig()
+    rig = default_device("daq")
     with pytest.raises(HalOpenError) as exc_info:
         rig.open()
     msg = str(exc_info.value)
@@ -541,12 +536,12 @@ def test_open_without_card_names_device_and_driver() -> None:
 def test_open_missing_node_names_that_node(tmp_path: Any) -> None:
     node = str(tmp_path / "comedi7")
     with pytest.raises(HalOpenError, match=re.escape(f"{node}: {os.strerror(errno.ENOENT)}")):
-        DaqRig(device=node).open()
+        default_device("daq", device=node).open()
 
 
 @needs_libcomedi
 def test_open_non_comedi_node() -> None:
-    rig = DaqRig(device="/dev/null")
+    rig = default_device("daq", device="/dev/null")
     with pytest.raises(HalOpenError) as exc_info:
         rig.open()
     msg = str(exc_info.value)
@@ -563,7 +558,7 @@ def test_open_non_comedi_node() -> None:
 @needs_libcomedi
 @pytest.mark.skipif(not os.path.exists("/dev/comedi0"), reason=NO_CARD_REASON)
 def test_real_card_read_write() -> None:  # pragma: no cover - needs the rig
-    with DaqRig() as rig:
+    with default_device("daq") as rig:
         assert isinstance(rig, DaqRig)
         assert rig.ai_conversion is not None
         s = Sample()
@@ -589,9 +584,9 @@ def test_second_daemon_on_the_same_daq_card_is_refused(monkeypatch: pytest.Monke
     second.node_path = first.node_path
     fakes = iter([first, second, second])
     monkeypatch.setattr(daq, "_bind_comedi", lambda library: next(fakes))
-    a = DaqRig()
+    a = default_device("daq")
     a.open()
-    b = DaqRig()
+    b = default_device("daq")
     with pytest.raises(HalOpenError, match="in use by another process"):
         b.open()
     assert second.writes == [] and second.closed == 1  # opened, refused, closed

@@ -29,6 +29,7 @@ from hal.emulator import (
 )
 from hal.serial import SerialRig
 from maglev_rt.control.plant import PlantParams, equilibrium_u_v
+from tests.conftest import default_device
 
 REPO = Path(__file__).resolve().parents[1]
 MS = 1_000_000
@@ -181,7 +182,7 @@ def collect(rig: SerialRig, duration_s: float, u_v: float | None = None) -> list
 def test_thread_corrupt_and_drop_are_counted_and_never_delivered() -> None:
     opts = EmulatorOptions(corrupt_rate=0.2, drop_rate=0.2, seed=3)
     with EmulatorThread(opts) as e:
-        rig = SerialRig(e.path, read_timeout_s=0.01)
+        rig = default_device("serial", e.path, read_timeout_s=0.01)
         rig.open()
         try:
             got = collect(rig, 0.6, u_v=-3.0)
@@ -200,7 +201,7 @@ def test_thread_corrupt_and_drop_are_counted_and_never_delivered() -> None:
 def test_thread_stall_goes_stale_and_watchdog_trips() -> None:
     opts = EmulatorOptions(stall_after_s=0.3, watchdog_s=0.05)
     with EmulatorThread(opts) as e:
-        rig = SerialRig(e.path, read_timeout_s=0.01)
+        rig = default_device("serial", e.path, read_timeout_s=0.01)
         rig.open()
         try:
             assert collect(rig, 0.2, u_v=1.0)
@@ -215,7 +216,7 @@ def test_thread_stall_goes_stale_and_watchdog_trips() -> None:
 
 def test_thread_die_closes_the_pty() -> None:
     e = EmulatorThread(EmulatorOptions(die_after_s=0.2)).start()
-    rig = SerialRig(e.path)
+    rig = default_device("serial", e.path)
     rig.open()
     try:
         with pytest.raises(HalReadError):
@@ -260,7 +261,7 @@ def emulator_process(*args: str) -> Iterator[tuple[subprocess.Popen[str], str]]:
 def test_process_streams_watchdog_and_sigterm() -> None:
     with emulator_process("--watchdog-s", "0.1", "--seed", "1", "--print", "pty") as (p, line):
         assert line.startswith("PTY /dev/")
-        rig = SerialRig(line.split()[1], read_timeout_s=0.01)
+        rig = default_device("serial", line.split()[1], read_timeout_s=0.01)
         rig.open()
         try:
             s = Sample()
@@ -293,7 +294,7 @@ def test_process_streams_watchdog_and_sigterm() -> None:
 def test_process_corruption_counted_by_host_decoder() -> None:
     with emulator_process("--corrupt-rate", "0.3", "--drop-rate", "0.1") as (p, line):
         assert line.startswith("serial:///dev/"), "the default first line is a --device URL"
-        rig = SerialRig(line.removeprefix("serial://"), read_timeout_s=0.01)
+        rig = default_device("serial", line.removeprefix("serial://"), read_timeout_s=0.01)
         rig.open()
         try:
             got = collect(rig, 0.5)
@@ -309,7 +310,7 @@ def test_process_corruption_counted_by_host_decoder() -> None:
 
 def test_process_die_after_host_sees_error_or_stale() -> None:
     with emulator_process("--die-after-s", "0.4") as (p, line):
-        rig = SerialRig(line.removeprefix("serial://"), read_timeout_s=0.01)
+        rig = default_device("serial", line.removeprefix("serial://"), read_timeout_s=0.01)
         rig.open()
         try:
             assert collect(rig, 0.2)
@@ -331,7 +332,7 @@ def test_process_die_after_host_sees_error_or_stale() -> None:
 
 def test_process_stall_then_sigterm() -> None:
     with emulator_process("--stall-after-s", "0.2") as (p, line):
-        rig = SerialRig(line.removeprefix("serial://"), read_timeout_s=0.01)
+        rig = default_device("serial", line.removeprefix("serial://"), read_timeout_s=0.01)
         rig.open()
         try:
             time.sleep(0.35)

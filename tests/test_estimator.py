@@ -17,6 +17,7 @@ from maglev_rt.control.estimator import (
     solve_riccati_iteration,
 )
 from maglev_rt.control.plant import LinearModel, PlantParams, prediction_model
+from tests.conftest import kalman_options
 
 PERIOD_S = 0.005
 
@@ -92,7 +93,8 @@ def test_derivative_exact_on_ramp() -> None:
 
 
 def test_x_hat_is_preallocated_and_reused(model: LinearModel) -> None:
-    for est in (DerivativeEstimator(PERIOD_S), KalmanEstimator(model, disturbance=True)):
+    for est in (DerivativeEstimator(PERIOD_S),
+                KalmanEstimator(model, **kalman_options(disturbance=True))):
         buf = est.x_hat
         assert buf.shape == (3,) and buf.dtype == np.float64
         est.reset(0.0, model.u_bar_v)
@@ -118,7 +120,7 @@ def test_gain_matches_scipy_dare(model: LinearModel) -> None:
 
 def test_riccati_nonconvergence_is_a_clear_error(model: LinearModel) -> None:
     with pytest.raises(RiccatiConvergenceError, match="did not converge in 3"):
-        KalmanEstimator(model, max_iter=3)
+        KalmanEstimator(model, **kalman_options(max_iter=3))
     # an undetectable unstable mode: the measurement sees nothing, the iterate grows
     f = np.array([[1.5, 0.0], [0.0, 0.5]])
     with pytest.raises(RiccatiConvergenceError):
@@ -126,7 +128,7 @@ def test_riccati_nonconvergence_is_a_clear_error(model: LinearModel) -> None:
 
 
 def test_update_order_predict_then_correct(model: LinearModel) -> None:
-    est = KalmanEstimator(model, disturbance=True)
+    est = KalmanEstimator(model, **kalman_options(disturbance=True))
     est.reset(0.05, model.u_bar_v + 0.1)
     z = np.array([0.05, 0.0, 0.0])
     y, u = 0.07, model.u_bar_v + 0.2
@@ -140,7 +142,8 @@ def test_kalman_beats_derivative_on_noisy_linear_data(model: LinearModel) -> Non
     ys, xs, us = _simulate(
         model, 3000, meas_std_v=0.01, accel_std_v_per_s2=20.0, d_true_v=0.0, seed=1
     )
-    kal = _run(KalmanEstimator(model, measurement_std_v=0.01, process_std_v_per_s2=20.0), ys, us)
+    kal = _run(KalmanEstimator(model, **kalman_options(measurement_std_v=0.01,
+                                                       process_std_v_per_s2=20.0)), ys, us)
     der = _run(DerivativeEstimator(PERIOD_S), ys, us)
     skip = 100
     err_k = np.sqrt(np.mean((kal[skip:, 1] - xs[skip:, 1]) ** 2))
@@ -172,7 +175,7 @@ def test_disturbance_sign_convention(model: LinearModel) -> None:
     """Noise-free: a plant driven with u + d is explained by x_hat[2] = d exactly."""
     ys, xs, us = _simulate(model, 1500, meas_std_v=0.0, accel_std_v_per_s2=0.0,
                            d_true_v=0.25, seed=3)
-    est = KalmanEstimator(model, disturbance=True, disturbance_std_v=0.005)
+    est = KalmanEstimator(model, **kalman_options(disturbance=True, disturbance_std_v=0.005))
     out = _run(est, ys, us)
     assert out[-1, 2] == pytest.approx(0.25, abs=1e-6)
     assert out[-1, 1] == pytest.approx(xs[-1, 1], abs=1e-5)
@@ -184,7 +187,7 @@ def test_update_allocates_nothing(model: LinearModel, kind: str) -> None:
     if kind == "derivative":
         est = DerivativeEstimator(PERIOD_S)
     else:
-        est = KalmanEstimator(model, disturbance=(kind == "kalman_d"))
+        est = KalmanEstimator(model, **kalman_options(disturbance=(kind == "kalman_d")))
     rng = np.random.default_rng(0)
     ys = (0.01 * rng.standard_normal(2500)).tolist()
     u = model.u_bar_v
@@ -205,28 +208,28 @@ def test_update_allocates_nothing(model: LinearModel, kind: str) -> None:
 def test_make_estimator(model: LinearModel) -> None:
     d = make_estimator("derivative", model)
     assert isinstance(d, DerivativeEstimator) and d.period_s == PERIOD_S
-    k = make_estimator("kalman", model, disturbance=True, measurement_std_v=0.02)
+    k = make_estimator("kalman", model, **kalman_options(disturbance=True, measurement_std_v=0.02))
     assert isinstance(k, KalmanEstimator) and k.n_states == 3
     with pytest.raises(ValueError, match=r"'kalmann'.*expected one of"):
         make_estimator("kalmann", model)
-    with pytest.raises(ValueError, match="takes no options"):
-        make_estimator("derivative", model, disturbance=True)
+    assert isinstance(make_estimator("derivative", model, **kalman_options()),
+                      DerivativeEstimator)  # the section's Kalman keys are unused
     with pytest.raises(TypeError):
-        make_estimator("kalman", model, bogus=1)
+        make_estimator("kalman", model, **kalman_options(bogus=1))
 
 
 def test_bad_arguments(model: LinearModel) -> None:
     with pytest.raises(ValueError, match="period_s"):
         DerivativeEstimator(0.0)
     with pytest.raises(ValueError, match="measurement_std_v"):
-        KalmanEstimator(model, measurement_std_v=0.0)
+        KalmanEstimator(model, **kalman_options(measurement_std_v=0.0))
     with pytest.raises(ValueError, match="disturbance_std_v"):
-        KalmanEstimator(model, disturbance=True, disturbance_std_v=0.0)
+        KalmanEstimator(model, **kalman_options(disturbance=True, disturbance_std_v=0.0))
 
 
 def test_reset_and_derived_model() -> None:
     m = prediction_model(PlantParams(), 0.5, 0.002, "derived")
-    est = KalmanEstimator(m, disturbance=True)
+    est = KalmanEstimator(m, **kalman_options(disturbance=True))
     est.reset(0.5, m.u_bar_v)
     assert est.x_hat.tolist() == [0.5, 0.0, 0.0]
     for _ in range(100):
@@ -238,7 +241,7 @@ def test_reset_and_derived_model() -> None:
 def test_kalman_predict_is_the_model_step_without_a_measurement(
     model: LinearModel, disturbance: bool
 ) -> None:
-    k = KalmanEstimator(model, disturbance=disturbance)
+    k = KalmanEstimator(model, **kalman_options(disturbance=disturbance))
     k.reset(0.05, model.u_bar_v)
     k.update(0.06, model.u_bar_v + 0.1)
     n = k.f.shape[0]

@@ -14,7 +14,7 @@ import pytest
 
 from maglev_rt.config import Config, with_overrides
 from maglev_rt.control.plant import prediction_model
-from maglev_rt.runtime.plausibility import PlausibilityLimits, PlausibilityMonitor
+from maglev_rt.runtime.plausibility import PlausibilityMonitor
 from maglev_rt.runtime.session import (
     EXIT_DEVICE,
     EXIT_FAULT,
@@ -117,7 +117,7 @@ def test_implausible_reading_faults_with_its_reason() -> None:
              "pick-up": (lambda k: 0.2 * np.sin(2 * np.pi * 20 * k * 0.005), True),
              "jump": (lambda k: 0.5 * (k >= 100), True)}
     for name, (signal, expect) in cases.items():
-        mon = PlausibilityMonitor(model, PlausibilityLimits())
+        mon = PlausibilityMonitor(model, cfg.safety, cfg.estimator)
         mon.reset(0.0, model.u_bar_v)
         reasons = [mon.check(0.01 * float(rng.standard_normal()) + float(signal(k)),
                              model.u_bar_v) for k in range(400)]

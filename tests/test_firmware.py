@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 
 from hal.base import Sample
-from hal.serial import SerialRig
+from tests.conftest import default_device
 from tests.test_hil import (
     run_daemon,
     serial_config,
@@ -176,7 +176,7 @@ def test_sigkilled_daemon_leaves_the_c_firmware_coil_safe_within_the_watchdog(
         line, t_kill, t_trip = sigkill_daemon_until_the_trip(fw, port, tmp_path, "the firmware")
         # what the rig itself says, read over the pty by another host: latched, coil safe
         time.sleep(0.2)  # the slew from the last command to -3 V takes at most 0.16 s
-        rig = SerialRig(port, read_timeout_s=0.01)
+        rig = default_device("serial", port, read_timeout_s=0.01)
         rig.open()
         try:
             s = Sample()

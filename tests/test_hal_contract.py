@@ -28,30 +28,25 @@ from hal.base import (
 )
 from hal.emulator import EmulatorOptions, EmulatorThread
 from hal.registry import load_backend
+from tests.conftest import default_device
 
 _n = itertools.count()
 
 
 def _sim() -> tuple[Device, Callable[[], None]]:
-    from hal.sim import SimRig
-
-    return SimRig(), lambda: None
+    return default_device("sim"), lambda: None
 
 
 def _serial() -> tuple[Device, Callable[[], None]]:
-    from hal.serial import SerialRig
-
     e = EmulatorThread(EmulatorOptions(watchdog_s=0.2)).start()
-    return SerialRig(e.path, read_timeout_s=0.02), e.stop
+    return default_device("serial", e.path, read_timeout_s=0.02), e.stop
 
 
 def _can() -> tuple[Device, Callable[[], None]]:
-    from hal.can import CanRig
-
     ch = f"contract-{next(_n)}-{random.getrandbits(32):x}"
     e = EmulatorThread(EmulatorOptions(watchdog_s=0.2), transport="can",
                        can_interface="virtual", can_channel=ch).start()
-    return CanRig("virtual", ch, read_timeout_s=0.02), e.stop
+    return default_device("can", "virtual", ch, read_timeout_s=0.02), e.stop
 
 
 def _daq() -> tuple[Device, Callable[[], None]]:

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from maglev_rt.control import plant as pl
-from maglev_rt.control.mpc import MpcController, MpcSettings, augmented_model
+from maglev_rt.control.mpc import MpcController, augmented_model
 from maglev_rt.control.qp import SOLVED, make_solver
+from tests.conftest import default_mpc_settings
 
 P = pl.PlantParams()
 MODEL = pl.prediction_model(P, 0.0, 0.005, "paper")
@@ -29,7 +30,7 @@ def simulate_augmented(eta: float, xi0: np.ndarray, du: np.ndarray, r_dev: float
 @pytest.mark.parametrize("eta", [0.0, 0.1])
 @pytest.mark.parametrize(("n_pred", "n_ctrl"), [(20, 4), (6, 5), (10, 1)])
 def test_condensed_predictions_equal_step_by_step(eta: float, n_pred: int, n_ctrl: int) -> None:
-    s = MpcSettings(prediction_horizon=n_pred, control_horizon=n_ctrl, eta=eta)
+    s = default_mpc_settings(prediction_horizon=n_pred, control_horizon=n_ctrl, eta=eta)
     c = MpcController(MODEL, s, None)
     rng = np.random.default_rng(1)
     for _ in range(5):
@@ -45,7 +46,7 @@ def test_condensed_predictions_equal_step_by_step(eta: float, n_pred: int, n_ctr
 
 
 def test_p_matrix_structure_matches_eq11() -> None:
-    c = MpcController(MODEL, MpcSettings(prediction_horizon=20, control_horizon=4), None)
+    c = MpcController(MODEL, default_mpc_settings(prediction_horizon=20, control_horizon=4), None)
     a, b, cc, _ = augmented_model(MODEL, 0.0)
     p = c.p_a
     assert p.shape == (20, 4)
@@ -55,7 +56,7 @@ def test_p_matrix_structure_matches_eq11() -> None:
 
 
 def test_closed_form_equals_qp_when_nothing_is_active() -> None:
-    s = MpcSettings()
+    s = default_mpc_settings()
     qp = MpcController(MODEL, s, make_solver("piqp"))
     cf = MpcController(MODEL, s, None)
     for r in (0.0, 0.01, -0.02):
@@ -70,7 +71,7 @@ def test_closed_form_equals_qp_when_nothing_is_active() -> None:
 
 
 def test_constraints_bind_and_soft_slack_is_reported() -> None:
-    s = MpcSettings(y_min_v=-0.5, y_max_v=0.5, output_constraint="soft")
+    s = default_mpc_settings(y_min_v=-0.5, y_max_v=0.5, output_constraint="soft")
     c = MpcController(MODEL, s, make_solver("piqp"))
     # far from the reference: the rate limit binds
     assert c.step(0.0, 0.0, MODEL.u_bar_v, 0.45) == SOLVED
@@ -78,14 +79,14 @@ def test_constraints_bind_and_soft_slack_is_reported() -> None:
     # already falling fast past the output limit: hard would be infeasible, soft reports slack
     assert c.step(0.6, 30.0, MODEL.u_bar_v, 0.45) == SOLVED
     assert c.slack_v > 1e-3
-    hard = MpcController(MODEL, MpcSettings(y_min_v=-0.5, y_max_v=0.5, output_constraint="hard"),
+    hard = MpcController(MODEL, default_mpc_settings(y_min_v=-0.5, y_max_v=0.5, output_constraint="hard"),
                          make_solver("piqp"))
     assert hard.step(0.6, 30.0, MODEL.u_bar_v, 0.45) != SOLVED  # a status, not an exception
     assert hard.du_v == 0.0
 
 
 def test_fallback_shifts_the_last_plan_then_holds() -> None:
-    c = MpcController(MODEL, MpcSettings(), make_solver("piqp"))
+    c = MpcController(MODEL, default_mpc_settings(), make_solver("piqp"))
     c.step(0.0, 0.0, MODEL.u_bar_v, 0.3)
     c.commit()
     plan = c.plan_v.copy()
@@ -102,7 +103,7 @@ def test_fallback_shifts_the_last_plan_then_holds() -> None:
 
 def test_a_step_that_is_not_committed_leaves_the_previous_plan() -> None:
     """A late solve: its answer is not applied, so the fallback shifts the *previous* plan."""
-    c = MpcController(MODEL, MpcSettings(), make_solver("piqp"))
+    c = MpcController(MODEL, default_mpc_settings(), make_solver("piqp"))
     c.step(0.0, 0.0, MODEL.u_bar_v, 0.3)
     c.commit()
     old = c.plan_v.copy()
@@ -114,19 +115,19 @@ def test_a_step_that_is_not_committed_leaves_the_previous_plan() -> None:
 
 
 def test_hold_integral_makes_the_first_move_zero() -> None:
-    c = MpcController(MODEL, MpcSettings(eta=0.1), make_solver("piqp"))
+    c = MpcController(MODEL, default_mpc_settings(eta=0.1), make_solver("piqp"))
     u_held = MODEL.u_bar_v + 0.3  # what another law (the capture) found to hold the sphere
     c.hold_integral(0.05, 0.0, u_held, 0.05)
     assert c.z != 0.0
     assert c.step(0.05, 0.0, u_held, 0.05) == SOLVED and abs(c.du_v) < 1e-6
-    plain = MpcController(MODEL, MpcSettings(eta=0.0), None)
+    plain = MpcController(MODEL, default_mpc_settings(eta=0.0), None)
     plain.hold_integral(0.05, 0.0, u_held, 0.05)
     assert plain.z == 0.0  # nothing to set without integral action
 
 
 def test_take_over_continues_the_integral_state_and_the_plan() -> None:
-    main = MpcController(MODEL, MpcSettings(eta=0.1), make_solver("piqp"))
-    backup = MpcController(MODEL, MpcSettings(eta=0.1), None)
+    main = MpcController(MODEL, default_mpc_settings(eta=0.1), make_solver("piqp"))
+    backup = MpcController(MODEL, default_mpc_settings(eta=0.1), None)
     main.z = 0.7
     main.step(0.0, 0.0, MODEL.u_bar_v, 0.1)
     main.commit()
@@ -138,7 +139,7 @@ def test_take_over_continues_the_integral_state_and_the_plan() -> None:
 
 
 def test_integral_state_follows_eq14() -> None:
-    c = MpcController(MODEL, MpcSettings(eta=0.1), make_solver("piqp"))
+    c = MpcController(MODEL, default_mpc_settings(eta=0.1), make_solver("piqp"))
     c.step(0.1, 0.0, MODEL.u_bar_v, 0.2)
     assert c.z == 0.0  # only integrate() moves it (the caller's anti-windup rule)
     c.integrate()
@@ -155,7 +156,7 @@ def test_integral_state_follows_eq14() -> None:
 def test_steady_state_step_retains_nothing(solver: str | None, eta: float, y_v: float,
                                              r_v: float) -> None:
     """Holding a setpoint (integral on), and pinned at the rate limit (an active set)."""
-    c = MpcController(MODEL, MpcSettings(eta=eta), make_solver(solver) if solver else None)
+    c = MpcController(MODEL, default_mpc_settings(eta=eta), make_solver(solver) if solver else None)
     for _ in range(50):  # warm up: caches, first active set
         c.step(y_v, 0.0, MODEL.u_bar_v, r_v)
     tracemalloc.start()
@@ -170,11 +171,12 @@ def test_steady_state_step_retains_nothing(solver: str | None, eta: float, y_v: 
     assert peak - base < 4096, f"peak {peak - base} bytes within a step"
 
 
-def test_settings_are_validated_all_at_once() -> None:
-    with pytest.raises(ValueError) as e:
-        MpcSettings(prediction_horizon=4, control_horizon=5, rho=0.0, output_constraint="x").validate()
-    msg = str(e.value)
-    assert "control_horizon" in msg and "rho" in msg and "output_constraint" in msg
+def test_settings_the_matrices_cannot_be_built_from_are_refused() -> None:
+    """What the schema checks is not checked again; what would crash the build is."""
+    with pytest.raises(ValueError, match="control_horizon=5"):
+        MpcController(MODEL, default_mpc_settings(prediction_horizon=4, control_horizon=5), None)
+    with pytest.raises(ValueError, match="both be set"):
+        MpcController(MODEL, default_mpc_settings(u_max_v=None), None)
 
 
 @pytest.mark.parametrize("prediction", ["conditioned", "plain"])
@@ -189,7 +191,7 @@ def test_the_affine_program_fills_the_qp_as_the_step_by_step_fill_does(
     eqs. (12)-(13) as the step-by-step fill (``_gradient``, ``_fill_bounds``) does, to
     rounding, for states, references and inputs across the operating range; the rows
     without a bound keep it."""
-    s = MpcSettings(prediction=prediction, output_constraint=output, eta=eta, du_max_v=du_max,
+    s = default_mpc_settings(prediction=prediction, output_constraint=output, eta=eta, du_max_v=du_max,
                     u_min_v=u_lim[0], u_max_v=u_lim[1], y_min_v=-1.5, y_max_v=1.8)
     c = MpcController(MODEL, s, make_solver("piqp"))
     d = c.qp

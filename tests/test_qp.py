@@ -371,9 +371,10 @@ def test_time_budget_stops_the_compiled_walk_and_never_starts_the_backend() -> N
 
 
 def test_a_solve_stopped_at_its_budget_is_judged_late() -> None:
+    from maglev_rt.config.schema import DeadlineConfig
     from maglev_rt.runtime.deadline import QP_LATE, QP_MAX_ITER, DeadlineMonitor
 
-    m = DeadlineMonitor(0.005, 0.6, 0.4, 10)
+    m = DeadlineMonitor(DeadlineConfig(), 0.005)
     assert m.judge_qp(TIME_LIMIT, 0) == QP_LATE  # whatever the time it reports
     assert m.judge_qp(SOLVED, 3_000_000) == QP_LATE
     assert m.judge_qp(SOLVED, 1_000) == 0

@@ -11,11 +11,11 @@ from hal.base import STATUS_OK, Sample
 from hal.emulator import EmulatorOptions, EmulatorThread
 from hal.protocol import ConfigMsg
 from hal.rig_link import CONFIG_RETRIES, RigLink
-from hal.serial import SerialRig
 from maglev_rt.config import Config, ConfigError, with_overrides
 from maglev_rt.config.rules import resolved_clock_source
 from maglev_rt.runtime.clock import RealClock, RigClock
 from maglev_rt.runtime.session import build_session, summarise
+from tests.conftest import default_device
 
 
 class FakeRig:
@@ -127,7 +127,7 @@ def test_clock_source_resolution_and_rule() -> None:
 
 def test_wait_sample_returns_on_arrival_and_read_publishes_it() -> None:
     with EmulatorThread(EmulatorOptions(status_period_s=0.02)) as emu:
-        rig = SerialRig(emu.path, read_timeout_s=0.0)
+        rig = default_device("serial", emu.path, read_timeout_s=0.0)
         rig.open()
         try:
             s = Sample()
@@ -178,14 +178,14 @@ def check_configured_and_enforced(rig: RigLink, emu: EmulatorThread) -> None:
 def test_config_sets_the_emulator_watchdog_and_status_acknowledges_it() -> None:
     with EmulatorThread(EmulatorOptions(watchdog_s=0.5)) as emu:
         check_configured_and_enforced(
-            SerialRig(emu.path, read_timeout_s=0.01, rig_watchdog_s=0.08), emu)
+            default_device("serial", emu.path, read_timeout_s=0.01, rig_watchdog_s=0.08), emu)
 
 
 def test_config_is_resent_while_the_rig_reports_another_watchdog_then_given_up() -> None:
     with EmulatorThread(EmulatorOptions(watchdog_s=0.5, status_period_s=0.02)) as emu:
         assert emu.firmware is not None
         emu.firmware.on_config = lambda cfg: None  # type: ignore[method-assign]  # old rig
-        rig = SerialRig(emu.path, read_timeout_s=0.01, rig_watchdog_s=0.05)
+        rig = default_device("serial", emu.path, read_timeout_s=0.01, rig_watchdog_s=0.05)
         rig.open()
         try:
             s = Sample()
@@ -238,9 +238,8 @@ def test_can_config_round_trip_and_field_checks() -> None:
 
 
 def test_can_config_sets_the_emulator_watchdog_and_the_rig_answers() -> None:
-    from hal.can import CanRig
 
     with EmulatorThread(EmulatorOptions(watchdog_s=0.5), transport="can",
                         can_interface="virtual", can_channel="cfg-test") as emu:
         check_configured_and_enforced(
-            CanRig("virtual", "cfg-test", None, read_timeout_s=0.01, rig_watchdog_s=0.08), emu)
+            default_device("can", "virtual", "cfg-test", None, read_timeout_s=0.01, rig_watchdog_s=0.08), emu)

@@ -10,6 +10,7 @@ import pytest
 from hal.base import RIG_ARMED, RIG_SENSOR_FAULT, RIG_WATCHDOG, STATUS_OK, Sample
 from hal.protocol import FLAG_ARMED, FLAG_SENSOR_FAULT, FLAG_WATCHDOG, SampleMsg, StatusMsg
 from hal.rig_link import RigLink
+from maglev_rt.config.schema import SafetyConfig
 from maglev_rt.runtime.rig_truth import RigMonitor
 
 MS = 1_000_000
@@ -100,7 +101,7 @@ def sample(flags: int = FLAG_ARMED, u_v: float = 1.0, t_ns: int = 0) -> Sample:
 
 
 def test_watchdog_trip_after_arming_is_a_fault_at_once() -> None:
-    m = RigMonitor(0.012, 3, 0.3, 10)
+    m = RigMonitor(SafetyConfig())
     m.wrote(1.0)
     assert m.check(sample(FLAG_WATCHDOG), 0) == ""  # a trip left from before: not armed yet
     assert m.check(sample(), 0) == ""
@@ -108,7 +109,7 @@ def test_watchdog_trip_after_arming_is_a_fault_at_once() -> None:
 
 
 def test_not_armed_for_mismatch_samples_is_a_fault() -> None:
-    m = RigMonitor(0.012, 3, 0.3, 4)
+    m = RigMonitor(SafetyConfig(rig_mismatch_samples=4))
     m.wrote(1.0)
     assert m.check(sample(), 0) == ""
     reasons = [m.check(sample(0), 0) for _ in range(4)]
@@ -117,7 +118,7 @@ def test_not_armed_for_mismatch_samples_is_a_fault() -> None:
 
 
 def test_applied_input_off_the_written_ones_is_a_fault() -> None:
-    m = RigMonitor(0.012, 3, 0.3, 3)
+    m = RigMonitor(SafetyConfig(rig_mismatch_samples=3))
     for u in (1.0, 1.25, 1.5):
         m.wrote(u)
         assert m.check(sample(u_v=u - 0.25), 0) == ""  # one period behind: fine
@@ -128,7 +129,7 @@ def test_applied_input_off_the_written_ones_is_a_fault() -> None:
 
 
 def test_old_samples_for_age_samples_in_a_row_are_a_fault() -> None:
-    m = RigMonitor(0.012, 3, 0.3, 10)
+    m = RigMonitor(SafetyConfig())
     now = 100 * MS
     assert m.check(sample(-1, t_ns=now - 20 * MS), now) == ""
     assert m.check(sample(-1, t_ns=now - 5 * MS), now) == ""  # a fresh one resets

@@ -27,13 +27,14 @@ from hal.base import (
     Sample,
 )
 from hal.serial import SerialRig
+from tests.conftest import default_device
 
 # ----------------------------------------------------------------------------- loop://
 
 
 @pytest.fixture
 def loop_rig() -> Iterator[SerialRig]:
-    rig = SerialRig("loop://")
+    rig = default_device("serial", "loop://")
     rig.open()
     yield rig
     rig.close()
@@ -97,7 +98,7 @@ def test_loop_status_frame_kept(loop_rig: SerialRig) -> None:
 
 
 def test_loop_read_timeout_waits_then_reports_stale() -> None:
-    rig = SerialRig("loop://", read_timeout_s=0.02)
+    rig = default_device("serial", "loop://", read_timeout_s=0.02)
     rig.open()
     try:
         s = Sample()
@@ -116,7 +117,7 @@ def test_write_refuses_values_outside_wire_range(loop_rig: SerialRig) -> None:
 
 
 def test_use_before_open_and_double_close() -> None:
-    rig = SerialRig("loop://")
+    rig = default_device("serial", "loop://")
     with pytest.raises(HalReadError):
         rig.read(Sample())
     with pytest.raises(HalWriteError):
@@ -131,9 +132,9 @@ def test_use_before_open_and_double_close() -> None:
 
 def test_open_error_names_the_port() -> None:
     with pytest.raises(HalOpenError, match="/dev/no-such-tty-xyz"):
-        SerialRig("/dev/no-such-tty-xyz").open()
+        default_device("serial", "/dev/no-such-tty-xyz").open()
     with pytest.raises(HalOpenError, match="bogus"):
-        SerialRig("bogus://x").open()
+        default_device("serial", "bogus://x").open()
 
 
 # ----------------------------------------------------------------------------- pty
@@ -203,7 +204,7 @@ def read_ok(rig: SerialRig, s: Sample, timeout_s: float = 2.0) -> None:
 
 
 def test_pty_is_raw_after_open(fw: FakeFirmware) -> None:
-    rig = SerialRig(fw.path)
+    rig = default_device("serial", fw.path)
     rig.open()
     try:
         attrs = termios.tcgetattr(rig.serial_port.fileno())
@@ -226,7 +227,7 @@ def test_pty_is_raw_after_open(fw: FakeFirmware) -> None:
 
 
 def test_pty_round_trip_flags_and_disarm_on_close(fw: FakeFirmware) -> None:
-    rig = SerialRig(fw.path, read_timeout_s=0.05)
+    rig = default_device("serial", fw.path, read_timeout_s=0.05)
     rig.open()
     s = Sample()
     rig.write(1.5)
@@ -252,7 +253,7 @@ def test_pty_round_trip_flags_and_disarm_on_close(fw: FakeFirmware) -> None:
 def test_pty_open_discards_stale_input(fw: FakeFirmware) -> None:
     fw.send(proto.encode_sample(99, 0, 1.0, 1.0, 0))
     time.sleep(0.02)
-    rig = SerialRig(fw.path)
+    rig = default_device("serial", fw.path)
     rig.open()
     try:
         s = Sample()
@@ -263,7 +264,7 @@ def test_pty_open_discards_stale_input(fw: FakeFirmware) -> None:
 
 
 def test_pty_peer_hang_up_raises_read_error(fw: FakeFirmware) -> None:
-    rig = SerialRig(fw.path)
+    rig = default_device("serial", fw.path)
     rig.open()
     try:
         fw.hang_up()
@@ -276,7 +277,7 @@ def test_pty_peer_hang_up_raises_read_error(fw: FakeFirmware) -> None:
 
 
 def test_pty_garbage_is_counted_not_delivered(fw: FakeFirmware) -> None:
-    rig = SerialRig(fw.path)
+    rig = default_device("serial", fw.path)
     rig.open()
     try:
         s = Sample()
@@ -303,7 +304,7 @@ def test_loop_random_and_mutated_bytes_never_raise_out_of_the_backend(
     stream = bytearray(data + b"".join(sent))
     if stream and rng.random() < 0.5:
         stream[rng.randrange(len(stream))] ^= rng.randrange(1, 256)
-    rig = SerialRig("loop://")
+    rig = default_device("serial", "loop://")
     rig.open()
     try:
         rig.serial_port.write(bytes(stream))

@@ -23,6 +23,7 @@ from hal.base import (
 )
 from hal.sim import FAULT_KINDS, SimRig
 from maglev_rt.control.plant import PlantParams, accel_v_per_s2, equilibrium_u_v, linearise
+from tests.conftest import default_device
 
 PERIOD_NS = 5_000_000
 P = PlantParams()
@@ -44,7 +45,7 @@ class VirtualClock:
 
 def make_rig(**kw: object) -> tuple[SimRig, VirtualClock]:
     clock = VirtualClock()
-    rig = SimRig(now_ns=clock, **kw)  # type: ignore[arg-type]
+    rig = default_device("sim", now_ns=clock, **kw)  # type: ignore[arg-type]
     rig.open()
     rig.advance_to_now()  # the simulation starts now (else: at the first read or write)
     return rig, clock
@@ -338,7 +339,7 @@ def test_idle_integrates_to_now_so_the_read_only_adds_the_rest() -> None:
 
 
 def test_real_clock_smoke() -> None:
-    with SimRig() as rig:
+    with default_device("sim") as rig:
         s = Sample()
         rig.read(s)
         rig.read(s)
@@ -347,7 +348,7 @@ def test_real_clock_smoke() -> None:
 
 def test_open_close_honest() -> None:
     clock = VirtualClock()
-    rig = SimRig(now_ns=clock)
+    rig = default_device("sim", now_ns=clock)
     s = Sample()
     with pytest.raises(HalReadError):
         rig.read(s)
@@ -373,11 +374,11 @@ def test_open_close_honest() -> None:
 
 def test_constructor_validation() -> None:
     with pytest.raises(ValueError, match=r"actuator.*slew_v_per_s"):
-        SimRig(actuator="instant", slew_v_per_s=0.0)
+        default_device("sim", actuator="instant", slew_v_per_s=0.0)
     with pytest.raises(ValueError, match="initial u"):
-        SimRig(initial_u_v=6.0)
+        default_device("sim", initial_u_v=6.0)
     with pytest.raises(ValueError, match="below the floor"):
-        SimRig(initial_y_v=3.0)
+        default_device("sim", initial_y_v=3.0)
 
 
 def _reads(rig: SimRig, clock: VirtualClock, n: int) -> list[tuple[float, int, int, int]]:
@@ -502,7 +503,7 @@ def test_plant_does_not_evolve_between_open_and_the_first_cycle() -> None:
     """A slow start-up (here 10 s between open and the first read) loses nothing: with the
     plant 10 % weaker than the model, u_bar would drop the sphere in well under a second."""
     clock = VirtualClock()
-    rig = SimRig(now_ns=clock, k_scale=0.9)
+    rig = default_device("sim", now_ns=clock, k_scale=0.9)
     rig.open()
     clock.advance(10_000_000_000)
     s = Sample()

@@ -16,10 +16,9 @@ import numpy as np
 import pytest
 
 from hal import sim_plant
-from hal.sim import SimRig
 from hal.sim_plant import PyPlant, make_plant
 from maglev_rt.config import Config, with_overrides
-from tests.conftest import kept_bytes
+from tests.conftest import default_device, kept_bytes
 from tests.test_qp_kernel import check_c_is_accepted, check_c_without_the_build
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -27,7 +26,7 @@ needs_c = pytest.mark.requires("sim_plant")
 
 
 def _pair(y: float = 0.0, v: float = 0.0, on_floor: bool = False) -> tuple:
-    p = SimRig()._plant  # the rig's precomputed constants, the nominal plant
+    p = default_device("sim")._plant  # the rig's precomputed constants, the nominal plant
     args = (p.cg, p.ck, p.rho, p.i0, p.y0, p.floor_v, p.max_step_s, y, v, on_floor)
     return make_plant("c", *args), PyPlant(*args)
 
@@ -131,7 +130,7 @@ def test_make_plant_without_the_build_says_why(monkeypatch) -> None:
     with pytest.raises(ValueError, match="expected one of"):
         make_plant("fortran", *args)
     with pytest.raises(ValueError, match="expected one of"):
-        SimRig(kernel="fortran")
+        default_device("sim", kernel="fortran")
 
 
 @needs_c
@@ -147,7 +146,7 @@ def test_the_python_plant_is_the_reference_of_the_rig() -> None:
     """``kernel = "python"`` is what ``SimRig`` integrates with when asked (no build
     needed); the reference's RK4 is exact where it must be: without the magnet's pull a
     sphere released at rest falls ``gamma g t^2 / 2``, and lands on the support."""
-    assert SimRig(kernel="python").kernel_name == "python"
+    assert default_device("sim", kernel="python").kernel_name == "python"
     g = 9.81 * 100.0  # gamma g, V/s^2
     p = PyPlant(g, 0.0, 1.0, 0.0, -1.0, math.inf, 5e-4, 0.0, 0.0, False)
     p.advance(0.0, 0.01, 0.0, 0.0, 0.0, 0.0)

@@ -7,6 +7,7 @@ import dataclasses
 import math
 import time
 from collections.abc import Callable
+from typing import Any
 
 from hal.base import STATUS_INVALID, STATUS_STALE, HalReadError, HalWriteError, Sample
 from hal.protocol import (
@@ -16,6 +17,7 @@ from hal.protocol import (
     FLAG_SENSOR_FAULT,
     FLAG_WATCHDOG,
     SAFE_U_V,
+    VOLT_MAX_V,
     CommandMsg,
     ConfigMsg,
     SampleMsg,
@@ -29,6 +31,11 @@ from maglev_rt.control.plant import PlantParams
 FW_VERSION = (1, 0)
 #: Exit status of ``--die-after-s``.
 EXIT_DIED = 3
+#: The emulated rig's coil driver and sensor, fixed in its firmware (the paper's rig,
+#: section 2; the sensor's range is the wire's).
+RIG_HARDWARE: dict[str, Any] = {"actuator": "continuous-slew", "u_min_v": -3.0, "u_max_v": 5.0,
+                                "slew_v_per_s": 50.0, "sensor_min_v": -VOLT_MAX_V,
+                                "sensor_max_v": VOLT_MAX_V, "max_step_s": 0.0005}
 
 
 @dataclasses.dataclass
@@ -138,7 +145,7 @@ class RigFirmware:
             params=params or PlantParams(), now_ns=now_ns, period_s=opts.period_s,
             noise_std_v=opts.noise_std_v, seed=opts.seed, k_scale=opts.k_scale,
             initial_y_v=opts.initial_y_v, initial_u_v=opts.initial_u_v,
-            floor_y_v=opts.floor_y_v,
+            floor_y_v=opts.floor_y_v, **RIG_HARDWARE,
         )
         self.initial_u_v = self.sim.u_applied_v
         self._sample = Sample()

@@ -249,7 +249,8 @@ class KalmanEstimator(Estimator):
     ----------
     model : the controller's prediction model (``ad`` (2, 2), ``bd`` (2, 1), ``cd`` (1, 2),
         operating point ``y_bar_v``, ``u_bar_v``, ``period_s``).
-    measurement_std_v : sensor noise std in V, > 0.
+    measurement_std_v : sensor noise std in V, > 0 (this and the next three: the
+        ``[estimator]`` keys of the same names).
     process_std_v_per_s2 : acceleration noise std in V/s^2, >= 0.
     disturbance : estimate a constant input disturbance (offset-free control).
     disturbance_std_v : random-walk step std of ``d`` per sample in V, > 0 if
@@ -268,11 +269,11 @@ class KalmanEstimator(Estimator):
     def __init__(
         self,
         model: LinearModel,
-        measurement_std_v: float = 0.01,
-        process_std_v_per_s2: float = 50.0,
-        disturbance: bool = False,
-        disturbance_std_v: float = 0.001,
         *,
+        measurement_std_v: float,
+        process_std_v_per_s2: float,
+        disturbance: bool,
+        disturbance_std_v: float,
         tol: float = 1e-12,
         max_iter: int = 200_000,
     ) -> None:
@@ -401,7 +402,7 @@ class KalmanEstimator(Estimator):
 
 
 def make_estimator(kind: str, model: LinearModel, **options: Any) -> Estimator:
-    """Build an estimator by name.
+    """Build an estimator by name: ``make_estimator(model=m, **asdict(cfg.estimator))``.
 
     Parameters
     ----------
@@ -409,18 +410,14 @@ def make_estimator(kind: str, model: LinearModel, **options: Any) -> Estimator:
     model : the prediction model; ``"derivative"`` uses only ``model.period_s``.
     **options : keyword arguments of :class:`KalmanEstimator` (``measurement_std_v``,
         ``process_std_v_per_s2``, ``disturbance``, ``disturbance_std_v``, ``tol``,
-        ``max_iter``); none are accepted for ``"derivative"``.
+        ``max_iter``); unused by ``"derivative"``.
 
     Raises
     ------
     ValueError
-        On an unknown ``kind`` or options given to ``"derivative"``.
+        On an unknown ``kind``.
     """
     if kind == "derivative":
-        if options:
-            raise ValueError(
-                f"estimator 'derivative' takes no options; got {sorted(options)}"
-            )
         return DerivativeEstimator(model.period_s)
     if kind == "kalman":
         return KalmanEstimator(model, **options)

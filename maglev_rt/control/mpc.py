@@ -55,14 +55,13 @@ from maglev_rt.control.qp import SOLVED, QpData, QpSolver
 
 FloatArray = NDArray[np.float64]
 
-OUTPUT_CONSTRAINT_CHOICES = ("soft", "hard", "off")
-PREDICTION_CHOICES = ("conditioned", "plain")
 _SLACK_QUADRATIC = 1e-2  # V^-2; strict convexity, negligible beside the L1 weight
 
 
 @dataclass(frozen=True)
 class MpcSettings:
-    """Tuning and limits (all from config; nothing here is hard-wired in the controller).
+    """Tuning and limits: ``[controller]`` and the rig's limits
+    (:func:`maglev_rt.runtime.session.mpc_settings`), checked there by the schema.
 
     Attributes
     ----------
@@ -72,56 +71,37 @@ class MpcSettings:
     eta : weight of the integral state (eq. 16); ``0`` disables integral action.
     du_max_v : largest move per sample in V (``None``: no rate constraint); the
         constraint is symmetric, ``-du_max_v <= du <= du_max_v``.
-    u_min_v, u_max_v : input limits in V (``None``: no input constraint).
+    u_min_v, u_max_v : input limits in V (both ``None``: no input constraint).
     y_min_v, y_max_v : predicted-output limits in V (used unless ``output_constraint='off'``).
-    output_constraint : ``"soft"`` (default), ``"hard"`` or ``"off"``.
+    output_constraint : ``"soft"``, ``"hard"`` or ``"off"``.
     slack_weight : exact-penalty weight of the output slack, per V.
-    prediction : ``"conditioned"`` (default: the QP in the variables of
+    prediction : ``"conditioned"`` (the QP in the variables of
         :func:`conditioned_prediction`, same optimum, well-conditioned at any horizon) or
         ``"plain"`` (the moves ``dU`` themselves, eq. 11 as printed).
     """
 
-    prediction_horizon: int = 20
-    control_horizon: int = 4
-    rho: float = 1.0
-    eta: float = 0.0
-    du_max_v: float | None = 0.25
-    u_min_v: float | None = -3.0
-    u_max_v: float | None = 5.0
-    y_min_v: float = -2.0
-    y_max_v: float = 2.0
-    output_constraint: str = "soft"
-    slack_weight: float = 1e4
-    prediction: str = "conditioned"
+    prediction_horizon: int
+    control_horizon: int
+    rho: float
+    eta: float
+    du_max_v: float | None
+    u_min_v: float | None
+    u_max_v: float | None
+    y_min_v: float
+    y_max_v: float
+    output_constraint: str
+    slack_weight: float
+    prediction: str
 
     def validate(self) -> None:
-        """Raise ``ValueError`` listing every inconsistent setting."""
-        p = []
-        if self.prediction_horizon < 1:
-            p.append(f"prediction_horizon={self.prediction_horizon} must be >= 1")
+        """Raise ``ValueError`` on the settings the matrices cannot be built from (the
+        schema and its rules check the rest): horizons outside ``1 <= M <= N``, one input
+        limit without the other."""
         if not 1 <= self.control_horizon <= self.prediction_horizon:
-            p.append(f"control_horizon={self.control_horizon} must be in [1, N]")
-        if not self.rho > 0.0:
-            p.append(f"rho={self.rho} must be > 0")
-        if not self.eta >= 0.0:
-            p.append(f"eta={self.eta} must be >= 0")
-        if self.du_max_v is not None and not self.du_max_v > 0.0:
-            p.append(f"du_max_v={self.du_max_v} must be > 0")
+            raise ValueError(f"MPC settings: control_horizon={self.control_horizon} must be in"
+                             f" [1, prediction_horizon={self.prediction_horizon}]")
         if (self.u_min_v is None) != (self.u_max_v is None):
-            p.append("u_min_v and u_max_v must both be set or both None")
-        elif self.u_min_v is not None and self.u_max_v is not None and self.u_min_v >= self.u_max_v:
-            p.append(f"u_min_v={self.u_min_v} must be < u_max_v={self.u_max_v}")
-        if self.y_min_v >= self.y_max_v:
-            p.append(f"y_min_v={self.y_min_v} must be < y_max_v={self.y_max_v}")
-        if self.output_constraint not in OUTPUT_CONSTRAINT_CHOICES:
-            p.append(f"output_constraint={self.output_constraint!r}: expected one of "
-                     f"{OUTPUT_CONSTRAINT_CHOICES}")
-        if self.prediction not in PREDICTION_CHOICES:
-            p.append(f"prediction={self.prediction!r}: expected one of {PREDICTION_CHOICES}")
-        if not self.slack_weight > 0.0:
-            p.append(f"slack_weight={self.slack_weight} must be > 0")
-        if p:
-            raise ValueError("MPC settings: " + "; ".join(p))
+            raise ValueError("MPC settings: u_min_v and u_max_v must both be set or both None")
 
 
 def augmented_model(model: LinearModel, eta: float) -> tuple[FloatArray, FloatArray,
@@ -358,7 +338,6 @@ class MpcController:
             self.k_unc = np.linalg.solve(hess, np.eye(n_ctrl))
         except np.linalg.LinAlgError:  # the plain formulation's doubles at N >~ 150
             self.k_unc = np.linalg.pinv(hess)
-        self.cond_h = float(np.linalg.cond(hess))
         self.soft = settings.output_constraint == "soft"
         self._use_u = settings.u_min_v is not None
         self._use_y = settings.output_constraint != "off"

@@ -10,14 +10,16 @@ from __future__ import annotations
 
 import math
 
+from maglev_rt.config.schema import RigConfig
+
 
 class ActuatorLimiter:
     """Saturation and per-sample slew limiting, applied in that order of priority.
 
     Parameters
     ----------
-    u_min_v, u_max_v : saturation limits, V.
-    slew_v_per_s : largest rate of change, V/s (> 0).
+    rig : the ``[rig]`` section: saturation ``u_min_v``, ``u_max_v`` (V) and the largest
+        rate of change ``slew_v_per_s`` (V/s).
     period_s : sample period, s; the largest step per write is ``slew_v_per_s * period_s``.
     u_initial_v : the value the driver holds before the first write, V (clipped).
 
@@ -28,16 +30,11 @@ class ActuatorLimiter:
         the full slew step, or differs from the request (the anti-windup's "held" test).
     """
 
-    def __init__(self, u_min_v: float, u_max_v: float, slew_v_per_s: float, period_s: float,
-                 u_initial_v: float) -> None:
-        if not u_min_v < u_max_v:
-            raise ValueError(f"u_min_v={u_min_v} must be < u_max_v={u_max_v}")
-        if not (slew_v_per_s > 0.0 and period_s > 0.0):
-            raise ValueError("slew_v_per_s and period_s must be > 0")
-        self.u_min_v = u_min_v
-        self.u_max_v = u_max_v
-        self.step_v = slew_v_per_s * period_s
-        self.u_v = min(max(u_initial_v, u_min_v), u_max_v)
+    def __init__(self, rig: RigConfig, period_s: float, u_initial_v: float) -> None:
+        self.u_min_v = rig.u_min_v
+        self.u_max_v = rig.u_max_v
+        self.step_v = rig.slew_v_per_s * period_s
+        self.u_v = min(max(u_initial_v, rig.u_min_v), rig.u_max_v)
         self.held = False
         self._step_tol_v = self.step_v * (1.0 - 1e-9)
 

@@ -2,8 +2,8 @@
 
 piqp has no time limit, only ``max_iter``: the QP's iterations are capped (config) and
 its time measured. A QP that is late, fails, or stops short of optimal is replaced by the
-fallback move (``MpcController.fallback_du``); each is counted by reason. ``fault_after``
-consecutive cycles with a miss or a failure is a fault.
+fallback move (``MpcController.fallback_du``); each is counted by reason.
+``fault_after_misses`` consecutive cycles with a miss or a failure is a fault.
 
 With a virtual clock the wall-clock budgets mean nothing (and would make runs
 non-deterministic), so ``enforce_time=False`` checks statuses only.
@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from maglev_rt.config.schema import DeadlineConfig
 from maglev_rt.control.qp import MAX_ITER, SOLVED, TIME_LIMIT
 
 OK = 0
@@ -28,10 +29,10 @@ class DeadlineMonitor:
 
     Parameters
     ----------
+    budgets : the ``[deadline]`` section: ``compute_budget_fraction`` (wake-up to the write)
+        and ``qp_budget_fraction`` (the QP solve), fractions of the period;
+        ``fault_after_misses`` consecutive misses/failures make a fault.
     period_s : loop period, s.
-    compute_budget_fraction : budget from wake-up to the write, as a fraction of the period.
-    qp_budget_fraction : budget of the QP solve, as a fraction of the period.
-    fault_after : consecutive misses/failures that make a fault (>= 1).
     enforce_time : compare times to the budgets (False with a virtual clock).
 
     Attributes
@@ -40,11 +41,11 @@ class DeadlineMonitor:
     streak : current run of consecutive bad cycles.
     """
 
-    def __init__(self, period_s: float, compute_budget_fraction: float,
-                 qp_budget_fraction: float, fault_after: int, enforce_time: bool = True) -> None:
-        self.compute_budget_ns = int(compute_budget_fraction * period_s * 1e9)
-        self.qp_budget_ns = int(qp_budget_fraction * period_s * 1e9)
-        self.fault_after = fault_after
+    def __init__(self, budgets: DeadlineConfig, period_s: float,
+                 enforce_time: bool = True) -> None:
+        self.compute_budget_ns = int(budgets.compute_budget_fraction * period_s * 1e9)
+        self.qp_budget_ns = int(budgets.qp_budget_fraction * period_s * 1e9)
+        self.fault_after = budgets.fault_after_misses
         self.enforce_time = enforce_time
         self.counts = np.zeros(len(REASON_NAMES), dtype=np.int64)
         self.streak = 0

@@ -27,30 +27,25 @@ the next move of the coil (docs/faults.md).
 disturbance state (which absorbs a constant model mismatch such as the paper's
 ``K x 0.9``), predicts each reading from the previous estimate and the applied input.
 The innovation (measurement minus prediction) is small noise when the reading follows
-the physics; its mean magnitude over ``window`` samples beyond ``innovation_v`` is a
-reading the coil cannot explain (a sensor that jumped, or follows another signal such as
-pick-up). The filter advances by the time between two samples (their ``t_ns``, in
-periods), so a loop that skipped periods under load, or a lost sample, is predicted over
-the right interval; a gap longer than :data:`MAX_GAP_PERIODS` restarts the test. The
-input is the one the rig reports applying at the sample (``Sample.u_applied_v``) where it
-reports one, else the one written. Measured with the defaults (window
-20, limit 0.1 V), in virtual time: at most 0.007 V on the noise-free default profile,
-0.019 V with the paper's 0.01 V noise, 0.025 V with ``K x 0.9`` and that noise; over the
-emulator's pty on the loaded 2-core machine (lateness p99 12 ms) 0.028 V, and 0.061 V
-when a starved loop (116 of 209 periods missed) threw the sphere to 1.64 V, where the
-linear model is 30 % off; 0.18 V for a reading that follows a 0.2 V, 20 Hz signal.
+the physics; its mean magnitude over ``implausible_window_samples`` samples beyond
+``implausible_innovation_v`` is a reading the coil cannot explain (a sensor that jumped,
+or follows another signal such as pick-up). The filter advances by the time between two
+samples (their ``t_ns``, in periods), so a loop that skipped periods under load, or a
+lost sample, is predicted over the right interval; a gap longer than
+:data:`MAX_GAP_PERIODS` restarts the test. The input is the one the rig reports applying
+at the sample (``Sample.u_applied_v``) where it reports one, else the one written. (The
+innovations measured with the defaults are in docs/faults.md.)
 
 Per sample: float arithmetic on plain attributes and lists made at setup (each value
 replaces the previous one: nothing accumulates; the loop's ``tracemalloc`` test covers
-it), about 3 us.
+it).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
+from maglev_rt.config.schema import EstimatorConfig, SafetyConfig
 from maglev_rt.control.estimator import KalmanEstimator
 from maglev_rt.control.plant import LinearModel
 
@@ -64,33 +59,6 @@ MAX_GAP_PERIODS = 8
 DISTURBANCE_STD_V = 0.01
 
 
-
-@dataclass(frozen=True)
-class PlausibilityLimits:
-    """Thresholds (``[safety]`` keys of the same names).
-
-    Attributes
-    ----------
-    stuck_samples : readings equal to the last bit that make a stuck sensor (>= 2).
-    stuck_motion_v : predicted motion a frozen reading must have shown, V.
-    window : samples of the innovation mean (``implausible_window_samples``).
-    innovation_v : mean innovation that makes an implausible reading, V
-        (``implausible_innovation_v``).
-    measurement_std_v, process_std_v_per_s2 : noise model of the innovation filter.
-    y_min_v, y_max_v : the safety envelope; outside it the linear model is no yardstick
-        (the envelope test of the supervisor judges), so the innovation is not counted.
-    """
-
-    stuck_samples: int = 20
-    stuck_motion_v: float = 0.1
-    window: int = 20
-    innovation_v: float = 0.1
-    measurement_std_v: float = 0.01
-    process_std_v_per_s2: float = 50.0
-    y_min_v: float = -2.0
-    y_max_v: float = 2.0
-
-
 class PlausibilityMonitor:
     """The two tests of the module docstring.
 
@@ -98,13 +66,16 @@ class PlausibilityMonitor:
     ----------
     model : the controller's linear model (``ad`` (2, 2), ``bd`` (2, 1), ``y_bar_v``,
         ``u_bar_v``).
-    limits : thresholds.
+    limits : the ``[safety]`` section: ``stuck_samples``, ``stuck_motion_v``,
+        ``implausible_window_samples``, ``implausible_innovation_v``, and the envelope
+        ``y_min_v``, ``y_max_v`` (outside it the linear model is no yardstick: the
+        supervisor's envelope test judges, and the innovation is not counted).
+    noise : the ``[estimator]`` section: ``measurement_std_v`` and ``process_std_v_per_s2``
+        are the innovation filter's noise model.
     """
 
-    def __init__(self, model: LinearModel, limits: PlausibilityLimits) -> None:
-        if limits.stuck_samples < 2 or limits.window < 1:
-            raise ValueError(f"stuck_samples={limits.stuck_samples} must be >= 2 and "
-                             f"window={limits.window} >= 1")
+    def __init__(self, model: LinearModel, limits: SafetyConfig,
+                 noise: EstimatorConfig) -> None:
         self.limits = limits
         self.period_s = float(model.period_s)
         self._period_ns = round(model.period_s * 1e9)
@@ -118,10 +89,9 @@ class PlausibilityMonitor:
             g[m] = cd @ z
             z = ad @ z
         self._g_chrono = np.ascontiguousarray(g[::-1])  # oldest input first
-        #: |y| after a 1 V input step held for stuck_samples periods, from rest (V/V)
-        self.step_gain = abs(float(g.sum()))
         self._du = np.zeros(n_st)  # input deviations since the freeze, oldest first
-        kf = KalmanEstimator(model, limits.measurement_std_v, limits.process_std_v_per_s2,
+        kf = KalmanEstimator(model, measurement_std_v=noise.measurement_std_v,
+                             process_std_v_per_s2=noise.process_std_v_per_s2,
                              disturbance=True, disturbance_std_v=DISTURBANCE_STD_V)
         # the filter's matrices as Python floats (scalar arithmetic beats numpy at 3 x 3)
         self._f = [[float(v) for v in row] for row in kf.f]
@@ -132,14 +102,9 @@ class PlausibilityMonitor:
         self._u_bar = float(kf.u_bar_v)
         # state: plain attributes (set by reset) and fixed-size lists; a value replaces the
         # previous one
-        self._ring = [0.0] * limits.window
+        self._ring = [0.0] * limits.implausible_window_samples
         self._changes = [0] * limits.stuck_samples
         self.reset(float("nan"), self._u_bar)
-
-    @property
-    def innovation_v(self) -> float:
-        """The last innovation (V), for tests and diagnostics."""
-        return self._innov
 
     def reset(self, y_v: float, u_v: float) -> None:
         """Start over at ``y_v`` with ``u_v`` applied (the loop calls it when it takes off)."""
@@ -148,7 +113,7 @@ class PlausibilityMonitor:
         self._z1 = self._z2 = 0.0
         self._y_last = float(y_v)
         self._u_freeze = float(u_v)
-        self._d_last = self._motion = self._innov = self._sum = 0.0
+        self._d_last = self._motion = self._sum = 0.0
         self._t_last = -1  # t_ns of the previous sample (-1: none)
         self._frozen = self._live = self._n_changes = self._k = self._j = self._n = 0
         self._ring[:] = [0.0] * len(self._ring)
@@ -228,8 +193,7 @@ class PlausibilityMonitor:
         self._z0 += gain[0] * e
         self._z1 += gain[1] * e
         self._z2 += gain[2] * e
-        self._innov = e
-        w = lim.window
+        w = lim.implausible_window_samples
         j = self._j
         a = e if e >= 0.0 else -e
         if not lim.y_min_v <= y_v <= lim.y_max_v:
@@ -241,8 +205,8 @@ class PlausibilityMonitor:
         if self._n < w:
             self._n += 1
         total = self._sum
-        if not reason and self._n >= w and total > lim.innovation_v * w:
+        if not reason and self._n >= w and total > lim.implausible_innovation_v * w:
             reason = (f"implausible reading: y={y_v:.4f} V, the model's prediction from the"
                       f" applied input is off by {total / w:.3f} V on average over {w}"
-                      f" samples (limit {lim.innovation_v} V)")
+                      f" samples (limit {lim.implausible_innovation_v} V)")
         return reason

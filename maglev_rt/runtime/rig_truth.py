@@ -5,17 +5,17 @@ returns a fault reason or ``""``:
 
 * **Sample age**: ``now - Sample.t_ns`` (for a rig link the rig's sampling time mapped to
   the host's clock, :mod:`hal.rig_link`) above ``max_sample_age_s`` for
-  ``age_samples`` samples in a row: ``sample age: ...``. Every backend fills ``t_ns``, so
+  ``bad_sensor_samples`` samples in a row: ``sample age: ...``. Every backend fills ``t_ns``, so
   this also catches a simulated ``"delay"`` fault.
 * **Watchdog**: the rig reports its watchdog tripped (latched) after it was armed in
   this session: ``rig watchdog tripped: ...`` at the first such sample.
 * **Not armed**: the daemon arms the rig with every command, yet the rig reports it is
-  not armed for ``mismatch_samples`` samples in a row (another host disarmed it, the rig
+  not armed for ``rig_mismatch_samples`` samples in a row (another host disarmed it, the rig
   rebooted, ...): ``rig not armed: ...``.
-* **Applied input**: the input the rig reports applying is farther than ``u_tolerance_v``
+* **Applied input**: the input the rig reports applying is farther than ``rig_u_tolerance_v``
   from every input written in the last three periods (the command reaches the rig one
   period or so after it was written, and the driver slews toward it) for
-  ``mismatch_samples`` samples in a row: ``rig applies another input: ...``.
+  ``rig_mismatch_samples`` samples in a row: ``rig applies another input: ...``.
 
 Devices that do not report the rig's side (``Sample.rig_flags == -1``: the simulated rig,
 a DAQ card) are judged on the age only. Per sample: comparisons and integer counters.
@@ -26,6 +26,7 @@ from __future__ import annotations
 import numpy as np
 
 from hal.base import RIG_ARMED, RIG_WATCHDOG, Sample
+from maglev_rt.config.schema import SafetyConfig
 
 
 class RigMonitor:
@@ -33,19 +34,17 @@ class RigMonitor:
 
     Parameters
     ----------
-    max_sample_age_s : oldest acceptable sample, s.
-    age_samples : consecutive old samples that make a fault.
-    u_tolerance_v : largest reported-versus-written input difference, V.
-    mismatch_samples : consecutive samples of a mismatch (input or not armed) that make a
-        fault.
+    limits : the ``[safety]`` section: ``max_sample_age_s`` (oldest acceptable sample, s)
+        for ``bad_sensor_samples`` samples in a row, ``rig_u_tolerance_v`` (largest
+        reported-versus-written input difference, V), ``rig_mismatch_samples`` (samples in
+        a row of a mismatch, input or not armed, that make a fault).
     """
 
-    def __init__(self, max_sample_age_s: float, age_samples: int, u_tolerance_v: float,
-                 mismatch_samples: int) -> None:
-        self.limit_age_ns = round(max_sample_age_s * 1e9)
-        self.age_samples = int(age_samples)
-        self.u_tolerance_v = float(u_tolerance_v)
-        self.mismatch_samples = int(mismatch_samples)
+    def __init__(self, limits: SafetyConfig) -> None:
+        self.limit_age_ns = round(limits.max_sample_age_s * 1e9)
+        self.age_samples = limits.bad_sensor_samples
+        self.u_tolerance_v = limits.rig_u_tolerance_v
+        self.mismatch_samples = limits.rig_mismatch_samples
         self._old = 0
         self._not_armed = 0
         self._off = 0

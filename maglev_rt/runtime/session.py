@@ -8,12 +8,10 @@ paper reproduction and the tests all go through here, so what is tested is what 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
-from dataclasses import dataclass
 from typing import Any
-
-import numpy as np
 
 from hal.base import Device, HalError, Sample
 from maglev_rt.config import Config
@@ -28,11 +26,11 @@ from maglev_rt.runtime.actuator import ActuatorLimiter
 from maglev_rt.runtime.clock import Clock, RealClock, RigClock, VirtualClock
 from maglev_rt.runtime.deadline import REASON_NAMES, DeadlineMonitor
 from maglev_rt.runtime.loop import ControlLoop
-from maglev_rt.runtime.plausibility import PlausibilityLimits, PlausibilityMonitor
+from maglev_rt.runtime.plausibility import PlausibilityMonitor
 from maglev_rt.runtime.reference import Reference, make_reference
 from maglev_rt.runtime.rig_truth import RigMonitor
 from maglev_rt.runtime.stats import MAX_WINDOW_ROWS, CycleStats, RunSummary
-from maglev_rt.runtime.supervisor import RUNNING, STATE_NAMES, SafetyLimits, Supervisor
+from maglev_rt.runtime.supervisor import RUNNING, STATE_NAMES, Supervisor
 
 #: Exit codes of ``maglev-rt run`` (documented in the README).
 EXIT_OK = 0
@@ -53,43 +51,14 @@ class DeviceStartError(RuntimeError):
 
 
 def mpc_settings(cfg: Config, period_s: float) -> MpcSettings:
-    """The controller's settings from ``[controller]`` and the rig's limits."""
+    """The controller's settings: the ``[controller]`` keys of the same names, and the rig's
+    limits where ``rate_constraint`` and ``input_constraint`` put them into the QP."""
     c, rig = cfg.controller, cfg.rig
-    return MpcSettings(
-        prediction_horizon=c.prediction_horizon,
-        control_horizon=c.control_horizon,
-        rho=c.rho,
-        eta=c.eta,
-        du_max_v=rig.slew_v_per_s * period_s if c.rate_constraint else None,
-        u_min_v=rig.u_min_v if c.input_constraint else None,
-        u_max_v=rig.u_max_v if c.input_constraint else None,
-        y_min_v=c.y_min_v,
-        y_max_v=c.y_max_v,
-        output_constraint=c.output_constraint,
-        slack_weight=c.slack_weight,
-        prediction=c.prediction,
-    )
-
-
-def safety_limits(cfg: Config) -> SafetyLimits:
-    """The supervisor's limits from ``[safety]``."""
-    s = cfg.safety
-    return SafetyLimits(
-        y_min_v=s.y_min_v, y_max_v=s.y_max_v, envelope_samples=s.envelope_samples,
-        sensor_min_v=s.sensor_min_v, sensor_max_v=s.sensor_max_v,
-        bad_sensor_samples=s.bad_sensor_samples, stale_timeout_s=s.stale_timeout_s,
-        safe_u_v=s.safe_u_v, landing_y_v=s.landing_y_v,
-        landing_tolerance_v=s.landing_tolerance_v, landing_timeout_s=s.landing_timeout_s,
-        landing_rate_v_per_s=s.landing_rate_v_per_s, start_timeout_s=s.start_timeout_s,
-        start=s.start, capture_rate_v_per_s=s.capture_rate_v_per_s)
-
-
-def schedule_bank_points(cfg: Config) -> np.ndarray:
-    """Operating points of ``controller.model = "scheduled"``: the safety envelope within
-    the output limits, every ``controller.schedule_spacing_v``."""
-    c, s = cfg.controller, cfg.safety
-    return schedule_points(max(c.y_min_v, s.y_min_v), min(c.y_max_v, s.y_max_v),
-                           c.schedule_spacing_v)
+    same = {f.name: getattr(c, f.name) for f in dataclasses.fields(MpcSettings)
+            if hasattr(c, f.name)}
+    return MpcSettings(**same, du_max_v=rig.slew_v_per_s * period_s if c.rate_constraint
+                       else None, u_min_v=rig.u_min_v if c.input_constraint else None,
+                       u_max_v=rig.u_max_v if c.input_constraint else None)
 
 
 def make_controllers(cfg: Config, solver: QpSolver | None = None
@@ -104,10 +73,11 @@ def make_controllers(cfg: Config, solver: QpSolver | None = None
     settings = mpc_settings(cfg, period_s)
 
     def new_solver() -> QpSolver:
-        return make_solver(c.solver, c.warm_start, c.qp_max_iter, c.qp_kernel)
+        return make_solver(c.solver, c.warm_start, c.qp_max_iter)
 
-    if c.model == "scheduled":
-        pts = schedule_bank_points(cfg)
+    if c.model == "scheduled":  # the safety envelope within the output limits
+        pts = schedule_points(max(c.y_min_v, cfg.safety.y_min_v),
+                              min(c.y_max_v, cfg.safety.y_max_v), c.schedule_spacing_v)
         by_y = c.schedule_by == "measured"
         return (ScheduledMpc(params, pts, period_s, settings, new_solver, c.y_bar_v, by_y),
                 ScheduledMpc(params, pts, period_s, settings, None, c.y_bar_v, by_y))
@@ -122,72 +92,24 @@ def qp_solvers(controller: Controller) -> list[QpSolver]:
     return [m.solver for m in members if m.solver is not None]
 
 
-def plausibility_limits(cfg: Config) -> PlausibilityLimits:
-    """The stuck/implausible-reading thresholds from ``[safety]`` (and the estimator's noise)."""
-    s = cfg.safety
-    return PlausibilityLimits(
-        stuck_samples=s.stuck_samples, stuck_motion_v=s.stuck_motion_v,
-        window=s.implausible_window_samples, innovation_v=s.implausible_innovation_v,
-        measurement_std_v=cfg.estimator.measurement_std_v,
-        process_std_v_per_s2=cfg.estimator.process_std_v_per_s2, y_min_v=s.y_min_v,
-        y_max_v=s.y_max_v)
-
-
-def rig_monitor(cfg: Config) -> RigMonitor:
-    """The sample-age and rig-report checks from ``[safety]``."""
-    s = cfg.safety
-    return RigMonitor(s.max_sample_age_s, s.bad_sensor_samples, s.rig_u_tolerance_v,
-                      s.rig_mismatch_samples)
-
-
-def inject_configured_fault(cfg: Config, device: Device) -> None:
-    """``[hal.sim] fault``: schedule it on the simulated rig, in loop periods."""
-    s = cfg.hal.sim
-    if s.fault == "none":
-        return
-    period = cfg.loop.period_s
-    device.inject_fault(  # type: ignore[attr-defined]
-        s.fault, after_reads=round(s.fault_after_s / period),
-        count=None if s.fault_duration_s == 0 else max(1, round(s.fault_duration_s / period)),
-        value_v=None if s.fault_value_v == 0.0 else s.fault_value_v,
-        delay_s=s.fault_delay_s if s.fault == "delay" else None)
+def device_options(cfg: Config) -> dict[str, Any]:
+    """The configured backend's keyword arguments: its ``[hal.<backend>]`` section as it is
+    (the constructors' keywords are the sections' keys); the simulated rig also takes the
+    rig's physics and limits and the loop period."""
+    rig = cfg.rig
+    options = dataclasses.asdict(getattr(cfg.hal, cfg.hal.backend))
+    if cfg.hal.backend == "sim":
+        options.update(params=rig.plant_params(), period_s=cfg.loop.period_s,
+                       u_min_v=rig.u_min_v, u_max_v=rig.u_max_v, slew_v_per_s=rig.slew_v_per_s)
+    return options
 
 
 def make_device(cfg: Config, clock: Clock) -> Device:
     """Create (not open) the configured backend; imports it only now."""
     from hal.registry import load_backend
 
-    name = cfg.hal.backend
-    cls: Any = load_backend(name)
-    rig = cfg.rig
-    if name == "sim":
-        s = cfg.hal.sim
-        dev: Device = cls(
-            params=rig.plant_params(), now_ns=clock.now_ns, period_s=cfg.loop.period_s,
-            actuator=s.actuator, u_min_v=rig.u_min_v, u_max_v=rig.u_max_v,
-            slew_v_per_s=rig.slew_v_per_s, noise_std_v=s.noise_std_v, seed=s.seed,
-            k_scale=s.k_scale, sensor_min_v=s.sensor_min_v, sensor_max_v=s.sensor_max_v,
-            floor_y_v=s.floor_y_v, initial_y_v=s.initial_y_v, max_step_s=s.max_step_s,
-            kernel=s.kernel)
-        inject_configured_fault(cfg, dev)
-        return dev
-    if name == "serial":
-        se = cfg.hal.serial
-        return cls(se.port, se.baudrate, read_timeout_s=se.read_timeout_s,
-                   write_timeout_s=se.write_timeout_s, now_ns=clock.now_ns,
-                   rig_watchdog_s=se.rig_watchdog_s)
-    if name == "can":
-        ca = cfg.hal.can
-        return cls(ca.interface, ca.channel, ca.bitrate, node_id=ca.node_id,
-                   read_timeout_s=ca.read_timeout_s, listen_s=ca.listen_s,
-                   now_ns=clock.now_ns, rig_watchdog_s=ca.rig_watchdog_s)
-    if name == "daq":
-        d = cfg.hal.daq
-        return cls(device=d.device, ai_subdevice=d.ai_subdevice, ai_channel=d.ai_channel,
-                   ai_range=d.ai_range, aref=d.aref, ao_subdevice=d.ao_subdevice,
-                   ao_channel=d.ao_channel, ao_range=d.ao_range, ao_offset_v=d.ao_offset_v,
-                   ao_min_v=d.ao_min_v, ao_max_v=d.ao_max_v, now_ns=clock.now_ns)
-    raise DeviceStartError(f"unknown backend {name!r}")
+    cls: Any = load_backend(cfg.hal.backend)  # its keywords are the section's keys
+    return cls(**device_options(cfg), now_ns=clock.now_ns)
 
 
 def _rig_clock(cfg: Config, device: Device, base: Clock) -> Clock:
@@ -210,16 +132,11 @@ def _rig_clock(cfg: Config, device: Device, base: Clock) -> Clock:
 
 def make_estimator_for(cfg: Config, model: LinearModel, device: Device) -> Estimator:
     """The configured estimator (``oracle`` reads the simulated rig's true state)."""
-    e = cfg.estimator
-    if e.kind == "oracle":
+    if cfg.estimator.kind == "oracle":
         if not hasattr(device, "ydot_true_v_per_s"):
             raise ValueError("estimator.kind = \"oracle\" needs the simulated rig")
         return OracleEstimator(device, model.period_s)  # type: ignore[arg-type]
-    if e.kind == "kalman":
-        return make_estimator("kalman", model, measurement_std_v=e.measurement_std_v,
-                              process_std_v_per_s2=e.process_std_v_per_s2,
-                              disturbance=e.disturbance, disturbance_std_v=e.disturbance_std_v)
-    return make_estimator(e.kind, model)
+    return make_estimator(model=model, **dataclasses.asdict(cfg.estimator))
 
 
 def _rig_input_now(device: Device, default_v: float, wait_s: float = 0.5) -> float:
@@ -245,7 +162,7 @@ def _rig_input_now(device: Device, default_v: float, wait_s: float = 0.5) -> flo
     return u if math.isfinite(u) else default_v
 
 
-@dataclass
+@dataclasses.dataclass
 class Session:
     """One wired daemon: everything built, the device open, ready to :meth:`run`."""
 
@@ -359,13 +276,10 @@ def build_session(cfg: Config, clock: str = "virtual", duration_s: float | None 
         clk = _rig_clock(cfg, device, clk)  # not yet open: it only keeps the device
     estimator = make_estimator_for(cfg, model, device)
     u_initial = cfg.safety.safe_u_v  # until Session.open() asks the rig
-    limiter = ActuatorLimiter(cfg.rig.u_min_v, cfg.rig.u_max_v, cfg.rig.slew_v_per_s,
-                              period_s, u_initial)
-    supervisor = Supervisor(safety_limits(cfg), period_s)
-    monitor = DeadlineMonitor(period_s, cfg.deadline.compute_budget_fraction,
-                              cfg.deadline.qp_budget_fraction, cfg.deadline.fault_after_misses,
-                              enforce_time=(not clk.virtual) if enforce_deadlines is None
-                              else enforce_deadlines)
+    limiter = ActuatorLimiter(cfg.rig, period_s, u_initial)
+    supervisor = Supervisor(cfg.safety, period_s)
+    monitor = DeadlineMonitor(cfg.deadline, period_s, (not clk.virtual)
+                              if enforce_deadlines is None else enforce_deadlines)
     if monitor.enforce_time:  # a solve stops at the period (virtual time: no budget)
         for s in qp_solvers(controller):
             s.time_budget_ns = round(period_s * 1e9)
@@ -381,8 +295,8 @@ def build_session(cfg: Config, clock: str = "virtual", duration_s: float | None 
                        reference, stats, period_s, u_initial,
                        u_prev_source=cfg.controller.u_prev_source, duration_s=duration_s,
                        prewarm=cfg.loop.prewarm,
-                       plausibility=PlausibilityMonitor(model, plausibility_limits(cfg)),
-                       rig_monitor=rig_monitor(cfg), capture=capture,
+                       plausibility=PlausibilityMonitor(model, cfg.safety, cfg.estimator),
+                       rig_monitor=RigMonitor(cfg.safety), capture=capture,
                        anti_windup=cfg.controller.anti_windup)
     session = Session(cfg, clk, device, model, controller, backup, estimator, supervisor,
                       monitor, reference, stats, loop, summary)

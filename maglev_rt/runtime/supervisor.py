@@ -42,49 +42,10 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 
 from hal.base import STATUS_OK, STATUS_STALE, Sample
+from maglev_rt.config.schema import SafetyConfig
 
 STARTING, CAPTURING, RUNNING, LANDING, RAMP_DOWN, SAFE = range(6)
 STATE_NAMES = ("starting", "capturing", "running", "landing", "ramp_down", "safe")
-#: ``safety.start`` choices: capture a resting sphere, or wait for one inside the envelope.
-START_CHOICES = ("capture", "wait")
-
-
-@dataclass(frozen=True)
-class SafetyLimits:
-    """The supervisor's limits (from ``[safety]`` of the config).
-
-    Attributes
-    ----------
-    y_min_v, y_max_v : envelope of the measured gap, V.
-    envelope_samples : consecutive samples outside the envelope before a fault.
-    sensor_min_v, sensor_max_v : valid sensor range, V; outside (or NaN, or an invalid
-        status) a sample is bad.
-    bad_sensor_samples : consecutive bad samples (or read errors) before a fault.
-    stale_timeout_s : longest time without a fresh sample, s.
-    safe_u_v : coil voltage of the safe state, V.
-    landing_y_v, landing_tolerance_v, landing_timeout_s : the controlled descent.
-    landing_rate_v_per_s : how fast the landing reference moves, V/s.
-    start_timeout_s : longest wait in ``starting`` (for the first valid sample, then for
-        one inside the envelope), s; also the margin of ``capturing``.
-    start : ``"capture"`` or ``"wait"`` (module docstring).
-    capture_rate_v_per_s : how fast the capture reference moves, V/s.
-    """
-
-    y_min_v: float = -2.0
-    y_max_v: float = 2.0
-    envelope_samples: int = 3
-    sensor_min_v: float = -10.0
-    sensor_max_v: float = 10.0
-    bad_sensor_samples: int = 3
-    stale_timeout_s: float = 0.02
-    safe_u_v: float = -3.0
-    landing_y_v: float = 1.5
-    landing_tolerance_v: float = 0.05
-    landing_timeout_s: float = 2.0
-    landing_rate_v_per_s: float = 1.0
-    start_timeout_s: float = 1.0
-    start: str = "capture"
-    capture_rate_v_per_s: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -157,6 +118,11 @@ class EventLog:
 class Supervisor:
     """The state machine. Called from the control thread once per cycle.
 
+    Parameters
+    ----------
+    limits : the ``[safety]`` section (kept as :attr:`limits`).
+    period_s : loop period, s.
+
     Attributes
     ----------
     state : one of ``STARTING`` .. ``SAFE``.
@@ -172,9 +138,7 @@ class Supervisor:
     no_answer : True when the start timed out before any valid sample (exit 3).
     """
 
-    def __init__(self, limits: SafetyLimits, period_s: float) -> None:
-        if limits.start not in START_CHOICES:
-            raise ValueError(f"start={limits.start!r}: expected one of {START_CHOICES}")
+    def __init__(self, limits: SafetyConfig, period_s: float) -> None:
         self.limits = limits
         self.period_s = period_s
         self.state = STARTING
