@@ -123,8 +123,7 @@ def _rig_clock(cfg: Config, device: Device, base: Clock) -> Clock:
         device.close()
         raise ValueError(f"loop.clock_source = \"rig\" needs a rig that sends samples "
                          f"(serial or CAN); {type(device).__name__} cannot pace the loop")
-    section = cfg.hal.serial if cfg.hal.backend == "serial" else cfg.hal.can
-    grace_s = section.read_timeout_s
+    grace_s = getattr(cfg.hal, cfg.hal.backend).read_timeout_s
     dev: Any = device
     dev.read_timeout_s = 0.0
     return RigClock(dev, base, cfg.loop.rig_lead_s, grace_s, cfg.loop.period_s)
