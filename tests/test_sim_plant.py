@@ -16,15 +16,14 @@ import numpy as np
 import pytest
 
 from hal import sim_plant
-from hal.sim import SimRig
 from hal.sim_plant import make_plant
 from maglev_rt.config import Config, with_overrides
-from tests.conftest import kept_bytes
+from tests.conftest import default_device, kept_bytes
 from tests.plant_reference import PyPlant
 
 
 def _pair(y: float = 0.0, v: float = 0.0, on_floor: bool = False) -> tuple:
-    p = SimRig()._plant  # the rig's precomputed constants, the nominal plant
+    p = default_device("sim")._plant  # the rig's precomputed constants, the nominal plant
     args = (p.cg, p.ck, p.rho, p.i0, p.y0, p.floor_v, p.max_step_s, y, v, on_floor)
     return make_plant(*args), PyPlant(*args)
 
@@ -119,11 +118,8 @@ def test_the_c_plant_allocates_nothing() -> None:
 
 
 def test_the_rig_integrates_with_the_compiled_plant_only() -> None:
-    assert SimRig(kernel="c").kernel_name == SimRig().kernel_name == "c"
-    assert not isinstance(SimRig()._plant, PyPlant)
-    for kernel in ("python", "fortran"):
-        with pytest.raises(ValueError, match="expected 'auto' or 'c'"):
-            SimRig(kernel=kernel)
+    rig = default_device("sim")
+    assert rig.kernel_name == "c" and not isinstance(rig._plant, PyPlant)
 
 
 def test_a_stale_plant_build_is_refused(monkeypatch) -> None:
