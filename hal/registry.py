@@ -85,9 +85,3 @@ def backend_status() -> dict[str, str]:
     return out
 
 
-def sim_plant_missing() -> str:
-    """``""`` when the simulated rig's compiled plant (``hal._simplant``) is built and
-    current, else why not (``hal.sim.kernel = "c"`` needs it; ``"auto"`` falls back).
-    Imported when asked, as the backends are."""
-    missing: str = importlib.import_module("hal.sim_plant").C_MISSING
-    return missing

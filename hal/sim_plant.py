@@ -55,9 +55,6 @@ def _load() -> type:
 
 
 _PLANT = _load()
-#: Shims for ``hal.registry.sim_plant_missing`` and ``tests/conftest.py`` until they go: the
-#: build is required, so once this module imports the plant is there.
-C_AVAILABLE, C_MISSING = True, ""
 
 
 def make_plant(cg: float, ck: float, rho: float, i0: float, y0: float, floor_v: float,

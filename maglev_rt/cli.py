@@ -385,7 +385,6 @@ class _Daemon:
                                       lp.switch_interval_s)
             for w in self.rep.warnings:
                 self.out.warning(w, kind="realtime")
-        self._native_warnings()
         self._start_line(duration_s)
         self._telemetry_lines()
         if self.real:
@@ -393,22 +392,6 @@ class _Daemon:
                                               lp.status_interval_s,
                                               status_lines=not self.args.quiet)
             self.status_thread.start()
-
-    def _native_warnings(self) -> None:
-        from hal.registry import sim_plant_missing
-        from maglev_rt.control import qp_kernel
-
-        cfg, out = self.cfg, self.out
-        k = cfg.controller
-        if k.warm_start and k.qp_kernel == "auto" and not qp_kernel.C_AVAILABLE:
-            out.warning(f"{qp_kernel.C_MISSING}; the QP warm start runs on numpy calls "
-                        "(slower; controller.qp_kernel = \"numpy\" says it is meant)",
-                        kind="qp_kernel")
-        missing = (sim_plant_missing() if cfg.hal.backend == "sim"
-                   and cfg.hal.sim.kernel == "auto" else "")
-        if missing:
-            out.warning(f"{missing}; the simulated plant runs in Python (slower; "
-                        "hal.sim.kernel = \"python\" says it is meant)", kind="sim_kernel")
 
     def _start_line(self, duration_s: float | None) -> None:
         args, cfg, lp = self.args, self.cfg, self.cfg.loop

@@ -46,18 +46,6 @@ def _libcomedi() -> bool:
     return False
 
 
-def _qp_kernel() -> bool:
-    from maglev_rt.control.qp_kernel import C_AVAILABLE
-
-    return C_AVAILABLE
-
-
-def _sim_plant() -> bool:
-    from hal.sim_plant import C_AVAILABLE
-
-    return C_AVAILABLE
-
-
 def _which(cmd: str) -> Callable[[], bool]:
     return lambda: shutil.which(cmd) is not None
 
@@ -77,10 +65,6 @@ REQUIREMENTS: dict[str, tuple[Callable[[], bool], str]] = {
     "arm-none-eabi-gcc": (_which("arm-none-eabi-gcc"),
                           "apt-get install gcc-arm-none-eabi libnewlib-arm-none-eabi"),
     "systemd-analyze": (_which("systemd-analyze"), "apt-get install systemd"),
-    "qp_kernel": (_qp_kernel, "the compiled QP kernel, current: apt-get install gcc, then "
-                  "pip install -e . again"),
-    "sim_plant": (_sim_plant, "the compiled simulated plant, current: apt-get install gcc, "
-                  "then pip install -e . again"),
 }
 
 

@@ -8,14 +8,10 @@ set's measured residual sits at its threshold, and with a cache small enough to 
 again and again. Bad arguments are a ``ValueError``, never a crash; a missing or stale
 build is an ``ImportError`` that says how to build it.
 
-``run_cli_without``, ``check_c_without_the_build`` and ``check_c_is_accepted`` (below) serve
-the other extensions' tests (``tests/test_sim_plant.py``, ``tests/test_rt.py``).
 """
 
 from __future__ import annotations
 
-import json
-import subprocess
 import sys
 import tracemalloc
 from pathlib import Path
@@ -34,7 +30,6 @@ from maglev_rt.control.qp import (
     DaqpSolver,
     PiqpSolver,
     QpData,
-    QpSolver,
     WarmStartSolver,
     make_solver,
 )
@@ -348,71 +343,3 @@ def test_the_run_summary_names_the_compiled_walk() -> None:
     s = build_session(Config(), "virtual", 0.05)
     s.run()
     assert summarise(s)["qp_kernel"] == "c"
-
-
-def test_make_solver_refuses_the_numpy_walk_by_name() -> None:
-    """``kernel`` stays accepted until ``controller.qp_kernel`` goes (``"auto"``, ``"c"``);
-    ``"numpy"`` says where the numpy walk went."""
-    for kernel in ("auto", "c"):
-        s: QpSolver = make_solver("piqp", kernel=kernel)
-        assert isinstance(s, WarmStartSolver) and s.kernel_name == "c"
-    with pytest.raises(ValueError, match="tests' reference"):
-        make_solver("piqp", kernel="numpy")
-    with pytest.raises(ValueError, match="expected"):
-        make_solver("piqp", kernel="fortran")
-
-
-def run_cli_without(module: str, *args: str) -> subprocess.CompletedProcess[str]:
-    """``maglev-rt *args`` with ``module`` hidden from the import system (as where the
-    extension was not built)."""
-    hide = (f"import sys; sys.modules[{module!r}] = None; "
-            "from maglev_rt.cli import main; sys.exit(main(sys.argv[1:]))")
-    return subprocess.run([sys.executable, "-c", hide, *args], capture_output=True, text=True,
-                          timeout=120, cwd=ROOT)
-
-
-def check_c_without_the_build(tmp_path: Path, hidden: str, key: str, fallback: str,
-                              warning: str, summary_key: str) -> None:
-    """``key`` (``section.name``) with the extension ``hidden`` from the import system (as
-    on a machine without a compiler): ``check-config`` with ``"c"`` names the key and the
-    reason, exit 2; ``"auto"`` and ``fallback`` are fine there, and a run with ``"auto"``
-    says ``warning`` at start and names ``fallback`` as ``summary_key`` in its summary."""
-    section, name = key.rsplit(".", 1)
-    for value, want in (('"c"', 2), ('"auto"', 0), (f'"{fallback}"', 0)):
-        cfg = tmp_path / f"k{want}{value.strip(chr(34))}.toml"
-        cfg.write_text(f"[{section}]\n{name} = {value}\n")
-        r = run_cli_without(hidden, "check-config", str(cfg))
-        assert r.returncode == want, (value, r.stdout, r.stderr)
-        assert "Traceback" not in r.stderr
-        if want == 2:
-            assert key in r.stderr and "not built" in r.stderr
-            assert f'"auto" or "{fallback}"' in r.stderr
-    stats = tmp_path / "s.json"
-    r = run_cli_without(hidden, "run", "--config", str(tmp_path / "k0auto.toml"), "--clock",
-                        "virtual", "--duration", "0.5", "--quiet", "--no-record",
-                        "--stats-json", str(stats))
-    assert r.returncode == 0, r.stderr
-    assert warning in r.stdout + r.stderr
-    assert json.loads(stats.read_text())[summary_key] == fallback
-
-
-def check_c_is_accepted(tmp_path: Path, key: str, fallback_text: str,
-                        summary_key: str) -> None:
-    """With the build, ``key = "c"`` passes ``check-config``, a run with it does not fall
-    back (no ``fallback_text``) and names ``"c"`` as ``summary_key``."""
-    section, name = key.rsplit(".", 1)
-    cfg = tmp_path / "c.toml"
-    cfg.write_text(f"[{section}]\n{name} = \"c\"\n")
-    r = subprocess.run([sys.executable, "-m", "maglev_rt.cli", "check-config", str(cfg)],
-                       capture_output=True, text=True, timeout=120, cwd=ROOT)
-    assert r.returncode == 0, r.stderr
-    stats = tmp_path / "s.json"
-    r = subprocess.run([sys.executable, "-m", "maglev_rt.cli", "run", "--config", str(cfg),
-                        "--clock", "virtual", "--duration", "0.5", "--quiet", "--no-record",
-                        "--stats-json", str(stats)], capture_output=True, text=True,
-                       timeout=120, cwd=ROOT)
-    assert r.returncode == 0, r.stderr
-    assert fallback_text not in r.stdout + r.stderr
-    assert json.loads(stats.read_text())[summary_key] == "c"
-
-

@@ -114,12 +114,9 @@ def test_real_clock_in_slices_never_returns_early() -> None:
         assert clock.now_ns() >= deadline
 
 
-def test_real_clock_refuses_a_negative_slice_and_an_unknown_wait_kernel() -> None:
+def test_real_clock_refuses_a_negative_slice() -> None:
     with pytest.raises(ValueError, match="sleep_slice_s"):
         RealClock("sleep-spin", 0.0002, sleep_slice_s=-0.0001)
-    for kernel in ("rust", "python"):
-        with pytest.raises(ValueError, match="wait_kernel"):
-            RealClock("sleep-spin", 0.0002, wait_kernel=kernel)
     with pytest.raises(ValueError, match="slice_ns"):
         clock_module.wait_until(0, -1)
 

@@ -58,7 +58,8 @@ def test_make_run_installs_only_what_the_daemon_needs(tmp_path: Path) -> None:
     shutil.copy(ROOT / "Makefile", tmp_path / "Makefile")
     shutil.copy(ROOT / "pyproject.toml", tmp_path / "pyproject.toml")
     # the stamps' prerequisites
-    kernel = re.search(r"^KERNEL := (.+)$", (ROOT / "Makefile").read_text(), re.M)
+    makefile = (ROOT / "Makefile").read_text().replace("\\\n", " ")  # joined continuations
+    kernel = re.search(r"^KERNEL := (.+)$", makefile, re.M)
     assert kernel, "the Makefile names no KERNEL prerequisites"
     for src in kernel[1].split():
         (tmp_path / src).parent.mkdir(parents=True, exist_ok=True)

@@ -555,19 +555,11 @@ class WarmStartSolver(QpSolver):
         return np.array(sorted(rows), dtype=np.intp)
 
 
-def make_solver(name: str, warm_start: bool = True, max_iter: int = 30,
-                kernel: str = "auto") -> QpSolver:
+def make_solver(name: str, warm_start: bool = True, max_iter: int = 30) -> QpSolver:
     """Build a backend by name (``"piqp"`` or ``"daqp"``), wrapped in the warm start.
 
     ``max_iter`` caps the backend's iterations (the deadline monitor measures time).
-    ``kernel`` is accepted until the ``controller.qp_kernel`` key goes: ``"auto"`` and
-    ``"c"`` are the compiled walk, the only one; ``"numpy"`` is a ``ValueError``.
     """
-    if kernel == "numpy":
-        raise ValueError("QP kernel 'numpy': the numpy walk is the tests' reference now "
-                         "(tests/qp_reference.py); the warm start runs the compiled one")
-    if kernel not in ("auto", "c"):
-        raise ValueError(f"QP kernel {kernel!r}: expected 'auto' or 'c'")
     backend: QpSolver
     if name == "piqp":
         backend = PiqpSolver(max_iter=max_iter)

@@ -39,11 +39,6 @@ def _load() -> ModuleType:
 
 _C = _load()
 
-# Compatibility until the merge (config/rules.py, cli.py and tests/conftest.py still read
-# them): the kernel is required now, so it is always there.
-C_AVAILABLE = True
-C_MISSING = ""
-
 #: ``Walker.solve`` / ``walk_from`` results: the current set certified, the walk certified
 #: a set, the walk failed (cap, a bad or dependent set, no certificate), the deadline passed.
 WALK_WARM, WALK_CONTINUED, WALK_FAILED, WALK_TIME = 0, 1, 2, 3

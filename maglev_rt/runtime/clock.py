@@ -43,9 +43,6 @@ from collections.abc import Callable
 from typing import Protocol
 
 WAKE_CHOICES = ("sleep", "sleep-spin")
-#: Who sleeps the slices: ``"c"`` (:mod:`maglev_rt.runtime._wait`), which ``"auto"`` means
-#: too (the extension is required; the choice stays for callers that name it).
-WAIT_KERNELS = ("auto", "c")
 #: The extension's ABI this module speaks (``_wait.c``'s ``ABI``).
 WAIT_ABI = 1
 
@@ -99,23 +96,20 @@ class RealClock(Clock):
         spin starts, s.
     sleep_slice_s : longest single sleep, s; a longer wait is slept in slices of this
         length and one shorter remainder (0: one sleep), >= 0.
-    wait_kernel : who sleeps them (:data:`WAIT_KERNELS`: the compiled wait);
-        ``wait_kernel_name`` says which (the run summary's ``wait_kernel``).
     """
 
     def __init__(self, wake: str = "sleep-spin", spin_s: float = 0.0002,
-                 sleep_slice_s: float = 0.0, wait_kernel: str = "auto") -> None:
+                 sleep_slice_s: float = 0.0) -> None:
         if wake not in WAKE_CHOICES:
             raise ValueError(f"wake={wake!r}: expected one of {WAKE_CHOICES}")
         if not sleep_slice_s >= 0.0:
             raise ValueError(f"sleep_slice_s={sleep_slice_s!r}: must be >= 0")
-        if wait_kernel not in WAIT_KERNELS:
-            raise ValueError(f"wait_kernel={wait_kernel!r}: expected one of {WAIT_KERNELS}")
         self.wake = wake
         self.spin_ns = int(spin_s * 1e9) if wake == "sleep-spin" else 0
         #: The longest single sleep, ns (0: one sleep per wait).
         self.slice_ns = round(sleep_slice_s * 1e9)
         self._sleep_until = wait_until
+        #: Who sleeps the slices (the run summary's ``wait_kernel``): the compiled wait.
         self.wait_kernel_name = "c"
 
     def now_ns(self) -> int:
