@@ -1,18 +1,24 @@
 """CAN backend: the serial protocol's messages as classic CAN frames, over python-can.
 
 Frames (11-bit IDs, 8 data bytes, little-endian, described in ``docs/maglev.dbc`` for
-node 1; ``docs/serial-protocol.md`` has the full table)::
+node 1; ``docs/serial-protocol.md`` has the full table). Each node has a block of
+:data:`NODE_ID_STRIDE` IDs from ``ID_BASE + 8 (node - 1)``, ``ID_BASE`` = 0x680: the one
+range that CANopen's predefined connection set and CiA 301's restricted IDs leave free
+(0x680..0x6DF, :data:`CANOPEN_IDS`), so nodes 1..12::
 
-    RigSample   0x180+node  rig->host  y i16 | u_applied i16 | flags u8 | seq u16 | crc8
-    HostCommand 0x200+node  host->rig  u i16 | flags u8 | reserved u16 (0) | seq u16 | crc8
-    RigStatus   0x700+node  rig->host  fw_major u8 | fw_minor u8 | flags u8 | proto u8 |
-                                       watchdog_trips u8 | frames_bad u8 | counter u8 | crc8
-    HostConfig  0x600+node  host->rig  watchdog_ms u16 | flags u8 (0) | reserved u16 (0) |
-                                       seq u16 | crc8
-    RigConfig   0x580+node  rig->host  the same layout: the watchdog time the rig enforces
-                                       now, seq of the HostConfig it answers
+    RigSample   +0  rig->host  y i16 | u_applied i16 | flags u8 | seq u16 | crc8
+    HostCommand +1  host->rig  u i16 | flags u8 | sample_seq u16 | seq u16 | crc8
+    HostConfig  +2  host->rig  watchdog_ms u16 | flags u8 (0) | reserved u16 (0) |
+                               seq u16 | crc8
+    RigConfig   +3  rig->host  the same layout: the watchdog time the rig enforces
+                               now, seq of the HostConfig it answers
+    RigStatus   +4  rig->host  fw_major u8 | fw_minor u8 | flags u8 | proto u8 |
+                               watchdog_trips u8 | frames_bad u8 | counter u8 | crc8
+    RigTiming   +5  rig->host  s2c_us u16 | sample_age_us u16 | duplicate u8 | stale u8 |
+                               reordered u8 | crc8 (after each RigStatus)
 
-The sequence numbers are the rolling counters (the host unwraps them); byte 7 is a
+HostCommand's ``sample_seq`` is the low 16 bits of the RigSample ``Seq`` the command was
+computed from. The sequence numbers are the rolling counters (the host unwraps them); byte 7 is a
 CRC-8/SAE-J1850 (as in AUTOSAR E2E profile 1) over the two bytes of the identifier,
 little-endian, then data bytes 0..6, so a frame that reaches the wrong node or the
 wrong message also fails its CRC. Voltages use the serial scaling (0.5 mV, +-10 V).
@@ -21,7 +27,7 @@ The backend never parses the DBC: the layouts are hard-coded here as precompiled
 :class:`struct.Struct` objects and :data:`DBC_LAYOUT` (the tests check both against the
 DBC with cantools). Measure the codec with ``python -m tools.bench_can``.
 
-One piece (over 450 lines): the codec of the five frames and the backend that is its only
+One piece (over 450 lines): the codec of the six frames and the backend that is its only
 user, kept with :data:`DBC_LAYOUT` so a layout change is one edit checked against the DBC.
 The backend's claim on its node (lock file, listen window) belongs with its open.
 """
@@ -52,28 +58,48 @@ from hal.protocol import (
     Message,
     SampleMsg,
     StatusMsg,
+    TimingMsg,
     volts_to_raw,
 )
 from hal.rig_link import RigLink
 
-SAMPLE_ID_BASE = 0x180
-COMMAND_ID_BASE = 0x200
-STATUS_ID_BASE = 0x700
+#: CANopen's predefined connection set (CiA 301: NMT, SYNC/EMCY, TIME, four TPDOs and
+#: RPDOs, SDO, NMT error control, and LSS of CiA 305) and CiA 301's restricted CAN-IDs,
+#: as inclusive ranges: the rig's IDs avoid all of them.
+CANOPEN_IDS = (
+    (0x000, 0x0FF), (0x100, 0x180), (0x181, 0x57F), (0x580, 0x5FF), (0x600, 0x67F),
+    (0x6E0, 0x6FF), (0x700, 0x77F), (0x780, 0x7FF),
+)
+#: First ID of node 1's block; node ``n``'s block starts ``NODE_ID_STRIDE * (n - 1)`` later.
+ID_BASE = 0x680
+NODE_ID_STRIDE = 8
+SAMPLE_ID_OFFSET = 0
+COMMAND_ID_OFFSET = 1
 #: HostConfig (host -> rig) and its answer RigConfig (rig -> host): the CONFIG message.
-CONFIG_ID_BASE = 0x600
-CONFIG_ACK_ID_BASE = 0x580
-#: Valid node IDs (11-bit IDs stay below 0x780).
-NODE_ID_RANGE = range(1, 128)
+CONFIG_ID_OFFSET = 2
+CONFIG_ACK_ID_OFFSET = 3
+STATUS_ID_OFFSET = 4
+TIMING_ID_OFFSET = 5
+#: Valid node IDs: their blocks fill 0x680..0x6DF.
+NODE_ID_RANGE = range(1, 13)
 DLC = 8
+
+
+def canopen_collision(can_id: int) -> bool:
+    """Whether ``can_id`` is one of :data:`CANOPEN_IDS` (or not an 11-bit ID at all)."""
+    return not 0 <= can_id <= 0x7FF or any(lo <= can_id <= hi for lo, hi in CANOPEN_IDS)
+
 
 #: y_v, u_applied_v, flags, seq, crc
 SAMPLE_FRAME = struct.Struct("<hhBHB")
-#: u_v, flags, reserved, seq, crc
+#: u_v, flags, sample_seq, seq, crc
 COMMAND_FRAME = struct.Struct("<hBHHB")
 #: fw_major, fw_minor, flags, protocol_version, watchdog_trips, frames_bad, counter, crc
 STATUS_FRAME = struct.Struct("<BBBBBBBB")
 #: watchdog_ms, flags, reserved, seq, crc (HostConfig and RigConfig)
 CONFIG_FRAME = struct.Struct("<HBHHB")
+#: s2c_us, sample_age_us, answers_duplicate, answers_stale, answers_reordered, crc
+TIMING_FRAME = struct.Struct("<HHBBBB")
 
 _CONFIG_SIGNALS = (
     ("WatchdogMs", 0, 16, False, 1.0),
@@ -83,10 +109,11 @@ _CONFIG_SIGNALS = (
     ("Crc", 56, 8, False, 1.0),
 )
 
-#: Each frame as the DBC describes it: name -> (ID base, DLC, signals); a signal is
-#: (name, start bit (little-endian/Intel numbering), length in bits, signed, scale).
+#: Each frame as the DBC describes it: name -> (ID offset in the node's block, DLC,
+#: signals); a signal is (name, start bit (little-endian/Intel numbering), length in bits,
+#: signed, scale).
 DBC_LAYOUT: dict[str, tuple[int, int, tuple[tuple[str, int, int, bool, float], ...]]] = {
-    "RigSample": (SAMPLE_ID_BASE, DLC, (
+    "RigSample": (SAMPLE_ID_OFFSET, DLC, (
         ("SensorVoltage", 0, 16, True, VOLT_LSB_V),
         ("CoilVoltageApplied", 16, 16, True, VOLT_LSB_V),
         ("Armed", 32, 1, False, 1.0),
@@ -95,15 +122,15 @@ DBC_LAYOUT: dict[str, tuple[int, int, tuple[tuple[str, int, int, bool, float], .
         ("Seq", 40, 16, False, 1.0),
         ("Crc", 56, 8, False, 1.0),
     )),
-    "HostCommand": (COMMAND_ID_BASE, DLC, (
+    "HostCommand": (COMMAND_ID_OFFSET, DLC, (
         ("CoilVoltage", 0, 16, True, VOLT_LSB_V),
         ("Arm", 16, 1, False, 1.0),
         ("ClearWatchdog", 17, 1, False, 1.0),
-        ("Reserved", 24, 16, False, 1.0),
+        ("SampleSeq", 24, 16, False, 1.0),
         ("Seq", 40, 16, False, 1.0),
         ("Crc", 56, 8, False, 1.0),
     )),
-    "RigStatus": (STATUS_ID_BASE, DLC, (
+    "RigStatus": (STATUS_ID_OFFSET, DLC, (
         ("FwMajor", 0, 8, False, 1.0),
         ("FwMinor", 8, 8, False, 1.0),
         ("Armed", 16, 1, False, 1.0),
@@ -115,8 +142,16 @@ DBC_LAYOUT: dict[str, tuple[int, int, tuple[tuple[str, int, int, bool, float], .
         ("Counter", 48, 8, False, 1.0),
         ("Crc", 56, 8, False, 1.0),
     )),
-    "HostConfig": (CONFIG_ID_BASE, DLC, _CONFIG_SIGNALS),
-    "RigConfig": (CONFIG_ACK_ID_BASE, DLC, _CONFIG_SIGNALS),
+    "HostConfig": (CONFIG_ID_OFFSET, DLC, _CONFIG_SIGNALS),
+    "RigConfig": (CONFIG_ACK_ID_OFFSET, DLC, _CONFIG_SIGNALS),
+    "RigTiming": (TIMING_ID_OFFSET, DLC, (
+        ("SampleToCommandUs", 0, 16, False, 1.0),
+        ("SampleAgeUs", 16, 16, False, 1.0),
+        ("AnswersDuplicate", 32, 8, False, 1.0),
+        ("AnswersStale", 40, 8, False, 1.0),
+        ("AnswersReordered", 48, 8, False, 1.0),
+        ("Crc", 56, 8, False, 1.0),
+    )),
 }
 
 #: Rejection reasons counted by :class:`CanCodec` (frames with one of its IDs).
@@ -130,7 +165,7 @@ def _crc8_state(data: bytes, crc: int) -> int:
 
 
 class CanCodec:
-    """Encode and decode the three frames of one node; counts every rejection.
+    """Encode and decode the six frames of one node; counts every rejection.
 
     :meth:`decode` never raises. Frames whose ID is not one of this node's are
     counted in :attr:`ignored` (a shared bus carries other traffic); frames with one
@@ -141,24 +176,31 @@ class CanCodec:
 
     Parameters
     ----------
-    node_id : 1..127; the frame IDs are the bases plus ``node_id``.
+    node_id : 1..12; the node's block of frame IDs starts at
+        ``ID_BASE + NODE_ID_STRIDE * (node_id - 1)``.
     """
 
     def __init__(self, node_id: int = 1) -> None:
         if node_id not in NODE_ID_RANGE:
-            raise ValueError(f"CAN node_id {node_id} outside 1..127")
+            raise ValueError(
+                f"CAN node_id {node_id} outside {NODE_ID_RANGE.start}..{NODE_ID_RANGE.stop - 1}"
+                f" (the IDs 0x{ID_BASE:03x}.. of nodes beyond would collide with CANopen's)")
         self.node_id = node_id
-        self.sample_id = SAMPLE_ID_BASE + node_id
-        self.command_id = COMMAND_ID_BASE + node_id
-        self.status_id = STATUS_ID_BASE + node_id
-        self.config_id = CONFIG_ID_BASE + node_id
-        self.config_ack_id = CONFIG_ACK_ID_BASE + node_id
+        base = ID_BASE + NODE_ID_STRIDE * (node_id - 1)
+        self.sample_id = base + SAMPLE_ID_OFFSET
+        self.command_id = base + COMMAND_ID_OFFSET
+        self.config_id = base + CONFIG_ID_OFFSET
+        self.config_ack_id = base + CONFIG_ACK_ID_OFFSET
+        self.status_id = base + STATUS_ID_OFFSET
+        self.timing_id = base + TIMING_ID_OFFSET
         # CRC state after the two identifier bytes, precomputed per frame ID.
         self._crc0 = {
             i: _crc8_state(i.to_bytes(2, "little"), 0xFF)
             for i in (self.sample_id, self.command_id, self.status_id, self.config_id,
-                      self.config_ack_id)
+                      self.config_ack_id, self.timing_id)
         }
+        #: The ProtocolVersion of the newest CRC-valid RigStatus of another version.
+        self.other_version: int | None = None
         self.frames_ok = 0
         self.ignored = 0
         self.rejected: dict[str, int] = dict.fromkeys(CAN_REJECT_REASONS, 0)
@@ -192,10 +234,12 @@ class CanCodec:
         )
         return self._seal(self.sample_id, body)
 
-    def encode_command(self, seq: int, u_v: float, flags: int) -> bytes:
-        """HostCommand data bytes (``seq`` modulo 2**16; ``u_v`` within +-10 V)."""
+    def encode_command(self, seq: int, u_v: float, flags: int, sample_seq: int = 0) -> bytes:
+        """HostCommand data bytes (``seq`` and ``sample_seq``, the RigSample answered,
+        modulo 2**16; ``u_v`` within +-10 V)."""
         body = bytearray(8)
-        COMMAND_FRAME.pack_into(body, 0, volts_to_raw(u_v), flags & 0xFF, 0, seq & 0xFFFF, 0)
+        COMMAND_FRAME.pack_into(body, 0, volts_to_raw(u_v), flags & 0xFF, sample_seq & 0xFFFF,
+                                seq & 0xFFFF, 0)
         return self._seal(self.command_id, body)
 
     def encode_status(self, msg: StatusMsg) -> bytes:
@@ -207,6 +251,17 @@ class CanCodec:
             msg.seq & 0xFF, 0,
         )
         return self._seal(self.status_id, body)
+
+    def encode_timing(self, msg: StatusMsg | TimingMsg) -> bytes:
+        """RigTiming data bytes: the pairing figures of ``msg`` (us saturated at 65535,
+        counters modulo 2**8)."""
+        body = bytearray(8)
+        TIMING_FRAME.pack_into(
+            body, 0, min(msg.s2c_us, 0xFFFF), min(msg.sample_age_us, 0xFFFF),
+            msg.answers_duplicate & 0xFF, msg.answers_stale & 0xFF,
+            msg.answers_reordered & 0xFF, 0,
+        )
+        return self._seal(self.timing_id, body)
 
     def encode_config(self, seq: int, watchdog_ms: int, ack: bool = False) -> bytes:
         """HostConfig (or, with ``ack``, RigConfig) data bytes (``seq`` modulo 2**16).
@@ -255,24 +310,24 @@ class CanCodec:
                 self.frames_ok += 1
                 return SampleMsg(seq, 0, y_raw * VOLT_LSB_V, u_raw * VOLT_LSB_V, flags)
         elif arbitration_id == self.command_id:
-            u_raw, flags, reserved, seq, _ = COMMAND_FRAME.unpack_from(data)
-            if (
-                -VOLT_MAX_RAW <= u_raw <= VOLT_MAX_RAW
-                and not flags & ~CMD_FLAGS_MASK
-                and not reserved
-            ):
+            u_raw, flags, sample_seq, seq, _ = COMMAND_FRAME.unpack_from(data)
+            if -VOLT_MAX_RAW <= u_raw <= VOLT_MAX_RAW and not flags & ~CMD_FLAGS_MASK:
                 self.frames_ok += 1
-                return CommandMsg(seq, u_raw * VOLT_LSB_V, flags)
+                return CommandMsg(seq, u_raw * VOLT_LSB_V, flags, sample_seq)
         elif arbitration_id in (self.config_id, self.config_ack_id):
             watchdog_ms, flags, reserved, seq, _ = CONFIG_FRAME.unpack_from(data)
             if WATCHDOG_MS_MIN <= watchdog_ms <= WATCHDOG_MS_MAX and not flags and not reserved:
                 self.frames_ok += 1
                 return ConfigMsg(seq, watchdog_ms, 0)
+        elif arbitration_id == self.timing_id:
+            self.frames_ok += 1
+            return TimingMsg._make(TIMING_FRAME.unpack_from(data)[:5])
         else:
             fw_major, fw_minor, flags, version, trips, bad, counter, _ = (
                 STATUS_FRAME.unpack_from(data)
             )
             if version != PROTOCOL_VERSION:
+                self.other_version = version
                 self.rejected["bad_version"] += 1
                 return None
             if not flags & ~RIG_FLAGS_MASK:
@@ -307,7 +362,7 @@ class CanRig(RigLink):
     channel : python-can channel (``"can0"``, a virtual channel name, a serial URL).
     bitrate : bus bit rate in bit/s, or ``None`` to leave it to the interface
         (SocketCAN takes it from ``ip link``).
-    node_id : rig node ID, 1..127.
+    node_id : rig node ID, 1..12.
     read_timeout_s : longest :meth:`read` waits for a new sample when none is queued
         (0: poll, never block).
     now_ns : clock for :attr:`Sample.t_ns` (the host's receive time).
@@ -400,6 +455,7 @@ class CanRig(RigLink):
                 {"can_id": self.codec.sample_id, "can_mask": 0x7FF, "extended": False},
                 {"can_id": self.codec.status_id, "can_mask": 0x7FF, "extended": False},
                 {"can_id": self.codec.config_ack_id, "can_mask": 0x7FF, "extended": False},
+                {"can_id": self.codec.timing_id, "can_mask": 0x7FF, "extended": False},
             ])
         except Exception as e:
             bus.shutdown()
@@ -411,6 +467,7 @@ class CanRig(RigLink):
                 f" ({foreign} command frames on id 0x{self.codec.command_id:03x} within"
                 f" {self.listen_s} s); refusing to start")
         self._bus = bus
+        self.codec.other_version = None
         self._link_opened()
 
     def _listen(self, bus: can.BusABC) -> int:
@@ -434,7 +491,7 @@ class CanRig(RigLink):
         self._bus = None
         try:
             self._cmd_seq += 1
-            self._tx.data[:] = self.codec.encode_command(self._cmd_seq, SAFE_U_V, 0)
+            self._tx.data[:] = self.codec.encode_command(self._cmd_seq, SAFE_U_V, 0, 0)
             bus.send(self._tx, timeout=0.01)
         except Exception:
             pass
@@ -504,14 +561,17 @@ class CanRig(RigLink):
         except Exception as e:
             raise HalWriteError(f"can: send on {self.interface}/{self.channel} failed: {e}") from e
 
-    def _send(self, u_v: float, flags: int) -> None:
+    def _other_version(self) -> int | None:
+        return self.codec.other_version
+
+    def _send(self, u_v: float, flags: int, sample_seq: int) -> None:
         """:meth:`RigLink.write`'s transport: one HostCommand frame."""
         bus = self._bus
         if bus is None:
             raise HalWriteError(f"can: write on {self.interface}/{self.channel} before open()")
         self._cmd_seq += 1
         try:
-            self._tx.data[:] = self.codec.encode_command(self._cmd_seq, u_v, flags)
+            self._tx.data[:] = self.codec.encode_command(self._cmd_seq, u_v, flags, sample_seq)
         except ValueError as e:
             raise HalWriteError(f"can: cannot encode u_v={u_v!r}: {e}") from e
         try:

@@ -26,16 +26,22 @@ Messages (``version`` = :data:`PROTOCOL_VERSION`)
 message     type  direction   body
 ==========  ====  ==========  =====================================================
 SAMPLE      0x01  rig->host   seq u32, t_us u32, y i16, u_applied i16, flags u8
-COMMAND     0x02  host->rig   seq u32, u i16, flags u8
+COMMAND     0x02  host->rig   seq u32, sample_seq u32, u i16, flags u8
 STATUS      0x03  rig->host   seq u32, uptime_ms u32, fw_major u8, fw_minor u8,
                               flags u8, watchdog_ms u16, watchdog_trips u16,
-                              commands_ok u32, frames_bad u32, last_cmd_seq u32
+                              commands_ok u32, frames_bad u32, last_cmd_seq u32,
+                              s2c_us u16, sample_age_us u16, answers_duplicate u16,
+                              answers_stale u16, answers_reordered u16
 CONFIG      0x04  host->rig   seq u32, watchdog_ms u16, flags u8 (reserved, 0)
 ==========  ====  ==========  =====================================================
 
-CONFIG (added in version 1 as a new type, so an older rig counts it as ``unknown_type``)
-sets the rig's watchdog time; the rig acknowledges by reporting it in STATUS
-``watchdog_ms``.
+CONFIG sets the rig's watchdog time; the rig acknowledges by reporting it in STATUS
+``watchdog_ms``. COMMAND ``sample_seq`` names the SAMPLE the command was computed from
+(0: none yet); the rig pairs the two and reports in STATUS the exact sample-to-command
+latency and sample age of the last paired command and how many commands answered a
+sample twice (duplicate), late (stale: a newer sample had been sent) or out of order
+(reordered). Version 2 added it; a frame of another version is ``bad_version``, and
+:attr:`StreamDecoder.other_version` names it so that the host can say so.
 
 Voltages are signed 16-bit fixed point, 1 LSB = :data:`VOLT_LSB_V` = 0.5 mV, valid
 range +-10 V (raw +-20000; anything outside is rejected as an out-of-range field). The
@@ -67,7 +73,8 @@ from collections.abc import Iterator
 from typing import NamedTuple
 
 #: Protocol version carried in every serial frame (and in the CAN STATUS frame).
-PROTOCOL_VERSION = 1
+#: Version 2: COMMAND names its SAMPLE (``sample_seq``), STATUS reports the pairing.
+PROTOCOL_VERSION = 2
 
 TYPE_SAMPLE = 0x01
 TYPE_COMMAND = 0x02
@@ -116,8 +123,8 @@ REJECT_REASONS = (
 _HEADER = struct.Struct("<BB")
 _CRC = struct.Struct("<H")
 SAMPLE_BODY = struct.Struct("<IIhhB")
-COMMAND_BODY = struct.Struct("<IhB")
-STATUS_BODY = struct.Struct("<IIBBBHHIII")
+COMMAND_BODY = struct.Struct("<IIhB")
+STATUS_BODY = struct.Struct("<IIBBBHHIIIHHHHH")
 CONFIG_BODY = struct.Struct("<IHB")
 
 #: Exact payload length (header + body + CRC) of each message type.
@@ -157,11 +164,14 @@ class CommandMsg(NamedTuple):
     seq : host sequence number (u32 on serial, u16 on CAN).
     u_v : coil-driver voltage to apply, in V.
     flags : ``FLAG_CMD_ARM | FLAG_CMD_CLEAR_WATCHDOG``.
+    sample_seq : the rig sequence number of the SAMPLE this command was computed from
+        (u32 on serial, its low 16 bits on CAN; 0: no sample yet).
     """
 
     seq: int
     u_v: float
     flags: int
+    sample_seq: int = 0
 
 
 class StatusMsg(NamedTuple):
@@ -178,6 +188,14 @@ class StatusMsg(NamedTuple):
     commands_ok : valid COMMAND frames received (u32; 0 on CAN).
     frames_bad : rejected incoming frames (u32; u8 on CAN).
     last_cmd_seq : sequence number of the last valid COMMAND (0 on CAN).
+    s2c_us : sample-to-command latency of the last paired COMMAND: its SAMPLE sent to the
+        COMMAND received, us on the rig's clock (saturates at 65535; 0 before any). On CAN
+        in :class:`TimingMsg`, as are the next four.
+    sample_age_us : that COMMAND's sample age: the SAMPLE's sampling instant to the
+        COMMAND received, us (saturates at 65535).
+    answers_duplicate : COMMANDs naming the sample the previous one named (u16, wraps).
+    answers_stale : first answers to a sample older than the newest sent (u16, wraps).
+    answers_reordered : COMMANDs naming a sample older than the previous one's (u16).
     """
 
     seq: int
@@ -190,6 +208,25 @@ class StatusMsg(NamedTuple):
     commands_ok: int
     frames_bad: int
     last_cmd_seq: int
+    s2c_us: int = 0
+    sample_age_us: int = 0
+    answers_duplicate: int = 0
+    answers_stale: int = 0
+    answers_reordered: int = 0
+
+
+class TimingMsg(NamedTuple):
+    """CAN's RigTiming (rig -> host): the pairing figures serial STATUS carries itself.
+
+    Attributes are those of :class:`StatusMsg` of the same names; the counters are
+    modulo 256 on CAN.
+    """
+
+    s2c_us: int
+    sample_age_us: int
+    answers_duplicate: int
+    answers_stale: int
+    answers_reordered: int
 
 
 class ConfigMsg(NamedTuple):
@@ -208,7 +245,7 @@ class ConfigMsg(NamedTuple):
     flags: int
 
 
-Message = SampleMsg | CommandMsg | StatusMsg | ConfigMsg
+Message = SampleMsg | CommandMsg | StatusMsg | ConfigMsg | TimingMsg
 
 
 # --------------------------------------------------------------------------- scaling
@@ -360,9 +397,11 @@ def encode_sample(seq: int, t_us: int, y_v: float, u_applied_v: float, flags: in
     return _frame(TYPE_SAMPLE, body)
 
 
-def encode_command(seq: int, u_v: float, flags: int) -> bytes:
-    """One COMMAND frame with its delimiter (``seq`` modulo 2**32)."""
-    body = COMMAND_BODY.pack(seq & 0xFFFFFFFF, volts_to_raw(u_v), flags & 0xFF)
+def encode_command(seq: int, u_v: float, flags: int, sample_seq: int = 0) -> bytes:
+    """One COMMAND frame with its delimiter (``seq`` and ``sample_seq``, the SAMPLE it
+    answers, modulo 2**32)."""
+    body = COMMAND_BODY.pack(seq & 0xFFFFFFFF, sample_seq & 0xFFFFFFFF, volts_to_raw(u_v),
+                             flags & 0xFF)
     return _frame(TYPE_COMMAND, body)
 
 
@@ -373,6 +412,9 @@ def encode_status(msg: StatusMsg) -> bytes:
         msg.fw_minor & 0xFF, msg.flags & 0xFF, min(msg.watchdog_ms, 0xFFFF),
         msg.watchdog_trips & 0xFFFF, msg.commands_ok & 0xFFFFFFFF,
         msg.frames_bad & 0xFFFFFFFF, msg.last_cmd_seq & 0xFFFFFFFF,
+        min(msg.s2c_us, 0xFFFF), min(msg.sample_age_us, 0xFFFF),
+        msg.answers_duplicate & 0xFFFF, msg.answers_stale & 0xFFFF,
+        msg.answers_reordered & 0xFFFF,
     )
     return _frame(TYPE_STATUS, body)
 
@@ -396,9 +438,11 @@ def encode(msg: Message) -> bytes:
     if isinstance(msg, SampleMsg):
         return encode_sample(msg.seq, msg.t_us, msg.y_v, msg.u_applied_v, msg.flags)
     if isinstance(msg, CommandMsg):
-        return encode_command(msg.seq, msg.u_v, msg.flags)
+        return encode_command(msg.seq, msg.u_v, msg.flags, msg.sample_seq)
     if isinstance(msg, ConfigMsg):
         return encode_config(msg.seq, msg.watchdog_ms)
+    if isinstance(msg, TimingMsg):
+        raise TypeError("TimingMsg is CAN's RigTiming; serial STATUS carries its fields")
     return encode_status(msg)
 
 
@@ -413,7 +457,9 @@ class StreamDecoder:
     ``bad_length`` (shorter than a header + CRC, longer than any message, or not the
     exact length of its type), ``bad_crc``, ``bad_version``, ``unknown_type``,
     ``bad_field`` (voltage outside +-10 V or a reserved flag bit set). Empty frames
-    (two delimiters in a row) are not errors and are not counted.
+    (two delimiters in a row) are not errors and are not counted. A frame that passes
+    its CRC but carries another version sets :attr:`other_version` (a peer of another
+    protocol version, for the host's message).
 
     Parameters
     ----------
@@ -422,7 +468,8 @@ class StreamDecoder:
     """
 
     __slots__ = (
-        "_frame", "_n", "_overflow", "_payload", "_skip_first", "frames_ok", "rejected",
+        "_frame", "_n", "_overflow", "_payload", "_skip_first", "frames_ok", "other_version",
+        "rejected",
     )
 
     def __init__(self, max_frame_len: int = 64) -> None:
@@ -433,6 +480,8 @@ class StreamDecoder:
         self._skip_first = False
         #: Valid frames decoded.
         self.frames_ok = 0
+        #: The version of the newest CRC-valid frame of another protocol version (None).
+        self.other_version: int | None = None
         #: Rejected frames by reason (keys: :data:`REJECT_REASONS`).
         self.rejected: dict[str, int] = dict.fromkeys(REJECT_REASONS, 0)
 
@@ -510,6 +559,7 @@ class StreamDecoder:
             return "bad_crc"
         version, msg_type = _HEADER.unpack_from(p, 0)
         if version != PROTOCOL_VERSION:
+            self.other_version = version
             return "bad_version"
         expected = PAYLOAD_LEN.get(msg_type)
         if expected is None:
@@ -525,9 +575,9 @@ class StreamDecoder:
             ):
                 return SampleMsg(seq, t_us, y_raw * VOLT_LSB_V, u_raw * VOLT_LSB_V, flags)
         elif msg_type == TYPE_COMMAND:
-            seq, u_raw, flags = COMMAND_BODY.unpack_from(p, 2)
+            seq, sample_seq, u_raw, flags = COMMAND_BODY.unpack_from(p, 2)
             if -VOLT_MAX_RAW <= u_raw <= VOLT_MAX_RAW and not flags & ~CMD_FLAGS_MASK:
-                return CommandMsg(seq, u_raw * VOLT_LSB_V, flags)
+                return CommandMsg(seq, u_raw * VOLT_LSB_V, flags, sample_seq)
         elif msg_type == TYPE_STATUS:
             fields = STATUS_BODY.unpack_from(p, 2)
             if not fields[4] & ~RIG_FLAGS_MASK:

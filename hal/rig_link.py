@@ -27,7 +27,17 @@ messages. :class:`RigLink` holds the rest:
   or host that is briefly late at start makes the first bounds loose), and on CAN, whose
   frames carry no rig clock, ``t_ns`` is the receive time.
 * :meth:`RigLink.write` sends one command with ``FLAG_CMD_ARM``; the first after
-  ``open()`` or :meth:`RigLink.rearm` also carries ``FLAG_CMD_CLEAR_WATCHDOG``.
+  ``open()`` or :meth:`RigLink.rearm` also carries ``FLAG_CMD_CLEAR_WATCHDOG``. **Every
+  command names its sample**: it carries the rig's sequence number (as on the wire) of
+  the sample the newest :meth:`RigLink.read` published, the one the command was computed
+  from (0 before any). A command after a stale read names that sample again
+  (``answers_repeated``). The rig pairs the two exactly and reports, in STATUS (CAN:
+  RigTiming), the last paired command's sample-to-command latency and sample age and its
+  counts of duplicate, stale and reordered answers (``rig_*`` in :meth:`counters`).
+* A frame of another protocol version (the decoder's ``bad_version``) before any valid
+  STATUS of this session makes :meth:`RigLink.read` raise
+  :class:`~hal.base.HalReadError` naming both versions: the host refuses an old rig
+  rather than command it in a layout it does not read.
 * ``rig_watchdog_s`` (when given) is sent to the rig in a CONFIG message at
   :meth:`RigLink._link_opened`; the rig acknowledges it in STATUS ``watchdog_ms``
   (:attr:`RigLink.rig_watchdog_ms`). While a STATUS reports another value the CONFIG is
@@ -40,10 +50,11 @@ messages. :class:`RigLink` holds the rest:
 A subclass implements ``open``/``close`` and two hooks, both on the real-time path:
 ``_receive()`` drains its transport (waiting at most its read timeout when nothing is
 queued), hands every decoded message to :meth:`RigLink._take` and raises
-:class:`~hal.base.HalReadError` when closed or failing; ``_send(u_v, flags)`` takes the
-next command sequence number (``self._cmd_seq += 1``), encodes and transmits, and raises
-:class:`~hal.base.HalWriteError`; ``_send_config(watchdog_ms)`` transmits a CONFIG
-(a link without one keeps the default, which does nothing). After opening it calls
+:class:`~hal.base.HalReadError` when closed or failing; ``_send(u_v, flags, sample_seq)``
+takes the next command sequence number (``self._cmd_seq += 1``), encodes and transmits,
+and raises :class:`~hal.base.HalWriteError`; ``_send_config(watchdog_ms)`` transmits a
+CONFIG (a link without one keeps the default, which does nothing); ``_other_version()``
+returns the decoder's ``other_version``. After opening it calls
 :meth:`RigLink._link_opened`.
 """
 
@@ -51,12 +62,21 @@ from __future__ import annotations
 
 from abc import abstractmethod
 
-from hal.base import STATUS_INVALID, STATUS_OK, STATUS_STALE, Device, NowNs, Sample
+from hal.base import (
+    STATUS_INVALID,
+    STATUS_OK,
+    STATUS_STALE,
+    Device,
+    HalReadError,
+    NowNs,
+    Sample,
+)
 from hal.protocol import (
     FLAG_CMD_ARM,
     FLAG_CMD_CLEAR_WATCHDOG,
     FLAG_SENSOR_FAULT,
     FLAG_WATCHDOG,
+    PROTOCOL_VERSION,
     WATCHDOG_MS_MAX,
     WATCHDOG_MS_MIN,
     ConfigMsg,
@@ -64,6 +84,7 @@ from hal.protocol import (
     SampleMsg,
     SeqUnwrapper,
     StatusMsg,
+    TimingMsg,
 )
 
 #: CONFIG messages sent again while the rig's STATUS reports another watchdog time.
@@ -125,6 +146,14 @@ class RigLink(Device):
         self._n_status = 0
         self._n_unexpected = 0
         self._n_commands = 0
+        self._rx_seq_raw = 0  # the newest decoded sample's seq as on the wire
+        self._answer_seq = 0  # the wire seq of the sample read() published last (0: none)
+        self._last_answer = -1  # the sample the previous command named (-1: none)
+        self._n_repeat = 0
+        self._n_status_session = 0
+        #: The rig's pairing report (STATUS; CAN: RigTiming): s2c_us, sample_age_us,
+        #: answers_duplicate, answers_stale, answers_reordered (-1 before any).
+        self.rig_timing: tuple[int, int, int, int, int] = (-1, -1, -1, -1, -1)
         #: The newest STATUS message (``None`` before any).
         self.last_status: StatusMsg | None = None
         # host send time (ns) and sequence number of recent commands, by seq % _SENT_RING
@@ -144,8 +173,13 @@ class RigLink(Device):
         """Wait up to ``timeout_s`` for bytes or frames, pass what arrived to :meth:`_take`."""
 
     @abstractmethod
-    def _send(self, u_v: float, flags: int) -> None:
-        """Encode and transmit one command with the next sequence number."""
+    def _send(self, u_v: float, flags: int, sample_seq: int) -> None:
+        """Encode and transmit one command with the next sequence number, naming the
+        sample ``sample_seq`` (its wire value)."""
+
+    def _other_version(self) -> int | None:
+        """The protocol version of a peer's CRC-valid frame of another version (None)."""
+        return None
 
     def _send_config(self, watchdog_ms: int) -> None:
         """Transmit a CONFIG setting the rig's watchdog (links without one: nothing)."""
@@ -163,6 +197,9 @@ class RigLink(Device):
         self.rig_watchdog_ms = -1
         self._n_config = 0
         self._config_pending = False
+        self._answer_seq = 0
+        self._last_answer = -1
+        self._n_status_session = 0
         if self._watchdog_ms_req:
             self._config()
 
@@ -183,11 +220,16 @@ class RigLink(Device):
             self._u_applied_v = u_applied_v
             self._flags = flags
             self._rig_t_us = t_us
+            self._rx_seq_raw = seq
             self._t_rx_ns = self._now_ns()
             self._fresh = True
         elif type(m) is StatusMsg:
             self.last_status = m
             self._n_status += 1
+            self._n_status_session += 1
+            if self.status_carries_watchdog:  # serial: the pairing report is in STATUS
+                self.rig_timing = (m.s2c_us, m.sample_age_us, m.answers_duplicate,
+                                   m.answers_stale, m.answers_reordered)
             self._bound_offset(m.last_cmd_seq, m.uptime_ms)
             if self.status_carries_watchdog:
                 self.rig_watchdog_ms = m.watchdog_ms
@@ -196,6 +238,9 @@ class RigLink(Device):
                 self._config_pending = True
         elif type(m) is ConfigMsg:  # the rig's answer to a CONFIG (CAN)
             self.rig_watchdog_ms = m.watchdog_ms
+        elif type(m) is TimingMsg:  # the rig's pairing report (CAN)
+            self.rig_timing = (m.s2c_us, m.sample_age_us, m.answers_duplicate,
+                               m.answers_stale, m.answers_reordered)
         else:
             self._n_unexpected += 1
 
@@ -233,11 +278,15 @@ class RigLink(Device):
         return self._offset_ns if self._n_bounds >= MIN_BOUNDS else None
 
     def _add_rx_counters(self, out: dict[str, int]) -> dict[str, int]:
-        """``out`` with samples, stale reads and lost/resynced/duplicate samples added."""
+        """``out`` with samples, stale reads, lost/resynced/duplicate samples, commands
+        naming an already named sample, and the rig's pairing report added."""
+        s2c, age, dup, stale, reord = self.rig_timing
         out.update(
             samples=self._n_samples, stale_reads=self._n_stale, seq_lost=self._seq_rx.lost,
             seq_resyncs=self._seq_rx.resyncs, seq_duplicates=self._n_dup,
             config_sent=self._n_config, rig_watchdog_ms=self.rig_watchdog_ms,
+            answers_repeated=self._n_repeat, rig_s2c_us=s2c, rig_sample_age_us=age,
+            rig_answers_duplicate=dup, rig_answers_stale=stale, rig_answers_reordered=reord,
         )
         return out
 
@@ -246,8 +295,11 @@ class RigLink(Device):
         """Fill ``out`` with the newest sample received since the last read (one that
         :meth:`wait_sample` already took counts)."""
         self._receive()
+        if not self._n_status_session and self._other_version() is not None:
+            self._refuse_version()
         if self._fresh:
             self._fresh = False
+            self._answer_seq = self._rx_seq_raw
             self._t_ns = self._sample_host_ns(self._t_rx_ns)
             self._n_samples += 1
             out.status = STATUS_INVALID if self._flags & FLAG_SENSOR_FAULT else STATUS_OK
@@ -260,6 +312,12 @@ class RigLink(Device):
         out.seq = self._seq_rx.value
         out.u_applied_v = self._u_applied_v
         out.rig_flags = self._flags
+
+    def _refuse_version(self) -> None:
+        raise HalReadError(
+            f"{self.name}: the rig speaks protocol version {self._other_version()}, this host"
+            f" version {PROTOCOL_VERSION} (docs/serial-protocol.md, section 5); update the"
+            " rig's firmware or the host so that both speak the same version")
 
     def wait_sample(self, deadline_ns: int) -> bool:
         """Block until a new sample arrives or the host clock passes ``deadline_ns``.
@@ -298,7 +356,11 @@ class RigLink(Device):
         # the time before the write: the rig may read the command before the write
         # returns (a host preempted inside it), and a later time would bound too high
         t_ns = self._now_ns()
-        self._send(u_v, _ARM_CLEAR if self._clear_pending else _ARM)
+        answer = self._answer_seq
+        self._send(u_v, _ARM_CLEAR if self._clear_pending else _ARM, answer)
+        if answer == self._last_answer:
+            self._n_repeat += 1
+        self._last_answer = answer
         i = self._cmd_seq % _SENT_RING
         self._sent_ns[i] = t_ns
         self._sent_seq[i] = self._cmd_seq

@@ -160,6 +160,7 @@ class SerialRig(RigLink):
             raise HalOpenError(f"serial: cannot flush {self.port!r}: {e}") from e
         self._ser = ser
         self._dec.resync()
+        self._dec.other_version = None
         self._link_opened()
 
     def close(self) -> None:
@@ -171,7 +172,7 @@ class SerialRig(RigLink):
         self._ser = None
         with contextlib.suppress(Exception):
             self._cmd_seq += 1
-            ser.write(encode_command(self._cmd_seq, SAFE_U_V, 0))
+            ser.write(encode_command(self._cmd_seq, SAFE_U_V, 0, 0))  # names no sample
         if fd is not None and self._excl:
             with contextlib.suppress(OSError):
                 fcntl.ioctl(fd, termios.TIOCNXCL)
@@ -268,14 +269,17 @@ class SerialRig(RigLink):
         except (serial.SerialException, OSError, ValueError) as e:
             raise HalReadError(f"serial: read from {self.port!r} failed: {e}") from e
 
-    def _send(self, u_v: float, flags: int) -> None:
+    def _other_version(self) -> int | None:
+        return self._dec.other_version
+
+    def _send(self, u_v: float, flags: int, sample_seq: int) -> None:
         """:meth:`RigLink.write`'s transport: one COMMAND frame."""
         ser = self._ser
         if ser is None:
             raise HalWriteError(f"serial: write on {self.port!r} before open()")
         self._cmd_seq += 1
         try:
-            frame = encode_command(self._cmd_seq, u_v, flags)
+            frame = encode_command(self._cmd_seq, u_v, flags, sample_seq)
         except ValueError as e:
             raise HalWriteError(f"serial: cannot encode u_v={u_v!r} for {self.port!r}: {e}") from e
         fd = self._fd

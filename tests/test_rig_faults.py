@@ -177,7 +177,7 @@ def test_a_command_read_by_the_rig_before_its_write_returns_never_makes_the_age_
     from tests.test_rig_truth import MS, Clock, FakeLink
 
     class PreemptedInWrite(FakeLink):
-        def _send(self, u_v: float, flags: int) -> None:
+        def _send(self, u_v: float, flags: int, sample_seq: int) -> None:
             self._cmd_seq += 1
             clock.t_ns += 3 * MS
 

@@ -43,7 +43,7 @@ class FakeLink(RigLink):
     def _wait_rx(self, timeout_s: float) -> None:
         self._receive()
 
-    def _send(self, u_v: float, flags: int) -> None:
+    def _send(self, u_v: float, flags: int, sample_seq: int) -> None:
         self._cmd_seq += 1
 
 

@@ -6,8 +6,11 @@
  *
  * First stdout line: the URL `maglev-rt run --device` takes (serial:///dev/pts/N).
  * stderr: one line per rig event ("watchdog tripped ...", "config: watchdog N ms") and,
- * at exit (SIGTERM, SIGINT or --duration-s), the counters and the rig-side
- * sample-to-command latency: "sample_to_command_us p50 X p99 Y max Z (N commands)".
+ * at exit (SIGTERM, SIGINT or --duration-s), the counters and, from every COMMAND paired
+ * with the SAMPLE it names, the rig-side sample-to-command latency
+ * ("sample_to_command_us p50 X p99 Y max Z (N commands)"), the sample age
+ * ("sample_age_us ...") and the answers ("answers N paired, D duplicate, S stale, R
+ * reordered").
  *
  * Board glue here: the tick is a 1 ms absolute-deadline timer (CLOCK_MONOTONIC); between
  * ticks the pty is polled so that a COMMAND is applied on receipt. Fault knobs on the
@@ -334,6 +337,12 @@ int main(int argc, char **argv)
             (unsigned)mlv_latency_quantile_us(&rig.latency, 500),
             (unsigned)mlv_latency_quantile_us(&rig.latency, 990),
             (unsigned)rig.latency.max_us, (unsigned)rig.latency.count);
+    fprintf(stderr, "fw-host: sample_age_us p50 %u p99 %u max %u\n",
+            (unsigned)mlv_latency_quantile_us(&rig.age, 500),
+            (unsigned)mlv_latency_quantile_us(&rig.age, 990), (unsigned)rig.age.max_us);
+    fprintf(stderr, "fw-host: answers %u paired, %u duplicate, %u stale, %u reordered\n",
+            (unsigned)rig.pair.paired, (unsigned)rig.pair.duplicate, (unsigned)rig.pair.stale,
+            (unsigned)rig.pair.reordered);
     close(slave);
     close(h.master);
     return 0;

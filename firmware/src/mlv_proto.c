@@ -1,4 +1,4 @@
-/* maglev rig protocol, version 1 (see mlv_proto.h and docs/serial-protocol.md). */
+/* maglev rig protocol, version 2 (see mlv_proto.h and docs/serial-protocol.md). */
 #include "mlv_proto.h"
 
 #include <string.h>
@@ -148,6 +148,11 @@ size_t mlv_encode_status(const mlv_status_t *s, uint8_t *out)
     put32(p + 17, s->commands_ok);
     put32(p + 21, s->frames_bad);
     put32(p + 25, s->last_cmd_seq);
+    put16(p + 29, s->s2c_us);
+    put16(p + 31, s->sample_age_us);
+    put16(p + 33, s->answers_duplicate);
+    put16(p + 35, s->answers_stale);
+    put16(p + 37, s->answers_reordered);
     return seal(p, sizeof p, out);
 }
 
@@ -157,8 +162,9 @@ size_t mlv_encode_command(const mlv_command_t *c, uint8_t *out)
     p[0] = MLV_PROTOCOL_VERSION;
     p[1] = MLV_TYPE_COMMAND;
     put32(p + 2, c->seq);
-    put16(p + 6, (uint16_t)clip_volt(c->u));
-    p[8] = c->flags;
+    put32(p + 6, c->sample_seq);
+    put16(p + 10, (uint16_t)clip_volt(c->u));
+    p[12] = c->flags;
     return seal(p, sizeof p, out);
 }
 
@@ -237,8 +243,9 @@ static int check(const uint8_t *p, int len, mlv_msg_t *out)
     case MLV_TYPE_COMMAND: {
         mlv_command_t *c = &out->m.command;
         c->seq = get32(p + 2);
-        c->u = (int16_t)get16(p + 6);
-        c->flags = p[8];
+        c->sample_seq = get32(p + 6);
+        c->u = (int16_t)get16(p + 10);
+        c->flags = p[12];
         return volt_ok(c->u) && !(c->flags & ~MLV_CMD_FLAGS_MASK) ? -1 : MLV_REJ_BAD_FIELD;
     }
     case MLV_TYPE_STATUS: {
@@ -253,6 +260,11 @@ static int check(const uint8_t *p, int len, mlv_msg_t *out)
         s->commands_ok = get32(p + 17);
         s->frames_bad = get32(p + 21);
         s->last_cmd_seq = get32(p + 25);
+        s->s2c_us = get16(p + 29);
+        s->sample_age_us = get16(p + 31);
+        s->answers_duplicate = get16(p + 33);
+        s->answers_stale = get16(p + 35);
+        s->answers_reordered = get16(p + 37);
         return !(s->flags & ~MLV_RIG_FLAGS_MASK) ? -1 : MLV_REJ_BAD_FIELD;
     }
     default: {

@@ -1,5 +1,5 @@
 /*
- * maglev rig protocol, version 1: COBS framing, CRC-16/CCITT-FALSE, the messages.
+ * maglev rig protocol, version 2: COBS framing, CRC-16/CCITT-FALSE, the messages.
  *
  * Written from docs/serial-protocol.md (sections 1-3 and 5), independently of the
  * host's Python implementation (hal/protocol.py), so that the cross-implementation
@@ -14,7 +14,8 @@
 #include <stddef.h>
 #include <stdint.h>
 
-#define MLV_PROTOCOL_VERSION 1u
+/* Version 2: COMMAND names the SAMPLE it was computed from, STATUS reports the pairing. */
+#define MLV_PROTOCOL_VERSION 2u
 
 #define MLV_TYPE_SAMPLE 0x01u  /* rig -> host */
 #define MLV_TYPE_COMMAND 0x02u /* host -> rig */
@@ -41,10 +42,10 @@
 
 /* Payload lengths (version | type | body | crc). */
 #define MLV_LEN_SAMPLE 17u
-#define MLV_LEN_COMMAND 11u
-#define MLV_LEN_STATUS 31u
+#define MLV_LEN_COMMAND 15u
+#define MLV_LEN_STATUS 41u
 #define MLV_LEN_CONFIG 11u
-#define MLV_MAX_PAYLOAD 31u
+#define MLV_MAX_PAYLOAD 41u
 /* Longest run of bytes between delimiters the receiver buffers (section 3). */
 #define MLV_MAX_FRAME 64u
 /* Room for the longest encoded frame: COBS adds one byte, plus the 0x00 delimiter. */
@@ -60,7 +61,8 @@ typedef struct {
 
 typedef struct {
     uint32_t seq;
-    int16_t u; /* 0.5 mV LSB */
+    uint32_t sample_seq; /* the SAMPLE this command was computed from (0: none) */
+    int16_t u;           /* 0.5 mV LSB */
     uint8_t flags;
 } mlv_command_t;
 
@@ -75,6 +77,11 @@ typedef struct {
     uint32_t commands_ok;
     uint32_t frames_bad;
     uint32_t last_cmd_seq;
+    uint16_t s2c_us;        /* last paired COMMAND: its SAMPLE sent -> received, us */
+    uint16_t sample_age_us; /* last paired COMMAND: its SAMPLE sampled -> received, us */
+    uint16_t answers_duplicate;
+    uint16_t answers_stale;
+    uint16_t answers_reordered;
 } mlv_status_t;
 
 typedef struct {

@@ -104,8 +104,47 @@ static void send_status(mlv_rig_t *r, uint32_t now)
     s.commands_ok = r->commands_ok;
     s.frames_bad = mlv_decoder_frames_bad(&r->dec);
     s.last_cmd_seq = r->last_cmd_seq;
+    s.s2c_us = (uint16_t)(r->pair.s2c_us > 0xFFFFu ? 0xFFFFu : r->pair.s2c_us);
+    s.sample_age_us = (uint16_t)(r->pair.age_us > 0xFFFFu ? 0xFFFFu : r->pair.age_us);
+    s.answers_duplicate = (uint16_t)r->pair.duplicate;
+    s.answers_stale = (uint16_t)r->pair.stale;
+    s.answers_reordered = (uint16_t)r->pair.reordered;
     r->samples_since_status = 0;
     r->board.tx(r->board.ctx, buf, mlv_encode_status(&s, buf));
+}
+
+/* The pairing rules of mlv_rig.h for a COMMAND naming sample s, received at now. */
+static void pair_answer(mlv_rig_t *r, uint32_t s, uint32_t now)
+{
+    mlv_pairing_t *p = &r->pair;
+    uint32_t d = r->sample_seq - s, i = s % MLV_PAIR_HISTORY;
+    if (s == 0u) {
+        return;
+    }
+    if (p->have_last) {
+        if (s == p->last) {
+            p->duplicate++;
+            return;
+        }
+        if (s - p->last > 0x7FFFFFFFu) { /* before the last answer's sample */
+            p->reordered++;
+            return;
+        }
+    }
+    if (d >= MLV_PAIR_HISTORY || p->seq[i] != s) {
+        p->stale++; /* not a sample remembered (a rig restart, or very late) */
+        return;
+    }
+    p->last = s;
+    p->have_last = 1;
+    if (d != 0u) {
+        p->stale++;
+    }
+    p->s2c_us = now - p->t_sent_us[i];
+    p->age_us = now - p->t_sampled_us[i];
+    p->paired++;
+    mlv_latency_add(&r->latency, p->s2c_us);
+    mlv_latency_add(&r->age, p->age_us);
 }
 
 static void on_command(mlv_rig_t *r, const mlv_command_t *c, uint32_t now)
@@ -114,10 +153,7 @@ static void on_command(mlv_rig_t *r, const mlv_command_t *c, uint32_t now)
     r->last_cmd_us = now;
     r->last_cmd_seq = c->seq;
     r->commanded = 1;
-    if (r->awaiting_command) {
-        mlv_latency_add(&r->latency, now - r->t_sample_us);
-        r->awaiting_command = 0;
-    }
+    pair_answer(r, c->sample_seq, now);
     if (r->tripped) {
         if (!(c->flags & MLV_CMD_CLEAR_WATCHDOG)) {
             return; /* latched: counted, ignored */
@@ -168,8 +204,9 @@ static void take_sample(mlv_rig_t *r, uint32_t now)
     s.u_applied = (int16_t)r->out_lsb;
     r->board.tx(r->board.ctx, buf, mlv_encode_sample(&s, buf));
     r->samples_sent++;
-    r->t_sample_us = r->board.now_us(r->board.ctx);
-    r->awaiting_command = 1;
+    r->pair.seq[s.seq % MLV_PAIR_HISTORY] = s.seq;
+    r->pair.t_sampled_us[s.seq % MLV_PAIR_HISTORY] = now;
+    r->pair.t_sent_us[s.seq % MLV_PAIR_HISTORY] = r->board.now_us(r->board.ctx);
     if (++r->samples_since_status >= r->set.samples_per_status) {
         send_status(r, now);
     }

@@ -1,6 +1,7 @@
 /*
  * The rig's firmware core: the watchdog, when a COMMAND takes effect, saturation and
- * slew of the coil-driver input, sampling, STATUS, the sample-to-command latency.
+ * slew of the coil-driver input, sampling, STATUS, and the pairing of every COMMAND with
+ * the SAMPLE it names (sample-to-command latency, sample age, odd answers counted).
  *
  * Portable C99 behind a small board interface (mlv_board_t): an ADC read, a DAC write,
  * a byte transport (tx here, rx fed in by mlv_rig_rx) and a microsecond clock; the board
@@ -18,6 +19,13 @@
  *    in every SAMPLE/STATUS, a STATUS at once; later COMMANDs are counted but ignored
  *    until one carries CLEAR_WATCHDOG.
  *  - A valid CONFIG sets watchdog_ms from then on (STATUS watchdog_ms acknowledges it).
+ *  - Pairing (section 4a): a valid COMMAND names the SAMPLE it was computed from. 0: no
+ *    sample, not counted; the sample the previous answer named: answers_duplicate; an
+ *    older one: answers_reordered; otherwise the first answer to that sample, counted in
+ *    answers_stale when a newer sample had been sent or the sample is not among the last
+ *    MLV_PAIR_HISTORY (then not paired); when remembered, paired: latency (SAMPLE sent ->
+ *    COMMAND received) and age (sampling instant -> COMMAND received) go into the
+ *    histograms and the next STATUS. Every valid COMMAND is applied as before.
  *
  * Concurrency: mlv_rig_rx() and mlv_rig_tick() must not preempt each other (call both
  * from the main loop, or from interrupts of the same priority; see PORTING.md).
@@ -30,11 +38,14 @@
 
 #include "mlv_proto.h"
 
-#define MLV_FW_MAJOR 1u
+#define MLV_FW_MAJOR 2u
 #define MLV_FW_MINOR 0u
 
 /* adc_read's return value for an unusable reading (sets SENSOR_FAULT). */
 #define MLV_ADC_FAULT INT32_MIN
+
+/* Samples remembered for pairing commands with them (a power of two: 80 ms at 5 ms). */
+#define MLV_PAIR_HISTORY 16u
 
 /* Sample-to-command latency histogram: 10 us bins up to 10.24 ms, plus overflow. */
 #define MLV_LAT_BIN_US 10u
@@ -75,6 +86,16 @@ typedef struct {
 } mlv_latency_t;
 
 typedef struct {
+    uint32_t seq[MLV_PAIR_HISTORY]; /* by seq % MLV_PAIR_HISTORY */
+    uint32_t t_sampled_us[MLV_PAIR_HISTORY];
+    uint32_t t_sent_us[MLV_PAIR_HISTORY];
+    uint32_t last; /* the sample the last paired answer named */
+    int have_last;
+    uint32_t paired, duplicate, stale, reordered;
+    uint32_t s2c_us, age_us; /* of the last paired command */
+} mlv_pairing_t;
+
+typedef struct {
     mlv_board_t board;
     mlv_settings_t set;
     mlv_decoder_t dec;
@@ -97,9 +118,9 @@ typedef struct {
     uint32_t last_cmd_seq;
     uint32_t ignored; /* valid frames of a type the rig does not take (SAMPLE, STATUS) */
     uint32_t samples_sent;
-    uint32_t t_sample_us;
-    int awaiting_command; /* a SAMPLE went out and no COMMAND answered it yet */
-    mlv_latency_t latency;
+    mlv_pairing_t pair;
+    mlv_latency_t latency; /* paired commands: SAMPLE sent -> COMMAND received, us */
+    mlv_latency_t age;     /* paired commands: sampling instant -> COMMAND received, us */
 } mlv_rig_t;
 
 void mlv_settings_default(mlv_settings_t *s);

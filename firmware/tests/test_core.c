@@ -65,11 +65,22 @@ static void tick_ms(mlv_rig_t *r, mock_t *m, int n)
     }
 }
 
-static void send_cmd(mlv_rig_t *r, uint32_t seq, int16_t u, uint8_t flags)
+/* A COMMAND naming sample_seq. */
+static void answer(mlv_rig_t *r, uint32_t seq, uint32_t sample_seq, int16_t u, uint8_t flags)
 {
     uint8_t f[MLV_FRAME_BUF];
-    mlv_command_t c = {seq, u, flags};
+    mlv_command_t c;
+    c.seq = seq;
+    c.sample_seq = sample_seq;
+    c.u = u;
+    c.flags = flags;
     mlv_rig_rx(r, f, mlv_encode_command(&c, f));
+}
+
+/* A COMMAND answering the newest sample, as a host in step with the rig. */
+static void send_cmd(mlv_rig_t *r, uint32_t seq, int16_t u, uint8_t flags)
+{
+    answer(r, seq, r->sample_seq, u, flags);
 }
 
 /* Decode everything the rig sent; return the number of messages of `type`, last in *out. */
@@ -97,21 +108,22 @@ static void test_crc16_check_value(void)
 
 static void test_document_examples(void)
 {
-    static const uint8_t sample[] = {0x04, 0x01, 0x01, 0x2a, 0x01, 0x01, 0x04, 0x40, 0xe2, 0x01,
-                                     0x08, 0x0c, 0xfe, 0x88, 0x13, 0x01, 0x4b, 0x4d, 0x00};
-    static const uint8_t command[] = {0x04, 0x01, 0x02, 0x01, 0x01, 0x01, 0x06, 0xd0, 0x07,
-                                      0x03, 0xf6, 0x08, 0x00};
-    static const uint8_t config[] = {0x04, 0x01, 0x04, 0x01, 0x01, 0x01, 0x02, 0x32, 0x01,
-                                     0x03, 0x98, 0xef, 0x00};
-    static const uint8_t status[] = {0x04, 0x01, 0x03, 0x07, 0x01, 0x01, 0x04, 0x40, 0xe2, 0x01,
-                                     0x02, 0x01, 0x03, 0x01, 0x32, 0x01, 0x01, 0x03, 0xb0, 0x04,
-                                     0x01, 0x02, 0x03, 0x01, 0x01, 0x03, 0xaf, 0x04, 0x01, 0x03,
-                                     0x43, 0xb5, 0x00};
+    static const uint8_t sample[] = {0x04, 0x02, 0x01, 0x2a, 0x01, 0x01, 0x04, 0x40, 0xe2, 0x01,
+                                     0x08, 0x0c, 0xfe, 0x88, 0x13, 0x01, 0x6e, 0xae, 0x00};
+    static const uint8_t command[] = {0x04, 0x02, 0x02, 0x01, 0x01, 0x01, 0x02, 0x2a, 0x01,
+                                      0x01, 0x06, 0xd0, 0x07, 0x03, 0xb1, 0x2d, 0x00};
+    static const uint8_t config[] = {0x04, 0x02, 0x04, 0x01, 0x01, 0x01, 0x02, 0x32, 0x01,
+                                     0x03, 0xdc, 0xc2, 0x00};
+    static const uint8_t status[] = {0x04, 0x02, 0x03, 0x07, 0x01, 0x01, 0x04, 0x40, 0xe2, 0x01,
+                                     0x02, 0x02, 0x03, 0x01, 0x32, 0x01, 0x01, 0x03, 0xb0, 0x04,
+                                     0x01, 0x02, 0x03, 0x01, 0x01, 0x03, 0xaf, 0x04, 0x01, 0x02,
+                                     0xb4, 0x02, 0xe6, 0x02, 0x02, 0x02, 0x01, 0x01, 0x01, 0x03,
+                                     0x2b, 0x7a, 0x00};
     uint8_t f[MLV_FRAME_BUF];
     mlv_sample_t s = {42, 123456, -500, 5000, MLV_FLAG_ARMED};
-    mlv_command_t c = {1, 2000, MLV_CMD_ARM | MLV_CMD_CLEAR_WATCHDOG};
+    mlv_command_t c = {1, 42, 2000, MLV_CMD_ARM | MLV_CMD_CLEAR_WATCHDOG};
     mlv_config_msg_t g = {1, 50, 0};
-    mlv_status_t st = {7, 123456, 1, 0, MLV_FLAG_ARMED, 50, 0, 1200, 3, 1199};
+    mlv_status_t st = {7, 123456, 2, 0, MLV_FLAG_ARMED, 50, 0, 1200, 3, 1199, 180, 230, 2, 1, 0};
     CHECK(mlv_encode_sample(&s, f) == sizeof sample && !memcmp(f, sample, sizeof sample));
     CHECK(mlv_encode_command(&c, f) == sizeof command && !memcmp(f, command, sizeof command));
     CHECK(mlv_encode_config(&g, f) == sizeof config && !memcmp(f, config, sizeof config));
@@ -154,15 +166,15 @@ static void test_decoder_rejects_in_order(void)
     mlv_decoder_t d;
     mlv_msg_t m;
     uint8_t f[MLV_FRAME_BUF], p[40], junk[70];
-    mlv_command_t c = {5, 1000, MLV_CMD_ARM};
+    mlv_command_t c = {5, 0, 1000, MLV_CMD_ARM};
     size_t n;
     mlv_decoder_init(&d);
     n = mlv_encode_command(&c, f);
     CHECK(push_all(&d, f, n, &m) == 1 && m.type == MLV_TYPE_COMMAND && m.m.command.u == 1000);
     f[n - 2] ^= 0x10; /* one corrupted byte (of the CRC) */
     CHECK(push_all(&d, f, n, &m) == 0 && d.rejected[MLV_REJ_BAD_CRC] == 1);
-    {   /* bad version, unknown type, bad field: valid CRC, wrong content */
-        static const uint8_t hdr[][2] = {{2, 0x02}, {1, 0x7F}};
+    {   /* bad version (a version 1 COMMAND), unknown type: valid CRC, wrong content */
+        static const uint8_t hdr[][2] = {{1, 0x02}, {2, 0x7F}};
         int k;
         for (k = 0; k < 2; k++) {
             uint16_t crc;
@@ -303,22 +315,40 @@ static void test_config_sets_the_watchdog_and_status_reports_it(void)
     CHECK(r.watchdog_ms == 50 && r.dec.rejected[MLV_REJ_BAD_FIELD] == 1);
 }
 
-static void test_sample_to_command_latency(void)
+static void test_sample_to_command_latency_from_the_named_sample(void)
 {
     mlv_rig_t r;
     mock_t m;
+    mlv_msg_t msg;
     int i;
     setup(&r, &m);
     for (i = 0; i < 100; i++) {
         tick_ms(&r, &m, 5); /* a SAMPLE at the 5th tick */
         m.t_us += (uint32_t)(i < 98 ? 200 : 3000);
         send_cmd(&r, (uint32_t)(i + 1), 0, MLV_CMD_ARM);
-        send_cmd(&r, (uint32_t)(i + 1), 0, MLV_CMD_ARM); /* a second command: not paired */
+        send_cmd(&r, (uint32_t)(i + 1), 0, MLV_CMD_ARM); /* the same sample again */
     }
-    CHECK(r.latency.count == 100);
+    CHECK(r.latency.count == 100 && r.age.count == 100 && r.pair.paired == 100);
     CHECK(mlv_latency_quantile_us(&r.latency, 500) == 210); /* the bin's upper edge */
     CHECK(mlv_latency_quantile_us(&r.latency, 990) == 3000);
     CHECK(r.latency.max_us == 3000);
+    CHECK(r.pair.duplicate == 100 && r.pair.stale == 0 && r.pair.reordered == 0);
+    tick_ms(&r, &m, 10); /* samples 101 and 102; the answer to 101 comes after 102 */
+    m.t_us += 500;
+    answer(&r, 200, 101, 0, MLV_CMD_ARM);
+    CHECK(r.pair.paired == 101 && r.pair.stale == 1 && r.pair.s2c_us == 5500);
+    answer(&r, 201, 100, 0, MLV_CMD_ARM); /* before the last answer's sample */
+    answer(&r, 202, 0, 0, MLV_CMD_ARM);   /* names no sample: not counted */
+    answer(&r, 203, 7, 0, MLV_CMD_ARM);   /* older still */
+    CHECK(r.pair.reordered == 2 && r.pair.paired == 101 && r.pair.stale == 1);
+    answer(&r, 204, 90000, 0, MLV_CMD_ARM); /* a sample never sent: stale, unpaired */
+    CHECK(r.pair.stale == 2 && r.pair.paired == 101 && r.commands_ok == 205);
+    answer(&r, 205, 102, 0, MLV_CMD_ARM); /* the newest sample: paired, not stale */
+    CHECK(r.pair.paired == 102 && r.pair.stale == 2 && r.pair.age_us == 500u);
+    tick_ms(&r, &m, 100);
+    CHECK(sent(&m, MLV_TYPE_STATUS, &msg) >= 1 && msg.m.status.s2c_us == 500);
+    CHECK(msg.m.status.sample_age_us == 500 && msg.m.status.answers_duplicate == 100);
+    CHECK(msg.m.status.answers_stale == 2 && msg.m.status.answers_reordered == 2);
 }
 
 static void test_invalid_settings_are_refused(void)
@@ -350,7 +380,7 @@ int main(void)
     RUN(test_disarm_drives_the_safe_value);
     RUN(test_watchdog_trips_latches_and_clears);
     RUN(test_config_sets_the_watchdog_and_status_reports_it);
-    RUN(test_sample_to_command_latency);
+    RUN(test_sample_to_command_latency_from_the_named_sample);
     RUN(test_invalid_settings_are_refused);
     printf("%d checks, %d failed\n", g_checks, g_failed);
     return g_failed ? 1 : 0;

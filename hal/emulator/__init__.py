@@ -6,9 +6,12 @@ microcontroller: every ``period_s`` it samples :class:`hal.sim.SimRig` (the nonl
 plant in real time, ``time.monotonic_ns``) and sends a SAMPLE; every
 ``status_period_s`` a STATUS; it applies every valid COMMAND on receipt, takes its
 watchdog time from a CONFIG (reported back in STATUS ``watchdog_ms``), enforces the
-rig-side watchdog, and measures the sample-to-command latency (each SAMPLE sent to the
-first valid COMMAND after it: :meth:`EmulatorStats.sample_to_command_us`, printed at
-exit as ``sample_to_command_us p50 .. p99 .. max ..``).
+rig-side watchdog, and pairs every COMMAND with the SAMPLE it names: the exact
+sample-to-command latency (that SAMPLE sent to the COMMAND received:
+:meth:`EmulatorStats.sample_to_command_us`, printed at exit as ``sample_to_command_us
+p50 .. p99 .. max ..``), the sample age (from its sampling instant, ``sample_age_us``)
+and the duplicate, stale and reordered answers (in STATUS, on CAN in RigTiming, and in
+the exit summary's ``answers`` line).
 
 Transports
 ----------
@@ -56,12 +59,18 @@ a backend: it imports ``hal.base``, ``hal.protocol``, ``hal.sim`` and
 """
 
 from hal.emulator.cli import build_parser, main, options_from_args
-from hal.emulator.firmware import EXIT_DIED, FW_VERSION, EmulatorOptions, RigFirmware
+from hal.emulator.firmware import (
+    EXIT_DIED,
+    FW_VERSION,
+    AnswerPairing,
+    EmulatorOptions,
+    RigFirmware,
+)
 from hal.emulator.links import CanBusLink, FaultyTx, Link, SerialPtyLink
 from hal.emulator.runner import EmulatorStats, EmulatorThread, run_emulator
 
 __all__ = [
-    "EXIT_DIED", "FW_VERSION", "CanBusLink", "EmulatorOptions", "EmulatorStats",
+    "EXIT_DIED", "FW_VERSION", "AnswerPairing", "CanBusLink", "EmulatorOptions", "EmulatorStats",
     "EmulatorThread", "FaultyTx", "Link", "RigFirmware", "SerialPtyLink", "build_parser",
     "main", "options_from_args", "run_emulator",
 ]

@@ -139,14 +139,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         log=lambda line: print(f"emulate: {line}", file=sys.stderr, flush=True),
     )
     tx = stats.tx
-    lat = stats.sample_to_command_us()
+    lat, age, p = stats.sample_to_command_us(), stats.sample_age_us(), firmware.pairing
     print(
         f"emulate: exit {code}: {stats.samples} samples, {stats.commands} commands "
         f"({stats.command_streams} command streams), "
         f"{firmware.watchdog_trips} watchdog trips, {stats.overruns} overruns"
         + (f", tx dropped {tx.dropped} corrupted {tx.corrupted}" if tx else "")
         + f"\nemulate: sample_to_command_us p50 {lat['p50']:.1f} p99 {lat['p99']:.1f} "
-        f"max {lat['max']:.1f} ({lat['count']} commands)",
+        f"max {lat['max']:.1f} ({lat['count']} commands)"
+        f"\nemulate: sample_age_us p50 {age['p50']:.1f} p99 {age['p99']:.1f} "
+        f"max {age['max']:.1f}"
+        f"\nemulate: answers {p.paired} paired, {p.duplicate} duplicate, {p.stale} stale, "
+        f"{p.reordered} reordered",
         file=sys.stderr,
     )
     return code

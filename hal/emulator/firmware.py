@@ -1,5 +1,5 @@
 """The rig's firmware logic: options, watchdog, command and config application,
-SAMPLE/STATUS."""
+SAMPLE/STATUS, and the pairing of each COMMAND with the SAMPLE it names."""
 
 from __future__ import annotations
 
@@ -26,9 +26,74 @@ from hal.sim import FAULT_KINDS, SimRig
 from maglev_rt.control.plant import PlantParams
 
 #: Firmware version the emulator reports in STATUS.
-FW_VERSION = (1, 0)
+FW_VERSION = (2, 0)
 #: Exit status of ``--die-after-s``.
 EXIT_DIED = 3
+#: Samples the rig remembers for pairing commands with them (80 ms at 5 ms).
+PAIR_HISTORY = 16
+
+
+class AnswerPairing:
+    """The rig's side of "every command names its sample" (``docs/serial-protocol.md``,
+    section 4a).
+
+    :meth:`sent` records each SAMPLE's sampling and send instants (the last
+    :data:`PAIR_HISTORY`); :meth:`answer` takes a valid COMMAND's ``sample_seq``
+    (compared in the link's wire width, ``mask``) and counts it: 0 names no sample
+    (ignored); the sample the previous answer named again: ``duplicate``; one older than
+    that: ``reordered``; else the first answer to its sample, ``stale`` when the rig has
+    sent a newer sample since (or the sample is not among the remembered ones, e.g. after
+    a rig restart) and, when remembered, paired: the exact sample-to-command latency
+    (SAMPLE sent -> COMMAND received) and sample age (sampling instant -> COMMAND
+    received), in ns on the rig's clock.
+    """
+
+    def __init__(self) -> None:
+        self._seq = [-1] * PAIR_HISTORY
+        self._t_sampled = [0] * PAIR_HISTORY
+        self._t_sent = [0] * PAIR_HISTORY
+        self.newest = 0
+        self._last: int | None = None
+        self.paired = 0
+        self.duplicate = 0
+        self.stale = 0
+        self.reordered = 0
+        #: The last paired command's latency and sample age, ns (0 before any).
+        self.s2c_ns = 0
+        self.age_ns = 0
+
+    def sent(self, seq: int, t_sampled_ns: int, t_sent_ns: int) -> None:
+        """SAMPLE ``seq`` (the rig's full counter) sampled and sent at these instants."""
+        i = seq % PAIR_HISTORY
+        self._seq[i] = seq
+        self._t_sampled[i] = t_sampled_ns
+        self._t_sent[i] = t_sent_ns
+        self.newest = seq
+
+    def answer(self, s: int, t_ns: int, mask: int) -> bool:
+        """Count a COMMAND naming sample ``s`` received at ``t_ns``; True if paired."""
+        if s == 0:
+            return False
+        last = self._last
+        if last is not None:
+            if s == last:
+                self.duplicate += 1
+                return False
+            if (s - last) & mask > mask >> 1:
+                self.reordered += 1
+                return False
+        d = (self.newest - s) & mask
+        i = (self.newest - d) % PAIR_HISTORY
+        if d >= PAIR_HISTORY or self._seq[i] & mask != s:
+            self.stale += 1  # no such sample remembered: not paired, not the new "last"
+            return False
+        self._last = s
+        if d:
+            self.stale += 1
+        self.s2c_ns = t_ns - self._t_sent[i]
+        self.age_ns = t_ns - self._t_sampled[i]
+        self.paired += 1
+        return True
 
 
 @dataclasses.dataclass
@@ -158,6 +223,10 @@ class RigFirmware:
         self.status_seq = 0
         self.driver_errors = 0
         self.disabled = False
+        #: The pairing of commands with samples (the runner feeds it).
+        self.pairing = AnswerPairing()
+        #: The sampling instant of the newest SAMPLE (ns, ``now_ns``'s clock).
+        self.t_sample_ns = 0
         self._disarm_ns = (None if opts.disarm_after_s is None
                            else self.boot_ns + round(opts.disarm_after_s * 1e9))
 
@@ -267,14 +336,17 @@ class RigFirmware:
             y_v = self.opts.initial_y_v
             u_v = self.initial_u_v
         self.seq += 1
+        self.t_sample_ns = t_sample_ns
         t_us = (t_sample_ns - self.boot_ns) // 1000
         return SampleMsg(self.seq, t_us, clip_volts(y_v), clip_volts(u_v), flags)
 
     def status(self, t_ns: int, frames_bad: int) -> StatusMsg:
-        """A STATUS message for ``t_ns``."""
+        """A STATUS message for ``t_ns`` (with the pairing report)."""
         self.status_seq += 1
+        p = self.pairing
         return StatusMsg(
             self.status_seq, (t_ns - self.boot_ns) // 1_000_000, FW_VERSION[0], FW_VERSION[1],
             self.flags, self.watchdog_ms, self.watchdog_trips,
-            self.commands_ok, frames_bad, self.last_cmd_seq,
+            self.commands_ok, frames_bad, self.last_cmd_seq, p.s2c_ns // 1000,
+            p.age_ns // 1000, p.duplicate, p.stale, p.reordered,
         )

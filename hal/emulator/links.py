@@ -28,9 +28,12 @@ class Link(Protocol):
 
     description: str
     url: str
+    #: The sample sequence number's wire width, as a mask (COMMAND ``sample_seq``).
+    seq_mask: int
 
     def encode_sample(self, m: SampleMsg) -> Any: ...
     def encode_status(self, m: StatusMsg) -> Any: ...
+    def encode_timing(self, m: StatusMsg) -> Any | None: ...
     def corrupt(self, frame: Any, rng: random.Random) -> Any: ...
     def transmit(self, frame: Any) -> None: ...
     def receive(self, timeout_s: float) -> list[CommandMsg | ConfigMsg]: ...
@@ -42,6 +45,8 @@ class Link(Protocol):
 
 class SerialPtyLink:
     """The serial protocol on a new pty pair; the host opens :attr:`path`."""
+
+    seq_mask = 0xFFFFFFFF
 
     def __init__(self) -> None:
         self.master, self._slave = os.openpty()
@@ -64,6 +69,10 @@ class SerialPtyLink:
 
     def encode_status(self, m: StatusMsg) -> bytes:
         return encode_status(m)
+
+    def encode_timing(self, m: StatusMsg) -> None:
+        """No frame of its own on serial: STATUS carries the pairing report."""
+        return None
 
     def corrupt(self, frame: bytes, rng: random.Random) -> bytes:
         buf = bytearray(frame)
@@ -112,6 +121,8 @@ class SerialPtyLink:
 class CanBusLink:
     """The CAN frames of :mod:`hal.can` on a python-can bus, as the rig node."""
 
+    seq_mask = 0xFFFF
+
     def __init__(
         self, interface: str, channel: str, bitrate: int | None = None, node_id: int = 1,
         **bus_kwargs: Any,
@@ -140,6 +151,10 @@ class CanBusLink:
 
     def encode_status(self, m: StatusMsg) -> tuple[int, bytes]:
         return self.codec.status_id, self.codec.encode_status(m)
+
+    def encode_timing(self, m: StatusMsg) -> tuple[int, bytes]:
+        """RigTiming, sent after each RigStatus: the pairing report RigStatus has no room for."""
+        return self.codec.timing_id, self.codec.encode_timing(m)
 
     def corrupt(self, frame: tuple[int, bytes], rng: random.Random) -> tuple[int, bytes]:
         buf = bytearray(frame[1])

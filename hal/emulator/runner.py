@@ -22,9 +22,10 @@ LATENCY_RING = 1 << 17
 class EmulatorStats:
     """What an emulator run did (filled while it runs).
 
-    The rig-side sample-to-command latency: the time from sending a SAMPLE to receiving
-    the first valid COMMAND after it (the command computed from that sample when the host
-    runs synchronously to the rig), in a preallocated ring of :data:`LATENCY_RING`.
+    The rig-side sample-to-command latency and sample age of every paired command
+    (:class:`~hal.emulator.firmware.AnswerPairing`: the COMMAND names the SAMPLE it was
+    computed from; latency from that SAMPLE sent, age from its sampling instant, to the
+    COMMAND received), in preallocated rings of :data:`LATENCY_RING`.
     """
 
     samples: int = 0
@@ -38,14 +39,22 @@ class EmulatorStats:
     exit_code: int | None = None
     tx: FaultyTx | None = None
     latency_ns: list[int] = dataclasses.field(default_factory=lambda: [0] * LATENCY_RING)
+    age_ns: list[int] = dataclasses.field(default_factory=lambda: [0] * LATENCY_RING)
     latency_count: int = 0
 
     def sample_to_command_us(self) -> dict[str, float]:
         """p50/p99/max of the sample-to-command latency, us (NaN before any pair)."""
+        return self._quantiles_us(self.latency_ns)
+
+    def sample_age_us(self) -> dict[str, float]:
+        """p50/p99/max of the paired commands' sample age, us (NaN before any pair)."""
+        return self._quantiles_us(self.age_ns)
+
+    def _quantiles_us(self, ring: list[int]) -> dict[str, float]:
         n = min(self.latency_count, LATENCY_RING)
         if not n:
             return {"p50": math.nan, "p99": math.nan, "max": math.nan, "count": 0}
-        xs = sorted(self.latency_ns[:n])
+        xs = sorted(ring[:n])
         def q(p: float) -> float:
             return xs[min(n - 1, int(p * (n - 1) + 0.5))] / 1e3
         return {"p50": q(0.5), "p99": q(0.99), "max": xs[-1] / 1e3, "count": n}
@@ -90,8 +99,8 @@ def run_emulator(
     next_tick = t0
     next_status = t0
     code = 0
-    last_sample_ns = 0  # when the newest SAMPLE was sent; 0 once a command answered it
-    ring = st.latency_ns
+    pairing = fw.pairing
+    mask = link.seq_mask
     last_cmd_seq = -2
     try:
         while not stop.is_set():
@@ -117,10 +126,14 @@ def run_emulator(
                     st.samples += 1
                     if not stalled:
                         tx.submit(link.encode_sample(sample), now)
-                        last_sample_ns = now_ns()
+                        pairing.sent(sample.seq, fw.t_sample_ns, now_ns())
                 if tripped or now >= next_status:
                     if not stalled:
-                        tx.submit(link.encode_status(fw.status(now, link.frames_bad)), now)
+                        status = fw.status(now, link.frames_bad)
+                        tx.submit(link.encode_status(status), now)
+                        timing = link.encode_timing(status)
+                        if timing is not None:
+                            tx.submit(timing, now)
                         st.statuses += 1
                     next_status = now + status_ns
                 next_tick += period_ns
@@ -142,10 +155,11 @@ def run_emulator(
                     if msg.seq != last_cmd_seq + 1:
                         st.command_streams += 1
                     last_cmd_seq = msg.seq
-                    if last_sample_ns:
-                        ring[st.latency_count % LATENCY_RING] = t_rx - last_sample_ns
+                    if pairing.answer(msg.sample_seq, t_rx, mask):
+                        j = st.latency_count % LATENCY_RING
+                        st.latency_ns[j] = pairing.s2c_ns
+                        st.age_ns[j] = pairing.age_ns
                         st.latency_count += 1
-                        last_sample_ns = 0
                 else:
                     fw.on_config(msg)
                     st.configs += 1
