@@ -57,18 +57,83 @@ def db() -> Any:
 def test_dbc_matches_hard_coded_layout(db: Any) -> None:
     messages = {m.name: m for m in db.messages}
     assert set(messages) == set(hcan.DBC_LAYOUT)
-    for name, (id_base, dlc, signals) in hcan.DBC_LAYOUT.items():
+    node1 = CanCodec(1)
+    ids = {"RigSample": node1.sample_id, "HostCommand": node1.command_id,
+           "HostConfig": node1.config_id, "RigConfig": node1.config_ack_id,
+           "RigStatus": node1.status_id, "RigTiming": node1.timing_id}
+    for name, (offset, dlc, signals) in hcan.DBC_LAYOUT.items():
         m = messages[name]
-        assert m.frame_id == id_base + 1, f"{name}: the DBC describes node 1"
+        assert m.frame_id == hcan.ID_BASE + offset == ids[name], f"{name}: node 1's ID"
         assert not m.is_extended_frame
         assert m.length == dlc
         got = [(s.name, s.start, s.length, s.is_signed, float(s.scale)) for s in m.signals]
         assert sorted(got) == sorted(signals), name
         assert all(s.byte_order == "little_endian" and s.offset == 0 for s in m.signals)
+        assert (m.senders == ["RIG"]) == name.startswith("Rig"), name
+
+
+def test_dbc_is_complete(db: Any) -> None:
+    """What a CAN engineer expects of the DBC: BusType, a comment on every message and
+    signal (flags and reserved fields included), value tables for the flags, the
+    ClearWatchdog bit and the protocol version, and GenMsgSendType/GenMsgCycleTime."""
+    assert db.dbc.attributes["BusType"].value == "CAN"
+    assert db.version == f"maglev_rt protocol {proto.PROTOCOL_VERSION}"
+    cyclic = {"RigSample": 5, "HostCommand": 5, "RigStatus": 100, "RigTiming": 100}
+    for m in db.messages:
+        assert m.comment, m.name
+        for sig in m.signals:
+            assert sig.comment, f"{m.name}.{sig.name} has no comment"
+        assert m.send_type in ("Cyclic", "Spontaneous", "CyclicAndSpontaneous"), m.name
+        assert m.cycle_time == cyclic.get(m.name), m.name
+        assert (m.send_type == "Spontaneous") == (m.name not in cyclic), m.name
+    for name in ("RigSample", "RigStatus"):
+        m = db.get_message_by_name(name)
+        for flag in ("Armed", "WatchdogTripped", "SensorFault"):
+            assert set(m.get_signal_by_name(flag).choices) == {0, 1}, f"{name}.{flag}"
+    cmd = db.get_message_by_name("HostCommand")
+    assert {k: str(v) for k, v in cmd.get_signal_by_name("ClearWatchdog").choices.items()} == {
+        0: "Keep", 1: "Clear"}
+    assert set(cmd.get_signal_by_name("Arm").choices) == {0, 1}
+    version = db.get_message_by_name("RigStatus").get_signal_by_name("ProtocolVersion")
+    assert list(version.choices) == [proto.PROTOCOL_VERSION]
+    assert version.minimum == version.maximum == proto.PROTOCOL_VERSION
+    for name in ("HostConfig", "RigConfig"):
+        m = db.get_message_by_name(name)
+        for field in ("Flags", "Reserved"):
+            assert "eserved" in m.get_signal_by_name(field).comment
+    for name, bits in (("RigSample", "35..39"), ("HostCommand", "18..23"),
+                       ("RigStatus", "19..23")):
+        assert f"Bits {bits} are reserved" in db.get_message_by_name(name).comment
+
+
+def test_the_document_counts_the_dbc_messages(db: Any) -> None:
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "serial-protocol.md").read_text()
+    words = {4: "four", 5: "five", 6: "six", 7: "seven"}
+    assert f"defines these {words[len(db.messages)]} messages" in doc
+
+
+def test_no_id_of_any_node_collides_with_canopen() -> None:
+    """Every ID of every node is outside CANopen's predefined connection set (for any
+    CANopen node 1..127) and CiA 301's restricted IDs; the nodes' blocks do not overlap."""
+    for lo, hi in ((0x181, 0x1FF), (0x581, 0x5FF), (0x601, 0x67F), (0x701, 0x77F)):
+        assert hcan.canopen_collision(lo) and hcan.canopen_collision(hi)
+    assert hcan.canopen_collision(0x800) and hcan.canopen_collision(-1)
+    seen: set[int] = set()
+    for node in hcan.NODE_ID_RANGE:
+        c = CanCodec(node)
+        ids = {c.sample_id, c.command_id, c.config_id, c.config_ack_id, c.status_id,
+               c.timing_id}
+        assert len(ids) == 6 and not ids & seen
+        seen |= ids
+        assert not any(hcan.canopen_collision(i) for i in ids), hex(min(ids))
+    assert min(seen) == 0x680 and max(seen) < 0x6E0
+    with pytest.raises(ValueError, match="CANopen"):
+        CanCodec(hcan.NODE_ID_RANGE.stop)
 
 
 def test_struct_layouts_are_8_bytes() -> None:
     assert hcan.SAMPLE_FRAME.size == hcan.COMMAND_FRAME.size == hcan.STATUS_FRAME.size == 8
+    assert hcan.CONFIG_FRAME.size == hcan.TIMING_FRAME.size == 8
 
 
 @settings(max_examples=60)
@@ -92,17 +157,44 @@ def test_sample_encoding_agrees_with_cantools(seq: int, y: int, u: int, flags: i
         seq, 0, y * proto.VOLT_LSB_V, u * proto.VOLT_LSB_V, flags)
 
 
-def test_command_and_status_agree_with_cantools(db: Any) -> None:
+@settings(max_examples=60)
+@given(seq=st.integers(0, 2**32 - 1), sample_seq=st.integers(0, 2**32 - 1),
+       u=st.integers(-20000, 20000), flags=st.integers(0, 3))
+def test_command_agrees_with_cantools_including_its_sample_seq(
+        seq: int, sample_seq: int, u: int, flags: int) -> None:
+    dbm = _cantools().database.load_file(str(DBC)).get_message_by_name("HostCommand")
     codec = CanCodec(1)
-    cmd = db.get_message_by_name("HostCommand").decode(
-        codec.encode_command(70000, -2.5, 3), decode_choices=False)
-    assert cmd["CoilVoltage"] == pytest.approx(-2.5)
-    assert (cmd["Arm"], cmd["ClearWatchdog"], cmd["Reserved"], cmd["Seq"]) == (1, 1, 0, 70000 - 65536)
-    st_msg = proto.StatusMsg(300, 0, 2, 7, proto.FLAG_WATCHDOG, 0, 258, 0, 513, 0)
+    data = codec.encode_command(seq, u * proto.VOLT_LSB_V, flags, sample_seq)
+    cmd = dbm.decode(data, decode_choices=False)
+    assert cmd["CoilVoltage"] == pytest.approx(u * proto.VOLT_LSB_V)
+    assert (cmd["Arm"], cmd["ClearWatchdog"]) == (flags & 1, flags >> 1)
+    assert (cmd["SampleSeq"], cmd["Seq"], cmd["Crc"]) == (sample_seq % 65536, seq % 65536,
+                                                          data[7])
+    built = bytearray(dbm.encode(dict(cmd), scaling=True, strict=False))
+    built[7] = codec.crc(codec.command_id, built)
+    assert codec.decode(codec.command_id, bytes(built)) == proto.CommandMsg(
+        seq % 65536, u * proto.VOLT_LSB_V, flags, sample_seq % 65536)
+
+
+def test_status_timing_and_config_agree_with_cantools(db: Any) -> None:
+    codec = CanCodec(1)
+    st_msg = proto.StatusMsg(300, 0, 2, 7, proto.FLAG_WATCHDOG, 0, 258, 0, 513, 0,
+                             70000, 1234, 257, 2, 3)
     s = db.get_message_by_name("RigStatus").decode(
         codec.encode_status(st_msg), decode_choices=False)
-    assert (s["FwMajor"], s["FwMinor"], s["WatchdogTripped"], s["ProtocolVersion"]) == (2, 7, 1, 1)
+    assert (s["FwMajor"], s["FwMinor"], s["WatchdogTripped"], s["ProtocolVersion"]) == (
+        2, 7, 1, proto.PROTOCOL_VERSION)
     assert (s["WatchdogTrips"], s["FramesBad"], s["Counter"]) == (2, 1, 300 % 256)
+    data = codec.encode_timing(st_msg)
+    t = db.get_message_by_name("RigTiming").decode(data, decode_choices=False)
+    assert (t["SampleToCommandUs"], t["SampleAgeUs"], t["AnswersDuplicate"],
+            t["AnswersStale"], t["AnswersReordered"], t["Crc"]) == (65535, 1234, 1, 2, 3,
+                                                                    data[7])
+    assert codec.decode(codec.timing_id, data) == proto.TimingMsg(65535, 1234, 1, 2, 3)
+    for name, ack in (("HostConfig", False), ("RigConfig", True)):
+        data = codec.encode_config(70001, 50, ack=ack)
+        c = db.get_message_by_name(name).decode(data, decode_choices=False)
+        assert (c["WatchdogMs"], c["Flags"], c["Reserved"], c["Seq"]) == (50, 0, 0, 70001 % 65536)
 
 
 # ----------------------------------------------------------------------------- codec
@@ -110,10 +202,12 @@ def test_command_and_status_agree_with_cantools(db: Any) -> None:
 
 def test_codec_ids_and_round_trips() -> None:
     c = CanCodec(5)
-    assert (c.sample_id, c.command_id, c.status_id) == (0x185, 0x205, 0x705)
+    assert (c.sample_id, c.command_id, c.config_id, c.config_ack_id, c.status_id,
+            c.timing_id) == (0x6A0, 0x6A1, 0x6A2, 0x6A3, 0x6A4, 0x6A5)
     assert c.decode(c.sample_id, c.encode_sample(9, 1.0, -3.0, 1)) == proto.SampleMsg(
         9, 0, 1.0, -3.0, 1)
-    assert c.decode(c.command_id, c.encode_command(9, 4.5, 1)) == proto.CommandMsg(9, 4.5, 1)
+    assert c.decode(c.command_id, c.encode_command(9, 4.5, 1, 8)) == proto.CommandMsg(
+        9, 4.5, 1, 8)
     st_msg = c.decode(c.status_id, c.encode_status(
         proto.StatusMsg(4, 0, 1, 0, 2, 0, 1, 0, 3, 0)))
     assert st_msg == proto.StatusMsg(4, 0, 1, 0, 2, 0, 1, 0, 3, 0)
@@ -121,7 +215,7 @@ def test_codec_ids_and_round_trips() -> None:
     with pytest.raises(ValueError):
         CanCodec(0)
     with pytest.raises(ValueError):
-        CanCodec(128)
+        CanCodec(13)
 
 
 def test_crc_covers_the_identifier() -> None:
@@ -149,10 +243,10 @@ def test_each_can_rejection_reason() -> None:
 
     big = sealed(c.sample_id, hcan.SAMPLE_FRAME.pack(20001, 0, 0, 1, 0))
     assert c.decode(c.sample_id, big) is None
-    reserved = sealed(c.command_id, hcan.COMMAND_FRAME.pack(0, 1, 5, 1, 0))
+    reserved = sealed(c.command_id, hcan.COMMAND_FRAME.pack(0, 0x05, 5, 1, 0))
     assert c.decode(c.command_id, reserved) is None
-    version = sealed(c.status_id, hcan.STATUS_FRAME.pack(1, 0, 0, 9, 0, 0, 0, 0))
-    assert c.decode(c.status_id, version) is None
+    version = sealed(c.status_id, hcan.STATUS_FRAME.pack(1, 0, 0, 1, 0, 0, 0, 0))
+    assert c.decode(c.status_id, version) is None and c.other_version == 1
     assert c.rejected == {"bad_frame": 2, "bad_length": 1, "bad_crc": 1, "bad_version": 1,
                           "bad_field": 2}
 
@@ -169,7 +263,8 @@ def assert_valid(m: proto.Message) -> None:
 
 frames = st.lists(
     st.tuples(
-        st.one_of(st.sampled_from([0x181, 0x201, 0x701]), st.integers(0, 0x7FF)),
+        st.one_of(st.sampled_from([0x680, 0x681, 0x682, 0x683, 0x684, 0x685]),
+                  st.integers(0, 0x7FF)),
         st.binary(max_size=8), st.booleans(), st.booleans(),
     ),
     max_size=40,
@@ -194,7 +289,7 @@ def test_random_frames_never_raise_and_are_all_accounted(
 
 @settings(max_examples=300)
 @given(seed=st.integers(0, 2**31), pos=st.integers(0, 7), xor=st.integers(1, 255),
-       kind=st.sampled_from(["sample", "command", "status"]))
+       kind=st.sampled_from(["sample", "command", "status", "timing"]))
 def test_any_single_byte_error_is_rejected(seed: int, pos: int, xor: int, kind: str) -> None:
     rng = random.Random(seed)
     c = CanCodec(1)
@@ -203,7 +298,11 @@ def test_any_single_byte_error_is_rejected(seed: int, pos: int, xor: int, kind: 
             rng.getrandbits(16), rng.randint(-20000, 20000) * proto.VOLT_LSB_V, 0.0,
             rng.randint(0, 7))
     elif kind == "command":
-        arb, data = c.command_id, c.encode_command(rng.getrandbits(16), 1.0, rng.randint(0, 3))
+        arb, data = c.command_id, c.encode_command(rng.getrandbits(16), 1.0, rng.randint(0, 3),
+                                                   rng.getrandbits(16))
+    elif kind == "timing":
+        arb, data = c.timing_id, c.encode_timing(proto.TimingMsg(
+            rng.getrandbits(16), rng.getrandbits(16), 1, 2, 3))
     else:
         arb, data = c.status_id, c.encode_status(
             proto.StatusMsg(rng.getrandbits(8), 0, 1, 0, 0, 0, 0, 0, 0, 0))
@@ -281,6 +380,11 @@ def test_canrig_with_emulator_streams_applies_and_watchdog(
         assert not rig.watchdog_tripped and rig.u_applied_v == pytest.approx(0.5, abs=1e-3)
         c = rig.counters()
         assert c["frames_ok"] > 0 and c["commands_sent"] > 0 and c["samples"] > 0
+        # the rig paired the commands with the samples they named (RigTiming)
+        p = e.firmware.pairing if e.firmware is not None else None
+        assert p is not None and p.paired > 10
+        assert 0 < c["rig_s2c_us"] < 65535 and c["rig_sample_age_us"] >= c["rig_s2c_us"]
+        assert c["rig_answers_duplicate"] >= 0 and c["answers_repeated"] >= 0
     finally:
         rig.close()
     assert e.firmware is not None
@@ -353,6 +457,26 @@ def test_canrig_errors() -> None:
         CanRig("no_such_interface", "x").open()
     with pytest.raises(ValueError):
         CanRig("virtual", "x", node_id=200)
+
+
+def test_canrig_refuses_a_rig_of_another_protocol_version() -> None:
+    """A version 1 rig's RigStatus (CRC-valid, ProtocolVersion 1): the first read raises
+    naming both versions instead of commanding the rig in a layout it rejects."""
+    ch = fresh_channel()
+    rig = CanRig("virtual", ch, listen_s=0.0)
+    tx = can.Bus(interface="virtual", channel=ch)
+    rig.open()
+    try:
+        c = CanCodec(1)
+        body = bytearray(hcan.STATUS_FRAME.pack(1, 0, 0, 1, 0, 0, 1, 0))
+        body[7] = c.crc(c.status_id, body)
+        tx.send(can.Message(arbitration_id=c.status_id, is_extended_id=False, data=bytes(body)))
+        time.sleep(0.01)
+        with pytest.raises(HalReadError, match="protocol version 1, this host version 2"):
+            rig.read(Sample())
+    finally:
+        rig.close()
+        tx.shutdown()
 
 
 def _socketcan_available() -> bool:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import random
+import struct
+from pathlib import Path
 
 import pytest
 from hypothesis import given, settings
@@ -95,15 +97,32 @@ def test_sample_round_trip_and_size() -> None:
     assert decode_all(f) == [SampleMsg(123456, 987654321, -1.2345, 4.9995, P.FLAG_ARMED)]
 
 
-def test_command_round_trip() -> None:
-    f = P.encode_command(2**32 + 5, -3.0, P.FLAG_CMD_ARM | P.FLAG_CMD_CLEAR_WATCHDOG)
-    assert decode_all(f) == [CommandMsg(5, -3.0, 3)]
+def test_command_round_trip_names_its_sample() -> None:
+    f = P.encode_command(2**32 + 5, -3.0, P.FLAG_CMD_ARM | P.FLAG_CMD_CLEAR_WATCHDOG,
+                         2**32 + 77)
+    assert decode_all(f) == [CommandMsg(5, -3.0, 3, 77)]
+    assert decode_all(P.encode(CommandMsg(6, 1.0, 1, 9))) == [CommandMsg(6, 1.0, 1, 9)]
 
 
-def test_status_round_trip() -> None:
-    s = StatusMsg(7, 12345, 1, 2, P.FLAG_WATCHDOG, 100, 3, 4000, 17, 3999)
+def test_status_round_trip_with_the_pairing_report() -> None:
+    s = StatusMsg(7, 12345, 1, 2, P.FLAG_WATCHDOG, 100, 3, 4000, 17, 3999, 150, 180, 4, 5, 6)
     assert decode_all(P.encode_status(s)) == [s]
     assert decode_all(P.encode(s)) == [s]
+    big = s._replace(s2c_us=70000, sample_age_us=99999, answers_duplicate=65537)
+    (m,) = decode_all(P.encode(big))
+    assert isinstance(m, StatusMsg)
+    assert (m.s2c_us, m.sample_age_us, m.answers_duplicate) == (65535, 65535, 1)
+    with pytest.raises(TypeError):
+        P.encode(P.TimingMsg(1, 2, 3, 4, 5))
+
+
+def test_another_version_is_rejected_and_named() -> None:
+    """A version 1 COMMAND (the layout without sample_seq) passes its CRC but not the
+    version check; the decoder names the version for the host's message."""
+    dec = StreamDecoder()
+    v1 = raw_frame(bytes([1, P.TYPE_COMMAND]) + struct.pack("<IhB", 1, 2000, 3))
+    assert list(dec.feed(v1)) == [] and dec.rejected["bad_version"] == 1
+    assert dec.other_version == 1 and P.PROTOCOL_VERSION == 2
 
 
 @pytest.mark.parametrize("v", [-10.0, 10.0, 0.0, -0.0005, 9.9995])
@@ -144,7 +163,7 @@ def raw_frame(payload_wo_crc: bytes, crc: int | None = None) -> bytes:
     return P.cobs_encode(payload_wo_crc + c.to_bytes(2, "little")) + b"\x00"
 
 
-def sample_payload(version: int = 1, msg_type: int = P.TYPE_SAMPLE, y_raw: int = 0,
+def sample_payload(version: int = 2, msg_type: int = P.TYPE_SAMPLE, y_raw: int = 0,
                    flags: int = 0, extra: bytes = b"") -> bytes:
     return bytes([version, msg_type]) + P.SAMPLE_BODY.pack(1, 2, y_raw, 0, flags) + extra
 
@@ -156,14 +175,15 @@ def sample_payload(version: int = 1, msg_type: int = P.TYPE_SAMPLE, y_raw: int =
         (raw_frame(b"\x01"), "bad_length"),
         (raw_frame(sample_payload(extra=b"\x00")), "bad_length"),
         (raw_frame(sample_payload(), crc=0x1234), "bad_crc"),
-        (raw_frame(sample_payload(version=2)), "bad_version"),
+        (raw_frame(sample_payload(version=1)), "bad_version"),
         (raw_frame(sample_payload(msg_type=0x7F)), "unknown_type"),
         (raw_frame(sample_payload(y_raw=20001)), "bad_field"),
         (raw_frame(sample_payload(y_raw=-20001)), "bad_field"),
         (raw_frame(sample_payload(flags=0x08)), "bad_field"),
-        (raw_frame(bytes([1, P.TYPE_COMMAND]) + P.COMMAND_BODY.pack(1, 0, 0x04)), "bad_field"),
-        (raw_frame(bytes([1, P.TYPE_STATUS]) + P.STATUS_BODY.pack(*([0] * 4), 0x80,
-                                                                *([0] * 5))), "bad_field"),
+        (raw_frame(bytes([2, P.TYPE_COMMAND]) + P.COMMAND_BODY.pack(1, 0, 0, 0x04)),
+         "bad_field"),
+        (raw_frame(bytes([2, P.TYPE_STATUS]) + P.STATUS_BODY.pack(*([0] * 4), 0x80,
+                                                                *([0] * 10))), "bad_field"),
         (b"\x41" * 100 + b"\x00", "bad_length"),
     ],
 )
@@ -224,10 +244,12 @@ def valid_stream(seed: int, n: int) -> tuple[list[P.Message], bytes]:
             msgs.append(SampleMsg(i, rng.getrandbits(32), rng.randint(-20000, 20000) * P.VOLT_LSB_V,
                                   rng.randint(-20000, 20000) * P.VOLT_LSB_V, rng.randint(0, 7)))
         elif k == 1:
-            msgs.append(CommandMsg(i, rng.randint(-20000, 20000) * P.VOLT_LSB_V, rng.randint(0, 3)))
+            msgs.append(CommandMsg(i, rng.randint(-20000, 20000) * P.VOLT_LSB_V, rng.randint(0, 3),
+                                   rng.getrandbits(32)))
         else:
             msgs.append(StatusMsg(i, rng.getrandbits(32), 1, 0, rng.randint(0, 7), 100, 2,
-                                  rng.getrandbits(32), rng.getrandbits(32), rng.getrandbits(32)))
+                                  rng.getrandbits(32), rng.getrandbits(32), rng.getrandbits(32),
+                                  *(rng.getrandbits(16) for _ in range(5))))
     return msgs, b"".join(P.encode(m) for m in msgs)
 
 
@@ -328,18 +350,34 @@ def test_spec_examples_in_docs() -> None:
     """The example frames printed in docs/serial-protocol.md."""
     from hal.can import CanCodec
 
-    assert P.encode_sample(42, 123456, -0.25, 2.5, P.FLAG_ARMED).hex(" ") == (
-        "04 01 01 2a 01 01 04 40 e2 01 08 0c fe 88 13 01 4b 4d 00")
-    assert P.encode_command(1, 1.0, 3).hex(" ") == "04 01 02 01 01 01 06 d0 07 03 f6 08 00"
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "serial-protocol.md").read_text()
+    frames = {
+        "sample": P.encode_sample(42, 123456, -0.25, 2.5, P.FLAG_ARMED),
+        "command": P.encode_command(1, 1.0, 3, 42),
+        "config": P.encode_config(1, 50),
+        "status": P.encode_status(P.StatusMsg(7, 123456, 2, 0, P.FLAG_ARMED, 50, 0, 1200, 3,
+                                              1199, 180, 230, 2, 1, 0)),
+    }
+    assert frames["sample"].hex(" ") == (
+        "04 02 01 2a 01 01 04 40 e2 01 08 0c fe 88 13 01 6e ae 00")
+    assert frames["command"].hex(" ") == (
+        "04 02 02 01 01 01 02 2a 01 01 06 d0 07 03 b1 2d 00")
+    assert frames["config"].hex(" ") == "04 02 04 01 01 01 02 32 01 03 dc c2 00"
+    assert frames["status"].hex(" ") == (
+        "04 02 03 07 01 01 04 40 e2 01 02 02 03 01 32 01 01 03 b0 04 01 02 03 01 01 03 af "
+        "04 01 02 b4 02 e6 02 02 02 01 01 01 03 2b 7a 00")
+    flat = " ".join(doc.split())
+    for name, f in frames.items():  # the document wraps the longer frames: compare flat
+        assert f.hex(" ") in flat, f"{name} frame not in docs/serial-protocol.md"
     c = CanCodec(1)
-    assert c.encode_command(1, 1.0, 3).hex(" ") == "d0 07 03 00 00 01 00 5c"
-    assert c.encode_sample(42, -0.25, 2.5, 1).hex(" ") == "0c fe 88 13 01 2a 00 b1"
-    assert P.encode_config(1, 50).hex(" ") == "04 01 04 01 01 01 02 32 01 03 98 ef 00"
-    status = P.StatusMsg(7, 123456, 1, 0, P.FLAG_ARMED, 50, 0, 1200, 3, 1199)
-    assert P.encode_status(status).hex(" ") == (
-        "04 01 03 07 01 01 04 40 e2 01 02 01 03 01 32 01 01 03 b0 04 01 02 03 01 01 03 af "
-        "04 01 03 43 b5 00")
-    assert P.PAYLOAD_LEN == {P.TYPE_SAMPLE: 17, P.TYPE_COMMAND: 11, P.TYPE_STATUS: 31,
+    can_frames = {
+        "0x681 [8] d0 07 03 2a 00 01 00 3c": c.encode_command(1, 1.0, 3, 42),
+        "0x680 [8] 0c fe 88 13 01 2a 00 54": c.encode_sample(42, -0.25, 2.5, 1),
+        "0x685 [8] b4 00 e6 00 02 01 00 f2": c.encode_timing(P.TimingMsg(180, 230, 2, 1, 0)),
+    }
+    for text, data in can_frames.items():
+        assert text.endswith(data.hex(" ")) and text in doc
+    assert P.PAYLOAD_LEN == {P.TYPE_SAMPLE: 17, P.TYPE_COMMAND: 15, P.TYPE_STATUS: 41,
                              P.TYPE_CONFIG: 11}
 
 
@@ -349,6 +387,6 @@ def test_config_message_round_trip_and_field_checks() -> None:
     with pytest.raises(ValueError):
         P.encode_config(1, 0)
     body = P.CONFIG_BODY.pack(1, 0, 0)  # watchdog 0 ms: out of range
-    payload = bytes([1, P.TYPE_CONFIG]) + body
+    payload = bytes([2, P.TYPE_CONFIG]) + body
     frame = P.cobs_encode(payload + P.crc16(payload).to_bytes(2, "little")) + b"\0"
     assert list(dec.feed(frame)) == [] and dec.rejected["bad_field"] == 1

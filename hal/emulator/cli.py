@@ -71,7 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="serve CAN frames on this python-can interface (e.g. socketcan)")
     c.add_argument("--can-channel", default=None, help="python-can channel (e.g. vcan0)")
     c.add_argument("--can-bitrate", type=int, default=None, help="CAN bit rate (bit/s)")
-    c.add_argument("--node-id", type=int, default=1, help="CAN node ID (1..127)")
+    c.add_argument("--node-id", type=int, default=1,
+                   help="CAN node ID (1..12: IDs 0x680 + 8 (node - 1) + 0..5)")
     c.add_argument("--print", dest="print_format", choices=("url", "pty"), default="url",
                    help="first stdout line: a URL for `maglev-rt run --device` "
                    "(serial:///dev/pts/N, can://INTERFACE/CHANNEL?node_id=N; the default), "
