@@ -21,6 +21,7 @@ from hal import protocol as proto
 from hal.base import STATUS_OK, STATUS_STALE, HalReadError, Sample
 from hal.emulator import (
     EXIT_DIED,
+    AnswerPairing,
     EmulatorOptions,
     EmulatorThread,
     FaultyTx,
@@ -108,8 +109,30 @@ def test_firmware_applies_commands_and_watchdog_latches() -> None:
     s = fw.tick(clk())
     assert not fw.tripped and fw.armed and s.u_applied_v == pytest.approx(2.0)
     st = fw.status(clk(), frames_bad=4)
-    assert (st.fw_major, st.watchdog_ms, st.watchdog_trips, st.frames_bad) == (1, 100, 1, 4)
+    assert (st.fw_major, st.watchdog_ms, st.watchdog_trips, st.frames_bad) == (2, 100, 1, 4)
     assert st.commands_ok == 3 and st.flags == proto.FLAG_ARMED
+
+
+@pytest.mark.parametrize("mask", [0xFFFFFFFF, 0xFFFF])
+def test_pairing_counts_each_kind_of_answer(mask: int) -> None:
+    """The rules of docs/serial-protocol.md section 4a, as the C core's unit test has
+    them, in the serial (32-bit) and CAN (16-bit, across its wrap) widths."""
+    p = AnswerPairing()
+    first = 65530 if mask == 0xFFFF else 1  # CAN: samples 65530.. wrap to 0 on the wire
+    for seq in range(first, first + 4):
+        p.sent(seq, seq * 5 * MS, seq * 5 * MS + 20_000)
+    w = [seq & mask for seq in range(first, first + 4)]
+    t = (first + 3) * 5 * MS + 300_000
+    assert p.answer(w[3], t, mask) and p.s2c_ns == 280_000 and p.age_ns == 300_000
+    assert not p.answer(w[3], t, mask) and p.duplicate == 1  # the same sample again
+    assert not p.answer(w[1], t, mask) and p.reordered == 1  # older than the last answer
+    assert not p.answer(0, t, mask)  # names no sample
+    p.sent(first + 4, (first + 4) * 5 * MS, (first + 4) * 5 * MS + 20_000)
+    p.sent(first + 5, (first + 5) * 5 * MS, (first + 5) * 5 * MS + 20_000)
+    assert p.answer((first + 4) & mask, t + 10 * MS, mask) and p.stale == 1  # 5 was newer
+    assert not p.answer((first + 400) & mask, t, mask) and p.stale == 2  # never sent
+    assert p.answer((first + 5) & mask, t + 10 * MS, mask)  # the newest: not stale
+    assert (p.paired, p.duplicate, p.stale, p.reordered) == (3, 1, 2, 1)
 
 
 def test_firmware_disarm_command_drives_safe_value() -> None:

@@ -63,9 +63,29 @@ TRACKING = "[safety]\nstale_timeout_s = 0.06\n"
 
 
 def rig_latency(err: str) -> dict[str, float]:
+    """The rig's exit summary (the emulator's and the C host build's, the same lines):
+    sample-to-command latency and sample age of the paired commands, and the answers."""
     m = re.search(r"sample_to_command_us p50 ([\d.]+) p99 ([\d.]+) max ([\d.]+) \((\d+)", err)
-    assert m, err
-    return {"p50": float(m[1]), "p99": float(m[2]), "max": float(m[3]), "count": int(m[4])}
+    a = re.search(r"sample_age_us p50 ([\d.]+) p99 ([\d.]+) max ([\d.]+)", err)
+    n = re.search(r"answers (\d+) paired, (\d+) duplicate, (\d+) stale, (\d+) reordered", err)
+    assert m and a and n, err
+    return {"p50": float(m[1]), "p99": float(m[2]), "max": float(m[3]), "count": int(m[4]),
+            "age_p50": float(a[1]), "age_p99": float(a[2]), "paired": int(n[1]),
+            "duplicate": int(n[2]), "stale": int(n[3]), "reordered": int(n[4])}
+
+
+def assert_both_ends_agree(d: dict, lat: dict[str, float]) -> None:
+    """The rig's exact figure for each command paired with its sample is the daemon's
+    (sample arrival to command written) plus the pty's transfer both ways: larger, by
+    less than a period on a loaded machine, never smaller by more than the write. The
+    rig paired nearly every command and saw none reordered; its duplicates are the
+    commands the daemon wrote after a stale read (``answers_repeated``)."""
+    daemon, dev = d["sample_to_command_us"], d["device"]
+    assert daemon["p50"] - 100.0 <= lat["p50"] <= daemon["p50"] + 5000.0, (daemon, lat)
+    assert lat["age_p50"] >= lat["p50"]
+    assert lat["paired"] >= 0.9 * dev["commands_sent"] and lat["reordered"] == 0
+    assert lat["duplicate"] == dev["answers_repeated"]
+    assert dev["rig_s2c_us"] > 0 and dev["rig_answers_reordered"] == 0
 
 
 def test_c_core_unit_tests_pass(tmp_path: Path) -> None:
@@ -131,6 +151,8 @@ def test_daemon_levitates_the_c_firmware_like_the_python_emulator(
     lat = rig_latency(err)
     assert lat["count"] > 400 and 0 < lat["p50"] <= lat["p99"] <= lat["max"]
     assert set(d["sample_to_command_us"]) == {"p50", "p99", "max"}
+    assert_both_ends_agree(d, lat)
+    assert_both_ends_agree(emu_d, emu_lat)
     print(json.dumps({"firmware": {"rms_v": rms_fw, "rig_us": lat,
                                    "daemon_us": d["sample_to_command_us"]},
                       "emulator": {"rms_v": rms_emu, "rig_us": emu_lat,

@@ -218,13 +218,26 @@ def test_serial_session_runs_on_the_rig_clock_and_reports_both_latencies() -> No
     assert 0 < s2c["p50"] <= s2c["p99"] <= s2c["max"]
     rig_side = emu.stats.sample_to_command_us()
     assert rig_side["count"] > 100 and rig_side["p50"] <= rig_side["p99"] <= rig_side["max"]
+    # Every command named its sample: the rig paired nearly all of them, and its figure
+    # for the same pairs is the daemon's plus the transfer both ways (here a pty between
+    # two threads of one process: GIL hand-overs included, so within a period), never
+    # less than the daemon's by more than the write itself.
+    pairing = emu.firmware.pairing if emu.firmware is not None else None
+    assert pairing is not None and pairing.paired >= 0.9 * d["device"]["commands_sent"]
+    assert pairing.reordered == 0
+    assert s2c["p50"] - 100.0 <= rig_side["p50"] <= s2c["p50"] + 5000.0
+    dev = d["device"]
+    assert dev["rig_s2c_us"] > 0 and dev["rig_answers_reordered"] == 0
+    # the host's commands that named an already named sample are the rig's duplicates
+    # (the disarm at close names none; the newest STATUS may predate the last ones)
+    assert dev["rig_answers_duplicate"] <= pairing.duplicate == dev["answers_repeated"]
 
 
 def test_can_config_round_trip_and_field_checks() -> None:
     from hal.can import CanCodec
 
     codec = CanCodec(3)
-    assert (codec.config_id, codec.config_ack_id) == (0x603, 0x583)
+    assert (codec.config_id, codec.config_ack_id) == (0x692, 0x693)
     m = codec.decode(codec.config_id, codec.encode_config(7, 50))
     assert m == ConfigMsg(7, 50, 0)
     assert codec.decode(codec.config_ack_id, codec.encode_config(7, 50, ack=True)) == m

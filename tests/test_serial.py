@@ -96,6 +96,59 @@ def test_loop_status_frame_kept(loop_rig: SerialRig) -> None:
     assert loop_rig.last_status == st
 
 
+def test_loop_the_rigs_pairing_report_shows_in_counters(loop_rig: SerialRig) -> None:
+    """STATUS's pairing fields reach counters() (-1 before the first STATUS)."""
+    s = Sample()
+    assert loop_rig.counters()["rig_s2c_us"] == -1
+    loop_rig.serial_port.write(proto.encode_status(proto.StatusMsg(
+        1, 2, 2, 0, 0, 50, 0, 3, 0, 3, 170, 210, 1, 2, 3)))
+    loop_rig.read(s)
+    c = loop_rig.counters()
+    assert (c["rig_s2c_us"], c["rig_sample_age_us"], c["rig_answers_duplicate"],
+            c["rig_answers_stale"], c["rig_answers_reordered"]) == (170, 210, 1, 2, 3)
+
+
+def test_loop_every_command_names_the_sample_it_was_computed_from() -> None:
+    """Every COMMAND on the wire (loop:// echoes it back) names the sample the newest
+    read() published: 0 before any, the same one again after a stale read (counted as
+    answers_repeated)."""
+    rig = SerialRig("loop://")
+    rig.open()
+    try:
+        seen: list[int] = []
+        take = rig._take
+
+        def spy(m: proto.Message) -> None:
+            if isinstance(m, proto.CommandMsg):
+                seen.append(m.sample_seq)
+            take(m)
+
+        rig._take = spy  # type: ignore[method-assign]
+        s = Sample()
+        rig.write(0.0)
+        for seq in (7, 8):
+            rig.serial_port.write(proto.encode_sample(seq, 0, 0.0, 0.0, 0))
+            rig.read(s)
+            rig.write(0.0)
+        rig.read(s)
+        rig.write(0.0)  # after a stale read: 8 again
+        rig.read(s)
+        assert seen == [0, 7, 8, 8]
+        assert rig.counters()["answers_repeated"] == 1
+    finally:
+        rig.close()
+
+
+def test_loop_a_rig_of_another_protocol_version_is_refused_by_name(loop_rig: SerialRig) -> None:
+    """A version 1 SAMPLE (CRC-valid): read() raises naming both versions."""
+    body = proto.SAMPLE_BODY.pack(1, 0, 0, 0, 0)
+    payload = bytes([1, proto.TYPE_SAMPLE]) + body
+    loop_rig.serial_port.write(
+        proto.cobs_encode(payload + proto.crc16(payload).to_bytes(2, "little")) + b"\0")
+    with pytest.raises(HalReadError, match="protocol version 1, this host version 2"):
+        loop_rig.read(Sample())
+
+
 def test_loop_read_timeout_waits_then_reports_stale() -> None:
     rig = SerialRig("loop://", read_timeout_s=0.02)
     rig.open()
