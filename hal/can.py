@@ -65,7 +65,7 @@ from hal.rig_link import RigLink
 
 #: CANopen's predefined connection set (CiA 301: NMT, SYNC/EMCY, TIME, four TPDOs and
 #: RPDOs, SDO, NMT error control, and LSS of CiA 305) and CiA 301's restricted CAN-IDs,
-#: as inclusive ranges: the rig's IDs avoid all of them.
+#: as inclusive ranges (with each range's unused node-0 ID): the rig's IDs avoid all of them.
 CANOPEN_IDS = (
     (0x000, 0x0FF), (0x100, 0x180), (0x181, 0x57F), (0x580, 0x5FF), (0x600, 0x67F),
     (0x6E0, 0x6FF), (0x700, 0x77F), (0x780, 0x7FF),

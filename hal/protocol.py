@@ -46,7 +46,7 @@ sample twice (duplicate), late (stale: a newer sample had been sent) or out of o
 Voltages are signed 16-bit fixed point, 1 LSB = :data:`VOLT_LSB_V` = 0.5 mV, valid
 range +-10 V (raw +-20000; anything outside is rejected as an out-of-range field). The
 range is the rig's analog range; the coil driver itself is limited to [-3, 5] V by the
-rig. Reserved flag bits must be 0 in version 1.
+rig. Reserved flag bits must be 0.
 
 Decoding
 --------
