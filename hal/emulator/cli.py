@@ -71,7 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="serve CAN frames on this python-can interface (e.g. socketcan)")
     c.add_argument("--can-channel", default=None, help="python-can channel (e.g. vcan0)")
     c.add_argument("--can-bitrate", type=int, default=None, help="CAN bit rate (bit/s)")
-    c.add_argument("--node-id", type=int, default=1, help="CAN node ID (1..127)")
+    c.add_argument("--node-id", type=int, default=1,
+                   help="CAN node ID (1..12: IDs 0x680 + 8 (node - 1) + 0..5)")
     c.add_argument("--print", dest="print_format", choices=("url", "pty"), default="url",
                    help="first stdout line: a URL for `maglev-rt run --device` "
                    "(serial:///dev/pts/N, can://INTERFACE/CHANNEL?node_id=N; the default), "
@@ -139,14 +140,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         log=lambda line: print(f"emulate: {line}", file=sys.stderr, flush=True),
     )
     tx = stats.tx
-    lat = stats.sample_to_command_us()
+    lat, age, p = stats.sample_to_command_us(), stats.sample_age_us(), firmware.pairing
     print(
         f"emulate: exit {code}: {stats.samples} samples, {stats.commands} commands "
         f"({stats.command_streams} command streams), "
         f"{firmware.watchdog_trips} watchdog trips, {stats.overruns} overruns"
         + (f", tx dropped {tx.dropped} corrupted {tx.corrupted}" if tx else "")
         + f"\nemulate: sample_to_command_us p50 {lat['p50']:.1f} p99 {lat['p99']:.1f} "
-        f"max {lat['max']:.1f} ({lat['count']} commands)",
+        f"max {lat['max']:.1f} ({lat['count']} commands)"
+        f"\nemulate: sample_age_us p50 {age['p50']:.1f} p99 {age['p99']:.1f} "
+        f"max {age['max']:.1f}"
+        f"\nemulate: answers {p.paired} paired, {p.duplicate} duplicate, {p.stale} stale, "
+        f"{p.reordered} reordered",
         file=sys.stderr,
     )
     return code

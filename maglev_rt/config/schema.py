@@ -315,7 +315,8 @@ class CanConfig:
                          check=_nonempty)
     channel: str = key("can0", "python-can channel, e.g. can0.", check=_nonempty)
     bitrate: int = key(500000, "Bus bit rate, bit/s.", gt=0)
-    node_id: int = key(1, "The rig's node id on the bus (it sets the frame ids).", ge=1, le=127)
+    node_id: int = key(1, "The rig's node id on the bus, 1..12 (frame ids 0x680 + 8 (node - 1)"
+                       " + 0..5).", ge=1, le=12)
     read_timeout_s: float = key(0.002, "Longest wait for a sample frame in one read, s"
                                 " (< loop.period_s).", gt=0)
     rig_watchdog_s: float = key(0.05, "Rig-side watchdog, s: the rig drives the coil to its"
