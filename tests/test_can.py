@@ -464,7 +464,7 @@ def test_canrig_refuses_a_rig_of_another_protocol_version() -> None:
     """A version 1 rig's RigStatus (CRC-valid, ProtocolVersion 1): the first read raises
     naming both versions instead of commanding the rig in a layout it rejects."""
     ch = fresh_channel()
-    rig = CanRig("virtual", ch, listen_s=0.0)
+    rig = default_device("can", "virtual", ch, listen_s=0.0)
     tx = can.Bus(interface="virtual", channel=ch)
     rig.open()
     try:

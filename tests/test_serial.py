@@ -113,7 +113,7 @@ def test_loop_every_command_names_the_sample_it_was_computed_from() -> None:
     """Every COMMAND on the wire (loop:// echoes it back) names the sample the newest
     read() published: 0 before any, the same one again after a stale read (counted as
     answers_repeated)."""
-    rig = SerialRig("loop://")
+    rig = default_device("serial", "loop://")
     rig.open()
     try:
         seen: list[int] = []
