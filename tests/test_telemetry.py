@@ -301,18 +301,18 @@ def _sent_cycles(fake: _FakeTransport) -> list[int]:
 def test_ring_drops_are_counted_and_never_torn() -> None:
     tel, st, fake = _fake_telemetry(capacity=16, ring=8)
     _publish(st, 5)
-    assert tel._drain(final=False) == 5  # every published row is complete
+    assert tel._drain() == 5  # every published row is complete
     _publish(st, 20)  # count 25: rows 5..16 left the ring (last 8 rows: 17..24)
-    assert tel._drain(final=False) == 8  # 17..24
+    assert tel._drain() == 8  # 17..24
     assert tel.dropped_rows == 12
-    assert tel._drain(final=True) == 0
+    assert tel._drain() == 0
     assert _sent_cycles(fake) == [0, 1, 2, 3, 4, *range(17, 25)]
     y = BLOCK_COLUMNS.index("y_v")
     for m in fake.msgs:
         if m[0] == "rows":  # the values belong to their cycle (wrap-around copied right)
             np.testing.assert_allclose(m[1][y], m[1][0] * 0.1)
     drops = [m for m in fake.msgs if m[0] == "dropped"]
-    assert drops and drops[-1][4] == 12
+    assert drops and drops[-1][3] == 12
     assert tel.sent_rows + tel.dropped_rows == st.count
 
     # the loop laps the copy: rows overwritten meanwhile are cut, not sent torn
@@ -328,11 +328,11 @@ def test_ring_drops_are_counted_and_never_torn() -> None:
     _publish(st, 8)  # count 33, sent 25
     tm._copy_block = lapped
     try:
-        n = tel._drain(final=False)  # copies 25..32, then count 39: rows < 24 overwritten
+        n = tel._drain()  # copies 25..32, then count 39: rows < 24 overwritten
     finally:
         tm._copy_block = orig
     assert n == 8 and tel.dropped_rows == 12
-    tel._drain(final=True)
+    tel._drain()
     assert tel.sent_rows + tel.dropped_rows == st.count
     # now a lap that does overwrite copied rows
     _publish(st, 2)  # count 41, sent 39
@@ -344,11 +344,11 @@ def test_ring_drops_are_counted_and_never_torn() -> None:
 
     tm._copy_block = big_lap
     try:
-        assert tel._drain(final=False) == 0  # rows 39, 40 copied, then overwritten: dropped
+        assert tel._drain() == 0  # rows 39, 40 copied, then overwritten: dropped
     finally:
         tm._copy_block = orig
     assert tel.dropped_rows == 14
-    tel._drain(final=True)
+    tel._drain()
     assert tel.sent_rows + tel.dropped_rows == st.count
     assert sorted(set(_sent_cycles(fake))) == _sent_cycles(fake)  # in order, no repeats
 

@@ -146,14 +146,11 @@ def test_disk_full_mid_run_counts_lost_rows_and_the_file_stays_readable(
 def _prefix_bytes(cfg_path: Path, work: Path) -> int:
     """The size of a recording's readable prefix (header, blueprint, static data) for the
     configuration ``cfg_path``, as the daemon's writer starts a file."""
-    import datetime as dt
-
     from maglev_rt.config import load_config
 
     probe = work / "probe.rrd"
-    w = RerunWriter(telemetry.writer_spec(load_config(cfg_path), "0" * 32, dt.datetime.now(),
-                                          probe, False, "127.0.0.1", 0, "",
-                                          lower_priority=False))
+    w = RerunWriter(telemetry.Telemetry(cfg=load_config(cfg_path), record_path=probe,
+                                        grpc=False, connect_url="", virtual=True).writer_spec())
     (w.file_rec or w.rec).flush(timeout_sec=30.0)
     size = probe.stat().st_size
     w.close()

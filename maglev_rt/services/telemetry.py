@@ -72,6 +72,7 @@ from maglev_rt.services.telemetry_writer import (
     RerunWriter,
     WriterSpec,
     cut_back,
+    free_port,
     live_url,
     read_frame,
     write_frame,
@@ -118,33 +119,9 @@ def check_port_free(bind_ip: str, port: int) -> None:
             ) from e
 
 
-def free_port(bind_ip: str = "127.0.0.1") -> int:
-    """A TCP port that is free on ``bind_ip`` right now (tests, benchmarks)."""
-    with socket.socket() as s:
-        s.bind((bind_ip, 0))
-        return int(s.getsockname()[1])
-
-
 def _matrix_md(name: str, a: NDArray) -> str:
     rows = "\n".join("    " + "  ".join(f"{v: .6g}" for v in r) for r in np.atleast_2d(a))
     return f"**{name}** {a.shape}:\n\n{rows}\n"
-
-
-def writer_spec(cfg: Any, recording_id: str, start: _dt.datetime, record_path: Path | None,
-                grpc: bool, bind_ip: str, grpc_port: int, connect_url: str,
-                lower_priority: bool = True) -> WriterSpec:
-    """The writer's sinks and what the configuration alone gives (config, limits)."""
-    from maglev_rt.config import format_effective
-
-    return WriterSpec(
-        recording_id=recording_id, recording_name=f"maglev_rt {start:%Y-%m-%d %H:%M:%S}",
-        record_path=str(record_path) if record_path is not None else None, grpc=grpc,
-        bind_ip=bind_ip, grpc_port=grpc_port, connect_url=connect_url,
-        config_toml=format_effective(cfg),
-        u_limits_v=(float(cfg.rig.u_min_v), float(cfg.rig.u_max_v)),
-        lower_priority=lower_priority,
-        max_file_bytes=int(cfg.telemetry.max_file_mb * 1e6), rotate_s=cfg.telemetry.rotate_s,
-        keep_files=cfg.telemetry.keep_files)
 
 
 def model_static(session: Any) -> tuple[str, dict[str, NDArray]]:
@@ -201,17 +178,14 @@ class _ThreadTransport:
         w = self.writer
         return [] if w is None else w.take_reports()
 
-    def close(self, timeout_s: float) -> tuple[Any, ...]:
+    def close(self, timeout_s: float) -> list[tuple[Any, ...]]:
+        """Close the writer; its last reports, ``"closed"`` last."""
         w = self.writer
         if w is None:
             raise TelemetryError("telemetry writer never started")
         w.close(timeout_s)
         self._park()
-        return w.report("closed")
-
-    def leftover(self) -> list[tuple[Any, ...]]:
-        """Reports made during :meth:`close` (before its ``"closed"`` one)."""
-        return [] if self.writer is None else self.writer.take_reports()
+        return [*w.take_reports(), w.report("closed")]
 
     def kill(self) -> None:
         self._park()  # a writer given up on: its streams must not be collected either
@@ -304,12 +278,8 @@ class _ProcessTransport:
     def send(self, msg: tuple[Any, ...]) -> None:
         write_frame(self._fd, msg)
 
-    def leftover(self) -> list[tuple[Any, ...]]:
-        """Reports met while :meth:`close` waited for its ``"closed"`` one."""
-        out, self._pending = self._pending, []
-        return out
-
-    def close(self, timeout_s: float) -> tuple[Any, ...]:
+    def close(self, timeout_s: float) -> list[tuple[Any, ...]]:
+        """Close the writer; its last reports, ``"closed"`` last."""
         restore_priority(self.pid)  # the loop is over: let the writer finish at full speed
         try:
             self.send(("close", timeout_s))
@@ -328,7 +298,7 @@ class _ProcessTransport:
         self._reply.close()
         if msg is None or msg[0] != "closed":
             raise TelemetryError("telemetry writer process ended without its report")
-        return msg
+        return [*self._pending, msg]
 
     def kill(self) -> None:
         if self.proc.poll() is None:
@@ -469,9 +439,7 @@ class Telemetry:
             check_port_free(self.bind_ip, self.grpc_port)
         if self.record_path is not None:
             self.record_path.parent.mkdir(parents=True, exist_ok=True)
-        spec = writer_spec(self.cfg, self.recording_id, self.start_time, self.record_path,
-                           self.grpc, self.bind_ip, self.grpc_port, self.connect_url,
-                           lower_priority=not self.virtual)
+        spec = self.writer_spec()
         try:
             self._transport = (_ThreadTransport(spec) if self.mode == "thread"
                                else _ProcessTransport(spec))
@@ -484,6 +452,21 @@ class Telemetry:
             self._fail(why)
             self.warn(why)
         return self
+
+    def writer_spec(self) -> WriterSpec:
+        """The writer's sinks and the static data the configuration gives (config, limits)."""
+        from maglev_rt.config import format_effective
+
+        cfg, tc = self.cfg, self.cfg.telemetry
+        return WriterSpec(
+            recording_id=self.recording_id,
+            recording_name=f"maglev_rt {self.start_time:%Y-%m-%d %H:%M:%S}",
+            record_path=None if self.record_path is None else str(self.record_path),
+            grpc=self.grpc, bind_ip=self.bind_ip, grpc_port=self.grpc_port,
+            connect_url=self.connect_url, config_toml=format_effective(cfg),
+            u_limits_v=(float(cfg.rig.u_min_v), float(cfg.rig.u_max_v)),
+            max_file_bytes=int(tc.max_file_mb * 1e6), rotate_s=tc.rotate_s,
+            keep_files=tc.keep_files, lower_priority=not self.virtual)
 
     def attach(self, session: Any) -> Telemetry:
         """The session is built (device open): send its model, start draining its ring."""
@@ -534,15 +517,15 @@ class Telemetry:
         if t is not None and not self._dead:
             try:
                 self._reports(t.poll())
-                closed = t.close(timeout_s)
-                self._reports([*t.leftover(), closed])
+                self._reports(t.close(timeout_s))
             except TelemetryError as e:
                 self._fail(str(e))
                 self._leftover(t)
         elif t is not None:
             t.kill()
             self._leftover(t)
-        self._recut()
+        for path, size in self._cut_to.items():  # a writer killed before its final cut
+            cut_back(path, size)
         if self._reader is not None:
             self.stats.release(self._reader)
         return self.summary()
@@ -562,7 +545,7 @@ class Telemetry:
         while True:
             final = self._stop.is_set()
             try:
-                self._drain(final=final)
+                self._drain()
                 if self._reader is not None and not self._dead:
                     self.stats.advance(self._reader, self._sent)
                 if self._transport is not None and not self._dead:
@@ -580,15 +563,10 @@ class Telemetry:
         ``("closed", ...)``."""
         for m in msgs:
             if m[0] == "lost":
-                new, reason = int(m[1]), str(m[2])
                 self._cut_to[str(m[3])] = int(m[4])
-                first = not self._loss_warned
-                self.lost_rows += new
-                self.errors += 1 if first else 0
-                self.last_error = reason
-                if first:
-                    self._loss_warned = True
-                    self.warn(f"telemetry: {reason}")
+                self.lost_rows += int(m[1])
+                self.last_error = str(m[2])
+                self._warn_loss()
             elif m[0] == "closed":
                 _, rows, errors, last, recorded, lost, files = m
                 if files:
@@ -598,26 +576,22 @@ class Telemetry:
                 self.errors += int(errors)
                 self.last_error = str(last) or self.last_error
                 self.recorded_rows = None if recorded is None else int(recorded)
-                if int(lost) > 0 and not self._loss_warned:  # first heard of at close
-                    self._loss_warned = True  # (a run shorter than the writer's first flush)
-                    self.errors += 1
-                    self.warn(f"telemetry: {self.last_error}")
+                if int(lost) > 0:  # maybe first heard of at close (a run shorter than
+                    self._warn_loss()  # the writer's first flush)
                 self.lost_rows = int(lost)
+
+    def _warn_loss(self) -> None:
+        """The first loss of the run: an error and a warning (``last_error``)."""
+        if not self._loss_warned:
+            self._loss_warned = True
+            self.errors += 1
+            self.warn(f"telemetry: {self.last_error}")
 
     def _leftover(self, t: _ThreadTransport | _ProcessTransport) -> None:
         """A writer given up on: take the reports it sent that were not read yet (a
         ``lost`` report names the size a failed file was cut to, for :meth:`_recut`)."""
         with contextlib.suppress(OSError, ValueError):
             self._reports(t.poll())
-
-    def _recut(self) -> None:
-        """Once the writer is gone: cut each file whose write failed back to the size the
-        writer reported (:func:`~maglev_rt.services.telemetry_writer.cut_back`). A writer
-        that closed normally did so itself (a no-op here); one that was killed (stalled at
-        close) never ran its final cut, and Rerun's file writer may have written past the
-        first one once it freed space (a CRC error at the end)."""
-        for path, size in self._cut_to.items():
-            cut_back(path, size)
 
     def _fail(self, why: str) -> None:
         self._dead = True
@@ -636,7 +610,7 @@ class Telemetry:
             self._fail(f"telemetry writer lost: {e}")
             return False
 
-    def _drain(self, final: bool) -> int:
+    def _drain(self) -> int:
         """Send the new events and rows ``[sent, count)``; returns rows sent."""
         self._send_events()
         rows = self._drain_rows()
@@ -691,7 +665,7 @@ class Telemetry:
         if session is not None:
             append_event(session, "telemetry", f"{new} rows dropped (ring full: writer or "
                          f"viewer too slow); {self.dropped_rows} in total", cycle=i, t_s=t_s)
-        self._send(("dropped", i, t_s, new, self.dropped_rows))
+        self._send(("dropped", i, t_s, self.dropped_rows))
 
     def _send_events(self) -> None:
         if not self._ready or self.events.total <= self._events_sent:

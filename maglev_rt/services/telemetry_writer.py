@@ -1,7 +1,7 @@
 """The Rerun side of telemetry: entity paths, default blueprint, the writer of rows.
 
-One piece (over 450 lines): it is everything the writer child process imports, so the
-child starts with one module besides Rerun and numpy.
+One piece (over 450 lines): it is everything the writer child process imports (one module
+besides Rerun and numpy), and its protocol, entity paths and blueprint describe one recording.
 
 :class:`RerunWriter` owns one :class:`rerun.RecordingStream` (application id ``maglev_rt``,
 one recording id per run) and its sinks; it turns batches of ring rows into
@@ -60,9 +60,6 @@ Entity path               Archetype            Content (stats column, unit)
 /model/cd, /model/p_a,                         condensed prediction matrices
 /model/q_a
 ========================  ===================  ============================================
-
-One piece (over 450 lines): the child's protocol, the entity paths and the blueprint
-describe the same recording and change together.
 """
 
 from __future__ import annotations
@@ -76,7 +73,7 @@ import struct
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, BinaryIO
 
 import numpy as np
@@ -215,6 +212,15 @@ def live_url(bind_ip: str, port: int) -> str:
     return f"rerun+http://{host}:{port}/proxy"
 
 
+def free_port(bind_ip: str = "127.0.0.1") -> int:
+    """A TCP port that is free on ``bind_ip`` right now."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind((bind_ip, 0))
+        return int(s.getsockname()[1])
+
+
 def event_text(kind: str, state_from: str, state_to: str, reason: str) -> str:
     """The ``/events`` text of a supervisor event: ``[kind] from -> to: reason``."""
     if state_from == state_to:
@@ -234,8 +240,6 @@ class WriterSpec:
     grpc : serve the live view; ``bind_ip``, ``grpc_port`` where.
     connect_url : also stream to this viewer (``""``: none).
     config_toml : the effective configuration.
-    model_doc : markdown describing the model (``""``: sent later, ``("model", ...)``).
-    matrices : name -> matrix, logged as static tensors under ``/model``.
     u_limits_v : (u_min, u_max) of the coil voltage, V.
     max_file_bytes, rotate_s : start the next numbered file of the recording at this size
         or after this long (0: no limit); see :mod:`maglev_rt.services.rrd_files`.
@@ -252,13 +256,11 @@ class WriterSpec:
     grpc_port: int
     connect_url: str
     config_toml: str
-    model_doc: str = ""
-    matrices: dict[str, NDArray] = field(default_factory=dict)
-    u_limits_v: tuple[float, float] = (-3.0, 5.0)
-    max_file_bytes: int = 0
-    rotate_s: float = 0.0
-    keep_files: int = 0
-    lower_priority: bool = True
+    u_limits_v: tuple[float, float]
+    max_file_bytes: int
+    rotate_s: float
+    keep_files: int
+    lower_priority: bool
 
 
 class RerunWriter:
@@ -304,8 +306,7 @@ class RerunWriter:
         self._file_ok = spec.record_path is not None
         self._good_size = 0
         self._reports: list[tuple[Any, ...]] = []
-        self._model: tuple[str, dict[str, NDArray]] | None = (
-            (spec.model_doc, spec.matrices) if spec.model_doc else None)
+        self._model: tuple[str, dict[str, NDArray]] | None = None  # ("model", ...) sets it
         self._misses = 0
         self.files: list[str] = []
         self.rotating = spec.record_path is not None and (spec.max_file_bytes > 0
@@ -333,7 +334,7 @@ class RerunWriter:
             assert spec.record_path is not None
             self._open_part(spec.record_path)
         elif spec.record_path is not None:
-            self._first_flush(self.rec)
+            self._flush_file(FIRST_FLUSH_TIMEOUT_S)
 
     def _stream(self, sinks: list[Any]) -> Any:
         """A recording stream on ``sinks`` with the blueprint and the static data."""
@@ -356,21 +357,24 @@ class RerunWriter:
         self.file_rec = self._stream([rr.FileSink(path)])
         self._part_t0 = time.monotonic()
         prune(os.path.dirname(path) or ".", self.spec.keep_files, protect=[path])
-        self._first_flush(self.file_rec)
+        self._flush_file(FIRST_FLUSH_TIMEOUT_S)
 
-    def _first_flush(self, stream: Any) -> None:
-        """Flush a new file's header, blueprint and static data before any row: the
-        readable prefix a failed write cuts back to (see the class)."""
+    def _flush_file(self, timeout_s: float, t_s: float = 0.0, cycle: int = 0) -> None:
+        """Flush the current file and note its size (a new file's header, blueprint and
+        static data before any row: the readable prefix a failed write cuts back to), or
+        account for a failed write (see the class)."""
         path = self.files[-1]
         try:
-            stream.flush(timeout_sec=FIRST_FLUSH_TIMEOUT_S)
+            (self.file_rec if self.file_rec is not None else self.rec).flush(
+                timeout_sec=timeout_s)
             self._good_size = os.path.getsize(path)
+            self.rows_recorded = self.rows_sent
         except Exception as e:
-            if not _write_failed(path, e):
-                self.errors += 1  # slow, not failed: the first batch's flush tries again
+            if _write_failed(path, e):
+                self._file_failed(path, e, t_s, cycle)
+            else:  # slow, not failed: the next batch's flush tries again
+                self.errors += 1
                 self.last_error = f"flush: {e}"
-                return
-            self._file_failed(path, e, 0.0, 0)
 
     def _send_all(self, entity: str, indexes: list[Any], columns: Any) -> None:
         for rec in (self.rec, self.file_rec):
@@ -442,35 +446,17 @@ class RerunWriter:
         self._misses = int(misses[-1])
         self._send("/qp/misses", idx, rr.Scalars.columns(scalars=misses.astype(np.float64)))
         self.rows_sent += n
-        self._check_file(n, float(cols["t_s"][-1]), int(cols["cycle"][-1]))
-        self._maybe_split()
-
-    def _check_file(self, n: int, t_s: float, cycle: int) -> None:
-        """Flush; note the file's size, or account for a failed write (see the class)."""
-        if self.spec.record_path is None:
-            return
-        path = self.files[-1]  # the current part
-        stream = self.file_rec if self.file_rec is not None else self.rec
-        if not self._file_ok:
+        if self.file_failed:
             self.rows_lost += n
-            return
-        try:
-            stream.flush(timeout_sec=FLUSH_TIMEOUT_S)
-            self._good_size = os.path.getsize(path)
-            self.rows_recorded = self.rows_sent
-            return
-        except Exception as e:
-            if not _write_failed(path, e):
-                self.errors += 1  # slow, not failed: try again after the next batch
-                self.last_error = f"flush: {e}"
-                return
-            self._file_failed(path, e, t_s, cycle)
+        elif self._file_ok:
+            self._flush_file(FLUSH_TIMEOUT_S, float(cols["t_s"][-1]), int(cols["cycle"][-1]))
+        self._maybe_split()
 
     def _file_failed(self, path: str, err: BaseException, t_s: float, cycle: int) -> None:
         """A write to the recording failed: cut the file back to its last complete write
         (or remove it if it never held a readable prefix), count and report the loss."""
         self._file_ok = False
-        self._cut_back()
+        cut_back(path, self._good_size)
         if self._good_size > 0:
             what = (f"file cut back to its last complete write ({self._good_size} bytes, "
                     f"{self.rows_recorded} rows)")
@@ -488,10 +474,6 @@ class RerunWriter:
         self._send("/events", idx, rr.TextLog.columns(text=[f"[telemetry] {reason}"],
                                                       level=["ERROR"]))
 
-    def _cut_back(self) -> None:
-        """Cut the failed file back to its last complete write (:func:`cut_back`)."""
-        cut_back(self.files[-1], self._good_size)
-
     def _settle_cut(self) -> None:
         """Repeat the cut until the file keeps its size (see :data:`CUT_SETTLE_S`)."""
         if self._good_size <= 0:
@@ -505,7 +487,7 @@ class RerunWriter:
             except OSError:
                 return
             if size > self._good_size:
-                self._cut_back()
+                cut_back(path, self._good_size)
                 still_since = now
             elif now - still_since >= CUT_SETTLE_S:
                 return
@@ -533,12 +515,11 @@ class RerunWriter:
             text=[event_text(*e[2:]) for e in events],
             level=[LEVELS.get(e[2], "INFO") for e in events]))
 
-    def write_dropped(self, cycle: int, t_s: float, new: int, total: int) -> None:
+    def write_dropped(self, cycle: int, t_s: float, total: int) -> None:
         """A point of ``/telemetry/dropped_rows`` (the warning in ``/events`` comes with the
         events: :mod:`maglev_rt.services.audit`)."""
         import rerun as rr
 
-        del new
         idx = self._index(np.array([t_s]), np.array([cycle]))
         self._send("/telemetry/dropped_rows", idx, rr.Scalars.columns(scalars=[float(total)]))
 
@@ -567,15 +548,10 @@ class RerunWriter:
     def apply(self, msg: tuple[Any, ...]) -> None:
         """Carry out one message of the daemon (``rows``, ``events``, ``dropped``,
         ``model``; the protocol below), in the child or in a thread of the daemon."""
-        kind = msg[0]
-        if kind == "rows":
-            self.write_rows(msg[1])
-        elif kind == "events":
-            self.write_events(msg[1])
-        elif kind == "dropped":
-            self.write_dropped(*msg[1:])
-        elif kind == "model":
-            self.log_model(msg[1], msg[2])
+        handler = {"rows": self.write_rows, "events": self.write_events,
+                   "dropped": self.write_dropped, "model": self.log_model}.get(msg[0])
+        if handler is not None:
+            handler(*msg[1:])
 
     def log_model(self, doc: str, matrices: dict[str, NDArray]) -> None:
         """The prediction model (markdown) and its matrices, static under ``/model`` (also
@@ -655,8 +631,8 @@ def _disk_text(path: str, err: BaseException) -> str:
 
 # ------------------------------------------------------------------ child process
 # Frames on the pipes: 4-byte little-endian length, then a pickle of a tuple whose first
-# element names the message. Parent -> child: ("spec", WriterSpec), ("rows", cycle, t_s,
-# cols), ("events", [...]), ("dropped", cycle, t_s, new, total), ("model", doc, matrices),
+# element names the message. Parent -> child: ("spec", WriterSpec), ("rows", block),
+# ("events", [...]), ("dropped", cycle, t_s, total), ("model", doc, matrices),
 # ("close", timeout_s).
 # Child -> parent: ("ready",), ("error", text), ("lost", rows, reason, path, cut_bytes) (a
 # recording write failed; the file was cut back to cut_bytes), ("closed", rows_sent,
@@ -698,26 +674,18 @@ def read_frame(f: BinaryIO) -> tuple[Any, ...] | None:
     return msg
 
 
-#: The writer's nice value on the real clock. Not ``SCHED_IDLE``: that policy runs only on
-#: an otherwise idle CPU, so two busy processes on the 2 cores left the writer no CPU at
-#: all (30 s run, two busy loops: 1,283 of 6,329 rows dropped, and a ctl event missing
-#: from the recording; with nice 10 none). The control thread runs under SCHED_FIFO where
-#: permitted and preempts any nice value; under the normal scheduler a nice-10 thread has
-#: about a tenth of a nice-0 thread's weight.
+#: The writer's nice value on the real clock (not ``SCHED_IDLE``, which runs only on an
+#: otherwise idle CPU; see ``docs/measurements.md``). The control thread runs under
+#: SCHED_FIFO where permitted and preempts any nice value.
 WRITER_NICE = 10
 
 
-def lower_priority() -> str:
+def lower_priority() -> None:
     """Give this process's calling thread (the writer's own Python loop) the nice value
-    :data:`WRITER_NICE`; returns what was applied. Threads that exist already keep theirs:
-    Rerun's batcher, sink and tokio threads, started while the sinks are set up, stay at
-    the normal priority (lowering them too showed no clear change in late cycles at 1 kHz,
-    3 interleaved rounds of 15 s)."""
-    try:
+    :data:`WRITER_NICE` (best effort). Threads that exist already keep theirs: Rerun's
+    batcher, sink and tokio threads, started while the sinks are set up."""
+    with contextlib.suppress(OSError, AttributeError):
         os.setpriority(os.PRIO_PROCESS, 0, WRITER_NICE)  # Linux: the calling thread
-        return f"nice {WRITER_NICE}"
-    except (OSError, AttributeError):
-        return "unchanged"
 
 
 def child_main(argv: list[str] | None = None) -> int:

@@ -49,13 +49,11 @@ def rerun_binary() -> Path:
     return exe
 
 
-def viewer_env(state_dir: str | Path, base: dict[str, str] | None = None) -> dict[str, str]:
-    """An environment whose ``HOME`` and XDG directories are ``state_dir``."""
+def viewer_env(state_dir: str | Path) -> dict[str, str]:
+    """This process's environment with ``HOME`` and the XDG directories in ``state_dir``."""
     d = Path(state_dir)
-    env = dict(os.environ if base is None else base)
-    env.update(HOME=str(d), XDG_CONFIG_HOME=str(d / ".config"),
-               XDG_DATA_HOME=str(d / ".local" / "share"), XDG_CACHE_HOME=str(d / ".cache"))
-    return env
+    return {**os.environ, "HOME": str(d), "XDG_CONFIG_HOME": str(d / ".config"),
+            "XDG_DATA_HOME": str(d / ".local" / "share"), "XDG_CACHE_HOME": str(d / ".cache")}
 
 
 def disable_analytics(exe: Path, env: dict[str, str]) -> None:
@@ -64,22 +62,9 @@ def disable_analytics(exe: Path, env: dict[str, str]) -> None:
                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
-def open_url(web_port: int, grpc_url: str, host: str = "127.0.0.1") -> str:
-    """The page to open: ``http://HOST:PORT/?url=<the gRPC URL, encoded>``."""
-    return f"http://{host}:{web_port}/?url={urllib.parse.quote(grpc_url, safe='')}"
-
-
-def viewer_command(exe: Path, web_port: int, grpc_url: str | None = None,
-                   rrd: str | Path | list[Path] | None = None, serve_grpc_port: int = 0,
-                   bind_ip: str = "127.0.0.1") -> list[str]:
-    """The command line of the web-viewer server (live URL, or a recording's files)."""
-    cmd = [str(exe), "--serve-web", "--bind", bind_ip, "--web-viewer-port", str(web_port)]
-    if rrd is not None:
-        files = rrd if isinstance(rrd, list) else [rrd]
-        return [*cmd, "--port", str(serve_grpc_port), *map(str, files)]
-    if grpc_url is None:
-        raise ViewerError("need the daemon's gRPC URL or a recording")
-    return [*cmd, grpc_url]
+def open_url(web_port: int, grpc_url: str) -> str:
+    """The page to open: ``http://127.0.0.1:PORT/?url=<the gRPC URL, encoded>``."""
+    return f"http://127.0.0.1:{web_port}/?url={urllib.parse.quote(grpc_url, safe='')}"
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -121,21 +106,16 @@ def _daemon_url(args: argparse.Namespace) -> str:
     return live_url(tc.bind_ip, tc.grpc_port)
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``maglev-rt view``; returns the viewer's exit status."""
     args = _parser().parse_args(list(argv) if argv is not None else None)
     try:
         exe = rerun_binary()
+        cmd = [str(exe), "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port",
+               str(args.port)]
         if args.rrd is not None:
             from maglev_rt.services.rrd_files import RecordingError, check_rrd, run_files
+            from maglev_rt.services.telemetry_writer import free_port, live_url
 
             rrd = Path(args.rrd)
             if not rrd.is_file():
@@ -146,12 +126,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                     check_rrd(f)
             except RecordingError as e:
                 raise ViewerError(f"--rrd {e}; not serving it") from e
-            grpc_port = args.serve_grpc_port or _free_port()
-            grpc_url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
-            cmd = viewer_command(exe, args.port, rrd=files, serve_grpc_port=grpc_port)
+            grpc_port = args.serve_grpc_port or free_port()
+            grpc_url = live_url("127.0.0.1", grpc_port)
+            cmd += ["--port", str(grpc_port), *map(str, files)]  # the files, served on it
         else:
             grpc_url = _daemon_url(args)
-            cmd = viewer_command(exe, args.port, grpc_url=grpc_url)
+            cmd.append(grpc_url)
     except ViewerError as e:
         print(f"maglev-rt view: {e}", file=sys.stderr)
         return 2
@@ -176,12 +156,7 @@ def _run_child(cmd: list[str], env: dict[str, str], url: str, what: str) -> int:
     try:
         print(f"maglev-rt view: serving the web viewer for {what}\n"
               f"maglev-rt view: open {url}", flush=True)
-        while True:
-            try:
-                rc = child.wait()
-                break
-            except KeyboardInterrupt:  # pragma: no cover - handler replaced above
-                forward(signal.SIGINT, None)
+        rc = child.wait()  # SIGINT, SIGTERM: forwarded, not raised
     finally:
         for s, h in old.items():
             signal.signal(s, h)
