@@ -58,11 +58,6 @@ def append_event(session: Any, kind: str, reason: str, cycle: int | None = None,
     sup.events.append(Event(int(cycle), float(t_s), kind, name, name, reason))
 
 
-def _describe(cmd: str, request: dict[str, Any] | None) -> str:
-    args = "".join(f" {k}={v!r}" for k, v in (request or {}).items() if k != "cmd")
-    return f"ctl {cmd}{args}"
-
-
 class Audit:
     """Turns what happens off the control thread into events (see the module doc).
 
@@ -90,7 +85,8 @@ class Audit:
             peer: tuple[int, int, int] | None = None) -> None:
         """One control request and its answer (called on the socket thread); ``peer`` is
         the sender's ``(pid, uid, gid)``, appended as ``[pid P, uid U]``."""
-        what = _describe(cmd, request) if cmd else "ctl request"
+        args = "".join(f" {k}={v!r}" for k, v in (request or {}).items() if k != "cmd")
+        what = f"ctl {cmd}{args}" if cmd else "ctl request"
         if reply.get("ok"):
             kind, text = "ctl", f"{what}: accepted"
         else:

@@ -33,14 +33,8 @@ from maglev_rt.services.rrd_files import expand
 
 #: ``[rig]`` key of each fitted parameter.
 RIG_KEYS = {"K": "k_n_m2_per_a2", "i0": "i0_a", "y0": "y0_v", "gamma": "gamma_v_per_m"}
-
-
 #: Travel from which the sensor's y0 and gamma are tried by default, V (they are kept only
-#: when the fit determines them, see :data:`POOR_CI`). Measured on the simulated rig with
-#: 0.01 V noise: a closed-loop PRBS of +-0.3 V (travel 1.9 V with the initial drop of a 10 %
-#: weak plant) and even a +-1.2 V chirp (travel 2.7 V) leave them undetermined (K's 95 %
-#: interval +-36 % and +-44 %): eq. (3) sees y0 only through the slow change of alpha and
-#: beta with 1 / (y - y0), about 7.5 V away.
+#: when the fit determines them, see :data:`POOR_CI`; why 2.5 V: ``docs/measurements.md``).
 DEFAULT_TRAVEL_V = 2.5
 #: A fitted parameter whose 95 % half-interval exceeds this share of its value is flagged.
 POOR_CI = 0.1
@@ -101,16 +95,15 @@ def running_record(table: dict[str, np.ndarray]) -> Record:
     return Record(table["t_s"][idx], table["y_v"][idx], table["u_v"][idx])
 
 
-def fit_names_for(rec: Record, arg: str | None, travel_v: float) -> tuple[str, ...]:
-    """The parameters to fit: ``--fit``, else K, i0 (+ y0, gamma with enough travel)."""
+def fit_names_for(span_v: float, arg: str | None, travel_v: float) -> tuple[str, ...]:
+    """The parameters to fit: ``--fit``, else K, i0 (+ y0, gamma with ``span_v`` of travel)."""
     if arg:
         names = tuple(n.strip() for n in arg.split(",") if n.strip())
         bad = [n for n in names if n not in PARAM_FIELDS]
         if bad or not names:
             raise IdentifyError(f"--fit {arg}: expected names from {', '.join(PARAM_FIELDS)}")
         return names
-    span = float(np.percentile(rec.y_v, 99) - np.percentile(rec.y_v, 1))
-    return ("K", "i0", "y0", "gamma") if span >= travel_v else ("K", "i0")
+    return ("K", "i0", "y0", "gamma") if span_v >= travel_v else ("K", "i0")
 
 
 def poorly_determined(fit: Fit) -> list[str]:
@@ -172,10 +165,7 @@ def cmd_identify(args: argparse.Namespace) -> int:
     """``maglev-rt identify``: 0 identified, 2 bad input."""
     try:
         return _identify(args)
-    except (IdentifyError, RecordingError, OSError) as e:
-        print(f"maglev-rt identify: {e}", file=sys.stderr)
-        return 2
-    except ImportError as e:
+    except (IdentifyError, RecordingError, OSError, ImportError) as e:
         print(f"maglev-rt identify: {e}", file=sys.stderr)
         return 2
 
@@ -195,10 +185,9 @@ def _identify(args: argparse.Namespace) -> int:
                             "never levitated the sphere?)")
     period_s = cfg.loop.period_s
     window = max(3, round(args.window_s / period_s))
-    names = fit_names_for(data, args.fit, args.travel_v)
+    span = float(np.percentile(data.y_v, 99) - np.percentile(data.y_v, 1))
+    names = fit_names_for(span, args.fit, args.travel_v)
     nominal: PlantParams = cfg.rig.plant_params()
-    span = (float(np.percentile(data.y_v, 99) - np.percentile(data.y_v, 1))
-            if data.y_v.size else 0.0)
     print(f"maglev-rt identify: {args.rrd}: {data.t_s.size} running cycles "
           f"({data.t_s.size * period_s:.1f} s), travel {span:.2f} V; fitting "
           f"{', '.join(names)} (windows of {window} samples, "

@@ -12,7 +12,6 @@ from __future__ import annotations
 import csv
 import math
 import re
-import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from maglev_rt.config import Config
-from maglev_rt.services.rrd_files import RecordingError, describe_read_error, expand
+from maglev_rt.services.rrd_files import RecordingError, expand, rrd_reader
 from maglev_rt.services.telemetry_writer import SERIES_COLUMNS
 
 
@@ -117,83 +116,52 @@ def read_recording(path: str | Path | Sequence[str | Path]) -> Recording:
         file and says whether it is truncated, corrupt or not a recording at all).
     """
     paths = [path] if isinstance(path, str | Path) else list(path)
-    out = Recording()
-    for p in paths:
-        if not Path(p).is_file():
-            raise RecordingError(f"{p}: no such file")
-        try:
-            part = _read(p)
-        except RecordingError:
-            raise
-        except Exception as e:  # the reader raises RuntimeError (and others) on bad bytes
-            raise RecordingError(f"{p}: {describe_read_error(e)}") from e
-        _merge(out, part)
-    for ent, s in out.series.items():
-        o = np.argsort(s.cycle, kind="stable")
-        out.series[ent] = Series(s.t_s[o], s.cycle[o], s.values[o])
-    out.events.sort(key=lambda e: (e[1], e[0]))
-    return out
-
-
-def _merge(out: Recording, part: Recording) -> None:
-    """Add one file's content (a part of the run) to ``out``."""
-    if not out.path:
-        out.path = part.path
-        out.application_id, out.recording_id = part.application_id, part.recording_id
-    out.blueprints += part.blueprints
-    for ent, d in part.static.items():
-        out.static.setdefault(ent, {}).update(d)
-    out.events += part.events
-    for ent, s in part.series.items():
-        o = out.series.get(ent)
-        out.series[ent] = s if o is None else Series(
-            np.concatenate([o.t_s, s.t_s]), np.concatenate([o.cycle, s.cycle]),
-            np.concatenate([o.values, s.values]))
-
-
-def _read(path: str | Path) -> Recording:
-    from rerun.chunk import RrdReader
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # "no footer" for files copied off a live stream
-        reader = RrdReader(str(path))
-        recs = reader.recordings()
-        out = Recording(blueprints=len(reader.blueprints()), path=str(path))
-        if not recs:
-            return out
-        out.application_id, out.recording_id = recs[0].application_id, recs[0].recording_id
-        parts: dict[str, list[tuple[NDArray, NDArray, NDArray]]] = {}
-        for chunk in reader.stream(store=recs[0]):
-            rb = chunk.to_record_batch()
-            ent = chunk.entity_path
-            names = rb.schema.names
-            if chunk.is_static:
-                d = out.static.setdefault(ent, {})
-                for n in names:
-                    if not n.startswith("rerun."):
-                        d[n] = rb.column(n).to_pylist()
-                continue
-            if "t" not in names or "cycle" not in names:
-                continue
-            t_s = rb.column("t").cast("int64").to_numpy() * 1e-9
-            cyc = rb.column("cycle").to_numpy()
-            if "Scalars:scalars" in names:
-                v = _list_values(rb.column("Scalars:scalars"), rb.num_rows)
-                parts.setdefault(ent, []).append((t_s, cyc, v))
-            if "TextLog:text" in names:
-                texts = rb.column("TextLog:text").to_pylist()
-                levels = (rb.column("TextLog:level").to_pylist() if "TextLog:level" in names
-                          else [[""]] * rb.num_rows)
-                for t, c, txt, lv in zip(t_s, cyc, texts, levels, strict=True):
-                    out.events.append((float(t), int(c), (lv or [""])[0], (txt or [""])[0]))
+    out = Recording(path=str(paths[0]) if paths else "")
+    parts: dict[str, list[tuple[NDArray, NDArray, NDArray]]] = {}
+    for i, p in enumerate(paths):
+        with rrd_reader(p) as reader:
+            _read(reader, out, parts, first=i == 0)
     for ent, ps in parts.items():
-        t = np.concatenate([p[0] for p in ps])
-        c = np.concatenate([p[1] for p in ps])
-        v = np.concatenate([p[2] for p in ps])
+        t, c, v = (np.concatenate([q[j] for q in ps]) for j in range(3))
         o = np.argsort(c, kind="stable")
         out.series[ent] = Series(t[o], c[o], v[o])
     out.events.sort(key=lambda e: (e[1], e[0]))
     return out
+
+
+def _read(reader: Any, out: Recording, parts: dict[str, list[tuple[NDArray, NDArray, NDArray]]],
+          first: bool) -> None:
+    """Add one file's content (a part of the run) to ``out``; its series' chunks to
+    ``parts``."""
+    recs = reader.recordings()
+    out.blueprints += len(reader.blueprints())
+    if not recs:
+        return
+    if first:
+        out.application_id, out.recording_id = recs[0].application_id, recs[0].recording_id
+    for chunk in reader.stream(store=recs[0]):
+        rb = chunk.to_record_batch()
+        ent = chunk.entity_path
+        names = rb.schema.names
+        if chunk.is_static:
+            d = out.static.setdefault(ent, {})
+            for n in names:
+                if not n.startswith("rerun."):
+                    d[n] = rb.column(n).to_pylist()
+            continue
+        if "t" not in names or "cycle" not in names:
+            continue
+        t_s = rb.column("t").cast("int64").to_numpy() * 1e-9
+        cyc = rb.column("cycle").to_numpy()
+        if "Scalars:scalars" in names:
+            v = _list_values(rb.column("Scalars:scalars"), rb.num_rows)
+            parts.setdefault(ent, []).append((t_s, cyc, v))
+        if "TextLog:text" in names:
+            texts = rb.column("TextLog:text").to_pylist()
+            levels = (rb.column("TextLog:level").to_pylist() if "TextLog:level" in names
+                      else [[""]] * rb.num_rows)
+            for t, c, txt, lv in zip(t_s, cyc, texts, levels, strict=True):
+                out.events.append((float(t), int(c), (lv or [""])[0], (txt or [""])[0]))
 
 
 # ------------------------------------------------------------------ one row per cycle

@@ -19,10 +19,13 @@ the oldest (by modification time) are deleted first, the file being written neve
 
 from __future__ import annotations
 
+import contextlib
+import glob
 import re
 import warnings
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from pathlib import Path
+from typing import Any
 
 _PART = re.compile(r"^(?P<base>.+)\.part-(?P<k>\d{3,})\.rrd$")
 
@@ -41,20 +44,15 @@ def part_path(first: str | Path, k: int) -> Path:
     return p.with_name(f"{p.name.removesuffix('.rrd')}.part-{k:03d}.rrd")
 
 
-def first_part(path: str | Path) -> Path:
-    """The first file of the run ``path`` belongs to (itself unless it is a ``part-NNN``)."""
-    p = Path(path)
-    m = _PART.match(p.name)
-    return p.with_name(m["base"] + ".rrd") if m else p
-
-
 def run_files(path: str | Path) -> list[Path]:
     """Every file of the run ``path`` belongs to, in part order (the first one may have been
     pruned by ``keep_files``: then the run starts at its oldest remaining part)."""
-    first = first_part(path)
+    p = Path(path)
+    m = _PART.match(p.name)
+    first = p.with_name(m["base"] + ".rrd") if m else p
     base = first.name.removesuffix(".rrd")
     parts = []
-    for q in first.parent.glob(f"{glob_escape(base)}.part-*.rrd"):
+    for q in first.parent.glob(f"{glob.escape(base)}.part-*.rrd"):
         m = _PART.match(q.name)
         if m and m["base"] == base:
             parts.append((int(m["k"]), q))
@@ -72,32 +70,35 @@ def expand(paths: Iterable[str | Path]) -> list[Path]:
     return out
 
 
-def glob_escape(s: str) -> str:
-    return re.sub(r"([*?\[])", r"[\1]", s)
-
-
-def check_rrd(path: str | Path) -> None:
-    """Read every chunk of ``path``; raise :class:`RecordingError` naming the file and what
-    is wrong (no such file, not an RRD file, truncated, CRC error, no recording in it)."""
-    p = Path(path)
-    if not p.is_file():
-        raise RecordingError(f"{p}: no such file")
+@contextlib.contextmanager
+def rrd_reader(path: str | Path) -> Iterator[Any]:
+    """A :class:`rerun.chunk.RrdReader` of ``path``; what goes wrong while reading it is a
+    :class:`RecordingError` naming the file (no such file, not an RRD file, truncated,
+    corrupt)."""
+    if not Path(path).is_file():
+        raise RecordingError(f"{path}: no such file")
     from rerun.chunk import RrdReader
 
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # "no footer" for files copied off a live stream
-            reader = RrdReader(str(p))
-            recs = reader.recordings()
-            if not recs:
-                raise RecordingError(f"{p}: no recording in it (not written by maglev-rt?)")
-            for store in recs:
-                for _ in reader.stream(store=store):
-                    pass
+            yield RrdReader(str(path))
     except RecordingError:
         raise
     except Exception as e:  # the reader's RuntimeError says what: truncated, CRC, header
-        raise RecordingError(f"{p}: {describe_read_error(e)}") from e
+        raise RecordingError(f"{path}: {describe_read_error(e)}") from e
+
+
+def check_rrd(path: str | Path) -> None:
+    """Read every chunk of ``path``; raise :class:`RecordingError` naming the file and what
+    is wrong (no such file, not an RRD file, truncated, CRC error, no recording in it)."""
+    with rrd_reader(path) as reader:
+        recs = reader.recordings()
+        if not recs:
+            raise RecordingError(f"{path}: no recording in it (not written by maglev-rt?)")
+        for store in recs:
+            for _ in reader.stream(store=store):
+                pass
 
 
 def describe_read_error(e: Exception) -> str:
@@ -108,9 +109,7 @@ def describe_read_error(e: Exception) -> str:
         return f"truncated or incomplete recording ({msg})"
     if "FourCC" in msg or "Not an RRD" in msg:
         return f"not a Rerun recording ({msg})"
-    if "CRC" in msg:
-        return f"corrupt recording ({msg})"
-    return f"corrupt recording ({msg})"
+    return f"corrupt recording ({msg})"  # a CRC error, among others
 
 
 def prune(directory: str | Path, keep: int, protect: Iterable[str | Path] = ()) -> list[Path]:
@@ -120,17 +119,12 @@ def prune(directory: str | Path, keep: int, protect: Iterable[str | Path] = ()) 
         return []
     keep_set = {Path(p).resolve() for p in protect}
     files = sorted(Path(directory).glob("*.rrd"), key=lambda q: (q.stat().st_mtime, q.name))
-    extra = len(files) - keep
-    gone = []
+    gone: list[Path] = []
     for q in files:
-        if extra <= 0:
+        if len(files) - len(gone) <= keep:
             break
-        if q.resolve() in keep_set:
-            continue
-        try:
-            q.unlink()
-            gone.append(q)
-            extra -= 1
-        except OSError:
-            continue
+        if q.resolve() not in keep_set:
+            with contextlib.suppress(OSError):
+                q.unlink()
+                gone.append(q)
     return gone

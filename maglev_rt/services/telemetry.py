@@ -4,15 +4,14 @@ The control thread does nothing for telemetry: it already writes every cycle's v
 the preallocated :class:`~maglev_rt.runtime.stats.CycleStats` ring and publishes the row by
 incrementing ``count``. A drain thread (:class:`Telemetry`) wakes every
 ``telemetry.drain_interval_s`` and copies rows ``[sent, count)`` (a row is complete once
-published). Only the last ``telemetry.ring_capacity`` rows count as
-"in the ring": rows that left it unsent (writer stalled, viewer or pipe too slow) are
-dropped and counted (:attr:`Telemetry.dropped_rows`, ``/events``,
-``/telemetry/dropped_rows``); on the real clock the loop is never slowed or blocked. In
-virtual time there is no real time to protect: telemetry is a registered reader of the ring
-(:meth:`~maglev_rt.runtime.stats.CycleStats.add_reader`) and the loop waits for it instead,
-so nothing is dropped. A row overwritten in the statistics ring while it was being copied
-is detected afterwards (a seqlock-style re-read of ``count``) and counted as dropped, never
-sent torn.
+published). Only the last ``telemetry.ring_capacity`` rows count as "in the ring": rows that
+left it unsent (writer stalled, viewer or pipe too slow) are dropped and counted
+(:attr:`Telemetry.dropped_rows`, ``/events``, ``/telemetry/dropped_rows``); on the real
+clock the loop is never slowed or blocked. In virtual time there is no real time to
+protect: telemetry is a registered reader of the ring (:meth:`~maglev_rt.runtime.stats.
+CycleStats.add_reader`) and the loop waits for it instead, so nothing is dropped. A row
+overwritten in the ring while it was being copied is detected afterwards (a seqlock-style
+re-read of ``count``) and counted as dropped, never sent torn.
 
 Start-up and loss
 -----------------
@@ -28,20 +27,17 @@ the writer at once: ``lost_rows``, a warning, an ``/events`` line; see
 Where the Rerun calls run (``mode``)
 -----------------------------------
 ``"process"`` (default): the drain thread copies the rows into one array, pickles it and
-writes it to a pipe; a child process
-(:func:`maglev_rt.services.telemetry_writer.child_main`, at nice 10 once set up on
-the real clock) owns the Rerun
-recording stream and sinks and makes the ``rr.send_columns`` calls. When the child or a
-sink is slow, the pipe fills, the drain thread blocks in ``os.write`` (the GIL is released)
-and rows age out of the ring (dropped, counted).
+writes it to a pipe; a child process (:func:`maglev_rt.services.telemetry_writer.child_main`,
+at nice 10 once set up on the real clock) owns the Rerun recording stream and sinks and
+makes the ``rr.send_columns`` calls. When the child or a sink is slow, the pipe fills, the
+drain thread blocks in ``os.write`` (the GIL is released) and rows age out of the ring
+(dropped, counted).
 
 ``"thread"``: the drain thread calls ``rr.send_columns`` itself (~20 calls per drain, with
 ``sleep(0)`` between them). The Rerun SDK's Python and Rust code then holds the daemon's GIL
-long enough to delay the control thread's wake-ups. Hence the child process.
-
-What each mode costs the loop, measured: ``docs/measurements.md`` (telemetry).
-
-Sinks, entity paths, the blueprint: :mod:`maglev_rt.services.telemetry_writer`.
+long enough to delay the control thread's wake-ups. Hence the child process. What each mode
+costs the loop, measured: ``docs/measurements.md``. Sinks, entity paths, the blueprint:
+:mod:`maglev_rt.services.telemetry_writer`.
 
 The module is one piece (over 450 lines) because the drain thread, its two transports and
 the loss accounting share one set of counters (``sent + dropped == cycles``, ``recorded +
@@ -338,11 +334,7 @@ class Telemetry:
     connect_url : also stream to this viewer (default ``telemetry.connect_url``).
     ring_capacity : rows that count as "in the ring" (default ``telemetry.ring_capacity``).
     drain_interval_s : drain period, s (default ``telemetry.drain_interval_s``).
-    recording_id : Rerun recording id (default: a fresh UUID).
     mode : ``"process"`` or ``"thread"`` (where the Rerun calls run; see the module doc).
-    start_timeout_s : how long :meth:`open` waits for the writer to be ready, s (default
-        ``telemetry.writer_start_timeout_s``; a writer that is not ready by then is a
-        warning, and every row is counted as dropped).
 
     Attributes
     ----------
@@ -362,8 +354,7 @@ class Telemetry:
                  record_path: str | Path | Literal[False] | None = None,
                  grpc: bool | None = None, grpc_port: int | None = None,
                  connect_url: str | None = None, ring_capacity: int | None = None,
-                 drain_interval_s: float | None = None, recording_id: str | None = None,
-                 mode: str = "process", start_timeout_s: float | None = None) -> None:
+                 drain_interval_s: float | None = None, mode: str = "process") -> None:
         if mode not in MODES:
             raise ValueError(f"mode={mode!r}: expected one of {MODES}")
         self.cfg = session.cfg if cfg is None else cfg
@@ -393,10 +384,9 @@ class Telemetry:
         self.ring_capacity = tc.ring_capacity if ring_capacity is None else ring_capacity
         self.drain_interval_s = (tc.drain_interval_s if drain_interval_s is None
                                  else drain_interval_s)
-        self.recording_id = recording_id or uuid.uuid4().hex
+        self.recording_id = uuid.uuid4().hex  # one per run, as Rerun's recording id
         self.mode = mode
-        self.start_timeout_s = (tc.writer_start_timeout_s if start_timeout_s is None
-                                else start_timeout_s)
+        self.start_timeout_s = tc.writer_start_timeout_s
         self.sent_rows = 0
         self.dropped_rows = 0
         self.lost_rows = 0
@@ -427,9 +417,7 @@ class Telemetry:
 
     def open(self) -> Telemetry:
         """Before the device opens: check the port, start the writer and wait until it is
-        ready (sinks up, at normal priority; it lowers itself to nice 10 only
-        then), at most ``start_timeout_s``. A writer that is not ready by then is a
-        warning: the run goes on without telemetry and every row is counted as dropped.
+        ready, at most ``start_timeout_s`` (module doc, "Start-up and loss").
 
         Raises
         ------
@@ -619,9 +607,8 @@ class Telemetry:
 
     def _drain_rows(self) -> int:
         st = self.stats
-        n = st.count
-        stop = n
-        lo = max(self._sent, n - self.ring_capacity, n - st.capacity + 1)
+        stop = st.count
+        lo = max(self._sent, stop - self.ring_capacity, stop - st.capacity + 1)
         if lo > self._sent:
             self.dropped_rows += lo - self._sent
             self._sent = lo

@@ -117,14 +117,12 @@ def parse_grid(items: list[str]) -> dict[str, list[Any]]:
     return grid
 
 
-def _short(key: str) -> str:
-    inv = {v: k for k, v in ALIASES.items()}
-    return inv.get(key, key)
+_SHORT = {v: k for k, v in ALIASES.items()}
 
 
 def label(combo: dict[str, Any]) -> str:
     """``N=20 M=4 rho=1`` (``current config`` when empty)."""
-    return " ".join(f"{_short(k)}={v}" for k, v in combo.items()) or "current config"
+    return " ".join(f"{_SHORT.get(k, k)}={v}" for k, v in combo.items()) or "current config"
 
 
 class TrueOutputTap(Device):
@@ -270,7 +268,7 @@ def _plot(best: list[tuple[dict[str, Any], dict[str, Any]]], path: str) -> None:
     os.replace(tmp, path)
 
 
-def snippet(combo: dict[str, Any], cfg: Config) -> str:
+def snippet(combo: dict[str, Any]) -> str:
     """TOML setting the combination's keys (grouped by table)."""
     from maglev_rt.config.load import _literal
 
@@ -291,8 +289,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
         return 2
 
 
-def _configs(args: argparse.Namespace) -> tuple[Config, list[dict[str, Any]],
-                                                 list[tuple[int, dict[str, Any], Config]]]:
+def _configs(args: argparse.Namespace) -> tuple[Config, list[tuple[int, dict[str, Any], Config]]]:
     src = args.config or ("config.toml" if os.path.exists("config.toml") else None)
     try:
         if src is not None and src.endswith(".rrd"):  # tune what a recorded run used
@@ -332,30 +329,29 @@ def _configs(args: argparse.Namespace) -> tuple[Config, list[dict[str, Any]],
         raise TuneError("no combination is a valid configuration:\n  " + "\n  ".join(problems))
     for p in problems:
         print(f"maglev-rt tune: skipped {p}", file=sys.stderr)
-    return base, combos, runs
+    return base, runs
 
 
 def _tune(args: argparse.Namespace) -> int:
-    base, combos, runs = _configs(args)
+    base, runs = _configs(args)
     duration = args.duration if args.duration else profile_duration(base)
     jobs = min(args.jobs, len(runs))
     print(f"maglev-rt tune: {len({ci for ci, _, _ in runs})} combination(s) x "
           f"{len(runs) // max(1, len({ci for ci, _, _ in runs}))} run(s) of {duration:g} s "
           f"simulated, {jobs} process(es)", flush=True)
-    results: dict[int, list[dict[str, Any]]] = {}
+    results: dict[int, tuple[dict[str, Any], list[dict[str, Any]]]] = {}
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=jobs) as pool:
         futs = {pool.submit(run_one, cfg, duration): (ci, combo) for ci, combo, cfg in runs}
         for done, fut in enumerate(as_completed(futs), 1):
             ci, combo = futs[fut]
-            m = fut.result()
-            results.setdefault(ci, []).append(m)
+            results.setdefault(ci, (combo, []))[1].append(fut.result())
             sys.stderr.write(f"\r[{done:>{len(str(len(runs)))}}/{len(runs)}] "
                              f"{time.perf_counter() - t0:6.1f} s  {label(combo):<50.50}")
             sys.stderr.flush()
     sys.stderr.write("\n")
     key = SORT_KEYS[args.sort]
-    rows = [(combos[ci] if combos else {}, _worst(rs)) for ci, rs in results.items()]
+    rows = [(combo, _worst(rs)) for combo, rs in results.values()]
 
     def rank(row: tuple[dict[str, Any], dict[str, Any]]) -> tuple[int, float]:
         v = row[1][key]
@@ -375,7 +371,7 @@ def _tune(args: argparse.Namespace) -> int:
               f"{_fmt(m['qp_p99_us']):>9}  {fault}")
     best_combo = rows[0][0]
     if best_combo:
-        text = snippet(best_combo, base)
+        text = snippet(best_combo)
         print("\nbest:\n" + text, end="")
         if args.snippet:
             with open(args.snippet, "w") as f:
