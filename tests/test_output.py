@@ -134,7 +134,7 @@ def test_drop_burst_is_an_event_in_the_trail() -> None:
         i = st.count % st.capacity
         st.col["cycle"][i] = st.count
         st.count += 1
-    tel._drain(final=False)
+    tel._drain()
     ev = session.supervisor.events
     assert len(ev) == 1 and ev[0].kind == "telemetry" and "17 rows dropped" in ev[0].reason
     assert any(m[0] == "events" for m in sent)  # sent to /events in the same drain

@@ -66,7 +66,7 @@ class Output:
         self.prog = prog
         self.out = out if out is not None else sys.stdout
         self.err = err if err is not None else sys.stderr
-        self._colour = {id(s): use_colour(s) for s in (self.out, self.err)}
+        self._colour = use_colour(self.err)  # only warnings and errors are coloured
         self._lock = threading.Lock()
 
     def _write(self, stream: TextIO, line: str) -> None:
@@ -86,14 +86,11 @@ class Output:
                    "level": level, "kind": kind, "msg": msg, **fields}
             self._write(self.out, json.dumps(obj, default=str))
             return
-        stream = self.out if level == INFO else self.err
         if level == INFO:
-            self._write(stream, f"{self.prog}: {msg}")
+            self._write(self.out, f"{self.prog}: {msg}")
             return
-        word = level
-        if self._colour[id(stream)]:
-            word = f"{_COLOURS[level]}{level}{_RESET}"
-        self._write(stream, f"{self.prog}: {word}: {msg}")
+        word = f"{_COLOURS[level]}{level}{_RESET}" if self._colour else level
+        self._write(self.err, f"{self.prog}: {word}: {msg}")
 
     def info(self, msg: str, kind: str = "log", **fields: Any) -> None:
         self.log(INFO, msg, kind, **fields)

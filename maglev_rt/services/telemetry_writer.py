@@ -548,8 +548,10 @@ class RerunWriter:
     def apply(self, msg: tuple[Any, ...]) -> None:
         """Carry out one message of the daemon (``rows``, ``events``, ``dropped``,
         ``model``; the protocol below), in the child or in a thread of the daemon."""
-        handler = {"rows": self.write_rows, "events": self.write_events,
-                   "dropped": self.write_dropped, "model": self.log_model}.get(msg[0])
+        handlers: dict[str, Callable[..., None]] = {
+            "rows": self.write_rows, "events": self.write_events,
+            "dropped": self.write_dropped, "model": self.log_model}
+        handler = handlers.get(msg[0])
         if handler is not None:
             handler(*msg[1:])
 
