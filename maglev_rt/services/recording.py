@@ -162,6 +162,9 @@ def _read(reader: Any, out: Recording, parts: dict[str, list[tuple[NDArray, NDAr
                       else [[""]] * rb.num_rows)
             for t, c, txt, lv in zip(t_s, cyc, texts, levels, strict=True):
                 out.events.append((float(t), int(c), (lv or [""])[0], (txt or [""])[0]))
+    for ent, ps in parts.items():  # joined per file: chunks that do not fit name their file
+        ts, cs, vs = (np.concatenate([q[j] for q in ps]) for j in range(3))
+        parts[ent] = [(ts, cs, vs)]
 
 
 # ------------------------------------------------------------------ one row per cycle
