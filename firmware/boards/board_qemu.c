@@ -1,0 +1,235 @@
+/*
+ * The firmware on QEMU's netduinoplus2 (an STM32F405 as `qemu-system-arm -M netduinoplus2`
+ * models it): the core (src/) unchanged, the host link and the microsecond clock of
+ * stm32_link.c (the Nucleo's code), and the simulated plant (host/plant.c, set up like the
+ * host build) in place of the ADC and DAC, which QEMU does not model.
+ *
+ * Time base: ticks every settings.tick_us at deadlines on TIM2's counter (1 MHz from
+ * QEMU's 1 GHz timer clock), which follows the host's clock. QEMU's SysTick is only the
+ * alarm that wakes the CPU from WFI at the next deadline (its own period runs a few
+ * percent slow; the tick never counts it). Between deadlines the CPU sleeps unless a byte
+ * arrives (USART1's receive interrupt), so a COMMAND is applied on receipt.
+ *
+ * USART2 carries text: "fw-qemu: up" once running, one line per rig event (watchdog trip,
+ * CONFIG), and the counters and the rig-side sample-to-command latency whenever it
+ * receives 'S' (tools/qemu_rig.py asks at exit).
+ */
+#include <math.h>
+#include <string.h>
+
+#include "mlv_rig.h"
+#include "plant.h"
+#include "stm32_link.h"
+#include "stm32f4.h"
+
+#define QEMU_TIMER_HZ 1000000000u /* QEMU's STM32 timers count at 1 GHz before the prescaler */
+#define QEMU_SYSCLK_HZ 168000000u /* netduinoplus2's system clock, SysTick's source */
+#define PCLK2_HZ 84000000u        /* nominal (QEMU's USART ignores the rate) */
+#define PCLK1_HZ 42000000u
+#define TEXT_USART USART2_BASE
+#define LINE 160u
+
+/* The nominal rig (maglev_rt.control.plant.PlantParams), as host/main.c: kg, m/s^2, V, V/m,
+ * A, A/V, N m^2/A^2 */
+#define M_KG 2.12e-2
+#define G_M_PER_S2 9.8
+#define Y0_V (-7.47)
+#define GAMMA_V_PER_M 328.0
+#define I0_A 0.514
+#define RHO_A_PER_V 0.166
+#define K_N_M2_PER_A2 1.2e-4
+
+static mlv_rig_t rig;
+static mlv_latency_t tick_late; /* how late each tick ran after its deadline, us */
+static plant_t plant;
+static double u_v;   /* the coil driver's input, held between DAC writes */
+static int started;  /* the plant runs from the first command (the sphere is held until then) */
+static uint32_t t_plant_us;
+
+static void plant_setup(void)
+{
+    memset(&plant, 0, sizeof plant); /* at rest at y = 0, off its support */
+    plant.cg = GAMMA_V_PER_M * G_M_PER_S2;
+    plant.ck = K_N_M2_PER_A2 * (GAMMA_V_PER_M * GAMMA_V_PER_M * GAMMA_V_PER_M) / M_KG;
+    plant.rho = RHO_A_PER_V;
+    plant.i0 = I0_A;
+    plant.y0 = Y0_V;
+    plant.floor_v = 2.5;
+    plant.max_step_s = 0.0005;
+    /* the nominal equilibrium input at y = 0 (eq. 4) */
+    u_v = ((0.0 - Y0_V) / GAMMA_V_PER_M * sqrt(M_KG * G_M_PER_S2 / K_N_M2_PER_A2) - I0_A)
+        / RHO_A_PER_V;
+}
+
+static void advance(void)
+{
+    uint32_t now = clock_us();
+    if (started && now != t_plant_us) {
+        (void)plant_integrate(&plant, (double)(now - t_plant_us) * 1e-6, u_v, 0.0);
+    }
+    t_plant_us = now;
+}
+
+static int32_t adc_read(void *ctx)
+{
+    (void)ctx;
+    advance();
+    return (int32_t)lround(plant.y / 0.0005);
+}
+
+static void dac_write(void *ctx, int32_t u_lsb)
+{
+    (void)ctx;
+    advance();
+    u_v = (double)u_lsb * 0.0005;
+}
+
+static void tx(void *ctx, const uint8_t *buf, size_t n)
+{
+    (void)ctx;
+    link_tx(buf, n);
+}
+
+static uint32_t now_us(void *ctx)
+{
+    (void)ctx;
+    return clock_us();
+}
+
+/* v / 10 with one decimal, e.g. -30 -> "-3.0" */
+static void append_tenths(char *line, int32_t v)
+{
+    uint32_t a = (uint32_t)(v < 0 ? -v : v);
+    if (v < 0) {
+        text_append(line, LINE, "-");
+    }
+    text_append_u32(line, LINE, a / 10u);
+    text_append(line, LINE, ".");
+    text_append_u32(line, LINE, a % 10u);
+}
+
+static void on_trip(void *ctx, uint32_t us, int was_armed)
+{
+    char line[LINE] = "fw-qemu: watchdog tripped ";
+    (void)ctx;
+    append_tenths(line, (int32_t)((us + 50u) / 100u));
+    text_append(line, LINE, " ms after the last valid command (");
+    text_append(line, LINE, was_armed ? "while armed" : "disarmed");
+    text_append(line, LINE, "); coil driven to ");
+    append_tenths(line, rig.set.safe_u_lsb / 200);
+    text_append(line, LINE, " V\n");
+    text_write(TEXT_USART, line);
+}
+
+static void write_summary(void)
+{
+    const link_counters_t *c = link_counters();
+    const uint32_t fields[] = {rig.samples_sent, rig.commands_ok, rig.configs_ok,
+                               rig.watchdog_trips, mlv_decoder_frames_bad(&rig.dec),
+                               c->rx_overrun, c->rx_dropped, c->tx_dropped};
+    static const char *const names[] = {" samples, ", " commands, ", " configs, ",
+                                        " watchdog trips, ", " frames bad, rx overrun ",
+                                        " dropped ", ", tx dropped ", "\n"};
+    const uint32_t lat[] = {mlv_latency_quantile_us(&rig.latency, 500),
+                            mlv_latency_quantile_us(&rig.latency, 990), rig.latency.max_us,
+                            rig.latency.count};
+    const uint32_t late[] = {mlv_latency_quantile_us(&tick_late, 500),
+                             mlv_latency_quantile_us(&tick_late, 990), tick_late.max_us,
+                             tick_late.count};
+    static const char *const lat_names[] = {" p99 ", " max ", " (", " commands)\n"};
+    static const char *const late_names[] = {" p99 ", " max ", " (", " ticks)\n"};
+    char line[LINE] = "fw-qemu: ";
+    size_t i;
+    for (i = 0; i < sizeof fields / sizeof fields[0]; i++) {
+        text_append_u32(line, LINE, fields[i]);
+        text_append(line, LINE, names[i]);
+    }
+    text_write(TEXT_USART, line);
+    strcpy(line, "fw-qemu: sample_to_command_us p50 ");
+    for (i = 0; i < sizeof lat / sizeof lat[0]; i++) {
+        text_append_u32(line, LINE, lat[i]);
+        text_append(line, LINE, lat_names[i]);
+    }
+    text_write(TEXT_USART, line);
+    strcpy(line, "fw-qemu: tick_late_us p50 ");
+    for (i = 0; i < sizeof late / sizeof late[0]; i++) {
+        text_append_u32(line, LINE, late[i]);
+        text_append(line, LINE, late_names[i]);
+    }
+    text_write(TEXT_USART, line);
+}
+
+void SysTick_Handler(void);
+void SysTick_Handler(void) { SYST_CSR = 0u; } /* one shot: it only ends a WFI */
+
+/* Sleep until deadline (TIM2 us) or a received byte, whichever comes first. */
+static void sleep_until(uint32_t deadline)
+{
+    irq_disable(); /* no byte may arrive between the check and the WFI unnoticed */
+    if (link_rx_empty()) {
+        int32_t left_us = (int32_t)(deadline - clock_us());
+        if (left_us > 0) {
+            SYST_RVR = (uint32_t)(left_us < 50000 ? left_us : 50000)
+                * (QEMU_SYSCLK_HZ / 1000000u) - 1u;
+            SYST_CVR = 0u;
+            SYST_CSR = 7u; /* enable, interrupt, processor clock */
+            wait_for_interrupt(); /* a pending interrupt ends it even while masked */
+        }
+    }
+    irq_enable();
+}
+
+int main(void)
+{
+    mlv_board_t board = {adc_read, dac_write, tx, now_us, on_trip, NULL};
+    mlv_settings_t set;
+    uint8_t buf[64];
+    uint32_t next, configs = 0;
+
+    clock_us_init(QEMU_TIMER_HZ);
+    link_init(PCLK2_HZ, 1000000u);
+    text_init(TEXT_USART, PCLK1_HZ, 115200u);
+    plant_setup();
+    mlv_settings_default(&set);
+    /* the sphere is held at rest at y = 0 until the first command (like the emulator and the
+     * host build), with the nominal equilibrium input on the coil */
+    set.boot_u_lsb = (int32_t)lround(u_v / 0.0005);
+    if (mlv_rig_init(&rig, &board, &set)) {
+        text_write(TEXT_USART, "fw-qemu: invalid settings\n");
+        return 1;
+    }
+    text_write(TEXT_USART, "fw-qemu: up\n");
+    next = clock_us() + set.tick_us;
+    for (;;) {
+        size_t n = link_rx(buf, sizeof buf);
+        uint32_t now;
+        if (n) {
+            mlv_rig_rx(&rig, buf, n);
+            if (!started && rig.commanded) {
+                t_plant_us = clock_us();
+                started = 1;
+            }
+        }
+        now = clock_us();
+        if ((int32_t)(now - next) >= 0) {
+            mlv_latency_add(&tick_late, now - next);
+            mlv_rig_tick(&rig);
+            next += set.tick_us;
+            if ((int32_t)(now - next) > 10 * (int32_t)set.tick_us) {
+                next = now + set.tick_us; /* far behind (the emulator stalled): resynchronise */
+            }
+        }
+        if (rig.configs_ok != configs) {
+            char line[LINE] = "fw-qemu: config: watchdog ";
+            configs = rig.configs_ok;
+            text_append_u32(line, LINE, rig.watchdog_ms);
+            text_append(line, LINE, " ms\n");
+            text_write(TEXT_USART, line);
+        }
+        if ((USART_SR(TEXT_USART) & USART_SR_RXNE) && (USART_DR(TEXT_USART) & 0xFFu) == 'S') {
+            write_summary();
+        }
+        link_pump();
+        sleep_until(next);
+    }
+}

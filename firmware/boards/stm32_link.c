@@ -1,0 +1,136 @@
+/* The host link on USART1, the TIM2 microsecond clock, text lines (see stm32_link.h). */
+#include "stm32_link.h"
+
+#include "stm32f4.h"
+
+#define RING 256u /* a power of two: the uint8_t indices wrap with it */
+
+static volatile uint8_t rx_ring[RING];
+static volatile uint8_t rx_head, rx_tail; /* the interrupt writes head, the main loop tail */
+static uint8_t tx_ring[RING];
+static uint8_t tx_head, tx_tail; /* main loop only */
+static volatile link_counters_t counters;
+
+static uint32_t brr(uint32_t pclk_hz, uint32_t baud)
+{
+    /* 16x oversampling: BRR = USARTDIV * 16 = pclk / baud (90 MHz / 1 Mbaud: 90, exact) */
+    return (pclk_hz + baud / 2u) / baud;
+}
+
+void link_init(uint32_t pclk_hz, uint32_t baud)
+{
+    /* PA9 TX, PA10 RX: alternate function 7, a pull-up on RX (idle high, no cable) */
+    GPIOA_MODER = (GPIOA_MODER & ~(0xFu << 18)) | (0xAu << 18);
+    GPIOA_AFRH = (GPIOA_AFRH & ~(0xFFu << 4)) | (0x77u << 4);
+    GPIOA_PUPDR = (GPIOA_PUPDR & ~(0x3u << 20)) | (0x1u << 20);
+    USART_BRR(USART1_BASE) = brr(pclk_hz, baud);
+    USART_CR1(USART1_BASE) = USART_CR1_UE | USART_CR1_TE | USART_CR1_RE | USART_CR1_RXNEIE;
+    nvic_enable(IRQ_USART1);
+}
+
+void USART1_IRQHandler(void);
+void USART1_IRQHandler(void)
+{
+    uint32_t sr = USART_SR(USART1_BASE);
+    uint8_t byte = (uint8_t)USART_DR(USART1_BASE); /* SR then DR: also clears an overrun */
+    uint8_t next = (uint8_t)(rx_head + 1u);
+    if (sr & USART_SR_ORE) {
+        counters.rx_overrun++;
+    }
+    if (!(sr & USART_SR_RXNE)) {
+        return;
+    }
+    if (next == rx_tail) {
+        counters.rx_dropped++;
+        return;
+    }
+    rx_ring[rx_head] = byte;
+    rx_head = next;
+}
+
+size_t link_rx(uint8_t *buf, size_t cap)
+{
+    size_t n = 0;
+    while (n < cap && rx_tail != rx_head) {
+        buf[n++] = rx_ring[rx_tail];
+        rx_tail = (uint8_t)(rx_tail + 1u);
+    }
+    return n;
+}
+
+int link_rx_empty(void) { return rx_tail == rx_head; }
+
+void link_tx(const uint8_t *buf, size_t n)
+{
+    size_t used = (uint8_t)(tx_head - tx_tail), i;
+    if (n >= RING - used) {
+        counters.tx_dropped++;
+        return;
+    }
+    for (i = 0; i < n; i++) {
+        tx_ring[tx_head] = buf[i];
+        tx_head = (uint8_t)(tx_head + 1u);
+    }
+    link_pump();
+}
+
+void link_pump(void)
+{
+    while (tx_tail != tx_head && (USART_SR(USART1_BASE) & USART_SR_TXE)) {
+        USART_DR(USART1_BASE) = tx_ring[tx_tail];
+        tx_tail = (uint8_t)(tx_tail + 1u);
+    }
+}
+
+const link_counters_t *link_counters(void) { return (const link_counters_t *)&counters; }
+
+void clock_us_init(uint32_t tim_clk_hz)
+{
+    TIM_PSC(TIM2_BASE) = tim_clk_hz / 1000000u - 1u;
+    TIM_ARR(TIM2_BASE) = 0xFFFFFFFFu;
+    TIM_EGR(TIM2_BASE) = 1u; /* UG: load the prescaler, counter to 0 */
+    TIM_CR1(TIM2_BASE) = 1u; /* CEN */
+}
+
+uint32_t clock_us(void) { return TIM_CNT(TIM2_BASE); }
+
+void text_init(uint32_t usart_base, uint32_t pclk_hz, uint32_t baud)
+{
+    USART_BRR(usart_base) = brr(pclk_hz, baud);
+    USART_CR1(usart_base) = USART_CR1_UE | USART_CR1_TE | USART_CR1_RE;
+}
+
+void text_write(uint32_t usart_base, const char *s)
+{
+    for (; *s; s++) {
+        while (!(USART_SR(usart_base) & USART_SR_TXE)) {
+        }
+        USART_DR(usart_base) = (uint8_t)*s;
+    }
+}
+
+void text_append(char *dst, size_t cap, const char *s)
+{
+    size_t n = 0;
+    while (n < cap && dst[n]) {
+        n++;
+    }
+    while (*s && n + 1u < cap) {
+        dst[n++] = *s++;
+    }
+    if (n < cap) {
+        dst[n] = '\0';
+    }
+}
+
+void text_append_u32(char *dst, size_t cap, uint32_t v)
+{
+    char digits[11];
+    size_t i = sizeof digits - 1u;
+    digits[i] = '\0';
+    do {
+        digits[--i] = (char)('0' + v % 10u);
+        v /= 10u;
+    } while (v);
+    text_append(dst, cap, &digits[i]);
+}
