@@ -38,13 +38,15 @@ $(B)/arm/libmaglevfw.a: $(B)/arm/mlv_proto.o $(B)/arm/mlv_rig.o
 	$(ARM_AR) rcs $@ $^
 	$(ARM_SIZE) $^
 
-# The STM32 boards: start-up code, linker script and the USART1 link + TIM2 clock shared
-# (boards/stm32_link.c: what QEMU runs is what the Nucleo runs), one board file each.
+# The STM32 boards: start-up code, linker script, the USART1 link + TIM2 clock and the text
+# lines shared (boards/stm32_link.c, rig_report.c: what QEMU runs is what the Nucleo runs),
+# one board file each.
 BOARD_FLAGS := $(ARM_FLAGS) -Iboards
-BOARD_HDR := $(CORE_HDR) boards/stm32f4.h boards/stm32_link.h
+BOARD_HDR := $(CORE_HDR) boards/stm32f4.h boards/stm32_link.h boards/rig_report.h
 ARM_LINK := -mcpu=cortex-m4 -mthumb -mfloat-abi=hard -mfpu=fpv4-sp-d16 -nostartfiles \
 	--specs=nano.specs -T boards/stm32f4.ld -Wl,--gc-sections -Wl,--no-warn-rwx-segments
-STM32_OBJ := $(B)/arm/mlv_proto.o $(B)/arm/mlv_rig.o $(B)/stm32/startup.o $(B)/stm32/stm32_link.o
+STM32_OBJ := $(B)/arm/mlv_proto.o $(B)/arm/mlv_rig.o $(B)/stm32/startup.o $(B)/stm32/stm32_link.o \
+	$(B)/stm32/rig_report.o
 $(B)/stm32/%.o: boards/%.c $(BOARD_HDR)
 	@mkdir -p $(@D)
 	$(ARM_CC) $(BOARD_FLAGS) -c -o $@ $<

@@ -10,15 +10,15 @@
  * percent slow; the tick never counts it). Between deadlines the CPU sleeps unless a byte
  * arrives (USART1's receive interrupt), so a COMMAND is applied on receipt.
  *
- * USART2 carries text: "fw-qemu: up" once running, one line per rig event (watchdog trip,
- * CONFIG), and the counters and the rig-side sample-to-command latency whenever it
- * receives 'S' (tools/qemu_rig.py asks at exit).
+ * USART2 carries the text lines of rig_report.h ("fw-qemu: up" once running; the summary,
+ * with how late the ticks ran, when it receives 'S': tools/qemu_rig.py asks at exit).
  */
 #include <math.h>
 #include <string.h>
 
 #include "mlv_rig.h"
 #include "plant.h"
+#include "rig_report.h"
 #include "stm32_link.h"
 #include "stm32f4.h"
 
@@ -27,7 +27,6 @@
 #define PCLK2_HZ 84000000u        /* nominal (QEMU's USART ignores the rate) */
 #define PCLK1_HZ 42000000u
 #define TEXT_USART USART2_BASE
-#define LINE 160u
 
 /* The nominal rig (maglev_rt.control.plant.PlantParams), as host/main.c: kg, m/s^2, V, V/m,
  * A, A/V, N m^2/A^2 */
@@ -96,67 +95,9 @@ static uint32_t now_us(void *ctx)
     return clock_us();
 }
 
-/* v / 10 with one decimal, e.g. -30 -> "-3.0" */
-static void append_tenths(char *line, int32_t v)
-{
-    uint32_t a = (uint32_t)(v < 0 ? -v : v);
-    if (v < 0) {
-        text_append(line, LINE, "-");
-    }
-    text_append_u32(line, LINE, a / 10u);
-    text_append(line, LINE, ".");
-    text_append_u32(line, LINE, a % 10u);
-}
-
 static void on_trip(void *ctx, uint32_t us, int was_armed)
 {
-    char line[LINE] = "fw-qemu: watchdog tripped ";
-    (void)ctx;
-    append_tenths(line, (int32_t)((us + 50u) / 100u));
-    text_append(line, LINE, " ms after the last valid command (");
-    text_append(line, LINE, was_armed ? "while armed" : "disarmed");
-    text_append(line, LINE, "); coil driven to ");
-    append_tenths(line, rig.set.safe_u_lsb / 200);
-    text_append(line, LINE, " V\n");
-    text_write(TEXT_USART, line);
-}
-
-static void write_summary(void)
-{
-    const link_counters_t *c = link_counters();
-    const uint32_t fields[] = {rig.samples_sent, rig.commands_ok, rig.configs_ok,
-                               rig.watchdog_trips, mlv_decoder_frames_bad(&rig.dec),
-                               c->rx_overrun, c->rx_dropped, c->tx_dropped};
-    static const char *const names[] = {" samples, ", " commands, ", " configs, ",
-                                        " watchdog trips, ", " frames bad, rx overrun ",
-                                        " dropped ", ", tx dropped ", "\n"};
-    const uint32_t lat[] = {mlv_latency_quantile_us(&rig.latency, 500),
-                            mlv_latency_quantile_us(&rig.latency, 990), rig.latency.max_us,
-                            rig.latency.count};
-    const uint32_t late[] = {mlv_latency_quantile_us(&tick_late, 500),
-                             mlv_latency_quantile_us(&tick_late, 990), tick_late.max_us,
-                             tick_late.count};
-    static const char *const lat_names[] = {" p99 ", " max ", " (", " commands)\n"};
-    static const char *const late_names[] = {" p99 ", " max ", " (", " ticks)\n"};
-    char line[LINE] = "fw-qemu: ";
-    size_t i;
-    for (i = 0; i < sizeof fields / sizeof fields[0]; i++) {
-        text_append_u32(line, LINE, fields[i]);
-        text_append(line, LINE, names[i]);
-    }
-    text_write(TEXT_USART, line);
-    strcpy(line, "fw-qemu: sample_to_command_us p50 ");
-    for (i = 0; i < sizeof lat / sizeof lat[0]; i++) {
-        text_append_u32(line, LINE, lat[i]);
-        text_append(line, LINE, lat_names[i]);
-    }
-    text_write(TEXT_USART, line);
-    strcpy(line, "fw-qemu: tick_late_us p50 ");
-    for (i = 0; i < sizeof late / sizeof late[0]; i++) {
-        text_append_u32(line, LINE, late[i]);
-        text_append(line, LINE, late_names[i]);
-    }
-    text_write(TEXT_USART, line);
+    report_trip(ctx, us, was_armed);
 }
 
 void SysTick_Handler(void);
@@ -181,10 +122,11 @@ static void sleep_until(uint32_t deadline)
 
 int main(void)
 {
-    mlv_board_t board = {adc_read, dac_write, tx, now_us, on_trip, NULL};
+    rig_report_t report = {"fw-qemu", &rig, &tick_late, 0};
+    mlv_board_t board = {adc_read, dac_write, tx, now_us, on_trip, &report};
     mlv_settings_t set;
     uint8_t buf[64];
-    uint32_t next, configs = 0;
+    uint32_t next;
 
     clock_us_init(QEMU_TIMER_HZ);
     link_init(PCLK2_HZ, 1000000u);
@@ -195,10 +137,10 @@ int main(void)
      * host build), with the nominal equilibrium input on the coil */
     set.boot_u_lsb = (int32_t)lround(u_v / 0.0005);
     if (mlv_rig_init(&rig, &board, &set)) {
-        text_write(TEXT_USART, "fw-qemu: invalid settings\n");
+        report_line(&report, "invalid settings");
         return 1;
     }
-    text_write(TEXT_USART, "fw-qemu: up\n");
+    report_line(&report, "up");
     next = clock_us() + set.tick_us;
     for (;;) {
         size_t n = link_rx(buf, sizeof buf);
@@ -219,16 +161,7 @@ int main(void)
                 next = now + set.tick_us; /* far behind (the emulator stalled): resynchronise */
             }
         }
-        if (rig.configs_ok != configs) {
-            char line[LINE] = "fw-qemu: config: watchdog ";
-            configs = rig.configs_ok;
-            text_append_u32(line, LINE, rig.watchdog_ms);
-            text_append(line, LINE, " ms\n");
-            text_write(TEXT_USART, line);
-        }
-        if ((USART_SR(TEXT_USART) & USART_SR_RXNE) && (USART_DR(TEXT_USART) & 0xFFu) == 'S') {
-            write_summary();
-        }
+        report_poll(&report);
         link_pump();
         sleep_until(next);
     }

@@ -3,13 +3,44 @@
 
 #include "stm32f4.h"
 
-#define RING 256u /* a power of two: the uint8_t indices wrap with it */
+#define RX_RING 256u /* a power of two: the uint8_t indices wrap with it */
 
-static volatile uint8_t rx_ring[RING];
+typedef struct {
+    uint32_t usart_base;
+    uint8_t *buf;
+    uint16_t mask; /* size - 1, a power of two */
+    uint16_t head, tail; /* main loop only */
+    uint32_t dropped;
+} txq_t;
+
+static volatile uint8_t rx_ring[RX_RING];
 static volatile uint8_t rx_head, rx_tail; /* the interrupt writes head, the main loop tail */
-static uint8_t tx_ring[RING];
-static uint8_t tx_head, tx_tail; /* main loop only */
+static uint8_t link_buf[256], text_buf[512];
+static txq_t link_q = {USART1_BASE, link_buf, sizeof link_buf - 1u, 0, 0, 0};
+static txq_t text_q = {0u, text_buf, sizeof text_buf - 1u, 0, 0, 0};
 static volatile link_counters_t counters;
+
+/* Queue n bytes whole, or drop them (counted) if they do not fit. */
+static void txq_put(txq_t *q, const uint8_t *data, size_t n)
+{
+    size_t used = (uint16_t)(q->head - q->tail) & q->mask, i;
+    if (q->usart_base == 0u || n > (size_t)q->mask - used) {
+        q->dropped++;
+        return;
+    }
+    for (i = 0; i < n; i++) {
+        q->buf[q->head] = data[i];
+        q->head = (uint16_t)((q->head + 1u) & q->mask);
+    }
+}
+
+static void txq_pump(txq_t *q)
+{
+    while (q->tail != q->head && (USART_SR(q->usart_base) & USART_SR_TXE)) {
+        USART_DR(q->usart_base) = q->buf[q->tail];
+        q->tail = (uint16_t)((q->tail + 1u) & q->mask);
+    }
+}
 
 static uint32_t brr(uint32_t pclk_hz, uint32_t baud)
 {
@@ -62,27 +93,23 @@ int link_rx_empty(void) { return rx_tail == rx_head; }
 
 void link_tx(const uint8_t *buf, size_t n)
 {
-    size_t used = (uint8_t)(tx_head - tx_tail), i;
-    if (n >= RING - used) {
-        counters.tx_dropped++;
-        return;
-    }
-    for (i = 0; i < n; i++) {
-        tx_ring[tx_head] = buf[i];
-        tx_head = (uint8_t)(tx_head + 1u);
-    }
-    link_pump();
+    txq_put(&link_q, buf, n);
+    txq_pump(&link_q);
 }
 
 void link_pump(void)
 {
-    while (tx_tail != tx_head && (USART_SR(USART1_BASE) & USART_SR_TXE)) {
-        USART_DR(USART1_BASE) = tx_ring[tx_tail];
-        tx_tail = (uint8_t)(tx_tail + 1u);
+    txq_pump(&link_q);
+    if (text_q.usart_base != 0u) {
+        txq_pump(&text_q);
     }
 }
 
-const link_counters_t *link_counters(void) { return (const link_counters_t *)&counters; }
+const link_counters_t *link_counters(void)
+{
+    counters.tx_dropped = link_q.dropped;
+    return (const link_counters_t *)&counters;
+}
 
 void clock_us_init(uint32_t tim_clk_hz)
 {
@@ -98,15 +125,25 @@ void text_init(uint32_t usart_base, uint32_t pclk_hz, uint32_t baud)
 {
     USART_BRR(usart_base) = brr(pclk_hz, baud);
     USART_CR1(usart_base) = USART_CR1_UE | USART_CR1_TE | USART_CR1_RE;
+    text_q.usart_base = usart_base;
 }
 
-void text_write(uint32_t usart_base, const char *s)
+void text_write(const char *s)
 {
-    for (; *s; s++) {
-        while (!(USART_SR(usart_base) & USART_SR_TXE)) {
-        }
-        USART_DR(usart_base) = (uint8_t)*s;
+    size_t n = 0;
+    while (s[n]) {
+        n++;
     }
+    txq_put(&text_q, (const uint8_t *)s, n);
+    txq_pump(&text_q);
+}
+
+int text_getc(void)
+{
+    if (text_q.usart_base == 0u || !(USART_SR(text_q.usart_base) & USART_SR_RXNE)) {
+        return -1;
+    }
+    return (int)(USART_DR(text_q.usart_base) & 0xFFu);
 }
 
 void text_append(char *dst, size_t cap, const char *s)

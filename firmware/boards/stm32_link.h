@@ -7,10 +7,11 @@
  *
  * Receive: USART1_IRQHandler moves each byte into a 256-byte ring (the only thing it does);
  * the main loop takes them out with link_rx() and gives them to mlv_rig_rx(), so rx and
- * tick never preempt each other (mlv_rig.h). Transmit: link_tx() queues one whole frame
- * or drops it (counted) when the queue lacks room; it never waits for the line.
- * link_pump() writes queued bytes while the USART's data register is empty; call it from
- * the main loop (a frame of 19 bytes takes 190 us at 1 Mbaud).
+ * tick never preempt each other (mlv_rig.h). Transmit, on the link and on the text USART:
+ * link_tx() and text_write() queue what they are given whole or drop it (counted) when the
+ * queue lacks room; they never wait for the line. link_pump() writes queued bytes of both
+ * while the USARTs' data registers are empty; call it from the main loop (a frame of 19
+ * bytes takes 190 us at 1 Mbaud, a text line 8 ms at 115200 baud).
  */
 #ifndef STM32_LINK_H
 #define STM32_LINK_H
@@ -33,7 +34,7 @@ size_t link_rx(uint8_t *buf, size_t cap);
 int link_rx_empty(void);
 /* Queue one frame (the board's mlv_board_t.tx); dropped whole if it does not fit. */
 void link_tx(const uint8_t *buf, size_t n);
-/* Write queued bytes while the transmitter has room. */
+/* Write queued bytes (the link's and the text's) while the transmitters have room. */
 void link_pump(void);
 const link_counters_t *link_counters(void);
 
@@ -41,9 +42,11 @@ const link_counters_t *link_counters(void);
 void clock_us_init(uint32_t tim_clk_hz);
 uint32_t clock_us(void);
 
-/* A USART other than the link, polled: enable at baud (TX and RX), write a string. */
+/* Text on a USART other than the link: enable it at baud (TX and RX); queue a string
+ * (512 bytes of queue); the received byte, or -1 if none (polled). */
 void text_init(uint32_t usart_base, uint32_t pclk_hz, uint32_t baud);
-void text_write(uint32_t usart_base, const char *s);
+void text_write(const char *s);
+int text_getc(void);
 /* Append the decimal v to the NUL-terminated string at dst (cap bytes in all). */
 void text_append_u32(char *dst, size_t cap, uint32_t v);
 void text_append(char *dst, size_t cap, const char *s);

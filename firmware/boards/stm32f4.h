@@ -25,6 +25,7 @@
 /* GPIOA */
 #define GPIOA_MODER REG(0x40020000u)
 #define GPIOA_PUPDR REG(0x4002000Cu)
+#define GPIOA_AFRL REG(0x40020020u)
 #define GPIOA_AFRH REG(0x40020024u)
 
 /* USARTs: USART1 on APB2, USART2 on APB1 */
@@ -72,6 +73,7 @@
 #define IWDG_KR REG(0x40003000u)
 #define IWDG_PR REG(0x40003004u)
 #define IWDG_RLR REG(0x40003008u)
+#define IWDG_SR REG(0x4000300Cu)
 #define DBGMCU_APB1_FZ REG(0xE0042008u)
 
 /* Cortex-M4 core: SysTick, NVIC, coprocessor access */
