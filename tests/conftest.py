@@ -79,6 +79,7 @@ REQUIREMENTS: dict[str, tuple[Callable[[], bool], str]] = {
     "make": (_which("make"), "apt-get install make"),
     "arm-none-eabi-gcc": (_which("arm-none-eabi-gcc"),
                           "apt-get install gcc-arm-none-eabi libnewlib-arm-none-eabi"),
+    "qemu-system-arm": (_which("qemu-system-arm"), "apt-get install qemu-system-arm"),
     "systemd-analyze": (_which("systemd-analyze"), "apt-get install systemd"),
     "qp_kernel": (_qp_kernel, "the compiled QP kernel, current: apt-get install gcc, then "
                   "pip install -e . again"),

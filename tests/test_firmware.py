@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import re
 import signal
+import struct
 import subprocess
 import sys
 import time
@@ -66,6 +67,22 @@ def rig_latency(err: str) -> dict[str, float]:
     m = re.search(r"sample_to_command_us p50 ([\d.]+) p99 ([\d.]+) max ([\d.]+) \((\d+)", err)
     assert m, err
     return {"p50": float(m[1]), "p99": float(m[2]), "max": float(m[3]), "count": int(m[4])}
+
+
+def rig_after_the_trip(port: str) -> SerialRig:
+    """What the rig itself says once its watchdog tripped, read over the pty by another
+    host for 0.3 s (after the slew from the last command to -3 V: at most 0.16 s)."""
+    time.sleep(0.2)
+    rig = SerialRig(port, read_timeout_s=0.01)
+    rig.open()
+    try:
+        s = Sample()
+        end = time.monotonic() + 0.3
+        while time.monotonic() < end:
+            rig.read(s)
+    finally:
+        rig.close()
+    return rig
 
 
 def test_c_core_unit_tests_pass(tmp_path: Path) -> None:
@@ -174,17 +191,7 @@ def test_sigkilled_daemon_leaves_the_c_firmware_coil_safe_within_the_watchdog(
     fw, port = start_firmware(fw_host)  # boots with 100 ms; the daemon configures 50 ms
     try:
         line, t_kill, t_trip = sigkill_daemon_until_the_trip(fw, port, tmp_path, "the firmware")
-        # what the rig itself says, read over the pty by another host: latched, coil safe
-        time.sleep(0.2)  # the slew from the last command to -3 V takes at most 0.16 s
-        rig = SerialRig(port, read_timeout_s=0.01)
-        rig.open()
-        try:
-            s = Sample()
-            end = time.monotonic() + 0.3
-            while time.monotonic() < end:
-                rig.read(s)
-        finally:
-            rig.close()
+        rig = rig_after_the_trip(port)
     finally:
         stop(fw)
     after_ms, coil_v = watchdog_trip(line)
@@ -196,12 +203,30 @@ def test_sigkilled_daemon_leaves_the_c_firmware_coil_safe_within_the_watchdog(
     assert rig.watchdog_tripped and rig.u_applied_v == pytest.approx(-3.0)
 
 
-def test_the_host_build_simulates_the_nominal_rig_with_the_packages_plant() -> None:
-    """``host/main.c`` sets up the plant ``hal._simplant`` compiles in (``host/plant.c``)
-    with the constants of :class:`~maglev_rt.control.plant.PlantParams`."""
+@pytest.mark.requires("arm-none-eabi-gcc")
+def test_the_nucleo_build_is_warning_free_and_boots_from_flash(tmp_path: Path) -> None:
+    """``make nucleo``: PORTING.md's board, register level, with -Werror and no warning at
+    all (compiler or linker); the .bin starts with the vector table: the stack at the top
+    of the F446's 128 kB of SRAM, the reset handler a Thumb address in its flash."""
+    r = make("nucleo", tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "-Werror" in r.stdout and "warning" not in (r.stdout + r.stderr).lower()
+    assert "boards/stm32_link.c" in r.stdout  # the link and clock code QEMU's board runs
+    image = (tmp_path / "nucleo.bin").read_bytes()
+    sp, reset = struct.unpack_from("<2I", image)
+    assert sp == 0x2000_0000 + 128 * 1024
+    assert reset & 1 and 0x0800_0000 <= reset - 1 < 0x0800_0000 + len(image)
+    assert (tmp_path / "nucleo.elf").exists()
+
+
+@pytest.mark.parametrize("board", ["host/main.c", "boards/board_qemu.c"])
+def test_the_host_and_qemu_builds_simulate_the_nominal_rig_with_the_packages_plant(
+        board: str) -> None:
+    """``host/main.c`` and the QEMU board set up the plant ``hal._simplant`` compiles in
+    (``host/plant.c``) with the constants of :class:`~maglev_rt.control.plant.PlantParams`."""
     from maglev_rt.control.plant import PlantParams
 
-    main = (FIRMWARE / "host" / "main.c").read_text()
+    main = (FIRMWARE / board).read_text()
     defined = {k: float(v) for k, v in re.findall(r"#define (\w+) \(?(-?[\d.e-]+)\)?\n", main)}
     p = PlantParams()
     assert {k: defined[k] for k in ("M_KG", "G_M_PER_S2", "Y0_V", "GAMMA_V_PER_M", "I0_A",

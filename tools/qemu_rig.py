@@ -22,6 +22,7 @@ the normal scheduler), and dies with this process. Fault knob on the rig's frame
 from __future__ import annotations
 
 import argparse
+import contextlib
 import ctypes
 import os
 import random
@@ -58,10 +59,8 @@ class Bridge(threading.Thread):
 
     def run(self) -> None:
         if self.priority > 0:
-            try:  # this thread only: it forwards every sample and command
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.priority))
-            except OSError:
-                pass
+            with contextlib.suppress(OSError):  # this thread only: it carries every frame
+                _fifo(self.priority)
         sel = selectors.DefaultSelector()
         sel.register(self.link, selectors.EVENT_READ, self._from_rig)
         sel.register(self.text, selectors.EVENT_READ, self._from_text)
@@ -121,14 +120,16 @@ class Bridge(threading.Thread):
                 self.summary.set()
 
 
+def _fifo(priority: int) -> None:
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+
+
 def _child_setup(priority: int) -> None:
     """In QEMU's process before exec: die with the launcher; SCHED_FIFO where permitted."""
     ctypes.CDLL(None).prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
     if priority > 0:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        except OSError:
-            pass
+        with contextlib.suppress(OSError):
+            _fifo(priority)
 
 
 def _parse(argv: list[str] | None) -> argparse.Namespace:
