@@ -25,6 +25,7 @@ from tests.test_firmware import (
     EXE,
     ROOT,
     TRACKING,
+    assert_both_ends_agree,
     make,
     rig_after_the_trip,
     rig_latency,
@@ -87,6 +88,7 @@ def test_daemon_levitates_the_arm_firmware_under_qemu(fw_qemu: Path, tmp_path: P
     assert "while armed" not in err, err  # the daemon disarmed the rig before it left
     lat = rig_latency(err)
     assert lat["count"] > 400 and 0 < lat["p50"] <= lat["p99"] <= lat["max"]
+    assert_both_ends_agree(d, lat)  # every command paired with its sample, on both ends
     late = re.search(r"tick_late_us p50 (\d+) p99 (\d+) max (\d+) \((\d+) ticks", err)
     assert late and int(late[4]) > 2000, err  # 1 ms ticks for the whole run
     print(json.dumps({"qemu": {"rms_v": rms, "rig_us": lat,
@@ -99,8 +101,10 @@ def test_sigkilled_daemon_leaves_the_qemu_rig_coil_safe_within_the_watchdog(
         fw_qemu: Path, tmp_path: Path) -> None:
     rig, port = start_qemu(fw_qemu)  # boots with 100 ms; the daemon configures 50 ms
     try:
+        # QEMU's ticks jitter (up to ~5 ms at normal priority): the tracking test's stale
+        # timeout, so the daemon is still flying when it is killed
         line, t_kill, t_trip = sigkill_daemon_until_the_trip(rig, port, tmp_path,
-                                                             "the QEMU firmware")
+                                                             "the QEMU firmware", TRACKING)
         state = rig_after_the_trip(port)
     finally:
         stop(rig)

@@ -133,11 +133,12 @@ def test_loss_stall_or_death_drives_the_daemon_safe(tmp_path: Path, flags: tuple
 
 
 def sigkill_daemon_until_the_trip(rig: subprocess.Popen[str], port: str, tmp_path: Path,
-                                  who: str) -> tuple[str, float, float]:
+                                  who: str, extra: str = "") -> tuple[str, float, float]:
     """Run the daemon on ``rig`` (serving ``port``), SIGKILL it after 2 s and read the rig's
     stderr until it reports its watchdog trip: (that line, kill time, trip time; monotonic
-    s). The rig is left running (the caller may still talk to it, then stops it)."""
-    daemon = subprocess.Popen([*EXE, "run", "--config", str(serial_config(tmp_path, port)),
+    s). The rig is left running (the caller may still talk to it, then stops it). ``extra``:
+    config text appended (e.g. a longer stale timeout for a rig whose ticks jitter)."""
+    daemon = subprocess.Popen([*EXE, "run", "--config", str(serial_config(tmp_path, port, extra)),
                                "--duration", "30", "--quiet"], cwd=ROOT,
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:

@@ -83,6 +83,22 @@ static void summary(const rig_report_t *rep)
     start(rep, line);
     append_quantiles(line, "sample_to_command_us", &r->latency, " commands)\n");
     text_write(line);
+    start(rep, line);
+    append_quantiles(line, "sample_age_us", &r->age, " commands)\n");
+    text_write(line);
+    {
+        const uint32_t pairs[] = {r->pair.paired, r->pair.duplicate, r->pair.stale,
+                                  r->pair.reordered};
+        static const char *const what[] = {" paired, ", " duplicate, ", " stale, ",
+                                           " reordered\n"};
+        start(rep, line);
+        text_append(line, LINE, "answers ");
+        for (i = 0; i < sizeof pairs / sizeof pairs[0]; i++) {
+            text_append_u32(line, LINE, pairs[i]);
+            text_append(line, LINE, what[i]);
+        }
+        text_write(line);
+    }
     if (rep->tick_late != NULL) {
         start(rep, line);
         append_quantiles(line, "tick_late_us", rep->tick_late, " ticks)\n");
