@@ -36,20 +36,6 @@ ONCE_KEPT_BYTES = 1024
 #: before issue 13), for the report's "before" column.
 BEFORE_COMMIT = "a85120e"
 BEFORE: dict[str, str] = {
-    "maglev_rt QP median within 2x of daqp's": "6.6 us vs 4.3 us = 1.52x",
-    "maglev_rt QP at least 100x faster than cvxpy's": "1270 us vs 6.6 us = 192x",
-    "maglev_rt QP exact to 1e-6 at N=20": "max error 8.3e-12 V",
-    "cycle compute p99 under 100 us inside the 200 Hz loop": "p99 720.8 us",
-    "telemetry under 3 us per cycle on the control thread": "0 us: no per-cycle call",
-    "wake lateness p99 no worse than cyclictest's (200hz, default strategy)":
-        "130.5 us vs cyclictest 84 us = 1.55x (normal scheduler)",
-    "wake lateness p99 no worse than cyclictest's (1000hz, default strategy)":
-        "122.8 us vs cyclictest 62 us = 1.98x (normal scheduler)",
-    "1 kHz for 60 s: fewer than 1 in 10,000 cycles late past the next period":
-        "242 of 59048 cycles; cyclictest 54 of 59875",
-    "virtual-time simulation at least 50x faster than real time": "164x",
-    "0 bytes allocated per steady-state cycle": "1791 B transient per cycle, 8.90 B/cycle kept",
-    # issue 13
     "maglev_rt QP p99 within 2x of daqp's p99 (recorded sequence)":
         "157.8 us vs 7.5 us = 21.0x",
     "maglev_rt QP median within 1.2x of daqp's (recorded sequence)": "6.6 us vs 4.3 us = 1.52x",
@@ -73,8 +59,10 @@ BEFORE: dict[str, str] = {
 }
 
 
-def _issue13_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
-    """The targets of issue 13 (the QP's full path, long horizons, the loop's tail)."""
+def evaluate_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
+    """Each target of issue 13 (the QP's full path, long horizons, the loop's tail; they
+    supersede the first benchmark issue's): measured value, met or not, by how much, and its
+    figure before (``before``, at :data:`BEFORE_COMMIT`)."""
     out = []
     ours, dq = _get(r, "qp", "maglev_rt"), _get(r, "qp", "daqp")
     if ours and dq:
@@ -176,94 +164,8 @@ def _issue13_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
         out.append(_target("virtual time at least 200x real time (default configuration)", sp,
                            sp >= 200, f"{sp:.0f}x", "" if sp >= 200 else
                            f"missed by {200 / sp:.2f}x"))
-    return out
-
-
-def evaluate_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
-    """Each target of the issues: measured value, met or not, by how much, and its figure
-    before (``before``, at :data:`BEFORE_COMMIT`)."""
-    out = _earlier_targets(r) + _issue13_targets(r)
     for t in out:
         t["before"] = BEFORE.get(t["target"])
-    return out
-
-
-def _earlier_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
-    """The targets of the first benchmark issue."""
-    out = []
-    ours = _get(r, "qp", "maglev_rt", "median_us")
-    dq = _get(r, "qp", "daqp", "median_us")
-    cv = _get(r, "qp", "cvxpy", "median_us")
-    if ours and dq:
-        ratio = ours / dq
-        out.append(_target("maglev_rt QP median within 2x of daqp's", ratio, ratio <= 2.0,
-                           f"{ours:.1f} us vs {dq:.1f} us = {ratio:.2f}x",
-                           "" if ratio <= 2 else f"missed by {ratio / 2:.2f}x "
-                           f"({ours - 2 * dq:.1f} us over 2x daqp)"))
-    if ours and cv:
-        ratio = cv / ours
-        out.append(_target("maglev_rt QP at least 100x faster than cvxpy's", ratio,
-                           ratio >= 100.0, f"{cv:.0f} us vs {ours:.1f} us = {ratio:.0f}x",
-                           "" if ratio >= 100 else f"missed by {100 / ratio:.2f}x"))
-    errs = [p["maglev_rt"]["max_err"] for p in r.get("scaling", []) if p["N"] == 20
-            and "maglev_rt" in p]
-    seq = _get(r, "qp", "maglev_rt", "max_err")
-    if seq is not None:
-        errs.append(seq)
-    if errs:
-        e = max(v if v is not None else float("inf") for v in errs)
-        out.append(_target("maglev_rt QP exact to 1e-6 at N=20", e, e <= 1e-6,
-                           f"max error {e:.1e} V (sequence and N=20 scaling points)",
-                           "" if e <= 1e-6 else f"missed by {e / 1e-6:.1f}x"))
-    for rate in ("200hz",):
-        c = _get(r, "loop", rate, "sleep-spin", "cycle_us", "p99")
-        if c is not None:
-            out.append(_target("cycle compute p99 under 100 us inside the 200 Hz loop", c,
-                               c < 100.0, f"p99 {c:.1f} us (default strategy sleep-spin)",
-                               "" if c < 100 else f"missed by {c - 100:.1f} us ({c / 100:.2f}x)"))
-    tel = r.get("telemetry")
-    if tel:
-        on = _get(r, "loop", "200hz", "sleep-spin", "cycle_us", "p99")
-        off = _get(r, "loop", "200hz", "sleep-spin-no-telemetry", "cycle_us", "p99")
-        extra = (f"; cycle p99 with/without telemetry running {on:.1f}/{off:.1f} us"
-                 if on is not None and off is not None else "")
-        push = tel.get("push_us")
-        out.append(_target("telemetry under 3 us per cycle on the control thread",
-                           push if push is not None else 0.0, True,
-                           f"{0.0 if push is None else push:g} us: no per-cycle call"
-                           + ("" if tel.get("landed") else " (telemetry not landed)") + extra))
-    for rate in ("200hz", "1000hz"):
-        lp = _get(r, "loop", rate, "sleep-spin", "lateness_us", "p99")
-        cp = _get(r, "cyclictest", rate, "p99")
-        if lp is not None and cp:
-            ratio = lp / cp
-            out.append(_target(f"wake lateness p99 no worse than cyclictest's ({rate}, "
-                               "default strategy)", ratio, ratio <= 1.0,
-                               f"{lp:.1f} us vs cyclictest {cp:.0f} us = {ratio:.2f}x",
-                               "" if ratio <= 1 else f"missed by {ratio:.2f}x"))
-    e = _get(r, "loop", "1000hz", "sleep-spin")
-    if e:
-        frac = e["late_past_period"] / max(e["cycles"], 1)
-        short = "" if e.get("seconds", 0) >= 60 else f" (only {e.get('seconds', 0):g} s run)"
-        ct = _get(r, "cyclictest", "1000hz")
-        if ct and ct.get("late_past_period") is not None:
-            short += (f"; cyclictest itself woke > 1 ms late {ct['late_past_period']} of "
-                      f"{ct['cycles']} times")
-        out.append(_target("1 kHz for 60 s: fewer than 1 in 10,000 cycles late past the next "
-                           "period", frac, frac < 1e-4,
-                           f"{e['late_past_period']} of {e['cycles']} cycles{short}",
-                           "" if frac < 1e-4 else f"missed by {frac / 1e-4:.1f}x"))
-    sp = r.get("sim_speed_x_realtime")
-    if sp is not None:
-        out.append(_target("virtual-time simulation at least 50x faster than real time", sp,
-                           sp >= 50, f"{sp:.0f}x (default config, 200 Hz)",
-                           "" if sp >= 50 else f"missed by {50 / sp:.1f}x"))
-    a = r.get("alloc_bytes_per_cycle")
-    if a is not None:
-        net = _get(r, "alloc", "net_bytes_per_cycle")
-        out.append(_target("0 bytes allocated per steady-state cycle", a, a == 0,
-                           f"{a:.0f} B transient per cycle, {net:.2f} B/cycle kept",
-                           "" if a == 0 else "transient allocations, freed in the cycle"))
     return out
 
 
@@ -313,8 +215,8 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
           f"| note | {m.get('shared')}: treat single numbers as samples, compare within a "
           "table (same run, interleaved) rather than across runs |", ""]
     L += ["## Targets", "", f"Before: the full run at commit {BEFORE_COMMIT} (the figures of the "
-          "BENCHMARKS.md it produced); after: this run. The first block is the first "
-          "benchmark issue's targets, the second issue 13's.", "",
+          "BENCHMARKS.md it produced); after: this run. The targets are issue 13's (they "
+          "supersede the first benchmark issue's).", "",
           f"| target | before ({BEFORE_COMMIT}) | after (this run) | met | by how much |",
           "|---|---|---|---|---|"]
     for t in r.get("targets", []):
