@@ -378,9 +378,6 @@ def alloc_per_cycle(warmup_cycles: int, cycles: int) -> dict[str, Any]:
         after = tracemalloc.take_snapshot()
     finally:
         tracemalloc.stop()
-    own = [tracemalloc.Filter(False, __file__), tracemalloc.Filter(False, tracemalloc.__file__)]
-    top = [str(d) for d in after.filter_traces(own).compare_to(before.filter_traces(own),
-                                                               "lineno")[:5] if d.size_diff > 0]
     # what the factor cache kept (new active sets met; bounded by its cache_size) and the rest
     # (its entries' arrays are made in the QP's modules, maglev_rt/control/qp*.py)
     in_qp = [tracemalloc.Filter(True, str(Path(qp_module.__file__).with_name("qp*.py")))]
@@ -389,7 +386,6 @@ def alloc_per_cycle(warmup_cycles: int, cycles: int) -> dict[str, Any]:
     sets_after = sets()
     per_set = cache_net / (sets_after - sets_before) if sets_after > sets_before else 0.0
     cache_size = getattr(s.controller.solver, "cache_size", 0)
-    by_part = _alloc_by_component(s, one, cycles)
     s.device.close()
     return {"bytes_per_cycle": float(peaks.mean()), "max_bytes_in_a_cycle": float(peaks.max()),
             "cycles_allocating": int(np.count_nonzero(peaks > 0)),
@@ -402,43 +398,4 @@ def alloc_per_cycle(warmup_cycles: int, cycles: int) -> dict[str, Any]:
             "factor_cache_sets_second_half": [int(mid[1]), sets_after],
             "factor_cache_bytes_per_set": per_set,
             "factor_cache_bound_bytes": per_set * cache_size,
-            "top_growth": top, "by_component": by_part,
             "state_running": bool(s.supervisor.state == RUNNING)}
-
-
-def _alloc_by_component(s: Session, one: Callable[[], None], cycles: int) -> dict[str, float]:
-    """Mean traced peak per call of each part of the cycle (wrapped on the instances)."""
-    ctrl = s.controller
-    parts: dict[str, tuple[Any, str]] = {
-        "device.read": (s.device, "read"), "device.write": (s.device, "write"),
-        "estimator.update": (s.estimator, "update"), "controller.step": (ctrl, "step"),
-        "qp solve": (ctrl.solver, "solve"), "limiter.limit": (s.loop.limiter, "limit"),
-        "supervisor.tick": (s.supervisor, "tick"), "reference.value": (s.reference, "value"),
-        "monitor.end_cycle": (s.monitor, "end_cycle")}
-    for name in ("_try", "_load_bounds"):  # the warm start's steps, where they exist
-        if hasattr(ctrl.solver, name):
-            parts[f"  warm start {name}"] = (ctrl.solver, name)
-    acc: dict[str, list[int]] = {k: [] for k in parts}
-
-    def wrap(label: str, fn: Callable[..., Any]) -> Callable[..., Any]:
-        def w(*a: Any, **k: Any) -> Any:
-            cur = tracemalloc.get_traced_memory()[0]
-            tracemalloc.reset_peak()
-            r = fn(*a, **k)
-            acc[label].append(tracemalloc.get_traced_memory()[1] - cur)
-            return r
-        return w
-
-    for label, (obj, name) in parts.items():
-        setattr(obj, name, wrap(label, getattr(obj, name)))
-    tracemalloc.start(1)
-    try:
-        for _ in range(cycles):
-            one()
-    finally:
-        tracemalloc.stop()
-        for _label, (obj, name) in parts.items():
-            with contextlib.suppress(AttributeError):
-                delattr(obj, name)
-    # each wrapper's own `cur` int (32 B) is counted by the wrapper around it: subtract it
-    return {k: max(0.0, float(np.mean(v)) - 32.0) if v else 0.0 for k, v in acc.items()}

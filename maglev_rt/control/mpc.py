@@ -273,8 +273,8 @@ class MpcController:
 
     A steady-state ``step`` allocates no buffer and retains nothing (but the QP warm start's
     factor cache, when it meets an active set for the first time); numpy's call machinery
-    (views, 0-d results, the QP's call) allocates and frees about 150 B within it
-    (measured with tracemalloc: ``alloc.by_component`` of ``python -m tools.bench``).
+    (views, 0-d results, the QP's call) allocates and frees a little within it (a whole
+    cycle's, measured with tracemalloc, is in section 5 of ``BENCHMARKS.md``).
 
     Parameters
     ----------
