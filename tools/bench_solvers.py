@@ -58,7 +58,29 @@ T = TypeVar("T")
 
 
 # ------------------------------------------------------------------ adapters
-class DaqpDirect(QpSolver):
+class _Stacked(QpSolver):
+    """Bounds on the rows of ``[I; G]`` (``_a``) stacked once (``_lo``, ``_up``; ``_lo_fin``,
+    ``_up_fin``: the rows with a finite one); :meth:`_stack` copies the current row bounds
+    into their tails in place, each step."""
+
+    def _setup(self, data: QpData) -> None:
+        n = data.n
+        self._a = np.vstack([np.eye(n), data.g])
+        self._lo = np.concatenate([data.xl, data.lo])
+        self._up = np.concatenate([data.xu, data.hi])
+        self._lo_rows, self._up_rows = self._lo[n:], self._up[n:]
+        self._lo_fin = np.flatnonzero(np.isfinite(self._lo))
+        self._up_fin = np.flatnonzero(np.isfinite(self._up))
+
+    def _stack(self) -> QpData:
+        d = self.data
+        assert d is not None
+        np.copyto(self._lo_rows, d.lo)
+        np.copyto(self._up_rows, d.hi)
+        return d
+
+
+class DaqpDirect(_Stacked):
     """``daqp.Model`` with bounds on ``[x; G x]`` stacked once; keeps the last multipliers."""
 
     name = "daqp"
@@ -66,23 +88,16 @@ class DaqpDirect(QpSolver):
     def _setup(self, data: QpData) -> None:
         import daqp
 
-        n = data.n
-        self._up = np.concatenate([data.xu, data.hi])
-        self._lo = np.concatenate([data.xl, data.lo])
-        self._up_rows, self._lo_rows = self._up[n:], self._lo[n:]
+        super()._setup(data)
         self._model = daqp.Model()
         code = self._model.setup(data.h, data.f, data.g, self._up, self._lo)
         code = code[0] if isinstance(code, tuple) else code
         if code < 0:
             raise ValueError(f"daqp setup failed with exit flag {code}")
-        self.lam = np.zeros(n + data.m)
+        self.lam = np.zeros(data.n + data.m)
 
     def _solve(self) -> int:
-        d = self.data
-        assert d is not None
-        np.copyto(self._up_rows, d.hi)
-        np.copyto(self._lo_rows, d.lo)
-        self._model.update(f=d.f, bupper=self._up, blower=self._lo)
+        self._model.update(f=self._stack().f, bupper=self._up, blower=self._lo)
         x, _fval, flag, info = self._model.solve()
         self.iterations = int(info["iterations"])
         if flag > 0:
@@ -96,7 +111,7 @@ class DaqpDirect(QpSolver):
         return [(int(i), 1 if self.lam[i] > 0 else -1) for i in np.flatnonzero(self.lam)]
 
 
-class OsqpDirect(QpSolver):
+class OsqpDirect(_Stacked):
     """``osqp.OSQP`` on ``l <= [I; G] x <= u``: set up once, warm started and polished."""
 
     name = "osqp"
@@ -105,24 +120,17 @@ class OsqpDirect(QpSolver):
         import osqp
         import scipy.sparse as sp
 
-        n = data.n
-        self._l = np.concatenate([data.xl, data.lo])
-        self._u = np.concatenate([data.xu, data.hi])
-        self._l_rows, self._u_rows = self._l[n:], self._u[n:]
-        a = sp.csc_matrix(np.vstack([np.eye(n), data.g]))
+        super()._setup(data)
         self._p = osqp.OSQP()
-        self._p.setup(sp.csc_matrix(np.triu(data.h)), data.f, a, self._l, self._u,
+        self._p.setup(sp.csc_matrix(np.triu(data.h)), data.f, sp.csc_matrix(self._a), self._lo,
+                      self._up,
                       verbose=False, polishing=True, warm_starting=True)
         st = osqp.SolverStatus
         self._ok = (int(st.OSQP_SOLVED), int(st.OSQP_SOLVED_INACCURATE))
         self._infeas = (int(st.OSQP_PRIMAL_INFEASIBLE), int(st.OSQP_DUAL_INFEASIBLE))
 
     def _solve(self) -> int:
-        d = self.data
-        assert d is not None
-        np.copyto(self._l_rows, d.lo)
-        np.copyto(self._u_rows, d.hi)
-        self._p.update(q=d.f, l=self._l, u=self._u)
+        self._p.update(q=self._stack().f, l=self._lo, u=self._up)
         r = self._p.solve(raise_error=False)
         self.iterations = int(r.info.iter)
         st = r.info.status_val
@@ -134,15 +142,7 @@ class OsqpDirect(QpSolver):
         return MAX_ITER
 
 
-def _finite_rows(data: QpData) -> tuple[FloatArray, NDArray[np.intp], NDArray[np.intp]]:
-    """``(A_all, rows with a finite lower bound, rows with a finite upper bound)``."""
-    a_all = np.vstack([np.eye(data.n), data.g])
-    lo_all = np.concatenate([data.xl, data.lo])
-    hi_all = np.concatenate([data.xu, data.hi])
-    return a_all, np.flatnonzero(np.isfinite(lo_all)), np.flatnonzero(np.isfinite(hi_all))
-
-
-class QuadprogDirect(QpSolver):
+class QuadprogDirect(_Stacked):
     """``quadprog.solve_qp(H, -f, C, b)`` with ``C' x >= b`` from the finite bounds."""
 
     name = "quadprog"
@@ -150,29 +150,20 @@ class QuadprogDirect(QpSolver):
     def _setup(self, data: QpData) -> None:
         import quadprog
 
+        super()._setup(data)
         self._qp = quadprog.solve_qp
-        n = data.n
-        a_all, lo_rows, hi_rows = _finite_rows(data)
-        self._c = np.ascontiguousarray(np.vstack([a_all[lo_rows], -a_all[hi_rows]]).T)
-        self._box_lo = lo_rows[lo_rows < n]
-        self._box_hi = hi_rows[hi_rows < n]
-        self._g_lo = lo_rows[lo_rows >= n] - n
-        self._g_hi = hi_rows[hi_rows >= n] - n
-        self._b = np.empty(lo_rows.size + hi_rows.size)
-        self._nlo = lo_rows.size
-        self._neg_f = np.empty(n)
+        self._c = np.ascontiguousarray(np.vstack([self._a[self._lo_fin],
+                                                  -self._a[self._up_fin]]).T)
+        self._b = np.empty(self._lo_fin.size + self._up_fin.size)
+        self._neg_f = np.empty(data.n)
         self._h = data.h.copy()
 
     def _solve(self) -> int:
-        d = self.data
-        assert d is not None
-        b, k = self._b, self._nlo
-        nb = self._box_lo.size
-        b[:nb] = d.xl[self._box_lo]
-        b[nb:k] = d.lo[self._g_lo]
-        nbh = self._box_hi.size
-        np.negative(d.xu[self._box_hi], out=b[k:k + nbh])
-        np.negative(d.hi[self._g_hi], out=b[k + nbh:])
+        d = self._stack()
+        b, k = self._b, self._lo_fin.size
+        np.take(self._lo, self._lo_fin, out=b[:k])
+        np.take(self._up, self._up_fin, out=b[k:])
+        np.negative(b[k:], out=b[k:])
         np.negative(d.f, out=self._neg_f)
         try:
             x, _obj, _xu, it, _lag, _act = self._qp(self._h, self._neg_f, self._c, b, 0)
@@ -183,7 +174,7 @@ class QuadprogDirect(QpSolver):
         return SOLVED
 
 
-class CvxpyParam(QpSolver):
+class CvxpyParam(_Stacked):
     """A cvxpy problem with parameters, compiled once; ``problem.solve()`` per step."""
 
     name = "cvxpy"
@@ -195,20 +186,14 @@ class CvxpyParam(QpSolver):
 
         # cvxpy warns on every "optimal_inaccurate" answer; the status is counted instead
         warnings.filterwarnings("ignore", message="Solution may be inaccurate")
-        a_all, lo_rows, hi_rows = _finite_rows(data)
-        n = data.n
-        self._x = cp.Variable(n)
-        self._f = cp.Parameter(n)
-        self._lo_p = cp.Parameter(lo_rows.size)
-        self._hi_p = cp.Parameter(hi_rows.size)
-        self._lo_rows = lo_rows[lo_rows >= n] - n
-        self._hi_rows = hi_rows[hi_rows >= n] - n
-        self._box_lo = data.xl[lo_rows[lo_rows < n]]
-        self._box_hi = data.xu[hi_rows[hi_rows < n]]
-        self._lo_v = np.empty(lo_rows.size)
-        self._hi_v = np.empty(hi_rows.size)
+        super()._setup(data)
+        self._x = cp.Variable(data.n)
+        self._f = cp.Parameter(data.n)
+        self._lo_v, self._hi_v = np.empty(self._lo_fin.size), np.empty(self._up_fin.size)
+        self._lo_p, self._hi_p = cp.Parameter(self._lo_v.size), cp.Parameter(self._hi_v.size)
         obj = 0.5 * cp.quad_form(self._x, cp.psd_wrap(data.h)) + self._f @ self._x
-        cons = [a_all[lo_rows] @ self._x >= self._lo_p, a_all[hi_rows] @ self._x <= self._hi_p]
+        cons = [self._a[self._lo_fin] @ self._x >= self._lo_p,
+                self._a[self._up_fin] @ self._x <= self._hi_p]
         self._prob = cp.Problem(cp.Minimize(obj), cons)
         if not self._prob.is_dpp():
             raise ValueError("cvxpy problem is not DPP")
@@ -217,17 +202,9 @@ class CvxpyParam(QpSolver):
         self.solver_name = str(self._prob.solver_stats.solver_name)
 
     def _load(self) -> None:
-        d = self.data
-        assert d is not None
-        nb = self._box_lo.size
-        self._lo_v[:nb] = self._box_lo
-        self._lo_v[nb:] = d.lo[self._lo_rows]
-        nbh = self._box_hi.size
-        self._hi_v[:nbh] = self._box_hi
-        self._hi_v[nbh:] = d.hi[self._hi_rows]
-        self._f.value = d.f
-        self._lo_p.value = self._lo_v
-        self._hi_p.value = self._hi_v
+        self._f.value = self._stack().f
+        self._lo_p.value = np.take(self._lo, self._lo_fin, out=self._lo_v)
+        self._hi_p.value = np.take(self._up, self._up_fin, out=self._hi_v)
 
     def _solve(self) -> int:
         self._load()
@@ -243,24 +220,22 @@ class CvxpyParam(QpSolver):
         return INFEASIBLE if "infeasible" in str(st) else FAILED
 
 
-#: Benchmark name -> (module it needs, factory taking ``max_iter``); see the module docstring.
-SOLVERS: dict[str, tuple[str, Callable[[int], QpSolver]]] = {
-    "maglev_rt": ("piqp", lambda it: make_solver("piqp", True, it)),
-    "piqp": ("piqp", lambda it: PiqpSolver(max_iter=100)),
-    "daqp": ("daqp", lambda it: DaqpDirect()),
-    "osqp": ("osqp", lambda it: OsqpDirect()),
-    "quadprog": ("quadprog", lambda it: QuadprogDirect()),
-    "cvxpy": ("cvxpy", lambda it: CvxpyParam()),
-    "maglev_rt_daqp": ("daqp", lambda it: make_solver("daqp", True, it)),
-    "maglev_rt_daqp_nowarm": ("daqp", lambda it: make_solver("daqp", False, it)),
+#: Benchmark name -> (module it needs, factory); see the module docstring.
+SOLVERS: dict[str, tuple[str, Callable[[], QpSolver]]] = {
+    "maglev_rt": ("piqp", lambda: make_solver("piqp")),
+    "piqp": ("piqp", lambda: PiqpSolver(max_iter=100)),
+    "daqp": ("daqp", DaqpDirect), "osqp": ("osqp", OsqpDirect),
+    "quadprog": ("quadprog", QuadprogDirect), "cvxpy": ("cvxpy", CvxpyParam),
+    "maglev_rt_daqp": ("daqp", lambda: make_solver("daqp")),
+    "maglev_rt_daqp_nowarm": ("daqp", lambda: make_solver("daqp", False)),
 }
 
 
-def make(name: str, max_iter: int = 30) -> QpSolver:
+def make(name: str) -> QpSolver:
     """A fresh, not yet set up, solver by benchmark name (see the module docstring)."""
     if name not in SOLVERS:
         raise ValueError(f"unknown solver {name!r}")
-    return SOLVERS[name][1](max_iter)
+    return SOLVERS[name][1]()
 
 
 def available(names: Sequence[str] = tuple(SOLVERS)) -> tuple[list[str], dict[str, str]]:
@@ -326,7 +301,7 @@ class Replay:
 
 def replay(names: Sequence[str], data: QpData, log: Sequence[QpRecord], rounds: int,
            progress: Callable[[str], None] = lambda s: None,
-           max_iter: int = 30, warm_passes: int = 0) -> dict[str, Replay]:
+           warm_passes: int = 0) -> dict[str, Replay]:
     """Replay ``log`` in order through each solver, ``rounds`` times, solvers interleaved.
 
     Each round sets every solver up afresh (a warm start or cache starts cold, as in a
@@ -340,7 +315,7 @@ def replay(names: Sequence[str], data: QpData, log: Sequence[QpRecord], rounds: 
         for name in rotated(names, r):
             progress(f"qp round {r + 1}/{rounds}: {name}")
             d = fresh(data)
-            s = make(name, max_iter)
+            s = make(name)
             with quiet_stdout():
                 s.setup(d)
             res = out[name]
@@ -402,10 +377,10 @@ def accuracy(data: QpData, log: Sequence[QpRecord], xs: FloatArray, status: NDAr
     return err, viol, int((~ok).sum())
 
 
-def summary(res: dict[str, Replay], ours: str = "maglev_rt") -> dict[str, dict[str, Any]]:
-    """Medians, p99, maxima, iterations and per-round ratios to ``ours``."""
+def summary(res: dict[str, Replay]) -> dict[str, dict[str, Any]]:
+    """Medians, p99, maxima, iterations and per-round ratios to maglev_rt's."""
     out: dict[str, dict[str, Any]] = {}
-    o = res.get(ours)
+    o = res.get("maglev_rt")
     for name, r in res.items():
         allt = np.concatenate(r.times_us)
         per_round = [float(np.median(t)) for t in r.times_us]
