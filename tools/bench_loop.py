@@ -94,15 +94,12 @@ def _telemetry(session: Session, tmp: str) -> tuple[Any, str]:
         return None, f"telemetry not running ({type(e).__name__}: {e})"
 
 
-def cycle_table(session: Session, running_only: bool = True) -> dict[str, Any]:
-    """Per-stage percentiles of a finished session's cycles (RUNNING rows by default)."""
+def cycle_table(session: Session) -> dict[str, Any]:
+    """Per-stage percentiles of a finished session's RUNNING cycles (the limiter runs inside
+    ``write_us``; :func:`back_to_back` times it alone)."""
     st = session.stats
-    keep = st.retained("state") == RUNNING if running_only else slice(None)
-    out: dict[str, Any] = {k: percentiles(st.retained(k)[keep]) for k in STAGES}
-    # "limits" is inside control_us..write_us in the loop: the limiter runs right before
-    # the write; its share is measured separately in back_to_back (a few calls of a
-    # scalar clamp, well under 1 us)
-    return out
+    keep = st.retained("state") == RUNNING
+    return {k: percentiles(st.retained(k)[keep]) for k in STAGES}
 
 
 def loop_run(rate_hz: int, wake: str, seconds: float, fifo: bool | str = "auto",
@@ -262,17 +259,16 @@ def floor_rounds(rate_hz: int, seconds: dict[str, float], rounds: int,
             "cycle_us": percentiles(np.concatenate([x["compute"] for x in runs])),
             **{k: int(sum(x[k] for x in runs))
                for k in ("late_past_period", "cycles", "skipped_periods")},
-            "seconds": seconds[key], "lateness_per_round": per_round,
+            "seconds": seconds[key],
             "stages_us": {k: percentiles(np.concatenate([x["stages"][k] for x in runs]))
                           for k in STAGES},
             "warnings": sorted({w for x in runs for w in x["warnings"]}),
             "faults": [f for x in runs for f in x["faults"]],
             "telemetry": [t for x in runs for t in (x["telemetry"] or [])]}
-        for ct, c_rounds in ct_rounds.items():
-            suffix = "" if ct == "cyclictest" else "_other"
-            for p in ("p99", "p50"):
-                entry[f"ratio_{p}_to_cyclictest{suffix}_per_round"] = [
-                    lr[p] / max(c[p], 1e-9) for lr, c in zip(per_round, c_rounds, strict=True)]
+        if "cyclictest" in ct_rounds:
+            entry["ratio_p99_to_cyclictest_per_round"] = [
+                lr["p99"] / max(c["p99"], 1e-9)
+                for lr, c in zip(per_round, ct_rounds["cyclictest"], strict=True)]
         out["loop"][key] = entry
     return out
 
@@ -297,12 +293,12 @@ def back_to_back(rate_hz: int, sim_seconds: float) -> dict[str, Any]:
             "wall_s": wall, "simulated_s": simulated, "sim_speed_x_realtime": simulated / wall}
 
 
-def sim_speed(seconds: float, cfg: Config | None = None, runs: int = 5) -> dict[str, Any]:
-    """Virtual-clock runs of ``cfg`` (default: ``config.toml``'s defaults): x real time.
+def sim_speed(seconds: float, runs: int = 5) -> dict[str, Any]:
+    """Virtual-clock runs of ``config.toml``'s defaults: x real time.
 
     A run is short enough for one stall of the guest to move it: ``runs`` runs, and the
     median's speed is ``sim_speed_x_realtime`` (each run's in ``runs_x_realtime``)."""
-    cfg = cfg or Config()
+    cfg = Config()
     out = []
     for _ in range(runs):
         s = build_session(cfg, "virtual", seconds)
@@ -397,5 +393,4 @@ def alloc_per_cycle(warmup_cycles: int, cycles: int) -> dict[str, Any]:
             "net_bytes_per_cycle_second_half": float(end_total - mid[0]) / (cycles - half),
             "factor_cache_sets_second_half": [int(mid[1]), sets_after],
             "factor_cache_bytes_per_set": per_set,
-            "factor_cache_bound_bytes": per_set * cache_size,
-            "state_running": bool(s.supervisor.state == RUNNING)}
+            "factor_cache_bound_bytes": per_set * cache_size}

@@ -387,11 +387,8 @@ def summary(res: dict[str, Replay]) -> dict[str, dict[str, Any]]:
         assert r.iters is not None
         out[name] = {"median_us": float(np.median(allt)), "p99_us": float(np.percentile(allt, 99)),
                      "max_us": float(allt.max()), "iters_median": float(np.median(r.iters)),
-                     "median_us_per_round": per_round,
                      "ratio_to_maglev_rt_per_round": [] if o is None else [
                          p / float(np.median(t)) for p, t in zip(per_round, o.times_us,
                                                                  strict=True)],
-                     "p99_ratio_to_maglev_rt": None if o is None else float(
-                         np.percentile(allt, 99) / np.percentile(np.concatenate(o.times_us), 99)),
                      "note": r.note}
     return out
