@@ -14,7 +14,7 @@ beside it as ``rms_error_measured_v`` (the other reading of "y").
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -24,19 +24,15 @@ from maglev_rt.config import Config, with_overrides
 from maglev_rt.runtime.session import build_session
 from maglev_rt.services.tune import TrueOutputTap
 
-#: Settings shared by every scenario: a single step at t = 0, the paper's limits, the run
-#: stops the moment the sphere leaves [-2, 2] V.
-BASE_OVERRIDES: dict[str, Any] = {
-    "safety.y_min_v": -2.0,
-    "safety.y_max_v": 2.0,
-    "safety.envelope_samples": 1,
-    "safety.landing_timeout_s": 0.01,
-    "hal.sim.initial_y_v": 0.0,
-    "estimator.kind": "oracle",
-    "telemetry.enabled": False,
-    # the paper's integrator, eq. (14) on every solve: no anti-windup (README "Anti-windup")
-    "controller.anti_windup": False,
-}
+#: The run stops the moment the sphere leaves [-2, 2] V; the true state fed back, no telemetry
+#: (also :mod:`tools.schedule_report`'s).
+ENVELOPE_STOP: dict[str, Any] = {
+    "safety.y_min_v": -2.0, "safety.y_max_v": 2.0, "safety.envelope_samples": 1,
+    "safety.landing_timeout_s": 0.01, "estimator.kind": "oracle", "telemetry.enabled": False}
+#: Settings shared by every scenario: a single step at t = 0 from rest at 0, the paper's
+#: limits, and its integrator, eq. (14) on every solve: no anti-windup (README "Anti-windup").
+BASE_OVERRIDES: dict[str, Any] = ENVELOPE_STOP | {"hal.sim.initial_y_v": 0.0,
+                                                  "controller.anti_windup": False}
 
 
 @dataclass(frozen=True)
@@ -58,12 +54,9 @@ class Scenario:
     duration_s: float = 1.5
 
     def params(self) -> dict[str, Any]:
-        """The ``params`` object of metrics.json."""
-        return {"N": self.n, "M": self.m, "rho": self.rho, "eta": self.eta,
-                "step_v": self.step_v, "rate_constraint": self.rate_constraint,
-                "k_scale": self.k_scale, "noise_std_v": self.noise_std_v,
-                "estimator": self.estimator, "seeds": self.seeds,
-                "duration_s": self.duration_s}
+        """The ``params`` object of metrics.json (every field but ``id`` and ``section``)."""
+        d = asdict(self)
+        return {"N": self.n, "M": self.m} | {k: d[k] for k in list(d)[4:]}
 
 
 def paper_scenarios(seeds_54: int = 20) -> list[Scenario]:
@@ -141,7 +134,7 @@ def run_once(cfg: Config, duration_s: float) -> Trace:
                  diverged_at, y_meas[keep])
 
 
-def trace_metrics(tr: Trace, step_v: float, rms_from_s: float = 0.5) -> dict[str, Any]:
+def trace_metrics(tr: Trace, step_v: float) -> dict[str, Any]:
     """The per-run metrics of metrics.json."""
     e = tr.r_v - tr.y_v
     diverged = tr.diverged_at_s is not None
@@ -152,8 +145,7 @@ def trace_metrics(tr: Trace, step_v: float, rms_from_s: float = 0.5) -> dict[str
         m.update(overshoot_pct=None, settling_s=None, rise_s=None, ss_error_v=None,
                  rms_error_v=None, rms_error_measured_v=None)
         return m
-    r = step_v
-    m["overshoot_pct"] = max(0.0, 100.0 * (float(tr.y_v.max()) - r) / step_v)
+    m["overshoot_pct"] = max(0.0, 100.0 * (float(tr.y_v.max()) - step_v) / step_v)
     band = 0.02 * abs(step_v)
     outside = np.flatnonzero(np.abs(e) > band)
     if outside.size == 0:
@@ -168,7 +160,7 @@ def trace_metrics(tr: Trace, step_v: float, rms_from_s: float = 0.5) -> dict[str
     m["rise_s"] = float(tr.t_s[i90[0]] - tr.t_s[i10[0]]) if i10.size and i90.size else None
     last = tr.t_s >= tr.t_s[-1] - 0.2 + 1e-9
     m["ss_error_v"] = float(np.mean(e[last]))
-    tail = tr.t_s >= rms_from_s
+    tail = tr.t_s >= 0.5
     m["rms_error_v"] = float(np.sqrt(np.mean(e[tail] ** 2)))
     # the other reading of "y": the noisy sensor reading (includes the noise itself)
     e_meas = (tr.r_v - tr.y_meas_v)[tail]

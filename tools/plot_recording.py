@@ -116,15 +116,17 @@ def pyplot() -> Any:
 def plot_recording(rec: Recording, out_dir: str | Path, fmt: str = "png") -> list[Path]:
     """Write the figures (``fmt``: png, svg or pdf) and ``events.txt`` into ``out_dir``;
     returns the files written."""
-    if fmt not in FORMATS:
-        raise ValueError(f"format {fmt!r}: expected one of {FORMATS}")
     plt = pyplot()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     files: list[Path] = []
 
-    def save(fig: Figure, name: str) -> None:
-        p = out / name.replace(".png", f".{fmt}")
+    def save(fig: Figure, name: str, *axes: Axes, **legend: Any) -> None:
+        """Each of ``axes`` with its legend (``legend``: where) and grid; the figure saved."""
+        for ax in axes:
+            ax.legend(**(legend or {"loc": "best"}))
+            ax.grid(alpha=0.3)
+        p = out / f"{name}.{fmt}"
         fig.tight_layout()
         fig.savefig(p, dpi=110)
         plt.close(fig)
@@ -136,18 +138,14 @@ def plot_recording(rec: Recording, out_dir: str | Path, fmt: str = "png") -> lis
     _ax_series(ax, rec, "/plot/r", "r (reference)", lw=1.0, ls="--")
     ax.set(xlabel="t, s", ylabel="V", title="Gap vs reference" + (
         f" ({gaps} cycles missing from the recording: gaps in the lines)" if gaps else ""))
-    ax.legend(loc="best")
-    ax.grid(alpha=0.3)
-    save(fig, "gap.png")
+    save(fig, "gap", ax)
 
     fig, ax = plt.subplots(figsize=(10, 4))
     _ax_series(ax, rec, "/plot/u_cmd", "u commanded", lw=1.0)
     _ax_series(ax, rec, "/plot/u", "u applied", lw=1.0)
     _ax_series(ax, rec, "/plot/u_limits", ["u_min", "u_max"], lw=0.8, color="0.5", ls=":")
     ax.set(xlabel="t, s", ylabel="V", title="Coil voltage")
-    ax.legend(loc="best")
-    ax.grid(alpha=0.3)
-    save(fig, "coil.png")
+    save(fig, "coil", ax)
 
     fig, ax = plt.subplots(figsize=(10, 4))
     _ax_series(ax, rec, "/timing/lateness_us", "wake lateness", lw=0.8)
@@ -170,22 +168,16 @@ def plot_recording(rec: Recording, out_dir: str | Path, fmt: str = "png") -> lis
         ax.set_yscale("symlog", linthresh=10.0)
     if period_us > 0:  # the period line is always in view
         ax.set_ylim(top=max(ax.get_ylim()[1], 2.0 * period_us))
-    ax.legend(loc="best")
-    ax.grid(alpha=0.3)
-    save(fig, "timing.png")
+    save(fig, "timing", ax)
 
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
     _ax_codes(a1, rec, "/qp/path", PATH_LABELS, ".", "path ")
     _ax_codes(a1, rec, "/qp/miss", MISS_LABELS, "x", "deadline ")
     _ax_series(a1, rec, "/qp/iters", "QP iterations", ls="", marker=".", ms=2, color="0.5")
     a1.set(ylabel="code / count", title="Solver (deadline 0 = ok, not drawn)")
-    a1.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small")
-    a1.grid(alpha=0.3)
     _ax_series(a2, rec, "/qp/slack_v", "output slack", lw=0.8)
     a2.set(xlabel="t, s", ylabel="V")
-    a2.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small")
-    a2.grid(alpha=0.3)
-    save(fig, "solver.png")
+    save(fig, "solver", a1, a2, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small")
 
     ev = out / "events.txt"
     ev.write_text("".join(f"{t:9.3f} s  cycle {c:7d}  {lv:<5} {txt}\n"
@@ -209,9 +201,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     a = p.parse_args(list(argv) if argv is not None else None)
     files = expand(a.rrd)
     try:
-        for f in files:
-            if not f.is_file():
-                raise RecordingError(f"{f}: no such file")
         rec = read_recording(files)
     except RecordingError as e:
         print(f"plot_recording: {e}", file=sys.stderr)

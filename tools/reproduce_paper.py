@@ -2,7 +2,8 @@
 
 Usage::
 
-    python -m tools.reproduce_paper --out DIR [--config PATH] [--seeds 20] [--quick]
+    python -m tools.reproduce_paper --out DIR [--config PATH] [--seeds 20] [--no-choices]
+                                   [--format png|svg|pdf]
 
 Every scenario runs through the daemon (the same loop, supervisor and actuator limits)
 in virtual time against the simulated nonlinear rig. ``DIR`` receives ``fig3a.png``,
@@ -150,32 +151,32 @@ def evaluate_claims(m: dict[str, dict[str, Any]], tr: dict[str, Trace]) -> list[
     return claims
 
 
-def _plots(out: Path, tr: dict[str, Trace], m: dict[str, dict[str, Any]],
-           fmt: str = "png") -> None:
+def _plots(out: Path, tr: dict[str, Trace], fmt: str = "png") -> None:
     plt = pyplot()
-    def fig(name: str, title: str, series: list[tuple[str, str, str]], ylabel: str = "y (V)",
-            ref: bool = True) -> None:
-        f, ax = plt.subplots(figsize=(7, 4), dpi=110)
-        first = None
-        for sid, label, style in series:
-            t = tr[sid]
-            first = first or t
-            mark = f" (diverged at {t.diverged_at_s:.2f} s)" if t.diverged_at_s is not None else ""
-            ax.plot(t.t_s, t.y_v, style, label=label + mark, lw=1.4)
-        if ref and first is not None:
-            ax.step(first.t_s, first.r_v, "k:", where="post", lw=1, label="reference")
+
+    def save(f: Any, ax: Any, name: str, title: str, ylabel: str) -> None:
         ax.set_xlabel("t (s)")
         ax.set_ylabel(ylabel)
         ax.set_title(title)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
         f.tight_layout()
-        f.savefig(out / name.replace(".png", f".{fmt}"))
+        f.savefig(out / f"{name}.{fmt}")
         plt.close(f)
 
-    fig("fig3a.png", "Fig. 3a: +0.2 V step, rho = 1, M = 5, varying N",
+    def fig(name: str, title: str, series: list[tuple[str, str, str]]) -> None:
+        f, ax = plt.subplots(figsize=(7, 4), dpi=110)
+        for sid, label, style in series:
+            t = tr[sid]
+            mark = f" (diverged at {t.diverged_at_s:.2f} s)" if t.diverged_at_s is not None else ""
+            ax.plot(t.t_s, t.y_v, style, label=label + mark, lw=1.4)
+        first = tr[series[0][0]]
+        ax.step(first.t_s, first.r_v, "k:", where="post", lw=1, label="reference")
+        save(f, ax, name, title, "y (V)")
+
+    fig("fig3a", "Fig. 3a: +0.2 V step, rho = 1, M = 5, varying N",
         [(f"5.1-N{n}-M5", f"N = {n}", "-") for n in (6, 10, 20, 50)])
-    fig("fig3b.png", "Fig. 3b: +0.2 V step, N = 20, varying M",
+    fig("fig3b", "Fig. 3b: +0.2 V step, N = 20, varying M",
         [("5.1-N20-M1", "M = 1", "-"), ("5.1-N20-M2", "M = 2", "-"),
          ("5.1-N20-M4", "M = 4", "-"), ("5.1-N20-M5", "M = 5", "--")])
     # 4a: the unconstrained controller's command against what the driver can implement
@@ -183,23 +184,16 @@ def _plots(out: Path, tr: dict[str, Trace], m: dict[str, dict[str, Any]],
     t = tr["5.2-0.85-without"]
     ax.step(t.t_s, t.u_cmd_v, "-", where="post", label="MPC output, no rate constraint in the QP")
     ax.step(t.t_s, t.u_v, "--", where="post", label="implementable (50 V/s, [-3, 5] V)")
-    ax.set_xlabel("t (s)")
-    ax.set_ylabel("u (V)")
-    ax.set_title("Fig. 4a: +0.85 V step, control signal")
     ax.set_xlim(0, 0.5)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    f.tight_layout()
-    f.savefig(out / f"fig4a.{fmt}")
-    plt.close(f)
-    fig("fig4b.png", "Fig. 4b: +0.85 V step, with and without the rate constraint",
+    save(f, ax, "fig4a", "Fig. 4a: +0.85 V step, control signal", "u (V)")
+    fig("fig4b", "Fig. 4b: +0.85 V step, with and without the rate constraint",
         [("5.2-0.85-without", "no rate constraint in the QP", "--"),
          ("5.2-0.85-with", "rate constraint in the QP", "-"),
          ("5.2-0.9-without", "0.9 V, no rate constraint", ":")])
-    fig("fig5.png", "Fig. 5: +0.2 V step, K 10 % below nominal",
+    fig("fig5", "Fig. 5: +0.2 V step, K 10 % below nominal",
         [("5.3-etanone", "no integral action", "-"), ("5.3-eta0.05", "eta = 0.05", "-"),
          ("5.3-eta0.1", "eta = 0.1", "-"), ("5.3-eta0.2", "eta = 0.2", "-")])
-    fig("fig6.png", "Fig. 6: noise 0.01 V, speed by numerical derivative (true output, seed 0)",
+    fig("fig6", "Fig. 6: noise 0.01 V, speed by numerical derivative (true output, seed 0)",
         [("5.1-N20-M4", "no noise, rho = 1", "k-"), ("5.4-rho1", "rho = 1", "-"),
          ("5.4-rho10", "rho = 10", "-"), ("5.4-rho100", "rho = 100", "-"),
          ("5.4-kalman-rho1", "Kalman filter, rho = 1", "--")])
@@ -323,7 +317,7 @@ def main(argv: list[str] | None = None) -> int:
                           **metrics[s.id]} for s in scenarios],
            "claims": claims, "choices": choices}
     (args.out / "metrics.json").write_text(json.dumps(doc, indent=2) + "\n")
-    _plots(args.out, traces, metrics, args.format)
+    _plots(args.out, traces, args.format)
     _report(args.out, base, claims, [(s, metrics[s.id]) for s in scenarios], choices,
             model_info, time.perf_counter() - t0)
     held = sum(c["holds"] for c in claims)

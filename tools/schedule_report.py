@@ -30,6 +30,7 @@ from typing import Any
 
 from maglev_rt.config import Config, load_config, with_overrides
 from maglev_rt.services.tune import run_one, step_table
+from tools.paper_scenarios import ENVELOPE_STOP
 
 ROOT = Path(__file__).resolve().parents[1]
 STAIRCASE = ROOT / "docs" / "examples" / "staircase.toml"
@@ -41,10 +42,6 @@ MODELS: dict[str, dict[str, Any]] = {
     "scheduled (gap)": {"controller.model": "scheduled", "controller.schedule_by": "measured"},
 }
 STEPS_V = (0.9, 1.2, 1.5)
-#: As the paper's scenarios: stop the moment the sphere leaves [-2, 2] V; true state fed back.
-BASE = {"safety.y_min_v": -2.0, "safety.y_max_v": 2.0, "safety.envelope_samples": 1,
-        "safety.landing_timeout_s": 0.01, "estimator.kind": "oracle",
-        "telemetry.enabled": False}
 MARK = "<!-- schedule-table -->"
 #: What the table shows, read (kept beside the generated numbers; check it after a rerun).
 READING = (
@@ -63,7 +60,7 @@ READING = (
 
 def _run(cfg: Config, model: str, rate: bool, extra: dict[str, Any], duration_s: float
          ) -> dict[str, Any]:
-    ov = dict(BASE, **extra, **MODELS[model], **{"controller.rate_constraint": rate})
+    ov = dict(ENVELOPE_STOP, **extra, **MODELS[model], **{"controller.rate_constraint": rate})
     m = run_one(with_overrides(cfg, ov, f"{model} rate={rate}"), duration_s)
     t, y, r = m["trace"]
     steps = step_table(t, y, r)
