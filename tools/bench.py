@@ -392,15 +392,6 @@ def run_misc(plan: Plan, progress: Progress) -> dict[str, Any]:
     return out
 
 
-#: What the control thread does for telemetry: nothing, by design.
-TELEMETRY_INFO = {
-    "landed": True, "push_us": 0.0,
-    "note": "0: the control thread makes no telemetry call (a drain thread copies the rows the "
-            "loop writes into the stats ring anyway, a child process makes the Rerun calls); "
-            "the cost that remains is indirect (GIL, the 2 cores) and shows as the difference "
-            "between the 'sleep-spin' and 'sleep-spin-no-telemetry' rows of section 3"}
-
-
 def run(plan: Plan, progress: Progress | None = None,
         parts: tuple[str, ...] = ("qp", "scaling", "loop", "misc")) -> dict[str, Any]:
     """Run ``parts`` of the benchmark under ``plan``; the JSON document."""
@@ -414,8 +405,6 @@ def run(plan: Plan, progress: Progress | None = None,
         part = steps[p](plan, progress)
         profiles.update(part.pop("profiles", {}))
         result.update(part)
-    if "loop" in parts:
-        result["telemetry"] = dict(TELEMETRY_INFO)
     result["profiles"] = profiles
     result["machine"]["loadavg_end"] = list(os.getloadavg())
     result["elapsed_s"] = time.perf_counter() - t0

@@ -23,8 +23,10 @@ def _get(d: Any, *path: str) -> Any:
 
 
 def _target(name: str, value: float | None, met: bool | None, text: str,
-            margin: str = "") -> dict[str, Any]:
-    return {"target": name, "value": value, "met": met, "value_text": text, "margin": margin}
+            margin: str) -> dict[str, Any]:
+    """One target's row (``margin``, by how much it was missed, only kept when missed)."""
+    return {"target": name, "value": value, "met": met, "value_text": text,
+            "margin": margin if met is False else "", "before": BEFORE.get(name)}
 
 
 #: What the allocation trace's whole window may keep and still count as "0 B retained per
@@ -65,21 +67,18 @@ def evaluate_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
     figure before (``before``, at :data:`BEFORE_COMMIT`)."""
     out = []
     ours, dq = _get(r, "qp", "maglev_rt"), _get(r, "qp", "daqp")
-    if ours and dq:
-        ratio = ours["p99_us"] / dq["p99_us"]
-        out.append(_target("maglev_rt QP p99 within 2x of daqp's p99 (recorded sequence)", ratio,
-                           ratio <= 2.0, f"{ours['p99_us']:.1f} us vs {dq['p99_us']:.1f} us = "
-                           f"{ratio:.2f}x", "" if ratio <= 2 else f"missed by {ratio / 2:.2f}x"))
-        ratio = ours["median_us"] / dq["median_us"]
-        out.append(_target("maglev_rt QP median within 1.2x of daqp's (recorded sequence)", ratio,
-                           ratio <= 1.2, f"{ours['median_us']:.1f} us vs {dq['median_us']:.1f} us"
-                           f" = {ratio:.2f}x", "" if ratio <= 1.2 else
-                           f"missed by {ratio / 1.2:.2f}x"))
+    for key, lim, what in (("p99_us", 2.0, "p99 within 2x of daqp's p99"),
+                           ("median_us", 1.2, "median within 1.2x of daqp's")):
+        if ours and dq:
+            ratio = ours[key] / dq[key]
+            out.append(_target(f"maglev_rt QP {what} (recorded sequence)", ratio, ratio <= lim,
+                               f"{ours[key]:.1f} us vs {dq[key]:.1f} us = {ratio:.2f}x",
+                               f"missed by {ratio / lim:.2f}x"))
     if ours and ours.get("max_err") is not None:
         e = ours["max_err"]
         out.append(_target("maglev_rt QP exact to 1e-9 V against the certified optimum "
                            "(recorded sequence)", e, e <= 1e-9, f"max error {e:.1e} V",
-                           "" if e <= 1e-9 else f"missed by {e / 1e-9:.1f}x"))
+                           f"missed by {e / 1e-9:.1f}x"))
     sc = r.get("scaling") or []
     lim = _get(r, "scaling_first_inaccurate_N", "maglev_rt")
     if sc and lim is not None:
@@ -91,20 +90,19 @@ def evaluate_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
                      and p["maglev_rt"]["max_err"] is not None), default=float("nan"))
         out.append(_target("scaling: exact to 1e-6 V, no failed step, up to N=200 for M=2, 4, 10",
                            worst, not bad and top >= 200, f"{text} (max error {worst:.0e} V)",
-                           "" if not bad and top >= 200 else
-                           ("grid stops at N=" + str(top) if not bad else "")))
+                           "" if bad else f"grid stops at N={top}"))
     at100 = {p["M"]: p["maglev_rt"]["median_us"] for p in sc if p["N"] == 100 and "maglev_rt" in p}
     if at100:
         worst = max(at100.values())
         out.append(_target("scaling: median controller step at N=100 under 50 us (M=2, 4, 10)",
                            worst, worst < 50.0, " / ".join(f"{v:.1f}" for v in at100.values())
                            + " us (M=" + " / ".join(str(m) for m in at100) + ")",
-                           "" if worst < 50 else f"missed by {worst - 50:.1f} us"))
+                           f"missed by {worst - 50:.1f} us"))
     c = _get(r, "loop", "200hz", "sleep-spin", "cycle_us", "p99")
     if c is not None:
         out.append(_target("cycle compute p99 under 150 us inside the 200 Hz loop (default "
                            "configuration)", c, c < 150.0, f"p99 {c:.1f} us",
-                           "" if c < 150 else f"missed by {c - 150:.1f} us ({c / 150:.2f}x)"))
+                           f"missed by {c - 150:.1f} us ({c / 150:.2f}x)"))
     e = _get(r, "loop", "1000hz", "sleep-spin")
     ct = _get(r, "cyclictest", "1000hz")
     if e:
@@ -120,7 +118,7 @@ def evaluate_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
                            f"{len(deadline)} deadline faults ({len(e.get('faults') or [])} in "
                            f"all) in {e.get('seconds', 0):g} s; {late} of {e['cycles']} cycles "
                            f"late vs cyclictest {ct_late}",
-                           "" if met else "; ".join(x for x in (
+                           "; ".join(x for x in (
                                "" if long_enough else "shorter than 60 s",
                                f"{len(e.get('faults') or [])} faults" if e.get("faults") else "",
                                "" if fewer else "not fewer late cycles") if x)))
@@ -135,7 +133,7 @@ def evaluate_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
                            f"{lp['lateness_us']['p99']:.1f} us vs cyclictest {cp:.0f} us = "
                            f"{ratio:.2f}x" + (" (SCHED_FIFO not permitted: normal scheduler)"
                                               if refused else " (SCHED_FIFO)"),
-                           "" if refused or ratio <= 1 else f"missed by {ratio:.2f}x"))
+                           f"missed by {ratio:.2f}x"))
     a = r.get("alloc_bytes_per_cycle")
     net = _get(r, "alloc", "net_bytes_per_cycle")
     cache_net = _get(r, "alloc", "net_bytes_per_cycle_factor_cache")
@@ -154,7 +152,7 @@ def evaluate_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
                                if cache_net is not None else "") + (
                                f"; second half {half:.2f} B/cycle" if half is not None else "") +
                            f", {a:.0f} B transient per cycle",
-                           "" if met else "; ".join(x for x in (
+                           "; ".join(x for x in (
                                f"{grows:.2f} B/cycle kept" if grows > 0 else "",
                                f"{net * cycles:.0f} B kept in the window"
                                if net * cycles > ONCE_KEPT_BYTES else "",
@@ -162,10 +160,7 @@ def evaluate_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
     sp = r.get("sim_speed_x_realtime")
     if sp is not None:
         out.append(_target("virtual time at least 200x real time (default configuration)", sp,
-                           sp >= 200, f"{sp:.0f}x", "" if sp >= 200 else
-                           f"missed by {200 / sp:.2f}x"))
-    for t in out:
-        t["before"] = BEFORE.get(t["target"])
+                           sp >= 200, f"{sp:.0f}x", f"missed by {200 / sp:.2f}x"))
     return out
 
 
@@ -272,8 +267,11 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
               "Running cycles of the daemon's default strategy (sleep-spin), p50 / p99 / max in "
               "us: inside the real-time loop, and the same cycles back to back on the virtual "
               "clock (warm caches). `limits` is timed alone (a scalar clamp); in the loop it is "
-              "inside `write`. `telemetry push`: "
-              f"{_get(r, 'telemetry', 'note') or '-'}.", ""]
+              "inside `write`. `telemetry push`: 0: the control thread makes no telemetry call "
+              "(a drain thread copies the rows the loop writes into the stats ring anyway, a "
+              "child process makes the Rerun calls); the cost that remains is indirect (GIL, "
+              "the 2 cores) and shows as the difference between the 'sleep-spin' and "
+              "'sleep-spin-no-telemetry' rows of section 3.", ""]
         for rate in loop:
             lp = _get(loop, rate, "sleep-spin", "stages_us") or {}
             bb = _get(r, "back_to_back", rate) or {}
@@ -286,9 +284,7 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
                              ("write_us", "limits + write"), ("compute_us", "total")):
                 L.append(f"| {label} | {_pct3(lp.get(k))} | {_pct3(bs.get(k))} |")
             L.append(f"| limits alone (mean) | - | {_f(bb.get('limits_us_mean'), '.2f')} |")
-            push = _get(r, "telemetry", "push_us")
-            L.append(f"| telemetry push | {_f(push, 'g') if push is not None else '0 (no call)'} "
-                     "| - |")
+            L.append("| telemetry push | 0 | - |")
             lat = _get(loop, rate, "sleep-spin", "lateness_us")
             L += [f"| wake lateness | {_pct3(lat)} | - |", ""]
 
