@@ -38,14 +38,16 @@ FloatArray = NDArray[np.float64]
 ObjArray = NDArray[np.object_]
 
 
-def _scaled_ints(values: FloatArray) -> tuple[ObjArray, int]:
-    """Integers ``k`` and a shift ``s`` with ``values == k / 2**s`` exactly (finite values).
+def _scaled_ints(values: FloatArray, shift: int | None = None) -> tuple[ObjArray, int]:
+    """Integers ``k`` and a shift ``s`` with ``values == k / 2**s`` exactly (finite values;
+    ``s``: the smallest that makes them exact, or ``shift`` if given and large enough).
 
     Infinite entries become 0 (callers mask them).
     """
     flat = np.asarray(values, dtype=float).ravel()
     ratios = [float(v).as_integer_ratio() if np.isfinite(v) else (0, 1) for v in flat]
-    shift = max(q.bit_length() - 1 for _, q in ratios)
+    if shift is None:
+        shift = max(q.bit_length() - 1 for _, q in ratios)
     out = np.empty(flat.size, dtype=object)
     for i, (p, q) in enumerate(ratios):
         out[i] = p << (shift - (q.bit_length() - 1))
@@ -128,11 +130,8 @@ class ExactReference:
             aw = self.a_all[idx]
             kkt[:n, n:] = aw.T
             kkt[n:, :n] = aw
-        s = self._k_shift
-        ints = [[(int(p) << (s - (q.bit_length() - 1))) for p, q in
-                 (float(v).as_integer_ratio() for v in row)] for row in kkt]
         try:
-            det, adj = bareiss_adjugate(ints)
+            det, adj = bareiss_adjugate(_scaled_ints(kkt, self._k_shift)[0].tolist())
             entry: tuple[int, ObjArray] | None = (det, np.array(adj, dtype=object))
         except ZeroDivisionError:
             entry = None

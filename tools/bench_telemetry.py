@@ -20,6 +20,7 @@ import numpy as np
 
 from maglev_rt.config import Config
 from maglev_rt.runtime.session import build_session
+from maglev_rt.runtime.stats import percentiles
 from maglev_rt.services.telemetry import Telemetry, free_port
 from tools.bench_loop import realtime_knobs
 
@@ -60,14 +61,11 @@ def benchmark_control_cost(duration_s: float = 10.0, repeats: int = 3, clock: st
                 with realtime_knobs(cfg) if clock == "real" else contextlib.nullcontext():
                     s.run()
                 summ = tel.close() if tel is not None else {}
-            comp, late = s.stats.retained("compute_us"), s.stats.retained("lateness_us")
+            comp, late = (percentiles(s.stats.retained(k)) for k in ("compute_us", "lateness_us"))
             out[mode].append({
-                "cycles": float(s.stats.count),
-                "compute_us_p50": float(np.median(comp)),
-                "compute_us_p99": float(np.percentile(comp, 99)),
-                "lateness_us_p50": float(np.median(late)),
-                "lateness_us_p99": float(np.percentile(late, 99)),
-                "lateness_us_max": float(late.max()),
+                "cycles": float(s.stats.count), "compute_us_p50": comp["p50"],
+                "compute_us_p99": comp["p99"], "lateness_us_p50": late["p50"],
+                "lateness_us_p99": late["p99"], "lateness_us_max": late["max"],
                 "wall_us_per_cycle": s.wall_s / max(s.stats.count, 1) * 1e6,
                 "dropped_rows": float(summ.get("dropped_rows", 0)),
             })
@@ -78,10 +76,7 @@ def benchmark_control_cost(duration_s: float = 10.0, repeats: int = 3, clock: st
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m tools.bench_telemetry [--clock real|virtual] [--duration S]
-    [--repeats N] [--modes off,process,thread] [--sched-fifo]``: print
-    :func:`benchmark_control_cost` as
-    JSON."""
+    """``python -m tools.bench_telemetry``: print :func:`benchmark_control_cost` as JSON."""
     p = argparse.ArgumentParser(prog="python -m tools.bench_telemetry",
                                 description="Control-thread cost of telemetry (off vs on).")
     p.add_argument("--clock", choices=("virtual", "real"), default="real")

@@ -34,12 +34,7 @@ class Recorder(QpSolver):
         self.log.append((d.f.copy(), d.lo.copy(), d.hi.copy()))
         st = self.inner.solve()
         np.copyto(self.x, self.inner.x)
-        self.iterations = self.inner.iterations
-        return st
-
-    def solve(self) -> int:
-        st = super().solve()
-        self.path = self.inner.path
+        self.iterations, self.path = self.inner.iterations, self.inner.path
         return st
 
     def reset(self) -> None:
