@@ -392,17 +392,20 @@ def run_misc(plan: Plan, progress: Progress) -> dict[str, Any]:
     return out
 
 
+#: The parts (``--only``), in the order a full run takes them.
+PARTS: dict[str, Callable[[Plan, Progress], dict[str, Any]]] = {
+    "qp": run_qp, "scaling": run_scaling, "loop": run_loops, "misc": run_misc}
+
+
 def run(plan: Plan, progress: Progress | None = None,
-        parts: tuple[str, ...] = ("qp", "scaling", "loop", "misc")) -> dict[str, Any]:
+        parts: Sequence[str] = tuple(PARTS)) -> dict[str, Any]:
     """Run ``parts`` of the benchmark under ``plan``; the JSON document."""
     progress = progress or Progress()
     t0 = time.perf_counter()
     result: dict[str, Any] = {"machine": machine_info(), "plan": plan.name}
     profiles: dict[str, Any] = {}
-    steps: dict[str, Callable[[Plan, Progress], dict[str, Any]]] = {
-        "qp": run_qp, "scaling": run_scaling, "loop": run_loops, "misc": run_misc}
     for p in parts:
-        part = steps[p](plan, progress)
+        part = PARTS[p](plan, progress)
         profiles.update(part.pop("profiles", {}))
         result.update(part)
     result["profiles"] = profiles
@@ -433,13 +436,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="a short run (minutes)")
     ap.add_argument("--json", metavar="PATH", help="write the results as JSON")
     ap.add_argument("--out", metavar="PATH", help="write the report (e.g. BENCHMARKS.md)")
-    ap.add_argument("--only", nargs="+", choices=("qp", "scaling", "loop", "misc"),
-                    help="run only these parts")
+    ap.add_argument("--only", nargs="+", choices=tuple(PARTS), help="run only these parts")
     args = ap.parse_args(argv)
     plan = QUICK if args.quick else FULL
     cmd = "python -m tools.bench" + (" " + " ".join(argv if argv is not None else sys.argv[1:]))
-    result = run(plan, Progress(), tuple(args.only) if args.only else
-                 ("qp", "scaling", "loop", "misc"))
+    result = run(plan, Progress(), args.only or tuple(PARTS))
     result["command"] = cmd.strip()
     doc = _clean(result)
     if args.json:

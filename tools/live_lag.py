@@ -55,14 +55,11 @@ def _viewer_t(client: Any) -> float | None:
     return None
 
 
-def measure(duration_s: float, interval_s: float, settle_s: float,
-            extra_config: str = "", join_after_s: float = 0.0,
-            telemetry: dict[str, str] | None = None) -> dict[str, Any]:
+def measure(duration_s: float, interval_s: float, settle_s: float, join_after_s: float = 0.0,
+            config: dict[str, dict[str, str]] | None = None) -> dict[str, Any]:
     """Run the daemon and the viewer; returns the lag samples and their statistics.
 
-    ``telemetry``: keys of ``[telemetry]`` (TOML values as text); ``extra_config``: other
-    tables, as TOML text."""
-    telemetry = telemetry or {}
+    ``config``: section -> key -> TOML value as text (``telemetry``'s over the tool's own)."""
     from rerun.experimental import ViewerClient
 
     from maglev_rt.services.telemetry import free_port
@@ -73,9 +70,12 @@ def measure(duration_s: float, interval_s: float, settle_s: float,
         d = Path(tmp)
         port, viewer_port = free_port(), free_port()
         cfg = d / "cfg.toml"
-        tel = {"grpc_port": str(port), "record": "false"} | telemetry
-        cfg.write_text(f'[control]\nsocket_path = "{d / "ctl.sock"}"\n[telemetry]\n'
-                       + "".join(f"{k} = {v}\n" for k, v in tel.items()) + extra_config)
+        tables = {"control": {"socket_path": f'"{d / "ctl.sock"}"'},
+                  "telemetry": {"grpc_port": str(port), "record": "false"}}
+        for sec, kv in (config or {}).items():
+            tables.setdefault(sec, {}).update(kv)
+        cfg.write_text("".join(f"[{sec}]\n" + "".join(f"{k} = {v}\n" for k, v in kv.items())
+                               for sec, kv in tables.items()))
         (d / "home").mkdir()
         env = viewer_env(d / "home")
         with mock.patch.dict(os.environ, {k: env[k] for k in (
@@ -141,11 +141,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="extra config, e.g. telemetry.drain_interval_s=0.2 (TOML value)")
     a = ap.parse_args(list(argv) if argv is not None else None)
-    pairs = [x.split("=", 1) for x in a.set]
-    tel = {k.removeprefix("telemetry."): v for k, v in pairs if k.startswith("telemetry.")}
-    extra = "".join(f"[{k.rsplit('.', 1)[0]}]\n{k.rsplit('.', 1)[1]} = {v}\n" for k, v in
-                    pairs if not k.startswith("telemetry."))
-    res = measure(a.duration, a.interval, a.settle, extra, a.join_after, tel)
+    config: dict[str, dict[str, str]] = {}
+    for key, v in (x.split("=", 1) for x in a.set):
+        sec, k = key.rsplit(".", 1)
+        config.setdefault(sec, {})[k] = v
+    res = measure(a.duration, a.interval, a.settle, a.join_after, config)
     if a.samples:
         for t, lag in res["samples"]:
             print(f"{t:7.2f} s after opening: lag {lag * 1e3:8.0f} ms")

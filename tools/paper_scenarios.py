@@ -146,14 +146,9 @@ def trace_metrics(tr: Trace, step_v: float) -> dict[str, Any]:
                  rms_error_v=None, rms_error_measured_v=None)
         return m
     m["overshoot_pct"] = max(0.0, 100.0 * (float(tr.y_v.max()) - step_v) / step_v)
-    band = 0.02 * abs(step_v)
-    outside = np.flatnonzero(np.abs(e) > band)
-    if outside.size == 0:
-        m["settling_s"] = 0.0
-    elif outside[-1] + 1 < tr.t_s.size:
-        m["settling_s"] = float(tr.t_s[outside[-1] + 1])
-    else:
-        m["settling_s"] = None
+    outside = np.flatnonzero(np.abs(e) > 0.02 * abs(step_v))
+    m["settling_s"] = (0.0 if outside.size == 0 else float(tr.t_s[outside[-1] + 1])
+                       if outside[-1] + 1 < tr.t_s.size else None)
     frac = tr.y_v / step_v
     i10 = np.flatnonzero(frac >= 0.1)
     i90 = np.flatnonzero(frac >= 0.9)
@@ -184,12 +179,7 @@ def mean_metrics(runs: list[dict[str, Any]]) -> dict[str, Any]:
 def run_scenario(sc: Scenario, base: Config, choices: dict[str, Any] | None = None
                  ) -> tuple[dict[str, Any], Trace]:
     """Run every seed of ``sc``; metrics (means over seeds) and the first seed's trace."""
-    runs = []
-    first: Trace | None = None
-    for seed in range(sc.seeds):
-        tr = run_once(scenario_config(sc, base, seed, choices), sc.duration_s)
-        runs.append(trace_metrics(tr, sc.step_v))
-        first = first or tr
-    assert first is not None
-    metrics = runs[0] if sc.seeds == 1 else mean_metrics(runs)
-    return metrics, first
+    trs = [run_once(scenario_config(sc, base, seed, choices), sc.duration_s)
+           for seed in range(sc.seeds)]
+    runs = [trace_metrics(tr, sc.step_v) for tr in trs]
+    return (runs[0] if sc.seeds == 1 else mean_metrics(runs)), trs[0]

@@ -116,11 +116,9 @@ def verdict(rows: list[dict[str, Any]]) -> str:
     """The issue's target, judged: the scheduled model holds every staircase step with
     overshoot < 10 % where the fixed paper model exceeds it or falls."""
     parts = []
+    stair = {(r["model"], r["rate"]): r for r in rows if r["scenario"] == "staircase"}
     for rate in (True, False):
-        sc = next(r for r in rows if r["scenario"] == "staircase" and r["model"] == "scheduled"
-                  and r["rate"] == rate)
-        fx = next(r for r in rows if r["scenario"] == "staircase" and r["model"] == "paper"
-                  and r["rate"] == rate)
+        sc, fx = stair["scheduled", rate], stair["paper", rate]
         ok = not sc["fault"] and sc["over_10"] == 0
         fixed_bad = bool(fx["fault"]) or fx["over_10"] > 0
         parts.append(f"{'with' if rate else 'without'} the rate constraint: scheduled "
