@@ -112,11 +112,8 @@ def machine_info() -> dict[str, Any]:
     cpu = platform.processor() or ""
     hyper = None
     try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
+        cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text()
+                    .splitlines() if ln.startswith("model name")), cpu)
         out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
         hyper = next((ln.split(":", 1)[1].strip() for ln in out.splitlines()
                       if ln.startswith("Hypervisor vendor")), None)
@@ -223,7 +220,6 @@ def run_qp(plan: Plan, progress: Progress) -> dict[str, Any]:
             data, log, plan.qp_rounds, res["daqp"].times_us)
     if plan.profile and "maglev_rt" in names:
         progress("profiling maglev_rt's QP over the sequence (cProfile)")
-
         d = qp_sequence.fresh(data)
         solver = make("maglev_rt")
         solver.setup(d)
@@ -331,9 +327,8 @@ def scaling_point(n_pred: int, n_ctrl: int, names: Sequence[str], seconds: float
         ref_moves[i, n_ctrl] = x[-1] if ctrl.soft else 0.0
     for name in all_names:
         if name in setup_failed:
-            point[name] = {"median_us": float("nan"), "p99_us": float("nan"),
-                           "max_err": float("nan"), "failures": len(inputs),
-                           "note": setup_failed[name]}
+            point[name] = dict.fromkeys(("median_us", "p99_us", "max_err"), float("nan")) | {
+                "failures": len(inputs), "note": setup_failed[name]}
             continue
         ok = st[name] == SOLVED
         err = float(np.abs(moves[name][ok] - ref_moves[ok]).max()) if ok.any() else float("nan")
