@@ -88,15 +88,17 @@ TINY = Plan("tiny", 0.3, 2, 1,
 
 
 class Progress:
-    """Elapsed time and a label per step, on stderr."""
+    """Elapsed time and a label per step, on stderr (given a ``total``, the step's number)."""
 
-    def __init__(self, quiet: bool = False) -> None:
+    def __init__(self, quiet: bool = False, total: int = 0) -> None:
         self.t0 = time.perf_counter()
-        self.quiet = quiet
+        self.quiet, self.total, self.done = quiet, total, 0
 
     def __call__(self, label: str) -> None:
+        self.done += 1
         if not self.quiet:
-            sys.stderr.write(f"[{time.perf_counter() - self.t0:7.1f} s] {label}\n")
+            n = f"{self.done}/{self.total} " if self.total else ""
+            sys.stderr.write(f"[{time.perf_counter() - self.t0:7.1f} s] {n}{label}\n")
             sys.stderr.flush()
 
 

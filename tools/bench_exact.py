@@ -185,14 +185,10 @@ class ExactReference:
                 i = int(np.argmax(amount))
                 if amount[i] > viol_worst or viol_row < 0:
                     viol_worst, viol_row = float(amount[i]), i
-        sign_row = -1
-        worst = 0.0
-        for j, (_r, side) in enumerate(rows):
-            lam = int(z[n + j])
-            if side * lam < 0:
-                mag = abs(lam) / den
-                if sign_row < 0 or mag > worst:
-                    worst, sign_row = mag, j
+        # the active entry whose multiplier has the wrong sign by the most (the first of ties)
+        wrong = [(abs(int(z[n + j])) / den, j) for j, (_r, side) in enumerate(rows)
+                 if side * int(z[n + j]) < 0]
+        sign_row = max(wrong, key=lambda w: w[0])[1] if wrong else -1
         return viol_row < 0 and sign_row < 0, x, viol_row, sign_row
 
     def _candidate(self, x: FloatArray, lo_all: FloatArray, hi_all: FloatArray,

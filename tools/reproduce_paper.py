@@ -26,6 +26,7 @@ import numpy as np
 
 from maglev_rt.config import Config, load_config
 from maglev_rt.control.plant import prediction_model
+from tools.bench import Progress
 from tools.paper_scenarios import Scenario, Trace, paper_scenarios, run_scenario
 from tools.plot_recording import FORMATS, pyplot
 from tools.schedule_report import results as schedule_results
@@ -38,25 +39,6 @@ CHOICE_GRID = [
 ]
 CHOICE_SCENARIOS = ("5.1-N5-M5", "5.1-N6-M5", "5.2-0.85-with", "5.2-0.85-without",
                     "5.2-0.9-with", "5.2-0.9-without", "5.3-etanone", "5.3-eta0.2")
-
-
-class Progress:
-    """A one-line progress bar on stderr."""
-
-    def __init__(self, total: int, width: int = 30) -> None:
-        self.total, self.done, self.width = total, 0, width
-        self.t0 = time.perf_counter()
-
-    def step(self, label: str) -> None:
-        self.done += 1
-        frac = self.done / self.total
-        bar = "#" * int(frac * self.width)
-        el = time.perf_counter() - self.t0
-        sys.stderr.write(f"\r[{bar:<{self.width}}] {self.done}/{self.total} {el:5.1f} s "
-                         f"{label:<28}")
-        if self.done == self.total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
 
 
 def _fmt(v: Any, digits: int = 4) -> str:
@@ -290,13 +272,13 @@ def main(argv: list[str] | None = None) -> int:
     byid = {s.id: s for s in scenarios}
     grid = [] if args.no_choices else [dict(g, **{"controller.model": mdl})
                                        for g in CHOICE_GRID for mdl in ("paper", "derived")]
-    prog = Progress(len(scenarios) + len(grid) * len(CHOICE_SCENARIOS))
+    prog = Progress(total=len(scenarios) + len(grid) * len(CHOICE_SCENARIOS))
     t0 = time.perf_counter()
     metrics: dict[str, dict[str, Any]] = {}
     traces: dict[str, Trace] = {}
     for sc in scenarios:
         metrics[sc.id], traces[sc.id] = run_scenario(sc, base)
-        prog.step(sc.id)
+        prog(sc.id)
     choices = []
     for g in grid:
         row: dict[str, Any] = {"actuator": g["hal.sim.actuator"],
@@ -304,7 +286,7 @@ def main(argv: list[str] | None = None) -> int:
                                "model": g["controller.model"], "metrics": {}}
         for sid in CHOICE_SCENARIOS:
             row["metrics"][sid], _ = run_scenario(byid[sid], base, g)
-            prog.step(f"choices {sid}")
+            prog(f"choices {sid}")
         choices.append(row)
     model = prediction_model(base.rig.plant_params(), base.controller.y_bar_v,
                              base.loop.period_s, base.controller.model)
