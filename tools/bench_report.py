@@ -134,24 +134,19 @@ def evaluate_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
                            f"{ratio:.2f}x" + (" (SCHED_FIFO not permitted: normal scheduler)"
                                               if refused else " (SCHED_FIFO)"),
                            f"missed by {ratio:.2f}x"))
-    a = r.get("alloc_bytes_per_cycle")
-    net = _get(r, "alloc", "net_bytes_per_cycle")
-    cache_net = _get(r, "alloc", "net_bytes_per_cycle_factor_cache")
-    half = _get(r, "alloc", "net_bytes_per_cycle_second_half")
-    if a is not None and net is not None:
+    al = r.get("alloc")
+    if al:
         # what grows with the cycles shows in the second half too; a value kept once (an
         # attribute's int replaced in the trace) only in the whole window, which may keep a
         # few of them (ONCE_KEPT_BYTES) but no more
-        grows = half if half is not None else net
-        cycles = _get(r, "alloc", "cycles") or 1
+        a, net, cycles = al["bytes_per_cycle"], al["net_bytes_per_cycle"], al["cycles"]
+        grows = al["net_bytes_per_cycle_second_half"]
         met = (grows <= 0.0 and net * cycles <= ONCE_KEPT_BYTES) and a < 256.0
         out.append(_target("allocation: 0 B retained per steady-state cycle, transient under "
                            "256 B per cycle", a, met,
-                           f"{net:.2f} B/cycle kept" + (
-                               f" ({cache_net:.2f} of them by the warm start's factor cache)"
-                               if cache_net is not None else "") + (
-                               f"; second half {half:.2f} B/cycle" if half is not None else "") +
-                           f", {a:.0f} B transient per cycle",
+                           f"{net:.2f} B/cycle kept ({al['net_bytes_per_cycle_factor_cache']:.2f}"
+                           f" of them by the warm start's factor cache); second half "
+                           f"{grows:.2f} B/cycle, {a:.0f} B transient per cycle",
                            "; ".join(x for x in (
                                f"{grows:.2f} B/cycle kept" if grows > 0 else "",
                                f"{net * cycles:.0f} B kept in the window"
@@ -373,38 +368,29 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
                   f"{a['cycles']} cycles allocate), all freed within the cycle: "
                   f"{a['net_bytes_per_cycle']:.2f} B per cycle kept. The peak is a lower bound on "
                   "what a cycle allocates."]
-            if "net_bytes_per_cycle_factor_cache" in a:
-                sb, sa = a["factor_cache_sets"]
-                kept = a["net_bytes_per_cycle_factor_cache"]
-                L += [f"- Of what was kept, {kept:.2f} B per cycle is the warm start's factor "
-                      "cache (active sets met for the first time: "
-                      f"{sb} -> {sa} sets over the traced cycles; the cache is bounded by "
-                      "`WarmStartSolver.cache_size`, 1024 sets, oldest evicted) and "
-                      f"{a['net_bytes_per_cycle_other']:.2f} B per cycle everything else."]
-            if "net_bytes_per_cycle_second_half" in a:
-                hb, ha = a["factor_cache_sets_second_half"]
-                L += [f"- The second half of the traced cycles alone kept "
-                      f"{a['net_bytes_per_cycle_second_half']:.2f} B per cycle, with {ha - hb} "
-                      f"new active set{'' if ha - hb == 1 else 's'} in the factor cache: what "
-                      "was kept once (an int in an "
-                      "attribute, allocated in the trace in place of one from before it) does "
-                      "not show there." + (
-                          f" A cache entry costs {a['factor_cache_bytes_per_set']:.0f} B (traced "
-                          "growth per new set), so the cache is bounded at about "
-                          f"{a['factor_cache_bound_bytes'] / 1e6:.1f} MB (`cache_size` entries)."
-                          if a["factor_cache_sets"][1] > a["factor_cache_sets"][0] else
-                          " No set was met in the traced cycles, so a set's cost is not "
-                          "measured here.")]
-            marks = a.get("factor_cache_sets_during_warmup")
-            if marks:
-                seen = ", ".join(f"{n} after {c:,}" for c, n in marks)
-                L += ["- Steady state is the factor cache having met the profile's active sets, "
-                      f"as far as the warm-up shows: it held {seen} warm-up cycles (of "
-                      f"{a['warmup_cycles']:,}, "
-                      f"{a['warmup_cycles'] / 200:.0f} s at 200 Hz); the target is judged on "
-                      "the second half of the traced cycles (what grows shows there) and on "
-                      f"the whole window keeping at most {ONCE_KEPT_BYTES} B (values kept once, "
-                      "such as an attribute's int replaced during the trace)."]
+            (sb, sa), (hb, ha) = a["factor_cache_sets"], a["factor_cache_sets_second_half"]
+            seen = ", ".join(f"{n} after {c:,}" for c, n in a["factor_cache_sets_during_warmup"])
+            L += [f"- Of what was kept, {a['net_bytes_per_cycle_factor_cache']:.2f} B per cycle "
+                  "is the warm start's factor cache (active sets met for the first time: "
+                  f"{sb} -> {sa} sets over the traced cycles; the cache is bounded by "
+                  "`WarmStartSolver.cache_size`, 1024 sets, oldest evicted) and "
+                  f"{a['net_bytes_per_cycle_other']:.2f} B per cycle everything else.",
+                  f"- The second half of the traced cycles alone kept "
+                  f"{a['net_bytes_per_cycle_second_half']:.2f} B per cycle, with {ha - hb} "
+                  f"new active set{'' if ha - hb == 1 else 's'} in the factor cache: what "
+                  "was kept once (an int in an attribute, allocated in the trace in place of one "
+                  "from before it) does not show there." + (
+                      f" A cache entry costs {a['factor_cache_bytes_per_set']:.0f} B (traced "
+                      "growth per new set), so the cache is bounded at about "
+                      f"{a['factor_cache_bound_bytes'] / 1e6:.1f} MB (`cache_size` entries)."
+                      if sa > sb else " No set was met in the traced cycles, so a set's cost is "
+                      "not measured here."),
+                  "- Steady state is the factor cache having met the profile's active sets, "
+                  f"as far as the warm-up shows: it held {seen} warm-up cycles (of "
+                  f"{a['warmup_cycles']:,}, {a['warmup_cycles'] / 200:.0f} s at 200 Hz); the "
+                  "target is judged on the second half of the traced cycles (what grows shows "
+                  f"there) and on the whole window keeping at most {ONCE_KEPT_BYTES} B (values "
+                  "kept once, such as an attribute's int replaced during the trace)."]
         sp = r.get("sim_speed")
         if sp:
             L.append(f"- Virtual-clock simulation of the default configuration (`config.toml`, "
