@@ -88,15 +88,17 @@ TINY = Plan("tiny", 0.3, 2, 1,
 
 
 class Progress:
-    """Elapsed time and a label per step, on stderr."""
+    """Elapsed time and a label per step, on stderr (given a ``total``, the step's number)."""
 
-    def __init__(self, quiet: bool = False) -> None:
+    def __init__(self, quiet: bool = False, total: int = 0) -> None:
         self.t0 = time.perf_counter()
-        self.quiet = quiet
+        self.quiet, self.total, self.done = quiet, total, 0
 
     def __call__(self, label: str) -> None:
+        self.done += 1
         if not self.quiet:
-            sys.stderr.write(f"[{time.perf_counter() - self.t0:7.1f} s] {label}\n")
+            n = f"{self.done}/{self.total} " if self.total else ""
+            sys.stderr.write(f"[{time.perf_counter() - self.t0:7.1f} s] {n}{label}\n")
             sys.stderr.flush()
 
 
@@ -112,11 +114,8 @@ def machine_info() -> dict[str, Any]:
     cpu = platform.processor() or ""
     hyper = None
     try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
+        cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text()
+                    .splitlines() if ln.startswith("model name")), cpu)
         out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
         hyper = next((ln.split(":", 1)[1].strip() for ln in out.splitlines()
                       if ln.startswith("Hypervisor vendor")), None)
@@ -223,7 +222,6 @@ def run_qp(plan: Plan, progress: Progress) -> dict[str, Any]:
             data, log, plan.qp_rounds, res["daqp"].times_us)
     if plan.profile and "maglev_rt" in names:
         progress("profiling maglev_rt's QP over the sequence (cProfile)")
-
         d = qp_sequence.fresh(data)
         solver = make("maglev_rt")
         solver.setup(d)
@@ -331,9 +329,8 @@ def scaling_point(n_pred: int, n_ctrl: int, names: Sequence[str], seconds: float
         ref_moves[i, n_ctrl] = x[-1] if ctrl.soft else 0.0
     for name in all_names:
         if name in setup_failed:
-            point[name] = {"median_us": float("nan"), "p99_us": float("nan"),
-                           "max_err": float("nan"), "failures": len(inputs),
-                           "note": setup_failed[name]}
+            point[name] = dict.fromkeys(("median_us", "p99_us", "max_err"), float("nan")) | {
+                "failures": len(inputs), "note": setup_failed[name]}
             continue
         ok = st[name] == SOLVED
         err = float(np.abs(moves[name][ok] - ref_moves[ok]).max()) if ok.any() else float("nan")
@@ -392,30 +389,22 @@ def run_misc(plan: Plan, progress: Progress) -> dict[str, Any]:
     return out
 
 
-#: What the control thread does for telemetry: nothing, by design.
-TELEMETRY_INFO = {
-    "landed": True, "push_us": 0.0,
-    "note": "0: the control thread makes no telemetry call (a drain thread copies the rows the "
-            "loop writes into the stats ring anyway, a child process makes the Rerun calls); "
-            "the cost that remains is indirect (GIL, the 2 cores) and shows as the difference "
-            "between the 'sleep-spin' and 'sleep-spin-no-telemetry' rows of section 3"}
+#: The parts (``--only``), in the order a full run takes them.
+PARTS: dict[str, Callable[[Plan, Progress], dict[str, Any]]] = {
+    "qp": run_qp, "scaling": run_scaling, "loop": run_loops, "misc": run_misc}
 
 
 def run(plan: Plan, progress: Progress | None = None,
-        parts: tuple[str, ...] = ("qp", "scaling", "loop", "misc")) -> dict[str, Any]:
+        parts: Sequence[str] = tuple(PARTS)) -> dict[str, Any]:
     """Run ``parts`` of the benchmark under ``plan``; the JSON document."""
     progress = progress or Progress()
     t0 = time.perf_counter()
     result: dict[str, Any] = {"machine": machine_info(), "plan": plan.name}
     profiles: dict[str, Any] = {}
-    steps: dict[str, Callable[[Plan, Progress], dict[str, Any]]] = {
-        "qp": run_qp, "scaling": run_scaling, "loop": run_loops, "misc": run_misc}
     for p in parts:
-        part = steps[p](plan, progress)
+        part = PARTS[p](plan, progress)
         profiles.update(part.pop("profiles", {}))
         result.update(part)
-    if "loop" in parts:
-        result["telemetry"] = dict(TELEMETRY_INFO)
     result["profiles"] = profiles
     result["machine"]["loadavg_end"] = list(os.getloadavg())
     result["elapsed_s"] = time.perf_counter() - t0
@@ -444,13 +433,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="a short run (minutes)")
     ap.add_argument("--json", metavar="PATH", help="write the results as JSON")
     ap.add_argument("--out", metavar="PATH", help="write the report (e.g. BENCHMARKS.md)")
-    ap.add_argument("--only", nargs="+", choices=("qp", "scaling", "loop", "misc"),
-                    help="run only these parts")
+    ap.add_argument("--only", nargs="+", choices=tuple(PARTS), help="run only these parts")
     args = ap.parse_args(argv)
     plan = QUICK if args.quick else FULL
     cmd = "python -m tools.bench" + (" " + " ".join(argv if argv is not None else sys.argv[1:]))
-    result = run(plan, Progress(), tuple(args.only) if args.only else
-                 ("qp", "scaling", "loop", "misc"))
+    result = run(plan, Progress(), args.only or tuple(PARTS))
     result["command"] = cmd.strip()
     doc = _clean(result)
     if args.json:

@@ -38,14 +38,16 @@ FloatArray = NDArray[np.float64]
 ObjArray = NDArray[np.object_]
 
 
-def _scaled_ints(values: FloatArray) -> tuple[ObjArray, int]:
-    """Integers ``k`` and a shift ``s`` with ``values == k / 2**s`` exactly (finite values).
+def _scaled_ints(values: FloatArray, shift: int | None = None) -> tuple[ObjArray, int]:
+    """Integers ``k`` and a shift ``s`` with ``values == k / 2**s`` exactly (finite values;
+    ``s``: the smallest that makes them exact, or ``shift`` if given and large enough).
 
     Infinite entries become 0 (callers mask them).
     """
     flat = np.asarray(values, dtype=float).ravel()
     ratios = [float(v).as_integer_ratio() if np.isfinite(v) else (0, 1) for v in flat]
-    shift = max(q.bit_length() - 1 for _, q in ratios)
+    if shift is None:
+        shift = max(q.bit_length() - 1 for _, q in ratios)
     out = np.empty(flat.size, dtype=object)
     for i, (p, q) in enumerate(ratios):
         out[i] = p << (shift - (q.bit_length() - 1))
@@ -128,11 +130,8 @@ class ExactReference:
             aw = self.a_all[idx]
             kkt[:n, n:] = aw.T
             kkt[n:, :n] = aw
-        s = self._k_shift
-        ints = [[(int(p) << (s - (q.bit_length() - 1))) for p, q in
-                 (float(v).as_integer_ratio() for v in row)] for row in kkt]
         try:
-            det, adj = bareiss_adjugate(ints)
+            det, adj = bareiss_adjugate(_scaled_ints(kkt, self._k_shift)[0].tolist())
             entry: tuple[int, ObjArray] | None = (det, np.array(adj, dtype=object))
         except ZeroDivisionError:
             entry = None
@@ -186,14 +185,10 @@ class ExactReference:
                 i = int(np.argmax(amount))
                 if amount[i] > viol_worst or viol_row < 0:
                     viol_worst, viol_row = float(amount[i]), i
-        sign_row = -1
-        worst = 0.0
-        for j, (_r, side) in enumerate(rows):
-            lam = int(z[n + j])
-            if side * lam < 0:
-                mag = abs(lam) / den
-                if sign_row < 0 or mag > worst:
-                    worst, sign_row = mag, j
+        # the active entry whose multiplier has the wrong sign by the most (the first of ties)
+        wrong = [(abs(int(z[n + j])) / den, j) for j, (_r, side) in enumerate(rows)
+                 if side * int(z[n + j]) < 0]
+        sign_row = max(wrong, key=lambda w: w[0])[1] if wrong else -1
         return viol_row < 0 and sign_row < 0, x, viol_row, sign_row
 
     def _candidate(self, x: FloatArray, lo_all: FloatArray, hi_all: FloatArray,

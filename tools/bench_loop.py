@@ -94,15 +94,12 @@ def _telemetry(session: Session, tmp: str) -> tuple[Any, str]:
         return None, f"telemetry not running ({type(e).__name__}: {e})"
 
 
-def cycle_table(session: Session, running_only: bool = True) -> dict[str, Any]:
-    """Per-stage percentiles of a finished session's cycles (RUNNING rows by default)."""
+def cycle_table(session: Session) -> dict[str, Any]:
+    """Per-stage percentiles of a finished session's RUNNING cycles (the limiter runs inside
+    ``write_us``; :func:`back_to_back` times it alone)."""
     st = session.stats
-    keep = st.retained("state") == RUNNING if running_only else slice(None)
-    out: dict[str, Any] = {k: percentiles(st.retained(k)[keep]) for k in STAGES}
-    # "limits" is inside control_us..write_us in the loop: the limiter runs right before
-    # the write; its share is measured separately in back_to_back (a few calls of a
-    # scalar clamp, well under 1 us)
-    return out
+    keep = st.retained("state") == RUNNING
+    return {k: percentiles(st.retained(k)[keep]) for k in STAGES}
 
 
 def loop_run(rate_hz: int, wake: str, seconds: float, fifo: bool | str = "auto",
@@ -262,17 +259,16 @@ def floor_rounds(rate_hz: int, seconds: dict[str, float], rounds: int,
             "cycle_us": percentiles(np.concatenate([x["compute"] for x in runs])),
             **{k: int(sum(x[k] for x in runs))
                for k in ("late_past_period", "cycles", "skipped_periods")},
-            "seconds": seconds[key], "lateness_per_round": per_round,
+            "seconds": seconds[key],
             "stages_us": {k: percentiles(np.concatenate([x["stages"][k] for x in runs]))
                           for k in STAGES},
             "warnings": sorted({w for x in runs for w in x["warnings"]}),
             "faults": [f for x in runs for f in x["faults"]],
             "telemetry": [t for x in runs for t in (x["telemetry"] or [])]}
-        for ct, c_rounds in ct_rounds.items():
-            suffix = "" if ct == "cyclictest" else "_other"
-            for p in ("p99", "p50"):
-                entry[f"ratio_{p}_to_cyclictest{suffix}_per_round"] = [
-                    lr[p] / max(c[p], 1e-9) for lr, c in zip(per_round, c_rounds, strict=True)]
+        if "cyclictest" in ct_rounds:
+            entry["ratio_p99_to_cyclictest_per_round"] = [
+                lr["p99"] / max(c["p99"], 1e-9)
+                for lr, c in zip(per_round, ct_rounds["cyclictest"], strict=True)]
         out["loop"][key] = entry
     return out
 
@@ -297,12 +293,12 @@ def back_to_back(rate_hz: int, sim_seconds: float) -> dict[str, Any]:
             "wall_s": wall, "simulated_s": simulated, "sim_speed_x_realtime": simulated / wall}
 
 
-def sim_speed(seconds: float, cfg: Config | None = None, runs: int = 5) -> dict[str, Any]:
-    """Virtual-clock runs of ``cfg`` (default: ``config.toml``'s defaults): x real time.
+def sim_speed(seconds: float, runs: int = 5) -> dict[str, Any]:
+    """Virtual-clock runs of ``config.toml``'s defaults: x real time.
 
     A run is short enough for one stall of the guest to move it: ``runs`` runs, and the
     median's speed is ``sim_speed_x_realtime`` (each run's in ``runs_x_realtime``)."""
-    cfg = cfg or Config()
+    cfg = Config()
     out = []
     for _ in range(runs):
         s = build_session(cfg, "virtual", seconds)
@@ -378,9 +374,6 @@ def alloc_per_cycle(warmup_cycles: int, cycles: int) -> dict[str, Any]:
         after = tracemalloc.take_snapshot()
     finally:
         tracemalloc.stop()
-    own = [tracemalloc.Filter(False, __file__), tracemalloc.Filter(False, tracemalloc.__file__)]
-    top = [str(d) for d in after.filter_traces(own).compare_to(before.filter_traces(own),
-                                                               "lineno")[:5] if d.size_diff > 0]
     # what the factor cache kept (new active sets met; bounded by its cache_size) and the rest
     # (its entries' arrays are made in the QP's modules, maglev_rt/control/qp*.py)
     in_qp = [tracemalloc.Filter(True, str(Path(qp_module.__file__).with_name("qp*.py")))]
@@ -389,7 +382,6 @@ def alloc_per_cycle(warmup_cycles: int, cycles: int) -> dict[str, Any]:
     sets_after = sets()
     per_set = cache_net / (sets_after - sets_before) if sets_after > sets_before else 0.0
     cache_size = getattr(s.controller.solver, "cache_size", 0)
-    by_part = _alloc_by_component(s, one, cycles)
     s.device.close()
     return {"bytes_per_cycle": float(peaks.mean()), "max_bytes_in_a_cycle": float(peaks.max()),
             "cycles_allocating": int(np.count_nonzero(peaks > 0)),
@@ -401,44 +393,4 @@ def alloc_per_cycle(warmup_cycles: int, cycles: int) -> dict[str, Any]:
             "net_bytes_per_cycle_second_half": float(end_total - mid[0]) / (cycles - half),
             "factor_cache_sets_second_half": [int(mid[1]), sets_after],
             "factor_cache_bytes_per_set": per_set,
-            "factor_cache_bound_bytes": per_set * cache_size,
-            "top_growth": top, "by_component": by_part,
-            "state_running": bool(s.supervisor.state == RUNNING)}
-
-
-def _alloc_by_component(s: Session, one: Callable[[], None], cycles: int) -> dict[str, float]:
-    """Mean traced peak per call of each part of the cycle (wrapped on the instances)."""
-    ctrl = s.controller
-    parts: dict[str, tuple[Any, str]] = {
-        "device.read": (s.device, "read"), "device.write": (s.device, "write"),
-        "estimator.update": (s.estimator, "update"), "controller.step": (ctrl, "step"),
-        "qp solve": (ctrl.solver, "solve"), "limiter.limit": (s.loop.limiter, "limit"),
-        "supervisor.tick": (s.supervisor, "tick"), "reference.value": (s.reference, "value"),
-        "monitor.end_cycle": (s.monitor, "end_cycle")}
-    for name in ("_try", "_load_bounds"):  # the warm start's steps, where they exist
-        if hasattr(ctrl.solver, name):
-            parts[f"  warm start {name}"] = (ctrl.solver, name)
-    acc: dict[str, list[int]] = {k: [] for k in parts}
-
-    def wrap(label: str, fn: Callable[..., Any]) -> Callable[..., Any]:
-        def w(*a: Any, **k: Any) -> Any:
-            cur = tracemalloc.get_traced_memory()[0]
-            tracemalloc.reset_peak()
-            r = fn(*a, **k)
-            acc[label].append(tracemalloc.get_traced_memory()[1] - cur)
-            return r
-        return w
-
-    for label, (obj, name) in parts.items():
-        setattr(obj, name, wrap(label, getattr(obj, name)))
-    tracemalloc.start(1)
-    try:
-        for _ in range(cycles):
-            one()
-    finally:
-        tracemalloc.stop()
-        for _label, (obj, name) in parts.items():
-            with contextlib.suppress(AttributeError):
-                delattr(obj, name)
-    # each wrapper's own `cur` int (32 B) is counted by the wrapper around it: subtract it
-    return {k: max(0.0, float(np.mean(v)) - 32.0) if v else 0.0 for k, v in acc.items()}
+            "factor_cache_bound_bytes": per_set * cache_size}

@@ -23,8 +23,10 @@ def _get(d: Any, *path: str) -> Any:
 
 
 def _target(name: str, value: float | None, met: bool | None, text: str,
-            margin: str = "") -> dict[str, Any]:
-    return {"target": name, "value": value, "met": met, "value_text": text, "margin": margin}
+            margin: str) -> dict[str, Any]:
+    """One target's row (``margin``, by how much it was missed, only kept when missed)."""
+    return {"target": name, "value": value, "met": met, "value_text": text,
+            "margin": margin if met is False else "", "before": BEFORE.get(name)}
 
 
 #: What the allocation trace's whole window may keep and still count as "0 B retained per
@@ -36,20 +38,6 @@ ONCE_KEPT_BYTES = 1024
 #: before issue 13), for the report's "before" column.
 BEFORE_COMMIT = "a85120e"
 BEFORE: dict[str, str] = {
-    "maglev_rt QP median within 2x of daqp's": "6.6 us vs 4.3 us = 1.52x",
-    "maglev_rt QP at least 100x faster than cvxpy's": "1270 us vs 6.6 us = 192x",
-    "maglev_rt QP exact to 1e-6 at N=20": "max error 8.3e-12 V",
-    "cycle compute p99 under 100 us inside the 200 Hz loop": "p99 720.8 us",
-    "telemetry under 3 us per cycle on the control thread": "0 us: no per-cycle call",
-    "wake lateness p99 no worse than cyclictest's (200hz, default strategy)":
-        "130.5 us vs cyclictest 84 us = 1.55x (normal scheduler)",
-    "wake lateness p99 no worse than cyclictest's (1000hz, default strategy)":
-        "122.8 us vs cyclictest 62 us = 1.98x (normal scheduler)",
-    "1 kHz for 60 s: fewer than 1 in 10,000 cycles late past the next period":
-        "242 of 59048 cycles; cyclictest 54 of 59875",
-    "virtual-time simulation at least 50x faster than real time": "164x",
-    "0 bytes allocated per steady-state cycle": "1791 B transient per cycle, 8.90 B/cycle kept",
-    # issue 13
     "maglev_rt QP p99 within 2x of daqp's p99 (recorded sequence)":
         "157.8 us vs 7.5 us = 21.0x",
     "maglev_rt QP median within 1.2x of daqp's (recorded sequence)": "6.6 us vs 4.3 us = 1.52x",
@@ -73,25 +61,24 @@ BEFORE: dict[str, str] = {
 }
 
 
-def _issue13_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
-    """The targets of issue 13 (the QP's full path, long horizons, the loop's tail)."""
+def evaluate_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
+    """Each target of issue 13 (the QP's full path, long horizons, the loop's tail; they
+    supersede the first benchmark issue's): measured value, met or not, by how much, and its
+    figure before (``before``, at :data:`BEFORE_COMMIT`)."""
     out = []
     ours, dq = _get(r, "qp", "maglev_rt"), _get(r, "qp", "daqp")
-    if ours and dq:
-        ratio = ours["p99_us"] / dq["p99_us"]
-        out.append(_target("maglev_rt QP p99 within 2x of daqp's p99 (recorded sequence)", ratio,
-                           ratio <= 2.0, f"{ours['p99_us']:.1f} us vs {dq['p99_us']:.1f} us = "
-                           f"{ratio:.2f}x", "" if ratio <= 2 else f"missed by {ratio / 2:.2f}x"))
-        ratio = ours["median_us"] / dq["median_us"]
-        out.append(_target("maglev_rt QP median within 1.2x of daqp's (recorded sequence)", ratio,
-                           ratio <= 1.2, f"{ours['median_us']:.1f} us vs {dq['median_us']:.1f} us"
-                           f" = {ratio:.2f}x", "" if ratio <= 1.2 else
-                           f"missed by {ratio / 1.2:.2f}x"))
+    for key, lim, what in (("p99_us", 2.0, "p99 within 2x of daqp's p99"),
+                           ("median_us", 1.2, "median within 1.2x of daqp's")):
+        if ours and dq:
+            ratio = ours[key] / dq[key]
+            out.append(_target(f"maglev_rt QP {what} (recorded sequence)", ratio, ratio <= lim,
+                               f"{ours[key]:.1f} us vs {dq[key]:.1f} us = {ratio:.2f}x",
+                               f"missed by {ratio / lim:.2f}x"))
     if ours and ours.get("max_err") is not None:
         e = ours["max_err"]
         out.append(_target("maglev_rt QP exact to 1e-9 V against the certified optimum "
                            "(recorded sequence)", e, e <= 1e-9, f"max error {e:.1e} V",
-                           "" if e <= 1e-9 else f"missed by {e / 1e-9:.1f}x"))
+                           f"missed by {e / 1e-9:.1f}x"))
     sc = r.get("scaling") or []
     lim = _get(r, "scaling_first_inaccurate_N", "maglev_rt")
     if sc and lim is not None:
@@ -103,20 +90,19 @@ def _issue13_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
                      and p["maglev_rt"]["max_err"] is not None), default=float("nan"))
         out.append(_target("scaling: exact to 1e-6 V, no failed step, up to N=200 for M=2, 4, 10",
                            worst, not bad and top >= 200, f"{text} (max error {worst:.0e} V)",
-                           "" if not bad and top >= 200 else
-                           ("grid stops at N=" + str(top) if not bad else "")))
+                           "" if bad else f"grid stops at N={top}"))
     at100 = {p["M"]: p["maglev_rt"]["median_us"] for p in sc if p["N"] == 100 and "maglev_rt" in p}
     if at100:
         worst = max(at100.values())
         out.append(_target("scaling: median controller step at N=100 under 50 us (M=2, 4, 10)",
                            worst, worst < 50.0, " / ".join(f"{v:.1f}" for v in at100.values())
                            + " us (M=" + " / ".join(str(m) for m in at100) + ")",
-                           "" if worst < 50 else f"missed by {worst - 50:.1f} us"))
+                           f"missed by {worst - 50:.1f} us"))
     c = _get(r, "loop", "200hz", "sleep-spin", "cycle_us", "p99")
     if c is not None:
         out.append(_target("cycle compute p99 under 150 us inside the 200 Hz loop (default "
                            "configuration)", c, c < 150.0, f"p99 {c:.1f} us",
-                           "" if c < 150 else f"missed by {c - 150:.1f} us ({c / 150:.2f}x)"))
+                           f"missed by {c - 150:.1f} us ({c / 150:.2f}x)"))
     e = _get(r, "loop", "1000hz", "sleep-spin")
     ct = _get(r, "cyclictest", "1000hz")
     if e:
@@ -132,7 +118,7 @@ def _issue13_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
                            f"{len(deadline)} deadline faults ({len(e.get('faults') or [])} in "
                            f"all) in {e.get('seconds', 0):g} s; {late} of {e['cycles']} cycles "
                            f"late vs cyclictest {ct_late}",
-                           "" if met else "; ".join(x for x in (
+                           "; ".join(x for x in (
                                "" if long_enough else "shorter than 60 s",
                                f"{len(e.get('faults') or [])} faults" if e.get("faults") else "",
                                "" if fewer else "not fewer late cycles") if x)))
@@ -147,26 +133,21 @@ def _issue13_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
                            f"{lp['lateness_us']['p99']:.1f} us vs cyclictest {cp:.0f} us = "
                            f"{ratio:.2f}x" + (" (SCHED_FIFO not permitted: normal scheduler)"
                                               if refused else " (SCHED_FIFO)"),
-                           "" if refused or ratio <= 1 else f"missed by {ratio:.2f}x"))
-    a = r.get("alloc_bytes_per_cycle")
-    net = _get(r, "alloc", "net_bytes_per_cycle")
-    cache_net = _get(r, "alloc", "net_bytes_per_cycle_factor_cache")
-    half = _get(r, "alloc", "net_bytes_per_cycle_second_half")
-    if a is not None and net is not None:
+                           f"missed by {ratio:.2f}x"))
+    al = r.get("alloc")
+    if al:
         # what grows with the cycles shows in the second half too; a value kept once (an
         # attribute's int replaced in the trace) only in the whole window, which may keep a
         # few of them (ONCE_KEPT_BYTES) but no more
-        grows = half if half is not None else net
-        cycles = _get(r, "alloc", "cycles") or 1
+        a, net, cycles = al["bytes_per_cycle"], al["net_bytes_per_cycle"], al["cycles"]
+        grows = al["net_bytes_per_cycle_second_half"]
         met = (grows <= 0.0 and net * cycles <= ONCE_KEPT_BYTES) and a < 256.0
         out.append(_target("allocation: 0 B retained per steady-state cycle, transient under "
                            "256 B per cycle", a, met,
-                           f"{net:.2f} B/cycle kept" + (
-                               f" ({cache_net:.2f} of them by the warm start's factor cache)"
-                               if cache_net is not None else "") + (
-                               f"; second half {half:.2f} B/cycle" if half is not None else "") +
-                           f", {a:.0f} B transient per cycle",
-                           "" if met else "; ".join(x for x in (
+                           f"{net:.2f} B/cycle kept ({al['net_bytes_per_cycle_factor_cache']:.2f}"
+                           f" of them by the warm start's factor cache); second half "
+                           f"{grows:.2f} B/cycle, {a:.0f} B transient per cycle",
+                           "; ".join(x for x in (
                                f"{grows:.2f} B/cycle kept" if grows > 0 else "",
                                f"{net * cycles:.0f} B kept in the window"
                                if net * cycles > ONCE_KEPT_BYTES else "",
@@ -174,96 +155,7 @@ def _issue13_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
     sp = r.get("sim_speed_x_realtime")
     if sp is not None:
         out.append(_target("virtual time at least 200x real time (default configuration)", sp,
-                           sp >= 200, f"{sp:.0f}x", "" if sp >= 200 else
-                           f"missed by {200 / sp:.2f}x"))
-    return out
-
-
-def evaluate_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
-    """Each target of the issues: measured value, met or not, by how much, and its figure
-    before (``before``, at :data:`BEFORE_COMMIT`)."""
-    out = _earlier_targets(r) + _issue13_targets(r)
-    for t in out:
-        t["before"] = BEFORE.get(t["target"])
-    return out
-
-
-def _earlier_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
-    """The targets of the first benchmark issue."""
-    out = []
-    ours = _get(r, "qp", "maglev_rt", "median_us")
-    dq = _get(r, "qp", "daqp", "median_us")
-    cv = _get(r, "qp", "cvxpy", "median_us")
-    if ours and dq:
-        ratio = ours / dq
-        out.append(_target("maglev_rt QP median within 2x of daqp's", ratio, ratio <= 2.0,
-                           f"{ours:.1f} us vs {dq:.1f} us = {ratio:.2f}x",
-                           "" if ratio <= 2 else f"missed by {ratio / 2:.2f}x "
-                           f"({ours - 2 * dq:.1f} us over 2x daqp)"))
-    if ours and cv:
-        ratio = cv / ours
-        out.append(_target("maglev_rt QP at least 100x faster than cvxpy's", ratio,
-                           ratio >= 100.0, f"{cv:.0f} us vs {ours:.1f} us = {ratio:.0f}x",
-                           "" if ratio >= 100 else f"missed by {100 / ratio:.2f}x"))
-    errs = [p["maglev_rt"]["max_err"] for p in r.get("scaling", []) if p["N"] == 20
-            and "maglev_rt" in p]
-    seq = _get(r, "qp", "maglev_rt", "max_err")
-    if seq is not None:
-        errs.append(seq)
-    if errs:
-        e = max(v if v is not None else float("inf") for v in errs)
-        out.append(_target("maglev_rt QP exact to 1e-6 at N=20", e, e <= 1e-6,
-                           f"max error {e:.1e} V (sequence and N=20 scaling points)",
-                           "" if e <= 1e-6 else f"missed by {e / 1e-6:.1f}x"))
-    for rate in ("200hz",):
-        c = _get(r, "loop", rate, "sleep-spin", "cycle_us", "p99")
-        if c is not None:
-            out.append(_target("cycle compute p99 under 100 us inside the 200 Hz loop", c,
-                               c < 100.0, f"p99 {c:.1f} us (default strategy sleep-spin)",
-                               "" if c < 100 else f"missed by {c - 100:.1f} us ({c / 100:.2f}x)"))
-    tel = r.get("telemetry")
-    if tel:
-        on = _get(r, "loop", "200hz", "sleep-spin", "cycle_us", "p99")
-        off = _get(r, "loop", "200hz", "sleep-spin-no-telemetry", "cycle_us", "p99")
-        extra = (f"; cycle p99 with/without telemetry running {on:.1f}/{off:.1f} us"
-                 if on is not None and off is not None else "")
-        push = tel.get("push_us")
-        out.append(_target("telemetry under 3 us per cycle on the control thread",
-                           push if push is not None else 0.0, True,
-                           f"{0.0 if push is None else push:g} us: no per-cycle call"
-                           + ("" if tel.get("landed") else " (telemetry not landed)") + extra))
-    for rate in ("200hz", "1000hz"):
-        lp = _get(r, "loop", rate, "sleep-spin", "lateness_us", "p99")
-        cp = _get(r, "cyclictest", rate, "p99")
-        if lp is not None and cp:
-            ratio = lp / cp
-            out.append(_target(f"wake lateness p99 no worse than cyclictest's ({rate}, "
-                               "default strategy)", ratio, ratio <= 1.0,
-                               f"{lp:.1f} us vs cyclictest {cp:.0f} us = {ratio:.2f}x",
-                               "" if ratio <= 1 else f"missed by {ratio:.2f}x"))
-    e = _get(r, "loop", "1000hz", "sleep-spin")
-    if e:
-        frac = e["late_past_period"] / max(e["cycles"], 1)
-        short = "" if e.get("seconds", 0) >= 60 else f" (only {e.get('seconds', 0):g} s run)"
-        ct = _get(r, "cyclictest", "1000hz")
-        if ct and ct.get("late_past_period") is not None:
-            short += (f"; cyclictest itself woke > 1 ms late {ct['late_past_period']} of "
-                      f"{ct['cycles']} times")
-        out.append(_target("1 kHz for 60 s: fewer than 1 in 10,000 cycles late past the next "
-                           "period", frac, frac < 1e-4,
-                           f"{e['late_past_period']} of {e['cycles']} cycles{short}",
-                           "" if frac < 1e-4 else f"missed by {frac / 1e-4:.1f}x"))
-    sp = r.get("sim_speed_x_realtime")
-    if sp is not None:
-        out.append(_target("virtual-time simulation at least 50x faster than real time", sp,
-                           sp >= 50, f"{sp:.0f}x (default config, 200 Hz)",
-                           "" if sp >= 50 else f"missed by {50 / sp:.1f}x"))
-    a = r.get("alloc_bytes_per_cycle")
-    if a is not None:
-        net = _get(r, "alloc", "net_bytes_per_cycle")
-        out.append(_target("0 bytes allocated per steady-state cycle", a, a == 0,
-                           f"{a:.0f} B transient per cycle, {net:.2f} B/cycle kept",
-                           "" if a == 0 else "transient allocations, freed in the cycle"))
+                           sp >= 200, f"{sp:.0f}x", f"missed by {200 / sp:.2f}x"))
     return out
 
 
@@ -313,8 +205,8 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
           f"| note | {m.get('shared')}: treat single numbers as samples, compare within a "
           "table (same run, interleaved) rather than across runs |", ""]
     L += ["## Targets", "", f"Before: the full run at commit {BEFORE_COMMIT} (the figures of the "
-          "BENCHMARKS.md it produced); after: this run. The first block is the first "
-          "benchmark issue's targets, the second issue 13's.", "",
+          "BENCHMARKS.md it produced); after: this run. The targets are issue 13's (they "
+          "supersede the first benchmark issue's).", "",
           f"| target | before ({BEFORE_COMMIT}) | after (this run) | met | by how much |",
           "|---|---|---|---|---|"]
     for t in r.get("targets", []):
@@ -370,8 +262,11 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
               "Running cycles of the daemon's default strategy (sleep-spin), p50 / p99 / max in "
               "us: inside the real-time loop, and the same cycles back to back on the virtual "
               "clock (warm caches). `limits` is timed alone (a scalar clamp); in the loop it is "
-              "inside `write`. `telemetry push`: "
-              f"{_get(r, 'telemetry', 'note') or '-'}.", ""]
+              "inside `write`. `telemetry push`: 0: the control thread makes no telemetry call "
+              "(a drain thread copies the rows the loop writes into the stats ring anyway, a "
+              "child process makes the Rerun calls); the cost that remains is indirect (GIL, "
+              "the 2 cores) and shows as the difference between the 'sleep-spin' and "
+              "'sleep-spin-no-telemetry' rows of section 3.", ""]
         for rate in loop:
             lp = _get(loop, rate, "sleep-spin", "stages_us") or {}
             bb = _get(r, "back_to_back", rate) or {}
@@ -384,9 +279,7 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
                              ("write_us", "limits + write"), ("compute_us", "total")):
                 L.append(f"| {label} | {_pct3(lp.get(k))} | {_pct3(bs.get(k))} |")
             L.append(f"| limits alone (mean) | - | {_f(bb.get('limits_us_mean'), '.2f')} |")
-            push = _get(r, "telemetry", "push_us")
-            L.append(f"| telemetry push | {_f(push, 'g') if push is not None else '0 (no call)'} "
-                     "| - |")
+            L.append("| telemetry push | 0 | - |")
             lat = _get(loop, rate, "sleep-spin", "lateness_us")
             L += [f"| wake lateness | {_pct3(lat)} | - |", ""]
 
@@ -475,38 +368,29 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
                   f"{a['cycles']} cycles allocate), all freed within the cycle: "
                   f"{a['net_bytes_per_cycle']:.2f} B per cycle kept. The peak is a lower bound on "
                   "what a cycle allocates."]
-            if "net_bytes_per_cycle_factor_cache" in a:
-                sb, sa = a["factor_cache_sets"]
-                kept = a["net_bytes_per_cycle_factor_cache"]
-                L += [f"- Of what was kept, {kept:.2f} B per cycle is the warm start's factor "
-                      "cache (active sets met for the first time: "
-                      f"{sb} -> {sa} sets over the traced cycles; the cache is bounded by "
-                      "`WarmStartSolver.cache_size`, 1024 sets, oldest evicted) and "
-                      f"{a['net_bytes_per_cycle_other']:.2f} B per cycle everything else."]
-            if "net_bytes_per_cycle_second_half" in a:
-                hb, ha = a["factor_cache_sets_second_half"]
-                L += [f"- The second half of the traced cycles alone kept "
-                      f"{a['net_bytes_per_cycle_second_half']:.2f} B per cycle, with {ha - hb} "
-                      f"new active set{'' if ha - hb == 1 else 's'} in the factor cache: what "
-                      "was kept once (an int in an "
-                      "attribute, allocated in the trace in place of one from before it) does "
-                      "not show there." + (
-                          f" A cache entry costs {a['factor_cache_bytes_per_set']:.0f} B (traced "
-                          "growth per new set), so the cache is bounded at about "
-                          f"{a['factor_cache_bound_bytes'] / 1e6:.1f} MB (`cache_size` entries)."
-                          if a["factor_cache_sets"][1] > a["factor_cache_sets"][0] else
-                          " No set was met in the traced cycles, so a set's cost is not "
-                          "measured here.")]
-            marks = a.get("factor_cache_sets_during_warmup")
-            if marks:
-                seen = ", ".join(f"{n} after {c:,}" for c, n in marks)
-                L += ["- Steady state is the factor cache having met the profile's active sets, "
-                      f"as far as the warm-up shows: it held {seen} warm-up cycles (of "
-                      f"{a['warmup_cycles']:,}, "
-                      f"{a['warmup_cycles'] / 200:.0f} s at 200 Hz); the target is judged on "
-                      "the second half of the traced cycles (what grows shows there) and on "
-                      f"the whole window keeping at most {ONCE_KEPT_BYTES} B (values kept once, "
-                      "such as an attribute's int replaced during the trace)."]
+            (sb, sa), (hb, ha) = a["factor_cache_sets"], a["factor_cache_sets_second_half"]
+            seen = ", ".join(f"{n} after {c:,}" for c, n in a["factor_cache_sets_during_warmup"])
+            L += [f"- Of what was kept, {a['net_bytes_per_cycle_factor_cache']:.2f} B per cycle "
+                  "is the warm start's factor cache (active sets met for the first time: "
+                  f"{sb} -> {sa} sets over the traced cycles; the cache is bounded by "
+                  "`WarmStartSolver.cache_size`, 1024 sets, oldest evicted) and "
+                  f"{a['net_bytes_per_cycle_other']:.2f} B per cycle everything else.",
+                  f"- The second half of the traced cycles alone kept "
+                  f"{a['net_bytes_per_cycle_second_half']:.2f} B per cycle, with {ha - hb} "
+                  f"new active set{'' if ha - hb == 1 else 's'} in the factor cache: what "
+                  "was kept once (an int in an attribute, allocated in the trace in place of one "
+                  "from before it) does not show there." + (
+                      f" A cache entry costs {a['factor_cache_bytes_per_set']:.0f} B (traced "
+                      "growth per new set), so the cache is bounded at about "
+                      f"{a['factor_cache_bound_bytes'] / 1e6:.1f} MB (`cache_size` entries)."
+                      if sa > sb else " No set was met in the traced cycles, so a set's cost is "
+                      "not measured here."),
+                  "- Steady state is the factor cache having met the profile's active sets, "
+                  f"as far as the warm-up shows: it held {seen} warm-up cycles (of "
+                  f"{a['warmup_cycles']:,}, {a['warmup_cycles'] / 200:.0f} s at 200 Hz); the "
+                  "target is judged on the second half of the traced cycles (what grows shows "
+                  f"there) and on the whole window keeping at most {ONCE_KEPT_BYTES} B (values "
+                  "kept once, such as an attribute's int replaced during the trace)."]
         sp = r.get("sim_speed")
         if sp:
             L.append(f"- Virtual-clock simulation of the default configuration (`config.toml`, "
