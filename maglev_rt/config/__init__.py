@@ -3,18 +3,15 @@
 """
 
 from maglev_rt.config.load import (
-    BACKENDS,
-    Config,
     ConfigError,
-    ConfigProblem,
     ConfigWarning,
-    config_to_dict,
     config_to_toml,
     format_effective,
     load_config,
     parse_config,
     with_overrides,
 )
+from maglev_rt.config.schema import BACKENDS, Config, ConfigProblem, config_to_dict
 
 __all__ = [
     "BACKENDS",

@@ -1,13 +1,9 @@
 """The daemon's configuration: TOML -> frozen typed dataclasses, every problem at once.
 
-The schema *is* the dataclasses of :mod:`maglev_rt.config.schema`. Each key is one line,
-``name: type = key(default, doc, checks...)``; its type comes from the annotation, its unit
-and meaning from ``doc`` (which also becomes the key's comment in ``config.toml`` and in
-:func:`config_to_toml`), and its single-value checks (``choices``, ``ge``/``gt``/``le``/
-``lt``, ``check``) from the metadata. A nested dataclass is a TOML table, ``tuple[X, ...]``
-an array (an array of tables when ``X`` is a dataclass). Parsing (here) walks this schema
-generically; rules that relate several keys are small functions registered with ``_rule``
-in :mod:`maglev_rt.config.rules`. Adding a key is one line, plus a rule if it constrains
+The schema *is* the dataclasses of :mod:`maglev_rt.config.schema` (its docstring says how
+a key is declared). Parsing (here) walks this schema generically; rules that relate
+several keys are small functions registered with ``_rule`` in
+:mod:`maglev_rt.config.rules`. Adding a key is one line, plus a rule if it constrains
 another key.
 
 Validation follows mopidy's config schema: the whole file is checked, every problem is
@@ -44,47 +40,16 @@ from pathlib import Path
 from typing import Any
 
 from maglev_rt.config.rules import _cross_checks
-from maglev_rt.config.schema import (  # noqa: F401
-    BACKENDS,
-    CanConfig,
+from maglev_rt.config.schema import (
     Config,
     ConfigProblem,
-    ControlConfig,
-    ControllerConfig,
-    DaqConfig,
-    DeadlineConfig,
-    EstimatorConfig,
-    HalConfig,
     KeySpec,
-    LoopConfig,
-    ReferenceConfig,
-    ReferenceStep,
-    RigConfig,
-    SafetyConfig,
-    SerialConfig,
-    SimConfig,
-    TelemetryConfig,
     _problem,
     _show,
     _spec,
     _toml_str,
     config_to_dict,
-    key,
 )
-
-__all__ = [
-    "BACKENDS",
-    "Config",
-    "ConfigError",
-    "ConfigProblem",
-    "ConfigWarning",
-    "config_to_dict",
-    "config_to_toml",
-    "format_effective",
-    "load_config",
-    "parse_config",
-    "with_overrides",
-]
 
 _BAD: Any = object()  # a value that failed its checks (a problem was recorded)
 

@@ -13,7 +13,9 @@ and arguments need from the machine, checked before anything opens.
 
 from __future__ import annotations
 
+import functools
 import math
+import operator
 import os
 import tempfile
 from collections.abc import Callable, Iterator
@@ -48,35 +50,24 @@ def _touches(path: str, reads: tuple[str, ...], items: bool = True) -> bool:
     return any(r.startswith((path + ".", path + "[")) for r in reads)
 
 
-@_rule("controller.control_horizon", "controller.prediction_horizon")
-def _horizons(c: Config) -> Iterator[ConfigProblem]:
-    k = c.controller
-    if k.control_horizon > k.prediction_horizon:
-        yield _problem("controller.control_horizon", k.control_horizon,
-                       f"<= controller.prediction_horizon ({k.prediction_horizon})")
+_OPS: dict[str, Callable[[float, float], bool]] = {"<": operator.lt, "<=": operator.le,
+                                                   ">": operator.gt}
 
 
-def _ordered(lo_path: str, lo: float, hi_path: str, hi: float) -> Iterator[ConfigProblem]:
-    if not lo < hi:
-        yield _problem(lo_path, lo, f"< {hi_path} ({_show(hi)})")
+def _compare(path: str, op: str, other: str) -> None:
+    """Register the rule ``path op other`` (``op`` one of ``<``, ``<=``, ``>``); a problem
+    names ``path`` and shows ``other``'s value."""
+    def rule(c: Config) -> Iterator[ConfigProblem]:
+        v, w = (functools.reduce(getattr, p.split("."), c) for p in (path, other))
+        if not _OPS[op](v, w):
+            yield _problem(path, v, f"{op} {other} ({_show(w)})")
+    _rule(path, other)(rule)
 
 
-@_rule("rig.u_min_v", "rig.u_max_v")
-def _u_limits(c: Config) -> Iterator[ConfigProblem]:
-    yield from _ordered("rig.u_min_v", c.rig.u_min_v, "rig.u_max_v", c.rig.u_max_v)
-
-
-@_rule("controller.y_min_v", "controller.y_max_v")
-def _y_limits(c: Config) -> Iterator[ConfigProblem]:
-    k = c.controller
-    yield from _ordered("controller.y_min_v", k.y_min_v, "controller.y_max_v", k.y_max_v)
-
-
-@_rule("safety.sensor_min_v", "safety.sensor_max_v")
-def _safety_sensor_range(c: Config) -> Iterator[ConfigProblem]:
-    k = c.safety
-    yield from _ordered("safety.sensor_min_v", k.sensor_min_v, "safety.sensor_max_v",
-                        k.sensor_max_v)
+_compare("controller.control_horizon", "<=", "controller.prediction_horizon")
+_compare("rig.u_min_v", "<", "rig.u_max_v")
+_compare("controller.y_min_v", "<", "controller.y_max_v")
+_compare("safety.sensor_min_v", "<", "safety.sensor_max_v")
 
 
 @_rule("estimator.kind", "hal.backend")
@@ -86,23 +77,9 @@ def _oracle_needs_sim(c: Config) -> Iterator[ConfigProblem]:
                        " rig (the oracle reads the simulated plant's true state)")
 
 
-@_rule("safety.y_min_v", "safety.y_max_v")
-def _envelope(c: Config) -> Iterator[ConfigProblem]:
-    s = c.safety
-    yield from _ordered("safety.y_min_v", s.y_min_v, "safety.y_max_v", s.y_max_v)
-
-
-@_rule("hal.sim.sensor_min_v", "hal.sim.sensor_max_v")
-def _sensor_range(c: Config) -> Iterator[ConfigProblem]:
-    s = c.hal.sim
-    yield from _ordered("hal.sim.sensor_min_v", s.sensor_min_v,
-                        "hal.sim.sensor_max_v", s.sensor_max_v)
-
-
-@_rule("hal.daq.ao_min_v", "hal.daq.ao_max_v")
-def _ao_range(c: Config) -> Iterator[ConfigProblem]:
-    d = c.hal.daq
-    yield from _ordered("hal.daq.ao_min_v", d.ao_min_v, "hal.daq.ao_max_v", d.ao_max_v)
+_compare("safety.y_min_v", "<", "safety.y_max_v")
+_compare("hal.sim.sensor_min_v", "<", "hal.sim.sensor_max_v")
+_compare("hal.daq.ao_min_v", "<", "hal.daq.ao_max_v")
 
 
 def _inside(path: str, v: float, lo: float, hi: float, what: str) -> Iterator[ConfigProblem]:
@@ -297,25 +274,9 @@ def _sim_positions(c: Config) -> Iterator[ConfigProblem]:
                        f" ({_show(s.floor_y_v)})")
 
 
-@_rule("loop.spin_s", "loop.period_s")
-def _spin(c: Config) -> Iterator[ConfigProblem]:
-    if c.loop.spin_s >= c.loop.period_s:
-        yield _problem("loop.spin_s", c.loop.spin_s, f"< loop.period_s ({_show(c.loop.period_s)})")
-
-
-@_rule("deadline.qp_budget_fraction", "deadline.compute_budget_fraction")
-def _budgets(c: Config) -> Iterator[ConfigProblem]:
-    d = c.deadline
-    if d.qp_budget_fraction > d.compute_budget_fraction:
-        yield _problem("deadline.qp_budget_fraction", d.qp_budget_fraction,
-                       f"<= deadline.compute_budget_fraction ({_show(d.compute_budget_fraction)})")
-
-
-@_rule("safety.stale_timeout_s", "loop.period_s")
-def _stale(c: Config) -> Iterator[ConfigProblem]:
-    if c.safety.stale_timeout_s <= c.loop.period_s:
-        yield _problem("safety.stale_timeout_s", c.safety.stale_timeout_s,
-                       f"> loop.period_s ({_show(c.loop.period_s)})")
+_compare("loop.spin_s", "<", "loop.period_s")
+_compare("deadline.qp_budget_fraction", "<=", "deadline.compute_budget_fraction")
+_compare("safety.stale_timeout_s", ">", "loop.period_s")
 
 
 @_rule("hal.backend", "hal.serial", "hal.can", "loop.period_s")
@@ -384,11 +345,7 @@ def _clock_source(c: Config) -> Iterator[ConfigProblem]:
                        f"(hal.backend = \"serial\" or \"can\"), not {_show(c.hal.backend)}")
 
 
-@_rule("loop.rig_lead_s", "loop.period_s")
-def _rig_lead(c: Config) -> Iterator[ConfigProblem]:
-    if not c.loop.rig_lead_s < c.loop.period_s:
-        yield _problem("loop.rig_lead_s", c.loop.rig_lead_s,
-                       f"< loop.period_s ({_show(c.loop.period_s)})")
+_compare("loop.rig_lead_s", "<", "loop.period_s")
 
 
 #: Backends whose rig paces the loop with ``loop.clock_source = "auto"`` (or "rig").

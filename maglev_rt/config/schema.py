@@ -172,9 +172,9 @@ def key(default: Any, doc: str, *, choices: tuple[str, ...] = (), ge: float | No
     return field(default=default, metadata={_SPEC: spec})
 
 
-def _doc(doc: str) -> dict[str, KeySpec]:
-    """Field metadata documenting a schema table (``field(default_factory=X, metadata=...)``)."""
-    return {_SPEC: KeySpec(doc)}
+def _table(cls: Callable[[], Any], doc: str) -> Any:
+    """A schema table: the section ``cls`` (its defaults), documented by ``doc``."""
+    return field(default_factory=cls, metadata={_SPEC: KeySpec(doc)})
 
 
 def _spec(f: dataclasses.Field[Any]) -> KeySpec:
@@ -353,13 +353,11 @@ class HalConfig:
     backend: str = key("sim", "Device backend: the simulated rig, or a real rig over a serial"
                        " line, CAN, or a DAQ card. Its options are in [hal.<backend>].",
                        choices=BACKENDS)
-    sim: SimConfig = field(default_factory=SimConfig, metadata=_doc(
-        "Simulated rig: nonlinear plant (eq. 3), driver, sensor noise."))
-    serial: SerialConfig = field(default_factory=SerialConfig, metadata=_doc(
-        "Real rig over a serial line."))
-    can: CanConfig = field(default_factory=CanConfig, metadata=_doc("Real rig over CAN."))
-    daq: DaqConfig = field(default_factory=DaqConfig, metadata=_doc(
-        "Real rig through a DAQ card (Comedi)."))
+    sim: SimConfig = _table(SimConfig, "Simulated rig: nonlinear plant (eq. 3), driver, sensor"
+                            " noise.")
+    serial: SerialConfig = _table(SerialConfig, "Real rig over a serial line.")
+    can: CanConfig = _table(CanConfig, "Real rig over CAN.")
+    daq: DaqConfig = _table(DaqConfig, "Real rig through a DAQ card (Comedi).")
 
 
 @dataclass(frozen=True, slots=True)
@@ -671,23 +669,16 @@ class TelemetryConfig:
 class Config:
     """The whole configuration; ``Config()`` is the default (the shipped config.toml)."""
 
-    rig: RigConfig = field(default_factory=RigConfig, metadata=_doc(
-        "The rig's physical parameters (paper, section 2) and the driver's limits."))
-    hal: HalConfig = field(default_factory=HalConfig, metadata=_doc(
-        "Hardware abstraction: which device, and its options."))
-    controller: ControllerConfig = field(default_factory=ControllerConfig, metadata=_doc(
-        "MPC controller (section 3); the paper's tuning N = 20, M = 4, rho = 1."))
-    estimator: EstimatorConfig = field(default_factory=EstimatorConfig, metadata=_doc(
-        "State estimate [y, dy/dt]."))
-    loop: LoopConfig = field(default_factory=LoopConfig, metadata=_doc(
-        "Fixed-rate loop and real-time knobs."))
-    deadline: DeadlineConfig = field(default_factory=DeadlineConfig, metadata=_doc(
-        "Deadline monitor."))
-    safety: SafetyConfig = field(default_factory=SafetyConfig, metadata=_doc(
-        "Safety supervisor: fault limits and the safe state."))
-    reference: ReferenceConfig = field(default_factory=ReferenceConfig, metadata=_doc(
-        "Reference profile."))
-    control: ControlConfig = field(default_factory=ControlConfig, metadata=_doc(
-        "Control socket of `maglev-rt ctl`."))
-    telemetry: TelemetryConfig = field(default_factory=TelemetryConfig, metadata=_doc(
-        "Telemetry (Rerun)."))
+    rig: RigConfig = _table(RigConfig, "The rig's physical parameters (paper, section 2) and the"
+                            " driver's limits.")
+    hal: HalConfig = _table(HalConfig, "Hardware abstraction: which device, and its options.")
+    controller: ControllerConfig = _table(ControllerConfig, "MPC controller (section 3); the"
+                                          " paper's tuning N = 20, M = 4, rho = 1.")
+    estimator: EstimatorConfig = _table(EstimatorConfig, "State estimate [y, dy/dt].")
+    loop: LoopConfig = _table(LoopConfig, "Fixed-rate loop and real-time knobs.")
+    deadline: DeadlineConfig = _table(DeadlineConfig, "Deadline monitor.")
+    safety: SafetyConfig = _table(SafetyConfig, "Safety supervisor: fault limits and the safe"
+                                  " state.")
+    reference: ReferenceConfig = _table(ReferenceConfig, "Reference profile.")
+    control: ControlConfig = _table(ControlConfig, "Control socket of `maglev-rt ctl`.")
+    telemetry: TelemetryConfig = _table(TelemetryConfig, "Telemetry (Rerun).")
