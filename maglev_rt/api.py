@@ -36,6 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from maglev_rt.config import Config, config_to_dict, load_config, parse_config
+from maglev_rt.config.load import _apply
 from maglev_rt.runtime.session import Session, build_session, summarise
 from maglev_rt.runtime.supervisor import RUNNING, STATE_NAMES
 
@@ -64,15 +65,8 @@ def configure(config: Config | str | Path | None = None,
         changes.update(_dotted(name, table))
     if not changes:
         return cfg
-    data = config_to_dict(cfg)
-    for dotted, value in changes.items():  # unknown keys too: parse_config names them all
-        *parents, leaf = dotted.split(".")
-        node = data
-        for p in parents:
-            node = node.setdefault(p, {}) if isinstance(node, dict) else {}
-        if isinstance(node, dict):
-            node[leaf] = value
-    return parse_config(data, "<api>")
+    # unknown keys too: parse_config names them all
+    return parse_config(_apply(changes, config_to_dict(cfg)), "<api>")
 
 
 def _dotted(prefix: str, table: Any) -> dict[str, Any]:

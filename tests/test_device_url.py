@@ -10,11 +10,11 @@ from pathlib import Path
 
 import pytest
 
-from maglev_rt.config import Config, ConfigError
+from maglev_rt.config import ConfigError
 from maglev_rt.config.device_url import (
     ACCEPTED_FORMS,
     DeviceUrlError,
-    apply_device_url,
+    load_with_device,
     parse_device_url,
 )
 
@@ -38,20 +38,20 @@ EXE = [sys.executable, "-m", "maglev_rt.cli"]
 ])
 def test_the_issue_s_urls_parse_to_their_section(url: str, expected: dict) -> None:
     assert parse_device_url(url) == expected
-    cfg = apply_device_url(Config(), url)
+    cfg = load_with_device(None, url)
     assert cfg.hal.backend == expected["hal.backend"]
 
 
 def test_query_values_are_validated_like_the_file() -> None:
-    cfg = apply_device_url(Config(), "serial:///dev/pts/7?read_timeout_s=0.001&rig_watchdog_s=0.2")
+    cfg = load_with_device(None, "serial:///dev/pts/7?read_timeout_s=0.001&rig_watchdog_s=0.2")
     assert cfg.hal.serial.port == "/dev/pts/7" and cfg.hal.serial.read_timeout_s == 0.001
     assert cfg.hal.serial.rig_watchdog_s == 0.2
     with pytest.raises(ConfigError, match=r"hal\.serial\.baudrate.*expected an integer"):
-        apply_device_url(Config(), "serial:///dev/ttyACM0?baudrate=fast")
+        load_with_device(None, "serial:///dev/ttyACM0?baudrate=fast")
     with pytest.raises(ConfigError, match=r"hal\.sim\.noise_std_v.*>= 0"):
-        apply_device_url(Config(), "sim://?noise_std_v=-1")
+        load_with_device(None, "sim://?noise_std_v=-1")
     with pytest.raises(ConfigError, match=r"hal\.can\.node_id"):
-        apply_device_url(Config(), "can://socketcan/can0?node_id=300")
+        load_with_device(None, "can://socketcan/can0?node_id=300")
 
 
 @pytest.mark.parametrize("url", [
@@ -61,7 +61,7 @@ def test_query_values_are_validated_like_the_file() -> None:
 ])
 def test_malformed_urls_name_the_accepted_forms(url: str) -> None:
     with pytest.raises(DeviceUrlError) as e:
-        apply_device_url(Config(), url)
+        load_with_device(None, url)
     for form in ACCEPTED_FORMS:
         assert form in str(e.value)
 
@@ -99,7 +99,6 @@ def test_run_with_a_sim_url_overrides_the_section(tmp_path: Path) -> None:
 
 
 def test_a_file_rule_sees_the_url_s_backend(tmp_path: Path) -> None:
-    from maglev_rt.config.device_url import load_with_device
 
     cfg_path = tmp_path / "rig.toml"
     cfg_path.write_text('[loop]\nclock_source = "rig"\n')  # needs serial or CAN

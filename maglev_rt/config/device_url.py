@@ -29,7 +29,7 @@ import urllib.parse
 from pathlib import Path
 from typing import Any
 
-from maglev_rt.config.load import ConfigError, load_config, with_overrides
+from maglev_rt.config.load import ConfigError, load_config
 from maglev_rt.config.schema import CanConfig, Config, DaqConfig, SerialConfig, SimConfig
 
 #: The accepted forms, one line each, as shown in the error message and ``--help``.
@@ -152,19 +152,5 @@ def load_with_device(path: str | Path | None, url: str) -> Config:
     return load_config(path, parse_device_url(url))
 
 
-def apply_device_url(cfg: Config, url: str) -> Config:
-    """``cfg`` with ``hal.backend`` and its section set from ``url``, validated.
-
-    Raises
-    ------
-    DeviceUrlError
-        If ``url`` is not one of :data:`ACCEPTED_FORMS`.
-    ConfigError
-        If a value fails its checks (every problem, with its key path).
-    """
-    changes = parse_device_url(url)
-    return with_overrides(cfg, changes, source=f"--device {url}")
-
-
-__all__ = ["ACCEPTED_FORMS", "ConfigError", "DeviceUrlError", "apply_device_url",
-           "load_with_device", "parse_device_url"]
+__all__ = ["ACCEPTED_FORMS", "ConfigError", "DeviceUrlError", "load_with_device",
+           "parse_device_url"]
