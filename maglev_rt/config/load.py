@@ -188,14 +188,13 @@ def _or_list(names: list[str], quote: str = "`") -> str:
     return q[0] if len(q) == 1 else ", ".join(q[:-1]) + " or " + q[-1]
 
 
-def _leaf_paths(cls: type, prefix: str = "") -> Iterator[str]:
+def _paths(cls: type, prefix: str = "") -> Iterator[str]:
+    """Every key and table path of the schema table ``cls``, depth first."""
     for f in dataclasses.fields(cls):
         tp = _hints(cls)[f.name]
-        path = f"{prefix}{f.name}"
+        yield f"{prefix}{f.name}"
         if _is_schema(tp):
-            yield from _leaf_paths(tp, path + ".")
-        else:
-            yield path
+            yield from _paths(tp, f"{prefix}{f.name}.")
 
 
 def _unknown(name: str, raw: Any, path: str, cls: type, prefix: str) -> ConfigProblem:
@@ -205,21 +204,12 @@ def _unknown(name: str, raw: Any, path: str, cls: type, prefix: str) -> ConfigPr
     if near:
         return _problem(path, raw, f"a key of {where}",
                         f"unknown key `{path}`; did you mean {_or_list(near)}?")
-    elsewhere = [p for p in _leaf_paths(Config) if p.rsplit(".", 1)[-1] == name]
-    elsewhere += [p for p in _section_paths(Config) if p.rsplit(".", 1)[-1] == name]
+    elsewhere = [p for p in _paths(Config) if p.rsplit(".", 1)[-1] == name]
     if elsewhere:
         return _problem(path, raw, f"a key of {where}",
                         f"unknown key `{path}`; it belongs elsewhere: {_or_list(elsewhere)}")
     return _problem(path, raw, f"a key of {where}",
                     f"unknown key `{path}`; the keys of {where} are {', '.join(known)}")
-
-
-def _section_paths(cls: type, prefix: str = "") -> Iterator[str]:
-    for f in dataclasses.fields(cls):
-        tp = _hints(cls)[f.name]
-        if _is_schema(tp):
-            yield f"{prefix}{f.name}"
-            yield from _section_paths(tp, f"{prefix}{f.name}.")
 
 
 def _parse_table(cls: type, raw: Any, prefix: str, out: list[ConfigProblem]) -> Any:
