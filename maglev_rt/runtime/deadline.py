@@ -72,7 +72,3 @@ class DeadlineMonitor:
             return False
         self.streak += 1
         return self.streak >= self.fault_after
-
-    def summary(self) -> dict[str, int]:
-        """Counts by reason name, without the clean cycles."""
-        return {REASON_NAMES[i]: int(self.counts[i]) for i in range(1, len(REASON_NAMES))}

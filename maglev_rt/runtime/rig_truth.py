@@ -51,17 +51,12 @@ class RigMonitor:
         self._armed_seen = False
         # the last three inputs written, newest first (an array: no float object survives)
         self._u = np.full(3, np.nan)
-        self._ages = np.zeros(2, dtype=np.int64)  # the newest and the largest age, ns
-
-    @property
-    def age_ns(self) -> int:
-        """The newest sample's age, ns (diagnostics)."""
-        return int(self._ages[0])
+        self._max_age = np.zeros(1, dtype=np.int64)  # the largest sample age seen, ns
 
     @property
     def max_age_ns(self) -> int:
         """The largest sample age seen, ns (the summary)."""
-        return int(self._ages[1])
+        return int(self._max_age[0])
 
     def wrote(self, u_v: float) -> None:
         """The loop wrote ``u_v`` (V) to the device this cycle."""
@@ -73,10 +68,8 @@ class RigMonitor:
     def check(self, s: Sample, now_ns: int) -> str:
         """Judge one fresh sample read at ``now_ns``; ``""`` or the fault reason."""
         age = now_ns - s.t_ns
-        ages = self._ages
-        ages[0] = age
-        if age > ages[1]:
-            ages[1] = age
+        if age > self._max_age[0]:
+            self._max_age[0] = age
         if age > self.limit_age_ns:
             self._old += 1
             if self._old >= self.age_samples:

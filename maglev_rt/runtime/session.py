@@ -41,11 +41,6 @@ EXIT_FAULT = 4
 #: What the loop steps: one MPC, or a scheduled bank of them.
 Controller = MpcController | ScheduledMpc
 
-#: Rows of the statistics ring: the whole run when it fits, else a rolling window (the
-#: summary is folded as the run goes; see :class:`~maglev_rt.runtime.stats.RunSummary`).
-DEFAULT_STATS_CAPACITY = MAX_WINDOW_ROWS
-
-
 class DeviceStartError(RuntimeError):
     """The device could not be created or opened (exit code 3)."""
 
@@ -241,7 +236,8 @@ def build_session(cfg: Config, clock: str = "virtual", duration_s: float | None 
     solver : a QP solver to use instead of the configured one (tests: test doubles).
     device : a device to use instead of the configured backend (tests).
     stats_capacity : rows of the statistics ring (default: the whole run if it is bounded
-        and fits :data:`DEFAULT_STATS_CAPACITY`, else that rolling window).
+        and fits :data:`~maglev_rt.runtime.stats.MAX_WINDOW_ROWS`, else that rolling window;
+        the summary is folded as the run goes).
     enforce_deadlines : compare QP and cycle times with their budgets (default: with the
         real clock only; in virtual time budgets would make runs non-deterministic).
     open_device : open the device now (default); ``False`` leaves it to
@@ -284,8 +280,8 @@ def build_session(cfg: Config, clock: str = "virtual", duration_s: float | None 
             s.time_budget_ns = round(period_s * 1e9)
     reference = make_reference(cfg.reference, period_s)
     if stats_capacity is None:
-        stats_capacity = (DEFAULT_STATS_CAPACITY if duration_s is None
-                          else min(int(duration_s / period_s) + 2000, DEFAULT_STATS_CAPACITY))
+        stats_capacity = (MAX_WINDOW_ROWS if duration_s is None
+                          else min(int(duration_s / period_s) + 2000, MAX_WINDOW_ROWS))
     stats = CycleStats(stats_capacity)
     summary = RunSummary(stats, max(PATH_NAMES) + 1, len(REASON_NAMES), RUNNING, PATH_FALLBACK)
     capture = CaptureLaw(cfg.rig.plant_params(), period_s,
