@@ -47,7 +47,6 @@ from maglev_rt.config.schema import (
     _problem,
     _show,
     _spec,
-    _toml_str,
     config_to_dict,
 )
 
@@ -418,15 +417,7 @@ def format_effective(cfg: Config, source: str | None = None) -> str:
 
 
 def _literal(v: Any) -> str:
-    if isinstance(v, tuple) and not v:
-        return "[]"
-    if isinstance(v, tuple):
-        return "[" + ", ".join(_literal(x) for x in v) + "]"
-    if isinstance(v, str):
-        return _toml_str(v)
-    if isinstance(v, float):
-        return repr(v)  # repr round-trips, and TOML reads inf/nan/1e-05 alike
-    return _show(v)
+    return _show(v, None)  # repr of a float round-trips, and TOML reads inf/nan/1e-05 alike
 
 
 def _doc_lines(spec: KeySpec, tp: Any) -> list[str]:

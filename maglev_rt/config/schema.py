@@ -64,8 +64,9 @@ def _toml_str(s: str) -> str:
     return '"' + "".join(out) + '"'
 
 
-def _show(v: Any) -> str:
-    """A value as TOML would write it (``true``, ``"sim"``, ``[1, 2]``), at most 60 chars."""
+def _show(v: Any, width: int | None = 60) -> str:
+    """A value as TOML would write it (``true``, ``"sim"``, ``[1, 2]``), at most ``width``
+    chars (``None``: all of it, the TOML literal :func:`config_to_toml` writes)."""
     if isinstance(v, bool):
         s = "true" if v else "false"
     elif isinstance(v, (int, float)):
@@ -73,16 +74,16 @@ def _show(v: Any) -> str:
     elif isinstance(v, str):
         s = _toml_str(v)
     elif isinstance(v, (list, tuple)):
-        s = "[" + ", ".join(_show(x) for x in v) + "]"
+        s = "[" + ", ".join(_show(x, width) for x in v) + "]"
     elif isinstance(v, dict):
-        s = "{" + ", ".join(f"{k} = {_show(x)}" for k, x in v.items()) + "}"
+        s = "{" + ", ".join(f"{k} = {_show(x, width)}" for k, x in v.items()) + "}"
     elif dataclasses.is_dataclass(v) and not isinstance(v, type):
-        s = _show(config_to_dict(v))
+        s = _show(config_to_dict(v), width)
     elif v is None:
         s = "(missing)"
     else:
         s = str(v)
-    return s if len(s) <= 60 else s[:57] + "..."
+    return s if width is None or len(s) <= width else s[:width - 3] + "..."
 
 
 def config_to_dict(cfg: Any) -> dict[str, Any]:
