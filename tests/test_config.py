@@ -498,3 +498,14 @@ def test_a_removed_key_still_loads_with_one_warning(tmp_path: Path, key: str, ta
     for name in table.split("."):
         section = getattr(section, name)
     assert not hasattr(section, key)
+
+
+def test_with_overrides_validates_like_a_file_and_rejects_unknown_keys() -> None:
+    from maglev_rt.config import with_overrides
+    cfg = with_overrides(Config(), {"controller.prediction_horizon": 10, "hal.sim.seed": 3})
+    assert cfg.controller.prediction_horizon == 10 and cfg.hal.sim.seed == 3
+    for dotted in ("controller.horizon", "nosuch.key", "rig.m_kg.x"):
+        with pytest.raises(ConfigError, match=f"unknown key `{dotted}`"):
+            with_overrides(Config(), {dotted: 1})
+    with pytest.raises(ConfigError, match=r"controller\.control_horizon"):
+        with_overrides(Config(), {"controller.prediction_horizon": 2})

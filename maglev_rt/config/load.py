@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
 import math
 import re
 import textwrap
@@ -95,13 +96,9 @@ class ConfigError(Exception):
 
 # --------------------------------------------------------------------------- parsing
 
-_HINTS: dict[type, dict[str, Any]] = {}
-
-
+@functools.cache
 def _hints(cls: type) -> dict[str, Any]:
-    if cls not in _HINTS:
-        _HINTS[cls] = typing.get_type_hints(cls)
-    return _HINTS[cls]
+    return typing.get_type_hints(cls)
 
 
 def _is_schema(tp: Any) -> bool:
@@ -475,14 +472,9 @@ def with_overrides(cfg: Config, changes: dict[str, Any], source: str = "<overrid
     ``with_overrides(cfg, {"controller.prediction_horizon": 10})``; array values (the
     reference profile) are given as lists of dicts. Raises :class:`ConfigError`.
     """
-    data = config_to_dict(cfg)
+    known = set(_paths(Config))
     for dotted, value in changes.items():
-        *parents, leaf = dotted.split(".")
-        node = data
-        for p in parents:
-            node = node[p]
-        if leaf not in node:
+        if dotted not in known:
             raise ConfigError([_problem(dotted, value, "an existing key",
                                         f"unknown key `{dotted}`")], source)
-        node[leaf] = value
-    return parse_config(data, source)
+    return parse_config(_apply(changes, config_to_dict(cfg)), source)

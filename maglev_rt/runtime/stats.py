@@ -128,11 +128,7 @@ class CycleStats:
 
     def retained(self, name: str) -> NDArray:
         """The retained rows of a column in time order (a copy; off the control thread)."""
-        a = self.col[name]
-        if self.count <= self.capacity:
-            return a[:self.count].copy()
-        i = self.count % self.capacity
-        return np.concatenate([a[i:], a[:i]])
+        return self.rows(name, max(0, self.count - self.capacity), self.count)
 
     def rows(self, name: str, start: int, stop: int) -> NDArray:
         """Rows ``start <= cycle index < stop`` of a column (a copy); the caller checks
