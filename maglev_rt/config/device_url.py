@@ -64,16 +64,12 @@ class DeviceUrlError(ValueError):
 def _typed(tp: Any, text: str) -> Any:
     """``text`` as a value of ``tp`` when it reads as one; else the text itself (the
     validator then names the key and the expected type)."""
+    if tp is bool:
+        return {"true": True, "false": False}.get(text.lower(), text)
     try:
-        if tp is bool:
-            return {"true": True, "false": False}.get(text.lower(), text)
-        if tp is int:
-            return int(text)
-        if tp is float:
-            return float(text)
+        return tp(text) if tp in (int, float) else text
     except ValueError:
         return text
-    return text
 
 
 def parse_device_url(url: str) -> dict[str, Any]:

@@ -243,26 +243,20 @@ class Supervisor:
                            f"status {sample.status})", sensor_trusted=False)
             return False
         self._bad = 0
-        if self.state in (RUNNING, LANDING):
-            if lim.y_min_v <= y <= lim.y_max_v:
+        if self.state in (RUNNING, LANDING, CAPTURING):
+            # capturing: on the way up from the support the sphere is below the envelope,
+            # only the magnet side of the envelope counts
+            capturing = self.state == CAPTURING
+            if lim.y_min_v <= y and (capturing or y <= lim.y_max_v):
                 self._outside = 0
             else:
                 self._outside += 1
                 if self._outside >= lim.envelope_samples:
-                    self.fault(f"envelope: y={y:.3f} V outside [{lim.y_min_v}, {lim.y_max_v}] V "
-                               f"for {self._outside} samples", sensor_trusted=False)
-                    return False
-        elif self.state == CAPTURING:
-            # on the way up from the support the sphere is below the envelope: only the
-            # magnet side of the envelope counts
-            if y >= lim.y_min_v:
-                self._outside = 0
-            else:
-                self._outside += 1
-                if self._outside >= lim.envelope_samples:
-                    self.fault(f"envelope: y={y:.3f} V above the envelope's edge "
-                               f"{lim.y_min_v} V while capturing for {self._outside} "
-                               "samples", sensor_trusted=False)
+                    self.fault(f"envelope: y={y:.3f} V above the envelope's edge {lim.y_min_v}"
+                               f" V while capturing for {self._outside} samples" if capturing
+                               else f"envelope: y={y:.3f} V outside [{lim.y_min_v},"
+                               f" {lim.y_max_v}] V for {self._outside} samples",
+                               sensor_trusted=False)
                     return False
         elif self.state == STARTING:
             if lim.y_min_v <= y <= lim.y_max_v:
