@@ -374,3 +374,26 @@ def test_anti_windup_saturation_then_release() -> None:
     assert on.held_cycles >= 20 and off.held_cycles >= 20  # really held by the limiter
     assert on.overshoot_v < off.overshoot_v - 0.02
     assert on.settling_s < off.settling_s - 0.1
+
+
+def test_envelope_counts_both_edges_when_flying_and_only_the_magnet_side_when_capturing() -> None:
+    from hal.base import STATUS_OK, Sample
+    from maglev_rt.config.schema import SafetyConfig
+    from maglev_rt.runtime.supervisor import CAPTURING, RUNNING, Supervisor
+
+    def fault_after(first_y: float, state: int, ys: list[float]) -> str:
+        sup, s = Supervisor(SafetyConfig(), 0.005), Sample()
+        s.status = STATUS_OK
+        for k, y in enumerate([first_y, *ys]):
+            sup.tick(k, k * 5_000_000)
+            s.y_v = y
+            sup.check_sample(s, k * 5_000_000)
+            assert k > 0 or sup.state == state
+        return sup.fault_reason
+
+    assert fault_after(0.0, RUNNING, [2.5] * 3) == \
+        "envelope: y=2.500 V outside [-2.0, 2.0] V for 3 samples"
+    assert fault_after(0.0, RUNNING, [-2.5, 2.5, 0.0, 2.5, 2.5]) == ""  # never 3 in a row
+    assert fault_after(2.5, CAPTURING, [2.5] * 5) == ""  # below the envelope: on the support
+    assert fault_after(2.5, CAPTURING, [-2.5] * 3) == \
+        "envelope: y=-2.500 V above the envelope's edge -2.0 V while capturing for 3 samples"
