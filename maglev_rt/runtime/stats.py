@@ -259,10 +259,8 @@ class RunSummary:
                 err = err[np.isfinite(err)]
                 self.err_sq += float(np.sum(err**2))
                 self.err_n += int(err.size)
-                self.hist["lateness_us"].add(c["lateness_us"])
-                self.hist["compute_us"].add(c["compute_us"])
-                self.hist["sample_to_command_us"].add(c["sample_to_command_us"])
-                self.hist["qp_us"].add(c["qp_us"][ok])
+                for k, h in self.hist.items():
+                    h.add(c[k][ok] if k == "qp_us" else c[k])
             st.advance(r, n)
 
     def percentiles(self, name: str) -> dict[str, float]:
