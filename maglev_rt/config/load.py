@@ -430,7 +430,7 @@ def _doc_lines(spec: KeySpec, tp: Any) -> list[str]:
 
 def _emit(obj: Any, path: str, lines: list[str], comments: bool, default: Any) -> None:
     """Write ``obj`` (a table) at ``path``: its scalars, then arrays of tables, then tables."""
-    cls = type(obj)
+    cls: type = type(obj)
     hints = _hints(cls)
     fs = dataclasses.fields(cls)
     tables = [f for f in fs if _is_schema(hints[f.name])]

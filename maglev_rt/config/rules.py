@@ -19,6 +19,7 @@ import operator
 import os
 import tempfile
 from collections.abc import Callable, Iterator
+from typing import Any
 
 from maglev_rt.config.schema import Config, ConfigProblem, _problem, _show
 from maglev_rt.control.plant import PAPER_PERIOD_S, PAPER_Y_BAR_V, equilibrium_u_v
@@ -57,7 +58,7 @@ _OPS: dict[str, Callable[[float, float], bool]] = {"<": operator.lt, "<=": opera
 def _compare(path: str, op: str, other: str) -> None:
     """Register the rule ``path op other`` (``op`` one of ``<``, ``<=``, ``>``); a problem
     names ``path`` and shows ``other``'s value."""
-    def rule(c: Config) -> Iterator[ConfigProblem]:
+    def rule(c: Any) -> Iterator[ConfigProblem]:
         v, w = (functools.reduce(getattr, p.split("."), c) for p in (path, other))
         if not _OPS[op](v, w):
             yield _problem(path, v, f"{op} {other} ({_show(w)})")
