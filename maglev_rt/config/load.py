@@ -1,13 +1,9 @@
 """The daemon's configuration: TOML -> frozen typed dataclasses, every problem at once.
 
-The schema *is* the dataclasses of :mod:`maglev_rt.config.schema`. Each key is one line,
-``name: type = key(default, doc, checks...)``; its type comes from the annotation, its unit
-and meaning from ``doc`` (which also becomes the key's comment in ``config.toml`` and in
-:func:`config_to_toml`), and its single-value checks (``choices``, ``ge``/``gt``/``le``/
-``lt``, ``check``) from the metadata. A nested dataclass is a TOML table, ``tuple[X, ...]``
-an array (an array of tables when ``X`` is a dataclass). Parsing (here) walks this schema
-generically; rules that relate several keys are small functions registered with ``_rule``
-in :mod:`maglev_rt.config.rules`. Adding a key is one line, plus a rule if it constrains
+The schema *is* the dataclasses of :mod:`maglev_rt.config.schema` (its docstring says how
+a key is declared). Parsing (here) walks this schema generically; rules that relate
+several keys are small functions registered with ``_rule`` in
+:mod:`maglev_rt.config.rules`. Adding a key is one line, plus a rule if it constrains
 another key.
 
 Validation follows mopidy's config schema: the whole file is checked, every problem is
@@ -33,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
 import math
 import re
 import textwrap
@@ -44,47 +41,15 @@ from pathlib import Path
 from typing import Any
 
 from maglev_rt.config.rules import _cross_checks
-from maglev_rt.config.schema import (  # noqa: F401
-    BACKENDS,
-    CanConfig,
+from maglev_rt.config.schema import (
     Config,
     ConfigProblem,
-    ControlConfig,
-    ControllerConfig,
-    DaqConfig,
-    DeadlineConfig,
-    EstimatorConfig,
-    HalConfig,
     KeySpec,
-    LoopConfig,
-    ReferenceConfig,
-    ReferenceStep,
-    RigConfig,
-    SafetyConfig,
-    SerialConfig,
-    SimConfig,
-    TelemetryConfig,
     _problem,
     _show,
     _spec,
-    _toml_str,
     config_to_dict,
-    key,
 )
-
-__all__ = [
-    "BACKENDS",
-    "Config",
-    "ConfigError",
-    "ConfigProblem",
-    "ConfigWarning",
-    "config_to_dict",
-    "config_to_toml",
-    "format_effective",
-    "load_config",
-    "parse_config",
-    "with_overrides",
-]
 
 _BAD: Any = object()  # a value that failed its checks (a problem was recorded)
 
@@ -131,13 +96,9 @@ class ConfigError(Exception):
 
 # --------------------------------------------------------------------------- parsing
 
-_HINTS: dict[type, dict[str, Any]] = {}
-
-
+@functools.cache
 def _hints(cls: type) -> dict[str, Any]:
-    if cls not in _HINTS:
-        _HINTS[cls] = typing.get_type_hints(cls)
-    return _HINTS[cls]
+    return typing.get_type_hints(cls)
 
 
 def _is_schema(tp: Any) -> bool:
@@ -223,14 +184,13 @@ def _or_list(names: list[str], quote: str = "`") -> str:
     return q[0] if len(q) == 1 else ", ".join(q[:-1]) + " or " + q[-1]
 
 
-def _leaf_paths(cls: type, prefix: str = "") -> Iterator[str]:
+def _paths(cls: type, prefix: str = "") -> Iterator[str]:
+    """Every key and table path of the schema table ``cls``, depth first."""
     for f in dataclasses.fields(cls):
         tp = _hints(cls)[f.name]
-        path = f"{prefix}{f.name}"
+        yield f"{prefix}{f.name}"
         if _is_schema(tp):
-            yield from _leaf_paths(tp, path + ".")
-        else:
-            yield path
+            yield from _paths(tp, f"{prefix}{f.name}.")
 
 
 def _unknown(name: str, raw: Any, path: str, cls: type, prefix: str) -> ConfigProblem:
@@ -240,21 +200,12 @@ def _unknown(name: str, raw: Any, path: str, cls: type, prefix: str) -> ConfigPr
     if near:
         return _problem(path, raw, f"a key of {where}",
                         f"unknown key `{path}`; did you mean {_or_list(near)}?")
-    elsewhere = [p for p in _leaf_paths(Config) if p.rsplit(".", 1)[-1] == name]
-    elsewhere += [p for p in _section_paths(Config) if p.rsplit(".", 1)[-1] == name]
+    elsewhere = [p for p in _paths(Config) if p.rsplit(".", 1)[-1] == name]
     if elsewhere:
         return _problem(path, raw, f"a key of {where}",
                         f"unknown key `{path}`; it belongs elsewhere: {_or_list(elsewhere)}")
     return _problem(path, raw, f"a key of {where}",
                     f"unknown key `{path}`; the keys of {where} are {', '.join(known)}")
-
-
-def _section_paths(cls: type, prefix: str = "") -> Iterator[str]:
-    for f in dataclasses.fields(cls):
-        tp = _hints(cls)[f.name]
-        if _is_schema(tp):
-            yield f"{prefix}{f.name}"
-            yield from _section_paths(tp, f"{prefix}{f.name}.")
 
 
 def _parse_table(cls: type, raw: Any, prefix: str, out: list[ConfigProblem]) -> Any:
@@ -463,15 +414,7 @@ def format_effective(cfg: Config, source: str | None = None) -> str:
 
 
 def _literal(v: Any) -> str:
-    if isinstance(v, tuple) and not v:
-        return "[]"
-    if isinstance(v, tuple):
-        return "[" + ", ".join(_literal(x) for x in v) + "]"
-    if isinstance(v, str):
-        return _toml_str(v)
-    if isinstance(v, float):
-        return repr(v)  # repr round-trips, and TOML reads inf/nan/1e-05 alike
-    return _show(v)
+    return _show(v, None)  # repr of a float round-trips, and TOML reads inf/nan/1e-05 alike
 
 
 def _doc_lines(spec: KeySpec, tp: Any) -> list[str]:
@@ -487,7 +430,7 @@ def _doc_lines(spec: KeySpec, tp: Any) -> list[str]:
 
 def _emit(obj: Any, path: str, lines: list[str], comments: bool, default: Any) -> None:
     """Write ``obj`` (a table) at ``path``: its scalars, then arrays of tables, then tables."""
-    cls = type(obj)
+    cls: type = type(obj)
     hints = _hints(cls)
     fs = dataclasses.fields(cls)
     tables = [f for f in fs if _is_schema(hints[f.name])]
@@ -529,14 +472,9 @@ def with_overrides(cfg: Config, changes: dict[str, Any], source: str = "<overrid
     ``with_overrides(cfg, {"controller.prediction_horizon": 10})``; array values (the
     reference profile) are given as lists of dicts. Raises :class:`ConfigError`.
     """
-    data = config_to_dict(cfg)
+    known = set(_paths(Config))
     for dotted, value in changes.items():
-        *parents, leaf = dotted.split(".")
-        node = data
-        for p in parents:
-            node = node[p]
-        if leaf not in node:
+        if dotted not in known:
             raise ConfigError([_problem(dotted, value, "an existing key",
                                         f"unknown key `{dotted}`")], source)
-        node[leaf] = value
-    return parse_config(data, source)
+    return parse_config(_apply(changes, config_to_dict(cfg)), source)

@@ -128,11 +128,7 @@ class CycleStats:
 
     def retained(self, name: str) -> NDArray:
         """The retained rows of a column in time order (a copy; off the control thread)."""
-        a = self.col[name]
-        if self.count <= self.capacity:
-            return a[:self.count].copy()
-        i = self.count % self.capacity
-        return np.concatenate([a[i:], a[:i]])
+        return self.rows(name, max(0, self.count - self.capacity), self.count)
 
     def rows(self, name: str, start: int, stop: int) -> NDArray:
         """Rows ``start <= cycle index < stop`` of a column (a copy); the caller checks
@@ -263,10 +259,8 @@ class RunSummary:
                 err = err[np.isfinite(err)]
                 self.err_sq += float(np.sum(err**2))
                 self.err_n += int(err.size)
-                self.hist["lateness_us"].add(c["lateness_us"])
-                self.hist["compute_us"].add(c["compute_us"])
-                self.hist["sample_to_command_us"].add(c["sample_to_command_us"])
-                self.hist["qp_us"].add(c["qp_us"][ok])
+                for k, h in self.hist.items():
+                    h.add(c[k][ok] if k == "qp_us" else c[k])
             st.advance(r, n)
 
     def percentiles(self, name: str) -> dict[str, float]:
