@@ -181,6 +181,36 @@ def test_the_wait_sleeps_in_slices_and_releases_the_gil() -> None:
     assert any(start + 10_000_000 < x < wake - 5_000_000 for x in stamps)
 
 
+def test_a_signal_between_two_wait_slices_ends_the_wait_at_once() -> None:
+    """A signal sent to the waiting thread at any instant of a sliced wait, also between two
+    slices, has its handler run at once: a handler that raises ends a 5 s wait within
+    milliseconds, 40 times in a row at instants 2-8.3 ms into the wait (the slices are
+    ppolls that unblock the signals atomically; with one clock_nanosleep per slice a
+    signal between two slices waited for the whole wait, 56 of 100 times). The margin (5 s
+    against a few ms) holds on a loaded machine."""
+
+    class StopError(Exception):
+        pass
+
+    def boom(signum: int, frame: object) -> None:
+        raise StopError
+
+    old = signal.signal(signal.SIGALRM, boom)
+    me = threading.get_ident()
+    try:
+        for i in range(40):
+            t = threading.Timer(0.002 + (i % 10) * 0.0007, signal.pthread_kill,
+                                (me, signal.SIGALRM))
+            start = time.monotonic()
+            with pytest.raises(StopError):  # (a signal before the wait starts raises too)
+                t.start()
+                clock_module.wait_until(time.monotonic_ns() + 5_000_000_000, 100_000)
+            t.join()
+            assert time.monotonic() - start < 2.5, i
+    finally:
+        signal.signal(signal.SIGALRM, old)
+
+
 def test_compiled_wait_runs_signal_handlers_and_ends_on_their_exception() -> None:
     """A signal during the compiled wait: its handler runs and the wait goes on to its
     end; a handler that raises ends the wait with that exception (as ``time.sleep``)."""

@@ -44,7 +44,7 @@ from typing import Protocol
 
 WAKE_CHOICES = ("sleep", "sleep-spin")
 #: The extension's ABI this module speaks (``_wait.c``'s ``ABI``).
-WAIT_ABI = 1
+WAIT_ABI = 2
 
 try:
     from maglev_rt.runtime import _wait  # type: ignore[attr-defined]
