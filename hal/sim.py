@@ -81,6 +81,7 @@ from __future__ import annotations
 
 import math
 import time
+from operator import attrgetter
 
 import numpy as np
 
@@ -173,38 +174,33 @@ class SimRig(Device):
         fault_delay_s: float = 0.0,
     ) -> None:
         p = params if params is not None else PlantParams()
-        errors = []
-        if actuator not in ACTUATOR_MODES:
-            errors.append(f"actuator={actuator!r}: expected one of {ACTUATOR_MODES}")
-        if not period_s > 0.0:
-            errors.append(f"period_s={period_s} must be > 0")
-        if not u_min_v < u_max_v:
-            errors.append(f"u_min_v={u_min_v} must be < u_max_v={u_max_v}")
-        if not slew_v_per_s > 0.0:
-            errors.append(f"slew_v_per_s={slew_v_per_s} must be > 0")
-        if not noise_std_v >= 0.0:
-            errors.append(f"noise_std_v={noise_std_v} must be >= 0")
-        if not k_scale > 0.0:
-            errors.append(f"k_scale={k_scale} must be > 0")
-        if not sensor_min_v < sensor_max_v:
-            errors.append(f"sensor_min_v={sensor_min_v} must be < sensor_max_v={sensor_max_v}")
-        if not max_step_s > 0.0:
-            errors.append(f"max_step_s={max_step_s} must be > 0")
-        if noise_block < 1:
-            errors.append(f"noise_block={noise_block} must be >= 1")
-        if not initial_y_v > p.y0_v:
-            errors.append(f"initial_y_v={initial_y_v} must be above the magnet y0={p.y0_v}")
-        if floor_y_v is not None and not floor_y_v > p.y0_v:
-            errors.append(f"floor_y_v={floor_y_v} must be above the magnet y0={p.y0_v}")
-        if floor_y_v is not None and initial_y_v > floor_y_v:
-            errors.append(f"initial_y_v={initial_y_v} is below the floor floor_y_v={floor_y_v}")
         on_support = floor_y_v is not None and initial_y_v == floor_y_v
         if initial_u_v is not None:
             u0 = float(initial_u_v)
         else:
             u0 = float(u_min_v) if on_support else equilibrium_u_v(p, initial_y_v)
-        if not u_min_v <= u0 <= u_max_v:
-            errors.append(f"initial u={u0} V outside [u_min_v, u_max_v]=[{u_min_v}, {u_max_v}]")
+        floor = math.inf if floor_y_v is None else float(floor_y_v)
+        checks = (
+            (actuator in ACTUATOR_MODES,
+             f"actuator={actuator!r}: expected one of {ACTUATOR_MODES}"),
+            (period_s > 0.0, f"period_s={period_s} must be > 0"),
+            (u_min_v < u_max_v, f"u_min_v={u_min_v} must be < u_max_v={u_max_v}"),
+            (slew_v_per_s > 0.0, f"slew_v_per_s={slew_v_per_s} must be > 0"),
+            (noise_std_v >= 0.0, f"noise_std_v={noise_std_v} must be >= 0"),
+            (k_scale > 0.0, f"k_scale={k_scale} must be > 0"),
+            (sensor_min_v < sensor_max_v,
+             f"sensor_min_v={sensor_min_v} must be < sensor_max_v={sensor_max_v}"),
+            (max_step_s > 0.0, f"max_step_s={max_step_s} must be > 0"),
+            (noise_block >= 1, f"noise_block={noise_block} must be >= 1"),
+            (initial_y_v > p.y0_v,
+             f"initial_y_v={initial_y_v} must be above the magnet y0={p.y0_v}"),
+            (floor > p.y0_v, f"floor_y_v={floor_y_v} must be above the magnet y0={p.y0_v}"),
+            (not initial_y_v > floor,
+             f"initial_y_v={initial_y_v} is below the floor floor_y_v={floor_y_v}"),
+            (u_min_v <= u0 <= u_max_v,
+             f"initial u={u0} V outside [u_min_v, u_max_v]=[{u_min_v}, {u_max_v}]"),
+        )
+        errors = [msg for ok, msg in checks if not ok]
         if errors:
             raise ValueError("SimRig: " + "; ".join(errors))
 
@@ -223,7 +219,7 @@ class SimRig(Device):
         self.k_scale = float(k_scale)
         self.sensor_min_v = float(sensor_min_v)
         self.sensor_max_v = float(sensor_max_v)
-        self.floor_y_v = None if floor_y_v is None else float(floor_y_v)
+        self.floor_y_v = None if floor_y_v is None else floor
         self.max_step_s = float(max_step_s)
 
         # The compiled plant (hal.sim_plant) with precomputed physics:
@@ -232,7 +228,7 @@ class SimRig(Device):
         self._plant = make_plant(
             pp.gamma_v_per_m * pp.g_m_per_s2,
             pp.k_n_m2_per_a2 * pp.gamma_v_per_m**3 / pp.m_kg, pp.rho_i_a_per_v, pp.i0_a,
-            pp.y0_v, math.inf if floor_y_v is None else float(floor_y_v), self.max_step_s,
+            pp.y0_v, floor, self.max_step_s,
             float(initial_y_v), float(initial_ydot_v_per_s),
             on_support and initial_ydot_v_per_s == 0.0)
         #: Who integrates the plant (the run summary's ``sim_kernel``): always ``"c"``.
@@ -506,26 +502,21 @@ class SimRig(Device):
         self._u_written = u
         c = self.u_min_v if u < self.u_min_v else (self.u_max_v if u > self.u_max_v else u)
         ua = self._u_at(now)
+        rate = dur_s = 0.0
         if self._continuous:
             du = c - ua
-            self._u_from = ua
-            self._u_target = c
-            self._t_cmd_ns = now
-            if du == 0.0 or math.isinf(self.slew_v_per_s):
-                self._rate = 0.0
-                self._dur_s = 0.0
-            else:
-                self._rate = self.slew_v_per_s if du > 0.0 else -self.slew_v_per_s
-                self._dur_s = abs(du) / self.slew_v_per_s
-        else:
+            if du != 0.0 and not math.isinf(self.slew_v_per_s):
+                rate = self.slew_v_per_s if du > 0.0 else -self.slew_v_per_s
+                dur_s = abs(du) / self.slew_v_per_s
+        else:  # the per-sample limiter: a jump, clipped to slew * period, then held
             lo = ua - self._du_max_v
             hi = ua + self._du_max_v
-            c = lo if c < lo else (hi if c > hi else c)
-            self._u_from = c
-            self._u_target = c
-            self._t_cmd_ns = now
-            self._rate = 0.0
-            self._dur_s = 0.0
+            ua = c = lo if c < lo else (hi if c > hi else c)
+        self._u_from = ua
+        self._u_target = c
+        self._t_cmd_ns = now
+        self._rate = rate
+        self._dur_s = dur_s
 
     def counters(self) -> dict[str, int]:
         """``reads``, ``writes``, ``faults_injected``, ``faulted_reads``, ``faulted_writes``,
@@ -543,20 +534,13 @@ class SimRig(Device):
 
     # ------------------------------------------------------------------ introspection
     # State at the last integration time (the last read, write or advance_to_now).
-    @property
-    def is_open(self) -> bool:
-        """Whether the device is open."""
-        return self._open
-
-    @property
-    def y_true_v(self) -> float:
-        """True sensor voltage in V (no noise, no clipping)."""
-        return self._plant.y
-
-    @property
-    def ydot_true_v_per_s(self) -> float:
-        """True ``dy/dt`` in V/s."""
-        return self._plant.v
+    y_true_v = property(attrgetter("_plant.y"),
+                        doc="True sensor voltage in V (no noise, no clipping).")
+    ydot_true_v_per_s = property(attrgetter("_plant.v"), doc="True ``dy/dt`` in V/s.")
+    touched_magnet = property(attrgetter("_plant.stuck"),
+                              doc="The sphere hit the magnet (zero gap) and is stuck there.")
+    on_floor = property(attrgetter("_plant.on_floor"),
+                        doc="The sphere is resting on the support at ``floor_y_v``.")
 
     @property
     def u_applied_v(self) -> float:
@@ -579,13 +563,3 @@ class SimRig(Device):
         if self._origin_ns is None:
             return 0.0
         return (self._t_ns - self._origin_ns) / 1e9
-
-    @property
-    def touched_magnet(self) -> bool:
-        """The sphere hit the magnet (zero gap) and is stuck there."""
-        return self._plant.stuck
-
-    @property
-    def on_floor(self) -> bool:
-        """The sphere is resting on the support at ``floor_y_v``."""
-        return self._plant.on_floor
