@@ -36,7 +36,7 @@ import math
 import os
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from hal.base import (
     STATUS_INVALID,
@@ -243,23 +243,8 @@ class _Comedi:
             fn.argtypes = argtypes
             setattr(self, name.removeprefix("comedi_"), fn)
 
-    # Declared for the type checker; set in __init__.
-    open: Callable[..., Any]
-    close: Callable[..., Any]
-    fileno: Callable[..., Any]
-    errno: Callable[..., Any]
-    strerror: Callable[..., Any]
-    get_n_subdevices: Callable[..., Any]
-    get_subdevice_type: Callable[..., Any]
-    get_subdevice_flags: Callable[..., Any]
-    get_n_channels: Callable[..., Any]
-    get_n_ranges: Callable[..., Any]
-    get_range: Callable[..., Any]
-    get_maxdata: Callable[..., Any]
-    get_driver_name: Callable[..., Any]
-    get_board_name: Callable[..., Any]
-    data_read: Callable[..., Any]
-    data_write: Callable[..., Any]
+    if TYPE_CHECKING:  # the functions above, set in __init__ under their short names
+        def __getattr__(self, name: str) -> Callable[..., Any]: ...
 
 
 def _bind_comedi(library: str | None) -> _Comedi:
@@ -293,8 +278,14 @@ def _bind_comedi(library: str | None) -> _Comedi:
     )
 
 
-def _with_errno(exc: OSError, err: int) -> OSError:
-    """Set ``exc.errno`` when comedi's error code is a system errno (not a comedilib code)."""
+def _comedi_error(cls: type[OSError], c: _Comedi, what: str,
+                  hint: Callable[[int], str] | None = None) -> OSError:
+    """``cls("<what>: <comedi's error string>[; <hint(code)>]")`` for comedi's last error,
+    its ``errno`` set when the code is a system errno (not a comedilib code)."""
+    err = int(c.errno())
+    msg = c.strerror(err)
+    text = f"{what}: {msg.decode(errors='replace') if msg else f'comedi error {err}'}"
+    exc = cls(text + (f"; {hint(err)}" if hint else ""))
     if err in errno.errorcode:
         exc.errno = err
     return exc
@@ -429,14 +420,8 @@ class DaqRig(Device):
         c = _bind_comedi(self._library)
         handle = c.open(self.device.encode())
         if not handle:
-            err = int(c.errno())
-            raise _with_errno(
-                HalOpenError(
-                    f"cannot open DAQ device {self.device}: {self._strerror(c, err)}; "
-                    + _driver_hint(self.device, err)
-                ),
-                err,
-            )
+            raise _comedi_error(HalOpenError, c, f"cannot open DAQ device {self.device}",
+                                lambda err: _driver_hint(self.device, err))
         dev = ctypes.c_void_p(handle)
         try:
             # a second daemon on the same card fails here, before it writes anything
@@ -503,14 +488,8 @@ class DaqRig(Device):
         )
         if ret < 0:
             self._read_errors += 1
-            err = int(self._c.errno())
-            raise _with_errno(
-                HalReadError(
-                    f"comedi_data_read on {self.device} subdevice {self.ai_subdevice} "
-                    f"channel {self.ai_channel} failed: {self._strerror(self._c, err)}"
-                ),
-                err,
-            )
+            raise _comedi_error(HalReadError, self._c, f"comedi_data_read on {self.device} "
+                                f"subdevice {self.ai_subdevice} channel {self.ai_channel} failed")
         raw = self._raw.value
         self.last_raw_in = raw
         self._seq += 1
@@ -546,14 +525,8 @@ class DaqRig(Device):
         )
         if ret < 0:
             self._write_errors += 1
-            err = int(self._c.errno())
-            raise _with_errno(
-                HalWriteError(
-                    f"comedi_data_write on {self.device} subdevice {self.ao_subdevice} "
-                    f"channel {self.ao_channel} failed: {self._strerror(self._c, err)}"
-                ),
-                err,
-            )
+            raise _comedi_error(HalWriteError, self._c, f"comedi_data_write on {self.device} "
+                                f"subdevice {self.ao_subdevice} channel {self.ao_channel} failed")
         self.last_raw_out = raw
         self._ao_writes += 1
 
@@ -571,11 +544,6 @@ class DaqRig(Device):
         }
 
     # -- helpers --------------------------------------------------------------------------
-
-    @staticmethod
-    def _strerror(c: _Comedi, err: int) -> str:
-        msg = c.strerror(err)
-        return msg.decode(errors="replace") if msg else f"comedi error {err}"
 
     def _check_channel(
         self, c: _Comedi, dev: ctypes.c_void_p, key: str, subdevice: int, channel: int,
