@@ -70,18 +70,3 @@ def load_backend(name: str) -> type[Device]:
             f"HAL backend {name!r}: {target} is not a hal.base.Device subclass"
         )
     return cls
-
-
-def backend_status() -> dict[str, str]:
-    """Name -> ``"ok"`` or why it cannot be loaded here (imports every backend)."""
-    out: dict[str, str] = {}
-    for name in BACKENDS:
-        try:
-            load_backend(name)
-        except HalError as e:
-            out[name] = str(e)
-        else:
-            out[name] = "ok"
-    return out
-
-

@@ -55,7 +55,6 @@ def test_missing_backend_module(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(registry.BACKENDS, "ghost", "hal.no_such_backend:GhostRig")
     with pytest.raises(HalDependencyError, match=r"hal\.no_such_backend is not installed"):
         load_backend("ghost")
-    assert registry.backend_status()["ghost"] != "ok"
 
 
 def test_entry_that_is_not_a_device(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -65,9 +64,9 @@ def test_entry_that_is_not_a_device(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def test_available_backends_here() -> None:
-    status = registry.backend_status()
-    assert {"sim", "serial", "can"} <= {n for n, st in status.items() if st == "ok"}
-    assert set(status) == set(registry.BACKENDS)
+    assert {"sim", "serial", "can", "daq"} <= set(registry.BACKENDS)
+    for name in ("sim", "serial", "can"):
+        assert issubclass(load_backend(name), Device)
 
 
 def test_importing_the_registry_imports_no_backend() -> None:
