@@ -34,13 +34,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from operator import attrgetter
 
 import numpy as np
 from numpy.typing import NDArray
 
 from maglev_rt.control.mpc import MpcController, MpcSettings
 from maglev_rt.control.plant import LinearModel, PlantParams, prediction_model
-from maglev_rt.control.qp import QpData, QpSolver, WarmStartSolver
+from maglev_rt.control.qp import QpSolver, WarmStartSolver
 
 FloatArray = NDArray[np.float64]
 
@@ -132,49 +133,18 @@ class ScheduledMpc:
         self._bind(new)
 
     # ------------------------------------------------------------------ MpcController API
-    @property
-    def du_v(self) -> float:
-        """First move of the last step, V."""
-        return self.current.du_v
+    # the active member's, read through (attrgetter: one C call, no allocation)
+    du_v = property(attrgetter("current.du_v"), doc="First move of the last step, V.")
+    u_cmd_v = property(attrgetter("current.u_cmd_v"), doc="``u[k-1] + du`` of the last step, V.")
+    slack_v = property(attrgetter("current.slack_v"), doc="Output slack of the last step, V.")
+    status = property(attrgetter("current.status"), doc="QP status of the last step.")
+    plan_v = property(attrgetter("current.plan_v"), doc="(M,) the active member's plan.")
+    qp = property(attrgetter("current.qp"), doc="The active member's QP data.")
+    candidate_v = property(attrgetter("current.candidate_v"),
+                           doc="(M,) the last step's optimal moves (committed on :meth:`commit`).")
 
-    @property
-    def u_cmd_v(self) -> float:
-        """``u[k-1] + du`` of the last step, V."""
-        return self.current.u_cmd_v
-
-    @property
-    def slack_v(self) -> float:
-        """Output slack of the last step, V."""
-        return self.current.slack_v
-
-    @property
-    def status(self) -> int:
-        """QP status of the last step."""
-        return self.current.status
-
-    @property
-    def plan_v(self) -> FloatArray:
-        """(M,) the active member's plan."""
-        return self.current.plan_v
-
-    @property
-    def qp(self) -> QpData:
-        """The active member's QP data."""
-        return self.current.qp
-
-    @property
-    def z(self) -> float:
-        """The integral state (carried across switches)."""
-        return self.current.z
-
-    @z.setter
-    def z(self, z: float) -> None:
-        self.current.z = z
-
-    @property
-    def candidate_v(self) -> FloatArray:
-        """(M,) the last step's optimal moves (committed on :meth:`commit`)."""
-        return self.current.candidate_v
+    z = property(attrgetter("current.z"), lambda self, z: setattr(self.current, "z", z),
+                 doc="The integral state (carried across switches).")
 
     def commit(self) -> None:
         """The last step's answer was applied: it becomes the plan (see
