@@ -37,11 +37,10 @@ def test_condensed_predictions_equal_step_by_step(eta: float, n_pred: int, n_ctr
         y, yd, u_prev, r = rng.normal(0, 0.3), rng.normal(0, 2), MODEL.u_bar_v + rng.normal(0, 0.2), 0.3
         c.z = rng.normal(0, 0.5)
         du = rng.normal(0, 0.1, n_ctrl)
-        pred = c.predict(y, yd, u_prev, r, du)
-        xi0 = [y - MODEL.y_bar_v, yd, u_prev - MODEL.u_bar_v] + ([c.z] if eta > 0 else [])
-        ref = simulate_augmented(eta, np.array(xi0), du, r - MODEL.y_bar_v, n_pred)
-        ny = 2 if eta > 0 else 1
-        ref[::ny] += MODEL.y_bar_v
+        xi0 = np.array([y - MODEL.y_bar_v, yd, u_prev - MODEL.u_bar_v] + ([c.z] if eta > 0 else []))
+        # P_a dU + Q_a xi_a + V R (eq. 11, 15-17), in deviations
+        pred = c.p_a @ du + c.q_a @ xi0 + c.v @ np.full(c.v.shape[1], r - MODEL.y_bar_v)
+        ref = simulate_augmented(eta, xi0, du, r - MODEL.y_bar_v, n_pred)
         np.testing.assert_allclose(pred, ref, rtol=1e-10, atol=1e-10)
 
 

@@ -253,8 +253,8 @@ class MpcController:
 
     A steady-state ``step`` allocates no buffer and retains nothing (but the QP warm start's
     factor cache, when it meets an active set for the first time); numpy's call machinery
-    (views, 0-d results, the QP's call) allocates and frees about 150 B within it
-    (measured with tracemalloc: ``alloc.by_component`` of ``python -m tools.bench``).
+    (views, 0-d results, the QP's call) allocates and frees a little within it
+    (docs/measurements.md).
 
     Parameters
     ----------
@@ -285,7 +285,6 @@ class MpcController:
         n_pred, n_ctrl = settings.prediction_horizon, settings.control_horizon
         self.integral = settings.eta > 0.0
         a, b, c, h = augmented_model(model, settings.eta)
-        self.c = c
         p_a, q_a = condensed(a, b, c, n_pred, n_ctrl)
         ny = c.shape[0]
         if self.integral:
@@ -603,16 +602,3 @@ class MpcController:
         self.du_v = du
         self.u_cmd_v = u_prev_v + du
         return du
-
-    def predict(self, y_v: float, ydot_v_per_s: float, u_prev_v: float, r_v: float,
-                du_v: FloatArray) -> FloatArray:
-        """Predicted outputs ``P_a dU + Q_a xi_a + V R`` (absolute y rows; allocates: tests only).
-
-        Returns (N,) without integral action, (2N,) ``[y, eta z, ...]`` with it.
-        """
-        self._fill_state(y_v, ydot_v_per_s, u_prev_v, 0.0)
-        r_dev = r_v - self.model.y_bar_v
-        out = self.p_a @ du_v + self.q_a @ self._xi + self.v @ np.full(self.v.shape[1], r_dev)
-        ny = self.c.shape[0]
-        out[::ny] += self.model.y_bar_v
-        return out

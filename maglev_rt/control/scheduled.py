@@ -16,9 +16,8 @@ boundary, and describes the equilibrium the horizon is steering to (the steady-s
 The measured gap would switch during every transient, through every model on the way,
 and on noise (it needs hysteresis); the reference's model is the right one for most of
 the horizon anyway, since the sphere spends the horizon approaching it. The other reading
-is ``by_measured`` (``controller.schedule_by = "measured"``); measured on the simulated rig
-(``tools/schedule_report.py``) it is a little better on the staircase and worse on single
-steps, and without the rate constraint it loses a 0.9 V step the reference reading holds.
+is ``by_measured`` (``controller.schedule_by = "measured"``; how the two compare on the
+simulated rig: docs/measurements.md).
 
 Bumpless switching: the integral state ``z``, the current plan (the fallback's shifted
 moves) and the warm start (the active set: the same rows exist in every bank member's QP)
@@ -26,8 +25,8 @@ go to the new controller; the deviations ``xi`` are formed from absolute ``y``, 
 on each step, so nothing else carries state. A switch costs attribute stores, a copy of the
 active set's rows and a lookup in the new controller's factor cache, unless that controller
 meets the active set for the first time (then its KKT inverse is computed once, as the
-solver does for any new active set). A Kalman estimator keeps the
-model at ``controller.y_bar_v``.
+solver does for any new active set). A Kalman estimator keeps the model at
+``controller.y_bar_v``.
 """
 
 from __future__ import annotations
