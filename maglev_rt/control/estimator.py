@@ -68,13 +68,10 @@ class Estimator(ABC):
         Sets ``x_hat = [y_v, 0, 0]``.
         """
 
+    @abstractmethod
     def predict(self, u_applied_prev_v: float) -> None:
-        """No new measurement this sample (a stale read): advance the estimate without one.
-
-        The default extrapolates ``y`` with the current rate and keeps the rate; the
-        Kalman filter uses its model. Allocates nothing.
-        """
-        self.x_hat[0] += self.x_hat[1] * self.period_s
+        """No new measurement this sample (a stale read): advance the estimate without one
+        (with the input applied over the interval that just ended). Allocates nothing."""
 
     @abstractmethod
     def update(self, y_v: float, u_applied_prev_v: float) -> None:
@@ -330,30 +327,19 @@ class KalmanEstimator(Estimator):
 
         # Fused update coefficients as plain floats, padded to 3 states (zeros for d when
         # the disturbance is not estimated, so d stays exactly 0).
-        phi3 = np.zeros((3, 3))
-        phi3[:n, :n] = phi
-        gam3 = np.zeros(3)
-        gam3[:n] = gamma
-        l3 = np.zeros(3)
-        l3[:n] = gain
-        (
-            (self._p00, self._p01, self._p02),
-            (self._p10, self._p11, self._p12),
-            (self._p20, self._p21, self._p22),
-        ) = phi3.tolist()
-        self._g0, self._g1, self._g2 = gam3.tolist()
-        self._l0, self._l1, self._l2 = l3.tolist()
+        def pad3(a: FloatArray) -> list[float]:  # (n,) or (n, n) -> (3,) or (3, 3), flat
+            out = np.zeros((3,) * a.ndim)
+            out[(slice(0, n),) * a.ndim] = a
+            return list(out.ravel().tolist())
+
+        (self._p00, self._p01, self._p02, self._p10, self._p11, self._p12,
+         self._p20, self._p21, self._p22) = pad3(phi)
+        self._g0, self._g1, self._g2 = pad3(gamma)
+        self._l0, self._l1, self._l2 = pad3(gain)
         # prediction only (a stale sample): z+ = F z + G du, padded the same way
-        f3 = np.zeros((3, 3))
-        f3[:n, :n] = f
-        g3 = np.zeros(3)
-        g3[:n] = np.asarray(g).reshape(-1)
-        (
-            (self._f00, self._f01, self._f02),
-            (self._f10, self._f11, self._f12),
-            (self._f20, self._f21, self._f22),
-        ) = f3.tolist()
-        self._b0, self._b1, self._b2 = g3.tolist()
+        (self._f00, self._f01, self._f02, self._f10, self._f11, self._f12,
+         self._f20, self._f21, self._f22) = pad3(f)
+        self._b0, self._b1, self._b2 = pad3(g)
         self._z0 = 0.0
         self._z1 = 0.0
         self._z2 = 0.0

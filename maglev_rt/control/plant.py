@@ -27,7 +27,7 @@ linearises the stated parameters about any ``y_bar`` and period.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -69,10 +69,7 @@ class PlantParams:
 
     def scaled_k(self, k_scale: float) -> PlantParams:
         """Return a copy with ``K`` multiplied by ``k_scale`` (plant mismatch, 5.3)."""
-        return PlantParams(
-            self.m_kg, self.g_m_per_s2, self.y0_v, self.gamma_v_per_m,
-            self.i0_a, self.rho_i_a_per_v, self.k_n_m2_per_a2 * k_scale,
-        )
+        return replace(self, k_n_m2_per_a2=self.k_n_m2_per_a2 * k_scale)
 
 
 def accel_v_per_s2(p: PlantParams, y_v: float, u_v: float) -> float:
