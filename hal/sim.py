@@ -95,7 +95,7 @@ from hal.base import (
     NowNs,
     Sample,
 )
-from hal.sim_plant import make_plant
+from hal.sim_plant import Plant
 from maglev_rt.control.plant import PlantParams, equilibrium_u_v
 
 #: Actuator models of :class:`SimRig`.
@@ -225,7 +225,7 @@ class SimRig(Device):
         # The compiled plant (hal.sim_plant) with precomputed physics:
         # a = cg - ck * i^2 / (y - y0)^2, i = max(rho u + i0, 0).
         pp = self.plant_params
-        self._plant = make_plant(
+        self._plant = Plant(
             pp.gamma_v_per_m * pp.g_m_per_s2,
             pp.k_n_m2_per_a2 * pp.gamma_v_per_m**3 / pp.m_kg, pp.rho_i_a_per_v, pp.i0_a,
             pp.y0_v, floor, self.max_step_s,

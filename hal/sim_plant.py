@@ -15,32 +15,29 @@ The plant's state is the attributes ``y`` (sensor volts), ``v`` (V/s), ``on_floo
 driver's output ``u(e)`` (``e`` in s since the last command): a ramp from ``u_from`` at
 ``rate`` V/s until ``dur_s``, then ``u_target``. The integration splits at the ramp's end,
 so the input is smooth within every RK4 step.
+
+``Plant(cg, ck, rho, i0, y0, floor_v, max_step_s, y, v, on_floor)``:
+
+- ``cg``: ``gamma g`` in V/s^2 (gravity in sensor units);
+- ``ck``: ``K gamma^3 / m`` in V^3 / (A^2 s^2) (the magnet's pull per ``i^2 / (y - y0)^2``);
+- ``rho``, ``i0``: the driver's current ``i = max(rho u + i0, 0)`` in A/V and A;
+- ``y0``: the magnet's face in sensor volts (zero gap); ``floor_v``: the support in sensor
+  volts (``math.inf``: none);
+- ``max_step_s``: largest RK4 sub-step in s (a ``ValueError`` unless > 0);
+- ``y``, ``v``, ``on_floor``: the initial position (V), speed (V/s) and whether the sphere
+  starts resting on its support.
 """
 
 from __future__ import annotations
 
-from typing import Protocol
+from typing import Any
 
 #: The extension's ABI this module speaks (``_simplant.c``'s ``ABI``).
 ABI = 1
 _REBUILD = "install a C compiler (apt-get install gcc), then pip install -e . again"
 
 
-class Plant(Protocol):
-    """What :class:`~hal.sim.SimRig` uses of the plant that :func:`make_plant` builds."""
-
-    y: float
-    v: float
-    on_floor: bool
-    stuck: bool
-    substeps: int
-    floor_contacts: int
-
-    def advance(self, e0_s: float, e1_s: float, u_from_v: float, rate_v_per_s: float,
-                dur_s: float, u_target_v: float) -> None: ...
-
-
-def _load() -> type:
+def _load() -> Any:
     """The extension's ``Plant`` type; :class:`ImportError` when it is missing or stale."""
     try:
         from hal import _simplant  # type: ignore[attr-defined]
@@ -50,32 +47,8 @@ def _load() -> type:
     if getattr(_simplant, "ABI", None) != ABI:
         raise ImportError(f"the compiled simulated plant hal._simplant is stale (ABI "
                           f"{getattr(_simplant, 'ABI', '?')}, expected {ABI}); {_REBUILD}")
-    plant: type = _simplant.Plant
-    return plant
+    return _simplant.Plant
 
 
-_PLANT = _load()
-
-
-def make_plant(cg: float, ck: float, rho: float, i0: float, y0: float, floor_v: float,
-               max_step_s: float, y: float, v: float, on_floor: bool) -> Plant:
-    """The compiled plant.
-
-    Parameters
-    ----------
-    cg : ``gamma g`` in V/s^2 (gravity in sensor units).
-    ck : ``K gamma^3 / m`` in V^3 / (A^2 s^2) (the magnet's pull per ``i^2 / (y - y0)^2``).
-    rho, i0 : the driver's current ``i = max(rho u + i0, 0)`` in A/V and A.
-    y0 : the magnet's face in sensor volts (zero gap).
-    floor_v : the support in sensor volts (``math.inf``: none).
-    max_step_s : largest RK4 sub-step in s.
-    y, v : initial position (V) and speed (V/s).
-    on_floor : the sphere starts resting on its support.
-
-    Raises
-    ------
-    ValueError
-        ``max_step_s`` is not > 0.
-    """
-    plant: Plant = _PLANT(cg, ck, rho, i0, y0, floor_v, max_step_s, y, v, on_floor)
-    return plant
+#: The compiled plant (its arguments: the module docstring).
+Plant = _load()

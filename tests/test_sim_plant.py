@@ -11,12 +11,13 @@ ImportError that says how to rebuild.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import pytest
 
 from hal import sim_plant
-from hal.sim_plant import make_plant
+from hal.sim_plant import Plant
 from maglev_rt.config import Config, with_overrides
 from tests.conftest import default_device, kept_bytes
 from tests.plant_reference import PyPlant
@@ -25,10 +26,10 @@ from tests.plant_reference import PyPlant
 def _pair(y: float = 0.0, v: float = 0.0, on_floor: bool = False) -> tuple:
     p = default_device("sim")._plant  # the rig's precomputed constants, the nominal plant
     args = (p.cg, p.ck, p.rho, p.i0, p.y0, p.floor_v, p.max_step_s, y, v, on_floor)
-    return make_plant(*args), PyPlant(*args)
+    return Plant(*args), PyPlant(*args)
 
 
-def _state(p: sim_plant.Plant) -> tuple:
+def _state(p: Any) -> tuple:
     """The state, floats as their bits (``==`` would take -0.0 for 0.0)."""
     return p.y.hex(), p.v.hex(), p.on_floor, p.stuck, p.substeps, p.floor_contacts
 
@@ -102,7 +103,7 @@ def test_the_c_plant_rejects_bad_arguments_with_an_error() -> None:
     with pytest.raises(ValueError, match="no finite step count"):
         c.integrate(math.inf, 0.0, 0.0)
     with pytest.raises(ValueError, match="max_step_s must be > 0"):
-        make_plant(1.0, 1.0, 1.0, 0.0, -1.0, math.inf, 0.0, 0.0, 0.0, False)
+        Plant(1.0, 1.0, 1.0, 0.0, -1.0, math.inf, 0.0, 0.0, 0.0, False)
     c.advance(0, 1e-3, 1, 0, 0, 1)  # ints are numbers too
     assert math.isfinite(c.y)
 
@@ -145,7 +146,7 @@ def test_both_plants_are_exact_where_they_must_be() -> None:
     """Without the magnet's pull a sphere released at rest falls ``gamma g t^2 / 2`` (RK4 is
     exact for it), and lands on the support."""
     g = 9.81 * 100.0  # gamma g, V/s^2
-    for plant in (make_plant, PyPlant):
+    for plant in (Plant, PyPlant):
         p = plant(g, 0.0, 1.0, 0.0, -1.0, math.inf, 5e-4, 0.0, 0.0, False)
         p.advance(0.0, 0.01, 0.0, 0.0, 0.0, 0.0)
         assert p.substeps == 20
