@@ -13,22 +13,14 @@ the preallocated ``x``. A failed solve is a status value, never an exception.
 Warm start (:class:`WarmStartSolver`)
 -------------------------------------
 piqp 0.7 has no warm-start API. Consecutive MPC steps usually share their active set, so
-the wrapper first solves the equality-constrained KKT system of the previous optimal
-active set ``W``::
-
-    [H    A_W'] [x  ]   [-f ]
-    [A_W  0   ] [lam] = [b_W]
-
-and accepts ``x`` only if every inequality holds, every multiplier has the sign of its
-bound (``lam >= 0`` on an upper bound, ``<= 0`` on a lower one) and the KKT residual is at
-rounding level: then it *is* the optimum (path ``warm``). Otherwise active-set iterations
-continue from ``W`` (path ``continued``); if they do not certify within their cap, the
-backend runs and its answer is polished by the same certificate (``full``), or returned
-uncertified (``inexact``). The factors of each active set met are made once and cached, so
-a steady-state step is two small matrix-vector products in place. The certificate, the
-continuation and the cache are the compiled ``Walker`` of :mod:`maglev_rt.control.qp_kernel`,
-one C call per solve (its reference, a numpy port that rounds the same way, is in
-``tests/qp_reference.py``).
+the wrapper first solves the KKT system of the previous optimal active set and accepts its
+answer when a certificate proves it optimal (path ``warm``); otherwise active-set
+iterations continue from that set (``continued``), or the backend runs and its answer is
+polished by the same certificate (``full``) or returned uncertified (``inexact``). Each
+set's factors are made once and cached, so a steady-state step is two small matrix-vector
+products. The certificate, the continuation and the cache are the compiled ``Walker`` of
+:mod:`maglev_rt.control.qp_kernel`, one C call per solve (its reference, a numpy port that
+rounds the same way, is in ``tests/qp_reference.py``); the class docstring has the details.
 
 The module is one piece (over 450 lines) because the warm start works on the backends' own
 data layout and statuses (it runs one as its backstop and polishes its answer): split
@@ -45,12 +37,7 @@ from typing import Any, ClassVar
 import numpy as np
 from numpy.typing import NDArray
 
-from maglev_rt.control.qp_kernel import (
-    WALK_CONTINUED,
-    WALK_TIME,
-    WALK_WARM,
-    make_walker,
-)
+from maglev_rt.control.qp_kernel import WALK_CONTINUED, WALK_TIME, WALK_WARM, Walker
 
 FloatArray = NDArray[np.float64]
 _perf_ns = time.perf_counter_ns
@@ -402,9 +389,9 @@ class WarmStartSolver(QpSolver):
         kkt_all[n:, :n] = self._s
         self._kkt_all = kkt_all
         self._rows_out = np.zeros(n, dtype=np.intp)
-        self._walker = make_walker(
-            self._s, self._b, kkt_all, data.f, self.x, self._piv_min, self.cache_size,
-            self._cap, (self.primal_tol, self.dual_tol, self.kkt_rtol, _EXACT_RESID))
+        self._walker = Walker(self._s, self._b, kkt_all, data.f, self.x, self._piv_min,
+                              self.cache_size, self._cap, self.primal_tol, self.dual_tol,
+                              self.kkt_rtol, _EXACT_RESID)
         self._cached(np.zeros(0, dtype=np.intp))
         self._walker.set_empty()
 

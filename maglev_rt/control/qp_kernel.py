@@ -1,4 +1,4 @@
-"""The QP warm start's compiled walk (``_qpkernel.c``): loaded, its ABI checked, built.
+"""The QP warm start's compiled walk (``_qpkernel.c``): loaded, its ABI checked.
 
 :class:`~maglev_rt.control.qp.WarmStartSolver` runs its whole walk in the extension's
 ``Walker``: the certificate of the previous active set, the active-set changes of the
@@ -6,6 +6,20 @@ continuation, the new sets' factors and their cache, one call per solve. The ext
 built by the install (``pip install -e .``, which needs a C compiler); a missing or stale
 build is an ``ImportError`` that says so when this module is imported. The tests' numpy
 port of the walk (``tests/qp_reference.py``) is its reference.
+
+``Walker(s, b, kkt_all, f, x, piv_min, cache_size, max_changes, primal_tol, dual_tol,
+kkt_rtol, exact_resid)`` (float64, C-contiguous; positional):
+
+- ``s``, ``b``, ``kkt_all``: the stack ``(2 na, n)``, its bounds ``(2 na,)`` (refreshed in
+  place by the caller) and ``[H, S'; S, 0]`` ``(n + 2 na, n + 2 na)``;
+- ``f``, ``x``: ``(n,)`` the QP's gradient (written by the caller) and the answer (written
+  by the walk on a certificate); these five are held, not copied, for the walker's life;
+- ``piv_min``: ``(2 na,)`` each row's pivot floor for the dependence test;
+- ``cache_size``: sets kept (at least 8; the oldest evicted first); ``max_changes``:
+  active-set changes per walk; then the certificate's tolerances.
+
+The caller inserts the empty set (``insert(rows, H^-1)``) and calls ``set_empty()`` before
+the first ``solve``.
 """
 
 from __future__ import annotations
@@ -13,11 +27,6 @@ from __future__ import annotations
 import importlib
 from types import ModuleType
 from typing import Any
-
-import numpy as np
-from numpy.typing import NDArray
-
-FloatArray = NDArray[np.float64]
 
 #: The extension's ABI this module speaks (``_qpkernel.c``'s ``ABI``).
 ABI = 2
@@ -37,31 +46,9 @@ def _load() -> ModuleType:
     return mod
 
 
-_C = _load()
+#: The compiled walk over the stack (its arguments: the module docstring).
+Walker: Any = _load().Walker
 
 #: ``Walker.solve`` / ``walk_from`` results: the current set certified, the walk certified
 #: a set, the walk failed (cap, a bad or dependent set, no certificate), the deadline passed.
 WALK_WARM, WALK_CONTINUED, WALK_FAILED, WALK_TIME = 0, 1, 2, 3
-
-
-def make_walker(s: FloatArray, b: FloatArray, kkt_all: FloatArray, f: FloatArray,
-                x: FloatArray, piv_min: FloatArray, cache_size: int, max_changes: int,
-                tols: tuple[float, float, float, float]) -> Any:
-    """The compiled walk over the stack (``_qpkernel.Walker``).
-
-    Parameters
-    ----------
-    s, b, kkt_all : the stack (``(2 na, n)``), its bounds (``(2 na,)``, refreshed in place
-        by the caller) and ``[H, S'; S, 0]`` (``(n + 2 na, n + 2 na)``).
-    f, x : ``(n,)`` the QP's gradient (written by the caller) and the answer (written by
-        the walk on a certificate). All five are held, not copied, for the walker's life.
-    piv_min : ``(2 na,)`` each row's pivot floor for the dependence test.
-    cache_size : sets kept (at least 8; the oldest evicted first).
-    max_changes : active-set changes per walk.
-    tols : ``(primal_tol, dual_tol, kkt_rtol, exact_resid)``.
-
-    The caller inserts the empty set (``insert(rows, H^-1)``) and calls ``set_empty()``
-    before the first ``solve``.
-    """
-    return _C.Walker(s, b, kkt_all, f, x, np.ascontiguousarray(piv_min, dtype=float),
-                     cache_size, max_changes, *tols)
