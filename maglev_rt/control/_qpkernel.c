@@ -3,19 +3,12 @@
  * primitives (core_*: the certificate's KKT solve, bordering and downdating a KKT inverse,
  * measuring and refining a new one, a set's sorted rows; stationarity is w_stationary).
  *
- * tests/qp_reference.py ports this file to numpy, the walk's reference. The two are the
- * same computation: the same sets in the same cache slots, the same evictions, and the
- * same floating-point operations in the same order (every sum runs left to right from
- * 0.0; every product is rounded before it is added: no fused multiply-add, whence the
- * FP_CONTRACT below; GCC in ISO C mode, setup.py's -std=c11, does not contract either).
- * So their statuses, paths, change counts and answers agree bit for bit, evictions
- * included (tests/test_qp_kernel.py), except where a time budget is reached (each reads
- * its own clock) or a new slot's memory cannot be had (this walk then fails). A reference
- * with numpy's own products (BLAS kernels, pairwise sums) rounds differently, and a
- * decision within rounding of its threshold then goes the other way. One such decision is
- * whether a new set passes its check: its measured KKT residual is itself a sum of
- * rounding errors and moves by its own size under another rounding, so a set near
- * kkt_rtol is cached as failed in one walk and kept in the other, and the walks part.
+ * tests/qp_reference.py ports this file to numpy, the walk's reference: the same sets in
+ * the same cache slots and the same floating-point operations in the same order (every
+ * sum runs left to right from 0.0; every product is rounded before it is added: no fused
+ * multiply-add, whence the FP_CONTRACT below; GCC in ISO C mode, setup.py's -std=c11, does
+ * not contract either). When the two may differ: qp.WarmStartSolver's docstring; why the
+ * reference cannot use numpy's own products: its module docstring.
  *
  * Arrays are float64 (intp for indices), C-contiguous; every shape is checked, a wrong one
  * raises ValueError. Matrices are row-major, ``m`` is the KKT size ``n + k``. Sizes are
@@ -37,53 +30,35 @@
 #define ABI 2
 #define MAX_DIM ((Py_ssize_t)1 << 20) /* rows, variables: products stay far below 2^63 */
 
-typedef struct {
-    Py_buffer v[1]; /* one buffer at a time */
-    int held;
-} bufs_t;
-
-static void release(bufs_t *b) {
-    for (int i = 0; i < b->held; i++) PyBuffer_Release(&b->v[i]);
-    b->held = 0;
+/* The buffer's struct format without a native byte-order prefix (little-endian here). */
+static const char *fmt_of(const Py_buffer *v) {
+    const char *fmt = v->format ? v->format : "B";
+    return fmt + (*fmt == '@' || *fmt == '=' || *fmt == '<');
 }
 
-/* Take a C-contiguous buffer of ``want`` items of format 'd' (or an intp format). */
-static void *take(bufs_t *b, PyObject *o, int writable, int intp, Py_ssize_t want,
+/* A C-contiguous buffer of ``want`` items (-1: any) of format 'd' (or an intp format) into
+   *v: its data, which the caller releases with *v; NULL (an exception set, nothing held). */
+static void *take(Py_buffer *v, PyObject *o, int writable, int intp, Py_ssize_t want,
                   const char *name) {
-    Py_buffer *v = &b->v[b->held];
     int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
     if (PyObject_GetBuffer(o, v, flags) < 0) return NULL;
-    b->held++;
-    const char *fmt = v->format ? v->format : "B";
-    if (*fmt == '@' || *fmt == '=' || *fmt == '<') fmt++;
+    const char *fmt = fmt_of(v);
     int ok = fmt[0] != '\0' && fmt[1] == '\0' &&
              (intp ? (v->itemsize == (Py_ssize_t)sizeof(Py_ssize_t) &&
                       (*fmt == 'l' || *fmt == 'q' || *fmt == 'n'))
                    : (v->itemsize == (Py_ssize_t)sizeof(double) && *fmt == 'd'));
-    if (!ok) {
+    Py_ssize_t len = 0;
+    if (!ok)
         PyErr_Format(PyExc_ValueError, "%s: expected %s, got format %s", name,
                      intp ? "intp" : "float64", fmt);
-        return NULL;
-    }
-    Py_ssize_t len = v->len / v->itemsize;
-    if (len > MAX_DIM * MAX_DIM) {
+    else if ((len = v->len / v->itemsize) > MAX_DIM * MAX_DIM)
         PyErr_Format(PyExc_ValueError, "%s: %zd items is too many", name, len);
-        return NULL;
-    }
-    if (want >= 0 && len != want) {
+    else if (want >= 0 && len != want)
         PyErr_Format(PyExc_ValueError, "%s: expected %zd items, got %zd", name, want, len);
-        return NULL;
-    }
-    return v->buf;
-}
-
-static Py_ssize_t items(bufs_t *b) { return b->v[b->held - 1].len / b->v[b->held - 1].itemsize; }
-
-/* Every size of one call at most MAX_DIM (so no product of two overflows). */
-static int dims_ok(Py_ssize_t a, Py_ssize_t b, const char *fn) {
-    if (a >= 0 && b >= 0 && a <= MAX_DIM && b <= MAX_DIM) return 0;
-    PyErr_Format(PyExc_ValueError, "%s: sizes %zd, %zd out of range", fn, a, b);
-    return -1;
+    else
+        return v->buf;
+    PyBuffer_Release(v);
+    return NULL;
 }
 
 static int nargs(Py_ssize_t got, Py_ssize_t want, const char *fn) {
@@ -150,12 +125,8 @@ static int core_certify(Py_ssize_t n, Py_ssize_t k, const double *kinv, const Py
     for (Py_ssize_t i = 0; i < n; i++) rhs[i] = -f[i];
     for (Py_ssize_t i = 0; i < k; i++) rhs[n + i] = bb[idx[i]];
     matvec(kinv, m, m, m, rhs, sol);
-    for (Py_ssize_t r = 0; r < nb; r++) {
-        const double *sr = s + r * n;
-        double acc = 0.0;
-        for (Py_ssize_t c = 0; c < n; c++) acc += sr[c] * sol[c];
-        sx[r] = acc - bb[r];
-    }
+    matvec(s, n, nb, n, sol, sx);
+    for (Py_ssize_t r = 0; r < nb; r++) sx[r] -= bb[r];
     Py_ssize_t jmax = argext(sx, nb, 1);
     Py_ssize_t p = k ? argext(sol + n, k, 0) : -1;
     where[0] = jmax;
@@ -506,10 +477,11 @@ static int64_t deadline_arg(PyObject *o, int *err) {
 
 /* rows: a sorted intp array of distinct rows of the stack, at most n; its data in out. */
 static Py_ssize_t rows_arg(Walker *w, PyObject *o, Py_ssize_t *out) {
-    bufs_t b = {.held = 0};
-    Py_ssize_t *r = take(&b, o, 0, 1, -1, "rows");
-    Py_ssize_t k = r ? items(&b) : -1;
-    if (r && k > w->n) {
+    Py_buffer v;
+    Py_ssize_t *r = take(&v, o, 0, 1, -1, "rows");
+    if (!r) return -1;
+    Py_ssize_t k = v.len / v.itemsize;
+    if (k > w->n) {
         PyErr_Format(PyExc_ValueError, "rows: %zd rows for %zd variables", k, w->n);
         k = -1;
     }
@@ -524,7 +496,7 @@ static Py_ssize_t rows_arg(Walker *w, PyObject *o, Py_ssize_t *out) {
         }
     }
     if (k > 0) memcpy(out, r, (size_t)k * sizeof(Py_ssize_t));
-    release(&b);
+    PyBuffer_Release(&v);
     return k;
 }
 
@@ -582,12 +554,12 @@ static PyObject *walker_insert(Walker *w, PyObject *const *a, Py_ssize_t na) {
     if (i != NO_SLOT) return PyBool_FromLong(!w->slots[i].bad);
     double *kinv = NULL;
     if (a[1] != Py_None) {
-        bufs_t b = {.held = 0};
+        Py_buffer v;
         Py_ssize_t m = w->n + k;
-        double *src = take(&b, a[1], 0, 0, m * m, "kinv");
-        if (src) memcpy(w->scratch, src, (size_t)(m * m) * sizeof(double));
-        release(&b);
+        double *src = take(&v, a[1], 0, 0, m * m, "kinv");
         if (!src) return NULL;
+        memcpy(w->scratch, src, (size_t)(m * m) * sizeof(double));
+        PyBuffer_Release(&v);
         kinv = w->scratch;
     }
     i = w_store(w, w->rows2, k, kinv, 1, NO_SLOT, NO_SLOT);
@@ -613,12 +585,13 @@ static PyObject *walker_reset(Walker *w, PyObject *unused) {
 
 static PyObject *walker_current_rows(Walker *w, PyObject *o) {
     if (!ready(w)) return NULL;
-    bufs_t b = {.held = 0};
-    Py_ssize_t *out = take(&b, o, 1, 1, w->n, "out");
+    Py_buffer v;
+    Py_ssize_t *out = take(&v, o, 1, 1, w->n, "out");
+    if (!out) return NULL;
     Py_ssize_t k = w->slots[w->cur].k;
-    if (out) memcpy(out, w->slots[w->cur].idx, (size_t)k * sizeof(Py_ssize_t));
-    release(&b);
-    return out ? PyLong_FromSsize_t(k) : NULL;
+    memcpy(out, w->slots[w->cur].idx, (size_t)k * sizeof(Py_ssize_t));
+    PyBuffer_Release(&v);
+    return PyLong_FromSsize_t(k);
 }
 
 static void walker_dealloc(Walker *w) {
@@ -654,9 +627,7 @@ static PyObject *walker_new(PyTypeObject *type, PyObject *args, PyObject *kw) {
         int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (i == 4 ? PyBUF_WRITABLE : 0);
         if (PyObject_GetBuffer(o[i], v, flags) < 0) goto fail;
         w->nheld++;
-        const char *fmt = v->format ? v->format : "B";
-        if (*fmt == '@' || *fmt == '=' || *fmt == '<') fmt++; /* native (little-endian) */
-        if (v->itemsize != (Py_ssize_t)sizeof(double) || strcmp(fmt, "d") != 0) {
+        if (v->itemsize != (Py_ssize_t)sizeof(double) || strcmp(fmt_of(v), "d") != 0) {
             PyErr_Format(PyExc_ValueError, "Walker: %s must be float64", names[i]);
             goto fail;
         }
@@ -669,7 +640,10 @@ static PyObject *walker_new(PyTypeObject *type, PyObject *args, PyObject *kw) {
         PyErr_Format(PyExc_ValueError, "Walker: %zd variables, %zd rows (need both)", n, nb);
         goto fail;
     }
-    if (dims_ok(n, nb, "Walker") < 0) goto fail;
+    if (n > MAX_DIM || nb > MAX_DIM) { /* so no product of two sizes overflows */
+        PyErr_Format(PyExc_ValueError, "Walker: sizes %zd, %zd out of range", n, nb);
+        goto fail;
+    }
     if (w->held[0].len != nb * n * (Py_ssize_t)sizeof(double) ||
         w->held[2].len != tot * tot * (Py_ssize_t)sizeof(double) ||
         w->held[4].len != n * (Py_ssize_t)sizeof(double)) {
@@ -713,13 +687,11 @@ static PyObject *walker_new(PyTypeObject *type, PyObject *args, PyObject *kw) {
     w->rows = (Py_ssize_t *)(w->work + 3 * mm * mm);
     w->rows2 = w->rows + n + 1;
     for (Py_ssize_t i = 0; i < w->nbuckets; i++) w->buckets[i] = NO_SLOT;
-    {
-        bufs_t b = {.held = 0};
-        double *pm = take(&b, o[5], 0, 0, nb, "piv_min");
-        if (pm) memcpy(w->piv_min, pm, (size_t)nb * sizeof(double));
-        release(&b);
-        if (!pm) goto fail;
-    }
+    Py_buffer pv;
+    double *pm = take(&pv, o[5], 0, 0, nb, "piv_min");
+    if (!pm) goto fail;
+    memcpy(w->piv_min, pm, (size_t)nb * sizeof(double));
+    PyBuffer_Release(&pv);
     /* the empty set: its KKT inverse is H^-1, i.e. what the caller inserts first */
     w->cur = w->empty = NO_SLOT;
     return (PyObject *)w;
