@@ -36,9 +36,8 @@ feed the same QP rows, bounds and moves: they are one formulation in two sets of
 
 Choices where the paper is silent (documented in the README)
 ------------------------------------------------------------
-- The reference is held constant over the horizon: ``R = r[k] * 1`` (no preview). The
-  paper writes ``V R`` with ``R = [r[k+1] ... r[k+N]]`` whereas eq. (15) feeds ``r[k+i-1]``
-  into ``z[k+i]``; with a constant reference the two readings coincide.
+- The reference is held constant over the horizon: ``R = r[k] * 1`` (no preview; README,
+  "Reference over the horizon").
 - An estimated input disturbance ``d`` (Kalman filter option) enters as
   ``xi[2] = u[k-1] - u_bar + d``; the input constraints stay on the real ``u``.
 """

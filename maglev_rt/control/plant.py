@@ -7,21 +7,12 @@ zero-order-hold discretisation for any period (eq. 18 at ``y_bar = 0``, ``T = 5 
 Units: sensor voltage ``y`` in V, its rate in V/s, control voltage ``u`` in V, air
 gap ``h`` in m, current ``i`` in A.
 
-The printed ``Bd`` of eq. (18)
--------------------------------
-With the parameters printed in section 2 (m = 2.12e-2 kg) the exact ZOH
-discretisation at ``y_bar = 0``, ``T = 5 ms`` gives
-
-    Ad = [[1.0108, 0.0050], [4.3185, 1.0108]]   (matches eq. 18 to 4 decimals)
-    Bd = [[-0.01410], [-5.65102]]               (eq. 18 prints -0.0142, -5.6779)
-
-``Ad`` does not depend on the mass, ``Bd`` scales with ``1/sqrt(m)``. The printed
-``Bd`` is reproduced to every printed digit by m = 2.10e-2 kg
-(``[-0.01417, -5.67787]``): the paper's prediction model was evidently computed with
-m = 0.0210 kg while the text gives 0.0212 kg (a 0.48 % larger input gain). Both models
-are offered (:data:`MODEL_CHOICES`): ``"paper"`` uses eq. (18) exactly as printed and
-is the default, because the paper's results were obtained with it; ``"derived"``
-linearises the stated parameters about any ``y_bar`` and period.
+The printed ``Bd`` of eq. (18) is not the exact ZOH discretisation of the parameters of
+section 2 (m = 2.12e-2 kg gives ``Bd = [[-0.01410], [-5.65102]]``) but that of m = 2.10e-2
+kg (README, "The printed Bd of eq. (18)"). Both models are offered (:data:`MODEL_CHOICES`):
+``"paper"`` uses eq. (18) exactly as printed and is the default, because the paper's
+results were obtained with it; ``"derived"`` linearises the stated parameters about any
+``y_bar`` and period.
 """
 
 from __future__ import annotations

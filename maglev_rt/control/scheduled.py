@@ -8,14 +8,10 @@ The paper linearises once, at ``y_bar = 0 V``; far from it the plant's instabili
 ``y_i`` (eq. 5, ZOH), its own equilibrium input ``u_bar(y_i)`` (eq. 4) and its own QP
 solver, all built before the loop.
 
-Which model predicts: the one nearest the **reference** (not the measured gap). The
-reference is noise-free and changes only when the operator or the profile changes it, so
-the model switches once per setpoint change, never chatters on sensor noise near a
-boundary, and describes the equilibrium the horizon is steering to (the steady-state
-``u_bar`` is then exact, which matters for offset-free tracking without integral action).
-The measured gap would switch during every transient, through every model on the way,
-and on noise (it needs hysteresis); the reference's model is the right one for most of
-the horizon anyway, since the sphere spends the horizon approaching it. The other reading
+Which model predicts: the one nearest the **reference**, not the measured gap (README,
+"Control it over the whole travel"): the model then switches once per setpoint change,
+never on noise, and its ``u_bar`` is the equilibrium the horizon steers to (exact, which
+matters for offset-free tracking without integral action). The other reading
 is ``by_measured`` (``controller.schedule_by = "measured"``; how the two compare on the
 simulated rig: docs/measurements.md).
 
@@ -120,9 +116,7 @@ class ScheduledMpc:
 
     def _switch(self, k: int) -> None:
         old, new = self.members[self.active], self.members[k]
-        new.z = old.z
-        np.copyto(new.plan_v, old.plan_v)
-        new._plan_pos = old._plan_pos
+        new.take_over(old)  # the integral state and the committed plan
         new.u_cmd_v, new.du_v, new.slack_v = old.u_cmd_v, old.du_v, old.slack_v
         so, sn = old.solver, new.solver
         if isinstance(so, WarmStartSolver) and isinstance(sn, WarmStartSolver):
