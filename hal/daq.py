@@ -105,10 +105,9 @@ class LinearConversion:
 
     Notes
     -----
-    ``to_volts(raw) = min_v + raw * (max_v - min_v) / maxdata``, so code 0 is ``min_v`` and
-    code ``maxdata`` is ``max_v`` (as ``comedi_to_phys``). ``to_raw`` rounds half up to the
-    nearest code (as ``comedi_from_phys``) and limits to ``[0, maxdata]``; callers that must
-    know about clipping clamp the voltage themselves first (see :class:`OutputMap`).
+    Code 0 is ``min_v`` and code ``maxdata`` is ``max_v`` (as ``comedi_to_phys``); ``to_raw``
+    rounds half up (as ``comedi_from_phys``) and limits to ``[0, maxdata]``: callers that
+    must know about clipping clamp the voltage first (see :class:`OutputMap`).
     """
 
     __slots__ = ("max_v", "maxdata", "min_v", "span_v", "v_per_count")

@@ -73,7 +73,7 @@ Real-time discipline: :meth:`SimRig.read` and :meth:`SimRig.write` do plain floa
 arithmetic and fill the caller's :class:`~hal.base.Sample`; no arrays or other objects
 survive a call (tested with ``tracemalloc``). ``hal`` imports only ``maglev_rt.control.plant``.
 
-One piece (about 450 lines): the actuator model and the fault injection act on the same
+One piece (over 450 lines): the actuator model and the fault injection act on the same
 state at every read and write; the plant's integration is :mod:`hal.sim_plant`'s.
 """
 
@@ -346,12 +346,9 @@ class SimRig(Device):
         ----------
         kind : one of :data:`FAULT_KINDS`.
         after_reads : number of further reads that are still normal, >= 0.
-        count : number of faulty reads (writes for ``"write_error"``), >= 1; ``None``:
-            forever.
-        value_v : the reading for ``"out_of_range"`` (default ``sensor_max_v + 1``) and
-            ``"stuck"`` (default: the last reading before the fault).
-        delay_s : the age of the samples for ``"delay"``, s (default one period; at most
-            255 periods).
+        count : number of faulty reads (writes for ``"write_error"``), >= 1; ``None``: forever.
+        value_v : the reading of ``"out_of_range"`` and ``"stuck"`` (``None``: their default).
+        delay_s : the samples' age for ``"delay"``, s (``None``: one period; at most 255).
         """
         if kind not in _FAULT_INDEX:
             raise ValueError(f"fault kind {kind!r}: expected one of {FAULT_KINDS}")
@@ -547,15 +544,10 @@ class SimRig(Device):
         """The driver's output in V (after saturation and slew)."""
         return self._u_at(self._t_ns)
 
-    @property
-    def u_command_v(self) -> float:
-        """The last command written, as written (V; the initial input before any write)."""
-        return self._u_written
-
-    @property
-    def u_target_v(self) -> float:
-        """Where the driver output is heading in V (``"continuous-slew"``), or its held value."""
-        return self._u_target
+    u_command_v = property(attrgetter("_u_written"), doc="The last command written, as "
+                           "written (V; the initial input before any write).")
+    u_target_v = property(attrgetter("_u_target"), doc="Where the driver output is heading "
+                          'in V (``"continuous-slew"``), or its held value.')
 
     @property
     def t_s(self) -> float:

@@ -469,10 +469,11 @@ static int w_walk(Walker *w, Py_ssize_t i, int tried, int64_t deadline) {
     return W_FAILED;
 }
 
-static int64_t deadline_arg(PyObject *o, int *err) {
+/* The deadline argument into *out; -1 (an exception set) when it is no int. */
+static int deadline_arg(PyObject *o, int64_t *out) {
     long long v = PyLong_AsLongLong(o);
-    *err = v == -1 && PyErr_Occurred();
-    return (int64_t)v;
+    *out = (int64_t)v;
+    return v == -1 && PyErr_Occurred() ? -1 : 0;
 }
 
 /* rows: a sorted intp array of distinct rows of the stack, at most n; its data in out. */
@@ -507,10 +508,9 @@ static int ready(Walker *w) {
 }
 
 static PyObject *walker_solve(Walker *w, PyObject *const *a, Py_ssize_t na) {
-    if (!ready(w) || nargs(na, 1, "solve") < 0) return NULL;
-    int err;
-    int64_t deadline = deadline_arg(a[0], &err);
-    if (err) return NULL;
+    int64_t deadline;
+    if (!ready(w) || nargs(na, 1, "solve") < 0 || deadline_arg(a[0], &deadline) < 0)
+        return NULL;
     if (w_certify(w, w->cur)) {
         w->iterations = 0;
         return PyLong_FromLong(W_WARM);
@@ -519,10 +519,9 @@ static PyObject *walker_solve(Walker *w, PyObject *const *a, Py_ssize_t na) {
 }
 
 static PyObject *walker_walk_from(Walker *w, PyObject *const *a, Py_ssize_t na) {
-    if (!ready(w) || nargs(na, 2, "walk_from") < 0) return NULL;
-    int err;
-    int64_t deadline = deadline_arg(a[1], &err);
-    if (err) return NULL;
+    int64_t deadline;
+    if (!ready(w) || nargs(na, 2, "walk_from") < 0 || deadline_arg(a[1], &deadline) < 0)
+        return NULL;
     Py_ssize_t k = rows_arg(w, a[0], w->rows2);
     if (k < 0) return NULL;
     Py_ssize_t i = w_lookup(w, w->rows2, k);
