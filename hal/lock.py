@@ -60,13 +60,12 @@ class LockFile:
     Parameters
     ----------
     name : what is guarded, e.g. ``"can-socketcan-can0-node1"`` (other characters than
-        letters, digits, ``.``, ``_`` and ``-`` become ``_``).
-    directory : where the file lives (default :func:`lock_dir`).
+        letters, digits, ``.``, ``_`` and ``-`` become ``_``); the file is in :func:`lock_dir`.
     """
 
-    def __init__(self, name: str, directory: Path | None = None) -> None:
+    def __init__(self, name: str) -> None:
         safe = re.sub(r"[^A-Za-z0-9._-]", "_", name)
-        self.path = (directory or lock_dir()) / f"maglev-rt-{safe}.lock"
+        self.path = lock_dir() / f"maglev-rt-{safe}.lock"
         self._fd: int | None = None
 
     def acquire(self, what: str) -> None:

@@ -8,16 +8,11 @@ One small interface, :class:`Estimator`, two implementations:
   controller's discrete linear model, optionally with a constant input-disturbance
   state for offset-free control.
 
-Both publish their result in a preallocated array :attr:`Estimator.x_hat` of shape
-``(3,)``, overwritten in place by every :meth:`Estimator.update`:
-
-* ``x_hat[0]``: estimated sensor voltage ``y`` in V (absolute, not a deviation);
-* ``x_hat[1]``: estimated ``dy/dt`` in V/s;
-* ``x_hat[2]``: estimated constant input disturbance ``d`` in V (``0.0`` when not
-  estimated). Convention: the plant behaves as ``x+ = Ad x + Bd (u + d)`` in deviations
-  from ``(y_bar, u_bar)``: the model's effective input is ``u_dev + d``, so a controller
-  adds ``d`` to its ``u`` deviation when it predicts, and applies ``u_dev = v - d`` to
-  obtain an effective input ``v``.
+Both publish their result in :attr:`Estimator.x_hat`, ``[y, dy/dt, d]`` overwritten in
+place by every :meth:`Estimator.update` (``y`` absolute; ``d = 0.0`` when not estimated).
+The disturbance's convention: the plant behaves as ``x+ = Ad x + Bd (u + d)`` in
+deviations from ``(y_bar, u_bar)``, so a controller adds ``d`` to its ``u`` deviation when
+it predicts, and applies ``u_dev = v - d`` to obtain an effective input ``v``.
 
 Real-time discipline: the constructors do all the matrix work (the Riccati iteration
 included); :meth:`Estimator.update` is plain float arithmetic on precomputed scalar

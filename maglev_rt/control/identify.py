@@ -221,14 +221,13 @@ def identify(rec: Record, nominal: PlantParams, slew_v_per_s: float,
         nfev += int(sol.nfev)
     val_starts = split + window * np.arange(n_val)
     val_w = _Windows(rec, val_starts, window, slew_v_per_s, substeps)
-    theta = g
-    fitted = _with(nominal, names, theta, scale)
+    fitted = _with(nominal, names, g, scale)
     jac = sol.jac.toarray() if hasattr(sol.jac, "toarray") else np.asarray(sol.jac)
     dof = max(1, jac.shape[0] - jac.shape[1])
     s2 = float(sol.fun @ sol.fun) / dof
     cov = np.linalg.pinv(jac.T @ jac) * s2
     sd = np.sqrt(np.maximum(np.diag(cov)[2 * n_fit:], 0.0)) * scale
-    values = theta * scale
+    values = g * scale
     params = {k: float(v) for k, v in zip(names, values, strict=True)}
     ci = {k: (float(v - 1.96 * d), float(v + 1.96 * d))
           for k, v, d in zip(names, values, sd, strict=True)}

@@ -508,12 +508,9 @@ class WarmStartSolver(QpSolver):
         iters = self.iterations
         for tol in self.active_tols:
             code = self._walk_from(self._active_from(self.backend.x, tol))
-            if code == WALK_CONTINUED:
+            if code in (WALK_CONTINUED, WALK_TIME) or self._spent():
                 self.iterations = iters
-                return SOLVED
-            if code == WALK_TIME or self._spent():
-                self.iterations = iters
-                return TIME_LIMIT
+                return SOLVED if code == WALK_CONTINUED else TIME_LIMIT
         self.iterations = iters
         np.copyto(self.x, self.backend.x)
         self.path = PATH_INEXACT
