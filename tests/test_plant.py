@@ -63,16 +63,20 @@ def test_paper_model_refuses_other_operating_points() -> None:
         pl.prediction_model(P, 0.0, 0.005, "exact")
 
 
-def test_vectorised_acceleration_is_the_scalar_one() -> None:
-    """identify simulates with accel_array_v_per_s2: the same eq. (3) as accel_v_per_s2
-    (including the driver's zero-current floor)."""
+def test_vectorised_acceleration_is_eq3() -> None:
+    """identify simulates with accel_v_per_s2 on arrays: eq. (3) written out, element by
+    element (including the driver's zero-current floor), and the same for floats."""
     import numpy as np
 
-    from maglev_rt.control.plant import PlantParams, accel_array_v_per_s2, accel_v_per_s2
+    from maglev_rt.control.plant import PlantParams, accel_v_per_s2
 
     p = PlantParams().scaled_k(0.9)
     y = np.linspace(-2.0, 2.0, 7)
     u = np.linspace(-4.0, 5.0, 7)  # -4 V: below "no current"
-    got = accel_array_v_per_s2(p, y, u)
-    want = [accel_v_per_s2(p, float(a), float(b)) for a, b in zip(y, u, strict=True)]
+    got = accel_v_per_s2(p, y, u)
+    want = [p.gamma_v_per_m * p.g_m_per_s2 - p.k_n_m2_per_a2 * max(p.rho_i_a_per_v * b + p.i0_a,
+            0.0) ** 2 * p.gamma_v_per_m**3 / (p.m_kg * (a - p.y0_v) ** 2)
+            for a, b in zip(y.tolist(), u.tolist(), strict=True)]
     np.testing.assert_allclose(got, want, rtol=1e-14)
+    assert [float(accel_v_per_s2(p, a, b)) for a, b in zip(y.tolist(), u.tolist(),
+                                                            strict=True)] == got.tolist()

@@ -2,7 +2,7 @@
 
 Model
 -----
-The plant is :func:`maglev_rt.control.plant.accel_array_v_per_s2` (eq. 3) driven by the
+The plant is :func:`maglev_rt.control.plant.accel_v_per_s2` (eq. 3) driven by the
 recorded coil voltage: in the period after sample ``k`` the driver moves from ``u[k-1]`` to
 ``u[k]`` at its slew rate, then holds (the daemon writes at most ``slew * T`` per sample,
 so the ramp always ends within the period). Integrated with RK4, ``substeps`` per period.
@@ -40,7 +40,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from maglev_rt.control.plant import PlantParams, accel_array_v_per_s2
+from maglev_rt.control.plant import PlantParams, accel_v_per_s2
 
 FloatArray = NDArray[np.float64]
 
@@ -137,12 +137,12 @@ class _Windows:
             tau = np.zeros(self.n)
             for _ in range(self.substeps):
                 ua, um, ub = u_at(tau), u_at(tau + 0.5 * h), u_at(tau + h)
-                k1v = accel_array_v_per_s2(p, y, ua)
-                k2v = accel_array_v_per_s2(p, y + 0.5 * h * v, um)
+                k1v = accel_v_per_s2(p, y, ua)
+                k2v = accel_v_per_s2(p, y + 0.5 * h * v, um)
                 v2 = v + 0.5 * h * k1v
-                k3v = accel_array_v_per_s2(p, y + 0.5 * h * v2, um)
+                k3v = accel_v_per_s2(p, y + 0.5 * h * v2, um)
                 v3 = v + 0.5 * h * k2v
-                k4v = accel_array_v_per_s2(p, y + h * v3, ub)
+                k4v = accel_v_per_s2(p, y + h * v3, ub)
                 v4 = v + h * k3v
                 y = y + h / 6.0 * (v + 2.0 * v2 + 2.0 * v3 + v4)
                 v = v + h / 6.0 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)

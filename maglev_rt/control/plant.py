@@ -63,23 +63,14 @@ class PlantParams:
         return replace(self, k_n_m2_per_a2=self.k_n_m2_per_a2 * k_scale)
 
 
-def accel_v_per_s2(p: PlantParams, y_v: float, u_v: float) -> float:
-    """Right-hand side of eq. (3) for ``x2'``: sensor acceleration in V/s^2.
+def accel_v_per_s2(p: PlantParams, y_v: FloatArray | float,
+                   u_v: FloatArray | float) -> FloatArray:
+    """Right-hand side of eq. (3) for ``x2'``: sensor acceleration in V/s^2, for floats or
+    arrays (same shapes, or broadcastable).
 
     The coil current cannot be negative: the driver gives ``i = max(rho_i u + i0, 0)``
     (``u = -3 V`` is "no current", so within [-3, 5] V this never binds).
     """
-    i_a = p.rho_i_a_per_v * u_v + p.i0_a
-    if i_a < 0.0:
-        i_a = 0.0
-    d = y_v - p.y0_v
-    return p.gamma_v_per_m * p.g_m_per_s2 - (
-        p.k_n_m2_per_a2 * i_a * i_a * p.gamma_v_per_m**3 / (p.m_kg * d * d)
-    )
-
-
-def accel_array_v_per_s2(p: PlantParams, y_v: FloatArray, u_v: FloatArray) -> FloatArray:
-    """:func:`accel_v_per_s2` for arrays (same shapes, or broadcastable), V/s^2."""
     i_a = np.maximum(p.rho_i_a_per_v * u_v + p.i0_a, 0.0)
     d = y_v - p.y0_v
     out: FloatArray = p.gamma_v_per_m * p.g_m_per_s2 - (
