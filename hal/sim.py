@@ -516,8 +516,7 @@ class SimRig(Device):
         self._dur_s = dur_s
 
     def counters(self) -> dict[str, int]:
-        """``reads``, ``writes``, ``faults_injected``, ``faulted_reads``, ``faulted_writes``,
-        ``rk4_substeps``, ``floor_contacts``, ``magnet_contact`` (0/1)."""
+        """Reads, writes, faults injected, faulted reads and writes, and the plant's."""
         return {
             "reads": self._reads,
             "writes": self._writes,

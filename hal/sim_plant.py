@@ -13,8 +13,8 @@ The plant's state is the attributes ``y`` (sensor volts), ``v`` (V/s), ``on_floo
 ``stuck`` (the sphere rests on its support / sticks to the magnet), with the counters
 ``substeps`` and ``floor_contacts``. :meth:`Plant.advance` integrates a stretch of the
 driver's output ``u(e)`` (``e`` in s since the last command): a ramp from ``u_from`` at
-``rate`` V/s until ``dur_s``, then ``u_target``. The integration splits at the ramp's end,
-so the input is smooth within every RK4 step.
+``rate`` V/s until ``dur_s``, then ``u_target`` (split at the ramp's end: module
+:mod:`hal.sim`, "Actuator").
 
 ``Plant(cg, ck, rho, i0, y0, floor_v, max_step_s, y, v, on_floor)``:
 

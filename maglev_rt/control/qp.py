@@ -321,12 +321,10 @@ class WarmStartSolver(QpSolver):
     where a time budget is reached (each reads its own clock) or the compiled walk cannot
     get memory for a new set (its walk then fails to the backend).
 
-    With a ``time_budget_ns`` (on the real clock the session sets the loop period), the
-    continuation and the polish stop when it is spent and the solve returns
-    ``TIME_LIMIT`` without starting the backend: the loop is not held for periods by an
-    answer the deadline monitor would replace by the fallback move anyway (it is late).
-    Nothing of the work is lost: the sets met stay cached, and the next step continues
-    from the set the walk had reached.
+    Past its ``time_budget_ns`` (:class:`QpSolver`) the solve returns ``TIME_LIMIT`` without
+    starting the backend (the deadline monitor would replace a late answer by the fallback
+    move anyway); the sets met stay cached, and the next step continues from the set the
+    walk had reached.
 
     Parameters
     ----------
