@@ -36,9 +36,8 @@ feed the same QP rows, bounds and moves: they are one formulation in two sets of
 
 Choices where the paper is silent (documented in the README)
 ------------------------------------------------------------
-- The reference is held constant over the horizon: ``R = r[k] * 1`` (no preview). The
-  paper writes ``V R`` with ``R = [r[k+1] ... r[k+N]]`` whereas eq. (15) feeds ``r[k+i-1]``
-  into ``z[k+i]``; with a constant reference the two readings coincide.
+- The reference is held constant over the horizon: ``R = r[k] * 1`` (no preview; README,
+  "Reference over the horizon").
 - An estimated input disturbance ``d`` (Kalman filter option) enters as
   ``xi[2] = u[k-1] - u_bar + d``; the input constraints stay on the real ``u``.
 """
@@ -285,7 +284,6 @@ class MpcController:
         n_pred, n_ctrl = settings.prediction_horizon, settings.control_horizon
         self.integral = settings.eta > 0.0
         a, b, c, h = augmented_model(model, settings.eta)
-        self.c = c
         p_a, q_a = condensed(a, b, c, n_pred, n_ctrl)
         ny = c.shape[0]
         if self.integral:
@@ -603,16 +601,3 @@ class MpcController:
         self.du_v = du
         self.u_cmd_v = u_prev_v + du
         return du
-
-    def predict(self, y_v: float, ydot_v_per_s: float, u_prev_v: float, r_v: float,
-                du_v: FloatArray) -> FloatArray:
-        """Predicted outputs ``P_a dU + Q_a xi_a + V R`` (absolute y rows; allocates: tests only).
-
-        Returns (N,) without integral action, (2N,) ``[y, eta z, ...]`` with it.
-        """
-        self._fill_state(y_v, ydot_v_per_s, u_prev_v, 0.0)
-        r_dev = r_v - self.model.y_bar_v
-        out = self.p_a @ du_v + self.q_a @ self._xi + self.v @ np.full(self.v.shape[1], r_dev)
-        ny = self.c.shape[0]
-        out[::ny] += self.model.y_bar_v
-        return out

@@ -7,27 +7,18 @@ zero-order-hold discretisation for any period (eq. 18 at ``y_bar = 0``, ``T = 5 
 Units: sensor voltage ``y`` in V, its rate in V/s, control voltage ``u`` in V, air
 gap ``h`` in m, current ``i`` in A.
 
-The printed ``Bd`` of eq. (18)
--------------------------------
-With the parameters printed in section 2 (m = 2.12e-2 kg) the exact ZOH
-discretisation at ``y_bar = 0``, ``T = 5 ms`` gives
-
-    Ad = [[1.0108, 0.0050], [4.3185, 1.0108]]   (matches eq. 18 to 4 decimals)
-    Bd = [[-0.01410], [-5.65102]]               (eq. 18 prints -0.0142, -5.6779)
-
-``Ad`` does not depend on the mass, ``Bd`` scales with ``1/sqrt(m)``. The printed
-``Bd`` is reproduced to every printed digit by m = 2.10e-2 kg
-(``[-0.01417, -5.67787]``): the paper's prediction model was evidently computed with
-m = 0.0210 kg while the text gives 0.0212 kg (a 0.48 % larger input gain). Both models
-are offered (:data:`MODEL_CHOICES`): ``"paper"`` uses eq. (18) exactly as printed and
-is the default, because the paper's results were obtained with it; ``"derived"``
-linearises the stated parameters about any ``y_bar`` and period.
+The printed ``Bd`` of eq. (18) is not the exact ZOH discretisation of the parameters of
+section 2 (m = 2.12e-2 kg gives ``Bd = [[-0.01410], [-5.65102]]``) but that of m = 2.10e-2
+kg (README, "The printed Bd of eq. (18)"). Both models are offered (:data:`MODEL_CHOICES`):
+``"paper"`` uses eq. (18) exactly as printed and is the default, because the paper's
+results were obtained with it; ``"derived"`` linearises the stated parameters about any
+``y_bar`` and period.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -69,29 +60,17 @@ class PlantParams:
 
     def scaled_k(self, k_scale: float) -> PlantParams:
         """Return a copy with ``K`` multiplied by ``k_scale`` (plant mismatch, 5.3)."""
-        return PlantParams(
-            self.m_kg, self.g_m_per_s2, self.y0_v, self.gamma_v_per_m,
-            self.i0_a, self.rho_i_a_per_v, self.k_n_m2_per_a2 * k_scale,
-        )
+        return replace(self, k_n_m2_per_a2=self.k_n_m2_per_a2 * k_scale)
 
 
-def accel_v_per_s2(p: PlantParams, y_v: float, u_v: float) -> float:
-    """Right-hand side of eq. (3) for ``x2'``: sensor acceleration in V/s^2.
+def accel_v_per_s2(p: PlantParams, y_v: FloatArray | float,
+                   u_v: FloatArray | float) -> FloatArray:
+    """Right-hand side of eq. (3) for ``x2'``: sensor acceleration in V/s^2, for floats or
+    arrays (same shapes, or broadcastable).
 
     The coil current cannot be negative: the driver gives ``i = max(rho_i u + i0, 0)``
     (``u = -3 V`` is "no current", so within [-3, 5] V this never binds).
     """
-    i_a = p.rho_i_a_per_v * u_v + p.i0_a
-    if i_a < 0.0:
-        i_a = 0.0
-    d = y_v - p.y0_v
-    return p.gamma_v_per_m * p.g_m_per_s2 - (
-        p.k_n_m2_per_a2 * i_a * i_a * p.gamma_v_per_m**3 / (p.m_kg * d * d)
-    )
-
-
-def accel_array_v_per_s2(p: PlantParams, y_v: FloatArray, u_v: FloatArray) -> FloatArray:
-    """:func:`accel_v_per_s2` for arrays (same shapes, or broadcastable), V/s^2."""
     i_a = np.maximum(p.rho_i_a_per_v * u_v + p.i0_a, 0.0)
     d = y_v - p.y0_v
     out: FloatArray = p.gamma_v_per_m * p.g_m_per_s2 - (

@@ -13,22 +13,14 @@ the preallocated ``x``. A failed solve is a status value, never an exception.
 Warm start (:class:`WarmStartSolver`)
 -------------------------------------
 piqp 0.7 has no warm-start API. Consecutive MPC steps usually share their active set, so
-the wrapper first solves the equality-constrained KKT system of the previous optimal
-active set ``W``::
-
-    [H    A_W'] [x  ]   [-f ]
-    [A_W  0   ] [lam] = [b_W]
-
-and accepts ``x`` only if every inequality holds, every multiplier has the sign of its
-bound (``lam >= 0`` on an upper bound, ``<= 0`` on a lower one) and the KKT residual is at
-rounding level: then it *is* the optimum (path ``warm``). Otherwise active-set iterations
-continue from ``W`` (path ``continued``); if they do not certify within their cap, the
-backend runs and its answer is polished by the same certificate (``full``), or returned
-uncertified (``inexact``). The factors of each active set met are made once and cached, so
-a steady-state step is two small matrix-vector products in place. The certificate, the
-continuation and the cache are the compiled ``Walker`` of :mod:`maglev_rt.control.qp_kernel`,
-one C call per solve (its reference, a numpy port that rounds the same way, is in
-``tests/qp_reference.py``).
+the wrapper first solves the KKT system of the previous optimal active set and accepts its
+answer when a certificate proves it optimal (path ``warm``); otherwise active-set
+iterations continue from that set (``continued``), or the backend runs and its answer is
+polished by the same certificate (``full``) or returned uncertified (``inexact``). Each
+set's factors are made once and cached, so a steady-state step is two small matrix-vector
+products. The certificate, the continuation and the cache are the compiled ``Walker`` of
+:mod:`maglev_rt.control.qp_kernel`, one C call per solve (its reference, a numpy port that
+rounds the same way, is in ``tests/qp_reference.py``); the class docstring has the details.
 
 The module is one piece (over 450 lines) because the warm start works on the backends' own
 data layout and statuses (it runs one as its backstop and polishes its answer): split
@@ -45,12 +37,7 @@ from typing import Any, ClassVar
 import numpy as np
 from numpy.typing import NDArray
 
-from maglev_rt.control.qp_kernel import (
-    WALK_CONTINUED,
-    WALK_TIME,
-    WALK_WARM,
-    make_walker,
-)
+from maglev_rt.control.qp_kernel import WALK_CONTINUED, WALK_TIME, WALK_WARM, Walker
 
 FloatArray = NDArray[np.float64]
 _perf_ns = time.perf_counter_ns
@@ -334,12 +321,10 @@ class WarmStartSolver(QpSolver):
     where a time budget is reached (each reads its own clock) or the compiled walk cannot
     get memory for a new set (its walk then fails to the backend).
 
-    With a ``time_budget_ns`` (on the real clock the session sets the loop period), the
-    continuation and the polish stop when it is spent and the solve returns
-    ``TIME_LIMIT`` without starting the backend: the loop is not held for periods by an
-    answer the deadline monitor would replace by the fallback move anyway (it is late).
-    Nothing of the work is lost: the sets met stay cached, and the next step continues
-    from the set the walk had reached.
+    Past its ``time_budget_ns`` (:class:`QpSolver`) the solve returns ``TIME_LIMIT`` without
+    starting the backend (the deadline monitor would replace a late answer by the fallback
+    move anyway); the sets met stay cached, and the next step continues from the set the
+    walk had reached.
 
     Parameters
     ----------
@@ -402,9 +387,9 @@ class WarmStartSolver(QpSolver):
         kkt_all[n:, :n] = self._s
         self._kkt_all = kkt_all
         self._rows_out = np.zeros(n, dtype=np.intp)
-        self._walker = make_walker(
-            self._s, self._b, kkt_all, data.f, self.x, self._piv_min, self.cache_size,
-            self._cap, (self.primal_tol, self.dual_tol, self.kkt_rtol, _EXACT_RESID))
+        self._walker = Walker(self._s, self._b, kkt_all, data.f, self.x, self._piv_min,
+                              self.cache_size, self._cap, self.primal_tol, self.dual_tol,
+                              self.kkt_rtol, _EXACT_RESID)
         self._cached(np.zeros(0, dtype=np.intp))
         self._walker.set_empty()
 
@@ -521,12 +506,9 @@ class WarmStartSolver(QpSolver):
         iters = self.iterations
         for tol in self.active_tols:
             code = self._walk_from(self._active_from(self.backend.x, tol))
-            if code == WALK_CONTINUED:
+            if code in (WALK_CONTINUED, WALK_TIME) or self._spent():
                 self.iterations = iters
-                return SOLVED
-            if code == WALK_TIME or self._spent():
-                self.iterations = iters
-                return TIME_LIMIT
+                return SOLVED if code == WALK_CONTINUED else TIME_LIMIT
         self.iterations = iters
         np.copyto(self.x, self.backend.x)
         self.path = PATH_INEXACT

@@ -8,17 +8,12 @@ The paper linearises once, at ``y_bar = 0 V``; far from it the plant's instabili
 ``y_i`` (eq. 5, ZOH), its own equilibrium input ``u_bar(y_i)`` (eq. 4) and its own QP
 solver, all built before the loop.
 
-Which model predicts: the one nearest the **reference** (not the measured gap). The
-reference is noise-free and changes only when the operator or the profile changes it, so
-the model switches once per setpoint change, never chatters on sensor noise near a
-boundary, and describes the equilibrium the horizon is steering to (the steady-state
-``u_bar`` is then exact, which matters for offset-free tracking without integral action).
-The measured gap would switch during every transient, through every model on the way,
-and on noise (it needs hysteresis); the reference's model is the right one for most of
-the horizon anyway, since the sphere spends the horizon approaching it. The other reading
-is ``by_measured`` (``controller.schedule_by = "measured"``); measured on the simulated rig
-(``tools/schedule_report.py``) it is a little better on the staircase and worse on single
-steps, and without the rate constraint it loses a 0.9 V step the reference reading holds.
+Which model predicts: the one nearest the **reference**, not the measured gap (README,
+"Control it over the whole travel"): the model then switches once per setpoint change,
+never on noise, and its ``u_bar`` is the equilibrium the horizon steers to (exact, which
+matters for offset-free tracking without integral action). The other reading
+is ``by_measured`` (``controller.schedule_by = "measured"``; how the two compare on the
+simulated rig: docs/measurements.md).
 
 Bumpless switching: the integral state ``z``, the current plan (the fallback's shifted
 moves) and the warm start (the active set: the same rows exist in every bank member's QP)
@@ -26,21 +21,22 @@ go to the new controller; the deviations ``xi`` are formed from absolute ``y``, 
 on each step, so nothing else carries state. A switch costs attribute stores, a copy of the
 active set's rows and a lookup in the new controller's factor cache, unless that controller
 meets the active set for the first time (then its KKT inverse is computed once, as the
-solver does for any new active set). A Kalman estimator keeps the
-model at ``controller.y_bar_v``.
+solver does for any new active set). A Kalman estimator keeps the model at
+``controller.y_bar_v``.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from operator import attrgetter
 
 import numpy as np
 from numpy.typing import NDArray
 
 from maglev_rt.control.mpc import MpcController, MpcSettings
 from maglev_rt.control.plant import LinearModel, PlantParams, prediction_model
-from maglev_rt.control.qp import QpData, QpSolver, WarmStartSolver
+from maglev_rt.control.qp import QpSolver, WarmStartSolver
 
 FloatArray = NDArray[np.float64]
 
@@ -120,9 +116,7 @@ class ScheduledMpc:
 
     def _switch(self, k: int) -> None:
         old, new = self.members[self.active], self.members[k]
-        new.z = old.z
-        np.copyto(new.plan_v, old.plan_v)
-        new._plan_pos = old._plan_pos
+        new.take_over(old)  # the integral state and the committed plan
         new.u_cmd_v, new.du_v, new.slack_v = old.u_cmd_v, old.du_v, old.slack_v
         so, sn = old.solver, new.solver
         if isinstance(so, WarmStartSolver) and isinstance(sn, WarmStartSolver):
@@ -132,49 +126,18 @@ class ScheduledMpc:
         self._bind(new)
 
     # ------------------------------------------------------------------ MpcController API
-    @property
-    def du_v(self) -> float:
-        """First move of the last step, V."""
-        return self.current.du_v
+    # the active member's, read through (attrgetter: one C call, no allocation)
+    du_v = property(attrgetter("current.du_v"), doc="First move of the last step, V.")
+    u_cmd_v = property(attrgetter("current.u_cmd_v"), doc="``u[k-1] + du`` of the last step, V.")
+    slack_v = property(attrgetter("current.slack_v"), doc="Output slack of the last step, V.")
+    status = property(attrgetter("current.status"), doc="QP status of the last step.")
+    plan_v = property(attrgetter("current.plan_v"), doc="(M,) the active member's plan.")
+    qp = property(attrgetter("current.qp"), doc="The active member's QP data.")
+    candidate_v = property(attrgetter("current.candidate_v"),
+                           doc="(M,) the last step's optimal moves (committed on :meth:`commit`).")
 
-    @property
-    def u_cmd_v(self) -> float:
-        """``u[k-1] + du`` of the last step, V."""
-        return self.current.u_cmd_v
-
-    @property
-    def slack_v(self) -> float:
-        """Output slack of the last step, V."""
-        return self.current.slack_v
-
-    @property
-    def status(self) -> int:
-        """QP status of the last step."""
-        return self.current.status
-
-    @property
-    def plan_v(self) -> FloatArray:
-        """(M,) the active member's plan."""
-        return self.current.plan_v
-
-    @property
-    def qp(self) -> QpData:
-        """The active member's QP data."""
-        return self.current.qp
-
-    @property
-    def z(self) -> float:
-        """The integral state (carried across switches)."""
-        return self.current.z
-
-    @z.setter
-    def z(self, z: float) -> None:
-        self.current.z = z
-
-    @property
-    def candidate_v(self) -> FloatArray:
-        """(M,) the last step's optimal moves (committed on :meth:`commit`)."""
-        return self.current.candidate_v
+    z = property(attrgetter("current.z"), lambda self, z: setattr(self.current, "z", z),
+                 doc="The integral state (carried across switches).")
 
     def commit(self) -> None:
         """The last step's answer was applied: it becomes the plan (see
