@@ -1,67 +1,11 @@
 """Wire format shared by the serial and CAN backends and the rig emulator.
 
-Pure functions and small classes, no I/O. The full specification, byte by byte, is
-``docs/serial-protocol.md``; this module is its reference implementation.
-
-Serial framing
---------------
-::
-
-    payload = version:u8 | type:u8 | body | crc16:u16le
-    frame   = COBS(payload) | 0x00
-
-* COBS (consistent overhead byte stuffing) removes every 0x00 from the payload so a
-  single 0x00 delimits frames; a receiver resynchronises at the next 0x00 whatever it
-  received before. Empty frames (``0x00 0x00``) are ignored, so a sender may send a
-  0x00 first to flush a partial frame on the line.
-* CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, not reflected, xorout 0; check value
-  ``crc16(b"123456789") == 0x29B1``) over ``version | type | body``, stored little-endian.
-  The hot path uses :func:`binascii.crc_hqx`, the same CRC in C; :func:`crc16_table` is
-  the table-driven reference a firmware would port (the tests check they agree).
-* Every multi-byte field is little-endian.
-
-Messages (``version`` = :data:`PROTOCOL_VERSION`)
--------------------------------------------------
-==========  ====  ==========  =====================================================
-message     type  direction   body
-==========  ====  ==========  =====================================================
-SAMPLE      0x01  rig->host   seq u32, t_us u32, y i16, u_applied i16, flags u8
-COMMAND     0x02  host->rig   seq u32, sample_seq u32, u i16, flags u8
-STATUS      0x03  rig->host   seq u32, uptime_ms u32, fw_major u8, fw_minor u8,
-                              flags u8, watchdog_ms u16, watchdog_trips u16,
-                              commands_ok u32, frames_bad u32, last_cmd_seq u32,
-                              s2c_us u16, sample_age_us u16, answers_duplicate u16,
-                              answers_stale u16, answers_reordered u16
-CONFIG      0x04  host->rig   seq u32, watchdog_ms u16, flags u8 (reserved, 0)
-==========  ====  ==========  =====================================================
-
-CONFIG sets the rig's watchdog time; the rig acknowledges by reporting it in STATUS
-``watchdog_ms``. COMMAND ``sample_seq`` names the SAMPLE the command was computed from
-(0: none yet); the rig pairs the two and reports in STATUS the exact sample-to-command
-latency and sample age of the last paired command and how many commands answered a
-sample twice (duplicate), late (stale: a newer sample had been sent) or out of order
-(reordered). Version 2 added it; a frame of another version is ``bad_version``, and
-:attr:`StreamDecoder.other_version` names it so that the host can say so.
-
-Voltages are signed 16-bit fixed point, 1 LSB = :data:`VOLT_LSB_V` = 0.5 mV, valid
-range +-10 V (raw +-20000; anything outside is rejected as an out-of-range field). The
-range is the rig's analog range; the coil driver itself is limited to [-3, 5] V by the
-rig. Reserved flag bits must be 0.
-
-Decoding
---------
-:class:`StreamDecoder` is fed bytes in any chunking and yields valid messages; it never
-raises on any input and counts every rejection by reason (:data:`REJECT_REASONS`). It
-reuses one preallocated frame buffer and one payload buffer, and precompiled
-:class:`struct.Struct` objects; the only allocations per valid frame are the message
-tuple itself.
-
-The CAN mapping of the same messages (IDs, 8-byte layouts, rolling counter, CRC-8) is
-in :mod:`hal.can` and ``docs/maglev.dbc``; the CRC-8 lives here because the emulator
-shares it.
-
-One piece (over 450 lines): it is the reference implementation of one document
-(``docs/serial-protocol.md``), message by message, kept beside its decoder.
+Pure functions and small classes, no I/O: the reference implementation of
+``docs/serial-protocol.md``, the single home of the specification (messages and flags:
+section 1; COBS framing, CRC-16 and the byte layouts: section 2; what a receiver rejects,
+in which order: section 3; versions: section 5). The CAN mapping of the same messages is
+:mod:`hal.can` (section 6); its CRC-8 lives here because the emulator shares it.
+One piece (over 450 lines): one document's messages, kept beside their decoder.
 """
 
 from __future__ import annotations
@@ -87,20 +31,13 @@ VOLT_LSB_V = 0.0005
 VOLT_MAX_V = 10.0
 VOLT_MAX_RAW = 20000
 
-# SAMPLE / STATUS flags (rig state).
-#: The rig is applying the host's commands (armed by a COMMAND with FLAG_CMD_ARM).
-FLAG_ARMED = 0x01
-#: The rig-side watchdog tripped: the coil is held at the safe value until re-armed.
-FLAG_WATCHDOG = 0x02
-#: The sensor reading is unusable (ADC error); the host marks the sample invalid.
-FLAG_SENSOR_FAULT = 0x04
+# Flags: docs/serial-protocol.md, section 1 (SAMPLE/STATUS rig state; COMMAND).
+FLAG_ARMED = 0x01  #: the rig applies the host's commands
+FLAG_WATCHDOG = 0x02  #: the rig's watchdog tripped (latched): coil at the safe value
+FLAG_SENSOR_FAULT = 0x04  #: the sensor reading is unusable: the host marks it invalid
 RIG_FLAGS_MASK = FLAG_ARMED | FLAG_WATCHDOG | FLAG_SENSOR_FAULT
-
-# COMMAND flags.
-#: Apply ``u``; without it the rig drives the coil to its safe value (disarm).
-FLAG_CMD_ARM = 0x01
-#: Clear a latched watchdog trip (re-arm after a trip); ignored if none is latched.
-FLAG_CMD_CLEAR_WATCHDOG = 0x02
+FLAG_CMD_ARM = 0x01  #: apply ``u``; without it the rig drives its safe value (disarm)
+FLAG_CMD_CLEAR_WATCHDOG = 0x02  #: clear a latched watchdog trip (else ignored)
 CMD_FLAGS_MASK = FLAG_CMD_ARM | FLAG_CMD_CLEAR_WATCHDOG
 
 #: Coil voltage the rig drives on a watchdog trip or when disarmed (V): no current.
@@ -111,14 +48,8 @@ WATCHDOG_MS_MIN = 1
 WATCHDOG_MS_MAX = 60000
 
 #: Rejection reasons counted by the decoders.
-REJECT_REASONS = (
-    "bad_cobs",
-    "bad_crc",
-    "bad_length",
-    "unknown_type",
-    "bad_version",
-    "bad_field",
-)
+REJECT_REASONS = ("bad_cobs", "bad_crc", "bad_length", "unknown_type", "bad_version",
+                  "bad_field")
 
 _HEADER = struct.Struct("<BB")
 _CRC = struct.Struct("<H")
@@ -128,12 +59,9 @@ STATUS_BODY = struct.Struct("<IIBBBHHIIIHHHHH")
 CONFIG_BODY = struct.Struct("<IHB")
 
 #: Exact payload length (header + body + CRC) of each message type.
-PAYLOAD_LEN = {
-    TYPE_SAMPLE: 2 + SAMPLE_BODY.size + 2,
-    TYPE_COMMAND: 2 + COMMAND_BODY.size + 2,
-    TYPE_STATUS: 2 + STATUS_BODY.size + 2,
-    TYPE_CONFIG: 2 + CONFIG_BODY.size + 2,
-}
+PAYLOAD_LEN = {t: 2 + body.size + 2 for t, body in (
+    (TYPE_SAMPLE, SAMPLE_BODY), (TYPE_COMMAND, COMMAND_BODY), (TYPE_STATUS, STATUS_BODY),
+    (TYPE_CONFIG, CONFIG_BODY))}
 MAX_PAYLOAD_LEN = max(PAYLOAD_LEN.values())
 
 
@@ -175,27 +103,12 @@ class CommandMsg(NamedTuple):
 
 
 class StatusMsg(NamedTuple):
-    """STATUS / heartbeat, rig -> host (CAN carries a subset; absent fields are 0).
+    """STATUS / heartbeat, rig -> host: the fields of docs/serial-protocol.md, section 2.
 
-    Attributes
-    ----------
-    seq : status counter (u32 on serial, u8 on CAN).
-    uptime_ms : rig uptime in ms (u32; 0 on CAN).
-    fw_major, fw_minor : firmware version.
-    flags : rig state flags as in SAMPLE.
-    watchdog_ms : the rig's watchdog timeout in ms (0 on CAN).
-    watchdog_trips : number of watchdog trips since boot (u16; u8 on CAN).
-    commands_ok : valid COMMAND frames received (u32; 0 on CAN).
-    frames_bad : rejected incoming frames (u32; u8 on CAN).
-    last_cmd_seq : sequence number of the last valid COMMAND (0 on CAN).
-    s2c_us : sample-to-command latency of the last paired COMMAND: its SAMPLE sent to the
-        COMMAND received, us on the rig's clock (saturates at 65535; 0 before any). On CAN
-        in :class:`TimingMsg`, as are the next four.
-    sample_age_us : that COMMAND's sample age: the SAMPLE's sampling instant to the
-        COMMAND received, us (saturates at 65535).
-    answers_duplicate : COMMANDs naming the sample the previous one named (u16, wraps).
-    answers_stale : first answers to a sample older than the newest sent (u16, wraps).
-    answers_reordered : COMMANDs naming a sample older than the previous one's (u16).
+    CAN's RigStatus carries ``seq`` (u8), ``fw_*``, ``flags``, ``watchdog_trips`` and
+    ``frames_bad`` (mod 256) only; the others decode as 0 (section 6), the pairing
+    report (``s2c_us``, ``sample_age_us`` in us; the ``answers_*`` counts, section 4a)
+    comes in :class:`TimingMsg`. ``uptime_ms`` and ``watchdog_ms`` are in ms.
     """
 
     seq: int
@@ -216,11 +129,7 @@ class StatusMsg(NamedTuple):
 
 
 class TimingMsg(NamedTuple):
-    """CAN's RigTiming (rig -> host): the pairing figures serial STATUS carries itself.
-
-    Attributes are those of :class:`StatusMsg` of the same names; the counters are
-    modulo 256 on CAN.
-    """
+    """CAN's RigTiming (rig -> host): :class:`StatusMsg`'s pairing fields (counts mod 256)."""
 
     s2c_us: int
     sample_age_us: int
@@ -230,15 +139,8 @@ class TimingMsg(NamedTuple):
 
 
 class ConfigMsg(NamedTuple):
-    """CONFIG, host -> rig: the rig's settings (sent at open, acknowledged in STATUS).
-
-    Attributes
-    ----------
-    seq : host config counter (u32).
-    watchdog_ms : the watchdog time the rig enforces from now on, ms
-        (:data:`WATCHDOG_MS_MIN` .. :data:`WATCHDOG_MS_MAX`).
-    flags : reserved, 0.
-    """
+    """CONFIG, host -> rig: ``seq`` (u32), ``watchdog_ms`` to enforce from now on (ms,
+    :data:`WATCHDOG_MS_MIN` .. :data:`WATCHDOG_MS_MAX`), ``flags`` (reserved, 0)."""
 
     seq: int
     watchdog_ms: int
@@ -274,25 +176,24 @@ def clip_volts(v: float) -> float:
 # --------------------------------------------------------------------------- CRCs
 
 
-def _make_crc16_table() -> tuple[int, ...]:
-    table = []
+def _crc_table(poly: int, width: int) -> tuple[int, ...]:
+    """Lookup table of a ``width``-bit CRC of polynomial ``poly``, MSB first."""
+    top, table = 1 << (width - 1), []
     for byte in range(256):
-        crc = byte << 8
+        crc = byte << (width - 8)
         for _ in range(8):
-            crc = ((crc << 1) ^ 0x1021) if crc & 0x8000 else (crc << 1)
-        table.append(crc & 0xFFFF)
+            crc = ((crc << 1) ^ poly) if crc & top else (crc << 1)
+        table.append(crc & ((1 << width) - 1))
     return tuple(table)
 
 
 #: CRC-16/CCITT-FALSE lookup table (poly 0x1021, MSB first).
-CRC16_TABLE = _make_crc16_table()
+CRC16_TABLE = _crc_table(0x1021, 16)
 
 
 def crc16_table(data: bytes | bytearray | memoryview, crc: int = 0xFFFF) -> int:
-    """CRC-16/CCITT-FALSE, table-driven (the reference a firmware ports).
-
-    ``crc16_table(b"123456789") == 0x29B1``.
-    """
+    """CRC-16/CCITT-FALSE, table-driven (the reference a firmware ports): 0x29B1 for
+    ``b"123456789"``, as :func:`crc16`."""
     table = CRC16_TABLE
     for b in bytes(data):
         crc = ((crc << 8) & 0xFFFF) ^ table[(crc >> 8) ^ b]
@@ -304,18 +205,8 @@ def crc16(data: bytes | bytearray | memoryview) -> int:
     return binascii.crc_hqx(data, 0xFFFF)
 
 
-def _make_crc8_table() -> tuple[int, ...]:
-    table = []
-    for byte in range(256):
-        crc = byte
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1D) if crc & 0x80 else (crc << 1)
-        table.append(crc & 0xFF)
-    return tuple(table)
-
-
 #: CRC-8/SAE-J1850 lookup table (poly 0x1D, MSB first), as in AUTOSAR E2E profile 1.
-CRC8_TABLE = _make_crc8_table()
+CRC8_TABLE = _crc_table(0x1D, 8)
 
 
 def crc8(data: bytes | bytearray | memoryview, crc: int = 0xFF) -> int:
@@ -348,8 +239,7 @@ def cobs_decode_into(src: bytearray | bytes, n: int, dst: bytearray) -> int:
     Invalid: a 0x00 inside the frame, a block running past the end, or output longer
     than ``dst``. Never raises.
     """
-    i = 0
-    o = 0
+    i = o = 0
     cap = len(dst)
     while i < n:
         code = src[i]
@@ -419,8 +309,8 @@ def encode_status(msg: StatusMsg) -> bytes:
     return _frame(TYPE_STATUS, body)
 
 
-def encode_config(seq: int, watchdog_ms: int) -> bytes:
-    """One CONFIG frame with its delimiter (``seq`` modulo 2**32).
+def checked_watchdog_ms(watchdog_ms: int) -> int:
+    """``watchdog_ms``, checked against CONFIG's range.
 
     Raises
     ------
@@ -430,7 +320,14 @@ def encode_config(seq: int, watchdog_ms: int) -> bytes:
     if not WATCHDOG_MS_MIN <= watchdog_ms <= WATCHDOG_MS_MAX:
         raise ValueError(f"watchdog_ms={watchdog_ms} outside {WATCHDOG_MS_MIN}.."
                          f"{WATCHDOG_MS_MAX}")
-    return _frame(TYPE_CONFIG, CONFIG_BODY.pack(seq & 0xFFFFFFFF, watchdog_ms, 0))
+    return watchdog_ms
+
+
+def encode_config(seq: int, watchdog_ms: int) -> bytes:
+    """One CONFIG frame with its delimiter (``seq`` modulo 2**32; ValueError as
+    :func:`checked_watchdog_ms`)."""
+    body = CONFIG_BODY.pack(seq & 0xFFFFFFFF, checked_watchdog_ms(watchdog_ms), 0)
+    return _frame(TYPE_CONFIG, body)
 
 
 def encode(msg: Message) -> bytes:
@@ -449,17 +346,32 @@ def encode(msg: Message) -> bytes:
 # --------------------------------------------------------------------------- decoding
 
 
-class StreamDecoder:
+class Rejections:
+    """What the serial and CAN decoders count: ``frames_ok`` and ``rejected`` by reason."""
+
+    __slots__ = ()
+    frames_ok: int
+    rejected: dict[str, int]
+
+    @property
+    def frames_bad(self) -> int:
+        """Total rejected frames."""
+        return sum(self.rejected.values())
+
+    def counters(self) -> dict[str, int]:
+        """``frames_ok`` and one ``rejected_<reason>`` entry per reason."""
+        return {"frames_ok": self.frames_ok,
+                **{f"rejected_{k}": v for k, v in self.rejected.items()}}
+
+
+class StreamDecoder(Rejections):
     """Streaming serial decoder: feed bytes in any chunking, get valid messages.
 
-    Never raises on any input. Every rejected frame is counted once in
-    :attr:`rejected` by its first failing check, in this order: ``bad_cobs``,
-    ``bad_length`` (shorter than a header + CRC, longer than any message, or not the
-    exact length of its type), ``bad_crc``, ``bad_version``, ``unknown_type``,
-    ``bad_field`` (voltage outside +-10 V or a reserved flag bit set). Empty frames
-    (two delimiters in a row) are not errors and are not counted. A frame that passes
-    its CRC but carries another version sets :attr:`other_version` (a peer of another
-    protocol version, for the host's message).
+    Never raises on any input; counts every rejected frame once in :attr:`rejected`, by
+    its first failing check in the order of docs/serial-protocol.md, section 3 (empty
+    frames are not counted). A CRC-valid frame of another version sets
+    :attr:`other_version`. Reuses preallocated frame and payload buffers: a valid frame
+    allocates only its message tuple.
 
     Parameters
     ----------
@@ -484,11 +396,6 @@ class StreamDecoder:
         self.other_version: int | None = None
         #: Rejected frames by reason (keys: :data:`REJECT_REASONS`).
         self.rejected: dict[str, int] = dict.fromkeys(REJECT_REASONS, 0)
-
-    @property
-    def frames_bad(self) -> int:
-        """Total rejected frames."""
-        return sum(self.rejected.values())
 
     def resync(self) -> None:
         """Drop the partial frame; the next frame is decoded but not counted if bad.
@@ -532,19 +439,13 @@ class StreamDecoder:
             if n == 0:
                 continue
             self._n = 0
-            msg = self._decode_frame(n, quiet)
-            if msg is not None:
+            msg = self._check_frame(n)
+            if isinstance(msg, str):
+                if not quiet:
+                    self.rejected[msg] += 1
+            else:
+                self.frames_ok += 1
                 yield msg
-
-    def _decode_frame(self, n: int, quiet: bool = False) -> Message | None:
-        """Decode the frame in the buffer; count a rejection unless ``quiet``."""
-        result = self._check_frame(n)
-        if isinstance(result, str):
-            if not quiet:
-                self.rejected[result] += 1
-            return None
-        self.frames_ok += 1
-        return result
 
     def _check_frame(self, n: int) -> Message | str:
         """The message in the buffer, or the name of the first check it fails."""
@@ -587,13 +488,6 @@ class StreamDecoder:
             if WATCHDOG_MS_MIN <= watchdog_ms <= WATCHDOG_MS_MAX and not flags:
                 return ConfigMsg(seq, watchdog_ms, flags)
         return "bad_field"
-
-    def counters(self) -> dict[str, int]:
-        """``frames_ok`` and one ``rejected_<reason>`` entry per reason."""
-        out = {"frames_ok": self.frames_ok}
-        for k, v in self.rejected.items():
-            out[f"rejected_{k}"] = v
-        return out
 
 
 class SeqUnwrapper:
