@@ -1,31 +1,10 @@
 """CAN backend: the serial protocol's messages as classic CAN frames, over python-can.
 
-Frames (11-bit IDs, 8 data bytes, little-endian, described in ``docs/maglev.dbc`` for
-node 1; ``docs/serial-protocol.md`` has the full table). Each node has a block of
-:data:`NODE_ID_STRIDE` IDs from ``ID_BASE + 8 (node - 1)``, ``ID_BASE`` = 0x680: the one
-range that CANopen's predefined connection set and CiA 301's restricted IDs leave free
-(0x680..0x6DF, :data:`CANOPEN_IDS`), so nodes 1..12::
-
-    RigSample   +0  rig->host  y i16 | u_applied i16 | flags u8 | seq u16 | crc8
-    HostCommand +1  host->rig  u i16 | flags u8 | sample_seq u16 | seq u16 | crc8
-    HostConfig  +2  host->rig  watchdog_ms u16 | flags u8 (0) | reserved u16 (0) |
-                               seq u16 | crc8
-    RigConfig   +3  rig->host  the same layout: the watchdog time the rig enforces
-                               now, seq of the HostConfig it answers
-    RigStatus   +4  rig->host  fw_major u8 | fw_minor u8 | flags u8 | proto u8 |
-                               watchdog_trips u8 | frames_bad u8 | counter u8 | crc8
-    RigTiming   +5  rig->host  s2c_us u16 | sample_age_us u16 | duplicate u8 | stale u8 |
-                               reordered u8 | crc8 (after each RigStatus)
-
-HostCommand's ``sample_seq`` is the low 16 bits of the RigSample ``Seq`` the command was
-computed from. The sequence numbers are the rolling counters (the host unwraps them); byte 7 is a
-CRC-8/SAE-J1850 (as in AUTOSAR E2E profile 1) over the two bytes of the identifier,
-little-endian, then data bytes 0..6, so a frame that reaches the wrong node or the
-wrong message also fails its CRC. Voltages use the serial scaling (0.5 mV, +-10 V).
-
-The backend never parses the DBC: the layouts are hard-coded here as precompiled
-:class:`struct.Struct` objects and :data:`DBC_LAYOUT` (the tests check both against the
-DBC with cantools). Measure the codec with ``python -m tools.bench_can``.
+The frames (IDs, 8-byte layouts, rolling counters, CRC-8 over identifier and data) are
+specified in ``docs/serial-protocol.md``, section 6, and ``docs/maglev.dbc``. The backend
+never parses the DBC: the layouts are hard-coded here as precompiled
+:class:`struct.Struct` objects and :data:`DBC_LAYOUT`, which the tests check against the
+DBC with cantools.
 
 One piece (over 450 lines): the codec of the six frames and the backend that is its only
 user, kept with :data:`DBC_LAYOUT` so a layout change is one edit checked against the DBC.
@@ -56,9 +35,12 @@ from hal.protocol import (
     CommandMsg,
     ConfigMsg,
     Message,
+    Rejections,
     SampleMsg,
     StatusMsg,
     TimingMsg,
+    checked_watchdog_ms,
+    crc8,
     volts_to_raw,
 )
 from hal.rig_link import RigLink
@@ -158,21 +140,12 @@ DBC_LAYOUT: dict[str, tuple[int, int, tuple[tuple[str, int, int, bool, float], .
 CAN_REJECT_REASONS = ("bad_frame", "bad_length", "bad_crc", "bad_version", "bad_field")
 
 
-def _crc8_state(data: bytes, crc: int) -> int:
-    for b in data:
-        crc = CRC8_TABLE[crc ^ b]
-    return crc
-
-
-class CanCodec:
+class CanCodec(Rejections):
     """Encode and decode the six frames of one node; counts every rejection.
 
-    :meth:`decode` never raises. Frames whose ID is not one of this node's are
-    counted in :attr:`ignored` (a shared bus carries other traffic); frames with one
-    of its IDs that fail a check are counted in :attr:`rejected` by reason: remote or
-    error frames or an extended ID (``bad_frame``), DLC not 8, ``bad_crc``, a STATUS
-    of another protocol version (``bad_version``), ``bad_field`` (voltage outside
-    +-10 V, a reserved bit or field not 0).
+    :meth:`decode` never raises. Frames with another node's or a foreign ID are counted
+    in :attr:`ignored`; frames with one of its IDs that fail a check in :attr:`rejected`
+    by reason (:data:`CAN_REJECT_REASONS`, docs/serial-protocol.md, section 6).
 
     Parameters
     ----------
@@ -193,28 +166,19 @@ class CanCodec:
         self.config_ack_id = base + CONFIG_ACK_ID_OFFSET
         self.status_id = base + STATUS_ID_OFFSET
         self.timing_id = base + TIMING_ID_OFFSET
-        # CRC state after the two identifier bytes, precomputed per frame ID.
-        self._crc0 = {
-            i: _crc8_state(i.to_bytes(2, "little"), 0xFF)
-            for i in (self.sample_id, self.command_id, self.status_id, self.config_id,
-                      self.config_ack_id, self.timing_id)
-        }
+        # CRC state after the two identifier bytes (before the final XOR), per frame ID.
+        self._crc0 = {i: crc8(i.to_bytes(2, "little")) ^ 0xFF for i in range(base, base + 6)}
         #: The ProtocolVersion of the newest CRC-valid RigStatus of another version.
         self.other_version: int | None = None
         self.frames_ok = 0
         self.ignored = 0
         self.rejected: dict[str, int] = dict.fromkeys(CAN_REJECT_REASONS, 0)
 
-    @property
-    def frames_bad(self) -> int:
-        """Total rejected frames."""
-        return sum(self.rejected.values())
-
     def crc(self, arbitration_id: int, data7: bytes | bytearray) -> int:
         """CRC-8 of a frame: ID (2 bytes LE) then data bytes 0..6."""
         crc = self._crc0.get(arbitration_id)
         if crc is None:
-            crc = _crc8_state(arbitration_id.to_bytes(2, "little"), 0xFF)
+            crc = crc8(arbitration_id.to_bytes(2, "little")) ^ 0xFF
         table = CRC8_TABLE
         for i in range(7):
             crc = table[crc ^ data7[i]]
@@ -264,18 +228,10 @@ class CanCodec:
         return self._seal(self.timing_id, body)
 
     def encode_config(self, seq: int, watchdog_ms: int, ack: bool = False) -> bytes:
-        """HostConfig (or, with ``ack``, RigConfig) data bytes (``seq`` modulo 2**16).
-
-        Raises
-        ------
-        ValueError
-            If ``watchdog_ms`` is outside the CONFIG range (1..60000 ms).
-        """
-        if not WATCHDOG_MS_MIN <= watchdog_ms <= WATCHDOG_MS_MAX:
-            raise ValueError(f"watchdog_ms={watchdog_ms} outside {WATCHDOG_MS_MIN}.."
-                             f"{WATCHDOG_MS_MAX}")
+        """HostConfig (or, with ``ack``, RigConfig) data bytes (``seq`` modulo 2**16;
+        ValueError as :func:`hal.protocol.checked_watchdog_ms`)."""
         body = bytearray(8)
-        CONFIG_FRAME.pack_into(body, 0, watchdog_ms, 0, 0, seq & 0xFFFF, 0)
+        CONFIG_FRAME.pack_into(body, 0, checked_watchdog_ms(watchdog_ms), 0, 0, seq & 0xFFFF, 0)
         return self._seal(self.config_ack_id if ack else self.config_id, body)
 
     # ----------------------------------------------------------------- decoding
@@ -344,11 +300,8 @@ class CanCodec:
         )
 
     def counters(self) -> dict[str, int]:
-        """``frames_ok``, ``ignored`` and one ``rejected_<reason>`` per reason."""
-        out = {"frames_ok": self.frames_ok, "ignored": self.ignored}
-        for k, v in self.rejected.items():
-            out[f"rejected_{k}"] = v
-        return out
+        """``frames_ok``, one ``rejected_<reason>`` per reason, and ``ignored``."""
+        return {**super().counters(), "ignored": self.ignored}
 
 
 class CanRig(RigLink):
@@ -360,29 +313,19 @@ class CanRig(RigLink):
 
     Parameters
     ----------
-    interface : python-can interface name (``"socketcan"`` on the rig, ``"virtual"``
-        in tests, ``"serial"``, ``"pcan"``, ...).
+    interface : python-can interface name (``"socketcan"``, ``"virtual"``, ``"pcan"``, ...).
     channel : python-can channel (``"can0"``, a virtual channel name, a serial URL).
-    bitrate : bus bit rate in bit/s, or ``None`` to leave it to the interface
-        (SocketCAN takes it from ``ip link``).
+    bitrate : bus bit rate in bit/s, or ``None`` to leave it to the interface.
     node_id : rig node ID, 1..12.
     read_timeout_s : longest :meth:`read` waits for a new sample when none is queued
         (0: poll, never block).
+    listen_s : how long :meth:`open` listens for another host's HostCommand frames on the
+        node (any: :class:`~hal.base.HalOpenError`, after the node's lock file;
+        docs/faults.md).
     now_ns : clock for :attr:`Sample.t_ns` (the host's receive time).
+    rig_watchdog_s : watchdog time sent to the rig in a HostConfig at open (s; ``None``:
+        the rig keeps its own).
     **bus_kwargs : passed on to :func:`can.Bus` (e.g. ``fd=False``, ``receive_own_messages``).
-
-    Notes
-    -----
-    ``read`` drains every queued frame (``bus.recv(0)``) and reports the newest valid
-    sample; ``Sample.seq`` is the rig's 16-bit counter unwrapped. The first
-    :meth:`write` after :meth:`open` (and the first after :meth:`rearm`) also clears a
-    latched rig watchdog trip; :meth:`close` sends a disarm command, best effort.
-
-    Exclusive access: :meth:`open` first takes a lock file per interface, channel and
-    node id (:class:`hal.lock.LockFile`: a second daemon on this host fails at once), then
-    listens ``listen_s`` for HostCommand frames on the node's command id: another host
-    commanding the node makes ``open`` fail too, before this one sends anything. Both
-    failures are :class:`~hal.base.HalOpenError` (exit 3).
     """
 
     name = "can"
@@ -452,14 +395,11 @@ class CanRig(RigLink):
             ) from e
         except Exception as e:
             raise HalOpenError(f"can: cannot open bus {where}: {e}") from e
+        c = self.codec
         try:
             foreign = self._listen(bus)
-            bus.set_filters([
-                {"can_id": self.codec.sample_id, "can_mask": 0x7FF, "extended": False},
-                {"can_id": self.codec.status_id, "can_mask": 0x7FF, "extended": False},
-                {"can_id": self.codec.config_ack_id, "can_mask": 0x7FF, "extended": False},
-                {"can_id": self.codec.timing_id, "can_mask": 0x7FF, "extended": False},
-            ])
+            bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False}
+                             for i in (c.sample_id, c.status_id, c.config_ack_id, c.timing_id)])
         except Exception as e:
             bus.shutdown()
             raise HalOpenError(f"can: cannot set filters on {where}: {e}") from e
@@ -503,25 +443,25 @@ class CanRig(RigLink):
         self._lock.release()
 
     # ------------------------------------------------------------------ real time
-    def _take_frame(self, msg: can.Message) -> None:
-        m = self.codec.decode(
-            msg.arbitration_id, msg.data, msg.is_extended_id, msg.is_remote_frame,
-            msg.is_error_frame,
-        )
-        if m is not None:
-            self._take(m)
-
     def _receive(self) -> None:
         """:meth:`RigLink.read`'s transport: drain the bus, wait for a sample if asked."""
-        bus = self._rx_bus()
+        self._rx(0.0, self.read_timeout_s)
+
+    def _wait_rx(self, timeout_s: float) -> None:
+        """:meth:`RigLink.wait_sample`'s transport: wait for a frame, then drain."""
+        self._rx(max(0.0, timeout_s), 0.0)
+
+    def _rx(self, first_timeout_s: float, sample_wait_s: float) -> None:
+        """Wait up to ``first_timeout_s`` for a frame, take every frame there, then wait
+        up to ``sample_wait_s`` more for a sample if none came."""
+        bus = self._bus
+        if bus is None:
+            raise HalReadError(f"can: read on {self.interface}/{self.channel} before open()")
         try:
-            self._drain(bus, 0.0)
-            if not self._fresh and self.read_timeout_s > 0.0:
-                deadline = time.monotonic() + self.read_timeout_s
-                while not self._fresh:
-                    remaining = deadline - time.monotonic()
-                    if remaining <= 0.0:
-                        break
+            self._drain(bus, first_timeout_s)
+            if not self._fresh and sample_wait_s > 0.0:
+                deadline = time.monotonic() + sample_wait_s
+                while not self._fresh and (remaining := deadline - time.monotonic()) > 0.0:
                     msg = bus.recv(remaining)
                     if msg is None:
                         break
@@ -530,19 +470,10 @@ class CanRig(RigLink):
         except Exception as e:  # CanError, or e.g. struct.error from a serial interface
             raise HalReadError(f"can: read from {self.interface}/{self.channel} failed: {e}") from e
 
-    def _wait_rx(self, timeout_s: float) -> None:
-        """:meth:`RigLink.wait_sample`'s transport: wait for a frame, then drain."""
-        bus = self._rx_bus()
-        try:
-            self._drain(bus, max(0.0, timeout_s))
-        except Exception as e:  # CanError, or e.g. struct.error from a serial interface
-            raise HalReadError(f"can: read from {self.interface}/{self.channel} failed: {e}") from e
-
-    def _rx_bus(self) -> Any:
-        bus = self._bus
-        if bus is None:
-            raise HalReadError(f"can: read on {self.interface}/{self.channel} before open()")
-        return bus
+    def _take_frame(self, msg: can.Message) -> None:
+        m = self.codec.decode_message(msg)
+        if m is not None:
+            self._take(m)
 
     def _drain(self, bus: Any, first_timeout_s: float) -> None:
         """Wait up to ``first_timeout_s`` for a frame, then take every frame already there."""
@@ -553,9 +484,7 @@ class CanRig(RigLink):
 
     def _send_config(self, watchdog_ms: int) -> None:
         """One HostConfig frame (the rig's watchdog time); the rig answers with RigConfig."""
-        bus = self._bus
-        if bus is None:
-            raise HalWriteError(f"can: write on {self.interface}/{self.channel} before open()")
+        bus = self._tx_bus()
         self._cfg_seq += 1
         msg = can.Message(arbitration_id=self.codec.config_id, is_extended_id=False,
                           data=self.codec.encode_config(self._cfg_seq, watchdog_ms))
@@ -567,11 +496,14 @@ class CanRig(RigLink):
     def _other_version(self) -> int | None:
         return self.codec.other_version
 
+    def _tx_bus(self) -> Any:
+        if self._bus is None:
+            raise HalWriteError(f"can: write on {self.interface}/{self.channel} before open()")
+        return self._bus
+
     def _send(self, u_v: float, flags: int, sample_seq: int) -> None:
         """:meth:`RigLink.write`'s transport: one HostCommand frame."""
-        bus = self._bus
-        if bus is None:
-            raise HalWriteError(f"can: write on {self.interface}/{self.channel} before open()")
+        bus = self._tx_bus()
         self._cmd_seq += 1
         try:
             self._tx.data[:] = self.codec.encode_command(self._cmd_seq, u_v, flags, sample_seq)
@@ -588,6 +520,3 @@ class CanRig(RigLink):
         out = self._add_rx_counters(self.codec.counters())
         out["commands_sent"] = self._n_commands
         return out
-
-
-# ---------------------------------------------------------------------- benchmark
