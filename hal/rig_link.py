@@ -1,61 +1,15 @@
 """What the serial and CAN backends share: the rig's messages above the transport.
 
-Both backends talk to the rig's firmware in :mod:`hal.protocol`'s messages (a SAMPLE
-rig->host, a COMMAND host->rig, a STATUS rig->host); they differ only in the transport
-(a tty or pyserial URL, a python-can bus) and in the codec that turns bytes into
-messages. :class:`RigLink` holds the rest:
+Both backends speak :mod:`hal.protocol`'s messages and differ only in the transport and
+the codec. :class:`RigLink` holds the rest, as ``docs/serial-protocol.md`` specifies it:
+the newest sample per read with its time mapped to the host's clock (section 4a, "The
+sample's time on the host's clock"), every command naming its sample (section 4a), the
+watchdog clear after open and ``rearm`` (section 4), the CONFIG at open and its retries
+(section 2), the refusal of a peer of another version (section 5), and the counters.
 
-* :meth:`RigLink.read` publishes the newest sample received since the last read:
-  ``STATUS_OK`` (``STATUS_INVALID`` when the rig flags ``FLAG_SENSOR_FAULT``), or
-  ``STATUS_STALE`` with the previous values when none arrived; ``Sample.seq`` is the
-  rig's sequence number, unwrapped (:class:`~hal.protocol.SeqUnwrapper`; a repeated or
-  older number is counted and dropped), ``Sample.u_applied_v`` and ``Sample.rig_flags``
-  the rig's own report, and ``Sample.t_ns`` the time the rig sampled, on the host's
-  clock (below), so that ``now - t_ns`` is the sample's age.
-* **Rig time on the host's clock.** A SAMPLE carries the rig's clock (``t_us``); a
-  STATUS its uptime and the sequence number of the last COMMAND it received
-  (``last_cmd_seq``). The host remembers when it sent each recent command (its clock
-  read before the write, which the rig may answer before the write returns), so every
-  STATUS bounds the offset ``host - rig`` from below: the rig received that command
-  after the host sent it and before it wrote the STATUS. The tracked offset is the
-  largest such bound (allowed to fall by :data:`DRIFT_PPM` of the elapsed time, for the
-  two crystals' drift); a sample's host time is its ``t_us`` plus that offset, never
-  later than its receive time. The age is therefore an upper bound: too large by at most
-  the time between the rig receiving a command and its next STATUS (about one sample
-  period) plus the host->rig latency, never too small, so a delay on the rig->host path
-  shows in full. Until :data:`MIN_BOUNDS` STATUS messages have bounded the offset (a rig
-  or host that is briefly late at start makes the first bounds loose), and on CAN, whose
-  frames carry no rig clock, ``t_ns`` is the receive time.
-* :meth:`RigLink.write` sends one command with ``FLAG_CMD_ARM``; the first after
-  ``open()`` or :meth:`RigLink.rearm` also carries ``FLAG_CMD_CLEAR_WATCHDOG``. **Every
-  command names its sample**: it carries the rig's sequence number (as on the wire) of
-  the sample the newest :meth:`RigLink.read` published, the one the command was computed
-  from (0 before any). A command after a stale read names that sample again
-  (``answers_repeated``). The rig pairs the two exactly and reports, in STATUS (CAN:
-  RigTiming), the last paired command's sample-to-command latency and sample age and its
-  counts of duplicate, stale and reordered answers (``rig_*`` in :meth:`counters`).
-* A frame of another protocol version (the decoder's ``bad_version``) before any valid
-  STATUS of this session makes :meth:`RigLink.read` raise
-  :class:`~hal.base.HalReadError` naming both versions: the host refuses an old rig
-  rather than command it in a layout it does not read.
-* ``rig_watchdog_s`` (when given) is sent to the rig in a CONFIG message at
-  :meth:`RigLink._link_opened`; the rig acknowledges it in STATUS ``watchdog_ms``
-  (:attr:`RigLink.rig_watchdog_ms`). While a STATUS reports another value the CONFIG is
-  sent again with the next command, up to :data:`CONFIG_RETRIES` times (an older rig
-  that does not know CONFIG keeps its own watchdog; the counters show it).
-* The newest sample's extras (:attr:`~RigLink.u_applied_v`, :attr:`~RigLink.rig_flags`,
-  :attr:`~RigLink.watchdog_tripped`), the newest STATUS (:attr:`RigLink.last_status`)
-  and the counters common to both.
-
-A subclass implements ``open``/``close`` and two hooks, both on the real-time path:
-``_receive()`` drains its transport (waiting at most its read timeout when nothing is
-queued), hands every decoded message to :meth:`RigLink._take` and raises
-:class:`~hal.base.HalReadError` when closed or failing; ``_send(u_v, flags, sample_seq)``
-takes the next command sequence number (``self._cmd_seq += 1``), encodes and transmits,
-and raises :class:`~hal.base.HalWriteError`; ``_send_config(watchdog_ms)`` transmits a
-CONFIG (a link without one keeps the default, which does nothing); ``_other_version()``
-returns the decoder's ``other_version``. After opening it calls
-:meth:`RigLink._link_opened`.
+A subclass implements ``open``/``close`` (calling :meth:`RigLink._link_opened` once
+open) and the transport hooks :meth:`~RigLink._receive`, :meth:`~RigLink._wait_rx`,
+:meth:`~RigLink._send`, :meth:`~RigLink._send_config` and :meth:`~RigLink._other_version`.
 """
 
 from __future__ import annotations
@@ -125,15 +79,9 @@ class RigLink(Device):
                              f"{WATCHDOG_MS_MIN / 1000}..{WATCHDOG_MS_MAX / 1000} s")
         self.rig_watchdog_s = rig_watchdog_s
         self._watchdog_ms_req = 0 if rig_watchdog_s is None else round(rig_watchdog_s * 1000)
-        self._config_pending = False
-        self._n_config = 0
-        #: The watchdog time the rig reported in its newest STATUS, ms (-1 before any).
-        self.rig_watchdog_ms = -1
         self._now_ns = now_ns
         self._seq_rx = SeqUnwrapper(seq_bits)
         self._cmd_seq = 0
-        self._clear_pending = True
-        self._fresh = False
         self._y_v = float("nan")
         self._u_applied_v = float("nan")
         self._flags = 0
@@ -147,10 +95,7 @@ class RigLink(Device):
         self._n_unexpected = 0
         self._n_commands = 0
         self._rx_seq_raw = 0  # the newest decoded sample's seq as on the wire
-        self._answer_seq = 0  # the wire seq of the sample read() published last (0: none)
-        self._last_answer = -1  # the sample the previous command named (-1: none)
         self._n_repeat = 0
-        self._n_status_session = 0
         #: The rig's pairing report (STATUS; CAN: RigTiming): s2c_us, sample_age_us,
         #: answers_duplicate, answers_stale, answers_reordered (-1 before any).
         self.rig_timing: tuple[int, int, int, int, int] = (-1, -1, -1, -1, -1)
@@ -159,14 +104,15 @@ class RigLink(Device):
         # host send time (ns) and sequence number of recent commands, by seq % _SENT_RING
         self._sent_ns = [0] * _SENT_RING
         self._sent_seq = [-1] * _SENT_RING
-        self._offset_ns: int | None = None  # host - rig clock, lower bound (None: unknown)
-        self._offset_at_ns = 0  # host time of the last bound
-        self._n_bounds = 0  # STATUS messages that bounded it
+        self._offset_at_ns = 0  # host time of the last clock-offset bound
+        self._new_session()
 
     # ------------------------------------------------------------------ subclass hooks
     @abstractmethod
     def _receive(self) -> None:
-        """Drain the transport, passing each decoded message to :meth:`_take`."""
+        """Drain the transport, passing each decoded message to :meth:`_take` (waiting at
+        most the read timeout when nothing is queued); :class:`HalReadError` when closed
+        or failing."""
 
     @abstractmethod
     def _wait_rx(self, timeout_s: float) -> None:
@@ -174,8 +120,9 @@ class RigLink(Device):
 
     @abstractmethod
     def _send(self, u_v: float, flags: int, sample_seq: int) -> None:
-        """Encode and transmit one command with the next sequence number, naming the
-        sample ``sample_seq`` (its wire value)."""
+        """Encode and transmit one command with the next sequence number
+        (``self._cmd_seq += 1``), naming the sample ``sample_seq`` (its wire value);
+        :class:`~hal.base.HalWriteError` on failure."""
 
     def _other_version(self) -> int | None:
         """The protocol version of a peer's CRC-valid frame of another version (None)."""
@@ -185,23 +132,27 @@ class RigLink(Device):
         """Transmit a CONFIG setting the rig's watchdog (links without one: nothing)."""
 
     def _link_opened(self) -> None:
-        """Reset the per-session state: a fresh sequence, a watchdog clear pending, and
-        the configured watchdog time sent to the rig."""
+        """Start a session: fresh per-session state, the configured watchdog time sent."""
+        self._new_session()
+        if self._watchdog_ms_req:
+            self._config()
+
+    def _new_session(self) -> None:
+        """A fresh sequence, a watchdog clear pending, no clock offset, no CONFIG yet."""
         self._seq_rx.reset()
         self._clear_pending = True
         self._fresh = False
-        self._offset_ns = None
-        self._n_bounds = 0
+        self._offset_ns: int | None = None  # host - rig clock, lower bound (None: unknown)
+        self._n_bounds = 0  # STATUS messages that bounded it
         for i in range(_SENT_RING):
             self._sent_seq[i] = -1
+        #: The watchdog time the rig reported in its newest STATUS, ms (-1 before any).
         self.rig_watchdog_ms = -1
         self._n_config = 0
         self._config_pending = False
-        self._answer_seq = 0
-        self._last_answer = -1
+        self._answer_seq = 0  # the wire seq of the sample read() published last (0: none)
+        self._last_answer = -1  # the sample the previous command named (-1: none)
         self._n_status_session = 0
-        if self._watchdog_ms_req:
-            self._config()
 
     def _config(self) -> None:
         self._n_config += 1
@@ -227,20 +178,17 @@ class RigLink(Device):
             self.last_status = m
             self._n_status += 1
             self._n_status_session += 1
-            if self.status_carries_watchdog:  # serial: the pairing report is in STATUS
-                self.rig_timing = (m.s2c_us, m.sample_age_us, m.answers_duplicate,
-                                   m.answers_stale, m.answers_reordered)
-            self._bound_offset(m.last_cmd_seq, m.uptime_ms)
-            if self.status_carries_watchdog:
+            if self.status_carries_watchdog:  # serial: STATUS carries these (CAN: below)
+                self.rig_timing = m[10:]  # s2c_us .. answers_reordered
                 self.rig_watchdog_ms = m.watchdog_ms
+            self._bound_offset(m.last_cmd_seq, m.uptime_ms)
             if (self._watchdog_ms_req and self.rig_watchdog_ms != self._watchdog_ms_req
                     and self._n_config <= CONFIG_RETRIES):
                 self._config_pending = True
         elif type(m) is ConfigMsg:  # the rig's answer to a CONFIG (CAN)
             self.rig_watchdog_ms = m.watchdog_ms
         elif type(m) is TimingMsg:  # the rig's pairing report (CAN)
-            self.rig_timing = (m.s2c_us, m.sample_age_us, m.answers_duplicate,
-                               m.answers_stale, m.answers_reordered)
+            self.rig_timing = m
         else:
             self._n_unexpected += 1
 
@@ -293,7 +241,9 @@ class RigLink(Device):
     # ------------------------------------------------------------------ real time
     def read(self, out: Sample) -> None:
         """Fill ``out`` with the newest sample received since the last read (one that
-        :meth:`wait_sample` already took counts)."""
+        :meth:`wait_sample` already took counts): ``STATUS_OK`` (``STATUS_INVALID`` when the
+        rig flags ``FLAG_SENSOR_FAULT``), else ``STATUS_STALE`` with the previous values;
+        ``seq`` unwrapped (a repeated or older number is counted and dropped)."""
         self._receive()
         if not self._n_status_session and self._other_version() is not None:
             self._refuse_version()
@@ -330,14 +280,10 @@ class RigLink(Device):
         while not self._fresh:
             remaining_ns = deadline_ns - self._now_ns()
             if remaining_ns <= 0:
-                self._receive_now()
+                self._wait_rx(0.0)  # drain what is queued, without waiting
                 break
             self._wait_rx(remaining_ns * 1e-9)
         return self._fresh
-
-    def _receive_now(self) -> None:
-        """Drain what is queued, without waiting."""
-        self._wait_rx(0.0)
 
     @property
     def sample_arrival_ns(self) -> int:
@@ -350,7 +296,9 @@ class RigLink(Device):
         return self._seq_rx.value
 
     def write(self, u_v: float) -> None:
-        """Send a command arming the rig with ``u_v`` (V, within +-10 V)."""
+        """Send a command arming the rig with ``u_v`` (V, within +-10 V), naming the sample
+        the newest :meth:`read` published; the first after open or :meth:`rearm` also
+        clears a latched rig watchdog trip."""
         if self._config_pending:
             self._config()
         # the time before the write: the rig may read the command before the write
