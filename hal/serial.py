@@ -1,49 +1,21 @@
 """Serial backend: the rig's microcontroller over a UART, USB CDC or pty (pyserial).
 
-The wire format is :mod:`hal.protocol` (``docs/serial-protocol.md``): COBS frames with a
-0x00 delimiter, CRC-16/CCITT-FALSE, SAMPLE rig->host, COMMAND host->rig, STATUS
-rig->host.
-
-``port`` is anything :func:`serial.serial_for_url` accepts: a device path
-(``/dev/ttyACM0``, a pty slave such as ``/dev/pts/5``) or a URL (``loop://`` echoes the
-host's own writes back: framing tests only, no rig answers).
-
-Behaviour in the loop
----------------------
-* :meth:`SerialRig.read` drains every byte that has arrived (never blocks when
-  ``read_timeout_s`` is 0; else waits at most ``read_timeout_s`` for a sample when none
-  is queued) and reports the newest valid SAMPLE. Corrupted frames are counted in
-  :meth:`SerialRig.counters` and dropped; they never reach ``out``. No new sample:
-  ``STATUS_STALE`` with the previous values. A sample flagged ``FLAG_SENSOR_FAULT`` by
-  the rig: ``STATUS_INVALID``. ``Sample.t_ns`` is the host's receive time (``now_ns``)
-  and ``Sample.seq`` the rig's sequence number, unwrapped.
-* :meth:`SerialRig.write` sends one COMMAND with ``FLAG_CMD_ARM``; the first one after
-  :meth:`SerialRig.open` (or :meth:`SerialRig.rearm`) also carries
-  ``FLAG_CMD_CLEAR_WATCHDOG``, so a rig whose watchdog tripped before this session
-  starts; a trip during the session stays latched (the rig holds the coil at its safe
-  value, :attr:`SerialRig.watchdog_tripped` is True) until :meth:`SerialRig.rearm`.
-* :meth:`SerialRig.close` sends a disarm COMMAND (best effort) so the rig goes safe at
-  once instead of after its watchdog time.
-* With ``rig_watchdog_s`` :meth:`SerialRig.open` sends a CONFIG setting the rig's
-  watchdog time; the rig's STATUS acknowledges it (:attr:`RigLink.rig_watchdog_ms`).
-* :meth:`RigLink.wait_sample` blocks on the port until a SAMPLE arrives: the
-  rig-synchronous loop (``loop.clock_source = "rig"``) waits there instead of in
-  :meth:`SerialRig.read`.
+The wire format is :mod:`hal.protocol` (``docs/serial-protocol.md``, section 2), the
+behaviour above it :class:`~hal.rig_link.RigLink`'s. ``port`` is anything
+:func:`serial.serial_for_url` accepts: a device path (``/dev/ttyACM0``, a pty slave such
+as ``/dev/pts/5``) or a URL (``loop://`` echoes the host's own writes back: framing
+tests only). A local tty is read and written through its non-blocking descriptor, one
+syscall per drain; URL ports go through pyserial. :meth:`SerialRig.close` sends a disarm
+COMMAND (best effort) so the rig goes safe at once instead of after its watchdog time.
 
 Exclusive access: a local tty is opened with pyserial's ``exclusive=True`` (an advisory
-``flock(LOCK_EX | LOCK_NB)`` on the port, which every maglev_rt daemon takes, so a second
-one fails to open with "in use" before it sends anything) and marked ``TIOCEXCL`` (the
-kernel then refuses other opens of the tty to processes without ``CAP_SYS_ADMIN``, e.g. a
-terminal program); ``close`` clears ``TIOCEXCL`` again. ``exclusive=False`` in
-``serial_kwargs`` turns both off.
-
-Cost: on a local tty (a device path or a pty) a read is one non-blocking ``os.read`` of
-the port's descriptor plus the decode (~40 us median with a frame, ~20 us without, in a
-200 Hz loop on the project's VM); URL ports go through pyserial's ``read``.
-
-pyserial failures become :class:`~hal.base.HalOpenError`, :class:`~hal.base.HalReadError`
-(also when the peer hangs up) or :class:`~hal.base.HalWriteError`, with the port in the
-message.
+``flock(LOCK_EX | LOCK_NB)``, which every maglev_rt daemon takes, so a second one fails
+to open with "in use" before it sends anything) and marked ``TIOCEXCL`` (the kernel then
+refuses other opens of the tty to processes without ``CAP_SYS_ADMIN``, e.g. a terminal
+program); ``close`` clears ``TIOCEXCL`` again. ``exclusive=False`` in ``serial_kwargs``
+turns both off. pyserial failures become :class:`~hal.base.HalOpenError`,
+:class:`~hal.base.HalReadError` (also when the peer hangs up) or
+:class:`~hal.base.HalWriteError`, with the port in the message.
 """
 
 from __future__ import annotations
