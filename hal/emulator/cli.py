@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import signal
 import sys
@@ -81,20 +82,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def options_from_args(args: argparse.Namespace) -> EmulatorOptions:
-    """The :class:`EmulatorOptions` of parsed CLI arguments."""
-    return EmulatorOptions(
-        period_s=args.period_s, watchdog_s=args.watchdog_s,
-        status_period_s=args.status_period_s, noise_std_v=args.noise_std_v,
-        k_scale=args.k_scale, seed=args.seed, corrupt_rate=args.corrupt_rate,
-        drop_rate=args.drop_rate, delay_s=args.delay_s, stall_after_s=args.stall_after_s,
-        die_after_s=args.die_after_s, duration_s=args.duration_s,
-        initial_y_v=args.initial_y_v, initial_u_v=args.initial_u_v,
-        floor_y_v=args.floor_y_v,
-        hold_until_command=not args.no_hold, disarm_after_s=args.disarm_after_s,
-        sensor_fault=args.sensor_fault,
-        fault_after_s=args.fault_after_s, fault_duration_s=args.fault_duration_s,
-        fault_value_v=args.fault_value_v, fault_delay_s=args.fault_delay_s,
-    )
+    """The :class:`EmulatorOptions` of parsed CLI arguments (each flag is the field of its
+    name; ``--no-hold`` clears ``hold_until_command``)."""
+    names = {f.name for f in dataclasses.fields(EmulatorOptions)}
+    given = {k: v for k, v in vars(args).items() if k in names}
+    return EmulatorOptions(**given, hold_until_command=not args.no_hold)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -114,9 +114,14 @@ class EmulatorOptions:
     status_period_s : STATUS period (s).
     noise_std_v, k_scale, seed : sensor noise (V), plant K multiplier, seed (noise and
         fault knobs).
-    corrupt_rate, drop_rate : fractions of outgoing frames corrupted / dropped, in [0, 1].
+    corrupt_rate, drop_rate : fractions of outgoing frames corrupted (one byte XOR-ed with
+        a random non-zero mask) / dropped, in [0, 1] (deterministic with ``seed``).
     delay_s : extra latency of every outgoing frame (s).
-    stall_after_s, die_after_s, duration_s : fault times and run length (s; None: never).
+    stall_after_s : from then on (s; None: never) the rig neither sends nor reads commands;
+        the physics and the watchdog keep running, so the coil goes safe.
+    die_after_s : the process exits at once with :data:`EXIT_DIED`, no cleanup (in a
+        thread the link is closed and :func:`run_emulator` returns it); s, None: never.
+    duration_s : run length (s; None: until stopped).
     initial_y_v, initial_u_v : initial sensor voltage and coil input (None: u_bar, or the
         coil off (-3 V) when ``initial_y_v == floor_y_v``: the sphere on its support).
     floor_y_v : sensor voltage with the sphere resting on its support (the largest gap).
@@ -223,7 +228,6 @@ class RigFirmware:
         self.tripped = False
         self.watchdog_trips = 0
         self.commands_ok = 0
-        self.configs_ok = 0
         self.last_cmd_ns: int | None = None
         self.last_cmd_seq = 0
         self.seq = 0
@@ -293,7 +297,6 @@ class RigFirmware:
     def on_config(self, cfg: ConfigMsg) -> None:
         """Apply one valid CONFIG: enforce its watchdog time from now on (reported in
         STATUS ``watchdog_ms``)."""
-        self.configs_ok += 1
         self._watchdog_ns = cfg.watchdog_ms * 1_000_000
 
     @property

@@ -60,8 +60,6 @@ class SerialPtyLink:
         #: What ``maglev-rt run --device`` takes to connect to this rig.
         self.url = f"serial://{self.path}"
         self.decoder = StreamDecoder()
-        self.tx_overflow = 0
-        self.tx_partial = 0
         self._closed = False
 
     def encode_sample(self, m: SampleMsg) -> bytes:
@@ -80,13 +78,8 @@ class SerialPtyLink:
         return bytes(buf)
 
     def transmit(self, frame: bytes) -> None:
-        try:
-            n = os.write(self.master, frame)
-        except BlockingIOError:
-            self.tx_overflow += 1  # nobody reads the other side: the pty buffer is full
-            return
-        if n < len(frame):
-            self.tx_partial += 1
+        with contextlib.suppress(BlockingIOError):  # nobody reads: the pty buffer is full
+            os.write(self.master, frame)  # a short write: the host counts a bad frame
 
     def config_ack(self, seq: int, watchdog_ms: int) -> None:
         """No answer frame on serial: STATUS ``watchdog_ms`` is the acknowledgement."""
@@ -137,13 +130,10 @@ class CanBusLink:
         if bitrate is not None:
             kwargs["bitrate"] = bitrate
         self.bus = can.Bus(channel=channel, interface=interface, ignore_config=True, **kwargs)
-        self.bus.set_filters([
-            {"can_id": self.codec.command_id, "can_mask": 0x7FF, "extended": False},
-            {"can_id": self.codec.config_id, "can_mask": 0x7FF, "extended": False},
-        ])
+        self.bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False}
+                              for i in (self.codec.command_id, self.codec.config_id)])
         self.description = f"CAN {interface}/{channel} node {node_id}"
         self.url = f"can://{interface}/{channel}?node_id={node_id}"
-        self.tx_errors = 0
         self._closed = False
 
     def encode_sample(self, m: SampleMsg) -> tuple[int, bytes]:
@@ -163,10 +153,8 @@ class CanBusLink:
 
     def transmit(self, frame: tuple[int, bytes]) -> None:
         msg = self._can.Message(arbitration_id=frame[0], is_extended_id=False, data=frame[1])
-        try:
+        with contextlib.suppress(self._can.CanError):  # a full bus: the frame is lost
             self.bus.send(msg)
-        except self._can.CanError:
-            self.tx_errors += 1
 
     def config_ack(self, seq: int, watchdog_ms: int) -> tuple[int, bytes]:
         """The RigConfig frame answering a HostConfig (CAN's STATUS has no room for it)."""
@@ -204,13 +192,11 @@ class FaultyTx:
         self.corrupt_rate = opts.corrupt_rate
         self.delay_ns = round(opts.delay_s * 1e9)
         self.queue: deque[tuple[int, Any]] = deque()
-        self.submitted = 0
         self.dropped = 0
         self.corrupted = 0
         self.sent = 0
 
     def submit(self, frame: Any, now_ns: int) -> None:
-        self.submitted += 1
         if self.drop_rate and self.rng.random() < self.drop_rate:
             self.dropped += 1
             return
