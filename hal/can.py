@@ -160,12 +160,9 @@ class CanCodec(Rejections):
                 f" (the IDs 0x{ID_BASE:03x}.. of nodes beyond would collide with CANopen's)")
         self.node_id = node_id
         base = ID_BASE + NODE_ID_STRIDE * (node_id - 1)
-        self.sample_id = base + SAMPLE_ID_OFFSET
-        self.command_id = base + COMMAND_ID_OFFSET
-        self.config_id = base + CONFIG_ID_OFFSET
-        self.config_ack_id = base + CONFIG_ACK_ID_OFFSET
-        self.status_id = base + STATUS_ID_OFFSET
-        self.timing_id = base + TIMING_ID_OFFSET
+        # the *_ID_OFFSET order, 0..5
+        (self.sample_id, self.command_id, self.config_id, self.config_ack_id, self.status_id,
+         self.timing_id) = range(base, base + 6)
         # CRC state after the two identifier bytes (before the final XOR), per frame ID.
         self._crc0 = {i: crc8(i.to_bytes(2, "little")) ^ 0xFF for i in range(base, base + 6)}
         #: The ProtocolVersion of the newest CRC-valid RigStatus of another version.
