@@ -166,7 +166,7 @@ BAD = [
     ("not finite", "[rig]\nm_kg = nan\n", "rig.m_kg", "must be a finite number"),
     ("out of range", "[loop]\nfifo_priority = 0\n", "loop.fifo_priority",
      "must be >= 1 and <= 99"),
-    ("out of range, float", "[loop]\nperiod_s = 1.5\n", "loop.period_s", "must be > 0 and < 1"),
+    ("out of range, float", "[loop]\nperiod_s = 1.5\n", "loop.period_s", "must be >= 0.0001 and < 1"),
     ("negative eta", "[controller]\neta = -1\n", "controller.eta", "must be >= 0"),
     ("zero rho", "[controller]\nrho = 0\n", "controller.rho", "must be > 0"),
     ("zero slew", "[rig]\nslew_v_per_s = 0\n", "rig.slew_v_per_s", "must be > 0"),
@@ -268,6 +268,36 @@ BAD = [
      "must be >= 20 (two drain intervals of rows"),
     ("date for a number", "[loop]\nperiod_s = 2024-01-01\n", "loop.period_s",
      "expected a number, got a date/time"),
+    # bounds of what multiplies work, memory or the time to stop, each with its reason
+    ("period too short", "[controller]\nmodel = \"derived\"\n[loop]\nperiod_s = 1e-5\n",
+     "loop.period_s", "must be >= 0.0001 and < 1 (a cycle reads, estimates, solves a QP"),
+    ("sim step too small", "[hal.sim]\nmax_step_s = 1e-12\n", "hal.sim.max_step_s",
+     "must be >= loop.period_s / 10000 (5e-07): at most 10000 integration sub-steps"),
+    ("stuck window too long", "[safety]\nstuck_samples = 100000000\n", "safety.stuck_samples",
+     "must be <= 1 s / loop.period_s (200.0): a stuck sensor must be found within 1 s"),
+    ("innovation window too long", "[safety]\nimplausible_window_samples = 201\n",
+     "safety.implausible_window_samples", "must be <= 1 s / loop.period_s (200.0)"),
+    ("slew too slow to ramp down", "[rig]\nslew_v_per_s = 1e-9\n", "rig.slew_v_per_s",
+     "must be >= (rig.u_max_v - rig.u_min_v) / 5 s (1.6): the ramp to the safe value ends"
+     " within 5 s, so a stop ends within 15 s, inside the service unit's TimeoutStopSec"),
+    ("landing too slow", "[safety]\nlanding_rate_v_per_s = 1e-9\n",
+     "safety.landing_rate_v_per_s", "must be >= (safety.y_max_v - safety.y_min_v) / 5 s (0.8)"),
+    ("landing timeout too long", "[safety]\nlanding_timeout_s = 60\n",
+     "safety.landing_timeout_s", "must be > 0 and <= 5.0 (a stop (landing, then the ramp)"
+     " ends within 15 s"),
+    ("plain horizon past its rounding", "[controller]\nprediction = \"plain\"\n"
+     "prediction_horizon = 150\n", "controller.prediction_horizon",
+     "must be <= ln(2000) / ln(lam) (51): with prediction = \"plain\""),
+    ("bank too large", "[controller]\nmodel = \"scheduled\"\nschedule_spacing_v = 1e-4\n",
+     "controller.schedule_spacing_v", "must be >= 0.06349206349206349 (the envelope within the"
+     " output limits / 63): at most 64 models in the bank"),
+    ("watchdog past the protocol", "[hal.serial]\nrig_watchdog_s = 100\n",
+     "hal.serial.rig_watchdog_s", "must be >= 0.001 and <= 60 (the rig protocol's CONFIG"
+     " carries a watchdog of 1 to 60000 ms)"),
+    ("ring past the statistics", "[telemetry]\nring_capacity = 65536\n",
+     "telemetry.ring_capacity", "must be >= 1 and <= 65535 (the statistics ring"),
+    ("drain too often", "[telemetry]\ndrain_interval_s = 1e-9\n",
+     "telemetry.drain_interval_s", "must be >= 0.001 (the writer wakes at most 1000 times"),
 ]
 
 

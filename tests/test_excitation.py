@@ -2,14 +2,97 @@
 
 from __future__ import annotations
 
+import itertools
+import math
 import tomllib
 
 import numpy as np
 import pytest
 
 from maglev_rt.config import Config, ConfigError, parse_config, with_overrides
-from maglev_rt.runtime.reference import excitation_samples, make_reference
+from maglev_rt.runtime.reference import Reference, make_reference
 from maglev_rt.runtime.session import build_session
+from tests.conftest import kept_bytes
+
+
+def _ref(kind: str, period_s: float, op: float, amp: float, band: tuple[float, float],
+         f_hz: float, start_s: float, duration_s: float, seed: int, repeat: bool = False):
+    return with_overrides(Config(), {
+        "controller.model": "derived", "loop.period_s": period_s, "reference.kind": kind,
+        "reference.operating_point_v": op, "reference.amplitude_v": amp,
+        "reference.band_hz": list(band), "reference.frequency_hz": f_hz,
+        "reference.start_s": start_s, "reference.duration_s": duration_s,
+        "reference.seed": seed, "reference.repeat": repeat}).reference
+
+
+def excitation_samples(kind: str, period_s: float, *args: object) -> np.ndarray:
+    """The excitation as the loop reads it at cycle k (time k period_s), over its length."""
+    ref = _ref(kind, period_s, *args)  # type: ignore[arg-type]
+    r = make_reference(ref, period_s)
+    n = round(ref.start_s / period_s) + max(1, round(ref.duration_s / period_s))
+    return np.array([r.value(k * period_s) for k in range(n)])
+
+
+def sampled_ahead(kind: str, period_s: float, operating_point_v: float, amplitude_v: float,
+                  band_hz: tuple[float, float], frequency_hz: float, start_s: float,
+                  duration_s: float, seed: int) -> np.ndarray:
+    """The excitation as it was sampled before the loop until it was computed per cycle
+    (the oracle of the computed one, to the last bit)."""
+    n_start = round(start_s / period_s)
+    n_sig = max(1, round(duration_s / period_s))
+    out = np.full(n_start + n_sig, float(operating_point_v))
+    t = np.arange(n_sig) * period_s
+    f_lo, f_hi = float(band_hz[0]), float(band_hz[1])
+    if kind == "prbs":
+        rng = np.random.default_rng(seed)
+        bit = max(1, round(1.0 / (2.0 * f_hi * period_s)))
+        max_bits = max(1, round(f_hi / f_lo))
+        sig = np.empty(n_sig)
+        i, level = 0, 1.0 if rng.random() < 0.5 else -1.0
+        while i < n_sig:
+            hold = bit * int(rng.integers(1, max_bits + 1))
+            sig[i:i + hold] = level
+            level = -level
+            i += hold
+        sig *= amplitude_v
+    elif kind == "sine":
+        sig = amplitude_v * np.sin(2.0 * math.pi * frequency_hz * t)
+    else:
+        k = math.log(f_hi / f_lo) / duration_s
+        sig = amplitude_v * np.sin(2.0 * math.pi * f_lo * np.expm1(k * t) / k)
+    out[n_start:] += sig
+    return out
+
+
+def test_the_computed_excitation_is_the_sampled_one_to_the_last_bit() -> None:
+    """Every kind, period, repeat, start, length, band and seed: the same values as the
+    samples taken ahead (read as a profile of one step per sample, a hair early), at the
+    loop's times over three cycles and at jittered times."""
+    rng = np.random.default_rng(1)
+    for kind, per, rep, start, dur, band, f, seed in itertools.product(
+            ("prbs", "sine", "chirp"), (0.005, 0.0031), (False, True), (0.0, 0.5),
+            (0.3, 7.3), ((0.5, 5.0), (0.2, 40.0)), (3.3,), (0, 7)):
+        args = (0.1, 0.2, band, f, start, dur, seed)
+        r = sampled_ahead(kind, per, *args)
+        steps = [(max(0.0, k * per - 1e-9), float(v)) for k, v in enumerate(r)]
+        if rep:
+            steps.append((len(r) * per - 1e-9, float(r[0])))
+        want, got = Reference(steps, rep), make_reference(_ref(kind, per, *args, rep), per)
+        ts = np.arange(3 * len(r) + 50) * per
+        ts = np.sort(np.concatenate([ts, ts + rng.uniform(-1e-3, 1e-3, ts.size) * per]))
+        for t in np.maximum(ts, 0.0).tolist():
+            assert got.value(t) == want.value(t), (kind, per, rep, start, dur, band, seed, t)
+
+
+def test_an_excitation_of_any_length_takes_no_memory_and_its_reading_allocates_nothing(
+        ) -> None:
+    ref = _ref("chirp", 0.005, 0.0, 0.2, (0.5, 5.0), 1.0, 1.0, 1e9, 0)
+    assert kept_bytes(lambda: make_reference(ref, 0.005), 1) < 10_000
+    for kind in ("prbs", "sine", "chirp"):
+        r = make_reference(_ref(kind, 0.005, 0.0, 0.2, (0.5, 5.0), 1.0, 0.0, 1e9, 0), 0.005)
+        t = iter(np.arange(100_000) * 0.005)
+        r.value(0.0)
+        assert kept_bytes(lambda r=r, t=t: r.value(next(t)), 20_000) < 2_000, kind
 
 
 def problems(text: str) -> list[str]:
@@ -46,14 +129,14 @@ def test_sine_and_chirp_stay_within_the_amplitude() -> None:
     assert gaps[:3].mean() > 5 * gaps[-3:].mean()
 
 
-def test_the_loop_reads_the_precomputed_excitation_sample_by_sample() -> None:
+def test_the_loop_reads_the_excitation_sample_by_sample() -> None:
     cfg = with_overrides(Config(), {"reference.kind": "prbs", "reference.amplitude_v": 0.2,
                                     "reference.start_s": 0.2, "reference.duration_s": 2.0,
                                     "telemetry.enabled": False})
     s = build_session(cfg, "virtual", 2.0)
     s.run()
     r = s.stats.retained("r_v")
-    want = excitation_samples("prbs", 0.005, 0.0, 0.2, (0.5, 5.0), 1.0, 0.2, 2.0, 0)
+    want = sampled_ahead("prbs", 0.005, 0.0, 0.2, (0.5, 5.0), 1.0, 0.2, 2.0, 0)
     run = s.stats.retained("state") == 1
     k = np.flatnonzero(run)
     np.testing.assert_array_equal(r[k], want[k])

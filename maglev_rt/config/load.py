@@ -298,7 +298,8 @@ def _parse_scalar(tp: Any, raw: Any, path: str, spec: KeySpec, out: list[ConfigP
         out.append(_problem(path, raw, f"one of {listed}", f"must be one of {listed}{hint}"))
         return _BAD
     if tp in (int, float) and not _in_bounds(value, spec):
-        out.append(_problem(path, raw, spec.bounds_text()))
+        why = f" ({spec.why})" if spec.why else ""
+        out.append(_problem(path, raw, spec.bounds_text(), f"must be {spec.bounds_text()}{why}"))
         return _BAD
     return value
 

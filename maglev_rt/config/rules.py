@@ -17,12 +17,15 @@ import functools
 import math
 import operator
 import os
+import stat
 import tempfile
 from collections.abc import Callable, Iterator
 from typing import Any
 
-from maglev_rt.config.schema import Config, ConfigProblem, _problem, _show
-from maglev_rt.control.plant import PAPER_PERIOD_S, PAPER_Y_BAR_V, equilibrium_u_v
+import numpy as np
+
+from maglev_rt.config.schema import STOP_PART_S, Config, ConfigProblem, _problem, _show
+from maglev_rt.control.plant import PAPER_PERIOD_S, PAPER_Y_BAR_V, equilibrium_u_v, prediction_model
 from maglev_rt.control.scheduled import schedule_points
 
 Rule = Callable[[Config], Iterator[ConfigProblem]]
@@ -52,7 +55,7 @@ def _touches(path: str, reads: tuple[str, ...], items: bool = True) -> bool:
 
 
 _OPS: dict[str, Callable[[float, float], bool]] = {"<": operator.lt, "<=": operator.le,
-                                                   ">": operator.gt}
+                                                   ">": operator.gt, ">=": operator.ge}
 
 
 def _compare(path: str, op: str, other: str) -> None:
@@ -237,6 +240,13 @@ def _schedule(c: Config) -> Iterator[ConfigProblem]:
         yield _problem("controller.schedule_spacing_v", spacing,
                        f"<= the width of the envelope within the output limits ({_show(hi - lo)})")
         return
+    least = (hi - lo) / (MAX_BANK_MODELS - 1)
+    if spacing < least:
+        yield _problem("controller.schedule_spacing_v", spacing, f">= {_show(least)}",
+                       f"must be >= {_show(least)} (the envelope within the output limits /"
+                       f" {MAX_BANK_MODELS - 1}): at most {MAX_BANK_MODELS} models in the bank,"
+                       " each a whole MPC with its own QP, built at start")
+        return
     p = rig.plant_params()
     for y in schedule_points(lo, hi, spacing):
         u_bar = equilibrium_u_v(p, float(y))
@@ -246,6 +256,73 @@ def _schedule(c: Config) -> Iterator[ConfigProblem]:
                            f" {u_bar:.3g} V (eq. 4), outside [rig.u_min_v, rig.u_max_v]; narrow"
                            " the safety envelope")
             return
+
+
+#: Most models of a scheduled bank (``controller.schedule_spacing_v``).
+MAX_BANK_MODELS = 64
+#: Largest growth lam^N of the model's unstable mode over the horizon with prediction =
+#: "plain": beyond it runs fault or the solver's setup finds the Hessian singular.
+MAX_PLAIN_GROWTH = 2000.0
+
+
+def _plain_max_horizon(c: Config) -> float:
+    """Longest prediction horizon of prediction = "plain" (inf: no limit, "conditioned" or
+    a single move): ln(MAX_PLAIN_GROWTH) / ln(lam), lam the largest unstable eigenvalue of
+    the model (of the bank's models, scheduled)."""
+    k, s = c.controller, c.safety
+    if k.prediction != "plain" or k.control_horizon == 1:
+        return math.inf
+    ys = [k.y_bar_v] if k.model != "scheduled" else schedule_points(
+        max(k.y_min_v, s.y_min_v), min(k.y_max_v, s.y_max_v), k.schedule_spacing_v)
+    model = "paper" if k.model == "paper" else "derived"
+    lam = max(np.abs(np.linalg.eigvals(prediction_model(c.rig.plant_params(), float(y),
+                                                        c.loop.period_s, model).ad)).max()
+              for y in ys)
+    return math.floor(math.log(MAX_PLAIN_GROWTH) / math.log(lam)) if lam > 1.0 else math.inf
+
+
+#: Bounds of a key by other keys, each one rule: (key, op, the bound at a Config, the keys
+#: it reads, the bound as a formula, why). tests/test_config_bounds.py drives keys to them.
+SCALED_BOUNDS: tuple[tuple[str, str, Callable[[Config], float], tuple[str, ...], str, str],
+                     ...] = (
+    ("hal.sim.max_step_s", ">=", lambda c: c.loop.period_s / 10000, ("loop.period_s",),
+     "loop.period_s / 10000", "at most 10000 integration sub-steps per period keep the"
+     " simulated rig a small part of a cycle"),
+    ("safety.stuck_samples", "<=", lambda c: 1.0 / c.loop.period_s, ("loop.period_s",),
+     "1 s / loop.period_s", "a stuck sensor must be found within 1 s (the model's response"
+     " over that many samples is computed at start)"),
+    ("safety.implausible_window_samples", "<=", lambda c: 1.0 / c.loop.period_s,
+     ("loop.period_s",), "1 s / loop.period_s", "an implausible reading must be found"
+     " within 1 s (the window keeps that many samples)"),
+    ("rig.slew_v_per_s", ">=", lambda c: (c.rig.u_max_v - c.rig.u_min_v) / STOP_PART_S,
+     ("rig.u_min_v", "rig.u_max_v"), f"(rig.u_max_v - rig.u_min_v) / {STOP_PART_S:g} s",
+     "the ramp to the safe value ends within 5 s, so a stop ends within 15 s, inside the"
+     " service unit's TimeoutStopSec = 20 s"),
+    ("safety.landing_rate_v_per_s", ">=", lambda c: (c.safety.y_max_v - c.safety.y_min_v)
+     / STOP_PART_S, ("safety.y_min_v", "safety.y_max_v"),
+     f"(safety.y_max_v - safety.y_min_v) / {STOP_PART_S:g} s", "a landing from anywhere in"
+     " the envelope travels within 5 s, so a stop ends within 15 s, inside the service"
+     " unit's TimeoutStopSec = 20 s"),
+    ("controller.prediction_horizon", "<=", _plain_max_horizon,
+     ("controller", "loop.period_s", "rig", "safety"), "ln(2000) / ln(lam)", "with"
+     " prediction = \"plain\", lam the model's unstable eigenvalue (growth per sample):"
+     " beyond lam^N = 2000 the plain Hessian loses the optimum to rounding (runs fault or"
+     " the solver finds it singular); prediction = \"conditioned\" has no such limit"),
+)
+
+
+def _scaled(path: str, op: str, bound: Callable[[Config], float], formula: str,
+            why: str) -> Rule:
+    def rule(c: Any) -> Iterator[ConfigProblem]:
+        v, b = functools.reduce(getattr, path.split("."), c), bound(c)
+        if not _OPS[op](v, b):
+            yield _problem(path, v, f"{op} {formula} ({_show(b)})",
+                           f"must be {op} {formula} ({_show(b)}): {why}")
+    return rule
+
+
+for _path, _op, _bound, _reads, _formula, _why in SCALED_BOUNDS:
+    _rule(_path, *_reads)(_scaled(_path, _op, _bound, _formula, _why))
 
 
 @_rule("safety.safe_u_v", "rig.u_min_v", "rig.u_max_v")
@@ -410,6 +487,10 @@ def config_path_problems(cfg: Config, record_dir: bool = True) -> list[ConfigPro
         if not os.path.isdir(parent):
             out.append(_problem("control.socket_path", sp, "a path in an existing directory",
                                 f"must be in an existing directory ({parent} is not one)"))
+        elif os.path.lexists(sp) and not stat.S_ISSOCK(os.lstat(sp).st_mode):
+            out.append(_problem("control.socket_path", sp, "a free path or a socket",
+                                "exists and is not a socket (the daemon replaces only a"
+                                " stale socket, never a file or a directory)"))
     t = cfg.telemetry
     if record_dir and t.enabled and t.record:
         why = _dir_problem(t.record_dir)

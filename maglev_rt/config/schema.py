@@ -154,6 +154,7 @@ class KeySpec:
     lt: float | None = None
     check: Check | None = None
     required: bool = False
+    why: str = ""  # why a bound is what it is, in the message of a value beyond it
 
     def bounds_text(self) -> str:
         ops = ((">=", self.ge), (">", self.gt), ("<=", self.le), ("<", self.lt))
@@ -163,13 +164,14 @@ class KeySpec:
 
 def key(default: Any, doc: str, *, choices: tuple[str, ...] = (), ge: float | None = None,
         gt: float | None = None, le: float | None = None, lt: float | None = None,
-        check: Check | None = None, required: bool = False) -> Any:
+        check: Check | None = None, required: bool = False, why: str = "") -> Any:
     """A schema key: its default, its documentation (unit and meaning) and its checks.
 
     For an array of scalars the bounds apply to every element and ``check`` to the whole.
-    ``required`` makes the key mandatory (used inside arrays of tables).
+    ``required`` makes the key mandatory (used inside arrays of tables); ``why`` says why a
+    bound is what it is (shown with a value beyond it).
     """
-    spec = KeySpec(doc, choices, ge, gt, le, lt, check, required)
+    spec = KeySpec(doc, choices, ge, gt, le, lt, check, required, why)
     return field(default=default, metadata={_SPEC: spec})
 
 
@@ -233,6 +235,12 @@ def _steps(v: tuple[Any, ...]) -> str | None:
 
 # --------------------------------------------------------------------------- the schema
 
+_WATCHDOG_WHY = "the rig protocol's CONFIG carries a watchdog of 1 to 60000 ms"
+#: Longest part of a stop, s: the landing's travel, its timeout, the ramp to the safe value
+#: each take at most this (the last two by rules.py), so a stop ends within 15 s, inside the
+#: service unit's TimeoutStopSec = 20 s.
+STOP_PART_S = 5.0
+
 
 @dataclass(frozen=True, slots=True)
 class RigConfig:
@@ -249,7 +257,8 @@ class RigConfig:
                          " written voltage is saturated to [u_min_v, u_max_v].")
     u_max_v: float = key(5.0, "Highest coil-driver voltage, V (the driver saturates).")
     slew_v_per_s: float = key(50.0, "Fastest change of u the driver can follow, V/s. Every"
-                              " written voltage is rate-limited to it.", gt=0)
+                              " written voltage is rate-limited to it (>= (u_max_v -"
+                              " u_min_v) / 5 s).", gt=0)
 
     def plant_params(self) -> PlantParams:
         """The physical parameters as :class:`maglev_rt.control.plant.PlantParams`."""
@@ -277,7 +286,8 @@ class SimConfig:
     floor_y_v: float = key(2.5, "Sensor reading with the sphere resting on its support"
                            " (the largest gap), V.")
     initial_y_v: float = key(0.0, "Position of the sphere, at rest, at the start, V.")
-    max_step_s: float = key(0.0005, "Largest integration step of the simulated plant, s.", gt=0)
+    max_step_s: float = key(0.0005, "Largest integration step of the simulated plant, s"
+                          " (>= loop.period_s / 10000).", gt=0)
     fault: str = key("none", "Rehearse a fault (docs/faults.md): a frozen sensor, NaN readings,"
                      " readings out of range, stale or invalid samples, read or write errors,"
                      " or late samples; \"none\" for a healthy rig.", choices=SIM_FAULTS)
@@ -305,7 +315,8 @@ class SerialConfig:
                                  " (< loop.period_s).", gt=0)
     rig_watchdog_s: float = key(0.05, "Rig-side watchdog, s: the rig drives the coil to its"
                                 " safe value when no valid command arrives within this time"
-                                " (> loop.period_s).", gt=0)
+                                " (> loop.period_s).", ge=0.001, le=60,
+                                why=_WATCHDOG_WHY)
 
 
 @dataclass(frozen=True, slots=True)
@@ -322,7 +333,8 @@ class CanConfig:
                                 " (< loop.period_s).", gt=0)
     rig_watchdog_s: float = key(0.05, "Rig-side watchdog, s: the rig drives the coil to its"
                                 " safe value when no valid command arrives within this time"
-                                " (> loop.period_s).", gt=0)
+                                " (> loop.period_s).", ge=0.001, le=60,
+                                why=_WATCHDOG_WHY)
     listen_s: float = key(0.02, "Before starting, listen this long for another host's"
                           " commands to the node (any: refuse to start, exit 3), s.", ge=0,
                           le=1)
@@ -375,7 +387,8 @@ class ControllerConfig:
                          " (model = \"scheduled\": only for the estimator's model).")
     schedule_spacing_v: float = key(0.25, "model = \"scheduled\": spacing of the operating"
                                     " points of the bank over the safety envelope"
-                                    " (within the output limits), V.", gt=0)
+                                    " (within the output limits; at most 64 points), V.",
+                                    gt=0)
     schedule_by: str = key("reference", "model = \"scheduled\": what picks the predicting"
                            " model: the reference (switches once per setpoint change, no"
                            " chattering on noise), or the measured gap (switches through the"
@@ -400,7 +413,9 @@ class ControllerConfig:
                           " unstable mode's amplitude at the end of the control horizon"
                           " replaces the last move, so the Hessian stays well-conditioned at"
                           " long horizons; the same optimum) or plain (the moves themselves,"
-                          " eq. 11 as printed; loses the optimum to rounding beyond N ~ 50).",
+                          " eq. 11 as printed; loses the optimum to rounding beyond N ~ 50, and"
+                          " N is refused beyond ln(2000) / ln(the unstable eigenvalue): 51 at"
+                          " 5 ms).",
                           choices=("conditioned", "plain"))
     y_min_v: float = key(-2.0, "Lowest predicted output allowed, V.")
     y_max_v: float = key(2.0, "Highest predicted output allowed, V.")
@@ -443,7 +458,9 @@ class EstimatorConfig:
 class LoopConfig:
     """The fixed-rate loop and the real-time knobs (each warns once when not permitted)."""
 
-    period_s: float = key(0.005, "Control period T, s (5 ms in the paper).", gt=0, lt=1)
+    period_s: float = key(0.005, "Control period T, s (5 ms in the paper).", ge=1e-4, lt=1,
+                          why="a cycle reads, estimates, solves a QP and writes; a virtual"
+                          " second is at most 10000 cycles")
     clock_source: str = key("auto", "What paces the loop: \"rig\" (each cycle starts when the"
                             " rig's sample arrives and its deadline phase-locks to the"
                             " arrivals; serial and CAN), \"host\" (fixed deadlines on the"
@@ -522,9 +539,11 @@ class SafetyConfig:
                                      gt=0)
     landing_timeout_s: float = key(2.0, "Time a landing may take beyond what its reference"
                                    " needs (distance to landing_y_v / landing_rate_v_per_s),"
-                                   " s; then the ramp starts anyway.", gt=0)
+                                   " s; then the ramp starts anyway.", gt=0, le=STOP_PART_S,
+                                   why="a stop (landing, then the ramp) ends within 15 s,"
+                                   " inside the service unit's TimeoutStopSec = 20 s")
     landing_rate_v_per_s: float = key(1.0, "How fast the reference moves to landing_y_v while"
-                                      " landing, V/s.", gt=0)
+                                      " landing, V/s (>= the envelope's width / 5 s).", gt=0)
     sensor_min_v: float = key(-10.0, "Lowest valid sensor reading, V; below it (or NaN) a"
                               " sample is bad.")
     sensor_max_v: float = key(10.0, "Highest valid sensor reading, V.")
@@ -535,7 +554,8 @@ class SafetyConfig:
                                  " take beyond what its reference needs.", gt=0)
     stuck_samples: int = key(20, "Consecutive fresh readings equal to the last bit that make a"
                              " stuck sensor, when the sensor showed noise before or the model"
-                             " says the coil should have moved the sphere.", ge=2)
+                             " says the coil should have moved the sphere (<= 1 s of"
+                             " periods).", ge=2)
     stuck_motion_v: float = key(0.1, "Motion the model predicts from the input applied since"
                                 " the reading froze (over stuck_samples periods) that a stuck"
                                 " reading must have shown, V (a noise-free rig's reading"
@@ -543,8 +563,8 @@ class SafetyConfig:
                                 " nudges the coil: up to about 0.03 V measured).", gt=0)
     implausible_window_samples: int = key(20, "Window of the innovation test: samples over"
                                           " which the measurement minus the model's"
-                                          " prediction from the applied input is averaged.",
-                                          ge=1)
+                                          " prediction from the applied input is averaged"
+                                          " (<= 1 s of periods).", ge=1)
     implausible_innovation_v: float = key(0.1, "Mean magnitude of the innovation over the"
                                           " window that makes an implausible reading, V (the"
                                           " paper's 0.01 V noise gives about 0.02; a sphere"
@@ -653,8 +673,10 @@ class TelemetryConfig:
                        check=_loopback)
     connect_url: str = key("", "Also stream to a viewer already running at this URL, e.g."
                            " rerun+http://127.0.0.1:9876/proxy (\"\": none).", check=_rerun_url)
-    ring_capacity: int = key(4096, "Rows of the telemetry ring (one row per cycle).", ge=1)
-    drain_interval_s: float = key(0.05, "How often the writer thread drains the ring, s.", gt=0)
+    ring_capacity: int = key(4096, "Rows of the telemetry ring (one row per cycle).", ge=1,
+                             le=65535, why="the statistics ring it reads keeps 65536 rows")
+    drain_interval_s: float = key(0.05, "How often the writer thread drains the ring, s.",
+                                  ge=0.001, why="the writer wakes at most 1000 times a second")
     max_file_mb: float = key(1024.0, "Start the next numbered file of the recording once the"
                              " current one reaches this size, MB (0: no size limit).", ge=0)
     rotate_s: float = key(0.0, "Start the next numbered file of the recording after this"

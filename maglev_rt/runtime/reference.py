@@ -1,9 +1,9 @@
 """The reference: a profile of steps in time, overridden by runtime setpoint commands.
 
 Excitation signals for identification (``[reference] kind = "prbs" | "sine" | "chirp"``)
-are sampled once, before the loop, at the loop period (:func:`excitation_samples`) and
-become a profile of one step per sample, so the loop reads every kind the same way, without
-allocating.
+are computed per cycle (:class:`Excitation`), sample ``k`` of the loop period from
+``k`` periods on, so a signal of any duration takes no memory and the loop reads every kind
+the same way, without allocating.
 """
 
 from __future__ import annotations
@@ -13,68 +13,16 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 #: Reference kinds (``reference.kind``).
 KINDS = ("steps", "prbs", "sine", "chirp")
-
-
-def excitation_samples(kind: str, period_s: float, operating_point_v: float,
-                       amplitude_v: float, band_hz: tuple[float, float], frequency_hz: float,
-                       start_s: float, duration_s: float, seed: int) -> NDArray[np.float64]:
-    """The excitation sampled every ``period_s``: (n,) V, ``n = round((start + duration) /
-    period)``.
-
-    The signal is ``operating_point_v`` for ``start_s``, then for ``duration_s``:
-
-    - ``"prbs"``: +-``amplitude_v`` about the operating point, a random binary signal of
-      bit time ``1/(2 f_high)`` whose level is held for a random number of bits, uniform in
-      ``1 .. max(1, round(f_high / f_low))`` (so no hold is longer than ``1/(2 f_low)``):
-      power spread over the band; seeded (``numpy.random.default_rng(seed)``);
-    - ``"sine"``: ``amplitude_v sin(2 pi frequency_hz t)``;
-    - ``"chirp"``: a logarithmic sweep from ``f_low`` to ``f_high`` over ``duration_s``.
-    """
-    n_start = round(start_s / period_s)
-    n_sig = max(1, round(duration_s / period_s))
-    out = np.full(n_start + n_sig, float(operating_point_v))
-    t = np.arange(n_sig) * period_s
-    f_lo, f_hi = float(band_hz[0]), float(band_hz[1])
-    if kind == "prbs":
-        rng = np.random.default_rng(seed)
-        bit = max(1, round(1.0 / (2.0 * f_hi * period_s)))
-        max_bits = max(1, round(f_hi / f_lo))
-        sig = np.empty(n_sig)
-        i, level = 0, 1.0 if rng.random() < 0.5 else -1.0
-        while i < n_sig:
-            hold = bit * int(rng.integers(1, max_bits + 1))
-            sig[i:i + hold] = level
-            level = -level
-            i += hold
-        sig *= amplitude_v
-    elif kind == "sine":
-        sig = amplitude_v * np.sin(2.0 * math.pi * frequency_hz * t)
-    elif kind == "chirp":
-        k = math.log(f_hi / f_lo) / duration_s
-        phase = 2.0 * math.pi * f_lo * np.expm1(k * t) / k
-        sig = amplitude_v * np.sin(phase)
-    else:
-        raise ValueError(f"excitation kind {kind!r}: expected one of {KINDS[1:]}")
-    out[n_start:] += sig
-    return out
 
 
 def make_reference(ref: Any, period_s: float) -> Reference:
     """The :class:`Reference` of a ``[reference]`` table (built once, before the loop)."""
     if ref.kind == "steps":
         return Reference([(s.t_s, s.r_v) for s in ref.profile], ref.repeat)
-    r = excitation_samples(ref.kind, period_s, ref.operating_point_v, ref.amplitude_v,
-                           tuple(ref.band_hz), ref.frequency_hz, ref.start_s, ref.duration_s,
-                           ref.seed)
-    # sample k from k periods on (a hair early: the loop's time of cycle k is k * period)
-    steps = [(max(0.0, k * period_s - 1e-9), float(v)) for k, v in enumerate(r)]
-    if ref.repeat:  # the last step marks the end of a cycle and takes the place of the first
-        steps.append((len(r) * period_s - 1e-9, float(r[0])))
-    return Reference(steps, ref.repeat)
+    return Excitation(ref, period_s)
 
 
 class Reference:
@@ -107,8 +55,9 @@ class Reference:
     def value(self, t_s: float) -> float:
         """Reference at ``t_s`` (called with non-decreasing times; no allocation)."""
         o = self.override_v
-        if o == o:  # not NaN
-            return o
+        return o if o == o else self._sample(t_s)  # o == o: not NaN
+
+    def _sample(self, t_s: float) -> float:
         if self.repeat:
             t_s = t_s % self._cycle_s
             if t_s < self.times_s[self._i]:
@@ -119,3 +68,69 @@ class Reference:
             i += 1
         self._i = i
         return self.values_v[i]
+
+
+class Excitation(Reference):
+    """An excitation sampled every ``period_s``, computed per cycle.
+
+    Sample ``k`` (``k < n = n_start + n_sig``, ``n_start = round(start_s / period_s)``,
+    ``n_sig = max(1, round(duration_s / period_s))``) holds from ``k`` periods on (a hair
+    early, 1 ns: the loop's time of cycle ``k`` is ``k`` periods) and the last one after the
+    end; with ``repeat`` the cycle is ``n`` periods (less that hair). It is
+    ``operating_point_v`` for the first ``n_start`` samples, then at ``t = j period_s``:
+
+    - ``"prbs"``: +-``amplitude_v`` about the operating point, a random binary signal of
+      bit time ``1/(2 f_high)`` whose level is held for a random number of bits, uniform in
+      ``1 .. max(1, round(f_high / f_low))`` (so no hold is longer than ``1/(2 f_low)``):
+      power spread over the band; seeded (``numpy.random.default_rng(seed)``: the first
+      level, then each hold, drawn as the signal reaches it);
+    - ``"sine"``: ``amplitude_v sin(2 pi frequency_hz t)``;
+    - ``"chirp"``: a logarithmic sweep from ``f_low`` to ``f_high`` over ``duration_s``.
+
+    ``ref`` is the ``[reference]`` table (its ``kind`` one of those).
+    """
+
+    def __init__(self, ref: Any, period_s: float) -> None:
+        if ref.kind not in KINDS[1:]:
+            raise ValueError(f"excitation kind {ref.kind!r}: expected one of {KINDS[1:]}")
+        self.kind, self.period_s, self._seed = ref.kind, float(period_s), ref.seed
+        self.n_start = round(ref.start_s / period_s)
+        self.n = self.n_start + max(1, round(ref.duration_s / period_s))
+        # one step: the operating point, and the end of a repeated cycle
+        super().__init__([(self.n * self.period_s - 1e-9, float(ref.operating_point_v))],
+                         ref.repeat)
+        self.op_v, self.amp_v, self.f_hz = self.values_v[0], ref.amplitude_v, ref.frequency_hz
+        self.f_lo, f_hi = float(ref.band_hz[0]), float(ref.band_hz[1])
+        self._k = math.log(f_hi / self.f_lo) / ref.duration_s  # the chirp's log rate, 1/s
+        self._bit = max(1, round(1.0 / (2.0 * f_hi * period_s)))
+        self._max_bits = max(1, round(f_hi / self.f_lo))
+        self._from = math.inf  # prbs: the current hold [_from, _to) of level _level
+
+    def _sample(self, t_s: float) -> float:
+        if self.repeat:
+            t_s = t_s % self._cycle_s
+        p = self.period_s
+        k = int((t_s + 1e-9) / p)  # the last sample due by t_s (max(0, k p - 1e-9) <= t_s)
+        k += 1 if (k + 1) * p - 1e-9 <= t_s else -1 if k and k * p - 1e-9 > t_s else 0
+        j = min(max(k, 0), self.n - 1) - self.n_start
+        if j < 0:
+            return self.op_v
+        if self.kind == "prbs":
+            return self.op_v + self._prbs(j) * self.amp_v
+        t = j * p
+        if self.kind == "sine":
+            return self.op_v + self.amp_v * float(np.sin(2.0 * math.pi * self.f_hz * t))
+        phase = 2.0 * math.pi * self.f_lo * float(np.expm1(self._k * t)) / self._k
+        return self.op_v + self.amp_v * float(np.sin(phase))
+
+    def _prbs(self, j: int) -> float:
+        """The level (+-1) at signal sample ``j``: the holds drawn in order (from the seed
+        again when ``j`` goes back, as a repeat does)."""
+        if j < self._from:
+            self._rng = np.random.default_rng(self._seed)
+            self._level = -1.0 if self._rng.random() < 0.5 else 1.0  # flipped at once below
+            self._from = self._to = 0
+        while j >= self._to:
+            self._level, self._from = -self._level, self._to
+            self._to += self._bit * int(self._rng.integers(1, self._max_bits + 1))
+        return self._level
