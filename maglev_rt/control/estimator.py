@@ -93,11 +93,9 @@ class DerivativeEstimator(Estimator):
 
     def reset(self, y_v: float, u_v: float) -> None:
         """Start at rest at ``y_v``: the first derivative is taken against ``y_v``."""
-        y = float(y_v)
-        self._y_prev_v = y
-        self.x_hat[0] = y
-        self.x_hat[1] = 0.0
-        self.x_hat[2] = 0.0
+        self._y_prev_v = float(y_v)
+        self.x_hat.fill(0.0)
+        self.x_hat[0] = self._y_prev_v
 
     def update(self, y_v: float, u_applied_prev_v: float) -> None:
         """``x_hat[0] = y_k``, ``x_hat[1] = (y_k - y_{k-1}) / T``; the input is unused."""
@@ -152,15 +150,8 @@ class OracleEstimator(Estimator):
         self.update(0.0, u_applied_prev_v)
 
 
-def solve_riccati_iteration(
-    f: FloatArray,
-    h: FloatArray,
-    q: FloatArray,
-    r: float,
-    *,
-    tol: float = 1e-12,
-    max_iter: int = 200_000,
-) -> tuple[FloatArray, int]:
+def solve_riccati_iteration(f: FloatArray, h: FloatArray, q: FloatArray, r: float, *,
+                            tol: float = 1e-12, max_iter: int = 200_000) -> tuple[FloatArray, int]:
     """Steady-state prediction covariance of a Kalman filter by iterating the Riccati equation.
 
     Iterates ``P <- F P F' + Q - F P H' (H P H' + r)^-1 H P F'`` from ``P = Q`` until the
@@ -197,8 +188,7 @@ def solve_riccati_iteration(
         if not scale < 1e100:  # also catches NaN
             raise RiccatiConvergenceError(
                 f"Riccati iteration diverged (covariance entries ~{scale:.1e}) after {it}"
-                " iterations: is the model detectable from the measurement?"
-            )
+                " iterations: is the model detectable from the measurement?")
         delta = float(np.max(np.abs(p_new - p)))
         p = p_new
         if delta <= tol * scale:
@@ -206,8 +196,7 @@ def solve_riccati_iteration(
     raise RiccatiConvergenceError(
         f"Riccati iteration did not converge in {max_iter} iterations (last relative change"
         f" {delta / max(scale, 1e-300):.3e} > tol {tol:.1e}); check the noise settings"
-        " (a zero or tiny disturbance_std_v makes convergence very slow)"
-    )
+        " (a zero or tiny disturbance_std_v makes convergence very slow)")
 
 
 class KalmanEstimator(Estimator):
@@ -247,44 +236,32 @@ class KalmanEstimator(Estimator):
     disturbance : estimate a constant input disturbance (offset-free control).
     disturbance_std_v : random-walk step std of ``d`` per sample in V, > 0 if
         ``disturbance`` (it sets how fast ``d`` is learnt); ignored otherwise.
-    tol, max_iter : Riccati iteration settings.
+    max_iter : Riccati iteration budget.
 
     Attributes
     ----------
     gain : (n,) steady-state Kalman gain ``L``.
     p_prior : (n, n) steady-state a-priori covariance ``P(k|k-1)``.
     f, g, h, q : (n, n), (n,), (1, n), (n, n) the filter's model matrices.
-    riccati_iterations : iterations the Riccati solve took.
     n_states : 2 or 3.
     """
 
-    def __init__(
-        self,
-        model: LinearModel,
-        *,
-        measurement_std_v: float,
-        process_std_v_per_s2: float,
-        disturbance: bool,
-        disturbance_std_v: float,
-        tol: float = 1e-12,
-        max_iter: int = 200_000,
-    ) -> None:
+    def __init__(self, model: LinearModel, *, measurement_std_v: float,
+                 process_std_v_per_s2: float, disturbance: bool, disturbance_std_v: float,
+                 max_iter: int = 200_000) -> None:
         ad = np.asarray(model.ad, dtype=np.float64)
         bd = np.asarray(model.bd, dtype=np.float64).reshape(-1)
         cd = np.asarray(model.cd, dtype=np.float64).reshape(-1)
         if ad.shape != (2, 2) or bd.shape != (2,) or cd.shape != (2,):
-            raise ValueError(
-                f"model: expected ad (2, 2), bd (2, 1), cd (1, 2); got ad {ad.shape},"
-                f" bd {np.shape(model.bd)}, cd {np.shape(model.cd)}"
-            )
+            raise ValueError(f"model: expected ad (2, 2), bd (2, 1), cd (1, 2); got ad {ad.shape},"
+                             f" bd {np.shape(model.bd)}, cd {np.shape(model.cd)}")
         if not measurement_std_v > 0.0:
             raise ValueError(f"measurement_std_v={measurement_std_v} must be > 0")
         if not process_std_v_per_s2 >= 0.0:
             raise ValueError(f"process_std_v_per_s2={process_std_v_per_s2} must be >= 0")
         if disturbance and not disturbance_std_v > 0.0:
-            raise ValueError(
-                f"disturbance_std_v={disturbance_std_v} must be > 0 when disturbance=True"
-            )
+            raise ValueError(f"disturbance_std_v={disturbance_std_v} must be > 0 when "
+                             "disturbance=True")
         self.period_s = float(model.period_s)
         self.y_bar_v = float(model.y_bar_v)
         self.u_bar_v = float(model.u_bar_v)
@@ -308,7 +285,7 @@ class KalmanEstimator(Estimator):
             q[2, 2] = disturbance_std_v**2
         r = float(measurement_std_v) ** 2
 
-        p, iters = solve_riccati_iteration(f, h, q, r, tol=tol, max_iter=max_iter)
+        p, _ = solve_riccati_iteration(f, h, q, r, max_iter=max_iter)
         gain = (p @ h.T).reshape(-1) / (float((h @ p @ h.T)[0, 0]) + r)
         ilh = np.eye(n) - np.outer(gain, h[0])
         phi = ilh @ f
@@ -318,7 +295,6 @@ class KalmanEstimator(Estimator):
         self.measurement_var_v2 = r
         self.p_prior = p
         self.gain = gain
-        self.riccati_iterations = iters
 
         # Fused update coefficients as plain floats, padded to 3 states (zeros for d when
         # the disturbance is not estimated, so d stays exactly 0).
@@ -335,11 +311,8 @@ class KalmanEstimator(Estimator):
         (self._f00, self._f01, self._f02, self._f10, self._f11, self._f12,
          self._f20, self._f21, self._f22) = pad3(f)
         self._b0, self._b1, self._b2 = pad3(g)
-        self._z0 = 0.0
-        self._z1 = 0.0
-        self._z2 = 0.0
-        self.x_hat = np.zeros(3)
-        self.x_hat[0] = self.y_bar_v
+        self._z0 = self._z1 = self._z2 = 0.0
+        self.x_hat = np.array([self.y_bar_v, 0.0, 0.0])
 
     def reset(self, y_v: float, u_v: float) -> None:
         """Start at rest at ``y_v``: ``z = [y_v - y_bar, 0, 0]``.
@@ -347,12 +320,9 @@ class KalmanEstimator(Estimator):
         The disturbance starts at 0 (the model is trusted until the data say otherwise);
         ``u_v`` is not needed by the filter, the input comes with every :meth:`update`.
         """
-        self._z0 = float(y_v) - self.y_bar_v
-        self._z1 = 0.0
-        self._z2 = 0.0
+        self._z0, self._z1, self._z2 = float(y_v) - self.y_bar_v, 0.0, 0.0
+        self.x_hat.fill(0.0)
         self.x_hat[0] = float(y_v)
-        self.x_hat[1] = 0.0
-        self.x_hat[2] = 0.0
 
     def update(self, y_v: float, u_applied_prev_v: float) -> None:
         """Predict with ``u_applied_prev_v``, correct with ``y_v`` (see the class docstring)."""
@@ -363,10 +333,7 @@ class KalmanEstimator(Estimator):
         n1 = self._p10 * z0 + self._p11 * z1 + self._p12 * z2 + self._g1 * du + self._l1 * dy
         n2 = self._p20 * z0 + self._p21 * z1 + self._p22 * z2 + self._g2 * du + self._l2 * dy
         self._z0, self._z1, self._z2 = n0, n1, n2
-        x = self.x_hat
-        x[0] = n0 + self.y_bar_v
-        x[1] = n1
-        x[2] = n2
+        self.x_hat[0], self.x_hat[1], self.x_hat[2] = n0 + self.y_bar_v, n1, n2
 
     def predict(self, u_applied_prev_v: float) -> None:
         """No new measurement: the model's one-step prediction with the applied input."""
@@ -376,10 +343,7 @@ class KalmanEstimator(Estimator):
         n1 = self._f10 * z0 + self._f11 * z1 + self._f12 * z2 + self._b1 * du
         n2 = self._f20 * z0 + self._f21 * z1 + self._f22 * z2 + self._b2 * du
         self._z0, self._z1, self._z2 = n0, n1, n2
-        x = self.x_hat
-        x[0] = n0 + self.y_bar_v
-        x[1] = n1
-        x[2] = n2
+        self.x_hat[0], self.x_hat[1], self.x_hat[2] = n0 + self.y_bar_v, n1, n2
 
 
 def make_estimator(kind: str, model: LinearModel, **options: Any) -> Estimator:
@@ -404,14 +368,3 @@ def make_estimator(kind: str, model: LinearModel, **options: Any) -> Estimator:
         return KalmanEstimator(model, **options)
     raise ValueError(f"estimator kind {kind!r}: expected one of {ESTIMATOR_KINDS}")
 
-
-__all__ = [
-    "ESTIMATOR_KINDS",
-    "DerivativeEstimator",
-    "Estimator",
-    "KalmanEstimator",
-    "OracleEstimator",
-    "RiccatiConvergenceError",
-    "make_estimator",
-    "solve_riccati_iteration",
-]
