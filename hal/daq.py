@@ -1,24 +1,10 @@
 """DAQ-card backend: the Feedback rig on a comedi card (Advantech PCI-1711, ``adv_pci1710``).
 
 libcomedi is bound through :mod:`ctypes` (Debian package ``libcomedi0``), so the backend
-needs no compiled module and no Python binding matching the interpreter.
-
-Conversions are done here in Python rather than with ``comedi_to_phys``/``comedi_from_phys``:
-the same linear map (``phys = min + raw / maxdata * (max - min)``, comedilib's convention),
-precomputed at ``open()`` from the channel's ``comedi_range`` and ``maxdata``, but
-
-* the output clamp is explicit (``[ao_min_v, ao_max_v]``) and counted, where
-  ``comedi_from_phys`` clips to the range silently;
-* an input code at either rail (``raw == 0`` or ``raw >= maxdata``) means the ADC is
-  saturated, so the true voltage is unknown: the sample is delivered with
-  ``status = STATUS_INVALID`` (``y_v`` holds the rail voltage, for telemetry) and counted.
-  comedilib's default "out of range" behaviour returns NaN for the same codes; we never
-  call ``comedi_to_phys`` so we leave its process-global setting
-  (``comedi_set_global_oor_behavior``) alone. Pick an input range whose span contains the
-  sensor's span with margin, so that the rails are reached only on a real fault.
-
-Comedi's software calibration polynomials (``comedi_soft_calibrate``) are not applied: the
-PCI-1711 exposes no calibration subdevice to comedi, so the nominal range is the map.
+needs no compiled module and no Python binding matching the interpreter. Conversions are
+comedilib's linear map computed here, with an explicit, counted output clamp and an ADC
+rail read as ``STATUS_INVALID`` (``docs/daq-wiring.md``, "Ranges" and "Offset and clamp"); as
+``comedi_to_phys`` is never called, its process-global out-of-range setting is left alone.
 
 Real-time path: ``read()`` and ``write()`` make one ctypes call each into a preallocated
 ``c_uint`` (its ``byref`` is built once at ``open()``), and touch no Python containers.
@@ -51,14 +37,6 @@ from hal.base import (
 )
 from hal.lock import lock_fd
 
-__all__ = [
-    "AREF_BY_NAME",
-    "ComediRange",
-    "DaqRig",
-    "LinearConversion",
-    "OutputMap",
-]
-
 #: Debian package providing the C library.
 DEBIAN_PACKAGE = "libcomedi0"
 #: Kernel driver of the Advantech PCI-1711 in comedi.
@@ -75,11 +53,9 @@ _UNIT_VOLT = 0
 _UNIT_NAMES = {0: "V", 1: "mA", 2: "(no unit)"}
 _SUBD_AI = 1
 _SUBD_AO = 2
-_SUBD_NAMES = {
-    0: "unused", 1: "analog input", 2: "analog output", 3: "digital input",
-    4: "digital output", 5: "digital I/O", 6: "counter", 7: "timer", 8: "memory",
-    9: "calibration", 10: "processor",
-}
+_SUBD_NAMES = {0: "unused", 1: "analog input", 2: "analog output", 3: "digital input",
+               4: "digital output", 5: "digital I/O", 6: "counter", 7: "timer", 8: "memory",
+               9: "calibration", 10: "processor"}
 #: Tolerance when checking that the output limits lie inside the output range (V).
 _RANGE_TOL_V = 1e-9
 
@@ -123,11 +99,6 @@ class LinearConversion:
         self.span_v = self.max_v - self.min_v
         self.v_per_count = self.span_v / self.maxdata
 
-    @classmethod
-    def from_range(cls, rng: ComediRange, maxdata: int) -> LinearConversion:
-        """Build from a ``comedi_range`` struct and the channel's ``maxdata``."""
-        return cls(rng.min, rng.max, maxdata)
-
     def to_volts(self, raw: int) -> float:
         """Volts for code ``raw`` (not limited: a code above ``maxdata`` extrapolates)."""
         return raw / self.maxdata * self.span_v + self.min_v  # comedi_to_phys's arithmetic
@@ -141,9 +112,6 @@ class LinearConversion:
         if s >= self.maxdata:
             return self.maxdata
         return int(s)
-
-    def __repr__(self) -> str:
-        return f"LinearConversion([{self.min_v}, {self.max_v}] V, maxdata={self.maxdata})"
 
 
 class OutputMap:
@@ -166,18 +134,15 @@ class OutputMap:
 
     __slots__ = ("clamp_count", "conversion", "max_v", "min_v", "offset_v")
 
-    def __init__(
-        self, conversion: LinearConversion, *, offset_v: float, min_v: float, max_v: float
-    ) -> None:
+    def __init__(self, conversion: LinearConversion, *, offset_v: float, min_v: float,
+                 max_v: float) -> None:
         if not (math.isfinite(offset_v) and math.isfinite(min_v) and math.isfinite(max_v)):
             raise ValueError("offset and limits must be finite")
         if not min_v < max_v:
             raise ValueError(f"output limits must satisfy min < max, got [{min_v}, {max_v}] V")
         if min_v < conversion.min_v - _RANGE_TOL_V or max_v > conversion.max_v + _RANGE_TOL_V:
-            raise ValueError(
-                f"output limits [{min_v:g}, {max_v:g}] V are outside the output range "
-                f"[{conversion.min_v:g}, {conversion.max_v:g}] V"
-            )
+            raise ValueError(f"output limits [{min_v:g}, {max_v:g}] V are outside the output "
+                             f"range [{conversion.min_v:g}, {conversion.max_v:g}] V")
         self.conversion = conversion
         self.offset_v = float(offset_v)
         self.min_v = float(min_v)
@@ -231,9 +196,8 @@ class _Comedi:
             "comedi_get_maxdata": (c_uint, [c_void_p, c_uint, c_uint]),
             "comedi_get_driver_name": (ctypes.c_char_p, [c_void_p]),
             "comedi_get_board_name": (ctypes.c_char_p, [c_void_p]),
-            "comedi_data_read": (
-                c_int, [c_void_p, c_uint, c_uint, c_uint, c_uint, ctypes.POINTER(c_uint)]
-            ),
+            "comedi_data_read": (c_int, [c_void_p, c_uint, c_uint, c_uint, c_uint,
+                                         ctypes.POINTER(c_uint)]),
             "comedi_data_write": (c_int, [c_void_p, c_uint, c_uint, c_uint, c_uint, c_uint]),
         }
         for name, (restype, argtypes) in sig.items():
@@ -255,6 +219,7 @@ def _bind_comedi(library: str | None) -> _Comedi:
         If the library cannot be loaded or lacks the comedilib functions.
     """
     names = [library] if library else [ctypes.util.find_library("comedi"), FALLBACK_SONAME]
+    install = f"install the Debian package {DEBIAN_PACKAGE} (apt-get install {DEBIAN_PACKAGE})"
     tried: list[str] = []
     for name in names:
         if not name or name in tried:
@@ -267,14 +232,10 @@ def _bind_comedi(library: str | None) -> _Comedi:
         try:
             return _Comedi(lib)
         except AttributeError as exc:
-            raise HalDependencyError(
-                f"DAQ backend: {name} does not look like comedilib ({exc}); "
-                f"install the Debian package {DEBIAN_PACKAGE} (apt-get install {DEBIAN_PACKAGE})"
-            ) from exc
-    raise HalDependencyError(
-        f"DAQ backend needs the comedi C library (tried {', '.join(tried)}): "
-        f"install the Debian package {DEBIAN_PACKAGE} (apt-get install {DEBIAN_PACKAGE})"
-    )
+            raise HalDependencyError(f"DAQ backend: {name} does not look like comedilib ({exc}); "
+                                     f"{install}") from exc
+    raise HalDependencyError(f"DAQ backend needs the comedi C library (tried {', '.join(tried)}): "
+                             f"{install}")
 
 
 def _comedi_error(cls: type[OSError], c: _Comedi, what: str,
@@ -293,23 +254,19 @@ def _comedi_error(cls: type[OSError], c: _Comedi, what: str,
 def _driver_hint(device: str, err: int) -> str:
     """What to do when ``comedi_open(device)`` failed with ``err`` (errno or comedi code)."""
     if err == errno.EACCES:
-        first = (
-            f"no permission on {device}: add the user to the 'iocard' group (udev rule of "
-            f"{DEBIAN_PACKAGE}) and log in again, or run as root"
-        )
+        first = (f"no permission on {device}: add the user to the 'iocard' group (udev rule of "
+                 f"{DEBIAN_PACKAGE}) and log in again, or run as root")
     elif err == errno.ENOTTY:
         first = f"{device} is not a comedi device node (expected /dev/comediN)"
     elif os.path.isdir(f"/sys/module/{KERNEL_DRIVER}"):
         first = f"the kernel driver {KERNEL_DRIVER} is loaded but no card is attached to it"
     else:
         first = f"the kernel driver {KERNEL_DRIVER} is not loaded"
-    return (
-        f"{first}. The Advantech PCI-1711 card needs the comedi kernel driver "
-        f"{KERNEL_DRIVER}: `sudo modprobe {KERNEL_DRIVER}` attaches the card as "
-        f"/dev/comedi0 (old kernels without PCI auto-attach need "
-        f"`sudo comedi_config /dev/comedi0 {KERNEL_DRIVER}`); check it with "
-        f"`comedi_board_info /dev/comedi0` (docs/daq-wiring.md)"
-    )
+    return (f"{first}. The Advantech PCI-1711 card needs the comedi kernel driver "
+            f"{KERNEL_DRIVER}: `sudo modprobe {KERNEL_DRIVER}` attaches the card as "
+            f"/dev/comedi0 (old kernels without PCI auto-attach need "
+            f"`sudo comedi_config /dev/comedi0 {KERNEL_DRIVER}`); check it with "
+            f"`comedi_board_info /dev/comedi0` (docs/daq-wiring.md)")
 
 
 # --------------------------------------------------------------------------- the device
@@ -345,36 +302,20 @@ class DaqRig(Device):
 
     name = "daq"
 
-    def __init__(
-        self,
-        *,
-        device: str,
-        ai_subdevice: int,
-        ai_channel: int,
-        ai_range: int,
-        aref: str,
-        ao_subdevice: int,
-        ao_channel: int,
-        ao_range: int,
-        ao_offset_v: float,
-        ao_min_v: float,
-        ao_max_v: float,
-        now_ns: NowNs = time.monotonic_ns,
-        library: str | None = None,
-    ) -> None:
+    def __init__(self, *, device: str, ai_subdevice: int, ai_channel: int, ai_range: int,
+                 aref: str, ao_subdevice: int, ao_channel: int, ao_range: int,
+                 ao_offset_v: float, ao_min_v: float, ao_max_v: float,
+                 now_ns: NowNs = time.monotonic_ns, library: str | None = None) -> None:
         if aref not in AREF_BY_NAME:
             raise ValueError(f"aref must be one of {sorted(AREF_BY_NAME)}, got {aref!r}")
-        for key, val in (
-            ("ai_subdevice", ai_subdevice), ("ai_channel", ai_channel), ("ai_range", ai_range),
-            ("ao_subdevice", ao_subdevice), ("ao_channel", ao_channel), ("ao_range", ao_range),
-        ):
+        for key, val in (("ai_subdevice", ai_subdevice), ("ai_channel", ai_channel),
+                         ("ai_range", ai_range), ("ao_subdevice", ao_subdevice),
+                         ("ao_channel", ao_channel), ("ao_range", ao_range)):
             if int(val) != val or val < 0:
                 raise ValueError(f"{key} must be a non-negative integer, got {val!r}")
         if not (math.isfinite(ao_offset_v) and ao_min_v < ao_max_v):
-            raise ValueError(
-                f"need a finite ao_offset_v and ao_min_v < ao_max_v, got "
-                f"{ao_offset_v}, [{ao_min_v}, {ao_max_v}] V"
-            )
+            raise ValueError(f"need a finite ao_offset_v and ao_min_v < ao_max_v, got "
+                             f"{ao_offset_v}, [{ao_min_v}, {ao_max_v}] V")
         self.device = device
         self.ai_subdevice, self.ai_channel, self.ai_range = ai_subdevice, ai_channel, ai_range
         self.aref = aref
@@ -425,29 +366,24 @@ class DaqRig(Device):
         try:
             # a second daemon on the same card fails here, before it writes anything
             lock_fd(int(c.fileno(dev)), f"DAQ device {self.device}")
-            ai_conv = self._check_channel(
-                c, dev, "ai", self.ai_subdevice, self.ai_channel, self.ai_range, _SUBD_AI
-            )
+            ai_conv = self._check_channel(c, dev, "ai", self.ai_subdevice, self.ai_channel,
+                                          self.ai_range, _SUBD_AI)
             flags = int(c.get_subdevice_flags(dev, self.ai_subdevice))
             if flags >= 0 and not flags & _SDF_FOR_AREF[self._aref_code]:
                 ok = [n for n, code in AREF_BY_NAME.items() if flags & _SDF_FOR_AREF[code]]
                 raise HalOpenError(
                     f"{self.device}: aref={self.aref!r} is not supported by analog input "
-                    f"subdevice {self.ai_subdevice}; supported: {', '.join(ok) or 'none'}"
-                )
-            ao_conv = self._check_channel(
-                c, dev, "ao", self.ao_subdevice, self.ao_channel, self.ao_range, _SUBD_AO
-            )
+                    f"subdevice {self.ai_subdevice}; supported: {', '.join(ok) or 'none'}")
+            ao_conv = self._check_channel(c, dev, "ao", self.ao_subdevice, self.ao_channel,
+                                          self.ao_range, _SUBD_AO)
             try:
-                ao_map = OutputMap(
-                    ao_conv, offset_v=self.ao_offset_v, min_v=self.ao_min_v, max_v=self.ao_max_v
-                )
+                ao_map = OutputMap(ao_conv, offset_v=self.ao_offset_v, min_v=self.ao_min_v,
+                                   max_v=self.ao_max_v)
             except ValueError as exc:
                 raise HalOpenError(
                     f"{self.device}: ao_min_v/ao_max_v do not fit ao_range={self.ao_range}: "
                     f"{exc}; choose an ao_range that covers them (PCI-1711: 0 = 0-5 V, "
-                    f"1 = 0-10 V) or narrow the limits"
-                ) from exc
+                    f"1 = 0-10 V) or narrow the limits") from exc
             self.driver_name = (c.get_driver_name(dev) or b"").decode(errors="replace")
             self.board_name = (c.get_board_name(dev) or b"").decode(errors="replace")
         except BaseException:
@@ -481,10 +417,8 @@ class DaqRig(Device):
         if dev is None or conv is None or self._c is None:
             raise HalReadError(f"DAQ device {self.device} is not open")
         t_ns = self._now_ns()
-        ret = self._c.data_read(
-            dev, self.ai_subdevice, self.ai_channel, self.ai_range, self._aref_code,
-            self._raw_ref,
-        )
+        ret = self._c.data_read(dev, self.ai_subdevice, self.ai_channel, self.ai_range,
+                                self._aref_code, self._raw_ref)
         if ret < 0:
             self._read_errors += 1
             raise _comedi_error(HalReadError, self._c, f"comedi_data_read on {self.device} "
@@ -519,9 +453,8 @@ class DaqRig(Device):
         except ValueError as exc:
             self._write_errors += 1
             raise HalWriteError(f"refusing to write u_v={u_v!r} to {self.device}") from exc
-        ret = self._c.data_write(
-            dev, self.ao_subdevice, self.ao_channel, self.ao_range, _AREF_GROUND, raw
-        )
+        ret = self._c.data_write(dev, self.ao_subdevice, self.ao_channel, self.ao_range,
+                                 _AREF_GROUND, raw)
         if ret < 0:
             self._write_errors += 1
             raise _comedi_error(HalWriteError, self._c, f"comedi_data_write on {self.device} "
@@ -533,21 +466,15 @@ class DaqRig(Device):
 
     def counters(self) -> dict[str, int]:
         """Reads, saturated inputs, writes, clamped outputs, and failed calls."""
-        return {
-            "ai_reads": self._ai_reads,
-            "ai_rail": self._ai_rail,
-            "ao_writes": self._ao_writes,
-            "ao_clamped": self.ao_map.clamp_count if self.ao_map is not None else 0,
-            "read_errors": self._read_errors,
-            "write_errors": self._write_errors,
-        }
+        return {"ai_reads": self._ai_reads, "ai_rail": self._ai_rail,
+                "ao_writes": self._ao_writes,
+                "ao_clamped": self.ao_map.clamp_count if self.ao_map is not None else 0,
+                "read_errors": self._read_errors, "write_errors": self._write_errors}
 
     # -- helpers --------------------------------------------------------------------------
 
-    def _check_channel(
-        self, c: _Comedi, dev: ctypes.c_void_p, key: str, subdevice: int, channel: int,
-        range_index: int, want_type: int,
-    ) -> LinearConversion:
+    def _check_channel(self, c: _Comedi, dev: ctypes.c_void_p, key: str, subdevice: int,
+                       channel: int, range_index: int, want_type: int) -> LinearConversion:
         """Check one configured channel against the card; return its conversion."""
         where = f"{self.device} ({key}_subdevice={subdevice})"
         n_sub = int(c.get_n_subdevices(dev))
@@ -555,10 +482,8 @@ class DaqRig(Device):
             raise HalOpenError(f"{where}: the card has {n_sub} subdevices (0..{n_sub - 1})")
         stype = int(c.get_subdevice_type(dev, subdevice))
         if stype != want_type:
-            raise HalOpenError(
-                f"{where}: subdevice is {_SUBD_NAMES.get(stype, stype)}, not "
-                f"{_SUBD_NAMES[want_type]}; see `comedi_board_info {self.device}`"
-            )
+            raise HalOpenError(f"{where}: subdevice is {_SUBD_NAMES.get(stype, stype)}, not "
+                               f"{_SUBD_NAMES[want_type]}; see `comedi_board_info {self.device}`")
         n_chan = int(c.get_n_channels(dev, subdevice))
         if not 0 <= channel < n_chan:
             raise HalOpenError(f"{where}: {key}_channel={channel}, the subdevice has {n_chan}")
@@ -568,11 +493,9 @@ class DaqRig(Device):
             raise HalOpenError(f"{where}: {key}_range={range_index}, the channel has {n_rng}")
         rng = rng_p.contents
         if rng.unit != _UNIT_VOLT:
-            raise HalOpenError(
-                f"{where}: {key}_range={range_index} is in {_UNIT_NAMES.get(rng.unit, rng.unit)}"
-                ", not volts"
-            )
+            raise HalOpenError(f"{where}: {key}_range={range_index} is in "
+                               f"{_UNIT_NAMES.get(rng.unit, rng.unit)}, not volts")
         maxdata = int(c.get_maxdata(dev, subdevice, channel))
         if maxdata < 1:
             raise HalOpenError(f"{where}: comedi_get_maxdata failed")
-        return LinearConversion.from_range(rng, maxdata)
+        return LinearConversion(rng.min, rng.max, maxdata)

@@ -121,11 +121,6 @@ def test_bad_range_rejected(lo_v: float, hi_v: float, maxdata: int) -> None:
         LinearConversion(lo_v, hi_v, maxdata)
 
 
-def test_from_range_struct() -> None:
-    conv = LinearConversion.from_range(ComediRange(-5.0, 5.0, 0), MAXDATA_12BIT)
-    assert (conv.min_v, conv.max_v, conv.maxdata) == (-5.0, 5.0, MAXDATA_12BIT)
-
-
 def test_output_map_offset_and_counted_clamp(uni10: LinearConversion) -> None:
     amap = OutputMap(uni10, offset_v=5.0, min_v=0.0, max_v=10.0)
     assert amap.output_v(-3.0) == 2.0
@@ -187,7 +182,7 @@ def test_matches_libcomedi_every_code(
 ) -> None:
     to_phys, from_phys, oor = comedi_phys
     rng = ComediRange(lo_v, hi_v, 0)
-    conv = LinearConversion.from_range(rng, MAXDATA_12BIT)
+    conv = LinearConversion(rng.min, rng.max, MAXDATA_12BIT)
     for raw in range(MAXDATA_12BIT + 1):
         assert conv.to_volts(raw) == to_phys(raw, ctypes.byref(rng), MAXDATA_12BIT)
     n = 20_001
