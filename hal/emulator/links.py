@@ -116,10 +116,8 @@ class CanBusLink:
 
     seq_mask = 0xFFFF
 
-    def __init__(
-        self, interface: str, channel: str, bitrate: int | None = None, node_id: int = 1,
-        **bus_kwargs: Any,
-    ) -> None:
+    def __init__(self, interface: str, channel: str, bitrate: int | None = None,
+                 node_id: int = 1, **bus_kwargs: Any) -> None:
         import can
 
         from hal.can import CanCodec
@@ -194,7 +192,6 @@ class FaultyTx:
         self.queue: deque[tuple[int, Any]] = deque()
         self.dropped = 0
         self.corrupted = 0
-        self.sent = 0
 
     def submit(self, frame: Any, now_ns: int) -> None:
         if self.drop_rate and self.rng.random() < self.drop_rate:
@@ -207,12 +204,10 @@ class FaultyTx:
             self.queue.append((now_ns + self.delay_ns, frame))
         else:
             self.link.transmit(frame)
-            self.sent += 1
 
     def flush(self, now_ns: int) -> int | None:
         """Send the delayed frames that are due; return when the next one is (or None)."""
         q = self.queue
         while q and q[0][0] <= now_ns:
             self.link.transmit(q.popleft()[1])
-            self.sent += 1
         return q[0][0] if q else None

@@ -29,9 +29,7 @@ class EmulatorStats:
     """
 
     samples: int = 0
-    statuses: int = 0
     commands: int = 0
-    configs: int = 0
     #: runs of consecutive command sequence numbers (one per host session; two hosts
     #: commanding at once make many)
     command_streams: int = 0
@@ -60,17 +58,11 @@ class EmulatorStats:
         return {"p50": q(0.5), "p99": q(0.99), "max": xs[-1] / 1e3, "count": n}
 
 
-def run_emulator(
-    link: Link,
-    opts: EmulatorOptions,
-    *,
-    stop: threading.Event | None = None,
-    now_ns: Callable[[], int] = time.monotonic_ns,
-    on_die: Callable[[], None] | None = None,
-    firmware: RigFirmware | None = None,
-    stats: EmulatorStats | None = None,
-    log: Callable[[str], None] | None = None,
-) -> int:
+def run_emulator(link: Link, opts: EmulatorOptions, *, stop: threading.Event | None = None,
+                 now_ns: Callable[[], int] = time.monotonic_ns,
+                 on_die: Callable[[], None] | None = None, firmware: RigFirmware | None = None,
+                 stats: EmulatorStats | None = None,
+                 log: Callable[[str], None] | None = None) -> int:
     """Run the rig on ``link`` until ``stop`` is set, ``duration_s`` passes or it dies.
 
     Usable in a thread (python-can's virtual bus) or as the body of the process.
@@ -92,9 +84,8 @@ def run_emulator(
     def after(s: float | None) -> int | None:
         return None if s is None else round(s * 1e9)
 
-    stall_ns, die_ns, end_ns = after(opts.stall_after_s), after(opts.die_after_s), after(
-        opts.duration_s
-    )
+    stall_ns, die_ns, end_ns = (after(opts.stall_after_s), after(opts.die_after_s),
+                                after(opts.duration_s))
     t0 = now_ns()
     next_tick = t0
     next_status = t0
@@ -134,7 +125,6 @@ def run_emulator(
                         timing = link.encode_timing(status)
                         if timing is not None:
                             tx.submit(timing, now)
-                        st.statuses += 1
                     next_status = now + status_ns
                 next_tick += period_ns
                 if next_tick <= now:  # late: skip the missed ticks, stay on the grid
@@ -162,7 +152,6 @@ def run_emulator(
                         st.latency_count += 1
                 else:
                     fw.on_config(msg)
-                    st.configs += 1
                     ack = link.config_ack(msg.seq, fw.watchdog_ms)
                     if ack is not None:
                         tx.submit(ack, t_rx)
@@ -184,17 +173,9 @@ class EmulatorThread:
     can_interface, can_channel, can_bitrate, node_id, **can_kwargs : the CAN bus.
     """
 
-    def __init__(
-        self,
-        opts: EmulatorOptions | None = None,
-        *,
-        transport: str = "serial",
-        can_interface: str = "virtual",
-        can_channel: str = "maglev",
-        can_bitrate: int | None = None,
-        node_id: int = 1,
-        **can_kwargs: Any,
-    ) -> None:
+    def __init__(self, opts: EmulatorOptions | None = None, *, transport: str = "serial",
+                 can_interface: str = "virtual", can_channel: str = "maglev",
+                 can_bitrate: int | None = None, node_id: int = 1, **can_kwargs: Any) -> None:
         if transport not in ("serial", "can"):
             raise ValueError(f"transport={transport!r}: expected 'serial' or 'can'")
         self.opts = opts or EmulatorOptions()
@@ -221,12 +202,9 @@ class EmulatorThread:
             interface, channel, bitrate, node_id, kw = self._can_args
             self.link = CanBusLink(interface, channel, bitrate, node_id, **kw)
         self.firmware = RigFirmware(self.opts)
-        link, fw = self.link, self.firmware
         self._thread = threading.Thread(
-            target=run_emulator, args=(link, self.opts),
-            kwargs={"stop": self.stop_event, "firmware": fw, "stats": self.stats},
-            name="rig-emulator", daemon=True,
-        )
+            target=run_emulator, args=(self.link, self.opts), name="rig-emulator", daemon=True,
+            kwargs={"stop": self.stop_event, "firmware": self.firmware, "stats": self.stats})
         self._thread.start()
         return self
 

@@ -34,12 +34,9 @@ any horizon. ``plan_v`` is always the moves (``dU = l v + lx xi``).
 The module is one piece (over 450 lines) because the conditioned and the plain prediction
 feed the same QP rows, bounds and moves: they are one formulation in two sets of variables.
 
-Choices where the paper is silent (documented in the README)
-------------------------------------------------------------
-- The reference is held constant over the horizon: ``R = r[k] * 1`` (no preview; README,
-  "Reference over the horizon").
-- An estimated input disturbance ``d`` (Kalman filter option) enters as
-  ``xi[2] = u[k-1] - u_bar + d``; the input constraints stay on the real ``u``.
+Where the paper is silent (README): the reference is held over the horizon (``R = r[k] 1``,
+"Reference over the horizon"); an estimated input disturbance ``d`` enters as
+``xi[2] = u[k-1] - u_bar + d``, the input constraints staying on the real ``u``.
 """
 
 from __future__ import annotations
@@ -178,21 +175,13 @@ def conditioned_prediction(a: FloatArray, b: FloatArray, c: FloatArray, n_pred: 
                            n_ctrl: int) -> Conditioned | None:
     """The condensed prediction in variables that keep its Hessian well-conditioned.
 
-    Why: after the control horizon the input is held, so the tail of the prediction is the
-    *open-loop* unstable plant: ``P``'s late rows grow like ``lam^(N-M)`` (``lam = e^(a T)``,
-    1.158 at 200 Hz), ``H = P'P`` reaches cond ~1e15 at N = 100 and the stored QP loses the
-    optimum to rounding. A pre-stabilising ``u = -K x + v`` only acts on the first ``M``
-    samples, where the moves are free; it leaves the held tail (hence ``H``) as it is. What
-    is ill-conditioned is one direction: the unstable mode's amplitude ``w_M = f' xi_M`` at
-    the end of the control horizon (``f`` its left eigenvector), which the tail weighs with
-    ``~lam^(2(N-M))``. So the variables are ``v = [du_0, ..., du_(M-2), omega]`` with
-    ``omega = scale * w_M``, ``scale = lam^(N-M) |C e| sqrt(sum_j lam^-2j)`` (the tail's own
-    gain, so that ``omega``'s column has norm ~1), and ``du_(M-1)`` follows from ``w_M``
-    (``f'B != 0``: the mode is controllable). The tail is propagated on the stable part
-    ``A_s = A - lam e f'`` plus ``lam^(k-M) e w_M`` exactly, so no entry grows: the same
-    optimum (a bijective affine change of variables, same cost and constraints), computed
-    from bounded numbers. cond(H) at M = 10: 2e3 at N = 50, 7e3 at N = 200 (plain: 1e7 and
-    8e18 without the slack).
+    Why, and the condition numbers: README, "Long horizons: the QP is conditioned, not the
+    cost". The ill-conditioned direction is the unstable mode's amplitude ``w_M = f' xi_M``
+    at the end of the control horizon (``f`` its left eigenvector, ``e`` the right one), so
+    the variables are ``v = [du_0, ..., du_(M-2), omega]`` with ``omega = scale * w_M``,
+    ``scale = lam^(N-M) |C e| sqrt(sum_j lam^-2j)`` (``omega``'s column has norm ~1), and
+    ``du_(M-1)`` follows from ``w_M`` (``f'B != 0``). The tail is propagated on the stable
+    part ``A_s = A - lam e f'`` plus ``lam^(k-M) e w_M`` exactly, so no entry grows.
 
     Parameters
     ----------

@@ -4,18 +4,7 @@ Runs on its own thread (:class:`StatusThread`), never on the control thread: it 
 statistics ring and the supervisor's event list, which the loop fills anyway.
 
 The status line (one per ``loop.status_interval_s``, unless ``--quiet``) and the summary
-count the same things under the same names (README, "Status")::
-
-    [  12.00 s] running  y=+0.301 V r=+0.300 V u=+2.634 V lateness_p99=84 us
-        deadline_misses=0 fallbacks=0 skipped_periods=0
-
-- ``lateness_p99``: 99th percentile of the wake-up lateness over the last interval, us;
-- ``deadline_misses``: cycles whose compute overran its budget, plus periods skipped
-  (the summary's ``deadline_misses``);
-- ``fallbacks``: cycles that applied the fallback move instead of a fresh QP answer (late,
-  failed or capped QP, or a bad sample; the summary's ``fallbacks``, by reason);
-- ``skipped_periods``: periods skipped after an overrun (the summary's
-  ``skipped_periods``, part of ``deadline_misses``).
+count the same things under the same names; what each name counts: README, "Status".
 """
 
 from __future__ import annotations
