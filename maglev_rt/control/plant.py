@@ -80,10 +80,8 @@ def accel_v_per_s2(p: PlantParams, y_v: FloatArray | float,
 
 def equilibrium_u_v(p: PlantParams, y_bar_v: float) -> float:
     """Equilibrium input ``u_bar`` in V holding the sphere at ``y_bar_v`` (eq. 4)."""
-    return (
-        (y_bar_v - p.y0_v) / p.gamma_v_per_m * math.sqrt(p.m_kg * p.g_m_per_s2 / p.k_n_m2_per_a2)
-        - p.i0_a
-    ) / p.rho_i_a_per_v
+    return ((y_bar_v - p.y0_v) / p.gamma_v_per_m
+            * math.sqrt(p.m_kg * p.g_m_per_s2 / p.k_n_m2_per_a2) - p.i0_a) / p.rho_i_a_per_v
 
 
 def linearise(p: PlantParams, y_bar_v: float) -> tuple[FloatArray, FloatArray]:
@@ -98,10 +96,8 @@ def linearise(p: PlantParams, y_bar_v: float) -> tuple[FloatArray, FloatArray]:
     if d <= 0.0:
         raise ValueError(f"y_bar_v={y_bar_v} V must be above the sensor offset y0={p.y0_v} V")
     alpha = 2.0 * p.gamma_v_per_m * p.g_m_per_s2 / d
-    beta = (
-        2.0 * p.rho_i_a_per_v * p.gamma_v_per_m**2 / d
-        * math.sqrt(p.k_n_m2_per_a2 * p.g_m_per_s2 / p.m_kg)
-    )
+    beta = (2.0 * p.rho_i_a_per_v * p.gamma_v_per_m**2 / d
+            * math.sqrt(p.k_n_m2_per_a2 * p.g_m_per_s2 / p.m_kg))
     return np.array([[0.0, 1.0], [alpha, 0.0]]), np.array([[0.0], [-beta]])
 
 
@@ -123,9 +119,8 @@ def _expm(a: FloatArray) -> FloatArray:
     return out
 
 
-def discretise_zoh(
-    a_c: FloatArray, b_c: FloatArray, period_s: float
-) -> tuple[FloatArray, FloatArray]:
+def discretise_zoh(a_c: FloatArray, b_c: FloatArray,
+                   period_s: float) -> tuple[FloatArray, FloatArray]:
     """Zero-order-hold discretisation ``(Ad, Bd)`` of ``(A_c, B_c)`` for ``period_s``.
 
     Uses ``expm([[A, B], [0, 0]] T) = [[Ad, Bd], [0, I]]``.
@@ -169,9 +164,8 @@ class LinearModel:
     choice: str
 
 
-def prediction_model(
-    p: PlantParams, y_bar_v: float, period_s: float, choice: str = "paper"
-) -> LinearModel:
+def prediction_model(p: PlantParams, y_bar_v: float, period_s: float,
+                     choice: str = "paper") -> LinearModel:
     """Build the controller's prediction model.
 
     ``choice="paper"`` returns eq. (18) as printed, valid only at ``y_bar = 0 V`` and
@@ -182,10 +176,9 @@ def prediction_model(
     cd = np.array([[1.0, 0.0]])
     if choice == "paper":
         if abs(y_bar_v - PAPER_Y_BAR_V) > 1e-12 or abs(period_s - PAPER_PERIOD_S) > 1e-12:
-            raise ValueError(
-                "model 'paper' (eq. 18 as printed) exists only for y_bar=0 V and a 5 ms period;"
-                f" got y_bar={y_bar_v} V, period={period_s} s: use model 'derived'"
-            )
+            raise ValueError("model 'paper' (eq. 18 as printed) exists only for y_bar=0 V and a"
+                             f" 5 ms period; got y_bar={y_bar_v} V, period={period_s} s: use"
+                             " model 'derived'")
         return LinearModel(PAPER_AD.copy(), PAPER_BD.copy(), cd, y_bar_v, u_bar, period_s, choice)
     if choice == "derived":
         a_c, b_c = linearise(p, y_bar_v)

@@ -8,12 +8,9 @@ The paper linearises once, at ``y_bar = 0 V``; far from it the plant's instabili
 ``y_i`` (eq. 5, ZOH), its own equilibrium input ``u_bar(y_i)`` (eq. 4) and its own QP
 solver, all built before the loop.
 
-Which model predicts: the one nearest the **reference**, not the measured gap (README,
-"Control it over the whole travel"): the model then switches once per setpoint change,
-never on noise, and its ``u_bar`` is the equilibrium the horizon steers to (exact, which
-matters for offset-free tracking without integral action). The other reading
-is ``by_measured`` (``controller.schedule_by = "measured"``; how the two compare on the
-simulated rig: docs/measurements.md).
+Which model predicts: the one nearest the **reference**, not the measured gap (why:
+README, "Control it over the whole travel"); the other reading is ``by_measured``
+(``controller.schedule_by = "measured"``; the two compared: docs/measurements.md).
 
 Bumpless switching: the integral state ``z``, the current plan (the fallback's shifted
 moves) and the warm start (the active set: the same rows exist in every bank member's QP)
@@ -140,12 +137,11 @@ class ScheduledMpc:
                  doc="The integral state (carried across switches).")
 
     def commit(self) -> None:
-        """The last step's answer was applied: it becomes the plan (see
-        :meth:`MpcController.commit`)."""
+        """:meth:`MpcController.commit` of the active member."""
         self.current.commit()
 
     def integrate(self) -> None:
-        """Integrate the last step's error (see :meth:`MpcController.integrate`)."""
+        """:meth:`MpcController.integrate` of the active member."""
         self.current.integrate()
 
     def take_over(self, other: MpcController | ScheduledMpc) -> None:

@@ -1,12 +1,9 @@
 """The control socket's client side: :func:`request` and the ``maglev-rt ctl`` command.
 
-The protocol (one JSON object per line over a UNIX-domain stream socket) and the server are
-:mod:`maglev_rt.services.control_server`; the client does not import it. :func:`request`
-sends one message and returns the reply; failures to reach the daemon are
-:class:`NoDaemonError` (also :class:`FileNotFoundError` or :class:`ConnectionRefusedError`),
-:class:`DaemonTimeoutError` (also :class:`TimeoutError`) or :class:`ControlProtocolError`,
-all :class:`ControlSocketError` (an :class:`OSError`, shared with the server, so it lives
-here). :func:`ctl_main` is the CLI and :func:`format_status` its status table.
+The server is :mod:`maglev_rt.services.control_server` (the client does not import it).
+:func:`request` sends one message and returns the reply, or raises a
+:class:`ControlSocketError` (an :class:`OSError`, shared with the server, so it lives here);
+:func:`ctl_main` is the CLI and :func:`format_status` its status table.
 """
 
 from __future__ import annotations

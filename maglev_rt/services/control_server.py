@@ -5,21 +5,15 @@ what a line means is :mod:`maglev_rt.services.control_protocol`, who sends one i
 :mod:`maglev_rt.services.control_client`. Anything malformed gets an error reply and leaves
 the connection usable (except an over-long line, which closes it).
 
-:class:`ControlSocketServer` is the standard library's ``ThreadingUnixStreamServer``: the
-accept loop on a daemon thread and each connection on a thread of its own, so a slow,
-silent or non-reading client holds only its own thread. The callbacks run on those
-threads, never on the control thread, and must only read or set values (a snapshot, a
-validated assignment, a flag), never take a lock the loop holds across a cycle. Bounds:
-``max_line_bytes`` per line (longer: error reply, then close), ``idle_timeout_s`` on every
-read and write (a silent client is sent an error line and closed, one that takes no reply
-is closed) and ``max_connections`` (one more is sent an error line and closed). Only the
-daemon's uid and root can connect (mode 0600), and they could signal the daemon anyway:
-``docs/faults.md`` says which defences that made unnecessary.
+:class:`ControlSocketServer` is the standard library's ``ThreadingUnixStreamServer``: each
+connection on a thread of its own, so a slow, silent or non-reading client holds only its
+own thread (its bounds: the class's parameters). The callbacks run on those threads, never
+on the control thread, and must only read or set values (a snapshot, a validated
+assignment, a flag), never take a lock the loop holds across a cycle. What the socket
+leaves out, since only the daemon's uid and root can connect: ``docs/faults.md``.
 
-:meth:`~ControlSocketServer.start` refuses a path where another daemon listens
-(:class:`SocketInUseError`) or a non-socket file exists (:class:`PathNotSocketError`),
-removes a stale socket file left by a dead process, binds under ``umask(0o177)`` (held only
-around ``bind``), then ``chmod 0600`` and verifies; probe, unlink and bind hold an ``flock``
+:meth:`~ControlSocketServer.start` removes a stale socket file left by a dead process and
+binds under ``umask(0o177)``, then ``chmod 0600``; probe, unlink and bind hold an ``flock``
 on the socket's directory, so two daemons starting at once cannot both take the path.
 :meth:`~ControlSocketServer.close` removes the file only if it is still the one it bound.
 """
