@@ -1,10 +1,7 @@
 """The audit trail: control requests, fallback bursts and telemetry drops as events.
 
-Every event the operator should see ends up in one list, the supervisor's ``events``
-(:class:`~maglev_rt.runtime.supervisor.Event`), which the telemetry drain sends to
-``/events``, the daemon prints as it happens and the summary counts. The supervisor appends
-its own transitions on the control thread; everything here runs on other threads and never
-touches the control thread's hot path:
+Every event ends up in the supervisor's ``events`` (README, "Audit trail"). The supervisor
+appends its own transitions on the control thread; everything here runs on other threads:
 
 - :meth:`Audit.ctl` is called on the control socket's threads for every request (status,
   setpoint, stop, and malformed ones), accepted or refused with its reason and its sender;

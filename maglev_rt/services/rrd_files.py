@@ -9,12 +9,9 @@ any one of them opens on its own in a viewer::
     runs/20261215-101500.part-002.rrd   part 2
     runs/20261215-101500.part-003.rrd   part 3, ...
 
-Rows are never repeated or skipped at a split: part k+1 starts with the row after the
-last row of part k, on the same timelines (``t``, ``cycle``). Readers take a run's files
-in part order (:func:`run_files`) and concatenate them; ``tools.plot_recording`` does.
-
-``telemetry.keep_files`` bounds the number of ``.rrd`` files in the recording's directory:
-the oldest (by modification time) are deleted first, the file being written never.
+Part k+1 starts with the row after the last row of part k (README, "Long runs"); readers
+take a run's files in part order (:func:`run_files`) and concatenate them. :func:`prune`
+applies ``telemetry.keep_files``.
 """
 
 from __future__ import annotations

@@ -1,12 +1,8 @@
 """``maglev-rt tune``: compare tunings in virtual time before levitating anything.
 
-Every combination of ``--grid`` (``N=10,20 M=2,4 rho=1,10 eta=0,0.1``, or any config key
-``controller.x=...``) runs the configured reference (steps or excitation) through the
-daemon's own session (:func:`maglev_rt.runtime.session.build_session`) against the
-simulated rig with the configured ``[rig]``, in virtual time, optionally over noise seeds
-and K mismatches (``--seeds``, ``--noise``, ``--k-scale``), in parallel processes
-(``concurrent.futures``). Each combination is judged by its worst case over those runs.
-Without ``--grid`` it is a step-response preview of the configuration as it is.
+What it does: README, "Tune it before you levitate it". Every run goes through the daemon's
+own session (:func:`maglev_rt.runtime.session.build_session`) against the simulated rig, in
+virtual time, in parallel processes; a combination is judged by its worst run.
 
 Metrics (of the simulated plant's true output ``y``, during ``running``): for every step of
 the profile, overshoot ``100 max(0, beyond the new level) / |step|``, settling (last entry
