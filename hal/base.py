@@ -71,10 +71,8 @@ class Sample:
         self.rig_flags = -1
 
     def __repr__(self) -> str:
-        return (
-            f"Sample(y_v={self.y_v!r}, t_ns={self.t_ns}, seq={self.seq}, "
-            f"status={STATUS_NAMES.get(self.status, self.status)})"
-        )
+        return (f"Sample(y_v={self.y_v!r}, t_ns={self.t_ns}, seq={self.seq}, "
+                f"status={STATUS_NAMES.get(self.status, self.status)})")
 
 
 class HalError(Exception):

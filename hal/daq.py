@@ -282,14 +282,13 @@ class DaqRig(Device):
     device : str
         Comedi device node.
     ai_subdevice, ai_channel, ai_range : int
-        Sensor input: subdevice, channel and range index (PCI-1711: subdevice 0,
-        ranges 0..4 = +-10, +-5, +-2.5, +-1.25, +-0.625 V).
+        Sensor input: subdevice, channel and range index (the PCI-1711's:
+        ``docs/daq-wiring.md``, "Channels" and "Ranges").
     aref : str
         Input reference: ``"ground"``, ``"common"``, ``"diff"`` or ``"other"`` (checked
-        against the subdevice's flags at open; the PCI-1711 has no differential inputs).
+        against the subdevice's flags at open).
     ao_subdevice, ao_channel, ao_range : int
-        Coil output: subdevice, channel and range index (PCI-1711: subdevice 1, range
-        0 = 0-5 V, 1 = 0-10 V).
+        Coil output: subdevice, channel and range index.
     ao_offset_v : float
         Added to the control voltage before the clamp (published model: +5 V).
     ao_min_v, ao_max_v : float

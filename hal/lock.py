@@ -92,8 +92,3 @@ class LockFile:
         if fd is not None:
             with contextlib.suppress(OSError):
                 os.close(fd)
-
-    @property
-    def held(self) -> bool:
-        """Whether this object holds the lock."""
-        return self._fd is not None

@@ -26,10 +26,8 @@ Formulation (exactly the paper's, in deviations from ``(y_bar, u_bar)``)
 
 Conditioning (``MpcSettings.prediction``)
 ----------------------------------------
-By default the QP's variables are not ``dU`` but ``v = [du_0 .. du_(M-2), omega]``, ``omega``
-the unstable mode's scaled amplitude at the end of the control horizon
-(:func:`conditioned_prediction`): the same optimum, a Hessian that stays well-conditioned at
-any horizon. ``plan_v`` is always the moves (``dU = l v + lx xi``).
+By default the QP's variables are those of :func:`conditioned_prediction` (the same optimum,
+a Hessian well-conditioned at any horizon); ``plan_v`` is always the moves.
 
 The module is one piece (over 450 lines) because the conditioned and the plain prediction
 feed the same QP rows, bounds and moves: they are one formulation in two sets of variables.

@@ -31,8 +31,6 @@ from maglev_rt.services.recording import (
 )
 from maglev_rt.services.rrd_files import expand
 
-#: ``[rig]`` key of each fitted parameter.
-RIG_KEYS = {"K": "k_n_m2_per_a2", "i0": "i0_a", "y0": "y0_v", "gamma": "gamma_v_per_m"}
 #: Travel from which the sensor's y0 and gamma are tried by default, V (they are kept only
 #: when the fit determines them, see :data:`POOR_CI`; why 2.5 V: ``docs/measurements.md``).
 DEFAULT_TRAVEL_V = 2.5
@@ -113,7 +111,8 @@ def poorly_determined(fit: Fit) -> list[str]:
 
 
 def rig_snippet(fit: Fit, source: str, y_bar_v: float, period_s: float) -> str:
-    """The ``[rig]`` TOML of the fitted parameters, with the derived model as comments."""
+    """The ``[rig]`` TOML of the fitted parameters (its keys are the :class:`PlantParams`
+    fields), with the derived model as comments."""
     m = prediction_model(fit.plant, y_bar_v, period_s, "derived")
     lines = [f"# Identified by `maglev-rt identify {source}`: fit rms {fit.fit_rms_v * 1e3:.2f}"
              f" mV, validation rms {fit.validation_rms_v * 1e3:.2f} mV.",
@@ -124,7 +123,7 @@ def rig_snippet(fit: Fit, source: str, y_bar_v: float, period_s: float) -> str:
              f"#   u_bar = {m.u_bar_v:.6g} V", "[rig]"]
     for k, v in fit.params.items():
         lo, hi = fit.ci95[k]
-        lines.append(f"{RIG_KEYS[k]} = {v!r}  # 95 % CI [{lo:.6g}, {hi:.6g}] {PARAM_UNITS[k]}")
+        lines.append(f"{PARAM_FIELDS[k]} = {v!r}  # 95 % CI [{lo:.6g}, {hi:.6g}] {PARAM_UNITS[k]}")
     return "\n".join(lines) + "\n"
 
 
