@@ -572,7 +572,7 @@ def test_another_hosts_commands_on_the_node_refuse_the_start() -> None:
         rig = default_device("can", "virtual", ch, listen_s=0.05)
         with pytest.raises(HalOpenError, match="another host is commanding node 1"):
             rig.open()
-        assert not rig._lock.held
+        assert rig._lock._fd is None  # the refused start let go of the node's lock
     finally:
         stop.set()
         t.join(1.0)
