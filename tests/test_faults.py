@@ -52,10 +52,18 @@ def safe_time_s(s: Session) -> float:
     *({"hal.sim.noise_std_v": 0.01, "hal.sim.seed": seed} for seed in range(4)),
     {"hal.sim.noise_std_v": 0.01, "hal.sim.k_scale": 0.9, "hal.sim.seed": 5},
     {"hal.sim.noise_std_v": 0.01, "estimator.kind": "kalman", "hal.sim.seed": 6},
+    *({"hal.sim.noise_std_v": 0.02, "hal.sim.seed": seed} for seed in range(4)),
+    {"hal.sim.noise_std_v": 0.02, "hal.sim.k_scale": 0.9, "hal.sim.seed": 7},
+    *({"hal.sim.noise_std_v": n, "hal.sim.initial_y_v": 2.5, "hal.sim.seed": 9}
+      for n in (0.0, 0.01, 0.02)),
 ], ids=["default", "k0.9", "noise-s0", "noise-s1", "noise-s2", "noise-s3", "noise-k0.9",
-        "noise-kalman"])
+        "noise-kalman", "noise0.02-s0", "noise0.02-s1", "noise0.02-s2", "noise0.02-s3",
+        "noise0.02-k0.9", "capture", "capture-noise", "capture-noise0.02"])
 def test_plausibility_defaults_never_fire_on_the_default_profile(over: dict) -> None:
-    s = run(over)
+    """No false fault over the default profile and its landing (the run's end), also with
+    twice the paper's noise, and from rest on the support (capture, hand-over, landing)."""
+    s = run(over, 12.0 if "hal.sim.initial_y_v" in over else 9.0)
+    assert [e.state_to for e in s.supervisor.events][-3:] == ["landing", "ramp_down", "safe"]
     assert s.exit_code == EXIT_OK and s.supervisor.fault_reason == "", s.supervisor.fault_reason
 
 
@@ -82,23 +90,57 @@ def test_stuck_noisy_sensor_faults_within_stuck_samples() -> None:
     assert 2.0 < fault_time_s(s) <= 2.0 + 21 * 0.005 + 1e-9
 
 
-def test_sensor_stuck_at_another_value_faults_within_stuck_samples() -> None:
-    """The reading jumps 0.3 V and freezes there: the innovation test (the jump) or the
-    stuck test (the coil pushes, the reading does not move), whichever sees it first."""
-    s = run({"hal.sim.fault": "stuck", "hal.sim.fault_after_s": 2.0,
-             "hal.sim.fault_value_v": 0.5})
+def run_with_truth(over: dict, duration_s: float = 4.0) -> tuple[Session, list[tuple[float, float]]]:
+    """:func:`run`, recording the simulated rig's true gap at every read: (t_s, y_true_v)."""
+    s = build_session(with_overrides(Config(), over), "virtual", duration_s, open_device=False)
+    dev, truth = s.device, []
+    read = dev.read
+
+    def read_and_record(out: object) -> None:
+        read(out)
+        truth.append((dev.t_s, dev.y_true_v))
+
+    dev.read = read_and_record
+    s.run()
+    return s, truth
+
+
+@pytest.mark.parametrize("noise_v", [0.0, 0.01, 0.02])
+def test_sensor_stuck_at_another_value_faults_before_the_sphere_leaves_the_envelope(
+        noise_v: float) -> None:
+    """The issue's case: the reading jumps from 0.2 V to 0.5 V and stays there. Undetected,
+    the misled loop throws the sphere out of the envelope toward the magnet 60-70 ms later
+    and onto it at 90 ms (measured with the jump test off). The jump test faults at the
+    jump's sample, the coil ramps down and the true gap never leaves toward the magnet."""
+    fault = {"hal.sim.fault": "stuck", "hal.sim.fault_after_s": 2.0,
+             "hal.sim.fault_value_v": 0.5, "hal.sim.noise_std_v": noise_v, "hal.sim.seed": 3}
+    s, truth = run_with_truth(fault)
     why = s.supervisor.fault_reason
-    assert why.startswith(("stuck sensor: y=0.5000 V", "implausible reading: y=0.5000 V")), why
-    assert fault_time_s(s) <= 2.0 + 21 * 0.005 + 1e-9
+    assert why.startswith("implausible reading: y=0.5000 V jumped +"), why
+    assert fault_time_s(s) <= 2.0 + 1e-9  # the jump's own sample
+    assert min(y for t, y in truth if t >= 2.0) > -0.5 and not s.device.touched_magnet
+    # the yardstick: without the tests the same fault puts the sphere on the magnet
+    s, truth = run_with_truth(fault | {"safety.implausible_jump_v": 10.0,
+                                       "safety.implausible_innovation_v": 10.0,
+                                       "safety.stuck_motion_v": 100.0})
+    left = next(t for t, y in truth if t >= 2.0 and y < -2.0)
+    assert 2.05 <= left <= 2.08 and s.device.touched_magnet, left
+
+
+def test_sensor_stuck_at_another_value_without_the_jump_test_is_a_stuck_sensor() -> None:
+    """With the jump test off the stuck test sees it: the coil pushes and the reading does
+    not move (from the third equal reading on, not only after stuck_samples)."""
     s = run({"hal.sim.fault": "stuck", "hal.sim.fault_after_s": 2.0,
-             "hal.sim.fault_value_v": 0.5, "safety.implausible_innovation_v": 1.0})
+             "hal.sim.fault_value_v": 0.5, "safety.implausible_jump_v": 1.0})
     assert s.supervisor.fault_reason.startswith("stuck sensor: y=0.5000 V")
     assert "the applied input should have moved it" in s.supervisor.fault_reason
+    assert fault_time_s(s) < 2.0 + 10 * 0.005
 
 
 def test_stuck_samples_and_motion_are_configurable() -> None:
     s = run({"hal.sim.fault": "stuck", "hal.sim.fault_after_s": 2.0,
-             "hal.sim.noise_std_v": 0.01, "safety.stuck_samples": 60})
+             "hal.sim.noise_std_v": 0.01, "safety.stuck_samples": 60,
+             "safety.stuck_motion_v": 100.0})  # the live test alone
     assert s.supervisor.fault_reason.startswith("stuck sensor: ")
     assert 2.0 + 55 * 0.005 < fault_time_s(s) <= 2.0 + 61 * 0.005 + 1e-9
 

@@ -534,8 +534,8 @@ class SafetyConfig:
                                  " below it) before a fault, s; also the time a capture may"
                                  " take beyond what its reference needs.", gt=0)
     stuck_samples: int = key(20, "Consecutive fresh readings equal to the last bit that make a"
-                             " stuck sensor, when the sensor showed noise before or the model"
-                             " says the coil should have moved the sphere.", ge=2)
+                             " stuck sensor when the sensor showed noise before (3 do when"
+                             " the model says the coil should have moved the sphere).", ge=2)
     stuck_motion_v: float = key(0.1, "Motion the model predicts from the input applied since"
                                 " the reading froze (over stuck_samples periods) that a stuck"
                                 " reading must have shown, V (a noise-free rig's reading"
@@ -550,6 +550,11 @@ class SafetyConfig:
                                           " paper's 0.01 V noise gives about 0.02; a sphere"
                                           " thrown 1.6 V off the operating point by a starved"
                                           " loop about 0.06).", gt=0)
+    implausible_jump_v: float = key(0.15, "One innovation larger than this is a reading that"
+                                    " jumped (a sensor stuck at another value): a fault at"
+                                    " once, V (the innovation's rms is about 1.35 x the sensor"
+                                    " noise; the largest of 2,100 samples with 0.02 V of noise"
+                                    " about 0.12 V).", gt=0)
     max_sample_age_s: float = key(0.012, "Oldest a sample may be when the loop uses it (rig"
                                   " links: from the rig's clock), s; older for"
                                   " bad_sensor_samples samples in a row is a fault.", gt=0)

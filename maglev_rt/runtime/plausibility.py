@@ -4,17 +4,19 @@ Two tests, run once per fresh sample while the controller flies the sphere (the
 supervisor's ``running`` and ``landing``); each returns a fault reason or ``""``.
 
 **Stuck sensor.** A live sensor is never constant to the last bit for long: the paper's
-0.01 V of noise is 20 LSB of the rig's 0.5 mV fixed point. A run of ``stuck_samples``
-fresh readings equal to the last bit is a stuck sensor when either
+0.01 V of noise is 20 LSB of the rig's 0.5 mV fixed point. A run of fresh readings
+equal to the last bit is a stuck sensor when either
 
-* the sensor was live before the freeze: it showed noise, not just motion (in the
+* it is ``stuck_samples`` long and the sensor was live before the freeze: it showed
+  noise, not just motion (in the
   ``stuck_samples`` readings before it, at least a third of the steps of at least
   :data:`NOISE_STEP_V` reversed the direction of the previous one: white noise reverses
   about two steps in three, a sphere moving smoothly or through the LSBs of a noise-free
   sensor almost never), or
-* the linear model, fed the inputs applied in the last ``stuck_samples`` periods of the
-  freeze (as deviations from the input at the freeze, from rest), predicts a motion of
-  more than ``stuck_motion_v``: the coil pushed and the reading did not move. (The
+* it is 3 readings long or more and the linear model, fed the inputs applied in the last
+  ``stuck_samples`` periods of the freeze (as deviations from the input at the freeze,
+  from rest), predicts a motion of more than ``stuck_motion_v``: the coil pushed and the
+  reading did not move. (The
   horizon is fixed: the model is open-loop unstable, so a prediction over the whole
   freeze would amplify any rounding of the input without bound.)
 
@@ -28,8 +30,11 @@ disturbance state (which absorbs a constant model mismatch such as the paper's
 ``K x 0.9``), predicts each reading from the previous estimate and the applied input.
 The innovation (measurement minus prediction) is small noise when the reading follows
 the physics; its mean magnitude over ``implausible_window_samples`` samples beyond
-``implausible_innovation_v`` is a reading the coil cannot explain (a sensor that jumped,
-or follows another signal such as pick-up). The filter advances by the time between two
+``implausible_innovation_v`` is a reading the coil cannot explain (a sensor that drifts
+off, or follows another signal such as pick-up). One innovation beyond
+``implausible_jump_v`` faults at once: a reading that jumped (a sensor stuck at another
+value), which the filter would otherwise absorb within a few samples while the
+controller, misled, throws the sphere at the magnet. The filter advances by the time between two
 samples (their ``t_ns``, in periods), so a loop that skipped periods under load, or a
 lost sample, is predicted over the right interval; a gap longer than
 :data:`MAX_GAP_PERIODS` restarts the test. The input is the one the rig reports applying
@@ -67,7 +72,8 @@ class PlausibilityMonitor:
     model : the controller's linear model (``ad`` (2, 2), ``bd`` (2, 1), ``y_bar_v``,
         ``u_bar_v``).
     limits : the ``[safety]`` section: ``stuck_samples``, ``stuck_motion_v``,
-        ``implausible_window_samples``, ``implausible_innovation_v``, and the envelope
+        ``implausible_window_samples``, ``implausible_innovation_v``,
+        ``implausible_jump_v``, and the envelope
         ``y_min_v``, ``y_max_v`` (outside it the linear model is no yardstick: the
         supervisor's envelope test judges, and the innovation is not counted).
     noise : the ``[estimator]`` section: ``measurement_std_v`` and ``process_std_v_per_s2``
@@ -181,7 +187,7 @@ class PlausibilityMonitor:
         reason = ""
         live = bool(self._live)
         motion = self._motion
-        if frozen + 1 >= n_st and (live or motion > lim.stuck_motion_v):
+        if frozen + 1 >= n_st and live or frozen >= 2 and motion > lim.stuck_motion_v:
             why = ("the sensor was live before" if live else
                    f"the applied input should have moved it {motion:.3f} V")
             reason = (f"stuck sensor: y={y_v:.4f} V unchanged to the last bit for "
@@ -205,6 +211,9 @@ class PlausibilityMonitor:
         if self._n < w:
             self._n += 1
         total = self._sum
+        if not reason and a > lim.implausible_jump_v:
+            reason = (f"implausible reading: y={y_v:.4f} V jumped {e:+.3f} V from the model's"
+                      f" prediction in one sample (limit {lim.implausible_jump_v} V)")
         if not reason and self._n >= w and total > lim.implausible_innovation_v * w:
             reason = (f"implausible reading: y={y_v:.4f} V, the model's prediction from the"
                       f" applied input is off by {total / w:.3f} V on average over {w}"
