@@ -97,6 +97,18 @@ class HalWriteError(HalError, OSError):
     """Writing the coil voltage failed."""
 
 
+class HalRigFaultError(HalReadError):
+    """The rig link shows a fault that ends the run at once (the rig restarted, its clock
+    stepped, the link is lost); the message is the reason."""
+
+
+class HalLinkLostError(HalRigFaultError, HalWriteError):
+    """The link to the rig is gone (the port hung up, the bus failed): nothing written
+    reaches the rig; :attr:`holder` says what holds the coil instead."""
+
+    holder = "the rig's own watchdog, not the daemon, drives it to the safe value"
+
+
 class Device(ABC):
     """A rig: a sensor voltage in, a coil-driver voltage out."""
 

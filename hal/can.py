@@ -465,7 +465,7 @@ class CanRig(RigLink):
                     self._take_frame(msg)
                 self._drain(bus, 0.0)
         except Exception as e:  # CanError, or e.g. struct.error from a serial interface
-            raise HalReadError(f"can: read from {self.interface}/{self.channel} failed: {e}") from e
+            raise self._lost(f"read from {self.interface}/{self.channel} failed: {e}") from e
 
     def _take_frame(self, msg: can.Message) -> None:
         m = self.codec.decode_message(msg)
@@ -488,7 +488,7 @@ class CanRig(RigLink):
         try:
             bus.send(msg)
         except Exception as e:
-            raise HalWriteError(f"can: send on {self.interface}/{self.channel} failed: {e}") from e
+            raise self._lost(f"send on {self.interface}/{self.channel} failed: {e}") from e
 
     def _other_version(self) -> int | None:
         return self.codec.other_version
@@ -509,7 +509,7 @@ class CanRig(RigLink):
         try:
             bus.send(self._tx)
         except Exception as e:
-            raise HalWriteError(f"can: write to {self.interface}/{self.channel} failed: {e}") from e
+            raise self._lost(f"write to {self.interface}/{self.channel} failed: {e}") from e
 
     # ------------------------------------------------------------------ extras
     def counters(self) -> dict[str, int]:

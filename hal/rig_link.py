@@ -5,7 +5,11 @@ the codec. :class:`RigLink` holds the rest, as ``docs/serial-protocol.md`` speci
 the newest sample per read with its time mapped to the host's clock (section 4a, "The
 sample's time on the host's clock"), every command naming its sample (section 4a), the
 watchdog clear after open and ``rearm`` (section 4), the CONFIG at open and its retries
-(section 2), the refusal of a peer of another version (section 5), and the counters.
+(section 2), the refusal of a peer of another version (section 5), and the counters. A
+rig whose sample sequence goes back, or jumps ahead of the host's clock, restarted; one
+whose clock (``t_us``) jumps against the host's while the sequence advances stepped its
+clock: the next :meth:`RigLink.read` raises :class:`~hal.base.HalRigFaultError` naming it. A
+transport that fails raises :class:`~hal.base.HalLinkLostError`.
 
 A subclass implements ``open``/``close`` (calling :meth:`RigLink._link_opened` once
 open) and the transport hooks :meth:`~RigLink._receive`, :meth:`~RigLink._wait_rx`,
@@ -21,7 +25,9 @@ from hal.base import (
     STATUS_OK,
     STATUS_STALE,
     Device,
+    HalLinkLostError,
     HalReadError,
+    HalRigFaultError,
     NowNs,
     Sample,
 )
@@ -53,6 +59,11 @@ DRIFT_PPM = 100.0
 MIN_BOUNDS = 3
 _SENT_RING = 256  # send times remembered (commands), a power of two
 _RIG_WRAP_NS = (1 << 32) * 1000  # t_us is a u32 of microseconds
+#: The rig's sample period (docs/serial-protocol.md, section 4a: 5 ms within 0.5 %), ns.
+SAMPLE_PERIOD_NS = 5_000_000
+#: A jump of the rig's clock (or sequence) against the host's between two samples beyond
+#: this is a clock step (a restart); smaller ones show as the samples' age, ns.
+STEP_NS = 100_000_000
 
 
 class RigLink(Device):
@@ -153,6 +164,7 @@ class RigLink(Device):
         self._answer_seq = 0  # the wire seq of the sample read() published last (0: none)
         self._last_answer = -1  # the sample the previous command named (-1: none)
         self._n_status_session = 0
+        self._rig_fault = ""  # a restart or clock step seen, raised by the next read
 
     def _config(self) -> None:
         self._n_config += 1
@@ -164,15 +176,32 @@ class RigLink(Device):
         if type(m) is SampleMsg:
             # One unpack instead of five NamedTuple attribute lookups (the hot path).
             seq, t_us, y_v, u_applied_v, flags = m
-            if not self._seq_rx.update(seq):
+            rx = self._seq_rx
+            before, resyncs = rx.value, rx.resyncs
+            if not rx.update(seq):
                 self._n_dup += 1
                 return
+            now = self._now_ns()
+            if before >= 0:  # the rig's sequence and clock must advance with the host's
+                d_host = now - self._t_rx_ns
+                d_rig = (((t_us - self._rig_t_us + (1 << 31)) & 0xFFFFFFFF) - (1 << 31)) * 1000
+                ahead = (rx.value - before) * SAMPLE_PERIOD_NS - d_host
+                if rx.resyncs != resyncs or ahead > STEP_NS:
+                    self._stepped(f"rig restarted: its sample sequence went from "
+                                  f"{self._rx_seq_raw} to {seq} in {d_host * 1e-6:.1f} ms (a "
+                                  "reboot: the rig starts over not armed, its coil at its boot"
+                                  " value)")
+                elif d_rig < -STEP_NS or d_rig - d_host > STEP_NS:
+                    self._stepped(f"rig clock stepped: it advanced {d_rig * 1e-6:+.1f} ms from "
+                                  f"sample {self._rx_seq_raw} to {seq}, the host's "
+                                  f"{d_host * 1e-6:.1f} ms (the sample times are not to be"
+                                  " trusted)")
             self._y_v = y_v
             self._u_applied_v = u_applied_v
             self._flags = flags
             self._rig_t_us = t_us
             self._rx_seq_raw = seq
-            self._t_rx_ns = self._now_ns()
+            self._t_rx_ns = now
             self._fresh = True
         elif type(m) is StatusMsg:
             self.last_status = m
@@ -191,6 +220,22 @@ class RigLink(Device):
             self.rig_timing = m
         else:
             self._n_unexpected += 1
+
+    def _stepped(self, reason: str) -> None:
+        """The rig's clock or sequence jumped: the fault for the next read; the clock offset
+        is mapped afresh."""
+        self._rig_fault = reason
+        self._offset_ns = None
+        self._n_bounds = 0
+
+    def _lost(self, what: str) -> HalLinkLostError:
+        """The error of a link that is gone, saying when the rig's watchdog holds the coil."""
+        e = HalLinkLostError(f"link lost: {self.name}: {what}")
+        ms = self.rig_watchdog_ms if self.rig_watchdog_ms > 0 else self._watchdog_ms_req
+        if ms > 0:
+            e.holder = (f"the rig's watchdog, not the daemon, drives it to the safe value {ms} ms"
+                        " after the last command the rig received")
+        return e
 
     def _bound_offset(self, last_cmd_seq: int, uptime_ms: int) -> None:
         """A STATUS: the rig had received command ``last_cmd_seq`` by ``uptime_ms``."""
@@ -243,10 +288,14 @@ class RigLink(Device):
         """Fill ``out`` with the newest sample received since the last read (one that
         :meth:`wait_sample` already took counts): ``STATUS_OK`` (``STATUS_INVALID`` when the
         rig flags ``FLAG_SENSOR_FAULT``), else ``STATUS_STALE`` with the previous values;
-        ``seq`` unwrapped (a repeated or older number is counted and dropped)."""
+        ``seq`` unwrapped (a repeated or older number is counted and dropped).
+        :class:`~hal.base.HalRigFaultError` once after a restart or a clock step."""
         self._receive()
         if not self._n_status_session and self._other_version() is not None:
             self._refuse_version()
+        if self._rig_fault:
+            why, self._rig_fault = self._rig_fault, ""
+            raise HalRigFaultError(why)
         if self._fresh:
             self._fresh = False
             self._answer_seq = self._rx_seq_raw

@@ -14,8 +14,9 @@ to open with "in use" before it sends anything) and marked ``TIOCEXCL`` (the ker
 refuses other opens of the tty to processes without ``CAP_SYS_ADMIN``, e.g. a terminal
 program); ``close`` clears ``TIOCEXCL`` again. ``exclusive=False`` in ``serial_kwargs``
 turns both off. pyserial failures become :class:`~hal.base.HalOpenError`,
-:class:`~hal.base.HalReadError` (also when the peer hangs up) or
-:class:`~hal.base.HalWriteError`, with the port in the message.
+:class:`~hal.base.HalLinkLostError` (a read or write of the open port failed: the peer
+hung up, the cable is out) or :class:`~hal.base.HalWriteError` (a write timed out), with
+the port in the message.
 """
 
 from __future__ import annotations
@@ -223,7 +224,7 @@ class SerialRig(RigLink):
             if not self._fresh and self.read_timeout_s > 0.0:
                 self._wait(ser)
         except (serial.SerialException, OSError, ValueError) as e:
-            raise HalReadError(f"serial: read from {self.port!r} failed: {e}") from e
+            raise self._lost(f"read from {self.port!r} failed: {e}") from e
 
     def _wait_rx(self, timeout_s: float) -> None:
         """:meth:`RigLink.wait_sample`'s transport: wait for bytes, then drain."""
@@ -240,7 +241,7 @@ class SerialRig(RigLink):
                     self._consume(data)
             self._drain(ser)
         except (serial.SerialException, OSError, ValueError) as e:
-            raise HalReadError(f"serial: read from {self.port!r} failed: {e}") from e
+            raise self._lost(f"read from {self.port!r} failed: {e}") from e
 
     def _other_version(self) -> int | None:
         return self._dec.other_version
@@ -266,7 +267,7 @@ class SerialRig(RigLink):
                 f"serial: write to {self.port!r} timed out after {self.write_timeout_s} s"
             ) from e
         except (serial.SerialException, OSError) as e:
-            raise HalWriteError(f"serial: write to {self.port!r} failed: {e}") from e
+            raise self._lost(f"write to {self.port!r} failed: {e}") from e
 
     def _send_config(self, watchdog_ms: int) -> None:
         """One CONFIG frame (the rig's watchdog time); preceded by a 0x00 that ends any
@@ -282,7 +283,7 @@ class SerialRig(RigLink):
         try:
             ser.write(frame)
         except (serial.SerialException, OSError) as e:
-            raise HalWriteError(f"serial: write to {self.port!r} failed: {e}") from e
+            raise self._lost(f"write to {self.port!r} failed: {e}") from e
 
     def _write_fd(self, fd: int, frame: bytes) -> None:
         """Write ``frame`` to the tty, waiting at most ``write_timeout_s`` for room.
@@ -297,7 +298,7 @@ class SerialRig(RigLink):
         except BlockingIOError:
             pass
         except OSError as e:
-            raise HalWriteError(f"serial: write to {self.port!r} failed: {e}") from e
+            raise self._lost(f"write to {self.port!r} failed: {e}") from e
         view = memoryview(frame)
         deadline = time.monotonic() + self.write_timeout_s
         while True:
@@ -306,7 +307,7 @@ class SerialRig(RigLink):
             except BlockingIOError:
                 n = 0
             except OSError as e:
-                raise HalWriteError(f"serial: write to {self.port!r} failed: {e}") from e
+                raise self._lost(f"write to {self.port!r} failed: {e}") from e
             if n == len(view):
                 return
             view = view[n:]

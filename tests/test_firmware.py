@@ -206,7 +206,7 @@ def test_dead_c_firmware_drives_the_daemon_safe(fw_host: Path, tmp_path: Path) -
             daemon.kill()
         fw.wait(5)
     assert daemon.returncode == 4, out
-    assert re.search(r"faults: (stale data|HAL read|HAL write)", out), out
+    assert re.search(r"faults: link lost: serial: ", out), out  # the pty closed with it
 
 
 def test_sigkilled_daemon_leaves_the_c_firmware_coil_safe_within_the_watchdog(

@@ -110,7 +110,7 @@ def test_corrupted_frames_are_counted_and_dropped(tmp_path: Path, sim_reference:
 
 @pytest.mark.parametrize(("flags", "reason"), [
     (("--stall-after-s", "1.5"), "stale data"),
-    (("--die-after-s", "1.5"), ""),
+    (("--die-after-s", "1.5"), "link lost: serial: "),
     (("--drop-rate", "0.85", "--seed", "1"), "stale data"),
 ])
 def test_loss_stall_or_death_drives_the_daemon_safe(tmp_path: Path, flags: tuple[str, ...],
@@ -123,8 +123,8 @@ def test_loss_stall_or_death_drives_the_daemon_safe(tmp_path: Path, flags: tuple
     assert code == 4, out
     assert d["final_state"] == "safe" and d["faults"], d
     fault = d["faults"][0]
-    # a dead peer shows as stale data or as an I/O error on the next read or write
-    assert fault.startswith(reason) and fault.startswith(("stale", "HAL read", "HAL write")), fault
+    # a dead peer is a lost link at the next read or write; a silent one is stale data
+    assert fault.startswith(reason), fault
     m = re.search(r"no fresh sample for ([\d.]+) ms \(timeout ([\d.]+) ms\)", fault)
     if m:  # detected at the first cycle past the timeout: within one period plus that
         # cycle's wake lateness (bounded here by a second period, also on a loaded machine)

@@ -8,8 +8,11 @@ import json
 import re
 import signal
 import subprocess
+import threading
 import time
 from pathlib import Path
+
+import pytest
 
 from tests.test_hil import EXE, ROOT, run_daemon, serial_config, start_emulator, stop
 
@@ -200,3 +203,85 @@ def test_a_command_read_by_the_rig_before_its_write_returns_never_makes_the_age_
     assert link.rig_clock_offset_ns is not None
     assert link.rig_clock_offset_ns <= host_minus_rig_ns
     assert clock.t_ns - s.t_ns >= up_delay_ns
+
+
+def test_rig_rebooting_mid_run_faults_as_a_restart(tmp_path: Path) -> None:
+    """The rig reboots 1.5 s into the run (10 ms silent, then its sequence and clock from 0):
+    named as a restart at its first sample, not as a 1.5 s old sample."""
+    code, d, out = hil(tmp_path, 3.0, "--reboot-at-s", "1.5", keep=("max_sample_age_s",))
+    assert code == 4, out
+    assert d["faults"][0].startswith("rig restarted: its sample sequence went from "), d["faults"]
+    assert d["final_state"] == "safe"
+
+
+@pytest.mark.parametrize("step_s", ["-3", "0.5"])
+def test_rig_clock_stepping_mid_run_faults_as_a_clock_step(tmp_path: Path, step_s: str) -> None:
+    code, d, out = hil(tmp_path, 3.0, "--clock-step-at-s", "1.5", "--clock-step-s", step_s,
+                       keep=("max_sample_age_s",))
+    assert code == 4, out
+    assert d["faults"][0].startswith("rig clock stepped: it advanced "), d["faults"]
+    assert d["final_state"] == "safe"
+
+
+def test_killed_emulator_is_a_lost_link_and_the_rig_watchdog_holds_the_coil() -> None:
+    """SIGKILL to the emulator 1 s into the run closes the pty: the next read or write names
+    the lost link, within a period or two of the kill (on the loop's clock), and the daemon
+    says it is the rig's watchdog (50 ms, configured by the daemon), not its own write, that
+    makes the coil safe."""
+    from maglev_rt.config import Config, with_overrides
+    from maglev_rt.runtime.session import build_session, summarise
+
+    emu, port = start_emulator("--watchdog-s", "0.2")
+    killed_ns = []
+
+    def kill() -> None:
+        emu.kill()
+        killed_ns.append(time.monotonic_ns())
+
+    try:
+        cfg = with_overrides(Config(), {"hal.backend": "serial", "hal.serial.port": port,
+                                        "telemetry.enabled": False,
+                                        **{f"safety.{k}": v for k, v in LENIENT.items()}})
+        s = build_session(cfg, "real", 30.0)
+        timer = threading.Timer(1.0, kill)
+        timer.start()
+        s.run()
+    finally:
+        timer.cancel()
+        stop(emu)
+    d = summarise(s)
+    assert d["faults"][0].startswith((f"link lost: serial: read from '{port}' failed: ",
+                                      f"link lost: serial: write to '{port}' failed: ")), d
+    sup = s.supervisor
+    fault = next(e for e in sup.events if e.kind == "fault")
+    latency_s = (sup._t0_ns + round(fault.t_s * 1e9) - killed_ns[0]) * 1e-9
+    assert latency_s < 0.05, latency_s  # measured 3.5-4.3 ms: the first read after the hang-up
+    safe = next(e for e in sup.events if e.state_to == "safe")
+    assert safe.reason == ("coil: the link is lost, the rig's watchdog, not the daemon, drives"
+                           " it to the safe value 50 ms after the last command the rig"
+                           " received"), safe
+    assert d["final_state"] == "safe" and s.exit_code == 4
+
+
+def test_silent_can_rig_is_stale_data_and_only_its_watchdog_can_hold_the_coil() -> None:
+    """CAN frames stop (the emulator stalls: what a pulled CAN cable shows on a bus that
+    raises nothing): stale data, and the safe state does not claim the coil is safe by the
+    daemon's write."""
+    from hal.emulator import EmulatorOptions, EmulatorThread
+    from maglev_rt.config import Config, with_overrides
+    from maglev_rt.runtime.session import build_session, summarise
+
+    with EmulatorThread(EmulatorOptions(watchdog_s=0.2, stall_after_s=1.0), transport="can",
+                        can_interface="virtual", can_channel="silent-can"):
+        cfg = with_overrides(Config(), {
+            "hal.backend": "can", "hal.can.interface": "virtual",
+            "hal.can.channel": "silent-can", "telemetry.enabled": False,
+            "safety.stale_timeout_s": 0.1})
+        s = build_session(cfg, "real", 3.0)
+        s.run()
+    d = summarise(s)
+    assert d["faults"][0].startswith("stale data: "), d["faults"]
+    safe = next(e for e in d["events"] if "ramp_down->safe" in e)
+    assert "written, but the rig has sent nothing for" in safe, safe
+    assert safe.endswith("if the link is lost, the rig's own watchdog, not the daemon, drives"
+                         " it to the safe value"), safe

@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from hal.base import RIG_ARMED, RIG_SENSOR_FAULT, RIG_WATCHDOG, STATUS_OK, Sample
+from hal.base import RIG_ARMED, RIG_SENSOR_FAULT, RIG_WATCHDOG, STATUS_OK, HalRigFaultError, Sample
 from hal.protocol import FLAG_ARMED, FLAG_SENSOR_FAULT, FLAG_WATCHDOG, SampleMsg, StatusMsg
 from hal.rig_link import RigLink
 from maglev_rt.config.schema import SafetyConfig
@@ -92,6 +92,51 @@ def test_without_a_status_the_sample_time_is_the_receive_time() -> None:
     link.inbox.append(SampleMsg(1, 123, 0.1, 0.5, FLAG_ARMED))
     link.read(s)
     assert s.t_ns == clock.t_ns and s.u_applied_v == 0.5
+
+
+def steady(n: int, seq0: int = 1, t0_us: int = 7_000_000) -> list[tuple[int, int, int]]:
+    """``n`` samples of a healthy rig: (seq, t_us, host ms since the previous)."""
+    return [(seq0 + k, (t0_us + 5000 * k) & 0xFFFFFFFF, 5) for k in range(n)]
+
+
+@pytest.mark.parametrize(("tail", "reason"), [
+    ([(1, 2000, 15), (2, 7000, 5)], "rig restarted: its sample sequence went from 10 to 1"),
+    ([(11, 7_050_000 - 3_000_000, 5)], "rig clock stepped: it advanced -2995.0 ms"),
+    ([(11, 7_050_000 + 500_000, 5)], "rig clock stepped: it advanced +505.0 ms"),
+    ([(11, 7_050_000, 200), *steady(3, 12, 7_055_000)], ""),  # the host stalled 200 ms
+    ([(11 + k, 7_050_000 + 5000 * k, 0) for k in range(20)], ""),  # ... then a burst
+    ([(60, 7_295_000, 250)], ""),  # 49 samples lost on the way
+    ([(11, 7_050_000 - 20_000, 5)], ""),  # 20 ms old samples: the sample age judges them
+], ids=["reboot", "step-back-3s", "step-forward-0.5s", "host-stall", "burst", "lost",
+        "late-sample"])
+def test_a_restart_or_clock_step_of_the_rig_is_a_fault_by_its_name(
+        tail: list[tuple[int, int, int]], reason: str) -> None:
+    """The rig's sequence and clock against the host's: a reboot (sequence from 10 back to
+    1) or a clock step (t_us jumps while the sequence advances by one) raises its reason at
+    the next read, once; host stalls, bursts, lost samples and late samples do not."""
+    clock = Clock()
+    link = FakeLink(clock)
+    link.open()
+    s, seen = Sample(), []
+    for seq, t_us, dt_ms in steady(10) + tail:
+        clock.t_ns += dt_ms * MS
+        link.inbox.append(SampleMsg(seq, t_us, 0.1, 0.0, FLAG_ARMED))
+        try:
+            link.read(s)
+        except HalRigFaultError as e:
+            seen.append(str(e))
+    assert len(seen) == bool(reason) and all(r.startswith(reason) for r in seen), seen
+
+
+def test_the_rig_clock_wrapping_is_not_a_step() -> None:
+    clock = Clock()
+    link = FakeLink(clock)
+    link.open()
+    s = Sample()
+    for seq, t_us, dt_ms in steady(20, 1, (1 << 32) - 50_000):
+        clock.t_ns += dt_ms * MS
+        link.inbox.append(SampleMsg(seq, t_us, 0.1, 0.0, FLAG_ARMED))
+        link.read(s)
 
 
 def sample(flags: int = FLAG_ARMED, u_v: float = 1.0, t_ns: int = 0) -> Sample:

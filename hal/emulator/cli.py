@@ -55,6 +55,13 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--disarm-after-s", type=float, default=None,
                    help="disable the rig locally after this long (enable switch off: coil"
                    " safe, not armed, commands ignored)")
+    f.add_argument("--reboot-at-s", type=float, default=None,
+                   help="reboot this long after the first command: silent 10 ms, then counters"
+                   " and clock from 0")
+    f.add_argument("--clock-step-at-s", type=float, default=None,
+                   help="step the rig's clock by --clock-step-s this long after the first command")
+    f.add_argument("--clock-step-s", type=float, default=d.clock_step_s,
+                   help="size of that step (s; negative: back)")
     f.add_argument("--sensor-fault", choices=FAULT_KINDS, default=None, metavar="KIND",
                    help="inject a sensor/driver fault: " + ", ".join(FAULT_KINDS)
                    + " (docs/faults.md)")

@@ -38,6 +38,8 @@ RIG_HARDWARE: dict[str, Any] = {"actuator": "continuous-slew", "u_min_v": -3.0, 
                                 "sensor_max_v": VOLT_MAX_V, "max_step_s": 0.0005}
 #: Samples the rig remembers for pairing commands with them (80 ms at 5 ms).
 PAIR_HISTORY = 16
+#: How long a reboot (``reboot_at_s``) keeps the rig silent, s (the issue's rig: 7-14 ms).
+REBOOT_S = 0.01
 
 
 class AnswerPairing:
@@ -129,6 +131,12 @@ class EmulatorOptions:
     disarm_after_s : from this time on (s after boot; None: never) the rig is disabled
         locally, like an operator's enable switch: it drives the safe value, reports not
         armed and ignores ARM.
+    reboot_at_s : this long after the first command (s; None: never) the rig reboots: silent for
+        :data:`REBOOT_S`, then its counters and clock start over from zero, not armed, the
+        coil at its initial input (the physics goes on).
+    clock_step_at_s, clock_step_s : this long after the first command (s; None: never) the
+        rig's clock (SAMPLE
+        ``t_us``, STATUS uptime) steps by ``clock_step_s`` (s; negative: back).
     sensor_fault : a fault of the rig's sensor or driver (:data:`hal.sim.FAULT_KINDS`;
         None: healthy), from ``fault_after_s`` after the physics starts (the first command)
         for ``fault_duration_s`` (None: for good). On the wire: ``stuck`` a frozen reading
@@ -156,6 +164,9 @@ class EmulatorOptions:
     floor_y_v: float = 2.5
     hold_until_command: bool = True
     disarm_after_s: float | None = None
+    reboot_at_s: float | None = None
+    clock_step_at_s: float | None = None
+    clock_step_s: float = -3.0
     sensor_fault: str | None = None
     fault_after_s: float = 1.0
     fault_duration_s: float | None = None
@@ -177,7 +188,8 @@ class EmulatorOptions:
             v = getattr(self, name)
             if not v >= 0.0:
                 out.append(f"{name}={v} must be >= 0")
-        for name in ("stall_after_s", "die_after_s", "duration_s", "disarm_after_s"):
+        for name in ("stall_after_s", "die_after_s", "duration_s", "disarm_after_s",
+                     "reboot_at_s", "clock_step_at_s"):
             v = getattr(self, name)
             if v is not None and not v >= 0.0:
                 out.append(f"{name}={v} must be >= 0")
@@ -241,9 +253,19 @@ class RigFirmware:
         self._disarm_ns = (None if opts.disarm_after_s is None
                            else self.boot_ns + round(opts.disarm_after_s * 1e9))
 
+    def reboot(self, t_ns: int) -> None:
+        """Start over at ``t_ns`` as from power-on (``reboot_at_s``); the physics goes on."""
+        self.boot_ns, self.seq, self.status_seq, self.commands_ok = t_ns, 0, 0, 0
+        self.armed = self.tripped = False
+        self.last_cmd_ns, self.last_cmd_seq, self.watchdog_trips = None, 0, 0
+        self._watchdog_ns = round(self.opts.watchdog_s * 1e9)
+        if self.started:
+            self._drive(self.initial_u_v)
+
     def _start(self) -> None:
         self.sim.open()
         self.started = True
+        self.started_ns = self._now_ns()
         o = self.opts
         if o.sensor_fault is not None:
             per = o.period_s
@@ -347,7 +369,7 @@ class RigFirmware:
             u_v = self.initial_u_v
         self.seq += 1
         self.t_sample_ns = t_sample_ns
-        t_us = (t_sample_ns - self.boot_ns) // 1000
+        t_us = (t_sample_ns - self.boot_ns) // 1000 & 0xFFFFFFFF
         return SampleMsg(self.seq, t_us, clip_volts(y_v), clip_volts(u_v), flags)
 
     def status(self, t_ns: int, frames_bad: int) -> StatusMsg:
@@ -355,7 +377,7 @@ class RigFirmware:
         self.status_seq += 1
         p = self.pairing
         return StatusMsg(
-            self.status_seq, (t_ns - self.boot_ns) // 1_000_000, FW_VERSION[0], FW_VERSION[1],
+            self.status_seq, (t_ns - self.boot_ns) // 1_000_000 & 0xFFFFFFFF, *FW_VERSION,
             self.flags, self.watchdog_ms, self.watchdog_trips,
             self.commands_ok, frames_bad, self.last_cmd_seq, p.s2c_ns // 1000,
             p.age_ns // 1000, p.duplicate, p.stale, p.reordered,

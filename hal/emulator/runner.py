@@ -10,7 +10,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from hal.emulator.firmware import EXIT_DIED, EmulatorOptions, RigFirmware
+from hal.emulator.firmware import EXIT_DIED, REBOOT_S, EmulatorOptions, RigFirmware
 from hal.emulator.links import CanBusLink, FaultyTx, Link, SerialPtyLink
 from hal.protocol import SAFE_U_V, CommandMsg
 
@@ -95,6 +95,7 @@ def run_emulator(
     stall_ns, die_ns, end_ns = after(opts.stall_after_s), after(opts.die_after_s), after(
         opts.duration_s
     )
+    reboot_ns, step_ns = after(opts.reboot_at_s), after(opts.clock_step_at_s)
     t0 = now_ns()
     next_tick = t0
     next_status = t0
@@ -114,6 +115,15 @@ def run_emulator(
             if end_ns is not None and elapsed >= end_ns:
                 break
             stalled = stall_ns is not None and elapsed >= stall_ns
+            run_ns = now - fw.started_ns if fw.started else -1  # since the first command
+            if reboot_ns is not None and run_ns >= reboot_ns:  # silent, then boot
+                stalled = stalled or run_ns < reboot_ns + REBOOT_S * 1e9
+                if run_ns >= reboot_ns + REBOOT_S * 1e9:
+                    fw.reboot(now)
+                    reboot_ns = None
+            if step_ns is not None and run_ns >= step_ns:
+                fw.boot_ns -= round(opts.clock_step_s * 1e9)
+                step_ns = None
             if now >= next_tick:
                 was_armed = fw.armed
                 tripped = fw.check_watchdog(now)

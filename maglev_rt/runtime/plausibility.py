@@ -187,7 +187,7 @@ class PlausibilityMonitor:
         reason = ""
         live = bool(self._live)
         motion = self._motion
-        if frozen + 1 >= n_st and live or frozen >= 2 and motion > lim.stuck_motion_v:
+        if (frozen + 1 >= n_st and live) or (frozen >= 2 and motion > lim.stuck_motion_v):
             why = ("the sensor was live before" if live else
                    f"the applied input should have moved it {motion:.3f} V")
             reason = (f"stuck sensor: y={y_v:.4f} V unchanged to the last bit for "

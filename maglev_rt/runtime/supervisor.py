@@ -41,7 +41,7 @@ import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
 
-from hal.base import STATUS_OK, STATUS_STALE, Sample
+from hal.base import STATUS_OK, STATUS_STALE, HalLinkLostError, HalRigFaultError, Sample
 from maglev_rt.config.schema import SafetyConfig
 
 STARTING, CAPTURING, RUNNING, LANDING, RAMP_DOWN, SAFE = range(6)
@@ -136,6 +136,7 @@ class Supervisor:
     events : :class:`EventLog` of :class:`Event` (the last :data:`MAX_EVENTS`).
     answered : True once the device delivered a valid sample.
     no_answer : True when the start timed out before any valid sample (exit 3).
+    link_lost : the first :class:`~hal.base.HalLinkLostError` (``None``: the link holds).
     """
 
     def __init__(self, limits: SafetyConfig, period_s: float) -> None:
@@ -147,6 +148,8 @@ class Supervisor:
         self.landing_backup = False
         self.answered = False
         self.no_answer = False
+        self.link_lost: HalLinkLostError | None = None
+        self._rig = False  # the device reports the rig's side (a rig link)
         self.landing_capture = False
         self.capture_target_v = 0.0
         self.events = EventLog()
@@ -228,6 +231,7 @@ class Supervisor:
             return self._await_answer(sample, now_ns)
         if fresh:
             self._last_fresh_ns = now_ns
+            self._rig = sample.rig_flags >= 0
         elif now_ns - self._last_fresh_ns > self._stale_ns and self.state not in (RAMP_DOWN, SAFE):
             self.fault(f"stale data: no fresh sample for "
                        f"{(now_ns - self._last_fresh_ns) * 1e-6:.1f} ms "
@@ -288,8 +292,18 @@ class Supervisor:
         return False
 
     def hal_error(self, where: str, err: BaseException) -> None:
-        """A HAL read error counts as a bad sample; a write error is a fault at once."""
-        if where == "read":
+        """A HAL read error counts as a bad sample; a write error, and a fault the rig link
+        names (a restart, a clock step, the link lost), is a fault at once."""
+        if isinstance(err, HalRigFaultError):
+            if isinstance(err, HalLinkLostError):
+                if self.link_lost is not None:
+                    return
+                self.link_lost = err
+            if self.state in (RAMP_DOWN, SAFE):  # already going safe: not a new fault
+                self.note("info", f"{err} (during {STATE_NAMES[self.state]})")
+            else:
+                self.fault(str(err), sensor_trusted=False)
+        elif where == "read":
             self._bad += 1
             if self.state in (RAMP_DOWN, SAFE):  # already going safe: not a new fault
                 if self._bad == self.limits.bad_sensor_samples:
@@ -363,6 +377,16 @@ class Supervisor:
             self._to(RAMP_DOWN, f"landing timeout ({self.allowed_s:.2f} s) at y={y_v:.3f} V")
 
     def check_ramp(self, u_v: float) -> None:
-        """In ``ramp_down``: ``safe`` once the written voltage is the safe value."""
-        if abs(u_v - self.limits.safe_u_v) <= 1e-12:
-            self._to(SAFE, f"coil at safe value {self.limits.safe_u_v} V")
+        """In ``ramp_down``: ``safe`` once the written voltage is the safe value (a rig
+        link that is lost, or silent: written, and held by the rig's watchdog)."""
+        safe = self.limits.safe_u_v
+        if abs(u_v - safe) <= 1e-12:
+            silent_ms = (self._now_ns - self._last_fresh_ns) * 1e-6
+            if self.link_lost is not None:
+                self._to(SAFE, f"coil: the link is lost, {self.link_lost.holder}")
+            elif self._rig and silent_ms > self.limits.stale_timeout_s * 1e3:
+                self._to(SAFE, f"coil at safe value {safe} V written, but the rig has sent "
+                         f"nothing for {silent_ms:.0f} ms: if the link is lost, "
+                         f"{HalLinkLostError.holder}")
+            else:
+                self._to(SAFE, f"coil at safe value {safe} V")
