@@ -1,19 +1,11 @@
-"""Benchmark harness: QP solvers, the real-time loop against cyclictest, scaling, allocation.
+"""Benchmark harness: ``python -m tools.bench [--quick] [--json PATH] [--out BENCHMARKS.md]
+[--only PART ...]`` (progress on stderr).
 
-Usage::
-
-    python -m tools.bench [--quick] [--json PATH] [--out BENCHMARKS.md] [--only PART ...]
-
-Progress goes to stderr. Every comparison runs its alternatives in this one process
-(cyclictest as a child), interleaved in rounds, and reports medians, p99 and maxima and
-the ratio to maglev_rt's per round. The numbers belong to the machine they ran on
-(``machine`` in the JSON). The parts: ``qp`` (:mod:`tools.qp_sequence`'s recorded QPs
-through every solver of :mod:`tools.bench_solvers`, against :mod:`tools.bench_exact`'s
-certified optimum), ``scaling`` (the controller over an (N, M) grid, here), ``loop``
-and ``misc`` (:mod:`tools.bench_loop`: loop, cyclictest, back-to-back, allocation,
-simulation speed); :mod:`tools.bench_report` judges the targets and writes
-``BENCHMARKS.md``. One piece: the plans, each part's runner and the command line that
-picks the parts are read together.
+Every comparison runs its alternatives in this process (cyclictest as a child), interleaved
+in rounds. The parts: ``qp`` (:mod:`tools.qp_sequence`'s QPs through every solver of
+:mod:`tools.bench_solvers`, against :mod:`tools.bench_exact`'s certified optimum),
+``scaling`` (the controller over an (N, M) grid, here), ``loop`` and ``misc``
+(:mod:`tools.bench_loop`); :mod:`tools.bench_report` judges the targets and renders.
 """
 
 from __future__ import annotations
@@ -44,7 +36,7 @@ from maglev_rt.control.qp import PATH_NAMES, SOLVED, DaqpSolver, WarmStartSolver
 from maglev_rt.runtime.session import build_session
 from tools import bench_loop, bench_solvers, qp_sequence
 from tools.bench_report import evaluate_targets, keep_analysis, render_markdown
-from tools.bench_solvers import FloatArray, make, quiet_stdout, references, rotated, timed
+from tools.bench_solvers import FloatArray, make, references, rotated, timed, us_stats
 
 
 @dataclass(frozen=True)
@@ -68,9 +60,7 @@ class Plan:
 _GRID = tuple((n, m) for n in (10, 20, 50, 100, 200) for m in (2, 4, 10))
 #: Not run at N = 200 (a step takes 20-200 ms there, and both fail from N = 10 on).
 _SLOW = ("osqp", "cvxpy")
-_ALL = ("cyclictest", "cyclictest_other", "sleep-spin", "sleep", "sleep-spin+fifo",
-        "sleep-spin+other", "sleep-spin-no-telemetry", "sleep-spin-no-prewarm",
-        "sleep-spin-one-sleep", "sleep-spin+daqp", "sleep-spin+fifo+daqp")
+_ALL = [key for key, _kind, _opt in bench_loop.ALTERNATIVES]
 
 FULL = Plan("full", 13.0, 3, 4,
             {200: dict.fromkeys(_ALL, 20.0),
@@ -179,14 +169,11 @@ def _cache_warm(data: Any, log: list[Any], rounds: int,
     first pass, timed second; next to daqp's times of the same rounds."""
     r = bench_solvers.replay(["maglev_rt"], data, log, rounds, warm_passes=1)["maglev_rt"]
     assert r.paths is not None
-    cat = np.concatenate(r.times_us)
-    dq = np.concatenate(daqp_us[:rounds])
-    return {"median_us": float(np.median(cat)), "p99_us": float(np.percentile(cat, 99)),
-            "max_us": float(cat.max()),
-            "p99_ratio_to_daqp": float(np.percentile(cat, 99) / np.percentile(dq, 99)),
-            "median_ratio_to_daqp": float(np.median(cat) / np.median(dq)),
-            "paths": {PATH_NAMES[p]: int(np.sum(r.paths == p)) for p in PATH_NAMES
-                      if np.any(r.paths == p)}}
+    ours, dq = us_stats(np.concatenate(r.times_us)), us_stats(np.concatenate(daqp_us[:rounds]))
+    return ours | {"p99_ratio_to_daqp": ours["p99_us"] / dq["p99_us"],
+                   "median_ratio_to_daqp": ours["median_us"] / dq["median_us"],
+                   "paths": {PATH_NAMES[p]: int(np.sum(r.paths == p)) for p in PATH_NAMES
+                             if np.any(r.paths == p)}}
 
 
 def run_qp(plan: Plan, progress: Progress) -> dict[str, Any]:
@@ -212,9 +199,7 @@ def run_qp(plan: Plan, progress: Progress) -> dict[str, Any]:
     if ours is not None and ours.paths is not None:
         t, paths = ours.times_us[0], ours.paths
         out["qp_sequence"]["maglev_rt_paths"] = {
-            PATH_NAMES[p]: {"count": int(np.sum(paths == p)),
-                            "median_us": float(np.median(t[paths == p])),
-                            "p99_us": float(np.percentile(t[paths == p], 99))}
+            PATH_NAMES[p]: {"count": int(np.sum(paths == p))} | us_stats(t[paths == p])
             for p in PATH_NAMES if np.any(paths == p)}
     if "maglev_rt" in names and "daqp" in res:
         progress("maglev_rt's QP with its factor cache warm (a second pass)")
@@ -297,7 +282,7 @@ def scaling_point(n_pred: int, n_ctrl: int, names: Sequence[str], seconds: float
         for name in rotated(all_names, r):
             progress(f"scaling N={n_pred} M={n_ctrl} round {r + 1}: {name}")
             try:
-                with quiet_stdout():
+                with bench_solvers.quiet_stdout():
                     c = (MpcController(s.model, plain_settings, make("maglev_rt"))
                          if name == PLAIN else MpcController(s.model, ctrl.settings, make(name)))
             except (ValueError, ArithmeticError) as e:  # e.g. the plain H singular in doubles
@@ -334,9 +319,7 @@ def scaling_point(n_pred: int, n_ctrl: int, names: Sequence[str], seconds: float
             continue
         ok = st[name] == SOLVED
         err = float(np.abs(moves[name][ok] - ref_moves[ok]).max()) if ok.any() else float("nan")
-        point[name] = {"median_us": float(np.median(times[name])),
-                       "p99_us": float(np.percentile(times[name], 99)),
-                       "max_err": err, "failures": int((~ok).sum())}
+        point[name] = us_stats(times[name]) | {"max_err": err, "failures": int((~ok).sum())}
     return point
 
 

@@ -22,11 +22,12 @@ def _get(d: Any, *path: str) -> Any:
     return d
 
 
-def _target(name: str, value: float | None, met: bool | None, text: str,
+def _target(key: str, value: float | None, met: bool | None, text: str,
             margin: str) -> dict[str, Any]:
-    """One target's row (``margin``, by how much it was missed, only kept when missed)."""
+    """Target ``key``'s row (``margin``, by how much it was missed, only kept when missed)."""
+    name, before = TARGETS[key]
     return {"target": name, "value": value, "met": met, "value_text": text,
-            "margin": margin if met is False else "", "before": BEFORE.get(name)}
+            "margin": margin if met is False else "", "before": before}
 
 
 #: What the allocation trace's whole window may keep and still count as "0 B retained per
@@ -34,50 +35,48 @@ def _target(name: str, value: float | None, met: bool | None, text: str,
 #: growth (judged on the second half of the window).
 ONCE_KEPT_BYTES = 1024
 
-#: Each target's figure at commit a85120e (the full run of 2026-12-12 in BENCHMARKS.md
-#: before issue 13), for the report's "before" column.
+#: Each target of issue 13 (they supersede the first benchmark issue's): key -> (its name,
+#: its figure at commit BEFORE_COMMIT, the full run of 2026-12-12 in BENCHMARKS.md before
+#: issue 13, for the report's "before" column).
 BEFORE_COMMIT = "a85120e"
-BEFORE: dict[str, str] = {
-    "maglev_rt QP p99 within 2x of daqp's p99 (recorded sequence)":
-        "157.8 us vs 7.5 us = 21.0x",
-    "maglev_rt QP median within 1.2x of daqp's (recorded sequence)": "6.6 us vs 4.3 us = 1.52x",
-    "maglev_rt QP exact to 1e-9 V against the certified optimum (recorded sequence)":
-        "max error 3.8e-13 V",
-    "scaling: exact to 1e-6 V, no failed step, up to N=200 for M=2, 4, 10":
-        "first inaccurate N: M=2: 100, M=4: 50, M=10: 50 (grid to N=100)",
-    "scaling: median controller step at N=100 under 50 us (M=2, 4, 10)":
-        "453 / 930 / 1629 us (M=2 / 4 / 10)",
-    "cycle compute p99 under 150 us inside the 200 Hz loop (default configuration)":
-        "p99 720.8 us",
-    "1 kHz, docs/examples/1khz.toml with the default solver, 60 s: no deadline fault, fewer "
-    "cycles late past the next period than cyclictest's late wakes":
-        "2 deadline faults (piqp); 242 late vs cyclictest 54",
-    "wake lateness p99 at 200 Hz, default configuration, no worse than cyclictest's (where "
-    "SCHED_FIFO is permitted)": "130.5 us vs 84 us = 1.55x (default was the normal scheduler; "
-                                "41.3 us = 0.49x with sched_fifo = true)",
-    "allocation: 0 B retained per steady-state cycle, transient under 256 B per cycle":
-        "8.90 B/cycle kept, 1791 B transient per cycle",
-    "virtual time at least 200x real time (default configuration)": "164x",
+TARGETS: dict[str, tuple[str, str]] = {
+    "p99_us": ("maglev_rt QP p99 within 2x of daqp's p99 (recorded sequence)",
+               "157.8 us vs 7.5 us = 21.0x"),
+    "median_us": ("maglev_rt QP median within 1.2x of daqp's (recorded sequence)",
+                  "6.6 us vs 4.3 us = 1.52x"),
+    "exact": ("maglev_rt QP exact to 1e-9 V against the certified optimum (recorded sequence)",
+              "max error 3.8e-13 V"),
+    "scaling": ("scaling: exact to 1e-6 V, no failed step, up to N=200 for M=2, 4, 10",
+                "first inaccurate N: M=2: 100, M=4: 50, M=10: 50 (grid to N=100)"),
+    "n100": ("scaling: median controller step at N=100 under 50 us (M=2, 4, 10)",
+             "453 / 930 / 1629 us (M=2 / 4 / 10)"),
+    "cycle": ("cycle compute p99 under 150 us inside the 200 Hz loop (default configuration)",
+              "p99 720.8 us"),
+    "1khz": ("1 kHz, docs/examples/1khz.toml with the default solver, 60 s: no deadline fault, "
+             "fewer cycles late past the next period than cyclictest's late wakes",
+             "2 deadline faults (piqp); 242 late vs cyclictest 54"),
+    "wake": ("wake lateness p99 at 200 Hz, default configuration, no worse than cyclictest's "
+             "(where SCHED_FIFO is permitted)", "130.5 us vs 84 us = 1.55x (default was the "
+             "normal scheduler; 41.3 us = 0.49x with sched_fifo = true)"),
+    "alloc": ("allocation: 0 B retained per steady-state cycle, transient under 256 B per "
+              "cycle", "8.90 B/cycle kept, 1791 B transient per cycle"),
+    "sim": ("virtual time at least 200x real time (default configuration)", "164x"),
 }
 
 
 def evaluate_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
-    """Each target of issue 13 (the QP's full path, long horizons, the loop's tail; they
-    supersede the first benchmark issue's): measured value, met or not, by how much, and its
-    figure before (``before``, at :data:`BEFORE_COMMIT`)."""
+    """Each of :data:`TARGETS`: measured value, met or not, by how much, its figure before."""
     out = []
     ours, dq = _get(r, "qp", "maglev_rt"), _get(r, "qp", "daqp")
-    for key, lim, what in (("p99_us", 2.0, "p99 within 2x of daqp's p99"),
-                           ("median_us", 1.2, "median within 1.2x of daqp's")):
+    for key, lim in (("p99_us", 2.0), ("median_us", 1.2)):
         if ours and dq:
             ratio = ours[key] / dq[key]
-            out.append(_target(f"maglev_rt QP {what} (recorded sequence)", ratio, ratio <= lim,
+            out.append(_target(key, ratio, ratio <= lim,
                                f"{ours[key]:.1f} us vs {dq[key]:.1f} us = {ratio:.2f}x",
                                f"missed by {ratio / lim:.2f}x"))
     if ours and ours.get("max_err") is not None:
         e = ours["max_err"]
-        out.append(_target("maglev_rt QP exact to 1e-9 V against the certified optimum "
-                           "(recorded sequence)", e, e <= 1e-9, f"max error {e:.1e} V",
+        out.append(_target("exact", e, e <= 1e-9, f"max error {e:.1e} V",
                            f"missed by {e / 1e-9:.1f}x"))
     sc = r.get("scaling") or []
     lim = _get(r, "scaling_first_inaccurate_N", "maglev_rt")
@@ -88,20 +87,19 @@ def evaluate_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
                 "first inaccurate N: " + ", ".join(f"M={m}: {n}" for m, n in bad.items()))
         worst = max((p["maglev_rt"]["max_err"] for p in sc if "maglev_rt" in p
                      and p["maglev_rt"]["max_err"] is not None), default=float("nan"))
-        out.append(_target("scaling: exact to 1e-6 V, no failed step, up to N=200 for M=2, 4, 10",
-                           worst, not bad and top >= 200, f"{text} (max error {worst:.0e} V)",
+        out.append(_target("scaling", worst, not bad and top >= 200,
+                           f"{text} (max error {worst:.0e} V)",
                            "" if bad else f"grid stops at N={top}"))
     at100 = {p["M"]: p["maglev_rt"]["median_us"] for p in sc if p["N"] == 100 and "maglev_rt" in p}
     if at100:
         worst = max(at100.values())
-        out.append(_target("scaling: median controller step at N=100 under 50 us (M=2, 4, 10)",
-                           worst, worst < 50.0, " / ".join(f"{v:.1f}" for v in at100.values())
+        out.append(_target("n100", worst, worst < 50.0,
+                           " / ".join(f"{v:.1f}" for v in at100.values())
                            + " us (M=" + " / ".join(str(m) for m in at100) + ")",
                            f"missed by {worst - 50:.1f} us"))
     c = _get(r, "loop", "200hz", "sleep-spin", "cycle_us", "p99")
     if c is not None:
-        out.append(_target("cycle compute p99 under 150 us inside the 200 Hz loop (default "
-                           "configuration)", c, c < 150.0, f"p99 {c:.1f} us",
+        out.append(_target("cycle", c, c < 150.0, f"p99 {c:.1f} us",
                            f"missed by {c - 150:.1f} us ({c / 150:.2f}x)"))
     e = _get(r, "loop", "1000hz", "sleep-spin")
     ct = _get(r, "cyclictest", "1000hz")
@@ -112,9 +110,7 @@ def evaluate_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
         fewer = ct_late is not None and late < ct_late
         long_enough = e.get("seconds", 0) >= 60
         met = not deadline and not e.get("faults") and fewer and long_enough
-        out.append(_target("1 kHz, docs/examples/1khz.toml with the default solver, 60 s: no "
-                           "deadline fault, fewer cycles late past the next period than "
-                           "cyclictest's late wakes", late, met,
+        out.append(_target("1khz", late, met,
                            f"{len(deadline)} deadline faults ({len(e.get('faults') or [])} in "
                            f"all) in {e.get('seconds', 0):g} s; {late} of {e['cycles']} cycles "
                            f"late vs cyclictest {ct_late}",
@@ -127,9 +123,7 @@ def evaluate_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
     if lp and cp:
         refused = any("SCHED_FIFO" in w for w in lp.get("warnings") or [])
         ratio = lp["lateness_us"]["p99"] / cp
-        out.append(_target("wake lateness p99 at 200 Hz, default configuration, no worse than "
-                           "cyclictest's (where SCHED_FIFO is permitted)", ratio,
-                           None if refused else ratio <= 1.0,
+        out.append(_target("wake", ratio, None if refused else ratio <= 1.0,
                            f"{lp['lateness_us']['p99']:.1f} us vs cyclictest {cp:.0f} us = "
                            f"{ratio:.2f}x" + (" (SCHED_FIFO not permitted: normal scheduler)"
                                               if refused else " (SCHED_FIFO)"),
@@ -142,8 +136,7 @@ def evaluate_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
         a, net, cycles = al["bytes_per_cycle"], al["net_bytes_per_cycle"], al["cycles"]
         grows = al["net_bytes_per_cycle_second_half"]
         met = (grows <= 0.0 and net * cycles <= ONCE_KEPT_BYTES) and a < 256.0
-        out.append(_target("allocation: 0 B retained per steady-state cycle, transient under "
-                           "256 B per cycle", a, met,
+        out.append(_target("alloc", a, met,
                            f"{net:.2f} B/cycle kept ({al['net_bytes_per_cycle_factor_cache']:.2f}"
                            f" of them by the warm start's factor cache); second half "
                            f"{grows:.2f} B/cycle, {a:.0f} B transient per cycle",
@@ -154,8 +147,7 @@ def evaluate_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
                                f"transient {a / 256:.2f}x the limit" if a >= 256 else "") if x)))
     sp = r.get("sim_speed_x_realtime")
     if sp is not None:
-        out.append(_target("virtual time at least 200x real time (default configuration)", sp,
-                           sp >= 200, f"{sp:.0f}x", f"missed by {200 / sp:.2f}x"))
+        out.append(_target("sim", sp, sp >= 200, f"{sp:.0f}x", f"missed by {200 / sp:.2f}x"))
     return out
 
 

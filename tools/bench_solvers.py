@@ -1,11 +1,8 @@
 """The QP solvers side by side: adapters, a recorded sequence replayed in rounds.
 
-Every solver is a :class:`~maglev_rt.control.qp.QpSolver` that does what its library needs
-per step (copy bounds into its own arrays, assign parameters, ...) inside :meth:`solve`, so
-the time measured around ``solve()`` is "update + solve from Python" for all of them; the
-same object replays a recorded sequence (:func:`replay`) and plugs into
-:class:`~maglev_rt.control.mpc.MpcController` for the scaling study
-(:func:`tools.bench.scaling_point`).
+Every solver is a :class:`~maglev_rt.control.qp.QpSolver` doing its library's per-step work
+inside :meth:`solve` (the time around ``solve()`` is "update + solve from Python" for all);
+it replays a sequence (:func:`replay`) and plugs into ``MpcController`` (the scaling study).
 
 - ``maglev_rt``: what the daemon builds (``make_solver`` with the default config: exact
   active-set warm start around piqp, ``qp_max_iter`` = 30); ``maglev_rt_daqp``: the same
@@ -19,10 +16,6 @@ same object replays a recorded sequence (:func:`replay`) and plugs into
 - ``quadprog``: ``quadprog.solve_qp`` on the rows with a finite bound (no setup exists).
 - ``cvxpy``: a DPP problem with parameters ``f``, ``lo``, ``hi`` compiled once, then
   ``problem.solve()`` with cvxpy's default choices (it picks its solver; see the report).
-
-An optional solver that cannot be imported is skipped with the reason (:func:`available`).
-Every comparison runs its alternatives interleaved in rounds (:func:`rotated`), timed with
-the collector off (:func:`timed`).
 """
 
 from __future__ import annotations
@@ -50,6 +43,7 @@ from maglev_rt.control.qp import (
     QpSolver,
     make_solver,
 )
+from maglev_rt.runtime.stats import percentiles
 from tools.bench_exact import ExactReference, max_violation
 from tools.qp_sequence import QpRecord, fresh, load
 
@@ -220,14 +214,14 @@ class CvxpyParam(_Stacked):
         return INFEASIBLE if "infeasible" in str(st) else FAILED
 
 
-#: Benchmark name -> (module it needs, factory); see the module docstring.
-SOLVERS: dict[str, tuple[str, Callable[[], QpSolver]]] = {
-    "maglev_rt": ("piqp", lambda: make_solver("piqp")),
-    "piqp": ("piqp", lambda: PiqpSolver(max_iter=100)),
-    "daqp": ("daqp", DaqpDirect), "osqp": ("osqp", OsqpDirect),
-    "quadprog": ("quadprog", QuadprogDirect), "cvxpy": ("cvxpy", CvxpyParam),
-    "maglev_rt_daqp": ("daqp", lambda: make_solver("daqp")),
-    "maglev_rt_daqp_nowarm": ("daqp", lambda: make_solver("daqp", False)),
+#: Benchmark name -> (modules it needs, factory); see the module docstring.
+SOLVERS: dict[str, tuple[tuple[str, ...], Callable[[], QpSolver]]] = {
+    "maglev_rt": (("piqp",), lambda: make_solver("piqp")),
+    "piqp": (("piqp",), lambda: PiqpSolver(max_iter=100)),
+    "daqp": (("daqp",), DaqpDirect), "osqp": (("osqp", "scipy.sparse"), OsqpDirect),
+    "quadprog": (("quadprog",), QuadprogDirect), "cvxpy": (("cvxpy",), CvxpyParam),
+    "maglev_rt_daqp": (("daqp",), lambda: make_solver("daqp")),
+    "maglev_rt_daqp_nowarm": (("daqp",), lambda: make_solver("daqp", False)),
 }
 
 
@@ -243,13 +237,18 @@ def available(names: Sequence[str] = tuple(SOLVERS)) -> tuple[list[str], dict[st
     ok, skipped = [], {}
     for n in names:
         try:
-            __import__(SOLVERS[n][0])
-            if n == "osqp":
-                __import__("scipy.sparse")
+            for module in SOLVERS[n][0]:
+                __import__(module)
             ok.append(n)
         except ImportError as e:
             skipped[n] = f"not installed ({e}); pip install 'maglev-rt[bench]'"
     return ok, skipped
+
+
+def us_stats(t_us: FloatArray | list[float]) -> dict[str, float]:
+    """``median_us``, ``p99_us`` and ``max_us`` of times in us."""
+    p = percentiles(np.asarray(t_us, dtype=float))
+    return {"median_us": p["p50"], "p99_us": p["p99"], "max_us": p["max"]}
 
 
 # -------------------------------------------------------------------- rounds
@@ -382,13 +381,11 @@ def summary(res: dict[str, Replay]) -> dict[str, dict[str, Any]]:
     out: dict[str, dict[str, Any]] = {}
     o = res.get("maglev_rt")
     for name, r in res.items():
-        allt = np.concatenate(r.times_us)
-        per_round = [float(np.median(t)) for t in r.times_us]
         assert r.iters is not None
-        out[name] = {"median_us": float(np.median(allt)), "p99_us": float(np.percentile(allt, 99)),
-                     "max_us": float(allt.max()), "iters_median": float(np.median(r.iters)),
-                     "ratio_to_maglev_rt_per_round": [] if o is None else [
-                         p / float(np.median(t)) for p, t in zip(per_round, o.times_us,
-                                                                 strict=True)],
-                     "note": r.note}
+        out[name] = us_stats(np.concatenate(r.times_us)) | {
+            "iters_median": float(np.median(r.iters)),
+            "ratio_to_maglev_rt_per_round": [] if o is None else [
+                float(np.median(t) / np.median(t0)) for t, t0 in zip(r.times_us, o.times_us,
+                                                                     strict=True)],
+            "note": r.note}
     return out
