@@ -1,28 +1,12 @@
-"""The exact reference solution of a recorded QP, in exact integer arithmetic.
+"""The certified optimum of a recorded QP, in exact integer arithmetic (why and how:
+BENCHMARKS.md, "How the reference solution is made exact").
 
-Why this and not "a tight solver"
----------------------------------
-The condensed Hessian of this unstable plant reaches a condition number of ~1e9 at N=50
-and ~1e15 at N=100 (200 Hz). No double-precision solver can be trusted as the reference
-there, whatever its tolerances. But the optimum of a strictly convex QP is fixed by its
-active set ``W``: it is the solution of the equality-constrained KKT system::
-
-    [H    A_W'] [x  ]   [-f ]
-    [A_W  0   ] [lam] = [b_W]
-
-and ``W`` is the optimal one iff that ``x`` satisfies every inequality and every
-multiplier has the sign of its bound (``lam >= 0`` on an upper bound, ``<= 0`` on a
-lower one). Every double is a rational number, so this system can be solved and both
-conditions checked *exactly*, with Python integers: the QP as stored in doubles has a
-certified optimum, rounded once to double at the end. Floating point only proposes
-candidate active sets (daqp's own active set first, then the rows that each solver's
-answer leaves within a tolerance ladder of a bound, then a few exact add/drop steps);
-a wrong candidate is rejected by the exact check, never accepted.
-
-The KKT matrix of each active set met is reduced once (fraction-free Bareiss
-elimination gives ``det K`` and the adjugate ``adj K = det K * K^-1``, both integer
-matrices) and cached; one QP then costs an integer matrix-vector product and an integer
-feasibility check of every row.
+The optimum of a strictly convex QP solves the KKT system ``[H A_W'; A_W 0] [x; lam] =
+[-f; b_W]`` of its active set ``W``, and ``W`` is optimal iff that ``x`` satisfies every
+inequality and every ``lam`` has its bound's sign (``>= 0`` upper, ``<= 0`` lower). Every
+double is rational, so both are checked exactly with Python integers; floating point only
+proposes candidate sets. Each set's KKT matrix is reduced once (fraction-free Bareiss:
+``det K`` and ``adj K = det K * K^-1``, integer matrices) and cached.
 """
 
 from __future__ import annotations

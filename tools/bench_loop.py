@@ -1,15 +1,5 @@
-"""The real-time loop against the machine's floor; back-to-back cycles; allocation; sim speed.
-
-- :func:`loop_run`: the daemon's loop on the real clock (the CLI's real-time knobs applied
-  the same way, telemetry writer thread running as in ``maglev-rt run`` when
-  :mod:`maglev_rt.services.telemetry` is available), one wake strategy, a few seconds.
-- :func:`cyclictest_run`: ``cyclictest`` (Debian ``rt-tests``) for the same period;
-  its histogram gives p50/p99/max of its wake latency.
-- :func:`floor_rounds`: both, interleaved in rounds, with per-round ratios.
-- :func:`back_to_back`: the same cycles on the virtual clock (no sleep between them, so
-  caches stay warm); also the simulation speed as a multiple of real time.
-- :func:`alloc_per_cycle`: bytes allocated per steady-state cycle under ``tracemalloc``.
-"""
+"""The real-time loop against the machine's floor (:func:`floor_rounds`: :func:`loop_run`
+and :func:`cyclictest_run` interleaved); back-to-back cycles; allocation; sim speed."""
 
 from __future__ import annotations
 

@@ -169,6 +169,12 @@ def _rounds(v: list[float] | None, fmt: str = ".2f") -> str:
     return ", ".join(format(x, fmt) for x in v) if v else "-"
 
 
+def _table(head: list[str], rows: Any) -> list[str]:
+    """A markdown table: the header, its rule, one line per row of cells."""
+    return ["| " + " | ".join(head) + " |", "|" + "---|" * len(head),
+            *("| " + " | ".join(map(str, row)) + " |" for row in rows)]
+
+
 def keep_analysis(path: Path) -> str:
     """The hand-written analysis block of an existing report (with its markers), or a stub."""
     if path.exists():
@@ -199,12 +205,11 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
     L += ["## Targets", "", f"Before: the full run at commit {BEFORE_COMMIT} (the figures of the "
           "BENCHMARKS.md it produced); after: this run. The targets are issue 13's (they "
           "supersede the first benchmark issue's).", "",
-          f"| target | before ({BEFORE_COMMIT}) | after (this run) | met | by how much |",
-          "|---|---|---|---|---|"]
-    for t in r.get("targets", []):
-        met = "yes" if t["met"] else "no" if t["met"] is False else "-"
-        L.append(f"| {t['target']} | {t.get('before') or '-'} | {t['value_text']} | {met} "
-                 f"| {t['margin'] or '-'} |")
+          *_table(["target", f"before ({BEFORE_COMMIT})", "after (this run)", "met",
+                   "by how much"],
+                  ([t["target"], t.get("before") or "-", t["value_text"],
+                    {True: "yes", False: "no"}.get(t["met"], "-"), t["margin"] or "-"]
+                   for t in r.get("targets", [])))]
     L += ["", analysis or f"{BEGIN}\n{END}", ""]
 
     # 1. QP solvers
@@ -221,15 +226,14 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
               + ", ".join(f"{k} {v}" for k, v in (s.get("active") or {}).items()) + ". "
               f"Reference: certified exact optimum ({s.get('unverified_references')} QPs could "
               "not be certified). Times: update + solve from Python, collector off.", "",
-              "| solver | median us | p99 us | max us | median / maglev_rt per round "
-              "| iterations (median) | max error V | max violation V | failures | note |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
-        for name, v in q.items():
-            L.append(f"| {name} | {_f(v['median_us'])} | {_f(v['p99_us'])} | {_f(v['max_us'])} "
-                     f"| {_rounds(v.get('ratio_to_maglev_rt_per_round'))} "
-                     f"| {_f(v['iters_median'], '.0f')} | {_f(v['max_err'], '.1e')} "
-                     f"| {_f(v['max_violation'], '.1e')} | {v.get('failures')} "
-                     f"| {v.get('note') or ''} |")
+              *_table(["solver", "median us", "p99 us", "max us", "median / maglev_rt per round",
+                       "iterations (median)", "max error V", "max violation V", "failures",
+                       "note"],
+                      ([name, _f(v["median_us"]), _f(v["p99_us"]), _f(v["max_us"]),
+                        _rounds(v.get("ratio_to_maglev_rt_per_round")),
+                        _f(v["iters_median"], ".0f"), _f(v["max_err"], ".1e"),
+                        _f(v["max_violation"], ".1e"), v.get("failures"), v.get("note") or ""]
+                       for name, v in q.items()))]
         paths = s.get("maglev_rt_paths")
         if paths:
             L += ["", "maglev_rt by path (first round): " + "; ".join(
@@ -260,20 +264,19 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
               "the 2 cores) and shows as the difference between the 'sleep-spin' and "
               "'sleep-spin-no-telemetry' rows of section 3.", ""]
         for rate in loop:
-            lp = _get(loop, rate, "sleep-spin", "stages_us") or {}
-            bb = _get(r, "back_to_back", rate) or {}
+            ss = loop[rate].get("sleep-spin") or {}
+            lp, bb = ss.get("stages_us") or {}, _get(r, "back_to_back", rate) or {}
             bs = bb.get("stages_us", {})
-            L += [f"**{rate}** (real time: {_get(loop, rate, 'sleep-spin', 'seconds')} s; "
+            L += [f"**{rate}** (real time: {ss.get('seconds')} s; "
                   f"back to back: {bb.get('cycles')} cycles)", "",
-                  "| stage | in the loop | back to back |", "|---|---|---|"]
-            for k, label in (("read_us", "read"), ("estimate_us", "estimate"),
-                             ("control_us", "control (QP included)"), ("qp_us", "  of which QP"),
-                             ("write_us", "limits + write"), ("compute_us", "total")):
-                L.append(f"| {label} | {_pct3(lp.get(k))} | {_pct3(bs.get(k))} |")
-            L.append(f"| limits alone (mean) | - | {_f(bb.get('limits_us_mean'), '.2f')} |")
-            L.append("| telemetry push | 0 | - |")
-            lat = _get(loop, rate, "sleep-spin", "lateness_us")
-            L += [f"| wake lateness | {_pct3(lat)} | - |", ""]
+                  *_table(["stage", "in the loop", "back to back"], [
+                      *([label, _pct3(lp.get(k)), _pct3(bs.get(k))] for k, label in (
+                          ("read_us", "read"), ("estimate_us", "estimate"),
+                          ("control_us", "control (QP included)"), ("qp_us", "  of which QP"),
+                          ("write_us", "limits + write"), ("compute_us", "total"))),
+                      ["limits alone (mean)", "-", _f(bb.get("limits_us_mean"), ".2f")],
+                      ["telemetry push", 0, "-"],
+                      ["wake lateness", _pct3(ss.get("lateness_us")), "-"]]), ""]
 
     # 3. floor
     if loop:
@@ -292,23 +295,18 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
               "the loop skipped at least one period.", ""]
         for rate, strat in loop.items():
             ct = _get(r, "cyclictest", rate) or {}
-            L += [f"**{rate}**", "",
-                  "| alternative | seconds | lateness p50 / p99 / max | p99 / cyclictest p99, "
-                  "per round | cycle compute p99 | late past next period / cycles | faults |",
-                  "|---|---|---|---|---|---|---|"]
-            if ct:
-                for c, first in ((ct, True), (ct.get("sched_other"), False)):
-                    if c:
-                        L.append(f"| cyclictest ({c.get('policy')}) | {_f(c.get('seconds'), 'g')} "
-                                 f"| {_pct3(c, '.0f')} | {'1' if first else '-'} | - | "
-                                 f"{c.get('late_past_period', '-')} / {c.get('cycles')} "
-                                 "(wakes > 1 period late) | - |")
-            for name, e in strat.items():
-                L.append(f"| loop {name} | {_f(e.get('seconds'), 'g')} | "
-                         f"{_pct3(e['lateness_us'])} | "
-                         f"{_rounds(e.get('ratio_p99_to_cyclictest_per_round'))} | "
-                         f"{_f(e['cycle_us']['p99'])} | {e['late_past_period']} / {e['cycles']} "
-                         f"| {len(e.get('faults') or [])} |")
+            cts = [(c, first) for c, first in ((ct, "1"), (ct.get("sched_other"), "-")) if c]
+            L += [f"**{rate}**", "", *_table(
+                ["alternative", "seconds", "lateness p50 / p99 / max",
+                 "p99 / cyclictest p99, per round", "cycle compute p99",
+                 "late past next period / cycles", "faults"],
+                [*([f"cyclictest ({c.get('policy')})", _f(c.get("seconds"), "g"),
+                    _pct3(c, ".0f"), first, "-", f"{c.get('late_past_period', '-')} / "
+                    f"{c.get('cycles')} (wakes > 1 period late)", "-"] for c, first in cts),
+                 *([f"loop {name}", _f(e.get("seconds"), "g"), _pct3(e["lateness_us"]),
+                    _rounds(e.get("ratio_p99_to_cyclictest_per_round")),
+                    _f(e["cycle_us"]["p99"]), f"{e['late_past_period']} / {e['cycles']}",
+                    len(e.get("faults") or [])] for name, e in strat.items())])]
             if ct:
                 L += ["", f"cyclictest command: `{ct.get('cmd')}`"]
             L.append("")
@@ -328,21 +326,14 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
               "daemon's solver on the plain one (the moves as variables, as at a85120e). "
               "cond(H): the QP Hessian's condition number, plain -> conditioned. osqp and "
               "cvxpy are not run at N = 200 (20-200 ms a step there; both fail from N = 10).", "",
-              "| N | M | QPs | cond(H) | " + " | ".join(names) + " |",
-              "|---|---|---|---|" + "---|" * len(names)]
-        for p in sc:
-            cells = []
-            for n in names:
-                v = p.get(n)
-                if v is None:
-                    cells.append("not run")
-                    continue
-                fail = f", {v['failures']} failed" if v.get("failures") else ""
-                cells.append(f"{_f(v['median_us'])} / {_f(v['max_err'], '.0e')}{fail}")
-            cond = (f"{_f(p['cond_H_plain'], '.0e')} -> {_f(p['cond_H'], '.0e')}"
-                    if "cond_H_plain" in p else _f(p["cond_H"], ".0e"))
-            L.append(f"| {p['N']} | {p['M']} | {p['qps']} | {cond} | "
-                     + " | ".join(cells) + " |")
+              *_table(["N", "M", "QPs", "cond(H)", *names], (
+                  [p["N"], p["M"], p["qps"], (f"{_f(p['cond_H_plain'], '.0e')} -> "
+                                              if "cond_H_plain" in p else "")
+                   + _f(p["cond_H"], ".0e"),
+                   *("not run" if (v := p.get(n)) is None else
+                     f"{_f(v['median_us'])} / {_f(v['max_err'], '.0e')}"
+                     + (f", {v['failures']} failed" if v.get("failures") else "")
+                     for n in names)] for p in sc))]
         lim = r.get("scaling_first_inaccurate_N", {})
         L += ["", "First N (per M) where a solver's error exceeds 1e-6 V or a solve fails "
               "(none: accurate over the whole grid): " + "; ".join(
@@ -403,10 +394,8 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
         L += ["## Profiles", "", "cProfile, functions by own time (cProfile's own overhead "
               "inflates small Python functions; read the shares, not the absolute times).", ""]
         for name, rows in prof.items():
-            L += [f"**{name}**", "", "| function | share | calls | own us per call |",
-                  "|---|---|---|---|"]
-            for row in rows:
-                L.append(f"| `{row['function']}` | {row['share'] * 100:.1f} % | {row['calls']} | "
-                         f"{row['own_us_per_call']:.2f} |")
-            L.append("")
+            L += [f"**{name}**", "", *_table(
+                ["function", "share", "calls", "own us per call"],
+                ([f"`{x['function']}`", f"{x['share'] * 100:.1f} %", x["calls"],
+                  f"{x['own_us_per_call']:.2f}"] for x in rows)), ""]
     return "\n".join(L).rstrip() + "\n"

@@ -1,20 +1,11 @@
 """How far the live view lags the rig: ``python -m tools.live_lag [--duration 20]``.
 
-Starts ``maglev-rt run`` (real clock, simulated rig, live gRPC server on a free loopback
-port) and a headless Rerun viewer (the native viewer, ``rerun_cli/rerun``, under
-:class:`rerun.experimental.ViewerClient`; it renders with a software rasterizer) that
-opens the daemon's live URL the way ``rerun URL`` and the web viewer of ``maglev-rt view``
-do (it pulls from the daemon's gRPC server). Every ``--interval`` it asks both sides for
-the newest cycle they have: the daemon through a ``status`` request on its control socket
-(``t_s`` of its newest cycle), the viewer through ``ViewerClient.get_state()`` (the end
-of the ``t`` timeline of the recording it has ingested). The lag is the daemon's time
-minus the viewer's, corrected for the time the two queries took; it is printed as median,
-p95 and maximum over the run (the first ``--settle`` seconds, while the viewer catches up
-with the history it is sent on connecting, are left out and reported apart). It needs a
-Vulkan or GL software rasterizer for the headless viewer (``apt-get install
-mesa-vulkan-drivers``).
-
-This is a measurement tool (not run by the tests); its figures are quoted in the README.
+``maglev-rt run`` (real clock, simulated rig, live gRPC on a free loopback port) and a
+headless native Rerun viewer (:class:`rerun.experimental.ViewerClient`, which needs a
+software rasterizer: ``apt-get install mesa-vulkan-drivers``) opening its live URL. Every
+``--interval`` the daemon's newest ``t_s`` (a ``status`` request) minus the end of the
+viewer's ``t`` timeline, corrected for the queries' time, is one sample; the first
+``--settle`` seconds (the viewer catching up with the history) are reported apart.
 """
 
 from __future__ import annotations

@@ -1,22 +1,13 @@
-"""The rig's ARM firmware under QEMU, on a pty: ``python -m tools.qemu_rig``.
+"""The rig's ARM firmware under QEMU, on a pty: ``python -m tools.qemu_rig`` (README, "HIL
+with the ARM firmware under QEMU").
 
-Starts ``qemu-system-arm -M netduinoplus2 -nographic -kernel firmware/build/qemu.elf``
-(``make -C firmware qemu``: the firmware core on an emulated STM32F405 with the simulated
-plant, ``firmware/boards/board_qemu.c``) with USART1 (the host link) and USART2 (the
-firmware's text lines) on unix-socket chardevs, and a bridge thread that always drains
-USART1 onto a new pty and the pty's bytes back into USART1. QEMU's own ``-serial pty`` is
-not used: it takes the host's bytes only after a reconnect poll of up to a second, and it
-blocks the emulated CPU in a write while nobody reads the pty; the bridge drops what nobody
-reads instead (counted).
-
-Like the host build (``firmware/host/main.c``): the first stdout line is the URL
-``maglev-rt run --device`` takes (``serial:///dev/pts/N``), sent once the firmware is up;
-stderr carries the firmware's event lines ("watchdog tripped ...", "config: watchdog N
-ms") and, at exit (SIGTERM, SIGINT, ``--duration-s`` or QEMU ending), its counters and the
-rig-side latency ("sample_to_command_us p50 X p99 Y max Z (N commands)") and the bridge's.
-QEMU runs under SCHED_FIFO 70 where permitted (what ``chrt -f 70`` does; ``--priority 0``:
-the normal scheduler), and dies with this process. Fault knob on the rig's frames:
-``--corrupt-rate`` (one byte of a frame XOR-ed), ``--seed``.
+QEMU (``-M netduinoplus2``, ``make -C firmware qemu``'s ELF) gets USART1 (the host link) and
+USART2 (the firmware's text lines) on unix-socket chardevs; a thread bridges USART1 to a new
+pty and drops what nobody reads (counted), where QEMU's own ``-serial pty`` polls for the
+host for up to a second and blocks the emulated CPU while nobody reads. As with the host
+build, stdout's first line is the URL for ``maglev-rt run --device``; stderr carries the
+firmware's lines and, at exit (SIGTERM, SIGINT, ``--duration-s``, QEMU ending), its counters
+and latency, and the bridge's. QEMU dies with this process.
 """
 
 from __future__ import annotations
@@ -24,6 +15,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import ctypes
+import math
 import os
 import random
 import selectors
@@ -185,13 +177,16 @@ def main(argv: list[str] | None = None) -> int:
              "-serial", "chardev:link", "-serial", "chardev:text"],
             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=qemu_err,
             preexec_fn=lambda: _child_setup(args.priority))
+        def said() -> str:  # QEMU's stderr
+            qemu_err.seek(0)
+            return qemu_err.read().decode(errors="replace").strip()
+
         try:
             link, text = (s.accept()[0] for s in listeners)
         except OSError:
             qemu.kill()
-            qemu_err.seek(0)
-            print(f"qemu-rig: {args.qemu} did not connect (exit {qemu.wait()}): "
-                  f"{qemu_err.read().decode(errors='replace').strip()}", file=sys.stderr)
+            print(f"qemu-rig: {args.qemu} did not connect (exit {qemu.wait()}): {said()}",
+                  file=sys.stderr)
             return 1
         master, slave = os.openpty()
         tty.setraw(slave)  # no echo, no line editing, no CR/LF mapping, before anyone writes
@@ -205,11 +200,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"serial://{os.ttyname(slave)}", flush=True)
         print(f"qemu-rig: {args.qemu} pid {qemu.pid} under {_policy(qemu.pid)}",
               file=sys.stderr, flush=True)
-        t_end = time.monotonic() + args.duration_s if args.duration_s is not None else None
-        while not stop.is_set() and not bridge.gone.is_set() and qemu.poll() is None:
-            stop.wait(0.1 if t_end is None else min(0.1, max(0.0, t_end - time.monotonic())))
-            if t_end is not None and time.monotonic() >= t_end:
-                break
+        t_end = time.monotonic() + (math.inf if args.duration_s is None else args.duration_s)
+        while not stop.is_set() and not bridge.gone.is_set() and qemu.poll() is None \
+                and time.monotonic() < t_end:
+            stop.wait(min(0.1, max(0.0, t_end - time.monotonic())))
         died = qemu.poll() is not None or bridge.gone.is_set()
         if not died:
             text.sendall(b"S")  # the firmware answers with its counters and latency
@@ -224,10 +218,8 @@ def main(argv: list[str] | None = None) -> int:
               f"dropped: nobody read the pty; {bridge.corrupted} frames corrupted), "
               f"{bridge.to_rig} bytes to the rig", file=sys.stderr, flush=True)
         if died:
-            qemu_err.seek(0)
-            print(f"qemu-rig: {args.qemu} ended on its own (exit {qemu.returncode}) "
-                  f"{qemu_err.read().decode(errors='replace').strip()}", file=sys.stderr,
-                  flush=True)
+            print(f"qemu-rig: {args.qemu} ended on its own (exit {qemu.returncode}) {said()}",
+                  file=sys.stderr, flush=True)
         qemu_err.close()
         bridge.gone.set()
         bridge.join(1.0)

@@ -4,20 +4,10 @@ Usage::
 
     python -m tools.schedule_report [--report docs/paper/REPORT.md] [--readme README.md]
 
-Runs, through the daemon's own session in virtual time (:func:`maglev_rt.services.tune.run_one`),
-with ``controller.model`` = ``"paper"`` (eq. 18, fixed at y = 0), ``"derived"`` (derived at
-y = 0, fixed) and ``"scheduled"`` (every 0.25 V over the envelope; the model picked by the
-reference, and, the other reading, by the measured gap: "scheduled (gap)"), each with and
-without the rate constraint in the QP:
-
-- the staircase -1.5 V -> +1.5 V in 0.5 V steps and back (1 s per level, starting at rest at
-  -1.5 V; ``docs/examples/staircase.toml``);
-- single steps 0 -> 0.9, 1.2, 1.5 V from rest at 0 (the paper's section 5.2 set-up).
-
-Overshoot (% of the step) and settling (2 % band) per step, of the plant's true output;
-"fell" when the sphere left the [-2, 2] V envelope (the run then stops). Prints the table;
-with ``--report`` / ``--readme`` it replaces the "Beyond the paper" section of REPORT.md and
-the table between ``<!-- schedule-table -->`` markers of the README.
+Each of :data:`MODELS`, with and without the rate constraint, on the staircase and on single
+steps (:func:`section` says how), through :func:`maglev_rt.services.tune.run_one`. Prints the
+table; ``--report`` / ``--readme`` replace REPORT.md's "Beyond the paper" section and the
+table between the README's ``<!-- schedule-table -->`` markers.
 """
 
 from __future__ import annotations
