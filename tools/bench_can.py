@@ -9,25 +9,28 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from typing import Any
+from collections import deque
+from collections.abc import Callable
 
 import can
+import numpy as np
 
 from hal import protocol
 from hal.can import CanCodec
 from hal.protocol import FLAG_CMD_ARM
+from maglev_rt.runtime.stats import percentiles
 
 
-def _time_us(fn: Any, n: int) -> tuple[float, float]:
+def _time_us(fn: Callable[[], object], n: int) -> tuple[float, float]:
     """Median and p99 of ``n`` calls of ``fn()`` in us (includes ~0.1 us timer cost)."""
     clock = time.perf_counter_ns
-    samples = []
-    for _ in range(n):
+    t_ns = np.empty(n)
+    for i in range(n):
         t0 = clock()
         fn()
-        samples.append(clock() - t0)
-    samples.sort()
-    return samples[n // 2] / 1e3, samples[min(n - 1, (n * 99) // 100)] / 1e3
+        t_ns[i] = clock() - t0
+    p = percentiles(t_ns * 1e-3)
+    return p["p50"], p["p99"]
 
 
 def bench(n: int = 20000) -> dict[str, tuple[float, float]]:
@@ -47,22 +50,14 @@ def bench(n: int = 20000) -> dict[str, tuple[float, float]]:
     def can_encode() -> None:
         tx.data[:] = codec.encode_command(7, 1.234, FLAG_CMD_ARM)
 
-    def can_decode() -> None:
-        codec.decode(msg.arbitration_id, msg.data, msg.is_extended_id, msg.is_remote_frame,
-                     msg.is_error_frame)
-
-    def serial_encode() -> None:
-        protocol.encode_command(7, 1.234, FLAG_CMD_ARM)
-
-    def serial_decode() -> None:
-        for _ in dec.feed(frame):
-            pass
-
     return {
         "can encode HostCommand": _time_us(can_encode, n),
-        "can decode RigSample": _time_us(can_decode, n),
-        "serial encode COMMAND": _time_us(serial_encode, n),
-        "serial decode SAMPLE": _time_us(serial_decode, n),
+        "can decode RigSample": _time_us(lambda: codec.decode(
+            msg.arbitration_id, msg.data, msg.is_extended_id, msg.is_remote_frame,
+            msg.is_error_frame), n),
+        "serial encode COMMAND": _time_us(lambda: protocol.encode_command(
+            7, 1.234, FLAG_CMD_ARM), n),
+        "serial decode SAMPLE": _time_us(lambda: deque(dec.feed(frame), maxlen=0), n),
     }
 
 

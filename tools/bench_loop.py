@@ -34,18 +34,10 @@ def bench_config(rate_hz: int, wake: str = "sleep-spin", fifo: bool | str = "aut
                  extra: dict[str, Any] | None = None) -> Config:
     """The daemon's default configuration at ``rate_hz``, driven hard, 0.01 V sensor noise.
 
-    200 Hz: the default tuning (N=20, M=4, numerical derivative), 0.85 V steps and
-    reversals repeated (the QP's constraints bind at every reversal).
-
-    1 kHz: ``model = "derived"`` (the paper's model exists only at 5 ms). The default
-    tuning does not hold the sphere at 1 kHz: N=20 is a 20 ms horizon, and the simulated
-    sphere is lost on a 0.2 V step even with the true state and without the rate
-    constraint; the numerical derivative also amplifies the noise 5x more at 1 ms. So 1 kHz
-    runs use N=50, M=10 (a 50 ms horizon), the Kalman filter and the default +-0.2 V
-    profile (the 0.85 V reversals need N=100 at 1 kHz). This is ``docs/examples/1khz.toml``
-    (with the default solver) plus the bench's noise and profile.
-
-    ``fifo``: ``loop.sched_fifo`` (the default ``"auto"``: SCHED_FIFO where permitted).
+    200 Hz: the default tuning, 0.85 V steps and reversals repeated (the QP's constraints bind
+    at every reversal). 1 kHz: ``docs/examples/1khz.toml`` with the default solver (the
+    default N=20 is a 20 ms horizon there, which loses the sphere on a 0.2 V step) and a
+    +-0.2 V profile (the 0.85 V reversals need N=100 at 1 kHz). ``fifo``: ``loop.sched_fifo``.
     """
     ov: dict[str, Any] = {"hal.sim.noise_std_v": 0.01, "loop.wake": wake,
                           "loop.sched_fifo": fifo, "safety.landing_timeout_s": 0.5,
@@ -82,14 +74,6 @@ def _telemetry(session: Session, tmp: str) -> tuple[Any, str]:
                          connect_url="").start(), ""
     except Exception as e:  # not landed, or failing: the loop runs without it
         return None, f"telemetry not running ({type(e).__name__}: {e})"
-
-
-def cycle_table(session: Session) -> dict[str, Any]:
-    """Per-stage percentiles of a finished session's RUNNING cycles (the limiter runs inside
-    ``write_us``; :func:`back_to_back` times it alone)."""
-    st = session.stats
-    keep = st.retained("state") == RUNNING
-    return {k: percentiles(st.retained(k)[keep]) for k in STAGES}
 
 
 def loop_run(rate_hz: int, wake: str, seconds: float, fifo: bool | str = "auto",
@@ -264,14 +248,15 @@ def floor_rounds(rate_hz: int, seconds: dict[str, float], rounds: int,
 
 
 def back_to_back(rate_hz: int, sim_seconds: float) -> dict[str, Any]:
-    """The same cycles on the virtual clock, back to back: stage times and sim speed."""
+    """The same cycles on the virtual clock, back to back: stage times of the RUNNING cycles
+    and sim speed; the limiter (inside ``write_us`` in the loop) timed alone."""
     cfg = bench_config(rate_hz)
     s = build_session(cfg, "virtual", sim_seconds)
     t0 = time.perf_counter()
     s.run()
     wall = time.perf_counter() - t0
-    simulated = s.stats.count * cfg.loop.period_s
-    # the actuator limiter alone (part of "write" in the loop's own split)
+    st = s.stats
+    simulated = st.count * cfg.loop.period_s
     lim = s.loop.limiter
     n = 20000
     u = lim.u_v
@@ -279,7 +264,9 @@ def back_to_back(rate_hz: int, sim_seconds: float) -> dict[str, Any]:
     for _ in range(n):
         lim.limit(u)
     limit_us = (time.perf_counter_ns() - t1) * 1e-3 / n
-    return {"stages_us": cycle_table(s), "limits_us_mean": limit_us, "cycles": int(s.stats.count),
+    keep = st.retained("state") == RUNNING
+    return {"stages_us": {k: percentiles(st.retained(k)[keep]) for k in STAGES},
+            "limits_us_mean": limit_us, "cycles": int(st.count),
             "wall_s": wall, "simulated_s": simulated, "sim_speed_x_realtime": simulated / wall}
 
 
@@ -305,19 +292,11 @@ def sim_speed(seconds: float, runs: int = 5) -> dict[str, Any]:
 def alloc_per_cycle(warmup_cycles: int, cycles: int) -> dict[str, Any]:
     """Bytes allocated per steady-state cycle of the 200 Hz loop (virtual clock).
 
-    After ``warmup_cycles`` (the warm start's cache has then met nearly all of the
-    profile's active sets; ``factor_cache_sets_during_warmup`` records how many it held along
-    the way), ``tracemalloc`` traces ``cycles`` cycles one by one: each cycle's peak of
-    traced memory above its start is what it allocated at least (0 when it allocates
-    nothing), and the traced total after minus before is what the cycles kept.
-
-    What the second half of the traced cycles kept is reported on its own
-    (``net_bytes_per_cycle_second_half``): a value kept once, such as an attribute's int
-    allocated in the trace in place of one allocated before it, shows in the whole window
-    but not in its second half; what grows with the cycles shows in both. The warm start's
-    factor cache grows by one entry per active set met for the first time (bounded by
-    ``cache_size``): ``factor_cache_bytes_per_set`` is its traced growth per new set, and
-    ``factor_cache_bound_bytes`` that times ``cache_size``.
+    After ``warmup_cycles`` (``factor_cache_sets_during_warmup``: the warm start's cached
+    sets along the way), ``tracemalloc`` traces ``cycles`` cycles: each one's traced peak
+    above its start is what it allocated at least, the total after minus before what they
+    kept; the second half's on its own (a value kept once shows only in the whole window,
+    growth in both). ``factor_cache_bytes_per_set``: the cache's traced growth per new set.
     """
     cfg = bench_config(200)
     s = build_session(cfg, "virtual", 1e6, stats_capacity=4096)

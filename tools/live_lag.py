@@ -16,12 +16,15 @@ import subprocess
 import sys
 import tempfile
 import time
+import tomllib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 from unittest import mock
 
 import numpy as np
+
+from maglev_rt.config import Config, config_to_toml, with_overrides
 
 
 def _daemon_t(sock: Path) -> float | None:
@@ -47,10 +50,10 @@ def _viewer_t(client: Any) -> float | None:
 
 
 def measure(duration_s: float, interval_s: float, settle_s: float, join_after_s: float = 0.0,
-            config: dict[str, dict[str, str]] | None = None) -> dict[str, Any]:
+            overrides: dict[str, Any] | None = None) -> dict[str, Any]:
     """Run the daemon and the viewer; returns the lag samples and their statistics.
 
-    ``config``: section -> key -> TOML value as text (``telemetry``'s over the tool's own)."""
+    ``overrides``: dotted config keys -> values, over the tool's own."""
     from rerun.experimental import ViewerClient
 
     from maglev_rt.services.telemetry import free_port
@@ -61,12 +64,9 @@ def measure(duration_s: float, interval_s: float, settle_s: float, join_after_s:
         d = Path(tmp)
         port, viewer_port = free_port(), free_port()
         cfg = d / "cfg.toml"
-        tables = {"control": {"socket_path": f'"{d / "ctl.sock"}"'},
-                  "telemetry": {"grpc_port": str(port), "record": "false"}}
-        for sec, kv in (config or {}).items():
-            tables.setdefault(sec, {}).update(kv)
-        cfg.write_text("".join(f"[{sec}]\n" + "".join(f"{k} = {v}\n" for k, v in kv.items())
-                               for sec, kv in tables.items()))
+        cfg.write_text(config_to_toml(with_overrides(Config(), {
+            "control.socket_path": str(d / "ctl.sock"), "telemetry.grpc_port": port,
+            "telemetry.record": False, **(overrides or {})})))
         (d / "home").mkdir()
         env = viewer_env(d / "home")
         with mock.patch.dict(os.environ, {k: env[k] for k in (
@@ -132,11 +132,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="extra config, e.g. telemetry.drain_interval_s=0.2 (TOML value)")
     a = ap.parse_args(list(argv) if argv is not None else None)
-    config: dict[str, dict[str, str]] = {}
-    for key, v in (x.split("=", 1) for x in a.set):
-        sec, k = key.rsplit(".", 1)
-        config.setdefault(sec, {})[k] = v
-    res = measure(a.duration, a.interval, a.settle, a.join_after, config)
+    res = measure(a.duration, a.interval, a.settle, a.join_after, {
+        k: tomllib.loads(f"v = {v}")["v"] for k, v in (x.split("=", 1) for x in a.set)})
     if a.samples:
         for t, lag in res["samples"]:
             print(f"{t:7.2f} s after opening: lag {lag * 1e3:8.0f} ms")

@@ -1,17 +1,10 @@
-"""Plot a maglev_rt recording: ``python -m tools.plot_recording RUN.rrd [...] --out DIR``.
+"""Plot a maglev_rt recording: ``python -m tools.plot_recording RUN.rrd [...] --out DIR``
+(what it draws: README, "Plots").
 
-Reads the ``.rrd`` back with :func:`maglev_rt.services.recording.read_recording` (entity
-paths in :mod:`maglev_rt.services.telemetry_writer`) and writes figures with matplotlib (Agg):
-``gap`` (gap vs reference), ``coil`` (coil voltage commanded vs applied, with the limits),
-``timing`` (wake lateness, cycle compute, QP time, with the period and the budgets),
-``solver`` (QP path, iterations and deadline reasons, every code named; slack), as PNG,
-SVG or PDF (``--format``), plus ``events.txt`` (the text log).
-
-A run split into numbered files (``telemetry.max_file_mb``, ``rotate_s``;
-:mod:`maglev_rt.services.rrd_files`) is read as one: name any of its files, or several.
-Rows missing from the recording (dropped by telemetry, or a part pruned) are gaps in the
-lines, not straight segments across them. A missing, truncated or corrupt file is one
-line naming the file and what is wrong, exit 2.
+Reads the ``.rrd`` (any file of a numbered run names the whole run) with
+:func:`maglev_rt.services.recording.read_recording` and writes the ``gap``, ``coil``,
+``timing`` and ``solver`` figures with matplotlib (Agg) and ``events.txt``. Missing rows are
+gaps in the lines; a missing, truncated or corrupt file is one line naming it, exit 2.
 """
 
 from __future__ import annotations

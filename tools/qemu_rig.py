@@ -50,9 +50,7 @@ class Bridge(threading.Thread):
         self._line = b""
 
     def run(self) -> None:
-        if self.priority > 0:
-            with contextlib.suppress(OSError):  # this thread only: it carries every frame
-                _fifo(self.priority)
+        _fifo(self.priority)  # this thread only: it carries every frame
         sel = selectors.DefaultSelector()
         sel.register(self.link, selectors.EVENT_READ, self._from_rig)
         sel.register(self.text, selectors.EVENT_READ, self._from_text)
@@ -113,15 +111,16 @@ class Bridge(threading.Thread):
 
 
 def _fifo(priority: int) -> None:
-    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    """This thread under SCHED_FIFO ``priority`` where permitted (0: left as it is)."""
+    if priority > 0:
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
 
 
 def _child_setup(priority: int) -> None:
     """In QEMU's process before exec: die with the launcher; SCHED_FIFO where permitted."""
     ctypes.CDLL(None).prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
-    if priority > 0:
-        with contextlib.suppress(OSError):
-            _fifo(priority)
+    _fifo(priority)
 
 
 def _parse(argv: list[str] | None) -> argparse.Namespace:
