@@ -11,6 +11,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from tools import md_table
+
 BEGIN, END = "<!-- analysis -->", "<!-- /analysis -->"
 
 
@@ -169,12 +171,6 @@ def _rounds(v: list[float] | None, fmt: str = ".2f") -> str:
     return ", ".join(format(x, fmt) for x in v) if v else "-"
 
 
-def _table(head: list[str], rows: Any) -> list[str]:
-    """A markdown table: the header, its rule, one line per row of cells."""
-    return ["| " + " | ".join(head) + " |", "|" + "---|" * len(head),
-            *("| " + " | ".join(map(str, row)) + " |" for row in rows)]
-
-
 def keep_analysis(path: Path) -> str:
     """The hand-written analysis block of an existing report (with its markers), or a stub."""
     if path.exists():
@@ -205,7 +201,7 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
     L += ["## Targets", "", f"Before: the full run at commit {BEFORE_COMMIT} (the figures of the "
           "BENCHMARKS.md it produced); after: this run. The targets are issue 13's (they "
           "supersede the first benchmark issue's).", "",
-          *_table(["target", f"before ({BEFORE_COMMIT})", "after (this run)", "met",
+          *md_table(["target", f"before ({BEFORE_COMMIT})", "after (this run)", "met",
                    "by how much"],
                   ([t["target"], t.get("before") or "-", t["value_text"],
                     {True: "yes", False: "no"}.get(t["met"], "-"), t["margin"] or "-"]
@@ -226,7 +222,7 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
               + ", ".join(f"{k} {v}" for k, v in (s.get("active") or {}).items()) + ". "
               f"Reference: certified exact optimum ({s.get('unverified_references')} QPs could "
               "not be certified). Times: update + solve from Python, collector off.", "",
-              *_table(["solver", "median us", "p99 us", "max us", "median / maglev_rt per round",
+              *md_table(["solver", "median us", "p99 us", "max us", "median / maglev_rt per round",
                        "iterations (median)", "max error V", "max violation V", "failures",
                        "note"],
                       ([name, _f(v["median_us"]), _f(v["p99_us"]), _f(v["max_us"]),
@@ -269,7 +265,7 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
             bs = bb.get("stages_us", {})
             L += [f"**{rate}** (real time: {ss.get('seconds')} s; "
                   f"back to back: {bb.get('cycles')} cycles)", "",
-                  *_table(["stage", "in the loop", "back to back"], [
+                  *md_table(["stage", "in the loop", "back to back"], [
                       *([label, _pct3(lp.get(k)), _pct3(bs.get(k))] for k, label in (
                           ("read_us", "read"), ("estimate_us", "estimate"),
                           ("control_us", "control (QP included)"), ("qp_us", "  of which QP"),
@@ -296,7 +292,7 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
         for rate, strat in loop.items():
             ct = _get(r, "cyclictest", rate) or {}
             cts = [(c, first) for c, first in ((ct, "1"), (ct.get("sched_other"), "-")) if c]
-            L += [f"**{rate}**", "", *_table(
+            L += [f"**{rate}**", "", *md_table(
                 ["alternative", "seconds", "lateness p50 / p99 / max",
                  "p99 / cyclictest p99, per round", "cycle compute p99",
                  "late past next period / cycles", "faults"],
@@ -326,7 +322,7 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
               "daemon's solver on the plain one (the moves as variables, as at a85120e). "
               "cond(H): the QP Hessian's condition number, plain -> conditioned. osqp and "
               "cvxpy are not run at N = 200 (20-200 ms a step there; both fail from N = 10).", "",
-              *_table(["N", "M", "QPs", "cond(H)", *names], (
+              *md_table(["N", "M", "QPs", "cond(H)", *names], (
                   [p["N"], p["M"], p["qps"], (f"{_f(p['cond_H_plain'], '.0e')} -> "
                                               if "cond_H_plain" in p else "")
                    + _f(p["cond_H"], ".0e"),
@@ -394,7 +390,7 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
         L += ["## Profiles", "", "cProfile, functions by own time (cProfile's own overhead "
               "inflates small Python functions; read the shares, not the absolute times).", ""]
         for name, rows in prof.items():
-            L += [f"**{name}**", "", *_table(
+            L += [f"**{name}**", "", *md_table(
                 ["function", "share", "calls", "own us per call"],
                 ([f"`{x['function']}`", f"{x['share'] * 100:.1f} %", x["calls"],
                   f"{x['own_us_per_call']:.2f}"] for x in rows)), ""]

@@ -26,6 +26,7 @@ import numpy as np
 
 from maglev_rt.config import Config, load_config
 from maglev_rt.control.plant import prediction_model
+from tools import md_table
 from tools.bench import Progress
 from tools.paper_scenarios import Scenario, Trace, paper_scenarios, run_scenario
 from tools.plot_recording import FORMATS, pyplot
@@ -202,36 +203,26 @@ def _report(out: Path, cfg: Config, claims: list[dict[str, Any]],
              "uses the numerical derivative of the noisy reading.",
              "- Reference held constant over the horizon (no preview); soft output "
              "constraints [-2, 2] V; a run stops when y leaves [-2, 2] V.", "",
-             "## Claims", "", "| § | claim | ours | holds |", "|---|---|---|---|"]
-    def cell(text: str) -> str:
-        return text.replace("|", "\\|")  # a literal | (|e|) inside a table cell
-
-    for c in claims:
-        note = f" ({c['note']})" if c["note"] else ""
-        lines.append(f"| {c['section']} | {cell(c['claim'])} | {cell(c['numbers'] + note)} | "
-                     f"{'yes' if c['holds'] else '**no**'} |")
-    lines += ["", "## Scenarios", "",
-              "| id | diverged | overshoot % | settling s | rise s | ss error V | "
-              "first du V | max abs du V | rms error V |", "|---|---|---|---|---|---|---|---|---|"]
-    for sc, mm in scen:
-        lines.append(f"| {sc.id} | {_fmt(mm['diverged'])}"
-                     + (f" ({_fmt(mm['diverged_at_s'], 3)} s)" if mm["diverged"] else "")
-                     + f" | {_fmt(mm['overshoot_pct'], 3)} | {_fmt(mm['settling_s'], 3)} | "
-                     f"{_fmt(mm['rise_s'], 3)} | {_fmt(mm['ss_error_v'], 3)} | "
-                     f"{_fmt(mm['first_du_v'], 3)} | {_fmt(mm['max_abs_du_v'], 3)} | "
-                     f"{_fmt(mm['rms_error_v'], 3)} |")
-    lines += ["", "## What the modelling choices change", "",
-              "Each cell: overshoot %, or the time the sphere left [-2, 2] V.", "",
-              "| actuator | u[k-1] | model | " + " | ".join(CHOICE_SCENARIOS) + " |",
-              "|---|---|---|" + "---|" * len(CHOICE_SCENARIOS)]
-    for row in choices:
-        cells = []
-        for sid in CHOICE_SCENARIOS:
-            mm = row["metrics"][sid]
-            cells.append(f"fell {mm['diverged_at_s']:.2f} s" if mm["diverged"]
-                         else f"{mm['overshoot_pct']:.0f} %")
-        lines.append(f"| {row['actuator']} | {row['u_prev_source']} | {row['model']} | "
-                     + " | ".join(cells) + " |")
+             "## Claims", "", *md_table(["§", "claim", "ours", "holds"], (
+                 [c["section"], c["claim"].replace("|", "\\|"),  # a literal | (|e|) in a cell
+                  (c["numbers"] + (f" ({c['note']})" if c["note"] else "")).replace("|", "\\|"),
+                  "yes" if c["holds"] else "**no**"] for c in claims)),
+             "", "## Scenarios", "", *md_table(
+                 ["id", "diverged", "overshoot %", "settling s", "rise s", "ss error V",
+                  "first du V", "max abs du V", "rms error V"],
+                 ([sc.id, _fmt(mm["diverged"]) + (f" ({_fmt(mm['diverged_at_s'], 3)} s)"
+                                                  if mm["diverged"] else ""),
+                   *(_fmt(mm[k], 3) for k in ("overshoot_pct", "settling_s", "rise_s",
+                                              "ss_error_v", "first_du_v", "max_abs_du_v",
+                                              "rms_error_v"))] for sc, mm in scen)),
+             "", "## What the modelling choices change", "",
+             "Each cell: overshoot %, or the time the sphere left [-2, 2] V.", "", *md_table(
+                 ["actuator", "u[k-1]", "model", *CHOICE_SCENARIOS],
+                 ([row["actuator"], row["u_prev_source"], row["model"],
+                   *(f"fell {mm['diverged_at_s']:.2f} s" if mm["diverged"]
+                     else f"{mm['overshoot_pct']:.0f} %"
+                     for mm in (row["metrics"][sid] for sid in CHOICE_SCENARIOS))]
+                  for row in choices))]
     lines += ["", "## Notes", "",
               "- Section 5.2 depends on the actuator model and on which u[k-1] the controller "
               "sees (table above): with the continuous 50 V/s slew the paper's picture "
