@@ -28,7 +28,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from maglev_rt.config import Config, with_overrides
 from maglev_rt.control.mpc import MpcController
@@ -252,17 +251,17 @@ def scaling_point(n_pred: int, n_ctrl: int, names: Sequence[str], seconds: float
     cfg = with_overrides(Config(), ov)
     rec = qp_sequence.Recorder(WarmStartSolver(DaqpSolver()))
     s = build_session(cfg, "virtual", seconds, solver=rec)
-    inputs: list[tuple[float, float, float, float, float]] = []
+    inputs: list[tuple[float, ...]] = []
     xis: list[FloatArray] = []
     ctrl = s.controller
     assert isinstance(ctrl, MpcController), "the scaling study runs one (unscheduled) model"
     step = ctrl.step
 
-    def spy(y: float, yd: float, u: float, r: float, d: float = 0.0) -> int:
-        inputs.append((y, yd, u, r, d))
-        st = step(y, yd, u, r, d)
+    def spy(*args: float) -> int:
+        inputs.append(args)
+        status = step(*args)
         xis.append(ctrl._xi.copy())
-        return st
+        return status
 
     ctrl.step = spy  # type: ignore[method-assign, assignment]
     s.run()
@@ -274,9 +273,7 @@ def scaling_point(n_pred: int, n_ctrl: int, names: Sequence[str], seconds: float
                              "cond_H_plain": _plain_cond(ctrl),
                              "prediction": ctrl.settings.prediction}
     setup_failed: dict[str, str] = {}
-    moves: dict[str, FloatArray] = {}
-    xs: dict[str, FloatArray] = {}
-    st: dict[str, NDArray[np.int64]] = {}
+    first: dict[str, list[tuple[FloatArray, FloatArray, int]]] = {}  # moves+slack, x, status
     times: dict[str, list[float]] = {n: [] for n in all_names}
     for r in range(rounds):
         for name in rotated(all_names, r):
@@ -290,28 +287,23 @@ def scaling_point(n_pred: int, n_ctrl: int, names: Sequence[str], seconds: float
                 continue
             solver = c.solver
             assert solver is not None
-            if r == 0:
-                moves[name] = np.empty((len(inputs), n_ctrl + 1))
-                xs[name] = np.empty((len(inputs), c.qp.n))
-                st[name] = np.empty(len(inputs), dtype=np.int64)
             with timed():
-                for i, args in enumerate(inputs):
+                for args in inputs:
                     t0 = time.perf_counter_ns()
                     status = c.step(*args)
                     times[name].append((time.perf_counter_ns() - t0) * 1e-3)
                     if r == 0:
-                        moves[name][i, :n_ctrl] = c.candidate_v
-                        moves[name][i, n_ctrl] = c.slack_v
-                        xs[name][i] = solver.x
-                        st[name][i] = status
+                        first.setdefault(name, []).append(
+                            (np.append(c.candidate_v, c.slack_v), solver.x.copy(), status))
+    moves, xs, st = ({k: np.array([row[j] for row in v]) for k, v in first.items()}
+                     for j in range(3))
     progress(f"scaling N={n_pred} M={n_ctrl}: exact reference")
     ref, unverified = references(ctrl.qp, log, {k: v for k, v in xs.items()
                                                 if k in ("piqp", "quadprog")})
     point["unverified_references"] = unverified
-    ref_moves = np.empty((len(log), n_ctrl + 1))
-    for i, x in enumerate(ref):
-        ref_moves[i, :n_ctrl] = ctrl._l @ x[:n_ctrl] + ctrl._lx @ xis[i]
-        ref_moves[i, n_ctrl] = x[-1] if ctrl.soft else 0.0
+    ref_moves = np.array([np.append(ctrl._l @ x[:n_ctrl] + ctrl._lx @ xi,
+                                    x[-1] if ctrl.soft else 0.0)
+                          for x, xi in zip(ref, xis, strict=False)])
     for name in all_names:
         if name in setup_failed:
             point[name] = dict.fromkeys(("median_us", "p99_us", "max_err"), float("nan")) | {
