@@ -17,6 +17,7 @@ import numpy as np
 from maglev_rt.config import Config, with_overrides
 from maglev_rt.runtime.session import Session, build_session, summarise
 from maglev_rt.runtime.supervisor import RUNNING
+from tools import md_table
 
 #: The scenario: eta = 0.3, a 10 V/s driver, a 0.3 V step at 1 s.
 SCENARIO = {"controller.eta": 0.3, "rig.slew_v_per_s": 10.0, "telemetry.enabled": False,
@@ -59,12 +60,11 @@ def main(argv: list[str] | None = None) -> int:
     """Print the comparison table."""
     argparse.ArgumentParser(prog="python -m tools.anti_windup", description=__doc__).parse_args(
         argv)
-    print("| anti_windup | overshoot (V) | settling to 0.01 V (s) | cycles at the slew limit |")
-    print("|---|---|---|---|")
-    for aw in (True, False):
-        r, _ = step_response(aw)
-        print(f"| {str(aw).lower()} | {r.overshoot_v:.3f} | {r.settling_s:.3f} | "
-              f"{r.held_cycles} |")
+    runs = [step_response(aw)[0] for aw in (True, False)]
+    print("\n".join(md_table(
+        ["anti_windup", "overshoot (V)", "settling to 0.01 V (s)", "cycles at the slew limit"],
+        ([str(r.anti_windup).lower(), f"{r.overshoot_v:.3f}", f"{r.settling_s:.3f}",
+          r.held_cycles] for r in runs))))
     return 0
 
 

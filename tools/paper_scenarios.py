@@ -91,8 +91,7 @@ class Trace:
 def scenario_config(sc: Scenario, base: Config, seed: int = 0,
                     choices: dict[str, Any] | None = None) -> Config:
     """The configuration of one run of ``sc`` (``choices``: actuator, u_prev, model...)."""
-    ov = dict(BASE_OVERRIDES)
-    ov.update({
+    ov = BASE_OVERRIDES | {
         "controller.prediction_horizon": sc.n,
         "controller.control_horizon": sc.m,
         "controller.rho": sc.rho,
@@ -103,11 +102,9 @@ def scenario_config(sc: Scenario, base: Config, seed: int = 0,
         "hal.sim.seed": seed,
         "estimator.kind": sc.estimator,
         "reference.profile": [{"t_s": 0.0, "r_v": sc.step_v}],
-    })
-    if sc.estimator == "kalman":
-        ov["estimator.measurement_std_v"] = max(sc.noise_std_v, 1e-4)
-    ov.update(choices or {})
-    return with_overrides(base, ov, f"scenario {sc.id}")
+    } | ({"estimator.measurement_std_v": max(sc.noise_std_v, 1e-4)}
+         if sc.estimator == "kalman" else {})
+    return with_overrides(base, ov | (choices or {}), f"scenario {sc.id}")
 
 
 def run_once(cfg: Config, duration_s: float) -> Trace:

@@ -160,13 +160,10 @@ def main(argv: list[str] | None = None) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     with tempfile.TemporaryDirectory(prefix="qemu-rig-") as tmp:
-        listeners = []
-        for name in ("link", "text"):
-            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-            s.bind(f"{tmp}/{name}")
-            s.listen(1)
+        listeners = [socket.create_server(f"{tmp}/{n}", family=socket.AF_UNIX, backlog=1)
+                     for n in ("link", "text")]
+        for s in listeners:
             s.settimeout(20.0)
-            listeners.append(s)
         qemu_err = open(f"{tmp}/stderr", "w+b")  # noqa: SIM115 (shown if QEMU fails)
         qemu = subprocess.Popen(
             [args.qemu, "-M", "netduinoplus2", "-nographic", "-monitor", "none",
@@ -176,6 +173,7 @@ def main(argv: list[str] | None = None) -> int:
              "-serial", "chardev:link", "-serial", "chardev:text"],
             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=qemu_err,
             preexec_fn=lambda: _child_setup(args.priority))
+
         def said() -> str:  # QEMU's stderr
             qemu_err.seek(0)
             return qemu_err.read().decode(errors="replace").strip()
