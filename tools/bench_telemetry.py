@@ -1,14 +1,13 @@
 """Control-thread cost of telemetry: the same run without it and with each writer mode.
 
 ``python -m tools.bench_telemetry --clock real --duration 4 --repeats 6`` prints the medians
-quoted in :mod:`maglev_rt.services.telemetry` as JSON.
+quoted in docs/measurements.md as JSON.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
 import json
 import sys
 import tempfile
@@ -18,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from maglev_rt.config import Config
+from maglev_rt.config import Config, with_overrides
 from maglev_rt.runtime.session import build_session
 from maglev_rt.runtime.stats import percentiles
 from maglev_rt.services.telemetry import Telemetry, free_port
@@ -86,11 +85,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--sched-fifo", action="store_true",
                    help="run the control thread under SCHED_FIFO (loop.sched_fifo = true)")
     a = p.parse_args(list(argv) if argv is not None else None)
-    modes = [m for m in a.modes.split(",") if m]
-    cfg = Config()
-    if a.sched_fifo:
-        cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, sched_fifo=True))
-    res = benchmark_control_cost(a.duration, a.repeats, a.clock, modes, cfg)
+    cfg = with_overrides(Config(), {"loop.sched_fifo": True} if a.sched_fifo else {})
+    res = benchmark_control_cost(a.duration, a.repeats, a.clock,
+                                 [m for m in a.modes.split(",") if m], cfg)
     res["sched_fifo"] = a.sched_fifo
     print(json.dumps(res, indent=2))
     return 0

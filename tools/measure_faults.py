@@ -20,11 +20,8 @@ from maglev_rt.runtime.session import build_session
 ROOT = Path(__file__).resolve().parents[1]
 EXE = [sys.executable, "-m", "maglev_rt.cli"]
 
-SIM = [
-    ("stuck", {}), ("stuck", {"hal.sim.noise_std_v": 0.01}), ("nan", {}),
-    ("out_of_range", {}), ("stale", {}), ("invalid", {}), ("read_error", {}),
-    ("write_error", {}), ("delay", {}),
-]
+SIM = [("stuck", {}), ("stuck", {"hal.sim.noise_std_v": 0.01}), *((k, {}) for k in (
+    "nan", "out_of_range", "stale", "invalid", "read_error", "write_error", "delay"))]
 EMU = [
     ("--sensor-fault stuck --fault-after-s 2 --noise-std-v 0.01", 4.0),
     ("--sensor-fault stuck --fault-after-s 2", 4.0),
