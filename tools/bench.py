@@ -1,19 +1,11 @@
-"""Benchmark harness: QP solvers, the real-time loop against cyclictest, scaling, allocation.
+"""Benchmark harness: ``python -m tools.bench [--quick] [--json PATH] [--out BENCHMARKS.md]
+[--only PART ...]`` (progress on stderr).
 
-Usage::
-
-    python -m tools.bench [--quick] [--json PATH] [--out BENCHMARKS.md] [--only PART ...]
-
-Progress goes to stderr. Every comparison runs its alternatives in this one process
-(cyclictest as a child), interleaved in rounds, and reports medians, p99 and maxima and
-the ratio to maglev_rt's per round. The numbers belong to the machine they ran on
-(``machine`` in the JSON). The parts: ``qp`` (:mod:`tools.qp_sequence`'s recorded QPs
-through every solver of :mod:`tools.bench_solvers`, against :mod:`tools.bench_exact`'s
-certified optimum), ``scaling`` (the controller over an (N, M) grid, here), ``loop``
-and ``misc`` (:mod:`tools.bench_loop`: loop, cyclictest, back-to-back, allocation,
-simulation speed); :mod:`tools.bench_report` judges the targets and writes
-``BENCHMARKS.md``. One piece: the plans, each part's runner and the command line that
-picks the parts are read together.
+Every comparison runs its alternatives in this process (cyclictest as a child), interleaved
+in rounds. The parts: ``qp`` (:mod:`tools.qp_sequence`'s QPs through every solver of
+:mod:`tools.bench_solvers`, against :mod:`tools.bench_exact`'s certified optimum),
+``scaling`` (the controller over an (N, M) grid, here), ``loop`` and ``misc``
+(:mod:`tools.bench_loop`); :mod:`tools.bench_report` judges the targets and renders.
 """
 
 from __future__ import annotations
@@ -36,7 +28,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from maglev_rt.config import Config, with_overrides
 from maglev_rt.control.mpc import MpcController
@@ -44,7 +35,7 @@ from maglev_rt.control.qp import PATH_NAMES, SOLVED, DaqpSolver, WarmStartSolver
 from maglev_rt.runtime.session import build_session
 from tools import bench_loop, bench_solvers, qp_sequence
 from tools.bench_report import evaluate_targets, keep_analysis, render_markdown
-from tools.bench_solvers import FloatArray, make, quiet_stdout, references, rotated, timed
+from tools.bench_solvers import FloatArray, make, references, rotated, timed, us_stats
 
 
 @dataclass(frozen=True)
@@ -68,9 +59,7 @@ class Plan:
 _GRID = tuple((n, m) for n in (10, 20, 50, 100, 200) for m in (2, 4, 10))
 #: Not run at N = 200 (a step takes 20-200 ms there, and both fail from N = 10 on).
 _SLOW = ("osqp", "cvxpy")
-_ALL = ("cyclictest", "cyclictest_other", "sleep-spin", "sleep", "sleep-spin+fifo",
-        "sleep-spin+other", "sleep-spin-no-telemetry", "sleep-spin-no-prewarm",
-        "sleep-spin-one-sleep", "sleep-spin+daqp", "sleep-spin+fifo+daqp")
+_ALL = [key for key, _kind, _opt in bench_loop.ALTERNATIVES]
 
 FULL = Plan("full", 13.0, 3, 4,
             {200: dict.fromkeys(_ALL, 20.0),
@@ -179,14 +168,11 @@ def _cache_warm(data: Any, log: list[Any], rounds: int,
     first pass, timed second; next to daqp's times of the same rounds."""
     r = bench_solvers.replay(["maglev_rt"], data, log, rounds, warm_passes=1)["maglev_rt"]
     assert r.paths is not None
-    cat = np.concatenate(r.times_us)
-    dq = np.concatenate(daqp_us[:rounds])
-    return {"median_us": float(np.median(cat)), "p99_us": float(np.percentile(cat, 99)),
-            "max_us": float(cat.max()),
-            "p99_ratio_to_daqp": float(np.percentile(cat, 99) / np.percentile(dq, 99)),
-            "median_ratio_to_daqp": float(np.median(cat) / np.median(dq)),
-            "paths": {PATH_NAMES[p]: int(np.sum(r.paths == p)) for p in PATH_NAMES
-                      if np.any(r.paths == p)}}
+    ours, dq = us_stats(np.concatenate(r.times_us)), us_stats(np.concatenate(daqp_us[:rounds]))
+    return ours | {"p99_ratio_to_daqp": ours["p99_us"] / dq["p99_us"],
+                   "median_ratio_to_daqp": ours["median_us"] / dq["median_us"],
+                   "paths": {PATH_NAMES[p]: int(np.sum(r.paths == p)) for p in PATH_NAMES
+                             if np.any(r.paths == p)}}
 
 
 def run_qp(plan: Plan, progress: Progress) -> dict[str, Any]:
@@ -212,9 +198,7 @@ def run_qp(plan: Plan, progress: Progress) -> dict[str, Any]:
     if ours is not None and ours.paths is not None:
         t, paths = ours.times_us[0], ours.paths
         out["qp_sequence"]["maglev_rt_paths"] = {
-            PATH_NAMES[p]: {"count": int(np.sum(paths == p)),
-                            "median_us": float(np.median(t[paths == p])),
-                            "p99_us": float(np.percentile(t[paths == p], 99))}
+            PATH_NAMES[p]: {"count": int(np.sum(paths == p))} | us_stats(t[paths == p])
             for p in PATH_NAMES if np.any(paths == p)}
     if "maglev_rt" in names and "daqp" in res:
         progress("maglev_rt's QP with its factor cache warm (a second pass)")
@@ -267,17 +251,17 @@ def scaling_point(n_pred: int, n_ctrl: int, names: Sequence[str], seconds: float
     cfg = with_overrides(Config(), ov)
     rec = qp_sequence.Recorder(WarmStartSolver(DaqpSolver()))
     s = build_session(cfg, "virtual", seconds, solver=rec)
-    inputs: list[tuple[float, float, float, float, float]] = []
+    inputs: list[tuple[float, ...]] = []
     xis: list[FloatArray] = []
     ctrl = s.controller
     assert isinstance(ctrl, MpcController), "the scaling study runs one (unscheduled) model"
     step = ctrl.step
 
-    def spy(y: float, yd: float, u: float, r: float, d: float = 0.0) -> int:
-        inputs.append((y, yd, u, r, d))
-        st = step(y, yd, u, r, d)
+    def spy(*args: float) -> int:
+        inputs.append(args)
+        status = step(*args)
         xis.append(ctrl._xi.copy())
-        return st
+        return status
 
     ctrl.step = spy  # type: ignore[method-assign, assignment]
     s.run()
@@ -289,15 +273,13 @@ def scaling_point(n_pred: int, n_ctrl: int, names: Sequence[str], seconds: float
                              "cond_H_plain": _plain_cond(ctrl),
                              "prediction": ctrl.settings.prediction}
     setup_failed: dict[str, str] = {}
-    moves: dict[str, FloatArray] = {}
-    xs: dict[str, FloatArray] = {}
-    st: dict[str, NDArray[np.int64]] = {}
+    first: dict[str, list[tuple[FloatArray, FloatArray, int]]] = {}  # moves+slack, x, status
     times: dict[str, list[float]] = {n: [] for n in all_names}
     for r in range(rounds):
         for name in rotated(all_names, r):
             progress(f"scaling N={n_pred} M={n_ctrl} round {r + 1}: {name}")
             try:
-                with quiet_stdout():
+                with bench_solvers.quiet_stdout():
                     c = (MpcController(s.model, plain_settings, make("maglev_rt"))
                          if name == PLAIN else MpcController(s.model, ctrl.settings, make(name)))
             except (ValueError, ArithmeticError) as e:  # e.g. the plain H singular in doubles
@@ -305,28 +287,23 @@ def scaling_point(n_pred: int, n_ctrl: int, names: Sequence[str], seconds: float
                 continue
             solver = c.solver
             assert solver is not None
-            if r == 0:
-                moves[name] = np.empty((len(inputs), n_ctrl + 1))
-                xs[name] = np.empty((len(inputs), c.qp.n))
-                st[name] = np.empty(len(inputs), dtype=np.int64)
             with timed():
-                for i, args in enumerate(inputs):
+                for args in inputs:
                     t0 = time.perf_counter_ns()
                     status = c.step(*args)
                     times[name].append((time.perf_counter_ns() - t0) * 1e-3)
                     if r == 0:
-                        moves[name][i, :n_ctrl] = c.candidate_v
-                        moves[name][i, n_ctrl] = c.slack_v
-                        xs[name][i] = solver.x
-                        st[name][i] = status
+                        first.setdefault(name, []).append(
+                            (np.append(c.candidate_v, c.slack_v), solver.x.copy(), status))
+    moves, xs, st = ({k: np.array([row[j] for row in v]) for k, v in first.items()}
+                     for j in range(3))
     progress(f"scaling N={n_pred} M={n_ctrl}: exact reference")
     ref, unverified = references(ctrl.qp, log, {k: v for k, v in xs.items()
                                                 if k in ("piqp", "quadprog")})
     point["unverified_references"] = unverified
-    ref_moves = np.empty((len(log), n_ctrl + 1))
-    for i, x in enumerate(ref):
-        ref_moves[i, :n_ctrl] = ctrl._l @ x[:n_ctrl] + ctrl._lx @ xis[i]
-        ref_moves[i, n_ctrl] = x[-1] if ctrl.soft else 0.0
+    ref_moves = np.array([np.append(ctrl._l @ x[:n_ctrl] + ctrl._lx @ xi,
+                                    x[-1] if ctrl.soft else 0.0)
+                          for x, xi in zip(ref, xis, strict=False)])
     for name in all_names:
         if name in setup_failed:
             point[name] = dict.fromkeys(("median_us", "p99_us", "max_err"), float("nan")) | {
@@ -334,9 +311,7 @@ def scaling_point(n_pred: int, n_ctrl: int, names: Sequence[str], seconds: float
             continue
         ok = st[name] == SOLVED
         err = float(np.abs(moves[name][ok] - ref_moves[ok]).max()) if ok.any() else float("nan")
-        point[name] = {"median_us": float(np.median(times[name])),
-                       "p99_us": float(np.percentile(times[name], 99)),
-                       "max_err": err, "failures": int((~ok).sum())}
+        point[name] = us_stats(times[name]) | {"max_err": err, "failures": int((~ok).sum())}
     return point
 
 

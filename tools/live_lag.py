@@ -1,20 +1,11 @@
 """How far the live view lags the rig: ``python -m tools.live_lag [--duration 20]``.
 
-Starts ``maglev-rt run`` (real clock, simulated rig, live gRPC server on a free loopback
-port) and a headless Rerun viewer (the native viewer, ``rerun_cli/rerun``, under
-:class:`rerun.experimental.ViewerClient`; it renders with a software rasterizer) that
-opens the daemon's live URL the way ``rerun URL`` and the web viewer of ``maglev-rt view``
-do (it pulls from the daemon's gRPC server). Every ``--interval`` it asks both sides for
-the newest cycle they have: the daemon through a ``status`` request on its control socket
-(``t_s`` of its newest cycle), the viewer through ``ViewerClient.get_state()`` (the end
-of the ``t`` timeline of the recording it has ingested). The lag is the daemon's time
-minus the viewer's, corrected for the time the two queries took; it is printed as median,
-p95 and maximum over the run (the first ``--settle`` seconds, while the viewer catches up
-with the history it is sent on connecting, are left out and reported apart). It needs a
-Vulkan or GL software rasterizer for the headless viewer (``apt-get install
-mesa-vulkan-drivers``).
-
-This is a measurement tool (not run by the tests); its figures are quoted in the README.
+``maglev-rt run`` (real clock, simulated rig, live gRPC on a free loopback port) and a
+headless native Rerun viewer (:class:`rerun.experimental.ViewerClient`, which needs a
+software rasterizer: ``apt-get install mesa-vulkan-drivers``) opening its live URL. Every
+``--interval`` the daemon's newest ``t_s`` (a ``status`` request) minus the end of the
+viewer's ``t`` timeline, corrected for the queries' time, is one sample; the first
+``--settle`` seconds (the viewer catching up with the history) are reported apart.
 """
 
 from __future__ import annotations
@@ -25,12 +16,15 @@ import subprocess
 import sys
 import tempfile
 import time
+import tomllib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 from unittest import mock
 
 import numpy as np
+
+from maglev_rt.config import Config, config_to_toml, with_overrides
 
 
 def _daemon_t(sock: Path) -> float | None:
@@ -56,10 +50,10 @@ def _viewer_t(client: Any) -> float | None:
 
 
 def measure(duration_s: float, interval_s: float, settle_s: float, join_after_s: float = 0.0,
-            config: dict[str, dict[str, str]] | None = None) -> dict[str, Any]:
+            overrides: dict[str, Any] | None = None) -> dict[str, Any]:
     """Run the daemon and the viewer; returns the lag samples and their statistics.
 
-    ``config``: section -> key -> TOML value as text (``telemetry``'s over the tool's own)."""
+    ``overrides``: dotted config keys -> values, over the tool's own."""
     from rerun.experimental import ViewerClient
 
     from maglev_rt.services.telemetry import free_port
@@ -70,12 +64,9 @@ def measure(duration_s: float, interval_s: float, settle_s: float, join_after_s:
         d = Path(tmp)
         port, viewer_port = free_port(), free_port()
         cfg = d / "cfg.toml"
-        tables = {"control": {"socket_path": f'"{d / "ctl.sock"}"'},
-                  "telemetry": {"grpc_port": str(port), "record": "false"}}
-        for sec, kv in (config or {}).items():
-            tables.setdefault(sec, {}).update(kv)
-        cfg.write_text("".join(f"[{sec}]\n" + "".join(f"{k} = {v}\n" for k, v in kv.items())
-                               for sec, kv in tables.items()))
+        cfg.write_text(config_to_toml(with_overrides(Config(), {
+            "control.socket_path": str(d / "ctl.sock"), "telemetry.grpc_port": port,
+            "telemetry.record": False, **(overrides or {})})))
         (d / "home").mkdir()
         env = viewer_env(d / "home")
         with mock.patch.dict(os.environ, {k: env[k] for k in (
@@ -141,11 +132,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="extra config, e.g. telemetry.drain_interval_s=0.2 (TOML value)")
     a = ap.parse_args(list(argv) if argv is not None else None)
-    config: dict[str, dict[str, str]] = {}
-    for key, v in (x.split("=", 1) for x in a.set):
-        sec, k = key.rsplit(".", 1)
-        config.setdefault(sec, {})[k] = v
-    res = measure(a.duration, a.interval, a.settle, a.join_after, config)
+    res = measure(a.duration, a.interval, a.settle, a.join_after, {
+        k: tomllib.loads(f"v = {v}")["v"] for k, v in (x.split("=", 1) for x in a.set)})
     if a.samples:
         for t, lag in res["samples"]:
             print(f"{t:7.2f} s after opening: lag {lag * 1e3:8.0f} ms")

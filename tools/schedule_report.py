@@ -4,20 +4,10 @@ Usage::
 
     python -m tools.schedule_report [--report docs/paper/REPORT.md] [--readme README.md]
 
-Runs, through the daemon's own session in virtual time (:func:`maglev_rt.services.tune.run_one`),
-with ``controller.model`` = ``"paper"`` (eq. 18, fixed at y = 0), ``"derived"`` (derived at
-y = 0, fixed) and ``"scheduled"`` (every 0.25 V over the envelope; the model picked by the
-reference, and, the other reading, by the measured gap: "scheduled (gap)"), each with and
-without the rate constraint in the QP:
-
-- the staircase -1.5 V -> +1.5 V in 0.5 V steps and back (1 s per level, starting at rest at
-  -1.5 V; ``docs/examples/staircase.toml``);
-- single steps 0 -> 0.9, 1.2, 1.5 V from rest at 0 (the paper's section 5.2 set-up).
-
-Overshoot (% of the step) and settling (2 % band) per step, of the plant's true output;
-"fell" when the sphere left the [-2, 2] V envelope (the run then stops). Prints the table;
-with ``--report`` / ``--readme`` it replaces the "Beyond the paper" section of REPORT.md and
-the table between ``<!-- schedule-table -->`` markers of the README.
+Each of :data:`MODELS`, with and without the rate constraint, on the staircase and on single
+steps (:func:`section` says how), through :func:`maglev_rt.services.tune.run_one`. Prints the
+table; ``--report`` / ``--readme`` replace REPORT.md's "Beyond the paper" section and the
+table between the README's ``<!-- schedule-table -->`` markers.
 """
 
 from __future__ import annotations
@@ -30,10 +20,12 @@ from typing import Any
 
 from maglev_rt.config import Config, load_config, with_overrides
 from maglev_rt.services.tune import run_one, step_table
+from tools import md_table
 from tools.paper_scenarios import ENVELOPE_STOP
 
 ROOT = Path(__file__).resolve().parents[1]
 STAIRCASE = ROOT / "docs" / "examples" / "staircase.toml"
+REPORT = ROOT / "docs" / "paper" / "REPORT.md"
 #: Row label -> controller overrides.
 MODELS: dict[str, dict[str, Any]] = {
     "paper": {"controller.model": "paper"},
@@ -43,19 +35,6 @@ MODELS: dict[str, dict[str, Any]] = {
 }
 STEPS_V = (0.9, 1.2, 1.5)
 MARK = "<!-- schedule-table -->"
-#: What the table shows, read (kept beside the generated numbers; check it after a rerun).
-READING = (
-    "Read honestly: with the rate constraint in the QP the paper's fixed model also holds every "
-    "staircase step under 10 % (worst 9.1 %, scheduled 6.2 %), so there the target's premise "
-    "does not arise; the scheduled bank overshoots less and settles faster on every step. "
-    "Without the rate constraint the fixed model exceeds 10 % on one staircase step, and on "
-    "single steps the scheduled model holds 0.9 V (with a 71 % overshoot) where both fixed "
-    "models fall; at 1.2 and 1.5 V without the rate constraint every model falls (moves beyond "
-    "what the driver follows, whatever the model). Scheduling by the measured gap instead of "
-    "the reference is a little better on the staircase (5.9 %) and worse on every single "
-    "step; without the rate constraint it loses the 0.9 V step the reference-scheduled "
-    "controller holds: the model then changes during the transient, where the horizon's "
-    "prediction needs the model of where the sphere is going.")
 
 
 def _run(cfg: Config, model: str, rate: bool, extra: dict[str, Any], duration_s: float
@@ -100,16 +79,21 @@ def _settle(v: list[float | None], fault: str) -> str:
 
 def table(rows: list[dict[str, Any]]) -> list[str]:
     """Markdown table of :func:`results`."""
-    out = ["| scenario | rate constraint | model | held | max overshoot % | steps with "
-           "overshoot >= 10 % | worst settling s |", "|---|---|---|---|---|---|---|"]
-    for r in rows:
-        n = len(r["steps"])
-        held = (f"**fell** at {r['end_s']:.2f} s" if r["fault"] else "yes")
-        mo = "-" if r["max_overshoot_pct"] is None else f"{r['max_overshoot_pct']:.1f}"
-        settle = _settle(r["settling"], r["fault"])
-        out.append(f"| {r['scenario']} | {'with' if r['rate'] else 'without'} | {r['model']} | "
-                   f"{held} | {mo} | {r['over_10']} of {n} | {settle} |")
-    return out
+    return md_table(["scenario", "rate constraint", "model", "held", "max overshoot %",
+                     "steps with overshoot >= 10 %", "worst settling s"], (
+        [r["scenario"], "with" if r["rate"] else "without", r["model"],
+         f"**fell** at {r['end_s']:.2f} s" if r["fault"] else "yes",
+         "-" if r["max_overshoot_pct"] is None else f"{r['max_overshoot_pct']:.1f}",
+         f"{r['over_10']} of {len(r['steps'])}", _settle(r["settling"], r["fault"])]
+        for r in rows))
+
+
+def reading(report: Path = REPORT) -> str:
+    """The hand-written reading of the table (it quotes the figures, so it lives in the
+    document, not here): the paragraph after the "Target:" line of ``report``'s section,
+    carried over whenever the section is rewritten; check it after a rerun."""
+    parts = (report.read_text() if report.exists() else "").partition("\n\nTarget: ")[2]
+    return next(iter(parts.split("\n\n")[1:]), "_(reading not written yet)_").strip()
 
 
 def verdict(rows: list[dict[str, Any]]) -> str:
@@ -133,8 +117,8 @@ def verdict(rows: list[dict[str, Any]]) -> str:
     return "; ".join(parts) + "."
 
 
-def section(rows: list[dict[str, Any]]) -> list[str]:
-    """The "Beyond the paper" section of REPORT.md."""
+def section(rows: list[dict[str, Any]], report: Path = REPORT) -> list[str]:
+    """The "Beyond the paper" section of REPORT.md (its reading kept from ``report``)."""
     return ["## Beyond the paper: a scheduled model over the whole travel", "",
             "Generated by `python -m tools.schedule_report --report docs/paper/REPORT.md "
             "--readme README.md`. `controller.model = \"scheduled\"`: a bank of models "
@@ -148,7 +132,7 @@ def section(rows: list[dict[str, Any]]) -> list[str]:
             "steps every 1 s up to +1.5 V and back (12 steps, `docs/examples/staircase.toml`); "
             "single steps from rest at 0 V at t = 0.2 s. Overshoot in % of the step, settling "
             "into 2 % of the step.", "", *table(rows), "", f"Target: {verdict(rows)}", "",
-            READING, ""]
+            reading(report), ""]
 
 
 def _replace_readme(path: Path, rows: list[dict[str, Any]]) -> None:
@@ -160,9 +144,8 @@ def _replace_readme(path: Path, rows: list[dict[str, Any]]) -> None:
 
 
 def _replace_report(path: Path, rows: list[dict[str, Any]]) -> None:
-    text = path.read_text()
-    head = text.split("## Beyond the paper")[0].rstrip("\n")
-    path.write_text(head + "\n\n" + "\n".join(section(rows)))
+    head = path.read_text().split("## Beyond the paper")[0].rstrip("\n")
+    path.write_text(head + "\n\n" + "\n".join(section(rows, path)))
 
 
 def main(argv: list[str] | None = None) -> int:
