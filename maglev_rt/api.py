@@ -9,21 +9,10 @@
     run.t_s, run.y_v, run.u_v          # numpy arrays, one value per cycle
     run.summary["rms_tracking_error_v"]
 
-Three functions, on top of :mod:`maglev_rt.runtime.session` (what the daemon runs, so a
-script simulates exactly what ``maglev-rt run --clock virtual`` would):
-
-- :func:`configure`: a validated :class:`~maglev_rt.config.Config` from a file, a Config,
-  or the defaults, with overrides as dotted keys (``{"controller.rho": 10}``) or as
-  keyword sections (``controller={"rho": 10}``); bad values raise
-  :class:`~maglev_rt.config.ConfigError` listing every problem, as ``check-config`` does;
-- :func:`simulate`: build the session against the simulated rig, run it in virtual time
-  (as fast as the CPU allows) to the safe state, return a :class:`Run`;
-- :class:`Run`: the per-cycle statistics as arrays (every column of
-  :class:`~maglev_rt.runtime.stats.CycleStats`, by name or attribute), the summary of
-  ``--stats-json``, the supervisor's events, and the session itself.
-
-No telemetry, no control socket, no real-time settings: those belong to the daemon.
-``docs/api-example.md`` reproduces the paper's figure 3a with it.
+It runs :mod:`maglev_rt.runtime.session`, what ``maglev-rt run --clock virtual`` runs (no
+telemetry, no control socket, no real-time settings: those belong to the daemon).
+``docs/api-example.md`` describes :func:`configure`, :func:`simulate` and :class:`Run` and
+reproduces the paper's figure 3a with them.
 """
 
 from __future__ import annotations

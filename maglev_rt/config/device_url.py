@@ -1,24 +1,11 @@
 """One URL names the device: ``--device URL`` sets ``hal.backend`` and its section.
 
-Accepted forms (:data:`ACCEPTED_FORMS`)::
-
-    sim://?noise_std_v=0.01&k_scale=0.9                  the simulated rig
-    serial:///dev/ttyACM0?baudrate=1000000                a serial rig (UART, USB CDC, pty)
-    can://socketcan/can0?node_id=1                        a CAN rig: interface/channel
-    can://virtual/maglev                                  python-can's in-process bus
-    comedi:///dev/comedi0?ai_channel=0                    a DAQ card (backend "daq")
-
-The path is the section's device key (``hal.serial.port``, ``hal.daq.device``; for CAN
-``hal.can.interface`` and ``hal.can.channel``); query keys are the other keys of that
-section (``[hal.sim]``, ``[hal.serial]``, ``[hal.can]``, ``[hal.daq]``). Query values are
-text: each is converted to its key's type (integer, number, ``true``/``false``, string)
-and then validated by :func:`maglev_rt.config.with_overrides`, exactly like the same
-keys in a file (bounds, choices, cross-key rules), so ``baudrate=fast`` is reported as
-``hal.serial.baudrate``: expected an integer.
-
-A URL that is not one of these forms raises :class:`DeviceUrlError`, whose message ends
-with the accepted forms; a form that is right but whose values are not raises
-:class:`~maglev_rt.config.ConfigError` with the key paths.
+The forms are :data:`ACCEPTED_FORMS` (README, "Device URL"). The path is the section's
+device key (``hal.serial.port``, ``hal.daq.device``; for CAN ``hal.can.interface`` and
+``hal.can.channel``), the query keys are that section's other keys: each value is converted
+to its key's type, then validated like the same key in a file. A URL of no accepted form
+raises :class:`DeviceUrlError` (its message lists the forms); a bad value
+:class:`~maglev_rt.config.ConfigError` with its key path.
 """
 
 from __future__ import annotations

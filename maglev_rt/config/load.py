@@ -1,25 +1,11 @@
 """The daemon's configuration: TOML -> frozen typed dataclasses, every problem at once.
 
-The schema *is* the dataclasses of :mod:`maglev_rt.config.schema` (its docstring says how
-a key is declared). Parsing (here) walks this schema generically; rules that relate
-several keys are small functions registered with ``_rule`` in
-:mod:`maglev_rt.config.rules`. Adding a key is one line, plus a rule if it constrains
-another key.
-
-Validation follows mopidy's config schema: the whole file is checked, every problem is
-reported with its key path, the bad value and what was expected, unknown keys are
-rejected with the near-miss suggestion (``did you mean `prediction_horizon`?``), or with
-the section the key belongs to when it was put in the wrong one. Types are strict: a
-boolean is not an integer, a quoted number is not a number, an integer is accepted where a
-float is expected. A cross-field rule runs only when the keys it reads were themselves
-valid, so one mistake gives one message.
-
-Every key has a default: an empty file is valid and gives :class:`Config` ``()``, and the
-shipped ``config.toml`` restates the defaults.
-
-This module is the driver: loading, parsing, the problems' exception, writing TOML and
-:func:`with_overrides`; the package :mod:`maglev_rt.config` re-exports its public names.
-The split (schema <- rules <- this driver, no cycles) keeps each file to one job.
+The driver of the package (schema <- rules <- this module, no cycles): loading, parsing
+(a generic walk of :mod:`maglev_rt.config.schema`, strict types: a boolean is not an
+integer, a quoted number not a number, an integer is a float), unknown keys with their near
+misses or the section they belong to (as mopidy's config does), the problems' exception,
+writing TOML and :func:`with_overrides`; the rules relating several keys are in
+:mod:`maglev_rt.config.rules`. README, "Configuration", says what is checked.
 
 One piece (over 450 lines): parsing walks the schema generically and writing TOML walks
 it back; the two are mirror images and share their helpers.
@@ -414,10 +400,6 @@ def format_effective(cfg: Config, source: str | None = None) -> str:
 # --------------------------------------------------------------------------- TOML writing
 
 
-def _literal(v: Any) -> str:
-    return _show(v, None)  # repr of a float round-trips, and TOML reads inf/nan/1e-05 alike
-
-
 def _doc_lines(spec: KeySpec, tp: Any) -> list[str]:
     text = spec.doc
     if spec.choices:
@@ -438,19 +420,19 @@ def _emit(obj: Any, path: str, lines: list[str], comments: bool, default: Any) -
     arrays = [f for f in fs if _is_schema(_item_type(hints[f.name]))
               and getattr(obj, f.name)]
     scalars = [f for f in fs if f not in tables and f not in arrays]
+
+    def doc(f: dataclasses.Field[Any]) -> list[str]:
+        return _doc_lines(_spec(f), hints[f.name]) if comments else []
     for f in scalars:
         v = getattr(obj, f.name)
-        if comments:
-            lines.extend(_doc_lines(_spec(f), hints[f.name]))
+        lines.extend(doc(f))
         mark = ""
         if default is not None and v != getattr(default, f.name):
-            mark = f"  # default: {_literal(getattr(default, f.name))}"
-        lines.append(f"{f.name} = {_literal(v)}{mark}")
+            mark = f"  # default: {_show(getattr(default, f.name), None)}"
+        lines.append(f"{f.name} = {_show(v, None)}{mark}")  # a float's repr round-trips
     for f in arrays:
         items = getattr(obj, f.name)
-        lines.append("")
-        if comments:
-            lines.extend(_doc_lines(_spec(f), hints[f.name]))
+        lines.extend(["", *doc(f)])
         if default is not None and items != getattr(default, f.name):
             lines.append("# changed from the default profile")
         for i, item in enumerate(items):
@@ -459,10 +441,7 @@ def _emit(obj: Any, path: str, lines: list[str], comments: bool, default: Any) -
             _emit(item, "", lines, comments and i == 0, None)
     for f in tables:
         sub = f"{path}.{f.name}" if path else f.name
-        lines.append("")
-        if comments:
-            lines.extend(_doc_lines(_spec(f), hints[f.name]))
-        lines.append(f"[{sub}]")
+        lines.extend(["", *doc(f), f"[{sub}]"])
         _emit(getattr(obj, f.name), sub, lines, comments,
               None if default is None else getattr(default, f.name))
 
