@@ -400,6 +400,10 @@ def format_effective(cfg: Config, source: str | None = None) -> str:
 # --------------------------------------------------------------------------- TOML writing
 
 
+def _literal(v: Any) -> str:
+    return _show(v, None)  # repr of a float round-trips, and TOML reads inf/nan/1e-05 alike
+
+
 def _doc_lines(spec: KeySpec, tp: Any) -> list[str]:
     text = spec.doc
     if spec.choices:
@@ -428,8 +432,8 @@ def _emit(obj: Any, path: str, lines: list[str], comments: bool, default: Any) -
         lines.extend(doc(f))
         mark = ""
         if default is not None and v != getattr(default, f.name):
-            mark = f"  # default: {_show(getattr(default, f.name), None)}"
-        lines.append(f"{f.name} = {_show(v, None)}{mark}")  # a float's repr round-trips
+            mark = f"  # default: {_literal(getattr(default, f.name))}"
+        lines.append(f"{f.name} = {_literal(v)}{mark}")
     for f in arrays:
         items = getattr(obj, f.name)
         lines.extend(["", *doc(f)])

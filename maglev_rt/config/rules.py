@@ -58,14 +58,24 @@ _OPS: dict[str, Callable[[float, float], bool]] = {"<": operator.lt, "<=": opera
                                                    ">": operator.gt, ">=": operator.ge}
 
 
-def _compare(path: str, op: str, other: str) -> None:
-    """Register the rule ``path op other`` (``op`` one of ``<``, ``<=``, ``>``); a problem
-    names ``path`` and shows ``other``'s value."""
+def _get(c: Any, path: str) -> Any:
+    return functools.reduce(getattr, path.split("."), c)
+
+
+def _scaled(path: str, op: str, bound: Callable[[Config], float], formula: str,
+            why: str = "") -> Rule:
+    """The rule ``path op bound(c)``; a problem shows ``formula``, its value and ``why``."""
     def rule(c: Any) -> Iterator[ConfigProblem]:
-        v, w = (functools.reduce(getattr, p.split("."), c) for p in (path, other))
-        if not _OPS[op](v, w):
-            yield _problem(path, v, f"{op} {other} ({_show(w)})")
-    _rule(path, other)(rule)
+        v, b = _get(c, path), bound(c)
+        if not _OPS[op](v, b):
+            yield _problem(path, v, f"{op} {formula} ({_show(b)})",
+                           f"must be {op} {formula} ({_show(b)})" + (f": {why}" if why else ""))
+    return rule
+
+
+def _compare(path: str, op: str, other: str) -> None:
+    """Register the rule ``path op other`` (``op`` one of ``<``, ``<=``, ``>``)."""
+    _rule(path, other)(_scaled(path, op, lambda c: _get(c, other), other))
 
 
 _compare("controller.control_horizon", "<=", "controller.prediction_horizon")
@@ -123,22 +133,6 @@ def _profile_repeat(c: Config) -> Iterator[ConfigProblem]:
                        " cycle)")
 
 
-@_rule("reference.profile", "reference.kind", "controller.y_min_v", "controller.y_max_v")
-def _profile_in_limits(c: Config) -> Iterator[ConfigProblem]:
-    if c.reference.kind != "steps":
-        return  # the profile is not used
-    for i, s in enumerate(c.reference.profile):
-        yield from _inside(f"reference.profile[{i}].r_v", s.r_v, *_ylim(c))
-
-
-@_rule("reference.profile", "reference.kind", "safety")
-def _profile_in_envelope(c: Config) -> Iterator[ConfigProblem]:
-    if c.reference.kind != "steps":
-        return
-    for i, s in enumerate(c.reference.profile):
-        yield from _inside(f"reference.profile[{i}].r_v", s.r_v, *_setpoint_range(c))
-
-
 def _setpoint_range(c: Config) -> tuple[float, float, str]:
     """Where a reference may go: the safety envelope, less ``safety.setpoint_margin_v``."""
     s = c.safety
@@ -147,6 +141,19 @@ def _setpoint_range(c: Config) -> tuple[float, float, str]:
         return (s.y_min_v + margin, s.y_max_v - margin,
                 f"the safety envelope less safety.setpoint_margin_v ({_show(margin)})")
     return _env(c)
+
+
+def _profile_within(rng: Callable[[Config], tuple[float, float, str]]) -> Rule:
+    def rule(c: Any) -> Iterator[ConfigProblem]:
+        if c.reference.kind == "steps":  # else the profile is not used
+            for i, s in enumerate(c.reference.profile):
+                yield from _inside(f"reference.profile[{i}].r_v", s.r_v, *rng(c))
+    return rule
+
+
+_rule("reference.profile", "reference.kind", "controller.y_min_v",
+      "controller.y_max_v")(_profile_within(_ylim))
+_rule("reference.profile", "reference.kind", "safety")(_profile_within(_setpoint_range))
 
 
 def setpoint_range(c: Config) -> tuple[float, float]:
@@ -159,25 +166,19 @@ def setpoint_range(c: Config) -> tuple[float, float]:
     return max(k.y_min_v, lo), min(k.y_max_v, hi)
 
 
-def _excitation_edges(c: Config) -> Iterator[tuple[str, float]]:
-    r = c.reference
-    yield "operating_point_v - amplitude_v", r.operating_point_v - r.amplitude_v
-    yield "operating_point_v + amplitude_v", r.operating_point_v + r.amplitude_v
-
-
 @_rule("reference.kind", "reference.operating_point_v", "reference.amplitude_v", "safety",
        "controller.y_min_v", "controller.y_max_v")
 def _excitation_in_limits(c: Config) -> Iterator[ConfigProblem]:
-    if c.reference.kind == "steps":
+    r = c.reference
+    if r.kind == "steps":
         return
-    for rng in (_setpoint_range(c), _ylim(c)):
-        lo, hi, what = rng
-        for name, v in _excitation_edges(c):
+    for lo, hi, what in (_setpoint_range(c), _ylim(c)):
+        for sign, v in (("-", r.operating_point_v - r.amplitude_v),
+                        ("+", r.operating_point_v + r.amplitude_v)):
             if not lo <= v <= hi:
-                path = "reference.amplitude_v"
-                yield _problem(path, c.reference.amplitude_v, f"within {what}",
-                               f"puts {name} = {_show(v)} V outside {what}"
-                               f" [{_show(lo)}, {_show(hi)}]")
+                yield _problem("reference.amplitude_v", r.amplitude_v, f"within {what}",
+                               f"puts operating_point_v {sign} amplitude_v = {_show(v)} V"
+                               f" outside {what} [{_show(lo)}, {_show(hi)}]")
                 return
 
 
@@ -200,12 +201,9 @@ def _paper_model(c: Config) -> Iterator[ConfigProblem]:
         return
     why = ("with model = \"paper\" (eq. 18 exists only at y_bar = 0 V and T = 5 ms);"
            " for anything else use model = \"derived\"")
-    if abs(c.controller.y_bar_v - PAPER_Y_BAR_V) > 1e-12:
-        yield _problem("controller.y_bar_v", c.controller.y_bar_v, _show(PAPER_Y_BAR_V),
-                       f"must be {_show(PAPER_Y_BAR_V)} {why}")
-    if abs(c.loop.period_s - PAPER_PERIOD_S) > 1e-12:
-        yield _problem("loop.period_s", c.loop.period_s, _show(PAPER_PERIOD_S),
-                       f"must be {_show(PAPER_PERIOD_S)} {why}")
+    for path, want in (("controller.y_bar_v", PAPER_Y_BAR_V), ("loop.period_s", PAPER_PERIOD_S)):
+        if abs(_get(c, path) - want) > 1e-12:
+            yield _problem(path, _get(c, path), _show(want), f"must be {_show(want)} {why}")
 
 
 @_rule("controller.y_bar_v", "controller.y_min_v", "controller.y_max_v", "rig")
@@ -311,34 +309,19 @@ SCALED_BOUNDS: tuple[tuple[str, str, Callable[[Config], float], tuple[str, ...],
 )
 
 
-def _scaled(path: str, op: str, bound: Callable[[Config], float], formula: str,
-            why: str) -> Rule:
-    def rule(c: Any) -> Iterator[ConfigProblem]:
-        v, b = functools.reduce(getattr, path.split("."), c), bound(c)
-        if not _OPS[op](v, b):
-            yield _problem(path, v, f"{op} {formula} ({_show(b)})",
-                           f"must be {op} {formula} ({_show(b)}): {why}")
-    return rule
-
-
 for _path, _op, _bound, _reads, _formula, _why in SCALED_BOUNDS:
     _rule(_path, *_reads)(_scaled(_path, _op, _bound, _formula, _why))
 
 
-@_rule("safety.safe_u_v", "rig.u_min_v", "rig.u_max_v")
-def _safe_u(c: Config) -> Iterator[ConfigProblem]:
-    yield from _inside("safety.safe_u_v", c.safety.safe_u_v, c.rig.u_min_v, c.rig.u_max_v,
-                       "the driver's range rig.u_min_v..u_max_v")
+def _within(path: str, rng: Callable[[Config], tuple[float, float, str]], *reads: str) -> None:
+    """Register the rule ``path`` within ``rng(c)`` (lowest, highest, what they are)."""
+    _rule(path, *reads)(lambda c: _inside(path, _get(c, path), *rng(c)))
 
 
-@_rule("safety.landing_y_v", "safety.y_min_v", "safety.y_max_v")
-def _landing_in_envelope(c: Config) -> Iterator[ConfigProblem]:
-    yield from _inside("safety.landing_y_v", c.safety.landing_y_v, *_env(c))
-
-
-@_rule("safety.landing_y_v", "controller.y_min_v", "controller.y_max_v")
-def _landing_in_limits(c: Config) -> Iterator[ConfigProblem]:
-    yield from _inside("safety.landing_y_v", c.safety.landing_y_v, *_ylim(c))
+_within("safety.safe_u_v", lambda c: (c.rig.u_min_v, c.rig.u_max_v, "the driver's range"
+                                      " rig.u_min_v..u_max_v"), "rig.u_min_v", "rig.u_max_v")
+_within("safety.landing_y_v", _env, "safety.y_min_v", "safety.y_max_v")
+_within("safety.landing_y_v", _ylim, "controller.y_min_v", "controller.y_max_v")
 
 
 @_rule("hal.sim.floor_y_v", "hal.sim.initial_y_v", "rig.y0_v")

@@ -1,19 +1,12 @@
 """What the configuration keys are: the schema as frozen dataclasses.
 
-Each key is one line, ``name: type = key(default, doc, checks...)``; its type comes from the
-annotation, its unit and meaning from ``doc`` (which also becomes the key's comment in
-``config.toml``), and its single-value checks (``choices``, ``ge``/``gt``/``le``/``lt``,
-``check``) from the :class:`KeySpec` in the field's metadata. A nested dataclass is a TOML
-table, ``tuple[X, ...]`` an array (an array of tables when ``X`` is a dataclass).
+Each key is one line, ``name: type = key(default, doc, checks...)``: its type from the
+annotation, its unit and meaning from ``doc`` (also its comment in ``config.toml``), its
+single-value checks from a :class:`KeySpec`. A nested dataclass is a TOML table,
+``tuple[X, ...]`` an array (of tables when ``X`` is a dataclass).
 
-This module is the bottom of the configuration package: it also holds what the other two
-share: :class:`ConfigProblem` (one problem, with its key path) and :func:`_show` (a value as
-TOML writes it, used in the keys' bound texts and in every message; it needs
-:func:`config_to_dict` for a table), so that :mod:`maglev_rt.config.rules` and
-:mod:`maglev_rt.config` import it and it imports neither. :mod:`maglev_rt.config`
-re-exports every public name here.
-Parsing, loading and writing are in :mod:`maglev_rt.config`, the rules relating several keys
-in :mod:`maglev_rt.config.rules`.
+The bottom of the package: it also holds what :mod:`maglev_rt.config.rules` and
+:mod:`maglev_rt.config.load` share (:class:`ConfigProblem`, :func:`_show`), importing neither.
 
 One piece (over 450 lines): it is the list of every key, one line each, grouped by
 section; splitting it would scatter the single source of the defaults.
@@ -37,13 +30,6 @@ BACKENDS = ("sim", "serial", "can", "daq")
 #: Fault kinds of ``hal.sim.fault`` (hal.sim.FAULT_KINDS, plus "none").
 SIM_FAULTS = ("none", "stuck", "nan", "out_of_range", "stale", "invalid", "read_error",
               "write_error", "delay")
-
-#: Longest prediction horizon N accepted, samples: beyond it a cold solve no longer fits
-#: the default QP budget (BENCHMARKS.md), and the condensed matrices grow as N x M.
-MAX_PREDICTION_HORIZON = 200
-#: Longest control horizon M accepted, samples (a warm solve of a few interior-point
-#: iterations still fits the period at N = 200).
-MAX_CONTROL_HORIZON = 20
 
 _SPEC = "maglev_rt.config"  # field-metadata key of a KeySpec (value unchanged by the split)
 _SUN_PATH_MAX = 107  # AF_UNIX sun_path holds 108 bytes including the terminating NUL
@@ -162,17 +148,15 @@ class KeySpec:
         return " and ".join(parts)
 
 
-def key(default: Any, doc: str, *, choices: tuple[str, ...] = (), ge: float | None = None,
-        gt: float | None = None, le: float | None = None, lt: float | None = None,
-        check: Check | None = None, required: bool = False, why: str = "") -> Any:
-    """A schema key: its default, its documentation (unit and meaning) and its checks.
+def key(default: Any, doc: str, **checks: Any) -> Any:
+    """A schema key: its default, its documentation (unit and meaning) and its checks, the
+    keywords of :class:`KeySpec`.
 
     For an array of scalars the bounds apply to every element and ``check`` to the whole.
     ``required`` makes the key mandatory (used inside arrays of tables); ``why`` says why a
     bound is what it is (shown with a value beyond it).
     """
-    spec = KeySpec(doc, choices, ge, gt, le, lt, check, required, why)
-    return field(default=default, metadata={_SPEC: spec})
+    return field(default=default, metadata={_SPEC: KeySpec(doc, **checks)})
 
 
 def _table(cls: Callable[[], Any], doc: str) -> Any:
@@ -209,12 +193,8 @@ def _rerun_url(v: str) -> str | None:
     return "\"\" (none) or a Rerun URL such as \"rerun+http://127.0.0.1:9876/proxy\""
 
 
-def _no_nul(v: str) -> str | None:
-    return "a path without NUL bytes" if "\0" in v else None
-
-
 def _path(v: str) -> str | None:
-    return _nonempty(v) or _no_nul(v)
+    return _nonempty(v) or ("a path without NUL bytes" if "\0" in v else None)
 
 
 def _socket_path(v: str) -> str | None:
@@ -394,10 +374,9 @@ class ControllerConfig:
                            " chattering on noise), or the measured gap (switches through the"
                            " transient).", choices=("reference", "measured"))
     prediction_horizon: int = key(20, "Prediction horizon N, samples (longer than 200 does"
-                                  " not solve within a period).", ge=1,
-                                  le=MAX_PREDICTION_HORIZON)
+                                  " not solve within a period).", ge=1, le=200)
     control_horizon: int = key(4, "Control horizon M, samples (<= N; no moves after M).",
-                               ge=1, le=MAX_CONTROL_HORIZON)
+                               ge=1, le=20)  # a warm solve still fits at N = 200
     rho: float = key(1.0, "Weight rho of the squared moves du^2 against the squared tracking"
                      " error in the cost, dimensionless.", gt=0)
     eta: float = key(0.0, "Weight eta of the integrated tracking error (integral action,"
