@@ -105,13 +105,9 @@ FAULT_KINDS = ("stuck", "nan", "out_of_range", "stale", "invalid", "read_error",
                "write_error", "delay")
 
 # Read faults in priority order (index into SimRig._faults), then the write fault.
+_FAULT_INDEX = {k: i for i, k in enumerate(("read_error", "stale", "invalid", "nan",
+                                             "out_of_range", "stuck", "delay", "write_error"))}
 _READ_ERROR, _STALE, _INVALID, _NAN, _OUT_OF_RANGE, _STUCK, _DELAY, _WRITE_ERROR = range(8)
-_N_READ_FAULTS = 7
-_FAULT_INDEX = {
-    "read_error": _READ_ERROR, "stale": _STALE, "invalid": _INVALID,
-    "nan": _NAN, "out_of_range": _OUT_OF_RANGE, "stuck": _STUCK, "delay": _DELAY,
-    "write_error": _WRITE_ERROR,
-}
 _HISTORY = 256  # past readings kept for "delay" (a power of two)
 
 
@@ -204,31 +200,24 @@ class SimRig(Device):
         if errors:
             raise ValueError("SimRig: " + "; ".join(errors))
 
-        self.params = p
-        self.plant_params = p.scaled_k(k_scale)
         self._now_ns = now_ns
         self.period_s = float(period_s)
-        self.actuator = actuator
         self._continuous = actuator == "continuous-slew"
         self.u_min_v = float(u_min_v)
         self.u_max_v = float(u_max_v)
         self.slew_v_per_s = float(slew_v_per_s)
         self._du_max_v = self.slew_v_per_s * self.period_s
         self.noise_std_v = float(noise_std_v)
-        self.seed = int(seed)
-        self.k_scale = float(k_scale)
         self.sensor_min_v = float(sensor_min_v)
         self.sensor_max_v = float(sensor_max_v)
-        self.floor_y_v = None if floor_y_v is None else floor
-        self.max_step_s = float(max_step_s)
 
         # The compiled plant (hal.sim_plant) with precomputed physics:
         # a = cg - ck * i^2 / (y - y0)^2, i = max(rho u + i0, 0).
-        pp = self.plant_params
+        pp = p.scaled_k(k_scale)
         self._plant = Plant(
             pp.gamma_v_per_m * pp.g_m_per_s2,
             pp.k_n_m2_per_a2 * pp.gamma_v_per_m**3 / pp.m_kg, pp.rho_i_a_per_v, pp.i0_a,
-            pp.y0_v, floor, self.max_step_s,
+            pp.y0_v, floor, float(max_step_s),
             float(initial_y_v), float(initial_ydot_v_per_s),
             on_support and initial_ydot_v_per_s == 0.0)
         #: Who integrates the plant (the run summary's ``sim_kernel``): always ``"c"``.
@@ -248,7 +237,7 @@ class SimRig(Device):
         self._t_cmd_ns = 0
 
         # Sensor noise.
-        self._rng = np.random.default_rng(self.seed)
+        self._rng = np.random.default_rng(int(seed))
         self._noise = np.empty(int(noise_block))
         self._noise_idx = int(noise_block)
 
@@ -289,9 +278,8 @@ class SimRig(Device):
     def open(self) -> None:
         """Accept reads and writes; a re-open catches up with the time spent closed. The
         simulation clock starts at the first read or write, not here."""
-        if self._origin_ns is not None:
-            self._advance_to(self._now_ns())
         self._open = True
+        self.idle()
 
     def _catch_up(self, now: int) -> None:
         """Integrate to ``now``; the first call (the first read or write) starts the clock."""
@@ -371,7 +359,7 @@ class SimRig(Device):
         f[0] = self._reads + int(after_reads)
         f[1] = -1 if count is None else int(count)
         self._faults_injected += 1
-        self._read_faults_on = any(g[1] != 0 for g in self._faults[:_N_READ_FAULTS])
+        self._read_faults_on = any(g[1] != 0 for g in self._faults[:_WRITE_ERROR])
 
     def clear_faults(self) -> None:
         """Remove every scheduled or active fault."""
@@ -383,14 +371,14 @@ class SimRig(Device):
         """Consume the active read faults for this read; return the shown one or -1."""
         shown = -1
         reads = self._reads
-        for k in range(_N_READ_FAULTS):
+        for k in range(_WRITE_ERROR):
             f = self._faults[k]
             if f[1] != 0 and reads > f[0]:
                 if f[1] > 0:
                     f[1] -= 1
                 if shown < 0:
                     shown = k
-        self._read_faults_on = any(g[1] != 0 for g in self._faults[:_N_READ_FAULTS])
+        self._read_faults_on = any(g[1] != 0 for g in self._faults[:_WRITE_ERROR])
         return shown
 
     # ------------------------------------------------------------------ I/O
