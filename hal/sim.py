@@ -3,13 +3,12 @@
 What is simulated
 -----------------
 * **Plant**: the nonlinear eq. (3) of the paper, ``y'' = gamma g - K i^2 gamma^3 /
-  (m (y - y0)^2)`` with ``i = max(rho_i u + i0, 0)`` (the same formula as
-  :func:`maglev_rt.control.plant.accel_v_per_s2`, with ``K`` multiplied by ``k_scale`` for model
-  mismatch; inlined with precomputed constants for speed, a test checks they agree).
-  Integrated with classical RK4 in sub-steps of at most ``max_step_s`` from the last
-  integration time to ``now_ns()`` on every :meth:`SimRig.read` and :meth:`SimRig.write`,
-  so it works with any clock: real time with irregular reads, or a virtual clock. The
-  integration is :mod:`hal.sim_plant`'s, compiled (``firmware/host/plant.c``).
+  (m (y - y0)^2)`` with ``i = max(rho_i u + i0, 0)`` (as
+  :func:`maglev_rt.control.plant.accel_v_per_s2`, ``K`` times ``k_scale`` for model
+  mismatch), integrated by :mod:`hal.sim_plant` (RK4 in sub-steps of at most ``max_step_s``)
+  from the last integration time to ``now_ns()`` on every :meth:`SimRig.read` and
+  :meth:`SimRig.write`, so it works with any clock: real time with irregular reads, or a
+  virtual clock.
 * **Mechanical stops** (both inelastic): a support at ``y = floor_y_v`` (larger ``y`` is a
   larger gap) catches the falling sphere, which rests there while the magnet pulls less
   than gravity and lifts off as soon as it pulls more; at zero gap (``y = y0``) the sphere
@@ -45,10 +44,8 @@ is closed keeps running: a re-``open`` integrates the gap with the held input.
 
 Fault injection (deterministic)
 -------------------------------
-:meth:`SimRig.inject_fault` ``(kind, after_reads, count=None, value_v=None)``: the fault
-becomes active after ``after_reads`` further :meth:`SimRig.read` calls (any outcome) and
-then lasts for ``count`` reads (for ``"write_error"``: ``count`` writes); ``None`` means
-forever. Kinds:
+:meth:`SimRig.inject_fault` schedules one: active after ``after_reads`` further reads (any
+outcome), for ``count`` reads (``"write_error"``: writes; ``None``: forever). Kinds:
 
 * ``"nan"``: ``y_v = NaN`` with ``STATUS_OK`` (a device that lies; the supervisor must check);
 * ``"out_of_range"``: ``y_v = value_v`` (default ``sensor_max_v + 1``) with ``STATUS_OK``;

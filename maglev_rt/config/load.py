@@ -183,15 +183,11 @@ def _unknown(name: str, raw: Any, path: str, cls: type, prefix: str) -> ConfigPr
     known = [f.name for f in dataclasses.fields(cls)]
     where = f"[{prefix}]" if prefix else "the top level"
     near = _close(name, known)
-    if near:
-        return _problem(path, raw, f"a key of {where}",
-                        f"unknown key `{path}`; did you mean {_or_list(near)}?")
-    elsewhere = [p for p in _paths(Config) if p.rsplit(".", 1)[-1] == name]
-    if elsewhere:
-        return _problem(path, raw, f"a key of {where}",
-                        f"unknown key `{path}`; it belongs elsewhere: {_or_list(elsewhere)}")
-    return _problem(path, raw, f"a key of {where}",
-                    f"unknown key `{path}`; the keys of {where} are {', '.join(known)}")
+    elsewhere = [] if near else [p for p in _paths(Config) if p.rsplit(".", 1)[-1] == name]
+    why = (f"did you mean {_or_list(near)}?" if near
+           else f"it belongs elsewhere: {_or_list(elsewhere)}" if elsewhere
+           else f"the keys of {where} are {', '.join(known)}")
+    return _problem(path, raw, f"a key of {where}", f"unknown key `{path}`; {why}")
 
 
 def _parse_table(cls: type, raw: Any, prefix: str, out: list[ConfigProblem]) -> Any:

@@ -1,20 +1,17 @@
 /* The QP warm start's walk in C: the type Walker (maglev_rt.control.qp_kernel builds it
- * for qp.WarmStartSolver), the whole walk of one solve and its factor cache, on six dense
- * primitives (core_*: the certificate's KKT solve, bordering and downdating a KKT inverse,
- * measuring and refining a new one, a set's sorted rows; stationarity is w_stationary).
+ * for qp.WarmStartSolver and documents its arguments), the whole walk of one solve and its
+ * factor cache, on six dense primitives (core_*: the certificate's KKT solve, bordering and
+ * downdating a KKT inverse, measuring and refining a new one, a set's sorted rows).
  *
- * tests/qp_reference.py ports this file to numpy, the walk's reference: the same sets in
- * the same cache slots and the same floating-point operations in the same order (every
- * sum runs left to right from 0.0; every product is rounded before it is added: no fused
- * multiply-add, whence the FP_CONTRACT below; GCC in ISO C mode, setup.py's -std=c11, does
- * not contract either). When the two may differ: qp.WarmStartSolver's docstring; why the
- * reference cannot use numpy's own products: its module docstring.
+ * tests/qp_reference.py ports this file to numpy operation for operation (its docstring
+ * says how, and when the two may differ): every sum runs left to right from 0.0 over
+ * products rounded first, no fused multiply-add (whence the FP_CONTRACT below; GCC in ISO
+ * C mode, setup.py's -std=c11, does not contract either).
  *
- * Arrays are float64 (intp for indices), C-contiguous; every shape is checked, a wrong one
- * raises ValueError. Matrices are row-major, ``m`` is the KKT size ``n + k``. Sizes are
- * bounded (MAX_DIM) so that no product of them overflows.
- *
- * ABI is bumped whenever a signature or a meaning changes: a stale build is refused.
+ * Arrays are float64 (intp for indices), C-contiguous, every shape checked (ValueError);
+ * matrices are row-major, ``m`` is the KKT size ``n + k``; sizes are bounded (MAX_DIM) so
+ * that no product of them overflows. ABI is bumped whenever a signature or a meaning
+ * changes: a stale build is refused.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -603,8 +600,7 @@ static void walker_dealloc(Walker *w) {
     Py_TYPE(w)->tp_free((PyObject *)w);
 }
 
-/* Walker(s, b, kkt_all, f, x, piv_min, cache_size, max_changes,
-          primal_tol, dual_tol, kkt_rtol, exact_resid) */
+/* Walker(...): the arguments of qp_kernel's docstring. */
 static PyObject *walker_new(PyTypeObject *type, PyObject *args, PyObject *kw) {
     PyObject *o[6];
     Py_ssize_t size, cap;
