@@ -154,13 +154,13 @@ class QuadprogDirect(_Stacked):
         self._qp = quadprog.solve_qp
         self._c = np.ascontiguousarray(np.vstack([self._a[self._lo_fin],
                                                   -self._a[self._up_fin]]).T)
-        self._b = np.empty(self._lo_fin.size + self._up_fin.size)
+        self._qb = np.empty(self._lo_fin.size + self._up_fin.size)
         self._neg_f = np.empty(data.n)
         self._h = data.h.copy()
 
     def _solve(self) -> int:
         d = self._stack()
-        b, k = self._b, self._lo_fin.size
+        b, k = self._qb, self._lo_fin.size
         np.take(self._lo, self._lo_fin, out=b[:k])
         np.take(self._up, self._up_fin, out=b[k:])
         np.negative(b[k:], out=b[k:])

@@ -8,7 +8,10 @@ The problem, fixed in structure at setup, with ``n`` variables and ``m`` general
 
 The controller writes ``f``, ``lo`` and ``hi`` of a :class:`QpData` in place every step
 and calls :meth:`QpSolver.solve`, which returns a status int and leaves the answer in
-the preallocated ``x``. A failed solve is a status value, never an exception.
+the preallocated ``x``. A failed solve is a status value, never an exception, and no
+answer is ``SOLVED`` unchecked: :meth:`QpSolver.solve` refuses data with a NaN or an
+infinity where none may be (``BAD_DATA``) before any solver runs, and checks every answer
+against the bounds and rows, whatever produced it (``BAD_ANSWER``).
 
 Warm start (:class:`WarmStartSolver`)
 -------------------------------------
@@ -49,8 +52,11 @@ INFEASIBLE = 2
 NUMERICS = 3
 FAILED = 4
 TIME_LIMIT = 5  # the warm start stopped at its time budget (QpSolver.time_budget_ns)
+BAD_DATA = 6  # a NaN or an infinity in f, lo or hi: no solver was run (QpSolver.solve)
+BAD_ANSWER = 7  # the answer is not finite or outside a bound or row (QpSolver.answer_tol)
 STATUS_NAMES = {SOLVED: "solved", MAX_ITER: "max_iter", INFEASIBLE: "infeasible",
-                NUMERICS: "numerics", FAILED: "failed", TIME_LIMIT: "time_limit"}
+                NUMERICS: "numerics", FAILED: "failed", TIME_LIMIT: "time_limit",
+                BAD_DATA: "bad_data", BAD_ANSWER: "bad_answer"}
 
 # Which path produced the answer.
 PATH_WARM = 0
@@ -72,9 +78,9 @@ class QpData:
 
     Parameters
     ----------
-    h : (n, n) symmetric positive definite Hessian.
-    g : (m, n) general constraint matrix (``m`` may be 0).
-    xl, xu : (n,) box bounds (may be +-inf), fixed after setup.
+    h : (n, n) symmetric positive definite Hessian (finite).
+    g : (m, n) general constraint matrix (``m`` may be 0; finite).
+    xl, xu : (n,) box bounds (``xl`` may be -inf, ``xu`` +inf; no NaN), fixed after setup.
 
     Attributes
     ----------
@@ -87,10 +93,12 @@ class QpData:
         h = np.ascontiguousarray(h, dtype=float)
         g = np.ascontiguousarray(g, dtype=float)
         n = h.shape[0] if h.ndim == 2 else -1
-        problems = []
+        problems = [f"{k} has a NaN or an infinity" for k, a in (("H", h), ("G", g))
+                    if not np.isfinite(a).all()]
         if h.ndim != 2 or h.shape != (n, n):
             problems.append(f"H must be square (n, n), got {h.shape}")
-        elif not np.allclose(h, h.T, rtol=0.0, atol=1e-12 * max(1.0, float(np.abs(h).max()))):
+        elif not problems and not np.allclose(h, h.T, rtol=0.0,
+                                              atol=1e-12 * max(1.0, float(np.abs(h).max()))):
             problems.append("H must be symmetric")
         if g.ndim != 2 or g.shape[1] != n:
             problems.append(f"G must be (m, {n}), got {g.shape}")
@@ -105,8 +113,9 @@ class QpData:
         self.g = g
         self.xl = np.array(xl, dtype=float)
         self.xu = np.array(xu, dtype=float)
-        if np.any(self.xl > self.xu):
-            raise ValueError("QP setup: box bounds xl > xu")
+        if not (np.all(self.xl <= self.xu) and np.all(self.xl < np.inf)
+                and np.all(self.xu > -np.inf)):
+            raise ValueError("QP setup: box bounds need xl <= xu, no NaN, xl < inf, xu > -inf")
         m = self.m
         self.vec = np.zeros(n + 2 * m)
         self.f, self.lo, self.hi = self.vec[:n], self.vec[n:n + m], self.vec[n + m:]
@@ -121,7 +130,9 @@ class QpSolver(ABC):
     -----------------------------------
     x : (n,) the answer (preallocated; overwritten in place).
     status : one of ``SOLVED``, ``MAX_ITER``, ``INFEASIBLE``, ``NUMERICS``, ``FAILED``,
-        ``TIME_LIMIT``.
+        ``TIME_LIMIT``, ``BAD_DATA``, ``BAD_ANSWER``.
+    reason : why the last solve is not ``SOLVED`` when the checks below or daqp's exit
+        flag say (a constant string; ``""`` otherwise).
     path : ``PATH_WARM``, ``PATH_CONTINUED``, ``PATH_FULL`` or ``PATH_INEXACT``.
     iterations : backend iterations (0 on the warm path; active-set changes on ``continued``).
     solve_ns : wall time of the whole solve call, ns.
@@ -130,10 +141,21 @@ class QpSolver(ABC):
         The warm start stops its continuation and its polish there and returns
         ``TIME_LIMIT``; a backend already running is not interrupted, and one is not
         started past the budget.
+    answer_tol : the answer check's tolerance, V (read at setup; absolute: the variables
+        and bounds are volts). ``1e-6``: daqp's own primal tolerance; the warm start
+        certifies to 1e-8, piqp stops at 1e-9 plus 1e-10 relative.
+
+    Checks (:meth:`solve`, every backend, a few vector operations on buffers made at
+    setup): before the solver runs, ``f`` must be finite and ``lo``, ``hi`` free of NaN,
+    ``lo < inf`` and ``hi > -inf`` (else ``BAD_DATA``; ``H``, ``G`` and the box are checked
+    by :class:`QpData`); a ``SOLVED`` answer must then be finite and within every bound
+    and row by ``answer_tol`` (else ``BAD_ANSWER``). The deadline monitor judges both
+    ``qp_failed``: the fallback move is applied and the miss counted.
     """
 
     name = "qp"
     time_budget_ns: int | None = None
+    answer_tol = 1e-6
 
     def __init__(self) -> None:
         self.data: QpData | None = None
@@ -142,12 +164,30 @@ class QpSolver(ABC):
         self.path = PATH_FULL
         self.iterations = 0
         self.solve_ns = 0
+        self.reason = ""
         self._t0_ns = 0
 
     def setup(self, data: QpData) -> None:
-        """Validate and set up once (allocates; outside the real-time loop)."""
+        """Validate and set up once (allocates; outside the real-time loop).
+
+        Every constraint is also written one-sided for the checks (and the warm start):
+        ``S x <= b`` with ``S = [I; G; -I; -G]`` and ``b = [xu; hi; -xl; -lo]``, its row
+        bounds refreshed in place by every :meth:`solve`.
+        """
         self.data = data
-        self.x = np.zeros(data.n)
+        n, na = data.n, data.n + data.m
+        self.x = np.zeros(n)
+        a_all = np.vstack([np.eye(n), data.g])
+        self._s = np.vstack([a_all, -a_all])
+        self._b = np.concatenate([data.xu, data.hi, -data.xl, -data.lo])
+        self._b_hi, self._b_lo = self._b[n:na], self._b[na + n:]
+        # the checks' buffers: no reduction and no scalar operand (numpy's allocate); the
+        # flags are a bytearray's bytes, searched for a 0 by memchr
+        self._sx, self._ninf = np.empty(2 * na), np.full(2 * na, -np.inf)
+        self._tol = np.full(2 * na, self.answer_tol)
+        self._flags = bytearray(n + 2 * na)
+        ok = np.frombuffer(self._flags, dtype=np.bool_)
+        self._ok_n, self._ok_b = ok[:n], ok[n:]
         self._setup(data)
 
     @abstractmethod
@@ -163,13 +203,43 @@ class QpSolver(ABC):
         the solve starts with warm caches); nothing by default."""
 
     def solve(self) -> int:
-        """Solve the QP for the current ``f``, ``lo``, ``hi``; return the status."""
+        """Solve the QP for the current ``f``, ``lo``, ``hi``; return the status (checked:
+        the class docstring)."""
         t0 = _perf_ns()
         self._t0_ns = t0
         self.path = PATH_FULL
-        self.status = self._solve()
+        self.reason = ""
+        d = self.data
+        assert d is not None
+        np.copyto(self._b_hi, d.hi)
+        np.negative(d.lo, self._b_lo)
+        np.isfinite(d.f, self._ok_n)
+        np.greater(self._b, self._ninf, self._ok_b)  # no NaN, no -inf
+        if 0 in self._flags:
+            self.status, self.reason = BAD_DATA, (
+                "f has a NaN or an infinity" if not self._ok_n.all() else
+                "lo or hi has a NaN, lo = +inf or hi = -inf")
+        else:
+            status = self._solve()
+            self.status = self._check_answer() if status == SOLVED else status
         self.solve_ns = _perf_ns() - t0
         return self.status
+
+    def _check_answer(self) -> int:
+        """``SOLVED`` when ``x`` is finite and ``S x - b <= answer_tol``, else ``BAD_ANSWER``
+        with its reason (``_ok_b`` is set by the data check; no floating-point warning)."""
+        np.isfinite(self.x, self._ok_n)
+        if 0 in self._flags:
+            self.reason = "the answer is not finite"
+            return BAD_ANSWER
+        sx = self._sx
+        np.dot(self._s, self.x, sx)
+        np.subtract(sx, self._b, sx)  # b's infinities are +inf: -inf here
+        np.less_equal(sx, self._tol, self._ok_b)
+        if 0 not in self._flags:
+            return SOLVED
+        self.reason = "the answer is outside a bound or row by more than answer_tol"
+        return BAD_ANSWER
 
     def _spent(self) -> bool:
         """The running solve is past ``time_budget_ns``."""
@@ -189,7 +259,7 @@ class PiqpSolver(QpSolver):
         import piqp
 
         self._piqp = piqp
-        self._s: Any = None
+        self._piqp_s: Any = None
         self.max_iter = max_iter
         self.eps_abs = eps_abs
         self.eps_rel = eps_rel
@@ -215,26 +285,42 @@ class PiqpSolver(QpSolver):
         box = bool(np.isfinite(data.xl).any() or np.isfinite(data.xu).any())
         s.setup(np.triu(data.h), data.f, None, None, g, lo, hi,
                 data.xl if box else None, data.xu if box else None)
-        self._s = s
+        self._piqp_s = s
 
     def _solve(self) -> int:
         d = self.data
         assert d is not None
         if d.m:
-            self._s.update(c=d.f, h_l=d.lo, h_u=d.hi)
+            self._piqp_s.update(c=d.f, h_l=d.lo, h_u=d.hi)
         else:
-            self._s.update(c=d.f)
-        code = int(self._s.solve())
-        r = self._s.result
+            self._piqp_s.update(c=d.f)
+        code = int(self._piqp_s.solve())
+        r = self._piqp_s.result
         self.iterations = int(r.info.iter)
         np.copyto(self.x, r.x)
         return self._STATUS.get(code, FAILED)
 
 
 class DaqpSolver(QpSolver):
-    """daqp's dual active-set solver (keeps its own active set between solves)."""
+    """daqp's dual active-set solver (keeps its own active set between solves).
+
+    Its exit flags (daqp's ``constants.h``: ``DAQP_EXIT_*``) map to statuses in ``_EXIT``,
+    ``reason`` naming the flag. ``Model.update`` returns one too: when it refuses the new
+    bounds (``EXIT_INFEASIBLE``, a zero row outside them) daqp keeps the previous problem,
+    so no solve follows.
+    """
 
     name = "daqp"
+    _EXIT: ClassVar[dict[int, tuple[int, str]]] = {
+        1: (SOLVED, ""), 2: (SOLVED, ""),  # EXIT_OPTIMAL, EXIT_SOFT_OPTIMAL (no soft rows)
+        -1: (INFEASIBLE, "daqp: EXIT_INFEASIBLE (-1)"), -2: (NUMERICS, "daqp: EXIT_CYCLE (-2)"),
+        -3: (NUMERICS, "daqp: EXIT_UNBOUNDED (-3)"), -4: (MAX_ITER, "daqp: EXIT_ITERLIMIT (-4)"),
+        -5: (NUMERICS, "daqp: EXIT_NONCONVEX (-5)"),
+        -6: (FAILED, "daqp: EXIT_OVERDETERMINED_INITIAL (-6)"),
+        -7: (TIME_LIMIT, "daqp: EXIT_TIMELIMIT (-7)"), -8: (FAILED, "daqp: EXIT_UNSUPPORTED (-8)")}
+    _UPDATE: ClassVar[dict[int, tuple[int, str]]] = {
+        k: (st, "update refused, " + r) for k, (st, r) in _EXIT.items() if k < 0}
+    _UNKNOWN = (FAILED, "daqp: unknown exit flag")
 
     def __init__(self, max_iter: int = 1000) -> None:
         super().__init__()
@@ -264,17 +350,17 @@ class DaqpSolver(QpSolver):
         assert d is not None
         np.copyto(self._upper_rows, d.hi)
         np.copyto(self._lower_rows, d.lo)
-        self._model.update(f=d.f, bupper=self._upper, blower=self._lower)
+        code = int(self._model.update(f=d.f, bupper=self._upper, blower=self._lower))
+        if code < 0:
+            self.iterations = 0
+            status, self.reason = self._UPDATE.get(code, self._UNKNOWN)
+            return status
         x, _fval, flag, info = self._model.solve()
         self.iterations = int(info["iterations"])
-        if flag > 0:
+        status, self.reason = self._EXIT.get(int(flag), self._UNKNOWN)
+        if status == SOLVED:
             np.copyto(self.x, x)
-            return SOLVED
-        if flag == -2:  # DAQP_EXIT_INFEASIBLE
-            return INFEASIBLE
-        if flag == -4:  # DAQP_EXIT_ITERLIMIT
-            return MAX_ITER
-        return FAILED
+        return status
 
 
 #: A KKT inverse updated from a neighbour's whose measured residual is at most this is kept
@@ -310,7 +396,8 @@ class WarmStartSolver(QpSolver):
        previous set); the backend solves from scratch and its answer is polished: the
        active set read off it (tolerance ladder) is certified, or continued from.
     4. ``inexact``: nothing certified; the backend's answer (within the backend's own
-       tolerances, not certified) is returned with ``SOLVED``.
+       tolerances, not certified) is returned with ``SOLVED`` if it passes the answer
+       check (:class:`QpSolver`), which every path's answer passes too.
 
     Paths 1 and 2 and the polish's walk are one call each of the compiled ``Walker``
     (:mod:`maglev_rt.control.qp_kernel`), which also holds the factor cache; only a set
@@ -360,17 +447,14 @@ class WarmStartSolver(QpSolver):
         self._walker: Any = None  # the compiled walk, made at setup
 
     def _setup(self, data: QpData) -> None:
+        # the backend's answer is polished, and this solve's own check judges what is
+        # returned: the backend's check only refuses an answer that is not finite
+        self.backend.answer_tol = float(np.finfo(float).max)
         self.backend.setup(data)
         n, m = data.n, data.m
         na = n + m
         self._cap = 2 * n + 2 if self.max_changes is None else self.max_changes
-        a_all = np.vstack([np.eye(n), data.g])
-        self._s = np.vstack([a_all, -a_all])
-        self._b = np.empty(2 * na)
-        self._b[:n] = data.xu
-        self._b[na:na + n] = -data.xl
-        self._b_hi = self._b[n:na]  # views refreshed in place every solve
-        self._b_lo = self._b[na + n:]
+        a_all = self._s[:na]  # the stack S x <= b: QpSolver.setup
         # factors, once: H^-1, S H^-1 and the Gram S H^-1 S' of the two-sided rows (the
         # one-sided stack's is the same up to the rows' signs), for a set made from scratch
         self._hinv = np.linalg.solve(data.h, np.eye(n))
@@ -485,10 +569,6 @@ class WarmStartSolver(QpSolver):
         return int(self._walker.walk_from(rows, self._deadline_ns()))
 
     def _solve(self) -> int:
-        d = self.data
-        assert d is not None
-        np.copyto(self._b_hi, d.hi)
-        np.negative(d.lo, out=self._b_lo)
         code = self._walk()
         if code in (WALK_WARM, WALK_CONTINUED):
             self.path = PATH_WARM if code == WALK_WARM else PATH_CONTINUED
@@ -498,6 +578,7 @@ class WarmStartSolver(QpSolver):
         status = self.backend.solve()
         self.iterations = self.backend.iterations
         if status != SOLVED:
+            self.reason = self.backend.reason
             return status
         # Polish to the exact optimum: read the active set off the backend's answer, with
         # a tolerance ladder (an interior-point answer may sit ~1e-5 off a bound on an
