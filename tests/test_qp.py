@@ -7,23 +7,32 @@ scratch, not with the warm start's own multipliers).
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
 from maglev_rt.control.qp import (
+    BAD_ANSWER,
+    BAD_DATA,
+    FAILED,
     INFEASIBLE,
+    MAX_ITER,
+    NUMERICS,
     PATH_CONTINUED,
     PATH_FULL,
     PATH_INEXACT,
     PATH_NAMES,
     PATH_WARM,
     SOLVED,
+    STATUS_NAMES,
     TIME_LIMIT,
     DaqpSolver,
     PiqpSolver,
     QpData,
     QpSolver,
     WarmStartSolver,
+    make_solver,
 )
 from tests.qp_reference import ReferenceSolver
 from tools.qp_sequence import fresh, record_sequence
@@ -365,7 +374,6 @@ def test_a_solve_stopped_at_its_budget_is_judged_late() -> None:
     assert m.judge_qp(TIME_LIMIT, 0) == QP_LATE  # whatever the time it reports
     assert m.judge_qp(SOLVED, 3_000_000) == QP_LATE
     assert m.judge_qp(SOLVED, 1_000) == 0
-    from maglev_rt.control.qp import MAX_ITER
     assert m.judge_qp(MAX_ITER, 0) == QP_MAX_ITER
 
 
@@ -494,3 +502,208 @@ def test_a_float_time_budget_is_accepted() -> None:
     w.time_budget_ns = 5e6  # type: ignore[assignment]
     assert w.solve() == SOLVED and w.path == PATH_CONTINUED
     np.testing.assert_allclose(w.x, [0.5, 0.5], atol=1e-12)
+
+
+# ------------------------------------------------------------- the checks
+_BACKENDS = {"daqp": lambda: make_solver("daqp", warm_start=False),
+             "piqp": lambda: make_solver("piqp", warm_start=False),
+             "warm+daqp": lambda: make_solver("daqp"), "warm+piqp": lambda: make_solver("piqp")}
+
+
+def _zero_row_qp() -> QpData:
+    """``x`` in the box [-1, 1]^2 and one row ``0 x in [lo, hi]`` (feasible at [-1, 1])."""
+    d = QpData(np.eye(2), np.zeros((1, 2)), np.full(2, -1.0), np.full(2, 1.0))
+    d.lo[:], d.hi[:] = -1.0, 1.0
+    return d
+
+
+@pytest.mark.parametrize("name", _BACKENDS)
+def test_the_issues_reproduction_is_never_solved(name: str) -> None:
+    """Issue 30: a NaN in the gradient, then an infeasible row (``0 x in [0.5, 1]``) with a
+    clean gradient: neither is ``SOLVED`` (daqp said ``SOLVED`` with ``x = [nan, -0.1]``
+    both times), each with its reason, and the next clean QP is solved exactly."""
+    s = _BACKENDS[name]()
+    d = _zero_row_qp()
+    s.setup(d)
+    d.f[:] = [0.1, 0.1]
+    assert s.solve() == SOLVED and np.abs(s.x + 0.1).max() < 1e-8
+    d.f[0] = np.nan
+    assert s.solve() == BAD_DATA and s.reason == "f has a NaN or an infinity"
+    d.f[:] = [0.1, 0.1]
+    d.lo[:] = 0.5
+    assert s.solve() == INFEASIBLE and np.isfinite(s.x).all()
+    if "daqp" in name:
+        assert s.reason == "update refused, daqp: EXIT_INFEASIBLE (-1)"
+    d.lo[:] = -1.0
+    d.f[:] = [-0.3, 2.0]
+    assert s.solve() == SOLVED and s.reason == ""
+    np.testing.assert_allclose(s.x, [0.3, -1.0], atol=1e-8)
+
+
+class _Counted(QpSolver):
+    """A backend that counts its solves and answers ``x = 0``."""
+
+    name = "counted"
+    calls = 0
+
+    def _setup(self, data: QpData) -> None:
+        pass
+
+    def _solve(self) -> int:
+        self.calls += 1
+        self.x[:] = 0.0
+        return SOLVED
+
+
+@pytest.mark.parametrize(("where", "value", "reason"), [
+    ("f", np.nan, "f has"), ("f", np.inf, "f has"), ("f", -np.inf, "f has"),
+    ("lo", np.nan, "lo or hi"), ("hi", np.nan, "lo or hi"), ("lo", np.inf, "lo or hi"),
+    ("hi", -np.inf, "lo or hi")])
+@pytest.mark.parametrize("warm", [False, True])
+def test_a_nan_or_inf_in_the_data_is_refused_before_any_solver_runs(
+        where: str, value: float, reason: str, warm: bool) -> None:
+    """``BAD_DATA`` with the vector named, the backend (and the warm start's walk) never
+    called, no floating-point warning; ``lo = -inf`` and ``hi = +inf`` are no bound."""
+    backend = _Counted()
+    s: QpSolver = WarmStartSolver(backend) if warm else backend
+    d = _zero_row_qp()
+    s.setup(d)
+    d.lo[:], d.hi[:] = -np.inf, np.inf
+    assert s.solve() == SOLVED
+    calls = backend.calls
+    getattr(d, where)[0] = value
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert s.solve() == BAD_DATA
+    assert s.reason.startswith(reason) and backend.calls == calls
+    assert STATUS_NAMES[s.status] == "bad_data"
+
+
+class _Answer(QpSolver):
+    """A backend that reports ``SOLVED`` with the answer it is given."""
+
+    name = "answer"
+
+    def __init__(self, x: list[float]) -> None:
+        super().__init__()
+        self.answer = np.array(x)
+
+    def _setup(self, data: QpData) -> None:
+        pass
+
+    def _solve(self) -> int:
+        self.x[:] = self.answer
+        return SOLVED
+
+
+@pytest.mark.parametrize(("x", "status", "reason"), [
+    ([0.5, 0.5], SOLVED, ""), ([1.0 + 9e-7, 0.0], SOLVED, ""),  # within answer_tol
+    ([1.0 + 2e-6, 0.0], BAD_ANSWER, "outside"),  # the box
+    ([0.9, 0.9], BAD_ANSWER, "outside"),  # the row x0 + x1 <= 1.5
+    ([-0.9, -0.9], BAD_ANSWER, "outside"),  # the row's lower side, x0 + x1 >= -1
+    ([np.nan, 0.0], BAD_ANSWER, "not finite"), ([np.inf, 0.0], BAD_ANSWER, "not finite"),
+    ([0.0, -np.inf], BAD_ANSWER, "not finite")])
+@pytest.mark.parametrize("warm", [False, True])
+def test_every_answer_is_checked_against_its_bounds_and_rows(
+        x: list[float], status: int, reason: str, warm: bool) -> None:
+    """Whatever produced it (here a backend that says ``SOLVED``; behind the warm start its
+    uncertified answer, the ``inexact`` path), an answer outside a bound or row by more
+    than ``answer_tol`` or not finite is ``BAD_ANSWER``, judged ``qp_failed``."""
+    from maglev_rt.config.schema import DeadlineConfig
+    from maglev_rt.runtime.deadline import OK, QP_FAILED, DeadlineMonitor
+
+    d = QpData(np.eye(2), np.array([[1.0, 1.0]]), np.full(2, -1.0), np.full(2, 1.0))
+    d.lo[:], d.hi[:] = -1.0, 1.5
+    d.f[:] = [-0.5, -0.5]  # optimum (0.5, 0.5): the walk certifies it, so no backend
+    backend = _Answer(x)
+    s: QpSolver = WarmStartSolver(backend, max_changes=0, active_tols=()) if warm else backend
+    s.setup(d)
+    d.f[:] = [-3.0, 0.2]  # outside the empty set's reach with no change allowed: backend
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert s.solve() == status, (s.reason, PATH_NAMES[s.path])
+    assert reason in s.reason and (reason or s.reason == "")
+    if warm and status == SOLVED:
+        assert s.path == PATH_INEXACT
+    judged = DeadlineMonitor(DeadlineConfig(), 0.005).judge_qp(s.status, 0)
+    assert judged == (OK if status == SOLVED else QP_FAILED)
+
+
+class _Model:
+    """daqp's ``Model`` answering ``update`` and ``solve`` with given exit flags."""
+
+    def __init__(self, update: int, flag: int) -> None:
+        self.update_flag, self.flag = update, flag
+
+    def update(self, **_: object) -> int:
+        return self.update_flag
+
+    def solve(self) -> tuple[np.ndarray, float, int, dict[str, int]]:
+        return np.array([0.25, -0.25]), 0.0, self.flag, {"iterations": 3}
+
+
+# daqp's constants.h: DAQP_EXIT_* and what each is here
+_DAQP_CODES = [(2, SOLVED), (1, SOLVED), (-1, INFEASIBLE), (-2, NUMERICS), (-3, NUMERICS),
+               (-4, MAX_ITER), (-5, NUMERICS), (-6, FAILED), (-7, TIME_LIMIT), (-8, FAILED),
+               (-99, FAILED)]
+
+
+@pytest.mark.parametrize(("flag", "status"), _DAQP_CODES)
+def test_each_daqp_exit_flag_has_its_status_and_name(flag: int, status: int) -> None:
+    """Every exit flag of daqp's ``constants.h`` from ``solve`` and from ``update`` (which
+    refuses the data: then no solve runs and nothing of the previous answer is returned
+    ``SOLVED``); an unknown flag is ``FAILED``. The real ones: the next test."""
+    names = {-1: "EXIT_INFEASIBLE", -2: "EXIT_CYCLE", -3: "EXIT_UNBOUNDED",
+             -4: "EXIT_ITERLIMIT", -5: "EXIT_NONCONVEX", -6: "EXIT_OVERDETERMINED_INITIAL",
+             -7: "EXIT_TIMELIMIT", -8: "EXIT_UNSUPPORTED", -99: "unknown exit flag"}
+    s = DaqpSolver()
+    s.setup(_zero_row_qp())
+    s._model = _Model(0, flag)
+    assert s.solve() == status
+    assert s.reason == ("" if flag > 0 else f"daqp: {names[flag]}" + (
+        f" ({flag})" if flag != -99 else ""))
+    np.testing.assert_array_equal(s.x, [0.25, -0.25] if flag > 0 else [0.0, 0.0])
+    if flag < 0:
+        s._model = _Model(flag, 1)
+        s.x[:] = 0.0
+        assert s.solve() == status and s.iterations == 0
+        assert s.reason.startswith("update refused, daqp: " if flag != -99 else "daqp: unknown")
+        assert np.all(s.x == 0.0)
+
+
+def test_the_daqp_exit_flags_it_reaches_on_real_problems() -> None:
+    """Real daqp: ``EXIT_INFEASIBLE`` from ``solve`` (two rows, ``x0 >= 1`` and ``x0 <= 0``)
+    and from ``update`` (a zero row outside its bounds), ``EXIT_ITERLIMIT`` (one
+    iteration allowed), ``EXIT_NONCONVEX`` at setup (an indefinite H)."""
+    d = QpData(np.eye(2), np.array([[1.0, 0.0], [1.0, 0.0]]), np.full(2, -np.inf),
+               np.full(2, np.inf))
+    d.lo[:], d.hi[:] = [1.0, -np.inf], [np.inf, 0.0]
+    s = DaqpSolver()
+    s.setup(d)
+    assert s.solve() == INFEASIBLE and s.reason == "daqp: EXIT_INFEASIBLE (-1)"
+    d = _zero_row_qp()
+    s = DaqpSolver()
+    s.setup(d)
+    d.lo[:] = 0.5
+    assert s.solve() == INFEASIBLE and s.reason.startswith("update refused")
+    rng = np.random.default_rng(0)
+    d = QpData(np.eye(6), rng.standard_normal((12, 6)), np.full(6, -1.0), np.full(6, 1.0))
+    d.lo[:], d.hi[:] = -0.1, 0.1
+    s = DaqpSolver(max_iter=1)
+    s.setup(d)
+    d.f[:] = 10.0 * rng.standard_normal(6)
+    assert s.solve() == MAX_ITER and s.reason == "daqp: EXIT_ITERLIMIT (-4)"
+    with pytest.raises(ValueError, match="exit flag -5"):
+        DaqpSolver().setup(QpData(np.diag([1.0, -1.0]), np.zeros((0, 2)), np.full(2, -1.0),
+                                  np.full(2, 1.0)))
+
+
+@pytest.mark.parametrize(("h", "g", "xl", "xu", "match"), [
+    (np.diag([1.0, np.nan]), np.zeros((0, 2)), [-1, -1], [1, 1], "H has a NaN"),
+    (np.eye(2), np.array([[np.inf, 0.0]]), [-1, -1], [1, 1], "G has a NaN or an infinity"),
+    (np.eye(2), np.zeros((0, 2)), [np.nan, -1], [1, 1], "box bounds"),
+    (np.eye(2), np.zeros((0, 2)), [np.inf, -1], [np.inf, 1], "box bounds"),
+    (np.eye(2), np.zeros((0, 2)), [-1, -np.inf], [1, -np.inf], "box bounds")])
+def test_a_nan_or_inf_in_the_fixed_data_is_refused_at_setup(h, g, xl, xu, match) -> None:
+    with pytest.raises(ValueError, match=match):
+        QpData(h, g, np.array(xl, dtype=float), np.array(xu, dtype=float))
