@@ -2,13 +2,8 @@
 
 The frames (IDs, 8-byte layouts, rolling counters, CRC-8 over identifier and data) are
 specified in ``docs/serial-protocol.md``, section 6, and ``docs/maglev.dbc``. The backend
-never parses the DBC: the layouts are hard-coded here as precompiled
-:class:`struct.Struct` objects and :data:`DBC_LAYOUT`, which the tests check against the
-DBC with cantools.
-
-One piece (over 450 lines): the codec of the six frames and the backend that is its only
-user, kept with :data:`DBC_LAYOUT` so a layout change is one edit checked against the DBC.
-The backend's claim on its node (lock file, listen window) belongs with its open.
+never parses the DBC: the layouts are precompiled :class:`struct.Struct` objects, which
+``tests/test_can.py`` checks against the DBC with cantools.
 """
 
 from __future__ import annotations
@@ -55,13 +50,6 @@ CANOPEN_IDS = (
 #: First ID of node 1's block; node ``n``'s block starts ``NODE_ID_STRIDE * (n - 1)`` later.
 ID_BASE = 0x680
 NODE_ID_STRIDE = 8
-SAMPLE_ID_OFFSET = 0
-COMMAND_ID_OFFSET = 1
-#: HostConfig (host -> rig) and its answer RigConfig (rig -> host): the CONFIG message.
-CONFIG_ID_OFFSET = 2
-CONFIG_ACK_ID_OFFSET = 3
-STATUS_ID_OFFSET = 4
-TIMING_ID_OFFSET = 5
 #: Valid node IDs: their blocks fill 0x680..0x6DF.
 NODE_ID_RANGE = range(1, 13)
 DLC = 8
@@ -82,59 +70,6 @@ STATUS_FRAME = struct.Struct("<BBBBBBBB")
 CONFIG_FRAME = struct.Struct("<HBHHB")
 #: s2c_us, sample_age_us, answers_duplicate, answers_stale, answers_reordered, crc
 TIMING_FRAME = struct.Struct("<HHBBBB")
-
-_CONFIG_SIGNALS = (
-    ("WatchdogMs", 0, 16, False, 1.0),
-    ("Flags", 16, 8, False, 1.0),
-    ("Reserved", 24, 16, False, 1.0),
-    ("Seq", 40, 16, False, 1.0),
-    ("Crc", 56, 8, False, 1.0),
-)
-
-#: Each frame as the DBC describes it: name -> (ID offset in the node's block, DLC,
-#: signals); a signal is (name, start bit (little-endian/Intel numbering), length in bits,
-#: signed, scale).
-DBC_LAYOUT: dict[str, tuple[int, int, tuple[tuple[str, int, int, bool, float], ...]]] = {
-    "RigSample": (SAMPLE_ID_OFFSET, DLC, (
-        ("SensorVoltage", 0, 16, True, VOLT_LSB_V),
-        ("CoilVoltageApplied", 16, 16, True, VOLT_LSB_V),
-        ("Armed", 32, 1, False, 1.0),
-        ("WatchdogTripped", 33, 1, False, 1.0),
-        ("SensorFault", 34, 1, False, 1.0),
-        ("Seq", 40, 16, False, 1.0),
-        ("Crc", 56, 8, False, 1.0),
-    )),
-    "HostCommand": (COMMAND_ID_OFFSET, DLC, (
-        ("CoilVoltage", 0, 16, True, VOLT_LSB_V),
-        ("Arm", 16, 1, False, 1.0),
-        ("ClearWatchdog", 17, 1, False, 1.0),
-        ("SampleSeq", 24, 16, False, 1.0),
-        ("Seq", 40, 16, False, 1.0),
-        ("Crc", 56, 8, False, 1.0),
-    )),
-    "RigStatus": (STATUS_ID_OFFSET, DLC, (
-        ("FwMajor", 0, 8, False, 1.0),
-        ("FwMinor", 8, 8, False, 1.0),
-        ("Armed", 16, 1, False, 1.0),
-        ("WatchdogTripped", 17, 1, False, 1.0),
-        ("SensorFault", 18, 1, False, 1.0),
-        ("ProtocolVersion", 24, 8, False, 1.0),
-        ("WatchdogTrips", 32, 8, False, 1.0),
-        ("FramesBad", 40, 8, False, 1.0),
-        ("Counter", 48, 8, False, 1.0),
-        ("Crc", 56, 8, False, 1.0),
-    )),
-    "HostConfig": (CONFIG_ID_OFFSET, DLC, _CONFIG_SIGNALS),
-    "RigConfig": (CONFIG_ACK_ID_OFFSET, DLC, _CONFIG_SIGNALS),
-    "RigTiming": (TIMING_ID_OFFSET, DLC, (
-        ("SampleToCommandUs", 0, 16, False, 1.0),
-        ("SampleAgeUs", 16, 16, False, 1.0),
-        ("AnswersDuplicate", 32, 8, False, 1.0),
-        ("AnswersStale", 40, 8, False, 1.0),
-        ("AnswersReordered", 48, 8, False, 1.0),
-        ("Crc", 56, 8, False, 1.0),
-    )),
-}
 
 #: Rejection reasons counted by :class:`CanCodec` (frames with one of its IDs).
 CAN_REJECT_REASONS = ("bad_frame", "bad_length", "bad_crc", "bad_version", "bad_field")
@@ -160,7 +95,7 @@ class CanCodec(Rejections):
                 f" (the IDs 0x{ID_BASE:03x}.. of nodes beyond would collide with CANopen's)")
         self.node_id = node_id
         base = ID_BASE + NODE_ID_STRIDE * (node_id - 1)
-        # the *_ID_OFFSET order, 0..5
+        # offsets 0..5 in the block (section 6); config/config_ack: HostConfig/RigConfig
         (self.sample_id, self.command_id, self.config_id, self.config_ack_id, self.status_id,
          self.timing_id) = range(base, base + 6)
         # CRC state after the two identifier bytes (before the final XOR), per frame ID.
@@ -181,55 +116,43 @@ class CanCodec(Rejections):
             crc = table[crc ^ data7[i]]
         return crc ^ 0xFF
 
-    def _seal(self, arbitration_id: int, body: bytearray) -> bytes:
+    def _seal(self, arbitration_id: int, layout: struct.Struct, *fields: int) -> bytes:
+        """The 8 data bytes of ``fields`` packed by ``layout``, its CRC in byte 7."""
+        body = bytearray(8)
+        layout.pack_into(body, 0, *fields, 0)
         body[7] = self.crc(arbitration_id, body)
         return bytes(body)
 
     # ----------------------------------------------------------------- encoding
     def encode_sample(self, seq: int, y_v: float, u_applied_v: float, flags: int) -> bytes:
         """RigSample data bytes (``seq`` modulo 2**16; voltages within +-10 V)."""
-        body = bytearray(8)
-        SAMPLE_FRAME.pack_into(
-            body, 0, volts_to_raw(y_v), volts_to_raw(u_applied_v), flags & 0xFF,
-            seq & 0xFFFF, 0,
-        )
-        return self._seal(self.sample_id, body)
+        return self._seal(self.sample_id, SAMPLE_FRAME, volts_to_raw(y_v),
+                          volts_to_raw(u_applied_v), flags & 0xFF, seq & 0xFFFF)
 
     def encode_command(self, seq: int, u_v: float, flags: int, sample_seq: int = 0) -> bytes:
         """HostCommand data bytes (``seq`` and ``sample_seq``, the RigSample answered,
         modulo 2**16; ``u_v`` within +-10 V)."""
-        body = bytearray(8)
-        COMMAND_FRAME.pack_into(body, 0, volts_to_raw(u_v), flags & 0xFF, sample_seq & 0xFFFF,
-                                seq & 0xFFFF, 0)
-        return self._seal(self.command_id, body)
+        return self._seal(self.command_id, COMMAND_FRAME, volts_to_raw(u_v), flags & 0xFF,
+                          sample_seq & 0xFFFF, seq & 0xFFFF)
 
     def encode_status(self, msg: StatusMsg) -> bytes:
         """RigStatus data bytes (counters modulo 2**8)."""
-        body = bytearray(8)
-        STATUS_FRAME.pack_into(
-            body, 0, msg.fw_major & 0xFF, msg.fw_minor & 0xFF, msg.flags & 0xFF,
-            PROTOCOL_VERSION, msg.watchdog_trips & 0xFF, msg.frames_bad & 0xFF,
-            msg.seq & 0xFF, 0,
-        )
-        return self._seal(self.status_id, body)
+        return self._seal(self.status_id, STATUS_FRAME, msg.fw_major & 0xFF,
+                          msg.fw_minor & 0xFF, msg.flags & 0xFF, PROTOCOL_VERSION,
+                          msg.watchdog_trips & 0xFF, msg.frames_bad & 0xFF, msg.seq & 0xFF)
 
     def encode_timing(self, msg: StatusMsg | TimingMsg) -> bytes:
         """RigTiming data bytes: the pairing figures of ``msg`` (us saturated at 65535,
         counters modulo 2**8)."""
-        body = bytearray(8)
-        TIMING_FRAME.pack_into(
-            body, 0, min(msg.s2c_us, 0xFFFF), min(msg.sample_age_us, 0xFFFF),
-            msg.answers_duplicate & 0xFF, msg.answers_stale & 0xFF,
-            msg.answers_reordered & 0xFF, 0,
-        )
-        return self._seal(self.timing_id, body)
+        return self._seal(self.timing_id, TIMING_FRAME, min(msg.s2c_us, 0xFFFF),
+                          min(msg.sample_age_us, 0xFFFF), msg.answers_duplicate & 0xFF,
+                          msg.answers_stale & 0xFF, msg.answers_reordered & 0xFF)
 
     def encode_config(self, seq: int, watchdog_ms: int, ack: bool = False) -> bytes:
         """HostConfig (or, with ``ack``, RigConfig) data bytes (``seq`` modulo 2**16;
         ValueError as :func:`hal.protocol.checked_watchdog_ms`)."""
-        body = bytearray(8)
-        CONFIG_FRAME.pack_into(body, 0, checked_watchdog_ms(watchdog_ms), 0, 0, seq & 0xFFFF, 0)
-        return self._seal(self.config_ack_id if ack else self.config_id, body)
+        return self._seal(self.config_ack_id if ack else self.config_id, CONFIG_FRAME,
+                          checked_watchdog_ms(watchdog_ms), 0, 0, seq & 0xFFFF)
 
     # ----------------------------------------------------------------- decoding
     def decode(
@@ -306,7 +229,7 @@ class CanRig(RigLink):
     logic: :class:`~hal.rig_link.RigLink`).
 
     The parameters are the ``[hal.can]`` keys (the session passes the section itself), plus
-    ``now_ns`` and ``bus_kwargs``.
+    ``now_ns``.
 
     Parameters
     ----------
@@ -322,7 +245,6 @@ class CanRig(RigLink):
     now_ns : clock for :attr:`Sample.t_ns` (the host's receive time).
     rig_watchdog_s : watchdog time sent to the rig in a HostConfig at open (s; ``None``:
         the rig keeps its own).
-    **bus_kwargs : passed on to :func:`can.Bus` (e.g. ``fd=False``, ``receive_own_messages``).
     """
 
     name = "can"
@@ -339,7 +261,6 @@ class CanRig(RigLink):
         listen_s: float,
         now_ns: NowNs = time.monotonic_ns,
         rig_watchdog_s: float | None = None,
-        **bus_kwargs: Any,
     ) -> None:
         if read_timeout_s < 0 or listen_s < 0:
             raise ValueError(f"read_timeout_s={read_timeout_s}, listen_s={listen_s} must be"
@@ -350,7 +271,6 @@ class CanRig(RigLink):
         self.bitrate = bitrate
         self.read_timeout_s = read_timeout_s
         self.listen_s = listen_s
-        self.bus_kwargs = bus_kwargs
         self.codec = CanCodec(node_id)
         self._lock = LockFile(f"can-{interface}-{channel}-node{node_id}")
         self._bus: can.BusABC | None = None
@@ -376,9 +296,7 @@ class CanRig(RigLink):
             raise
 
     def _open_bus(self, where: str) -> None:
-        kwargs: dict[str, Any] = dict(self.bus_kwargs)
-        if self.bitrate is not None:
-            kwargs["bitrate"] = self.bitrate
+        kwargs = {} if self.bitrate is None else {"bitrate": self.bitrate}
         try:
             bus = can.Bus(
                 channel=self.channel, interface=self.interface, ignore_config=True, **kwargs

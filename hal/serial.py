@@ -8,12 +8,10 @@ tests only). A local tty is read and written through its non-blocking descriptor
 syscall per drain; URL ports go through pyserial. :meth:`SerialRig.close` sends a disarm
 COMMAND (best effort) so the rig goes safe at once instead of after its watchdog time.
 
-Exclusive access: a local tty is opened with pyserial's ``exclusive=True`` (an advisory
-``flock(LOCK_EX | LOCK_NB)``, which every maglev_rt daemon takes, so a second one fails
-to open with "in use" before it sends anything) and marked ``TIOCEXCL`` (the kernel then
-refuses other opens of the tty to processes without ``CAP_SYS_ADMIN``, e.g. a terminal
-program); ``close`` clears ``TIOCEXCL`` again. ``exclusive=False`` in ``serial_kwargs``
-turns both off. pyserial failures become :class:`~hal.base.HalOpenError`,
+Exclusive access (docs/faults.md): a local tty is opened with pyserial's ``exclusive=True``
+(an advisory ``flock``: a second daemon fails with "in use" before it sends anything) and
+marked ``TIOCEXCL`` (other opens are refused to processes without ``CAP_SYS_ADMIN``) until
+``close``. pyserial failures become :class:`~hal.base.HalOpenError`,
 :class:`~hal.base.HalLinkLostError` (a read or write of the open port failed: the peer
 hung up, the cable is out) or :class:`~hal.base.HalWriteError` (a write timed out), with
 the port in the message.
@@ -43,7 +41,7 @@ class SerialRig(RigLink):
     """The rig over a serial link speaking :mod:`hal.protocol` (shared logic: :class:`RigLink`).
 
     The parameters are the ``[hal.serial]`` keys (the session passes the section itself), plus
-    ``now_ns`` and ``serial_kwargs``.
+    ``now_ns``.
 
     Parameters
     ----------
@@ -55,8 +53,6 @@ class SerialRig(RigLink):
     now_ns : clock for :attr:`Sample.t_ns` (the host's receive time).
     rig_watchdog_s : watchdog time sent to the rig in a CONFIG at open (s; ``None``: the
         rig keeps its own).
-    **serial_kwargs : passed on to :func:`serial.serial_for_url` (e.g. ``exclusive=True``,
-        ``rtscts=True``).
     """
 
     name = "serial"
@@ -70,7 +66,6 @@ class SerialRig(RigLink):
         write_timeout_s: float,
         now_ns: NowNs = time.monotonic_ns,
         rig_watchdog_s: float | None = None,
-        **serial_kwargs: Any,
     ) -> None:
         if read_timeout_s < 0 or write_timeout_s < 0:
             raise ValueError(
@@ -81,7 +76,6 @@ class SerialRig(RigLink):
         self.baudrate = int(baudrate)
         self.read_timeout_s = float(read_timeout_s)
         self.write_timeout_s = float(write_timeout_s)
-        self.serial_kwargs = serial_kwargs
         self._ser: Any = None
         self._fd: int | None = None
         self._excl = False
@@ -97,11 +91,10 @@ class SerialRig(RigLink):
         """Open and configure the port (raw mode, timeouts), flush stale input."""
         if self._ser is not None:
             return
-        kwargs = {"exclusive": True, **self.serial_kwargs}
         try:
             ser = serial.serial_for_url(
                 self.port, baudrate=self.baudrate, timeout=self.read_timeout_s,
-                write_timeout=self.write_timeout_s, **kwargs,
+                write_timeout=self.write_timeout_s, exclusive=True,
             )
         except (serial.SerialException, OSError, ValueError) as e:
             if getattr(e, "errno", None) in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EBUSY):
@@ -123,7 +116,7 @@ class SerialRig(RigLink):
                 self._fd = fd
             except (serial.SerialException, OSError, ValueError):
                 self._fd = None
-            if self._fd is not None and kwargs["exclusive"]:
+            if self._fd is not None:
                 with contextlib.suppress(OSError):
                     fcntl.ioctl(self._fd, termios.TIOCEXCL)
                     self._excl = True
@@ -216,22 +209,24 @@ class SerialRig(RigLink):
 
     def _receive(self) -> None:
         """:meth:`RigLink.read`'s transport: drain the port, wait for a sample if asked."""
-        ser = self._ser
-        if ser is None:
-            raise HalReadError(f"serial: read on {self.port!r} before open()")
-        try:
-            self._drain(ser)
-            if not self._fresh and self.read_timeout_s > 0.0:
-                self._wait(ser)
-        except (serial.SerialException, OSError, ValueError) as e:
-            raise self._lost(f"read from {self.port!r} failed: {e}") from e
+        self._rx(None)
 
     def _wait_rx(self, timeout_s: float) -> None:
         """:meth:`RigLink.wait_sample`'s transport: wait for bytes, then drain."""
+        self._rx(timeout_s)
+
+    def _rx(self, timeout_s: float | None) -> None:
+        """Drain the port after waiting up to ``timeout_s`` for bytes (``None``: drain,
+        then wait up to ``read_timeout_s`` for a sample)."""
         ser = self._ser
         if ser is None:
             raise HalReadError(f"serial: read on {self.port!r} before open()")
         try:
+            if timeout_s is None:
+                self._drain(ser)
+                if not self._fresh and self.read_timeout_s > 0.0:
+                    self._wait(ser)
+                return
             if self._fd is not None:
                 if timeout_s > 0.0:
                     select.select([self._fd], [], [], timeout_s)
@@ -248,17 +243,26 @@ class SerialRig(RigLink):
 
     def _send(self, u_v: float, flags: int, sample_seq: int) -> None:
         """:meth:`RigLink.write`'s transport: one COMMAND frame."""
-        ser = self._ser
-        if ser is None:
-            raise HalWriteError(f"serial: write on {self.port!r} before open()")
         self._cmd_seq += 1
         try:
             frame = encode_command(self._cmd_seq, u_v, flags, sample_seq)
         except ValueError as e:
             raise HalWriteError(f"serial: cannot encode u_v={u_v!r} for {self.port!r}: {e}") from e
-        fd = self._fd
-        if fd is not None:  # a local tty: one non-blocking os.write, select only if it is short
-            self._write_fd(fd, frame)
+        self._write(frame)
+
+    def _send_config(self, watchdog_ms: int) -> None:
+        """One CONFIG frame (the rig's watchdog time); preceded by a 0x00 that ends any
+        partial frame left on the line."""
+        self._cfg_seq += 1
+        self._write(b"\x00" + encode_config(self._cfg_seq, watchdog_ms))
+
+    def _write(self, frame: bytes) -> None:
+        """Send ``frame``: one non-blocking ``os.write`` on a local tty, else pyserial's."""
+        ser = self._ser
+        if ser is None:
+            raise HalWriteError(f"serial: write on {self.port!r} before open()")
+        if self._fd is not None:
+            self._write_fd(self._fd, frame)
             return
         try:
             ser.write(frame)
@@ -266,22 +270,6 @@ class SerialRig(RigLink):
             raise HalWriteError(
                 f"serial: write to {self.port!r} timed out after {self.write_timeout_s} s"
             ) from e
-        except (serial.SerialException, OSError) as e:
-            raise self._lost(f"write to {self.port!r} failed: {e}") from e
-
-    def _send_config(self, watchdog_ms: int) -> None:
-        """One CONFIG frame (the rig's watchdog time); preceded by a 0x00 that ends any
-        partial frame left on the line."""
-        ser = self._ser
-        if ser is None:
-            raise HalWriteError(f"serial: write on {self.port!r} before open()")
-        self._cfg_seq += 1
-        frame = b"\x00" + encode_config(self._cfg_seq, watchdog_ms)
-        if self._fd is not None:
-            self._write_fd(self._fd, frame)
-            return
-        try:
-            ser.write(frame)
         except (serial.SerialException, OSError) as e:
             raise self._lost(f"write to {self.port!r} failed: {e}") from e
 

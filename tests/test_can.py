@@ -50,6 +50,60 @@ def fresh_channel() -> str:
 # ----------------------------------------------------------------------------- DBC
 
 
+_CONFIG_SIGNALS = (
+    ("WatchdogMs", 0, 16, False, 1.0),
+    ("Flags", 16, 8, False, 1.0),
+    ("Reserved", 24, 16, False, 1.0),
+    ("Seq", 40, 16, False, 1.0),
+    ("Crc", 56, 8, False, 1.0),
+)
+
+#: Each frame as the DBC describes it (hal.can hard-codes it as a struct): name -> (ID
+#: offset in the node's block, DLC, signals); a signal is (name, start bit
+#: (little-endian/Intel numbering), length in bits, signed, scale).
+DBC_LAYOUT: dict[str, tuple[int, int, tuple[tuple[str, int, int, bool, float], ...]]] = {
+    "RigSample": (0, hcan.DLC, (
+        ("SensorVoltage", 0, 16, True, proto.VOLT_LSB_V),
+        ("CoilVoltageApplied", 16, 16, True, proto.VOLT_LSB_V),
+        ("Armed", 32, 1, False, 1.0),
+        ("WatchdogTripped", 33, 1, False, 1.0),
+        ("SensorFault", 34, 1, False, 1.0),
+        ("Seq", 40, 16, False, 1.0),
+        ("Crc", 56, 8, False, 1.0),
+    )),
+    "HostCommand": (1, hcan.DLC, (
+        ("CoilVoltage", 0, 16, True, proto.VOLT_LSB_V),
+        ("Arm", 16, 1, False, 1.0),
+        ("ClearWatchdog", 17, 1, False, 1.0),
+        ("SampleSeq", 24, 16, False, 1.0),
+        ("Seq", 40, 16, False, 1.0),
+        ("Crc", 56, 8, False, 1.0),
+    )),
+    "RigStatus": (4, hcan.DLC, (
+        ("FwMajor", 0, 8, False, 1.0),
+        ("FwMinor", 8, 8, False, 1.0),
+        ("Armed", 16, 1, False, 1.0),
+        ("WatchdogTripped", 17, 1, False, 1.0),
+        ("SensorFault", 18, 1, False, 1.0),
+        ("ProtocolVersion", 24, 8, False, 1.0),
+        ("WatchdogTrips", 32, 8, False, 1.0),
+        ("FramesBad", 40, 8, False, 1.0),
+        ("Counter", 48, 8, False, 1.0),
+        ("Crc", 56, 8, False, 1.0),
+    )),
+    "HostConfig": (2, hcan.DLC, _CONFIG_SIGNALS),
+    "RigConfig": (3, hcan.DLC, _CONFIG_SIGNALS),
+    "RigTiming": (5, hcan.DLC, (
+        ("SampleToCommandUs", 0, 16, False, 1.0),
+        ("SampleAgeUs", 16, 16, False, 1.0),
+        ("AnswersDuplicate", 32, 8, False, 1.0),
+        ("AnswersStale", 40, 8, False, 1.0),
+        ("AnswersReordered", 48, 8, False, 1.0),
+        ("Crc", 56, 8, False, 1.0),
+    )),
+}
+
+
 @pytest.fixture(scope="module")
 def db() -> Any:
     return _cantools().database.load_file(str(DBC))
@@ -57,12 +111,12 @@ def db() -> Any:
 
 def test_dbc_matches_hard_coded_layout(db: Any) -> None:
     messages = {m.name: m for m in db.messages}
-    assert set(messages) == set(hcan.DBC_LAYOUT)
+    assert set(messages) == set(DBC_LAYOUT)
     node1 = CanCodec(1)
     ids = {"RigSample": node1.sample_id, "HostCommand": node1.command_id,
            "HostConfig": node1.config_id, "RigConfig": node1.config_ack_id,
            "RigStatus": node1.status_id, "RigTiming": node1.timing_id}
-    for name, (offset, dlc, signals) in hcan.DBC_LAYOUT.items():
+    for name, (offset, dlc, signals) in DBC_LAYOUT.items():
         m = messages[name]
         assert m.frame_id == hcan.ID_BASE + offset == ids[name], f"{name}: node 1's ID"
         assert not m.is_extended_frame

@@ -117,16 +117,14 @@ class CanBusLink:
     seq_mask = 0xFFFF
 
     def __init__(self, interface: str, channel: str, bitrate: int | None = None,
-                 node_id: int = 1, **bus_kwargs: Any) -> None:
+                 node_id: int = 1) -> None:
         import can
 
         from hal.can import CanCodec
 
         self._can = can
         self.codec = CanCodec(node_id)
-        kwargs = dict(bus_kwargs)
-        if bitrate is not None:
-            kwargs["bitrate"] = bitrate
+        kwargs = {} if bitrate is None else {"bitrate": bitrate}
         self.bus = can.Bus(channel=channel, interface=interface, ignore_config=True, **kwargs)
         self.bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False}
                               for i in (self.codec.command_id, self.codec.config_id)])

@@ -8,7 +8,6 @@ import random
 import threading
 import time
 from collections.abc import Callable
-from typing import Any
 
 from hal.emulator.firmware import EXIT_DIED, REBOOT_S, EmulatorOptions, RigFirmware
 from hal.emulator.links import CanBusLink, FaultyTx, Link, SerialPtyLink
@@ -180,17 +179,16 @@ class EmulatorThread:
     ----------
     opts : emulator options (default :class:`EmulatorOptions`).
     transport : ``"serial"`` (a pty; connect to :attr:`path`) or ``"can"``.
-    can_interface, can_channel, can_bitrate, node_id, **can_kwargs : the CAN bus.
+    can_interface, can_channel : the CAN bus (node 1).
     """
 
     def __init__(self, opts: EmulatorOptions | None = None, *, transport: str = "serial",
-                 can_interface: str = "virtual", can_channel: str = "maglev",
-                 can_bitrate: int | None = None, node_id: int = 1, **can_kwargs: Any) -> None:
+                 can_interface: str = "virtual", can_channel: str = "maglev") -> None:
         if transport not in ("serial", "can"):
             raise ValueError(f"transport={transport!r}: expected 'serial' or 'can'")
         self.opts = opts or EmulatorOptions()
         self.transport = transport
-        self._can_args = (can_interface, can_channel, can_bitrate, node_id, can_kwargs)
+        self._can_args = (can_interface, can_channel)
         self.stop_event = threading.Event()
         self.stats = EmulatorStats()
         self.link: SerialPtyLink | CanBusLink | None = None
@@ -209,8 +207,7 @@ class EmulatorThread:
         if self.transport == "serial":
             self.link = SerialPtyLink()
         else:
-            interface, channel, bitrate, node_id, kw = self._can_args
-            self.link = CanBusLink(interface, channel, bitrate, node_id, **kw)
+            self.link = CanBusLink(*self._can_args)
         self.firmware = RigFirmware(self.opts)
         self._thread = threading.Thread(
             target=run_emulator, args=(self.link, self.opts), name="rig-emulator", daemon=True,
