@@ -154,13 +154,8 @@ Message = SampleMsg | CommandMsg | StatusMsg | ConfigMsg | TimingMsg
 
 
 def volts_to_raw(v: float) -> int:
-    """Fixed-point voltage (LSB 0.5 mV) for ``v`` volts.
-
-    Raises
-    ------
-    ValueError
-        If ``v`` is NaN or outside +-:data:`VOLT_MAX_V`.
-    """
+    """Fixed-point voltage (LSB 0.5 mV) for ``v`` volts; ValueError if NaN or outside
+    +-:data:`VOLT_MAX_V`."""
     if not -VOLT_MAX_V <= v <= VOLT_MAX_V:  # also catches NaN
         raise ValueError(f"voltage {v!r} V outside the wire range +-{VOLT_MAX_V} V")
     return round(v / VOLT_LSB_V)
@@ -185,19 +180,6 @@ def _crc_table(poly: int, width: int) -> tuple[int, ...]:
             crc = ((crc << 1) ^ poly) if crc & top else (crc << 1)
         table.append(crc & ((1 << width) - 1))
     return tuple(table)
-
-
-#: CRC-16/CCITT-FALSE lookup table (poly 0x1021, MSB first).
-CRC16_TABLE = _crc_table(0x1021, 16)
-
-
-def crc16_table(data: bytes | bytearray | memoryview, crc: int = 0xFFFF) -> int:
-    """CRC-16/CCITT-FALSE, table-driven (the reference a firmware ports): 0x29B1 for
-    ``b"123456789"``, as :func:`crc16`."""
-    table = CRC16_TABLE
-    for b in bytes(data):
-        crc = ((crc << 8) & 0xFFFF) ^ table[(crc >> 8) ^ b]
-    return crc
 
 
 def crc16(data: bytes | bytearray | memoryview) -> int:
@@ -310,13 +292,8 @@ def encode_status(msg: StatusMsg) -> bytes:
 
 
 def checked_watchdog_ms(watchdog_ms: int) -> int:
-    """``watchdog_ms``, checked against CONFIG's range.
-
-    Raises
-    ------
-    ValueError
-        If ``watchdog_ms`` is outside :data:`WATCHDOG_MS_MIN` .. :data:`WATCHDOG_MS_MAX`.
-    """
+    """``watchdog_ms``, checked against CONFIG's range (ValueError outside
+    :data:`WATCHDOG_MS_MIN` .. :data:`WATCHDOG_MS_MAX`)."""
     if not WATCHDOG_MS_MIN <= watchdog_ms <= WATCHDOG_MS_MAX:
         raise ValueError(f"watchdog_ms={watchdog_ms} outside {WATCHDOG_MS_MIN}.."
                          f"{WATCHDOG_MS_MAX}")
@@ -328,19 +305,6 @@ def encode_config(seq: int, watchdog_ms: int) -> bytes:
     :func:`checked_watchdog_ms`)."""
     body = CONFIG_BODY.pack(seq & 0xFFFFFFFF, checked_watchdog_ms(watchdog_ms), 0)
     return _frame(TYPE_CONFIG, body)
-
-
-def encode(msg: Message) -> bytes:
-    """Encode any message tuple into one serial frame."""
-    if isinstance(msg, SampleMsg):
-        return encode_sample(msg.seq, msg.t_us, msg.y_v, msg.u_applied_v, msg.flags)
-    if isinstance(msg, CommandMsg):
-        return encode_command(msg.seq, msg.u_v, msg.flags, msg.sample_seq)
-    if isinstance(msg, ConfigMsg):
-        return encode_config(msg.seq, msg.watchdog_ms)
-    if isinstance(msg, TimingMsg):
-        raise TypeError("TimingMsg is CAN's RigTiming; serial STATUS carries its fields")
-    return encode_status(msg)
 
 
 # --------------------------------------------------------------------------- decoding

@@ -16,15 +16,34 @@ from hal.protocol import CommandMsg, SampleMsg, StatusMsg, StreamDecoder
 # ----------------------------------------------------------------------------- CRCs
 
 
-def test_crc16_check_value_both_implementations() -> None:
+def encode(msg: P.Message) -> bytes:
+    """Any serial message tuple as its frame (the encoder of its type)."""
+    if isinstance(msg, SampleMsg):
+        return P.encode_sample(msg.seq, msg.t_us, msg.y_v, msg.u_applied_v, msg.flags)
+    if isinstance(msg, CommandMsg):
+        return P.encode_command(msg.seq, msg.u_v, msg.flags, msg.sample_seq)
+    assert isinstance(msg, StatusMsg)
+    return P.encode_status(msg)
+
+
+def test_crc16_check_value() -> None:
     assert P.crc16(b"123456789") == 0x29B1
-    assert P.crc16_table(b"123456789") == 0x29B1
     assert P.crc16(b"") == 0xFFFF
 
 
 @given(st.binary(max_size=300))
-def test_crc16_table_matches_binascii(data: bytes) -> None:
-    assert P.crc16_table(data) == P.crc16(data)
+def test_crc16_is_the_table_driven_crc_of_the_document(data: bytes) -> None:
+    """docs/serial-protocol.md, section 2: the table-driven form a firmware may port."""
+    table = []
+    for i in range(256):
+        c = i << 8
+        for _ in range(8):
+            c = ((c << 1) ^ 0x1021) if c & 0x8000 else (c << 1)
+        table.append(c & 0xFFFF)
+    crc = 0xFFFF
+    for b in data:
+        crc = ((crc << 8) & 0xFFFF) ^ table[(crc >> 8) ^ b]
+    assert crc == P.crc16(data)
 
 
 def test_crc8_check_value() -> None:
@@ -101,19 +120,17 @@ def test_command_round_trip_names_its_sample() -> None:
     f = P.encode_command(2**32 + 5, -3.0, P.FLAG_CMD_ARM | P.FLAG_CMD_CLEAR_WATCHDOG,
                          2**32 + 77)
     assert decode_all(f) == [CommandMsg(5, -3.0, 3, 77)]
-    assert decode_all(P.encode(CommandMsg(6, 1.0, 1, 9))) == [CommandMsg(6, 1.0, 1, 9)]
+    assert decode_all(encode(CommandMsg(6, 1.0, 1, 9))) == [CommandMsg(6, 1.0, 1, 9)]
 
 
 def test_status_round_trip_with_the_pairing_report() -> None:
     s = StatusMsg(7, 12345, 1, 2, P.FLAG_WATCHDOG, 100, 3, 4000, 17, 3999, 150, 180, 4, 5, 6)
     assert decode_all(P.encode_status(s)) == [s]
-    assert decode_all(P.encode(s)) == [s]
+    assert decode_all(encode(s)) == [s]
     big = s._replace(s2c_us=70000, sample_age_us=99999, answers_duplicate=65537)
-    (m,) = decode_all(P.encode(big))
+    (m,) = decode_all(encode(big))
     assert isinstance(m, StatusMsg)
     assert (m.s2c_us, m.sample_age_us, m.answers_duplicate) == (65535, 65535, 1)
-    with pytest.raises(TypeError):
-        P.encode(P.TimingMsg(1, 2, 3, 4, 5))
 
 
 def test_another_version_is_rejected_and_named() -> None:
@@ -250,7 +267,7 @@ def valid_stream(seed: int, n: int) -> tuple[list[P.Message], bytes]:
             msgs.append(StatusMsg(i, rng.getrandbits(32), 1, 0, rng.randint(0, 7), 100, 2,
                                   rng.getrandbits(32), rng.getrandbits(32), rng.getrandbits(32),
                                   *(rng.getrandbits(16) for _ in range(5))))
-    return msgs, b"".join(P.encode(m) for m in msgs)
+    return msgs, b"".join(encode(m) for m in msgs)
 
 
 def assert_valid(m: P.Message) -> None:
