@@ -296,7 +296,7 @@ class CanRig(RigLink):
             raise
 
     def _open_bus(self, where: str) -> None:
-        kwargs = {} if self.bitrate is None else {"bitrate": self.bitrate}
+        kwargs: dict[str, Any] = {} if self.bitrate is None else {"bitrate": self.bitrate}
         try:
             bus = can.Bus(
                 channel=self.channel, interface=self.interface, ignore_config=True, **kwargs

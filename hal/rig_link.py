@@ -1,19 +1,14 @@
 """What the serial and CAN backends share: the rig's messages above the transport.
 
-Both backends speak :mod:`hal.protocol`'s messages and differ only in the transport and
-the codec. :class:`RigLink` holds the rest, as ``docs/serial-protocol.md`` specifies it:
-the newest sample per read with its time mapped to the host's clock (section 4a, "The
-sample's time on the host's clock"), every command naming its sample (section 4a), the
-watchdog clear after open and ``rearm`` (section 4), the CONFIG at open and its retries
-(section 2), the refusal of a peer of another version (section 5), and the counters. A
-rig whose sample sequence goes back, or jumps ahead of the host's clock, restarted; one
-whose clock (``t_us``) jumps against the host's while the sequence advances stepped its
-clock: the next :meth:`RigLink.read` raises :class:`~hal.base.HalRigFaultError` naming it. A
-transport that fails raises :class:`~hal.base.HalLinkLostError`.
-
-A subclass implements ``open``/``close`` (calling :meth:`RigLink._link_opened` once
-open) and the transport hooks :meth:`~RigLink._receive`, :meth:`~RigLink._wait_rx`,
-:meth:`~RigLink._send`, :meth:`~RigLink._send_config` and :meth:`~RigLink._other_version`.
+:class:`RigLink` holds what ``docs/serial-protocol.md`` specifies above the codec: the
+newest sample per read with its time on the host's clock and every command naming its
+sample (section 4a), the watchdog clear after open and ``rearm`` (section 4), the CONFIG
+at open and its retries (section 2), the refusal of a peer of another version (section
+5), the counters, and a rig that restarted or stepped its clock (docs/faults.md): the next
+:meth:`RigLink.read` raises :class:`~hal.base.HalRigFaultError` naming it. A transport
+that fails raises :class:`~hal.base.HalLinkLostError`. A subclass implements
+``open``/``close`` (calling :meth:`RigLink._link_opened` once open) and the ``_receive``,
+``_wait_rx``, ``_send``, ``_send_config`` and ``_other_version`` hooks.
 """
 
 from __future__ import annotations

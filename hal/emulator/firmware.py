@@ -44,17 +44,11 @@ REBOOT_S = 0.01
 
 class AnswerPairing:
     """The rig's side of "every command names its sample" (``docs/serial-protocol.md``,
-    section 4a).
+    section 4a: 0 ignored, then duplicate, reordered, stale, paired, in that order).
 
-    :meth:`sent` records each SAMPLE's sampling and send instants (the last
-    :data:`PAIR_HISTORY`); :meth:`answer` takes a valid COMMAND's ``sample_seq``
-    (compared in the link's wire width, ``mask``) and counts it: 0 names no sample
-    (ignored); the sample the previous answer named again: ``duplicate``; one older than
-    that: ``reordered``; else the first answer to its sample, ``stale`` when the rig has
-    sent a newer sample since (or the sample is not among the remembered ones, e.g. after
-    a rig restart) and, when remembered, paired: the exact sample-to-command latency
-    (SAMPLE sent -> COMMAND received) and sample age (sampling instant -> COMMAND
-    received), in ns on the rig's clock.
+    :meth:`sent` records the last :data:`PAIR_HISTORY` SAMPLEs' sampling and send instants;
+    :meth:`answer` counts a valid COMMAND's ``sample_seq`` (compared in the link's wire
+    width, ``mask``) and, when paired, its latency and sample age (ns, the rig's clock).
     """
 
     def __init__(self) -> None:
@@ -107,44 +101,12 @@ class AnswerPairing:
 
 @dataclasses.dataclass
 class EmulatorOptions:
-    """Everything the emulated rig is configured with (the CLI flags, same names).
-
-    Attributes
-    ----------
-    period_s : sample period (s).
-    watchdog_s : rig-side watchdog time (s).
-    status_period_s : STATUS period (s).
-    noise_std_v, k_scale, seed : sensor noise (V), plant K multiplier, seed (noise and
-        fault knobs).
-    corrupt_rate, drop_rate : fractions of outgoing frames corrupted (one byte XOR-ed with
-        a random non-zero mask) / dropped, in [0, 1] (deterministic with ``seed``).
-    delay_s : extra latency of every outgoing frame (s).
-    stall_after_s : from then on (s; None: never) the rig neither sends nor reads commands;
-        the physics and the watchdog keep running, so the coil goes safe.
-    die_after_s : the process exits at once with :data:`EXIT_DIED`, no cleanup (in a
-        thread the link is closed and :func:`run_emulator` returns it); s, None: never.
-    duration_s : run length (s; None: until stopped).
-    initial_y_v, initial_u_v : initial sensor voltage and coil input (None: u_bar, or the
-        coil off (-3 V) when ``initial_y_v == floor_y_v``: the sphere on its support).
-    floor_y_v : sensor voltage with the sphere resting on its support (the largest gap).
-    hold_until_command : start the physics at the first valid command.
-    disarm_after_s : from this time on (s after boot; None: never) the rig is disabled
-        locally, like an operator's enable switch: it drives the safe value, reports not
-        armed and ignores ARM.
-    reboot_at_s : this long after the first command (s; None: never) the rig reboots: silent for
-        :data:`REBOOT_S`, then its counters and clock start over from zero, not armed, the
-        coil at its initial input (the physics goes on).
-    clock_step_at_s, clock_step_s : this long after the first command (s; None: never) the
-        rig's clock (SAMPLE
-        ``t_us``, STATUS uptime) steps by ``clock_step_s`` (s; negative: back).
-    sensor_fault : a fault of the rig's sensor or driver (:data:`hal.sim.FAULT_KINDS`;
-        None: healthy), from ``fault_after_s`` after the physics starts (the first command)
-        for ``fault_duration_s`` (None: for good). On the wire: ``stuck`` a frozen reading
-        (``fault_value_v``, default the last one); ``nan``, ``invalid`` and
-        ``read_error`` a SAMPLE flagged ``SENSOR_FAULT``; ``out_of_range`` the reading
-        ``fault_value_v`` (default 11 V) clipped to the wire's +-10 V; ``stale`` no SAMPLE
-        at all; ``delay`` SAMPLEs whose reading and ``t_us`` are ``fault_delay_s`` old;
-        ``write_error`` commands no longer reach the driver (it keeps its input).
+    """Everything the emulated rig is configured with: the ``maglev-rt emulate`` flags of
+    the same names (``--help`` says what each does; ``hold_until_command`` is
+    ``--no-hold``'s opposite). Times are s (``None``: never), voltages V; the knobs and what
+    each ``sensor_fault`` (:data:`hal.sim.FAULT_KINDS`) looks like on the wire:
+    docs/serial-protocol.md, section 7. In a thread, ``die_after_s`` closes the link and
+    :func:`run_emulator` returns :data:`EXIT_DIED`.
     """
 
     period_s: float = 0.005
@@ -176,7 +138,7 @@ class EmulatorOptions:
     def problems(self) -> list[str]:
         """Every invalid option, as a message naming it (empty when all are valid)."""
         out = []
-        for name in ("period_s", "watchdog_s", "status_period_s"):
+        for name in ("period_s", "watchdog_s", "status_period_s", "k_scale"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 out.append(f"{name}={v} must be > 0")
@@ -184,22 +146,14 @@ class EmulatorOptions:
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 out.append(f"{name}={v} must be within [0, 1]")
-        for name in ("noise_std_v", "delay_s"):
-            v = getattr(self, name)
-            if not v >= 0.0:
-                out.append(f"{name}={v} must be >= 0")
-        for name in ("stall_after_s", "die_after_s", "duration_s", "disarm_after_s",
-                     "reboot_at_s", "clock_step_at_s"):
+        for name in ("noise_std_v", "delay_s", "fault_after_s", "stall_after_s", "die_after_s",
+                     "duration_s", "disarm_after_s", "reboot_at_s", "clock_step_at_s"):
             v = getattr(self, name)
             if v is not None and not v >= 0.0:
                 out.append(f"{name}={v} must be >= 0")
-        if not self.k_scale > 0:
-            out.append(f"k_scale={self.k_scale} must be > 0")
         if self.sensor_fault is not None and self.sensor_fault not in FAULT_KINDS:
             out.append(f"sensor_fault={self.sensor_fault!r}: expected one of "
                        f"{', '.join(FAULT_KINDS)}")
-        if not self.fault_after_s >= 0.0:
-            out.append(f"fault_after_s={self.fault_after_s} must be >= 0")
         if self.fault_duration_s is not None and not self.fault_duration_s > 0.0:
             out.append(f"fault_duration_s={self.fault_duration_s} must be > 0")
         if not 0.0 < self.fault_delay_s <= 1.0:

@@ -9,7 +9,7 @@ import select
 import time
 import tty
 from collections import deque
-from typing import Any, Protocol
+from typing import Any
 
 from hal.emulator.firmware import EmulatorOptions
 from hal.protocol import (
@@ -21,26 +21,6 @@ from hal.protocol import (
     encode_sample,
     encode_status,
 )
-
-
-class Link(Protocol):
-    """A transport of the emulator: encodes, corrupts, sends frames, receives commands."""
-
-    description: str
-    url: str
-    #: The sample sequence number's wire width, as a mask (COMMAND ``sample_seq``).
-    seq_mask: int
-
-    def encode_sample(self, m: SampleMsg) -> Any: ...
-    def encode_status(self, m: StatusMsg) -> Any: ...
-    def encode_timing(self, m: StatusMsg) -> Any | None: ...
-    def corrupt(self, frame: Any, rng: random.Random) -> Any: ...
-    def transmit(self, frame: Any) -> None: ...
-    def receive(self, timeout_s: float) -> list[CommandMsg | ConfigMsg]: ...
-    def config_ack(self, seq: int, watchdog_ms: int) -> Any | None: ...
-    @property
-    def frames_bad(self) -> int: ...
-    def close(self) -> None: ...
 
 
 class SerialPtyLink:
@@ -124,7 +104,7 @@ class CanBusLink:
 
         self._can = can
         self.codec = CanCodec(node_id)
-        kwargs = {} if bitrate is None else {"bitrate": bitrate}
+        kwargs: dict[str, Any] = {} if bitrate is None else {"bitrate": bitrate}
         self.bus = can.Bus(channel=channel, interface=interface, ignore_config=True, **kwargs)
         self.bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False}
                               for i in (self.codec.command_id, self.codec.config_id)])
@@ -176,6 +156,10 @@ class CanBusLink:
         self._closed = True
         with contextlib.suppress(Exception):
             self.bus.shutdown()
+
+
+#: A transport of the emulator: encodes, corrupts, sends frames, receives commands.
+Link = SerialPtyLink | CanBusLink
 
 
 class FaultyTx:
