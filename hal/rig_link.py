@@ -287,7 +287,10 @@ class RigLink(Device):
         :class:`~hal.base.HalRigFaultError` once after a restart or a clock step."""
         self._receive()
         if not self._n_status_session and self._other_version() is not None:
-            self._refuse_version()
+            raise HalReadError(
+                f"{self.name}: the rig speaks protocol version {self._other_version()}, this"
+                f" host version {PROTOCOL_VERSION} (docs/serial-protocol.md, section 5); update"
+                " the rig's firmware or the host so that both speak the same version")
         if self._rig_fault:
             why, self._rig_fault = self._rig_fault, ""
             raise HalRigFaultError(why)
@@ -306,12 +309,6 @@ class RigLink(Device):
         out.seq = self._seq_rx.value
         out.u_applied_v = self._u_applied_v
         out.rig_flags = self._flags
-
-    def _refuse_version(self) -> None:
-        raise HalReadError(
-            f"{self.name}: the rig speaks protocol version {self._other_version()}, this host"
-            f" version {PROTOCOL_VERSION} (docs/serial-protocol.md, section 5); update the"
-            " rig's firmware or the host so that both speak the same version")
 
     def wait_sample(self, deadline_ns: int) -> bool:
         """Block until a new sample arrives or the host clock passes ``deadline_ns``.

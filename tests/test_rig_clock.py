@@ -216,7 +216,7 @@ def test_serial_session_runs_on_the_rig_clock_and_reports_both_latencies() -> No
     assert d["rig_clock"]["synced_cycles"] > 100
     s2c = d["sample_to_command_us"]
     assert 0 < s2c["p50"] <= s2c["p99"] <= s2c["max"]
-    rig_side = emu.stats.sample_to_command_us()
+    rig_side = emu.stats.quantiles_us(emu.stats.latency_ns)
     assert rig_side["count"] > 100 and rig_side["p50"] <= rig_side["p99"] <= rig_side["max"]
     # Every command named its sample: the rig paired nearly all of them, and its figure
     # for the same pairs is the daemon's plus the transfer both ways (here a pty between

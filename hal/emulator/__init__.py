@@ -18,19 +18,10 @@ a backend: it imports ``hal.base``, ``hal.protocol``, ``hal.sim`` and
 ``maglev_rt.control.plant`` only.
 """
 
-from hal.emulator.cli import build_parser, main, options_from_args
-from hal.emulator.firmware import (
-    EXIT_DIED,
-    FW_VERSION,
-    AnswerPairing,
-    EmulatorOptions,
-    RigFirmware,
-)
-from hal.emulator.links import CanBusLink, FaultyTx, Link, SerialPtyLink
-from hal.emulator.runner import EmulatorStats, EmulatorThread, run_emulator
+from hal.emulator.cli import main
+from hal.emulator.firmware import EXIT_DIED, AnswerPairing, EmulatorOptions, RigFirmware
+from hal.emulator.links import FaultyTx
+from hal.emulator.runner import EmulatorThread, run_emulator
 
-__all__ = [
-    "EXIT_DIED", "FW_VERSION", "AnswerPairing", "CanBusLink", "EmulatorOptions", "EmulatorStats",
-    "EmulatorThread", "FaultyTx", "Link", "RigFirmware", "SerialPtyLink", "build_parser",
-    "main", "options_from_args", "run_emulator",
-]
+__all__ = ["EXIT_DIED", "AnswerPairing", "EmulatorOptions", "EmulatorThread", "FaultyTx",
+           "RigFirmware", "main", "run_emulator"]

@@ -139,7 +139,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         log=lambda line: print(f"emulate: {line}", file=sys.stderr, flush=True),
     )
     tx = stats.tx
-    lat, age, p = stats.sample_to_command_us(), stats.sample_age_us(), firmware.pairing
+    lat, age = stats.quantiles_us(stats.latency_ns), stats.quantiles_us(stats.age_ns)
+    p = firmware.pairing
     print(
         f"emulate: exit {code}: {stats.samples} samples, {stats.commands} commands "
         f"({stats.command_streams} command streams), "

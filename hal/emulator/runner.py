@@ -39,15 +39,9 @@ class EmulatorStats:
     age_ns: list[int] = dataclasses.field(default_factory=lambda: [0] * LATENCY_RING)
     latency_count: int = 0
 
-    def sample_to_command_us(self) -> dict[str, float]:
-        """p50/p99/max of the sample-to-command latency, us (NaN before any pair)."""
-        return self._quantiles_us(self.latency_ns)
-
-    def sample_age_us(self) -> dict[str, float]:
-        """p50/p99/max of the paired commands' sample age, us (NaN before any pair)."""
-        return self._quantiles_us(self.age_ns)
-
-    def _quantiles_us(self, ring: list[int]) -> dict[str, float]:
+    def quantiles_us(self, ring: list[int]) -> dict[str, float]:
+        """p50/p99/max and count of ``ring`` (:attr:`latency_ns` or :attr:`age_ns`), us
+        (NaN before any pair)."""
         n = min(self.latency_count, LATENCY_RING)
         if not n:
             return {"p50": math.nan, "p99": math.nan, "max": math.nan, "count": 0}

@@ -8,22 +8,18 @@ supervisor's ``running`` and ``landing``); each returns a fault reason or ``""``
 equal to the last bit is a stuck sensor when either
 
 * it is ``stuck_samples`` long and the sensor was live before the freeze: it showed
-  noise, not just motion (in the
-  ``stuck_samples`` readings before it, at least a third of the steps of at least
-  :data:`NOISE_STEP_V` reversed the direction of the previous one: white noise reverses
-  about two steps in three, a sphere moving smoothly or through the LSBs of a noise-free
-  sensor almost never), or
+  noise, not just motion (in the ``stuck_samples`` readings before it, at least a third
+  of the steps of at least :data:`NOISE_STEP_V` reversed the direction of the previous
+  one: white noise reverses about two steps in three, a sphere moving smoothly or
+  through the LSBs of a noise-free sensor almost never), or
 * it is 3 readings long or more and the linear model, fed the inputs applied in the last
   ``stuck_samples`` periods of the freeze (as deviations from the input at the freeze,
   from rest), predicts a motion of more than ``stuck_motion_v``: the coil pushed and the
-  reading did not move. (The
-  horizon is fixed: the model is open-loop unstable, so a prediction over the whole
-  freeze would amplify any rounding of the input without bound.)
+  reading did not move. (The horizon is fixed: the model is open-loop unstable, so a
+  prediction over the whole freeze would amplify any rounding of the input without bound.)
 
-A noise-free simulation that holds the sphere perfectly (constant reading, constant
-input) passes both: a reading frozen exactly where the loop already holds it, with no
-noise and no input change, cannot be told from a perfect hold; the fault then comes with
-the next move of the coil (docs/faults.md).
+What neither test can see (a reading frozen where a noise-free loop holds the sphere):
+docs/faults.md, "Limits, stated honestly".
 
 **Implausible reading.** A steady-state Kalman filter on the linear model, with an input
 disturbance state (which absorbs a constant model mismatch such as the paper's
@@ -34,16 +30,12 @@ the physics; its mean magnitude over ``implausible_window_samples`` samples beyo
 off, or follows another signal such as pick-up). One innovation beyond
 ``implausible_jump_v`` faults at once: a reading that jumped (a sensor stuck at another
 value), which the filter would otherwise absorb within a few samples while the
-controller, misled, throws the sphere at the magnet. The filter advances by the time between two
-samples (their ``t_ns``, in periods), so a loop that skipped periods under load, or a
-lost sample, is predicted over the right interval; a gap longer than
-:data:`MAX_GAP_PERIODS` restarts the test. The input is the one the rig reports applying
-at the sample (``Sample.u_applied_v``) where it reports one, else the one written. (The
-innovations measured with the defaults are in docs/faults.md.)
-
-Per sample: float arithmetic on plain attributes and lists made at setup (each value
-replaces the previous one: nothing accumulates; the loop's ``tracemalloc`` test covers
-it).
+controller, misled, throws the sphere at the magnet. The filter advances by the time
+between two samples (their ``t_ns``, in periods), so a skipped period or a lost sample is
+predicted over the right interval; a gap longer than :data:`MAX_GAP_PERIODS` restarts the
+test. The input is the one the rig reports applying (``Sample.u_applied_v``) where it
+reports one, else the one written. (The innovations measured: docs/faults.md.) Per
+sample: float arithmetic on attributes and lists made at setup (nothing accumulates).
 """
 
 from __future__ import annotations
@@ -71,13 +63,10 @@ class PlausibilityMonitor:
     ----------
     model : the controller's linear model (``ad`` (2, 2), ``bd`` (2, 1), ``y_bar_v``,
         ``u_bar_v``).
-    limits : the ``[safety]`` section: ``stuck_samples``, ``stuck_motion_v``,
-        ``implausible_window_samples``, ``implausible_innovation_v``,
-        ``implausible_jump_v``, and the envelope
-        ``y_min_v``, ``y_max_v`` (outside it the linear model is no yardstick: the
-        supervisor's envelope test judges, and the innovation is not counted).
-    noise : the ``[estimator]`` section: ``measurement_std_v`` and ``process_std_v_per_s2``
-        are the innovation filter's noise model.
+    limits : the ``[safety]`` section (``stuck_*``, ``implausible_*``, and the envelope
+        ``y_min_v``, ``y_max_v``: outside it the linear model is no yardstick, and the
+        innovation is not counted).
+    noise : the ``[estimator]`` section: the innovation filter's noise model.
     """
 
     def __init__(self, model: LinearModel, limits: SafetyConfig,

@@ -34,10 +34,8 @@ class RigMonitor:
 
     Parameters
     ----------
-    limits : the ``[safety]`` section: ``max_sample_age_s`` (oldest acceptable sample, s)
-        for ``bad_sensor_samples`` samples in a row, ``rig_u_tolerance_v`` (largest
-        reported-versus-written input difference, V), ``rig_mismatch_samples`` (samples in
-        a row of a mismatch, input or not armed, that make a fault).
+    limits : the ``[safety]`` section (``max_sample_age_s``, ``bad_sensor_samples``,
+        ``rig_u_tolerance_v``, ``rig_mismatch_samples``: the module docstring).
     """
 
     def __init__(self, limits: SafetyConfig) -> None:
