@@ -295,11 +295,10 @@ def test_the_plant_and_the_wait_take_wrong_arguments_with_an_error_never_a_crash
     assert time.monotonic_ns() - now < 2e9
 
 
-@pytest.mark.xfail(strict=True, reason="_wait.c computes wake_ns - now_ns() in long long: "
-                   "for wake_ns near -2**63 it overflows (undefined) and sleeps for centuries")
 def test_the_wait_for_a_wake_time_at_the_bottom_of_its_range_returns_at_once() -> None:
     """Found by the argument fuzz above: ``sleep_until(-2**63, 0)`` (a time long past)
-    should return at once, as ``sleep_until(-2**62, 0)`` does."""
+    returns at once, as ``sleep_until(-2**62, 0)`` does (``wake_ns - now`` overflowed and
+    slept for centuries; the wait now compares before it subtracts)."""
     code = "from maglev_rt.runtime import _wait; _wait.sleep_until(-(2**63), 0)"
     try:
         done = subprocess.run([sys.executable, "-c", code], timeout=2.0, check=False)

@@ -47,9 +47,10 @@ static int wait_slices(long long wake_ns, long long slice_ns) {
     if (rc != 0)
         return rc;
     for (;;) {
-        long long left = wake_ns - now_ns();
-        if (left <= 0)
+        long long t = now_ns();
+        if (wake_ns <= t) /* compared before subtracting: wake_ns may be far in the past */
             break;
+        long long left = wake_ns - t;
         if (slice_ns > 0 && left > slice_ns)
             left = slice_ns;
         struct timespec ts = {(time_t)(left / 1000000000LL), (long)(left % 1000000000LL)};
