@@ -24,7 +24,7 @@
 #pragma STDC FP_CONTRACT OFF /* a*b + c rounded twice, as in the reference */
 #endif
 
-#define ABI 2
+#define ABI 3
 #define MAX_DIM ((Py_ssize_t)1 << 20) /* rows, variables: products stay far below 2^63 */
 
 /* The buffer's struct format without a native byte-order prefix (little-endian here). */
@@ -755,15 +755,94 @@ static PyTypeObject WalkerType = {
     .tp_getset = walker_getset,
 };
 
+/* Checker(s, b, f, x): the QP's data and answer checks over buffers held for its life (no
+   buffer export per call: qp.QpSolver.solve calls them every solve). data(): 1 when f has a
+   NaN or an infinity, 4 when b has a NaN or -inf (its +inf are absent bounds), else 0.
+   answer(tol): 2 when x is not finite, 3 when a row of s x - b exceeds tol, else 0. */
+typedef struct {
+    PyObject_HEAD
+    Py_buffer v[4]; /* s, b, f, x */
+    int held;
+    Py_ssize_t n, rows;
+} Checker;
+
+static void checker_dealloc(Checker *c) {
+    for (int i = 0; i < c->held; i++) PyBuffer_Release(&c->v[i]);
+    Py_TYPE(c)->tp_free((PyObject *)c);
+}
+
+static PyObject *checker_new(PyTypeObject *type, PyObject *args, PyObject *kw) {
+    (void)kw;
+    PyObject *o[4];
+    const char *names[4] = {"Checker: s", "Checker: b", "Checker: f", "Checker: x"};
+    if (!PyArg_ParseTuple(args, "OOOO:Checker", &o[0], &o[1], &o[2], &o[3])) return NULL;
+    Checker *c = (Checker *)type->tp_alloc(type, 0);
+    if (c == NULL) return NULL;
+    for (; c->held < 4; c->held++)
+        if (!take(&c->v[c->held], o[c->held], 0, 0, -1, names[c->held])) goto fail;
+    c->n = c->v[2].len / (Py_ssize_t)sizeof(double);
+    c->rows = c->v[1].len / (Py_ssize_t)sizeof(double);
+    if (c->v[3].len != c->v[2].len || c->v[0].len != c->v[1].len * c->n) {
+        PyErr_SetString(PyExc_ValueError, "Checker: expected s (rows, n), b (rows,), f, x (n,)");
+        goto fail;
+    }
+    return (PyObject *)c;
+fail:
+    Py_DECREF(c);
+    return NULL;
+}
+
+static PyObject *checker_data(Checker *c, PyObject *unused) {
+    (void)unused;
+    const double *b = c->v[1].buf, *f = c->v[2].buf;
+    int code = 0;
+    for (Py_ssize_t i = 0; i < c->n; i++) code |= !isfinite(f[i]);
+    for (Py_ssize_t i = 0; i < c->rows && !code; i++)
+        code = isnan(b[i]) || b[i] == -INFINITY ? 4 : 0;
+    return PyLong_FromLong(code);
+}
+
+static PyObject *checker_answer(Checker *c, PyObject *tol_o) {
+    double tol = PyFloat_AsDouble(tol_o);
+    if (tol == -1.0 && PyErr_Occurred()) return NULL;
+    const double *s = c->v[0].buf, *b = c->v[1].buf, *x = c->v[3].buf;
+    int code = 0;
+    for (Py_ssize_t j = 0; j < c->n && !code; j++) code = isfinite(x[j]) ? 0 : 2;
+    for (Py_ssize_t i = 0; i < c->rows && !code; i++) {
+        double sx = 0.0;
+        for (Py_ssize_t j = 0; j < c->n; j++) sx += s[i * c->n + j] * x[j];
+        code = sx - b[i] <= tol ? 0 : 3; /* b = +inf: -inf; NaN: refused */
+    }
+    return PyLong_FromLong(code);
+}
+
+static PyMethodDef checker_methods[] = {
+    {"data", (PyCFunction)checker_data, METH_NOARGS, "0; 1: f, 4: b has a bad value"},
+    {"answer", (PyCFunction)checker_answer, METH_O,
+     "answer(tol): 0; 2: x not finite, 3: x outside a row by more than tol"},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyTypeObject CheckerType = {
+    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "maglev_rt.control._qpkernel.Checker",
+    .tp_basicsize = sizeof(Checker),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "Checker(s, b, f, x): the QP's data and answer checks over held buffers.",
+    .tp_new = checker_new,
+    .tp_dealloc = (destructor)checker_dealloc,
+    .tp_methods = checker_methods,
+};
+
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_qpkernel",
                                     "The QP warm start's walk in C.", -1, NULL};
 
 PyMODINIT_FUNC PyInit__qpkernel(void) {
-    if (PyType_Ready(&WalkerType) < 0) return NULL;
+    if (PyType_Ready(&WalkerType) < 0 || PyType_Ready(&CheckerType) < 0) return NULL;
     PyObject *mod = PyModule_Create(&module);
     if (mod == NULL) return NULL;
     if (PyModule_AddIntConstant(mod, "ABI", ABI) < 0 ||
-        PyModule_AddObjectRef(mod, "Walker", (PyObject *)&WalkerType) < 0) {
+        PyModule_AddObjectRef(mod, "Walker", (PyObject *)&WalkerType) < 0 ||
+        PyModule_AddObjectRef(mod, "Checker", (PyObject *)&CheckerType) < 0) {
         Py_DECREF(mod);
         return NULL;
     }

@@ -41,6 +41,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from maglev_rt.control.qp_kernel import WALK_CONTINUED, WALK_TIME, WALK_WARM, Walker
+from maglev_rt.control.qp_kernel import Checker
 
 FloatArray = NDArray[np.float64]
 _perf_ns = time.perf_counter_ns
@@ -54,6 +55,10 @@ FAILED = 4
 TIME_LIMIT = 5  # the warm start stopped at its time budget (QpSolver.time_budget_ns)
 BAD_DATA = 6  # a NaN or an infinity in f, lo or hi: no solver was run (QpSolver.solve)
 BAD_ANSWER = 7  # the answer is not finite or outside a bound or row (QpSolver.answer_tol)
+#: ``solver.reason`` of each failed check (``qp_kernel.Checker``'s codes).
+_CHECK_REASONS = ("", "f has a NaN or an infinity", "the answer is not finite",
+                  "the answer is outside a bound or row by more than answer_tol",
+                  "lo or hi has a NaN, lo = +inf or hi = -inf")
 STATUS_NAMES = {SOLVED: "solved", MAX_ITER: "max_iter", INFEASIBLE: "infeasible",
                 NUMERICS: "numerics", FAILED: "failed", TIME_LIMIT: "time_limit",
                 BAD_DATA: "bad_data", BAD_ANSWER: "bad_answer"}
@@ -181,13 +186,7 @@ class QpSolver(ABC):
         self._s = np.vstack([a_all, -a_all])
         self._b = np.concatenate([data.xu, data.hi, -data.xl, -data.lo])
         self._b_hi, self._b_lo = self._b[n:na], self._b[na + n:]
-        # the checks' buffers: no reduction and no scalar operand (numpy's allocate); the
-        # flags are a bytearray's bytes, searched for a 0 by memchr
-        self._sx, self._ninf = np.empty(2 * na), np.full(2 * na, -np.inf)
-        self._tol = np.full(2 * na, self.answer_tol)
-        self._flags = bytearray(n + 2 * na)
-        ok = np.frombuffer(self._flags, dtype=np.bool_)
-        self._ok_n, self._ok_b = ok[:n], ok[n:]
+        self._checker = Checker(self._s, self._b, data.f, self.x)
         self._setup(data)
 
     @abstractmethod
@@ -213,33 +212,17 @@ class QpSolver(ABC):
         assert d is not None
         np.copyto(self._b_hi, d.hi)
         np.negative(d.lo, self._b_lo)
-        np.isfinite(d.f, self._ok_n)
-        np.greater(self._b, self._ninf, self._ok_b)  # no NaN, no -inf
-        if 0 in self._flags:
-            self.status, self.reason = BAD_DATA, (
-                "f has a NaN or an infinity" if not self._ok_n.all() else
-                "lo or hi has a NaN, lo = +inf or hi = -inf")
-        else:
+        code = self._checker.data()  # in C, one pass over the vectors
+        if code == 0:
             status = self._solve()
-            self.status = self._check_answer() if status == SOLVED else status
+            code = self._checker.answer(self.answer_tol) if status == SOLVED else 0
+            self.status = status if code == 0 else BAD_ANSWER
+        else:
+            self.status = BAD_DATA
+        if code:
+            self.reason = _CHECK_REASONS[code]
         self.solve_ns = _perf_ns() - t0
         return self.status
-
-    def _check_answer(self) -> int:
-        """``SOLVED`` when ``x`` is finite and ``S x - b <= answer_tol``, else ``BAD_ANSWER``
-        with its reason (``_ok_b`` is set by the data check; no floating-point warning)."""
-        np.isfinite(self.x, self._ok_n)
-        if 0 in self._flags:
-            self.reason = "the answer is not finite"
-            return BAD_ANSWER
-        sx = self._sx
-        np.dot(self._s, self.x, sx)
-        np.subtract(sx, self._b, sx)  # b's infinities are +inf: -inf here
-        np.less_equal(sx, self._tol, self._ok_b)
-        if 0 not in self._flags:
-            return SOLVED
-        self.reason = "the answer is outside a bound or row by more than answer_tol"
-        return BAD_ANSWER
 
     def _spent(self) -> bool:
         """The running solve is past ``time_budget_ns``."""

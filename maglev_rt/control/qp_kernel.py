@@ -29,7 +29,7 @@ from types import ModuleType
 from typing import Any
 
 #: The extension's ABI this module speaks (``_qpkernel.c``'s ``ABI``).
-ABI = 2
+ABI = 3
 _REBUILD = "rebuild it with pip install -e . (a C compiler is needed: apt-get install gcc)"
 
 
@@ -46,8 +46,13 @@ def _load() -> ModuleType:
     return mod
 
 
+_MOD = _load()
 #: The compiled walk over the stack (its arguments: the module docstring).
-Walker: Any = _load().Walker
+Walker: Any = _MOD.Walker
+#: ``Checker(s, b, f, x)``: the QP's data check ``data()`` (1: ``f`` has a NaN or an
+#: infinity, 4: ``b`` a NaN or ``-inf``) and answer check ``answer(tol)`` (2: ``x`` not finite,
+#: 3: a row of ``s x - b`` above ``tol``), 0 when passed; the four arrays held, not copied.
+Checker: Any = _MOD.Checker
 
 #: ``Walker.solve`` / ``walk_from`` results: the current set certified, the walk certified
 #: a set, the walk failed (cap, a bad or dependent set, no certificate), the deadline passed.
