@@ -40,8 +40,7 @@ from typing import Any, ClassVar
 import numpy as np
 from numpy.typing import NDArray
 
-from maglev_rt.control.qp_kernel import WALK_CONTINUED, WALK_TIME, WALK_WARM, Walker
-from maglev_rt.control.qp_kernel import Checker
+from maglev_rt.control.qp_kernel import WALK_CONTINUED, WALK_TIME, WALK_WARM, Checker, Walker
 
 FloatArray = NDArray[np.float64]
 _perf_ns = time.perf_counter_ns
