@@ -242,18 +242,19 @@ def test_the_nucleo_build_is_warning_free_and_boots_from_flash(tmp_path: Path) -
     assert (tmp_path / "nucleo.elf").exists()
 
 
-@pytest.mark.parametrize("board", ["host/main.c", "boards/board_qemu.c"])
-def test_the_host_and_qemu_builds_simulate_the_nominal_rig_with_the_packages_plant(
-        board: str) -> None:
+def test_the_host_and_qemu_builds_simulate_the_nominal_rig_with_the_packages_plant() -> None:
     """``host/main.c`` and the QEMU board set up the plant ``hal._simplant`` compiles in
-    (``host/plant.c``) with the constants of :class:`~maglev_rt.control.plant.PlantParams`."""
+    (``host/plant.c``'s ``plant_nominal``) with the constants of
+    :class:`~maglev_rt.control.plant.PlantParams`."""
     from maglev_rt.control.plant import PlantParams
 
-    main = (FIRMWARE / board).read_text()
-    defined = {k: float(v) for k, v in re.findall(r"#define (\w+) \(?(-?[\d.e-]+)\)?\n", main)}
+    plant = (FIRMWARE / "host/plant.c").read_text()
+    defined = {k: float(v) for k, v in re.findall(r"#define (\w+) \(?(-?[\d.e-]+)\)?\n", plant)}
     p = PlantParams()
     assert {k: defined[k] for k in ("M_KG", "G_M_PER_S2", "Y0_V", "GAMMA_V_PER_M", "I0_A",
                                     "RHO_A_PER_V", "K_N_M2_PER_A2")} == {
         "M_KG": p.m_kg, "G_M_PER_S2": p.g_m_per_s2, "Y0_V": p.y0_v,
         "GAMMA_V_PER_M": p.gamma_v_per_m, "I0_A": p.i0_a, "RHO_A_PER_V": p.rho_i_a_per_v,
         "K_N_M2_PER_A2": p.k_n_m2_per_a2}
+    for board in ("host/main.c", "boards/board_qemu.c"):
+        assert "plant_nominal(&" in (FIRMWARE / board).read_text(), board

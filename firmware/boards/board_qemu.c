@@ -28,37 +28,12 @@
 #define PCLK1_HZ 42000000u
 #define TEXT_USART USART2_BASE
 
-/* The nominal rig (maglev_rt.control.plant.PlantParams), as host/main.c: kg, m/s^2, V, V/m,
- * A, A/V, N m^2/A^2 */
-#define M_KG 2.12e-2
-#define G_M_PER_S2 9.8
-#define Y0_V (-7.47)
-#define GAMMA_V_PER_M 328.0
-#define I0_A 0.514
-#define RHO_A_PER_V 0.166
-#define K_N_M2_PER_A2 1.2e-4
-
 static mlv_rig_t rig;
 static mlv_latency_t tick_late; /* how late each tick ran after its deadline, us */
 static plant_t plant;
 static double u_v;   /* the coil driver's input, held between DAC writes */
 static int started;  /* the plant runs from the first command (the sphere is held until then) */
 static uint32_t t_plant_us;
-
-static void plant_setup(void)
-{
-    memset(&plant, 0, sizeof plant); /* at rest at y = 0, off its support */
-    plant.cg = GAMMA_V_PER_M * G_M_PER_S2;
-    plant.ck = K_N_M2_PER_A2 * (GAMMA_V_PER_M * GAMMA_V_PER_M * GAMMA_V_PER_M) / M_KG;
-    plant.rho = RHO_A_PER_V;
-    plant.i0 = I0_A;
-    plant.y0 = Y0_V;
-    plant.floor_v = 2.5;
-    plant.max_step_s = 0.0005;
-    /* the nominal equilibrium input at y = 0 (eq. 4) */
-    u_v = ((0.0 - Y0_V) / GAMMA_V_PER_M * sqrt(M_KG * G_M_PER_S2 / K_N_M2_PER_A2) - I0_A)
-        / RHO_A_PER_V;
-}
 
 static void advance(void)
 {
@@ -131,7 +106,8 @@ int main(void)
     clock_us_init(QEMU_TIMER_HZ);
     link_init(PCLK2_HZ, 1000000u);
     text_init(TEXT_USART, PCLK1_HZ, 115200u);
-    plant_setup();
+    plant_nominal(&plant, 1.0); /* at rest at y = 0; held until the first command */
+    u_v = plant_nominal_u(0.0);
     mlv_settings_default(&set);
     /* the sphere is held at rest at y = 0 until the first command (like the emulator and the
      * host build), with the nominal equilibrium input on the coil */

@@ -1,7 +1,7 @@
 /*
  * Host build of the reference firmware: the firmware core (src/) on Linux, on a new
  * pty, with the simulated plant (plant.c, the one hal/_simplant.c compiles in) behind the
- * board interface, in real time: the nominal rig's constants below (PlantParams'), K times
+ * board interface, in real time: the nominal rig of plant.c (plant_nominal: PlantParams'), K times
  * --k-scale, the input held between DAC writes (the firmware slews it in 1 ms steps).
  *
  * First stdout line: the URL `maglev-rt run --device` takes (serial:///dev/pts/N).
@@ -48,34 +48,6 @@ typedef struct {
 } host_t;
 
 static volatile sig_atomic_t g_stop = 0;
-
-/* The nominal rig (maglev_rt.control.plant.PlantParams): kg, m/s^2, V, V/m, A, A/V, N m^2/A^2 */
-#define M_KG 2.12e-2
-#define G_M_PER_S2 9.8
-#define Y0_V (-7.47)
-#define GAMMA_V_PER_M 328.0
-#define I0_A 0.514
-#define RHO_A_PER_V 0.166
-#define K_N_M2_PER_A2 1.2e-4
-
-static void plant_setup(plant_t *p, double k_scale)
-{
-    memset(p, 0, sizeof *p); /* at rest at y = 0, off its support */
-    p->cg = GAMMA_V_PER_M * G_M_PER_S2;
-    p->ck = K_N_M2_PER_A2 * k_scale * (GAMMA_V_PER_M * GAMMA_V_PER_M * GAMMA_V_PER_M) / M_KG;
-    p->rho = RHO_A_PER_V;
-    p->i0 = I0_A;
-    p->y0 = Y0_V;
-    p->floor_v = 2.5;
-    p->max_step_s = 0.0005;
-}
-
-/* The nominal equilibrium input at y_v (eq. 4), without k_scale. */
-static double equilibrium_u(double y_v)
-{
-    return ((y_v - Y0_V) / GAMMA_V_PER_M * sqrt(M_KG * G_M_PER_S2 / K_N_M2_PER_A2) - I0_A)
-        / RHO_A_PER_V;
-}
 
 static void on_signal(int sig)
 {
@@ -264,8 +236,8 @@ int main(int argc, char **argv)
     printf("serial://%s\n", slave_name);
     fflush(stdout);
 
-    plant_setup(&h.plant, k_scale);
-    h.u_v = equilibrium_u(0.0);
+    plant_nominal(&h.plant, k_scale);
+    h.u_v = plant_nominal_u(0.0);
     h.t_plant_s = mono_s();
     h.rig = &rig;
 

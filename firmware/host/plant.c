@@ -2,6 +2,7 @@
 #include "plant.h"
 
 #include <math.h>
+#include <string.h>
 
 static double sq_pos(double i) { return i > 0.0 ? i * i : 0.0; }
 
@@ -91,4 +92,31 @@ int plant_advance(plant_t *p, double e0_s, double e1_s, double u_from, double ra
         e0_s = seg;
     }
     return e1_s > e0_s ? plant_integrate(p, e1_s - e0_s, u_target, 0.0) : 0;
+}
+
+/* The nominal rig (maglev_rt.control.plant.PlantParams): kg, m/s^2, V, V/m, A, A/V, N m^2/A^2 */
+#define M_KG 2.12e-2
+#define G_M_PER_S2 9.8
+#define Y0_V (-7.47)
+#define GAMMA_V_PER_M 328.0
+#define I0_A 0.514
+#define RHO_A_PER_V 0.166
+#define K_N_M2_PER_A2 1.2e-4
+
+void plant_nominal(plant_t *p, double k_scale)
+{
+    memset(p, 0, sizeof *p);
+    p->cg = GAMMA_V_PER_M * G_M_PER_S2;
+    p->ck = K_N_M2_PER_A2 * k_scale * (GAMMA_V_PER_M * GAMMA_V_PER_M * GAMMA_V_PER_M) / M_KG;
+    p->rho = RHO_A_PER_V;
+    p->i0 = I0_A;
+    p->y0 = Y0_V;
+    p->floor_v = 2.5;
+    p->max_step_s = 0.0005;
+}
+
+double plant_nominal_u(double y_v)
+{
+    return ((y_v - Y0_V) / GAMMA_V_PER_M * sqrt(M_KG * G_M_PER_S2 / K_N_M2_PER_A2) - I0_A)
+        / RHO_A_PER_V;
 }

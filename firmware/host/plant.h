@@ -23,6 +23,13 @@ typedef struct {
     long long substeps, floor_contacts;
 } plant_t;
 
+/* The nominal rig (maglev_rt.control.plant.PlantParams) into *p, at rest at y = 0 off its
+ * support (floor 2.5 V, 0.5 ms sub-steps), its magnet constant K times k_scale; and the
+ * nominal equilibrium input at y_v (eq. 4, without k_scale), V. The host build's and the
+ * QEMU board's plant. */
+void plant_nominal(plant_t *p, double k_scale);
+double plant_nominal_u(double y_v);
+
 /* RK4 over dt_s seconds with the input u0 + rate * s (s from 0, V and V/s): 0, or -1 (the
  * state unchanged) when dt_s / max_step_s gives no finite step count up to 1e15. */
 int plant_integrate(plant_t *p, double dt_s, double u0, double rate);
