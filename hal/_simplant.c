@@ -69,8 +69,14 @@ static PyObject *no_step_count(void) {
 
 static PyObject *plant_advance_py(plant_object *self, PyObject *const *args, Py_ssize_t nargs) {
     double a[6];
+    PyThreadState *ts = NULL;
+    int rc;
     if (doubles(args, nargs, 6, a, "advance") < 0) return NULL;
-    if (plant_advance(&self->p, a[0], a[1], a[2], a[3], a[4], a[5]) < 0) return no_step_count();
+    /* a runaway step count runs without the GIL: the daemon's watchdog thread ends the run */
+    if (a[1] - a[0] > 1e5 * self->p.max_step_s) ts = PyEval_SaveThread();
+    rc = plant_advance(&self->p, a[0], a[1], a[2], a[3], a[4], a[5]);
+    if (ts != NULL) PyEval_RestoreThread(ts);
+    if (rc < 0) return no_step_count();
     Py_RETURN_NONE;
 }
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import signal
 import sys
 from pathlib import Path
@@ -257,7 +258,7 @@ def _cmd_run(args: argparse.Namespace, stop: StopSignals) -> int:
     if code is not None:
         return code
     daemon.start(duration_s)
-    return daemon.report(daemon.run())
+    return daemon.run()
 
 
 class _Daemon:
@@ -301,6 +302,7 @@ class _Daemon:
         # over before anyone could connect: no live view for it.
         try:
             self.telemetry = open_telemetry(self.cfg, not real, args.record, args.no_record,
+                                            cancel=lambda: bool(stop.reason),
                                             **({} if real else {"grpc": False}))
         except TelemetryError as e:
             self.out.error(str(e))
@@ -420,23 +422,28 @@ class _Daemon:
                          "`maglev-rt view` for a browser)", kind="live_view",
                          live_url=tel.live_url)
 
-    def run(self) -> dict[str, Any] | None:
-        """The loop, then everything it ran with taken down; the telemetry's summary."""
+    def run(self) -> int:
+        """The loop, then everything it ran with taken down (:meth:`down`); the exit code.
+        A stuck cycle ends the process from the watchdog's thread the same way."""
+        try:
+            self.session.run(on_stuck=lambda why: os._exit(self.report(self.down(False))))
+        finally:
+            tel_summary = self.down(True)
+        return self.report(tel_summary)
+
+    def down(self, release: bool) -> dict[str, Any] | None:
+        """The status thread, the socket, the audit, telemetry (bounded: its close's
+        timeout) and, with ``release``, the real-time knobs; the telemetry's summary."""
         from maglev_rt.runtime.rt import release_realtime
 
-        tel_summary = None
-        try:
-            self.session.run()
-        finally:
-            if self.status_thread is not None:
-                self.status_thread.stop()
-            if self.server is not None:
-                self.server.close()
-            self.audit.scan(final=True)
-            if self.telemetry is not None:
-                tel_summary = self.telemetry.close()
-            if self.real:
-                release_realtime(self.cfg.loop.gc_freeze, self.rep)
+        if self.status_thread is not None:
+            self.status_thread.stop()
+        if self.server is not None:
+            self.server.close()
+        self.audit.scan(final=True)
+        tel_summary = self.telemetry.close() if self.telemetry is not None else None
+        if self.real and release:
+            release_realtime(self.cfg.loop.gc_freeze, self.rep)
         return tel_summary
 
     def report(self, tel_summary: dict[str, Any] | None) -> int:
@@ -477,7 +484,8 @@ class _Daemon:
 def _telemetry_report(out: Any, t: dict[str, Any]) -> None:
     """The end-of-run telemetry line."""
     out.info(f"telemetry: {t['sent_rows']} rows sent, {t['dropped_rows']} dropped"
-             + (f", {t['lost_rows']} lost to a write error" if t["lost_rows"] else "")
+             + (f", {t['lost_rows']} lost " + ("to a write error" if t["recorded_rows"]
+                    is not None else "(never confirmed by the writer)") if t["lost_rows"] else "")
              + (f", {t['errors']} errors (last: {t['last_error']})" if t["errors"] else "")
              + (f"; recording {t['record_path']}" if t["record_path"] else ""),
              kind="telemetry", **t)
@@ -491,8 +499,9 @@ def main(argv: list[str] | None = None) -> int:
     whatever the subcommand; the daemon itself never stops for it (its printer drops the
     output instead).
     """
-    from maglev_rt.services.output import silence_closed_stream
+    from maglev_rt.services.output import open_closed_std_streams, silence_closed_stream
 
+    open_closed_std_streams()
     try:
         return _main(argv)
     except BrokenPipeError:

@@ -127,6 +127,7 @@ class ControlLoop:
         self.skipped_periods = 0
         self.stop_request = ""  # set from another thread or a signal handler
         self.cycles = 0
+        self.busy = False  # inside a cycle: with ``cycles``, the watchdog's heartbeat
         self.r_v = 0.0  # last reference used
         self.safe_hold_cycles = 2
         self._skip_max = int(np.iinfo(stats.col["skipped"].dtype).max)
@@ -184,6 +185,7 @@ class ControlLoop:
         check, estimate, control, limit and write, commit, books, then the row; True when
         the loop should end (:meth:`run` calls it; tests may drive it directly after
         :meth:`start`)."""
+        self.busy = True
         wake_ns = self.clock.now_ns()
         p0 = _perf_ns()
         sup = self.supervisor
@@ -222,6 +224,7 @@ class ControlLoop:
             (t_cmd_ns - sample.rx_ns) * 1e-3 if sample.status != STATUS_STALE else math.nan))
         self._skipped_before = 0
         self.cycles = k + 1
+        self.busy = False
         if sup.state == SAFE:
             self._held += 1
             return self._held > self.safe_hold_cycles

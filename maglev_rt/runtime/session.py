@@ -10,7 +10,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import sys
 import time
+from collections.abc import Callable
 from typing import Any
 
 from hal.base import Device, HalError, Sample
@@ -31,6 +34,7 @@ from maglev_rt.runtime.reference import Reference, make_reference
 from maglev_rt.runtime.rig_truth import RigMonitor
 from maglev_rt.runtime.stats import MAX_WINDOW_ROWS, CycleStats, RunSummary
 from maglev_rt.runtime.supervisor import RUNNING, STATE_NAMES, Supervisor
+from maglev_rt.runtime.watchdog import Watchdog
 
 #: Exit codes of ``maglev-rt run`` (documented in the README).
 EXIT_OK = 0
@@ -201,14 +205,31 @@ class Session:
         self.loop.limiter.u_v = min(max(u_initial, self.cfg.rig.u_min_v), self.cfg.rig.u_max_v)
         self.loop.u_initial_v = u_initial
 
-    def run(self) -> None:
-        """Run to the safe state; the device is closed afterwards, whatever happens."""
+    def run(self, on_stuck: Callable[[str], None] | None = None) -> None:
+        """Run to the safe state; the device is closed afterwards, whatever happens.
+
+        A stuck cycle (:mod:`~maglev_rt.runtime.watchdog`) never returns here: the
+        watchdog makes the coil safe, then calls ``on_stuck(reason)`` on its thread (the
+        summary is complete), which must end the process; by default it prints the
+        reason and exits with :data:`EXIT_FAULT`.
+        """
         self.open()
         t0 = time.perf_counter()
+
+        def stuck(reason: str) -> None:
+            self.wall_s = time.perf_counter() - t0
+            self.summary.stop()
+            if on_stuck is not None:
+                on_stuck(reason)
+            print(f"maglev-rt: error: {reason}", file=sys.stderr, flush=True)
+            os._exit(EXIT_FAULT)
+
+        dog = Watchdog(self.loop, self.cfg.safety.safe_u_v, stuck).start()
         self.summary.start()
         try:
             self.loop.run()
         finally:
+            dog.stop()
             self.wall_s = time.perf_counter() - t0
             self.device.close()
             self.summary.stop()

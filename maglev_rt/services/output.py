@@ -7,8 +7,9 @@ its own timestamps). ``json``: one JSON object per line, all on stdout, with the
 ``ts`` (UTC, ISO 8601), ``level`` (``info``, ``warning``, ``error``), ``kind`` (``start``,
 ``event``, ``status``, ``summary``, ...), ``msg`` and the message's own fields.
 
-A closed stdout or stderr (``maglev-rt run | head -3``, a viewer that went away) never
-raises: the stream is pointed at ``/dev/null`` and the daemon carries on.
+A closed stdout or stderr (``maglev-rt run | head -3``, a viewer that went away, or
+``>&-`` from the start: :func:`open_closed_std_streams`) never raises: the stream is
+pointed at ``/dev/null`` and the daemon carries on.
 """
 
 from __future__ import annotations
@@ -46,6 +47,19 @@ def silence_closed_stream(stream: TextIO) -> None:
         fd = os.open(os.devnull, os.O_WRONLY)
         os.dup2(fd, stream.fileno())
         os.close(fd)
+
+
+def open_closed_std_streams() -> None:
+    """Give a closed standard descriptor (``maglev-rt run >&-``, as some service managers
+    start a process) ``/dev/null`` before anything opens: no device, socket or file then
+    takes its number (a print would write into it), and the output goes nowhere."""
+    for fd, name in enumerate(("stdin", "stdout", "stderr")):
+        try:
+            os.fstat(fd)
+        except OSError:  # the lowest free number: this one (the ones below are open)
+            os.open(os.devnull, os.O_RDWR)
+        if getattr(sys, name) is None:  # Python found it closed at start
+            setattr(sys, name, open(os.devnull, "r" if fd == 0 else "w"))  # noqa: SIM115
 
 
 class Output:

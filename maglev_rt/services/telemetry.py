@@ -56,6 +56,7 @@ import sys
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal
 
@@ -75,6 +76,11 @@ from maglev_rt.services.telemetry_writer import (
 )
 
 MODES = ("process", "thread")
+#: :meth:`Telemetry.close` takes at most this long, s, whatever the writer does (stalled,
+#: stopped, dead), plus :data:`KILL_WAIT_S` when it has to kill it; its normal close (the
+#: ring's backlog sent, the sinks flushed) takes milliseconds.
+CLOSE_TIMEOUT_S = 5.0
+KILL_WAIT_S = 1.0
 #: The recording streams of ``mode="thread"`` writers whose file write failed, kept for the
 #: life of the process: a collected stream runs Rerun's sweep of orphaned recordings, which
 #: can wait for a dead file sink's thread forever, on whatever thread the garbage collector
@@ -163,7 +169,7 @@ class _ThreadTransport:
         self.writer: RerunWriter | None = None
         self.pid = os.getpid()
 
-    def handshake(self, timeout_s: float) -> None:
+    def handshake(self, timeout_s: float, cancel: Callable[[], bool]) -> None:
         self.writer = RerunWriter(self.spec, yield_gil=True)
 
     def send(self, msg: tuple[Any, ...]) -> None:
@@ -235,12 +241,13 @@ class _ProcessTransport:
         self._fd = self.proc.stdin.fileno()
         self._pending: list[tuple[Any, ...]] = []
 
-    def handshake(self, timeout_s: float) -> None:
-        """Send the spec and wait for ``ready`` (raises :class:`TelemetryError`)."""
+    def handshake(self, timeout_s: float, cancel: Callable[[], bool]) -> None:
+        """Send the spec and wait for ``ready``, at most until ``cancel()`` (raises
+        :class:`TelemetryError`)."""
         deadline = time.monotonic() + timeout_s
         try:
             write_frame(self._fd, ("spec", self.spec), deadline)
-            msg = self._wait_reply(deadline, ("ready", "error"))
+            msg = self._wait_reply(deadline, ("ready", "error"), cancel)
         except (OSError, TimeoutError) as e:
             self.kill()
             raise TelemetryError(f"telemetry writer process did not start: {e}") from e
@@ -249,13 +256,17 @@ class _ProcessTransport:
             why = msg[1] if msg is not None and msg[0] == "error" else "it exited"
             raise TelemetryError(f"telemetry writer process failed: {why}")
 
-    def _wait_reply(self, deadline: float, kinds: tuple[str, ...]) -> tuple[Any, ...] | None:
-        """The next reply of one of ``kinds`` (reports met on the way are kept)."""
+    def _wait_reply(self, deadline: float, kinds: tuple[str, ...],
+                    cancel: Callable[[], bool] = bool) -> tuple[Any, ...] | None:
+        """The next reply of one of ``kinds`` (reports met on the way are kept); looks at
+        ``cancel()`` every 0.1 s."""
         while True:
             left = deadline - time.monotonic()
-            ready, _, _ = select.select([self._reply], [], [], max(left, 0.0))
-            if not ready:
+            ready, _, _ = select.select([self._reply], [], [], min(max(left, 0.0), 0.1))
+            if not ready and (left <= 0.1 or cancel()):
                 raise TimeoutError("no answer from the writer process in time")
+            if not ready:
+                continue
             msg = read_frame(self._reply)
             if msg is None or msg[0] in kinds:
                 return msg
@@ -275,11 +286,12 @@ class _ProcessTransport:
         write_frame(self._fd, msg)
 
     def close(self, timeout_s: float) -> list[tuple[Any, ...]]:
-        """Close the writer; its last reports, ``"closed"`` last."""
+        """Close the writer within ``timeout_s``; its last reports, ``"closed"`` last."""
         restore_priority(self.pid)  # the loop is over: let the writer finish at full speed
-        try:
-            self.send(("close", timeout_s))
-            msg = self._wait_reply(time.monotonic() + timeout_s + 5.0, ("closed",))
+        deadline = time.monotonic() + timeout_s
+        try:  # the writer's flush gets most of the time, its answer the rest
+            write_frame(self._fd, ("close", 0.8 * timeout_s), deadline)
+            msg = self._wait_reply(deadline, ("closed",))
         except (OSError, TimeoutError) as e:
             self.kill()
             raise TelemetryError(f"telemetry writer process did not close: {e}") from e
@@ -288,7 +300,7 @@ class _ProcessTransport:
             with contextlib.suppress(OSError):
                 self.proc.stdin.close()
         try:
-            self.proc.wait(timeout_s)
+            self.proc.wait(max(deadline - time.monotonic(), 0.1))
         except subprocess.TimeoutExpired:
             self.kill()
         self._reply.close()
@@ -301,7 +313,7 @@ class _ProcessTransport:
             restore_priority(self.pid)  # a niced process on a busy machine dies slowly
             self.proc.kill()
             with contextlib.suppress(subprocess.TimeoutExpired):
-                self.proc.wait(30.0)
+                self.proc.wait(KILL_WAIT_S)
 
 
 def restore_priority(pid: int) -> None:
@@ -335,6 +347,7 @@ class Telemetry:
     ring_capacity : rows that count as "in the ring" (default ``telemetry.ring_capacity``).
     drain_interval_s : drain period, s (default ``telemetry.drain_interval_s``).
     mode : ``"process"`` or ``"thread"`` (where the Rerun calls run; see the module doc).
+    cancel : True when the writer's start is not worth waiting for any more (a stop).
 
     Attributes
     ----------
@@ -354,7 +367,8 @@ class Telemetry:
                  record_path: str | Path | Literal[False] | None = None,
                  grpc: bool | None = None, grpc_port: int | None = None,
                  connect_url: str | None = None, ring_capacity: int | None = None,
-                 drain_interval_s: float | None = None, mode: str = "process") -> None:
+                 drain_interval_s: float | None = None, mode: str = "process",
+                 cancel: Callable[[], bool] = bool) -> None:
         if mode not in MODES:
             raise ValueError(f"mode={mode!r}: expected one of {MODES}")
         self.cfg = session.cfg if cfg is None else cfg
@@ -386,6 +400,7 @@ class Telemetry:
                                  else drain_interval_s)
         self.recording_id = uuid.uuid4().hex  # one per run, as Rerun's recording id
         self.mode = mode
+        self.cancel = cancel
         self.start_timeout_s = tc.writer_start_timeout_s
         self.sent_rows = 0
         self.dropped_rows = 0
@@ -401,6 +416,7 @@ class Telemetry:
         self._cut_to: dict[str, int] = {}  # a failed file: the size the writer cut it to
         self._dropped_reported = 0
         self._dead = False
+        self._confirmed = False  # the writer's "closed" report came
         self._ready = False
         self._stop = threading.Event()
         self._wake = threading.Event()
@@ -432,13 +448,14 @@ class Telemetry:
             self._transport = (_ThreadTransport(spec) if self.mode == "thread"
                                else _ProcessTransport(spec))
             self.writer_pid = self._transport.pid
-            self._transport.handshake(self.start_timeout_s)
+            self._transport.handshake(self.start_timeout_s, self.cancel)
             self._ready = True
         except Exception as e:
             why = (f"{e} (waited {self.start_timeout_s:g} s); the run goes on without "
                    "telemetry, every row counted as dropped")
             self._fail(why)
-            self.warn(why)
+            if not self.cancel():
+                self.warn(why)
         return self
 
     def writer_spec(self) -> WriterSpec:
@@ -486,26 +503,29 @@ class Telemetry:
             with contextlib.suppress(OSError):
                 self.record_path.unlink()
 
-    def close(self, timeout_s: float = 30.0) -> dict[str, Any]:
+    def close(self, timeout_s: float = CLOSE_TIMEOUT_S) -> dict[str, Any]:
         """After the loop: send every remaining row, flush and close the sinks (the ``.rrd``
-        gets its footer, the live server stops). Returns :meth:`summary`."""
+        gets its footer, the live server stops), all within ``timeout_s`` (half of it for
+        the backlog), else the writer is killed. Rows it never confirmed are counted lost
+        and warned. Returns :meth:`summary`."""
+        end = time.monotonic() + timeout_s
         self._stop.set()
         self._wake.set()
         if isinstance(self._transport, _ProcessTransport):  # before the join: the backlog
             restore_priority(self._transport.pid)  # the drain thread waits on goes out
         if self._thread is not None:
-            self._thread.join(timeout_s)
+            self._thread.join(timeout_s / 2)
             if self._thread.is_alive():  # blocked on a stalled writer: give up on it
                 self._fail("drain thread still blocked at close; writer killed")
                 if self._transport is not None:
                     self._transport.kill()
-                self._thread.join(5.0)
+                self._thread.join(KILL_WAIT_S)  # its blocked write fails: rows counted
         t = self._transport
         self._transport = None
         if t is not None and not self._dead:
             try:
                 self._reports(t.poll())
-                self._reports(t.close(timeout_s))
+                self._reports(t.close(max(end - time.monotonic(), 0.1)))
             except TelemetryError as e:
                 self._fail(str(e))
                 self._leftover(t)
@@ -516,6 +536,11 @@ class Telemetry:
             cut_back(path, size)
         if self._reader is not None:
             self.stats.release(self._reader)
+        if not self._confirmed and self.sent_rows > self.lost_rows:
+            self.warn(f"telemetry: {self.sent_rows - self.lost_rows} rows sent to the writer "
+                      "were never confirmed recorded: counted lost (the recording may hold "
+                      "some of them)")
+            self.lost_rows = self.sent_rows
         return self.summary()
 
     def summary(self) -> dict[str, Any]:
@@ -556,6 +581,7 @@ class Telemetry:
                 self.last_error = str(m[2])
                 self._warn_loss()
             elif m[0] == "closed":
+                self._confirmed = True
                 _, rows, errors, last, recorded, lost, files = m
                 if files:
                     self.record_files = [Path(f) for f in files]
@@ -582,6 +608,13 @@ class Telemetry:
             self._reports(t.poll())
 
     def _fail(self, why: str) -> None:
+        """The writer is given up on: from now on every row is dropped; once the run is
+        on, that is warned and an event at once (``drop_bursts``)."""
+        if not self._dead and self.session is not None:
+            self.warn(f"telemetry: {why.removeprefix('telemetry ')}; rows not sent yet are "
+                      "dropped (counted)")
+            append_event(self.session, "telemetry", f"writer lost ({why}): every row from "
+                         f"cycle {self._sent} on is dropped")
         self._dead = True
         self.errors += 1
         self.last_error = why
