@@ -41,7 +41,7 @@ class _Parked(Device):
     close = open
 
     def read(self, out: Sample) -> None:
-        threading.Event().wait()
+        self.write(0.0)
 
     def write(self, u_v: float) -> None:
         threading.Event().wait()
@@ -64,7 +64,6 @@ class Watchdog:
         self.safe_u_v = safe_u_v
         self.on_stuck = on_stuck
         self.stuck_s = max(STUCK_PERIODS * loop.period_s, STUCK_MIN_S)
-        self.reason = ""
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="maglev-watchdog", daemon=True)
 
@@ -93,15 +92,15 @@ class Watchdog:
     def _trip(self, stuck_s: float) -> None:
         """The fault, the loop parked, the coil ramped to its safe value, ``on_stuck``."""
         loop = self.loop
-        self.reason = (f"cycle stuck: cycle {loop.cycles} ran for {stuck_s * 1e3:.0f} ms "
-                       f"({stuck_s / loop.period_s:.0f} periods) without finishing")
+        reason = (f"cycle stuck: cycle {loop.cycles} ran for {stuck_s * 1e3:.0f} ms "
+                  f"({stuck_s / loop.period_s:.0f} periods) without finishing")
         device, loop.device = loop.device, _Parked()
         sup = loop.supervisor
         events = sup.events.total
-        sup.fault(self.reason, sensor_trusted=False)
+        sup.fault(reason, sensor_trusted=False)
         if sup.events.total == events:  # already ramping or safe: the fault is still told
-            sup.note("fault", self.reason)
-        sup.fault_reason = sup.fault_reason or self.reason
+            sup.note("fault", reason)
+        sup.fault_reason = sup.fault_reason or reason
         if device.name == "sim":  # its plant is the stuck thread's (maybe mid-integration)
             sup.note("info", "watchdog: the simulated rig is left to the stuck thread")
         else:
@@ -117,4 +116,4 @@ class Watchdog:
             except HalError as e:
                 sup.note("info", f"watchdog: writing the safe value failed ({e}); the rig's "
                          "own watchdog holds the coil")
-        self.on_stuck(self.reason)
+        self.on_stuck(reason)

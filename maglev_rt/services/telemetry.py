@@ -263,9 +263,9 @@ class _ProcessTransport:
         while True:
             left = deadline - time.monotonic()
             ready, _, _ = select.select([self._reply], [], [], min(max(left, 0.0), 0.1))
-            if not ready and (left <= 0.1 or cancel()):
-                raise TimeoutError("no answer from the writer process in time")
             if not ready:
+                if left <= 0.1 or cancel():
+                    raise TimeoutError("no answer from the writer process in time")
                 continue
             msg = read_frame(self._reply)
             if msg is None or msg[0] in kinds:
@@ -356,7 +356,7 @@ class Telemetry:
         writer did not start or died.
     lost_rows : rows the writer sent but the recording does not hold (a write error such
         as a full disk; the file is cut back to the last complete write and stays
-        readable).
+        readable), or, after a writer that died or was killed, every row it never confirmed.
     drains : drains that sent rows.
     errors, last_error : failures of the writer (it carries on, the loop never notices).
     record_path, live_url : where the data goes (``None`` when off).
