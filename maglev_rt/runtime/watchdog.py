@@ -4,11 +4,11 @@ A cycle that runs for :data:`STUCK_PERIODS` periods (at least :data:`STUCK_MIN_S
 device call that never returns, a runaway simulation -- serves no stop and holds the coil
 wherever it was. The watchdog thread wakes every fifth of that time and reads the loop's
 heartbeat (``busy`` and ``cycles``, plain attributes the control thread sets without a
-lock); on a stuck cycle it records the fault, parks the loop (its next device call never
-reaches the device, and the control thread, if it comes back, waits there), ramps the coil
-to ``safe_u_v`` at the slew limit from this thread (not on the simulated rig: what is safe
-per backend is in docs/faults.md, "A stuck cycle"), then calls ``on_stuck`` with the reason,
-which ends the process (exit 4).
+lock); a cycle it finds running at five wakes in a row is stuck: it records the fault,
+parks the loop (its next device call never reaches the device, and the control thread, if
+it comes back, waits there), ramps the coil to ``safe_u_v`` at the slew limit from this
+thread (not on the simulated rig: what is safe per backend is in docs/faults.md, "A stuck
+cycle"), then calls ``on_stuck`` with the reason, which ends the process (exit 4).
 """
 
 from __future__ import annotations
@@ -79,13 +79,15 @@ class Watchdog:
             if os.sched_getscheduler(0) == os.SCHED_FIFO:
                 prio = os.sched_getparam(0).sched_priority + 1
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-        loop, seen, since = self.loop, -1, 0.0
+        loop, seen, since, wakes = self.loop, -1, 0.0, 0
         while not self._stop.wait(self.stuck_s / 5):
             now = time.monotonic()
             busy, cycles = loop.busy, loop.cycles
             if not busy or cycles != seen:  # cycle ``seen`` ran at least since ``since``
-                seen, since = (cycles if busy else -1), now
-            elif now - since >= self.stuck_s and not self._stop.is_set():
+                seen, since, wakes = (cycles if busy else -1), now, 0
+                continue
+            wakes += 1  # by wakes, not time: a whole process frozen (SIGSTOP) counts once
+            if wakes >= 5 and not self._stop.is_set():
                 self._trip(now - since)
                 return
 
