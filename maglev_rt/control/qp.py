@@ -13,17 +13,8 @@ answer is ``SOLVED`` unchecked: :meth:`QpSolver.solve` refuses data with a NaN o
 infinity where none may be (``BAD_DATA``) before any solver runs, and checks every answer
 against the bounds and rows, whatever produced it (``BAD_ANSWER``).
 
-Warm start (:class:`WarmStartSolver`)
--------------------------------------
-piqp 0.7 has no warm-start API. Consecutive MPC steps usually share their active set, so
-the wrapper first solves the KKT system of the previous optimal active set and accepts its
-answer when a certificate proves it optimal (path ``warm``); otherwise active-set
-iterations continue from that set (``continued``), or the backend runs and its answer is
-polished by the same certificate (``full``) or returned uncertified (``inexact``). Each
-set's factors are made once and cached, so a steady-state step is two small matrix-vector
-products. The certificate, the continuation and the cache are the compiled ``Walker`` of
-:mod:`maglev_rt.control.qp_kernel`, one C call per solve (its reference, a numpy port that
-rounds the same way, is in ``tests/qp_reference.py``); the class docstring has the details.
+The exact warm start (:class:`WarmStartSolver`; its paths: README, "The control law") runs around
+either backend; its walk is the compiled ``Walker`` of :mod:`maglev_rt.control.qp_kernel`.
 
 The module is one piece (over 450 lines) because the warm start works on the backends' own
 data layout and statuses (it runs one as its backstop and polishes its answer): split
@@ -145,16 +136,13 @@ class QpSolver(ABC):
         The warm start stops its continuation and its polish there and returns
         ``TIME_LIMIT``; a backend already running is not interrupted, and one is not
         started past the budget.
-    answer_tol : the answer check's tolerance, V (read at setup; absolute: the variables
-        and bounds are volts). ``1e-6``: daqp's own primal tolerance; the warm start
-        certifies to 1e-8, piqp stops at 1e-9 plus 1e-10 relative.
+    answer_tol : the answer check's tolerance, V (absolute; ``1e-6``: daqp's own primal
+        tolerance).
 
-    Checks (:meth:`solve`, every backend, a few vector operations on buffers made at
-    setup): before the solver runs, ``f`` must be finite and ``lo``, ``hi`` free of NaN,
-    ``lo < inf`` and ``hi > -inf`` (else ``BAD_DATA``; ``H``, ``G`` and the box are checked
-    by :class:`QpData`); a ``SOLVED`` answer must then be finite and within every bound
-    and row by ``answer_tol`` (else ``BAD_ANSWER``). The deadline monitor judges both
-    ``qp_failed``: the fallback move is applied and the miss counted.
+    Checks (:meth:`solve`, every backend; docs/faults.md): ``f`` finite, ``lo``, ``hi`` free
+    of NaN, ``lo < inf``, ``hi > -inf`` before the solver runs (else ``BAD_DATA``); a
+    ``SOLVED`` answer finite and within every bound and row by ``answer_tol`` (else
+    ``BAD_ANSWER``).
     """
 
     name = "qp"
@@ -201,8 +189,7 @@ class QpSolver(ABC):
         the solve starts with warm caches); nothing by default."""
 
     def solve(self) -> int:
-        """Solve the QP for the current ``f``, ``lo``, ``hi``; return the status (checked:
-        the class docstring)."""
+        """Solve the QP for the current ``f``, ``lo``, ``hi``; return the status (checked)."""
         t0 = _perf_ns()
         self._t0_ns = t0
         self.path = PATH_FULL
@@ -353,47 +340,21 @@ _EXACT_RESID = 1e-13
 class WarmStartSolver(QpSolver):
     """Exact warm start around any backend: previous active set, continuation, backend.
 
-    Every constraint, box and rows alike, is written one-sided: ``S x <= b`` with
-    ``S = [I; G; -I; -G]`` and ``b = [xu; hi; -xl; -lo]`` (infinite entries never bind). An
-    active set ``W`` is a set of rows of ``S``; its KKT solution is *the* optimum iff
-    (certificate) ``S x <= b + primal_tol``, every multiplier is ``>= -dual_tol`` and the KKT
-    residual is at rounding level (``||K_W kinv_W - I||_inf <= kkt_rtol``, measured once per
-    active set; on the continuation and the backend's polish also the stationarity residual
-    ``||H x + f + S_W' lam||_inf`` of the step itself, relative to the largest of its terms, so
-    the multipliers of the slack, which reach the slack weight 1e4, are judged at their own
-    scale).
+    Every constraint is one row of ``S x <= b`` (:meth:`QpSolver.setup`); an active set is a
+    set of its rows, certified optimal when its KKT solution satisfies ``S x <= b +
+    primal_tol``, every multiplier is ``>= -dual_tol`` and the KKT residual is at most
+    ``kkt_rtol``. The paths (README, "The control law"): ``warm`` (the previous set
+    certifies), ``continued`` (active-set changes from it, at most ``max_changes``),
+    ``full`` (the backend's answer, its active set read off with ``active_tols`` and
+    certified or continued from), ``inexact`` (the backend's answer, uncertified, if it
+    passes the answer check). The walk and the factor cache are the compiled ``Walker``;
+    only a set made from scratch is assembled here, from ``H^-1`` and the Gram matrix. The
+    tests' numpy port (``tests/qp_reference.py``) agrees with it bit for bit except where a
+    time budget is reached (each reads its own clock) or the compiled walk cannot get
+    memory for a new set (its walk then fails to the backend).
 
-    Paths, in order, each ending in the same certificate:
-
-    1. ``warm``: the previous optimal active set is certified.
-    2. ``continued``: it is not; primal-dual active-set iterations from it: drop the most
-       negative multiplier, else add the most violated row. A change borders or downdates
-       the KKT inverse of the set it comes from (rank one, no inverse; refined by one
-       Newton-Schulz step when its measured residual is above ``1e-13``), at most
-       ``max_changes`` changes. A row that depends on the set (always so when the set has
-       ``n`` rows) is added by the dual step's swap: the row with the smallest
-       ``lam_i / r_i`` over ``r_i > 0`` (``r``: the new row's coefficients on the set's) is
-       dropped first; no ``r_i > 0``: the rows admit no feasible point, the walk fails.
-    3. ``full``: the continuation failed (cap reached, a dependent row: degenerate, or no
-       previous set); the backend solves from scratch and its answer is polished: the
-       active set read off it (tolerance ladder) is certified, or continued from.
-    4. ``inexact``: nothing certified; the backend's answer (within the backend's own
-       tolerances, not certified) is returned with ``SOLVED`` if it passes the answer
-       check (:class:`QpSolver`), which every path's answer passes too.
-
-    Paths 1 and 2 and the polish's walk are one call each of the compiled ``Walker``
-    (:mod:`maglev_rt.control.qp_kernel`), which also holds the factor cache; only a set
-    made from scratch (the polish's guess, a bank's take-over) is assembled here, from
-    ``H^-1`` and the Gram matrix, and refined and checked there. The tests' numpy port of
-    the walk (``tests/qp_reference.py``) does the same floating-point operations in the same
-    order, so the two agree bit for bit (paths, change counts, answers, evictions) except
-    where a time budget is reached (each reads its own clock) or the compiled walk cannot
-    get memory for a new set (its walk then fails to the backend).
-
-    Past its ``time_budget_ns`` (:class:`QpSolver`) the solve returns ``TIME_LIMIT`` without
-    starting the backend (the deadline monitor would replace a late answer by the fallback
-    move anyway); the sets met stay cached, and the next step continues from the set the
-    walk had reached.
+    Past ``time_budget_ns`` the solve returns ``TIME_LIMIT`` without starting the backend;
+    the sets met stay cached and the next step continues from the set the walk reached.
 
     Parameters
     ----------
@@ -491,15 +452,11 @@ class WarmStartSolver(QpSolver):
         return int(self._walker.sets)
 
     # ------------------------------------------------------------- factors
-    def _gram_rows(self, rows: NDArray[np.intp], cols: NDArray[np.intp]) -> FloatArray:
-        """``(S H^-1 S')[rows][:, cols]`` from the two-sided Gram and the rows' signs."""
-        g = self._gram[np.ix_(self._base[rows], self._base[cols])]
-        return g * np.outer(self._sign[rows], self._sign[cols])
-
     def _minv(self, rows: NDArray[np.intp]) -> FloatArray | None:
-        """The range-space factor ``(S_W H^-1 S_W')^-1`` of ``rows`` from the Gram, or None
-        when it is singular or not finite."""
-        gw = self._gram_rows(rows, rows)
+        """The range-space factor ``(S_W H^-1 S_W')^-1`` of ``rows`` from the two-sided Gram
+        and the rows' signs, or None when it is singular or not finite."""
+        base, sign = self._base[rows], self._sign[rows]
+        gw = self._gram[np.ix_(base, base)] * np.outer(sign, sign)
         try:
             mi: FloatArray = (np.asarray(np.linalg.solve(gw, np.eye(rows.size)), dtype=float)
                               if rows.size else gw)
