@@ -131,11 +131,8 @@ class QpSolver(ABC):
     path : ``PATH_WARM``, ``PATH_CONTINUED``, ``PATH_FULL`` or ``PATH_INEXACT``.
     iterations : backend iterations (0 on the warm path; active-set changes on ``continued``).
     solve_ns : wall time of the whole solve call, ns.
-    time_budget_ns : wall-clock budget of a solve (``None``: none; on the real clock the
-        session sets the loop period: a longer solve would make the loop skip periods).
-        The warm start stops its continuation and its polish there and returns
-        ``TIME_LIMIT``; a backend already running is not interrupted, and one is not
-        started past the budget.
+    time_budget_ns : wall-clock budget of a solve, ns (``None``: none; the real clock's
+        session sets the period): the warm start stops there with ``TIME_LIMIT``.
     answer_tol : the answer check's tolerance, V (absolute; ``1e-6``: daqp's own primal
         tolerance).
 
@@ -160,12 +157,8 @@ class QpSolver(ABC):
         self._t0_ns = 0
 
     def setup(self, data: QpData) -> None:
-        """Validate and set up once (allocates; outside the real-time loop).
-
-        Every constraint is also written one-sided for the checks (and the warm start):
-        ``S x <= b`` with ``S = [I; G; -I; -G]`` and ``b = [xu; hi; -xl; -lo]``, its row
-        bounds refreshed in place by every :meth:`solve`.
-        """
+        """Set up once (allocates). Every constraint is also one row of ``S x <= b``, ``S = [I;
+        G; -I; -G]``, ``b = [xu; hi; -xl; -lo]`` (refreshed by every :meth:`solve`)."""
         self.data = data
         n, na = data.n, data.n + data.m
         self.x = np.zeros(n)
@@ -184,9 +177,8 @@ class QpSolver(ABC):
         """Solve with the current ``data`` vectors into ``self.x``; return a status."""
 
     def warm(self) -> None:  # noqa: B027 (a no-op by design for the plain backends)
-        """Touch what the next :meth:`solve` will touch, on the current data, without
-        changing the answer (the loop calls it while it busy-waits for the deadline, so
-        the solve starts with warm caches); nothing by default."""
+        """Touch what the next :meth:`solve` will, without changing the answer (the loop's
+        busy-wait calls it); nothing by default."""
 
     def solve(self) -> int:
         """Solve the QP for the current ``f``, ``lo``, ``hi``; return the status (checked)."""
@@ -353,8 +345,9 @@ class WarmStartSolver(QpSolver):
     time budget is reached (each reads its own clock) or the compiled walk cannot get
     memory for a new set (its walk then fails to the backend).
 
-    Past ``time_budget_ns`` the solve returns ``TIME_LIMIT`` without starting the backend;
-    the sets met stay cached and the next step continues from the set the walk reached.
+    Past ``time_budget_ns`` the solve returns ``TIME_LIMIT`` without starting the backend (one
+    already running is not interrupted); the sets met stay cached and the next step
+    continues from the set the walk reached.
 
     Parameters
     ----------
@@ -479,10 +472,8 @@ class WarmStartSolver(QpSolver):
         return kinv
 
     def _cached(self, rows: NDArray[np.intp]) -> None:
-        """Make sure the walk's cache holds ``rows`` (from scratch when it does not: one
-        Newton-Schulz refinement there, since the range-space assembly loses accuracy to
-        the cancellation of ``H^-1 f`` against ``S_W' lam``; cached as failed when the
-        refined residual exceeds ``kkt_rtol``)."""
+        """Make sure the walk's cache holds ``rows`` (assembled here when it does not; the
+        walker refines it and caches it as failed past ``kkt_rtol``)."""
         if not self._walker.has(rows):
             minv = self._minv(rows)
             self._walker.insert(rows, None if minv is None else self._assemble(rows, minv))

@@ -1,11 +1,7 @@
 """The QP warm start's compiled walk (``_qpkernel.c``): loaded, its ABI checked.
 
-:class:`~maglev_rt.control.qp.WarmStartSolver` runs its whole walk in the extension's
-``Walker``: the certificate of the previous active set, the active-set changes of the
-continuation, the new sets' factors and their cache, one call per solve. The extension is
-built by the install (``pip install -e .``, which needs a C compiler); a missing or stale
-build is an ``ImportError`` that says so when this module is imported. The tests' numpy
-port of the walk (``tests/qp_reference.py``) is its reference.
+What it does and why it is compiled: docs/architecture.md, "One QP walk". A missing or
+stale build is an ``ImportError`` that says how to rebuild it.
 
 ``Walker(s, b, kkt_all, f, x, piv_min, cache_size, max_changes, primal_tol, dual_tol,
 kkt_rtol, exact_resid)`` (float64, C-contiguous; positional):
