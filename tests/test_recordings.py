@@ -179,5 +179,5 @@ def test_plots_in_svg_and_pdf(small_run: Path, tmp_path: Path, fmt: str) -> None
         assert (b"<svg" in head or b"<?xml" in head) if fmt == "svg" else head[:5] == b"%PDF-"
     svg = (tmp_path / "solver.svg").read_text() if fmt == "svg" else ""
     if fmt == "svg":  # every code present in the run is named in the legend
-        assert "no controller ran" in svg and "warm start" in svg
+        assert "no controller ran" in svg and "0 warm" in svg
         assert "QP budget" in (tmp_path / "timing.svg").read_text()

@@ -38,6 +38,7 @@ from maglev_rt.control.qp import (
     MAX_ITER,
     NUMERICS,
     SOLVED,
+    DaqpSolver,
     PiqpSolver,
     QpData,
     QpSolver,
@@ -91,14 +92,16 @@ class DaqpDirect(_Stacked):
         self.lam = np.zeros(data.n + data.m)
 
     def _solve(self) -> int:
-        self._model.update(f=self._stack().f, bupper=self._up, blower=self._lo)
+        # daqp's exit flags as maglev_rt's daqp backend reads them (a refused update: no solve)
+        code = int(self._model.update(f=self._stack().f, bupper=self._up, blower=self._lo))
+        if code < 0:
+            return DaqpSolver._UPDATE.get(code, DaqpSolver._UNKNOWN)[0]
         x, _fval, flag, info = self._model.solve()
         self.iterations = int(info["iterations"])
         if flag > 0:
             np.copyto(self.x, x)
             self.lam = info["lam"]
-            return SOLVED
-        return INFEASIBLE if flag == -2 else MAX_ITER if flag == -4 else FAILED
+        return DaqpSolver._EXIT.get(int(flag), DaqpSolver._UNKNOWN)[0]
 
     def active_set(self) -> list[tuple[int, int]]:
         """Rows of ``[I; G]`` with a nonzero multiplier and their side (+1 upper)."""

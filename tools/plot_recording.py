@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from maglev_rt.control.qp import PATH_NAMES
 from maglev_rt.services.recording import (
     Recording,
     RecordingError,
@@ -63,8 +64,9 @@ def _ax_series(ax: Axes, rec: Recording, ent: str, label: str | list[str],
 
 
 #: What the codes of ``/qp/path`` and ``/qp/miss`` mean (legend labels).
-PATH_LABELS = {-1: "-1 no controller ran (starting, ramp_down, safe)", 0: "0 warm start",
-               1: "1 full solve", 2: "2 fallback move", 3: "3 unconstrained (landing backup)"}
+#: Every QP path code by its name in ``maglev_rt.control.qp.PATH_NAMES`` (a new code shows).
+PATH_LABELS = {-1: "-1 no controller ran (starting, ramp_down, safe)",
+               **{k: f"{k} {name}" for k, name in PATH_NAMES.items()}}
 MISS_LABELS = {1: "1 qp_late", 2: "2 qp_failed", 3: "3 qp_max_iter", 4: "4 compute_overrun"}
 
 
