@@ -17,49 +17,8 @@ size or time limit on the file (``telemetry.max_file_mb``, ``rotate_s``) the fil
 recording stream of its own, replaced at each split by one on the next numbered file
 (:mod:`maglev_rt.services.rrd_files`); the live sinks never see a split.
 
-Entity paths
-------------
-Timelines: ``t`` (duration since the loop started, from ``t_s``) and ``cycle`` (sequence).
-One row per cycle on both timelines unless marked otherwise.
-
-========================  ===================  ============================================
-Entity path               Archetype            Content (stats column, unit)
-========================  ===================  ============================================
-/plot/y                   Scalars              sensor gap reading ``y_v``, V (NaN: unusable)
-/plot/r                   Scalars              reference ``r_v``, V
-/plot/ydot                Scalars              estimated speed ``ydot_v_per_s``, V/s
-/plot/d                   Scalars              estimated input disturbance ``d_v``, V
-/plot/u_cmd               Scalars              commanded coil voltage ``u_cmd_v``, V
-/plot/u                   Scalars              applied (written) coil voltage ``u_v``, V
-/plot/du                  Scalars              applied move ``du_v``, V
-/plot/du_cmd              Scalars              controller's move ``du_cmd_v``, V
-/plot/u_limits            Scalars (2/row)      saturation limits [u_min, u_max], V
-/timing/lateness_us       Scalars              wake-up lateness, us
-/timing/compute_us        Scalars              wake to end of write, us
-/timing/qp_us             Scalars              QP solve time, us
-/timing/phases_us         Scalars (4/row)      read, estimate, control, write, us
-/timing/skipped           Scalars (points)     periods skipped before the cycle (overrun)
-/qp/path                  Scalars (points)     0 warm, 1 full, 2 fallback, 3 unconstrained,
-                                               4 continued, 5 inexact (not certified),
-                                               -1 no controller ran
-/qp/status                Scalars (points)     QP status (1 solved), -1 none ran
-/qp/iters                 Scalars (points)     backend iterations
-/qp/slack_v               Scalars              soft output-constraint slack, V
-/qp/miss                  Scalars (points)     deadline-monitor reason (0 ok, 1 qp_late,
-                                               2 qp_failed, 3 qp_max_iter, 4 compute_overrun)
-/qp/misses                Scalars              cumulative cycles with a miss (sent rows)
-/state                    Scalars (points)     supervisor state (0 starting, 1 capturing,
-                                               2 running, 3 landing, 4 ramp_down, 5 safe)
-/events                   TextLog              supervisor events (state changes with their
-                                               reasons, faults, stops, setpoints, fallbacks)
-                                               and telemetry drops; one row per event
-/telemetry/dropped_rows   Scalars (points)     cumulative rows dropped (one row per drop)
-/config                   TextDocument static  effective configuration (TOML in markdown)
-/model                    TextDocument static  prediction model and operating point
-/model/ad, /model/bd,     Tensor static        discrete model matrices and the MPC's
-/model/cd, /model/p_a,                         condensed prediction matrices
-/model/q_a
-========================  ===================  ============================================
+Entity paths, their timelines (``t``, ``cycle``) and content: the table in README.md,
+"Watching it live, and recordings"; the stats column(s) behind each scalar: :data:`SERIES`.
 """
 
 from __future__ import annotations
