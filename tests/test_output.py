@@ -129,7 +129,7 @@ def test_drop_burst_is_an_event_in_the_trail() -> None:
     sent: list[tuple[object, ...]] = []
     tel._transport = SimpleNamespace(send=sent.append, pid=0)  # type: ignore[assignment]
     tel._ready = True
-    tel.stats, tel.events = st, session.supervisor.events
+    tel.session, tel.stats, tel.events = session, st, session.supervisor.events
     for _ in range(25):
         i = st.count % st.capacity
         st.col["cycle"][i] = st.count

@@ -280,7 +280,7 @@ def _fake_telemetry(capacity: int, ring: int) -> tuple[Telemetry, CycleStats, _F
     fake = _FakeTransport()
     tel._transport = fake  # type: ignore[assignment]
     tel._ready = True
-    tel.stats, tel.events = st, session.supervisor.events
+    tel.session, tel.stats, tel.events = session, st, session.supervisor.events
     return tel, st, fake
 
 
@@ -539,16 +539,16 @@ def test_run_record_flags(tmp_path: Path) -> None:
 
 
 def test_the_writer_is_put_back_under_the_normal_scheduler_every_thread_of_it() -> None:
-    """``restore_priority`` (after the loop) undoes ``lower_priority`` (nice 10) for every
+    """``restore_priority`` (after the loop) undoes the writer's nice 10 for every
     thread of the writer, so it gets the CPU to flush and close on a busy machine."""
     from maglev_rt.services.telemetry import restore_priority
 
     code = """
 import os, sys, threading
-from maglev_rt.services.telemetry_writer import lower_priority
+from maglev_rt.services.telemetry_writer import WRITER_NICE
 stop = threading.Event()
 threading.Thread(target=stop.wait).start()
-lower_priority()
+os.setpriority(os.PRIO_PROCESS, 0, WRITER_NICE)  # as the writer child does
 print("ready", flush=True)
 sys.stdin.readline()
 tids = [int(t) for t in os.listdir("/proc/self/task")]

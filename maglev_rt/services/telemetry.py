@@ -1,43 +1,24 @@
 """Telemetry: the per-cycle statistics ring drained to Rerun, off the control thread.
 
-The control thread does nothing for telemetry: it already writes every cycle's values into
-the preallocated :class:`~maglev_rt.runtime.stats.CycleStats` ring and publishes the row by
-incrementing ``count``. A drain thread (:class:`Telemetry`) wakes every
-``telemetry.drain_interval_s`` and copies rows ``[sent, count)`` (a row is complete once
-published). Only the last ``telemetry.ring_capacity`` rows count as "in the ring": rows that
-left it unsent (writer stalled, viewer or pipe too slow) are dropped and counted
-(:attr:`Telemetry.dropped_rows`, ``/events``, ``/telemetry/dropped_rows``); on the real
-clock the loop is never slowed or blocked. In virtual time there is no real time to
-protect: telemetry is a registered reader of the ring (:meth:`~maglev_rt.runtime.stats.
-CycleStats.add_reader`) and the loop waits for it instead, so nothing is dropped. A row
-overwritten in the ring while it was being copied is detected afterwards (a seqlock-style
-re-read of ``count``) and counted as dropped, never sent torn.
+The control thread does nothing for telemetry beyond publishing its row in the
+:class:`~maglev_rt.runtime.stats.CycleStats` ring (``count``). A drain thread
+(:class:`Telemetry`) wakes every ``telemetry.drain_interval_s`` and copies rows ``[sent,
+count)``; rows that left the last ``telemetry.ring_capacity`` unsent are dropped and
+counted (the real clock is never slowed), and so is a row overwritten while it was copied
+(a seqlock-style re-read of ``count``: never sent torn). In virtual time telemetry is a
+registered reader of the ring (:meth:`~maglev_rt.runtime.stats.CycleStats.add_reader`) and
+the loop waits for it: nothing is dropped. Start-up, priorities and loss as the user sees
+them: README.md, "Watching it live, and recordings". :meth:`Telemetry.open` (before the
+device opens) starts the writer and waits for its ``ready`` at most
+``telemetry.writer_start_timeout_s``; :meth:`Telemetry.attach` sends the session's model
+and starts the drain thread.
 
-Start-up and loss
------------------
-:meth:`Telemetry.open` runs before the device is opened: it spawns the writer (isolated,
-``python -I``, see :func:`child_command`), sends it the sinks and waits for its ``ready``
-(the child sets up at normal priority and lowers itself to nice 10 only then) for at
-most ``telemetry.writer_start_timeout_s``; a writer that is not ready is a warning and the
-run goes on, every row counted as dropped. :meth:`Telemetry.attach` then sends the session's
-model and starts the drain thread. A recording write that fails (disk full) is reported by
-the writer at once: ``lost_rows``, a warning, an ``/events`` line; see
-:class:`~maglev_rt.services.telemetry_writer.RerunWriter`.
-
-Where the Rerun calls run (``mode``)
------------------------------------
-``"process"`` (default): the drain thread copies the rows into one array, pickles it and
-writes it to a pipe; a child process (:func:`maglev_rt.services.telemetry_writer.child_main`,
-at nice 10 once set up on the real clock) owns the Rerun recording stream and sinks and
-makes the ``rr.send_columns`` calls. When the child or a sink is slow, the pipe fills, the
-drain thread blocks in ``os.write`` (the GIL is released) and rows age out of the ring
-(dropped, counted).
-
-``"thread"``: the drain thread calls ``rr.send_columns`` itself (~20 calls per drain, with
-``sleep(0)`` between them). The Rerun SDK's Python and Rust code then holds the daemon's GIL
-long enough to delay the control thread's wake-ups. Hence the child process. What each mode
-costs the loop, measured: ``docs/measurements.md``. Sinks, entity paths, the blueprint:
-:mod:`maglev_rt.services.telemetry_writer`.
+Where the Rerun calls run (``mode``): ``"process"`` (default) pickles each drain's rows into
+a pipe to a child process (:func:`maglev_rt.services.telemetry_writer.child_main`) that owns
+the recording stream and its sinks; when it is slow the pipe fills, the drain thread blocks
+in ``os.write`` (GIL released) and rows age out of the ring. ``"thread"`` calls
+``rr.send_columns`` on the drain thread, where the Rerun SDK holds the daemon's GIL long
+enough to delay the control thread's wake-ups (``docs/measurements.md``).
 
 The module is one piece (over 450 lines) because the drain thread, its two transports and
 the loss accounting share one set of counters (``sent + dropped == cycles``, ``recorded +
@@ -186,23 +167,17 @@ class _ThreadTransport:
         if w is None:
             raise TelemetryError("telemetry writer never started")
         w.close(timeout_s)
-        self._park()
+        self.kill()
         return [*w.take_reports(), w.report("closed")]
 
     def kill(self) -> None:
-        self._park()  # a writer given up on: its streams must not be collected either
-
-    def _park(self) -> None:
+        """Park a failed file's streams (closed or given up on: never collected)."""
         w = self.writer
         if w is not None and w.file_failed:
             _DEAD_STREAMS.extend(r for r in (w.file_rec, w.rec)
                                  if r is not None and not any(r is d for d in _DEAD_STREAMS))
 
 
-#: How the writer child is started: isolated (``-I``: no working directory or script
-#: directory on ``sys.path``, no user site, no ``PYTHON*`` variables), with the directory
-#: holding this ``maglev_rt`` appended to ``sys.path`` (after the standard library, so
-#: nothing there can shadow it).
 _CHILD_BOOT = ("import sys; sys.path.append(sys.argv.pop(1)); "
                "from maglev_rt.services.telemetry_writer import child_main; "
                "sys.exit(child_main())")
@@ -210,7 +185,8 @@ _CHILD_BOOT = ("import sys; sys.path.append(sys.argv.pop(1)); "
 
 def child_command(module_boot: str, *args: str) -> list[str]:
     """``python -I -c BOOT ROOT ARGS...``: a child interpreter isolated from the working
-    directory, the user site and ``PYTHON*`` variables, importing this ``maglev_rt``."""
+    directory, the user site and ``PYTHON*`` variables, importing this ``maglev_rt`` (ROOT
+    appended to ``sys.path``, after the standard library: nothing there can shadow it)."""
     root = str(Path(__file__).resolve().parents[2])
     return [sys.executable, "-I", "-c", module_boot, root, *args]
 
@@ -520,18 +496,18 @@ class Telemetry:
                 if self._transport is not None:
                     self._transport.kill()
                 self._thread.join(KILL_WAIT_S)  # its blocked write fails: rows counted
-        t = self._transport
-        self._transport = None
+        t, self._transport = self._transport, None
         if t is not None and not self._dead:
             try:
                 self._reports(t.poll())
                 self._reports(t.close(max(end - time.monotonic(), 0.1)))
             except TelemetryError as e:
                 self._fail(str(e))
-                self._leftover(t)
         elif t is not None:
             t.kill()
-            self._leftover(t)
+        if t is not None and not self._confirmed:  # given up on: its reports not read yet
+            with contextlib.suppress(OSError, ValueError):  # ("lost" names a file's cut)
+                self._reports(t.poll())
         for path, size in self._cut_to.items():  # a writer killed before its final cut
             cut_back(path, size)
         if self._reader is not None:
@@ -600,12 +576,6 @@ class Telemetry:
             self._loss_warned = True
             self.errors += 1
             self.warn(f"telemetry: {self.last_error}")
-
-    def _leftover(self, t: _ThreadTransport | _ProcessTransport) -> None:
-        """A writer given up on: take the reports it sent that were not read yet (a
-        ``lost`` report names the size a failed file was cut to, for :meth:`_recut`)."""
-        with contextlib.suppress(OSError, ValueError):
-            self._reports(t.poll())
 
     def _fail(self, why: str) -> None:
         """The writer is given up on: from now on every row is dropped; once the run is
@@ -681,10 +651,8 @@ class Telemetry:
         st = self.stats
         i = max(min(self._sent, st.count - 1), 0)
         t_s = float(st.col["t_s"][i % st.capacity])
-        session = self.session if self.session is not None else self._given_session
-        if session is not None:
-            append_event(session, "telemetry", f"{new} rows dropped (ring full: writer or "
-                         f"viewer too slow); {self.dropped_rows} in total", cycle=i, t_s=t_s)
+        append_event(self.session, "telemetry", f"{new} rows dropped (ring full: writer or "
+                     f"viewer too slow); {self.dropped_rows} in total", cycle=i, t_s=t_s)
         self._send(("dropped", i, t_s, self.dropped_rows))
 
     def _send_events(self) -> None:

@@ -329,7 +329,7 @@ class RerunWriter:
             self._good_size = os.path.getsize(path)
             self.rows_recorded = self.rows_sent
         except Exception as e:
-            if _write_failed(path, e):
+            if "shut down" in str(e) or _disk_full(path):  # the file sink is dead
                 self._file_failed(path, e, t_s, cycle)
             else:  # slow, not failed: the next batch's flush tries again
                 self.errors += 1
@@ -558,12 +558,13 @@ class RerunWriter:
                 static=True)
 
 
-def _free_bytes(path: str) -> int:
+def _disk_full(path: str) -> bool:
+    """Less than 1 MiB free on the device of ``path`` (or it cannot be asked)."""
     try:
         st = os.statvfs(os.path.dirname(os.path.abspath(path)))
     except OSError:
-        return 0
-    return st.f_bavail * st.f_frsize
+        return True
+    return st.f_bavail * st.f_frsize < (1 << 20)
 
 
 def cut_back(path: str, size: int) -> None:
@@ -577,15 +578,9 @@ def cut_back(path: str, size: int) -> None:
             os.truncate(path, size)
 
 
-def _write_failed(path: str, err: BaseException) -> bool:
-    """A flush error means the file sink is dead (Rerun shut it down, or the disk is full),
-    not merely slow."""
-    return "shut down" in str(err) or _free_bytes(path) < (1 << 20)
-
-
 def _disk_text(path: str, err: BaseException) -> str:
     """Why a write failed, as the user needs it (Rerun only says its writer died)."""
-    if _free_bytes(path) < (1 << 20):
+    if _disk_full(path):
         return f"no space left on the device of {os.path.dirname(os.path.abspath(path))}"
     return str(err)
 
@@ -641,21 +636,14 @@ def read_frame(f: BinaryIO) -> tuple[Any, ...] | None:
 WRITER_NICE = 10
 
 
-def lower_priority() -> None:
-    """Give this process's calling thread (the writer's own Python loop) the nice value
-    :data:`WRITER_NICE` (best effort). Threads that exist already keep theirs: Rerun's
-    batcher, sink and tokio threads, started while the sinks are set up."""
-    with contextlib.suppress(OSError, AttributeError):
-        os.setpriority(os.PRIO_PROCESS, 0, WRITER_NICE)  # Linux: the calling thread
-
-
-def child_main(argv: list[str] | None = None) -> int:
-    """The writer process, ``child_main(["--reply-fd", N])``; the daemon starts it as
-    ``python -I -c BOOT ROOT --reply-fd N`` (:func:`maglev_rt.services.telemetry.child_command`).
+def child_main() -> int:
+    """The writer process; the daemon starts it as ``python -I -c BOOT ROOT --reply-fd N``
+    (:func:`maglev_rt.services.telemetry.child_command`).
 
     Reads frames on stdin, answers on file descriptor N (stdout stays free for whatever a
     library prints). Sets up its sinks at normal priority, then lowers itself to nice
-    :data:`WRITER_NICE` (:func:`lower_priority`; not in virtual time) and answers
+    :data:`WRITER_NICE` (its own thread only: Rerun's threads, started while the sinks are
+    set up, keep theirs; not in virtual time) and answers
     ``ready``, so a busy machine cannot starve its start-up. Reports a failed recording write
     at once (``("lost", rows, reason, path, cut_bytes)``). SIGINT, SIGTERM and SIGHUP are
     ignored (a Ctrl-C or a closed terminal reaches the whole process group: it must not
@@ -664,7 +652,7 @@ def child_main(argv: list[str] | None = None) -> int:
     """
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, signal.SIG_IGN)
-    args = sys.argv[1:] if argv is None else argv
+    args = sys.argv[1:]
     if len(args) != 2 or args[0] != "--reply-fd":
         print("usage: python -m maglev_rt.services.telemetry_writer --reply-fd N", file=sys.stderr)
         return 2
@@ -678,7 +666,8 @@ def child_main(argv: list[str] | None = None) -> int:
         write_frame(out, ("error", f"{type(e).__name__}: {e}"))
         return 1
     if w.spec.lower_priority:  # before "ready": the daemon's restore always comes after it
-        lower_priority()
+        with contextlib.suppress(OSError):  # best effort; Linux: the calling thread only
+            os.setpriority(os.PRIO_PROCESS, 0, WRITER_NICE)
     write_frame(out, ("ready",))
     timeout_s = 30.0
     while True:
