@@ -1,15 +1,10 @@
 """What the daemon prints: one line per message, for a person or for a machine.
 
 ``text`` (default): ``maglev-rt: <message>`` on stdout for INFO, ``maglev-rt: warning:``
-and ``maglev-rt: error:`` on stderr; the level word is coloured only when that stream is a
-terminal (and ``NO_COLOR`` is unset), so journald and pipes get plain lines (journald adds
-its own timestamps). ``json``: one JSON object per line, all on stdout, with the keys
-``ts`` (UTC, ISO 8601), ``level`` (``info``, ``warning``, ``error``), ``kind`` (``start``,
-``event``, ``status``, ``summary``, ...), ``msg`` and the message's own fields.
-
-A closed stdout or stderr (``maglev-rt run | head -3``, a viewer that went away, or
-``>&-`` from the start: :func:`open_closed_std_streams`) never raises: the stream is
-pointed at ``/dev/null`` and the daemon carries on.
+and ``maglev-rt: error:`` on stderr (level word coloured on a terminal only); ``json``: one
+object per line on stdout (``ts`` UTC ISO 8601, ``level``, ``kind``, ``msg``, the fields).
+What the user sees: README.md, "The daemon". A closed stdout or stderr (``| head``, or
+``>&-``: :func:`open_closed_std_streams`) never raises: it is pointed at ``/dev/null``.
 """
 
 from __future__ import annotations
@@ -28,16 +23,6 @@ INFO, WARNING, ERROR = "info", "warning", "error"
 
 _COLOURS = {WARNING: "\x1b[33m", ERROR: "\x1b[1;31m"}
 _RESET = "\x1b[0m"
-
-
-def use_colour(stream: TextIO) -> bool:
-    """Colour only on a terminal, and never with ``NO_COLOR`` set."""
-    if os.environ.get("NO_COLOR"):
-        return False
-    try:
-        return stream.isatty()
-    except (AttributeError, ValueError):
-        return False
 
 
 def silence_closed_stream(stream: TextIO) -> None:
@@ -68,19 +53,20 @@ class Output:
     Parameters
     ----------
     fmt : ``"text"`` or ``"json"``.
-    prog : the prefix of text lines.
     out, err : the streams (default ``sys.stdout``, ``sys.stderr``).
     """
 
-    def __init__(self, fmt: str = "text", prog: str = "maglev-rt",
-                 out: TextIO | None = None, err: TextIO | None = None) -> None:
+    def __init__(self, fmt: str = "text", out: TextIO | None = None,
+                 err: TextIO | None = None) -> None:
         if fmt not in FORMATS:
             raise ValueError(f"log format {fmt!r}: expected one of {FORMATS}")
         self.fmt = fmt
-        self.prog = prog
         self.out = out if out is not None else sys.stdout
         self.err = err if err is not None else sys.stderr
-        self._colour = use_colour(self.err)  # only warnings and errors are coloured
+        try:  # only warnings and errors are coloured: on a terminal, never with NO_COLOR
+            self._colour = not os.environ.get("NO_COLOR") and self.err.isatty()
+        except (AttributeError, ValueError):
+            self._colour = False
         self._lock = threading.Lock()
 
     def _write(self, stream: TextIO, line: str) -> None:
@@ -101,10 +87,10 @@ class Output:
             self._write(self.out, json.dumps(obj, default=str))
             return
         if level == INFO:
-            self._write(self.out, f"{self.prog}: {msg}")
+            self._write(self.out, f"maglev-rt: {msg}")
             return
         word = f"{_COLOURS[level]}{level}{_RESET}" if self._colour else level
-        self._write(self.err, f"{self.prog}: {word}: {msg}")
+        self._write(self.err, f"maglev-rt: {word}: {msg}")
 
     def info(self, msg: str, kind: str = "log", **fields: Any) -> None:
         self.log(INFO, msg, kind, **fields)
