@@ -1,14 +1,10 @@
 """The watchdog: a thread that ends a run whose cycle is stuck.
 
-A cycle that runs for :data:`STUCK_PERIODS` periods (at least :data:`STUCK_MIN_S`) -- a
-device call that never returns, a runaway simulation -- serves no stop and holds the coil
-wherever it was. The watchdog thread wakes every fifth of that time and reads the loop's
-heartbeat (``busy`` and ``cycles``, plain attributes the control thread sets without a
-lock); a cycle it finds running at five wakes in a row is stuck: it records the fault,
-parks the loop (its next device call never reaches the device, and the control thread, if
-it comes back, waits there), ramps the coil to ``safe_u_v`` at the slew limit from this
-thread (not on the simulated rig: what is safe per backend is in docs/faults.md, "A stuck
-cycle"), then calls ``on_stuck`` with the reason, which ends the process (exit 4).
+A cycle still running (``busy``, ``cycles`` unchanged) at five wakes in a row, a fifth of
+:data:`STUCK_PERIODS` periods (at least :data:`STUCK_MIN_S`) apart, is stuck: the watchdog
+records the fault, parks the loop's device, ramps the coil to ``safe_u_v`` at the slew limit
+(not on the simulated rig) and calls ``on_stuck`` (exit 4). Bounds and what is safe per
+backend: docs/faults.md, "A stuck cycle, and how long a stop takes".
 """
 
 from __future__ import annotations
