@@ -94,8 +94,6 @@ SERIES_COLUMNS: dict[str, tuple[str, ...]] = {e: c for e, c, _, _ in SERIES}
 BLOCK_COLUMNS: tuple[str, ...] = ("cycle", "t_s", *dict.fromkeys(
     c for _, cs, _, _ in SERIES for c in cs))
 
-_ROW = {c: i for i, c in enumerate(BLOCK_COLUMNS)}
-
 #: Line colours (RGB) and widths (UI points) of the main series; the browser test looks for
 #: these colours on screen. The applied voltage is drawn wider under the commanded one.
 STYLE: dict[str, tuple[list[tuple[int, int, int]], list[float]]] = {
@@ -396,7 +394,7 @@ class RerunWriter:
         cols = dict(zip(BLOCK_COLUMNS, block, strict=True))
         idx = self._index(cols["t_s"], cols["cycle"])
         for entity, names, _, _ in SERIES:
-            v = cols[names[0]] if len(names) == 1 else block[[_ROW[c] for c in names]].T
+            v = cols[names[0]] if len(names) == 1 else np.stack([cols[c] for c in names], axis=1)
             self._send(entity, idx, rr.Scalars.columns(scalars=np.ascontiguousarray(v)))
         lim = np.empty((n, 2))
         lim[:, 0], lim[:, 1] = self.spec.u_limits_v
