@@ -17,49 +17,8 @@ size or time limit on the file (``telemetry.max_file_mb``, ``rotate_s``) the fil
 recording stream of its own, replaced at each split by one on the next numbered file
 (:mod:`maglev_rt.services.rrd_files`); the live sinks never see a split.
 
-Entity paths
-------------
-Timelines: ``t`` (duration since the loop started, from ``t_s``) and ``cycle`` (sequence).
-One row per cycle on both timelines unless marked otherwise.
-
-========================  ===================  ============================================
-Entity path               Archetype            Content (stats column, unit)
-========================  ===================  ============================================
-/plot/y                   Scalars              sensor gap reading ``y_v``, V (NaN: unusable)
-/plot/r                   Scalars              reference ``r_v``, V
-/plot/ydot                Scalars              estimated speed ``ydot_v_per_s``, V/s
-/plot/d                   Scalars              estimated input disturbance ``d_v``, V
-/plot/u_cmd               Scalars              commanded coil voltage ``u_cmd_v``, V
-/plot/u                   Scalars              applied (written) coil voltage ``u_v``, V
-/plot/du                  Scalars              applied move ``du_v``, V
-/plot/du_cmd              Scalars              controller's move ``du_cmd_v``, V
-/plot/u_limits            Scalars (2/row)      saturation limits [u_min, u_max], V
-/timing/lateness_us       Scalars              wake-up lateness, us
-/timing/compute_us        Scalars              wake to end of write, us
-/timing/qp_us             Scalars              QP solve time, us
-/timing/phases_us         Scalars (4/row)      read, estimate, control, write, us
-/timing/skipped           Scalars (points)     periods skipped before the cycle (overrun)
-/qp/path                  Scalars (points)     0 warm, 1 full, 2 fallback, 3 unconstrained,
-                                               4 continued, 5 inexact (not certified),
-                                               -1 no controller ran
-/qp/status                Scalars (points)     QP status (1 solved), -1 none ran
-/qp/iters                 Scalars (points)     backend iterations
-/qp/slack_v               Scalars              soft output-constraint slack, V
-/qp/miss                  Scalars (points)     deadline-monitor reason (0 ok, 1 qp_late,
-                                               2 qp_failed, 3 qp_max_iter, 4 compute_overrun)
-/qp/misses                Scalars              cumulative cycles with a miss (sent rows)
-/state                    Scalars (points)     supervisor state (0 starting, 1 capturing,
-                                               2 running, 3 landing, 4 ramp_down, 5 safe)
-/events                   TextLog              supervisor events (state changes with their
-                                               reasons, faults, stops, setpoints, fallbacks)
-                                               and telemetry drops; one row per event
-/telemetry/dropped_rows   Scalars (points)     cumulative rows dropped (one row per drop)
-/config                   TextDocument static  effective configuration (TOML in markdown)
-/model                    TextDocument static  prediction model and operating point
-/model/ad, /model/bd,     Tensor static        discrete model matrices and the MPC's
-/model/cd, /model/p_a,                         condensed prediction matrices
-/model/q_a
-========================  ===================  ============================================
+Entity paths, their timelines (``t``, ``cycle``) and content: the table in README.md,
+"Watching it live, and recordings"; the stats column(s) behind each scalar: :data:`SERIES`.
 """
 
 from __future__ import annotations
@@ -134,8 +93,6 @@ SERIES_COLUMNS: dict[str, tuple[str, ...]] = {e: c for e, c, _, _ in SERIES}
 #: The stats columns a drain copies, in the order of the rows of a block.
 BLOCK_COLUMNS: tuple[str, ...] = ("cycle", "t_s", *dict.fromkeys(
     c for _, cs, _, _ in SERIES for c in cs))
-
-_ROW = {c: i for i, c in enumerate(BLOCK_COLUMNS)}
 
 #: Line colours (RGB) and widths (UI points) of the main series; the browser test looks for
 #: these colours on screen. The applied voltage is drawn wider under the commanded one.
@@ -370,7 +327,7 @@ class RerunWriter:
             self._good_size = os.path.getsize(path)
             self.rows_recorded = self.rows_sent
         except Exception as e:
-            if _write_failed(path, e):
+            if "shut down" in str(e) or _disk_full(path):  # the file sink is dead
                 self._file_failed(path, e, t_s, cycle)
             else:  # slow, not failed: the next batch's flush tries again
                 self.errors += 1
@@ -437,7 +394,7 @@ class RerunWriter:
         cols = dict(zip(BLOCK_COLUMNS, block, strict=True))
         idx = self._index(cols["t_s"], cols["cycle"])
         for entity, names, _, _ in SERIES:
-            v = cols[names[0]] if len(names) == 1 else block[[_ROW[c] for c in names]].T
+            v = cols[names[0]] if len(names) == 1 else np.stack([cols[c] for c in names], axis=1)
             self._send(entity, idx, rr.Scalars.columns(scalars=np.ascontiguousarray(v)))
         lim = np.empty((n, 2))
         lim[:, 0], lim[:, 1] = self.spec.u_limits_v
@@ -599,12 +556,13 @@ class RerunWriter:
                 static=True)
 
 
-def _free_bytes(path: str) -> int:
+def _disk_full(path: str) -> bool:
+    """Less than 1 MiB free on the device of ``path`` (or it cannot be asked)."""
     try:
         st = os.statvfs(os.path.dirname(os.path.abspath(path)))
     except OSError:
-        return 0
-    return st.f_bavail * st.f_frsize
+        return True
+    return st.f_bavail * st.f_frsize < (1 << 20)
 
 
 def cut_back(path: str, size: int) -> None:
@@ -618,15 +576,9 @@ def cut_back(path: str, size: int) -> None:
             os.truncate(path, size)
 
 
-def _write_failed(path: str, err: BaseException) -> bool:
-    """A flush error means the file sink is dead (Rerun shut it down, or the disk is full),
-    not merely slow."""
-    return "shut down" in str(err) or _free_bytes(path) < (1 << 20)
-
-
 def _disk_text(path: str, err: BaseException) -> str:
     """Why a write failed, as the user needs it (Rerun only says its writer died)."""
-    if _free_bytes(path) < (1 << 20):
+    if _disk_full(path):
         return f"no space left on the device of {os.path.dirname(os.path.abspath(path))}"
     return str(err)
 
@@ -682,21 +634,14 @@ def read_frame(f: BinaryIO) -> tuple[Any, ...] | None:
 WRITER_NICE = 10
 
 
-def lower_priority() -> None:
-    """Give this process's calling thread (the writer's own Python loop) the nice value
-    :data:`WRITER_NICE` (best effort). Threads that exist already keep theirs: Rerun's
-    batcher, sink and tokio threads, started while the sinks are set up."""
-    with contextlib.suppress(OSError, AttributeError):
-        os.setpriority(os.PRIO_PROCESS, 0, WRITER_NICE)  # Linux: the calling thread
-
-
-def child_main(argv: list[str] | None = None) -> int:
-    """The writer process, ``child_main(["--reply-fd", N])``; the daemon starts it as
-    ``python -I -c BOOT ROOT --reply-fd N`` (:func:`maglev_rt.services.telemetry.child_command`).
+def child_main() -> int:
+    """The writer process; the daemon starts it as ``python -I -c BOOT ROOT --reply-fd N``
+    (:func:`maglev_rt.services.telemetry.child_command`).
 
     Reads frames on stdin, answers on file descriptor N (stdout stays free for whatever a
     library prints). Sets up its sinks at normal priority, then lowers itself to nice
-    :data:`WRITER_NICE` (:func:`lower_priority`; not in virtual time) and answers
+    :data:`WRITER_NICE` (its own thread only: Rerun's threads, started while the sinks are
+    set up, keep theirs; not in virtual time) and answers
     ``ready``, so a busy machine cannot starve its start-up. Reports a failed recording write
     at once (``("lost", rows, reason, path, cut_bytes)``). SIGINT, SIGTERM and SIGHUP are
     ignored (a Ctrl-C or a closed terminal reaches the whole process group: it must not
@@ -705,7 +650,7 @@ def child_main(argv: list[str] | None = None) -> int:
     """
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, signal.SIG_IGN)
-    args = sys.argv[1:] if argv is None else argv
+    args = sys.argv[1:]
     if len(args) != 2 or args[0] != "--reply-fd":
         print("usage: python -m maglev_rt.services.telemetry_writer --reply-fd N", file=sys.stderr)
         return 2
@@ -719,7 +664,8 @@ def child_main(argv: list[str] | None = None) -> int:
         write_frame(out, ("error", f"{type(e).__name__}: {e}"))
         return 1
     if w.spec.lower_priority:  # before "ready": the daemon's restore always comes after it
-        lower_priority()
+        with contextlib.suppress(OSError):  # best effort; Linux: the calling thread only
+            os.setpriority(os.PRIO_PROCESS, 0, WRITER_NICE)
     write_frame(out, ("ready",))
     timeout_s = 30.0
     while True:
