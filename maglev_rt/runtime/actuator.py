@@ -1,10 +1,5 @@
-"""Actuator limits applied to every voltage the daemon writes, whatever produced it.
-
-The coil driver takes ``u`` in [-3, 5] V and cannot follow more than 50 V/s (paper,
-section 2). :class:`ActuatorLimiter` enforces both on the host side, per sample, so the
-written sequence is always one the driver can follow: ``|u[k] - u[k-1]| <= slew * T`` and
-``u_min <= u[k] <= u_max``. A NaN or infinite request holds the last value.
-"""
+"""Actuator limits applied to every voltage the daemon writes, whatever produced it: the
+coil driver's range and slew rate (paper, section 2), per sample, on the host side."""
 
 from __future__ import annotations
 
@@ -39,7 +34,7 @@ class ActuatorLimiter:
         self._step_tol_v = self.step_v * (1.0 - 1e-9)
 
     def limit(self, u_request_v: float) -> float:
-        """Return (and remember) the value to write for the request ``u_request_v``."""
+        """Return (and remember) the value to write for ``u_request_v`` (NaN: the last)."""
         if not math.isfinite(u_request_v):
             self.held = True
             return self.u_v

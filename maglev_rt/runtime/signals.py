@@ -1,9 +1,5 @@
-"""SIGINT, SIGTERM and SIGHUP as normal stop requests of ``maglev-rt run``.
-
-A closed terminal or SSH session (SIGHUP) is a stop like Ctrl-C (SIGINT) or ``kill``
-(SIGTERM): land, then ramp; a second one while landing ramps at once (the supervisor's
-rule). The handler only stores strings, so it is safe at any moment of the start-up.
-"""
+"""SIGINT, SIGTERM and SIGHUP as normal stop requests of ``maglev-rt run`` (README,
+"Signals")."""
 
 from __future__ import annotations
 
@@ -11,20 +7,13 @@ import signal
 from types import FrameType
 from typing import Any
 
-#: Signals that stop ``run`` normally (land, then ramp): Ctrl-C, kill, a closed terminal.
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
-
 
 class StopSignals:
-    """SIGINT, SIGTERM and SIGHUP as stop requests, from the first moment of ``run`` (a
-    signal during the interpreter's own start, before any file or device is touched, still
-    ends the process the default way).
+    """Ctrl-C, kill and a closed terminal as stop requests, from the first moment of ``run``.
 
     Before the loop exists a signal is remembered (:attr:`reason`); :meth:`attach` hands it
-    to the loop, and from then on every signal sets the loop's ``stop_request`` (a second
-    one while landing skips to the ramp: the supervisor's rule). The handler only sets
-    strings: no exception is raised into whatever the main thread is doing (a device being
-    opened finishes opening, then the loop ramps it to the safe value).
+    to the loop, and from then on every signal sets the loop's ``stop_request``. The handler
+    only sets strings: no exception is raised into whatever the main thread is doing.
     """
 
     def __init__(self) -> None:
@@ -33,7 +22,7 @@ class StopSignals:
         self._old: dict[int, Any] = {}
 
     def __enter__(self) -> StopSignals:
-        for sig in STOP_SIGNALS:
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
             self._old[sig] = signal.signal(sig, self._on_signal)
         return self
 

@@ -1,37 +1,10 @@
 """Safety supervisor: the daemon's states, every transition with its reason, the safe ramp.
 
-States
-------
-``starting``  device open, waiting for the rig's first valid sample (none within
-              ``start_timeout_s``: "rig not answering", :attr:`Supervisor.no_answer`,
-              exit 3), then for a fresh, valid one. Inside the envelope: ``running``.
-              Below it (a larger gap: the sphere resting on its support) with
-              ``start = "capture"``: ``capturing``; with ``"wait"`` (or above the envelope)
-              keep waiting, a fault after ``start_timeout_s``.
-``capturing`` the capture law (:mod:`maglev_rt.control.capture`) lifts the sphere off and
-              follows a reference ramp from the resting position to the first reference
-              value at ``capture_rate_v_per_s``; once there and settled (within
-              ``landing_tolerance_v``) the MPC takes over (``running``). Allowed time:
-              distance / rate + ``start_timeout_s``, then a fault.
-``running``   the MPC is in control.
-``landing``   a stop was asked (command, signal, end of run) or the controller is failing
-              while the sensor is still trustworthy (deadline/solver streak): the sphere is
-              lowered under control to ``landing_y_v`` at ``landing_rate_v_per_s``, then
-              ``ramp_down``. Allowed time: distance / rate + ``landing_timeout_s``. A stop
-              during ``capturing`` lands the same way with the capture law (or ramps at once
-              if the sphere is not yet above ``landing_y_v``). A second stop request while
-              landing skips to ``ramp_down``.
-``ramp_down`` the coil voltage ramps to ``safe_u_v`` at the slew limit (immediately on a
-              sensor, HAL or envelope fault, where the sensor cannot be trusted).
-``safe``      ``safe_u_v`` reached and held; the loop ends.
-
-A fault sets ``fault_reason``; the daemon then exits with code 4 (0 for a normal stop; 3
-when the rig never answered). Checks beyond the sample itself (plausibility, the rig's own
-report, the sample's age) live in :mod:`~maglev_rt.runtime.plausibility` and
-:mod:`~maglev_rt.runtime.rig_truth`; the loop hands their reasons to :meth:`Supervisor.fault`.
-Transitions are appended to ``events`` (allocation only when something happens) for the
-telemetry thread and the summary: a bounded ring (:class:`EventLog`, the last
-:data:`MAX_EVENTS`) that counts what it dropped.
+``starting -> [capturing ->] running -> landing -> ramp_down -> safe``: what each state does,
+what ends it and the time it is allowed are in README, "Supervisor" (every fault case:
+docs/faults.md). A fault sets ``fault_reason`` (exit 4; 3 when the rig never answered).
+Transitions are appended to ``events``, a bounded ring (:class:`EventLog`) that counts what
+it dropped.
 """
 
 from __future__ import annotations
@@ -237,10 +210,8 @@ class Supervisor:
                        f"{(now_ns - self._last_fresh_ns) * 1e-6:.1f} ms "
                        f"(timeout {lim.stale_timeout_s * 1e3:.1f} ms)", sensor_trusted=False)
             return False
-        good = fresh and math.isfinite(y) and lim.sensor_min_v <= y <= lim.sensor_max_v
-        if sample.status == STATUS_STALE:  # stale but not yet timed out: reuse last value
-            good = math.isfinite(y) and lim.sensor_min_v <= y <= lim.sensor_max_v
-        if not good:
+        # stale but not yet timed out: the last value is reused
+        if not ((fresh or sample.status == STATUS_STALE) and self._in_range(y)):
             self._bad += 1
             if self._bad >= lim.bad_sensor_samples and self.state not in (RAMP_DOWN, SAFE):
                 self.fault(f"sensor: {self._bad} consecutive bad samples (last y={y!r} V, "
@@ -275,12 +246,14 @@ class Supervisor:
                            f"{lim.start_timeout_s} s", sensor_trusted=False)
         return True
 
+    def _in_range(self, y_v: float) -> bool:
+        return math.isfinite(y_v) and self.limits.sensor_min_v <= y_v <= self.limits.sensor_max_v
+
     def _await_answer(self, sample: Sample, now_ns: int) -> bool:
         """``starting`` before the first valid sample: wait up to ``start_timeout_s``."""
         lim = self.limits
         y = sample.y_v
-        if (sample.status == STATUS_OK and math.isfinite(y)
-                and lim.sensor_min_v <= y <= lim.sensor_max_v):
+        if sample.status == STATUS_OK and self._in_range(y):
             self.answered = True
             self._last_fresh_ns = now_ns
             self._bad = 0
@@ -336,12 +309,6 @@ class Supervisor:
     def _overtime(self, now_ns: int) -> bool:
         return self._allowed_ns >= 0 and now_ns - self._state_since_ns > self._allowed_ns
 
-    @property
-    def allowed_s(self) -> float:
-        """Time allowed in the current ``capturing`` or ``landing``, s (-1 before its first
-        reference)."""
-        return self._allowed_ns * 1e-9 if self._allowed_ns >= 0 else -1.0
-
     def capture_reference(self, r_v: float) -> float:
         """The reference during ``capturing``: ``r_v`` moved toward ``capture_target_v`` at
         ``capture_rate_v_per_s``."""
@@ -358,7 +325,7 @@ class Supervisor:
             self._to(RUNNING, f"captured at y={y_v:.3f} V: the MPC takes over")
             return True
         if self._overtime(now_ns):
-            self.fault(f"capture: not at {target:.3f} V within {self.allowed_s:.2f} s "
+            self.fault(f"capture: not at {target:.3f} V within {self._allowed_ns * 1e-9:.2f} s "
                        f"(y={y_v:.3f} V)", sensor_trusted=False)
         return False
 
@@ -374,7 +341,8 @@ class Supervisor:
         if r_v == lim.landing_y_v and abs(y_v - lim.landing_y_v) <= lim.landing_tolerance_v:
             self._to(RAMP_DOWN, f"landed at y={y_v:.3f} V")
         elif self._overtime(now_ns):
-            self._to(RAMP_DOWN, f"landing timeout ({self.allowed_s:.2f} s) at y={y_v:.3f} V")
+            self._to(RAMP_DOWN, f"landing timeout ({self._allowed_ns * 1e-9:.2f} s) at "
+                     f"y={y_v:.3f} V")
 
     def check_ramp(self, u_v: float) -> None:
         """In ``ramp_down``: ``safe`` once the written voltage is the safe value (a rig
