@@ -208,7 +208,7 @@ def _setpoint_fn(session: Any) -> Any:
 
         if session.supervisor.state != RUNNING:
             return "setpoint refused: the controller is not running"
-        session.reference.command(r_v)
+        session.reference.override_v = r_v
         return None
 
     return setpoint
@@ -233,32 +233,26 @@ def _not_started_summary(reason: str, cfg: Any) -> dict[str, Any]:
             "events": [f"stop: {reason} before the device was opened (nothing was written)"]}
 
 
-def cmd_run(args: argparse.Namespace) -> int:
-    """``run``: the daemon. SIGINT, SIGTERM and SIGHUP are a normal stop from the start on
-    (:mod:`maglev_rt.runtime.signals`): one that arrives before the device is opened ends
-    the run without opening it (exit 0); after that, the loop lands and ramps."""
-    from maglev_rt.runtime.signals import StopSignals
-
-    with StopSignals() as stop:
-        return _cmd_run(args, stop)
-
-
-def _cmd_run(args: argparse.Namespace, stop: StopSignals) -> int:
+def _cmd_run(args: argparse.Namespace) -> int:
     """``run`` in its phases: check, build (socket, telemetry, session, device), start,
-    run, report."""
+    run, report. SIGINT, SIGTERM and SIGHUP are a normal stop from the start on
+    (:mod:`maglev_rt.runtime.signals`): one before the device is opened ends the run
+    without opening it (exit 0); after that, the loop lands and ramps."""
     from maglev_rt.runtime.session import EXIT_USAGE
+    from maglev_rt.runtime.signals import StopSignals
     from maglev_rt.services.output import Output
 
-    out = Output(args.log_format)
-    cfg, duration_s = _check_run(args)
-    if cfg is None:
-        return EXIT_USAGE
-    daemon = _Daemon(args, cfg, out)
-    code = daemon.build(stop, duration_s)
-    if code is not None:
-        return code
-    daemon.start(duration_s)
-    return daemon.run()
+    with StopSignals() as stop:
+        out = Output(args.log_format)
+        cfg, duration_s = _check_run(args)
+        if cfg is None:
+            return EXIT_USAGE
+        daemon = _Daemon(args, cfg, out)
+        code = daemon.build(stop, duration_s)
+        if code is not None:
+            return code
+        daemon.start(duration_s)
+        return daemon.run()
 
 
 class _Daemon:
@@ -272,7 +266,6 @@ class _Daemon:
         self.out = out
         self.real = args.clock == "real"
         self.audit = Audit()
-        self.live: dict[str, Any] = {}  # what the socket's callbacks see once it exists
         self.server: Any = None
         self.telemetry: Any = None
         self.session: Any = None
@@ -305,18 +298,13 @@ class _Daemon:
                                             cancel=lambda: bool(stop.reason),
                                             **({} if real else {"grpc": False}))
         except TelemetryError as e:
-            self.out.error(str(e))
-            self._close(unlink=False)
-            return EXIT_USAGE
+            return self._close(False, str(e), EXIT_USAGE)
         try:
             self.session = session = build_session(self.cfg, args.clock, duration_s,
                                                    open_device=False)
         except (DeviceStartError, ValueError) as e:
-            self.out.error(str(e))
-            self._close(unlink=False)
-            return EXIT_DEVICE if isinstance(e, DeviceStartError) else EXIT_USAGE
-        self.live["setpoint"] = _setpoint_fn(session)
-        self.live["s"] = session
+            return self._close(False, str(e), EXIT_DEVICE if isinstance(e, DeviceStartError)
+                               else EXIT_USAGE)
         self.audit.attach(session)
         if self.telemetry is not None:
             self.telemetry.attach(session)
@@ -325,14 +313,11 @@ class _Daemon:
             if args.stats_json:
                 Path(args.stats_json).write_text(
                     json.dumps(_not_started_summary(stop.reason, self.cfg), indent=2) + "\n")
-            self._close(unlink=True)  # nothing was recorded
-            return EXIT_OK
+            return self._close(True, "", EXIT_OK)  # nothing was recorded
         try:
             session.open()
         except DeviceStartError as e:
-            self.out.error(str(e))
-            self._close(unlink=True)  # nothing left behind
-            return EXIT_DEVICE
+            return self._close(True, str(e), EXIT_DEVICE)  # nothing left behind
         stop.attach(self.session.loop)  # a signal or ctl stop from now on (or since)
         return None
 
@@ -341,21 +326,19 @@ class _Daemon:
         before it touches the device. Its callbacks see the session once it exists."""
         from maglev_rt.services.control_server import ControlSocketServer
 
-        live = self.live
-        audit = self.audit
-        cfg = self.cfg
-
         def status() -> dict[str, Any]:
-            return _status_snapshot(live["s"]) if "s" in live else {"state": "opening device"}
+            s = self.session
+            return _status_snapshot(s) if s is not None else {"state": "opening device"}
 
         def setpoint(r_v: float) -> str | None:
-            return live["setpoint"](r_v) if "s" in live else "setpoint refused: not running yet"
+            s = self.session
+            return _setpoint_fn(s)(r_v) if s is not None else "setpoint refused: not running yet"
 
         def stop_cmd() -> None:
             stop.request("ctl stop command")  # remembered if the device is not open yet
 
-        server = ControlSocketServer(cfg.control.socket_path, status, setpoint, stop_cmd,
-                                     audit_fn=audit.ctl)
+        server = ControlSocketServer(self.cfg.control.socket_path, status, setpoint, stop_cmd,
+                                     audit_fn=self.audit.ctl)
         try:
             server.start()
         except OSError as e:
@@ -364,9 +347,11 @@ class _Daemon:
         self.server = server
         return True
 
-    def _close(self, unlink: bool) -> None:
-        """A run that does not start: abandon telemetry (with ``unlink``, its recording
-        too), close the socket."""
+    def _close(self, unlink: bool, error: str, code: int) -> int:
+        """A run that does not start: print ``error``, abandon telemetry (with ``unlink``,
+        its recording too), close the socket; returns ``code``."""
+        if error:
+            self.out.error(error)
         tel = self.telemetry
         if tel is not None:
             tel.abandon()
@@ -374,6 +359,7 @@ class _Daemon:
                 tel.record_path.unlink(missing_ok=True)
         if self.server is not None:
             self.server.close()
+        return code
 
     def start(self, duration_s: float | None) -> None:
         """The real-time knobs, the start-up lines, the status thread."""
@@ -519,7 +505,7 @@ def _main(argv: list[str] | None) -> int:
     if args.command == "check-config":
         return cmd_check_config(args.path, args.device)
     if args.command == "run":
-        return cmd_run(args)
+        return _cmd_run(args)
     if args.command in ("identify", "tune", "export"):
         return int(args.main(args))
     if args.command == "ctl":

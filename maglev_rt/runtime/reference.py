@@ -14,9 +14,6 @@ from typing import Any
 
 import numpy as np
 
-#: Reference kinds (``reference.kind``).
-KINDS = ("steps", "prbs", "sine", "chirp")
-
 
 def make_reference(ref: Any, period_s: float) -> Reference:
     """The :class:`Reference` of a ``[reference]`` table (built once, before the loop)."""
@@ -34,8 +31,8 @@ class Reference:
         step the reference is the first value.
     repeat : restart the profile after its last step (period = last ``t_s``, needs > 0).
 
-    A setpoint command (:meth:`command`, from another thread) overrides the profile from
-    the next cycle on; the profile does not resume.
+    A setpoint command (:attr:`override_v`, set on another thread, validated there)
+    overrides the profile from the next cycle on; the profile does not resume.
     """
 
     def __init__(self, steps: Sequence[tuple[float, float]], repeat: bool = False) -> None:
@@ -47,10 +44,6 @@ class Reference:
         self._i = 0
         self._cycle_s = self.times_s[-1]
         self.override_v = math.nan  # written by the control-socket thread
-
-    def command(self, r_v: float) -> None:
-        """Set a new setpoint (already validated by the caller)."""
-        self.override_v = r_v
 
     def value(self, t_s: float) -> float:
         """Reference at ``t_s`` (called with non-decreasing times; no allocation)."""
@@ -91,8 +84,6 @@ class Excitation(Reference):
     """
 
     def __init__(self, ref: Any, period_s: float) -> None:
-        if ref.kind not in KINDS[1:]:
-            raise ValueError(f"excitation kind {ref.kind!r}: expected one of {KINDS[1:]}")
         self.kind, self.period_s, self._seed = ref.kind, float(period_s), ref.seed
         self.n_start = round(ref.start_s / period_s)
         self.n = self.n_start + max(1, round(ref.duration_s / period_s))

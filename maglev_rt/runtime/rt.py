@@ -1,14 +1,6 @@
-"""Real-time knobs for the control thread, applied when configured and permitted.
-
-Each knob that cannot be applied (no privilege, no support) produces exactly one clear
-warning and the daemon carries on (LIBRARY-NOTES: as root all of these work; without
-privileges they fail with EPERM/ENOMEM).
-
-The knobs are undone after the loop (:func:`release_realtime` with the report): ``run``
-may be called in-process (``maglev_rt.cli.main``, as tests and scripts do), and the calling
-thread must not stay under ``SCHED_FIFO``, with 1 ns of timer slack, pinned or with its
-memory locked. ``SCHED_FIFO`` is set with ``SCHED_RESET_ON_FORK``: a process started from
-the control thread (during the run or after it) never inherits the real-time priority.
+"""Real-time knobs for the control thread, applied when configured and permitted (one
+warning per knob that is not) and undone after the loop (README, "Loop": ``run`` may be
+called in-process, and the calling thread must not stay under ``SCHED_FIFO``, pinned, ...).
 """
 
 from __future__ import annotations
@@ -54,17 +46,14 @@ def apply_realtime(timer_slack_ns: int = 0, sched_fifo: bool | str = False,
     Parameters
     ----------
     timer_slack_ns : ``prctl(PR_SET_TIMERSLACK)``, ns (0 leaves the default of 50 us).
-    sched_fifo, fifo_priority : ``SCHED_FIFO`` at this priority (1-99) for this thread
-        (``True`` or ``"auto"``: tried, one warning and the normal scheduler if refused;
-        ``False``: not tried).
+    sched_fifo, fifo_priority : ``SCHED_FIFO | SCHED_RESET_ON_FORK`` at this priority (1-99)
+        for this thread (``True`` or ``"auto"``: tried, one warning if refused; ``False``:
+        not tried).
     cpu_affinity : CPUs to pin the process to (empty leaves it).
     mlockall : lock current and future pages in RAM.
     gc_freeze : collect, then move everything to the permanent generation
-        (``gc.freeze``), so a collection never scans the setup's objects and stays short.
-        The collector stays enabled: the loop retains nothing (numpy's call machinery
-        allocates a few hundred bytes per cycle and frees them within it), but the
-        telemetry, socket and status threads do, and their cyclic garbage must still be
-        reclaimed.
+        (``gc.freeze``), so a collection never scans the setup's objects; the collector
+        stays enabled (the service threads' cyclic garbage must still be reclaimed).
     switch_interval_s : ``sys.setswitchinterval`` (0 leaves Python's 5 ms): bounds how long
         the socket, status and telemetry threads can hold the GIL once the loop wakes.
     """

@@ -27,7 +27,7 @@ from maglev_rt.control.qp import PATH_FALLBACK, PATH_NAMES, QpSolver, make_solve
 from maglev_rt.control.scheduled import ScheduledMpc, schedule_points
 from maglev_rt.runtime.actuator import ActuatorLimiter
 from maglev_rt.runtime.clock import Clock, RealClock, RigClock, VirtualClock
-from maglev_rt.runtime.deadline import REASON_NAMES, DeadlineMonitor
+from maglev_rt.runtime.deadline import COMPUTE_OVERRUN, REASON_NAMES, DeadlineMonitor
 from maglev_rt.runtime.loop import ControlLoop
 from maglev_rt.runtime.plausibility import PlausibilityMonitor
 from maglev_rt.runtime.reference import Reference, make_reference
@@ -235,6 +235,11 @@ class Session:
             self.summary.stop()
 
     @property
+    def deadline_misses(self) -> int:
+        """Cycles over their compute budget plus skipped periods (summary, status line)."""
+        return int(self.loop.skipped_periods + self.monitor.counts[COMPUTE_OVERRUN])
+
+    @property
     def exit_code(self) -> int:
         """0 after a normal stop, 4 after a fault, 3 when the rig never answered."""
         if self.supervisor.no_answer:
@@ -337,7 +342,7 @@ def summarise(s: Session) -> dict[str, Any]:
         "cycles": int(st.count),
         "period_s": s.cfg.loop.period_s,
         "duration_s": st.count * s.cfg.loop.period_s if s.clock.virtual else s.wall_s,
-        "deadline_misses": int(s.loop.skipped_periods + s.monitor.counts[4]),
+        "deadline_misses": s.deadline_misses,
         "skipped_periods": int(s.loop.skipped_periods),
         "fallbacks": fallbacks,
         "lateness_us": acc.percentiles("lateness_us"),

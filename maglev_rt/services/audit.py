@@ -1,16 +1,7 @@
-"""The audit trail: control requests, fallback bursts and telemetry drops as events.
-
-Every event ends up in the supervisor's ``events`` (README, "Audit trail"). The supervisor
-appends its own transitions on the control thread; everything here runs on other threads:
-
-- :meth:`Audit.ctl` is called on the control socket's threads for every request (status,
-  setpoint, stop, and malformed ones), accepted or refused with its reason and its sender;
-- :meth:`Audit.scan` (the status thread, and once after the loop) reads the newly
-  published rows of the statistics ring and turns each run of consecutive fallback cycles
-  (``qp_path == 2``) into one ``fallback`` event with its length and reasons;
-- the telemetry drain appends a ``telemetry`` event for each burst of dropped rows.
-
-Appending to a Python list is atomic under the GIL, so the threads need no lock.
+"""The audit trail: control requests, fallback bursts and telemetry drops as events
+(README, "Audit trail"), appended to the supervisor's ``events`` from threads other than
+the control thread: :meth:`Audit.ctl` (socket threads), :meth:`Audit.scan` (status thread,
+and once after the loop) and the telemetry drain (:func:`append_event`).
 """
 
 from __future__ import annotations

@@ -15,18 +15,13 @@ from typing import Any
 
 import numpy as np
 
-from maglev_rt.runtime.deadline import COMPUTE_OVERRUN
 from maglev_rt.runtime.supervisor import STATE_NAMES
 from maglev_rt.services.audit import Audit
 from maglev_rt.services.output import ERROR, INFO, WARNING, Output
 from maglev_rt.services.telemetry_writer import LEVELS, event_text
 
 _LEVEL = {"INFO": INFO, "WARN": WARNING, "ERROR": ERROR}
-
-
-def deadline_misses(session: Any) -> int:
-    """Cycles over their compute budget plus skipped periods (as in the summary)."""
-    return int(session.loop.skipped_periods + session.monitor.counts[COMPUTE_OVERRUN])
+_POLL_S = 0.25  # how often events are printed and fallback bursts looked for, s
 
 
 class EventPrinter:
@@ -50,11 +45,11 @@ class EventPrinter:
 
 
 class StatusThread(threading.Thread):
-    """Every ``poll_s``: fallback bursts found (:meth:`Audit.scan`) and new events printed;
+    """Every 0.25 s: fallback bursts found (:meth:`Audit.scan`) and new events printed;
     every ``interval_s``: a status line (unless ``status_lines`` is false)."""
 
     def __init__(self, session: Any, audit: Audit, out: Output, interval_s: float,
-                 status_lines: bool = True, poll_s: float = 0.25) -> None:
+                 status_lines: bool = True) -> None:
         super().__init__(name="maglev-status", daemon=True)
         self.session = session
         self.audit = audit
@@ -62,7 +57,7 @@ class StatusThread(threading.Thread):
         self.events = EventPrinter(session, out)
         self.interval_s = interval_s
         self.status_lines = status_lines
-        self.poll_s = min(poll_s, interval_s)
+        self.poll_s = min(_POLL_S, interval_s)
         self.stop_event = threading.Event()
         self._last_row = 0
 
@@ -95,7 +90,7 @@ class StatusThread(threading.Thread):
         p99 = float(np.percentile(late, 99)) if late.size else math.nan
         f = {"t_s": float(c["t_s"][i]), "state": STATE_NAMES[int(c["state"][i])],
              "y_v": float(c["y_v"][i]), "r_v": float(c["r_v"][i]), "u_v": float(c["u_v"][i]),
-             "lateness_p99_us": p99, "deadline_misses": deadline_misses(s),
+             "lateness_p99_us": p99, "deadline_misses": s.deadline_misses,
              "fallbacks": self.audit.fallback_cycles,
              "skipped_periods": int(s.loop.skipped_periods)}
         self.out.info(f"[{f['t_s']:8.3f} s] {f['state']:<9} y={f['y_v']:+.3f} V "
