@@ -1,12 +1,5 @@
-"""Deadline monitor: budgets for the cycle and the QP, fallback reasons, fault streaks.
-
-piqp has no time limit, only ``max_iter``: the QP's iterations are capped (config) and
-its time measured. A QP that is late, fails, or stops short of optimal is replaced by the
-fallback move (``MpcController.fallback_du``); each is counted by reason.
-``fault_after_misses`` consecutive cycles with a miss or a failure is a fault.
-
-With a virtual clock the wall-clock budgets mean nothing (and would make runs
-non-deterministic), so ``enforce_time=False`` checks statuses only.
+"""Deadline monitor: budgets for the cycle and the QP, fallback reasons, fault streaks
+(README, "Deadline monitor"). With a virtual clock only statuses count (``enforce_time``).
 """
 
 from __future__ import annotations
