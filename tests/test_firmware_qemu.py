@@ -111,7 +111,7 @@ def test_sigkilled_daemon_leaves_the_qemu_rig_coil_safe_within_the_watchdog(
     after_ms, coil_v = watchdog_trip(line)
     # the configured 50 ms + one 1 ms tick + how late the emulated tick runs (the host
     # build's allowance)
-    assert 50.0 < after_ms <= 50.0 + 5.0 + 1.0
+    assert 50.0 <= after_ms <= 50.0 + 5.0 + 1.0  # reported in 0.1 ms: 50.0 is >= 49.95
     assert coil_v == -3.0
     assert t_trip - t_kill < 1.0
     assert state.watchdog_tripped and state.u_applied_v == pytest.approx(-3.0)
