@@ -214,14 +214,14 @@ class ControlLoop:
         path = self._path
         sk = self._skipped_before
         sample = self.sample
-        self.stats.record((
+        self.stats.record(
             k, (wake_ns - self._t0_ns) * 1e-9, y, self.r_v, xh[1], xh[2], u_req, u_out,
             u_out - u_last, ctrl.du_v if path >= 0 else 0.0, ctrl.slack_v if path >= 0 else 0.0,
             path, self._qp_status, self._qp_iters, self._qp_ns * 1e-3,
             (wake_ns - deadline_ns) * 1e-3, (p4 - p0) * 1e-3, (p1 - p0) * 1e-3,
             (p2 - p1) * 1e-3, (p3 - p2) * 1e-3, (p4 - p3) * 1e-3, state, self._reason,
             sk if sk <= self._skip_max else self._skip_max,
-            (t_cmd_ns - sample.rx_ns) * 1e-3 if sample.status != STATUS_STALE else math.nan))
+            (t_cmd_ns - sample.rx_ns) * 1e-3 if sample.status != STATUS_STALE else math.nan)
         self._skipped_before = 0
         self.cycles = k + 1
         self.busy = False

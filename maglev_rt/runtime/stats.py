@@ -20,6 +20,7 @@ into counters and streaming percentiles (:class:`LogHistogram`) for the end-of-r
 from __future__ import annotations
 
 import math
+import struct
 import threading
 
 import numpy as np
@@ -63,6 +64,11 @@ COLUMNS: dict[str, type] = {
 }
 
 
+#: One row as ``struct`` packs it: native order, no padding, as the table's packed dtype.
+_CODES: dict[type, str] = {np.int64: "q", np.float64: "d", np.int8: "b", np.int16: "h"}
+ROW = struct.Struct("=" + "".join(_CODES[t] for t in COLUMNS.values()))
+
+
 class CycleStats:
     """The ring of per-cycle rows.
 
@@ -84,13 +90,26 @@ class CycleStats:
         self.count = 0
         self.table = np.zeros(capacity, dtype=list(COLUMNS.items()))
         self.col: dict[str, NDArray] = {k: self.table[k] for k in COLUMNS}
+        assert self.table.dtype.itemsize == ROW.size
+        self._bytes = self.table.data.cast("B")  # made once: no buffer export per row
+        self._pack = ROW.pack_into
         self.readers: list[StatsReader] = []
         self._cond = threading.Condition()
 
-    def record(self, row: tuple[float | int, ...]) -> None:
-        """Write ``row`` (one value per column, in the order of :data:`COLUMNS`; the control
-        thread, once per cycle) and publish it."""
-        self.table[self.count % self.capacity] = row
+    def record(self, cycle: int, t_s: float, y_v: float, r_v: float, ydot_v_per_s: float,
+               d_v: float, u_cmd_v: float, u_v: float, du_v: float, du_cmd_v: float,
+               slack_v: float, qp_path: int, qp_status: int, qp_iters: int, qp_us: float,
+               lateness_us: float, compute_us: float, read_us: float, estimate_us: float,
+               control_us: float, write_us: float, state: int, miss: int, skipped: int,
+               sample_to_command_us: float) -> None:
+        """Write one row (the columns of :data:`COLUMNS`, in order; the control thread, once
+        per cycle) and publish it. It allocates nothing: the values go to
+        ``Struct.pack_into`` as arguments, into the table's bytes (no tuple, no buffer export).
+        """
+        self._pack(self._bytes, (self.count % self.capacity) * ROW.size, cycle, t_s, y_v, r_v,
+                   ydot_v_per_s, d_v, u_cmd_v, u_v, du_v, du_cmd_v, slack_v, qp_path,
+                   qp_status, qp_iters, qp_us, lateness_us, compute_us, read_us, estimate_us,
+                   control_us, write_us, state, miss, skipped, sample_to_command_us)
         self.count += 1
 
     def add_reader(self, name: str, window: int) -> StatsReader:
