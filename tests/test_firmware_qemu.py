@@ -135,10 +135,12 @@ def test_killed_qemu_drives_the_daemon_safe(fw_qemu: Path, tmp_path: Path) -> No
             daemon.kill()
         err = stop(rig)
     assert daemon.returncode == 4, out
-    assert re.search(r"faults: (stale data|HAL read|HAL write)", out), out
+    # the launcher closes the pty when QEMU goes: a lost link, or stale data if the daemon's
+    # stale timeout runs out first (QEMU killed between two samples, the launcher slower)
+    assert re.search(r"faults: (link lost: serial: |stale data)", out), out
     d = json.loads(stats.read_text())
     assert d["final_state"] == "safe" and d["faults"][0].startswith(
-        ("stale data", "HAL read", "HAL write")), d["faults"]
+        ("link lost: serial: ", "stale data")), d["faults"]
     # the launcher saw QEMU go and ended with it (closing the pty)
     assert rig.returncode == 1 and "ended on its own" in err, err
 
