@@ -120,23 +120,6 @@ static void dac_write(void *ctx, int32_t u_lsb)
     DAC_DHR12R1 = (uint32_t)(code < 0 ? 0 : code > 4095 ? 4095 : code);
 }
 
-static void tx(void *ctx, const uint8_t *buf, size_t n)
-{
-    (void)ctx;
-    link_tx(buf, n);
-}
-
-static uint32_t now_us(void *ctx)
-{
-    (void)ctx;
-    return clock_us();
-}
-
-static void on_trip(void *ctx, uint32_t us, int was_armed)
-{
-    report_trip(ctx, us, was_armed);
-}
-
 void TIM6_DAC_IRQHandler(void);
 void TIM6_DAC_IRQHandler(void)
 {
@@ -170,7 +153,7 @@ static void iwdg_init(void)
 int main(void)
 {
     rig_report_t report = {"fw-nucleo", &rig, NULL, 0};
-    mlv_board_t board = {adc_read, dac_write, tx, now_us, on_trip, &report};
+    mlv_board_t board = {adc_read, dac_write, board_tx, board_now_us, board_on_trip, &report};
     mlv_settings_t set;
     uint8_t buf[64];
 

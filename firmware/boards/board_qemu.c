@@ -58,23 +58,6 @@ static void dac_write(void *ctx, int32_t u_lsb)
     u_v = (double)u_lsb * 0.0005;
 }
 
-static void tx(void *ctx, const uint8_t *buf, size_t n)
-{
-    (void)ctx;
-    link_tx(buf, n);
-}
-
-static uint32_t now_us(void *ctx)
-{
-    (void)ctx;
-    return clock_us();
-}
-
-static void on_trip(void *ctx, uint32_t us, int was_armed)
-{
-    report_trip(ctx, us, was_armed);
-}
-
 void SysTick_Handler(void);
 void SysTick_Handler(void) { SYST_CSR = 0u; } /* one shot: it only ends a WFI */
 
@@ -98,7 +81,7 @@ static void sleep_until(uint32_t deadline)
 int main(void)
 {
     rig_report_t report = {"fw-qemu", &rig, &tick_late, 0};
-    mlv_board_t board = {adc_read, dac_write, tx, now_us, on_trip, &report};
+    mlv_board_t board = {adc_read, dac_write, board_tx, board_now_us, board_on_trip, &report};
     mlv_settings_t set;
     uint8_t buf[64];
     uint32_t next;

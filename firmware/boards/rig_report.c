@@ -121,3 +121,20 @@ void report_poll(rig_report_t *rep)
         summary(rep);
     }
 }
+
+void board_tx(void *ctx, const uint8_t *buf, size_t n)
+{
+    (void)ctx;
+    link_tx(buf, n);
+}
+
+uint32_t board_now_us(void *ctx)
+{
+    (void)ctx;
+    return clock_us();
+}
+
+void board_on_trip(void *ctx, uint32_t us, int was_armed)
+{
+    report_trip(ctx, us, was_armed);
+}

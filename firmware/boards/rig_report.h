@@ -26,6 +26,12 @@ typedef struct {
 
 /* The board's on_trip: the trip line. */
 void report_trip(rig_report_t *rep, uint32_t us_since_command, int was_armed);
+
+/* The board interface's callbacks both STM32 boards share (ctx: the rig_report_t): frames
+ * to USART1's queue, the TIM2 clock, a watchdog trip reported on the text USART. */
+void board_tx(void *ctx, const uint8_t *buf, size_t n);
+uint32_t board_now_us(void *ctx);
+void board_on_trip(void *ctx, uint32_t us, int was_armed);
 /* From the main loop: a line per new CONFIG; the summary if 'S' arrived. */
 void report_poll(rig_report_t *rep);
 /* A line "<name>: <text>\n". */
