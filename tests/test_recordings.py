@@ -17,6 +17,7 @@ from maglev_rt.runtime.session import build_session
 from maglev_rt.services.rrd_files import (
     RecordingError,
     check_rrd,
+    describe_read_error,
     expand,
     part_path,
     prune,
@@ -181,3 +182,18 @@ def test_plots_in_svg_and_pdf(small_run: Path, tmp_path: Path, fmt: str) -> None
     if fmt == "svg":  # every code present in the run is named in the legend
         assert "no controller ran" in svg and "0 warm" in svg
         assert "QP budget" in (tmp_path / "timing.svg").read_text()
+
+
+@pytest.mark.parametrize(("reader_says", "word"), [
+    ("Failed to decode frame: Message payload (start 145415, length 13522) exceeds file size "
+     "(148064)", "truncated"),
+    ("Failed to decode frame: file too small to be an RRD", "truncated"),
+    # a flipped byte in the footer's offset (CI, b2fd108): it points past the end, no cut does
+    ("Failed to decode frame: RrdFooter payload span (start 4278538793, length 94955) exceeds "
+     "file size (443700)", "corrupt"),
+    ("Failed to decode frame: Message payload (start 9000000, length 10) exceeds file size "
+     "(443700)", "corrupt"),
+    ("CRC check failed: expected 5b78fee7 but got 01744f4f", "corrupt"),
+])
+def test_read_errors_are_named_truncated_or_corrupt(reader_says: str, word: str) -> None:
+    assert describe_read_error(RuntimeError(reader_says)).startswith(word)

@@ -102,7 +102,10 @@ def describe_read_error(e: Exception) -> str:
     """What the reader's exception says is wrong with a file, in a few words."""
     msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
     msg = re.sub(r"^Failed to read RRD file at .*?: ", "", msg)
-    if "exceeds file size" in msg or "too small" in msg or "unexpected end" in msg.lower():
+    span = re.search(r"\(start (\d+), length \d+\) exceeds file size \((\d+)\)", msg)
+    beyond = span is not None and int(span[1]) >= int(span[2])  # no cut makes such an offset
+    if "RrdFooter" not in msg and not beyond and (
+            "exceeds file size" in msg or "too small" in msg or "unexpected end" in msg.lower()):
         return f"truncated or incomplete recording ({msg})"
     if "FourCC" in msg or "Not an RRD" in msg:
         return f"not a Rerun recording ({msg})"
