@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 import tomllib
@@ -12,7 +13,7 @@ import pytest
 
 from maglev_rt.cli import main
 from maglev_rt.config import parse_config
-from maglev_rt.services.tune import parse_grid, step_table
+from maglev_rt.services.tune import parse_grid, rank_rows, step_table
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -36,13 +37,13 @@ def test_tune_2x2x2_grid_on_2_processes_prints_its_table(tmp_path: Path) -> None
     head = next(i for i, ln in enumerate(lines) if "overshoot %" in ln)
     rows = lines[head + 1:head + 9]
     assert [int(r.split()[0]) for r in rows] == list(range(1, 9))
-    assert "2 process(es)" in p.stdout and "sorted by rms" in p.stdout
-    for col in ("settling s", "rise s", "rms mV", "max|du| V", "QP p99 us", "fault"):
+    assert "2 process(es)" in p.stdout and "ranked by Pareto front" in p.stdout
+    for col in ("front", "rms mV", "settling s", "rise s", "slew cyc", "u std mV", "max|du| V",
+                "QP p99 us", "fault"):
         assert col in lines[head]
-    # sorted by the rms error (column 7 of a row: '#', 3 grid values, overshoot, settling,
-    # rise, rms)
-    rms = [float(r.split()[7]) for r in rows]
-    assert rms == sorted(rms)
+    # by front (column 4 of a row: '#', 3 grid values, front), front 1 first
+    fronts = [int(r.split()[4]) for r in rows]
+    assert fronts == sorted(fronts) and fronts[0] == 1
     assert "[8/8]" in p.stderr  # progress
     best = parse_config(tomllib.loads(snip.read_text()), "best.toml")
     assert f"N={best.controller.prediction_horizon} M={best.controller.control_horizon}" in rows[0]
@@ -67,6 +68,48 @@ def test_tune_over_seeds_and_k_mismatch_reports_the_worst_case(
     rows = [ln for ln in out.splitlines() if ln.strip().startswith(("1 ", "2 "))]
     # with K 10 % low, no integral action never settles at the new level
     assert rows[1].split()[1] == "eta=0" and "never" in rows[1]
+
+
+def _ranked(out: str) -> list[list[str]]:
+    lines = out.splitlines()
+    head = next(i for i, ln in enumerate(lines) if "overshoot %" in ln)
+    return [ln.split() for ln in lines[head + 1:] if ln.strip()[:1].isdigit()]
+
+
+def test_tune_does_not_trade_overshoot_for_a_tenth_of_a_millivolt_of_rms(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Issue 25's example on the default profile: N=30 M=4 rho=1 with eta=0.1 (18.6 %
+    overshoot, 0.29 s settling) has 0.1 mV less rms than eta=0 (0.18 %, 0.115 s). Ranked by
+    rms alone (``--rank rms``, the old default) eta=0.1 wins; the default ranking (Pareto
+    front, then the normalised sum) puts eta=0 first. Every row shows the slew-limit cycles
+    and the coil voltage's spread at rest."""
+    grid = ["--config", str(ROOT / "config.toml"), "--grid", "N=30", "M=4", "rho=1",
+            "eta=0,0.1", "--no-plot", "--jobs", "2"]
+    assert main(["tune", *grid]) == 0
+    rows = _ranked(capsys.readouterr().out)
+    # '#', N, M, rho, eta, front, rms, overshoot, settling, rise, slew cycles, u std
+    by = {r[4]: r for r in rows}
+    assert float(by["eta=0.1"][6]) < float(by["eta=0"][6])  # eta=0.1 has the lower rms
+    assert float(by["eta=0.1"][7]) > 10.0 > 1.0 > float(by["eta=0"][7])  # overshoot %
+    assert [r[4] for r in rows] == ["eta=0", "eta=0.1"]
+    assert int(by["eta=0.1"][10]) > int(by["eta=0"][10]) > 0  # cycles at the slew limit
+    assert all(float(r[11]) >= 0.0 for r in rows)  # coil voltage std at rest, mV
+    assert main(["tune", *grid, "--rank", "rms"]) == 0
+    assert [r[4] for r in _ranked(capsys.readouterr().out)] == ["eta=0.1", "eta=0"]
+
+
+def test_rank_rows_fronts_and_faults() -> None:
+    def m(rms: float, os_: float, st: float | None, fault: str = "") -> dict[str, object]:
+        return {"rms_error_v": rms, "overshoot_pct": os_,
+                "settling_s": math.inf if st is None else st, "fault": fault}
+    rows = [({"k": "dominated"}, m(2.0, 5.0, 0.3)), ({"k": "fast"}, m(1.0, 5.0, 0.2)),
+            ({"k": "calm"}, m(1.5, 0.1, 0.25)), ({"k": "faulted"}, m(0.1, 0.0, 0.1, "env")),
+            ({"k": "never"}, m(0.9, 0.0, None))]
+    got = rank_rows(rows, "pareto")
+    assert [c["k"] for c, _ in got] == ["calm", "fast", "never", "dominated", "faulted"]
+    assert [r["front"] for _, r in got] == [1, 1, 1, 2, 1]
+    assert [c["k"] for c, _ in rank_rows(rows, "rms")] == [
+        "never", "fast", "calm", "dominated", "faulted"]
 
 
 def test_tune_reports_a_falling_sphere_as_a_fault_ranked_last(

@@ -2,13 +2,23 @@
 
 What it does: README, "Tune it before you levitate it". Every run goes through the daemon's
 own session (:func:`maglev_rt.runtime.session.build_session`) against the simulated rig, in
-virtual time, in parallel processes; a combination is judged by its worst run.
+virtual time, in parallel processes; a combination is judged by its worst run (over the
+seeds and the ``--k-scale`` factors).
 
 Metrics (of the simulated plant's true output ``y``, during ``running``): for every step of
 the profile, overshoot ``100 max(0, beyond the new level) / |step|``, settling (last entry
 into +-2 % of the step, from the step), rise (10 % to 90 %); the worst step is reported.
-Also the rms tracking error ``r - y``, the largest controller move ``|du|``, the QP solve
-time p99, and any fault (a supervisor fault, e.g. the sphere leaving the envelope).
+Also the rms tracking error ``r - y``, the cycles at the slew limit (the written move
+``|du|`` within 1e-9 V of ``rig.slew_v_per_s * loop.period_s``), the coil voltage's
+standard deviation at rest (``u`` from 1 s after the last reference change to the end), the
+largest controller move ``|du|``, the QP solve time p99, and any fault (a supervisor fault,
+e.g. the sphere leaving the envelope).
+
+Ranking (``--rank``): ``pareto`` (the default) sorts by Pareto front over (rms, overshoot,
+settling): front 1 holds the combinations no other beats in all three, front 2 those beaten
+only by front 1, ...; within a front, by the sum of the three metrics each normalised over
+the front (0 its best, 1 its worst there), rms breaking ties. A combination with a fault
+comes after every one without. ``--rank rms`` (or any single metric) is the plain sort.
 """
 
 from __future__ import annotations
@@ -36,8 +46,12 @@ ALIASES = {"N": "controller.prediction_horizon", "M": "controller.control_horizo
            "rho": "controller.rho", "eta": "controller.eta"}
 #: ``--sort`` choices -> metric key (smaller is better for each).
 SORT_KEYS = {"rms": "rms_error_v", "overshoot": "overshoot_pct", "settling": "settling_s",
-             "rise": "rise_s", "du": "max_abs_du_v", "qp": "qp_p99_us"}
+             "rise": "rise_s", "slew": "slew_cycles", "u_std": "u_std_v",
+             "du": "max_abs_du_v", "qp": "qp_p99_us"}
+#: The objectives of the default ranking (``--rank pareto``), in tie-break order.
+PARETO_KEYS = ("rms_error_v", "overshoot_pct", "settling_s")
 _SETTLE_S = 2.0  # simulated after the last step of a steps profile
+_REST_S = 1.0  # the coil voltage's spread is measured from this long after the last change
 
 
 class TuneError(Exception):
@@ -50,8 +64,10 @@ def add_tune_parser(sub: Any) -> None:
         "tune", help="compare tunings (N, M, rho, eta, ...) in virtual time, in parallel",
         description="Run the configured reference in virtual time against the simulated "
         "rig for every combination of --grid (in parallel), optionally over noise seeds and "
-        "K mismatches, and print a table (overshoot, settling, rise, rms error, max |du|, "
-        "QP p99, faults) sorted by --sort, worst case over the runs of a combination; a plot "
+        "K mismatches, and print a table (overshoot, settling, rise, rms error, cycles at the "
+        "slew limit, coil voltage std at rest, max |du|, QP p99, faults), worst case over "
+        "the runs of a combination, ranked by --rank (default: Pareto fronts over rms, "
+        "overshoot and settling); a plot "
         "of the best few responses and the [controller] snippet of the best. Without --grid: "
         "a step-response preview of the configuration.",
         epilog="example: maglev-rt tune --grid N=10,20,30 M=2,4 rho=1,10 eta=0,0.1 "
@@ -72,9 +88,11 @@ def add_tune_parser(sub: Any) -> None:
                    "(default: the profile plus 2 s)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, metavar="J",
                    help="parallel processes (default: the machine's cores)")
-    p.add_argument("--sort", choices=tuple(SORT_KEYS), default="rms", help="ranking "
-                   "(smaller first; runs with a fault last; default rms: the rms tracking "
-                   "error)")
+    p.add_argument("--rank", "--sort", dest="sort", choices=("pareto", *SORT_KEYS),
+                   default="pareto", help="ranking, faults always last: pareto (default): "
+                   "by Pareto front over (rms, overshoot, settling), within a front by the "
+                   "sum of the three normalised over the front, rms breaking ties; or one "
+                   "metric, smaller first (rms: the rms tracking error alone)")
     p.add_argument("--top", type=int, default=3, metavar="K", help="responses to plot")
     p.add_argument("--plot", metavar="OUT.png", default="tune.png", help="plot of the best "
                    "responses (default tune.png; needs matplotlib)")
@@ -204,14 +222,72 @@ def run_one(cfg: Config, duration_s: float) -> dict[str, Any]:
     e = (r - y)[run]
     qp = st.retained("qp_us")[st.retained("qp_path") >= 0]
     out: dict[str, Any] = step_metrics(t[run], y[run], r[run])
+    slew_v = cfg.rig.slew_v_per_s * cfg.loop.period_s
+    du = st.retained("du_v")[run]
     out.update(
         rms_error_v=float(np.sqrt(np.mean(e ** 2))) if e.size else None,
+        slew_cycles=int(np.count_nonzero(np.abs(du) >= slew_v - 1e-9)),
+        u_std_v=rest_spread(t[run], st.retained("u_v")[run], r[run]),
         max_abs_du_v=float(np.max(np.abs(st.retained("du_cmd_v")))) if t.size else 0.0,
         qp_p99_us=float(np.percentile(qp, 99)) if qp.size else None,
         fault=s.supervisor.fault_reason,
         end_s=float(t[run][-1]) if run.any() else 0.0,
         trace=(t[run], y[run], r[run]))
     return out
+
+
+def rest_spread(t_s: NDArray, u_v: NDArray, r_v: NDArray) -> float | None:
+    """Standard deviation of ``u_v`` from :data:`_REST_S` after the last change of ``r_v``
+    to the end (V; ``None`` when that stretch is shorter than 0.1 s)."""
+    change = np.flatnonzero(np.abs(np.diff(r_v)) > 1e-9)
+    t0 = (t_s[change[-1] + 1] if change.size else t_s[0] if t_s.size else 0.0) + _REST_S
+    rest = u_v[t_s >= t0]
+    return float(np.std(rest)) if rest.size and t_s[-1] - t0 >= 0.1 else None
+
+
+def rank_rows(rows: list[tuple[dict[str, Any], dict[str, Any]]], by: str
+              ) -> list[tuple[dict[str, Any], dict[str, Any]]]:
+    """``rows`` (combination, worst-case metrics) in ranking order ``by`` (``"pareto"`` or a
+    :data:`SORT_KEYS` name; the module doc), faults last; sets ``m["front"]`` with pareto.
+    ``None`` (a metric that does not apply, e.g. overshoot of an excitation) counts as 0,
+    ``inf`` (never settles) as worse than any number."""
+    def val(m: dict[str, Any], k: str) -> float:
+        v = m[k]
+        return 0.0 if v is None else float(v)
+
+    if by != "pareto":
+        key = SORT_KEYS[by]
+        return sorted(rows, key=lambda r: (bool(r[1]["fault"]),
+                                           math.inf if r[1][key] is None else r[1][key]))
+    out: list[tuple[dict[str, Any], dict[str, Any]]] = []
+    for faulted in (False, True):
+        left = [r for r in rows if bool(r[1]["fault"]) == faulted]
+        front_no = 1
+        while left:
+            vec = [[val(m, k) for k in PARETO_KEYS] for _, m in left]
+            front = [i for i, a in enumerate(vec) if not any(
+                all(x <= y for x, y in zip(b, a, strict=True)) and b != a for b in vec)]
+            pts = [vec[i] for i in front]
+            scores = {i: (vec[i].count(math.inf), _front_score(pts, vec[i]), vec[i][0])
+                      for i in front}
+            for i in sorted(front, key=scores.__getitem__):
+                left[i][1]["front"] = front_no
+                out.append(left[i])
+            left = [r for i, r in enumerate(left) if i not in front]
+            front_no += 1
+    return out
+
+
+def _front_score(front: list[list[float]], x: list[float]) -> float:
+    """Sum over the objectives of ``x``'s place between the front's best (0) and worst (1)
+    finite value; ``inf`` (never settles) is 1."""
+    total = 0.0
+    for j, v in enumerate(x):
+        col = [f[j] for f in front]
+        lo, top = min(col), max((c for c in col if c != math.inf), default=min(col))
+        total += (0.0 if v == lo else 1.0 if v == math.inf or top == lo
+                  else (v - lo) / (top - lo))
+    return total
 
 
 def _worst(runs: list[dict[str, Any]]) -> dict[str, Any]:
@@ -223,6 +299,7 @@ def _worst(runs: list[dict[str, Any]]) -> dict[str, Any]:
             out[k] = None
         else:
             out[k] = math.inf if any(v is None for v in vals) else max(vals)
+    out["slew_cycles"] = max(r["slew_cycles"] for r in runs)
     faults = [r["fault"] for r in runs if r["fault"]]
     out["fault"] = faults[0] if faults else ""
     out["faulted_runs"] = len(faults)
@@ -346,24 +423,22 @@ def _tune(args: argparse.Namespace) -> int:
                              f"{time.perf_counter() - t0:6.1f} s  {label(combo):<50.50}")
             sys.stderr.flush()
     sys.stderr.write("\n")
-    key = SORT_KEYS[args.sort]
-    rows = [(combo, _worst(rs)) for combo, rs in results.values()]
-
-    def rank(row: tuple[dict[str, Any], dict[str, Any]]) -> tuple[int, float]:
-        v = row[1][key]
-        return (1 if row[1]["fault"] else 0, math.inf if v is None else v)
-
-    rows.sort(key=rank)
+    rows = rank_rows([(combo, _worst(rs)) for combo, rs in results.values()], args.sort)
     width = max(len(label(c)) for c, _ in rows)
-    print(f"sorted by {args.sort} ({key}, worst case over each combination's runs; faults "
-          "last)")
-    print(f"{'#':>3}  {'combination':<{width}}  {'overshoot %':>11} {'settling s':>10} "
-          f"{'rise s':>7} {'rms mV':>8} {'max|du| V':>9} {'QP p99 us':>9}  fault")
+    pareto = args.sort == "pareto"
+    print("ranked by Pareto front over (rms, overshoot, settling), within a front by their "
+          "normalised sum, rms breaking ties" if pareto else
+          f"sorted by {args.sort} ({SORT_KEYS[args.sort]})", "(worst case over each "
+          "combination's runs; faults last)")
+    print(f"{'#':>3}  {'combination':<{width}}  {'front':>5} {'rms mV':>8} {'overshoot %':>11} "
+          f"{'settling s':>10} {'rise s':>7} {'slew cyc':>8} {'u std mV':>8} {'max|du| V':>9} "
+          f"{'QP p99 us':>9}  fault")
     for i, (combo, m) in enumerate(rows, 1):
         fault = (f"{m['faulted_runs']} run(s): {m['fault']}" if m["fault"] else "-")
-        print(f"{i:>3}  {label(combo):<{width}}  {_fmt(m['overshoot_pct']):>11} "
-              f"{_fmt(m['settling_s']):>10} {_fmt(m['rise_s']):>7} "
-              f"{_fmt(m['rms_error_v'], 1e3):>8} {_fmt(m['max_abs_du_v']):>9} "
+        print(f"{i:>3}  {label(combo):<{width}}  {m.get('front', '-'):>5} "
+              f"{_fmt(m['rms_error_v'], 1e3):>8} {_fmt(m['overshoot_pct']):>11} "
+              f"{_fmt(m['settling_s']):>10} {_fmt(m['rise_s']):>7} {m['slew_cycles']:>8} "
+              f"{_fmt(m['u_std_v'], 1e3):>8} {_fmt(m['max_abs_du_v']):>9} "
               f"{_fmt(m['qp_p99_us']):>9}  {fault}")
     best_combo = rows[0][0]
     if best_combo:
