@@ -103,7 +103,7 @@ def test_rank_rows_fronts_and_faults() -> None:
         return {"rms_error_v": rms, "overshoot_pct": os_,
                 "settling_s": math.inf if st is None else st, "fault": fault}
     rows = [({"k": "dominated"}, m(2.0, 5.0, 0.3)), ({"k": "fast"}, m(1.0, 5.0, 0.2)),
-            ({"k": "calm"}, m(1.5, 0.1, 0.25)), ({"k": "faulted"}, m(0.1, 0.0, 0.1, "env")),
+            ({"k": "calm"}, m(1.1, 0.1, 0.2)), ({"k": "faulted"}, m(0.1, 0.0, 0.1, "env")),
             ({"k": "never"}, m(0.9, 0.0, None))]
     got = rank_rows(rows, "pareto")
     assert [c["k"] for c, _ in got] == ["calm", "fast", "never", "dominated", "faulted"]
