@@ -100,7 +100,8 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("path", nargs="?", help="configuration file (default: ./config.toml)")
     c.add_argument("--device", metavar="URL", help=_DEVICE_HELP)
 
-    k = sub.add_parser("ctl", help="command a running daemon: status | setpoint V | stop",
+    k = sub.add_parser("ctl", help="command a running daemon: status | setpoint V | "
+                       "set KEY=VALUE | get KEY | stop",
                        add_help=False)
     k.add_argument("args", nargs=argparse.REMAINDER)
 
@@ -271,6 +272,7 @@ class _Daemon:
         self.session: Any = None
         self.rep: Any = None
         self.status_thread: Any = None
+        self.retuner: Any = None
 
     def build(self, stop: StopSignals, duration_s: float | None) -> int | None:
         """The control socket, telemetry, the session, the device, in this order; the exit
@@ -306,6 +308,9 @@ class _Daemon:
             return self._close(False, str(e), EXIT_DEVICE if isinstance(e, DeviceStartError)
                                else EXIT_USAGE)
         self.audit.attach(session)
+        from maglev_rt.runtime.retune import Retuner
+
+        self.retuner = Retuner(session)
         if self.telemetry is not None:
             self.telemetry.attach(session)
         if stop.reason:  # stopped before the device was opened: open nothing
@@ -328,7 +333,8 @@ class _Daemon:
 
         def status() -> dict[str, Any]:
             s = self.session
-            return _status_snapshot(s) if s is not None else {"state": "opening device"}
+            return {**(_status_snapshot(s) if s is not None else {"state": "opening device"}),
+                    **self.audit.status()}
 
         def setpoint(r_v: float) -> str | None:
             s = self.session
@@ -337,8 +343,16 @@ class _Daemon:
         def stop_cmd() -> None:
             stop.request("ctl stop command")  # remembered if the device is not open yet
 
+        def set_key(key: str, value: Any) -> dict[str, Any] | str:
+            r = self.retuner
+            return r.set(key, value) if r is not None else f"set {key} refused: not running yet"
+
+        def get_key(key: str) -> dict[str, Any] | str:
+            r = self.retuner
+            return r.get(key) if r is not None else f"get {key}: not running yet"
+
         server = ControlSocketServer(self.cfg.control.socket_path, status, setpoint, stop_cmd,
-                                     audit_fn=self.audit.ctl)
+                                     audit_fn=self.audit.ctl, set_fn=set_key, get_fn=get_key)
         try:
             server.start()
         except OSError as e:
@@ -444,6 +458,7 @@ class _Daemon:
         printer.flush()
         summary = summarise(session)
         summary["event_counts"] = event_counts(session.supervisor.events)
+        summary["ctl_status_polls"] = self.audit.polls
         if self.rep is not None:
             summary["realtime"] = {"applied": self.rep.applied, "warnings": self.rep.warnings}
         if tel_summary is not None:

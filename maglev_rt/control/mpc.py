@@ -323,6 +323,10 @@ class MpcController:
             self.k_unc = np.linalg.solve(hess, np.eye(n_ctrl))
         except np.linalg.LinAlgError:  # the plain formulation's doubles at N >~ 150
             self.k_unc = np.linalg.pinv(hess)
+        # the closed form's first move, du_0 = w xi + wr (r - y_bar), as floats (take_over)
+        gain0 = self._l[0] @ self.k_unc
+        self._du0_w = tuple(float(x) for x in self._lx[0] - gain0 @ self.f_xi)
+        self._du0_r = -float(gain0 @ self.f_r)
         self.soft = settings.output_constraint == "soft"
         self._use_u = settings.u_min_v is not None
         self._use_y = settings.output_constraint != "off"
@@ -560,16 +564,42 @@ class MpcController:
         per_z = first_move(1.0) - du0
         self.z = -du0 / per_z if abs(per_z) > 1e-12 else 0.0
 
-    def take_over(self, other: object) -> None:
-        """Continue where ``other`` (same horizons; an :class:`MpcController`, or a bank
-        whose ``current`` member is one) stopped: its integral state and its committed
-        plan, so the first move after a switch continues the last one's."""
+    def take_over(self, other: object, match_move: bool = False) -> None:
+        """Continue where ``other`` (an :class:`MpcController`, or a bank whose ``current``
+        member is one) stopped: its integral state and its committed plan, so the first
+        move after a switch continues the last one's (a plan of another control horizon:
+        its first ``min(M, M_other)`` moves).
+
+        ``match_move`` (a live retune, other weights or horizons on the same model): ``z``
+        is chosen instead so that this controller's unconstrained first move, in the state
+        ``other`` last solved for and its integral state now, equals ``other``'s (without
+        integral action here, ``z`` is copied). Float arithmetic on numbers made at
+        construction: nothing is kept, no solve runs.
+        """
         src = getattr(other, "current", other)
         if not isinstance(src, MpcController):
             raise TypeError(f"take_over: {type(other).__name__} is not an MPC controller")
         self.z = src.z
-        np.copyto(self.plan_v, src.plan_v)
-        self._plan_pos = src._plan_pos
+        n, m = self.plan_v.size, src.plan_v.size
+        if n == m:
+            np.copyto(self.plan_v, src.plan_v)
+        else:
+            self.plan_v.fill(0.0)
+            self.plan_v[:min(n, m)] = src.plan_v[:min(n, m)]
+        self._plan_pos = min(src._plan_pos, n)
+        self.du_v, self.u_cmd_v, self.slack_v = src.du_v, src.u_cmd_v, src.slack_v
+        if match_move and self.integral:
+            xi = src._xi
+            x0, x1, x2 = float(xi[0]), float(xi[1]), float(xi[2])
+            r_dev = src._err_v + x0  # r - y_bar of its last step
+            w, wr = src._du0_w, src._du0_r
+            du_src = w[0] * x0 + w[1] * x1 + w[2] * x2 + wr * r_dev
+            if src.integral:
+                du_src += w[3] * src.z
+            w, wr = self._du0_w, self._du0_r
+            rest = w[0] * x0 + w[1] * x1 + w[2] * x2 + wr * r_dev
+            if abs(w[3]) > 1e-12:
+                self.z = (du_src - rest) / w[3]
 
     def fallback_du(self, u_prev_v: float) -> float:
         """The fallback move after a failed or late solve.

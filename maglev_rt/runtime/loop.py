@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import time
+from typing import Any
 
 import numpy as np
 
@@ -126,6 +127,7 @@ class ControlLoop:
         self.sample = Sample()
         self.skipped_periods = 0
         self.stop_request = ""  # set from another thread or a signal handler
+        self.pending_swap: Any = None  # a live retune (runtime/retune.py), set by a socket thread
         self.cycles = 0
         self.busy = False  # inside a cycle: with ``cycles``, the watchdog's heartbeat
         self.r_v = 0.0  # last reference used
@@ -190,6 +192,10 @@ class ControlLoop:
         p0 = _perf_ns()
         sup = self.supervisor
         k = self.cycles
+        swap = self.pending_swap  # a live retune, built off this thread: swapped in here
+        if swap is not None:
+            self.pending_swap = None
+            swap.apply(self, k)
         self._requests(k, wake_ns)
         was_starting = sup.state == STARTING
         ok = self._read(wake_ns) and self._check(was_starting, wake_ns)

@@ -91,6 +91,13 @@ def qp_solvers(controller: Controller) -> list[QpSolver]:
     return [m.solver for m in members if m.solver is not None]
 
 
+def set_time_budget(controller: Controller, monitor: DeadlineMonitor, period_s: float) -> None:
+    """A solve stops at the period when the monitor enforces time (virtual time: no budget)."""
+    if monitor.enforce_time:
+        for s in qp_solvers(controller):
+            s.time_budget_ns = round(period_s * 1e9)
+
+
 def device_options(cfg: Config) -> dict[str, Any]:
     """The configured backend's keyword arguments: its ``[hal.<backend>]`` section as it is
     (the constructors' keywords are the sections' keys); the simulated rig also takes the
@@ -301,9 +308,7 @@ def build_session(cfg: Config, clock: str = "virtual", duration_s: float | None 
     supervisor = Supervisor(cfg.safety, period_s)
     monitor = DeadlineMonitor(cfg.deadline, period_s, (not clk.virtual)
                               if enforce_deadlines is None else enforce_deadlines)
-    if monitor.enforce_time:  # a solve stops at the period (virtual time: no budget)
-        for s in qp_solvers(controller):
-            s.time_budget_ns = round(period_s * 1e9)
+    set_time_budget(controller, monitor, period_s)
     reference = make_reference(cfg.reference, period_s)
     if stats_capacity is None:
         stats_capacity = (MAX_WINDOW_ROWS if duration_s is None

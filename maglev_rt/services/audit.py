@@ -2,10 +2,17 @@
 (README, "Audit trail"), appended to the supervisor's ``events`` from threads other than
 the control thread: :meth:`Audit.ctl` (socket threads), :meth:`Audit.scan` (status thread,
 and once after the loop) and the telemetry drain (:func:`append_event`).
+
+Every request's event names its sender (pid, uid, process name); read-only requests that
+succeed (``status``, ``get``: a monitoring script's polls) are counted, not logged. An
+accepted ``set`` is a ``config`` event (``ctl set KEY = VALUE (was OLD), in force from
+cycle K``): with the static ``/config`` of the recording, these events are its config
+history (:func:`config_history`).
 """
 
 from __future__ import annotations
 
+import re
 from collections import Counter
 from collections.abc import Iterable
 from typing import Any
@@ -18,7 +25,8 @@ from maglev_rt.runtime.supervisor import STATE_NAMES, Event
 
 #: Summary counter name of each event kind (``event_counts`` of ``--stats-json``).
 COUNT_NAMES = {"state": "state_changes", "fault": "faults", "stop": "stops",
-               "ctl": "ctl_accepted", "setpoint": "ctl_accepted", "refused": "ctl_refused",
+               "ctl": "ctl_accepted", "setpoint": "ctl_accepted", "config": "ctl_accepted",
+               "refused": "ctl_refused",
                "fallback": "fallback_bursts", "telemetry": "drop_bursts", "info": "info"}
 
 
@@ -61,6 +69,8 @@ class Audit:
         self._scanned = 0
         self._burst_start = -1
         self.fallback_cycles = 0
+        self.polls = 0  # accepted status/get requests (counted, not logged)
+        self.last: dict[str, str] = {}  # "setpoint", "set" -> what was asked, when, by whom
 
     def attach(self, session: Any) -> None:
         """The session now exists: add the requests that came before."""
@@ -70,21 +80,48 @@ class Audit:
         self._pending.clear()
 
     def ctl(self, cmd: str, request: dict[str, Any] | None, reply: dict[str, Any],
-            peer: tuple[int, int, int] | None = None) -> None:
+            peer: tuple[Any, ...] | None = None) -> None:
         """One control request and its answer (called on the socket thread); ``peer`` is
-        the sender's ``(pid, uid, gid)``, appended as ``[pid P, uid U]``."""
+        the sender's ``(pid, uid, gid[, comm])``, appended as ``[pid P, uid U, comm]``."""
+        ok = bool(reply.get("ok"))
+        if ok and cmd in ("status", "get"):
+            self.polls += 1
+            return
         args = "".join(f" {k}={v!r}" for k, v in (request or {}).items() if k != "cmd")
         what = f"ctl {cmd}{args}" if cmd else "ctl request"
-        if reply.get("ok"):
+        if ok and cmd == "set":
+            kind, text = "config", (f"ctl set {reply['key']} = {reply['value']!r} (was "
+                                    f"{reply['was']!r}), in force from cycle {reply['cycle']}")
+        elif ok:
             kind, text = "ctl", f"{what}: accepted"
         else:
             kind, text = "refused", f"{what}: refused: {reply.get('error', 'refused')}"
+        who = ""
         if peer is not None:
-            text += f" [pid {peer[0]}, uid {peer[1]}]"
+            who = f"pid {peer[0]}, uid {peer[1]}" + (f", {peer[3]}" if len(peer) > 3
+                                                      and peer[3] else "")
+            text += f" [{who}]"
+        if ok and cmd in ("setpoint", "set"):
+            t_s = self._now_s()
+            self.last[cmd] = (text.split(" [")[0].removeprefix("ctl ")
+                              + (f" at t = {t_s:.3f} s" if t_s is not None else "")
+                              + (f" by {who}" if who else ""))
         if self.session is None:
             self._pending.append((kind, text))
         else:
             append_event(self.session, kind, text)
+
+    def status(self) -> dict[str, Any]:
+        """What ``ctl status`` adds: the last setpoint change and the last ``set`` (what,
+        when, who), and the polls counted so far."""
+        return {"last_setpoint": self.last.get("setpoint", "-"),
+                "last_set": self.last.get("set", "-"), "status_polls": self.polls}
+
+    def _now_s(self) -> float | None:
+        st = getattr(self.session, "stats", None)
+        if st is None or not st.count:
+            return None
+        return float(st.col["t_s"][(st.count - 1) % st.capacity])
 
     def scan(self, final: bool = False) -> None:
         """Read the rows published since the last scan; one event per fallback burst (a
@@ -132,3 +169,19 @@ class Audit:
 
 def _reason_name(code: int) -> str:
     return REASON_NAMES[code] if 0 < code < len(REASON_NAMES) else "bad_sample"
+
+
+def config_history(events: Iterable[tuple[Any, ...]]) -> list[tuple[int, str, str]]:
+    """``(cycle, key, value)`` of every accepted ``ctl set``, in order, from a recording's
+    ``/events`` (:attr:`~maglev_rt.services.recording.Recording.events`: ``(t_s, cycle,
+    level, text)``); the value as the event printed it (its ``repr``)."""
+    out = []
+    for ev in events:
+        m = _SET_RE.search(str(ev[-1]))
+        if m:
+            out.append((int(m.group(4)), m.group(1), m.group(2)))
+    return out
+
+
+_SET_RE = re.compile(r"\[config\].*?ctl set (\S+) = (.+?) \(was (.+?)\), in force from "
+                     r"cycle (\d+)")

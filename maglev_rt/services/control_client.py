@@ -235,23 +235,62 @@ def _ctl_parser() -> argparse.ArgumentParser:
     options(common, True)  # the options also after the command
     parser = argparse.ArgumentParser(
         prog="maglev-rt ctl", description="Command a running maglev-rt daemon.",
-        epilog="exit status: 0 ok, 1 refused by the daemon, 2 usage error, 3 no daemon"
-               " (or no reply)")
+        epilog="exit status: 0 ok, 1 refused by the daemon, 2 usage error (or a refused "
+               "set/get), 3 no daemon (or no reply)")
     options(parser, False)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     sub.add_parser("status", parents=[common], help="print the daemon's status")
     sp = sub.add_parser("setpoint", parents=[common], help="set the reference r (V)")
     sp.add_argument("value", type=_finite_float, metavar="V", help="new reference, V")
     sub.add_parser("stop", parents=[common], help="stop the daemon (safe ramp, then exit)")
+    st = sub.add_parser("set", parents=[common], help="change a setting while running "
+                        "(controller.rho, eta, horizons, output limits, the estimator's "
+                        "noise; the daemon lists them), swapped in at a cycle boundary")
+    st.add_argument("assignment", type=_assignment, metavar="KEY=VALUE",
+                    help="e.g. controller.rho=20")
+    gt = sub.add_parser("get", parents=[common], help="print a config key's value in force")
+    gt.add_argument("key", metavar="KEY", help="e.g. controller.rho")
     return parser
+
+
+def _assignment(text: str) -> tuple[str, Any]:
+    """``KEY=VALUE`` -> ``(key, value)``: the value an integer, a float, true/false or else
+    the text itself (the daemon validates it like the config file)."""
+    key, sep, raw = text.partition("=")
+    if not sep or not key.strip() or not raw.strip():
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, e.g. controller.rho=20, got "
+                                         f"{text!r}")
+    raw = raw.strip()
+    value: Any = raw
+    if raw.lower() in ("true", "false"):
+        value = raw.lower() == "true"
+    else:
+        for cast in (int, float):
+            try:
+                value = cast(raw)
+                break
+            except ValueError:
+                pass
+    if isinstance(value, float) and not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"not a finite number: {raw!r}")
+    return key.strip(), value
 
 
 #: What each command sends besides its name (from the parsed arguments), and what it
 #: prints when accepted (``status`` prints the status table instead).
-_REQUESTS: dict[str, Any] = {"status": lambda a: {}, "setpoint": lambda a: {"r_v": a.value},
-                             "stop": lambda a: {}}
-_ACCEPTED: dict[str, Any] = {"setpoint": lambda a: f"setpoint accepted: r = {a.value:g} V",
-                             "stop": lambda a: "stop requested"}
+_REQUESTS: dict[str, Any] = {
+    "status": lambda a: {}, "setpoint": lambda a: {"r_v": a.value}, "stop": lambda a: {},
+    "set": lambda a: {"key": a.assignment[0], "value": a.assignment[1]},
+    "get": lambda a: {"key": a.key}}
+_ACCEPTED: dict[str, Any] = {
+    "setpoint": lambda a, r: f"setpoint accepted: r = {a.value:g} V",
+    "stop": lambda a, r: "stop requested",
+    "set": lambda a, r: f"{r.get('key')} = {_fmt(r.get('value'))} (was {_fmt(r.get('was'))}),"
+                        f" in force from cycle {r.get('cycle')}",
+    "get": lambda a, r: f"{r.get('key')} = {_fmt(r.get('value'))}" + (
+        f" (set at cycle {r['since_cycle']})" if r.get("since_cycle") is not None else "")}
+#: Commands whose refusal is bad input (exit 2), not a daemon's "no" (exit 1).
+_USAGE_REFUSALS = ("set", "get")
 
 
 def _fmt(v: Any) -> str:
@@ -293,7 +332,8 @@ def format_status(status: dict[str, Any]) -> str:
 
 
 def ctl_main(argv: list[str], socket_path: str) -> int:
-    """``maglev-rt ctl status | setpoint V | stop [--json] [--timeout S] [--socket PATH]``.
+    """``maglev-rt ctl status | setpoint V | set KEY=VALUE | get KEY | stop [--json]
+    [--timeout S] [--socket PATH]``.
 
     Parameters
     ----------
@@ -305,8 +345,8 @@ def ctl_main(argv: list[str], socket_path: str) -> int:
     Returns
     -------
     int
-        0 ok, 1 refused by the daemon (message on stderr), 2 usage error, 3 no daemon
-        or no usable reply.
+        0 ok, 1 refused by the daemon (message on stderr), 2 usage error (also a ``set``
+        or ``get`` the daemon refuses: a bad key or value), 3 no daemon or no usable reply.
     """
     try:
         args = _ctl_parser().parse_args(argv)
@@ -323,7 +363,7 @@ def ctl_main(argv: list[str], socket_path: str) -> int:
     if args.json:
         print(json.dumps(reply, indent=2))
     elif ok and args.command in _ACCEPTED:
-        print(_ACCEPTED[args.command](args))
+        print(_ACCEPTED[args.command](args, reply))
     elif ok:
         status = reply.get("status")
         text = format_status(status) if isinstance(status, dict) else _fmt(status)
@@ -332,5 +372,5 @@ def ctl_main(argv: list[str], socket_path: str) -> int:
     if not ok:
         print(f"maglev-rt ctl: {args.command} refused: {reply.get('error', 'no reason given')}",
               file=sys.stderr)
-        return EXIT_REFUSED
+        return EXIT_USAGE if args.command in _USAGE_REFUSALS else EXIT_REFUSED
     return EXIT_OK

@@ -5,11 +5,15 @@
     {"cmd": "status"}                 -> {"ok": true, "status": {...}}
     {"cmd": "setpoint", "r_v": 0.5}   -> {"ok": true}  or  {"ok": false, "error": "..."}
     {"cmd": "stop"}                   -> {"ok": true}
+    {"cmd": "set", "key": "controller.rho", "value": 20}
+                                      -> {"ok": true, "key": ..., "value": 20, "was": 1.0,
+                                          "cycle": 1234}  or  {"ok": false, "error": ...}
+    {"cmd": "get", "key": "controller.rho"} -> {"ok": true, "key": ..., "value": 20, ...}
 
 :class:`RequestHandler` validates one request line and calls a callback only when it is
 valid; anything malformed gets ``{"ok": false, "error": "<what was wrong>"}``. Each command
-is one entry of its ``commands`` table (the keys it takes, the method answering it): a new
-one (``set``, ``get``) is a method and an entry. No I/O here: the transport
+is one entry of its ``commands`` table (the keys it takes, the method answering it);
+``set`` and ``get`` are there when the daemon gives their callbacks. No I/O here: the transport
 (:mod:`maglev_rt.services.control_server`) hands it lines and sends what it returns
 (:func:`encode`).
 """
@@ -28,14 +32,20 @@ _log = logging.getLogger(__name__)
 
 
 class Peer(NamedTuple):
-    """Who is on the other end of a connection (``SO_PEERCRED``, at connect time)."""
+    """Who is on the other end of a connection (``SO_PEERCRED``, at connect time; ``comm``
+    the process name from ``/proc/PID/comm``, ``""`` where it cannot be read)."""
 
     pid: int
     uid: int
     gid: int
+    comm: str = ""
+
+    def __str__(self) -> str:
+        return f"pid {self.pid}, uid {self.uid}" + (f", {self.comm}" if self.comm else "")
 
 
 AuditFn = Callable[[str, dict[str, Any] | None, dict[str, Any], Peer | None], None]
+FieldsFn = Callable[..., dict[str, Any] | str]
 
 
 class RequestHandler:
@@ -51,6 +61,9 @@ class RequestHandler:
         the setpoint is accepted, else the message saying why it is refused.
     stop_fn : callable
         ``stop_fn() -> None``: asks the daemon to stop.
+    set_fn, get_fn : callable, optional
+        ``set_fn(key, value) -> dict | str`` (``value`` a finite number, a boolean or a
+        string) and ``get_fn(key) -> dict | str``: the reply's fields, or why it is refused.
     audit_fn : callable, optional
         ``audit_fn(cmd, request, reply, peer)`` after every request, valid or not: ``cmd``
         is ``""`` when the request did not name a known command, ``request`` the parsed
@@ -63,7 +76,8 @@ class RequestHandler:
 
     def __init__(self, status_fn: Callable[[], dict[str, Any]],
                  setpoint_fn: Callable[[float], str | None], stop_fn: Callable[[], None],
-                 audit_fn: AuditFn | None = None) -> None:
+                 audit_fn: AuditFn | None = None, set_fn: FieldsFn | None = None,
+                 get_fn: FieldsFn | None = None) -> None:
         self._status_fn, self._setpoint_fn, self._stop_fn = status_fn, setpoint_fn, stop_fn
         self._audit_fn = audit_fn
         self.callback_failures = 0
@@ -72,6 +86,10 @@ class RequestHandler:
                                        Callable[[dict[str, Any]], dict[str, Any]]]] = {
             "status": ((), self._status), "setpoint": (("r_v",), self._setpoint),
             "stop": ((), lambda _: self._call("stop_fn", self._stop_fn))}
+        if set_fn is not None:
+            self.commands["set"] = (("key", "value"), lambda m: self._fields(m, set_fn))
+        if get_fn is not None:
+            self.commands["get"] = (("key",), lambda m: self._fields(m, get_fn))
 
     def handle(self, line: bytes, peer: Peer | None = None) -> dict[str, Any]:
         """Parse and validate one request line; call a callback only when it is valid;
@@ -141,6 +159,30 @@ class RequestHandler:
         if not math.isfinite(r):
             return error_reply(f'"r_v" must be a finite number (V), got {r}')
         return self._call("setpoint_fn", self._setpoint_fn, r)
+
+    def _fields(self, msg: dict[str, Any], fn: FieldsFn) -> dict[str, Any]:
+        """``set``/``get``: a string ``key`` (and for ``set`` a scalar ``value``), then ``fn``."""
+        cmd = msg["cmd"]
+        key = msg.get("key")
+        if not isinstance(key, str) or not key:
+            return error_reply(f'{cmd} needs "key", a config key such as "controller.rho"')
+        args: tuple[Any, ...] = (key,)
+        if cmd == "set":
+            if "value" not in msg:
+                return error_reply('set needs "value", the new value of the key')
+            v = msg["value"]
+            if not isinstance(v, bool | int | float | str) or (
+                    isinstance(v, float) and not math.isfinite(v)):
+                return error_reply(f'"value" must be a finite number, a boolean or a string, '
+                                   f"got {_json_type(v)}")
+            args = (key, v)
+        try:
+            out = fn(*args)
+        except Exception as exc:
+            return self._failed(f"{cmd}_fn", exc)
+        if isinstance(out, str):
+            return error_reply(out)
+        return {"ok": True, **_jsonable(out)}
 
     def _call(self, name: str, fn: Callable[..., str | None], *args: Any) -> dict[str, Any]:
         try:

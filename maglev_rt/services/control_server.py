@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import fcntl
+import json
 import logging
 import os
 import socket
@@ -42,13 +43,20 @@ from maglev_rt.services.control_client import (
     default_socket_dir,
     resolve_socket_path,
 )
-from maglev_rt.services.control_protocol import AuditFn, Peer, RequestHandler, encode, error_reply
+from maglev_rt.services.control_protocol import (
+    AuditFn,
+    FieldsFn,
+    Peer,
+    RequestHandler,
+    encode,
+    error_reply,
+)
 
 _log = logging.getLogger(__name__)
 
 
 class SocketInUseError(ControlSocketError):
-    """Another daemon is already listening on the socket path."""
+    """Another daemon, or an unknown listener, holds the socket path."""
 
 
 class PathNotSocketError(ControlSocketError, FileExistsError):
@@ -63,8 +71,9 @@ class _Connection(socketserver.StreamRequestHandler):
     def handle(self) -> None:
         ctl, limit = self.server.ctl, self.server.ctl.max_line_bytes
         self.connection.settimeout(ctl.idle_timeout_s)  # on every blocking read and write
-        peer = Peer(*struct.unpack("3i", self.connection.getsockopt(
-            socket.SOL_SOCKET, socket.SO_PEERCRED, struct.calcsize("3i"))))
+        pid, uid, gid = struct.unpack("3i", self.connection.getsockopt(
+            socket.SOL_SOCKET, socket.SO_PEERCRED, struct.calcsize("3i")))
+        peer = Peer(pid, uid, gid, _comm(pid))
         with contextlib.suppress(OSError):  # reset, or a reply not taken in time: close
             while True:
                 try:
@@ -83,6 +92,15 @@ class _Connection(socketserver.StreamRequestHandler):
 
     def _send(self, reply: dict[str, Any]) -> None:
         self.wfile.write(encode(reply))
+
+
+def _comm(pid: int) -> str:
+    """The process name of ``pid`` (``/proc/PID/comm``), ``""`` where it cannot be read."""
+    try:
+        with open(f"/proc/{pid}/comm", encoding="utf-8", errors="replace") as f:
+            return f.read(64).strip()
+    except OSError:
+        return ""
 
 
 class _Server(socketserver.ThreadingUnixStreamServer):
@@ -135,8 +153,8 @@ class ControlSocketServer:
         Socket path (a relative path is relative to the working directory at start);
         ``""``: ``ctl.sock`` in the private directory :func:`ensure_private_dir` makes
         (:func:`~maglev_rt.services.control_client.default_socket_dir`).
-    status_fn, setpoint_fn, stop_fn, audit_fn : callable
-        The callbacks of :class:`RequestHandler` (``audit_fn`` optional).
+    status_fn, setpoint_fn, stop_fn, audit_fn, set_fn, get_fn : callable
+        The callbacks of :class:`RequestHandler` (the last three optional).
     max_connections : int
         Simultaneous connections; one more is sent an error line and closed.
     max_line_bytes : int
@@ -153,7 +171,8 @@ class ControlSocketServer:
 
     def __init__(self, path: str | Path, status_fn: Callable[[], dict[str, Any]],
                  setpoint_fn: Callable[[float], str | None], stop_fn: Callable[[], None], *,
-                 audit_fn: AuditFn | None = None, max_connections: int = 16,
+                 audit_fn: AuditFn | None = None, set_fn: FieldsFn | None = None,
+                 get_fn: FieldsFn | None = None, max_connections: int = 16,
                  max_line_bytes: int = 4096, idle_timeout_s: float = 5.0) -> None:
         for name, value in (("max_connections", max_connections),
                             ("max_line_bytes", max_line_bytes),
@@ -163,7 +182,7 @@ class ControlSocketServer:
         self._private = not os.fspath(path)  # "" = the default, in a private directory
         self.path = resolve_socket_path(os.fspath(path))
         self._abspath = os.path.abspath(self.path)
-        self.handler = RequestHandler(status_fn, setpoint_fn, stop_fn, audit_fn)
+        self.handler = RequestHandler(status_fn, setpoint_fn, stop_fn, audit_fn, set_fn, get_fn)
         self.max_connections, self.max_line_bytes = max_connections, max_line_bytes
         self.idle_timeout_s = float(idle_timeout_s)
         self.closed = False
@@ -265,10 +284,16 @@ class ControlSocketServer:
             except OSError as exc:
                 raise SocketInUseError(
                     f"control socket {self.path} exists and cannot be probed ({exc});"
-                    " is another maglev-rt daemon running there?") from exc
+                    " is another process listening there?") from exc
+            if _answers_protocol(probe):
+                raise SocketInUseError(
+                    f"another maglev-rt daemon is already listening on {self.path};"
+                    " stop it first (maglev-rt ctl stop) or choose another "
+                    "control.socket_path")
         raise SocketInUseError(
-            f"another maglev-rt daemon is already listening on {self.path};"
-            " stop it first (maglev-rt ctl stop) or choose another control.socket_path")
+            f"an unknown listener holds the control socket path {self.path} (it does not "
+            "answer the maglev-rt protocol); stop that process or choose another "
+            "control.socket_path")
 
     def _bind(self, server: _Server) -> None:
         old_umask = os.umask(0o177)
@@ -306,6 +331,24 @@ class ControlSocketServer:
                 _log.warning("control socket %s was replaced by another process;"
                              " leaving it", self.path)
         self._inode = None
+
+
+def _answers_protocol(sock: socket.socket, timeout_s: float = 1.0) -> bool:
+    """Whether the listener on the connected ``sock`` answers a status request the way a
+    maglev-rt daemon does (one JSON object with ``ok``, within ``timeout_s``)."""
+    sock.settimeout(timeout_s)
+    buf = b""
+    try:
+        sock.sendall(encode({"cmd": "status"}))
+        while b"\n" not in buf and len(buf) < (1 << 20):
+            chunk = sock.recv(65536)
+            if not chunk:
+                break
+            buf += chunk
+        reply = json.loads(buf.split(b"\n", 1)[0])
+    except (OSError, ValueError):
+        return False
+    return isinstance(reply, dict) and isinstance(reply.get("ok"), bool)
 
 
 def ensure_private_dir(d: str | None = None) -> str:

@@ -121,4 +121,6 @@ def summary_text(summary: dict[str, Any]) -> str:
         f"fallbacks={sum(summary['fallbacks'].values())} ({falls}) "
         f"skipped_periods={summary['skipped_periods']}; rms tracking error "
         + (f"{rms * 1e3:.2f} mV" if rms is not None else "n/a")
-        + (f"\n  events: {counted}" if counted else ""))
+        + (f"\n  events: {counted}" if counted else "")
+        + (f"; ctl status polls {summary['ctl_status_polls']} (counted, not logged)"
+           if summary.get("ctl_status_polls") else ""))
