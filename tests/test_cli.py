@@ -177,9 +177,9 @@ def test_check_config_into_a_closed_pipe_exits_without_a_traceback(tmp_path: Pat
 
 def test_ctl_requests_accepted_and_refused_are_in_the_recording_and_the_output(
         tmp_path: Path) -> None:
-    """``ctl setpoint 0.3``, a refused ``ctl setpoint 9``, a malformed request, ``status``
-    and ``stop``: each is an event in ``/events`` of the recording, a line of the daemon's
-    output and a count in the summary."""
+    """``ctl setpoint 0.3``, a refused ``ctl setpoint 9``, a malformed request and ``stop``:
+    each is an event in ``/events`` of the recording, a line of the daemon's output and a
+    count in the summary; the ``status`` polls are counted in the summary, not logged."""
     from tools.plot_recording import read_recording
 
     port = _free_tcp_port()
@@ -216,15 +216,17 @@ def test_ctl_requests_accepted_and_refused_are_in_the_recording_and_the_output(
     ok = [ln for ln in lines if "[ctl]" in ln and "setpoint r_v=0.3: accepted" in ln]
     bad = [ln for ln in lines if "[refused]" in ln and "setpoint r_v=9.0: refused" in ln]
     assert ok and bad and "warning" in bad[0] and "must be within" in bad[0], out
-    assert any("ctl status: accepted" in ln for ln in lines)
+    assert not any("ctl status:" in ln for ln in lines)  # polls: counted, not logged
     assert any("ctl request: refused" in ln and "setpiont" in ln for ln in lines)
     assert any("ctl stop: accepted" in ln for ln in lines)
     events = [(lv, txt) for _, _, lv, txt in read_recording(rrd).events]
     assert ("INFO", next(t for _, t in events if "r_v=0.3: accepted" in t)) in events
     assert ("WARN", next(t for _, t in events if "r_v=9.0: refused" in t)) in events
-    counts = json.loads(stats.read_text())["event_counts"]
-    # wait_running's status polls are requests too
-    assert counts["ctl_accepted"] >= 3 and counts["ctl_refused"] == 2, counts
+    d = json.loads(stats.read_text())
+    counts = d["event_counts"]
+    # the setpoint and the stop; wait_running's status polls and ours are counted apart
+    assert counts["ctl_accepted"] == 2 and counts["ctl_refused"] == 2, counts
+    assert d["ctl_status_polls"] >= 2
 
 
 def wait_running(cfg: Path, timeout_s: float = 60.0) -> None:

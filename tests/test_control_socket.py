@@ -512,7 +512,8 @@ def test_close_ends_open_connections(sock_dir: Path, fake: Fake) -> None:
 
 def test_every_request_is_audited_with_its_sender(sock_dir: Path, fake: Fake) -> None:
     """audit_fn gets (cmd, request, reply, peer) for valid and malformed requests; peer is
-    the client's SO_PEERCRED (here this very process); Audit writes it into the event."""
+    the client's SO_PEERCRED (here this very process) with its /proc/PID/comm name; Audit
+    writes all three into the event."""
     from maglev_rt.services.audit import Audit
 
     seen: list[tuple[Any, ...]] = []
@@ -520,15 +521,101 @@ def test_every_request_is_audited_with_its_sender(sock_dir: Path, fake: Fake) ->
                  audit_fn=lambda *a: seen.append(a)) as srv, _connect(srv.path) as s:
         _ask(s, b'{"cmd": "setpoint", "r_v": 0.5}\n')
         _ask(s, b'{"cmd": "stpo"}\n')
-    me = (os.getpid(), os.geteuid(), os.getegid())
-    assert seen[0] == ("setpoint", {"cmd": "setpoint", "r_v": 0.5}, {"ok": True}, me)
+    comm = Path(f"/proc/{os.getpid()}/comm").read_text().strip()
+    me = (os.getpid(), os.geteuid(), os.getegid(), comm)
+    assert comm and seen[0] == ("setpoint", {"cmd": "setpoint", "r_v": 0.5}, {"ok": True}, me)
     assert seen[1][0] == "" and seen[1][1] is None and seen[1][3] == me
     audit = Audit()
     audit.ctl(*seen[0])
     audit.ctl(*seen[1])
+    who = f"pid {me[0]}, uid {me[1]}, {comm}"
     assert [text for _, text in audit._pending] == [
-        f"ctl setpoint r_v=0.5: accepted [pid {me[0]}, uid {me[1]}]",
-        f"ctl request: refused: {seen[1][2]['error']} [pid {me[0]}, uid {me[1]}]"]
+        f"ctl setpoint r_v=0.5: accepted [{who}]",
+        f"ctl request: refused: {seen[1][2]['error']} [{who}]"]
+    assert audit.status()["last_setpoint"] == f"setpoint r_v=0.5: accepted by {who}"
+
+
+def test_status_polls_are_counted_not_logged_and_changes_are() -> None:
+    """A monitoring script's status (and get) polls: counted, no event; a refused poll, a
+    setpoint and a set are events; ``status`` shows the count and the last changes."""
+    from maglev_rt.services.audit import Audit
+
+    audit = Audit()
+    peer = (42, 1000, 1000, "monitor")
+    for _ in range(50):
+        audit.ctl("status", {"cmd": "status"}, {"ok": True, "status": {}}, peer)
+    audit.ctl("get", {"cmd": "get", "key": "controller.rho"}, {"ok": True, "value": 1.0}, peer)
+    audit.ctl("status", {"cmd": "status", "x": 1}, {"ok": False, "error": "unknown key"}, peer)
+    audit.ctl("set", {"cmd": "set", "key": "controller.rho", "value": 20},
+              {"ok": True, "key": "controller.rho", "value": 20.0, "was": 1.0, "cycle": 7},
+              (43, 0, 0, "maglev-rt"))
+    assert audit.polls == 51
+    assert [k for k, _ in audit._pending] == ["refused", "config"]
+    assert audit._pending[1][1] == ("ctl set controller.rho = 20.0 (was 1.0), in force from "
+                                    "cycle 7 [pid 43, uid 0, maglev-rt]")
+    st = audit.status()
+    assert st["status_polls"] == 51 and st["last_setpoint"] == "-"
+    assert st["last_set"] == ("set controller.rho = 20.0 (was 1.0), in force from cycle 7 "
+                              "by pid 43, uid 0, maglev-rt")
+
+
+@pytest.mark.parametrize("answer", [b"", b"HTTP/1.1 400 Bad Request\r\n\r\n", None])
+def test_a_listener_that_does_not_speak_the_protocol_is_an_unknown_listener(
+        sock_dir: Path, fake: Fake, answer: bytes | None) -> None:
+    """Something squatting the path that closes at once, answers garbage or stays silent
+    is "an unknown listener", not "another maglev-rt daemon"; the path is left alone."""
+    path = sock_dir / "c.sock"
+    squat = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    squat.bind(os.fspath(path))
+    squat.listen(4)
+    done = threading.Event()
+
+    def serve() -> None:
+        with contextlib.suppress(OSError):
+            conn, _ = squat.accept()
+            with conn:
+                if answer is not None:
+                    conn.sendall(answer)
+                    return
+                done.wait(TIMEOUT_S)
+
+    t = threading.Thread(target=serve, daemon=True)
+    t.start()
+    try:
+        with pytest.raises(SocketInUseError, match="an unknown listener holds the control "
+                           f"socket path {path} .it does not answer the maglev-rt protocol"):
+            _server(path, fake).start()
+        assert stat.S_ISSOCK(os.lstat(path).st_mode)
+    finally:
+        done.set()
+        squat.close()
+        t.join(TIMEOUT_S)
+
+
+def test_set_and_get_requests_reach_their_callbacks_validated(sock_dir: Path,
+                                                              fake: Fake) -> None:
+    got: list[tuple[Any, ...]] = []
+
+    def set_fn(key: str, value: Any) -> dict[str, Any] | str:
+        got.append((key, value))
+        return "no such key" if key == "nope" else {"key": key, "value": value, "was": 1.0,
+                                                     "cycle": 3}
+
+    with _server(sock_dir / "c.sock", fake, set_fn=set_fn,
+                 get_fn=lambda k: {"key": k, "value": 2.0}) as srv, _connect(srv.path) as s:
+        assert _ask(s, b'{"cmd": "set", "key": "controller.rho", "value": 20}\n') == {
+            "ok": True, "key": "controller.rho", "value": 20, "was": 1.0, "cycle": 3}
+        assert _ask(s, b'{"cmd": "set", "key": "nope", "value": 1}\n') == {
+            "ok": False, "error": "no such key"}
+        for bad, needle in ((b'{"cmd": "set", "key": "a.b"}', 'needs "value"'),
+                            (b'{"cmd": "set", "key": 3, "value": 1}', 'needs "key"'),
+                            (b'{"cmd": "set", "key": "a.b", "value": [1]}', "finite number"),
+                            (b'{"cmd": "get"}', 'needs "key"')):
+            r = _ask(s, bad + b"\n")
+            assert r["ok"] is False and needle in r["error"], r
+        assert _ask(s, b'{"cmd": "get", "key": "x.y"}\n') == {"ok": True, "key": "x.y",
+                                                              "value": 2.0}
+    assert got == [("controller.rho", 20), ("nope", 1)]
 
 
 # --------------------------------------------------------------------------- client, CLI
