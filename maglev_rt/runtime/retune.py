@@ -104,6 +104,9 @@ class Retuner:
         self.wait_s = wait_s
         self.since: dict[str, int] = {}  # key -> cycle of its last change
         self._lock = threading.Lock()
+        # the last swap, kept until the next: what it replaced is freed here, on a socket
+        # thread, never by the control thread dropping its last reference
+        self._last: Swap | None = None
 
     def get(self, key: str) -> dict[str, Any] | str:
         """The value of ``key`` in force (any config key, or a section as a table)."""
@@ -141,6 +144,7 @@ class Retuner:
             if swap.estimator is not None:
                 s.estimator = swap.estimator
             self.since[key] = swap.cycle
+            self._last = swap
             return {"key": key, "value": getattr(getattr(new_cfg, key.split(".")[0]),
                                                  key.split(".")[1]),
                     "was": was, "cycle": swap.cycle}
