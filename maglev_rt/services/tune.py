@@ -251,10 +251,6 @@ def rank_rows(rows: list[tuple[dict[str, Any], dict[str, Any]]], by: str
     :data:`SORT_KEYS` name; the module doc), faults last; sets ``m["front"]`` with pareto.
     ``None`` (a metric that does not apply, e.g. overshoot of an excitation) counts as 0,
     ``inf`` (never settles) as worse than any number."""
-    def val(m: dict[str, Any], k: str) -> float:
-        v = m[k]
-        return 0.0 if v is None else float(v)
-
     if by != "pareto":
         key = SORT_KEYS[by]
         return sorted(rows, key=lambda r: (bool(r[1]["fault"]),
@@ -264,7 +260,7 @@ def rank_rows(rows: list[tuple[dict[str, Any], dict[str, Any]]], by: str
         left = [r for r in rows if bool(r[1]["fault"]) == faulted]
         front_no = 1
         while left:
-            vec = [[val(m, k) for k in PARETO_KEYS] for _, m in left]
+            vec = [[0.0 if m[k] is None else float(m[k]) for k in PARETO_KEYS] for _, m in left]
             front = [i for i, a in enumerate(vec) if not any(
                 all(x <= y for x, y in zip(b, a, strict=True)) and b != a for b in vec)]
             pts = [vec[i] for i in front]
