@@ -96,16 +96,15 @@ class Audit:
             kind, text = "ctl", f"{what}: accepted"
         else:
             kind, text = "refused", f"{what}: refused: {reply.get('error', 'refused')}"
-        who = ""
-        if peer is not None:
-            who = f"pid {peer[0]}, uid {peer[1]}" + (f", {peer[3]}" if len(peer) > 3
-                                                      and peer[3] else "")
-            text += f" [{who}]"
+        who = "" if peer is None else f"pid {peer[0]}, uid {peer[1]}" + (
+            f", {peer[3]}" if len(peer) > 3 and peer[3] else "")
         if ok and cmd in ("setpoint", "set"):
             t_s = self._now_s()
-            self.last[cmd] = (text.split(" [")[0].removeprefix("ctl ")
+            self.last[cmd] = (text.removeprefix("ctl ")
                               + (f" at t = {t_s:.3f} s" if t_s is not None else "")
                               + (f" by {who}" if who else ""))
+        if who:
+            text += f" [{who}]"
         if self.session is None:
             self._pending.append((kind, text))
         else:
