@@ -129,8 +129,7 @@ class Retuner:
             swap = self.prepare(key, value)
             if isinstance(swap, str):
                 return swap
-            was = getattr(getattr(s.cfg, key.split(".")[0]), key.split(".")[1])
-            new_cfg = swap.cfg
+            was, new_cfg = _at(s.cfg, key), swap.cfg
             s.loop.pending_swap = swap
             t_end = time.monotonic() + self.wait_s + 4 * s.cfg.loop.period_s
             while swap.cycle < 0 and time.monotonic() < t_end:
@@ -145,9 +144,7 @@ class Retuner:
                 s.estimator = swap.estimator
             self.since[key] = swap.cycle
             self._last = swap
-            return {"key": key, "value": getattr(getattr(new_cfg, key.split(".")[0]),
-                                                 key.split(".")[1]),
-                    "was": was, "cycle": swap.cycle}
+            return {"key": key, "value": _at(new_cfg, key), "was": was, "cycle": swap.cycle}
 
     def prepare(self, key: str, value: Any) -> Swap | str:
         """The :class:`Swap` for ``key = value`` (not yet published), or why it is refused."""
@@ -185,6 +182,12 @@ class Retuner:
         set_time_budget(controller, s.monitor, new.loop.period_s)
         _warm_from(controller, s.loop.controller)
         return Swap(controller, backup, estimator, new)
+
+
+def _at(cfg: Config, key: str) -> Any:
+    """The value of a settable ``section.name`` key."""
+    section, name = key.split(".")
+    return getattr(getattr(cfg, section), name)
 
 
 def _warm_from(new: Any, old: Any) -> None:
