@@ -4,6 +4,14 @@ The frames (IDs, 8-byte layouts, rolling counters, CRC-8 over identifier and dat
 specified in ``docs/serial-protocol.md``, section 6, and ``docs/maglev.dbc``. The backend
 never parses the DBC: the layouts are precompiled :class:`struct.Struct` objects, which
 ``tests/test_can.py`` checks against the DBC with cantools.
+
+Routes (``can://INTERFACE/CHANNEL?node_id=N``): ``socketcan`` for a real adapter (or
+``vcan``), ``virtual`` within one process, and ``udp_multicast/GROUP[:PORT]`` between
+processes (and hosts of one LAN) without SocketCAN: python-can's multicast bus (needs
+``msgpack``, python-can's ``multicast`` extra), one datagram per frame on the IP multicast
+group ``GROUP``, port ``PORT`` (python-can's 43113 when absent; ``[GROUP6]:PORT`` for an
+IPv6 group). On Linux every bus on one port hears every group joined on that port, so two
+rigs on one machine need two ports, not only two groups (:func:`open_bus`).
 """
 
 from __future__ import annotations
@@ -70,6 +78,27 @@ STATUS_FRAME = struct.Struct("<BBBBBBBB")
 CONFIG_FRAME = struct.Struct("<HBHHB")
 #: s2c_us, sample_age_us, answers_duplicate, answers_stale, answers_reordered, crc
 TIMING_FRAME = struct.Struct("<HHBBBB")
+
+def open_bus(interface: str, channel: str, bitrate: int | None = None) -> can.BusABC:
+    """``can.Bus`` of ``interface``/``channel`` (python-can's own configuration files
+    ignored); a ``udp_multicast`` channel ``GROUP:PORT`` (``[GROUP6]:PORT``) also sets
+    the bus's UDP port. Raises what ``can.Bus`` raises (``ValueError`` for a bad port)."""
+    kwargs: dict[str, Any] = {} if bitrate is None else {"bitrate": bitrate}
+    if interface == "udp_multicast":
+        group, port = channel, ""
+        if channel.startswith("["):
+            group, _, port = channel[1:].partition("]")
+            port = port.removeprefix(":")
+        elif channel.count(":") == 1:
+            group, _, port = channel.partition(":")
+        if port:
+            if not port.isdigit() or not 0 < int(port) < 65536:
+                raise ValueError(f"udp_multicast channel {channel!r}: port {port!r} is not"
+                                 " 1..65535")
+            kwargs["port"] = int(port)
+        channel = group
+    return can.Bus(channel=channel, interface=interface, ignore_config=True, **kwargs)
+
 
 #: Rejection reasons counted by :class:`CanCodec` (frames with one of its IDs).
 CAN_REJECT_REASONS = ("bad_frame", "bad_length", "bad_crc", "bad_version", "bad_field")
@@ -233,15 +262,19 @@ class CanRig(RigLink):
 
     Parameters
     ----------
-    interface : python-can interface name (``"socketcan"``, ``"virtual"``, ``"pcan"``, ...).
-    channel : python-can channel (``"can0"``, a virtual channel name, a serial URL).
+    interface : python-can interface name (``"socketcan"``, ``"virtual"``,
+        ``"udp_multicast"``, ``"pcan"``, ...).
+    channel : python-can channel (``"can0"``, a virtual channel name, a serial URL, a
+        multicast ``GROUP[:PORT]``: :func:`open_bus`).
     bitrate : bus bit rate in bit/s, or ``None`` to leave it to the interface.
     node_id : rig node ID, 1..12.
     read_timeout_s : longest :meth:`read` waits for a new sample when none is queued
         (0: poll, never block).
     listen_s : how long :meth:`open` listens for another host's HostCommand frames on the
         node (any: :class:`~hal.base.HalOpenError`, after the node's lock file;
-        docs/faults.md).
+        docs/faults.md). A HostCommand frame for the node that this daemon did not send,
+        seen while it runs, is a fault (``another host is commanding node N``) at the next
+        :meth:`read`.
     now_ns : clock for :attr:`Sample.t_ns` (the host's receive time).
     rig_watchdog_s : watchdog time sent to the rig in a HostConfig at open (s; ``None``:
         the rig keeps its own).
@@ -278,6 +311,10 @@ class CanRig(RigLink):
         self._tx = can.Message(
             arbitration_id=self.codec.command_id, is_extended_id=False, data=bytearray(8)
         )
+        #: The data of the last four commands sent (by seq % 4): a command frame on the bus
+        #: that is none of them is another host's.
+        self._sent_data: list[bytes] = [b""] * 4
+        self._foreign_commands = 0
 
     def __repr__(self) -> str:
         return f"CanRig({self.interface}/{self.channel}, node {self.codec.node_id})"
@@ -296,11 +333,8 @@ class CanRig(RigLink):
             raise
 
     def _open_bus(self, where: str) -> None:
-        kwargs: dict[str, Any] = {} if self.bitrate is None else {"bitrate": self.bitrate}
         try:
-            bus = can.Bus(
-                channel=self.channel, interface=self.interface, ignore_config=True, **kwargs
-            )
+            bus = open_bus(self.interface, self.channel, self.bitrate)
         except (NotImplementedError, ImportError) as e:
             # Unknown interface name, or its vendor module/driver is missing.
             known = ", ".join(sorted(can.VALID_INTERFACES))
@@ -313,8 +347,11 @@ class CanRig(RigLink):
         c = self.codec
         try:
             foreign = self._listen(bus)
+            # the command ID too: another host's commands to the node (or, on a bus that
+            # loops frames back, such as udp_multicast, this host's own: _take_frame)
             bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False}
-                             for i in (c.sample_id, c.status_id, c.config_ack_id, c.timing_id)])
+                             for i in (c.sample_id, c.status_id, c.config_ack_id, c.timing_id,
+                                       c.command_id)])
         except Exception as e:
             bus.shutdown()
             raise HalOpenError(f"can: cannot set filters on {where}: {e}") from e
@@ -386,6 +423,17 @@ class CanRig(RigLink):
             raise self._lost(f"read from {self.interface}/{self.channel} failed: {e}") from e
 
     def _take_frame(self, msg: can.Message) -> None:
+        if msg.arbitration_id == self._tx.arbitration_id:
+            data = msg.data
+            sent = self._sent_data
+            if not (data == sent[0] or data == sent[1] or data == sent[2] or data == sent[3]):
+                self._foreign_commands += 1
+                if not self._rig_fault:
+                    self._rig_fault = (
+                        f"another host is commanding node {self.codec.node_id} on"
+                        f" {self.interface}/{self.channel} (a HostCommand frame this daemon"
+                        f" did not send: {bytes(data).hex()})")
+            return
         m = self.codec.decode_message(msg)
         if m is not None:
             self._take(m)
@@ -421,9 +469,11 @@ class CanRig(RigLink):
         bus = self._tx_bus()
         self._cmd_seq += 1
         try:
-            self._tx.data[:] = self.codec.encode_command(self._cmd_seq, u_v, flags, sample_seq)
+            data = self.codec.encode_command(self._cmd_seq, u_v, flags, sample_seq)
         except ValueError as e:
             raise HalWriteError(f"can: cannot encode u_v={u_v!r}: {e}") from e
+        self._tx.data[:] = data
+        self._sent_data[self._cmd_seq & 3] = data
         try:
             bus.send(self._tx)
         except Exception as e:
@@ -431,7 +481,9 @@ class CanRig(RigLink):
 
     # ------------------------------------------------------------------ extras
     def counters(self) -> dict[str, int]:
-        """Codec counters plus samples, stale reads, lost/duplicate frames, commands sent."""
+        """Codec counters plus samples, stale reads, lost/duplicate frames, commands sent,
+        and command frames for the node that this daemon did not send."""
         out = self._add_rx_counters(self.codec.counters())
         out["commands_sent"] = self._n_commands
+        out["foreign_commands"] = self._foreign_commands
         return out

@@ -100,12 +100,11 @@ class CanBusLink:
                  node_id: int = 1) -> None:
         import can
 
-        from hal.can import CanCodec
+        from hal.can import CanCodec, open_bus
 
         self._can = can
         self.codec = CanCodec(node_id)
-        kwargs: dict[str, Any] = {} if bitrate is None else {"bitrate": bitrate}
-        self.bus = can.Bus(channel=channel, interface=interface, ignore_config=True, **kwargs)
+        self.bus = open_bus(interface, channel, bitrate)
         self.bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False}
                               for i in (self.codec.command_id, self.codec.config_id)])
         self.description = f"CAN {interface}/{channel} node {node_id}"
