@@ -12,6 +12,9 @@ processes (and hosts of one LAN) without SocketCAN: python-can's multicast bus (
 group ``GROUP``, port ``PORT`` (python-can's 43113 when absent; ``[GROUP6]:PORT`` for an
 IPv6 group). On Linux every bus on one port hears every group joined on that port, so two
 rigs on one machine need two ports, not only two groups (:func:`open_bus`).
+
+One piece (over 450 lines): the frame codec and the bus backend speak the same six frames
+and are tested against the DBC together.
 """
 
 from __future__ import annotations

@@ -7,7 +7,9 @@ rail read as ``STATUS_INVALID`` (``docs/daq-wiring.md``, "Ranges" and "Offset an
 ``comedi_to_phys`` is never called, its process-global out-of-range setting is left alone.
 
 Real-time path: ``read()`` and ``write()`` make one ctypes call each into a preallocated
-``c_uint`` (its ``byref`` is built once at ``open()``), and touch no Python containers.
+``c_uint`` (its ``byref`` is built once at ``open()``), and touch no Python containers;
+``write()`` also toggles the heartbeat line (one ``comedi_dio_write`` when due) and stores
+its count in the dead-man's shared page (:mod:`hal.daq_deadman`; no system call).
 
 One piece (over 450 lines): the ctypes binding of comedilib, the range conversions and
 the device are one backend and are only used together.
@@ -35,7 +37,10 @@ from hal.base import (
     NowNs,
     Sample,
 )
+from hal.daq_deadman import Beat, DeadMan
+from hal.daq_deadman import start as start_deadman
 from hal.lock import lock_fd
+from hal.protocol import SAFE_U_V
 
 #: Debian package providing the C library.
 DEBIAN_PACKAGE = "libcomedi0"
@@ -53,6 +58,9 @@ _UNIT_VOLT = 0
 _UNIT_NAMES = {0: "V", 1: "mA", 2: "(no unit)"}
 _SUBD_AI = 1
 _SUBD_AO = 2
+_SUBD_DO = 4
+_SUBD_DIO = 5
+_COMEDI_OUTPUT = 1
 _SUBD_NAMES = {0: "unused", 1: "analog input", 2: "analog output", 3: "digital input",
                4: "digital output", 5: "digital I/O", 6: "counter", 7: "timer", 8: "memory",
                9: "calibration", 10: "processor"}
@@ -115,16 +123,22 @@ class LinearConversion:
 
 
 class OutputMap:
-    """Control voltage -> output code: add the offset, clamp explicitly, convert.
+    """Control voltage -> output code: scale, add the offset, clamp explicitly, convert.
 
     Parameters
     ----------
     conversion : LinearConversion
         The output channel's range.
     offset_v : float
-        Added to the control voltage (one published model of the rig: +5 V).
+        Added to the scaled control voltage (one published model of the rig: +5 V).
     min_v, max_v : float
         Clamp for the card's output voltage (after the offset), inside the range.
+
+    Attributes
+    ----------
+    gain : float
+        Card volts per control volt (its sign: the wiring's; ``docs/daq-wiring.md``,
+        "Calibration").
 
     Attributes
     ----------
@@ -132,32 +146,35 @@ class OutputMap:
         Number of commands whose output voltage fell outside ``[min_v, max_v]``.
     """
 
-    __slots__ = ("clamp_count", "conversion", "max_v", "min_v", "offset_v")
+    __slots__ = ("clamp_count", "conversion", "gain", "max_v", "min_v", "offset_v")
 
     def __init__(self, conversion: LinearConversion, *, offset_v: float, min_v: float,
-                 max_v: float) -> None:
-        if not (math.isfinite(offset_v) and math.isfinite(min_v) and math.isfinite(max_v)):
-            raise ValueError("offset and limits must be finite")
+                 max_v: float, gain: float = 1.0) -> None:
+        if not (math.isfinite(offset_v) and math.isfinite(min_v) and math.isfinite(max_v)
+                and math.isfinite(gain) and gain != 0):
+            raise ValueError("offset and limits must be finite, the gain finite and non-zero")
         if not min_v < max_v:
             raise ValueError(f"output limits must satisfy min < max, got [{min_v}, {max_v}] V")
         if min_v < conversion.min_v - _RANGE_TOL_V or max_v > conversion.max_v + _RANGE_TOL_V:
             raise ValueError(f"output limits [{min_v:g}, {max_v:g}] V are outside the output "
                              f"range [{conversion.min_v:g}, {conversion.max_v:g}] V")
         self.conversion = conversion
+        self.gain = float(gain)
         self.offset_v = float(offset_v)
         self.min_v = float(min_v)
         self.max_v = float(max_v)
         self.clamp_count = 0
 
     def output_v(self, u_v: float) -> float:
-        """Card output voltage for control voltage ``u_v``: offset, then clamp (counted).
+        """Card output voltage for control voltage ``u_v``: ``gain * u_v + offset_v``, then
+        the clamp (counted).
 
         Raises
         ------
         ValueError
             If ``u_v`` is NaN (there is no meaningful voltage to clamp it to).
         """
-        v = u_v + self.offset_v
+        v = self.gain * u_v + self.offset_v
         if v < self.min_v:
             self.clamp_count += 1
             return self.min_v
@@ -199,6 +216,8 @@ class _Comedi:
             "comedi_data_read": (c_int, [c_void_p, c_uint, c_uint, c_uint, c_uint,
                                          ctypes.POINTER(c_uint)]),
             "comedi_data_write": (c_int, [c_void_p, c_uint, c_uint, c_uint, c_uint, c_uint]),
+            "comedi_dio_config": (c_int, [c_void_p, c_uint, c_uint, c_uint]),
+            "comedi_dio_write": (c_int, [c_void_p, c_uint, c_uint, c_uint]),
         }
         for name, (restype, argtypes) in sig.items():
             fn = getattr(lib, name)  # AttributeError if the symbol is missing
@@ -287,12 +306,27 @@ class DaqRig(Device):
     aref : str
         Input reference: ``"ground"``, ``"common"``, ``"diff"`` or ``"other"`` (checked
         against the subdevice's flags at open).
+    ai_gain, ai_offset_v : float
+        ``y_v = ai_gain * (card input, V) + ai_offset_v`` (a negative gain: an inverting
+        stage; ``docs/daq-wiring.md``, "Calibration").
     ao_subdevice, ao_channel, ao_range : int
         Coil output: subdevice, channel and range index.
-    ao_offset_v : float
-        Added to the control voltage before the clamp (published model: +5 V).
+    ao_gain, ao_offset_v : float
+        Card output ``= ao_gain * u_v + ao_offset_v`` before the clamp (published model:
+        gain 1, +5 V).
     ao_min_v, ao_max_v : float
         Clamp of the card's output voltage; must lie inside the output range.
+    heartbeat_subdevice, heartbeat_channel : int
+        Digital output toggled by :meth:`write` for the hardware monostable (channel -1:
+        no heartbeat line).
+    heartbeat_hz : float
+        The heartbeat's square-wave frequency: a write toggles the line when half its
+        period has passed since the previous toggle was due (at most one toggle a write).
+    deadman_s : float
+        No write for this long (after the first) or the daemon's death: the dead-man
+        process (:mod:`hal.daq_deadman`) drives the output to ``safe_u_v``; 0: none.
+    safe_u_v : float
+        The control voltage the dead-man writes (the config's ``safety.safe_u_v``).
     now_ns : callable
         Clock for ``Sample.t_ns`` (monotonic ns).
     library : str or None
@@ -304,6 +338,10 @@ class DaqRig(Device):
     def __init__(self, *, device: str, ai_subdevice: int, ai_channel: int, ai_range: int,
                  aref: str, ao_subdevice: int, ao_channel: int, ao_range: int,
                  ao_offset_v: float, ao_min_v: float, ao_max_v: float,
+                 ai_gain: float = 1.0, ai_offset_v: float = 0.0, ao_gain: float = 1.0,
+                 heartbeat_subdevice: int = 3, heartbeat_channel: int = -1,
+                 heartbeat_hz: float = 100.0, deadman_s: float = 0.0,
+                 safe_u_v: float = SAFE_U_V,
                  now_ns: NowNs = time.monotonic_ns, library: str | None = None) -> None:
         if aref not in AREF_BY_NAME:
             raise ValueError(f"aref must be one of {sorted(AREF_BY_NAME)}, got {aref!r}")
@@ -315,11 +353,29 @@ class DaqRig(Device):
         if not (math.isfinite(ao_offset_v) and ao_min_v < ao_max_v):
             raise ValueError(f"need a finite ao_offset_v and ao_min_v < ao_max_v, got "
                              f"{ao_offset_v}, [{ao_min_v}, {ao_max_v}] V")
+        for name, gain in (("ai_gain", ai_gain), ("ao_gain", ao_gain)):
+            if not (math.isfinite(gain) and gain != 0):
+                raise ValueError(f"{name} must be finite and non-zero, got {gain!r}")
+        if not (math.isfinite(ai_offset_v) and math.isfinite(safe_u_v) and heartbeat_hz > 0
+                and deadman_s >= 0 and heartbeat_channel >= -1):
+            raise ValueError(f"need a finite ai_offset_v and safe_u_v, heartbeat_hz > 0, "
+                             f"deadman_s >= 0 and heartbeat_channel >= -1, got {ai_offset_v},"
+                             f" {safe_u_v}, {heartbeat_hz}, {deadman_s}, {heartbeat_channel}")
         self.device = device
         self.ai_subdevice, self.ai_channel, self.ai_range = ai_subdevice, ai_channel, ai_range
         self.aref = aref
         self.ao_subdevice, self.ao_channel, self.ao_range = ao_subdevice, ao_channel, ao_range
         self.ao_offset_v, self.ao_min_v, self.ao_max_v = ao_offset_v, ao_min_v, ao_max_v
+        self.ai_gain, self.ai_offset_v, self.ao_gain = ai_gain, ai_offset_v, ao_gain
+        self.heartbeat_subdevice, self.heartbeat_channel = heartbeat_subdevice, heartbeat_channel
+        self.heartbeat_hz, self.deadman_s, self.safe_u_v = heartbeat_hz, deadman_s, safe_u_v
+        self._hb_half_ns = round(0.5e9 / heartbeat_hz)
+        self._hb_due_ns = 0
+        self._hb_level = 0
+        self._t_read_ns = 0
+        self.heartbeat_toggles = 0
+        self._deadman: DeadMan | None = None
+        self._beat: Beat | None = None
         self._now_ns = now_ns
         self._library = library
         self._aref_code = AREF_BY_NAME[aref]
@@ -377,7 +433,7 @@ class DaqRig(Device):
                                           self.ao_range, _SUBD_AO)
             try:
                 ao_map = OutputMap(ao_conv, offset_v=self.ao_offset_v, min_v=self.ao_min_v,
-                                   max_v=self.ao_max_v)
+                                   max_v=self.ao_max_v, gain=self.ao_gain)
             except ValueError as exc:
                 raise HalOpenError(
                     f"{self.device}: ao_min_v/ao_max_v do not fit ao_range={self.ao_range}: "
@@ -385,6 +441,22 @@ class DaqRig(Device):
                     f"1 = 0-10 V) or narrow the limits") from exc
             self.driver_name = (c.get_driver_name(dev) or b"").decode(errors="replace")
             self.board_name = (c.get_board_name(dev) or b"").decode(errors="replace")
+            if self.heartbeat_channel >= 0:
+                self._open_heartbeat(c, dev)
+            if self.deadman_s > 0:
+                before = ao_map.clamp_count
+                safe_raw = ao_map.to_raw(self.safe_u_v)
+                ao_map.clamp_count = before
+                try:
+                    self._deadman = start_deadman(
+                        device=self.device, library=self._library,
+                        ao_subdevice=self.ao_subdevice, ao_channel=self.ao_channel,
+                        ao_range=self.ao_range, safe_raw=safe_raw, safe_u_v=self.safe_u_v,
+                        deadman_s=self.deadman_s)
+                except (OSError, RuntimeError) as exc:
+                    raise HalOpenError(f"{self.device}: {exc} (deadman_s = 0 runs without"
+                                       " it: docs/daq-wiring.md, \"Dead-man\")") from exc
+                self._beat = self._deadman.beat
         except BaseException:
             c.close(dev)
             raise
@@ -395,10 +467,13 @@ class DaqRig(Device):
         """Close the device (``comedi_close``). Safe to call twice and after a failed open.
 
         The output keeps its last value: driving the coil to its safe value before closing
-        is the supervisor's job.
+        is the supervisor's job. The dead-man is told so and waited for.
         """
         dev, c = self._dev, self._c
         self._dev = None
+        if self._deadman is not None:
+            self._deadman.close()
+            self._deadman = self._beat = None
         if dev is not None and c is not None:
             c.close(dev)
 
@@ -426,7 +501,9 @@ class DaqRig(Device):
         self.last_raw_in = raw
         self._seq += 1
         self._ai_reads += 1
-        out.y_v = raw / conv.maxdata * conv.span_v + conv.min_v  # = conv.to_volts(raw)
+        self._t_read_ns = t_ns
+        # = ai_gain * conv.to_volts(raw) + ai_offset_v
+        out.y_v = (raw / conv.maxdata * conv.span_v + conv.min_v) * self.ai_gain + self.ai_offset_v
         out.t_ns = out.rx_ns = t_ns
         out.seq = self._seq
         if raw <= 0 or raw >= conv.maxdata:
@@ -436,17 +513,24 @@ class DaqRig(Device):
             out.status = STATUS_OK
 
     def write(self, u_v: float) -> None:
-        """Write control voltage ``u_v``: ``u_v + ao_offset_v``, clamped, to the output.
+        """Write control voltage ``u_v``: ``ao_gain * u_v + ao_offset_v``, clamped, to the
+        output; toggle the heartbeat line when due (by the time of the last read).
 
         Raises
         ------
         HalWriteError
-            The device is not open, ``u_v`` is NaN (nothing is written), or
-            ``comedi_data_write`` failed (comedi's error string).
+            The device is not open, the dead-man holds the output (nothing is written),
+            ``u_v`` is NaN (nothing is written), or ``comedi_data_write`` or the heartbeat's
+            ``comedi_dio_write`` failed (comedi's error string).
         """
-        dev, amap = self._dev, self.ao_map
+        dev, amap, beat = self._dev, self.ao_map, self._beat
         if dev is None or amap is None or self._c is None:
             raise HalWriteError(f"DAQ device {self.device} is not open")
+        if beat is not None and beat.tripped:
+            self._write_errors += 1
+            raise HalWriteError(f"{self.device}: the dead-man tripped (no write for more than"
+                                f" deadman_s = {self.deadman_s} s: the daemon was stopped or"
+                                f" hung) and holds the output at {self.safe_u_v} V")
         try:
             raw = amap.to_raw(u_v)
         except ValueError as exc:
@@ -460,17 +544,52 @@ class DaqRig(Device):
                                 f"subdevice {self.ao_subdevice} channel {self.ao_channel} failed")
         self.last_raw_out = raw
         self._ao_writes += 1
+        if beat is not None:
+            beat.writes = self._ao_writes
+            beat.last_ns = self._t_read_ns
+        if self.heartbeat_channel >= 0 and self._t_read_ns >= self._hb_due_ns:
+            self._hb_level ^= 1
+            if self._c.dio_write(dev, self.heartbeat_subdevice, self.heartbeat_channel,
+                                 self._hb_level) < 0:
+                self._write_errors += 1
+                raise _comedi_error(HalWriteError, self._c, f"heartbeat comedi_dio_write on "
+                                    f"{self.device} subdevice {self.heartbeat_subdevice} "
+                                    f"channel {self.heartbeat_channel} failed")
+            self.heartbeat_toggles += 1
+            # phase-locked to the half periods from the first toggle; after a stall, from now
+            due = self._hb_due_ns + self._hb_half_ns
+            if not self._hb_due_ns or due <= self._t_read_ns:
+                due = self._t_read_ns + self._hb_half_ns
+            self._hb_due_ns = due
 
     # -- off the loop -------------------------------------------------------------------
 
     def counters(self) -> dict[str, int]:
         """Reads, saturated inputs, writes, clamped outputs, and failed calls."""
         return {"ai_reads": self._ai_reads, "ai_rail": self._ai_rail,
-                "ao_writes": self._ao_writes,
+                "ao_writes": self._ao_writes, "heartbeat_toggles": self.heartbeat_toggles,
+                "deadman_trips": self._beat.trips if self._beat is not None else 0,
                 "ao_clamped": self.ao_map.clamp_count if self.ao_map is not None else 0,
                 "read_errors": self._read_errors, "write_errors": self._write_errors}
 
     # -- helpers --------------------------------------------------------------------------
+
+    def _open_heartbeat(self, c: _Comedi, dev: ctypes.c_void_p) -> None:
+        """Check the heartbeat's digital line (a DIO line is set to output); drive it low."""
+        sub, chan = self.heartbeat_subdevice, self.heartbeat_channel
+        where = f"{self.device} (heartbeat_subdevice={sub})"
+        n_sub = int(c.get_n_subdevices(dev))
+        stype = int(c.get_subdevice_type(dev, sub)) if 0 <= sub < n_sub else -1
+        if stype not in (_SUBD_DO, _SUBD_DIO):
+            raise HalOpenError(f"{where}: subdevice is {_SUBD_NAMES.get(stype, 'absent')}, "
+                               f"not digital output; see `comedi_board_info {self.device}`")
+        n_chan = int(c.get_n_channels(dev, sub))
+        if chan >= n_chan:
+            raise HalOpenError(f"{where}: heartbeat_channel={chan}, the subdevice has {n_chan}")
+        if (stype == _SUBD_DIO and c.dio_config(dev, sub, chan, _COMEDI_OUTPUT) < 0) or \
+                c.dio_write(dev, sub, chan, 0) < 0:
+            raise _comedi_error(HalOpenError, c, f"{where}: cannot drive the heartbeat line")
+        self._hb_level, self._hb_due_ns = 0, 0
 
     def _check_channel(self, c: _Comedi, dev: ctypes.c_void_p, key: str, subdevice: int,
                        channel: int, range_index: int, want_type: int) -> LinearConversion:

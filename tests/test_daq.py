@@ -19,14 +19,19 @@ import errno
 import math
 import os
 import re
+import select
+import signal
+import subprocess
+import sys
 import tempfile
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from hal import daq
+from hal import daq, daq_deadman
 from hal.base import (
     STATUS_INVALID,
     STATUS_OK,
@@ -42,6 +47,7 @@ from hal.daq import ComediRange, DaqRig, LinearConversion, OutputMap
 from tests.conftest import default_device
 
 MAXDATA_12BIT = 4095
+ROOT = Path(__file__).resolve().parents[1]
 NO_CARD_REASON = "hardware: no /dev/comedi0 (needs the PCI-1711 card and the adv_pci1710 driver)"
 
 
@@ -203,26 +209,33 @@ SDF_GROUND, SDF_COMMON = 0x0010_0000, 0x0020_0000
 
 
 class FakeComedi:
-    """Plays libcomedi on a PCI-1711 under adv_pci1710 (subdevices, ranges, flags)."""
+    """Plays libcomedi on a PCI-1711 under adv_pci1710 (subdevices, ranges, flags).
+
+    Its device node is a file (``node``: a new temporary one by default); the analog
+    outputs' codes are kept in it (4 bytes little-endian per channel, from offset 0), so a
+    fake in another process opening the same file (a dead-man) drives the same outputs."""
 
     AI_RANGES = ((-10.0, 10.0), (-5.0, 5.0), (-2.5, 2.5), (-1.25, 1.25), (-0.625, 0.625))
     AO_RANGES = ((0.0, 5.0), (0.0, 10.0))
     TYPES = (1, 2, 3, 4, 6)  # AI, AO, DI, DO, counter
     HANDLE = 0x5EED
 
-    def __init__(self) -> None:
+    def __init__(self, node: Path | None = None) -> None:
         self._keep: list[ComediRange] = []
         self.err = 0
         self.raws: list[int] = []
         self.writes: list[tuple[int, int, int, int, int]] = []
+        self.dio: list[tuple[int, int, int]] = []
         self.refs: list[Any] = []
         self.fail_read = False
         self.fail_write = False
         self.closed = 0
         # the card's device node: a file the fake opens like comedi_open opens the node
-        node_fd, node = tempfile.mkstemp(prefix="fake-comedi-")
-        os.close(node_fd)
-        self.node_path = Path(node)
+        if node is None:
+            node_fd, name = tempfile.mkstemp(prefix="fake-comedi-")
+            os.close(node_fd)
+            node = Path(name)
+        self.node_path = node
         self.fd = -1
 
     def open(self, path: bytes) -> int | None:
@@ -258,7 +271,7 @@ class FakeComedi:
         return SDF_GROUND | SDF_COMMON
 
     def get_n_channels(self, dev: Any, sub: int) -> int:
-        return 16 if sub == 0 else 2
+        return 2 if sub == 1 else 16  # 16 AI, 2 AO, 16 DI, 16 DO
 
     def _ranges(self, sub: int) -> tuple[tuple[float, float], ...]:
         return self.AI_RANGES if sub == 0 else self.AO_RANGES
@@ -288,7 +301,7 @@ class FakeComedi:
         if self.fail_read:
             self.err = errno.ETIME
             return -1
-        ref._obj.value = self.raws.pop(0)
+        ref._obj.value = self.raws.pop(0) if self.raws else 2048  # then a sphere at rest
         return 1
 
     def data_write(self, dev: Any, sub: int, chan: int, rng: int, aref: int, raw: int) -> int:
@@ -296,13 +309,42 @@ class FakeComedi:
             self.err = errno.EIO
             return -1
         self.writes.append((sub, chan, rng, aref, raw))
+        os.pwrite(self.fd, raw.to_bytes(4, "little"), 4 * chan)
         return 1
+
+    def dio_config(self, dev: Any, sub: int, chan: int, direction: int) -> int:
+        return 1
+
+    def dio_write(self, dev: Any, sub: int, chan: int, bit: int) -> int:
+        if self.TYPES[sub] != 4:
+            self.err = errno.EINVAL
+            return -1
+        self.dio.append((sub, chan, bit))
+        return 1
+
+
+def ao_code(node: Path, chan: int = 0) -> int:
+    """The code a (fake) card's output channel holds now."""
+    return int.from_bytes(node.read_bytes()[4 * chan:4 * chan + 4].ljust(4, b"\0"), "little")
+
+
+class NoDeadMan:
+    """Stands in for :func:`hal.daq_deadman.start` in-process: the shared page only."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        self.kwargs = kwargs
+        self.beat = daq_deadman.Beat()
+        self.closed = 0
+
+    def close(self) -> None:
+        self.closed += 1
 
 
 @pytest.fixture
 def fake(monkeypatch: pytest.MonkeyPatch) -> FakeComedi:
     f = FakeComedi()
     monkeypatch.setattr(daq, "_bind_comedi", lambda library: f)
+    monkeypatch.setattr(daq, "start_deadman", NoDeadMan)
     return f
 
 
@@ -579,6 +621,7 @@ def test_second_daemon_on_the_same_daq_card_is_refused(monkeypatch: pytest.Monke
     second.node_path = first.node_path
     fakes = iter([first, second, second])
     monkeypatch.setattr(daq, "_bind_comedi", lambda library: next(fakes))
+    monkeypatch.setattr(daq, "start_deadman", NoDeadMan)
     a = default_device("daq")
     a.open()
     b = default_device("daq")
@@ -588,3 +631,201 @@ def test_second_daemon_on_the_same_daq_card_is_refused(monkeypatch: pytest.Monke
     a.close()
     b.open()  # free again
     b.close()
+
+
+# =========================================================================== heartbeat, gains
+
+
+@pytest.mark.parametrize(("hz", "writes_per_toggle"), [(100.0, 1), (50.0, 2), (25.0, 4)])
+def test_heartbeat_toggles_at_the_configured_rate(fake: FakeComedi, hz: float,
+                                                  writes_per_toggle: int) -> None:
+    """A cycle every 5 ms (the fake clock): the line starts low at open, then toggles once
+    every half period of heartbeat_hz, one DIO write per toggle and none in between."""
+    rig = default_device("daq", heartbeat_channel=2, heartbeat_hz=hz, now_ns=Clock())
+    rig.open()
+    assert fake.dio == [(3, 2, 0)]
+    s = Sample()
+    toggled_at = []
+    for k in range(40):
+        rig.read(s)
+        before = len(fake.dio)
+        rig.write(1.0)
+        if len(fake.dio) > before:
+            toggled_at.append(k)
+    assert toggled_at == list(range(0, 40, writes_per_toggle))
+    assert [bit for _, _, bit in fake.dio[1:]] == [1, 0] * (len(toggled_at) // 2)
+    assert rig.counters()["heartbeat_toggles"] == len(toggled_at)
+    assert len(fake.writes) == 40  # every cycle still writes the coil once
+
+
+def test_no_heartbeat_line_by_default(fake: FakeComedi) -> None:
+    rig = default_device("daq")
+    rig.open()
+    rig.read(Sample())
+    rig.write(0.0)
+    assert fake.dio == [] and rig.counters()["heartbeat_toggles"] == 0
+
+
+@pytest.mark.parametrize(("kwargs", "match"), [
+    ({"heartbeat_channel": 0, "heartbeat_subdevice": 1}, "analog output, not digital output"),
+    ({"heartbeat_channel": 0, "heartbeat_subdevice": 7}, "absent, not digital output"),
+    ({"heartbeat_channel": 16}, "heartbeat_channel=16, the subdevice has 16"),
+])
+def test_a_heartbeat_line_that_is_no_digital_output_is_refused_at_open(
+        fake: FakeComedi, kwargs: dict[str, Any], match: str) -> None:
+    with pytest.raises(HalOpenError, match=match):
+        default_device("daq", **kwargs).open()
+    assert fake.closed == 1 and fake.writes == []
+
+
+def test_gain_sign_and_offset_of_y_and_u(fake: FakeComedi) -> None:
+    """An inverting sensor stage (ai_gain -2, +1 V) and an output at half gain."""
+    rig = default_device("daq", ai_gain=-2.0, ai_offset_v=1.0, ao_gain=0.5, ao_offset_v=4.0)
+    rig.open()
+    fake.raws = [3071]
+    s = Sample()
+    rig.read(s)
+    assert s.y_v == pytest.approx(-2.0 * (-10.0 + 3071 * 20.0 / 4095) + 1.0)
+    rig.write(-3.0)  # 0.5 * -3 + 4 = 2.5 V on 0..10 V
+    rig.write(5.0)  # 6.5 V
+    assert [w[-1] for w in fake.writes] == [LinearConversion(0, 10, 4095).to_raw(2.5),
+                                            LinearConversion(0, 10, 4095).to_raw(6.5)]
+
+
+def test_a_tripped_dead_man_refuses_every_write(fake: FakeComedi) -> None:
+    rig = default_device("daq", deadman_s=0.05)
+    rig.open()
+    dm = rig._deadman
+    assert isinstance(dm, NoDeadMan)
+    assert dm.kwargs["safe_raw"] == 819 and dm.kwargs["safe_u_v"] == -3.0  # u = -3 V: 2 V
+    rig.read(Sample())
+    rig.write(0.0)
+    assert dm.beat.writes == 1 and dm.beat.last_ns == rig._t_read_ns > 0
+    dm.beat.tripped = 1
+    with pytest.raises(HalWriteError, match="dead-man tripped"):
+        rig.write(0.0)
+    assert len(fake.writes) == 1 and rig.counters()["write_errors"] == 1
+    rig.close()
+    assert dm.closed == 1
+
+
+# ------------------------------------------- the dead-man process against the fake card
+
+FAKE_NODE_ENV = "MAGLEV_RT_FAKE_COMEDI_NODE"
+DEADMAN_S = 0.05
+SAFE_CODE = 819  # u = -3 V: 2.0 V on the 0-10 V range
+FLYING_CODE = LinearConversion(0.0, 10.0, MAXDATA_12BIT).to_raw(2.0 + 5.0)
+
+
+def _install_shared_fake() -> FakeComedi:
+    """In a child process: the fake card on the test's node file, for the backend and for
+    the dead-man it starts (a child process too)."""
+    f = FakeComedi(Path(os.environ[FAKE_NODE_ENV]))
+    daq._bind_comedi = lambda library: f  # type: ignore[assignment]
+    daq_deadman.COMMAND = [sys.executable, "-c",
+                           "from tests.test_daq import fake_deadman_main; fake_deadman_main()"]
+    return f
+
+
+def fake_deadman_main() -> None:
+    """``python -m hal.daq_deadman`` on the fake card."""
+    _install_shared_fake()
+    sys.exit(daq_deadman.main(sys.argv[1:]))
+
+
+def fake_daemon_main() -> None:
+    """A daemon's loop on the fake card: read, write u = 2 V, every 5 ms; a refused write
+    ends it with exit 4 (as a fault would)."""
+    _install_shared_fake()
+    rig = default_device("daq", deadman_s=DEADMAN_S)
+    rig.open()
+    s = Sample()
+    try:
+        while True:
+            rig.read(s)
+            rig.write(2.0)
+            if rig.counters()["ao_writes"] == 1:
+                print("flying", flush=True)
+            time.sleep(0.005)
+    except HalWriteError as e:
+        print(f"refused: {e}", flush=True)
+        sys.exit(4)
+
+
+@pytest.fixture
+def flying(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[str], Path]]:
+    """A daemon on the fake card in another process, flying (u = 2 V out), with its
+    dead-man; its stderr is also the dead-man's."""
+    node = tmp_path / "comedi0"
+    node.write_bytes(bytes(16))
+    p = subprocess.Popen([sys.executable, "-c",
+                          "from tests.test_daq import fake_daemon_main; fake_daemon_main()"],
+                         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env={**os.environ, FAKE_NODE_ENV: str(node)})
+    try:
+        assert p.stdout is not None
+        ready, _, _ = select.select([p.stdout], [], [], 30.0)
+        assert ready and p.stdout.readline() == "flying\n", p.communicate()
+        assert ao_code(node) == FLYING_CODE
+        yield p, node
+    finally:
+        if p.poll() is None:
+            p.send_signal(signal.SIGCONT)
+            p.kill()
+        p.communicate(timeout=10)
+
+
+def _until_safe(node: Path) -> None:
+    t_end = time.monotonic() + 5.0
+    while ao_code(node) != SAFE_CODE:
+        assert time.monotonic() < t_end, f"the output stayed at code {ao_code(node)}"
+        time.sleep(0.002)
+
+
+def _report(p: subprocess.Popen[str]) -> tuple[str, float]:
+    """The dead-man's trip line and its time since the daemon's last write, ms."""
+    assert p.stderr is not None
+    ready, _, _ = select.select([p.stderr], [], [], 5.0)
+    assert ready, "the dead-man reported nothing"
+    line = p.stderr.readline()
+    m = re.search(r"([\d.]+) ms since its last write|for ([\d.]+) ms", line)
+    assert m and "driven to the safe value -3 V (code 819)" in line, line
+    return line, float(m[1] or m[2])
+
+
+#: The documented time (docs/daq-wiring.md, "Dead-man"): the safe value at most deadman_s
+#: plus two polls (deadman_s / 5 each) after the daemon's last write.
+DOCUMENTED_MS = DEADMAN_S * 1e3 * (1 + 2 / daq_deadman.POLLS_PER_DEADMAN)
+
+
+def test_sigkilled_daemon_leaves_the_coil_at_the_safe_value_within_the_deadman_time(
+        flying: tuple[subprocess.Popen[str], Path]) -> None:
+    p, node = flying
+    t_kill = time.monotonic()
+    p.kill()
+    p.wait(timeout=10)
+    _until_safe(node)
+    t_safe = time.monotonic()
+    line, since_ms = _report(p)
+    assert "died" in line, line
+    assert since_ms <= DOCUMENTED_MS, line
+    assert t_safe - t_kill < 1.0
+    time.sleep(0.05)
+    assert ao_code(node) == SAFE_CODE  # and it stays there (the dead-man has exited)
+
+
+def test_sigstopped_daemon_leaves_the_coil_at_the_safe_value_within_the_deadman_time(
+        flying: tuple[subprocess.Popen[str], Path]) -> None:
+    """SIGSTOP (a hang): the dead-man trips after deadman_s; resumed, the daemon's next
+    write is refused (it faults, exit 4) and the output stays at the safe value."""
+    p, node = flying
+    p.send_signal(signal.SIGSTOP)
+    _until_safe(node)
+    line, since_ms = _report(p)
+    assert "stopped or hung" in line, line
+    assert DEADMAN_S * 1e3 < since_ms <= DOCUMENTED_MS, line
+    time.sleep(0.2)
+    p.send_signal(signal.SIGCONT)
+    out, _ = p.communicate(timeout=10)
+    assert p.returncode == 4 and "refused:" in out and "dead-man tripped" in out, out
+    assert ao_code(node) == SAFE_CODE

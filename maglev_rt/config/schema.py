@@ -320,6 +320,18 @@ class CanConfig:
                           le=1)
 
 
+_DAQ_GAIN_WHY = "a gain beyond 10 (or a tenth of the range and less) is a wiring fault"
+
+
+def _daq_gain(v: float) -> str | None:
+    return None if abs(v) >= 0.1 else "a gain of magnitude 0.1..10 (its sign: the wiring's)"
+
+
+def _deadman(v: float) -> str | None:
+    return None if v == 0 or v >= 0.01 else ("0 (no dead-man) or >= 0.01 s (it polls every"
+                                             " deadman_s / 5)")
+
+
 @dataclass(frozen=True, slots=True)
 class DaqConfig:
     """Options of a DAQ card driven through Comedi (backend "daq")."""
@@ -338,6 +350,30 @@ class DaqConfig:
                              " (card output = u + ao_offset_v).")
     ao_min_v: float = key(0.0, "Lowest card output, V (the output is clamped to it).")
     ao_max_v: float = key(10.0, "Highest card output, V (the output is clamped to it).")
+    ai_gain: float = key(1.0, "Sensor volts per card input volt: y = ai_gain * input +"
+                         " ai_offset_v (negative: an inverting stage; `maglev-rt calibrate`"
+                         " measures it).", check=_daq_gain, ge=-10, le=10, why=_DAQ_GAIN_WHY)
+    ai_offset_v: float = key(0.0, "Added to the scaled card input, V (see ai_gain).", ge=-10,
+                             le=10, why="the card's inputs span at most +-10 V")
+    ao_gain: float = key(1.0, "Card output volts per control volt: card output = ao_gain * u +"
+                         " ao_offset_v (negative: an inverting driver input).",
+                         check=_daq_gain, ge=-10, le=10, why=_DAQ_GAIN_WHY)
+    heartbeat_subdevice: int = key(3, "Digital-output subdevice of the heartbeat line"
+                                   " (PCI-1711: 3).", ge=0)
+    heartbeat_channel: int = key(-1, "Digital-output channel toggled by every due write, for"
+                                 " the hardware monostable that enables the coil driver"
+                                 " (docs/daq-wiring.md); -1: no heartbeat line.", ge=-1)
+    heartbeat_hz: float = key(100.0, "Heartbeat square-wave frequency, Hz (at most one toggle"
+                              " per write: 100 Hz toggles every 5 ms cycle).", ge=1, le=1000,
+                              why="the monostable's time constant must exceed half its period"
+                              " plus a cycle (74HC123: ~20 ms at 100 Hz); below 1 Hz a dead"
+                              " daemon leaves the coil driven for seconds, above 1 kHz every"
+                              " write of any loop toggles")
+    deadman_s: float = key(0.05, "No write for this long (or the daemon's death): the dead-man"
+                           " process drives the coil to safety.safe_u_v, s; 0: no dead-man.",
+                           ge=0, le=1, check=_deadman,
+                           why="above 1 s a stopped daemon leaves the coil driven for"
+                           " seconds")
 
 
 @dataclass(frozen=True, slots=True)

@@ -94,12 +94,14 @@ def qp_solvers(controller: Controller) -> list[QpSolver]:
 def device_options(cfg: Config) -> dict[str, Any]:
     """The configured backend's keyword arguments: its ``[hal.<backend>]`` section as it is
     (the constructors' keywords are the sections' keys); the simulated rig also takes the
-    rig's physics and limits and the loop period."""
+    rig's physics and limits and the loop period, the DAQ card the safe value."""
     rig = cfg.rig
     options = dataclasses.asdict(getattr(cfg.hal, cfg.hal.backend))
     if cfg.hal.backend == "sim":
         options.update(params=rig.plant_params(), period_s=cfg.loop.period_s,
                        u_min_v=rig.u_min_v, u_max_v=rig.u_max_v, slew_v_per_s=rig.slew_v_per_s)
+    elif cfg.hal.backend == "daq":  # the value its dead-man writes
+        options.update(safe_u_v=cfg.safety.safe_u_v)
     return options
 
 
