@@ -45,6 +45,7 @@ examples:
   maglev-rt identify runs/prbs.rrd --config-snippet rig.toml   fit K, i0 from a recording
   maglev-rt tune --grid N=10,20 M=2,4 rho=1,10   compare tunings in virtual time
   maglev-rt export runs/run.rrd --csv run.csv one row per cycle
+  maglev-rt calibrate rig.toml --y-points 0.5:0.5,4:4 --u-points 2:-3,10:5   DAQ y and u
 """
 
 
@@ -112,6 +113,7 @@ def _parser() -> argparse.ArgumentParser:
                        add_help=False)
     v.add_argument("args", nargs=argparse.REMAINDER)
 
+    from maglev_rt.services.calibrate import add_calibrate_parser
     from maglev_rt.services.identify import add_identify_parser
     from maglev_rt.services.recording import add_export_parser
     from maglev_rt.services.tune import add_tune_parser
@@ -119,6 +121,7 @@ def _parser() -> argparse.ArgumentParser:
     add_identify_parser(sub)
     add_tune_parser(sub)
     add_export_parser(sub)
+    add_calibrate_parser(sub)
     return p
 
 
@@ -506,7 +509,7 @@ def _main(argv: list[str] | None) -> int:
         return cmd_check_config(args.path, args.device)
     if args.command == "run":
         return _cmd_run(args)
-    if args.command in ("identify", "tune", "export"):
+    if args.command in ("identify", "tune", "export", "calibrate"):
         return int(args.main(args))
     if args.command == "ctl":
         from maglev_rt.services.control_client import ctl_main

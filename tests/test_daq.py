@@ -829,3 +829,92 @@ def test_sigstopped_daemon_leaves_the_coil_at_the_safe_value_within_the_deadman_
     out, _ = p.communicate(timeout=10)
     assert p.returncode == 4 and "refused:" in out and "dead-man tripped" in out, out
     assert ao_code(node) == SAFE_CODE
+
+
+# =========================================================================== calibrate
+
+RIG_TOML = ('# my rig\n[hal]\nbackend = "daq"\n\n[hal.daq]\n# the card at hand\n'
+            'device = "/dev/comedi0"\nai_gain = 1.0\n\n[safety]\nsafe_u_v = -3.0\n')
+
+
+def calibrate(*args: str, stdin: Any = subprocess.DEVNULL) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "maglev_rt.cli", "calibrate", *args],
+                          cwd=ROOT, stdin=stdin, capture_output=True, text=True, timeout=60)
+
+
+@pytest.mark.parametrize(("u_points", "ao_gain", "ao_offset_v"), [
+    ("2.0:-3.0,10.0:5.0", 1.0, 5.0),  # the published model: card = u + 5 V
+    ("8:-3,0:5", -1.0, 5.0),  # an inverting driver input: card = 5 V - u
+])
+def test_calibrate_arithmetic_and_its_keys_read_back_by_the_config_loader(
+        tmp_path: Path, u_points: str, ao_gain: float, ao_offset_v: float) -> None:
+    from maglev_rt.config import load_config
+
+    cfg = tmp_path / "rig.toml"
+    cfg.write_text(RIG_TOML)
+    r = calibrate(str(cfg), "--y-points", "0.52:0.50,3.96:4.00", "--u-points", u_points)
+    assert r.returncode == 0, r.stderr
+    gain = (4.00 - 0.50) / (3.96 - 0.52)
+    d = load_config(cfg).hal.daq
+    assert d.ai_gain == pytest.approx(gain, abs=1e-6)
+    assert d.ai_offset_v == pytest.approx(0.50 - gain * 0.52, abs=1e-6)
+    assert (d.ao_gain, d.ao_offset_v) == (ao_gain, ao_offset_v)
+    # both points land where they were measured
+    assert d.ai_gain * 3.96 + d.ai_offset_v == pytest.approx(4.00, abs=1e-5)
+    assert f"ai_gain = {d.ai_gain!r}" in r.stdout and "rig.toml.bak" in r.stdout
+    assert (tmp_path / "rig.toml.bak").read_text() == RIG_TOML  # in place, with a backup
+    text = cfg.read_text()
+    assert "# the card at hand" in text and text.count("ai_gain") == 1  # replaced, kept
+    # the loop's device takes them (session.device_options)
+    rig = default_device("daq", **{k: getattr(d, k) for k in
+                                   ("ai_gain", "ai_offset_v", "ao_gain", "ao_offset_v")})
+    assert rig.ai_gain == d.ai_gain
+
+
+def test_calibrate_into_a_copy_and_into_a_file_without_the_table(tmp_path: Path) -> None:
+    from maglev_rt.config import load_config
+
+    src, copy = tmp_path / "rig.toml", tmp_path / "calibrated.toml"
+    src.write_text('[hal]\nbackend = "daq"\n')
+    r = calibrate(str(src), "--u-points", "2:-3,10:5", "--out", str(copy))
+    assert r.returncode == 0, r.stderr
+    assert src.read_text() == '[hal]\nbackend = "daq"\n' and not (tmp_path / "rig.toml.bak").exists()
+    d = load_config(copy).hal.daq
+    assert (d.ao_gain, d.ao_offset_v, d.ai_gain) == (1.0, 5.0, 1.0)  # y left as it was
+
+
+def test_calibrate_bad_input_exits_2_with_every_problem(tmp_path: Path) -> None:
+    cfg = tmp_path / "rig.toml"
+    cfg.write_text(RIG_TOML)
+    r = calibrate(str(cfg), "--y-points", "1:1,1.05:2", "--u-points", "2:x,3")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    lines = r.stderr.splitlines()
+    assert len(lines) == 2, r.stderr
+    assert "--y-points" in lines[0] and "must differ by >= 0.1 V" in lines[0]
+    assert "--u-points" in lines[1] and "'2:x' is not CARD_V:TRUE_V" in lines[1]
+    # a line that maps the driver's range outside the card's is refused by the loader's rule
+    r = calibrate(str(cfg), "--u-points", "2:-3,-10:5", "--y-points", "1:1")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "1 point(s), two are needed" in r.stderr
+    assert "hal.daq.ao_offset_v = -2.5" in r.stderr and "outside the card's" in r.stderr
+    r = calibrate(str(cfg))  # no points, and no terminal to ask on
+    assert r.returncode == 2 and "give --y-points and/or --u-points" in r.stderr
+    assert cfg.read_text() == RIG_TOML and not (tmp_path / "rig.toml.bak").exists()
+
+
+def test_calibrate_asks_for_the_points_on_a_terminal(tmp_path: Path) -> None:
+    from maglev_rt.config import load_config
+
+    cfg = tmp_path / "rig.toml"
+    cfg.write_text(RIG_TOML)
+    master, slave = os.openpty()
+    try:
+        os.write(master, b"0.5\n0.5\n4.5\n4.0\n\n")  # y's two points, then Enter: u as it is
+        r = calibrate(str(cfg), stdin=slave)
+    finally:
+        os.close(master)
+        os.close(slave)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "Sensor y: put the sphere" in r.stdout and "measured sensor y" in r.stdout
+    d = load_config(cfg).hal.daq
+    assert d.ai_gain == pytest.approx(3.5 / 4.0) and d.ao_gain == 1.0

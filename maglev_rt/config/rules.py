@@ -356,15 +356,16 @@ def _link_timing(c: Config) -> Iterator[ConfigProblem]:
                        f"> loop.period_s ({_show(period)})")
 
 
-@_rule("hal.backend", "hal.daq", "rig.u_min_v", "rig.u_max_v")
+@_rule("hal.backend", "hal.daq", "rig.u_min_v", "rig.u_max_v")  # safety.safe_u_v is inside
 def _daq_span(c: Config) -> Iterator[ConfigProblem]:
     d, rig = c.hal.daq, c.rig
     if c.hal.backend != "daq":
         return
-    lo, hi = rig.u_min_v + d.ao_offset_v, rig.u_max_v + d.ao_offset_v
+    lo, hi = sorted((d.ao_gain * rig.u_min_v + d.ao_offset_v,
+                     d.ao_gain * rig.u_max_v + d.ao_offset_v))
     if lo < d.ao_min_v or hi > d.ao_max_v:
         yield _problem("hal.daq.ao_offset_v", d.ao_offset_v,
-                       "an offset that maps [rig.u_min_v, rig.u_max_v] into"
+                       "an offset (with hal.daq.ao_gain) that maps [rig.u_min_v, rig.u_max_v] into"
                        " [hal.daq.ao_min_v, hal.daq.ao_max_v]",
                        f"maps [rig.u_min_v, rig.u_max_v] to [{_show(lo)}, {_show(hi)}] V,"
                        f" outside the card's [{_show(d.ao_min_v)}, {_show(d.ao_max_v)}] V")
