@@ -831,6 +831,49 @@ def test_sigstopped_daemon_leaves_the_coil_at_the_safe_value_within_the_deadman_
     assert ao_code(node) == SAFE_CODE
 
 
+def test_a_clean_close_ends_the_dead_man_without_writing(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """The real dead-man process (on the fake card's file): a closed card is left as the
+    supervisor left it; the process is gone after close()."""
+    node = tmp_path / "comedi0"
+    node.write_bytes(bytes(16))
+    monkeypatch.setenv(FAKE_NODE_ENV, str(node))
+    f = FakeComedi(node)
+    monkeypatch.setattr(daq, "_bind_comedi", lambda library: f)
+    monkeypatch.setattr(daq_deadman, "COMMAND", [
+        sys.executable, "-c", "from tests.test_daq import fake_deadman_main; fake_deadman_main()"])
+    rig = default_device("daq", deadman_s=DEADMAN_S)
+    rig.open()
+    proc = rig._deadman.proc
+    rig.read(Sample())
+    rig.write(2.0)
+    time.sleep(3 * DEADMAN_S)  # a pause longer than deadman_s, but the daemon is alive...
+    assert ao_code(node) == SAFE_CODE  # ...and silent: tripped
+    with pytest.raises(HalWriteError, match="dead-man tripped"):
+        rig.write(2.0)
+    assert rig.counters()["deadman_trips"] >= 1
+    rig.close()
+    assert proc.returncode == 0
+    node.write_bytes(bytes(16))
+    rig.open()
+    rig.read(Sample())
+    rig.write(2.0)
+    assert rig.counters()["deadman_trips"] == 0
+    rig.close()  # at once: no trip, nothing written after the daemon's own write
+    time.sleep(2 * DEADMAN_S)
+    assert ao_code(node) == FLYING_CODE
+
+
+def test_a_dead_man_that_does_not_start_refuses_the_open(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    f = FakeComedi()
+    monkeypatch.setattr(daq, "_bind_comedi", lambda library: f)
+    monkeypatch.setattr(daq_deadman, "COMMAND", [sys.executable, "-c", "raise SystemExit(1)"])
+    with pytest.raises(HalOpenError, match=r"dead-man process did not start \(exit 1"):
+        default_device("daq", deadman_s=DEADMAN_S).open()
+    assert f.closed == 1 and f.writes == []
+
+
 # =========================================================================== calibrate
 
 RIG_TOML = ('# my rig\n[hal]\nbackend = "daq"\n\n[hal.daq]\n# the card at hand\n'
