@@ -692,6 +692,27 @@ def test_gain_sign_and_offset_of_y_and_u(fake: FakeComedi) -> None:
                                             LinearConversion(0, 10, 4095).to_raw(6.5)]
 
 
+def test_a_cycle_with_heartbeat_and_dead_man_keeps_no_memory(fake: FakeComedi) -> None:
+    """read + write with the heartbeat toggling and the dead-man's page stored: nothing
+    kept per cycle (the fake's own call logs switched off)."""
+    from tests.conftest import kept_bytes
+
+    rig = default_device("daq", heartbeat_channel=0, deadman_s=0.05, now_ns=Clock())
+    rig.open()
+    fake.data_write = lambda *a: 1  # type: ignore[method-assign]
+    fake.dio_write = lambda *a: 1  # type: ignore[method-assign]
+    fake.data_read = lambda dev, sub, chan, rng, aref, ref: 1  # type: ignore[method-assign]
+    s = Sample()
+
+    def cycle() -> None:
+        rig.read(s)
+        rig.write(0.5)
+
+    for _ in range(100):  # warm: every int and attribute in place
+        cycle()
+    assert kept_bytes(cycle, 2000) < 2000  # not one byte per cycle
+    assert rig.counters()["heartbeat_toggles"] > 1000
+
 def test_a_tripped_dead_man_refuses_every_write(fake: FakeComedi) -> None:
     rig = default_device("daq", deadman_s=0.05)
     rig.open()

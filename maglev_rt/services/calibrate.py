@@ -140,17 +140,17 @@ def cmd_calibrate(args: Any, ask: Callable[[str], str] = input) -> int:
     """``maglev-rt calibrate``: 0 written, 2 bad input (every problem printed)."""
     problems: list[str] = []
     given = {"y": args.y_points, "u": args.u_points}
+    if sys.stdin.isatty():  # ask for what the flags do not give (Enter skips a signal)
+        try:
+            for what in ("y", "u"):
+                if given[what] is None:
+                    given[what] = _ask(what, ask) or None
+        except EOFError:
+            pass
     if given["y"] is None and given["u"] is None:
-        if not sys.stdin.isatty():
-            problems.append("give --y-points and/or --u-points (standard input is not a"
-                            " terminal, so there is nothing to ask)")
-        else:
-            try:
-                given = {w: _ask(w, ask) or None for w in ("y", "u")}
-            except EOFError:
-                given = {"y": None, "u": None}
-            if given["y"] is None and given["u"] is None:
-                problems.append("no points given: nothing to calibrate")
+        problems.append("give --y-points and/or --u-points" + (
+            "" if sys.stdin.isatty() else " (standard input is not a terminal, so there is"
+            " nothing to ask)"))
     src = Path(args.config)
     target = Path(args.out) if args.out else src
     text = ""
