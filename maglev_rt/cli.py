@@ -51,7 +51,8 @@ examples:
 
 _DEVICE_HELP = ("the device as a URL, overriding [hal] and its section: sim://?KEY=VALUE, "
                 "serial:///dev/ttyACM0?baudrate=1000000, can://socketcan/can0?node_id=1, "
-                "can://virtual/maglev, comedi:///dev/comedi0?ai_channel=0 (query keys are "
+                "can://virtual/maglev, can://udp_multicast/239.74.163.2:43113 (between "
+                "processes), comedi:///dev/comedi0?ai_channel=0 (query keys are "
                 "that section's config keys)")
 
 

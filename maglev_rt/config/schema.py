@@ -305,7 +305,9 @@ class CanConfig:
 
     interface: str = key("socketcan", "python-can interface name (socketcan on a Linux rig).",
                          check=_nonempty)
-    channel: str = key("can0", "python-can channel, e.g. can0.", check=_nonempty)
+    channel: str = key("can0", "python-can channel, e.g. can0 (udp_multicast: GROUP[:PORT],"
+                       " e.g. 239.74.163.2:43113, a port per rig on one machine).",
+                       check=_nonempty)
     bitrate: int = key(500000, "Bus bit rate, bit/s.", gt=0)
     node_id: int = key(1, "The rig's node id on the bus, 1..12 (frame ids 0x680 + 8 (node - 1)"
                        " + 0..5).", ge=1, le=12)
