@@ -241,8 +241,9 @@ def test_a_second_host_commanding_the_node_is_refused_or_detected(tmp_path: Path
     """(d) While daemon A flies node 1: a second daemon on this host is refused by the
     node's lock file, one on another host (another lock directory) by its listen window,
     both exit 3 before sending; a host that does not listen (``listen_s = 0``) and commands
-    the node anyway is detected by A at once (``another host is commanding node 1``), and
-    both daemons end in the safe state with exit 4."""
+    the node anyway is detected (``another host is commanding node 1``): it faults at its
+    first read, on A's commands, and A on the commands of its ramp to the safe value; both
+    end in the safe state with exit 4."""
     rig, url = start_rig(fresh_channel(), "--watchdog-s", "0.2")
     stats_a = tmp_path / "a.json"
     a = daemon(write_config(tmp_path, "a"), url, tmp_path / "host-a", "--duration", "30",
@@ -252,8 +253,8 @@ def test_a_second_host_commanding_the_node_is_refused_or_detected(tmp_path: Path
         same = daemon(write_config(tmp_path, "same"), url, tmp_path / "host-a",
                       "--duration", "5")
         out_same, _ = same.communicate(timeout=60)
-        other = daemon(write_config(tmp_path, "other"), url, tmp_path / "host-b",
-                       "--duration", "5")
+        other = daemon(write_config(tmp_path, "other", "[hal.can]\nlisten_s = 0.2\n"), url,
+                       tmp_path / "host-b", "--duration", "5")
         out_other, _ = other.communicate(timeout=60)
         assert a.poll() is None, a.communicate()[0]
         deaf = daemon(write_config(tmp_path, "deaf", "[hal.can]\nlisten_s = 0.0\n"), url,

@@ -77,7 +77,8 @@ def build_parser() -> argparse.ArgumentParser:
     c = p.add_argument_group("transport (default: serial protocol on a new pty)")
     c.add_argument("--can-interface", default=None,
                    help="serve CAN frames on this python-can interface (e.g. socketcan)")
-    c.add_argument("--can-channel", default=None, help="python-can channel (e.g. vcan0)")
+    c.add_argument("--can-channel", default=None, help="python-can channel (e.g. vcan0; "
+                   "udp_multicast: GROUP[:PORT], e.g. 239.74.163.2:43113)")
     c.add_argument("--can-bitrate", type=int, default=None, help="CAN bit rate (bit/s)")
     c.add_argument("--node-id", type=int, default=1,
                    help="CAN node ID (1..12: IDs 0x680 + 8 (node - 1) + 0..5)")
