@@ -454,8 +454,9 @@ class DaqRig(Device):
                         ao_range=self.ao_range, safe_raw=safe_raw, safe_u_v=self.safe_u_v,
                         deadman_s=self.deadman_s)
                 except (OSError, RuntimeError) as exc:
-                    raise HalOpenError(f"{self.device}: {exc} (deadman_s = 0 runs without"
-                                       " it: docs/daq-wiring.md, \"Dead-man\")") from exc
+                    raise HalOpenError(
+                        f"{self.device}: {exc} (deadman_s = 0 runs without it:"
+                        " docs/daq-wiring.md, \"The software dead-man\")") from exc
                 self._beat = self._deadman.beat
         except BaseException:
             c.close(dev)

@@ -1,5 +1,5 @@
 """The DAQ backend's software dead-man: a process that drives the coil to its safe value
-when the daemon stops writing (``docs/daq-wiring.md``, "Dead-man").
+when the daemon stops writing (``docs/daq-wiring.md``, "The software dead-man").
 
 :meth:`hal.daq.DaqRig.open` starts it (:func:`start`: ``python -m hal.daq_deadman``, its own
 session, so a terminal's signals do not reach it) and shares one page with it, a
