@@ -8,8 +8,9 @@ store, no system call; with the time of the read before it) and reads the ``trip
 flag before every write. The dead-man
 opens the card through its own comedi handle and polls every ``deadman_s / 5``:
 
-* the daemon died (SIGKILL, a crash, the OOM killer: ``getppid()`` changed): it writes
-  the safe output code once and exits;
+* the daemon died (SIGKILL, a crash, the OOM killer): it writes the safe output code once
+  and exits; the kernel tells it at once (``PR_SET_PDEATHSIG``, SIGUSR1), the poll checks
+  ``getppid()`` too;
 * the write count stood still for more than ``deadman_s`` after the first write (SIGSTOP,
   a debugger, a hung loop): it writes the safe code, sets ``tripped`` (the daemon's next
   write is refused and faults), and writes the safe code again at every poll for as long
@@ -41,6 +42,7 @@ COMMAND = [sys.executable, "-m", "hal.daq_deadman"]
 START_TIMEOUT_S = 10.0
 #: Polls per ``deadman_s``.
 POLLS_PER_DEADMAN = 5
+PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
 
 class Beat(ctypes.Structure):
@@ -114,9 +116,9 @@ def start(*, device: str, library: str | None, ao_subdevice: int, ao_channel: in
 
 
 def watch(c: Any, dev: Any, beat: Beat, *, parent_pid: int, ao: tuple[int, int, int],
-          safe_raw: int, safe_u_v: float, deadman_s: float) -> str:
-    """Poll ``beat`` until the daemon closes the card or dies; write the safe code as the
-    module docstring says. Returns why it ended (``"closed"`` or ``"daemon died"``)."""
+          safe_raw: int, safe_u_v: float, deadman_s: float) -> None:
+    """Poll ``beat`` until the daemon closes the card (return) or dies (the process exits);
+    write the safe code as the module docstring says."""
     poll_s = deadman_s / POLLS_PER_DEADMAN
     deadman_ns = int(deadman_s * 1e9)
     last, last_ns = beat.writes, time.monotonic_ns()
@@ -129,25 +131,34 @@ def watch(c: Any, dev: Any, beat: Beat, *, parent_pid: int, ao: tuple[int, int, 
 
     def safe(why: str) -> None:
         ok = c.data_write(dev, sub, chan, rng, 0, safe_raw) >= 0
-        if not beat.trips or not ok:
-            print(f"maglev-rt daq dead-man: {why}: output {where} "
-                  + (f"driven to the safe value {safe_u_v:g} V (code {safe_raw})" if ok
-                     else "NOT driven to the safe value: comedi_data_write failed"),
-                  file=sys.stderr, flush=True)
+        if not beat.trips or not ok:  # one unbuffered write: also from the signal handler
+            os.write(2, (f"maglev-rt daq dead-man: {why}: output {where} " + (
+                f"driven to the safe value {safe_u_v:g} V (code {safe_raw})" if ok
+                else "NOT driven to the safe value: comedi_data_write failed") + "\n").encode())
         beat.trips += 1
+
+    def died(signum: int = 0, frame: object = None) -> None:
+        """The daemon's death (the kernel's PR_SET_PDEATHSIG, or seen by a poll)."""
+        if os.getppid() != parent_pid:  # not a thread of the daemon that ended
+            safe(f"the daemon (pid {parent_pid}) died; "
+                 f"{since_write_ms(time.monotonic_ns()):.1f} ms since its last write")
+            os._exit(0)
+
+    # Warned at once of the daemon's death, before its service manager can kill the unit.
+    signal.signal(signal.SIGUSR1, died)
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(PR_SET_PDEATHSIG, signal.SIGUSR1, 0, 0, 0)
+    died()  # it may have died before the prctl
 
     while True:
         time.sleep(poll_s)
         now = time.monotonic_ns()
         if beat.closing:
-            return "closed"
+            return
         writes = beat.writes
         if writes != last:
             last, last_ns = writes, now
-        if os.getppid() != parent_pid:
-            safe(f"the daemon (pid {parent_pid}) died; {since_write_ms(now):.1f} ms since its"
-                 " last write")
-            return "daemon died"
+        died()
         if beat.tripped or (writes and now - last_ns > deadman_ns):
             if not beat.tripped:
                 beat.tripped = 1
@@ -190,9 +201,7 @@ def main(argv: Sequence[str] | None = None) -> int:
               ao=(a.ao_subdevice, a.ao_channel, a.ao_range), safe_raw=a.safe_raw,
               safe_u_v=a.safe_u_v, deadman_s=a.deadman_s)
     finally:
-        c.close(dev)
-        del beat
-        shm.close()
+        c.close(dev)  # the shared page goes with the process
     return 0
 
 
