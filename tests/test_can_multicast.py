@@ -81,10 +81,17 @@ def start_rig(channel: str, *flags: str) -> tuple[subprocess.Popen[str], str]:
     return p, url
 
 
+#: As tests/test_firmware.py's tracking runs: a stale-sample timeout of 60 ms instead of 20 ms
+#: keeps a busy 2-core machine (the emulator is a Python process competing with the daemon,
+#: its telemetry writer and the listener) from ending a run early; a killed rig is still
+#: stale data, 40 ms later. The default is tested in tests/test_hil.py.
+TRACKING = "[safety]\nstale_timeout_s = 0.06\n"
+
+
 def write_config(tmp: Path, name: str, extra: str = "") -> Path:
     cfg = tmp / f"{name}.toml"
     cfg.write_text(f'[control]\nsocket_path = "{tmp / name}.sock"\n'
-                   "[telemetry]\nenabled = false\n" + PROFILE + extra)
+                   "[telemetry]\nenabled = false\n" + PROFILE + TRACKING + extra)
     return cfg
 
 
