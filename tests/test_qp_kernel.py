@@ -12,6 +12,7 @@ build is an ``ImportError`` that says how to build it.
 
 from __future__ import annotations
 
+import math
 import sys
 import tracemalloc
 from pathlib import Path
@@ -37,7 +38,7 @@ from maglev_rt.runtime.session import build_session, summarise
 from tests.conftest import kept_bytes
 from tests.qp_reference import ReferenceSolver
 from tests.test_qp import fresh_copy, random_qp
-from tools.qp_sequence import PROFILE, Recorder, fresh, load, record_sequence, run_overrides
+from tools.qp_sequence import PROFILE, RUNS, Recorder, fresh, load, record_sequence, run_overrides
 
 ROOT = Path(__file__).resolve().parents[1]
 Log = list[tuple[np.ndarray, np.ndarray, np.ndarray]]
@@ -343,3 +344,85 @@ def test_the_run_summary_names_the_compiled_walk() -> None:
     s = build_session(Config(), "virtual", 0.05)
     s.run()
     assert summarise(s)["qp_kernel"] == "c"
+
+
+@pytest.mark.parametrize("prediction", ["conditioned", "plain"])
+@pytest.mark.parametrize("eta", [0.0, 0.1])
+def test_one_compiled_step_moves_as_the_python_step_does(prediction: str, eta: float) -> None:
+    """``MpcController.step`` in one compiled call (the fill from the state, the walk, the
+    checks and the moves: ``WarmStartSolver.solve_state``) gives the status, path and
+    change count of the step done in Python around the same walk (the QP filled by numpy,
+    ``solve``, the moves by numpy), and moves and slack within 1e-9 V, over a closed-loop
+    run's states with every constraint kind active; a NaN in the state is ``BAD_DATA``
+    in both, and the next step recovers."""
+    from maglev_rt.control.mpc import MpcController
+    from maglev_rt.control.qp import BAD_DATA
+
+    ov = run_overrides(*RUNS[3], 3)  # the input and output limits bind
+    ov.update({"controller.prediction": prediction, "controller.eta": eta})
+    s = build_session(with_overrides(Config(), ov), "virtual", 3.0)
+    ctrl = s.controller
+    assert isinstance(ctrl, MpcController) and ctrl._fused
+    inputs: list[tuple[float, ...]] = []
+    step = ctrl.step
+
+    def spy(*args: float) -> int:
+        inputs.append(args)
+        return step(*args)
+
+    ctrl.step = spy  # type: ignore[method-assign, assignment]
+    s.run()
+    assert len(inputs) > 400
+    fused = MpcController(s.model, ctrl.settings, make_solver("piqp"))
+    slow = MpcController(s.model, ctrl.settings, make_solver("piqp"))
+    slow._fused = False
+    assert fused._fused
+    nan_at = len(inputs) // 2
+    paths = set()
+    for i, args in enumerate(inputs):
+        if i == nan_at:
+            args = (math.nan, *args[1:])
+        for c in (fused, slow):
+            c.z = 0.01 * i % 0.3  # an integral state that moves
+        a, b = fused.step(*args), slow.step(*args)
+        fs, ss = fused.solver, slow.solver
+        assert fs is not None and ss is not None
+        assert (a, fs.path, fs.iterations) == (b, ss.path, ss.iterations), i
+        if i == nan_at:
+            assert a == BAD_DATA
+            continue
+        assert a == SOLVED, i
+        np.testing.assert_allclose(fused.candidate_v, slow.candidate_v, rtol=0, atol=1e-9)
+        assert abs(fused.slack_v - slow.slack_v) <= 1e-9 and fused.du_v == fused.candidate_v[0]
+        paths.add(PATH_NAMES[fs.path])
+    assert paths >= {"warm", "continued"}, paths
+
+
+def test_the_compiled_step_refuses_a_program_that_does_not_fit() -> None:
+    """``bind_program`` checks its arrays (vec must be the QP's own ``[f; lo; hi]``), and a
+    step with the wrong number of state values is a ``ValueError``, never a crash."""
+    s = make_solver("daqp")
+    d = QpData(np.eye(3) * 2.0, np.array([[1.0, 1.0, 0.0], [0.0, 1.0, -1.0]]),
+               np.full(3, -1.0), np.full(3, 1.0))
+    d.lo[:], d.hi[:] = -0.5, 0.5
+    s.setup(d)
+    assert isinstance(s, WarmStartSolver)
+    w = s._walker
+    prog, z, cand = np.zeros((7, 3)), np.zeros(5), np.zeros(2)
+    with pytest.raises(ValueError, match="vec must be"):
+        w.bind_program(prog, d.vec.copy(), z, None, cand)
+    with pytest.raises(ValueError, match="prog"):
+        w.bind_program(np.zeros((7, 2)), d.vec, z, None, cand)
+    with pytest.raises(ValueError, match="wm"):
+        w.bind_program(prog, d.vec, z, np.zeros((2, 9)), cand)
+    with pytest.raises(ValueError, match="state values"):
+        w.step(-1, 1.0)
+    assert s.bind_program(prog, z, None, cand)
+    with pytest.raises(ValueError, match="state values"):
+        w.step(-1, 1.0)
+    with pytest.raises(TypeError):
+        w.step(-1, "x", 1.0)
+    prog[:, -1] = np.concatenate([np.zeros(3), d.lo, d.hi])  # f = 0, the bounds held
+    z[-1] = 1.0
+    assert s.solve_state(0.0, 0.0) == SOLVED and s.moved
+    assert np.array_equal(cand, s.x[:2])

@@ -24,7 +24,7 @@
 #pragma STDC FP_CONTRACT OFF /* a*b + c rounded twice, as in the reference */
 #endif
 
-#define ABI 3
+#define ABI 4
 #define MAX_DIM ((Py_ssize_t)1 << 20) /* rows, variables: products stay far below 2^63 */
 
 /* The buffer's struct format without a native byte-order prefix (little-endian here). */
@@ -111,19 +111,32 @@ static Py_ssize_t argext(const double *v, Py_ssize_t len, int want_max) {
     return best;
 }
 
+/* sx = S x - b for the stack S = [A; -A] (2 na rows, n columns): one product per row of A,
+   its negation for the row of -A (negating a sum is exact, so this is the full product's
+   value; a zero product sum may come out as -0.0 instead of 0.0, which compares equal). */
+static void stack_resid(const double *s, Py_ssize_t na, Py_ssize_t n, const double *x,
+                        const double *bb, double *sx) {
+    for (Py_ssize_t r = 0; r < na; r++) {
+        const double *ar = s + r * n;
+        double acc = 0.0;
+        for (Py_ssize_t j = 0; j < n; j++) acc += ar[j] * x[j];
+        sx[r] = acc - bb[r];
+        sx[na + r] = -acc - bb[na + r];
+    }
+}
+
 /* The certificate of one active set (k rows ``idx``, KKT inverse ``kinv`` (m, m)):
-   sol = kinv [-f; b_W], sx = S x - b, where = (argmax sx, argmin lam or -1); true iff
-   S x <= b + primal_tol and lam >= -dual_tol (NaN fails). */
+   sol = kinv [-f; b_W], sx = S x - b (S = [A; -A], 2 na rows), where = (argmax sx, argmin
+   lam or -1); true iff S x <= b + primal_tol and lam >= -dual_tol (NaN fails). */
 static int core_certify(Py_ssize_t n, Py_ssize_t k, const double *kinv, const Py_ssize_t *idx,
-                        const double *f, const double *bb, const double *s, Py_ssize_t nb,
+                        const double *f, const double *bb, const double *s, Py_ssize_t na,
                         double *rhs, double *sol, double *sx, Py_ssize_t *where,
                         double primal_tol, double dual_tol) {
-    Py_ssize_t m = n + k;
+    Py_ssize_t m = n + k, nb = 2 * na;
     for (Py_ssize_t i = 0; i < n; i++) rhs[i] = -f[i];
     for (Py_ssize_t i = 0; i < k; i++) rhs[n + i] = bb[idx[i]];
     matvec(kinv, m, m, m, rhs, sol);
-    matvec(s, n, nb, n, sol, sx);
-    for (Py_ssize_t r = 0; r < nb; r++) sx[r] -= bb[r];
+    stack_resid(s, na, n, sol, bb, sx);
     Py_ssize_t jmax = argext(sx, nb, 1);
     Py_ssize_t p = k ? argext(sol + n, k, 0) : -1;
     where[0] = jmax;
@@ -226,6 +239,28 @@ static Py_ssize_t core_with_row(const Py_ssize_t *idx, Py_ssize_t k, Py_ssize_t 
     return at;
 }
 
+/* The QP's data check (qp_kernel.Checker.data's codes): 1 when f has a NaN or an infinity,
+   4 when b has a NaN or -inf (its +inf are absent bounds), else 0. */
+static int check_data(const double *f, Py_ssize_t n, const double *b, Py_ssize_t nb) {
+    int code = 0;
+    for (Py_ssize_t i = 0; i < n; i++) code |= !isfinite(f[i]);
+    for (Py_ssize_t i = 0; i < nb && !code; i++)
+        code = isnan(b[i]) || b[i] == -INFINITY ? 4 : 0;
+    return code;
+}
+
+/* The answer check over the stack S = [A; -A] (Checker.answer's codes): 2 when x is not
+   finite, 3 when a row of S x - b exceeds tol (b = +inf: never; NaN: always), else 0. */
+static int check_answer_stack(const double *s, Py_ssize_t na, Py_ssize_t n, const double *x,
+                              const double *b, double tol, double *sx) {
+    for (Py_ssize_t j = 0; j < n; j++)
+        if (!isfinite(x[j])) return 2;
+    stack_resid(s, na, n, x, b, sx);
+    for (Py_ssize_t r = 0; r < 2 * na; r++)
+        if (!(sx[r] <= tol)) return 3;
+    return 0;
+}
+
 /* ------------------------------------------------------------------------------------
  * Walker: the warm start's whole walk in C.
  *
@@ -261,6 +296,17 @@ typedef struct {
     Py_buffer held[5];
     int nheld;
     double *s, *b, *kall, *f, *x;
+    /* bind(): the rows' bounds lo, hi (m each) that step() copies into b; its answer check */
+    Py_buffer bounds[2];
+    int nbounds;
+    double *lo, *hi, answer_tol;
+    Py_ssize_t m;
+    /* bind_program(): vec = [f; lo; hi] = prog din, din = z[nmove:], the moves
+       cand = wm z[:wcols] after z[:nmove] = x[:nmove] (wm NULL: cand = x[:nmove]) */
+    Py_buffer program[5];
+    int nprogram;
+    double *prog, *vec, *z, *wm, *cand;
+    Py_ssize_t nd, nmove, wcols;
     double *piv_min, *rhs, *sx, *w, *u, *scratch, *scratch2, *work;
     Py_ssize_t *rows, *rows2, *buckets;
     Py_ssize_t where[2];
@@ -348,7 +394,7 @@ static Py_ssize_t w_store(Walker *w, const Py_ssize_t *rows, Py_ssize_t k, doubl
 static int w_certify(Walker *w, Py_ssize_t i) {
     slot_t *e = &w->slots[i];
     if (e->bad) return 0; /* only the empty set can be current and bad (an ill-posed H) */
-    int ok = core_certify(w->n, e->k, e->kinv, e->idx, w->f, w->b, w->s, w->nb, w->rhs,
+    int ok = core_certify(w->n, e->k, e->kinv, e->idx, w->f, w->b, w->s, w->nb / 2, w->rhs,
                           e->sol, w->sx, w->where, w->primal_tol, w->dual_tol);
     if (ok) memcpy(w->x, e->sol, (size_t)w->n * sizeof(double));
     return ok;
@@ -466,12 +512,24 @@ static int w_walk(Walker *w, Py_ssize_t i, int tried, int64_t deadline) {
     return W_FAILED;
 }
 
-/* The deadline argument into *out; -1 (an exception set) when it is no int. */
-static int deadline_arg(PyObject *o, int64_t *out) {
+/* The deadline argument into *out; -1 (an exception set) when it is no int (a budget may
+   be a float: ``budget``, its whole ns). */
+static int deadline_arg_of(PyObject *o, int64_t *out, int budget) {
+    if (budget && PyFloat_Check(o)) {
+        double d = PyFloat_AS_DOUBLE(o);
+        if (!(d > -9.2e18 && d < 9.2e18)) {
+            PyErr_SetString(PyExc_ValueError, "step: budget_ns out of range");
+            return -1;
+        }
+        *out = (int64_t)d;
+        return 0;
+    }
     long long v = PyLong_AsLongLong(o);
     *out = (int64_t)v;
     return v == -1 && PyErr_Occurred() ? -1 : 0;
 }
+
+static int deadline_arg(PyObject *o, int64_t *out) { return deadline_arg_of(o, out, 0); }
 
 /* rows: a sorted intp array of distinct rows of the stack, at most n; its data in out. */
 static Py_ssize_t rows_arg(Walker *w, PyObject *o, Py_ssize_t *out) {
@@ -513,6 +571,152 @@ static PyObject *walker_solve(Walker *w, PyObject *const *a, Py_ssize_t na) {
         return PyLong_FromLong(W_WARM);
     }
     return PyLong_FromLong(w_walk(w, w->cur, 1, deadline));
+}
+
+/* step(budget_ns[, state...]): the whole solve in one call (qp.WarmStartSolver.solve and,
+   with the state, mpc.MpcController.step): with a bound program, din[:nd - 1] = the state
+   and vec = [f; lo; hi] = prog din; then b's row bounds from lo and hi, the data check, the
+   current set's certificate or the walk from it (deadline: budget_ns after the call's start;
+   -1: none), on a certificate the answer check and (program bound) the moves. Returns
+   walk | check << 2 | iterations << 5 | ns spent << 16 (walk: W_*; check: the data or
+   answer check's code, 0 passed; iterations below 2048, clipped). */
+static PyObject *walker_step(Walker *w, PyObject *const *a, Py_ssize_t na) {
+    int64_t t0 = now_ns(), budget;
+    if (!ready(w)) return NULL;
+    if (w->lo == NULL) {
+        PyErr_SetString(PyExc_ValueError, "step: bind the row bounds first");
+        return NULL;
+    }
+    if (na < 1) {
+        nargs(na, 1, "step");
+        return NULL;
+    }
+    if (deadline_arg_of(a[0], &budget, 1) < 0) return NULL;
+    Py_ssize_t n = w->n, half = w->nb / 2, m = w->m;
+    if (na > 1) {
+        if (w->prog == NULL || na != w->nd) {
+            PyErr_Format(PyExc_ValueError, "step: %zd state values for a program of %zd "
+                         "(bind_program first)", na - 1, w->prog ? w->nd - 1 : 0);
+            return NULL;
+        }
+        double *din = w->z + w->nmove;
+        for (Py_ssize_t i = 1; i < na; i++) {
+            double v = PyFloat_AsDouble(a[i]);
+            if (v == -1.0 && PyErr_Occurred()) return NULL;
+            din[i - 1] = v;
+        }
+        matvec(w->prog, w->nd, n + 2 * m, w->nd, din, w->vec);
+    }
+    double *b = w->b;
+    for (Py_ssize_t i = 0; i < m; i++) {
+        b[n + i] = w->hi[i];
+        b[half + n + i] = -w->lo[i];
+    }
+    int check = check_data(w->f, n, b, w->nb), walk = W_FAILED;
+    w->iterations = 0;
+    if (!check) {
+        int64_t deadline = budget < 0 ? -1 : budget > INT64_MAX - t0 ? -1 : t0 + budget;
+        walk = w_certify(w, w->cur) ? W_WARM : w_walk(w, w->cur, 1, deadline);
+        if (walk == W_WARM || walk == W_CONTINUED) {
+            check = check_answer_stack(w->s, half, n, w->x, b, w->answer_tol, w->sx);
+            if (!check && w->cand != NULL) {
+                memcpy(w->z, w->x, (size_t)w->nmove * sizeof(double));
+                if (w->wm != NULL)
+                    matvec(w->wm, w->wcols, w->nmove, w->wcols, w->z, w->cand);
+                else
+                    memcpy(w->cand, w->x, (size_t)w->nmove * sizeof(double));
+            }
+        }
+    }
+    long long iters = w->iterations < 2047 ? (long long)w->iterations : 2047;
+    long long spent = (long long)(now_ns() - t0);
+    return PyLong_FromLongLong((long long)walk | (long long)check << 2 | iters << 5 |
+                               spent << 16);
+}
+
+/* Hold o's buffer (float64, want items, writable or not) in *v; its data or NULL. */
+static double *hold(Py_buffer *v, PyObject *o, int writable, Py_ssize_t want,
+                    const char *name) {
+    return take(v, o, writable, 0, want, name);
+}
+
+/* bind(lo, hi, answer_tol): the row bounds (m each, read by every step) and the answer
+   check's tolerance; replaces an earlier binding. */
+static PyObject *walker_bind(Walker *w, PyObject *const *a, Py_ssize_t na) {
+    if (nargs(na, 3, "bind") < 0) return NULL;
+    double tol = PyFloat_AsDouble(a[2]);
+    if (tol == -1.0 && PyErr_Occurred()) return NULL;
+    Py_buffer v[2];
+    double *lo = hold(&v[0], a[0], 0, w->m, "lo");
+    if (!lo) return NULL;
+    double *hi = hold(&v[1], a[1], 0, w->m, "hi");
+    if (!hi) {
+        PyBuffer_Release(&v[0]);
+        return NULL;
+    }
+    for (int i = 0; i < w->nbounds; i++) PyBuffer_Release(&w->bounds[i]);
+    w->bounds[0] = v[0];
+    w->bounds[1] = v[1];
+    w->nbounds = 2;
+    w->lo = lo;
+    w->hi = hi;
+    w->answer_tol = tol;
+    Py_RETURN_NONE;
+}
+
+/* bind_program(prog, vec, z, wm or None, cand): the controller's affine program (the
+   attributes' comment in the struct); vec's three parts must be the walker's f and the
+   bound lo and hi themselves (the same memory). z[-1] is the caller's constant 1. */
+static PyObject *walker_bind_program(Walker *w, PyObject *const *a, Py_ssize_t na) {
+    if (nargs(na, 5, "bind_program") < 0) return NULL;
+    if (w->lo == NULL) {
+        PyErr_SetString(PyExc_ValueError, "bind_program: bind the row bounds first");
+        return NULL;
+    }
+    Py_buffer v[5];
+    int got = 0;
+    double *vec = NULL, *z = NULL, *cand = NULL, *prog = NULL, *wm = NULL;
+    Py_ssize_t nvec = w->n + 2 * w->m, nz, nmove, nd, wcols = 0;
+    if (!(vec = hold(&v[got], a[1], 1, nvec, "vec"))) goto fail;
+    got++;
+    if (!(z = hold(&v[got], a[2], 1, -1, "z"))) goto fail;
+    nz = v[got++].len / (Py_ssize_t)sizeof(double);
+    if (!(cand = hold(&v[got], a[4], 1, -1, "cand"))) goto fail;
+    nmove = v[got++].len / (Py_ssize_t)sizeof(double);
+    nd = nz - nmove;
+    if (vec != w->f || (w->m && (vec + w->n != w->lo || vec + w->n + w->m != w->hi)) ||
+        nmove < 1 ||
+        nmove > w->n || nd < 1) {
+        PyErr_SetString(PyExc_ValueError, "bind_program: vec must be [f; lo; hi] (the "
+                        "walker's f, the bound lo and hi), 1 <= len(cand) <= n < len(z)");
+        goto fail;
+    }
+    if (!(prog = hold(&v[got++], a[0], 0, nvec * nd, "prog"))) goto fail;
+    if (a[3] != Py_None) {
+        if (!(wm = hold(&v[got], a[3], 0, -1, "wm"))) goto fail;
+        wcols = v[got++].len / (Py_ssize_t)sizeof(double) / nmove;
+        if (wcols * nmove * (Py_ssize_t)sizeof(double) != v[got - 1].len || wcols < nmove ||
+            wcols > nz) {
+            PyErr_SetString(PyExc_ValueError, "bind_program: wm must be (len(cand), c), "
+                            "len(cand) <= c <= len(z)");
+            goto fail;
+        }
+    }
+    for (int i = 0; i < w->nprogram; i++) PyBuffer_Release(&w->program[i]);
+    for (int i = 0; i < got; i++) w->program[i] = v[i];
+    w->nprogram = got;
+    w->prog = prog;
+    w->vec = vec;
+    w->z = z;
+    w->wm = wm;
+    w->cand = cand;
+    w->nd = nd;
+    w->nmove = nmove;
+    w->wcols = wcols;
+    Py_RETURN_NONE;
+fail:
+    while (got > 0) PyBuffer_Release(&v[--got]);
+    return NULL;
 }
 
 static PyObject *walker_walk_from(Walker *w, PyObject *const *a, Py_ssize_t na) {
@@ -597,6 +801,8 @@ static void walker_dealloc(Walker *w) {
     PyMem_RawFree(w->buckets);
     PyMem_RawFree(w->piv_min);
     for (int i = 0; i < w->nheld; i++) PyBuffer_Release(&w->held[i]);
+    for (int i = 0; i < w->nbounds; i++) PyBuffer_Release(&w->bounds[i]);
+    for (int i = 0; i < w->nprogram; i++) PyBuffer_Release(&w->program[i]);
     Py_TYPE(w)->tp_free((PyObject *)w);
 }
 
@@ -646,6 +852,16 @@ static PyObject *walker_new(PyTypeObject *type, PyObject *args, PyObject *kw) {
                      "%zd rows", n, nb);
         goto fail;
     }
+    if (nb % 2 || nb / 2 < n) {
+        PyErr_Format(PyExc_ValueError, "Walker: %zd rows is not a stack [A; -A] of %zd "
+                     "variables", nb, n);
+        goto fail;
+    }
+    for (Py_ssize_t i = 0, half = nb / 2 * n; i < half; i++)
+        if (w->s[half + i] != -w->s[i]) { /* NaN too */
+            PyErr_SetString(PyExc_ValueError, "Walker: s must be the stack [A; -A]");
+            goto fail;
+        }
     if (size < 8 || size > MAX_DIM || cap < 0) {
         PyErr_Format(PyExc_ValueError, "Walker: cache_size %zd (8 to %zd), max_changes %zd",
                      size, MAX_DIM, cap);
@@ -653,6 +869,7 @@ static PyObject *walker_new(PyTypeObject *type, PyObject *args, PyObject *kw) {
     }
     w->n = n;
     w->nb = nb;
+    w->m = nb / 2 - n;
     w->tot = tot;
     w->mmax = 2 * n + 1;
     w->size = size;
@@ -724,6 +941,12 @@ static PyObject *walker_get_sets(Walker *w, void *c) {
 static PyMethodDef walker_methods[] = {
     {"solve", (PyCFunction)(void (*)(void))walker_solve, METH_FASTCALL,
      "solve(deadline_ns) -> 0 warm, 1 continued, 2 failed, 3 time limit (-1: no deadline)."},
+    {"step", (PyCFunction)(void (*)(void))walker_step, METH_FASTCALL,
+     "step(budget_ns[, state...]) -> walk | check << 2 | iterations << 5 | ns << 16."},
+    {"bind", (PyCFunction)(void (*)(void))walker_bind, METH_FASTCALL,
+     "bind(lo, hi, answer_tol): the row bounds step() reads, its answer check's tolerance."},
+    {"bind_program", (PyCFunction)(void (*)(void))walker_bind_program, METH_FASTCALL,
+     "bind_program(prog, vec, z, wm or None, cand): step() fills the QP and the moves."},
     {"walk_from", (PyCFunction)(void (*)(void))walker_walk_from, METH_FASTCALL,
      "walk_from(rows, deadline_ns): the walk from a cached set (the backstop's polish)."},
     {"warm", (PyCFunction)walker_warm, METH_NOARGS, "The current set's certificate."},
@@ -794,12 +1017,7 @@ fail:
 
 static PyObject *checker_data(Checker *c, PyObject *unused) {
     (void)unused;
-    const double *b = c->v[1].buf, *f = c->v[2].buf;
-    int code = 0;
-    for (Py_ssize_t i = 0; i < c->n; i++) code |= !isfinite(f[i]);
-    for (Py_ssize_t i = 0; i < c->rows && !code; i++)
-        code = isnan(b[i]) || b[i] == -INFINITY ? 4 : 0;
-    return PyLong_FromLong(code);
+    return PyLong_FromLong(check_data(c->v[2].buf, c->n, c->v[1].buf, c->rows));
 }
 
 static PyObject *checker_answer(Checker *c, PyObject *tol_o) {

@@ -39,13 +39,14 @@ Where the paper is silent (README): the reference is held over the horizon (``R 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
 from maglev_rt.control.plant import LinearModel
-from maglev_rt.control.qp import SOLVED, QpData, QpSolver
+from maglev_rt.control.qp import FAILED, SOLVED, QpData, QpSolver
 
 FloatArray = NDArray[np.float64]
 
@@ -324,6 +325,9 @@ class MpcController:
         except np.linalg.LinAlgError:  # the plain formulation's doubles at N >~ 150
             self.k_unc = np.linalg.pinv(hess)
         self.soft = settings.output_constraint == "soft"
+        self._fused = False  # _build_qp: the solver fills the QP and the moves itself
+        self._solve_state: Callable[..., int] = lambda *state: FAILED
+        self._y_bar_v, self._u_bar_v = float(model.y_bar_v), float(model.u_bar_v)
         self._use_u = settings.u_min_v is not None
         self._use_y = settings.output_constraint != "off"
         if solver is not None:
@@ -405,6 +409,13 @@ class MpcController:
         self._fill_qp(self.model.y_bar_v, self.model.u_bar_v)
         solver.setup(d)
         self._x_moves = solver.x[:self.settings.control_horizon]  # setup made solver.x
+        # one compiled call per step where the solver has one: it fills the QP from the
+        # state with _prog, solves, checks and writes candidate_v (qp.WarmStartSolver)
+        bind = getattr(solver, "bind_program", None)
+        self._fused = bind is not None and bind(
+            self._prog, self._z, None if cp is None else self._w_moves, self.candidate_v)
+        if self._fused:
+            self._solve_state = solver.solve_state  # type: ignore[attr-defined]
 
     def _affine_program(self) -> None:
         """``[f; lo; hi] = prog din`` for ``din = [xi; r - y_bar; u[k-1]; 1]``.
@@ -511,9 +522,29 @@ class MpcController:
         caller (the deadline monitor) decides the fallback with :meth:`fallback_du`. The
         answer is in ``candidate_v``; it becomes the plan on :meth:`commit`.
         """
-        self._fill_state(y_v, ydot_v_per_s, u_prev_v, d_v)
         solver = self.solver
         cand = self.candidate_v
+        if self._fused:  # din = [xi; r - y_bar; u[k-1]; 1] and the rest in one call
+            y_bar = self._y_bar_v
+            du_v = u_prev_v - self._u_bar_v + d_v
+            if self.integral:
+                st = self._solve_state(y_v - y_bar, ydot_v_per_s, du_v, self.z, r_v - y_bar,
+                                       u_prev_v)
+            else:
+                st = self._solve_state(y_v - y_bar, ydot_v_per_s, du_v, r_v - y_bar, u_prev_v)
+            self.status = st
+            if st == SOLVED:
+                assert solver is not None
+                if not solver.moved:  # the backend's answer: the moves in numpy
+                    self._moves(self._x_moves)
+                self.slack_v = float(solver.x[-1]) if self.soft else 0.0
+                self.du_v = float(cand[0])
+            else:
+                self.du_v = 0.0
+            self.u_cmd_v = u_prev_v + self.du_v
+            self._err_v = r_v - y_v
+            return st
+        self._fill_state(y_v, ydot_v_per_s, u_prev_v, d_v)
         if solver is None:
             self._gradient(r_v, self._fdu)
             np.dot(self.k_unc, self._fdu, out=self._vbuf)

@@ -64,6 +64,9 @@ PATH_NAMES = {PATH_WARM: "warm", PATH_FULL: "full", PATH_FALLBACK: "fallback",
               PATH_UNCONSTRAINED: "unconstrained", PATH_CONTINUED: "continued",
               PATH_INEXACT: "inexact"}
 
+#: The path of a walk's code (``WALK_WARM``, ``WALK_CONTINUED``).
+_WALK_PATH = (PATH_WARM, PATH_CONTINUED)
+
 #: Backend names accepted by :func:`make_solver`.
 SOLVER_CHOICES = ("piqp", "daqp")
 
@@ -145,6 +148,9 @@ class QpSolver(ABC):
     name = "qp"
     time_budget_ns: int | None = None
     answer_tol = 1e-6
+    _answer_tol = 1e-6
+    #: The last solve wrote the controller's moves too (``WarmStartSolver.bind_program``).
+    moved = False
 
     def __init__(self) -> None:
         self.data: QpData | None = None
@@ -412,6 +418,81 @@ class WarmStartSolver(QpSolver):
                               self.kkt_rtol, _EXACT_RESID)
         self._cached(np.zeros(0, dtype=np.intp))
         self._walker.set_empty()
+        self._walker.bind(data.lo, data.hi, self.answer_tol)
+        # a subclass with its own walk (the tests' numpy reference) solves the long way
+        self._compiled = type(self)._walk is WarmStartSolver._walk
+        self._step = self._walker.step
+
+    @property
+    def answer_tol(self) -> float:
+        """The answer check's tolerance (QpSolver's); the walker holds a copy."""
+        return self._answer_tol
+
+    @answer_tol.setter
+    def answer_tol(self, tol: float) -> None:
+        self._answer_tol = tol
+        if getattr(self, "_walker", None) is not None and self.data is not None:
+            self._walker.bind(self.data.lo, self.data.hi, tol)
+
+    def bind_program(self, prog: FloatArray, z: FloatArray, wm: FloatArray | None,
+                     cand: FloatArray) -> bool:
+        """Let :meth:`solve_state` fill the QP and write the moves (one compiled call):
+        ``[f; lo; hi] = prog din`` with ``din = z[len(cand):]`` (its last entry 1, the rest
+        :meth:`solve_state`'s arguments), and after a certified answer ``z[:len(cand)] =
+        x[:len(cand)]``, ``cand = wm z[:wm.shape[1]]`` (``wm`` None: ``cand = x[:len(cand)]``).
+        False (nothing bound) for a subclass with its own walk."""
+        if not self._compiled or self.data is None:
+            return False
+        self._walker.bind_program(prog, self.data.vec, z, wm, cand)
+        return True
+
+    def solve(self) -> int:
+        """:meth:`QpSolver.solve` in one compiled call (the bounds refreshed, the data
+        checked, the walk, the answer checked); the backend only when the walk fails."""
+        if not self._compiled:
+            return super().solve()
+        budget = self.time_budget_ns
+        return self._books(self._step(-1 if budget is None else budget))
+
+    def solve_state(self, *state: float) -> int:
+        """:meth:`solve` after the bound program filled the QP from ``state`` (``din[:-1]``
+        of :meth:`bind_program`); ``moved`` says whether the moves were written too."""
+        budget = self.time_budget_ns
+        return self._books(self._step(-1 if budget is None else budget, *state))
+
+    def _books(self, r: int) -> int:
+        """The compiled step's result ``walk | check << 2 | changes << 5 | ns << 16`` into
+        ``status``, ``path``, ``iterations``, ``solve_ns``; the backend if the walk failed."""
+        code = r & 31
+        if code < 2:  # certified, the answer check passed
+            self.iterations = (r >> 5) & 2047
+            self.moved = True
+            self.path = _WALK_PATH[code]
+            self.reason = ""
+            self.status = SOLVED
+            self.solve_ns = r >> 16
+            return SOLVED
+        self.moved = False
+        t0 = _perf_ns() - (r >> 16)  # the step's start (its clock is perf_counter_ns's)
+        self._t0_ns = t0
+        walk, check = code & 3, code >> 2
+        if check not in (1, 4):  # refused data leaves the last solve's count, as before
+            self.iterations = (r >> 5) & 2047
+        self.reason = ""
+        self.path = PATH_FULL
+        if check == 0:
+            status = self._after_walk(walk)
+            check = self._checker.answer(self._answer_tol) if status == SOLVED else 0
+            self.status = status if check == 0 else BAD_ANSWER
+        elif check in (2, 3):  # a certified answer failed its check
+            self.path = _WALK_PATH[walk]
+            self.status = BAD_ANSWER
+        else:
+            self.status = BAD_DATA
+        if check:
+            self.reason = _CHECK_REASONS[check]
+        self.solve_ns = _perf_ns() - t0
+        return self.status
 
     def reset(self) -> None:
         """Forget the previous active set (the next solve starts from the empty set)."""
@@ -499,7 +580,10 @@ class WarmStartSolver(QpSolver):
         return int(self._walker.walk_from(rows, self._deadline_ns()))
 
     def _solve(self) -> int:
-        code = self._walk()
+        return self._after_walk(self._walk())
+
+    def _after_walk(self, code: int) -> int:
+        """The solve after the walk's ``code``: its answer, or the backend's, polished."""
         if code in (WALK_WARM, WALK_CONTINUED):
             self.path = PATH_WARM if code == WALK_WARM else PATH_CONTINUED
             return SOLVED

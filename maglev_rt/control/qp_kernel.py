@@ -25,7 +25,7 @@ from types import ModuleType
 from typing import Any
 
 #: The extension's ABI this module speaks (``_qpkernel.c``'s ``ABI``).
-ABI = 3
+ABI = 4
 _REBUILD = "rebuild it with pip install -e . (a C compiler is needed: apt-get install gcc)"
 
 
