@@ -370,7 +370,7 @@ class _Daemon:
         if self.real:
             self.rep = apply_realtime(lp.timer_slack_ns, lp.sched_fifo, lp.fifo_priority,
                                       lp.cpu_affinity, lp.mlockall, lp.gc_freeze,
-                                      lp.switch_interval_s)
+                                      lp.switch_interval_s, lp.cpu_dma_latency_us)
             for w in self.rep.warnings:
                 self.out.warning(w, kind="realtime")
         self._start_line(duration_s)

@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from maglev_rt.runtime import clock as clock_module
+from maglev_rt.runtime import rt as rt_module
 from maglev_rt.runtime.clock import RealClock, VirtualClock
 from maglev_rt.runtime.rt import apply_realtime, release_realtime
 from tests.conftest import inherited_state
@@ -45,6 +46,36 @@ def test_permitted_knobs_are_applied_and_refused_ones_warn_once() -> None:
     finally:
         release_realtime(True, rep)
     assert inherited_state() == before  # slack, affinity and switch interval put back
+
+
+def _dma_latency_us() -> int:
+    """The PM QoS CPU latency in force (the smallest request held), us."""
+    with open(rt_module.DMA_LATENCY_PATH, "rb") as f:
+        return int.from_bytes(f.read(4), sys.byteorder, signed=True)
+
+
+@pytest.mark.skipif(not os.access("/dev/cpu_dma_latency", os.R_OK | os.W_OK),
+                    reason="/dev/cpu_dma_latency needs root (or is absent in this container)")
+def test_cpu_dma_latency_is_held_while_the_loop_runs_and_dropped_after() -> None:
+    """The request is in force from apply_realtime until release_realtime (the file held
+    open), unless another process (e.g. a cyclictest) holds a lower one meanwhile."""
+    before = _dma_latency_us()
+    rep = apply_realtime(cpu_dma_latency_us=0)
+    try:
+        assert rep.applied == ["cpu_dma_latency 0 us"] and not rep.warnings
+        assert _dma_latency_us() == 0
+    finally:
+        release_realtime(False, rep)
+    assert "cpu_dma_latency_fd" not in rep.previous
+    assert _dma_latency_us() in (before, 0)  # 0 only if someone else holds it now
+
+
+def test_a_refused_cpu_dma_latency_is_one_warning(monkeypatch, tmp_path) -> None:
+    monkeypatch.setattr(rt_module, "DMA_LATENCY_PATH", str(tmp_path / "absent" / "file"))
+    rep = apply_realtime(cpu_dma_latency_us=0)
+    assert not rep.applied and len(rep.warnings) == 1 and "cpu_dma_latency" in rep.warnings[0]
+    release_realtime(False, rep)
+    assert apply_realtime(cpu_dma_latency_us=-1).applied == []  # -1 leaves it
 
 
 def test_sched_fifo_in_a_child_process() -> None:
@@ -374,12 +405,15 @@ def test_run_names_its_wait_kernel(tmp_path: Path) -> None:
     """A real-clock run's summary names who slept the wait (``wait_kernel``: the compiled
     wait); a virtual run names none."""
     cfg = tmp_path / "c.toml"
-    cfg.write_text("[telemetry]\nenabled = false\n")
+    cfg.write_text("[telemetry]\nenabled = false\n[loop]\nsleep_slice_s = 0.0003\n")
     stats = tmp_path / "c.json"
     r = subprocess.run([sys.executable, "-m", "maglev_rt.cli", "run", "--config", str(cfg),
                         "--duration", "0.3", "--no-record", "--quiet", "--stats-json",
                         str(stats)], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert r.returncode == 0 and json.loads(stats.read_text())["wait_kernel"] == "c", r.stderr
+    assert json.loads(stats.read_text())["wait"] == {  # the wait it ran with
+        "wake": "sleep-spin", "spin_s": 0.0002, "sleep_slice_s": 0.0003,
+        "cpu_dma_latency_us": -1}
     stats = tmp_path / "v.json"
     r = subprocess.run([sys.executable, "-m", "maglev_rt.cli", "run", "--clock", "virtual",
                         "--duration", "0.3", "--no-record", "--quiet", "--stats-json",

@@ -463,6 +463,11 @@ class LoopConfig:
     prewarm: bool = key(True, "With wake = \"sleep-spin\": when the sleep ends, run the QP's"
                         " certificate once on the previous data before spinning, so the cycle"
                         " starts with warm caches.")
+    cpu_dma_latency_us: int = key(-1, "Hold /dev/cpu_dma_latency at this value while the loop"
+                                  " runs, us: no CPU idles in a state slower to leave (0: the"
+                                  " CPUs poll instead of halting, as cyclictest does; costs"
+                                  " power); -1 leaves it. maglev-rt tune-host measures it.",
+                                  ge=-1)
     timer_slack_ns: int = key(1, "Timer slack of the control thread (PR_SET_TIMERSLACK), ns;"
                               " 0 leaves the system default.", ge=0)
     sched_fifo: bool | str = key("auto", "Run the control thread under SCHED_FIFO: \"auto\""

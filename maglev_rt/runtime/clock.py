@@ -111,6 +111,10 @@ class RealClock(Clock):
         self._sleep_until = wait_until
         #: Who sleeps the slices (the run summary's ``wait_kernel``): the compiled wait.
         self.wait_kernel_name = "c"
+        #: When the last wait's sleep returned (before any spin; "now" when it was late
+        #: already), ns: its lateness against ``deadline - spin_s`` is the wake-up that
+        #: ``cyclictest`` measures (``tools.bench_loop``).
+        self.woke_ns = 0
 
     def now_ns(self) -> int:
         return time.monotonic_ns()
@@ -120,6 +124,7 @@ class RealClock(Clock):
         on_time = wake_ns > time.monotonic_ns()
         if on_time:  # in slices: no idle period longer than one
             self._sleep_until(wake_ns, self.slice_ns)
+        self.woke_ns = time.monotonic_ns()
         if self.spin_ns:
             if warm is not None and on_time:  # not when already late
                 warm()

@@ -17,6 +17,9 @@ _PR_SET_TIMERSLACK = 29
 _PR_GET_TIMERSLACK = 30
 _MCL_CURRENT = 1
 _MCL_FUTURE = 2
+#: The PM QoS file: while a process holds it open with a value written, no CPU enters an
+#: idle state whose exit latency exceeds that value, us (cyclictest holds it at 0).
+DMA_LATENCY_PATH = "/dev/cpu_dma_latency"
 
 
 @dataclass
@@ -40,7 +43,8 @@ def _libc() -> ctypes.CDLL | None:
 def apply_realtime(timer_slack_ns: int = 0, sched_fifo: bool | str = False,
                    fifo_priority: int = 50,
                    cpu_affinity: tuple[int, ...] = (), mlockall: bool = False,
-                   gc_freeze: bool = False, switch_interval_s: float = 0.0) -> RtReport:
+                   gc_freeze: bool = False, switch_interval_s: float = 0.0,
+                   cpu_dma_latency_us: int = -1) -> RtReport:
     """Apply the knobs to the calling thread/process; never raises for a refused knob.
 
     Parameters
@@ -56,8 +60,24 @@ def apply_realtime(timer_slack_ns: int = 0, sched_fifo: bool | str = False,
         stays enabled (the service threads' cyclic garbage must still be reclaimed).
     switch_interval_s : ``sys.setswitchinterval`` (0 leaves Python's 5 ms): bounds how long
         the socket, status and telemetry threads can hold the GIL once the loop wakes.
+    cpu_dma_latency_us : write it to ``/dev/cpu_dma_latency`` and hold the file open until
+        :func:`release_realtime` (no idle state with a longer exit latency: 0 keeps the CPUs
+        polling instead of halting, as cyclictest does; -1 leaves it).
     """
     rep = RtReport()
+    if cpu_dma_latency_us >= 0:
+        try:
+            fd = os.open(DMA_LATENCY_PATH, os.O_WRONLY)
+            try:
+                os.write(fd, cpu_dma_latency_us.to_bytes(4, sys.byteorder, signed=True))
+            except OSError:
+                os.close(fd)
+                raise
+            rep.previous["cpu_dma_latency_fd"] = fd
+            rep.applied.append(f"cpu_dma_latency {cpu_dma_latency_us} us")
+        except OSError as e:
+            rep.warnings.append(f"could not hold {DMA_LATENCY_PATH} at {cpu_dma_latency_us} us"
+                                f" ({e}); it needs root")
     if switch_interval_s > 0.0:
         rep.previous["switch_interval_s"] = sys.getswitchinterval()
         sys.setswitchinterval(switch_interval_s)
@@ -118,10 +138,13 @@ def release_realtime(gc_freeze: bool, rep: RtReport | None = None) -> None:
     Re-enables the collector's full scans (``gc_freeze``). With ``rep`` (what
     :func:`apply_realtime` returned) every knob it applied is put back as it was: the
     scheduler and priority, timer slack, CPU affinity, locked memory and the thread switch
-    interval; without it only the switch interval goes back to Python's 5 ms.
+    interval, and the cpu_dma_latency request is dropped; without it only the switch interval
+    goes back to Python's 5 ms.
     """
     prev = rep.previous if rep is not None else {}
     sys.setswitchinterval(prev.get("switch_interval_s", 0.005))
+    if "cpu_dma_latency_fd" in prev:  # closing it drops the request
+        os.close(prev.pop("cpu_dma_latency_fd"))
     if gc_freeze:
         gc.unfreeze()
     if "scheduler" in prev:

@@ -354,6 +354,9 @@ def summarise(s: Session) -> dict[str, Any]:
         "sim_kernel": getattr(s.device, "kernel_name", None),  # the simulated rig's plant
         # who sleeps the loop's wait slices ("c" or "python"; None in virtual time)
         "wait_kernel": getattr(getattr(s.clock, "base", s.clock), "wait_kernel_name", None),
+        # the wait the loop ran with (maglev-rt tune-host chooses it on a host)
+        "wait": {k: getattr(s.cfg.loop, k) for k in ("wake", "spin_s", "sleep_slice_s",
+                                                      "cpu_dma_latency_us")},
         "faults": [s.supervisor.fault_reason] if s.supervisor.fault_reason else [],
         "final_state": STATE_NAMES[s.supervisor.state],
         "stop_reason": s.supervisor.stop_reason,
