@@ -44,6 +44,7 @@ examples:
   maglev-rt check-config --device can://socketcan/can0?node_id=1
   maglev-rt identify runs/prbs.rrd --config-snippet rig.toml   fit K, i0 from a recording
   maglev-rt tune --grid N=10,20 M=2,4 rho=1,10   compare tunings in virtual time
+  maglev-rt tune-host --snippet wait.toml         choose the loop's wait on this host
   maglev-rt export runs/run.rrd --csv run.csv one row per cycle
 """
 
@@ -115,9 +116,11 @@ def _parser() -> argparse.ArgumentParser:
     from maglev_rt.services.identify import add_identify_parser
     from maglev_rt.services.recording import add_export_parser
     from maglev_rt.services.tune import add_tune_parser
+    from maglev_rt.services.tune_host import add_tune_host_parser
 
     add_identify_parser(sub)
     add_tune_parser(sub)
+    add_tune_host_parser(sub)
     add_export_parser(sub)
     return p
 
@@ -506,7 +509,7 @@ def _main(argv: list[str] | None) -> int:
         return cmd_check_config(args.path, args.device)
     if args.command == "run":
         return _cmd_run(args)
-    if args.command in ("identify", "tune", "export"):
+    if args.command in ("identify", "tune", "tune-host", "export"):
         return int(args.main(args))
     if args.command == "ctl":
         from maglev_rt.services.control_client import ctl_main

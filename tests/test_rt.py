@@ -419,3 +419,66 @@ def test_run_names_its_wait_kernel(tmp_path: Path) -> None:
                         "--duration", "0.3", "--no-record", "--quiet", "--stats-json",
                         str(stats)], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert r.returncode == 0 and json.loads(stats.read_text())["wait_kernel"] is None
+
+
+def test_tune_host_chooses_the_lowest_ratio_and_the_cheaper_of_a_tie() -> None:
+    from maglev_rt.services.tune_host import choose
+
+    def row(name: str, ratio: float, cpu: float, faults: int = 0) -> dict[str, object]:
+        return {"name": name, "ratio_p99_to_back_to_back": ratio, "cpu_cores": cpu,
+                "faults": ["x"] * faults}
+
+    rows = [row("a", 1.30, 0.9), row("b", 1.32, 0.1), row("c", 1.0, 0.05, faults=1),
+            row("d", 2.0, 0.01)]
+    assert choose(rows, 0.05)["name"] == "b"  # within 5 % of a, at a ninth of its CPU
+    assert choose(rows, 0.0)["name"] == "a"
+    with pytest.raises(RuntimeError, match="faulted"):
+        choose([row("c", 1.0, 0.1, faults=1)], 0.05)
+
+
+def test_tune_host_writes_its_keys_into_the_loop_table_and_keeps_the_rest(tmp_path) -> None:
+    from maglev_rt.config import load_config
+    from maglev_rt.services.tune_host import write_keys
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("# mine\n[loop]\n# the slice\nsleep_slice_s = 0.0001  # old\n"
+                   "[controller]\nrho = 2.0\n")
+    write_keys(str(cfg), {"sleep_slice_s": 0.0, "cpu_dma_latency_us": 0})
+    text = cfg.read_text()
+    assert "# mine" in text and "# the slice" in text and "rho = 2.0" in text
+    c = load_config(str(cfg))
+    assert c.loop.sleep_slice_s == 0.0 and c.loop.cpu_dma_latency_us == 0
+    assert c.controller.rho == 2.0
+    bare = tmp_path / "bare.toml"
+    bare.write_text("[controller]\nrho = 3.0\n")
+    write_keys(str(bare), {"spin_s": 0.001})
+    assert load_config(str(bare)).loop.spin_s == 0.001
+
+
+def test_tune_host_refuses_bad_arguments_all_at_once_with_exit_2(tmp_path) -> None:
+    r = subprocess.run([sys.executable, "-m", "maglev_rt.cli", "tune-host", "--seconds", "0",
+                        "--rounds", "0", "--only", "nope"], capture_output=True, text=True,
+                       timeout=60, cwd=tmp_path, env=os.environ | {"PYTHONPATH": str(ROOT)})
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert all(w in r.stderr for w in ("--seconds", "--rounds", "'nope'")), r.stderr
+
+
+def test_tune_host_measures_each_candidate_and_writes_the_chosen_wait(tmp_path) -> None:
+    """Two candidates, one short round each (real clock, simulated rig): every candidate
+    has cycles and a CPU cost, the chosen one's keys are in the snippet and the JSON."""
+    out, snip = tmp_path / "th.json", tmp_path / "wait.toml"
+    r = subprocess.run([sys.executable, "-m", "maglev_rt.cli", "tune-host", "--seconds", "0.6",
+                        "--rounds", "1", "--only", "configured", "one-sleep", "--json",
+                        str(out), "--snippet", str(snip)], capture_output=True, text=True,
+                       timeout=120, cwd=tmp_path, env=os.environ | {"PYTHONPATH": str(ROOT)})
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(out.read_text())
+    assert [c["name"] for c in doc["candidates"]] == ["configured", "one-sleep"]
+    for c in doc["candidates"]:
+        assert c["cycle_us"]["p99"] > 0 and 0 < c["cpu_cores"] <= 1.5
+    assert doc["chosen"] in ("configured", "one-sleep") and doc["back_to_back_p99_us"] > 0
+    from maglev_rt.services.tune_host import load_config_text
+
+    wait = load_config_text(snip.read_text(), "wait.toml").loop
+    assert {k: getattr(wait, k) for k in doc["loop"]} == doc["loop"]
+    assert doc["loop"]["sleep_slice_s"] == (0.0 if doc["chosen"] == "one-sleep" else 0.0001)

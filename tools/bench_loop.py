@@ -1,16 +1,34 @@
 """The real-time loop against the machine's floor (:func:`floor_rounds`: :func:`loop_run`
-and :func:`cyclictest_run` interleaved); back-to-back cycles; allocation; sim speed."""
+and :func:`cyclictest_run` interleaved); back-to-back cycles; allocation; sim speed.
+
+Three lateness comparisons with ``cyclictest``, each like for like where it says so:
+
+- ``lateness_us``: the cycle's start (after the sleep *and* the spin) against its deadline;
+  cyclictest's wake against its deadline. Not like for like: the loop spins to the
+  deadline after a sliced sleep, cyclictest sleeps once to it.
+- ``first_wake_us``: when the loop's sleep returned (before any spin; ``RealClock.woke_ns``)
+  against the time it slept to (deadline minus ``spin_s``); cyclictest's wake. Like for
+  like: both are a sleep's return against its target.
+- ``period_jitter_us``: the time between consecutive cycle starts minus the period, skipped
+  periods included (a stall anywhere in a cycle shows); cyclictest's between consecutive
+  wakes (from ``-v``'s per-cycle latencies). Like for like. ``stalls_past_period``: the
+  intervals longer than two periods (a whole period without a cycle start), both sides.
+
+``python -m tools.bench_loop --help``: the command line.
+"""
 
 from __future__ import annotations
 
-import contextlib
-import inspect
+import argparse
+import json
+import re
 import shutil
 import subprocess
+import sys
 import tempfile
 import time
 import tracemalloc
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +38,8 @@ from numpy.typing import NDArray
 from maglev_rt.config import Config, with_overrides
 from maglev_rt.control import qp as qp_module
 from maglev_rt.control.qp import WarmStartSolver
-from maglev_rt.runtime.rt import apply_realtime, release_realtime
+from maglev_rt.runtime.clock import RealClock
+from maglev_rt.runtime.rt import realtime_knobs
 from maglev_rt.runtime.session import Session, build_session
 from maglev_rt.runtime.stats import percentiles
 from maglev_rt.runtime.supervisor import RUNNING
@@ -53,18 +72,6 @@ def bench_config(rate_hz: int, wake: str = "sleep-spin", fifo: bool | str = "aut
     return with_overrides(Config(), ov | (extra or {}))
 
 
-@contextlib.contextmanager
-def realtime_knobs(cfg: Config) -> Iterator[list[str]]:
-    """Apply ``cfg.loop``'s real-time knobs like ``maglev-rt run``; undo them after."""
-    params = inspect.signature(apply_realtime).parameters
-    kw = {k: getattr(cfg.loop, k) for k in params if hasattr(cfg.loop, k)}
-    rep = apply_realtime(**kw)
-    try:
-        yield rep.warnings
-    finally:
-        release_realtime(cfg.loop.gc_freeze, rep)  # every knob back as it was
-
-
 def _telemetry(session: Session, tmp: str) -> tuple[Any, str]:
     """Start the daemon's telemetry writer (file sink only) if the module has landed."""
     try:
@@ -74,6 +81,31 @@ def _telemetry(session: Session, tmp: str) -> tuple[Any, str]:
                          connect_url="").start(), ""
     except Exception as e:  # not landed, or failing: the loop runs without it
         return None, f"telemetry not running ({type(e).__name__}: {e})"
+
+
+def _first_wakes(clock: object) -> list[int]:
+    """Record each wait's first wake-up of a :class:`RealClock` (``woke_ns`` against the time
+    the sleep aimed at, ``deadline - spin``), ns, into the returned list (bench-only: the
+    wrapper runs after the sleep, inside the spin)."""
+    out: list[int] = []
+    if not isinstance(clock, RealClock):
+        return out
+    inner, spin = clock.sleep_until, clock.spin_ns
+
+    def sleep_until(deadline_ns: int, warm: Callable[[], None] | None = None) -> None:
+        inner(deadline_ns, warm)
+        out.append(clock.woke_ns - (deadline_ns - spin))
+
+    clock.sleep_until = sleep_until  # type: ignore[method-assign]
+    return out
+
+
+def intervals_figures(intervals_us: NDArray[np.float64], period_us: float) -> dict[str, Any]:
+    """Period jitter (``|interval - period|`` percentiles, us) and the intervals longer than
+    two periods (``stalls_past_period``) of consecutive cycle starts or wakes."""
+    return {"period_jitter_us": percentiles(np.abs(intervals_us - period_us)),
+            "stalls_past_period": int(np.count_nonzero(intervals_us > 2.0 * period_us)),
+            "intervals": int(intervals_us.size)}
 
 
 def loop_run(rate_hz: int, wake: str, seconds: float, fifo: bool | str = "auto",
@@ -86,7 +118,8 @@ def loop_run(rate_hz: int, wake: str, seconds: float, fifo: bool | str = "auto",
     the RUNNING cycles.
     """
     cfg = bench_config(rate_hz, wake, fifo, extra)
-    rows: dict[str, list[NDArray]] = {k: [] for k in (*STAGES, "lateness", "skipped")}
+    rows: dict[str, list[NDArray]] = {k: [] for k in (*STAGES, "lateness", "skipped",
+                                                      "first_wake", "intervals")}
     warnings: list[str] = []
     faults: list[str] = []
     tels: list[Any] = []
@@ -94,9 +127,10 @@ def loop_run(rate_hz: int, wake: str, seconds: float, fifo: bool | str = "auto",
     t_end = time.monotonic() + seconds
     while (left := t_end - time.monotonic()) > min(0.5, 0.5 * seconds):
         s = build_session(cfg, "real", left)
+        wakes = _first_wakes(s.clock)
         with tempfile.TemporaryDirectory() as tmp:
             tel, why = _telemetry(s, tmp) if telemetry else (None, "")
-            with realtime_knobs(cfg) as warn:
+            with realtime_knobs(cfg.loop) as warn:
                 s.run()
             if tel is not None:
                 try:
@@ -111,6 +145,8 @@ def loop_run(rate_hz: int, wake: str, seconds: float, fifo: bool | str = "auto",
             rows[k].append(st.retained(k)[running])
         rows["lateness"].append(st.retained("lateness_us")[1:])
         rows["skipped"].append(st.retained("skipped"))
+        rows["first_wake"].append(np.asarray(wakes[1:], dtype=float) * 1e-3)
+        rows["intervals"].append(np.diff(st.retained("t_s")) * 1e6)
         cycles += int(st.count)
         if s.supervisor.fault_reason:
             faults.append(f"{st.count * cfg.loop.period_s:.1f} s into a session: "
@@ -118,6 +154,7 @@ def loop_run(rate_hz: int, wake: str, seconds: float, fifo: bool | str = "auto",
     cat = {k: np.concatenate(v) if v else np.zeros(0) for k, v in rows.items()}
     skipped = cat["skipped"]
     return {"lateness": cat["lateness"], "compute": cat["compute_us"],
+            "first_wake": cat["first_wake"], "intervals": cat["intervals"],
             "stages": {k: cat[k] for k in STAGES}, "cycles": cycles,
             "late_past_period": int(np.count_nonzero(skipped > 0)),
             "skipped_periods": int(skipped.sum()), "warnings": warnings,
@@ -129,19 +166,23 @@ def cyclictest_available() -> str | None:
     return shutil.which("cyclictest")
 
 
+_VERBOSE_ROW = re.compile(r"^\s*\d+:\s*\d+:\s*(\d+)\s*$")
+
+
 def cyclictest_run(period_us: int, seconds: float, priority: int | None,
                    max_us: int = 20000) -> dict[str, Any]:
-    """``cyclictest -t1 [-p PRIO] -i PERIOD -D SECONDS -q -h MAX -m``; its histogram.
+    """``cyclictest -t1 [-p PRIO] -i PERIOD -D SECONDS -q -v -m``: its per-cycle latencies.
 
-    Returns ``{"hist": counts per us (overflows in the last bin), "max": max latency,
-    "cycles": n, "cmd": ..., "policy": ...}``. Without the privilege for ``-p`` it is
-    rerun without priority (``policy`` says so).
+    Returns ``{"hist": counts per us (overflows in the last bin, ``max_us + 1``), "max": max
+    latency, "cycles": n, "latencies_us": per cycle in order, "cmd": ..., "policy": ...}``
+    (cyclictest holds ``/dev/cpu_dma_latency`` at 0 while it runs). Without the privilege
+    for ``-p`` it is rerun without priority (``policy`` says so).
     """
     exe = cyclictest_available()
     if exe is None:
         raise FileNotFoundError("cyclictest not found (apt-get install rt-tests)")
     cmd = [exe, "-t1", "-i", str(period_us), "-D", f"{max(1, round(seconds))}", "-q",
-           "-h", str(max_us), "-m"]
+           "-v", "-m"]
     policy = "other"
     if priority is not None:
         cmd[2:2] = ["-p", str(priority)]
@@ -151,17 +192,11 @@ def cyclictest_run(period_us: int, seconds: float, priority: int | None,
         res = cyclictest_run(period_us, seconds, None, max_us)
         res["policy"] = f"other (-p {priority} refused: {p.stderr.strip()[:120]})"
         return res
-    hist = np.zeros(max_us + 2, dtype=np.int64)
-    mx = 0.0
-    for line in p.stdout.splitlines():
-        if line.startswith("# Max Latencies:"):
-            mx = float(line.split(":")[1].split()[0])
-        elif line.startswith("# Histogram Overflows:"):
-            hist[-1] = int(line.split(":")[1].split()[0])
-        elif line and line[0].isdigit():
-            a, b = line.split()[:2]
-            hist[int(a)] += int(b)
-    return {"hist": hist, "max": mx, "cycles": int(hist.sum()), "cmd": " ".join(cmd),
+    lat = np.array([int(m.group(1)) for line in p.stdout.splitlines()
+                    if (m := _VERBOSE_ROW.match(line))], dtype=np.int64)
+    hist = np.bincount(np.minimum(lat, max_us + 1), minlength=max_us + 2)
+    return {"hist": hist, "max": float(lat.max()) if lat.size else 0.0,
+            "cycles": int(hist.sum()), "latencies_us": lat, "cmd": " ".join(cmd),
             "policy": policy}
 
 
@@ -193,6 +228,8 @@ ALTERNATIVES: list[tuple[str, str, dict[str, Any]]] = [
         "controller.solver": "daqp", "controller.warm_start": False}}),
     ("sleep-spin+fifo+daqp", "loop", {"wake": "sleep-spin", "fifo": True, "extra": {
         "controller.solver": "daqp", "controller.warm_start": False}}),
+    ("sleep-spin+dma0", "loop", {"wake": "sleep-spin", "extra": {
+        "loop.cpu_dma_latency_us": 0}}),
 ]
 
 
@@ -220,16 +257,22 @@ def floor_rounds(rate_hz: int, seconds: dict[str, float], rounds: int,
         runs = pool[key]
         hist = np.sum([x["hist"] for x in runs], axis=0)
         ct_rounds[key] = [hist_pct(x["hist"], x["max"]) for x in runs]
+        # consecutive wakes: period + the change of latency, within each run
+        gaps = np.concatenate([period_us + np.diff(x["latencies_us"]).astype(float)
+                               for x in runs])
         out["cyclictest"][key] = hist_pct(hist, max(x["max"] for x in runs)) | {
             "policy": runs[0]["policy"], "cycles": int(hist.sum()), "cmd": runs[0]["cmd"],
             "seconds": seconds[key], "per_round": ct_rounds[key],
             # wakes later than one period: the machine's own share of "late past the period"
-            "late_past_period": int(hist[period_us:].sum())}
+            "late_past_period": int(hist[period_us:].sum()),
+            **intervals_figures(gaps, period_us)}
     for key in (a[0] for a in alts if a[1] == "loop"):
         runs = pool[key]
         per_round = [percentiles(x["lateness"]) for x in runs]
         entry: dict[str, Any] = {
             "lateness_us": percentiles(np.concatenate([x["lateness"] for x in runs])),
+            "first_wake_us": percentiles(np.concatenate([x["first_wake"] for x in runs])),
+            **intervals_figures(np.concatenate([x["intervals"] for x in runs]), period_us),
             "cycle_us": percentiles(np.concatenate([x["compute"] for x in runs])),
             **{k: int(sum(x[k] for x in runs))
                for k in ("late_past_period", "cycles", "skipped_periods")},
@@ -363,3 +406,61 @@ def alloc_per_cycle(warmup_cycles: int, cycles: int) -> dict[str, Any]:
             "factor_cache_sets_second_half": [int(mid[1]), sets_after],
             "factor_cache_bytes_per_set": per_set,
             "factor_cache_bound_bytes": per_set * cache_size}
+
+
+def _row(name: str, e: dict[str, Any], b2b_p99: float | None) -> str:
+    """One alternative's line of :func:`main`'s table."""
+    f = lambda d, k="p99": f"{d[k]:8.1f}" if d else "       -"  # noqa: E731
+    cyc = e.get("cycle_us")
+    ratio = f"{cyc['p99'] / b2b_p99:6.2f}x" if cyc and b2b_p99 else "      -"
+    return (f"{name:26s} {f(cyc, 'p50')} {f(cyc)} {ratio} {f(e.get('lateness_us'))} "
+            f"{f(e.get('first_wake_us'))} {f(e.get('period_jitter_us'))} "
+            f"{e.get('stalls_past_period', '-'):>7}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m tools.bench_loop``: the loop against cyclictest, interleaved in rounds."""
+    names = [a[0] for a in ALTERNATIVES]
+    ap = argparse.ArgumentParser(
+        prog="python -m tools.bench_loop", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="The daemon's loop (default configuration, simulated rig, real clock) "
+        "against cyclictest, alternatives interleaved in rounds, and the same cycles back "
+        "to back on the virtual clock. Per alternative: cycle compute p50/p99 and its p99 "
+        "over back to back's, the wake lateness p99 (after the spin), the first wake-up's "
+        "p99 (the sleep's return, before any spin: cyclictest's measure), the period jitter "
+        "p99 (consecutive cycle starts, skipped periods included) and the stalls past a "
+        "period (intervals over two periods), all us.",
+        epilog="alternatives: " + ", ".join(names) + "\n\nexample: python -m tools.bench_loop "
+        "--rate 1000 --seconds 5 --alternatives cyclictest sleep-spin sleep-spin+dma0")
+    ap.add_argument("--rate", type=int, default=200, choices=(200, 1000), help="loop rate, Hz")
+    ap.add_argument("--seconds", type=float, default=5.0,
+                    help="wall time of each alternative in total, s (default 5)")
+    ap.add_argument("--rounds", type=int, default=2, help="rounds (default 2)")
+    ap.add_argument("--alternatives", nargs="+", choices=names, metavar="NAME",
+                    default=["cyclictest", "sleep-spin"], help="what to run (see below)")
+    ap.add_argument("--b2b-seconds", type=float, default=5.0,
+                    help="simulated seconds of the back-to-back run (default 5)")
+    ap.add_argument("--json", metavar="PATH", help="write the figures as JSON")
+    a = ap.parse_args(argv)
+    if a.seconds <= 0 or a.rounds < 1 or a.b2b_seconds <= 0:
+        ap.error("--seconds and --b2b-seconds must be > 0, --rounds >= 1")
+    res = floor_rounds(a.rate, dict.fromkeys(a.alternatives, a.seconds), a.rounds,
+                       lambda m: print(m, file=sys.stderr))
+    b2b = back_to_back(a.rate, a.b2b_seconds)
+    b2b_p99 = b2b["stages_us"]["compute_us"]["p99"]
+    print(f"{a.rate} Hz, {a.rounds} rounds; back to back cycle p50 / p99 "
+          f"{b2b['stages_us']['compute_us']['p50']:.1f} / {b2b_p99:.1f} us")
+    print(f"{'':26s} {'cyc p50':>8} {'cyc p99':>8} {'/b2b':>7} {'late p99':>8} "
+          f"{'1st wake':>8} {'jitter':>8} {'stalls':>7}")
+    for k, e in res["cyclictest"].items():
+        print(_row(k, {"lateness_us": e, "first_wake_us": e} | e, None))
+    for k, e in res["loop"].items():
+        print(_row(k, e, b2b_p99))
+    if a.json:
+        Path(a.json).write_text(json.dumps({"rate_hz": a.rate, "back_to_back": b2b} | res,
+                                           indent=2, default=float) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

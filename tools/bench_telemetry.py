@@ -18,10 +18,10 @@ from typing import Any
 import numpy as np
 
 from maglev_rt.config import Config, with_overrides
+from maglev_rt.runtime.rt import realtime_knobs
 from maglev_rt.runtime.session import build_session
 from maglev_rt.runtime.stats import percentiles
 from maglev_rt.services.telemetry import Telemetry, free_port
-from tools.bench_loop import realtime_knobs
 
 
 def benchmark_control_cost(duration_s: float = 10.0, repeats: int = 3, clock: str = "virtual",
@@ -57,7 +57,7 @@ def benchmark_control_cost(duration_s: float = 10.0, repeats: int = 3, clock: st
                     s, record_path=Path(d) / "bench.rrd", grpc=True, grpc_port=free_port(),
                     connect_url="", mode=mode,
                     ring_capacity=max(4096, s.stats.capacity - 1)).start()
-                with realtime_knobs(cfg) if clock == "real" else contextlib.nullcontext():
+                with realtime_knobs(cfg.loop) if clock == "real" else contextlib.nullcontext():
                     s.run()
                 summ = tel.close() if tel is not None else {}
             comp, late = (percentiles(s.stats.retained(k)) for k in ("compute_us", "lateness_us"))

@@ -5,11 +5,14 @@ called in-process, and the calling thread must not stay under ``SCHED_FIFO``, pi
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import gc
+import inspect
 import os
 import sys
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -130,6 +133,19 @@ def apply_realtime(timer_slack_ns: int = 0, sched_fifo: bool | str = False,
         gc.freeze()
         rep.applied.append(f"gc frozen ({gc.get_freeze_count()} objects)")
     return rep
+
+
+@contextlib.contextmanager
+def realtime_knobs(loop_cfg: Any) -> Iterator[list[str]]:
+    """The ``[loop]`` section's knobs (every :func:`apply_realtime` argument it has) applied
+    around a block, as ``maglev-rt run`` applies them, and undone after; yields the
+    warnings (``maglev-rt tune-host``, ``tools.bench_loop``)."""
+    params = inspect.signature(apply_realtime).parameters
+    rep = apply_realtime(**{k: getattr(loop_cfg, k) for k in params if hasattr(loop_cfg, k)})
+    try:
+        yield rep.warnings
+    finally:
+        release_realtime(loop_cfg.gc_freeze, rep)  # every knob back as it was
 
 
 def release_realtime(gc_freeze: bool, rep: RtReport | None = None) -> None:
