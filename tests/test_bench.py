@@ -11,8 +11,10 @@ import itertools
 import json
 import os
 import subprocess
+import sys
 from collections.abc import Iterator
 from fractions import Fraction
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -27,6 +29,7 @@ from tools.bench_report import BEGIN, END, render_markdown
 from tools.bench_solvers import SOLVERS, DaqpDirect, available
 
 REQUIRED = ("maglev_rt", "piqp", "daqp", "osqp", "quadprog", "cvxpy")
+ROOT = Path(__file__).resolve().parents[1]
 
 
 #: The time ``cyclictest`` may take here: ``CT_TIMEOUT_PER_S`` per second of its ``-D``
@@ -88,13 +91,19 @@ def test_json_has_the_documented_names(doc: dict[str, Any]) -> None:
             assert isinstance(q[k], float), (name, k)
         assert len(q["ratio_to_maglev_rt_per_round"]) == bench.TINY.qp_rounds
     assert doc["qp_sequence"]["qps"] >= 300
+    assert doc["tune_host"]["chosen"] in [c["name"] for c in doc["tune_host"]["candidates"]]
     for rate in ("200hz", "1000hz"):
+        assert doc["loop"][rate]["tuned"]["cycles"] > 100  # tune-host's choice ran too
         e = doc["loop"][rate]["sleep-spin"]
+        for k in ("first_wake_us", "period_jitter_us"):  # like for like (issue 28)
+            assert set(e[k]) == {"p50", "p99", "max"}, k
+        assert isinstance(e["stalls_past_period"], int) and e["intervals"] > 100
         assert set(e["lateness_us"]) == {"p50", "p99", "max"}
         assert set(e["cycle_us"]) == {"p50", "p99", "max"}
         assert isinstance(e["late_past_period"], int) and e["cycles"] > 100
         if cyclictest_available():  # CI (MAGLEV_RT_REQUIRE_ALL=1) insists on it below
-            assert set(doc["cyclictest"][rate]) >= {"p50", "p99", "max"}
+            assert set(doc["cyclictest"][rate]) >= {"p50", "p99", "max", "period_jitter_us",
+                                                    "stalls_past_period"}
             assert len(e["ratio_p99_to_cyclictest_per_round"]) == bench.TINY.loop_rounds
     assert [(p["N"], p["M"]) for p in doc["scaling"]] == list(bench.TINY.scaling)
     for p in doc["scaling"]:
@@ -137,8 +146,48 @@ def test_report_renders_and_keeps_the_analysis(doc: dict[str, Any], tmp_path) ->
     text = render_markdown(doc, keep_analysis(out))
     assert "hand-written" in text and "old tables" not in text
     for heading in ("## Targets", "## 1. QP solvers", "## 3. Against the machine's floor",
+                    "### Like for like", "### The wait chosen on this host",
                     "## 4. Scaling", "## 5. Allocation"):
         assert heading in text
+    assert f"| CPU | {doc['machine']['cpu']} " in text
+    assert "Which comparison is which" in text
+    before = doc | {"targets": [t | {"value_text": "BEFORE-" + t["key"]}
+                                for t in doc["targets"]]}
+    from tools.bench_report import before_summary
+
+    doc2 = doc | {"before": before_summary(before) | {"commit": "abc1234"}}
+    doc2["before"]["targets"] = before["targets"]
+    text = render_markdown(doc2)
+    assert "before (abc1234)" in text and "BEFORE-cycle" in text and "BEFORE-sim" in text
+
+
+#: Every benchmark module with a command line (issue 28: each runs on its own).
+BENCH_MODULES = ("tools.bench", "tools.bench_loop", "tools.bench_solvers", "tools.bench_exact",
+                 "tools.bench_can", "tools.bench_telemetry", "tools.qp_sequence",
+                 "tools.bench_report")
+
+
+@pytest.mark.parametrize("module", BENCH_MODULES)
+def test_every_bench_module_has_a_command_line_that_helps(module: str) -> None:
+    """``python -m MODULE --help`` exits 0 and says what the module measures (a usage line
+    and a description, not an empty page); an unknown option exits 2, no traceback."""
+    env = os.environ | {"PYTHONPATH": str(ROOT)}
+    r = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True,
+                       text=True, timeout=120, cwd=ROOT, env=env)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith(f"usage: python -m {module}") and len(r.stdout) > 300, r.stdout
+    bad = subprocess.run([sys.executable, "-m", module, "--no-such-option"],
+                         capture_output=True, text=True, timeout=120, cwd=ROOT, env=env)
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr, bad.stderr
+
+
+def test_period_jitter_and_stalls_count_every_gap() -> None:
+    """A stall anywhere in a cycle lengthens the interval to the next start: jitter and the
+    stall count see it whatever the wake lateness says."""
+    gaps = np.array([5000.0] * 98 + [10500.0, 4990.0])
+    f = bench_loop.intervals_figures(gaps, 5000.0)
+    assert f["stalls_past_period"] == 1 and f["intervals"] == 100
+    assert f["period_jitter_us"]["max"] == 5500.0 and f["period_jitter_us"]["p50"] == 0.0
 
 
 def test_bareiss_adjugate_is_exact() -> None:

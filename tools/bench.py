@@ -33,8 +33,9 @@ from maglev_rt.config import Config, with_overrides
 from maglev_rt.control.mpc import MpcController
 from maglev_rt.control.qp import PATH_NAMES, SOLVED, DaqpSolver, WarmStartSolver
 from maglev_rt.runtime.session import build_session
+from maglev_rt.services.tune_host import tune_host
 from tools import bench_loop, bench_solvers, qp_sequence
-from tools.bench_report import evaluate_targets, keep_analysis, render_markdown
+from tools.bench_report import before_summary, evaluate_targets, keep_analysis, render_markdown
 from tools.bench_solvers import FloatArray, make, references, rotated, timed, us_stats
 
 
@@ -54,6 +55,9 @@ class Plan:
     alloc: tuple[int, int]  # warm-up cycles, traced cycles
     profile: bool = True
     solvers: tuple[str, ...] = tuple(bench_solvers.SOLVERS)
+    #: ``maglev-rt tune-host`` at 200 Hz first (s per candidate per round, rounds; 0: not
+    #: run): its choice runs as the loop alternative ``tuned`` at every rate
+    tune: tuple[float, int] = (0.0, 0)
 
 
 _GRID = tuple((n, m) for n in (10, 20, 50, 100, 200) for m in (2, 4, 10))
@@ -64,16 +68,17 @@ _ALL = [key for key, _kind, _opt in bench_loop.ALTERNATIVES]
 FULL = Plan("full", 13.0, 3, 4,
             {200: dict.fromkeys(_ALL, 20.0),
              1000: dict.fromkeys(_ALL, 20.0) | {"cyclictest": 60.0, "sleep-spin": 60.0}},
-            _GRID, 3.0, 2, {200: 60.0, 1000: 20.0}, (40000, 5000))
+            _GRID, 3.0, 2, {200: 60.0, 1000: 20.0}, (40000, 5000), tune=(5.0, 3))
 QUICK = Plan("quick", 2.6, 2, 2,
              {200: dict.fromkeys(_ALL, 2.0),
               1000: dict.fromkeys(_ALL, 2.0) | {"cyclictest": 4.0, "sleep-spin": 4.0}},
-             _GRID, 0.9, 1, {200: 10.0, 1000: 4.0}, (2000, 1000))
+             _GRID, 0.9, 1, {200: 10.0, 1000: 4.0}, (2000, 1000), tune=(1.5, 2))
 #: For tests: a few hundred QPs, ~1 s loops.
 TINY = Plan("tiny", 0.3, 2, 1,
             {200: {"cyclictest": 1.0, "sleep-spin": 1.0},
              1000: {"cyclictest": 1.0, "sleep-spin": 1.0}},
-            ((10, 2), (20, 4)), 0.5, 1, {200: 2.0, 1000: 1.0}, (300, 200), profile=False)
+            ((10, 2), (20, 4)), 0.5, 1, {200: 2.0, 1000: 1.0}, (300, 200), profile=False,
+            tune=(0.25, 1))
 
 
 class Progress:
@@ -336,9 +341,16 @@ def run_loops(plan: Plan, progress: Progress) -> dict[str, Any]:
     out: dict[str, Any] = {"loop": {}, "cyclictest": {}, "back_to_back": {}}
     if bench_loop.cyclictest_available() is None:
         out["cyclictest_skipped"] = "cyclictest not found (apt-get install rt-tests)"
+    chosen = None
+    if plan.tune[1]:
+        progress("maglev-rt tune-host at 200 Hz (the wait chosen on this host)")
+        out["tune_host"] = tune_host(bench_loop.bench_config(200), *plan.tune)
+        chosen = out["tune_host"]["chosen"]
     for rate, secs in plan.loop_s.items():
         key = f"{rate}hz"
-        fr = bench_loop.floor_rounds(rate, secs, plan.loop_rounds, progress)
+        extra = [bench_loop.tuned_alternative(chosen, rate)] if chosen else []
+        secs = secs | ({"tuned": secs["sleep-spin"]} if chosen else {})
+        fr = bench_loop.floor_rounds(rate, secs, plan.loop_rounds, progress, extra)
         out["loop"][key] = fr["loop"]
         ct = fr["cyclictest"]
         if "cyclictest" in ct:
@@ -409,11 +421,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", metavar="PATH", help="write the results as JSON")
     ap.add_argument("--out", metavar="PATH", help="write the report (e.g. BENCHMARKS.md)")
     ap.add_argument("--only", nargs="+", choices=tuple(PARTS), help="run only these parts")
+    ap.add_argument("--before", metavar="PATH", help="an earlier run's --json: its targets "
+                    "fill the report's 'before' column")
     args = ap.parse_args(argv)
+    before = json.loads(Path(args.before).read_text()) if args.before else None
     plan = QUICK if args.quick else FULL
     cmd = "python -m tools.bench" + (" " + " ".join(argv if argv is not None else sys.argv[1:]))
     result = run(plan, Progress(), args.only or tuple(PARTS))
     result["command"] = cmd.strip()
+    if before is not None:
+        result["before"] = before_summary(before)
     doc = _clean(result)
     if args.json:
         Path(args.json).write_text(json.dumps(doc, indent=2) + "\n")

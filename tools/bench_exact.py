@@ -259,3 +259,39 @@ def max_violation(data: QpData, x: FloatArray, lo: FloatArray, hi: FloatArray) -
         if data.m:
             v = max(v, float(np.max(gx - hi)), float(np.max(lo - gx)))
     return v
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m tools.bench_exact``: certify the recorded sequence's optima."""
+    import argparse
+    import time
+
+    from tools import bench_solvers, qp_sequence
+
+    ap = argparse.ArgumentParser(
+        prog="python -m tools.bench_exact",
+        description="Record the QP sequence (tools.qp_sequence) and certify each QP's "
+        "optimum exactly (integer KKT of the active set daqp proposes: every inequality and "
+        "multiplier sign checked in rationals); print how many were certified, the time per "
+        "QP, and how far the daemon's solver (maglev_rt) is from the certified optima.",
+        epilog="example: python -m tools.bench_exact --record-s 1")
+    ap.add_argument("--record-s", type=float, default=1.0,
+                    help="simulated seconds of each of the 4 recording runs (default 1)")
+    a = ap.parse_args(argv)
+    if not a.record_s > 0:
+        ap.error("--record-s must be > 0")
+    data, log = qp_sequence.record_sequence(a.record_s)
+    t0 = time.perf_counter()
+    ref, unverified = bench_solvers.references(data, log)
+    dt = time.perf_counter() - t0
+    res = bench_solvers.replay(["maglev_rt"], data, log, 1)["maglev_rt"]
+    assert res.xs is not None and res.status is not None
+    err, viol, fails = bench_solvers.accuracy(data, log, res.xs, res.status, ref)
+    print(f"{len(log)} QPs: {len(log) - unverified} certified ({unverified} not), "
+          f"{1e3 * dt / len(log):.1f} ms per QP; maglev_rt: max error {err:.1e} V, max "
+          f"violation {viol:.1e} V, {fails} failed")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

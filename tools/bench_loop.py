@@ -43,6 +43,7 @@ from maglev_rt.runtime.rt import realtime_knobs
 from maglev_rt.runtime.session import Session, build_session
 from maglev_rt.runtime.stats import percentiles
 from maglev_rt.runtime.supervisor import RUNNING
+from maglev_rt.services import tune_host
 from tools.bench_solvers import rotated
 from tools.qp_sequence import PROFILE
 
@@ -233,15 +234,26 @@ ALTERNATIVES: list[tuple[str, str, dict[str, Any]]] = [
 ]
 
 
+def tuned_alternative(chosen: str, rate_hz: int) -> tuple[str, str, dict[str, Any]]:
+    """``maglev-rt tune-host``'s chosen candidate as an alternative at ``rate_hz`` (its
+    keys for that period: a full spin is a full spin of the period), key ``"tuned"``."""
+    keys = dict(tune_host.candidates(1.0 / rate_hz))[chosen]
+    return ("tuned", "loop", {"wake": keys.get("wake", "sleep-spin"), "extra": {
+        f"loop.{k}": v for k, v in keys.items() if k != "wake"}})
+
+
 def floor_rounds(rate_hz: int, seconds: dict[str, float], rounds: int,
-                 progress: Callable[[str], None] = lambda s: None) -> dict[str, Any]:
-    """Every alternative at ``rate_hz``, ``seconds[key]`` in total each, in ``rounds``.
+                 progress: Callable[[str], None] = lambda s: None,
+                 extra: list[tuple[str, str, dict[str, Any]]] | None = None) -> dict[str, Any]:
+    """Every alternative at ``rate_hz`` (:data:`ALTERNATIVES` and ``extra``), ``seconds[key]``
+    in total each, in ``rounds``.
 
     Returns ``{"loop": {strategy: ...}, "cyclictest": {...}}`` in the JSON's shape (plus
     per-round ratios of the loop's lateness to cyclictest's, same round).
     """
     have_ct = cyclictest_available() is not None
-    alts = [a for a in ALTERNATIVES if a[0] in seconds and (a[1] == "loop" or have_ct)]
+    alts = [a for a in [*ALTERNATIVES, *(extra or [])]
+            if a[0] in seconds and (a[1] == "loop" or have_ct)]
     period_us = round(1e6 / rate_hz)
     pool: dict[str, list[dict[str, Any]]] = {a[0]: [] for a in alts}
     for r in range(rounds):

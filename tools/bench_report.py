@@ -1,5 +1,8 @@
 """The issue's targets, judged from a benchmark result, and ``BENCHMARKS.md``.
 
+One piece (over 450 lines) because every table reads the same JSON document's shape and
+the targets judge the figures the tables show: split, each half would restate the other.
+
 :func:`render_markdown` writes every table from the JSON document. The analysis (what
 limits a missed target and what would fix it) cannot be generated: it lives in the
 existing ``BENCHMARKS.md`` between ``<!-- analysis -->`` and ``<!-- /analysis -->`` and is
@@ -27,9 +30,8 @@ def _get(d: Any, *path: str) -> Any:
 def _target(key: str, value: float | None, met: bool | None, text: str,
             margin: str) -> dict[str, Any]:
     """Target ``key``'s row (``margin``, by how much it was missed, only kept when missed)."""
-    name, before = TARGETS[key]
-    return {"target": name, "value": value, "met": met, "value_text": text,
-            "margin": margin if met is False else "", "before": before}
+    return {"key": key, "target": TARGETS[key], "value": value, "met": met,
+            "value_text": text, "margin": margin if met is False else ""}
 
 
 #: What the allocation trace's whole window may keep and still count as "0 B retained per
@@ -37,39 +39,45 @@ def _target(key: str, value: float | None, met: bool | None, text: str,
 #: growth (judged on the second half of the window).
 ONCE_KEPT_BYTES = 1024
 
-#: Each target of issue 13 (they supersede the first benchmark issue's): key -> (its name,
-#: its figure at commit BEFORE_COMMIT, the full run of 2026-12-12 in BENCHMARKS.md before
-#: issue 13, for the report's "before" column).
-BEFORE_COMMIT = "a85120e"
-TARGETS: dict[str, tuple[str, str]] = {
-    "p99_us": ("maglev_rt QP p99 within 2x of daqp's p99 (recorded sequence)",
-               "157.8 us vs 7.5 us = 21.0x"),
-    "median_us": ("maglev_rt QP median within 1.2x of daqp's (recorded sequence)",
-                  "6.6 us vs 4.3 us = 1.52x"),
-    "exact": ("maglev_rt QP exact to 1e-9 V against the certified optimum (recorded sequence)",
-              "max error 3.8e-13 V"),
-    "scaling": ("scaling: exact to 1e-6 V, no failed step, up to N=200 for M=2, 4, 10",
-                "first inaccurate N: M=2: 100, M=4: 50, M=10: 50 (grid to N=100)"),
-    "n100": ("scaling: median controller step at N=100 under 50 us (M=2, 4, 10)",
-             "453 / 930 / 1629 us (M=2 / 4 / 10)"),
-    "cycle": ("cycle compute p99 under 150 us inside the 200 Hz loop (default configuration)",
-              "p99 720.8 us"),
-    "1khz": ("1 kHz, docs/examples/1khz.toml with the default solver, 60 s: no deadline fault, "
-             "fewer cycles late past the next period than cyclictest's late wakes",
-             "2 deadline faults (piqp); 242 late vs cyclictest 54"),
-    "wake": ("wake lateness p99 at 200 Hz, default configuration, no worse than cyclictest's "
-             "(where SCHED_FIFO is permitted)", "130.5 us vs 84 us = 1.55x (default was the "
-             "normal scheduler; 41.3 us = 0.49x with sched_fifo = true)"),
-    "alloc": ("allocation: 0 B retained per steady-state cycle, transient under 256 B per "
-              "cycle", "8.90 B/cycle kept, 1791 B transient per cycle"),
-    "sim": ("virtual time at least 200x real time (default configuration)", "164x"),
+#: The targets (issue 28's, with issue 13's that still stand): key -> name. The report's
+#: "before" column is another run's JSON judged by the same code (``tools.bench --before``).
+TARGETS: dict[str, str] = {
+    "qp_median": "maglev_rt QP step median under 1 us (recorded sequence)",
+    "qp_p99": "maglev_rt QP step p99 under 5 us, interleaved with the other solvers",
+    "p99_us": "maglev_rt QP p99 within 2x of daqp's p99 (recorded sequence)",
+    "median_us": "maglev_rt QP median within 1.2x of daqp's (recorded sequence)",
+    "exact": "maglev_rt QP exact to 1e-9 V against the certified optimum (recorded sequence)",
+    "scaling": "scaling: exact to 1e-6 V, no failed step, up to N=200 for M=2, 4, 10",
+    "n100": "scaling: median controller step at N=100 under 50 us (M=2, 4, 10)",
+    "cycle": "200 Hz cycle compute p99 under 150 us and at most 1.5x back to back's p99 "
+             "(the wait tune-host chose, else the default)",
+    "1khz": "1 kHz (docs/examples/1khz.toml, default solver): no deadline fault, stalls "
+            "past a period (every stall: intervals between cycle starts over two periods) "
+            "no more than cyclictest's",
+    "wake": "wake lateness p99 at 200 Hz, default configuration, no worse than cyclictest's "
+            "(where SCHED_FIFO is permitted)",
+    "alloc": "allocation: 0 B retained per steady-state cycle, transient under 256 B per cycle",
+    "sim": "virtual time at least 300x real time (default configuration)",
 }
+
+
+def judged_loop(r: dict[str, Any], rate: str) -> tuple[str, dict[str, Any] | None]:
+    """The loop alternative the targets judge at ``rate``: ``tuned`` (tune-host's choice)
+    when the run has it, else the default ``sleep-spin``."""
+    loop = _get(r, "loop", rate) or {}
+    name = "tuned" if "tuned" in loop else "sleep-spin"
+    return name, loop.get(name)
 
 
 def evaluate_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
     """Each of :data:`TARGETS`: measured value, met or not, by how much, its figure before."""
     out = []
     ours, dq = _get(r, "qp", "maglev_rt"), _get(r, "qp", "daqp")
+    if ours:
+        m, p = ours["median_us"], ours["p99_us"]
+        out.append(_target("qp_median", m, m < 1.0, f"median {m:.2f} us",
+                           f"missed by {m - 1.0:.2f} us"))
+        out.append(_target("qp_p99", p, p < 5.0, f"p99 {p:.2f} us", f"missed by {p - 5:.2f} us"))
     for key, lim in (("p99_us", 2.0), ("median_us", 1.2)):
         if ours and dq:
             ratio = ours[key] / dq[key]
@@ -99,27 +107,33 @@ def evaluate_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
                            " / ".join(f"{v:.1f}" for v in at100.values())
                            + " us (M=" + " / ".join(str(m) for m in at100) + ")",
                            f"missed by {worst - 50:.1f} us"))
-    c = _get(r, "loop", "200hz", "sleep-spin", "cycle_us", "p99")
-    if c is not None:
-        out.append(_target("cycle", c, c < 150.0, f"p99 {c:.1f} us",
-                           f"missed by {c - 150:.1f} us ({c / 150:.2f}x)"))
-    e = _get(r, "loop", "1000hz", "sleep-spin")
+    name, e = judged_loop(r, "200hz")
+    b2b = _get(r, "back_to_back", "200hz", "stages_us", "compute_us", "p99")
+    if e and b2b:
+        c = e["cycle_us"]["p99"]
+        ratio = c / b2b
+        out.append(_target("cycle", c, c < 150.0 and ratio <= 1.5,
+                           f"{name}: p99 {c:.1f} us = {ratio:.2f}x back to back's {b2b:.1f} us",
+                           "; ".join(x for x in (
+                               f"{c - 150:.1f} us over 150" if c >= 150 else "",
+                               f"{ratio / 1.5:.2f}x over 1.5x" if ratio > 1.5 else "") if x)))
+    name, e = judged_loop(r, "1000hz")
     ct = _get(r, "cyclictest", "1000hz")
     if e:
         deadline = [f for f in e.get("faults") or [] if "deadline" in f]
-        ct_late = ct.get("late_past_period") if ct else None
-        late = e["late_past_period"]
-        fewer = ct_late is not None and late < ct_late
-        long_enough = e.get("seconds", 0) >= 60
-        met = not deadline and not e.get("faults") and fewer and long_enough
-        out.append(_target("1khz", late, met,
-                           f"{len(deadline)} deadline faults ({len(e.get('faults') or [])} in "
-                           f"all) in {e.get('seconds', 0):g} s; {late} of {e['cycles']} cycles "
-                           f"late vs cyclictest {ct_late}",
+        stalls = e.get("stalls_past_period", e["late_past_period"])  # older runs: skips only
+        ct_stalls = ct.get("stalls_past_period", ct.get("late_past_period")) if ct else None
+        few = ct_stalls is not None and stalls <= ct_stalls
+        met = not deadline and not e.get("faults") and few
+        out.append(_target("1khz", stalls, met,
+                           f"{name}: {len(deadline)} deadline faults ({len(e.get('faults') or [])}"
+                           f" in all) in {e.get('seconds', 0):g} s; {stalls} stalls in "
+                           f"{e['cycles']} cycles vs cyclictest {ct_stalls}"
+                           + ("" if "stalls_past_period" in e else
+                              " (an older run: skipped periods only)"),
                            "; ".join(x for x in (
-                               "" if long_enough else "shorter than 60 s",
                                f"{len(e.get('faults') or [])} faults" if e.get("faults") else "",
-                               "" if fewer else "not fewer late cycles") if x)))
+                               "" if few else "more stalls than cyclictest") if x)))
     lp = _get(r, "loop", "200hz", "sleep-spin")
     cp = _get(r, "cyclictest", "200hz", "p99")
     if lp and cp:
@@ -149,8 +163,16 @@ def evaluate_targets(r: dict[str, Any]) -> list[dict[str, Any]]:
                                f"transient {a / 256:.2f}x the limit" if a >= 256 else "") if x)))
     sp = r.get("sim_speed_x_realtime")
     if sp is not None:
-        out.append(_target("sim", sp, sp >= 200, f"{sp:.0f}x", f"missed by {200 / sp:.2f}x"))
+        out.append(_target("sim", sp, sp >= 300, f"{sp:.0f}x", f"missed by {300 / sp:.2f}x"))
     return out
+
+
+def before_summary(b: dict[str, Any]) -> dict[str, Any]:
+    """An earlier run's document as the report's ``before``: its commit, plan, date, CPU,
+    and its targets judged by this code."""
+    m = b.get("machine", {})
+    return {"commit": m.get("git_commit"), "plan": b.get("plan"), "date": m.get("date"),
+            "cpu": m.get("cpu"), "targets": evaluate_targets(b)}
 
 
 def _f(v: Any, fmt: str = ".1f") -> str:
@@ -181,6 +203,63 @@ def keep_analysis(path: Path) -> str:
     return f"{BEGIN}\n_(analysis not written yet)_\n{END}"
 
 
+def like_for_like(r: dict[str, Any]) -> list[str]:
+    """Section 3's like-for-like tables: the first wake-up and the period jitter."""
+    loop = r.get("loop") or {}
+    L = ["### Like for like", "",
+         "Which comparison is which: section 3's lateness is the cycle's start (after the "
+         "sliced sleep *and* the spin to the deadline) against cyclictest's single sleep: "
+         "not like for like. Here, like for like: **first wake-up** = when the loop's sleep "
+         "returned (before any spin) against the time it slept to (the deadline minus "
+         "`loop.spin_s`), beside cyclictest's wake against its deadline; **period jitter** = "
+         "|time between consecutive cycle starts - period|, skipped periods included (a "
+         "stall anywhere in a cycle shows), beside the same of cyclictest's consecutive "
+         "wakes (its per-cycle latencies, `-v`); **stalls** = intervals over two periods "
+         "(a whole period without a cycle start), both sides. us, p50 / p99 / max; ratios: "
+         "loop p99 / cyclictest p99 (SCHED_FIFO 50; cyclictest also holds "
+         "`/dev/cpu_dma_latency` at 0 while it runs, the loop only with "
+         "`loop.cpu_dma_latency_us = 0`).", ""]
+    for rate, strat in loop.items():
+        ct = _get(r, "cyclictest", rate) or {}
+        cw, cj = ct.get("p99"), _get(ct, "period_jitter_us", "p99")
+
+        def ratio(v: float | None, ref: float | None) -> str:
+            return f"{v / ref:.2f}x" if v is not None and ref else "-"
+
+        rows = [[f"cyclictest ({ct.get('policy')})", _pct3(ct, ".0f"), "1",
+                 _pct3(ct.get("period_jitter_us"), ".0f"), "1",
+                 f"{ct.get('stalls_past_period', '-')} / {ct.get('intervals', '-')}"]] if ct else []
+        rows += [[f"loop {name}", _pct3(e.get("first_wake_us")),
+                  ratio(_get(e, "first_wake_us", "p99"), cw), _pct3(e.get("period_jitter_us")),
+                  ratio(_get(e, "period_jitter_us", "p99"), cj),
+                  f"{e.get('stalls_past_period', '-')} / {e.get('intervals', '-')}"]
+                 for name, e in strat.items()]
+        L += [f"**{rate}**", "", *md_table(
+            ["alternative", "first wake-up", "p99 / cyclictest", "period jitter",
+             "p99 / cyclictest", "stalls / intervals"], rows), ""]
+    return L
+
+
+def tuned_wait(r: dict[str, Any]) -> list[str]:
+    """The ``tune-host`` run that chose the ``tuned`` alternative's wait."""
+    th = r.get("tune_host")
+    if not th:
+        return []
+    return ["### The wait chosen on this host", "",
+            f"`maglev-rt tune-host` at 200 Hz (the section's configuration, {th['rounds']} "
+            f"rounds of {th['seconds']:g} s per candidate, interleaved with back to back, "
+            f"whose cycle p99 was {th['back_to_back_p99_us']:.1f} us): the lowest p99 ratio "
+            f"wins, a tie within 5 % goes to the cheaper in CPU. Chosen: **{th['chosen']}** "
+            "(the `tuned` rows above: " + ", ".join(f"`{k} = {v}`" for k, v in th["loop"].items())
+            + "). CPU: the control thread's CPU time over the wall time (1.00: a core).", "",
+            *md_table(["candidate", "[loop] keys", "cycle p50 / p99 / max", "p99 / back to back",
+                       "CPU cores", "faults"],
+                      ([c["name"], ", ".join(f"{k} = {v}" for k, v in c["loop"].items()) or
+                        "(the configuration's)", _pct3(c["cycle_us"]),
+                        _f(c["ratio_p99_to_back_to_back"], ".2f"), _f(c["cpu_cores"], ".2f"),
+                        len(c["faults"])] for c in th["candidates"])), ""]
+
+
 def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
     """``BENCHMARKS.md`` from a (JSON-safe) result document."""
     m = r["machine"]
@@ -198,14 +277,16 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
           f"end {_rounds(m.get('loadavg_end'), '.2f')} |",
           f"| note | {m.get('shared')}: treat single numbers as samples, compare within a "
           "table (same run, interleaved) rather than across runs |", ""]
-    L += ["## Targets", "", f"Before: the full run at commit {BEFORE_COMMIT} (the figures of the "
-          "BENCHMARKS.md it produced); after: this run. The targets are issue 13's (they "
-          "supersede the first benchmark issue's).", "",
-          *md_table(["target", f"before ({BEFORE_COMMIT})", "after (this run)", "met",
-                   "by how much"],
-                  ([t["target"], t.get("before") or "-", t["value_text"],
-                    {True: "yes", False: "no"}.get(t["met"], "-"), t["margin"] or "-"]
-                   for t in r.get("targets", [])))]
+    bf = r.get("before") or {}
+    was = {t["key"]: t["value_text"] for t in bf.get("targets", [])}
+    label = f"before ({bf.get('commit')})" if bf else "before"
+    L += ["## Targets", "", (f"Before: the {bf.get('plan')} run at commit {bf.get('commit')} "
+          f"({bf.get('date')}, {bf.get('cpu')}), judged by this code; after: this run."
+                             if bf else "No earlier run given (`--before PATH`)."), "",
+          *md_table(["target", label, "after (this run)", "met", "by how much"],
+                    ([t["target"], was.get(t.get("key", ""), "-"), t["value_text"],
+                      {True: "yes", False: "no"}.get(t["met"], "-"), t["margin"] or "-"]
+                     for t in r.get("targets", [])))]
     L += ["", analysis or f"{BEGIN}\n{END}", ""]
 
     # 1. QP solvers
@@ -306,6 +387,8 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
             if ct:
                 L += ["", f"cyclictest command: `{ct.get('cmd')}`"]
             L.append("")
+        L += like_for_like(r)
+        L += tuned_wait(r)
 
     # 4. scaling
     sc = r.get("scaling")
@@ -395,3 +478,36 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
                 ([f"`{x['function']}`", f"{x['share'] * 100:.1f} %", x["calls"],
                   f"{x['own_us_per_call']:.2f}"] for x in rows)), ""]
     return "\n".join(L).rstrip() + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m tools.bench_report``: judge and render a saved run."""
+    import argparse
+    import json
+
+    ap = argparse.ArgumentParser(
+        prog="python -m tools.bench_report",
+        description="Judge the targets of a saved tools.bench run (its --json) with this "
+        "code and render BENCHMARKS.md from it (the analysis between the markers of an "
+        "existing --out file is kept); prints the targets.",
+        epilog="example: python -m tools.bench_report after.json --before before.json "
+        "--out BENCHMARKS.md")
+    ap.add_argument("result", help="the run's JSON (python -m tools.bench --json PATH)")
+    ap.add_argument("--before", metavar="PATH", help="an earlier run's JSON: the 'before' "
+                    "column")
+    ap.add_argument("--out", metavar="PATH", help="write the report here")
+    a = ap.parse_args(argv)
+    r = json.loads(Path(a.result).read_text())
+    r["targets"] = evaluate_targets(r)
+    if a.before:
+        r["before"] = before_summary(json.loads(Path(a.before).read_text()))
+    if a.out:
+        Path(a.out).write_text(render_markdown(r, keep_analysis(Path(a.out))))
+    for t in r["targets"]:
+        print(f"{'MET ' if t['met'] else 'MISS' if t['met'] is False else 'n/a '} "
+              f"{t['target']}: {t['value_text']}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -392,3 +392,50 @@ def summary(res: dict[str, Replay]) -> dict[str, dict[str, Any]]:
                                                                      strict=True)],
             "note": r.note}
     return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m tools.bench_solvers``: the recorded sequence through the solvers."""
+    import argparse
+    import dataclasses
+    import json
+
+    ap = argparse.ArgumentParser(
+        prog="python -m tools.bench_solvers",
+        description="Record the QP sequence (tools.qp_sequence: closed-loop virtual-time runs "
+        "of the daemon), replay it in order through each solver (rounds interleaved, fresh "
+        "setup each round, collector off) and judge every answer against the certified exact "
+        "optimum (tools.bench_exact). Prints median / p99 / max us per solve and the max "
+        "error; this is tools.bench's 'qp' part.",
+        epilog="solvers: " + ", ".join(SOLVERS) + " (one missing from the environment is "
+        "skipped with the reason). Example: python -m tools.bench_solvers --solvers "
+        "maglev_rt daqp --rounds 3")
+    ap.add_argument("--solvers", nargs="+", choices=tuple(SOLVERS), default=list(SOLVERS),
+                    metavar="NAME", help="which solvers (default: all)")
+    ap.add_argument("--rounds", type=int, default=2, help="rounds (default 2)")
+    ap.add_argument("--record-s", type=float, default=2.6,
+                    help="simulated seconds of each of the 4 recording runs (default 2.6)")
+    ap.add_argument("--json", metavar="PATH", help="write the figures as JSON")
+    a = ap.parse_args(argv)
+    if a.rounds < 1 or not a.record_s > 0:
+        ap.error("--rounds must be >= 1 and --record-s > 0")
+    from tools.bench import QUICK, Progress, _clean, run_qp
+
+    plan = dataclasses.replace(QUICK, record_s=a.record_s, qp_rounds=a.rounds,
+                               solvers=tuple(a.solvers), profile=False)
+    out = run_qp(plan, Progress())
+    print(f"{out['qp_sequence']['qps']} QPs, {a.rounds} rounds")
+    print(f"{'solver':24s} {'median us':>10} {'p99 us':>9} {'max us':>9} {'max err V':>10}")
+    for name, q in out["qp"].items():
+        print(f"{name:24s} {q['median_us']:10.2f} {q['p99_us']:9.2f} {q['max_us']:9.1f} "
+              f"{q['max_err']:10.1e}")
+    for name, why in out["skipped_solvers"].items():
+        print(f"{name}: skipped, {why}")
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(_clean(out), f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -100,3 +100,35 @@ def load(d: QpData, rec: QpRecord) -> None:
     np.copyto(d.f, f)
     np.copyto(d.lo, lo)
     np.copyto(d.hi, hi)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m tools.qp_sequence``: record the sequence, print its shape, save it."""
+    import argparse
+
+    ap = argparse.ArgumentParser(
+        prog="python -m tools.qp_sequence",
+        description="Record the benchmark's QP sequence: 4 closed-loop virtual-time runs of "
+        "the daemon at 200 Hz (0.85 V steps and reversals; noise, output and input limits "
+        "varied so that every kind of constraint is active in part of it), the QPs of the "
+        "plain formulation. Prints its size; --save writes it as .npz (h, g, xl, xu and "
+        "the per-QP f, lo, hi).",
+        epilog="example: python -m tools.qp_sequence --record-s 2.6 --save seq.npz")
+    ap.add_argument("--record-s", type=float, default=2.6,
+                    help="simulated seconds of each recording run (default 2.6)")
+    ap.add_argument("--save", metavar="PATH.npz", help="write the sequence")
+    a = ap.parse_args(argv)
+    if not a.record_s > 0:
+        ap.error("--record-s must be > 0")
+    data, log = record_sequence(a.record_s)
+    print(f"{len(log)} QPs, {data.n} variables, {data.m} rows plus the box")
+    if a.save:
+        np.savez(a.save, h=data.h, g=data.g, xl=data.xl, xu=data.xu,
+                 f=np.array([r[0] for r in log]), lo=np.array([r[1] for r in log]),
+                 hi=np.array([r[2] for r in log]))
+        print(f"wrote {a.save}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
