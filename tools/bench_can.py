@@ -68,7 +68,8 @@ def main(argv: list[str] | None = None) -> int:
         description="Time the rig link's codecs per call, in this process: the CAN frames' "
         "encode and decode (hal.can) and the serial protocol's COMMAND encode and SAMPLE "
         "decode (hal.protocol), median and p99 in us over --n calls each (what a cycle's "
-        "read and write spend in the codec, without the bus).", epilog="example: python -m tools.bench_can --n 50000")
+        "read and write spend in the codec, without the bus).",
+        epilog="example: python -m tools.bench_can --n 50000")
     p.add_argument("--n", type=int, default=20000, help="calls per measurement (default 20000)")
     args = p.parse_args(argv)
     for name, (med, p99) in bench(args.n).items():
