@@ -14,6 +14,10 @@ it replays a sequence (:func:`replay`) and plugs into ``MpcController`` (the sca
 - ``osqp``: ``osqp.OSQP`` set up once, ``update(q, l, u)``, warm starting and polishing on,
   default tolerances (1e-3).
 - ``quadprog``: ``quadprog.solve_qp`` on the rows with a finite bound (no setup exists).
+- ``proxsuite``: proxqp dense, set up once, ``update(g, l, u)``, warm started from the
+  previous result, ``eps_abs`` 1e-9 (``pip install proxsuite``; skipped when absent).
+  qpOASES's hot start is not here: PyPI has no binding that runs (issue 28: ``cmeel-qpoases``
+  ships the library, a C++ binding in tools/ would be needed).
 - ``cvxpy``: a DPP problem with parameters ``f``, ``lo``, ``hi`` compiled once, then
   ``problem.solve()`` with cvxpy's default choices (it picks its solver; see the report).
 """
@@ -217,6 +221,53 @@ class CvxpyParam(_Stacked):
         return INFEASIBLE if "infeasible" in str(st) else FAILED
 
 
+class ProxsuiteDense(QpSolver):
+    """proxsuite's dense proxqp with the box as box constraints, set up once, ``update(g, l,
+    u)`` each step, warm started from the previous result; ``eps_abs`` 1e-9 (the exact
+    solvers' level; its default 1e-5 would be judged by the same accuracy columns)."""
+
+    name = "proxsuite"
+    _BIG = 1e20  # proxsuite's "no bound"
+
+    def _setup(self, data: QpData) -> None:
+        import proxsuite
+
+        px = proxsuite.proxqp
+        self._qp = px.dense.QP(data.n, 0, data.m, True)
+        st = self._qp.settings
+        st.eps_abs, st.eps_rel, st.verbose = 1e-9, 0.0, False
+        st.initial_guess = px.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+        self._ok = px.QPSolverOutput.PROXQP_SOLVED
+        self._infeasible = (px.QPSolverOutput.PROXQP_PRIMAL_INFEASIBLE,
+                            px.QPSolverOutput.PROXQP_DUAL_INFEASIBLE)
+        self._lo, self._hi = np.empty(data.m), np.empty(data.m)
+        self._xl = np.clip(data.xl, -self._BIG, self._BIG)
+        self._xu = np.clip(data.xu, -self._BIG, self._BIG)
+        self._load()
+        self._qp.init(data.h, data.f, None, None, data.g, self._lo, self._hi, self._xl,
+                      self._xu)
+        self._qp.solve()  # a previous result to warm start from (an update before crashes)
+
+    def _load(self) -> None:
+        d = self.data
+        assert d is not None
+        np.clip(d.lo, -self._BIG, self._BIG, out=self._lo)
+        np.clip(d.hi, -self._BIG, self._BIG, out=self._hi)
+
+    def _solve(self) -> int:
+        d = self.data
+        assert d is not None
+        self._load()
+        self._qp.update(g=d.f, l=self._lo, u=self._hi, l_box=self._xl, u_box=self._xu)
+        self._qp.solve()
+        r = self._qp.results
+        self.iterations = int(r.info.iter)
+        if r.info.status == self._ok:
+            np.copyto(self.x, r.x)
+            return SOLVED
+        return INFEASIBLE if r.info.status in self._infeasible else MAX_ITER
+
+
 #: Benchmark name -> (modules it needs, factory); see the module docstring.
 SOLVERS: dict[str, tuple[tuple[str, ...], Callable[[], QpSolver]]] = {
     "maglev_rt": (("piqp",), lambda: make_solver("piqp")),
@@ -225,6 +276,7 @@ SOLVERS: dict[str, tuple[tuple[str, ...], Callable[[], QpSolver]]] = {
     "quadprog": (("quadprog",), QuadprogDirect), "cvxpy": (("cvxpy",), CvxpyParam),
     "maglev_rt_daqp": (("daqp",), lambda: make_solver("daqp")),
     "maglev_rt_daqp_nowarm": (("daqp",), lambda: make_solver("daqp", False)),
+    "proxsuite": (("proxsuite",), ProxsuiteDense),
 }
 
 
