@@ -1,5 +1,5 @@
 """The ``maglev-rt`` command line: run, check-config, ctl, emulate, view, identify, tune,
-export.
+tune-host, export.
 
 Exit codes of ``run``: 0 normal stop, 2 configuration or usage error, 3 the device could
 not start, 4 stopped on a fault.

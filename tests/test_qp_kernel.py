@@ -426,3 +426,5 @@ def test_the_compiled_step_refuses_a_program_that_does_not_fit() -> None:
     z[-1] = 1.0
     assert s.solve_state(0.0, 0.0) == SOLVED and s.moved
     assert np.array_equal(cand, s.x[:2])
+    cand.fill(7.0)
+    assert s.solve() == SOLVED and (cand == 7.0).all()  # no state given: no moves written

@@ -577,7 +577,7 @@ static PyObject *walker_solve(Walker *w, PyObject *const *a, Py_ssize_t na) {
    with the state, mpc.MpcController.step): with a bound program, din[:nd - 1] = the state
    and vec = [f; lo; hi] = prog din; then b's row bounds from lo and hi, the data check, the
    current set's certificate or the walk from it (deadline: budget_ns after the call's start;
-   -1: none), on a certificate the answer check and (program bound) the moves. Returns
+   -1: none), on a certificate the answer check and (given the state) the moves. Returns
    walk | check << 2 | iterations << 5 | ns spent << 16 (walk: W_*; check: the data or
    answer check's code, 0 passed; iterations below 2048, clipped). */
 static PyObject *walker_step(Walker *w, PyObject *const *a, Py_ssize_t na) {
@@ -619,7 +619,7 @@ static PyObject *walker_step(Walker *w, PyObject *const *a, Py_ssize_t na) {
         walk = w_certify(w, w->cur) ? W_WARM : w_walk(w, w->cur, 1, deadline);
         if (walk == W_WARM || walk == W_CONTINUED) {
             check = check_answer_stack(w->s, half, n, w->x, b, w->answer_tol, w->sx);
-            if (!check && w->cand != NULL) {
+            if (!check && na > 1) { /* the moves only for a step from the state */
                 memcpy(w->z, w->x, (size_t)w->nmove * sizeof(double));
                 if (w->wm != NULL)
                     matvec(w->wm, w->wcols, w->nmove, w->wcols, w->z, w->cand);
