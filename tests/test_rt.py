@@ -432,6 +432,10 @@ def test_tune_host_chooses_the_lowest_ratio_and_the_cheaper_of_a_tie() -> None:
             row("d", 2.0, 0.01)]
     assert choose(rows, 0.05)["name"] == "b"  # within 5 % of a, at a ninth of its CPU
     assert choose(rows, 0.0)["name"] == "a"
+    late = [row("configured", 2.0, 0.1) | {"lateness_us": {"p99": 10.0}},
+            row("spin", 1.0, 0.9) | {"lateness_us": {"p99": 31.0}},  # over 10 + 20 us
+            row("ok", 1.5, 0.2) | {"lateness_us": {"p99": 29.0}}]
+    assert choose(late, 0.05)["name"] == "ok"
     with pytest.raises(RuntimeError, match="faulted"):
         choose([row("c", 1.0, 0.1, faults=1)], 0.05)
 

@@ -249,14 +249,17 @@ def tuned_wait(r: dict[str, Any]) -> list[str]:
             f"`maglev-rt tune-host` at 200 Hz (the section's configuration, {th['rounds']} "
             f"rounds of {th['seconds']:g} s per candidate, interleaved with back to back, "
             f"whose cycle p99 was {th['back_to_back_p99_us']:.1f} us): the lowest p99 ratio "
-            f"wins, a tie within 5 % goes to the cheaper in CPU. Chosen: **{th['chosen']}** "
+            "wins among those that wake no later than twice the configured wait's lateness "
+            "p99 plus 20 us, a tie within 5 % goes to the cheaper in CPU. Chosen: "
+            f"**{th['chosen']}** "
             "(the `tuned` rows above: " + ", ".join(f"`{k} = {v}`" for k, v in th["loop"].items())
             + "). CPU: the control thread's CPU time over the wall time (1.00: a core).", "",
             *md_table(["candidate", "[loop] keys", "cycle p50 / p99 / max", "p99 / back to back",
-                       "CPU cores", "faults"],
+                       "lateness p99", "CPU cores", "faults"],
                       ([c["name"], ", ".join(f"{k} = {v}" for k, v in c["loop"].items()) or
                         "(the configuration's)", _pct3(c["cycle_us"]),
-                        _f(c["ratio_p99_to_back_to_back"], ".2f"), _f(c["cpu_cores"], ".2f"),
+                        _f(c["ratio_p99_to_back_to_back"], ".2f"),
+                        _f(_get(c, "lateness_us", "p99")), _f(c["cpu_cores"], ".2f"),
                         len(c["faults"])] for c in th["candidates"])), ""]
 
 

@@ -15,7 +15,10 @@ picks the one whose in-loop cycle p99 is closest to the same cycles' back-to-bac
 - the score is ``p99(cycle compute in the loop) / p99(back to back)`` (the same
   configuration on the virtual clock); its CPU cost is the control thread's CPU time over
   the wall time (1.0: a whole core busy), reported beside it;
-- the lowest score wins (a tie within ``--tie`` goes to the cheaper in CPU); its ``[loop]``
+- a candidate whose wake lateness p99 is over twice the configured wait's (plus 20 us) is
+  out (a spin in Python that holds the GIL most of the period lets the service threads
+  take it and wakes late);
+- the lowest score wins (a tie within 5 % goes to the cheaper in CPU); its ``[loop]``
   keys are printed and written with ``--snippet`` for the daemon's config.toml, where the
   run summary's ``wait`` then shows them.
 """
@@ -66,6 +69,7 @@ class Trial:
     name: str
     keys: dict[str, Any]
     compute_us: list[np.ndarray] = field(default_factory=list)
+    lateness_us: list[np.ndarray] = field(default_factory=list)
     cpu_s: float = 0.0
     wall_s: float = 0.0
     faults: list[str] = field(default_factory=list)
@@ -74,7 +78,8 @@ class Trial:
     def figures(self, b2b_p99_us: float) -> dict[str, Any]:
         """p50/p99 of the cycle, its ratio to back to back's p99, the CPU cost."""
         c = percentiles(np.concatenate(self.compute_us)) if self.compute_us else None
-        return {"name": self.name, "loop": self.keys, "cycle_us": c,
+        late = percentiles(np.concatenate(self.lateness_us)) if self.lateness_us else None
+        return {"name": self.name, "loop": self.keys, "cycle_us": c, "lateness_us": late,
                 "ratio_p99_to_back_to_back": (c["p99"] / b2b_p99_us if c and b2b_p99_us > 0
                                               else math.inf),
                 "cpu_cores": self.cpu_s / self.wall_s if self.wall_s > 0 else math.nan,
@@ -95,6 +100,7 @@ def run_once(cfg: Config, seconds: float, trial: Trial) -> None:
     trial.warnings += [w for w in warns if w not in trial.warnings]
     st = s.stats
     trial.compute_us.append(st.retained("compute_us")[st.retained("state") == RUNNING])
+    trial.lateness_us.append(st.retained("lateness_us")[1:])  # the first: "now"
     if s.supervisor.fault_reason:
         trial.faults.append(s.supervisor.fault_reason)
 
@@ -113,11 +119,24 @@ def back_to_back(cfg: Config, seconds: float, trial: Trial) -> None:
         trial.compute_us.append(st.retained("compute_us")[st.retained("state") == RUNNING])
 
 
+def late_ok(row: dict[str, Any], ref: dict[str, Any] | None) -> bool:
+    """The candidate wakes no later than the reference (the configured wait) allows: its
+    lateness p99 at most twice the reference's plus 20 us (a spin in Python that holds the
+    GIL for most of the period lets the service threads take it and wakes late)."""
+    if ref is None or not ref.get("lateness_us") or not row.get("lateness_us"):
+        return True
+    lim = ref["lateness_us"]["p99"]
+    return bool(row["lateness_us"]["p99"] <= max(2.0 * lim, lim + 20.0))
+
+
 def choose(rows: list[dict[str, Any]], tie: float) -> dict[str, Any]:
-    """The lowest ratio without a fault; among those within ``tie`` of it, the cheapest."""
-    ok = [r for r in rows if not r["faults"] and math.isfinite(r["ratio_p99_to_back_to_back"])]
+    """The lowest ratio without a fault and with a lateness :func:`late_ok` against the
+    configured wait's; among those within ``tie`` of it, the cheapest in CPU."""
+    ref = next((r for r in rows if r["name"] == "configured"), None)
+    ok = [r for r in rows if not r["faults"] and math.isfinite(r["ratio_p99_to_back_to_back"])
+          and late_ok(r, ref)]
     if not ok:
-        raise RuntimeError("every candidate faulted or ran no cycle: see the table")
+        raise RuntimeError("every candidate faulted, ran no cycle or woke late: see the table")
     best = min(r["ratio_p99_to_back_to_back"] for r in ok)
     near = [r for r in ok if r["ratio_p99_to_back_to_back"] <= best * (1.0 + tie)]
     return min(near, key=lambda r: (r["cpu_cores"], r["ratio_p99_to_back_to_back"]))
@@ -204,13 +223,15 @@ def table(doc: dict[str, Any]) -> str:
     """The candidates, one line each, the chosen one marked."""
     out = [f"back to back cycle p99 {doc['back_to_back_p99_us']:.1f} us; {doc['rounds']} "
            f"rounds of {doc['seconds']:g} s each",
-           f"  {'candidate':18s} {'cycle p50':>9} {'p99':>8} {'p99/b2b':>8} {'CPU':>6}  faults"]
+           f"  {'candidate':18s} {'cycle p50':>9} {'p99':>8} {'p99/b2b':>8} {'late p99':>9} "
+           f"{'CPU':>6}  faults"]
     for r in doc["candidates"]:
         c = r["cycle_us"] or {"p50": math.nan, "p99": math.nan}
+        late = (r.get("lateness_us") or {"p99": math.nan})["p99"]
         mark = "*" if r["name"] == doc["chosen"] else " "
         out.append(f"{mark} {r['name']:18s} {c['p50']:9.1f} {c['p99']:8.1f} "
-                   f"{r['ratio_p99_to_back_to_back']:7.2f}x {100 * r['cpu_cores']:5.0f}%  "
-                   f"{len(r['faults'])}")
+                   f"{r['ratio_p99_to_back_to_back']:7.2f}x {late:9.1f} "
+                   f"{100 * r['cpu_cores']:5.0f}%  {len(r['faults'])}")
     out.append("CPU: the control thread's CPU time over the wall time (100%: a whole core)")
     return "\n".join(out)
 
