@@ -329,6 +329,8 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
                   + ", ".join(f"{k} {v}" for k, v in cw["paths"].items()) + "."]
         if r.get("skipped_solvers"):
             L += ["", f"Skipped: {r['skipped_solvers']}"]
+        L += ["", "Not measured: qpOASES's hot start (no binding on PyPI runs here; "
+              "`cmeel-qpoases` ships the library, a C++ binding in tools/ would be needed)."]
         L.append("")
 
     # 2. where a cycle goes
