@@ -634,12 +634,6 @@ static PyObject *walker_step(Walker *w, PyObject *const *a, Py_ssize_t na) {
                                spent << 16);
 }
 
-/* Hold o's buffer (float64, want items, writable or not) in *v; its data or NULL. */
-static double *hold(Py_buffer *v, PyObject *o, int writable, Py_ssize_t want,
-                    const char *name) {
-    return take(v, o, writable, 0, want, name);
-}
-
 /* bind(lo, hi, answer_tol): the row bounds (m each, read by every step) and the answer
    check's tolerance; replaces an earlier binding. */
 static PyObject *walker_bind(Walker *w, PyObject *const *a, Py_ssize_t na) {
@@ -647,9 +641,9 @@ static PyObject *walker_bind(Walker *w, PyObject *const *a, Py_ssize_t na) {
     double tol = PyFloat_AsDouble(a[2]);
     if (tol == -1.0 && PyErr_Occurred()) return NULL;
     Py_buffer v[2];
-    double *lo = hold(&v[0], a[0], 0, w->m, "lo");
+    double *lo = take(&v[0], a[0], 0, 0, w->m, "lo");
     if (!lo) return NULL;
-    double *hi = hold(&v[1], a[1], 0, w->m, "hi");
+    double *hi = take(&v[1], a[1], 0, 0, w->m, "hi");
     if (!hi) {
         PyBuffer_Release(&v[0]);
         return NULL;
@@ -677,11 +671,11 @@ static PyObject *walker_bind_program(Walker *w, PyObject *const *a, Py_ssize_t n
     int got = 0;
     double *vec = NULL, *z = NULL, *cand = NULL, *prog = NULL, *wm = NULL;
     Py_ssize_t nvec = w->n + 2 * w->m, nz, nmove, nd, wcols = 0;
-    if (!(vec = hold(&v[got], a[1], 1, nvec, "vec"))) goto fail;
+    if (!(vec = take(&v[got], a[1], 1, 0, nvec, "vec"))) goto fail;
     got++;
-    if (!(z = hold(&v[got], a[2], 1, -1, "z"))) goto fail;
+    if (!(z = take(&v[got], a[2], 1, 0, -1, "z"))) goto fail;
     nz = v[got++].len / (Py_ssize_t)sizeof(double);
-    if (!(cand = hold(&v[got], a[4], 1, -1, "cand"))) goto fail;
+    if (!(cand = take(&v[got], a[4], 1, 0, -1, "cand"))) goto fail;
     nmove = v[got++].len / (Py_ssize_t)sizeof(double);
     nd = nz - nmove;
     if (vec != w->f || (w->m && (vec + w->n != w->lo || vec + w->n + w->m != w->hi)) ||
@@ -691,9 +685,9 @@ static PyObject *walker_bind_program(Walker *w, PyObject *const *a, Py_ssize_t n
                         "walker's f, the bound lo and hi), 1 <= len(cand) <= n < len(z)");
         goto fail;
     }
-    if (!(prog = hold(&v[got++], a[0], 0, nvec * nd, "prog"))) goto fail;
+    if (!(prog = take(&v[got++], a[0], 0, 0, nvec * nd, "prog"))) goto fail;
     if (a[3] != Py_None) {
-        if (!(wm = hold(&v[got], a[3], 0, -1, "wm"))) goto fail;
+        if (!(wm = take(&v[got], a[3], 0, 0, -1, "wm"))) goto fail;
         wcols = v[got++].len / (Py_ssize_t)sizeof(double) / nmove;
         if (wcols * nmove * (Py_ssize_t)sizeof(double) != v[got - 1].len || wcols < nmove ||
             wcols > nz) {
