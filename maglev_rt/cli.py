@@ -1,5 +1,5 @@
 """The ``maglev-rt`` command line: run, check-config, ctl, emulate, view, identify, tune,
-export.
+tune-host, export.
 
 Exit codes of ``run``: 0 normal stop, 2 configuration or usage error, 3 the device could
 not start, 4 stopped on a fault.
@@ -44,6 +44,7 @@ examples:
   maglev-rt check-config --device can://socketcan/can0?node_id=1
   maglev-rt identify runs/prbs.rrd --config-snippet rig.toml   fit K, i0 from a recording
   maglev-rt tune --grid N=10,20 M=2,4 rho=1,10   compare tunings in virtual time
+  maglev-rt tune-host --snippet wait.toml         choose the loop's wait on this host
   maglev-rt export runs/run.rrd --csv run.csv one row per cycle
   maglev-rt calibrate rig.toml --y-points 0.5:0.5,4:4 --u-points 2:-3,10:5   DAQ y and u
 """
@@ -119,9 +120,11 @@ def _parser() -> argparse.ArgumentParser:
     from maglev_rt.services.identify import add_identify_parser
     from maglev_rt.services.recording import add_export_parser
     from maglev_rt.services.tune import add_tune_parser
+    from maglev_rt.services.tune_host import add_tune_host_parser
 
     add_identify_parser(sub)
     add_tune_parser(sub)
+    add_tune_host_parser(sub)
     add_export_parser(sub)
     add_calibrate_parser(sub)
     return p
@@ -388,7 +391,7 @@ class _Daemon:
         if self.real:
             self.rep = apply_realtime(lp.timer_slack_ns, lp.sched_fifo, lp.fifo_priority,
                                       lp.cpu_affinity, lp.mlockall, lp.gc_freeze,
-                                      lp.switch_interval_s)
+                                      lp.switch_interval_s, lp.cpu_dma_latency_us)
             for w in self.rep.warnings:
                 self.out.warning(w, kind="realtime")
         self._start_line(duration_s)
@@ -525,7 +528,7 @@ def _main(argv: list[str] | None) -> int:
         return cmd_check_config(args.path, args.device)
     if args.command == "run":
         return _cmd_run(args)
-    if args.command in ("identify", "tune", "export", "calibrate"):
+    if args.command in ("identify", "tune", "tune-host", "export", "calibrate"):
         return int(args.main(args))
     if args.command == "ctl":
         from maglev_rt.services.control_client import ctl_main
