@@ -15,17 +15,30 @@ marked ``TIOCEXCL`` (other opens are refused to processes without ``CAP_SYS_ADMI
 :class:`~hal.base.HalLinkLostError` (a read or write of the open port failed: the peer
 hung up, the cable is out) or :class:`~hal.base.HalWriteError` (a write timed out), with
 the port in the message.
+
+What is behind the port (:func:`probe_port`, at open): the tty's driver from sysfs
+(``ftdi_sio``, ``cdc_acm``, ...; none for a pty), a usb-serial adapter's ``latency_timer``
+(an FTDI holds received bytes up to it, 16 ms by default, and Linux's 512-byte read URB
+then waits for the timer's short packet: the loop sees samples in bursts 16 ms or more
+apart, a stale-data fault within 20 ms; ``tests/test_usb_link.py``) set to 1 ms where
+writable, and ``ASYNC_LOW_LATENCY`` (``TIOCGSERIAL``/``TIOCSSERIAL``) set where the driver
+permits it. A latency timer left above 1 ms is refused or warned about, as ``low_latency``
+says, with the command that fixes it; what was found is in :meth:`SerialRig.counters`.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import dataclasses
 import errno
 import fcntl
+import logging
 import os
 import select
 import termios
 import time
+from pathlib import Path
 from typing import Any
 
 import serial
@@ -35,6 +48,120 @@ from hal.protocol import SAFE_U_V, StreamDecoder, encode_command, encode_config
 from hal.rig_link import RigLink
 
 _READ_CHUNK = 4096
+_log = logging.getLogger(__name__)
+
+#: Where sysfs is mounted (tests point :func:`probe_port` at a fake tree).
+SYSFS_ROOT = "/sys"
+#: ``low_latency`` policies: refuse to open, warn, or do not look.
+LOW_LATENCY_CHOICES = ("require", "warn", "ignore")
+#: The udev rule that sets the latency timer at plug-in (install: firmware/PORTING.md).
+UDEV_RULE = "docs/99-maglev-rt-serial.rules"
+ASYNC_LOW_LATENCY = 1 << 13  # linux/tty_flags.h
+
+
+class _SerialStruct(ctypes.Structure):
+    """``struct serial_struct`` of ``linux/serial.h`` (``TIOCGSERIAL``)."""
+
+    _fields_ = [("type", ctypes.c_int), ("line", ctypes.c_int), ("port", ctypes.c_uint),
+                ("irq", ctypes.c_int), ("flags", ctypes.c_int),
+                ("xmit_fifo_size", ctypes.c_int), ("custom_divisor", ctypes.c_int),
+                ("baud_base", ctypes.c_int), ("close_delay", ctypes.c_ushort),
+                ("io_type", ctypes.c_char), ("reserved_char", ctypes.c_char),
+                ("hub6", ctypes.c_int), ("closing_wait", ctypes.c_ushort),
+                ("closing_wait2", ctypes.c_ushort), ("iomem_base", ctypes.c_void_p),
+                ("iomem_reg_shift", ctypes.c_ushort), ("port_high", ctypes.c_uint),
+                ("iomap_base", ctypes.c_ulong)]
+
+
+@dataclasses.dataclass
+class PortInfo:
+    """What :func:`probe_port` found behind a serial port.
+
+    ``driver``: the tty's kernel driver (``None``: not in sysfs, e.g. a pty);
+    ``latency_timer_ms``: a usb-serial adapter's latency timer after the probe (``None``:
+    none, e.g. ``cdc_acm``); ``low_latency``: ``ASYNC_LOW_LATENCY`` after the probe
+    (``None``: not a UART, ``TIOCGSERIAL`` answered ENOTTY/EINVAL); ``problem``: why the link
+    delays samples, with the fix (``""``: none); ``text``: one line for a log.
+    """
+
+    driver: str | None = None
+    latency_timer_ms: int | None = None
+    low_latency: bool | None = None
+    problem: str = ""
+    text: str = ""
+
+
+def _low_latency_flag(fd: int) -> bool | None:
+    """Set ``ASYNC_LOW_LATENCY`` if the driver lets us; its state after (``None``: not a
+    UART)."""
+    ss = _SerialStruct()
+    try:
+        fcntl.ioctl(fd, termios.TIOCGSERIAL, ss)  # type: ignore[call-overload]
+    except OSError as e:
+        if e.errno in (errno.ENOTTY, errno.EINVAL):
+            return None
+        raise
+    if not ss.flags & ASYNC_LOW_LATENCY:
+        ss.flags |= ASYNC_LOW_LATENCY
+        with contextlib.suppress(OSError):  # EPERM, or a driver that refuses the flags
+            fcntl.ioctl(fd, termios.TIOCSSERIAL, ss)  # type: ignore[call-overload]
+        with contextlib.suppress(OSError):
+            fcntl.ioctl(fd, termios.TIOCGSERIAL, ss)  # type: ignore[call-overload]
+    return bool(ss.flags & ASYNC_LOW_LATENCY)
+
+
+def probe_port(port: str, fd: int | None, sysfs_root: str | None = None) -> PortInfo:
+    """Find out what is behind ``port`` and set its low-latency options where permitted.
+
+    Parameters
+    ----------
+    port : the device path as configured (symlinks such as ``/dev/serial/by-id/...``
+        are resolved to the tty's name).
+    fd : its open descriptor for ``TIOCGSERIAL`` (``None``: skip the ioctl).
+    sysfs_root : where sysfs is (default :data:`SYSFS_ROOT`).
+
+    The latency timer (``<sysfs>/class/tty/<name>/device/latency_timer``, the same file
+    as ``/sys/bus/usb-serial/devices/<name>/latency_timer``) is written 1 when above 1 ms;
+    one left above 1 ms is :attr:`PortInfo.problem`, naming the command that fixes it.
+    """
+    root = Path(SYSFS_ROOT if sysfs_root is None else sysfs_root)
+    name = os.path.basename(os.path.realpath(port))
+    info = PortInfo()
+    dev = root / "class" / "tty" / name / "device"
+    if dev.exists():
+        drv = dev / "driver"
+        info.driver = os.path.basename(os.path.realpath(drv)) if drv.exists() else None
+        timer = dev / "latency_timer"
+        if timer.exists():
+            ms = int(timer.read_text().strip() or 0)
+            if ms > 1:
+                try:
+                    timer.write_text("1")
+                    ms = int(timer.read_text().strip() or 0)
+                except OSError as e:
+                    why = e.strerror or str(e)
+                    info.problem = (
+                        f"serial: {port} ({info.driver or 'usb-serial'}) has a {ms} ms latency"
+                        f" timer, not writable here ({why}): received bytes wait up to {ms} ms,"
+                        f" the loop gets its samples in bursts and faults on stale data. Fix:"
+                        f" `echo 1 | sudo tee /sys/bus/usb-serial/devices/{name}/latency_timer`"
+                        f" (until unplugged), or install {UDEV_RULE} (firmware/PORTING.md,"
+                        f" \"USB serial adapters\")")
+            if not info.problem and ms > 1:
+                info.problem = (f"serial: {port}: latency timer still {ms} ms after writing 1;"
+                                f" install {UDEV_RULE} (firmware/PORTING.md)")
+            info.latency_timer_ms = ms
+    if fd is not None:
+        info.low_latency = _low_latency_flag(fd)
+    parts = [f"driver {info.driver}" if info.driver else "no sysfs tty (a pty?)"]
+    if info.latency_timer_ms is not None:
+        parts.append(f"latency timer {info.latency_timer_ms} ms")
+    elif info.driver == "cdc_acm":
+        parts.append("USB CDC: no latency timer; bulk data on 1 ms USB full-speed frames")
+    parts.append("not a UART (no TIOCGSERIAL)" if info.low_latency is None
+                 else f"ASYNC_LOW_LATENCY {'on' if info.low_latency else 'off'}")
+    info.text = f"serial: {port}: " + ", ".join(parts)
+    return info
 
 
 class SerialRig(RigLink):
@@ -53,6 +180,10 @@ class SerialRig(RigLink):
     now_ns : clock for :attr:`Sample.t_ns` (the host's receive time).
     rig_watchdog_s : watchdog time sent to the rig in a CONFIG at open (s; ``None``: the
         rig keeps its own).
+    low_latency : a latency timer left above 1 ms at open (:func:`probe_port`):
+        ``"require"`` refuses to open (:class:`~hal.base.HalOpenError` naming the fix),
+        ``"warn"`` logs the same message and goes on, ``"ignore"`` does not probe.
+    sysfs_root : where sysfs is (tests; default :data:`SYSFS_ROOT`).
     """
 
     name = "serial"
@@ -66,7 +197,12 @@ class SerialRig(RigLink):
         write_timeout_s: float,
         now_ns: NowNs = time.monotonic_ns,
         rig_watchdog_s: float | None = None,
+        low_latency: str = "require",
+        sysfs_root: str | None = None,
     ) -> None:
+        if low_latency not in LOW_LATENCY_CHOICES:
+            raise ValueError(f"low_latency={low_latency!r}: expected one of "
+                             f"{', '.join(LOW_LATENCY_CHOICES)}")
         if read_timeout_s < 0 or write_timeout_s < 0:
             raise ValueError(
                 f"read_timeout_s={read_timeout_s}, write_timeout_s={write_timeout_s} must be >= 0"
@@ -82,6 +218,10 @@ class SerialRig(RigLink):
         self._dec = StreamDecoder()
         self._bytes_rx = 0
         self._cfg_seq = 0
+        self.low_latency = low_latency
+        self.sysfs_root = sysfs_root
+        #: What :func:`probe_port` found at the last open (``None``: not probed).
+        self.port_info: PortInfo | None = None
 
     def __repr__(self) -> str:
         return f"SerialRig({self.port!r}, baudrate={self.baudrate})"
@@ -120,6 +260,19 @@ class SerialRig(RigLink):
                 with contextlib.suppress(OSError):
                     fcntl.ioctl(self._fd, termios.TIOCEXCL)
                     self._excl = True
+        if self.low_latency != "ignore" and self._fd is not None:
+            try:
+                info = probe_port(self.port, self._fd, self.sysfs_root)
+            except (OSError, ValueError) as e:
+                info = PortInfo(text=f"serial: {self.port}: probe failed: {e}")
+            self.port_info = info
+            _log.info(info.text)
+            if info.problem and self.low_latency == "require":
+                self._fd = None
+                ser.close()
+                raise HalOpenError(info.problem + ' (or [hal.serial] low_latency = "warn")')
+            if info.problem:
+                _log.warning(info.problem)
         try:
             ser.reset_input_buffer()
         except (serial.SerialException, OSError) as e:
@@ -314,10 +467,17 @@ class SerialRig(RigLink):
     def counters(self) -> dict[str, int]:
         """Decoder counters (``frames_ok``, ``rejected_<reason>``) plus samples, stale
         reads, lost/duplicate samples, status frames, unexpected messages, commands
-        sent and bytes received."""
+        sent and bytes received; after a probe, ``latency_timer_ms`` and
+        ``async_low_latency`` (-1: none / not a UART)."""
         out = self._add_rx_counters(self._dec.counters())
         out.update(
             status_frames=self._n_status, unexpected_messages=self._n_unexpected,
             commands_sent=self._n_commands, bytes_rx=self._bytes_rx,
         )
+        info = self.port_info
+        if info is not None:  # -1: none (no latency timer; not a UART)
+            out.update(latency_timer_ms=-1 if info.latency_timer_ms is None
+                       else info.latency_timer_ms,
+                       async_low_latency=-1 if info.low_latency is None
+                       else int(info.low_latency))
         return out

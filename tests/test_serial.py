@@ -3,13 +3,17 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import select
+import shutil
+import tempfile
 import termios
 import threading
 import time
 import tty
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 from hypothesis import given, settings
@@ -28,6 +32,8 @@ from hal.base import (
 )
 from hal.serial import SerialRig
 from tests.conftest import default_device
+
+ROOT = Path(__file__).resolve().parents[1]
 
 # ----------------------------------------------------------------------------- loop://
 
@@ -369,3 +375,142 @@ def test_loop_random_and_mutated_bytes_never_raise_out_of_the_backend(
             assert s.seq in (1, 2, 3), "only frames that were sent, never a corrupted one"
     finally:
         rig.close()
+
+
+# ----------------------------------------------------------------------------- USB serial
+# A fake sysfs tree (SerialRig's sysfs_root) behind a real pty: /dev/pts/N is tty "N".
+
+NOBODY = 65534
+
+
+def fake_sysfs(root: Path, tty_name: str, driver: str, latency_ms: int | None) -> Path:
+    """``root/class/tty/<name>/device`` -> a usb-serial port with ``driver`` (and a
+    ``latency_timer`` file holding ``latency_ms``, root-owned 0644 as in sysfs)."""
+    port = root / "bus" / "usb-serial" / "devices" / tty_name
+    port.mkdir(parents=True)
+    drv = root / "bus" / "usb-serial" / "drivers" / driver
+    drv.mkdir(parents=True)
+    (port / "driver").symlink_to(drv)
+    if latency_ms is not None:
+        (port / "latency_timer").write_text(f"{latency_ms}\n")
+        (port / "latency_timer").chmod(0o644)
+    (root / "class" / "tty" / tty_name).mkdir(parents=True)
+    (root / "class" / "tty" / tty_name / "device").symlink_to(port)
+    return port
+
+
+def open_as_user(path: str, root: Path, policy: str) -> tuple[str, str, dict[str, int]]:
+    """Open a SerialRig on ``path`` with the fake sysfs ``root`` as a user who may not write
+    the latency timer (as root: in a child that became ``nobody``); (error, problem,
+    counters)."""
+    def attempt() -> tuple[str, str, dict[str, int]]:
+        rig = SerialRig(path, 1_000_000, read_timeout_s=0.0, write_timeout_s=0.01,
+                        low_latency=policy, sysfs_root=str(root))
+        try:
+            rig.open()
+        except HalOpenError as e:
+            return str(e), "", {}
+        try:
+            info = rig.port_info
+            return "", info.problem if info else "", rig.counters()
+        finally:
+            rig.close()
+
+    if os.geteuid() != 0:
+        return attempt()
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: nobody, who may read but not write the 0644 file
+        try:
+            os.setgid(NOBODY)
+            os.setuid(NOBODY)
+            os.write(w, json.dumps(attempt()).encode())
+        finally:
+            os._exit(0)
+    os.close(w)
+    with os.fdopen(r) as f:
+        out = f.read()
+    os.waitpid(pid, 0)
+    err, problem, counters = json.loads(out)
+    return err, problem, counters
+
+
+@pytest.fixture
+def pty_path() -> Iterator[str]:
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    path = os.ttyname(slave)
+    if os.geteuid() == 0:
+        os.chown(path, NOBODY, -1)  # the child that became nobody opens it
+    yield path
+    os.close(slave)
+    os.close(master)
+
+
+@pytest.fixture
+def sysfs_root() -> Iterator[Path]:
+    root = Path(tempfile.mkdtemp(prefix="fake-sysfs-"))
+    root.chmod(0o755)  # nobody traverses it (pytest's tmp_path is 0700)
+    yield root
+    shutil.rmtree(root)
+
+
+@pytest.mark.parametrize("policy", ["require", "warn"])
+def test_a_16_ms_latency_timer_that_cannot_be_set_is_refused_or_warned_naming_the_fix(
+        pty_path: str, sysfs_root: Path, policy: str) -> None:
+    name = os.path.basename(pty_path)
+    port = fake_sysfs(sysfs_root, name, "ftdi_sio", 16)
+    err, problem, counters = open_as_user(pty_path, sysfs_root, policy)
+    message = err if policy == "require" else problem
+    assert "16 ms latency" in message and "ftdi_sio" in message, message
+    assert f"echo 1 | sudo tee /sys/bus/usb-serial/devices/{name}/latency_timer" in message
+    assert "docs/99-maglev-rt-serial.rules" in message
+    assert (port / "latency_timer").read_text() == "16\n"  # left as it was
+    if policy == "require":
+        assert 'low_latency = "warn"' in err
+    else:  # opened, and the summary's device counters say what was found
+        assert err == "" and counters["latency_timer_ms"] == 16, counters
+    assert (ROOT / "docs" / "99-maglev-rt-serial.rules").read_text().count(
+        'ATTR{latency_timer}="1"') == 1
+
+
+def test_a_writable_latency_timer_is_set_to_1_ms(pty_path: str, sysfs_root: Path) -> None:
+    port = fake_sysfs(sysfs_root, os.path.basename(pty_path), "ftdi_sio", 16)
+    if os.geteuid() == 0:
+        os.chown(port / "latency_timer", NOBODY, -1)  # the user may write it
+    err, problem, counters = open_as_user(pty_path, sysfs_root, "require")
+    assert (err, problem) == ("", "")
+    assert (port / "latency_timer").read_text().strip() == "1"
+    assert counters["latency_timer_ms"] == 1
+    assert counters["async_low_latency"] == -1  # a pty answers TIOCGSERIAL with ENOTTY
+
+
+def test_cdc_acm_has_no_latency_timer_and_says_usb_frames(pty_path: str,
+                                                          sysfs_root: Path) -> None:
+    fake_sysfs(sysfs_root, os.path.basename(pty_path), "cdc_acm", None)
+    rig = SerialRig(pty_path, 1_000_000, read_timeout_s=0.0, write_timeout_s=0.01,
+                    sysfs_root=str(sysfs_root))
+    rig.open()
+    try:
+        info = rig.port_info
+        assert info is not None and info.driver == "cdc_acm" and info.problem == ""
+        assert "no latency timer" in info.text and "1 ms USB full-speed frames" in info.text
+        assert rig.counters()["latency_timer_ms"] == -1
+    finally:
+        rig.close()
+
+
+def test_a_pty_is_not_a_uart_and_opens_under_require(pty_path: str) -> None:
+    rig = SerialRig(pty_path, 1_000_000, read_timeout_s=0.0, write_timeout_s=0.01)
+    rig.open()  # the real /sys: a pty has no sysfs tty and no TIOCGSERIAL
+    try:
+        info = rig.port_info
+        assert info is not None and info.low_latency is None and info.driver is None
+        assert "not a UART" in info.text
+    finally:
+        rig.close()
+
+
+def test_low_latency_policy_is_checked() -> None:
+    with pytest.raises(ValueError, match="low_latency='sometimes'"):
+        SerialRig("loop://", 1, read_timeout_s=0.0, write_timeout_s=0.0, low_latency="sometimes")

@@ -297,6 +297,12 @@ class SerialConfig:
                                 " safe value when no valid command arrives within this time"
                                 " (> loop.period_s).", ge=0.001, le=60,
                                 why=_WATCHDOG_WHY)
+    low_latency: str = key("require", "A USB-serial adapter whose latency timer stays above"
+                           " 1 ms at open (an FTDI's is 16 ms: the loop gets its samples in"
+                           " bursts and faults): refuse to start, naming the command that"
+                           " fixes it, warn and go on, or do not probe. The daemon writes 1"
+                           " where it may (docs/99-maglev-rt-serial.rules does it at plug-in).",
+                           choices=("require", "warn", "ignore"))
 
 
 @dataclass(frozen=True, slots=True)
