@@ -54,9 +54,19 @@ def cmd(u_v: float, flags: int = proto.FLAG_CMD_ARM, seq: int = 1) -> proto.Comm
 # ----------------------------------------------------------------------------- firmware
 
 
-def test_firmware_holds_until_first_command() -> None:
+def test_firmware_boots_as_the_document_says_sphere_on_its_support_coil_off() -> None:
     clk = Clock()
     fw = RigFirmware(EmulatorOptions(watchdog_s=0.1), clk)
+    clk.advance(5.0)
+    s = fw.tick(clk())
+    assert (s.y_v, s.u_applied_v) == (2.5, proto.SAFE_U_V) and not fw.started
+    assert not fw.check_watchdog(clk()), "no watchdog before the first command"
+    assert s.t_us == 5_000_000
+
+
+def test_firmware_holds_until_first_command() -> None:
+    clk = Clock()
+    fw = RigFirmware(EmulatorOptions(watchdog_s=0.1, initial_y_v=0.0), clk)  # levitating
     clk.advance(5.0)
     s = fw.tick(clk())
     assert s.y_v == 0.0 and s.flags == 0 and not fw.started
@@ -84,7 +94,7 @@ def test_firmware_starts_with_the_sphere_on_its_support() -> None:
 
 def test_firmware_applies_commands_and_watchdog_latches() -> None:
     clk = Clock()
-    fw = RigFirmware(EmulatorOptions(watchdog_s=0.1), clk)
+    fw = RigFirmware(EmulatorOptions(watchdog_s=0.1, initial_y_v=0.0), clk)
     fw.on_command(cmd(1.0, proto.FLAG_CMD_ARM | proto.FLAG_CMD_CLEAR_WATCHDOG), clk())
     clk.advance(0.05)
     s = fw.tick(clk())

@@ -43,6 +43,11 @@ def start_emulator(*flags: str) -> tuple[subprocess.Popen[str], str]:
     return start_serial_rig([*EXE, "emulate", *flags], "the emulator printed no device path")
 
 
+#: The emulator boots as a rig does (sphere on its support, coil off); the tracking tests
+#: compare with a run that starts levitating at y = 0, so their rig does too.
+LEVITATING = ("--initial-y-v", "0")
+
+
 def stop(p: subprocess.Popen[str]) -> str:
     if p.poll() is None:
         p.send_signal(signal.SIGTERM)
@@ -79,7 +84,7 @@ def sim_reference() -> dict:
 
 def test_serial_hil_tracks_the_step_like_the_simulated_rig(tmp_path: Path,
                                                            sim_reference: dict) -> None:
-    emu, port = start_emulator()
+    emu, port = start_emulator(*LEVITATING)
     try:
         code, d, out = run_daemon(serial_config(tmp_path, port), tmp_path, 2.5)
     finally:
@@ -96,7 +101,7 @@ def test_serial_hil_tracks_the_step_like_the_simulated_rig(tmp_path: Path,
 
 
 def test_corrupted_frames_are_counted_and_dropped(tmp_path: Path, sim_reference: dict) -> None:
-    emu, port = start_emulator("--corrupt-rate", "0.05", "--seed", "3")
+    emu, port = start_emulator(*LEVITATING, "--corrupt-rate", "0.05", "--seed", "3")
     try:
         code, d, out = run_daemon(serial_config(tmp_path, port), tmp_path, 2.5)
     finally:
@@ -186,7 +191,7 @@ def test_can_hil_on_the_virtual_bus(sim_reference: dict) -> None:
     # The emulator thread shares the GIL with the daemon: on the loaded shared machine a
     # 50 ms rig watchdog really trips (now a fault, `rig watchdog tripped`); this test is
     # about tracking over CAN, so the rig gets 0.2 s.
-    with EmulatorThread(EmulatorOptions(watchdog_s=0.2), transport="can",
+    with EmulatorThread(EmulatorOptions(watchdog_s=0.2, initial_y_v=0.0), transport="can",
                         can_interface="virtual", can_channel="hil-test"):
         cfg = with_overrides(Config(), {
             "hal.backend": "can", "hal.can.interface": "virtual", "hal.can.channel": "hil-test",
@@ -230,9 +235,10 @@ def test_can_hil_over_socketcan_across_processes(tmp_path: Path) -> None:
 
 def test_serial_hil_captures_a_sphere_resting_on_its_support_and_disarms_on_sighup(
         tmp_path: Path) -> None:
-    """The emulated rig boots with the sphere on its support and the coil off; the daemon
-    lifts it, hands over to the MPC, and on SIGHUP lands it, ramps and disarms the rig."""
-    emu, port = start_emulator("--initial-y-v", "2.5", "--floor-y-v", "2.5")
+    """The emulated rig boots with the sphere on its support and the coil off (its default);
+    the daemon lifts it, hands over to the MPC, and on SIGHUP lands it, ramps and disarms
+    the rig."""
+    emu, port = start_emulator()
     stats = tmp_path / "stats.json"
     cfg = serial_config(tmp_path, port, "[safety]\ncapture_rate_v_per_s = 1.0\n")
     daemon = subprocess.Popen([*EXE, "run", "--config", str(cfg), "--duration", "60",

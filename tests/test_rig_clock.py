@@ -3,7 +3,15 @@ that sends ``rig_watchdog_s`` to the rig, and the sample-to-command latency at b
 
 from __future__ import annotations
 
+import binascii
+import itertools
+import os
+import re
+import struct
+import subprocess
+import sys
 import time
+import tty
 
 import pytest
 
@@ -256,3 +264,75 @@ def test_can_config_sets_the_emulator_watchdog_and_the_rig_answers() -> None:
                         can_interface="virtual", can_channel="cfg-test") as emu:
         check_configured_and_enforced(
             default_device("can", "virtual", "cfg-test", None, read_timeout_s=0.01, rig_watchdog_s=0.08), emu)
+
+
+# ----------------------------------------------------------------------------- the rig's time
+
+
+def cobs_frames(stream: bytes) -> list[bytes]:
+    """The payloads of ``stream`` (docs/serial-protocol.md, section 2), decoded here, not by
+    hal.protocol: COBS pieces split at 0x00, version 2, CRC-16/CCITT-FALSE checked."""
+    out = []
+    for piece in stream.split(b"\x00")[1:-1]:  # the first may be a partial frame
+        raw, i = bytearray(), 0
+        while i < len(piece):
+            code = piece[i]
+            raw += piece[i + 1:i + code]
+            i += code
+            if code != 0xFF and i < len(piece):
+                raw.append(0)
+        if len(raw) > 3 and raw[0] == 2 and binascii.crc_hqx(bytes(raw[:-2]), 0xFFFF) == \
+                struct.unpack_from("<H", raw, len(raw) - 2)[0]:
+            out.append(bytes(raw))
+    return out
+
+
+def test_emulator_keeps_the_rigs_clock_with_two_busy_processes() -> None:
+    """SAMPLE every 5.000 ms and STATUS every 100 ms of the rig's time over 10 s, with two
+    busy processes competing for the two cores: every SAMPLE's t_us is its seq times the
+    period from one epoch (a late tick keeps its schedule; the periods it passed advance
+    seq and are the emulator's overruns), read from the bytes by a decoder of its own."""
+    busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    try:
+        emu = subprocess.Popen([sys.executable, "-m", "hal.emulator", "--duration-s", "10.5"],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        assert emu.stdout is not None
+        path = emu.stdout.readline().strip().removeprefix("serial://")
+        fd = os.open(path, os.O_RDONLY | os.O_NOCTTY)
+        tty.setraw(fd)
+        stream = bytearray()
+        try:
+            while True:
+                try:
+                    data = os.read(fd, 4096)
+                except OSError:  # EIO: the emulator exited and closed its side
+                    break
+                if not data:
+                    break
+                stream += data
+        finally:
+            os.close(fd)
+        _, err = emu.communicate(timeout=20)
+    finally:
+        for p in busy:
+            p.kill()
+            p.wait()
+    frames = cobs_frames(bytes(stream))
+    samples = [struct.unpack_from("<II", f, 2) for f in frames if f[1] == 1 and len(f) == 17]
+    status = [struct.unpack_from("<II", f, 2) for f in frames if f[1] == 3 and len(f) == 41]
+    assert len(samples) > 1800 and len(status) > 90, (len(samples), len(status), err)
+    seqs = [s for s, _ in samples]
+    assert all(b > a for a, b in itertools.pairwise(seqs)), "seq only grows"
+    # the rig clock: t_us = epoch + 5000 * seq for every sample, late or not
+    epoch = samples[0][1] - 5000 * samples[0][0]
+    assert all(t - 5000 * s == epoch for s, t in samples), "a sample off the rig's grid"
+    (s0, t0), (s1, t1) = samples[0], samples[-1]
+    assert (t1 - t0) / (s1 - s0) == pytest.approx(5000.0, rel=1e-3)
+    assert t1 - t0 >= 9_500_000  # 10 s of the rig's time
+    # the periods that were never sampled are the overruns the emulator counts
+    m = re.search(r"(\d+) overruns", err)
+    assert m, err
+    assert (s1 - s0 + 1) - len(samples) <= int(m[1])
+    (q0, u0), (q1, u1) = status[0], status[-1]
+    assert [q for q, _ in status] == list(range(q0, q1 + 1))
+    assert (u1 - u0) / (q1 - q0) == pytest.approx(100.0, rel=1e-2)

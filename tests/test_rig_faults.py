@@ -36,6 +36,8 @@ def hil(tmp: Path, duration_s: float, *flags: str, keep: tuple[str, ...] = (),
     ``[safety]`` is LENIENT (but for the keys in ``keep``) updated with ``safety``."""
     if "--watchdog-s" not in flags:
         flags = (*flags, "--watchdog-s", "0.2")
+    if "--initial-y-v" not in flags:  # these faults come while levitating (the rig boots
+        flags = (*flags, "--initial-y-v", "0")  # with the sphere on its support)
     limits = {k: v for k, v in LENIENT.items() if k not in keep} | safety
     extra = "[safety]\n" + "".join(f"{k} = {v}\n" for k, v in limits.items())
     emu, port = start_emulator(*flags)

@@ -10,7 +10,7 @@ import sys
 import threading
 from collections.abc import Sequence
 
-from hal.emulator.firmware import EXIT_DIED, EmulatorOptions, RigFirmware
+from hal.emulator.firmware import EXIT_DIED, LINK_MODELS, EmulatorOptions, RigFirmware
 from hal.emulator.links import CanBusLink, SerialPtyLink
 from hal.emulator.runner import EmulatorStats, run_emulator
 from hal.sim import FAULT_KINDS
@@ -33,12 +33,14 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--noise-std-v", type=float, default=d.noise_std_v, help="sensor noise (V)")
     g.add_argument("--k-scale", type=float, default=d.k_scale, help="plant K multiplier")
     g.add_argument("--seed", type=int, default=d.seed, help="seed of noise and fault knobs")
-    g.add_argument("--initial-y-v", type=float, default=d.initial_y_v, help="initial y (V)")
+    g.add_argument("--initial-y-v", type=float, default=d.initial_y_v,
+                   help="initial y (V; default: the sphere on its support at --floor-y-v, "
+                   "the coil off, as a rig boots; 0 starts levitating at u_bar)")
     g.add_argument("--floor-y-v", type=float, default=d.floor_y_v,
                    help="sensor reading with the sphere on its support (V)")
     g.add_argument("--initial-u-v", type=float, default=None,
-                   help="coil input before the first command (V; default u_bar, or -3 V "
-                   "(coil off) with --initial-y-v at the floor)")
+                   help="coil input before the first command (V; default -3 V (coil off) "
+                   "with the sphere on its support, u_bar with another --initial-y-v)")
     g.add_argument("--no-hold", action="store_true",
                    help="start the physics at boot instead of at the first command")
     g.add_argument("--duration-s", type=float, default=None, help="exit 0 after this long")
@@ -79,6 +81,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="serve CAN frames on this python-can interface (e.g. socketcan)")
     c.add_argument("--can-channel", default=None, help="python-can channel (e.g. vcan0)")
     c.add_argument("--can-bitrate", type=int, default=None, help="CAN bit rate (bit/s)")
+    c.add_argument("--link", choices=LINK_MODELS, default=d.link,
+                   help="serial: how rig -> host bytes reach the host: at once (ideal), at"
+                   " the line rate (uart), through an FTDI chip with a 16 or 1 ms latency"
+                   " timer (ftdi16, ftdi1: 62-byte packets), on 1 ms USB frames (usb-fs)")
+    c.add_argument("--baudrate", type=int, default=d.baudrate,
+                   help="line rate of --link uart/ftdi16/ftdi1, bit/s (8N1)")
     c.add_argument("--node-id", type=int, default=1,
                    help="CAN node ID (1..12: IDs 0x680 + 8 (node - 1) + 0..5)")
     c.add_argument("--print", dest="print_format", choices=("url", "pty"), default="url",
@@ -104,6 +112,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     problems = opts.problems()
     if (args.can_interface is None) != (args.can_channel is None):
         problems.append("--can-interface and --can-channel go together")
+    if args.can_interface is not None and args.link != "ideal":
+        problems.append(f"--link {args.link} models a serial link; CAN takes --link ideal")
     if problems:
         parser.error("; ".join(problems))
     try:
@@ -146,6 +156,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"({stats.command_streams} command streams), "
         f"{firmware.watchdog_trips} watchdog trips, {stats.overruns} overruns"
         + (f", tx dropped {tx.dropped} corrupted {tx.corrupted}" if tx else "")
+        + (f", link {tx.model.kind}: {tx.model.releases} releases" if tx and tx.model else "")
         + f"\nemulate: sample_to_command_us p50 {lat['p50']:.1f} p99 {lat['p99']:.1f} "
         f"max {lat['max']:.1f} ({lat['count']} commands)"
         f"\nemulate: sample_age_us p50 {age['p50']:.1f} p99 {age['p99']:.1f} "

@@ -29,6 +29,8 @@ from maglev_rt.control.plant import PlantParams
 
 #: Firmware version the emulator reports in STATUS.
 FW_VERSION = (2, 0)
+#: Models of the rig -> host byte stream (``--link``; :class:`hal.emulator.links.LinkModel`).
+LINK_MODELS = ("ideal", "uart", "ftdi16", "ftdi1", "usb-fs")
 #: Exit status of ``--die-after-s``.
 EXIT_DIED = 3
 #: The emulated rig's coil driver and sensor, fixed in its firmware (the paper's rig,
@@ -121,7 +123,7 @@ class EmulatorOptions:
     stall_after_s: float | None = None
     die_after_s: float | None = None
     duration_s: float | None = None
-    initial_y_v: float = 0.0
+    initial_y_v: float | None = None
     initial_u_v: float | None = None
     floor_y_v: float = 2.5
     hold_until_command: bool = True
@@ -134,6 +136,14 @@ class EmulatorOptions:
     fault_duration_s: float | None = None
     fault_value_v: float | None = None
     fault_delay_s: float = 0.02
+    link: str = "ideal"
+    baudrate: int = 1_000_000
+
+    @property
+    def boot_y_v(self) -> float:
+        """Where the sphere is at boot, V: ``initial_y_v``, or (``None``, the default) on
+        its support at ``floor_y_v`` with the coil off (docs/serial-protocol.md, section 7)."""
+        return self.floor_y_v if self.initial_y_v is None else self.initial_y_v
 
     def problems(self) -> list[str]:
         """Every invalid option, as a message naming it (empty when all are valid)."""
@@ -156,6 +166,10 @@ class EmulatorOptions:
                        f"{', '.join(FAULT_KINDS)}")
         if self.fault_duration_s is not None and not self.fault_duration_s > 0.0:
             out.append(f"fault_duration_s={self.fault_duration_s} must be > 0")
+        if self.link not in LINK_MODELS:
+            out.append(f"link={self.link!r}: expected one of {', '.join(LINK_MODELS)}")
+        if not self.baudrate > 0:
+            out.append(f"baudrate={self.baudrate} must be > 0")
         if not 0.0 < self.fault_delay_s <= 1.0:
             out.append(f"fault_delay_s={self.fault_delay_s} must be within (0, 1]")
         return out
@@ -180,7 +194,7 @@ class RigFirmware:
         self.sim = SimRig(
             params=params or PlantParams(), now_ns=now_ns, period_s=opts.period_s,
             noise_std_v=opts.noise_std_v, seed=opts.seed, k_scale=opts.k_scale,
-            initial_y_v=opts.initial_y_v, initial_u_v=opts.initial_u_v,
+            initial_y_v=opts.boot_y_v, initial_u_v=opts.initial_u_v,
             floor_y_v=opts.floor_y_v, **RIG_HARDWARE,
         )
         self.initial_u_v = self.sim.u_applied_v
@@ -294,9 +308,17 @@ class RigFirmware:
         self._drive(SAFE_U_V)
         return True
 
-    def tick(self, t_ns: int) -> SampleMsg | None:
-        """Take one sample at ``t_ns`` (the simulated rig reads its own clock); ``None``
-        when an injected ``stale`` fault swallows it."""
+    def tick(self, t_ns: int, due_ns: int | None = None, periods: int = 1) -> SampleMsg | None:
+        """Take the sample due at ``due_ns`` (default ``t_ns``), read at ``t_ns`` (the
+        simulated rig reads its own clock); ``None`` when an injected ``stale`` fault
+        swallows it.
+
+        The rig's timer never skips: the SAMPLE carries its scheduled instant as ``t_us``
+        and ``seq`` advances by ``periods``, the periods elapsed since the last tick (more
+        than 1 when the emulator was descheduled past whole periods: those samples are
+        never taken, as a rig would have taken them, and the host counts them lost).
+        """
+        due = t_ns if due_ns is None else due_ns
         self.check_watchdog(t_ns)
         if self._disarm_ns is not None and t_ns >= self._disarm_ns and not self.disabled:
             self.disabled = True
@@ -304,7 +326,7 @@ class RigFirmware:
             if self.started:
                 self._drive(SAFE_U_V)
         flags = self.flags
-        t_sample_ns = t_ns
+        t_sample_ns = due
         if self.started:
             s = self._sample
             try:
@@ -317,11 +339,11 @@ class RigFirmware:
                 flags |= FLAG_SENSOR_FAULT
             y_v = s.y_v
             u_v = self.sim.u_applied_v
-            t_sample_ns = min(s.t_ns, t_ns)
+            t_sample_ns = due - max(0, t_ns - s.t_ns)  # a "delay" fault's age kept
         else:
-            y_v = self.opts.initial_y_v
+            y_v = self.opts.boot_y_v
             u_v = self.initial_u_v
-        self.seq += 1
+        self.seq += periods
         self.t_sample_ns = t_sample_ns
         t_us = (t_sample_ns - self.boot_ns) // 1000 & 0xFFFFFFFF
         return SampleMsg(self.seq, t_us, clip_volts(y_v), clip_volts(u_v), flags)

@@ -69,7 +69,7 @@ def run_emulator(link: Link, opts: EmulatorOptions, *, stop: threading.Event | N
     stop = stop or threading.Event()
     fw = firmware or RigFirmware(opts, now_ns)
     st = stats if stats is not None else EmulatorStats()
-    tx = FaultyTx(link, opts, random.Random(opts.seed * 7919 + 1))
+    tx = FaultyTx(link, opts, random.Random(opts.seed * 7919 + 1), now_ns())
     st.tx = tx
     period_ns = round(opts.period_s * 1e9)
     status_ns = round(opts.status_period_s * 1e9)
@@ -83,6 +83,7 @@ def run_emulator(link: Link, opts: EmulatorOptions, *, stop: threading.Event | N
     t0 = now_ns()
     next_tick = t0
     next_status = t0
+    last_k = -1
     code = 0
     pairing = fw.pairing
     mask = link.seq_mask
@@ -109,31 +110,35 @@ def run_emulator(link: Link, opts: EmulatorOptions, *, stop: threading.Event | N
                 fw.boot_ns -= round(opts.clock_step_s * 1e9)
                 step_ns = None
             if now >= next_tick:
+                # the rig's timer: tick k is due at t0 + k * period whatever the lateness
+                # (a late wake takes the newest due tick; the ones it passed are overruns)
+                k = (now - t0) // period_ns
+                periods = k - last_k
+                st.overruns += periods - 1
+                last_k = k
+                due_ns = t0 + k * period_ns
                 was_armed = fw.armed
                 tripped = fw.check_watchdog(now)
                 if tripped and log is not None and fw.last_cmd_ns is not None:
                     log(f"watchdog tripped {(now - fw.last_cmd_ns) * 1e-6:.1f} ms after the "
                         f"last valid command ({'while armed' if was_armed else 'disarmed'});"
                         f" coil driven to {SAFE_U_V} V")
-                sample = fw.tick(now)
+                sample = fw.tick(now, due_ns, periods)
                 if sample is not None:
                     st.samples += 1
                     if not stalled:
                         tx.submit(link.encode_sample(sample), now)
                         pairing.sent(sample.seq, fw.t_sample_ns, now_ns())
-                if tripped or now >= next_status:
+                if tripped or due_ns >= next_status:
                     if not stalled:
                         status = fw.status(now, link.frames_bad)
                         tx.submit(link.encode_status(status), now)
                         timing = link.encode_timing(status)
                         if timing is not None:
                             tx.submit(timing, now)
-                    next_status = now + status_ns
-                next_tick += period_ns
-                if next_tick <= now:  # late: skip the missed ticks, stay on the grid
-                    missed = (now - next_tick) // period_ns + 1
-                    st.overruns += missed
-                    next_tick += missed * period_ns
+                    if due_ns >= next_status:  # every status_period_s of the rig's time
+                        next_status += ((due_ns - next_status) // status_ns + 1) * status_ns
+                next_tick = t0 + (k + 1) * period_ns
             due = None if stalled else tx.flush(now)
             wake = next_tick if due is None else min(next_tick, due)
             timeout_s = max(0.0, (wake - now_ns()) / 1e9)
