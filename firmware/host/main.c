@@ -15,6 +15,13 @@
  * Board glue here: the tick is a 1 ms absolute-deadline timer (CLOCK_MONOTONIC); between
  * ticks the pty is polled so that a COMMAND is applied on receipt. Fault knobs on the
  * outgoing frames: --corrupt-rate (one byte XOR-ed), --drop-rate, --seed.
+ *
+ * Boot: the sphere on its support (y = 2.5 V) with the coil at the boot value -3 V, as
+ * docs/serial-protocol.md says; --initial-y-v V starts it at rest at V with the nominal
+ * equilibrium input (0: levitating). --link models the rig -> host byte stream as the
+ * emulator's hal.emulator.links.LinkModel does (ideal, uart at --baudrate, ftdi16/ftdi1:
+ * 62-byte packets, the latency timer's short packet, ftdi_sio's 512-byte URB; usb-fs: 1 ms
+ * USB frames); host -> rig bytes arrive at once.
  */
 #define _GNU_SOURCE
 
@@ -34,8 +41,23 @@
 #include "mlv_rig.h"
 #include "plant.h"
 
+enum { LINK_IDEAL, LINK_UART, LINK_FTDI, LINK_USB_FS };
+#define LINK_RING 16384 /* bytes queued rig -> host (a power of two) */
+#define FTDI_PACKET 62  /* user bytes per 64-byte FTDI USB packet */
+#define URB_PACKETS 8   /* full packets that complete ftdi_sio's 512-byte read URB */
+
+typedef struct { /* one FIFO: [head, +urb) in the URB, [+urb, +chip) in the chip, rest on the line */
+    int kind;
+    double byte_s, latency_s, line_free_s, last_send_s;
+    uint8_t buf[LINK_RING];
+    double at[LINK_RING]; /* when each byte reaches the chip (or the host: uart, usb-fs) */
+    size_t head, n, urb, chip, packets;
+    uint32_t releases, overflow;
+} link_t;
+
 typedef struct {
     int master;
+    link_t link;
     plant_t plant;
     double u_v; /* the coil driver's input, held between DAC writes */
     int started; /* the plant runs from the first command (the sphere is held until then) */
@@ -112,6 +134,100 @@ static void dac_write(void *ctx, int32_t u_lsb)
     h->u_v = u_lsb * 0.0005;
 }
 
+static void link_put(link_t *l, const uint8_t *b, size_t n, double now)
+{
+    size_t i;
+    for (i = 0; i < n; i++) {
+        size_t j = (l->head + l->n) & (LINK_RING - 1);
+        double t;
+        if (l->n == LINK_RING) {
+            l->overflow++;
+            return;
+        }
+        if (l->kind == LINK_USB_FS) { /* out on the next 1 ms frame */
+            t = (floor(now * 1e3) + 1.0) * 1e-3;
+        } else {
+            t = (now > l->line_free_s ? now : l->line_free_s) + l->byte_s;
+            l->line_free_s = t;
+        }
+        l->buf[j] = b[i];
+        l->at[j] = t;
+        l->n++;
+    }
+}
+
+static void link_write(host_t *h, size_t k) /* the first k queued bytes reach the host */
+{
+    link_t *l = &h->link;
+    while (k > 0) {
+        size_t run = LINK_RING - l->head < k ? LINK_RING - l->head : k;
+        if (write(h->master, l->buf + l->head, run) != (ssize_t)run) {
+            h->tx_overflow++;
+        }
+        l->head = (l->head + run) & (LINK_RING - 1);
+        l->n -= run;
+        k -= run;
+    }
+    l->releases++;
+}
+
+static void link_short_packet(host_t *h, double t) /* the FTDI timer: whatever it holds */
+{
+    link_t *l = &h->link;
+    l->urb += l->chip;
+    l->chip = 0;
+    l->last_send_s = t;
+    if (l->urb > 0) { /* a short packet completes the URB */
+        link_write(h, l->urb);
+        l->urb = 0;
+        l->packets = 0;
+    }
+}
+
+/* Deliver what the link has delivered by now; the next instant something may be due. */
+static double link_run(host_t *h, double now)
+{
+    link_t *l = &h->link;
+    size_t k = 0;
+    if (l->kind != LINK_FTDI) {
+        while (k < l->n && l->at[(l->head + k) & (LINK_RING - 1)] <= now) {
+            k++;
+        }
+        if (k > 0) {
+            link_write(h, k);
+        }
+        return l->n ? l->at[l->head] : INFINITY;
+    }
+    for (;;) { /* the events in time order: bytes reaching the chip, timer expiries */
+        size_t next = l->urb + l->chip;
+        double t_byte = next < l->n ? l->at[(l->head + next) & (LINK_RING - 1)] : INFINITY;
+        double t_timer = l->last_send_s + l->latency_s;
+        if (t_timer <= now && t_timer <= t_byte) {
+            link_short_packet(h, t_timer);
+            continue;
+        }
+        if (t_byte > now) {
+            break;
+        }
+        if (++l->chip == FTDI_PACKET) { /* a full packet: into the URB, timer restarts */
+            l->urb += l->chip;
+            l->chip = 0;
+            l->last_send_s = t_byte;
+            if (++l->packets == URB_PACKETS) {
+                link_write(h, l->urb);
+                l->urb = 0;
+                l->packets = 0;
+            }
+        }
+    }
+    {
+        size_t fill = l->urb + l->chip + (FTDI_PACKET - l->chip) - 1;
+        double t_full = fill < l->n ? l->at[(l->head + fill) & (LINK_RING - 1)] : INFINITY;
+        double t_timer = l->last_send_s + l->latency_s;
+        return t_full < t_timer ? t_full : t_timer;
+    }
+}
+
 static void tx(void *ctx, const uint8_t *buf, size_t n)
 {
     host_t *h = ctx;
@@ -125,9 +241,13 @@ static void tx(void *ctx, const uint8_t *buf, size_t n)
         frame[(size_t)(rnd(h) * (double)(n - 1))] ^= (uint8_t)(1 + (int)(rnd(h) * 255.0));
         h->tx_corrupted++;
     }
-    if (write(h->master, frame, n) != (ssize_t)n) {
-        h->tx_overflow++; /* nobody reads the other side: the pty buffer is full */
+    if (h->link.kind == LINK_IDEAL) {
+        if (write(h->master, frame, n) != (ssize_t)n) {
+            h->tx_overflow++; /* nobody reads the other side: the pty buffer is full */
+        }
+        return;
     }
+    link_put(&h->link, frame, n, mono_s());
 }
 
 static void on_trip(void *ctx, uint32_t us, int was_armed)
@@ -141,6 +261,8 @@ static void usage(FILE *f)
 {
     fprintf(f, "usage: maglev-fw-host [--watchdog-ms N] [--duration-s S] [--noise-std-v V]\n"
                "                      [--k-scale K] [--corrupt-rate R] [--drop-rate R] [--seed N]\n"
+               "                      [--initial-y-v V] [--link ideal|uart|ftdi16|ftdi1|usb-fs]\n"
+               "                      [--baudrate B]\n"
                "The reference firmware on a new pty with a simulated plant; prints\n"
                "serial:///dev/pts/N (for maglev-rt run --device) as its first line.\n");
 }
@@ -166,6 +288,7 @@ int main(int argc, char **argv)
     mlv_board_t board;
     mlv_settings_t set;
     double watchdog_ms = 100.0, duration_s = -1.0, k_scale = 1.0, seed = 0.0, t_end;
+    double initial_y_v = NAN, baudrate = 1e6, due_s = INFINITY;
     int i, slave, bad = 0;
     struct timespec next;
     struct sigaction sa;
@@ -198,6 +321,22 @@ int main(int argc, char **argv)
             bad |= parse_num(a, v, 0.0, 1.0, &h.drop_rate);
         } else if (!strcmp(a, "--seed")) {
             bad |= parse_num(a, v, 0.0, 4294967295.0, &seed);
+        } else if (!strcmp(a, "--initial-y-v")) {
+            bad |= parse_num(a, v, -7.4, 2.5, &initial_y_v);
+        } else if (!strcmp(a, "--baudrate")) {
+            bad |= parse_num(a, v, 300.0, 1e8, &baudrate);
+        } else if (!strcmp(a, "--link")) {
+            if (!strcmp(v, "ideal") || !strcmp(v, "uart") || !strcmp(v, "usb-fs")) {
+                h.link.kind = !strcmp(v, "ideal") ? LINK_IDEAL
+                              : !strcmp(v, "uart") ? LINK_UART : LINK_USB_FS;
+            } else if (!strcmp(v, "ftdi16") || !strcmp(v, "ftdi1")) {
+                h.link.kind = LINK_FTDI;
+                h.link.latency_s = !strcmp(v, "ftdi16") ? 0.016 : 0.001;
+            } else {
+                fprintf(stderr, "maglev-fw-host: --link %s: expected ideal, uart, ftdi16, "
+                        "ftdi1 or usb-fs\n", v);
+                bad = 1;
+            }
         } else {
             fprintf(stderr, "maglev-fw-host: unknown option %s\n", a);
             usage(stderr);
@@ -237,15 +376,21 @@ int main(int argc, char **argv)
     fflush(stdout);
 
     plant_nominal(&h.plant, k_scale);
-    h.u_v = plant_nominal_u(0.0);
-    h.t_plant_s = mono_s();
-    h.rig = &rig;
-
     mlv_settings_default(&set);
     set.watchdog_ms = (uint32_t)watchdog_ms;
-    /* the sphere is held at rest at y = 0 until the first command (like the emulator),
-     * with the nominal equilibrium input on the coil */
-    set.boot_u_lsb = (int32_t)lround(h.u_v / 0.0005);
+    if (isnan(initial_y_v) || initial_y_v == h.plant.floor_v) {
+        /* as a rig boots: the sphere on its support, the coil at the boot value (-3 V) */
+        h.plant.y = h.plant.floor_v;
+        h.plant.on_floor = 1;
+    } else { /* held at rest at V until the first command, the equilibrium input on */
+        h.plant.y = initial_y_v;
+        set.boot_u_lsb = (int32_t)lround(plant_nominal_u(initial_y_v) / 0.0005);
+    }
+    h.u_v = set.boot_u_lsb * 0.0005;
+    h.t_plant_s = mono_s();
+    h.rig = &rig;
+    h.link.byte_s = h.link.kind == LINK_UART || h.link.kind == LINK_FTDI ? 10.0 / baudrate : 0.0;
+    h.link.last_send_s = h.link.line_free_s = mono_s();
     board.adc_read = adc_read;
     board.dac_write = dac_write;
     board.tx = tx;
@@ -263,6 +408,9 @@ int main(int argc, char **argv)
         struct timespec now;
         long wait_ns;
         uint32_t configs = rig.configs_ok;
+        if (h.link.kind != LINK_IDEAL) {
+            due_s = link_run(&h, mono_s());
+        }
         clock_gettime(CLOCK_MONOTONIC, &now);
         wait_ns = (next.tv_sec - now.tv_sec) * 1000000000L + (next.tv_nsec - now.tv_nsec);
         if (wait_ns <= 0) {
@@ -279,7 +427,13 @@ int main(int argc, char **argv)
         }
         {
             struct pollfd pfd = {h.master, POLLIN, 0};
-            struct timespec to = {0, wait_ns};
+            struct timespec to;
+            double link_ns = (due_s - ((double)now.tv_sec + (double)now.tv_nsec * 1e-9)) * 1e9;
+            if (link_ns < (double)wait_ns) {
+                wait_ns = link_ns > 0.0 ? (long)link_ns + 1 : 0;
+            }
+            to.tv_sec = 0;
+            to.tv_nsec = wait_ns;
             int n = ppoll(&pfd, 1, &to, NULL);
             if (n > 0 && (pfd.revents & POLLIN)) {
                 uint8_t buf[512];
@@ -301,10 +455,10 @@ int main(int argc, char **argv)
         }
     }
     fprintf(stderr, "fw-host: exit 0: %u samples, %u commands, %u configs, %u watchdog trips, "
-            "%u frames bad, tx dropped %u corrupted %u\n",
+            "%u frames bad, tx dropped %u corrupted %u, link releases %u\n",
             (unsigned)rig.samples_sent, (unsigned)rig.commands_ok, (unsigned)rig.configs_ok,
             (unsigned)rig.watchdog_trips, (unsigned)mlv_decoder_frames_bad(&rig.dec),
-            (unsigned)h.tx_dropped, (unsigned)h.tx_corrupted);
+            (unsigned)h.tx_dropped, (unsigned)h.tx_corrupted, (unsigned)h.link.releases);
     fprintf(stderr, "fw-host: sample_to_command_us p50 %u p99 %u max %u (%u commands)\n",
             (unsigned)mlv_latency_quantile_us(&rig.latency, 500),
             (unsigned)mlv_latency_quantile_us(&rig.latency, 990),
