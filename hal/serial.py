@@ -19,8 +19,8 @@ the port in the message.
 What is behind the port (:func:`probe_port`, at open): the tty's driver from sysfs
 (``ftdi_sio``, ``cdc_acm``, ...; none for a pty), a usb-serial adapter's ``latency_timer``
 (an FTDI holds received bytes up to it, 16 ms by default, and Linux's 512-byte read URB
-then waits for the timer's short packet: the loop sees samples in bursts 16 ms or more
-apart, a stale-data fault within 20 ms; ``tests/test_usb_link.py``) set to 1 ms where
+then waits for the timer's short packet: the loop sees samples in bursts 16 to 62 ms
+apart, a stale-data fault within 25 ms; ``tests/test_usb_link.py``) set to 1 ms where
 writable, and ``ASYNC_LOW_LATENCY`` (``TIOCGSERIAL``/``TIOCSSERIAL``) set where the driver
 permits it. A latency timer left above 1 ms is refused or warned about, as ``low_latency``
 says, with the command that fixes it; what was found is in :meth:`SerialRig.counters`.

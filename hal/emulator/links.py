@@ -183,8 +183,8 @@ class LinkModel:
       counting from the last packet sent (FTDI AN232B-04, "Small amounts of data and end
       of buffer conditions"); Linux's ``ftdi_sio`` reads into a 512-byte URB, which
       reaches the tty when a short packet ends it or :data:`URB_PACKETS` full ones fill
-      it. So at 16 ms, a stream filling a packet in less than 16 ms is delivered every
-      8 packets.
+      it. So at 16 ms, a stream that fills a packet in less than 16 ms (the rig's: four
+      frames in 15 ms) reaches the host in bursts 16 to 62 ms apart.
     * ``usb-fs``: a USB CDC device (no UART): data written goes out on the next 1 ms
       USB full-speed frame.
 
