@@ -7,8 +7,9 @@ What is simulated
   :func:`maglev_rt.control.plant.accel_v_per_s2`, ``K`` times ``k_scale`` for model
   mismatch), integrated by :mod:`hal.sim_plant` (RK4 in sub-steps of at most ``max_step_s``)
   from the last integration time to ``now_ns()`` on every :meth:`SimRig.read` and
-  :meth:`SimRig.write`, so it works with any clock: real time with irregular reads, or a
-  virtual clock.
+  :meth:`SimRig.write`, so it works with any clock: real time with irregular reads (a
+  stalled host's gap is integrated as it was, up to its last :data:`MAX_GAP_S`), or a
+  virtual clock (one period per cycle).
 * **Mechanical stops** (both inelastic): a support at ``y = floor_y_v`` (larger ``y`` is a
   larger gap) catches the falling sphere, which rests there while the magnet pulls less
   than gravity and lifts off as soon as it pulls more; at zero gap (``y = y0``) the sphere
@@ -106,6 +107,11 @@ _FAULT_INDEX = {k: i for i, k in enumerate(("read_error", "stale", "invalid", "n
                                              "out_of_range", "stuck", "delay", "write_error"))}
 _READ_ERROR, _STALE, _INVALID, _NAN, _OUT_OF_RANGE, _STUCK, _DELAY, _WRITE_ERROR = range(8)
 _HISTORY = 256  # past readings kept for "delay" (a power of two)
+#: The longest stretch one read or write integrates, s: a longer gap (a stalled or suspended
+#: host on the real clock) integrates only its last second, with the input of that second.
+#: An uncontrolled sphere is on its support or on the magnet long before (a fall takes
+#: ~40 ms), so the state is the same, and the sub-steps stay bounded (2,000 at 0.5 ms).
+MAX_GAP_S = 1.0
 
 
 class SimRig(Device):
@@ -293,11 +299,13 @@ class SimRig(Device):
 
     # ------------------------------------------------------------------ physics
     def _advance_to(self, t_ns: int) -> None:
-        """Integrate the plant from the last integration time to ``t_ns``."""
+        """Integrate the plant from the last integration time to ``t_ns`` (the real time
+        elapsed, whatever it is: a virtual clock moves one period per cycle; at most the
+        last :data:`MAX_GAP_S` of a longer gap)."""
         if t_ns <= self._t_ns:
             return
-        e0 = (self._t_ns - self._t_cmd_ns) / 1e9
         e1 = (t_ns - self._t_cmd_ns) / 1e9
+        e0 = max((self._t_ns - self._t_cmd_ns) / 1e9, e1 - MAX_GAP_S)
         self._plant.advance(e0, e1, self._u_from, self._rate, self._dur_s, self._u_target)
         self._t_ns = t_ns
 

@@ -1,10 +1,17 @@
-"""Behavioural tests of hal.sim.SimRig (virtual clock throughout, no wall-clock asserts)."""
+"""Behavioural tests of hal.sim.SimRig (virtual clock throughout, no wall-clock asserts; the
+last test stalls a real-clock daemon)."""
 
 from __future__ import annotations
 
 import itertools
+import json
 import math
+import signal
+import subprocess
+import sys
+import time
 import tracemalloc
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,9 +28,12 @@ from hal.base import (
     HalWriteError,
     Sample,
 )
-from hal.sim import FAULT_KINDS, SimRig
+from hal.sim import FAULT_KINDS, MAX_GAP_S, SimRig
 from maglev_rt.control.plant import PlantParams, accel_v_per_s2, equilibrium_u_v, linearise
 from tests.conftest import default_device
+from tests.test_signals import wait_state
+
+ROOT = Path(__file__).resolve().parents[1]
 
 PERIOD_NS = 5_000_000
 P = PlantParams()
@@ -519,3 +529,64 @@ def test_sphere_on_its_support_rests_with_the_coil_off_until_lifted() -> None:
     rig.write(5.0)  # full current lifts it off the support
     ys = run_reads(rig, clock, 40)
     assert not rig.on_floor and ys[-1] < 2.4
+
+
+# ----------------------------------------------------------------------------- real-time gaps
+
+
+def test_a_gap_between_reads_is_integrated_and_an_uncontrolled_sphere_falls() -> None:
+    """On the real clock a read integrates the time since the last one, whatever it was:
+    2 s without a command from 1 mV below the equilibrium is a sphere on its support."""
+    rig, clock = make_rig(initial_y_v=1e-3, initial_u_v=U_BAR)
+    s = Sample()
+    clock.advance()
+    rig.read(s)
+    assert abs(s.y_v - 1e-3) < 1e-3
+    clock.advance(2_000_000_000)
+    rig.read(s)
+    assert s.y_v == 2.5 and rig.on_floor and rig.t_s == pytest.approx(2.005)
+
+
+def test_a_long_gap_integrates_its_last_second_in_bounded_substeps() -> None:
+    rig, clock = make_rig(initial_y_v=1e-3, initial_u_v=U_BAR)
+    s = Sample()
+    clock.advance(3600 * 1_000_000_000)  # an hour: a suspended host
+    rig.read(s)
+    steps = rig.counters()["rk4_substeps"]
+    assert steps <= round(MAX_GAP_S / 0.0005) + 2, steps  # the last second only
+    assert rig.on_floor and s.y_v == 2.5 and rig.t_s == pytest.approx(3600.0)
+
+
+def test_a_daemon_sigstopped_for_2_s_on_the_real_clock_loses_the_sphere(tmp_path: Path) -> None:
+    """``maglev-rt run`` on the simulated rig in real time, frozen by SIGSTOP for 2 s while
+    levitating: the plant kept falling meanwhile, so the resumed loop sees the sphere gone
+    and faults (exit 4) with the reason. With the paper's 0.01 V of sensor noise: a
+    noise-free loop can settle on a floating-point equilibrium of the plant (speed 1e-14
+    V/s, whose RK4 increments, 1e-17 V a sub-step, are below the ulp of y), which no
+    stretch of integration leaves, where a real sphere falls within about a second."""
+    cfg = tmp_path / "stop.toml"
+    cfg.write_text(f'[control]\nsocket_path = "{tmp_path / "ctl.sock"}"\n'
+                   "[telemetry]\nenabled = false\n[hal.sim]\nnoise_std_v = 0.01\n")
+    stats = tmp_path / "stats.json"
+    p = subprocess.Popen([sys.executable, "-m", "maglev_rt.cli", "run", "--config", str(cfg),
+                          "--duration", "20", "--quiet", "--stats-json", str(stats)],
+                         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        t_end = time.monotonic() + 20
+        while not (tmp_path / "ctl.sock").exists():
+            assert time.monotonic() < t_end and p.poll() is None
+            time.sleep(0.05)
+        wait_state(tmp_path / "ctl.sock", "running")
+        time.sleep(1.0)
+        p.send_signal(signal.SIGSTOP)
+        time.sleep(2.0)
+        p.send_signal(signal.SIGCONT)
+        out, _ = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.send_signal(signal.SIGCONT)
+            p.kill()
+    assert p.returncode == 4, out
+    d = json.loads(stats.read_text())
+    assert d["faults"][0].startswith("envelope: y="), d["faults"]
+    assert d["skipped_periods"] >= 390 and d["final_state"] == "safe"
