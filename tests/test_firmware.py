@@ -24,6 +24,7 @@ from hal.base import Sample
 from hal.serial import SerialRig
 from tests.conftest import default_device
 from tests.test_hil import (
+    LEVITATING,
     run_daemon,
     serial_config,
     sigkill_daemon_until_the_trip,
@@ -140,7 +141,7 @@ def test_firmware_host_build_prints_its_url_and_usage_errors_exit_2(fw_host: Pat
 def emulator_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, dict]:
     """The default step against the Python emulator: the numbers to compare with."""
     tmp = tmp_path_factory.mktemp("emu")
-    emu, port = start_emulator()
+    emu, port = start_emulator(*LEVITATING)  # both rigs boot on the support otherwise
     try:
         code, d, out = run_daemon(serial_config(tmp, port, TRACKING), tmp, 2.5)
     finally:
@@ -151,7 +152,7 @@ def emulator_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, dict]:
 
 def test_daemon_levitates_the_c_firmware_like_the_python_emulator(
         fw_host: Path, tmp_path: Path, emulator_run: tuple[dict, dict]) -> None:
-    fw, port = start_firmware(fw_host)
+    fw, port = start_firmware(fw_host, *LEVITATING)
     try:
         code, d, out = run_daemon(serial_config(tmp_path, port, TRACKING), tmp_path, 2.5)
     finally:
@@ -179,7 +180,7 @@ def test_daemon_levitates_the_c_firmware_like_the_python_emulator(
 
 def test_corrupted_frames_from_the_c_firmware_are_counted_and_dropped(
         fw_host: Path, tmp_path: Path, emulator_run: tuple[dict, dict]) -> None:
-    fw, port = start_firmware(fw_host, "--corrupt-rate", "0.05", "--seed", "3")
+    fw, port = start_firmware(fw_host, *LEVITATING, "--corrupt-rate", "0.05", "--seed", "3")
     try:
         code, d, out = run_daemon(serial_config(tmp_path, port, TRACKING), tmp_path, 2.5)
     finally:

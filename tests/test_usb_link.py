@@ -21,8 +21,10 @@ from pathlib import Path
 
 import pytest
 
+from hal.base import STATUS_OK, Sample
 from hal.emulator.links import FTDI_PACKET, URB_PACKETS, LinkModel
 from hal.protocol import encode_sample
+from tests.conftest import default_device
 from tests.test_firmware import make
 from tests.test_hil import run_daemon, serial_config, start_serial_rig, stop
 
@@ -117,5 +119,16 @@ def test_the_c_host_build_models_the_same_links(tmp_path: Path) -> None:
     r = make("host", tmp_path / "fw")
     assert r.returncode == 0, r.stdout + r.stderr
     exe = [str(tmp_path / "fw" / "host" / "maglev-fw-host")]
+    # it boots as the document says: the sphere on its support, the coil at -3 V
+    p, port = start_serial_rig(exe, "the firmware printed no device path")
+    try:
+        rig = default_device("serial", port, read_timeout_s=0.05)
+        rig.open()
+        s = Sample()
+        rig.read(s)
+        assert (s.status, s.y_v, rig.u_applied_v) == (STATUS_OK, 2.5, -3.0)
+        rig.close()
+    finally:
+        stop(p)
     assert_caught_before_the_sphere_is_lost(*fly(tmp_path / "a", exe, "ftdi16"))
     assert_clean_flight(*fly(tmp_path / "b", exe, "ftdi1"))
