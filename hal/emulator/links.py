@@ -299,8 +299,9 @@ class FaultyTx:
         self.dropped = 0
         self.corrupted = 0
         #: The rig -> host byte stream (serial only; ``None``: ideal).
+        self._pty = link if isinstance(link, SerialPtyLink) else None
         self.model = (LinkModel(opts.link, opts.baudrate, t0_ns)
-                      if opts.link != "ideal" and isinstance(link, SerialPtyLink) else None)
+                      if opts.link != "ideal" and self._pty is not None else None)
 
     def submit(self, frame: Any, now_ns: int) -> None:
         if self.drop_rate and self.rng.random() < self.drop_rate:
@@ -327,10 +328,10 @@ class FaultyTx:
         while q and q[0][0] <= now_ns:
             self._send(q.popleft()[1], now_ns)
         due = q[0][0] if q else None
-        if self.model is not None:
+        if self.model is not None and self._pty is not None:
             out, model_due = self.model.take(now_ns)
             if out:
-                self.link.transmit(out)
+                self._pty.transmit(out)
             if model_due is not None:
                 due = model_due if due is None else min(due, model_due)
         return due
