@@ -120,7 +120,7 @@ def test_corrupted_frames_are_counted_and_dropped(tmp_path: Path, sim_reference:
 ])
 def test_loss_stall_or_death_drives_the_daemon_safe(tmp_path: Path, flags: tuple[str, ...],
                                                    reason: str) -> None:
-    emu, port = start_emulator(*flags)
+    emu, port = start_emulator(*LEVITATING, *flags)  # lost while levitating
     try:
         code, d, out = run_daemon(serial_config(tmp_path, port), tmp_path, 4.0)
     finally:
