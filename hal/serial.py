@@ -15,6 +15,11 @@ marked ``TIOCEXCL`` (other opens are refused to processes without ``CAP_SYS_ADMI
 :class:`~hal.base.HalLinkLostError` (a read or write of the open port failed: the peer
 hung up, the cable is out) or :class:`~hal.base.HalWriteError` (a write timed out), with
 the port in the message.
+
+At open a local tty is probed (:func:`hal.serial_probe.probe_port`: driver, latency timer
+set to 1 ms, ``ASYNC_LOW_LATENCY``); a latency timer left above 1 ms is refused or warned
+about, as ``low_latency`` says, with the command that fixes it; what was found is in
+:meth:`SerialRig.counters`.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import fcntl
+import logging
 import os
 import select
 import termios
@@ -33,9 +39,10 @@ import serial
 from hal.base import HalOpenError, HalReadError, HalWriteError, NowNs
 from hal.protocol import SAFE_U_V, StreamDecoder, encode_command, encode_config
 from hal.rig_link import RigLink
+from hal.serial_probe import LOW_LATENCY_CHOICES, PortInfo, probe_port
 
 _READ_CHUNK = 4096
-
+_log = logging.getLogger(__name__)
 
 class SerialRig(RigLink):
     """The rig over a serial link speaking :mod:`hal.protocol` (shared logic: :class:`RigLink`).
@@ -53,6 +60,10 @@ class SerialRig(RigLink):
     now_ns : clock for :attr:`Sample.t_ns` (the host's receive time).
     rig_watchdog_s : watchdog time sent to the rig in a CONFIG at open (s; ``None``: the
         rig keeps its own).
+    low_latency : a latency timer left above 1 ms at open (:func:`probe_port`):
+        ``"require"`` refuses to open (:class:`~hal.base.HalOpenError` naming the fix),
+        ``"warn"`` logs the same message and goes on, ``"ignore"`` does not probe.
+    sysfs_root : where sysfs is (tests; default :data:`hal.serial_probe.SYSFS_ROOT`).
     """
 
     name = "serial"
@@ -66,7 +77,12 @@ class SerialRig(RigLink):
         write_timeout_s: float,
         now_ns: NowNs = time.monotonic_ns,
         rig_watchdog_s: float | None = None,
+        low_latency: str = "require",
+        sysfs_root: str | None = None,
     ) -> None:
+        if low_latency not in LOW_LATENCY_CHOICES:
+            raise ValueError(f"low_latency={low_latency!r}: expected one of "
+                             f"{', '.join(LOW_LATENCY_CHOICES)}")
         if read_timeout_s < 0 or write_timeout_s < 0:
             raise ValueError(
                 f"read_timeout_s={read_timeout_s}, write_timeout_s={write_timeout_s} must be >= 0"
@@ -82,6 +98,10 @@ class SerialRig(RigLink):
         self._dec = StreamDecoder()
         self._bytes_rx = 0
         self._cfg_seq = 0
+        self.low_latency = low_latency
+        self.sysfs_root = sysfs_root
+        #: What :func:`probe_port` found at the last open (``None``: not probed).
+        self.port_info: PortInfo | None = None
 
     def __repr__(self) -> str:
         return f"SerialRig({self.port!r}, baudrate={self.baudrate})"
@@ -120,6 +140,19 @@ class SerialRig(RigLink):
                 with contextlib.suppress(OSError):
                     fcntl.ioctl(self._fd, termios.TIOCEXCL)
                     self._excl = True
+        if self.low_latency != "ignore" and self._fd is not None:
+            try:
+                info = probe_port(self.port, self._fd, self.sysfs_root)
+            except (OSError, ValueError) as e:
+                info = PortInfo(text=f"serial: {self.port}: probe failed: {e}")
+            self.port_info = info
+            _log.info(info.text)
+            if info.problem and self.low_latency == "require":
+                self._fd = None
+                ser.close()
+                raise HalOpenError(info.problem + ' (or [hal.serial] low_latency = "warn")')
+            if info.problem:
+                _log.warning(info.problem)
         try:
             ser.reset_input_buffer()
         except (serial.SerialException, OSError) as e:
@@ -314,10 +347,17 @@ class SerialRig(RigLink):
     def counters(self) -> dict[str, int]:
         """Decoder counters (``frames_ok``, ``rejected_<reason>``) plus samples, stale
         reads, lost/duplicate samples, status frames, unexpected messages, commands
-        sent and bytes received."""
+        sent and bytes received; after a probe, ``latency_timer_ms`` and
+        ``async_low_latency`` (-1: none / not a UART)."""
         out = self._add_rx_counters(self._dec.counters())
         out.update(
             status_frames=self._n_status, unexpected_messages=self._n_unexpected,
             commands_sent=self._n_commands, bytes_rx=self._bytes_rx,
         )
+        info = self.port_info
+        if info is not None:  # -1: none (no latency timer; not a UART)
+            out.update(latency_timer_ms=-1 if info.latency_timer_ms is None
+                       else info.latency_timer_ms,
+                       async_low_latency=-1 if info.low_latency is None
+                       else int(info.low_latency))
         return out
