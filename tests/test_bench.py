@@ -20,13 +20,15 @@ from typing import Any
 import numpy as np
 import pytest
 
-from maglev_rt.control.qp import QpData
+from maglev_rt.control.qp import INFEASIBLE, SOLVED, QpData
 from tests.conftest import STRICT, inherited_state, missing, restore_inherited_state
-from tools import bench, bench_loop
+from tools import bench, bench_loop, qp_sequence
 from tools.bench_exact import ExactReference, bareiss_adjugate
 from tools.bench_loop import cyclictest_available, hist_pct
 from tools.bench_report import BEGIN, END, render_markdown
-from tools.bench_solvers import SOLVERS, DaqpDirect, available
+from tools.bench_solvers import SOLVERS, DaqpDirect, available, references
+from tools.qpoases_hot import QpoasesHot
+from tools.qpoases_hot import missing as qpoases_missing
 
 REQUIRED = ("maglev_rt", "piqp", "daqp", "osqp", "quadprog", "cvxpy")
 ROOT = Path(__file__).resolve().parents[1]
@@ -91,6 +93,11 @@ def test_json_has_the_documented_names(doc: dict[str, Any]) -> None:
             assert isinstance(q[k], float), (name, k)
         assert len(q["ratio_to_maglev_rt_per_round"]) == bench.TINY.qp_rounds
     assert doc["qp_sequence"]["qps"] >= 300
+    peers = doc["qp_peers"]  # issue 28's peer table: each run with its ratios, or why not
+    assert list(peers) == list(bench.PEERS)
+    for name, p in peers.items():
+        assert set(p) >= {"median_ratio", "p99_ratio", "max_err", "failures"} if name in names \
+            else p["skipped"] == doc["skipped_solvers"][name], name
     assert doc["tune_host"]["chosen"] in [c["name"] for c in doc["tune_host"]["candidates"]]
     for rate in ("200hz", "1000hz"):
         assert doc["loop"][rate]["tuned"]["cycles"] > 100  # tune-host's choice ran too
@@ -145,7 +152,8 @@ def test_report_renders_and_keeps_the_analysis(doc: dict[str, Any], tmp_path) ->
 
     text = render_markdown(doc, keep_analysis(out))
     assert "hand-written" in text and "old tables" not in text
-    for heading in ("## Targets", "## 1. QP solvers", "## 3. Against the machine's floor",
+    for heading in ("## Targets", "## 1. QP solvers", "### Peers",
+                    "## 3. Against the machine's floor",
                     "### Like for like", "### The wait chosen on this host",
                     "## 4. Scaling", "## 5. Allocation"):
         assert heading in text
@@ -179,6 +187,52 @@ def test_every_bench_module_has_a_command_line_that_helps(module: str) -> None:
     bad = subprocess.run([sys.executable, "-m", module, "--no-such-option"],
                          capture_output=True, text=True, timeout=120, cwd=ROOT, env=env)
     assert bad.returncode == 2 and "Traceback" not in bad.stderr, bad.stderr
+
+
+def _qpoases_or_skip() -> None:
+    why = qpoases_missing()  # a skip that MAGLEV_RT_REQUIRE_ALL=1 turns into a failure
+    if why is not None:
+        pytest.skip(why)
+
+
+def test_qpoases_hot_start_solves_the_recorded_sequence_exactly() -> None:
+    """qpOASES through tools/qpoases_hot.cpp, the recorded QPs in order (init at setup,
+    then one hot start each): every answer SUCCESSFUL_RETURN and within 1e-6 V of the
+    certified optimum, with hot starts that changed the working set among them."""
+    _qpoases_or_skip()
+    data, log = qp_sequence.record_sequence(0.1)
+    ref, unverified = references(data, log)
+    assert unverified == 0 and len(log) > 100
+    d = qp_sequence.fresh(data)
+    s = QpoasesHot()
+    s.setup(d)
+    xs, its = np.empty((len(log), d.n)), []
+    for i, rec in enumerate(log):
+        qp_sequence.load(d, rec)
+        assert s.solve() == SOLVED, (i, s.bench_note)
+        xs[i] = s.x
+        its.append(s.iterations)
+    assert s.reinits == 0 and not s.failed_codes
+    assert np.abs(xs - ref).max() < 1e-6
+    assert max(its) > 0  # the sequence moved the working set
+
+
+def test_qpoases_reports_an_infeasible_qp_and_starts_cold_after_it() -> None:
+    """An infeasible row bound: INFEASIBLE with qpOASES's code in the note, the next solve
+    re-inits (cold) and answers the feasible QP exactly."""
+    _qpoases_or_skip()
+    d = QpData(np.array([[2.0, 0.5], [0.5, 1.0]]), np.array([[1.0, 1.0]]),
+               np.array([-1.0, -1.0]), np.array([1.0, np.inf]))
+    d.f[:], d.lo[:], d.hi[:] = (-4.0, -4.0), -np.inf, 1.0
+    s = QpoasesHot()
+    s.setup(d)
+    assert s.solve() == SOLVED and np.allclose(s.x, (0.25, 0.75), atol=1e-12)
+    d.hi[:] = -5.0  # x1 + x2 <= -5 with x1, x2 >= -1: no point
+    assert s.solve() == INFEASIBLE
+    assert "infeasib" in s.bench_note.lower() and s.reinits == 0
+    d.hi[:], d.f[:] = 1.0, (1.0, 1.0)
+    assert s.solve() == SOLVED and s.reinits == 1
+    assert np.allclose(s.x, np.linalg.solve(d.h, -d.f), atol=1e-12)  # interior optimum
 
 
 def test_period_jitter_and_stalls_count_every_gap() -> None:

@@ -129,7 +129,8 @@ def machine_info() -> dict[str, Any]:
             "loadavg_start": list(os.getloadavg()), "cyclictest": ct_version,
             "git_commit": commit or None,
             "versions": {p: _version(p) for p in ("numpy", "piqp", "daqp", "osqp", "quadprog",
-                                                  "cvxpy", "scipy", "rerun-sdk")},
+                                                  "cvxpy", "scipy", "proxsuite",
+                                                  "cmeel-qpoases", "rerun-sdk")},
             "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
             "shared": "a shared 2-core virtual machine: other jobs ran during the benchmark"}
 
@@ -180,6 +181,21 @@ def _cache_warm(data: Any, log: list[Any], rounds: int,
                              if np.any(r.paths == p)}}
 
 
+#: The peers issue 28's table sets beside maglev_rt: qpOASES's hot start, daqp, proxsuite.
+PEERS = ("qpoases", "daqp", "proxsuite")
+
+
+def peer_table(summ: dict[str, dict[str, Any]], skipped: dict[str, str]) -> dict[str, Any]:
+    """Each of :data:`PEERS` against maglev_rt on the same rounds: its median and p99 over
+    maglev_rt's, its max error and failed solves, or why it was skipped."""
+    o = summ["maglev_rt"]
+    return {n: {"median_ratio": summ[n]["median_us"] / o["median_us"],
+                "p99_ratio": summ[n]["p99_us"] / o["p99_us"]}
+            | {k: summ[n][k] for k in ("median_us", "p99_us", "max_err", "failures", "note")}
+            if n in summ else {"skipped": skipped.get(n, "not in the run's solvers")}
+            for n in PEERS}
+
+
 def run_qp(plan: Plan, progress: Progress) -> dict[str, Any]:
     """Item 1: the recorded sequence through every solver; accuracy against the exact optimum."""
     names, skipped = bench_solvers.available(plan.solvers)
@@ -194,6 +210,8 @@ def run_qp(plan: Plan, progress: Progress) -> dict[str, Any]:
         err, viol, fails = bench_solvers.accuracy(data, log, r.xs, r.status, ref)
         summ[name].update({"max_err": err, "max_violation": viol, "failures": fails})
     out: dict[str, Any] = {"qp": summ, "skipped_solvers": skipped}
+    if "maglev_rt" in summ:
+        out["qp_peers"] = peer_table(summ, skipped)
     m_ctrl = int(np.sum(np.isfinite(data.xu)))
     out["qp_sequence"] = {
         "qps": len(log), "rounds": plan.qp_rounds, "unverified_references": unverified,

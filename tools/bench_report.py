@@ -240,6 +240,31 @@ def like_for_like(r: dict[str, Any]) -> list[str]:
     return L
 
 
+def peers(r: dict[str, Any]) -> list[str]:
+    """Section 1's peer table: qpOASES's hot start, daqp and proxsuite against maglev_rt."""
+    pr = r.get("qp_peers")
+    if not pr:
+        return []
+    o = _get(r, "qp", "maglev_rt") or {}
+    rows = [["maglev_rt", _f(o.get("median_us"), ".2f"), _f(o.get("p99_us"), ".2f"), "1", "1",
+             _f(o.get("max_err"), ".1e"), o.get("failures"), ""]]
+    rows += [[n, _f(v["median_us"], ".2f"), _f(v["p99_us"], ".2f"), _f(v["median_ratio"], ".2f"),
+             _f(v["p99_ratio"], ".2f"), _f(v["max_err"], ".1e"), v["failures"], v["note"] or ""]
+            if "skipped" not in v else [n, "-", "-", "-", "-", "-", "-", f"skipped: {v['skipped']}"]
+            for n, v in pr.items()]
+    return ["### Peers", "",
+            "The same rounds as above, each peer's median and p99 over maglev_rt's (all rounds "
+            "pooled): `qpoases` is qpOASES's `QProblem` with `Options::setToMPC()`, `init` once "
+            "and `hotstart` each step through a C++ binding of its library "
+            "(`tools/qpoases_hot.cpp`, ctypes; `cmeel-qpoases`), `daqp` its `Model` updated "
+            "each step, `proxsuite` dense proxqp warm started from its previous result. "
+            "Failures: solves not `SOLVED` (for qpOASES a returnValue other than "
+            "SUCCESSFUL_RETURN, or an answer outside the bounds); they are left out of the "
+            "max error.", "",
+            *md_table(["peer", "median us", "p99 us", "median / maglev_rt", "p99 / maglev_rt",
+                       "max error V", "failures", "note"], rows)]
+
+
 def tuned_wait(r: dict[str, Any]) -> list[str]:
     """The ``tune-host`` run that chose the ``tuned`` alternative's wait."""
     th = r.get("tune_host")
@@ -329,9 +354,7 @@ def render_markdown(r: dict[str, Any], analysis: str | None = None) -> str:
                   + ", ".join(f"{k} {v}" for k, v in cw["paths"].items()) + "."]
         if r.get("skipped_solvers"):
             L += ["", f"Skipped: {r['skipped_solvers']}"]
-        L += ["", "Not measured: qpOASES's hot start (no binding on PyPI runs here; "
-              "`cmeel-qpoases` ships the library, a C++ binding in tools/ would be needed)."]
-        L.append("")
+        L += ["", *peers(r), ""]
 
     # 2. where a cycle goes
     loop = r.get("loop")

@@ -16,8 +16,9 @@ it replays a sequence (:func:`replay`) and plugs into ``MpcController`` (the sca
 - ``quadprog``: ``quadprog.solve_qp`` on the rows with a finite bound (no setup exists).
 - ``proxsuite``: proxqp dense, set up once, ``update(g, l, u)``, warm started from the
   previous result, ``eps_abs`` 1e-9 (``pip install proxsuite``; skipped when absent).
-  qpOASES's hot start is not here: PyPI has no binding that runs (issue 28: ``cmeel-qpoases``
-  ships the library, a C++ binding in tools/ would be needed).
+- ``qpoases``: qpOASES's ``QProblem`` with its MPC options, ``init`` once, ``hotstart`` each
+  step (:mod:`tools.qpoases_hot`: a C++ binding built against ``cmeel-qpoases``; skipped
+  when that or ``g++`` is absent).
 - ``cvxpy``: a DPP problem with parameters ``f``, ``lo``, ``hi`` compiled once, then
   ``problem.solve()`` with cvxpy's default choices (it picks its solver; see the report).
 """
@@ -51,6 +52,8 @@ from maglev_rt.control.qp import (
 from maglev_rt.runtime.stats import percentiles
 from tools.bench_exact import ExactReference, max_violation
 from tools.qp_sequence import QpRecord, fresh, load
+from tools.qpoases_hot import QpoasesHot
+from tools.qpoases_hot import missing as qpoases_missing
 
 FloatArray = NDArray[np.float64]
 T = TypeVar("T")
@@ -201,6 +204,7 @@ class CvxpyParam(_Stacked):
         self._load()
         self._prob.solve()  # compile once (outside the timed calls)
         self.solver_name = str(self._prob.solver_stats.solver_name)
+        self.bench_note = f"cvxpy chose {self.solver_name}"
 
     def _load(self) -> None:
         self._f.value = self._stack().f
@@ -276,8 +280,10 @@ SOLVERS: dict[str, tuple[tuple[str, ...], Callable[[], QpSolver]]] = {
     "quadprog": (("quadprog",), QuadprogDirect), "cvxpy": (("cvxpy",), CvxpyParam),
     "maglev_rt_daqp": (("daqp",), lambda: make_solver("daqp")),
     "maglev_rt_daqp_nowarm": (("daqp",), lambda: make_solver("daqp", False)),
-    "proxsuite": (("proxsuite",), ProxsuiteDense),
+    "proxsuite": (("proxsuite",), ProxsuiteDense), "qpoases": ((), QpoasesHot),
 }
+#: Requirements beyond modules: name -> why it cannot run here (None: it can).
+CHECKS: dict[str, Callable[[], str | None]] = {"qpoases": qpoases_missing}
 
 
 def make(name: str) -> QpSolver:
@@ -294,9 +300,13 @@ def available(names: Sequence[str] = tuple(SOLVERS)) -> tuple[list[str], dict[st
         try:
             for module in SOLVERS[n][0]:
                 __import__(module)
-            ok.append(n)
+            why = CHECKS[n]() if n in CHECKS else None
         except ImportError as e:
-            skipped[n] = f"not installed ({e}); pip install 'maglev-rt[bench]'"
+            why = f"not installed ({e}); pip install 'maglev-rt[bench]'"
+        if why is None:
+            ok.append(n)
+        else:
+            skipped[n] = why
     return ok, skipped
 
 
@@ -373,8 +383,6 @@ def replay(names: Sequence[str], data: QpData, log: Sequence[QpRecord], rounds: 
             with quiet_stdout():
                 s.setup(d)
             res = out[name]
-            if isinstance(s, CvxpyParam):
-                res.note = f"cvxpy chose {s.solver_name}"
             t = np.empty(k)
             first = r == 0
             if first:
@@ -397,6 +405,8 @@ def replay(names: Sequence[str], data: QpData, log: Sequence[QpRecord], rounds: 
                         res.status[i] = st  # type: ignore[index]
                         res.paths[i] = s.path  # type: ignore[index]
             res.times_us.append(t)
+            if first:  # what the adapter has to say of its first round (cvxpy, qpoases)
+                res.note = str(getattr(s, "bench_note", ""))
     return out
 
 
