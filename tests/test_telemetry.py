@@ -568,3 +568,160 @@ print(sorted(pol) == [os.SCHED_OTHER] and sorted(nice) == [0], pol, nice)
         p.kill()
     assert out.startswith("True"), out
 
+
+
+def _blueprint_axes(path: Path) -> dict[str, tuple[float, float]]:
+    """View name -> its fixed y range (``ScalarAxis``), read back from the file's blueprint."""
+    from rerun.chunk import RrdReader
+
+    r = RrdReader(str(path))
+    names: dict[str, str] = {}
+    ranges: dict[str, tuple[float, float]] = {}
+    for ch in r.stream(store=r.blueprints()[0]):
+        rb = ch.to_record_batch()
+        if "ViewBlueprint:display_name" in rb.schema.names:
+            names[ch.entity_path] = rb.column("ViewBlueprint:display_name").to_pylist()[0][0]
+        if "ScalarAxis:range" in rb.schema.names:
+            lo, hi = rb.column("ScalarAxis:range").to_pylist()[0][0]
+            ranges[ch.entity_path.removesuffix("/ScalarAxis")] = (lo, hi)
+    return {names[v]: r_ for v, r_ in ranges.items()}
+
+
+def _texts(path: Path, entity: str, component: str) -> list[tuple[int, str]]:
+    """(cycle, text) of a temporal text entity, read with RrdReader."""
+    from rerun.chunk import RrdReader
+
+    r = RrdReader(str(path))
+    out: list[tuple[int, str]] = []
+    for ch in r.stream(store=r.recordings()[0]):
+        if ch.entity_path != entity or ch.is_static:
+            continue
+        rb = ch.to_record_batch()
+        out += [(int(c), t[0]) for c, t in zip(rb.column("cycle").to_pylist(),
+                                                rb.column(component).to_pylist(), strict=True)]
+    return sorted(out)
+
+
+def test_blueprint_reads_at_a_glance(virtual_run: dict[str, Any]) -> None:
+    """Read back from the recording: the gap, coil and timing panels have fixed axes that
+    span the envelope, the limits and the period; the envelope and the period and budget
+    lines are drawn; each state is a named series; /status names the state; every event
+    has its kind's level."""
+    from maglev_rt.control.codes import EVENT_LEVELS, STATE_NAMES
+
+    s, path = virtual_run["session"], virtual_run["path"]
+    cfg, n = s.cfg, s.stats.count
+    axes = _blueprint_axes(path)
+    y_lo, y_hi = cfg.safety.y_min_v, cfg.safety.y_max_v
+    lo, hi = axes["Gap vs reference"]
+    assert lo < y_lo and hi > y_hi and (hi - lo) <= 1.25 * (y_hi - y_lo), axes
+    lo, hi = axes["Coil voltage"]
+    assert lo < cfg.rig.u_min_v and hi > cfg.rig.u_max_v, axes
+    period_us = cfg.loop.period_s * 1e6
+    assert axes["Timing"][0] == 0 and period_us < axes["Timing"][1] <= 1.5 * period_us, axes
+    assert axes["State"] == (-0.5, len(STATE_NAMES) - 0.5)
+    _, c, env = _scalars(path, "/plot/envelope")
+    assert c[0] == 0 and c[-1] == n - 1 and np.all(env == [y_lo, y_hi]), (c, env)
+    _, _, bud = _scalars(path, "/timing/budgets_us")
+    d = cfg.deadline
+    np.testing.assert_allclose(bud[0], [period_us, d.compute_budget_fraction * period_us,
+                                        d.qp_budget_fraction * period_us])
+    state = s.stats.retained("state")
+    for code, name in enumerate(STATE_NAMES):
+        held = np.flatnonzero(state == code)
+        if held.size:
+            _, c, v = _scalars(path, f"/state/{name}")
+            np.testing.assert_array_equal(c, held, err_msg=name)
+            assert np.all(v == code)
+    status = _texts(path, "/status", "TextDocument:text")
+    assert status and status[-1][1].strip() == f"# {STATE_NAMES[s.supervisor.state]}", status
+    events = read_rrd(path).events
+    kinds = {e.reason: e.kind for e in s.supervisor.events}
+    for _, _, level, text in events:
+        kind = text.split("]", 1)[0].lstrip("[")
+        assert level == EVENT_LEVELS[kind], (level, text)
+    assert {e.kind for e in s.supervisor.events} <= set(kinds.values())
+
+
+def test_a_fault_puts_its_reason_in_the_status_banner(tmp_path: Path) -> None:
+    """A sensor fault (hal.sim.fault = "nan"): /status says FAULT with the reason from then
+    on (through ramp_down and safe), and the fault's event is an ERROR."""
+    from maglev_rt.config import with_overrides
+
+    cfg = with_overrides(Config(), {"hal.sim.fault": "nan", "hal.sim.fault_after_s": 0.3})
+    s = build_session(cfg, "virtual", 2.0)
+    tel = Telemetry(s, record_path=tmp_path / "f.rrd", grpc=False, mode="thread").start()
+    s.run()
+    tel.close()
+    reason = s.supervisor.fault_reason
+    assert reason
+    status = _texts(tmp_path / "f.rrd", "/status", "TextDocument:text")
+    first = next(i for i, (_, t) in enumerate(status) if t.startswith("# FAULT"))
+    assert all(t.startswith(f"# FAULT: {reason}") for _, t in status[first:]), status
+    assert status[-1][1].endswith("## state: safe\n"), status
+    errors = [t for _, _, lv, t in read_rrd(tmp_path / "f.rrd").events if lv == "ERROR"]
+    assert any(reason in t for t in errors), errors
+
+
+def test_every_code_has_its_name_wherever_it_is_shown(virtual_run: dict[str, Any]) -> None:
+    """QP paths, QP statuses, deadline reasons and states from the one table
+    (maglev_rt.control.codes): each code named in the telemetry legend, README's entity
+    table, the plots' legends and the run summary; every event kind the code makes has a
+    level and a summary count."""
+    import re
+
+    from maglev_rt.control import codes
+    from maglev_rt.runtime.session import summarise
+    from maglev_rt.services.audit import COUNT_NAMES
+    from maglev_rt.services.telemetry_writer import SERIES
+    from tools.plot_recording import MISS_LABELS, PATH_LABELS
+
+    legends = {e: names[0] for e, _, names, _ in SERIES}
+    readme = (ROOT / "README.md").read_text().splitlines()
+
+    def row(entity: str) -> str:
+        return next(ln for ln in readme if ln.startswith("| ") and f"`{entity}`" in
+                    ln.split("|")[1])
+
+    tables = {"/qp/path": codes.PATH_CODES, "/qp/status": codes.STATUS_CODES,
+              "/qp/miss": dict(enumerate(codes.REASON_NAMES)),
+              "/state": dict(enumerate(codes.STATE_NAMES))}
+    for entity, table in tables.items():
+        for k, name in table.items():
+            assert f"{k} {name}" in legends[entity], (entity, k, legends[entity])
+            assert f"{k} {name}" in row(entity), (entity, k, row(entity))
+    assert set(PATH_LABELS.values()) == {f"{k} {n}" for k, n in codes.PATH_CODES.items()}
+    assert set(MISS_LABELS.values()) == {f"{k} {n}" for k, n in
+                                         enumerate(codes.REASON_NAMES) if k}
+    summ = summarise(virtual_run["session"])
+    assert set(summ["qp_paths"]) == set(codes.PATH_NAMES.values())
+    assert set(codes.REASON_NAMES[1:]) <= set(summ["fallbacks"])
+    assert summ["final_state"] in codes.STATE_NAMES
+    made: set[str] = set()
+    for f in (ROOT / "maglev_rt").rglob("*.py"):
+        src = f.read_text()
+        made |= set(re.findall(r'(?:\.note|\._to|append_event)\([^()]*?"([a-z_]+)"', src))
+        made |= set(re.findall(r'kind, text = "([a-z_]+)"', src))
+        made |= set(re.findall(r'def _to\([^)]*kind: str = "([a-z_]+)"', src))
+    assert {"state", "fault", "stop", "fallback", "telemetry", "ctl", "refused"} <= made, made
+    assert made <= set(codes.EVENT_LEVELS), made - set(codes.EVENT_LEVELS)
+    assert made <= set(COUNT_NAMES), made - set(COUNT_NAMES)
+
+
+def test_solver_plot_shows_every_path_code(tmp_path: Path) -> None:
+    """tools.plot_recording draws every QP path code present (continued and inexact
+    included), each named in the legend."""
+    from maglev_rt.control.codes import PATH_CODES
+    from maglev_rt.services.recording import Recording, Series
+    from tools.plot_recording import PATH_LABELS, _ax_codes, pyplot
+
+    codes_ = np.array(sorted(PATH_CODES), dtype=np.float64)
+    vals = np.tile(codes_, 3)
+    rec = Recording(series={"/qp/path": Series(np.arange(vals.size) * 0.005,
+                                               np.arange(vals.size), vals[:, None])})
+    _, ax = pyplot().subplots()
+    _ax_codes(ax, rec, "/qp/path", PATH_LABELS, ".", "path ")
+    labels = [ln.get_label() for ln in ax.get_lines()]
+    assert labels == [f"path {PATH_LABELS[int(k)]}" for k in codes_], labels
+    for line, k in zip(ax.get_lines(), codes_, strict=True):
+        assert np.all(np.asarray(line.get_ydata()) == k) and len(line.get_ydata()) == 3

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from maglev_rt.control.qp import PATH_NAMES
+from maglev_rt.control.codes import PATH_CODES, REASON_NAMES
 from maglev_rt.services.recording import (
     Recording,
     RecordingError,
@@ -63,11 +63,10 @@ def _ax_series(ax: Axes, rec: Recording, ent: str, label: str | list[str],
         ax.plot(t, v[:, k], label=labels[min(k, len(labels) - 1)], **kw)
 
 
-#: What the codes of ``/qp/path`` and ``/qp/miss`` mean (legend labels).
-#: Every QP path code by its name in ``maglev_rt.control.qp.PATH_NAMES`` (a new code shows).
-PATH_LABELS = {-1: "-1 no controller ran (starting, ramp_down, safe)",
-               **{k: f"{k} {name}" for k, name in PATH_NAMES.items()}}
-MISS_LABELS = {1: "1 qp_late", 2: "2 qp_failed", 3: "3 qp_max_iter", 4: "4 compute_overrun"}
+#: What the codes of ``/qp/path`` and ``/qp/miss`` mean (legend labels), every code from the
+#: one table of names (:mod:`maglev_rt.control.codes`): a new code shows.
+PATH_LABELS = {k: f"{k} {name}" for k, name in PATH_CODES.items()}
+MISS_LABELS = {k: f"{k} {name}" for k, name in enumerate(REASON_NAMES) if k}
 
 
 def _ax_codes(ax: Axes, rec: Recording, ent: str, labels: dict[int, str], marker: str,
@@ -131,6 +130,11 @@ def plot_recording(rec: Recording, out_dir: str | Path, fmt: str = "png") -> lis
     fig, ax = plt.subplots(figsize=(10, 4))
     _ax_series(ax, rec, "/plot/y", "y (gap sensor)", lw=1.0)
     _ax_series(ax, rec, "/plot/r", "r (reference)", lw=1.0, ls="--")
+    env = config_of(rec).get("safety", {})
+    for key in ("y_min_v", "y_max_v"):
+        if key in env:
+            ax.axhline(float(env[key]), color="0.3", lw=0.8, ls=":",
+                       label=f"envelope {key} {float(env[key]):g} V")
     ax.set(xlabel="t, s", ylabel="V", title="Gap vs reference" + (
         f" ({gaps} cycles missing from the recording: gaps in the lines)" if gaps else ""))
     save(fig, "gap", ax)

@@ -31,38 +31,35 @@ from typing import Any, ClassVar
 import numpy as np
 from numpy.typing import NDArray
 
+# Solve statuses and answer paths (ints: no object per step): their names in
+# maglev_rt.control.codes, the one table of every code's name.
+from maglev_rt.control.codes import (  # noqa: F401 (re-exported)
+    BAD_ANSWER,
+    BAD_DATA,
+    FAILED,
+    INFEASIBLE,
+    MAX_ITER,
+    NUMERICS,
+    PATH_CONTINUED,
+    PATH_FALLBACK,
+    PATH_FULL,
+    PATH_INEXACT,
+    PATH_NAMES,
+    PATH_UNCONSTRAINED,
+    PATH_WARM,
+    SOLVED,
+    STATUS_NAMES,
+    TIME_LIMIT,
+)
 from maglev_rt.control.qp_kernel import WALK_CONTINUED, WALK_TIME, WALK_WARM, Checker, Walker
 
 FloatArray = NDArray[np.float64]
 _perf_ns = time.perf_counter_ns
 
-# Solve statuses (ints: no object per step).
-SOLVED = 0
-MAX_ITER = 1
-INFEASIBLE = 2
-NUMERICS = 3
-FAILED = 4
-TIME_LIMIT = 5  # the warm start stopped at its time budget (QpSolver.time_budget_ns)
-BAD_DATA = 6  # a NaN or an infinity in f, lo or hi: no solver was run (QpSolver.solve)
-BAD_ANSWER = 7  # the answer is not finite or outside a bound or row (QpSolver.answer_tol)
 #: ``solver.reason`` of each failed check (``qp_kernel.Checker``'s codes).
 _CHECK_REASONS = ("", "f has a NaN or an infinity", "the answer is not finite",
                   "the answer is outside a bound or row by more than answer_tol",
                   "lo or hi has a NaN, lo = +inf or hi = -inf")
-STATUS_NAMES = {SOLVED: "solved", MAX_ITER: "max_iter", INFEASIBLE: "infeasible",
-                NUMERICS: "numerics", FAILED: "failed", TIME_LIMIT: "time_limit",
-                BAD_DATA: "bad_data", BAD_ANSWER: "bad_answer"}
-
-# Which path produced the answer.
-PATH_WARM = 0
-PATH_FULL = 1
-PATH_FALLBACK = 2  # set by the deadline monitor, never by a solver
-PATH_UNCONSTRAINED = 3
-PATH_CONTINUED = 4  # the warm start's active-set continuation certified the optimum
-PATH_INEXACT = 5  # the backend solved but nothing certified its answer (see WarmStartSolver)
-PATH_NAMES = {PATH_WARM: "warm", PATH_FULL: "full", PATH_FALLBACK: "fallback",
-              PATH_UNCONSTRAINED: "unconstrained", PATH_CONTINUED: "continued",
-              PATH_INEXACT: "inexact"}
 
 #: Backend names accepted by :func:`make_solver`.
 SOLVER_CHOICES = ("piqp", "daqp")

@@ -7,14 +7,15 @@ from __future__ import annotations
 import numpy as np
 
 from maglev_rt.config.schema import DeadlineConfig
+from maglev_rt.control.codes import (
+    COMPUTE_OVERRUN,
+    OK,
+    QP_FAILED,
+    QP_LATE,
+    QP_MAX_ITER,
+    REASON_NAMES,
+)
 from maglev_rt.control.qp import MAX_ITER, SOLVED, TIME_LIMIT
-
-OK = 0
-QP_LATE = 1
-QP_FAILED = 2
-QP_MAX_ITER = 3
-COMPUTE_OVERRUN = 4
-REASON_NAMES = ("ok", "qp_late", "qp_failed", "qp_max_iter", "compute_overrun")
 
 
 class DeadlineMonitor:

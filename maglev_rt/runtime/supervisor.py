@@ -16,9 +16,15 @@ from dataclasses import dataclass
 
 from hal.base import STATUS_OK, STATUS_STALE, HalLinkLostError, HalRigFaultError, Sample
 from maglev_rt.config.schema import SafetyConfig
-
-STARTING, CAPTURING, RUNNING, LANDING, RAMP_DOWN, SAFE = range(6)
-STATE_NAMES = ("starting", "capturing", "running", "landing", "ramp_down", "safe")
+from maglev_rt.control.codes import (
+    CAPTURING,
+    LANDING,
+    RAMP_DOWN,
+    RUNNING,
+    SAFE,
+    STARTING,
+    STATE_NAMES,
+)
 
 
 @dataclass(frozen=True)

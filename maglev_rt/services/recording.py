@@ -176,6 +176,10 @@ _UNITLESS = {"qp_path": "qp_path_code", "qp_status": "qp_status_code",
 #: Entities that are not stats columns -> their export columns.
 _EXTRA = {"/plot/u_limits": ("u_min_v", "u_max_v"), "/qp/misses": ("qp_misses_count",),
           "/telemetry/dropped_rows": ("dropped_rows_count",)}
+#: Entities for the eye only, left out of the table: ``/state/<name>`` repeats
+#: ``state_code``; the envelope and the period and budget lines are the config's constants
+#: (two points per batch).
+_VIEW_ONLY = ("/state/", "/plot/envelope", "/timing/budgets_us")
 
 
 def column_names(entity: str, k: int) -> tuple[str, ...]:
@@ -208,6 +212,8 @@ def cycle_table(rec: Recording) -> dict[str, NDArray]:
     t_s = np.full(cycles.size, np.nan)
     out: dict[str, NDArray] = {"cycle": cycles.astype(np.int64), "t_s": t_s}
     for ent in sorted(rec.series, key=_entity_order):
+        if ent.startswith(_VIEW_ONLY):
+            continue
         s = rec.series[ent]
         idx = np.searchsorted(cycles, s.cycle)
         t_s[idx] = s.t_s

@@ -447,7 +447,11 @@ class Telemetry:
             connect_url=self.connect_url, config_toml=format_effective(cfg),
             u_limits_v=(float(cfg.rig.u_min_v), float(cfg.rig.u_max_v)),
             max_file_bytes=int(tc.max_file_mb * 1e6), rotate_s=tc.rotate_s,
-            keep_files=tc.keep_files, lower_priority=not self.virtual)
+            keep_files=tc.keep_files, lower_priority=not self.virtual,
+            envelope_v=(float(cfg.safety.y_min_v), float(cfg.safety.y_max_v)),
+            period_s=float(cfg.loop.period_s),
+            budget_fractions=(float(cfg.deadline.compute_budget_fraction),
+                              float(cfg.deadline.qp_budget_fraction)))
 
     def attach(self, session: Any) -> Telemetry:
         """The session is built (device open): send its model, start draining its ring."""

@@ -38,6 +38,15 @@ from typing import Any, BinaryIO
 import numpy as np
 from numpy.typing import NDArray
 
+from maglev_rt.control.codes import (
+    EVENT_LEVELS,
+    PATH_CODES,
+    REASON_NAMES,
+    STATE_NAMES,
+    STATUS_CODES,
+    legend,
+)
+
 APPLICATION_ID = "maglev_rt"
 
 #: Longest wait for the recording's bytes to reach the file after a batch, s. Rerun's file
@@ -78,13 +87,12 @@ SERIES: tuple[tuple[str, tuple[str, ...], tuple[str, ...], bool], ...] = (
     ("/timing/phases_us", ("read_us", "estimate_us", "control_us", "write_us"),
      ("read, us", "estimate, us", "control, us", "write, us"), False),
     ("/timing/skipped", ("skipped",), ("skipped periods",), True),
-    ("/qp/path", ("qp_path",),
-     ("QP path (0 warm 1 full 2 fallback 3 unconstrained 4 continued 5 inexact)",), True),
-    ("/qp/status", ("qp_status",), ("QP status",), True),
+    ("/qp/path", ("qp_path",), (f"QP path ({legend(PATH_CODES)})",), True),
+    ("/qp/status", ("qp_status",), (f"QP status ({legend(STATUS_CODES)})",), True),
     ("/qp/iters", ("qp_iters",), ("QP iterations",), True),
     ("/qp/slack_v", ("slack_v",), ("output slack, V",), False),
-    ("/qp/miss", ("miss",), ("deadline reason (0 ok)",), True),
-    ("/state", ("state",), ("supervisor state",), True),
+    ("/qp/miss", ("miss",), (f"deadline reason ({legend(REASON_NAMES)})",), True),
+    ("/state", ("state",), (f"supervisor state ({legend(STATE_NAMES)})",), True),
 )
 
 #: Entity path -> stats column(s) of its scalars, for readers of recordings.
@@ -105,33 +113,59 @@ STYLE: dict[str, tuple[list[tuple[int, int, int]], list[float]]] = {
     "/timing/qp_us": ([(227, 119, 194)], [1.5]),
 }
 
-#: Supervisor event kind -> TextLog level.
-#: Normal events are INFO; refused requests, fallback bursts and telemetry drops WARN;
-#: faults ERROR (:mod:`maglev_rt.services.audit` adds the kinds ctl/refused/telemetry).
-LEVELS = {"fault": "ERROR", "stop": "INFO", "state": "INFO", "info": "INFO", "ctl": "INFO",
-          "setpoint": "INFO", "refused": "WARN", "fallback": "WARN", "telemetry": "WARN"}
+#: Event kind -> TextLog level (the one table: :data:`maglev_rt.control.codes.EVENT_LEVELS`).
+LEVELS = EVENT_LEVELS
+
+#: Colour (RGB) of each supervisor state's named series ``/state/<name>`` (points at the
+#: state's code in the cycles it held), of the envelope lines (``/plot/envelope``) and of
+#: the period and budget lines (``/timing/budgets_us``); the browser test looks for them.
+STATE_COLORS = ((188, 189, 34), (23, 190, 207), (0, 210, 90), (80, 80, 255), (255, 160, 0),
+                (230, 0, 120))
+ENVELOPE_COLOR = (255, 230, 0)
+BUDGET_COLORS = ((230, 230, 230), (170, 170, 170), (110, 110, 110))
 
 #: View names of the default blueprint (the browser test waits for the first five).
 BLUEPRINT_VIEWS = ("Gap vs reference", "Coil voltage", "Timing", "Solver path", "Slack",
-                   "Events")
+                   "Status", "State", "Events")
 
 
-def default_blueprint() -> Any:
-    """The layout shipped with every recording: gap vs reference, coil voltage with its
-    limits, timing, solver path and slack, events; speed, phases, state, config and model
+def _margin(lo: float, hi: float, frac: float = 0.1) -> tuple[float, float]:
+    pad = frac * (hi - lo)
+    return lo - pad, hi + pad
+
+
+def axis_ranges(spec: WriterSpec) -> dict[str, tuple[float, float]]:
+    """The fixed y range of each time-series view of :func:`default_blueprint`: the gap
+    spans the envelope, the coil its limits (each with a 10 % margin), timing 0 to 1.2
+    periods, the state panel every state's code."""
+    return {"Gap vs reference": _margin(*spec.envelope_v),
+            "Coil voltage": _margin(*spec.u_limits_v),
+            "Timing": (0.0, 1.2 * spec.period_s * 1e6),
+            "State": (-0.5, len(STATE_NAMES) - 0.5)}
+
+
+def default_blueprint(spec: WriterSpec) -> Any:
+    """The layout shipped with every recording: gap vs reference with the envelope, coil
+    voltage with its limits, timing with the period and budgets (fixed axes:
+    :func:`axis_ranges`), solver path and slack; the state's name and a fault's reason
+    (``/status``), the state by name, events; speed, phases, state code, config and model
     in tabs."""
     import rerun.blueprint as rrb
 
+    ax = {k: rrb.ScalarAxis(range=v, zoom_lock=False) for k, v in axis_ranges(spec).items()}
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
                 rrb.TimeSeriesView(name="Gap vs reference", origin="/plot",
-                                   contents=["/plot/y", "/plot/r"]),
+                                   contents=["/plot/y", "/plot/r", "/plot/envelope"],
+                                   axis_y=ax["Gap vs reference"]),
                 rrb.TimeSeriesView(name="Coil voltage", origin="/plot",
-                                   contents=["/plot/u_cmd", "/plot/u", "/plot/u_limits"]),
+                                   contents=["/plot/u_cmd", "/plot/u", "/plot/u_limits"],
+                                   axis_y=ax["Coil voltage"]),
                 rrb.TimeSeriesView(name="Timing", origin="/timing",
                                    contents=["/timing/lateness_us", "/timing/compute_us",
-                                             "/timing/qp_us"]),
+                                             "/timing/qp_us", "/timing/budgets_us"],
+                                   axis_y=ax["Timing"]),
                 rrb.Horizontal(
                     rrb.TimeSeriesView(name="Solver path", origin="/qp",
                                        contents=["/qp/path", "/qp/iters", "/qp/miss"]),
@@ -140,9 +174,13 @@ def default_blueprint() -> Any:
                 row_shares=[3, 3, 2, 2],
             ),
             rrb.Vertical(
+                rrb.TextDocumentView(name="Status", origin="/status"),
+                rrb.TimeSeriesView(name="State", origin="/state",
+                                   contents=[f"/state/{n}" for n in STATE_NAMES],
+                                   axis_y=ax["State"]),
                 rrb.TextLogView(name="Events", origin="/events"),
                 rrb.Tabs(
-                    rrb.TimeSeriesView(name="State", origin="/",
+                    rrb.TimeSeriesView(name="State code", origin="/",
                                        contents=["/state", "/qp/misses",
                                                  "/telemetry/dropped_rows"]),
                     rrb.TimeSeriesView(name="Speed and moves", origin="/plot",
@@ -153,7 +191,7 @@ def default_blueprint() -> Any:
                     rrb.TextDocumentView(name="Config", origin="/config"),
                     rrb.TextDocumentView(name="Model", origin="/model"),
                 ),
-                row_shares=[1, 1],
+                row_shares=[1, 2, 3, 3],
             ),
             column_shares=[3, 2],
         ),
@@ -161,6 +199,14 @@ def default_blueprint() -> Any:
         rrb.SelectionPanel(state="collapsed"),
         rrb.TimePanel(timeline="t", state="collapsed"),
     )
+
+
+def status_text(state: str, fault: str = "") -> str:
+    """The ``/status`` banner (markdown): the state's name, big; after a fault, the fault
+    and its reason above it."""
+    if fault:
+        return f"# FAULT: {fault}\n\n## state: {state}\n"
+    return f"# {state}\n"
 
 
 def live_url(bind_ip: str, port: int) -> str:
@@ -203,6 +249,9 @@ class WriterSpec:
     keep_files : at most this many ``.rrd`` files in the recording's directory (0: all).
     lower_priority : the child lowers itself to nice :data:`WRITER_NICE` once set up (real time);
         in virtual time it keeps its priority (the loop waits for it).
+    envelope_v : (y_min, y_max) of the safety envelope, V (the gap panel's lines and axis).
+    period_s : the loop's period, s; ``budget_fractions`` its compute and QP budgets, as
+        fractions of it (the timing panel's lines).
     """
 
     recording_id: str
@@ -218,6 +267,9 @@ class WriterSpec:
     rotate_s: float
     keep_files: int
     lower_priority: bool
+    envelope_v: tuple[float, float] = (-2.0, 2.0)
+    period_s: float = 0.005
+    budget_fractions: tuple[float, float] = (0.6, 0.4)
 
 
 class RerunWriter:
@@ -265,6 +317,7 @@ class RerunWriter:
         self._reports: list[tuple[Any, ...]] = []
         self._model: tuple[str, dict[str, NDArray]] | None = None  # ("model", ...) sets it
         self._misses = 0
+        self._fault = ""  # the run's first fault's reason (the /status banner keeps it)
         self.files: list[str] = []
         self.rotating = spec.record_path is not None and (spec.max_file_bytes > 0
                                                           or spec.rotate_s > 0)
@@ -299,7 +352,7 @@ class RerunWriter:
 
         rec = rr.RecordingStream(APPLICATION_ID, recording_id=self.spec.recording_id)
         if sinks:
-            rec.set_sinks(*sinks, default_blueprint=default_blueprint())
+            rec.set_sinks(*sinks, default_blueprint=default_blueprint(self.spec))
         rec.send_recording_name(self.spec.recording_name)
         self._log_static(rec)
         return rec
@@ -399,6 +452,20 @@ class RerunWriter:
         lim = np.empty((n, 2))
         lim[:, 0], lim[:, 1] = self.spec.u_limits_v
         self._send("/plot/u_limits", idx, rr.Scalars.columns(scalars=lim))
+        # the envelope and the period and budgets: constant lines, two points per batch
+        ends = [0, n - 1] if n > 1 else [0]
+        edx = self._index(cols["t_s"][ends], cols["cycle"][ends])
+        env = np.tile(np.asarray(self.spec.envelope_v, dtype=np.float64), (len(ends), 1))
+        self._send("/plot/envelope", edx, rr.Scalars.columns(scalars=env))
+        p_us = self.spec.period_s * 1e6
+        bud = np.tile([p_us, *(f * p_us for f in self.spec.budget_fractions)], (len(ends), 1))
+        self._send("/timing/budgets_us", edx, rr.Scalars.columns(scalars=bud))
+        state = cols["state"]
+        for code, name in enumerate(STATE_NAMES):  # each state by name: points where it held
+            m = state == code
+            if np.any(m):
+                self._send(f"/state/{name}", self._index(cols["t_s"][m], cols["cycle"][m]),
+                           rr.Scalars.columns(scalars=state[m]))
         misses = self._misses + np.cumsum(cols["miss"] != 0)
         self._misses = int(misses[-1])
         self._send("/qp/misses", idx, rr.Scalars.columns(scalars=misses.astype(np.float64)))
@@ -468,6 +535,17 @@ class RerunWriter:
         if not events:
             return
         idx = self._index(np.array([e[1] for e in events]), np.array([e[0] for e in events]))
+        banner = [(k, e) for k, e in enumerate(events) if e[2] in ("state", "fault", "stop")]
+        if banner:
+            docs = []
+            for _, e in banner:
+                if e[2] == "fault" and not self._fault:
+                    self._fault = e[5].removeprefix("fault: ")
+                docs.append(status_text(e[4], self._fault))
+            sel = [k for k, _ in banner]
+            self._send("/status", self._index(np.array([events[k][1] for k in sel]),
+                                              np.array([events[k][0] for k in sel])),
+                       rr.TextDocument.columns(text=docs, media_type=["text/markdown"] * len(docs)))
         self._send("/events", idx, rr.TextLog.columns(
             text=[event_text(*e[2:]) for e in events],
             level=[LEVELS.get(e[2], "INFO") for e in events]))
@@ -551,6 +629,15 @@ class RerunWriter:
         colors, widths = STYLE["/plot/u_limits"]
         rec.log("/plot/u_limits", rr.SeriesLines(names=["u_min, V", "u_max, V"], colors=colors,
                                                  widths=widths), static=True)
+        rec.log("/plot/envelope", rr.SeriesLines(
+            names=["y_min (envelope), V", "y_max (envelope), V"], colors=[ENVELOPE_COLOR] * 2,
+            widths=[1.5, 1.5]), static=True)
+        rec.log("/timing/budgets_us", rr.SeriesLines(
+            names=["period, us", "compute budget, us", "QP budget, us"],
+            colors=list(BUDGET_COLORS), widths=[1.5, 1.0, 1.0]), static=True)
+        for name, color in zip(STATE_NAMES, STATE_COLORS, strict=True):
+            rec.log(f"/state/{name}", rr.SeriesPoints(names=[name], colors=[color],
+                                                      marker_sizes=[3.0]), static=True)
         rec.log("/qp/misses", rr.SeriesLines(names=["cycles with a miss"]), static=True)
         rec.log("/telemetry/dropped_rows", rr.SeriesPoints(names=["telemetry rows dropped"]),
                 static=True)
