@@ -9,11 +9,14 @@ Playwright is missing or chromium cannot be launched.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
+import threading
 import time
 import urllib.request
 from pathlib import Path
@@ -23,6 +26,7 @@ import pytest
 
 from maglev_rt.config import Config
 from maglev_rt.runtime.session import build_session
+from maglev_rt.services.recording import read_recording
 from maglev_rt.services.telemetry import Telemetry, free_port
 from maglev_rt.services.telemetry_writer import STYLE
 from maglev_rt.services.viewer import open_url
@@ -32,6 +36,7 @@ from tests.test_telemetry import (
     assert_loopback_only,
     descendants,
     listening_sockets,
+    rerun_env,
     write_config,
 )
 
@@ -104,6 +109,139 @@ def test_view_serves_a_recording_on_loopback(tmp_path: Path) -> None:
     for p in procs:
         assert not Path(f"/proc/{p}").exists() or "Z" in Path(f"/proc/{p}/stat").read_text() \
             .rsplit(")", 1)[1].split()[0], f"process {p} survived maglev-rt view"
+
+
+def test_view_port_0_prints_the_port_bound(tmp_path: Path) -> None:
+    """``view --port 0``: the printed URL names the port actually serving the page."""
+    v = subprocess.Popen(_cli("view", "--grpc-port", str(free_port()), "--port", "0",
+                              "--state-dir", str(tmp_path / "home")),
+                         cwd=tmp_path, env=_env(), stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True)
+    try:
+        assert v.stdout is not None
+        out = LineReader(v.stdout)
+        url = out.wait_for("maglev-rt view: open ", 30).split("open ", 1)[1].strip()
+        port = int(url.split("127.0.0.1:", 1)[1].split("/", 1)[0])
+        assert port != 0
+        end = time.monotonic() + 30
+        while True:
+            try:
+                assert b"<html" in urllib.request.urlopen(url, timeout=5).read().lower()
+                break
+            except OSError:
+                if time.monotonic() > end:
+                    raise
+                time.sleep(0.2)
+    finally:
+        assert _stop(v) == 0, "".join(out.lines)
+
+
+def test_view_refuses_a_busy_port_before_printing_a_url(tmp_path: Path) -> None:
+    """A busy web port: one line saying so, no URL printed, exit 2 (not Rerun's "Address
+    already in use" after the URL, exit 1); a directory named x.rrd is called one."""
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        r = subprocess.run(_cli("view", "--grpc-port", str(free_port()), "--port", str(port)),
+                           cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    assert r.stdout == "" and "open" not in r.stderr
+    assert r.stderr.strip() == (f"maglev-rt view: cannot listen on 127.0.0.1:{port} for the web "
+                                "viewer (Address already in use): another viewer may hold it; "
+                                "choose another with --port (0 picks a free one)"), r.stderr
+    (tmp_path / "x.rrd").mkdir()
+    r = subprocess.run(_cli("view", "--rrd", "x.rrd"), cwd=tmp_path, env=_env(),
+                       capture_output=True, text=True, timeout=60)
+    assert (r.returncode, r.stdout) == (2, "")
+    assert r.stderr.strip() == "maglev-rt view: --rrd x.rrd: is a directory, not a recording file"
+
+
+def test_no_escape_codes_from_rerun_into_a_pipe(tmp_path: Path) -> None:
+    """Rerun colours its log lines even into a pipe: with stderr not a terminal, neither
+    the daemon's writer child (a real-clock run with a recording) nor the viewer's child
+    writes an escape code (RUST_LOG=info here, so that they log at all)."""
+    env = {**_env(), "RUST_LOG": "info"}
+    env.pop("NO_COLOR", None)
+    cfg = write_config(tmp_path, free_port())
+    r = subprocess.run(_cli("run", "--config", str(cfg), "--clock", "real", "--duration",
+                            "0.5", "--record", str(tmp_path / "r.rrd")), cwd=tmp_path, env=env,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert " INFO " in r.stderr and "re_" in r.stderr, r.stderr  # Rerun's own lines
+    assert "\x1b[" not in r.stderr and "\x1b[" not in r.stdout, r.stderr
+    v = subprocess.Popen(_cli("view", "--rrd", str(tmp_path / "r.rrd"), "--port", "0",
+                              "--state-dir", str(tmp_path / "home")), cwd=tmp_path, env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(4)
+    _stop(v)
+    assert v.stderr is not None and v.stdout is not None
+    err = v.stderr.read()
+    assert " INFO " in err and "\x1b[" not in err and "\x1b[" not in v.stdout.read(), err
+
+
+def _forward(listen: socket.socket, port: int, stop: threading.Event) -> None:
+    """A TCP forwarder from ``listen`` to 127.0.0.1:``port`` (what ``ssh -L`` does)."""
+    def pump(a: socket.socket, b: socket.socket) -> None:
+        with contextlib.suppress(OSError):
+            while data := a.recv(65536):
+                b.sendall(data)
+        with contextlib.suppress(OSError):
+            b.shutdown(socket.SHUT_WR)
+
+    listen.settimeout(0.2)
+    while not stop.is_set():
+        try:
+            c, _ = listen.accept()
+        except TimeoutError:
+            continue
+        except OSError:  # closed: the test is over
+            return
+        u = socket.create_connection(("127.0.0.1", port))
+        for a, b in ((c, u), (u, c)):
+            threading.Thread(target=pump, args=(a, b), daemon=True).start()
+
+
+def test_remote_viewer_recipe_over_a_tunnel_on_loopback(tmp_path: Path) -> None:
+    """The README's remote recipe on loopback: the daemon streams on its port, a tunnel
+    (a TCP forwarder standing in for ``ssh -L``) exposes it on another, and ``view
+    --connect 127.0.0.1:TUNNEL`` names that stream; a Rerun client on the tunnel
+    (``rerun --save``) receives the run's rows."""
+    from maglev_rt.services.viewer import connect_url, rerun_binary
+
+    grpc = free_port()
+    cfg = write_config(tmp_path, grpc)
+    lsock = socket.socket()
+    lsock.bind(("127.0.0.1", 0))
+    lsock.listen()
+    tunnel = lsock.getsockname()[1]
+    stop = threading.Event()
+    threading.Thread(target=_forward, args=(lsock, grpc, stop), daemon=True).start()
+    assert connect_url(f"127.0.0.1:{tunnel}") == f"rerun+http://127.0.0.1:{tunnel}/proxy"
+    assert connect_url("127.0.0.1") == "rerun+http://127.0.0.1:9876/proxy"
+    assert connect_url("[::1]:9000") == "rerun+http://[::1]:9000/proxy"
+    daemon = subprocess.Popen(_cli("run", "--config", str(cfg), "--clock", "real",
+                                   "--duration", "4", "--no-record", "--quiet"),
+                              cwd=tmp_path, env=_env(), stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True)
+    saved = tmp_path / "remote.rrd"
+    try:
+        assert daemon.stdout is not None
+        LineReader(daemon.stdout).wait_for("live view rerun+http", 60)
+        env = {**rerun_env(tmp_path), "RUST_LOG": "warn"}
+        client = subprocess.Popen([str(rerun_binary()), "--save", str(saved),
+                                   connect_url(f"127.0.0.1:{tunnel}")], env=env,
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        assert daemon.wait(60) == 0
+        time.sleep(1)
+        _stop(client, signal.SIGINT, 20)
+    finally:
+        stop.set()
+        lsock.close()
+        _stop(daemon)
+    rec = read_recording(saved)
+    y = rec.series["/plot/y"]
+    assert y.cycle.size > 400, y.cycle.size  # most of the 4 s at 200 Hz came through
 
 
 def _colour_pixels(png: Path, rgb: tuple[int, int, int], tol: int = 16) -> int:

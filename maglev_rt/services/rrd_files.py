@@ -67,13 +67,22 @@ def expand(paths: Iterable[str | Path]) -> list[Path]:
     return out
 
 
+def not_a_file(path: str | Path) -> str:
+    """Why ``path`` is not a recording file: "is a directory, not a recording file", "not a
+    regular file" or "no such file"."""
+    p = Path(path)
+    if p.is_dir():
+        return "is a directory, not a recording file"
+    return "not a regular file" if p.exists() else "no such file"
+
+
 @contextlib.contextmanager
 def rrd_reader(path: str | Path) -> Iterator[Any]:
     """A :class:`rerun.chunk.RrdReader` of ``path``; what goes wrong while reading it is a
     :class:`RecordingError` naming the file (no such file, not an RRD file, truncated,
     corrupt)."""
     if not Path(path).is_file():
-        raise RecordingError(f"{path}: no such file")
+        raise RecordingError(f"{path}: {not_a_file(path)}")
     from rerun.chunk import RrdReader
 
     try:

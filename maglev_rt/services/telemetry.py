@@ -55,6 +55,7 @@ from maglev_rt.services.telemetry_writer import (
     read_frame,
     write_frame,
 )
+from maglev_rt.services.viewer import quiet_env
 
 MODES = ("process", "thread")
 #: :meth:`Telemetry.close` takes at most this long, s, whatever the writer does (stalled,
@@ -203,11 +204,12 @@ class _ProcessTransport:
         try:
             # stdout -> our stderr: whatever a library prints cannot corrupt the frames
             # Rerun's own log (its Rust side) would announce the server a second time, under
-            # a "localhost" URL: the daemon prints the one URL to use; only warnings pass.
+            # a "localhost" URL: the daemon prints the one URL to use; only warnings pass
+            # (unless RUST_LOG is set), uncoloured unless stderr is a terminal.
             self.proc = subprocess.Popen(
                 child_command(_CHILD_BOOT, "--reply-fd", str(w)),
                 stdin=subprocess.PIPE, stdout=2, pass_fds=(w,), close_fds=True,
-                env={**os.environ, "RUST_LOG": "warn"})
+                env=quiet_env())
         finally:
             os.close(w)
         self.spec = spec
