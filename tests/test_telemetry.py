@@ -658,7 +658,7 @@ def test_a_fault_puts_its_reason_in_the_status_banner(tmp_path: Path) -> None:
     status = _texts(tmp_path / "f.rrd", "/status", "TextDocument:text")
     first = next(i for i, (_, t) in enumerate(status) if t.startswith("# FAULT"))
     assert all(t.startswith(f"# FAULT: {reason}") for _, t in status[first:]), status
-    assert status[-1][1].endswith("## state: safe\n"), status
+    assert status[-1][1].endswith("state: **safe**\n"), status
     errors = [t for _, _, lv, t in read_rrd(tmp_path / "f.rrd").events if lv == "ERROR"]
     assert any(reason in t for t in errors), errors
 

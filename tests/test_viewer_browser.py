@@ -24,11 +24,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from maglev_rt.config import Config
+from maglev_rt.config import Config, with_overrides
+from maglev_rt.control.codes import RAMP_DOWN, RUNNING, SAFE
 from maglev_rt.runtime.session import build_session
 from maglev_rt.services.recording import read_recording
 from maglev_rt.services.telemetry import Telemetry, free_port
-from maglev_rt.services.telemetry_writer import STYLE
+from maglev_rt.services.telemetry_writer import ENVELOPE_COLOR, STATE_COLORS, STYLE
 from maglev_rt.services.viewer import open_url
 from tests.test_telemetry import (
     ROOT,
@@ -251,10 +252,53 @@ def _colour_pixels(png: Path, rgb: tuple[int, int, int], tol: int = 16) -> int:
     return int((np.abs(a - np.array(rgb, dtype=np.int16)).max(axis=2) <= tol).sum())
 
 
+def _long_rows(png: Path, rgb: tuple[int, int, int], min_px: int) -> list[int]:
+    """Image rows with at least ``min_px`` pixels of colour ``rgb``: horizontal lines."""
+    from PIL import Image
+
+    a = np.asarray(Image.open(png).convert("RGB")).astype(np.int16)
+    hit = (np.abs(a - np.array(rgb, dtype=np.int16)).max(axis=2) <= 16).sum(axis=1)
+    return [int(r) for r in np.flatnonzero(hit >= min_px)]
+
+
+def _bands(rows: list[int]) -> list[tuple[int, int]]:
+    """Runs of adjacent rows (a line a few pixels thick is one band)."""
+    out: list[tuple[int, int]] = []
+    for r in rows:
+        if out and r <= out[-1][1] + 2:
+            out[-1] = (out[-1][0], r)
+        else:
+            out.append((r, r))
+    return out
+
+
+def _text_width(png: Path, box: tuple[float, float, float, float]) -> float:
+    """How far dark text (Rerun's light theme) reaches across a region (fractions of the
+    width and height: x0, y0, x1, y1), as a fraction of the region's width: a state's name is short, a fault's
+    banner with its reason runs across the panel."""
+    from PIL import Image
+
+    a = np.asarray(Image.open(png).convert("L")).astype(np.int16)
+    h, w = a.shape
+    x0, y0, x1, y1 = box
+    cols = np.flatnonzero((a[int(y0 * h):int(y1 * h), int(x0 * w):int(x1 * w)] < 90).any(axis=0))
+    return 0.0 if cols.size == 0 else float(cols[-1] + 1) / (int(x1 * w) - int(x0 * w))
+
+
+#: The Status panel in a 1600x1000 page (top of the right column, column_shares 3:2).
+STATUS_BOX = (0.605, 0.065, 1.0, 0.19)
+
+
 @pytest.mark.requires("chromium", "playwright")
 def test_browser_shows_the_blueprint_live(tmp_path: Path) -> None:
     """Chromium + Playwright: the served web viewer, connected to a running daemon, shows
-    the blueprint's plot panels with the live series; screenshot in artifacts/viewer.png."""
+    the blueprint's plot panels with the live series, the envelope's two lines on the gap
+    panel with the gap between them (its fixed axis), the state by name (the running
+    state's named series in its colour) and its name as one line in the Status panel; then
+    a sensor fault's recording (``view --rrd``): the ramp_down and safe states' series and
+    the banner, the fault's heading above the state in the Status panel (its text, the
+    reason, is checked in the recording by ``tests/test_telemetry.py``: no OCR here).
+    Screenshots: artifacts/viewer.png (running), artifacts/viewer-fault.png."""
     from playwright.sync_api import Error as PlaywrightError
     from playwright.sync_api import sync_playwright
 
@@ -273,7 +317,18 @@ def test_browser_shows_the_blueprint_live(tmp_path: Path) -> None:
                                  "--state-dir", str(tmp_path / "viewer-home")),
                             cwd=tmp_path, env=_env(), stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
-    shot = tmp_path / "shot.png"
+    shot, fault_shot = tmp_path / "shot.png", tmp_path / "fault.png"
+    ARTIFACTS.mkdir(exist_ok=True)
+    s = build_session(with_overrides(Config(), {"hal.sim.fault": "nan",
+                                                "hal.sim.fault_after_s": 0.5}), "virtual", 3.0)
+    Telemetry(s, record_path=tmp_path / "fault.rrd", grpc=False, mode="thread").start()
+    s.run()
+    fweb, fgrpc = free_port(), free_port()
+    fview = subprocess.Popen(_cli("view", "--rrd", str(tmp_path / "fault.rrd"), "--port",
+                                  str(fweb), "--serve-grpc-port", str(fgrpc), "--state-dir",
+                                  str(tmp_path / "fault-home")),
+                             cwd=tmp_path, env=_env(), stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL, text=True)
     try:
         assert daemon.stdout is not None and view.stdout is not None
         dout, vout = LineReader(daemon.stdout), LineReader(view.stdout)
@@ -297,6 +352,7 @@ def test_browser_shows_the_blueprint_live(tmp_path: Path) -> None:
                     time.sleep(3)
                     page.screenshot(path=str(shot))
                     counts = {e: _colour_pixels(shot, STYLE[e][0][0]) for e in MUST_SEE}
+                    counts["running"] = _colour_pixels(shot, STATE_COLORS[RUNNING])
                     # each series' legend dot (~40 px) plus its line
                     if all(c >= 40 for c in counts.values()) and \
                             counts["/plot/y"] + counts["/timing/lateness_us"] >= 200:
@@ -306,13 +362,40 @@ def test_browser_shows_the_blueprint_live(tmp_path: Path) -> None:
                                          f"pixels {counts}; see {shot}")
                 time.sleep(2)  # one more frame of data for the artifact
                 page.screenshot(path=str(shot))
+                shutil.copy(shot, ARTIFACTS / "viewer.png")
+                bands = _bands(_long_rows(shot, ENVELOPE_COLOR, 150))
+                assert len(bands) == 2, f"envelope lines: {bands}; see {shot}"
+                (top, _), (_, bottom) = bands
+                y_rows = [r for r in _long_rows(shot, STYLE["/plot/y"][0][0], 3)
+                          if bands[0][1] < r < bands[1][0]]
+                assert y_rows, f"no gap line between the envelope lines; see {shot}"
+                assert 40 < bottom - top < 600, bands
+                name_width = _text_width(shot, STATUS_BOX)
+                assert 0.03 < name_width < 0.3, (name_width, shot)  # "running", big
+                # a fault: its recording served by `view --rrd` (a live daemon ends at a
+                # fault, before a software-rendered viewer has caught up)
+                page.goto(open_url(fweb, f"rerun+http://127.0.0.1:{fgrpc}/proxy"),
+                          timeout=60_000)
+                end = time.monotonic() + 120
+                seen: dict[str, int] = {}
+                while time.monotonic() < end:
+                    time.sleep(3)
+                    page.screenshot(path=str(fault_shot))
+                    seen = {n: _colour_pixels(fault_shot, STATE_COLORS[c])
+                            for n, c in (("ramp_down", RAMP_DOWN), ("safe", SAFE))}
+                    if all(v >= 20 for v in seen.values()) and \
+                            _text_width(fault_shot, STATUS_BOX) > 0.6:
+                        break
+                else:
+                    raise AssertionError(f"fault not shown: state pixels {seen}, status text "
+                                         f"width {_text_width(fault_shot, STATUS_BOX):.2f}; "
+                                         f"see {fault_shot}")
+                shutil.copy(fault_shot, ARTIFACTS / "viewer-fault.png")
             finally:
                 browser.close()
-        ARTIFACTS.mkdir(exist_ok=True)
-        shutil.copy(shot, ARTIFACTS / "viewer.png")
-        assert daemon.poll() is None, "".join(dout.lines)
     finally:
         rc_view = _stop(view)
+        _stop(fview)
         rc_daemon = _stop(daemon, signal.SIGINT, 60)
     assert rc_view == 0, "".join(vout.lines)
     assert rc_daemon == 0, "".join(dout.lines)

@@ -191,7 +191,7 @@ def default_blueprint(spec: WriterSpec) -> Any:
                     rrb.TextDocumentView(name="Config", origin="/config"),
                     rrb.TextDocumentView(name="Model", origin="/model"),
                 ),
-                row_shares=[1, 2, 3, 3],
+                row_shares=[2, 2, 3, 3],
             ),
             column_shares=[3, 2],
         ),
@@ -205,7 +205,7 @@ def status_text(state: str, fault: str = "") -> str:
     """The ``/status`` banner (markdown): the state's name, big; after a fault, the fault
     and its reason above it."""
     if fault:
-        return f"# FAULT: {fault}\n\n## state: {state}\n"
+        return f"# FAULT: {fault}\n\nstate: **{state}**\n"
     return f"# {state}\n"
 
 
