@@ -86,3 +86,40 @@ def test_54_noise_degrades_and_larger_rho_helps() -> None:
     r10 = run("5.4-rho10", 1.0)[0]["rms_error_v"]
     assert r1 > 3 * clean
     assert r10 < r1
+
+
+@pytest.mark.slow
+def test_committed_report_is_what_a_fresh_run_writes(tmp_path) -> None:
+    """docs/paper/REPORT.md and metrics.json are tools.reproduce_paper's output at this
+    commit (the run's duration in REPORT.md's first line aside; metrics to 1e-9)."""
+    import json
+    import re
+    from pathlib import Path
+
+    from tools.reproduce_paper import main
+
+    paper = Path(__file__).resolve().parents[1] / "docs" / "paper"
+    assert main(["--out", str(tmp_path)]) == 0
+
+    def text(p: Path) -> str:
+        return re.sub(r"`python -m tools.reproduce_paper` \(\d+ s\)", "(N s)", p.read_text(), count=1)
+
+    assert text(tmp_path / "REPORT.md") == text(paper / "REPORT.md"), \
+        "docs/paper/REPORT.md is stale: run python -m tools.reproduce_paper --out docs/paper"
+
+    def close(a: object, b: object, where: str) -> None:
+        if isinstance(a, dict) and isinstance(b, dict):
+            assert a.keys() == b.keys(), where
+            for k in a:
+                close(a[k], b[k], f"{where}.{k}")
+        elif isinstance(a, list) and isinstance(b, list):
+            assert len(a) == len(b), where
+            for i, (x, y) in enumerate(zip(a, b, strict=True)):
+                close(x, y, f"{where}[{i}]")
+        elif isinstance(a, float) and isinstance(b, float | int):
+            assert abs(a - b) <= 1e-9 * max(1.0, abs(a)), (where, a, b)
+        else:
+            assert a == b, (where, a, b)
+
+    close(json.loads((tmp_path / "metrics.json").read_text()),
+          json.loads((paper / "metrics.json").read_text()), "metrics")
