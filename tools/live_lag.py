@@ -180,7 +180,8 @@ def measure(duration_s: float, interval_s: float, settle_s: float, join_after_s:
         if setup != "none":
             before = set(_children(os.getpid()))
             with mock.patch.dict(os.environ, {k: env[k] for k in (
-                    "HOME", "XDG_CONFIG_HOME", "XDG_DATA_HOME", "XDG_CACHE_HOME")}):
+                    "HOME", "XDG_CONFIG_HOME", "XDG_DATA_HOME", "XDG_CACHE_HOME", "RUST_LOG",
+                    "NO_COLOR") if k in env}):
                 client = ViewerClient.spawn(headless=True, port=viewer_port,
                                             hide_welcome_screen=True,
                                             executable_path=str(rerun_binary()))
