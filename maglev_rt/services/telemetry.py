@@ -55,6 +55,7 @@ from maglev_rt.services.telemetry_writer import (
     read_frame,
     write_frame,
 )
+from maglev_rt.services.viewer import quiet_env
 
 MODES = ("process", "thread")
 #: :meth:`Telemetry.close` takes at most this long, s, whatever the writer does (stalled,
@@ -203,11 +204,12 @@ class _ProcessTransport:
         try:
             # stdout -> our stderr: whatever a library prints cannot corrupt the frames
             # Rerun's own log (its Rust side) would announce the server a second time, under
-            # a "localhost" URL: the daemon prints the one URL to use; only warnings pass.
+            # a "localhost" URL: the daemon prints the one URL to use; only warnings pass
+            # (unless RUST_LOG is set), uncoloured unless stderr is a terminal.
             self.proc = subprocess.Popen(
                 child_command(_CHILD_BOOT, "--reply-fd", str(w)),
                 stdin=subprocess.PIPE, stdout=2, pass_fds=(w,), close_fds=True,
-                env={**os.environ, "RUST_LOG": "warn"})
+                env=quiet_env())
         finally:
             os.close(w)
         self.spec = spec
@@ -447,7 +449,11 @@ class Telemetry:
             connect_url=self.connect_url, config_toml=format_effective(cfg),
             u_limits_v=(float(cfg.rig.u_min_v), float(cfg.rig.u_max_v)),
             max_file_bytes=int(tc.max_file_mb * 1e6), rotate_s=tc.rotate_s,
-            keep_files=tc.keep_files, lower_priority=not self.virtual)
+            keep_files=tc.keep_files, lower_priority=not self.virtual,
+            envelope_v=(float(cfg.safety.y_min_v), float(cfg.safety.y_max_v)),
+            period_s=float(cfg.loop.period_s),
+            budget_fractions=(float(cfg.deadline.compute_budget_fraction),
+                              float(cfg.deadline.qp_budget_fraction)))
 
     def attach(self, session: Any) -> Telemetry:
         """The session is built (device open): send its model, start draining its ring."""
