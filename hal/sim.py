@@ -89,6 +89,7 @@ from hal.base import (
     STATUS_STALE,
     Device,
     HalReadError,
+    HalRigFaultError,
     HalWriteError,
     NowNs,
     Sample,
@@ -133,6 +134,11 @@ class SimRig(Device):
     initial_u_v : initial driver output in V; ``None``: nominal ``u_bar(initial_y_v)``, or
         ``u_min_v`` (coil off) when the sphere starts on its support.
     max_step_s : largest RK4 sub-step in s.
+    watchdog_s : the rig's watchdog in s (0: none): from the first write on, a gap of more
+        than ``watchdog_s`` between writes turns the driver to ``u_min_v`` (coil off) at
+        that instant, as the rig's firmware does, and the next :meth:`read` raises
+        :class:`~hal.base.HalRigFaultError` saying so: a stalled host loses the sphere
+        here as on the rig (the sim takes commands again after it).
     noise_block : number of normal deviates drawn per refill of the noise buffer.
     fault, fault_after_s, fault_duration_s, fault_value_v, fault_delay_s : a fault
         scheduled at once (:meth:`inject_fault`; the ``[hal.sim]`` keys of the same names,
@@ -171,6 +177,7 @@ class SimRig(Device):
         fault_duration_s: float = 0.0,
         fault_value_v: float = 0.0,
         fault_delay_s: float = 0.0,
+        watchdog_s: float = 0.0,
     ) -> None:
         p = params if params is not None else PlantParams()
         on_support = floor_y_v is not None and initial_y_v == floor_y_v
@@ -190,6 +197,7 @@ class SimRig(Device):
             (sensor_min_v < sensor_max_v,
              f"sensor_min_v={sensor_min_v} must be < sensor_max_v={sensor_max_v}"),
             (max_step_s > 0.0, f"max_step_s={max_step_s} must be > 0"),
+            (watchdog_s >= 0.0, f"watchdog_s={watchdog_s} must be >= 0"),
             (noise_block >= 1, f"noise_block={noise_block} must be >= 1"),
             (initial_y_v > p.y0_v,
              f"initial_y_v={initial_y_v} must be above the magnet y0={p.y0_v}"),
@@ -238,6 +246,10 @@ class SimRig(Device):
         self._rate = 0.0
         self._dur_s = 0.0
         self._t_cmd_ns = 0
+        self._watchdog_ns = round(watchdog_s * 1e9)
+        self._commanded = False  # the watchdog runs from the first command on (as the rig's)
+        self._tripped_ns = -1  # when the watchdog tripped, until the next read reports it
+        self._watchdog_trips = 0
 
         # Sensor noise.
         self._rng = np.random.default_rng(int(seed))
@@ -302,6 +314,18 @@ class SimRig(Device):
         """Integrate the plant from the last integration time to ``t_ns`` (the real time
         elapsed, whatever it is: a virtual clock moves one period per cycle; at most the
         last :data:`MAX_GAP_S` of a longer gap)."""
+        if t_ns <= self._t_ns:
+            return
+        trip_ns = self._t_cmd_ns + self._watchdog_ns
+        if self._commanded and t_ns > trip_ns:
+            self._integrate_to(max(trip_ns, self._t_ns))  # the last command acts until then
+            self._drive(self.u_min_v, trip_ns)  # then the rig's watchdog turns the coil off
+            self._commanded = False  # until the next command
+            self._tripped_ns = trip_ns
+            self._watchdog_trips += 1
+        self._integrate_to(t_ns)
+
+    def _integrate_to(self, t_ns: int) -> None:
         if t_ns <= self._t_ns:
             return
         e1 = (t_ns - self._t_cmd_ns) / 1e9
@@ -401,6 +425,12 @@ class SimRig(Device):
         now = rx_ns = self._now_ns()
         self._catch_up(now)
         self._reads += 1
+        if self._tripped_ns >= 0:
+            since_ms = (now - self._tripped_ns + self._watchdog_ns) / 1e6
+            self._tripped_ns = -1
+            raise HalRigFaultError(
+                f"rig watchdog: no command for {since_ms:.0f} ms (watchdog "
+                f"{self._watchdog_ns / 1e6:.0f} ms), the rig turned the coil off")
         y = self._plant.y
         if self.noise_std_v > 0.0:
             if self._noise_idx >= self._noise.shape[0]:
@@ -490,6 +520,11 @@ class SimRig(Device):
         if not math.isfinite(u):
             raise HalWriteError(f"sim: non-finite command u_v={u}")
         self._u_written = u
+        self._commanded = self._watchdog_ns > 0
+        self._drive(u, now)
+
+    def _drive(self, u: float, now: int) -> None:
+        """The driver's answer to the command ``u`` (V) at ``now``: saturated, slewed."""
         c = self.u_min_v if u < self.u_min_v else (self.u_max_v if u > self.u_max_v else u)
         ua = self._u_at(now)
         rate = dur_s = 0.0
@@ -519,6 +554,7 @@ class SimRig(Device):
             "rk4_substeps": self._plant.substeps,
             "floor_contacts": self._plant.floor_contacts,
             "magnet_contact": int(self._plant.stuck),
+            "watchdog_trips": self._watchdog_trips,
         }
 
     # ------------------------------------------------------------------ introspection

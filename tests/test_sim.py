@@ -25,6 +25,7 @@ from hal.base import (
     STATUS_STALE,
     Device,
     HalReadError,
+    HalRigFaultError,
     HalWriteError,
     Sample,
 )
@@ -54,6 +55,9 @@ class VirtualClock:
 
 
 def make_rig(**kw: object) -> tuple[SimRig, VirtualClock]:
+    """An open simulated rig on a virtual clock; its watchdog off unless asked (the tests
+    of the plant command it once and read for a long time)."""
+    kw.setdefault("watchdog_s", 0.0)
     clock = VirtualClock()
     rig = default_device("sim", now_ns=clock, **kw)  # type: ignore[arg-type]
     rig.open()
@@ -557,16 +561,48 @@ def test_a_long_gap_integrates_its_last_second_in_bounded_substeps() -> None:
     assert rig.on_floor and s.y_v == 2.5 and rig.t_s == pytest.approx(3600.0)
 
 
+def test_the_rig_watchdog_turns_the_coil_off_after_a_gap_in_the_commands() -> None:
+    """From the first write on, a gap of more than ``watchdog_s`` between writes is the
+    rig's watchdog: the coil goes off at that instant (the sphere falls), the next read
+    raises the rig fault once, and a command takes over again."""
+    rig, clock = make_rig(initial_y_v=1e-3, initial_u_v=U_BAR, watchdog_s=0.05)
+    s = Sample()
+    for _ in range(20):  # commanded: no trip
+        clock.advance()
+        rig.read(s)
+        rig.write(U_BAR)
+    assert rig.counters()["watchdog_trips"] == 0
+    clock.advance(200_000_000)  # 200 ms without a command
+    with pytest.raises(HalRigFaultError, match=r"rig watchdog: no command for 200 ms \(watchdog 50 ms\)"):
+        rig.read(s)
+    assert rig.u_applied_v == -3.0 and rig.on_floor and rig.counters()["watchdog_trips"] == 1
+    clock.advance()
+    rig.read(s)  # reported once
+    rig.write(U_BAR)
+    clock.advance()
+    rig.read(s)
+    assert rig.u_applied_v > -3.0 and rig.counters()["watchdog_trips"] == 1
+
+
+def test_no_watchdog_before_the_first_command_or_with_watchdog_s_0() -> None:
+    for kw, writes in (({"watchdog_s": 0.05}, False), ({"watchdog_s": 0.0}, True)):
+        rig, clock = make_rig(initial_y_v=2.5, floor_y_v=2.5, **kw)
+        s = Sample()
+        if writes:
+            rig.write(-3.0)
+        clock.advance(1_000_000_000)
+        rig.read(s)
+        assert rig.counters()["watchdog_trips"] == 0
+
+
 def test_a_daemon_sigstopped_for_2_s_on_the_real_clock_loses_the_sphere(tmp_path: Path) -> None:
     """``maglev-rt run`` on the simulated rig in real time, frozen by SIGSTOP for 2 s while
-    levitating: the plant kept falling meanwhile, so the resumed loop sees the sphere gone
-    and faults (exit 4) with the reason. With the paper's 0.01 V of sensor noise: a
-    noise-free loop can settle on a floating-point equilibrium of the plant (speed 1e-14
-    V/s, whose RK4 increments, 1e-17 V a sub-step, are below the ulp of y), which no
-    stretch of integration leaves, where a real sphere falls within about a second."""
+    levitating (noise-free, as in issue 27: it used to resume with exit 0): the rig's
+    watchdog turned the coil off 50 ms into the stall, the sphere fell, and the resumed
+    loop faults (exit 4) naming the watchdog."""
     cfg = tmp_path / "stop.toml"
     cfg.write_text(f'[control]\nsocket_path = "{tmp_path / "ctl.sock"}"\n'
-                   "[telemetry]\nenabled = false\n[hal.sim]\nnoise_std_v = 0.01\n")
+                   "[telemetry]\nenabled = false\n")
     stats = tmp_path / "stats.json"
     p = subprocess.Popen([sys.executable, "-m", "maglev_rt.cli", "run", "--config", str(cfg),
                           "--duration", "20", "--quiet", "--stats-json", str(stats)],
@@ -588,5 +624,6 @@ def test_a_daemon_sigstopped_for_2_s_on_the_real_clock_loses_the_sphere(tmp_path
             p.kill()
     assert p.returncode == 4, out
     d = json.loads(stats.read_text())
-    assert d["faults"][0].startswith("envelope: y="), d["faults"]
+    assert d["faults"][0].startswith("rig watchdog: no command for 2"), d["faults"]
+    assert d["device"]["watchdog_trips"] >= 1
     assert d["skipped_periods"] >= 390 and d["final_state"] == "safe"

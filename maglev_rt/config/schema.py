@@ -268,6 +268,10 @@ class SimConfig:
     initial_y_v: float = key(0.0, "Position of the sphere, at rest, at the start, V.")
     max_step_s: float = key(0.0005, "Largest integration step of the simulated plant, s"
                           " (>= loop.period_s / 10000).", gt=0)
+    watchdog_s: float = key(0.05, "The simulated rig's watchdog, s (0: none): with no command"
+                            " for longer, the coil goes off and the next read faults, as on"
+                            " the rig (rig_watchdog_s of the serial and CAN links).",
+                            ge=0, le=60.0, why="a rig's watchdog is at most 60 s")
     fault: str = key("none", "Rehearse a fault (docs/faults.md): a frozen sensor, NaN readings,"
                      " readings out of range, stale or invalid samples, read or write errors,"
                      " or late samples; \"none\" for a healthy rig.", choices=SIM_FAULTS)
