@@ -26,8 +26,14 @@ What is simulated
     ``clip(cmd_sat, u_applied - slew*period, u_applied + slew*period)`` and is held (ZOH),
     whatever the actual time between writes.
 
-  ``slew_v_per_s = inf`` disables the rate limit (saturation still acts).
-* **Sensor**: ``y_true + noise`` clipped to ``[sensor_min_v, sensor_max_v]``, noise
+  ``slew_v_per_s = inf`` disables the rate limit (saturation still acts). With
+  ``input_delay_s > 0`` a command acts that long after its write (a slow driver or link:
+  the integrator splits its sub-steps at the instant it arrives).
+* **Mismatch** (the rig is never the model): ``K`` times ``k_scale``, ``i0`` times
+  ``i0_scale``, a sensor map ``sensor_gain * y_true + sensor_offset_v`` (a calibration
+  off by a gain about 0 V and an offset) and the input delay; all default to the nominal.
+* **Sensor**: ``sensor_gain * y_true + sensor_offset_v + noise`` clipped to
+  ``[sensor_min_v, sensor_max_v]``, noise
   seeded Gaussian with std ``noise_std_v``, drawn in blocks into a preallocated buffer
   (one draw per :meth:`SimRig.read` call, faulty or not, so the noise sequence does not
   depend on injected faults).
@@ -78,6 +84,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import replace
 from operator import attrgetter
 
 import numpy as np
@@ -106,6 +113,9 @@ _FAULT_INDEX = {k: i for i, k in enumerate(("read_error", "stale", "invalid", "n
                                              "out_of_range", "stuck", "delay", "write_error"))}
 _READ_ERROR, _STALE, _INVALID, _NAN, _OUT_OF_RANGE, _STUCK, _DELAY, _WRITE_ERROR = range(8)
 _HISTORY = 256  # past readings kept for "delay" (a power of two)
+_PENDING = 64  # commands in flight with input_delay_s > 0 (a ring; more: the oldest acts)
+#: Longest ``input_delay_s`` of :class:`SimRig`, s.
+MAX_INPUT_DELAY_S = 0.1
 
 
 class SimRig(Device):
@@ -121,6 +131,11 @@ class SimRig(Device):
     slew_v_per_s : driver rate limit in V/s, > 0 (``math.inf``: none).
     noise_std_v, seed : sensor noise std in V and its seed.
     k_scale : plant ``K`` multiplier (model mismatch, paper 5.3).
+    i0_scale : plant ``i0`` multiplier (the driver's bias current off).
+    sensor_gain, sensor_offset_v : the sensor reads ``sensor_gain * y_true +
+        sensor_offset_v`` (plus noise), V.
+    input_delay_s : time from a write to the driver acting on it, s (>= 0, at most
+        :data:`MAX_INPUT_DELAY_S`).
     sensor_min_v, sensor_max_v : sensor output range in V; readings are clipped to it.
     floor_y_v : sensor voltage of the support the sphere falls onto (``None``: no floor).
     initial_y_v, initial_ydot_v_per_s : initial state (V, V/s).
@@ -165,6 +180,10 @@ class SimRig(Device):
         fault_duration_s: float = 0.0,
         fault_value_v: float = 0.0,
         fault_delay_s: float = 0.0,
+        i0_scale: float = 1.0,
+        sensor_gain: float = 1.0,
+        sensor_offset_v: float = 0.0,
+        input_delay_s: float = 0.0,
     ) -> None:
         p = params if params is not None else PlantParams()
         on_support = floor_y_v is not None and initial_y_v == floor_y_v
@@ -181,6 +200,10 @@ class SimRig(Device):
             (slew_v_per_s > 0.0, f"slew_v_per_s={slew_v_per_s} must be > 0"),
             (noise_std_v >= 0.0, f"noise_std_v={noise_std_v} must be >= 0"),
             (k_scale > 0.0, f"k_scale={k_scale} must be > 0"),
+            (i0_scale >= 0.0, f"i0_scale={i0_scale} must be >= 0"),
+            (sensor_gain > 0.0, f"sensor_gain={sensor_gain} must be > 0"),
+            (0.0 <= input_delay_s <= MAX_INPUT_DELAY_S,
+             f"input_delay_s={input_delay_s} must be within [0, {MAX_INPUT_DELAY_S}] s"),
             (sensor_min_v < sensor_max_v,
              f"sensor_min_v={sensor_min_v} must be < sensor_max_v={sensor_max_v}"),
             (max_step_s > 0.0, f"max_step_s={max_step_s} must be > 0"),
@@ -207,10 +230,12 @@ class SimRig(Device):
         self.noise_std_v = float(noise_std_v)
         self.sensor_min_v = float(sensor_min_v)
         self.sensor_max_v = float(sensor_max_v)
+        self.sensor_gain = float(sensor_gain)
+        self.sensor_offset_v = float(sensor_offset_v)
 
         # The compiled plant (hal.sim_plant) with precomputed physics:
         # a = cg - ck * i^2 / (y - y0)^2, i = max(rho u + i0, 0).
-        pp = p.scaled_k(k_scale)
+        pp = replace(p.scaled_k(k_scale), i0_a=p.i0_a * i0_scale)
         self._plant = Plant(
             pp.gamma_v_per_m * pp.g_m_per_s2,
             pp.k_n_m2_per_a2 * pp.gamma_v_per_m**3 / pp.m_kg, pp.rho_i_a_per_v, pp.i0_a,
@@ -232,6 +257,11 @@ class SimRig(Device):
         self._rate = 0.0
         self._dur_s = 0.0
         self._t_cmd_ns = 0
+        # Commands in flight (input_delay_s > 0): a ring of (when it acts, ns; the command)
+        self._delay_cmd_ns = round(float(input_delay_s) * 1e9)
+        self._pend_t = [0] * _PENDING
+        self._pend_u = [0.0] * _PENDING
+        self._pend_head = self._pend_n = 0
 
         # Sensor noise.
         self._rng = np.random.default_rng(int(seed))
@@ -293,7 +323,17 @@ class SimRig(Device):
 
     # ------------------------------------------------------------------ physics
     def _advance_to(self, t_ns: int) -> None:
-        """Integrate the plant from the last integration time to ``t_ns``."""
+        """Integrate the plant from the last integration time to ``t_ns``; a delayed
+        command that arrives on the way acts from its arrival on."""
+        while self._pend_n and self._pend_t[self._pend_head] <= t_ns:
+            i = self._pend_head
+            self._integrate_to(self._pend_t[i])
+            self._apply(self._pend_t[i], self._pend_u[i])
+            self._pend_head = (i + 1) % _PENDING
+            self._pend_n -= 1
+        self._integrate_to(t_ns)
+
+    def _integrate_to(self, t_ns: int) -> None:
         if t_ns <= self._t_ns:
             return
         e0 = (self._t_ns - self._t_cmd_ns) / 1e9
@@ -393,7 +433,7 @@ class SimRig(Device):
         now = rx_ns = self._now_ns()
         self._catch_up(now)
         self._reads += 1
-        y = self._plant.y
+        y = self._plant.y * self.sensor_gain + self.sensor_offset_v
         if self.noise_std_v > 0.0:
             if self._noise_idx >= self._noise.shape[0]:
                 self._rng.standard_normal(out=self._noise)
@@ -483,6 +523,21 @@ class SimRig(Device):
             raise HalWriteError(f"sim: non-finite command u_v={u}")
         self._u_written = u
         c = self.u_min_v if u < self.u_min_v else (self.u_max_v if u > self.u_max_v else u)
+        if not self._delay_cmd_ns:
+            self._apply(now, c)
+            return
+        if self._pend_n == _PENDING:  # the ring is full: its oldest command acts now
+            self._apply(now, self._pend_u[self._pend_head])
+            self._pend_head = (self._pend_head + 1) % _PENDING
+            self._pend_n -= 1
+        j = (self._pend_head + self._pend_n) % _PENDING
+        self._pend_t[j] = now + self._delay_cmd_ns
+        self._pend_u[j] = c
+        self._pend_n += 1
+
+    def _apply(self, now: int, c: float) -> None:
+        """The driver starts acting on the saturated command ``c`` at ``now`` (the plant
+        integrated to ``now``)."""
         ua = self._u_at(now)
         rate = dur_s = 0.0
         if self._continuous:
@@ -516,7 +571,14 @@ class SimRig(Device):
     # ------------------------------------------------------------------ introspection
     # State at the last integration time (the last read, write or advance_to_now).
     y_true_v = property(attrgetter("_plant.y"),
-                        doc="True sensor voltage in V (no noise, no clipping).")
+                        doc="True sensor voltage in V (the model's coordinates: no noise, no"
+                        " clipping, no sensor gain or offset).")
+
+    @property
+    def y_clean_v(self) -> float:
+        """What the sensor reads without noise and clipping, V (``sensor_gain * y_true_v
+        + sensor_offset_v``: the controller's view of the plant, for judging tracking)."""
+        return self._plant.y * self.sensor_gain + self.sensor_offset_v
     ydot_true_v_per_s = property(attrgetter("_plant.v"), doc="True ``dy/dt`` in V/s.")
     touched_magnet = property(attrgetter("_plant.stuck"),
                               doc="The sphere hit the magnet (zero gap) and is stuck there.")

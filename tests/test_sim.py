@@ -519,3 +519,61 @@ def test_sphere_on_its_support_rests_with_the_coil_off_until_lifted() -> None:
     rig.write(5.0)  # full current lifts it off the support
     ys = run_reads(rig, clock, 40)
     assert not rig.on_floor and ys[-1] < 2.4
+
+
+def test_i0_scale_changes_the_equilibrium_like_the_driver_bias() -> None:
+    """A driver whose bias current is 10 % low needs more input to hold the sphere: the
+    nominal u_bar lets it fall, the mismatched plant's own equilibrium holds it."""
+    from dataclasses import replace
+    rig, clock = make_rig(i0_scale=0.9)
+    assert run_reads(rig, clock, 60)[-1] > 0.1
+    u_eq = equilibrium_u_v(replace(P, i0_a=P.i0_a * 0.9), 0.0)
+    assert u_eq > U_BAR + 0.2
+    rig, clock = make_rig(i0_scale=0.9, initial_u_v=u_eq)
+    assert max(abs(y) for y in run_reads(rig, clock, 60)) < 1e-6
+
+
+def test_sensor_gain_and_offset_map_the_reading_not_the_plant() -> None:
+    """The reading is sensor_gain * y + sensor_offset_v; the physics (y_true_v) is the same."""
+    a, ca = make_rig(initial_y_v=0.5, initial_u_v=equilibrium_u_v(P, 0.5))
+    b, cb = make_rig(initial_y_v=0.5, initial_u_v=equilibrium_u_v(P, 0.5), sensor_gain=1.05,
+                     sensor_offset_v=-0.1)
+    sa, sb = Sample(), Sample()
+    for _ in range(20):
+        ca.advance()
+        cb.advance()
+        a.read(sa)
+        b.read(sb)
+        assert b.y_true_v == a.y_true_v
+        assert sb.y_v == pytest.approx(1.05 * sa.y_v - 0.1, abs=1e-12)
+        assert b.y_clean_v == sb.y_v
+
+
+def test_input_delay_shifts_the_response_by_the_delay() -> None:
+    """With input_delay_s = one period, a command acts one period later: the trajectory is
+    the undelayed one shifted by a period (the driver's ramp starts at the arrival)."""
+    cmds = [U_BAR + 0.3] * 10 + [U_BAR - 0.3] * 10
+    out = {}
+    for delay in (0.0, PERIOD_NS * 1e-9):
+        rig, clock = make_rig(initial_y_v=0.0, floor_y_v=None, input_delay_s=delay)
+        s = Sample()
+        ys = []
+        for u in cmds:
+            clock.advance()
+            rig.read(s)
+            rig.write(u)
+            ys.append(rig.y_true_v)
+        clock.advance()
+        rig.read(s)
+        ys.append(rig.y_true_v)
+        out[delay] = np.array(ys)
+    plain, late = out[0.0], out[PERIOD_NS * 1e-9]
+    assert np.all(np.abs(late[:2]) < 1e-12) and abs(plain[1]) > 1e-4  # nothing acts before
+    np.testing.assert_allclose(late[2:], plain[1:-1], rtol=0, atol=1e-9)
+
+
+def test_mismatch_knobs_are_checked() -> None:
+    for kw, msg in (({"i0_scale": -0.1}, "i0_scale"), ({"sensor_gain": 0.0}, "sensor_gain"),
+                    ({"input_delay_s": 0.2}, "input_delay_s")):
+        with pytest.raises(ValueError, match=msg):
+            make_rig(**kw)
