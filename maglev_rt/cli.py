@@ -147,12 +147,14 @@ def cmd_check_config(path: str | None, device: str | None = None) -> int:
     """``check-config``: the effective configuration, or every problem (exit 2). The same
     checks as ``run`` (the configuration, and its paths against the machine)."""
     from maglev_rt.config import format_effective
-    from maglev_rt.config.rules import config_path_problems
+    from maglev_rt.config.rules import config_path_problems, offset_free_warning
 
     src = _config_path(path)
     cfg = _load(src, device)
     if cfg is None or _report(config_path_problems(cfg), src):
         return 2
+    if (why := offset_free_warning(cfg)) is not None:
+        print(f"maglev-rt: warning: {src or '<defaults>'}: {why}", file=sys.stderr)
     source = (src or "the defaults") + (f" and --device {device}" if device else "")
     print(format_effective(cfg, source=source))
     return 0

@@ -58,7 +58,7 @@ def test_docs_example_runs_and_draws_the_paper_figure(tmp_path: Path,
     sc = next(s for s in paper_scenarios(1) if s.id == "5.1-N20-M5")
     _, trace = run_scenario(sc, Config())
     run = api.simulate(duration_s=1.5, controller={"prediction_horizon": 20,
-                                                   "control_horizon": 5},
+                                                   "control_horizon": 5, "rho": 1.0},
                        estimator={"kind": "oracle"},
                        reference={"profile": [{"t_s": 0.0, "r_v": 0.2}]})
     y = run.y_v[run.state == api.RUNNING]

@@ -84,10 +84,13 @@ def test_shipped_config_states_and_comments_every_key() -> None:
             assert lines[i - 1].startswith("#") or lines[i - 2].startswith("#"), line
 
 
-def test_defaults_are_the_papers_tuning_and_the_rigs_limits() -> None:
+def test_defaults_are_the_papers_horizons_offset_free_and_the_rigs_limits() -> None:
+    """The paper's N and M and model; rho = 8 and the Kalman filter with its disturbance
+    state (issue 25, docs/robustness.md: the paper's rho = 1 is its own profile)."""
     c = Config()
     assert (c.controller.prediction_horizon, c.controller.control_horizon) == (20, 4)
-    assert c.controller.rho == 1.0 and c.controller.model == "paper"
+    assert c.controller.rho == 8.0 and c.controller.model == "paper"
+    assert c.estimator.kind == "kalman" and c.estimator.disturbance
     assert (c.rig.u_min_v, c.rig.u_max_v, c.rig.slew_v_per_s) == (-3.0, 5.0, 50.0)
     assert c.loop.period_s == 0.005 and c.hal.backend == "sim"
     assert [(s.t_s, s.r_v) for s in c.reference.profile] == [
@@ -186,11 +189,12 @@ BAD = [
     ("reference outside the controller limits",
      "[controller]\ny_max_v = 0.1\n[safety]\nlanding_y_v = 0\n", "reference.profile[1].r_v",
      "must be within the controller's output limits controller.y_min_v..y_max_v [-2.0, 0.1]"),
-    ("reference outside the envelope", "[safety]\ny_min_v = -0.1\n", "reference.profile[2].r_v",
+    ("reference outside the envelope", "[safety]\ny_min_v = -0.1\nsetpoint_margin_v = 0.1\n",
+     "reference.profile[2].r_v",
      "must be within the safety envelope less safety.setpoint_margin_v (0.1) [0.0, 1.9]"),
-    ("reference within the setpoint margin", "[[reference.profile]]\nt_s = 0\nr_v = 1.95\n",
+    ("reference within the setpoint margin", "[[reference.profile]]\nt_s = 0\nr_v = 1.7\n",
      "reference.profile[0].r_v",
-     "must be within the safety envelope less safety.setpoint_margin_v (0.1) [-1.9, 1.9]"),
+     "must be within the safety envelope less safety.setpoint_margin_v (0.4) [-1.6, 1.6]"),
     ("reference times not increasing",
      "[[reference.profile]]\nt_s = 0\nr_v = 0\n[[reference.profile]]\nt_s = 0\nr_v = 0.1\n",
      "reference.profile[1].t_s", "must be > reference.profile[0].t_s (0.0)"),
@@ -250,8 +254,6 @@ BAD = [
     ("negative cpu", "[loop]\ncpu_affinity = [-1]\n", "loop.cpu_affinity[0]", "must be >= 0"),
     ("cpu list of strings", "[loop]\ncpu_affinity = \"0\"\n", "loop.cpu_affinity",
      "expected an array of integers, got a string"),
-    ("disturbance without kalman", "[estimator]\ndisturbance = true\n", "estimator.disturbance",
-     "needs estimator.kind = \"kalman\""),
     ("watchdog shorter than the period",
      "[hal]\nbackend = \"can\"\n[hal.can]\nrig_watchdog_s = 0.001\n",
      "hal.can.rig_watchdog_s", "must be > loop.period_s (0.005)"),

@@ -44,7 +44,8 @@ def test_default_profile_is_tracked_and_summary_has_every_key() -> None:
     assert d.keys() >= SUMMARY_KEYS
     assert d["final_state"] == "safe" and d["faults"] == [] and s.exit_code == EXIT_OK
     assert d["stop_reason"].startswith("end of run")
-    assert d["rms_tracking_error_v"] < 0.03
+    # rho = 8 (docs/robustness.md: 36 mV here, the paper's rho = 1 gave 26 mV)
+    assert d["rms_tracking_error_v"] < 0.04
     t, y, r = (s.stats.retained(k) for k in ("t_s", "y_v", "r_v"))
     for t_check, r_want in ((3.9, 0.2), (6.9, -0.2), (8.9, 0.0)):
         i = int(np.searchsorted(t, t_check))
@@ -166,7 +167,10 @@ def test_supervisor_faults_ramp_at_once(kind: str, expect: str) -> None:
 
 
 def test_envelope_fault_when_the_sphere_leaves_it() -> None:
+    # the paper's 5.2: its rho, its step as a step, the derivative: falls without the constraint
     cfg = with_overrides(Config(), {"controller.rate_constraint": False,
+                                    "controller.rho": 1.0, "reference.rate_limit_v_per_s": 0.0,
+                                    "estimator.kind": "derivative",
                                     "reference.profile": [{"t_s": 0.0, "r_v": 0.9}]})
     s = run(cfg, 2.0)
     assert s.exit_code == EXIT_FAULT and s.supervisor.fault_reason.startswith("envelope")

@@ -143,7 +143,8 @@ def test_kalman_beats_derivative_on_noisy_linear_data(model: LinearModel) -> Non
         model, 3000, meas_std_v=0.01, accel_std_v_per_s2=20.0, d_true_v=0.0, seed=1
     )
     kal = _run(KalmanEstimator(model, **kalman_options(measurement_std_v=0.01,
-                                                       process_std_v_per_s2=20.0)), ys, us)
+                                                       process_std_v_per_s2=20.0,
+                                                       disturbance=False)), ys, us)
     der = _run(DerivativeEstimator(PERIOD_S), ys, us)
     skip = 100
     err_k = np.sqrt(np.mean((kal[skip:, 1] - xs[skip:, 1]) ** 2))
@@ -259,3 +260,4 @@ def test_derivative_predict_extrapolates_and_keeps_the_rate() -> None:
     assert d.x_hat[1] == pytest.approx(2.0) and d.x_hat[0] == pytest.approx(0.02)
     d.update(0.03, 0.0)
     assert d.x_hat[1] == pytest.approx(2.0)
+

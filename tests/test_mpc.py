@@ -70,9 +70,9 @@ def test_closed_form_equals_qp_when_nothing_is_active() -> None:
 
 
 def test_constraints_bind_and_soft_slack_is_reported() -> None:
-    s = default_mpc_settings(y_min_v=-0.5, y_max_v=0.5, output_constraint="soft")
+    s = default_mpc_settings(y_min_v=-0.5, y_max_v=0.5, output_constraint="soft", rho=1.0)
     c = MpcController(MODEL, s, make_solver("piqp"))
-    # far from the reference: the rate limit binds
+    # far from the reference: the rate limit binds (the paper's rho = 1)
     assert c.step(0.0, 0.0, MODEL.u_bar_v, 0.45) == SOLVED
     assert abs(c.du_v) == pytest.approx(0.25, abs=1e-9)
     # already falling fast past the output limit: hard would be infeasible, soft reports slack

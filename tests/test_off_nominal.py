@@ -135,7 +135,8 @@ STAIRCASE = [{"t_s": float(i), "r_v": -0.2 * i} for i in range(10)]  # 0 .. -1.8
 
 
 def test_stop_while_tracking_minus_1_8_v_lands() -> None:
-    s = run({"reference.profile": STAIRCASE}, 11.0)
+    # -1.8 V is inside the envelope (the default margin of 0.4 V refuses it as a setpoint)
+    s = run({"reference.profile": STAIRCASE, "safety.setpoint_margin_v": 0.1}, 11.0)
     ev = reasons(s)
     assert s.exit_code == EXIT_OK, ev
     assert not any("timeout" in e for e in ev)
@@ -196,8 +197,9 @@ def test_skipped_periods_do_not_slow_the_landing_reference() -> None:
         k += 1
     t, r = s.stats.retained("t_s"), s.stats.retained("r_v")
     i = first_row(s, LANDING)
-    j = int(np.flatnonzero(r == 1.5)[0])
-    assert t[j] - t[i] == pytest.approx(1.5, abs=0.011)  # 1.5 V at 1 V/s, in time
+    j = first_row(s, RAMP_DOWN) - 1  # the last landing row (landed within the tolerance)
+    assert r[j] > 1.4
+    assert (r[j] - r[i]) / (t[j] - t[i]) == pytest.approx(1.0, rel=0.01)  # 1 V/s, in time
     assert any("landed" in e for e in reasons(s)) and s.exit_code == EXIT_OK
 
 
@@ -229,26 +231,27 @@ def test_setpoint_within_the_margin_of_the_envelope_is_refused() -> None:
     s = build_session(cfg, "virtual", 1.0)
     s.supervisor.state = RUNNING
     setpoint = _setpoint_fn(s)
-    for r_v in (1.99, -1.95, 2.0, 1.91):
+    for r_v in (1.99, -1.95, 2.0, 1.61, -1.7):
         why = setpoint(r_v)
-        assert why is not None and "safety.setpoint_margin_v = 0.1 V" in why
-        assert "[-1.9, 1.9]" in why
-    assert setpoint(1.9) is None and s.reference.override_v == 1.9
+        assert why is not None and "safety.setpoint_margin_v = 0.4 V" in why
+        assert "[-1.6, 1.6]" in why
+    assert setpoint(1.6) is None and s.reference.override_v == 1.6
     s.device.close()
 
 
 def test_setpoint_at_the_margin_with_the_papers_noise_never_trips_the_envelope() -> None:
-    """How the 0.1 V default was chosen (README): on a staircase to +-1.9 V in 0.2 V steps
-    with the paper's 0.01 V noise the reading stays inside the margin (0.071 V measured)."""
+    """On the nominal rig, a staircase to +-1.6 V (the default margin of 0.4 V, chosen over
+    the mismatch box: docs/robustness.md) in 0.2 V steps with the paper's 0.01 V noise: the
+    reading stays well inside the margin."""
     for sign in (1.0, -1.0):
-        prof = [{"t_s": float(i), "r_v": sign * min(0.2 * i, 1.9)} for i in range(11)]
+        prof = [{"t_s": float(i), "r_v": sign * min(0.2 * i, 1.6)} for i in range(9)]
         s = run({"reference.profile": prof, "hal.sim.noise_std_v": 0.01, "hal.sim.seed": 1},
-                13.0)
+                11.0)
         assert s.exit_code == EXIT_OK, reasons(s)
         st = s.stats
-        last = (st.retained("state") == RUNNING) & (st.retained("r_v") == sign * 1.9)
-        beyond = (st.retained("y_v")[last] - sign * 1.9) * sign
-        assert 0.0 < beyond.max() < 0.1  # overshoot plus noise, inside the 0.1 V margin
+        last = (st.retained("state") == RUNNING) & (st.retained("r_v") == sign * 1.6)
+        beyond = (st.retained("y_v")[last] - sign * 1.6) * sign
+        assert 0.0 < beyond.max() < 0.1  # overshoot plus noise, well inside the margin
 
 
 # ----------------------------------------------------------------------- degraded solves
@@ -318,6 +321,7 @@ def test_backup_controller_takes_over_the_integral_state_at_the_switch() -> None
     that state (its z and plan taken over), not the ~0.12 V jump of a backup with z = 0."""
     cfg = with_overrides(Config(), {
         "telemetry.enabled": False, "controller.eta": 0.1, "hal.sim.k_scale": 0.9,
+        "estimator.kind": "derivative",  # the integral, not a disturbance state, holds it
         "deadline.fault_after_misses": 1, "reference.profile": [{"t_s": 0.0, "r_v": 0.1}]})
     # a failed status, not a late one: no wall-clock budget (a loaded machine could overrun
     # the compute budget of some earlier cycle, and one miss is a fault here)

@@ -59,7 +59,7 @@ def test_tune_without_a_grid_previews_the_current_config(
 
 def test_tune_over_seeds_and_k_mismatch_reports_the_worst_case(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    cfg = cfg_file(tmp_path)
+    cfg = cfg_file(tmp_path, "[estimator]\nkind = \"derivative\"\n")  # no disturbance state
     assert main(["tune", "--config", str(cfg), "--grid", "eta=0,0.1", "--seeds", "2",
                  "--noise", "0.005", "--k-scale", "0.9,1.0", "--no-plot", "--jobs", "2"]) == 0
     out = capsys.readouterr().out
@@ -72,7 +72,9 @@ def test_tune_over_seeds_and_k_mismatch_reports_the_worst_case(
 def test_tune_reports_a_falling_sphere_as_a_fault_ranked_last(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     cfg = cfg_file(tmp_path, "")
-    cfg.write_text("[reference]\nprofile = [{t_s = 0.0, r_v = 0.0}, {t_s = 0.2, r_v = 0.9}]\n")
+    cfg.write_text("[reference]\nprofile = [{t_s = 0.0, r_v = 0.0}, {t_s = 0.2, r_v = 0.9}]\n"
+                   "rate_limit_v_per_s = 0.0\n[controller]\nrho = 1.0\n"
+                   "[estimator]\nkind = \"oracle\"\n")  # the paper's 5.2: falls without it
     assert main(["tune", "--config", str(cfg), "--grid", "controller.rate_constraint=true,false",
                  "--no-plot", "--jobs", "2"]) == 0
     out = capsys.readouterr().out.splitlines()

@@ -21,6 +21,8 @@ from tools import md_table
 
 #: The scenario: eta = 0.3, a 10 V/s driver, a 0.3 V step at 1 s.
 SCENARIO = {"controller.eta": 0.3, "rig.slew_v_per_s": 10.0, "telemetry.enabled": False,
+            # the integral is the subject: the paper's rho and derivative, no disturbance state
+            "controller.rho": 1.0, "estimator.kind": "derivative",
             "reference.profile": [{"t_s": 0.0, "r_v": 0.0}, {"t_s": 1.0, "r_v": 0.3}]}
 STEP_T_S = 1.0
 STEP_V = 0.3

@@ -24,9 +24,16 @@ from maglev_rt.config import Config, with_overrides
 from maglev_rt.runtime.session import build_session
 from maglev_rt.services.tune import TrueOutputTap
 
+#: The paper's settings where the rig defaults differ (docs/robustness.md): its tuning
+#: (rho = 1), the reference's steps as steps, the Kalman filter of its 5.4 comparison without
+#: a disturbance state, the setpoint margin of its 0.9 V step. docs/paper is run with these.
+PAPER_PROFILE: dict[str, Any] = {
+    "controller.rho": 1.0, "reference.rate_limit_v_per_s": 0.0, "reference.max_jump_v": 0.5,
+    "estimator.disturbance": False, "estimator.process_std_v_per_s2": 50.0,
+    "estimator.disturbance_std_v": 0.001, "safety.setpoint_margin_v": 0.1}
 #: The run stops the moment the sphere leaves [-2, 2] V; the true state fed back, no telemetry
-#: (also :mod:`tools.schedule_report`'s).
-ENVELOPE_STOP: dict[str, Any] = {
+#: (also :mod:`tools.schedule_report`'s); the paper's profile.
+ENVELOPE_STOP: dict[str, Any] = PAPER_PROFILE | {
     "safety.y_min_v": -2.0, "safety.y_max_v": 2.0, "safety.envelope_samples": 1,
     "safety.landing_timeout_s": 0.01, "estimator.kind": "oracle", "telemetry.enabled": False}
 #: Settings shared by every scenario: a single step at t = 0 from rest at 0, the paper's

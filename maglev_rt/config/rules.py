@@ -370,12 +370,21 @@ def _daq_span(c: Config) -> Iterator[ConfigProblem]:
                        f" outside the card's [{_show(d.ao_min_v)}, {_show(d.ao_max_v)}] V")
 
 
-@_rule("estimator.disturbance", "estimator.kind")
-def _disturbance(c: Config) -> Iterator[ConfigProblem]:
-    if c.estimator.disturbance and c.estimator.kind != "kalman":
-        yield _problem("estimator.disturbance", True, "false with kind = \"derivative\"",
-                       "needs estimator.kind = \"kalman\" (the derivative estimator has no"
-                       " disturbance state)")
+def offset_free_warning(c: Config) -> str | None:
+    """Why ``c`` is not offset-free, naming the fix, or ``None``: without integral action
+    (``controller.eta = 0``) and without the Kalman filter's disturbance state, a constant
+    mismatch of the rig (its K, i0 or sensor offset) leaves a steady-state error (issue 25:
+    0.6 V for K x 0.9). ``check-config`` prints it as a warning (the paper's sections
+    5.1-5.4 run such configurations on purpose)."""
+    e = c.estimator
+    if c.controller.eta > 0.0 or (e.kind == "kalman" and e.disturbance):
+        return None
+    what = ("estimator.disturbance = false" if e.kind == "kalman"
+            else f"estimator.kind = \"{e.kind}\"")
+    return (f"not offset-free: with {what} and controller.eta = 0 a constant mismatch of the"
+            " rig (its magnet's K, the driver's i0, the sensor's offset) leaves a steady-state"
+            " error; set estimator.kind = \"kalman\" with estimator.disturbance = true (the"
+            " default), or controller.eta > 0 (integral action)")
 
 
 @_rule("telemetry.ring_capacity", "telemetry.drain_interval_s", "loop.period_s")

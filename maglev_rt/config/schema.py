@@ -261,6 +261,14 @@ class SimConfig:
     seed: int = key(0, "Seed of the noise generator (same seed, same run).", ge=0)
     k_scale: float = key(1.0, "Factor on the simulated plant's K; the controller's model keeps"
                          " the nominal K (0.9 is the mismatch of section 5.3).", gt=0)
+    i0_scale: float = key(1.0, "Factor on the simulated driver's bias current i0 (the"
+                          " controller's model keeps the nominal i0).", ge=0)
+    sensor_gain: float = key(1.0, "The simulated sensor reads sensor_gain * y + sensor_offset_v"
+                             " (a calibration off by a gain about 0 V and an offset).", gt=0)
+    sensor_offset_v: float = key(0.0, "Offset of the simulated sensor's reading, V (see"
+                                 " sensor_gain).")
+    input_delay_s: float = key(0.0, "Time from a write to the simulated driver acting on it, s"
+                               " (extra input delay).", ge=0, le=0.1)
     sensor_min_v: float = key(-10.0, "Lowest reading the simulated sensor reports, V.")
     sensor_max_v: float = key(10.0, "Highest reading the simulated sensor reports, V.")
     floor_y_v: float = key(2.5, "Sensor reading with the sphere resting on its support"
@@ -377,8 +385,9 @@ class ControllerConfig:
                                   " not solve within a period).", ge=1, le=200)
     control_horizon: int = key(4, "Control horizon M, samples (<= N; no moves after M).",
                                ge=1, le=20)  # a warm solve still fits at N = 200
-    rho: float = key(1.0, "Weight rho of the squared moves du^2 against the squared tracking"
-                     " error in the cost, dimensionless.", gt=0)
+    rho: float = key(8.0, "Weight rho of the squared moves du^2 against the squared tracking"
+                     " error in the cost, dimensionless (the paper's 1 is faster, 8 holds a"
+                     " mismatched, noisy, delayed rig: docs/robustness.md).", gt=0)
     eta: float = key(0.0, "Weight eta of the integrated tracking error (integral action,"
                      " eqs. 14-17), dimensionless; 0 disables integral action.", ge=0)
     rate_constraint: bool = key(True, "Put the driver's rate limit into the QP:"
@@ -419,18 +428,22 @@ class ControllerConfig:
 class EstimatorConfig:
     """The state estimate x_hat = [y, dy/dt] the controller starts from."""
 
-    kind: str = key("derivative", "The paper's numerical derivative of y, a Kalman filter"
-                    " on the linear model, or (simulated rig only) \"oracle\": the simulated"
-                    " plant's true, noise-free [y, dy/dt], as the paper's sections 5.1-5.3"
-                    " assume.", choices=("derivative", "kalman", "oracle"))
+    kind: str = key("kalman", "A Kalman filter on the linear model (with disturbance: offset-"
+                    "free, docs/robustness.md), the paper's numerical derivative of y, or"
+                    " (simulated rig only) \"oracle\": the simulated plant's true, noise-free"
+                    " [y, dy/dt], as the paper's sections 5.1-5.3 assume.",
+                    choices=("derivative", "kalman", "oracle"))
     measurement_std_v: float = key(0.01, "Kalman: standard deviation of the sensor noise, V.",
                                    gt=0)
-    process_std_v_per_s2: float = key(50.0, "Kalman: standard deviation of the process noise"
-                                      " on the acceleration, V/s^2.", gt=0)
-    disturbance: bool = key(False, "Kalman: also estimate a constant input disturbance"
-                            " (offset-free tracking); needs kind = \"kalman\".")
-    disturbance_std_v: float = key(0.001, "Kalman: random-walk standard deviation of the"
-                                   " disturbance per sample, V.", gt=0)
+    process_std_v_per_s2: float = key(200.0, "Kalman: standard deviation of the process"
+                                      " noise on the acceleration, V/s^2 (larger: less lag,"
+                                      " more noise in u; docs/robustness.md).", gt=0)
+    disturbance: bool = key(True, "Kalman: also estimate a constant input disturbance"
+                            " (offset-free tracking: zero steady-state error under a constant"
+                            " mismatch of K, i0 or the sensor); ignored by the other kinds.")
+    disturbance_std_v: float = key(0.003, "Kalman: random-walk standard deviation of the"
+                                   " disturbance per sample, V (how fast d is learnt: K x 0.9"
+                                   " leaves 3 mV after 0.5 s, 0.001 leaves 87 mV).", gt=0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -549,11 +562,12 @@ class SafetyConfig:
                                           " paper's 0.01 V noise gives about 0.02; a sphere"
                                           " thrown 1.6 V off the operating point by a starved"
                                           " loop about 0.06).", gt=0)
-    implausible_jump_v: float = key(0.15, "One innovation larger than this is a reading that"
+    implausible_jump_v: float = key(0.2, "One innovation larger than this is a reading that"
                                     " jumped (a sensor stuck at another value): a fault at"
                                     " once, V (the innovation's rms is about 1.35 x the sensor"
-                                    " noise; the largest of 2,100 samples with 0.02 V of noise"
-                                    " about 0.12 V).", gt=0)
+                                    " noise; at 0.02 V of noise the largest of 2,100 samples is"
+                                    " about 0.12 V, 0.158 V on a rig with K 20 % strong:"
+                                    " docs/robustness.md).", gt=0)
     max_sample_age_s: float = key(0.012, "Oldest a sample may be when the loop uses it (rig"
                                   " links: from the rig's clock), s; older for"
                                   " bad_sensor_samples samples in a row is a fault.", gt=0)
@@ -572,10 +586,10 @@ class SafetyConfig:
                                       gt=0)
     capture_bandwidth_rad_per_s: float = key(20.0, "Closed-loop poles of the capture law (all"
                                              " three at -p), rad/s.", gt=0)
-    setpoint_margin_v: float = key(0.1, "Setpoints (ctl setpoint and the reference profile)"
+    setpoint_margin_v: float = key(0.4, "Setpoints (ctl setpoint and the reference profile)"
                                    " must keep this distance from the envelope's edges, V: the"
-                                   " default controller's overshoot plus sensor noise stays"
-                                   " inside it.", ge=0)
+                                   " default controller's overshoot on a mismatched, noisy rig"
+                                   " stays inside it (docs/robustness.md).", ge=0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -629,6 +643,12 @@ class ReferenceConfig:
                          " starts, s.", ge=0)
     duration_s: float = key(20.0, "Excitation: length of the signal, s.", gt=0)
     seed: int = key(0, "Excitation: seed of the prbs (same seed, same signal).", ge=0)
+    rate_limit_v_per_s: float = key(5.0, "A step (of the profile, or a ctl setpoint) larger"
+                                    " than max_jump_v jumps max_jump_v, then ramps the rest at"
+                                    " this rate, V/s (0: every step as it is; not applied to an"
+                                    " excitation).", ge=0)
+    max_jump_v: float = key(0.5, "The largest change of the reference taken at once (see"
+                            " rate_limit_v_per_s), V.", ge=0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -681,8 +701,10 @@ class Config:
                             " driver's limits.")
     hal: HalConfig = _table(HalConfig, "Hardware abstraction: which device, and its options.")
     controller: ControllerConfig = _table(ControllerConfig, "MPC controller (section 3); the"
-                                          " paper's tuning N = 20, M = 4, rho = 1.")
-    estimator: EstimatorConfig = _table(EstimatorConfig, "State estimate [y, dy/dt].")
+                                          " paper's horizons N = 20, M = 4 (its rho = 1: the"
+                                          " paper profile of tools/paper_scenarios.py).")
+    estimator: EstimatorConfig = _table(EstimatorConfig, "State estimate [y, dy/dt, d]"
+                                        " (offset-free: the Kalman filter's disturbance d).")
     loop: LoopConfig = _table(LoopConfig, "Fixed-rate loop and real-time knobs.")
     deadline: DeadlineConfig = _table(DeadlineConfig, "Deadline monitor.")
     safety: SafetyConfig = _table(SafetyConfig, "Safety supervisor: fault limits and the safe"

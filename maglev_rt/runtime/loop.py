@@ -46,6 +46,9 @@ from maglev_rt.runtime.supervisor import (
 )
 
 U_PREV_CHOICES = ("applied", "command")
+#: Longest gap between two samples the estimator predicts across, periods (as the
+#: plausibility test's :data:`~maglev_rt.runtime.plausibility.MAX_GAP_PERIODS`).
+MAX_GAP_PERIODS = 8
 
 _perf_ns = time.perf_counter_ns
 
@@ -137,6 +140,7 @@ class ControlLoop:
         self._qp_iters = self._qp_ns = 0
         self._reason = OK
         self._solved = self._applied = self._by_capture = False
+        self._t_est_ns = 0  # sampling time of the last sample the estimator took
 
     def start(self, t0_ns: int) -> None:
         """Set the time origin (the first deadline) and the initial input."""
@@ -281,6 +285,7 @@ class ControlLoop:
         y = self.sample.y_v
         sup = self.supervisor
         if was_starting and sup.state != STARTING:  # running, or capturing from rest
+            self._t_est_ns = self.sample.t_ns
             self.estimator.reset(y, self._u_prev)
             if self.plausibility is not None:
                 self.plausibility.reset(y, self._u_prev)
@@ -291,9 +296,19 @@ class ControlLoop:
             if sup.state == CAPTURING and self.capture is not None:
                 self.capture.reset(y)
         elif self.sample.status == STATUS_OK:
+            # periods since the last sample the estimate took (skipped or late cycles): the
+            # model predicts across them, so a model-based estimate keeps its time base
+            t = self.sample.t_ns
+            gap = min((t - self._t_est_ns + self.period_ns // 2) // self.period_ns,
+                      MAX_GAP_PERIODS)
+            while gap > 1:
+                self.estimator.predict(self.limiter.u_v)
+                gap -= 1
+            self._t_est_ns = t
             self.estimator.update(y, self.limiter.u_v)
         else:  # stale but within the timeout: no new measurement to correct with
             self.estimator.predict(self.limiter.u_v)
+            self._t_est_ns += self.period_ns
         return y
 
     def _control(self, state: int, ok: bool, wake_ns: int) -> float:

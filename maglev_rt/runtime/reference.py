@@ -1,4 +1,7 @@
-"""The reference: a profile of steps in time, overridden by runtime setpoint commands.
+"""The reference: a profile of steps in time, overridden by runtime setpoint commands; a step
+larger than ``[reference] max_jump_v`` jumps that far and ramps the rest at
+``rate_limit_v_per_s`` (a large step on a mismatched rig overshoots far less; the small steps
+of a profile stay steps: docs/robustness.md).
 
 Excitation signals for identification (``[reference] kind = "prbs" | "sine" | "chirp"``)
 are computed per cycle (:class:`Excitation`), sample ``k`` of the loop period from
@@ -18,7 +21,8 @@ import numpy as np
 def make_reference(ref: Any, period_s: float) -> Reference:
     """The :class:`Reference` of a ``[reference]`` table (built once, before the loop)."""
     if ref.kind == "steps":
-        return Reference([(s.t_s, s.r_v) for s in ref.profile], ref.repeat)
+        return Reference([(s.t_s, s.r_v) for s in ref.profile], ref.repeat,
+                         ref.rate_limit_v_per_s, ref.max_jump_v)
     return Excitation(ref, period_s)
 
 
@@ -30,12 +34,17 @@ class Reference:
     steps : ``(t_s, r_v)`` pairs, ``t_s`` strictly increasing from >= 0; before the first
         step the reference is the first value.
     repeat : restart the profile after its last step (period = last ``t_s``, needs > 0).
+    rate_v_per_s : a new value of the profile (or a setpoint) farther than ``max_jump_v``
+        from the reference in force is reached by a jump of ``max_jump_v`` and a ramp at
+        this rate, V/s (0: every step as it is).
+    max_jump_v : the largest change taken at once, V.
 
     A setpoint command (:attr:`override_v`, set on another thread, validated there)
     overrides the profile from the next cycle on; the profile does not resume.
     """
 
-    def __init__(self, steps: Sequence[tuple[float, float]], repeat: bool = False) -> None:
+    def __init__(self, steps: Sequence[tuple[float, float]], repeat: bool = False,
+                 rate_v_per_s: float = 0.0, max_jump_v: float = 0.0) -> None:
         if not steps:
             raise ValueError("reference profile needs at least one step")
         self.times_s = [float(t) for t, _ in steps]
@@ -44,11 +53,32 @@ class Reference:
         self._i = 0
         self._cycle_s = self.times_s[-1]
         self.override_v = math.nan  # written by the control-socket thread
+        self.rate_v_per_s = float(rate_v_per_s)
+        self.max_jump_v = float(max_jump_v)
+        self._out_v = math.nan  # the rate limit's last value (NaN: no call yet)
+        self._out_t_s = 0.0
+        self._target_v = math.nan  # the value it is heading for
 
     def value(self, t_s: float) -> float:
         """Reference at ``t_s`` (called with non-decreasing times; no allocation)."""
         o = self.override_v
-        return o if o == o else self._sample(t_s)  # o == o: not NaN
+        target = o if o == o else self._sample(t_s)  # o == o: not NaN
+        rate = self.rate_v_per_s
+        if rate <= 0.0:
+            return target
+        last = self._out_v
+        if last == last:
+            step = rate * (t_s - self._out_t_s)
+            if target != self._target_v:  # a new value: up to max_jump_v at once
+                self._target_v = target
+                step += self.max_jump_v
+            target = (last + step if target > last + step else
+                      last - step if target < last - step else target)
+        else:
+            self._target_v = target
+        self._out_v = target
+        self._out_t_s = t_s
+        return target
 
     def _sample(self, t_s: float) -> float:
         if self.repeat:

@@ -336,9 +336,16 @@ class Supervisor:
         return self._ramp(r_v, lim.landing_y_v, lim.landing_rate_v_per_s, lim.landing_timeout_s)
 
     def check_landing(self, y_v: float, r_v: float, now_ns: int) -> None:
-        """In ``landing``: go to ``ramp_down`` once landed, or after the allowed time."""
+        """In ``landing``: go to ``ramp_down`` once landed, or after the allowed time.
+
+        Landed: at the landing height (the reference there, the reading within
+        ``landing_tolerance_v``), or at any moment lower than that inside the envelope,
+        ``landing_y_v - landing_tolerance_v <= y <= y_max_v`` (the support is at larger
+        readings, beyond ``y_max_v``): a mismatched rig that tracks with an offset, or whose
+        driver cannot hold the sphere that low, is as low as the landing takes it, and the
+        ramp sets it down from there. A reading beyond the envelope is the envelope's fault."""
         lim = self.limits
-        if r_v == lim.landing_y_v and abs(y_v - lim.landing_y_v) <= lim.landing_tolerance_v:
+        if lim.landing_y_v - lim.landing_tolerance_v <= y_v <= lim.y_max_v:
             self._to(RAMP_DOWN, f"landed at y={y_v:.3f} V")
         elif self._overtime(now_ns):
             self._to(RAMP_DOWN, f"landing timeout ({self._allowed_ns * 1e-9:.2f} s) at "
