@@ -69,9 +69,11 @@ pytestmark = pytest.mark.skipif(
 
 
 def start_rig(channel: str, *flags: str) -> tuple[subprocess.Popen[str], str]:
-    """``maglev-rt emulate`` on the group: the process and the device URL it printed."""
+    """``maglev-rt emulate`` on the group: the process and the device URL it printed. The
+    rig starts levitating (``--initial-y-v 0``), as the tracking and fault timings here
+    assume (it boots on its support otherwise: a capture first)."""
     p = subprocess.Popen([*EXE, "emulate", "--can-interface", "udp_multicast",
-                          "--can-channel", channel, *flags], cwd=ROOT, stdout=subprocess.PIPE,
+                          "--can-channel", channel, "--initial-y-v", "0", *flags], cwd=ROOT, stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True)
     assert p.stdout is not None
     ready, _, _ = select.select([p.stdout], [], [], 20.0)

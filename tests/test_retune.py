@@ -27,8 +27,11 @@ _DEADLINE: dict[int, int] = {}  # id(session) -> its next deadline, ns
 
 
 def session(**over: Any) -> Session:
-    """A virtual-time session driven cycle by cycle (:func:`cycles`), eta = 0.1, at rest."""
+    """A virtual-time session driven cycle by cycle (:func:`cycles`), at rest, with integral
+    action (eta = 0.1) on the derivative estimator and rho = 1: the settings these swaps were
+    designed with (the defaults moved to the Kalman filter's disturbance state, rho = 8)."""
     cfg = with_overrides(Config(), {"controller.eta": 0.1, "telemetry.enabled": False,
+                                    "estimator.kind": "derivative", "controller.rho": 1.0,
                                     "reference.profile": AT_REST, **over})
     s = build_session(cfg, "virtual", None, stats_capacity=8192)
     _DEADLINE[id(s)] = s.clock.now_ns()
@@ -122,6 +125,21 @@ def test_the_kalman_filter_is_rebuilt_with_its_state() -> None:
     assert np.abs(col(s, "du_v")[k:]).max() < 1e-4 and not s.supervisor.fault_reason
 
 
+def test_the_default_controller_swaps_without_a_bump() -> None:
+    """The default configuration (the Kalman filter's disturbance state, no integral):
+    rho 8 -> 20 at rest moves nothing beyond rounding."""
+    s = session(**{"estimator.kind": Config().estimator.kind,
+                   "controller.rho": Config().controller.rho, "controller.eta": 0.0})
+    cycles(s, 600)
+    k = s.loop.cycles
+    s.loop.pending_swap = Retuner(s).prepare("controller.rho", 20.0)
+    cycles(s, 300)
+    assert s.loop.controller.settings.rho == 20.0
+    du = np.abs(col(s, "du_v")[k:])
+    dy = np.abs(col(s, "y_v")[k:] - 0.2)
+    assert du.max() < 1e-7 and dy.max() < 1e-7, (du.max(), dy.max())
+
+
 @pytest.mark.parametrize("key,value,needle", [
     ("controller.model", "derived", "not settable while running; settable keys: "
      + ", ".join(SETTABLE)),
@@ -161,7 +179,7 @@ def test_set_then_get_on_a_running_virtual_loop() -> None:
             time.sleep(0.001)
         got = rt.set("controller.rho", 20)
         assert isinstance(got, dict), got
-        assert got["was"] == 1.0 and got["value"] == 20.0 and got["cycle"] >= 100
+        assert got["was"] == Config().controller.rho and got["value"] == 20.0 and got["cycle"] >= 100
         assert rt.get("controller.rho") == {"key": "controller.rho", "value": 20.0,
                                             "since_cycle": got["cycle"], "settable": True}
         assert rt.get("controller.eta")["since_cycle"] is None  # type: ignore[index]
@@ -206,7 +224,7 @@ def test_ctl_set_on_a_running_real_clock_daemon(tmp_path: Path) -> None:
     from maglev_rt.services.recording import read_recording
 
     cfg = write_config(tmp_path, "[reference]\nprofile = [{t_s = 0.0, r_v = 0.2}]\n"
-                       "[controller]\neta = 0.1\n[loop]\nsched_fifo = true\n")
+                       "[controller]\neta = 0.1\nrho = 1.0\n[loop]\nsched_fifo = true\n")
     cfg.write_text(cfg.read_text().replace("enabled = false", "grpc = false"))
     rrd, stats = tmp_path / "run.rrd", tmp_path / "s.json"
     p = start(cfg, "--duration", "30", "--quiet", "--record", str(rrd), "--stats-json",

@@ -82,8 +82,11 @@ def test_tune_does_not_trade_overshoot_for_a_tenth_of_a_millivolt_of_rms(
     overshoot, 0.29 s settling) has 0.1 mV less rms than eta=0 (0.18 %, 0.115 s). Ranked by
     rms alone (``--rank rms``, the old default) eta=0.1 wins; the default ranking (Pareto
     front, then the normalised sum) puts eta=0 first. Every row shows the slew-limit cycles
-    and the coil voltage's spread at rest."""
-    grid = ["--config", str(ROOT / "config.toml"), "--grid", "N=30", "M=4", "rho=1",
+    and the coil voltage's spread at rest. On the settings of the issue (the derivative
+    estimator, steps not ramped: the defaults before issue 25)."""
+    cfg = tmp_path / "issue25.toml"
+    cfg.write_text('[estimator]\nkind = "derivative"\n[reference]\nrate_limit_v_per_s = 0.0\n')
+    grid = ["--config", str(cfg), "--grid", "N=30", "M=4", "rho=1",
             "eta=0,0.1", "--no-plot", "--jobs", "2"]
     assert main(["tune", *grid]) == 0
     rows = _ranked(capsys.readouterr().out)

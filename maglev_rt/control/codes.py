@@ -53,10 +53,11 @@ STATE_NAMES = ("starting", "capturing", "running", "landing", "ramp_down", "safe
 
 #: Event kind -> level (Rerun's TextLog level; the daemon's output prints INFO on stdout,
 #: WARN as ``warning:`` and ERROR as ``error:`` on stderr). The supervisor makes ``state``,
-#: ``fault``, ``stop``, ``setpoint``, ``info``; :mod:`maglev_rt.services.audit` the others.
+#: ``fault``, ``stop``, ``setpoint``, ``info``; :mod:`maglev_rt.services.audit` the others
+#: (``config``: an accepted ``ctl set``).
 EVENT_LEVELS = {"state": "INFO", "fault": "ERROR", "stop": "INFO", "info": "INFO",
-                "setpoint": "INFO", "ctl": "INFO", "refused": "WARN", "fallback": "WARN",
-                "telemetry": "WARN"}
+                "setpoint": "INFO", "ctl": "INFO", "config": "INFO", "refused": "WARN",
+                "fallback": "WARN", "telemetry": "WARN"}
 
 
 def legend(names: Mapping[int, str] | Sequence[str]) -> str:
