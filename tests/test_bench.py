@@ -92,7 +92,9 @@ def test_json_has_the_documented_names(doc: dict[str, Any]) -> None:
         for k in ("median_us", "p99_us", "max_us", "iters_median", "max_err", "max_violation"):
             assert isinstance(q[k], float), (name, k)
         assert len(q["ratio_to_maglev_rt_per_round"]) == bench.TINY.qp_rounds
-    assert doc["qp_sequence"]["qps"] >= 300
+    seq = doc["qp_sequence"]  # a QP per period of every recording run (and of any landing)
+    assert seq["qps"] >= len(qp_sequence.RUNS) * round(bench.TINY.record_s / 0.005), seq["qps"]
+    assert seq["recorded_with"] == qp_sequence.RECORDED_WITH
     peers = doc["qp_peers"]  # issue 28's peer table: each run with its ratios, or why not
     assert list(peers) == list(bench.PEERS)
     for name, p in peers.items():
@@ -200,7 +202,7 @@ def test_qpoases_hot_start_solves_the_recorded_sequence_exactly() -> None:
     then one hot start each): every answer SUCCESSFUL_RETURN and within 1e-6 V of the
     certified optimum, with hot starts that changed the working set among them."""
     _qpoases_or_skip()
-    data, log = qp_sequence.record_sequence(0.1)
+    data, log = qp_sequence.record_sequence(0.15)
     ref, unverified = references(data, log)
     assert unverified == 0 and len(log) > 100
     d = qp_sequence.fresh(data)

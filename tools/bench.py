@@ -214,7 +214,8 @@ def run_qp(plan: Plan, progress: Progress) -> dict[str, Any]:
         out["qp_peers"] = peer_table(summ, skipped)
     m_ctrl = int(np.sum(np.isfinite(data.xu)))
     out["qp_sequence"] = {
-        "qps": len(log), "rounds": plan.qp_rounds, "unverified_references": unverified,
+        "qps": len(log), "recorded_with": qp_sequence.RECORDED_WITH, "rounds": plan.qp_rounds,
+        "unverified_references": unverified,
         "active": _active_counts(data, log, ref, m_ctrl),
         "n_variables": data.n, "n_rows": data.m}
     ours = res.get("maglev_rt")
