@@ -109,8 +109,8 @@ def run_with_truth(over: dict, duration_s: float = 4.0) -> tuple[Session, list[t
 def test_sensor_stuck_at_another_value_faults_before_the_sphere_leaves_the_envelope(
         noise_v: float) -> None:
     """The issue's case: the reading jumps from 0.2 V to 0.5 V and stays there. Undetected,
-    the misled loop throws the sphere out of the envelope toward the magnet 60-70 ms later
-    and onto it at 90 ms (measured with the jump test off). The jump test faults at the
+    the misled loop throws the sphere out of the envelope toward the magnet 80 ms later
+    and onto it at 100 ms (measured with the tests off). The jump test faults at the
     jump's sample, the coil ramps down and the true gap never leaves toward the magnet."""
     fault = {"hal.sim.fault": "stuck", "hal.sim.fault_after_s": 2.0,
              "hal.sim.fault_value_v": 0.5, "hal.sim.noise_std_v": noise_v, "hal.sim.seed": 3}

@@ -2,7 +2,8 @@
 
 ``python -m tools.measure_faults`` runs each ``[hal.sim] fault`` in virtual time (fault at
 2 s of the default profile, noise-free unless said) and each emulator knob over the pty
-with ``maglev-rt run`` (real time), and prints one markdown row per case.
+with ``maglev-rt run`` (real time; the emulator boots levitating, ``--initial-y-v 0``, as
+``tests/test_rig_faults.py`` starts it), and prints one markdown row per case.
 """
 
 from __future__ import annotations
@@ -50,7 +51,7 @@ def sim_row(kind: str, over: dict) -> str:
 
 def emu_row(flags: str, duration_s: float) -> str:
     tmp = Path(tempfile.mkdtemp())
-    emu = subprocess.Popen([*EXE, "emulate", *flags.split()], cwd=ROOT,
+    emu = subprocess.Popen([*EXE, "emulate", *flags.split(), "--initial-y-v", "0"], cwd=ROOT,
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     assert emu.stdout is not None
     port = re.match(r"serial://(/\S+)$", emu.stdout.readline().strip())[1]  # type: ignore[index]
