@@ -100,7 +100,8 @@ def _parser() -> argparse.ArgumentParser:
     c = sub.add_parser("check-config", help="validate a configuration and print it",
                        description="Print the effective configuration (exit 0) or every "
                        "problem with its key path (exit 2).")
-    c.add_argument("path", nargs="?", help="configuration file (default: ./config.toml)")
+    c.add_argument("path", nargs="?", help="configuration file (default: ./config.toml if "
+                   "present, else the built-in defaults)")
     c.add_argument("--device", metavar="URL", help=_DEVICE_HELP)
 
     k = sub.add_parser("ctl", help="command a running daemon: status | setpoint V | "
