@@ -42,10 +42,12 @@ examples:
   maglev-rt run --device serial:///dev/pts/3 --duration 6
   maglev-rt run --device "sim://?noise_std_v=0.01&k_scale=0.9"
   maglev-rt check-config --device can://socketcan/can0?node_id=1
-  maglev-rt identify runs/prbs.rrd --config-snippet rig.toml   fit K, i0 from a recording
+  maglev-rt run --clock virtual --duration 15 --config docs/examples/prbs.toml --record prbs.rrd
+  maglev-rt identify prbs.rrd --config-snippet rig.toml   fit K, i0 from that recording
   maglev-rt tune --grid N=10,20 M=2,4 rho=1,10   compare tunings in virtual time
   maglev-rt tune-host --snippet wait.toml         choose the loop's wait on this host
-  maglev-rt export runs/run.rrd --csv run.csv one row per cycle
+  maglev-rt export runs/20261215-101500.rrd --csv run.csv   one row per cycle (run writes
+                                              runs/<start time>.rrd without --record)
   maglev-rt calibrate rig.toml --y-points 0.5:0.5,4:4 --u-points 2:-3,10:5   DAQ y and u
 """
 
