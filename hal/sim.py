@@ -146,7 +146,9 @@ class SimRig(Device):
     sensor_min_v, sensor_max_v : sensor output range in V; readings are clipped to it.
     floor_y_v : sensor voltage of the support the sphere falls onto (``None``: no floor).
     initial_y_v, initial_ydot_v_per_s : initial state (V, V/s).
-    initial_u_v : initial driver output in V; ``None``: nominal ``u_bar(initial_y_v)``, or
+    initial_u_v : initial driver output in V; ``None``: ``u_bar(initial_y_v)`` of the model
+        (``start_input = "model"``, the paper's start) or of the mismatched plant itself
+        (``"plant"``: the sphere held there, as by a controller already flying it), or
         ``u_min_v`` (coil off) when the sphere starts on its support.
     max_step_s : largest RK4 sub-step in s.
     watchdog_s : the rig's watchdog in s (0: none): from the first write on, a gap of more
@@ -197,15 +199,20 @@ class SimRig(Device):
         sensor_gain: float = 1.0,
         sensor_offset_v: float = 0.0,
         input_delay_s: float = 0.0,
+        start_input: str = "model",
     ) -> None:
         p = params if params is not None else PlantParams()
+        pp = replace(p.scaled_k(k_scale), i0_a=p.i0_a * i0_scale)  # the plant's own
         on_support = floor_y_v is not None and initial_y_v == floor_y_v
         if initial_u_v is not None:
             u0 = float(initial_u_v)
         else:
-            u0 = float(u_min_v) if on_support else equilibrium_u_v(p, initial_y_v)
+            u0 = float(u_min_v) if on_support else equilibrium_u_v(
+                pp if start_input == "plant" else p, initial_y_v)
         floor = math.inf if floor_y_v is None else float(floor_y_v)
         checks = (
+            (start_input in ("model", "plant"),
+             f"start_input={start_input!r}: expected 'model' or 'plant'"),
             (actuator in ACTUATOR_MODES,
              f"actuator={actuator!r}: expected one of {ACTUATOR_MODES}"),
             (period_s > 0.0, f"period_s={period_s} must be > 0"),
@@ -249,7 +256,6 @@ class SimRig(Device):
 
         # The compiled plant (hal.sim_plant) with precomputed physics:
         # a = cg - ck * i^2 / (y - y0)^2, i = max(rho u + i0, 0).
-        pp = replace(p.scaled_k(k_scale), i0_a=p.i0_a * i0_scale)
         self._plant = Plant(
             pp.gamma_v_per_m * pp.g_m_per_s2,
             pp.k_n_m2_per_a2 * pp.gamma_v_per_m**3 / pp.m_kg, pp.rho_i_a_per_v, pp.i0_a,

@@ -124,3 +124,22 @@ def test_the_default_holds_and_lands_over_a_subset_of_the_box(
         m = robustness.run_one(cfg, robustness.duration_s(cfg))
         assert m["can_lift"] and not robustness.failed(m), (name, m)
         assert m["captured"]
+
+
+def test_where_the_sphere_cannot_be_lifted_the_capture_faults_and_held_starts_are_flown() -> None:
+    """K 20 % weak, i0 10 % low: no 5 V lifts the sphere from the support, so the capture
+    faults (the box's "cannot lift" row). With ``--held`` the point is flown from 0 V on the
+    plant's own equilibrium input, and what that shows is reported, not hidden: the
+    disturbance state starts at 0, the loop's first moves drop the input by about 1 V toward
+    the model's equilibrium, and the sphere falls out of the envelope (docs/robustness.md)."""
+    base = Config()
+    point = dict(zip(robustness.BOX, (0.8, 0.9, 1.0, 0.0, 0.0, 0.0), strict=True))
+    cfg = robustness.scenario_config(base, "profile", point, seed=0)
+    m = robustness.run_one(cfg, robustness.duration_s(cfg))
+    assert not m["can_lift"] and m["fault"].startswith("capture") and not robustness.failed(m)
+    cfg = robustness.scenario_config(base, "profile", point, seed=0, held=True)
+    assert cfg.hal.sim.start_input == "plant" and cfg.hal.sim.initial_y_v == 0.0
+    m = robustness.run_one(cfg, robustness.duration_s(cfg))
+    assert m["held"] and m["fault"].startswith("envelope") and robustness.failed(m)
+    rows = robustness.table([("profile", point, m)])
+    assert [r["scenario"] for r in rows] == ["profile, held at 0 V where it cannot lift"]

@@ -685,3 +685,14 @@ def test_mismatch_knobs_are_checked() -> None:
                     ({"input_delay_s": 0.2}, "input_delay_s")):
         with pytest.raises(ValueError, match=msg):
             make_rig(**kw)
+
+
+def test_start_input_plant_holds_a_mismatched_sphere_where_model_lets_it_move() -> None:
+    """``start_input = "plant"``: the driver starts on the mismatched plant's own
+    equilibrium, so the sphere stays put; ``"model"`` (the paper's start) lets it fall."""
+    for start, moves in (("plant", False), ("model", True)):
+        rig, clock = make_rig(initial_y_v=0.0, k_scale=0.8, i0_scale=0.9, start_input=start)
+        y = run_reads(rig, clock, 40)[-1]
+        assert (abs(y) > 0.05) == moves, (start, y)
+    with pytest.raises(ValueError, match="start_input"):
+        make_rig(start_input="held")

@@ -19,7 +19,9 @@ highest setpoint the daemon accepts, :func:`maglev_rt.config.rules.setpoint_rang
 2 s, then a stop from there). Where the driver's largest current cannot hold the sphere at
 its support (:func:`can_lift`: e.g. ``K`` 20 % weak with the simulated support at 2.5 V)
 no controller can lift it: those runs are counted apart and must end in the capture's
-fault.
+fault. With ``--held`` the three scenarios also run there, started with the sphere held at
+0 V by the plant's own equilibrium input (``hal.sim.start_input = "plant"``: let go by hand
+with ``safety.start = "wait"``'s situation, or a daemon restarted under a flying sphere).
 
 Metrics, during ``running``, of the sensor's noise-free reading (``sensor_gain * y +
 sensor_offset_v``: the controller's own frame, so a sensor offset is not counted as a
@@ -91,12 +93,15 @@ def box_points(cfg: Config, draws: int, seed: int, quick: bool = False
     return pts
 
 
-def scenario_config(base: Config, name: str, point: dict[str, float], seed: int) -> Config:
-    """The configuration of one run: ``base`` on the mismatched rig, started on its support."""
+def scenario_config(base: Config, name: str, point: dict[str, float], seed: int,
+                    held: bool = False) -> Config:
+    """The configuration of one run: ``base`` on the mismatched rig, started on its support
+    (``held``: at 0 V by the plant's own equilibrium input)."""
     ov: dict[str, Any] = {"hal.backend": "sim", "telemetry.enabled": False,
-                          "hal.sim.initial_y_v": base.hal.sim.floor_y_v,
+                          "hal.sim.initial_y_v": 0.0 if held else base.hal.sim.floor_y_v,
+                          "hal.sim.start_input": "plant" if held else "model",
                           "safety.start": "capture", "hal.sim.seed": seed, **point}
-    if name != "profile":
+    if name in SCENARIOS[1:]:
         lo, hi = setpoint_range(base)
         ov.update({"reference.kind": "steps", "reference.repeat": False, "reference.profile": [
             {"t_s": 0.0, "r_v": 0.0}, {"t_s": 1.0, "r_v": lo if name == "edge-low" else hi}]})
@@ -164,18 +169,24 @@ def run_one(cfg: Config, duration: float) -> dict[str, Any]:
         "captured": any(x.startswith("captured at") for x in events),
         "final_state": int(s.supervisor.state),
         "can_lift": can_lift(cfg),
+        "held": cfg.hal.sim.initial_y_v != cfg.hal.sim.floor_y_v,
     }
 
 
 def run_box(base: Config, points: list[dict[str, float]], workers: int, seed: int,
-            progress: bool = True) -> list[tuple[str, dict[str, float], dict[str, Any]]]:
+            progress: bool = True, held: bool = False
+            ) -> list[tuple[str, dict[str, float], dict[str, Any]]]:
     """Every scenario at every point, in ``workers`` processes: ``(scenario, point,
-    metrics)`` in submission order."""
+    metrics)`` in submission order; ``held``: also the scenarios held at 0 V where the
+    sphere cannot be lifted."""
     jobs = []
     for i, point in enumerate(points):
         for name in SCENARIOS:
             cfg = scenario_config(base, name, point, seed + i)
             jobs.append((name, point, cfg, duration_s(cfg)))
+            if held and not can_lift(cfg):
+                cfg = scenario_config(base, name, point, seed + i, held=True)
+                jobs.append((name, point, cfg, duration_s(cfg)))
     out: list[Any] = [None] * len(jobs)
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=workers) as pool:
@@ -200,7 +211,10 @@ def table(results: list[tuple[str, dict[str, float], dict[str, Any]]]) -> list[d
     rows = []
     groups = [(name, [m for n, _, m in results if n == name and m["can_lift"]])
               for name in SCENARIOS]
-    groups.append(("cannot lift (any)", [m for _, _, m in results if not m["can_lift"]]))
+    groups.append(("cannot lift (any)",
+                   [m for _, _, m in results if not m["can_lift"] and not m["held"]]))
+    groups += [(f"{name}, held at 0 V where it cannot lift",
+                [m for n, _, m in results if n == name and m["held"]]) for name in SCENARIOS]
     for name, rs in groups:
         if not rs:
             continue
@@ -220,9 +234,9 @@ def table(results: list[tuple[str, dict[str, float], dict[str, Any]]]) -> list[d
 
 
 def failed(m: dict[str, Any]) -> bool:
-    """A run that faulted or did not land; where the sphere cannot be lifted, one that did
-    not end in the capture's fault."""
-    if not m["can_lift"]:
+    """A run that faulted or did not land; where the sphere cannot be lifted, a lift from
+    rest that did not end in the capture's fault."""
+    if not m["can_lift"] and not m["held"]:
         return not m["fault"].startswith("capture")
     return bool(m["fault"]) or not m["landed"]
 
@@ -257,6 +271,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--draws", type=int, default=32, help="random draws inside the box "
                     "besides the corners (default 32; --quick: 0)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the draws and of the noise")
+    ap.add_argument("--held", action="store_true", help="also fly the points that cannot "
+                    "lift the sphere from its support, started held at 0 V (reported in rows "
+                    "of their own)")
     ap.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
     ap.add_argument("--json", dest="out", metavar="PATH", help="write every run's metrics "
                     "and the table as JSON")
@@ -279,7 +296,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     points = box_points(base, 0 if args.quick else args.draws, args.seed, args.quick)
     t0 = time.perf_counter()
-    results = run_box(base, points, args.workers, args.seed)
+    results = run_box(base, points, args.workers, args.seed, held=args.held)
     rows = table(results)
     print(f"{len(points)} box points x {len(SCENARIOS)} scenarios, "
           f"{time.perf_counter() - t0:.0f} s")

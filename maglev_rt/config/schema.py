@@ -274,6 +274,11 @@ class SimConfig:
     floor_y_v: float = key(2.5, "Sensor reading with the sphere resting on its support"
                            " (the largest gap), V.")
     initial_y_v: float = key(0.0, "Position of the sphere, at rest, at the start, V.")
+    start_input: str = key("model", "The input the simulated driver holds at the start, with the"
+                           " sphere at initial_y_v: the model's equilibrium (\"model\", the"
+                           " paper's start: a mismatched plant moves at once) or the simulated"
+                           " plant's own (\"plant\": held there, as by a controller already"
+                           " flying it).", choices=("model", "plant"))
     max_step_s: float = key(0.0005, "Largest integration step of the simulated plant, s"
                           " (>= loop.period_s / 10000).", gt=0)
     watchdog_s: float = key(0.05, "The simulated rig's watchdog, s (0: none): with no command"
