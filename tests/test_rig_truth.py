@@ -146,7 +146,7 @@ def sample(flags: int = FLAG_ARMED, u_v: float = 1.0, t_ns: int = 0) -> Sample:
 
 
 def test_watchdog_trip_after_arming_is_a_fault_at_once() -> None:
-    m = RigMonitor(SafetyConfig())
+    m = RigMonitor(SafetyConfig(), 0.005, 50.0)
     m.wrote(1.0)
     assert m.check(sample(FLAG_WATCHDOG), 0) == ""  # a trip left from before: not armed yet
     assert m.check(sample(), 0) == ""
@@ -154,7 +154,7 @@ def test_watchdog_trip_after_arming_is_a_fault_at_once() -> None:
 
 
 def test_not_armed_for_mismatch_samples_is_a_fault() -> None:
-    m = RigMonitor(SafetyConfig(rig_mismatch_samples=4))
+    m = RigMonitor(SafetyConfig(rig_mismatch_samples=4), 0.005, 50.0)
     m.wrote(1.0)
     assert m.check(sample(), 0) == ""
     reasons = [m.check(sample(0), 0) for _ in range(4)]
@@ -163,7 +163,7 @@ def test_not_armed_for_mismatch_samples_is_a_fault() -> None:
 
 
 def test_applied_input_off_the_written_ones_is_a_fault() -> None:
-    m = RigMonitor(SafetyConfig(rig_mismatch_samples=3))
+    m = RigMonitor(SafetyConfig(rig_mismatch_samples=3), 0.005, 50.0)
     for u in (1.0, 1.25, 1.5):
         m.wrote(u)
         assert m.check(sample(u_v=u - 0.25), 0) == ""  # one period behind: fine
@@ -174,10 +174,67 @@ def test_applied_input_off_the_written_ones_is_a_fault() -> None:
 
 
 def test_old_samples_for_age_samples_in_a_row_are_a_fault() -> None:
-    m = RigMonitor(SafetyConfig())
+    m = RigMonitor(SafetyConfig(), 0.005, 50.0)
     now = 100 * MS
     assert m.check(sample(-1, t_ns=now - 20 * MS), now) == ""
     assert m.check(sample(-1, t_ns=now - 5 * MS), now) == ""  # a fresh one resets
     out = [m.check(sample(-1, t_ns=now - 13 * MS), now) for _ in range(3)]
     assert out[2].startswith("sample age: 13.0 ms old when used (limit 12.0 ms)")
     assert m.max_age_ns == 20 * MS
+
+
+def ramp_against_a_rig(rate_v_per_s: float, stuck_at: int | None = None) -> tuple[str, int, int]:
+    """The capture's ramp from the boot value -3 V to 5 V, written one full slew step
+    (0.25 V) per cycle, and every third period twice (a sample later than the clock's
+    grace: a stale cycle, then the late sample's own): 66 V/s against the rig's 50. The
+    rig (period 5 ms, its ``seq`` one per period) receives each command 1 ms after it is
+    written and slews toward it at ``rate_v_per_s``; from sample ``stuck_at`` on its
+    driver holds what it applies. The first fault reason ("" for none), its sample, and
+    the longest run of samples farther than the tolerance from all three last written
+    (what the check alone allowed before it modelled the slew)."""
+    m = RigMonitor(SafetyConfig(), 0.005, 50.0)
+    u_rig, target, written = -3.0, -3.0, -3.0
+    pending: list[tuple[int, float]] = []  # (arrival at the rig, us; input)
+    last3: list[float] = []
+    run = longest = 0
+    for k in range(1, 80):
+        for t_us in range((k - 1) * 5000, k * 5000, 100):  # the rig's driver, 0.1 ms steps
+            while pending and pending[0][0] <= t_us:
+                target = pending.pop(0)[1]
+            if stuck_at is None or k < stuck_at:
+                d = max(-rate_v_per_s * 1e-4, min(rate_v_per_s * 1e-4, target - u_rig))
+                u_rig += d
+        s = sample(u_v=u_rig)
+        s.seq = k
+        why = m.check(s, 0)
+        if why:
+            return why, k, longest
+        outside = bool(last3) and all(abs(u_rig - w) > 0.3 for w in last3)
+        run = run + 1 if outside else 0
+        longest = max(longest, run)
+        for _ in range(2 if k % 3 == 0 else 1):
+            written = min(written + 0.25, 5.0)
+            m.wrote(written)
+            last3 = [written, *last3][:3]
+            pending.append((k * 5000 + 1000, written))
+    return "", 0, longest
+
+
+def test_a_rig_slewing_behind_a_ramp_written_faster_than_its_slew_is_no_fault() -> None:
+    """The case of the capture from rest on a loaded machine: the rig follows every command
+    at its 50 V/s and lags the faster ramp by up to 2 V; the daemon's check knows the
+    slew, so no fault, where the written inputs alone are left for 20 samples and more."""
+    why, _, longest = ramp_against_a_rig(50.0)
+    assert why == ""
+    assert longest >= 2 * SafetyConfig().rig_mismatch_samples  # the old check's fault
+
+
+@pytest.mark.parametrize(("rate_v_per_s", "stuck_at"), [(50.0, 12), (25.0, None)])
+def test_a_rig_applying_another_input_during_the_ramp_is_a_fault(
+        rate_v_per_s: float, stuck_at: int | None) -> None:
+    """A driver that stops following mid-ramp, or one that follows at half the slew the
+    rig promises: the input it applies leaves the slew-limited approach, a fault within
+    rig_mismatch_samples plus the periods the slew allowance covers."""
+    why, k, _ = ramp_against_a_rig(rate_v_per_s, stuck_at)
+    assert why.startswith("rig applies another input: u_applied="), why
+    assert k <= (stuck_at or 1) + 2 * SafetyConfig().rig_mismatch_samples, k

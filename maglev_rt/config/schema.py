@@ -625,8 +625,8 @@ class SafetyConfig:
                                   " links: from the rig's clock), s; older for"
                                   " bad_sensor_samples samples in a row is a fault.", gt=0)
     rig_u_tolerance_v: float = key(0.3, "Largest difference between the input the rig reports"
-                                   " applying and the one written (one or two periods"
-                                   " before), V.", gt=0)
+                                   " applying and the ones written (in the last three"
+                                   " periods) or the rig's slew toward them, V.", gt=0)
     rig_mismatch_samples: int = key(10, "Samples in a row the rig may report another input"
                                     " than written, or not armed, before a fault.", ge=1)
     start: str = key("capture", "How the run starts: \"capture\" lifts a sphere resting on"

@@ -324,8 +324,8 @@ def build_session(cfg: Config, clock: str = "virtual", duration_s: float | None 
                        u_prev_source=cfg.controller.u_prev_source, duration_s=duration_s,
                        prewarm=cfg.loop.prewarm,
                        plausibility=PlausibilityMonitor(model, cfg.safety, cfg.estimator),
-                       rig_monitor=RigMonitor(cfg.safety), capture=capture,
-                       anti_windup=cfg.controller.anti_windup)
+                       rig_monitor=RigMonitor(cfg.safety, period_s, cfg.rig.slew_v_per_s),
+                       capture=capture, anti_windup=cfg.controller.anti_windup)
     session = Session(cfg, clk, device, model, controller, backup, estimator, supervisor,
                       monitor, reference, stats, loop, summary)
     if open_device:
