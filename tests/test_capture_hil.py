@@ -7,9 +7,14 @@ its own 50 V/s; the daemon's applied-input check allows for the slew
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
+
+import pytest
 
 from tests.test_hil import run_daemon, serial_config, start_emulator, stop
 
@@ -20,17 +25,38 @@ RUNS = 3
 LENIENT = "[safety]\nstale_timeout_s = 0.1\nmax_sample_age_s = 0.05\n"
 
 
-def test_capture_from_rest_under_load_lands_in_running_every_time(tmp_path: Path) -> None:
+def deschedule(p: subprocess.Popen[str], done: threading.Event) -> None:
+    """What the load does to the emulator, on purpose: stopped 7 ms every 12 ms or so
+    (SIGSTOP, SIGCONT) until ``done``; its samples then come late, past the daemon's 2 ms
+    grace, and the ramp outruns the rig (before the check knew the slew: 2 of 3 runs ended
+    with ``rig applies another input``, loaded)."""
+    while not done.wait(0.012):
+        p.send_signal(signal.SIGSTOP)
+        time.sleep(0.007)
+        p.send_signal(signal.SIGCONT)
+
+
+@pytest.mark.parametrize("descheduled", [False, True], ids=["loaded", "descheduled"])
+def test_capture_from_rest_under_load_lands_in_running_every_time(
+        tmp_path: Path, descheduled: bool) -> None:
     busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
     try:
         for i in range(RUNS):
             run = tmp_path / f"run{i}"
             run.mkdir()
             emu, port = start_emulator()  # boots on its support, coil at -3 V
+            done = threading.Event()
+            pulser = threading.Thread(target=deschedule, args=(emu, done), daemon=True)
+            if descheduled:
+                pulser.start()
             try:
                 # the capture reaches the first reference value at 5.0 s (0.5 V/s from 2.5 V)
                 code, d, out = run_daemon(serial_config(run, port, LENIENT), run, 6.0)
             finally:
+                done.set()
+                if descheduled:
+                    pulser.join()
+                    emu.send_signal(signal.SIGCONT)
                 err = stop(emu)
             assert code == 0, f"run {i}: {out}{err}"
             assert d["faults"] == [] and d["final_state"] == "safe", (i, d["faults"])
