@@ -28,8 +28,9 @@ LENIENT = "[safety]\nstale_timeout_s = 0.1\nmax_sample_age_s = 0.05\n"
 def deschedule(p: subprocess.Popen[str], done: threading.Event) -> None:
     """What the load does to the emulator, on purpose: stopped 7 ms every 12 ms or so
     (SIGSTOP, SIGCONT) until ``done``; its samples then come late, past the daemon's 2 ms
-    grace, and the ramp outruns the rig (before the check knew the slew: 2 of 3 runs ended
-    with ``rig applies another input``, loaded)."""
+    grace, and the ramp outruns the rig more often (before the check knew the slew: 3 of
+    10 such runs ended with ``rig applies another input``, loaded; the plain load: 1 of
+    21)."""
     while not done.wait(0.012):
         p.send_signal(signal.SIGSTOP)
         time.sleep(0.007)
