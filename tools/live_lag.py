@@ -57,7 +57,12 @@ def _daemon_t(sock: Path) -> float | None:
 
 
 def _viewer_t(client: Any) -> float | None:
-    state = client.get_state()
+    """The newest time the viewer shows, s; ``None`` when it does not answer in time (a
+    busy viewer: that sample is missed, as its lag is unknown)."""
+    try:
+        state = client.get_state()
+    except TimeoutError:
+        return None
     for rec in state.recordings:
         if "maglev_rt" not in rec.store_id:
             continue
