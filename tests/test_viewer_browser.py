@@ -9,14 +9,12 @@ Playwright is missing or chromium cannot be launched.
 
 from __future__ import annotations
 
-import contextlib
 import os
 import shutil
 import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 import urllib.request
 from pathlib import Path
@@ -181,43 +179,17 @@ def test_no_escape_codes_from_rerun_into_a_pipe(tmp_path: Path) -> None:
     assert " INFO " in err and "\x1b[" not in err and "\x1b[" not in v.stdout.read(), err
 
 
-def _forward(listen: socket.socket, port: int, stop: threading.Event) -> None:
-    """A TCP forwarder from ``listen`` to 127.0.0.1:``port`` (what ``ssh -L`` does)."""
-    def pump(a: socket.socket, b: socket.socket) -> None:
-        with contextlib.suppress(OSError):
-            while data := a.recv(65536):
-                b.sendall(data)
-        with contextlib.suppress(OSError):
-            b.shutdown(socket.SHUT_WR)
-
-    listen.settimeout(0.2)
-    while not stop.is_set():
-        try:
-            c, _ = listen.accept()
-        except TimeoutError:
-            continue
-        except OSError:  # closed: the test is over
-            return
-        u = socket.create_connection(("127.0.0.1", port))
-        for a, b in ((c, u), (u, c)):
-            threading.Thread(target=pump, args=(a, b), daemon=True).start()
-
-
 def test_remote_viewer_recipe_over_a_tunnel_on_loopback(tmp_path: Path) -> None:
     """The README's remote recipe on loopback: the daemon streams on its port, a tunnel
     (a TCP forwarder standing in for ``ssh -L``) exposes it on another, and ``view
     --connect 127.0.0.1:TUNNEL`` names that stream; a Rerun client on the tunnel
     (``rerun --save``) receives the run's rows."""
     from maglev_rt.services.viewer import connect_url, rerun_binary
+    from tools.live_lag import _forwarder
 
     grpc = free_port()
     cfg = write_config(tmp_path, grpc)
-    lsock = socket.socket()
-    lsock.bind(("127.0.0.1", 0))
-    lsock.listen()
-    tunnel = lsock.getsockname()[1]
-    stop = threading.Event()
-    threading.Thread(target=_forward, args=(lsock, grpc, stop), daemon=True).start()
+    tunnel, close_tunnel = _forwarder(grpc)  # the tool's forwarder, what ``ssh -L`` does
     assert connect_url(f"127.0.0.1:{tunnel}") == f"rerun+http://127.0.0.1:{tunnel}/proxy"
     assert connect_url("127.0.0.1") == "rerun+http://127.0.0.1:9876/proxy"
     assert connect_url("[::1]:9000") == "rerun+http://[::1]:9000/proxy"
@@ -237,8 +209,7 @@ def test_remote_viewer_recipe_over_a_tunnel_on_loopback(tmp_path: Path) -> None:
         time.sleep(1)
         _stop(client, signal.SIGINT, 20)
     finally:
-        stop.set()
-        lsock.close()
+        close_tunnel()
         _stop(daemon)
     rec = read_recording(saved)
     y = rec.series["/plot/y"]
