@@ -324,6 +324,12 @@ class KalmanEstimator(Estimator):
         self.x_hat.fill(0.0)
         self.x_hat[0] = float(y_v)
 
+    def take_over(self, other: KalmanEstimator) -> None:
+        """Continue ``other``'s estimate (a filter rebuilt with other noise settings, the same
+        model: a live retune); float copies only."""
+        self._z0, self._z1, self._z2 = other._z0, other._z1, other._z2
+        self.x_hat[0], self.x_hat[1], self.x_hat[2] = other.x_hat[0], other.x_hat[1], other.x_hat[2]
+
     def update(self, y_v: float, u_applied_prev_v: float) -> None:
         """Predict with ``u_applied_prev_v``, correct with ``y_v`` (see the class docstring)."""
         du = float(u_applied_prev_v) - self.u_bar_v

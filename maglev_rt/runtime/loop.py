@@ -32,7 +32,7 @@ from maglev_rt.control.scheduled import ScheduledMpc
 from maglev_rt.runtime.actuator import ActuatorLimiter
 from maglev_rt.runtime.clock import Clock
 from maglev_rt.runtime.deadline import OK, REASON_NAMES, DeadlineMonitor
-from maglev_rt.runtime.plausibility import PlausibilityMonitor
+from maglev_rt.runtime.plausibility import MAX_GAP_PERIODS, PlausibilityMonitor
 from maglev_rt.runtime.reference import Reference
 from maglev_rt.runtime.rig_truth import RigMonitor
 from maglev_rt.runtime.stats import CycleStats
@@ -47,9 +47,6 @@ from maglev_rt.runtime.supervisor import (
 )
 
 U_PREV_CHOICES = ("applied", "command")
-#: Longest gap between two samples the estimator predicts across, periods (as the
-#: plausibility test's :data:`~maglev_rt.runtime.plausibility.MAX_GAP_PERIODS`).
-MAX_GAP_PERIODS = 8
 
 _perf_ns = time.perf_counter_ns
 
@@ -303,7 +300,8 @@ class ControlLoop:
                 self.capture.reset(y)
         elif self.sample.status == STATUS_OK:
             # periods since the last sample the estimate took (skipped or late cycles): the
-            # model predicts across them, so a model-based estimate keeps its time base
+            # model predicts across them, at most MAX_GAP_PERIODS (the plausibility test's),
+            # so a model-based estimate keeps its time base
             t = self.sample.t_ns
             gap = min((t - self._t_est_ns + self.period_ns // 2) // self.period_ns,
                       MAX_GAP_PERIODS)

@@ -83,8 +83,7 @@ class Swap:
         e = self.estimator
         if e is not None:
             old = self.old_estimator = loop.estimator
-            e.x_hat[0], e.x_hat[1], e.x_hat[2] = old.x_hat[0], old.x_hat[1], old.x_hat[2]
-            e._z0, e._z1, e._z2 = old._z0, old._z1, old._z2
+            e.take_over(old)
             loop.estimator = e
         self.cycle = cycle
 
